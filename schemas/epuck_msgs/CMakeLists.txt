@@ -1,0 +1,14 @@
+cmake_minimum_required(VERSION 3.8)
+project(epuck_msgs)
+
+find_package(ament_cmake REQUIRED)
+find_package(rosidl_default_generators REQUIRED)
+
+rosidl_generate_interfaces(${PROJECT_NAME}
+  "msg/SensorFrame.msg"
+  "msg/Truth.msg"
+  "msg/Prediction.msg"
+)
+
+ament_export_dependencies(rosidl_default_runtime)
+ament_package()

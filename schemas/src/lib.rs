@@ -1,0 +1,35 @@
+//! # echoloc-schemas: the wire and recording contract
+//!
+//! Everything two echoloc processes must agree on lives here:
+//! - [`msg`]: the fixed-size `#[repr(C)]` message types ([`SensorFrame`], [`Truth`],
+//!   [`Prediction`]), whose bytes are also their CDR encoding; their ROS 2 mirrors are the
+//!   `.msg` files of the `epuck_msgs` package in `schemas/epuck_msgs/`.
+//! - [`topic`]: the topic names, as typed values.
+//! - [`bus`]: the one function per topic that opens its iceoryx2 services with the agreed
+//!   settings, and publishers/subscribers that count sequence gaps.
+//! - [`recording`]: writing and reading those messages as MCAP (`ros2` profile, `cdr`).
+//! - [`source`]: the trait every frame source (simulator, hardware, replay) implements.
+//!
+//! ```no_run
+//! use echoloc_schemas::{bus, topic, SensorFrame};
+//! let config = bus::config(Some("demo_"))?;
+//! let node = bus::node(&config, "example")?;
+//! let channel = topic::sensors().create(&node, bus::Delivery::Live, &[])?;
+//! let mut publisher = channel.publisher(std::time::Duration::from_secs(10))?;
+//! publisher.send(&SensorFrame::default())?;
+//! # Ok::<(), bus::BusError>(())
+//! ```
+#![warn(missing_docs)]
+
+pub mod bus;
+pub mod msg;
+pub mod recording;
+pub mod source;
+pub mod topic;
+
+pub use msg::{
+    Message, Prediction, SensorFrame, Task, Truth, MAX_CLASSES, NONE, NUM_INPUTS, NUM_PROXIMITY,
+    NUM_WHEELS,
+};
+pub use source::{FrameSource, SourceFrame};
+pub use topic::Topic;

@@ -1,0 +1,314 @@
+//! The message types: fixed-size `#[repr(C)]` payloads whose bytes are also their CDR body.
+//!
+//! Every type derives [`bytemuck::Pod`], which refuses to compile a struct with padding, and
+//! [`ZeroCopySend`], which lets iceoryx2 place it in shared memory. Natural alignment with no
+//! padding is what makes `[00 01 00 00] ++ bytes_of(&msg)` the CDR (little-endian) encoding of the
+//! matching `.msg` in `schemas/epuck_msgs/msg/`.
+
+use iceoryx2::prelude::*;
+use serde::{Deserialize, Serialize};
+use serde_big_array::BigArray;
+
+/// Number of IR proximity sensors of an e-puck (ps0..ps7).
+pub const NUM_PROXIMITY: usize = 8;
+/// Number of wheels (left, right).
+pub const NUM_WHEELS: usize = 2;
+/// Number of network inputs a frame carries: 8 proximities and 2 wheel speeds.
+pub const NUM_INPUTS: usize = NUM_PROXIMITY + NUM_WHEELS;
+/// Capacity of [`Prediction::scores`]: the most classes a model may have.
+pub const MAX_CLASSES: usize = 64;
+/// `Truth::event` / `Prediction::winner` value meaning "no event" / "no class".
+pub const NONE: i32 = -1;
+
+/// A message type of the contract: its ROS 2 name and definition, and its sequence and stamp.
+pub trait Message: Copy + Pod + core::fmt::Debug + ZeroCopySend + Send + 'static {
+    /// ROS 2 type name, e.g. `epuck_msgs/msg/SensorFrame` (the MCAP schema name).
+    const SCHEMA_NAME: &'static str;
+    /// The `.msg` definition text (the MCAP schema data, encoding `ros2msg`).
+    const DEFINITION: &'static str;
+    /// Sequence number of the message (see each type).
+    fn seq(&self) -> u64;
+    /// Stamp of the message, ns.
+    fn stamp_ns(&self) -> u64;
+}
+
+use bytemuck::{Pod, Zeroable};
+
+/// What the e-puck senses in one frame: 8 IR proximities and 2 wheel speeds.
+#[repr(C)]
+#[derive(
+    Debug, Clone, Copy, PartialEq, Default, Pod, Zeroable, ZeroCopySend, Serialize, Deserialize,
+)]
+#[type_name("epuck_msgs::msg::SensorFrame")]
+pub struct SensorFrame {
+    /// Sequence number: +1 per frame from its publisher, first frame 0.
+    pub seq: u64,
+    /// Time the frame was sensed, ns (physics time in the simulator, Unix time on hardware).
+    pub stamp_ns: u64,
+    /// IR proximity per sensor ps0..ps7, in [0, 1]: 0 = nothing in range, 1 = touching.
+    pub proximity: [f32; NUM_PROXIMITY],
+    /// Measured wheel angular speed, rad/s, `[left, right]`; positive drives forward.
+    pub wheel_speed: [f32; NUM_WHEELS],
+}
+
+impl SensorFrame {
+    /// The network input vector in wire order: proximities ps0..ps7 (in [0, 1]), then wheel
+    /// speeds left, right (rad/s). Physical units; the model normalises.
+    pub fn inputs(&self) -> [f32; NUM_INPUTS] {
+        let mut u = [0.0; NUM_INPUTS];
+        u[..NUM_PROXIMITY].copy_from_slice(&self.proximity);
+        u[NUM_PROXIMITY..].copy_from_slice(&self.wheel_speed);
+        u
+    }
+}
+
+impl Message for SensorFrame {
+    const SCHEMA_NAME: &'static str = "epuck_msgs/msg/SensorFrame";
+    const DEFINITION: &'static str = include_str!("../epuck_msgs/msg/SensorFrame.msg");
+    fn seq(&self) -> u64 {
+        self.seq
+    }
+    fn stamp_ns(&self) -> u64 {
+        self.stamp_ns
+    }
+}
+
+/// Ground truth that only a simulator knows, for the [`SensorFrame`] with the same `seq`.
+#[repr(C)]
+#[derive(
+    Debug, Clone, Copy, PartialEq, Default, Pod, Zeroable, ZeroCopySend, Serialize, Deserialize,
+)]
+#[type_name("epuck_msgs::msg::Truth")]
+pub struct Truth {
+    /// Sequence number of the [`SensorFrame`] this truth belongs to.
+    pub seq: u64,
+    /// Stamp of that [`SensorFrame`], ns.
+    pub stamp_ns: u64,
+    /// Robot position x in the world frame, m.
+    pub x: f64,
+    /// Robot position y in the world frame, m.
+    pub y: f64,
+    /// Robot heading (yaw), rad, in (−π, π]; 0 = +x, counter-clockwise positive.
+    pub heading: f64,
+    /// Linear speed along the heading, m/s.
+    pub linear_speed: f64,
+    /// Index of the event happening now in the world's event list, or [`NONE`].
+    pub event: i32,
+    /// Index of the nearest labelled point in the world's point list.
+    pub location: i32,
+    /// Index of the room containing the robot in the world's room list, or [`NONE`].
+    pub room: i32,
+    /// 1 from a kidnapping (teleport) until the robot reaches the next point of its path, else 0.
+    pub kidnapped: u8,
+    /// Always 0; keeps the layout free of padding.
+    pub reserved: [u8; 3],
+}
+
+impl Message for Truth {
+    const SCHEMA_NAME: &'static str = "epuck_msgs/msg/Truth";
+    const DEFINITION: &'static str = include_str!("../epuck_msgs/msg/Truth.msg");
+    fn seq(&self) -> u64 {
+        self.seq
+    }
+    fn stamp_ns(&self) -> u64 {
+        self.stamp_ns
+    }
+}
+
+/// The three tasks of the paper.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, Serialize, Deserialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum Task {
+    /// Which of the world's events is happening, or none.
+    Events = 0,
+    /// Which labelled point the robot is nearest to.
+    Locations = 1,
+    /// Which room the robot is in.
+    Rooms = 2,
+}
+
+impl Task {
+    /// All tasks, in wire order.
+    pub const ALL: [Task; 3] = [Task::Events, Task::Locations, Task::Rooms];
+
+    /// The task's name as used in topics, configs and on the command line.
+    pub fn name(self) -> &'static str {
+        match self {
+            Task::Events => "events",
+            Task::Locations => "locations",
+            Task::Rooms => "rooms",
+        }
+    }
+
+    /// The task of a wire value ([`Prediction::task`]).
+    pub fn from_wire(value: u32) -> Option<Task> {
+        Task::ALL.into_iter().find(|t| *t as u32 == value)
+    }
+}
+
+impl core::str::FromStr for Task {
+    type Err = String;
+    fn from_str(s: &str) -> Result<Self, Self::Err> {
+        Task::ALL
+            .into_iter()
+            .find(|t| t.name() == s)
+            .ok_or_else(|| format!("unknown task '{s}': expected events, locations or rooms"))
+    }
+}
+
+impl core::fmt::Display for Task {
+    fn fmt(&self, f: &mut core::fmt::Formatter<'_>) -> core::fmt::Result {
+        f.write_str(self.name())
+    }
+}
+
+/// One output of a reservoir inference service.
+#[repr(C)]
+#[derive(Debug, Clone, Copy, PartialEq, Pod, Zeroable, ZeroCopySend, Serialize, Deserialize)]
+#[type_name("epuck_msgs::msg::Prediction")]
+pub struct Prediction {
+    /// Sequence number: +1 per prediction from its publisher, first prediction 0.
+    pub seq: u64,
+    /// `seq` of the last raw [`SensorFrame`] this prediction covers.
+    pub frame_seq: u64,
+    /// `stamp_ns` of that raw [`SensorFrame`], ns.
+    pub stamp_ns: u64,
+    /// Task as its wire value ([`Task`] as `u32`: 0 events, 1 locations, 2 rooms).
+    pub task: u32,
+    /// Number of classes of the model; `scores[num_classes..]` are 0.
+    pub num_classes: u32,
+    /// Winner-take-all class index, or [`NONE`] (events only: every score negative).
+    pub winner: i32,
+    /// Raw frames this prediction stands for (the model's downsampling factor d_t).
+    pub frames_covered: u32,
+    /// Readout output per class, dimensionless (+1 = class, −1 = not the class, as trained).
+    #[serde(with = "BigArray")]
+    pub scores: [f32; MAX_CLASSES],
+}
+
+impl Default for Prediction {
+    fn default() -> Self {
+        Zeroable::zeroed()
+    }
+}
+
+impl Message for Prediction {
+    const SCHEMA_NAME: &'static str = "epuck_msgs/msg/Prediction";
+    const DEFINITION: &'static str = include_str!("../epuck_msgs/msg/Prediction.msg");
+    fn seq(&self) -> u64 {
+        self.seq
+    }
+    fn stamp_ns(&self) -> u64 {
+        self.stamp_ns
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use std::mem::{align_of, size_of};
+
+    #[test]
+    fn sizes_and_alignment_are_the_documented_ones() {
+        assert_eq!(size_of::<SensorFrame>(), 56);
+        assert_eq!(size_of::<Truth>(), 64);
+        assert_eq!(size_of::<Prediction>(), 296);
+        for a in [
+            align_of::<SensorFrame>(),
+            align_of::<Truth>(),
+            align_of::<Prediction>(),
+        ] {
+            assert_eq!(a, 8);
+        }
+    }
+
+    /// CDR (XCDR1, little endian) aligns each primitive to its size from the start of the body.
+    /// With natural alignment and no padding that is exactly the `repr(C)` layout.
+    fn assert_cdr_equal<T: Message + Serialize>(msg: &T) {
+        let reference = cdr_encoding::to_vec::<T, byteorder::LittleEndian>(msg).unwrap();
+        let ours = crate::recording::encode(msg);
+        assert_eq!(&ours[..4], &[0, 1, 0, 0], "CDR_LE encapsulation header");
+        assert_eq!(&ours[4..], &reference[..], "{}", T::SCHEMA_NAME);
+    }
+
+    #[test]
+    fn bytes_equal_the_cdr_serialisation() {
+        assert_cdr_equal(&SensorFrame {
+            seq: 0x0102_0304_0506_0708,
+            stamp_ns: 32_000_000,
+            proximity: [0.0, 0.125, 0.25, 0.5, 1.0, 0.01, 0.02, 0.03],
+            wheel_speed: [-1.5, 6.28],
+        });
+        assert_cdr_equal(&Truth {
+            seq: 7,
+            stamp_ns: 224_000_000,
+            x: -0.52,
+            y: 0.18,
+            heading: std::f64::consts::FRAC_PI_2,
+            linear_speed: 0.0125,
+            event: NONE,
+            location: 29,
+            room: 3,
+            kidnapped: 1,
+            reserved: [0; 3],
+        });
+        let mut p = Prediction {
+            seq: 3,
+            frame_seq: 44,
+            stamp_ns: 1_440_000_000,
+            task: Task::Locations as u32,
+            num_classes: 30,
+            winner: 12,
+            frames_covered: 10,
+            ..Default::default()
+        };
+        for (i, s) in p.scores.iter_mut().enumerate().take(30) {
+            *s = i as f32 * 0.1 - 1.0;
+        }
+        assert_cdr_equal(&p);
+    }
+
+    /// The `.msg` files are the other half of the contract: their fields, in order, must give the
+    /// same byte size as the Rust type, field by field.
+    fn msg_size(definition: &str) -> usize {
+        let mut offset = 0;
+        for line in definition.lines() {
+            let line = line.split('#').next().unwrap().trim();
+            if line.is_empty() {
+                continue;
+            }
+            let ty = line.split_whitespace().next().unwrap();
+            let (base, count) = match ty.split_once('[') {
+                Some((b, n)) => (b, n.trim_end_matches(']').parse::<usize>().unwrap()),
+                None => (ty, 1),
+            };
+            let size = match base {
+                "uint8" | "int8" | "bool" => 1,
+                "uint16" | "int16" => 2,
+                "uint32" | "int32" | "float32" => 4,
+                "uint64" | "int64" | "float64" => 8,
+                other => panic!("unsupported field type {other}"),
+            };
+            assert_eq!(offset % size, 0, "field '{line}' would need CDR padding");
+            offset += size * count;
+        }
+        offset
+    }
+
+    #[test]
+    fn msg_definitions_match_the_rust_layout() {
+        assert_eq!(msg_size(SensorFrame::DEFINITION), size_of::<SensorFrame>());
+        assert_eq!(msg_size(Truth::DEFINITION), size_of::<Truth>());
+        assert_eq!(msg_size(Prediction::DEFINITION), size_of::<Prediction>());
+    }
+
+    #[test]
+    fn task_names_round_trip() {
+        for t in Task::ALL {
+            assert_eq!(t.name().parse::<Task>().unwrap(), t);
+            assert_eq!(Task::from_wire(t as u32), Some(t));
+        }
+        assert!("walls".parse::<Task>().is_err());
+        assert_eq!(Task::from_wire(3), None);
+    }
+}

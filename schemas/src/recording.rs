@@ -1,0 +1,584 @@
+//! The recording contract: MCAP with profile `ros2`, schemas `ros2msg`, messages `cdr`, zstd
+//! chunks and message indexes, so Foxglove, `rosbags`, `ros2 bag` and the `mcap` tools read it.
+//!
+//! ```no_run
+//! use echoloc_schemas::{recording::{Recording, RecordingOptions}, topic, SensorFrame};
+//! let mut w = RecordingOptions::new().create("run.mcap")?;
+//! let sensors = w.channel(&topic::sensors())?;
+//! w.write(sensors, &SensorFrame::default())?;
+//! w.finish()?;
+//! let frames: Vec<SensorFrame> = Recording::open("run.mcap")?.read(&topic::sensors())?;
+//! # Ok::<(), echoloc_schemas::recording::RecordingError>(())
+//! ```
+
+use crate::msg::Message;
+use crate::topic::Topic;
+use mcap::read::Options as ReadOptions;
+use mcap::records::{MessageHeader, Metadata};
+use mcap::{Compression, McapError, MessageStream, Summary, WriteOptions};
+use std::collections::{BTreeMap, HashMap};
+use std::fs::File;
+use std::io::BufWriter;
+use std::path::{Path, PathBuf};
+
+/// CDR encapsulation header: representation CDR_LE, options 0.
+pub const CDR_LE_HEADER: [u8; 4] = [0x00, 0x01, 0x00, 0x00];
+/// MCAP profile of every recording.
+pub const PROFILE: &str = "ros2";
+/// Default uncompressed chunk size, bytes.
+pub const DEFAULT_CHUNK_SIZE: u64 = 1 << 20;
+
+/// Errors of writing and reading recordings. Each names the file.
+#[derive(Debug, thiserror::Error)]
+pub enum RecordingError {
+    /// The file could not be created, written, flushed or read.
+    #[error("{path}: {source}")]
+    Io {
+        /// The recording.
+        path: PathBuf,
+        /// The cause.
+        #[source]
+        source: std::io::Error,
+    },
+    /// The MCAP layer failed (a write error, or a file that is not valid MCAP).
+    #[error("{path}: {source}")]
+    Mcap {
+        /// The recording.
+        path: PathBuf,
+        /// The cause.
+        #[source]
+        source: McapError,
+    },
+    /// A channel's schema or encoding is not the one the reader expects.
+    #[error("{path}: topic {topic} carries {found}, expected {expected}")]
+    SchemaMismatch {
+        /// The recording.
+        path: PathBuf,
+        /// The MCAP topic.
+        topic: String,
+        /// Schema name and message encoding found.
+        found: String,
+        /// What was expected.
+        expected: String,
+    },
+    /// A message's bytes are not a valid encoding of its type.
+    #[error("{path}: message {index} on {topic}: {reason}")]
+    BadMessage {
+        /// The recording.
+        path: PathBuf,
+        /// The MCAP topic.
+        topic: String,
+        /// Index of the message on that topic.
+        index: usize,
+        /// What is wrong.
+        reason: String,
+    },
+}
+
+/// Encodes a message as CDR: the encapsulation header, then the struct's bytes.
+pub fn encode<T: Message>(msg: &T) -> Vec<u8> {
+    let mut buf = Vec::with_capacity(4 + std::mem::size_of::<T>());
+    encode_into(msg, &mut buf);
+    buf
+}
+
+/// Like [`encode`], into a reused buffer.
+pub fn encode_into<T: Message>(msg: &T, buf: &mut Vec<u8>) {
+    buf.clear();
+    buf.extend_from_slice(&CDR_LE_HEADER);
+    buf.extend_from_slice(bytemuck::bytes_of(msg));
+}
+
+/// Decodes a CDR message written by [`encode`] (or any little-endian CDR writer).
+pub fn decode<T: Message>(data: &[u8]) -> Result<T, String> {
+    let expected = 4 + std::mem::size_of::<T>();
+    if data.len() != expected {
+        return Err(format!(
+            "{} bytes, expected {expected} for {}",
+            data.len(),
+            T::SCHEMA_NAME
+        ));
+    }
+    if data[..4] != CDR_LE_HEADER {
+        return Err(format!(
+            "CDR header {:02x?}, expected {CDR_LE_HEADER:02x?} (little-endian CDR)",
+            &data[..4]
+        ));
+    }
+    Ok(bytemuck::pod_read_unaligned(&data[4..]))
+}
+
+/// Options of a new recording, with the documented defaults.
+#[derive(Debug, Clone)]
+pub struct RecordingOptions {
+    chunk_size: u64,
+    compression: bool,
+}
+
+impl Default for RecordingOptions {
+    fn default() -> Self {
+        RecordingOptions {
+            chunk_size: DEFAULT_CHUNK_SIZE,
+            compression: true,
+        }
+    }
+}
+
+impl RecordingOptions {
+    /// zstd chunks of 1 MiB (uncompressed).
+    pub fn new() -> Self {
+        Self::default()
+    }
+
+    /// Uncompressed bytes per chunk; a crash loses at most the chunk being filled.
+    pub fn chunk_size(mut self, bytes: u64) -> Self {
+        self.chunk_size = bytes.max(1);
+        self
+    }
+
+    /// zstd compression of chunks (on by default).
+    pub fn compression(mut self, on: bool) -> Self {
+        self.compression = on;
+        self
+    }
+
+    /// Creates (truncates) the file and writes the MCAP header.
+    pub fn create(self, path: impl AsRef<Path>) -> Result<RecordingWriter, RecordingError> {
+        let path = path.as_ref().to_path_buf();
+        let file = File::create(&path).map_err(|source| RecordingError::Io {
+            path: path.clone(),
+            source,
+        })?;
+        let writer = WriteOptions::new()
+            .profile(PROFILE)
+            .library(concat!("echoloc-schemas ", env!("CARGO_PKG_VERSION")))
+            .compression(self.compression.then_some(Compression::Zstd))
+            .chunk_size(Some(self.chunk_size))
+            .emit_message_indexes(true)
+            .create(BufWriter::with_capacity(256 * 1024, file))
+            .map_err(|source| RecordingError::Mcap {
+                path: path.clone(),
+                source,
+            })?;
+        Ok(RecordingWriter {
+            path,
+            writer,
+            schemas: HashMap::new(),
+            channels: HashMap::new(),
+            buf: Vec::new(),
+        })
+    }
+}
+
+/// A channel of a [`RecordingWriter`].
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash)]
+pub struct ChannelId(u16);
+
+/// An MCAP file being written.
+pub struct RecordingWriter {
+    path: PathBuf,
+    writer: mcap::Writer<BufWriter<File>>,
+    schemas: HashMap<&'static str, u16>,
+    channels: HashMap<String, u16>,
+    buf: Vec<u8>,
+}
+
+impl RecordingWriter {
+    fn mcap_err(&self, source: McapError) -> RecordingError {
+        RecordingError::Mcap {
+            path: self.path.clone(),
+            source,
+        }
+    }
+
+    /// The file being written.
+    pub fn path(&self) -> &Path {
+        &self.path
+    }
+
+    /// The channel for a topic, adding it (and its schema) on first use.
+    pub fn channel<T: Message>(&mut self, topic: &Topic<T>) -> Result<ChannelId, RecordingError> {
+        let name = topic.mcap_topic();
+        if let Some(id) = self.channels.get(&name) {
+            return Ok(ChannelId(*id));
+        }
+        let schema = match self.schemas.get(T::SCHEMA_NAME) {
+            Some(id) => *id,
+            None => {
+                let id = self
+                    .writer
+                    .add_schema(T::SCHEMA_NAME, "ros2msg", T::DEFINITION.as_bytes())
+                    .map_err(|e| self.mcap_err(e))?;
+                self.schemas.insert(T::SCHEMA_NAME, id);
+                id
+            }
+        };
+        // rosbag2's reader requires this key under profile ros2.
+        let metadata = BTreeMap::from([("offered_qos_profiles".to_string(), String::new())]);
+        let id = self
+            .writer
+            .add_channel(schema, &name, "cdr", &metadata)
+            .map_err(|e| self.mcap_err(e))?;
+        self.channels.insert(name, id);
+        Ok(ChannelId(id))
+    }
+
+    /// Writes a message; its log and publish time are its stamp, its MCAP sequence its `seq`
+    /// (modulo 2^32).
+    pub fn write<T: Message>(&mut self, channel: ChannelId, msg: &T) -> Result<(), RecordingError> {
+        encode_into(msg, &mut self.buf);
+        let header = MessageHeader {
+            channel_id: channel.0,
+            sequence: msg.seq() as u32,
+            log_time: msg.stamp_ns(),
+            publish_time: msg.stamp_ns(),
+        };
+        self.writer
+            .write_to_known_channel(&header, &self.buf)
+            .map_err(|e| RecordingError::Mcap {
+                path: self.path.clone(),
+                source: e,
+            })
+    }
+
+    /// Writes a metadata record (name and string key-value pairs).
+    pub fn write_metadata(
+        &mut self,
+        name: &str,
+        values: BTreeMap<String, String>,
+    ) -> Result<(), RecordingError> {
+        self.writer
+            .write_metadata(&Metadata {
+                name: name.to_string(),
+                metadata: values,
+            })
+            .map_err(|e| self.mcap_err(e))
+    }
+
+    /// Ends the current chunk and pushes everything to the OS, so that a crash after this loses
+    /// nothing written before it.
+    pub fn flush(&mut self) -> Result<(), RecordingError> {
+        self.writer.flush().map_err(|e| self.mcap_err(e))
+    }
+
+    /// Writes the summary and indexes and closes the file.
+    pub fn finish(mut self) -> Result<RecordingSummary, RecordingError> {
+        let summary = self.writer.finish().map_err(|e| self.mcap_err(e))?;
+        let stats = summary.stats.clone().unwrap_or_default();
+        let mut messages_per_topic = BTreeMap::new();
+        for (id, ch) in &summary.channels {
+            let n = stats.channel_message_counts.get(id).copied().unwrap_or(0);
+            messages_per_topic.insert(ch.topic.clone(), n);
+        }
+        let mut inner = self.writer.into_inner();
+        std::io::Write::flush(&mut inner).map_err(|source| RecordingError::Io {
+            path: self.path.clone(),
+            source,
+        })?;
+        inner
+            .get_ref()
+            .sync_all()
+            .map_err(|source| RecordingError::Io {
+                path: self.path.clone(),
+                source,
+            })?;
+        Ok(RecordingSummary {
+            messages: stats.message_count,
+            chunks: summary.chunk_indexes.len(),
+            messages_per_topic,
+        })
+    }
+}
+
+/// What a finished recording holds.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub struct RecordingSummary {
+    /// Messages in the file.
+    pub messages: u64,
+    /// Chunks in the file.
+    pub chunks: usize,
+    /// Messages per MCAP topic.
+    pub messages_per_topic: BTreeMap<String, u64>,
+}
+
+/// A recording opened for reading. Files cut short (no summary, a torn last chunk) are read
+/// up to their last complete record, and say so in [`Recording::is_complete`].
+pub struct Recording {
+    path: PathBuf,
+    data: Vec<u8>,
+    summary: Option<Summary>,
+}
+
+impl Recording {
+    /// Reads the file and its summary, if it has one.
+    pub fn open(path: impl AsRef<Path>) -> Result<Recording, RecordingError> {
+        let path = path.as_ref().to_path_buf();
+        let data = std::fs::read(&path).map_err(|source| RecordingError::Io {
+            path: path.clone(),
+            source,
+        })?;
+        if data.len() < mcap::MAGIC.len() || data[..mcap::MAGIC.len()] != *mcap::MAGIC {
+            return Err(RecordingError::Mcap {
+                path,
+                source: McapError::BadMagic,
+            });
+        }
+        // A file without a valid footer and summary (a crash) is still readable linearly.
+        let summary = Summary::read(&data).ok().flatten();
+        Ok(Recording {
+            path,
+            data,
+            summary,
+        })
+    }
+
+    /// The file.
+    pub fn path(&self) -> &Path {
+        &self.path
+    }
+
+    /// Whether the file was finished (has its summary and footer).
+    pub fn is_complete(&self) -> bool {
+        self.summary.is_some()
+    }
+
+    /// MCAP topics and their message counts (from the summary, or by a scan of a cut-short file).
+    pub fn topics(&self) -> Result<BTreeMap<String, u64>, RecordingError> {
+        if let Some(s) = &self.summary {
+            let stats = s.stats.clone().unwrap_or_default();
+            return Ok(s
+                .channels
+                .iter()
+                .map(|(id, ch)| {
+                    let n = stats.channel_message_counts.get(id).copied().unwrap_or(0);
+                    (ch.topic.clone(), n)
+                })
+                .collect());
+        }
+        let mut counts = BTreeMap::new();
+        for m in self.stream()? {
+            match m {
+                Ok(m) => *counts.entry(m.channel.topic.clone()).or_insert(0) += 1,
+                Err(_) => break, // torn tail of a cut-short file
+            }
+        }
+        Ok(counts)
+    }
+
+    fn stream(&self) -> Result<MessageStream<'_>, RecordingError> {
+        let options = if self.is_complete() {
+            Default::default()
+        } else {
+            ReadOptions::IgnoreEndMagic.into()
+        };
+        MessageStream::new_with_options(&self.data, options).map_err(|source| {
+            RecordingError::Mcap {
+                path: self.path.clone(),
+                source,
+            }
+        })
+    }
+
+    /// Every message of `topic`, in file order. Fails if the topic carries another type.
+    pub fn read<T: Message>(&self, topic: &Topic<T>) -> Result<Vec<T>, RecordingError> {
+        let name = topic.mcap_topic();
+        let mut out = Vec::new();
+        for m in self.stream()? {
+            let m = match m {
+                Ok(m) => m,
+                Err(_) if !self.is_complete() => break, // torn tail of a cut-short file
+                Err(source) => {
+                    return Err(RecordingError::Mcap {
+                        path: self.path.clone(),
+                        source,
+                    })
+                }
+            };
+            if m.channel.topic != name {
+                continue;
+            }
+            let schema = m.channel.schema.as_ref().map(|s| s.name.as_str());
+            if schema != Some(T::SCHEMA_NAME) || m.channel.message_encoding != "cdr" {
+                return Err(RecordingError::SchemaMismatch {
+                    path: self.path.clone(),
+                    topic: name,
+                    found: format!(
+                        "{} as {}",
+                        schema.unwrap_or("no schema"),
+                        m.channel.message_encoding
+                    ),
+                    expected: format!("{} as cdr", T::SCHEMA_NAME),
+                });
+            }
+            let msg = decode::<T>(&m.data).map_err(|reason| RecordingError::BadMessage {
+                path: self.path.clone(),
+                topic: name.clone(),
+                index: out.len(),
+                reason,
+            })?;
+            out.push(msg);
+        }
+        Ok(out)
+    }
+
+    /// The metadata records: name and key-value pairs.
+    pub fn metadata(&self) -> Result<Vec<(String, BTreeMap<String, String>)>, RecordingError> {
+        let mcap_err = |source| RecordingError::Mcap {
+            path: self.path.clone(),
+            source,
+        };
+        if let Some(s) = &self.summary {
+            return s
+                .metadata_indexes
+                .iter()
+                .map(|i| {
+                    mcap::read::metadata(&self.data, i)
+                        .map(|m| (m.name, m.metadata))
+                        .map_err(mcap_err)
+                })
+                .collect();
+        }
+        let reader = mcap::read::LinearReader::new_with_options(
+            &self.data,
+            ReadOptions::IgnoreEndMagic.into(),
+        )
+        .map_err(mcap_err)?;
+        let mut out = Vec::new();
+        for record in reader {
+            match record {
+                Ok(mcap::records::Record::Metadata(m)) => out.push((m.name, m.metadata)),
+                Ok(_) => {}
+                Err(_) => break,
+            }
+        }
+        Ok(out)
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::msg::{Prediction, SensorFrame, Task, Truth};
+    use crate::topic;
+
+    fn frame(i: u64) -> SensorFrame {
+        SensorFrame {
+            seq: i,
+            stamp_ns: (i + 1) * 32_000_000,
+            proximity: [i as f32 * 1e-3; 8],
+            wheel_speed: [0.5, -0.25 * i as f32],
+        }
+    }
+
+    #[test]
+    fn round_trip_keeps_every_message_and_metadata() {
+        let dir = tempfile::tempdir().unwrap();
+        let path = dir.path().join("rt.mcap");
+        let mut w = RecordingOptions::new().chunk_size(4096).create(&path).unwrap();
+        let s = w.channel(&topic::sensors()).unwrap();
+        let t = w.channel(&topic::truth()).unwrap();
+        let p = w.channel(&topic::prediction(Task::Rooms)).unwrap();
+        assert_eq!(w.channel(&topic::sensors()).unwrap(), s, "channels are cached");
+        let frames: Vec<_> = (0..1000).map(frame).collect();
+        let truths: Vec<_> = (0..1000)
+            .map(|i| Truth {
+                seq: i,
+                x: i as f64,
+                location: (i % 30) as i32,
+                ..Default::default()
+            })
+            .collect();
+        for (f, tr) in frames.iter().zip(&truths) {
+            w.write(s, f).unwrap();
+            w.write(t, tr).unwrap();
+        }
+        let pred = Prediction {
+            task: Task::Rooms as u32,
+            num_classes: 4,
+            winner: 2,
+            ..Default::default()
+        };
+        w.write(p, &pred).unwrap();
+        w.write_metadata(
+            "run",
+            BTreeMap::from([("world".to_string(), "p2".to_string())]),
+        )
+        .unwrap();
+        let summary = w.finish().unwrap();
+        assert_eq!(summary.messages, 2001);
+        assert!(summary.chunks > 1);
+
+        let r = Recording::open(&path).unwrap();
+        assert!(r.is_complete());
+        assert_eq!(r.read(&topic::sensors()).unwrap(), frames);
+        assert_eq!(r.read(&topic::truth()).unwrap(), truths);
+        assert_eq!(r.read(&topic::prediction(Task::Rooms)).unwrap(), vec![pred]);
+        assert!(r.read(&topic::downsampled(10)).unwrap().is_empty());
+        assert_eq!(r.topics().unwrap()["/epuck/sensors"], 1000);
+        let md = r.metadata().unwrap();
+        assert_eq!(md, vec![("run".to_string(), BTreeMap::from([("world".to_string(), "p2".to_string())]))]);
+    }
+
+    #[test]
+    fn reading_a_topic_as_the_wrong_type_is_an_error() {
+        let dir = tempfile::tempdir().unwrap();
+        let path = dir.path().join("t.mcap");
+        let mut w = RecordingOptions::new().create(&path).unwrap();
+        let s = w.channel(&topic::sensors()).unwrap();
+        w.write(s, &frame(0)).unwrap();
+        w.finish().unwrap();
+        let r = Recording::open(&path).unwrap();
+        // A Truth reader pointed at the sensors topic: same name, other schema.
+        let wrong: Topic<Truth> = Topic::<Truth>::new("epuck/sensors".into());
+        let e = r.read(&wrong).unwrap_err();
+        assert!(matches!(e, RecordingError::SchemaMismatch { .. }), "{e}");
+        assert!(e.to_string().contains("t.mcap"), "{e}");
+    }
+
+    #[test]
+    fn a_file_cut_short_is_read_up_to_its_last_complete_chunk() {
+        let dir = tempfile::tempdir().unwrap();
+        let path = dir.path().join("cut.mcap");
+        let mut w = RecordingOptions::new().chunk_size(2048).create(&path).unwrap();
+        let s = w.channel(&topic::sensors()).unwrap();
+        for i in 0..500 {
+            w.write(s, &frame(i)).unwrap();
+        }
+        w.flush().unwrap();
+        let flushed = std::fs::metadata(&path).unwrap().len();
+        w.finish().unwrap();
+        // Cut inside the summary section, and again in the middle of the data.
+        let full = std::fs::read(&path).unwrap();
+        for cut in [flushed as usize + 3, flushed as usize / 2] {
+            std::fs::write(&path, &full[..cut]).unwrap();
+            let r = Recording::open(&path).unwrap();
+            assert!(!r.is_complete());
+            let got = r.read(&topic::sensors()).unwrap();
+            assert!(!got.is_empty());
+            assert_eq!(got[..], (0..got.len() as u64).map(frame).collect::<Vec<_>>()[..]);
+            if cut > flushed as usize {
+                assert_eq!(got.len(), 500);
+            }
+        }
+    }
+
+    #[test]
+    fn not_an_mcap_file_is_an_error_naming_it() {
+        let dir = tempfile::tempdir().unwrap();
+        let path = dir.path().join("junk.mcap");
+        std::fs::write(&path, b"definitely not mcap").unwrap();
+        let e = Recording::open(&path).err().unwrap();
+        assert!(e.to_string().contains("junk.mcap"), "{e}");
+        let e = Recording::open(dir.path().join("missing.mcap")).err().unwrap();
+        assert!(e.to_string().contains("missing.mcap"), "{e}");
+    }
+
+    #[test]
+    fn decode_rejects_wrong_sizes_and_headers() {
+        let mut bytes = encode(&frame(3));
+        assert_eq!(decode::<SensorFrame>(&bytes).unwrap(), frame(3));
+        assert!(decode::<SensorFrame>(&bytes[..20]).is_err());
+        bytes[1] = 0; // big-endian CDR
+        assert!(decode::<SensorFrame>(&bytes).unwrap_err().contains("header"));
+    }
+}

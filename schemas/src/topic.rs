@@ -1,0 +1,184 @@
+//! Topic names as typed values. No service crate spells a topic string.
+
+use crate::msg::{Message, Prediction, SensorFrame, Task, Truth};
+use std::marker::PhantomData;
+
+/// Every echoloc topic's name starts with this.
+pub const PREFIX: &str = "epuck/";
+
+/// A topic: its iceoryx2 service name and, by type, its message.
+pub struct Topic<T: Message> {
+    name: String,
+    _message: PhantomData<fn() -> T>,
+}
+
+// By hand: derives would demand `T: Eq`/`T: Clone` although only the name is compared/cloned.
+impl<T: Message> Clone for Topic<T> {
+    fn clone(&self) -> Self {
+        Topic::new(self.name.clone())
+    }
+}
+impl<T: Message> PartialEq for Topic<T> {
+    fn eq(&self, other: &Self) -> bool {
+        self.name == other.name
+    }
+}
+impl<T: Message> Eq for Topic<T> {}
+impl<T: Message> core::fmt::Debug for Topic<T> {
+    fn fmt(&self, f: &mut core::fmt::Formatter<'_>) -> core::fmt::Result {
+        write!(f, "Topic<{}>({})", T::SCHEMA_NAME, self.name)
+    }
+}
+
+impl<T: Message> Topic<T> {
+    pub(crate) fn new(name: String) -> Self {
+        Topic {
+            name,
+            _message: PhantomData,
+        }
+    }
+
+    /// The iceoryx2 service name, e.g. `epuck/sensors`.
+    pub fn name(&self) -> &str {
+        &self.name
+    }
+
+    /// The MCAP / ROS 2 topic, e.g. `/epuck/sensors`.
+    pub fn mcap_topic(&self) -> String {
+        format!("/{}", self.name)
+    }
+}
+
+/// What the robot senses: raw frames from the simulator, the hardware bridge or replay.
+pub fn sensors() -> Topic<SensorFrame> {
+    Topic::new(format!("{PREFIX}sensors"))
+}
+
+/// Ground truth (simulator and replay only).
+pub fn truth() -> Topic<Truth> {
+    Topic::new(format!("{PREFIX}truth"))
+}
+
+/// Block means of `d_t` raw frames, from a downsampler.
+pub fn downsampled(d_t: u32) -> Topic<SensorFrame> {
+    Topic::new(format!("{PREFIX}sensors/ds{d_t}"))
+}
+
+/// Predictions of the inference service for `task`.
+pub fn prediction(task: Task) -> Topic<Prediction> {
+    Topic::new(format!("{PREFIX}prediction/{}", task.name()))
+}
+
+/// The message type a topic name carries, for consumers that discover topics at run time.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Kind {
+    /// [`SensorFrame`]: `epuck/sensors` and `epuck/sensors/ds<d_t>`.
+    Sensors,
+    /// [`Truth`]: `epuck/truth`.
+    Truth,
+    /// [`Prediction`]: `epuck/prediction/<task>`.
+    Prediction,
+}
+
+/// A topic name known to the contract, with its kind.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub enum AnyTopic {
+    /// A topic of [`SensorFrame`]s.
+    Sensors(Topic<SensorFrame>),
+    /// A topic of [`Truth`].
+    Truth(Topic<Truth>),
+    /// A topic of [`Prediction`]s.
+    Prediction(Topic<Prediction>),
+}
+
+impl AnyTopic {
+    /// Recognises an iceoryx2 service name of the contract; `None` for anything else.
+    pub fn parse(name: &str) -> Option<AnyTopic> {
+        let rest = name.strip_prefix(PREFIX)?;
+        match rest {
+            "sensors" => Some(AnyTopic::Sensors(sensors())),
+            "truth" => Some(AnyTopic::Truth(truth())),
+            _ => {
+                if let Some(d) = rest.strip_prefix("sensors/ds") {
+                    let d_t: u32 = d.parse().ok().filter(|d| *d > 0)?;
+                    (d_t.to_string() == d).then(|| AnyTopic::Sensors(downsampled(d_t)))
+                } else {
+                    let task = rest.strip_prefix("prediction/")?.parse::<Task>().ok()?;
+                    Some(AnyTopic::Prediction(prediction(task)))
+                }
+            }
+        }
+    }
+
+    /// The iceoryx2 service name.
+    pub fn name(&self) -> &str {
+        match self {
+            AnyTopic::Sensors(t) => t.name(),
+            AnyTopic::Truth(t) => t.name(),
+            AnyTopic::Prediction(t) => t.name(),
+        }
+    }
+
+    /// The message type it carries.
+    pub fn kind(&self) -> Kind {
+        match self {
+            AnyTopic::Sensors(_) => Kind::Sensors,
+            AnyTopic::Truth(_) => Kind::Truth,
+            AnyTopic::Prediction(_) => Kind::Prediction,
+        }
+    }
+}
+
+/// Attribute keys the simulator attaches to `epuck/sensors`; the recorder stores them as the
+/// run's MCAP metadata.
+pub const RUN_INFO_KEYS: &[&str] = &[
+    "source",
+    "world",
+    "seed",
+    "sensor_range_m",
+    "noise",
+    "frame_period_ns",
+    "delivery",
+    "kidnap",
+];
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn names_are_the_documented_ones() {
+        assert_eq!(sensors().name(), "epuck/sensors");
+        assert_eq!(sensors().mcap_topic(), "/epuck/sensors");
+        assert_eq!(truth().name(), "epuck/truth");
+        assert_eq!(downsampled(15).name(), "epuck/sensors/ds15");
+        assert_eq!(prediction(Task::Rooms).name(), "epuck/prediction/rooms");
+    }
+
+    #[test]
+    fn parse_recognises_every_topic_and_nothing_else() {
+        for name in [
+            "epuck/sensors",
+            "epuck/truth",
+            "epuck/sensors/ds10",
+            "epuck/prediction/events",
+            "epuck/prediction/locations",
+        ] {
+            assert_eq!(AnyTopic::parse(name).unwrap().name(), name);
+        }
+        assert_eq!(
+            AnyTopic::parse("epuck/sensors/ds20").unwrap().kind(),
+            Kind::Sensors
+        );
+        for name in [
+            "robot/sensors",
+            "epuck/sensors/ds0",
+            "epuck/sensors/ds015",
+            "epuck/sensors/dsx",
+            "epuck/prediction/walls",
+            "epuck/other",
+        ] {
+            assert!(AnyTopic::parse(name).is_none(), "{name}");
+        }
+    }
+}
