@@ -7,7 +7,7 @@
 //!
 //! ```no_run
 //! use echoloc_mujoco::{Data, Model};
-//! let model = Model::from_file("services/sim/worlds/p2.xml")?;
+//! let model = std::sync::Arc::new(Model::from_file("services/sim/worlds/p2.xml")?);
 //! let mut data = Data::new(&model)?;
 //! let ps0 = model.sensor("ps0")?;
 //! data.step();
@@ -44,6 +44,7 @@ pub mod ffi;
 use std::ffi::{c_char, CStr, CString};
 use std::path::{Path, PathBuf};
 use std::ptr::NonNull;
+use std::sync::Arc;
 
 /// The MuJoCo version this binding was generated for (`mjVERSION_HEADER`).
 pub const HEADER_VERSION: i32 = ffi::mjVERSION_HEADER as i32;
@@ -132,6 +133,8 @@ pub struct Model {
 
 // mjModel is plain memory owned by us; MuJoCo keeps no thread affinity for it.
 unsafe impl Send for Model {}
+// Read-only after compilation; MuJoCo reads it from any thread.
+unsafe impl Sync for Model {}
 
 /// A sensor of the model: where its values are in `sensordata`.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
@@ -310,20 +313,29 @@ impl Drop for Model {
     }
 }
 
-/// The simulation state of a model (`mjData`).
-pub struct Data<'m> {
-    model: &'m Model,
+/// The simulation state of a model (`mjData`). It shares the model, which must outlive it.
+pub struct Data {
+    model: Arc<Model>,
     ptr: NonNull<ffi::mjData>,
 }
 
-unsafe impl Send for Data<'_> {}
+// mjData is plain memory used by one thread at a time (`&mut self` for every mutation).
+unsafe impl Send for Data {}
 
-impl<'m> Data<'m> {
+impl Data {
     /// Allocates data for `model`, in its initial state.
-    pub fn new(model: &'m Model) -> Result<Data<'m>, Error> {
+    pub fn new(model: &Arc<Model>) -> Result<Data, Error> {
         let ptr = unsafe { ffi::mj_makeData(model.ptr.as_ptr()) };
         let ptr = NonNull::new(ptr).ok_or(Error::MakeData)?;
-        Ok(Data { model, ptr })
+        Ok(Data {
+            model: Arc::clone(model),
+            ptr,
+        })
+    }
+
+    /// The model this data belongs to.
+    pub fn model(&self) -> &Model {
+        &self.model
     }
 
     fn m(&self) -> *const ffi::mjModel {
@@ -405,7 +417,7 @@ impl<'m> Data<'m> {
     }
 }
 
-impl Drop for Data<'_> {
+impl Drop for Data {
     fn drop(&mut self) {
         unsafe { ffi::mj_deleteData(self.ptr.as_ptr()) }
     }
@@ -438,7 +450,7 @@ mod tests {
 
     #[test]
     fn loads_from_string_steps_and_reads_sensors() {
-        let model = Model::from_xml_str(BOX_ON_FLOOR).unwrap();
+        let model = Arc::new(Model::from_xml_str(BOX_ON_FLOOR).unwrap());
         assert_eq!((model.nq(), model.nv(), model.nsensor()), (7, 6, 1));
         let free = model.joint("free").unwrap();
         let range = model.sensor("range").unwrap();

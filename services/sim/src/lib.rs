@@ -1,0 +1,516 @@
+//! # echoloc-sim: the MuJoCo e-puck simulator (binary `epuck-sim`)
+//!
+//! Simulates an e-puck following a world's path graph and publishes what it senses on
+//! `epuck/sensors` and the ground truth on `epuck/truth`, one frame per frame period of
+//! simulated time. Live mode paces frames by the wall clock; lossless mode goes as fast as the
+//! slowest subscriber allows (for datasets).
+//!
+//! ```no_run
+//! use echoloc_sim::{RawConfig, Settings};
+//! let settings = Settings::from_raw(RawConfig { world: Some("p2".into()), frames: Some(1000), ..Default::default() })?;
+//! let stats = echoloc_sim::run(&settings)?;
+//! println!("{} frames, {:.0}x real time", stats.frames, stats.real_time_factor());
+//! # Ok::<(), echoloc_sim::SimError>(())
+//! ```
+#![warn(missing_docs)]
+
+pub mod controller;
+pub mod ir;
+pub mod sim;
+pub mod world;
+
+use echoloc_schemas::bus::{self, BusError, Delivery};
+use echoloc_schemas::{topic, FrameSource};
+use ir::Noise;
+use serde::Deserialize;
+use sim::{Kidnap, SimOptions, Simulation};
+use std::path::{Path, PathBuf};
+use std::time::{Duration, Instant};
+use world::{World, WorldError};
+
+/// Errors of the simulator.
+#[derive(Debug, thiserror::Error)]
+pub enum SimError {
+    /// The world's metadata is missing or wrong.
+    #[error(transparent)]
+    World(#[from] WorldError),
+    /// MuJoCo rejected the world's MJCF, or it lacks a part of the e-puck.
+    #[error("{}: {source}", path.display())]
+    Mujoco {
+        /// The MJCF file.
+        path: PathBuf,
+        /// The cause.
+        #[source]
+        source: echoloc_mujoco::Error,
+    },
+    /// A setting is impossible.
+    #[error("invalid setting {field}: {message}")]
+    Config {
+        /// The setting.
+        field: String,
+        /// What is wrong and what is expected.
+        message: String,
+    },
+    /// The config file is missing or malformed.
+    #[error("{}: {message}", path.display())]
+    ConfigFile {
+        /// The file.
+        path: PathBuf,
+        /// What is wrong.
+        message: String,
+    },
+    /// Publishing failed.
+    #[error(transparent)]
+    Bus(#[from] BusError),
+}
+
+/// The folder of the built-in worlds (`p1`, `p2`).
+pub fn default_worlds_dir() -> PathBuf {
+    Path::new(env!("CARGO_MANIFEST_DIR")).join("worlds")
+}
+
+/// Settings as written in a TOML config (kebab-case keys) or given as flags; every field is
+/// optional and has the documented default.
+#[derive(Debug, Clone, Default, Deserialize)]
+#[serde(deny_unknown_fields, rename_all = "kebab-case")]
+pub struct RawConfig {
+    /// World name (`p1`, `p2`) or path to a world's metadata `.toml`. Default `p2`.
+    pub world: Option<String>,
+    /// Folder of the built-in worlds. Default: `services/sim/worlds` of this checkout.
+    pub worlds_dir: Option<PathBuf>,
+    /// Frames to simulate; default: until SIGINT/SIGTERM.
+    pub frames: Option<u64>,
+    /// Seed of the path choices and sensor noise. Default 1.
+    pub seed: Option<u64>,
+    /// IR range, m. Default: the world's (p1 0.05, p2 0.15).
+    pub sensor_range: Option<f64>,
+    /// IR noise: relative standard deviation (the paper: 0.3), or "calibrated". Default 0.3.
+    pub noise: Option<String>,
+    /// Time between frames, ms of simulated time. Default 32.
+    pub frame_period_ms: Option<f64>,
+    /// `live` or `lossless`. Default `live`.
+    pub delivery: Option<String>,
+    /// Kidnappings, each "FRAME:POINT" (teleport to the point named POINT at frame FRAME).
+    #[serde(default)]
+    pub kidnap: Vec<String>,
+    /// iceoryx2 prefix isolating this run's services. Default: iceoryx2's own (`iox2_`).
+    pub iox_prefix: Option<String>,
+    /// Lossless: subscribers each topic must have before the first frame. Default 1.
+    pub min_subscribers: Option<usize>,
+    /// Lossless: how long to wait for them, s. Default 30.
+    pub connect_timeout_s: Option<f64>,
+    /// Lossless: how long a send may wait for a full subscriber, s. Default 30.
+    pub stall_timeout_s: Option<f64>,
+    /// Simulate without publishing (for benchmarks). Default false.
+    pub no_bus: Option<bool>,
+}
+
+impl RawConfig {
+    /// Reads a TOML config file.
+    pub fn load(path: &Path) -> Result<RawConfig, SimError> {
+        let text = std::fs::read_to_string(path).map_err(|e| SimError::ConfigFile {
+            path: path.to_path_buf(),
+            message: e.to_string(),
+        })?;
+        toml::from_str(&text).map_err(|e| SimError::ConfigFile {
+            path: path.to_path_buf(),
+            message: e.to_string(),
+        })
+    }
+
+    /// `self` with every field that `over` sets replaced (flags over a config file).
+    pub fn overridden_by(self, over: RawConfig) -> RawConfig {
+        RawConfig {
+            world: over.world.or(self.world),
+            worlds_dir: over.worlds_dir.or(self.worlds_dir),
+            frames: over.frames.or(self.frames),
+            seed: over.seed.or(self.seed),
+            sensor_range: over.sensor_range.or(self.sensor_range),
+            noise: over.noise.or(self.noise),
+            frame_period_ms: over.frame_period_ms.or(self.frame_period_ms),
+            delivery: over.delivery.or(self.delivery),
+            kidnap: if over.kidnap.is_empty() {
+                self.kidnap
+            } else {
+                over.kidnap
+            },
+            iox_prefix: over.iox_prefix.or(self.iox_prefix),
+            min_subscribers: over.min_subscribers.or(self.min_subscribers),
+            connect_timeout_s: over.connect_timeout_s.or(self.connect_timeout_s),
+            stall_timeout_s: over.stall_timeout_s.or(self.stall_timeout_s),
+            no_bus: over.no_bus.or(self.no_bus),
+        }
+    }
+}
+
+/// Validated settings of a simulator run.
+#[derive(Debug, Clone)]
+pub struct Settings {
+    /// The simulation.
+    pub sim: SimOptions,
+    /// Delivery mode of the published topics.
+    pub delivery: Delivery,
+    /// iceoryx2 prefix.
+    pub iox_prefix: Option<String>,
+    /// Lossless: subscribers to wait for per topic.
+    pub min_subscribers: usize,
+    /// Lossless: how long to wait for them.
+    pub connect_timeout: Duration,
+    /// Lossless: how long a send may block.
+    pub stall_timeout: Duration,
+    /// Simulate without publishing.
+    pub no_bus: bool,
+    /// The kidnap specs as given, for the run's metadata.
+    pub kidnap_spec: Vec<String>,
+}
+
+fn bad(field: &str, message: String) -> SimError {
+    SimError::Config {
+        field: field.into(),
+        message,
+    }
+}
+
+fn seconds(field: &str, v: Option<f64>, default: f64) -> Result<Duration, SimError> {
+    let s = v.unwrap_or(default);
+    if !(s.is_finite() && s > 0.0 && s < 1e6) {
+        return Err(bad(field, format!("{s} s: expected a positive number of seconds")));
+    }
+    Ok(Duration::from_secs_f64(s))
+}
+
+impl Settings {
+    /// Validates raw settings and loads the world, before anything opens.
+    pub fn from_raw(raw: RawConfig) -> Result<Settings, SimError> {
+        let dir = raw.worlds_dir.clone().unwrap_or_else(default_worlds_dir);
+        let world_name = raw.world.clone().unwrap_or_else(|| "p2".into());
+        let world = World::load(world::resolve(&world_name, &dir)?)?;
+
+        let sensor_range = raw.sensor_range.unwrap_or(world.sensor_range);
+        if !(sensor_range.is_finite() && (0.005..=2.0).contains(&sensor_range)) {
+            return Err(bad(
+                "sensor-range",
+                format!("{sensor_range} m: expected 0.005..=2.0 m (the paper: 0.05 or 0.15)"),
+            ));
+        }
+        let noise = match raw.noise.as_deref() {
+            None => Noise::Relative(0.3),
+            Some("calibrated") => Noise::Calibrated,
+            Some(s) => match s.parse::<f64>() {
+                Ok(v) if v.is_finite() && (0.0..=2.0).contains(&v) => Noise::Relative(v),
+                _ => {
+                    return Err(bad(
+                        "noise",
+                        format!("'{s}': expected a relative std in 0..=2 (the paper: 0.3) or 'calibrated'"),
+                    ))
+                }
+            },
+        };
+        let period_ms = raw.frame_period_ms.unwrap_or(32.0);
+        if !(period_ms.is_finite() && period_ms > 0.0 && period_ms <= 10_000.0) {
+            return Err(bad(
+                "frame-period",
+                format!("{period_ms} ms: expected a positive period up to 10 s"),
+            ));
+        }
+        let frame_period_ns = (period_ms * 1e6).round() as u64;
+        let delivery = match raw.delivery.as_deref() {
+            None => Delivery::Live,
+            Some(s) => s.parse().map_err(|m| bad("delivery", m))?,
+        };
+        if raw.frames == Some(0) {
+            return Err(bad("frames", "0: expected at least one frame".into()));
+        }
+        let mut kidnaps = Vec::new();
+        for spec in &raw.kidnap {
+            let (frame, point) = spec.split_once(':').ok_or_else(|| {
+                bad("kidnap", format!("'{spec}': expected FRAME:POINT, e.g. 9551:20"))
+            })?;
+            let frame: u64 = frame
+                .parse()
+                .map_err(|_| bad("kidnap", format!("'{spec}': frame '{frame}' is not a number")))?;
+            let point = world.point_index(point).ok_or_else(|| {
+                bad(
+                    "kidnap",
+                    format!("'{spec}': world {} has no point named '{point}'", world.name),
+                )
+            })?;
+            if raw.frames.is_some_and(|n| frame >= n) {
+                return Err(bad(
+                    "kidnap",
+                    format!("'{spec}': frame {frame} is past the last frame"),
+                ));
+            }
+            kidnaps.push(Kidnap { frame, point });
+        }
+        let min_subscribers = raw.min_subscribers.unwrap_or(1);
+        if min_subscribers > bus::MAX_SUBSCRIBERS {
+            return Err(bad(
+                "min-subscribers",
+                format!("{min_subscribers}: at most {} can connect", bus::MAX_SUBSCRIBERS),
+            ));
+        }
+        Ok(Settings {
+            sim: SimOptions {
+                world,
+                sensor_range,
+                noise,
+                frame_period_ns,
+                seed: raw.seed.unwrap_or(1),
+                kidnaps,
+                frames: raw.frames,
+            },
+            delivery,
+            iox_prefix: raw.iox_prefix,
+            min_subscribers,
+            connect_timeout: seconds("connect-timeout", raw.connect_timeout_s, 30.0)?,
+            stall_timeout: seconds("stall-timeout", raw.stall_timeout_s, 30.0)?,
+            no_bus: raw.no_bus.unwrap_or(false),
+            kidnap_spec: raw.kidnap,
+        })
+    }
+
+    /// The run's description, attached to `epuck/sensors` for the recorder's metadata.
+    pub fn run_info(&self) -> Vec<(&'static str, String)> {
+        let noise = match self.sim.noise {
+            Noise::Calibrated => "calibrated".to_string(),
+            Noise::Relative(v) => v.to_string(),
+        };
+        let mut info = vec![
+            ("source", "epuck-sim".to_string()),
+            ("world", self.sim.world.name.clone()),
+            ("seed", self.sim.seed.to_string()),
+            ("sensor_range_m", self.sim.sensor_range.to_string()),
+            ("noise", noise),
+            ("frame_period_ns", self.sim.frame_period_ns.to_string()),
+            ("delivery", self.delivery.name().to_string()),
+        ];
+        if !self.kidnap_spec.is_empty() {
+            info.push(("kidnap", self.kidnap_spec.join(",")));
+        }
+        info
+    }
+}
+
+/// What a run did.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct RunStats {
+    /// Frames simulated (and published).
+    pub frames: u64,
+    /// Simulated time, s.
+    pub simulated_s: f64,
+    /// Wall time of the frame loop, s.
+    pub wall_s: f64,
+    /// MuJoCo steps taken.
+    pub physics_steps: u64,
+    /// Live mode: frames that were later than their wall-clock deadline.
+    pub late_frames: u64,
+    /// Whether the run ended on SIGINT/SIGTERM before its frame count.
+    pub interrupted: bool,
+}
+
+impl RunStats {
+    /// Simulated time over wall time.
+    pub fn real_time_factor(&self) -> f64 {
+        self.simulated_s / self.wall_s.max(1e-9)
+    }
+}
+
+/// Runs the simulator until its frame count or SIGINT/SIGTERM (which the iceoryx2 node
+/// catches: the loop checks it every frame and ends cleanly).
+pub fn run(settings: &Settings) -> Result<RunStats, SimError> {
+    let mut sim = Simulation::new(settings.sim.clone())?;
+    sim.start()?;
+    let result = if settings.no_bus {
+        run_without_bus(&mut sim)
+    } else {
+        run_on_bus(&mut sim, settings)
+    };
+    sim.stop()?;
+    result
+}
+
+fn progress_bar(frames: Option<u64>) -> indicatif::ProgressBar {
+    let bar = match frames {
+        Some(n) => indicatif::ProgressBar::new(n),
+        None => indicatif::ProgressBar::new_spinner(),
+    };
+    bar.set_style(
+        indicatif::ProgressStyle::with_template(
+            "{spinner} epuck-sim [{elapsed_precise}] {wide_bar} {pos}/{len} frames ({per_sec}, eta {eta})",
+        )
+        .expect("valid template"),
+    );
+    bar
+}
+
+fn stats(sim: &Simulation, frames: u64, start: Instant, late: u64, interrupted: bool) -> RunStats {
+    RunStats {
+        frames,
+        simulated_s: frames as f64 * sim.frame_period_ns() as f64 * 1e-9,
+        wall_s: start.elapsed().as_secs_f64(),
+        physics_steps: sim.physics_steps(),
+        late_frames: late,
+        interrupted,
+    }
+}
+
+fn run_without_bus(sim: &mut Simulation) -> Result<RunStats, SimError> {
+    let start = Instant::now();
+    let mut frames = 0;
+    while let Some(f) = sim.next()? {
+        std::hint::black_box(f);
+        frames += 1;
+    }
+    Ok(stats(sim, frames, start, 0, false))
+}
+
+fn run_on_bus(sim: &mut Simulation, settings: &Settings) -> Result<RunStats, SimError> {
+    let config = bus::config(settings.iox_prefix.as_deref())?;
+    let node = bus::node(&config, "epuck-sim")?;
+    let info = settings.run_info();
+    let sensors = topic::sensors().create(&node, settings.delivery, &info)?;
+    let truth = topic::truth().create(&node, settings.delivery, &info)?;
+    let mut sensors_pub = sensors.publisher(settings.stall_timeout)?;
+    let mut truth_pub = truth.publisher(settings.stall_timeout)?;
+    tracing::info!(
+        world = %settings.sim.world.name,
+        delivery = settings.delivery.name(),
+        seed = settings.sim.seed,
+        "epuck-sim ready: publishing {} and {}",
+        sensors.name(),
+        truth.name()
+    );
+    if settings.delivery == Delivery::Lossless && settings.min_subscribers > 0 {
+        for ch in [sensors.name(), truth.name()] {
+            tracing::info!("waiting for {} subscriber(s) on {ch}", settings.min_subscribers);
+        }
+        let wait = |r: Result<(), BusError>| match r {
+            Err(BusError::Interrupted) => Ok(false),
+            Err(e) => Err(e),
+            Ok(()) => Ok(true),
+        };
+        let go = wait(sensors.wait_for_subscribers(&node, settings.min_subscribers, settings.connect_timeout))?
+            && wait(truth.wait_for_subscribers(&node, settings.min_subscribers, settings.connect_timeout))?;
+        if !go {
+            return Ok(stats(sim, 0, Instant::now(), 0, true));
+        }
+        sensors_pub.update_connections()?;
+        truth_pub.update_connections()?;
+    }
+
+    let bar = progress_bar(settings.sim.frames);
+    let period = Duration::from_nanos(settings.sim.frame_period_ns);
+    let start = Instant::now();
+    let (mut frames, mut late, mut interrupted) = (0u64, 0u64, false);
+    while let Some(f) = sim.next()? {
+        sensors_pub.send(&f.sensors)?;
+        if let Some(t) = &f.truth {
+            truth_pub.send(t)?;
+        }
+        frames += 1;
+        bar.inc(1);
+        let wait = match settings.delivery {
+            Delivery::Lossless => Duration::ZERO,
+            Delivery::Live => {
+                let deadline = period * frames as u32;
+                let elapsed = start.elapsed();
+                if elapsed > deadline + period {
+                    late += 1;
+                }
+                deadline.saturating_sub(elapsed)
+            }
+        };
+        // node.wait sleeps (live pacing) and reports SIGINT/SIGTERM.
+        if node.wait(wait).is_err() {
+            interrupted = true;
+            break;
+        }
+    }
+    bar.finish_and_clear();
+    if sim.instability_warnings() > 0 {
+        tracing::warn!(
+            count = sim.instability_warnings(),
+            "MuJoCo reported instabilities during the run"
+        );
+    }
+    Ok(stats(sim, frames, start, late, interrupted))
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn raw(world: &str) -> RawConfig {
+        RawConfig {
+            world: Some(world.into()),
+            ..Default::default()
+        }
+    }
+
+    #[test]
+    fn defaults_come_from_the_world_and_the_paper() {
+        let s = Settings::from_raw(raw("p1")).unwrap();
+        assert_eq!(s.sim.sensor_range, 0.05);
+        assert_eq!(s.sim.noise, Noise::Relative(0.3));
+        assert_eq!(s.sim.frame_period_ns, 32_000_000);
+        assert_eq!(s.delivery, Delivery::Live);
+        let s = Settings::from_raw(raw("p2")).unwrap();
+        assert_eq!(s.sim.sensor_range, 0.15);
+    }
+
+    #[test]
+    fn bad_settings_name_the_setting() {
+        let check = |r: RawConfig, field: &str| {
+            let e = Settings::from_raw(r).unwrap_err().to_string();
+            assert!(e.contains(field), "{e}");
+        };
+        check(raw("p9"), "unknown world 'p9'");
+        check(RawConfig { noise: Some("loud".into()), ..raw("p1") }, "noise");
+        check(RawConfig { sensor_range: Some(-0.1), ..raw("p1") }, "sensor-range");
+        check(RawConfig { frame_period_ms: Some(0.0), ..raw("p1") }, "frame-period");
+        check(RawConfig { delivery: Some("fast".into()), ..raw("p1") }, "delivery");
+        check(RawConfig { frames: Some(0), ..raw("p1") }, "frames");
+        check(RawConfig { kidnap: vec!["10".into()], ..raw("p2") }, "FRAME:POINT");
+        check(RawConfig { kidnap: vec!["10:99".into()], ..raw("p2") }, "no point named '99'");
+        check(RawConfig { kidnap: vec!["x:1".into()], ..raw("p2") }, "not a number");
+        check(RawConfig { frames: Some(5), kidnap: vec!["10:1".into()], ..raw("p2") }, "past the last frame");
+        check(RawConfig { connect_timeout_s: Some(-1.0), ..raw("p2") }, "connect-timeout");
+    }
+
+    #[test]
+    fn a_config_file_with_unknown_keys_is_refused() {
+        let dir = tempfile::tempdir().unwrap();
+        let p = dir.path().join("sim.toml");
+        std::fs::write(&p, "world = \"p1\"\nspeed = 3\n").unwrap();
+        let e = RawConfig::load(&p).unwrap_err().to_string();
+        assert!(e.contains("sim.toml") && e.contains("unknown field `speed`"), "{e}");
+        std::fs::write(&p, "world = \"p1\"\nseed = 4\n").unwrap();
+        let r = RawConfig::load(&p).unwrap().overridden_by(RawConfig {
+            seed: Some(9),
+            ..Default::default()
+        });
+        assert_eq!((r.world.as_deref(), r.seed), (Some("p1"), Some(9)));
+    }
+
+    #[test]
+    fn a_world_whose_mjcf_mujoco_rejects_is_an_error_naming_the_file() {
+        let dir = tempfile::tempdir().unwrap();
+        let meta = std::fs::read_to_string(default_worlds_dir().join("p1.toml")).unwrap();
+        std::fs::write(dir.path().join("p1.toml"), meta).unwrap();
+        std::fs::write(dir.path().join("p1.xml"), "<mujoco><worldbody><geom type='box'/></mujoco>").unwrap();
+        let s = Settings::from_raw(RawConfig {
+            worlds_dir: Some(dir.path().to_path_buf()),
+            no_bus: Some(true),
+            frames: Some(1),
+            ..raw("p1")
+        })
+        .unwrap();
+        let e = run(&s).unwrap_err().to_string();
+        assert!(e.contains("p1.xml") && e.contains("MuJoCo rejected"), "{e}");
+        // An MJCF without the e-puck: MuJoCo accepts it, the simulator does not.
+        std::fs::write(dir.path().join("p1.xml"), "<mujoco><worldbody><geom type='plane' size='1 1 1'/></worldbody></mujoco>").unwrap();
+        let e = run(&s).unwrap_err().to_string();
+        assert!(e.contains("p1.xml") && e.contains("no joint named 'base'"), "{e}");
+    }
+}

@@ -1,0 +1,518 @@
+//! The simulation: MuJoCo physics of the e-puck in a world, producing one sensor frame and its
+//! ground truth per frame period. Same options and seed give the same frames, bit for bit.
+
+use crate::controller::PathFollower;
+use crate::ir::{IrModel, Noise};
+use crate::world::World;
+use crate::SimError;
+use echoloc_mujoco::{Actuator, Data, Joint, Model, Sensor};
+use echoloc_schemas::{
+    FrameSource, SensorFrame, SourceFrame, Truth, NONE, NUM_PROXIMITY,
+};
+use rand::SeedableRng;
+use rand_chacha::ChaCha8Rng;
+use std::sync::Arc;
+
+/// Names of the IR rangefinders every world's MJCF must have (through `epuck.xml`).
+pub const SENSOR_NAMES: [&str; NUM_PROXIMITY] =
+    ["ps0", "ps1", "ps2", "ps3", "ps4", "ps5", "ps6", "ps7"];
+
+/// At frame `frame`, teleport the robot to point `point` (an index into the world's points).
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct Kidnap {
+    /// Sequence number of the first frame sensed at the new place.
+    pub frame: u64,
+    /// Index of the point the robot is put on.
+    pub point: usize,
+}
+
+/// What a simulation is made of.
+#[derive(Debug, Clone)]
+pub struct SimOptions {
+    /// The world.
+    pub world: World,
+    /// IR range, m.
+    pub sensor_range: f64,
+    /// IR noise.
+    pub noise: Noise,
+    /// Time between frames, ns (a multiple of the physics timestep).
+    pub frame_period_ns: u64,
+    /// Seed of the controller's choices and the sensor noise.
+    pub seed: u64,
+    /// Kidnappings, by frame.
+    pub kidnaps: Vec<Kidnap>,
+    /// Frames to produce; `None` runs until stopped.
+    pub frames: Option<u64>,
+}
+
+/// Cached model indices of the e-puck.
+struct Robot {
+    base: Joint,
+    wheels: [Joint; 2],
+    motors: [Actuator; 2],
+    rays: [Sensor; NUM_PROXIMITY],
+}
+
+/// A running simulation.
+pub struct Simulation {
+    opts: SimOptions,
+    ir: IrModel,
+    data: Data,
+    robot: Robot,
+    steps_per_frame: u64,
+    follower: PathFollower,
+    control_rng: ChaCha8Rng,
+    noise_rng: ChaCha8Rng,
+    seq: u64,
+    kidnapped: bool,
+    physics_steps: u64,
+}
+
+fn mujoco_err(path: &std::path::Path) -> impl Fn(echoloc_mujoco::Error) -> SimError + '_ {
+    move |source| SimError::Mujoco {
+        path: path.to_path_buf(),
+        source,
+    }
+}
+
+impl Simulation {
+    /// Loads the world's MJCF and places the robot at the world's start point.
+    pub fn new(mut opts: SimOptions) -> Result<Simulation, SimError> {
+        let mjcf = opts.world.mjcf_path.clone();
+        let err = mujoco_err(&mjcf);
+        let model = Arc::new(Model::from_file(&mjcf).map_err(&err)?);
+        let robot = Robot {
+            base: model.joint("base").map_err(&err)?,
+            wheels: [
+                model.joint("left_wheel").map_err(&err)?,
+                model.joint("right_wheel").map_err(&err)?,
+            ],
+            motors: [
+                model.actuator("left_motor").map_err(&err)?,
+                model.actuator("right_motor").map_err(&err)?,
+            ],
+            rays: {
+                let mut rays = Vec::with_capacity(NUM_PROXIMITY);
+                for name in SENSOR_NAMES {
+                    rays.push(model.sensor(name).map_err(&err)?);
+                }
+                rays.try_into().expect("8 sensors")
+            },
+        };
+        let timestep_ns = (model.timestep() * 1e9).round() as u64;
+        if timestep_ns == 0 || opts.frame_period_ns == 0 || opts.frame_period_ns % timestep_ns != 0
+        {
+            return Err(SimError::Config {
+                field: "frame-period".into(),
+                message: format!(
+                    "{} ns is not a positive multiple of the physics timestep of {} ({timestep_ns} ns)",
+                    opts.frame_period_ns,
+                    opts.world.mjcf_path.display()
+                ),
+            });
+        }
+        for k in &opts.kidnaps {
+            if k.point >= opts.world.points.len() {
+                return Err(SimError::Config {
+                    field: "kidnap".into(),
+                    message: format!("point index {} is not in the world", k.point),
+                });
+            }
+        }
+        opts.kidnaps.sort_by_key(|k| k.frame);
+        let data = Data::new(&model).map_err(&err)?;
+        let mut control_rng = ChaCha8Rng::seed_from_u64(opts.seed);
+        control_rng.set_stream(1);
+        let mut noise_rng = ChaCha8Rng::seed_from_u64(opts.seed);
+        noise_rng.set_stream(2);
+        let world = &opts.world;
+        let mut sim = Simulation {
+            ir: IrModel::new(opts.sensor_range, opts.noise),
+            data,
+            robot,
+            steps_per_frame: opts.frame_period_ns / timestep_ns,
+            follower: PathFollower::new(world.start, world.start_toward),
+            control_rng,
+            noise_rng,
+            seq: 0,
+            kidnapped: false,
+            physics_steps: 0,
+            opts,
+        };
+        let (from, to) = (world_point(&sim, sim.opts.world.start), world_point(&sim, sim.opts.world.start_toward));
+        sim.place(from, (to.1 - from.1).atan2(to.0 - from.0));
+        Ok(sim)
+    }
+
+    /// The world simulated.
+    pub fn world(&self) -> &World {
+        &self.opts.world
+    }
+
+    /// MuJoCo steps taken so far.
+    pub fn physics_steps(&self) -> u64 {
+        self.physics_steps
+    }
+
+    /// Time between frames, ns of simulated time.
+    pub fn frame_period_ns(&self) -> u64 {
+        self.opts.frame_period_ns
+    }
+
+    /// MuJoCo steps per frame.
+    pub fn steps_per_frame(&self) -> u64 {
+        self.steps_per_frame
+    }
+
+    /// How often MuJoCo reported an instability (should stay 0).
+    pub fn instability_warnings(&self) -> i32 {
+        self.data.instability_warnings()
+    }
+
+    /// Puts the robot, at rest, at (x, y) with `heading`.
+    fn place(&mut self, (x, y): (f64, f64), heading: f64) {
+        self.data.reset();
+        let q = self.robot.base.qpos_adr;
+        let qpos = self.data.qpos_mut();
+        qpos[q] = x;
+        qpos[q + 1] = y;
+        qpos[q + 2] = 0.0;
+        qpos[q + 3] = (heading / 2.0).cos();
+        qpos[q + 4] = 0.0;
+        qpos[q + 5] = 0.0;
+        qpos[q + 6] = (heading / 2.0).sin();
+        self.data.qvel_mut().fill(0.0);
+        self.data.forward();
+    }
+
+    /// Robot pose: x, y (m), heading (rad).
+    pub fn pose(&self) -> (f64, f64, f64) {
+        let q = &self.data.qpos()[self.robot.base.qpos_adr..];
+        let (w, x, y, z) = (q[3], q[4], q[5], q[6]);
+        let heading = (2.0 * (w * z + x * y)).atan2(1.0 - 2.0 * (y * y + z * z));
+        (q[0], q[1], heading)
+    }
+
+    /// Distance each IR ray travels to an obstacle, m; `None` when it hits nothing.
+    pub fn ray_distances(&self) -> [Option<f64>; NUM_PROXIMITY] {
+        self.robot.rays.map(|s| {
+            let d = self.data.sensor(s)[0];
+            (d >= 0.0).then_some(d)
+        })
+    }
+
+    /// Measured wheel speeds, rad/s, [left, right].
+    pub fn wheel_speeds(&self) -> [f64; 2] {
+        self.robot.wheels.map(|j| self.data.qvel()[j.qvel_adr])
+    }
+
+    /// Linear speed along the heading, m/s.
+    pub fn linear_speed(&self) -> f64 {
+        let v = &self.data.qvel()[self.robot.base.qvel_adr..];
+        let (_, _, h) = self.pose();
+        v[0] * h.cos() + v[1] * h.sin()
+    }
+
+    /// Commands the wheels (rad/s) and advances `steps` physics steps, then recomputes sensors
+    /// for the final state.
+    pub fn drive(&mut self, wheels: [f64; 2], steps: u64) {
+        let ctrl = self.data.ctrl_mut();
+        ctrl[self.robot.motors[0].0] = wheels[0];
+        ctrl[self.robot.motors[1].0] = wheels[1];
+        for _ in 0..steps {
+            self.data.step();
+        }
+        self.physics_steps += steps;
+        self.data.forward();
+    }
+
+    /// Simulates one frame period and returns what the robot sensed at its end.
+    pub fn step_frame(&mut self) -> SourceFrame {
+        let seq = self.seq;
+        if let Some(k) = self.opts.kidnaps.iter().find(|k| k.frame == seq).copied() {
+            let p = world_point(self, k.point);
+            self.follower
+                .restart_at(&self.opts.world, k.point, &mut self.control_rng);
+            let t = world_point(self, self.follower.target());
+            self.place(p, (t.1 - p.1).atan2(t.0 - p.0));
+            self.kidnapped = true;
+        }
+        let clearance = self
+            .ray_distances()
+            .iter()
+            .flatten()
+            .fold(f64::INFINITY, |a, &d| a.min(d));
+        let (wheels, reached) =
+            self.follower
+                .control(&self.opts.world, self.pose(), clearance, &mut self.control_rng);
+        if reached {
+            self.kidnapped = false;
+        }
+        self.drive(wheels, self.steps_per_frame);
+
+        let stamp_ns = (seq + 1) * self.opts.frame_period_ns;
+        let rays = self.ray_distances();
+        let mut proximity = [0.0f32; NUM_PROXIMITY];
+        for (p, d) in proximity.iter_mut().zip(rays) {
+            *p = self.ir.proximity(d, &mut self.noise_rng);
+        }
+        let [l, r] = self.wheel_speeds();
+        let (x, y, heading) = self.pose();
+        let world = &self.opts.world;
+        let label = |v: Option<usize>| v.map_or(NONE, |i| i as i32);
+        let frame = SourceFrame {
+            sensors: SensorFrame {
+                seq,
+                stamp_ns,
+                proximity,
+                wheel_speed: [l as f32, r as f32],
+            },
+            truth: Some(Truth {
+                seq,
+                stamp_ns,
+                x,
+                y,
+                heading,
+                linear_speed: self.linear_speed(),
+                event: label(world.event_at(x, y, heading)),
+                location: world.nearest_point(x, y) as i32,
+                room: label(world.room_at(x, y)),
+                kidnapped: self.kidnapped as u8,
+                reserved: [0; 3],
+            }),
+        };
+        self.seq += 1;
+        frame
+    }
+}
+
+fn world_point(sim: &Simulation, i: usize) -> (f64, f64) {
+    let p = &sim.opts.world.points[i];
+    (p.x, p.y)
+}
+
+impl FrameSource for Simulation {
+    type Error = SimError;
+
+    fn start(&mut self) -> Result<(), SimError> {
+        Ok(())
+    }
+
+    fn next(&mut self) -> Result<Option<SourceFrame>, SimError> {
+        if self.opts.frames.is_some_and(|n| self.seq >= n) {
+            return Ok(None);
+        }
+        Ok(Some(self.step_frame()))
+    }
+
+    fn stop(&mut self) -> Result<(), SimError> {
+        Ok(())
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::controller::{wheel_speeds, WHEEL_RADIUS};
+    use std::path::Path;
+
+    fn world(name: &str) -> World {
+        World::load(Path::new(env!("CARGO_MANIFEST_DIR")).join(format!("worlds/{name}.toml")))
+            .unwrap()
+    }
+
+    fn options(name: &str, seed: u64) -> SimOptions {
+        let world = world(name);
+        SimOptions {
+            sensor_range: world.sensor_range,
+            world,
+            noise: Noise::Relative(0.3),
+            frame_period_ns: 32_000_000,
+            seed,
+            kidnaps: vec![],
+            frames: None,
+        }
+    }
+
+    #[test]
+    fn commanded_wheel_speed_gives_the_expected_linear_speed() {
+        let mut sim = Simulation::new(options("p2", 1)).unwrap();
+        // Room 4 is open for 40 cm north of point 14... drive from the start, facing north.
+        for v in [0.0063, 0.0125, 0.03, 0.1] {
+            sim.place((-0.4, 0.1), std::f64::consts::FRAC_PI_2);
+            let w = wheel_speeds(v, 0.0);
+            sim.drive(w, 250); // 0.5 s to reach speed
+            let (_, y0, _) = sim.pose();
+            sim.drive(w, 500); // 1 s at speed
+            let (x1, y1, h1) = sim.pose();
+            let measured = y1 - y0;
+            assert!((measured / v - 1.0).abs() < 0.03, "{v} m/s commanded, {measured} m/s measured");
+            assert!((x1 + 0.4).abs() < 0.002, "drifted sideways to {x1}");
+            assert!((h1 - std::f64::consts::FRAC_PI_2).abs() < 0.02);
+            let [l, r] = sim.wheel_speeds();
+            assert!((l * WHEEL_RADIUS / v - 1.0).abs() < 0.03 && (r - l).abs() < 0.05 * l);
+            assert!((sim.linear_speed() / v - 1.0).abs() < 0.03);
+        }
+        assert_eq!(sim.instability_warnings(), 0);
+    }
+
+    #[test]
+    fn an_ir_sensor_facing_a_wall_reads_the_calibrated_value() {
+        let mut opts = options("p2", 2);
+        opts.noise = Noise::Relative(0.0);
+        let mut sim = Simulation::new(opts).unwrap();
+        let ir = IrModel::new(0.15, Noise::Relative(0.0));
+        // Facing the east outer wall (inner face x = 0.80) from x = 0.72 - ps0's offset.
+        // ps0 sits at (30, -10) mm looking 17.2 degrees right; ps7 mirrors it. Face the wall
+        // squarely: ps0 and ps7 see it along their rays at (0.80 - 0.03 - x) / cos(17.2 deg).
+        for x in [0.70, 0.74, 0.765] {
+            sim.place((x, 0.40), 0.0);
+            let d = sim.ray_distances();
+            let expected = (0.80 - 0.030 - x) / 17.2f64.to_radians().cos();
+            for i in [0, 7] {
+                let got = d[i].unwrap();
+                assert!((got - expected).abs() < 2e-4, "ps{i} at x={x}: {got} vs {expected}");
+            }
+            let (f, d) = sim.step_frame_without_control();
+            let want = ir.raw(d[0]) / 4095.0;
+            assert!((f.proximity[0] as f64 - want).abs() < 1e-6, "{} vs {want}", f.proximity[0]);
+            assert!(f.proximity[0] > 0.0);
+        }
+        // With 30 % noise, readings scatter around the calibrated value by about 30 %.
+        let mut sim = Simulation::new(options("p2", 3)).unwrap();
+        sim.place((0.74, 0.40), 0.0);
+        let clean = ir.raw(sim.ray_distances()[0]) / 4095.0;
+        let n = 400;
+        let xs: Vec<f64> = (0..n).map(|_| sim.step_frame_without_control().0.proximity[0] as f64).collect();
+        let mean = xs.iter().sum::<f64>() / n as f64;
+        let sd = (xs.iter().map(|v| (v - mean).powi(2)).sum::<f64>() / n as f64).sqrt();
+        assert!((mean / clean - 1.0).abs() < 0.06, "mean {mean} vs {clean}");
+        assert!((sd / clean - 0.3).abs() < 0.05, "relative sd {}", sd / clean);
+    }
+
+    #[test]
+    fn nothing_in_range_reads_zero() {
+        let mut sim = Simulation::new(options("p2", 4)).unwrap();
+        // Centre of room 1's open area, facing any way: every wall is farther than 15 cm.
+        sim.place((-0.40, 0.35), 0.3);
+        let (f, d) = sim.step_frame_without_control();
+        assert_eq!(f.proximity, [0.0; 8]);
+        assert!(d.iter().all(|d| d.is_none_or(|d| d > 0.15)), "{d:?}");
+    }
+
+    #[test]
+    fn labels_follow_the_pose() {
+        let mut sim = Simulation::new(options("p1", 5)).unwrap();
+        sim.place((0.0, 0.18), 0.0); // top middle, eastbound: event 1, point T0, east room
+        let f = sim.step_frame();
+        let t = f.truth.unwrap();
+        assert_eq!(t.event, 0);
+        assert_eq!(sim.world().points[t.location as usize].name, "T0");
+        assert_eq!(t.room, 1);
+        sim.place((0.0, 0.18), std::f64::consts::PI); // westbound there: no event
+        let t = sim.step_frame().truth.unwrap();
+        assert_eq!(t.event, NONE);
+    }
+
+    #[test]
+    fn frames_come_at_the_frame_period_and_the_robot_moves_along_its_path() {
+        let mut opts = options("p2", 6);
+        opts.frames = Some(1000);
+        let mut sim = Simulation::new(opts).unwrap();
+        let mut n = 0;
+        let mut last = None;
+        let mut visited = std::collections::BTreeSet::new();
+        while let Some(f) = sim.next().unwrap() {
+            assert_eq!(f.sensors.seq, n);
+            assert_eq!(f.sensors.stamp_ns, (n + 1) * 32_000_000);
+            let t = f.truth.unwrap();
+            assert_eq!((t.seq, t.stamp_ns), (f.sensors.seq, f.sensors.stamp_ns));
+            assert!(f.sensors.proximity.iter().all(|p| (0.0..=1.0).contains(p)));
+            // 3 cm/s top speed, plus the velocity servo's overshoot when it speeds up.
+            assert!(t.linear_speed <= 0.033, "{}", t.linear_speed);
+            visited.insert(t.location);
+            last = Some(t);
+            n += 1;
+        }
+        assert_eq!(n, 1000);
+        assert_eq!(sim.physics_steps(), 16_000);
+        // 32 s at up to 3 cm/s: the robot has left point 1 and passed point 2.
+        let t = last.unwrap();
+        assert!(visited.len() >= 2, "{visited:?}");
+        assert!(t.y > 0.3, "{t:?}");
+        assert_eq!(sim.instability_warnings(), 0);
+    }
+
+    #[test]
+    fn same_seed_same_frames_other_seed_other_frames() {
+        let run = |seed| {
+            let mut opts = options("p1", seed);
+            opts.frames = Some(300);
+            let mut sim = Simulation::new(opts).unwrap();
+            let mut out = vec![];
+            while let Some(f) = sim.next().unwrap() {
+                out.push(f);
+            }
+            out
+        };
+        let (a, b, c) = (run(11), run(11), run(12));
+        let bits = |v: &[SourceFrame]| -> Vec<u8> {
+            v.iter()
+                .flat_map(|f| {
+                    let mut b = bytemuck::bytes_of(&f.sensors).to_vec();
+                    b.extend_from_slice(bytemuck::bytes_of(&f.truth.unwrap()));
+                    b
+                })
+                .collect()
+        };
+        assert_eq!(bits(&a), bits(&b));
+        assert_ne!(bits(&a), bits(&c));
+    }
+
+    #[test]
+    fn kidnapping_teleports_and_flags_until_the_next_point() {
+        let mut opts = options("p2", 7);
+        let target = opts.world.point_index("20").unwrap();
+        opts.kidnaps = vec![Kidnap { frame: 50, point: target }];
+        opts.frames = Some(2000);
+        let mut sim = Simulation::new(opts).unwrap();
+        let mut frames = vec![];
+        while let Some(f) = sim.next().unwrap() {
+            frames.push(f.truth.unwrap());
+        }
+        assert!(frames[..50].iter().all(|t| t.kidnapped == 0));
+        let k = frames[50];
+        assert_eq!(k.kidnapped, 1);
+        assert_eq!(sim.world().points[k.location as usize].name, "20");
+        assert!((k.x + 0.15).abs() < 0.01 && (k.y + 0.40).abs() < 0.01, "{k:?}");
+        assert!(frames[49].y > 0.1, "before the kidnap the robot was in room 1");
+        let end = frames[50..].iter().position(|t| t.kidnapped == 0).expect("flag ends") + 50;
+        assert!(end > 51, "flag lasts until the next point");
+        assert!(frames[end..].iter().all(|t| t.kidnapped == 0));
+    }
+
+    #[test]
+    fn a_period_that_is_not_a_multiple_of_the_timestep_is_refused() {
+        let mut opts = options("p1", 1);
+        opts.frame_period_ns = 33_000_000;
+        let e = Simulation::new(opts).err().unwrap().to_string();
+        assert!(e.contains("frame-period") && e.contains("p1.xml"), "{e}");
+    }
+
+    impl Simulation {
+        /// A frame with the wheels stopped, and the ray distances it was sensed from.
+        fn step_frame_without_control(&mut self) -> (SensorFrame, [Option<f64>; NUM_PROXIMITY]) {
+            self.drive([0.0, 0.0], 1);
+            let rays = self.ray_distances();
+            let mut proximity = [0.0f32; NUM_PROXIMITY];
+            for (p, d) in proximity.iter_mut().zip(rays) {
+                *p = self.ir.proximity(d, &mut self.noise_rng);
+            }
+            let frame = SensorFrame {
+                proximity,
+                ..Default::default()
+            };
+            (frame, rays)
+        }
+    }
+}

@@ -1,0 +1,671 @@
+//! A world: its MJCF file and its metadata (labelled points, the path graph, rooms, events,
+//! speed tiers), and the labels of a pose computed from that metadata.
+//!
+//! The metadata format is documented in `services/sim/worlds/README.md`.
+
+use serde::Deserialize;
+use std::collections::HashMap;
+use std::path::{Path, PathBuf};
+
+/// Errors of loading a world. Each names the file.
+#[derive(Debug, thiserror::Error)]
+pub enum WorldError {
+    /// No such world file.
+    #[error("{}: {source}", path.display())]
+    Io {
+        /// The metadata file.
+        path: PathBuf,
+        /// The cause.
+        #[source]
+        source: std::io::Error,
+    },
+    /// Not valid TOML, or keys/types not the documented ones.
+    #[error("{}: {message}", path.display())]
+    Parse {
+        /// The metadata file.
+        path: PathBuf,
+        /// What the parser said (with line and column).
+        message: String,
+    },
+    /// Well-formed but wrong: a field's value is impossible.
+    #[error("{}: {field}: {message}", path.display())]
+    Invalid {
+        /// The metadata file.
+        path: PathBuf,
+        /// The field, e.g. `edges[3]` or `point "L7".x`.
+        field: String,
+        /// What is wrong and what was expected.
+        message: String,
+    },
+    /// A world name that is neither a built-in world nor a metadata file.
+    #[error("unknown world '{name}': expected one of {known} in {}, or a path to a world's .toml", dir.display())]
+    Unknown {
+        /// The name given.
+        name: String,
+        /// The built-in worlds found.
+        known: String,
+        /// Where they were looked for.
+        dir: PathBuf,
+    },
+}
+
+#[derive(Debug, Deserialize)]
+#[serde(deny_unknown_fields, rename_all = "kebab-case")]
+struct RawWorld {
+    name: String,
+    #[serde(default)]
+    description: String,
+    mjcf: PathBuf,
+    sensor_range: f64,
+    start: RawStart,
+    speed: Vec<RawSpeed>,
+    point: Vec<RawPoint>,
+    edges: Vec<[String; 2]>,
+    #[serde(default)]
+    room: Vec<RawRegion>,
+    #[serde(default)]
+    event: Vec<RawEvent>,
+}
+
+#[derive(Debug, Deserialize)]
+#[serde(deny_unknown_fields, rename_all = "kebab-case")]
+struct RawStart {
+    point: String,
+    toward: String,
+}
+
+#[derive(Debug, Deserialize)]
+#[serde(deny_unknown_fields, rename_all = "kebab-case")]
+struct RawSpeed {
+    clearance_below: Option<f64>,
+    speed: f64,
+}
+
+#[derive(Debug, Deserialize)]
+#[serde(deny_unknown_fields, rename_all = "kebab-case")]
+struct RawPoint {
+    name: String,
+    x: f64,
+    y: f64,
+    #[serde(default)]
+    reversible: bool,
+}
+
+#[derive(Debug, Deserialize)]
+#[serde(deny_unknown_fields, rename_all = "kebab-case")]
+struct RawRegion {
+    name: String,
+    polygon: Vec<[f64; 2]>,
+}
+
+#[derive(Debug, Deserialize)]
+#[serde(deny_unknown_fields, rename_all = "kebab-case")]
+struct RawEvent {
+    name: String,
+    polygon: Vec<[f64; 2]>,
+    heading_deg: f64,
+    tolerance_deg: f64,
+}
+
+/// A labelled point of the path graph.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Point {
+    /// Its label, e.g. "L7".
+    pub name: String,
+    /// Position, m.
+    pub x: f64,
+    /// Position, m.
+    pub y: f64,
+    /// The robot may turn back here (with the same probability as each other branch).
+    pub reversible: bool,
+    /// Indices of the points joined to this one.
+    pub neighbours: Vec<usize>,
+}
+
+/// A named polygonal region (a room).
+#[derive(Debug, Clone, PartialEq)]
+pub struct Region {
+    /// Its name.
+    pub name: String,
+    /// Vertices, m.
+    pub polygon: Vec<[f64; 2]>,
+}
+
+/// An event: the robot is inside a region with a heading near a given one.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Event {
+    /// Its name.
+    pub name: String,
+    /// Where, m.
+    pub polygon: Vec<[f64; 2]>,
+    /// Heading, rad.
+    pub heading: f64,
+    /// Largest heading difference that still counts, rad.
+    pub tolerance: f64,
+}
+
+/// Speed of the robot while the nearest obstacle is closer than `clearance_below`.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct SpeedTier {
+    /// Distance from the nearest IR sensor to an obstacle, m (`INFINITY` for the default tier).
+    pub clearance_below: f64,
+    /// Linear speed, m/s.
+    pub speed: f64,
+}
+
+/// A validated world.
+#[derive(Debug, Clone, PartialEq)]
+pub struct World {
+    /// Its name, e.g. "p2".
+    pub name: String,
+    /// One line on what it is.
+    pub description: String,
+    /// The metadata file it was loaded from.
+    pub metadata_path: PathBuf,
+    /// The MJCF file (resolved against the metadata file's folder).
+    pub mjcf_path: PathBuf,
+    /// The IR range this world is meant for, m (the paper: 5 cm events, 15 cm localisation).
+    pub sensor_range: f64,
+    /// Start point index.
+    pub start: usize,
+    /// First point the robot drives to.
+    pub start_toward: usize,
+    /// Speed tiers, nearest clearance first; the last one has `clearance_below = INFINITY`.
+    pub speeds: Vec<SpeedTier>,
+    /// Labelled points with the path graph.
+    pub points: Vec<Point>,
+    /// Rooms.
+    pub rooms: Vec<Region>,
+    /// Events.
+    pub events: Vec<Event>,
+}
+
+/// The e-puck's top speed: 6.28 rad/s on 20.5 mm wheels, m/s.
+pub const MAX_LINEAR_SPEED: f64 = 6.28 * 0.0205;
+
+/// Finds a world by name (`p1` → `<dir>/p1.toml`) or by path to its metadata file.
+pub fn resolve(name_or_path: &str, dir: &Path) -> Result<PathBuf, WorldError> {
+    let as_path = Path::new(name_or_path);
+    if name_or_path.ends_with(".toml") || as_path.components().count() > 1 {
+        return Ok(as_path.to_path_buf());
+    }
+    let candidate = dir.join(format!("{name_or_path}.toml"));
+    if candidate.is_file() {
+        return Ok(candidate);
+    }
+    let mut known: Vec<String> = std::fs::read_dir(dir)
+        .map(|rd| {
+            rd.filter_map(|e| e.ok())
+                .filter_map(|e| {
+                    let p = e.path();
+                    if p.extension()? != "toml" {
+                        return None;
+                    }
+                    Some(p.file_stem()?.to_string_lossy().into_owned())
+                })
+                .collect()
+        })
+        .unwrap_or_default();
+    known.sort();
+    Err(WorldError::Unknown {
+        name: name_or_path.to_string(),
+        known: if known.is_empty() {
+            "(none)".into()
+        } else {
+            known.join(", ")
+        },
+        dir: dir.to_path_buf(),
+    })
+}
+
+impl World {
+    /// Loads and validates a world's metadata file.
+    pub fn load(path: impl AsRef<Path>) -> Result<World, WorldError> {
+        let path = path.as_ref();
+        let text = std::fs::read_to_string(path).map_err(|source| WorldError::Io {
+            path: path.to_path_buf(),
+            source,
+        })?;
+        Self::parse(&text, path)
+    }
+
+    /// Parses and validates metadata text; `path` names it in errors and anchors `mjcf`.
+    pub fn parse(text: &str, path: &Path) -> Result<World, WorldError> {
+        let raw: RawWorld = toml::from_str(text).map_err(|e| WorldError::Parse {
+            path: path.to_path_buf(),
+            message: e.to_string(),
+        })?;
+        let invalid = |field: String, message: String| WorldError::Invalid {
+            path: path.to_path_buf(),
+            field,
+            message,
+        };
+        let finite = |field: String, v: f64| {
+            if v.is_finite() {
+                Ok(v)
+            } else {
+                Err(invalid(field, format!("{v} is not a finite number")))
+            }
+        };
+
+        if raw.name.trim().is_empty() {
+            return Err(invalid("name".into(), "must not be empty".into()));
+        }
+        let range = finite("sensor-range".into(), raw.sensor_range)?;
+        if !(0.01..=1.0).contains(&range) {
+            return Err(invalid(
+                "sensor-range".into(),
+                format!("{range} m is outside 0.01..=1.0 m"),
+            ));
+        }
+
+        // Points: unique names, finite coordinates.
+        let mut index = HashMap::new();
+        let mut points = Vec::with_capacity(raw.point.len());
+        for (i, p) in raw.point.iter().enumerate() {
+            let field = format!("point \"{}\"", p.name);
+            if p.name.trim().is_empty() {
+                return Err(invalid(format!("point[{i}].name"), "must not be empty".into()));
+            }
+            if index.insert(p.name.clone(), i).is_some() {
+                return Err(invalid(field, "duplicate point name".into()));
+            }
+            points.push(Point {
+                name: p.name.clone(),
+                x: finite(format!("{field}.x"), p.x)?,
+                y: finite(format!("{field}.y"), p.y)?,
+                reversible: p.reversible,
+                neighbours: Vec::new(),
+            });
+        }
+        if points.len() < 2 {
+            return Err(invalid(
+                "point".into(),
+                format!("{} points, expected at least 2", points.len()),
+            ));
+        }
+        if points.len() > echoloc_schemas::MAX_CLASSES {
+            return Err(invalid(
+                "point".into(),
+                format!(
+                    "{} points, at most {} fit a Prediction",
+                    points.len(),
+                    echoloc_schemas::MAX_CLASSES
+                ),
+            ));
+        }
+        let lookup = |field: String, name: &str| {
+            index
+                .get(name)
+                .copied()
+                .ok_or_else(|| invalid(field, format!("no point named \"{name}\"")))
+        };
+
+        // Edges: existing points, no self-loops, no duplicates.
+        for (i, [a, b]) in raw.edges.iter().enumerate() {
+            let (ia, ib) = (
+                lookup(format!("edges[{i}]"), a)?,
+                lookup(format!("edges[{i}]"), b)?,
+            );
+            if ia == ib {
+                return Err(invalid(
+                    format!("edges[{i}]"),
+                    format!("joins \"{a}\" to itself"),
+                ));
+            }
+            if points[ia].neighbours.contains(&ib) {
+                return Err(invalid(
+                    format!("edges[{i}]"),
+                    format!("\"{a}\"-\"{b}\" is listed twice"),
+                ));
+            }
+            points[ia].neighbours.push(ib);
+            points[ib].neighbours.push(ia);
+        }
+        // Connected: every point reachable from the first.
+        let mut seen = vec![false; points.len()];
+        let mut stack = vec![0];
+        seen[0] = true;
+        while let Some(i) = stack.pop() {
+            for &j in &points[i].neighbours {
+                if !seen[j] {
+                    seen[j] = true;
+                    stack.push(j);
+                }
+            }
+        }
+        if let Some(i) = seen.iter().position(|s| !s) {
+            return Err(invalid(
+                "edges".into(),
+                format!(
+                    "point \"{}\" cannot be reached from \"{}\": the path graph must be connected",
+                    points[i].name, points[0].name
+                ),
+            ));
+        }
+
+        let start = lookup("start.point".into(), &raw.start.point)?;
+        let start_toward = lookup("start.toward".into(), &raw.start.toward)?;
+        if !points[start].neighbours.contains(&start_toward) {
+            return Err(invalid(
+                "start.toward".into(),
+                format!(
+                    "\"{}\" is not joined to the start point \"{}\"",
+                    raw.start.toward, raw.start.point
+                ),
+            ));
+        }
+
+        // Speed tiers: increasing clearance, one default tier last.
+        let mut speeds = Vec::new();
+        for (i, s) in raw.speed.iter().enumerate() {
+            let field = format!("speed[{i}]");
+            let v = finite(format!("{field}.speed"), s.speed)?;
+            if !(v > 0.0 && v <= MAX_LINEAR_SPEED) {
+                return Err(invalid(
+                    format!("{field}.speed"),
+                    format!("{v} m/s is outside (0, {MAX_LINEAR_SPEED:.4}] m/s (the e-puck's top speed)"),
+                ));
+            }
+            let last = i + 1 == raw.speed.len();
+            let clearance = match (s.clearance_below, last) {
+                (None, true) => f64::INFINITY,
+                (None, false) => {
+                    return Err(invalid(
+                        format!("{field}.clearance-below"),
+                        "missing: only the last tier may omit it (the default speed)".into(),
+                    ))
+                }
+                (Some(_), true) => {
+                    return Err(invalid(
+                        format!("{field}.clearance-below"),
+                        "the last tier is the default speed and must not have one".into(),
+                    ))
+                }
+                (Some(c), false) => finite(format!("{field}.clearance-below"), c)?,
+            };
+            if let Some(prev) = speeds.last().map(|t: &SpeedTier| t.clearance_below) {
+                if clearance <= prev {
+                    return Err(invalid(
+                        format!("{field}.clearance-below"),
+                        format!("{clearance} m is not above the previous tier's {prev} m"),
+                    ));
+                }
+            }
+            if clearance <= 0.0 {
+                return Err(invalid(
+                    format!("{field}.clearance-below"),
+                    format!("{clearance} m must be positive"),
+                ));
+            }
+            speeds.push(SpeedTier {
+                clearance_below: clearance,
+                speed: v,
+            });
+        }
+        if speeds.is_empty() {
+            return Err(invalid("speed".into(), "at least one speed tier is needed".into()));
+        }
+
+        let polygon = |field: String, poly: &[[f64; 2]]| -> Result<Vec<[f64; 2]>, WorldError> {
+            if poly.len() < 3 {
+                return Err(invalid(
+                    field,
+                    format!("{} vertices, expected at least 3", poly.len()),
+                ));
+            }
+            for (k, v) in poly.iter().enumerate() {
+                finite(format!("{field}[{k}].x"), v[0])?;
+                finite(format!("{field}[{k}].y"), v[1])?;
+            }
+            if polygon_area(poly).abs() < 1e-9 {
+                return Err(invalid(field, "has zero area".into()));
+            }
+            Ok(poly.to_vec())
+        };
+        let mut rooms = Vec::new();
+        for r in &raw.room {
+            rooms.push(Region {
+                name: r.name.clone(),
+                polygon: polygon(format!("room \"{}\".polygon", r.name), &r.polygon)?,
+            });
+        }
+        let mut events = Vec::new();
+        for e in &raw.event {
+            let field = format!("event \"{}\"", e.name);
+            let tol = finite(format!("{field}.tolerance-deg"), e.tolerance_deg)?;
+            if !(tol > 0.0 && tol <= 180.0) {
+                return Err(invalid(
+                    format!("{field}.tolerance-deg"),
+                    format!("{tol} is outside (0, 180] degrees"),
+                ));
+            }
+            events.push(Event {
+                name: e.name.clone(),
+                polygon: polygon(format!("{field}.polygon"), &e.polygon)?,
+                heading: finite(format!("{field}.heading-deg"), e.heading_deg)?.to_radians(),
+                tolerance: tol.to_radians(),
+            });
+        }
+        for (label, n) in [("room", rooms.len()), ("event", events.len())] {
+            if n > echoloc_schemas::MAX_CLASSES {
+                return Err(invalid(label.into(), format!("{n} entries, at most 64 fit a Prediction")));
+            }
+        }
+        let base = path.parent().unwrap_or(Path::new("."));
+        Ok(World {
+            name: raw.name,
+            description: raw.description,
+            metadata_path: path.to_path_buf(),
+            mjcf_path: base.join(&raw.mjcf),
+            sensor_range: range,
+            start,
+            start_toward,
+            speeds,
+            points,
+            rooms,
+            events,
+        })
+    }
+
+    /// Index of the labelled point nearest to (x, y).
+    pub fn nearest_point(&self, x: f64, y: f64) -> usize {
+        let d2 = |p: &Point| (p.x - x).powi(2) + (p.y - y).powi(2);
+        let mut best = 0;
+        for (i, p) in self.points.iter().enumerate() {
+            if d2(p) < d2(&self.points[best]) {
+                best = i;
+            }
+        }
+        best
+    }
+
+    /// Index of the room containing (x, y), if any.
+    pub fn room_at(&self, x: f64, y: f64) -> Option<usize> {
+        self.rooms.iter().position(|r| contains(&r.polygon, x, y))
+    }
+
+    /// Index of the event happening at pose (x, y, heading), if any.
+    pub fn event_at(&self, x: f64, y: f64, heading: f64) -> Option<usize> {
+        self.events.iter().position(|e| {
+            contains(&e.polygon, x, y) && angle_diff(heading, e.heading).abs() <= e.tolerance
+        })
+    }
+
+    /// The speed for the nearest obstacle at `clearance` m.
+    pub fn speed_for(&self, clearance: f64) -> f64 {
+        self.speeds
+            .iter()
+            .find(|t| clearance < t.clearance_below)
+            .unwrap_or(self.speeds.last().expect("validated: at least one tier"))
+            .speed
+    }
+
+    /// Index of a point by name.
+    pub fn point_index(&self, name: &str) -> Option<usize> {
+        self.points.iter().position(|p| p.name == name)
+    }
+}
+
+/// a − b wrapped to (−π, π].
+pub fn angle_diff(a: f64, b: f64) -> f64 {
+    let mut d = (a - b) % std::f64::consts::TAU;
+    if d > std::f64::consts::PI {
+        d -= std::f64::consts::TAU;
+    } else if d <= -std::f64::consts::PI {
+        d += std::f64::consts::TAU;
+    }
+    d
+}
+
+/// Even-odd point-in-polygon test (a point on a left or bottom edge is inside).
+pub fn contains(poly: &[[f64; 2]], x: f64, y: f64) -> bool {
+    let mut inside = false;
+    let mut j = poly.len() - 1;
+    for i in 0..poly.len() {
+        let ([xi, yi], [xj, yj]) = (poly[i], poly[j]);
+        if (yi > y) != (yj > y) && x < (xj - xi) * (y - yi) / (yj - yi) + xi {
+            inside = !inside;
+        }
+        j = i;
+    }
+    inside
+}
+
+fn polygon_area(poly: &[[f64; 2]]) -> f64 {
+    let mut a = 0.0;
+    for i in 0..poly.len() {
+        let ([x0, y0], [x1, y1]) = (poly[i], poly[(i + 1) % poly.len()]);
+        a += x0 * y1 - x1 * y0;
+    }
+    a / 2.0
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    pub(crate) fn worlds_dir() -> PathBuf {
+        Path::new(env!("CARGO_MANIFEST_DIR")).join("worlds")
+    }
+
+    const MINI: &str = r#"
+name = "mini"
+mjcf = "mini.xml"
+sensor-range = 0.05
+start = { point = "A", toward = "B" }
+speed = [{ clearance-below = 0.03, speed = 0.0063 }, { speed = 0.0125 }]
+point = [
+  { name = "A", x = 0.0, y = 0.0 },
+  { name = "B", x = 1.0, y = 0.0, reversible = true },
+  { name = "C", x = 1.0, y = 1.0 },
+]
+edges = [["A", "B"], ["B", "C"]]
+room = [{ name = "left", polygon = [[-1, -1], [0.5, -1], [0.5, 2], [-1, 2]] }]
+event = [{ name = "east", polygon = [[0.5, -0.5], [1.5, -0.5], [1.5, 0.5], [0.5, 0.5]], heading-deg = 0, tolerance-deg = 45 }]
+"#;
+
+    fn mini() -> World {
+        World::parse(MINI, Path::new("/w/mini.toml")).unwrap()
+    }
+
+    fn err(text: &str) -> String {
+        World::parse(text, Path::new("/w/bad.toml"))
+            .unwrap_err()
+            .to_string()
+    }
+
+    #[test]
+    fn parses_and_builds_the_graph() {
+        let w = mini();
+        assert_eq!(w.mjcf_path, Path::new("/w/mini.xml"));
+        assert_eq!(w.points[1].neighbours, vec![0, 2]);
+        assert!(w.points[1].reversible);
+        assert_eq!((w.start, w.start_toward), (0, 1));
+        assert_eq!(w.speed_for(0.01), 0.0063);
+        assert_eq!(w.speed_for(0.03), 0.0125);
+        assert_eq!(w.speed_for(f64::INFINITY), 0.0125);
+    }
+
+    #[test]
+    fn labels_on_hand_checked_poses() {
+        let w = mini();
+        assert_eq!(w.nearest_point(0.4, 0.1), 0);
+        assert_eq!(w.nearest_point(0.6, 0.1), 1);
+        assert_eq!(w.nearest_point(0.9, 0.8), 2);
+        assert_eq!(w.room_at(0.0, 0.0), Some(0));
+        assert_eq!(w.room_at(0.9, 0.0), None);
+        assert_eq!(w.event_at(1.0, 0.0, 0.3), Some(0));
+        assert_eq!(w.event_at(1.0, 0.0, -0.7), Some(0)); // within 45 degrees
+        assert_eq!(w.event_at(1.0, 0.0, 0.9), None); // heading too far off
+        assert_eq!(w.event_at(1.0, 0.0, std::f64::consts::PI), None);
+        assert_eq!(w.event_at(0.0, 0.0, 0.0), None); // outside the place
+    }
+
+    #[test]
+    fn angle_diff_wraps() {
+        use std::f64::consts::PI;
+        assert!((angle_diff(PI - 0.1, -PI + 0.1) + 0.2).abs() < 1e-12);
+        assert!((angle_diff(0.1, 2.0 * PI) - 0.1).abs() < 1e-12);
+    }
+
+    #[test]
+    fn bad_metadata_gets_an_error_naming_file_and_field() {
+        let e = err("name = \"x\"\nmjcf = 3");
+        assert!(e.starts_with("/w/bad.toml:") && e.contains("mjcf"), "{e}");
+        let e = err(&MINI.replace("sensor-range = 0.05", "sensor-range = 0.05\ncolour = 1"));
+        assert!(e.contains("unknown field `colour`"), "{e}");
+        let e = err(&MINI.replace("[\"B\", \"C\"]", "[\"B\", \"Z\"]"));
+        assert!(e.contains("edges[1]") && e.contains("no point named \"Z\""), "{e}");
+        let e = err(&MINI.replace("[\"B\", \"C\"]", "[\"B\", \"B\"]"));
+        assert!(e.contains("itself"), "{e}");
+        let e = err(&MINI.replace(", [\"B\", \"C\"]", ""));
+        assert!(e.contains("cannot be reached"), "{e}");
+        let e = err(&MINI.replace("toward = \"B\"", "toward = \"C\""));
+        assert!(e.contains("start.toward"), "{e}");
+        let e = err(&MINI.replace("speed = 0.0125", "speed = 0.5"));
+        assert!(e.contains("speed[1].speed") && e.contains("top speed"), "{e}");
+        let e = err(&MINI.replace("sensor-range = 0.05", "sensor-range = -1"));
+        assert!(e.contains("sensor-range"), "{e}");
+        let e = err(&MINI.replace("tolerance-deg = 45", "tolerance-deg = 270"));
+        assert!(e.contains("tolerance-deg"), "{e}");
+        let e = err(&MINI.replace("[[-1, -1], [0.5, -1], [0.5, 2], [-1, 2]]", "[[0, 0], [1, 1]]"));
+        assert!(e.contains("room \"left\".polygon") && e.contains("at least 3"), "{e}");
+        let e = err(&MINI.replace("name = \"C\"", "name = \"A\""));
+        assert!(e.contains("duplicate"), "{e}");
+        let e = err(&MINI.replace("x = 1.0, y = 1.0", "x = nan, y = 1.0"));
+        assert!(e.contains("not a finite number"), "{e}");
+    }
+
+    #[test]
+    fn resolve_finds_built_in_worlds_and_rejects_unknown_names() {
+        let dir = worlds_dir();
+        assert_eq!(resolve("p2", &dir).unwrap(), dir.join("p2.toml"));
+        assert_eq!(
+            resolve("other/w.toml", &dir).unwrap(),
+            Path::new("other/w.toml")
+        );
+        let e = resolve("p9", &dir).unwrap_err().to_string();
+        assert!(e.contains("unknown world 'p9'") && e.contains("p1, p2"), "{e}");
+    }
+
+    #[test]
+    fn the_built_in_worlds_are_valid_and_label_their_own_points() {
+        for name in ["p1", "p2"] {
+            let w = World::load(worlds_dir().join(format!("{name}.toml"))).unwrap();
+            assert!(w.mjcf_path.is_file(), "{}", w.mjcf_path.display());
+            for (i, p) in w.points.iter().enumerate() {
+                assert_eq!(w.nearest_point(p.x, p.y), i, "{name} {}", p.name);
+            }
+        }
+        let p2 = World::load(worlds_dir().join("p2.toml")).unwrap();
+        assert_eq!((p2.points.len(), p2.rooms.len()), (30, 4));
+        // Every point of p2 lies in exactly one room.
+        for p in &p2.points {
+            let n = p2.rooms.iter().filter(|r| contains(&r.polygon, p.x, p.y)).count();
+            assert_eq!(n, 1, "point {} is in {n} rooms", p.name);
+        }
+        let p1 = World::load(worlds_dir().join("p1.toml")).unwrap();
+        assert_eq!(p1.events.len(), 4);
+    }
+}
