@@ -336,7 +336,7 @@ impl<T: Message> Channel<T> {
             name: self.name.clone(),
             port,
             listener,
-            gaps: GapCounter::default(),
+            gaps: Default::default(),
         })
     }
 
@@ -477,7 +477,8 @@ pub struct Subscriber<T: Message> {
     name: String,
     port: iceoryx2::port::subscriber::Subscriber<ipc::Service, T, ()>,
     listener: iceoryx2::port::listener::Listener<ipc::Service>,
-    gaps: GapCounter,
+    // A Cell so that draining needs only `&self`: a WaitSet's guards borrow the listener.
+    gaps: std::cell::Cell<GapCounter>,
 }
 
 impl<T: Message> Subscriber<T> {
@@ -492,14 +493,14 @@ impl<T: Message> Subscriber<T> {
     }
 
     /// Gap statistics so far.
-    pub fn gaps(&self) -> &GapCounter {
-        &self.gaps
+    pub fn gaps(&self) -> GapCounter {
+        self.gaps.get()
     }
 
     /// Consumes pending wake-ups and hands every received message, with what its `seq` says
     /// about gaps, to `on_message`. Returns how many messages were received.
     pub fn drain<E>(
-        &mut self,
+        &self,
         mut on_message: impl FnMut(&T, SeqEvent) -> Result<(), E>,
     ) -> Result<usize, E>
     where
@@ -521,7 +522,9 @@ impl<T: Message> Subscriber<T> {
         {
             let msg: T = *sample.payload();
             drop(sample);
-            let event = self.gaps.observe(msg.seq());
+            let mut gaps = self.gaps.get();
+            let event = gaps.observe(msg.seq());
+            self.gaps.set(gaps);
             on_message(&msg, event)?;
             n += 1;
         }

@@ -1,1 +1,87 @@
-fn main(){}
+//! `recorder`: parses flags, starts logging, records, prints what was written.
+
+use clap::Parser;
+use echoloc_recorder::{Selection, Settings};
+use std::io::IsTerminal;
+use std::path::PathBuf;
+use std::process::ExitCode;
+use std::time::Duration;
+
+/// Records echoloc topics from iceoryx2 into an MCAP file (profile ros2, CDR messages, zstd
+/// chunks, message indexes) that Foxglove, the mcap tools and rosbags read. Stops on Ctrl-C or
+/// SIGTERM and finishes the file.
+#[derive(Parser, Debug)]
+#[command(version, about)]
+struct Args {
+    /// The MCAP file to write (default: recordings/<unix time>.mcap).
+    #[arg(long)]
+    out: Option<PathBuf>,
+    /// A topic to record, e.g. epuck/sensors (repeatable; default: every epuck/ topic,
+    /// including ones that appear later).
+    #[arg(long = "topic")]
+    topics: Vec<String>,
+    /// iceoryx2 prefix of the run to record.
+    #[arg(long, env = "ECHOLOC_IOX_PREFIX")]
+    iox_prefix: Option<String>,
+    /// Seconds between flushes of the current chunk to disk (what a crash can lose).
+    #[arg(long, default_value_t = 1.0)]
+    flush_interval_s: f64,
+    /// Uncompressed MCAP chunk size in bytes.
+    #[arg(long, default_value_t = 1 << 20)]
+    chunk_size: u64,
+    /// Also write the report (messages and gaps per topic) as JSON to this file.
+    #[arg(long)]
+    report: Option<PathBuf>,
+}
+
+fn main() -> ExitCode {
+    tracing_subscriber::fmt()
+        .with_env_filter(
+            tracing_subscriber::EnvFilter::try_from_default_env()
+                .unwrap_or_else(|_| "info".into()),
+        )
+        .with_ansi(std::io::stderr().is_terminal())
+        .with_writer(std::io::stderr)
+        .init();
+    match run() {
+        Ok(()) => ExitCode::SUCCESS,
+        Err(e) => {
+            eprintln!("recorder: error: {e:#}");
+            ExitCode::FAILURE
+        }
+    }
+}
+
+fn run() -> anyhow::Result<()> {
+    let a = Args::parse();
+    anyhow::ensure!(
+        a.flush_interval_s.is_finite() && a.flush_interval_s > 0.0,
+        "--flush-interval-s {}: expected a positive number of seconds",
+        a.flush_interval_s
+    );
+    let mut settings = Settings::new(
+        a.out
+            .unwrap_or_else(|| echoloc_recorder::default_path(std::path::Path::new("recordings"))),
+    );
+    settings.topics = if a.topics.is_empty() {
+        Selection::All
+    } else {
+        Selection::Only(a.topics)
+    };
+    settings.iox_prefix = a.iox_prefix;
+    settings.flush_interval = Duration::from_secs_f64(a.flush_interval_s);
+    settings.chunk_size = a.chunk_size;
+    let report = echoloc_recorder::run(&settings)?;
+    println!("wrote {} ({} bytes, {} messages)", report.path.display(), report.bytes, report.messages);
+    for (topic, t) in &report.topics {
+        println!(
+            "  {topic}: {} messages, {} gaps ({} missing), {} restarts",
+            t.messages, t.gaps, t.missing, t.restarts
+        );
+    }
+    if let Some(p) = a.report {
+        let json = serde_json::to_string_pretty(&report)?;
+        std::fs::write(&p, json).map_err(|e| anyhow::anyhow!("{}: {e}", p.display()))?;
+    }
+    Ok(())
+}
