@@ -7,9 +7,9 @@
 use crate::msg::Message;
 use crate::topic::Topic;
 use iceoryx2::port::backpressure_strategy::BackpressureStrategy;
+use iceoryx2::port::update_connections::UpdateConnections;
 use iceoryx2::port::BackpressureAction;
 use iceoryx2::prelude::*;
-use iceoryx2::port::update_connections::UpdateConnections;
 use iceoryx2::service::attribute::{AttributeKey, AttributeSpecifier, AttributeValue};
 use iceoryx2::service::port_factory::{event as event_factory, publish_subscribe as ps_factory};
 use std::time::Duration;
@@ -128,7 +128,9 @@ impl core::str::FromStr for Delivery {
         match s {
             "live" => Ok(Delivery::Live),
             "lossless" => Ok(Delivery::Lossless),
-            _ => Err(format!("unknown delivery mode '{s}': expected live or lossless")),
+            _ => Err(format!(
+                "unknown delivery mode '{s}': expected live or lossless"
+            )),
         }
     }
 }
@@ -544,10 +546,7 @@ mod tests {
         assert_eq!(g.observe(9), SeqEvent::Gap { missing: 2 });
         assert_eq!(g.observe(10), SeqEvent::InOrder);
         assert_eq!(g.observe(0), SeqEvent::Restart);
-        assert_eq!(
-            (g.received, g.gaps, g.missing, g.restarts),
-            (5, 1, 2, 1)
-        );
+        assert_eq!((g.received, g.gaps, g.missing, g.restarts), (5, 1, 2, 1));
     }
 
     #[test]

@@ -237,7 +237,7 @@ mod tests {
             seq: 0x0102_0304_0506_0708,
             stamp_ns: 32_000_000,
             proximity: [0.0, 0.125, 0.25, 0.5, 1.0, 0.01, 0.02, 0.03],
-            wheel_speed: [-1.5, 6.28],
+            wheel_speed: [-1.5, 6.25],
         });
         assert_cdr_equal(&Truth {
             seq: 7,

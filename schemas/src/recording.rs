@@ -290,6 +290,9 @@ impl RecordingWriter {
     }
 }
 
+/// A metadata record: its name and string key-value pairs.
+pub type MetadataRecord = (String, BTreeMap<String, String>);
+
 /// What a finished recording holds.
 #[derive(Debug, Clone, PartialEq, Eq)]
 pub struct RecordingSummary {
@@ -422,7 +425,7 @@ impl Recording {
     }
 
     /// The metadata records: name and key-value pairs.
-    pub fn metadata(&self) -> Result<Vec<(String, BTreeMap<String, String>)>, RecordingError> {
+    pub fn metadata(&self) -> Result<Vec<MetadataRecord>, RecordingError> {
         let mcap_err = |source| RecordingError::Mcap {
             path: self.path.clone(),
             source,
@@ -474,11 +477,18 @@ mod tests {
     fn round_trip_keeps_every_message_and_metadata() {
         let dir = tempfile::tempdir().unwrap();
         let path = dir.path().join("rt.mcap");
-        let mut w = RecordingOptions::new().chunk_size(4096).create(&path).unwrap();
+        let mut w = RecordingOptions::new()
+            .chunk_size(4096)
+            .create(&path)
+            .unwrap();
         let s = w.channel(&topic::sensors()).unwrap();
         let t = w.channel(&topic::truth()).unwrap();
         let p = w.channel(&topic::prediction(Task::Rooms)).unwrap();
-        assert_eq!(w.channel(&topic::sensors()).unwrap(), s, "channels are cached");
+        assert_eq!(
+            w.channel(&topic::sensors()).unwrap(),
+            s,
+            "channels are cached"
+        );
         let frames: Vec<_> = (0..1000).map(frame).collect();
         let truths: Vec<_> = (0..1000)
             .map(|i| Truth {
@@ -516,7 +526,13 @@ mod tests {
         assert!(r.read(&topic::downsampled(10)).unwrap().is_empty());
         assert_eq!(r.topics().unwrap()["/epuck/sensors"], 1000);
         let md = r.metadata().unwrap();
-        assert_eq!(md, vec![("run".to_string(), BTreeMap::from([("world".to_string(), "p2".to_string())]))]);
+        assert_eq!(
+            md,
+            vec![(
+                "run".to_string(),
+                BTreeMap::from([("world".to_string(), "p2".to_string())])
+            )]
+        );
     }
 
     #[test]
@@ -539,7 +555,10 @@ mod tests {
     fn a_file_cut_short_is_read_up_to_its_last_complete_chunk() {
         let dir = tempfile::tempdir().unwrap();
         let path = dir.path().join("cut.mcap");
-        let mut w = RecordingOptions::new().chunk_size(2048).create(&path).unwrap();
+        let mut w = RecordingOptions::new()
+            .chunk_size(2048)
+            .create(&path)
+            .unwrap();
         let s = w.channel(&topic::sensors()).unwrap();
         for i in 0..500 {
             w.write(s, &frame(i)).unwrap();
@@ -555,7 +574,10 @@ mod tests {
             assert!(!r.is_complete());
             let got = r.read(&topic::sensors()).unwrap();
             assert!(!got.is_empty());
-            assert_eq!(got[..], (0..got.len() as u64).map(frame).collect::<Vec<_>>()[..]);
+            assert_eq!(
+                got[..],
+                (0..got.len() as u64).map(frame).collect::<Vec<_>>()[..]
+            );
             if cut > flushed as usize {
                 assert_eq!(got.len(), 500);
             }
@@ -569,7 +591,9 @@ mod tests {
         std::fs::write(&path, b"definitely not mcap").unwrap();
         let e = Recording::open(&path).err().unwrap();
         assert!(e.to_string().contains("junk.mcap"), "{e}");
-        let e = Recording::open(dir.path().join("missing.mcap")).err().unwrap();
+        let e = Recording::open(dir.path().join("missing.mcap"))
+            .err()
+            .unwrap();
         assert!(e.to_string().contains("missing.mcap"), "{e}");
     }
 
@@ -579,6 +603,8 @@ mod tests {
         assert_eq!(decode::<SensorFrame>(&bytes).unwrap(), frame(3));
         assert!(decode::<SensorFrame>(&bytes[..20]).is_err());
         bytes[1] = 0; // big-endian CDR
-        assert!(decode::<SensorFrame>(&bytes).unwrap_err().contains("header"));
+        assert!(decode::<SensorFrame>(&bytes)
+            .unwrap_err()
+            .contains("header"));
     }
 }

@@ -13,7 +13,12 @@ use util::*;
 
 const MINUTE: Duration = Duration::from_secs(60);
 
-fn frames_of(world: &str, seed: u64, frames: u64, kidnap: &[&str]) -> (Vec<SensorFrame>, Vec<Truth>) {
+fn frames_of(
+    world: &str,
+    seed: u64,
+    frames: u64,
+    kidnap: &[&str],
+) -> (Vec<SensorFrame>, Vec<Truth>) {
     let settings = Settings::from_raw(RawConfig {
         world: Some(world.into()),
         seed: Some(seed),
@@ -36,13 +41,21 @@ fn deploy_record_writes_every_frame_as_published_without_gaps() {
     let dir = tempfile::tempdir().unwrap();
     let out = dir.path().join("p2.mcap");
     let mut cmd = Command::new(root().join("deploy/record"));
-    cmd.args(["--world", "p2", "--frames", "1500", "--seed", "3", "--kidnap", "700:20"])
-        .arg("--out")
-        .arg(&out);
+    cmd.args([
+        "--world", "p2", "--frames", "1500", "--seed", "3", "--kidnap", "700:20",
+    ])
+    .arg("--out")
+    .arg(&out);
     let (status, stdout, stderr) = run(cmd, MINUTE);
     assert!(status.success(), "deploy/record failed:\n{stderr}");
-    assert!(stdout.contains("epuck/sensors: 1500 messages, 0 gaps"), "{stdout}");
-    assert!(stdout.contains("epuck/truth: 1500 messages, 0 gaps"), "{stdout}");
+    assert!(
+        stdout.contains("epuck/sensors: 1500 messages, 0 gaps"),
+        "{stdout}"
+    );
+    assert!(
+        stdout.contains("epuck/truth: 1500 messages, 0 gaps"),
+        "{stdout}"
+    );
 
     let r = Recording::open(&out).unwrap();
     assert!(r.is_complete());
@@ -52,8 +65,14 @@ fn deploy_record_writes_every_frame_as_published_without_gaps() {
     // exactly those values, bit for bit.
     let (want_s, want_t) = frames_of("p2", 3, 1500, &["700:20"]);
     assert_eq!(sensors.len(), 1500);
-    assert!(sensors == want_s, "recorded sensor frames differ from the simulated ones");
-    assert!(truth == want_t, "recorded truth differs from the simulated one");
+    assert!(
+        sensors == want_s,
+        "recorded sensor frames differ from the simulated ones"
+    );
+    assert!(
+        truth == want_t,
+        "recorded truth differs from the simulated one"
+    );
     assert_eq!(truth[700].kidnapped, 1);
 
     let md: std::collections::BTreeMap<_, _> = r.metadata().unwrap().into_iter().collect();
@@ -64,7 +83,10 @@ fn deploy_record_writes_every_frame_as_published_without_gaps() {
     assert_eq!(run["noise"], "0.3");
     assert_eq!(run["frame_period_ns"], "32000000");
     assert_eq!(run["kidnap"], "700:20");
-    assert_eq!(md["recorder"]["epuck/sensors"], "messages=1500 gaps=0 missing=0 restarts=0");
+    assert_eq!(
+        md["recorder"]["epuck/sensors"],
+        "messages=1500 gaps=0 missing=0 restarts=0"
+    );
 }
 
 #[test]
@@ -105,7 +127,8 @@ fn recorder_takes_topics_that_appear_later_and_counts_their_gaps() {
     rec.signal(libc::SIGINT);
     assert!(rec.wait(MINUTE).success(), "{}", rec.stderr());
     assert!(
-        rec.stdout().contains("epuck/prediction/rooms: 5 messages, 1 gaps (2 missing)"),
+        rec.stdout()
+            .contains("epuck/prediction/rooms: 5 messages, 1 gaps (2 missing)"),
         "{}",
         rec.stdout()
     );
@@ -129,13 +152,23 @@ fn a_recorder_killed_mid_run_leaves_a_file_readable_up_to_its_last_chunk() {
     let mut rec = start_recorder(&prefix, &out, &["--flush-interval-s", "0.2"]);
     let mut sim = Proc::spawn(sim(
         &prefix,
-        &["--world", "p1", "--delivery", "lossless", "--stall-timeout-s", "2"],
+        &[
+            "--world",
+            "p1",
+            "--delivery",
+            "lossless",
+            "--stall-timeout-s",
+            "2",
+        ],
     ));
     sim.wait_for("epuck-sim ready", MINUTE);
     // Wait until a few chunks are on disk, then crash the recorder.
     let deadline = std::time::Instant::now() + MINUTE;
     while std::fs::metadata(&out).map(|m| m.len()).unwrap_or(0) < 50_000 {
-        assert!(std::time::Instant::now() < deadline, "recording did not grow");
+        assert!(
+            std::time::Instant::now() < deadline,
+            "recording did not grow"
+        );
         std::thread::sleep(Duration::from_millis(20));
     }
     rec.signal(libc::SIGKILL);
@@ -144,7 +177,11 @@ fn a_recorder_killed_mid_run_leaves_a_file_readable_up_to_its_last_chunk() {
     // The simulator notices that its subscriber stopped consuming and gives up, non-zero.
     let status = sim.wait(MINUTE);
     assert!(!status.success());
-    assert!(sim.stderr().contains("lossless delivery gave up"), "{}", sim.stderr());
+    assert!(
+        sim.stderr().contains("lossless delivery gave up"),
+        "{}",
+        sim.stderr()
+    );
 
     let r = Recording::open(&out).unwrap();
     assert!(!r.is_complete());
@@ -164,7 +201,11 @@ fn the_simulator_stops_cleanly_on_sigterm() {
     sim.signal(libc::SIGTERM);
     let status = sim.wait(Duration::from_secs(20));
     assert!(status.success(), "{}", sim.stderr());
-    assert!(sim.stderr().contains("interrupted=true"), "{}", sim.stderr());
+    assert!(
+        sim.stderr().contains("interrupted=true"),
+        "{}",
+        sim.stderr()
+    );
 }
 
 #[test]
@@ -174,7 +215,10 @@ fn two_runs_cannot_share_a_prefix() {
     first.wait_for("epuck-sim ready", MINUTE);
     let (status, _, stderr) = run(sim(&prefix, &["--world", "p2", "--frames", "10"]), MINUTE);
     assert!(!status.success());
-    assert!(stderr.contains("cannot create service 'epuck/sensors'"), "{stderr}");
+    assert!(
+        stderr.contains("cannot create service 'epuck/sensors'"),
+        "{stderr}"
+    );
     first.signal(libc::SIGINT);
     assert!(first.wait(Duration::from_secs(20)).success());
 }
@@ -193,12 +237,18 @@ fn sim_fails_with(args: &[&str], needles: &[&str]) {
 
 #[test]
 fn an_unknown_world_name_is_refused() {
-    sim_fails_with(&["--world", "p7", "--frames", "5"], &["unknown world 'p7'", "p1, p2"]);
+    sim_fails_with(
+        &["--world", "p7", "--frames", "5"],
+        &["unknown world 'p7'", "p1, p2"],
+    );
 }
 
 #[test]
 fn a_missing_world_file_is_refused() {
-    sim_fails_with(&["--world", "/nonexistent/w.toml", "--frames", "5"], &["/nonexistent/w.toml", "No such file"]);
+    sim_fails_with(
+        &["--world", "/nonexistent/w.toml", "--frames", "5"],
+        &["/nonexistent/w.toml", "No such file"],
+    );
 }
 
 #[test]
@@ -209,30 +259,56 @@ fn a_malformed_world_file_is_refused_naming_file_and_field() {
         .unwrap()
         .replace("[\"8\", \"9\"]", "[\"8\", \"99\"]");
     std::fs::write(&bad, text).unwrap();
-    sim_fails_with(&["--world", bad.to_str().unwrap(), "--frames", "5"], &["broken.toml", "edges[7]", "no point named \"99\""]);
+    sim_fails_with(
+        &["--world", bad.to_str().unwrap(), "--frames", "5"],
+        &["broken.toml", "edges[7]", "no point named \"99\""],
+    );
     std::fs::write(&bad, "name = \"x\"\nmjcf = [").unwrap();
-    sim_fails_with(&["--world", bad.to_str().unwrap(), "--frames", "5"], &["broken.toml", "line 2"]);
+    sim_fails_with(
+        &["--world", bad.to_str().unwrap(), "--frames", "5"],
+        &["broken.toml", "line 2"],
+    );
 }
 
 #[test]
 fn an_mjcf_that_mujoco_rejects_is_refused_naming_it() {
     let dir = tempfile::tempdir().unwrap();
     let text = std::fs::read_to_string(root().join("services/sim/worlds/p1.toml")).unwrap();
-    std::fs::write(dir.path().join("w.toml"), text.replace("mjcf = \"p1.xml\"", "mjcf = \"w.xml\"")).unwrap();
-    std::fs::write(dir.path().join("w.xml"), "<mujoco><worldbody><geom type=\"sphere\" size=\"-1\"/></worldbody></mujoco>").unwrap();
+    std::fs::write(
+        dir.path().join("w.toml"),
+        text.replace("mjcf = \"p1.xml\"", "mjcf = \"w.xml\""),
+    )
+    .unwrap();
+    std::fs::write(
+        dir.path().join("w.xml"),
+        "<mujoco><worldbody><geom type=\"sphere\" size=\"-1\"/></worldbody></mujoco>",
+    )
+    .unwrap();
     let w = dir.path().join("w.toml");
-    sim_fails_with(&["--world", w.to_str().unwrap(), "--frames", "5", "--no-bus"], &["w.xml", "MuJoCo rejected the model"]);
+    sim_fails_with(
+        &["--world", w.to_str().unwrap(), "--frames", "5", "--no-bus"],
+        &["w.xml", "MuJoCo rejected the model"],
+    );
 }
 
 #[test]
 fn impossible_settings_are_refused() {
     sim_fails_with(&["--world", "p1", "--noise=-3"], &["noise", "'-3'"]);
-    sim_fails_with(&["--world", "p1", "--frame-period-ms", "33"], &["frame-period", "multiple"]);
-    sim_fails_with(&["--world", "p2", "--kidnap", "10:nowhere"], &["kidnap", "nowhere"]);
+    sim_fails_with(
+        &["--world", "p1", "--frame-period-ms", "33"],
+        &["frame-period", "multiple"],
+    );
+    sim_fails_with(
+        &["--world", "p2", "--kidnap", "10:nowhere"],
+        &["kidnap", "nowhere"],
+    );
     let dir = tempfile::tempdir().unwrap();
     let cfg = dir.path().join("sim.toml");
     std::fs::write(&cfg, "world = \"p1\"\nturbo = true\n").unwrap();
-    sim_fails_with(&["--config", cfg.to_str().unwrap()], &["sim.toml", "unknown field `turbo`"]);
+    sim_fails_with(
+        &["--config", cfg.to_str().unwrap()],
+        &["sim.toml", "unknown field `turbo`"],
+    );
 }
 
 fn recorder_fails_with(out: &str, needles: &[&str]) {
@@ -246,13 +322,20 @@ fn recorder_fails_with(out: &str, needles: &[&str]) {
     let status = rec.wait(MINUTE);
     assert_eq!(status.code(), Some(1), "{}", rec.stderr());
     for n in needles {
-        assert!(rec.stderr().contains(n), "expected {n:?} in:\n{}", rec.stderr());
+        assert!(
+            rec.stderr().contains(n),
+            "expected {n:?} in:\n{}",
+            rec.stderr()
+        );
     }
 }
 
 #[test]
 fn a_recording_path_that_cannot_be_written_is_refused() {
-    recorder_fails_with("/nonexistent/dir/run.mcap", &["/nonexistent/dir/run.mcap", "No such file"]);
+    recorder_fails_with(
+        "/nonexistent/dir/run.mcap",
+        &["/nonexistent/dir/run.mcap", "No such file"],
+    );
 }
 
 #[test]
@@ -264,7 +347,14 @@ fn a_full_disk_is_an_error_naming_the_file() {
 fn an_unknown_topic_is_refused() {
     let prefix = Prefix::new("topic");
     let mut cmd = Command::new(bin("recorder"));
-    cmd.args(["--out", "/tmp/never.mcap", "--topic", "epuck/colour", "--iox-prefix", &prefix.0]);
+    cmd.args([
+        "--out",
+        "/tmp/never.mcap",
+        "--topic",
+        "epuck/colour",
+        "--iox-prefix",
+        &prefix.0,
+    ]);
     let (status, _, stderr) = run(cmd, MINUTE);
     assert_eq!(status.code(), Some(1));
     assert!(stderr.contains("unknown topic 'epuck/colour'"), "{stderr}");
@@ -282,9 +372,18 @@ fn deploy_record_reports_a_failing_simulator() {
     let dir = tempfile::tempdir().unwrap();
     let out = dir.path().join("x.mcap");
     let mut cmd = Command::new(root().join("deploy/record"));
-    cmd.args(["--world", "p2", "--frames", "10", "--seed", "1", "--kidnap", "5:nowhere"])
-        .arg("--out")
-        .arg(&out);
+    cmd.args([
+        "--world",
+        "p2",
+        "--frames",
+        "10",
+        "--seed",
+        "1",
+        "--kidnap",
+        "5:nowhere",
+    ])
+    .arg("--out")
+    .arg(&out);
     let (status, _, stderr) = run(cmd, MINUTE);
     assert!(!status.success());
     assert!(stderr.contains("epuck-sim failed"), "{stderr}");

@@ -177,6 +177,7 @@ impl AnySub {
 /// A received message waiting to be written: each wake-up's messages from all topics are
 /// written in stamp order, so the file's log times stay monotonic.
 #[derive(Debug, Clone, Copy)]
+#[allow(clippy::large_enum_variant)] // in a reused Vec: boxing would allocate per message
 enum Pending {
     Sensors(ChannelId, echoloc_schemas::SensorFrame),
     Truth(ChannelId, echoloc_schemas::Truth),
@@ -211,10 +212,19 @@ fn drain<T: Message>(
         match event {
             SeqEvent::InOrder => {}
             SeqEvent::Gap { missing } => {
-                tracing::warn!(topic = name, missing, seq = msg.seq(), "gap: messages lost before this one")
+                tracing::warn!(
+                    topic = name,
+                    missing,
+                    seq = msg.seq(),
+                    "gap: messages lost before this one"
+                )
             }
             SeqEvent::Restart => {
-                tracing::warn!(topic = name, seq = msg.seq(), "sequence restarted: publisher restarted")
+                tracing::warn!(
+                    topic = name,
+                    seq = msg.seq(),
+                    "sequence restarted: publisher restarted"
+                )
             }
         }
         pending.push(wrap(r.channel, *msg));
@@ -239,11 +249,14 @@ fn drain_all(
     Ok(pending.len())
 }
 
+/// The run-info attributes a topic's creator attached (key, value).
+type RunInfo = Vec<(String, String)>;
+
 fn subscribe<T: Message>(
     node: &Node<ipc::Service>,
     topic: &Topic<T>,
     writer: &mut RecordingWriter,
-) -> Result<(Recorded<T>, Vec<(String, String)>), RecorderError> {
+) -> Result<(Recorded<T>, RunInfo), RecorderError> {
     let channel = topic.open(node)?;
     let attrs = RUN_INFO_KEYS
         .iter()
@@ -337,7 +350,7 @@ fn record(
     let mut last_flush = Instant::now();
     let mut unflushed = 0usize;
     let mut pending = Vec::with_capacity(2 * bus::SUBSCRIBER_BUFFER);
-    let mut run_infos: Vec<Vec<(String, String)>> = Vec::new();
+    let mut run_infos: Vec<RunInfo> = Vec::new();
     loop {
         // Subscribe to topics that appeared since the last look.
         for t in discover(config)? {
@@ -345,8 +358,12 @@ fn record(
                 continue;
             }
             let (sub, info) = match &t {
-                AnyTopic::Sensors(t) => subscribe(node, t, writer).map(|(r, i)| (AnySub::Sensors(r), i)),
-                AnyTopic::Truth(t) => subscribe(node, t, writer).map(|(r, i)| (AnySub::Truth(r), i)),
+                AnyTopic::Sensors(t) => {
+                    subscribe(node, t, writer).map(|(r, i)| (AnySub::Sensors(r), i))
+                }
+                AnyTopic::Truth(t) => {
+                    subscribe(node, t, writer).map(|(r, i)| (AnySub::Truth(r), i))
+                }
                 AnyTopic::Prediction(t) => {
                     subscribe(node, t, writer).map(|(r, i)| (AnySub::Prediction(r), i))
                 }

@@ -37,8 +37,7 @@ struct Args {
 fn main() -> ExitCode {
     tracing_subscriber::fmt()
         .with_env_filter(
-            tracing_subscriber::EnvFilter::try_from_default_env()
-                .unwrap_or_else(|_| "info".into()),
+            tracing_subscriber::EnvFilter::try_from_default_env().unwrap_or_else(|_| "info".into()),
         )
         .with_ansi(std::io::stderr().is_terminal())
         .with_writer(std::io::stderr)
@@ -72,7 +71,12 @@ fn run() -> anyhow::Result<()> {
     settings.flush_interval = Duration::from_secs_f64(a.flush_interval_s);
     settings.chunk_size = a.chunk_size;
     let report = echoloc_recorder::run(&settings)?;
-    println!("wrote {} ({} bytes, {} messages)", report.path.display(), report.bytes, report.messages);
+    println!(
+        "wrote {} ({} bytes, {} messages)",
+        report.path.display(),
+        report.bytes,
+        report.messages
+    );
     for (topic, t) in &report.topics {
         println!(
             "  {topic}: {} messages, {} gaps ({} missing), {} restarts",

@@ -8,7 +8,8 @@ use rand::Rng;
 pub const WHEEL_RADIUS: f64 = 0.0205;
 /// Distance between the wheels, m.
 pub const AXLE_LENGTH: f64 = 0.052;
-/// Top wheel speed, rad/s.
+/// Top wheel speed, rad/s (GCtronic's figure; it merely looks like 2π).
+#[allow(clippy::approx_constant)]
 pub const MAX_WHEEL_SPEED: f64 = 6.28;
 
 /// A point counts as reached within this distance, m.
@@ -122,7 +123,10 @@ mod tests {
         let [l, r] = wheel_speeds(0.0205, 0.0);
         assert!((l - 1.0).abs() < 1e-12 && (r - 1.0).abs() < 1e-12);
         let [l, r] = wheel_speeds(0.0, 1.0);
-        assert!((l + r).abs() < 1e-12 && r > 0.0, "turning left: right wheel forward");
+        assert!(
+            (l + r).abs() < 1e-12 && r > 0.0,
+            "turning left: right wheel forward"
+        );
         assert_eq!(wheel_speeds(10.0, 0.0), [MAX_WHEEL_SPEED; 2]);
     }
 
@@ -170,13 +174,28 @@ mod tests {
         let ([l, r], reached) = f.control(&w, (-0.60, 0.15, 0.0), 1.0, &mut rng);
         assert!(!reached && l < 0.0 && r > 0.0 && (l + r).abs() < 1e-12);
         // Facing north: drive at the open-space speed, 3 cm/s.
-        let ([l, r], _) = f.control(&w, (-0.60, 0.15, std::f64::consts::FRAC_PI_2), 1.0, &mut rng);
+        let ([l, r], _) = f.control(
+            &w,
+            (-0.60, 0.15, std::f64::consts::FRAC_PI_2),
+            1.0,
+            &mut rng,
+        );
         assert!((l * WHEEL_RADIUS - 0.03).abs() < 1e-9 && (l - r).abs() < 1e-9);
         // Near an obstacle it slows down to 0.63 cm/s.
-        let ([l, _], _) = f.control(&w, (-0.60, 0.15, std::f64::consts::FRAC_PI_2), 0.02, &mut rng);
+        let ([l, _], _) = f.control(
+            &w,
+            (-0.60, 0.15, std::f64::consts::FRAC_PI_2),
+            0.02,
+            &mut rng,
+        );
         assert!((l * WHEEL_RADIUS - 0.0063).abs() < 1e-9);
         // Reaching the target picks the next one.
-        let (_, reached) = f.control(&w, (-0.60, 0.445, std::f64::consts::FRAC_PI_2), 1.0, &mut rng);
+        let (_, reached) = f.control(
+            &w,
+            (-0.60, 0.445, std::f64::consts::FRAC_PI_2),
+            1.0,
+            &mut rng,
+        );
         assert!(reached && f.from() == two);
     }
 }

@@ -140,7 +140,11 @@ mod tests {
         let mean = xs.iter().sum::<f64>() / n as f64;
         let sd = (xs.iter().map(|x| (x - mean).powi(2)).sum::<f64>() / n as f64).sqrt();
         assert!((mean / clean - 1.0).abs() < 0.01, "mean {mean} vs {clean}");
-        assert!((sd / clean - 0.3).abs() < 0.01, "relative sd {}", sd / clean);
+        assert!(
+            (sd / clean - 0.3).abs() < 0.01,
+            "relative sd {}",
+            sd / clean
+        );
         assert!(xs.iter().all(|x| (0.0..=1.0).contains(x)));
     }
 }

@@ -174,7 +174,10 @@ fn bad(field: &str, message: String) -> SimError {
 fn seconds(field: &str, v: Option<f64>, default: f64) -> Result<Duration, SimError> {
     let s = v.unwrap_or(default);
     if !(s.is_finite() && s > 0.0 && s < 1e6) {
-        return Err(bad(field, format!("{s} s: expected a positive number of seconds")));
+        return Err(bad(
+            field,
+            format!("{s} s: expected a positive number of seconds"),
+        ));
     }
     Ok(Duration::from_secs_f64(s))
 }
@@ -201,7 +204,9 @@ impl Settings {
                 _ => {
                     return Err(bad(
                         "noise",
-                        format!("'{s}': expected a relative std in 0..=2 (the paper: 0.3) or 'calibrated'"),
+                        format!(
+                        "'{s}': expected a relative std in 0..=2 (the paper: 0.3) or 'calibrated'"
+                    ),
                     ))
                 }
             },
@@ -224,15 +229,24 @@ impl Settings {
         let mut kidnaps = Vec::new();
         for spec in &raw.kidnap {
             let (frame, point) = spec.split_once(':').ok_or_else(|| {
-                bad("kidnap", format!("'{spec}': expected FRAME:POINT, e.g. 9551:20"))
+                bad(
+                    "kidnap",
+                    format!("'{spec}': expected FRAME:POINT, e.g. 9551:20"),
+                )
             })?;
-            let frame: u64 = frame
-                .parse()
-                .map_err(|_| bad("kidnap", format!("'{spec}': frame '{frame}' is not a number")))?;
+            let frame: u64 = frame.parse().map_err(|_| {
+                bad(
+                    "kidnap",
+                    format!("'{spec}': frame '{frame}' is not a number"),
+                )
+            })?;
             let point = world.point_index(point).ok_or_else(|| {
                 bad(
                     "kidnap",
-                    format!("'{spec}': world {} has no point named '{point}'", world.name),
+                    format!(
+                        "'{spec}': world {} has no point named '{point}'",
+                        world.name
+                    ),
                 )
             })?;
             if raw.frames.is_some_and(|n| frame >= n) {
@@ -247,7 +261,10 @@ impl Settings {
         if min_subscribers > bus::MAX_SUBSCRIBERS {
             return Err(bad(
                 "min-subscribers",
-                format!("{min_subscribers}: at most {} can connect", bus::MAX_SUBSCRIBERS),
+                format!(
+                    "{min_subscribers}: at most {} can connect",
+                    bus::MAX_SUBSCRIBERS
+                ),
             ));
         }
         Ok(Settings {
@@ -383,15 +400,25 @@ fn run_on_bus(sim: &mut Simulation, settings: &Settings) -> Result<RunStats, Sim
     );
     if settings.delivery == Delivery::Lossless && settings.min_subscribers > 0 {
         for ch in [sensors.name(), truth.name()] {
-            tracing::info!("waiting for {} subscriber(s) on {ch}", settings.min_subscribers);
+            tracing::info!(
+                "waiting for {} subscriber(s) on {ch}",
+                settings.min_subscribers
+            );
         }
         let wait = |r: Result<(), BusError>| match r {
             Err(BusError::Interrupted) => Ok(false),
             Err(e) => Err(e),
             Ok(()) => Ok(true),
         };
-        let go = wait(sensors.wait_for_subscribers(&node, settings.min_subscribers, settings.connect_timeout))?
-            && wait(truth.wait_for_subscribers(&node, settings.min_subscribers, settings.connect_timeout))?;
+        let go = wait(sensors.wait_for_subscribers(
+            &node,
+            settings.min_subscribers,
+            settings.connect_timeout,
+        ))? && wait(truth.wait_for_subscribers(
+            &node,
+            settings.min_subscribers,
+            settings.connect_timeout,
+        ))?;
         if !go {
             return Ok(stats(sim, 0, Instant::now(), 0, true));
         }
@@ -466,16 +493,77 @@ mod tests {
             assert!(e.contains(field), "{e}");
         };
         check(raw("p9"), "unknown world 'p9'");
-        check(RawConfig { noise: Some("loud".into()), ..raw("p1") }, "noise");
-        check(RawConfig { sensor_range: Some(-0.1), ..raw("p1") }, "sensor-range");
-        check(RawConfig { frame_period_ms: Some(0.0), ..raw("p1") }, "frame-period");
-        check(RawConfig { delivery: Some("fast".into()), ..raw("p1") }, "delivery");
-        check(RawConfig { frames: Some(0), ..raw("p1") }, "frames");
-        check(RawConfig { kidnap: vec!["10".into()], ..raw("p2") }, "FRAME:POINT");
-        check(RawConfig { kidnap: vec!["10:99".into()], ..raw("p2") }, "no point named '99'");
-        check(RawConfig { kidnap: vec!["x:1".into()], ..raw("p2") }, "not a number");
-        check(RawConfig { frames: Some(5), kidnap: vec!["10:1".into()], ..raw("p2") }, "past the last frame");
-        check(RawConfig { connect_timeout_s: Some(-1.0), ..raw("p2") }, "connect-timeout");
+        check(
+            RawConfig {
+                noise: Some("loud".into()),
+                ..raw("p1")
+            },
+            "noise",
+        );
+        check(
+            RawConfig {
+                sensor_range: Some(-0.1),
+                ..raw("p1")
+            },
+            "sensor-range",
+        );
+        check(
+            RawConfig {
+                frame_period_ms: Some(0.0),
+                ..raw("p1")
+            },
+            "frame-period",
+        );
+        check(
+            RawConfig {
+                delivery: Some("fast".into()),
+                ..raw("p1")
+            },
+            "delivery",
+        );
+        check(
+            RawConfig {
+                frames: Some(0),
+                ..raw("p1")
+            },
+            "frames",
+        );
+        check(
+            RawConfig {
+                kidnap: vec!["10".into()],
+                ..raw("p2")
+            },
+            "FRAME:POINT",
+        );
+        check(
+            RawConfig {
+                kidnap: vec!["10:99".into()],
+                ..raw("p2")
+            },
+            "no point named '99'",
+        );
+        check(
+            RawConfig {
+                kidnap: vec!["x:1".into()],
+                ..raw("p2")
+            },
+            "not a number",
+        );
+        check(
+            RawConfig {
+                frames: Some(5),
+                kidnap: vec!["10:1".into()],
+                ..raw("p2")
+            },
+            "past the last frame",
+        );
+        check(
+            RawConfig {
+                connect_timeout_s: Some(-1.0),
+                ..raw("p2")
+            },
+            "connect-timeout",
+        );
     }
 
     #[test]
@@ -484,7 +572,10 @@ mod tests {
         let p = dir.path().join("sim.toml");
         std::fs::write(&p, "world = \"p1\"\nspeed = 3\n").unwrap();
         let e = RawConfig::load(&p).unwrap_err().to_string();
-        assert!(e.contains("sim.toml") && e.contains("unknown field `speed`"), "{e}");
+        assert!(
+            e.contains("sim.toml") && e.contains("unknown field `speed`"),
+            "{e}"
+        );
         std::fs::write(&p, "world = \"p1\"\nseed = 4\n").unwrap();
         let r = RawConfig::load(&p).unwrap().overridden_by(RawConfig {
             seed: Some(9),
@@ -498,7 +589,11 @@ mod tests {
         let dir = tempfile::tempdir().unwrap();
         let meta = std::fs::read_to_string(default_worlds_dir().join("p1.toml")).unwrap();
         std::fs::write(dir.path().join("p1.toml"), meta).unwrap();
-        std::fs::write(dir.path().join("p1.xml"), "<mujoco><worldbody><geom type='box'/></mujoco>").unwrap();
+        std::fs::write(
+            dir.path().join("p1.xml"),
+            "<mujoco><worldbody><geom type='box'/></mujoco>",
+        )
+        .unwrap();
         let s = Settings::from_raw(RawConfig {
             worlds_dir: Some(dir.path().to_path_buf()),
             no_bus: Some(true),
@@ -509,8 +604,15 @@ mod tests {
         let e = run(&s).unwrap_err().to_string();
         assert!(e.contains("p1.xml") && e.contains("MuJoCo rejected"), "{e}");
         // An MJCF without the e-puck: MuJoCo accepts it, the simulator does not.
-        std::fs::write(dir.path().join("p1.xml"), "<mujoco><worldbody><geom type='plane' size='1 1 1'/></worldbody></mujoco>").unwrap();
+        std::fs::write(
+            dir.path().join("p1.xml"),
+            "<mujoco><worldbody><geom type='plane' size='1 1 1'/></worldbody></mujoco>",
+        )
+        .unwrap();
         let e = run(&s).unwrap_err().to_string();
-        assert!(e.contains("p1.xml") && e.contains("no joint named 'base'"), "{e}");
+        assert!(
+            e.contains("p1.xml") && e.contains("no joint named 'base'"),
+            "{e}"
+        );
     }
 }

@@ -6,9 +6,7 @@ use crate::ir::{IrModel, Noise};
 use crate::world::World;
 use crate::SimError;
 use echoloc_mujoco::{Actuator, Data, Joint, Model, Sensor};
-use echoloc_schemas::{
-    FrameSource, SensorFrame, SourceFrame, Truth, NONE, NUM_PROXIMITY,
-};
+use echoloc_schemas::{FrameSource, SensorFrame, SourceFrame, Truth, NONE, NUM_PROXIMITY};
 use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
 use std::sync::Arc;
@@ -100,7 +98,9 @@ impl Simulation {
             },
         };
         let timestep_ns = (model.timestep() * 1e9).round() as u64;
-        if timestep_ns == 0 || opts.frame_period_ns == 0 || opts.frame_period_ns % timestep_ns != 0
+        if timestep_ns == 0
+            || opts.frame_period_ns == 0
+            || !opts.frame_period_ns.is_multiple_of(timestep_ns)
         {
             return Err(SimError::Config {
                 field: "frame-period".into(),
@@ -139,7 +139,10 @@ impl Simulation {
             physics_steps: 0,
             opts,
         };
-        let (from, to) = (world_point(&sim, sim.opts.world.start), world_point(&sim, sim.opts.world.start_toward));
+        let (from, to) = (
+            world_point(&sim, sim.opts.world.start),
+            world_point(&sim, sim.opts.world.start_toward),
+        );
         sim.place(from, (to.1 - from.1).atan2(to.0 - from.0));
         Ok(sim)
     }
@@ -242,9 +245,12 @@ impl Simulation {
             .iter()
             .flatten()
             .fold(f64::INFINITY, |a, &d| a.min(d));
-        let (wheels, reached) =
-            self.follower
-                .control(&self.opts.world, self.pose(), clearance, &mut self.control_rng);
+        let (wheels, reached) = self.follower.control(
+            &self.opts.world,
+            self.pose(),
+            clearance,
+            &mut self.control_rng,
+        );
         if reached {
             self.kidnapped = false;
         }
@@ -346,7 +352,10 @@ mod tests {
             sim.drive(w, 500); // 1 s at speed
             let (x1, y1, h1) = sim.pose();
             let measured = y1 - y0;
-            assert!((measured / v - 1.0).abs() < 0.03, "{v} m/s commanded, {measured} m/s measured");
+            assert!(
+                (measured / v - 1.0).abs() < 0.03,
+                "{v} m/s commanded, {measured} m/s measured"
+            );
             assert!((x1 + 0.4).abs() < 0.002, "drifted sideways to {x1}");
             assert!((h1 - std::f64::consts::FRAC_PI_2).abs() < 0.02);
             let [l, r] = sim.wheel_speeds();
@@ -371,11 +380,18 @@ mod tests {
             let expected = (0.80 - 0.030 - x) / 17.2f64.to_radians().cos();
             for i in [0, 7] {
                 let got = d[i].unwrap();
-                assert!((got - expected).abs() < 2e-4, "ps{i} at x={x}: {got} vs {expected}");
+                assert!(
+                    (got - expected).abs() < 2e-4,
+                    "ps{i} at x={x}: {got} vs {expected}"
+                );
             }
             let (f, d) = sim.step_frame_without_control();
             let want = ir.raw(d[0]) / 4095.0;
-            assert!((f.proximity[0] as f64 - want).abs() < 1e-6, "{} vs {want}", f.proximity[0]);
+            assert!(
+                (f.proximity[0] as f64 - want).abs() < 1e-6,
+                "{} vs {want}",
+                f.proximity[0]
+            );
             assert!(f.proximity[0] > 0.0);
         }
         // With 30 % noise, readings scatter around the calibrated value by about 30 %.
@@ -383,11 +399,17 @@ mod tests {
         sim.place((0.74, 0.40), 0.0);
         let clean = ir.raw(sim.ray_distances()[0]) / 4095.0;
         let n = 400;
-        let xs: Vec<f64> = (0..n).map(|_| sim.step_frame_without_control().0.proximity[0] as f64).collect();
+        let xs: Vec<f64> = (0..n)
+            .map(|_| sim.step_frame_without_control().0.proximity[0] as f64)
+            .collect();
         let mean = xs.iter().sum::<f64>() / n as f64;
         let sd = (xs.iter().map(|v| (v - mean).powi(2)).sum::<f64>() / n as f64).sqrt();
         assert!((mean / clean - 1.0).abs() < 0.06, "mean {mean} vs {clean}");
-        assert!((sd / clean - 0.3).abs() < 0.05, "relative sd {}", sd / clean);
+        assert!(
+            (sd / clean - 0.3).abs() < 0.05,
+            "relative sd {}",
+            sd / clean
+        );
     }
 
     #[test]
@@ -473,7 +495,10 @@ mod tests {
     fn kidnapping_teleports_and_flags_until_the_next_point() {
         let mut opts = options("p2", 7);
         let target = opts.world.point_index("20").unwrap();
-        opts.kidnaps = vec![Kidnap { frame: 50, point: target }];
+        opts.kidnaps = vec![Kidnap {
+            frame: 50,
+            point: target,
+        }];
         opts.frames = Some(2000);
         let mut sim = Simulation::new(opts).unwrap();
         let mut frames = vec![];
@@ -484,9 +509,19 @@ mod tests {
         let k = frames[50];
         assert_eq!(k.kidnapped, 1);
         assert_eq!(sim.world().points[k.location as usize].name, "20");
-        assert!((k.x + 0.15).abs() < 0.01 && (k.y + 0.40).abs() < 0.01, "{k:?}");
-        assert!(frames[49].y > 0.1, "before the kidnap the robot was in room 1");
-        let end = frames[50..].iter().position(|t| t.kidnapped == 0).expect("flag ends") + 50;
+        assert!(
+            (k.x + 0.15).abs() < 0.01 && (k.y + 0.40).abs() < 0.01,
+            "{k:?}"
+        );
+        assert!(
+            frames[49].y > 0.1,
+            "before the kidnap the robot was in room 1"
+        );
+        let end = frames[50..]
+            .iter()
+            .position(|t| t.kidnapped == 0)
+            .expect("flag ends")
+            + 50;
         assert!(end > 51, "flag lasts until the next point");
         assert!(frames[end..].iter().all(|t| t.kidnapped == 0));
     }

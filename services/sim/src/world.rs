@@ -181,7 +181,8 @@ pub struct World {
 }
 
 /// The e-puck's top speed: 6.28 rad/s on 20.5 mm wheels, m/s.
-pub const MAX_LINEAR_SPEED: f64 = 6.28 * 0.0205;
+pub const MAX_LINEAR_SPEED: f64 =
+    crate::controller::MAX_WHEEL_SPEED * crate::controller::WHEEL_RADIUS;
 
 /// Finds a world by name (`p1` → `<dir>/p1.toml`) or by path to its metadata file.
 pub fn resolve(name_or_path: &str, dir: &Path) -> Result<PathBuf, WorldError> {
@@ -265,7 +266,10 @@ impl World {
         for (i, p) in raw.point.iter().enumerate() {
             let field = format!("point \"{}\"", p.name);
             if p.name.trim().is_empty() {
-                return Err(invalid(format!("point[{i}].name"), "must not be empty".into()));
+                return Err(invalid(
+                    format!("point[{i}].name"),
+                    "must not be empty".into(),
+                ));
             }
             if index.insert(p.name.clone(), i).is_some() {
                 return Err(invalid(field, "duplicate point name".into()));
@@ -404,7 +408,10 @@ impl World {
             });
         }
         if speeds.is_empty() {
-            return Err(invalid("speed".into(), "at least one speed tier is needed".into()));
+            return Err(invalid(
+                "speed".into(),
+                "at least one speed tier is needed".into(),
+            ));
         }
 
         let polygon = |field: String, poly: &[[f64; 2]]| -> Result<Vec<[f64; 2]>, WorldError> {
@@ -449,7 +456,10 @@ impl World {
         }
         for (label, n) in [("room", rooms.len()), ("event", events.len())] {
             if n > echoloc_schemas::MAX_CLASSES {
-                return Err(invalid(label.into(), format!("{n} entries, at most 64 fit a Prediction")));
+                return Err(invalid(
+                    label.into(),
+                    format!("{n} entries, at most 64 fit a Prediction"),
+                ));
             }
         }
         let base = path.parent().unwrap_or(Path::new("."));
@@ -616,7 +626,10 @@ event = [{ name = "east", polygon = [[0.5, -0.5], [1.5, -0.5], [1.5, 0.5], [0.5,
         let e = err(&MINI.replace("sensor-range = 0.05", "sensor-range = 0.05\ncolour = 1"));
         assert!(e.contains("unknown field `colour`"), "{e}");
         let e = err(&MINI.replace("[\"B\", \"C\"]", "[\"B\", \"Z\"]"));
-        assert!(e.contains("edges[1]") && e.contains("no point named \"Z\""), "{e}");
+        assert!(
+            e.contains("edges[1]") && e.contains("no point named \"Z\""),
+            "{e}"
+        );
         let e = err(&MINI.replace("[\"B\", \"C\"]", "[\"B\", \"B\"]"));
         assert!(e.contains("itself"), "{e}");
         let e = err(&MINI.replace(", [\"B\", \"C\"]", ""));
@@ -624,13 +637,22 @@ event = [{ name = "east", polygon = [[0.5, -0.5], [1.5, -0.5], [1.5, 0.5], [0.5,
         let e = err(&MINI.replace("toward = \"B\"", "toward = \"C\""));
         assert!(e.contains("start.toward"), "{e}");
         let e = err(&MINI.replace("speed = 0.0125", "speed = 0.5"));
-        assert!(e.contains("speed[1].speed") && e.contains("top speed"), "{e}");
+        assert!(
+            e.contains("speed[1].speed") && e.contains("top speed"),
+            "{e}"
+        );
         let e = err(&MINI.replace("sensor-range = 0.05", "sensor-range = -1"));
         assert!(e.contains("sensor-range"), "{e}");
         let e = err(&MINI.replace("tolerance-deg = 45", "tolerance-deg = 270"));
         assert!(e.contains("tolerance-deg"), "{e}");
-        let e = err(&MINI.replace("[[-1, -1], [0.5, -1], [0.5, 2], [-1, 2]]", "[[0, 0], [1, 1]]"));
-        assert!(e.contains("room \"left\".polygon") && e.contains("at least 3"), "{e}");
+        let e = err(&MINI.replace(
+            "[[-1, -1], [0.5, -1], [0.5, 2], [-1, 2]]",
+            "[[0, 0], [1, 1]]",
+        ));
+        assert!(
+            e.contains("room \"left\".polygon") && e.contains("at least 3"),
+            "{e}"
+        );
         let e = err(&MINI.replace("name = \"C\"", "name = \"A\""));
         assert!(e.contains("duplicate"), "{e}");
         let e = err(&MINI.replace("x = 1.0, y = 1.0", "x = nan, y = 1.0"));
@@ -646,7 +668,10 @@ event = [{ name = "east", polygon = [[0.5, -0.5], [1.5, -0.5], [1.5, 0.5], [0.5,
             Path::new("other/w.toml")
         );
         let e = resolve("p9", &dir).unwrap_err().to_string();
-        assert!(e.contains("unknown world 'p9'") && e.contains("p1, p2"), "{e}");
+        assert!(
+            e.contains("unknown world 'p9'") && e.contains("p1, p2"),
+            "{e}"
+        );
     }
 
     #[test]
@@ -662,7 +687,11 @@ event = [{ name = "east", polygon = [[0.5, -0.5], [1.5, -0.5], [1.5, 0.5], [0.5,
         assert_eq!((p2.points.len(), p2.rooms.len()), (30, 4));
         // Every point of p2 lies in exactly one room.
         for p in &p2.points {
-            let n = p2.rooms.iter().filter(|r| contains(&r.polygon, p.x, p.y)).count();
+            let n = p2
+                .rooms
+                .iter()
+                .filter(|r| contains(&r.polygon, p.x, p.y))
+                .count();
             assert_eq!(n, 1, "point {} is in {n} rooms", p.name);
         }
         let p1 = World::load(worlds_dir().join("p1.toml")).unwrap();

@@ -11,7 +11,10 @@ use std::time::{Duration, Instant};
 
 /// The workspace root.
 pub fn root() -> PathBuf {
-    Path::new(env!("CARGO_MANIFEST_DIR")).parent().unwrap().to_path_buf()
+    Path::new(env!("CARGO_MANIFEST_DIR"))
+        .parent()
+        .unwrap()
+        .to_path_buf()
 }
 
 /// A release binary of the workspace (built by deploy/setup, which deploy/test runs first).
@@ -34,7 +37,11 @@ pub struct Prefix(pub String);
 impl Prefix {
     pub fn new(test: &str) -> Prefix {
         static N: AtomicU32 = AtomicU32::new(0);
-        let short: String = test.chars().filter(|c| c.is_ascii_alphanumeric()).take(12).collect();
+        let short: String = test
+            .chars()
+            .filter(|c| c.is_ascii_alphanumeric())
+            .take(12)
+            .collect();
         Prefix(format!(
             "et{}_{}{}_",
             std::process::id(),
@@ -83,7 +90,9 @@ impl Proc {
             .stderr(Stdio::piped())
             .env("RUST_LOG", "info")
             .env_remove("ECHOLOC_IOX_PREFIX");
-        let mut child = cmd.spawn().unwrap_or_else(|e| panic!("cannot start {name}: {e}"));
+        let mut child = cmd
+            .spawn()
+            .unwrap_or_else(|e| panic!("cannot start {name}: {e}"));
         let stderr = Arc::new(Mutex::new(String::new()));
         let stdout = Arc::new(Mutex::new(String::new()));
         collect(child.stderr.take().unwrap(), stderr.clone());
@@ -125,7 +134,11 @@ impl Proc {
             }
             std::thread::sleep(Duration::from_millis(10));
         }
-        panic!("{} did not print {needle:?} within {timeout:?}:\n{}", self.name, self.stderr());
+        panic!(
+            "{} did not print {needle:?} within {timeout:?}:\n{}",
+            self.name,
+            self.stderr()
+        );
     }
 
     pub fn signal(&self, sig: i32) {
@@ -143,7 +156,11 @@ impl Proc {
             }
             if start.elapsed() > timeout {
                 let _ = self.child.as_mut().unwrap().kill();
-                panic!("{} did not exit within {timeout:?}:\n{}", self.name, self.stderr());
+                panic!(
+                    "{} did not exit within {timeout:?}:\n{}",
+                    self.name,
+                    self.stderr()
+                );
             }
             std::thread::sleep(Duration::from_millis(10));
         }
@@ -169,7 +186,11 @@ pub fn run(cmd: Command, timeout: Duration) -> (ExitStatus, String, String) {
 /// `recorder` for `prefix` into `out`, ready to receive.
 pub fn start_recorder(prefix: &Prefix, out: &Path, extra: &[&str]) -> Proc {
     let mut cmd = Command::new(bin("recorder"));
-    cmd.arg("--out").arg(out).arg("--iox-prefix").arg(&prefix.0).args(extra);
+    cmd.arg("--out")
+        .arg(out)
+        .arg("--iox-prefix")
+        .arg(&prefix.0)
+        .args(extra);
     let mut p = Proc::spawn(cmd);
     p.wait_for("recorder ready", Duration::from_secs(20));
     p

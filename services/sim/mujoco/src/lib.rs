@@ -472,9 +472,10 @@ mod tests {
 
     #[test]
     fn errors_name_the_problem() {
-        let e = Model::from_xml_str("<mujoco><worldbody><geom type='nonsense'/></worldbody></mujoco>")
-            .err()
-            .unwrap();
+        let e =
+            Model::from_xml_str("<mujoco><worldbody><geom type='nonsense'/></worldbody></mujoco>")
+                .err()
+                .unwrap();
         assert!(matches!(e, Error::Load { .. }));
         assert!(e.to_string().contains("nonsense"), "{e}");
         let e = Model::from_file("/nonexistent/world.xml").err().unwrap();
