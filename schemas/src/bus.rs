@@ -312,7 +312,6 @@ impl<T: Message> Channel<T> {
             delivery: self.delivery(),
             port,
             notifier,
-            next_seq: 0,
         })
     }
 
@@ -378,12 +377,11 @@ pub struct Publisher<T: Message> {
     delivery: Delivery,
     port: iceoryx2::port::publisher::Publisher<ipc::Service, T, ()>,
     notifier: iceoryx2::port::notifier::Notifier<ipc::Service>,
-    next_seq: u64,
 }
 
 impl<T: Message> Publisher<T> {
     /// Writes `msg` into a loaned shared-memory sample, sends it and notifies the listeners.
-    pub fn send(&mut self, msg: &T) -> Result<(), BusError> {
+    pub fn send(&self, msg: &T) -> Result<(), BusError> {
         let err = |action: &'static str, name: &str, e: String| BusError::Transfer {
             action,
             topic: name.to_string(),
@@ -406,7 +404,6 @@ impl<T: Message> Publisher<T> {
         self.notifier
             .notify()
             .map_err(|e| err("notify", &self.name, format!("{e:?}")))?;
-        self.next_seq = msg.seq().wrapping_add(1);
         Ok(())
     }
 

@@ -15,7 +15,7 @@
 //! let config = bus::config(Some("demo_"))?;
 //! let node = bus::node(&config, "example")?;
 //! let channel = topic::sensors().create(&node, bus::Delivery::Live, &[])?;
-//! let mut publisher = channel.publisher(std::time::Duration::from_secs(10))?;
+//! let publisher = channel.publisher(std::time::Duration::from_secs(10))?;
 //! publisher.send(&SensorFrame::default())?;
 //! # Ok::<(), bus::BusError>(())
 //! ```

@@ -106,7 +106,7 @@ fn recorder_takes_topics_that_appear_later_and_counts_their_gaps() {
     channel
         .wait_for_subscribers(&node, 1, Duration::from_secs(20))
         .unwrap();
-    let mut publisher = channel.publisher(Duration::from_secs(10)).unwrap();
+    let publisher = channel.publisher(Duration::from_secs(10)).unwrap();
     publisher.update_connections().unwrap();
     let seqs = [0u64, 1, 2, 5, 6];
     for &seq in &seqs {

@@ -388,8 +388,8 @@ fn run_on_bus(sim: &mut Simulation, settings: &Settings) -> Result<RunStats, Sim
     let info = settings.run_info();
     let sensors = topic::sensors().create(&node, settings.delivery, &info)?;
     let truth = topic::truth().create(&node, settings.delivery, &info)?;
-    let mut sensors_pub = sensors.publisher(settings.stall_timeout)?;
-    let mut truth_pub = truth.publisher(settings.stall_timeout)?;
+    let sensors_pub = sensors.publisher(settings.stall_timeout)?;
+    let truth_pub = truth.publisher(settings.stall_timeout)?;
     tracing::info!(
         world = %settings.sim.world.name,
         delivery = settings.delivery.name(),
