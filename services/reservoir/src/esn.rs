@@ -1,0 +1,587 @@
+//! The reservoir (paper eq. 3): x(t+1) = tanh((1−α)x(t) + α(W_res x(t) + W_in u(t) + W_bias)),
+//! x(0) = 0, with α per neuron (pools of leak rates).
+
+use crate::kernel::dot;
+use crate::ReservoirError;
+use faer::Mat;
+use rand::{Rng, SeedableRng};
+use rand_chacha::ChaCha8Rng;
+use rand_distr::StandardNormal;
+
+/// How to build a reservoir. `Default` holds the paper's values for localisation (Table 4).
+#[derive(Debug, Clone, PartialEq, serde::Serialize, serde::Deserialize)]
+pub struct ReservoirConfig {
+    /// Neurons, n_r.
+    pub neurons: usize,
+    /// Inputs, n_i.
+    pub inputs: usize,
+    /// Leak rate of each pool, in (0, 1]; neurons are split into equal contiguous pools.
+    pub leak_rates: Vec<f64>,
+    /// Target spectral radius of W_res (its exact largest |eigenvalue|).
+    pub spectral_radius: f64,
+    /// s of W_in ∈ {−s, 0, +s} with probabilities 0.15 / 0.7 / 0.15.
+    pub input_scaling: f64,
+    /// s of the bias weights, drawn like W_in (0 disables the bias).
+    pub bias_scaling: f64,
+    /// Fraction of W_res entries that are non-zero; 1 = dense (the paper).
+    pub connectivity: f64,
+    /// Seed of every random draw.
+    pub seed: u64,
+}
+
+impl Default for ReservoirConfig {
+    fn default() -> Self {
+        ReservoirConfig {
+            neurons: 800,
+            inputs: echoloc_schemas::NUM_INPUTS,
+            leak_rates: vec![0.05, 0.8, 1.0],
+            spectral_radius: 0.9,
+            input_scaling: 0.9,
+            bias_scaling: 0.9,
+            connectivity: 1.0,
+            seed: 1,
+        }
+    }
+}
+
+impl ReservoirConfig {
+    /// Checks every value; the error names the field.
+    pub fn validate(&self) -> Result<(), ReservoirError> {
+        let bad = |field: &str, message: String| {
+            Err(ReservoirError::Config {
+                field: field.into(),
+                message,
+            })
+        };
+        if self.neurons == 0 || self.neurons > 20_000 {
+            return bad("neurons", format!("{}: expected 1..=20000", self.neurons));
+        }
+        if self.inputs == 0 {
+            return bad("inputs", "0: expected at least one input".into());
+        }
+        if self.leak_rates.is_empty() || self.leak_rates.len() > self.neurons {
+            return bad(
+                "leak-rates",
+                format!(
+                    "{} pools for {} neurons",
+                    self.leak_rates.len(),
+                    self.neurons
+                ),
+            );
+        }
+        for a in &self.leak_rates {
+            if !(a.is_finite() && *a > 0.0 && *a <= 1.0) {
+                return bad("leak-rates", format!("{a}: a leak rate must be in (0, 1]"));
+            }
+        }
+        if !(self.spectral_radius.is_finite() && self.spectral_radius > 0.0) {
+            return bad(
+                "spectral-radius",
+                format!("{}: expected > 0", self.spectral_radius),
+            );
+        }
+        for (field, v) in [
+            ("input-scaling", self.input_scaling),
+            ("bias-scaling", self.bias_scaling),
+        ] {
+            if !(v.is_finite() && v >= 0.0) {
+                return bad(field, format!("{v}: expected a finite value >= 0"));
+            }
+        }
+        if !(self.connectivity > 0.0 && self.connectivity <= 1.0) {
+            return bad(
+                "connectivity",
+                format!("{}: expected (0, 1]", self.connectivity),
+            );
+        }
+        Ok(())
+    }
+}
+
+/// W_res: dense row-major, or compressed sparse rows.
+#[derive(Debug, Clone, PartialEq)]
+pub enum Weights {
+    /// n × n, row-major.
+    Dense(Vec<f32>),
+    /// Compressed sparse rows.
+    Sparse {
+        /// Start of each row in `cols`/`values`; n + 1 entries.
+        row_ptr: Vec<u32>,
+        /// Column of each non-zero.
+        cols: Vec<u32>,
+        /// Value of each non-zero.
+        values: Vec<f32>,
+    },
+}
+
+/// A built reservoir: fixed random weights and per-neuron leak rates.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Reservoir {
+    n: usize,
+    n_in: usize,
+    w: Weights,
+    /// n × n_in, row-major.
+    w_in: Vec<f32>,
+    bias: Vec<f32>,
+    leak: Vec<f32>,
+}
+
+/// Draws from {−s, 0, +s} with probabilities 0.15 / 0.7 / 0.15.
+fn ternary(rng: &mut ChaCha8Rng, s: f64) -> f32 {
+    let u: f64 = rng.random();
+    if u < 0.15 {
+        -s as f32
+    } else if u < 0.30 {
+        s as f32
+    } else {
+        0.0
+    }
+}
+
+/// Leak rate of each neuron: `rates` over equal contiguous pools (the first pools take the
+/// remainder).
+pub fn pool_leak_rates(n: usize, rates: &[f64]) -> Vec<f32> {
+    let p = rates.len();
+    let mut out = Vec::with_capacity(n);
+    for (k, a) in rates.iter().enumerate() {
+        let size = n / p + usize::from(k < n % p);
+        out.extend(std::iter::repeat_n(*a as f32, size));
+    }
+    out
+}
+
+/// The largest |eigenvalue| of a square row-major matrix (all eigenvalues, not a bound).
+pub fn spectral_radius(n: usize, row_major: &[f64]) -> Result<f64, ReservoirError> {
+    let m = Mat::<f64>::from_fn(n, n, |i, j| row_major[i * n + j]);
+    let ev = m
+        .eigenvalues()
+        .map_err(|e| ReservoirError::Numerics(format!("eigenvalues of W_res: {e:?}")))?;
+    Ok(ev.iter().map(|c| c.re.hypot(c.im)).fold(0.0, f64::max))
+}
+
+impl Reservoir {
+    /// Builds the reservoir of `cfg`: W_res ~ N(0, 1) (masked by `connectivity`), rescaled to the
+    /// exact spectral radius; W_in and the bias ternary. Same config and seed, same reservoir.
+    pub fn build(cfg: &ReservoirConfig) -> Result<Reservoir, ReservoirError> {
+        cfg.validate()?;
+        let n = cfg.neurons;
+        let mut rng = ChaCha8Rng::seed_from_u64(cfg.seed);
+        let mut w = vec![0.0f64; n * n];
+        let sparse = cfg.connectivity < 1.0;
+        for v in w.iter_mut() {
+            if sparse && rng.random::<f64>() >= cfg.connectivity {
+                continue;
+            }
+            *v = rng.sample(StandardNormal);
+        }
+        let rho = spectral_radius(n, &w)?;
+        if !(rho > 1e-12) {
+            return Err(ReservoirError::Numerics(format!(
+                "W_res has spectral radius {rho}: too sparse to rescale (raise connectivity)"
+            )));
+        }
+        let scale = cfg.spectral_radius / rho;
+        let weights = if sparse {
+            let (mut row_ptr, mut cols, mut values) = (vec![0u32], vec![], vec![]);
+            for i in 0..n {
+                for j in 0..n {
+                    let v = w[i * n + j];
+                    if v != 0.0 {
+                        cols.push(j as u32);
+                        values.push((v * scale) as f32);
+                    }
+                }
+                row_ptr.push(cols.len() as u32);
+            }
+            Weights::Sparse {
+                row_ptr,
+                cols,
+                values,
+            }
+        } else {
+            Weights::Dense(w.iter().map(|v| (v * scale) as f32).collect())
+        };
+        let w_in = (0..n * cfg.inputs)
+            .map(|_| ternary(&mut rng, cfg.input_scaling))
+            .collect();
+        let bias = (0..n)
+            .map(|_| ternary(&mut rng, cfg.bias_scaling))
+            .collect();
+        Ok(Reservoir {
+            n,
+            n_in: cfg.inputs,
+            w: weights,
+            w_in,
+            bias,
+            leak: pool_leak_rates(n, &cfg.leak_rates),
+        })
+    }
+
+    /// A reservoir from explicit weights (a loaded model, or a hand-made test case).
+    pub fn from_parts(
+        w: Weights,
+        w_in: Vec<f32>,
+        bias: Vec<f32>,
+        leak: Vec<f32>,
+    ) -> Result<Reservoir, ReservoirError> {
+        let n = leak.len();
+        let bad = |what: &str, got: usize, want: usize| {
+            Err(ReservoirError::Shape {
+                what: what.to_string(),
+                got,
+                want,
+            })
+        };
+        if n == 0 {
+            return bad("leak rates", 0, 1);
+        }
+        if bias.len() != n {
+            return bad("bias", bias.len(), n);
+        }
+        if w_in.is_empty() || w_in.len() % n != 0 {
+            return bad("W_in", w_in.len(), n * echoloc_schemas::NUM_INPUTS);
+        }
+        match &w {
+            Weights::Dense(v) if v.len() != n * n => return bad("W_res", v.len(), n * n),
+            Weights::Sparse {
+                row_ptr,
+                cols,
+                values,
+            } => {
+                if row_ptr.len() != n + 1 {
+                    return bad("W_res row_ptr", row_ptr.len(), n + 1);
+                }
+                if cols.len() != values.len() {
+                    return bad("W_res cols", cols.len(), values.len());
+                }
+                let ok = row_ptr[0] == 0
+                    && row_ptr.windows(2).all(|p| p[0] <= p[1])
+                    && *row_ptr.last().unwrap() as usize == values.len()
+                    && cols.iter().all(|c| (*c as usize) < n);
+                if !ok {
+                    return Err(ReservoirError::Numerics(
+                        "W_res: inconsistent sparse structure".into(),
+                    ));
+                }
+            }
+            _ => {}
+        }
+        if leak.iter().any(|a| !(*a > 0.0 && *a <= 1.0)) {
+            return Err(ReservoirError::Config {
+                field: "leak".into(),
+                message: "a leak rate outside (0, 1]".into(),
+            });
+        }
+        Ok(Reservoir {
+            n,
+            n_in: w_in.len() / n,
+            w,
+            w_in,
+            bias,
+            leak,
+        })
+    }
+
+    /// Neurons.
+    pub fn neurons(&self) -> usize {
+        self.n
+    }
+
+    /// Inputs.
+    pub fn inputs(&self) -> usize {
+        self.n_in
+    }
+
+    /// W_res.
+    pub fn weights(&self) -> &Weights {
+        &self.w
+    }
+
+    /// W_in, n × n_in row-major.
+    pub fn input_weights(&self) -> &[f32] {
+        &self.w_in
+    }
+
+    /// The bias weights.
+    pub fn bias(&self) -> &[f32] {
+        &self.bias
+    }
+
+    /// Leak rate per neuron.
+    pub fn leak_rates(&self) -> &[f32] {
+        &self.leak
+    }
+
+    /// A zero state with its scratch space, ready for [`Reservoir::step`].
+    pub fn new_state(&self) -> State {
+        State {
+            x: vec![0.0; self.n],
+            next: vec![0.0; self.n],
+        }
+    }
+
+    /// One update with input `u` (already normalised). Allocates nothing.
+    pub fn step<'s>(&self, state: &'s mut State, u: &[f32]) -> &'s [f32] {
+        assert_eq!(u.len(), self.n_in, "input size");
+        let State { x, next } = state;
+        for i in 0..self.n {
+            let recurrent = match &self.w {
+                Weights::Dense(w) => dot(&w[i * self.n..(i + 1) * self.n], x),
+                Weights::Sparse {
+                    row_ptr,
+                    cols,
+                    values,
+                } => {
+                    let (a, b) = (row_ptr[i] as usize, row_ptr[i + 1] as usize);
+                    let mut s = 0.0f32;
+                    for k in a..b {
+                        s = values[k].mul_add(x[cols[k] as usize], s);
+                    }
+                    s
+                }
+            };
+            let mut drive = recurrent + self.bias[i];
+            for (wij, uj) in self.w_in[i * self.n_in..(i + 1) * self.n_in].iter().zip(u) {
+                drive = wij.mul_add(*uj, drive);
+            }
+            let a = self.leak[i];
+            next[i] = ((1.0 - a) * x[i] + a * drive).tanh();
+        }
+        std::mem::swap(x, next);
+        x
+    }
+
+    /// Runs the whole sequence from x(0) = 0: row t of the result is the state after input t.
+    /// The same computation as streaming [`Reservoir::step`], so the same bits.
+    pub fn run(&self, inputs: &[Vec<f32>]) -> Vec<f32> {
+        let mut state = self.new_state();
+        let mut out = Vec::with_capacity(inputs.len() * self.n);
+        for u in inputs {
+            out.extend_from_slice(self.step(&mut state, u));
+        }
+        out
+    }
+}
+
+/// A reservoir's state and the scratch space of its next update.
+#[derive(Debug, Clone, PartialEq)]
+pub struct State {
+    x: Vec<f32>,
+    next: Vec<f32>,
+}
+
+impl State {
+    /// The current state x(t).
+    pub fn x(&self) -> &[f32] {
+        &self.x
+    }
+
+    /// Back to x = 0.
+    pub fn reset(&mut self) {
+        self.x.fill(0.0);
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn small(seed: u64) -> ReservoirConfig {
+        ReservoirConfig {
+            neurons: 200,
+            inputs: 10,
+            seed,
+            ..Default::default()
+        }
+    }
+
+    #[test]
+    fn the_update_matches_a_hand_computed_case() {
+        // 3 neurons, 2 inputs, pools (0.5, 0.5, 1.0) → neuron leak rates 0.5, 0.5(?)... with 2
+        // pools [0.5, 1.0] over 3 neurons: first pool takes the remainder → [0.5, 0.5, 1.0].
+        let leak = pool_leak_rates(3, &[0.5, 1.0]);
+        assert_eq!(leak, vec![0.5, 0.5, 1.0]);
+        let w = vec![0.1, -0.2, 0.0, 0.3, 0.0, 0.5, -0.4, 0.2, 0.1];
+        let w_in = vec![1.0, 0.0, 0.0, -1.0, 0.5, 0.5];
+        let bias = vec![0.0, 0.1, -0.1];
+        let r = Reservoir::from_parts(
+            Weights::Dense(w.clone()),
+            w_in.clone(),
+            bias.clone(),
+            leak.clone(),
+        )
+        .unwrap();
+        let mut s = r.new_state();
+        let u0 = [1.0f32, 2.0];
+        let u1 = [-1.0f32, 0.5];
+        // t = 1 from x = 0: x_i = tanh(a_i * (W_in u + b)_i)
+        let x1: Vec<f64> = vec![
+            (0.5f64 * (1.0)).tanh(),
+            (0.5f64 * (-2.0 + 0.1)).tanh(),
+            (1.0f64 * (0.5 + 1.0 - 0.1)).tanh(),
+        ];
+        let got = r.step(&mut s, &u0).to_vec();
+        for i in 0..3 {
+            assert!(
+                (got[i] as f64 - x1[i]).abs() < 1e-6,
+                "{i}: {} vs {}",
+                got[i],
+                x1[i]
+            );
+        }
+        // t = 2: x_i = tanh((1 - a_i) x_i + a_i (W x + W_in u + b)_i)
+        let mut x2 = vec![0.0f64; 3];
+        for i in 0..3 {
+            let wx: f64 = (0..3).map(|j| w[i * 3 + j] as f64 * x1[j]).sum();
+            let wu: f64 = (0..2).map(|j| w_in[i * 2 + j] as f64 * u1[j] as f64).sum();
+            let a = leak[i] as f64;
+            x2[i] = ((1.0 - a) * x1[i] + a * (wx + wu + bias[i] as f64)).tanh();
+        }
+        let got = r.step(&mut s, &u1).to_vec();
+        for i in 0..3 {
+            assert!(
+                (got[i] as f64 - x2[i]).abs() < 1e-6,
+                "{i}: {} vs {}",
+                got[i],
+                x2[i]
+            );
+        }
+    }
+
+    #[test]
+    fn spectral_radius_is_exact_and_input_weights_have_the_right_frequencies() {
+        let cfg = ReservoirConfig {
+            neurons: 300,
+            ..small(3)
+        };
+        let r = Reservoir::build(&cfg).unwrap();
+        let Weights::Dense(w) = r.weights() else {
+            panic!("dense expected")
+        };
+        let w64: Vec<f64> = w.iter().map(|v| *v as f64).collect();
+        let rho = spectral_radius(300, &w64).unwrap();
+        assert!((rho - 0.9).abs() < 1e-6, "{rho}");
+        let s = cfg.input_scaling as f32;
+        let n = r.input_weights().len() as f64;
+        let share = |v: f32| r.input_weights().iter().filter(|x| **x == v).count() as f64 / n;
+        assert!((share(s) - 0.15).abs() < 0.02, "{}", share(s));
+        assert!((share(-s) - 0.15).abs() < 0.02);
+        assert!((share(0.0) - 0.70).abs() < 0.02);
+        assert_eq!(share(s) + share(-s) + share(0.0), 1.0);
+    }
+
+    #[test]
+    fn sparse_reservoirs_have_the_connectivity_and_radius() {
+        let cfg = ReservoirConfig {
+            connectivity: 0.1,
+            ..small(4)
+        };
+        let r = Reservoir::build(&cfg).unwrap();
+        let Weights::Sparse {
+            row_ptr,
+            cols,
+            values,
+        } = r.weights()
+        else {
+            panic!()
+        };
+        let density = values.len() as f64 / (200.0 * 200.0);
+        assert!((density - 0.1).abs() < 0.01, "{density}");
+        let mut dense = vec![0.0f64; 200 * 200];
+        for i in 0..200 {
+            for k in row_ptr[i] as usize..row_ptr[i + 1] as usize {
+                dense[i * 200 + cols[k] as usize] = values[k] as f64;
+            }
+        }
+        assert!((spectral_radius(200, &dense).unwrap() - 0.9).abs() < 1e-6);
+    }
+
+    #[test]
+    fn same_seed_same_reservoir_other_seed_other() {
+        let a = Reservoir::build(&small(5)).unwrap();
+        assert_eq!(a, Reservoir::build(&small(5)).unwrap());
+        assert_ne!(a, Reservoir::build(&small(6)).unwrap());
+    }
+
+    #[test]
+    fn streaming_and_batch_states_are_identical() {
+        for connectivity in [1.0, 0.2] {
+            let r = Reservoir::build(&ReservoirConfig {
+                connectivity,
+                ..small(7)
+            })
+            .unwrap();
+            let inputs: Vec<Vec<f32>> = (0..300)
+                .map(|t| {
+                    (0..10)
+                        .map(|j| ((t * 7 + j * 3) % 11) as f32 / 5.0 - 1.0)
+                        .collect()
+                })
+                .collect();
+            let batch = r.run(&inputs);
+            let mut s = r.new_state();
+            for (t, u) in inputs.iter().enumerate() {
+                let x = r.step(&mut s, u);
+                assert_eq!(x, &batch[t * 200..(t + 1) * 200], "t = {t}");
+            }
+            assert!(batch.iter().all(|v| v.abs() < 1.0) && batch.iter().any(|v| v.abs() > 0.1));
+        }
+    }
+
+    #[test]
+    fn bad_configs_name_the_field() {
+        let check = |cfg: ReservoirConfig, field: &str| {
+            let e = Reservoir::build(&cfg).unwrap_err().to_string();
+            assert!(e.contains(field), "{e}");
+        };
+        check(
+            ReservoirConfig {
+                leak_rates: vec![0.5, 1.5],
+                ..small(1)
+            },
+            "leak-rates",
+        );
+        check(
+            ReservoirConfig {
+                leak_rates: vec![0.0],
+                ..small(1)
+            },
+            "leak-rates",
+        );
+        check(
+            ReservoirConfig {
+                leak_rates: vec![],
+                ..small(1)
+            },
+            "leak-rates",
+        );
+        check(
+            ReservoirConfig {
+                neurons: 0,
+                ..small(1)
+            },
+            "neurons",
+        );
+        check(
+            ReservoirConfig {
+                connectivity: 0.0,
+                ..small(1)
+            },
+            "connectivity",
+        );
+        check(
+            ReservoirConfig {
+                spectral_radius: f64::NAN,
+                ..small(1)
+            },
+            "spectral-radius",
+        );
+        check(
+            ReservoirConfig {
+                input_scaling: -1.0,
+                ..small(1)
+            },
+            "input-scaling",
+        );
+    }
+}

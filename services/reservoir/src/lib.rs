@@ -1,0 +1,50 @@
+//! # echoloc-reservoir: the Echo State Network of the paper
+//!
+//! - [`esn`]: the reservoir (eq. 3) with pools of leak rates, W_res rescaled to an exact
+//!   spectral radius, ternary W_in and bias, dense or sparse; streaming [`esn::Reservoir::step`]
+//!   (no allocation) and batch [`esn::Reservoir::run`], the same bits.
+//! - [`readout`]: Fisher labelling (eq. 5), ridge regression over a λ grid sharing one Gram
+//!   matrix, plain least squares, winner-take-all with or without "none".
+//! - [`model`]: the model file (safetensors + JSON metadata) and the streaming [`model::Predictor`]
+//!   that the trainer and the inference service share.
+//!
+//! ```no_run
+//! use echoloc_reservoir::esn::{Reservoir, ReservoirConfig};
+//! let reservoir = Reservoir::build(&ReservoirConfig::default())?; // 800 neurons, 3 pools
+//! let mut state = reservoir.new_state();
+//! let x = reservoir.step(&mut state, &[0.0; 10]);
+//! assert_eq!(x.len(), 800);
+//! # Ok::<(), echoloc_reservoir::ReservoirError>(())
+//! ```
+#![warn(missing_docs)]
+
+pub mod esn;
+pub mod kernel;
+pub mod model;
+pub mod readout;
+
+/// Errors of building and training.
+#[derive(Debug, thiserror::Error)]
+pub enum ReservoirError {
+    /// A configuration value is impossible.
+    #[error("invalid {field}: {message}")]
+    Config {
+        /// The field (kebab-case, as in configs).
+        field: String,
+        /// What is wrong and what is expected.
+        message: String,
+    },
+    /// Parts whose sizes do not fit.
+    #[error("{what}: size {got}, expected {want}")]
+    Shape {
+        /// What.
+        what: String,
+        /// Size found.
+        got: usize,
+        /// Size expected.
+        want: usize,
+    },
+    /// A numerical step failed.
+    #[error("{0}")]
+    Numerics(String),
+}

@@ -1,0 +1,563 @@
+//! The model file: everything inference needs, in `safetensors` with JSON metadata, so numpy
+//! (`safetensors.numpy.load_file`) and ReservoirPy users can read it too.
+//!
+//! Tensors (little-endian f32 unless noted): `w_res` [n, n] (or, for a sparse reservoir,
+//! `w_res.row_ptr` u32 [n+1], `w_res.cols` u32 [nnz], `w_res.values` [nnz]), `w_in` [n, n_i],
+//! `bias` [n], `leak` [n], `w_out` [classes, n+1] (bias last), `input_mean` and `input_std`
+//! [n_i] (inputs are normalised as (u − mean) / std before the reservoir).
+//! Metadata: `format` = "echoloc-model", `version` = "1", `task`, `d_t`, `class_names` and
+//! `input_names` (JSON arrays), `allow_none`, and provenance (`reservoir`, `lambda`, `training`).
+
+use crate::esn::{Reservoir, State, Weights};
+use crate::readout::{winner, Readout};
+use crate::ReservoirError;
+use echoloc_schemas::Task;
+use safetensors::tensor::{Dtype, SafeTensors, TensorView};
+use std::collections::HashMap;
+use std::path::{Path, PathBuf};
+
+/// The `format` metadata value of every model file.
+pub const FORMAT: &str = "echoloc-model";
+/// The model file version this code writes and reads.
+pub const VERSION: &str = "1";
+/// Input names in wire order (`SensorFrame::inputs`).
+pub const INPUT_NAMES: [&str; echoloc_schemas::NUM_INPUTS] = [
+    "ps0",
+    "ps1",
+    "ps2",
+    "ps3",
+    "ps4",
+    "ps5",
+    "ps6",
+    "ps7",
+    "wheel_left",
+    "wheel_right",
+];
+
+/// Errors of reading a model file; each names it.
+#[derive(Debug, thiserror::Error)]
+pub enum ModelError {
+    /// Cannot read or write the file.
+    #[error("{}: {source}", path.display())]
+    Io {
+        /// The file.
+        path: PathBuf,
+        /// The cause.
+        #[source]
+        source: std::io::Error,
+    },
+    /// Not a safetensors file, or damaged / truncated.
+    #[error("{}: not a readable safetensors model file ({message})", path.display())]
+    Damaged {
+        /// The file.
+        path: PathBuf,
+        /// What the parser said.
+        message: String,
+    },
+    /// A safetensors file, but not an echoloc model this code can use.
+    #[error("{}: {message}", path.display())]
+    Incompatible {
+        /// The file.
+        path: PathBuf,
+        /// What is missing or wrong.
+        message: String,
+    },
+}
+
+/// Input normalisation: u' = (u − mean) / std per input, fitted on training data.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Normalizer {
+    /// Mean per input, physical units.
+    pub mean: Vec<f32>,
+    /// Standard deviation per input, physical units (never 0: a constant input gets 1).
+    pub std: Vec<f32>,
+}
+
+impl Normalizer {
+    /// Fits mean and std on input rows.
+    pub fn fit(rows: &[Vec<f32>]) -> Normalizer {
+        let d = rows.first().map_or(0, |r| r.len());
+        let n = rows.len().max(1) as f64;
+        let mut mean = vec![0.0f64; d];
+        for r in rows {
+            for (m, v) in mean.iter_mut().zip(r) {
+                *m += *v as f64;
+            }
+        }
+        mean.iter_mut().for_each(|m| *m /= n);
+        let mut var = vec![0.0f64; d];
+        for r in rows {
+            for ((s, v), m) in var.iter_mut().zip(r).zip(&mean) {
+                *s += (*v as f64 - m).powi(2);
+            }
+        }
+        Normalizer {
+            mean: mean.iter().map(|m| *m as f32).collect(),
+            std: var
+                .iter()
+                .map(|s| {
+                    let sd = (s / n).sqrt() as f32;
+                    if sd > 1e-12 {
+                        sd
+                    } else {
+                        1.0
+                    }
+                })
+                .collect(),
+        }
+    }
+
+    /// Normalises `u` into `out`.
+    pub fn apply(&self, u: &[f32], out: &mut [f32]) {
+        for (((o, v), m), s) in out.iter_mut().zip(u).zip(&self.mean).zip(&self.std) {
+            *o = (v - m) / s;
+        }
+    }
+}
+
+/// A trained model: reservoir, readout, normalisation, downsampling factor and labels.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Model {
+    /// The task.
+    pub task: Task,
+    /// Raw frames per reservoir step.
+    pub d_t: u32,
+    /// Class names, in output order.
+    pub class_names: Vec<String>,
+    /// Whether winner-take-all may answer "none" (events).
+    pub allow_none: bool,
+    /// The reservoir.
+    pub reservoir: Reservoir,
+    /// The readout.
+    pub readout: Readout,
+    /// Input normalisation.
+    pub normalizer: Normalizer,
+    /// Provenance written to and read from the metadata (reservoir config, λ, training data).
+    pub provenance: HashMap<String, String>,
+}
+
+fn f32_bytes(v: &[f32]) -> Vec<u8> {
+    v.iter().flat_map(|x| x.to_le_bytes()).collect()
+}
+fn u32_bytes(v: &[u32]) -> Vec<u8> {
+    v.iter().flat_map(|x| x.to_le_bytes()).collect()
+}
+
+impl Model {
+    /// Checks that the parts fit together.
+    pub fn validate(&self) -> Result<(), ReservoirError> {
+        let (n, n_in) = (self.reservoir.neurons(), self.reservoir.inputs());
+        let shape = |what: &str, got: usize, want: usize| {
+            if got == want {
+                Ok(())
+            } else {
+                Err(ReservoirError::Shape {
+                    what: what.into(),
+                    got,
+                    want,
+                })
+            }
+        };
+        shape("readout neurons", self.readout.neurons(), n)?;
+        shape(
+            "class names",
+            self.class_names.len(),
+            self.readout.classes(),
+        )?;
+        shape("input mean", self.normalizer.mean.len(), n_in)?;
+        shape("input std", self.normalizer.std.len(), n_in)?;
+        if self.d_t == 0 {
+            return Err(ReservoirError::Config {
+                field: "d_t".into(),
+                message: "0: expected at least 1".into(),
+            });
+        }
+        if self.readout.classes() > echoloc_schemas::MAX_CLASSES {
+            return shape(
+                "classes",
+                self.readout.classes(),
+                echoloc_schemas::MAX_CLASSES,
+            );
+        }
+        Ok(())
+    }
+
+    /// Writes the model; the file appears only once complete (written aside, then renamed).
+    pub fn save(&self, path: &Path) -> Result<(), ModelError> {
+        let io = |source| ModelError::Io {
+            path: path.to_path_buf(),
+            source,
+        };
+        let (n, n_in, c) = (
+            self.reservoir.neurons(),
+            self.reservoir.inputs(),
+            self.readout.classes(),
+        );
+        let mut owned: Vec<(String, Dtype, Vec<usize>, Vec<u8>)> = vec![
+            (
+                "w_in".into(),
+                Dtype::F32,
+                vec![n, n_in],
+                f32_bytes(self.reservoir.input_weights()),
+            ),
+            (
+                "bias".into(),
+                Dtype::F32,
+                vec![n],
+                f32_bytes(self.reservoir.bias()),
+            ),
+            (
+                "leak".into(),
+                Dtype::F32,
+                vec![n],
+                f32_bytes(self.reservoir.leak_rates()),
+            ),
+            (
+                "w_out".into(),
+                Dtype::F32,
+                vec![c, n + 1],
+                f32_bytes(self.readout.weights()),
+            ),
+            (
+                "input_mean".into(),
+                Dtype::F32,
+                vec![n_in],
+                f32_bytes(&self.normalizer.mean),
+            ),
+            (
+                "input_std".into(),
+                Dtype::F32,
+                vec![n_in],
+                f32_bytes(&self.normalizer.std),
+            ),
+        ];
+        match self.reservoir.weights() {
+            Weights::Dense(w) => owned.push(("w_res".into(), Dtype::F32, vec![n, n], f32_bytes(w))),
+            Weights::Sparse {
+                row_ptr,
+                cols,
+                values,
+            } => {
+                owned.push((
+                    "w_res.row_ptr".into(),
+                    Dtype::U32,
+                    vec![n + 1],
+                    u32_bytes(row_ptr),
+                ));
+                owned.push((
+                    "w_res.cols".into(),
+                    Dtype::U32,
+                    vec![cols.len()],
+                    u32_bytes(cols),
+                ));
+                owned.push((
+                    "w_res.values".into(),
+                    Dtype::F32,
+                    vec![values.len()],
+                    f32_bytes(values),
+                ));
+            }
+        }
+        let mut views = Vec::new();
+        for (name, dtype, shape, bytes) in &owned {
+            let v =
+                TensorView::new(*dtype, shape.clone(), bytes).map_err(|e| ModelError::Damaged {
+                    path: path.to_path_buf(),
+                    message: format!("{name}: {e}"),
+                })?;
+            views.push((name.clone(), v));
+        }
+        let mut meta = self.provenance.clone();
+        meta.insert("format".into(), FORMAT.into());
+        meta.insert("version".into(), VERSION.into());
+        meta.insert("task".into(), self.task.name().into());
+        meta.insert("d_t".into(), self.d_t.to_string());
+        meta.insert("allow_none".into(), self.allow_none.to_string());
+        meta.insert(
+            "class_names".into(),
+            serde_json::to_string(&self.class_names).unwrap(),
+        );
+        meta.insert(
+            "input_names".into(),
+            serde_json::to_string(&INPUT_NAMES).unwrap(),
+        );
+        let bytes = safetensors::serialize(views, Some(meta)).map_err(|e| ModelError::Damaged {
+            path: path.to_path_buf(),
+            message: e.to_string(),
+        })?;
+        let tmp = path.with_extension("safetensors.partial");
+        std::fs::write(&tmp, bytes).map_err(io)?;
+        std::fs::rename(&tmp, path).map_err(io)
+    }
+
+    /// Reads and checks a model file: a damaged, truncated or incompatible file is an error.
+    pub fn load(path: &Path) -> Result<Model, ModelError> {
+        let bytes = std::fs::read(path).map_err(|source| ModelError::Io {
+            path: path.to_path_buf(),
+            source,
+        })?;
+        let damaged = |message: String| ModelError::Damaged {
+            path: path.to_path_buf(),
+            message,
+        };
+        let incompatible = |message: String| ModelError::Incompatible {
+            path: path.to_path_buf(),
+            message,
+        };
+        let (_, header) = SafeTensors::read_metadata(&bytes).map_err(|e| damaged(e.to_string()))?;
+        let st = SafeTensors::deserialize(&bytes).map_err(|e| damaged(e.to_string()))?;
+        let meta = header.metadata().clone().unwrap_or_default();
+        let get = |k: &str| {
+            meta.get(k)
+                .cloned()
+                .ok_or_else(|| incompatible(format!("metadata has no '{k}'")))
+        };
+        if get("format")? != FORMAT {
+            return Err(incompatible(format!(
+                "format is '{}', expected '{FORMAT}'",
+                get("format")?
+            )));
+        }
+        let version = get("version")?;
+        if version != VERSION {
+            return Err(incompatible(format!(
+                "model file version {version}; this build reads version {VERSION}"
+            )));
+        }
+        let task: Task = get("task")?.parse().map_err(incompatible)?;
+        let d_t: u32 = get("d_t")?
+            .parse()
+            .map_err(|_| incompatible(format!("d_t '{}' is not a number", get("d_t").unwrap())))?;
+        let allow_none: bool = get("allow_none")?
+            .parse()
+            .map_err(|_| incompatible("allow_none is not true/false".into()))?;
+        let class_names: Vec<String> = serde_json::from_str(&get("class_names")?)
+            .map_err(|e| incompatible(format!("class_names: {e}")))?;
+        let input_names: Vec<String> = serde_json::from_str(&get("input_names")?)
+            .map_err(|e| incompatible(format!("input_names: {e}")))?;
+        if input_names != INPUT_NAMES {
+            return Err(incompatible(format!(
+                "inputs {input_names:?}; this build feeds {INPUT_NAMES:?}"
+            )));
+        }
+
+        let tensor =
+            |name: &str, dtype: Dtype, shape: Option<&[usize]>| -> Result<Vec<u8>, ModelError> {
+                let t = st
+                    .tensor(name)
+                    .map_err(|_| incompatible(format!("no tensor '{name}'")))?;
+                if t.dtype() != dtype {
+                    return Err(incompatible(format!(
+                        "tensor '{name}' is {:?}, expected {dtype:?}",
+                        t.dtype()
+                    )));
+                }
+                if let Some(s) = shape {
+                    if t.shape() != s {
+                        return Err(incompatible(format!(
+                            "tensor '{name}' has shape {:?}, expected {s:?}",
+                            t.shape()
+                        )));
+                    }
+                }
+                Ok(t.data().to_vec())
+            };
+        let f32s = |b: Vec<u8>| -> Vec<f32> {
+            b.chunks_exact(4)
+                .map(|c| f32::from_le_bytes(c.try_into().unwrap()))
+                .collect()
+        };
+        let u32s = |b: Vec<u8>| -> Vec<u32> {
+            b.chunks_exact(4)
+                .map(|c| u32::from_le_bytes(c.try_into().unwrap()))
+                .collect()
+        };
+        let leak = f32s(tensor("leak", Dtype::F32, None)?);
+        let n = leak.len();
+        let n_in = INPUT_NAMES.len();
+        let c = class_names.len();
+        let w_in = f32s(tensor("w_in", Dtype::F32, Some(&[n, n_in]))?);
+        let bias = f32s(tensor("bias", Dtype::F32, Some(&[n]))?);
+        let w_out = f32s(tensor("w_out", Dtype::F32, Some(&[c, n + 1]))?);
+        let mean = f32s(tensor("input_mean", Dtype::F32, Some(&[n_in]))?);
+        let std = f32s(tensor("input_std", Dtype::F32, Some(&[n_in]))?);
+        let w = if st.names().iter().any(|k| *k == "w_res") {
+            Weights::Dense(f32s(tensor("w_res", Dtype::F32, Some(&[n, n]))?))
+        } else {
+            Weights::Sparse {
+                row_ptr: u32s(tensor("w_res.row_ptr", Dtype::U32, Some(&[n + 1]))?),
+                cols: u32s(tensor("w_res.cols", Dtype::U32, None)?),
+                values: f32s(tensor("w_res.values", Dtype::F32, None)?),
+            }
+        };
+        let all_finite = [&w_in, &bias, &w_out, &mean, &std, &leak]
+            .iter()
+            .all(|v| v.iter().all(|x| x.is_finite()));
+        if !all_finite || std.iter().any(|s| *s <= 0.0) {
+            return Err(incompatible(
+                "non-finite weights or a non-positive input std".into(),
+            ));
+        }
+        let reservoir =
+            Reservoir::from_parts(w, w_in, bias, leak).map_err(|e| incompatible(e.to_string()))?;
+        let readout =
+            Readout::from_weights(n, c, w_out).map_err(|e| incompatible(e.to_string()))?;
+        let provenance = meta
+            .into_iter()
+            .filter(|(k, _)| {
+                !matches!(
+                    k.as_str(),
+                    "format"
+                        | "version"
+                        | "task"
+                        | "d_t"
+                        | "allow_none"
+                        | "class_names"
+                        | "input_names"
+                )
+            })
+            .collect();
+        let model = Model {
+            task,
+            d_t,
+            class_names,
+            allow_none,
+            reservoir,
+            readout,
+            normalizer: Normalizer { mean, std },
+            provenance,
+        };
+        model.validate().map_err(|e| incompatible(e.to_string()))?;
+        Ok(model)
+    }
+
+    /// A streaming predictor: one reservoir step and readout per downsampled frame.
+    pub fn predictor(&self) -> Predictor<'_> {
+        Predictor {
+            model: self,
+            state: self.reservoir.new_state(),
+            u: vec![0.0; self.reservoir.inputs()],
+            scores: vec![0.0; self.readout.classes()],
+        }
+    }
+}
+
+/// Runs a model over a stream of (downsampled) inputs. Allocates nothing per step. The trainer's
+/// offline predictions and the inference service's live ones both come from here.
+pub struct Predictor<'m> {
+    model: &'m Model,
+    state: State,
+    u: Vec<f32>,
+    scores: Vec<f32>,
+}
+
+impl Predictor<'_> {
+    /// Feeds one input (physical units) and returns the scores and the winner.
+    pub fn step(&mut self, input: &[f32]) -> (&[f32], Option<usize>) {
+        self.model.normalizer.apply(input, &mut self.u);
+        let x = self.model.reservoir.step(&mut self.state, &self.u);
+        self.model.readout.apply(x, &mut self.scores);
+        (&self.scores, winner(&self.scores, self.model.allow_none))
+    }
+
+    /// Back to x = 0.
+    pub fn reset(&mut self) {
+        self.state.reset();
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::esn::ReservoirConfig;
+
+    fn model(connectivity: f64) -> Model {
+        let reservoir = Reservoir::build(&ReservoirConfig {
+            neurons: 64,
+            connectivity,
+            ..Default::default()
+        })
+        .unwrap();
+        let w: Vec<f32> = (0..4 * 65)
+            .map(|i| ((i * 7 % 13) as f32 - 6.0) / 10.0)
+            .collect();
+        Model {
+            task: Task::Rooms,
+            d_t: 20,
+            class_names: vec!["1".into(), "2".into(), "3".into(), "4".into()],
+            allow_none: false,
+            reservoir,
+            readout: Readout::from_weights(64, 4, w).unwrap(),
+            normalizer: Normalizer {
+                mean: vec![0.01; 10],
+                std: vec![0.5; 10],
+            },
+            provenance: HashMap::from([("lambda".to_string(), "0.1".to_string())]),
+        }
+    }
+
+    fn inputs() -> Vec<Vec<f32>> {
+        (0..200)
+            .map(|t| (0..10).map(|j| ((t + j) % 7) as f32 / 7.0).collect())
+            .collect()
+    }
+
+    #[test]
+    fn save_and_load_give_identical_predictions() {
+        let dir = tempfile::tempdir().unwrap();
+        for connectivity in [1.0, 0.1] {
+            let m = model(connectivity);
+            let path = dir.path().join("m.safetensors");
+            m.save(&path).unwrap();
+            let back = Model::load(&path).unwrap();
+            assert_eq!(back, m);
+            let (mut a, mut b) = (m.predictor(), back.predictor());
+            for u in inputs() {
+                let (sa, wa) = a.step(&u);
+                let (sa, wa) = (sa.to_vec(), wa);
+                let (sb, wb) = b.step(&u);
+                assert_eq!(sa, sb);
+                assert_eq!(wa, wb);
+            }
+        }
+    }
+
+    #[test]
+    fn damaged_truncated_and_incompatible_files_are_errors() {
+        let dir = tempfile::tempdir().unwrap();
+        let path = dir.path().join("m.safetensors");
+        model(1.0).save(&path).unwrap();
+        let good = std::fs::read(&path).unwrap();
+        let check = |bytes: &[u8], needle: &str| {
+            let p = dir.path().join("bad.safetensors");
+            std::fs::write(&p, bytes).unwrap();
+            let e = Model::load(&p).unwrap_err().to_string();
+            assert!(e.contains("bad.safetensors") && e.contains(needle), "{e}");
+        };
+        check(&good[..good.len() / 2], "not a readable safetensors");
+        check(&good[..5], "not a readable safetensors");
+        check(b"not a model at all", "not a readable safetensors");
+        let at = good
+            .windows(13)
+            .position(|w| w == b"\"version\":\"1\"")
+            .expect("version in the header");
+        let mut newer = good.clone();
+        newer[at + 11] = b'9';
+        check(&newer, "version 9");
+        let e = Model::load(&dir.path().join("missing.safetensors"))
+            .unwrap_err()
+            .to_string();
+        assert!(e.contains("missing.safetensors"), "{e}");
+    }
+
+    #[test]
+    fn normalizer_standardises() {
+        let rows = vec![vec![1.0, 5.0], vec![3.0, 5.0]];
+        let n = Normalizer::fit(&rows);
+        assert_eq!(n.mean, vec![2.0, 5.0]);
+        assert_eq!(n.std, vec![1.0, 1.0]); // the constant input gets 1
+        let mut out = [0.0; 2];
+        n.apply(&[3.0, 6.0], &mut out);
+        assert_eq!(out, [1.0, 1.0]);
+    }
+}

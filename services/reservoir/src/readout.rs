@@ -1,0 +1,322 @@
+//! The trained part: a linear readout y = W_out x + b (paper eq. 4), fitted by ridge regression
+//! (one Gram matrix shared by every λ of a grid) or plain least squares, on Fisher-labelled
+//! targets (eq. 5); and winner-take-all.
+
+use crate::kernel::dot;
+use crate::ReservoirError;
+use faer::linalg::matmul::matmul;
+use faer::linalg::solvers::{Solve, SolveLstsq};
+use faer::{Accum, Mat, MatRef, Par, Side};
+
+/// ±1 targets: row t has +1 in column `labels[t]` and −1 elsewhere; a negative label ("none")
+/// gives a row of −1.
+pub fn targets(labels: &[i32], classes: usize) -> Mat<f64> {
+    Mat::from_fn(labels.len(), classes, |t, c| {
+        if labels[t] == c as i32 {
+            1.0
+        } else {
+            -1.0
+        }
+    })
+}
+
+/// Fisher labelling (eq. 5): in each column, +1 becomes (n₊+n₋)/n₊ and −1 becomes −(n₊+n₋)/n₋,
+/// so that the column sums to 0. A column without positives (or negatives) is left as it is.
+pub fn fisher(y: &mut Mat<f64>) {
+    for c in 0..y.ncols() {
+        let pos = y.col(c).iter().filter(|v| **v > 0.0).count() as f64;
+        let neg = y.col(c).iter().filter(|v| **v < 0.0).count() as f64;
+        if pos == 0.0 || neg == 0.0 {
+            continue;
+        }
+        let total = pos + neg;
+        for v in y.col_mut(c).iter_mut() {
+            *v = if *v > 0.0 { total / pos } else { -total / neg };
+        }
+    }
+}
+
+/// The design matrix: states (T × n, row-major f32) with a constant 1 appended (the bias).
+pub fn design(states: &[f32], n: usize) -> Mat<f64> {
+    let t = states.len() / n;
+    Mat::from_fn(t, n + 1, |i, j| {
+        if j == n {
+            1.0
+        } else {
+            states[i * n + j] as f64
+        }
+    })
+}
+
+/// X'X and X'Y of some rows: the sufficient statistics of every ridge fit on those rows.
+#[derive(Debug, Clone)]
+pub struct Gram {
+    /// X'X, (n+1) × (n+1).
+    pub xtx: Mat<f64>,
+    /// X'Y, (n+1) × classes.
+    pub xty: Mat<f64>,
+    /// Rows summed.
+    pub rows: usize,
+}
+
+impl Gram {
+    /// The statistics of design rows `x` with targets `y`.
+    pub fn of(x: MatRef<'_, f64>, y: MatRef<'_, f64>, par: Par) -> Gram {
+        let mut xtx = Mat::zeros(x.ncols(), x.ncols());
+        matmul(xtx.as_mut(), Accum::Replace, x.transpose(), x, 1.0, par);
+        let mut xty = Mat::zeros(x.ncols(), y.ncols());
+        matmul(xty.as_mut(), Accum::Replace, x.transpose(), y, 1.0, par);
+        Gram {
+            xtx,
+            xty,
+            rows: x.nrows(),
+        }
+    }
+
+    /// The statistics of the rows of both (`sign` = −1 removes `other`'s rows).
+    pub fn combine(&self, other: &Gram, sign: f64) -> Gram {
+        Gram {
+            xtx: &self.xtx + sign * &other.xtx,
+            xty: &self.xty + sign * &other.xty,
+            rows: (self.rows as i64 + sign as i64 * other.rows as i64) as usize,
+        }
+    }
+}
+
+/// A fitted readout: per class, n weights and a bias.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Readout {
+    n: usize,
+    classes: usize,
+    /// classes × (n + 1), row-major; the last column is the bias.
+    w: Vec<f32>,
+}
+
+impl Readout {
+    /// A readout from its weights (classes × (n+1), row-major, bias last).
+    pub fn from_weights(n: usize, classes: usize, w: Vec<f32>) -> Result<Readout, ReservoirError> {
+        if classes == 0 || w.len() != classes * (n + 1) {
+            return Err(ReservoirError::Shape {
+                what: "W_out".into(),
+                got: w.len(),
+                want: classes.max(1) * (n + 1),
+            });
+        }
+        Ok(Readout { n, classes, w })
+    }
+
+    fn from_solution(sol: MatRef<'_, f64>) -> Readout {
+        let (n1, classes) = (sol.nrows(), sol.ncols());
+        let mut w = Vec::with_capacity(classes * n1);
+        for c in 0..classes {
+            for i in 0..n1 {
+                w.push(sol[(i, c)] as f32);
+            }
+        }
+        Readout {
+            n: n1 - 1,
+            classes,
+            w,
+        }
+    }
+
+    /// Ridge regression: minimises ‖XW − Y‖² + λ‖W‖² (the bias is not penalised), by Cholesky.
+    pub fn ridge(gram: &Gram, lambda: f64) -> Result<Readout, ReservoirError> {
+        if !(lambda.is_finite() && lambda >= 0.0) {
+            return Err(ReservoirError::Config {
+                field: "lambda".into(),
+                message: format!("{lambda}: expected a finite value >= 0"),
+            });
+        }
+        let n1 = gram.xtx.nrows();
+        let mut a = gram.xtx.clone();
+        for i in 0..n1 - 1 {
+            a[(i, i)] += lambda;
+        }
+        let llt = a.llt(Side::Lower).map_err(|e| {
+            ReservoirError::Numerics(format!(
+                "X'X + {lambda}·I is not positive definite ({e:?}): use a larger λ or least squares"
+            ))
+        })?;
+        let sol = llt.solve(&gram.xty);
+        Ok(Readout::from_solution(sol.as_ref()))
+    }
+
+    /// Plain least squares: minimises ‖XW − Y‖² by a QR factorisation of X (no normal equations).
+    pub fn least_squares(
+        x: MatRef<'_, f64>,
+        y: MatRef<'_, f64>,
+    ) -> Result<Readout, ReservoirError> {
+        if x.nrows() < x.ncols() {
+            return Err(ReservoirError::Numerics(format!(
+                "least squares needs at least as many samples ({}) as weights per class ({})",
+                x.nrows(),
+                x.ncols()
+            )));
+        }
+        let qr = x.col_piv_qr();
+        let sol = qr.solve_lstsq(y);
+        Ok(Readout::from_solution(sol.as_ref()))
+    }
+
+    /// Neurons it reads.
+    pub fn neurons(&self) -> usize {
+        self.n
+    }
+
+    /// Outputs.
+    pub fn classes(&self) -> usize {
+        self.classes
+    }
+
+    /// The weights, classes × (n+1) row-major, bias last.
+    pub fn weights(&self) -> &[f32] {
+        &self.w
+    }
+
+    /// Scores for state `x` into `out` (one per class). Allocates nothing.
+    pub fn apply(&self, x: &[f32], out: &mut [f32]) {
+        assert_eq!(x.len(), self.n);
+        let row = self.n + 1;
+        for (c, o) in out.iter_mut().enumerate().take(self.classes) {
+            let w = &self.w[c * row..(c + 1) * row];
+            *o = dot(&w[..self.n], x) + w[self.n];
+        }
+    }
+}
+
+/// Winner-take-all: the highest score; with `allow_none`, `None` when every score is negative
+/// (the events task: "no event"). Ties go to the lower class.
+pub fn winner(scores: &[f32], allow_none: bool) -> Option<usize> {
+    let mut best: Option<usize> = None;
+    for (i, s) in scores.iter().enumerate() {
+        if best.is_none_or(|b| *s > scores[b]) {
+            best = Some(i);
+        }
+    }
+    match best {
+        Some(b) if allow_none && scores[b] < 0.0 => None,
+        other => other,
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn fisher_labels_make_every_column_sum_to_zero() {
+        let labels = [0, 0, 1, 2, -1, 0, 1, 1, 1, -1];
+        let mut y = targets(&labels, 3);
+        assert_eq!(y[(4, 0)], -1.0);
+        assert_eq!(y[(0, 0)], 1.0);
+        fisher(&mut y);
+        for c in 0..3 {
+            let s: f64 = y.col(c).iter().sum();
+            assert!(s.abs() < 1e-12, "class {c}: {s}");
+        }
+        // class 0: 3 positives of 10 → +10/3, −10/7
+        assert!((y[(0, 0)] - 10.0 / 3.0).abs() < 1e-12);
+        assert!((y[(2, 0)] + 10.0 / 7.0).abs() < 1e-12);
+        // A class that never occurs keeps its −1s.
+        let mut y = targets(&[0, 0], 2);
+        fisher(&mut y);
+        assert_eq!(y[(0, 1)], -1.0);
+    }
+
+    #[test]
+    fn winner_take_all_with_and_without_none() {
+        assert_eq!(winner(&[0.1, 0.7, -0.3], false), Some(1));
+        assert_eq!(winner(&[0.1, 0.7, -0.3], true), Some(1));
+        assert_eq!(winner(&[-0.1, -0.7, -0.3], true), None);
+        assert_eq!(winner(&[-0.1, -0.7, -0.3], false), Some(0));
+        assert_eq!(winner(&[0.5, 0.5], false), Some(0));
+        assert_eq!(winner(&[], false), None);
+    }
+
+    fn problem() -> (Mat<f64>, Mat<f64>) {
+        // 40 samples, 3 features (+ bias column), 2 outputs.
+        let x = Mat::from_fn(40, 4, |i, j| {
+            if j == 3 {
+                1.0
+            } else {
+                ((i * (j + 3) * 7 % 17) as f64 / 8.0 - 1.0) + 0.01 * j as f64
+            }
+        });
+        let y = Mat::from_fn(40, 2, |i, c| ((i * (c + 2)) % 5) as f64 / 2.0 - 1.0);
+        (x, y)
+    }
+
+    #[test]
+    fn ridge_equals_the_closed_form() {
+        let (x, y) = problem();
+        let lambda = 0.7;
+        let r = Readout::ridge(&Gram::of(x.as_ref(), y.as_ref(), Par::Seq), lambda).unwrap();
+        // Closed form (X'X + λ diag(1,1,1,0))⁻¹ X'Y by Gaussian elimination, in plain f64.
+        let xtx = x.transpose() * &x;
+        let xty = x.transpose() * &y;
+        let mut a = xtx.clone();
+        for i in 0..3 {
+            a[(i, i)] += lambda;
+        }
+        let sol = a.partial_piv_lu().solve(&xty);
+        for c in 0..2 {
+            for i in 0..4 {
+                let got = r.weights()[c * 4 + i] as f64;
+                assert!(
+                    (got - sol[(i, c)]).abs() < 1e-5,
+                    "{c},{i}: {got} vs {}",
+                    sol[(i, c)]
+                );
+            }
+        }
+    }
+
+    #[test]
+    fn ridge_with_lambda_to_zero_is_least_squares() {
+        let (x, y) = problem();
+        let gram = Gram::of(x.as_ref(), y.as_ref(), Par::Seq);
+        let ls = Readout::least_squares(x.as_ref(), y.as_ref()).unwrap();
+        let ridge = Readout::ridge(&gram, 1e-10).unwrap();
+        for (a, b) in ls.weights().iter().zip(ridge.weights()) {
+            assert!((a - b).abs() < 1e-4, "{a} vs {b}");
+        }
+        // And the least-squares residual is orthogonal to the features.
+        let mut out = [0.0f32; 2];
+        let mut xtr = [0.0f64; 4 * 2];
+        for i in 0..40 {
+            let xi: Vec<f32> = (0..3).map(|j| x[(i, j)] as f32).collect();
+            ls.apply(&xi, &mut out);
+            for c in 0..2 {
+                let r = y[(i, c)] - out[c] as f64;
+                for j in 0..4 {
+                    xtr[j * 2 + c] += x[(i, j)] * r;
+                }
+            }
+        }
+        assert!(xtr.iter().all(|v| v.abs() < 1e-3), "{xtr:?}");
+    }
+
+    #[test]
+    fn grams_of_parts_add_up() {
+        let (x, y) = problem();
+        let all = Gram::of(x.as_ref(), y.as_ref(), Par::Seq);
+        let a = Gram::of(x.subrows(0, 15), y.subrows(0, 15), Par::Seq);
+        let b = Gram::of(x.subrows(15, 25), y.subrows(15, 25), Par::Seq);
+        let rest = all.combine(&a, -1.0);
+        assert_eq!(rest.rows, 25);
+        assert!((&rest.xtx - &b.xtx).norm_max() < 1e-9);
+        assert!((&a.combine(&b, 1.0).xty - &all.xty).norm_max() < 1e-9);
+    }
+
+    #[test]
+    fn bad_lambda_is_refused() {
+        let (x, y) = problem();
+        let g = Gram::of(x.as_ref(), y.as_ref(), Par::Seq);
+        assert!(Readout::ridge(&g, -1.0)
+            .unwrap_err()
+            .to_string()
+            .contains("lambda"));
+        assert!(Readout::ridge(&g, f64::NAN).is_err());
+    }
+}
