@@ -4,13 +4,7 @@
 use crate::world::{angle_diff, World};
 use rand::Rng;
 
-/// Wheel radius, m.
-pub const WHEEL_RADIUS: f64 = 0.0205;
-/// Distance between the wheels, m.
-pub const AXLE_LENGTH: f64 = 0.052;
-/// Top wheel speed, rad/s (GCtronic's figure; it merely looks like 2π).
-#[allow(clippy::approx_constant)]
-pub const MAX_WHEEL_SPEED: f64 = 6.28;
+pub use crate::world::epuck::{AXLE_LENGTH, MAX_WHEEL_SPEED, WHEEL_RADIUS};
 
 /// A point counts as reached within this distance, m.
 pub const REACH_RADIUS: f64 = 0.01;

@@ -17,7 +17,7 @@
 pub mod controller;
 pub mod ir;
 pub mod sim;
-pub mod world;
+pub use echoloc_world as world;
 
 use echoloc_schemas::bus::{self, BusError, Delivery};
 use echoloc_schemas::{topic, FrameSource};
@@ -66,7 +66,7 @@ pub enum SimError {
 
 /// The folder of the built-in worlds (`p1`, `p2`).
 pub fn default_worlds_dir() -> PathBuf {
-    Path::new(env!("CARGO_MANIFEST_DIR")).join("worlds")
+    world::default_worlds_dir()
 }
 
 /// Settings as written in a TOML config (kebab-case keys) or given as flags; every field is

@@ -1,7 +1,10 @@
-//! A world: its MJCF file and its metadata (labelled points, the path graph, rooms, events,
-//! speed tiers), and the labels of a pose computed from that metadata.
+//! # echoloc-world: a world's metadata and its labels
 //!
-//! The metadata format is documented in `services/sim/worlds/README.md`.
+//! A world is an MJCF file and a metadata file (labelled points, the path graph, rooms, events,
+//! speed tiers). This crate loads and validates the metadata and computes the labels of a pose;
+//! the simulator drives by it and the trainer names its classes from it, without MuJoCo.
+//! The format is documented in `services/sim/worlds/README.md`.
+#![warn(missing_docs)]
 
 use serde::Deserialize;
 use std::collections::HashMap;
@@ -180,9 +183,24 @@ pub struct World {
     pub events: Vec<Event>,
 }
 
+/// The e-puck's geometry (GCtronic; Webots' calibrated model).
+pub mod epuck {
+    /// Wheel radius, m.
+    pub const WHEEL_RADIUS: f64 = 0.0205;
+    /// Distance between the wheels, m.
+    pub const AXLE_LENGTH: f64 = 0.052;
+    /// Top wheel speed, rad/s (GCtronic's figure; it merely looks like 2π).
+    #[allow(clippy::approx_constant)]
+    pub const MAX_WHEEL_SPEED: f64 = 6.28;
+}
+
 /// The e-puck's top speed: 6.28 rad/s on 20.5 mm wheels, m/s.
-pub const MAX_LINEAR_SPEED: f64 =
-    crate::controller::MAX_WHEEL_SPEED * crate::controller::WHEEL_RADIUS;
+pub const MAX_LINEAR_SPEED: f64 = epuck::MAX_WHEEL_SPEED * epuck::WHEEL_RADIUS;
+
+/// The folder of the built-in worlds (`p1`, `p2`) of this checkout.
+pub fn default_worlds_dir() -> PathBuf {
+    Path::new(env!("CARGO_MANIFEST_DIR")).join("../worlds")
+}
 
 /// Finds a world by name (`p1` → `<dir>/p1.toml`) or by path to its metadata file.
 pub fn resolve(name_or_path: &str, dir: &Path) -> Result<PathBuf, WorldError> {
@@ -556,7 +574,7 @@ mod tests {
     use super::*;
 
     pub(crate) fn worlds_dir() -> PathBuf {
-        Path::new(env!("CARGO_MANIFEST_DIR")).join("worlds")
+        default_worlds_dir()
     }
 
     const MINI: &str = r#"
