@@ -48,28 +48,55 @@ pub fn design(states: &[f32], n: usize) -> Mat<f64> {
     })
 }
 
-/// X'X and X'Y of some rows: the sufficient statistics of every ridge fit on those rows.
+/// The sufficient statistics of every ridge fit on some rows: X'X, and per class X'P_c (the sum
+/// of the rows whose label is c). With them the product X'Y for ±1 targets, Fisher-labelled or
+/// not, follows without the rows: Y_c = a·P_c − b·(1 − P_c), and X'1 is X'X's bias column.
+/// Statistics of disjoint row sets add up, so cross-validation folds share them.
 #[derive(Debug, Clone)]
 pub struct Gram {
     /// X'X, (n+1) × (n+1).
     pub xtx: Mat<f64>,
-    /// X'Y, (n+1) × classes.
-    pub xty: Mat<f64>,
+    /// X'P, (n+1) × classes.
+    pub xtp: Mat<f64>,
+    /// Rows of each class.
+    pub counts: Vec<f64>,
     /// Rows summed.
-    pub rows: usize,
+    pub rows: f64,
 }
 
 impl Gram {
-    /// The statistics of design rows `x` with targets `y`.
-    pub fn of(x: MatRef<'_, f64>, y: MatRef<'_, f64>, par: Par) -> Gram {
+    /// The statistics of design rows `x` (bias column last) labelled `labels` (−1: none).
+    pub fn of(x: MatRef<'_, f64>, labels: &[i32], classes: usize, par: Par) -> Gram {
+        assert_eq!(x.nrows(), labels.len());
         let mut xtx = Mat::zeros(x.ncols(), x.ncols());
         matmul(xtx.as_mut(), Accum::Replace, x.transpose(), x, 1.0, par);
-        let mut xty = Mat::zeros(x.ncols(), y.ncols());
-        matmul(xty.as_mut(), Accum::Replace, x.transpose(), y, 1.0, par);
+        let p = Mat::from_fn(labels.len(), classes, |t, c| {
+            if labels[t] == c as i32 {
+                1.0
+            } else {
+                0.0
+            }
+        });
+        let mut xtp = Mat::zeros(x.ncols(), classes);
+        matmul(
+            xtp.as_mut(),
+            Accum::Replace,
+            x.transpose(),
+            p.as_ref(),
+            1.0,
+            par,
+        );
+        let mut counts = vec![0.0; classes];
+        for l in labels {
+            if *l >= 0 && (*l as usize) < classes {
+                counts[*l as usize] += 1.0;
+            }
+        }
         Gram {
             xtx,
-            xty,
-            rows: x.nrows(),
+            xtp,
+            counts,
+            rows: labels.len() as f64,
         }
     }
 
@@ -77,9 +104,33 @@ impl Gram {
     pub fn combine(&self, other: &Gram, sign: f64) -> Gram {
         Gram {
             xtx: &self.xtx + sign * &other.xtx,
-            xty: &self.xty + sign * &other.xty,
-            rows: (self.rows as i64 + sign as i64 * other.rows as i64) as usize,
+            xtp: &self.xtp + sign * &other.xtp,
+            counts: self
+                .counts
+                .iter()
+                .zip(&other.counts)
+                .map(|(a, b)| a + sign * b)
+                .collect(),
+            rows: self.rows + sign * other.rows,
         }
+    }
+
+    /// X'Y for the ±1 targets of these rows, Fisher-labelled (eq. 5) or not.
+    pub fn xty(&self, fisher: bool) -> Mat<f64> {
+        let n1 = self.xtx.nrows();
+        let bias = n1 - 1;
+        Mat::from_fn(n1, self.counts.len(), |i, c| {
+            let pos = self.counts[c];
+            let neg = self.rows - pos;
+            let (a, b) = if fisher && pos > 0.0 && neg > 0.0 {
+                (self.rows / pos, self.rows / neg)
+            } else {
+                (1.0, 1.0)
+            };
+            let xp = self.xtp[(i, c)];
+            let x1 = self.xtx[(i, bias)];
+            a * xp - b * (x1 - xp)
+        })
     }
 }
 
@@ -120,8 +171,9 @@ impl Readout {
         }
     }
 
-    /// Ridge regression: minimises ‖XW − Y‖² + λ‖W‖² (the bias is not penalised), by Cholesky.
-    pub fn ridge(gram: &Gram, lambda: f64) -> Result<Readout, ReservoirError> {
+    /// Ridge regression on the rows' ±1 targets (Fisher-labelled if `fisher`): minimises
+    /// ‖XW − Y‖² + λ‖W‖² (the bias is not penalised), by Cholesky.
+    pub fn ridge(gram: &Gram, lambda: f64, fisher: bool) -> Result<Readout, ReservoirError> {
         if !(lambda.is_finite() && lambda >= 0.0) {
             return Err(ReservoirError::Config {
                 field: "lambda".into(),
@@ -138,7 +190,7 @@ impl Readout {
                 "X'X + {lambda}·I is not positive definite ({e:?}): use a larger λ or least squares"
             ))
         })?;
-        let sol = llt.solve(&gram.xty);
+        let sol = llt.solve(gram.xty(fisher));
         Ok(Readout::from_solution(sol.as_ref()))
     }
 
@@ -234,8 +286,8 @@ mod tests {
         assert_eq!(winner(&[], false), None);
     }
 
-    fn problem() -> (Mat<f64>, Mat<f64>) {
-        // 40 samples, 3 features (+ bias column), 2 outputs.
+    /// 40 samples, 3 features (+ bias column), labels of 3 classes and "none".
+    fn problem() -> (Mat<f64>, Vec<i32>) {
         let x = Mat::from_fn(40, 4, |i, j| {
             if j == 3 {
                 1.0
@@ -243,15 +295,34 @@ mod tests {
                 ((i * (j + 3) * 7 % 17) as f64 / 8.0 - 1.0) + 0.01 * j as f64
             }
         });
-        let y = Mat::from_fn(40, 2, |i, c| ((i * (c + 2)) % 5) as f64 / 2.0 - 1.0);
-        (x, y)
+        let labels = (0..40)
+            .map(|i| (i * 7 % 5) as i32 - 1)
+            .map(|l| l.min(2))
+            .collect();
+        (x, labels)
+    }
+
+    #[test]
+    fn gram_targets_equal_those_of_the_explicit_fisher_labels() {
+        let (x, labels) = problem();
+        for fisher_on in [false, true] {
+            let mut y = targets(&labels, 3);
+            if fisher_on {
+                fisher(&mut y);
+            }
+            let explicit = x.transpose() * &y;
+            let via_gram = Gram::of(x.as_ref(), &labels, 3, Par::Seq).xty(fisher_on);
+            assert!((&explicit - &via_gram).norm_max() < 1e-9);
+        }
     }
 
     #[test]
     fn ridge_equals_the_closed_form() {
-        let (x, y) = problem();
+        let (x, labels) = problem();
+        let mut y = targets(&labels, 3);
+        fisher(&mut y);
         let lambda = 0.7;
-        let r = Readout::ridge(&Gram::of(x.as_ref(), y.as_ref(), Par::Seq), lambda).unwrap();
+        let r = Readout::ridge(&Gram::of(x.as_ref(), &labels, 3, Par::Seq), lambda, true).unwrap();
         // Closed form (X'X + λ diag(1,1,1,0))⁻¹ X'Y by Gaussian elimination, in plain f64.
         let xtx = x.transpose() * &x;
         let xty = x.transpose() * &y;
@@ -260,7 +331,7 @@ mod tests {
             a[(i, i)] += lambda;
         }
         let sol = a.partial_piv_lu().solve(&xty);
-        for c in 0..2 {
+        for c in 0..3 {
             for i in 0..4 {
                 let got = r.weights()[c * 4 + i] as f64;
                 assert!(
@@ -274,23 +345,24 @@ mod tests {
 
     #[test]
     fn ridge_with_lambda_to_zero_is_least_squares() {
-        let (x, y) = problem();
-        let gram = Gram::of(x.as_ref(), y.as_ref(), Par::Seq);
+        let (x, labels) = problem();
+        let y = targets(&labels, 3);
+        let gram = Gram::of(x.as_ref(), &labels, 3, Par::Seq);
         let ls = Readout::least_squares(x.as_ref(), y.as_ref()).unwrap();
-        let ridge = Readout::ridge(&gram, 1e-10).unwrap();
+        let ridge = Readout::ridge(&gram, 1e-10, false).unwrap();
         for (a, b) in ls.weights().iter().zip(ridge.weights()) {
             assert!((a - b).abs() < 1e-4, "{a} vs {b}");
         }
         // And the least-squares residual is orthogonal to the features.
-        let mut out = [0.0f32; 2];
-        let mut xtr = [0.0f64; 4 * 2];
+        let mut out = [0.0f32; 3];
+        let mut xtr = [0.0f64; 4 * 3];
         for i in 0..40 {
             let xi: Vec<f32> = (0..3).map(|j| x[(i, j)] as f32).collect();
             ls.apply(&xi, &mut out);
-            for c in 0..2 {
+            for c in 0..3 {
                 let r = y[(i, c)] - out[c] as f64;
                 for j in 0..4 {
-                    xtr[j * 2 + c] += x[(i, j)] * r;
+                    xtr[j * 3 + c] += x[(i, j)] * r;
                 }
             }
         }
@@ -299,24 +371,23 @@ mod tests {
 
     #[test]
     fn grams_of_parts_add_up() {
-        let (x, y) = problem();
-        let all = Gram::of(x.as_ref(), y.as_ref(), Par::Seq);
-        let a = Gram::of(x.subrows(0, 15), y.subrows(0, 15), Par::Seq);
-        let b = Gram::of(x.subrows(15, 25), y.subrows(15, 25), Par::Seq);
+        let (x, labels) = problem();
+        let all = Gram::of(x.as_ref(), &labels, 3, Par::Seq);
+        let a = Gram::of(x.subrows(0, 15), &labels[..15], 3, Par::Seq);
+        let b = Gram::of(x.subrows(15, 25), &labels[15..], 3, Par::Seq);
         let rest = all.combine(&a, -1.0);
-        assert_eq!(rest.rows, 25);
+        assert_eq!(rest.rows, 25.0);
         assert!((&rest.xtx - &b.xtx).norm_max() < 1e-9);
-        assert!((&a.combine(&b, 1.0).xty - &all.xty).norm_max() < 1e-9);
+        assert!((&rest.xty(true) - &b.xty(true)).norm_max() < 1e-9);
+        assert!((&a.combine(&b, 1.0).xtp - &all.xtp).norm_max() < 1e-9);
     }
 
     #[test]
     fn bad_lambda_is_refused() {
-        let (x, y) = problem();
-        let g = Gram::of(x.as_ref(), y.as_ref(), Par::Seq);
-        assert!(Readout::ridge(&g, -1.0)
-            .unwrap_err()
-            .to_string()
-            .contains("lambda"));
-        assert!(Readout::ridge(&g, f64::NAN).is_err());
+        let (x, labels) = problem();
+        let g = Gram::of(x.as_ref(), &labels, 3, Par::Seq);
+        let e = Readout::ridge(&g, -1.0, true).unwrap_err().to_string();
+        assert!(e.contains("lambda"), "{e}");
+        assert!(Readout::ridge(&g, f64::NAN, true).is_err());
     }
 }
