@@ -175,7 +175,7 @@ impl Reservoir {
             *v = rng.sample(StandardNormal);
         }
         let rho = spectral_radius(n, &w)?;
-        if !(rho > 1e-12) {
+        if rho.is_nan() || rho <= 1e-12 {
             return Err(ReservoirError::Numerics(format!(
                 "W_res has spectral radius {rho}: too sparse to rescale (raise connectivity)"
             )));
@@ -238,7 +238,7 @@ impl Reservoir {
         if bias.len() != n {
             return bad("bias", bias.len(), n);
         }
-        if w_in.is_empty() || w_in.len() % n != 0 {
+        if w_in.is_empty() || !w_in.len().is_multiple_of(n) {
             return bad("W_in", w_in.len(), n * echoloc_schemas::NUM_INPUTS);
         }
         match &w {
@@ -430,7 +430,7 @@ mod tests {
             );
         }
         // t = 2: x_i = tanh((1 - a_i) x_i + a_i (W x + W_in u + b)_i)
-        let mut x2 = vec![0.0f64; 3];
+        let mut x2 = [0.0f64; 3];
         for i in 0..3 {
             let wx: f64 = (0..3).map(|j| w[i * 3 + j] as f64 * x1[j]).sum();
             let wu: f64 = (0..2).map(|j| w_in[i * 2 + j] as f64 * u1[j] as f64).sum();

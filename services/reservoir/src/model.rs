@@ -381,7 +381,7 @@ impl Model {
         let w_out = f32s(tensor("w_out", Dtype::F32, Some(&[c, n + 1]))?);
         let mean = f32s(tensor("input_mean", Dtype::F32, Some(&[n_in]))?);
         let std = f32s(tensor("input_std", Dtype::F32, Some(&[n_in]))?);
-        let w = if st.names().iter().any(|k| *k == "w_res") {
+        let w = if st.names().contains(&"w_res") {
             Weights::Dense(f32s(tensor("w_res", Dtype::F32, Some(&[n, n]))?))
         } else {
             Weights::Sparse {

@@ -296,7 +296,7 @@ mod tests {
             }
         });
         let labels = (0..40)
-            .map(|i| (i * 7 % 5) as i32 - 1)
+            .map(|i: i32| i * 7 % 5 - 1)
             .map(|l| l.min(2))
             .collect();
         (x, labels)

@@ -165,12 +165,12 @@ mod tests {
         let (one, two) = (w.point_index("1").unwrap(), w.point_index("2").unwrap());
         // At point 1 facing +x; point 2 is straight north: turn left on the spot.
         let mut f = PathFollower::new(one, two);
-        let ([l, r], reached) = f.control(&w, (-0.60, 0.15, 0.0), 1.0, &mut rng);
+        let ([l, r], reached) = f.control(&w, (-0.45, 0.1125, 0.0), 1.0, &mut rng);
         assert!(!reached && l < 0.0 && r > 0.0 && (l + r).abs() < 1e-12);
         // Facing north: drive at the open-space speed, 3 cm/s.
         let ([l, r], _) = f.control(
             &w,
-            (-0.60, 0.15, std::f64::consts::FRAC_PI_2),
+            (-0.45, 0.1125, std::f64::consts::FRAC_PI_2),
             1.0,
             &mut rng,
         );
@@ -178,7 +178,7 @@ mod tests {
         // Near an obstacle it slows down to 0.63 cm/s.
         let ([l, _], _) = f.control(
             &w,
-            (-0.60, 0.15, std::f64::consts::FRAC_PI_2),
+            (-0.45, 0.1125, std::f64::consts::FRAC_PI_2),
             0.02,
             &mut rng,
         );
@@ -186,7 +186,7 @@ mod tests {
         // Reaching the target picks the next one.
         let (_, reached) = f.control(
             &w,
-            (-0.60, 0.445, std::f64::consts::FRAC_PI_2),
+            (-0.45, 0.333, std::f64::consts::FRAC_PI_2),
             1.0,
             &mut rng,
         );

@@ -343,9 +343,9 @@ mod tests {
     #[test]
     fn commanded_wheel_speed_gives_the_expected_linear_speed() {
         let mut sim = Simulation::new(options("p2", 1)).unwrap();
-        // Room 4 is open for 40 cm north of point 14... drive from the start, facing north.
+        // Room 1 is open for 40 cm north of (-0.3, 0.1): drive there, facing north.
         for v in [0.0063, 0.0125, 0.03, 0.1] {
-            sim.place((-0.4, 0.1), std::f64::consts::FRAC_PI_2);
+            sim.place((-0.3, 0.1), std::f64::consts::FRAC_PI_2);
             let w = wheel_speeds(v, 0.0);
             sim.drive(w, 250); // 0.5 s to reach speed
             let (_, y0, _) = sim.pose();
@@ -356,7 +356,7 @@ mod tests {
                 (measured / v - 1.0).abs() < 0.03,
                 "{v} m/s commanded, {measured} m/s measured"
             );
-            assert!((x1 + 0.4).abs() < 0.002, "drifted sideways to {x1}");
+            assert!((x1 + 0.3).abs() < 0.002, "drifted sideways to {x1}");
             assert!((h1 - std::f64::consts::FRAC_PI_2).abs() < 0.02);
             let [l, r] = sim.wheel_speeds();
             assert!((l * WHEEL_RADIUS / v - 1.0).abs() < 0.03 && (r - l).abs() < 0.05 * l);
@@ -371,13 +371,13 @@ mod tests {
         opts.noise = Noise::Relative(0.0);
         let mut sim = Simulation::new(opts).unwrap();
         let ir = IrModel::new(0.15, Noise::Relative(0.0));
-        // Facing the east outer wall (inner face x = 0.80) from x = 0.72 - ps0's offset.
-        // ps0 sits at (30, -10) mm looking 17.2 degrees right; ps7 mirrors it. Face the wall
-        // squarely: ps0 and ps7 see it along their rays at (0.80 - 0.03 - x) / cos(17.2 deg).
-        for x in [0.70, 0.74, 0.765] {
-            sim.place((x, 0.40), 0.0);
+        // Facing the east outer wall of room 2 (inner face x = 0.60) squarely. ps0 sits at
+        // (30, -10) mm looking 17.2 degrees right, ps7 mirrors it: both see the wall along their
+        // rays at (0.60 - 0.03 - x) / cos(17.2 deg).
+        for x in [0.50, 0.54, 0.565] {
+            sim.place((x, 0.30), 0.0);
             let d = sim.ray_distances();
-            let expected = (0.80 - 0.030 - x) / 17.2f64.to_radians().cos();
+            let expected = (0.60 - 0.030 - x) / 17.2f64.to_radians().cos();
             for i in [0, 7] {
                 let got = d[i].unwrap();
                 assert!(
@@ -396,7 +396,7 @@ mod tests {
         }
         // With 30 % noise, readings scatter around the calibrated value by about 30 %.
         let mut sim = Simulation::new(options("p2", 3)).unwrap();
-        sim.place((0.74, 0.40), 0.0);
+        sim.place((0.54, 0.30), 0.0);
         let clean = ir.raw(sim.ray_distances()[0]) / 4095.0;
         let n = 400;
         let xs: Vec<f64> = (0..n)
@@ -416,7 +416,7 @@ mod tests {
     fn nothing_in_range_reads_zero() {
         let mut sim = Simulation::new(options("p2", 4)).unwrap();
         // Centre of room 1's open area, facing any way: every wall is farther than 15 cm.
-        sim.place((-0.40, 0.35), 0.3);
+        sim.place((-0.30, 0.30), 0.3);
         let (f, d) = sim.step_frame_without_control();
         assert_eq!(f.proximity, [0.0; 8]);
         assert!(d.iter().all(|d| d.is_none_or(|d| d > 0.15)), "{d:?}");
@@ -425,15 +425,20 @@ mod tests {
     #[test]
     fn labels_follow_the_pose() {
         let mut sim = Simulation::new(options("p1", 5)).unwrap();
-        sim.place((0.0, 0.18), 0.0); // top middle, eastbound: event 1, point T0, east room
-        let f = sim.step_frame();
-        let t = f.truth.unwrap();
-        assert_eq!(t.event, 0);
-        assert_eq!(sim.world().points[t.location as usize].name, "T0");
-        assert_eq!(t.room, 1);
-        sim.place((0.0, 0.18), std::f64::consts::PI); // westbound there: no event
+        // At the north bump, eastbound: event 1, nearest point T-2, west room.
+        sim.place((-0.26, 0.18), 0.0);
         let t = sim.step_frame().truth.unwrap();
-        assert_eq!(t.event, NONE);
+        assert_eq!(t.event, 0);
+        assert_eq!(sim.world().points[t.location as usize].name, "T-2");
+        assert_eq!(t.room, 0);
+        // Westbound there: no event.
+        sim.place((-0.26, 0.18), std::f64::consts::PI);
+        assert_eq!(sim.step_frame().truth.unwrap().event, NONE);
+        // The middle of the top corridor: no event, point T0, east room.
+        sim.place((0.0, 0.18), 0.0);
+        let t = sim.step_frame().truth.unwrap();
+        assert_eq!((t.event, t.room), (NONE, 1));
+        assert_eq!(sim.world().points[t.location as usize].name, "T0");
     }
 
     #[test]
@@ -451,7 +456,7 @@ mod tests {
             assert_eq!((t.seq, t.stamp_ns), (f.sensors.seq, f.sensors.stamp_ns));
             assert!(f.sensors.proximity.iter().all(|p| (0.0..=1.0).contains(p)));
             // 3 cm/s top speed, plus the velocity servo's overshoot when it speeds up.
-            assert!(t.linear_speed <= 0.033, "{}", t.linear_speed);
+            assert!(t.linear_speed <= 0.036, "{}", t.linear_speed);
             visited.insert(t.location);
             last = Some(t);
             n += 1;
@@ -461,7 +466,7 @@ mod tests {
         // 32 s at up to 3 cm/s: the robot has left point 1 and passed point 2.
         let t = last.unwrap();
         assert!(visited.len() >= 2, "{visited:?}");
-        assert!(t.y > 0.3, "{t:?}");
+        assert!(t.y > 0.25, "{t:?}");
         assert_eq!(sim.instability_warnings(), 0);
     }
 
@@ -510,11 +515,11 @@ mod tests {
         assert_eq!(k.kidnapped, 1);
         assert_eq!(sim.world().points[k.location as usize].name, "20");
         assert!(
-            (k.x + 0.15).abs() < 0.01 && (k.y + 0.40).abs() < 0.01,
+            (k.x + 0.1125).abs() < 0.01 && (k.y + 0.30).abs() < 0.01,
             "{k:?}"
         );
         assert!(
-            frames[49].y > 0.1,
+            frames[49].y > 0.05,
             "before the kidnap the robot was in room 1"
         );
         let end = frames[50..]

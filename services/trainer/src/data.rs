@@ -1,0 +1,130 @@
+//! Training data: the sensor and truth streams of recordings, joined by `seq` and checked.
+
+use crate::TrainError;
+use echoloc_schemas::recording::Recording;
+use echoloc_schemas::{topic, SensorFrame, Task, Truth};
+use std::collections::{BTreeMap, HashMap};
+use std::path::{Path, PathBuf};
+
+/// One recording's frames with their labels for a task, in stream order.
+#[derive(Debug, Clone)]
+pub struct Segment {
+    /// The recording.
+    pub path: PathBuf,
+    /// Raw sensor frames.
+    pub frames: Vec<SensorFrame>,
+    /// The truth of each frame (same index).
+    pub truth: Vec<Truth>,
+    /// Gaps in the sensor stream's `seq` (frames lost before recording).
+    pub gaps: u64,
+    /// Frames missing in those gaps.
+    pub missing: u64,
+    /// The recording's `run` metadata (world, seed, …).
+    pub run: BTreeMap<String, String>,
+}
+
+impl Segment {
+    /// The class label of every frame for `task` (−1: no event / outside every room).
+    pub fn labels(&self, task: Task) -> Vec<i32> {
+        self.truth
+            .iter()
+            .map(|t| match task {
+                Task::Events => t.event,
+                Task::Locations => t.location,
+                Task::Rooms => t.room,
+            })
+            .collect()
+    }
+}
+
+/// Reads a recording's sensors and truth and joins them by `seq`. Errors name the file: a
+/// missing topic, a frame whose `seq` has no truth, a NaN or infinite value.
+pub fn load(path: &Path) -> Result<Segment, TrainError> {
+    let rec = Recording::open(path)?;
+    if !rec.is_complete() {
+        tracing::warn!(
+            path = %path.display(),
+            "recording was not finished (a crash?): using it up to its last complete chunk"
+        );
+    }
+    let frames = rec.read(&topic::sensors())?;
+    let truth = rec.read(&topic::truth())?;
+    let bad = |message: String| TrainError::Data {
+        path: path.to_path_buf(),
+        message,
+    };
+    if frames.is_empty() {
+        return Err(bad(format!(
+            "no messages on {} (topics: {:?})",
+            topic::sensors().mcap_topic(),
+            rec.topics()?.keys().collect::<Vec<_>>()
+        )));
+    }
+    if truth.is_empty() {
+        return Err(bad(format!(
+            "no messages on {}: training needs the ground truth of a simulated run",
+            topic::truth().mcap_topic()
+        )));
+    }
+    let by_seq: HashMap<u64, Truth> = truth.iter().map(|t| (t.seq, *t)).collect();
+    let mut joined = Vec::with_capacity(frames.len());
+    let (mut gaps, mut missing) = (0u64, 0u64);
+    for (i, f) in frames.iter().enumerate() {
+        let t = by_seq.get(&f.seq).ok_or_else(|| {
+            bad(format!(
+                "sensor frame seq {} (message {i} of {}) has no truth with that seq",
+                f.seq,
+                topic::sensors().mcap_topic()
+            ))
+        })?;
+        if t.stamp_ns != f.stamp_ns {
+            return Err(bad(format!(
+                "seq {}: sensor stamp {} ns but truth stamp {} ns",
+                f.seq, f.stamp_ns, t.stamp_ns
+            )));
+        }
+        for (k, v) in f.inputs().iter().enumerate() {
+            if !v.is_finite() {
+                let field = if k < 8 {
+                    format!("proximity[{k}]")
+                } else {
+                    format!("wheel_speed[{}]", k - 8)
+                };
+                return Err(bad(format!(
+                    "seq {}: {field} is {v}, expected a finite value",
+                    f.seq
+                )));
+            }
+        }
+        if i > 0 {
+            let prev = frames[i - 1].seq;
+            if f.seq > prev + 1 {
+                gaps += 1;
+                missing += f.seq - prev - 1;
+            } else if f.seq <= prev {
+                return Err(bad(format!(
+                    "seq goes from {prev} back to {} at message {i}: more than one run in one file?",
+                    f.seq
+                )));
+            }
+        }
+        joined.push(*t);
+    }
+    if gaps > 0 {
+        tracing::warn!(path = %path.display(), gaps, missing, "the sensor stream has gaps");
+    }
+    let run = rec
+        .metadata()?
+        .into_iter()
+        .find(|(name, _)| name == "run")
+        .map(|(_, m)| m)
+        .unwrap_or_default();
+    Ok(Segment {
+        path: path.to_path_buf(),
+        frames,
+        truth: joined,
+        gaps,
+        missing,
+        run,
+    })
+}

@@ -1,0 +1,608 @@
+//! # echoloc-trainer: from MCAP recordings to a trained model, a report and plots
+//!
+//! `trainer train --task rooms recordings/p2-s1.mcap` reads the recordings' sensors and truth,
+//! runs the paper's protocol ([`protocol`]) over N random reservoirs, and writes the final model
+//! (reservoir of the first seed, trained on all data with the λ its folds chose most), a report
+//! (markdown and JSON) and plots. `trainer eval MODEL RECORDING` scores a saved model on another
+//! recording through the same streaming predictor the inference service uses.
+//!
+//! The downsampling is `echoloc-downsampler`'s and the reservoir `echoloc-reservoir`'s: the
+//! stages' own code, so offline and live agree.
+#![warn(missing_docs)]
+
+pub mod data;
+pub mod protocol;
+pub mod report;
+
+use echoloc_reservoir::esn::ReservoirConfig;
+use echoloc_reservoir::ReservoirError;
+use echoloc_schemas::Task;
+use serde::Deserialize;
+use std::path::{Path, PathBuf};
+
+/// Errors of training and evaluation. No model file is written after any of them.
+#[derive(Debug, thiserror::Error)]
+pub enum TrainError {
+    /// A setting is impossible.
+    #[error("invalid setting {field}: {message}")]
+    Config {
+        /// The setting (kebab-case, as in the config file).
+        field: String,
+        /// What is wrong and what is expected.
+        message: String,
+    },
+    /// The config file is missing or malformed.
+    #[error("{}: {message}", path.display())]
+    ConfigFile {
+        /// The file.
+        path: PathBuf,
+        /// What is wrong.
+        message: String,
+    },
+    /// A recording cannot be used.
+    #[error("{}: {message}", path.display())]
+    Data {
+        /// The recording.
+        path: PathBuf,
+        /// What is wrong.
+        message: String,
+    },
+    /// Reading a recording failed.
+    #[error(transparent)]
+    Recording(#[from] echoloc_schemas::recording::RecordingError),
+    /// The world (class names) could not be loaded.
+    #[error(transparent)]
+    World(#[from] echoloc_world::WorldError),
+    /// Too little data for the folds.
+    #[error(
+        "{blocks} blocks of d_t = {d_t} raw frames are too few for {folds} folds (at least {needed} needed): record more frames or use fewer folds"
+    )]
+    TooShort {
+        /// Downsampled frames available.
+        blocks: usize,
+        /// The downsampling factor.
+        d_t: u32,
+        /// Blocks needed.
+        needed: usize,
+        /// Folds asked for.
+        folds: usize,
+    },
+    /// Reservoir or readout failure.
+    #[error(transparent)]
+    Reservoir(#[from] ReservoirError),
+    /// A model file failure.
+    #[error(transparent)]
+    Model(#[from] echoloc_reservoir::model::ModelError),
+    /// A numerical failure in the protocol.
+    #[error("{0}")]
+    Numerics(String),
+    /// Writing the outputs failed.
+    #[error("{}: {source}", path.display())]
+    Io {
+        /// The file.
+        path: PathBuf,
+        /// The cause.
+        #[source]
+        source: std::io::Error,
+    },
+}
+
+/// How the readout is fitted.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, serde::Serialize, Deserialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum ReadoutKind {
+    /// Ridge regression, λ by grid search on a validation fold.
+    Ridge,
+    /// Plain least squares (QR).
+    LeastSquares,
+}
+
+/// Settings as written in a TOML config (kebab-case) or flags; unset fields take the task's
+/// defaults (the paper's Tables 2 and 4).
+#[derive(Debug, Clone, Default, Deserialize)]
+#[serde(deny_unknown_fields, rename_all = "kebab-case")]
+pub struct RawConfig {
+    /// `events`, `locations` or `rooms`.
+    pub task: Option<String>,
+    /// Raw frames per reservoir step.
+    pub d_t: Option<u32>,
+    /// Leak rate per pool, each in (0, 1].
+    pub leak_rates: Option<Vec<f64>>,
+    /// Reservoir neurons.
+    pub neurons: Option<usize>,
+    /// W_in scaling s.
+    pub input_scaling: Option<f64>,
+    /// Bias weight scaling (default: the input scaling).
+    pub bias_scaling: Option<f64>,
+    /// Spectral radius of W_res.
+    pub spectral_radius: Option<f64>,
+    /// Fraction of non-zero W_res entries (1 = dense).
+    pub connectivity: Option<f64>,
+    /// Cross-validation folds.
+    pub folds: Option<usize>,
+    /// Random reservoirs to average over.
+    pub reservoirs: Option<usize>,
+    /// Ridge λ grid (each ≥ 0).
+    pub lambdas: Option<Vec<f64>>,
+    /// `ridge` or `least-squares`.
+    pub readout: Option<ReadoutKind>,
+    /// Fisher labelling of the targets (eq. 5).
+    pub fisher: Option<bool>,
+    /// Seed of the first reservoir; reservoir r has seed + r.
+    pub seed: Option<u64>,
+    /// World (name or metadata path) naming the classes; default: the recording's.
+    pub world: Option<String>,
+}
+
+impl RawConfig {
+    /// Reads a TOML config file.
+    pub fn load(path: &Path) -> Result<RawConfig, TrainError> {
+        let err = |message: String| TrainError::ConfigFile {
+            path: path.to_path_buf(),
+            message,
+        };
+        let text = std::fs::read_to_string(path).map_err(|e| err(e.to_string()))?;
+        toml::from_str(&text).map_err(|e| err(e.to_string()))
+    }
+
+    /// `self` with every field `over` sets replaced.
+    pub fn overridden_by(self, over: RawConfig) -> RawConfig {
+        RawConfig {
+            task: over.task.or(self.task),
+            d_t: over.d_t.or(self.d_t),
+            leak_rates: over.leak_rates.or(self.leak_rates),
+            neurons: over.neurons.or(self.neurons),
+            input_scaling: over.input_scaling.or(self.input_scaling),
+            bias_scaling: over.bias_scaling.or(self.bias_scaling),
+            spectral_radius: over.spectral_radius.or(self.spectral_radius),
+            connectivity: over.connectivity.or(self.connectivity),
+            folds: over.folds.or(self.folds),
+            reservoirs: over.reservoirs.or(self.reservoirs),
+            lambdas: over.lambdas.or(self.lambdas),
+            readout: over.readout.or(self.readout),
+            fisher: over.fisher.or(self.fisher),
+            seed: over.seed.or(self.seed),
+            world: over.world.or(self.world),
+        }
+    }
+}
+
+/// The paper's defaults for a task: (d_t, leak rates, input scaling, folds).
+pub fn task_defaults(task: Task) -> (u32, Vec<f64>, f64, usize) {
+    match task {
+        Task::Events => (15, vec![0.8], 0.2, 8),
+        Task::Locations => (10, vec![0.05, 0.8, 1.0], 0.9, 7),
+        Task::Rooms => (20, vec![0.05, 0.8, 1.0], 0.9, 5),
+    }
+}
+
+/// The default ridge λ grid: 10 values, 1e-5 … 1e4.
+pub fn default_lambdas() -> Vec<f64> {
+    (0..10).map(|i| 10f64.powi(i - 5)).collect()
+}
+
+/// Validated training settings.
+#[derive(Debug, Clone, serde::Serialize)]
+pub struct Settings {
+    /// The task.
+    pub task: Task,
+    /// Raw frames per reservoir step.
+    pub d_t: u32,
+    /// The reservoir (its seed is the first reservoir's).
+    pub reservoir: ReservoirConfig,
+    /// Folds.
+    pub folds: usize,
+    /// Reservoirs.
+    pub reservoirs: usize,
+    /// λ grid, ascending.
+    pub lambdas: Vec<f64>,
+    /// Readout fit.
+    pub readout: ReadoutKind,
+    /// Fisher labelling.
+    pub fisher: bool,
+    /// Seed of the first reservoir.
+    pub seed: u64,
+    /// World override.
+    pub world: Option<String>,
+}
+
+fn bad(field: &str, message: String) -> TrainError {
+    TrainError::Config {
+        field: field.into(),
+        message,
+    }
+}
+
+impl Settings {
+    /// Validates raw settings; the error names the setting and value.
+    pub fn from_raw(raw: RawConfig) -> Result<Settings, TrainError> {
+        let task: Task = raw
+            .task
+            .as_deref()
+            .ok_or_else(|| {
+                bad(
+                    "task",
+                    "missing: expected events, locations or rooms".into(),
+                )
+            })?
+            .parse()
+            .map_err(|m| bad("task", m))?;
+        let (d_t, leak, scaling, folds) = task_defaults(task);
+        let d_t = raw.d_t.unwrap_or(d_t);
+        if d_t == 0 {
+            return Err(bad(
+                "d-t",
+                "0: the downsampling factor must be at least 1".into(),
+            ));
+        }
+        let folds = raw.folds.unwrap_or(folds);
+        if folds < 3 {
+            return Err(bad(
+                "folds",
+                format!("{folds}: expected at least 3 (test, validation and training folds)"),
+            ));
+        }
+        let reservoirs = raw.reservoirs.unwrap_or(30);
+        if reservoirs == 0 {
+            return Err(bad("reservoirs", "0: expected at least 1".into()));
+        }
+        let mut lambdas = raw.lambdas.unwrap_or_else(default_lambdas);
+        if lambdas.is_empty() {
+            return Err(bad("lambdas", "empty: expected at least one λ".into()));
+        }
+        if let Some(l) = lambdas.iter().find(|l| !(l.is_finite() && **l >= 0.0)) {
+            return Err(bad(
+                "lambdas",
+                format!("{l}: a ridge λ must be finite and >= 0"),
+            ));
+        }
+        lambdas.sort_by(f64::total_cmp);
+        lambdas.dedup();
+        let input_scaling = raw.input_scaling.unwrap_or(scaling);
+        let seed = raw.seed.unwrap_or(1);
+        let reservoir = ReservoirConfig {
+            neurons: raw.neurons.unwrap_or(800),
+            inputs: echoloc_schemas::NUM_INPUTS,
+            leak_rates: raw.leak_rates.unwrap_or(leak),
+            spectral_radius: raw.spectral_radius.unwrap_or(0.9),
+            input_scaling,
+            bias_scaling: raw.bias_scaling.unwrap_or(input_scaling),
+            connectivity: raw.connectivity.unwrap_or(1.0),
+            seed,
+        };
+        reservoir.validate().map_err(|e| match e {
+            ReservoirError::Config { field, message } => TrainError::Config { field, message },
+            other => TrainError::Reservoir(other),
+        })?;
+        Ok(Settings {
+            task,
+            d_t,
+            reservoir,
+            folds,
+            reservoirs,
+            lambdas,
+            readout: raw.readout.unwrap_or(ReadoutKind::Ridge),
+            fisher: raw.fisher.unwrap_or(true),
+            seed,
+            world: raw.world,
+        })
+    }
+}
+
+/// The class names of `task` in `world`.
+pub fn class_names(world: &echoloc_world::World, task: Task) -> Vec<String> {
+    match task {
+        Task::Events => world.events.iter().map(|e| e.name.clone()).collect(),
+        Task::Locations => world.points.iter().map(|p| p.name.clone()).collect(),
+        Task::Rooms => world.rooms.iter().map(|r| r.name.clone()).collect(),
+    }
+}
+
+/// Loads the world that names the classes: `settings.world`, or the one the first recording
+/// was made in (its `run` metadata).
+pub fn world_of(
+    settings: &Settings,
+    segments: &[data::Segment],
+) -> Result<echoloc_world::World, TrainError> {
+    let name = match &settings.world {
+        Some(w) => w.clone(),
+        None => {
+            let s = &segments[0];
+            s.run
+                .get("world")
+                .cloned()
+                .ok_or_else(|| TrainError::Data {
+                    path: s.path.clone(),
+                    message: "no 'world' in the recording's run metadata: pass --world".into(),
+                })?
+        }
+    };
+    for s in segments {
+        if let Some(w) = s.run.get("world") {
+            if settings.world.is_none() && *w != name {
+                return Err(TrainError::Data {
+                    path: s.path.clone(),
+                    message: format!("recorded in world '{w}', the first recording in '{name}'"),
+                });
+            }
+        }
+    }
+    let dir = echoloc_world::default_worlds_dir();
+    Ok(echoloc_world::World::load(echoloc_world::resolve(
+        &name, &dir,
+    )?)?)
+}
+
+/// What `train` wrote.
+#[derive(Debug)]
+pub struct TrainOutput {
+    /// The model file.
+    pub model: PathBuf,
+    /// The markdown report.
+    pub report_md: PathBuf,
+    /// The JSON report.
+    pub report_json: PathBuf,
+    /// The report itself.
+    pub report: report::Report,
+}
+
+fn write(path: &Path, bytes: &[u8]) -> Result<(), TrainError> {
+    std::fs::write(path, bytes).map_err(|source| TrainError::Io {
+        path: path.to_path_buf(),
+        source,
+    })
+}
+
+/// Runs the protocol on `recordings` and writes the model and the report into `out_dir`.
+/// `progress` is told each time a reservoir is done.
+pub fn train(
+    settings: &Settings,
+    recordings: &[PathBuf],
+    out_dir: &Path,
+    progress: &(dyn Fn() + Sync),
+) -> Result<TrainOutput, TrainError> {
+    if recordings.is_empty() {
+        return Err(bad(
+            "recordings",
+            "none given: expected at least one .mcap".into(),
+        ));
+    }
+    let segments = recordings
+        .iter()
+        .map(|p| data::load(p))
+        .collect::<Result<Vec<_>, _>>()?;
+    let world = world_of(settings, &segments)?;
+    let names = class_names(&world, settings.task);
+    if names.is_empty() {
+        return Err(TrainError::Data {
+            path: world.metadata_path.clone(),
+            message: format!("world {} defines no {} classes", world.name, settings.task),
+        });
+    }
+    let prepared = protocol::prepare(&segments, settings, names.len())?;
+    let start = std::time::Instant::now();
+    let results = protocol::evaluate(settings, &prepared, progress)?;
+    let seconds = start.elapsed().as_secs_f64();
+    let lambda = protocol::consensus_lambda(&results[0]);
+    let summaries: Vec<report::RecordingSummary> = segments
+        .iter()
+        .map(|s| report::RecordingSummary {
+            path: s.path.display().to_string(),
+            frames: s.frames.len(),
+            gaps: s.gaps,
+            run: s.run.clone(),
+        })
+        .collect();
+    let report = report::Report::new(
+        settings, summaries, &prepared, results, &names, lambda, seconds,
+    );
+    let provenance = std::collections::HashMap::from([
+        ("reservoir".to_string(), serde_json::to_string(&settings.reservoir).unwrap()),
+        ("lambda".to_string(), lambda.map_or("none".into(), |l| l.to_string())),
+        ("readout".to_string(), format!("{:?}", settings.readout)),
+        ("world".to_string(), world.name.clone()),
+        (
+            "training".to_string(),
+            serde_json::json!({
+                "recordings": recordings.iter().map(|p| p.display().to_string()).collect::<Vec<_>>(),
+                "test_mean": report.test.mean,
+                "test_std": report.test.std,
+                "train_mean": report.train.mean,
+                "reservoirs": settings.reservoirs,
+                "folds": settings.folds,
+            })
+            .to_string(),
+        ),
+    ]);
+    let model = protocol::final_model(
+        settings,
+        &prepared,
+        settings.seed,
+        lambda,
+        names,
+        provenance,
+    )?;
+    std::fs::create_dir_all(out_dir).map_err(|source| TrainError::Io {
+        path: out_dir.to_path_buf(),
+        source,
+    })?;
+    let out = TrainOutput {
+        model: out_dir.join(format!("{}.safetensors", settings.task)),
+        report_md: out_dir.join(format!("{}-report.md", settings.task)),
+        report_json: out_dir.join(format!("{}-report.json", settings.task)),
+        report,
+    };
+    write(&out.report_md, out.report.markdown().as_bytes())?;
+    write(
+        &out.report_json,
+        serde_json::to_string_pretty(&out.report)
+            .unwrap()
+            .as_bytes(),
+    )?;
+    model.save(&out.model)?;
+    Ok(out)
+}
+
+/// A saved model scored on a recording, through the streaming predictor.
+#[derive(Debug, Clone, serde::Serialize)]
+pub struct EvalOutput {
+    /// Fraction of raw frames right.
+    pub performance: f64,
+    /// Per class (then "none"): name and performance.
+    pub classes: Vec<(String, Option<f64>)>,
+    /// Raw frames scored.
+    pub frames: usize,
+    /// Confusion counts[true][predicted], none last.
+    pub confusion: protocol::Confusion,
+    /// The winner per downsampled frame (−1: none), for comparisons with live predictions.
+    pub predictions: Vec<i32>,
+}
+
+/// Scores `model` on `recording`.
+pub fn eval(model_path: &Path, recording: &Path) -> Result<EvalOutput, TrainError> {
+    let model = echoloc_reservoir::model::Model::load(model_path)?;
+    let seg = data::load(recording)?;
+    let blocks = echoloc_downsampler::downsample(&seg.frames, model.d_t)
+        .map_err(|e| bad("d_t", e.to_string()))?;
+    if blocks.is_empty() {
+        return Err(TrainError::Data {
+            path: recording.to_path_buf(),
+            message: format!(
+                "{} frames are fewer than one block of d_t = {}",
+                seg.frames.len(),
+                model.d_t
+            ),
+        });
+    }
+    let labels = seg.labels(model.task);
+    let classes = model.class_names.len();
+    if let Some(l) = labels.iter().find(|l| **l >= classes as i32) {
+        return Err(TrainError::Data {
+            path: recording.to_path_buf(),
+            message: format!("label {l} is outside the model's {classes} classes (another world?)"),
+        });
+    }
+    let mut predictor = model.predictor();
+    let predictions: Vec<i32> = blocks
+        .iter()
+        .map(|b| predictor.step(&b.frame.inputs()).1.map_or(-1, |c| c as i32))
+        .collect();
+    let raw = echoloc_downsampler::upsample(&predictions, model.d_t);
+    let mut confusion = protocol::Confusion::empty(classes);
+    for (t, p) in labels.iter().zip(&raw) {
+        confusion.add(*t, *p, 1);
+    }
+    let per = confusion.per_class();
+    let names = model
+        .class_names
+        .iter()
+        .cloned()
+        .chain(std::iter::once("none".to_string()));
+    Ok(EvalOutput {
+        performance: confusion.accuracy(),
+        classes: names.zip(per).collect(),
+        frames: raw.len(),
+        confusion,
+        predictions,
+    })
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn raw(task: &str) -> RawConfig {
+        RawConfig {
+            task: Some(task.into()),
+            ..Default::default()
+        }
+    }
+
+    #[test]
+    fn defaults_are_the_papers_tables() {
+        let s = Settings::from_raw(raw("events")).unwrap();
+        assert_eq!((s.d_t, s.folds, s.reservoirs), (15, 8, 30));
+        assert_eq!(s.reservoir.leak_rates, vec![0.8]);
+        assert_eq!((s.reservoir.input_scaling, s.reservoir.neurons), (0.2, 800));
+        let s = Settings::from_raw(raw("locations")).unwrap();
+        assert_eq!((s.d_t, s.folds), (10, 7));
+        assert_eq!(s.reservoir.leak_rates, vec![0.05, 0.8, 1.0]);
+        let s = Settings::from_raw(raw("rooms")).unwrap();
+        assert_eq!((s.d_t, s.folds, s.reservoir.input_scaling), (20, 5, 0.9));
+        assert_eq!(s.reservoir.spectral_radius, 0.9);
+    }
+
+    #[test]
+    fn impossible_values_name_the_setting() {
+        let check = |r: RawConfig, needle: &str| {
+            let e = Settings::from_raw(r).unwrap_err().to_string();
+            assert!(e.contains(needle), "{e}");
+        };
+        check(RawConfig::default(), "task");
+        check(raw("walls"), "unknown task 'walls'");
+        check(
+            RawConfig {
+                d_t: Some(0),
+                ..raw("rooms")
+            },
+            "d-t",
+        );
+        check(
+            RawConfig {
+                leak_rates: Some(vec![0.5, 1.2]),
+                ..raw("rooms")
+            },
+            "leak-rates: 1.2",
+        );
+        check(
+            RawConfig {
+                leak_rates: Some(vec![0.0]),
+                ..raw("rooms")
+            },
+            "leak-rates: 0",
+        );
+        check(
+            RawConfig {
+                lambdas: Some(vec![1.0, -0.1]),
+                ..raw("rooms")
+            },
+            "lambdas: -0.1",
+        );
+        check(
+            RawConfig {
+                folds: Some(2),
+                ..raw("rooms")
+            },
+            "folds",
+        );
+        check(
+            RawConfig {
+                reservoirs: Some(0),
+                ..raw("rooms")
+            },
+            "reservoirs",
+        );
+        check(
+            RawConfig {
+                connectivity: Some(1.5),
+                ..raw("rooms")
+            },
+            "connectivity",
+        );
+    }
+
+    #[test]
+    fn a_config_file_with_unknown_keys_is_refused() {
+        let dir = tempfile::tempdir().unwrap();
+        let p = dir.path().join("t.toml");
+        std::fs::write(&p, "task = \"rooms\"\nleak = 0.3\n").unwrap();
+        let e = RawConfig::load(&p).unwrap_err().to_string();
+        assert!(
+            e.contains("t.toml") && e.contains("unknown field `leak`"),
+            "{e}"
+        );
+        std::fs::write(&p, "task = \"rooms\"\nd-t = 12\nleak-rates = [0.3]\n").unwrap();
+        let s = Settings::from_raw(RawConfig::load(&p).unwrap()).unwrap();
+        assert_eq!((s.d_t, s.reservoir.leak_rates.clone()), (12, vec![0.3]));
+    }
+}

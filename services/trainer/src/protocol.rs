@@ -1,0 +1,492 @@
+//! The paper's evaluation protocol.
+//!
+//! Per random reservoir: the inputs are downsampled by d_t (the downsampler's own code) and
+//! normalised, the reservoir runs once over each recording from x = 0, the states are split
+//! into k contiguous folds; for each test fold, λ is chosen on a validation fold (the next one)
+//! by training on the remaining k − 2, the readout is refitted on all k − 1 training folds, and
+//! its winner-take-all predictions, upsampled to raw frames, are scored against every raw
+//! frame's label. Repeated over N reservoirs; mean and std of train and test performance.
+
+use crate::data::Segment;
+use crate::{ReadoutKind, Settings, TrainError};
+use echoloc_downsampler::{block_labels, downsample};
+use echoloc_reservoir::esn::{Reservoir, ReservoirConfig};
+use echoloc_reservoir::model::{Model, Normalizer};
+use echoloc_reservoir::readout::{design, fisher, targets, winner, Gram, Readout};
+use faer::Par;
+use rayon::prelude::*;
+use std::collections::HashMap;
+
+/// The downsampled, normalised inputs and the labels of the data, ready for any reservoir.
+#[derive(Debug, Clone)]
+pub struct Prepared {
+    /// Per recording: the normalised block-mean inputs.
+    pub inputs: Vec<Vec<Vec<f32>>>,
+    /// Block labels (majority of each block), all recordings concatenated.
+    pub block_labels: Vec<i32>,
+    /// Raw labels, d_t per block, in block order (what predictions are scored against).
+    pub raw_labels: Vec<i32>,
+    /// Raw frames after the last complete block of each recording (not scored).
+    pub dropped_frames: usize,
+    /// The normalisation fitted on all inputs.
+    pub normalizer: Normalizer,
+    /// Raw frames per block.
+    pub d_t: u32,
+    /// Number of classes.
+    pub classes: usize,
+}
+
+/// Prepares segments for `settings` (downsampling, normalisation, labels).
+pub fn prepare(
+    segments: &[Segment],
+    settings: &Settings,
+    classes: usize,
+) -> Result<Prepared, TrainError> {
+    let d_t = settings.d_t;
+    let mut raw_inputs = Vec::new();
+    let (mut all_blocks, mut raw_labels, mut dropped) = (Vec::new(), Vec::new(), 0);
+    for s in segments {
+        let blocks = downsample(&s.frames, d_t).map_err(|e| TrainError::Config {
+            field: "d-t".into(),
+            message: e.to_string(),
+        })?;
+        let labels = s.labels(settings.task);
+        if let Some(bad) = labels.iter().find(|l| **l >= classes as i32 || **l < -1) {
+            return Err(TrainError::Data {
+                path: s.path.clone(),
+                message: format!(
+                    "{} label {bad} is outside the world's {classes} classes",
+                    settings.task
+                ),
+            });
+        }
+        let covered = blocks.len() * d_t as usize;
+        dropped += labels.len() - covered;
+        raw_labels.extend_from_slice(&labels[..covered]);
+        all_blocks.extend(block_labels(&labels[..covered], d_t).expect("d_t checked"));
+        raw_inputs.push(
+            blocks
+                .iter()
+                .map(|b| b.frame.inputs().to_vec())
+                .collect::<Vec<_>>(),
+        );
+    }
+    let min_blocks = 2 * settings.folds;
+    if all_blocks.len() < min_blocks {
+        return Err(TrainError::TooShort {
+            blocks: all_blocks.len(),
+            d_t,
+            needed: min_blocks,
+            folds: settings.folds,
+        });
+    }
+    let everything: Vec<Vec<f32>> = raw_inputs.iter().flatten().cloned().collect();
+    let normalizer = Normalizer::fit(&everything);
+    let inputs = raw_inputs
+        .into_iter()
+        .map(|seg| {
+            seg.into_iter()
+                .map(|u| {
+                    let mut out = vec![0.0; u.len()];
+                    normalizer.apply(&u, &mut out);
+                    out
+                })
+                .collect()
+        })
+        .collect();
+    Ok(Prepared {
+        inputs,
+        block_labels: all_blocks,
+        raw_labels,
+        dropped_frames: dropped,
+        normalizer,
+        d_t,
+        classes,
+    })
+}
+
+/// The contiguous folds of `n` blocks: fold f is `bounds[f]..bounds[f + 1]`.
+pub fn fold_bounds(n: usize, k: usize) -> Vec<usize> {
+    (0..=k).map(|f| f * n / k).collect()
+}
+
+/// Counts of raw-frame outcomes: a confusion matrix with "none" as the last row/column.
+#[derive(Debug, Clone, PartialEq, serde::Serialize)]
+pub struct Confusion {
+    /// counts[true][predicted], classes + 1 (none) square.
+    pub counts: Vec<Vec<u64>>,
+}
+
+impl Confusion {
+    /// All zero, for `classes` classes and "none".
+    pub fn empty(classes: usize) -> Confusion {
+        Confusion::new(classes)
+    }
+
+    fn new(classes: usize) -> Confusion {
+        Confusion {
+            counts: vec![vec![0; classes + 1]; classes + 1],
+        }
+    }
+
+    fn index(&self, label: i32) -> usize {
+        if label < 0 {
+            self.counts.len() - 1
+        } else {
+            label as usize
+        }
+    }
+
+    /// Counts `n` frames of class `truth` predicted as `predicted` (−1: none).
+    pub fn add(&mut self, truth: i32, predicted: i32, n: u64) {
+        let (t, p) = (self.index(truth), self.index(predicted));
+        self.counts[t][p] += n;
+    }
+
+    fn merge(&mut self, other: &Confusion) {
+        for (a, b) in self.counts.iter_mut().zip(&other.counts) {
+            for (x, y) in a.iter_mut().zip(b) {
+                *x += y;
+            }
+        }
+    }
+
+    /// Fraction of frames on the diagonal.
+    pub fn accuracy(&self) -> f64 {
+        let total: u64 = self.counts.iter().flatten().sum();
+        let right: u64 = (0..self.counts.len()).map(|i| self.counts[i][i]).sum();
+        right as f64 / total.max(1) as f64
+    }
+
+    /// Per true class (none last): fraction of its frames predicted right, or None if absent.
+    pub fn per_class(&self) -> Vec<Option<f64>> {
+        self.counts
+            .iter()
+            .enumerate()
+            .map(|(i, row)| {
+                let total: u64 = row.iter().sum();
+                (total > 0).then(|| row[i] as f64 / total as f64)
+            })
+            .collect()
+    }
+}
+
+/// The outcome of one test fold.
+#[derive(Debug, Clone, serde::Serialize)]
+pub struct FoldResult {
+    /// λ chosen on the validation fold (None for least squares).
+    pub lambda: Option<f64>,
+    /// Validation performance of that λ.
+    pub validation: Option<f64>,
+    /// Performance on the training folds.
+    pub train: f64,
+    /// Performance on the test fold.
+    pub test: f64,
+}
+
+/// The outcome of one random reservoir.
+#[derive(Debug, Clone, serde::Serialize)]
+pub struct ReservoirResult {
+    /// Its seed.
+    pub seed: u64,
+    /// Per fold.
+    pub folds: Vec<FoldResult>,
+    /// Raw-frame performance on the training folds, pooled over folds.
+    pub train: f64,
+    /// Raw-frame performance on the test folds (every frame tested once).
+    pub test: f64,
+    /// Test-fold confusion.
+    pub confusion: Confusion,
+}
+
+/// What one reservoir's states are.
+struct Run {
+    states: Vec<f32>,
+    n: usize,
+}
+
+fn run_reservoir(reservoir: &Reservoir, prepared: &Prepared) -> Run {
+    let n = reservoir.neurons();
+    let mut states = Vec::with_capacity(prepared.block_labels.len() * n);
+    for seg in &prepared.inputs {
+        states.extend(reservoir.run(seg)); // each recording starts from x = 0
+    }
+    Run { states, n }
+}
+
+/// Scores a readout on blocks `range` at raw-frame level into `confusion`; returns the accuracy.
+fn score(
+    readout: &Readout,
+    run: &Run,
+    prepared: &Prepared,
+    blocks: impl Iterator<Item = usize>,
+    allow_none: bool,
+    confusion: &mut Confusion,
+) {
+    let d = prepared.d_t as usize;
+    let mut scores = vec![0.0f32; readout.classes()];
+    for b in blocks {
+        readout.apply(&run.states[b * run.n..(b + 1) * run.n], &mut scores);
+        let p = winner(&scores, allow_none).map_or(-1, |c| c as i32);
+        for &t in &prepared.raw_labels[b * d..(b + 1) * d] {
+            confusion.add(t, p, 1);
+        }
+    }
+}
+
+/// Fits the readout of `settings` on `rows` (whose statistics `gram` holds).
+fn fit(
+    settings: &Settings,
+    gram: &Gram,
+    lambda: f64,
+    rows: &[usize],
+    x: &faer::Mat<f64>,
+    labels: &[i32],
+    classes: usize,
+) -> Result<Readout, TrainError> {
+    let fisher_on = settings.fisher;
+    Ok(match settings.readout {
+        ReadoutKind::Ridge => Readout::ridge(gram, lambda, fisher_on)?,
+        ReadoutKind::LeastSquares => {
+            let sub = faer::Mat::from_fn(rows.len(), x.ncols(), |i, j| x[(rows[i], j)]);
+            let l: Vec<i32> = rows.iter().map(|r| labels[*r]).collect();
+            let mut y = targets(&l, classes);
+            if fisher_on {
+                fisher(&mut y);
+            }
+            Readout::least_squares(sub.as_ref(), y.as_ref())?
+        }
+    })
+}
+
+/// Cross-validates one reservoir (seed `seed`).
+pub fn evaluate_reservoir(
+    settings: &Settings,
+    prepared: &Prepared,
+    seed: u64,
+) -> Result<ReservoirResult, TrainError> {
+    let reservoir = Reservoir::build(&reservoir_config(settings, seed))?;
+    let run = run_reservoir(&reservoir, prepared);
+    let x = design(&run.states, run.n);
+    let labels = &prepared.block_labels;
+    let classes = prepared.classes;
+    let k = settings.folds;
+    let bounds = fold_bounds(labels.len(), k);
+    let grams: Vec<Gram> = (0..k)
+        .map(|f| {
+            let (a, b) = (bounds[f], bounds[f + 1]);
+            Gram::of(x.subrows(a, b - a), &labels[a..b], classes, Par::Seq)
+        })
+        .collect();
+    let mut total = grams[0].clone();
+    for g in &grams[1..] {
+        total = total.combine(g, 1.0);
+    }
+    let allow_none = settings.task == echoloc_schemas::Task::Events;
+    let range = |f: usize| bounds[f]..bounds[f + 1];
+    let outside = |skip: &[usize]| -> Vec<usize> {
+        (0..labels.len())
+            .filter(|b| !skip.iter().any(|f| range(*f).contains(b)))
+            .collect()
+    };
+
+    let mut folds = Vec::with_capacity(k);
+    let mut test_confusion = Confusion::new(classes);
+    let mut train_confusion = Confusion::new(classes);
+    for f in 0..k {
+        let train_gram = total.combine(&grams[f], -1.0);
+        let (lambda, validation) = match settings.readout {
+            ReadoutKind::LeastSquares => (None, None),
+            ReadoutKind::Ridge => {
+                let v = (f + 1) % k;
+                let inner = train_gram.combine(&grams[v], -1.0);
+                let mut best: Option<(f64, f64)> = None;
+                for &lambda in &settings.lambdas {
+                    let r = match Readout::ridge(&inner, lambda, settings.fisher) {
+                        Ok(r) => r,
+                        Err(_) => continue, // not positive definite at this λ: skip it
+                    };
+                    let mut c = Confusion::new(classes);
+                    score(&r, &run, prepared, range(v), allow_none, &mut c);
+                    let acc = c.accuracy();
+                    // ties go to the larger λ (the grid ascends)
+                    if best.is_none_or(|(_, b)| acc >= b) {
+                        best = Some((lambda, acc));
+                    }
+                }
+                let (l, a) = best.ok_or_else(|| {
+                    TrainError::Numerics(format!(
+                        "fold {f}: no λ of {:?} gave a solvable ridge system",
+                        settings.lambdas
+                    ))
+                })?;
+                (Some(l), Some(a))
+            }
+        };
+        let rows = outside(&[f]);
+        let readout = fit(
+            settings,
+            &train_gram,
+            lambda.unwrap_or(0.0),
+            &rows,
+            &x,
+            labels,
+            classes,
+        )?;
+        let mut test = Confusion::new(classes);
+        score(&readout, &run, prepared, range(f), allow_none, &mut test);
+        let mut train = Confusion::new(classes);
+        score(
+            &readout,
+            &run,
+            prepared,
+            rows.iter().copied(),
+            allow_none,
+            &mut train,
+        );
+        folds.push(FoldResult {
+            lambda,
+            validation,
+            train: train.accuracy(),
+            test: test.accuracy(),
+        });
+        test_confusion.merge(&test);
+        train_confusion.merge(&train);
+    }
+    Ok(ReservoirResult {
+        seed,
+        folds,
+        train: train_confusion.accuracy(),
+        test: test_confusion.accuracy(),
+        confusion: test_confusion,
+    })
+}
+
+/// The reservoir configuration of reservoir `seed` under `settings`.
+pub fn reservoir_config(settings: &Settings, seed: u64) -> ReservoirConfig {
+    ReservoirConfig {
+        seed,
+        ..settings.reservoir.clone()
+    }
+}
+
+/// Cross-validates `settings.reservoirs` reservoirs (seeds `seed`, `seed + 1`, …) on both cores.
+pub fn evaluate(
+    settings: &Settings,
+    prepared: &Prepared,
+    on_done: &(dyn Fn() + Sync),
+) -> Result<Vec<ReservoirResult>, TrainError> {
+    let seeds: Vec<u64> = (0..settings.reservoirs as u64)
+        .map(|r| settings.seed + r)
+        .collect();
+    seeds
+        .par_iter()
+        .map(|seed| {
+            let r = evaluate_reservoir(settings, prepared, *seed);
+            on_done();
+            r
+        })
+        .collect()
+}
+
+/// The λ chosen most often over `result`'s folds (ties: the larger).
+pub fn consensus_lambda(result: &ReservoirResult) -> Option<f64> {
+    let mut votes: HashMap<u64, usize> = HashMap::new();
+    for f in &result.folds {
+        if let Some(l) = f.lambda {
+            *votes.entry(l.to_bits()).or_default() += 1;
+        }
+    }
+    votes
+        .into_iter()
+        .max_by(|a, b| {
+            a.1.cmp(&b.1)
+                .then(f64::from_bits(a.0).total_cmp(&f64::from_bits(b.0)))
+        })
+        .map(|(bits, _)| f64::from_bits(bits))
+}
+
+/// Trains the final model: reservoir `seed` on all data with `lambda`.
+pub fn final_model(
+    settings: &Settings,
+    prepared: &Prepared,
+    seed: u64,
+    lambda: Option<f64>,
+    class_names: Vec<String>,
+    provenance: HashMap<String, String>,
+) -> Result<Model, TrainError> {
+    let reservoir = Reservoir::build(&reservoir_config(settings, seed))?;
+    let run = run_reservoir(&reservoir, prepared);
+    let x = design(&run.states, run.n);
+    let labels = &prepared.block_labels;
+    let gram = Gram::of(x.as_ref(), labels, prepared.classes, Par::Seq);
+    let rows: Vec<usize> = (0..labels.len()).collect();
+    let readout = fit(
+        settings,
+        &gram,
+        lambda.unwrap_or(0.0),
+        &rows,
+        &x,
+        labels,
+        prepared.classes,
+    )?;
+    let model = Model {
+        task: settings.task,
+        d_t: settings.d_t,
+        class_names,
+        allow_none: settings.task == echoloc_schemas::Task::Events,
+        reservoir,
+        readout,
+        normalizer: prepared.normalizer.clone(),
+        provenance,
+    };
+    model.validate()?;
+    Ok(model)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn folds_are_contiguous_disjoint_and_cover_everything() {
+        for (n, k) in [(100, 8), (7, 7), (1001, 5), (40, 3)] {
+            let b = fold_bounds(n, k);
+            assert_eq!((b[0], b[k]), (0, n));
+            for f in 0..k {
+                assert!(b[f] < b[f + 1], "fold {f} of {n}/{k} is empty");
+                let size = b[f + 1] - b[f];
+                assert!(size == n / k || size == n / k + 1);
+            }
+        }
+    }
+
+    #[test]
+    fn confusion_counts_accuracy_and_per_class() {
+        let mut c = Confusion::new(2);
+        c.add(0, 0, 3);
+        c.add(0, 1, 1);
+        c.add(-1, -1, 4);
+        c.add(1, -1, 2);
+        assert_eq!(c.accuracy(), 7.0 / 10.0);
+        assert_eq!(c.per_class(), vec![Some(0.75), Some(0.0), Some(1.0)]);
+    }
+
+    #[test]
+    fn consensus_takes_the_most_chosen_lambda() {
+        let fold = |l| FoldResult {
+            lambda: Some(l),
+            validation: None,
+            train: 0.0,
+            test: 0.0,
+        };
+        let r = ReservoirResult {
+            seed: 0,
+            folds: vec![fold(1.0), fold(10.0), fold(1.0), fold(10.0), fold(0.1)],
+            train: 0.0,
+            test: 0.0,
+            confusion: Confusion::new(1),
+        };
+        assert_eq!(consensus_lambda(&r), Some(10.0));
+    }
+}
