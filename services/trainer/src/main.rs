@@ -19,7 +19,7 @@ struct Args {
 #[derive(Subcommand, Debug)]
 enum Command {
     /// Cross-validate on recordings, then write the model and the report.
-    Train(TrainArgs),
+    Train(Box<TrainArgs>),
     /// Score a saved model on a recording (through the streaming predictor).
     Eval {
         /// The model file (.safetensors).
@@ -100,7 +100,7 @@ fn main() -> ExitCode {
 
 fn run() -> anyhow::Result<()> {
     match Args::parse().command {
-        Command::Train(a) => train(a),
+        Command::Train(a) => train(*a),
         Command::Eval {
             model,
             recording,
