@@ -606,3 +606,151 @@ mod tests {
         assert_eq!((s.d_t, s.reservoir.leak_rates.clone()), (12, vec![0.3]));
     }
 }
+
+#[cfg(test)]
+mod data_tests {
+    //! Bad recordings: each is a clear error naming the file, and no model is written.
+    use super::*;
+    use echoloc_schemas::recording::RecordingOptions;
+    use echoloc_schemas::{topic, SensorFrame, Truth};
+    use std::collections::BTreeMap;
+
+    fn frame(seq: u64) -> (SensorFrame, Truth) {
+        let stamp_ns = (seq + 1) * 32_000_000;
+        let s = SensorFrame {
+            seq,
+            stamp_ns,
+            proximity: [((seq % 17) as f32) / 40.0; 8],
+            wheel_speed: [1.0, 1.0 + (seq % 5) as f32 * 0.1],
+        };
+        let t = Truth {
+            seq,
+            stamp_ns,
+            room: ((seq / 100) % 4) as i32,
+            location: ((seq / 30) % 30) as i32,
+            event: -1,
+            ..Default::default()
+        };
+        (s, t)
+    }
+
+    /// Writes a recording of `n` frames, letting `edit` change each (sensors, truth) pair or
+    /// drop it (None).
+    fn record(
+        path: &Path,
+        n: u64,
+        truth_topic: bool,
+        edit: impl Fn(u64, SensorFrame, Truth) -> (Option<SensorFrame>, Option<Truth>),
+    ) {
+        let mut w = RecordingOptions::new().create(path).unwrap();
+        let sc = w.channel(&topic::sensors()).unwrap();
+        let tc = w.channel(&topic::truth()).unwrap();
+        for i in 0..n {
+            let (s, t) = frame(i);
+            let (s, t) = edit(i, s, t);
+            if let Some(s) = s {
+                w.write(sc, &s).unwrap();
+            }
+            if let (Some(t), true) = (t, truth_topic) {
+                w.write(tc, &t).unwrap();
+            }
+        }
+        w.write_metadata(
+            "run",
+            BTreeMap::from([("world".to_string(), "p2".to_string())]),
+        )
+        .unwrap();
+        w.finish().unwrap();
+    }
+
+    fn settings() -> Settings {
+        Settings::from_raw(RawConfig {
+            task: Some("rooms".into()),
+            neurons: Some(50),
+            reservoirs: Some(2),
+            ..Default::default()
+        })
+        .unwrap()
+    }
+
+    fn fails(path: &Path, needles: &[&str]) {
+        let out = path.parent().unwrap().join("out");
+        let e = train(&settings(), &[path.to_path_buf()], &out, &|| {})
+            .unwrap_err()
+            .to_string();
+        for n in needles {
+            assert!(e.contains(n), "expected {n:?} in: {e}");
+        }
+        assert!(
+            !out.join("rooms.safetensors").exists(),
+            "a model was written"
+        );
+    }
+
+    #[test]
+    fn a_good_synthetic_recording_trains_and_writes_everything() {
+        let dir = tempfile::tempdir().unwrap();
+        let p = dir.path().join("good.mcap");
+        record(&p, 4000, true, |_, s, t| (Some(s), Some(t)));
+        let out = train(&settings(), &[p.clone()], &dir.path().join("out"), &|| {}).unwrap();
+        assert!(out.model.is_file() && out.report_md.is_file() && out.report_json.is_file());
+        assert_eq!(out.report.raw_frames, 4000);
+        assert_eq!(out.report.blocks, 200);
+        let e = eval(&out.model, &p).unwrap();
+        assert_eq!(e.frames, 4000);
+        assert_eq!(e.predictions.len(), 200);
+    }
+
+    #[test]
+    fn a_recording_without_truth_is_refused() {
+        let dir = tempfile::tempdir().unwrap();
+        let p = dir.path().join("notruth.mcap");
+        record(&p, 500, false, |_, s, t| (Some(s), Some(t)));
+        fails(&p, &["notruth.mcap", "/epuck/truth"]);
+    }
+
+    #[test]
+    fn a_frame_whose_seq_has_no_truth_is_refused() {
+        let dir = tempfile::tempdir().unwrap();
+        let p = dir.path().join("unmatched.mcap");
+        record(&p, 500, true, |i, s, t| (Some(s), (i != 321).then_some(t)));
+        fails(&p, &["unmatched.mcap", "seq 321", "no truth"]);
+    }
+
+    #[test]
+    fn nan_and_infinite_values_are_refused() {
+        let dir = tempfile::tempdir().unwrap();
+        let p = dir.path().join("nan.mcap");
+        record(&p, 500, true, |i, mut s, t| {
+            if i == 77 {
+                s.proximity[3] = f32::NAN;
+            }
+            (Some(s), Some(t))
+        });
+        fails(&p, &["nan.mcap", "seq 77", "proximity[3]", "NaN"]);
+        let p = dir.path().join("inf.mcap");
+        record(&p, 500, true, |i, mut s, t| {
+            if i == 78 {
+                s.wheel_speed[1] = f32::INFINITY;
+            }
+            (Some(s), Some(t))
+        });
+        fails(&p, &["inf.mcap", "seq 78", "wheel_speed[1]", "inf"]);
+    }
+
+    #[test]
+    fn too_few_frames_for_the_folds_is_refused() {
+        let dir = tempfile::tempdir().unwrap();
+        let p = dir.path().join("short.mcap");
+        record(&p, 150, true, |_, s, t| (Some(s), Some(t))); // 7 blocks of 20 for 5 folds
+        fails(&p, &["7 blocks", "5 folds", "at least 10"]);
+    }
+
+    #[test]
+    fn not_an_mcap_file_is_refused() {
+        let dir = tempfile::tempdir().unwrap();
+        let p = dir.path().join("junk.mcap");
+        std::fs::write(&p, b"hello").unwrap();
+        fails(&p, &["junk.mcap"]);
+    }
+}

@@ -1,0 +1,96 @@
+//! The trainer on a real simulated recording: `deploy/record` then `trainer` as processes.
+
+mod util;
+
+use std::process::Command;
+use std::time::Duration;
+use util::*;
+
+const MINUTES: Duration = Duration::from_secs(300);
+
+#[test]
+fn a_rooms_model_trained_on_a_short_p2_recording_is_well_above_chance() {
+    let dir = tempfile::tempdir().unwrap();
+    let rec = dir.path().join("p2.mcap");
+    let mut cmd = Command::new(root().join("deploy/record"));
+    cmd.args(["--world", "p2", "--frames", "20000", "--seed", "5", "--out"])
+        .arg(&rec);
+    let (status, _, stderr) = run(cmd, MINUTES);
+    assert!(status.success(), "{stderr}");
+
+    let out = dir.path().join("models");
+    let mut cmd = Command::new(bin("trainer"));
+    cmd.args([
+        "train",
+        "--task",
+        "rooms",
+        "--reservoirs",
+        "3",
+        "--neurons",
+        "400",
+        "--out-dir",
+    ])
+    .arg(&out)
+    .arg(&rec);
+    let (status, stdout, stderr) = run(cmd, MINUTES);
+    assert!(status.success(), "{stderr}");
+    assert!(stdout.contains("rooms: train"), "{stdout}");
+
+    let report: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(out.join("rooms-report.json")).unwrap())
+            .unwrap();
+    let test = report["test"]["mean"].as_f64().unwrap();
+    let chance = report["majority_baseline"].as_f64().unwrap();
+    assert_eq!(report["raw_frames"], 20000);
+    assert_eq!(report["reservoirs"].as_array().unwrap().len(), 3);
+    // Held-out folds: far above always answering the most frequent room.
+    assert!(test > chance + 0.15, "test {test} vs chance {chance}");
+    assert!(std::fs::read_to_string(out.join("rooms-report.md"))
+        .unwrap()
+        .contains("## Per class"));
+
+    // The saved model scores a recording through the streaming predictor.
+    let mut cmd = Command::new(bin("trainer"));
+    cmd.arg("eval").arg(out.join("rooms.safetensors")).arg(&rec);
+    let (status, stdout, stderr) = run(cmd, MINUTES);
+    assert!(status.success(), "{stderr}");
+    assert!(stdout.contains("of 20000 raw frames right"), "{stdout}");
+}
+
+#[test]
+fn impossible_settings_are_refused_before_anything_is_written() {
+    let dir = tempfile::tempdir().unwrap();
+    let out = dir.path().join("models");
+    for (args, needle) in [
+        (vec!["--task", "rooms", "--d-t", "0"], "d-t"),
+        (
+            vec!["--task", "rooms", "--leak-rates", "0.5,1.5"],
+            "leak-rates: 1.5",
+        ),
+        (vec!["--task", "rooms", "--lambdas=-1"], "lambdas: -1"),
+        (vec!["--task", "walls"], "unknown task 'walls'"),
+    ] {
+        let mut cmd = Command::new(bin("trainer"));
+        cmd.arg("train")
+            .args(&args)
+            .arg("--out-dir")
+            .arg(&out)
+            .arg("/nonexistent.mcap");
+        let (status, _, stderr) = run(cmd, MINUTES);
+        assert_eq!(status.code(), Some(1), "{stderr}");
+        assert!(stderr.contains(needle), "expected {needle:?} in {stderr}");
+        assert!(!out.exists());
+    }
+    let mut cmd = Command::new(bin("trainer"));
+    cmd.args([
+        "eval",
+        "/nonexistent/model.safetensors",
+        "/nonexistent.mcap",
+    ]);
+    let (status, _, stderr) = run(cmd, MINUTES);
+    assert_eq!(status.code(), Some(1));
+    assert!(
+        stderr.contains("/nonexistent/model.safetensors"),
+        "{stderr}"
+    );
+}
