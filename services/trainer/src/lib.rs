@@ -692,7 +692,13 @@ mod data_tests {
         let dir = tempfile::tempdir().unwrap();
         let p = dir.path().join("good.mcap");
         record(&p, 4000, true, |_, s, t| (Some(s), Some(t)));
-        let out = train(&settings(), &[p.clone()], &dir.path().join("out"), &|| {}).unwrap();
+        let out = train(
+            &settings(),
+            std::slice::from_ref(&p),
+            &dir.path().join("out"),
+            &|| {},
+        )
+        .unwrap();
         assert!(out.model.is_file() && out.report_md.is_file() && out.report_json.is_file());
         assert_eq!(out.report.raw_frames, 4000);
         assert_eq!(out.report.blocks, 200);
