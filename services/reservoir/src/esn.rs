@@ -1,7 +1,6 @@
 //! The reservoir (paper eq. 3): x(t+1) = tanh((1−α)x(t) + α(W_res x(t) + W_in u(t) + W_bias)),
 //! x(0) = 0, with α per neuron (pools of leak rates).
 
-use crate::kernel::dot;
 use crate::ReservoirError;
 use faer::Mat;
 use rand::{Rng, SeedableRng};
@@ -317,14 +316,43 @@ impl Reservoir {
         State {
             x: vec![0.0; self.n],
             next: vec![0.0; self.n],
+            forward: false,
         }
     }
 
     /// One update with input `u` (already normalised). Allocates nothing.
     pub fn step<'s>(&self, state: &'s mut State, u: &[f32]) -> &'s [f32] {
         assert_eq!(u.len(), self.n_in, "input size");
-        let State { x, next } = state;
-        for i in 0..self.n {
+        #[cfg(target_arch = "x86_64")]
+        {
+            if crate::kernel::has_avx2_fma() {
+                // SAFETY: the CPU has AVX2 and FMA.
+                unsafe { self.update_avx2(state, u) };
+                return &state.x;
+            }
+        }
+        self.update(state, u, crate::kernel::dot_portable);
+        &state.x
+    }
+
+    /// The update compiled for AVX2+FMA: `mul_add` becomes one instruction instead of a libm
+    /// call, with the same (exactly rounded) result.
+    #[cfg(target_arch = "x86_64")]
+    #[target_feature(enable = "avx2,fma")]
+    unsafe fn update_avx2(&self, state: &mut State, u: &[f32]) {
+        // SAFETY: this function only runs on CPUs with AVX2 and FMA.
+        self.update(state, u, |a, b| unsafe { crate::kernel::dot_avx2(a, b) })
+    }
+
+    #[inline(always)]
+    fn update(&self, state: &mut State, u: &[f32], dot: impl Fn(&[f32], &[f32]) -> f32) {
+        let State { x, next, forward } = state;
+        // A dense 800-neuron W_res (2.4 MiB) does not fit a 2 MiB L2 cache. Walking the rows
+        // forward and backward on alternate steps starts each step on the rows the previous one
+        // left in cache. Rows are independent, so the order does not change the result.
+        *forward = !*forward;
+        let rows = (0..self.n).map(|k| if *forward { k } else { self.n - 1 - k });
+        for i in rows {
             let recurrent = match &self.w {
                 Weights::Dense(w) => dot(&w[i * self.n..(i + 1) * self.n], x),
                 Weights::Sparse {
@@ -333,22 +361,17 @@ impl Reservoir {
                     values,
                 } => {
                     let (a, b) = (row_ptr[i] as usize, row_ptr[i + 1] as usize);
-                    let mut s = 0.0f32;
-                    for k in a..b {
-                        s = values[k].mul_add(x[cols[k] as usize], s);
-                    }
-                    s
+                    sparse_dot(&values[a..b], &cols[a..b], x)
                 }
             };
             let mut drive = recurrent + self.bias[i];
-            for (wij, uj) in self.w_in[i * self.n_in..(i + 1) * self.n_in].iter().zip(u) {
+            for (wij, uj) in self.w_in[i * self.n_in..(i + 1) * self.n_in].iter().zip(u.iter()) {
                 drive = wij.mul_add(*uj, drive);
             }
             let a = self.leak[i];
             next[i] = ((1.0 - a) * x[i] + a * drive).tanh();
         }
         std::mem::swap(x, next);
-        x
     }
 
     /// Runs the whole sequence from x(0) = 0: row t of the result is the state after input t.
@@ -363,11 +386,31 @@ impl Reservoir {
     }
 }
 
+/// Σ values[k]·x[cols[k]] with 4 interleaved accumulators (to hide the FMA latency), summed in a
+/// fixed order.
+#[inline(always)]
+fn sparse_dot(values: &[f32], cols: &[u32], x: &[f32]) -> f32 {
+    let mut acc = [0.0f32; 4];
+    let chunks = values.len() / 4;
+    for c in 0..chunks {
+        for (l, a) in acc.iter_mut().enumerate() {
+            let k = c * 4 + l;
+            *a = values[k].mul_add(x[cols[k] as usize], *a);
+        }
+    }
+    let mut s = (acc[0] + acc[1]) + (acc[2] + acc[3]);
+    for k in chunks * 4..values.len() {
+        s = values[k].mul_add(x[cols[k] as usize], s);
+    }
+    s
+}
+
 /// A reservoir's state and the scratch space of its next update.
 #[derive(Debug, Clone, PartialEq)]
 pub struct State {
     x: Vec<f32>,
     next: Vec<f32>,
+    forward: bool,
 }
 
 impl State {

@@ -19,8 +19,9 @@ pub fn implementation() -> &'static str {
     "portable (f32::mul_add)"
 }
 
+/// Whether this CPU runs the AVX2+FMA paths.
 #[cfg(target_arch = "x86_64")]
-fn has_avx2_fma() -> bool {
+pub fn has_avx2_fma() -> bool {
     use std::sync::OnceLock;
     static HAS: OnceLock<bool> = OnceLock::new();
     *HAS.get_or_init(|| is_x86_feature_detected!("avx2") && is_x86_feature_detected!("fma"))
@@ -40,6 +41,7 @@ pub fn dot(a: &[f32], b: &[f32]) -> f32 {
     dot_portable(a, b)
 }
 
+#[inline(always)]
 fn reduce(acc: [[f32; LANES]; ACCS], tail: f32) -> f32 {
     let mut lanes = [0.0f32; LANES];
     for (l, lane) in lanes.iter_mut().enumerate() {
@@ -52,6 +54,7 @@ fn reduce(acc: [[f32; LANES]; ACCS], tail: f32) -> f32 {
     s + tail
 }
 
+#[inline(always)]
 fn tail_sum(a: &[f32], b: &[f32]) -> f32 {
     let mut t = 0.0f32;
     for (x, y) in a.iter().zip(b) {
@@ -60,7 +63,9 @@ fn tail_sum(a: &[f32], b: &[f32]) -> f32 {
     t
 }
 
-/// The portable kernel: the same operations as the AVX2 one, lane by lane.
+/// The portable kernel: the same operations as the AVX2 one, lane by lane. Inlined into code
+/// compiled for AVX2+FMA it vectorises to the same instructions.
+#[inline(always)]
 pub fn dot_portable(a: &[f32], b: &[f32]) -> f32 {
     let blocks = a.len() / BLOCK;
     let mut acc = [[0.0f32; LANES]; ACCS];
@@ -77,9 +82,14 @@ pub fn dot_portable(a: &[f32], b: &[f32]) -> f32 {
     reduce(acc, tail_sum(&a[done..], &b[done..]))
 }
 
+/// The AVX2+FMA kernel.
+///
+/// # Safety
+/// The CPU must have AVX2 and FMA ([`has_avx2_fma`]); `a` and `b` must have the same length.
 #[cfg(target_arch = "x86_64")]
 #[target_feature(enable = "avx2,fma")]
-unsafe fn dot_avx2(a: &[f32], b: &[f32]) -> f32 {
+#[inline]
+pub unsafe fn dot_avx2(a: &[f32], b: &[f32]) -> f32 {
     use std::arch::x86_64::*;
     let blocks = a.len() / BLOCK;
     let (pa, pb) = (a.as_ptr(), b.as_ptr());
@@ -88,14 +98,14 @@ unsafe fn dot_avx2(a: &[f32], b: &[f32]) -> f32 {
         let base = blk * BLOCK;
         for (k, acc_k) in acc.iter_mut().enumerate() {
             let j = base + k * LANES;
-            let x = _mm256_loadu_ps(pa.add(j));
-            let y = _mm256_loadu_ps(pb.add(j));
+            let x = unsafe { _mm256_loadu_ps(pa.add(j)) };
+            let y = unsafe { _mm256_loadu_ps(pb.add(j)) };
             *acc_k = _mm256_fmadd_ps(x, y, *acc_k);
         }
     }
     let mut out = [[0.0f32; LANES]; ACCS];
     for k in 0..ACCS {
-        _mm256_storeu_ps(out[k].as_mut_ptr(), acc[k]);
+        unsafe { _mm256_storeu_ps(out[k].as_mut_ptr(), acc[k]) };
     }
     let done = blocks * BLOCK;
     reduce(out, tail_sum(&a[done..], &b[done..]))

@@ -1,0 +1,231 @@
+//! Reservoir and readout figures, beside ReservoirPy measured in the same run (prints, asserts
+//! nothing). Configuration as `../shared/anchors/reservoirpy_bench.py`: 800 neurons, 10 inputs,
+//! 3 leak pools, spectral radius 0.9, W_in ternary, T = 10,000, 30 ridge outputs, a 10-value λ grid.
+//!
+//!     cargo bench -p echoloc-reservoir --bench reservoir            # ours, then ReservoirPy
+//!     ECHOLOC_SKIP_RESERVOIRPY=1 cargo bench -p echoloc-reservoir   # ours only
+
+use echoloc_reservoir::esn::{Reservoir, ReservoirConfig};
+use echoloc_reservoir::kernel;
+use echoloc_reservoir::readout::{design, Gram, Readout};
+use faer::Par;
+use std::hint::black_box;
+use std::time::Instant;
+
+const N: usize = 800;
+const D: usize = 10;
+const T: usize = 10_000;
+const K: usize = 30;
+
+fn inputs() -> Vec<Vec<f32>> {
+    // deterministic pseudo-random inputs in [-1, 1]
+    let mut s = 0x2545_f491_4f6c_dd1du64;
+    (0..T)
+        .map(|_| {
+            (0..D)
+                .map(|_| {
+                    s ^= s << 13;
+                    s ^= s >> 7;
+                    s ^= s << 17;
+                    (s >> 11) as f32 / (1u64 << 53) as f32 * 2.0 - 1.0
+                })
+                .collect()
+        })
+        .collect()
+}
+
+fn percentile(v: &mut [f64], p: f64) -> f64 {
+    v.sort_by(f64::total_cmp);
+    v[((v.len() - 1) as f64 * p).round() as usize]
+}
+
+/// Streamed step latency: median and p99 over 3000 steps after 200 of warm-up, µs.
+fn latency(r: &Reservoir, u: &[Vec<f32>]) -> (f64, f64) {
+    let mut s = r.new_state();
+    for x in &u[..200] {
+        black_box(r.step(&mut s, x));
+    }
+    let mut t: Vec<f64> = u[200..3200]
+        .iter()
+        .map(|x| {
+            let t0 = Instant::now();
+            black_box(r.step(&mut s, x));
+            t0.elapsed().as_secs_f64() * 1e6
+        })
+        .collect();
+    (percentile(&mut t, 0.5), percentile(&mut t, 0.99))
+}
+
+/// Peak FMA rate of one core: independent AVX2 FMA chains in registers (flops/s, 2 per lane).
+#[cfg(target_arch = "x86_64")]
+fn fma_peak() -> Option<f64> {
+    if !(is_x86_feature_detected!("avx2") && is_x86_feature_detected!("fma")) {
+        return None;
+    }
+    #[target_feature(enable = "avx2,fma")]
+    unsafe fn run(iters: u64) -> f32 {
+        use std::arch::x86_64::*;
+        let a = _mm256_set1_ps(0.999_99);
+        let b = _mm256_set1_ps(1e-6);
+        let mut acc = [_mm256_set1_ps(1.0); 10];
+        for _ in 0..iters {
+            for x in acc.iter_mut() {
+                *x = _mm256_fmadd_ps(*x, a, b);
+            }
+        }
+        let mut out = [0.0f32; 8];
+        let mut s = _mm256_setzero_ps();
+        for x in acc {
+            s = _mm256_add_ps(s, x);
+        }
+        _mm256_storeu_ps(out.as_mut_ptr(), s);
+        out.iter().sum()
+    }
+    let iters = 50_000_000u64;
+    unsafe { black_box(run(1_000_000)) };
+    let t0 = Instant::now();
+    black_box(unsafe { run(iters) });
+    let dt = t0.elapsed().as_secs_f64();
+    Some(iters as f64 * 10.0 * 8.0 * 2.0 / dt)
+}
+#[cfg(not(target_arch = "x86_64"))]
+fn fma_peak() -> Option<f64> {
+    None
+}
+
+fn main() {
+    faer::set_global_parallelism(Par::Seq);
+    let u = inputs();
+    let cfg = ReservoirConfig {
+        neurons: N,
+        inputs: D,
+        leak_rates: vec![1.0, 0.1, 0.01],
+        input_scaling: 0.5,
+        bias_scaling: 0.0,
+        ..Default::default()
+    };
+    println!("echoloc reservoir: {N} neurons, {D} inputs, kernel {}", kernel::implementation());
+    let t0 = Instant::now();
+    let dense = Reservoir::build(&cfg).unwrap();
+    println!("build (dense, exact spectral radius by full eigendecomposition): {:.0} ms", t0.elapsed().as_secs_f64() * 1e3);
+    let sparse = Reservoir::build(&ReservoirConfig { connectivity: 0.1, ..cfg.clone() }).unwrap();
+
+    let mut ours = std::collections::BTreeMap::new();
+    for (name, r) in [("dense", &dense), ("sparse 10 %", &sparse)] {
+        let (med, p99) = latency(r, &u);
+        let t0 = Instant::now();
+        black_box(r.run(&u));
+        let per = t0.elapsed().as_secs_f64() / T as f64 * 1e6;
+        println!("{name:>12}: streamed step median {med:.2} us, p99 {p99:.2} us; batch run {T} steps {:.1} ms ({per:.2} us/step)", per * T as f64 / 1e3);
+        ours.insert(name, (med, per));
+    }
+    // Where the dense step's time goes: the 800 dot products alone, W_res at two sizes.
+    for rows in [N, N / 4] {
+        let w: Vec<f32> = (0..rows * N).map(|i| (i % 97) as f32 * 1e-3).collect();
+        let x: Vec<f32> = (0..N).map(|i| (i % 13) as f32 * 1e-2).collect();
+        let mut t: Vec<f64> = (0..2000)
+            .map(|_| {
+                let t0 = Instant::now();
+                for r in 0..rows {
+                    black_box(kernel::dot(&w[r * N..(r + 1) * N], &x));
+                }
+                t0.elapsed().as_secs_f64() * 1e6
+            })
+            .collect();
+        println!(
+            "matvec alone, {rows} x {N} f32 ({:.2} MiB): median {:.2} us",
+            (rows * N * 4) as f64 / (1 << 20) as f64,
+            percentile(&mut t, 0.5)
+        );
+    }
+    let xs: Vec<f32> = (0..N).map(|i| i as f32 / N as f32 - 0.5).collect();
+    let t0 = Instant::now();
+    for _ in 0..1000 {
+        for v in &xs {
+            black_box(black_box(*v).tanh());
+        }
+    }
+    println!("{N} tanh (libm): {:.2} us", t0.elapsed().as_secs_f64() * 1e3);
+    let peak = fma_peak();
+    if let Some(p) = peak {
+        let macs = (N * N + N * D) as f64;
+        let limit_us = macs * 2.0 / p * 1e6;
+        println!(
+            "machine limit: one core's AVX2 FMA peak {:.1} GFLOP/s -> {:.0} k multiply-adds per dense step take >= {limit_us:.2} us; dense step is {:.2}x that",
+            p / 1e9,
+            macs / 1e3,
+            ours["dense"].0 / limit_us
+        );
+    }
+
+    // Ridge over a 10-value λ grid sharing one Gram matrix: 10,000 × 800 states, 30 outputs.
+    let states = dense.run(&u);
+    let labels: Vec<i32> = (0..T).map(|t| ((t * 7919) % (K * 3)) as i32).map(|l| if l < K as i32 { l } else { -1 }).collect();
+    let t0 = Instant::now();
+    let x = design(&states, N);
+    let gram = Gram::of(x.as_ref(), &labels, K, Par::Seq);
+    let t_gram = t0.elapsed().as_secs_f64();
+    let t1 = Instant::now();
+    for i in 0..10 {
+        black_box(Readout::ridge(&gram, 10f64.powi(i - 8), true).unwrap());
+    }
+    let t_solve = t1.elapsed().as_secs_f64();
+    println!(
+        "ridge, 10-value λ grid on {T} x {N} states, {K} outputs: {:.0} ms (Gram X'X {:.0} ms once, 10 Cholesky solves {:.0} ms), one core",
+        (t_gram + t_solve) * 1e3,
+        t_gram * 1e3,
+        t_solve * 1e3
+    );
+    faer::set_global_parallelism(Par::rayon(0));
+    let t0 = Instant::now();
+    let gram = Gram::of(x.as_ref(), &labels, K, Par::rayon(0));
+    for i in 0..10 {
+        black_box(Readout::ridge(&gram, 10f64.powi(i - 8), true).unwrap());
+    }
+    let t_grid_par = t0.elapsed().as_secs_f64();
+    println!("ridge grid on all cores: {:.0} ms", t_grid_par * 1e3);
+    let ours_grid = (t_gram + t_solve).min(t_grid_par);
+
+    if std::env::var_os("ECHOLOC_SKIP_RESERVOIRPY").is_some() {
+        return;
+    }
+    let root = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("../..");
+    let script = root.join("../shared/anchors/reservoirpy_bench.py");
+    let python = std::env::var("ECHOLOC_PYTHON").unwrap_or_else(|_| "python3".into());
+    println!("\n== ReservoirPy, same machine, same run: {python} {}", script.display());
+    let out = std::process::Command::new(&python).arg(&script).output();
+    let text = match out {
+        Ok(o) if o.status.success() => String::from_utf8_lossy(&o.stdout).into_owned(),
+        Ok(o) => {
+            println!("ReservoirPy run failed: {}", String::from_utf8_lossy(&o.stderr));
+            return;
+        }
+        Err(e) => {
+            println!("cannot run {python}: {e} (pip install reservoirpy)");
+            return;
+        }
+    };
+    print!("{text}");
+    let find = |prefix: &str, after: &str| -> Option<f64> {
+        let line = text.lines().find(|l| l.starts_with(prefix))?;
+        let rest = &line[line.find(after)? + after.len()..];
+        rest.trim_start().split(|c: char| !(c.is_ascii_digit() || c == '.')).next()?.parse().ok()
+    };
+    println!("\n== ratios (ReservoirPy time / echoloc time)");
+    if let Some(v) = find("(c1)", "median") {
+        println!("streamed step, ReservoirPy reservoir.step + readout.step (sparse W) {v:.1} us vs echoloc sparse {:.2} us: {:.1}x; vs echoloc dense {:.2} us: {:.1}x",
+            ours["sparse 10 %"].0, v / ours["sparse 10 %"].0, ours["dense"].0, v / ours["dense"].0);
+    }
+    if let Some(v) = find("(c3)", "median") {
+        println!("streamed step, plain numpy step with the same W {v:.1} us vs echoloc sparse {:.2} us: {:.1}x", ours["sparse 10 %"].0, v / ours["sparse 10 %"].0);
+    }
+    if let Some(v) = find("(a)", "(") {
+        println!("batch run per step, ReservoirPy {v:.1} us vs echoloc sparse {:.2} us: {:.1}x", ours["sparse 10 %"].1, v / ours["sparse 10 %"].1);
+    }
+    if let Some(v) = find("(b')", "Ridge.fit x10") {
+        println!("10-value λ grid, ReservoirPy Ridge.fit x10 {v:.0} ms vs echoloc {:.0} ms: {:.1}x", ours_grid * 1e3, v / (ours_grid * 1e3));
+    }
+    if let Some(v) = find("(b')", "solves") {
+        println!("10-value λ grid, numpy shared X'X + 10 solves {v:.0} ms vs echoloc {:.0} ms: {:.1}x", ours_grid * 1e3, v / (ours_grid * 1e3));
+    }
+}
