@@ -104,11 +104,21 @@ fn main() {
         bias_scaling: 0.0,
         ..Default::default()
     };
-    println!("echoloc reservoir: {N} neurons, {D} inputs, kernel {}", kernel::implementation());
+    println!(
+        "echoloc reservoir: {N} neurons, {D} inputs, kernel {}",
+        kernel::implementation()
+    );
     let t0 = Instant::now();
     let dense = Reservoir::build(&cfg).unwrap();
-    println!("build (dense, exact spectral radius by full eigendecomposition): {:.0} ms", t0.elapsed().as_secs_f64() * 1e3);
-    let sparse = Reservoir::build(&ReservoirConfig { connectivity: 0.1, ..cfg.clone() }).unwrap();
+    println!(
+        "build (dense, exact spectral radius by full eigendecomposition): {:.0} ms",
+        t0.elapsed().as_secs_f64() * 1e3
+    );
+    let sparse = Reservoir::build(&ReservoirConfig {
+        connectivity: 0.1,
+        ..cfg.clone()
+    })
+    .unwrap();
 
     let mut ours = std::collections::BTreeMap::new();
     for (name, r) in [("dense", &dense), ("sparse 10 %", &sparse)] {
@@ -145,7 +155,22 @@ fn main() {
             black_box(black_box(*v).tanh());
         }
     }
-    println!("{N} tanh (libm): {:.2} us", t0.elapsed().as_secs_f64() * 1e3);
+    println!(
+        "{N} tanh (libm tanhf, for comparison): {:.2} us",
+        t0.elapsed().as_secs_f64() * 1e3
+    );
+    let t0 = Instant::now();
+    let mut out = vec![0.0f32; N];
+    for _ in 0..1000 {
+        for (o, v) in out.iter_mut().zip(black_box(&xs)) {
+            *o = kernel::tanh(*v);
+        }
+        black_box(&out);
+    }
+    println!(
+        "{N} tanh (echoloc rational, as in the step): {:.2} us",
+        t0.elapsed().as_secs_f64() * 1e3
+    );
     let peak = fma_peak();
     if let Some(p) = peak {
         let macs = (N * N + N * D) as f64;
@@ -160,7 +185,10 @@ fn main() {
 
     // Ridge over a 10-value λ grid sharing one Gram matrix: 10,000 × 800 states, 30 outputs.
     let states = dense.run(&u);
-    let labels: Vec<i32> = (0..T).map(|t| ((t * 7919) % (K * 3)) as i32).map(|l| if l < K as i32 { l } else { -1 }).collect();
+    let labels: Vec<i32> = (0..T)
+        .map(|t| ((t * 7919) % (K * 3)) as i32)
+        .map(|l| if l < K as i32 { l } else { -1 })
+        .collect();
     let t0 = Instant::now();
     let x = design(&states, N);
     let gram = Gram::of(x.as_ref(), &labels, K, Par::Seq);
@@ -192,12 +220,18 @@ fn main() {
     let root = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("../..");
     let script = root.join("../shared/anchors/reservoirpy_bench.py");
     let python = std::env::var("ECHOLOC_PYTHON").unwrap_or_else(|_| "python3".into());
-    println!("\n== ReservoirPy, same machine, same run: {python} {}", script.display());
+    println!(
+        "\n== ReservoirPy, same machine, same run: {python} {}",
+        script.display()
+    );
     let out = std::process::Command::new(&python).arg(&script).output();
     let text = match out {
         Ok(o) if o.status.success() => String::from_utf8_lossy(&o.stdout).into_owned(),
         Ok(o) => {
-            println!("ReservoirPy run failed: {}", String::from_utf8_lossy(&o.stderr));
+            println!(
+                "ReservoirPy run failed: {}",
+                String::from_utf8_lossy(&o.stderr)
+            );
             return;
         }
         Err(e) => {
@@ -209,7 +243,11 @@ fn main() {
     let find = |prefix: &str, after: &str| -> Option<f64> {
         let line = text.lines().find(|l| l.starts_with(prefix))?;
         let rest = &line[line.find(after)? + after.len()..];
-        rest.trim_start().split(|c: char| !(c.is_ascii_digit() || c == '.')).next()?.parse().ok()
+        rest.trim_start()
+            .split(|c: char| !(c.is_ascii_digit() || c == '.'))
+            .next()?
+            .parse()
+            .ok()
     };
     println!("\n== ratios (ReservoirPy time / echoloc time)");
     if let Some(v) = find("(c1)", "median") {
@@ -219,13 +257,25 @@ fn main() {
     if let Some(v) = find("(c3)", "median") {
         println!("streamed step, plain numpy step with the same W {v:.1} us vs echoloc sparse {:.2} us: {:.1}x", ours["sparse 10 %"].0, v / ours["sparse 10 %"].0);
     }
-    if let Some(v) = find("(a)", "(") {
-        println!("batch run per step, ReservoirPy {v:.1} us vs echoloc sparse {:.2} us: {:.1}x", ours["sparse 10 %"].1, v / ours["sparse 10 %"].1);
+    if let Some(v) = find("(a)", "ms (") {
+        println!(
+            "batch run per step, ReservoirPy {v:.1} us vs echoloc sparse {:.2} us: {:.1}x",
+            ours["sparse 10 %"].1,
+            v / ours["sparse 10 %"].1
+        );
     }
     if let Some(v) = find("(b')", "Ridge.fit x10") {
-        println!("10-value λ grid, ReservoirPy Ridge.fit x10 {v:.0} ms vs echoloc {:.0} ms: {:.1}x", ours_grid * 1e3, v / (ours_grid * 1e3));
+        println!(
+            "10-value λ grid, ReservoirPy Ridge.fit x10 {v:.0} ms vs echoloc {:.0} ms: {:.1}x",
+            ours_grid * 1e3,
+            v / (ours_grid * 1e3)
+        );
     }
     if let Some(v) = find("(b')", "solves") {
-        println!("10-value λ grid, numpy shared X'X + 10 solves {v:.0} ms vs echoloc {:.0} ms: {:.1}x", ours_grid * 1e3, v / (ours_grid * 1e3));
+        println!(
+            "10-value λ grid, numpy shared X'X + 10 solves {v:.0} ms vs echoloc {:.0} ms: {:.1}x",
+            ours_grid * 1e3,
+            v / (ours_grid * 1e3)
+        );
     }
 }

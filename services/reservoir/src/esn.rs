@@ -121,8 +121,20 @@ pub struct Reservoir {
     w: Weights,
     /// n × n_in, row-major.
     w_in: Vec<f32>,
+    /// The same, n_in × n (column j of W_in contiguous), for the vectorised update.
+    w_in_t: Vec<f32>,
     bias: Vec<f32>,
     leak: Vec<f32>,
+}
+
+fn transpose(w_in: &[f32], n: usize, n_in: usize) -> Vec<f32> {
+    let mut t = vec![0.0; w_in.len()];
+    for i in 0..n {
+        for j in 0..n_in {
+            t[j * n + i] = w_in[i * n_in + j];
+        }
+    }
+    t
 }
 
 /// Draws from {−s, 0, +s} with probabilities 0.15 / 0.7 / 0.15.
@@ -200,7 +212,7 @@ impl Reservoir {
         } else {
             Weights::Dense(w.iter().map(|v| (v * scale) as f32).collect())
         };
-        let w_in = (0..n * cfg.inputs)
+        let w_in: Vec<f32> = (0..n * cfg.inputs)
             .map(|_| ternary(&mut rng, cfg.input_scaling))
             .collect();
         let bias = (0..n)
@@ -210,6 +222,7 @@ impl Reservoir {
             n,
             n_in: cfg.inputs,
             w: weights,
+            w_in_t: transpose(&w_in, n, cfg.inputs),
             w_in,
             bias,
             leak: pool_leak_rates(n, &cfg.leak_rates),
@@ -275,6 +288,7 @@ impl Reservoir {
             n,
             n_in: w_in.len() / n,
             w,
+            w_in_t: transpose(&w_in, n, w_in.len() / n),
             w_in,
             bias,
             leak,
@@ -331,45 +345,74 @@ impl Reservoir {
                 return &state.x;
             }
         }
-        self.update(state, u, crate::kernel::dot_portable);
+        self.update(
+            state,
+            u,
+            crate::kernel::dot_portable,
+            crate::kernel::sparse_dot_portable,
+        );
         &state.x
     }
 
     /// The update compiled for AVX2+FMA: `mul_add` becomes one instruction instead of a libm
-    /// call, with the same (exactly rounded) result.
+    /// call, and the element-wise phases vectorise; the results are the same bits.
     #[cfg(target_arch = "x86_64")]
     #[target_feature(enable = "avx2,fma")]
     unsafe fn update_avx2(&self, state: &mut State, u: &[f32]) {
-        // SAFETY: this function only runs on CPUs with AVX2 and FMA.
-        self.update(state, u, |a, b| unsafe { crate::kernel::dot_avx2(a, b) })
+        // SAFETY (both closures): this function only runs on CPUs with AVX2 and FMA, and the
+        // sparse structure was checked when the reservoir was made.
+        self.update(
+            state,
+            u,
+            |a, b| unsafe { crate::kernel::dot_avx2(a, b) },
+            |v, c, x| unsafe { crate::kernel::sparse_dot_avx2(v, c, x) },
+        )
     }
 
+    /// x ← tanh((1−α)x + α(W x + b + W_in u)), in phases: the recurrent products row by row,
+    /// then bias, inputs and the leaky tanh element-wise over all neurons.
     #[inline(always)]
-    fn update(&self, state: &mut State, u: &[f32], dot: impl Fn(&[f32], &[f32]) -> f32) {
+    fn update(
+        &self,
+        state: &mut State,
+        u: &[f32],
+        dot: impl Fn(&[f32], &[f32]) -> f32,
+        sparse_dot: impl Fn(&[f32], &[u32], &[f32]) -> f32,
+    ) {
         let State { x, next, forward } = state;
+        let n = self.n;
         // A dense 800-neuron W_res (2.4 MiB) does not fit a 2 MiB L2 cache. Walking the rows
         // forward and backward on alternate steps starts each step on the rows the previous one
         // left in cache. Rows are independent, so the order does not change the result.
         *forward = !*forward;
-        let rows = (0..self.n).map(|k| if *forward { k } else { self.n - 1 - k });
-        for i in rows {
-            let recurrent = match &self.w {
-                Weights::Dense(w) => dot(&w[i * self.n..(i + 1) * self.n], x),
-                Weights::Sparse {
-                    row_ptr,
-                    cols,
-                    values,
-                } => {
-                    let (a, b) = (row_ptr[i] as usize, row_ptr[i + 1] as usize);
-                    sparse_dot(&values[a..b], &cols[a..b], x)
+        match &self.w {
+            Weights::Dense(w) => {
+                for k in 0..n {
+                    let i = if *forward { k } else { n - 1 - k };
+                    next[i] = dot(&w[i * n..(i + 1) * n], x);
                 }
-            };
-            let mut drive = recurrent + self.bias[i];
-            for (wij, uj) in self.w_in[i * self.n_in..(i + 1) * self.n_in].iter().zip(u.iter()) {
-                drive = wij.mul_add(*uj, drive);
             }
-            let a = self.leak[i];
-            next[i] = ((1.0 - a) * x[i] + a * drive).tanh();
+            Weights::Sparse {
+                row_ptr,
+                cols,
+                values,
+            } => {
+                for i in 0..n {
+                    let (a, b) = (row_ptr[i] as usize, row_ptr[i + 1] as usize);
+                    next[i] = sparse_dot(&values[a..b], &cols[a..b], x);
+                }
+            }
+        }
+        for (d, b) in next.iter_mut().zip(&self.bias) {
+            *d += *b;
+        }
+        for (j, uj) in u.iter().enumerate() {
+            for (d, w) in next.iter_mut().zip(&self.w_in_t[j * n..(j + 1) * n]) {
+                *d = w.mul_add(*uj, *d);
+            }
+        }
+        for ((d, xi), a) in next.iter_mut().zip(x.iter()).zip(&self.leak) {
+            *d = crate::kernel::tanh((1.0 - a) * xi + a * *d);
         }
         std::mem::swap(x, next);
     }
@@ -384,25 +427,6 @@ impl Reservoir {
         }
         out
     }
-}
-
-/// Σ values[k]·x[cols[k]] with 4 interleaved accumulators (to hide the FMA latency), summed in a
-/// fixed order.
-#[inline(always)]
-fn sparse_dot(values: &[f32], cols: &[u32], x: &[f32]) -> f32 {
-    let mut acc = [0.0f32; 4];
-    let chunks = values.len() / 4;
-    for c in 0..chunks {
-        for (l, a) in acc.iter_mut().enumerate() {
-            let k = c * 4 + l;
-            *a = values[k].mul_add(x[cols[k] as usize], *a);
-        }
-    }
-    let mut s = (acc[0] + acc[1]) + (acc[2] + acc[3]);
-    for k in chunks * 4..values.len() {
-        s = values[k].mul_add(x[cols[k] as usize], s);
-    }
-    s
 }
 
 /// A reservoir's state and the scratch space of its next update.

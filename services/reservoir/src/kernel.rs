@@ -111,6 +111,97 @@ pub unsafe fn dot_avx2(a: &[f32], b: &[f32]) -> f32 {
     reduce(out, tail_sum(&a[done..], &b[done..]))
 }
 
+/// Σ values[k]·x[cols[k]]: one accumulator of 8 lanes (lane l takes k ≡ l mod 8), a scalar
+/// tail, the fixed-order reduction. Every `cols[k]` must be < `x.len()` (checked here).
+#[inline(always)]
+pub fn sparse_dot_portable(values: &[f32], cols: &[u32], x: &[f32]) -> f32 {
+    let chunks = values.len() / LANES;
+    let mut acc = [0.0f32; LANES];
+    for c in 0..chunks {
+        for (l, a) in acc.iter_mut().enumerate() {
+            let k = c * LANES + l;
+            *a = values[k].mul_add(x[cols[k] as usize], *a);
+        }
+    }
+    let mut tail = 0.0f32;
+    for k in chunks * LANES..values.len() {
+        tail = values[k].mul_add(x[cols[k] as usize], tail);
+    }
+    let mut s = 0.0f32;
+    for lane in acc {
+        s += lane;
+    }
+    s + tail
+}
+
+/// The AVX2 gather version of [`sparse_dot_portable`], with the same result.
+///
+/// # Safety
+/// The CPU must have AVX2 and FMA; `values` and `cols` have the same length and every
+/// `cols[k] < x.len()`.
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2,fma")]
+#[inline]
+pub unsafe fn sparse_dot_avx2(values: &[f32], cols: &[u32], x: &[f32]) -> f32 {
+    use std::arch::x86_64::*;
+    let chunks = values.len() / LANES;
+    let mut acc = _mm256_setzero_ps();
+    for c in 0..chunks {
+        let k = c * LANES;
+        let idx = unsafe { _mm256_loadu_si256(cols.as_ptr().add(k) as *const __m256i) };
+        let xv = unsafe { _mm256_i32gather_ps::<4>(x.as_ptr(), idx) };
+        let v = unsafe { _mm256_loadu_ps(values.as_ptr().add(k)) };
+        acc = _mm256_fmadd_ps(v, xv, acc);
+    }
+    let mut lanes = [0.0f32; LANES];
+    unsafe { _mm256_storeu_ps(lanes.as_mut_ptr(), acc) };
+    let mut tail = 0.0f32;
+    for k in chunks * LANES..values.len() {
+        tail = values[k].mul_add(x[cols[k] as usize], tail);
+    }
+    let mut s = 0.0f32;
+    for lane in lanes {
+        s += lane;
+    }
+    s + tail
+}
+
+/// tanh in single precision as a rational function (the coefficients of Eigen's `ptanh`),
+/// evaluated with explicit fused multiply-adds: the same bits on every machine, and a loop of
+/// it vectorises (libm's `tanhf` does not). Maximum error about 2 ulp.
+#[inline(always)]
+pub fn tanh(x: f32) -> f32 {
+    const A1: f32 = 4.893_524_6e-3;
+    const A3: f32 = 6.372_619_3e-4;
+    const A5: f32 = 1.485_722_4e-5;
+    const A7: f32 = 5.122_297e-8;
+    const A9: f32 = -8.604_671_5e-11;
+    const A11: f32 = 2.000_188e-13;
+    const A13: f32 = -2.760_768_5e-16;
+    const B0: f32 = 4.893_525e-3;
+    const B2: f32 = 2.268_434_6e-3;
+    const B4: f32 = 1.185_347_1e-4;
+    const B6: f32 = 1.198_258_4e-6;
+    // Beyond ±7.905 tanh rounds to ±1 in f32; tiny inputs are their own tanh.
+    let c = x.clamp(-7.905_311, 7.905_311);
+    let x2 = c * c;
+    let mut p = A13.mul_add(x2, A11);
+    p = p.mul_add(x2, A9);
+    p = p.mul_add(x2, A7);
+    p = p.mul_add(x2, A5);
+    p = p.mul_add(x2, A3);
+    p = p.mul_add(x2, A1);
+    let mut q = B6.mul_add(x2, B4);
+    q = q.mul_add(x2, B2);
+    q = q.mul_add(x2, B0);
+    let r = c * p / q;
+    if x.abs() < 4e-4 {
+        x
+    } else {
+        r
+    }
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -133,5 +224,45 @@ mod tests {
                 "n = {n}"
             );
         }
+    }
+
+    #[test]
+    fn sparse_kernels_agree_bit_for_bit() {
+        let x: Vec<f32> = (0..800)
+            .map(|i| ((i * 31 % 97) as f32 - 48.0) / 50.0)
+            .collect();
+        for nnz in [0usize, 1, 7, 8, 9, 80, 161] {
+            let cols: Vec<u32> = (0..nnz).map(|k| ((k * 389 + 7) % 800) as u32).collect();
+            let vals: Vec<f32> = (0..nnz)
+                .map(|k| ((k * 13 % 29) as f32 - 14.0) / 9.0)
+                .collect();
+            let slow = sparse_dot_portable(&vals, &cols, &x);
+            #[cfg(target_arch = "x86_64")]
+            if has_avx2_fma() {
+                let fast = unsafe { sparse_dot_avx2(&vals, &cols, &x) };
+                assert_eq!(fast.to_bits(), slow.to_bits(), "nnz = {nnz}");
+            }
+            let exact: f64 = (0..nnz)
+                .map(|k| vals[k] as f64 * x[cols[k] as usize] as f64)
+                .sum();
+            assert!((slow as f64 - exact).abs() < 1e-4 * (1.0 + exact.abs()));
+        }
+    }
+
+    #[test]
+    fn tanh_is_accurate_odd_and_saturates() {
+        let mut worst = 0.0f64;
+        for i in -200_000..=200_000 {
+            let x = i as f32 * 1e-4; // -20 .. 20
+            let got = tanh(x) as f64;
+            let want = (x as f64).tanh();
+            worst = worst.max((got - want).abs());
+            assert_eq!(tanh(-x), -tanh(x));
+        }
+        assert!(worst < 5e-7, "max abs error {worst}"); // a few ulp
+        assert_eq!(tanh(50.0), 1.0);
+        assert_eq!(tanh(-1e30), -1.0);
+        assert_eq!(tanh(0.0), 0.0);
+        assert_eq!(tanh(1e-5), 1e-5);
     }
 }
