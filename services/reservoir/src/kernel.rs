@@ -175,7 +175,7 @@ pub fn tanh(x: f32) -> f32 {
     const A3: f32 = 6.372_619_3e-4;
     const A5: f32 = 1.485_722_4e-5;
     const A7: f32 = 5.122_297e-8;
-    const A9: f32 = -8.604_671_5e-11;
+    const A9: f32 = -8.604_672e-11;
     const A11: f32 = 2.000_188e-13;
     const A13: f32 = -2.760_768_5e-16;
     const B0: f32 = 4.893_525e-3;
@@ -195,8 +195,10 @@ pub fn tanh(x: f32) -> f32 {
     q = q.mul_add(x2, B2);
     q = q.mul_add(x2, B0);
     let r = c * p / q;
-    if x.abs() < 4e-4 {
-        x
+    let r = if x.abs() < 4e-4 { x } else { r };
+    // Saturate exactly (selects, not branches: the loop still vectorises).
+    if x.abs() >= 7.905_311 {
+        1.0f32.copysign(x)
     } else {
         r
     }
