@@ -156,19 +156,7 @@ fn main() {
         }
     }
     println!(
-        "{N} tanh (libm tanhf, for comparison): {:.2} us",
-        t0.elapsed().as_secs_f64() * 1e3
-    );
-    let t0 = Instant::now();
-    let mut out = vec![0.0f32; N];
-    for _ in 0..1000 {
-        for (o, v) in out.iter_mut().zip(black_box(&xs)) {
-            *o = kernel::tanh(*v);
-        }
-        black_box(&out);
-    }
-    println!(
-        "{N} tanh (echoloc rational, as in the step): {:.2} us",
+        "{N} tanh with libm tanhf (the step uses a vectorised rational tanh instead): {:.2} us",
         t0.elapsed().as_secs_f64() * 1e3
     );
     let peak = fma_peak();

@@ -11,6 +11,7 @@
 #![warn(missing_docs)]
 
 pub mod data;
+pub mod plots;
 pub mod protocol;
 pub mod report;
 
@@ -342,6 +343,8 @@ pub struct TrainOutput {
     pub report_md: PathBuf,
     /// The JSON report.
     pub report_json: PathBuf,
+    /// The plots.
+    pub plots: Vec<PathBuf>,
     /// The report itself.
     pub report: report::Report,
 }
@@ -426,13 +429,50 @@ pub fn train(
         path: out_dir.to_path_buf(),
         source,
     })?;
+    let task = settings.task;
+    let first = &report.reservoirs[0];
+    let mut plots = vec![plots::classes_over_time(
+        &out_dir.join(format!("{task}-classes.png")),
+        &format!(
+            "{task}: test folds, reservoir seed {} ({:.1} % right)",
+            first.seed,
+            100.0 * first.test
+        ),
+        &prepared.raw_labels,
+        &first.predictions,
+        prepared.classes,
+        6000,
+    )?];
+    if task == Task::Locations {
+        plots.push(plots::occupancy(
+            &out_dir.join(format!("{task}-occupancy.png")),
+            &format!("{task}: path, labelled points, mispredicted frames circled"),
+            &prepared,
+            &first.predictions,
+            &world,
+        )?);
+    }
     let out = TrainOutput {
-        model: out_dir.join(format!("{}.safetensors", settings.task)),
-        report_md: out_dir.join(format!("{}-report.md", settings.task)),
-        report_json: out_dir.join(format!("{}-report.json", settings.task)),
+        model: out_dir.join(format!("{task}.safetensors")),
+        report_md: out_dir.join(format!("{task}-report.md")),
+        report_json: out_dir.join(format!("{task}-report.json")),
+        plots,
         report,
     };
-    write(&out.report_md, out.report.markdown().as_bytes())?;
+    let mut md = out.report.markdown();
+    md += "
+## Plots
+
+";
+    for p in &out.plots {
+        let name = p.file_name().unwrap_or_default().to_string_lossy();
+        md += &format!(
+            "![{name}]({name})
+
+"
+        );
+    }
+    write(&out.report_md, md.as_bytes())?;
     write(
         &out.report_json,
         serde_json::to_string_pretty(&out.report)

@@ -176,5 +176,8 @@ fn train(a: TrainArgs) -> anyhow::Result<()> {
     println!("wrote {}", out.model.display());
     println!("wrote {}", out.report_md.display());
     println!("wrote {}", out.report_json.display());
+    for p in &out.plots {
+        println!("wrote {}", p.display());
+    }
     Ok(())
 }

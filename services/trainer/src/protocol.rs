@@ -26,6 +26,8 @@ pub struct Prepared {
     pub block_labels: Vec<i32>,
     /// Raw labels, d_t per block, in block order (what predictions are scored against).
     pub raw_labels: Vec<i32>,
+    /// Robot position (x, y in m) of each scored raw frame, for the occupancy plot.
+    pub positions: Vec<(f32, f32)>,
     /// Raw frames after the last complete block of each recording (not scored).
     pub dropped_frames: usize,
     /// The normalisation fitted on all inputs.
@@ -45,6 +47,7 @@ pub fn prepare(
     let d_t = settings.d_t;
     let mut raw_inputs = Vec::new();
     let (mut all_blocks, mut raw_labels, mut dropped) = (Vec::new(), Vec::new(), 0);
+    let mut positions = Vec::new();
     for s in segments {
         let blocks = downsample(&s.frames, d_t).map_err(|e| TrainError::Config {
             field: "d-t".into(),
@@ -63,6 +66,7 @@ pub fn prepare(
         let covered = blocks.len() * d_t as usize;
         dropped += labels.len() - covered;
         raw_labels.extend_from_slice(&labels[..covered]);
+        positions.extend(s.truth[..covered].iter().map(|t| (t.x as f32, t.y as f32)));
         all_blocks.extend(block_labels(&labels[..covered], d_t).expect("d_t checked"));
         raw_inputs.push(
             blocks
@@ -98,6 +102,7 @@ pub fn prepare(
         inputs,
         block_labels: all_blocks,
         raw_labels,
+        positions,
         dropped_frames: dropped,
         normalizer,
         d_t,
@@ -197,6 +202,9 @@ pub struct ReservoirResult {
     pub test: f64,
     /// Test-fold confusion.
     pub confusion: Confusion,
+    /// The test-fold prediction of every scored raw frame (−1: none), for the plots.
+    #[serde(skip)]
+    pub predictions: Vec<i32>,
 }
 
 /// What one reservoir's states are.
@@ -214,7 +222,8 @@ fn run_reservoir(reservoir: &Reservoir, prepared: &Prepared) -> Run {
     Run { states, n }
 }
 
-/// Scores a readout on blocks `range` at raw-frame level into `confusion`; returns the accuracy.
+/// Scores a readout on `blocks` at raw-frame level into `confusion`; with `predictions`, also
+/// stores each raw frame's (upsampled) prediction there.
 fn score(
     readout: &Readout,
     run: &Run,
@@ -222,6 +231,7 @@ fn score(
     blocks: impl Iterator<Item = usize>,
     allow_none: bool,
     confusion: &mut Confusion,
+    mut predictions: Option<&mut [i32]>,
 ) {
     let d = prepared.d_t as usize;
     let mut scores = vec![0.0f32; readout.classes()];
@@ -230,6 +240,9 @@ fn score(
         let p = winner(&scores, allow_none).map_or(-1, |c| c as i32);
         for &t in &prepared.raw_labels[b * d..(b + 1) * d] {
             confusion.add(t, p, 1);
+        }
+        if let Some(out) = predictions.as_deref_mut() {
+            out[b * d..(b + 1) * d].fill(p);
         }
     }
 }
@@ -291,6 +304,7 @@ pub fn evaluate_reservoir(
     };
 
     let mut folds = Vec::with_capacity(k);
+    let mut predictions = vec![-1i32; prepared.raw_labels.len()];
     let mut test_confusion = Confusion::new(classes);
     let mut train_confusion = Confusion::new(classes);
     for f in 0..k {
@@ -307,7 +321,7 @@ pub fn evaluate_reservoir(
                         Err(_) => continue, // not positive definite at this λ: skip it
                     };
                     let mut c = Confusion::new(classes);
-                    score(&r, &run, prepared, range(v), allow_none, &mut c);
+                    score(&r, &run, prepared, range(v), allow_none, &mut c, None);
                     let acc = c.accuracy();
                     // ties go to the larger λ (the grid ascends)
                     if best.is_none_or(|(_, b)| acc >= b) {
@@ -334,15 +348,20 @@ pub fn evaluate_reservoir(
             classes,
         )?;
         let mut test = Confusion::new(classes);
-        score(&readout, &run, prepared, range(f), allow_none, &mut test);
-        let mut train = Confusion::new(classes);
+        let test_rows = range(f);
         score(
             &readout,
             &run,
             prepared,
-            rows.iter().copied(),
+            test_rows,
             allow_none,
-            &mut train,
+            &mut test,
+            Some(&mut predictions),
+        );
+        let mut train = Confusion::new(classes);
+        let every = rows.iter().copied();
+        score(
+            &readout, &run, prepared, every, allow_none, &mut train, None,
         );
         folds.push(FoldResult {
             lambda,
@@ -359,6 +378,7 @@ pub fn evaluate_reservoir(
         train: train_confusion.accuracy(),
         test: test_confusion.accuracy(),
         confusion: test_confusion,
+        predictions,
     })
 }
 
@@ -486,6 +506,7 @@ mod tests {
             train: 0.0,
             test: 0.0,
             confusion: Confusion::new(1),
+            predictions: vec![],
         };
         assert_eq!(consensus_lambda(&r), Some(10.0));
     }

@@ -1,0 +1,236 @@
+//! PNG plots in the style of the paper's figures: true versus predicted class over time with
+//! mispredictions circled (Figs. 4, 9, 10), and for locations the robot's path with the
+//! positions of mispredicted frames circled (Fig. 7).
+
+use crate::protocol::Prepared;
+use crate::TrainError;
+use plotters::prelude::*;
+use std::path::{Path, PathBuf};
+
+/// Fonts tried for the labels (Debian's fonts-dejavu-core, which deploy/setup installs).
+const FONTS: &[&str] = &[
+    "/usr/share/fonts/truetype/dejavu/DejaVuSans.ttf",
+    "/usr/share/fonts/dejavu/DejaVuSans.ttf",
+];
+
+fn plot_err(path: &Path, e: impl std::fmt::Display) -> TrainError {
+    TrainError::Io {
+        path: path.to_path_buf(),
+        source: std::io::Error::other(e.to_string()),
+    }
+}
+
+/// Registers the label font once; an error names the files looked for.
+fn font() -> Result<(), TrainError> {
+    static DONE: std::sync::OnceLock<Result<(), String>> = std::sync::OnceLock::new();
+    DONE.get_or_init(|| {
+        let path = FONTS
+            .iter()
+            .find(|p| Path::new(p).is_file())
+            .ok_or_else(|| {
+                format!(
+                    "no font for the plot labels: install fonts-dejavu-core (looked for {})",
+                    FONTS.join(", ")
+                )
+            })?;
+        let bytes = std::fs::read(path).map_err(|e| format!("{path}: {e}"))?;
+        // plotters keeps the font for the life of the process.
+        let bytes: &'static [u8] = Box::leak(bytes.into_boxed_slice());
+        plotters::style::register_font("sans-serif", FontStyle::Normal, bytes)
+            .map_err(|_| format!("{path}: not a usable font"))
+    })
+    .clone()
+    .map_err(|m| plot_err(Path::new(FONTS[0]), m))
+}
+
+/// The window of raw frames a time plot shows: `len` frames from the middle of the data.
+fn window(total: usize, len: usize) -> std::ops::Range<usize> {
+    let len = len.min(total);
+    let start = (total - len) / 2;
+    start..start + len
+}
+
+/// True (grey line) versus predicted (black dots) class per raw frame of the test folds, with
+/// mispredictions circled. "None" is drawn as class 0 and the classes as 1..=n, as in the paper.
+pub fn classes_over_time(
+    path: &Path,
+    title: &str,
+    truth: &[i32],
+    predicted: &[i32],
+    classes: usize,
+    frames: usize,
+) -> Result<PathBuf, TrainError> {
+    font()?;
+    let w = window(truth.len(), frames);
+    let root = BitMapBackend::new(path, (1400, 520)).into_drawing_area();
+    root.fill(&WHITE).map_err(|e| plot_err(path, e))?;
+    let y = |c: i32| (c + 1) as f64;
+    let mut chart = ChartBuilder::on(&root)
+        .caption(title, ("sans-serif", 24))
+        .margin(14)
+        .x_label_area_size(44)
+        .y_label_area_size(56)
+        .build_cartesian_2d(w.start as f64..w.end as f64, -0.5..classes as f64 + 0.5)
+        .map_err(|e| plot_err(path, e))?;
+    chart
+        .configure_mesh()
+        .x_desc("time step (raw frames, test folds)")
+        .y_desc(if truth.contains(&-1) || predicted.contains(&-1) {
+            "class (0 = none)"
+        } else {
+            "class"
+        })
+        .label_style(("sans-serif", 15))
+        .draw()
+        .map_err(|e| plot_err(path, e))?;
+    let grey = RGBColor(150, 150, 150);
+    chart
+        .draw_series(LineSeries::new(
+            w.clone().map(|i| (i as f64, y(truth[i]))),
+            grey.stroke_width(3),
+        ))
+        .map_err(|e| plot_err(path, e))?
+        .label("actual")
+        .legend(move |(x, yy)| PathElement::new(vec![(x, yy), (x + 20, yy)], grey.stroke_width(3)));
+    // One marker per 10 frames keeps the figure readable; mispredictions are all circled.
+    chart
+        .draw_series(
+            w.clone()
+                .step_by(10)
+                .map(|i| Circle::new((i as f64, y(predicted[i])), 1, BLACK.filled())),
+        )
+        .map_err(|e| plot_err(path, e))?
+        .label("predicted")
+        .legend(|(x, yy)| Circle::new((x + 10, yy), 2, BLACK.filled()));
+    chart
+        .draw_series(
+            w.clone()
+                .step_by(10)
+                .filter(|i| predicted[*i] != truth[*i])
+                .map(|i| Circle::new((i as f64, y(predicted[i])), 5, RED.stroke_width(1))),
+        )
+        .map_err(|e| plot_err(path, e))?
+        .label("misprediction")
+        .legend(|(x, yy)| Circle::new((x + 10, yy), 5, RED.stroke_width(1)));
+    chart
+        .configure_series_labels()
+        .background_style(WHITE.mix(0.8))
+        .border_style(BLACK)
+        .label_font(("sans-serif", 15))
+        .draw()
+        .map_err(|e| plot_err(path, e))?;
+    root.present().map_err(|e| plot_err(path, e))?;
+    Ok(path.to_path_buf())
+}
+
+/// The robot's path in the world (grey), the labelled points, and the positions of frames whose
+/// location was mispredicted (red circles): the paper's occupancy plot.
+pub fn occupancy(
+    path: &Path,
+    title: &str,
+    prepared: &Prepared,
+    predicted: &[i32],
+    world: &echoloc_world::World,
+) -> Result<PathBuf, TrainError> {
+    font()?;
+    let (mut x0, mut x1, mut y0, mut y1) = (f32::MAX, f32::MIN, f32::MAX, f32::MIN);
+    for (x, y) in &prepared.positions {
+        x0 = x0.min(*x);
+        x1 = x1.max(*x);
+        y0 = y0.min(*y);
+        y1 = y1.max(*y);
+    }
+    for p in &world.points {
+        x0 = x0.min(p.x as f32);
+        x1 = x1.max(p.x as f32);
+        y0 = y0.min(p.y as f32);
+        y1 = y1.max(p.y as f32);
+    }
+    let pad = 0.05;
+    let (x0, x1, y0, y1) = (x0 - pad, x1 + pad, y0 - pad, y1 + pad);
+    let side = 900;
+    let aspect = (y1 - y0) / (x1 - x0);
+    let root =
+        BitMapBackend::new(path, (side, (side as f32 * aspect) as u32 + 80)).into_drawing_area();
+    root.fill(&WHITE).map_err(|e| plot_err(path, e))?;
+    let mut chart = ChartBuilder::on(&root)
+        .caption(title, ("sans-serif", 22))
+        .margin(12)
+        .x_label_area_size(40)
+        .y_label_area_size(50)
+        .build_cartesian_2d(x0..x1, y0..y1)
+        .map_err(|e| plot_err(path, e))?;
+    chart
+        .configure_mesh()
+        .x_desc("x (m)")
+        .y_desc("y (m)")
+        .label_style(("sans-serif", 14))
+        .draw()
+        .map_err(|e| plot_err(path, e))?;
+    let grey = RGBColor(170, 170, 170);
+    chart
+        .draw_series(
+            prepared
+                .positions
+                .iter()
+                .step_by(5)
+                .map(|(x, y)| Circle::new((*x, *y), 1, grey.filled())),
+        )
+        .map_err(|e| plot_err(path, e))?;
+    chart
+        .draw_series(
+            prepared
+                .positions
+                .iter()
+                .zip(&prepared.raw_labels)
+                .zip(predicted)
+                .step_by(20)
+                .filter(|((_, t), p)| t != p)
+                .map(|(((x, y), _), _)| Circle::new((*x, *y), 4, RED.stroke_width(1))),
+        )
+        .map_err(|e| plot_err(path, e))?;
+    for p in &world.points {
+        chart
+            .draw_series(std::iter::once(Circle::new(
+                (p.x as f32, p.y as f32),
+                4,
+                BLACK.filled(),
+            )))
+            .map_err(|e| plot_err(path, e))?;
+        chart
+            .draw_series(std::iter::once(Text::new(
+                p.name.clone(),
+                (p.x as f32 + 0.012, p.y as f32 + 0.012),
+                ("sans-serif", 16),
+            )))
+            .map_err(|e| plot_err(path, e))?;
+    }
+    root.present().map_err(|e| plot_err(path, e))?;
+    Ok(path.to_path_buf())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn the_window_is_centred_and_bounded() {
+        assert_eq!(window(100, 10), 45..55);
+        assert_eq!(window(5, 10), 0..5);
+    }
+
+    #[test]
+    fn a_class_plot_is_a_png() {
+        let dir = tempfile::tempdir().unwrap();
+        let p = dir.path().join("c.png");
+        let truth: Vec<i32> = (0..2000).map(|i| (i / 300) % 4).collect();
+        let pred: Vec<i32> = truth
+            .iter()
+            .enumerate()
+            .map(|(i, t)| if i % 97 == 0 { -1 } else { *t })
+            .collect();
+        classes_over_time(&p, "rooms", &truth, &pred, 4, 1500).unwrap();
+        let bytes = std::fs::read(&p).unwrap();
+        assert_eq!(&bytes[1..4], b"PNG");
+    }
+}
