@@ -39,9 +39,11 @@ fn percentile(v: &mut [f64], p: f64) -> f64 {
     v[((v.len() - 1) as f64 * p).round() as usize]
 }
 
-/// Streamed step latency: median and p99 over 3000 steps after 200 of warm-up, µs.
-fn latency(r: &Reservoir, u: &[Vec<f32>]) -> (f64, f64) {
+/// Streamed step + readout latency (as ReservoirPy's `reservoir.step` + `readout.step`): median
+/// and p99 over 3000 steps after 200 of warm-up, µs.
+fn latency(r: &Reservoir, readout: &Readout, u: &[Vec<f32>]) -> (f64, f64) {
     let mut s = r.new_state();
+    let mut y = vec![0.0f32; readout.classes()];
     for x in &u[..200] {
         black_box(r.step(&mut s, x));
     }
@@ -49,7 +51,9 @@ fn latency(r: &Reservoir, u: &[Vec<f32>]) -> (f64, f64) {
         .iter()
         .map(|x| {
             let t0 = Instant::now();
-            black_box(r.step(&mut s, x));
+            let state = r.step(&mut s, x);
+            readout.apply(state, &mut y);
+            black_box(&y);
             t0.elapsed().as_secs_f64() * 1e6
         })
         .collect();
@@ -120,13 +124,15 @@ fn main() {
     })
     .unwrap();
 
+    let readout = Readout::from_weights(N, K, vec![0.01; K * (N + 1)]).unwrap();
+    // (weights do not matter for the time; 30 outputs as in the anchor)
     let mut ours = std::collections::BTreeMap::new();
     for (name, r) in [("dense", &dense), ("sparse 10 %", &sparse)] {
-        let (med, p99) = latency(r, &u);
+        let (med, p99) = latency(r, &readout, &u);
         let t0 = Instant::now();
         black_box(r.run(&u));
         let per = t0.elapsed().as_secs_f64() / T as f64 * 1e6;
-        println!("{name:>12}: streamed step median {med:.2} us, p99 {p99:.2} us; batch run {T} steps {:.1} ms ({per:.2} us/step)", per * T as f64 / 1e3);
+        println!("{name:>12}: streamed step + readout ({K} outputs) median {med:.2} us, p99 {p99:.2} us; batch run {T} steps {:.1} ms ({per:.2} us/step)", per * T as f64 / 1e3);
         ours.insert(name, (med, per));
     }
     // Where the dense step's time goes: the 800 dot products alone, W_res at two sizes.
@@ -164,7 +170,7 @@ fn main() {
         let macs = (N * N + N * D) as f64;
         let limit_us = macs * 2.0 / p * 1e6;
         println!(
-            "machine limit: one core's AVX2 FMA peak {:.1} GFLOP/s -> {:.0} k multiply-adds per dense step take >= {limit_us:.2} us; dense step is {:.2}x that",
+            "machine limit: one core's AVX2 FMA peak {:.1} GFLOP/s -> {:.0} k multiply-adds per dense step take >= {limit_us:.2} us; dense step + readout is {:.2}x that",
             p / 1e9,
             macs / 1e3,
             ours["dense"].0 / limit_us

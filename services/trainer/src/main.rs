@@ -73,6 +73,9 @@ struct TrainArgs {
     /// Plain least squares instead of ridge.
     #[arg(long)]
     least_squares: bool,
+    /// Fit the plain ±1 targets instead of Fisher-labelled ones (eq. 5).
+    #[arg(long)]
+    no_fisher: bool,
     /// Seed of the first reservoir (default 1).
     #[arg(long)]
     seed: Option<u64>,
@@ -143,6 +146,7 @@ fn train(a: TrainArgs) -> anyhow::Result<()> {
         reservoirs: a.reservoirs,
         lambdas: a.lambdas,
         readout: a.least_squares.then_some(ReadoutKind::LeastSquares),
+        fisher: a.no_fisher.then_some(false),
         seed: a.seed,
         world: a.world,
         ..Default::default()
