@@ -2,7 +2,6 @@
 
 use clap::Parser;
 use echoloc_recorder::{Selection, Settings};
-use std::io::IsTerminal;
 use std::path::PathBuf;
 use std::process::ExitCode;
 use std::time::Duration;
@@ -35,20 +34,7 @@ struct Args {
 }
 
 fn main() -> ExitCode {
-    tracing_subscriber::fmt()
-        .with_env_filter(
-            tracing_subscriber::EnvFilter::try_from_default_env().unwrap_or_else(|_| "info".into()),
-        )
-        .with_ansi(std::io::stderr().is_terminal())
-        .with_writer(std::io::stderr)
-        .init();
-    match run() {
-        Ok(()) => ExitCode::SUCCESS,
-        Err(e) => {
-            eprintln!("recorder: error: {e:#}");
-            ExitCode::FAILURE
-        }
-    }
+    echoloc_cli::main("recorder", run)
 }
 
 fn run() -> anyhow::Result<()> {

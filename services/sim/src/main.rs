@@ -3,7 +3,6 @@
 use anyhow::Context;
 use clap::Parser;
 use echoloc_sim::{RawConfig, Settings};
-use std::io::IsTerminal;
 use std::path::PathBuf;
 use std::process::ExitCode;
 
@@ -63,20 +62,7 @@ struct Args {
 }
 
 fn main() -> ExitCode {
-    tracing_subscriber::fmt()
-        .with_env_filter(
-            tracing_subscriber::EnvFilter::try_from_default_env().unwrap_or_else(|_| "info".into()),
-        )
-        .with_ansi(std::io::stderr().is_terminal())
-        .with_writer(std::io::stderr)
-        .init();
-    match run() {
-        Ok(()) => ExitCode::SUCCESS,
-        Err(e) => {
-            eprintln!("epuck-sim: error: {e:#}");
-            ExitCode::FAILURE
-        }
-    }
+    echoloc_cli::main("epuck-sim", run)
 }
 
 fn run() -> anyhow::Result<()> {

@@ -2,7 +2,6 @@
 
 use clap::{Parser, Subcommand};
 use echoloc_trainer::{RawConfig, ReadoutKind, Settings};
-use std::io::IsTerminal;
 use std::path::PathBuf;
 use std::process::ExitCode;
 
@@ -85,20 +84,7 @@ struct TrainArgs {
 }
 
 fn main() -> ExitCode {
-    tracing_subscriber::fmt()
-        .with_env_filter(
-            tracing_subscriber::EnvFilter::try_from_default_env().unwrap_or_else(|_| "info".into()),
-        )
-        .with_ansi(std::io::stderr().is_terminal())
-        .with_writer(std::io::stderr)
-        .init();
-    match run() {
-        Ok(()) => ExitCode::SUCCESS,
-        Err(e) => {
-            eprintln!("trainer: error: {e:#}");
-            ExitCode::FAILURE
-        }
-    }
+    echoloc_cli::main("trainer", run)
 }
 
 fn run() -> anyhow::Result<()> {
