@@ -126,8 +126,17 @@ fn main() {
 
     let readout = Readout::from_weights(N, K, vec![0.01; K * (N + 1)]).unwrap();
     // (weights do not matter for the time; 30 outputs as in the anchor)
+    let dense_f32 = Reservoir::build(&ReservoirConfig {
+        precision: echoloc_reservoir::esn::Precision::F32,
+        ..cfg.clone()
+    })
+    .unwrap();
     let mut ours = std::collections::BTreeMap::new();
-    for (name, r) in [("dense", &dense), ("sparse 10 %", &sparse)] {
+    for (name, r) in [
+        ("dense", &dense),
+        ("dense f32", &dense_f32),
+        ("sparse 10 %", &sparse),
+    ] {
         let (med, p99) = latency(r, &readout, &u);
         let t0 = Instant::now();
         black_box(r.run(&u));

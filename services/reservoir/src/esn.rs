@@ -26,6 +26,21 @@ pub struct ReservoirConfig {
     pub connectivity: f64,
     /// Seed of every random draw.
     pub seed: u64,
+    /// Storage of a dense W_res: bfloat16 weights times one f32 scale (half the memory traffic
+    /// per step; the spectral radius is exact for the stored matrix) or plain f32.
+    #[serde(default)]
+    pub precision: Precision,
+}
+
+/// Storage of a dense W_res.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq, serde::Serialize, serde::Deserialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum Precision {
+    /// bfloat16 weights (8-bit mantissa) times an f32 scale.
+    #[default]
+    Bf16,
+    /// f32 weights.
+    F32,
 }
 
 impl Default for ReservoirConfig {
@@ -39,6 +54,7 @@ impl Default for ReservoirConfig {
             bias_scaling: 0.9,
             connectivity: 1.0,
             seed: 1,
+            precision: Precision::Bf16,
         }
     }
 }
@@ -102,6 +118,13 @@ impl ReservoirConfig {
 pub enum Weights {
     /// n × n, row-major.
     Dense(Vec<f32>),
+    /// n × n bfloat16 bits, row-major; the weights are `scale · bf16`.
+    DenseBf16 {
+        /// The weights' bfloat16 bits.
+        bits: Vec<u16>,
+        /// The common factor.
+        scale: f32,
+    },
     /// Compressed sparse rows.
     Sparse {
         /// Start of each row in `cols`/`values`; n + 1 entries.
@@ -192,7 +215,22 @@ impl Reservoir {
             )));
         }
         let scale = cfg.spectral_radius / rho;
-        let weights = if sparse {
+        let weights = if !sparse && cfg.precision == Precision::Bf16 {
+            // Round the unscaled draws to bf16, then scale by the radius of what was stored.
+            let bits: Vec<u16> = w
+                .iter()
+                .map(|v| crate::kernel::to_bf16(*v as f32))
+                .collect();
+            let stored: Vec<f64> = bits
+                .iter()
+                .map(|b| crate::kernel::from_bf16(*b) as f64)
+                .collect();
+            let rho16 = spectral_radius(n, &stored)?;
+            Weights::DenseBf16 {
+                bits,
+                scale: (cfg.spectral_radius / rho16) as f32,
+            }
+        } else if sparse {
             let (mut row_ptr, mut cols, mut values) = (vec![0u32], vec![], vec![]);
             for i in 0..n {
                 for j in 0..n {
@@ -255,6 +293,14 @@ impl Reservoir {
         }
         match &w {
             Weights::Dense(v) if v.len() != n * n => return bad("W_res", v.len(), n * n),
+            Weights::DenseBf16 { bits, scale } => {
+                if bits.len() != n * n {
+                    return bad("W_res", bits.len(), n * n);
+                }
+                if !scale.is_finite() {
+                    return Err(ReservoirError::Numerics("W_res scale is not finite".into()));
+                }
+            }
             Weights::Sparse {
                 row_ptr,
                 cols,
@@ -310,6 +356,32 @@ impl Reservoir {
         &self.w
     }
 
+    /// W_res as the f64 row-major matrix the update multiplies by (scale applied, sparse
+    /// entries expanded), for analysis.
+    pub fn effective_weights(&self) -> Vec<f64> {
+        let n = self.n;
+        match &self.w {
+            Weights::Dense(w) => w.iter().map(|v| *v as f64).collect(),
+            Weights::DenseBf16 { bits, scale } => bits
+                .iter()
+                .map(|b| (*scale as f64) * crate::kernel::from_bf16(*b) as f64)
+                .collect(),
+            Weights::Sparse {
+                row_ptr,
+                cols,
+                values,
+            } => {
+                let mut m = vec![0.0; n * n];
+                for i in 0..n {
+                    for k in row_ptr[i] as usize..row_ptr[i + 1] as usize {
+                        m[i * n + cols[k] as usize] = values[k] as f64;
+                    }
+                }
+                m
+            }
+        }
+    }
+
     /// W_in, n × n_in row-major.
     pub fn input_weights(&self) -> &[f32] {
         &self.w_in
@@ -331,6 +403,8 @@ impl Reservoir {
             x: vec![0.0; self.n],
             next: vec![0.0; self.n],
             forward: false,
+            x_even: vec![0.0; self.n / 2 + 1],
+            x_odd: vec![0.0; self.n / 2 + 1],
         }
     }
 
@@ -349,6 +423,10 @@ impl Reservoir {
             state,
             u,
             crate::kernel::dot_portable,
+            |wa, wb, x, _, _| {
+                let p = crate::kernel::dot_bf16_portable;
+                (p(wa, x), p(wb, x))
+            },
             crate::kernel::sparse_dot_portable,
         );
         &state.x
@@ -365,6 +443,7 @@ impl Reservoir {
             state,
             u,
             |a, b| unsafe { crate::kernel::dot_avx2(a, b) },
+            |wa, wb, x, xe, xo| unsafe { crate::kernel::dot2_bf16_avx2(wa, wb, x, xe, xo) },
             |v, c, x| unsafe { crate::kernel::sparse_dot_avx2(v, c, x) },
         )
     }
@@ -377,9 +456,16 @@ impl Reservoir {
         state: &mut State,
         u: &[f32],
         dot: impl Fn(&[f32], &[f32]) -> f32,
+        dot2_bf16: impl Fn(&[u16], &[u16], &[f32], &[f32], &[f32]) -> (f32, f32),
         sparse_dot: impl Fn(&[f32], &[u32], &[f32]) -> f32,
     ) {
-        let State { x, next, forward } = state;
+        let State {
+            x,
+            next,
+            forward,
+            x_even,
+            x_odd,
+        } = state;
         let n = self.n;
         // A dense 800-neuron W_res (2.4 MiB) does not fit a 2 MiB L2 cache. Walking the rows
         // forward and backward on alternate steps starts each step on the rows the previous one
@@ -390,6 +476,34 @@ impl Reservoir {
                 for k in 0..n {
                     let i = if *forward { k } else { n - 1 - k };
                     next[i] = dot(&w[i * n..(i + 1) * n], x);
+                }
+            }
+            Weights::DenseBf16 { bits, scale } => {
+                for (k, v) in x.iter().enumerate() {
+                    if k % 2 == 0 {
+                        x_even[k / 2] = *v;
+                    } else {
+                        x_odd[k / 2] = *v;
+                    }
+                }
+                // Two rows at a time (a pair, then the odd one out).
+                let row = |i: usize| &bits[i * n..(i + 1) * n];
+                let mut k = 0;
+                while k < n {
+                    let (i, j) = if *forward {
+                        (k, k + 1)
+                    } else {
+                        (n - 1 - k, n.wrapping_sub(2 + k))
+                    };
+                    if k + 1 < n {
+                        let (a, b) = dot2_bf16(row(i), row(j), x, x_even, x_odd);
+                        next[i] = scale * a;
+                        next[j] = scale * b;
+                        k += 2;
+                    } else {
+                        next[i] = scale * dot2_bf16(row(i), row(i), x, x_even, x_odd).0;
+                        k += 1;
+                    }
                 }
             }
             Weights::Sparse {
@@ -435,6 +549,9 @@ pub struct State {
     x: Vec<f32>,
     next: Vec<f32>,
     forward: bool,
+    // x's even and odd elements, for the bfloat16 kernel.
+    x_even: Vec<f32>,
+    x_odd: Vec<f32>,
 }
 
 impl State {
@@ -522,7 +639,15 @@ mod tests {
             ..small(3)
         };
         let r = Reservoir::build(&cfg).unwrap();
-        let Weights::Dense(w) = r.weights() else {
+        assert!(matches!(r.weights(), Weights::DenseBf16 { .. }));
+        let rho = spectral_radius(300, &r.effective_weights()).unwrap();
+        assert!((rho - 0.9).abs() < 1e-6, "bf16: {rho}");
+        let f = Reservoir::build(&ReservoirConfig {
+            precision: Precision::F32,
+            ..cfg.clone()
+        })
+        .unwrap();
+        let Weights::Dense(w) = f.weights() else {
             panic!("dense expected")
         };
         let w64: Vec<f64> = w.iter().map(|v| *v as f64).collect();

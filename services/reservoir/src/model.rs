@@ -1,7 +1,8 @@
 //! The model file: everything inference needs, in `safetensors` with JSON metadata, so numpy
 //! (`safetensors.numpy.load_file`) and ReservoirPy users can read it too.
 //!
-//! Tensors (little-endian f32 unless noted): `w_res` [n, n] (or, for a sparse reservoir,
+//! Tensors (little-endian f32 unless noted): `w_res` [n, n] (f32, or bf16 with the f32 factor
+//! `w_res.scale` [1]: W_res = scale · w_res; or, for a sparse reservoir,
 //! `w_res.row_ptr` u32 [n+1], `w_res.cols` u32 [nnz], `w_res.values` [nnz]), `w_in` [n, n_i],
 //! `bias` [n], `leak` [n], `w_out` [classes, n+1] (bias last), `input_mean` and `input_std`
 //! [n_i] (inputs are normalised as (u − mean) / std before the reservoir).
@@ -233,6 +234,16 @@ impl Model {
         ];
         match self.reservoir.weights() {
             Weights::Dense(w) => owned.push(("w_res".into(), Dtype::F32, vec![n, n], f32_bytes(w))),
+            Weights::DenseBf16 { bits, scale } => {
+                let b: Vec<u8> = bits.iter().flat_map(|x| x.to_le_bytes()).collect();
+                owned.push(("w_res".into(), Dtype::BF16, vec![n, n], b));
+                owned.push((
+                    "w_res.scale".into(),
+                    Dtype::F32,
+                    vec![1],
+                    f32_bytes(&[*scale]),
+                ));
+            }
             Weights::Sparse {
                 row_ptr,
                 cols,
@@ -381,7 +392,18 @@ impl Model {
         let w_out = f32s(tensor("w_out", Dtype::F32, Some(&[c, n + 1]))?);
         let mean = f32s(tensor("input_mean", Dtype::F32, Some(&[n_in]))?);
         let std = f32s(tensor("input_std", Dtype::F32, Some(&[n_in]))?);
-        let w = if st.names().contains(&"w_res") {
+        let dense = st.tensor("w_res").ok().map(|t| t.dtype());
+        let w = if dense == Some(Dtype::BF16) {
+            let b = tensor("w_res", Dtype::BF16, Some(&[n, n]))?;
+            let scale = f32s(tensor("w_res.scale", Dtype::F32, Some(&[1]))?)[0];
+            Weights::DenseBf16 {
+                bits: b
+                    .chunks_exact(2)
+                    .map(|c| u16::from_le_bytes([c[0], c[1]]))
+                    .collect(),
+                scale,
+            }
+        } else if dense.is_some() {
             Weights::Dense(f32s(tensor("w_res", Dtype::F32, Some(&[n, n]))?))
         } else {
             Weights::Sparse {
@@ -469,7 +491,7 @@ impl Predictor<'_> {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::esn::ReservoirConfig;
+    use crate::esn::{Precision, ReservoirConfig};
 
     fn model(connectivity: f64) -> Model {
         let reservoir = Reservoir::build(&ReservoirConfig {
@@ -505,8 +527,21 @@ mod tests {
     #[test]
     fn save_and_load_give_identical_predictions() {
         let dir = tempfile::tempdir().unwrap();
-        for connectivity in [1.0, 0.1] {
-            let m = model(connectivity);
+        for (connectivity, precision) in [
+            (1.0, Precision::Bf16),
+            (1.0, Precision::F32),
+            (0.1, Precision::F32),
+        ] {
+            let mut m = model(connectivity);
+            if precision == Precision::F32 {
+                m.reservoir = Reservoir::build(&ReservoirConfig {
+                    neurons: 64,
+                    connectivity,
+                    precision,
+                    ..Default::default()
+                })
+                .unwrap();
+            }
             let path = dir.path().join("m.safetensors");
             m.save(&path).unwrap();
             let back = Model::load(&path).unwrap();

@@ -119,6 +119,8 @@ pub struct RawConfig {
     pub spectral_radius: Option<f64>,
     /// Fraction of non-zero W_res entries (1 = dense).
     pub connectivity: Option<f64>,
+    /// Storage of a dense W_res: `bf16` (default) or `f32`.
+    pub precision: Option<echoloc_reservoir::esn::Precision>,
     /// Cross-validation folds.
     pub folds: Option<usize>,
     /// Random reservoirs to average over.
@@ -157,6 +159,7 @@ impl RawConfig {
             bias_scaling: over.bias_scaling.or(self.bias_scaling),
             spectral_radius: over.spectral_radius.or(self.spectral_radius),
             connectivity: over.connectivity.or(self.connectivity),
+            precision: over.precision.or(self.precision),
             folds: over.folds.or(self.folds),
             reservoirs: over.reservoirs.or(self.reservoirs),
             lambdas: over.lambdas.or(self.lambdas),
@@ -270,6 +273,7 @@ impl Settings {
             bias_scaling: raw.bias_scaling.unwrap_or(input_scaling),
             connectivity: raw.connectivity.unwrap_or(1.0),
             seed,
+            precision: raw.precision.unwrap_or_default(),
         };
         reservoir.validate().map_err(|e| match e {
             ReservoirError::Config { field, message } => TrainError::Config { field, message },
