@@ -208,6 +208,13 @@ impl Reservoir {
             }
             *v = rng.sample(StandardNormal);
         }
+        let bf16 = !sparse && cfg.precision == Precision::Bf16;
+        if bf16 {
+            // Round the unscaled draws to bf16: the radius is then taken of what is stored.
+            for v in w.iter_mut() {
+                *v = crate::kernel::from_bf16(crate::kernel::to_bf16(*v as f32)) as f64;
+            }
+        }
         let rho = spectral_radius(n, &w)?;
         if rho.is_nan() || rho <= 1e-12 {
             return Err(ReservoirError::Numerics(format!(
@@ -215,20 +222,13 @@ impl Reservoir {
             )));
         }
         let scale = cfg.spectral_radius / rho;
-        let weights = if !sparse && cfg.precision == Precision::Bf16 {
-            // Round the unscaled draws to bf16, then scale by the radius of what was stored.
-            let bits: Vec<u16> = w
-                .iter()
-                .map(|v| crate::kernel::to_bf16(*v as f32))
-                .collect();
-            let stored: Vec<f64> = bits
-                .iter()
-                .map(|b| crate::kernel::from_bf16(*b) as f64)
-                .collect();
-            let rho16 = spectral_radius(n, &stored)?;
+        let weights = if bf16 {
             Weights::DenseBf16 {
-                bits,
-                scale: (cfg.spectral_radius / rho16) as f32,
+                bits: w
+                    .iter()
+                    .map(|v| crate::kernel::to_bf16(*v as f32))
+                    .collect(),
+                scale: scale as f32,
             }
         } else if sparse {
             let (mut row_ptr, mut cols, mut values) = (vec![0u32], vec![], vec![]);
