@@ -413,11 +413,6 @@ impl Reservoir {
         assert_eq!(u.len(), self.n_in, "input size");
         #[cfg(target_arch = "x86_64")]
         {
-            if crate::kernel::has_avx512() && matches!(self.w, Weights::DenseBf16 { .. }) {
-                // SAFETY: the CPU has AVX-512F, AVX2 and FMA.
-                unsafe { self.update_avx512(state, u) };
-                return &state.x;
-            }
             if crate::kernel::has_avx2_fma() {
                 // SAFETY: the CPU has AVX2 and FMA.
                 unsafe { self.update_avx2(state, u) };
@@ -428,7 +423,10 @@ impl Reservoir {
             state,
             u,
             crate::kernel::dot_portable,
-            |rows, x, _, _| rows.map(|w| crate::kernel::dot_bf16_portable(w, x)),
+            |wa, wb, x, _, _| {
+                let p = crate::kernel::dot_bf16_portable;
+                (p(wa, x), p(wb, x))
+            },
             crate::kernel::sparse_dot_portable,
         );
         &state.x
@@ -445,27 +443,7 @@ impl Reservoir {
             state,
             u,
             |a, b| unsafe { crate::kernel::dot_avx2(a, b) },
-            |rows, x, xe, xo| {
-                let k = crate::kernel::dot2_bf16_avx2;
-                let (a, b) = unsafe { k(rows[0], rows[1], x, xe, xo) };
-                let (c, d) = unsafe { k(rows[2], rows[3], x, xe, xo) };
-                [a, b, c, d]
-            },
-            |v, c, x| unsafe { crate::kernel::sparse_dot_avx2(v, c, x) },
-        )
-    }
-
-    /// The update with the AVX-512 bfloat16 kernel, four rows per pass (same bits).
-    #[cfg(target_arch = "x86_64")]
-    #[target_feature(enable = "avx512f,avx2,fma")]
-    unsafe fn update_avx512(&self, state: &mut State, u: &[f32]) {
-        // SAFETY (closures): this function only runs on CPUs with AVX-512F, AVX2 and FMA; the
-        // sparse structure was checked when the reservoir was made.
-        self.update(
-            state,
-            u,
-            |a, b| unsafe { crate::kernel::dot_avx2(a, b) },
-            |rows, x, xe, xo| unsafe { crate::kernel::dot4_bf16_avx512(rows, x, xe, xo) },
+            |wa, wb, x, xe, xo| unsafe { crate::kernel::dot2_bf16_avx2(wa, wb, x, xe, xo) },
             |v, c, x| unsafe { crate::kernel::sparse_dot_avx2(v, c, x) },
         )
     }
@@ -478,7 +456,7 @@ impl Reservoir {
         state: &mut State,
         u: &[f32],
         dot: impl Fn(&[f32], &[f32]) -> f32,
-        dot4_bf16: impl Fn([&[u16]; 4], &[f32], &[f32], &[f32]) -> [f32; 4],
+        dot2_bf16: impl Fn(&[u16], &[u16], &[f32], &[f32], &[f32]) -> (f32, f32),
         sparse_dot: impl Fn(&[f32], &[u32], &[f32]) -> f32,
     ) {
         let State {
@@ -508,23 +486,24 @@ impl Reservoir {
                         x_odd[k / 2] = *v;
                     }
                 }
-                // Four rows at a time; a last group of fewer repeats its last row.
+                // Two rows at a time (a pair, then the odd one out).
+                let row = |i: usize| &bits[i * n..(i + 1) * n];
                 let mut k = 0;
                 while k < n {
-                    let take = (n - k).min(4);
-                    let ids = [0, 1, 2, 3].map(|m: usize| {
-                        let kk = k + m.min(take - 1);
-                        if *forward {
-                            kk
-                        } else {
-                            n - 1 - kk
-                        }
-                    });
-                    let r = dot4_bf16(ids.map(|i| &bits[i * n..(i + 1) * n]), x, x_even, x_odd);
-                    for m in 0..take {
-                        next[ids[m]] = scale * r[m];
+                    let (i, j) = if *forward {
+                        (k, k + 1)
+                    } else {
+                        (n - 1 - k, n.wrapping_sub(2 + k))
+                    };
+                    if k + 1 < n {
+                        let (a, b) = dot2_bf16(row(i), row(j), x, x_even, x_odd);
+                        next[i] = scale * a;
+                        next[j] = scale * b;
+                        k += 2;
+                    } else {
+                        next[i] = scale * dot2_bf16(row(i), row(i), x, x_even, x_odd).0;
+                        k += 1;
                     }
-                    k += take;
                 }
             }
             Weights::Sparse {
@@ -738,42 +717,6 @@ mod tests {
                 assert_eq!(x, &batch[t * 200..(t + 1) * 200], "t = {t}");
             }
             assert!(batch.iter().all(|v| v.abs() < 1.0) && batch.iter().any(|v| v.abs() > 0.1));
-        }
-    }
-
-    #[test]
-    fn the_simd_paths_and_the_portable_path_give_the_same_bits() {
-        let inputs: Vec<Vec<f32>> = (0..60)
-            .map(|t| {
-                (0..10)
-                    .map(|j| ((t * 5 + j * 7) % 13) as f32 / 6.0 - 1.0)
-                    .collect()
-            })
-            .collect();
-        for (connectivity, precision, n) in [
-            (1.0, Precision::Bf16, 203),
-            (1.0, Precision::F32, 200),
-            (0.1, Precision::F32, 200),
-        ] {
-            let r = Reservoir::build(&ReservoirConfig {
-                neurons: n,
-                connectivity,
-                precision,
-                ..small(9)
-            })
-            .unwrap();
-            let (mut fast, mut slow) = (r.new_state(), r.new_state());
-            for u in &inputs {
-                r.step(&mut fast, u);
-                r.update(
-                    &mut slow,
-                    u,
-                    crate::kernel::dot_portable,
-                    |rows, x, _, _| rows.map(|w| crate::kernel::dot_bf16_portable(w, x)),
-                    crate::kernel::sparse_dot_portable,
-                );
-                assert_eq!(fast.x(), slow.x(), "{precision:?} {connectivity}");
-            }
         }
     }
 

@@ -19,14 +19,6 @@ pub fn implementation() -> &'static str {
     "portable (f32::mul_add)"
 }
 
-/// Whether this CPU runs the AVX-512 bfloat16 kernel.
-#[cfg(target_arch = "x86_64")]
-pub fn has_avx512() -> bool {
-    use std::sync::OnceLock;
-    static HAS: OnceLock<bool> = OnceLock::new();
-    *HAS.get_or_init(|| has_avx2_fma() && is_x86_feature_detected!("avx512f"))
-}
-
 /// Whether this CPU runs the AVX2+FMA paths.
 #[cfg(target_arch = "x86_64")]
 pub fn has_avx2_fma() -> bool {
@@ -275,61 +267,6 @@ pub unsafe fn dot2_bf16_avx2(
     (finish(ea, oa, wa), finish(eb, ob, wb))
 }
 
-/// [`dot_bf16_portable`] of four rows at once with AVX-512: lane l of a 16-lane register is
-/// lane l % 8 of half l / 8 of the 8-lane kernels, so the result is the same bits.
-///
-/// # Safety
-/// The CPU must have AVX-512F, AVX2 and FMA; every row has `x.len()` weights, and `x_even`,
-/// `x_odd` hold x's even and odd elements.
-#[cfg(target_arch = "x86_64")]
-#[target_feature(enable = "avx512f,avx2,fma")]
-#[inline]
-pub unsafe fn dot4_bf16_avx512(
-    rows: [&[u16]; 4],
-    x: &[f32],
-    x_even: &[f32],
-    x_odd: &[f32],
-) -> [f32; 4] {
-    use std::arch::x86_64::*;
-    let len = x.len();
-    let blocks = len / BLOCK;
-    let mask = _mm512_set1_epi32(0xffff_0000u32 as i32);
-    let mut even = [_mm512_setzero_ps(); 4];
-    let mut odd = [_mm512_setzero_ps(); 4];
-    for blk in 0..blocks {
-        let base = blk * BLOCK;
-        let xe = unsafe { _mm512_loadu_ps(x_even.as_ptr().add(base / 2)) };
-        let xo = unsafe { _mm512_loadu_ps(x_odd.as_ptr().add(base / 2)) };
-        for r in 0..4 {
-            let pairs = unsafe { _mm512_loadu_si512(rows[r].as_ptr().add(base) as *const __m512i) };
-            let we = _mm512_castsi512_ps(_mm512_slli_epi32::<16>(pairs));
-            let wo = _mm512_castsi512_ps(_mm512_and_si512(pairs, mask));
-            even[r] = _mm512_fmadd_ps(we, xe, even[r]);
-            odd[r] = _mm512_fmadd_ps(wo, xo, odd[r]);
-        }
-    }
-    let done = blocks * BLOCK;
-    let mut out = [0.0f32; 4];
-    for r in 0..4 {
-        let mut e = [0.0f32; 2 * LANES];
-        let mut o = [0.0f32; 2 * LANES];
-        unsafe { _mm512_storeu_ps(e.as_mut_ptr(), even[r]) };
-        unsafe { _mm512_storeu_ps(o.as_mut_ptr(), odd[r]) };
-        let mut ee = [[0.0f32; LANES]; 2];
-        let mut oo = [[0.0f32; LANES]; 2];
-        for h in 0..2 {
-            ee[h].copy_from_slice(&e[h * LANES..(h + 1) * LANES]);
-            oo[h].copy_from_slice(&o[h * LANES..(h + 1) * LANES]);
-        }
-        let mut tail = 0.0f32;
-        for j in done..len {
-            tail = from_bf16(rows[r][j]).mul_add(x[j], tail);
-        }
-        out[r] = reduce_bf16(ee, oo, tail);
-    }
-    out
-}
-
 /// Σ values[k]·x[cols[k]]: one accumulator of 8 lanes (lane l takes k ≡ l mod 8), a scalar
 /// tail, the fixed-order reduction. Every `cols[k]` must be < `x.len()` (checked here).
 #[inline(always)]
@@ -507,17 +444,6 @@ mod tests {
                 let (a, b) = unsafe { dot2_bf16_avx2(&w, &w2, &x, &xe, &xo) };
                 assert_eq!(a.to_bits(), slow.to_bits(), "n = {n}");
                 assert_eq!(b.to_bits(), dot_bf16_portable(&w2, &x).to_bits(), "n = {n}");
-                if has_avx512() {
-                    let w3: Vec<u16> = w.iter().map(|v| v ^ 0x8000).collect(); // negated
-                    let four = unsafe { dot4_bf16_avx512([&w, &w2, &w3, &w], &x, &xe, &xo) };
-                    assert_eq!(four[0].to_bits(), slow.to_bits(), "n = {n}");
-                    assert_eq!(four[1].to_bits(), b.to_bits(), "n = {n}");
-                    assert_eq!(
-                        four[2].to_bits(),
-                        dot_bf16_portable(&w3, &x).to_bits(),
-                        "n = {n}"
-                    );
-                }
             }
             let exact: f64 = w
                 .iter()
