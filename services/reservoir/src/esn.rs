@@ -721,6 +721,45 @@ mod tests {
     }
 
     #[test]
+    fn the_simd_paths_and_the_portable_path_give_the_same_bits() {
+        let inputs: Vec<Vec<f32>> = (0..60)
+            .map(|t| {
+                (0..10)
+                    .map(|j| ((t * 5 + j * 7) % 13) as f32 / 6.0 - 1.0)
+                    .collect()
+            })
+            .collect();
+        for (connectivity, precision, n) in [
+            (1.0, Precision::Bf16, 203),
+            (1.0, Precision::F32, 200),
+            (0.1, Precision::F32, 200),
+        ] {
+            let cfg = ReservoirConfig {
+                neurons: n,
+                connectivity,
+                precision,
+                ..small(9)
+            };
+            let r = Reservoir::build(&cfg).unwrap();
+            let (mut fast, mut slow) = (r.new_state(), r.new_state());
+            for u in &inputs {
+                r.step(&mut fast, u);
+                r.update(
+                    &mut slow,
+                    u,
+                    crate::kernel::dot_portable,
+                    |wa, wb, x, _, _| {
+                        let p = crate::kernel::dot_bf16_portable;
+                        (p(wa, x), p(wb, x))
+                    },
+                    crate::kernel::sparse_dot_portable,
+                );
+                assert_eq!(fast.x(), slow.x(), "{precision:?} {connectivity}");
+            }
+        }
+    }
+
+    #[test]
     fn bad_configs_name_the_field() {
         let check = |cfg: ReservoirConfig, field: &str| {
             let e = Reservoir::build(&cfg).unwrap_err().to_string();
