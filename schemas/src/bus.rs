@@ -70,13 +70,15 @@ pub enum BusError {
     },
     /// In lossless mode a subscriber did not make room for the stall timeout.
     #[error(
-        "a subscriber of '{topic}' consumed nothing for {timeout:?}; lossless delivery gave up"
+        "a subscriber of '{topic}' consumed nothing for {timeout:?}; lossless delivery gave up ({reason})"
     )]
     Stalled {
         /// The topic's service name.
         topic: String,
         /// The stall timeout that elapsed.
         timeout: Duration,
+        /// What iceoryx2 said.
+        reason: String,
     },
     /// Waiting for subscribers timed out.
     #[error("'{topic}' had {have} of {want} subscribers after {timeout:?}")]
@@ -394,9 +396,11 @@ impl<T: Message> Publisher<T> {
         let sample = sample.write_payload(*msg);
         if let Err(e) = sample.send() {
             if self.delivery == Delivery::Lossless {
+                // The backpressure handler gives up only after the stall timeout.
                 return Err(BusError::Stalled {
                     topic: self.name.clone(),
                     timeout: self.stall_timeout,
+                    reason: format!("{e:?}"),
                 });
             }
             return Err(err("send", &self.name, format!("{e:?}")));
