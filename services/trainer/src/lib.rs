@@ -532,7 +532,7 @@ pub fn eval(model_path: &Path, recording: &Path) -> Result<EvalOutput, TrainErro
         .map(|b| predictor.step(&b.frame.inputs()).1.map_or(-1, |c| c as i32))
         .collect();
     let raw = echoloc_downsampler::upsample(&predictions, model.d_t);
-    let mut confusion = protocol::Confusion::empty(classes);
+    let mut confusion = protocol::Confusion::new(classes);
     for (t, p) in labels.iter().zip(&raw) {
         confusion.add(*t, *p, 1);
     }

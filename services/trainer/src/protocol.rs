@@ -124,11 +124,7 @@ pub struct Confusion {
 
 impl Confusion {
     /// All zero, for `classes` classes and "none".
-    pub fn empty(classes: usize) -> Confusion {
-        Confusion::new(classes)
-    }
-
-    fn new(classes: usize) -> Confusion {
+    pub fn new(classes: usize) -> Confusion {
         Confusion {
             counts: vec![vec![0; classes + 1]; classes + 1],
         }
@@ -148,7 +144,8 @@ impl Confusion {
         self.counts[t][p] += n;
     }
 
-    fn merge(&mut self, other: &Confusion) {
+    /// Adds `other`'s counts.
+    pub fn merge(&mut self, other: &Confusion) {
         for (a, b) in self.counts.iter_mut().zip(&other.counts) {
             for (x, y) in a.iter_mut().zip(b) {
                 *x += y;

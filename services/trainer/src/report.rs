@@ -97,11 +97,7 @@ impl Report {
         let test: Vec<f64> = results.iter().map(|r| r.test).collect();
         let mut confusion = results[0].confusion.clone();
         for r in &results[1..] {
-            for (a, b) in confusion.counts.iter_mut().zip(&r.confusion.counts) {
-                for (x, y) in a.iter_mut().zip(b) {
-                    *x += y;
-                }
-            }
+            confusion.merge(&r.confusion);
         }
         let per = confusion.per_class();
         let mut classes: Vec<ClassReport> = class_names
