@@ -60,17 +60,15 @@ fn latency(r: &Reservoir, readout: &Readout, u: &[Vec<f32>]) -> (f64, f64) {
     (percentile(&mut t, 0.5), percentile(&mut t, 0.99))
 }
 
-/// Peak FMA rate of one core: independent AVX2 FMA chains in registers (flops/s, 2 per lane).
+/// Peak rates of one core, multiply-adds per second: independent chains in registers of AVX2
+/// FMA (8 lanes), AVX-512 FMA (16 lanes) and AVX-512 BF16 `VDPBF16PS` (32 products), each where
+/// the CPU has it.
 #[cfg(target_arch = "x86_64")]
-fn fma_peak() -> Option<f64> {
-    if !(is_x86_feature_detected!("avx2") && is_x86_feature_detected!("fma")) {
-        return None;
-    }
+fn peaks() -> Vec<(&'static str, f64)> {
+    use std::arch::x86_64::*;
     #[target_feature(enable = "avx2,fma")]
-    unsafe fn run(iters: u64) -> f32 {
-        use std::arch::x86_64::*;
-        let a = _mm256_set1_ps(0.999_99);
-        let b = _mm256_set1_ps(1e-6);
+    unsafe fn fma256(iters: u64) -> f32 {
+        let (a, b) = (_mm256_set1_ps(0.999_99), _mm256_set1_ps(1e-6));
         let mut acc = [_mm256_set1_ps(1.0); 10];
         for _ in 0..iters {
             for x in acc.iter_mut() {
@@ -78,23 +76,79 @@ fn fma_peak() -> Option<f64> {
             }
         }
         let mut out = [0.0f32; 8];
-        let mut s = _mm256_setzero_ps();
-        for x in acc {
-            s = _mm256_add_ps(s, x);
-        }
-        _mm256_storeu_ps(out.as_mut_ptr(), s);
+        _mm256_storeu_ps(
+            out.as_mut_ptr(),
+            acc.iter()
+                .fold(_mm256_setzero_ps(), |s, x| _mm256_add_ps(s, *x)),
+        );
         out.iter().sum()
     }
-    let iters = 50_000_000u64;
-    unsafe { black_box(run(1_000_000)) };
-    let t0 = Instant::now();
-    black_box(unsafe { run(iters) });
-    let dt = t0.elapsed().as_secs_f64();
-    Some(iters as f64 * 10.0 * 8.0 * 2.0 / dt)
+    #[target_feature(enable = "avx512f")]
+    unsafe fn fma512(iters: u64) -> f32 {
+        let (a, b) = (_mm512_set1_ps(0.999_99), _mm512_set1_ps(1e-6));
+        let mut acc = [_mm512_set1_ps(1.0); 12];
+        for _ in 0..iters {
+            for x in acc.iter_mut() {
+                *x = _mm512_fmadd_ps(*x, a, b);
+            }
+        }
+        acc.iter().map(|x| _mm512_reduce_add_ps(*x)).sum()
+    }
+    #[target_feature(enable = "avx512f,avx512bf16")]
+    unsafe fn dpbf16(iters: u64) -> f32 {
+        let a: __m512bh = unsafe { std::mem::transmute(_mm512_set1_epi16(0x3f80)) };
+        let b: __m512bh = unsafe { std::mem::transmute(_mm512_set1_epi16(0x3380)) };
+        let mut acc = [_mm512_setzero_ps(); 12];
+        for _ in 0..iters {
+            for x in acc.iter_mut() {
+                *x = _mm512_dpbf16_ps(*x, a, b);
+            }
+        }
+        acc.iter().map(|x| _mm512_reduce_add_ps(*x)).sum()
+    }
+    let time = |f: &dyn Fn(u64) -> f32, macs_per_iter: f64| {
+        black_box(f(1_000_000));
+        let iters = 20_000_000u64;
+        let t0 = Instant::now();
+        black_box(f(iters));
+        iters as f64 * macs_per_iter / t0.elapsed().as_secs_f64()
+    };
+    let mut out = vec![];
+    if is_x86_feature_detected!("avx2") && is_x86_feature_detected!("fma") {
+        // SAFETY (all three): the features were detected just before.
+        out.push(("AVX2 FMA", time(&|i| unsafe { fma256(i) }, 80.0)));
+    }
+    if is_x86_feature_detected!("avx512f") {
+        out.push(("AVX-512 FMA", time(&|i| unsafe { fma512(i) }, 192.0)));
+    }
+    if is_x86_feature_detected!("avx512f") && is_x86_feature_detected!("avx512bf16") {
+        out.push(("AVX-512 VDPBF16PS", time(&|i| unsafe { dpbf16(i) }, 384.0)));
+    }
+    out
 }
 #[cfg(not(target_arch = "x86_64"))]
-fn fma_peak() -> Option<f64> {
-    None
+fn peaks() -> Vec<(&'static str, f64)> {
+    vec![]
+}
+
+/// Read bandwidth of one core over a buffer of `bytes` (bytes/s), streaming it repeatedly.
+fn read_bandwidth(bytes: usize) -> f64 {
+    let buf = vec![1.0f32; bytes / 4];
+    let sum = |b: &[f32]| {
+        b.chunks_exact(64).fold([0.0f32; 64], |mut a, c| {
+            for (x, y) in a.iter_mut().zip(c) {
+                *x += y;
+            }
+            a
+        })
+    };
+    black_box(sum(&buf));
+    let reps = (400 << 20) / bytes;
+    let t0 = Instant::now();
+    for _ in 0..reps {
+        black_box(sum(black_box(&buf)));
+    }
+    (bytes * reps) as f64 / t0.elapsed().as_secs_f64()
 }
 
 fn main() {
@@ -174,15 +228,36 @@ fn main() {
         "{N} tanh with libm tanhf (the step uses a vectorised rational tanh instead): {:.2} us",
         t0.elapsed().as_secs_f64() * 1e3
     );
-    let peak = fma_peak();
-    if let Some(p) = peak {
-        let macs = (N * N + N * D) as f64;
-        let limit_us = macs * 2.0 / p * 1e6;
+    // The machine's limits for the dense product: its multiply-adds over each measured peak
+    // rate, and its weights' bytes over the measured read bandwidth at that size.
+    let macs = (N * N + N * D) as f64;
+    let dense_us = ours["dense"].0;
+    println!(
+        "kernel of the default (bfloat16) dense W_res on this CPU: {:?}",
+        echoloc_reservoir::bf16::Path::detect()
+    );
+    for (name, rate) in peaks() {
+        let limit_us = macs / rate * 1e6;
         println!(
-            "machine limit: one core's AVX2 FMA peak {:.1} GFLOP/s -> {:.0} k multiply-adds per dense step take >= {limit_us:.2} us; dense step + readout is {:.2}x that",
-            p / 1e9,
+            "machine limit: one core's {name} peak {:.1} G multiply-adds/s -> {:.0} k multiply-adds per dense step take >= {limit_us:.2} us; dense step + readout is {:.2}x that",
+            rate / 1e9,
             macs / 1e3,
-            ours["dense"].0 / limit_us
+            dense_us / limit_us
+        );
+    }
+    for (name, bytes) in [("bfloat16", N * N * 2), ("f32", N * N * 4)] {
+        let bw = read_bandwidth(bytes);
+        let limit_us = bytes as f64 / bw * 1e6;
+        let ours_us = if name == "f32" {
+            ours["dense f32"].0
+        } else {
+            dense_us
+        };
+        println!(
+            "memory limit: reading {name} W_res ({:.2} MiB) at the measured {:.1} GB/s takes >= {limit_us:.2} us; {name} dense step + readout is {:.2}x that",
+            bytes as f64 / (1 << 20) as f64,
+            bw / 1e9,
+            ours_us / limit_us
         );
     }
 
@@ -227,22 +302,33 @@ fn main() {
         "\n== ReservoirPy, same machine, same run: {python} {}",
         script.display()
     );
-    let out = std::process::Command::new(&python).arg(&script).output();
-    let text = match out {
-        Ok(o) if o.status.success() => String::from_utf8_lossy(&o.stdout).into_owned(),
-        Ok(o) => {
-            println!(
-                "ReservoirPy run failed: {}",
-                String::from_utf8_lossy(&o.stderr)
-            );
-            return;
+    let mut text = String::new();
+    for args in [&[][..], &["--dense"][..]] {
+        match std::process::Command::new(&python)
+            .arg(&script)
+            .args(args)
+            .output()
+        {
+            Ok(o) if o.status.success() => {
+                let t = String::from_utf8_lossy(&o.stdout).into_owned();
+                print!("{t}");
+                // Tag the dense run's lines so the ratios below can tell them apart.
+                let tag = if args.is_empty() { "" } else { "dense " };
+                text.extend(t.lines().map(|l| format!("{tag}{l}\n")));
+            }
+            Ok(o) => {
+                println!(
+                    "ReservoirPy run failed: {}",
+                    String::from_utf8_lossy(&o.stderr)
+                );
+                return;
+            }
+            Err(e) => {
+                println!("cannot run {python}: {e} (pip install reservoirpy)");
+                return;
+            }
         }
-        Err(e) => {
-            println!("cannot run {python}: {e} (pip install reservoirpy)");
-            return;
-        }
-    };
-    print!("{text}");
+    }
     let find = |prefix: &str, after: &str| -> Option<f64> {
         let line = text.lines().find(|l| l.starts_with(prefix))?;
         let rest = &line[line.find(after)? + after.len()..];
@@ -254,17 +340,28 @@ fn main() {
     };
     println!("\n== ratios (ReservoirPy time / echoloc time)");
     if let Some(v) = find("(c1)", "median") {
-        println!("streamed step, ReservoirPy reservoir.step + readout.step (sparse W) {v:.1} us vs echoloc sparse {:.2} us: {:.1}x; vs echoloc dense {:.2} us: {:.1}x",
-            ours["sparse 10 %"].0, v / ours["sparse 10 %"].0, ours["dense"].0, v / ours["dense"].0);
+        println!("streamed step, ReservoirPy reservoir.step + readout.step, sparse 10 % W {v:.1} us vs echoloc sparse {:.2} us: {:.1}x",
+            ours["sparse 10 %"].0, v / ours["sparse 10 %"].0);
+    }
+    if let Some(v) = find("dense (c1)", "median") {
+        println!("streamed step, ReservoirPy reservoir.step + readout.step, dense W {v:.1} us vs echoloc dense (bfloat16) {:.2} us: {:.1}x; vs echoloc dense f32 {:.2} us: {:.1}x",
+            ours["dense"].0, v / ours["dense"].0, ours["dense f32"].0, v / ours["dense f32"].0);
     }
     if let Some(v) = find("(c3)", "median") {
         println!("streamed step, plain numpy step with the same W {v:.1} us vs echoloc sparse {:.2} us: {:.1}x", ours["sparse 10 %"].0, v / ours["sparse 10 %"].0);
     }
     if let Some(v) = find("(a)", "ms (") {
         println!(
-            "batch run per step, ReservoirPy {v:.1} us vs echoloc sparse {:.2} us: {:.1}x",
+            "batch run per step, ReservoirPy sparse {v:.1} us vs echoloc sparse {:.2} us: {:.1}x",
             ours["sparse 10 %"].1,
             v / ours["sparse 10 %"].1
+        );
+    }
+    if let Some(v) = find("dense (a)", "ms (") {
+        println!(
+            "batch run per step, ReservoirPy dense {v:.1} us vs echoloc dense {:.2} us: {:.1}x",
+            ours["dense"].1,
+            v / ours["dense"].1
         );
     }
     if let Some(v) = find("(b')", "Ridge.fit x10") {

@@ -1,6 +1,7 @@
 //! The reservoir (paper eq. 3): x(t+1) = tanh((1−α)x(t) + α(W_res x(t) + W_in u(t) + W_bias)),
 //! x(0) = 0, with α per neuron (pools of leak rates).
 
+use crate::bf16::{Operand, Path};
 use crate::ReservoirError;
 use faer::Mat;
 use rand::{Rng, SeedableRng};
@@ -36,7 +37,8 @@ pub struct ReservoirConfig {
 #[derive(Debug, Clone, Copy, Default, PartialEq, Eq, serde::Serialize, serde::Deserialize)]
 #[serde(rename_all = "kebab-case")]
 pub enum Precision {
-    /// bfloat16 weights (8-bit mantissa) times an f32 scale.
+    /// bfloat16 weights (8-bit mantissa) times an f32 scale; the state enters the product
+    /// rounded to bfloat16 too, and the exact products are summed in f32 (see [`crate::bf16`]).
     #[default]
     Bf16,
     /// f32 weights.
@@ -148,6 +150,15 @@ pub struct Reservoir {
     w_in_t: Vec<f32>,
     bias: Vec<f32>,
     leak: Vec<f32>,
+    /// A bfloat16 W_res laid out for the product (rows padded to whole blocks).
+    packed: Option<crate::bf16::Matrix>,
+}
+
+fn pack(n: usize, w: &Weights) -> Option<crate::bf16::Matrix> {
+    match w {
+        Weights::DenseBf16 { bits, .. } => Some(crate::bf16::Matrix::new(n, bits)),
+        _ => None,
+    }
 }
 
 fn transpose(w_in: &[f32], n: usize, n_in: usize) -> Vec<f32> {
@@ -212,7 +223,7 @@ impl Reservoir {
         if bf16 {
             // Round the unscaled draws to bf16: the radius is then taken of what is stored.
             for v in w.iter_mut() {
-                *v = crate::kernel::from_bf16(crate::kernel::to_bf16(*v as f32)) as f64;
+                *v = crate::kernel::from_bf16(crate::bf16::quantize(*v as f32)) as f64;
             }
         }
         let rho = spectral_radius(n, &w)?;
@@ -224,10 +235,7 @@ impl Reservoir {
         let scale = cfg.spectral_radius / rho;
         let weights = if bf16 {
             Weights::DenseBf16 {
-                bits: w
-                    .iter()
-                    .map(|v| crate::kernel::to_bf16(*v as f32))
-                    .collect(),
+                bits: w.iter().map(|v| crate::bf16::quantize(*v as f32)).collect(),
                 scale: scale as f32,
             }
         } else if sparse {
@@ -259,6 +267,7 @@ impl Reservoir {
         Ok(Reservoir {
             n,
             n_in: cfg.inputs,
+            packed: pack(n, &weights),
             w: weights,
             w_in_t: transpose(&w_in, n, cfg.inputs),
             w_in,
@@ -300,6 +309,14 @@ impl Reservoir {
                 if !scale.is_finite() {
                     return Err(ReservoirError::Numerics("W_res scale is not finite".into()));
                 }
+                if let Some(k) = bits.iter().position(|b| !crate::bf16::is_exact_operand(*b)) {
+                    return Err(ReservoirError::Numerics(format!(
+                        "W_res entry {k}: bfloat16 {:e} is not finite or is below {:e} (stored \
+                         weights are zero or at least that large)",
+                        crate::kernel::from_bf16(bits[k]),
+                        crate::bf16::FLUSH_BELOW
+                    )));
+                }
             }
             Weights::Sparse {
                 row_ptr,
@@ -333,6 +350,7 @@ impl Reservoir {
         Ok(Reservoir {
             n,
             n_in: w_in.len() / n,
+            packed: pack(n, &w),
             w,
             w_in_t: transpose(&w_in, n, w_in.len() / n),
             w_in,
@@ -403,30 +421,38 @@ impl Reservoir {
             x: vec![0.0; self.n],
             next: vec![0.0; self.n],
             forward: false,
-            x_even: vec![0.0; self.n / 2 + 1],
-            x_odd: vec![0.0; self.n / 2 + 1],
+            operand: match self.w {
+                Weights::DenseBf16 { .. } => Operand::new(self.n),
+                _ => Operand::new(0),
+            },
         }
     }
 
     /// One update with input `u` (already normalised). Allocates nothing.
     pub fn step<'s>(&self, state: &'s mut State, u: &[f32]) -> &'s [f32] {
+        self.step_on(Path::detect(), state, u)
+    }
+
+    /// [`Reservoir::step`] on a chosen implementation; every path gives the same bits.
+    pub(crate) fn step_on<'s>(&self, path: Path, state: &'s mut State, u: &[f32]) -> &'s [f32] {
         assert_eq!(u.len(), self.n_in, "input size");
+        assert!(
+            path.available(),
+            "{path:?} needs CPU features this machine lacks"
+        );
         #[cfg(target_arch = "x86_64")]
         {
-            if crate::kernel::has_avx2_fma() {
-                // SAFETY: the CPU has AVX2 and FMA.
-                unsafe { self.update_avx2(state, u) };
+            if path != Path::Portable {
+                // SAFETY: every path but the portable one implies AVX2 and FMA (checked above).
+                unsafe { self.update_avx2(path, state, u) };
                 return &state.x;
             }
         }
         self.update(
+            path,
             state,
             u,
             crate::kernel::dot_portable,
-            |wa, wb, x, _, _| {
-                let p = crate::kernel::dot_bf16_portable;
-                (p(wa, x), p(wb, x))
-            },
             crate::kernel::sparse_dot_portable,
         );
         &state.x
@@ -436,15 +462,21 @@ impl Reservoir {
     /// call, and the element-wise phases vectorise; the results are the same bits.
     #[cfg(target_arch = "x86_64")]
     #[target_feature(enable = "avx2,fma")]
-    unsafe fn update_avx2(&self, state: &mut State, u: &[f32]) {
+    unsafe fn update_avx2(&self, path: Path, state: &mut State, u: &[f32]) {
         // SAFETY (both closures): this function only runs on CPUs with AVX2 and FMA, and the
         // sparse structure was checked when the reservoir was made.
         self.update(
+            path,
             state,
             u,
             |a, b| unsafe { crate::kernel::dot_avx2(a, b) },
-            |wa, wb, x, xe, xo| unsafe { crate::kernel::dot2_bf16_avx2(wa, wb, x, xe, xo) },
-            |v, c, x| unsafe { crate::kernel::sparse_dot_avx2(v, c, x) },
+            |v, c, x| unsafe {
+                if path == Path::Avx512Bf16 {
+                    crate::kernel::sparse_dot_avx512(v, c, x)
+                } else {
+                    crate::kernel::sparse_dot_avx2(v, c, x)
+                }
+            },
         )
     }
 
@@ -453,21 +485,20 @@ impl Reservoir {
     #[inline(always)]
     fn update(
         &self,
+        path: Path,
         state: &mut State,
         u: &[f32],
         dot: impl Fn(&[f32], &[f32]) -> f32,
-        dot2_bf16: impl Fn(&[u16], &[u16], &[f32], &[f32], &[f32]) -> (f32, f32),
         sparse_dot: impl Fn(&[f32], &[u32], &[f32]) -> f32,
     ) {
         let State {
             x,
             next,
             forward,
-            x_even,
-            x_odd,
+            operand,
         } = state;
         let n = self.n;
-        // A dense 800-neuron W_res (2.4 MiB) does not fit a 2 MiB L2 cache. Walking the rows
+        // A dense 800-neuron f32 W_res (2.4 MiB) does not fit a 2 MiB L2 cache. Walking the rows
         // forward and backward on alternate steps starts each step on the rows the previous one
         // left in cache. Rows are independent, so the order does not change the result.
         *forward = !*forward;
@@ -478,32 +509,14 @@ impl Reservoir {
                     next[i] = dot(&w[i * n..(i + 1) * n], x);
                 }
             }
-            Weights::DenseBf16 { bits, scale } => {
-                for (k, v) in x.iter().enumerate() {
-                    if k % 2 == 0 {
-                        x_even[k / 2] = *v;
-                    } else {
-                        x_odd[k / 2] = *v;
-                    }
-                }
-                // Two rows at a time (a pair, then the odd one out).
-                let row = |i: usize| &bits[i * n..(i + 1) * n];
-                let mut k = 0;
-                while k < n {
-                    let (i, j) = if *forward {
-                        (k, k + 1)
-                    } else {
-                        (n - 1 - k, n.wrapping_sub(2 + k))
-                    };
-                    if k + 1 < n {
-                        let (a, b) = dot2_bf16(row(i), row(j), x, x_even, x_odd);
-                        next[i] = scale * a;
-                        next[j] = scale * b;
-                        k += 2;
-                    } else {
-                        next[i] = scale * dot2_bf16(row(i), row(i), x, x_even, x_odd).0;
-                        k += 1;
-                    }
+            Weights::DenseBf16 { scale, .. } => {
+                let packed = self
+                    .packed
+                    .as_ref()
+                    .expect("bf16 weights are packed when made");
+                packed.matvec(path, x, operand, next, *forward);
+                for v in next.iter_mut() {
+                    *v *= scale;
                 }
             }
             Weights::Sparse {
@@ -549,9 +562,8 @@ pub struct State {
     x: Vec<f32>,
     next: Vec<f32>,
     forward: bool,
-    // x's even and odd elements, for the bfloat16 kernel.
-    x_even: Vec<f32>,
-    x_odd: Vec<f32>,
+    // x's bfloat16 copy, for a bfloat16 W_res.
+    operand: Operand,
 }
 
 impl State {
@@ -741,20 +753,18 @@ mod tests {
                 ..small(9)
             };
             let r = Reservoir::build(&cfg).unwrap();
-            let (mut fast, mut slow) = (r.new_state(), r.new_state());
+            let mut portable = r.new_state();
+            let mut others: Vec<(Path, State)> = [Path::Avx2, Path::Avx512Bf16]
+                .into_iter()
+                .filter(|p| p.available())
+                .map(|p| (p, r.new_state()))
+                .collect();
             for u in &inputs {
-                r.step(&mut fast, u);
-                r.update(
-                    &mut slow,
-                    u,
-                    crate::kernel::dot_portable,
-                    |wa, wb, x, _, _| {
-                        let p = crate::kernel::dot_bf16_portable;
-                        (p(wa, x), p(wb, x))
-                    },
-                    crate::kernel::sparse_dot_portable,
-                );
-                assert_eq!(fast.x(), slow.x(), "{precision:?} {connectivity}");
+                let want = r.step_on(Path::Portable, &mut portable, u).to_vec();
+                for (path, state) in others.iter_mut() {
+                    let got = r.step_on(*path, state, u);
+                    assert_eq!(got, &want[..], "{path:?} {precision:?} {connectivity}");
+                }
             }
         }
     }

@@ -124,173 +124,48 @@ pub fn from_bf16(h: u16) -> f32 {
     f32::from_bits((h as u32) << 16)
 }
 
-/// Σ from_bf16(w[j])·x[j] over a row of bfloat16 weights: blocks of 32 (two halves of 16, each
-/// split into 8 even and 8 odd lanes), a scalar tail, a fixed-order reduction. Half the memory
-/// of f32 weights: an 800-neuron W_res (1.2 MiB) stays in a 2 MiB L2 cache.
+/// Lanes of the sparse kernel's accumulator (one AVX-512 register, two AVX2 ones).
+const SPARSE_LANES: usize = 16;
+
+/// The sparse kernel's reduction: lanes l + (l + 8), then + 4, + 2, + 1, then the tail.
 #[inline(always)]
-pub fn dot_bf16_portable(w: &[u16], x: &[f32]) -> f32 {
-    let blocks = w.len() / BLOCK;
-    let mut even = [[0.0f32; LANES]; 2];
-    let mut odd = [[0.0f32; LANES]; 2];
-    for blk in 0..blocks {
-        for half in 0..2 {
-            let base = blk * BLOCK + half * 2 * LANES;
-            for l in 0..LANES {
-                let j = base + 2 * l;
-                even[half][l] = from_bf16(w[j]).mul_add(x[j], even[half][l]);
-                odd[half][l] = from_bf16(w[j + 1]).mul_add(x[j + 1], odd[half][l]);
-            }
-        }
+fn reduce_sparse(acc: &[f32; SPARSE_LANES], tail: f32) -> f32 {
+    let mut s8 = [0.0f32; 8];
+    for l in 0..8 {
+        s8[l] = acc[l] + acc[l + 8];
     }
-    let done = blocks * BLOCK;
-    let mut tail = 0.0f32;
-    for j in done..w.len() {
-        tail = from_bf16(w[j]).mul_add(x[j], tail);
-    }
-    reduce_bf16(even, odd, tail)
+    let s4 = [s8[0] + s8[4], s8[1] + s8[5], s8[2] + s8[6], s8[3] + s8[7]];
+    let s2 = [s4[0] + s4[2], s4[1] + s4[3]];
+    (s2[0] + s2[1]) + tail
 }
 
 #[inline(always)]
-fn reduce_bf16(even: [[f32; LANES]; 2], odd: [[f32; LANES]; 2], tail: f32) -> f32 {
-    let mut s = 0.0f32;
-    for l in 0..LANES {
-        s += (even[0][l] + even[1][l]) + (odd[0][l] + odd[1][l]);
-    }
-    s + tail
-}
-
-/// The AVX2 version of [`dot_bf16_portable`], with the same result: 16 bfloat16 weights load as
-/// 8 32-bit lanes; a shift gives the even weights as f32, a mask the odd ones. `x_even` and
-/// `x_odd` are x's even and odd elements (x_even[k] = x[2k]).
-///
-/// # Safety
-/// The CPU must have AVX2 and FMA; `w.len() == x.len()`, and `x_even`, `x_odd` hold x's even and
-/// odd elements.
-#[cfg(target_arch = "x86_64")]
-#[target_feature(enable = "avx2,fma")]
-#[inline]
-pub unsafe fn dot_bf16_avx2(w: &[u16], x: &[f32], x_even: &[f32], x_odd: &[f32]) -> f32 {
-    use std::arch::x86_64::*;
-    let blocks = w.len() / BLOCK;
-    let mask = _mm256_set1_epi32(0xffff_0000u32 as i32);
-    let mut even = [_mm256_setzero_ps(); 2];
-    let mut odd = [_mm256_setzero_ps(); 2];
-    for blk in 0..blocks {
-        for half in 0..2 {
-            let base = blk * BLOCK + half * 2 * LANES;
-            let pairs = unsafe { _mm256_loadu_si256(w.as_ptr().add(base) as *const __m256i) };
-            let we = _mm256_castsi256_ps(_mm256_slli_epi32::<16>(pairs));
-            let wo = _mm256_castsi256_ps(_mm256_and_si256(pairs, mask));
-            let xe = unsafe { _mm256_loadu_ps(x_even.as_ptr().add(base / 2)) };
-            let xo = unsafe { _mm256_loadu_ps(x_odd.as_ptr().add(base / 2)) };
-            even[half] = _mm256_fmadd_ps(we, xe, even[half]);
-            odd[half] = _mm256_fmadd_ps(wo, xo, odd[half]);
-        }
-    }
-    let mut e = [[0.0f32; LANES]; 2];
-    let mut o = [[0.0f32; LANES]; 2];
-    for h in 0..2 {
-        unsafe { _mm256_storeu_ps(e[h].as_mut_ptr(), even[h]) };
-        unsafe { _mm256_storeu_ps(o[h].as_mut_ptr(), odd[h]) };
-    }
-    let done = blocks * BLOCK;
+fn sparse_tail(values: &[f32], cols: &[u32], x: &[f32]) -> f32 {
     let mut tail = 0.0f32;
-    for j in done..w.len() {
-        tail = from_bf16(w[j]).mul_add(x[j], tail);
+    for (v, c) in values.iter().zip(cols) {
+        tail = v.mul_add(x[*c as usize], tail);
     }
-    reduce_bf16(e, o, tail)
+    tail
 }
 
-/// [`dot_bf16_avx2`] of two rows at once: the same result per row, with twice the independent
-/// FMA chains (one row alone is bound by the FMA latency, not its throughput).
-///
-/// # Safety
-/// As [`dot_bf16_avx2`], for both rows.
-#[cfg(target_arch = "x86_64")]
-#[target_feature(enable = "avx2,fma")]
-#[inline]
-pub unsafe fn dot2_bf16_avx2(
-    wa: &[u16],
-    wb: &[u16],
-    x: &[f32],
-    x_even: &[f32],
-    x_odd: &[f32],
-) -> (f32, f32) {
-    use std::arch::x86_64::*;
-    let blocks = wa.len() / BLOCK;
-    let mask = _mm256_set1_epi32(0xffff_0000u32 as i32);
-    let z = _mm256_setzero_ps();
-    let (mut ea, mut oa, mut eb, mut ob) = ([z; 2], [z; 2], [z; 2], [z; 2]);
-    for blk in 0..blocks {
-        for half in 0..2 {
-            let base = blk * BLOCK + half * 2 * LANES;
-            let xe = unsafe { _mm256_loadu_ps(x_even.as_ptr().add(base / 2)) };
-            let xo = unsafe { _mm256_loadu_ps(x_odd.as_ptr().add(base / 2)) };
-            let pa = unsafe { _mm256_loadu_si256(wa.as_ptr().add(base) as *const __m256i) };
-            let pb = unsafe { _mm256_loadu_si256(wb.as_ptr().add(base) as *const __m256i) };
-            ea[half] = _mm256_fmadd_ps(
-                _mm256_castsi256_ps(_mm256_slli_epi32::<16>(pa)),
-                xe,
-                ea[half],
-            );
-            oa[half] = _mm256_fmadd_ps(
-                _mm256_castsi256_ps(_mm256_and_si256(pa, mask)),
-                xo,
-                oa[half],
-            );
-            eb[half] = _mm256_fmadd_ps(
-                _mm256_castsi256_ps(_mm256_slli_epi32::<16>(pb)),
-                xe,
-                eb[half],
-            );
-            ob[half] = _mm256_fmadd_ps(
-                _mm256_castsi256_ps(_mm256_and_si256(pb, mask)),
-                xo,
-                ob[half],
-            );
-        }
-    }
-    let done = blocks * BLOCK;
-    let finish = |e: [__m256; 2], o: [__m256; 2], w: &[u16]| {
-        let mut ee = [[0.0f32; LANES]; 2];
-        let mut oo = [[0.0f32; LANES]; 2];
-        for h in 0..2 {
-            unsafe { _mm256_storeu_ps(ee[h].as_mut_ptr(), e[h]) };
-            unsafe { _mm256_storeu_ps(oo[h].as_mut_ptr(), o[h]) };
-        }
-        let mut tail = 0.0f32;
-        for j in done..w.len() {
-            tail = from_bf16(w[j]).mul_add(x[j], tail);
-        }
-        reduce_bf16(ee, oo, tail)
-    };
-    (finish(ea, oa, wa), finish(eb, ob, wb))
-}
-
-/// Σ values[k]·x[cols[k]]: one accumulator of 8 lanes (lane l takes k ≡ l mod 8), a scalar
+/// Σ values[k]·x[cols[k]]: one accumulator of 16 lanes (lane l takes k ≡ l mod 16), a scalar
 /// tail, the fixed-order reduction. Every `cols[k]` must be < `x.len()` (checked here).
 #[inline(always)]
 pub fn sparse_dot_portable(values: &[f32], cols: &[u32], x: &[f32]) -> f32 {
-    let chunks = values.len() / LANES;
-    let mut acc = [0.0f32; LANES];
+    let chunks = values.len() / SPARSE_LANES;
+    let mut acc = [0.0f32; SPARSE_LANES];
     for c in 0..chunks {
         for (l, a) in acc.iter_mut().enumerate() {
-            let k = c * LANES + l;
+            let k = c * SPARSE_LANES + l;
             *a = values[k].mul_add(x[cols[k] as usize], *a);
         }
     }
-    let mut tail = 0.0f32;
-    for k in chunks * LANES..values.len() {
-        tail = values[k].mul_add(x[cols[k] as usize], tail);
-    }
-    let mut s = 0.0f32;
-    for lane in acc {
-        s += lane;
-    }
-    s + tail
+    let done = chunks * SPARSE_LANES;
+    reduce_sparse(&acc, sparse_tail(&values[done..], &cols[done..], x))
 }
 
-/// The AVX2 gather version of [`sparse_dot_portable`], with the same result.
+/// The AVX2 gather version of [`sparse_dot_portable`] (the 16 lanes as two registers), with the
+/// same result.
 ///
 /// # Safety
 /// The CPU must have AVX2 and FMA; `values` and `cols` have the same length and every
@@ -300,26 +175,51 @@ pub fn sparse_dot_portable(values: &[f32], cols: &[u32], x: &[f32]) -> f32 {
 #[inline]
 pub unsafe fn sparse_dot_avx2(values: &[f32], cols: &[u32], x: &[f32]) -> f32 {
     use std::arch::x86_64::*;
-    let chunks = values.len() / LANES;
-    let mut acc = _mm256_setzero_ps();
+    let chunks = values.len() / SPARSE_LANES;
+    let (mut lo, mut hi) = (_mm256_setzero_ps(), _mm256_setzero_ps());
     for c in 0..chunks {
-        let k = c * LANES;
-        let idx = unsafe { _mm256_loadu_si256(cols.as_ptr().add(k) as *const __m256i) };
-        let xv = unsafe { _mm256_i32gather_ps::<4>(x.as_ptr(), idx) };
-        let v = unsafe { _mm256_loadu_ps(values.as_ptr().add(k)) };
-        acc = _mm256_fmadd_ps(v, xv, acc);
+        let k = c * SPARSE_LANES;
+        unsafe {
+            let il = _mm256_loadu_si256(cols.as_ptr().add(k) as *const __m256i);
+            let ih = _mm256_loadu_si256(cols.as_ptr().add(k + 8) as *const __m256i);
+            let xl = _mm256_i32gather_ps::<4>(x.as_ptr(), il);
+            let xh = _mm256_i32gather_ps::<4>(x.as_ptr(), ih);
+            lo = _mm256_fmadd_ps(_mm256_loadu_ps(values.as_ptr().add(k)), xl, lo);
+            hi = _mm256_fmadd_ps(_mm256_loadu_ps(values.as_ptr().add(k + 8)), xh, hi);
+        }
     }
-    let mut lanes = [0.0f32; LANES];
-    unsafe { _mm256_storeu_ps(lanes.as_mut_ptr(), acc) };
-    let mut tail = 0.0f32;
-    for k in chunks * LANES..values.len() {
-        tail = values[k].mul_add(x[cols[k] as usize], tail);
+    let mut acc = [0.0f32; SPARSE_LANES];
+    unsafe {
+        _mm256_storeu_ps(acc.as_mut_ptr(), lo);
+        _mm256_storeu_ps(acc.as_mut_ptr().add(8), hi);
     }
-    let mut s = 0.0f32;
-    for lane in lanes {
-        s += lane;
+    let done = chunks * SPARSE_LANES;
+    reduce_sparse(&acc, sparse_tail(&values[done..], &cols[done..], x))
+}
+
+/// The AVX-512 gather version of [`sparse_dot_portable`], with the same result.
+///
+/// # Safety
+/// The CPU must have AVX-512F, AVX2 and FMA; as [`sparse_dot_avx2`] otherwise.
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx512f,avx2,fma")]
+#[inline]
+pub unsafe fn sparse_dot_avx512(values: &[f32], cols: &[u32], x: &[f32]) -> f32 {
+    use std::arch::x86_64::*;
+    let chunks = values.len() / SPARSE_LANES;
+    let mut acc = _mm512_setzero_ps();
+    for c in 0..chunks {
+        let k = c * SPARSE_LANES;
+        unsafe {
+            let idx = _mm512_loadu_si512(cols.as_ptr().add(k) as *const _);
+            let xv = _mm512_i32gather_ps::<4>(idx, x.as_ptr());
+            acc = _mm512_fmadd_ps(_mm512_loadu_ps(values.as_ptr().add(k)), xv, acc);
+        }
     }
-    s + tail
+    let mut lanes = [0.0f32; SPARSE_LANES];
+    unsafe { _mm512_storeu_ps(lanes.as_mut_ptr(), acc) };
+    let done = chunks * SPARSE_LANES;
+    reduce_sparse(&lanes, sparse_tail(&values[done..], &cols[done..], x))
 }
 
 /// tanh in single precision as a rational function (the coefficients of Eigen's `ptanh`),
@@ -389,7 +289,7 @@ mod tests {
         let x: Vec<f32> = (0..800)
             .map(|i| ((i * 31 % 97) as f32 - 48.0) / 50.0)
             .collect();
-        for nnz in [0usize, 1, 7, 8, 9, 80, 161] {
+        for nnz in [0usize, 1, 7, 8, 9, 15, 16, 17, 80, 161] {
             let cols: Vec<u32> = (0..nnz).map(|k| ((k * 389 + 7) % 800) as u32).collect();
             let vals: Vec<f32> = (0..nnz)
                 .map(|k| ((k * 13 % 29) as f32 - 14.0) / 9.0)
@@ -398,6 +298,11 @@ mod tests {
             #[cfg(target_arch = "x86_64")]
             if has_avx2_fma() {
                 let fast = unsafe { sparse_dot_avx2(&vals, &cols, &x) };
+                assert_eq!(fast.to_bits(), slow.to_bits(), "nnz = {nnz}");
+            }
+            #[cfg(target_arch = "x86_64")]
+            if crate::bf16::Path::Avx512Bf16.available() {
+                let fast = unsafe { sparse_dot_avx512(&vals, &cols, &x) };
                 assert_eq!(fast.to_bits(), slow.to_bits(), "nnz = {nnz}");
             }
             let exact: f64 = (0..nnz)
@@ -422,42 +327,5 @@ mod tests {
         assert_eq!(tanh(-1e30), -1.0);
         assert_eq!(tanh(0.0), 0.0);
         assert_eq!(tanh(1e-5), 1e-5);
-    }
-
-    #[test]
-    fn bf16_kernels_agree_bit_for_bit() {
-        for n in [0usize, 1, 31, 32, 33, 64, 100, 800, 801] {
-            let w: Vec<u16> = (0..n)
-                .map(|i| to_bf16(((i * 37 % 101) as f32 - 50.0) / 17.0))
-                .collect();
-            let x: Vec<f32> = (0..n)
-                .map(|i| ((i * 13 % 89) as f32 - 44.0) / 23.0)
-                .collect();
-            let slow = dot_bf16_portable(&w, &x);
-            let xe: Vec<f32> = x.iter().step_by(2).copied().chain([0.0]).collect();
-            let xo: Vec<f32> = x.iter().skip(1).step_by(2).copied().chain([0.0]).collect();
-            #[cfg(target_arch = "x86_64")]
-            if has_avx2_fma() {
-                let fast = unsafe { dot_bf16_avx2(&w, &x, &xe, &xo) };
-                assert_eq!(fast.to_bits(), slow.to_bits(), "n = {n}");
-                let w2: Vec<u16> = w.iter().rev().copied().collect();
-                let (a, b) = unsafe { dot2_bf16_avx2(&w, &w2, &x, &xe, &xo) };
-                assert_eq!(a.to_bits(), slow.to_bits(), "n = {n}");
-                assert_eq!(b.to_bits(), dot_bf16_portable(&w2, &x).to_bits(), "n = {n}");
-            }
-            let exact: f64 = w
-                .iter()
-                .zip(&x)
-                .map(|(a, b)| from_bf16(*a) as f64 * *b as f64)
-                .sum();
-            assert!(
-                (slow as f64 - exact).abs() <= 1e-4 * (1.0 + exact.abs()),
-                "n = {n}"
-            );
-        }
-        assert_eq!(from_bf16(to_bf16(1.5)), 1.5);
-        assert_eq!(from_bf16(to_bf16(-0.0)).to_bits(), (-0.0f32).to_bits());
-        let v = 0.1f32;
-        assert!((from_bf16(to_bf16(v)) - v).abs() <= v * 2f32.powi(-8));
     }
 }

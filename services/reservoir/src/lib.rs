@@ -18,6 +18,7 @@
 //! ```
 #![warn(missing_docs)]
 
+pub mod bf16;
 pub mod esn;
 pub mod kernel;
 pub mod model;

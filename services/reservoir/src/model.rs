@@ -6,7 +6,9 @@
 //! `w_res.row_ptr` u32 [n+1], `w_res.cols` u32 [nnz], `w_res.values` [nnz]), `w_in` [n, n_i],
 //! `bias` [n], `leak` [n], `w_out` [classes, n+1] (bias last), `input_mean` and `input_std`
 //! [n_i] (inputs are normalised as (u − mean) / std before the reservoir).
-//! Metadata: `format` = "echoloc-model", `version` = "1", `task`, `d_t`, `class_names` and
+//! A bf16 `w_res` is multiplied by the state rounded to bfloat16, products summed in f32
+//! ([`crate::bf16`]); version 1 files multiplied by the f32 state and are refused.
+//! Metadata: `format` = "echoloc-model", `version` = "2", `task`, `d_t`, `class_names` and
 //! `input_names` (JSON arrays), `allow_none`, and provenance (`reservoir`, `lambda`, `training`).
 
 use crate::esn::{Reservoir, State, Weights};
@@ -20,7 +22,7 @@ use std::path::{Path, PathBuf};
 /// The `format` metadata value of every model file.
 pub const FORMAT: &str = "echoloc-model";
 /// The model file version this code writes and reads.
-pub const VERSION: &str = "1";
+pub const VERSION: &str = "2";
 /// Input names in wire order (`SensorFrame::inputs`).
 pub const INPUT_NAMES: [&str; echoloc_schemas::NUM_INPUTS] = [
     "ps0",
@@ -574,7 +576,7 @@ mod tests {
         check(b"not a model at all", "not a readable safetensors");
         let at = good
             .windows(13)
-            .position(|w| w == b"\"version\":\"1\"")
+            .position(|w| w == b"\"version\":\"2\"")
             .expect("version in the header");
         let mut newer = good.clone();
         newer[at + 11] = b'9';

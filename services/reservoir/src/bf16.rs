@@ -1,0 +1,456 @@
+//! The bfloat16 product W_res·x: both operands in bfloat16, every product exact in f32, summed in
+//! f32.
+//!
+//! This is what `VDPBF16PS` (AVX-512 BF16) computes, and the one implementation has three
+//! paths that give the same bits: the instruction itself, an AVX2+FMA emulation and a portable
+//! one. Measured on this machine's CPU, `VDPBF16PS` adds, per 32-bit lane, the odd product then
+//! the even one, each with one rounding — and because the product of two bfloat16 numbers is
+//! exact in f32, each of those steps is a fused multiply-add, which the other paths use.
+//!
+//! The instruction also treats denormal inputs and results as zero. Values of magnitude below
+//! [`FLUSH_BELOW`] are flushed to zero before they enter the product, so that no denormal can
+//! ever appear (every product, hence every partial sum, is a multiple of 2⁻⁷⁸) and the paths
+//! cannot differ there either.
+//!
+//! Rows are padded to a multiple of [`BLOCK`] columns with zeros. Lane l (of 16) of a row's
+//! accumulator takes the column pairs (32b + 2l, 32b + 2l + 1) of every block b in order; the 16
+//! lanes are then summed as a fixed tree: l + (l+8), then + 4, + 2, + 1.
+
+/// Columns per block: one 512-bit register of bfloat16.
+pub const BLOCK: usize = 32;
+const LANES: usize = 16;
+/// Rows computed together by the SIMD paths (independent accumulation chains hide the
+/// instruction latency).
+const ROWS_AVX512: usize = 8;
+const ROWS_AVX2: usize = 4;
+
+/// Magnitudes below this (2⁻³²) are zero in the product (see the module docs).
+pub const FLUSH_BELOW: f32 = 2.328_306_4e-10;
+
+/// `v` as the bfloat16 bits of the product: rounded to nearest even, flushed to zero below
+/// [`FLUSH_BELOW`].
+#[inline(always)]
+pub fn quantize(v: f32) -> u16 {
+    if v.abs() < FLUSH_BELOW {
+        0
+    } else {
+        crate::kernel::to_bf16(v)
+    }
+}
+
+/// Whether stored bfloat16 bits are a value the product accepts as is (zero or at least
+/// [`FLUSH_BELOW`] in magnitude, finite).
+pub fn is_exact_operand(bits: u16) -> bool {
+    let v = crate::kernel::from_bf16(bits);
+    v.is_finite() && (v == 0.0 || v.abs() >= FLUSH_BELOW)
+}
+
+/// Which implementation runs the product.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Path {
+    /// `VDPBF16PS` on 512-bit registers.
+    Avx512Bf16,
+    /// AVX2 + FMA emulation.
+    Avx2,
+    /// Plain Rust (`f32::mul_add`).
+    Portable,
+}
+
+impl Path {
+    /// The fastest path this CPU runs.
+    pub fn detect() -> Path {
+        #[cfg(target_arch = "x86_64")]
+        {
+            use std::sync::OnceLock;
+            static PATH: OnceLock<Path> = OnceLock::new();
+            *PATH.get_or_init(|| {
+                if crate::kernel::has_avx2_fma()
+                    && is_x86_feature_detected!("avx512f")
+                    && is_x86_feature_detected!("avx512bf16")
+                {
+                    Path::Avx512Bf16
+                } else if crate::kernel::has_avx2_fma() {
+                    Path::Avx2
+                } else {
+                    Path::Portable
+                }
+            })
+        }
+        #[cfg(not(target_arch = "x86_64"))]
+        Path::Portable
+    }
+
+    /// Whether this CPU can run the path.
+    pub fn available(self) -> bool {
+        match self {
+            Path::Portable => true,
+            Path::Avx2 => matches!(Path::detect(), Path::Avx2 | Path::Avx512Bf16),
+            Path::Avx512Bf16 => Path::detect() == Path::Avx512Bf16,
+        }
+    }
+}
+
+/// An n × n bfloat16 matrix with rows padded to whole blocks, laid out for the SIMD paths:
+/// each group of [`GROUP`] rows is stored block by block (block 0 of its 8 rows, then block 1,
+/// ...), so that computing the group reads one sequential stream; the last n mod 8 rows follow
+/// one after the other.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Matrix {
+    n: usize,
+    stride: usize,
+    bits: Vec<u16>,
+}
+
+/// Rows per stored group.
+pub const GROUP: usize = ROWS_AVX512;
+
+/// The state's bfloat16 copy (and, for the AVX2 path, its even and odd elements as f32).
+#[derive(Debug, Clone, PartialEq)]
+pub struct Operand {
+    bits: Vec<u16>,
+    even: Vec<f32>,
+    odd: Vec<f32>,
+}
+
+impl Operand {
+    /// Zeros for an `n`-column matrix.
+    pub fn new(n: usize) -> Operand {
+        let stride = n.div_ceil(BLOCK) * BLOCK;
+        Operand {
+            bits: vec![0; stride],
+            even: vec![0.0; stride / 2],
+            odd: vec![0.0; stride / 2],
+        }
+    }
+
+    fn load(&mut self, x: &[f32], path: Path) {
+        for (b, v) in self.bits.iter_mut().zip(x) {
+            *b = quantize(*v);
+        }
+        if path == Path::Avx2 {
+            for (k, pair) in self.bits.chunks_exact(2).enumerate() {
+                self.even[k] = crate::kernel::from_bf16(pair[0]);
+                self.odd[k] = crate::kernel::from_bf16(pair[1]);
+            }
+        }
+    }
+}
+
+/// Where rows of a run start and how far apart one row's blocks are (in elements).
+#[derive(Clone, Copy)]
+struct Rows {
+    start: usize,
+    block_stride: usize,
+}
+
+impl Matrix {
+    /// From n × n row-major bfloat16 bits (every value an exact operand, see
+    /// [`is_exact_operand`]).
+    pub fn new(n: usize, bits: &[u16]) -> Matrix {
+        assert_eq!(bits.len(), n * n);
+        let stride = n.div_ceil(BLOCK) * BLOCK;
+        let mut m = Matrix {
+            n,
+            stride,
+            bits: vec![0u16; n * stride],
+        };
+        for i in 0..n {
+            let rows = m.rows(i);
+            for (b, chunk) in bits[i * n..(i + 1) * n].chunks(BLOCK).enumerate() {
+                let at = rows.start + b * rows.block_stride;
+                m.bits[at..at + chunk.len()].copy_from_slice(chunk);
+            }
+        }
+        m
+    }
+
+    /// The layout of row i (and of the rows after it in its group).
+    fn rows(&self, i: usize) -> Rows {
+        let full = self.n / GROUP * GROUP;
+        if i < full {
+            let (g, r) = (i / GROUP, i % GROUP);
+            Rows {
+                start: g * GROUP * self.stride + r * BLOCK,
+                block_stride: GROUP * BLOCK,
+            }
+        } else {
+            Rows {
+                start: i * self.stride,
+                block_stride: BLOCK,
+            }
+        }
+    }
+
+    /// out[i] = Σ_j W[i][j]·x[j] with x rounded through `operand`. `forward` chooses the row
+    /// order (the result does not depend on it).
+    pub fn matvec(
+        &self,
+        path: Path,
+        x: &[f32],
+        operand: &mut Operand,
+        out: &mut [f32],
+        forward: bool,
+    ) {
+        assert!(x.len() == self.n && out.len() == self.n && operand.bits.len() == self.stride);
+        assert!(
+            path.available(),
+            "{path:?} needs CPU features this machine lacks"
+        );
+        operand.load(x, path);
+        let blocks = self.stride / BLOCK;
+        let w = &self.bits[..];
+        let op = &*operand;
+        // Rows i..i+size, all in one group (or one remainder row).
+        let run = |i: usize, size: usize, out: &mut [f32]| {
+            let rows = self.rows(i);
+            let o = &mut out[i..i + size];
+            match (path, size) {
+                #[cfg(target_arch = "x86_64")]
+                // SAFETY (all SIMD arms): the CPU has the path's features (asserted above); the
+                // layout puts `size` rows' `blocks` blocks inside `w` at `rows`, and the operand
+                // holds `blocks` blocks.
+                (Path::Avx512Bf16, ROWS_AVX512) => unsafe {
+                    rows_avx512::<ROWS_AVX512>(w, rows, blocks, &op.bits, o)
+                },
+                #[cfg(target_arch = "x86_64")]
+                (Path::Avx512Bf16, 1) => unsafe { rows_avx512::<1>(w, rows, blocks, &op.bits, o) },
+                #[cfg(target_arch = "x86_64")]
+                (Path::Avx2, ROWS_AVX2) => unsafe {
+                    rows_avx2::<ROWS_AVX2>(w, rows, blocks, &op.even, &op.odd, o)
+                },
+                #[cfg(target_arch = "x86_64")]
+                (Path::Avx2, 1) => unsafe { rows_avx2::<1>(w, rows, blocks, &op.even, &op.odd, o) },
+                _ => {
+                    debug_assert_eq!(size, 1);
+                    o[0] = row_portable(w, rows, blocks, &op.bits);
+                }
+            }
+        };
+        let per_run = match path {
+            Path::Avx512Bf16 => ROWS_AVX512,
+            Path::Avx2 => ROWS_AVX2,
+            Path::Portable => 1,
+        };
+        let full = self.n / GROUP * GROUP;
+        let runs = full / per_run;
+        let mut each = |k: usize| {
+            if k < runs {
+                run(k * per_run, per_run, out)
+            } else {
+                run(full + (k - runs), 1, out)
+            }
+        };
+        let total = runs + (self.n - full);
+        if forward {
+            (0..total).for_each(&mut each);
+        } else {
+            (0..total).rev().for_each(&mut each);
+        }
+    }
+}
+
+/// The fixed reduction of the 16 lanes.
+#[inline(always)]
+fn reduce(acc: &[f32; LANES]) -> f32 {
+    let mut s8 = [0.0f32; 8];
+    for l in 0..8 {
+        s8[l] = acc[l] + acc[l + 8];
+    }
+    let s4 = [s8[0] + s8[4], s8[1] + s8[5], s8[2] + s8[6], s8[3] + s8[7]];
+    let s2 = [s4[0] + s4[2], s4[1] + s4[3]];
+    s2[0] + s2[1]
+}
+
+/// One row, lane by lane.
+#[inline]
+fn row_portable(w: &[u16], rows: Rows, blocks: usize, x: &[u16]) -> f32 {
+    let f = crate::kernel::from_bf16;
+    let mut acc = [0.0f32; LANES];
+    for (b, xb) in x.chunks_exact(BLOCK).take(blocks).enumerate() {
+        let at = rows.start + b * rows.block_stride;
+        let wb = &w[at..at + BLOCK];
+        for (l, a) in acc.iter_mut().enumerate() {
+            let j = 2 * l;
+            *a = f(wb[j + 1]).mul_add(f(xb[j + 1]), *a);
+            *a = f(wb[j]).mul_add(f(xb[j]), *a);
+        }
+    }
+    reduce(&acc)
+}
+
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2,fma")]
+#[inline]
+unsafe fn reduce256(s8: std::arch::x86_64::__m256) -> f32 {
+    use std::arch::x86_64::*;
+    let s4 = _mm_add_ps(_mm256_castps256_ps128(s8), _mm256_extractf128_ps::<1>(s8));
+    let s2 = _mm_add_ps(s4, _mm_movehl_ps(s4, s4));
+    _mm_cvtss_f32(_mm_add_ss(s2, _mm_shuffle_ps::<1>(s2, s2)))
+}
+
+/// `R` rows with `VDPBF16PS`.
+///
+/// # Safety
+/// The CPU has AVX-512F and AVX-512 BF16; `w` holds `R` rows' `blocks` blocks where `rows`
+/// says (row r's block b at `start + b·block_stride + r·BLOCK`), `x` `blocks` blocks, `out` `R`
+/// values.
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx512f,avx512bf16,avx2,fma")]
+unsafe fn rows_avx512<const R: usize>(
+    w: &[u16],
+    rows: Rows,
+    blocks: usize,
+    x: &[u16],
+    out: &mut [f32],
+) {
+    use std::arch::x86_64::*;
+    debug_assert!(
+        out.len() == R
+            && x.len() >= blocks * BLOCK
+            && w.len() >= rows.start + (blocks - 1) * rows.block_stride + R * BLOCK
+    );
+    let mut acc = [_mm512_setzero_ps(); R];
+    let (pw, px) = (unsafe { w.as_ptr().add(rows.start) }, x.as_ptr());
+    for b in 0..blocks {
+        let xv: __m512bh =
+            unsafe { std::mem::transmute(_mm512_loadu_si512(px.add(b * BLOCK) as *const _)) };
+        let pb = unsafe { pw.add(b * rows.block_stride) };
+        for (r, a) in acc.iter_mut().enumerate() {
+            let wv: __m512bh =
+                unsafe { std::mem::transmute(_mm512_loadu_si512(pb.add(r * BLOCK) as *const _)) };
+            *a = _mm512_dpbf16_ps(*a, wv, xv);
+        }
+    }
+    for (a, o) in acc.iter().zip(out.iter_mut()) {
+        let lo = _mm512_castps512_ps256(*a);
+        let hi = _mm256_castpd_ps(_mm512_extractf64x4_pd::<1>(_mm512_castps_pd(*a)));
+        *o = unsafe { reduce256(_mm256_add_ps(lo, hi)) };
+    }
+}
+
+/// `R` rows with AVX2 + FMA: a 32-bit load holds an (even, odd) weight pair; a shift gives the
+/// even weight as f32 and a mask the odd one.
+///
+/// # Safety
+/// The CPU has AVX2 and FMA; `w` holds the rows as for [`rows_avx512`], `even` and `odd`
+/// `blocks · BLOCK / 2` values each, `out` `R` values.
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2,fma")]
+unsafe fn rows_avx2<const R: usize>(
+    w: &[u16],
+    rows: Rows,
+    blocks: usize,
+    even: &[f32],
+    odd: &[f32],
+    out: &mut [f32],
+) {
+    use std::arch::x86_64::*;
+    debug_assert!(
+        out.len() == R
+            && even.len() >= blocks * BLOCK / 2
+            && w.len() >= rows.start + (blocks - 1) * rows.block_stride + R * BLOCK
+    );
+    let mask = _mm256_set1_epi32(0xffff_0000u32 as i32);
+    let z = _mm256_setzero_ps();
+    let (mut lo, mut hi) = ([z; R], [z; R]);
+    let pw = unsafe { w.as_ptr().add(rows.start) };
+    let odd_w = |v| _mm256_castsi256_ps(_mm256_and_si256(v, mask));
+    let even_w = |v| _mm256_castsi256_ps(_mm256_slli_epi32::<16>(v));
+    for b in 0..blocks {
+        let k = b * BLOCK / 2;
+        let (xe_lo, xo_lo, xe_hi, xo_hi) = unsafe {
+            (
+                _mm256_loadu_ps(even.as_ptr().add(k)),
+                _mm256_loadu_ps(odd.as_ptr().add(k)),
+                _mm256_loadu_ps(even.as_ptr().add(k + 8)),
+                _mm256_loadu_ps(odd.as_ptr().add(k + 8)),
+            )
+        };
+        let pb = unsafe { pw.add(b * rows.block_stride) };
+        for r in 0..R {
+            let p = unsafe { pb.add(r * BLOCK) };
+            let pl = unsafe { _mm256_loadu_si256(p as *const __m256i) };
+            let ph = unsafe { _mm256_loadu_si256(p.add(16) as *const __m256i) };
+            lo[r] = _mm256_fmadd_ps(odd_w(pl), xo_lo, lo[r]);
+            hi[r] = _mm256_fmadd_ps(odd_w(ph), xo_hi, hi[r]);
+            lo[r] = _mm256_fmadd_ps(even_w(pl), xe_lo, lo[r]);
+            hi[r] = _mm256_fmadd_ps(even_w(ph), xe_hi, hi[r]);
+        }
+    }
+    for r in 0..R {
+        out[r] = unsafe { reduce256(_mm256_add_ps(lo[r], hi[r])) };
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::kernel::from_bf16;
+
+    fn matrix(n: usize, seed: u64) -> Vec<u16> {
+        let mut s = seed.wrapping_mul(0x9e37_79b9_7f4a_7c15) | 1;
+        (0..n * n)
+            .map(|_| {
+                s ^= s << 13;
+                s ^= s >> 7;
+                s ^= s << 17;
+                quantize(((s >> 40) as f32 / (1u64 << 24) as f32 - 0.5) * 4.0)
+            })
+            .collect()
+    }
+
+    #[test]
+    fn every_path_gives_the_same_bits_and_the_right_sum() {
+        for n in [1usize, 7, 31, 32, 33, 64, 100, 203, 800] {
+            let bits = matrix(n, n as u64);
+            let m = Matrix::new(n, &bits);
+            // Values across magnitudes, including ones the flush removes and exact zeros.
+            let x: Vec<f32> = (0..n)
+                .map(|j| match j % 9 {
+                    0 => 0.0,
+                    1 => 1e-12,
+                    _ => (((j * 37) % 101) as f32 - 50.0) / 51.0,
+                })
+                .collect();
+            let mut want = vec![0.0f32; n];
+            let mut op = Operand::new(n);
+            m.matvec(Path::Portable, &x, &mut op, &mut want, true);
+            for path in [Path::Avx2, Path::Avx512Bf16] {
+                if !path.available() {
+                    eprintln!("{path:?} not available on this CPU: not compared");
+                    continue;
+                }
+                for forward in [true, false] {
+                    let mut got = vec![f32::NAN; n];
+                    m.matvec(path, &x, &mut Operand::new(n), &mut got, forward);
+                    let same = got
+                        .iter()
+                        .zip(&want)
+                        .all(|(a, b)| a.to_bits() == b.to_bits());
+                    assert!(same, "{path:?} n = {n} forward = {forward}");
+                }
+            }
+            for i in 0..n {
+                let exact: f64 = (0..n)
+                    .map(|j| from_bf16(bits[i * n + j]) as f64 * from_bf16(quantize(x[j])) as f64)
+                    .sum();
+                assert!(
+                    (want[i] as f64 - exact).abs() < 1e-4 * (1.0 + exact.abs()),
+                    "n {n}"
+                );
+            }
+        }
+    }
+
+    #[test]
+    fn quantize_rounds_to_nearest_even_and_flushes_tiny_values() {
+        assert_eq!(from_bf16(quantize(1.5)), 1.5);
+        assert_eq!(quantize(1e-12), 0);
+        assert_eq!(quantize(-1e-12), 0);
+        assert!(is_exact_operand(quantize(FLUSH_BELOW)));
+        assert!(!is_exact_operand(crate::kernel::to_bf16(1e-39)));
+        assert!(!is_exact_operand(crate::kernel::to_bf16(f32::INFINITY)));
+        let v = 0.1f32;
+        assert!((from_bf16(quantize(v)) - v).abs() <= v * 2f32.powi(-8));
+    }
+}
