@@ -92,6 +92,14 @@ pub enum BusError {
         /// How long was waited.
         timeout: Duration,
     },
+    /// A topic to consume did not appear in time (its publisher is not running).
+    #[error("'{topic}' did not appear within {timeout:?}: is its publisher running (and on the same iceoryx2 prefix)?")]
+    NotCreated {
+        /// The topic's service name.
+        topic: String,
+        /// How long was waited.
+        timeout: Duration,
+    },
     /// The node saw SIGINT or SIGTERM.
     #[error("interrupted")]
     Interrupted,
@@ -245,6 +253,42 @@ impl<T: Message> Topic<T> {
             pubsub,
             event: self.event_service(node)?,
         })
+    }
+}
+
+impl<T: Message> Topic<T> {
+    /// Opens the topic as a consumer once its publisher has created it: waits at most `timeout`
+    /// (checking every 20 ms), [`BusError::Interrupted`] on SIGINT/SIGTERM.
+    pub fn open_when_created(
+        &self,
+        node: &Node<ipc::Service>,
+        timeout: Duration,
+    ) -> Result<Channel<T>, BusError> {
+        let start = std::time::Instant::now();
+        loop {
+            let exists = ipc::Service::does_exist(
+                &self.service_name()?,
+                node.config(),
+                MessagingPattern::PublishSubscribe,
+            )
+            .map_err(|e| BusError::Service {
+                action: "look for",
+                topic: self.name().to_string(),
+                reason: format!("{e:?}"),
+            })?;
+            if exists {
+                return self.open(node);
+            }
+            if start.elapsed() >= timeout {
+                return Err(BusError::NotCreated {
+                    topic: self.name().to_string(),
+                    timeout,
+                });
+            }
+            if node.wait(Duration::from_millis(20)).is_err() {
+                return Err(BusError::Interrupted);
+            }
+        }
     }
 }
 
@@ -532,6 +576,49 @@ impl<T: Message> Subscriber<T> {
             n += 1;
         }
         Ok(n)
+    }
+}
+
+/// The loop of a stage that consumes one topic: waits (no spinning) on `sub`'s listener,
+/// hands each message to `on_message`, and calls `on_tick` at least every `tick` (for periodic
+/// work such as reports or checking for a new model). On SIGINT/SIGTERM it drains what is
+/// already queued, so nothing sent before the signal is lost, and returns.
+pub fn consume<T: Message, E: From<BusError>>(
+    sub: &Subscriber<T>,
+    tick: Duration,
+    mut on_message: impl FnMut(&T, SeqEvent) -> Result<(), E>,
+    mut on_tick: impl FnMut() -> Result<(), E>,
+) -> Result<(), E> {
+    use iceoryx2::waitset::WaitSetRunResult;
+    let err = |e: &dyn core::fmt::Debug| BusError::Transfer {
+        action: "wait",
+        topic: sub.name().to_string(),
+        reason: format!("{e:?}"),
+    };
+    let waitset = WaitSetBuilder::new()
+        .create::<ipc::Service>()
+        .map_err(|e| err(&e))?;
+    let _guard = waitset
+        .attach_notification(sub.listener())
+        .map_err(|e| err(&e))?;
+    let _tick = waitset.attach_interval(tick).map_err(|e| err(&e))?;
+    let mut last_tick = std::time::Instant::now();
+    loop {
+        let r = waitset
+            .wait_and_process_once(|_| CallbackProgression::Continue)
+            .map_err(|e| err(&e))?;
+        sub.drain(&mut on_message)?;
+        if last_tick.elapsed() >= tick {
+            on_tick()?;
+            last_tick = std::time::Instant::now();
+        }
+        if matches!(
+            r,
+            WaitSetRunResult::TerminationRequest | WaitSetRunResult::Interrupt
+        ) {
+            sub.drain(&mut on_message)?;
+            return Ok(());
+        }
     }
 }
 

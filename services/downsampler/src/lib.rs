@@ -16,6 +16,8 @@
 
 use echoloc_schemas::{SensorFrame, NUM_PROXIMITY, NUM_WHEELS};
 
+pub mod service;
+
 /// Errors of the downsampling.
 #[derive(Debug, thiserror::Error, PartialEq, Eq)]
 pub enum DownsampleError {
@@ -36,14 +38,30 @@ pub struct Block {
     pub last_seq: u64,
 }
 
-/// Streaming block mean over `d_t` raw frames.
+/// Streaming block mean over `d_t` raw frames, aligned to `seq`: block k covers the raw frames
+/// with seq k·d_t .. (k+1)·d_t − 1 and has seq k. A block that misses a raw frame (a gap, or a
+/// start in mid-block) is not emitted, never padded or shortened: it is counted in
+/// [`BlockMean::dropped`]. The live downsampler and the trainer both use this, so a prediction
+/// made live and one made offline from a recording of the same frames cover the same frames.
 #[derive(Debug, Clone)]
 pub struct BlockMean {
     d_t: u32,
     sum: [f64; NUM_PROXIMITY + NUM_WHEELS],
     count: u32,
     first_seq: u64,
-    blocks: u64,
+    next_seq: Option<u64>,
+    // The block whose remaining frames are being dropped (counted once).
+    skipping: Option<u64>,
+    dropped: Dropped,
+}
+
+/// Raw frames that did not make a complete block.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq, serde::Serialize)]
+pub struct Dropped {
+    /// Blocks left incomplete (by a gap in `seq`, or by starting or ending mid-block).
+    pub blocks: u64,
+    /// Raw frames in those blocks.
+    pub frames: u64,
 }
 
 impl BlockMean {
@@ -57,7 +75,9 @@ impl BlockMean {
             sum: [0.0; NUM_PROXIMITY + NUM_WHEELS],
             count: 0,
             first_seq: 0,
-            blocks: 0,
+            next_seq: None,
+            skipping: None,
+            dropped: Dropped::default(),
         })
     }
 
@@ -66,10 +86,35 @@ impl BlockMean {
         self.d_t
     }
 
-    /// Adds a raw frame; every `d_t`-th one completes a block.
+    fn abandon(&mut self) {
+        if self.count > 0 {
+            self.dropped.blocks += 1;
+            self.dropped.frames += self.count as u64;
+            self.skipping = Some(self.first_seq / self.d_t as u64);
+        }
+        self.sum = [0.0; NUM_PROXIMITY + NUM_WHEELS];
+        self.count = 0;
+    }
+
+    /// Adds a raw frame; the last frame of a block (seq ≡ d_t − 1 mod d_t) completes it if none
+    /// of its frames was missing.
     pub fn push(&mut self, raw: &SensorFrame) -> Option<Block> {
-        if self.count == 0 {
+        let d = self.d_t as u64;
+        let contiguous = self.next_seq == Some(raw.seq);
+        self.next_seq = Some(raw.seq.wrapping_add(1));
+        if raw.seq % d == 0 {
+            self.abandon();
             self.first_seq = raw.seq;
+        } else if !contiguous || self.count == 0 {
+            // A gap inside the block (or a start in mid-block): wait for the next block.
+            self.abandon();
+            self.dropped.frames += 1;
+            let block = raw.seq / d;
+            if self.skipping != Some(block) {
+                self.dropped.blocks += 1;
+                self.skipping = Some(block);
+            }
+            return None;
         }
         for (s, v) in self.sum.iter_mut().zip(raw.inputs()) {
             *s += v as f64;
@@ -81,7 +126,7 @@ impl BlockMean {
         let n = self.d_t as f64;
         let mean = self.sum.map(|s| (s / n) as f32);
         let mut frame = SensorFrame {
-            seq: self.blocks,
+            seq: raw.seq / d,
             stamp_ns: raw.stamp_ns,
             ..Default::default()
         };
@@ -94,13 +139,17 @@ impl BlockMean {
         };
         self.sum = [0.0; NUM_PROXIMITY + NUM_WHEELS];
         self.count = 0;
-        self.blocks += 1;
         Some(block)
     }
 
     /// Raw frames waiting in an incomplete block.
     pub fn pending(&self) -> u32 {
         self.count
+    }
+
+    /// What was dropped so far (not counting the frames [`BlockMean::pending`]).
+    pub fn dropped(&self) -> Dropped {
+        self.dropped
     }
 }
 
@@ -110,25 +159,29 @@ pub fn downsample(raw: &[SensorFrame], d_t: u32) -> Result<Vec<Block>, Downsampl
     Ok(raw.iter().filter_map(|f| ds.push(f)).collect())
 }
 
-/// The label of each block of `d_t` raw labels: the most frequent one (ties: the latest to
-/// occur). A trailing incomplete block is left out.
-pub fn block_labels(raw: &[i32], d_t: u32) -> Result<Vec<i32>, DownsampleError> {
-    if d_t == 0 {
-        return Err(DownsampleError::ZeroFactor);
+/// The label of a block: the most frequent of its raw labels (ties: the latest to occur).
+pub fn majority(labels: &[i32]) -> i32 {
+    let mut best = (0usize, labels.last().copied().unwrap_or(-1));
+    for l in labels.iter().rev() {
+        let n = labels.iter().filter(|x| *x == l).count();
+        if n > best.0 {
+            best = (n, *l);
+        }
     }
-    Ok(raw
-        .chunks_exact(d_t as usize)
-        .map(|block| {
-            let mut best = (0usize, block[block.len() - 1]);
-            for l in block.iter().rev() {
-                let n = block.iter().filter(|x| *x == l).count();
-                if n > best.0 {
-                    best = (n, *l);
-                }
-            }
-            best.1
+    best.1
+}
+
+/// The raw frames of each block: for blocks from [`downsample`] of `raw`, the index range in
+/// `raw` of each block's d_t frames.
+pub fn block_ranges(raw: &[SensorFrame], blocks: &[Block]) -> Vec<std::ops::Range<usize>> {
+    blocks
+        .iter()
+        .map(|b| {
+            let start = raw.partition_point(|f| f.seq < b.first_seq);
+            let end = raw.partition_point(|f| f.seq <= b.last_seq);
+            start..end
         })
-        .collect())
+        .collect()
 }
 
 /// Each prediction repeated `d_t` times: the raw-frame prediction sequence.
@@ -188,14 +241,60 @@ mod tests {
     }
 
     #[test]
-    fn block_labels_take_the_majority() {
-        assert_eq!(
-            block_labels(&[1, 1, 2, 2, 2, 3, 4, 4, 4], 3).unwrap(),
-            vec![1, 2, 4]
-        );
+    fn majority_takes_the_most_frequent_label() {
+        assert_eq!(majority(&[1, 1, 2]), 1);
+        assert_eq!(majority(&[2, 2, 2]), 2);
+        assert_eq!(majority(&[4, 3, 4]), 4);
         // a tie goes to the label that occurs last
-        assert_eq!(block_labels(&[1, 2, 2, 1], 4).unwrap(), vec![1]);
-        assert_eq!(block_labels(&[5, 5, 6], 2).unwrap(), vec![5]);
-        assert!(block_labels(&[1], 0).is_err());
+        assert_eq!(majority(&[1, 2, 2, 1]), 1);
+        assert_eq!(majority(&[5, 6]), 6);
+    }
+
+    #[test]
+    fn blocks_align_to_seq_and_a_gap_drops_its_block() {
+        // seq 0..=11 without 4 and 9: with d_t = 3, blocks 0 (0-2), 1 (3-5, missing 4), 2 (6-8),
+        // 3 (9-11, missing 9). Starting in mid-block (seq 1) drops the first one too.
+        let raw: Vec<_> = (0..12).filter(|s| *s != 4 && *s != 9).map(frame).collect();
+        let blocks = downsample(&raw, 3).unwrap();
+        let seqs: Vec<_> = blocks
+            .iter()
+            .map(|b| (b.frame.seq, b.first_seq, b.last_seq))
+            .collect();
+        assert_eq!(seqs, vec![(0, 0, 2), (2, 6, 8)]);
+        let mut ds = BlockMean::new(3).unwrap();
+        raw.iter().for_each(|f| {
+            ds.push(f);
+        });
+        // block 1 lost 3 and 5; block 3 lost 10 and 11
+        assert_eq!(
+            ds.dropped(),
+            Dropped {
+                blocks: 2,
+                frames: 4
+            }
+        );
+        let late: Vec<_> = (1..9).map(frame).collect();
+        let blocks = downsample(&late, 3).unwrap();
+        assert_eq!(
+            blocks.iter().map(|b| b.frame.seq).collect::<Vec<_>>(),
+            vec![1, 2]
+        );
+        let ranges = block_ranges(&late, &blocks);
+        assert_eq!(ranges, vec![2..5, 5..8]);
+        // A restarted publisher (seq back to 0) starts over cleanly.
+        let mut ds = BlockMean::new(2).unwrap();
+        let out: Vec<_> = [0, 1, 2, 0, 1]
+            .into_iter()
+            .filter_map(|s| ds.push(&frame(s)))
+            .map(|b| b.frame.seq)
+            .collect();
+        assert_eq!(out, vec![0, 0]);
+        assert_eq!(
+            ds.dropped(),
+            Dropped {
+                blocks: 1,
+                frames: 1
+            }
+        );
     }
 }

@@ -7,6 +7,7 @@
 //!   matrix, plain least squares, winner-take-all with or without "none".
 //! - [`model`]: the model file (safetensors + JSON metadata) and the streaming [`model::Predictor`]
 //!   that the trainer and the inference service share.
+//! - [`service`]: the inference service (binary `reservoir`).
 //!
 //! ```no_run
 //! use echoloc_reservoir::esn::{Reservoir, ReservoirConfig};
@@ -23,6 +24,7 @@ pub mod esn;
 pub mod kernel;
 pub mod model;
 pub mod readout;
+pub mod service;
 
 /// Errors of building and training.
 #[derive(Debug, thiserror::Error)]

@@ -455,27 +455,39 @@ impl Model {
         Ok(model)
     }
 
-    /// A streaming predictor: one reservoir step and readout per downsampled frame.
-    pub fn predictor(&self) -> Predictor<'_> {
-        Predictor {
-            model: self,
-            state: self.reservoir.new_state(),
-            u: vec![0.0; self.reservoir.inputs()],
-            scores: vec![0.0; self.readout.classes()],
-        }
+    /// A streaming predictor borrowing the model: one reservoir step and readout per
+    /// downsampled frame.
+    pub fn predictor(&self) -> Predictor<&Model> {
+        Predictor::new(self)
     }
 }
 
 /// Runs a model over a stream of (downsampled) inputs. Allocates nothing per step. The trainer's
-/// offline predictions and the inference service's live ones both come from here.
-pub struct Predictor<'m> {
-    model: &'m Model,
+/// offline predictions and the inference service's live ones both come from here. `M` is a
+/// borrowed model (`&Model`) or an owned one (`Box<Model>`, which a service can replace).
+pub struct Predictor<M: std::ops::Deref<Target = Model>> {
+    model: M,
     state: State,
     u: Vec<f32>,
     scores: Vec<f32>,
 }
 
-impl Predictor<'_> {
+impl<M: std::ops::Deref<Target = Model>> Predictor<M> {
+    /// A predictor from x = 0.
+    pub fn new(model: M) -> Predictor<M> {
+        Predictor {
+            state: model.reservoir.new_state(),
+            u: vec![0.0; model.reservoir.inputs()],
+            scores: vec![0.0; model.readout.classes()],
+            model,
+        }
+    }
+
+    /// The model.
+    pub fn model(&self) -> &Model {
+        &self.model
+    }
+
     /// Feeds one input (physical units) and returns the scores and the winner.
     pub fn step(&mut self, input: &[f32]) -> (&[f32], Option<usize>) {
         self.model.normalizer.apply(input, &mut self.u);

@@ -95,8 +95,11 @@ pub struct RawConfig {
     pub kidnap: Vec<String>,
     /// iceoryx2 prefix isolating this run's services. Default: iceoryx2's own (`iox2_`).
     pub iox_prefix: Option<String>,
-    /// Lossless: subscribers each topic must have before the first frame. Default 1.
+    /// Lossless: subscribers `epuck/sensors` must have before the first frame. Default 1.
     pub min_subscribers: Option<usize>,
+    /// Lossless: subscribers `epuck/truth` must have before the first frame. Default 1 (0 if
+    /// `min_subscribers` is 0).
+    pub min_truth_subscribers: Option<usize>,
     /// Lossless: how long to wait for them, s. Default 30.
     pub connect_timeout_s: Option<f64>,
     /// Lossless: how long a send may wait for a full subscriber, s. Default 30.
@@ -136,6 +139,7 @@ impl RawConfig {
             },
             iox_prefix: over.iox_prefix.or(self.iox_prefix),
             min_subscribers: over.min_subscribers.or(self.min_subscribers),
+            min_truth_subscribers: over.min_truth_subscribers.or(self.min_truth_subscribers),
             connect_timeout_s: over.connect_timeout_s.or(self.connect_timeout_s),
             stall_timeout_s: over.stall_timeout_s.or(self.stall_timeout_s),
             no_bus: over.no_bus.or(self.no_bus),
@@ -152,8 +156,10 @@ pub struct Settings {
     pub delivery: Delivery,
     /// iceoryx2 prefix.
     pub iox_prefix: Option<String>,
-    /// Lossless: subscribers to wait for per topic.
+    /// Lossless: subscribers to wait for on `epuck/sensors`.
     pub min_subscribers: usize,
+    /// Lossless: subscribers to wait for on `epuck/truth`.
+    pub min_truth_subscribers: usize,
     /// Lossless: how long to wait for them.
     pub connect_timeout: Duration,
     /// Lossless: how long a send may block.
@@ -258,14 +264,17 @@ impl Settings {
             kidnaps.push(Kidnap { frame, point });
         }
         let min_subscribers = raw.min_subscribers.unwrap_or(1);
-        if min_subscribers > bus::MAX_SUBSCRIBERS {
-            return Err(bad(
-                "min-subscribers",
-                format!(
-                    "{min_subscribers}: at most {} can connect",
-                    bus::MAX_SUBSCRIBERS
-                ),
-            ));
+        let min_truth_subscribers = raw.min_truth_subscribers.unwrap_or(min_subscribers.min(1));
+        for (field, v) in [
+            ("min-subscribers", min_subscribers),
+            ("min-truth-subscribers", min_truth_subscribers),
+        ] {
+            if v > bus::MAX_SUBSCRIBERS {
+                return Err(bad(
+                    field,
+                    format!("{v}: at most {} can connect", bus::MAX_SUBSCRIBERS),
+                ));
+            }
         }
         Ok(Settings {
             sim: SimOptions {
@@ -280,6 +289,7 @@ impl Settings {
             delivery,
             iox_prefix: raw.iox_prefix,
             min_subscribers,
+            min_truth_subscribers,
             connect_timeout: seconds("connect-timeout", raw.connect_timeout_s, 30.0)?,
             stall_timeout: seconds("stall-timeout", raw.stall_timeout_s, 30.0)?,
             no_bus: raw.no_bus.unwrap_or(false),
@@ -398,12 +408,14 @@ fn run_on_bus(sim: &mut Simulation, settings: &Settings) -> Result<RunStats, Sim
         sensors.name(),
         truth.name()
     );
-    if settings.delivery == Delivery::Lossless && settings.min_subscribers > 0 {
-        for ch in [sensors.name(), truth.name()] {
-            tracing::info!(
-                "waiting for {} subscriber(s) on {ch}",
-                settings.min_subscribers
-            );
+    if settings.delivery == Delivery::Lossless
+        && (settings.min_subscribers > 0 || settings.min_truth_subscribers > 0)
+    {
+        for (ch, n) in [
+            (sensors.name(), settings.min_subscribers),
+            (truth.name(), settings.min_truth_subscribers),
+        ] {
+            tracing::info!("waiting for {n} subscriber(s) on {ch}");
         }
         let wait = |r: Result<(), BusError>| match r {
             Err(BusError::Interrupted) => Ok(false),
@@ -416,7 +428,7 @@ fn run_on_bus(sim: &mut Simulation, settings: &Settings) -> Result<RunStats, Sim
             settings.connect_timeout,
         ))? && wait(truth.wait_for_subscribers(
             &node,
-            settings.min_subscribers,
+            settings.min_truth_subscribers,
             settings.connect_timeout,
         ))?;
         if !go {

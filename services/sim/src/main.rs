@@ -47,9 +47,12 @@ struct Args {
     /// iceoryx2 prefix isolating this run's services from other runs.
     #[arg(long, env = "ECHOLOC_IOX_PREFIX")]
     iox_prefix: Option<String>,
-    /// Lossless: subscribers each topic must have before the first frame (default 1).
+    /// Lossless: subscribers epuck/sensors must have before the first frame (default 1).
     #[arg(long)]
     min_subscribers: Option<usize>,
+    /// Lossless: subscribers epuck/truth must have before the first frame (default 1).
+    #[arg(long)]
+    min_truth_subscribers: Option<usize>,
     /// Lossless: seconds to wait for them (default 30).
     #[arg(long)]
     connect_timeout_s: Option<f64>,
@@ -83,6 +86,7 @@ fn run() -> anyhow::Result<()> {
         kidnap: a.kidnap,
         iox_prefix: a.iox_prefix,
         min_subscribers: a.min_subscribers,
+        min_truth_subscribers: a.min_truth_subscribers,
         connect_timeout_s: a.connect_timeout_s,
         stall_timeout_s: a.stall_timeout_s,
         no_bus: a.no_bus.then_some(true),

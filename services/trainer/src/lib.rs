@@ -500,6 +500,11 @@ pub struct EvalOutput {
     pub confusion: protocol::Confusion,
     /// The winner per downsampled frame (−1: none), for comparisons with live predictions.
     pub predictions: Vec<i32>,
+    /// `seq` of the last raw frame of each downsampled frame (a live prediction's `frame_seq`).
+    pub frame_seqs: Vec<u64>,
+    /// The readout scores per downsampled frame.
+    #[serde(skip)]
+    pub scores: Vec<Vec<f32>>,
 }
 
 /// Scores `model` on `recording`.
@@ -527,14 +532,19 @@ pub fn eval(model_path: &Path, recording: &Path) -> Result<EvalOutput, TrainErro
         });
     }
     let mut predictor = model.predictor();
-    let predictions: Vec<i32> = blocks
-        .iter()
-        .map(|b| predictor.step(&b.frame.inputs()).1.map_or(-1, |c| c as i32))
-        .collect();
-    let raw = echoloc_downsampler::upsample(&predictions, model.d_t);
+    let ranges = echoloc_downsampler::block_ranges(&seg.frames, &blocks);
     let mut confusion = protocol::Confusion::new(classes);
-    for (t, p) in labels.iter().zip(&raw) {
-        confusion.add(*t, *p, 1);
+    let (mut predictions, mut scores) = (Vec::new(), Vec::new());
+    let mut frames = 0;
+    for (b, r) in blocks.iter().zip(ranges) {
+        let (s, w) = predictor.step(&b.frame.inputs());
+        let w = w.map_or(-1, |c| c as i32);
+        for t in &labels[r.clone()] {
+            confusion.add(*t, w, 1);
+        }
+        frames += r.len();
+        predictions.push(w);
+        scores.push(s.to_vec());
     }
     let per = confusion.per_class();
     let names = model
@@ -545,9 +555,11 @@ pub fn eval(model_path: &Path, recording: &Path) -> Result<EvalOutput, TrainErro
     Ok(EvalOutput {
         performance: confusion.accuracy(),
         classes: names.zip(per).collect(),
-        frames: raw.len(),
+        frames,
         confusion,
+        frame_seqs: blocks.iter().map(|b| b.last_seq).collect(),
         predictions,
+        scores,
     })
 }
 

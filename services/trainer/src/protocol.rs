@@ -9,7 +9,7 @@
 
 use crate::data::Segment;
 use crate::{ReadoutKind, Settings, TrainError};
-use echoloc_downsampler::{block_labels, downsample};
+use echoloc_downsampler::{block_ranges, downsample, majority};
 use echoloc_reservoir::esn::{Reservoir, ReservoirConfig};
 use echoloc_reservoir::model::{Model, Normalizer};
 use echoloc_reservoir::readout::{design, fisher, targets, winner, Gram, Readout};
@@ -28,7 +28,8 @@ pub struct Prepared {
     pub raw_labels: Vec<i32>,
     /// Robot position (x, y in m) of each scored raw frame, for the occupancy plot.
     pub positions: Vec<(f32, f32)>,
-    /// Raw frames after the last complete block of each recording (not scored).
+    /// Raw frames in no complete block (before the first, after the last, or in a block a
+    /// gap cut short): not scored.
     pub dropped_frames: usize,
     /// The normalisation fitted on all inputs.
     pub normalizer: Normalizer,
@@ -63,11 +64,14 @@ pub fn prepare(
                 ),
             });
         }
-        let covered = blocks.len() * d_t as usize;
-        dropped += labels.len() - covered;
-        raw_labels.extend_from_slice(&labels[..covered]);
-        positions.extend(s.truth[..covered].iter().map(|t| (t.x as f32, t.y as f32)));
-        all_blocks.extend(block_labels(&labels[..covered], d_t).expect("d_t checked"));
+        // Blocks align to seq and skip gaps: each block's raw frames are its own d_t frames.
+        let ranges = block_ranges(&s.frames, &blocks);
+        dropped += labels.len() - blocks.len() * d_t as usize;
+        for r in ranges {
+            raw_labels.extend_from_slice(&labels[r.clone()]);
+            positions.extend(s.truth[r.clone()].iter().map(|t| (t.x as f32, t.y as f32)));
+            all_blocks.push(majority(&labels[r]));
+        }
         raw_inputs.push(
             blocks
                 .iter()

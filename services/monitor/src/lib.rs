@@ -1,0 +1,407 @@
+//! # echoloc-monitor: is it working? (binary `monitor`)
+//!
+//! Subscribes to `epuck/sensors`, `epuck/truth` (when a simulator or replay publishes it) and
+//! every `epuck/prediction/<task>`, and shows every `interval`: the frame and prediction rates,
+//! the gaps, each task's accuracy over the last `window` raw frames and overall (scored the
+//! paper's way, every raw frame a prediction covers against that frame's truth), and the
+//! end-to-end latency: from receiving a raw sensor frame to receiving the prediction that covers
+//! it (both seen by the monitor, so one transport hop less than publication to prediction).
+
+#![warn(missing_docs)]
+
+use echoloc_schemas::bus::{self, BusError, Subscriber};
+use echoloc_schemas::{topic, Prediction, SensorFrame, Task, Truth};
+use std::collections::{BTreeMap, HashMap, VecDeque};
+use std::time::{Duration, Instant};
+
+/// Errors of the monitor.
+#[derive(Debug, thiserror::Error)]
+pub enum MonitorError {
+    /// The bus failed.
+    #[error(transparent)]
+    Bus(#[from] BusError),
+    /// iceoryx2 itself failed (the WaitSet).
+    #[error("iceoryx2: {0}")]
+    Iceoryx(String),
+}
+
+/// Settings of the monitor.
+#[derive(Debug, Clone)]
+pub struct Settings {
+    /// iceoryx2 prefix of the run.
+    pub iox_prefix: Option<String>,
+    /// How often to show the figures.
+    pub interval: Duration,
+    /// Raw frames in the rolling accuracy.
+    pub window: usize,
+    /// Stop after this long (`None`: at SIGINT/SIGTERM).
+    pub duration: Option<Duration>,
+}
+
+impl Default for Settings {
+    fn default() -> Self {
+        Settings {
+            iox_prefix: None,
+            interval: Duration::from_secs(1),
+            window: 1000,
+            duration: None,
+        }
+    }
+}
+
+/// Figures of one task.
+#[derive(Debug, Clone, Default, serde::Serialize)]
+pub struct TaskFigures {
+    /// Predictions received.
+    pub predictions: u64,
+    /// Gaps in their seq, and predictions missing in them.
+    pub gaps: u64,
+    /// Predictions missing in the gaps.
+    pub missing: u64,
+    /// Raw frames scored against truth, and how many were right.
+    pub scored: u64,
+    /// Raw frames right.
+    pub correct: u64,
+    /// Accuracy over the last `window` scored raw frames.
+    pub rolling_accuracy: Option<f64>,
+    /// Accuracy over all scored raw frames.
+    pub accuracy: Option<f64>,
+    /// Latency percentiles (p50, p99, max) over the run, ms.
+    pub latency_ms: Option<(f64, f64, f64)>,
+    /// Predictions per second over the last interval.
+    pub rate_hz: f64,
+}
+
+/// Everything the monitor shows.
+#[derive(Debug, Clone, Default, serde::Serialize)]
+pub struct Figures {
+    /// Raw sensor frames received, and gaps.
+    pub sensors: u64,
+    /// Gaps in the sensor seq.
+    pub sensor_gaps: u64,
+    /// Sensor frames missing in them.
+    pub sensor_missing: u64,
+    /// Sensor frames per second over the last interval.
+    pub sensor_rate_hz: f64,
+    /// Truth messages received.
+    pub truth: u64,
+    /// Per task.
+    pub tasks: BTreeMap<String, TaskFigures>,
+}
+
+#[derive(Default)]
+struct TaskState {
+    figures: TaskFigures,
+    recent: VecDeque<bool>,
+    latencies_us: Vec<u32>,
+    last_count: u64,
+}
+
+const KEEP: usize = 8192;
+
+/// The monitor's state: what it has seen, bounded.
+#[derive(Default)]
+pub struct Monitor {
+    window: usize,
+    sensor_seen: HashMap<u64, Instant>,
+    sensor_order: VecDeque<u64>,
+    truth: HashMap<u64, Truth>,
+    truth_order: VecDeque<u64>,
+    tasks: BTreeMap<Task, TaskState>,
+    figures: Figures,
+    last_sensors: u64,
+}
+
+impl Monitor {
+    /// A monitor with a rolling window of `window` raw frames.
+    pub fn new(window: usize) -> Monitor {
+        Monitor {
+            window: window.max(1),
+            ..Default::default()
+        }
+    }
+
+    /// A raw sensor frame arrived now.
+    pub fn sensor(&mut self, f: &SensorFrame, now: Instant) {
+        self.figures.sensors += 1;
+        self.sensor_seen.insert(f.seq, now);
+        self.sensor_order.push_back(f.seq);
+        if self.sensor_order.len() > KEEP {
+            let old = self.sensor_order.pop_front().expect("non-empty");
+            self.sensor_seen.remove(&old);
+        }
+    }
+
+    /// A truth message arrived.
+    pub fn truth(&mut self, t: &Truth) {
+        self.figures.truth += 1;
+        self.truth.insert(t.seq, *t);
+        self.truth_order.push_back(t.seq);
+        if self.truth_order.len() > KEEP {
+            let old = self.truth_order.pop_front().expect("non-empty");
+            self.truth.remove(&old);
+        }
+    }
+
+    /// A prediction arrived now.
+    pub fn prediction(&mut self, p: &Prediction, now: Instant) {
+        let Some(task) = Task::from_wire(p.task) else {
+            return;
+        };
+        let window = self.window;
+        let state = self.tasks.entry(task).or_default();
+        state.figures.predictions += 1;
+        if let Some(seen) = self.sensor_seen.get(&p.frame_seq) {
+            let us = now.saturating_duration_since(*seen).as_micros();
+            state.latencies_us.push(us.min(u32::MAX as u128) as u32);
+        }
+        let first = p.frame_seq + 1 - (p.frames_covered.max(1) as u64);
+        for seq in first..=p.frame_seq {
+            let Some(t) = self.truth.get(&seq) else {
+                continue;
+            };
+            let label = match task {
+                Task::Events => t.event,
+                Task::Locations => t.location,
+                Task::Rooms => t.room,
+            };
+            let right = label == p.winner;
+            state.figures.scored += 1;
+            state.figures.correct += right as u64;
+            state.recent.push_back(right);
+            if state.recent.len() > window {
+                state.recent.pop_front();
+            }
+        }
+    }
+
+    /// Records the gap counters of the subscriptions.
+    fn gaps(&mut self, sensors: Option<bus::GapCounter>, tasks: &[(Task, bus::GapCounter)]) {
+        if let Some(g) = sensors {
+            self.figures.sensor_gaps = g.gaps;
+            self.figures.sensor_missing = g.missing;
+        }
+        for (task, g) in tasks {
+            let s = self.tasks.entry(*task).or_default();
+            s.figures.gaps = g.gaps;
+            s.figures.missing = g.missing;
+        }
+    }
+
+    /// The figures now; rates over `elapsed` since the last call.
+    pub fn figures(&mut self, elapsed: Duration) -> Figures {
+        let secs = elapsed.as_secs_f64().max(1e-9);
+        self.figures.sensor_rate_hz = (self.figures.sensors - self.last_sensors) as f64 / secs;
+        self.last_sensors = self.figures.sensors;
+        for (task, s) in self.tasks.iter_mut() {
+            let f = &mut s.figures;
+            f.rate_hz = (f.predictions - s.last_count) as f64 / secs;
+            s.last_count = f.predictions;
+            f.accuracy = (f.scored > 0).then(|| f.correct as f64 / f.scored as f64);
+            f.rolling_accuracy = (!s.recent.is_empty())
+                .then(|| s.recent.iter().filter(|r| **r).count() as f64 / s.recent.len() as f64);
+            if !s.latencies_us.is_empty() {
+                let mut l = s.latencies_us.clone();
+                l.sort_unstable();
+                // Nearest rank: the smallest value with at least q of them at or below it.
+                let at = |q: f64| {
+                    let rank = ((q * l.len() as f64).ceil() as usize).clamp(1, l.len());
+                    l[rank - 1] as f64 / 1e3
+                };
+                f.latency_ms = Some((at(0.5), at(0.99), at(1.0)));
+            }
+            self.figures
+                .tasks
+                .insert(task.name().to_string(), f.clone());
+        }
+        self.figures.clone()
+    }
+}
+
+/// The figures as the terminal shows them.
+pub fn render(f: &Figures) -> String {
+    let pct =
+        |v: Option<f64>| v.map_or("    –  ".to_string(), |v| format!("{:5.1} %", v * 100.0));
+    let mut s = format!(
+        "sensors {:7.1} Hz  {} frames, {} gaps ({} missing)   truth {}\n",
+        f.sensor_rate_hz, f.sensors, f.sensor_gaps, f.sensor_missing, f.truth
+    );
+    s.push_str("task        rate Hz  predictions  gaps  accuracy (recent)  (all)    latency p50 / p99 / max ms\n");
+    if f.tasks.is_empty() {
+        s.push_str("(no predictions yet)\n");
+    }
+    for (name, t) in &f.tasks {
+        let lat = t.latency_ms.map_or("–".to_string(), |(a, b, c)| {
+            format!("{a:.2} / {b:.2} / {c:.2}")
+        });
+        s.push_str(&format!(
+            "{name:<10} {:8.1}  {:11}  {:4}  {:>17}  {:>7}  {lat}\n",
+            t.rate_hz,
+            t.predictions,
+            t.gaps,
+            pct(t.rolling_accuracy),
+            pct(t.accuracy)
+        ));
+    }
+    s
+}
+
+/// Runs until SIGINT/SIGTERM or `duration`, calling `show` every interval; returns the last
+/// figures.
+pub fn run(settings: &Settings, mut show: impl FnMut(&Figures)) -> Result<Figures, MonitorError> {
+    use iceoryx2::prelude::*;
+    use iceoryx2::waitset::WaitSetRunResult;
+    let config = bus::config(settings.iox_prefix.as_deref())?;
+    let node = bus::node(&config, "monitor")?;
+    let mut monitor = Monitor::new(settings.window);
+    let mut sensors: Option<Subscriber<SensorFrame>> = None;
+    let mut truth: Option<Subscriber<Truth>> = None;
+    let mut preds: Vec<(Task, Subscriber<Prediction>)> = Vec::new();
+    let start = Instant::now();
+    let mut last_show = Instant::now();
+    loop {
+        // Subscribe to what has appeared (a missing topic is simply not there yet).
+        if sensors.is_none() {
+            sensors = topic::sensors()
+                .open(&node)
+                .and_then(|c| c.subscriber())
+                .ok();
+        }
+        if truth.is_none() {
+            truth = topic::truth().open(&node).and_then(|c| c.subscriber()).ok();
+        }
+        for task in Task::ALL {
+            if !preds.iter().any(|(t, _)| *t == task) {
+                if let Ok(s) = topic::prediction(task)
+                    .open(&node)
+                    .and_then(|c| c.subscriber())
+                {
+                    preds.push((task, s));
+                }
+            }
+        }
+        let ws_err = |e: &dyn core::fmt::Debug| MonitorError::Iceoryx(format!("waitset: {e:?}"));
+        let waitset = WaitSetBuilder::new()
+            .create::<ipc::Service>()
+            .map_err(|e| ws_err(&e))?;
+        let mut guards = Vec::new();
+        if let Some(s) = &sensors {
+            guards.push(
+                waitset
+                    .attach_notification(s.listener())
+                    .map_err(|e| ws_err(&e))?,
+            );
+        }
+        if let Some(s) = &truth {
+            guards.push(
+                waitset
+                    .attach_notification(s.listener())
+                    .map_err(|e| ws_err(&e))?,
+            );
+        }
+        for (_, s) in &preds {
+            guards.push(
+                waitset
+                    .attach_notification(s.listener())
+                    .map_err(|e| ws_err(&e))?,
+            );
+        }
+        let _tick = waitset
+            .attach_interval(settings.interval)
+            .map_err(|e| ws_err(&e))?;
+        let complete = sensors.is_some() && truth.is_some() && preds.len() == Task::ALL.len();
+        let rediscover = Instant::now() + Duration::from_secs(1);
+        loop {
+            let r = waitset
+                .wait_and_process_once(|_| CallbackProgression::Continue)
+                .map_err(|e| ws_err(&e))?;
+            // Truth and sensors first: a prediction is scored against what is known.
+            if let Some(s) = &truth {
+                s.drain(|t, _| {
+                    monitor.truth(t);
+                    Ok::<(), MonitorError>(())
+                })?;
+            }
+            let now = Instant::now();
+            if let Some(s) = &sensors {
+                s.drain(|f, _| {
+                    monitor.sensor(f, now);
+                    Ok::<(), MonitorError>(())
+                })?;
+            }
+            for (_, s) in &preds {
+                s.drain(|p, _| {
+                    monitor.prediction(p, Instant::now());
+                    Ok::<(), MonitorError>(())
+                })?;
+            }
+            let done = settings.duration.is_some_and(|d| start.elapsed() >= d);
+            let stop = done
+                || matches!(
+                    r,
+                    WaitSetRunResult::TerminationRequest | WaitSetRunResult::Interrupt
+                );
+            if last_show.elapsed() >= settings.interval || stop {
+                let gaps: Vec<_> = preds.iter().map(|(t, s)| (*t, s.gaps())).collect();
+                monitor.gaps(sensors.as_ref().map(|s| s.gaps()), &gaps);
+                let f = monitor.figures(last_show.elapsed());
+                last_show = Instant::now();
+                show(&f);
+                if stop {
+                    return Ok(f);
+                }
+            }
+            if !complete && Instant::now() >= rediscover {
+                break;
+            }
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn predictions_are_scored_on_every_raw_frame_they_cover() {
+        let mut m = Monitor::new(4);
+        let t0 = Instant::now();
+        for seq in 0..6u64 {
+            m.sensor(
+                &SensorFrame {
+                    seq,
+                    ..Default::default()
+                },
+                t0,
+            );
+            m.truth(&Truth {
+                seq,
+                location: if seq < 4 { 1 } else { 2 },
+                ..Default::default()
+            });
+        }
+        let p = |seq: u64, frame_seq: u64, winner: i32| Prediction {
+            seq,
+            frame_seq,
+            task: Task::Locations as u32,
+            winner,
+            frames_covered: 3,
+            ..Default::default()
+        };
+        m.prediction(&p(0, 2, 1), t0 + Duration::from_millis(2));
+        m.prediction(&p(1, 5, 1), t0 + Duration::from_millis(4));
+        let f = m.figures(Duration::from_secs(1));
+        let l = &f.tasks["locations"];
+        // frames 0-2 right (1), frame 3 right (1), frames 4-5 wrong (2)
+        assert_eq!((l.scored, l.correct), (6, 4));
+        assert_eq!(l.accuracy, Some(4.0 / 6.0));
+        assert_eq!(
+            l.rolling_accuracy,
+            Some(0.5),
+            "the last 4: 1 right of frames 2..5 = 2 right"
+        );
+        assert_eq!(l.latency_ms, Some((2.0, 4.0, 4.0)));
+        assert_eq!(l.rate_hz, 2.0);
+        assert!(render(&f).contains("locations"));
+    }
+}

@@ -1,0 +1,86 @@
+//! `replay`: parses flags, replays, prints what was published.
+
+use clap::Parser;
+use echoloc_replay::{Pace, Settings};
+use echoloc_schemas::bus::Delivery;
+use std::path::PathBuf;
+use std::process::ExitCode;
+use std::time::Duration;
+
+/// Publishes an MCAP recording's /epuck/sensors and /epuck/truth back on epuck/sensors and
+/// epuck/truth, with the recorded seq and stamps: at the recorded pace (--speed 1), faster or
+/// slower (--speed F), or as fast as the subscribers take them (--unpaced, lossless).
+#[derive(Parser, Debug)]
+#[command(version, about)]
+struct Args {
+    /// The recording (.mcap).
+    recording: PathBuf,
+    /// Speed factor over the recorded pace (2 = twice as fast).
+    #[arg(long, default_value_t = 1.0)]
+    speed: f64,
+    /// No pacing: publish as fast as subscribers allow (sets --delivery lossless).
+    #[arg(long)]
+    unpaced: bool,
+    /// live (a slow subscriber loses samples) or lossless (the replay waits for it).
+    #[arg(long)]
+    delivery: Option<Delivery>,
+    /// iceoryx2 prefix of the run.
+    #[arg(long, env = "ECHOLOC_IOX_PREFIX")]
+    iox_prefix: Option<String>,
+    /// Lossless: subscribers each topic needs before the first message.
+    #[arg(long, default_value_t = 1)]
+    min_subscribers: usize,
+    /// Lossless: seconds to wait for them.
+    #[arg(long, default_value_t = 30.0)]
+    connect_timeout_s: f64,
+    /// Lossless: seconds a send may wait for a full subscriber.
+    #[arg(long, default_value_t = 30.0)]
+    stall_timeout_s: f64,
+    /// Do not publish the recording's truth (as from a real robot).
+    #[arg(long)]
+    no_truth: bool,
+}
+
+fn main() -> ExitCode {
+    echoloc_cli::main("replay", run)
+}
+
+fn seconds(flag: &str, v: f64) -> anyhow::Result<Duration> {
+    anyhow::ensure!(
+        v.is_finite() && v > 0.0,
+        "--{flag} {v}: expected a positive number of seconds"
+    );
+    Ok(Duration::from_secs_f64(v))
+}
+
+fn run() -> anyhow::Result<()> {
+    let a = Args::parse();
+    let mut s = Settings::new(a.recording);
+    s.pace = if a.unpaced {
+        Pace::Unpaced
+    } else {
+        Pace::Speed(a.speed)
+    };
+    s.delivery = match (a.delivery, a.unpaced) {
+        (Some(Delivery::Live), true) => {
+            anyhow::bail!("--unpaced needs lossless delivery: a live subscriber would lose frames")
+        }
+        (Some(d), _) => d,
+        (None, true) => Delivery::Lossless,
+        (None, false) => Delivery::Live,
+    };
+    s.iox_prefix = a.iox_prefix;
+    s.min_subscribers = a.min_subscribers;
+    s.connect_timeout = seconds("connect-timeout-s", a.connect_timeout_s)?;
+    s.stall_timeout = seconds("stall-timeout-s", a.stall_timeout_s)?;
+    s.no_truth = a.no_truth;
+    let r = echoloc_replay::run(&s)?;
+    println!(
+        "replay: {} sensor frames and {} truth messages in {:.2} s{}",
+        r.sensors,
+        r.truth,
+        r.seconds,
+        if r.interrupted { " (interrupted)" } else { "" }
+    );
+    Ok(())
+}
