@@ -236,6 +236,53 @@ impl<T: Message> Topic<T> {
         })
     }
 
+    /// Opens the topic for publishing: creates it, or, when it outlived a publisher that died
+    /// (its subscribers keep it), reopens it — a restarted stage carries on where the dead one
+    /// stopped. Fails if another publisher is alive on it (another run on the same prefix) or
+    /// if it exists with another delivery mode.
+    pub fn publish(
+        &self,
+        node: &Node<ipc::Service>,
+        delivery: Delivery,
+        attributes: &[(&str, String)],
+    ) -> Result<Channel<T>, BusError> {
+        let exists = ipc::Service::does_exist(
+            &self.service_name()?,
+            node.config(),
+            MessagingPattern::PublishSubscribe,
+        )
+        .map_err(|e| BusError::Service {
+            action: "look for",
+            topic: self.name().to_string(),
+            reason: format!("{e:?}"),
+        })?;
+        if !exists {
+            return self.create(node, delivery, attributes);
+        }
+        // A dead publisher's port still counts until its node is cleaned up.
+        node.try_cleanup_dead_nodes();
+        let channel = self.open(node)?;
+        let taken = |reason: String| BusError::Service {
+            action: "publish on",
+            topic: self.name().to_string(),
+            reason,
+        };
+        if channel.delivery() != delivery {
+            return Err(taken(format!(
+                "it exists with delivery {}, not {}",
+                channel.delivery().name(),
+                delivery.name()
+            )));
+        }
+        let publishers = channel.pubsub.dynamic_config().number_of_publishers();
+        if publishers > 0 {
+            return Err(taken(format!(
+                "{publishers} other publisher(s) alive on it (is another run using the same prefix?)"
+            )));
+        }
+        Ok(channel)
+    }
+
     /// Opens the topic as a consumer, accepting the delivery mode its creator chose.
     pub fn open(&self, node: &Node<ipc::Service>) -> Result<Channel<T>, BusError> {
         let pubsub = node

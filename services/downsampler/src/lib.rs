@@ -102,7 +102,7 @@ impl BlockMean {
         let d = self.d_t as u64;
         let contiguous = self.next_seq == Some(raw.seq);
         self.next_seq = Some(raw.seq.wrapping_add(1));
-        if raw.seq % d == 0 {
+        if raw.seq.is_multiple_of(d) {
             self.abandon();
             self.first_seq = raw.seq;
         } else if !contiguous || self.count == 0 {

@@ -83,7 +83,7 @@ pub fn run(settings: &Settings) -> Result<Report, ServiceError> {
     };
     let delivery = input.delivery();
     let out_topic = topic::downsampled(settings.d_t);
-    let output = out_topic.create(&node, delivery, &[("d_t", settings.d_t.to_string())])?;
+    let output = out_topic.publish(&node, delivery, &[("d_t", settings.d_t.to_string())])?;
     let publisher = output.publisher(settings.stall_timeout)?;
     if delivery == Delivery::Lossless && settings.min_subscribers > 0 {
         tracing::info!(

@@ -63,8 +63,10 @@ pub struct Settings {
     pub delivery: Delivery,
     /// iceoryx2 prefix of the run.
     pub iox_prefix: Option<String>,
-    /// Lossless: subscribers each topic needs before the first message.
+    /// Lossless: subscribers `epuck/sensors` needs before the first message.
     pub min_subscribers: usize,
+    /// Lossless: subscribers `epuck/truth` needs before the first message.
+    pub min_truth_subscribers: usize,
     /// Lossless: how long to wait for them.
     pub connect_timeout: Duration,
     /// Lossless: how long a send may wait for a full subscriber.
@@ -82,6 +84,7 @@ impl Settings {
             delivery: Delivery::Live,
             iox_prefix: None,
             min_subscribers: 1,
+            min_truth_subscribers: 1,
             connect_timeout: Duration::from_secs(30),
             stall_timeout: Duration::from_secs(30),
             no_truth: false,
@@ -102,10 +105,13 @@ pub struct Report {
     pub interrupted: bool,
 }
 
+/// A recording's sensor frames, truth and run info (attribute key, value).
+pub type Loaded = (Vec<SensorFrame>, Vec<Truth>, Vec<(String, String)>);
+
 /// The stream of a recording, checked: sensors (required, non-empty), truth (optional).
 pub fn load(
     settings: &Settings,
-) -> Result<(Vec<SensorFrame>, Vec<Truth>, Vec<(String, String)>), ReplayError> {
+) -> Result<Loaded, ReplayError> {
     let path = &settings.recording;
     let rec = Recording::open(path)?;
     let frames = rec.read(&topic::sensors())?;
@@ -150,12 +156,12 @@ pub fn run(settings: &Settings) -> Result<Report, ReplayError> {
     let attrs: Vec<(&str, String)> = info.iter().map(|(k, v)| (k.as_str(), v.clone())).collect();
     let config = bus::config(settings.iox_prefix.as_deref())?;
     let node = bus::node(&config, "replay")?;
-    let sensors = topic::sensors().create(&node, settings.delivery, &attrs)?;
+    let sensors = topic::sensors().publish(&node, settings.delivery, &attrs)?;
     let sensors_pub = sensors.publisher(settings.stall_timeout)?;
     let truth_ch = if truth.is_empty() {
         None
     } else {
-        Some(topic::truth().create(&node, settings.delivery, &attrs)?)
+        Some(topic::truth().publish(&node, settings.delivery, &attrs)?)
     };
     let truth_pub = truth_ch
         .as_ref()
@@ -182,7 +188,7 @@ pub fn run(settings: &Settings) -> Result<Report, ReplayError> {
             go = go
                 && wait(c.wait_for_subscribers(
                     &node,
-                    settings.min_subscribers,
+                    settings.min_truth_subscribers,
                     settings.connect_timeout,
                 ))?;
         }

@@ -27,9 +27,13 @@ struct Args {
     /// iceoryx2 prefix of the run.
     #[arg(long, env = "ECHOLOC_IOX_PREFIX")]
     iox_prefix: Option<String>,
-    /// Lossless: subscribers each topic needs before the first message.
+    /// Lossless: subscribers epuck/sensors needs before the first message.
     #[arg(long, default_value_t = 1)]
     min_subscribers: usize,
+    /// Lossless: subscribers epuck/truth needs before the first message (default 1, 0 if
+    /// --min-subscribers is 0).
+    #[arg(long)]
+    min_truth_subscribers: Option<usize>,
     /// Lossless: seconds to wait for them.
     #[arg(long, default_value_t = 30.0)]
     connect_timeout_s: f64,
@@ -71,6 +75,7 @@ fn run() -> anyhow::Result<()> {
     };
     s.iox_prefix = a.iox_prefix;
     s.min_subscribers = a.min_subscribers;
+    s.min_truth_subscribers = a.min_truth_subscribers.unwrap_or(a.min_subscribers.min(1));
     s.connect_timeout = seconds("connect-timeout-s", a.connect_timeout_s)?;
     s.stall_timeout = seconds("stall-timeout-s", a.stall_timeout_s)?;
     s.no_truth = a.no_truth;

@@ -173,7 +173,7 @@ pub fn run(settings: &Settings) -> Result<Report, ServiceError> {
     }
     let delivery = input.delivery();
     let out_topic = topic::prediction(task);
-    let output = out_topic.create(
+    let output = out_topic.publish(
         &node,
         delivery,
         &[("model", settings.model.display().to_string())],

@@ -396,8 +396,8 @@ fn run_on_bus(sim: &mut Simulation, settings: &Settings) -> Result<RunStats, Sim
     let config = bus::config(settings.iox_prefix.as_deref())?;
     let node = bus::node(&config, "epuck-sim")?;
     let info = settings.run_info();
-    let sensors = topic::sensors().create(&node, settings.delivery, &info)?;
-    let truth = topic::truth().create(&node, settings.delivery, &info)?;
+    let sensors = topic::sensors().publish(&node, settings.delivery, &info)?;
+    let truth = topic::truth().publish(&node, settings.delivery, &info)?;
     let sensors_pub = sensors.publisher(settings.stall_timeout)?;
     let truth_pub = truth.publisher(settings.stall_timeout)?;
     tracing::info!(

@@ -1,0 +1,465 @@
+//! The live pipeline with real processes: sim or replay → downsampler → reservoir → recorder,
+//! the supervisor (`deploy/pipeline`), and the bad inputs of issue 4.
+
+mod util;
+
+use echoloc_schemas::recording::Recording;
+use echoloc_schemas::{topic, Prediction, SensorFrame, Task};
+use std::path::{Path, PathBuf};
+use std::process::Command;
+use std::time::{Duration, Instant};
+use util::*;
+
+const LONG: Duration = Duration::from_secs(180);
+
+/// A small locations model (d_t 10) trained on a short simulated p2 run.
+fn model(dir: &Path) -> (PathBuf, PathBuf) {
+    let rec = dir.join("train.mcap");
+    let mut cmd = Command::new(root().join("deploy/record"));
+    cmd.args(["--world", "p2", "--frames", "2000", "--seed", "3", "--out"])
+        .arg(&rec);
+    let (status, _, stderr) = run(cmd, LONG);
+    assert!(status.success(), "{stderr}");
+    let out = dir.join("models");
+    let mut cmd = Command::new(bin("trainer"));
+    cmd.args([
+        "train",
+        "--task",
+        "locations",
+        "--reservoirs",
+        "1",
+        "--neurons",
+        "100",
+    ])
+    .arg("--out-dir")
+    .arg(&out)
+    .arg(&rec);
+    let (status, _, stderr) = run(cmd, LONG);
+    assert!(status.success(), "{stderr}");
+    (out.join("locations.safetensors"), rec)
+}
+
+fn stage(prefix: &Prefix, bin_name: &str, args: &[&str]) -> Proc {
+    let mut cmd = Command::new(bin(bin_name));
+    cmd.arg("--iox-prefix").arg(&prefix.0).args(args);
+    Proc::spawn(cmd)
+}
+
+/// Stops the stages upstream first (each drains into the next), then the recorder.
+fn stop_in_order(procs: &mut [Proc]) {
+    for p in procs.iter_mut() {
+        p.signal(libc::SIGINT);
+        let status = p.wait(Duration::from_secs(30));
+        assert!(status.success(), "{} failed:\n{}", p.name, p.stderr());
+    }
+}
+
+/// Every downsampled frame of the recording has exactly one prediction, and the live
+/// predictions equal the trainer's offline ones of the same model on the recorded raw frames.
+fn assert_live_equals_offline(model: &Path, recording: &Path, raw_frames: usize) {
+    let rec = Recording::open(recording).unwrap();
+    assert!(rec.is_complete());
+    let ds: Vec<SensorFrame> = rec.read(&topic::downsampled(10)).unwrap();
+    let live: Vec<Prediction> = rec.read(&topic::prediction(Task::Locations)).unwrap();
+    assert_eq!(ds.len(), raw_frames / 10);
+    assert_eq!(live.len(), ds.len(), "one prediction per downsampled frame");
+    for (k, p) in live.iter().enumerate() {
+        assert_eq!(p.seq, k as u64, "no gap in the predictions");
+        assert_eq!(p.frame_seq, ds[k].seq * 10 + 9);
+    }
+    let offline = echoloc_trainer::eval(model, recording).unwrap();
+    assert_eq!(offline.predictions.len(), live.len());
+    for (k, p) in live.iter().enumerate() {
+        assert_eq!(p.frame_seq, offline.frame_seqs[k], "block {k}");
+        assert_eq!(
+            p.winner, offline.predictions[k],
+            "block {k}: live and offline classes differ"
+        );
+        for (c, s) in offline.scores[k].iter().enumerate() {
+            assert!(
+                (p.scores[c] - s).abs() <= 1e-6 * (1.0 + s.abs()),
+                "block {k} class {c}"
+            );
+        }
+    }
+}
+
+#[test]
+fn live_predictions_from_the_simulator_equal_the_trainers_offline_predictions() {
+    let dir = tempfile::tempdir().unwrap();
+    let (model, _) = model(dir.path());
+    let prefix = Prefix::new("e2e_sim");
+    let out = dir.path().join("live.mcap");
+    let recorder = start_recorder(&prefix, &out, &[]);
+    let m = model.to_str().unwrap();
+    let reservoir = stage(&prefix, "reservoir", &["--model", m]);
+    let downsampler = stage(
+        &prefix,
+        "downsampler",
+        &["--d-t", "10", "--min-subscribers", "2"],
+    );
+    let sim_cmd = sim(
+        &prefix,
+        &[
+            "--world",
+            "p2",
+            "--frames",
+            "3000",
+            "--seed",
+            "11",
+            "--delivery",
+            "lossless",
+            "--min-subscribers",
+            "2",
+        ],
+    );
+    let (status, _, stderr) = run(sim_cmd, LONG);
+    assert!(status.success(), "{stderr}");
+    let mut procs = vec![downsampler, reservoir, recorder];
+    stop_in_order(&mut procs);
+    assert!(
+        procs[0].stdout().contains("3000 raw frames (0 gaps"),
+        "{}",
+        procs[0].stdout()
+    );
+    assert!(
+        procs[1].stdout().contains("300 predictions"),
+        "{}",
+        procs[1].stdout()
+    );
+    assert_live_equals_offline(&model, &out, 3000);
+}
+
+#[test]
+fn live_predictions_through_replay_equal_the_trainers_offline_predictions() {
+    let dir = tempfile::tempdir().unwrap();
+    let (model, train) = model(dir.path());
+    let prefix = Prefix::new("e2e_replay");
+    let out = dir.path().join("replayed.mcap");
+    let recorder = start_recorder(&prefix, &out, &[]);
+    let m = model.to_str().unwrap();
+    let reservoir = stage(&prefix, "reservoir", &["--model", m]);
+    let downsampler = stage(
+        &prefix,
+        "downsampler",
+        &["--d-t", "10", "--min-subscribers", "2"],
+    );
+    let mut cmd = Command::new(bin("replay"));
+    cmd.arg("--iox-prefix")
+        .arg(&prefix.0)
+        .args(["--unpaced", "--min-subscribers", "2"])
+        .arg(&train);
+    // The truth topic has one subscriber (the recorder): wait for it alone there.
+    let (status, stdout, stderr) = run(cmd, LONG);
+    assert!(status.success(), "{stderr}");
+    assert!(
+        stdout.contains("2000 sensor frames and 2000 truth"),
+        "{stdout}"
+    );
+    let mut procs = vec![downsampler, reservoir, recorder];
+    stop_in_order(&mut procs);
+    assert_live_equals_offline(&model, &out, 2000);
+    // The replayed raw stream is the recorded one, seq and bits.
+    let a: Vec<SensorFrame> = Recording::open(&train)
+        .unwrap()
+        .read(&topic::sensors())
+        .unwrap();
+    let b: Vec<SensorFrame> = Recording::open(&out)
+        .unwrap()
+        .read(&topic::sensors())
+        .unwrap();
+    assert_eq!(a, b);
+    let run_meta = Recording::open(&out).unwrap().metadata().unwrap();
+    let run_meta = run_meta
+        .iter()
+        .find(|(n, _)| n == "run")
+        .expect("run metadata")
+        .1
+        .clone();
+    assert!(run_meta["source"].starts_with("replay:"), "{run_meta:?}");
+    assert_eq!(run_meta["world"], "p2");
+}
+
+fn pipeline(root_dir: &Path, args: &[&str]) -> Command {
+    let mut cmd = Command::new(bin("pipeline"));
+    cmd.arg("--root")
+        .arg(root_dir)
+        .arg("--bin-dir")
+        .arg(bin("pipeline").parent().unwrap())
+        .args(args);
+    cmd
+}
+
+fn write_config(dir: &Path, prefix: &Prefix, model: &Path, extra: &str) -> PathBuf {
+    let p = dir.join("pipeline.toml");
+    std::fs::write(
+        &p,
+        format!(
+            r#"prefix = "{prefix}"
+run_dir = "run"
+
+[[service]]
+name = "recorder"
+bin = "recorder"
+args = ["--out", "{rec}"]
+
+[[service]]
+name = "reservoir-locations"
+bin = "reservoir"
+task = "locations"
+model = "{model}"
+
+[[service]]
+name = "downsampler-10"
+bin = "downsampler"
+args = ["--d-t", "10"]
+
+[[service]]
+name = "sim"
+bin = "epuck-sim"
+args = ["--world", "p2", "--seed", "4", "--frame-period-ms", "8"]
+{extra}"#,
+            prefix = prefix.0,
+            rec = dir.join("supervised.mcap").display(),
+            model = model.display(),
+        ),
+    )
+    .unwrap();
+    p
+}
+
+fn state(dir: &Path) -> serde_json::Value {
+    serde_json::from_str(&std::fs::read_to_string(dir.join("run/state.json")).unwrap()).unwrap()
+}
+
+fn pid_of(dir: &Path, name: &str) -> Option<i32> {
+    state(dir)["services"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .find(|s| s["name"] == name)
+        .and_then(|s| s["pid"].as_i64())
+        .map(|p| p as i32)
+}
+
+fn wait_until(what: &str, timeout: Duration, mut ok: impl FnMut() -> bool) {
+    let start = Instant::now();
+    while !ok() {
+        assert!(start.elapsed() < timeout, "{what}: not within {timeout:?}");
+        std::thread::sleep(Duration::from_millis(50));
+    }
+}
+
+#[test]
+fn the_supervisor_restarts_a_killed_stage_and_down_leaves_nothing_behind() {
+    let dir = tempfile::tempdir().unwrap();
+    let (model, _) = model(dir.path());
+    let prefix = Prefix::new("supervised");
+    let config = write_config(dir.path(), &prefix, &model, "");
+    let c = config.to_str().unwrap();
+    let (status, stdout, stderr) = run(pipeline(dir.path(), &["up", c]), LONG);
+    assert!(status.success(), "{stdout}{stderr}");
+    assert!(stdout.contains("4 services running"), "{stdout}");
+
+    // A second `up` of the same pipeline is refused before anything starts.
+    let (status, _, stderr) = run(pipeline(dir.path(), &["up", c]), LONG);
+    assert!(
+        !status.success() && stderr.contains("already running"),
+        "{stderr}"
+    );
+
+    // Predictions flow (live, 125 raw frames/s → 12.5 predictions/s).
+    let (status, stdout, _) = run(
+        pipeline(dir.path(), &["status", c, "--sample-s", "1"]),
+        LONG,
+    );
+    assert!(status.success());
+    assert!(
+        stdout.contains("healthy") && stdout.contains("epuck/prediction/locations"),
+        "{stdout}"
+    );
+
+    for victim in ["downsampler-10", "reservoir-locations"] {
+        let old = pid_of(dir.path(), victim).expect("running");
+        unsafe { libc::kill(old, libc::SIGKILL) };
+        wait_until(
+            &format!("{victim} restarted"),
+            Duration::from_secs(30),
+            || pid_of(dir.path(), victim).is_some_and(|p| p != old),
+        );
+    }
+    // The stream resumes: predictions arrive again after the restarts.
+    std::thread::sleep(Duration::from_secs(2));
+    let (_, stdout, _) = run(
+        pipeline(dir.path(), &["status", c, "--sample-s", "1"]),
+        LONG,
+    );
+    let line = stdout
+        .lines()
+        .find(|l| l.contains("epuck/prediction/locations"))
+        .unwrap()
+        .to_string();
+    let hz: f64 = line.split_whitespace().nth(1).unwrap().parse().unwrap();
+    assert!(hz > 5.0, "{stdout}");
+    let (_, logs, _) = run(
+        pipeline(dir.path(), &["logs", "reservoir-locations", c]),
+        LONG,
+    );
+    assert!(
+        logs.contains("predicting epuck/prediction/locations"),
+        "{logs}"
+    );
+
+    let pids: Vec<i32> = ["recorder", "reservoir-locations", "downsampler-10", "sim"]
+        .iter()
+        .filter_map(|n| pid_of(dir.path(), n))
+        .collect();
+    let supervisor = state(dir.path())["supervisor_pid"].as_i64().unwrap() as i32;
+    let (status, stdout, stderr) = run(pipeline(dir.path(), &["down", c]), LONG);
+    assert!(status.success(), "{stdout}{stderr}");
+    assert!(stdout.contains("stopped"), "{stdout}");
+    for p in pids.iter().chain([&supervisor]) {
+        assert!(
+            !Path::new(&format!("/proc/{p}")).exists()
+                || std::fs::read_to_string(format!("/proc/{p}/stat"))
+                    .unwrap()
+                    .contains(") Z"),
+            "pid {p} still runs"
+        );
+    }
+    assert!(!dir.path().join("run/state.json").exists());
+    let left: Vec<_> = std::fs::read_dir("/dev/shm")
+        .unwrap()
+        .flatten()
+        .filter(|e| e.file_name().to_string_lossy().starts_with(&prefix.0))
+        .map(|e| e.file_name())
+        .collect();
+    assert!(left.is_empty(), "shared memory left behind: {left:?}");
+
+    // The recorder's file is valid and reports the gaps the kills made.
+    let rec = Recording::open(dir.path().join("supervised.mcap")).unwrap();
+    assert!(rec.is_complete());
+    let meta = rec.metadata().unwrap();
+    let stats = &meta.iter().find(|(n, _)| n == "recorder").unwrap().1;
+    let ds = &stats["epuck/sensors/ds10"];
+    assert!(
+        !ds.contains("gaps=0 "),
+        "the downsampler's restart left a gap: {ds}"
+    );
+    assert!(!rec
+        .read(&topic::prediction(Task::Locations))
+        .unwrap()
+        .is_empty());
+    let (_, stdout, _) = run(pipeline(dir.path(), &["status", c]), LONG);
+    assert!(stdout.contains("not running"), "{stdout}");
+}
+
+#[test]
+fn bad_inputs_are_refused_before_anything_streams() {
+    let dir = tempfile::tempdir().unwrap();
+    let (model, train) = model(dir.path());
+    let m = model.to_str().unwrap();
+    let prefix = Prefix::new("badinputs");
+
+    // A model for another d_t than the stream asked for.
+    let mut cmd = Command::new(bin("reservoir"));
+    cmd.args(["--iox-prefix", &prefix.0, "--model", m, "--d-t", "20"]);
+    let (status, _, stderr) = run(cmd, LONG);
+    assert!(
+        !status.success() && stderr.contains("d_t = 10") && stderr.contains("ds20"),
+        "{stderr}"
+    );
+    // A missing model.
+    let mut cmd = Command::new(bin("reservoir"));
+    cmd.args([
+        "--iox-prefix",
+        &prefix.0,
+        "--model",
+        "/nonexistent/m.safetensors",
+    ]);
+    let (status, _, stderr) = run(cmd, LONG);
+    assert!(
+        !status.success() && stderr.contains("/nonexistent/m.safetensors"),
+        "{stderr}"
+    );
+    // A recording without sensor data given to replay.
+    let empty = dir.path().join("truth-only.mcap");
+    {
+        let mut w = echoloc_schemas::recording::RecordingOptions::new()
+            .create(&empty)
+            .unwrap();
+        let ch = w.channel(&topic::truth()).unwrap();
+        w.write(ch, &echoloc_schemas::Truth::default()).unwrap();
+        w.finish().unwrap();
+    }
+    let mut cmd = Command::new(bin("replay"));
+    cmd.args(["--iox-prefix", &prefix.0]).arg(&empty);
+    let (status, _, stderr) = run(cmd, LONG);
+    assert!(
+        !status.success() && stderr.contains("no messages on /epuck/sensors"),
+        "{stderr}"
+    );
+
+    // Configs: an unknown binary, an unknown key, a missing model without bootstrap.
+    let config = write_config(
+        dir.path(),
+        &prefix,
+        &model,
+        "[[service]]\nname = \"x\"\nbin = \"nonsense\"\n",
+    );
+    let (status, _, stderr) = run(
+        pipeline(dir.path(), &["up", config.to_str().unwrap()]),
+        LONG,
+    );
+    assert!(
+        !status.success() && stderr.contains("unknown binary 'nonsense'"),
+        "{stderr}"
+    );
+    let config = write_config(dir.path(), &prefix, &model, "colour = \"red\"\n");
+    let (status, _, stderr) = run(
+        pipeline(dir.path(), &["up", config.to_str().unwrap()]),
+        LONG,
+    );
+    assert!(!status.success() && stderr.contains("colour"), "{stderr}");
+    let config = write_config(
+        dir.path(),
+        &prefix,
+        &dir.path().join("none.safetensors"),
+        "",
+    );
+    let (status, _, stderr) = run(
+        pipeline(dir.path(), &["up", config.to_str().unwrap()]),
+        LONG,
+    );
+    assert!(
+        !status.success() && stderr.contains("none.safetensors") && stderr.contains("bootstrap"),
+        "{stderr}"
+    );
+    // A service name `logs` does not know.
+    let (status, _, stderr) = run(
+        pipeline(dir.path(), &["logs", "nobody", config.to_str().unwrap()]),
+        LONG,
+    );
+    assert!(
+        !status.success() && stderr.contains("no service 'nobody'"),
+        "{stderr}"
+    );
+
+    // The prefix already taken by another run: refused, and nothing of ours left running.
+    let mut other = Proc::spawn(sim(&prefix, &["--world", "p2", "--frames", "100000"]));
+    other.wait_for("epuck-sim", Duration::from_secs(20));
+    std::thread::sleep(Duration::from_millis(300));
+    let config = write_config(dir.path(), &prefix, &model, "");
+    let (status, _, stderr) = run(
+        pipeline(dir.path(), &["up", config.to_str().unwrap()]),
+        LONG,
+    );
+    assert!(
+        !status.success() && stderr.contains("in use by another run"),
+        "{stderr}"
+    );
+    assert!(!dir.path().join("run/state.json").exists());
+    other.signal(libc::SIGINT);
+    other.wait(Duration::from_secs(20));
+    let _ = train;
+}
