@@ -628,7 +628,8 @@ impl<T: Message> Subscriber<T> {
 
 /// The loop of a stage that consumes one topic: waits (no spinning) on `sub`'s listener,
 /// hands each message to `on_message`, and calls `on_tick` at least every `tick` (for periodic
-/// work such as reports or checking for a new model). On SIGINT/SIGTERM it drains what is
+/// work such as reports or checking for a new model). Other signals wake it early (the tick
+/// runs). On SIGINT/SIGTERM it drains what is
 /// already queued, so nothing sent before the signal is lost, and returns.
 pub fn consume<T: Message, E: From<BusError>>(
     sub: &Subscriber<T>,
@@ -655,14 +656,12 @@ pub fn consume<T: Message, E: From<BusError>>(
             .wait_and_process_once(|_| CallbackProgression::Continue)
             .map_err(|e| err(&e))?;
         sub.drain(&mut on_message)?;
-        if last_tick.elapsed() >= tick {
+        if last_tick.elapsed() >= tick || r == WaitSetRunResult::Interrupt {
             on_tick()?;
             last_tick = std::time::Instant::now();
         }
-        if matches!(
-            r,
-            WaitSetRunResult::TerminationRequest | WaitSetRunResult::Interrupt
-        ) {
+        // Only SIGINT/SIGTERM end the loop; another signal (SIGHUP: reload) merely woke it.
+        if r == WaitSetRunResult::TerminationRequest {
             sub.drain(&mut on_message)?;
             return Ok(());
         }

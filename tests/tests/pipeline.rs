@@ -242,6 +242,16 @@ fn pid_of(dir: &Path, name: &str) -> Option<i32> {
         .map(|p| p as i32)
 }
 
+/// Predictions per second on `epuck/prediction/locations`, as `pipeline status` samples it.
+fn prediction_rate(dir: &Path, config: &str) -> f64 {
+    let (_, stdout, _) = run(pipeline(dir, &["status", config, "--sample-s", "1"]), LONG);
+    let line = stdout
+        .lines()
+        .find(|l| l.contains("epuck/prediction/locations"))
+        .unwrap_or_else(|| panic!("no prediction topic in the status:\n{stdout}"));
+    line.split_whitespace().nth(1).unwrap().parse().unwrap()
+}
+
 fn wait_until(what: &str, timeout: Duration, mut ok: impl FnMut() -> bool) {
     let start = Instant::now();
     while !ok() {
@@ -251,11 +261,15 @@ fn wait_until(what: &str, timeout: Duration, mut ok: impl FnMut() -> bool) {
 }
 
 #[test]
-fn the_supervisor_restarts_a_killed_stage_and_down_leaves_nothing_behind() {
+fn the_supervisor_restarts_a_killed_stage_retrains_and_down_leaves_nothing_behind() {
     let dir = tempfile::tempdir().unwrap();
-    let (model, _) = model(dir.path());
+    let (model, train) = model(dir.path());
     let prefix = Prefix::new("supervised");
-    let config = write_config(dir.path(), &prefix, &model, "");
+    // `retrain` learns from <root>/recordings: put the training run there.
+    std::fs::create_dir_all(dir.path().join("recordings")).unwrap();
+    std::fs::copy(&train, dir.path().join("recordings/train.mcap")).unwrap();
+    let bootstrap = "\n[bootstrap]\nworld = \"p2\"\nframes = 2000\nrecording = \"recordings/train.mcap\"\nreservoirs = 1\n";
+    let config = write_config(dir.path(), &prefix, &model, bootstrap);
     let c = config.to_str().unwrap();
     let (status, stdout, stderr) = run(pipeline(dir.path(), &["up", c]), LONG);
     assert!(status.success(), "{stdout}{stderr}");
@@ -290,17 +304,8 @@ fn the_supervisor_restarts_a_killed_stage_and_down_leaves_nothing_behind() {
     }
     // The stream resumes: predictions arrive again after the restarts.
     std::thread::sleep(Duration::from_secs(2));
-    let (_, stdout, _) = run(
-        pipeline(dir.path(), &["status", c, "--sample-s", "1"]),
-        LONG,
-    );
-    let line = stdout
-        .lines()
-        .find(|l| l.contains("epuck/prediction/locations"))
-        .unwrap()
-        .to_string();
-    let hz: f64 = line.split_whitespace().nth(1).unwrap().parse().unwrap();
-    assert!(hz > 5.0, "{stdout}");
+    let hz = prediction_rate(dir.path(), c);
+    assert!(hz > 5.0, "predictions after the restarts: {hz} Hz");
     let (_, logs, _) = run(
         pipeline(dir.path(), &["logs", "reservoir-locations", c]),
         LONG,
@@ -309,6 +314,32 @@ fn the_supervisor_restarts_a_killed_stage_and_down_leaves_nothing_behind() {
         logs.contains("predicting epuck/prediction/locations"),
         "{logs}"
     );
+
+    // retrain: a new model from recordings/, loaded by the running service without a restart.
+    let before = std::fs::read(&model).unwrap();
+    let pid = pid_of(dir.path(), "reservoir-locations").unwrap();
+    let (status, stdout, stderr) = run(pipeline(dir.path(), &["retrain", c]), LONG);
+    assert!(status.success(), "{stdout}{stderr}");
+    assert!(stdout.contains("training on 1 recording(s)"), "{stdout}");
+    assert_ne!(
+        std::fs::read(&model).unwrap(),
+        before,
+        "a new model was written"
+    );
+    wait_until("the new model loaded", Duration::from_secs(20), || {
+        let (_, logs, _) = run(
+            pipeline(dir.path(), &["logs", "reservoir-locations", c]),
+            LONG,
+        );
+        logs.contains("new model loaded")
+    });
+    assert_eq!(
+        pid_of(dir.path(), "reservoir-locations"),
+        Some(pid),
+        "no restart"
+    );
+    let hz = prediction_rate(dir.path(), c);
+    assert!(hz > 5.0, "predictions still flow after the reload: {hz} Hz");
 
     let pids: Vec<i32> = ["recorder", "reservoir-locations", "downsampler-10", "sim"]
         .iter()

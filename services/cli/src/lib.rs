@@ -31,3 +31,13 @@ pub fn main(name: &str, run: impl FnOnce() -> anyhow::Result<()>) -> ExitCode {
         }
     }
 }
+
+/// A `--<flag>` given in seconds as a duration: finite and positive, else an error naming the
+/// flag.
+pub fn seconds(flag: &str, v: f64) -> anyhow::Result<std::time::Duration> {
+    anyhow::ensure!(
+        v.is_finite() && v > 0.0,
+        "--{flag} {v}: expected a positive number of seconds"
+    );
+    Ok(std::time::Duration::from_secs_f64(v))
+}

@@ -3,7 +3,6 @@
 use clap::Parser;
 use echoloc_downsampler::service::{self, Settings};
 use std::process::ExitCode;
-use std::time::Duration;
 
 /// Block-averages the raw `epuck/sensors` stream: one frame per d_t raw frames on
 /// `epuck/sensors/ds<d_t>` (proximities in [0, 1], wheel speeds in rad/s, means over the block;
@@ -32,20 +31,12 @@ fn main() -> ExitCode {
     echoloc_cli::main("downsampler", run)
 }
 
-fn seconds(flag: &str, v: f64) -> anyhow::Result<Duration> {
-    anyhow::ensure!(
-        v.is_finite() && v > 0.0,
-        "--{flag} {v}: expected a positive number of seconds"
-    );
-    Ok(Duration::from_secs_f64(v))
-}
-
 fn run() -> anyhow::Result<()> {
     let a = Args::parse();
     let mut s = Settings::new(a.d_t);
     s.iox_prefix = a.iox_prefix;
-    s.connect_timeout = seconds("connect-timeout-s", a.connect_timeout_s)?;
-    s.stall_timeout = seconds("stall-timeout-s", a.stall_timeout_s)?;
+    s.connect_timeout = echoloc_cli::seconds("connect-timeout-s", a.connect_timeout_s)?;
+    s.stall_timeout = echoloc_cli::seconds("stall-timeout-s", a.stall_timeout_s)?;
     s.min_subscribers = a.min_subscribers;
     let r = service::run(&s)?;
     println!(

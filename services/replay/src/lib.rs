@@ -109,9 +109,7 @@ pub struct Report {
 pub type Loaded = (Vec<SensorFrame>, Vec<Truth>, Vec<(String, String)>);
 
 /// The stream of a recording, checked: sensors (required, non-empty), truth (optional).
-pub fn load(
-    settings: &Settings,
-) -> Result<Loaded, ReplayError> {
+pub fn load(settings: &Settings) -> Result<Loaded, ReplayError> {
     let path = &settings.recording;
     let rec = Recording::open(path)?;
     let frames = rec.read(&topic::sensors())?;

@@ -5,7 +5,6 @@ use echoloc_replay::{Pace, Settings};
 use echoloc_schemas::bus::Delivery;
 use std::path::PathBuf;
 use std::process::ExitCode;
-use std::time::Duration;
 
 /// Publishes an MCAP recording's /epuck/sensors and /epuck/truth back on epuck/sensors and
 /// epuck/truth, with the recorded seq and stamps: at the recorded pace (--speed 1), faster or
@@ -49,14 +48,6 @@ fn main() -> ExitCode {
     echoloc_cli::main("replay", run)
 }
 
-fn seconds(flag: &str, v: f64) -> anyhow::Result<Duration> {
-    anyhow::ensure!(
-        v.is_finite() && v > 0.0,
-        "--{flag} {v}: expected a positive number of seconds"
-    );
-    Ok(Duration::from_secs_f64(v))
-}
-
 fn run() -> anyhow::Result<()> {
     let a = Args::parse();
     let mut s = Settings::new(a.recording);
@@ -76,8 +67,8 @@ fn run() -> anyhow::Result<()> {
     s.iox_prefix = a.iox_prefix;
     s.min_subscribers = a.min_subscribers;
     s.min_truth_subscribers = a.min_truth_subscribers.unwrap_or(a.min_subscribers.min(1));
-    s.connect_timeout = seconds("connect-timeout-s", a.connect_timeout_s)?;
-    s.stall_timeout = seconds("stall-timeout-s", a.stall_timeout_s)?;
+    s.connect_timeout = echoloc_cli::seconds("connect-timeout-s", a.connect_timeout_s)?;
+    s.stall_timeout = echoloc_cli::seconds("stall-timeout-s", a.stall_timeout_s)?;
     s.no_truth = a.no_truth;
     let r = echoloc_replay::run(&s)?;
     println!(

@@ -4,7 +4,6 @@ use clap::Parser;
 use echoloc_reservoir::service::{self, Settings};
 use std::path::PathBuf;
 use std::process::ExitCode;
-use std::time::Duration;
 
 /// Steps a trained reservoir once per downsampled frame (epuck/sensors/ds<d_t>, d_t from the
 /// model) and publishes the readout scores and the winner-take-all class on
@@ -37,26 +36,19 @@ fn main() -> ExitCode {
     echoloc_cli::main("reservoir", run)
 }
 
-fn seconds(flag: &str, v: f64) -> anyhow::Result<Duration> {
-    anyhow::ensure!(
-        v.is_finite() && v > 0.0,
-        "--{flag} {v}: expected a positive number of seconds"
-    );
-    Ok(Duration::from_secs_f64(v))
-}
-
 fn run() -> anyhow::Result<()> {
     let a = Args::parse();
     let mut s = Settings::new(a.model);
     s.d_t = a.d_t;
     s.iox_prefix = a.iox_prefix;
-    s.connect_timeout = seconds("connect-timeout-s", a.connect_timeout_s)?;
-    s.stall_timeout = seconds("stall-timeout-s", a.stall_timeout_s)?;
+    s.connect_timeout = echoloc_cli::seconds("connect-timeout-s", a.connect_timeout_s)?;
+    s.stall_timeout = echoloc_cli::seconds("stall-timeout-s", a.stall_timeout_s)?;
     s.min_subscribers = a.min_subscribers;
     let r = service::run(&s)?;
     println!(
         "reservoir: {} downsampled frames ({} gaps, {} missing), {} predictions, {} reloads ({} refused)",
         r.input.received, r.input.gaps, r.input.missing, r.predictions, r.reloads, r.refused_reloads
     );
+    println!("reservoir: step + readout {}; publish {}", r.step, r.send);
     Ok(())
 }

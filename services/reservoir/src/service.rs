@@ -67,8 +67,47 @@ impl Settings {
     }
 }
 
+/// Percentiles of a duration, µs.
+#[derive(Debug, Clone, Copy, Default, PartialEq, serde::Serialize)]
+pub struct Timing {
+    /// Median.
+    pub p50: f64,
+    /// 99th percentile.
+    pub p99: f64,
+    /// Maximum.
+    pub max: f64,
+}
+
+impl Timing {
+    fn of(ns: &mut [u32]) -> Timing {
+        if ns.is_empty() {
+            return Timing::default();
+        }
+        ns.sort_unstable();
+        let at = |q: f64| {
+            let rank = ((q * ns.len() as f64).ceil() as usize).clamp(1, ns.len());
+            ns[rank - 1] as f64 / 1e3
+        };
+        Timing {
+            p50: at(0.5),
+            p99: at(0.99),
+            max: at(1.0),
+        }
+    }
+}
+
+impl core::fmt::Display for Timing {
+    fn fmt(&self, f: &mut core::fmt::Formatter<'_>) -> core::fmt::Result {
+        write!(
+            f,
+            "p50 {:.1} / p99 {:.1} / max {:.1} us",
+            self.p50, self.p99, self.max
+        )
+    }
+}
+
 /// What a run did.
-#[derive(Debug, Clone, Copy, Default, PartialEq, Eq, serde::Serialize)]
+#[derive(Debug, Clone, Copy, Default, PartialEq, serde::Serialize)]
 pub struct Report {
     /// Downsampled frames received and the gaps in their `seq`.
     pub input: GapCounter,
@@ -78,7 +117,14 @@ pub struct Report {
     pub reloads: u64,
     /// New model files refused (the old model kept running).
     pub refused_reloads: u64,
+    /// Time of one prediction: normalisation, reservoir step, readout, winner-take-all.
+    pub step: Timing,
+    /// Time of publishing it (loan, copy into shared memory, send, notify).
+    pub send: Timing,
 }
+
+/// Durations kept for the report's percentiles (beyond: not recorded).
+const TIMED: usize = 1 << 20;
 
 /// Checks that `model` can serve the downsampled stream of factor `d_t`.
 pub fn check_model(path: &Path, model: &Model, d_t: u32) -> Result<(), ServiceError> {
@@ -201,6 +247,7 @@ pub fn run(settings: &Settings) -> Result<Report, ServiceError> {
     let mut stamp = modified(&settings.model);
     // The tick replaces the predictor that the messages use.
     let state = std::cell::RefCell::new((Predictor::new(Box::new(model)), Report::default()));
+    let (mut step_ns, mut send_ns) = (Vec::with_capacity(4096), Vec::with_capacity(4096));
     bus::consume(
         &sub,
         settings.watch_interval,
@@ -221,9 +268,15 @@ pub fn run(settings: &Settings) -> Result<Report, ServiceError> {
                     predictor.reset();
                 }
             }
+            let t0 = std::time::Instant::now();
             let (scores, winner) = predictor.step(&frame.inputs());
             let p = prediction(report.predictions, frame, (task, d_t), scores, winner);
+            let t1 = std::time::Instant::now();
             publisher.send(&p)?;
+            if step_ns.len() < TIMED {
+                step_ns.push((t1 - t0).as_nanos().min(u32::MAX as u128) as u32);
+                send_ns.push(t1.elapsed().as_nanos().min(u32::MAX as u128) as u32);
+            }
             report.predictions += 1;
             Ok::<(), ServiceError>(())
         },
@@ -268,5 +321,7 @@ pub fn run(settings: &Settings) -> Result<Report, ServiceError> {
     )?;
     let (_, mut report) = state.into_inner();
     report.input = sub.gaps();
+    report.step = Timing::of(&mut step_ns);
+    report.send = Timing::of(&mut send_ns);
     Ok(report)
 }
