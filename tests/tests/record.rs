@@ -216,7 +216,8 @@ fn two_runs_cannot_share_a_prefix() {
     let (status, _, stderr) = run(sim(&prefix, &["--world", "p2", "--frames", "10"]), MINUTE);
     assert!(!status.success());
     assert!(
-        stderr.contains("cannot create service 'epuck/sensors'"),
+        stderr.contains("cannot publish on service 'epuck/sensors'")
+            && stderr.contains("other publisher(s) alive"),
         "{stderr}"
     );
     first.signal(libc::SIGINT);
