@@ -121,9 +121,13 @@ impl Monitor {
         }
     }
 
-    /// A raw sensor frame arrived now.
-    pub fn sensor(&mut self, f: &SensorFrame, now: Instant) {
+    /// A raw sensor frame arrived now. `live`: false for the history a new subscription gets
+    /// (sent before the monitor connected), whose receipt time says nothing about latency.
+    pub fn sensor(&mut self, f: &SensorFrame, now: Instant, live: bool) {
         self.figures.sensors += 1;
+        if !live {
+            return;
+        }
         self.sensor_seen.insert(f.seq, now);
         self.sensor_order.push_back(f.seq);
         if self.sensor_order.len() > KEEP {
@@ -143,15 +147,16 @@ impl Monitor {
         }
     }
 
-    /// A prediction arrived now.
-    pub fn prediction(&mut self, p: &Prediction, now: Instant) {
+    /// A prediction arrived now (`live` as for [`Monitor::sensor`]: history is scored, not
+    /// timed).
+    pub fn prediction(&mut self, p: &Prediction, now: Instant, live: bool) {
         let Some(task) = Task::from_wire(p.task) else {
             return;
         };
         let window = self.window;
         let state = self.tasks.entry(task).or_default();
         state.figures.predictions += 1;
-        if let Some(seen) = self.sensor_seen.get(&p.frame_seq) {
+        if let Some(seen) = self.sensor_seen.get(&p.frame_seq).filter(|_| live) {
             let us = now.saturating_duration_since(*seen).as_micros();
             state.latencies_us.push(us.min(u32::MAX as u128) as u32);
         }
@@ -259,6 +264,7 @@ pub fn run(settings: &Settings, mut show: impl FnMut(&Figures)) -> Result<Figure
     let mut preds: Vec<(Task, Subscriber<Prediction>)> = Vec::new();
     let start = Instant::now();
     let mut last_show = Instant::now();
+    let (mut sensors_live, mut preds_live) = (false, Vec::<Task>::new());
     loop {
         // Subscribe to what has appeared (a missing topic is simply not there yet).
         if sensors.is_none() {
@@ -323,17 +329,24 @@ pub fn run(settings: &Settings, mut show: impl FnMut(&Figures)) -> Result<Figure
                 })?;
             }
             let now = Instant::now();
+            // A subscription's first batch holds the history sent before it connected.
             if let Some(s) = &sensors {
-                s.drain(|f, _| {
-                    monitor.sensor(f, now);
+                let live = sensors_live;
+                let n = s.drain(|f, _| {
+                    monitor.sensor(f, now, live);
                     Ok::<(), MonitorError>(())
                 })?;
+                sensors_live |= n > 0;
             }
-            for (_, s) in &preds {
-                s.drain(|p, _| {
-                    monitor.prediction(p, Instant::now());
+            for (task, s) in &preds {
+                let live = preds_live.contains(task);
+                let n = s.drain(|p, _| {
+                    monitor.prediction(p, Instant::now(), live);
                     Ok::<(), MonitorError>(())
                 })?;
+                if n > 0 && !live {
+                    preds_live.push(*task);
+                }
             }
             let done = settings.duration.is_some_and(|d| start.elapsed() >= d);
             let stop = done
@@ -373,6 +386,7 @@ mod tests {
                     ..Default::default()
                 },
                 t0,
+                true,
             );
             m.truth(&Truth {
                 seq,
@@ -388,11 +402,10 @@ mod tests {
             frames_covered: 3,
             ..Default::default()
         };
-        m.prediction(&p(0, 2, 1), t0 + Duration::from_millis(2));
-        m.prediction(&p(1, 5, 1), t0 + Duration::from_millis(4));
+        m.prediction(&p(0, 2, 1), t0 + Duration::from_millis(2), true);
+        m.prediction(&p(1, 5, 1), t0 + Duration::from_millis(4), true);
         let f = m.figures(Duration::from_secs(1));
         let l = &f.tasks["locations"];
-        // frames 0-2 right (1), frame 3 right (1), frames 4-5 wrong (2)
         assert_eq!((l.scored, l.correct), (6, 4));
         assert_eq!(l.accuracy, Some(4.0 / 6.0));
         assert_eq!(

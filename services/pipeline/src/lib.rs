@@ -41,67 +41,70 @@ pub enum PipelineError {
     },
 }
 
-/// Messages per second on every topic of `prefix`, counted over `window`.
+/// Messages per second on every topic of `prefix` over `window`, from the advance of the
+/// newest `seq` (the up to 16 history samples a new subscriber gets are older, so they do not
+/// count).
 pub fn rates(prefix: &str, window: Duration) -> Result<Vec<(String, f64)>, PipelineError> {
+    use echoloc_schemas::bus::BusError;
     use echoloc_schemas::topic::AnyTopic;
     use echoloc_schemas::{Message, Topic};
-    let err = |e: echoloc_schemas::bus::BusError| PipelineError::Run(e.to_string());
+    let err = |e: BusError| PipelineError::Run(e.to_string());
     let cfg = echoloc_schemas::bus::config(Some(prefix)).map_err(err)?;
     let node = echoloc_schemas::bus::node(&cfg, "pipeline-status").map_err(err)?;
-    fn count<T: Message>(
+    /// Drains and returns the newest seq seen so far.
+    type Newest = Box<dyn Fn() -> Option<u64>>;
+    fn newest<T: Message>(
         node: &iceoryx2::prelude::Node<iceoryx2::prelude::ipc::Service>,
         t: &Topic<T>,
-    ) -> Option<Box<dyn Fn() -> u64>> {
+    ) -> Option<Newest> {
         let sub = t.open(node).ok()?.subscriber().ok()?;
-        // History replays up to 16 old samples on connect: drop them before counting.
-        let _ = sub.drain(|_, _| Ok::<(), echoloc_schemas::bus::BusError>(()));
-        let seen = std::cell::Cell::new(0u64);
+        let max = std::cell::Cell::new(None::<u64>);
         Some(Box::new(move || {
-            let _ = sub.drain(|_, _| {
-                seen.set(seen.get() + 1);
-                Ok::<(), echoloc_schemas::bus::BusError>(())
+            let _ = sub.drain(|m, _| {
+                max.set(Some(max.get().map_or(m.seq(), |v| v.max(m.seq()))));
+                Ok::<(), BusError>(())
             });
-            seen.get()
+            max.get()
         }))
     }
-    let mut counters = Vec::new();
+    let mut topics = Vec::new();
     for name in supervisor::services_on_prefix(prefix)? {
-        let c = match AnyTopic::parse(&name) {
-            Some(AnyTopic::Sensors(t)) => count(&node, &t),
-            Some(AnyTopic::Truth(t)) => count(&node, &t),
-            Some(AnyTopic::Prediction(t)) => count(&node, &t),
+        let n = match AnyTopic::parse(&name) {
+            Some(AnyTopic::Sensors(t)) => newest(&node, &t),
+            Some(AnyTopic::Truth(t)) => newest(&node, &t),
+            Some(AnyTopic::Prediction(t)) => newest(&node, &t),
             None => None,
         };
-        if let Some(c) = c {
-            counters.push((name, c));
+        if let Some(n) = n {
+            topics.push((name, n));
         }
     }
-    // History (up to 16 old samples per topic) arrives with a publisher's next send after we
-    // connect: take it during a warm-up that is not counted.
-    let warm = std::time::Instant::now();
-    while warm.elapsed() < Duration::from_millis(300) {
-        for (_, c) in &counters {
-            c();
-        }
-        if node.wait(Duration::from_millis(10)).is_err() {
-            break;
-        }
-    }
-    let base: Vec<u64> = counters.iter().map(|(_, c)| c()).collect();
+    // base: the newest seq at the start, or, for a topic silent until then, the one before its
+    // first message in the window.
+    let mut base: Vec<Option<u64>> = topics.iter().map(|(_, n)| n()).collect();
     let start = std::time::Instant::now();
     while start.elapsed() < window {
-        for (_, c) in &counters {
-            c();
+        for ((_, n), b) in topics.iter().zip(base.iter_mut()) {
+            let now = n();
+            if b.is_none() {
+                *b = now.map(|s| s.saturating_sub(1));
+            }
         }
         if node.wait(Duration::from_millis(10)).is_err() {
             break;
         }
     }
     let secs = start.elapsed().as_secs_f64();
-    Ok(counters
+    Ok(topics
         .into_iter()
         .zip(base)
-        .map(|((n, c), b)| (n, (c() - b) as f64 / secs))
+        .map(|((name, n), b)| {
+            let advanced = match (b, n()) {
+                (Some(b), Some(e)) => e.saturating_sub(b),
+                _ => 0,
+            };
+            (name, advanced as f64 / secs)
+        })
         .collect())
 }
 

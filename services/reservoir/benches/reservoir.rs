@@ -185,11 +185,18 @@ fn main() {
         ..cfg.clone()
     })
     .unwrap();
+    let sparse_f32 = Reservoir::build(&ReservoirConfig {
+        connectivity: 0.1,
+        precision: echoloc_reservoir::esn::Precision::F32,
+        ..cfg.clone()
+    })
+    .unwrap();
     let mut ours = std::collections::BTreeMap::new();
     for (name, r) in [
         ("dense", &dense),
         ("dense f32", &dense_f32),
         ("sparse 10 %", &sparse),
+        ("sparse f32", &sparse_f32),
     ] {
         let (med, p99) = latency(r, &readout, &u);
         let t0 = Instant::now();

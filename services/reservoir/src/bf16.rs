@@ -31,11 +31,10 @@ pub const FLUSH_BELOW: f32 = 2.328_306_4e-10;
 /// [`FLUSH_BELOW`].
 #[inline(always)]
 pub fn quantize(v: f32) -> u16 {
-    if v.abs() < FLUSH_BELOW {
-        0
-    } else {
-        crate::kernel::to_bf16(v)
-    }
+    // A select, not a branch: loops of it vectorise.
+    let b = crate::kernel::to_bf16(v);
+    let keep = (v.abs() >= FLUSH_BELOW) as u16;
+    b * keep
 }
 
 /// Whether stored bfloat16 bits are a value the product accepts as is (zero or at least
@@ -382,6 +381,273 @@ unsafe fn rows_avx2<const R: usize>(
     }
 }
 
+/// Columns per block of the sparse layout: x's 64 bfloat16 values in two registers, which one
+/// `VPERMT2W` indexes.
+pub const SPARSE_BLOCK: usize = 64;
+/// Rows per group of the sparse layout (one 16-lane f32 accumulator).
+pub const SPARSE_ROWS: usize = 16;
+
+/// A sparse bfloat16 matrix laid out for `VPERMT2W` + `VDPBF16PS` (sliced ELLPACK): rows in
+/// groups of 16 (one lane each), columns in blocks of 64. For each (group, block) the rows'
+/// non-zeros in that block, in column order, fill "slots"; slot pairs are stored as 32 weights
+/// and 32 column indices within the block (lane j: slots 2p and 2p+1 of row j), shorter rows
+/// padded with zero weights. Row i's product is then, block by block and pair by pair, the odd
+/// slot's product then the even one's, each added with one rounding — the same on every path.
+#[derive(Debug, Clone, PartialEq)]
+pub struct SparseMatrix {
+    n: usize,
+    blocks: usize,
+    /// Start of each (group, block)'s pairs in `weights`/`index`, in units of 32; one more entry.
+    start: Vec<u32>,
+    weights: Vec<u16>,
+    index: Vec<u16>,
+}
+
+/// The state's bfloat16 copy for the sparse product, padded to whole blocks, and as f32 for
+/// the AVX2 gathers.
+#[derive(Debug, Clone, PartialEq)]
+pub struct SparseOperand {
+    bits: Vec<u16>,
+    full: Vec<f32>,
+}
+
+impl SparseOperand {
+    /// Zeros for an `n`-column matrix.
+    pub fn new(n: usize) -> SparseOperand {
+        let len = n.div_ceil(SPARSE_BLOCK) * SPARSE_BLOCK;
+        SparseOperand {
+            bits: vec![0; len],
+            full: vec![0.0; len],
+        }
+    }
+
+    fn load(&mut self, x: &[f32], path: Path) {
+        for (b, v) in self.bits.iter_mut().zip(x) {
+            *b = quantize(*v);
+        }
+        if path == Path::Avx2 {
+            for (f, b) in self.full.iter_mut().zip(&self.bits) {
+                *f = crate::kernel::from_bf16(*b);
+            }
+        }
+    }
+}
+
+impl SparseMatrix {
+    /// From compressed sparse rows (columns increasing within each row) of bfloat16 bits (each
+    /// an exact operand, see [`is_exact_operand`]).
+    pub fn new(n: usize, row_ptr: &[u32], cols: &[u32], bits: &[u16]) -> SparseMatrix {
+        assert_eq!(row_ptr.len(), n + 1);
+        let blocks = n.div_ceil(SPARSE_BLOCK);
+        let groups = n.div_ceil(SPARSE_ROWS);
+        let (mut start, mut weights, mut index) = (vec![0u32], Vec::new(), Vec::new());
+        for g in 0..groups {
+            // Per row of the group: its non-zeros, walked block by block.
+            let rows: Vec<(usize, usize)> = (0..SPARSE_ROWS)
+                .map(|j| {
+                    let i = g * SPARSE_ROWS + j;
+                    if i < n {
+                        (row_ptr[i] as usize, row_ptr[i + 1] as usize)
+                    } else {
+                        (0, 0)
+                    }
+                })
+                .collect();
+            let mut at: Vec<usize> = rows.iter().map(|r| r.0).collect();
+            for b in 0..blocks {
+                let end = ((b + 1) * SPARSE_BLOCK) as u32;
+                let in_block: Vec<usize> = (0..SPARSE_ROWS)
+                    .map(|j| {
+                        let stop = (at[j]..rows[j].1)
+                            .find(|k| cols[*k] >= end)
+                            .unwrap_or(rows[j].1);
+                        stop - at[j]
+                    })
+                    .collect();
+                let slots = in_block
+                    .iter()
+                    .copied()
+                    .max()
+                    .unwrap_or(0)
+                    .next_multiple_of(2);
+                for p in 0..slots / 2 {
+                    for j in 0..SPARSE_ROWS {
+                        for half in 0..2 {
+                            let slot = 2 * p + half;
+                            if slot < in_block[j] {
+                                let k = at[j] + slot;
+                                weights.push(bits[k]);
+                                index.push((cols[k] as usize - b * SPARSE_BLOCK) as u16);
+                            } else {
+                                weights.push(0);
+                                index.push(0);
+                            }
+                        }
+                    }
+                }
+                for j in 0..SPARSE_ROWS {
+                    at[j] += in_block[j];
+                }
+                start.push((weights.len() / 32) as u32);
+            }
+        }
+        SparseMatrix {
+            n,
+            blocks,
+            start,
+            weights,
+            index,
+        }
+    }
+
+    /// out[i] = Σ_j W[i][j]·x[j] with x rounded through `operand`.
+    pub fn matvec(&self, path: Path, x: &[f32], operand: &mut SparseOperand, out: &mut [f32]) {
+        assert!(x.len() == self.n && out.len() == self.n);
+        assert_eq!(operand.bits.len(), self.blocks * SPARSE_BLOCK);
+        assert!(
+            path.available(),
+            "{path:?} needs CPU features this machine lacks"
+        );
+        operand.load(x, path);
+        let mut lanes = [0.0f32; SPARSE_ROWS];
+        for g in 0..self.n.div_ceil(SPARSE_ROWS) {
+            let dir = &self.start[g * self.blocks..=(g + 1) * self.blocks];
+            match path {
+                #[cfg(target_arch = "x86_64")]
+                // SAFETY: the CPU has the path's features (asserted above); `dir` indexes pairs
+                // inside `weights`/`index`, whose column indices are < 64, within the
+                // operand's block.
+                Path::Avx512Bf16 => unsafe {
+                    sparse_group_avx512(&self.weights, &self.index, dir, &operand.bits, &mut lanes)
+                },
+                #[cfg(target_arch = "x86_64")]
+                Path::Avx2 => unsafe {
+                    sparse_group_avx2(&self.weights, &self.index, dir, &operand.full, &mut lanes)
+                },
+                _ => sparse_group_portable(
+                    &self.weights,
+                    &self.index,
+                    dir,
+                    &operand.bits,
+                    &mut lanes,
+                ),
+            }
+            let r0 = g * SPARSE_ROWS;
+            let rows = SPARSE_ROWS.min(self.n - r0);
+            out[r0..r0 + rows].copy_from_slice(&lanes[..rows]);
+        }
+    }
+}
+
+fn sparse_group_portable(
+    weights: &[u16],
+    index: &[u16],
+    dir: &[u32],
+    x: &[u16],
+    lanes: &mut [f32; SPARSE_ROWS],
+) {
+    let f = crate::kernel::from_bf16;
+    *lanes = [0.0; SPARSE_ROWS];
+    for b in 0..dir.len() - 1 {
+        let base = b * SPARSE_BLOCK;
+        for p in dir[b] as usize..dir[b + 1] as usize {
+            let (w, ix) = (&weights[p * 32..p * 32 + 32], &index[p * 32..p * 32 + 32]);
+            for (j, a) in lanes.iter_mut().enumerate() {
+                let (e, o) = (2 * j, 2 * j + 1);
+                *a = f(w[o]).mul_add(f(x[base + ix[o] as usize]), *a);
+                *a = f(w[e]).mul_add(f(x[base + ix[e] as usize]), *a);
+            }
+        }
+    }
+}
+
+/// One group with `VPERMT2W` (x's pairs for 16 rows from the block's 64 values) and
+/// `VDPBF16PS`.
+///
+/// # Safety
+/// AVX-512F/BW/BF16; `dir` indexes whole pairs of `weights`/`index`; every index < 64; `x` has
+/// `(dir.len() - 1) · 64` values.
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx512f,avx512bw,avx512bf16,avx2,fma")]
+unsafe fn sparse_group_avx512(
+    weights: &[u16],
+    index: &[u16],
+    dir: &[u32],
+    x: &[u16],
+    lanes: &mut [f32; SPARSE_ROWS],
+) {
+    use std::arch::x86_64::*;
+    let mut acc = _mm512_setzero_ps();
+    for b in 0..dir.len() - 1 {
+        let (p0, p1) = (dir[b] as usize, dir[b + 1] as usize);
+        if p0 == p1 {
+            continue;
+        }
+        let (lo, hi) = unsafe {
+            let px = x.as_ptr().add(b * SPARSE_BLOCK);
+            (
+                _mm512_loadu_si512(px as *const _),
+                _mm512_loadu_si512(px.add(32) as *const _),
+            )
+        };
+        for p in p0..p1 {
+            unsafe {
+                let ix = _mm512_loadu_si512(index.as_ptr().add(p * 32) as *const _);
+                let xv = _mm512_permutex2var_epi16(lo, ix, hi);
+                let wv = _mm512_loadu_si512(weights.as_ptr().add(p * 32) as *const _);
+                acc = _mm512_dpbf16_ps(
+                    acc,
+                    std::mem::transmute::<__m512i, __m512bh>(wv),
+                    std::mem::transmute::<__m512i, __m512bh>(xv),
+                );
+            }
+        }
+    }
+    unsafe { _mm512_storeu_ps(lanes.as_mut_ptr(), acc) };
+}
+
+/// One group with AVX2 gathers (8 rows per register) and the fused multiply-adds of the
+/// emulation.
+///
+/// # Safety
+/// AVX2 and FMA; as [`sparse_group_avx512`], `x` as f32.
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2,fma")]
+unsafe fn sparse_group_avx2(
+    weights: &[u16],
+    index: &[u16],
+    dir: &[u32],
+    x: &[f32],
+    lanes: &mut [f32; SPARSE_ROWS],
+) {
+    use std::arch::x86_64::*;
+    let mask = _mm256_set1_epi32(0xffff_0000u32 as i32);
+    let low = _mm256_set1_epi32(0xffff);
+    let mut acc = [_mm256_setzero_ps(); 2];
+    for b in 0..dir.len() - 1 {
+        let base = unsafe { x.as_ptr().add(b * SPARSE_BLOCK) };
+        for p in dir[b] as usize..dir[b + 1] as usize {
+            for (h, a) in acc.iter_mut().enumerate() {
+                unsafe {
+                    let at = p * 32 + h * 16;
+                    let w = _mm256_loadu_si256(weights.as_ptr().add(at) as *const __m256i);
+                    let ix = _mm256_loadu_si256(index.as_ptr().add(at) as *const __m256i);
+                    let xe = _mm256_i32gather_ps::<4>(base, _mm256_and_si256(ix, low));
+                    let xo = _mm256_i32gather_ps::<4>(base, _mm256_srli_epi32::<16>(ix));
+                    let we = _mm256_castsi256_ps(_mm256_slli_epi32::<16>(w));
+                    let wo = _mm256_castsi256_ps(_mm256_and_si256(w, mask));
+                    *a = _mm256_fmadd_ps(wo, xo, *a);
+                    *a = _mm256_fmadd_ps(we, xe, *a);
+                }
+            }
+        }
+    }
+    unsafe {
+        _mm256_storeu_ps(lanes.as_mut_ptr(), acc[0]);
+        _mm256_storeu_ps(lanes.as_mut_ptr().add(8), acc[1]);
+    }
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -452,5 +718,70 @@ mod tests {
         assert!(!is_exact_operand(crate::kernel::to_bf16(f32::INFINITY)));
         let v = 0.1f32;
         assert!((from_bf16(quantize(v)) - v).abs() <= v * 2f32.powi(-8));
+    }
+
+    #[test]
+    fn every_sparse_path_gives_the_same_bits_and_the_right_sum() {
+        for (n, density) in [
+            (1usize, 1.0),
+            (17, 0.5),
+            (64, 0.1),
+            (65, 0.3),
+            (200, 0.1),
+            (800, 0.1),
+        ] {
+            let dense = matrix(n, 7 + n as u64);
+            let (mut row_ptr, mut cols, mut bits) = (vec![0u32], vec![], vec![]);
+            let mut s = 0x1234_5678u64 ^ n as u64;
+            for i in 0..n {
+                for j in 0..n {
+                    s ^= s << 13;
+                    s ^= s >> 7;
+                    s ^= s << 17;
+                    if ((s >> 11) as f64 / (1u64 << 53) as f64) < density {
+                        cols.push(j as u32);
+                        bits.push(dense[i * n + j]);
+                    }
+                }
+                row_ptr.push(cols.len() as u32);
+            }
+            let m = SparseMatrix::new(n, &row_ptr, &cols, &bits);
+            let x: Vec<f32> = (0..n)
+                .map(|j| {
+                    if j % 7 == 0 {
+                        0.0
+                    } else {
+                        (((j * 37) % 101) as f32 - 50.0) / 51.0
+                    }
+                })
+                .collect();
+            let mut want = vec![0.0f32; n];
+            m.matvec(Path::Portable, &x, &mut SparseOperand::new(n), &mut want);
+            for path in [Path::Avx2, Path::Avx512Bf16] {
+                if !path.available() {
+                    eprintln!("{path:?} not available on this CPU: not compared");
+                    continue;
+                }
+                let mut got = vec![f32::NAN; n];
+                m.matvec(path, &x, &mut SparseOperand::new(n), &mut got);
+                let same = got
+                    .iter()
+                    .zip(&want)
+                    .all(|(a, b)| a.to_bits() == b.to_bits());
+                assert!(same, "{path:?} n = {n}");
+            }
+            for i in 0..n {
+                let exact: f64 = (row_ptr[i]..row_ptr[i + 1])
+                    .map(|k| {
+                        let k = k as usize;
+                        from_bf16(bits[k]) as f64 * from_bf16(quantize(x[cols[k] as usize])) as f64
+                    })
+                    .sum();
+                assert!(
+                    (want[i] as f64 - exact).abs() < 1e-4 * (1.0 + exact.abs()),
+                    "n {n} row {i}"
+                );
+            }
+        }
     }
 }

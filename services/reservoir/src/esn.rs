@@ -1,7 +1,7 @@
 //! The reservoir (paper eq. 3): x(t+1) = tanh((1−α)x(t) + α(W_res x(t) + W_in u(t) + W_bias)),
 //! x(0) = 0, with α per neuron (pools of leak rates).
 
-use crate::bf16::{Operand, Path};
+use crate::bf16::{Operand, Path, SparseOperand};
 use crate::ReservoirError;
 use faer::Mat;
 use rand::{Rng, SeedableRng};
@@ -27,13 +27,13 @@ pub struct ReservoirConfig {
     pub connectivity: f64,
     /// Seed of every random draw.
     pub seed: u64,
-    /// Storage of a dense W_res: bfloat16 weights times one f32 scale (half the memory traffic
-    /// per step; the spectral radius is exact for the stored matrix) or plain f32.
+    /// Storage of W_res (dense or sparse): bfloat16 weights times one f32 scale (half the memory
+    /// traffic per step; the spectral radius is exact for the stored matrix) or plain f32.
     #[serde(default)]
     pub precision: Precision,
 }
 
-/// Storage of a dense W_res.
+/// Storage of W_res.
 #[derive(Debug, Clone, Copy, Default, PartialEq, Eq, serde::Serialize, serde::Deserialize)]
 #[serde(rename_all = "kebab-case")]
 pub enum Precision {
@@ -127,6 +127,17 @@ pub enum Weights {
         /// The common factor.
         scale: f32,
     },
+    /// Compressed sparse rows of bfloat16 bits; the weights are `scale · bf16`.
+    SparseBf16 {
+        /// Start of each row in `cols`/`bits`; n + 1 entries.
+        row_ptr: Vec<u32>,
+        /// Column of each non-zero (increasing within a row).
+        cols: Vec<u32>,
+        /// The non-zeros' bfloat16 bits.
+        bits: Vec<u16>,
+        /// The common factor.
+        scale: f32,
+    },
     /// Compressed sparse rows.
     Sparse {
         /// Start of each row in `cols`/`values`; n + 1 entries.
@@ -152,12 +163,59 @@ pub struct Reservoir {
     leak: Vec<f32>,
     /// A bfloat16 W_res laid out for the product (rows padded to whole blocks).
     packed: Option<crate::bf16::Matrix>,
+    /// A sparse bfloat16 W_res laid out for the product (sliced ELLPACK).
+    packed_sparse: Option<crate::bf16::SparseMatrix>,
 }
 
 fn pack(n: usize, w: &Weights) -> Option<crate::bf16::Matrix> {
     match w {
         Weights::DenseBf16 { bits, .. } => Some(crate::bf16::Matrix::new(n, bits)),
         _ => None,
+    }
+}
+
+fn pack_sparse(n: usize, w: &Weights) -> Option<crate::bf16::SparseMatrix> {
+    match w {
+        Weights::SparseBf16 {
+            row_ptr,
+            cols,
+            bits,
+            ..
+        } => Some(crate::bf16::SparseMatrix::new(n, row_ptr, cols, bits)),
+        _ => None,
+    }
+}
+
+/// Checks compressed sparse rows: n + 1 row starts, increasing, ending at `nnz`; columns in
+/// range and increasing within each row.
+fn check_sparse(n: usize, row_ptr: &[u32], cols: &[u32], nnz: usize) -> Result<(), ReservoirError> {
+    if row_ptr.len() != n + 1 {
+        return Err(ReservoirError::Shape {
+            what: "W_res row_ptr".into(),
+            got: row_ptr.len(),
+            want: n + 1,
+        });
+    }
+    if cols.len() != nnz {
+        return Err(ReservoirError::Shape {
+            what: "W_res cols".into(),
+            got: cols.len(),
+            want: nnz,
+        });
+    }
+    let ok = row_ptr[0] == 0
+        && row_ptr.windows(2).all(|p| p[0] <= p[1])
+        && *row_ptr.last().unwrap() as usize == nnz
+        && (0..n).all(|i| {
+            let r = &cols[row_ptr[i] as usize..row_ptr[i + 1] as usize];
+            r.iter().all(|c| (*c as usize) < n) && r.windows(2).all(|c| c[0] < c[1])
+        });
+    if ok {
+        Ok(())
+    } else {
+        Err(ReservoirError::Numerics(
+            "W_res: inconsistent sparse structure".into(),
+        ))
     }
 }
 
@@ -219,7 +277,7 @@ impl Reservoir {
             }
             *v = rng.sample(StandardNormal);
         }
-        let bf16 = !sparse && cfg.precision == Precision::Bf16;
+        let bf16 = cfg.precision == Precision::Bf16;
         if bf16 {
             // Round the unscaled draws to bf16: the radius is then taken of what is stored.
             for v in w.iter_mut() {
@@ -233,7 +291,25 @@ impl Reservoir {
             )));
         }
         let scale = cfg.spectral_radius / rho;
-        let weights = if bf16 {
+        let weights = if bf16 && sparse {
+            let (mut row_ptr, mut cols, mut bits) = (vec![0u32], vec![], vec![]);
+            for i in 0..n {
+                for j in 0..n {
+                    let v = w[i * n + j];
+                    if v != 0.0 {
+                        cols.push(j as u32);
+                        bits.push(crate::bf16::quantize(v as f32));
+                    }
+                }
+                row_ptr.push(cols.len() as u32);
+            }
+            Weights::SparseBf16 {
+                row_ptr,
+                cols,
+                bits,
+                scale: scale as f32,
+            }
+        } else if bf16 {
             Weights::DenseBf16 {
                 bits: w.iter().map(|v| crate::bf16::quantize(*v as f32)).collect(),
                 scale: scale as f32,
@@ -268,6 +344,7 @@ impl Reservoir {
             n,
             n_in: cfg.inputs,
             packed: pack(n, &weights),
+            packed_sparse: pack_sparse(n, &weights),
             w: weights,
             w_in_t: transpose(&w_in, n, cfg.inputs),
             w_in,
@@ -322,21 +399,23 @@ impl Reservoir {
                 row_ptr,
                 cols,
                 values,
+            } => check_sparse(n, row_ptr, cols, values.len())?,
+            Weights::SparseBf16 {
+                row_ptr,
+                cols,
+                bits,
+                scale,
             } => {
-                if row_ptr.len() != n + 1 {
-                    return bad("W_res row_ptr", row_ptr.len(), n + 1);
+                check_sparse(n, row_ptr, cols, bits.len())?;
+                if !scale.is_finite() {
+                    return Err(ReservoirError::Numerics("W_res scale is not finite".into()));
                 }
-                if cols.len() != values.len() {
-                    return bad("W_res cols", cols.len(), values.len());
-                }
-                let ok = row_ptr[0] == 0
-                    && row_ptr.windows(2).all(|p| p[0] <= p[1])
-                    && *row_ptr.last().unwrap() as usize == values.len()
-                    && cols.iter().all(|c| (*c as usize) < n);
-                if !ok {
-                    return Err(ReservoirError::Numerics(
-                        "W_res: inconsistent sparse structure".into(),
-                    ));
+                if let Some(k) = bits.iter().position(|b| !crate::bf16::is_exact_operand(*b)) {
+                    return Err(ReservoirError::Numerics(format!(
+                        "W_res non-zero {k}: bfloat16 {:e} is not finite or is below {:e}",
+                        crate::kernel::from_bf16(bits[k]),
+                        crate::bf16::FLUSH_BELOW
+                    )));
                 }
             }
             _ => {}
@@ -351,6 +430,7 @@ impl Reservoir {
             n,
             n_in: w_in.len() / n,
             packed: pack(n, &w),
+            packed_sparse: pack_sparse(n, &w),
             w,
             w_in_t: transpose(&w_in, n, w_in.len() / n),
             w_in,
@@ -397,6 +477,21 @@ impl Reservoir {
                 }
                 m
             }
+            Weights::SparseBf16 {
+                row_ptr,
+                cols,
+                bits,
+                scale,
+            } => {
+                let mut m = vec![0.0; n * n];
+                for i in 0..n {
+                    for k in row_ptr[i] as usize..row_ptr[i + 1] as usize {
+                        m[i * n + cols[k] as usize] =
+                            *scale as f64 * crate::kernel::from_bf16(bits[k]) as f64;
+                    }
+                }
+                m
+            }
         }
     }
 
@@ -424,6 +519,10 @@ impl Reservoir {
             operand: match self.w {
                 Weights::DenseBf16 { .. } => Operand::new(self.n),
                 _ => Operand::new(0),
+            },
+            sparse_operand: match self.w {
+                Weights::SparseBf16 { .. } => SparseOperand::new(self.n),
+                _ => SparseOperand::new(0),
             },
         }
     }
@@ -496,6 +595,7 @@ impl Reservoir {
             next,
             forward,
             operand,
+            sparse_operand,
         } = state;
         let n = self.n;
         // A dense 800-neuron f32 W_res (2.4 MiB) does not fit a 2 MiB L2 cache. Walking the rows
@@ -527,6 +627,13 @@ impl Reservoir {
                 for i in 0..n {
                     let (a, b) = (row_ptr[i] as usize, row_ptr[i + 1] as usize);
                     next[i] = sparse_dot(&values[a..b], &cols[a..b], x);
+                }
+            }
+            Weights::SparseBf16 { scale, .. } => {
+                let packed = self.packed_sparse.as_ref().expect("packed when made");
+                packed.matvec(path, x, sparse_operand, next);
+                for v in next.iter_mut() {
+                    *v *= scale;
                 }
             }
         }
@@ -562,8 +669,9 @@ pub struct State {
     x: Vec<f32>,
     next: Vec<f32>,
     forward: bool,
-    // x's bfloat16 copy, for a bfloat16 W_res.
+    // x's bfloat16 copy, for a bfloat16 W_res (dense or sparse).
     operand: Operand,
+    sparse_operand: SparseOperand,
 }
 
 impl State {
@@ -678,6 +786,7 @@ mod tests {
     fn sparse_reservoirs_have_the_connectivity_and_radius() {
         let cfg = ReservoirConfig {
             connectivity: 0.1,
+            precision: Precision::F32,
             ..small(4)
         };
         let r = Reservoir::build(&cfg).unwrap();
@@ -698,6 +807,17 @@ mod tests {
             }
         }
         assert!((spectral_radius(200, &dense).unwrap() - 0.9).abs() < 1e-6);
+        // bfloat16 (the default): the radius is exact for the stored matrix too.
+        let b = Reservoir::build(&ReservoirConfig {
+            precision: Precision::Bf16,
+            ..cfg
+        })
+        .unwrap();
+        let Weights::SparseBf16 { bits, .. } = b.weights() else {
+            panic!("sparse bf16 expected")
+        };
+        assert!((bits.len() as f64 / (200.0 * 200.0) - 0.1).abs() < 0.01);
+        assert!((spectral_radius(200, &b.effective_weights()).unwrap() - 0.9).abs() < 1e-6);
     }
 
     #[test]
@@ -745,6 +865,7 @@ mod tests {
             (1.0, Precision::Bf16, 203),
             (1.0, Precision::F32, 200),
             (0.1, Precision::F32, 200),
+            (0.1, Precision::Bf16, 203),
         ] {
             let cfg = ReservoirConfig {
                 neurons: n,

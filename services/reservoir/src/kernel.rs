@@ -111,6 +111,53 @@ pub unsafe fn dot_avx2(a: &[f32], b: &[f32]) -> f32 {
     reduce(out, tail_sum(&a[done..], &b[done..]))
 }
 
+/// [`dot`] of two rows with the same vector: each result the same bits as [`dot`] of that row,
+/// with twice the independent FMA chains (one row alone is bound by the FMA latency).
+#[inline]
+pub fn dot2(a1: &[f32], a2: &[f32], b: &[f32]) -> (f32, f32) {
+    assert!(a1.len() == b.len() && a2.len() == b.len());
+    #[cfg(target_arch = "x86_64")]
+    {
+        if has_avx2_fma() {
+            // SAFETY: the CPU has AVX2 and FMA (checked above); lengths are equal.
+            return unsafe { dot2_avx2(a1, a2, b) };
+        }
+    }
+    (dot_portable(a1, b), dot_portable(a2, b))
+}
+
+/// The AVX2+FMA kernel of [`dot2`].
+///
+/// # Safety
+/// The CPU must have AVX2 and FMA; the three slices must have the same length.
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2,fma")]
+#[inline]
+pub unsafe fn dot2_avx2(a1: &[f32], a2: &[f32], b: &[f32]) -> (f32, f32) {
+    use std::arch::x86_64::*;
+    let blocks = b.len() / BLOCK;
+    let (p1, p2, pb) = (a1.as_ptr(), a2.as_ptr(), b.as_ptr());
+    let (mut acc1, mut acc2) = ([_mm256_setzero_ps(); ACCS], [_mm256_setzero_ps(); ACCS]);
+    for blk in 0..blocks {
+        let base = blk * BLOCK;
+        for k in 0..ACCS {
+            let j = base + k * LANES;
+            let y = unsafe { _mm256_loadu_ps(pb.add(j)) };
+            acc1[k] = _mm256_fmadd_ps(unsafe { _mm256_loadu_ps(p1.add(j)) }, y, acc1[k]);
+            acc2[k] = _mm256_fmadd_ps(unsafe { _mm256_loadu_ps(p2.add(j)) }, y, acc2[k]);
+        }
+    }
+    let done = blocks * BLOCK;
+    let finish = |acc: [__m256; ACCS], a: &[f32]| {
+        let mut out = [[0.0f32; LANES]; ACCS];
+        for k in 0..ACCS {
+            unsafe { _mm256_storeu_ps(out[k].as_mut_ptr(), acc[k]) };
+        }
+        reduce(out, tail_sum(&a[done..], &b[done..]))
+    };
+    (finish(acc1, a1), finish(acc2, a2))
+}
+
 /// An f32 as bfloat16 bits, rounded to nearest even (the top 16 bits of the f32).
 pub fn to_bf16(v: f32) -> u16 {
     let b = v.to_bits();
@@ -276,6 +323,10 @@ mod tests {
             let fast = dot(&a, &b);
             let slow = dot_portable(&a, &b);
             assert_eq!(fast.to_bits(), slow.to_bits(), "n = {n}");
+            let rev: Vec<f32> = a.iter().rev().copied().collect();
+            let (x, y) = dot2(&a, &rev, &b);
+            assert_eq!(x.to_bits(), slow.to_bits(), "n = {n}");
+            assert_eq!(y.to_bits(), dot_portable(&rev, &b).to_bits(), "n = {n}");
             let exact: f64 = a.iter().zip(&b).map(|(x, y)| *x as f64 * *y as f64).sum();
             assert!(
                 (fast as f64 - exact).abs() <= 1e-4 * (1.0 + exact.abs()),

@@ -3,7 +3,8 @@
 //!
 //! Tensors (little-endian f32 unless noted): `w_res` [n, n] (f32, or bf16 with the f32 factor
 //! `w_res.scale` [1]: W_res = scale · w_res; or, for a sparse reservoir,
-//! `w_res.row_ptr` u32 [n+1], `w_res.cols` u32 [nnz], `w_res.values` [nnz]), `w_in` [n, n_i],
+//! `w_res.row_ptr` u32 [n+1], `w_res.cols` u32 [nnz], `w_res.values` [nnz] (f32, or bf16 with
+//! `w_res.scale`)), `w_in` [n, n_i],
 //! `bias` [n], `leak` [n], `w_out` [classes, n+1] (bias last), `input_mean` and `input_std`
 //! [n_i] (inputs are normalised as (u − mean) / std before the reservoir).
 //! A bf16 `w_res` is multiplied by the state rounded to bfloat16, products summed in f32
@@ -246,6 +247,33 @@ impl Model {
                     f32_bytes(&[*scale]),
                 ));
             }
+            Weights::SparseBf16 {
+                row_ptr,
+                cols,
+                bits,
+                scale,
+            } => {
+                owned.push((
+                    "w_res.row_ptr".into(),
+                    Dtype::U32,
+                    vec![n + 1],
+                    u32_bytes(row_ptr),
+                ));
+                owned.push((
+                    "w_res.cols".into(),
+                    Dtype::U32,
+                    vec![cols.len()],
+                    u32_bytes(cols),
+                ));
+                let b: Vec<u8> = bits.iter().flat_map(|x| x.to_le_bytes()).collect();
+                owned.push(("w_res.values".into(), Dtype::BF16, vec![bits.len()], b));
+                owned.push((
+                    "w_res.scale".into(),
+                    Dtype::F32,
+                    vec![1],
+                    f32_bytes(&[*scale]),
+                ));
+            }
             Weights::Sparse {
                 row_ptr,
                 cols,
@@ -407,6 +435,16 @@ impl Model {
             }
         } else if dense.is_some() {
             Weights::Dense(f32s(tensor("w_res", Dtype::F32, Some(&[n, n]))?))
+        } else if st.tensor("w_res.values").ok().map(|t| t.dtype()) == Some(Dtype::BF16) {
+            Weights::SparseBf16 {
+                row_ptr: u32s(tensor("w_res.row_ptr", Dtype::U32, Some(&[n + 1]))?),
+                cols: u32s(tensor("w_res.cols", Dtype::U32, None)?),
+                bits: tensor("w_res.values", Dtype::BF16, None)?
+                    .chunks_exact(2)
+                    .map(|c| u16::from_le_bytes([c[0], c[1]]))
+                    .collect(),
+                scale: f32s(tensor("w_res.scale", Dtype::F32, Some(&[1]))?)[0],
+            }
         } else {
             Weights::Sparse {
                 row_ptr: u32s(tensor("w_res.row_ptr", Dtype::U32, Some(&[n + 1]))?),

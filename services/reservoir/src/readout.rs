@@ -2,7 +2,7 @@
 //! (one Gram matrix shared by every λ of a grid) or plain least squares, on Fisher-labelled
 //! targets (eq. 5); and winner-take-all.
 
-use crate::kernel::dot;
+use crate::kernel::{dot, dot2};
 use crate::ReservoirError;
 use faer::linalg::matmul::matmul;
 use faer::linalg::solvers::{Solve, SolveLstsq};
@@ -230,7 +230,21 @@ impl Readout {
     pub fn apply(&self, x: &[f32], out: &mut [f32]) {
         assert_eq!(x.len(), self.n);
         let row = self.n + 1;
-        for (c, o) in out.iter_mut().enumerate().take(self.classes) {
+        // Two classes per pass share the loads of x (same bits as one at a time).
+        let out = &mut out[..self.classes];
+        let mut pairs = out.chunks_exact_mut(2);
+        let mut c = 0;
+        for o in &mut pairs {
+            let (w1, w2) = (
+                &self.w[c * row..(c + 1) * row],
+                &self.w[(c + 1) * row..(c + 2) * row],
+            );
+            let (a, b) = dot2(&w1[..self.n], &w2[..self.n], x);
+            o[0] = a + w1[self.n];
+            o[1] = b + w2[self.n];
+            c += 2;
+        }
+        if let [o] = pairs.into_remainder() {
             let w = &self.w[c * row..(c + 1) * row];
             *o = dot(&w[..self.n], x) + w[self.n];
         }
