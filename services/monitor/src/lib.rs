@@ -95,6 +95,8 @@ struct TaskState {
     recent: VecDeque<bool>,
     latencies_us: Vec<u32>,
     last_count: u64,
+    // Live predictions (not history), for the rate.
+    live_count: u64,
 }
 
 const KEEP: usize = 8192;
@@ -110,6 +112,7 @@ pub struct Monitor {
     tasks: BTreeMap<Task, TaskState>,
     figures: Figures,
     last_sensors: u64,
+    live_sensors: u64,
 }
 
 impl Monitor {
@@ -128,6 +131,7 @@ impl Monitor {
         if !live {
             return;
         }
+        self.live_sensors += 1;
         self.sensor_seen.insert(f.seq, now);
         self.sensor_order.push_back(f.seq);
         if self.sensor_order.len() > KEEP {
@@ -156,6 +160,7 @@ impl Monitor {
         let window = self.window;
         let state = self.tasks.entry(task).or_default();
         state.figures.predictions += 1;
+        state.live_count += live as u64;
         if let Some(seen) = self.sensor_seen.get(&p.frame_seq).filter(|_| live) {
             let us = now.saturating_duration_since(*seen).as_micros();
             state.latencies_us.push(us.min(u32::MAX as u128) as u32);
@@ -196,12 +201,13 @@ impl Monitor {
     /// The figures now; rates over `elapsed` since the last call.
     pub fn figures(&mut self, elapsed: Duration) -> Figures {
         let secs = elapsed.as_secs_f64().max(1e-9);
-        self.figures.sensor_rate_hz = (self.figures.sensors - self.last_sensors) as f64 / secs;
-        self.last_sensors = self.figures.sensors;
+        // Rates count live messages only: a new subscription's history burst is not a rate.
+        self.figures.sensor_rate_hz = (self.live_sensors - self.last_sensors) as f64 / secs;
+        self.last_sensors = self.live_sensors;
         for (task, s) in self.tasks.iter_mut() {
             let f = &mut s.figures;
-            f.rate_hz = (f.predictions - s.last_count) as f64 / secs;
-            s.last_count = f.predictions;
+            f.rate_hz = (s.live_count - s.last_count) as f64 / secs;
+            s.last_count = s.live_count;
             f.accuracy = (f.scored > 0).then(|| f.correct as f64 / f.scored as f64);
             f.rolling_accuracy = (!s.recent.is_empty())
                 .then(|| s.recent.iter().filter(|r| **r).count() as f64 / s.recent.len() as f64);
@@ -404,14 +410,17 @@ mod tests {
         };
         m.prediction(&p(0, 2, 1), t0 + Duration::from_millis(2), true);
         m.prediction(&p(1, 5, 1), t0 + Duration::from_millis(4), true);
+        // History (sent before the monitor connected) is scored, but neither timed nor rated.
+        m.prediction(&p(2, 5, 2), t0 + Duration::from_secs(9), false);
         let f = m.figures(Duration::from_secs(1));
         let l = &f.tasks["locations"];
-        assert_eq!((l.scored, l.correct), (6, 4));
-        assert_eq!(l.accuracy, Some(4.0 / 6.0));
+        // frames 0-2 right, 3 right, 4-5 wrong; then 3-5 again: 3 wrong, 4-5 right
+        assert_eq!((l.scored, l.correct), (9, 6));
+        assert_eq!(l.accuracy, Some(6.0 / 9.0));
         assert_eq!(
             l.rolling_accuracy,
             Some(0.5),
-            "the last 4: 1 right of frames 2..5 = 2 right"
+            "the last 4: wrong, wrong, right, right"
         );
         assert_eq!(l.latency_ms, Some((2.0, 4.0, 4.0)));
         assert_eq!(l.rate_hz, 2.0);

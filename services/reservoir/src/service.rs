@@ -325,3 +325,70 @@ pub fn run(settings: &Settings) -> Result<Report, ServiceError> {
     report.send = Timing::of(&mut send_ns);
     Ok(report)
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::esn::{Reservoir, ReservoirConfig};
+    use crate::model::Normalizer;
+    use crate::readout::Readout;
+
+    fn model(inputs: usize, classes: usize) -> Model {
+        let reservoir = Reservoir::build(&ReservoirConfig {
+            neurons: 20,
+            inputs,
+            ..Default::default()
+        })
+        .unwrap();
+        Model {
+            task: Task::Rooms,
+            d_t: 20,
+            class_names: (0..classes).map(|c| c.to_string()).collect(),
+            allow_none: false,
+            reservoir,
+            readout: Readout::from_weights(20, classes, vec![0.0; classes * 21]).unwrap(),
+            normalizer: Normalizer {
+                mean: vec![0.0; inputs],
+                std: vec![1.0; inputs],
+            },
+            provenance: Default::default(),
+        }
+    }
+
+    #[test]
+    fn a_model_that_does_not_fit_the_stream_is_refused_with_the_reason() {
+        let p = Path::new("m.safetensors");
+        assert!(check_model(p, &model(NUM_INPUTS, 4), 20).is_ok());
+        let e = check_model(p, &model(9, 4), 20).unwrap_err().to_string();
+        assert!(
+            e.contains("m.safetensors") && e.contains("takes 9 inputs"),
+            "{e}"
+        );
+        let e = check_model(p, &model(NUM_INPUTS, 4), 10)
+            .unwrap_err()
+            .to_string();
+        assert!(e.contains("d_t = 20") && e.contains("ds10"), "{e}");
+        let e = check_model(p, &model(NUM_INPUTS, 65), 20)
+            .unwrap_err()
+            .to_string();
+        assert!(e.contains("65 classes"), "{e}");
+    }
+
+    #[test]
+    fn a_prediction_covers_its_blocks_raw_frames() {
+        let frame = SensorFrame {
+            seq: 3,
+            stamp_ns: 77,
+            ..Default::default()
+        };
+        let p = prediction(5, &frame, (Task::Locations, 10), &[0.5, -1.0], Some(0));
+        assert_eq!((p.seq, p.frame_seq, p.stamp_ns), (5, 39, 77));
+        assert_eq!(
+            (p.task, p.num_classes, p.winner, p.frames_covered),
+            (1, 2, 0, 10)
+        );
+        assert_eq!(&p.scores[..3], &[0.5, -1.0, 0.0]);
+        let none = prediction(0, &frame, (Task::Events, 15), &[-0.5], None);
+        assert_eq!(none.winner, NONE);
+    }
+}
