@@ -19,9 +19,9 @@
 /// Columns per block: one 512-bit register of bfloat16.
 pub const BLOCK: usize = 32;
 const LANES: usize = 16;
-/// Rows computed together by the SIMD paths (independent accumulation chains hide the
-/// instruction latency).
-const ROWS_AVX512: usize = 8;
+/// Rows computed together by the AVX-512 path: 16 independent accumulation chains share each
+/// load of x (measured: 16 rows 21.3-21.8 µs per 800-neuron step, 8 rows 23.0, 20-24 no better).
+const ROWS_AVX512: usize = 16;
 const ROWS_AVX2: usize = 4;
 
 /// Magnitudes below this (2⁻³²) are zero in the product (see the module docs).
@@ -90,8 +90,8 @@ impl Path {
 }
 
 /// An n × n bfloat16 matrix with rows padded to whole blocks, laid out for the SIMD paths:
-/// each group of [`GROUP`] rows is stored block by block (block 0 of its 8 rows, then block 1,
-/// ...), so that computing the group reads one sequential stream; the last n mod 8 rows follow
+/// each group of [`GROUP`] rows is stored block by block (block 0 of its rows, then block 1,
+/// ...), so that computing the group reads one sequential stream; the last n mod GROUP rows follow
 /// one after the other.
 #[derive(Debug, Clone, PartialEq)]
 pub struct Matrix {

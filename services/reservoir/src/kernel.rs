@@ -158,6 +158,51 @@ pub unsafe fn dot2_avx2(a1: &[f32], a2: &[f32], b: &[f32]) -> (f32, f32) {
     (finish(acc1, a1), finish(acc2, a2))
 }
 
+/// [`dot`] of four rows with the same vector, on AVX-512: each 512-bit register holds two of
+/// [`dot`]'s 8-lane accumulators side by side, so every lane does the same operations in the
+/// same order and each result is the same bits as [`dot`] of that row.
+///
+/// # Safety
+/// The CPU must have AVX-512F, AVX2 and FMA; the rows and `b` must have the same length.
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx512f,avx2,fma")]
+pub unsafe fn dot4_avx512(rows: [&[f32]; 4], b: &[f32]) -> [f32; 4] {
+    use std::arch::x86_64::*;
+    let blocks = b.len() / BLOCK;
+    let pb = b.as_ptr();
+    // acc[r][0] = accumulators 0|1, acc[r][1] = accumulators 2|3 of row r.
+    let mut acc = [[_mm512_setzero_ps(); 2]; 4];
+    for blk in 0..blocks {
+        let base = blk * BLOCK;
+        let (y0, y1) = unsafe {
+            (
+                _mm512_loadu_ps(pb.add(base)),
+                _mm512_loadu_ps(pb.add(base + 16)),
+            )
+        };
+        for (r, row) in rows.iter().enumerate() {
+            let p = row.as_ptr();
+            unsafe {
+                acc[r][0] = _mm512_fmadd_ps(_mm512_loadu_ps(p.add(base)), y0, acc[r][0]);
+                acc[r][1] = _mm512_fmadd_ps(_mm512_loadu_ps(p.add(base + 16)), y1, acc[r][1]);
+            }
+        }
+    }
+    let done = blocks * BLOCK;
+    let mut out = [0.0f32; 4];
+    for (r, row) in rows.iter().enumerate() {
+        let mut lanes = [[0.0f32; LANES]; ACCS];
+        // The 4 × 8 lanes are contiguous: store through a pointer to all of them.
+        let all = lanes.as_mut_ptr() as *mut f32;
+        unsafe {
+            _mm512_storeu_ps(all, acc[r][0]);
+            _mm512_storeu_ps(all.add(16), acc[r][1]);
+        }
+        out[r] = reduce(lanes, tail_sum(&row[done..], &b[done..]));
+    }
+    out
+}
+
 /// An f32 as bfloat16 bits, rounded to nearest even (the top 16 bits of the f32).
 pub fn to_bf16(v: f32) -> u16 {
     let b = v.to_bits();
@@ -327,6 +372,13 @@ mod tests {
             let (x, y) = dot2(&a, &rev, &b);
             assert_eq!(x.to_bits(), slow.to_bits(), "n = {n}");
             assert_eq!(y.to_bits(), dot_portable(&rev, &b).to_bits(), "n = {n}");
+            #[cfg(target_arch = "x86_64")]
+            if crate::bf16::Path::Avx512Bf16.available() {
+                let c: Vec<f32> = a.iter().map(|v| v * 0.5 - 1.0).collect();
+                let got = unsafe { dot4_avx512([&a, &rev, &c, &a], &b) };
+                let want = [slow, dot_portable(&rev, &b), dot_portable(&c, &b), slow];
+                assert_eq!(got.map(f32::to_bits), want.map(f32::to_bits), "n = {n}");
+            }
             let exact: f64 = a.iter().zip(&b).map(|(x, y)| *x as f64 * *y as f64).sum();
             assert!(
                 (fast as f64 - exact).abs() <= 1e-4 * (1.0 + exact.abs()),

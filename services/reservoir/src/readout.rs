@@ -230,10 +230,25 @@ impl Readout {
     pub fn apply(&self, x: &[f32], out: &mut [f32]) {
         assert_eq!(x.len(), self.n);
         let row = self.n + 1;
-        // Two classes per pass share the loads of x (same bits as one at a time).
+        // Several classes per pass share the loads of x (same bits as one at a time).
         let out = &mut out[..self.classes];
-        let mut pairs = out.chunks_exact_mut(2);
         let mut c = 0;
+        #[cfg(target_arch = "x86_64")]
+        if crate::bf16::Path::Avx512Bf16.available() {
+            let n = self.n;
+            let mut quads = out.chunks_exact_mut(4);
+            for o in &mut quads {
+                let w = |k: usize| &self.w[(c + k) * row..(c + k) * row + n];
+                // SAFETY: the CPU has AVX-512F, AVX2 and FMA; every row has x's length.
+                let d = unsafe { crate::kernel::dot4_avx512([w(0), w(1), w(2), w(3)], x) };
+                for k in 0..4 {
+                    o[k] = d[k] + self.w[(c + k) * row + n];
+                }
+                c += 4;
+            }
+        }
+        let out = &mut out[c..];
+        let mut pairs = out.chunks_exact_mut(2);
         for o in &mut pairs {
             let (w1, w2) = (
                 &self.w[c * row..(c + 1) * row],
