@@ -466,6 +466,16 @@ fn bad_inputs_are_refused_before_anything_streams() {
         !status.success() && stderr.contains("none.safetensors") && stderr.contains("bootstrap"),
         "{stderr}"
     );
+    // A config file that is not there.
+    let missing = dir.path().join("nothere.toml");
+    let (status, _, stderr) = run(
+        pipeline(dir.path(), &["up", missing.to_str().unwrap()]),
+        LONG,
+    );
+    assert!(
+        !status.success() && stderr.contains("nothere.toml") && stderr.contains("cannot read"),
+        "{stderr}"
+    );
     // A service name `logs` does not know.
     let (status, _, stderr) = run(
         pipeline(dir.path(), &["logs", "nobody", config.to_str().unwrap()]),
