@@ -1,7 +1,8 @@
 //! # echoloc-recorder: every echoloc topic into one MCAP file (binary `recorder`)
 //!
 //! Subscribes to the topics it is told, by default every `epuck/` topic including ones that
-//! appear later (it looks for new services every `discovery_interval`), and writes each message
+//! appear later (it looks for new services every `discovery_interval`, backing off to
+//! `max_discovery_interval` while nothing new appears), and writes each message
 //! to MCAP as it arrives (see `echoloc_schemas::recording` for the format). Sequence gaps are
 //! logged as they happen and stored in the file's `recorder` metadata at the end; the run's
 //! configuration, which the simulator attaches to `epuck/sensors`, becomes the `run` metadata.
@@ -64,6 +65,9 @@ pub struct Settings {
     pub iox_prefix: Option<String>,
     /// How often to look for new topics.
     pub discovery_interval: Duration,
+    /// The longest wait between looks once nothing new has appeared for a while (listing the
+    /// services costs CPU: at 50 ms it was most of the recorder's 11 % at the live rate).
+    pub max_discovery_interval: Duration,
     /// How often to end the current chunk and push it to the OS.
     pub flush_interval: Duration,
     /// Uncompressed MCAP chunk size, bytes.
@@ -71,14 +75,15 @@ pub struct Settings {
 }
 
 impl Settings {
-    /// Records every topic into `out`, with the documented defaults: discovery every 50 ms,
-    /// a flush every second, 1 MiB chunks.
+    /// Records every topic into `out`, with the documented defaults: discovery every 50 ms
+    /// (doubling up to 1 s while nothing new appears), a flush every second, 1 MiB chunks.
     pub fn new(out: impl Into<PathBuf>) -> Settings {
         Settings {
             out: out.into(),
             topics: Selection::All,
             iox_prefix: None,
             discovery_interval: Duration::from_millis(50),
+            max_discovery_interval: Duration::from_secs(1),
             flush_interval: Duration::from_secs(1),
             chunk_size: echoloc_schemas::recording::DEFAULT_CHUNK_SIZE,
         }
@@ -351,8 +356,10 @@ fn record(
     let mut unflushed = 0usize;
     let mut pending = Vec::with_capacity(2 * bus::SUBSCRIBER_BUFFER);
     let mut run_infos: Vec<RunInfo> = Vec::new();
+    let mut interval = settings.discovery_interval;
     loop {
         // Subscribe to topics that appeared since the last look.
+        let known = subs.len();
         for t in discover(config)? {
             if !settings.wants(t.name()) || subs.iter().any(|s| s.name() == t.name()) {
                 continue;
@@ -375,6 +382,16 @@ fn record(
             }
             subs.push(sub);
         }
+        // Look often while topics are appearing, then back off.
+        interval = if subs.len() > known {
+            settings.discovery_interval
+        } else {
+            (interval * 2).min(
+                settings
+                    .max_discovery_interval
+                    .max(settings.discovery_interval),
+            )
+        };
 
         // Wait on every listener, waking for discovery at the interval; rebuilt when topics
         // are added (the guards borrow the subscriptions).
@@ -389,10 +406,8 @@ fn record(
                     .map_err(|e| ws_err(&e))?,
             );
         }
-        let _tick = waitset
-            .attach_interval(settings.discovery_interval)
-            .map_err(|e| ws_err(&e))?;
-        let next_discovery = Instant::now() + settings.discovery_interval;
+        let _tick = waitset.attach_interval(interval).map_err(|e| ws_err(&e))?;
+        let next_discovery = Instant::now() + interval;
         loop {
             let r = waitset
                 .wait_and_process_once(|_| CallbackProgression::Continue)
