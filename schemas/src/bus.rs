@@ -246,16 +246,7 @@ impl<T: Message> Topic<T> {
         delivery: Delivery,
         attributes: &[(&str, String)],
     ) -> Result<Channel<T>, BusError> {
-        let exists = ipc::Service::does_exist(
-            &self.service_name()?,
-            node.config(),
-            MessagingPattern::PublishSubscribe,
-        )
-        .map_err(|e| BusError::Service {
-            action: "look for",
-            topic: self.name().to_string(),
-            reason: format!("{e:?}"),
-        })?;
+        let exists = self.exists(node)?;
         if !exists {
             return self.create(node, delivery, attributes);
         }
@@ -304,6 +295,20 @@ impl<T: Message> Topic<T> {
 }
 
 impl<T: Message> Topic<T> {
+    /// Whether the topic's publish-subscribe service exists now.
+    fn exists(&self, node: &Node<ipc::Service>) -> Result<bool, BusError> {
+        ipc::Service::does_exist(
+            &self.service_name()?,
+            node.config(),
+            MessagingPattern::PublishSubscribe,
+        )
+        .map_err(|e| BusError::Service {
+            action: "look for",
+            topic: self.name().to_string(),
+            reason: format!("{e:?}"),
+        })
+    }
+
     /// Opens the topic as a consumer once its publisher has created it: waits at most `timeout`
     /// (checking every 20 ms), [`BusError::Interrupted`] on SIGINT/SIGTERM.
     pub fn open_when_created(
@@ -313,16 +318,7 @@ impl<T: Message> Topic<T> {
     ) -> Result<Channel<T>, BusError> {
         let start = std::time::Instant::now();
         loop {
-            let exists = ipc::Service::does_exist(
-                &self.service_name()?,
-                node.config(),
-                MessagingPattern::PublishSubscribe,
-            )
-            .map_err(|e| BusError::Service {
-                action: "look for",
-                topic: self.name().to_string(),
-                reason: format!("{e:?}"),
-            })?;
+            let exists = self.exists(node)?;
             if exists {
                 return self.open(node);
             }

@@ -45,6 +45,20 @@ fn stage(prefix: &Prefix, bin_name: &str, args: &[&str]) -> Proc {
     Proc::spawn(cmd)
 }
 
+/// The consumers of a lossless run, started downstream first: recorder (into `out`), reservoir
+/// (`model`), downsampler (d_t 10, waiting for both). Returned upstream first, for
+/// [`stop_in_order`].
+fn start_consumers(prefix: &Prefix, out: &Path, model: &Path) -> Vec<Proc> {
+    let recorder = start_recorder(prefix, out, &[]);
+    let reservoir = stage(prefix, "reservoir", &["--model", model.to_str().unwrap()]);
+    let downsampler = stage(
+        prefix,
+        "downsampler",
+        &["--d-t", "10", "--min-subscribers", "2"],
+    );
+    vec![downsampler, reservoir, recorder]
+}
+
 /// Stops the stages upstream first (each drains into the next), then the recorder.
 fn stop_in_order(procs: &mut [Proc]) {
     for p in procs.iter_mut() {
@@ -90,14 +104,7 @@ fn live_predictions_from_the_simulator_equal_the_trainers_offline_predictions() 
     let (model, _) = model(dir.path());
     let prefix = Prefix::new("e2e_sim");
     let out = dir.path().join("live.mcap");
-    let recorder = start_recorder(&prefix, &out, &[]);
-    let m = model.to_str().unwrap();
-    let reservoir = stage(&prefix, "reservoir", &["--model", m]);
-    let downsampler = stage(
-        &prefix,
-        "downsampler",
-        &["--d-t", "10", "--min-subscribers", "2"],
-    );
+    let mut procs = start_consumers(&prefix, &out, &model);
     let sim_cmd = sim(
         &prefix,
         &[
@@ -115,7 +122,6 @@ fn live_predictions_from_the_simulator_equal_the_trainers_offline_predictions() 
     );
     let (status, _, stderr) = run(sim_cmd, LONG);
     assert!(status.success(), "{stderr}");
-    let mut procs = vec![downsampler, reservoir, recorder];
     stop_in_order(&mut procs);
     assert!(
         procs[0].stdout().contains("3000 raw frames (0 gaps"),
@@ -136,14 +142,7 @@ fn live_predictions_through_replay_equal_the_trainers_offline_predictions() {
     let (model, train) = model(dir.path());
     let prefix = Prefix::new("e2e_replay");
     let out = dir.path().join("replayed.mcap");
-    let recorder = start_recorder(&prefix, &out, &[]);
-    let m = model.to_str().unwrap();
-    let reservoir = stage(&prefix, "reservoir", &["--model", m]);
-    let downsampler = stage(
-        &prefix,
-        "downsampler",
-        &["--d-t", "10", "--min-subscribers", "2"],
-    );
+    let mut procs = start_consumers(&prefix, &out, &model);
     let mut cmd = Command::new(bin("replay"));
     cmd.arg("--iox-prefix")
         .arg(&prefix.0)
@@ -156,7 +155,6 @@ fn live_predictions_through_replay_equal_the_trainers_offline_predictions() {
         stdout.contains("2000 sensor frames and 2000 truth"),
         "{stdout}"
     );
-    let mut procs = vec![downsampler, reservoir, recorder];
     stop_in_order(&mut procs);
     assert_live_equals_offline(&model, &out, 2000);
     // The replayed raw stream is the recorded one, seq and bits.

@@ -41,3 +41,33 @@ pub fn seconds(flag: &str, v: f64) -> anyhow::Result<std::time::Duration> {
     );
     Ok(std::time::Duration::from_secs_f64(v))
 }
+
+/// The bus flags every streaming stage takes (`#[command(flatten)]` them into its `Args`).
+#[derive(clap::Args, Debug, Clone)]
+pub struct StageArgs {
+    /// iceoryx2 prefix of the run.
+    #[arg(long, env = "ECHOLOC_IOX_PREFIX")]
+    pub iox_prefix: Option<String>,
+    /// Seconds to wait for what the stage connects to: its input topic and, lossless, its
+    /// subscribers.
+    #[arg(long, default_value_t = 30.0)]
+    pub connect_timeout_s: f64,
+    /// Lossless: seconds a send may wait for a full subscriber before failing.
+    #[arg(long, default_value_t = 30.0)]
+    pub stall_timeout_s: f64,
+    /// Lossless: subscribers the (first) output topic needs before anything is sent.
+    #[arg(long, default_value_t = 1)]
+    pub min_subscribers: usize,
+}
+
+impl StageArgs {
+    /// `--connect-timeout-s` as a duration (an error if not positive).
+    pub fn connect_timeout(&self) -> anyhow::Result<std::time::Duration> {
+        seconds("connect-timeout-s", self.connect_timeout_s)
+    }
+
+    /// `--stall-timeout-s` as a duration (an error if not positive).
+    pub fn stall_timeout(&self) -> anyhow::Result<std::time::Duration> {
+        seconds("stall-timeout-s", self.stall_timeout_s)
+    }
+}

@@ -13,18 +13,8 @@ struct Args {
     /// Raw frames per block (the model's d_t; paper: events 15, locations 10, rooms 20).
     #[arg(long)]
     d_t: u32,
-    /// iceoryx2 prefix of the run.
-    #[arg(long, env = "ECHOLOC_IOX_PREFIX")]
-    iox_prefix: Option<String>,
-    /// Seconds to wait for epuck/sensors to appear (and, lossless, for subscribers).
-    #[arg(long, default_value_t = 30.0)]
-    connect_timeout_s: f64,
-    /// Lossless: seconds a send may wait for a full subscriber before failing.
-    #[arg(long, default_value_t = 30.0)]
-    stall_timeout_s: f64,
-    /// Lossless: subscribers the output needs before raw frames are consumed.
-    #[arg(long, default_value_t = 1)]
-    min_subscribers: usize,
+    #[command(flatten)]
+    stage: echoloc_cli::StageArgs,
 }
 
 fn main() -> ExitCode {
@@ -34,10 +24,10 @@ fn main() -> ExitCode {
 fn run() -> anyhow::Result<()> {
     let a = Args::parse();
     let mut s = Settings::new(a.d_t);
-    s.iox_prefix = a.iox_prefix;
-    s.connect_timeout = echoloc_cli::seconds("connect-timeout-s", a.connect_timeout_s)?;
-    s.stall_timeout = echoloc_cli::seconds("stall-timeout-s", a.stall_timeout_s)?;
-    s.min_subscribers = a.min_subscribers;
+    s.connect_timeout = a.stage.connect_timeout()?;
+    s.stall_timeout = a.stage.stall_timeout()?;
+    s.min_subscribers = a.stage.min_subscribers;
+    s.iox_prefix = a.stage.iox_prefix;
     let r = service::run(&s)?;
     println!(
         "downsampler ds{}: {} raw frames ({} gaps, {} missing), {} blocks published, {} dropped ({} raw frames)",

@@ -66,7 +66,7 @@ pub struct TaskFigures {
     pub rolling_accuracy: Option<f64>,
     /// Accuracy over all scored raw frames.
     pub accuracy: Option<f64>,
-    /// Latency percentiles (p50, p99, max) over the run, ms.
+    /// Latency percentiles (p50, p99, max) over the last [`LATENCIES_KEPT`] predictions, ms.
     pub latency_ms: Option<(f64, f64, f64)>,
     /// Predictions per second over the last interval.
     pub rate_hz: f64,
@@ -93,13 +93,15 @@ pub struct Figures {
 struct TaskState {
     figures: TaskFigures,
     recent: VecDeque<bool>,
-    latencies_us: Vec<u32>,
+    latencies_us: VecDeque<u32>,
     last_count: u64,
     // Live predictions (not history), for the rate.
     live_count: u64,
 }
 
 const KEEP: usize = 8192;
+/// Latencies kept per task for the percentiles (a long run must not grow without bound).
+pub const LATENCIES_KEPT: usize = 1 << 16;
 
 /// The monitor's state: what it has seen, bounded.
 #[derive(Default)]
@@ -163,7 +165,12 @@ impl Monitor {
         state.live_count += live as u64;
         if let Some(seen) = self.sensor_seen.get(&p.frame_seq).filter(|_| live) {
             let us = now.saturating_duration_since(*seen).as_micros();
-            state.latencies_us.push(us.min(u32::MAX as u128) as u32);
+            if state.latencies_us.len() == LATENCIES_KEPT {
+                state.latencies_us.pop_front();
+            }
+            state
+                .latencies_us
+                .push_back(us.min(u32::MAX as u128) as u32);
         }
         let first = p.frame_seq + 1 - (p.frames_covered.max(1) as u64);
         for seq in first..=p.frame_seq {
@@ -212,7 +219,7 @@ impl Monitor {
             f.rolling_accuracy = (!s.recent.is_empty())
                 .then(|| s.recent.iter().filter(|r| **r).count() as f64 / s.recent.len() as f64);
             if !s.latencies_us.is_empty() {
-                let mut l = s.latencies_us.clone();
+                let mut l: Vec<u32> = s.latencies_us.iter().copied().collect();
                 l.sort_unstable();
                 // Nearest rank: the smallest value with at least q of them at or below it.
                 let at = |q: f64| {

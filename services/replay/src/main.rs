@@ -23,22 +23,13 @@ struct Args {
     /// live (a slow subscriber loses samples) or lossless (the replay waits for it).
     #[arg(long)]
     delivery: Option<Delivery>,
-    /// iceoryx2 prefix of the run.
-    #[arg(long, env = "ECHOLOC_IOX_PREFIX")]
-    iox_prefix: Option<String>,
-    /// Lossless: subscribers epuck/sensors needs before the first message.
-    #[arg(long, default_value_t = 1)]
-    min_subscribers: usize,
+    /// The bus (--min-subscribers is for epuck/sensors).
+    #[command(flatten)]
+    stage: echoloc_cli::StageArgs,
     /// Lossless: subscribers epuck/truth needs before the first message (default 1, 0 if
     /// --min-subscribers is 0).
     #[arg(long)]
     min_truth_subscribers: Option<usize>,
-    /// Lossless: seconds to wait for them.
-    #[arg(long, default_value_t = 30.0)]
-    connect_timeout_s: f64,
-    /// Lossless: seconds a send may wait for a full subscriber.
-    #[arg(long, default_value_t = 30.0)]
-    stall_timeout_s: f64,
     /// Do not publish the recording's truth (as from a real robot).
     #[arg(long)]
     no_truth: bool,
@@ -64,11 +55,13 @@ fn run() -> anyhow::Result<()> {
         (None, true) => Delivery::Lossless,
         (None, false) => Delivery::Live,
     };
-    s.iox_prefix = a.iox_prefix;
-    s.min_subscribers = a.min_subscribers;
-    s.min_truth_subscribers = a.min_truth_subscribers.unwrap_or(a.min_subscribers.min(1));
-    s.connect_timeout = echoloc_cli::seconds("connect-timeout-s", a.connect_timeout_s)?;
-    s.stall_timeout = echoloc_cli::seconds("stall-timeout-s", a.stall_timeout_s)?;
+    s.connect_timeout = a.stage.connect_timeout()?;
+    s.stall_timeout = a.stage.stall_timeout()?;
+    s.min_subscribers = a.stage.min_subscribers;
+    s.min_truth_subscribers = a
+        .min_truth_subscribers
+        .unwrap_or(a.stage.min_subscribers.min(1));
+    s.iox_prefix = a.stage.iox_prefix;
     s.no_truth = a.no_truth;
     let r = echoloc_replay::run(&s)?;
     println!(

@@ -163,7 +163,7 @@ fn main() {
         ..Default::default()
     };
     println!(
-        "echoloc reservoir: {N} neurons, {D} inputs, kernel {}",
+        "echoloc reservoir: {N} neurons, {D} inputs, f32 kernels {} (bfloat16: see below)",
         kernel::implementation()
     );
     let t0 = Instant::now();

@@ -186,6 +186,50 @@ fn pack_sparse(n: usize, w: &Weights) -> Option<crate::bf16::SparseMatrix> {
     }
 }
 
+/// The non-zeros of a row-major n × n matrix as compressed sparse rows, each stored as
+/// `store(value)`.
+fn compress<T>(n: usize, w: &[f64], store: impl Fn(f64) -> T) -> (Vec<u32>, Vec<u32>, Vec<T>) {
+    let (mut row_ptr, mut cols, mut values) = (vec![0u32], vec![], vec![]);
+    for i in 0..n {
+        for j in 0..n {
+            let v = w[i * n + j];
+            if v != 0.0 {
+                cols.push(j as u32);
+                values.push(store(v));
+            }
+        }
+        row_ptr.push(cols.len() as u32);
+    }
+    (row_ptr, cols, values)
+}
+
+/// Compressed sparse rows back to a row-major n × n matrix; `value(k)` is non-zero k.
+fn expand(n: usize, row_ptr: &[u32], cols: &[u32], value: impl Fn(usize) -> f64) -> Vec<f64> {
+    let mut m = vec![0.0; n * n];
+    for i in 0..n {
+        for k in row_ptr[i] as usize..row_ptr[i + 1] as usize {
+            m[i * n + cols[k] as usize] = value(k);
+        }
+    }
+    m
+}
+
+/// Checks stored bfloat16 weights: a finite scale, every value an exact operand.
+fn check_bf16(bits: &[u16], scale: f32) -> Result<(), ReservoirError> {
+    if !scale.is_finite() {
+        return Err(ReservoirError::Numerics("W_res scale is not finite".into()));
+    }
+    if let Some(k) = bits.iter().position(|b| !crate::bf16::is_exact_operand(*b)) {
+        return Err(ReservoirError::Numerics(format!(
+            "W_res value {k}: bfloat16 {:e} is not finite or is below {:e} (stored weights are \
+             zero or at least that large)",
+            crate::kernel::from_bf16(bits[k]),
+            crate::bf16::FLUSH_BELOW
+        )));
+    }
+    Ok(())
+}
+
 /// Checks compressed sparse rows: n + 1 row starts, increasing, ending at `nnz`; columns in
 /// range and increasing within each row.
 fn check_sparse(n: usize, row_ptr: &[u32], cols: &[u32], nnz: usize) -> Result<(), ReservoirError> {
@@ -292,17 +336,7 @@ impl Reservoir {
         }
         let scale = cfg.spectral_radius / rho;
         let weights = if bf16 && sparse {
-            let (mut row_ptr, mut cols, mut bits) = (vec![0u32], vec![], vec![]);
-            for i in 0..n {
-                for j in 0..n {
-                    let v = w[i * n + j];
-                    if v != 0.0 {
-                        cols.push(j as u32);
-                        bits.push(crate::bf16::quantize(v as f32));
-                    }
-                }
-                row_ptr.push(cols.len() as u32);
-            }
+            let (row_ptr, cols, bits) = compress(n, &w, |v| crate::bf16::quantize(v as f32));
             Weights::SparseBf16 {
                 row_ptr,
                 cols,
@@ -315,17 +349,7 @@ impl Reservoir {
                 scale: scale as f32,
             }
         } else if sparse {
-            let (mut row_ptr, mut cols, mut values) = (vec![0u32], vec![], vec![]);
-            for i in 0..n {
-                for j in 0..n {
-                    let v = w[i * n + j];
-                    if v != 0.0 {
-                        cols.push(j as u32);
-                        values.push((v * scale) as f32);
-                    }
-                }
-                row_ptr.push(cols.len() as u32);
-            }
+            let (row_ptr, cols, values) = compress(n, &w, |v| (v * scale) as f32);
             Weights::Sparse {
                 row_ptr,
                 cols,
@@ -383,17 +407,7 @@ impl Reservoir {
                 if bits.len() != n * n {
                     return bad("W_res", bits.len(), n * n);
                 }
-                if !scale.is_finite() {
-                    return Err(ReservoirError::Numerics("W_res scale is not finite".into()));
-                }
-                if let Some(k) = bits.iter().position(|b| !crate::bf16::is_exact_operand(*b)) {
-                    return Err(ReservoirError::Numerics(format!(
-                        "W_res entry {k}: bfloat16 {:e} is not finite or is below {:e} (stored \
-                         weights are zero or at least that large)",
-                        crate::kernel::from_bf16(bits[k]),
-                        crate::bf16::FLUSH_BELOW
-                    )));
-                }
+                check_bf16(bits, *scale)?;
             }
             Weights::Sparse {
                 row_ptr,
@@ -407,16 +421,7 @@ impl Reservoir {
                 scale,
             } => {
                 check_sparse(n, row_ptr, cols, bits.len())?;
-                if !scale.is_finite() {
-                    return Err(ReservoirError::Numerics("W_res scale is not finite".into()));
-                }
-                if let Some(k) = bits.iter().position(|b| !crate::bf16::is_exact_operand(*b)) {
-                    return Err(ReservoirError::Numerics(format!(
-                        "W_res non-zero {k}: bfloat16 {:e} is not finite or is below {:e}",
-                        crate::kernel::from_bf16(bits[k]),
-                        crate::bf16::FLUSH_BELOW
-                    )));
-                }
+                check_bf16(bits, *scale)?;
             }
             _ => {}
         }
@@ -468,30 +473,15 @@ impl Reservoir {
                 row_ptr,
                 cols,
                 values,
-            } => {
-                let mut m = vec![0.0; n * n];
-                for i in 0..n {
-                    for k in row_ptr[i] as usize..row_ptr[i + 1] as usize {
-                        m[i * n + cols[k] as usize] = values[k] as f64;
-                    }
-                }
-                m
-            }
+            } => expand(n, row_ptr, cols, |k| values[k] as f64),
             Weights::SparseBf16 {
                 row_ptr,
                 cols,
                 bits,
                 scale,
-            } => {
-                let mut m = vec![0.0; n * n];
-                for i in 0..n {
-                    for k in row_ptr[i] as usize..row_ptr[i + 1] as usize {
-                        m[i * n + cols[k] as usize] =
-                            *scale as f64 * crate::kernel::from_bf16(bits[k]) as f64;
-                    }
-                }
-                m
-            }
+            } => expand(n, row_ptr, cols, |k| {
+                *scale as f64 * crate::kernel::from_bf16(bits[k]) as f64
+            }),
         }
     }
 

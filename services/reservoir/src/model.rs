@@ -147,6 +147,24 @@ fn u32_bytes(v: &[u32]) -> Vec<u8> {
     v.iter().flat_map(|x| x.to_le_bytes()).collect()
 }
 
+/// The `w_res.row_ptr` and `w_res.cols` tensors of a sparse W_res (name, dtype, shape, bytes).
+fn structure(row_ptr: &[u32], cols: &[u32]) -> [(String, Dtype, Vec<usize>, Vec<u8>); 2] {
+    [
+        (
+            "w_res.row_ptr".into(),
+            Dtype::U32,
+            vec![row_ptr.len()],
+            u32_bytes(row_ptr),
+        ),
+        (
+            "w_res.cols".into(),
+            Dtype::U32,
+            vec![cols.len()],
+            u32_bytes(cols),
+        ),
+    ]
+}
+
 impl Model {
     /// Checks that the parts fit together.
     pub fn validate(&self) -> Result<(), ReservoirError> {
@@ -253,18 +271,7 @@ impl Model {
                 bits,
                 scale,
             } => {
-                owned.push((
-                    "w_res.row_ptr".into(),
-                    Dtype::U32,
-                    vec![n + 1],
-                    u32_bytes(row_ptr),
-                ));
-                owned.push((
-                    "w_res.cols".into(),
-                    Dtype::U32,
-                    vec![cols.len()],
-                    u32_bytes(cols),
-                ));
+                owned.extend(structure(row_ptr, cols));
                 let b: Vec<u8> = bits.iter().flat_map(|x| x.to_le_bytes()).collect();
                 owned.push(("w_res.values".into(), Dtype::BF16, vec![bits.len()], b));
                 owned.push((
@@ -279,18 +286,7 @@ impl Model {
                 cols,
                 values,
             } => {
-                owned.push((
-                    "w_res.row_ptr".into(),
-                    Dtype::U32,
-                    vec![n + 1],
-                    u32_bytes(row_ptr),
-                ));
-                owned.push((
-                    "w_res.cols".into(),
-                    Dtype::U32,
-                    vec![cols.len()],
-                    u32_bytes(cols),
-                ));
+                owned.extend(structure(row_ptr, cols));
                 owned.push((
                     "w_res.values".into(),
                     Dtype::F32,
