@@ -81,7 +81,7 @@ fn deploy_record_writes_every_frame_as_published_without_gaps() {
     assert_eq!(run["seed"], "3");
     assert_eq!(run["sensor_range_m"], "0.15");
     assert_eq!(run["noise"], "0.3");
-    assert_eq!(run["frame_period_ns"], "32000000");
+    assert_eq!(run["frame_period_ns"], "64000000");
     assert_eq!(run["kidnap"], "700:20");
     assert_eq!(
         md["recorder"]["epuck/sensors"],

@@ -28,6 +28,11 @@ use std::path::{Path, PathBuf};
 use std::time::{Duration, Instant};
 use world::{World, WorldError};
 
+/// The default time between frames, ms: the control step of Webots' e-puck controllers
+/// (`TIME_STEP 64`), in which the paper recorded its datasets. The paper gives its data sizes in
+/// frames (40,000 for localisation), so the frame period sets how far the robot drives in them.
+pub const DEFAULT_FRAME_PERIOD_MS: f64 = 64.0;
+
 /// Errors of the simulator.
 #[derive(Debug, thiserror::Error)]
 pub enum SimError {
@@ -86,7 +91,8 @@ pub struct RawConfig {
     pub sensor_range: Option<f64>,
     /// IR noise: relative standard deviation (the paper: 0.3), or "calibrated". Default 0.3.
     pub noise: Option<String>,
-    /// Time between frames, ms of simulated time. Default 32.
+    /// Time between frames, ms of simulated time. Default 64: the control step of Webots'
+    /// e-puck controllers, in which the paper's datasets were recorded.
     pub frame_period_ms: Option<f64>,
     /// `live` or `lossless`. Default `live`.
     pub delivery: Option<String>,
@@ -217,7 +223,7 @@ impl Settings {
                 }
             },
         };
-        let period_ms = raw.frame_period_ms.unwrap_or(32.0);
+        let period_ms = raw.frame_period_ms.unwrap_or(DEFAULT_FRAME_PERIOD_MS);
         if !(period_ms.is_finite() && period_ms > 0.0 && period_ms <= 10_000.0) {
             return Err(bad(
                 "frame-period",
@@ -492,7 +498,7 @@ mod tests {
         let s = Settings::from_raw(raw("p1")).unwrap();
         assert_eq!(s.sim.sensor_range, 0.05);
         assert_eq!(s.sim.noise, Noise::Relative(0.3));
-        assert_eq!(s.sim.frame_period_ns, 32_000_000);
+        assert_eq!(s.sim.frame_period_ns, 64_000_000);
         assert_eq!(s.delivery, Delivery::Live);
         let s = Settings::from_raw(raw("p2")).unwrap();
         assert_eq!(s.sim.sensor_range, 0.15);

@@ -34,7 +34,8 @@ struct Args {
     /// IR noise: relative standard deviation (default 0.3, the paper's 30 %) or `calibrated`.
     #[arg(long)]
     noise: Option<String>,
-    /// Time between frames in ms of simulated time (default 32); a multiple of the 2 ms physics step.
+    /// Time between frames in ms of simulated time (default 64, the step of Webots' e-puck
+    /// controllers); a multiple of the 2 ms physics step.
     #[arg(long)]
     frame_period_ms: Option<f64>,
     /// `live` (paced by the wall clock; slow subscribers lose old samples) or `lossless`

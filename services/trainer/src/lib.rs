@@ -11,9 +11,12 @@
 #![warn(missing_docs)]
 
 pub mod data;
+pub mod kidnap;
 pub mod plots;
 pub mod protocol;
 pub mod report;
+pub mod reproduce;
+pub mod results_page;
 
 use echoloc_reservoir::esn::ReservoirConfig;
 use echoloc_reservoir::ReservoirError;
@@ -98,6 +101,55 @@ pub enum ReadoutKind {
     LeastSquares,
 }
 
+/// How the ±1 class targets are labelled before the readout is fitted.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, serde::Serialize, Deserialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum Labels {
+    /// Fisher labels (the paper's eq. 5): each output's targets rescaled to sum to 0.
+    Fisher,
+    /// The plain ±1 targets.
+    Plain,
+    /// Whichever of the two scores better on the validation fold, chosen together with λ.
+    /// Fisher labels equalise the classes' weight, which moves a "none" decision (all outputs
+    /// negative) toward false alarms when "none" is most frames; the validation fold decides.
+    Validated,
+}
+
+impl Labels {
+    /// The Fisher settings to try: `true` = Fisher labels.
+    pub fn candidates(self) -> &'static [bool] {
+        match self {
+            Labels::Fisher => &[true],
+            Labels::Plain => &[false],
+            Labels::Validated => &[true, false],
+        }
+    }
+}
+
+/// What the readout sees.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, serde::Serialize, Deserialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum Features {
+    /// The reservoir's state (the paper).
+    #[default]
+    Reservoir,
+    /// The normalised downsampled inputs themselves: the same readout without a reservoir, so
+    /// without memory beyond one block of d_t frames (a baseline; no model file).
+    Inputs,
+}
+
+impl std::str::FromStr for Labels {
+    type Err = String;
+    fn from_str(s: &str) -> Result<Labels, String> {
+        match s {
+            "fisher" => Ok(Labels::Fisher),
+            "plain" => Ok(Labels::Plain),
+            "validated" => Ok(Labels::Validated),
+            _ => Err(format!("'{s}': expected fisher, plain or validated")),
+        }
+    }
+}
+
 /// Settings as written in a TOML config (kebab-case) or flags; unset fields take the task's
 /// defaults (the paper's Tables 2 and 4).
 #[derive(Debug, Clone, Default, Deserialize)]
@@ -129,8 +181,9 @@ pub struct RawConfig {
     pub lambdas: Option<Vec<f64>>,
     /// `ridge` or `least-squares`.
     pub readout: Option<ReadoutKind>,
-    /// Fisher labelling of the targets (eq. 5).
-    pub fisher: Option<bool>,
+    /// Target labelling: `fisher` (eq. 5), `plain` (±1) or `validated` (default: the better on
+    /// the validation fold).
+    pub labels: Option<Labels>,
     /// Seed of the first reservoir; reservoir r has seed + r.
     pub seed: Option<u64>,
     /// World (name or metadata path) naming the classes; default: the recording's.
@@ -164,7 +217,7 @@ impl RawConfig {
             reservoirs: over.reservoirs.or(self.reservoirs),
             lambdas: over.lambdas.or(self.lambdas),
             readout: over.readout.or(self.readout),
-            fisher: over.fisher.or(self.fisher),
+            labels: over.labels.or(self.labels),
             seed: over.seed.or(self.seed),
             world: over.world.or(self.world),
         }
@@ -202,8 +255,13 @@ pub struct Settings {
     pub lambdas: Vec<f64>,
     /// Readout fit.
     pub readout: ReadoutKind,
-    /// Fisher labelling.
-    pub fisher: bool,
+    /// Target labelling.
+    pub labels: Labels,
+    /// What the readout sees (reservoir states, or the inputs alone as a baseline).
+    pub features: Features,
+    /// The wheel-speed inputs are zeroed after normalisation (the paper's ablation: distance
+    /// sensors alone). Cross-validation only: no model file can express it.
+    pub proximity_only: bool,
     /// Seed of the first reservoir.
     pub seed: u64,
     /// World override.
@@ -287,7 +345,9 @@ impl Settings {
             reservoirs,
             lambdas,
             readout: raw.readout.unwrap_or(ReadoutKind::Ridge),
-            fisher: raw.fisher.unwrap_or(true),
+            labels: raw.labels.unwrap_or(Labels::Validated),
+            features: Features::Reservoir,
+            proximity_only: false,
             seed,
             world: raw.world,
         })
@@ -353,7 +413,7 @@ pub struct TrainOutput {
     pub report: report::Report,
 }
 
-fn write(path: &Path, bytes: &[u8]) -> Result<(), TrainError> {
+pub(crate) fn write(path: &Path, bytes: &[u8]) -> Result<(), TrainError> {
     std::fs::write(path, bytes).map_err(|source| TrainError::Io {
         path: path.to_path_buf(),
         source,
@@ -390,7 +450,7 @@ pub fn train(
     let start = std::time::Instant::now();
     let results = protocol::evaluate(settings, &prepared, progress)?;
     let seconds = start.elapsed().as_secs_f64();
-    let lambda = protocol::consensus_lambda(&results[0]);
+    let (lambda, fisher) = protocol::consensus_readout(&results[0]);
     let summaries: Vec<report::RecordingSummary> = segments
         .iter()
         .map(|s| report::RecordingSummary {
@@ -401,12 +461,13 @@ pub fn train(
         })
         .collect();
     let report = report::Report::new(
-        settings, summaries, &prepared, results, &names, lambda, seconds,
+        settings, summaries, &prepared, results, &names, lambda, fisher, seconds,
     );
     let provenance = std::collections::HashMap::from([
         ("reservoir".to_string(), serde_json::to_string(&settings.reservoir).unwrap()),
         ("lambda".to_string(), lambda.map_or("none".into(), |l| l.to_string())),
         ("readout".to_string(), format!("{:?}", settings.readout)),
+        ("fisher_labels".to_string(), fisher.to_string()),
         ("world".to_string(), world.name.clone()),
         (
             "training".to_string(),
@@ -426,6 +487,7 @@ pub fn train(
         &prepared,
         settings.seed,
         lambda,
+        fisher,
         names,
         provenance,
     )?;

@@ -29,6 +29,72 @@ enum Command {
         #[arg(long)]
         report: Option<PathBuf>,
     },
+    /// Reproduce the paper (deploy/reproduce runs these steps in order).
+    #[command(subcommand)]
+    Reproduce(Reproduce),
+}
+
+#[derive(Subcommand, Debug)]
+enum Reproduce {
+    /// Cross-validate every row of Tables 3, 5, 6, the baselines, the ablations and Fig. 5's
+    /// sweep; write experiments.json, the figures, the main models and the reference exports.
+    Run {
+        /// `quick` (3 reservoirs, a small sweep) or `full` (30 reservoirs, the whole sweep).
+        #[arg(long, default_value = "full")]
+        mode: echoloc_trainer::reproduce::Mode,
+        /// Recording of world p1 (events).
+        #[arg(long)]
+        events: PathBuf,
+        /// Recording of world p2 (locations and rooms).
+        #[arg(long)]
+        localisation: PathBuf,
+        /// Optional p1 recording with 32 ms frames (the frame-period rows).
+        #[arg(long)]
+        events_32ms: Option<PathBuf>,
+        /// Optional p2 recording with 32 ms frames.
+        #[arg(long)]
+        localisation_32ms: Option<PathBuf>,
+        /// Optional p2 recording of the same run at twice the length (the "-long" rows).
+        #[arg(long)]
+        localisation_long: Option<PathBuf>,
+        /// Output folder (experiments.json, figures, models/, reference/).
+        #[arg(long)]
+        out: PathBuf,
+    },
+    /// Write the results page from a `run` folder, the ReservoirPy reference's JSON and the
+    /// kidnapping recording.
+    Page {
+        /// The `run` folder.
+        #[arg(long)]
+        dir: PathBuf,
+        /// The page to write.
+        #[arg(long)]
+        out: PathBuf,
+        /// Where the figures are published (linked relative to the page; default: --dir).
+        #[arg(long)]
+        figures_dir: Option<PathBuf>,
+        /// deploy/reservoirpy_reference.py's output.
+        #[arg(long)]
+        reference: Option<PathBuf>,
+        /// Recording of the kidnapping run (truth and location predictions).
+        #[arg(long)]
+        kidnap: Option<PathBuf>,
+        /// Raw frames looked at on each side of a kidnapping.
+        #[arg(long, default_value_t = 1500)]
+        kidnap_window: u64,
+        /// The command the page says made it.
+        #[arg(long, default_value = "deploy/reproduce")]
+        command: String,
+        /// Software versions to state, NAME=VERSION (repeatable).
+        #[arg(long)]
+        software: Vec<String>,
+        /// Wall time of the whole run, s.
+        #[arg(long)]
+        total_seconds: Option<f64>,
+        /// Fail unless the main rows are far above chance and memory beats no memory.
+        #[arg(long)]
+        check: bool,
+    },
 }
 
 #[derive(clap::Args, Debug)]
@@ -72,9 +138,10 @@ struct TrainArgs {
     /// Plain least squares instead of ridge.
     #[arg(long)]
     least_squares: bool,
-    /// Fit the plain ±1 targets instead of Fisher-labelled ones (eq. 5).
+    /// Target labelling: `fisher` (eq. 5), `plain` (±1), or `validated`: the better of the two on
+    /// each validation fold, chosen with λ (default).
     #[arg(long)]
-    no_fisher: bool,
+    labels: Option<echoloc_trainer::Labels>,
     /// Seed of the first reservoir (default 1).
     #[arg(long)]
     seed: Option<u64>,
@@ -113,6 +180,156 @@ fn run() -> anyhow::Result<()> {
             }
             Ok(())
         }
+        Command::Reproduce(r) => reproduce(r),
+    }
+}
+
+fn reproduce(r: Reproduce) -> anyhow::Result<()> {
+    use echoloc_trainer::{kidnap, reproduce, results_page};
+    match r {
+        Reproduce::Run {
+            mode,
+            events,
+            localisation,
+            events_32ms,
+            localisation_32ms,
+            localisation_long,
+            out,
+        } => {
+            let plan = reproduce::Plan::of(mode);
+            let data = reproduce::Datasets {
+                events,
+                localisation,
+                events_32ms,
+                localisation_32ms,
+                localisation_long,
+            };
+            faer::set_global_parallelism(faer::Par::Seq);
+            let total = reproduce::experiments(&plan, &data).len() as u64;
+            let bar = indicatif::ProgressBar::new(total);
+            bar.set_style(
+                indicatif::ProgressStyle::with_template(
+                    "{spinner} reproduce [{elapsed_precise}] {wide_bar} {pos}/{len} experiments: {msg}",
+                )
+                .expect("valid template"),
+            );
+            let done = |_: usize, _: usize, id: &str| {
+                bar.inc(1);
+                bar.set_message(id.to_string());
+            };
+            let rep = reproduce::run(&plan, &data, &out, &done)?;
+            bar.finish_and_clear();
+            for e in &rep.experiments {
+                println!(
+                    "{:<24} train {:>5.1} ± {:.1} %  test {:>5.1} ± {:.1} %  (chance {:.1} %, {:.0} s)",
+                    e.id,
+                    100.0 * e.train.mean,
+                    100.0 * e.train.std,
+                    100.0 * e.test.mean,
+                    100.0 * e.test.std,
+                    100.0 * e.chance,
+                    e.seconds
+                );
+            }
+            println!(
+                "wrote {} ({} experiments in {:.0} s)",
+                out.join("experiments.json").display(),
+                rep.experiments.len(),
+                rep.seconds
+            );
+            Ok(())
+        }
+        Reproduce::Page {
+            dir,
+            out,
+            figures_dir,
+            reference,
+            kidnap: kidnap_rec,
+            kidnap_window,
+            command,
+            software,
+            total_seconds,
+            check,
+        } => {
+            let rep = reproduce::load(&dir)?;
+            let reference = reference
+                .map(|p| results_page::Reference::load(&p))
+                .transpose()?;
+            let kid = kidnap_rec
+                .map(|p| kidnap::analyse(&p, kidnap_window))
+                .transpose()?;
+            let world = echoloc_world::World::load(echoloc_world::resolve(
+                "p2",
+                &echoloc_world::default_worlds_dir(),
+            )?)?;
+            let names: Vec<String> = world.points.iter().map(|p| p.name.clone()).collect();
+            if let Some(k) = &kid {
+                let panels: Vec<(usize, Option<usize>)> = k
+                    .kidnappings
+                    .iter()
+                    .map(|e| {
+                        let at = (e.frame - k.first_seq) as usize;
+                        (at, e.recovered_after_frames.map(|f| at + f as usize))
+                    })
+                    .collect();
+                echoloc_trainer::plots::kidnappings(
+                    &dir.join("kidnapping.png"),
+                    &k.truth,
+                    &k.predicted,
+                    &panels,
+                    300,
+                    kidnap_window as usize,
+                    names.len(),
+                )?;
+                std::fs::write(dir.join("kidnap.json"), serde_json::to_string_pretty(k)?)
+                    .map_err(|e| anyhow::anyhow!("{}: {e}", dir.display()))?;
+            }
+            let software: std::collections::BTreeMap<String, String> = software
+                .iter()
+                .map(|s| {
+                    s.split_once('=')
+                        .map(|(k, v)| (k.to_string(), v.to_string()))
+                        .ok_or_else(|| anyhow::anyhow!("--software {s}: expected NAME=VERSION"))
+                })
+                .collect::<anyhow::Result<_>>()?;
+            let figures = figure_prefix(&out, figures_dir.as_deref().unwrap_or(&dir));
+            let page = results_page::markdown(
+                &rep,
+                &results_page::PageInputs {
+                    reference: reference.as_ref(),
+                    kidnap: kid.as_ref(),
+                    location_names: &names,
+                    command: &command,
+                    software: &software,
+                    total_seconds,
+                    figures: &figures,
+                },
+            );
+            std::fs::write(&out, page).map_err(|e| anyhow::anyhow!("{}: {e}", out.display()))?;
+            println!("wrote {}", out.display());
+            if check {
+                results_page::check(&rep).map_err(|e| anyhow::anyhow!("check failed: {e}"))?;
+                println!("check: every main row is far above chance, and memory helps");
+            }
+            Ok(())
+        }
+    }
+}
+
+/// The link prefix from the page `out` to the figures in `dir`: `dir` relative to the page's
+/// folder when it lies inside it, else `dir` as given.
+fn figure_prefix(out: &std::path::Path, dir: &std::path::Path) -> String {
+    let base = out.parent().unwrap_or(std::path::Path::new(""));
+    let abs = |p: &std::path::Path| std::fs::canonicalize(p).unwrap_or_else(|_| p.to_path_buf());
+    let rel = abs(dir)
+        .strip_prefix(abs(base))
+        .map(|p| p.to_path_buf())
+        .unwrap_or_else(|_| abs(dir));
+    let s = rel.display().to_string();
+    if s.is_empty() {
+        String::new()
+    } else {
+        format!("{s}/")
     }
 }
 
@@ -132,7 +349,7 @@ fn train(a: TrainArgs) -> anyhow::Result<()> {
         reservoirs: a.reservoirs,
         lambdas: a.lambdas,
         readout: a.least_squares.then_some(ReadoutKind::LeastSquares),
-        fisher: a.no_fisher.then_some(false),
+        labels: a.labels,
         seed: a.seed,
         world: a.world,
         ..Default::default()

@@ -2,13 +2,14 @@
 //!
 //! Per random reservoir: the inputs are downsampled by d_t (the downsampler's own code) and
 //! normalised, the reservoir runs once over each recording from x = 0, the states are split
-//! into k contiguous folds; for each test fold, λ is chosen on a validation fold (the next one)
-//! by training on the remaining k − 2, the readout is refitted on all k − 1 training folds, and
+//! into k contiguous folds; for each test fold, λ (and, if asked, Fisher or plain labels) is
+//! chosen on a validation fold (the next one) by training on the remaining k − 2, the readout is
+//! refitted on all k − 1 training folds, and
 //! its winner-take-all predictions, upsampled to raw frames, are scored against every raw
 //! frame's label. Repeated over N reservoirs; mean and std of train and test performance.
 
 use crate::data::Segment;
-use crate::{ReadoutKind, Settings, TrainError};
+use crate::{Features, ReadoutKind, Settings, TrainError};
 use echoloc_downsampler::{block_ranges, downsample, majority};
 use echoloc_reservoir::esn::{Reservoir, ReservoirConfig};
 use echoloc_reservoir::model::{Model, Normalizer};
@@ -97,6 +98,9 @@ pub fn prepare(
                 .map(|u| {
                     let mut out = vec![0.0; u.len()];
                     normalizer.apply(&u, &mut out);
+                    if settings.proximity_only {
+                        out[echoloc_schemas::NUM_PROXIMITY..].fill(0.0);
+                    }
                     out
                 })
                 .collect()
@@ -182,6 +186,8 @@ impl Confusion {
 pub struct FoldResult {
     /// λ chosen on the validation fold (None for least squares).
     pub lambda: Option<f64>,
+    /// Whether Fisher labels were chosen (fixed, or on the validation fold).
+    pub fisher: bool,
     /// Validation performance of that λ.
     pub validation: Option<f64>,
     /// Performance on the training folds.
@@ -212,6 +218,26 @@ pub struct ReservoirResult {
 struct Run {
     states: Vec<f32>,
     n: usize,
+}
+
+/// What the readout of `settings` sees: the states of reservoir `seed`, or the inputs.
+fn features(settings: &Settings, prepared: &Prepared, seed: u64) -> Result<Run, TrainError> {
+    Ok(match settings.features {
+        Features::Reservoir => {
+            let reservoir = Reservoir::build(&reservoir_config(settings, seed))?;
+            run_reservoir(&reservoir, prepared)
+        }
+        Features::Inputs => Run {
+            states: prepared
+                .inputs
+                .iter()
+                .flatten()
+                .flatten()
+                .copied()
+                .collect(),
+            n: echoloc_schemas::NUM_INPUTS,
+        },
+    })
 }
 
 fn run_reservoir(reservoir: &Reservoir, prepared: &Prepared) -> Run {
@@ -249,16 +275,17 @@ fn score(
 }
 
 /// Fits the readout of `settings` on `rows` (whose statistics `gram` holds).
+#[allow(clippy::too_many_arguments)]
 fn fit(
     settings: &Settings,
     gram: &Gram,
     lambda: f64,
+    fisher_on: bool,
     rows: &[usize],
     x: &faer::Mat<f64>,
     labels: &[i32],
     classes: usize,
 ) -> Result<Readout, TrainError> {
-    let fisher_on = settings.fisher;
     Ok(match settings.readout {
         ReadoutKind::Ridge => Readout::ridge(gram, lambda, fisher_on)?,
         ReadoutKind::LeastSquares => {
@@ -279,8 +306,7 @@ pub fn evaluate_reservoir(
     prepared: &Prepared,
     seed: u64,
 ) -> Result<ReservoirResult, TrainError> {
-    let reservoir = Reservoir::build(&reservoir_config(settings, seed))?;
-    let run = run_reservoir(&reservoir, prepared);
+    let run = features(settings, prepared, seed)?;
     let x = design(&run.states, run.n);
     let labels = &prepared.block_labels;
     let classes = prepared.classes;
@@ -310,39 +336,61 @@ pub fn evaluate_reservoir(
     let mut train_confusion = Confusion::new(classes);
     for f in 0..k {
         let train_gram = total.combine(&grams[f], -1.0);
-        let (lambda, validation) = match settings.readout {
-            ReadoutKind::LeastSquares => (None, None),
-            ReadoutKind::Ridge => {
-                let v = (f + 1) % k;
-                let inner = train_gram.combine(&grams[v], -1.0);
-                let mut best: Option<(f64, f64)> = None;
-                for &lambda in &settings.lambdas {
-                    let r = match Readout::ridge(&inner, lambda, settings.fisher) {
-                        Ok(r) => r,
-                        Err(_) => continue, // not positive definite at this λ: skip it
-                    };
-                    let mut c = Confusion::new(classes);
-                    score(&r, &run, prepared, range(v), allow_none, &mut c, None);
-                    let acc = c.accuracy();
-                    // ties go to the larger λ (the grid ascends)
-                    if best.is_none_or(|(_, b)| acc >= b) {
-                        best = Some((lambda, acc));
-                    }
+        let v = (f + 1) % k;
+        let inner_rows = outside(&[f, v]);
+        let inner = train_gram.combine(&grams[v], -1.0);
+        // The candidates: every labelling asked for, each with every λ of the grid (ridge) or
+        // none (least squares). A single candidate needs no validation.
+        let lambdas: Vec<Option<f64>> = match settings.readout {
+            ReadoutKind::Ridge => settings.lambdas.iter().map(|l| Some(*l)).collect(),
+            ReadoutKind::LeastSquares => vec![None],
+        };
+        let candidates: Vec<(bool, Option<f64>)> = settings
+            .labels
+            .candidates()
+            .iter()
+            .flat_map(|fi| lambdas.iter().map(move |l| (*fi, *l)))
+            .collect();
+        let (fisher_on, lambda, validation) = if candidates.len() == 1 {
+            (candidates[0].0, candidates[0].1, None)
+        } else {
+            let mut best: Option<(bool, Option<f64>, f64)> = None;
+            for &(fi, lambda) in &candidates {
+                let r = match fit(
+                    settings,
+                    &inner,
+                    lambda.unwrap_or(0.0),
+                    fi,
+                    &inner_rows,
+                    &x,
+                    labels,
+                    classes,
+                ) {
+                    Ok(r) => r,
+                    Err(_) => continue, // not solvable with this candidate: skip it
+                };
+                let mut c = Confusion::new(classes);
+                score(&r, &run, prepared, range(v), allow_none, &mut c, None);
+                let acc = c.accuracy();
+                // ties go to the later candidate: the larger λ (the grid ascends)
+                if best.is_none_or(|(_, _, b)| acc >= b) {
+                    best = Some((fi, lambda, acc));
                 }
-                let (l, a) = best.ok_or_else(|| {
-                    TrainError::Numerics(format!(
-                        "fold {f}: no λ of {:?} gave a solvable ridge system",
-                        settings.lambdas
-                    ))
-                })?;
-                (Some(l), Some(a))
             }
+            let (fi, l, a) = best.ok_or_else(|| {
+                TrainError::Numerics(format!(
+                    "fold {f}: no λ of {:?} gave a solvable ridge system",
+                    settings.lambdas
+                ))
+            })?;
+            (fi, l, Some(a))
         };
         let rows = outside(&[f]);
         let readout = fit(
             settings,
             &train_gram,
             lambda.unwrap_or(0.0),
+            fisher_on,
             &rows,
             &x,
             labels,
@@ -366,6 +414,7 @@ pub fn evaluate_reservoir(
         );
         folds.push(FoldResult {
             lambda,
+            fisher: fisher_on,
             validation,
             train: train.accuracy(),
             test: test.accuracy(),
@@ -410,32 +459,46 @@ pub fn evaluate(
         .collect()
 }
 
-/// The λ chosen most often over `result`'s folds (ties: the larger).
-pub fn consensus_lambda(result: &ReservoirResult) -> Option<f64> {
+/// The labelling chosen most often over `result`'s folds (ties: Fisher), and the λ chosen most
+/// often among the folds that chose it (ties: the larger; None for least squares).
+pub fn consensus_readout(result: &ReservoirResult) -> (Option<f64>, bool) {
+    let fisher_votes = result.folds.iter().filter(|f| f.fisher).count();
+    let fisher = 2 * fisher_votes >= result.folds.len();
     let mut votes: HashMap<u64, usize> = HashMap::new();
-    for f in &result.folds {
+    for f in result.folds.iter().filter(|f| f.fisher == fisher) {
         if let Some(l) = f.lambda {
             *votes.entry(l.to_bits()).or_default() += 1;
         }
     }
-    votes
+    let lambda = votes
         .into_iter()
         .max_by(|a, b| {
             a.1.cmp(&b.1)
                 .then(f64::from_bits(a.0).total_cmp(&f64::from_bits(b.0)))
         })
-        .map(|(bits, _)| f64::from_bits(bits))
+        .map(|(bits, _)| f64::from_bits(bits));
+    (lambda, fisher)
 }
 
-/// Trains the final model: reservoir `seed` on all data with `lambda`.
+/// Trains the final model: reservoir `seed` on all data with `lambda` and the labelling `fisher`.
+#[allow(clippy::too_many_arguments)]
 pub fn final_model(
     settings: &Settings,
     prepared: &Prepared,
     seed: u64,
     lambda: Option<f64>,
+    fisher: bool,
     class_names: Vec<String>,
     provenance: HashMap<String, String>,
 ) -> Result<Model, TrainError> {
+    if settings.features != Features::Reservoir || settings.proximity_only {
+        return Err(TrainError::Config {
+            field: "features".into(),
+            message: "a model file holds a reservoir that sees every input: the no-reservoir \
+                      baseline and the proximity-only ablation are cross-validation only"
+                .into(),
+        });
+    }
     let reservoir = Reservoir::build(&reservoir_config(settings, seed))?;
     let run = run_reservoir(&reservoir, prepared);
     let x = design(&run.states, run.n);
@@ -446,6 +509,7 @@ pub fn final_model(
         settings,
         &gram,
         lambda.unwrap_or(0.0),
+        fisher,
         &rows,
         &x,
         labels,
@@ -494,21 +558,42 @@ mod tests {
     }
 
     #[test]
-    fn consensus_takes_the_most_chosen_lambda() {
-        let fold = |l| FoldResult {
+    fn consensus_takes_the_most_chosen_labelling_then_lambda() {
+        let fold = |l, fisher| FoldResult {
             lambda: Some(l),
+            fisher,
             validation: None,
             train: 0.0,
             test: 0.0,
         };
         let r = ReservoirResult {
             seed: 0,
-            folds: vec![fold(1.0), fold(10.0), fold(1.0), fold(10.0), fold(0.1)],
+            folds: vec![
+                fold(1.0, true),
+                fold(10.0, true),
+                fold(1.0, false),
+                fold(10.0, false),
+                fold(0.1, false),
+                fold(0.1, false),
+                fold(100.0, true),
+            ],
             train: 0.0,
             test: 0.0,
             confusion: Confusion::new(1),
             predictions: vec![],
         };
-        assert_eq!(consensus_lambda(&r), Some(10.0));
+        // 4 of 7 folds chose plain labels; among those, 0.1 twice.
+        assert_eq!(consensus_readout(&r), (Some(0.1), false));
+        let tie = ReservoirResult {
+            folds: vec![
+                fold(1.0, true),
+                fold(10.0, true),
+                fold(3.0, false),
+                fold(3.0, false),
+            ],
+            ..r
+        };
+        // 2 of 4 for Fisher: a tie goes to Fisher, and 1 vs 10 to the larger.
+        assert_eq!(consensus_readout(&tie), (Some(10.0), true));
     }
 }

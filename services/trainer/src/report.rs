@@ -5,7 +5,7 @@ use crate::Settings;
 use serde::Serialize;
 
 /// Mean and standard deviation over reservoirs.
-#[derive(Debug, Clone, Copy, Serialize, PartialEq)]
+#[derive(Debug, Clone, Copy, Serialize, serde::Deserialize, PartialEq)]
 pub struct MeanStd {
     /// Mean.
     pub mean: f64,
@@ -62,6 +62,8 @@ pub struct Report {
     pub reservoirs: Vec<ReservoirResult>,
     /// λ of the final model.
     pub final_lambda: Option<f64>,
+    /// Whether the final model was fitted on Fisher labels.
+    pub final_fisher: bool,
     /// Wall time of the protocol, s.
     pub protocol_seconds: f64,
     /// Chance level: the share of the most frequent class.
@@ -91,6 +93,7 @@ impl Report {
         results: Vec<ReservoirResult>,
         class_names: &[String],
         final_lambda: Option<f64>,
+        final_fisher: bool,
         protocol_seconds: f64,
     ) -> Report {
         let train: Vec<f64> = results.iter().map(|r| r.train).collect();
@@ -131,6 +134,7 @@ impl Report {
             confusion,
             reservoirs: results,
             final_lambda,
+            final_fisher,
             protocol_seconds,
             majority_baseline: majority,
         }
@@ -173,9 +177,11 @@ impl Report {
             self.raw_frames, self.blocks, s.d_t, self.dropped_frames
         );
         m += "## Settings\n\n";
-        m += &format!(
+        m +=
+            &format!(
             "n_r = {}, leak rates {:?}, spectral radius {}, W_in ∈ {{±{}, 0}}, bias scaling {}, \
-             connectivity {}, readout {:?}{}, λ grid {:?}, seeds {}…{}; final model λ = {}.\n\n",
+             connectivity {}, readout {:?}, labels {:?}, λ grid {:?}, seeds {}…{}; final model \
+             λ = {}, {} labels.\n\n",
             s.reservoir.neurons,
             s.reservoir.leak_rates,
             s.reservoir.spectral_radius,
@@ -183,11 +189,12 @@ impl Report {
             s.reservoir.bias_scaling,
             s.reservoir.connectivity,
             s.readout,
-            if s.fisher { " with Fisher labels" } else { "" },
+            s.labels,
             s.lambdas,
             s.seed,
             s.seed + s.reservoirs as u64 - 1,
-            self.final_lambda.map_or("-".into(), |l| format!("{l:e}"))
+            self.final_lambda.map_or("-".into(), |l| format!("{l:e}")),
+            if self.final_fisher { "Fisher" } else { "plain ±1" }
         );
         m += "## Per class (test, pooled over reservoirs)\n\n| class | frames | performance |\n|---|---|---|\n";
         for c in &self.classes {
@@ -231,7 +238,7 @@ impl Report {
                     .join(" | ")
             );
         }
-        m += "\n## Per reservoir\n\n| seed | train | test | λ per fold |\n|---|---|---|---|\n";
+        m += "\n## Per reservoir\n\n| seed | train | test | λ per fold (F: Fisher labels) |\n|---|---|---|---|\n";
         for r in &self.reservoirs {
             m += &format!(
                 "| {} | {} | {} | {} |\n",
@@ -240,7 +247,11 @@ impl Report {
                 pct(r.test),
                 r.folds
                     .iter()
-                    .map(|f| f.lambda.map_or("-".into(), |l| format!("{l:e}")))
+                    .map(|f| format!(
+                        "{}{}",
+                        f.lambda.map_or("-".into(), |l| format!("{l:e}")),
+                        if f.fisher { "F" } else { "" }
+                    ))
                     .collect::<Vec<_>>()
                     .join(" ")
             );

@@ -1,0 +1,675 @@
+//! `trainer reproduce run`: the paper's e-puck experiments (Tables 3, 5 and 6, Fig. 5), its
+//! baselines and ablations, cross-validated with the one protocol of [`crate::protocol`] on the
+//! project's own recordings. It writes `experiments.json` (every figure the results page shows),
+//! the timelines and the occupancy plot, the d_t × n_r plot, the three tasks' final models (the
+//! kidnapping run uses the locations model), and for the rows compared with ReservoirPy the
+//! prepared data that `deploy/reservoirpy_reference.py` reads.
+
+use crate::protocol::{self, Prepared};
+use crate::report::MeanStd;
+use crate::{class_names, data, plots, world_of, write, Features, RawConfig, Settings, TrainError};
+use echoloc_schemas::Task;
+use serde::{Deserialize, Serialize};
+use std::collections::BTreeMap;
+use std::path::{Path, PathBuf};
+
+/// How much of the paper is run.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum Mode {
+    /// Short recordings, 3 reservoirs, a small sweep: minutes, for CI.
+    Quick,
+    /// The paper's sizes: 30 reservoirs and the whole d_t × n_r sweep.
+    Full,
+}
+
+impl std::str::FromStr for Mode {
+    type Err = String;
+    fn from_str(s: &str) -> Result<Mode, String> {
+        match s {
+            "quick" => Ok(Mode::Quick),
+            "full" => Ok(Mode::Full),
+            _ => Err(format!("'{s}': expected quick or full")),
+        }
+    }
+}
+
+/// What each mode runs.
+#[derive(Debug, Clone, Serialize, Deserialize)]
+pub struct Plan {
+    /// The mode.
+    pub mode: Mode,
+    /// Random reservoirs per experiment.
+    pub reservoirs: usize,
+    /// Fig. 5's downsampling factors.
+    pub sweep_d_t: Vec<u32>,
+    /// Fig. 5's reservoir sizes.
+    pub sweep_neurons: Vec<usize>,
+    /// Seed of the first reservoir of every experiment.
+    pub seed: u64,
+}
+
+impl Plan {
+    /// The plan of `mode`.
+    pub fn of(mode: Mode) -> Plan {
+        match mode {
+            Mode::Quick => Plan {
+                mode,
+                reservoirs: 3,
+                sweep_d_t: vec![5, 15, 40],
+                sweep_neurons: vec![200, 800],
+                seed: 1,
+            },
+            Mode::Full => Plan {
+                mode,
+                reservoirs: 30,
+                sweep_d_t: vec![1, 2, 5, 10, 15, 20, 30, 40, 50],
+                sweep_neurons: vec![200, 400, 800],
+                seed: 1,
+            },
+        }
+    }
+}
+
+/// The recordings the experiments read.
+#[derive(Debug, Clone, Serialize, Deserialize)]
+pub struct Datasets {
+    /// World p1, for events.
+    pub events: PathBuf,
+    /// World p2, for locations and rooms.
+    pub localisation: PathBuf,
+    /// Optional: the same two recorded with 32 ms frames (the frame-period sensitivity rows).
+    pub events_32ms: Option<PathBuf>,
+    /// See `events_32ms`.
+    pub localisation_32ms: Option<PathBuf>,
+    /// Optional: the p2 run continued to twice the paper's length (same seed, so its first
+    /// half is `localisation`): what more driving buys.
+    #[serde(default)]
+    pub localisation_long: Option<PathBuf>,
+}
+
+/// Which recording an experiment reads.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum Dataset {
+    /// [`Datasets::events`].
+    Events,
+    /// [`Datasets::localisation`].
+    Localisation,
+    /// [`Datasets::events_32ms`].
+    Events32ms,
+    /// [`Datasets::localisation_32ms`].
+    Localisation32ms,
+    /// [`Datasets::localisation_long`].
+    LocalisationLong,
+}
+
+impl Datasets {
+    fn path(&self, d: Dataset) -> Option<&Path> {
+        match d {
+            Dataset::Events => Some(&self.events),
+            Dataset::Localisation => Some(&self.localisation),
+            Dataset::Events32ms => self.events_32ms.as_deref(),
+            Dataset::Localisation32ms => self.localisation_32ms.as_deref(),
+            Dataset::LocalisationLong => self.localisation_long.as_deref(),
+        }
+    }
+}
+
+/// The paper's figures for a row (fractions), from its Tables 3, 5 and 6.
+#[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]
+pub struct PaperRow {
+    /// Where it comes from.
+    pub table: String,
+    /// Train performance.
+    pub train: f64,
+    /// Test performance.
+    pub test: f64,
+    /// Std of the test performance over reservoirs, where given.
+    pub test_std: Option<f64>,
+    /// Per-class test performance, where given (classes in order).
+    pub per_class: Vec<f64>,
+}
+
+/// The paper's e-puck rows.
+pub fn paper_row(id: &str) -> Option<PaperRow> {
+    let row = |table: &str, train, test, test_std, per_class: &[f64]| PaperRow {
+        table: table.into(),
+        train,
+        test,
+        test_std,
+        per_class: per_class.to_vec(),
+    };
+    match id {
+        "events" => Some(row(
+            "Table 3",
+            0.932,
+            0.923,
+            None,
+            &[0.869, 0.972, 0.967, 0.826],
+        )),
+        "locations-one-leak" => Some(row("Table 5", 0.872, 0.789, Some(0.004), &[])),
+        "locations" => Some(row("Table 5", 0.904, 0.851, Some(0.005), &[])),
+        "rooms" => Some(row(
+            "Table 6",
+            0.972,
+            0.931,
+            None,
+            &[0.954, 0.915, 0.918, 0.931],
+        )),
+        _ => None,
+    }
+}
+
+/// One cross-validated configuration.
+#[derive(Debug, Clone)]
+pub struct Experiment {
+    /// Short id (`events`, `locations-no-wheels`, …).
+    pub id: String,
+    /// What it shows.
+    pub label: String,
+    /// The task.
+    pub task: Task,
+    /// The recording.
+    pub dataset: Dataset,
+    /// Overrides of the task's defaults.
+    pub raw: RawConfig,
+    /// Reservoir or inputs only.
+    pub features: Features,
+    /// Wheel inputs zeroed.
+    pub proximity_only: bool,
+    /// Its prepared data goes to the ReservoirPy reference.
+    pub reference: bool,
+    /// Its final model is written (the three main rows).
+    pub model: bool,
+}
+
+impl Experiment {
+    fn new(id: &str, label: &str, task: Task, dataset: Dataset) -> Experiment {
+        Experiment {
+            id: id.into(),
+            label: label.into(),
+            task,
+            dataset,
+            raw: RawConfig::default(),
+            features: Features::Reservoir,
+            proximity_only: false,
+            reference: false,
+            model: false,
+        }
+    }
+}
+
+/// The experiments of `plan` on `data` (rows whose recording is absent are left out), then the
+/// Fig. 5 sweep.
+pub fn experiments(plan: &Plan, data: &Datasets) -> Vec<Experiment> {
+    use Dataset::*;
+    let mut v = Vec::new();
+    for (task, dataset, name) in [
+        (Task::Events, Events, "events"),
+        (Task::Locations, Localisation, "locations"),
+        (Task::Rooms, Localisation, "rooms"),
+    ] {
+        let mut main = Experiment::new(
+            name,
+            match task {
+                Task::Events => "events, the paper's settings (Table 2)",
+                Task::Locations => "locations, 3 pools α = 0.05, 0.8, 1 (Table 4)",
+                Task::Rooms => "rooms, 3 pools α = 0.05, 0.8, 1 (Table 4)",
+            },
+            task,
+            dataset,
+        );
+        main.reference = true;
+        main.model = true;
+        if task == Task::Locations {
+            let mut one = Experiment::new(
+                "locations-one-leak",
+                "locations, one leak rate α = 1 (resampling only, Table 5 \"no\")",
+                task,
+                dataset,
+            );
+            one.raw.leak_rates = Some(vec![1.0]);
+            one.reference = true;
+            v.push(main);
+            v.push(one);
+        } else {
+            v.push(main);
+        }
+        let mut inputs = Experiment::new(
+            &format!("{name}-no-reservoir"),
+            &format!("{name}, no reservoir: the same readout on the inputs of each block"),
+            task,
+            dataset,
+        );
+        inputs.features = Features::Inputs;
+        v.push(inputs);
+        let mut prox = Experiment::new(
+            &format!("{name}-no-wheels"),
+            &format!("{name}, distance sensors only (wheel speeds zeroed)"),
+            task,
+            dataset,
+        );
+        prox.proximity_only = true;
+        v.push(prox);
+    }
+    let mut fisher = Experiment::new(
+        "events-fisher",
+        "events, Fisher labels always (eq. 5) instead of chosen on validation",
+        Task::Events,
+        Events,
+    );
+    fisher.raw.labels = Some(crate::Labels::Fisher);
+    v.push(fisher);
+    for (task, dataset, name) in [
+        (Task::Events, Events32ms, "events"),
+        (Task::Locations, Localisation32ms, "locations"),
+        (Task::Rooms, Localisation32ms, "rooms"),
+    ] {
+        if data.path(dataset).is_some() {
+            v.push(Experiment::new(
+                &format!("{name}-32ms"),
+                &format!("{name}, the same number of frames at 32 ms (half the driving)"),
+                task,
+                dataset,
+            ));
+        }
+    }
+    for (task, name) in [(Task::Locations, "locations"), (Task::Rooms, "rooms")] {
+        if data.path(LocalisationLong).is_some() {
+            v.push(Experiment::new(
+                &format!("{name}-long"),
+                &format!("{name}, the same run continued to twice the paper's frames"),
+                task,
+                LocalisationLong,
+            ));
+        }
+    }
+    for &d_t in &plan.sweep_d_t {
+        for &n in &plan.sweep_neurons {
+            let mut e = Experiment::new(
+                &format!("sweep-dt{d_t}-n{n}"),
+                &format!("events, d_t = {d_t}, n_r = {n}"),
+                Task::Events,
+                Events,
+            );
+            e.raw.d_t = Some(d_t);
+            e.raw.neurons = Some(n);
+            v.push(e);
+        }
+    }
+    v
+}
+
+/// What one experiment measured.
+#[derive(Debug, Clone, Serialize, Deserialize)]
+pub struct ExperimentResult {
+    /// Its id.
+    pub id: String,
+    /// What it shows.
+    pub label: String,
+    /// The task.
+    pub task: Task,
+    /// The recording.
+    pub recording: String,
+    /// Raw frames scored.
+    pub frames: usize,
+    /// d_t.
+    pub d_t: u32,
+    /// Neurons (0: no reservoir).
+    pub neurons: usize,
+    /// Leak rates of the pools.
+    pub leak_rates: Vec<f64>,
+    /// Folds.
+    pub folds: usize,
+    /// Reservoirs.
+    pub reservoirs: usize,
+    /// Train performance over reservoirs.
+    pub train: MeanStd,
+    /// Test performance over reservoirs.
+    pub test: MeanStd,
+    /// Share of the most frequent class.
+    pub chance: f64,
+    /// Per class (then "none" where present): name, raw test frames, performance.
+    pub per_class: Vec<(String, u64, Option<f64>)>,
+    /// Folds (over all reservoirs) that chose Fisher labels, of all folds.
+    pub fisher_folds: (usize, usize),
+    /// Wall time, s.
+    pub seconds: f64,
+}
+
+/// Everything `reproduce run` measured.
+#[derive(Debug, Clone, Serialize, Deserialize)]
+pub struct Reproduction {
+    /// The plan.
+    pub plan: Plan,
+    /// The recordings.
+    pub datasets: Datasets,
+    /// Per recording: its run metadata (world, seed, frame period, …) and frames.
+    pub recordings: BTreeMap<String, (BTreeMap<String, String>, usize)>,
+    /// Every experiment, in order.
+    pub experiments: Vec<ExperimentResult>,
+    /// Wall time of all experiments, s.
+    pub seconds: f64,
+    /// The trainer's version.
+    pub version: String,
+}
+
+impl Reproduction {
+    /// The result of experiment `id`.
+    pub fn get(&self, id: &str) -> Option<&ExperimentResult> {
+        self.experiments.iter().find(|e| e.id == id)
+    }
+}
+
+/// The prepared data of one experiment for the ReservoirPy reference: the same normalised
+/// block inputs, labels, folds, λ grid and reservoir hyper-parameters.
+#[derive(Debug, Serialize)]
+struct ReferenceExport<'a> {
+    id: &'a str,
+    task: Task,
+    d_t: u32,
+    classes: usize,
+    allow_none: bool,
+    folds: usize,
+    reservoirs: usize,
+    seed: u64,
+    neurons: usize,
+    leak_rates: &'a [f64],
+    spectral_radius: f64,
+    input_scaling: f64,
+    bias_scaling: f64,
+    lambdas: &'a [f64],
+    labels: crate::Labels,
+    /// Per recording: blocks × inputs.
+    inputs: &'a [Vec<Vec<f32>>],
+    block_labels: &'a [i32],
+    raw_labels: &'a [i32],
+    /// Our own result on the same data, for the comparison.
+    ours_test: MeanStd,
+    ours_train: MeanStd,
+}
+
+/// Runs every experiment of `plan` on `data` into `out` (created). `progress(done, total, id)`
+/// is told after each experiment.
+pub fn run(
+    plan: &Plan,
+    data: &Datasets,
+    out: &Path,
+    progress: &(dyn Fn(usize, usize, &str) + Sync),
+) -> Result<Reproduction, TrainError> {
+    let mkdir = |p: &Path| {
+        std::fs::create_dir_all(p).map_err(|source| TrainError::Io {
+            path: p.to_path_buf(),
+            source,
+        })
+    };
+    mkdir(out)?;
+    mkdir(&out.join("models"))?;
+    mkdir(&out.join("reference"))?;
+    let start = std::time::Instant::now();
+    let list = experiments(plan, data);
+    let mut segments: BTreeMap<PathBuf, data::Segment> = BTreeMap::new();
+    let mut recordings = BTreeMap::new();
+    let mut results = Vec::new();
+    for (i, e) in list.iter().enumerate() {
+        let path = data
+            .path(e.dataset)
+            .expect("experiments() keeps present datasets");
+        if !segments.contains_key(path) {
+            let s = data::load(path)?;
+            recordings.insert(path.display().to_string(), (s.run.clone(), s.frames.len()));
+            segments.insert(path.to_path_buf(), s);
+        }
+        let seg = std::slice::from_ref(&segments[path]);
+        let mut raw = e.raw.clone();
+        raw.task = Some(e.task.to_string());
+        raw.reservoirs = Some(plan.reservoirs);
+        raw.seed = Some(plan.seed);
+        let mut settings = Settings::from_raw(raw)?;
+        settings.features = e.features;
+        settings.proximity_only = e.proximity_only;
+        let world = world_of(&settings, seg)?;
+        let names = class_names(&world, e.task);
+        let t0 = std::time::Instant::now();
+        let prepared = protocol::prepare(seg, &settings, names.len())?;
+        let rs = protocol::evaluate(&settings, &prepared, &|| {})?;
+        let result = summarise(e, &settings, &prepared, &rs, &names, path, t0.elapsed());
+        if e.reference {
+            let export = ReferenceExport {
+                id: &e.id,
+                task: e.task,
+                d_t: settings.d_t,
+                classes: prepared.classes,
+                allow_none: e.task == Task::Events,
+                folds: settings.folds,
+                reservoirs: settings.reservoirs,
+                seed: settings.seed,
+                neurons: settings.reservoir.neurons,
+                leak_rates: &settings.reservoir.leak_rates,
+                spectral_radius: settings.reservoir.spectral_radius,
+                input_scaling: settings.reservoir.input_scaling,
+                bias_scaling: settings.reservoir.bias_scaling,
+                lambdas: &settings.lambdas,
+                labels: settings.labels,
+                inputs: &prepared.inputs,
+                block_labels: &prepared.block_labels,
+                raw_labels: &prepared.raw_labels,
+                ours_test: result.test,
+                ours_train: result.train,
+            };
+            let p = out.join("reference").join(format!("{}.json", e.id));
+            write(&p, serde_json::to_string(&export).unwrap().as_bytes())?;
+        }
+        if e.model {
+            let (lambda, fisher) = protocol::consensus_readout(&rs[0]);
+            let provenance = std::collections::HashMap::from([
+                ("world".to_string(), world.name.clone()),
+                (
+                    "training".to_string(),
+                    format!("trainer reproduce: {}", e.id),
+                ),
+            ]);
+            let model = protocol::final_model(
+                &settings,
+                &prepared,
+                settings.seed,
+                lambda,
+                fisher,
+                names.clone(),
+                provenance,
+            )?;
+            model.save(&out.join("models").join(format!("{}.safetensors", e.task)))?;
+            figures(out, e, &rs[0], &prepared, &world)?;
+        }
+        results.push(result);
+        progress(i + 1, list.len(), &e.id);
+    }
+    let reproduction = Reproduction {
+        plan: plan.clone(),
+        datasets: data.clone(),
+        recordings,
+        experiments: results,
+        seconds: start.elapsed().as_secs_f64(),
+        version: env!("CARGO_PKG_VERSION").into(),
+    };
+    plots::sweep(
+        &out.join("fig5-dt-size.png"),
+        "events: test performance over d_t and reservoir size (mean over reservoirs)",
+        &sweep_points(&reproduction),
+    )?;
+    write(
+        &out.join("experiments.json"),
+        serde_json::to_string_pretty(&reproduction)
+            .unwrap()
+            .as_bytes(),
+    )?;
+    Ok(reproduction)
+}
+
+/// Fig. 5's points: (n_r, d_t, test mean, test std).
+pub fn sweep_points(r: &Reproduction) -> Vec<(usize, u32, f64, f64)> {
+    r.experiments
+        .iter()
+        .filter(|e| e.id.starts_with("sweep-"))
+        .map(|e| (e.neurons, e.d_t, e.test.mean, e.test.std))
+        .collect()
+}
+
+fn summarise(
+    e: &Experiment,
+    settings: &Settings,
+    prepared: &Prepared,
+    rs: &[protocol::ReservoirResult],
+    names: &[String],
+    path: &Path,
+    took: std::time::Duration,
+) -> ExperimentResult {
+    let mut confusion = rs[0].confusion.clone();
+    for r in &rs[1..] {
+        confusion.merge(&r.confusion);
+    }
+    let per = confusion.per_class();
+    let mut per_class: Vec<(String, u64, Option<f64>)> = names
+        .iter()
+        .cloned()
+        .chain(std::iter::once("none".into()))
+        .enumerate()
+        .map(|(i, n)| (n, confusion.counts[i].iter().sum(), per[i]))
+        .collect();
+    if per_class.last().is_some_and(|c| c.1 == 0) {
+        per_class.pop();
+    }
+    let mut counts = BTreeMap::new();
+    for l in &prepared.raw_labels {
+        *counts.entry(*l).or_insert(0usize) += 1;
+    }
+    let chance = counts.values().max().copied().unwrap_or(0) as f64
+        / prepared.raw_labels.len().max(1) as f64;
+    let folds: Vec<&protocol::FoldResult> = rs.iter().flat_map(|r| &r.folds).collect();
+    ExperimentResult {
+        id: e.id.clone(),
+        label: e.label.clone(),
+        task: e.task,
+        recording: path.display().to_string(),
+        frames: prepared.raw_labels.len(),
+        d_t: settings.d_t,
+        neurons: match e.features {
+            Features::Reservoir => settings.reservoir.neurons,
+            Features::Inputs => 0,
+        },
+        leak_rates: settings.reservoir.leak_rates.clone(),
+        folds: settings.folds,
+        reservoirs: settings.reservoirs,
+        train: MeanStd::of(&rs.iter().map(|r| r.train).collect::<Vec<_>>()),
+        test: MeanStd::of(&rs.iter().map(|r| r.test).collect::<Vec<_>>()),
+        chance,
+        per_class,
+        fisher_folds: (folds.iter().filter(|f| f.fisher).count(), folds.len()),
+        seconds: took.as_secs_f64(),
+    }
+}
+
+/// The paper-style figures of a main row: its timeline, and for locations the occupancy plot.
+fn figures(
+    out: &Path,
+    e: &Experiment,
+    first: &protocol::ReservoirResult,
+    prepared: &Prepared,
+    world: &echoloc_world::World,
+) -> Result<(), TrainError> {
+    let task = e.task;
+    plots::classes_over_time(
+        &out.join(format!("{task}-timeline.png")),
+        &format!(
+            "{task}: true vs predicted, test folds, reservoir seed {} ({:.1} % right overall)",
+            first.seed,
+            100.0 * first.test
+        ),
+        &prepared.raw_labels,
+        &first.predictions,
+        prepared.classes,
+        6000,
+    )?;
+    if task == Task::Locations {
+        plots::occupancy(
+            &out.join("locations-occupancy.png"),
+            "locations: path (grey), points, mispredicted frames circled (test folds)",
+            prepared,
+            &first.predictions,
+            world,
+        )?;
+    }
+    Ok(())
+}
+
+/// Reads a `reproduce run` output.
+pub fn load(dir: &Path) -> Result<Reproduction, TrainError> {
+    let p = dir.join("experiments.json");
+    let text = std::fs::read_to_string(&p).map_err(|source| TrainError::Io {
+        path: p.clone(),
+        source,
+    })?;
+    serde_json::from_str(&text).map_err(|e| TrainError::Data {
+        path: p,
+        message: format!("not a `trainer reproduce run` output: {e}"),
+    })
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn datasets(with_32: bool) -> Datasets {
+        Datasets {
+            events: "p1.mcap".into(),
+            localisation: "p2.mcap".into(),
+            events_32ms: with_32.then(|| "p1-32.mcap".into()),
+            localisation_32ms: with_32.then(|| "p2-32.mcap".into()),
+            localisation_long: with_32.then(|| "p2-80k.mcap".into()),
+        }
+    }
+
+    #[test]
+    fn every_paper_row_is_run_with_its_baselines_and_the_sweep() {
+        let plan = Plan::of(Mode::Quick);
+        let ids: Vec<String> = experiments(&plan, &datasets(false))
+            .into_iter()
+            .map(|e| e.id)
+            .collect();
+        for id in [
+            "events",
+            "locations",
+            "locations-one-leak",
+            "rooms",
+            "events-no-reservoir",
+            "locations-no-wheels",
+            "rooms-no-reservoir",
+            "events-fisher",
+        ] {
+            assert!(ids.contains(&id.to_string()), "{id} missing from {ids:?}");
+            if !id.contains('-') || id == "locations-one-leak" {
+                assert!(paper_row(id).is_some(), "{id} has no paper row");
+            }
+        }
+        assert!(!ids.iter().any(|i| i.ends_with("-32ms")));
+        let sweep = ids.iter().filter(|i| i.starts_with("sweep-")).count();
+        assert_eq!(sweep, plan.sweep_d_t.len() * plan.sweep_neurons.len());
+        let with = experiments(&plan, &datasets(true));
+        assert_eq!(with.iter().filter(|e| e.id.ends_with("-32ms")).count(), 3);
+        assert_eq!(with.iter().filter(|e| e.id.ends_with("-long")).count(), 2);
+    }
+
+    #[test]
+    fn only_the_main_rows_write_models_and_the_one_leak_row_has_alpha_one() {
+        let list = experiments(&Plan::of(Mode::Full), &datasets(false));
+        let models: Vec<&str> = list
+            .iter()
+            .filter(|e| e.model)
+            .map(|e| e.id.as_str())
+            .collect();
+        assert_eq!(models, ["events", "locations", "rooms"]);
+        let one = list.iter().find(|e| e.id == "locations-one-leak").unwrap();
+        assert_eq!(one.raw.leak_rates, Some(vec![1.0]));
+    }
+}

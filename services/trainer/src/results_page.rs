@@ -1,0 +1,665 @@
+//! `trainer reproduce page`: the results page (`docs/results.md`) from what one run of
+//! `deploy/reproduce` measured: `reproduce run`'s experiments, the ReservoirPy reference's
+//! results and the kidnapping recording. Every number on the page comes from those files; the
+//! paper's come from its tables ([`crate::reproduce::paper_row`]).
+
+use crate::kidnap::KidnapReport;
+use crate::report::MeanStd;
+use crate::reproduce::{paper_row, ExperimentResult, Mode, Reproduction};
+use crate::TrainError;
+use serde::Deserialize;
+use std::collections::BTreeMap;
+use std::fmt::Write;
+use std::path::Path;
+
+/// ReservoirPy's result for one row (`deploy/reservoirpy_reference.py`).
+#[derive(Debug, Clone, Deserialize)]
+pub struct ReferenceRow {
+    /// Train performance over its reservoirs.
+    pub train: MeanStd,
+    /// Test performance over its reservoirs.
+    pub test: MeanStd,
+    /// Reservoirs.
+    pub reservoirs: usize,
+    /// Wall time, s.
+    pub seconds: f64,
+}
+
+/// The reference script's output.
+#[derive(Debug, Clone, Deserialize)]
+pub struct Reference {
+    /// Package versions (reservoirpy, numpy, python).
+    pub versions: BTreeMap<String, String>,
+    /// Per experiment id.
+    pub rows: BTreeMap<String, ReferenceRow>,
+}
+
+impl Reference {
+    /// Reads the reference script's JSON.
+    pub fn load(path: &Path) -> Result<Reference, TrainError> {
+        let text = std::fs::read_to_string(path).map_err(|source| TrainError::Io {
+            path: path.to_path_buf(),
+            source,
+        })?;
+        serde_json::from_str(&text).map_err(|e| TrainError::Data {
+            path: path.to_path_buf(),
+            message: format!("not a reservoirpy_reference.py output: {e}"),
+        })
+    }
+}
+
+/// What the page is made from, besides the experiments.
+pub struct PageInputs<'a> {
+    /// ReservoirPy's rows, if the reference ran.
+    pub reference: Option<&'a Reference>,
+    /// The kidnapping analysis, if the kidnapping run ran.
+    pub kidnap: Option<&'a KidnapReport>,
+    /// Names of the location classes (for the kidnapping table).
+    pub location_names: &'a [String],
+    /// The command that made the run.
+    pub command: &'a str,
+    /// Software versions (name → version) beyond the trainer's.
+    pub software: &'a BTreeMap<String, String>,
+    /// Wall time of the whole run (recording included), s.
+    pub total_seconds: Option<f64>,
+    /// Link prefix of the figures, relative to the page.
+    pub figures: &'a str,
+}
+
+fn pct(x: f64) -> String {
+    format!("{:.1} %", 100.0 * x)
+}
+
+fn pm(m: &MeanStd) -> String {
+    format!("{:.1} ± {:.1} %", 100.0 * m.mean, 100.0 * m.std)
+}
+
+fn row_of(e: &ExperimentResult, name: &str, classes: usize) -> String {
+    let mut s = format!(
+        "| {name} | {} | {} | {} |",
+        e.frames,
+        pm(&e.train),
+        pm(&e.test)
+    );
+    for c in e.per_class.iter().take(classes) {
+        let _ = write!(s, " {} |", c.2.map_or("-".into(), pct));
+    }
+    s
+}
+
+/// Where each row stands against the paper's test figure.
+fn verdict(e: &ExperimentResult) -> String {
+    match paper_row(&e.id) {
+        Some(p) if e.test.mean >= p.test => format!(
+            "{}: {} ≥ the paper's {} (+{:.1} points)",
+            e.id,
+            pct(e.test.mean),
+            pct(p.test),
+            100.0 * (e.test.mean - p.test)
+        ),
+        Some(p) => format!(
+            "{}: {} < the paper's {} (−{:.1} points)",
+            e.id,
+            pct(e.test.mean),
+            pct(p.test),
+            100.0 * (p.test - e.test.mean)
+        ),
+        None => String::new(),
+    }
+}
+
+/// The rows that must be far above chance for a `--check` (the main rows), and how far: the
+/// test performance must remove at least half of the errors the majority class makes.
+pub fn check(r: &Reproduction) -> Result<(), String> {
+    let mut failures = Vec::new();
+    for id in ["events", "locations", "locations-one-leak", "rooms"] {
+        let Some(e) = r.get(id) else {
+            failures.push(format!("{id}: not run"));
+            continue;
+        };
+        let needed = e.chance + 0.5 * (1.0 - e.chance);
+        if e.test.mean < needed {
+            failures.push(format!(
+                "{id}: test {} is not far above chance {} (needed {})",
+                pct(e.test.mean),
+                pct(e.chance),
+                pct(needed)
+            ));
+        }
+    }
+    for task in ["locations", "rooms"] {
+        if let (Some(with), Some(without)) = (r.get(task), r.get(&format!("{task}-no-reservoir"))) {
+            if with.test.mean <= without.test.mean {
+                failures.push(format!(
+                    "{task}: the reservoir ({}) does not beat the same readout without it ({})",
+                    pct(with.test.mean),
+                    pct(without.test.mean)
+                ));
+            }
+        }
+    }
+    if failures.is_empty() {
+        Ok(())
+    } else {
+        Err(failures.join("; "))
+    }
+}
+
+/// The page as markdown.
+pub fn markdown(r: &Reproduction, inp: &PageInputs) -> String {
+    let mut m = String::new();
+    let fig = |name: &str| format!("{}{name}", inp.figures);
+    let _ = writeln!(
+        m,
+        "# Reproducing Antonelo, Schrauwen & Stroobandt (2008) on echoloc's MuJoCo worlds\n"
+    );
+    let _ = writeln!(
+        m,
+        "Written by `{}` ({} mode). Every figure on this page was measured by that run; the \
+         paper's are from its Tables 3, 5 and 6. The experiments took {:.0} s{}.\n",
+        inp.command,
+        match r.plan.mode {
+            Mode::Quick => "quick",
+            Mode::Full => "full",
+        },
+        r.seconds,
+        inp.total_seconds
+            .map_or(String::new(), |t| format!(", the whole run {t:.0} s"))
+    );
+    m += "## Setup\n\n";
+    m += "| recording | world | seed | frames | frame period | IR range | IR noise |\n|---|---|---|---|---|---|---|\n";
+    for (path, (run, frames)) in &r.recordings {
+        let g = |k: &str| run.get(k).cloned().unwrap_or_else(|| "?".into());
+        let period = run
+            .get("frame_period_ns")
+            .and_then(|v| v.parse::<f64>().ok())
+            .map_or("?".into(), |ns| format!("{} ms", ns / 1e6));
+        let _ = writeln!(
+            m,
+            "| `{path}` | {} | {} | {frames} | {period} | {} m | {} |",
+            g("world"),
+            g("seed"),
+            g("sensor_range_m"),
+            g("noise")
+        );
+    }
+    let _ = writeln!(
+        m,
+        "\nProtocol (`trainer`'s, the same for every row): {} random reservoirs per row (seeds \
+         {}…{}), the reservoir run once over the recording from x = 0, contiguous folds (events \
+         8, locations 7, rooms 5), for each test fold λ ∈ {{1e-5 … 1e4}} and the labelling \
+         (Fisher, eq. 5, or plain ±1) chosen on the next fold after training on the rest, \
+         predictions upsampled to raw frames and scored against every raw frame's label. The \
+         test folds never pick anything. Mean ± std over the reservoirs.\n",
+        r.plan.reservoirs,
+        r.plan.seed,
+        r.plan.seed + r.plan.reservoirs as u64 - 1
+    );
+    let mut sw: Vec<String> = vec![format!("echoloc-trainer {}", r.version)];
+    sw.extend(inp.software.iter().map(|(k, v)| format!("{k} {v}")));
+    if let Some(rf) = inp.reference {
+        sw.extend(rf.versions.iter().map(|(k, v)| format!("{k} {v}")));
+    }
+    let _ = writeln!(m, "Software: {}.\n", sw.join(", "));
+
+    // A ReservoirPy row: "<id>" (its Reservoir node) or "<id>@paper-equation".
+    let reference = |id: &str, label: &str, classes: usize| -> Option<String> {
+        let rr = inp.reference?.rows.get(id)?;
+        let e = r.get(id.split('@').next().unwrap_or(id))?;
+        let mut s = format!(
+            "| {label} | {} | {} | {} |",
+            e.frames,
+            pm(&rr.train),
+            pm(&rr.test)
+        );
+        s += &" - |".repeat(classes);
+        Some(s)
+    };
+
+    // Table 3.
+    m += "## Table 3: events (world p1)\n\n";
+    if let Some(e) = r.get("events") {
+        let names: Vec<String> = e
+            .per_class
+            .iter()
+            .map(|c| c.0.split(':').next().unwrap_or(&c.0).to_string())
+            .collect();
+        let _ = writeln!(
+            m,
+            "| | raw frames | train | test | {} |\n|---|---|---|---|{}",
+            names
+                .iter()
+                .map(|n| format!("event {n}"))
+                .collect::<Vec<_>>()
+                .join(" | "),
+            "---|".repeat(names.len())
+        );
+        if let Some(p) = paper_row("events") {
+            let _ = writeln!(
+                m,
+                "| paper (Webots e-puck) | 120 K | {} | {} | {} | - |",
+                pct(p.train),
+                pct(p.test),
+                p.per_class
+                    .iter()
+                    .map(|x| pct(*x))
+                    .collect::<Vec<_>>()
+                    .join(" | ")
+            );
+        }
+        let n = names.len();
+        for (id, label) in [
+            ("events", "**echoloc**"),
+            ("events-no-reservoir", "no reservoir (inputs only)"),
+            ("events-no-wheels", "distance sensors only"),
+            ("events-fisher", "Fisher labels always"),
+            ("events-32ms", "32 ms frames"),
+        ] {
+            if let Some(x) = r.get(id) {
+                m += &row_of(x, label, n);
+                m += "\n";
+            }
+        }
+        for (id, label) in [
+            (
+                "events",
+                "ReservoirPy node (leak outside tanh), same data and readout",
+            ),
+            (
+                "events@paper-equation",
+                "ReservoirPy's weights, the paper's equation",
+            ),
+        ] {
+            if let Some(s) = reference(id, label, n) {
+                m += &s;
+                m += "\n";
+            }
+        }
+        let _ = writeln!(
+            m,
+            "\nChance (always \"none\"): {}. {}.\n",
+            pct(e.chance),
+            verdict(e)
+        );
+        let _ = writeln!(
+            m,
+            "Folds that chose Fisher labels on validation: {} of {}.\n",
+            e.fisher_folds.0, e.fisher_folds.1
+        );
+        let _ = writeln!(m, "![events timeline]({})\n", fig("events-timeline.png"));
+    }
+
+    // Table 5.
+    m += "## Table 5: locations (world p2, 30 points)\n\n";
+    m += "| | raw frames | train | test |\n|---|---|---|---|\n";
+    if let Some(p) = paper_row("locations-one-leak") {
+        let _ = writeln!(
+            m,
+            "| paper, one leak rate (\"no\") | 40 K | {} | {} ± {:.1} % |",
+            pct(p.train),
+            pct(p.test),
+            100.0 * p.test_std.unwrap_or(0.0)
+        );
+    }
+    if let Some(p) = paper_row("locations") {
+        let _ = writeln!(
+            m,
+            "| paper, 3 pools (\"yes(3)\") | 40 K | {} | {} ± {:.1} % |",
+            pct(p.train),
+            pct(p.test),
+            100.0 * p.test_std.unwrap_or(0.0)
+        );
+    }
+    for (id, label) in [
+        ("locations-one-leak", "**echoloc, one leak rate α = 1**"),
+        ("locations", "**echoloc, 3 pools α = 0.05, 0.8, 1**"),
+        ("locations-no-reservoir", "no reservoir (inputs only)"),
+        ("locations-no-wheels", "3 pools, distance sensors only"),
+        ("locations-32ms", "3 pools, 32 ms frames"),
+        (
+            "locations-long",
+            "3 pools, twice the frames (same run continued)",
+        ),
+    ] {
+        if let Some(x) = r.get(id) {
+            m += &row_of(x, label, 0);
+            m += "\n";
+        }
+    }
+    for (id, label) in [
+        ("locations-one-leak", "ReservoirPy node, one leak rate"),
+        (
+            "locations-one-leak@paper-equation",
+            "ReservoirPy's weights, paper's equation, one leak rate",
+        ),
+        ("locations", "ReservoirPy node (leak outside tanh), 3 pools"),
+        (
+            "locations@paper-equation",
+            "ReservoirPy's weights, paper's equation, 3 pools",
+        ),
+    ] {
+        if let Some(s) = reference(id, label, 0) {
+            m += &s;
+            m += "\n";
+        }
+    }
+    if let (Some(one), Some(three)) = (r.get("locations-one-leak"), r.get("locations")) {
+        let _ = writeln!(
+            m,
+            "\nChance (the most visited point): {}. {}. {}. The 3 pools gain {:.1} points over \
+             one leak rate (the paper: 6.2).\n",
+            pct(three.chance),
+            verdict(one),
+            verdict(three),
+            100.0 * (three.test.mean - one.test.mean)
+        );
+        let _ = writeln!(
+            m,
+            "![locations timeline]({})\n\n![locations occupancy]({})\n",
+            fig("locations-timeline.png"),
+            fig("locations-occupancy.png")
+        );
+    }
+
+    // Table 6.
+    m += "## Table 6: rooms (world p2, 4 rooms)\n\n";
+    if let Some(e) = r.get("rooms") {
+        let n = e.per_class.len();
+        let _ = writeln!(
+            m,
+            "| | raw frames | train | test | {} |\n|---|---|---|---|{}",
+            e.per_class
+                .iter()
+                .map(|c| format!("room {}", c.0))
+                .collect::<Vec<_>>()
+                .join(" | "),
+            "---|".repeat(n)
+        );
+        if let Some(p) = paper_row("rooms") {
+            let _ = writeln!(
+                m,
+                "| paper (Webots e-puck) | 39 K | {} | {} | {} |",
+                pct(p.train),
+                pct(p.test),
+                p.per_class
+                    .iter()
+                    .map(|x| pct(*x))
+                    .collect::<Vec<_>>()
+                    .join(" | ")
+            );
+        }
+        for (id, label) in [
+            ("rooms", "**echoloc**"),
+            ("rooms-no-reservoir", "no reservoir (inputs only)"),
+            ("rooms-no-wheels", "distance sensors only"),
+            ("rooms-32ms", "32 ms frames"),
+            ("rooms-long", "twice the frames (same run continued)"),
+        ] {
+            if let Some(x) = r.get(id) {
+                m += &row_of(x, label, n);
+                m += "\n";
+            }
+        }
+        for (id, label) in [
+            (
+                "rooms",
+                "ReservoirPy node (leak outside tanh), same data and readout",
+            ),
+            (
+                "rooms@paper-equation",
+                "ReservoirPy's weights, the paper's equation",
+            ),
+        ] {
+            if let Some(s) = reference(id, label, n) {
+                m += &s;
+                m += "\n";
+            }
+        }
+        let _ = writeln!(
+            m,
+            "\nChance (the most visited room): {}. {}.\n",
+            pct(e.chance),
+            verdict(e)
+        );
+        let _ = writeln!(m, "![rooms timeline]({})\n", fig("rooms-timeline.png"));
+    }
+
+    // Fig. 5.
+    m += "## Fig. 5: events, test performance over d_t and reservoir size\n\n";
+    let sweep = crate::reproduce::sweep_points(r);
+    let mut sizes: Vec<usize> = sweep.iter().map(|p| p.0).collect();
+    sizes.sort_unstable();
+    sizes.dedup();
+    let mut dts: Vec<u32> = sweep.iter().map(|p| p.1).collect();
+    dts.sort_unstable();
+    dts.dedup();
+    let _ = writeln!(
+        m,
+        "| d_t | {} |\n|---|{}",
+        sizes
+            .iter()
+            .map(|n| format!("n_r = {n}"))
+            .collect::<Vec<_>>()
+            .join(" | "),
+        "---|".repeat(sizes.len())
+    );
+    for d in &dts {
+        let cells: Vec<String> = sizes
+            .iter()
+            .map(|n| {
+                sweep
+                    .iter()
+                    .find(|p| p.0 == *n && p.1 == *d)
+                    .map_or("-".into(), |p| {
+                        format!("{:.1} ± {:.1} %", 100.0 * p.2, 100.0 * p.3)
+                    })
+            })
+            .collect();
+        let _ = writeln!(m, "| {d} | {} |", cells.join(" | "));
+    }
+    if let Some(best) = sweep.iter().max_by(|a, b| a.2.total_cmp(&b.2)) {
+        let _ = writeln!(
+            m,
+            "\nBest: d_t = {}, n_r = {} ({}); the paper found d_t = 15 best, performance \
+             falling beyond d_t = 30, and larger reservoirs better. (Read as a test-fold sweep, \
+             as the paper's figure is; no other row's settings were taken from it.)\n",
+            best.1,
+            best.0,
+            pct(best.2)
+        );
+    }
+    let _ = writeln!(m, "![Fig. 5]({})\n", fig("fig5-dt-size.png"));
+
+    // Kidnapping.
+    m += "## Kidnapping (Fig. 11), through the live pipeline\n\n";
+    match inp.kidnap {
+        None => m += "Not run.\n\n",
+        Some(k) => {
+            let name = |c: i32| {
+                inp.location_names
+                    .get(c as usize)
+                    .cloned()
+                    .unwrap_or_else(|| c.to_string())
+            };
+            let _ = writeln!(
+                m,
+                "`{}`: epuck-sim → downsampler → reservoir (the locations model above) → \
+                 recorder, the robot teleported at each frame below. {} raw frames, {} \
+                 predictions, {} right overall. Recovered = the first of {} consecutive right \
+                 predictions; points passed = labelled points the robot reached before it; \
+                 windows of {} raw frames on each side.\n",
+                k.recording,
+                k.frames,
+                k.predictions,
+                pct(k.right_overall),
+                crate::kidnap::RECOVERED_AFTER,
+                k.window
+            );
+            m += "| frame | from point | to point | right before | right again after (raw frames) | points passed | right after |\n|---|---|---|---|---|---|---|\n";
+            for e in &k.kidnappings {
+                let _ = writeln!(
+                    m,
+                    "| {} | {} | {} | {} | {} | {} | {} |",
+                    e.frame,
+                    name(e.from),
+                    name(e.to),
+                    pct(e.right_before),
+                    e.recovered_after_frames
+                        .map_or("not within the window".into(), |f| f.to_string()),
+                    e.points_passed.map_or("-".into(), |p| p.to_string()),
+                    pct(e.right_after)
+                );
+            }
+            let rec: Vec<u64> = k
+                .kidnappings
+                .iter()
+                .filter_map(|e| e.recovered_after_frames)
+                .collect();
+            if !rec.is_empty() {
+                let mut sorted = rec.clone();
+                sorted.sort_unstable();
+                let _ = writeln!(
+                    m,
+                    "\n{} of {} kidnappings recovered; median {} raw frames.",
+                    rec.len(),
+                    k.kidnappings.len(),
+                    sorted[sorted.len() / 2]
+                );
+            }
+            let _ = writeln!(m, "\n![kidnapping]({})\n", fig("kidnapping.png"));
+        }
+    }
+
+    // Summary.
+    m += "## Against the paper's targets\n\n";
+    for id in ["events", "locations-one-leak", "locations", "rooms"] {
+        if let Some(e) = r.get(id) {
+            let _ = writeln!(m, "- {}", verdict(e));
+        }
+    }
+    if let (Some(one), Some(three)) = (r.get("locations-one-leak"), r.get("locations")) {
+        let gain = 100.0 * (three.test.mean - one.test.mean);
+        let _ = writeln!(
+            m,
+            "- pools vs one leak rate: +{gain:.1} points ({} the paper's 6 points)",
+            if gain >= 6.0 { "≥" } else { "<" }
+        );
+    }
+    m
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::reproduce::{Datasets, Plan};
+    use echoloc_schemas::Task;
+
+    fn result(id: &str, task: Task, test: f64, chance: f64) -> ExperimentResult {
+        ExperimentResult {
+            id: id.into(),
+            label: id.into(),
+            task,
+            recording: "r.mcap".into(),
+            frames: 1000,
+            d_t: 10,
+            neurons: 800,
+            leak_rates: vec![1.0],
+            folds: 7,
+            reservoirs: 3,
+            train: MeanStd {
+                mean: 0.99,
+                std: 0.0,
+            },
+            test: MeanStd {
+                mean: test,
+                std: 0.01,
+            },
+            chance,
+            per_class: vec![("1".into(), 500, Some(0.9)), ("2".into(), 500, Some(0.8))],
+            fisher_folds: (1, 21),
+            seconds: 1.0,
+        }
+    }
+
+    fn reproduction(rows: Vec<ExperimentResult>) -> Reproduction {
+        Reproduction {
+            plan: Plan::of(Mode::Quick),
+            datasets: Datasets {
+                events: "p1.mcap".into(),
+                localisation: "p2.mcap".into(),
+                events_32ms: None,
+                localisation_32ms: None,
+                localisation_long: None,
+            },
+            recordings: BTreeMap::new(),
+            experiments: rows,
+            seconds: 10.0,
+            version: "0".into(),
+        }
+    }
+
+    #[test]
+    fn the_check_wants_half_of_chances_errors_removed_and_memory_to_help() {
+        let good = vec![
+            result("events", Task::Events, 0.93, 0.84),
+            result("locations", Task::Locations, 0.80, 0.06),
+            result("locations-one-leak", Task::Locations, 0.70, 0.06),
+            result("locations-no-reservoir", Task::Locations, 0.40, 0.06),
+            result("rooms", Task::Rooms, 0.90, 0.35),
+        ];
+        assert_eq!(check(&reproduction(good.clone())), Ok(()));
+        let mut weak = good.clone();
+        weak[0].test.mean = 0.91; // needs 0.92
+        let e = check(&reproduction(weak)).unwrap_err();
+        assert!(e.contains("events") && e.contains("92.0 %"), "{e}");
+        let mut no_memory = good;
+        no_memory[3].test.mean = 0.85;
+        let e = check(&reproduction(no_memory)).unwrap_err();
+        assert!(e.contains("does not beat"), "{e}");
+        let e = check(&reproduction(vec![])).unwrap_err();
+        assert!(e.contains("rooms: not run"), "{e}");
+    }
+
+    #[test]
+    fn the_page_sets_each_row_beside_the_paper() {
+        let r = reproduction(vec![
+            result("events", Task::Events, 0.95, 0.84),
+            result("locations", Task::Locations, 0.80, 0.06),
+            result("locations-one-leak", Task::Locations, 0.70, 0.06),
+        ]);
+        let software = BTreeMap::from([("MuJoCo".to_string(), "2.2.2".to_string())]);
+        let page = markdown(
+            &r,
+            &PageInputs {
+                reference: None,
+                kidnap: None,
+                location_names: &[],
+                command: "deploy/reproduce --quick",
+                software: &software,
+                total_seconds: Some(60.0),
+                figures: "results/",
+            },
+        );
+        assert!(
+            page.contains("| paper (Webots e-puck) | 120 K | 93.2 % | 92.3 %"),
+            "{page}"
+        );
+        assert!(
+            page.contains("events: 95.0 % ≥ the paper's 92.3 % (+2.7 points)"),
+            "{page}"
+        );
+        assert!(
+            page.contains("locations: 80.0 % < the paper's 85.1 % (−5.1 points)"),
+            "{page}"
+        );
+        assert!(
+            page.contains("+10.0 points (≥ the paper's 6 points)"),
+            "{page}"
+        );
+        assert!(page.contains("](results/fig5-dt-size.png)"), "{page}");
+        assert!(
+            page.contains("MuJoCo 2.2.2") && page.contains("whole run 60 s"),
+            "{page}"
+        );
+    }
+}
