@@ -15,8 +15,8 @@
 #![warn(missing_docs)]
 
 pub mod controller;
-pub mod ir;
 pub mod sim;
+pub use echoloc_ir as ir;
 pub use echoloc_world as world;
 
 use echoloc_schemas::bus::{self, BusError, Delivery};

@@ -36,6 +36,8 @@ pub struct Kidnapping {
 pub struct KidnapReport {
     /// The recording.
     pub recording: String,
+    /// Its `run` metadata (world, seed, kidnap spec, …).
+    pub run: std::collections::BTreeMap<String, String>,
     /// Raw frames in the recording.
     pub frames: usize,
     /// `seq` of its first frame (index 0 of `truth` and `predicted`).
@@ -141,8 +143,15 @@ pub fn analyse(recording: &Path, window: u64) -> Result<KidnapReport, TrainError
                 .into(),
         ));
     }
+    let run = rec
+        .metadata()?
+        .into_iter()
+        .find(|(name, _)| name == "run")
+        .map(|(_, m)| m)
+        .unwrap_or_default();
     Ok(KidnapReport {
         recording: recording.display().to_string(),
+        run,
         frames: truth.len(),
         first_seq: first,
         predictions: scored.len(),

@@ -305,6 +305,10 @@ fn reproduce(r: Reproduce) -> anyhow::Result<()> {
                     figures: &figures,
                 },
             );
+            if let Some(parent) = out.parent().filter(|p| !p.as_os_str().is_empty()) {
+                std::fs::create_dir_all(parent)
+                    .map_err(|e| anyhow::anyhow!("{}: {e}", parent.display()))?;
+            }
             std::fs::write(&out, page).map_err(|e| anyhow::anyhow!("{}: {e}", out.display()))?;
             println!("wrote {}", out.display());
             if check {

@@ -66,6 +66,20 @@ pub struct PageInputs<'a> {
     pub figures: &'a str,
 }
 
+/// `path` relative to the working directory when it lies inside it (the repository root, where
+/// deploy/reproduce runs), so that the page reads the same on every machine.
+fn shown(path: &str) -> String {
+    std::env::current_dir()
+        .ok()
+        .and_then(|cwd| {
+            Path::new(path)
+                .strip_prefix(&cwd)
+                .ok()
+                .map(|p| p.display().to_string())
+        })
+        .unwrap_or_else(|| path.to_string())
+}
+
 fn pct(x: f64) -> String {
     format!("{:.1} %", 100.0 * x)
 }
@@ -176,7 +190,8 @@ pub fn markdown(r: &Reproduction, inp: &PageInputs) -> String {
             .map_or("?".into(), |ns| format!("{} ms", ns / 1e6));
         let _ = writeln!(
             m,
-            "| `{path}` | {} | {} | {frames} | {period} | {} m | {} |",
+            "| `{}` | {} | {} | {frames} | {period} | {} m | {} |",
+            shown(path),
             g("world"),
             g("seed"),
             g("sensor_range_m"),
@@ -481,14 +496,20 @@ pub fn markdown(r: &Reproduction, inp: &PageInputs) -> String {
                     .cloned()
                     .unwrap_or_else(|| c.to_string())
             };
+            let g = |key: &str| k.run.get(key).cloned().unwrap_or_else(|| "?".into());
             let _ = writeln!(
                 m,
-                "`{}`: epuck-sim → downsampler → reservoir (the locations model above) → \
-                 recorder, the robot teleported at each frame below. {} raw frames, {} \
-                 predictions, {} right overall. Recovered = the first of {} consecutive right \
-                 predictions; points passed = labelled points the robot reached before it; \
-                 windows of {} raw frames on each side.\n",
-                k.recording,
+                "`{}` (world {}, seed {}, {} delivery, kidnappings FRAME:POINT {}): epuck-sim → \
+                 downsampler → reservoir (the locations model above, trained on all of the \
+                 localisation recording) → recorder, the robot teleported at each frame below. \
+                 {} raw frames, {} predictions, {} right overall. Recovered = the first of {} \
+                 consecutive right predictions; points passed = labelled points the robot \
+                 reached before it; windows of {} raw frames on each side.\n",
+                shown(&k.recording),
+                g("world"),
+                g("seed"),
+                g("delivery"),
+                g("kidnap"),
                 k.frames,
                 k.predictions,
                 pct(k.right_overall),
@@ -528,6 +549,80 @@ pub fn markdown(r: &Reproduction, inp: &PageInputs) -> String {
             }
             let _ = writeln!(m, "\n![kidnapping]({})\n", fig("kidnapping.png"));
         }
+    }
+
+    // What the extra rows measure, as differences of test means.
+    m += "## What the extra rows say (test, percentage points)\n\n";
+    let delta = |a: &str, b: &str| -> Option<f64> {
+        Some(100.0 * (r.get(a)?.test.mean - r.get(b)?.test.mean))
+    };
+    let reference_delta = |a: &str, b: &str| -> Option<f64> {
+        let rows = &inp.reference?.rows;
+        Some(100.0 * (rows.get(a)?.test.mean - rows.get(b)?.test.mean))
+    };
+    for task in ["events", "locations", "rooms"] {
+        let mut parts = Vec::new();
+        let mut say = |what: &str, d: Option<f64>| {
+            if let Some(d) = d {
+                parts.push(format!("{what} {d:+.1}"));
+            }
+        };
+        say(
+            "the reservoir over no reservoir",
+            delta(task, &format!("{task}-no-reservoir")),
+        );
+        say(
+            "wheel speeds over distance sensors only",
+            delta(task, &format!("{task}-no-wheels")),
+        );
+        say(
+            "64 ms over 32 ms frames",
+            delta(task, &format!("{task}-32ms")),
+        );
+        say(
+            "twice the frames over the paper's",
+            delta(&format!("{task}-long"), task),
+        );
+        if task == "events" {
+            say(
+                "labels chosen on validation over Fisher always",
+                delta(task, "events-fisher"),
+            );
+        }
+        say(
+            "echoloc over the ReservoirPy node",
+            inp.reference.and_then(|rf| {
+                Some(100.0 * (r.get(task)?.test.mean - rf.rows.get(task)?.test.mean))
+            }),
+        );
+        say(
+            "the paper's equation over ReservoirPy's (same weights)",
+            reference_delta(&format!("{task}@paper-equation"), task),
+        );
+        if !parts.is_empty() {
+            let _ = writeln!(m, "- {task}: {}.", parts.join("; "));
+        }
+    }
+    m += "\n";
+
+    // What the driving-distance rows imply, said only when this run's numbers show it.
+    let short = |id: &str| {
+        r.get(id)
+            .zip(paper_row(id))
+            .is_some_and(|(e, p)| e.test.mean < p.test)
+    };
+    let driving = ["locations", "rooms"].iter().all(|t| {
+        delta(&format!("{t}-long"), t).is_some_and(|d| d > 0.0)
+            && delta(t, &format!("{t}-32ms")).is_some_and(|d| d > 0.0)
+    });
+    if (short("locations") || short("rooms")) && driving {
+        m += "Reading these rows: for locations and rooms, how far the robot drives in the \
+              recording decides most of the result. The same number of frames at 32 ms (half \
+              the driving) does worse, and the same run continued to twice the frames does \
+              better than the paper's figures. So where a row falls short at the paper's \
+              frame count, the training folds have seen too few passages: p2's path graph \
+              branches in every room, each test fold holds sequences of branch choices the \
+              training folds saw rarely, and train performance stays far above test.\n\n";
     }
 
     // Summary.

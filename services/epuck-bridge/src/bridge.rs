@@ -1,0 +1,327 @@
+//! The bridge's loop: one exchange with the robot per frame period, each answer published on
+//! `epuck/sensors` with the simulator's semantics.
+//!
+//! - `seq` is the frame slot: slot k is due at k frame periods after the start. A slot without an
+//!   answer (a timeout, a malformed answer, the link down) publishes nothing, so an outage is a
+//!   gap in `seq` that the downsampler and the recorder count. No frame is ever made up.
+//! - `stamp_ns` is the Unix time the answer arrived.
+//! - Proximity goes through the robot's calibration onto the simulator's curve; wheel speeds are
+//!   the encoder steps' change over the time between two answers (rad/s). The first answer of a
+//!   connection only primes the encoders and is not published.
+//! - A link that drops, or gives no answer for `silence` (1 s by default), is closed and opened
+//!   again, with a backoff doubling from 0.25 s to 4 s.
+
+use crate::calibration::Calibration;
+use crate::explorer::Explorer;
+use crate::link::{self, Link, LinkError, LinkSpec, LinkStats};
+use crate::protocol::{rad_per_s, Reading};
+use echoloc_schemas::bus::{self, BusError, Delivery};
+use echoloc_schemas::{topic, SensorFrame};
+use std::time::{Duration, Instant, SystemTime, UNIX_EPOCH};
+
+/// What drives the wheels.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub enum Drive {
+    /// The built-in obstacle-avoiding explorer.
+    Explore(Explorer),
+    /// Wheels stopped (the robot is pushed by hand, or only sensed).
+    Stop,
+}
+
+/// Everything the bridge needs.
+#[derive(Debug, Clone)]
+pub struct Settings {
+    /// The robot.
+    pub link: LinkSpec,
+    /// Time between frames (the simulator's and the models' frame period).
+    pub period: Duration,
+    /// Frame slots to run; None: until SIGINT/SIGTERM.
+    pub frames: Option<u64>,
+    /// Raw IR to proximity.
+    pub calibration: Calibration,
+    /// Wheel commands.
+    pub drive: Drive,
+    /// iceoryx2 prefix.
+    pub iox_prefix: Option<String>,
+    /// Timeout of one connection attempt.
+    pub connect_timeout: Duration,
+    /// No answer for this long: reconnect.
+    pub silence: Duration,
+    /// Subscribers `epuck/sensors` must have before the first exchange (0: start at once).
+    pub min_subscribers: usize,
+    /// How long to wait for them.
+    pub subscriber_timeout: Duration,
+}
+
+/// What a run did.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq)]
+pub struct Report {
+    /// Frame slots elapsed.
+    pub slots: u64,
+    /// Frames published.
+    pub published: u64,
+    /// Answers that only primed the encoders (the first of each connection).
+    pub primed: u64,
+    /// Slots without a published frame (the gaps downstream sees, priming included).
+    pub missed: u64,
+    /// Exchanges that timed out.
+    pub timeouts: u64,
+    /// Malformed answers (sercom: short or impossible).
+    pub malformed: u64,
+    /// Connections made.
+    pub connections: u64,
+    /// Connections lost (closed, errors, or silent for too long).
+    pub drops: u64,
+    /// Failed connection attempts.
+    pub failed_connects: u64,
+    /// What the links skipped, summed over connections.
+    pub link: LinkStats,
+}
+
+impl std::fmt::Display for Report {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        write!(
+            f,
+            "slots={} published={} missed={} primed={} timeouts={} malformed={} connections={} \
+             drops={} failed_connects={} garbled_bytes={} implausible={} short_or_stale={}",
+            self.slots,
+            self.published,
+            self.missed,
+            self.primed,
+            self.timeouts,
+            self.malformed,
+            self.connections,
+            self.drops,
+            self.failed_connects,
+            self.link.garbled_bytes,
+            self.link.implausible,
+            self.link.short_or_stale
+        )
+    }
+}
+
+/// Turns the robot's answers into frames: calibration and encoder differences.
+#[derive(Debug)]
+pub struct Framer {
+    calibration: Calibration,
+    previous: Option<([i16; 2], Instant)>,
+}
+
+impl Framer {
+    /// A framer for one robot.
+    pub fn new(calibration: Calibration) -> Framer {
+        Framer {
+            calibration,
+            previous: None,
+        }
+    }
+
+    /// Forgets the encoders (a new connection).
+    pub fn reset(&mut self) {
+        self.previous = None;
+    }
+
+    /// The frame of `reading`, received at `at`, for slot `seq`; None for a priming answer.
+    pub fn frame(
+        &mut self,
+        seq: u64,
+        stamp_ns: u64,
+        reading: &Reading,
+        at: Instant,
+    ) -> Option<SensorFrame> {
+        let previous = self.previous.replace((reading.steps, at));
+        let (steps, then) = previous?;
+        let dt = at.duration_since(then).as_secs_f64();
+        if dt <= 0.0 {
+            return None;
+        }
+        let speed =
+            |i: usize| rad_per_s(reading.steps[i].wrapping_sub(steps[i]) as f64 / dt) as f32;
+        Some(SensorFrame {
+            seq,
+            stamp_ns,
+            proximity: std::array::from_fn(|i| self.calibration.proximity(i, reading.proximity[i])),
+            wheel_speed: [speed(0), speed(1)],
+        })
+    }
+}
+
+fn unix_ns() -> u64 {
+    SystemTime::now()
+        .duration_since(UNIX_EPOCH)
+        .map_or(0, |d| d.as_nanos() as u64)
+}
+
+/// The topic attributes of a bridge run (the recorder writes them as the run's metadata).
+pub fn run_info(s: &Settings) -> Vec<(&'static str, String)> {
+    vec![
+        ("source", format!("epuck-bridge:{}", s.link)),
+        ("frame_period_ns", s.period.as_nanos().to_string()),
+        ("sensor_range_m", s.calibration.range().to_string()),
+        ("calibration", s.calibration.source.clone()),
+        ("delivery", Delivery::Live.name().to_string()),
+    ]
+}
+
+/// Errors that end the bridge (the robot's misbehaviour never does).
+#[derive(Debug, thiserror::Error)]
+pub enum BridgeError {
+    /// The bus failed.
+    #[error(transparent)]
+    Bus(#[from] BusError),
+}
+
+/// Runs the bridge until its frame count or SIGINT/SIGTERM.
+pub fn run(s: &Settings) -> Result<Report, BridgeError> {
+    let config = bus::config(s.iox_prefix.as_deref())?;
+    let node = bus::node(&config, "epuck-bridge")?;
+    let sensors = topic::sensors().publish(&node, Delivery::Live, &run_info(s))?;
+    let publisher = sensors.publisher(Duration::from_secs(1))?;
+    tracing::info!(link = %s.link, period_ms = s.period.as_millis() as u64, "epuck-bridge ready: publishing {}", sensors.name());
+    if s.min_subscribers > 0 {
+        tracing::info!(
+            "waiting for {} subscriber(s) on {}",
+            s.min_subscribers,
+            sensors.name()
+        );
+        match sensors.wait_for_subscribers(&node, s.min_subscribers, s.subscriber_timeout) {
+            Err(BusError::Interrupted) => return Ok(Report::default()),
+            r => r?,
+        }
+        publisher.update_connections()?;
+    }
+    let mut report = Report::default();
+    let mut framer = Framer::new(s.calibration.clone());
+    let mut link: Option<Box<dyn Link>> = None;
+    let mut summed = LinkStats::default();
+    let mut backoff = Duration::from_millis(250);
+    let mut next_attempt = Instant::now();
+    let mut last_answer = Instant::now();
+    let mut command = (0i16, 0i16);
+    let start = Instant::now();
+    let mut slot = 0u64;
+    let close = |link: &mut Option<Box<dyn Link>>, summed: &mut LinkStats| {
+        if let Some(l) = link.take() {
+            let st = l.stats();
+            summed.garbled_bytes += st.garbled_bytes;
+            summed.implausible += st.implausible;
+            summed.short_or_stale += st.short_or_stale;
+        }
+    };
+    loop {
+        if s.frames.is_some_and(|n| slot >= n) {
+            break;
+        }
+        let mut published = false;
+        if link.is_none() && Instant::now() >= next_attempt {
+            match link::connect(&s.link, s.connect_timeout) {
+                Ok(l) => {
+                    tracing::info!(link = %s.link, "connected");
+                    report.connections += 1;
+                    link = Some(l);
+                    framer.reset();
+                    backoff = Duration::from_millis(250);
+                    last_answer = Instant::now();
+                }
+                Err(e) => {
+                    report.failed_connects += 1;
+                    tracing::warn!(link = %s.link, error = %e, retry_in = ?backoff, "cannot connect");
+                    next_attempt = Instant::now() + backoff;
+                    backoff = (backoff * 2).min(Duration::from_secs(4));
+                }
+            }
+        }
+        if let Some(l) = link.as_mut() {
+            // Leave a little of the period for publishing and pacing.
+            match l.exchange(command.0, command.1, s.period.mul_f64(0.9)) {
+                Ok(reading) => {
+                    let at = Instant::now();
+                    last_answer = at;
+                    match framer.frame(slot, unix_ns(), &reading, at) {
+                        Some(frame) => {
+                            publisher.send(&frame)?;
+                            report.published += 1;
+                            published = true;
+                            if let Drive::Explore(e) = s.drive {
+                                command = e.command(&frame.proximity);
+                            }
+                        }
+                        None => report.primed += 1,
+                    }
+                }
+                Err(LinkError::Timeout(_)) => report.timeouts += 1,
+                Err(LinkError::Malformed(m)) => {
+                    report.malformed += 1;
+                    tracing::debug!("malformed answer: {m}");
+                }
+                Err(e) => {
+                    tracing::warn!(link = %s.link, error = %e, "link lost; reconnecting");
+                    report.drops += 1;
+                    close(&mut link, &mut summed);
+                }
+            }
+            if link.is_some() && last_answer.elapsed() >= s.silence {
+                tracing::warn!(link = %s.link, silence = ?s.silence, "no answer; reconnecting");
+                report.drops += 1;
+                close(&mut link, &mut summed);
+            }
+        }
+        if !published {
+            report.missed += 1;
+        }
+        slot += 1;
+        report.slots = slot;
+        let wait = (start + s.period * slot as u32).saturating_duration_since(Instant::now());
+        // node.wait sleeps until the next slot and reports SIGINT/SIGTERM.
+        if node.wait(wait).is_err() {
+            break;
+        }
+    }
+    if let Some(l) = link.as_mut() {
+        let _ = l.exchange(0, 0, s.period); // stop the wheels
+    }
+    close(&mut link, &mut summed);
+    report.link = summed;
+    Ok(report)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn the_first_answer_primes_and_the_next_give_encoder_speeds() {
+        let mut f = Framer::new(Calibration::webots(0.07));
+        let t0 = Instant::now();
+        let r = |steps: [i16; 2]| Reading {
+            proximity: [4095, 2133, 0, 0, 0, 0, 0, 67],
+            steps,
+        };
+        assert_eq!(f.frame(0, 1, &r([0, 0]), t0), None);
+        let fr = f
+            .frame(1, 2, &r([100, -50]), t0 + Duration::from_millis(100))
+            .unwrap();
+        assert_eq!((fr.seq, fr.stamp_ns), (1, 2));
+        // 100 steps in 0.1 s = 1000 steps/s = 2π rad/s
+        assert!((fr.wheel_speed[0] as f64 - std::f64::consts::TAU).abs() < 1e-4);
+        assert!((fr.wheel_speed[1] as f64 + std::f64::consts::PI).abs() < 1e-4);
+        assert_eq!(fr.proximity[0], 1.0);
+        assert!((fr.proximity[1] - 2133.0 / 4095.0).abs() < 1e-6);
+        assert_eq!(fr.proximity[2], 0.0);
+        // The counters wrap around.
+        let w = f
+            .frame(
+                2,
+                3,
+                &r([i16::MIN + 99, -50]),
+                t0 + Duration::from_millis(200),
+            )
+            .unwrap();
+        assert!(w.wheel_speed[0] > 0.0, "{}", w.wheel_speed[0]);
+        f.reset();
+        assert_eq!(
+            f.frame(3, 4, &r([0, 0]), t0 + Duration::from_millis(300)),
+            None
+        );
+    }
+}

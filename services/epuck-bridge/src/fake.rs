@@ -1,0 +1,365 @@
+//! A fake e-puck2 for tests and for trying the bridge without a robot: a TCP server speaking the
+//! Wi-Fi protocol, or a pseudo-terminal speaking advanced sercom, byte for byte, answering each
+//! request with the next reading of a synthetic sequence, with faults on demand. It logs every
+//! answer it sent in full, so that a test can check the bridge published exactly those.
+
+use crate::protocol::{self, Reading};
+use rand::{Rng, SeedableRng};
+use std::io::{Read, Write};
+use std::net::{TcpListener, TcpStream};
+use std::os::fd::{AsRawFd, FromRawFd, OwnedFd};
+use std::path::PathBuf;
+use std::sync::atomic::{AtomicBool, Ordering};
+use std::sync::{Arc, Mutex};
+use std::time::Duration;
+
+/// Faults to inject, each counted in answers sent (0: never).
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq)]
+pub struct Faults {
+    /// Every this many answers, close the connection halfway through the next packet.
+    pub drop_every: u64,
+    /// Every this many answers, send bytes that frame no packet before it (Wi-Fi).
+    pub garbage_every: u64,
+    /// Every this many answers, send an image packet nobody asked for (an oversized packet).
+    pub image_every: u64,
+    /// Every this many answers, send a sensors packet with impossible values (> 4095).
+    pub implausible_every: u64,
+    /// Every this many answers, send only part of the answer (sercom; Wi-Fi drops instead).
+    pub short_every: u64,
+    /// After this many answers, stop answering (the connection stays open) for `silent_for`.
+    pub silent_after: u64,
+    /// How long it stays silent.
+    pub silent_for: Duration,
+}
+
+/// One answer the fake robot sent whole.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct Sent {
+    /// The connection it went on (1 = the first).
+    pub connection: u64,
+    /// What it said.
+    pub reading: Reading,
+    /// The wheel speeds (steps/s) of the request it answered.
+    pub command: (i16, i16),
+}
+
+/// The synthetic world of the fake robot: proximity readings that drift smoothly and randomly
+/// (seeded), and encoders that integrate the commanded speeds at `period`.
+#[derive(Debug)]
+pub struct Sequence {
+    rng: rand_chacha::ChaCha8Rng,
+    level: [f64; 8],
+    steps: [f64; 2],
+    period: Duration,
+}
+
+impl Sequence {
+    /// The sequence of `seed`, its encoders integrating over `period` per answer.
+    pub fn new(seed: u64, period: Duration) -> Sequence {
+        Sequence {
+            rng: rand_chacha::ChaCha8Rng::seed_from_u64(seed),
+            level: [300.0; 8],
+            steps: [0.0; 2],
+            period,
+        }
+    }
+
+    /// The next reading, after the wheels turned at `command` (steps/s) for one period.
+    pub fn next_reading(&mut self, command: (i16, i16)) -> Reading {
+        for l in &mut self.level {
+            *l = (*l + self.rng.random_range(-150.0..150.0)).clamp(0.0, 4095.0);
+        }
+        let dt = self.period.as_secs_f64();
+        self.steps[0] += command.0 as f64 * dt;
+        self.steps[1] += command.1 as f64 * dt;
+        Reading {
+            proximity: self.level.map(|l| l.round() as u16),
+            // the firmware's counters are 16-bit and wrap
+            steps: self.steps.map(|s| (s.round() as i64) as i16),
+        }
+    }
+}
+
+/// A running fake robot.
+pub struct FakeRobot {
+    /// Where the bridge connects: `127.0.0.1:port`, or the pty's path.
+    pub address: String,
+    sent: Arc<Mutex<Vec<Sent>>>,
+    stop: Arc<AtomicBool>,
+    thread: Option<std::thread::JoinHandle<()>>,
+}
+
+impl FakeRobot {
+    /// Every answer sent whole so far.
+    pub fn sent(&self) -> Vec<Sent> {
+        self.sent.lock().map(|s| s.clone()).unwrap_or_default()
+    }
+
+    /// Stops serving.
+    pub fn stop(mut self) -> Vec<Sent> {
+        self.stop.store(true, Ordering::SeqCst);
+        if let Some(t) = self.thread.take() {
+            let _ = t.join();
+        }
+        self.sent()
+    }
+}
+
+impl Drop for FakeRobot {
+    fn drop(&mut self) {
+        self.stop.store(true, Ordering::SeqCst);
+    }
+}
+
+struct Server {
+    seq: Sequence,
+    faults: Faults,
+    answers: u64,
+    connection: u64,
+    sent: Arc<Mutex<Vec<Sent>>>,
+    stop: Arc<AtomicBool>,
+}
+
+impl Server {
+    fn log(&self, reading: Reading, command: (i16, i16)) {
+        if let Ok(mut s) = self.sent.lock() {
+            s.push(Sent {
+                connection: self.connection,
+                reading,
+                command,
+            });
+        }
+    }
+
+    fn due(&self, every: u64) -> bool {
+        every > 0 && self.answers > 0 && self.answers.is_multiple_of(every)
+    }
+
+    /// Keeps quiet for `silent_for` once `silent_after` answers were sent.
+    fn silence(&mut self) {
+        if self.faults.silent_after > 0 && self.answers == self.faults.silent_after {
+            let until = std::time::Instant::now() + self.faults.silent_for;
+            while std::time::Instant::now() < until && !self.stop.load(Ordering::SeqCst) {
+                std::thread::sleep(Duration::from_millis(5));
+            }
+            self.faults.silent_after = 0;
+        }
+    }
+
+    /// Serves one Wi-Fi connection until it closes; false to stop serving.
+    fn wifi(&mut self, mut stream: TcpStream) -> bool {
+        let _ = stream.set_read_timeout(Some(Duration::from_millis(50)));
+        let mut buf = Vec::new();
+        let mut chunk = [0u8; 256];
+        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(self.answers);
+        loop {
+            if self.stop.load(Ordering::SeqCst) {
+                return false;
+            }
+            match stream.read(&mut chunk) {
+                Ok(0) => return true,
+                Ok(n) => buf.extend_from_slice(&chunk[..n]),
+                Err(e)
+                    if matches!(
+                        e.kind(),
+                        std::io::ErrorKind::WouldBlock | std::io::ErrorKind::TimedOut
+                    ) =>
+                {
+                    continue
+                }
+                Err(_) => return true,
+            }
+            // Bytes before a command header are not a command: skip them.
+            while buf.len() >= protocol::COMMAND_LEN {
+                if buf[0] != protocol::COMMAND_HEADER {
+                    buf.remove(0);
+                    continue;
+                }
+                let cmd: Vec<u8> = buf.drain(..protocol::COMMAND_LEN).collect();
+                let Some((flags, left, right)) = protocol::parse_wifi_command(&cmd) else {
+                    continue;
+                };
+                if flags & protocol::REQUEST_SENSORS == 0 {
+                    if stream.write_all(&[protocol::EMPTY_HEADER]).is_err() {
+                        return true;
+                    }
+                    continue;
+                }
+                self.silence();
+                let reading = self.seq.next_reading((left, right));
+                let packet = protocol::wifi_sensors_packet(&reading);
+                let mut out = Vec::new();
+                if self.due(self.faults.garbage_every) {
+                    // 0x04..=0x7F and 0x81..: never a packet header
+                    out.extend((0..17).map(|_| rng.random_range(0x04u8..=0x7F)));
+                }
+                if self.due(self.faults.image_every) {
+                    out.push(protocol::IMAGE_HEADER);
+                    out.extend(std::iter::repeat_n(0x02u8, protocol::IMAGE_LEN));
+                }
+                if self.due(self.faults.implausible_every) {
+                    let mut bad = packet;
+                    bad[1 + protocol::PROXIMITY_AT + 1] = 0xF0; // ps0 > 4095
+                    out.extend_from_slice(&bad);
+                }
+                if self.due(self.faults.drop_every) {
+                    out.extend_from_slice(&packet[..packet.len() / 2]);
+                    let _ = stream.write_all(&out);
+                    self.answers += 1; // this answer never arrives whole
+                    return true;
+                }
+                out.extend_from_slice(&packet);
+                if stream.write_all(&out).is_err() {
+                    return true;
+                }
+                self.answers += 1;
+                self.log(reading, (left, right));
+            }
+        }
+    }
+
+    /// Serves the pty master until stopped.
+    fn sercom(&mut self, master: std::fs::File) {
+        let mut master = master;
+        let mut buf = Vec::new();
+        let mut chunk = [0u8; 256];
+        loop {
+            if self.stop.load(Ordering::SeqCst) {
+                return;
+            }
+            let mut p = libc::pollfd {
+                fd: master.as_raw_fd(),
+                events: libc::POLLIN,
+                revents: 0,
+            };
+            // SAFETY: one valid pollfd for the call.
+            let n = unsafe { libc::poll(&mut p, 1, 50) };
+            if n <= 0 || p.revents & libc::POLLIN == 0 {
+                if p.revents & libc::POLLHUP != 0 {
+                    std::thread::sleep(Duration::from_millis(20)); // no slave open yet
+                }
+                continue;
+            }
+            match master.read(&mut chunk) {
+                Ok(0) | Err(_) => {
+                    std::thread::sleep(Duration::from_millis(20));
+                    continue;
+                }
+                Ok(n) => buf.extend_from_slice(&chunk[..n]),
+            }
+            while buf.len() >= protocol::SERCOM_REQUEST_LEN {
+                let Some((left, right)) =
+                    protocol::parse_sercom_request(&buf[..protocol::SERCOM_REQUEST_LEN])
+                else {
+                    buf.remove(0);
+                    continue;
+                };
+                buf.drain(..protocol::SERCOM_REQUEST_LEN);
+                self.silence();
+                let reading = self.seq.next_reading((left, right));
+                let reply = protocol::sercom_reply(&reading);
+                if self.due(self.faults.short_every) {
+                    let _ = master.write_all(&reply[..reply.len() / 2]);
+                    self.answers += 1;
+                    continue;
+                }
+                if self.due(self.faults.implausible_every) {
+                    let mut bad = reply;
+                    bad[1] = 0xF0;
+                    let _ = master.write_all(&bad);
+                    self.answers += 1;
+                    continue;
+                }
+                if master.write_all(&reply).is_ok() {
+                    self.answers += 1;
+                    self.log(reading, (left, right));
+                }
+            }
+        }
+    }
+}
+
+/// Starts a fake robot on Wi-Fi, listening on 127.0.0.1 (`port` 0: any free port).
+pub fn wifi(port: u16, seed: u64, period: Duration, faults: Faults) -> std::io::Result<FakeRobot> {
+    let listener = TcpListener::bind(("127.0.0.1", port))?;
+    listener.set_nonblocking(true)?;
+    let address = listener.local_addr()?.to_string();
+    let sent = Arc::new(Mutex::new(Vec::new()));
+    let stop = Arc::new(AtomicBool::new(false));
+    let mut server = Server {
+        seq: Sequence::new(seed, period),
+        faults,
+        answers: 0,
+        connection: 0,
+        sent: sent.clone(),
+        stop: stop.clone(),
+    };
+    let thread = std::thread::spawn(move || loop {
+        if server.stop.load(Ordering::SeqCst) {
+            return;
+        }
+        match listener.accept() {
+            Ok((stream, _)) => {
+                let _ = stream.set_nonblocking(false);
+                server.connection += 1;
+                if !server.wifi(stream) {
+                    return;
+                }
+            }
+            Err(_) => std::thread::sleep(Duration::from_millis(10)),
+        }
+    });
+    Ok(FakeRobot {
+        address,
+        sent,
+        stop,
+        thread: Some(thread),
+    })
+}
+
+/// Starts a fake robot on a pseudo-terminal; `address` is the path the bridge opens.
+pub fn sercom(seed: u64, period: Duration, faults: Faults) -> std::io::Result<FakeRobot> {
+    // SAFETY: posix_openpt returns a new descriptor or -1; grantpt/unlockpt/ptsname_r act on it,
+    // and ptsname_r writes a NUL-terminated path into the buffer it is given.
+    let (master, path) = unsafe {
+        let fd = libc::posix_openpt(libc::O_RDWR | libc::O_NOCTTY);
+        if fd < 0 {
+            return Err(std::io::Error::last_os_error());
+        }
+        let owned = OwnedFd::from_raw_fd(fd);
+        if libc::grantpt(fd) != 0 || libc::unlockpt(fd) != 0 {
+            return Err(std::io::Error::last_os_error());
+        }
+        let mut name = [0 as libc::c_char; 128];
+        if libc::ptsname_r(fd, name.as_mut_ptr(), name.len()) != 0 {
+            return Err(std::io::Error::last_os_error());
+        }
+        let path = std::ffi::CStr::from_ptr(name.as_ptr())
+            .to_string_lossy()
+            .into_owned();
+        // Raw mode on the master side too: no echo, no line discipline.
+        let mut t: libc::termios = std::mem::zeroed();
+        if libc::tcgetattr(fd, &mut t) == 0 {
+            libc::cfmakeraw(&mut t);
+            libc::tcsetattr(fd, libc::TCSANOW, &t);
+        }
+        (std::fs::File::from(owned), PathBuf::from(path))
+    };
+    let sent = Arc::new(Mutex::new(Vec::new()));
+    let stop = Arc::new(AtomicBool::new(false));
+    let mut server = Server {
+        seq: Sequence::new(seed, period),
+        faults,
+        answers: 0,
+        connection: 1,
+        sent: sent.clone(),
+        stop: stop.clone(),
+    };
+    let thread = std::thread::spawn(move || server.sercom(master));
+    Ok(FakeRobot {
+        address: path.display().to_string(),
+        sent,
+        stop,
+        thread: Some(thread),
+    })
+}
