@@ -8,6 +8,7 @@ rosidl_generate_interfaces(${PROJECT_NAME}
   "msg/SensorFrame.msg"
   "msg/Truth.msg"
   "msg/Prediction.msg"
+  "msg/WheelCommand.msg"
 )
 
 ament_export_dependencies(rosidl_default_runtime)

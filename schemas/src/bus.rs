@@ -155,6 +155,9 @@ pub fn config(prefix: Option<&str>) -> Result<Config, BusError> {
     Ok(config)
 }
 
+/// The iceoryx2 node every stage runs on (inter-process service).
+pub type BusNode = Node<ipc::Service>;
+
 /// Creates this process's node. Its name shows in `iox2 node list`.
 pub fn node(config: &Config, name: &str) -> Result<Node<ipc::Service>, BusError> {
     let node_name: NodeName = name.try_into().map_err(|e| invalid(name, e))?;

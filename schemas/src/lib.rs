@@ -28,8 +28,8 @@ pub mod source;
 pub mod topic;
 
 pub use msg::{
-    Message, Prediction, SensorFrame, Task, Truth, MAX_CLASSES, NONE, NUM_INPUTS, NUM_PROXIMITY,
-    NUM_WHEELS,
+    Message, Prediction, SensorFrame, Task, Truth, WheelCommand, MAX_CLASSES, NONE, NUM_INPUTS,
+    NUM_PROXIMITY, NUM_WHEELS,
 };
 pub use source::{FrameSource, SourceFrame};
 pub use topic::Topic;

@@ -41,7 +41,8 @@ use bytemuck::{Pod, Zeroable};
 )]
 #[type_name("epuck_msgs::msg::SensorFrame")]
 pub struct SensorFrame {
-    /// Sequence number: +1 per frame from its publisher, first frame 0.
+    /// Sequence number: +1 per frame period from its publisher, first frame 0. A period without
+    /// a frame (a hardware link outage) leaves a gap; the simulator never does.
     pub seq: u64,
     /// Time the frame was sensed, ns (physics time in the simulator, Unix time on hardware).
     pub stamp_ns: u64,
@@ -162,6 +163,34 @@ impl core::fmt::Display for Task {
     }
 }
 
+/// Wheel speeds for the robot to drive at: `epuck/cmd/wheels`, which `epuck-bridge --drive
+/// topic` follows.
+#[repr(C)]
+#[derive(
+    Debug, Clone, Copy, PartialEq, Default, Pod, Zeroable, ZeroCopySend, Serialize, Deserialize,
+)]
+#[type_name("epuck_msgs::msg::WheelCommand")]
+pub struct WheelCommand {
+    /// Sequence number: +1 per command from its publisher, first command 0.
+    pub seq: u64,
+    /// Time the command was issued, ns (Unix time).
+    pub stamp_ns: u64,
+    /// Wheel angular speed to drive at, rad/s, `[left, right]`; positive drives forward;
+    /// |v| <= 6.28.
+    pub wheel_speed: [f32; NUM_WHEELS],
+}
+
+impl Message for WheelCommand {
+    const SCHEMA_NAME: &'static str = "epuck_msgs/msg/WheelCommand";
+    const DEFINITION: &'static str = include_str!("../epuck_msgs/msg/WheelCommand.msg");
+    fn seq(&self) -> u64 {
+        self.seq
+    }
+    fn stamp_ns(&self) -> u64 {
+        self.stamp_ns
+    }
+}
+
 /// One output of a reservoir inference service.
 #[repr(C)]
 #[derive(Debug, Clone, Copy, PartialEq, Pod, Zeroable, ZeroCopySend, Serialize, Deserialize)]
@@ -213,10 +242,12 @@ mod tests {
         assert_eq!(size_of::<SensorFrame>(), 56);
         assert_eq!(size_of::<Truth>(), 64);
         assert_eq!(size_of::<Prediction>(), 296);
+        assert_eq!(size_of::<WheelCommand>(), 24);
         for a in [
             align_of::<SensorFrame>(),
             align_of::<Truth>(),
             align_of::<Prediction>(),
+            align_of::<WheelCommand>(),
         ] {
             assert_eq!(a, 8);
         }
@@ -266,6 +297,11 @@ mod tests {
             *s = i as f32 * 0.1 - 1.0;
         }
         assert_cdr_equal(&p);
+        assert_cdr_equal(&WheelCommand {
+            seq: 9,
+            stamp_ns: 1_797_000_000_000_000_000,
+            wheel_speed: [1.25, -0.5],
+        });
     }
 
     /// The `.msg` files are the other half of the contract: their fields, in order, must give the
@@ -300,6 +336,10 @@ mod tests {
         assert_eq!(msg_size(SensorFrame::DEFINITION), size_of::<SensorFrame>());
         assert_eq!(msg_size(Truth::DEFINITION), size_of::<Truth>());
         assert_eq!(msg_size(Prediction::DEFINITION), size_of::<Prediction>());
+        assert_eq!(
+            msg_size(WheelCommand::DEFINITION),
+            size_of::<WheelCommand>()
+        );
     }
 
     #[test]

@@ -1,6 +1,6 @@
 //! Topic names as typed values. No service crate spells a topic string.
 
-use crate::msg::{Message, Prediction, SensorFrame, Task, Truth};
+use crate::msg::{Message, Prediction, SensorFrame, Task, Truth, WheelCommand};
 use std::marker::PhantomData;
 
 /// Every echoloc topic's name starts with this.
@@ -69,6 +69,11 @@ pub fn prediction(task: Task) -> Topic<Prediction> {
     Topic::new(format!("{PREFIX}prediction/{}", task.name()))
 }
 
+/// Wheel speeds for the robot (`epuck-bridge --drive topic` follows them).
+pub fn wheel_command() -> Topic<WheelCommand> {
+    Topic::new(format!("{PREFIX}cmd/wheels"))
+}
+
 /// The message type a topic name carries, for consumers that discover topics at run time.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub enum Kind {
@@ -78,6 +83,8 @@ pub enum Kind {
     Truth,
     /// [`Prediction`]: `epuck/prediction/<task>`.
     Prediction,
+    /// [`WheelCommand`]: `epuck/cmd/wheels`.
+    WheelCommand,
 }
 
 /// A topic name known to the contract, with its kind.
@@ -89,6 +96,8 @@ pub enum AnyTopic {
     Truth(Topic<Truth>),
     /// A topic of [`Prediction`]s.
     Prediction(Topic<Prediction>),
+    /// A topic of [`WheelCommand`]s.
+    WheelCommand(Topic<WheelCommand>),
 }
 
 impl AnyTopic {
@@ -98,6 +107,7 @@ impl AnyTopic {
         match rest {
             "sensors" => Some(AnyTopic::Sensors(sensors())),
             "truth" => Some(AnyTopic::Truth(truth())),
+            "cmd/wheels" => Some(AnyTopic::WheelCommand(wheel_command())),
             _ => {
                 if let Some(d) = rest.strip_prefix("sensors/ds") {
                     let d_t: u32 = d.parse().ok().filter(|d| *d > 0)?;
@@ -116,6 +126,7 @@ impl AnyTopic {
             AnyTopic::Sensors(t) => t.name(),
             AnyTopic::Truth(t) => t.name(),
             AnyTopic::Prediction(t) => t.name(),
+            AnyTopic::WheelCommand(t) => t.name(),
         }
     }
 
@@ -125,6 +136,7 @@ impl AnyTopic {
             AnyTopic::Sensors(_) => Kind::Sensors,
             AnyTopic::Truth(_) => Kind::Truth,
             AnyTopic::Prediction(_) => Kind::Prediction,
+            AnyTopic::WheelCommand(_) => Kind::WheelCommand,
         }
     }
 }
@@ -140,6 +152,7 @@ pub const RUN_INFO_KEYS: &[&str] = &[
     "frame_period_ns",
     "delivery",
     "kidnap",
+    "calibration",
 ];
 
 #[cfg(test)]
@@ -153,6 +166,7 @@ mod tests {
         assert_eq!(truth().name(), "epuck/truth");
         assert_eq!(downsampled(15).name(), "epuck/sensors/ds15");
         assert_eq!(prediction(Task::Rooms).name(), "epuck/prediction/rooms");
+        assert_eq!(wheel_command().name(), "epuck/cmd/wheels");
     }
 
     #[test]
@@ -163,6 +177,7 @@ mod tests {
             "epuck/sensors/ds10",
             "epuck/prediction/events",
             "epuck/prediction/locations",
+            "epuck/cmd/wheels",
         ] {
             assert_eq!(AnyTopic::parse(name).unwrap().name(), name);
         }

@@ -2,7 +2,8 @@
 # The field layout is also the Rust #[repr(C)] layout of echoloc_schemas::SensorFrame
 # (natural alignment, no padding), so a sample's bytes after the CDR header are this message.
 
-# Sequence number: +1 per frame from its publisher, first frame 0.
+# Sequence number: +1 per frame period from its publisher, first frame 0. A period without a
+# frame (a hardware link outage) leaves a gap; the simulator never does.
 uint64 seq
 # Time the frame was sensed, ns (physics time in the simulator, Unix time on hardware).
 uint64 stamp_ns

@@ -10,13 +10,16 @@
 //!   connection only primes the encoders and is not published.
 //! - A link that drops, or gives no answer for `silence` (1 s by default), is closed and opened
 //!   again, with a backoff doubling from 0.25 s to 4 s.
+//! - The wheels follow the built-in explorer, stay still, or follow `epuck/cmd/wheels`; a
+//!   command older than `stale_after` stops them (a dead controller must not leave the robot
+//!   driving).
 
 use crate::calibration::Calibration;
 use crate::explorer::Explorer;
 use crate::link::{self, Link, LinkError, LinkSpec, LinkStats};
-use crate::protocol::{rad_per_s, Reading};
-use echoloc_schemas::bus::{self, BusError, Delivery};
-use echoloc_schemas::{topic, SensorFrame};
+use crate::protocol::{rad_per_s, steps_per_s, Reading};
+use echoloc_schemas::bus::{self, BusError, Channel, Delivery, Subscriber};
+use echoloc_schemas::{topic, SensorFrame, WheelCommand};
 use std::time::{Duration, Instant, SystemTime, UNIX_EPOCH};
 
 /// What drives the wheels.
@@ -26,6 +29,80 @@ pub enum Drive {
     Explore(Explorer),
     /// Wheels stopped (the robot is pushed by hand, or only sensed).
     Stop,
+    /// The latest `epuck/cmd/wheels` command, if younger than `stale_after` (else stopped).
+    Topic {
+        /// Age at which a command no longer counts.
+        stale_after: Duration,
+    },
+}
+
+/// The wheel commands of `epuck/cmd/wheels`, subscribed to once the topic exists.
+struct Commands {
+    port: Option<(Channel<WheelCommand>, Subscriber<WheelCommand>)>,
+    latest: Option<((i16, i16), Instant)>,
+    received: u64,
+    refused: u64,
+}
+
+impl Commands {
+    fn new() -> Commands {
+        Commands {
+            port: None,
+            latest: None,
+            received: 0,
+            refused: 0,
+        }
+    }
+
+    /// Takes what arrived since the last slot.
+    fn poll(&mut self, node: &bus::BusNode) -> Result<(), BusError> {
+        if self.port.is_none() {
+            match topic::wheel_command().open_when_created(node, Duration::ZERO) {
+                Ok(c) => {
+                    let s = c.subscriber()?;
+                    tracing::info!("following {}", c.name());
+                    self.port = Some((c, s));
+                }
+                Err(BusError::NotCreated { .. }) => return Ok(()),
+                Err(e) => return Err(e),
+            }
+        }
+        let Some((_, sub)) = &self.port else {
+            return Ok(());
+        };
+        let mut newest = None;
+        let mut count = 0u64;
+        sub.drain(|m: &WheelCommand, _| {
+            newest = Some(*m);
+            count += 1;
+            Ok::<(), BusError>(())
+        })?;
+        self.received += count;
+        if let Some(m) = newest {
+            let [l, r] = m.wheel_speed;
+            if l.is_finite() && r.is_finite() {
+                self.latest = Some((
+                    (steps_per_s(l as f64), steps_per_s(r as f64)),
+                    Instant::now(),
+                ));
+            } else {
+                self.refused += 1;
+                tracing::warn!(
+                    seq = m.seq,
+                    "wheel command with a non-finite speed: ignored"
+                );
+            }
+        }
+        Ok(())
+    }
+
+    /// The speeds to drive at now, steps/s.
+    fn current(&self, stale_after: Duration) -> (i16, i16) {
+        match self.latest {
+            Some((c, at)) if at.elapsed() <= stale_after => c,
+            _ => (0, 0),
+        }
+    }
 }
 
 /// Everything the bridge needs.
@@ -74,6 +151,10 @@ pub struct Report {
     pub drops: u64,
     /// Failed connection attempts.
     pub failed_connects: u64,
+    /// Wheel commands received from `epuck/cmd/wheels` (`--drive topic`).
+    pub commands: u64,
+    /// Wheel commands refused (a non-finite speed).
+    pub refused_commands: u64,
     /// What the links skipped, summed over connections.
     pub link: LinkStats,
 }
@@ -83,7 +164,8 @@ impl std::fmt::Display for Report {
         write!(
             f,
             "slots={} published={} missed={} primed={} timeouts={} malformed={} connections={} \
-             drops={} failed_connects={} garbled_bytes={} implausible={} short_or_stale={}",
+             drops={} failed_connects={} commands={} refused_commands={} garbled_bytes={} \
+             implausible={} short_or_stale={}",
             self.slots,
             self.published,
             self.missed,
@@ -93,6 +175,8 @@ impl std::fmt::Display for Report {
             self.connections,
             self.drops,
             self.failed_connects,
+            self.commands,
+            self.refused_commands,
             self.link.garbled_bytes,
             self.link.implausible,
             self.link.short_or_stale
@@ -198,6 +282,7 @@ pub fn run(s: &Settings) -> Result<Report, BridgeError> {
     let mut next_attempt = Instant::now();
     let mut last_answer = Instant::now();
     let mut command = (0i16, 0i16);
+    let mut commands = Commands::new();
     let start = Instant::now();
     let mut slot = 0u64;
     let close = |link: &mut Option<Box<dyn Link>>, summed: &mut LinkStats| {
@@ -213,6 +298,10 @@ pub fn run(s: &Settings) -> Result<Report, BridgeError> {
             break;
         }
         let mut published = false;
+        if let Drive::Topic { stale_after } = s.drive {
+            commands.poll(&node)?;
+            command = commands.current(stale_after);
+        }
         if link.is_none() && Instant::now() >= next_attempt {
             match link::connect(&s.link, s.connect_timeout) {
                 Ok(l) => {
@@ -282,6 +371,8 @@ pub fn run(s: &Settings) -> Result<Report, BridgeError> {
     }
     close(&mut link, &mut summed);
     report.link = summed;
+    report.commands = commands.received;
+    report.refused_commands = commands.refused;
     Ok(report)
 }
 

@@ -68,6 +68,11 @@ fn run() -> anyhow::Result<()> {
         fake::wifi(a.port, a.seed, period, faults)?
     };
     println!("{}", robot.address);
+    eprintln!(
+        "fake-epuck: serving {} on {}",
+        if a.serial { "advanced sercom" } else { "Wi-Fi" },
+        robot.address
+    );
     // Serve until SIGINT/SIGTERM.
     for sig in [libc::SIGINT, libc::SIGTERM] {
         // SAFETY: the handler only stores to a static atomic.

@@ -34,9 +34,14 @@ struct Args {
     /// Time between frames in ms: the models' frame period (the simulator's default is 64).
     #[arg(long, default_value_t = 64.0)]
     frame_period_ms: f64,
-    /// `explore` (built-in obstacle avoidance) or `stop` (wheels still; push the robot by hand).
+    /// `explore` (built-in obstacle avoidance), `stop` (wheels still; push the robot by hand) or
+    /// `topic` (follow epuck/cmd/wheels, rad/s; stop when the latest is older than
+    /// --command-timeout-s).
     #[arg(long, default_value = "explore")]
     drive: String,
+    /// `--drive topic`: seconds after which the latest command no longer counts (wheels stop).
+    #[arg(long, default_value_t = 0.5)]
+    command_timeout_s: f64,
     /// Explorer cruise speed, m/s (the paper: 0.03).
     #[arg(long, default_value_t = 0.03)]
     cruise_m_s: f64,
@@ -103,7 +108,10 @@ fn run() -> anyhow::Result<()> {
             ..Explorer::default()
         }),
         "stop" => Drive::Stop,
-        other => anyhow::bail!("--drive {other}: expected explore or stop"),
+        "topic" => Drive::Topic {
+            stale_after: echoloc_cli::seconds("command-timeout-s", a.command_timeout_s)?,
+        },
+        other => anyhow::bail!("--drive {other}: expected explore, stop or topic"),
     };
     let settings = Settings {
         link,

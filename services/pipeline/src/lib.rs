@@ -73,6 +73,7 @@ pub fn rates(prefix: &str, window: Duration) -> Result<Vec<(String, f64)>, Pipel
             Some(AnyTopic::Sensors(t)) => newest(&node, &t),
             Some(AnyTopic::Truth(t)) => newest(&node, &t),
             Some(AnyTopic::Prediction(t)) => newest(&node, &t),
+            Some(AnyTopic::WheelCommand(t)) => newest(&node, &t),
             None => None,
         };
         if let Some(n) = n {

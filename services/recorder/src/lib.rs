@@ -143,6 +143,7 @@ enum AnySub {
     Sensors(Recorded<echoloc_schemas::SensorFrame>),
     Truth(Recorded<echoloc_schemas::Truth>),
     Prediction(Recorded<echoloc_schemas::Prediction>),
+    WheelCommand(Recorded<echoloc_schemas::WheelCommand>),
 }
 
 impl AnySub {
@@ -151,6 +152,7 @@ impl AnySub {
             AnySub::Sensors(r) => r.sub.listener(),
             AnySub::Truth(r) => r.sub.listener(),
             AnySub::Prediction(r) => r.sub.listener(),
+            AnySub::WheelCommand(r) => r.sub.listener(),
         }
     }
 
@@ -159,6 +161,7 @@ impl AnySub {
             AnySub::Sensors(r) => r.sub.name(),
             AnySub::Truth(r) => r.sub.name(),
             AnySub::Prediction(r) => r.sub.name(),
+            AnySub::WheelCommand(r) => r.sub.name(),
         }
     }
 
@@ -167,6 +170,7 @@ impl AnySub {
             AnySub::Sensors(r) => r.sub.gaps(),
             AnySub::Truth(r) => r.sub.gaps(),
             AnySub::Prediction(r) => r.sub.gaps(),
+            AnySub::WheelCommand(r) => r.sub.gaps(),
         }
     }
 
@@ -175,6 +179,7 @@ impl AnySub {
             AnySub::Sensors(r) => drain(r, pending, Pending::Sensors),
             AnySub::Truth(r) => drain(r, pending, Pending::Truth),
             AnySub::Prediction(r) => drain(r, pending, Pending::Prediction),
+            AnySub::WheelCommand(r) => drain(r, pending, Pending::WheelCommand),
         }
     }
 }
@@ -187,6 +192,7 @@ enum Pending {
     Sensors(ChannelId, echoloc_schemas::SensorFrame),
     Truth(ChannelId, echoloc_schemas::Truth),
     Prediction(ChannelId, echoloc_schemas::Prediction),
+    WheelCommand(ChannelId, echoloc_schemas::WheelCommand),
 }
 
 impl Pending {
@@ -195,6 +201,7 @@ impl Pending {
             Pending::Sensors(_, m) => m.stamp_ns,
             Pending::Truth(_, m) => m.stamp_ns,
             Pending::Prediction(_, m) => m.stamp_ns,
+            Pending::WheelCommand(_, m) => m.stamp_ns,
         }
     }
 
@@ -203,6 +210,7 @@ impl Pending {
             Pending::Sensors(c, m) => writer.write(*c, m),
             Pending::Truth(c, m) => writer.write(*c, m),
             Pending::Prediction(c, m) => writer.write(*c, m),
+            Pending::WheelCommand(c, m) => writer.write(*c, m),
         }
     }
 }
@@ -373,6 +381,9 @@ fn record(
                 }
                 AnyTopic::Prediction(t) => {
                     subscribe(node, t, writer).map(|(r, i)| (AnySub::Prediction(r), i))
+                }
+                AnyTopic::WheelCommand(t) => {
+                    subscribe(node, t, writer).map(|(r, i)| (AnySub::WheelCommand(r), i))
                 }
             }?;
             tracing::info!(topic = t.name(), "recording");

@@ -1,0 +1,466 @@
+//! The hardware bridge against the fake e-puck2 (issue 6): fake robot → epuck-bridge → bus,
+//! with dropped links, silence and malformed packets, and the whole hardware pipeline.
+
+mod util;
+
+use echoloc_epuck_bridge::calibration::Calibration;
+use echoloc_epuck_bridge::fake::{self, Faults, Sent};
+use echoloc_schemas::recording::Recording;
+use echoloc_schemas::{topic, SensorFrame, Task};
+use std::collections::BTreeMap;
+use std::path::{Path, PathBuf};
+use std::process::Command;
+use std::time::Duration;
+use util::*;
+
+const PERIOD_MS: u64 = 50;
+const LONG: Duration = Duration::from_secs(120);
+
+/// A calibration that differs per sensor, so that a mix-up of sensors would show.
+fn calibration_file(dir: &Path) -> PathBuf {
+    let p = dir.join("robot.toml");
+    std::fs::write(
+        &p,
+        "distances-m = [0.005, 0.01, 0.02, 0.04, 0.06]\n\
+         default = [3000, 1800, 600, 200, 40]\n\
+         ps0 = [3500, 2000, 700, 250, 60]\n\
+         ps5 = [2500, 1500, 500, 150, 20]\n",
+    )
+    .unwrap();
+    p
+}
+
+/// Runs epuck-bridge on `link` (e.g. ["--wifi", addr]) for `frames` slots, recorded; returns
+/// the recorded frames, the recorder's metadata and the bridge's report fields.
+fn bridge_run(
+    test: &str,
+    link: &[&str],
+    frames: u64,
+    extra: &[&str],
+    calibration: &Path,
+) -> (
+    Vec<SensorFrame>,
+    BTreeMap<String, String>,
+    BTreeMap<String, u64>,
+) {
+    let prefix = Prefix::new(test);
+    let dir = tempfile::tempdir().unwrap();
+    let out = dir.path().join("bridge.mcap");
+    let mut recorder = start_recorder(&prefix, &out, &["--topic", "epuck/sensors"]);
+    let mut cmd = Command::new(bin("epuck-bridge"));
+    cmd.args(link)
+        .args(["--frames", &frames.to_string()])
+        .args(["--frame-period-ms", &PERIOD_MS.to_string()])
+        .args(["--min-subscribers", "1", "--iox-prefix", &prefix.0])
+        .arg("--calibration")
+        .arg(calibration)
+        .args(extra);
+    let (status, stdout, stderr) = run(cmd, LONG);
+    assert!(status.success(), "epuck-bridge failed:\n{stderr}");
+    recorder.signal(libc::SIGINT);
+    assert!(
+        recorder.wait(Duration::from_secs(30)).success(),
+        "{}",
+        recorder.stderr()
+    );
+    let rec = Recording::open(&out).unwrap();
+    let frames = rec.read(&topic::sensors()).unwrap();
+    let md: BTreeMap<_, _> = rec.metadata().unwrap().into_iter().collect();
+    let report: BTreeMap<String, u64> = stdout
+        .lines()
+        .find_map(|l| l.strip_prefix("epuck-bridge done: "))
+        .unwrap_or_else(|| panic!("no report in:\n{stdout}\n{stderr}"))
+        .split_whitespace()
+        .filter_map(|kv| kv.split_once('='))
+        .map(|(k, v)| (k.to_string(), v.parse().unwrap()))
+        .collect();
+    (
+        frames,
+        md.get("recorder").cloned().unwrap_or_default(),
+        report,
+    )
+}
+
+/// Every published frame is one the robot sent, in order, through the calibration: no frame is
+/// made up, none reordered. Returns how many sent answers were not published.
+fn assert_published_were_sent(frames: &[SensorFrame], sent: &[Sent], cal: &Calibration) -> usize {
+    let expected = |s: &Sent| -> [f32; 8] {
+        std::array::from_fn(|i| cal.proximity(i, s.reading.proximity[i]))
+    };
+    let mut next = 0;
+    for (j, f) in frames.iter().enumerate() {
+        let at = sent[next..]
+            .iter()
+            .position(|s| expected(s) == f.proximity)
+            .unwrap_or_else(|| {
+                panic!(
+                    "frame {j} (seq {}) was never sent: {:?}",
+                    f.seq, f.proximity
+                )
+            });
+        next += at + 1;
+        assert!(f.wheel_speed.iter().all(|w| w.is_finite()));
+    }
+    for w in frames.windows(2) {
+        assert!(
+            w[1].seq > w[0].seq,
+            "seq goes back: {} then {}",
+            w[0].seq,
+            w[1].seq
+        );
+        assert!(w[1].stamp_ns > w[0].stamp_ns);
+    }
+    sent.len() - frames.len()
+}
+
+/// What one recorded bridge run against a fake robot gave.
+struct Case {
+    frames: Vec<SensorFrame>,
+    recorder: BTreeMap<String, String>,
+    report: BTreeMap<String, u64>,
+    sent: Vec<Sent>,
+}
+
+/// Runs the bridge for `slots` against a fake robot made by `start` (given the frame period),
+/// with the per-sensor calibration; `flag` is `--wifi` or `--serial`. Checks that every
+/// published frame was sent, and returns the rest.
+fn case(
+    test: &str,
+    flag: &str,
+    start: impl FnOnce(Duration) -> std::io::Result<fake::FakeRobot>,
+    slots: u64,
+    extra: &[&str],
+) -> Case {
+    let dir = tempfile::tempdir().unwrap();
+    let cal_path = calibration_file(dir.path());
+    let cal = Calibration::load(&cal_path, 0.15).unwrap();
+    let robot = start(Duration::from_millis(PERIOD_MS)).unwrap();
+    let address = robot.address.clone();
+    let (frames, recorder, report) = bridge_run(test, &[flag, &address], slots, extra, &cal_path);
+    let sent = robot.stop();
+    assert_published_were_sent(&frames, &sent, &cal);
+    Case {
+        frames,
+        recorder,
+        report,
+        sent,
+    }
+}
+
+fn wifi_with(
+    seed: u64,
+    faults: Faults,
+) -> impl FnOnce(Duration) -> std::io::Result<fake::FakeRobot> {
+    move |period| fake::wifi(0, seed, period, faults)
+}
+
+#[test]
+fn fake_robot_frames_reach_the_bus_through_the_calibration() {
+    let c = case("wifi", "--wifi", wifi_with(3, Faults::default()), 60, &[]);
+    let (frames, report) = (&c.frames, &c.report);
+    assert_eq!(report["connections"], 1, "{report:?}");
+    assert_eq!(report["published"] as usize, frames.len());
+    // Unpublished: the priming answer, answers that came too late (stale) or after a timeout,
+    // and the answer to the final stop command.
+    let unpublished = (c.sent.len() - frames.len()) as u64;
+    assert!(unpublished >= report["primed"], "{unpublished} {report:?}");
+    assert!(
+        unpublished <= report["primed"] + report["short_or_stale"] + report["timeouts"] + 1,
+        "{unpublished} {report:?}"
+    );
+    assert!(
+        frames.len() >= 50,
+        "{} of 60 slots published: {report:?}",
+        frames.len()
+    );
+    // The explorer drives: the fake's encoders turned, and the bridge measured it.
+    assert!(c.sent.iter().any(|s| s.command != (0, 0)));
+    assert!(frames.iter().any(|f| f.wheel_speed[0].abs() > 0.1));
+    assert!(c.recorder["epuck/sensors"].starts_with(&format!("messages={}", frames.len())));
+}
+
+#[test]
+fn a_dropped_connection_is_reopened_and_the_outage_is_a_gap() {
+    let faults = Faults {
+        drop_every: 25,
+        ..Faults::default()
+    };
+    let c = case("drop", "--wifi", wifi_with(4, faults), 90, &[]);
+    assert!(c.report["connections"] >= 3, "{:?}", c.report);
+    assert!(c.report["drops"] >= 2, "{:?}", c.report);
+    // Each reconnection costs at least the slot of the cut packet and the priming answer.
+    let seqs: Vec<u64> = c.frames.iter().map(|f| f.seq).collect();
+    let gaps = seqs.windows(2).filter(|w| w[1] > w[0] + 1).count();
+    assert!(gaps >= 2, "{gaps} gaps in {seqs:?}");
+    let line = &c.recorder["epuck/sensors"];
+    assert!(!line.contains("gaps=0 "), "the recorder saw no gap: {line}");
+    assert!(c.sent.iter().map(|s| s.connection).max().unwrap() >= 3);
+}
+
+#[test]
+fn a_silent_robot_is_reconnected() {
+    let faults = Faults {
+        silent_after: 15,
+        silent_for: Duration::from_millis(1500),
+        ..Faults::default()
+    };
+    let c = case(
+        "silent",
+        "--wifi",
+        wifi_with(5, faults),
+        90,
+        &["--silence-s", "0.5"],
+    );
+    let report = &c.report;
+    assert!(report["timeouts"] >= 5, "{report:?}");
+    assert!(
+        report["drops"] >= 1 && report["connections"] >= 2,
+        "{report:?}"
+    );
+    // Frames flow again after the silence.
+    assert!(c.frames.last().unwrap().seq > 60, "{report:?}");
+}
+
+#[test]
+fn garbled_oversized_and_impossible_packets_are_counted_and_skipped() {
+    let faults = Faults {
+        garbage_every: 5,
+        image_every: 7,
+        implausible_every: 11,
+        ..Faults::default()
+    };
+    let c = case("garbled", "--wifi", wifi_with(6, faults), 60, &[]);
+    let report = &c.report;
+    assert!(report["garbled_bytes"] > 0, "{report:?}");
+    assert!(report["implausible"] > 0, "{report:?}");
+    assert_eq!(report["connections"], 1, "{report:?}");
+    assert!(c.frames.len() >= 40, "{report:?}");
+}
+
+#[test]
+fn the_serial_link_speaks_sercom_and_skips_short_and_impossible_answers() {
+    let faults = Faults {
+        short_every: 6,
+        implausible_every: 9,
+        ..Faults::default()
+    };
+    let c = case(
+        "serial",
+        "--serial",
+        |p| fake::sercom(7, p, faults),
+        60,
+        &[],
+    );
+    assert!(c.report["malformed"] > 0, "{:?}", c.report);
+    assert!(c.frames.len() >= 30, "{:?}", c.report);
+}
+
+#[test]
+fn the_wheels_follow_the_command_topic_and_stop_when_it_goes_quiet() {
+    use echoloc_schemas::bus::{self, Delivery};
+    use echoloc_schemas::WheelCommand;
+    let dir = tempfile::tempdir().unwrap();
+    let cal_path = calibration_file(dir.path());
+    let robot = fake::wifi(0, 9, Duration::from_millis(PERIOD_MS), Faults::default()).unwrap();
+    let prefix = Prefix::new("drive");
+    let mut cmd = Command::new(bin("epuck-bridge"));
+    cmd.args(["--wifi", &robot.address, "--frames", "80"])
+        .args([
+            "--frame-period-ms",
+            &PERIOD_MS.to_string(),
+            "--iox-prefix",
+            &prefix.0,
+        ])
+        .args([
+            "--drive",
+            "topic",
+            "--command-timeout-s",
+            "0.3",
+            "--calibration",
+        ])
+        .arg(&cal_path);
+    let mut bridge = Proc::spawn(cmd);
+    bridge.wait_for("epuck-bridge ready", Duration::from_secs(20));
+    // A controller: 2 rad/s left, -1 rad/s right, every 50 ms for 1.5 s, then silence.
+    let config = bus::config(Some(&prefix.0)).unwrap();
+    let node = bus::node(&config, "controller").unwrap();
+    let channel = topic::wheel_command()
+        .publish(&node, Delivery::Live, &[])
+        .unwrap();
+    let publisher = channel.publisher(Duration::from_secs(1)).unwrap();
+    for seq in 0..30u64 {
+        let c = WheelCommand {
+            seq,
+            stamp_ns: 0,
+            wheel_speed: [2.0, -1.0],
+        };
+        publisher.send(&c).unwrap();
+        std::thread::sleep(Duration::from_millis(50));
+    }
+    let status = bridge.wait(LONG);
+    assert!(status.success(), "{}", bridge.stderr());
+    let sent = robot.stop();
+    let commands: Vec<(i16, i16)> = sent.iter().map(|s| s.command).collect();
+    // 2 rad/s = 318 steps/s, -1 rad/s = -159 steps/s.
+    let driven = commands.iter().position(|c| *c == (318, -159));
+    let driven = driven.unwrap_or_else(|| panic!("never drove as told: {commands:?}"));
+    let stopped = commands[driven..].iter().position(|c| *c == (0, 0));
+    let stopped =
+        stopped.unwrap_or_else(|| panic!("never stopped after the commands: {commands:?}"));
+    assert!(stopped > 5, "stopped too early: {commands:?}");
+    assert!(
+        commands[driven + stopped..].iter().all(|c| *c == (0, 0)),
+        "{commands:?}"
+    );
+    assert!(bridge.stdout().contains("commands="), "{}", bridge.stdout());
+}
+
+#[test]
+fn bad_bridge_inputs_get_clear_errors_and_an_absent_robot_no_crash() {
+    let dir = tempfile::tempdir().unwrap();
+    let bad = dir.path().join("bad.toml");
+    std::fs::write(&bad, "distances-m = [0.01, 0.02]\ndefault = [100, 900]\n").unwrap();
+    let mut cmd = Command::new(bin("epuck-bridge"));
+    cmd.args(["--wifi", "127.0.0.1:9", "--frames", "3", "--calibration"])
+        .arg(&bad);
+    let (status, _, stderr) = run(cmd, LONG);
+    assert!(!status.success());
+    assert!(
+        stderr.contains("bad.toml") && stderr.contains("default"),
+        "{stderr}"
+    );
+    let mut cmd = Command::new(bin("epuck-bridge"));
+    let prefix = Prefix::new("baud");
+    cmd.args(["--serial", "/dev/null", "--baud", "1234", "--frames", "3"])
+        .args(["--iox-prefix", &prefix.0]);
+    let (status, stdout, stderr) = run(cmd, LONG);
+    // A bad baud rate is a connection failure that repeats, not a crash; nothing is published.
+    assert!(status.success(), "{stderr}");
+    assert!(stderr.contains("baud 1234"), "{stderr}");
+    assert!(stdout.contains("published=0"), "{stdout}");
+    // Nobody listening: the bridge retries with backoff, publishes nothing, exits cleanly.
+    let prefix = Prefix::new("absent");
+    let mut cmd = Command::new(bin("epuck-bridge"));
+    cmd.args([
+        "--wifi",
+        "127.0.0.1:9",
+        "--frames",
+        "10",
+        "--frame-period-ms",
+        "20",
+    ])
+    .args(["--iox-prefix", &prefix.0]);
+    let (status, stdout, stderr) = run(cmd, LONG);
+    assert!(status.success(), "{stderr}");
+    assert!(
+        stdout.contains("published=0") && !stdout.contains("failed_connects=0"),
+        "{stdout}"
+    );
+    let mut cmd = Command::new(bin("epuck-bridge"));
+    cmd.args(["--frames", "3"]);
+    let (status, _, stderr) = run(cmd, LONG);
+    assert!(!status.success() && stderr.contains("--wifi"), "{stderr}");
+}
+
+/// A small model of `task` (d_t from the task's defaults) trained on a short simulated p2 run.
+fn model(dir: &Path, rec: &Path, task: Task) -> PathBuf {
+    let out = dir.join("models");
+    let mut cmd = Command::new(bin("trainer"));
+    cmd.args(["train", "--task", &task.to_string(), "--reservoirs", "1"])
+        .args(["--neurons", "100", "--out-dir"])
+        .arg(&out)
+        .arg(rec);
+    let (status, _, stderr) = run(cmd, LONG);
+    assert!(status.success(), "{stderr}");
+    out.join(format!("{task}.safetensors"))
+}
+
+#[test]
+fn the_hardware_config_runs_the_whole_pipeline_against_the_fake_robot() {
+    let dir = tempfile::tempdir().unwrap();
+    let rec = dir.path().join("train.mcap");
+    let mut cmd = Command::new(root().join("deploy/record"));
+    cmd.args(["--world", "p2", "--frames", "2000", "--seed", "3", "--out"])
+        .arg(&rec);
+    let (status, _, stderr) = run(cmd, LONG);
+    assert!(status.success(), "{stderr}");
+    let locations = model(dir.path(), &rec, Task::Locations);
+    let rooms = model(dir.path(), &rec, Task::Rooms);
+
+    let mut fake_cmd = Command::new(bin("fake-epuck"));
+    fake_cmd.args(["--seed", "8"]);
+    let mut robot = Proc::spawn(fake_cmd);
+    robot.wait_for("fake-epuck: serving", Duration::from_secs(20));
+    let addr = robot
+        .stdout()
+        .lines()
+        .find(|l| l.starts_with("127.0.0.1:"))
+        .unwrap()
+        .to_string();
+
+    // deploy/hardware.toml as it is, but for this test's prefix, folders, models and robot.
+    let prefix = Prefix::new("hardware");
+    let out = dir.path().join("hardware.mcap");
+    let text = std::fs::read_to_string(root().join("deploy/hardware.toml")).unwrap();
+    let mut config = text.clone();
+    for (from, to) in [
+        ("\"echoloc_hw\"", format!("\"{}\"", prefix.0)),
+        (
+            "\"run/hardware\"",
+            format!("\"{}\"", dir.path().join("run").display()),
+        ),
+        ("recordings/hardware-{time}.mcap", out.display().to_string()),
+        (
+            "models/locations.safetensors",
+            locations.display().to_string(),
+        ),
+        ("models/rooms.safetensors", rooms.display().to_string()),
+        ("192.168.1.42:1000", addr.clone()),
+    ] {
+        assert!(config.contains(from), "deploy/hardware.toml has no {from}");
+        config = config.replace(from, &to);
+    }
+    let config_path = dir.path().join("hardware.toml");
+    std::fs::write(&config_path, &config).unwrap();
+    let pipeline = |args: &[&str]| {
+        let mut cmd = Command::new(bin("pipeline"));
+        cmd.arg("--root")
+            .arg(root())
+            .arg("--bin-dir")
+            .arg(bin("pipeline").parent().unwrap())
+            .args(args)
+            .arg(&config_path);
+        cmd
+    };
+    let (status, stdout, stderr) = run(pipeline(&["up"]), LONG);
+    assert!(status.success(), "up failed:\n{stdout}\n{stderr}");
+    // 64 ms frames: a rooms prediction every 1.28 s; a few of each, then stop.
+    std::thread::sleep(Duration::from_secs(6));
+    let (status, stdout, stderr) = run(pipeline(&["down"]), LONG);
+    assert!(status.success(), "down failed:\n{stdout}\n{stderr}");
+    robot.signal(libc::SIGTERM);
+    robot.wait(Duration::from_secs(10));
+
+    let r = Recording::open(&out).unwrap();
+    assert!(r.is_complete());
+    let topics = r.topics().unwrap();
+    assert!(
+        topics.get("/epuck/sensors").is_some_and(|n| *n > 40),
+        "{topics:?}"
+    );
+    assert!(!topics.contains_key("/epuck/truth"), "{topics:?}");
+    for task in [Task::Locations, Task::Rooms] {
+        let p = r.read(&topic::prediction(task)).unwrap();
+        assert!(
+            p.len() >= 2,
+            "{task}: {} predictions; topics {topics:?}",
+            p.len()
+        );
+    }
+    let md: BTreeMap<_, _> = r.metadata().unwrap().into_iter().collect();
+    assert!(
+        md["run"]["source"].starts_with("epuck-bridge:wifi:127.0.0.1:"),
+        "{:?}",
+        md["run"]
+    );
+}
