@@ -294,6 +294,18 @@ pub fn run(s: &Settings) -> Result<Report, BridgeError> {
         }
     };
     loop {
+        // A slot is due at its time: after something blocked past it (a slow connection
+        // attempt), the slots that went by are missed, not made up in a burst.
+        let now_slot = (start.elapsed().as_nanos() / s.period.as_nanos().max(1)) as u64;
+        if now_slot > slot {
+            let skipped = now_slot - slot;
+            let skipped = s
+                .frames
+                .map_or(skipped, |n| skipped.min(n.saturating_sub(slot)));
+            report.missed += skipped;
+            slot += skipped;
+            report.slots = slot;
+        }
         if s.frames.is_some_and(|n| slot >= n) {
             break;
         }
