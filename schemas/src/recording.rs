@@ -456,6 +456,17 @@ impl Recording {
         }
         Ok(out)
     }
+
+    /// The run's description (the first `run` metadata record: world, seed, source, …);
+    /// empty if the recording has none.
+    pub fn run_info(&self) -> Result<BTreeMap<String, String>, RecordingError> {
+        Ok(self
+            .metadata()?
+            .into_iter()
+            .find(|(name, _)| name == "run")
+            .map(|(_, m)| m)
+            .unwrap_or_default())
+    }
 }
 
 #[cfg(test)]

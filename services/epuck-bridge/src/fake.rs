@@ -121,6 +121,18 @@ struct Server {
 }
 
 impl Server {
+    /// A server whose first connection is numbered `connection + 1` (a pty has one, from 1).
+    fn new(seed: u64, period: Duration, faults: Faults, connection: u64) -> Server {
+        Server {
+            seq: Sequence::new(seed, period),
+            faults,
+            answers: 0,
+            connection,
+            sent: Arc::new(Mutex::new(Vec::new())),
+            stop: Arc::new(AtomicBool::new(false)),
+        }
+    }
+
     fn log(&self, reading: Reading, command: (i16, i16)) {
         if let Ok(mut s) = self.sent.lock() {
             s.push(Sent {
@@ -284,16 +296,8 @@ pub fn wifi(port: u16, seed: u64, period: Duration, faults: Faults) -> std::io::
     let listener = TcpListener::bind(("127.0.0.1", port))?;
     listener.set_nonblocking(true)?;
     let address = listener.local_addr()?.to_string();
-    let sent = Arc::new(Mutex::new(Vec::new()));
-    let stop = Arc::new(AtomicBool::new(false));
-    let mut server = Server {
-        seq: Sequence::new(seed, period),
-        faults,
-        answers: 0,
-        connection: 0,
-        sent: sent.clone(),
-        stop: stop.clone(),
-    };
+    let mut server = Server::new(seed, period, faults, 0);
+    let (sent, stop) = (server.sent.clone(), server.stop.clone());
     let thread = std::thread::spawn(move || loop {
         if server.stop.load(Ordering::SeqCst) {
             return;
@@ -345,16 +349,8 @@ pub fn sercom(seed: u64, period: Duration, faults: Faults) -> std::io::Result<Fa
         }
         (std::fs::File::from(owned), PathBuf::from(path))
     };
-    let sent = Arc::new(Mutex::new(Vec::new()));
-    let stop = Arc::new(AtomicBool::new(false));
-    let mut server = Server {
-        seq: Sequence::new(seed, period),
-        faults,
-        answers: 0,
-        connection: 1,
-        sent: sent.clone(),
-        stop: stop.clone(),
-    };
+    let mut server = Server::new(seed, period, faults, 1);
+    let (sent, stop) = (server.sent.clone(), server.stop.clone());
     let thread = std::thread::spawn(move || server.sercom(master));
     Ok(FakeRobot {
         address: path.display().to_string(),

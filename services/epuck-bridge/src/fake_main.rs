@@ -52,7 +52,12 @@ fn main() -> ExitCode {
 
 fn run() -> anyhow::Result<()> {
     let a = Args::parse();
-    let period = echoloc_cli::seconds("frame-period-ms", a.frame_period_ms / 1e3)?;
+    anyhow::ensure!(
+        a.frame_period_ms.is_finite() && a.frame_period_ms > 0.0,
+        "--frame-period-ms {}: expected a positive period in ms",
+        a.frame_period_ms
+    );
+    let period = Duration::from_secs_f64(a.frame_period_ms / 1e3);
     let faults = Faults {
         drop_every: a.drop_every,
         garbage_every: a.garbage_every,

@@ -5,6 +5,7 @@ use crate::protocol::{self, Decoder, Packet, Reading};
 use std::io::{Read, Write};
 use std::net::{SocketAddr, TcpStream, ToSocketAddrs};
 use std::os::fd::AsRawFd;
+use std::os::unix::fs::OpenOptionsExt;
 use std::path::{Path, PathBuf};
 use std::time::{Duration, Instant};
 
@@ -198,7 +199,7 @@ impl Serial {
         let file = std::fs::OpenOptions::new()
             .read(true)
             .write(true)
-            .custom_flags_noctty()
+            .custom_flags(libc::O_NOCTTY) // a tty, but not our controlling terminal
             .open(path)
             .map_err(|e| std::io::Error::new(e.kind(), format!("{}: {e}", path.display())))?;
         let fd = file.as_raw_fd();
@@ -247,18 +248,6 @@ impl Serial {
             return Err(LinkError::Closed);
         }
         Ok(n > 0)
-    }
-}
-
-/// `O_NOCTTY` for opening a tty without making it the controlling terminal.
-trait NoCtty {
-    fn custom_flags_noctty(&mut self) -> &mut Self;
-}
-
-impl NoCtty for std::fs::OpenOptions {
-    fn custom_flags_noctty(&mut self) -> &mut Self {
-        use std::os::unix::fs::OpenOptionsExt;
-        self.custom_flags(libc::O_NOCTTY)
     }
 }
 

@@ -223,8 +223,14 @@ impl Decoder {
                     return Some(Packet::Empty);
                 }
                 _ => {
-                    self.stats.garbled_bytes += 1;
-                    self.buf.drain(..1);
+                    // Skip the whole run of bytes that start no packet in one drain.
+                    let run = self
+                        .buf
+                        .iter()
+                        .position(|b| matches!(*b, SENSORS_HEADER | IMAGE_HEADER | EMPTY_HEADER))
+                        .unwrap_or(self.buf.len());
+                    self.stats.garbled_bytes += run as u64;
+                    self.buf.drain(..run);
                 }
             }
         }

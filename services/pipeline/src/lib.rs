@@ -134,11 +134,7 @@ pub fn training_recordings(
         if !rec.is_complete() || !has("/epuck/sensors") || !has("/epuck/truth") {
             continue;
         }
-        let rec_world = rec
-            .metadata()
-            .ok()
-            .and_then(|m| m.into_iter().find(|(n, _)| n == "run"))
-            .and_then(|(_, m)| m.get("world").cloned());
+        let rec_world = rec.run_info().ok().and_then(|m| m.get("world").cloned());
         if let (Some(w), Some(rw)) = (world, &rec_world) {
             if rw != w {
                 continue;

@@ -128,12 +128,7 @@ pub fn load(settings: &Settings) -> Result<Loaded, ReplayError> {
     } else {
         rec.read(&topic::truth())?
     };
-    let mut info: Vec<(String, String)> = rec
-        .metadata()?
-        .into_iter()
-        .find(|(name, _)| name == "run")
-        .map(|(_, m)| m.into_iter().collect())
-        .unwrap_or_default();
+    let mut info: Vec<(String, String)> = rec.run_info()?.into_iter().collect();
     info.retain(|(k, _)| RUN_INFO_KEYS.contains(&k.as_str()) && k != "source" && k != "delivery");
     info.push(("source".into(), format!("replay:{}", path.display())));
     info.push(("delivery".into(), settings.delivery.name().into()));

@@ -113,12 +113,7 @@ pub fn load(path: &Path) -> Result<Segment, TrainError> {
     if gaps > 0 {
         tracing::warn!(path = %path.display(), gaps, missing, "the sensor stream has gaps");
     }
-    let run = rec
-        .metadata()?
-        .into_iter()
-        .find(|(name, _)| name == "run")
-        .map(|(_, m)| m)
-        .unwrap_or_default();
+    let run = rec.run_info()?;
     Ok(Segment {
         path: path.to_path_buf(),
         frames,

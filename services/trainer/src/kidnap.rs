@@ -143,12 +143,7 @@ pub fn analyse(recording: &Path, window: u64) -> Result<KidnapReport, TrainError
                 .into(),
         ));
     }
-    let run = rec
-        .metadata()?
-        .into_iter()
-        .find(|(name, _)| name == "run")
-        .map(|(_, m)| m)
-        .unwrap_or_default();
+    let run = rec.run_info()?;
     Ok(KidnapReport {
         recording: recording.display().to_string(),
         run,

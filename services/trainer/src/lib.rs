@@ -496,28 +496,14 @@ pub fn train(
         source,
     })?;
     let task = settings.task;
-    let first = &report.reservoirs[0];
-    let mut plots = vec![plots::classes_over_time(
-        &out_dir.join(format!("{task}-classes.png")),
-        &format!(
-            "{task}: test folds, reservoir seed {} ({:.1} % right)",
-            first.seed,
-            100.0 * first.test
-        ),
-        &prepared.raw_labels,
-        &first.predictions,
-        prepared.classes,
-        6000,
-    )?];
-    if task == Task::Locations {
-        plots.push(plots::occupancy(
-            &out_dir.join(format!("{task}-occupancy.png")),
-            &format!("{task}: path, labelled points, mispredicted frames circled"),
-            &prepared,
-            &first.predictions,
-            &world,
-        )?);
-    }
+    let plots = plots::task_figures(
+        out_dir,
+        &format!("{task}-classes.png"),
+        task,
+        &report.reservoirs[0],
+        &prepared,
+        &world,
+    )?;
     let out = TrainOutput {
         model: out_dir.join(format!("{task}.safetensors")),
         report_md: out_dir.join(format!("{task}-report.md")),

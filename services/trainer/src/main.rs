@@ -258,11 +258,20 @@ fn reproduce(r: Reproduce) -> anyhow::Result<()> {
             let kid = kidnap_rec
                 .map(|p| kidnap::analyse(&p, kidnap_window))
                 .transpose()?;
-            let world = echoloc_world::World::load(echoloc_world::resolve(
-                "p2",
-                &echoloc_world::default_worlds_dir(),
-            )?)?;
-            let names: Vec<String> = world.points.iter().map(|p| p.name.clone()).collect();
+            // The location names of the world the kidnapping run was recorded in.
+            let names: Vec<String> = match &kid {
+                Some(k) => {
+                    let world = k.run.get("world").ok_or_else(|| {
+                        anyhow::anyhow!("{}: no world in its run metadata", k.recording)
+                    })?;
+                    let world = echoloc_world::World::load(echoloc_world::resolve(
+                        world,
+                        &echoloc_world::default_worlds_dir(),
+                    )?)?;
+                    world.points.iter().map(|p| p.name.clone()).collect()
+                }
+                None => Vec::new(),
+            };
             if let Some(k) = &kid {
                 let panels: Vec<(usize, Option<usize>)> = k
                     .kidnappings

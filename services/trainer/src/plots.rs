@@ -209,6 +209,40 @@ pub fn occupancy(
     Ok(path.to_path_buf())
 }
 
+/// The paper-style figures of one reservoir's test folds for `task`, into `out_dir`: the
+/// timeline (`timeline_file`), and for locations `locations-occupancy.png`. Returns the files.
+pub fn task_figures(
+    out_dir: &Path,
+    timeline_file: &str,
+    task: echoloc_schemas::Task,
+    result: &crate::protocol::ReservoirResult,
+    prepared: &Prepared,
+    world: &echoloc_world::World,
+) -> Result<Vec<PathBuf>, TrainError> {
+    let mut files = vec![classes_over_time(
+        &out_dir.join(timeline_file),
+        &format!(
+            "{task}: true vs predicted, test folds, reservoir seed {} ({:.1} % right)",
+            result.seed,
+            100.0 * result.test
+        ),
+        &prepared.raw_labels,
+        &result.predictions,
+        prepared.classes,
+        6000,
+    )?];
+    if task == echoloc_schemas::Task::Locations {
+        files.push(occupancy(
+            &out_dir.join("locations-occupancy.png"),
+            "locations: path (grey), points, mispredicted frames circled (test folds)",
+            prepared,
+            &result.predictions,
+            world,
+        )?);
+    }
+    Ok(files)
+}
+
 /// The paper's Fig. 5: test performance (%) over the downsampling factor d_t, one line per
 /// reservoir size, with ±1 std bars. `points` are (n_r, d_t, mean, std), fractions.
 pub fn sweep(

@@ -334,23 +334,27 @@ pub fn evaluate_reservoir(
     let mut predictions = vec![-1i32; prepared.raw_labels.len()];
     let mut test_confusion = Confusion::new(classes);
     let mut train_confusion = Confusion::new(classes);
+    // The candidates: every labelling asked for, each with every λ of the grid (ridge) or
+    // none (least squares). A single candidate needs no validation.
+    let lambdas: Vec<Option<f64>> = match settings.readout {
+        ReadoutKind::Ridge => settings.lambdas.iter().map(|l| Some(*l)).collect(),
+        ReadoutKind::LeastSquares => vec![None],
+    };
+    let candidates: Vec<(bool, Option<f64>)> = settings
+        .labels
+        .candidates()
+        .iter()
+        .flat_map(|fi| lambdas.iter().map(move |l| (*fi, *l)))
+        .collect();
     for f in 0..k {
         let train_gram = total.combine(&grams[f], -1.0);
         let v = (f + 1) % k;
-        let inner_rows = outside(&[f, v]);
         let inner = train_gram.combine(&grams[v], -1.0);
-        // The candidates: every labelling asked for, each with every λ of the grid (ridge) or
-        // none (least squares). A single candidate needs no validation.
-        let lambdas: Vec<Option<f64>> = match settings.readout {
-            ReadoutKind::Ridge => settings.lambdas.iter().map(|l| Some(*l)).collect(),
-            ReadoutKind::LeastSquares => vec![None],
+        // Ridge fits from the Gram statistics alone; only least squares needs the rows.
+        let inner_rows = match settings.readout {
+            ReadoutKind::Ridge => Vec::new(),
+            ReadoutKind::LeastSquares => outside(&[f, v]),
         };
-        let candidates: Vec<(bool, Option<f64>)> = settings
-            .labels
-            .candidates()
-            .iter()
-            .flat_map(|fi| lambdas.iter().map(move |l| (*fi, *l)))
-            .collect();
         let (fisher_on, lambda, validation) = if candidates.len() == 1 {
             (candidates[0].0, candidates[0].1, None)
         } else {

@@ -70,6 +70,42 @@ pub struct Report {
     pub majority_baseline: f64,
 }
 
+/// The test confusion summed over `results`, and per class (then "none", if any frame is) its
+/// test frames and performance.
+pub fn pooled_classes(
+    results: &[ReservoirResult],
+    class_names: &[String],
+) -> (Confusion, Vec<ClassReport>) {
+    let mut confusion = results[0].confusion.clone();
+    for r in &results[1..] {
+        confusion.merge(&r.confusion);
+    }
+    let per = confusion.per_class();
+    let mut classes: Vec<ClassReport> = class_names
+        .iter()
+        .chain(std::iter::once(&"none".to_string()))
+        .enumerate()
+        .map(|(i, name)| ClassReport {
+            name: name.clone(),
+            frames: confusion.counts[i].iter().sum(),
+            performance: per[i],
+        })
+        .collect();
+    if classes.last().is_some_and(|c| c.frames == 0) {
+        classes.pop(); // no "none" frames in this task
+    }
+    (confusion, classes)
+}
+
+/// Chance level: the share of the most frequent label.
+pub fn majority_share(labels: &[i32]) -> f64 {
+    let mut counts = std::collections::HashMap::new();
+    for l in labels {
+        *counts.entry(*l).or_insert(0usize) += 1;
+    }
+    counts.values().max().copied().unwrap_or(0) as f64 / labels.len().max(1) as f64
+}
+
 /// One input recording.
 #[derive(Debug, Clone, Serialize)]
 pub struct RecordingSummary {
@@ -98,30 +134,8 @@ impl Report {
     ) -> Report {
         let train: Vec<f64> = results.iter().map(|r| r.train).collect();
         let test: Vec<f64> = results.iter().map(|r| r.test).collect();
-        let mut confusion = results[0].confusion.clone();
-        for r in &results[1..] {
-            confusion.merge(&r.confusion);
-        }
-        let per = confusion.per_class();
-        let mut classes: Vec<ClassReport> = class_names
-            .iter()
-            .chain(std::iter::once(&"none".to_string()))
-            .enumerate()
-            .map(|(i, name)| ClassReport {
-                name: name.clone(),
-                frames: confusion.counts[i].iter().sum(),
-                performance: per[i],
-            })
-            .collect();
-        if classes.last().is_some_and(|c| c.frames == 0) {
-            classes.pop(); // no "none" frames in this task
-        }
-        let mut counts = std::collections::HashMap::new();
-        for l in &prepared.raw_labels {
-            *counts.entry(*l).or_insert(0usize) += 1;
-        }
-        let majority = counts.values().max().copied().unwrap_or(0) as f64
-            / prepared.raw_labels.len().max(1) as f64;
+        let (confusion, classes) = pooled_classes(&results, class_names);
+        let majority = majority_share(&prepared.raw_labels);
         Report {
             settings: settings.clone(),
             recordings,

@@ -6,7 +6,7 @@
 //! prepared data that `deploy/reservoirpy_reference.py` reads.
 
 use crate::protocol::{self, Prepared};
-use crate::report::MeanStd;
+use crate::report::{self, MeanStd};
 use crate::{class_names, data, plots, world_of, write, Features, RawConfig, Settings, TrainError};
 use echoloc_schemas::Task;
 use serde::{Deserialize, Serialize};
@@ -480,7 +480,14 @@ pub fn run(
                 provenance,
             )?;
             model.save(&out.join("models").join(format!("{}.safetensors", e.task)))?;
-            figures(out, e, &rs[0], &prepared, &world)?;
+            plots::task_figures(
+                out,
+                &format!("{}-timeline.png", e.task),
+                e.task,
+                &rs[0],
+                &prepared,
+                &world,
+            )?;
         }
         results.push(result);
         progress(i + 1, list.len(), &e.id);
@@ -525,27 +532,12 @@ fn summarise(
     path: &Path,
     took: std::time::Duration,
 ) -> ExperimentResult {
-    let mut confusion = rs[0].confusion.clone();
-    for r in &rs[1..] {
-        confusion.merge(&r.confusion);
-    }
-    let per = confusion.per_class();
-    let mut per_class: Vec<(String, u64, Option<f64>)> = names
-        .iter()
-        .cloned()
-        .chain(std::iter::once("none".into()))
-        .enumerate()
-        .map(|(i, n)| (n, confusion.counts[i].iter().sum(), per[i]))
+    let per_class = report::pooled_classes(rs, names)
+        .1
+        .into_iter()
+        .map(|c| (c.name, c.frames, c.performance))
         .collect();
-    if per_class.last().is_some_and(|c| c.1 == 0) {
-        per_class.pop();
-    }
-    let mut counts = BTreeMap::new();
-    for l in &prepared.raw_labels {
-        *counts.entry(*l).or_insert(0usize) += 1;
-    }
-    let chance = counts.values().max().copied().unwrap_or(0) as f64
-        / prepared.raw_labels.len().max(1) as f64;
+    let chance = report::majority_share(&prepared.raw_labels);
     let folds: Vec<&protocol::FoldResult> = rs.iter().flat_map(|r| &r.folds).collect();
     ExperimentResult {
         id: e.id.clone(),
@@ -568,39 +560,6 @@ fn summarise(
         fisher_folds: (folds.iter().filter(|f| f.fisher).count(), folds.len()),
         seconds: took.as_secs_f64(),
     }
-}
-
-/// The paper-style figures of a main row: its timeline, and for locations the occupancy plot.
-fn figures(
-    out: &Path,
-    e: &Experiment,
-    first: &protocol::ReservoirResult,
-    prepared: &Prepared,
-    world: &echoloc_world::World,
-) -> Result<(), TrainError> {
-    let task = e.task;
-    plots::classes_over_time(
-        &out.join(format!("{task}-timeline.png")),
-        &format!(
-            "{task}: true vs predicted, test folds, reservoir seed {} ({:.1} % right overall)",
-            first.seed,
-            100.0 * first.test
-        ),
-        &prepared.raw_labels,
-        &first.predictions,
-        prepared.classes,
-        6000,
-    )?;
-    if task == Task::Locations {
-        plots::occupancy(
-            &out.join("locations-occupancy.png"),
-            "locations: path (grey), points, mispredicted frames circled (test folds)",
-            prepared,
-            &first.predictions,
-            world,
-        )?;
-    }
-    Ok(())
 }
 
 /// Reads a `reproduce run` output.

@@ -217,18 +217,31 @@ pub fn markdown(r: &Reproduction, inp: &PageInputs) -> String {
     }
     let _ = writeln!(m, "Software: {}.\n", sw.join(", "));
 
-    // A ReservoirPy row: "<id>" (its Reservoir node) or "<id>@paper-equation".
-    let reference = |id: &str, label: &str, classes: usize| -> Option<String> {
-        let rr = inp.reference?.rows.get(id)?;
-        let e = r.get(id.split('@').next().unwrap_or(id))?;
-        let mut s = format!(
-            "| {label} | {} | {} | {} |",
-            e.frames,
-            pm(&rr.train),
-            pm(&rr.test)
-        );
-        s += &" - |".repeat(classes);
-        Some(s)
+    // A table's rows: ours (`row_of`), then ReservoirPy's, whose ids are "<id>" (its Reservoir
+    // node) or "<id>@paper-equation". Rows not run are left out.
+    let rows = |m: &mut String, ours: &[(&str, &str)], theirs: &[(&str, &str)], classes: usize| {
+        for (id, label) in ours {
+            if let Some(x) = r.get(id) {
+                *m += &row_of(x, label, classes);
+                *m += "\n";
+            }
+        }
+        for (id, label) in theirs {
+            let Some(rr) = inp.reference.and_then(|rf| rf.rows.get(*id)) else {
+                continue;
+            };
+            let Some(e) = r.get(id.split('@').next().unwrap_or(id)) else {
+                continue;
+            };
+            let _ = writeln!(
+                m,
+                "| {label} | {} | {} | {} |{}",
+                e.frames,
+                pm(&rr.train),
+                pm(&rr.test),
+                " - |".repeat(classes)
+            );
+        }
     };
 
     // Table 3.
@@ -263,33 +276,27 @@ pub fn markdown(r: &Reproduction, inp: &PageInputs) -> String {
             );
         }
         let n = names.len();
-        for (id, label) in [
-            ("events", "**echoloc**"),
-            ("events-no-reservoir", "no reservoir (inputs only)"),
-            ("events-no-wheels", "distance sensors only"),
-            ("events-fisher", "Fisher labels always"),
-            ("events-32ms", "32 ms frames"),
-        ] {
-            if let Some(x) = r.get(id) {
-                m += &row_of(x, label, n);
-                m += "\n";
-            }
-        }
-        for (id, label) in [
-            (
-                "events",
-                "ReservoirPy node (leak outside tanh), same data and readout",
-            ),
-            (
-                "events@paper-equation",
-                "ReservoirPy's weights, the paper's equation",
-            ),
-        ] {
-            if let Some(s) = reference(id, label, n) {
-                m += &s;
-                m += "\n";
-            }
-        }
+        rows(
+            &mut m,
+            &[
+                ("events", "**echoloc**"),
+                ("events-no-reservoir", "no reservoir (inputs only)"),
+                ("events-no-wheels", "distance sensors only"),
+                ("events-fisher", "Fisher labels always"),
+                ("events-32ms", "32 ms frames"),
+            ],
+            &[
+                (
+                    "events",
+                    "ReservoirPy node (leak outside tanh), same data and readout",
+                ),
+                (
+                    "events@paper-equation",
+                    "ReservoirPy's weights, the paper's equation",
+                ),
+            ],
+            n,
+        );
         let _ = writeln!(
             m,
             "\nChance (always \"none\"): {}. {}.\n",
@@ -325,39 +332,33 @@ pub fn markdown(r: &Reproduction, inp: &PageInputs) -> String {
             100.0 * p.test_std.unwrap_or(0.0)
         );
     }
-    for (id, label) in [
-        ("locations-one-leak", "**echoloc, one leak rate α = 1**"),
-        ("locations", "**echoloc, 3 pools α = 0.05, 0.8, 1**"),
-        ("locations-no-reservoir", "no reservoir (inputs only)"),
-        ("locations-no-wheels", "3 pools, distance sensors only"),
-        ("locations-32ms", "3 pools, 32 ms frames"),
-        (
-            "locations-long",
-            "3 pools, twice the frames (same run continued)",
-        ),
-    ] {
-        if let Some(x) = r.get(id) {
-            m += &row_of(x, label, 0);
-            m += "\n";
-        }
-    }
-    for (id, label) in [
-        ("locations-one-leak", "ReservoirPy node, one leak rate"),
-        (
-            "locations-one-leak@paper-equation",
-            "ReservoirPy's weights, paper's equation, one leak rate",
-        ),
-        ("locations", "ReservoirPy node (leak outside tanh), 3 pools"),
-        (
-            "locations@paper-equation",
-            "ReservoirPy's weights, paper's equation, 3 pools",
-        ),
-    ] {
-        if let Some(s) = reference(id, label, 0) {
-            m += &s;
-            m += "\n";
-        }
-    }
+    rows(
+        &mut m,
+        &[
+            ("locations-one-leak", "**echoloc, one leak rate α = 1**"),
+            ("locations", "**echoloc, 3 pools α = 0.05, 0.8, 1**"),
+            ("locations-no-reservoir", "no reservoir (inputs only)"),
+            ("locations-no-wheels", "3 pools, distance sensors only"),
+            ("locations-32ms", "3 pools, 32 ms frames"),
+            (
+                "locations-long",
+                "3 pools, twice the frames (same run continued)",
+            ),
+        ],
+        &[
+            ("locations-one-leak", "ReservoirPy node, one leak rate"),
+            (
+                "locations-one-leak@paper-equation",
+                "ReservoirPy's weights, paper's equation, one leak rate",
+            ),
+            ("locations", "ReservoirPy node (leak outside tanh), 3 pools"),
+            (
+                "locations@paper-equation",
+                "ReservoirPy's weights, paper's equation, 3 pools",
+            ),
+        ],
+        0,
+    );
     if let (Some(one), Some(three)) = (r.get("locations-one-leak"), r.get("locations")) {
         let _ = writeln!(
             m,
@@ -403,33 +404,27 @@ pub fn markdown(r: &Reproduction, inp: &PageInputs) -> String {
                     .join(" | ")
             );
         }
-        for (id, label) in [
-            ("rooms", "**echoloc**"),
-            ("rooms-no-reservoir", "no reservoir (inputs only)"),
-            ("rooms-no-wheels", "distance sensors only"),
-            ("rooms-32ms", "32 ms frames"),
-            ("rooms-long", "twice the frames (same run continued)"),
-        ] {
-            if let Some(x) = r.get(id) {
-                m += &row_of(x, label, n);
-                m += "\n";
-            }
-        }
-        for (id, label) in [
-            (
-                "rooms",
-                "ReservoirPy node (leak outside tanh), same data and readout",
-            ),
-            (
-                "rooms@paper-equation",
-                "ReservoirPy's weights, the paper's equation",
-            ),
-        ] {
-            if let Some(s) = reference(id, label, n) {
-                m += &s;
-                m += "\n";
-            }
-        }
+        rows(
+            &mut m,
+            &[
+                ("rooms", "**echoloc**"),
+                ("rooms-no-reservoir", "no reservoir (inputs only)"),
+                ("rooms-no-wheels", "distance sensors only"),
+                ("rooms-32ms", "32 ms frames"),
+                ("rooms-long", "twice the frames (same run continued)"),
+            ],
+            &[
+                (
+                    "rooms",
+                    "ReservoirPy node (leak outside tanh), same data and readout",
+                ),
+                (
+                    "rooms@paper-equation",
+                    "ReservoirPy's weights, the paper's equation",
+                ),
+            ],
+            n,
+        );
         let _ = writeln!(
             m,
             "\nChance (the most visited room): {}. {}.\n",
