@@ -5,7 +5,8 @@
 //!     cargo bench -p echoloc-reservoir --bench reservoir            # ours, then ReservoirPy
 //!     ECHOLOC_SKIP_RESERVOIRPY=1 cargo bench -p echoloc-reservoir   # ours only
 
-use echoloc_reservoir::esn::{Reservoir, ReservoirConfig};
+use echoloc_reservoir::esn::{Reservoir, ReservoirConfig, Weights};
+use echoloc_reservoir::int8;
 use echoloc_reservoir::kernel;
 use echoloc_reservoir::readout::{design, Gram, Readout};
 use faer::Par;
@@ -94,6 +95,17 @@ fn peaks() -> Vec<(&'static str, f64)> {
         }
         acc.iter().map(|x| _mm512_reduce_add_ps(*x)).sum()
     }
+    #[target_feature(enable = "avx512f,avx512bw,avx512vnni")]
+    unsafe fn dpwssd(iters: u64) -> i32 {
+        let (a, b) = (_mm512_set1_epi16(3), _mm512_set1_epi16(-2));
+        let mut acc = [_mm512_setzero_si512(); 12];
+        for _ in 0..iters {
+            for x in acc.iter_mut() {
+                *x = _mm512_dpwssd_epi32(*x, a, b);
+            }
+        }
+        acc.iter().map(|x| _mm512_reduce_add_epi32(*x)).sum()
+    }
     #[target_feature(enable = "avx512f,avx512bf16")]
     unsafe fn dpbf16(iters: u64) -> f32 {
         let a: __m512bh = unsafe { std::mem::transmute(_mm512_set1_epi16(0x3f80)) };
@@ -124,6 +136,12 @@ fn peaks() -> Vec<(&'static str, f64)> {
     if is_x86_feature_detected!("avx512f") && is_x86_feature_detected!("avx512bf16") {
         out.push(("AVX-512 VDPBF16PS", time(&|i| unsafe { dpbf16(i) }, 384.0)));
     }
+    if is_x86_feature_detected!("avx512bw") && is_x86_feature_detected!("avx512vnni") {
+        out.push((
+            "AVX-512 VNNI VPDPWSSD",
+            time(&|i| unsafe { dpwssd(i) as f32 }, 384.0),
+        ));
+    }
     out
 }
 #[cfg(not(target_arch = "x86_64"))]
@@ -131,22 +149,37 @@ fn peaks() -> Vec<(&'static str, f64)> {
     vec![]
 }
 
-/// Read bandwidth of one core over a buffer of `bytes` (bytes/s), streaming it repeatedly.
+/// Read bandwidth of one core over a buffer of `bytes` (bytes/s), streaming it repeatedly with
+/// the widest loads the CPU has (8 independent integer sums, so the loads are the limit).
 fn read_bandwidth(bytes: usize) -> f64 {
-    let buf = vec![1.0f32; bytes / 4];
-    let sum = |b: &[f32]| {
-        b.chunks_exact(64).fold([0.0f32; 64], |mut a, c| {
+    let buf = vec![1u64; bytes / 8];
+    #[inline(always)]
+    fn sum(b: &[u64]) -> [u64; 64] {
+        b.chunks_exact(64).fold([0u64; 64], |mut a, c| {
             for (x, y) in a.iter_mut().zip(c) {
-                *x += y;
+                *x = x.wrapping_add(*y);
             }
             a
         })
+    }
+    #[cfg(target_arch = "x86_64")]
+    #[target_feature(enable = "avx512f")]
+    unsafe fn sum512(b: &[u64]) -> [u64; 64] {
+        sum(b)
+    }
+    let run = |b: &[u64]| {
+        #[cfg(target_arch = "x86_64")]
+        if is_x86_feature_detected!("avx512f") {
+            // SAFETY: the feature was just detected.
+            return unsafe { sum512(b) };
+        }
+        sum(b)
     };
-    black_box(sum(&buf));
+    black_box(run(&buf));
     let reps = (400 << 20) / bytes;
     let t0 = Instant::now();
     for _ in 0..reps {
-        black_box(sum(black_box(&buf)));
+        black_box(run(black_box(&buf)));
     }
     (bytes * reps) as f64 / t0.elapsed().as_secs_f64()
 }
@@ -163,7 +196,7 @@ fn main() {
         ..Default::default()
     };
     println!(
-        "echoloc reservoir: {N} neurons, {D} inputs, f32 kernels {} (bfloat16: see below)",
+        "echoloc reservoir: {N} neurons, {D} inputs, f32 kernels {} (int8 and bfloat16: see below); dense and sparse = the default int8 storage",
         kernel::implementation()
     );
     let t0 = Instant::now();
@@ -180,8 +213,19 @@ fn main() {
 
     let readout = Readout::from_weights(N, K, vec![0.01; K * (N + 1)]).unwrap();
     // (weights do not matter for the time; 30 outputs as in the anchor)
+    let dense_bf16 = Reservoir::build(&ReservoirConfig {
+        precision: echoloc_reservoir::esn::Precision::Bf16,
+        ..cfg.clone()
+    })
+    .unwrap();
     let dense_f32 = Reservoir::build(&ReservoirConfig {
         precision: echoloc_reservoir::esn::Precision::F32,
+        ..cfg.clone()
+    })
+    .unwrap();
+    let sparse_bf16 = Reservoir::build(&ReservoirConfig {
+        connectivity: 0.1,
+        precision: echoloc_reservoir::esn::Precision::Bf16,
         ..cfg.clone()
     })
     .unwrap();
@@ -194,8 +238,10 @@ fn main() {
     let mut ours = std::collections::BTreeMap::new();
     for (name, r) in [
         ("dense", &dense),
+        ("dense bf16", &dense_bf16),
         ("dense f32", &dense_f32),
         ("sparse 10 %", &sparse),
+        ("sparse bf16", &sparse_bf16),
         ("sparse f32", &sparse_f32),
     ] {
         let (med, p99) = latency(r, &readout, &u);
@@ -205,7 +251,55 @@ fn main() {
         println!("{name:>12}: streamed step + readout ({K} outputs) median {med:.2} us, p99 {p99:.2} us; batch run {T} steps {:.1} ms ({per:.2} us/step)", per * T as f64 / 1e3);
         ours.insert(name, (med, per));
     }
-    // Where the dense step's time goes: the 800 dot products alone, W_res at two sizes.
+    // Where the default dense step's time goes: the int8 product alone, the step without the
+    // readout, the readout alone.
+    let (product_us, step_us) = {
+        let Weights::DenseInt8 { values, scale } = dense.weights() else {
+            panic!("the default dense storage is int8")
+        };
+        let m = int8::Matrix::new(N, values);
+        let mut op = int8::Operand::new(N);
+        let mut s = dense.new_state();
+        for x in &u[..200] {
+            dense.step(&mut s, x);
+        }
+        let x = s.x().to_vec();
+        let mut out = vec![0.0f32; N];
+        let path = echoloc_reservoir::bf16::Path::detect();
+        let mut product: Vec<f64> = (0..3000)
+            .map(|_| {
+                let t0 = Instant::now();
+                m.matvec(path, black_box(&x), *scale, &mut op, &mut out, true);
+                black_box(&out);
+                t0.elapsed().as_secs_f64() * 1e6
+            })
+            .collect();
+        let mut step: Vec<f64> = u[200..3200]
+            .iter()
+            .map(|x| {
+                let t0 = Instant::now();
+                black_box(dense.step(&mut s, x));
+                t0.elapsed().as_secs_f64() * 1e6
+            })
+            .collect();
+        let mut y = vec![0.0f32; K];
+        let mut read: Vec<f64> = (0..3000)
+            .map(|_| {
+                let t0 = Instant::now();
+                readout.apply(black_box(&x), &mut y);
+                black_box(&y);
+                t0.elapsed().as_secs_f64() * 1e6
+            })
+            .collect();
+        let (p, st, r) = (
+            percentile(&mut product, 0.5),
+            percentile(&mut step, 0.5),
+            percentile(&mut read, 0.5),
+        );
+        println!("dense (int8) parts, medians: W_res product alone {p:.2} us, step without readout {st:.2} us, readout alone {r:.2} us");
+        (p, st)
+    };
+    // The 800 f32 dot products alone, W_res at two sizes.
     for rows in [N, N / 4] {
         let w: Vec<f32> = (0..rows * N).map(|i| (i % 97) as f32 * 1e-3).collect();
         let x: Vec<f32> = (0..N).map(|i| (i % 13) as f32 * 1e-2).collect();
@@ -240,26 +334,30 @@ fn main() {
     let macs = (N * N + N * D) as f64;
     let dense_us = ours["dense"].0;
     println!(
-        "kernel of the default (bfloat16) dense W_res on this CPU: {:?}",
+        "SIMD level of the int8 and bfloat16 kernels on this CPU: {:?}",
         echoloc_reservoir::bf16::Path::detect()
     );
     for (name, rate) in peaks() {
         let limit_us = macs / rate * 1e6;
+        let product_limit_us = (N * N) as f64 / rate * 1e6;
         println!(
-            "machine limit: one core's {name} peak {:.1} G multiply-adds/s -> {:.0} k multiply-adds per dense step take >= {limit_us:.2} us; dense step + readout is {:.2}x that",
+            "machine limit: one core's {name} peak {:.1} G multiply-adds/s -> {:.0} k multiply-adds per dense step take >= {limit_us:.2} us; dense step + readout is {:.2}x that, the step alone {:.2}x; the {} k of W_res x alone take >= {product_limit_us:.2} us, the product alone is {:.2}x that",
             rate / 1e9,
             macs / 1e3,
-            dense_us / limit_us
+            dense_us / limit_us,
+            step_us / limit_us,
+            N * N / 1000,
+            product_us / product_limit_us
         );
     }
-    for (name, bytes) in [("bfloat16", N * N * 2), ("f32", N * N * 4)] {
+    for (name, bytes, row) in [
+        ("int8", N * N, "dense"),
+        ("bfloat16", N * N * 2, "dense bf16"),
+        ("f32", N * N * 4, "dense f32"),
+    ] {
         let bw = read_bandwidth(bytes);
         let limit_us = bytes as f64 / bw * 1e6;
-        let ours_us = if name == "f32" {
-            ours["dense f32"].0
-        } else {
-            dense_us
-        };
+        let ours_us = ours[row].0;
         println!(
             "memory limit: reading {name} W_res ({:.2} MiB) at the measured {:.1} GB/s takes >= {limit_us:.2} us; {name} dense step + readout is {:.2}x that",
             bytes as f64 / (1 << 20) as f64,
@@ -347,12 +445,12 @@ fn main() {
     };
     println!("\n== ratios (ReservoirPy time / echoloc time)");
     if let Some(v) = find("(c1)", "median") {
-        println!("streamed step, ReservoirPy reservoir.step + readout.step, sparse 10 % W {v:.1} us vs echoloc sparse {:.2} us: {:.1}x",
-            ours["sparse 10 %"].0, v / ours["sparse 10 %"].0);
+        println!("streamed step, ReservoirPy reservoir.step + readout.step, sparse 10 % W {v:.1} us vs echoloc sparse (int8) {:.2} us: {:.1}x; vs echoloc sparse bfloat16 {:.2} us: {:.1}x; vs echoloc dense (int8) {:.2} us: {:.1}x",
+            ours["sparse 10 %"].0, v / ours["sparse 10 %"].0, ours["sparse bf16"].0, v / ours["sparse bf16"].0, ours["dense"].0, v / ours["dense"].0);
     }
     if let Some(v) = find("dense (c1)", "median") {
-        println!("streamed step, ReservoirPy reservoir.step + readout.step, dense W {v:.1} us vs echoloc dense (bfloat16) {:.2} us: {:.1}x; vs echoloc dense f32 {:.2} us: {:.1}x",
-            ours["dense"].0, v / ours["dense"].0, ours["dense f32"].0, v / ours["dense f32"].0);
+        println!("streamed step, ReservoirPy reservoir.step + readout.step, dense W {v:.1} us vs echoloc dense (int8) {:.2} us: {:.1}x; vs echoloc dense bfloat16 {:.2} us: {:.1}x; vs echoloc dense f32 {:.2} us: {:.1}x",
+            ours["dense"].0, v / ours["dense"].0, ours["dense bf16"].0, v / ours["dense bf16"].0, ours["dense f32"].0, v / ours["dense f32"].0);
     }
     if let Some(v) = find("(c3)", "median") {
         println!("streamed step, plain numpy step with the same W {v:.1} us vs echoloc sparse {:.2} us: {:.1}x", ours["sparse 10 %"].0, v / ours["sparse 10 %"].0);
@@ -366,7 +464,7 @@ fn main() {
     }
     if let Some(v) = find("dense (a)", "ms (") {
         println!(
-            "batch run per step, ReservoirPy dense {v:.1} us vs echoloc dense {:.2} us: {:.1}x",
+            "batch run per step, ReservoirPy dense {v:.1} us vs echoloc dense (int8) {:.2} us: {:.1}x",
             ours["dense"].1,
             v / ours["dense"].1
         );

@@ -47,7 +47,8 @@ pub fn is_exact_operand(bits: u16) -> bool {
 /// Which implementation runs the product.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub enum Path {
-    /// `VDPBF16PS` on 512-bit registers.
+    /// AVX-512 F, BW, DQ, VNNI and BF16 (every CPU with BF16 has the others): `VDPBF16PS` on
+    /// 512-bit registers here, `VPDPWSSD` in [`crate::int8`].
     Avx512Bf16,
     /// AVX2 + FMA emulation.
     Avx2,
@@ -65,6 +66,9 @@ impl Path {
             *PATH.get_or_init(|| {
                 if crate::kernel::has_avx2_fma()
                     && is_x86_feature_detected!("avx512f")
+                    && is_x86_feature_detected!("avx512bw")
+                    && is_x86_feature_detected!("avx512dq")
+                    && is_x86_feature_detected!("avx512vnni")
                     && is_x86_feature_detected!("avx512bf16")
                 {
                     Path::Avx512Bf16
@@ -433,64 +437,79 @@ impl SparseOperand {
     }
 }
 
+/// The sliced ELLPACK layout of compressed sparse rows (see [`SparseMatrix`]): the start of
+/// each (group, block)'s slot pairs in units of 32 entries (one more entry at the end), then
+/// the entries' values (`T::default()` in padding) and column indices within their block.
+/// The int8 sparse product ([`crate::int8::SparseMatrix`]) shares it.
+pub(crate) fn sliced_ellpack<T: Copy + Default>(
+    n: usize,
+    row_ptr: &[u32],
+    cols: &[u32],
+    values: &[T],
+) -> (Vec<u32>, Vec<T>, Vec<u16>) {
+    assert_eq!(row_ptr.len(), n + 1);
+    let blocks = n.div_ceil(SPARSE_BLOCK);
+    let groups = n.div_ceil(SPARSE_ROWS);
+    let (mut start, mut weights, mut index) = (vec![0u32], Vec::new(), Vec::new());
+    for g in 0..groups {
+        // Per row of the group: its non-zeros, walked block by block.
+        let rows: Vec<(usize, usize)> = (0..SPARSE_ROWS)
+            .map(|j| {
+                let i = g * SPARSE_ROWS + j;
+                if i < n {
+                    (row_ptr[i] as usize, row_ptr[i + 1] as usize)
+                } else {
+                    (0, 0)
+                }
+            })
+            .collect();
+        let mut at: Vec<usize> = rows.iter().map(|r| r.0).collect();
+        for b in 0..blocks {
+            let end = ((b + 1) * SPARSE_BLOCK) as u32;
+            let in_block: Vec<usize> = (0..SPARSE_ROWS)
+                .map(|j| {
+                    let stop = (at[j]..rows[j].1)
+                        .find(|k| cols[*k] >= end)
+                        .unwrap_or(rows[j].1);
+                    stop - at[j]
+                })
+                .collect();
+            let slots = in_block
+                .iter()
+                .copied()
+                .max()
+                .unwrap_or(0)
+                .next_multiple_of(2);
+            for p in 0..slots / 2 {
+                for j in 0..SPARSE_ROWS {
+                    for half in 0..2 {
+                        let slot = 2 * p + half;
+                        if slot < in_block[j] {
+                            let k = at[j] + slot;
+                            weights.push(values[k]);
+                            index.push((cols[k] as usize - b * SPARSE_BLOCK) as u16);
+                        } else {
+                            weights.push(T::default());
+                            index.push(0);
+                        }
+                    }
+                }
+            }
+            for j in 0..SPARSE_ROWS {
+                at[j] += in_block[j];
+            }
+            start.push((weights.len() / 32) as u32);
+        }
+    }
+    (start, weights, index)
+}
+
 impl SparseMatrix {
     /// From compressed sparse rows (columns increasing within each row) of bfloat16 bits (each
     /// an exact operand, see [`is_exact_operand`]).
     pub fn new(n: usize, row_ptr: &[u32], cols: &[u32], bits: &[u16]) -> SparseMatrix {
-        assert_eq!(row_ptr.len(), n + 1);
+        let (start, weights, index) = sliced_ellpack(n, row_ptr, cols, bits);
         let blocks = n.div_ceil(SPARSE_BLOCK);
-        let groups = n.div_ceil(SPARSE_ROWS);
-        let (mut start, mut weights, mut index) = (vec![0u32], Vec::new(), Vec::new());
-        for g in 0..groups {
-            // Per row of the group: its non-zeros, walked block by block.
-            let rows: Vec<(usize, usize)> = (0..SPARSE_ROWS)
-                .map(|j| {
-                    let i = g * SPARSE_ROWS + j;
-                    if i < n {
-                        (row_ptr[i] as usize, row_ptr[i + 1] as usize)
-                    } else {
-                        (0, 0)
-                    }
-                })
-                .collect();
-            let mut at: Vec<usize> = rows.iter().map(|r| r.0).collect();
-            for b in 0..blocks {
-                let end = ((b + 1) * SPARSE_BLOCK) as u32;
-                let in_block: Vec<usize> = (0..SPARSE_ROWS)
-                    .map(|j| {
-                        let stop = (at[j]..rows[j].1)
-                            .find(|k| cols[*k] >= end)
-                            .unwrap_or(rows[j].1);
-                        stop - at[j]
-                    })
-                    .collect();
-                let slots = in_block
-                    .iter()
-                    .copied()
-                    .max()
-                    .unwrap_or(0)
-                    .next_multiple_of(2);
-                for p in 0..slots / 2 {
-                    for j in 0..SPARSE_ROWS {
-                        for half in 0..2 {
-                            let slot = 2 * p + half;
-                            if slot < in_block[j] {
-                                let k = at[j] + slot;
-                                weights.push(bits[k]);
-                                index.push((cols[k] as usize - b * SPARSE_BLOCK) as u16);
-                            } else {
-                                weights.push(0);
-                                index.push(0);
-                            }
-                        }
-                    }
-                }
-                for j in 0..SPARSE_ROWS {
-                    at[j] += in_block[j];
-                }
-                start.push((weights.len() / 32) as u32);
-            }
-        }
         SparseMatrix {
             n,
             blocks,

@@ -27,8 +27,9 @@ pub struct ReservoirConfig {
     pub connectivity: f64,
     /// Seed of every random draw.
     pub seed: u64,
-    /// Storage of W_res (dense or sparse): bfloat16 weights times one f32 scale (half the memory
-    /// traffic per step; the spectral radius is exact for the stored matrix) or plain f32.
+    /// Storage of W_res: int8 or bfloat16 weights times one f32 scale (a quarter or half the
+    /// memory traffic of f32 per step; the spectral radius is exact for the stored matrix), or
+    /// plain f32. `auto` (the default) is int8.
     #[serde(default)]
     pub precision: Precision,
 }
@@ -37,9 +38,15 @@ pub struct ReservoirConfig {
 #[derive(Debug, Clone, Copy, Default, PartialEq, Eq, serde::Serialize, serde::Deserialize)]
 #[serde(rename_all = "kebab-case")]
 pub enum Precision {
+    /// [`Precision::Int8`] for up to [`crate::int8::MAX_COLUMNS`] neurons, [`Precision::Bf16`]
+    /// beyond.
+    #[default]
+    Auto,
+    /// int8 weights times an f32 scale; the state enters the product in 14-bit fixed point and
+    /// products and sums are exact integers (see [`crate::int8`]).
+    Int8,
     /// bfloat16 weights (8-bit mantissa) times an f32 scale; the state enters the product
     /// rounded to bfloat16 too, and the exact products are summed in f32 (see [`crate::bf16`]).
-    #[default]
     Bf16,
     /// f32 weights.
     F32,
@@ -56,7 +63,7 @@ impl Default for ReservoirConfig {
             bias_scaling: 0.9,
             connectivity: 1.0,
             seed: 1,
-            precision: Precision::Bf16,
+            precision: Precision::Auto,
         }
     }
 }
@@ -111,7 +118,26 @@ impl ReservoirConfig {
                 format!("{}: expected (0, 1]", self.connectivity),
             );
         }
+        if self.precision == Precision::Int8 && self.neurons > crate::int8::MAX_COLUMNS {
+            return bad(
+                "precision",
+                format!(
+                    "int8 holds at most {} neurons, not {}; use bf16 or f32",
+                    crate::int8::MAX_COLUMNS,
+                    self.neurons
+                ),
+            );
+        }
         Ok(())
+    }
+
+    /// The storage [`Reservoir::build`] uses: `auto` resolved.
+    pub fn storage(&self) -> Precision {
+        match self.precision {
+            Precision::Auto if self.neurons <= crate::int8::MAX_COLUMNS => Precision::Int8,
+            Precision::Auto => Precision::Bf16,
+            p => p,
+        }
     }
 }
 
@@ -120,10 +146,28 @@ impl ReservoirConfig {
 pub enum Weights {
     /// n × n, row-major.
     Dense(Vec<f32>),
+    /// n × n integers in −127..=127, row-major; the weights are `scale · value`.
+    DenseInt8 {
+        /// The weights' integers.
+        values: Vec<i8>,
+        /// The common factor.
+        scale: f32,
+    },
     /// n × n bfloat16 bits, row-major; the weights are `scale · bf16`.
     DenseBf16 {
         /// The weights' bfloat16 bits.
         bits: Vec<u16>,
+        /// The common factor.
+        scale: f32,
+    },
+    /// Compressed sparse rows of integers in −127..=127; the weights are `scale · value`.
+    SparseInt8 {
+        /// Start of each row in `cols`/`values`; n + 1 entries.
+        row_ptr: Vec<u32>,
+        /// Column of each non-zero (increasing within a row).
+        cols: Vec<u32>,
+        /// The non-zeros' integers.
+        values: Vec<i8>,
         /// The common factor.
         scale: f32,
     },
@@ -163,6 +207,10 @@ pub struct Reservoir {
     leak: Vec<f32>,
     /// A bfloat16 W_res laid out for the product (rows padded to whole blocks).
     packed: Option<crate::bf16::Matrix>,
+    /// An int8 W_res laid out for the product.
+    packed_int8: Option<crate::int8::Matrix>,
+    /// A sparse int8 W_res laid out for the product.
+    packed_sparse_int8: Option<crate::int8::SparseMatrix>,
     /// A sparse bfloat16 W_res laid out for the product (sliced ELLPACK).
     packed_sparse: Option<crate::bf16::SparseMatrix>,
 }
@@ -170,6 +218,25 @@ pub struct Reservoir {
 fn pack(n: usize, w: &Weights) -> Option<crate::bf16::Matrix> {
     match w {
         Weights::DenseBf16 { bits, .. } => Some(crate::bf16::Matrix::new(n, bits)),
+        _ => None,
+    }
+}
+
+fn pack_int8(n: usize, w: &Weights) -> Option<crate::int8::Matrix> {
+    match w {
+        Weights::DenseInt8 { values, .. } => Some(crate::int8::Matrix::new(n, values)),
+        _ => None,
+    }
+}
+
+fn pack_sparse_int8(n: usize, w: &Weights) -> Option<crate::int8::SparseMatrix> {
+    match w {
+        Weights::SparseInt8 {
+            row_ptr,
+            cols,
+            values,
+            ..
+        } => Some(crate::int8::SparseMatrix::new(n, row_ptr, cols, values)),
         _ => None,
     }
 }
@@ -225,6 +292,27 @@ fn check_bf16(bits: &[u16], scale: f32) -> Result<(), ReservoirError> {
              zero or at least that large)",
             crate::kernel::from_bf16(bits[k]),
             crate::bf16::FLUSH_BELOW
+        )));
+    }
+    Ok(())
+}
+
+/// Checks stored int8 weights: a finite scale, every value in −127..=127, at most
+/// [`crate::int8::MAX_COLUMNS`] columns.
+fn check_int8(n: usize, values: &[i8], scale: f32) -> Result<(), ReservoirError> {
+    if !scale.is_finite() {
+        return Err(ReservoirError::Numerics("W_res scale is not finite".into()));
+    }
+    if n > crate::int8::MAX_COLUMNS {
+        return Err(ReservoirError::Numerics(format!(
+            "int8 W_res of {n} neurons: at most {} are exact",
+            crate::int8::MAX_COLUMNS
+        )));
+    }
+    if let Some(k) = values.iter().position(|v| *v < -crate::int8::MAX_WEIGHT) {
+        return Err(ReservoirError::Numerics(format!(
+            "W_res value {k}: int8 {} is outside -127..=127",
+            values[k]
         )));
     }
     Ok(())
@@ -321,11 +409,21 @@ impl Reservoir {
             }
             *v = rng.sample(StandardNormal);
         }
-        let bf16 = cfg.precision == Precision::Bf16;
+        let storage = cfg.storage();
+        let bf16 = storage == Precision::Bf16;
+        let int8 = storage == Precision::Int8;
         if bf16 {
             // Round the unscaled draws to bf16: the radius is then taken of what is stored.
             for v in w.iter_mut() {
                 *v = crate::kernel::from_bf16(crate::bf16::quantize(*v as f32)) as f64;
+            }
+        }
+        if int8 {
+            // The draws as integers, the largest magnitude at 127 (likewise, what is stored).
+            let top = w.iter().fold(0.0f64, |m, v| m.max(v.abs()));
+            let unit = if top > 0.0 { 127.0 / top } else { 1.0 };
+            for v in w.iter_mut() {
+                *v = (*v * unit).round_ties_even();
             }
         }
         let rho = spectral_radius(n, &w)?;
@@ -335,7 +433,20 @@ impl Reservoir {
             )));
         }
         let scale = cfg.spectral_radius / rho;
-        let weights = if bf16 && sparse {
+        let weights = if int8 && sparse {
+            let (row_ptr, cols, values) = compress(n, &w, |v| v as i8);
+            Weights::SparseInt8 {
+                row_ptr,
+                cols,
+                values,
+                scale: scale as f32,
+            }
+        } else if int8 {
+            Weights::DenseInt8 {
+                values: w.iter().map(|v| *v as i8).collect(),
+                scale: scale as f32,
+            }
+        } else if bf16 && sparse {
             let (row_ptr, cols, bits) = compress(n, &w, |v| crate::bf16::quantize(v as f32));
             Weights::SparseBf16 {
                 row_ptr,
@@ -368,6 +479,8 @@ impl Reservoir {
             n,
             n_in: cfg.inputs,
             packed: pack(n, &weights),
+            packed_int8: pack_int8(n, &weights),
+            packed_sparse_int8: pack_sparse_int8(n, &weights),
             packed_sparse: pack_sparse(n, &weights),
             w: weights,
             w_in_t: transpose(&w_in, n, cfg.inputs),
@@ -409,6 +522,12 @@ impl Reservoir {
                 }
                 check_bf16(bits, *scale)?;
             }
+            Weights::DenseInt8 { values, scale } => {
+                if values.len() != n * n {
+                    return bad("W_res", values.len(), n * n);
+                }
+                check_int8(n, values, *scale)?;
+            }
             Weights::Sparse {
                 row_ptr,
                 cols,
@@ -423,6 +542,15 @@ impl Reservoir {
                 check_sparse(n, row_ptr, cols, bits.len())?;
                 check_bf16(bits, *scale)?;
             }
+            Weights::SparseInt8 {
+                row_ptr,
+                cols,
+                values,
+                scale,
+            } => {
+                check_sparse(n, row_ptr, cols, values.len())?;
+                check_int8(n, values, *scale)?;
+            }
             _ => {}
         }
         if leak.iter().any(|a| !(*a > 0.0 && *a <= 1.0)) {
@@ -435,6 +563,8 @@ impl Reservoir {
             n,
             n_in: w_in.len() / n,
             packed: pack(n, &w),
+            packed_int8: pack_int8(n, &w),
+            packed_sparse_int8: pack_sparse_int8(n, &w),
             packed_sparse: pack_sparse(n, &w),
             w,
             w_in_t: transpose(&w_in, n, w_in.len() / n),
@@ -469,6 +599,9 @@ impl Reservoir {
                 .iter()
                 .map(|b| (*scale as f64) * crate::kernel::from_bf16(*b) as f64)
                 .collect(),
+            Weights::DenseInt8 { values, scale } => {
+                values.iter().map(|v| (*scale as f64) * *v as f64).collect()
+            }
             Weights::Sparse {
                 row_ptr,
                 cols,
@@ -482,6 +615,12 @@ impl Reservoir {
             } => expand(n, row_ptr, cols, |k| {
                 *scale as f64 * crate::kernel::from_bf16(bits[k]) as f64
             }),
+            Weights::SparseInt8 {
+                row_ptr,
+                cols,
+                values,
+                scale,
+            } => expand(n, row_ptr, cols, |k| *scale as f64 * values[k] as f64),
         }
     }
 
@@ -509,6 +648,14 @@ impl Reservoir {
             operand: match self.w {
                 Weights::DenseBf16 { .. } => Operand::new(self.n),
                 _ => Operand::new(0),
+            },
+            int8_operand: match self.w {
+                Weights::DenseInt8 { .. } => crate::int8::Operand::new(self.n),
+                _ => crate::int8::Operand::new(0),
+            },
+            sparse_int8_operand: match self.w {
+                Weights::SparseInt8 { .. } => crate::int8::SparseOperand::new(self.n),
+                _ => crate::int8::SparseOperand::new(0),
             },
             sparse_operand: match self.w {
                 Weights::SparseBf16 { .. } => SparseOperand::new(self.n),
@@ -585,6 +732,8 @@ impl Reservoir {
             next,
             forward,
             operand,
+            int8_operand,
+            sparse_int8_operand,
             sparse_operand,
         } = state;
         let n = self.n;
@@ -609,6 +758,13 @@ impl Reservoir {
                     *v *= scale;
                 }
             }
+            Weights::DenseInt8 { scale, .. } => {
+                let packed = self
+                    .packed_int8
+                    .as_ref()
+                    .expect("int8 weights are packed when made");
+                packed.matvec(path, x, *scale, int8_operand, next, *forward);
+            }
             Weights::Sparse {
                 row_ptr,
                 cols,
@@ -618,6 +774,10 @@ impl Reservoir {
                     let (a, b) = (row_ptr[i] as usize, row_ptr[i + 1] as usize);
                     next[i] = sparse_dot(&values[a..b], &cols[a..b], x);
                 }
+            }
+            Weights::SparseInt8 { scale, .. } => {
+                let packed = self.packed_sparse_int8.as_ref().expect("packed when made");
+                packed.matvec(path, x, *scale, sparse_int8_operand, next);
             }
             Weights::SparseBf16 { scale, .. } => {
                 let packed = self.packed_sparse.as_ref().expect("packed when made");
@@ -661,6 +821,9 @@ pub struct State {
     forward: bool,
     // x's bfloat16 copy, for a bfloat16 W_res (dense or sparse).
     operand: Operand,
+    // x in fixed point and the rows' sums, for an int8 W_res (dense or sparse).
+    int8_operand: crate::int8::Operand,
+    sparse_int8_operand: crate::int8::SparseOperand,
     sparse_operand: SparseOperand,
 }
 
@@ -749,8 +912,19 @@ mod tests {
             ..small(3)
         };
         let r = Reservoir::build(&cfg).unwrap();
-        assert!(matches!(r.weights(), Weights::DenseBf16 { .. }));
+        let Weights::DenseInt8 { values, .. } = r.weights() else {
+            panic!("the default dense storage is int8")
+        };
+        assert_eq!(values.iter().map(|v| v.unsigned_abs()).max(), Some(127));
         let rho = spectral_radius(300, &r.effective_weights()).unwrap();
+        assert!((rho - 0.9).abs() < 1e-6, "int8: {rho}");
+        let b = Reservoir::build(&ReservoirConfig {
+            precision: Precision::Bf16,
+            ..cfg.clone()
+        })
+        .unwrap();
+        assert!(matches!(b.weights(), Weights::DenseBf16 { .. }));
+        let rho = spectral_radius(300, &b.effective_weights()).unwrap();
         assert!((rho - 0.9).abs() < 1e-6, "bf16: {rho}");
         let f = Reservoir::build(&ReservoirConfig {
             precision: Precision::F32,
@@ -797,7 +971,17 @@ mod tests {
             }
         }
         assert!((spectral_radius(200, &dense).unwrap() - 0.9).abs() < 1e-6);
-        // bfloat16 (the default): the radius is exact for the stored matrix too.
+        // int8 (the default) and bfloat16: the radius is exact for the stored matrix too.
+        let q = Reservoir::build(&ReservoirConfig {
+            precision: Precision::Auto,
+            ..cfg.clone()
+        })
+        .unwrap();
+        let Weights::SparseInt8 { values, .. } = q.weights() else {
+            panic!("sparse int8 expected")
+        };
+        assert!((values.len() as f64 / (200.0 * 200.0) - 0.1).abs() < 0.01);
+        assert!((spectral_radius(200, &q.effective_weights()).unwrap() - 0.9).abs() < 1e-6);
         let b = Reservoir::build(&ReservoirConfig {
             precision: Precision::Bf16,
             ..cfg
@@ -843,6 +1027,40 @@ mod tests {
     }
 
     #[test]
+    fn an_int8_step_is_the_update_with_the_state_in_fixed_point() {
+        // The update recomputed in f64 from the stored integers: W_res·q(x)/2¹⁴ exactly, then
+        // bias, inputs and the leaky tanh. Only f32 rounding separates the two.
+        let r = Reservoir::build(&small(11)).unwrap();
+        let Weights::DenseInt8 { values, scale } = r.weights() else {
+            panic!("int8 expected")
+        };
+        let n = r.neurons();
+        let mut s = r.new_state();
+        let mut x = vec![0.0f64; n];
+        for t in 0..40 {
+            let u: Vec<f32> = (0..10)
+                .map(|j| ((t * 3 + j) % 7) as f32 / 3.0 - 1.0)
+                .collect();
+            let got = r.step(&mut s, &u).to_vec();
+            let q: Vec<i64> = x
+                .iter()
+                .map(|v| crate::int8::quantize_state(*v as f32) as i64)
+                .collect();
+            for i in 0..n {
+                let a: i64 = (0..n).map(|j| values[i * n + j] as i64 * q[j]).sum();
+                let mut pre = a as f64 * *scale as f64 / 16384.0 + r.bias()[i] as f64;
+                for (j, uj) in u.iter().enumerate() {
+                    pre += r.input_weights()[i * 10 + j] as f64 * *uj as f64;
+                }
+                let alpha = r.leak_rates()[i] as f64;
+                let want = ((1.0 - alpha) * x[i] + alpha * pre).tanh();
+                assert!((got[i] as f64 - want).abs() < 2e-6, "t {t} i {i}");
+            }
+            x = got.iter().map(|v| *v as f64).collect();
+        }
+    }
+
+    #[test]
     fn the_simd_paths_and_the_portable_path_give_the_same_bits() {
         let inputs: Vec<Vec<f32>> = (0..60)
             .map(|t| {
@@ -852,10 +1070,12 @@ mod tests {
             })
             .collect();
         for (connectivity, precision, n) in [
+            (1.0, Precision::Int8, 203),
             (1.0, Precision::Bf16, 203),
             (1.0, Precision::F32, 200),
             (0.1, Precision::F32, 200),
             (0.1, Precision::Bf16, 203),
+            (0.1, Precision::Int8, 203),
         ] {
             let cfg = ReservoirConfig {
                 neurons: n,
@@ -886,6 +1106,14 @@ mod tests {
             let e = Reservoir::build(&cfg).unwrap_err().to_string();
             assert!(e.contains(field), "{e}");
         };
+        check(
+            ReservoirConfig {
+                neurons: 16_385,
+                precision: Precision::Int8,
+                ..small(1)
+            },
+            "precision",
+        );
         check(
             ReservoirConfig {
                 leak_rates: vec![0.5, 1.5],

@@ -21,6 +21,7 @@
 
 pub mod bf16;
 pub mod esn;
+pub mod int8;
 pub mod kernel;
 pub mod model;
 pub mod readout;

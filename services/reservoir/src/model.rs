@@ -1,15 +1,17 @@
 //! The model file: everything inference needs, in `safetensors` with JSON metadata, so numpy
 //! (`safetensors.numpy.load_file`) and ReservoirPy users can read it too.
 //!
-//! Tensors (little-endian f32 unless noted): `w_res` [n, n] (f32, or bf16 with the f32 factor
-//! `w_res.scale` [1]: W_res = scale · w_res; or, for a sparse reservoir,
-//! `w_res.row_ptr` u32 [n+1], `w_res.cols` u32 [nnz], `w_res.values` [nnz] (f32, or bf16 with
-//! `w_res.scale`)), `w_in` [n, n_i],
+//! Tensors (little-endian f32 unless noted): `w_res` [n, n] (f32, or int8 or bf16 with the f32
+//! factor `w_res.scale` [1]: W_res = scale · w_res; or, for a sparse reservoir,
+//! `w_res.row_ptr` u32 [n+1], `w_res.cols` u32 [nnz], `w_res.values` [nnz] (f32, or int8 or
+//! bf16 with `w_res.scale`)), `w_in` [n, n_i],
 //! `bias` [n], `leak` [n], `w_out` [classes, n+1] (bias last), `input_mean` and `input_std`
 //! [n_i] (inputs are normalised as (u − mean) / std before the reservoir).
 //! A bf16 `w_res` is multiplied by the state rounded to bfloat16, products summed in f32
-//! ([`crate::bf16`]); version 1 files multiplied by the f32 state and are refused.
-//! Metadata: `format` = "echoloc-model", `version` = "2", `task`, `d_t`, `class_names` and
+//! ([`crate::bf16`]); an int8 `w_res` by the state in 14-bit fixed point, summed exactly in
+//! integers ([`crate::int8`]). Version 1 files multiplied by the f32 state and are refused;
+//! version 2 files (f32 or bf16, no int8) read as they were written.
+//! Metadata: `format` = "echoloc-model", `version` = "3", `task`, `d_t`, `class_names` and
 //! `input_names` (JSON arrays), `allow_none`, and provenance (`reservoir`, `lambda`, `training`).
 
 use crate::esn::{Reservoir, State, Weights};
@@ -22,8 +24,10 @@ use std::path::{Path, PathBuf};
 
 /// The `format` metadata value of every model file.
 pub const FORMAT: &str = "echoloc-model";
-/// The model file version this code writes and reads.
-pub const VERSION: &str = "2";
+/// The model file version this code writes.
+pub const VERSION: &str = "3";
+/// The versions this code reads (version 3 added int8 W_res; nothing else changed).
+pub const READS: [&str; 2] = ["2", "3"];
 /// Input names in wire order (`SensorFrame::inputs`).
 pub const INPUT_NAMES: [&str; echoloc_schemas::NUM_INPUTS] = [
     "ps0",
@@ -255,9 +259,35 @@ impl Model {
         ];
         match self.reservoir.weights() {
             Weights::Dense(w) => owned.push(("w_res".into(), Dtype::F32, vec![n, n], f32_bytes(w))),
+            Weights::DenseInt8 { values, scale } => {
+                let b: Vec<u8> = values.iter().map(|v| *v as u8).collect();
+                owned.push(("w_res".into(), Dtype::I8, vec![n, n], b));
+                owned.push((
+                    "w_res.scale".into(),
+                    Dtype::F32,
+                    vec![1],
+                    f32_bytes(&[*scale]),
+                ));
+            }
             Weights::DenseBf16 { bits, scale } => {
                 let b: Vec<u8> = bits.iter().flat_map(|x| x.to_le_bytes()).collect();
                 owned.push(("w_res".into(), Dtype::BF16, vec![n, n], b));
+                owned.push((
+                    "w_res.scale".into(),
+                    Dtype::F32,
+                    vec![1],
+                    f32_bytes(&[*scale]),
+                ));
+            }
+            Weights::SparseInt8 {
+                row_ptr,
+                cols,
+                values,
+                scale,
+            } => {
+                owned.extend(structure(row_ptr, cols));
+                let b: Vec<u8> = values.iter().map(|v| *v as u8).collect();
+                owned.push(("w_res.values".into(), Dtype::I8, vec![values.len()], b));
                 owned.push((
                     "w_res.scale".into(),
                     Dtype::F32,
@@ -356,9 +386,10 @@ impl Model {
             )));
         }
         let version = get("version")?;
-        if version != VERSION {
+        if !READS.contains(&version.as_str()) {
             return Err(incompatible(format!(
-                "model file version {version}; this build reads version {VERSION}"
+                "model file version {version}; this build reads versions {}",
+                READS.join(" and ")
             )));
         }
         let task: Task = get("task")?.parse().map_err(incompatible)?;
@@ -419,7 +450,14 @@ impl Model {
         let mean = f32s(tensor("input_mean", Dtype::F32, Some(&[n_in]))?);
         let std = f32s(tensor("input_std", Dtype::F32, Some(&[n_in]))?);
         let dense = st.tensor("w_res").ok().map(|t| t.dtype());
-        let w = if dense == Some(Dtype::BF16) {
+        let w = if dense == Some(Dtype::I8) && version != "2" {
+            let b = tensor("w_res", Dtype::I8, Some(&[n, n]))?;
+            let scale = f32s(tensor("w_res.scale", Dtype::F32, Some(&[1]))?)[0];
+            Weights::DenseInt8 {
+                values: b.iter().map(|v| *v as i8).collect(),
+                scale,
+            }
+        } else if dense == Some(Dtype::BF16) {
             let b = tensor("w_res", Dtype::BF16, Some(&[n, n]))?;
             let scale = f32s(tensor("w_res.scale", Dtype::F32, Some(&[1]))?)[0];
             Weights::DenseBf16 {
@@ -431,6 +469,18 @@ impl Model {
             }
         } else if dense.is_some() {
             Weights::Dense(f32s(tensor("w_res", Dtype::F32, Some(&[n, n]))?))
+        } else if st.tensor("w_res.values").ok().map(|t| t.dtype()) == Some(Dtype::I8)
+            && version != "2"
+        {
+            Weights::SparseInt8 {
+                row_ptr: u32s(tensor("w_res.row_ptr", Dtype::U32, Some(&[n + 1]))?),
+                cols: u32s(tensor("w_res.cols", Dtype::U32, None)?),
+                values: tensor("w_res.values", Dtype::I8, None)?
+                    .iter()
+                    .map(|v| *v as i8)
+                    .collect(),
+                scale: f32s(tensor("w_res.scale", Dtype::F32, Some(&[1]))?)[0],
+            }
         } else if st.tensor("w_res.values").ok().map(|t| t.dtype()) == Some(Dtype::BF16) {
             Weights::SparseBf16 {
                 row_ptr: u32s(tensor("w_res.row_ptr", Dtype::U32, Some(&[n + 1]))?),
@@ -576,12 +626,15 @@ mod tests {
     fn save_and_load_give_identical_predictions() {
         let dir = tempfile::tempdir().unwrap();
         for (connectivity, precision) in [
+            (1.0, Precision::Auto),
+            (0.1, Precision::Auto),
             (1.0, Precision::Bf16),
+            (0.1, Precision::Bf16),
             (1.0, Precision::F32),
             (0.1, Precision::F32),
         ] {
             let mut m = model(connectivity);
-            if precision == Precision::F32 {
+            if precision != Precision::Auto {
                 m.reservoir = Reservoir::build(&ReservoirConfig {
                     neurons: 64,
                     connectivity,
@@ -622,15 +675,53 @@ mod tests {
         check(b"not a model at all", "not a readable safetensors");
         let at = good
             .windows(13)
-            .position(|w| w == b"\"version\":\"2\"")
+            .position(|w| w == b"\"version\":\"3\"")
             .expect("version in the header");
         let mut newer = good.clone();
         newer[at + 11] = b'9';
         check(&newer, "version 9");
+        // Version 2 had no int8 W_res: such a file is not one version 2 wrote.
+        let mut older = good.clone();
+        older[at + 11] = b'2';
+        check(&older, "tensor 'w_res' is I8, expected F32");
+        // An int8 weight of -128 is outside the exact range.
+        let m = model(1.0);
+        let Weights::DenseInt8 { values, .. } = m.reservoir.weights() else {
+            panic!("the default dense reservoir is int8")
+        };
+        let k = values.iter().position(|v| *v == 127 || *v == -127).unwrap();
+        let mut bytes = good.clone();
+        let header = u64::from_le_bytes(good[..8].try_into().unwrap()) as usize;
+        let (_, meta) = SafeTensors::read_metadata(&good).unwrap();
+        let (start, _) = meta.tensors()["w_res"].data_offsets;
+        bytes[8 + header + start + k] = 0x80;
+        check(&bytes, "outside -127..=127");
         let e = Model::load(&dir.path().join("missing.safetensors"))
             .unwrap_err()
             .to_string();
         assert!(e.contains("missing.safetensors"), "{e}");
+    }
+
+    #[test]
+    fn version_2_bf16_files_read_as_written() {
+        let dir = tempfile::tempdir().unwrap();
+        let path = dir.path().join("m.safetensors");
+        let mut m = model(1.0);
+        m.reservoir = Reservoir::build(&ReservoirConfig {
+            neurons: 64,
+            precision: Precision::Bf16,
+            ..Default::default()
+        })
+        .unwrap();
+        m.save(&path).unwrap();
+        let mut bytes = std::fs::read(&path).unwrap();
+        let at = bytes
+            .windows(13)
+            .position(|w| w == b"\"version\":\"3\"")
+            .unwrap();
+        bytes[at + 11] = b'2';
+        std::fs::write(&path, &bytes).unwrap();
+        assert_eq!(Model::load(&path).unwrap(), m);
     }
 
     #[test]

@@ -126,6 +126,9 @@ struct TrainArgs {
     /// Fraction of non-zero W_res entries (default 1: dense).
     #[arg(long)]
     connectivity: Option<f64>,
+    /// Storage of W_res: auto (default: int8 when dense, else bf16), int8, bf16 or f32.
+    #[arg(long, value_parser = parse_precision)]
+    precision: Option<echoloc_reservoir::esn::Precision>,
     /// Folds (default: events 8, locations 7, rooms 5).
     #[arg(long)]
     folds: Option<usize>,
@@ -358,6 +361,7 @@ fn train(a: TrainArgs) -> anyhow::Result<()> {
         neurons: a.neurons,
         input_scaling: a.input_scaling,
         connectivity: a.connectivity,
+        precision: a.precision,
         folds: a.folds,
         reservoirs: a.reservoirs,
         lambdas: a.lambdas,
@@ -400,4 +404,9 @@ fn train(a: TrainArgs) -> anyhow::Result<()> {
         println!("wrote {}", p.display());
     }
     Ok(())
+}
+
+fn parse_precision(s: &str) -> Result<echoloc_reservoir::esn::Precision, String> {
+    serde_json::from_value(serde_json::Value::String(s.to_string()))
+        .map_err(|_| format!("'{s}': expected auto, int8, bf16 or f32"))
 }

@@ -194,7 +194,7 @@ impl Report {
         m +=
             &format!(
             "n_r = {}, leak rates {:?}, spectral radius {}, W_in ∈ {{±{}, 0}}, bias scaling {}, \
-             connectivity {}, readout {:?}, labels {:?}, λ grid {:?}, seeds {}…{}; final model \
+             connectivity {}, W_res storage {:?}, readout {:?}, labels {:?}, λ grid {:?}, seeds {}…{}; final model \
              λ = {}, {} labels.\n\n",
             s.reservoir.neurons,
             s.reservoir.leak_rates,
@@ -202,6 +202,7 @@ impl Report {
             s.reservoir.input_scaling,
             s.reservoir.bias_scaling,
             s.reservoir.connectivity,
+            s.reservoir.storage(),
             s.readout,
             s.labels,
             s.lambdas,
