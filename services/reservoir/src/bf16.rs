@@ -98,11 +98,7 @@ impl Path {
 /// ...), so that computing the group reads one sequential stream; the last n mod GROUP rows follow
 /// one after the other.
 #[derive(Debug, Clone, PartialEq)]
-pub struct Matrix {
-    n: usize,
-    stride: usize,
-    bits: Vec<u16>,
-}
+pub struct Matrix(crate::layout::Grouped<u16, GROUP, BLOCK>);
 
 /// Rows per stored group.
 pub const GROUP: usize = ROWS_AVX512;
@@ -139,49 +135,13 @@ impl Operand {
     }
 }
 
-/// Where rows of a run start and how far apart one row's blocks are (in elements).
-#[derive(Clone, Copy)]
-struct Rows {
-    start: usize,
-    block_stride: usize,
-}
+use crate::layout::Rows;
 
 impl Matrix {
     /// From n × n row-major bfloat16 bits (every value an exact operand, see
     /// [`is_exact_operand`]).
     pub fn new(n: usize, bits: &[u16]) -> Matrix {
-        assert_eq!(bits.len(), n * n);
-        let stride = n.div_ceil(BLOCK) * BLOCK;
-        let mut m = Matrix {
-            n,
-            stride,
-            bits: vec![0u16; n * stride],
-        };
-        for i in 0..n {
-            let rows = m.rows(i);
-            for (b, chunk) in bits[i * n..(i + 1) * n].chunks(BLOCK).enumerate() {
-                let at = rows.start + b * rows.block_stride;
-                m.bits[at..at + chunk.len()].copy_from_slice(chunk);
-            }
-        }
-        m
-    }
-
-    /// The layout of row i (and of the rows after it in its group).
-    fn rows(&self, i: usize) -> Rows {
-        let full = self.n / GROUP * GROUP;
-        if i < full {
-            let (g, r) = (i / GROUP, i % GROUP);
-            Rows {
-                start: g * GROUP * self.stride + r * BLOCK,
-                block_stride: GROUP * BLOCK,
-            }
-        } else {
-            Rows {
-                start: i * self.stride,
-                block_stride: BLOCK,
-            }
-        }
+        Matrix(crate::layout::Grouped::new(n, bits))
     }
 
     /// out[i] = Σ_j W[i][j]·x[j] with x rounded through `operand`. `forward` chooses the row
@@ -194,18 +154,19 @@ impl Matrix {
         out: &mut [f32],
         forward: bool,
     ) {
-        assert!(x.len() == self.n && out.len() == self.n && operand.bits.len() == self.stride);
+        let m = &self.0;
+        assert!(x.len() == m.n && out.len() == m.n && operand.bits.len() == m.stride);
         assert!(
             path.available(),
             "{path:?} needs CPU features this machine lacks"
         );
         operand.load(x, path);
-        let blocks = self.stride / BLOCK;
-        let w = &self.bits[..];
+        let blocks = m.blocks();
+        let w = &m.values[..];
         let op = &*operand;
         // Rows i..i+size, all in one group (or one remainder row).
-        let run = |i: usize, size: usize, out: &mut [f32]| {
-            let rows = self.rows(i);
+        let run = |i: usize, size: usize| {
+            let rows = m.rows(i);
             let o = &mut out[i..i + size];
             match (path, size) {
                 #[cfg(target_arch = "x86_64")]
@@ -234,21 +195,7 @@ impl Matrix {
             Path::Avx2 => ROWS_AVX2,
             Path::Portable => 1,
         };
-        let full = self.n / GROUP * GROUP;
-        let runs = full / per_run;
-        let mut each = |k: usize| {
-            if k < runs {
-                run(k * per_run, per_run, out)
-            } else {
-                run(full + (k - runs), 1, out)
-            }
-        };
-        let total = runs + (self.n - full);
-        if forward {
-            (0..total).for_each(&mut each);
-        } else {
-            (0..total).rev().for_each(&mut each);
-        }
+        m.for_each_run(per_run, forward, run);
     }
 }
 
@@ -437,78 +384,11 @@ impl SparseOperand {
     }
 }
 
-/// The sliced ELLPACK layout of compressed sparse rows (see [`SparseMatrix`]): the start of
-/// each (group, block)'s slot pairs in units of 32 entries (one more entry at the end), then
-/// the entries' values (`T::default()` in padding) and column indices within their block.
-/// The int8 sparse product ([`crate::int8::SparseMatrix`]) shares it.
-pub(crate) fn sliced_ellpack<T: Copy + Default>(
-    n: usize,
-    row_ptr: &[u32],
-    cols: &[u32],
-    values: &[T],
-) -> (Vec<u32>, Vec<T>, Vec<u16>) {
-    assert_eq!(row_ptr.len(), n + 1);
-    let blocks = n.div_ceil(SPARSE_BLOCK);
-    let groups = n.div_ceil(SPARSE_ROWS);
-    let (mut start, mut weights, mut index) = (vec![0u32], Vec::new(), Vec::new());
-    for g in 0..groups {
-        // Per row of the group: its non-zeros, walked block by block.
-        let rows: Vec<(usize, usize)> = (0..SPARSE_ROWS)
-            .map(|j| {
-                let i = g * SPARSE_ROWS + j;
-                if i < n {
-                    (row_ptr[i] as usize, row_ptr[i + 1] as usize)
-                } else {
-                    (0, 0)
-                }
-            })
-            .collect();
-        let mut at: Vec<usize> = rows.iter().map(|r| r.0).collect();
-        for b in 0..blocks {
-            let end = ((b + 1) * SPARSE_BLOCK) as u32;
-            let in_block: Vec<usize> = (0..SPARSE_ROWS)
-                .map(|j| {
-                    let stop = (at[j]..rows[j].1)
-                        .find(|k| cols[*k] >= end)
-                        .unwrap_or(rows[j].1);
-                    stop - at[j]
-                })
-                .collect();
-            let slots = in_block
-                .iter()
-                .copied()
-                .max()
-                .unwrap_or(0)
-                .next_multiple_of(2);
-            for p in 0..slots / 2 {
-                for j in 0..SPARSE_ROWS {
-                    for half in 0..2 {
-                        let slot = 2 * p + half;
-                        if slot < in_block[j] {
-                            let k = at[j] + slot;
-                            weights.push(values[k]);
-                            index.push((cols[k] as usize - b * SPARSE_BLOCK) as u16);
-                        } else {
-                            weights.push(T::default());
-                            index.push(0);
-                        }
-                    }
-                }
-            }
-            for j in 0..SPARSE_ROWS {
-                at[j] += in_block[j];
-            }
-            start.push((weights.len() / 32) as u32);
-        }
-    }
-    (start, weights, index)
-}
-
 impl SparseMatrix {
     /// From compressed sparse rows (columns increasing within each row) of bfloat16 bits (each
     /// an exact operand, see [`is_exact_operand`]).
     pub fn new(n: usize, row_ptr: &[u32], cols: &[u32], bits: &[u16]) -> SparseMatrix {
-        let (start, weights, index) = sliced_ellpack(n, row_ptr, cols, bits);
+        let (start, weights, index) = crate::layout::sliced_ellpack(n, row_ptr, cols, bits);
         let blocks = n.div_ceil(SPARSE_BLOCK);
         SparseMatrix {
             n,
@@ -750,20 +630,7 @@ mod tests {
             (800, 0.1),
         ] {
             let dense = matrix(n, 7 + n as u64);
-            let (mut row_ptr, mut cols, mut bits) = (vec![0u32], vec![], vec![]);
-            let mut s = 0x1234_5678u64 ^ n as u64;
-            for i in 0..n {
-                for j in 0..n {
-                    s ^= s << 13;
-                    s ^= s >> 7;
-                    s ^= s << 17;
-                    if ((s >> 11) as f64 / (1u64 << 53) as f64) < density {
-                        cols.push(j as u32);
-                        bits.push(dense[i * n + j]);
-                    }
-                }
-                row_ptr.push(cols.len() as u32);
-            }
+            let (row_ptr, cols, bits) = crate::layout::test_support::random_csr(n, &dense, density);
             let m = SparseMatrix::new(n, &row_ptr, &cols, &bits);
             let x: Vec<f32> = (0..n)
                 .map(|j| {

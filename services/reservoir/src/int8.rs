@@ -7,20 +7,25 @@
 //! the additions and every path gives the same integer; the result is
 //! `(A_i as f64 · (scale as f64 / 2¹⁴)) as f32`.
 //!
-//! Half the bytes of bfloat16 per weight, and `VPDPWSSD` (AVX-512 VNNI) does 32 multiply-adds
-//! per instruction at two instructions per cycle, where `VDPBF16PS` manages one every two cycles
-//! on this machine: the dense step is bound by reading its 0.6 MiB of weights from L2.
+//! Half the bytes of bfloat16 per weight. The dense AVX-512 path multiplies the weights as they
+//! are stored: with u = q + 2¹⁴ ∈ [0, 2¹⁵] split into bytes u = 256·hi + lo, A_i = 256·Σ w·hi +
+//! Σ w·lo − 2¹⁴·Σ w, and `VPDPBUSD` (AVX-512 VNNI, u8 × s8, 64 multiply-adds per instruction,
+//! two per cycle here) forms both sums, the row sums Σ w being stored. Widening the weights to
+//! i16 for `VPDPWSSD` instead costs a `VPMOVSXBW`, which this CPU runs at 0.7 per cycle: it
+//! was the limit. The sparse path and AVX2 use i16 operands (`VPDPWSSD`, `VPMADDWD`).
 //!
 //! Exactness bounds: |w·q| ≤ 127 · 2¹⁴, so a sum of up to [`I32_EXACT_TERMS`] (1032) products
-//! fits an i32; each SIMD lane sums at most n/16 products, so lanes are exact up to
-//! [`MAX_COLUMNS`] columns, and rows longer than 1032 columns are totalled in i64.
+//! fits an i32; a lane of a 16-lane register sums at most n/16 products, so lanes are exact up
+//! to [`MAX_COLUMNS`] columns, and longer sums are totalled in i64. The byte sums are smaller:
+//! |Σ w·hi| ≤ 127 · 128 · n and |Σ w·lo| ≤ 127 · 255 · n fit an i32 for any allowed n.
 
 /// The state's fixed-point unit: q(1.0) = 2¹⁴.
 pub const STATE_ONE: f32 = 16384.0;
-/// Columns per block: 32 weights, one 512-bit register once widened to i16.
-pub const BLOCK: usize = 32;
-/// Rows per stored group (and per run of the AVX-512 path).
-pub const GROUP: usize = 16;
+/// Columns per block of the dense layout: 64 weights, one 512-bit register.
+pub const BLOCK: usize = 64;
+/// Rows per stored group (and per run of the AVX-512 path: 8 rows × 2 byte sums fill 16
+/// accumulators).
+pub const GROUP: usize = 8;
 const ROWS_AVX2: usize = 4;
 /// The most columns a matrix may have (every lane sum stays exact in i32).
 pub const MAX_COLUMNS: usize = 16_384;
@@ -44,33 +49,48 @@ pub fn quantize_state(x: f32) -> i16 {
 /// rows one after the other.
 #[derive(Debug, Clone, PartialEq)]
 pub struct Matrix {
-    n: usize,
-    stride: usize,
-    values: Vec<i8>,
+    packed: crate::layout::Grouped<i8, GROUP, BLOCK>,
+    /// Σ_j w_ij of each row.
+    row_sums: Vec<i32>,
 }
 
-/// The state as fixed-point operands, and the rows' exact sums.
+/// The state as fixed-point operands (i16, and as the bytes of q + 2¹⁴), and the rows' exact
+/// sums.
 #[derive(Debug, Clone, PartialEq)]
 pub struct Operand {
     q: Vec<i16>,
+    hi: Vec<u8>,
+    lo: Vec<u8>,
     sums: Vec<i64>,
 }
+
+/// q + OFFSET ≥ 0 for every operand.
+const OFFSET: i32 = 16384;
 
 impl Operand {
     /// Zeros for an `n`-column matrix.
     pub fn new(n: usize) -> Operand {
+        let len = n.div_ceil(BLOCK) * BLOCK;
         Operand {
-            q: vec![0; n.div_ceil(BLOCK) * BLOCK],
+            q: vec![0; len],
+            hi: vec![0; len],
+            lo: vec![0; len],
             sums: vec![0; n],
+        }
+    }
+
+    /// Splits q + 2¹⁴ into its bytes (padding included: the padded weights are zero).
+    #[inline(always)]
+    fn split(&mut self) {
+        for ((h, l), q) in self.hi.iter_mut().zip(self.lo.iter_mut()).zip(&self.q) {
+            let u = (*q as i32 + OFFSET) as u16;
+            *h = (u >> 8) as u8;
+            *l = u as u8;
         }
     }
 }
 
-#[derive(Clone, Copy)]
-struct Rows {
-    start: usize,
-    block_stride: usize,
-}
+use crate::layout::Rows;
 
 /// Which SIMD kernel a [`crate::bf16::Path`] runs here (all give the same integers).
 #[derive(Clone, Copy, PartialEq, Debug)]
@@ -95,35 +115,13 @@ impl Matrix {
     pub fn new(n: usize, values: &[i8]) -> Matrix {
         assert_eq!(values.len(), n * n);
         assert!(n <= MAX_COLUMNS && values.iter().all(|v| *v >= -MAX_WEIGHT));
-        let stride = n.div_ceil(BLOCK) * BLOCK;
-        let mut m = Matrix {
-            n,
-            stride,
-            values: vec![0i8; n * stride],
-        };
-        for i in 0..n {
-            let rows = m.rows(i);
-            for (b, chunk) in values[i * n..(i + 1) * n].chunks(BLOCK).enumerate() {
-                let at = rows.start + b * rows.block_stride;
-                m.values[at..at + chunk.len()].copy_from_slice(chunk);
-            }
-        }
-        m
-    }
-
-    fn rows(&self, i: usize) -> Rows {
-        let full = self.n / GROUP * GROUP;
-        if i < full {
-            let (g, r) = (i / GROUP, i % GROUP);
-            Rows {
-                start: g * GROUP * self.stride + r * BLOCK,
-                block_stride: GROUP * BLOCK,
-            }
-        } else {
-            Rows {
-                start: i * self.stride,
-                block_stride: BLOCK,
-            }
+        Matrix {
+            packed: crate::layout::Grouped::new(n, values),
+            row_sums: values
+                .chunks(n.max(1))
+                .take(n)
+                .map(|r| r.iter().map(|v| *v as i32).sum())
+                .collect(),
         }
     }
 
@@ -138,8 +136,9 @@ impl Matrix {
         out: &mut [f32],
         forward: bool,
     ) {
-        assert!(x.len() == self.n && out.len() == self.n);
-        assert!(operand.q.len() == self.stride && operand.sums.len() == self.n);
+        let m = &self.packed;
+        assert!(x.len() == m.n && out.len() == m.n);
+        assert!(operand.q.len() == m.stride && operand.sums.len() == m.n);
         assert!(
             path.available(),
             "{path:?} needs CPU features this machine lacks"
@@ -148,27 +147,31 @@ impl Matrix {
         #[cfg(target_arch = "x86_64")]
         if kernel == Kernel::Avx512Vnni {
             // SAFETY: the path is available (asserted above), so the CPU has AVX-512 F and DQ.
-            unsafe { quantize_avx512(x, &mut operand.q) };
+            unsafe { quantize_avx512(x, operand) };
         } else {
             quantize(x, &mut operand.q);
         }
         #[cfg(not(target_arch = "x86_64"))]
         quantize(x, &mut operand.q);
-        let blocks = self.stride / BLOCK;
-        let (w, q, sums) = (&self.values[..], &operand.q[..], &mut operand.sums[..]);
-        let run = |i: usize, size: usize, sums: &mut [i64]| {
-            let rows = self.rows(i);
+        let blocks = m.blocks();
+        let (w, q, sums) = (&m.values[..], &operand.q[..], &mut operand.sums[..]);
+        let (hi, lo) = (&operand.hi[..], &operand.lo[..]);
+        let run = |i: usize, size: usize| {
+            let rows = m.rows(i);
             let s = &mut sums[i..i + size];
+            let row_sums = &self.row_sums[i..i + size];
             match (kernel, size) {
                 #[cfg(target_arch = "x86_64")]
                 // SAFETY (all SIMD arms): the CPU has the kernel's features (the path is
                 // available, asserted above); the layout puts `size` rows' `blocks` blocks
                 // inside `w` at `rows`, and the operand holds `blocks` blocks.
                 (Kernel::Avx512Vnni, GROUP) => unsafe {
-                    rows_avx512::<GROUP>(w, rows, blocks, q, s)
+                    rows_avx512::<GROUP>(w, rows, blocks, hi, lo, row_sums, s)
                 },
                 #[cfg(target_arch = "x86_64")]
-                (Kernel::Avx512Vnni, 1) => unsafe { rows_avx512::<1>(w, rows, blocks, q, s) },
+                (Kernel::Avx512Vnni, 1) => unsafe {
+                    rows_avx512::<1>(w, rows, blocks, hi, lo, row_sums, s)
+                },
                 #[cfg(target_arch = "x86_64")]
                 (Kernel::Avx2, ROWS_AVX2) => unsafe {
                     rows_avx2::<ROWS_AVX2>(w, rows, blocks, q, s)
@@ -186,21 +189,7 @@ impl Matrix {
             Kernel::Avx2 => ROWS_AVX2,
             Kernel::Portable => 1,
         };
-        let full = self.n / GROUP * GROUP;
-        let runs = full / per_run;
-        let mut each = |k: usize| {
-            if k < runs {
-                run(k * per_run, per_run, sums)
-            } else {
-                run(full + (k - runs), 1, sums)
-            }
-        };
-        let total = runs + (self.n - full);
-        if forward {
-            (0..total).for_each(&mut each);
-        } else {
-            (0..total).rev().for_each(&mut each);
-        }
+        m.for_each_run(per_run, forward, run);
         #[cfg(target_arch = "x86_64")]
         if kernel == Kernel::Avx512Vnni {
             // SAFETY: as for the quantisation above.
@@ -228,14 +217,15 @@ fn finish(sums: &[i64], scale: f32, out: &mut [f32]) {
     }
 }
 
-/// [`quantize`] compiled for AVX-512 (the same values, vectorised 16 wide).
+/// [`quantize`] and the byte split, compiled for AVX-512 (the same values, vectorised).
 ///
 /// # Safety
-/// The CPU has AVX-512F.
+/// The CPU has AVX-512F and BW.
 #[cfg(target_arch = "x86_64")]
 #[target_feature(enable = "avx512f,avx512bw")]
-unsafe fn quantize_avx512(x: &[f32], q: &mut [i16]) {
-    quantize(x, q)
+unsafe fn quantize_avx512(x: &[f32], operand: &mut Operand) {
+    quantize(x, &mut operand.q);
+    operand.split();
 }
 
 /// [`finish`] compiled for AVX-512 DQ, which converts i64 to f64 in vectors (the same values).
@@ -264,58 +254,69 @@ fn row_portable(w: &[i8], rows: Rows, blocks: usize, q: &[i16]) -> i64 {
     sum
 }
 
-/// `R` rows with `VPDPWSSD`: 32 weights widened to i16, multiplied by 32 state operands, pairs
-/// summed into 16 i32 lanes.
+/// `R` rows with `VPDPBUSD`: per block, the 64 weights of each row times the high and the low
+/// bytes of the 64 operands (see the module docs).
 ///
 /// # Safety
 /// The CPU has AVX-512F, BW and VNNI; `w` holds `R` rows' `blocks` blocks where `rows` says (row
-/// r's block b at `start + b·block_stride + r·BLOCK`), `q` `blocks` blocks, `sums` `R` values.
+/// r's block b at `start + b·block_stride + r·BLOCK`), `hi` and `lo` `blocks` blocks, `row_sums`
+/// and `sums` `R` values.
 #[cfg(target_arch = "x86_64")]
 #[target_feature(enable = "avx512f,avx512bw,avx512vnni,avx2")]
 unsafe fn rows_avx512<const R: usize>(
     w: &[i8],
     rows: Rows,
     blocks: usize,
-    q: &[i16],
+    hi: &[u8],
+    lo: &[u8],
+    row_sums: &[i32],
     sums: &mut [i64],
 ) {
     use std::arch::x86_64::*;
     debug_assert!(
         sums.len() == R
-            && q.len() >= blocks * BLOCK
+            && row_sums.len() == R
+            && hi.len() >= blocks * BLOCK
+            && lo.len() >= blocks * BLOCK
             && w.len() >= rows.start + (blocks - 1) * rows.block_stride + R * BLOCK
     );
-    let mut acc = [_mm512_setzero_si512(); R];
-    let (pw, pq) = (unsafe { w.as_ptr().add(rows.start) }, q.as_ptr());
+    let mut ah = [_mm512_setzero_si512(); R];
+    let mut al = [_mm512_setzero_si512(); R];
+    let pw = unsafe { w.as_ptr().add(rows.start) };
     for b in 0..blocks {
-        let xv = unsafe { _mm512_loadu_si512(pq.add(b * BLOCK) as *const _) };
+        let (xh, xl) = unsafe {
+            (
+                _mm512_loadu_si512(hi.as_ptr().add(b * BLOCK) as *const _),
+                _mm512_loadu_si512(lo.as_ptr().add(b * BLOCK) as *const _),
+            )
+        };
         let pb = unsafe { pw.add(b * rows.block_stride) };
-        for (r, a) in acc.iter_mut().enumerate() {
-            let wv =
-                _mm512_cvtepi8_epi16(unsafe { _mm256_loadu_si256(pb.add(r * BLOCK) as *const _) });
-            *a = _mm512_dpwssd_epi32(*a, wv, xv);
+        for r in 0..R {
+            let wv = unsafe { _mm512_loadu_si512(pb.add(r * BLOCK) as *const _) };
+            ah[r] = _mm512_dpbusd_epi32(ah[r], xh, wv);
+            al[r] = _mm512_dpbusd_epi32(al[r], xl, wv);
         }
     }
-    if R == GROUP && blocks * BLOCK <= I32_EXACT_TERMS {
-        // Every partial sum fits an i32: the 16 rows' lanes are added in one transposing tree
-        // (45 instructions for the group instead of 16 horizontal reductions).
-        let t: [__m512i; GROUP] = std::array::from_fn(|r| acc[r % R]);
-        let s = unsafe { transpose_sum16(&t) };
-        let lo = _mm512_cvtepi32_epi64(_mm512_castsi512_si256(s));
-        let hi = _mm512_cvtepi32_epi64(_mm512_extracti64x4_epi64::<1>(s));
-        unsafe {
-            _mm512_storeu_si512(sums.as_mut_ptr() as *mut _, lo);
-            _mm512_storeu_si512(sums.as_mut_ptr().add(8) as *mut _, hi);
-        }
-    } else if blocks * BLOCK <= I32_EXACT_TERMS {
-        for (a, s) in acc.iter().zip(sums.iter_mut()) {
-            *s = _mm512_reduce_add_epi32(*a) as i64;
-        }
+    if R == GROUP {
+        // The 8 rows' high and low sums in one transposing tree: lanes 0-7 high, 8-15 low.
+        let v: [__m512i; 16] =
+            std::array::from_fn(|k| if k < 8 { ah[k % R] } else { al[(k - 8) % R] });
+        let t = unsafe { transpose_sum16(&v) };
+        let h = _mm512_cvtepi32_epi64(_mm512_castsi512_si256(t));
+        let l = _mm512_cvtepi32_epi64(_mm512_extracti64x4_epi64::<1>(t));
+        let s = _mm512_cvtepi32_epi64(unsafe { _mm256_loadu_si256(row_sums.as_ptr() as *const _) });
+        let a = _mm512_sub_epi64(
+            _mm512_add_epi64(_mm512_slli_epi64::<8>(h), l),
+            _mm512_slli_epi64::<14>(s),
+        );
+        unsafe { _mm512_storeu_si512(sums.as_mut_ptr() as *mut _, a) };
     } else {
-        for (a, s) in acc.iter().zip(sums.iter_mut()) {
-            let lo = _mm512_cvtepi32_epi64(_mm512_castsi512_si256(*a));
-            let hi = _mm512_cvtepi32_epi64(_mm512_extracti64x4_epi64::<1>(*a));
-            *s = _mm512_reduce_add_epi64(_mm512_add_epi64(lo, hi));
+        for r in 0..R {
+            let (h, l) = (
+                _mm512_reduce_add_epi32(ah[r]) as i64,
+                _mm512_reduce_add_epi32(al[r]) as i64,
+            );
+            sums[r] = 256 * h + l - OFFSET as i64 * row_sums[r] as i64;
         }
     }
 }
@@ -327,7 +328,7 @@ unsafe fn rows_avx512<const R: usize>(
 #[cfg(target_arch = "x86_64")]
 #[target_feature(enable = "avx512f")]
 #[inline]
-unsafe fn transpose_sum16(v: &[std::arch::x86_64::__m512i; GROUP]) -> std::arch::x86_64::__m512i {
+unsafe fn transpose_sum16(v: &[std::arch::x86_64::__m512i; 16]) -> std::arch::x86_64::__m512i {
     use std::arch::x86_64::*;
     // Within each 128-bit quad: pairs of rows, then fours (quad q of t[m] holds rows 4m..4m+3,
     // summed over quad q's lanes).
@@ -350,8 +351,8 @@ unsafe fn transpose_sum16(v: &[std::arch::x86_64::__m512i; GROUP]) -> std::arch:
     half(u01, u23)
 }
 
-/// `R` rows with AVX2: 16 weights widened to i16 and `VPMADDWD` with 16 operands, twice per
-/// block, into two accumulators per row (so each lane sums at most n/16 products).
+/// `R` rows with AVX2: 16 weights widened to i16 and `VPMADDWD` with 16 operands, four times
+/// per block, into two accumulators per row (so each lane sums at most n/16 products).
 ///
 /// # Safety
 /// The CPU has AVX2; `w`, `q` and `sums` as for [`rows_avx512`].
@@ -374,17 +375,21 @@ unsafe fn rows_avx2<const R: usize>(
     let mut hi = [_mm256_setzero_si256(); R];
     let (pw, pq) = (unsafe { w.as_ptr().add(rows.start) }, q.as_ptr());
     for b in 0..blocks {
-        let x0 = unsafe { _mm256_loadu_si256(pq.add(b * BLOCK) as *const _) };
-        let x1 = unsafe { _mm256_loadu_si256(pq.add(b * BLOCK + 16) as *const _) };
+        let x: [__m256i; 4] = std::array::from_fn(|k| unsafe {
+            _mm256_loadu_si256(pq.add(b * BLOCK + 16 * k) as *const _)
+        });
         let pb = unsafe { pw.add(b * rows.block_stride) };
         for r in 0..R {
-            let w0 =
-                _mm256_cvtepi8_epi16(unsafe { _mm_loadu_si128(pb.add(r * BLOCK) as *const _) });
-            let w1 = _mm256_cvtepi8_epi16(unsafe {
-                _mm_loadu_si128(pb.add(r * BLOCK + 16) as *const _)
-            });
-            lo[r] = _mm256_add_epi32(lo[r], _mm256_madd_epi16(w0, x0));
-            hi[r] = _mm256_add_epi32(hi[r], _mm256_madd_epi16(w1, x1));
+            let wq = |k: usize| {
+                _mm256_cvtepi8_epi16(unsafe {
+                    _mm_loadu_si128(pb.add(r * BLOCK + 16 * k) as *const _)
+                })
+            };
+            // Quarters 0 and 2 into `lo`, 1 and 3 into `hi`: n/16 products per lane.
+            lo[r] = _mm256_add_epi32(lo[r], _mm256_madd_epi16(wq(0), x[0]));
+            hi[r] = _mm256_add_epi32(hi[r], _mm256_madd_epi16(wq(1), x[1]));
+            lo[r] = _mm256_add_epi32(lo[r], _mm256_madd_epi16(wq(2), x[2]));
+            hi[r] = _mm256_add_epi32(hi[r], _mm256_madd_epi16(wq(3), x[3]));
         }
     }
     for r in 0..R {
@@ -428,6 +433,8 @@ pub struct SparseMatrix {
     start: Vec<u32>,
     weights: Vec<i8>,
     index: Vec<u8>,
+    /// The block of each slot pair.
+    pair_block: Vec<u16>,
 }
 
 /// The state as operands for the sparse product (i16, and as i32 for the AVX2 gathers).
@@ -455,10 +462,16 @@ impl SparseMatrix {
     /// −[`MAX_WEIGHT`]..=[`MAX_WEIGHT`].
     pub fn new(n: usize, row_ptr: &[u32], cols: &[u32], values: &[i8]) -> SparseMatrix {
         assert!(values.iter().all(|v| *v >= -MAX_WEIGHT));
-        let (start, weights, index) = crate::bf16::sliced_ellpack(n, row_ptr, cols, values);
+        let (start, weights, index) = crate::layout::sliced_ellpack(n, row_ptr, cols, values);
+        let blocks = n.div_ceil(SPARSE_BLOCK);
+        let mut pair_block = vec![0u16; weights.len() / 32];
+        for (k, range) in start.windows(2).enumerate() {
+            pair_block[range[0] as usize..range[1] as usize].fill((k % blocks) as u16);
+        }
         SparseMatrix {
             n,
-            blocks: n.div_ceil(SPARSE_BLOCK),
+            blocks,
+            pair_block,
             start,
             weights,
             // Indices within a block are below 64.
@@ -514,11 +527,13 @@ impl SparseMatrix {
                 // indexes pairs inside `weights`/`index`, whose column indices are < 64, within
                 // the operand's block.
                 Kernel::Avx512Vnni if vbmi => unsafe {
-                    sparse_group_avx512_vbmi(w, ix, dir, &operand.q, &mut lanes)
+                    let pairs = dir[0] as usize..dir[self.blocks] as usize;
+                    sparse_group_avx512_vbmi(w, ix, &self.pair_block, pairs, &operand.q, &mut lanes)
                 },
                 #[cfg(target_arch = "x86_64")]
                 Kernel::Avx512Vnni => unsafe {
-                    sparse_group_avx512_w(w, ix, dir, &operand.q, &mut lanes)
+                    let pairs = dir[0] as usize..dir[self.blocks] as usize;
+                    sparse_group_avx512_w(w, ix, &self.pair_block, pairs, &operand.q, &mut lanes)
                 },
                 #[cfg(target_arch = "x86_64")]
                 Kernel::Avx2 => unsafe { sparse_group_avx2(w, ix, dir, &operand.wide, &mut lanes) },
@@ -553,10 +568,12 @@ fn sparse_group_portable(
 }
 
 /// One group with `VPERMT2B` (VBMI) or `VPERMT2W` (the 32 operands of a slot pair picked
-/// from the block's 64) and `VPDPWSSD` into 4 accumulators taken in turn (one would wait on the
-/// instruction's latency at every pair; integer sums do not depend on the split); lane sums are
-/// widened to i64 every [`PAIRS_PER_FLUSH`] pairs. A macro, so that the body compiles with each
-/// variant's target features (closures and inlined helpers would not inherit them).
+/// from its block's 64) and `VPDPWSSD`. The group's pairs run as one sequence, each loading
+/// its own block's operands (from L1), into 4 accumulators taken in turn: a loop per block
+/// would mispredict its exit at nearly every block, and one accumulator would wait on the
+/// instruction's latency. Integer sums do not depend on the split. Each accumulator takes at
+/// most [`PAIRS_PER_FLUSH`] pairs before the lanes are widened to i64. A macro, so that the
+/// body compiles with each variant's target features.
 macro_rules! sparse_group_avx512 {
     ($(#[$doc:meta])* $name:ident, $features:literal, $vbmi:literal) => {
         $(#[$doc])*
@@ -565,48 +582,22 @@ macro_rules! sparse_group_avx512 {
         unsafe fn $name(
             weights: &[i8],
             index: &[u8],
-            dir: &[u32],
+            pair_block: &[u16],
+            pairs: std::ops::Range<usize>,
             q: &[i16],
             lanes: &mut [i64; SPARSE_ROWS],
         ) {
+            use std::arch::x86_64::*;
             const VBMI: bool = $vbmi;
-        use std::arch::x86_64::*;
-        const ACCS: usize = 4;
-        let mut acc = [_mm512_setzero_si512(); ACCS];
-        let (mut wide_lo, mut wide_hi) = (_mm512_setzero_si512(), _mm512_setzero_si512());
-        let mut pairs = 0usize;
-        // Each accumulator holds at most PAIRS_PER_FLUSH pairs of a lane; widened one by one.
-        let flush = |acc: &[__m512i; ACCS], lo: &mut __m512i, hi: &mut __m512i| {
-            for a in acc {
-                *lo = _mm512_add_epi64(*lo, _mm512_cvtepi32_epi64(_mm512_castsi512_si256(*a)));
-                *hi = _mm512_add_epi64(
-                    *hi,
-                    _mm512_cvtepi32_epi64(_mm512_extracti64x4_epi64::<1>(*a)),
-                );
-            }
-        };
-        for b in 0..dir.len() - 1 {
-            let (p0, p1) = (dir[b] as usize, dir[b + 1] as usize);
-            if p0 == p1 {
-                continue;
-            }
-            if pairs + (p1 - p0) > PAIRS_PER_FLUSH {
-                flush(&acc, &mut wide_lo, &mut wide_hi);
-                acc = [_mm512_setzero_si512(); ACCS];
-                pairs = 0;
-            }
-            pairs += p1 - p0;
-            let (lo, hi) = unsafe {
-                let px = q.as_ptr().add(b * SPARSE_BLOCK);
-                (
-                    _mm512_loadu_si512(px as *const _),
-                    _mm512_loadu_si512(px.add(32) as *const _),
-                )
-            };
+            const ACCS: usize = 4;
+            let (mut wide_lo, mut wide_hi) = (_mm512_setzero_si512(), _mm512_setzero_si512());
             // Pair p added into accumulator `a` (named locals, so they stay in registers).
             macro_rules! pair {
                 ($a:ident, $p:expr) => {
                     unsafe {
+                        let px = q.as_ptr().add(*pair_block.get_unchecked($p) as usize * SPARSE_BLOCK);
+                        let lo = _mm512_loadu_si512(px as *const _);
+                        let hi = _mm512_loadu_si512(px.add(32) as *const _);
                         let ix = _mm512_loadu_si512(index.as_ptr().add($p * 64) as *const _);
                         let xv = if VBMI {
                             _mm512_permutex2var_epi8(lo, ix, hi)
@@ -620,39 +611,50 @@ macro_rules! sparse_group_avx512 {
                     }
                 };
             }
-            let [mut a0, mut a1, mut a2, mut a3] = acc;
-            let mut p = p0;
-            while p + ACCS <= p1 {
-                pair!(a0, p);
-                pair!(a1, p + 1);
-                pair!(a2, p + 2);
-                pair!(a3, p + 3);
-                p += ACCS;
+            let mut p = pairs.start;
+            while p < pairs.end {
+                let end = pairs.end.min(p + ACCS * PAIRS_PER_FLUSH);
+                let [mut a0, mut a1, mut a2, mut a3] = [_mm512_setzero_si512(); ACCS];
+                while p + ACCS <= end {
+                    pair!(a0, p);
+                    pair!(a1, p + 1);
+                    pair!(a2, p + 2);
+                    pair!(a3, p + 3);
+                    p += ACCS;
+                }
+                if p < end {
+                    pair!(a0, p);
+                }
+                if p + 1 < end {
+                    pair!(a1, p + 1);
+                }
+                if p + 2 < end {
+                    pair!(a2, p + 2);
+                }
+                p = end;
+                for a in [a0, a1, a2, a3] {
+                    wide_lo = _mm512_add_epi64(
+                        wide_lo,
+                        _mm512_cvtepi32_epi64(_mm512_castsi512_si256(a)),
+                    );
+                    wide_hi = _mm512_add_epi64(
+                        wide_hi,
+                        _mm512_cvtepi32_epi64(_mm512_extracti64x4_epi64::<1>(a)),
+                    );
+                }
             }
-            if p < p1 {
-                pair!(a0, p);
+            unsafe {
+                _mm512_storeu_si512(lanes.as_mut_ptr() as *mut _, wide_lo);
+                _mm512_storeu_si512(lanes.as_mut_ptr().add(8) as *mut _, wide_hi);
             }
-            if p + 1 < p1 {
-                pair!(a1, p + 1);
-            }
-            if p + 2 < p1 {
-                pair!(a2, p + 2);
-            }
-            acc = [a0, a1, a2, a3];
-        }
-        flush(&acc, &mut wide_lo, &mut wide_hi);
-        unsafe {
-            _mm512_storeu_si512(lanes.as_mut_ptr() as *mut _, wide_lo);
-            _mm512_storeu_si512(lanes.as_mut_ptr().add(8) as *mut _, wide_hi);
-        }
         }
     };
 }
 
 sparse_group_avx512!(
     /// # Safety
-    /// AVX-512F, BW, VNNI and VBMI; `dir` indexes pairs inside `weights`/`index`, indices < 64,
-    /// `q` holds `dir.len() − 1` blocks.
+    /// AVX-512F, BW, VNNI and VBMI; `pairs` lie inside `weights`/`index`/`pair_block`, whose
+    /// blocks lie inside `q` and whose indices are < 64.
     sparse_group_avx512_vbmi,
     "avx512f,avx512bw,avx512vnni,avx512vbmi,avx2",
     true
@@ -835,26 +837,14 @@ mod tests {
             (800, 0.1),
             (1100, 1.0),
         ] {
-            let dense = matrix(n, 3 + n as u64);
-            let (mut row_ptr, mut cols, mut values) = (vec![0u32], vec![], vec![]);
-            let mut s = 0x1234_5678u64 ^ n as u64;
-            for i in 0..n {
-                for j in 0..n {
-                    s ^= s << 13;
-                    s ^= s >> 7;
-                    s ^= s << 17;
-                    if ((s >> 11) as f64 / (1u64 << 53) as f64) < density {
-                        cols.push(j as u32);
-                        // The extremes in the dense case, so sums pass the i32 range.
-                        values.push(if density == 1.0 && n > 1000 {
-                            127
-                        } else {
-                            dense[i * n + j]
-                        });
-                    }
-                }
-                row_ptr.push(cols.len() as u32);
-            }
+            // The extremes in the dense case of n = 1100, so sums pass the i32 range.
+            let dense = if n > 1000 {
+                vec![127; n * n]
+            } else {
+                matrix(n, 3 + n as u64)
+            };
+            let (row_ptr, cols, values) =
+                crate::layout::test_support::random_csr(n, &dense, density);
             let m = SparseMatrix::new(n, &row_ptr, &cols, &values);
             let x = if n > 1000 { vec![1.0f32; n] } else { state(n) };
             let scale = 0.37f32;

@@ -23,6 +23,7 @@ pub mod bf16;
 pub mod esn;
 pub mod int8;
 pub mod kernel;
+mod layout;
 pub mod model;
 pub mod readout;
 pub mod service;

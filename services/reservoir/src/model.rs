@@ -257,73 +257,72 @@ impl Model {
                 f32_bytes(&self.normalizer.std),
             ),
         ];
-        match self.reservoir.weights() {
-            Weights::Dense(w) => owned.push(("w_res".into(), Dtype::F32, vec![n, n], f32_bytes(w))),
-            Weights::DenseInt8 { values, scale } => {
-                let b: Vec<u8> = values.iter().map(|v| *v as u8).collect();
-                owned.push(("w_res".into(), Dtype::I8, vec![n, n], b));
-                owned.push((
-                    "w_res.scale".into(),
-                    Dtype::F32,
-                    vec![1],
-                    f32_bytes(&[*scale]),
-                ));
-            }
+        // W_res: its values (whole matrix, or the non-zeros after the sparse structure) and,
+        // for int8 and bf16, the common factor.
+        let i8_bytes = |v: &[i8]| v.iter().map(|x| *x as u8).collect::<Vec<u8>>();
+        let u16_bytes = |v: &[u16]| v.iter().flat_map(|x| x.to_le_bytes()).collect::<Vec<u8>>();
+        let (structure_of, dtype, bytes, count, scale) = match self.reservoir.weights() {
+            Weights::Dense(w) => (None, Dtype::F32, f32_bytes(w), w.len(), None),
+            Weights::DenseInt8 { values, scale } => (
+                None,
+                Dtype::I8,
+                i8_bytes(values),
+                values.len(),
+                Some(*scale),
+            ),
             Weights::DenseBf16 { bits, scale } => {
-                let b: Vec<u8> = bits.iter().flat_map(|x| x.to_le_bytes()).collect();
-                owned.push(("w_res".into(), Dtype::BF16, vec![n, n], b));
-                owned.push((
-                    "w_res.scale".into(),
-                    Dtype::F32,
-                    vec![1],
-                    f32_bytes(&[*scale]),
-                ));
-            }
-            Weights::SparseInt8 {
-                row_ptr,
-                cols,
-                values,
-                scale,
-            } => {
-                owned.extend(structure(row_ptr, cols));
-                let b: Vec<u8> = values.iter().map(|v| *v as u8).collect();
-                owned.push(("w_res.values".into(), Dtype::I8, vec![values.len()], b));
-                owned.push((
-                    "w_res.scale".into(),
-                    Dtype::F32,
-                    vec![1],
-                    f32_bytes(&[*scale]),
-                ));
-            }
-            Weights::SparseBf16 {
-                row_ptr,
-                cols,
-                bits,
-                scale,
-            } => {
-                owned.extend(structure(row_ptr, cols));
-                let b: Vec<u8> = bits.iter().flat_map(|x| x.to_le_bytes()).collect();
-                owned.push(("w_res.values".into(), Dtype::BF16, vec![bits.len()], b));
-                owned.push((
-                    "w_res.scale".into(),
-                    Dtype::F32,
-                    vec![1],
-                    f32_bytes(&[*scale]),
-                ));
+                (None, Dtype::BF16, u16_bytes(bits), bits.len(), Some(*scale))
             }
             Weights::Sparse {
                 row_ptr,
                 cols,
                 values,
-            } => {
+            } => (
+                Some((row_ptr, cols)),
+                Dtype::F32,
+                f32_bytes(values),
+                values.len(),
+                None,
+            ),
+            Weights::SparseInt8 {
+                row_ptr,
+                cols,
+                values,
+                scale,
+            } => (
+                Some((row_ptr, cols)),
+                Dtype::I8,
+                i8_bytes(values),
+                values.len(),
+                Some(*scale),
+            ),
+            Weights::SparseBf16 {
+                row_ptr,
+                cols,
+                bits,
+                scale,
+            } => (
+                Some((row_ptr, cols)),
+                Dtype::BF16,
+                u16_bytes(bits),
+                bits.len(),
+                Some(*scale),
+            ),
+        };
+        match structure_of {
+            None => owned.push(("w_res".into(), dtype, vec![n, n], bytes)),
+            Some((row_ptr, cols)) => {
                 owned.extend(structure(row_ptr, cols));
-                owned.push((
-                    "w_res.values".into(),
-                    Dtype::F32,
-                    vec![values.len()],
-                    f32_bytes(values),
-                ));
+                owned.push(("w_res.values".into(), dtype, vec![count], bytes));
             }
+        }
+        if let Some(scale) = scale {
+            owned.push((
+                "w_res.scale".into(),
+                Dtype::F32,
+                vec![1],
+                f32_bytes(&[scale]),
+            ));
         }
         let mut views = Vec::new();
         for (name, dtype, shape, bytes) in &owned {
