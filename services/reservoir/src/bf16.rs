@@ -106,7 +106,7 @@ pub const GROUP: usize = ROWS_AVX512;
 /// The state's bfloat16 copy (and, for the AVX2 path, its even and odd elements as f32).
 #[derive(Debug, Clone, PartialEq)]
 pub struct Operand {
-    bits: Vec<u16>,
+    bits: Aligned<u16>,
     even: Vec<f32>,
     odd: Vec<f32>,
 }
@@ -116,7 +116,7 @@ impl Operand {
     pub fn new(n: usize) -> Operand {
         let stride = n.div_ceil(BLOCK) * BLOCK;
         Operand {
-            bits: vec![0; stride],
+            bits: Aligned::zeros(stride),
             even: vec![0.0; stride / 2],
             odd: vec![0.0; stride / 2],
         }
@@ -135,7 +135,7 @@ impl Operand {
     }
 }
 
-use crate::layout::Rows;
+use crate::layout::{Aligned, Rows};
 
 impl Matrix {
     /// From n × n row-major bfloat16 bits (every value an exact operand, see
@@ -350,15 +350,15 @@ pub struct SparseMatrix {
     blocks: usize,
     /// Start of each (group, block)'s pairs in `weights`/`index`, in units of 32; one more entry.
     start: Vec<u32>,
-    weights: Vec<u16>,
-    index: Vec<u16>,
+    weights: Aligned<u16>,
+    index: Aligned<u16>,
 }
 
 /// The state's bfloat16 copy for the sparse product, padded to whole blocks, and as f32 for
 /// the AVX2 gathers.
 #[derive(Debug, Clone, PartialEq)]
 pub struct SparseOperand {
-    bits: Vec<u16>,
+    bits: Aligned<u16>,
     full: Vec<f32>,
 }
 
@@ -367,7 +367,7 @@ impl SparseOperand {
     pub fn new(n: usize) -> SparseOperand {
         let len = n.div_ceil(SPARSE_BLOCK) * SPARSE_BLOCK;
         SparseOperand {
-            bits: vec![0; len],
+            bits: Aligned::zeros(len),
             full: vec![0.0; len],
         }
     }
@@ -377,7 +377,7 @@ impl SparseOperand {
             *b = quantize(*v);
         }
         if path == Path::Avx2 {
-            for (f, b) in self.full.iter_mut().zip(&self.bits) {
+            for (f, b) in self.full.iter_mut().zip(self.bits.iter()) {
                 *f = crate::kernel::from_bf16(*b);
             }
         }
@@ -394,8 +394,8 @@ impl SparseMatrix {
             n,
             blocks,
             start,
-            weights,
-            index,
+            weights: Aligned::from_slice(&weights),
+            index: Aligned::from_slice(&index),
         }
     }
 

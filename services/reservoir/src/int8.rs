@@ -58,9 +58,9 @@ pub struct Matrix {
 /// sums.
 #[derive(Debug, Clone, PartialEq)]
 pub struct Operand {
-    q: Vec<i16>,
-    hi: Vec<u8>,
-    lo: Vec<u8>,
+    q: Aligned<i16>,
+    hi: Aligned<u8>,
+    lo: Aligned<u8>,
     sums: Vec<i64>,
 }
 
@@ -72,9 +72,9 @@ impl Operand {
     pub fn new(n: usize) -> Operand {
         let len = n.div_ceil(BLOCK) * BLOCK;
         Operand {
-            q: vec![0; len],
-            hi: vec![0; len],
-            lo: vec![0; len],
+            q: Aligned::zeros(len),
+            hi: Aligned::zeros(len),
+            lo: Aligned::zeros(len),
             sums: vec![0; n],
         }
     }
@@ -82,7 +82,12 @@ impl Operand {
     /// Splits q + 2¹⁴ into its bytes (padding included: the padded weights are zero).
     #[inline(always)]
     fn split(&mut self) {
-        for ((h, l), q) in self.hi.iter_mut().zip(self.lo.iter_mut()).zip(&self.q) {
+        for ((h, l), q) in self
+            .hi
+            .iter_mut()
+            .zip(self.lo.iter_mut())
+            .zip(self.q.iter())
+        {
             let u = (*q as i32 + OFFSET) as u16;
             *h = (u >> 8) as u8;
             *l = u as u8;
@@ -90,7 +95,7 @@ impl Operand {
     }
 }
 
-use crate::layout::Rows;
+use crate::layout::{Aligned, Rows};
 
 /// Which SIMD kernel a [`crate::bf16::Path`] runs here (all give the same integers).
 #[derive(Clone, Copy, PartialEq, Debug)]
@@ -431,8 +436,8 @@ pub struct SparseMatrix {
     n: usize,
     blocks: usize,
     start: Vec<u32>,
-    weights: Vec<i8>,
-    index: Vec<u8>,
+    weights: Aligned<i8>,
+    index: Aligned<u8>,
     /// The block of each slot pair.
     pair_block: Vec<u16>,
 }
@@ -440,7 +445,7 @@ pub struct SparseMatrix {
 /// The state as operands for the sparse product (i16, and as i32 for the AVX2 gathers).
 #[derive(Debug, Clone, PartialEq)]
 pub struct SparseOperand {
-    q: Vec<i16>,
+    q: Aligned<i16>,
     wide: Vec<i32>,
 }
 
@@ -449,7 +454,7 @@ impl SparseOperand {
     pub fn new(n: usize) -> SparseOperand {
         let len = n.div_ceil(SPARSE_BLOCK) * SPARSE_BLOCK;
         SparseOperand {
-            q: vec![0; len],
+            q: Aligned::zeros(len),
             wide: vec![0; len],
         }
     }
@@ -473,12 +478,14 @@ impl SparseMatrix {
             blocks,
             pair_block,
             start,
-            weights,
+            weights: Aligned::from_slice(&weights),
             // Indices within a block are below 64.
-            index: index
-                .iter()
-                .flat_map(|i| [2 * *i as u8, 2 * *i as u8 + 1])
-                .collect(),
+            index: Aligned::from_slice(
+                &index
+                    .iter()
+                    .flat_map(|i| [2 * *i as u8, 2 * *i as u8 + 1])
+                    .collect::<Vec<u8>>(),
+            ),
         }
     }
 
@@ -513,7 +520,7 @@ impl SparseMatrix {
         let kernel = kernel(path);
         quantize(x, &mut operand.q);
         if kernel == Kernel::Avx2 {
-            for (w, q) in operand.wide.iter_mut().zip(&operand.q) {
+            for (w, q) in operand.wide.iter_mut().zip(operand.q.iter()) {
                 *w = *q as i32;
             }
         }

@@ -3,6 +3,76 @@
 
 use crate::bf16::{SPARSE_BLOCK, SPARSE_ROWS};
 
+/// One cache line.
+#[derive(Clone, Copy)]
+#[repr(C, align(64))]
+struct Line([u8; 64]);
+
+/// Plain values (integers or bit patterns: any bytes are one) the kernels read 64 bytes at a
+/// time, starting on a cache line: a 64-byte load that straddles two lines costs two, and a
+/// plain `Vec` lands wherever the allocator puts it (measured: the dense int8 product took
+/// 9.4 µs from a misaligned buffer and 6.9 µs from an aligned one).
+pub(crate) trait Plain: Copy + Default + PartialEq + std::fmt::Debug {}
+impl Plain for u8 {}
+impl Plain for i8 {}
+impl Plain for u16 {}
+impl Plain for i16 {}
+
+/// A buffer of `len` values of `T` on whole cache lines.
+#[derive(Clone)]
+pub(crate) struct Aligned<T: Plain> {
+    lines: Vec<Line>,
+    len: usize,
+    _t: std::marker::PhantomData<T>,
+}
+
+impl<T: Plain> Aligned<T> {
+    /// `len` zeros (`T::default()`, all bits zero for the `Plain` types).
+    pub fn zeros(len: usize) -> Self {
+        let bytes = len * std::mem::size_of::<T>();
+        Aligned {
+            lines: vec![Line([0; 64]); bytes.div_ceil(64)],
+            len,
+            _t: std::marker::PhantomData,
+        }
+    }
+
+    /// A copy of `values`.
+    pub fn from_slice(values: &[T]) -> Self {
+        let mut a = Self::zeros(values.len());
+        a.copy_from_slice(values);
+        a
+    }
+}
+
+impl<T: Plain> std::ops::Deref for Aligned<T> {
+    type Target = [T];
+    fn deref(&self) -> &[T] {
+        // SAFETY: the lines hold at least `len` values of T (a plain integer type, so any bytes
+        // are valid), line alignment exceeds T's, and the borrow ties the slice to `self`.
+        unsafe { std::slice::from_raw_parts(self.lines.as_ptr() as *const T, self.len) }
+    }
+}
+
+impl<T: Plain> std::ops::DerefMut for Aligned<T> {
+    fn deref_mut(&mut self) -> &mut [T] {
+        // SAFETY: as for `deref`, with the unique borrow of `self`.
+        unsafe { std::slice::from_raw_parts_mut(self.lines.as_mut_ptr() as *mut T, self.len) }
+    }
+}
+
+impl<T: Plain> PartialEq for Aligned<T> {
+    fn eq(&self, other: &Self) -> bool {
+        **self == **other
+    }
+}
+
+impl<T: Plain> std::fmt::Debug for Aligned<T> {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.debug_list().entries(self.iter()).finish()
+    }
+}
+
 /// Where rows of a run start and how far apart one row's blocks are (in elements).
 #[derive(Clone, Copy)]
 pub(crate) struct Rows {
@@ -15,14 +85,14 @@ pub(crate) struct Rows {
 /// so that computing the group reads one sequential stream; the last n mod GROUP rows follow
 /// one after the other.
 #[derive(Debug, Clone, PartialEq)]
-pub(crate) struct Grouped<T, const GROUP: usize, const BLOCK: usize> {
+pub(crate) struct Grouped<T: Plain, const GROUP: usize, const BLOCK: usize> {
     pub n: usize,
     /// Columns per row, padded.
     pub stride: usize,
-    pub values: Vec<T>,
+    pub values: Aligned<T>,
 }
 
-impl<T: Copy + Default, const GROUP: usize, const BLOCK: usize> Grouped<T, GROUP, BLOCK> {
+impl<T: Plain, const GROUP: usize, const BLOCK: usize> Grouped<T, GROUP, BLOCK> {
     /// From n × n row-major values.
     pub fn new(n: usize, values: &[T]) -> Self {
         assert_eq!(values.len(), n * n);
@@ -30,7 +100,7 @@ impl<T: Copy + Default, const GROUP: usize, const BLOCK: usize> Grouped<T, GROUP
         let mut m = Grouped {
             n,
             stride,
-            values: vec![T::default(); n * stride],
+            values: Aligned::zeros(n * stride),
         };
         for i in 0..n {
             let rows = m.rows(i);
