@@ -223,6 +223,30 @@ pub(crate) fn sliced_ellpack<T: Copy + Default>(
     (start, weights, index)
 }
 
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn aligned_buffers_start_on_a_cache_line_and_hold_their_values() {
+        for len in [0usize, 1, 63, 64, 65, 1000] {
+            let v: Vec<i16> = (0..len).map(|k| k as i16 - 500).collect();
+            let a = Aligned::from_slice(&v);
+            let b = a.clone();
+            for buf in [&a, &b] {
+                assert_eq!(buf.as_ptr() as usize % 64, 0, "len {len}");
+                assert_eq!(&buf[..], &v[..]);
+            }
+            assert_eq!(a, b);
+        }
+        let g = Grouped::<i8, 8, 64>::new(3, &[1, 2, 3, 4, 5, 6, 7, 8, 9]);
+        assert_eq!(g.values.as_ptr() as usize % 64, 0);
+        assert_eq!(g.stride, 64);
+        // Row 1 of the 3 (all remainder rows): its block at 1 · stride, padded with zeros.
+        assert_eq!(&g.values[64..68], &[4, 5, 6, 0]);
+    }
+}
+
 /// Test matrices shared by the products' tests.
 #[cfg(test)]
 pub(crate) mod test_support {
