@@ -222,19 +222,31 @@ pub fn experiments(plan: &Plan, data: &Datasets) -> Vec<Experiment> {
         );
         main.reference = true;
         main.model = true;
-        if task == Task::Locations {
-            let mut one = Experiment::new(
-                "locations-one-leak",
-                "locations, one leak rate α = 1 (resampling only, Table 5 \"no\")",
-                task,
-                dataset,
-            );
-            one.raw.leak_rates = Some(vec![1.0]);
-            one.reference = true;
-            v.push(main);
-            v.push(one);
-        } else {
-            v.push(main);
+        v.push(main);
+        // One leak rate against 3 pools for every task: Table 5 has both for locations; the
+        // paper ran events with one (Table 2) and rooms with the pools (Table 4).
+        match task {
+            Task::Locations | Task::Rooms => {
+                let mut one = Experiment::new(
+                    &format!("{name}-one-leak"),
+                    &format!("{name}, one leak rate α = 1 (resampling only, Table 5 \"no\")"),
+                    task,
+                    dataset,
+                );
+                one.raw.leak_rates = Some(vec![1.0]);
+                one.reference = task == Task::Locations;
+                v.push(one);
+            }
+            Task::Events => {
+                let mut pools = Experiment::new(
+                    "events-pools",
+                    "events, 3 pools α = 0.05, 0.8, 1 (Table 4's) instead of α = 0.8",
+                    task,
+                    dataset,
+                );
+                pools.raw.leak_rates = Some(vec![0.05, 0.8, 1.0]);
+                v.push(pools);
+            }
         }
         let mut inputs = Experiment::new(
             &format!("{name}-no-reservoir"),
@@ -320,6 +332,9 @@ pub struct ExperimentResult {
     pub neurons: usize,
     /// Leak rates of the pools.
     pub leak_rates: Vec<f64>,
+    /// How W_res was stored (`int8`, `bf16`, `f32`; empty in runs before it was recorded).
+    #[serde(default)]
+    pub storage: String,
     /// Folds.
     pub folds: usize,
     /// Reservoirs.
@@ -551,6 +566,10 @@ fn summarise(
             Features::Inputs => 0,
         },
         leak_rates: settings.reservoir.leak_rates.clone(),
+        storage: serde_json::to_value(settings.reservoir.storage())
+            .ok()
+            .and_then(|v| v.as_str().map(str::to_string))
+            .unwrap_or_default(),
         folds: settings.folds,
         reservoirs: settings.reservoirs,
         train: MeanStd::of(&rs.iter().map(|r| r.train).collect::<Vec<_>>()),

@@ -122,6 +122,26 @@ fn verdict(e: &ExperimentResult) -> String {
     }
 }
 
+/// " W_res was stored as int8." for the rows with a reservoir (nothing for runs from before the
+/// storage was recorded).
+fn storage_sentence(experiments: &[ExperimentResult]) -> String {
+    let mut kinds: Vec<&str> = experiments
+        .iter()
+        .filter(|e| e.neurons > 0 && !e.storage.is_empty())
+        .map(|e| e.storage.as_str())
+        .collect();
+    kinds.sort_unstable();
+    kinds.dedup();
+    if kinds.is_empty() {
+        String::new()
+    } else {
+        format!(
+            " W_res was stored as {} (`trainer --precision`; see the README).",
+            kinds.join(" and ")
+        )
+    }
+}
+
 /// The rows that must be far above chance for a `--check` (the main rows), and how far: the
 /// test performance must remove at least half of the errors the majority class makes.
 pub fn check(r: &Reproduction) -> Result<(), String> {
@@ -205,10 +225,11 @@ pub fn markdown(r: &Reproduction, inp: &PageInputs) -> String {
          8, locations 7, rooms 5), for each test fold λ ∈ {{1e-5 … 1e4}} and the labelling \
          (Fisher, eq. 5, or plain ±1) chosen on the next fold after training on the rest, \
          predictions upsampled to raw frames and scored against every raw frame's label. The \
-         test folds never pick anything. Mean ± std over the reservoirs.\n",
+         test folds never pick anything. Mean ± std over the reservoirs.{}\n",
         r.plan.reservoirs,
         r.plan.seed,
-        r.plan.seed + r.plan.reservoirs as u64 - 1
+        r.plan.seed + r.plan.reservoirs as u64 - 1,
+        storage_sentence(&r.experiments)
     );
     let mut sw: Vec<String> = vec![format!("echoloc-trainer {}", r.version)];
     sw.extend(inp.software.iter().map(|(k, v)| format!("{k} {v}")));
@@ -280,6 +301,10 @@ pub fn markdown(r: &Reproduction, inp: &PageInputs) -> String {
             &mut m,
             &[
                 ("events", "**echoloc**"),
+                (
+                    "events-pools",
+                    "3 pools α = 0.05, 0.8, 1 instead of α = 0.8",
+                ),
                 ("events-no-reservoir", "no reservoir (inputs only)"),
                 ("events-no-wheels", "distance sensors only"),
                 ("events-fisher", "Fisher labels always"),
@@ -408,6 +433,7 @@ pub fn markdown(r: &Reproduction, inp: &PageInputs) -> String {
             &mut m,
             &[
                 ("rooms", "**echoloc**"),
+                ("rooms-one-leak", "one leak rate α = 1"),
                 ("rooms-no-reservoir", "no reservoir (inputs only)"),
                 ("rooms-no-wheels", "distance sensors only"),
                 ("rooms-32ms", "32 ms frames"),
@@ -583,6 +609,15 @@ pub fn markdown(r: &Reproduction, inp: &PageInputs) -> String {
                 "labels chosen on validation over Fisher always",
                 delta(task, "events-fisher"),
             );
+            say(
+                "3 pools over the paper's one leak rate",
+                delta("events-pools", task),
+            );
+        } else {
+            say(
+                "3 pools over one leak rate",
+                delta(task, &format!("{task}-one-leak")),
+            );
         }
         say(
             "echoloc over the ReservoirPy node",
@@ -654,6 +689,7 @@ mod tests {
             d_t: 10,
             neurons: 800,
             leak_rates: vec![1.0],
+            storage: "int8".into(),
             folds: 7,
             reservoirs: 3,
             train: MeanStd {
@@ -716,6 +752,7 @@ mod tests {
             result("events", Task::Events, 0.95, 0.84),
             result("locations", Task::Locations, 0.80, 0.06),
             result("locations-one-leak", Task::Locations, 0.70, 0.06),
+            result("events-pools", Task::Events, 0.99, 0.84),
         ]);
         let software = BTreeMap::from([("MuJoCo".to_string(), "2.2.2".to_string())]);
         let page = markdown(
@@ -749,6 +786,15 @@ mod tests {
         assert!(page.contains("](results/fig5-dt-size.png)"), "{page}");
         assert!(
             page.contains("MuJoCo 2.2.2") && page.contains("whole run 60 s"),
+            "{page}"
+        );
+        assert!(page.contains("W_res was stored as int8"), "{page}");
+        assert!(
+            page.contains("| 3 pools α = 0.05, 0.8, 1 instead of α = 0.8 | 1000 | 99.0 ± 0.0 % | 99.0 ± 1.0 %"),
+            "{page}"
+        );
+        assert!(
+            page.contains("3 pools over the paper's one leak rate +4.0"),
             "{page}"
         );
     }
