@@ -408,36 +408,21 @@ unsafe fn rows_avx2<const R: usize>(
     }
 }
 
-/// Whether the CPU has AVX-512 VBMI (`VPERMT2B`).
-fn has_vbmi() -> bool {
-    #[cfg(target_arch = "x86_64")]
-    {
-        use std::sync::OnceLock;
-        static HAS: OnceLock<bool> = OnceLock::new();
-        *HAS.get_or_init(|| is_x86_feature_detected!("avx512vbmi"))
-    }
-    #[cfg(not(target_arch = "x86_64"))]
-    false
-}
-
 /// Slot pairs a lane may add up before its i32 sum is widened: 2 · 512 products stay below
 /// [`I32_EXACT_TERMS`].
 const PAIRS_PER_FLUSH: usize = 512;
 
 /// A sparse int8 matrix in the sliced ELLPACK layout of [`crate::bf16::SparseMatrix`] (rows in
 /// groups of 16, one 32-bit lane each; columns in blocks of 64 whose state operands two
-/// registers hold), with int8 weights. A column index i within its block is stored as the
-/// byte pair (2i, 2i + 1): the bytes of operand i, which `VPERMT2B` (AVX-512 VBMI, one
-/// instruction where `VPERMT2W` takes three) picks from the block's 128 bytes; its low six bits
-/// shifted right by one are i, as `VPERMT2W` and the gathers want it. A lane
-/// adds its row's slot pairs exactly, so the order does not matter here either.
+/// registers hold and `VPERMT2W` indexes), with int8 weights. A lane adds its row's slot pairs
+/// exactly, so the order does not matter here either.
 #[derive(Debug, Clone, PartialEq)]
 pub struct SparseMatrix {
     n: usize,
     blocks: usize,
     start: Vec<u32>,
     weights: Aligned<i8>,
-    index: Aligned<u8>,
+    index: Aligned<u16>,
     /// The block of each slot pair.
     pair_block: Vec<u16>,
 }
@@ -479,13 +464,7 @@ impl SparseMatrix {
             pair_block,
             start,
             weights: Aligned::from_slice(&weights),
-            // Indices within a block are below 64.
-            index: Aligned::from_slice(
-                &index
-                    .iter()
-                    .flat_map(|i| [2 * *i as u8, 2 * *i as u8 + 1])
-                    .collect::<Vec<u8>>(),
-            ),
+            index: Aligned::from_slice(&index),
         }
     }
 
@@ -498,23 +477,10 @@ impl SparseMatrix {
         operand: &mut SparseOperand,
         out: &mut [f32],
     ) {
-        self.matvec_with(path, has_vbmi(), x, scale, operand, out)
-    }
-
-    /// [`SparseMatrix::matvec`] with or without `VPERMT2B` on the AVX-512 path.
-    fn matvec_with(
-        &self,
-        path: crate::bf16::Path,
-        vbmi: bool,
-        x: &[f32],
-        scale: f32,
-        operand: &mut SparseOperand,
-        out: &mut [f32],
-    ) {
         assert!(x.len() == self.n && out.len() == self.n);
         assert_eq!(operand.q.len(), self.blocks * SPARSE_BLOCK);
         assert!(
-            path.available() && (!vbmi || has_vbmi()),
+            path.available(),
             "{path:?} needs CPU features this machine lacks"
         );
         let kernel = kernel(path);
@@ -533,14 +499,9 @@ impl SparseMatrix {
                 // SAFETY (both): the CPU has the kernel's features (asserted above); `dir`
                 // indexes pairs inside `weights`/`index`, whose column indices are < 64, within
                 // the operand's block.
-                Kernel::Avx512Vnni if vbmi => unsafe {
-                    let pairs = dir[0] as usize..dir[self.blocks] as usize;
-                    sparse_group_avx512_vbmi(w, ix, &self.pair_block, pairs, &operand.q, &mut lanes)
-                },
-                #[cfg(target_arch = "x86_64")]
                 Kernel::Avx512Vnni => unsafe {
                     let pairs = dir[0] as usize..dir[self.blocks] as usize;
-                    sparse_group_avx512_w(w, ix, &self.pair_block, pairs, &operand.q, &mut lanes)
+                    sparse_group_avx512(w, ix, &self.pair_block, pairs, &operand.q, &mut lanes)
                 },
                 #[cfg(target_arch = "x86_64")]
                 Kernel::Avx2 => unsafe { sparse_group_avx2(w, ix, dir, &operand.wide, &mut lanes) },
@@ -555,7 +516,7 @@ impl SparseMatrix {
 
 fn sparse_group_portable(
     weights: &[i8],
-    index: &[u8],
+    index: &[u16],
     dir: &[u32],
     q: &[i16],
     lanes: &mut [i64; SPARSE_ROWS],
@@ -564,127 +525,104 @@ fn sparse_group_portable(
     for b in 0..dir.len() - 1 {
         let x = &q[b * SPARSE_BLOCK..(b + 1) * SPARSE_BLOCK];
         for p in dir[b] as usize..dir[b + 1] as usize {
-            let (w, ix) = (&weights[p * 32..p * 32 + 32], &index[p * 64..p * 64 + 64]);
+            let (w, ix) = (&weights[p * 32..p * 32 + 32], &index[p * 32..p * 32 + 32]);
             for (k, lane) in lanes.iter_mut().enumerate() {
                 for e in [2 * k, 2 * k + 1] {
-                    *lane += w[e] as i64 * x[(ix[2 * e] >> 1) as usize] as i64;
+                    *lane += w[e] as i64 * x[ix[e] as usize] as i64;
                 }
             }
         }
     }
 }
 
-/// One group with `VPERMT2B` (VBMI) or `VPERMT2W` (the 32 operands of a slot pair picked
-/// from its block's 64) and `VPDPWSSD`. The group's pairs run as one sequence, each loading
-/// its own block's operands (from L1), into 4 accumulators taken in turn: a loop per block
-/// would mispredict its exit at nearly every block, and one accumulator would wait on the
-/// instruction's latency. Integer sums do not depend on the split. Each accumulator takes at
-/// most [`PAIRS_PER_FLUSH`] pairs before the lanes are widened to i64. A macro, so that the
-/// body compiles with each variant's target features.
-macro_rules! sparse_group_avx512 {
-    ($(#[$doc:meta])* $name:ident, $features:literal, $vbmi:literal) => {
-        $(#[$doc])*
-        #[cfg(target_arch = "x86_64")]
-        #[target_feature(enable = $features)]
-        unsafe fn $name(
-            weights: &[i8],
-            index: &[u8],
-            pair_block: &[u16],
-            pairs: std::ops::Range<usize>,
-            q: &[i16],
-            lanes: &mut [i64; SPARSE_ROWS],
-        ) {
-            use std::arch::x86_64::*;
-            const VBMI: bool = $vbmi;
-            const ACCS: usize = 4;
-            let (mut wide_lo, mut wide_hi) = (_mm512_setzero_si512(), _mm512_setzero_si512());
-            // Pair p added into accumulator `a` (named locals, so they stay in registers).
-            macro_rules! pair {
-                ($a:ident, $p:expr) => {
-                    unsafe {
-                        let px = q.as_ptr().add(*pair_block.get_unchecked($p) as usize * SPARSE_BLOCK);
-                        let lo = _mm512_loadu_si512(px as *const _);
-                        let hi = _mm512_loadu_si512(px.add(32) as *const _);
-                        let ix = _mm512_loadu_si512(index.as_ptr().add($p * 64) as *const _);
-                        let xv = if VBMI {
-                            _mm512_permutex2var_epi8(lo, ix, hi)
-                        } else {
-                            _mm512_permutex2var_epi16(lo, _mm512_srli_epi16::<1>(ix), hi)
-                        };
-                        let wv = _mm512_cvtepi8_epi16(_mm256_loadu_si256(
-                            weights.as_ptr().add($p * 32) as *const _,
-                        ));
-                        $a = _mm512_dpwssd_epi32($a, wv, xv);
-                    }
-                };
-            }
-            let mut p = pairs.start;
-            while p < pairs.end {
-                let end = pairs.end.min(p + ACCS * PAIRS_PER_FLUSH);
-                let [mut a0, mut a1, mut a2, mut a3] = [_mm512_setzero_si512(); ACCS];
-                while p + ACCS <= end {
-                    pair!(a0, p);
-                    pair!(a1, p + 1);
-                    pair!(a2, p + 2);
-                    pair!(a3, p + 3);
-                    p += ACCS;
-                }
-                if p < end {
-                    pair!(a0, p);
-                }
-                if p + 1 < end {
-                    pair!(a1, p + 1);
-                }
-                if p + 2 < end {
-                    pair!(a2, p + 2);
-                }
-                p = end;
-                for a in [a0, a1, a2, a3] {
-                    wide_lo = _mm512_add_epi64(
-                        wide_lo,
-                        _mm512_cvtepi32_epi64(_mm512_castsi512_si256(a)),
-                    );
-                    wide_hi = _mm512_add_epi64(
-                        wide_hi,
-                        _mm512_cvtepi32_epi64(_mm512_extracti64x4_epi64::<1>(a)),
-                    );
-                }
-            }
+/// One group with `VPERMT2W` (the 32 operands of a slot pair picked from its block's 64) and
+/// `VPDPWSSD`. The group's pairs run as one sequence, each loading its own block's operands
+/// (from L1), into 4 accumulators taken in turn: a loop per block would mispredict its exit at
+/// nearly every block, and one accumulator would wait on the instruction's latency. Integer sums
+/// do not depend on the split. Each accumulator takes at most [`PAIRS_PER_FLUSH`] pairs before
+/// the lanes are widened to i64.
+///
+/// # Safety
+/// AVX-512F, BW and VNNI; `pairs` lie inside `weights`/`index`/`pair_block`, whose blocks lie
+/// inside `q` and whose indices are < 64.
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx512f,avx512bw,avx512vnni,avx2")]
+unsafe fn sparse_group_avx512(
+    weights: &[i8],
+    index: &[u16],
+    pair_block: &[u16],
+    pairs: std::ops::Range<usize>,
+    q: &[i16],
+    lanes: &mut [i64; SPARSE_ROWS],
+) {
+    use std::arch::x86_64::*;
+    const ACCS: usize = 4;
+    let (mut wide_lo, mut wide_hi) = (_mm512_setzero_si512(), _mm512_setzero_si512());
+    // Pair p added into accumulator `a` (named locals, so they stay in registers).
+    macro_rules! pair {
+        ($a:ident, $p:expr) => {
             unsafe {
-                _mm512_storeu_si512(lanes.as_mut_ptr() as *mut _, wide_lo);
-                _mm512_storeu_si512(lanes.as_mut_ptr().add(8) as *mut _, wide_hi);
+                let px = q
+                    .as_ptr()
+                    .add(*pair_block.get_unchecked($p) as usize * SPARSE_BLOCK);
+                let lo = _mm512_loadu_si512(px as *const _);
+                let hi = _mm512_loadu_si512(px.add(32) as *const _);
+                let ix = _mm512_loadu_si512(index.as_ptr().add($p * 32) as *const _);
+                let xv = _mm512_permutex2var_epi16(lo, ix, hi);
+                let wv = _mm512_cvtepi8_epi16(_mm256_loadu_si256(
+                    weights.as_ptr().add($p * 32) as *const _
+                ));
+                $a = _mm512_dpwssd_epi32($a, wv, xv);
             }
+        };
+    }
+    let mut p = pairs.start;
+    while p < pairs.end {
+        let end = pairs.end.min(p + ACCS * PAIRS_PER_FLUSH);
+        let [mut a0, mut a1, mut a2, mut a3] = [_mm512_setzero_si512(); ACCS];
+        while p + ACCS <= end {
+            pair!(a0, p);
+            pair!(a1, p + 1);
+            pair!(a2, p + 2);
+            pair!(a3, p + 3);
+            p += ACCS;
         }
-    };
+        if p < end {
+            pair!(a0, p);
+        }
+        if p + 1 < end {
+            pair!(a1, p + 1);
+        }
+        if p + 2 < end {
+            pair!(a2, p + 2);
+        }
+        p = end;
+        for a in [a0, a1, a2, a3] {
+            wide_lo = _mm512_add_epi64(wide_lo, _mm512_cvtepi32_epi64(_mm512_castsi512_si256(a)));
+            wide_hi = _mm512_add_epi64(
+                wide_hi,
+                _mm512_cvtepi32_epi64(_mm512_extracti64x4_epi64::<1>(a)),
+            );
+        }
+    }
+    unsafe {
+        _mm512_storeu_si512(lanes.as_mut_ptr() as *mut _, wide_lo);
+        _mm512_storeu_si512(lanes.as_mut_ptr().add(8) as *mut _, wide_hi);
+    }
 }
-
-sparse_group_avx512!(
-    /// # Safety
-    /// AVX-512F, BW, VNNI and VBMI; `pairs` lie inside `weights`/`index`/`pair_block`, whose
-    /// blocks lie inside `q` and whose indices are < 64.
-    sparse_group_avx512_vbmi,
-    "avx512f,avx512bw,avx512vnni,avx512vbmi,avx2",
-    true
-);
-sparse_group_avx512!(
-    /// # Safety
-    /// As [`sparse_group_avx512_vbmi`], without VBMI.
-    sparse_group_avx512_w,
-    "avx512f,avx512bw,avx512vnni,avx2",
-    false
-);
 
 /// One group with AVX2 gathers: per 8 rows, the 16 operands of a slot pair gathered as i32,
 /// multiplied by the widened weights and pair-added (`VPHADDD`, which leaves rows in the order
 /// 0 1 4 5 | 2 3 6 7 within a register: undone at the end).
 ///
 /// # Safety
-/// AVX2; `weights`, `index`, `dir` as for [`sparse_group_avx512`], `q` the operands as i32.
+/// AVX2; `dir` indexes pairs inside `weights`/`index`, indices < 64, `q` holds `dir.len() − 1`
+/// blocks of the operands as i32.
 #[cfg(target_arch = "x86_64")]
 #[target_feature(enable = "avx2")]
 unsafe fn sparse_group_avx2(
     weights: &[i8],
-    index: &[u8],
+    index: &[u16],
     dir: &[u32],
     q: &[i32],
     lanes: &mut [i64; SPARSE_ROWS],
@@ -721,11 +659,9 @@ unsafe fn sparse_group_avx2(
                 // Entries 16h..16h+16: rows 8h..8h+8, two slots each.
                 let at = p * 32 + 16 * h;
                 let prod = |e: usize| unsafe {
-                    let pairs = _mm256_cvtepu16_epi32(_mm_loadu_si128(
-                        index.as_ptr().add(2 * (at + e)) as *const _,
+                    let ix = _mm256_cvtepu16_epi32(_mm_loadu_si128(
+                        index.as_ptr().add(at + e) as *const _
                     ));
-                    let ix =
-                        _mm256_srli_epi32::<1>(_mm256_and_si256(pairs, _mm256_set1_epi32(0xFF)));
                     let x = _mm256_i32gather_epi32::<4>(base, ix);
                     let w = _mm256_cvtepi8_epi32(_mm_loadl_epi64(
                         weights.as_ptr().add(at + e) as *const _
@@ -860,27 +796,18 @@ mod tests {
                     eprintln!("{path:?} not available on this CPU: not compared");
                     continue;
                 }
-                for vbmi in [false, true] {
-                    if vbmi && !has_vbmi() {
-                        continue;
-                    }
-                    let mut got = vec![f32::NAN; n];
-                    let mut op = SparseOperand::new(n);
-                    m.matvec_with(path, vbmi, &x, scale, &mut op, &mut got);
-                    for i in 0..n {
-                        let a: i64 = (row_ptr[i]..row_ptr[i + 1])
-                            .map(|k| {
-                                let k = k as usize;
-                                values[k] as i64 * quantize_state(x[cols[k] as usize]) as i64
-                            })
-                            .sum();
-                        let want = (a as f64 * (scale as f64 / 16384.0)) as f32;
-                        assert_eq!(
-                            got[i].to_bits(),
-                            want.to_bits(),
-                            "{path:?} vbmi {vbmi} n {n} row {i}"
-                        );
-                    }
+                let mut got = vec![f32::NAN; n];
+                let mut op = SparseOperand::new(n);
+                m.matvec(path, &x, scale, &mut op, &mut got);
+                for i in 0..n {
+                    let a: i64 = (row_ptr[i]..row_ptr[i + 1])
+                        .map(|k| {
+                            let k = k as usize;
+                            values[k] as i64 * quantize_state(x[cols[k] as usize]) as i64
+                        })
+                        .sum();
+                    let want = (a as f64 * (scale as f64 / 16384.0)) as f32;
+                    assert_eq!(got[i].to_bits(), want.to_bits(), "{path:?} n {n} row {i}");
                 }
             }
         }
