@@ -3,6 +3,17 @@
 //! Every topic is a publish-subscribe service plus a companion event service of the same name
 //! (for WaitSet wake-ups without spinning). The first process that creates a service fixes its
 //! settings and later ones must agree, so the settings live here and nowhere else.
+//!
+//! A topic carries one **stream**: its creator gives it an identity ([`Stream`]: a random id
+//! and the `seq` of its first message) as service attributes. `seq` never goes back on a
+//! stream: a restarted publisher resumes it (see [`crate::progress`]), so a consumer drops a
+//! message whose `seq` it has passed as a duplicate, and counts every `seq` it never saw, from
+//! the stream's first one, as missing: a missed start is a counted gap, never silent.
+//!
+//! What a restarted consumer missed while it was down is still in the topic's history when its
+//! predecessor's queue held it: the history is as deep as a subscriber's buffer, so a consumer
+//! that resumes ([`SubscribeFrom::After`]) gets everything its predecessor had not taken, and
+//! drops what it had.
 
 use crate::msg::Message;
 use crate::topic::Topic;
@@ -16,8 +27,9 @@ use std::time::Duration;
 
 /// Samples a subscriber may hold unread before live mode overwrites / lossless mode blocks.
 pub const SUBSCRIBER_BUFFER: usize = 256;
-/// Samples a late subscriber receives from before it connected.
-pub const HISTORY: usize = 16;
+/// Samples a resuming subscriber receives from before it connected: as many as a subscriber's
+/// buffer holds, so what a dead consumer left queued is still there for its successor.
+pub const HISTORY: usize = SUBSCRIBER_BUFFER;
 /// Samples a subscriber may borrow at once.
 pub const MAX_BORROWED: usize = 4;
 /// Publishers per topic (a restarted publisher may briefly overlap its dead predecessor).
@@ -79,6 +91,19 @@ pub enum BusError {
         timeout: Duration,
         /// What iceoryx2 said.
         reason: String,
+    },
+    /// The topic's service belongs to another stream than the publisher's (another run, or
+    /// consumers left from one).
+    #[error("'{topic}' is held by {subscribers} subscriber(s) of another stream ({theirs}); this publisher's is {ours}: stop them or use another prefix")]
+    StreamConflict {
+        /// The topic's service name.
+        topic: String,
+        /// The stream the service carries (id and source).
+        theirs: String,
+        /// The publisher's stream.
+        ours: String,
+        /// Subscribers holding the service.
+        subscribers: usize,
     },
     /// Waiting for subscribers timed out.
     #[error("'{topic}' had {have} of {want} subscribers after {timeout:?}")]
@@ -149,6 +174,11 @@ impl core::str::FromStr for Delivery {
 /// processes see each other's services only when they share it.
 pub fn config(prefix: Option<&str>) -> Result<Config, BusError> {
     let mut config = Config::default();
+    // Dead nodes are cleaned by the supervisor and by a publisher reopening its own topic, not
+    // by every process whenever it creates or drops a node: concurrent cleanups of one dead
+    // node race inside iceoryx2 (upstream issue #1578), and a lost race removes a live service.
+    config.global.node.cleanup_dead_nodes_on_creation = false;
+    config.global.node.cleanup_dead_nodes_on_destruction = false;
     if let Some(p) = prefix {
         config.global.prefix = FileName::new(p.as_bytes()).map_err(|e| invalid(p, e))?;
     }
@@ -172,9 +202,40 @@ pub fn node(config: &Config, name: &str) -> Result<Node<ipc::Service>, BusError>
         })
 }
 
+/// Attribute key of a stream's identity (see [`Stream`]): `<id, 16 hex digits>@<first seq>`
+/// (one attribute: iceoryx2 allows a service only a few).
+const STREAM: &str = "stream";
+
+/// A stream's identity: which publisher run it is (a random id, kept by a publisher that
+/// resumes) and the `seq` of its first message.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, serde::Serialize, serde::Deserialize)]
+pub struct Stream {
+    /// Random, chosen when the stream began.
+    pub id: u64,
+    /// `seq` of the stream's first message.
+    pub first_seq: u64,
+}
+
+impl Stream {
+    /// A new stream whose first message has `seq` `first_seq`.
+    pub fn new(first_seq: u64) -> Stream {
+        Stream {
+            // 0 is "no stream" in progress records.
+            id: crate::shm::random_u64().max(1),
+            first_seq,
+        }
+    }
+}
+
+impl core::fmt::Display for Stream {
+    fn fmt(&self, f: &mut core::fmt::Formatter<'_>) -> core::fmt::Result {
+        write!(f, "stream {:016x} (first seq {})", self.id, self.first_seq)
+    }
+}
+
 /// An opened topic: its publish-subscribe service and its companion event service.
 pub struct Channel<T: Message> {
-    name: String,
+    topic: Topic<T>,
     pubsub: ps_factory::PortFactory<ipc::Service, T, ()>,
     event: event_factory::PortFactory<ipc::Service>,
 }
@@ -202,16 +263,23 @@ impl<T: Message> Topic<T> {
     }
 
     /// Creates the topic as its publisher: fixes the delivery mode and attaches the run's
-    /// attributes (e.g. the simulator's world and seed, which the recorder stores). Fails if the
-    /// service exists already, e.g. another run uses the same prefix.
+    /// attributes (e.g. the simulator's world and seed, which the recorder stores) and the
+    /// stream's identity. Fails if the service exists already, e.g. another run uses the same
+    /// prefix.
     pub fn create(
         &self,
         node: &Node<ipc::Service>,
         delivery: Delivery,
         attributes: &[(&str, String)],
+        stream: Stream,
     ) -> Result<Channel<T>, BusError> {
         let mut spec = AttributeSpecifier::new();
-        for (k, v) in attributes {
+        let identity = [(STREAM, format!("{:016x}@{}", stream.id, stream.first_seq))];
+        for (k, v) in attributes
+            .iter()
+            .map(|(k, v)| (*k, v))
+            .chain(identity.iter().map(|(k, v)| (*k, v)))
+        {
             let key = AttributeKey::new(k.as_bytes()).map_err(|e| invalid(k, e))?;
             let value = AttributeValue::new(v.as_bytes()).map_err(|e| invalid(v, e))?;
             spec = spec.define(&key, &value).map_err(|e| invalid(k, e))?;
@@ -233,29 +301,30 @@ impl<T: Message> Topic<T> {
                 reason: format!("{e:?} (is another run using the same prefix?)"),
             })?;
         Ok(Channel {
-            name: self.name().to_string(),
+            topic: self.clone(),
             pubsub,
             event: self.event_service(node)?,
         })
     }
 
-    /// Opens the topic for publishing: creates it, or, when it outlived a publisher that died
-    /// (its subscribers keep it), reopens it — a restarted stage carries on where the dead one
-    /// stopped. Fails if another publisher is alive on it (another run on the same prefix) or
-    /// if it exists with another delivery mode.
+    /// Opens the topic for publishing `stream`: creates it, or, when it outlived a publisher
+    /// that died (its subscribers keep it), reopens it if it carries the same stream, so a
+    /// restarted stage carries on where the dead one stopped. Fails if another publisher is
+    /// alive on it (another run on the same prefix), if it exists with another delivery mode,
+    /// or if it carries another stream ([`BusError::StreamConflict`]).
     pub fn publish(
         &self,
         node: &Node<ipc::Service>,
         delivery: Delivery,
         attributes: &[(&str, String)],
+        stream: Stream,
     ) -> Result<Channel<T>, BusError> {
-        let exists = self.exists(node)?;
-        if !exists {
-            return self.create(node, delivery, attributes);
+        if !self.exists(node)? {
+            return self.create(node, delivery, attributes, stream);
         }
-        // A dead publisher's port still counts until its node is cleaned up.
-        node.try_cleanup_dead_nodes();
         let channel = self.open(node)?;
+        // A dead publisher's port still counts until its node is cleaned up.
+        channel.pubsub.try_cleanup_dead_nodes();
         let taken = |reason: String| BusError::Service {
             action: "publish on",
             topic: self.name().to_string(),
@@ -274,6 +343,22 @@ impl<T: Message> Topic<T> {
                 "{publishers} other publisher(s) alive on it (is another run using the same prefix?)"
             )));
         }
+        if channel.stream().map(|s| s.id) != Some(stream.id) {
+            let theirs = match channel.stream() {
+                Some(s) => s.to_string(),
+                None => "no stream identity".into(),
+            };
+            let source = channel
+                .attribute("source")
+                .map(|s| format!(", source {s}"))
+                .unwrap_or_default();
+            return Err(BusError::StreamConflict {
+                topic: self.name().to_string(),
+                theirs: format!("{theirs}{source}"),
+                ours: stream.to_string(),
+                subscribers: channel.subscribers(),
+            });
+        }
         Ok(channel)
     }
 
@@ -290,16 +375,14 @@ impl<T: Message> Topic<T> {
                 reason: format!("{e:?}"),
             })?;
         Ok(Channel {
-            name: self.name().to_string(),
+            topic: self.clone(),
             pubsub,
             event: self.event_service(node)?,
         })
     }
-}
 
-impl<T: Message> Topic<T> {
     /// Whether the topic's publish-subscribe service exists now.
-    fn exists(&self, node: &Node<ipc::Service>) -> Result<bool, BusError> {
+    pub fn exists(&self, node: &Node<ipc::Service>) -> Result<bool, BusError> {
         ipc::Service::does_exist(
             &self.service_name()?,
             node.config(),
@@ -321,8 +404,7 @@ impl<T: Message> Topic<T> {
     ) -> Result<Channel<T>, BusError> {
         let start = std::time::Instant::now();
         loop {
-            let exists = self.exists(node)?;
-            if exists {
+            if self.exists(node)? {
                 return self.open(node);
             }
             if start.elapsed() >= timeout {
@@ -338,10 +420,51 @@ impl<T: Message> Topic<T> {
     }
 }
 
+/// Where a new subscription starts.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum SubscribeFrom {
+    /// A new consumer: the next message sent; everything since the stream's first `seq` that
+    /// it never sees is counted missing.
+    Start,
+    /// A consumer resuming after `seq`: takes the topic's history too, drops what it had.
+    After(u64),
+    /// An observer (a monitor, `status`) that joins at any time: the next message sent, with
+    /// gaps counted from the first one it sees (what went before is not its loss).
+    Observe,
+}
+
+/// What a [`Publisher`] does besides sending.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct PublisherOptions {
+    /// Lossless: how long a send may wait for a full or missing subscriber before it fails
+    /// with [`BusError::Stalled`].
+    pub stall_timeout: Duration,
+    /// Lossless: the subscribers the graph declares. Every send waits until that many are
+    /// connected, so a consumer that restarts misses nothing (its predecessor's queue is in
+    /// the history it gets). 0: never wait.
+    pub min_subscribers: usize,
+}
+
+impl PublisherOptions {
+    /// A stall timeout, no subscribers to wait for.
+    pub fn new(stall_timeout: Duration) -> PublisherOptions {
+        PublisherOptions {
+            stall_timeout,
+            min_subscribers: 0,
+        }
+    }
+
+    /// Waits for `n` subscribers (lossless).
+    pub fn min_subscribers(mut self, n: usize) -> PublisherOptions {
+        self.min_subscribers = n;
+        self
+    }
+}
+
 impl<T: Message> Channel<T> {
     /// The topic's service name.
     pub fn name(&self) -> &str {
-        &self.name
+        self.topic.name()
     }
 
     /// The delivery mode the topic's creator chose.
@@ -362,26 +485,49 @@ impl<T: Message> Channel<T> {
             .map(|v| String::from_utf8_lossy(v.as_bytes()).into_owned())
     }
 
+    /// The stream the topic carries (None: created by a build without stream identities).
+    pub fn stream(&self) -> Option<Stream> {
+        let v = self.attribute(STREAM)?;
+        let (id, first) = v.split_once('@')?;
+        Some(Stream {
+            id: u64::from_str_radix(id, 16).ok()?,
+            first_seq: first.parse().ok()?,
+        })
+    }
+
     /// Subscribers currently connected.
     pub fn subscribers(&self) -> usize {
         self.pubsub.dynamic_config().number_of_subscribers()
     }
 
-    /// Creates a publisher. In lossless mode a send waits for a full subscriber at most
-    /// `stall_timeout`, then fails with [`BusError::Stalled`] instead of hanging on a dead peer.
-    pub fn publisher(&self, stall_timeout: Duration) -> Result<Publisher<T>, BusError> {
+    /// Publishers currently connected.
+    pub fn publishers(&self) -> usize {
+        self.pubsub.dynamic_config().number_of_publishers()
+    }
+
+    fn same_service(&self, other: &Channel<T>) -> bool {
+        use iceoryx2::service::port_factory::PortFactory as _;
+        self.pubsub.unique_service_id() == other.pubsub.unique_service_id()
+    }
+
+    /// Creates the publisher (the channel goes with it). In lossless mode a send waits for a
+    /// full subscriber, and for missing ones (`options.min_subscribers`), at most
+    /// `options.stall_timeout`, then fails with [`BusError::Stalled`] instead of hanging on a
+    /// dead peer; SIGINT/SIGTERM end the wait with [`BusError::Interrupted`].
+    pub fn publisher(self, options: PublisherOptions) -> Result<Publisher<T>, BusError> {
         let port_err = |port: &'static str, e: String| BusError::Port {
             port,
-            topic: self.name.clone(),
+            topic: self.name().to_string(),
             reason: e,
         };
+        let stall_timeout = options.stall_timeout;
         let builder = self.pubsub.publisher_builder();
         let builder = match self.delivery() {
             Delivery::Live => builder.backpressure_strategy(BackpressureStrategy::DiscardData),
             Delivery::Lossless => builder
                 .backpressure_strategy(BackpressureStrategy::RetryUntilDelivered)
                 .set_backpressure_handler(move |info| {
-                    if info.elapsed_time >= stall_timeout {
+                    if info.elapsed_time >= stall_timeout || terminating() {
                         BackpressureAction::DiscardDataAndFail
                     } else {
                         // Yield the core to the subscriber instead of spinning (2 cores).
@@ -399,25 +545,56 @@ impl<T: Message> Channel<T> {
             .create()
             .map_err(|e| port_err("notifier", format!("{e:?}")))?;
         Ok(Publisher {
-            name: self.name.clone(),
-            stall_timeout,
             delivery: self.delivery(),
+            options,
+            channel: self,
             port,
             notifier,
         })
     }
 
-    /// Creates a subscriber with its wake-up listener and gap counter.
-    pub fn subscriber(&self) -> Result<Subscriber<T>, BusError> {
+    /// Creates the subscriber (the channel goes with it), with its wake-up listener and a gap
+    /// counter that starts where `from` says.
+    pub fn subscriber(self, from: SubscribeFrom) -> Result<Subscriber<T>, BusError> {
+        let (port, listener) = self.ports(from)?;
+        let expected = match from {
+            SubscribeFrom::Start => self.stream().map(|s| s.first_seq),
+            SubscribeFrom::After(seq) => Some(seq.saturating_add(1)),
+            SubscribeFrom::Observe => None,
+        };
+        Ok(Subscriber {
+            channel: self,
+            port,
+            listener,
+            gaps: std::cell::Cell::new(GapCounter::expecting(expected)),
+        })
+    }
+
+    #[allow(clippy::type_complexity)]
+    fn ports(
+        &self,
+        from: SubscribeFrom,
+    ) -> Result<
+        (
+            iceoryx2::port::subscriber::Subscriber<ipc::Service, T, ()>,
+            iceoryx2::port::listener::Listener<ipc::Service>,
+        ),
+        BusError,
+    > {
         let port_err = |port: &'static str, e: String| BusError::Port {
             port,
-            topic: self.name.clone(),
+            topic: self.name().to_string(),
             reason: e,
+        };
+        let history = match from {
+            SubscribeFrom::Start | SubscribeFrom::Observe => 0,
+            SubscribeFrom::After(_) => HISTORY,
         };
         let port = self
             .pubsub
             .subscriber_builder()
             .buffer_size(SUBSCRIBER_BUFFER)
+            .history_request(history)
             .create()
             .map_err(|e| port_err("subscriber", format!("{e:?}")))?;
         let listener = self
@@ -425,16 +602,102 @@ impl<T: Message> Channel<T> {
             .listener_builder()
             .create()
             .map_err(|e| port_err("listener", format!("{e:?}")))?;
-        Ok(Subscriber {
-            name: self.name.clone(),
-            port,
-            listener,
-            gaps: Default::default(),
-        })
+        Ok((port, listener))
+    }
+}
+
+/// Whether SIGINT/SIGTERM arrived (iceoryx2's handler records them).
+fn terminating() -> bool {
+    iceoryx2_bb_posix::signal::SignalHandler::termination_requested()
+}
+
+/// A publisher that wakes its subscribers and, in lossless mode, waits for the ones the graph
+/// declares.
+pub struct Publisher<T: Message> {
+    delivery: Delivery,
+    options: PublisherOptions,
+    channel: Channel<T>,
+    port: iceoryx2::port::publisher::Publisher<ipc::Service, T, ()>,
+    notifier: iceoryx2::port::notifier::Notifier<ipc::Service>,
+}
+
+impl<T: Message> Publisher<T> {
+    /// The topic's service name.
+    pub fn name(&self) -> &str {
+        self.channel.name()
     }
 
-    /// Waits until at least `want` subscribers are connected (lossless runs must not publish
-    /// into the void). Returns [`BusError::Interrupted`] on SIGINT/SIGTERM.
+    /// The topic.
+    pub fn channel(&self) -> &Channel<T> {
+        &self.channel
+    }
+
+    /// Writes `msg` into a loaned shared-memory sample, sends it and notifies the listeners.
+    pub fn send(&self, msg: &T) -> Result<(), BusError> {
+        let err = |action: &'static str, name: &str, e: String| BusError::Transfer {
+            action,
+            topic: name.to_string(),
+            reason: e,
+        };
+        if self.delivery == Delivery::Lossless && self.options.min_subscribers > 0 {
+            self.await_subscribers()?;
+        }
+        let sample = self
+            .port
+            .loan_uninit()
+            .map_err(|e| err("loan", self.name(), format!("{e:?}")))?;
+        let sample = sample.write_payload(*msg);
+        if let Err(e) = sample.send() {
+            if self.delivery == Delivery::Lossless {
+                if terminating() {
+                    return Err(BusError::Interrupted);
+                }
+                // The backpressure handler gives up only after the stall timeout.
+                return Err(BusError::Stalled {
+                    topic: self.name().to_string(),
+                    timeout: self.options.stall_timeout,
+                    reason: format!("{e:?}"),
+                });
+            }
+            return Err(err("send", self.name(), format!("{e:?}")));
+        }
+        self.notifier
+            .notify()
+            .map_err(|e| err("notify", self.name(), format!("{e:?}")))?;
+        Ok(())
+    }
+
+    /// Lossless: waits until the declared subscribers are connected (a consumer that died
+    /// and restarts is waited for, not published past).
+    fn await_subscribers(&self) -> Result<(), BusError> {
+        let want = self.options.min_subscribers;
+        if self.channel.subscribers() >= want {
+            return Ok(());
+        }
+        let start = std::time::Instant::now();
+        loop {
+            let have = self.channel.subscribers();
+            if have >= want {
+                // Connect the newcomer now, so it gets the history before this message.
+                return self.update_connections();
+            }
+            if terminating() {
+                return Err(BusError::Interrupted);
+            }
+            if start.elapsed() >= self.options.stall_timeout {
+                return Err(BusError::Stalled {
+                    topic: self.name().to_string(),
+                    timeout: self.options.stall_timeout,
+                    reason: format!("{have} of the {want} subscribers the graph declares"),
+                });
+            }
+            std::thread::sleep(Duration::from_millis(1));
+        }
+    }
+
+    /// Waits until at least `want` subscribers are connected before the first message (a
+    /// lossless run must not publish into the void), then connects them. Returns
+    /// [`BusError::Interrupted`] on SIGINT/SIGTERM.
     pub fn wait_for_subscribers(
         &self,
         node: &Node<ipc::Service>,
@@ -443,13 +706,13 @@ impl<T: Message> Channel<T> {
     ) -> Result<(), BusError> {
         let start = std::time::Instant::now();
         loop {
-            let have = self.subscribers();
+            let have = self.channel.subscribers();
             if have >= want {
-                return Ok(());
+                return self.update_connections();
             }
             if start.elapsed() >= timeout {
                 return Err(BusError::NoSubscribers {
-                    topic: self.name.clone(),
+                    topic: self.name().to_string(),
                     have,
                     want,
                     timeout,
@@ -460,45 +723,30 @@ impl<T: Message> Channel<T> {
             }
         }
     }
-}
 
-/// A publisher that numbers its messages and wakes its subscribers.
-pub struct Publisher<T: Message> {
-    name: String,
-    stall_timeout: Duration,
-    delivery: Delivery,
-    port: iceoryx2::port::publisher::Publisher<ipc::Service, T, ()>,
-    notifier: iceoryx2::port::notifier::Notifier<ipc::Service>,
-}
-
-impl<T: Message> Publisher<T> {
-    /// Writes `msg` into a loaned shared-memory sample, sends it and notifies the listeners.
-    pub fn send(&self, msg: &T) -> Result<(), BusError> {
-        let err = |action: &'static str, name: &str, e: String| BusError::Transfer {
-            action,
-            topic: name.to_string(),
-            reason: e,
-        };
-        let sample = self
-            .port
-            .loan_uninit()
-            .map_err(|e| err("loan", &self.name, format!("{e:?}")))?;
-        let sample = sample.write_payload(*msg);
-        if let Err(e) = sample.send() {
-            if self.delivery == Delivery::Lossless {
-                // The backpressure handler gives up only after the stall timeout.
-                return Err(BusError::Stalled {
-                    topic: self.name.clone(),
-                    timeout: self.stall_timeout,
-                    reason: format!("{e:?}"),
-                });
-            }
-            return Err(err("send", &self.name, format!("{e:?}")));
+    /// Waits before the first message for the `n` subscribers the graph declares: a lossless
+    /// run must not publish into the void (an error after `timeout`); a live one starts anyway
+    /// after `timeout` (a consumer that connects later counts the messages it missed).
+    /// `Ok(false)`: SIGINT/SIGTERM came first.
+    pub fn wait_declared(
+        &self,
+        node: &Node<ipc::Service>,
+        n: usize,
+        timeout: Duration,
+    ) -> Result<bool, BusError> {
+        if n == 0 {
+            return Ok(true);
         }
-        self.notifier
-            .notify()
-            .map_err(|e| err("notify", &self.name, format!("{e:?}")))?;
-        Ok(())
+        tracing::info!("waiting for {n} subscriber(s) on {}", self.name());
+        match self.wait_for_subscribers(node, n, timeout) {
+            Ok(()) => Ok(true),
+            Err(BusError::Interrupted) => Ok(false),
+            Err(e @ BusError::NoSubscribers { .. }) if self.delivery == Delivery::Live => {
+                tracing::warn!("{e}; live: starting anyway");
+                Ok(true)
+            }
+            Err(e) => Err(e),
+        }
     }
 
     /// Connects subscribers that appeared since the last send (and delivers them history).
@@ -507,7 +755,7 @@ impl<T: Message> Publisher<T> {
             .update_connections()
             .map_err(|e| BusError::Transfer {
                 action: "update connections",
-                topic: self.name.clone(),
+                topic: self.name().to_string(),
                 reason: format!("{e:?}"),
             })
     }
@@ -516,16 +764,18 @@ impl<T: Message> Publisher<T> {
 /// Counts sequence gaps on a stream: a gap is logged by the caller and reported, never silent.
 #[derive(Debug, Clone, Copy, Default, PartialEq, Eq, serde::Serialize)]
 pub struct GapCounter {
-    /// Messages received.
+    /// Messages received (duplicates included).
     pub received: u64,
-    /// Places where `seq` jumped forward by more than one.
+    /// Places where `seq` jumped forward (a missed start counts as one).
     pub gaps: u64,
     /// Messages missing in those gaps.
     pub missing: u64,
-    /// Times `seq` went backwards (a restarted publisher).
-    pub restarts: u64,
-    /// The last `seq` seen.
+    /// Messages whose `seq` was passed already (dropped).
+    pub duplicates: u64,
+    /// The last `seq` accepted.
     pub last_seq: Option<u64>,
+    /// The `seq` expected next (None: whatever comes first).
+    pub expected: Option<u64>,
 }
 
 /// What [`GapCounter::observe`] saw.
@@ -538,36 +788,45 @@ pub enum SeqEvent {
         /// How many.
         missing: u64,
     },
-    /// `seq` went backwards or repeated: the publisher restarted.
-    Restart,
+    /// `seq` was passed already: a repeat, dropped.
+    Duplicate,
 }
 
 impl GapCounter {
+    /// A counter that expects `next` first (None: accepts any first `seq`).
+    pub fn expecting(next: Option<u64>) -> GapCounter {
+        GapCounter {
+            expected: next,
+            ..Default::default()
+        }
+    }
+
     /// Accounts for a message with sequence number `seq`.
     pub fn observe(&mut self, seq: u64) -> SeqEvent {
         self.received += 1;
-        let event = match self.last_seq {
+        let event = match self.expected {
             None => SeqEvent::InOrder,
-            Some(last) if seq == last.wrapping_add(1) => SeqEvent::InOrder,
-            Some(last) if seq > last => {
-                let missing = seq - last - 1;
+            Some(e) if seq == e => SeqEvent::InOrder,
+            Some(e) if seq > e => {
+                let missing = seq - e;
                 self.gaps += 1;
                 self.missing += missing;
                 SeqEvent::Gap { missing }
             }
             Some(_) => {
-                self.restarts += 1;
-                SeqEvent::Restart
+                self.duplicates += 1;
+                return SeqEvent::Duplicate;
             }
         };
         self.last_seq = Some(seq);
+        self.expected = Some(seq.wrapping_add(1));
         event
     }
 }
 
-/// A subscriber with its wake-up listener and gap counter.
+/// A subscriber with its wake-up listener and gap counter. Duplicates are dropped here.
 pub struct Subscriber<T: Message> {
-    name: String,
+    channel: Channel<T>,
     port: iceoryx2::port::subscriber::Subscriber<ipc::Service, T, ()>,
     listener: iceoryx2::port::listener::Listener<ipc::Service>,
     // A Cell so that draining needs only `&self`: a WaitSet's guards borrow the listener.
@@ -577,7 +836,12 @@ pub struct Subscriber<T: Message> {
 impl<T: Message> Subscriber<T> {
     /// The topic's service name.
     pub fn name(&self) -> &str {
-        &self.name
+        self.channel.name()
+    }
+
+    /// The topic.
+    pub fn channel(&self) -> &Channel<T> {
+        &self.channel
     }
 
     /// The listener to attach to a WaitSet.
@@ -590,10 +854,24 @@ impl<T: Message> Subscriber<T> {
         self.gaps.get()
     }
 
-    /// Consumes pending wake-ups and hands every received message, with what its `seq` says
-    /// about gaps, to `on_message`. Returns how many messages were received.
+    /// Consumes pending wake-ups and hands every received message that is not a duplicate,
+    /// with what its `seq` says about gaps, to `on_message`. Returns how many messages were
+    /// received (duplicates included).
     pub fn drain<E>(
         &self,
+        on_message: impl FnMut(&T, SeqEvent) -> Result<(), E>,
+    ) -> Result<usize, E>
+    where
+        E: From<BusError>,
+    {
+        self.drain_at_most(usize::MAX, on_message)
+    }
+
+    /// [`Subscriber::drain`], taking at most `max` messages. The rest stay queued without a
+    /// wake-up of their own: the caller looks at [`Subscriber::has_pending`] before it waits.
+    pub fn drain_at_most<E>(
+        &self,
+        max: usize,
         mut on_message: impl FnMut(&T, SeqEvent) -> Result<(), E>,
     ) -> Result<usize, E>
     where
@@ -606,63 +884,138 @@ impl<T: Message> Subscriber<T> {
         };
         self.listener
             .try_wait(|_| {})
-            .map_err(|e| transfer("wait", &self.name, format!("{e:?}")))?;
+            .map_err(|e| transfer("wait", self.name(), format!("{e:?}")))?;
         let mut n = 0;
-        while let Some(sample) = self
-            .port
-            .receive()
-            .map_err(|e| transfer("receive", &self.name, format!("{e:?}")))?
-        {
+        while n < max {
+            let Some(sample) = self
+                .port
+                .receive()
+                .map_err(|e| transfer("receive", self.name(), format!("{e:?}")))?
+            else {
+                break;
+            };
             let msg: T = *sample.payload();
             drop(sample);
+            n += 1;
             let mut gaps = self.gaps.get();
             let event = gaps.observe(msg.seq());
             self.gaps.set(gaps);
-            on_message(&msg, event)?;
-            n += 1;
+            if event != SeqEvent::Duplicate {
+                on_message(&msg, event)?;
+            }
         }
         Ok(n)
+    }
+
+    /// Whether messages are queued (after a [`Subscriber::drain_at_most`] that stopped early).
+    pub fn has_pending(&self) -> Result<bool, BusError> {
+        self.port.has_samples().map_err(|e| BusError::Transfer {
+            action: "receive",
+            topic: self.name().to_string(),
+            reason: format!("{e:?}"),
+        })
+    }
+
+    /// Reconnects a subscription whose service went away under it: when it has no publisher
+    /// and the topic's name now belongs to another instance of the service (iceoryx2 removed
+    /// the old one, e.g. after a failed cleanup, and the restarted publisher created a new
+    /// one), it subscribes to the new one, resuming after the last `seq` it took. Returns
+    /// whether it did (a WaitSet must then attach the new [`Subscriber::listener`]).
+    pub fn reconnect_if_orphaned(&mut self, node: &Node<ipc::Service>) -> Result<bool, BusError> {
+        if self.channel.publishers() > 0 || !self.channel.topic.exists(node)? {
+            return Ok(false);
+        }
+        let current = match self.channel.topic.open(node) {
+            Ok(c) => c,
+            // Being created or removed right now: look again at the next tick.
+            Err(_) => return Ok(false),
+        };
+        if current.same_service(&self.channel) {
+            return Ok(false);
+        }
+        // Whatever the old service still queued comes first.
+        let mut left = Vec::new();
+        self.drain(|m, e| {
+            left.push((*m, e));
+            Ok::<(), BusError>(())
+        })?;
+        if !left.is_empty() {
+            tracing::warn!(
+                topic = self.name(),
+                messages = left.len(),
+                "messages left on a service that went away were dropped while reconnecting"
+            );
+        }
+        let from = match self.gaps().last_seq {
+            Some(s) => SubscribeFrom::After(s),
+            None => SubscribeFrom::Start,
+        };
+        let (port, listener) = current.ports(from)?;
+        tracing::warn!(
+            topic = self.name(),
+            "the topic's service was replaced under this subscriber (its publisher restarted on a new one): reconnected"
+        );
+        self.channel = current;
+        self.port = port;
+        self.listener = listener;
+        Ok(true)
     }
 }
 
 /// The loop of a stage that consumes one topic: waits (no spinning) on `sub`'s listener,
-/// hands each message to `on_message`, and calls `on_tick` at least every `tick` (for periodic
-/// work such as reports or checking for a new model). Other signals wake it early (the tick
-/// runs). On SIGINT/SIGTERM it drains what is
-/// already queued, so nothing sent before the signal is lost, and returns.
+/// hands each message to `on_message`, and calls `on_tick` with the gap counts at least every
+/// `tick` (for periodic work such as reports or checking for a new model; the tick also reconnects a subscription
+/// whose service was replaced, see [`Subscriber::reconnect_if_orphaned`]). Other signals wake
+/// it early (the tick runs). On SIGINT/SIGTERM it drains what is already queued, so nothing
+/// sent before the signal is lost, and returns.
 pub fn consume<T: Message, E: From<BusError>>(
-    sub: &Subscriber<T>,
+    node: &Node<ipc::Service>,
+    sub: &mut Subscriber<T>,
     tick: Duration,
     mut on_message: impl FnMut(&T, SeqEvent) -> Result<(), E>,
-    mut on_tick: impl FnMut() -> Result<(), E>,
+    mut on_tick: impl FnMut(&GapCounter) -> Result<(), E>,
 ) -> Result<(), E> {
     use iceoryx2::waitset::WaitSetRunResult;
-    let err = |e: &dyn core::fmt::Debug| BusError::Transfer {
+    let err = |name: &str, e: &dyn core::fmt::Debug| BusError::Transfer {
         action: "wait",
-        topic: sub.name().to_string(),
+        topic: name.to_string(),
         reason: format!("{e:?}"),
     };
-    let waitset = WaitSetBuilder::new()
-        .create::<ipc::Service>()
-        .map_err(|e| err(&e))?;
-    let _guard = waitset
-        .attach_notification(sub.listener())
-        .map_err(|e| err(&e))?;
-    let _tick = waitset.attach_interval(tick).map_err(|e| err(&e))?;
     let mut last_tick = std::time::Instant::now();
     loop {
-        let r = waitset
-            .wait_and_process_once(|_| CallbackProgression::Continue)
-            .map_err(|e| err(&e))?;
-        sub.drain(&mut on_message)?;
-        if last_tick.elapsed() >= tick || r == WaitSetRunResult::Interrupt {
-            on_tick()?;
-            last_tick = std::time::Instant::now();
-        }
-        // Only SIGINT/SIGTERM end the loop; another signal (SIGHUP: reload) merely woke it.
-        if r == WaitSetRunResult::TerminationRequest {
+        let waitset = WaitSetBuilder::new()
+            .create::<ipc::Service>()
+            .map_err(|e| err(sub.name(), &e))?;
+        let guard = waitset
+            .attach_notification(sub.listener())
+            .map_err(|e| err(sub.name(), &e))?;
+        let tick_guard = waitset
+            .attach_interval(tick)
+            .map_err(|e| err(sub.name(), &e))?;
+        let reconnect = loop {
+            let r = waitset
+                .wait_and_process_once(|_| CallbackProgression::Continue)
+                .map_err(|e| err(sub.name(), &e))?;
             sub.drain(&mut on_message)?;
-            return Ok(());
+            let ticked = last_tick.elapsed() >= tick;
+            if ticked || r == WaitSetRunResult::Interrupt {
+                on_tick(&sub.gaps())?;
+                last_tick = std::time::Instant::now();
+            }
+            // Only SIGINT/SIGTERM end the loop; another signal (SIGHUP: reload) merely woke it.
+            if r == WaitSetRunResult::TerminationRequest {
+                sub.drain(&mut on_message)?;
+                return Ok(());
+            }
+            if ticked && sub.channel.publishers() == 0 {
+                break true;
+            }
+        };
+        drop(tick_guard);
+        drop(guard);
+        drop(waitset);
+        if reconnect {
+            sub.reconnect_if_orphaned(node)?;
         }
     }
 }
@@ -672,14 +1025,23 @@ mod tests {
     use super::*;
 
     #[test]
-    fn gap_counter_counts_gaps_and_restarts() {
-        let mut g = GapCounter::default();
-        assert_eq!(g.observe(5), SeqEvent::InOrder);
+    fn gap_counter_counts_gaps_missed_starts_and_duplicates() {
+        let mut g = GapCounter::expecting(Some(0));
+        assert_eq!(g.observe(5), SeqEvent::Gap { missing: 5 }, "a missed start");
         assert_eq!(g.observe(6), SeqEvent::InOrder);
         assert_eq!(g.observe(9), SeqEvent::Gap { missing: 2 });
         assert_eq!(g.observe(10), SeqEvent::InOrder);
-        assert_eq!(g.observe(0), SeqEvent::Restart);
-        assert_eq!((g.received, g.gaps, g.missing, g.restarts), (5, 1, 2, 1));
+        assert_eq!(g.observe(0), SeqEvent::Duplicate);
+        assert_eq!(g.observe(10), SeqEvent::Duplicate);
+        assert_eq!(g.observe(11), SeqEvent::InOrder);
+        assert_eq!(
+            (g.received, g.gaps, g.missing, g.duplicates, g.last_seq),
+            (7, 2, 7, 2, Some(11))
+        );
+        // Without an expectation the first message is taken as it comes.
+        let mut g = GapCounter::expecting(None);
+        assert_eq!(g.observe(40), SeqEvent::InOrder);
+        assert_eq!(g.observe(42), SeqEvent::Gap { missing: 1 });
     }
 
     #[test]

@@ -9,13 +9,16 @@
 //!   settings, and publishers/subscribers that count sequence gaps.
 //! - [`recording`]: writing and reading those messages as MCAP (`ros2` profile, `cdr`).
 //! - [`source`]: the trait every frame source (simulator, hardware, replay) implements.
+//! - [`progress`]: each stage's progress record in shared memory (health for the supervisor,
+//!   state for a restarted instance), over [`shm`].
 //!
 //! ```no_run
 //! use echoloc_schemas::{bus, topic, SensorFrame};
 //! let config = bus::config(Some("demo_"))?;
 //! let node = bus::node(&config, "example")?;
-//! let channel = topic::sensors().create(&node, bus::Delivery::Live, &[])?;
-//! let publisher = channel.publisher(std::time::Duration::from_secs(10))?;
+//! let stream = bus::Stream::new(0);
+//! let channel = topic::sensors().create(&node, bus::Delivery::Live, &[], stream)?;
+//! let publisher = channel.publisher(bus::PublisherOptions::new(std::time::Duration::from_secs(10)))?;
 //! publisher.send(&SensorFrame::default())?;
 //! # Ok::<(), bus::BusError>(())
 //! ```
@@ -23,7 +26,9 @@
 
 pub mod bus;
 pub mod msg;
+pub mod progress;
 pub mod recording;
+pub mod shm;
 pub mod source;
 pub mod topic;
 

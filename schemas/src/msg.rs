@@ -196,7 +196,8 @@ impl Message for WheelCommand {
 #[derive(Debug, Clone, Copy, PartialEq, Pod, Zeroable, ZeroCopySend, Serialize, Deserialize)]
 #[type_name("epuck_msgs::msg::Prediction")]
 pub struct Prediction {
-    /// Sequence number: +1 per prediction from its publisher, first prediction 0.
+    /// Sequence number: the `seq` of the downsampled block it predicts (block k covers raw
+    /// frames k·d_t .. (k+1)·d_t − 1), so a gap in `seq` is a block without a prediction.
     pub seq: u64,
     /// `seq` of the last raw [`SensorFrame`] this prediction covers.
     pub frame_seq: u64,

@@ -149,6 +149,25 @@ impl RecordingOptions {
             path: path.clone(),
             source,
         })?;
+        self.start(path, file)
+    }
+
+    /// Creates the file only if it does not exist (an [`RecordingError::Io`] of kind
+    /// `AlreadyExists` otherwise), atomically: a recording is never overwritten.
+    pub fn create_new(self, path: impl AsRef<Path>) -> Result<RecordingWriter, RecordingError> {
+        let path = path.as_ref().to_path_buf();
+        let file = std::fs::OpenOptions::new()
+            .write(true)
+            .create_new(true)
+            .open(&path)
+            .map_err(|source| RecordingError::Io {
+                path: path.clone(),
+                source,
+            })?;
+        self.start(path, file)
+    }
+
+    fn start(self, path: PathBuf, file: File) -> Result<RecordingWriter, RecordingError> {
         let writer = WriteOptions::new()
             .profile(PROFILE)
             .library(concat!("echoloc-schemas ", env!("CARGO_PKG_VERSION")))
@@ -467,6 +486,97 @@ impl Recording {
             .map(|(_, m)| m)
             .unwrap_or_default())
     }
+}
+
+/// The path of segment `n` of a recording whose first segment is `first`: `first` itself for
+/// 0, then `<stem>.<n>.<ext>` (`live-17.mcap`, `live-17.1.mcap`, …). A recorder that restarts
+/// writes the next segment; it never writes into an existing file.
+pub fn segment_path(first: &Path, n: u32) -> PathBuf {
+    if n == 0 {
+        return first.to_path_buf();
+    }
+    let stem = first
+        .file_stem()
+        .map(|s| s.to_string_lossy().into_owned())
+        .unwrap_or_default();
+    let name = match first.extension() {
+        Some(ext) => format!("{stem}.{n}.{}", ext.to_string_lossy()),
+        None => format!("{stem}.{n}"),
+    };
+    first.with_file_name(name)
+}
+
+/// The segments of the recording whose first segment is `first` that exist, in order.
+pub fn segments(first: &Path) -> Vec<PathBuf> {
+    let mut out = Vec::new();
+    if first.exists() {
+        out.push(first.to_path_buf());
+    }
+    // Segments are numbered consecutively; tolerate a few missing (deleted by hand).
+    let (mut n, mut misses) = (1u32, 0u32);
+    while misses < 16 {
+        let p = segment_path(first, n);
+        if p.exists() {
+            out.push(p);
+            misses = 0;
+        } else {
+            misses += 1;
+        }
+        n += 1;
+    }
+    out
+}
+
+/// One topic of a recording in segments, as one stream.
+#[derive(Debug, Clone, PartialEq)]
+pub struct SegmentedTopic<T> {
+    /// The messages in `seq` order, each once.
+    pub messages: Vec<T>,
+    /// Messages found twice (identical; a recorder killed between flushing a chunk and
+    /// recording that it had).
+    pub duplicates: u64,
+}
+
+/// Reads `topic` from the segments of one recording, in order, as one stream: a message that
+/// repeats one already read is dropped if identical and an error if not. Segments cut short by
+/// a crash are read up to their last complete chunk.
+pub fn read_segments<T: Message>(
+    segments: &[PathBuf],
+    topic: &Topic<T>,
+) -> Result<SegmentedTopic<T>, RecordingError> {
+    let mut out: SegmentedTopic<T> = SegmentedTopic {
+        messages: Vec::new(),
+        duplicates: 0,
+    };
+    for path in segments {
+        let rec = Recording::open(path)?;
+        for (index, m) in rec.read(topic)?.into_iter().enumerate() {
+            match out.messages.last() {
+                Some(last) if m.seq() <= last.seq() => {
+                    let at = out.messages.partition_point(|x| x.seq() < m.seq());
+                    let same = out
+                        .messages
+                        .get(at)
+                        .is_some_and(|x| bytemuck::bytes_of(x) == bytemuck::bytes_of(&m));
+                    if !same {
+                        return Err(RecordingError::BadMessage {
+                            path: path.clone(),
+                            topic: topic.mcap_topic(),
+                            index,
+                            reason: format!(
+                                "seq {} goes back (after {}) and is not a repeat of the message recorded with that seq",
+                                m.seq(),
+                                last.seq()
+                            ),
+                        });
+                    }
+                    out.duplicates += 1;
+                }
+                _ => out.messages.push(m),
+            }
+        }
+    }
+    Ok(out)
 }
 
 #[cfg(test)]

@@ -142,7 +142,8 @@ impl AnyTopic {
 }
 
 /// Attribute keys the simulator attaches to `epuck/sensors`; the recorder stores them as the
-/// run's MCAP metadata.
+/// run's MCAP metadata (with `delivery`, which the topic's service itself tells: iceoryx2 allows
+/// a service 8 attributes, one of which is the stream's identity).
 pub const RUN_INFO_KEYS: &[&str] = &[
     "source",
     "world",

@@ -285,9 +285,11 @@ fn the_wheels_follow_the_command_topic_and_stop_when_it_goes_quiet() {
     let config = bus::config(Some(&prefix.0)).unwrap();
     let node = bus::node(&config, "controller").unwrap();
     let channel = topic::wheel_command()
-        .publish(&node, Delivery::Live, &[])
+        .publish(&node, Delivery::Live, &[], bus::Stream::new(0))
         .unwrap();
-    let publisher = channel.publisher(Duration::from_secs(1)).unwrap();
+    let publisher = channel
+        .publisher(bus::PublisherOptions::new(Duration::from_secs(1)))
+        .unwrap();
     for seq in 0..30u64 {
         let c = WheelCommand {
             seq,
@@ -402,9 +404,8 @@ fn the_hardware_config_runs_the_whole_pipeline_against_the_fake_robot() {
     let prefix = Prefix::new("hardware");
     let out = dir.path().join("hardware.mcap");
     let text = std::fs::read_to_string(root().join("deploy/hardware.toml")).unwrap();
-    let mut config = text.clone();
+    let mut config = format!("prefix = \"{}\"\n{text}", prefix.name());
     for (from, to) in [
-        ("\"echoloc_hw\"", format!("\"{}\"", prefix.0)),
         (
             "\"run/hardware\"",
             format!("\"{}\"", dir.path().join("run").display()),
@@ -435,7 +436,14 @@ fn the_hardware_config_runs_the_whole_pipeline_against_the_fake_robot() {
     let (status, stdout, stderr) = run(pipeline(&["up"]), LONG);
     assert!(status.success(), "up failed:\n{stdout}\n{stderr}");
     // 64 ms frames: a rooms prediction every 1.28 s; a few of each, then stop.
-    std::thread::sleep(Duration::from_secs(6));
+    for (service, topic) in [
+        ("reservoir-locations", "epuck/prediction/locations"),
+        ("reservoir-rooms", "epuck/prediction/rooms"),
+    ] {
+        wait_until(&format!("{service} publishes"), LONG, || {
+            sent(&prefix, service, topic) >= 3
+        });
+    }
     let (status, stdout, stderr) = run(pipeline(&["down"]), LONG);
     assert!(status.success(), "down failed:\n{stdout}\n{stderr}");
     robot.signal(libc::SIGTERM);

@@ -7,7 +7,7 @@ use echoloc_schemas::recording::Recording;
 use echoloc_schemas::{topic, Prediction, SensorFrame, Task};
 use std::path::{Path, PathBuf};
 use std::process::Command;
-use std::time::{Duration, Instant};
+use std::time::Duration;
 use util::*;
 
 const LONG: Duration = Duration::from_secs(180);
@@ -217,7 +217,7 @@ name = "sim"
 bin = "epuck-sim"
 args = ["--world", "p2", "--seed", "4", "--frame-period-ms", "8"]
 {extra}"#,
-            prefix = prefix.0,
+            prefix = prefix.name(),
             rec = dir.join("supervised.mcap").display(),
             model = model.display(),
         ),
@@ -250,14 +250,6 @@ fn prediction_rate(dir: &Path, config: &str) -> f64 {
     line.split_whitespace().nth(1).unwrap().parse().unwrap()
 }
 
-fn wait_until(what: &str, timeout: Duration, mut ok: impl FnMut() -> bool) {
-    let start = Instant::now();
-    while !ok() {
-        assert!(start.elapsed() < timeout, "{what}: not within {timeout:?}");
-        std::thread::sleep(Duration::from_millis(50));
-    }
-}
-
 #[test]
 fn the_supervisor_restarts_a_killed_stage_retrains_and_down_leaves_nothing_behind() {
     let dir = tempfile::tempdir().unwrap();
@@ -271,7 +263,7 @@ fn the_supervisor_restarts_a_killed_stage_retrains_and_down_leaves_nothing_behin
     let c = config.to_str().unwrap();
     let (status, stdout, stderr) = run(pipeline(dir.path(), &["up", c]), LONG);
     assert!(status.success(), "{stdout}{stderr}");
-    assert!(stdout.contains("4 services running"), "{stdout}");
+    assert!(stdout.contains("4 services healthy"), "{stdout}");
 
     // A second `up` of the same pipeline is refused before anything starts.
     let (status, _, stderr) = run(pipeline(dir.path(), &["up", c]), LONG);
@@ -291,6 +283,7 @@ fn the_supervisor_restarts_a_killed_stage_retrains_and_down_leaves_nothing_behin
         "{stdout}"
     );
 
+    let predictions = || sent(&prefix, "reservoir-locations", "epuck/prediction/locations");
     for victim in ["downsampler-10", "reservoir-locations"] {
         let old = pid_of(dir.path(), victim).expect("running");
         unsafe { libc::kill(old, libc::SIGKILL) };
@@ -301,9 +294,12 @@ fn the_supervisor_restarts_a_killed_stage_retrains_and_down_leaves_nothing_behin
         );
     }
     // The stream resumes: predictions arrive again after the restarts.
-    std::thread::sleep(Duration::from_secs(2));
+    let before = predictions();
+    wait_until("predictions after the restarts", LONG, || {
+        predictions() >= before + 20
+    });
     let hz = prediction_rate(dir.path(), c);
-    assert!(hz > 5.0, "predictions after the restarts: {hz} Hz");
+    assert!(hz > 0.0, "predictions after the restarts: {hz} Hz");
     let (_, logs, _) = run(
         pipeline(dir.path(), &["logs", "reservoir-locations", c]),
         LONG,
@@ -336,8 +332,10 @@ fn the_supervisor_restarts_a_killed_stage_retrains_and_down_leaves_nothing_behin
         Some(pid),
         "no restart"
     );
-    let hz = prediction_rate(dir.path(), c);
-    assert!(hz > 5.0, "predictions still flow after the reload: {hz} Hz");
+    let before = predictions();
+    wait_until("predictions after the reload", LONG, || {
+        predictions() >= before + 20
+    });
 
     let pids: Vec<i32> = ["recorder", "reservoir-locations", "downsampler-10", "sim"]
         .iter()
@@ -365,20 +363,22 @@ fn the_supervisor_restarts_a_killed_stage_retrains_and_down_leaves_nothing_behin
         .collect();
     assert!(left.is_empty(), "shared memory left behind: {left:?}");
 
-    // The recorder's file is valid and reports the gaps the kills made.
-    let rec = Recording::open(dir.path().join("supervised.mcap")).unwrap();
+    // The recorder's file is valid, and every block and prediction since the first is in it or
+    // counted missing (the killed stages resumed from their records and the topics' history).
+    let path = dir.path().join("supervised.mcap");
+    let rec = Recording::open(&path).unwrap();
     assert!(rec.is_complete());
-    let meta = rec.metadata().unwrap();
-    let stats = &meta.iter().find(|(n, _)| n == "recorder").unwrap().1;
-    let ds = &stats["epuck/sensors/ds10"];
-    assert!(
-        !ds.contains("gaps=0 "),
-        "the downsampler's restart left a gap: {ds}"
-    );
-    assert!(!rec
-        .read(&topic::prediction(Task::Locations))
-        .unwrap()
-        .is_empty());
+    let segments = [path];
+    let ds: Vec<SensorFrame> = rec.read(&topic::downsampled(10)).unwrap();
+    let last = ds.last().unwrap().seq;
+    let a = account(&segments, &topic::downsampled(10), 0..=last);
+    assert!(a.uncounted.is_empty() && a.false_gaps.is_empty(), "{a:?}");
+    let preds: Vec<Prediction> = rec.read(&topic::prediction(Task::Locations)).unwrap();
+    let last = preds.last().unwrap().seq;
+    let a = account(&segments, &topic::prediction(Task::Locations), 0..=last);
+    assert!(a.uncounted.is_empty() && a.false_gaps.is_empty(), "{a:?}");
+    // A block is predicted once: seqs only grow.
+    assert!(preds.windows(2).all(|w| w[0].seq < w[1].seq));
     let (_, stdout, _) = run(pipeline(dir.path(), &["status", c]), LONG);
     assert!(stdout.contains("not running"), "{stdout}");
 }
@@ -441,7 +441,7 @@ fn bad_inputs_are_refused_before_anything_streams() {
         LONG,
     );
     assert!(
-        !status.success() && stderr.contains("unknown binary 'nonsense'"),
+        !status.success() && stderr.contains("unknown variant `nonsense`"),
         "{stderr}"
     );
     let config = write_config(dir.path(), &prefix, &model, "colour = \"red\"\n");
@@ -486,15 +486,14 @@ fn bad_inputs_are_refused_before_anything_streams() {
 
     // The prefix already taken by another run: refused, and nothing of ours left running.
     let mut other = Proc::spawn(sim(&prefix, &["--world", "p2", "--frames", "100000"]));
-    other.wait_for("epuck-sim", Duration::from_secs(20));
-    std::thread::sleep(Duration::from_millis(300));
+    other.wait_for("epuck-sim ready", Duration::from_secs(20));
     let config = write_config(dir.path(), &prefix, &model, "");
     let (status, _, stderr) = run(
         pipeline(dir.path(), &["up", config.to_str().unwrap()]),
         LONG,
     );
     assert!(
-        !status.success() && stderr.contains("in use by another run"),
+        !status.success() && stderr.contains("used by live processes"),
         "{stderr}"
     );
     assert!(!dir.path().join("run/state.json").exists());

@@ -101,13 +101,14 @@ fn recorder_takes_topics_that_appear_later_and_counts_their_gaps() {
     let config = bus::config(Some(&prefix.0)).unwrap();
     let node = bus::node(&config, "test-publisher").unwrap();
     let channel = topic::prediction(Task::Rooms)
-        .create(&node, Delivery::Lossless, &[])
+        .create(&node, Delivery::Lossless, &[], bus::Stream::new(0))
         .unwrap();
-    channel
+    let publisher = channel
+        .publisher(bus::PublisherOptions::new(Duration::from_secs(10)))
+        .unwrap();
+    publisher
         .wait_for_subscribers(&node, 1, Duration::from_secs(20))
         .unwrap();
-    let publisher = channel.publisher(Duration::from_secs(10)).unwrap();
-    publisher.update_connections().unwrap();
     let seqs = [0u64, 1, 2, 5, 6];
     for &seq in &seqs {
         let mut p = Prediction {

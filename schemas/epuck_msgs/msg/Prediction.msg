@@ -1,6 +1,7 @@
 # One output of a reservoir inference service.
 
-# Sequence number: +1 per prediction from its publisher, first prediction 0.
+# Sequence number: the seq of the downsampled block it predicts (block k covers raw frames
+# k*d_t .. (k+1)*d_t - 1), so a gap in seq is a block without a prediction.
 uint64 seq
 # seq of the last raw SensorFrame this prediction covers.
 uint64 frame_seq

@@ -14,6 +14,7 @@
 //! ```
 #![warn(missing_docs)]
 
+use echoloc_schemas::progress::{StateReader, StateWriter};
 use echoloc_schemas::{SensorFrame, NUM_PROXIMITY, NUM_WHEELS};
 
 pub mod service;
@@ -151,6 +152,45 @@ impl BlockMean {
     pub fn dropped(&self) -> Dropped {
         self.dropped
     }
+
+    /// Writes the whole state (the partial block included), for a restarted downsampler to
+    /// carry on exactly where this one stopped.
+    pub fn save(&self, w: &mut StateWriter) {
+        w.u64(self.d_t as u64);
+        for s in self.sum {
+            w.f64(s);
+        }
+        w.u64(self.count as u64)
+            .u64(self.first_seq)
+            .u64(self.next_seq.map_or(0, |s| s.wrapping_add(1)))
+            .u64(self.skipping.map_or(0, |s| s + 1))
+            .u64(self.dropped.blocks)
+            .u64(self.dropped.frames);
+    }
+
+    /// The state [`BlockMean::save`] wrote, if it is one of factor `d_t`.
+    pub fn restore(d_t: u32, r: &mut StateReader) -> Option<BlockMean> {
+        if r.u64()? != d_t as u64 || d_t == 0 {
+            return None;
+        }
+        let mut sum = [0.0; NUM_PROXIMITY + NUM_WHEELS];
+        for s in sum.iter_mut() {
+            *s = r.f64()?;
+        }
+        let count = u32::try_from(r.u64()?).ok().filter(|c| *c < d_t)?;
+        Some(BlockMean {
+            d_t,
+            sum,
+            count,
+            first_seq: r.u64()?,
+            next_seq: r.u64()?.checked_sub(1),
+            skipping: r.u64()?.checked_sub(1),
+            dropped: Dropped {
+                blocks: r.u64()?,
+                frames: r.u64()?,
+            },
+        })
+    }
 }
 
 /// Downsamples a whole sequence; a trailing incomplete block is left out (as live).
@@ -222,6 +262,23 @@ mod tests {
             ds.push(f);
         });
         assert_eq!(ds.pending(), 2);
+    }
+
+    #[test]
+    fn a_restored_block_mean_carries_on_bit_for_bit() {
+        let raw: Vec<_> = (0..23).map(frame).collect();
+        let whole = downsample(&raw, 5).unwrap();
+        // Stop after 7 frames (in mid-block), save, restore, feed the rest.
+        let mut a = BlockMean::new(5).unwrap();
+        let mut out: Vec<_> = raw[..7].iter().filter_map(|f| a.push(f)).collect();
+        let mut w = StateWriter::new();
+        a.save(&mut w);
+        let mut b = BlockMean::restore(5, &mut StateReader::new(w.as_slice())).unwrap();
+        out.extend(raw[7..].iter().filter_map(|f| b.push(f)));
+        assert_eq!(out, whole);
+        assert_eq!(b.dropped(), Dropped::default());
+        assert!(BlockMean::restore(4, &mut StateReader::new(w.as_slice())).is_none());
+        assert!(BlockMean::restore(5, &mut StateReader::new(&w.as_slice()[..20])).is_none());
     }
 
     #[test]

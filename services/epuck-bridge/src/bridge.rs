@@ -18,7 +18,8 @@ use crate::calibration::Calibration;
 use crate::explorer::Explorer;
 use crate::link::{self, Link, LinkError, LinkSpec, LinkStats};
 use crate::protocol::{rad_per_s, steps_per_s, Reading};
-use echoloc_schemas::bus::{self, BusError, Channel, Delivery, Subscriber};
+use echoloc_schemas::bus::{self, BusError, Delivery, PublisherOptions, Stream, Subscriber};
+use echoloc_schemas::progress::{self, Direction, Phase, Progress, SourceCheckpoint, StateWriter};
 use echoloc_schemas::{topic, SensorFrame, WheelCommand};
 use std::time::{Duration, Instant, SystemTime, UNIX_EPOCH};
 
@@ -38,7 +39,7 @@ pub enum Drive {
 
 /// The wheel commands of `epuck/cmd/wheels`, subscribed to once the topic exists.
 struct Commands {
-    port: Option<(Channel<WheelCommand>, Subscriber<WheelCommand>)>,
+    port: Option<Subscriber<WheelCommand>>,
     latest: Option<((i16, i16), Instant)>,
     received: u64,
     refused: u64,
@@ -59,15 +60,15 @@ impl Commands {
         if self.port.is_none() {
             match topic::wheel_command().open_when_created(node, Duration::ZERO) {
                 Ok(c) => {
-                    let s = c.subscriber()?;
                     tracing::info!("following {}", c.name());
-                    self.port = Some((c, s));
+                    let s = c.subscriber(bus::SubscribeFrom::Start)?;
+                    self.port = Some(s);
                 }
                 Err(BusError::NotCreated { .. }) => return Ok(()),
                 Err(e) => return Err(e),
             }
         }
-        let Some((_, sub)) = &self.port else {
+        let Some(sub) = &self.port else {
             return Ok(());
         };
         let mut newest = None;
@@ -243,7 +244,6 @@ pub fn run_info(s: &Settings) -> Vec<(&'static str, String)> {
         ("frame_period_ns", s.period.as_nanos().to_string()),
         ("sensor_range_m", s.calibration.range().to_string()),
         ("calibration", s.calibration.source.clone()),
-        ("delivery", Delivery::Live.name().to_string()),
     ]
 }
 
@@ -253,27 +253,53 @@ pub enum BridgeError {
     /// The bus failed.
     #[error(transparent)]
     Bus(#[from] BusError),
+    /// The progress record cannot be used (another bridge runs on the prefix).
+    #[error(transparent)]
+    Progress(#[from] echoloc_schemas::progress::ProgressError),
 }
 
 /// Runs the bridge until its frame count or SIGINT/SIGTERM.
 pub fn run(s: &Settings) -> Result<Report, BridgeError> {
     let config = bus::config(s.iox_prefix.as_deref())?;
     let node = bus::node(&config, "epuck-bridge")?;
-    let sensors = topic::sensors().publish(&node, Delivery::Live, &run_info(s))?;
-    let publisher = sensors.publisher(Duration::from_secs(1))?;
-    tracing::info!(link = %s.link, period_ms = s.period.as_millis() as u64, "epuck-bridge ready: publishing {}", sensors.name());
-    if s.min_subscribers > 0 {
-        tracing::info!(
-            "waiting for {} subscriber(s) on {}",
-            s.min_subscribers,
-            sensors.name()
+    let info = run_info(s);
+    let identity: Vec<String> = info.iter().map(|(k, v)| format!("{k}={v}")).collect();
+    let fingerprint = echoloc_schemas::shm::fnv1a(identity.join(" ").as_bytes());
+    let (mut record, saved) = Progress::open(
+        &config,
+        &progress::service_name("epuck-bridge"),
+        fingerprint,
+    )?;
+    let mut checkpoint = saved
+        .as_deref()
+        .and_then(SourceCheckpoint::decode)
+        .unwrap_or(SourceCheckpoint {
+            sensors: Stream::new(0),
+            truth: Stream::new(0),
+            last: None,
+        });
+    let publisher = topic::sensors()
+        .publish(&node, Delivery::Live, &info, checkpoint.sensors)?
+        .publisher(PublisherOptions::new(Duration::from_secs(1)))?;
+    let port = record.register(Direction::Output, publisher.name(), checkpoint.sensors.id);
+    tracing::info!(link = %s.link, period_ms = s.period.as_millis() as u64, "epuck-bridge ready: publishing {}", publisher.name());
+    // A restarted bridge continues the slot clock: the slots it was down are the gap.
+    let first_slot = checkpoint.last.map_or(0, |(seq, _, wall)| {
+        let elapsed = echoloc_schemas::shm::unix_ns().saturating_sub(wall);
+        seq + 1 + elapsed / (s.period.as_nanos() as u64).max(1)
+    });
+    if first_slot > 0 {
+        tracing::warn!(
+            "resuming {} at slot {first_slot}, where the wall clock is",
+            checkpoint.sensors
         );
-        match sensors.wait_for_subscribers(&node, s.min_subscribers, s.subscriber_timeout) {
-            Err(BusError::Interrupted) => return Ok(Report::default()),
-            r => r?,
-        }
-        publisher.update_connections()?;
     }
+    record.set_phase(Phase::WaitingForSubscribers);
+    if !publisher.wait_declared(&node, s.min_subscribers, s.subscriber_timeout)? {
+        return Ok(Report::default());
+    }
+    record.set_phase(Phase::Running);
+    let mut state = StateWriter::new();
     let mut report = Report::default();
     let mut framer = Framer::new(s.calibration.clone());
     let mut link: Option<Box<dyn Link>> = None;
@@ -284,7 +310,7 @@ pub fn run(s: &Settings) -> Result<Report, BridgeError> {
     let mut command = (0i16, 0i16);
     let mut commands = Commands::new();
     let start = Instant::now();
-    let mut slot = 0u64;
+    let mut slot = first_slot;
     let close = |link: &mut Option<Box<dyn Link>>, summed: &mut LinkStats| {
         if let Some(l) = link.take() {
             let st = l.stats();
@@ -296,7 +322,8 @@ pub fn run(s: &Settings) -> Result<Report, BridgeError> {
     loop {
         // A slot is due at its time: after something blocked past it (a slow connection
         // attempt), the slots that went by are missed, not made up in a burst.
-        let now_slot = (start.elapsed().as_nanos() / s.period.as_nanos().max(1)) as u64;
+        let now_slot =
+            first_slot + (start.elapsed().as_nanos() / s.period.as_nanos().max(1)) as u64;
         if now_slot > slot {
             let skipped = now_slot - slot;
             let skipped = s
@@ -341,6 +368,11 @@ pub fn run(s: &Settings) -> Result<Report, BridgeError> {
                     match framer.frame(slot, unix_ns(), &reading, at) {
                         Some(frame) => {
                             publisher.send(&frame)?;
+                            record.count(port, frame.seq, frame.stamp_ns);
+                            checkpoint.last =
+                                Some((frame.seq, frame.stamp_ns, echoloc_schemas::shm::unix_ns()));
+                            checkpoint.encode(&mut state);
+                            record.commit(state.as_slice());
                             report.published += 1;
                             published = true;
                             if let Drive::Explore(e) = s.drive {
@@ -372,7 +404,8 @@ pub fn run(s: &Settings) -> Result<Report, BridgeError> {
         }
         slot += 1;
         report.slots = slot;
-        let wait = (start + s.period * slot as u32).saturating_duration_since(Instant::now());
+        let wait = (start + s.period * (slot - first_slot) as u32)
+            .saturating_duration_since(Instant::now());
         // node.wait sleeps until the next slot and reports SIGINT/SIGTERM.
         if node.wait(wait).is_err() {
             break;
@@ -382,6 +415,7 @@ pub fn run(s: &Settings) -> Result<Report, BridgeError> {
         let _ = l.exchange(0, 0, s.period); // stop the wheels
     }
     close(&mut link, &mut summed);
+    record.close(Phase::Stopped);
     report.link = summed;
     report.commands = commands.received;
     report.refused_commands = commands.refused;

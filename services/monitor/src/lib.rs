@@ -9,7 +9,7 @@
 
 #![warn(missing_docs)]
 
-use echoloc_schemas::bus::{self, BusError, Subscriber};
+use echoloc_schemas::bus::{self, BusError, SubscribeFrom, Subscriber};
 use echoloc_schemas::{topic, Prediction, SensorFrame, Task, Truth};
 use std::collections::{BTreeMap, HashMap, VecDeque};
 use std::time::{Duration, Instant};
@@ -66,8 +66,12 @@ pub struct TaskFigures {
     pub rolling_accuracy: Option<f64>,
     /// Accuracy over all scored raw frames.
     pub accuracy: Option<f64>,
-    /// Latency percentiles (p50, p99, max) over the last [`LATENCIES_KEPT`] predictions, ms.
+    /// Latency percentiles (p50, p99, max) over the last [`LATENCIES_KEPT`] predictions, ms
+    /// (recent: an outage shows while it is recent, not for the rest of the run).
     pub latency_ms: Option<(f64, f64, f64)>,
+    /// Predictions whose raw-frame range is impossible (`frame_seq + 1 < frames_covered`, or
+    /// more than [`MAX_COVERED`] frames): not scored.
+    pub malformed: u64,
     /// Predictions per second over the last interval.
     pub rate_hz: f64,
 }
@@ -100,8 +104,10 @@ struct TaskState {
 }
 
 const KEEP: usize = 8192;
-/// Latencies kept per task for the percentiles (a long run must not grow without bound).
-pub const LATENCIES_KEPT: usize = 1 << 16;
+/// Latencies kept per task for the percentiles: the recent ones.
+pub const LATENCIES_KEPT: usize = 512;
+/// The most raw frames one prediction may cover (a d_t beyond is not a model's).
+pub const MAX_COVERED: u32 = 100_000;
 
 /// The monitor's state: what it has seen, bounded.
 #[derive(Default)]
@@ -126,13 +132,9 @@ impl Monitor {
         }
     }
 
-    /// A raw sensor frame arrived now. `live`: false for the history a new subscription gets
-    /// (sent before the monitor connected), whose receipt time says nothing about latency.
-    pub fn sensor(&mut self, f: &SensorFrame, now: Instant, live: bool) {
+    /// A raw sensor frame arrived now.
+    pub fn sensor(&mut self, f: &SensorFrame, now: Instant) {
         self.figures.sensors += 1;
-        if !live {
-            return;
-        }
         self.live_sensors += 1;
         self.sensor_seen.insert(f.seq, now);
         self.sensor_order.push_back(f.seq);
@@ -153,17 +155,25 @@ impl Monitor {
         }
     }
 
-    /// A prediction arrived now (`live` as for [`Monitor::sensor`]: history is scored, not
-    /// timed).
-    pub fn prediction(&mut self, p: &Prediction, now: Instant, live: bool) {
+    /// A prediction arrived now.
+    pub fn prediction(&mut self, p: &Prediction, now: Instant) {
         let Some(task) = Task::from_wire(p.task) else {
             return;
         };
         let window = self.window;
         let state = self.tasks.entry(task).or_default();
         state.figures.predictions += 1;
-        state.live_count += live as u64;
-        if let Some(seen) = self.sensor_seen.get(&p.frame_seq).filter(|_| live) {
+        state.live_count += 1;
+        // The raw frames it covers, from untrusted numbers: an impossible range is not scored.
+        let covered = p.frames_covered.max(1);
+        let first = (covered <= MAX_COVERED)
+            .then(|| (p.frame_seq.checked_add(1)?).checked_sub(covered as u64))
+            .flatten();
+        let Some(first) = first else {
+            state.figures.malformed += 1;
+            return;
+        };
+        if let Some(seen) = self.sensor_seen.get(&p.frame_seq) {
             let us = now.saturating_duration_since(*seen).as_micros();
             if state.latencies_us.len() == LATENCIES_KEPT {
                 state.latencies_us.pop_front();
@@ -172,7 +182,6 @@ impl Monitor {
                 .latencies_us
                 .push_back(us.min(u32::MAX as u128) as u32);
         }
-        let first = p.frame_seq + 1 - (p.frames_covered.max(1) as u64);
         for seq in first..=p.frame_seq {
             let Some(t) = self.truth.get(&seq) else {
                 continue;
@@ -277,27 +286,40 @@ pub fn run(settings: &Settings, mut show: impl FnMut(&Figures)) -> Result<Figure
     let mut preds: Vec<(Task, Subscriber<Prediction>)> = Vec::new();
     let start = Instant::now();
     let mut last_show = Instant::now();
-    let (mut sensors_live, mut preds_live) = (false, Vec::<Task>::new());
+    let observe = SubscribeFrom::Observe;
     loop {
         // Subscribe to what has appeared (a missing topic is simply not there yet).
         if sensors.is_none() {
             sensors = topic::sensors()
                 .open(&node)
-                .and_then(|c| c.subscriber())
+                .and_then(|c| c.subscriber(observe))
                 .ok();
         }
         if truth.is_none() {
-            truth = topic::truth().open(&node).and_then(|c| c.subscriber()).ok();
+            truth = topic::truth()
+                .open(&node)
+                .and_then(|c| c.subscriber(observe))
+                .ok();
         }
         for task in Task::ALL {
             if !preds.iter().any(|(t, _)| *t == task) {
                 if let Ok(s) = topic::prediction(task)
                     .open(&node)
-                    .and_then(|c| c.subscriber())
+                    .and_then(|c| c.subscriber(observe))
                 {
                     preds.push((task, s));
                 }
             }
+        }
+        // A subscription whose service was replaced under it follows the new one.
+        if let Some(s) = sensors.as_mut() {
+            s.reconnect_if_orphaned(&node)?;
+        }
+        if let Some(s) = truth.as_mut() {
+            s.reconnect_if_orphaned(&node)?;
+        }
+        for (_, s) in preds.iter_mut() {
+            s.reconnect_if_orphaned(&node)?;
         }
         let ws_err = |e: &dyn core::fmt::Debug| MonitorError::Iceoryx(format!("waitset: {e:?}"));
         let waitset = WaitSetBuilder::new()
@@ -328,7 +350,6 @@ pub fn run(settings: &Settings, mut show: impl FnMut(&Figures)) -> Result<Figure
         let _tick = waitset
             .attach_interval(settings.interval)
             .map_err(|e| ws_err(&e))?;
-        let complete = sensors.is_some() && truth.is_some() && preds.len() == Task::ALL.len();
         let rediscover = Instant::now() + Duration::from_secs(1);
         loop {
             let r = waitset
@@ -342,24 +363,17 @@ pub fn run(settings: &Settings, mut show: impl FnMut(&Figures)) -> Result<Figure
                 })?;
             }
             let now = Instant::now();
-            // A subscription's first batch holds the history sent before it connected.
             if let Some(s) = &sensors {
-                let live = sensors_live;
-                let n = s.drain(|f, _| {
-                    monitor.sensor(f, now, live);
+                s.drain(|f, _| {
+                    monitor.sensor(f, now);
                     Ok::<(), MonitorError>(())
                 })?;
-                sensors_live |= n > 0;
             }
-            for (task, s) in &preds {
-                let live = preds_live.contains(task);
-                let n = s.drain(|p, _| {
-                    monitor.prediction(p, Instant::now(), live);
+            for (_, s) in &preds {
+                s.drain(|p, _| {
+                    monitor.prediction(p, Instant::now());
                     Ok::<(), MonitorError>(())
                 })?;
-                if n > 0 && !live {
-                    preds_live.push(*task);
-                }
             }
             let done = settings.duration.is_some_and(|d| start.elapsed() >= d);
             let stop = done
@@ -377,7 +391,7 @@ pub fn run(settings: &Settings, mut show: impl FnMut(&Figures)) -> Result<Figure
                     return Ok(f);
                 }
             }
-            if !complete && Instant::now() >= rediscover {
+            if Instant::now() >= rediscover {
                 break;
             }
         }
@@ -399,7 +413,6 @@ mod tests {
                     ..Default::default()
                 },
                 t0,
-                true,
             );
             m.truth(&Truth {
                 seq,
@@ -415,22 +428,31 @@ mod tests {
             frames_covered: 3,
             ..Default::default()
         };
-        m.prediction(&p(0, 2, 1), t0 + Duration::from_millis(2), true);
-        m.prediction(&p(1, 5, 1), t0 + Duration::from_millis(4), true);
-        // History (sent before the monitor connected) is scored, but neither timed nor rated.
-        m.prediction(&p(2, 5, 2), t0 + Duration::from_secs(9), false);
+        m.prediction(&p(0, 2, 1), t0 + Duration::from_millis(2));
+        m.prediction(&p(1, 5, 1), t0 + Duration::from_millis(4));
         let f = m.figures(Duration::from_secs(1));
         let l = &f.tasks["locations"];
-        // frames 0-2 right, 3 right, 4-5 wrong; then 3-5 again: 3 wrong, 4-5 right
-        assert_eq!((l.scored, l.correct), (9, 6));
-        assert_eq!(l.accuracy, Some(6.0 / 9.0));
+        // frames 0-2 right, 3 right, 4-5 wrong
+        assert_eq!((l.scored, l.correct), (6, 4));
+        assert_eq!(l.accuracy, Some(4.0 / 6.0));
         assert_eq!(
             l.rolling_accuracy,
             Some(0.5),
-            "the last 4: wrong, wrong, right, right"
+            "the last 4: right, right, wrong, wrong"
         );
         assert_eq!(l.latency_ms, Some((2.0, 4.0, 4.0)));
         assert_eq!(l.rate_hz, 2.0);
         assert!(render(&f).contains("locations"));
+        // Impossible ranges from the wire are counted, never scored (no wrap, no huge loop).
+        let mut bad = p(2, 1, 1);
+        m.prediction(&bad, t0);
+        bad.frame_seq = u64::MAX;
+        bad.frames_covered = 0;
+        m.prediction(&bad, t0);
+        bad.frame_seq = 10;
+        bad.frames_covered = u32::MAX;
+        m.prediction(&bad, t0);
+        let l = &m.figures(Duration::from_secs(1)).tasks["locations"];
+        assert_eq!((l.malformed, l.scored), (3, 6));
     }
 }

@@ -3,16 +3,51 @@
 use crate::PipelineError;
 use std::path::{Path, PathBuf};
 
-/// Binaries a service may run (all built by `cargo build --release --bins`).
-pub const KNOWN_BINARIES: &[&str] = &[
-    "epuck-sim",
-    "epuck-bridge",
-    "replay",
-    "downsampler",
-    "reservoir",
-    "recorder",
-    "monitor",
-];
+/// The binaries a service may run (all built by `cargo build --release --bins`).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, serde::Deserialize, serde::Serialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum Bin {
+    /// The MuJoCo simulator: publishes sensors and truth.
+    EpuckSim,
+    /// A real e-puck2: publishes sensors.
+    EpuckBridge,
+    /// A recording played back: publishes sensors (and truth, if recorded).
+    Replay,
+    /// Block means of the raw stream.
+    Downsampler,
+    /// An inference service.
+    Reservoir,
+    /// Records every topic.
+    Recorder,
+    /// Shows the figures (an observer: never waited for).
+    Monitor,
+}
+
+impl Bin {
+    /// Every binary.
+    pub const ALL: [Bin; 7] = [
+        Bin::EpuckSim,
+        Bin::EpuckBridge,
+        Bin::Replay,
+        Bin::Downsampler,
+        Bin::Reservoir,
+        Bin::Recorder,
+        Bin::Monitor,
+    ];
+
+    /// The executable's file name.
+    pub fn file_name(self) -> &'static str {
+        match self {
+            Bin::EpuckSim => "epuck-sim",
+            Bin::EpuckBridge => "epuck-bridge",
+            Bin::Replay => "replay",
+            Bin::Downsampler => "downsampler",
+            Bin::Reservoir => "reservoir",
+            Bin::Recorder => "recorder",
+            Bin::Monitor => "monitor",
+        }
+    }
+}
 
 /// When a service that exits is started again.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, serde::Deserialize, serde::Serialize)]
@@ -30,11 +65,12 @@ pub enum Restart {
 #[derive(Debug, Clone, serde::Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct Service {
-    /// Its name (unique; used by `logs` and `status`).
+    /// Its name (unique; used by `logs` and `status`, and names its progress record).
     pub name: String,
-    /// The binary, one of [`KNOWN_BINARIES`].
-    pub bin: String,
-    /// Its arguments. `{run_dir}` and `{time}` (Unix seconds at `up`) are substituted.
+    /// The binary.
+    pub bin: Bin,
+    /// Its arguments. `{run_dir}` and `{time}` (Unix seconds at the run's first `up`) are
+    /// substituted. The supervisor adds the bus flags itself (prefix, subscribers to wait for).
     #[serde(default)]
     pub args: Vec<String>,
     /// When to restart it.
@@ -49,6 +85,26 @@ pub struct Service {
 
 fn default_restart() -> Restart {
     Restart::OnFailure
+}
+
+impl Service {
+    /// The value of `--flag VALUE` (or `--flag=VALUE`) in its arguments.
+    pub fn arg(&self, flag: &str) -> Option<&str> {
+        let eq = format!("{flag}=");
+        self.args.iter().enumerate().find_map(|(i, a)| {
+            if a == flag {
+                self.args.get(i + 1).map(String::as_str)
+            } else {
+                a.strip_prefix(&eq)
+            }
+        })
+    }
+
+    /// Whether `--flag` is among its arguments.
+    pub fn has(&self, flag: &str) -> bool {
+        let eq = format!("{flag}=");
+        self.args.iter().any(|a| a == flag || a.starts_with(&eq))
+    }
 }
 
 /// How `up` makes the models a fresh clone lacks: a simulated training recording, then the
@@ -77,12 +133,24 @@ fn three() -> u32 {
     3
 }
 
+/// Flags the supervisor sets on every service; a config must not set them.
+pub const SUPERVISOR_FLAGS: &[&str] = &[
+    "--iox-prefix",
+    "--min-subscribers",
+    "--min-truth-subscribers",
+];
+
+/// The longest `prefix` (iceoryx2 file names must stay short).
+pub const MAX_PREFIX: usize = 32;
+
 /// A whole pipeline config.
 #[derive(Debug, Clone, serde::Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct Config {
-    /// iceoryx2 prefix of this pipeline's services (isolates it from other runs).
-    pub prefix: String,
+    /// The run's name on the machine's shared memory: letters and digits. Default: one unique
+    /// to the checkout and the config (`el` and 8 hex digits), so that two checkouts, or two
+    /// configs of one, never share a bus.
+    pub prefix: Option<String>,
     /// Where the supervisor keeps its state and the services' logs.
     pub run_dir: PathBuf,
     /// How to make missing models (absent: a missing model is an error).
@@ -112,36 +180,39 @@ impl Config {
         if c.services.is_empty() {
             return Err(bad("no [[service]]: nothing to run".into()));
         }
-        if c.prefix.is_empty()
-            || !c
-                .prefix
-                .chars()
-                .all(|ch| ch.is_ascii_alphanumeric() || ch == '_')
-        {
-            return Err(bad(format!(
-                "prefix '{}': expected letters, digits and '_'",
-                c.prefix
-            )));
+        if let Some(p) = &c.prefix {
+            if p.is_empty()
+                || p.len() > MAX_PREFIX
+                || !p.chars().all(|ch| ch.is_ascii_alphanumeric())
+            {
+                return Err(bad(format!(
+                    "prefix '{p}': expected 1 to {MAX_PREFIX} letters and digits"
+                )));
+            }
         }
         let mut names = std::collections::HashSet::new();
         for s in &c.services {
             if !names.insert(s.name.as_str()) {
                 return Err(bad(format!("service '{}' is defined twice", s.name)));
             }
-            if !KNOWN_BINARIES.contains(&s.bin.as_str()) {
+            if !echoloc_schemas::progress::valid_name(&s.name) {
                 return Err(bad(format!(
-                    "service '{}': unknown binary '{}' (expected one of {})",
-                    s.name,
-                    s.bin,
-                    KNOWN_BINARIES.join(", ")
+                    "service name '{}': expected up to 64 letters, digits, '-', '_' or '.'",
+                    s.name
                 )));
             }
-            match (s.bin.as_str(), &s.task, &s.model) {
-                ("reservoir", Some(task), Some(_)) => {
+            if let Some(f) = SUPERVISOR_FLAGS.iter().find(|f| s.has(f)) {
+                return Err(bad(format!(
+                    "service '{}': {f} is set by the supervisor (from `prefix` and the graph), not in args",
+                    s.name
+                )));
+            }
+            match (s.bin, &s.task, &s.model) {
+                (Bin::Reservoir, Some(task), Some(_)) => {
                     task.parse::<echoloc_schemas::Task>()
                         .map_err(|e| bad(format!("service '{}': {e}", s.name)))?;
                 }
-                ("reservoir", _, _) => {
+                (Bin::Reservoir, _, _) => {
                     return Err(bad(format!(
                         "service '{}': a reservoir service needs `task` and `model`",
                         s.name
@@ -155,8 +226,41 @@ impl Config {
                     )))
                 }
             }
+            if s.bin == Bin::Downsampler {
+                match s.arg("--d-t").map(str::parse::<u32>) {
+                    Some(Ok(d)) if d > 0 => {}
+                    _ => {
+                        return Err(bad(format!(
+                            "service '{}': a downsampler needs `--d-t N` (N ≥ 1) in args",
+                            s.name
+                        )))
+                    }
+                }
+            }
         }
         Ok(c)
+    }
+
+    /// The run's prefix: the configured one, or one unique to this checkout and config.
+    pub fn prefix(&self) -> String {
+        match &self.prefix {
+            Some(p) => p.clone(),
+            None => {
+                let root = std::fs::canonicalize(&self.root).unwrap_or_else(|_| self.root.clone());
+                let config =
+                    std::fs::canonicalize(&self.path).unwrap_or_else(|_| self.path.clone());
+                let h = echoloc_schemas::shm::fnv1a(
+                    format!("{}\n{}", root.display(), config.display()).as_bytes(),
+                );
+                format!("el{:08x}", h as u32)
+            }
+        }
+    }
+
+    /// The iceoryx2 prefix of the run's files: the prefix and `_` (so that no run's files
+    /// start with another run's prefix).
+    pub fn iox_prefix(&self) -> String {
+        format!("{}_", self.prefix())
     }
 
     /// A path of the config, resolved against the repository root.
@@ -191,7 +295,9 @@ impl Config {
             })
     }
 
-    /// The command line of a service: its binary and arguments, placeholders substituted.
+    /// The command line of a service: its binary and arguments, placeholders substituted,
+    /// `--model` added for a reservoir (the bus flags are the supervisor's, see
+    /// [`crate::graph::Graph::bus_args`]).
     pub fn command(&self, s: &Service, bin_dir: &Path, time: u64) -> (PathBuf, Vec<String>) {
         let run_dir = self.run_dir().display().to_string();
         let mut args: Vec<String> = s
@@ -206,6 +312,81 @@ impl Config {
             args.push("--model".into());
             args.push(self.resolve(m).display().to_string());
         }
-        (bin_dir.join(&s.bin), args)
+        (bin_dir.join(s.bin.file_name()), args)
+    }
+
+    /// The config as the hints of `up` name it: nothing for the default one.
+    pub fn cli_name(&self) -> String {
+        let default = self.root.join("deploy/sim.toml");
+        let same = std::fs::canonicalize(&self.path).ok() == std::fs::canonicalize(&default).ok();
+        if same {
+            String::new()
+        } else {
+            format!(" {}", self.path.display())
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn load(text: &str) -> Result<Config, PipelineError> {
+        let dir = tempfile::tempdir().unwrap();
+        let p = dir.path().join("c.toml");
+        std::fs::write(&p, text).unwrap();
+        Config::load(&p, dir.path())
+    }
+
+    const BASE: &str = "run_dir = \"run\"\n[[service]]\nname = \"sim\"\nbin = \"epuck-sim\"\n";
+
+    #[test]
+    fn the_default_prefix_is_unique_to_the_checkout_and_config() {
+        let a = load(BASE).unwrap();
+        let b = load(BASE).unwrap();
+        assert!(a.prefix().starts_with("el") && a.prefix().len() == 10);
+        assert_ne!(a.prefix(), b.prefix(), "two checkouts, two prefixes");
+        assert_eq!(a.iox_prefix(), format!("{}_", a.prefix()));
+    }
+
+    #[test]
+    fn bad_configs_name_what_is_wrong() {
+        let check = |text: &str, needle: &str| {
+            let e = load(text).unwrap_err().to_string();
+            assert!(e.contains(needle), "{e}");
+        };
+        check(&format!("prefix = \"a_b\"\n{BASE}"), "letters and digits");
+        check(
+            &BASE.replace("epuck-sim", "nonsense"),
+            "unknown variant `nonsense`",
+        );
+        check(
+            &format!("{BASE}args = [\"--min-subscribers\", \"2\"]\n"),
+            "--min-subscribers is set by the supervisor",
+        );
+        check(
+            &format!("{BASE}args = [\"--iox-prefix=x\"]\n"),
+            "--iox-prefix is set by the supervisor",
+        );
+        check(
+            "run_dir = \"r\"\n[[service]]\nname = \"d\"\nbin = \"downsampler\"\n",
+            "needs `--d-t N`",
+        );
+        check(
+            "run_dir = \"r\"\n[[service]]\nname = \"a b\"\nbin = \"recorder\"\n",
+            "service name 'a b'",
+        );
+    }
+
+    #[test]
+    fn args_are_found_in_both_spellings() {
+        let c = load(&format!(
+            "{BASE}args = [\"--seed\", \"7\", \"--world=p1\"]\n"
+        ))
+        .unwrap();
+        let s = &c.services[0];
+        assert_eq!(s.arg("--seed"), Some("7"));
+        assert_eq!(s.arg("--world"), Some("p1"));
+        assert!(s.has("--world") && !s.has("--frames"));
     }
 }

@@ -1,17 +1,21 @@
 //! # echoloc-pipeline: starts, watches and stops a pipeline (binary `pipeline`, `deploy/pipeline`)
 //!
-//! `up` checks the config, trains the models that are missing (bootstrap), then starts a
-//! detached supervisor and waits until every service runs. The supervisor starts the services
-//! in config order with `ECHOLOC_IOX_PREFIX` set, logs each to `<run_dir>/logs/<name>.log`,
-//! restarts a service that dies (backoff 0.5 s doubling to 10 s, reset after 30 s of uptime)
-//! after removing its dead iceoryx2 resources (`try_cleanup_dead_nodes`), and keeps
-//! `<run_dir>/state.json` current. `down` asks it to stop: services are stopped in reverse order
-//! with SIGTERM (SIGKILL after 10 s), so the upstream ones drain into the downstream ones and
-//! the recorder finishes its file last.
+//! `up` takes the prefix's lock ([`lock`]), checks the config, trains the models that are
+//! missing (bootstrap), then starts a detached supervisor ([`supervisor`]) that inherits the
+//! lock, and waits until every service is healthy ([`health`]), or stops it all and says which
+//! service failed and why. The supervisor starts the services in config order with
+//! `ECHOLOC_IOX_PREFIX` and `ECHOLOC_SERVICE` set and tells each publisher how many subscribers
+//! the graph declares for it ([`graph`]); it logs each service to `<run_dir>/logs/<name>.log`,
+//! restarts a service that dies, and keeps `<run_dir>/state.json` current. `down` asks it to
+//! stop: services are stopped in reverse order with SIGTERM (SIGKILL after 10 s), so the
+//! upstream ones drain into the downstream ones and the recorder finishes its file last.
 
 #![warn(missing_docs)]
 
 pub mod config;
+pub mod graph;
+pub mod health;
+pub mod lock;
 pub mod supervisor;
 
 use std::path::PathBuf;
@@ -41,72 +45,69 @@ pub enum PipelineError {
     },
 }
 
-/// Messages per second on every topic of `prefix` over `window`, from the advance of the
-/// newest `seq` (the up to 16 history samples a new subscriber gets are older, so they do not
-/// count).
-pub fn rates(prefix: &str, window: Duration) -> Result<Vec<(String, f64)>, PipelineError> {
-    use echoloc_schemas::bus::BusError;
-    use echoloc_schemas::topic::AnyTopic;
-    use echoloc_schemas::{Message, Topic};
-    let err = |e: BusError| PipelineError::Run(e.to_string());
-    let cfg = echoloc_schemas::bus::config(Some(prefix)).map_err(err)?;
-    let node = echoloc_schemas::bus::node(&cfg, "pipeline-status").map_err(err)?;
-    /// Drains and returns the newest seq seen so far.
-    type Newest = Box<dyn Fn() -> Option<u64>>;
-    fn newest<T: Message>(
-        node: &iceoryx2::prelude::Node<iceoryx2::prelude::ipc::Service>,
-        t: &Topic<T>,
-    ) -> Option<Newest> {
-        let sub = t.open(node).ok()?.subscriber().ok()?;
-        let max = std::cell::Cell::new(None::<u64>);
-        Some(Box::new(move || {
-            let _ = sub.drain(|m, _| {
-                max.set(Some(max.get().map_or(m.seq(), |v| v.max(m.seq()))));
-                Ok::<(), BusError>(())
-            });
-            max.get()
-        }))
-    }
-    let mut topics = Vec::new();
-    for name in supervisor::services_on_prefix(prefix)? {
-        let n = match AnyTopic::parse(&name) {
-            Some(AnyTopic::Sensors(t)) => newest(&node, &t),
-            Some(AnyTopic::Truth(t)) => newest(&node, &t),
-            Some(AnyTopic::Prediction(t)) => newest(&node, &t),
-            Some(AnyTopic::WheelCommand(t)) => newest(&node, &t),
-            None => None,
-        };
-        if let Some(n) = n {
-            topics.push((name, n));
-        }
-    }
-    // base: the newest seq at the start, or, for a topic silent until then, the one before its
-    // first message in the window.
-    let mut base: Vec<Option<u64>> = topics.iter().map(|(_, n)| n()).collect();
-    let start = std::time::Instant::now();
-    while start.elapsed() < window {
-        for ((_, n), b) in topics.iter().zip(base.iter_mut()) {
-            let now = n();
-            if b.is_none() {
-                *b = now.map(|s| s.saturating_sub(1));
-            }
-        }
-        if node.wait(Duration::from_millis(10)).is_err() {
-            break;
-        }
-    }
-    let secs = start.elapsed().as_secs_f64();
-    Ok(topics
-        .into_iter()
-        .zip(base)
-        .map(|((name, n), b)| {
-            let advanced = match (b, n()) {
-                (Some(b), Some(e)) => e.saturating_sub(b),
-                _ => 0,
-            };
-            (name, advanced as f64 / secs)
+/// One topic's rate, from the progress of its publisher.
+#[derive(Debug, Clone, PartialEq, serde::Serialize)]
+pub struct TopicRate {
+    /// The topic.
+    pub topic: String,
+    /// The service publishing it.
+    pub service: String,
+    /// Messages per second over the window (sent in it).
+    pub hz: f64,
+    /// The last `seq` published.
+    pub last_seq: Option<u64>,
+}
+
+/// Messages per second on every topic the config's services publish, over `window`, from
+/// each publisher's count of messages sent in its progress record (no subscriber is opened:
+/// looking never slows a lossless run).
+pub fn rates(c: &config::Config, window: Duration) -> Result<Vec<TopicRate>, PipelineError> {
+    use echoloc_schemas::progress::{Direction, Reader};
+    let cfg = echoloc_schemas::bus::config(Some(&c.iox_prefix()))
+        .map_err(|e| PipelineError::Run(e.to_string()))?;
+    let readers: Vec<(String, Reader)> = c
+        .services
+        .iter()
+        .filter_map(|s| {
+            Reader::open(&cfg, &s.name)
+                .ok()
+                .flatten()
+                .map(|r| (s.name.clone(), r))
         })
-        .collect())
+        .collect();
+    let outputs = |r: &Reader| -> Vec<(String, u64, Option<u64>)> {
+        r.snapshot()
+            .map(|s| {
+                s.ports
+                    .into_iter()
+                    .filter(|p| p.direction == Direction::Output)
+                    .map(|p| (p.topic, p.count, p.last_seq))
+                    .collect()
+            })
+            .unwrap_or_default()
+    };
+    let before: Vec<_> = readers.iter().map(|(_, r)| outputs(r)).collect();
+    let start = std::time::Instant::now();
+    std::thread::sleep(window);
+    let secs = start.elapsed().as_secs_f64().max(1e-9);
+    let mut out = Vec::new();
+    for ((service, r), before) in readers.iter().zip(before) {
+        for (topic, count, last) in outputs(r) {
+            let from = before
+                .iter()
+                .find(|(t, _, _)| *t == topic)
+                .map_or(0, |(_, c, _)| *c);
+            let advanced = count.saturating_sub(from);
+            out.push(TopicRate {
+                topic,
+                service: service.clone(),
+                hz: advanced as f64 / secs,
+                last_seq: last,
+            });
+        }
+    }
+    out.sort_by(|a, b| a.topic.cmp(&b.topic));
+    Ok(out)
 }
 
 /// Finished recordings in `dir` with ground truth (of `world`, when given), sorted by name.

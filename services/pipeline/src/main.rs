@@ -3,7 +3,8 @@
 use anyhow::Context;
 use clap::{Parser, Subcommand};
 use echoloc_pipeline::config::Config;
-use echoloc_pipeline::supervisor;
+use echoloc_pipeline::lock::{Owner, PrefixLock};
+use echoloc_pipeline::supervisor::{self, Start, Stopped};
 use std::path::{Path, PathBuf};
 use std::process::{Command, ExitCode};
 use std::time::Duration;
@@ -26,7 +27,8 @@ struct Args {
 
 #[derive(Subcommand, Debug)]
 enum Cmd {
-    /// Train missing models (bootstrap), start every service, return once all run.
+    /// Train missing models (bootstrap), start every service, return once all are healthy
+    /// (or stop them and say which failed). Adopts the services of a supervisor that died.
     Up {
         /// The pipeline config.
         config: Option<PathBuf>,
@@ -34,12 +36,15 @@ enum Cmd {
         #[arg(long, default_value_t = 120.0)]
         timeout_s: f64,
     },
-    /// Stop every service in reverse order (the recorder finishes its file) and the supervisor.
+    /// Stop every service in reverse order (the recorder finishes its file) and the supervisor;
+    /// also the services a dead supervisor left.
     Down {
         /// The pipeline config.
         config: Option<PathBuf>,
     },
-    /// Each service's pid, uptime, restarts, CPU use and state; the topics' rates.
+    /// Each service's pid, uptime, restarts, CPU use and health; the topics' rates. Exits 0
+    /// when every service is healthy, 1 when one is not (or the supervisor died), 3 when the
+    /// pipeline is not running.
     Status {
         /// The pipeline config.
         config: Option<PathBuf>,
@@ -70,16 +75,45 @@ enum Cmd {
     Monitor {
         /// The pipeline config.
         config: Option<PathBuf>,
+        /// Stop after this many seconds.
+        #[arg(long)]
+        duration_s: Option<f64>,
+        /// Seconds between updates.
+        #[arg(long)]
+        interval_s: Option<f64>,
+        /// Raw frames in the recent accuracy.
+        #[arg(long)]
+        window: Option<usize>,
+        /// Write the last figures as JSON to this file when stopping.
+        #[arg(long)]
+        json: Option<PathBuf>,
+        /// More arguments for the monitor binary (after `--`).
+        #[arg(last = true)]
+        rest: Vec<String>,
     },
     /// (internal) The supervisor process that `up` starts.
     #[command(hide = true)]
     Supervise {
         /// The pipeline config.
         config: PathBuf,
+        /// The prefix lock `up` took, inherited.
+        #[arg(long)]
+        lock_fd: i32,
+        /// Adopt the services a dead supervisor left running.
+        #[arg(long)]
+        adopt: bool,
     },
 }
 
 fn main() -> ExitCode {
+    let supervising = std::env::args().nth(1).is_some_and(|a| a == "supervise")
+        || std::env::args().any(|a| a == "supervise");
+    if !supervising {
+        // A reader that goes away (`status | head -1`) ends this command quietly, as it ends
+        // every Unix tool, instead of a panic on the broken pipe.
+        // SAFETY: setting a signal's disposition to its default has no preconditions.
+        unsafe { libc::signal(libc::SIGPIPE, libc::SIG_DFL) };
+    }
     echoloc_cli::main("pipeline", run)
 }
 
@@ -102,6 +136,13 @@ fn load(root: &Path, config: &Option<PathBuf>) -> anyhow::Result<Config> {
     Ok(Config::load(&path, root)?)
 }
 
+/// Ends the process with `code` after flushing what was printed.
+fn exit_with(code: i32) -> ! {
+    use std::io::Write;
+    let _ = std::io::stdout().flush();
+    std::process::exit(code)
+}
+
 fn run() -> anyhow::Result<()> {
     let a = Args::parse();
     let root = root_of(&a)?;
@@ -116,16 +157,23 @@ fn run() -> anyhow::Result<()> {
         }
         Cmd::Down { config } => {
             let c = load(&root, config)?;
-            if supervisor::stop(&c, Duration::from_secs(120))? {
-                println!("pipeline {}: stopped", c.path.display());
-            } else {
-                println!("pipeline {}: not running", c.path.display());
+            match supervisor::stop(&c, Duration::from_secs(120))? {
+                Stopped::Supervised => println!("pipeline {}: stopped", c.path.display()),
+                Stopped::Orphans(n) => println!(
+                    "pipeline {}: stopped {n} services its dead supervisor had left running",
+                    c.path.display()
+                ),
+                Stopped::NotRunning => println!("pipeline {}: not running", c.path.display()),
             }
             Ok(())
         }
         Cmd::Status { config, sample_s } => {
             let c = load(&root, config)?;
-            status(&c, *sample_s)
+            let code = status(&c, *sample_s)?;
+            if code != 0 {
+                exit_with(code);
+            }
+            Ok(())
         }
         Cmd::Logs {
             service,
@@ -152,40 +200,58 @@ fn run() -> anyhow::Result<()> {
             let c = load(&root, config)?;
             retrain(&c, &bin_dir, *reservoirs)
         }
-        Cmd::Monitor { config } => {
+        Cmd::Monitor {
+            config,
+            duration_s,
+            interval_s,
+            window,
+            json,
+            rest,
+        } => {
             let c = load(&root, config)?;
-            let status = Command::new(bin_dir.join("monitor"))
-                .env("ECHOLOC_IOX_PREFIX", &c.prefix)
-                .status()
-                .context("starting the monitor")?;
+            let mut cmd = Command::new(bin_dir.join("monitor"));
+            cmd.env("ECHOLOC_IOX_PREFIX", c.iox_prefix());
+            if let Some(d) = duration_s {
+                cmd.arg("--duration-s").arg(d.to_string());
+            }
+            if let Some(i) = interval_s {
+                cmd.arg("--interval-s").arg(i.to_string());
+            }
+            if let Some(w) = window {
+                cmd.arg("--window").arg(w.to_string());
+            }
+            if let Some(j) = json {
+                cmd.arg("--json").arg(j);
+            }
+            cmd.args(rest);
+            let status = cmd.status().context("starting the monitor")?;
             anyhow::ensure!(status.success(), "the monitor failed ({status})");
             Ok(())
         }
-        Cmd::Supervise { config } => {
+        Cmd::Supervise {
+            config,
+            lock_fd,
+            adopt,
+        } => {
             let c = load(&root, &Some(config.clone()))?;
-            Ok(supervisor::supervise(&c, &bin_dir)?)
+            // SAFETY: `up` passes the descriptor of the lock it took and nothing else owns it
+            // in this process.
+            let lock = unsafe { PrefixLock::from_inherited(*lock_fd, &c.prefix())? };
+            let start = if *adopt {
+                let old = supervisor::read_state(&c)?.context("nothing to adopt: no state file")?;
+                Start::Adopt(old)
+            } else {
+                Start::Fresh
+            };
+            Ok(supervisor::supervise(&c, &bin_dir, lock, start)?)
         }
     }
 }
 
-/// Every check that can fail before anything starts.
+/// Every check that can fail before anything starts: the binaries exist.
 fn preflight(c: &Config, bin_dir: &Path) -> anyhow::Result<()> {
-    if let Some(s) = supervisor::running_supervisor(c)? {
-        anyhow::bail!(
-            "{} is already running (supervisor pid {}); `deploy/pipeline down` first",
-            c.path.display(),
-            s.supervisor_pid
-        );
-    }
-    let taken = supervisor::services_on_prefix(&c.prefix)?;
-    anyhow::ensure!(
-        taken.is_empty(),
-        "iceoryx2 prefix '{}' is in use by another run (services: {}); stop it or change `prefix`",
-        c.prefix,
-        taken.join(", ")
-    );
     for s in &c.services {
-        let bin = bin_dir.join(&s.bin);
+        let bin = bin_dir.join(s.bin.file_name());
         anyhow::ensure!(
             bin.is_file(),
             "service '{}': {} does not exist (cargo build --release --bins)",
@@ -200,10 +266,8 @@ fn check_models(c: &Config) -> anyhow::Result<()> {
     for s in c.services.iter().filter(|s| s.model.is_some()) {
         let path = c.resolve(s.model.as_ref().expect("filtered"));
         let d_t = s
-            .args
-            .windows(2)
-            .find(|w| w[0] == "--d-t")
-            .map(|w| w[1].parse::<u32>())
+            .arg("--d-t")
+            .map(str::parse::<u32>)
             .transpose()
             .with_context(|| format!("service '{}': --d-t is not a number", s.name))?;
         let m = echoloc_reservoir::service::load_model(&path, d_t)
@@ -324,16 +388,56 @@ fn bootstrap(c: &Config, bin_dir: &Path) -> anyhow::Result<()> {
 }
 
 fn up(c: &Config, bin_dir: &Path, timeout: Duration) -> anyhow::Result<()> {
+    let t0 = std::time::Instant::now();
+    // The lock first: nothing is checked or started by two `up`s at once.
+    let owner = Owner {
+        run_dir: c.run_dir(),
+        config: c.path.clone(),
+        pid: std::process::id(),
+    };
+    let Some(lock) = PrefixLock::try_acquire(&c.prefix(), &owner)? else {
+        return Err(supervisor::conflict(c).into());
+    };
+    let old = supervisor::read_state(c)?;
+    let adopt = old.as_ref().filter(|s| !s.live_services().is_empty());
+    let iox = c.iox_prefix();
+    if adopt.is_none() {
+        let live = supervisor::live_nodes(&iox)?;
+        anyhow::ensure!(
+            live.is_empty(),
+            "prefix '{}' is used by live processes (pids {live:?}) that are not this run's{}; stop them, or give this config another `prefix`",
+            c.prefix(),
+            echoloc_pipeline::lock::owner(&c.prefix())
+                .filter(|o| o.pid != std::process::id())
+                .map(|o| format!(" (its last owner was the run in {}, pid {})", o.run_dir.display(), o.pid))
+                .unwrap_or_default()
+        );
+        // What a crashed run left (no process alive uses it): a fresh run starts clean.
+        supervisor::remove_prefix_files(&iox);
+        if old.is_some() {
+            let _ = std::fs::remove_file(supervisor::state_path(c));
+        }
+    }
     preflight(c, bin_dir)?;
-    bootstrap(c, bin_dir)?;
+    if adopt.is_none() {
+        bootstrap(c, bin_dir)?;
+    }
     check_models(c)?;
+    echoloc_pipeline::graph::Graph::of(c)?;
     let exe = std::env::current_exe().context("locating the pipeline binary")?;
-    let state = supervisor::start(c, &exe, bin_dir, timeout)?;
+    let adopted = adopt.map_or(0, |s| s.live_services().len());
+    let state = supervisor::start(c, &exe, bin_dir, timeout, lock, adopt.is_some())?;
     println!(
-        "pipeline {}: {} services running (prefix {}, logs in {})",
+        "pipeline {}: {} services healthy in {:.1} s{} (prefix {}, logs in {})",
         c.path.display(),
         state.services.len(),
-        c.prefix,
+        t0.elapsed().as_secs_f64(),
+        if adopted > 0 {
+            format!(", {adopted} adopted from a supervisor that had died")
+        } else {
+            String::new()
+        },
+        c.prefix(),
         c.run_dir().join("logs").display()
     );
     for s in &state.services {
@@ -341,34 +445,73 @@ fn up(c: &Config, bin_dir: &Path, timeout: Duration) -> anyhow::Result<()> {
             "  {:<22} pid {:>7}  {}",
             s.name,
             s.pid.map_or("-".into(), |p| p.to_string()),
-            s.status
+            s.health.name()
         );
     }
-    println!("watch it: deploy/pipeline monitor   stop it: deploy/pipeline down");
+    let name = c.cli_name();
+    println!("watch it: deploy/pipeline monitor{name}   stop it: deploy/pipeline down{name}");
     Ok(())
 }
 
-fn status(c: &Config, sample_s: f64) -> anyhow::Result<()> {
-    let Some(state) = supervisor::running_supervisor(c)? else {
+/// Prints the status; returns the exit code (0 all healthy, 1 not, 3 not running).
+fn status(c: &Config, sample_s: f64) -> anyhow::Result<i32> {
+    let state = supervisor::read_state(c)?;
+    let iox = c.iox_prefix();
+    let Some(state) = state else {
+        let live = supervisor::live_nodes(&iox)?;
+        if !live.is_empty() {
+            println!(
+                "pipeline {}: no supervisor, but live processes (pids {live:?}) use its prefix '{}'",
+                c.path.display(),
+                c.prefix()
+            );
+            return Ok(1);
+        }
         println!("pipeline {}: not running", c.path.display());
-        return Ok(());
+        return Ok(3);
     };
     let now = std::time::SystemTime::now()
         .duration_since(std::time::UNIX_EPOCH)
         .map(|d| d.as_secs_f64())
         .unwrap_or(0.0);
+    let supervised = state.supervisor_alive();
+    let live = state.live_services();
+    if !supervised && live.is_empty() {
+        println!(
+            "pipeline {}: not running (its supervisor, pid {}, ended without stopping it; `up` starts it anew)",
+            c.path.display(),
+            state.supervisor_pid
+        );
+        return Ok(3);
+    }
+    if supervised {
+        println!(
+            "pipeline {}: supervisor pid {}{} (prefix {})",
+            c.path.display(),
+            state.supervisor_pid,
+            if state.stopping { ", stopping" } else { "" },
+            c.prefix()
+        );
+    } else {
+        println!(
+            "pipeline {}: the supervisor (pid {}) is dead; {} of its services still run unsupervised: `deploy/pipeline up{}` adopts them, `down{}` stops them",
+            c.path.display(),
+            state.supervisor_pid,
+            live.len(),
+            c.cli_name(),
+            c.cli_name()
+        );
+    }
     println!(
-        "pipeline {}: supervisor pid {}{}",
-        c.path.display(),
-        state.supervisor_pid,
-        if state.stopping { " (stopping)" } else { "" }
+        "  {:<22} {:>7} {:>9} {:>8} {:>6}  {:<10} last exit",
+        "service", "pid", "uptime s", "restarts", "cpu %", "health"
     );
-    println!(
-        "  {:<22} {:>7} {:>10} {:>8} {:>6}  {:<10} last exit",
-        "service", "pid", "uptime s", "restarts", "cpu %", "state"
-    );
+    let mut all_ok = supervised;
     for s in &state.services {
-        let (pid, up, cpu) = match s.pid.filter(|p| supervisor::alive(*p)) {
+        let running = s
+            .pid
+            .filter(|p| supervisor::same_process(*p, s.start_ticks));
+        let (pid, up, cpu) = match running {
             Some(p) => (
                 p.to_string(),
                 format!("{:.0}", now - s.started_unix),
@@ -376,26 +519,39 @@ fn status(c: &Config, sample_s: f64) -> anyhow::Result<()> {
             ),
             None => ("-".into(), "-".into(), "-".into()),
         };
-        let health = if s.status == "running" && s.pid.is_some_and(supervisor::alive) {
-            "healthy"
+        let health = if supervised {
+            s.health.clone()
+        } else if running.is_some() {
+            echoloc_pipeline::health::Health::Unhealthy("unsupervised".into())
         } else {
-            s.status.as_str()
+            echoloc_pipeline::health::Health::Failed("not running, not supervised".into())
         };
+        all_ok &= health.is_ok();
         println!(
-            "  {:<22} {pid:>7} {up:>10} {:>8} {cpu:>6}  {health:<10} {}",
+            "  {:<22} {pid:>7} {up:>9} {:>8} {cpu:>6}  {:<10} {}",
             s.name,
             s.restarts,
+            health.name(),
             s.last_exit.as_deref().unwrap_or("-")
         );
-    }
-    if sample_s > 0.0 {
-        let rates = echoloc_pipeline::rates(&c.prefix, Duration::from_secs_f64(sample_s))?;
-        println!("  topic rates over {sample_s} s:");
-        for (topic, hz) in rates {
-            println!("    {topic:<30} {hz:8.1} Hz");
+        if let Some(r) = health.reason() {
+            println!("  {:<22} {r}", "");
         }
     }
-    Ok(())
+    if sample_s > 0.0 {
+        let rates = echoloc_pipeline::rates(c, Duration::from_secs_f64(sample_s))?;
+        println!("  topic rates over {sample_s} s (messages sent; last seq):");
+        for r in rates {
+            println!(
+                "    {:<30} {:8.1} Hz  {:>9}  ({})",
+                r.topic,
+                r.hz,
+                r.last_seq.map_or("-".into(), |s| s.to_string()),
+                r.service
+            );
+        }
+    }
+    Ok(if all_ok { 0 } else { 1 })
 }
 
 fn retrain(c: &Config, bin_dir: &Path, reservoirs: Option<u32>) -> anyhow::Result<()> {
@@ -423,7 +579,7 @@ fn retrain(c: &Config, bin_dir: &Path, reservoirs: Option<u32>) -> anyhow::Resul
     let k = reservoirs
         .or(c.bootstrap.as_ref().map(|b| b.reservoirs))
         .unwrap_or(3);
-    let state = supervisor::running_supervisor(c)?;
+    let state = supervisor::read_state(c)?.filter(|s| s.supervisor_alive());
     for s in c.services.iter().filter(|s| s.model.is_some()) {
         let task = s.task.as_deref().expect("checked by the config");
         let model = c.resolve(s.model.as_ref().expect("filtered"));
@@ -432,6 +588,10 @@ fn retrain(c: &Config, bin_dir: &Path, reservoirs: Option<u32>) -> anyhow::Resul
         if let Some(pid) = state
             .as_ref()
             .and_then(|st| st.services.iter().find(|x| x.name == s.name))
+            .filter(|x| {
+                x.pid
+                    .is_some_and(|p| supervisor::same_process(p, x.start_ticks))
+            })
             .and_then(|x| x.pid)
         {
             // SAFETY: kill(2) on the service's pid from the supervisor's state.

@@ -1,11 +1,50 @@
 //! The supervisor and the commands that talk to it through `<run_dir>/state.json`.
+//!
+//! The supervisor holds the prefix lock for its whole life (see [`crate::lock`]), starts the
+//! services in config order, restarts one that dies (backoff 0.5 s doubling to 10 s, reset after
+//! 30 s of uptime; after [`CRASH_LOOP`] failures in a row, each within [`QUICK`] of its start, it
+//! gives up and marks it failed with its reason), judges every service's health from its
+//! progress record each tick ([`crate::health`]) and keeps the state file current.
+//!
+//! If the supervisor itself dies, its services go on: the state file names them (pid and
+//! process start time, so a recycled pid is never mistaken for one of them). `status` says
+//! they run unsupervised and exits non-zero; `up` adopts them (a new supervisor watches them and
+//! restarts them when they die); `down` stops them.
 
 use crate::config::{Config, Restart};
+use crate::graph::Graph;
+use crate::health::{self, Health, Observed};
+use crate::lock::{Owner, PrefixLock};
 use crate::PipelineError;
-use echoloc_schemas::bus;
+use echoloc_schemas::{bus, progress, shm};
 use std::path::{Path, PathBuf};
 use std::process::{Child, Command, Stdio};
 use std::time::{Duration, Instant, SystemTime};
+
+/// A service that exits this soon after its start failed "right after start".
+pub const QUICK: Duration = Duration::from_secs(10);
+/// Failures right after start, in a row, after which a service is marked failed.
+pub const CRASH_LOOP: u32 = 5;
+/// How long a service has to stop after SIGTERM before it is killed.
+pub const STOP_GRACE: Duration = Duration::from_secs(10);
+
+/// What the supervisor did with a service.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, serde::Serialize, serde::Deserialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum Status {
+    /// Being started.
+    Starting,
+    /// Its process runs.
+    Running,
+    /// Exited; starts again after a back-off.
+    Restarting,
+    /// Exited successfully and is not restarted (a finite run done).
+    Finished,
+    /// Exited with an error and is not restarted (policy, or a crash loop).
+    Failed,
+    /// Stopped by `down`.
+    Stopped,
+}
 
 /// What one service is doing.
 #[derive(Debug, Clone, PartialEq, serde::Serialize, serde::Deserialize)]
@@ -14,14 +53,21 @@ pub struct ServiceState {
     pub name: String,
     /// Its process, while it runs.
     pub pid: Option<u32>,
-    /// starting, running, restarting, finished, failed or stopped.
-    pub status: String,
+    /// That process's start time (clock ticks since boot, `/proc/<pid>/stat`), which tells it
+    /// from a later process that got the same pid.
+    pub start_ticks: Option<u64>,
+    /// What the supervisor did with it.
+    pub status: Status,
+    /// What it is doing, judged from its progress.
+    pub health: Health,
     /// When the current process started, Unix seconds.
     pub started_unix: f64,
     /// Restarts so far.
     pub restarts: u32,
     /// How the last process ended, if one did.
     pub last_exit: Option<String>,
+    /// Failures in a row that came right after a start.
+    pub quick_failures: u32,
 }
 
 /// The supervisor's state file.
@@ -29,16 +75,35 @@ pub struct ServiceState {
 pub struct State {
     /// The supervisor's pid.
     pub supervisor_pid: u32,
+    /// Its process start time.
+    pub supervisor_start_ticks: Option<u64>,
     /// The config it runs.
     pub config: PathBuf,
-    /// The iceoryx2 prefix.
+    /// The run's prefix.
     pub prefix: String,
+    /// `{time}` of the run (kept when a new supervisor adopts it).
+    pub run_time: u64,
     /// All services started (once).
     pub ready: bool,
     /// Stopping.
     pub stopping: bool,
     /// Per service, in start order.
     pub services: Vec<ServiceState>,
+}
+
+impl State {
+    /// Whether the supervisor that wrote it still runs.
+    pub fn supervisor_alive(&self) -> bool {
+        same_process(self.supervisor_pid, self.supervisor_start_ticks)
+    }
+
+    /// The services whose processes still run.
+    pub fn live_services(&self) -> Vec<&ServiceState> {
+        self.services
+            .iter()
+            .filter(|s| s.pid.is_some_and(|p| same_process(p, s.start_ticks)))
+            .collect()
+    }
 }
 
 fn unix_now() -> f64 {
@@ -64,9 +129,12 @@ pub fn state_path(c: &Config) -> PathBuf {
 pub fn read_state(c: &Config) -> Result<Option<State>, PipelineError> {
     let p = state_path(c);
     match std::fs::read_to_string(&p) {
-        Ok(t) => serde_json::from_str(&t)
-            .map(Some)
-            .map_err(|e| PipelineError::Run(format!("{}: {e}", p.display()))),
+        Ok(t) => serde_json::from_str(&t).map(Some).map_err(|e| {
+            PipelineError::Run(format!(
+                "{}: {e} (a state file of another version? remove it once nothing runs)",
+                p.display()
+            ))
+        }),
         Err(e) if e.kind() == std::io::ErrorKind::NotFound => Ok(None),
         Err(e) => Err(io(&p)(e)),
     }
@@ -80,20 +148,34 @@ fn write_state(c: &Config, s: &State) -> Result<(), PipelineError> {
     std::fs::rename(&tmp, &p).map_err(io(&p))
 }
 
+/// The start time of process `pid` (clock ticks since boot), if it runs and is not a zombie.
+pub fn start_ticks(pid: u32) -> Option<u64> {
+    let stat = std::fs::read_to_string(format!("/proc/{pid}/stat")).ok()?;
+    let rest: Vec<&str> = stat.rsplit(')').next()?.split_whitespace().collect();
+    // Fields after the command: state is field 3 → index 0; starttime field 22 → index 19.
+    if matches!(rest.first(), Some(&"Z") | Some(&"X") | None) {
+        return None;
+    }
+    rest.get(19)?.parse().ok()
+}
+
 /// Whether a process is alive (and not a zombie).
 pub fn alive(pid: u32) -> bool {
-    match std::fs::read_to_string(format!("/proc/{pid}/stat")) {
-        Ok(stat) => stat
-            .rsplit(')')
-            .next()
-            .and_then(|rest| rest.split_whitespace().next())
-            .is_some_and(|state| state != "Z" && state != "X"),
-        Err(_) => false,
+    start_ticks(pid).is_some()
+}
+
+/// Whether `pid` is still the process that started at `ticks` (any live one, if unknown).
+pub fn same_process(pid: u32, ticks: Option<u64>) -> bool {
+    match (start_ticks(pid), ticks) {
+        (Some(now), Some(then)) => now == then,
+        (Some(_), None) => true,
+        (None, _) => false,
     }
 }
 
 fn signal(pid: u32, sig: libc::c_int) {
-    // SAFETY: kill(2) with a pid we started; a stale pid at worst gets ESRCH.
+    // SAFETY: kill(2) with a pid we started (checked against its start time by the callers);
+    // a stale pid at worst gets ESRCH.
     unsafe { libc::kill(pid as libc::pid_t, sig) };
 }
 
@@ -106,16 +188,91 @@ fn exit_text(status: std::process::ExitStatus) -> String {
     }
 }
 
-struct Running {
-    child: Option<Child>,
-    started: Instant,
-    backoff: Duration,
-    restart_at: Option<Instant>,
+/// The last `n` lines of a service's log.
+pub fn last_log_lines(c: &Config, service: &str, n: usize) -> Vec<String> {
+    let p = c.run_dir().join("logs").join(format!("{service}.log"));
+    let text = std::fs::read_to_string(p).unwrap_or_default();
+    let lines: Vec<String> = text.lines().map(str::to_string).collect();
+    lines[lines.len().saturating_sub(n)..].to_vec()
 }
 
-fn spawn(c: &Config, i: usize, bin_dir: &Path, time: u64) -> Result<Child, PipelineError> {
+/// A service's process: started by this supervisor, or adopted from a dead one.
+enum Proc {
+    Child(Child),
+    Adopted { pid: u32, ticks: Option<u64> },
+    None,
+}
+
+impl Proc {
+    /// How it ended, if it did.
+    fn exited(&mut self) -> Option<(bool, String)> {
+        match self {
+            Proc::Child(c) => match c.try_wait() {
+                Ok(Some(s)) => Some((s.success(), exit_text(s))),
+                _ => None,
+            },
+            Proc::Adopted { pid, ticks } => (!same_process(*pid, *ticks))
+                .then(|| (false, "exited (adopted: status unknown)".into())),
+            Proc::None => None,
+        }
+    }
+
+    fn pid(&self) -> Option<u32> {
+        match self {
+            Proc::Child(c) => Some(c.id()),
+            Proc::Adopted { pid, .. } => Some(*pid),
+            Proc::None => None,
+        }
+    }
+
+    /// SIGTERM, then SIGKILL after `grace`; how it ended.
+    fn stop(&mut self, grace: Duration) -> Option<String> {
+        let pid = self.pid()?;
+        signal(pid, libc::SIGTERM);
+        let deadline = Instant::now() + grace;
+        let out = loop {
+            if let Some((_, how)) = self.exited() {
+                break Some(how);
+            }
+            if Instant::now() >= deadline {
+                signal(pid, libc::SIGKILL);
+                break match self {
+                    Proc::Child(c) => c.wait().ok().map(exit_text),
+                    _ => {
+                        let until = Instant::now() + Duration::from_secs(5);
+                        while alive(pid) && Instant::now() < until {
+                            std::thread::sleep(Duration::from_millis(20));
+                        }
+                        Some("killed".into())
+                    }
+                };
+            }
+            std::thread::sleep(Duration::from_millis(20));
+        };
+        *self = Proc::None;
+        out
+    }
+}
+
+struct Running {
+    proc: Proc,
+    started: Instant,
+    started_ns: u64,
+    backoff: Duration,
+    restart_at: Option<Instant>,
+    record: Option<progress::Reader>,
+}
+
+fn spawn(
+    c: &Config,
+    graph: &Graph,
+    i: usize,
+    bin_dir: &Path,
+    time: u64,
+) -> Result<Child, PipelineError> {
     let s = &c.services[i];
-    let (bin, args) = c.command(s, bin_dir, time);
+    let (bin, mut args) = c.command(s, bin_dir, time);
+    args.extend(graph.bus_args(c, i));
     let logs = c.run_dir().join("logs");
     std::fs::create_dir_all(&logs).map_err(io(&logs))?;
     let log_path = logs.join(format!("{}.log", s.name));
@@ -128,7 +285,8 @@ fn spawn(c: &Config, i: usize, bin_dir: &Path, time: u64) -> Result<Child, Pipel
     Command::new(&bin)
         .args(&args)
         .current_dir(&c.root)
-        .env("ECHOLOC_IOX_PREFIX", &c.prefix)
+        .env("ECHOLOC_IOX_PREFIX", c.iox_prefix())
+        .env("ECHOLOC_SERVICE", &s.name)
         .stdin(Stdio::null())
         .stdout(log)
         .stderr(err)
@@ -138,15 +296,41 @@ fn spawn(c: &Config, i: usize, bin_dir: &Path, time: u64) -> Result<Child, Pipel
         })
 }
 
+/// How the supervisor starts: a fresh run, or adopting the services a dead supervisor left.
+pub enum Start {
+    /// New services, new streams (the prefix's leftovers are removed first).
+    Fresh,
+    /// The services of this state that still run are watched, the rest started.
+    Adopt(State),
+}
+
 /// Runs the pipeline until SIGINT/SIGTERM: the supervisor process that `up` detaches.
-pub fn supervise(c: &Config, bin_dir: &Path) -> Result<(), PipelineError> {
-    let cfg = bus::config(Some(&c.prefix)).map_err(|e| PipelineError::Run(e.to_string()))?;
+pub fn supervise(
+    c: &Config,
+    bin_dir: &Path,
+    lock: PrefixLock,
+    start: Start,
+) -> Result<(), PipelineError> {
+    lock.set_owner(&Owner {
+        run_dir: c.run_dir(),
+        config: c.path.clone(),
+        pid: std::process::id(),
+    })?;
+    let iox_prefix = c.iox_prefix();
+    let graph = Graph::of(c)?;
+    let cfg = bus::config(Some(&iox_prefix)).map_err(|e| PipelineError::Run(e.to_string()))?;
     let node = bus::node(&cfg, "pipeline").map_err(|e| PipelineError::Run(e.to_string()))?;
-    let time = unix_now() as u64;
+    restrict_permissions(&iox_prefix);
+    let (time, adopted) = match start {
+        Start::Fresh => (unix_now() as u64, None),
+        Start::Adopt(old) => (old.run_time, Some(old)),
+    };
     let mut state = State {
         supervisor_pid: std::process::id(),
+        supervisor_start_ticks: start_ticks(std::process::id()),
         config: c.path.clone(),
-        prefix: c.prefix.clone(),
+        prefix: c.prefix(),
+        run_time: time,
         ready: false,
         stopping: false,
         services: c
@@ -155,27 +339,68 @@ pub fn supervise(c: &Config, bin_dir: &Path) -> Result<(), PipelineError> {
             .map(|s| ServiceState {
                 name: s.name.clone(),
                 pid: None,
-                status: "starting".into(),
+                start_ticks: None,
+                status: Status::Starting,
+                health: Health::Starting("not started yet".into()),
                 started_unix: 0.0,
                 restarts: 0,
                 last_exit: None,
+                quick_failures: 0,
             })
             .collect(),
     };
     let mut running: Vec<Running> = Vec::new();
     let mut failure = None;
     for i in 0..c.services.len() {
-        match spawn(c, i, bin_dir, time) {
+        let name = &c.services[i].name;
+        // A service the dead supervisor left running is watched, not started again.
+        let old = adopted
+            .as_ref()
+            .and_then(|o| o.services.iter().find(|s| &s.name == name))
+            .filter(|s| s.pid.is_some_and(|p| same_process(p, s.start_ticks)));
+        let st = &mut state.services[i];
+        if let Some(old) = old {
+            let pid = old.pid.expect("filtered");
+            st.pid = Some(pid);
+            st.start_ticks = old.start_ticks;
+            st.status = Status::Running;
+            st.started_unix = old.started_unix;
+            st.restarts = old.restarts;
+            st.last_exit = old.last_exit.clone();
+            tracing::info!(service = name, pid, "adopted");
+            running.push(Running {
+                proc: Proc::Adopted {
+                    pid,
+                    ticks: old.start_ticks,
+                },
+                started: Instant::now(),
+                started_ns: (old.started_unix * 1e9) as u64,
+                backoff: Duration::from_millis(500),
+                restart_at: None,
+                record: None,
+            });
+            continue;
+        }
+        if let Some(o) = adopted
+            .as_ref()
+            .and_then(|o| o.services.iter().find(|s| &s.name == name))
+        {
+            st.restarts = o.restarts;
+        }
+        match spawn(c, &graph, i, bin_dir, time) {
             Ok(child) => {
-                state.services[i].pid = Some(child.id());
-                state.services[i].status = "running".into();
-                state.services[i].started_unix = unix_now();
-                tracing::info!(service = c.services[i].name, pid = child.id(), "started");
+                st.pid = Some(child.id());
+                st.start_ticks = start_ticks(child.id());
+                st.status = Status::Running;
+                st.started_unix = unix_now();
+                tracing::info!(service = name, pid = child.id(), "started");
                 running.push(Running {
-                    child: Some(child),
+                    proc: Proc::Child(child),
                     started: Instant::now(),
+                    started_ns: shm::unix_ns(),
                     backoff: Duration::from_millis(500),
                     restart_at: None,
+                    record: None,
                 });
             }
             Err(e) => {
@@ -184,68 +409,109 @@ pub fn supervise(c: &Config, bin_dir: &Path) -> Result<(), PipelineError> {
             }
         }
         write_state(c, &state)?;
-        // Give it a moment to open its services before the next one looks for them.
-        std::thread::sleep(Duration::from_millis(150));
+        // Let it open its record and topics before the next one looks for them.
+        let deadline = Instant::now() + Duration::from_secs(5);
+        let pid = state.services[i].pid;
+        while Instant::now() < deadline {
+            let r = &mut running[i];
+            if r.proc.exited().is_some() {
+                break;
+            }
+            if r.record.is_none() {
+                r.record = progress::Reader::open(&cfg, name).ok().flatten();
+            }
+            if r.record
+                .as_ref()
+                .and_then(|r| r.snapshot())
+                .is_some_and(|s| Some(s.pid as u32) == pid)
+            {
+                break;
+            }
+            std::thread::sleep(Duration::from_millis(10));
+        }
     }
     if failure.is_none() {
         state.ready = true;
         write_state(c, &state)?;
         tracing::info!("all {} services started", c.services.len());
+        let mut last_write = Instant::now();
         while node.wait(Duration::from_millis(100)).is_ok() {
             let mut changed = false;
             for (i, r) in running.iter_mut().enumerate() {
                 let s = &c.services[i];
                 let st = &mut state.services[i];
-                if let Some(child) = &mut r.child {
-                    if let Ok(Some(status)) = child.try_wait() {
-                        let how = exit_text(status);
-                        let again = match s.restart {
-                            Restart::Always => true,
-                            Restart::OnFailure => !status.success(),
-                            Restart::Never => false,
-                        };
-                        r.child = None;
-                        st.pid = None;
-                        st.last_exit = Some(how.clone());
-                        // Its shared memory (ports, nodes) stays behind after a crash.
-                        let cleaned = node.try_cleanup_dead_nodes();
-                        if r.started.elapsed() > Duration::from_secs(30) {
-                            r.backoff = Duration::from_millis(500);
-                        }
-                        if again {
-                            st.status = "restarting".into();
-                            r.restart_at = Some(Instant::now() + r.backoff);
-                            tracing::warn!(
-                                service = s.name,
-                                exit = how,
-                                dead_nodes_cleaned = cleaned.cleanups,
-                                "exited; restarting in {:?}",
-                                r.backoff
-                            );
-                            r.backoff = (r.backoff * 2).min(Duration::from_secs(10));
-                        } else {
-                            st.status = if status.success() {
-                                "finished"
-                            } else {
-                                "failed"
-                            }
-                            .into();
-                            tracing::info!(service = s.name, exit = how, "exited; not restarted");
-                        }
-                        changed = true;
+                if let Some((success, how)) = r.proc.exited() {
+                    r.proc = Proc::None;
+                    let again = match s.restart {
+                        Restart::Always => true,
+                        Restart::OnFailure => !success,
+                        Restart::Never => false,
+                    };
+                    st.pid = None;
+                    st.start_ticks = None;
+                    st.last_exit = Some(how.clone());
+                    // Its shared memory (ports, nodes) stays behind after a crash.
+                    let cleaned = node.try_cleanup_dead_nodes();
+                    if r.started.elapsed() > Duration::from_secs(30) {
+                        r.backoff = Duration::from_millis(500);
                     }
+                    if !success && r.started.elapsed() < QUICK {
+                        st.quick_failures += 1;
+                    } else {
+                        st.quick_failures = 0;
+                    }
+                    let last = last_log_lines(c, &s.name, 1).pop().unwrap_or_default();
+                    if again && st.quick_failures >= CRASH_LOOP {
+                        st.status = Status::Failed;
+                        st.health = Health::Failed(format!(
+                            "failed {} times in a row within {QUICK:?} of starting; last: {how}: {last}",
+                            st.quick_failures
+                        ));
+                        tracing::error!(
+                            service = s.name,
+                            exit = how,
+                            "crash loop: not restarted again"
+                        );
+                    } else if again {
+                        st.status = Status::Restarting;
+                        st.health = Health::Restarting(format!("{how}: {last}"));
+                        r.restart_at = Some(Instant::now() + r.backoff);
+                        tracing::warn!(
+                            service = s.name,
+                            exit = how,
+                            dead_nodes_cleaned = cleaned.cleanups,
+                            "exited; restarting in {:?}",
+                            r.backoff
+                        );
+                        r.backoff = (r.backoff * 2).min(Duration::from_secs(10));
+                    } else if success {
+                        st.status = Status::Finished;
+                        st.health = Health::Finished;
+                        tracing::info!(service = s.name, exit = how, "finished");
+                    } else {
+                        st.status = Status::Failed;
+                        st.health = Health::Failed(format!("{how}: {last}"));
+                        tracing::warn!(
+                            service = s.name,
+                            exit = how,
+                            "exited; not restarted (restart policy)"
+                        );
+                    }
+                    changed = true;
                 }
                 if r.restart_at.is_some_and(|t| Instant::now() >= t) {
                     r.restart_at = None;
-                    match spawn(c, i, bin_dir, time) {
+                    match spawn(c, &graph, i, bin_dir, time) {
                         Ok(child) => {
                             st.pid = Some(child.id());
-                            st.status = "running".into();
+                            st.start_ticks = start_ticks(child.id());
+                            st.status = Status::Running;
                             st.started_unix = unix_now();
                             st.restarts += 1;
                             tracing::info!(service = s.name, pid = child.id(), "restarted");
-                            r.child = Some(child);
+                            r.proc = Proc::Child(child);
                             r.started = Instant::now();
+                            r.started_ns = shm::unix_ns();
                         }
                         Err(e) => {
                             tracing::error!(service = s.name, "cannot restart: {e}");
@@ -255,8 +521,49 @@ pub fn supervise(c: &Config, bin_dir: &Path) -> Result<(), PipelineError> {
                     changed = true;
                 }
             }
-            if changed {
+            // Health, from every running service's progress record.
+            let snaps: Vec<Option<progress::Snapshot>> = running
+                .iter_mut()
+                .zip(&c.services)
+                .map(|(r, s)| {
+                    if r.record.is_none() {
+                        r.record = progress::Reader::open(&cfg, &s.name).ok().flatten();
+                    }
+                    r.record.as_ref().and_then(|x| x.snapshot())
+                })
+                .collect();
+            let observed: Vec<Option<Observed>> = running
+                .iter()
+                .zip(&snaps)
+                .map(|(r, snap)| {
+                    r.proc.pid().map(|pid| Observed {
+                        pid,
+                        started_ns: r.started_ns,
+                        record: snap.as_ref(),
+                    })
+                })
+                .collect();
+            let now = shm::unix_ns();
+            for i in 0..running.len() {
+                let st = &mut state.services[i];
+                if st.status != Status::Running {
+                    continue;
+                }
+                let h = health::evaluate(&graph, &observed, i, now);
+                if h.name() != st.health.name() {
+                    tracing::info!(
+                        service = st.name,
+                        health = h.name(),
+                        reason = h.reason(),
+                        "health"
+                    );
+                    changed = true;
+                }
+                st.health = h;
+            }
+            if changed || last_write.elapsed() >= Duration::from_secs(1) {
                 write_state(c, &state)?;
+                last_write = Instant::now();
             }
         }
     }
@@ -264,58 +571,107 @@ pub fn supervise(c: &Config, bin_dir: &Path) -> Result<(), PipelineError> {
     state.stopping = true;
     write_state(c, &state)?;
     for i in (0..running.len()).rev() {
-        let r = &mut running[i];
         let st = &mut state.services[i];
-        if let Some(mut child) = r.child.take() {
-            signal(child.id(), libc::SIGTERM);
-            let deadline = Instant::now() + Duration::from_secs(10);
-            let status = loop {
-                if let Ok(Some(s)) = child.try_wait() {
-                    break Some(s);
-                }
-                if Instant::now() >= deadline {
-                    tracing::warn!(
-                        service = c.services[i].name,
-                        "no exit 10 s after SIGTERM: SIGKILL"
-                    );
-                    let _ = child.kill();
-                    break child.wait().ok();
-                }
-                std::thread::sleep(Duration::from_millis(20));
-            };
-            st.last_exit = status.map(exit_text);
+        if let Some(how) = running[i].proc.stop(STOP_GRACE) {
+            st.last_exit = Some(how);
             tracing::info!(service = c.services[i].name, exit = st.last_exit, "stopped");
         }
         st.pid = None;
-        st.status = "stopped".into();
+        st.start_ticks = None;
+        if st.status == Status::Running {
+            st.status = Status::Stopped;
+            st.health = Health::Stopped;
+        }
         write_state(c, &state)?;
     }
     node.try_cleanup_dead_nodes();
     drop(node);
-    remove_prefix_leftovers(&c.prefix);
+    remove_prefix_files(&iox_prefix);
     let _ = std::fs::remove_file(state_path(c));
+    drop(lock);
     match failure {
         Some(e) => Err(e),
         None => Ok(()),
     }
 }
 
-/// iceoryx2 keeps a small per-prefix management segment in /dev/shm after the last node of the
-/// prefix is gone; the pipeline's prefix is its own, so it removes it once everything stopped.
-fn remove_prefix_leftovers(prefix: &str) {
-    if let Ok(dir) = std::fs::read_dir("/dev/shm") {
+/// iceoryx2 creates the prefix's node-counter segment readable and writable by every user;
+/// the run's files are its user's only.
+fn restrict_permissions(iox_prefix: &str) {
+    use std::os::unix::fs::PermissionsExt;
+    if let Ok(dir) = std::fs::read_dir(shm::SHM_DIR) {
         for e in dir.flatten() {
-            if e.file_name().to_string_lossy().starts_with(prefix) {
-                let _ = std::fs::remove_file(e.path());
+            if e.file_name().to_string_lossy().starts_with(iox_prefix) {
+                let _ = std::fs::set_permissions(e.path(), std::fs::Permissions::from_mode(0o600));
             }
         }
     }
 }
 
-/// Names of the services under the config's prefix that exist now.
-pub fn services_on_prefix(prefix: &str) -> Result<Vec<String>, PipelineError> {
+/// Removes every file of the run with iceoryx2 prefix `iox_prefix` (its shared memory, the
+/// stages' progress records and journals, iceoryx2's event sockets and service and node files),
+/// once nothing of the run is alive. The prefix ends with `_`, so no other run's files match.
+pub fn remove_prefix_files(iox_prefix: &str) {
+    /// Removes our files under `dir` (`depth` levels down); how many.
+    fn sweep(dir: &Path, iox_prefix: &str, depth: u32) -> usize {
+        let Ok(entries) = std::fs::read_dir(dir) else {
+            return 0;
+        };
+        let mut removed = 0;
+        for e in entries.flatten() {
+            let p = e.path();
+            let ours = e.file_name().to_string_lossy().starts_with(iox_prefix);
+            match e.file_type() {
+                Ok(t) if t.is_dir() && depth > 0 => {
+                    let inside = sweep(&p, iox_prefix, depth - 1);
+                    // A node's directory (named by its id) holds only that node's files:
+                    // emptied of ours, it was ours.
+                    if depth == 1 && inside > 0 {
+                        let _ = std::fs::remove_dir(&p);
+                    }
+                    removed += inside;
+                }
+                Ok(_) if ours => {
+                    if std::fs::remove_file(&p).is_ok() {
+                        removed += 1;
+                    }
+                }
+                _ => {}
+            }
+        }
+        removed
+    }
+    let _ = sweep(Path::new(shm::SHM_DIR), iox_prefix, 0);
+    let root = bus::config(None)
+        .map(|c| PathBuf::from(c.global.root_path().to_string()))
+        .unwrap_or_else(|_| PathBuf::from("/tmp/iceoryx2"));
+    let _ = sweep(&root, iox_prefix, 2);
+}
+
+/// Whether any live process uses the iceoryx2 prefix (its nodes say so), and their pids.
+pub fn live_nodes(iox_prefix: &str) -> Result<Vec<u32>, PipelineError> {
     use iceoryx2::prelude::*;
-    let cfg = bus::config(Some(prefix)).map_err(|e| PipelineError::Run(e.to_string()))?;
+    let cfg = bus::config(Some(iox_prefix)).map_err(|e| PipelineError::Run(e.to_string()))?;
+    let mut pids = Vec::new();
+    Node::<ipc::Service>::list(&cfg, |n| {
+        if let NodeState::Alive(v) = n {
+            use iceoryx2::node::NodeView;
+            if let Ok(pid) = v.id().pid::<ipc::Service>() {
+                pids.push(pid.value() as u32);
+            }
+        }
+        CallbackProgression::Continue
+    })
+    .map_err(|e| PipelineError::Run(format!("listing iceoryx2 nodes: {e:?}")))?;
+    pids.sort();
+    pids.dedup();
+    Ok(pids)
+}
+
+/// Names of the services under an iceoryx2 prefix that exist now.
+pub fn services_on_prefix(iox_prefix: &str) -> Result<Vec<String>, PipelineError> {
+    use iceoryx2::prelude::*;
+    let cfg = bus::config(Some(iox_prefix)).map_err(|e| PipelineError::Run(e.to_string()))?;
     let mut names = Vec::new();
     ipc::Service::list(&cfg, |s| {
         names.push(s.static_details.name().to_string());
@@ -327,24 +683,17 @@ pub fn services_on_prefix(prefix: &str) -> Result<Vec<String>, PipelineError> {
     Ok(names)
 }
 
-/// The running supervisor of a config, if any (a stale state file is removed).
-pub fn running_supervisor(c: &Config) -> Result<Option<State>, PipelineError> {
-    match read_state(c)? {
-        Some(s) if alive(s.supervisor_pid) => Ok(Some(s)),
-        Some(_) => {
-            let _ = std::fs::remove_file(state_path(c));
-            Ok(None)
-        }
-        None => Ok(None),
-    }
-}
-
-/// Starts the detached supervisor and waits (at most `timeout`) until every service started.
+/// Starts the detached supervisor (which inherits `lock`) and waits, at most `timeout`, until
+/// every service is healthy (or a finite one finished). If one fails, or the time runs out,
+/// it stops the run and returns what went wrong: each service that is not well, why, and the
+/// last lines of its log.
 pub fn start(
     c: &Config,
     exe: &Path,
     bin_dir: &Path,
     timeout: Duration,
+    lock: PrefixLock,
+    adopt: bool,
 ) -> Result<State, PipelineError> {
     use std::os::unix::process::CommandExt;
     let run_dir = c.run_dir();
@@ -363,9 +712,14 @@ pub fn start(
         .arg(&c.root)
         .arg("--bin-dir")
         .arg(bin_dir)
+        .arg("--lock-fd")
+        .arg(lock.fd().to_string())
         .stdin(Stdio::null())
         .stdout(log)
         .stderr(err);
+    if adopt {
+        cmd.arg("--adopt");
+    }
     // SAFETY: setsid is async-signal-safe; it detaches the supervisor from our terminal's
     // session so that it outlives this command and a Ctrl-C here.
     unsafe {
@@ -374,10 +728,48 @@ pub fn start(
             Ok(())
         });
     }
-    let mut child = cmd
-        .spawn()
-        .map_err(|e| PipelineError::Run(format!("cannot start the supervisor: {e}")))?;
+    lock.inheritable(true)?;
+    let spawned = cmd.spawn();
+    lock.inheritable(false)?;
+    let mut child =
+        spawned.map_err(|e| PipelineError::Run(format!("cannot start the supervisor: {e}")))?;
+    // The supervisor holds the lock now (the same open file); ours goes with this process.
+    drop(lock);
     let deadline = Instant::now() + timeout;
+    // Restarts an adopted run brought with it are not this start's failures.
+    let mut baseline: Option<Vec<u32>> = None;
+    let fail = |child: &mut Child, why: String, state: Option<&State>| {
+        signal(child.id(), libc::SIGTERM);
+        let until = Instant::now() + Duration::from_secs(60);
+        while Instant::now() < until {
+            if let Ok(Some(_)) = child.try_wait() {
+                break;
+            }
+            std::thread::sleep(Duration::from_millis(50));
+        }
+        let mut text = why;
+        if let Some(s) = state {
+            for st in s.services.iter().filter(|s| !s.health.is_ok()) {
+                text.push_str(&format!(
+                    "\n  {}: {}{}",
+                    st.name,
+                    st.health.name(),
+                    st.health
+                        .reason()
+                        .map(|r| format!(" ({r})"))
+                        .unwrap_or_default()
+                ));
+                for l in last_log_lines(c, &st.name, 5) {
+                    text.push_str(&format!("\n      | {l}"));
+                }
+            }
+        }
+        text.push_str(&format!(
+            "\n  everything it started is stopped; the supervisor's log: {}",
+            log_path.display()
+        ));
+        PipelineError::Run(text)
+    };
     loop {
         if let Ok(Some(status)) = child.try_wait() {
             return Err(PipelineError::Run(format!(
@@ -386,40 +778,150 @@ pub fn start(
                 log_path.display()
             )));
         }
-        if let Some(s) = read_state(c)? {
-            if s.ready && s.supervisor_pid == child.id() {
-                return Ok(s);
+        let state = read_state(c)?.filter(|s| s.supervisor_pid == child.id());
+        if let Some(s) = &state {
+            let base =
+                baseline.get_or_insert_with(|| s.services.iter().map(|x| x.restarts).collect());
+            if s.ready {
+                if let Some(bad) = s
+                    .services
+                    .iter()
+                    .zip(base.iter())
+                    .map(|(x, b)| (x, *b))
+                    .find(|(x, b)| {
+                        x.restarts > *b
+                            || matches!(x.status, Status::Failed | Status::Restarting)
+                            || (x.status == Status::Finished
+                                && !matches!(x.health, Health::Finished))
+                    })
+                    .map(|(x, _)| x)
+                {
+                    let why = format!(
+                        "service '{}' failed while the pipeline started ({})",
+                        bad.name,
+                        bad.last_exit.as_deref().unwrap_or("unhealthy")
+                    );
+                    let mut s = s.clone();
+                    for x in s.services.iter_mut() {
+                        if x.name == bad.name {
+                            x.health = match &x.health {
+                                Health::Restarting(r) | Health::Failed(r) => {
+                                    Health::Failed(r.clone())
+                                }
+                                h => h.clone(),
+                            };
+                        }
+                    }
+                    return Err(fail(&mut child, why, Some(&s)));
+                }
+                if s.services.iter().all(|x| x.health.is_ok()) {
+                    return Ok(s.clone());
+                }
             }
         }
         if Instant::now() >= deadline {
-            signal(child.id(), libc::SIGTERM);
-            return Err(PipelineError::Run(format!(
-                "the services did not all start within {timeout:?}; stopped them (see {})",
-                log_path.display()
-            )));
+            return Err(fail(
+                &mut child,
+                format!("the services were not all healthy within {timeout:?}"),
+                state.as_ref(),
+            ));
         }
         std::thread::sleep(Duration::from_millis(50));
     }
 }
 
-/// Asks the supervisor to stop and waits (at most `timeout`) until it has.
-pub fn stop(c: &Config, timeout: Duration) -> Result<bool, PipelineError> {
-    let Some(s) = running_supervisor(c)? else {
-        return Ok(false);
-    };
-    signal(s.supervisor_pid, libc::SIGTERM);
-    let deadline = Instant::now() + timeout;
-    while alive(s.supervisor_pid) {
-        if Instant::now() >= deadline {
-            return Err(PipelineError::Run(format!(
-                "the supervisor (pid {}) did not stop within {timeout:?}; see {}",
-                s.supervisor_pid,
-                c.run_dir().join("supervisor.log").display()
-            )));
+/// Stops the run of `c`: asks a live supervisor to stop and waits (at most `timeout`); or, if
+/// the supervisor died, stops the services it left (reverse order, SIGTERM then SIGKILL) and
+/// removes the run's shared memory. Returns what it stopped.
+pub fn stop(c: &Config, timeout: Duration) -> Result<Stopped, PipelineError> {
+    let state = read_state(c)?;
+    if let Some(s) = state.as_ref().filter(|s| s.supervisor_alive()) {
+        signal(s.supervisor_pid, libc::SIGTERM);
+        let deadline = Instant::now() + timeout;
+        while same_process(s.supervisor_pid, s.supervisor_start_ticks) {
+            if Instant::now() >= deadline {
+                return Err(PipelineError::Run(format!(
+                    "the supervisor (pid {}) did not stop within {timeout:?}; see {}",
+                    s.supervisor_pid,
+                    c.run_dir().join("supervisor.log").display()
+                )));
+            }
+            std::thread::sleep(Duration::from_millis(50));
         }
-        std::thread::sleep(Duration::from_millis(50));
+        return Ok(Stopped::Supervised);
     }
-    Ok(true)
+    // No live supervisor: the lock must be free (else another run owns the prefix).
+    let owner = Owner {
+        run_dir: c.run_dir(),
+        config: c.path.clone(),
+        pid: std::process::id(),
+    };
+    let Some(lock) = PrefixLock::try_acquire(&c.prefix(), &owner)? else {
+        return Err(conflict(c));
+    };
+    let mut stopped = 0;
+    if let Some(s) = &state {
+        let live: Vec<ServiceState> = s.live_services().into_iter().cloned().collect();
+        for st in live.iter().rev() {
+            let mut p = Proc::Adopted {
+                pid: st.pid.expect("live"),
+                ticks: st.start_ticks,
+            };
+            p.stop(STOP_GRACE);
+            stopped += 1;
+        }
+    }
+    let iox = c.iox_prefix();
+    let alive = live_nodes(&iox)?;
+    if !alive.is_empty() {
+        return Err(PipelineError::Run(format!(
+            "prefix '{}' still has live processes (pids {alive:?}) that this run did not start; they were left alone",
+            c.prefix()
+        )));
+    }
+    remove_prefix_files(&iox);
+    let _ = std::fs::remove_file(state_path(c));
+    drop(lock);
+    Ok(if stopped > 0 {
+        Stopped::Orphans(stopped)
+    } else {
+        Stopped::NotRunning
+    })
+}
+
+/// What [`stop`] did.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Stopped {
+    /// The supervisor stopped its services.
+    Supervised,
+    /// The supervisor was dead; this many services it left were stopped.
+    Orphans(usize),
+    /// Nothing ran.
+    NotRunning,
+}
+
+/// The error for a prefix held by someone else, naming them.
+pub fn conflict(c: &Config) -> PipelineError {
+    let prefix = c.prefix();
+    match crate::lock::owner(&prefix) {
+        Some(o) if o.run_dir == c.run_dir() => PipelineError::Run(format!(
+            "{} is already running or being started (pid {}); `deploy/pipeline down` first",
+            c.path.display(),
+            o.pid
+        )),
+        Some(o) => PipelineError::Run(format!(
+            "prefix '{prefix}' is in use by the run in {} (config {}, pid {}); stop it, or give this config another `prefix`",
+            o.run_dir.display(),
+            o.config.display(),
+            o.pid
+        )),
+        None => PipelineError::Run(format!(
+            "prefix '{prefix}' is locked by another process ({})",
+            crate::lock::lock_path(&prefix)
+                .map(|p| p.display().to_string())
+                .unwrap_or_default()
+        )),
+    }
 }
 
 /// CPU use of a process over its life so far, in % of one core.
@@ -439,4 +941,38 @@ pub fn cpu_percent(pid: u32) -> Option<f64> {
     let age = uptime - ticks(19)? / hz;
     let used = ticks(11)? + ticks(12)?;
     (age > 0.0).then(|| used / hz / age * 100.0)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn a_recycled_pid_is_not_the_process_that_had_it() {
+        let me = std::process::id();
+        let ticks = start_ticks(me);
+        assert!(ticks.is_some());
+        assert!(same_process(me, ticks));
+        assert!(!same_process(me, ticks.map(|t| t + 1)));
+        assert!(!same_process(u32::MAX - 1, None));
+    }
+
+    #[test]
+    fn only_the_runs_own_files_are_removed() {
+        let dir = std::path::Path::new(shm::SHM_DIR);
+        let mine = format!("rmtest{}_", std::process::id());
+        let other = format!("rmtest{}x_", std::process::id());
+        for f in [
+            format!("{mine}echoloc.a.progress"),
+            format!("{mine}0abc.data"),
+            format!("{other}0abc.data"),
+        ] {
+            std::fs::write(dir.join(&f), b"x").unwrap();
+        }
+        remove_prefix_files(&mine);
+        assert!(!dir.join(format!("{mine}0abc.data")).exists());
+        assert!(!dir.join(format!("{mine}echoloc.a.progress")).exists());
+        assert!(dir.join(format!("{other}0abc.data")).exists());
+        let _ = std::fs::remove_file(dir.join(format!("{other}0abc.data")));
+    }
 }

@@ -1,29 +1,53 @@
-//! # echoloc-recorder: every echoloc topic into one MCAP file (binary `recorder`)
+//! # echoloc-recorder: every echoloc topic into MCAP, never losing what it received (binary `recorder`)
 //!
 //! Subscribes to the topics it is told, by default every `epuck/` topic including ones that
 //! appear later (it looks for new services every `discovery_interval`, backing off to
 //! `max_discovery_interval` while nothing new appears), and writes each message
-//! to MCAP as it arrives (see `echoloc_schemas::recording` for the format). Sequence gaps are
-//! logged as they happen and stored in the file's `recorder` metadata at the end; the run's
+//! to MCAP as it arrives (see `echoloc_schemas::recording` for the format). The run's
 //! configuration, which the simulator attaches to `epuck/sensors`, becomes the `run` metadata.
-//! Chunks are flushed every `flush_interval`, so a crash loses at most that much; SIGINT and
-//! SIGTERM end the loop, the last samples are drained and the file is finished.
+//!
+//! What it promises, and how:
+//! - **A recording is never overwritten.** `--out` is the first segment; if it exists (a
+//!   restarted recorder, or a second run with the same name) the recorder writes the next free
+//!   segment `<stem>.<n>.mcap` (created exclusively, so two recorders never share one), and
+//!   says which in its `segment` metadata.
+//! - **Nothing it received is lost.** Every message it takes off a queue goes into its journal
+//!   (shared memory, [`journal`]) before anything else; chunks are flushed to the file every
+//!   `flush_interval`, then the journal is emptied. A recorder killed in between leaves the
+//!   rest in the journal, and the next one (same service name) writes it first, then resumes
+//!   each topic after the last message it has, taking the topic's history to fill the gap.
+//! - **Every gap is counted where it happens**, in the file: a `gap` metadata record (topic,
+//!   first missing `seq`, how many) as soon as a gap is seen, the file flushed right after; a
+//!   missed start (a stream whose first `seq` the recorder never saw) is a gap too. The totals
+//!   are in the `recorder` metadata at the end.
+//! - **A file cut short by a crash stays readable** up to its last complete chunk (the linear,
+//!   summary-less path every MCAP reader has; see the README); `Recording` reads it and says so.
+//!
+//! SIGINT and SIGTERM end the loop, the last samples are drained and the file is finished.
 //!
 //! ```no_run
 //! let settings = echoloc_recorder::Settings::new("recordings/run.mcap");
 //! let report = echoloc_recorder::run(&settings)?;
-//! println!("{} messages", report.messages);
+//! println!("{} messages in {}", report.messages, report.path.display());
 //! # Ok::<(), echoloc_recorder::RecorderError>(())
 //! ```
 #![warn(missing_docs)]
 
-use echoloc_schemas::bus::{self, BusError, SeqEvent, Subscriber};
-use echoloc_schemas::recording::{ChannelId, RecordingError, RecordingOptions, RecordingWriter};
+pub mod journal;
+
+use echoloc_schemas::bus::{self, BusError, SeqEvent, SubscribeFrom, Subscriber};
+use echoloc_schemas::progress::{
+    self, Direction, Phase, PortId, Progress, StateReader, StateWriter,
+};
+use echoloc_schemas::recording::{
+    self, ChannelId, RecordingError, RecordingOptions, RecordingWriter,
+};
 use echoloc_schemas::topic::{AnyTopic, RUN_INFO_KEYS};
 use echoloc_schemas::{Message, Topic};
 use iceoryx2::prelude::*;
 use iceoryx2::service::static_config::messaging_pattern::MessagingPattern as StaticPattern;
 use iceoryx2::waitset::WaitSetRunResult;
+use journal::Journal;
 use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
 use std::time::{Duration, Instant};
@@ -37,6 +61,18 @@ pub enum RecorderError {
     /// The bus failed.
     #[error(transparent)]
     Bus(#[from] BusError),
+    /// The progress record cannot be used (another recorder with this name runs).
+    #[error(transparent)]
+    Progress(#[from] progress::ProgressError),
+    /// The journal cannot be opened.
+    #[error("{path}: {source}")]
+    Journal {
+        /// The journal file.
+        path: PathBuf,
+        /// The cause.
+        #[source]
+        source: std::io::Error,
+    },
     /// A topic name that is not part of the contract.
     #[error("unknown topic '{0}': expected epuck/sensors, epuck/truth, epuck/sensors/ds<N> or epuck/prediction/<task>")]
     UnknownTopic(String),
@@ -57,12 +93,14 @@ pub enum Selection {
 /// Settings of a recorder run.
 #[derive(Debug, Clone)]
 pub struct Settings {
-    /// The MCAP file to write (truncated if it exists).
+    /// The recording's first segment (a restarted recorder writes the next free one).
     pub out: PathBuf,
     /// Topics to record.
     pub topics: Selection,
     /// iceoryx2 prefix of the run to record.
     pub iox_prefix: Option<String>,
+    /// The service's name (its progress record's and journal's).
+    pub name: String,
     /// How often to look for new topics.
     pub discovery_interval: Duration,
     /// The longest wait between looks once nothing new has appeared for a while (listing the
@@ -72,20 +110,25 @@ pub struct Settings {
     pub flush_interval: Duration,
     /// Uncompressed MCAP chunk size, bytes.
     pub chunk_size: u64,
+    /// Bytes of messages the journal holds between flushes (it flushes early when full).
+    pub journal_capacity: usize,
 }
 
 impl Settings {
-    /// Records every topic into `out`, with the documented defaults: discovery every 50 ms
-    /// (doubling up to 1 s while nothing new appears), a flush every second, 1 MiB chunks.
+    /// Records every topic into `out`, with the documented defaults: name `recorder` (or
+    /// `ECHOLOC_SERVICE`), discovery every 50 ms (doubling up to 1 s while nothing new
+    /// appears), a flush every second, 1 MiB chunks, a 16 MiB journal.
     pub fn new(out: impl Into<PathBuf>) -> Settings {
         Settings {
             out: out.into(),
             topics: Selection::All,
             iox_prefix: None,
+            name: progress::service_name("recorder"),
             discovery_interval: Duration::from_millis(50),
             max_discovery_interval: Duration::from_secs(1),
             flush_interval: Duration::from_secs(1),
-            chunk_size: echoloc_schemas::recording::DEFAULT_CHUNK_SIZE,
+            chunk_size: recording::DEFAULT_CHUNK_SIZE,
+            journal_capacity: 16 << 20,
         }
     }
 
@@ -107,24 +150,30 @@ impl Settings {
     }
 }
 
-/// Per-topic figures of a recording.
+/// Per-topic figures of a segment.
 #[derive(Debug, Clone, Copy, Default, PartialEq, Eq, serde::Serialize)]
 pub struct TopicReport {
-    /// Messages written.
+    /// Messages written (those recovered from a predecessor's journal included).
     pub messages: u64,
-    /// Sequence gaps seen.
+    /// Sequence gaps seen (a missed start included).
     pub gaps: u64,
     /// Messages missing in those gaps.
     pub missing: u64,
-    /// Publisher restarts seen (seq went back).
-    pub restarts: u64,
+    /// Repeats dropped.
+    pub duplicates: u64,
 }
 
 /// What a recorder run wrote.
 #[derive(Debug, Clone, Default, PartialEq, serde::Serialize)]
 pub struct Report {
-    /// The file.
+    /// The segment written.
     pub path: PathBuf,
+    /// Its number (0: the first).
+    pub segment: u32,
+    /// Whether it continued a recorder that did not end cleanly.
+    pub resumed: bool,
+    /// Messages recovered from that recorder's journal.
+    pub recovered: u64,
     /// Messages written.
     pub messages: u64,
     /// Per iceoryx2 topic.
@@ -133,10 +182,12 @@ pub struct Report {
     pub bytes: u64,
 }
 
-/// One subscription with its MCAP channel.
+/// One subscription with its MCAP channel, journal index and progress port.
 struct Recorded<T: Message> {
     sub: Subscriber<T>,
     channel: ChannelId,
+    journal: usize,
+    port: PortId,
 }
 
 enum AnySub {
@@ -146,40 +197,48 @@ enum AnySub {
     WheelCommand(Recorded<echoloc_schemas::WheelCommand>),
 }
 
+macro_rules! each {
+    ($self:expr, $r:ident => $e:expr) => {
+        match $self {
+            AnySub::Sensors($r) => $e,
+            AnySub::Truth($r) => $e,
+            AnySub::Prediction($r) => $e,
+            AnySub::WheelCommand($r) => $e,
+        }
+    };
+}
+
 impl AnySub {
     fn listener(&self) -> &iceoryx2::port::listener::Listener<ipc::Service> {
-        match self {
-            AnySub::Sensors(r) => r.sub.listener(),
-            AnySub::Truth(r) => r.sub.listener(),
-            AnySub::Prediction(r) => r.sub.listener(),
-            AnySub::WheelCommand(r) => r.sub.listener(),
-        }
+        each!(self, r => r.sub.listener())
     }
 
     fn name(&self) -> &str {
-        match self {
-            AnySub::Sensors(r) => r.sub.name(),
-            AnySub::Truth(r) => r.sub.name(),
-            AnySub::Prediction(r) => r.sub.name(),
-            AnySub::WheelCommand(r) => r.sub.name(),
-        }
+        each!(self, r => r.sub.name())
     }
 
     fn gaps(&self) -> bus::GapCounter {
-        match self {
-            AnySub::Sensors(r) => r.sub.gaps(),
-            AnySub::Truth(r) => r.sub.gaps(),
-            AnySub::Prediction(r) => r.sub.gaps(),
-            AnySub::WheelCommand(r) => r.sub.gaps(),
-        }
+        each!(self, r => r.sub.gaps())
     }
 
-    fn drain(&self, pending: &mut Vec<Pending>) -> Result<usize, RecorderError> {
+    fn port(&self) -> PortId {
+        each!(self, r => r.port)
+    }
+
+    fn has_pending(&self) -> Result<bool, BusError> {
+        each!(self, r => r.sub.has_pending())
+    }
+
+    fn reconnect_if_orphaned(&mut self, node: &Node<ipc::Service>) -> Result<bool, BusError> {
+        each!(self, r => r.sub.reconnect_if_orphaned(node))
+    }
+
+    fn drain(&self, max: usize, taken: &mut Taken) -> Result<usize, RecorderError> {
         match self {
-            AnySub::Sensors(r) => drain(r, pending, Pending::Sensors),
-            AnySub::Truth(r) => drain(r, pending, Pending::Truth),
-            AnySub::Prediction(r) => drain(r, pending, Pending::Prediction),
-            AnySub::WheelCommand(r) => drain(r, pending, Pending::WheelCommand),
+            AnySub::Sensors(r) => drain(r, max, taken, Pending::Sensors),
+            AnySub::Truth(r) => drain(r, max, taken, Pending::Truth),
+            AnySub::Prediction(r) => drain(r, max, taken, Pending::Prediction),
+            AnySub::WheelCommand(r) => drain(r, max, taken, Pending::WheelCommand),
         }
     }
 }
@@ -215,51 +274,50 @@ impl Pending {
     }
 }
 
+/// A gap as the file records it.
+#[derive(Debug, Clone, PartialEq, Eq)]
+struct Gap {
+    topic: String,
+    first_missing: u64,
+    missing: u64,
+}
+
+/// What one round of draining took: messages (journaled), gaps, and the last seq per topic.
+struct Taken<'a> {
+    journal: &'a mut Journal,
+    pending: Vec<Pending>,
+    gaps: Vec<Gap>,
+    last: &'a mut BTreeMap<String, (u64, u64)>,
+}
+
 fn drain<T: Message>(
     r: &Recorded<T>,
-    pending: &mut Vec<Pending>,
+    max: usize,
+    taken: &mut Taken,
     wrap: fn(ChannelId, T) -> Pending,
 ) -> Result<usize, RecorderError> {
     let name = r.sub.name();
-    r.sub.drain(|msg: &T, event| {
-        match event {
-            SeqEvent::InOrder => {}
-            SeqEvent::Gap { missing } => {
-                tracing::warn!(
-                    topic = name,
-                    missing,
-                    seq = msg.seq(),
-                    "gap: messages lost before this one"
-                )
-            }
-            SeqEvent::Restart => {
-                tracing::warn!(
-                    topic = name,
-                    seq = msg.seq(),
-                    "sequence restarted: publisher restarted"
-                )
-            }
+    let stream = r.sub.channel().stream().map_or(0, |s| s.id);
+    r.sub.drain_at_most(max, |msg: &T, event| {
+        // Off the queue: into the journal before anything else.
+        taken.journal.append(r.journal, bytemuck::bytes_of(msg));
+        if let SeqEvent::Gap { missing } = event {
+            tracing::warn!(
+                topic = name,
+                missing,
+                seq = msg.seq(),
+                "gap: messages lost before this one"
+            );
+            taken.gaps.push(Gap {
+                topic: name.to_string(),
+                first_missing: msg.seq() - missing,
+                missing,
+            });
         }
-        pending.push(wrap(r.channel, *msg));
+        taken.last.insert(name.to_string(), (stream, msg.seq()));
+        taken.pending.push(wrap(r.channel, *msg));
         Ok::<(), RecorderError>(())
     })
-}
-
-/// Drains every subscription and writes what came, in stamp order. Returns how many.
-fn drain_all(
-    subs: &[AnySub],
-    pending: &mut Vec<Pending>,
-    writer: &mut RecordingWriter,
-) -> Result<usize, RecorderError> {
-    pending.clear();
-    for s in subs {
-        s.drain(pending)?;
-    }
-    pending.sort_by_key(Pending::stamp_ns); // stable: equal stamps keep topic order
-    for p in pending.iter() {
-        p.write(writer)?;
-    }
-    Ok(pending.len())
 }
 
 /// The run-info attributes a topic's creator attached (key, value).
@@ -268,16 +326,39 @@ type RunInfo = Vec<(String, String)>;
 fn subscribe<T: Message>(
     node: &Node<ipc::Service>,
     topic: &Topic<T>,
-    writer: &mut RecordingWriter,
+    rec: &mut Segment,
 ) -> Result<(Recorded<T>, RunInfo), RecorderError> {
     let channel = topic.open(node)?;
-    let attrs = RUN_INFO_KEYS
+    let mut attrs: RunInfo = RUN_INFO_KEYS
         .iter()
+        .filter(|k| **k != "delivery")
         .filter_map(|k| channel.attribute(k).map(|v| (k.to_string(), v)))
         .collect();
-    let sub = channel.subscriber()?;
-    let id = writer.channel(topic)?;
-    Ok((Recorded { sub, channel: id }, attrs))
+    if !attrs.is_empty() {
+        attrs.push(("delivery".into(), channel.delivery().name().into()));
+        attrs.sort();
+    }
+    let stream = channel.stream().map_or(0, |s| s.id);
+    // Continue after the last message recorded of this stream (by a predecessor too).
+    let from = match rec.last.get(topic.name()) {
+        Some((id, seq)) if *id == stream => SubscribeFrom::After(*seq),
+        _ => SubscribeFrom::Start,
+    };
+    let sub = channel.subscriber(from)?;
+    let id = rec.writer.channel(topic)?;
+    let journal = rec.journal.topic(topic.name(), stream).ok_or_else(|| {
+        RecorderError::Iceoryx(format!("more than {} topics", journal::MAX_TOPICS))
+    })?;
+    let port = rec.record.register(Direction::Input, topic.name(), stream);
+    Ok((
+        Recorded {
+            sub,
+            channel: id,
+            journal,
+            port,
+        },
+        attrs,
+    ))
 }
 
 /// Names of the contract's publish-subscribe services that exist now.
@@ -296,40 +377,201 @@ fn discover(config: &Config) -> Result<Vec<AnyTopic>, RecorderError> {
     Ok(found)
 }
 
+/// The segment being written, with what makes it durable.
+struct Segment {
+    writer: RecordingWriter,
+    journal: Journal,
+    record: Progress,
+    /// Per topic: stream id and the last seq written.
+    last: BTreeMap<String, (u64, u64)>,
+    state: StateWriter,
+    unflushed: usize,
+    last_flush: Instant,
+}
+
+impl Segment {
+    /// Ends the chunk, pushes the file to the OS, says so in the progress record, and only
+    /// then empties the journal (a kill in between finds the messages in both: the file's
+    /// copies win, see `recording::read_segments`).
+    fn flush(&mut self) -> Result<(), RecorderError> {
+        self.writer.flush()?;
+        self.state.clear();
+        encode_last(&mut self.state, &self.last);
+        self.record.commit(self.state.as_slice());
+        self.journal.reset();
+        self.unflushed = 0;
+        self.last_flush = Instant::now();
+        Ok(())
+    }
+}
+
+fn encode_last(w: &mut StateWriter, last: &BTreeMap<String, (u64, u64)>) {
+    w.u64(last.len() as u64);
+    for (topic, (stream, seq)) in last {
+        w.bytes(topic.as_bytes()).u64(*stream).u64(*seq);
+    }
+}
+
+fn decode_last(bytes: &[u8]) -> Option<BTreeMap<String, (u64, u64)>> {
+    let mut r = StateReader::new(bytes);
+    let n = r.u64()?;
+    let mut out = BTreeMap::new();
+    for _ in 0..n {
+        let topic = String::from_utf8(r.bytes()?.to_vec()).ok()?;
+        out.insert(topic, (r.u64()?, r.u64()?));
+    }
+    Some(out)
+}
+
+/// Creates the first segment of `out` that does not exist yet; returns it and its number.
+fn create_segment(
+    out: &Path,
+    options: RecordingOptions,
+) -> Result<(RecordingWriter, u32), RecordingError> {
+    for n in 0..10_000 {
+        match options.clone().create_new(recording::segment_path(out, n)) {
+            Ok(w) => return Ok((w, n)),
+            Err(RecordingError::Io { source, .. })
+                if source.kind() == std::io::ErrorKind::AlreadyExists => {}
+            Err(e) => return Err(e),
+        }
+    }
+    Err(RecordingError::Io {
+        path: out.to_path_buf(),
+        source: std::io::Error::other("10,000 segments exist already"),
+    })
+}
+
+/// Writes what a dead predecessor left in its journal, the messages not already recorded.
+fn recover(
+    recovered: &journal::Recovered,
+    seg: &mut Segment,
+    report: &mut Report,
+) -> Result<(), RecorderError> {
+    fn one<T: Message>(
+        topic: &Topic<T>,
+        stream: u64,
+        bytes: &[u8],
+        seg: &mut Segment,
+    ) -> Result<bool, RecorderError> {
+        if bytes.len() != std::mem::size_of::<T>() {
+            return Ok(false);
+        }
+        let msg: T = bytemuck::pod_read_unaligned(bytes);
+        if let Some((id, last)) = seg.last.get(topic.name()) {
+            if *id == stream && msg.seq() <= *last {
+                return Ok(false); // in the file already
+            }
+        }
+        let ch = seg.writer.channel(topic)?;
+        seg.writer.write(ch, &msg)?;
+        seg.last
+            .insert(topic.name().to_string(), (stream, msg.seq()));
+        Ok(true)
+    }
+    for (index, bytes) in &recovered.entries {
+        let Some((name, stream)) = recovered.topics.get(*index) else {
+            continue;
+        };
+        let written = match AnyTopic::parse(name) {
+            Some(AnyTopic::Sensors(t)) => one(&t, *stream, bytes, seg)?,
+            Some(AnyTopic::Truth(t)) => one(&t, *stream, bytes, seg)?,
+            Some(AnyTopic::Prediction(t)) => one(&t, *stream, bytes, seg)?,
+            Some(AnyTopic::WheelCommand(t)) => one(&t, *stream, bytes, seg)?,
+            None => false,
+        };
+        if written {
+            report.recovered += 1;
+            report.topics.entry(name.clone()).or_default().messages += 1;
+        }
+    }
+    Ok(())
+}
+
 /// Records until SIGINT/SIGTERM, then finishes the file. On a write error the file is left
 /// readable up to its last complete chunk and the error returned.
 pub fn run(settings: &Settings) -> Result<Report, RecorderError> {
     settings.validate()?;
     let config = bus::config(settings.iox_prefix.as_deref())?;
     let node = bus::node(&config, "recorder")?;
-    let mut writer = RecordingOptions::new()
-        .chunk_size(settings.chunk_size)
-        .create(&settings.out)?;
-    tracing::info!(out = %settings.out.display(), "recorder ready");
-
-    let mut subs: Vec<AnySub> = Vec::new();
-    let result = record(settings, &config, &node, &mut writer, &mut subs);
-
+    let selection = match &settings.topics {
+        Selection::All => "all".to_string(),
+        Selection::Only(t) => t.join(","),
+    };
+    let fingerprint = echoloc_schemas::shm::fnv1a(
+        format!("recorder {} {selection}", settings.out.display()).as_bytes(),
+    );
+    let (record, saved) = Progress::open(&config, &settings.name, fingerprint)?;
+    let journal_path = journal::path(&config, &settings.name);
+    let (journal, recovered) = Journal::open(journal_path.clone(), settings.journal_capacity)
+        .map_err(|source| RecorderError::Journal {
+            path: journal_path,
+            source,
+        })?;
+    let resumed = saved.is_some();
+    let (writer, segment) = create_segment(
+        &settings.out,
+        RecordingOptions::new().chunk_size(settings.chunk_size),
+    )?;
+    let mut seg = Segment {
+        writer,
+        journal,
+        record,
+        last: saved.as_deref().and_then(decode_last).unwrap_or_default(),
+        state: StateWriter::new(),
+        unflushed: 0,
+        last_flush: Instant::now(),
+    };
     let mut report = Report {
-        path: settings.out.clone(),
+        path: seg.writer.path().to_path_buf(),
+        segment,
+        resumed,
         ..Default::default()
     };
+    let mut meta = BTreeMap::from([
+        ("segment".to_string(), segment.to_string()),
+        (
+            "first_segment".to_string(),
+            settings
+                .out
+                .file_name()
+                .map(|n| n.to_string_lossy().into_owned())
+                .unwrap_or_default(),
+        ),
+    ]);
+    if resumed {
+        // Only a predecessor that died leaves a journal that counts.
+        recover(&recovered, &mut seg, &mut report)?;
+        meta.insert("resumed".into(), "true".into());
+        meta.insert("recovered_messages".into(), report.recovered.to_string());
+        tracing::warn!(
+            recovered = report.recovered,
+            segment,
+            "resuming a recorder that did not end cleanly: wrote what its journal held"
+        );
+    }
+    seg.writer.write_metadata("segment", meta)?;
+    seg.flush()?;
+    seg.journal.start();
+    tracing::info!(out = %seg.writer.path().display(), segment, "recorder ready");
+
+    let mut subs: Vec<AnySub> = Vec::new();
+    seg.record.set_phase(Phase::Running);
+    let result = record_loop(settings, &config, &node, &mut seg, &mut subs);
+
     for s in &subs {
         let g = s.gaps();
-        report.topics.insert(
-            s.name().to_string(),
-            TopicReport {
-                messages: g.received,
-                gaps: g.gaps,
-                missing: g.missing,
-                restarts: g.restarts,
-            },
-        );
-        report.messages += g.received;
+        seg.record.gaps(s.port(), &g);
+        let t = report.topics.entry(s.name().to_string()).or_default();
+        t.messages += g.received - g.duplicates;
+        t.gaps = g.gaps;
+        t.missing = g.missing;
+        t.duplicates = g.duplicates;
     }
+    report.messages = report.topics.values().map(|t| t.messages).sum();
     if let Err(e) = result {
-        // Leave what was written readable: end the chunk being filled, if the disk lets us.
-        if let Err(flush) = writer.flush() {
+        // Leave what was written readable, and the journal consistent with it.
+        if let Err(flush) = seg.flush() {
             tracing::warn!("could not flush the last chunk: {flush}");
         }
         return Err(e);
@@ -339,29 +581,103 @@ pub fn run(settings: &Settings) -> Result<Report, RecorderError> {
         stats.insert(
             topic.clone(),
             format!(
-                "messages={} gaps={} missing={} restarts={}",
-                r.messages, r.gaps, r.missing, r.restarts
+                "messages={} gaps={} missing={} duplicates={}",
+                r.messages, r.gaps, r.missing, r.duplicates
             ),
         );
     }
-    writer.write_metadata("recorder", stats)?;
+    seg.writer.write_metadata("recorder", stats)?;
+    let Segment {
+        writer,
+        mut journal,
+        mut record,
+        ..
+    } = seg;
     writer.finish()?;
-    report.bytes = std::fs::metadata(&settings.out)
+    journal.reset();
+    record.close(Phase::Stopped);
+    report.bytes = std::fs::metadata(&report.path)
         .map(|m| m.len())
         .unwrap_or(0);
     Ok(report)
 }
 
-fn record(
+/// Writes a round's messages in stamp order and its gaps (flushed at once: a gap must not be
+/// lost with the chunk that follows it).
+fn write_round(
+    taken: &mut Vec<Pending>,
+    gaps: &[Gap],
+    seg: &mut Segment,
+) -> Result<(), RecorderError> {
+    taken.sort_by_key(Pending::stamp_ns); // stable: equal stamps keep topic order
+    for p in taken.iter() {
+        p.write(&mut seg.writer)?;
+    }
+    seg.unflushed += taken.len();
+    for g in gaps {
+        seg.writer.write_metadata(
+            "gap",
+            BTreeMap::from([
+                ("topic".to_string(), g.topic.clone()),
+                ("first_missing".to_string(), g.first_missing.to_string()),
+                ("missing".to_string(), g.missing.to_string()),
+            ]),
+        )?;
+    }
+    if !gaps.is_empty() {
+        seg.flush()?;
+    }
+    Ok(())
+}
+
+/// Drains every subscription once (at most a journal's worth) and writes what came.
+fn drain_all(
+    subs: &[AnySub],
+    seg: &mut Segment,
+    pending: &mut Vec<Pending>,
+) -> Result<usize, RecorderError> {
+    // Room for a full queue of the largest message on every topic, or flush first.
+    let reserve = subs.len() * bus::SUBSCRIBER_BUFFER * (16 + 304);
+    if seg.journal.capacity() - seg.journal.used() < reserve {
+        seg.flush()?;
+    }
+    pending.clear();
+    let mut last = std::mem::take(&mut seg.last);
+    let mut taken = Taken {
+        journal: &mut seg.journal,
+        pending: std::mem::take(pending),
+        gaps: Vec::new(),
+        last: &mut last,
+    };
+    let mut n = 0;
+    for s in subs {
+        let k = s.drain(bus::SUBSCRIBER_BUFFER, &mut taken)?;
+        if k > 0 {
+            if let Some((_, seq)) = taken.last.get(s.name()) {
+                seg.record.count(s.port(), *seq, 0);
+            }
+        }
+        n += k;
+    }
+    let Taken {
+        pending: mut taken_msgs,
+        gaps,
+        ..
+    } = taken;
+    seg.last = last;
+    write_round(&mut taken_msgs, &gaps, seg)?;
+    *pending = taken_msgs;
+    Ok(n)
+}
+
+fn record_loop(
     settings: &Settings,
     config: &Config,
     node: &Node<ipc::Service>,
-    writer: &mut RecordingWriter,
+    seg: &mut Segment,
     subs: &mut Vec<AnySub>,
 ) -> Result<(), RecorderError> {
     let ws_err = |e: &dyn core::fmt::Debug| RecorderError::Iceoryx(format!("waitset: {e:?}"));
-    let mut last_flush = Instant::now();
-    let mut unflushed = 0usize;
     let mut pending = Vec::with_capacity(2 * bus::SUBSCRIBER_BUFFER);
     let mut run_infos: Vec<RunInfo> = Vec::new();
     let mut interval = settings.discovery_interval;
@@ -374,25 +690,29 @@ fn record(
             }
             let (sub, info) = match &t {
                 AnyTopic::Sensors(t) => {
-                    subscribe(node, t, writer).map(|(r, i)| (AnySub::Sensors(r), i))
+                    subscribe(node, t, seg).map(|(r, i)| (AnySub::Sensors(r), i))
                 }
-                AnyTopic::Truth(t) => {
-                    subscribe(node, t, writer).map(|(r, i)| (AnySub::Truth(r), i))
-                }
+                AnyTopic::Truth(t) => subscribe(node, t, seg).map(|(r, i)| (AnySub::Truth(r), i)),
                 AnyTopic::Prediction(t) => {
-                    subscribe(node, t, writer).map(|(r, i)| (AnySub::Prediction(r), i))
+                    subscribe(node, t, seg).map(|(r, i)| (AnySub::Prediction(r), i))
                 }
                 AnyTopic::WheelCommand(t) => {
-                    subscribe(node, t, writer).map(|(r, i)| (AnySub::WheelCommand(r), i))
+                    subscribe(node, t, seg).map(|(r, i)| (AnySub::WheelCommand(r), i))
                 }
             }?;
             tracing::info!(topic = t.name(), "recording");
             if !info.is_empty() && !run_infos.contains(&info) {
-                writer.write_metadata("run", info.iter().cloned().collect())?;
+                seg.writer
+                    .write_metadata("run", info.iter().cloned().collect())?;
                 run_infos.push(info);
             }
             subs.push(sub);
         }
+        // A subscription whose service was replaced under it follows the new one.
+        for s in subs.iter_mut() {
+            s.reconnect_if_orphaned(node)?;
+        }
+        seg.record.heartbeat();
         // Look often while topics are appearing, then back off.
         interval = if subs.len() > known {
             settings.discovery_interval
@@ -423,18 +743,26 @@ fn record(
             let r = waitset
                 .wait_and_process_once(|_| CallbackProgression::Continue)
                 .map_err(|e| ws_err(&e))?;
-            unflushed += drain_all(subs, &mut pending, writer)?;
-            if unflushed > 0 && last_flush.elapsed() >= settings.flush_interval {
-                writer.flush()?;
-                last_flush = Instant::now();
-                unflushed = 0;
+            // Drain until the queues are empty (a round takes at most a queue per topic).
+            loop {
+                drain_all(subs, seg, &mut pending)?;
+                let mut more = false;
+                for s in subs.iter() {
+                    more |= s.has_pending()?;
+                }
+                if !more {
+                    break;
+                }
+            }
+            if seg.unflushed > 0 && seg.last_flush.elapsed() >= settings.flush_interval {
+                seg.flush()?;
             }
             if matches!(
                 r,
                 WaitSetRunResult::TerminationRequest | WaitSetRunResult::Interrupt
             ) {
                 // Samples sent before the signal are already queued: take them too.
-                drain_all(subs, &mut pending, writer)?;
+                drain_all(subs, seg, &mut pending)?;
                 tracing::info!("recorder stopping");
                 return Ok(());
             }
@@ -452,4 +780,42 @@ pub fn default_path(dir: &Path) -> PathBuf {
         .map(|d| d.as_secs())
         .unwrap_or(0);
     dir.join(format!("{secs}.mcap"))
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn the_last_seqs_round_trip() {
+        let last = BTreeMap::from([
+            ("epuck/sensors".to_string(), (7, 41)),
+            ("epuck/prediction/rooms".to_string(), (9, 2)),
+        ]);
+        let mut w = StateWriter::new();
+        encode_last(&mut w, &last);
+        assert_eq!(decode_last(w.as_slice()), Some(last));
+        assert_eq!(decode_last(&[1, 0]), None);
+    }
+
+    #[test]
+    fn an_existing_recording_is_never_overwritten_the_next_segment_is_written() {
+        let dir = tempfile::tempdir().unwrap();
+        let out = dir.path().join("live-7.mcap");
+        std::fs::write(&out, b"someone's recording").unwrap();
+        std::fs::write(dir.path().join("live-7.1.mcap"), b"another").unwrap();
+        let (w, n) = create_segment(&out, RecordingOptions::new()).unwrap();
+        assert_eq!(n, 2);
+        assert_eq!(w.path(), dir.path().join("live-7.2.mcap"));
+        w.finish().unwrap();
+        assert_eq!(std::fs::read(&out).unwrap(), b"someone's recording");
+        assert_eq!(
+            recording::segments(&out),
+            vec![
+                out.clone(),
+                dir.path().join("live-7.1.mcap"),
+                dir.path().join("live-7.2.mcap")
+            ]
+        );
+    }
 }

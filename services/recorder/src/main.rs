@@ -12,7 +12,8 @@ use std::time::Duration;
 #[derive(Parser, Debug)]
 #[command(version, about)]
 struct Args {
-    /// The MCAP file to write (default: recordings/<unix time>.mcap).
+    /// The recording's first segment (default: recordings/<unix time>.mcap). An existing file
+    /// is never overwritten: the next free segment <stem>.<n>.mcap is written instead.
     #[arg(long)]
     out: Option<PathBuf>,
     /// A topic to record, e.g. epuck/sensors (repeatable; default: every epuck/ topic,
@@ -58,15 +59,24 @@ fn run() -> anyhow::Result<()> {
     settings.chunk_size = a.chunk_size;
     let report = echoloc_recorder::run(&settings)?;
     println!(
-        "wrote {} ({} bytes, {} messages)",
+        "wrote {} (segment {}, {} bytes, {} messages{})",
         report.path.display(),
+        report.segment,
         report.bytes,
-        report.messages
+        report.messages,
+        if report.resumed {
+            format!(
+                "; resumed a recorder that did not end cleanly, {} messages from its journal",
+                report.recovered
+            )
+        } else {
+            String::new()
+        }
     );
     for (topic, t) in &report.topics {
         println!(
-            "  {topic}: {} messages, {} gaps ({} missing), {} restarts",
-            t.messages, t.gaps, t.missing, t.restarts
+            "  {topic}: {} messages, {} gaps ({} missing), {} duplicates dropped",
+            t.messages, t.gaps, t.missing, t.duplicates
         );
     }
     if let Some(p) = a.report {

@@ -6,10 +6,13 @@
 //! the live source. Pace: the recorded one, scaled by a speed factor, or none at all (lossless:
 //! as fast as the slowest subscriber allows). The recording's `run` metadata becomes the topic
 //! attributes (with `source` = `replay:<file>`), so a recording of a replay says where it came
-//! from.
+//! from. A restarted replay (after a crash) resumes after the last frame its predecessor
+//! published. A replay that finished is a stream that ended: started again while the consumers of
+//! the first one still hold its topics, it is refused (its `seq`s would repeat the first's).
 #![warn(missing_docs)]
 
-use echoloc_schemas::bus::{self, BusError, Delivery};
+use echoloc_schemas::bus::{self, BusError, Delivery, PublisherOptions, Stream};
+use echoloc_schemas::progress::{self, Direction, Phase, Progress, SourceCheckpoint, StateWriter};
 use echoloc_schemas::recording::{Recording, RecordingError};
 use echoloc_schemas::topic::{self, RUN_INFO_KEYS};
 use echoloc_schemas::{SensorFrame, Truth};
@@ -33,6 +36,9 @@ pub enum ReplayError {
     /// The bus failed.
     #[error(transparent)]
     Bus(#[from] BusError),
+    /// The progress record cannot be used (another replay runs on the prefix).
+    #[error(transparent)]
+    Progress(#[from] echoloc_schemas::progress::ProgressError),
     /// A setting is impossible.
     #[error("invalid {field}: {message}")]
     Setting {
@@ -108,10 +114,18 @@ pub struct Report {
 /// A recording's sensor frames, truth and run info (attribute key, value).
 pub type Loaded = (Vec<SensorFrame>, Vec<Truth>, Vec<(String, String)>);
 
-/// The stream of a recording, checked: sensors (required, non-empty), truth (optional).
+/// The stream of a recording, checked: sensors (required, non-empty), truth (optional). A
+/// recording that was not finished (a crashed recorder) is read up to its last complete chunk,
+/// and the log says so.
 pub fn load(settings: &Settings) -> Result<Loaded, ReplayError> {
     let path = &settings.recording;
     let rec = Recording::open(path)?;
+    if !rec.is_complete() {
+        tracing::warn!(
+            recording = %path.display(),
+            "not finished (a crashed recorder?): replaying what it holds up to its last complete chunk"
+        );
+    }
     let frames = rec.read(&topic::sensors())?;
     if frames.is_empty() {
         return Err(ReplayError::Data {
@@ -123,6 +137,17 @@ pub fn load(settings: &Settings) -> Result<Loaded, ReplayError> {
             ),
         });
     }
+    if let Some(w) = frames.windows(2).find(|w| w[1].seq <= w[0].seq) {
+        return Err(ReplayError::Data {
+            path: path.clone(),
+            message: format!(
+                "{} goes from seq {} back to {}: a stream never does (two runs in one file?)",
+                topic::sensors().mcap_topic(),
+                w[0].seq,
+                w[1].seq
+            ),
+        });
+    }
     let truth = if settings.no_truth {
         vec![]
     } else {
@@ -131,11 +156,33 @@ pub fn load(settings: &Settings) -> Result<Loaded, ReplayError> {
     let mut info: Vec<(String, String)> = rec.run_info()?.into_iter().collect();
     info.retain(|(k, _)| RUN_INFO_KEYS.contains(&k.as_str()) && k != "source" && k != "delivery");
     info.push(("source".into(), format!("replay:{}", path.display())));
-    info.push(("delivery".into(), settings.delivery.name().into()));
     Ok((frames, truth, info))
 }
 
-/// Publishes the recording once, then returns (or earlier on SIGINT/SIGTERM).
+/// What makes a replay the same run again: the file (path, size, modification time) and how
+/// it is played.
+fn fingerprint(settings: &Settings) -> u64 {
+    let meta = std::fs::metadata(&settings.recording).ok();
+    let modified = meta
+        .as_ref()
+        .and_then(|m| m.modified().ok())
+        .and_then(|t| t.duration_since(std::time::UNIX_EPOCH).ok())
+        .map_or(0, |d| d.as_nanos());
+    echoloc_schemas::shm::fnv1a(
+        format!(
+            "replay {} {} {modified} {:?} {} {}",
+            settings.recording.display(),
+            meta.map_or(0, |m| m.len()),
+            settings.pace,
+            settings.delivery.name(),
+            settings.no_truth
+        )
+        .as_bytes(),
+    )
+}
+
+/// Publishes the recording once, then returns (or earlier on SIGINT/SIGTERM). A restarted
+/// replay resumes after the last frame its predecessor published.
 pub fn run(settings: &Settings) -> Result<Report, ReplayError> {
     if let Pace::Speed(s) = settings.pace {
         if !(s.is_finite() && s > 0.0) {
@@ -149,64 +196,97 @@ pub fn run(settings: &Settings) -> Result<Report, ReplayError> {
     let attrs: Vec<(&str, String)> = info.iter().map(|(k, v)| (k.as_str(), v.clone())).collect();
     let config = bus::config(settings.iox_prefix.as_deref())?;
     let node = bus::node(&config, "replay")?;
-    let sensors = topic::sensors().publish(&node, settings.delivery, &attrs)?;
-    let sensors_pub = sensors.publisher(settings.stall_timeout)?;
-    let truth_ch = if truth.is_empty() {
+    let name = progress::service_name("replay");
+    let (mut record, saved) = Progress::open(&config, &name, fingerprint(settings))?;
+    let mut checkpoint = saved
+        .as_deref()
+        .and_then(SourceCheckpoint::decode)
+        .unwrap_or(SourceCheckpoint {
+            sensors: Stream::new(frames[0].seq),
+            truth: Stream::new(truth.first().map_or(0, |t| t.seq)),
+            last: None,
+        });
+    let lossless = settings.delivery == Delivery::Lossless;
+    let options = |n: usize| {
+        PublisherOptions::new(settings.stall_timeout).min_subscribers(if lossless { n } else { 0 })
+    };
+    let sensors_pub = topic::sensors()
+        .publish(&node, settings.delivery, &attrs, checkpoint.sensors)?
+        .publisher(options(settings.min_subscribers))?;
+    let truth_pub = if truth.is_empty() {
         None
     } else {
-        Some(topic::truth().publish(&node, settings.delivery, &attrs)?)
+        Some(
+            topic::truth()
+                .publish(&node, settings.delivery, &attrs, checkpoint.truth)?
+                .publisher(options(settings.min_truth_subscribers))?,
+        )
     };
-    let truth_pub = truth_ch
-        .as_ref()
-        .map(|c| c.publisher(settings.stall_timeout))
-        .transpose()?;
-    if settings.delivery == Delivery::Lossless && settings.min_subscribers > 0 {
-        let channels = [Some(sensors.name()), truth_ch.as_ref().map(|c| c.name())];
-        tracing::info!(
-            "lossless: waiting for {} subscriber(s) on {:?}",
-            settings.min_subscribers,
-            channels.iter().flatten().collect::<Vec<_>>()
+    let s_port = record.register(Direction::Output, sensors_pub.name(), checkpoint.sensors.id);
+    record.wanted(
+        s_port,
+        if lossless {
+            settings.min_subscribers
+        } else {
+            0
+        },
+    );
+    let t_port = truth_pub.as_ref().map(|p| {
+        let port = record.register(Direction::Output, p.name(), checkpoint.truth.id);
+        record.wanted(
+            port,
+            if lossless {
+                settings.min_truth_subscribers
+            } else {
+                0
+            },
         );
-        let wait = |r: Result<(), BusError>| match r {
-            Err(BusError::Interrupted) => Ok(false),
-            Err(e) => Err(e),
-            Ok(()) => Ok(true),
-        };
-        let mut go = wait(sensors.wait_for_subscribers(
-            &node,
-            settings.min_subscribers,
-            settings.connect_timeout,
-        ))?;
-        if let Some(c) = &truth_ch {
-            go = go
-                && wait(c.wait_for_subscribers(
-                    &node,
-                    settings.min_truth_subscribers,
-                    settings.connect_timeout,
-                ))?;
-        }
-        if !go {
-            return Ok(Report {
-                interrupted: true,
-                ..Default::default()
-            });
-        }
-        sensors_pub.update_connections()?;
-        if let Some(p) = &truth_pub {
-            p.update_connections()?;
-        }
+        port
+    });
+    let skip = checkpoint.last.map(|(seq, _, _)| seq);
+    if let Some(last) = skip {
+        tracing::info!(
+            "resuming {} after frame {last}, where the previous replay stopped",
+            checkpoint.sensors
+        );
     }
+    record.set_phase(Phase::WaitingForSubscribers);
+    let timeout = settings.connect_timeout;
+    let mut go = sensors_pub.wait_declared(&node, settings.min_subscribers, timeout)?;
+    if let Some(p) = &truth_pub {
+        go = go && p.wait_declared(&node, settings.min_truth_subscribers, timeout)?;
+    }
+    if !go {
+        return Ok(Report {
+            interrupted: true,
+            ..Default::default()
+        });
+    }
+    record.set_phase(Phase::Running);
+    let todo: Vec<&SensorFrame> = frames
+        .iter()
+        .filter(|f| skip.is_none_or(|s| f.seq > s))
+        .collect();
     tracing::info!(
         recording = %settings.recording.display(),
-        frames = frames.len(),
+        frames = todo.len(),
         truth = truth.len(),
         "replaying"
     );
     let start = Instant::now();
-    let stamp0 = frames[0].stamp_ns;
+    let stamp0 = todo.first().map_or(0, |f| f.stamp_ns);
     let mut report = Report::default();
-    let mut t = truth.iter().peekable();
-    for f in &frames {
+    let mut t = truth
+        .iter()
+        .filter(|tr| skip.is_none_or(|s| tr.seq > s))
+        .peekable();
+    let mut state = StateWriter::new();
+    let interrupted = |r: Result<(), BusError>| match r {
+        Err(BusError::Interrupted) => Ok(true),
+        Err(e) => Err(e),
+        Ok(()) => Ok(false),
+    };
+    for f in todo {
         let wait = match settings.pace {
             Pace::Unpaced => Duration::ZERO,
             Pace::Speed(s) => {
@@ -216,20 +296,35 @@ pub fn run(settings: &Settings) -> Result<Report, ReplayError> {
             }
         };
         // node.wait sleeps and reports SIGINT/SIGTERM.
-        if node.wait(wait).is_err() {
+        if node.wait(wait).is_err() || interrupted(sensors_pub.send(f))? {
             report.interrupted = true;
             break;
         }
-        sensors_pub.send(f)?;
+        record.count(s_port, f.seq, f.stamp_ns);
         report.sensors += 1;
-        if let Some(p) = &truth_pub {
+        if let (Some(p), Some(port)) = (&truth_pub, t_port) {
             // Truth up to this frame's seq (the recording interleaves them by stamp).
             while let Some(tr) = t.next_if(|tr| tr.seq <= f.seq) {
-                p.send(tr)?;
+                if interrupted(p.send(tr))? {
+                    report.interrupted = true;
+                    break;
+                }
+                record.count(port, tr.seq, tr.stamp_ns);
                 report.truth += 1;
             }
+            if report.interrupted {
+                break;
+            }
         }
+        checkpoint.last = Some((f.seq, f.stamp_ns, echoloc_schemas::shm::unix_ns()));
+        checkpoint.encode(&mut state);
+        record.commit(state.as_slice());
     }
+    record.close(if report.interrupted {
+        Phase::Stopped
+    } else {
+        Phase::Finished
+    });
     report.seconds = start.elapsed().as_secs_f64();
     Ok(report)
 }

@@ -837,6 +837,17 @@ impl State {
     pub fn reset(&mut self) {
         self.x.fill(0.0);
     }
+
+    /// Sets x(t) (a state saved from [`State::x`] of the same reservoir); false, changing
+    /// nothing, if its length is not the reservoir's. x is all the state there is: the
+    /// operands are derived from it at every step.
+    pub fn set_x(&mut self, x: &[f32]) -> bool {
+        if x.len() != self.x.len() {
+            return false;
+        }
+        self.x.copy_from_slice(x);
+        true
+    }
 }
 
 #[cfg(test)]

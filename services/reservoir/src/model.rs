@@ -583,6 +583,16 @@ impl<M: std::ops::Deref<Target = Model>> Predictor<M> {
     pub fn reset(&mut self) {
         self.state.reset();
     }
+
+    /// The reservoir state x(t), to save.
+    pub fn x(&self) -> &[f32] {
+        self.state.x()
+    }
+
+    /// Continues from a saved x(t); false (changing nothing) if it is not this reservoir's size.
+    pub fn restore_x(&mut self, x: &[f32]) -> bool {
+        self.state.set_x(x)
+    }
 }
 
 #[cfg(test)]

@@ -5,10 +5,20 @@
 //! number of classes a [`Prediction`] holds). A new model is loaded on SIGHUP or when the model
 //! file changes (checked every `watch_interval`); it must be for the same task and d_t, else it
 //! is refused and the old one keeps running. A new model restarts the reservoir from x = 0, as
-//! in training; so does a restarted upstream (the downsampled `seq` going back).
+//! in training.
+//!
+//! A prediction's `seq` is its block's. A restarted service resumes: its progress record holds
+//! the reservoir state x and the block it was working on, the topic's history the blocks its
+//! predecessor had not taken, so it predicts each block once, from the state an uninterrupted
+//! run would have had: the live predictions still equal the trainer's offline ones.
 
 use crate::model::{Model, ModelError, Predictor};
-use echoloc_schemas::bus::{self, BusError, Delivery, GapCounter, SeqEvent};
+use echoloc_schemas::bus::{
+    self, BusError, Delivery, GapCounter, PublisherOptions, SeqEvent, Stream, SubscribeFrom,
+};
+use echoloc_schemas::progress::{
+    self, Direction, Phase, Progress, ProgressError, StageCheckpoint, StateReader, StateWriter,
+};
 use echoloc_schemas::{topic, Prediction, SensorFrame, Task, MAX_CLASSES, NONE, NUM_INPUTS};
 use std::path::{Path, PathBuf};
 use std::sync::atomic::{AtomicBool, Ordering};
@@ -23,6 +33,9 @@ pub enum ServiceError {
     /// The model file cannot be used.
     #[error(transparent)]
     Model(#[from] ModelError),
+    /// The progress record cannot be used (another instance runs).
+    #[error(transparent)]
+    Progress(#[from] ProgressError),
     /// The model does not fit the stream.
     #[error("{path}: {message}")]
     Mismatch {
@@ -42,6 +55,9 @@ pub struct Settings {
     pub d_t: Option<u32>,
     /// iceoryx2 prefix of the run.
     pub iox_prefix: Option<String>,
+    /// The service's name (its progress record's); default `reservoir-<task>` (or
+    /// `ECHOLOC_SERVICE`).
+    pub name: Option<String>,
     /// How long to wait for the input topic (and, lossless, for subscribers).
     pub connect_timeout: Duration,
     /// Lossless: how long a send may wait for a full subscriber.
@@ -59,6 +75,7 @@ impl Settings {
             model: model.into(),
             d_t: None,
             iox_prefix: None,
+            name: None,
             connect_timeout: Duration::from_secs(30),
             stall_timeout: Duration::from_secs(30),
             min_subscribers: 1,
@@ -117,6 +134,8 @@ pub struct Report {
     pub reloads: u64,
     /// New model files refused (the old model kept running).
     pub refused_reloads: u64,
+    /// Whether it resumed a predecessor that did not end cleanly.
+    pub resumed: bool,
     /// Time of one prediction: normalisation, reservoir step, readout, winner-take-all.
     pub step: Timing,
     /// Time of publishing it (loan, copy into shared memory, send, notify).
@@ -172,9 +191,8 @@ fn modified(path: &Path) -> Option<SystemTime> {
     std::fs::metadata(path).and_then(|m| m.modified()).ok()
 }
 
-/// The prediction of one downsampled frame.
+/// The prediction of one downsampled frame (its seq is the block's).
 pub fn prediction(
-    seq: u64,
     frame: &SensorFrame,
     (task, d_t): (Task, u32),
     scores: &[f32],
@@ -182,7 +200,7 @@ pub fn prediction(
 ) -> Prediction {
     let d = d_t as u64;
     let mut p = Prediction {
-        seq,
+        seq: frame.seq,
         // Block k covers raw frames k·d_t .. (k+1)·d_t − 1 (see echoloc-downsampler).
         frame_seq: (frame.seq + 1) * d - 1,
         stamp_ns: frame.stamp_ns,
@@ -196,14 +214,31 @@ pub fn prediction(
     p
 }
 
+/// The identity of a model file's contents: a restarted service continues the reservoir state
+/// only from the same model.
+fn model_id(path: &Path) -> u64 {
+    std::fs::read(path)
+        .map(|b| echoloc_schemas::shm::fnv1a(&b))
+        .unwrap_or(0)
+}
+
 /// Runs until SIGINT/SIGTERM (after predicting what is queued).
 pub fn run(settings: &Settings) -> Result<Report, ServiceError> {
     let model = load_model(&settings.model, settings.d_t)?;
+    let model_hash = model_id(&settings.model);
     let (task, d_t) = (model.task, model.d_t);
     // SAFETY: the handler only stores to an atomic, which is async-signal-safe.
     unsafe { libc::signal(libc::SIGHUP, on_sighup as *const () as libc::sighandler_t) };
     let config = bus::config(settings.iox_prefix.as_deref())?;
     let node = bus::node(&config, &format!("reservoir-{task}"))?;
+    let name = settings
+        .name
+        .clone()
+        .unwrap_or_else(|| progress::service_name(&format!("reservoir-{task}")));
+    let fingerprint =
+        echoloc_schemas::shm::fnv1a(format!("reservoir task={task} d_t={d_t}").as_bytes());
+    let (record, saved) = Progress::open(&config, &name, fingerprint)?;
+    record.set_phase(Phase::WaitingForInput);
     let in_topic = topic::downsampled(d_t);
     let input = match in_topic.open_when_created(&node, settings.connect_timeout) {
         Err(BusError::Interrupted) => return Ok(Report::default()),
@@ -217,112 +252,212 @@ pub fn run(settings: &Settings) -> Result<Report, ServiceError> {
             });
         }
     }
+    let in_stream = input.stream().unwrap_or(Stream {
+        id: 0,
+        first_seq: 0,
+    });
+    let resume = saved
+        .as_deref()
+        .and_then(StageCheckpoint::<SensorFrame>::decode)
+        .filter(|c| c.input == in_stream.id);
     let delivery = input.delivery();
     let out_topic = topic::prediction(task);
+    // A prediction's seq is its block's: the output stream starts where the input does.
+    let out_stream = resume
+        .as_ref()
+        .map_or_else(|| Stream::new(in_stream.first_seq), |c| c.output);
     let output = out_topic.publish(
         &node,
         delivery,
         &[("model", settings.model.display().to_string())],
+        out_stream,
     )?;
-    let publisher = output.publisher(settings.stall_timeout)?;
+    let wanted = match delivery {
+        Delivery::Lossless => settings.min_subscribers,
+        Delivery::Live => 0,
+    };
+    let publisher =
+        output.publisher(PublisherOptions::new(settings.stall_timeout).min_subscribers(wanted))?;
+    let mut record = record;
+    let in_port = record.register(Direction::Input, in_topic.name(), in_stream.id);
+    let out_port = record.register(Direction::Output, out_topic.name(), out_stream.id);
+    record.wanted(out_port, wanted);
     if delivery == Delivery::Lossless && settings.min_subscribers > 0 {
-        match output.wait_for_subscribers(&node, settings.min_subscribers, settings.connect_timeout)
-        {
+        record.set_phase(Phase::WaitingForSubscribers);
+        match publisher.wait_for_subscribers(
+            &node,
+            settings.min_subscribers,
+            settings.connect_timeout,
+        ) {
             Err(BusError::Interrupted) => return Ok(Report::default()),
             other => other?,
         }
-        publisher.update_connections()?;
     }
-    let sub = input.subscriber()?;
+    let neurons = model.reservoir.neurons();
+    let mut predictor = Predictor::new(Box::new(model));
+    let mut report = Report::default();
+    let (from, pending, done) = match resume {
+        Some(c) => {
+            // The state: the model's id, then x (absent if it did not fit the record).
+            let mut r = StateReader::new(&c.state);
+            let same_model = r.u64() == Some(model_hash);
+            let x = r.f32s();
+            let restored = same_model && x.is_some_and(|x| predictor.restore_x(&x));
+            report.resumed = true;
+            tracing::info!(
+                done = ?c.done,
+                pending = ?c.pending.map(|p| p.seq),
+                state = if restored { "x restored" } else { "x = 0 (another model)" },
+                "resuming the predecessor's {}",
+                c.output
+            );
+            (
+                c.resume_after()
+                    .map_or(SubscribeFrom::Start, SubscribeFrom::After),
+                c.pending,
+                c.done,
+            )
+        }
+        None => (SubscribeFrom::Start, None, None),
+    };
+    let mut sub = input.subscriber(from)?;
     tracing::info!(
         model = %settings.model.display(),
         %task,
         d_t,
-        neurons = model.reservoir.neurons(),
+        neurons,
         delivery = delivery.name(),
         "predicting {} from {}",
         out_topic.name(),
         in_topic.name()
     );
+    record.set_phase(Phase::Running);
     let mut stamp = modified(&settings.model);
-    // The tick replaces the predictor that the messages use.
-    let state = std::cell::RefCell::new((Predictor::new(Box::new(model)), Report::default()));
-    let (mut step_ns, mut send_ns) = (Vec::with_capacity(4096), Vec::with_capacity(4096));
-    bus::consume(
-        &sub,
-        settings.watch_interval,
-        |frame, event| {
-            let (predictor, report) = &mut *state.borrow_mut();
-            match event {
-                SeqEvent::InOrder => {}
-                SeqEvent::Gap { missing } => tracing::warn!(
-                    missing,
-                    seq = frame.seq,
-                    "gap: downsampled frames lost before this one"
-                ),
-                SeqEvent::Restart => {
-                    tracing::warn!(
-                        seq = frame.seq,
-                        "downsampled seq went back (upstream restarted): reservoir reset to x = 0"
-                    );
-                    predictor.reset();
-                }
+    struct Stage {
+        predictor: Predictor<Box<Model>>,
+        record: Progress,
+        report: Report,
+        done: Option<u64>,
+        model_hash: u64,
+        buf: StateWriter,
+        state: StateWriter,
+        step_ns: Vec<u32>,
+        send_ns: Vec<u32>,
+    }
+    impl Stage {
+        /// Commits x, the last block finished and the block taken (if any).
+        fn checkpoint(&mut self, input: u64, output: Stream, taken: Option<&SensorFrame>) {
+            self.state
+                .clear()
+                .u64(self.model_hash)
+                .f32s(self.predictor.x());
+            if self.state.as_slice().len() + 256 > progress::STATE_CAPACITY {
+                // Too big to keep: a successor starts from x = 0 (it still resumes the stream).
+                self.state.clear().u64(0);
             }
-            let t0 = std::time::Instant::now();
-            let (scores, winner) = predictor.step(&frame.inputs());
-            let p = prediction(report.predictions, frame, (task, d_t), scores, winner);
-            let t1 = std::time::Instant::now();
-            publisher.send(&p)?;
-            if step_ns.len() < TIMED {
-                step_ns.push((t1 - t0).as_nanos().min(u32::MAX as u128) as u32);
-                send_ns.push(t1.elapsed().as_nanos().min(u32::MAX as u128) as u32);
-            }
-            report.predictions += 1;
-            Ok::<(), ServiceError>(())
-        },
-        || {
-            let (predictor, report) = &mut *state.borrow_mut();
-            let now = modified(&settings.model);
-            let hup = RELOAD.swap(false, Ordering::Relaxed);
-            if hup || (now.is_some() && now != stamp) {
-                stamp = now;
-                match load_model(&settings.model, Some(d_t)) {
-                    Ok(m) if m.task == task => {
-                        *predictor = Predictor::new(Box::new(m));
-                        report.reloads += 1;
-                        tracing::info!(
-                            model = %settings.model.display(),
-                            reason = if hup { "SIGHUP" } else { "file changed" },
-                            "new model loaded; reservoir restarts from x = 0"
-                        );
-                    }
-                    Ok(m) => {
-                        report.refused_reloads += 1;
-                        tracing::error!(
-                            "new model {} is for task {}, this service serves {task}: keeping the old model",
-                            settings.model.display(),
-                            m.task
-                        );
-                    }
-                    Err(e) => {
-                        report.refused_reloads += 1;
-                        tracing::error!("new model refused, keeping the old one: {e}");
-                    }
-                }
-            }
-            tracing::info!(
-                frames = sub.gaps().received,
-                predictions = report.predictions,
-                gaps = sub.gaps().gaps,
-                "counts"
+            StageCheckpoint::encode_parts(
+                &mut self.buf,
+                input,
+                output,
+                self.done,
+                taken,
+                self.state.as_slice(),
             );
-            Ok(())
-        },
-    )?;
-    let (_, mut report) = state.into_inner();
-    report.input = sub.gaps();
-    report.step = Timing::of(&mut step_ns);
-    report.send = Timing::of(&mut send_ns);
+            self.record.commit(self.buf.as_slice());
+        }
+    }
+    // The tick replaces the predictor that the messages use.
+    let stage = std::cell::RefCell::new(Stage {
+        predictor,
+        record,
+        report,
+        done,
+        model_hash,
+        buf: StateWriter::new(),
+        state: StateWriter::new(),
+        step_ns: Vec::with_capacity(4096),
+        send_ns: Vec::with_capacity(4096),
+    });
+    let on_block = |frame: &SensorFrame, event: SeqEvent| {
+        let s = &mut *stage.borrow_mut();
+        if let SeqEvent::Gap { missing } = event {
+            tracing::warn!(
+                missing,
+                seq = frame.seq,
+                "gap: downsampled frames lost before this one"
+            );
+        }
+        s.record.count(in_port, frame.seq, frame.stamp_ns);
+        s.checkpoint(in_stream.id, out_stream, Some(frame));
+        let t0 = std::time::Instant::now();
+        let (scores, winner) = s.predictor.step(&frame.inputs());
+        let p = prediction(frame, (task, d_t), scores, winner);
+        let t1 = std::time::Instant::now();
+        publisher.send(&p)?;
+        if s.step_ns.len() < TIMED {
+            s.step_ns
+                .push((t1 - t0).as_nanos().min(u32::MAX as u128) as u32);
+            s.send_ns
+                .push(t1.elapsed().as_nanos().min(u32::MAX as u128) as u32);
+        }
+        s.record.count(out_port, p.seq, p.stamp_ns);
+        s.report.predictions += 1;
+        s.done = Some(frame.seq);
+        s.checkpoint(in_stream.id, out_stream, None);
+        Ok::<(), ServiceError>(())
+    };
+    if let Some(p) = pending {
+        on_block(&p, SeqEvent::InOrder)?;
+    }
+    bus::consume(&node, &mut sub, settings.watch_interval, on_block, |g| {
+        let s = &mut *stage.borrow_mut();
+        s.record.gaps(in_port, g);
+        s.record.heartbeat();
+        let now = modified(&settings.model);
+        let hup = RELOAD.swap(false, Ordering::Relaxed);
+        if hup || (now.is_some() && now != stamp) {
+            stamp = now;
+            match load_model(&settings.model, Some(d_t)) {
+                Ok(m) if m.task == task => {
+                    s.predictor = Predictor::new(Box::new(m));
+                    s.model_hash = model_id(&settings.model);
+                    s.report.reloads += 1;
+                    tracing::info!(
+                        model = %settings.model.display(),
+                        reason = if hup { "SIGHUP" } else { "file changed" },
+                        "new model loaded; reservoir restarts from x = 0"
+                    );
+                }
+                Ok(m) => {
+                    s.report.refused_reloads += 1;
+                    tracing::error!(
+                        "new model {} is for task {}, this service serves {task}: keeping the old model",
+                        settings.model.display(),
+                        m.task
+                    );
+                }
+                Err(e) => {
+                    s.report.refused_reloads += 1;
+                    tracing::error!("new model refused, keeping the old one: {e}");
+                }
+            }
+        }
+        tracing::debug!(
+            frames = g.received,
+            predictions = s.report.predictions,
+            gaps = g.gaps,
+            "counts"
+        );
+        Ok(())
+    })?;
+    let mut s = stage.into_inner();
+    let g = sub.gaps();
+    s.record.gaps(in_port, &g);
+    s.record.close(Phase::Stopped);
+    let mut report = s.report;
+    report.input = g;
+    report.step = Timing::of(&mut s.step_ns);
+    report.send = Timing::of(&mut s.send_ns);
     Ok(report)
 }
 
@@ -381,14 +516,14 @@ mod tests {
             stamp_ns: 77,
             ..Default::default()
         };
-        let p = prediction(5, &frame, (Task::Locations, 10), &[0.5, -1.0], Some(0));
-        assert_eq!((p.seq, p.frame_seq, p.stamp_ns), (5, 39, 77));
+        let p = prediction(&frame, (Task::Locations, 10), &[0.5, -1.0], Some(0));
+        assert_eq!((p.seq, p.frame_seq, p.stamp_ns), (3, 39, 77));
         assert_eq!(
             (p.task, p.num_classes, p.winner, p.frames_covered),
             (1, 2, 0, 10)
         );
         assert_eq!(&p.scores[..3], &[0.5, -1.0, 0.0]);
-        let none = prediction(0, &frame, (Task::Events, 15), &[-0.5], None);
+        let none = prediction(&frame, (Task::Events, 15), &[-0.5], None);
         assert_eq!(none.winner, NONE);
     }
 }

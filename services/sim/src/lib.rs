@@ -5,6 +5,10 @@
 //! simulated time. Live mode paces frames by the wall clock; lossless mode goes as fast as the
 //! slowest subscriber allows (for datasets).
 //!
+//! A restarted simulator continues its predecessor's stream (see `resume_seq`): lossless, it
+//! re-simulates up to the next frame, so a killed and restarted dataset run is the same stream,
+//! bit for bit, as an uninterrupted one; live, it continues at the current frame slot.
+//!
 //! ```no_run
 //! use echoloc_sim::{RawConfig, Settings};
 //! let settings = Settings::from_raw(RawConfig { world: Some("p2".into()), frames: Some(1000), ..Default::default() })?;
@@ -19,7 +23,8 @@ pub mod sim;
 pub use echoloc_ir as ir;
 pub use echoloc_world as world;
 
-use echoloc_schemas::bus::{self, BusError, Delivery};
+use echoloc_schemas::bus::{self, BusError, Delivery, PublisherOptions, Stream};
+use echoloc_schemas::progress::{self, Direction, Phase, Progress, SourceCheckpoint, StateWriter};
 use echoloc_schemas::{topic, FrameSource};
 use ir::Noise;
 use serde::Deserialize;
@@ -67,6 +72,9 @@ pub enum SimError {
     /// Publishing failed.
     #[error(transparent)]
     Bus(#[from] BusError),
+    /// The progress record cannot be used (another simulator runs on the prefix).
+    #[error(transparent)]
+    Progress(#[from] echoloc_schemas::progress::ProgressError),
 }
 
 /// The folder of the built-in worlds (`p1`, `p2`).
@@ -316,7 +324,6 @@ impl Settings {
             ("sensor_range_m", self.sim.sensor_range.to_string()),
             ("noise", noise),
             ("frame_period_ns", self.sim.frame_period_ns.to_string()),
-            ("delivery", self.delivery.name().to_string()),
         ];
         if !self.kidnap_spec.is_empty() {
             info.push(("kidnap", self.kidnap_spec.join(",")));
@@ -398,61 +405,149 @@ fn run_without_bus(sim: &mut Simulation) -> Result<RunStats, SimError> {
     Ok(stats(sim, frames, start, 0, false))
 }
 
+/// Where a restarted simulator continues the stream its predecessor left, and how.
+/// Lossless: at the next frame, re-simulated from the seed (same seed, same stream, so the
+/// stream is the one an uninterrupted run makes). Live: at the frame slot the wall clock has
+/// reached (the slots it was down are the gap consumers count), the robot put back on the start
+/// point as a kidnapping (the truth says so until it reaches a point).
+fn resume_seq(delivery: Delivery, last: (u64, u64, u64), period_ns: u64, now_ns: u64) -> u64 {
+    let (seq, _, wall) = last;
+    match delivery {
+        Delivery::Lossless => seq + 1,
+        Delivery::Live => seq + 1 + now_ns.saturating_sub(wall) / period_ns.max(1),
+    }
+}
+
 fn run_on_bus(sim: &mut Simulation, settings: &Settings) -> Result<RunStats, SimError> {
     let config = bus::config(settings.iox_prefix.as_deref())?;
     let node = bus::node(&config, "epuck-sim")?;
     let info = settings.run_info();
-    let sensors = topic::sensors().publish(&node, settings.delivery, &info)?;
-    let truth = topic::truth().publish(&node, settings.delivery, &info)?;
-    let sensors_pub = sensors.publisher(settings.stall_timeout)?;
-    let truth_pub = truth.publisher(settings.stall_timeout)?;
+    let mut identity: Vec<String> = info.iter().map(|(k, v)| format!("{k}={v}")).collect();
+    identity.push(format!("frames={:?}", settings.sim.frames));
+    identity.push(format!("delivery={}", settings.delivery.name()));
+    let fingerprint = echoloc_schemas::shm::fnv1a(identity.join(" ").as_bytes());
+    let name = progress::service_name("epuck-sim");
+    let (mut record, saved) = Progress::open(&config, &name, fingerprint)?;
+    let resume = saved.as_deref().and_then(SourceCheckpoint::decode);
+    let mut checkpoint = resume.unwrap_or(SourceCheckpoint {
+        sensors: Stream::new(0),
+        truth: Stream::new(0),
+        last: None,
+    });
+    let sensors = topic::sensors().publish(&node, settings.delivery, &info, checkpoint.sensors)?;
+    let truth = topic::truth().publish(&node, settings.delivery, &info, checkpoint.truth)?;
+    let lossless = settings.delivery == Delivery::Lossless;
+    let options = |n: usize| {
+        PublisherOptions::new(settings.stall_timeout).min_subscribers(if lossless { n } else { 0 })
+    };
+    let sensors_pub = sensors.publisher(options(settings.min_subscribers))?;
+    let truth_pub = truth.publisher(options(settings.min_truth_subscribers))?;
+    let s_port = record.register(Direction::Output, sensors_pub.name(), checkpoint.sensors.id);
+    let t_port = record.register(Direction::Output, truth_pub.name(), checkpoint.truth.id);
+    record.wanted(
+        s_port,
+        if lossless {
+            settings.min_subscribers
+        } else {
+            0
+        },
+    );
+    record.wanted(
+        t_port,
+        if lossless {
+            settings.min_truth_subscribers
+        } else {
+            0
+        },
+    );
     tracing::info!(
         world = %settings.sim.world.name,
         delivery = settings.delivery.name(),
         seed = settings.sim.seed,
         "epuck-sim ready: publishing {} and {}",
-        sensors.name(),
-        truth.name()
+        sensors_pub.name(),
+        truth_pub.name()
     );
-    if settings.delivery == Delivery::Lossless
-        && (settings.min_subscribers > 0 || settings.min_truth_subscribers > 0)
-    {
-        for (ch, n) in [
-            (sensors.name(), settings.min_subscribers),
-            (truth.name(), settings.min_truth_subscribers),
-        ] {
-            tracing::info!("waiting for {n} subscriber(s) on {ch}");
+    if let Some(last) = checkpoint.last {
+        let next = resume_seq(
+            settings.delivery,
+            last,
+            settings.sim.frame_period_ns,
+            echoloc_schemas::shm::unix_ns(),
+        );
+        if settings.sim.frames.is_some_and(|n| next >= n) {
+            tracing::info!("the predecessor published every frame: nothing left to do");
+            record.close(Phase::Finished);
+            return Ok(stats(sim, 0, Instant::now(), 0, false));
         }
-        let wait = |r: Result<(), BusError>| match r {
-            Err(BusError::Interrupted) => Ok(false),
-            Err(e) => Err(e),
-            Ok(()) => Ok(true),
-        };
-        let go = wait(sensors.wait_for_subscribers(
-            &node,
-            settings.min_subscribers,
-            settings.connect_timeout,
-        ))? && wait(truth.wait_for_subscribers(
-            &node,
-            settings.min_truth_subscribers,
-            settings.connect_timeout,
-        ))?;
-        if !go {
-            return Ok(stats(sim, 0, Instant::now(), 0, true));
+        match settings.delivery {
+            Delivery::Lossless => {
+                tracing::info!(
+                    "resuming {} after frame {}: re-simulating {next} frames from the seed",
+                    checkpoint.sensors,
+                    last.0
+                );
+                while sim.next_seq() < next {
+                    sim.step_frame();
+                }
+            }
+            Delivery::Live => {
+                tracing::warn!(
+                    "resuming {} at frame {next} (the predecessor's last was {}; the slots between are a gap): the robot restarts from the start point, as a kidnapping",
+                    checkpoint.sensors,
+                    last.0
+                );
+                sim.restart_at(next);
+            }
         }
-        sensors_pub.update_connections()?;
-        truth_pub.update_connections()?;
     }
+    // Wait for the subscribers the graph declares, also when live (a consumer that connects
+    // late counts the frames it missed; one that is there from the start misses none).
+    record.set_phase(Phase::WaitingForSubscribers);
+    let timeout = settings.connect_timeout;
+    if !(sensors_pub.wait_declared(&node, settings.min_subscribers, timeout)?
+        && truth_pub.wait_declared(&node, settings.min_truth_subscribers, timeout)?)
+    {
+        return Ok(stats(sim, 0, Instant::now(), 0, true));
+    }
+    record.set_phase(Phase::Running);
 
     let bar = progress_bar(settings.sim.frames);
     let period = Duration::from_nanos(settings.sim.frame_period_ns);
     let start = Instant::now();
     let (mut frames, mut late, mut interrupted) = (0u64, 0u64, false);
-    while let Some(f) = sim.next()? {
-        sensors_pub.send(&f.sensors)?;
-        if let Some(t) = &f.truth {
-            truth_pub.send(t)?;
+    let mut state = StateWriter::new();
+    loop {
+        let f = match sim.next() {
+            Ok(Some(f)) => f,
+            Ok(None) => break,
+            Err(e) => return Err(e),
+        };
+        match sensors_pub.send(&f.sensors) {
+            Err(BusError::Interrupted) => {
+                interrupted = true;
+                break;
+            }
+            r => r?,
         }
+        record.count(s_port, f.sensors.seq, f.sensors.stamp_ns);
+        if let Some(t) = &f.truth {
+            match truth_pub.send(t) {
+                Err(BusError::Interrupted) => {
+                    interrupted = true;
+                    break;
+                }
+                r => r?,
+            }
+            record.count(t_port, t.seq, t.stamp_ns);
+        }
+        checkpoint.last = Some((
+            f.sensors.seq,
+            f.sensors.stamp_ns,
+            echoloc_schemas::shm::unix_ns(),
+        ));
+        checkpoint.encode(&mut state);
+        record.commit(state.as_slice());
         frames += 1;
         bar.inc(1);
         let wait = match settings.delivery {
@@ -473,6 +568,11 @@ fn run_on_bus(sim: &mut Simulation, settings: &Settings) -> Result<RunStats, Sim
         }
     }
     bar.finish_and_clear();
+    record.close(if interrupted {
+        Phase::Stopped
+    } else {
+        Phase::Finished
+    });
     if sim.instability_warnings() > 0 {
         tracing::warn!(
             count = sim.instability_warnings(),

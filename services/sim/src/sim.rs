@@ -229,6 +229,24 @@ impl Simulation {
         self.data.forward();
     }
 
+    /// The `seq` of the next frame.
+    pub fn next_seq(&self) -> u64 {
+        self.seq
+    }
+
+    /// Continues at frame `seq` (a restart of a live run: the frames before were another
+    /// instance's) with the robot put back on the world's start point, flagged as kidnapped
+    /// until it reaches the next point of its path, as after any teleport.
+    pub fn restart_at(&mut self, seq: u64) {
+        self.seq = seq;
+        self.opts.kidnaps.retain(|k| k.frame != seq);
+        self.opts.kidnaps.push(Kidnap {
+            frame: seq,
+            point: self.opts.world.start,
+        });
+        self.opts.kidnaps.sort_by_key(|k| k.frame);
+    }
+
     /// Simulates one frame period and returns what the robot sensed at its end.
     pub fn step_frame(&mut self) -> SourceFrame {
         let seq = self.seq;

@@ -31,7 +31,8 @@ pub fn bin(name: &str) -> PathBuf {
     path
 }
 
-/// A unique iceoryx2 prefix for one test; removes the test's leftover shared memory on drop.
+/// A unique iceoryx2 prefix for one test (`.0`, for `--iox-prefix`; [`Prefix::name`] is the
+/// pipeline config's `prefix`); removes the test's leftover files on drop.
 pub struct Prefix(pub String);
 
 impl Prefix {
@@ -43,23 +44,32 @@ impl Prefix {
             .take(12)
             .collect();
         Prefix(format!(
-            "et{}_{}{}_",
+            "et{}{}{}_",
             std::process::id(),
             short,
             N.fetch_add(1, Ordering::Relaxed)
         ))
     }
+
+    /// The config's `prefix` of this run (the iceoryx2 prefix without its `_`).
+    pub fn name(&self) -> &str {
+        self.0.trim_end_matches('_')
+    }
+
+    /// The run's files in /dev/shm now.
+    pub fn shm_files(&self) -> Vec<String> {
+        std::fs::read_dir("/dev/shm")
+            .unwrap()
+            .flatten()
+            .map(|e| e.file_name().to_string_lossy().into_owned())
+            .filter(|n| n.starts_with(&self.0))
+            .collect()
+    }
 }
 
 impl Drop for Prefix {
     fn drop(&mut self) {
-        if let Ok(rd) = std::fs::read_dir("/dev/shm") {
-            for e in rd.flatten() {
-                if e.file_name().to_string_lossy().starts_with(&self.0) {
-                    let _ = std::fs::remove_file(e.path());
-                }
-            }
-        }
+        echoloc_pipeline::supervisor::remove_prefix_files(&self.0);
     }
 }
 
@@ -201,4 +211,89 @@ pub fn sim(prefix: &Prefix, args: &[&str]) -> Command {
     let mut cmd = Command::new(bin("epuck-sim"));
     cmd.arg("--iox-prefix").arg(&prefix.0).args(args);
     cmd
+}
+
+/// How one topic of a recording in segments accounts for a stream's `seq`s.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub struct Accounting {
+    /// Distinct seqs recorded.
+    pub recorded: u64,
+    /// Seqs the recorders counted missing (their `gap` metadata).
+    pub counted_missing: u64,
+    /// Seqs in the range neither recorded nor counted: must be none.
+    pub uncounted: Vec<u64>,
+    /// Seqs counted missing that were recorded after all: must be none.
+    pub false_gaps: Vec<u64>,
+    /// Identical repeats across segments.
+    pub duplicates: u64,
+}
+
+/// Accounts for every seq in `range` of `topic` in the recording `segments`.
+pub fn account<T: echoloc_schemas::Message>(
+    segments: &[PathBuf],
+    topic: &echoloc_schemas::Topic<T>,
+    range: std::ops::RangeInclusive<u64>,
+) -> Accounting {
+    use echoloc_schemas::recording::{read_segments, Recording};
+    let read = read_segments(segments, topic).unwrap();
+    let seen: std::collections::HashSet<u64> = read.messages.iter().map(|m| m.seq()).collect();
+    let mut missing = std::collections::HashSet::new();
+    let mut counted = 0;
+    for p in segments {
+        for (name, m) in Recording::open(p).unwrap().metadata().unwrap() {
+            if name != "gap" || m.get("topic").map(String::as_str) != Some(topic.name()) {
+                continue;
+            }
+            let first: u64 = m["first_missing"].parse().unwrap();
+            let n: u64 = m["missing"].parse().unwrap();
+            counted += n;
+            missing.extend(first..first + n);
+        }
+    }
+    Accounting {
+        recorded: seen.len() as u64,
+        counted_missing: counted,
+        uncounted: range
+            .clone()
+            .filter(|s| !seen.contains(s) && !missing.contains(s))
+            .collect(),
+        false_gaps: missing
+            .iter()
+            .copied()
+            .filter(|s| seen.contains(s))
+            .collect(),
+        duplicates: read.duplicates,
+    }
+}
+
+/// The last line of `text` containing `needle`.
+pub fn line_with<'a>(text: &'a str, needle: &str) -> Option<&'a str> {
+    text.lines().rev().find(|l| l.contains(needle))
+}
+
+/// The progress snapshot of service `name` on `prefix`, if its record exists.
+pub fn progress(prefix: &Prefix, name: &str) -> Option<echoloc_schemas::progress::Snapshot> {
+    let config = echoloc_schemas::bus::config(Some(&prefix.0)).unwrap();
+    echoloc_schemas::progress::Reader::open(&config, name)
+        .unwrap()
+        .and_then(|r| r.snapshot())
+}
+
+/// Messages service `name` has sent on `topic` so far (0 if none or no record).
+pub fn sent(prefix: &Prefix, name: &str, topic: &str) -> u64 {
+    progress(prefix, name)
+        .and_then(|s| {
+            s.port(echoloc_schemas::progress::Direction::Output, topic)
+                .map(|p| p.count)
+        })
+        .unwrap_or(0)
+}
+
+/// Waits until `ok` holds, checking every 50 ms; panics naming `what` after `timeout`.
+pub fn wait_until(what: &str, timeout: Duration, mut ok: impl FnMut() -> bool) {
+    let start = Instant::now();
+    while !ok() {
+        assert!(start.elapsed() < timeout, "{what}: not within {timeout:?}");
+        std::thread::sleep(Duration::from_millis(50));
+    }
 }

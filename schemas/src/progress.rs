@@ -1,0 +1,917 @@
+//! A stage's progress record: what it consumed and published, how it is doing, and the state it
+//! needs to resume, in a shared-memory file beside the run's topics
+//! (`/dev/shm/<prefix>echoloc.<service>.progress`, see [`crate::shm`]).
+//!
+//! Two readers use it:
+//! - **the supervisor**, for health and rates: per input and output topic, the last `seq`, when
+//!   it came, how many, and the gaps; the stage's phase and heartbeat. It reads words that the
+//!   stage stores atomically, so it never blocks the stage and never sees a torn value.
+//! - **the stage's next instance**, after a crash: [`Progress::open`] hands it the last state
+//!   the dead instance committed, if that instance did not end cleanly and ran with the same
+//!   settings (the fingerprint). A clean end ([`Progress::close`]) makes the next start fresh.
+//!
+//! Committing is double-buffered: [`Progress::commit`] writes the slot that does not hold the
+//! newest state, then publishes it by storing its generation, so a `kill -9` in the middle of a
+//! commit leaves the previous state intact. The record is locked (`flock`) by the instance that
+//! owns it: a second instance of the same service on the same prefix is refused, and the lock
+//! frees itself when the owner dies, however it dies.
+//!
+//! ```no_run
+//! use echoloc_schemas::{bus, progress::{Direction, Phase, Progress}};
+//! let config = bus::config(Some("demo_"))?;
+//! let (mut p, resumed) = Progress::open(&config, "downsampler-10", 42)?;
+//! let input = p.register(Direction::Input, "epuck/sensors", 7);
+//! p.set_phase(Phase::Running);
+//! p.count(input, 0, 64_000_000);
+//! p.commit(b"state after frame 0");
+//! p.close(Phase::Stopped);
+//! # let _ = resumed;
+//! # Ok::<(), Box<dyn std::error::Error>>(())
+//! ```
+
+use crate::bus::GapCounter;
+use crate::shm::{self, MappedFile};
+use std::path::{Path, PathBuf};
+use std::sync::atomic::Ordering;
+
+/// Bytes of state a stage may commit (tmpfs allocates only what is touched).
+pub const STATE_CAPACITY: usize = 1 << 20;
+/// Input and output topics one record tracks.
+pub const MAX_PORTS: usize = 24;
+/// Longest topic name a port keeps, bytes.
+pub const MAX_TOPIC_NAME: usize = 48;
+
+const MAGIC: u64 = u64::from_le_bytes(*b"ECHOPRG1");
+const LAYOUT: u64 = 1;
+// Header words (byte offsets).
+const W_MAGIC: usize = 0;
+const W_LAYOUT: usize = 8;
+const W_PID: usize = 16;
+const W_PHASE: usize = 24;
+const W_CLOSED: usize = 32;
+const W_FINGERPRINT: usize = 40;
+const W_STARTED: usize = 48;
+const W_HEARTBEAT: usize = 56;
+const W_CAPACITY: usize = 64;
+const W_STARTS: usize = 72;
+const PORTS: usize = 128;
+const PORT_SIZE: usize = 128;
+// Port words (offsets within a port).
+const P_DIRECTION: usize = 0;
+const P_STREAM: usize = 8;
+const P_LAST_SEQ: usize = 16; // seq + 1; 0 = nothing yet
+const P_LAST_STAMP: usize = 24;
+const P_LAST_UNIX: usize = 32;
+const P_COUNT: usize = 40;
+const P_GAPS: usize = 48;
+const P_MISSING: usize = 56;
+const P_DUPLICATES: usize = 64;
+const P_WANTED: usize = 72;
+const P_NAME: usize = 80; // MAX_TOPIC_NAME bytes as 6 words
+const HEADER_SIZE: usize = 4096;
+const SLOT_HEADER: usize = 16; // generation, length
+const _: () = assert!(PORTS + MAX_PORTS * PORT_SIZE <= HEADER_SIZE);
+const _: () = assert!(P_NAME + MAX_TOPIC_NAME == PORT_SIZE);
+
+fn slot_offset(i: usize) -> usize {
+    HEADER_SIZE + i * (SLOT_HEADER + STATE_CAPACITY)
+}
+
+/// The size of a record file, bytes.
+pub const RECORD_SIZE: usize = HEADER_SIZE + 2 * (SLOT_HEADER + STATE_CAPACITY);
+
+/// Errors of progress records.
+#[derive(Debug, thiserror::Error)]
+pub enum ProgressError {
+    /// The record's file could not be opened, sized or mapped.
+    #[error("{path}: {source}")]
+    Io {
+        /// The record.
+        path: PathBuf,
+        /// The cause.
+        #[source]
+        source: std::io::Error,
+    },
+    /// Another live process owns the record: the same service runs twice on one prefix.
+    #[error("another '{name}' is running on this iceoryx2 prefix (pid {pid}; record {path}): stop it, or use another prefix")]
+    Busy {
+        /// The service name.
+        name: String,
+        /// The owner's pid, as it recorded it.
+        pid: u64,
+        /// The record.
+        path: PathBuf,
+    },
+    /// The file is not a progress record of this layout.
+    #[error("{path}: not an echoloc progress record (layout {layout})")]
+    Foreign {
+        /// The file.
+        path: PathBuf,
+        /// The layout word found.
+        layout: u64,
+    },
+}
+
+/// What a stage is doing, as the supervisor shows it.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, serde::Serialize, serde::Deserialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum Phase {
+    /// Opening its topics.
+    Starting = 1,
+    /// Its input topic does not exist yet.
+    WaitingForInput = 2,
+    /// Lossless: waiting for the subscribers the graph declares.
+    WaitingForSubscribers = 3,
+    /// Consuming and publishing.
+    Running = 4,
+    /// A finite source published everything and ended.
+    Finished = 5,
+    /// Ended on SIGINT/SIGTERM after draining.
+    Stopped = 6,
+}
+
+impl Phase {
+    fn from_word(w: u64) -> Option<Phase> {
+        [
+            Phase::Starting,
+            Phase::WaitingForInput,
+            Phase::WaitingForSubscribers,
+            Phase::Running,
+            Phase::Finished,
+            Phase::Stopped,
+        ]
+        .into_iter()
+        .find(|p| *p as u64 == w)
+    }
+
+    /// The name `status` shows.
+    pub fn name(self) -> &'static str {
+        match self {
+            Phase::Starting => "starting",
+            Phase::WaitingForInput => "waiting for input",
+            Phase::WaitingForSubscribers => "waiting for subscribers",
+            Phase::Running => "running",
+            Phase::Finished => "finished",
+            Phase::Stopped => "stopped",
+        }
+    }
+}
+
+/// Whether a port is a topic the stage consumes or publishes.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, serde::Serialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum Direction {
+    /// A topic the stage subscribes to.
+    Input = 1,
+    /// A topic the stage publishes.
+    Output = 2,
+}
+
+/// A registered port of a [`Progress`] record.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct PortId(usize);
+
+/// The record of the stage instance that owns it.
+pub struct Progress {
+    map: MappedFile,
+    generation: u64,
+}
+
+/// The iceoryx2 prefix of a config, as its files in `/dev/shm` start.
+pub fn iox_prefix(config: &iceoryx2::config::Config) -> String {
+    config.global.prefix.to_string()
+}
+
+/// Where the record of service `name` on the run with iceoryx2 config `config` is.
+pub fn record_path(config: &iceoryx2::config::Config, name: &str) -> PathBuf {
+    shm::path(&iox_prefix(config), &format!("{name}.progress"))
+}
+
+/// The name of this service's record: `ECHOLOC_SERVICE` (the supervisor sets it to the
+/// service's name in the pipeline config), else `default`.
+pub fn service_name(default: &str) -> String {
+    std::env::var("ECHOLOC_SERVICE")
+        .ok()
+        .filter(|n| valid_name(n))
+        .unwrap_or_else(|| default.to_string())
+}
+
+/// Names may be used in file names: letters, digits, `-`, `_`, `.`.
+pub fn valid_name(name: &str) -> bool {
+    !name.is_empty()
+        && name.len() <= 64
+        && name
+            .chars()
+            .all(|c| c.is_ascii_alphanumeric() || c == '-' || c == '_' || c == '.')
+}
+
+impl Progress {
+    /// Opens (creating it if needed) and locks the record of service `name`. Returns the state
+    /// the previous instance last committed if it died without [`Progress::close`] and ran with
+    /// the same `fingerprint`; otherwise the record starts fresh (ports and counters cleared).
+    pub fn open(
+        config: &iceoryx2::config::Config,
+        name: &str,
+        fingerprint: u64,
+    ) -> Result<(Progress, Option<Vec<u8>>), ProgressError> {
+        Self::open_at(&record_path(config, name), name, fingerprint)
+    }
+
+    /// [`Progress::open`] at an explicit path (tests).
+    pub fn open_at(
+        path: &Path,
+        name: &str,
+        fingerprint: u64,
+    ) -> Result<(Progress, Option<Vec<u8>>), ProgressError> {
+        let io = |source| ProgressError::Io {
+            path: path.to_path_buf(),
+            source,
+        };
+        let map = MappedFile::open(path, RECORD_SIZE, true).map_err(io)?;
+        if !map.try_lock().map_err(io)? {
+            return Err(ProgressError::Busy {
+                name: name.to_string(),
+                pid: map.word(W_PID).load(Ordering::Acquire),
+                path: path.to_path_buf(),
+            });
+        }
+        let w = |o| map.word(o).load(Ordering::Acquire);
+        let magic = w(W_MAGIC);
+        if magic != 0 && (magic != MAGIC || w(W_LAYOUT) != LAYOUT) {
+            return Err(ProgressError::Foreign {
+                path: path.to_path_buf(),
+                layout: w(W_LAYOUT),
+            });
+        }
+        let resumable = magic == MAGIC
+            && w(W_CLOSED) == 0
+            && w(W_FINGERPRINT) == fingerprint
+            && w(W_CAPACITY) == STATE_CAPACITY as u64;
+        let mut p = Progress { map, generation: 0 };
+        let state = if resumable { p.newest_state() } else { None };
+        let store = |o, v| p.map.word(o).store(v, Ordering::Release);
+        if state.is_none() {
+            // Fresh: nothing of a previous instance carries over.
+            for i in 0..MAX_PORTS {
+                for k in (0..PORT_SIZE).step_by(8) {
+                    store(PORTS + i * PORT_SIZE + k, 0);
+                }
+            }
+            for i in 0..2 {
+                store(slot_offset(i), 0);
+            }
+            store(W_STARTS, 0);
+        }
+        p.generation = (0..2)
+            .map(|i| p.map.word(slot_offset(i)).load(Ordering::Acquire))
+            .max()
+            .unwrap_or(0);
+        let now = shm::unix_ns();
+        let store = |o, v| p.map.word(o).store(v, Ordering::Release);
+        store(W_LAYOUT, LAYOUT);
+        store(W_PID, std::process::id() as u64);
+        store(W_PHASE, Phase::Starting as u64);
+        store(W_CLOSED, 0);
+        store(W_FINGERPRINT, fingerprint);
+        store(W_STARTED, now);
+        store(W_HEARTBEAT, now);
+        store(W_CAPACITY, STATE_CAPACITY as u64);
+        p.map.word(W_STARTS).fetch_add(1, Ordering::AcqRel);
+        store(W_MAGIC, MAGIC);
+        Ok((p, state))
+    }
+
+    fn newest_state(&self) -> Option<Vec<u8>> {
+        let (slot, generation) = (0..2)
+            .map(|i| (i, self.map.word(slot_offset(i)).load(Ordering::Acquire)))
+            .max_by_key(|(_, g)| *g)?;
+        if generation == 0 {
+            return None;
+        }
+        let len = self.map.word(slot_offset(slot) + 8).load(Ordering::Acquire) as usize;
+        if len > STATE_CAPACITY {
+            return None;
+        }
+        let mut out = vec![0; len];
+        self.map.read(slot_offset(slot) + SLOT_HEADER, &mut out);
+        Some(out)
+    }
+
+    /// The record's file.
+    pub fn path(&self) -> &Path {
+        self.map.path()
+    }
+
+    /// Registers a topic the stage consumes or publishes (an instance resuming finds its
+    /// predecessor's port, counters and all). `stream_id` is the stream's identity (see
+    /// [`crate::bus::Channel::stream_id`]). Panics if more than [`MAX_PORTS`] are registered.
+    pub fn register(&mut self, direction: Direction, topic: &str, stream_id: u64) -> PortId {
+        let mut name = [0u8; MAX_TOPIC_NAME];
+        let n = topic.len().min(MAX_TOPIC_NAME);
+        name[..n].copy_from_slice(&topic.as_bytes()[..n]);
+        let words: Vec<u64> = name
+            .chunks(8)
+            .map(|c| u64::from_le_bytes(c.try_into().expect("8 bytes")))
+            .collect();
+        let base = |i: usize| PORTS + i * PORT_SIZE;
+        let w = |i: usize, o: usize| self.map.word(base(i) + o);
+        let matches = |i: usize| {
+            w(i, P_DIRECTION).load(Ordering::Acquire) == direction as u64
+                && (0..words.len())
+                    .all(|k| w(i, P_NAME + 8 * k).load(Ordering::Acquire) == words[k])
+        };
+        let i = match (0..MAX_PORTS).find(|&i| matches(i)) {
+            Some(i) => i,
+            None => {
+                let i = (0..MAX_PORTS)
+                    .find(|&i| w(i, P_DIRECTION).load(Ordering::Acquire) == 0)
+                    .expect("more ports than MAX_PORTS in one progress record");
+                for (k, v) in words.iter().enumerate() {
+                    w(i, P_NAME + 8 * k).store(*v, Ordering::Release);
+                }
+                w(i, P_DIRECTION).store(direction as u64, Ordering::Release);
+                i
+            }
+        };
+        w(i, P_STREAM).store(stream_id, Ordering::Release);
+        PortId(i)
+    }
+
+    fn port_word(&self, port: PortId, o: usize) -> &std::sync::atomic::AtomicU64 {
+        self.map.word(PORTS + port.0 * PORT_SIZE + o)
+    }
+
+    /// Counts a message on `port` (received or sent), now.
+    pub fn count(&self, port: PortId, seq: u64, stamp_ns: u64) {
+        let now = shm::unix_ns();
+        self.port_word(port, P_LAST_SEQ)
+            .store(seq.wrapping_add(1), Ordering::Release);
+        self.port_word(port, P_LAST_STAMP)
+            .store(stamp_ns, Ordering::Release);
+        self.port_word(port, P_LAST_UNIX)
+            .store(now, Ordering::Release);
+        self.port_word(port, P_COUNT).fetch_add(1, Ordering::AcqRel);
+        self.map.word(W_HEARTBEAT).store(now, Ordering::Release);
+    }
+
+    /// Records an input's gap counts.
+    pub fn gaps(&self, port: PortId, g: &GapCounter) {
+        self.port_word(port, P_GAPS)
+            .store(g.gaps, Ordering::Release);
+        self.port_word(port, P_MISSING)
+            .store(g.missing, Ordering::Release);
+        self.port_word(port, P_DUPLICATES)
+            .store(g.duplicates, Ordering::Release);
+    }
+
+    /// Records how many subscribers an output waits for (lossless), for `status`.
+    pub fn wanted(&self, port: PortId, subscribers: usize) {
+        self.port_word(port, P_WANTED)
+            .store(subscribers as u64, Ordering::Release);
+    }
+
+    /// Says the stage is alive (for stages idle between messages).
+    pub fn heartbeat(&self) {
+        self.map
+            .word(W_HEARTBEAT)
+            .store(shm::unix_ns(), Ordering::Release);
+    }
+
+    /// Sets the phase.
+    pub fn set_phase(&self, phase: Phase) {
+        self.map
+            .word(W_PHASE)
+            .store(phase as u64, Ordering::Release);
+        self.heartbeat();
+    }
+
+    /// Commits the state a restarted instance resumes from. Returns false (committing
+    /// nothing) if it is larger than [`STATE_CAPACITY`].
+    pub fn commit(&mut self, state: &[u8]) -> bool {
+        if state.len() > STATE_CAPACITY {
+            return false;
+        }
+        let next = self.generation + 1;
+        let slot = (next % 2) as usize;
+        let o = slot_offset(slot);
+        self.map.write(o + SLOT_HEADER, state);
+        self.map
+            .word(o + 8)
+            .store(state.len() as u64, Ordering::Release);
+        // Publishing the generation last makes the slot the newest only once it is whole.
+        self.map.word(o).store(next, Ordering::Release);
+        self.generation = next;
+        true
+    }
+
+    /// Ends the record cleanly: the next instance starts fresh.
+    pub fn close(&mut self, phase: Phase) {
+        self.set_phase(phase);
+        self.map.word(W_CLOSED).store(1, Ordering::Release);
+    }
+}
+
+/// A port as a reader sees it.
+#[derive(Debug, Clone, PartialEq, Eq, serde::Serialize)]
+pub struct PortSnapshot {
+    /// Consumed or published.
+    pub direction: Direction,
+    /// The topic.
+    pub topic: String,
+    /// The stream's identity.
+    pub stream_id: u64,
+    /// The last `seq`, if any message passed.
+    pub last_seq: Option<u64>,
+    /// Its stamp, ns.
+    pub last_stamp_ns: u64,
+    /// When it passed, ns since the Unix epoch.
+    pub last_unix_ns: u64,
+    /// Messages received or sent.
+    pub count: u64,
+    /// Gaps seen (inputs).
+    pub gaps: u64,
+    /// Messages missing in them.
+    pub missing: u64,
+    /// Repeated messages dropped.
+    pub duplicates: u64,
+    /// Subscribers the output waits for (lossless).
+    pub wanted: u64,
+}
+
+/// A record as a reader (the supervisor, `status`) sees it.
+#[derive(Debug, Clone, PartialEq, Eq, serde::Serialize)]
+pub struct Snapshot {
+    /// The pid of the instance that wrote it last.
+    pub pid: u64,
+    /// Its phase (None: a value this build does not know).
+    pub phase: Option<Phase>,
+    /// Whether that instance ended cleanly.
+    pub closed: bool,
+    /// When it started, ns since the Unix epoch.
+    pub started_unix_ns: u64,
+    /// Its last sign of life, ns since the Unix epoch.
+    pub heartbeat_unix_ns: u64,
+    /// Instances that opened the record since it was last fresh.
+    pub starts: u64,
+    /// Its topics.
+    pub ports: Vec<PortSnapshot>,
+}
+
+impl Snapshot {
+    /// The port of `topic` in `direction`, if registered.
+    pub fn port(&self, direction: Direction, topic: &str) -> Option<&PortSnapshot> {
+        self.ports
+            .iter()
+            .find(|p| p.direction == direction && p.topic == topic)
+    }
+}
+
+/// Reads records without owning them (no lock, no write).
+pub struct Reader {
+    map: MappedFile,
+}
+
+impl Reader {
+    /// Maps the record of service `name`; `Ok(None)` if it does not exist (yet).
+    pub fn open(
+        config: &iceoryx2::config::Config,
+        name: &str,
+    ) -> Result<Option<Reader>, ProgressError> {
+        Self::open_at(&record_path(config, name))
+    }
+
+    /// [`Reader::open`] at an explicit path.
+    pub fn open_at(path: &Path) -> Result<Option<Reader>, ProgressError> {
+        match MappedFile::open(path, RECORD_SIZE, false) {
+            Ok(map) => Ok(Some(Reader { map })),
+            Err(e) if e.kind() == std::io::ErrorKind::NotFound => Ok(None),
+            Err(source) => Err(ProgressError::Io {
+                path: path.to_path_buf(),
+                source,
+            }),
+        }
+    }
+
+    /// The record now; `None` while it has never been initialised.
+    pub fn snapshot(&self) -> Option<Snapshot> {
+        let w = |o| self.map.word(o).load(Ordering::Acquire);
+        if w(W_MAGIC) != MAGIC || w(W_LAYOUT) != LAYOUT {
+            return None;
+        }
+        let mut ports = Vec::new();
+        for i in 0..MAX_PORTS {
+            let b = PORTS + i * PORT_SIZE;
+            let direction = match w(b + P_DIRECTION) {
+                1 => Direction::Input,
+                2 => Direction::Output,
+                _ => continue,
+            };
+            let mut name = Vec::with_capacity(MAX_TOPIC_NAME);
+            for k in 0..MAX_TOPIC_NAME / 8 {
+                name.extend_from_slice(&w(b + P_NAME + 8 * k).to_le_bytes());
+            }
+            let end = name.iter().position(|c| *c == 0).unwrap_or(name.len());
+            let last = w(b + P_LAST_SEQ);
+            ports.push(PortSnapshot {
+                direction,
+                topic: String::from_utf8_lossy(&name[..end]).into_owned(),
+                stream_id: w(b + P_STREAM),
+                last_seq: last.checked_sub(1),
+                last_stamp_ns: w(b + P_LAST_STAMP),
+                last_unix_ns: w(b + P_LAST_UNIX),
+                count: w(b + P_COUNT),
+                gaps: w(b + P_GAPS),
+                missing: w(b + P_MISSING),
+                duplicates: w(b + P_DUPLICATES),
+                wanted: w(b + P_WANTED),
+            });
+        }
+        Some(Snapshot {
+            pid: w(W_PID),
+            phase: Phase::from_word(w(W_PHASE)),
+            closed: w(W_CLOSED) == 1,
+            started_unix_ns: w(W_STARTED),
+            heartbeat_unix_ns: w(W_HEARTBEAT),
+            starts: w(W_STARTS),
+            ports,
+        })
+    }
+}
+
+/// Little-endian encoding helpers for the state stages commit (plain words, no framing
+/// library: a state is a handful of numbers and perhaps one float vector).
+#[derive(Debug, Default)]
+pub struct StateWriter(Vec<u8>);
+
+impl StateWriter {
+    /// An empty state.
+    pub fn new() -> StateWriter {
+        StateWriter::default()
+    }
+    /// Appends a u64.
+    pub fn u64(&mut self, v: u64) -> &mut Self {
+        self.0.extend_from_slice(&v.to_le_bytes());
+        self
+    }
+    /// Appends an f64.
+    pub fn f64(&mut self, v: f64) -> &mut Self {
+        self.u64(v.to_bits())
+    }
+    /// Appends a length and the f32s.
+    pub fn f32s(&mut self, v: &[f32]) -> &mut Self {
+        self.u64(v.len() as u64);
+        for x in v {
+            self.0.extend_from_slice(&x.to_le_bytes());
+        }
+        self
+    }
+    /// Appends a length and the bytes.
+    pub fn bytes(&mut self, v: &[u8]) -> &mut Self {
+        self.u64(v.len() as u64);
+        self.0.extend_from_slice(v);
+        self
+    }
+    /// The bytes so far.
+    pub fn as_slice(&self) -> &[u8] {
+        &self.0
+    }
+    /// Empties it for reuse (keeps the allocation).
+    pub fn clear(&mut self) -> &mut Self {
+        self.0.clear();
+        self
+    }
+}
+
+/// Reads what a [`StateWriter`] wrote; every read is `None` past the end.
+#[derive(Debug)]
+pub struct StateReader<'a>(&'a [u8]);
+
+impl<'a> StateReader<'a> {
+    /// Reads `bytes`.
+    pub fn new(bytes: &'a [u8]) -> StateReader<'a> {
+        StateReader(bytes)
+    }
+    /// The next u64.
+    pub fn u64(&mut self) -> Option<u64> {
+        let (h, t) = self.0.split_first_chunk::<8>()?;
+        self.0 = t;
+        Some(u64::from_le_bytes(*h))
+    }
+    /// The next f64.
+    pub fn f64(&mut self) -> Option<f64> {
+        self.u64().map(f64::from_bits)
+    }
+    /// The next f32 vector.
+    pub fn f32s(&mut self) -> Option<Vec<f32>> {
+        let n = self.u64()? as usize;
+        if n.checked_mul(4)? > self.0.len() {
+            return None;
+        }
+        let (h, t) = self.0.split_at(n * 4);
+        self.0 = t;
+        Some(
+            h.chunks_exact(4)
+                .map(|c| f32::from_le_bytes(c.try_into().expect("4 bytes")))
+                .collect(),
+        )
+    }
+    /// The next byte string.
+    pub fn bytes(&mut self) -> Option<&'a [u8]> {
+        let n = self.u64()? as usize;
+        if n > self.0.len() {
+            return None;
+        }
+        let (h, t) = self.0.split_at(n);
+        self.0 = t;
+        Some(h)
+    }
+}
+
+/// The checkpoint of a stage with one input and one output topic (downsampler, reservoir):
+/// the streams, the last input it finished, the input it was working on, and its own state.
+///
+/// A stage commits twice per input message: [`StageCheckpoint::begin`] when it has taken the
+/// message off its queue (the message is then only in the stage's memory: the checkpoint keeps
+/// it), and [`StageCheckpoint::done`] once it has published what the message made. A
+/// successor that finds a pending message works on it again before anything else; it drops
+/// the inputs up to the last one finished, which the topic's history hands it again. So a kill
+/// at any point loses no input; one that lands after a send and before its `done` repeats that
+/// output, which consumers drop as a duplicate.
+#[derive(Debug, Clone, PartialEq)]
+pub struct StageCheckpoint<T> {
+    /// The input's stream id.
+    pub input: u64,
+    /// The output stream.
+    pub output: crate::bus::Stream,
+    /// `seq` of the last input finished.
+    pub done: Option<u64>,
+    /// The input taken but not finished.
+    pub pending: Option<T>,
+    /// The stage's own state (after `done`, before `pending`).
+    pub state: Vec<u8>,
+}
+
+impl<T: crate::msg::Message> StageCheckpoint<T> {
+    /// Encodes it into `w` (cleared first).
+    pub fn encode(&self, w: &mut StateWriter) {
+        Self::encode_parts(
+            w,
+            self.input,
+            self.output,
+            self.done,
+            self.pending.as_ref(),
+            &self.state,
+        );
+    }
+
+    /// Encodes the parts of a checkpoint without building one (the per-message path).
+    pub fn encode_parts(
+        w: &mut StateWriter,
+        input: u64,
+        output: crate::bus::Stream,
+        done: Option<u64>,
+        pending: Option<&T>,
+        state: &[u8],
+    ) {
+        w.clear()
+            .u64(input)
+            .u64(output.id)
+            .u64(output.first_seq)
+            .u64(done.map_or(0, |d| d + 1))
+            .bytes(pending.map_or(&[][..], |m| bytemuck::bytes_of(m)))
+            .bytes(state);
+    }
+
+    /// Decodes a committed checkpoint; `None` if it is not one (or another type's).
+    pub fn decode(bytes: &[u8]) -> Option<StageCheckpoint<T>> {
+        let mut r = StateReader::new(bytes);
+        let input = r.u64()?;
+        let output = crate::bus::Stream {
+            id: r.u64()?,
+            first_seq: r.u64()?,
+        };
+        let done = r.u64()?.checked_sub(1);
+        let pending = match r.bytes()? {
+            [] => None,
+            b if b.len() == std::mem::size_of::<T>() => Some(bytemuck::pod_read_unaligned(b)),
+            _ => return None,
+        };
+        let state = r.bytes()?.to_vec();
+        Some(StageCheckpoint {
+            input,
+            output,
+            done,
+            pending,
+            state,
+        })
+    }
+
+    /// Where the successor's subscription starts: after the pending input, or after the last
+    /// finished one.
+    pub fn resume_after(&self) -> Option<u64> {
+        self.pending.as_ref().map(|m| m.seq()).or(self.done)
+    }
+}
+
+/// The checkpoint of a source (simulator, replay, hardware bridge): its streams and the last
+/// frame it published. A source commits it after publishing each frame; a successor resumes
+/// after that frame (a kill between the send and the commit repeats one frame, which consumers
+/// drop as a duplicate).
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct SourceCheckpoint {
+    /// The sensor stream.
+    pub sensors: crate::bus::Stream,
+    /// The truth stream (unused by a source without truth).
+    pub truth: crate::bus::Stream,
+    /// seq, stamp (ns) and wall time (ns since the Unix epoch) of the last frame published.
+    pub last: Option<(u64, u64, u64)>,
+}
+
+impl SourceCheckpoint {
+    /// Encodes it into `w` (cleared first).
+    pub fn encode(&self, w: &mut StateWriter) {
+        w.clear()
+            .u64(self.sensors.id)
+            .u64(self.sensors.first_seq)
+            .u64(self.truth.id)
+            .u64(self.truth.first_seq);
+        match self.last {
+            Some((seq, stamp, wall)) => w.u64(seq + 1).u64(stamp).u64(wall),
+            None => w.u64(0).u64(0).u64(0),
+        };
+    }
+
+    /// Decodes a committed checkpoint; `None` if it is not one.
+    pub fn decode(bytes: &[u8]) -> Option<SourceCheckpoint> {
+        let mut r = StateReader::new(bytes);
+        let sensors = crate::bus::Stream {
+            id: r.u64()?,
+            first_seq: r.u64()?,
+        };
+        let truth = crate::bus::Stream {
+            id: r.u64()?,
+            first_seq: r.u64()?,
+        };
+        let last = r.u64()?.checked_sub(1);
+        let (stamp, wall) = (r.u64()?, r.u64()?);
+        Some(SourceCheckpoint {
+            sensors,
+            truth,
+            last: last.map(|s| (s, stamp, wall)),
+        })
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn path(dir: &tempfile::TempDir) -> PathBuf {
+        dir.path().join("stage.progress")
+    }
+
+    #[test]
+    fn a_crashed_instance_hands_its_last_commit_to_the_next() {
+        let dir = tempfile::tempdir().unwrap();
+        let p = path(&dir);
+        {
+            let (mut a, resumed) = Progress::open_at(&p, "stage", 7).unwrap();
+            assert!(resumed.is_none(), "a new record has nothing to resume");
+            let port = a.register(Direction::Input, "epuck/sensors", 99);
+            a.count(port, 41, 5);
+            assert!(a.commit(b"one"));
+            assert!(a.commit(b"two"));
+            // Dropped without close: as if killed.
+        }
+        let (b, resumed) = Progress::open_at(&p, "stage", 7).unwrap();
+        assert_eq!(resumed.as_deref(), Some(&b"two"[..]));
+        let snap = Reader::open_at(&p).unwrap().unwrap().snapshot().unwrap();
+        assert_eq!(snap.starts, 2);
+        let port = snap.port(Direction::Input, "epuck/sensors").unwrap();
+        assert_eq!(
+            (port.last_seq, port.count, port.stream_id),
+            (Some(41), 1, 99)
+        );
+        drop(b);
+    }
+
+    #[test]
+    fn a_clean_end_or_other_settings_start_fresh() {
+        let dir = tempfile::tempdir().unwrap();
+        let p = path(&dir);
+        {
+            let (mut a, _) = Progress::open_at(&p, "stage", 7).unwrap();
+            a.register(Direction::Output, "epuck/sensors", 1);
+            a.commit(b"x");
+            a.close(Phase::Finished);
+        }
+        let (mut b, resumed) = Progress::open_at(&p, "stage", 7).unwrap();
+        assert!(resumed.is_none(), "closed cleanly: fresh");
+        assert!(Reader::open_at(&p)
+            .unwrap()
+            .unwrap()
+            .snapshot()
+            .unwrap()
+            .ports
+            .is_empty());
+        b.commit(b"y");
+        drop(b);
+        let (_c, resumed) = Progress::open_at(&p, "stage", 8).unwrap();
+        assert!(resumed.is_none(), "another fingerprint: fresh");
+    }
+
+    #[test]
+    fn a_torn_commit_leaves_the_previous_state() {
+        let dir = tempfile::tempdir().unwrap();
+        let p = path(&dir);
+        {
+            let (mut a, _) = Progress::open_at(&p, "stage", 1).unwrap();
+            a.commit(b"complete");
+            // A commit killed after writing its bytes but before publishing its generation:
+            let next = a.generation + 1;
+            let o = slot_offset((next % 2) as usize);
+            a.map.write(o + SLOT_HEADER, b"half-writ");
+            a.map.word(o + 8).store(9, Ordering::Release);
+        }
+        let (_b, resumed) = Progress::open_at(&p, "stage", 1).unwrap();
+        assert_eq!(resumed.as_deref(), Some(&b"complete"[..]));
+    }
+
+    #[test]
+    fn two_instances_of_one_service_are_refused_with_the_owner() {
+        let dir = tempfile::tempdir().unwrap();
+        let p = path(&dir);
+        let (_a, _) = Progress::open_at(&p, "recorder", 1).unwrap();
+        let e = Progress::open_at(&p, "recorder", 1).err().unwrap();
+        let text = e.to_string();
+        assert!(
+            text.contains("another 'recorder'")
+                && text.contains(&format!("pid {}", std::process::id())),
+            "{text}"
+        );
+    }
+
+    #[test]
+    fn a_file_that_is_not_a_record_is_refused() {
+        let dir = tempfile::tempdir().unwrap();
+        let p = path(&dir);
+        std::fs::write(&p, b"something else entirely").unwrap();
+        let e = Progress::open_at(&p, "x", 1).err().unwrap();
+        assert!(matches!(e, ProgressError::Foreign { .. }), "{e}");
+    }
+
+    #[test]
+    fn state_words_round_trip_and_stop_at_the_end() {
+        let mut w = StateWriter::new();
+        w.u64(5).f64(-0.25).f32s(&[1.0, 2.5]).bytes(b"ab");
+        let mut r = StateReader::new(w.as_slice());
+        assert_eq!(r.u64(), Some(5));
+        assert_eq!(r.f64(), Some(-0.25));
+        assert_eq!(r.f32s(), Some(vec![1.0, 2.5]));
+        assert_eq!(r.bytes(), Some(&b"ab"[..]));
+        assert_eq!(r.u64(), None);
+        let mut r = StateReader::new(&[9, 0, 0, 0, 0, 0, 0, 0, 1]);
+        assert_eq!(r.f32s(), None, "a length past the end is refused");
+    }
+
+    #[test]
+    fn a_stage_checkpoint_round_trips() {
+        use crate::msg::SensorFrame;
+        let c = StageCheckpoint {
+            input: 11,
+            output: crate::bus::Stream {
+                id: 12,
+                first_seq: 3,
+            },
+            done: Some(0),
+            pending: Some(SensorFrame {
+                seq: 1,
+                ..Default::default()
+            }),
+            state: vec![1, 2, 3],
+        };
+        let mut w = StateWriter::new();
+        c.encode(&mut w);
+        let d = StageCheckpoint::<SensorFrame>::decode(w.as_slice()).unwrap();
+        assert_eq!(d, c);
+        assert_eq!(d.resume_after(), Some(1));
+        let none = StageCheckpoint::<SensorFrame> {
+            done: None,
+            pending: None,
+            ..c
+        };
+        none.encode(&mut w);
+        let d = StageCheckpoint::<SensorFrame>::decode(w.as_slice()).unwrap();
+        assert_eq!((d.done, d.pending, d.resume_after()), (None, None, None));
+        assert!(StageCheckpoint::<SensorFrame>::decode(&[1, 2]).is_none());
+    }
+
+    #[test]
+    fn names_are_file_safe() {
+        assert!(valid_name("reservoir-locations"));
+        assert!(valid_name("downsampler_10.a"));
+        assert!(!valid_name("../x"));
+        assert!(!valid_name(""));
+        assert!(!valid_name("a b"));
+    }
+}

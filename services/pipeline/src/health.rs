@@ -1,0 +1,521 @@
+//! Health, observed: a service is healthy only while its inputs arrive and its outputs go out,
+//! judged from the progress records the stages keep (see `echoloc_schemas::progress`) and the
+//! graph (a consumer is compared with the producer of each of its inputs). A live pid proves
+//! nothing: a consumer orphaned on a removed service has one too.
+
+use crate::graph::Graph;
+use echoloc_schemas::progress::{Direction, Phase, PortSnapshot, Snapshot};
+
+/// How long a service may show no progress (while it has work) before it is unhealthy, at the
+/// least: the slowest of our streams (a 20-frame block at 64 ms frames) comes every 1.3 s.
+pub const STALL: u64 = 5_000_000_000;
+/// How long a service may take to open its record and topics.
+pub const START: u64 = 20_000_000_000;
+
+/// What a service is doing, as `status` shows it.
+#[derive(Debug, Clone, PartialEq, Eq, serde::Serialize, serde::Deserialize)]
+#[serde(tag = "state", content = "reason", rename_all = "kebab-case")]
+pub enum Health {
+    /// Started, not yet consuming and publishing.
+    Starting(String),
+    /// Waiting for something that is not its fault (its input to appear, subscribers).
+    Waiting(String),
+    /// Held back by a slower consumer downstream (lossless backpressure): working.
+    HeldBack(String),
+    /// Its inputs arrive and its outputs go out.
+    Healthy,
+    /// Alive but not doing its work: why.
+    Unhealthy(String),
+    /// Exited; starting again after a back-off.
+    Restarting(String),
+    /// A finite source that published everything.
+    Finished,
+    /// Gave up: it failed again and again right after starting (why), or may not restart.
+    Failed(String),
+    /// Stopped by `down`.
+    Stopped,
+}
+
+impl Health {
+    /// Whether `up` may call the service started: doing its work, or done with it.
+    pub fn is_ok(&self) -> bool {
+        matches!(
+            self,
+            Health::Healthy | Health::HeldBack(_) | Health::Finished
+        )
+    }
+
+    /// The one-word state.
+    pub fn name(&self) -> &'static str {
+        match self {
+            Health::Starting(_) => "starting",
+            Health::Waiting(_) => "waiting",
+            Health::HeldBack(_) => "held-back",
+            Health::Healthy => "healthy",
+            Health::Unhealthy(_) => "unhealthy",
+            Health::Restarting(_) => "restarting",
+            Health::Finished => "finished",
+            Health::Failed(_) => "failed",
+            Health::Stopped => "stopped",
+        }
+    }
+
+    /// Why, if there is a why.
+    pub fn reason(&self) -> Option<&str> {
+        match self {
+            Health::Starting(r)
+            | Health::Waiting(r)
+            | Health::HeldBack(r)
+            | Health::Unhealthy(r)
+            | Health::Restarting(r)
+            | Health::Failed(r) => Some(r),
+            _ => None,
+        }
+    }
+}
+
+/// What the supervisor knows of one running service.
+#[derive(Debug, Clone, Copy)]
+pub struct Observed<'a> {
+    /// Its pid.
+    pub pid: u32,
+    /// When it started, ns since the Unix epoch.
+    pub started_ns: u64,
+    /// Its progress record, if it exists.
+    pub record: Option<&'a Snapshot>,
+}
+
+fn secs(ns: u64) -> String {
+    format!("{:.0} s", ns as f64 * 1e-9)
+}
+
+/// How long a stream may be silent before its consumer or producer counts as stalled: at
+/// least [`STALL`], and four of its mean intervals.
+fn stall_after(port: &PortSnapshot, started_ns: u64) -> u64 {
+    let mean = port.last_unix_ns.saturating_sub(started_ns) / port.count.max(1);
+    STALL.max(mean.saturating_mul(4))
+}
+
+/// The health of running service `i` at `now_ns`, given every service's observation (`None`:
+/// not running now).
+pub fn evaluate(graph: &Graph, all: &[Option<Observed>], i: usize, now_ns: u64) -> Health {
+    let Some(me) = all[i] else {
+        return Health::Restarting("not running".into());
+    };
+    let age = now_ns.saturating_sub(me.started_ns);
+    let Some(rec) = me.record.filter(|r| r.pid == me.pid as u64) else {
+        if age > START {
+            return Health::Unhealthy(format!("no progress record {} after it started", secs(age)));
+        }
+        return Health::Starting("opening its topics".into());
+    };
+    let node = &graph.nodes[i];
+    let phase = rec.phase.unwrap_or(Phase::Starting);
+    match phase {
+        Phase::Starting | Phase::WaitingForInput => {
+            let what = match node.inputs.first() {
+                Some(t) => format!("waiting for {t} to appear"),
+                None => "opening its topics".into(),
+            };
+            return if age > START {
+                Health::Unhealthy(format!("{what} for {}", secs(age)))
+            } else {
+                Health::Waiting(what)
+            };
+        }
+        Phase::WaitingForSubscribers => {
+            let want: Vec<String> = rec
+                .ports
+                .iter()
+                .filter(|p| p.direction == Direction::Output && p.wanted > 0)
+                .map(|p| format!("{} on {}", p.wanted, p.topic))
+                .collect();
+            return Health::Waiting(format!(
+                "waiting for the subscribers the graph declares ({})",
+                want.join(", ")
+            ));
+        }
+        Phase::Finished | Phase::Stopped => return Health::Finished,
+        Phase::Running => {}
+    }
+    // Its inputs: is it keeping up with their producers?
+    let mut fed = node.inputs.is_empty();
+    for topic in &node.inputs {
+        let Some(mine) = rec.port(Direction::Input, topic) else {
+            // Not subscribed yet (the recorder discovers topics as they appear).
+            continue;
+        };
+        let producer = graph
+            .producer(topic)
+            .and_then(|p| all[p])
+            .and_then(|p| p.record);
+        let Some(theirs) = producer.and_then(|r| r.port(Direction::Output, topic)) else {
+            fed = true; // its producer is down or gone: nothing to judge it by
+            continue;
+        };
+        let done =
+            producer.is_some_and(|r| matches!(r.phase, Some(Phase::Finished | Phase::Stopped)));
+        let behind = match (theirs.last_seq, mine.last_seq) {
+            (Some(t), Some(m)) => t.saturating_sub(m),
+            (Some(_), None) => theirs.count,
+            (None, _) => 0,
+        };
+        // Healthy needs a first message (end to end, before `up` says so), unless its producer
+        // finished without one.
+        if mine.count > 0 || (done && behind == 0) {
+            fed = true;
+        }
+        let quiet = now_ns.saturating_sub(mine.last_unix_ns.max(me.started_ns));
+        if behind > 0 && quiet > stall_after(theirs, me.started_ns) {
+            // Stuck behind a consumer of its own output is backpressure, not its fault.
+            if let Some(r) = held_back(graph, all, i, rec, now_ns) {
+                return Health::HeldBack(r);
+            }
+            return Health::Unhealthy(format!(
+                "input {topic} stalled: its publisher is at seq {}, this service at {}, nothing for {}",
+                theirs.last_seq.map_or("-".into(), |s| s.to_string()),
+                mine.last_seq.map_or("-".into(), |s| s.to_string()),
+                secs(quiet)
+            ));
+        }
+    }
+    if !fed {
+        return Health::Waiting("no input yet".into());
+    }
+    // Its outputs: does what comes in go out?
+    for out in rec
+        .ports
+        .iter()
+        .filter(|p| p.direction == Direction::Output)
+    {
+        let quiet = now_ns.saturating_sub(out.last_unix_ns.max(me.started_ns));
+        if node.inputs.is_empty() {
+            // A source: live sources publish at their own pace; a lossless one may wait for
+            // its consumers.
+            if out.count == 0 {
+                return Health::Waiting(format!("nothing published on {} yet", out.topic));
+            }
+            if quiet > stall_after(out, me.started_ns) {
+                if let Some(r) = held_back(graph, all, i, rec, now_ns) {
+                    return Health::HeldBack(r);
+                }
+                return Health::Unhealthy(format!(
+                    "publishes nothing on {} for {}",
+                    out.topic,
+                    secs(quiet)
+                ));
+            }
+            continue;
+        }
+        let newest_in = rec
+            .ports
+            .iter()
+            .filter(|p| p.direction == Direction::Input)
+            .filter_map(|p| p.last_seq)
+            .max();
+        if let Some(input) = newest_in {
+            let due = input / node.ratio.max(1);
+            let done = out.last_seq.map_or(0, |s| s + 1);
+            if due > done + 1 && quiet > STALL {
+                if let Some(r) = held_back(graph, all, i, rec, now_ns) {
+                    return Health::HeldBack(r);
+                }
+                return Health::Unhealthy(format!(
+                    "consumes but publishes nothing on {} for {} (input at seq {input}, output at {})",
+                    out.topic,
+                    secs(quiet),
+                    out.last_seq.map_or("-".into(), |s| s.to_string())
+                ));
+            }
+        }
+    }
+    Health::Healthy
+}
+
+/// Whether service `i` is held back by a consumer of one of its outputs that has not taken
+/// everything it published (lossless backpressure); the reason if so.
+fn held_back(
+    graph: &Graph,
+    all: &[Option<Observed>],
+    i: usize,
+    rec: &Snapshot,
+    _now_ns: u64,
+) -> Option<String> {
+    for out in rec
+        .ports
+        .iter()
+        .filter(|p| p.direction == Direction::Output)
+    {
+        let Some(sent) = out.last_seq else { continue };
+        for (j, node) in graph.nodes.iter().enumerate() {
+            if j == i || node.observer || !node.inputs.contains(&out.topic) {
+                continue;
+            }
+            let taken = all[j]
+                .and_then(|o| o.record)
+                .and_then(|r| r.port(Direction::Input, &out.topic))
+                .and_then(|p| p.last_seq);
+            if all[j].is_none() || taken.is_none_or(|t| t < sent) {
+                return Some(format!(
+                    "its consumer #{j} has not taken everything on {}",
+                    out.topic
+                ));
+            }
+        }
+    }
+    None
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::graph::Node;
+
+    const S: u64 = 1_000_000_000;
+
+    fn port(
+        direction: Direction,
+        topic: &str,
+        last: Option<u64>,
+        at: u64,
+        count: u64,
+    ) -> PortSnapshot {
+        PortSnapshot {
+            direction,
+            topic: topic.into(),
+            stream_id: 1,
+            last_seq: last,
+            last_stamp_ns: 0,
+            last_unix_ns: at,
+            count,
+            gaps: 0,
+            missing: 0,
+            duplicates: 0,
+            wanted: 0,
+        }
+    }
+
+    fn snap(pid: u64, ports: Vec<PortSnapshot>) -> Snapshot {
+        Snapshot {
+            pid,
+            phase: Some(Phase::Running),
+            closed: false,
+            started_unix_ns: 0,
+            heartbeat_unix_ns: 0,
+            starts: 1,
+            ports,
+        }
+    }
+
+    fn graph() -> Graph {
+        Graph {
+            nodes: vec![
+                Node {
+                    inputs: vec![],
+                    outputs: vec!["epuck/sensors".into()],
+                    observer: false,
+                    ratio: 1,
+                },
+                Node {
+                    inputs: vec!["epuck/sensors".into()],
+                    outputs: vec!["epuck/sensors/ds10".into()],
+                    observer: false,
+                    ratio: 10,
+                },
+            ],
+        }
+    }
+
+    #[test]
+    fn a_consumer_that_stops_receiving_while_its_producer_goes_on_is_unhealthy() {
+        let g = graph();
+        let now = 100 * S;
+        let sim = snap(
+            1,
+            vec![port(
+                Direction::Output,
+                "epuck/sensors",
+                Some(1500),
+                now,
+                1501,
+            )],
+        );
+        // The case of the orphaned downsampler: alive, its last frame 60 s ago.
+        let ds = snap(
+            2,
+            vec![
+                port(Direction::Input, "epuck/sensors", Some(560), 40 * S, 561),
+                port(
+                    Direction::Output,
+                    "epuck/sensors/ds10",
+                    Some(55),
+                    40 * S,
+                    56,
+                ),
+            ],
+        );
+        let all = [
+            Some(Observed {
+                pid: 1,
+                started_ns: 0,
+                record: Some(&sim),
+            }),
+            Some(Observed {
+                pid: 2,
+                started_ns: 0,
+                record: Some(&ds),
+            }),
+        ];
+        let h = evaluate(&g, &all, 1, now);
+        assert!(
+            matches!(&h, Health::Unhealthy(r) if r.contains("input epuck/sensors stalled") && r.contains("1500") && r.contains("560")),
+            "{h:?}"
+        );
+        assert_eq!(evaluate(&g, &all, 0, now), Health::Healthy);
+        // Caught up: healthy.
+        let ds = snap(
+            2,
+            vec![
+                port(Direction::Input, "epuck/sensors", Some(1500), now, 1501),
+                port(Direction::Output, "epuck/sensors/ds10", Some(149), now, 150),
+            ],
+        );
+        let all = [
+            all[0],
+            Some(Observed {
+                pid: 2,
+                started_ns: 0,
+                record: Some(&ds),
+            }),
+        ];
+        assert_eq!(evaluate(&g, &all, 1, now), Health::Healthy);
+    }
+
+    #[test]
+    fn a_stage_that_consumes_without_publishing_is_unhealthy() {
+        let g = graph();
+        let now = 100 * S;
+        let sim = snap(
+            1,
+            vec![port(
+                Direction::Output,
+                "epuck/sensors",
+                Some(1500),
+                now,
+                1501,
+            )],
+        );
+        let ds = snap(
+            2,
+            vec![
+                port(Direction::Input, "epuck/sensors", Some(1500), now, 1501),
+                port(
+                    Direction::Output,
+                    "epuck/sensors/ds10",
+                    Some(20),
+                    30 * S,
+                    21,
+                ),
+            ],
+        );
+        let all = [
+            Some(Observed {
+                pid: 1,
+                started_ns: 0,
+                record: Some(&sim),
+            }),
+            Some(Observed {
+                pid: 2,
+                started_ns: 0,
+                record: Some(&ds),
+            }),
+        ];
+        assert!(
+            matches!(evaluate(&g, &all, 1, now), Health::Unhealthy(r) if r.contains("publishes nothing"))
+        );
+    }
+
+    #[test]
+    fn a_silent_source_is_unhealthy_unless_its_consumers_hold_it_back() {
+        let g = graph();
+        let now = 100 * S;
+        let sim = snap(
+            1,
+            vec![port(
+                Direction::Output,
+                "epuck/sensors",
+                Some(1500),
+                50 * S,
+                1501,
+            )],
+        );
+        let ds_behind = snap(
+            2,
+            vec![port(
+                Direction::Input,
+                "epuck/sensors",
+                Some(1200),
+                50 * S,
+                1201,
+            )],
+        );
+        let ds_done = snap(
+            2,
+            vec![port(
+                Direction::Input,
+                "epuck/sensors",
+                Some(1500),
+                50 * S,
+                1501,
+            )],
+        );
+        let obs = |r| {
+            Some(Observed {
+                pid: 2,
+                started_ns: 0,
+                record: Some(r),
+            })
+        };
+        let src = Some(Observed {
+            pid: 1,
+            started_ns: 0,
+            record: Some(&sim),
+        });
+        assert!(matches!(
+            evaluate(&g, &[src, obs(&ds_behind)], 0, now),
+            Health::HeldBack(_)
+        ));
+        assert!(
+            matches!(evaluate(&g, &[src, obs(&ds_done)], 0, now), Health::Unhealthy(r) if r.contains("publishes nothing"))
+        );
+        // A record of an earlier instance (another pid) is not this one's.
+        let h = evaluate(
+            &g,
+            &[
+                Some(Observed {
+                    pid: 9,
+                    started_ns: now - S,
+                    record: Some(&sim),
+                }),
+                None,
+            ],
+            0,
+            now,
+        );
+        assert!(matches!(h, Health::Starting(_)), "{h:?}");
+        let h = evaluate(
+            &g,
+            &[
+                Some(Observed {
+                    pid: 9,
+                    started_ns: 0,
+                    record: Some(&sim),
+                }),
+                None,
+            ],
+            0,
+            now,
+        );
+        assert!(matches!(h, Health::Unhealthy(r) if r.contains("no progress record")));
+    }
+}
