@@ -128,6 +128,9 @@ pub enum Phase {
     Finished = 5,
     /// Ended on SIGINT/SIGTERM after draining.
     Stopped = 6,
+    /// Re-making what its predecessor had published before it continues (a lossless simulator
+    /// re-simulating from its seed).
+    Resuming = 7,
 }
 
 impl Phase {
@@ -139,6 +142,7 @@ impl Phase {
             Phase::Running,
             Phase::Finished,
             Phase::Stopped,
+            Phase::Resuming,
         ]
         .into_iter()
         .find(|p| *p as u64 == w)
@@ -153,6 +157,7 @@ impl Phase {
             Phase::Running => "running",
             Phase::Finished => "finished",
             Phase::Stopped => "stopped",
+            Phase::Resuming => "resuming",
         }
     }
 }

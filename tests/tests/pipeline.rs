@@ -12,33 +12,6 @@ use util::*;
 
 const LONG: Duration = Duration::from_secs(180);
 
-/// A small locations model (d_t 10) trained on a short simulated p2 run.
-fn model(dir: &Path) -> (PathBuf, PathBuf) {
-    let rec = dir.join("train.mcap");
-    let mut cmd = Command::new(root().join("deploy/record"));
-    cmd.args(["--world", "p2", "--frames", "2000", "--seed", "3", "--out"])
-        .arg(&rec);
-    let (status, _, stderr) = run(cmd, LONG);
-    assert!(status.success(), "{stderr}");
-    let out = dir.join("models");
-    let mut cmd = Command::new(bin("trainer"));
-    cmd.args([
-        "train",
-        "--task",
-        "locations",
-        "--reservoirs",
-        "1",
-        "--neurons",
-        "100",
-    ])
-    .arg("--out-dir")
-    .arg(&out)
-    .arg(&rec);
-    let (status, _, stderr) = run(cmd, LONG);
-    assert!(status.success(), "{stderr}");
-    (out.join("locations.safetensors"), rec)
-}
-
 fn stage(prefix: &Prefix, bin_name: &str, args: &[&str]) -> Proc {
     let mut cmd = Command::new(bin(bin_name));
     cmd.arg("--iox-prefix").arg(&prefix.0).args(args);

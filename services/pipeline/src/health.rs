@@ -136,6 +136,9 @@ pub fn evaluate(graph: &Graph, all: &[Option<Observed>], i: usize, now_ns: u64) 
             ));
         }
         Phase::Finished | Phase::Stopped => return Health::Finished,
+        Phase::Resuming => {
+            return Health::Waiting("re-making what its predecessor had published".into())
+        }
         Phase::Running => {}
     }
     // Its inputs: is it keeping up with their producers?

@@ -487,8 +487,15 @@ fn run_on_bus(sim: &mut Simulation, settings: &Settings) -> Result<RunStats, Sim
                     checkpoint.sensors,
                     last.0
                 );
+                record.set_phase(Phase::Resuming);
                 while sim.next_seq() < next {
                     sim.step_frame();
+                    if sim.next_seq().is_multiple_of(256) {
+                        record.heartbeat();
+                        if node.wait(Duration::ZERO).is_err() {
+                            return Ok(stats(sim, 0, Instant::now(), 0, true));
+                        }
+                    }
                 }
             }
             Delivery::Live => {

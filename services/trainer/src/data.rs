@@ -40,15 +40,28 @@ impl Segment {
 /// Reads a recording's sensors and truth and joins them by `seq`. Errors name the file: a
 /// missing topic, a frame whose `seq` has no truth, a NaN or infinite value.
 pub fn load(path: &Path) -> Result<Segment, TrainError> {
+    load_segments(&[path.to_path_buf()])
+}
+
+/// [`load`] for a recording in segments (a recorder restarted: `run.mcap`, `run.1.mcap`, …;
+/// see `echoloc_schemas::recording::segments`), read as one stream.
+pub fn load_segments(paths: &[PathBuf]) -> Result<Segment, TrainError> {
+    use echoloc_schemas::recording::read_segments;
+    let path = paths.first().ok_or_else(|| TrainError::Data {
+        path: PathBuf::new(),
+        message: "no recording given".into(),
+    })?;
     let rec = Recording::open(path)?;
-    if !rec.is_complete() {
-        tracing::warn!(
-            path = %path.display(),
-            "recording was not finished (a crash?): using it up to its last complete chunk"
-        );
+    for p in paths {
+        if !Recording::open(p)?.is_complete() {
+            tracing::warn!(
+                path = %p.display(),
+                "recording was not finished (a crash?): using it up to its last complete chunk"
+            );
+        }
     }
-    let frames = rec.read(&topic::sensors())?;
-    let truth = rec.read(&topic::truth())?;
+    let frames = read_segments(paths, &topic::sensors())?.messages;
+    let truth = read_segments(paths, &topic::truth())?.messages;
     let bad = |message: String| TrainError::Data {
         path: path.to_path_buf(),
         message,

@@ -557,8 +557,20 @@ pub struct EvalOutput {
 
 /// Scores `model` on `recording`.
 pub fn eval(model_path: &Path, recording: &Path) -> Result<EvalOutput, TrainError> {
+    eval_segments(model_path, &[recording.to_path_buf()])
+}
+
+/// [`eval`] of a recording in segments, read as one stream (see [`data::load_segments`]).
+pub fn eval_segments(
+    model_path: &Path,
+    segments: &[std::path::PathBuf],
+) -> Result<EvalOutput, TrainError> {
+    let recording = segments
+        .first()
+        .map(|p| p.as_path())
+        .unwrap_or(Path::new(""));
     let model = echoloc_reservoir::model::Model::load(model_path)?;
-    let seg = data::load(recording)?;
+    let seg = data::load_segments(segments)?;
     let blocks = echoloc_downsampler::downsample(&seg.frames, model.d_t)
         .map_err(|e| bad("d_t", e.to_string()))?;
     if blocks.is_empty() {

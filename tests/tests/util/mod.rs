@@ -297,3 +297,30 @@ pub fn wait_until(what: &str, timeout: Duration, mut ok: impl FnMut() -> bool) {
         std::thread::sleep(Duration::from_millis(50));
     }
 }
+
+/// A small locations model (d_t 10) trained on a short simulated p2 run.
+pub fn model(dir: &Path) -> (PathBuf, PathBuf) {
+    let rec = dir.join("train.mcap");
+    let mut cmd = Command::new(root().join("deploy/record"));
+    cmd.args(["--world", "p2", "--frames", "2000", "--seed", "3", "--out"])
+        .arg(&rec);
+    let (status, _, stderr) = run(cmd, Duration::from_secs(180));
+    assert!(status.success(), "{stderr}");
+    let out = dir.join("models");
+    let mut cmd = Command::new(bin("trainer"));
+    cmd.args([
+        "train",
+        "--task",
+        "locations",
+        "--reservoirs",
+        "1",
+        "--neurons",
+        "100",
+    ])
+    .arg("--out-dir")
+    .arg(&out)
+    .arg(&rec);
+    let (status, _, stderr) = run(cmd, Duration::from_secs(180));
+    assert!(status.success(), "{stderr}");
+    (out.join("locations.safetensors"), rec)
+}
