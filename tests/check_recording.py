@@ -2,6 +2,12 @@
 """Checks a recording with the independent readers a user would open it with.
 
     check_recording.py FILE --frames N
+    check_recording.py FILE --crash-cut     # a file whose recorder was killed
+
+A crash-cut file has no summary and no footer: mcap's StreamReader reads every record up to the
+cut and then raises EndOfFile; `pymcap-cli recover FILE COPY` writes a complete copy. With
+--crash-cut the streaming read must give seq 0..k-1 without gaps, and the recovered copy must
+pass every check below with k frames.
 
 - mcap + mcap-ros2-support: every message decodes with the embedded ros2msg schema, and the
   decoded sensor and truth streams hold seq 0..N-1 with matching stamps;
@@ -26,11 +32,44 @@ def fail(msg):
     sys.exit(1)
 
 
+def recover(path):
+    """Streams a crash-cut file up to its cut, then recovers a complete copy."""
+    from mcap.records import Channel, Message
+    from mcap.stream_reader import StreamReader
+    from mcap.exceptions import EndOfFile
+
+    channels, seqs = {}, []
+    try:
+        with open(path, "rb") as f:
+            for rec in StreamReader(f).records:
+                if isinstance(rec, Channel):
+                    channels[rec.id] = rec.topic
+                elif isinstance(rec, Message) and channels.get(rec.channel_id) == "/epuck/sensors":
+                    seqs.append(rec.sequence)
+        fail(f"{path}: read to its end: not crash-cut (a footer was found)")
+    except EndOfFile:
+        pass
+    k = len(seqs)
+    if k == 0 or seqs != list(range(k)):
+        fail(f"{path}: streamed {k} sensor frames up to the cut, expected seq 0..{k - 1}")
+    copy = Path(str(path) + ".recovered.mcap")
+    r = subprocess.run(["pymcap-cli", "recover", str(path), str(copy)], capture_output=True, text=True)
+    if r.returncode not in (0, 3) or not copy.exists():
+        fail(f"pymcap-cli recover {path}: exit {r.returncode}\n{r.stdout}{r.stderr}")
+    print(f"crash-cut: streamed {k} sensor frames up to the cut; recovered a complete copy {copy}")
+    return copy, k
+
+
 def main():
     ap = argparse.ArgumentParser()
     ap.add_argument("file", type=Path)
-    ap.add_argument("--frames", type=int, required=True)
+    ap.add_argument("--frames", type=int)
+    ap.add_argument("--crash-cut", action="store_true")
     a = ap.parse_args()
+    if a.crash_cut:
+        a.file, a.frames = recover(a.file)
+    elif a.frames is None:
+        fail("--frames N or --crash-cut is needed")
 
     seqs = {"/epuck/sensors": [], "/epuck/truth": []}
     stamps = {"/epuck/sensors": [], "/epuck/truth": []}

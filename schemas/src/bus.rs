@@ -567,6 +567,7 @@ impl<T: Message> Channel<T> {
             port,
             listener,
             gaps: std::cell::Cell::new(GapCounter::expecting(expected)),
+            last_message: std::cell::Cell::new(std::time::Instant::now()),
         })
     }
 
@@ -831,7 +832,11 @@ pub struct Subscriber<T: Message> {
     listener: iceoryx2::port::listener::Listener<ipc::Service>,
     // A Cell so that draining needs only `&self`: a WaitSet's guards borrow the listener.
     gaps: std::cell::Cell<GapCounter>,
+    last_message: std::cell::Cell<std::time::Instant>,
 }
+
+/// A subscription silent this long is checked for a replaced service.
+pub const ORPHAN_CHECK_AFTER: Duration = Duration::from_secs(1);
 
 impl<T: Message> Subscriber<T> {
     /// The topic's service name.
@@ -882,29 +887,43 @@ impl<T: Message> Subscriber<T> {
             topic: name.to_string(),
             reason: e,
         };
-        self.listener
-            .try_wait(|_| {})
-            .map_err(|e| transfer("wait", self.name(), format!("{e:?}")))?;
+        // Take the wake-ups, then the samples, and again until a round finds neither: the
+        // last look at the wake-ups leaves the listener idle. iceoryx2 0.10 sends a wake-up only
+        // when its listener's state is not "notified"; a notification that lands between
+        // taking that state and emptying the socket leaves the state "notified" with the
+        // socket empty, and every later notification is skipped, so a WaitSet would sleep
+        // until its next interval (the 10 s stalls of lossless replays). A second look clears
+        // that state.
         let mut n = 0;
-        while n < max {
-            let Some(sample) = self
-                .port
-                .receive()
-                .map_err(|e| transfer("receive", self.name(), format!("{e:?}")))?
-            else {
-                break;
-            };
-            let msg: T = *sample.payload();
-            drop(sample);
-            n += 1;
-            let mut gaps = self.gaps.get();
-            let event = gaps.observe(msg.seq());
-            self.gaps.set(gaps);
-            if event != SeqEvent::Duplicate {
-                on_message(&msg, event)?;
+        loop {
+            let mut woken = 0u64;
+            self.listener
+                .try_wait(|_| woken += 1)
+                .map_err(|e| transfer("wait", self.name(), format!("{e:?}")))?;
+            let before = n;
+            while n < max {
+                let Some(sample) = self
+                    .port
+                    .receive()
+                    .map_err(|e| transfer("receive", self.name(), format!("{e:?}")))?
+                else {
+                    break;
+                };
+                let msg: T = *sample.payload();
+                drop(sample);
+                n += 1;
+                self.last_message.set(std::time::Instant::now());
+                let mut gaps = self.gaps.get();
+                let event = gaps.observe(msg.seq());
+                self.gaps.set(gaps);
+                if event != SeqEvent::Duplicate {
+                    on_message(&msg, event)?;
+                }
+            }
+            if n >= max || (n == before && woken == 0) {
+                return Ok(n);
             }
         }
-        Ok(n)
     }
 
     /// Whether messages are queued (after a [`Subscriber::drain_at_most`] that stopped early).
@@ -916,13 +935,16 @@ impl<T: Message> Subscriber<T> {
         })
     }
 
-    /// Reconnects a subscription whose service went away under it: when it has no publisher
-    /// and the topic's name now belongs to another instance of the service (iceoryx2 removed
-    /// the old one, e.g. after a failed cleanup, and the restarted publisher created a new
-    /// one), it subscribes to the new one, resuming after the last `seq` it took. Returns
-    /// whether it did (a WaitSet must then attach the new [`Subscriber::listener`]).
+    /// Reconnects a subscription whose service went away under it: when it has been silent
+    /// for [`ORPHAN_CHECK_AFTER`] and the topic's name now belongs to another instance of the
+    /// service (iceoryx2 removed the old one, e.g. in a cleanup race, and the restarted
+    /// publisher created a new one), it subscribes to the new one, resuming after the last
+    /// `seq` it took. Returns whether it did (a WaitSet must then attach the new
+    /// [`Subscriber::listener`]). Cheap while messages come: it looks only when they stop.
     pub fn reconnect_if_orphaned(&mut self, node: &Node<ipc::Service>) -> Result<bool, BusError> {
-        if self.channel.publishers() > 0 || !self.channel.topic.exists(node)? {
+        if self.last_message.get().elapsed() < ORPHAN_CHECK_AFTER
+            || !self.channel.topic.exists(node)?
+        {
             return Ok(false);
         }
         let current = match self.channel.topic.open(node) {
@@ -931,6 +953,8 @@ impl<T: Message> Subscriber<T> {
             Err(_) => return Ok(false),
         };
         if current.same_service(&self.channel) {
+            // Not replaced; look again only after another silent while.
+            self.last_message.set(std::time::Instant::now());
             return Ok(false);
         }
         // Whatever the old service still queued comes first.
@@ -958,6 +982,7 @@ impl<T: Message> Subscriber<T> {
         self.channel = current;
         self.port = port;
         self.listener = listener;
+        self.last_message.set(std::time::Instant::now());
         Ok(true)
     }
 }
@@ -1007,7 +1032,7 @@ pub fn consume<T: Message, E: From<BusError>>(
                 sub.drain(&mut on_message)?;
                 return Ok(());
             }
-            if ticked && sub.channel.publishers() == 0 {
+            if ticked && sub.last_message.get().elapsed() >= ORPHAN_CHECK_AFTER {
                 break true;
             }
         };

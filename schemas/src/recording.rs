@@ -173,6 +173,10 @@ impl RecordingOptions {
             .library(concat!("echoloc-schemas ", env!("CARGO_PKG_VERSION")))
             .compression(self.compression.then_some(Compression::Zstd))
             .chunk_size(Some(self.chunk_size))
+            // Chunks are built in memory and written whole when they end: a file cut short by a
+            // crash ends at a record boundary (never in a chunk whose length is still the
+            // placeholder the streaming mode writes first, which stops every reader there).
+            .disable_seeking(true)
             .emit_message_indexes(true)
             .create(BufWriter::with_capacity(256 * 1024, file))
             .map_err(|source| RecordingError::Mcap {

@@ -316,3 +316,496 @@ fn chaos_kills_of_every_service_and_the_supervisor_lose_nothing_uncounted_in_a_l
         }
     }
 }
+
+/// A live config: recorder, ds10, a simulator at 8 ms frames (125 Hz), on `prefix`.
+fn live_config(dir: &Path, name: &str, prefix: &str, out: &Path, extra: &str) -> PathBuf {
+    let p = dir.join(name);
+    std::fs::write(
+        &p,
+        format!(
+            r#"prefix = "{prefix}"
+run_dir = "run"
+
+[[service]]
+name = "recorder"
+bin = "recorder"
+args = ["--out", "{out}"]
+
+[[service]]
+name = "downsampler-10"
+bin = "downsampler"
+args = ["--d-t", "10"]
+
+[[service]]
+name = "sim"
+bin = "epuck-sim"
+args = ["--world", "p2", "--seed", "4", "--frame-period-ms", "8"]
+{extra}"#,
+            out = out.display(),
+        ),
+    )
+    .unwrap();
+    p
+}
+
+#[test]
+fn two_ups_half_a_second_apart_one_runs_and_the_other_names_it() {
+    let prefix = Prefix::new("twoups");
+    let a = tempfile::tempdir().unwrap();
+    let b = tempfile::tempdir().unwrap();
+    let ca = live_config(
+        a.path(),
+        "p.toml",
+        prefix.name(),
+        &a.path().join("a.mcap"),
+        "",
+    );
+    let cb = live_config(
+        b.path(),
+        "p.toml",
+        prefix.name(),
+        &b.path().join("b.mcap"),
+        "",
+    );
+    // The same checkout twice, and another checkout with the same prefix, 0.5 s apart.
+    let first = Proc::spawn(pipeline(a.path(), &["up", ca.to_str().unwrap()]));
+    std::thread::sleep(Duration::from_millis(500));
+    let (same, _, same_err) = run(pipeline(a.path(), &["up", ca.to_str().unwrap()]), LONG);
+    let (other, _, other_err) = run(pipeline(b.path(), &["up", cb.to_str().unwrap()]), LONG);
+    let mut first = first;
+    assert!(first.wait(LONG).success(), "{}", first.stderr());
+    assert!(
+        !same.success() && same_err.contains("already running"),
+        "{same_err}"
+    );
+    let run_a = a.path().join("run");
+    assert!(
+        !other.success()
+            && other_err.contains(&format!("in use by the run in {}", run_a.display()))
+            && other_err.contains("pid "),
+        "{other_err}"
+    );
+    // The refused one started nothing and wrote nothing.
+    assert!(!b.path().join("run/state.json").exists());
+    assert!(!b.path().join("b.mcap").exists());
+    let (st, _, e) = run(pipeline(a.path(), &["down", ca.to_str().unwrap()]), LONG);
+    assert!(st.success(), "{e}");
+}
+
+#[test]
+fn a_lossless_start_waits_for_every_declared_consumer_however_late_or_slow() {
+    let dir = tempfile::tempdir().unwrap();
+    let rec = dir.path().join("in.mcap");
+    let mut cmd = Command::new(root().join("deploy/record"));
+    cmd.args(["--world", "p2", "--frames", "3000", "--seed", "5", "--out"])
+        .arg(&rec);
+    let (st, _, e) = run(cmd, LONG);
+    assert!(st.success(), "{e}");
+    // Three consumers of epuck/sensors of unequal speed (a recorder with tiny chunks, two
+    // downsamplers), started after the source, one by one, without a supervisor: the source
+    // is told to wait for all three.
+    let prefix = Prefix::new("lateconsumers");
+    let out = dir.path().join("out.mcap");
+    let mut replay = Proc::spawn({
+        let mut c = Command::new(bin("replay"));
+        c.arg("--iox-prefix")
+            .arg(&prefix.0)
+            .args([
+                "--unpaced",
+                "--min-subscribers",
+                "3",
+                "--min-truth-subscribers",
+                "1",
+            ])
+            .arg(&rec);
+        c
+    });
+    replay.wait_for("waiting for 3 subscriber(s)", LONG);
+    let mut procs = Vec::new();
+    for args in [
+        vec!["downsampler", "--d-t", "10", "--min-subscribers", "1"],
+        vec!["downsampler", "--d-t", "20", "--min-subscribers", "1"],
+    ] {
+        let mut c = Command::new(bin(args[0]));
+        c.arg("--iox-prefix").arg(&prefix.0).args(&args[1..]);
+        procs.push(Proc::spawn(c));
+        std::thread::sleep(Duration::from_millis(300));
+    }
+    let mut recorder = start_recorder(&prefix, &out, &["--chunk-size", "1024"]);
+    assert!(replay.wait(LONG).success(), "{}", replay.stderr());
+    // Everything was taken: stop each once it consumed the last frame.
+    for (p, name) in procs
+        .iter_mut()
+        .zip(["downsampler-ds10", "downsampler-ds20"])
+    {
+        wait_until(&format!("{name} caught up"), LONG, || {
+            progress(&prefix, name).and_then(|s| {
+                s.port(echoloc_schemas::progress::Direction::Input, "epuck/sensors")
+                    .and_then(|p| p.last_seq)
+            }) == Some(2999)
+        });
+        p.signal(libc::SIGINT);
+        assert!(p.wait(LONG).success(), "{}", p.stderr());
+    }
+    wait_until("the recorder caught up", LONG, || {
+        progress(&prefix, "recorder").and_then(|s| {
+            s.port(echoloc_schemas::progress::Direction::Input, "epuck/sensors")
+                .and_then(|p| p.last_seq)
+        }) == Some(2999)
+    });
+    recorder.signal(libc::SIGINT);
+    assert!(recorder.wait(LONG).success(), "{}", recorder.stderr());
+    assert!(
+        procs[0]
+            .stdout()
+            .contains("3000 raw frames (0 gaps, 0 missing), 300 blocks"),
+        "{}",
+        procs[0].stdout()
+    );
+    assert!(
+        procs[1]
+            .stdout()
+            .contains("3000 raw frames (0 gaps, 0 missing), 150 blocks"),
+        "{}",
+        procs[1].stdout()
+    );
+    let r = Recording::open(&out).unwrap();
+    assert_eq!(r.read(&topic::sensors()).unwrap().len(), 3000);
+    assert_eq!(r.read(&topic::truth()).unwrap().len(), 3000);
+    let a = account(std::slice::from_ref(&out), &topic::sensors(), 0..=2999);
+    assert_eq!((a.recorded, a.counted_missing), (3000, 0), "{a:?}");
+}
+
+#[test]
+fn a_recorder_killed_twice_leaves_three_segments_none_truncated_everything_recorded_or_counted() {
+    let dir = tempfile::tempdir().unwrap();
+    let prefix = Prefix::new("recorder2x");
+    let out = dir.path().join("live.mcap");
+    let config = live_config(dir.path(), "p.toml", prefix.name(), &out, "");
+    let c = config.to_str().unwrap();
+    let (st, so, se) = run(pipeline(dir.path(), &["up", c]), LONG);
+    assert!(st.success(), "{so}{se}");
+    let mut sizes = Vec::new();
+    for _ in 0..2 {
+        let old = pid_of(dir.path(), "recorder").unwrap();
+        let mark = in_last(&prefix, "recorder", "epuck/sensors").unwrap_or(0);
+        // Let it write at least one chunk's flush first.
+        wait_until("recorder progress", LONG, || {
+            in_last(&prefix, "recorder", "epuck/sensors").unwrap_or(0) > mark + 200
+        });
+        let seg = segments(&out).pop().unwrap();
+        unsafe { libc::kill(old, libc::SIGKILL) };
+        wait_until("recorder dead", LONG, || !alive(old));
+        sizes.push((seg.clone(), std::fs::metadata(&seg).unwrap().len()));
+        wait_until("recorder back", LONG, || {
+            pid_of(dir.path(), "recorder").is_some_and(|p| p != old)
+                && in_last(&prefix, "recorder", "epuck/sensors").unwrap_or(0) > mark + 400
+        });
+    }
+    let (st, so, se) = run(pipeline(dir.path(), &["down", c]), LONG);
+    assert!(st.success(), "{so}{se}");
+    let segs = segments(&out);
+    assert_eq!(segs.len(), 3, "{segs:?}");
+    // Nothing was overwritten or truncated: a killed recorder's file only grew afterwards
+    // (never: it is left as it was), and the next one wrote the next segment.
+    for (p, size) in &sizes {
+        assert!(
+            std::fs::metadata(p).unwrap().len() >= *size,
+            "{} shrank",
+            p.display()
+        );
+    }
+    for (i, p) in segs.iter().enumerate() {
+        let r = Recording::open(p).unwrap();
+        assert_eq!(r.is_complete(), i == 2, "{}", p.display());
+        let md: Vec<_> = r.metadata().unwrap();
+        let seg = md.iter().find(|(n, _)| n == "segment").unwrap();
+        assert_eq!(seg.1["segment"], i.to_string());
+        if i > 0 {
+            assert_eq!(seg.1["resumed"], "true");
+        }
+    }
+    let got = echoloc_schemas::recording::read_segments(&segs, &topic::sensors())
+        .unwrap()
+        .messages;
+    let (first, last) = (got[0].seq, got.last().unwrap().seq);
+    for t in [topic::sensors().name(), topic::truth().name()] {
+        let a = if t == topic::sensors().name() {
+            account(&segs, &topic::sensors(), first..=last)
+        } else {
+            account(&segs, &topic::truth(), first..=last)
+        };
+        assert!(
+            a.uncounted.is_empty() && a.false_gaps.is_empty(),
+            "{t}: {a:?}"
+        );
+        println!(
+            "recorder killed twice: {t}: {} recorded, {} counted missing",
+            a.recorded, a.counted_missing
+        );
+    }
+}
+
+#[test]
+fn a_killed_supervisor_leaves_its_services_running_status_says_so_and_down_stops_them() {
+    let dir = tempfile::tempdir().unwrap();
+    let prefix = Prefix::new("supkill");
+    let out = dir.path().join("live.mcap");
+    let config = live_config(dir.path(), "p.toml", prefix.name(), &out, "");
+    let c = config.to_str().unwrap();
+    let (st, so, se) = run(pipeline(dir.path(), &["up", c]), LONG);
+    assert!(st.success(), "{so}{se}");
+    let sup = state(dir.path())["supervisor_pid"].as_i64().unwrap() as i32;
+    let pids: Vec<i32> = ["recorder", "downsampler-10", "sim"]
+        .iter()
+        .map(|n| pid_of(dir.path(), n).unwrap())
+        .collect();
+    unsafe { libc::kill(sup, libc::SIGKILL) };
+    wait_until("the supervisor dead", LONG, || !alive(sup));
+    // The data still flows; status never says "not running" while they live.
+    let before = sent(&prefix, "sim", "epuck/sensors");
+    wait_until("frames after the supervisor died", LONG, || {
+        sent(&prefix, "sim", "epuck/sensors") > before + 50
+    });
+    let (st, so, _) = run(pipeline(dir.path(), &["status", c]), LONG);
+    assert_eq!(st.code(), Some(1), "{so}");
+    assert!(
+        so.contains("is dead")
+            && so.contains("3 of its services still run unsupervised")
+            && !so.contains("not running"),
+        "{so}"
+    );
+    let (st, so, se) = run(pipeline(dir.path(), &["down", c]), LONG);
+    assert!(st.success(), "{so}{se}");
+    assert!(so.contains("stopped 3 services"), "{so}");
+    for p in &pids {
+        assert!(!alive(*p), "pid {p} still runs");
+    }
+    assert!(prefix.shm_files().is_empty(), "{:?}", prefix.shm_files());
+    // The recorder finished its file (SIGTERM from down), and up works again.
+    assert!(Recording::open(&out).unwrap().is_complete());
+    let (st, so, se) = run(pipeline(dir.path(), &["up", c]), LONG);
+    assert!(st.success(), "{so}{se}");
+    let (st, _, se) = run(pipeline(dir.path(), &["down", c]), LONG);
+    assert!(st.success(), "{se}");
+}
+
+#[test]
+fn a_service_that_fails_at_start_makes_up_fail_naming_it_and_leaves_nothing_running() {
+    let dir = tempfile::tempdir().unwrap();
+    let prefix = Prefix::new("crashloop");
+    let p = dir.path().join("replay.toml");
+    std::fs::write(
+        &p,
+        format!(
+            r#"prefix = "{}"
+run_dir = "run"
+
+[[service]]
+name = "recorder"
+bin = "recorder"
+args = ["--out", "{}"]
+
+[[service]]
+name = "replay"
+bin = "replay"
+args = ["{}"]
+"#,
+            prefix.name(),
+            dir.path().join("out.mcap").display(),
+            dir.path().join("missing.mcap").display()
+        ),
+    )
+    .unwrap();
+    let t0 = Instant::now();
+    let (st, so, se) = run(pipeline(dir.path(), &["up", p.to_str().unwrap()]), LONG);
+    assert!(!st.success(), "{so}{se}");
+    assert!(
+        se.contains("service 'replay' failed")
+            && se.contains("missing.mcap")
+            && se.contains("No such file"),
+        "{se}"
+    );
+    assert!(
+        t0.elapsed() < Duration::from_secs(60),
+        "took {:?}",
+        t0.elapsed()
+    );
+    assert!(!dir.path().join("run/state.json").exists());
+    assert!(prefix.shm_files().is_empty(), "{:?}", prefix.shm_files());
+    let (st, so, _) = run(pipeline(dir.path(), &["status", p.to_str().unwrap()]), LONG);
+    assert_eq!(st.code(), Some(3), "{so}");
+}
+
+#[test]
+fn a_service_that_keeps_failing_during_a_run_is_marked_failed_with_its_reason() {
+    let dir = tempfile::tempdir().unwrap();
+    let (model, _) = model(dir.path());
+    let prefix = Prefix::new("runloop");
+    let out = dir.path().join("live.mcap");
+    let extra = format!(
+        "\n[[service]]\nname = \"reservoir-locations\"\nbin = \"reservoir\"\ntask = \"locations\"\nmodel = \"{}\"\n",
+        model.display()
+    );
+    let config = live_config(dir.path(), "p.toml", prefix.name(), &out, &extra);
+    let c = config.to_str().unwrap();
+    let (st, so, se) = run(pipeline(dir.path(), &["up", c]), LONG);
+    assert!(st.success(), "{so}{se}");
+    // Its model is replaced by junk (the service refuses it and keeps the old one), then it
+    // crashes: every restart fails to load the model.
+    std::fs::write(&model, b"not a model").unwrap();
+    let pid = pid_of(dir.path(), "reservoir-locations").unwrap();
+    unsafe { libc::kill(pid, libc::SIGKILL) };
+    wait_until("marked failed", LONG, || {
+        state(dir.path())["services"]
+            .as_array()
+            .unwrap()
+            .iter()
+            .any(|s| s["name"] == "reservoir-locations" && s["status"] == "failed")
+    });
+    let (st, so, _) = run(
+        pipeline(dir.path(), &["status", c, "--sample-s", "0"]),
+        LONG,
+    );
+    assert_eq!(st.code(), Some(1), "{so}");
+    let line = line_with(&so, "failed").unwrap_or_default().to_string();
+    assert!(
+        so.contains("failed 5 times in a row") && so.contains("locations.safetensors"),
+        "{so}"
+    );
+    let _ = line;
+    let (st, _, se) = run(pipeline(dir.path(), &["down", c]), LONG);
+    assert!(st.success(), "{se}");
+}
+
+#[test]
+fn status_into_a_closed_pipe_ends_quietly() {
+    use std::io::{BufRead, BufReader};
+    let dir = tempfile::tempdir().unwrap();
+    let prefix = Prefix::new("pipe");
+    let config = live_config(
+        dir.path(),
+        "p.toml",
+        prefix.name(),
+        &dir.path().join("x.mcap"),
+        "",
+    );
+    let c = config.to_str().unwrap();
+    let (st, so, se) = run(pipeline(dir.path(), &["up", c]), LONG);
+    assert!(st.success(), "{so}{se}");
+    // `status | head -1`: read one line, close the pipe.
+    let mut child = pipeline(dir.path(), &["status", c, "--sample-s", "0.5"])
+        .stdout(std::process::Stdio::piped())
+        .stderr(std::process::Stdio::piped())
+        .spawn()
+        .unwrap();
+    let mut first = String::new();
+    BufReader::new(child.stdout.take().unwrap())
+        .read_line(&mut first)
+        .unwrap();
+    let out = child.wait_with_output().unwrap();
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(first.contains("supervisor pid"), "{first}");
+    assert!(
+        !err.contains("panicked") && out.status.code() != Some(101),
+        "{err} {:?}",
+        out.status
+    );
+    // The monitor's flags go through `pipeline monitor`.
+    let json = dir.path().join("m.json");
+    let (st, _, se) = run(
+        pipeline(
+            dir.path(),
+            &[
+                "monitor",
+                c,
+                "--duration-s",
+                "1",
+                "--interval-s",
+                "0.5",
+                "--json",
+                json.to_str().unwrap(),
+            ],
+        ),
+        LONG,
+    );
+    assert!(st.success(), "{se}");
+    let f: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(&json).unwrap()).unwrap();
+    assert!(f["sensors"].as_u64().unwrap() > 0, "{f}");
+    // The run's files are its user's only.
+    use std::os::unix::fs::PermissionsExt;
+    for name in prefix.shm_files() {
+        let mode = std::fs::metadata(Path::new("/dev/shm").join(&name))
+            .unwrap()
+            .permissions()
+            .mode();
+        assert_eq!(mode & 0o077, 0, "{name}: {mode:o}");
+    }
+    let (st, _, se) = run(pipeline(dir.path(), &["down", c]), LONG);
+    assert!(st.success(), "{se}");
+    let iox_root = std::fs::read_dir("/tmp/iceoryx2").map(|d| {
+        d.flatten()
+            .filter(|e| e.file_name().to_string_lossy().starts_with(&prefix.0))
+            .count()
+    });
+    assert_eq!(
+        iox_root.unwrap_or(0),
+        0,
+        "event sockets left in /tmp/iceoryx2"
+    );
+}
+
+#[test]
+fn a_consumer_whose_service_is_replaced_under_it_reconnects() {
+    // What iceoryx2 does when it takes a live service for a corrupted one (issue 12, case 4):
+    // the service's files go, and the restarted publisher creates a new one with the name.
+    let prefix = Prefix::new("orphan");
+    let mut ds = Proc::spawn({
+        let mut c = Command::new(bin("downsampler"));
+        c.arg("--iox-prefix")
+            .arg(&prefix.0)
+            .args(["--d-t", "10", "--min-subscribers", "0"]);
+        c
+    });
+    let sim_args = [
+        "--world",
+        "p2",
+        "--frame-period-ms",
+        "8",
+        "--min-subscribers",
+        "1",
+        "--min-truth-subscribers",
+        "0",
+    ];
+    let mut s1 = Proc::spawn(sim(&prefix, &sim_args));
+    wait_until("blocks", LONG, || {
+        sent(&prefix, "downsampler-ds10", "epuck/sensors/ds10") > 5
+    });
+    s1.signal(libc::SIGKILL);
+    s1.wait(LONG);
+    let mut removed = 0;
+    for e in std::fs::read_dir("/tmp/iceoryx2/services")
+        .unwrap()
+        .flatten()
+    {
+        let name = e.file_name().to_string_lossy().into_owned();
+        let text = std::fs::read_to_string(e.path()).unwrap_or_default();
+        if name.starts_with(&prefix.0)
+            && text.contains("service_name = \"epuck/sensors\"")
+            && text.contains("publish_subscribe")
+        {
+            std::fs::remove_file(e.path()).unwrap();
+            removed += 1;
+        }
+    }
+    assert_eq!(removed, 1, "the sensors service's static config");
+    let before = sent(&prefix, "downsampler-ds10", "epuck/sensors/ds10");
+    let _s2 = Proc::spawn(sim(&prefix, &sim_args));
+    wait_until("blocks from the new service", LONG, || {
+        sent(&prefix, "downsampler-ds10", "epuck/sensors/ds10") > before + 5
+    });
+    assert!(ds.stderr().contains("reconnected"), "{}", ds.stderr());
+    ds.signal(libc::SIGINT);
+    ds.wait(LONG);
+}

@@ -85,7 +85,7 @@ fn deploy_record_writes_every_frame_as_published_without_gaps() {
     assert_eq!(run["kidnap"], "700:20");
     assert_eq!(
         md["recorder"]["epuck/sensors"],
-        "messages=1500 gaps=0 missing=0 restarts=0"
+        "messages=1500 gaps=0 missing=0 duplicates=0"
     );
 }
 
@@ -217,7 +217,17 @@ fn two_runs_cannot_share_a_prefix() {
     let (status, _, stderr) = run(sim(&prefix, &["--world", "p2", "--frames", "10"]), MINUTE);
     assert!(!status.success());
     assert!(
-        stderr.contains("cannot publish on service 'epuck/sensors'")
+        stderr.contains("another 'epuck-sim' is running on this iceoryx2 prefix")
+            && stderr.contains(&format!("pid {}", first.pid())),
+        "{stderr}"
+    );
+    // Under another service name it is the topic that is taken.
+    let mut cmd = sim(&prefix, &["--world", "p2", "--frames", "10"]);
+    cmd.env("ECHOLOC_SERVICE", "sim2");
+    let (status, _, stderr) = run(cmd, MINUTE);
+    assert!(
+        !status.success()
+            && stderr.contains("cannot publish on service 'epuck/sensors'")
             && stderr.contains("other publisher(s) alive"),
         "{stderr}"
     );

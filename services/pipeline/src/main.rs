@@ -51,6 +51,10 @@ enum Cmd {
         /// Seconds to sample the topics' rates (0: skip).
         #[arg(long, default_value_t = 1.0)]
         sample_s: f64,
+        /// Print it as JSON (the state file's services with every service's progress record,
+        /// and the rates).
+        #[arg(long)]
+        json: bool,
     },
     /// Print a service's log.
     Logs {
@@ -167,9 +171,17 @@ fn run() -> anyhow::Result<()> {
             }
             Ok(())
         }
-        Cmd::Status { config, sample_s } => {
+        Cmd::Status {
+            config,
+            sample_s,
+            json,
+        } => {
             let c = load(&root, config)?;
-            let code = status(&c, *sample_s)?;
+            let code = if *json {
+                status_json(&c, *sample_s)?
+            } else {
+                status(&c, *sample_s)?
+            };
             if code != 0 {
                 exit_with(code);
             }
@@ -451,6 +463,47 @@ fn up(c: &Config, bin_dir: &Path, timeout: Duration) -> anyhow::Result<()> {
     let name = c.cli_name();
     println!("watch it: deploy/pipeline monitor{name}   stop it: deploy/pipeline down{name}");
     Ok(())
+}
+
+/// [`status`] as JSON, same exit codes.
+fn status_json(c: &Config, sample_s: f64) -> anyhow::Result<i32> {
+    let state = supervisor::read_state(c)?;
+    let cfg = echoloc_schemas::bus::config(Some(&c.iox_prefix()))?;
+    let records: serde_json::Map<String, serde_json::Value> = c
+        .services
+        .iter()
+        .filter_map(|s| {
+            let snap = echoloc_schemas::progress::Reader::open(&cfg, &s.name)
+                .ok()
+                .flatten()?
+                .snapshot()?;
+            Some((s.name.clone(), serde_json::to_value(snap).ok()?))
+        })
+        .collect();
+    let rates = if sample_s > 0.0 {
+        echoloc_pipeline::rates(c, Duration::from_secs_f64(sample_s))?
+    } else {
+        vec![]
+    };
+    let supervised = state.as_ref().is_some_and(|s| s.supervisor_alive());
+    let live = state.as_ref().map_or(0, |s| s.live_services().len());
+    let code = match &state {
+        None if records.is_empty() => 3,
+        Some(s) if !supervised && live == 0 => 3,
+        Some(s) if supervised && s.services.iter().all(|x| x.health.is_ok()) => 0,
+        _ => 1,
+    };
+    let out = serde_json::json!({
+        "config": c.path,
+        "prefix": c.prefix(),
+        "supervised": supervised,
+        "state": state,
+        "progress": records,
+        "rates": rates,
+        "exit": code,
+    });
+    println!("{}", serde_json::to_string_pretty(&out)?);
+    Ok(code)
 }
 
 /// Prints the status; returns the exit code (0 all healthy, 1 not, 3 not running).

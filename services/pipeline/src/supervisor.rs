@@ -631,11 +631,7 @@ pub fn remove_prefix_files(iox_prefix: &str) {
                     }
                     removed += inside;
                 }
-                Ok(_) if ours => {
-                    if std::fs::remove_file(&p).is_ok() {
-                        removed += 1;
-                    }
-                }
+                Ok(_) if ours && std::fs::remove_file(&p).is_ok() => removed += 1,
                 _ => {}
             }
         }

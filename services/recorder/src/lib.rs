@@ -423,11 +423,16 @@ fn decode_last(bytes: &[u8]) -> Option<BTreeMap<String, (u64, u64)>> {
     Some(out)
 }
 
-/// Creates the first segment of `out` that does not exist yet; returns it and its number.
+/// Creates the first segment of `out` that does not exist yet; returns it and its number. An
+/// `out` that exists and is not a regular file (a device) is written into: there is no
+/// recording there to overwrite.
 fn create_segment(
     out: &Path,
     options: RecordingOptions,
 ) -> Result<(RecordingWriter, u32), RecordingError> {
+    if std::fs::metadata(out).is_ok_and(|m| !m.is_file()) {
+        return Ok((options.create(out)?, 0));
+    }
     for n in 0..10_000 {
         match options.clone().create_new(recording::segment_path(out, n)) {
             Ok(w) => return Ok((w, n)),
@@ -605,7 +610,7 @@ pub fn run(settings: &Settings) -> Result<Report, RecorderError> {
 /// Writes a round's messages in stamp order and its gaps (flushed at once: a gap must not be
 /// lost with the chunk that follows it).
 fn write_round(
-    taken: &mut Vec<Pending>,
+    taken: &mut [Pending],
     gaps: &[Gap],
     seg: &mut Segment,
 ) -> Result<(), RecorderError> {
