@@ -722,7 +722,7 @@ impl<T: crate::msg::Message> StageCheckpoint<T> {
 /// frame it published. A source commits it after publishing each frame; a successor resumes
 /// after that frame (a kill between the send and the commit repeats one frame, which consumers
 /// drop as a duplicate).
-#[derive(Debug, Clone, Copy, PartialEq)]
+#[derive(Debug, Clone, PartialEq)]
 pub struct SourceCheckpoint {
     /// The sensor stream.
     pub sensors: crate::bus::Stream,
@@ -730,6 +730,9 @@ pub struct SourceCheckpoint {
     pub truth: crate::bus::Stream,
     /// seq, stamp (ns) and wall time (ns since the Unix epoch) of the last frame published.
     pub last: Option<(u64, u64, u64)>,
+    /// What the source needs to make the next frame exactly (the simulator's physics and
+    /// random generators); empty for sources that need nothing.
+    pub state: Vec<u8>,
 }
 
 impl SourceCheckpoint {
@@ -744,6 +747,7 @@ impl SourceCheckpoint {
             Some((seq, stamp, wall)) => w.u64(seq + 1).u64(stamp).u64(wall),
             None => w.u64(0).u64(0).u64(0),
         };
+        w.bytes(&self.state);
     }
 
     /// Decodes a committed checkpoint; `None` if it is not one.
@@ -759,10 +763,12 @@ impl SourceCheckpoint {
         };
         let last = r.u64()?.checked_sub(1);
         let (stamp, wall) = (r.u64()?, r.u64()?);
+        let state = r.bytes()?.to_vec();
         Some(SourceCheckpoint {
             sensors,
             truth,
             last: last.map(|s| (s, stamp, wall)),
+            state,
         })
     }
 }

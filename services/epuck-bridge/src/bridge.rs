@@ -277,6 +277,7 @@ pub fn run(s: &Settings) -> Result<Report, BridgeError> {
             sensors: Stream::new(0),
             truth: Stream::new(0),
             last: None,
+            state: Vec::new(),
         });
     let publisher = topic::sensors()
         .publish(&node, Delivery::Live, &info, checkpoint.sensors)?

@@ -205,6 +205,7 @@ pub fn run(settings: &Settings) -> Result<Report, ReplayError> {
             sensors: Stream::new(frames[0].seq),
             truth: Stream::new(truth.first().map_or(0, |t| t.seq)),
             last: None,
+            state: Vec::new(),
         });
     let lossless = settings.delivery == Delivery::Lossless;
     let options = |n: usize| {

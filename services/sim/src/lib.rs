@@ -5,9 +5,9 @@
 //! simulated time. Live mode paces frames by the wall clock; lossless mode goes as fast as the
 //! slowest subscriber allows (for datasets).
 //!
-//! A restarted simulator continues its predecessor's stream (see `resume_seq`): lossless, it
-//! re-simulates up to the next frame, so a killed and restarted dataset run is the same stream,
-//! bit for bit, as an uninterrupted one; live, it continues at the current frame slot.
+//! A restarted simulator continues its predecessor's stream (see `resume_seq`) from its
+//! predecessor's physics: lossless, a killed and restarted dataset run is the same stream, bit
+//! for bit, as an uninterrupted one; live, it continues at the current frame slot.
 //!
 //! ```no_run
 //! use echoloc_sim::{RawConfig, Settings};
@@ -24,7 +24,9 @@ pub use echoloc_ir as ir;
 pub use echoloc_world as world;
 
 use echoloc_schemas::bus::{self, BusError, Delivery, PublisherOptions, Stream};
-use echoloc_schemas::progress::{self, Direction, Phase, Progress, SourceCheckpoint, StateWriter};
+use echoloc_schemas::progress::{
+    self, Direction, Phase, Progress, SourceCheckpoint, StateReader, StateWriter,
+};
 use echoloc_schemas::{topic, FrameSource};
 use ir::Noise;
 use serde::Deserialize;
@@ -405,11 +407,11 @@ fn run_without_bus(sim: &mut Simulation) -> Result<RunStats, SimError> {
     Ok(stats(sim, frames, start, 0, false))
 }
 
-/// Where a restarted simulator continues the stream its predecessor left, and how.
-/// Lossless: at the next frame, re-simulated from the seed (same seed, same stream, so the
-/// stream is the one an uninterrupted run makes). Live: at the frame slot the wall clock has
-/// reached (the slots it was down are the gap consumers count), the robot put back on the start
-/// point as a kidnapping (the truth says so until it reaches a point).
+/// Where a restarted simulator continues the stream its predecessor left. It restores the
+/// predecessor's physics, walk and random generators as of its last frame (saved with every
+/// frame), so lossless it makes the next frame exactly as an uninterrupted run would; live it
+/// continues at the frame slot the wall clock has reached (the slots it was down are the gap
+/// consumers count), the robot going on from where it was.
 fn resume_seq(delivery: Delivery, last: (u64, u64, u64), period_ns: u64, now_ns: u64) -> u64 {
     let (seq, _, wall) = last;
     match delivery {
@@ -433,6 +435,7 @@ fn run_on_bus(sim: &mut Simulation, settings: &Settings) -> Result<RunStats, Sim
         sensors: Stream::new(0),
         truth: Stream::new(0),
         last: None,
+        state: Vec::new(),
     });
     let sensors = topic::sensors().publish(&node, settings.delivery, &info, checkpoint.sensors)?;
     let truth = topic::truth().publish(&node, settings.delivery, &info, checkpoint.truth)?;
@@ -480,31 +483,41 @@ fn run_on_bus(sim: &mut Simulation, settings: &Settings) -> Result<RunStats, Sim
             record.close(Phase::Finished);
             return Ok(stats(sim, 0, Instant::now(), 0, false));
         }
-        match settings.delivery {
-            Delivery::Lossless => {
-                tracing::info!(
-                    "resuming {} after frame {}: re-simulating {next} frames from the seed",
-                    checkpoint.sensors,
-                    last.0
-                );
-                record.set_phase(Phase::Resuming);
-                while sim.next_seq() < next {
-                    sim.step_frame();
-                    if sim.next_seq().is_multiple_of(256) {
-                        record.heartbeat();
-                        if node.wait(Duration::ZERO).is_err() {
-                            return Ok(stats(sim, 0, Instant::now(), 0, true));
-                        }
+        // The physics, the walk and the random generators after the last frame published.
+        let restored =
+            sim.restore(&mut StateReader::new(&checkpoint.state)) && sim.next_seq() == last.0 + 1;
+        if !restored {
+            // No usable state (another build's, or none): make it again from the seed.
+            tracing::warn!(
+                "{}: the predecessor's state does not fit; re-simulating {} frames from the seed",
+                checkpoint.sensors,
+                last.0 + 1
+            );
+            *sim = Simulation::new(settings.sim.clone())?;
+            record.set_phase(Phase::Resuming);
+            while sim.next_seq() <= last.0 {
+                sim.step_frame();
+                if sim.next_seq().is_multiple_of(256) {
+                    record.heartbeat();
+                    if node.wait(Duration::ZERO).is_err() {
+                        return Ok(stats(sim, 0, Instant::now(), 0, true));
                     }
                 }
             }
+        }
+        match settings.delivery {
+            Delivery::Lossless => tracing::info!(
+                "resuming {} after frame {}, from the predecessor's physics",
+                checkpoint.sensors,
+                last.0
+            ),
             Delivery::Live => {
                 tracing::warn!(
-                    "resuming {} at frame {next} (the predecessor's last was {}; the slots between are a gap): the robot restarts from the start point, as a kidnapping",
+                    "resuming {} at frame {next} (the predecessor's last was {}; the slots between, while no simulator ran, are a gap); the robot goes on from where it was",
                     checkpoint.sensors,
                     last.0
                 );
-                sim.restart_at(next);
+                sim.skip_to(next);
             }
         }
     }
@@ -524,6 +537,7 @@ fn run_on_bus(sim: &mut Simulation, settings: &Settings) -> Result<RunStats, Sim
     let start = Instant::now();
     let (mut frames, mut late, mut interrupted) = (0u64, 0u64, false);
     let mut state = StateWriter::new();
+    let mut sim_state = StateWriter::new();
     loop {
         let f = match sim.next() {
             Ok(Some(f)) => f,
@@ -553,6 +567,9 @@ fn run_on_bus(sim: &mut Simulation, settings: &Settings) -> Result<RunStats, Sim
             f.sensors.stamp_ns,
             echoloc_schemas::shm::unix_ns(),
         ));
+        sim.save(sim_state.clear());
+        checkpoint.state.clear();
+        checkpoint.state.extend_from_slice(sim_state.as_slice());
         checkpoint.encode(&mut state);
         record.commit(state.as_slice());
         frames += 1;

@@ -6,6 +6,7 @@ use crate::ir::{IrModel, Noise};
 use crate::world::World;
 use crate::SimError;
 use echoloc_mujoco::{Actuator, Data, Joint, Model, Sensor};
+use echoloc_schemas::progress::{StateReader, StateWriter};
 use echoloc_schemas::{FrameSource, SensorFrame, SourceFrame, Truth, NONE, NUM_PROXIMITY};
 use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
@@ -234,17 +235,87 @@ impl Simulation {
         self.seq
     }
 
-    /// Continues at frame `seq` (a restart of a live run: the frames before were another
-    /// instance's) with the robot put back on the world's start point, flagged as kidnapped
-    /// until it reaches the next point of its path, as after any teleport.
-    pub fn restart_at(&mut self, seq: u64) {
+    /// Everything the next frame depends on: `seq`, the kidnapped flag, the walk on the graph,
+    /// both random generators (seed, stream, position) and MuJoCo's state. A simulation of the
+    /// same options that [`Simulation::restore`]s it makes the same frames from there, bit for
+    /// bit, as this one would.
+    pub fn save(&self, w: &mut StateWriter) {
+        w.u64(self.seq)
+            .u64(self.kidnapped as u64)
+            .u64(self.physics_steps)
+            .u64(self.follower.from() as u64)
+            .u64(self.follower.target() as u64);
+        for rng in [&self.control_rng, &self.noise_rng] {
+            let pos = rng.get_word_pos();
+            w.bytes(&rng.get_seed())
+                .u64(rng.get_stream())
+                .u64(pos as u64)
+                .u64((pos >> 64) as u64);
+        }
+        let state = self.data.state();
+        w.u64(state.len() as u64);
+        for v in state {
+            w.f64(v);
+        }
+    }
+
+    /// Continues from a [`Simulation::save`]d state; `false` (nothing changed) if it is not a
+    /// state of this world's model and graph.
+    pub fn restore(&mut self, r: &mut StateReader) -> bool {
+        let mut parse = || -> Option<_> {
+            let (seq, kidnapped, steps) = (r.u64()?, r.u64()? != 0, r.u64()?);
+            let (from, target) = (r.u64()? as usize, r.u64()? as usize);
+            let points = self.opts.world.points.len();
+            if from >= points || target >= points {
+                return None;
+            }
+            let mut rngs = Vec::new();
+            for _ in 0..2 {
+                let seed: [u8; 32] = r.bytes()?.try_into().ok()?;
+                let stream = r.u64()?;
+                let pos = r.u64()? as u128 | ((r.u64()? as u128) << 64);
+                let mut rng = ChaCha8Rng::from_seed(seed);
+                rng.set_stream(stream);
+                rng.set_word_pos(pos);
+                rngs.push(rng);
+            }
+            let n = r.u64()? as usize;
+            let mut state = Vec::with_capacity(n.min(1 << 20));
+            for _ in 0..n {
+                state.push(r.f64()?);
+            }
+            Some((seq, kidnapped, steps, from, target, rngs, state))
+        };
+        let Some((seq, kidnapped, steps, from, target, mut rngs, state)) = parse() else {
+            return false;
+        };
+        if self.data.set_state(&state).is_err() {
+            return false;
+        }
+        self.noise_rng = rngs.pop().expect("two");
+        self.control_rng = rngs.pop().expect("two");
         self.seq = seq;
-        self.opts.kidnaps.retain(|k| k.frame != seq);
-        self.opts.kidnaps.push(Kidnap {
-            frame: seq,
-            point: self.opts.world.start,
-        });
-        self.opts.kidnaps.sort_by_key(|k| k.frame);
+        self.kidnapped = kidnapped;
+        self.physics_steps = steps;
+        self.follower = PathFollower::new(from, target);
+        true
+    }
+
+    /// Continues at frame `seq`, later than the next one (a live run's restart: the slots in
+    /// between went by while no simulator ran). The robot goes on from where it was; a
+    /// kidnapping planned in the skipped frames happens now.
+    pub fn skip_to(&mut self, seq: u64) {
+        let from = self.seq;
+        if let Some(k) = self
+            .opts
+            .kidnaps
+            .iter_mut()
+            .filter(|k| (from..seq).contains(&k.frame))
+            .last()
+        {
+            k.frame = seq;
+        }
+        self.seq = self.seq.max(seq);
     }
 
     /// Simulates one frame period and returns what the robot sensed at its end.
@@ -486,6 +557,33 @@ mod tests {
         assert!(visited.len() >= 2, "{visited:?}");
         assert!(t.y > 0.25, "{t:?}");
         assert_eq!(sim.instability_warnings(), 0);
+    }
+
+    #[test]
+    fn a_restored_simulation_makes_the_same_frames_bit_for_bit() {
+        let mut opts = options("p2", 5);
+        opts.kidnaps = vec![Kidnap {
+            frame: 700,
+            point: 3,
+        }];
+        let mut a = Simulation::new(opts.clone()).unwrap();
+        let whole: Vec<SourceFrame> = (0..1000).map(|_| a.step_frame()).collect();
+        let mut b = Simulation::new(opts.clone()).unwrap();
+        let mut frames: Vec<SourceFrame> = (0..613).map(|_| b.step_frame()).collect();
+        let mut w = StateWriter::new();
+        b.save(&mut w);
+        // A new process: a fresh simulation of the same options, given the saved state.
+        let mut c = Simulation::new(opts.clone()).unwrap();
+        assert!(c.restore(&mut StateReader::new(w.as_slice())));
+        assert_eq!(c.next_seq(), 613);
+        frames.extend((613..1000).map(|_| c.step_frame()));
+        if let Some(i) = (0..1000).find(|&i| frames[i] != whole[i]) {
+            panic!("frame {i} differs:\n{:?}\n{:?}", frames[i], whole[i]);
+        }
+        // Another world's state does not fit.
+        let mut other = Simulation::new(options("p1", 5)).unwrap();
+        assert!(!other.restore(&mut StateReader::new(w.as_slice())));
+        assert!(!c.restore(&mut StateReader::new(&w.as_slice()[..40])));
     }
 
     #[test]

@@ -91,6 +91,14 @@ pub enum Error {
     /// MuJoCo could not allocate the simulation data.
     #[error("mj_makeData failed (out of memory?)")]
     MakeData,
+    /// A saved state that is not this model's.
+    #[error("a saved state of {found} numbers, this model's has {expected}")]
+    StateSize {
+        /// This model's.
+        expected: usize,
+        /// The one given.
+        found: usize,
+    },
 }
 
 // MuJoCo's default handlers print to stdout, append to MUJOCO_LOG.TXT in the working directory,
@@ -398,6 +406,79 @@ impl Data {
     /// Values of one sensor, as of the last step or forward.
     pub fn sensor(&self, sensor: Sensor) -> &[f64] {
         unsafe { std::slice::from_raw_parts(self.raw().sensordata.add(sensor.adr), sensor.dim) }
+    }
+
+    /// The arrays `mj_step` continues from, in order, with their lengths from the model: the
+    /// state (qpos, qvel, act), the solver's warm start (qacc_warmstart: without it the next
+    /// step's contact solution differs in the last bits), and the inputs (ctrl, qfrc_applied,
+    /// xfrc_applied, mocap_pos, mocap_quat, userdata). `time` comes first, separately.
+    fn state_arrays(&self) -> [(*mut f64, usize); 10] {
+        let m = self.model.raw();
+        let d = self.raw();
+        let n = |v: i32| v.max(0) as usize;
+        [
+            (d.qpos, n(m.nq)),
+            (d.qvel, n(m.nv)),
+            (d.act, n(m.na)),
+            (d.qacc_warmstart, n(m.nv)),
+            (d.ctrl, n(m.nu)),
+            (d.qfrc_applied, n(m.nv)),
+            (d.xfrc_applied, 6 * n(m.nbody)),
+            (d.mocap_pos, 3 * n(m.nmocap)),
+            (d.mocap_quat, 4 * n(m.nmocap)),
+            (d.userdata, n(m.nuserdata)),
+        ]
+    }
+
+    /// Everything stepping continues from (see `state_arrays`), flattened after `time`. Put
+    /// back with [`Data::set_state`] into data of the same model, the next steps give the same
+    /// bits as this data's.
+    pub fn state(&self) -> Vec<f64> {
+        let mut out = vec![self.raw().time];
+        for (ptr, len) in self.state_arrays() {
+            if len > 0 {
+                // SAFETY: MuJoCo allocated each array with the length the model gives it
+                // (mj_makeData); we only read, through `&self`.
+                out.extend_from_slice(unsafe { std::slice::from_raw_parts(ptr, len) });
+            }
+        }
+        out
+    }
+
+    /// Puts back a [`Data::state`] and recomputes the derived quantities (sensors). Refused
+    /// (nothing changed) if its length is not this model's.
+    pub fn set_state(&mut self, state: &[f64]) -> Result<(), Error> {
+        let arrays = self.state_arrays();
+        let want = 1 + arrays.iter().map(|(_, n)| n).sum::<usize>();
+        if state.len() != want {
+            return Err(Error::StateSize {
+                expected: want,
+                found: state.len(),
+            });
+        }
+        self.copy_in(&arrays, state);
+        // mj_forward recomputes the sensors, but also the solver's warm start from the one it
+        // is given (mj_fwdConstraint saves its result there), and the next step must start
+        // from the saved one, as the original's did: put the state back after it.
+        self.forward();
+        self.copy_in(&arrays, state);
+        Ok(())
+    }
+
+    fn copy_in(&mut self, arrays: &[(*mut f64, usize)], state: &[f64]) {
+        // SAFETY: `&mut self` is the only access to this data; the pointer is the live mjData.
+        unsafe { self.ptr.as_mut() }.time = state[0];
+        let mut at = 1;
+        for &(ptr, len) in arrays {
+            if len > 0 {
+                // SAFETY: each array has `len` elements (mj_makeData, from the model's sizes),
+                // `state` has them at `at..at + len` (its length was checked against the same
+                // sizes), and the regions cannot overlap (ours is a slice of a Vec, theirs
+                // MuJoCo's arena).
+                unsafe { std::ptr::copy_nonoverlapping(state[at..].as_ptr(), ptr, len) };
+                at += len;
+            }
+        }
     }
 
     /// How often MuJoCo's instability warnings (bad qacc, bad qpos/qvel, contact overflow)
