@@ -607,9 +607,19 @@ impl<T: Message> Channel<T> {
     }
 }
 
-/// Whether SIGINT/SIGTERM arrived (iceoryx2's handler records them).
+/// Whether SIGINT/SIGTERM arrived (iceoryx2's handler records them). Asking iceoryx2 takes the
+/// signal (its `termination_requested` swaps it out), so the answer is kept: every later
+/// question in this process gets it too.
 fn terminating() -> bool {
-    iceoryx2_bb_posix::signal::SignalHandler::termination_requested()
+    static SEEN: std::sync::atomic::AtomicBool = std::sync::atomic::AtomicBool::new(false);
+    if SEEN.load(std::sync::atomic::Ordering::Relaxed) {
+        return true;
+    }
+    let now = iceoryx2_bb_posix::signal::SignalHandler::termination_requested();
+    if now {
+        SEEN.store(true, std::sync::atomic::Ordering::Relaxed);
+    }
+    now
 }
 
 /// A publisher that wakes its subscribers and, in lossless mode, waits for the ones the graph
