@@ -12,11 +12,16 @@ pass every check below with k frames.
 - mcap + mcap-ros2-support: every message decodes with the embedded ros2msg schema, and the
   decoded sensor and truth streams hold seq 0..N-1 with matching stamps;
 - rosbags (AnyReader, ROS 2 typesystem): every message deserialises;
+- the world it carries: the `world/` attachments (its metadata .toml first, its MJCF), one
+  /world/scene SceneUpdate (foxglove_msgs, decoded by mcap_ros2 and rosbags from the embedded
+  schema) with a label for every point and room of the attached metadata, and a /world/robot
+  update at every truth frame's stamp, placed where the truth says;
 - pymcap-cli doctor: the file passes its structural checks.
 Exits non-zero, naming what failed.
 """
 import argparse
 import math
+import tomllib
 import subprocess
 import sys
 from pathlib import Path
@@ -60,6 +65,42 @@ def recover(path):
     return copy, k
 
 
+def check_world(meta, attachments, scenes, robots, truths):
+    w = meta.get("world")
+    if w is None or w.get("embedded") != "true":
+        fail(f"the recording carries no world: world metadata {w}")
+    files = w["files"].split(",")
+    if files[0] != w["metadata_file"] or not all(f in attachments for f in files):
+        fail(f"world files {files}, attachments {sorted(attachments)}")
+    world = tomllib.loads(attachments[files[0]].decode())
+    if f"world/{world['mjcf']}" not in attachments:
+        fail(f"the MJCF {world['mjcf']} is not attached")
+    if len(scenes) != 1:
+        fail(f"{len(scenes)} /world/scene messages, expected 1")
+    ents = {e.id: e for e in scenes[0].entities}
+    for e in ("world/geoms", "world/points", "world/rooms"):
+        if e not in ents or ents[e].frame_id != "world":
+            fail(f"/world/scene lacks entity {e} in frame 'world': {sorted(ents)}")
+    if len(ents["world/geoms"].cubes) < 4:
+        fail(f"/world/scene: {len(ents['world/geoms'].cubes)} boxes, expected the walls")
+    labels = [t.text for t in ents["world/points"].texts]
+    if labels != [p["name"] for p in world["point"]]:
+        fail(f"point labels {labels} are not the attached world's points")
+    rooms = [t.text for t in ents["world/rooms"].texts]
+    if rooms != [r["name"] for r in world.get("room", [])]:
+        fail(f"room labels {rooms} are not the attached world's rooms")
+    for t in truths:
+        r = robots.get(t.stamp_ns)
+        if r is None:
+            fail(f"no /world/robot update at truth seq {t.seq}")
+        p = r.entities[0].cylinders[0].pose.position
+        if abs(p.x - t.x) > 1e-12 or abs(p.y - t.y) > 1e-12:
+            fail(f"robot drawn at ({p.x}, {p.y}), truth seq {t.seq} at ({t.x}, {t.y})")
+    print(f"world: '{w['name']}' carried ({', '.join(files)}); scene of "
+          f"{len(ents['world/geoms'].cubes)} boxes, {len(labels)} points, {len(rooms)} rooms; "
+          f"the robot drawn at all {len(truths)} truth frames")
+
+
 def main():
     ap = argparse.ArgumentParser()
     ap.add_argument("file", type=Path)
@@ -79,6 +120,7 @@ def main():
         if header.profile != "ros2":
             fail(f"profile is {header.profile!r}, expected 'ros2'")
         n = 0
+        scenes, robots, truths = [], {}, []
         for schema, channel, message, msg in reader.iter_decoded_messages():
             n += 1
             if schema.encoding != "ros2msg" or channel.message_encoding != "cdr":
@@ -90,12 +132,20 @@ def main():
                 stamps[channel.topic].append(msg.stamp_ns)
                 if message.log_time != msg.stamp_ns:
                     fail(f"{channel.topic} seq {msg.seq}: log_time {message.log_time} != stamp {msg.stamp_ns}")
+            if channel.topic == "/world/scene":
+                scenes.append(msg)
+            if channel.topic == "/world/robot":
+                robots[message.log_time] = msg
+            if channel.topic == "/epuck/truth":
+                truths.append(msg)
             if channel.topic == "/epuck/sensors":
                 if len(msg.proximity) != 8 or not all(0.0 <= p <= 1.0 for p in msg.proximity):
                     fail(f"sensors seq {msg.seq}: proximity {msg.proximity}")
                 if not all(math.isfinite(w) and abs(w) <= 6.5 for w in msg.wheel_speed):
                     fail(f"sensors seq {msg.seq}: wheel speed {msg.wheel_speed}")
         meta = {m.name: m.metadata for m in reader.iter_metadata()}
+        attachments = {at.name: at.data for at in reader.iter_attachments()}
+    check_world(meta, attachments, scenes, robots, truths)
     for topic, s in seqs.items():
         if s != list(range(a.frames)):
             fail(f"{topic}: {len(s)} messages, expected seq 0..{a.frames - 1} without gaps")

@@ -264,6 +264,77 @@ impl RecordingWriter {
             })
     }
 
+    /// The channel for a message type that is not one of the bus's (e.g. Foxglove's
+    /// `foxglove_msgs/msg/SceneUpdate`): `ros2msg` schema `definition`, `cdr` messages.
+    pub fn raw_channel(
+        &mut self,
+        mcap_topic: &str,
+        schema_name: &'static str,
+        definition: &'static str,
+    ) -> Result<ChannelId, RecordingError> {
+        if let Some(id) = self.channels.get(mcap_topic) {
+            return Ok(ChannelId(*id));
+        }
+        let schema = match self.schemas.get(schema_name) {
+            Some(id) => *id,
+            None => {
+                let id = self
+                    .writer
+                    .add_schema(schema_name, "ros2msg", definition.as_bytes())
+                    .map_err(|e| self.mcap_err(e))?;
+                self.schemas.insert(schema_name, id);
+                id
+            }
+        };
+        let metadata = BTreeMap::from([("offered_qos_profiles".to_string(), String::new())]);
+        let id = self
+            .writer
+            .add_channel(schema, mcap_topic, "cdr", &metadata)
+            .map_err(|e| self.mcap_err(e))?;
+        self.channels.insert(mcap_topic.to_string(), id);
+        Ok(ChannelId(id))
+    }
+
+    /// Writes an already encoded CDR message (with its encapsulation header) to a
+    /// [`RecordingWriter::raw_channel`], at `log_time_ns`.
+    pub fn write_raw(
+        &mut self,
+        channel: ChannelId,
+        sequence: u32,
+        log_time_ns: u64,
+        cdr: &[u8],
+    ) -> Result<(), RecordingError> {
+        let header = MessageHeader {
+            channel_id: channel.0,
+            sequence,
+            log_time: log_time_ns,
+            publish_time: log_time_ns,
+        };
+        self.writer
+            .write_to_known_channel(&header, cdr)
+            .map_err(|e| self.mcap_err(e))
+    }
+
+    /// Attaches a file (e.g. the world's metadata and MJCF): `name` as the recording will
+    /// give it back, its media type, its bytes.
+    pub fn attach(
+        &mut self,
+        name: &str,
+        media_type: &str,
+        data: &[u8],
+        log_time_ns: u64,
+    ) -> Result<(), RecordingError> {
+        self.writer
+            .attach(&mcap::Attachment {
+                log_time: log_time_ns,
+                create_time: log_time_ns,
+                name: name.to_string(),
+                media_type: media_type.to_string(),
+                data: std::borrow::Cow::Borrowed(data),
+            })
+            .map_err(|e| self.mcap_err(e))
+    }
+
     /// Writes a metadata record (name and string key-value pairs).
     pub fn write_metadata(
         &mut self,
@@ -311,6 +382,17 @@ impl RecordingWriter {
             messages_per_topic,
         })
     }
+}
+
+/// A file attached to a recording.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub struct AttachedFile {
+    /// Its name in the recording (e.g. `world/p2.toml`).
+    pub name: String,
+    /// Its media type.
+    pub media_type: String,
+    /// Its bytes.
+    pub data: Vec<u8>,
 }
 
 /// A metadata record: its name and string key-value pairs.
@@ -473,6 +555,49 @@ impl Recording {
         for record in reader {
             match record {
                 Ok(mcap::records::Record::Metadata(m)) => out.push((m.name, m.metadata)),
+                Ok(_) => {}
+                Err(_) => break,
+            }
+        }
+        Ok(out)
+    }
+
+    /// The attached files (name, media type, bytes), in file order.
+    pub fn attachments(&self) -> Result<Vec<AttachedFile>, RecordingError> {
+        let mcap_err = |source| RecordingError::Mcap {
+            path: self.path.clone(),
+            source,
+        };
+        if let Some(s) = &self.summary {
+            return s
+                .attachment_indexes
+                .iter()
+                .map(|i| {
+                    mcap::read::attachment(&self.data, i)
+                        .map(|a| AttachedFile {
+                            name: a.name,
+                            media_type: a.media_type,
+                            data: a.data.into_owned(),
+                        })
+                        .map_err(mcap_err)
+                })
+                .collect();
+        }
+        let reader = mcap::read::LinearReader::new_with_options(
+            &self.data,
+            ReadOptions::IgnoreEndMagic.into(),
+        )
+        .map_err(mcap_err)?;
+        let mut out = Vec::new();
+        for record in reader {
+            match record {
+                Ok(mcap::records::Record::Attachment { header, data, .. }) => {
+                    out.push(AttachedFile {
+                        name: header.name,
+                        media_type: header.media_type,
+                        data: data.into_owned(),
+                    })
+                }
                 Ok(_) => {}
                 Err(_) => break,
             }

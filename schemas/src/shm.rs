@@ -229,7 +229,11 @@ pub fn random_u64() -> u64 {
 /// FNV-1a, 64 bit: a hash that is the same in every build (settings fingerprints are compared
 /// across restarts, possibly of a rebuilt binary).
 pub fn fnv1a(bytes: &[u8]) -> u64 {
-    let mut h: u64 = 0xcbf2_9ce4_8422_2325;
+    fnv1a_with(0xcbf2_9ce4_8422_2325, bytes)
+}
+
+/// FNV-1a continued from `h` (a hash of several pieces).
+pub fn fnv1a_with(mut h: u64, bytes: &[u8]) -> u64 {
     for b in bytes {
         h ^= *b as u64;
         h = h.wrapping_mul(0x0100_0000_01b3);

@@ -26,7 +26,9 @@ impl FakeMachine {
         let dir = tempfile::tempdir().unwrap();
         let path = dir.path().join("path");
         std::fs::create_dir(&path).unwrap();
-        for tool in ["bash", "env", "grep", "sed", "dirname", "cat", "mkdir", "chmod"] {
+        for tool in [
+            "bash", "env", "grep", "sed", "dirname", "cat", "mkdir", "chmod",
+        ] {
             let real = which(tool);
             std::os::unix::fs::symlink(real, path.join(tool)).unwrap();
         }
@@ -47,10 +49,16 @@ impl FakeMachine {
         );
         script(
             "apt-get",
-            format!("echo \"apt-get $* (DEBIAN_FRONTEND=$DEBIAN_FRONTEND)\" >>{}\n", log.display()),
+            format!(
+                "echo \"apt-get $* (DEBIAN_FRONTEND=$DEBIAN_FRONTEND)\" >>{}\n",
+                log.display()
+            ),
         );
         if sudo {
-            script("sudo", format!("echo \"sudo $1\" >>{}\nexec \"$@\"\n", log.display()));
+            script(
+                "sudo",
+                format!("echo \"sudo $1\" >>{}\nexec \"$@\"\n", log.display()),
+            );
         }
         script("id", format!("echo {uid}\n"));
         // The build makes the binaries deploy/pipeline needs; its `pipeline` says how it was run.
@@ -166,7 +174,11 @@ fn setup_without_root_or_sudo_names_the_packages_and_the_command() {
             && err.contains("apt-get install libmujoco-dev fonts-dejavu-core"),
         "{err}"
     );
-    assert!(m.log().is_empty(), "nothing installed or built: {:?}", m.log());
+    assert!(
+        m.log().is_empty(),
+        "nothing installed or built: {:?}",
+        m.log()
+    );
 
     let (status, _out, err) = m.run("deploy/setup", &["--bogus"]);
     assert_eq!(status.code(), Some(2));

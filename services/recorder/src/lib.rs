@@ -34,6 +34,7 @@
 #![warn(missing_docs)]
 
 pub mod journal;
+pub mod scenery;
 
 use echoloc_schemas::bus::{self, BusError, SeqEvent, SubscribeFrom, Subscriber};
 use echoloc_schemas::progress::{
@@ -48,6 +49,7 @@ use iceoryx2::prelude::*;
 use iceoryx2::service::static_config::messaging_pattern::MessagingPattern as StaticPattern;
 use iceoryx2::waitset::WaitSetRunResult;
 use journal::Journal;
+use scenery::Scenery;
 use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
 use std::time::{Duration, Instant};
@@ -76,6 +78,17 @@ pub enum RecorderError {
     /// A topic name that is not part of the contract.
     #[error("unknown topic '{0}': expected epuck/sensors, epuck/truth, epuck/sensors/ds<N> or epuck/prediction/<task>")]
     UnknownTopic(String),
+    /// The `--world` world cannot be loaded or carried.
+    #[error("--world: {0}")]
+    World(String),
+    /// `--world` and the stream's world differ.
+    #[error("--world {flag} but the stream was made in world '{stream}': record it without --world, or with --world {stream}")]
+    WorldConflict {
+        /// What `--world` says.
+        flag: String,
+        /// What the stream's `world` attribute says.
+        stream: String,
+    },
     /// iceoryx2 itself failed (listing services, the WaitSet).
     #[error("iceoryx2: {0}")]
     Iceoryx(String),
@@ -112,6 +125,8 @@ pub struct Settings {
     pub chunk_size: u64,
     /// Bytes of messages the journal holds between flushes (it flushes early when full).
     pub journal_capacity: usize,
+    /// The world (name or metadata path) to embed; by default the stream's `world` attribute.
+    pub world: Option<String>,
 }
 
 impl Settings {
@@ -129,15 +144,19 @@ impl Settings {
             flush_interval: Duration::from_secs(1),
             chunk_size: recording::DEFAULT_CHUNK_SIZE,
             journal_capacity: 16 << 20,
+            world: None,
         }
     }
 
-    /// Checks the topic names before anything opens.
+    /// Checks the topic names and the `--world` world before anything opens.
     pub fn validate(&self) -> Result<(), RecorderError> {
         if let Selection::Only(names) = &self.topics {
             for n in names {
                 AnyTopic::parse(n).ok_or_else(|| RecorderError::UnknownTopic(n.clone()))?;
             }
+        }
+        if let Some(w) = &self.world {
+            scenery::check(w).map_err(RecorderError::World)?;
         }
         Ok(())
     }
@@ -387,6 +406,8 @@ struct Segment {
     state: StateWriter,
     unflushed: usize,
     last_flush: Instant,
+    /// The world's files, scene and the robot on it.
+    scenery: Scenery,
 }
 
 impl Segment {
@@ -458,31 +479,37 @@ fn recover(
         stream: u64,
         bytes: &[u8],
         seg: &mut Segment,
-    ) -> Result<bool, RecorderError> {
+    ) -> Result<Option<T>, RecorderError> {
         if bytes.len() != std::mem::size_of::<T>() {
-            return Ok(false);
+            return Ok(None);
         }
         let msg: T = bytemuck::pod_read_unaligned(bytes);
         if let Some((id, last)) = seg.last.get(topic.name()) {
             if *id == stream && msg.seq() <= *last {
-                return Ok(false); // in the file already
+                return Ok(None); // in the file already
             }
         }
         let ch = seg.writer.channel(topic)?;
         seg.writer.write(ch, &msg)?;
         seg.last
             .insert(topic.name().to_string(), (stream, msg.seq()));
-        Ok(true)
+        Ok(Some(msg))
     }
     for (index, bytes) in &recovered.entries {
         let Some((name, stream)) = recovered.topics.get(*index) else {
             continue;
         };
         let written = match AnyTopic::parse(name) {
-            Some(AnyTopic::Sensors(t)) => one(&t, *stream, bytes, seg)?,
-            Some(AnyTopic::Truth(t)) => one(&t, *stream, bytes, seg)?,
-            Some(AnyTopic::Prediction(t)) => one(&t, *stream, bytes, seg)?,
-            Some(AnyTopic::WheelCommand(t)) => one(&t, *stream, bytes, seg)?,
+            Some(AnyTopic::Sensors(t)) => one(&t, *stream, bytes, seg)?.is_some(),
+            Some(AnyTopic::Truth(t)) => match one(&t, *stream, bytes, seg)? {
+                Some(truth) => {
+                    seg.scenery.truth(&mut seg.writer, &truth)?;
+                    true
+                }
+                None => false,
+            },
+            Some(AnyTopic::Prediction(t)) => one(&t, *stream, bytes, seg)?.is_some(),
+            Some(AnyTopic::WheelCommand(t)) => one(&t, *stream, bytes, seg)?.is_some(),
             None => false,
         };
         if written {
@@ -526,6 +553,7 @@ pub fn run(settings: &Settings) -> Result<Report, RecorderError> {
         state: StateWriter::new(),
         unflushed: 0,
         last_flush: Instant::now(),
+        scenery: Scenery::new(settings.world.clone()),
     };
     let mut report = Report {
         path: seg.writer.path().to_path_buf(),
@@ -556,6 +584,7 @@ pub fn run(settings: &Settings) -> Result<Report, RecorderError> {
         );
     }
     seg.writer.write_metadata("segment", meta)?;
+    seg.scenery.start(&mut seg.writer)?;
     seg.flush()?;
     seg.journal.start();
     tracing::info!(out = %seg.writer.path().display(), segment, "recorder ready");
@@ -617,6 +646,9 @@ fn write_round(
     taken.sort_by_key(Pending::stamp_ns); // stable: equal stamps keep topic order
     for p in taken.iter() {
         p.write(&mut seg.writer)?;
+        if let Pending::Truth(_, t) = p {
+            seg.scenery.truth(&mut seg.writer, t)?;
+        }
     }
     seg.unflushed += taken.len();
     for g in gaps {
@@ -709,6 +741,9 @@ fn record_loop(
             if !info.is_empty() && !run_infos.contains(&info) {
                 seg.writer
                     .write_metadata("run", info.iter().cloned().collect())?;
+                if let Some((_, world)) = info.iter().find(|(k, _)| k == "world") {
+                    seg.scenery.stream_world(&mut seg.writer, world)?;
+                }
                 run_infos.push(info);
             }
             subs.push(sub);

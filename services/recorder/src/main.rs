@@ -29,6 +29,11 @@ struct Args {
     /// Uncompressed MCAP chunk size in bytes.
     #[arg(long, default_value_t = 1 << 20)]
     chunk_size: u64,
+    /// The world to embed (name of a built-in world or path to its metadata .toml): its files
+    /// as attachments, its scene on /world/scene. Default: the world the stream names (the
+    /// simulator's); needed for a robot (the bridge), whose stream names none.
+    #[arg(long)]
+    world: Option<String>,
     /// Also write the report (messages and gaps per topic) as JSON to this file.
     #[arg(long)]
     report: Option<PathBuf>,
@@ -57,6 +62,7 @@ fn run() -> anyhow::Result<()> {
     settings.iox_prefix = a.iox_prefix;
     settings.flush_interval = Duration::from_secs_f64(a.flush_interval_s);
     settings.chunk_size = a.chunk_size;
+    settings.world = a.world;
     let report = echoloc_recorder::run(&settings)?;
     println!(
         "wrote {} (segment {}, {} bytes, {} messages{})",

@@ -156,6 +156,24 @@ pub fn load(settings: &Settings) -> Result<Loaded, ReplayError> {
     let mut info: Vec<(String, String)> = rec.run_info()?.into_iter().collect();
     info.retain(|(k, _)| RUN_INFO_KEYS.contains(&k.as_str()) && k != "source" && k != "delivery");
     info.push(("source".into(), format!("replay:{}", path.display())));
+    // A world the recording carries is unpacked, and named by its path there, so the stages
+    // downstream (the recorder, the live view) find it on a machine that lacks its files.
+    if rec
+        .metadata()?
+        .iter()
+        .any(|(n, m)| n == "world" && m.get("embedded").is_some_and(|v| v == "true"))
+    {
+        match echoloc_world::bundle::recorded_world(&rec, None) {
+            Ok(w) => {
+                let p = w.world.metadata_path.to_string_lossy().into_owned();
+                if p.len() < 256 {
+                    info.retain(|(k, _)| k != "world");
+                    info.push(("world".into(), p));
+                }
+            }
+            Err(e) => tracing::warn!("the recording's world cannot be unpacked: {e}"),
+        }
+    }
     Ok((frames, truth, info))
 }
 

@@ -321,7 +321,7 @@ impl Settings {
         };
         let mut info = vec![
             ("source", "epuck-sim".to_string()),
-            ("world", self.sim.world.name.clone()),
+            ("world", world_reference(&self.sim.world)),
             ("seed", self.sim.seed.to_string()),
             ("sensor_range_m", self.sim.sensor_range.to_string()),
             ("noise", noise),
@@ -331,6 +331,22 @@ impl Settings {
             info.push(("kidnap", self.kidnap_spec.join(",")));
         }
         info
+    }
+}
+
+/// How a run names its world for the recorder and the trainer: a built-in world by its name, any
+/// other by the absolute path of its metadata file (so that it can be found again on this
+/// machine; the recorder also embeds its files). A path longer than a topic attribute holds
+/// (256 bytes) falls back to the name.
+pub fn world_reference(w: &World) -> String {
+    let builtin = world::default_worlds_dir().join(format!("{}.toml", w.name));
+    let same = |a: &std::path::Path, b: &std::path::Path| matches!((a.canonicalize(), b.canonicalize()), (Ok(x), Ok(y)) if x == y);
+    if same(&w.metadata_path, &builtin) {
+        return w.name.clone();
+    }
+    match w.metadata_path.canonicalize() {
+        Ok(p) if p.to_string_lossy().len() < 256 => p.to_string_lossy().into_owned(),
+        _ => w.name.clone(),
     }
 }
 

@@ -57,6 +57,9 @@ pub enum TrainError {
     /// The world (class names) could not be loaded.
     #[error(transparent)]
     World(#[from] echoloc_world::WorldError),
+    /// A recording's world cannot be had, or disagrees with `--world`.
+    #[error(transparent)]
+    RecordedWorld(#[from] echoloc_world::bundle::RecordedWorldError),
     /// Too little data for the folds.
     #[error(
         "{blocks} blocks of d_t = {d_t} raw frames are too few for {folds} folds (at least {needed} needed): record more frames or use fewer folds"
@@ -363,39 +366,28 @@ pub fn class_names(world: &echoloc_world::World, task: Task) -> Vec<String> {
     }
 }
 
-/// Loads the world that names the classes: `settings.world`, or the one the first recording
-/// was made in (its `run` metadata).
+/// Loads the world that names the classes: the one the first recording carries, or
+/// `settings.world` (which must agree with a carried one), or the one its `run` metadata names;
+/// every other recording must name the same world.
 pub fn world_of(
     settings: &Settings,
     segments: &[data::Segment],
 ) -> Result<echoloc_world::World, TrainError> {
-    let name = match &settings.world {
-        Some(w) => w.clone(),
-        None => {
-            let s = &segments[0];
-            s.run
-                .get("world")
-                .cloned()
-                .ok_or_else(|| TrainError::Data {
-                    path: s.path.clone(),
-                    message: "no 'world' in the recording's run metadata: pass --world".into(),
-                })?
-        }
-    };
+    let first = &segments[0];
+    let rec = echoloc_schemas::recording::Recording::open(&first.path)?;
+    let found = echoloc_world::bundle::recorded_world(&rec, settings.world.as_deref())?;
     for s in segments {
-        if let Some(w) = s.run.get("world") {
-            if settings.world.is_none() && *w != name {
+        if let (Some(w), Some(w0)) = (s.run.get("world"), first.run.get("world")) {
+            if settings.world.is_none() && w != w0 {
                 return Err(TrainError::Data {
                     path: s.path.clone(),
-                    message: format!("recorded in world '{w}', the first recording in '{name}'"),
+                    message: format!("recorded in world '{w}', the first recording in '{w0}'"),
                 });
             }
         }
     }
-    let dir = echoloc_world::default_worlds_dir();
-    Ok(echoloc_world::World::load(echoloc_world::resolve(
-        &name, &dir,
-    )?)?)
+    tracing::info!(world = %found.world.name, source = found.source, "world");
+    Ok(found.world)
 }
 
 /// What `train` wrote.

@@ -264,13 +264,8 @@ fn reproduce(r: Reproduce) -> anyhow::Result<()> {
             // The location names of the world the kidnapping run was recorded in.
             let names: Vec<String> = match &kid {
                 Some(k) => {
-                    let world = k.run.get("world").ok_or_else(|| {
-                        anyhow::anyhow!("{}: no world in its run metadata", k.recording)
-                    })?;
-                    let world = echoloc_world::World::load(echoloc_world::resolve(
-                        world,
-                        &echoloc_world::default_worlds_dir(),
-                    )?)?;
+                    let rec = echoloc_schemas::recording::Recording::open(&k.recording)?;
+                    let world = echoloc_world::bundle::recorded_world(&rec, None)?.world;
                     world.points.iter().map(|p| p.name.clone()).collect()
                 }
                 None => Vec::new(),

@@ -160,6 +160,45 @@ pub struct Joint {
     pub qvel_adr: usize,
 }
 
+/// The shape of a geom (`mjtGeom`).
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum GeomShape {
+    /// Infinite plane; `size` = half extents drawn (x, y) and grid spacing.
+    Plane,
+    /// Height field (not drawn by echoloc).
+    HeightField,
+    /// Sphere; `size[0]` = radius.
+    Sphere,
+    /// Capsule; `size` = radius, half length of the cylinder part.
+    Capsule,
+    /// Ellipsoid; `size` = the three radii.
+    Ellipsoid,
+    /// Cylinder along its z axis; `size` = radius, half height.
+    Cylinder,
+    /// Box; `size` = half extents.
+    Box,
+    /// Mesh (not drawn by echoloc).
+    Mesh,
+}
+
+/// A geom that never moves (its body is welded to the world), in the world frame, as compiled
+/// (defaults, classes and includes applied): what a viewer draws as the world.
+#[derive(Debug, Clone, PartialEq)]
+pub struct StaticGeom {
+    /// Its name, or `geom<index>` if it has none.
+    pub name: String,
+    /// Its shape.
+    pub shape: GeomShape,
+    /// MuJoCo's size parameters, m (meaning per [`GeomShape`]).
+    pub size: [f64; 3],
+    /// Centre, m, world frame.
+    pub pos: [f64; 3],
+    /// Orientation, unit quaternion (w, x, y, z), world frame.
+    pub quat: [f64; 4],
+    /// Colour, each 0..1: the geom's own, or its material's when it has one.
+    pub rgba: [f32; 4],
+}
+
 /// An actuator of the model: its index in `ctrl`.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub struct Actuator(pub usize);
@@ -305,6 +344,76 @@ impl Model {
     /// Whether a body of that name exists.
     pub fn has_body(&self, name: &str) -> bool {
         self.id(ffi::mjOBJ_BODY, "body", name).is_ok()
+    }
+
+    /// Every geom whose body is welded to the world (walls, obstacles, the floor), with its
+    /// world pose after the model's initial kinematics.
+    pub fn static_geoms(self: &Arc<Model>) -> Result<Vec<StaticGeom>, Error> {
+        let mut data = Data::new(self)?;
+        data.forward();
+        let m = self.raw();
+        let d = data.raw();
+        let n = m.ngeom.max(0) as usize;
+        let mut out = Vec::new();
+        for g in 0..n {
+            // SAFETY: every geom_* array has ngeom rows of the documented width, body_weldid has
+            // nbody entries and geom_bodyid < nbody, mat_rgba has nmat rows and geom_matid is
+            // -1 or < nmat (MuJoCo's compiler guarantees these for a model it returns);
+            // geom_xpos / geom_xmat are mjData arrays of ngeom rows, filled by mj_forward.
+            // Nothing writes to the model or the data while we read.
+            let geom = unsafe {
+                let body = *m.geom_bodyid.add(g) as usize;
+                if *m.body_weldid.add(body) != 0 {
+                    continue;
+                }
+                let shape = match *m.geom_type.add(g) as ffi::mjtGeom {
+                    ffi::mjGEOM_PLANE => GeomShape::Plane,
+                    ffi::mjGEOM_HFIELD => GeomShape::HeightField,
+                    ffi::mjGEOM_SPHERE => GeomShape::Sphere,
+                    ffi::mjGEOM_CAPSULE => GeomShape::Capsule,
+                    ffi::mjGEOM_ELLIPSOID => GeomShape::Ellipsoid,
+                    ffi::mjGEOM_CYLINDER => GeomShape::Cylinder,
+                    ffi::mjGEOM_BOX => GeomShape::Box,
+                    _ => GeomShape::Mesh,
+                };
+                let row3 = |p: *const f64| [*p, *p.add(1), *p.add(2)];
+                let mut quat = [1.0, 0.0, 0.0, 0.0];
+                ffi::mju_mat2Quat(quat.as_mut_ptr(), d.geom_xmat.add(9 * g));
+                let matid = *m.geom_matid.add(g);
+                let rgba_ptr = if matid >= 0 {
+                    m.mat_rgba.add(4 * matid as usize)
+                } else {
+                    m.geom_rgba.add(4 * g)
+                };
+                let adr = *m.name_geomadr.add(g);
+                let name = if adr >= 0 {
+                    CStr::from_ptr(m.names.add(adr as usize))
+                        .to_string_lossy()
+                        .into_owned()
+                } else {
+                    String::new()
+                };
+                StaticGeom {
+                    name: if name.is_empty() {
+                        format!("geom{g}")
+                    } else {
+                        name
+                    },
+                    shape,
+                    size: row3(m.geom_size.add(3 * g)),
+                    pos: row3(d.geom_xpos.add(3 * g)),
+                    quat,
+                    rgba: [
+                        *rgba_ptr,
+                        *rgba_ptr.add(1),
+                        *rgba_ptr.add(2),
+                        *rgba_ptr.add(3),
+                    ],
+                }
+            };
+            out.push(geom);
+        }
+        Ok(out)
     }
 
     /// The version string of the linked library, e.g. "2.2.2".
@@ -580,5 +689,53 @@ mod tests {
         let e = Model::from_file(&bad).err().unwrap();
         assert!(e.to_string().contains("bad.xml"), "{e}");
         std::fs::remove_dir_all(&dir).unwrap();
+    }
+
+    #[test]
+    fn static_geoms_are_the_world_welded_ones_in_world_coordinates() {
+        let xml = r#"
+<mujoco>
+  <compiler angle="radian"/>
+  <default><default class="wall"><geom type="box" rgba="0.1 0.2 0.3 1"/></default></default>
+  <asset><material name="red" rgba="1 0 0 1"/></asset>
+  <worldbody>
+    <geom name="floor" type="plane" size="1 1 0.1"/>
+    <geom name="wall" class="wall" pos="0.5 0 0.025" size="0.01 0.5 0.025"/>
+    <body name="fixed" pos="0 0.2 0" euler="0 0 1.5707963267948966">
+      <geom type="cylinder" pos="0.1 0 0.02" size="0.02 0.02" material="red"/>
+    </body>
+    <body name="ball" pos="0 0 0.5">
+      <freejoint/>
+      <geom type="sphere" size="0.02" mass="0.1"/>
+    </body>
+  </worldbody>
+</mujoco>"#;
+        let model = Arc::new(Model::from_xml_str(xml).unwrap());
+        let geoms = model.static_geoms().unwrap();
+        let names: Vec<&str> = geoms.iter().map(|g| g.name.as_str()).collect();
+        assert_eq!(
+            names,
+            ["floor", "wall", "geom2"],
+            "the moving ball is not in it"
+        );
+        assert_eq!(geoms[1].shape, GeomShape::Box);
+        assert_eq!(geoms[1].size, [0.01, 0.5, 0.025]);
+        assert_eq!(geoms[1].pos, [0.5, 0.0, 0.025]);
+        assert_eq!(geoms[1].rgba, [0.1, 0.2, 0.3, 1.0], "the class's colour");
+        // The body turned by 90 degrees carries its geom's offset (0.1, 0) to (0, 0.1).
+        let c = &geoms[2];
+        assert_eq!(c.shape, GeomShape::Cylinder);
+        assert!(
+            (c.pos[0]).abs() < 1e-12 && (c.pos[1] - 0.3).abs() < 1e-12,
+            "{:?}",
+            c.pos
+        );
+        let h = std::f64::consts::FRAC_1_SQRT_2;
+        assert!(
+            (c.quat[0] - h).abs() < 1e-9 && (c.quat[3] - h).abs() < 1e-9,
+            "{:?}",
+            c.quat
+        );
+        assert_eq!(c.rgba, [1.0, 0.0, 0.0, 1.0], "the material's colour");
     }
 }

@@ -6,6 +6,9 @@
 //! The format is documented in `services/sim/worlds/README.md`.
 #![warn(missing_docs)]
 
+pub mod bundle;
+pub use bundle::{unpack, WorldFile};
+
 use serde::Deserialize;
 use std::collections::HashMap;
 use std::path::{Path, PathBuf};
