@@ -809,3 +809,359 @@ fn a_consumer_whose_service_is_replaced_under_it_reconnects() {
     ds.signal(libc::SIGINT);
     ds.wait(LONG);
 }
+
+/// The second round of attacks (a fresh helper's, after the first fixes): each case it found.
+fn status_code(dir: &Path, c: &str) -> (Option<i32>, String) {
+    let (st, so, se) = run(pipeline(dir, &["status", c, "--sample-s", "0"]), LONG);
+    (st.code(), format!("{so}{se}"))
+}
+
+fn signal(pid: i32, sig: i32) {
+    // SAFETY: kill(2) on a pid this test started (or its supervisor); no memory involved.
+    unsafe { libc::kill(pid, sig) };
+}
+
+#[test]
+fn two_configs_sharing_a_run_dir_are_refused_and_the_running_one_is_left_alone() {
+    let dir = tempfile::tempdir().unwrap();
+    let (pa, pb) = (Prefix::new("sharea"), Prefix::new("shareb"));
+    let ca = live_config(
+        dir.path(),
+        "a.toml",
+        pa.name(),
+        &dir.path().join("a.mcap"),
+        "",
+    );
+    let cb = live_config(
+        dir.path(),
+        "b.toml",
+        pb.name(),
+        &dir.path().join("b.mcap"),
+        "",
+    );
+    let (ca, cb) = (ca.to_str().unwrap(), cb.to_str().unwrap());
+    let (st, so, se) = run(pipeline(dir.path(), &["up", ca]), LONG);
+    assert!(st.success(), "{so}{se}");
+    let before: Vec<i32> = ["recorder", "downsampler-10", "sim"]
+        .iter()
+        .map(|n| pid_of(dir.path(), n).unwrap())
+        .collect();
+    let (st, _, se) = run(pipeline(dir.path(), &["up", cb]), LONG);
+    assert!(
+        !st.success() && se.contains("is in use by another run") && se.contains(pa.name()),
+        "{se}"
+    );
+    let (code, text) = status_code(dir.path(), cb);
+    assert_ne!(code, Some(0), "{text}");
+    // The first run was not touched: same processes, healthy.
+    for p in &before {
+        assert!(alive(*p), "pid {p} of the first run was stopped");
+    }
+    let (code, text) = status_code(dir.path(), ca);
+    assert_eq!(code, Some(0), "{text}");
+    let (st, _, se) = run(pipeline(dir.path(), &["down", ca]), LONG);
+    assert!(st.success(), "{se}");
+}
+
+#[test]
+fn signals_that_are_not_a_stop_leave_the_supervisor_running_and_a_stopped_one_is_seen() {
+    let dir = tempfile::tempdir().unwrap();
+    let prefix = Prefix::new("sigcont");
+    let config = live_config(
+        dir.path(),
+        "p.toml",
+        prefix.name(),
+        &dir.path().join("x.mcap"),
+        "",
+    );
+    let c = config.to_str().unwrap();
+    let (st, so, se) = run(pipeline(dir.path(), &["up", c]), LONG);
+    assert!(st.success(), "{so}{se}");
+    let sup = state(dir.path())["supervisor_pid"].as_i64().unwrap() as i32;
+    // SIGCONT (and SIGURG, SIGTSTP-free signals iceoryx2 also catches) are not a stop.
+    signal(sup, libc::SIGCONT);
+    signal(sup, libc::SIGURG);
+    let mark = sent(&prefix, "sim", "epuck/sensors");
+    wait_until("the run going on after SIGCONT", LONG, || {
+        sent(&prefix, "sim", "epuck/sensors") > mark + 100
+    });
+    assert!(alive(sup));
+    let (code, text) = status_code(dir.path(), c);
+    assert_eq!(code, Some(0), "{text}");
+
+    // A stopped supervisor: status says its figures are stale and exits 1.
+    signal(sup, libc::SIGSTOP);
+    wait_until("status to see the supervisor not responding", LONG, || {
+        let (code, text) = status_code(dir.path(), c);
+        code == Some(1) && text.contains("not responding")
+    });
+    // SIGTERM while stopped, then SIGCONT: iceoryx2 alone would keep only the SIGCONT; the
+    // supervisor must stop the run.
+    let pids: Vec<i32> = ["recorder", "downsampler-10", "sim"]
+        .iter()
+        .map(|n| pid_of(dir.path(), n).unwrap())
+        .collect();
+    signal(sup, libc::SIGTERM);
+    signal(sup, libc::SIGCONT);
+    wait_until("the supervisor to stop on the SIGTERM", LONG, || {
+        !alive(sup)
+    });
+    for p in &pids {
+        assert!(!alive(*p), "pid {p} still runs");
+    }
+    assert!(prefix.shm_files().is_empty(), "{:?}", prefix.shm_files());
+}
+
+#[test]
+fn down_stops_everything_even_if_the_supervisor_is_killed_while_stopping() {
+    let dir = tempfile::tempdir().unwrap();
+    let prefix = Prefix::new("downkill");
+    // A recorder slow to stop keeps the supervisor busy stopping.
+    let config = live_config(
+        dir.path(),
+        "p.toml",
+        prefix.name(),
+        &dir.path().join("x.mcap"),
+        "",
+    );
+    let c = config.to_str().unwrap();
+    let (st, so, se) = run(pipeline(dir.path(), &["up", c]), LONG);
+    assert!(st.success(), "{so}{se}");
+    let sup = state(dir.path())["supervisor_pid"].as_i64().unwrap() as i32;
+    let pids: Vec<i32> = ["recorder", "downsampler-10", "sim"]
+        .iter()
+        .map(|n| pid_of(dir.path(), n).unwrap())
+        .collect();
+    let mut down = Proc::spawn(pipeline(dir.path(), &["down", c]));
+    wait_until("the supervisor stopping", LONG, || {
+        std::fs::read_to_string(dir.path().join("run/state.json"))
+            .map(|t| t.contains("\"stopping\": true"))
+            .unwrap_or(true)
+    });
+    signal(sup, libc::SIGKILL);
+    let st = down.wait(LONG);
+    assert!(st.success(), "{}", down.stderr());
+    for p in &pids {
+        assert!(!alive(*p), "pid {p} still runs after down said it stopped");
+    }
+    assert!(prefix.shm_files().is_empty(), "{:?}", prefix.shm_files());
+}
+
+#[test]
+fn an_adopted_source_that_finishes_is_finished_not_a_crash() {
+    let dir = tempfile::tempdir().unwrap();
+    let prefix = Prefix::new("adoptfin");
+    let p = dir.path().join("p.toml");
+    let out = dir.path().join("x.mcap");
+    std::fs::write(
+        &p,
+        format!(
+            r#"prefix = "{}"
+run_dir = "run"
+
+[[service]]
+name = "recorder"
+bin = "recorder"
+args = ["--out", "{}"]
+
+[[service]]
+name = "sim"
+bin = "epuck-sim"
+args = ["--world", "p2", "--seed", "4", "--delivery", "lossless", "--frames", "3000"]
+"#,
+            prefix.name(),
+            out.display()
+        ),
+    )
+    .unwrap();
+    let c = p.to_str().unwrap();
+    let (st, so, se) = run(pipeline(dir.path(), &["up", c]), LONG);
+    assert!(st.success(), "{so}{se}");
+    let sup = state(dir.path())["supervisor_pid"].as_i64().unwrap() as i32;
+    signal(sup, libc::SIGKILL);
+    wait_until("the supervisor dead", LONG, || !alive(sup));
+    let (st, so, se) = run(pipeline(dir.path(), &["up", c]), LONG);
+    assert!(st.success() && so.contains("adopted"), "{so}{se}");
+    let sim_state = || {
+        state(dir.path())["services"]
+            .as_array()
+            .unwrap()
+            .iter()
+            .find(|s| s["name"] == "sim")
+            .cloned()
+            .unwrap()
+    };
+    wait_until("the adopted simulator to finish", LONG, || {
+        sim_state()["status"] != "running"
+    });
+    let s = sim_state();
+    assert_eq!(s["status"], "finished", "{s}");
+    assert_eq!(s["restarts"], 0, "{s}");
+    let (st, _, se) = run(pipeline(dir.path(), &["down", c]), LONG);
+    assert!(st.success(), "{se}");
+    let frames =
+        echoloc_schemas::recording::read_segments(&segments(&out), &topic::sensors()).unwrap();
+    assert_eq!(frames.messages.len(), 3000);
+}
+
+#[test]
+fn down_after_the_recorder_died_for_good_writes_what_its_journal_held() {
+    let dir = tempfile::tempdir().unwrap();
+    let prefix = Prefix::new("journal");
+    let p = dir.path().join("p.toml");
+    let out = dir.path().join("x.mcap");
+    // The recorder flushes only every 10 minutes: what it takes stays in its journal.
+    std::fs::write(
+        &p,
+        format!(
+            r#"prefix = "{}"
+run_dir = "run"
+
+[[service]]
+name = "recorder"
+bin = "recorder"
+args = ["--out", "{}", "--flush-interval-s", "600"]
+
+[[service]]
+name = "sim"
+bin = "epuck-sim"
+args = ["--world", "p2", "--seed", "4", "--delivery", "lossless", "--frames", "2000"]
+"#,
+            prefix.name(),
+            out.display()
+        ),
+    )
+    .unwrap();
+    let c = p.to_str().unwrap();
+    let (st, so, se) = run(pipeline(dir.path(), &["up", c]), LONG);
+    assert!(st.success(), "{so}{se}");
+    wait_until("the recorder to take every frame", LONG, || {
+        in_last(&prefix, "recorder", "epuck/sensors") == Some(1999)
+            && in_last(&prefix, "recorder", "epuck/truth") == Some(1999)
+    });
+    // The supervisor, then the recorder, die: nobody restarts it.
+    let sup = state(dir.path())["supervisor_pid"].as_i64().unwrap() as i32;
+    let recorder = pid_of(dir.path(), "recorder").unwrap();
+    signal(sup, libc::SIGKILL);
+    wait_until("the supervisor dead", LONG, || !alive(sup));
+    signal(recorder, libc::SIGKILL);
+    wait_until("the recorder dead", LONG, || !alive(recorder));
+    let (st, so, se) = run(pipeline(dir.path(), &["down", c]), LONG);
+    assert!(st.success(), "{so}{se}");
+    let frames =
+        echoloc_schemas::recording::read_segments(&segments(&out), &topic::sensors()).unwrap();
+    let seqs: Vec<u64> = frames.messages.iter().map(|f| f.seq).collect();
+    assert_eq!(seqs, (0..2000).collect::<Vec<u64>>());
+    assert!(segments(&out).len() >= 2, "{:?}", segments(&out));
+    assert!(prefix.shm_files().is_empty(), "{:?}", prefix.shm_files());
+}
+
+#[test]
+fn a_lossless_source_that_stalls_on_a_stopped_consumer_is_not_restarted_past_it() {
+    let dir = tempfile::tempdir().unwrap();
+    let prefix = Prefix::new("stall");
+    let p = dir.path().join("p.toml");
+    let out = dir.path().join("x.mcap");
+    std::fs::write(
+        &p,
+        format!(
+            r#"prefix = "{}"
+run_dir = "run"
+
+[[service]]
+name = "recorder"
+bin = "recorder"
+args = ["--out", "{}"]
+
+[[service]]
+name = "downsampler-10"
+bin = "downsampler"
+args = ["--d-t", "10"]
+
+[[service]]
+name = "sim"
+bin = "epuck-sim"
+args = ["--world", "p2", "--seed", "4", "--delivery", "lossless", "--frames", "100000", "--stall-timeout-s", "2"]
+"#,
+            prefix.name(),
+            out.display()
+        ),
+    )
+    .unwrap();
+    let c = p.to_str().unwrap();
+    let (st, so, se) = run(pipeline(dir.path(), &["up", c]), LONG);
+    assert!(st.success(), "{so}{se}");
+    let ds = pid_of(dir.path(), "downsampler-10").unwrap();
+    signal(ds, libc::SIGSTOP);
+    let sim_state = || {
+        state(dir.path())["services"]
+            .as_array()
+            .unwrap()
+            .iter()
+            .find(|s| s["name"] == "sim")
+            .cloned()
+            .unwrap()
+    };
+    wait_until(
+        "the simulator to give up on the stopped consumer",
+        LONG,
+        || sim_state()["status"] == "failed",
+    );
+    let s = sim_state();
+    assert_eq!(s["restarts"], 0, "{s}");
+    assert!(s["health"].to_string().contains("stalled consumer"), "{s}");
+    let (code, text) = status_code(dir.path(), c);
+    assert_eq!(code, Some(1), "{text}");
+    // Nothing was published past the stopped consumer: it resumes and misses nothing.
+    signal(ds, libc::SIGCONT);
+    let published = sent(&prefix, "sim", "epuck/sensors");
+    wait_until("the consumer to take everything", LONG, || {
+        in_last(&prefix, "downsampler-10", "epuck/sensors") == Some(published - 1)
+    });
+    let g = progress(&prefix, "downsampler-10").unwrap();
+    let port = g
+        .port(echoloc_schemas::progress::Direction::Input, "epuck/sensors")
+        .unwrap();
+    assert_eq!(port.missing, 0, "{port:?}");
+    let (st, _, se) = run(pipeline(dir.path(), &["down", c]), LONG);
+    assert!(st.success(), "{se}");
+}
+
+#[test]
+fn the_stall_exit_code_follows_the_bus_error() {
+    let e = echoloc_schemas::bus::BusError::Stalled {
+        topic: "epuck/sensors".into(),
+        timeout: Duration::from_secs(2),
+        reason: "x".into(),
+    };
+    assert!(e.to_string().contains(echoloc_cli::STALLED_MARK), "{e}");
+}
+
+#[test]
+fn down_while_up_is_still_starting_stops_what_it_started() {
+    let dir = tempfile::tempdir().unwrap();
+    let prefix = Prefix::new("downup");
+    let config = live_config(
+        dir.path(),
+        "p.toml",
+        prefix.name(),
+        &dir.path().join("x.mcap"),
+        "",
+    );
+    let c = config.to_str().unwrap();
+    let mut up = Proc::spawn(pipeline(dir.path(), &["up", c]));
+    // As soon as the supervisor has started its first service.
+    wait_until("the first service started", LONG, || {
+        pid_of(dir.path(), "recorder").is_some()
+    });
+    let sup = state(dir.path())["supervisor_pid"].as_i64().unwrap() as i32;
+    let (st, so, se) = run(pipeline(dir.path(), &["down", c]), LONG);
+    assert!(st.success(), "{so}{se}");
+    up.wait(LONG);
+    assert!(!alive(sup));
+    wait_until("no process left on the prefix", LONG, || {
+        prefix.shm_files().is_empty()
+    });
+    let (code, text) = status_code(dir.path(), c);
+    assert_eq!(code, Some(3), "{text}");
+}

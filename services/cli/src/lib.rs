@@ -2,7 +2,9 @@
 //!
 //! Logging to stderr with `tracing` (level from `RUST_LOG`, default `info`; colours only on a
 //! terminal), and the mapping of the run's result to the exit code: an error is printed with its
-//! cause chain as `NAME: error: …` and exits 1, so the deploy scripts and tests see the failure.
+//! cause chain as `NAME: error: …` and exits 1, so the deploy scripts and tests see the failure;
+//! a lossless send that gave up on a stalled subscriber exits [`STALLED_EXIT`], so that the
+//! supervisor does not restart it (a restart would publish past the stalled consumer).
 //!
 //! ```no_run
 //! fn main() -> std::process::ExitCode {
@@ -13,6 +15,14 @@
 
 use std::io::IsTerminal;
 use std::process::ExitCode;
+
+/// The exit code of a stage whose lossless delivery gave up on a stalled subscriber
+/// (`EX_TEMPFAIL`).
+pub const STALLED_EXIT: u8 = 75;
+
+/// What the bus's stall error says (`echoloc_schemas::bus::BusError::Stalled`; a test in
+/// `tests/` holds the two together).
+pub const STALLED_MARK: &str = "lossless delivery gave up";
 
 /// Starts logging, runs `run`, and turns its result into the process's exit code.
 pub fn main(name: &str, run: impl FnOnce() -> anyhow::Result<()>) -> ExitCode {
@@ -26,8 +36,13 @@ pub fn main(name: &str, run: impl FnOnce() -> anyhow::Result<()>) -> ExitCode {
     match run() {
         Ok(()) => ExitCode::SUCCESS,
         Err(e) => {
-            eprintln!("{name}: error: {e:#}");
-            ExitCode::FAILURE
+            let text = format!("{e:#}");
+            eprintln!("{name}: error: {text}");
+            if text.contains(STALLED_MARK) {
+                ExitCode::from(STALLED_EXIT)
+            } else {
+                ExitCode::FAILURE
+            }
         }
     }
 }

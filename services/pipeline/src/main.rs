@@ -161,7 +161,7 @@ fn run() -> anyhow::Result<()> {
         }
         Cmd::Down { config } => {
             let c = load(&root, config)?;
-            match supervisor::stop(&c, Duration::from_secs(120))? {
+            match supervisor::stop(&c, &bin_dir, Duration::from_secs(120))? {
                 Stopped::Supervised => println!("pipeline {}: stopped", c.path.display()),
                 Stopped::Orphans(n) => println!(
                     "pipeline {}: stopped {n} services its dead supervisor had left running",
@@ -486,17 +486,23 @@ fn status_json(c: &Config, sample_s: f64) -> anyhow::Result<i32> {
         vec![]
     };
     let supervised = state.as_ref().is_some_and(|s| s.supervisor_alive());
+    let responding = supervisor::responding(c);
     let live = state.as_ref().map_or(0, |s| s.live_services().len());
     let code = match &state {
         None if records.is_empty() => 3,
         Some(s) if !supervised && live == 0 => 3,
-        Some(s) if supervised && s.services.iter().all(|x| x.health.is_ok()) => 0,
+        Some(s)
+            if supervised && responding.is_ok() && s.services.iter().all(|x| x.health.is_ok()) =>
+        {
+            0
+        }
         _ => 1,
     };
     let out = serde_json::json!({
         "config": c.path,
         "prefix": c.prefix(),
         "supervised": supervised,
+        "supervisor_not_responding": responding.err(),
         "state": state,
         "progress": records,
         "rates": rates,
@@ -559,7 +565,11 @@ fn status(c: &Config, sample_s: f64) -> anyhow::Result<i32> {
         "  {:<22} {:>7} {:>9} {:>8} {:>6}  {:<10} last exit",
         "service", "pid", "uptime s", "restarts", "cpu %", "health"
     );
-    let mut all_ok = supervised;
+    let responding = supervisor::responding(c);
+    if let (true, Err(why)) = (supervised, &responding) {
+        println!("  {why}: the health below is its last word, not now's");
+    }
+    let mut all_ok = supervised && responding.is_ok();
     for s in &state.services {
         let running = s
             .pid

@@ -16,6 +16,7 @@ use crate::graph::Graph;
 use crate::health::{self, Health, Observed};
 use crate::lock::{Owner, PrefixLock};
 use crate::PipelineError;
+use echoloc_schemas::progress::Phase;
 use echoloc_schemas::{bus, progress, shm};
 use std::path::{Path, PathBuf};
 use std::process::{Child, Command, Stdio};
@@ -126,17 +127,54 @@ pub fn state_path(c: &Config) -> PathBuf {
 }
 
 /// Reads the state file, if there is one.
+///
+/// The state of another run in the same `run_dir` (another prefix) is refused while that run
+/// lives (two configs cannot share a run directory: each would take the other's services for
+/// its own), and ignored once nothing of it runs.
 pub fn read_state(c: &Config) -> Result<Option<State>, PipelineError> {
     let p = state_path(c);
-    match std::fs::read_to_string(&p) {
-        Ok(t) => serde_json::from_str(&t).map(Some).map_err(|e| {
+    let state: State = match std::fs::read_to_string(&p) {
+        Ok(t) => serde_json::from_str(&t).map_err(|e| {
             PipelineError::Run(format!(
                 "{}: {e} (a state file of another version? remove it once nothing runs)",
                 p.display()
             ))
-        }),
-        Err(e) if e.kind() == std::io::ErrorKind::NotFound => Ok(None),
-        Err(e) => Err(io(&p)(e)),
+        })?,
+        Err(e) if e.kind() == std::io::ErrorKind::NotFound => return Ok(None),
+        Err(e) => return Err(io(&p)(e)),
+    };
+    if state.prefix != c.prefix() {
+        if state.supervisor_alive() || !state.live_services().is_empty() {
+            return Err(PipelineError::Run(format!(
+                "run directory {} is in use by another run (config {}, prefix '{}', supervisor pid {}): give {} its own run_dir",
+                c.run_dir().display(),
+                state.config.display(),
+                state.prefix,
+                state.supervisor_pid,
+                c.path.display()
+            )));
+        }
+        return Ok(None);
+    }
+    Ok(Some(state))
+}
+
+/// How stale a live supervisor's state may be: it writes it at least every second.
+const STATE_STALE: Duration = Duration::from_secs(5);
+
+/// Whether the supervisor keeps its state current (it writes it every second while it runs):
+/// `Err` says how old it is, for a supervisor stopped (SIGSTOP) or hung.
+pub fn responding(c: &Config) -> Result<(), String> {
+    let age = std::fs::metadata(state_path(c))
+        .and_then(|m| m.modified())
+        .ok()
+        .and_then(|t| t.elapsed().ok());
+    match age {
+        Some(a) if a > STATE_STALE => Err(format!(
+            "the supervisor is not responding: its state was last written {:.0} s ago",
+            a.as_secs_f64()
+        )),
+        _ => Ok(()),
     }
 }
 
@@ -296,6 +334,68 @@ fn spawn(
         })
 }
 
+/// Runs each recorder of the config once with `--recover-only`, after every service stopped and
+/// before the run's shared memory goes: a recorder that died for good (a crash loop, a kill
+/// while the supervisor was dead) left the messages it had taken in its journal, and they go
+/// into a new segment instead of being removed with the journal.
+fn recover_recorders(c: &Config, bin_dir: &Path, time: u64) {
+    for s in c
+        .services
+        .iter()
+        .filter(|s| s.bin == crate::config::Bin::Recorder)
+    {
+        let (bin, mut args) = c.command(s, bin_dir, time);
+        args.push("--recover-only".into());
+        let log_path = c.run_dir().join("logs").join(format!("{}.log", s.name));
+        let log = std::fs::OpenOptions::new()
+            .create(true)
+            .append(true)
+            .open(&log_path);
+        let (out, err) = match log.and_then(|l| Ok((l.try_clone()?, l))) {
+            Ok((a, b)) => (Stdio::from(a), Stdio::from(b)),
+            Err(_) => (Stdio::null(), Stdio::null()),
+        };
+        let child = Command::new(&bin)
+            .args(&args)
+            .current_dir(&c.root)
+            .env("ECHOLOC_IOX_PREFIX", c.iox_prefix())
+            .env("ECHOLOC_SERVICE", &s.name)
+            .stdin(Stdio::null())
+            .stdout(out)
+            .stderr(err)
+            .spawn();
+        let Ok(mut child) = child else {
+            tracing::error!(service = s.name, "cannot run the recorder's recovery");
+            continue;
+        };
+        let deadline = Instant::now() + Duration::from_secs(60);
+        loop {
+            match child.try_wait() {
+                Ok(Some(st)) => {
+                    if !st.success() {
+                        tracing::error!(
+                            service = s.name,
+                            exit = exit_text(st),
+                            "the recorder's recovery failed; its journal is left in place"
+                        );
+                    }
+                    break;
+                }
+                _ if Instant::now() >= deadline => {
+                    let _ = child.kill();
+                    let _ = child.wait();
+                    tracing::error!(
+                        service = s.name,
+                        "the recorder's recovery did not end within 60 s"
+                    );
+                    break;
+                }
+                _ => std::thread::sleep(Duration::from_millis(20)),
+            }
+        }
+    }
+}
+
 /// How the supervisor starts: a fresh run, or adopting the services a dead supervisor left.
 pub enum Start {
     /// New services, new streams (the prefix's leftovers are removed first).
@@ -325,6 +425,12 @@ pub fn supervise(
         Start::Fresh => (unix_now() as u64, None),
         Start::Adopt(old) => (old.run_time, Some(old)),
     };
+    if adopted.is_some() {
+        // Services that died while no supervisor ran left their nodes and ports: cleaned now,
+        // as after any crash, before their successors start.
+        let cleaned = node.try_cleanup_dead_nodes();
+        tracing::info!(dead_nodes_cleaned = cleaned.cleanups, "adopting");
+    }
     let mut state = State {
         supervisor_pid: std::process::id(),
         supervisor_start_ticks: start_ticks(std::process::id()),
@@ -352,6 +458,9 @@ pub fn supervise(
     let mut running: Vec<Running> = Vec::new();
     let mut failure = None;
     for i in 0..c.services.len() {
+        if bus::terminating() {
+            break; // `down` while starting: stop what runs already
+        }
         let name = &c.services[i].name;
         // A service the dead supervisor left running is watched, not started again.
         let old = adopted
@@ -435,18 +544,46 @@ pub fn supervise(
         write_state(c, &state)?;
         tracing::info!("all {} services started", c.services.len());
         let mut last_write = Instant::now();
-        while node.wait(Duration::from_millis(100)).is_ok() {
+        // Any signal interrupts the wait (SIGCONT, SIGCHLD, ...): only SIGINT/SIGTERM end it.
+        while !matches!(
+            node.wait(Duration::from_millis(100)),
+            Err(iceoryx2::node::NodeWaitFailure::TerminationRequest)
+        ) && !bus::terminating()
+        {
             let mut changed = false;
             for (i, r) in running.iter_mut().enumerate() {
                 let s = &c.services[i];
                 let st = &mut state.services[i];
-                if let Some((success, how)) = r.proc.exited() {
-                    r.proc = Proc::None;
-                    let again = match s.restart {
-                        Restart::Always => true,
-                        Restart::OnFailure => !success,
-                        Restart::Never => false,
+                if let Some((exit_ok, how)) = r.proc.exited() {
+                    // Finished only if its progress record (of that process) says so: a finite
+                    // source that published everything. Any other end, an exit 0 after a
+                    // SIGTERM from outside the supervisor included, is a failure to restart.
+                    let phase = r
+                        .record
+                        .as_ref()
+                        .and_then(|x| x.snapshot())
+                        .filter(|x| Some(x.pid as u32) == st.pid)
+                        .and_then(|x| x.phase);
+                    let adopted = matches!(r.proc, Proc::Adopted { .. });
+                    let success = phase == Some(Phase::Finished) && (exit_ok || adopted);
+                    let how = match (adopted, phase) {
+                        (true, Some(p)) => format!("exited (adopted: its record says {p:?})"),
+                        (false, Some(Phase::Stopped)) if exit_ok => {
+                            format!("{how}, stopped by a signal the supervisor did not send")
+                        }
+                        _ => how,
                     };
+                    r.proc = Proc::None;
+                    // A lossless stage that gave up on a stalled consumer: restarting it would
+                    // publish past that consumer, so the run stops there, visibly.
+                    let stalled =
+                        !adopted && how.starts_with(&format!("exit {}", echoloc_cli::STALLED_EXIT));
+                    let again = !stalled
+                        && match s.restart {
+                            Restart::Always => true,
+                            Restart::OnFailure => !success,
+                            Restart::Never => false,
+                        };
                     st.pid = None;
                     st.start_ticks = None;
                     st.last_exit = Some(how.clone());
@@ -484,6 +621,16 @@ pub fn supervise(
                             r.backoff
                         );
                         r.backoff = (r.backoff * 2).min(Duration::from_secs(10));
+                    } else if stalled {
+                        st.status = Status::Failed;
+                        st.health = Health::Failed(format!(
+                            "{how}: its lossless delivery gave up on a stalled consumer; not restarted (it would publish past it): see the consumers' health; `down` and `up` when they are fixed: {last}"
+                        ));
+                        tracing::error!(
+                            service = s.name,
+                            exit = how,
+                            "stalled in lossless mode: not restarted"
+                        );
                     } else if success {
                         st.status = Status::Finished;
                         st.health = Health::Finished;
@@ -584,6 +731,7 @@ pub fn supervise(
         }
         write_state(c, &state)?;
     }
+    recover_recorders(c, bin_dir, time);
     node.try_cleanup_dead_nodes();
     drop(node);
     remove_prefix_files(&iox_prefix);
@@ -829,10 +977,13 @@ pub fn start(
 /// Stops the run of `c`: asks a live supervisor to stop and waits (at most `timeout`); or, if
 /// the supervisor died, stops the services it left (reverse order, SIGTERM then SIGKILL) and
 /// removes the run's shared memory. Returns what it stopped.
-pub fn stop(c: &Config, timeout: Duration) -> Result<Stopped, PipelineError> {
-    let state = read_state(c)?;
+pub fn stop(c: &Config, bin_dir: &Path, timeout: Duration) -> Result<Stopped, PipelineError> {
+    let mut state = read_state(c)?;
+    let mut supervised = false;
     if let Some(s) = state.as_ref().filter(|s| s.supervisor_alive()) {
+        // SIGCONT too: a stopped supervisor would hold the SIGTERM until continued.
         signal(s.supervisor_pid, libc::SIGTERM);
+        signal(s.supervisor_pid, libc::SIGCONT);
         let deadline = Instant::now() + timeout;
         while same_process(s.supervisor_pid, s.supervisor_start_ticks) {
             if Instant::now() >= deadline {
@@ -844,7 +995,11 @@ pub fn stop(c: &Config, timeout: Duration) -> Result<Stopped, PipelineError> {
             }
             std::thread::sleep(Duration::from_millis(50));
         }
-        return Ok(Stopped::Supervised);
+        supervised = true;
+        // It may have died before it stopped everything (killed meanwhile, or still starting):
+        // what its last state names and still runs is stopped below, as after any dead
+        // supervisor.
+        state = read_state(c)?;
     }
     // No live supervisor: the lock must be free (else another run owns the prefix).
     let owner = Owner {
@@ -875,10 +1030,15 @@ pub fn stop(c: &Config, timeout: Duration) -> Result<Stopped, PipelineError> {
             c.prefix()
         )));
     }
+    if let Some(s) = &state {
+        recover_recorders(c, bin_dir, s.run_time);
+    }
     remove_prefix_files(&iox);
     let _ = std::fs::remove_file(state_path(c));
     drop(lock);
-    Ok(if stopped > 0 {
+    Ok(if supervised {
+        Stopped::Supervised
+    } else if stopped > 0 {
         Stopped::Orphans(stopped)
     } else {
         Stopped::NotRunning

@@ -127,6 +127,10 @@ pub struct Settings {
     pub journal_capacity: usize,
     /// The world (name or metadata path) to embed; by default the stream's `world` attribute.
     pub world: Option<String>,
+    /// Only write what a dead predecessor's journal holds (into a new segment, if it holds
+    /// anything) and end: what the supervisor runs before it removes a run's shared memory, so
+    /// that a recorder that died for good loses nothing it had taken.
+    pub recover_only: bool,
 }
 
 impl Settings {
@@ -145,6 +149,7 @@ impl Settings {
             chunk_size: recording::DEFAULT_CHUNK_SIZE,
             journal_capacity: 16 << 20,
             world: None,
+            recover_only: false,
         }
     }
 
@@ -541,6 +546,12 @@ pub fn run(settings: &Settings) -> Result<Report, RecorderError> {
             source,
         })?;
     let resumed = saved.is_some();
+    if settings.recover_only && (!resumed || recovered.entries.is_empty()) {
+        let mut record = record;
+        record.close(Phase::Stopped);
+        tracing::info!("recover only: the journal holds nothing to write");
+        return Ok(Report::default());
+    }
     let (writer, segment) = create_segment(
         &settings.out,
         RecordingOptions::new().chunk_size(settings.chunk_size),
@@ -591,7 +602,11 @@ pub fn run(settings: &Settings) -> Result<Report, RecorderError> {
 
     let mut subs: Vec<AnySub> = Vec::new();
     seg.record.set_phase(Phase::Running);
-    let result = record_loop(settings, &config, &node, &mut seg, &mut subs);
+    let result = if settings.recover_only {
+        Ok(())
+    } else {
+        record_loop(settings, &config, &node, &mut seg, &mut subs)
+    };
 
     for s in &subs {
         let g = s.gaps();

@@ -34,6 +34,10 @@ struct Args {
     /// simulator's); needed for a robot (the bridge), whose stream names none.
     #[arg(long)]
     world: Option<String>,
+    /// Only write what a recorder that died left in its journal (a new segment, if anything)
+    /// and exit; the supervisor runs this before it removes a run's shared memory.
+    #[arg(long)]
+    recover_only: bool,
     /// Also write the report (messages and gaps per topic) as JSON to this file.
     #[arg(long)]
     report: Option<PathBuf>,
@@ -63,7 +67,12 @@ fn run() -> anyhow::Result<()> {
     settings.flush_interval = Duration::from_secs_f64(a.flush_interval_s);
     settings.chunk_size = a.chunk_size;
     settings.world = a.world;
+    settings.recover_only = a.recover_only;
     let report = echoloc_recorder::run(&settings)?;
+    if settings.recover_only && report.path.as_os_str().is_empty() {
+        println!("recover only: nothing left in the journal");
+        return Ok(());
+    }
     println!(
         "wrote {} (segment {}, {} bytes, {} messages{})",
         report.path.display(),

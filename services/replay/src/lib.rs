@@ -165,8 +165,23 @@ pub fn load(settings: &Settings) -> Result<Loaded, ReplayError> {
     {
         match echoloc_world::bundle::recorded_world(&rec, None) {
             Ok(w) => {
+                // Named as recorded if this machine has that world, the same; else by the path
+                // it was unpacked to.
+                let local = info
+                    .iter()
+                    .find(|(k, _)| k == "world")
+                    .and_then(|(_, r)| {
+                        echoloc_world::resolve(r, &echoloc_world::default_worlds_dir()).ok()
+                    })
+                    .and_then(|p| echoloc_world::World::load(p).ok());
+                let same = local.is_some_and(|l| {
+                    l.name == w.world.name
+                        && l.points == w.world.points
+                        && l.rooms == w.world.rooms
+                        && l.events == w.world.events
+                });
                 let p = w.world.metadata_path.to_string_lossy().into_owned();
-                if p.len() < 256 {
+                if !same && p.len() < 256 {
                     info.retain(|(k, _)| k != "world");
                     info.push(("world".into(), p));
                 }
