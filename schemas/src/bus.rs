@@ -708,7 +708,9 @@ impl<T: Message> Publisher<T> {
                 if terminating() {
                     return Err(BusError::Interrupted);
                 }
-                // The backpressure handler gives up only after the stall timeout.
+                // The backpressure handler gives up only after the stall timeout. The record
+                // says so, for a supervisor that cannot see this process's exit code.
+                crate::progress::mark_stalled();
                 return Err(BusError::Stalled {
                     topic: self.name().to_string(),
                     timeout: self.options.stall_timeout,

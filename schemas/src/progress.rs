@@ -32,6 +32,7 @@
 use crate::bus::GapCounter;
 use crate::shm::{self, MappedFile};
 use std::path::{Path, PathBuf};
+use std::sync::atomic::AtomicU64;
 use std::sync::atomic::Ordering;
 
 /// Bytes of state a stage may commit (tmpfs allocates only what is touched).
@@ -131,6 +132,9 @@ pub enum Phase {
     /// Re-making what its predecessor had published before it continues (a lossless simulator
     /// re-simulating from its seed).
     Resuming = 7,
+    /// Its lossless delivery gave up on a subscriber that stopped consuming (the process exits
+    /// with `echoloc_cli::STALLED_EXIT`); the supervisor does not restart it past the consumer.
+    Stalled = 8,
 }
 
 impl Phase {
@@ -143,6 +147,7 @@ impl Phase {
             Phase::Finished,
             Phase::Stopped,
             Phase::Resuming,
+            Phase::Stalled,
         ]
         .into_iter()
         .find(|p| *p as u64 == w)
@@ -158,6 +163,7 @@ impl Phase {
             Phase::Finished => "finished",
             Phase::Stopped => "stopped",
             Phase::Resuming => "resuming",
+            Phase::Stalled => "stalled on a consumer",
         }
     }
 }
@@ -180,6 +186,36 @@ pub struct PortId(usize);
 pub struct Progress {
     map: MappedFile,
     generation: u64,
+}
+
+/// The phase word of this process's open record (a service has one), for [`mark_stalled`],
+/// which the bus calls where it has no record at hand.
+static OPEN_PHASE: std::sync::atomic::AtomicPtr<AtomicU64> =
+    std::sync::atomic::AtomicPtr::new(std::ptr::null_mut());
+
+/// Sets the phase of this process's open record to [`Phase::Stalled`] (nothing if none is
+/// open): a lossless send gave up.
+pub fn mark_stalled() {
+    let p = OPEN_PHASE.load(Ordering::Acquire);
+    if !p.is_null() {
+        // SAFETY: `p` points at the phase word inside the mapping of the record this process
+        // has open: `open_at` stores it after mapping, and `Drop for Progress` clears it before
+        // the mapping goes. The stages publish from the thread that owns the record, so it
+        // cannot be dropped while this runs. The word is an `AtomicU64`: any access is sound.
+        unsafe { (*p).store(Phase::Stalled as u64, Ordering::Release) };
+    }
+}
+
+impl Drop for Progress {
+    fn drop(&mut self) {
+        let mine = self.map.word(W_PHASE) as *const AtomicU64 as *mut AtomicU64;
+        let _ = OPEN_PHASE.compare_exchange(
+            mine,
+            std::ptr::null_mut(),
+            Ordering::AcqRel,
+            Ordering::Acquire,
+        );
+    }
 }
 
 /// The iceoryx2 prefix of a config, as its files in `/dev/shm` start.
@@ -209,6 +245,10 @@ pub fn valid_name(name: &str) -> bool {
             .chars()
             .all(|c| c.is_ascii_alphanumeric() || c == '-' || c == '_' || c == '.')
 }
+
+/// Set (to anything) by the supervisor when it restarts a service within a run: its record is
+/// resumed even if its predecessor ended cleanly.
+pub const RESUME_ENV: &str = "ECHOLOC_RESUME";
 
 impl Progress {
     /// Opens (creating it if needed) and locks the record of service `name`. Returns the state
@@ -248,8 +288,11 @@ impl Progress {
                 layout: w(W_LAYOUT),
             });
         }
+        // A clean end makes the next start fresh, except for a restart within the same run
+        // (the supervisor says so with `ECHOLOC_RESUME`): a stage stopped by a SIGTERM from
+        // outside continues its stream, which its consumers still hold.
         let resumable = magic == MAGIC
-            && w(W_CLOSED) == 0
+            && (w(W_CLOSED) == 0 || std::env::var_os(RESUME_ENV).is_some())
             && w(W_FINGERPRINT) == fingerprint
             && w(W_CAPACITY) == STATE_CAPACITY as u64;
         let mut p = Progress { map, generation: 0 };
@@ -283,6 +326,10 @@ impl Progress {
         store(W_CAPACITY, STATE_CAPACITY as u64);
         p.map.word(W_STARTS).fetch_add(1, Ordering::AcqRel);
         store(W_MAGIC, MAGIC);
+        OPEN_PHASE.store(
+            p.map.word(W_PHASE) as *const AtomicU64 as *mut AtomicU64,
+            Ordering::Release,
+        );
         Ok((p, state))
     }
 

@@ -881,6 +881,8 @@ fn signals_that_are_not_a_stop_leave_the_supervisor_running_and_a_stopped_one_is
     // SIGCONT (and SIGURG, SIGTSTP-free signals iceoryx2 also catches) are not a stop.
     signal(sup, libc::SIGCONT);
     signal(sup, libc::SIGURG);
+    signal(sup, libc::SIGHUP);
+    signal(sup, libc::SIGALRM);
     let mark = sent(&prefix, "sim", "epuck/sensors");
     wait_until("the run going on after SIGCONT", LONG, || {
         sent(&prefix, "sim", "epuck/sensors") > mark + 100
@@ -1060,34 +1062,7 @@ args = ["--world", "p2", "--seed", "4", "--delivery", "lossless", "--frames", "2
 fn a_lossless_source_that_stalls_on_a_stopped_consumer_is_not_restarted_past_it() {
     let dir = tempfile::tempdir().unwrap();
     let prefix = Prefix::new("stall");
-    let p = dir.path().join("p.toml");
-    let out = dir.path().join("x.mcap");
-    std::fs::write(
-        &p,
-        format!(
-            r#"prefix = "{}"
-run_dir = "run"
-
-[[service]]
-name = "recorder"
-bin = "recorder"
-args = ["--out", "{}"]
-
-[[service]]
-name = "downsampler-10"
-bin = "downsampler"
-args = ["--d-t", "10"]
-
-[[service]]
-name = "sim"
-bin = "epuck-sim"
-args = ["--world", "p2", "--seed", "4", "--delivery", "lossless", "--frames", "100000", "--stall-timeout-s", "2"]
-"#,
-            prefix.name(),
-            out.display()
-        ),
-    )
-    .unwrap();
+    let (p, _) = small_lossless(dir.path(), &prefix, 100_000, 2);
     let c = p.to_str().unwrap();
     let (st, so, se) = run(pipeline(dir.path(), &["up", c]), LONG);
     assert!(st.success(), "{so}{se}");
@@ -1114,17 +1089,7 @@ args = ["--world", "p2", "--seed", "4", "--delivery", "lossless", "--frames", "1
     assert_eq!(code, Some(1), "{text}");
     // Nothing was published past the stopped consumer: it resumes and misses nothing.
     signal(ds, libc::SIGCONT);
-    let published = sent(&prefix, "sim", "epuck/sensors");
-    wait_until("the consumer to take everything", LONG, || {
-        in_last(&prefix, "downsampler-10", "epuck/sensors") == Some(published - 1)
-    });
-    let g = progress(&prefix, "downsampler-10").unwrap();
-    let port = g
-        .port(echoloc_schemas::progress::Direction::Input, "epuck/sensors")
-        .unwrap();
-    assert_eq!(port.missing, 0, "{port:?}");
-    let (st, _, se) = run(pipeline(dir.path(), &["down", c]), LONG);
-    assert!(st.success(), "{se}");
+    continued_without_loss(dir.path(), &prefix, c);
 }
 
 #[test]
@@ -1164,4 +1129,131 @@ fn down_while_up_is_still_starting_stops_what_it_started() {
     });
     let (code, text) = status_code(dir.path(), c);
     assert_eq!(code, Some(3), "{text}");
+}
+
+/// A lossless graph of recorder, ds10 and a simulator of `frames` frames on `prefix`.
+fn small_lossless(dir: &Path, prefix: &Prefix, frames: u32, stall_s: u32) -> (PathBuf, PathBuf) {
+    let p = dir.join("p.toml");
+    let out = dir.join("x.mcap");
+    std::fs::write(
+        &p,
+        format!(
+            r#"prefix = "{}"
+run_dir = "run"
+
+[[service]]
+name = "recorder"
+bin = "recorder"
+args = ["--out", "{}"]
+
+[[service]]
+name = "downsampler-10"
+bin = "downsampler"
+args = ["--d-t", "10"]
+
+[[service]]
+name = "sim"
+bin = "epuck-sim"
+args = ["--world", "p2", "--seed", "4", "--delivery", "lossless", "--frames", "{frames}", "--stall-timeout-s", "{stall_s}"]
+"#,
+            prefix.name(),
+            out.display()
+        ),
+    )
+    .unwrap();
+    (p, out)
+}
+
+fn service_state(dir: &Path, name: &str) -> serde_json::Value {
+    state(dir)["services"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .find(|s| s["name"] == name)
+        .cloned()
+        .unwrap()
+}
+
+#[test]
+fn an_adopted_lossless_source_that_stalls_is_not_restarted_past_the_consumer_either() {
+    let dir = tempfile::tempdir().unwrap();
+    let prefix = Prefix::new("stalladopt");
+    let (p, _) = small_lossless(dir.path(), &prefix, 200_000, 2);
+    let c = p.to_str().unwrap();
+    let (st, so, se) = run(pipeline(dir.path(), &["up", c]), LONG);
+    assert!(st.success(), "{so}{se}");
+    let sup = state(dir.path())["supervisor_pid"].as_i64().unwrap() as i32;
+    signal(sup, libc::SIGKILL);
+    wait_until("the supervisor dead", LONG, || !alive(sup));
+    let (st, so, se) = run(pipeline(dir.path(), &["up", c]), LONG);
+    assert!(st.success() && so.contains("adopted"), "{so}{se}");
+    let ds = pid_of(dir.path(), "downsampler-10").unwrap();
+    signal(ds, libc::SIGSTOP);
+    wait_until("the adopted simulator to give up", LONG, || {
+        service_state(dir.path(), "sim")["status"] == "failed"
+    });
+    let s = service_state(dir.path(), "sim");
+    assert!(s["health"].to_string().contains("stalled consumer"), "{s}");
+    signal(ds, libc::SIGCONT);
+    continued_without_loss(dir.path(), &prefix, c);
+}
+
+#[test]
+fn a_lossless_stage_stopped_from_outside_is_restarted_and_continues_its_stream() {
+    let dir = tempfile::tempdir().unwrap();
+    let prefix = Prefix::new("termsim");
+    let (p, out) = small_lossless(dir.path(), &prefix, 6000, 30);
+    let c = p.to_str().unwrap();
+    let (st, so, se) = run(pipeline(dir.path(), &["up", c]), LONG);
+    assert!(st.success(), "{so}{se}");
+    for victim in ["sim", "downsampler-10"] {
+        let pid = pid_of(dir.path(), victim).unwrap();
+        let mark = sent(&prefix, "sim", "epuck/sensors");
+        wait_until("frames flowing", LONG, || {
+            sent(&prefix, "sim", "epuck/sensors") > mark + 200
+        });
+        signal(pid, libc::SIGTERM);
+        wait_until("the victim restarted", LONG, || {
+            pid_of(dir.path(), victim).is_some_and(|p| p != pid)
+        });
+    }
+    wait_until("the simulator to finish", LONG, || {
+        service_state(dir.path(), "sim")["status"] == "finished"
+    });
+    wait_until("the blocks all made", LONG, || {
+        in_last(&prefix, "recorder", "epuck/sensors/ds10") == Some(599)
+    });
+    let (st, _, se) = run(pipeline(dir.path(), &["down", c]), LONG);
+    assert!(st.success(), "{se}");
+    let segs = segments(&out);
+    let frames = echoloc_schemas::recording::read_segments(&segs, &topic::sensors()).unwrap();
+    let seqs: Vec<u64> = frames.messages.iter().map(|f| f.seq).collect();
+    assert_eq!(seqs, (0..6000).collect::<Vec<u64>>());
+    let blocks = echoloc_schemas::recording::read_segments(&segs, &topic::downsampled(10)).unwrap();
+    let seqs: Vec<u64> = blocks.messages.iter().map(|f| f.seq).collect();
+    assert_eq!(seqs, (0..600).collect::<Vec<u64>>());
+    for s in &segs {
+        let meta = Recording::open(s).unwrap().metadata().unwrap();
+        assert!(
+            !meta.iter().any(|(n, _)| n == "gap"),
+            "{}: {meta:?}",
+            s.display()
+        );
+    }
+}
+
+/// After SIGCONT of the stalled downsampler: it takes every frame the simulator published,
+/// missing none; then `down`.
+fn continued_without_loss(dir: &Path, prefix: &Prefix, c: &str) {
+    let published = sent(prefix, "sim", "epuck/sensors");
+    wait_until("the consumer to take everything", LONG, || {
+        in_last(prefix, "downsampler-10", "epuck/sensors") == Some(published - 1)
+    });
+    let g = progress(prefix, "downsampler-10").unwrap();
+    let port = g
+        .port(echoloc_schemas::progress::Direction::Input, "epuck/sensors")
+        .unwrap();
+    assert_eq!(port.missing, 0, "{port:?}");
+    let (st, _, se) = run(pipeline(dir, &["down", c]), LONG);
+    assert!(st.success(), "{se}");
 }

@@ -136,6 +136,11 @@ pub fn evaluate(graph: &Graph, all: &[Option<Observed>], i: usize, now_ns: u64) 
             ));
         }
         Phase::Finished | Phase::Stopped => return Health::Finished,
+        Phase::Stalled => {
+            return Health::Unhealthy(
+                "its lossless delivery gave up on a consumer that stopped consuming".into(),
+            )
+        }
         Phase::Resuming => {
             return Health::Waiting("re-making what its predecessor had published".into())
         }

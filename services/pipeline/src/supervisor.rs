@@ -307,6 +307,7 @@ fn spawn(
     i: usize,
     bin_dir: &Path,
     time: u64,
+    resume: bool,
 ) -> Result<Child, PipelineError> {
     let s = &c.services[i];
     let (bin, mut args) = c.command(s, bin_dir, time);
@@ -320,8 +321,11 @@ fn spawn(
         .open(&log_path)
         .map_err(io(&log_path))?;
     let err = log.try_clone().map_err(io(&log_path))?;
-    Command::new(&bin)
-        .args(&args)
+    let mut cmd = Command::new(&bin);
+    if resume {
+        cmd.env(progress::RESUME_ENV, "1");
+    }
+    cmd.args(&args)
         .current_dir(&c.root)
         .env("ECHOLOC_IOX_PREFIX", c.iox_prefix())
         .env("ECHOLOC_SERVICE", &s.name)
@@ -404,6 +408,24 @@ pub enum Start {
     Adopt(State),
 }
 
+extern "C" fn stray_signal(_: libc::c_int) {}
+
+/// SIGHUP and SIGALRM would end the supervisor (their default), leaving its services
+/// unsupervised: a handler that does nothing keeps it (a handler, not SIG_IGN, so that the
+/// services it starts get the default back at exec).
+fn ignore_stray_signals() {
+    for sig in [libc::SIGHUP, libc::SIGALRM] {
+        // SAFETY: sigaction with a zeroed struct and a handler that does nothing (trivially
+        // async-signal-safe); the old action is not needed.
+        unsafe {
+            let mut a: libc::sigaction = std::mem::zeroed();
+            a.sa_sigaction = stray_signal as *const () as usize;
+            libc::sigemptyset(&mut a.sa_mask);
+            libc::sigaction(sig, &a, std::ptr::null_mut());
+        }
+    }
+}
+
 /// Runs the pipeline until SIGINT/SIGTERM: the supervisor process that `up` detaches.
 pub fn supervise(
     c: &Config,
@@ -416,6 +438,7 @@ pub fn supervise(
         config: c.path.clone(),
         pid: std::process::id(),
     })?;
+    ignore_stray_signals();
     let iox_prefix = c.iox_prefix();
     let graph = Graph::of(c)?;
     let cfg = bus::config(Some(&iox_prefix)).map_err(|e| PipelineError::Run(e.to_string()))?;
@@ -496,7 +519,7 @@ pub fn supervise(
         {
             st.restarts = o.restarts;
         }
-        match spawn(c, &graph, i, bin_dir, time) {
+        match spawn(c, &graph, i, bin_dir, time, adopted.is_some()) {
             Ok(child) => {
                 st.pid = Some(child.id());
                 st.start_ticks = start_ticks(child.id());
@@ -576,8 +599,9 @@ pub fn supervise(
                     r.proc = Proc::None;
                     // A lossless stage that gave up on a stalled consumer: restarting it would
                     // publish past that consumer, so the run stops there, visibly.
-                    let stalled =
-                        !adopted && how.starts_with(&format!("exit {}", echoloc_cli::STALLED_EXIT));
+                    let stalled = phase == Some(Phase::Stalled)
+                        || (!adopted
+                            && how.starts_with(&format!("exit {}", echoloc_cli::STALLED_EXIT)));
                     let again = !stalled
                         && match s.restart {
                             Restart::Always => true,
@@ -648,7 +672,7 @@ pub fn supervise(
                 }
                 if r.restart_at.is_some_and(|t| Instant::now() >= t) {
                     r.restart_at = None;
-                    match spawn(c, &graph, i, bin_dir, time) {
+                    match spawn(c, &graph, i, bin_dir, time, true) {
                         Ok(child) => {
                             st.pid = Some(child.id());
                             st.start_ticks = start_ticks(child.id());

@@ -386,7 +386,7 @@ pub fn world_of(
             }
         }
     }
-    tracing::info!(world = %found.world.name, source = found.source, "world");
+    tracing::debug!(world = %found.world.name, source = found.source, "world");
     Ok(found.world)
 }
 
