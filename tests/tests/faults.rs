@@ -1257,3 +1257,45 @@ fn continued_without_loss(dir: &Path, prefix: &Prefix, c: &str) {
     let (st, _, se) = run(pipeline(dir, &["down", c]), LONG);
     assert!(st.success(), "{se}");
 }
+
+#[test]
+fn kills_of_the_supervisor_with_a_consumer_then_adoption_lose_nothing_in_a_lossless_run() {
+    let dir = tempfile::tempdir().unwrap();
+    let prefix = Prefix::new("adoptkill");
+    let (p, out) = small_lossless(dir.path(), &prefix, 8000, 120);
+    let c = p.to_str().unwrap();
+    let (st, so, se) = run(pipeline(dir.path(), &["up", c]), LONG);
+    assert!(st.success(), "{so}{se}");
+    for victim in ["downsampler-10", "recorder", "downsampler-10"] {
+        let mark = sent(&prefix, "sim", "epuck/sensors");
+        wait_until("frames flowing", LONG, || {
+            sent(&prefix, "sim", "epuck/sensors") > mark + 300
+        });
+        let sup = state(dir.path())["supervisor_pid"].as_i64().unwrap() as i32;
+        let pid = pid_of(dir.path(), victim).unwrap();
+        signal(sup, libc::SIGKILL);
+        signal(pid, libc::SIGKILL);
+        wait_until("both dead", LONG, || !alive(sup) && !alive(pid));
+        let (st, so, se) = run(pipeline(dir.path(), &["up", c]), LONG);
+        assert!(st.success(), "{so}{se}");
+    }
+    wait_until("every block recorded", LONG, || {
+        in_last(&prefix, "recorder", "epuck/sensors/ds10") == Some(799)
+    });
+    let (st, _, se) = run(pipeline(dir.path(), &["down", c]), LONG);
+    assert!(st.success(), "{se}");
+    let segs = segments(&out);
+    let frames = echoloc_schemas::recording::read_segments(&segs, &topic::sensors()).unwrap();
+    assert_eq!(frames.messages.len(), 8000);
+    let blocks = echoloc_schemas::recording::read_segments(&segs, &topic::downsampled(10)).unwrap();
+    let seqs: Vec<u64> = blocks.messages.iter().map(|f| f.seq).collect();
+    assert_eq!(seqs, (0..800).collect::<Vec<u64>>());
+    for s in &segs {
+        let meta = Recording::open(s).unwrap().metadata().unwrap();
+        assert!(
+            !meta.iter().any(|(n, _)| n == "gap"),
+            "{}: {meta:?}",
+            s.display()
+        );
+    }
+}
