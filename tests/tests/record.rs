@@ -403,3 +403,90 @@ fn deploy_record_reports_a_failing_simulator() {
     let r = Recording::open(&out).unwrap();
     assert!(r.read(&topic::sensors()).unwrap().is_empty());
 }
+
+/// A world given by path travels with the recording: with its files gone, the recording still
+/// trains (from the world it carries) and replays; a `--world` that is another world is refused
+/// naming both.
+#[test]
+fn a_recording_made_in_a_world_given_by_path_trains_where_that_world_is_not() {
+    let dir = tempfile::tempdir().unwrap();
+    let worlds = root().join("services/sim/worlds");
+    let mine = dir.path().join("mine");
+    std::fs::create_dir(&mine).unwrap();
+    let toml = std::fs::read_to_string(worlds.join("p2.toml"))
+        .unwrap()
+        .replace("name = \"p2\"", "name = \"mine\"");
+    std::fs::write(mine.join("mine.toml"), toml).unwrap();
+    for f in ["p2.xml", "epuck.xml"] {
+        std::fs::copy(worlds.join(f), mine.join(f)).unwrap();
+    }
+    let out = dir.path().join("mine.mcap");
+    let mut cmd = Command::new(root().join("deploy/record"));
+    cmd.args(["--frames", "2500", "--seed", "3", "--world"])
+        .arg(mine.join("mine.toml"))
+        .arg("--out")
+        .arg(&out);
+    let (status, _, stderr) = run(cmd, MINUTE);
+    assert!(status.success(), "{stderr}");
+    let r = Recording::open(&out).unwrap();
+    let names: Vec<String> = r
+        .attachments()
+        .unwrap()
+        .into_iter()
+        .map(|a| a.name)
+        .collect();
+    assert_eq!(
+        names,
+        ["world/mine.toml", "world/p2.xml", "world/epuck.xml"]
+    );
+    assert_eq!(r.topics().unwrap()["/world/scene"], 1);
+    assert_eq!(r.topics().unwrap()["/world/robot"], 2500);
+    std::fs::remove_dir_all(&mine).unwrap();
+
+    let models = dir.path().join("models");
+    let mut train = Command::new(bin("trainer"));
+    train
+        .args(["train", "--task", "rooms", "--reservoirs", "1", "--out-dir"])
+        .arg(&models)
+        .arg(&out);
+    let (status, stdout, stderr) = run(train, MINUTE * 3);
+    assert!(status.success(), "{stdout}{stderr}");
+    assert!(models.join("rooms.safetensors").is_file());
+
+    let mut wrong = Command::new(bin("trainer"));
+    wrong
+        .args(["train", "--task", "rooms", "--world", "p1", "--out-dir"])
+        .arg(&models)
+        .arg(&out);
+    let (status, _, stderr) = run(wrong, MINUTE);
+    assert!(!status.success());
+    assert!(
+        stderr.contains("carries world 'mine'") && stderr.contains("is world 'p1'"),
+        "{stderr}"
+    );
+
+    // A replay of it names the world by where it was unpacked, which exists.
+    let prefix = Prefix::new("replayworld");
+    let rec2 = dir.path().join("replayed.mcap");
+    let mut recorder = start_recorder(&prefix, &rec2, &[]);
+    let mut replay = Command::new(bin("replay"));
+    replay
+        .arg("--iox-prefix")
+        .arg(&prefix.0)
+        .args(["--unpaced", "--min-subscribers", "1"])
+        .arg(&out);
+    let (status, _, stderr) = run(replay, MINUTE);
+    assert!(status.success(), "{stderr}");
+    recorder.signal(libc::SIGINT);
+    assert!(recorder.wait(MINUTE).success(), "{}", recorder.stderr());
+    let r2 = Recording::open(&rec2).unwrap();
+    let world = r2.run_info().unwrap()["world"].clone();
+    assert!(
+        world.ends_with("/mine.toml") && std::path::Path::new(&world).is_file(),
+        "{world}"
+    );
+    let meta = r2.metadata().unwrap();
+    let w = &meta.iter().find(|(n, _)| n == "world").unwrap().1;
+    assert_eq!(w["embedded"], "true", "{w:?}");
+    assert_eq!(w["name"], "mine");
+}
