@@ -228,6 +228,39 @@ pub fn record_path(config: &iceoryx2::config::Config, name: &str) -> PathBuf {
     shm::path(&iox_prefix(config), &format!("{name}.progress"))
 }
 
+/// The names of the services whose records are on this prefix.
+pub fn record_names(config: &iceoryx2::config::Config) -> Vec<String> {
+    let head = format!("{}echoloc.", iox_prefix(config));
+    let mut out: Vec<String> = std::fs::read_dir(shm::SHM_DIR)
+        .map(|rd| {
+            rd.filter_map(|e| {
+                let name = e.ok()?.file_name().into_string().ok()?;
+                let rest = name.strip_prefix(&head)?.strip_suffix(".progress")?;
+                valid_name(rest).then(|| rest.to_string())
+            })
+            .collect()
+        })
+        .unwrap_or_default();
+    out.sort();
+    out
+}
+
+/// The last `seq` any service on this prefix published on `topic` in stream `stream_id`.
+pub fn last_published(
+    config: &iceoryx2::config::Config,
+    topic: &str,
+    stream_id: u64,
+) -> Option<u64> {
+    record_names(config)
+        .iter()
+        .filter_map(|n| Reader::open(config, n).ok().flatten()?.snapshot())
+        .filter_map(|s| {
+            let p = s.port(Direction::Output, topic)?;
+            (p.stream_id == stream_id).then_some(p.last_seq).flatten()
+        })
+        .max()
+}
+
 /// The name of this service's record: `ECHOLOC_SERVICE` (the supervisor sets it to the
 /// service's name in the pipeline config), else `default`.
 pub fn service_name(default: &str) -> String {

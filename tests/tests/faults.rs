@@ -1299,3 +1299,46 @@ fn kills_of_the_supervisor_with_a_consumer_then_adoption_lose_nothing_in_a_lossl
         );
     }
 }
+
+#[test]
+fn a_recorder_that_crash_loops_leaves_every_published_frame_recorded_or_counted() {
+    let dir = tempfile::tempdir().unwrap();
+    let prefix = Prefix::new("recloop");
+    let (p, out) = small_lossless(dir.path(), &prefix, 200_000, 3);
+    let c = p.to_str().unwrap();
+    let (st, so, se) = run(pipeline(dir.path(), &["up", c]), LONG);
+    assert!(st.success(), "{so}{se}");
+    let mut last = 0;
+    for _ in 0..5 {
+        wait_until("a recorder to kill", LONG, || {
+            pid_of(dir.path(), "recorder").is_some_and(|p| p != last && alive(p))
+        });
+        last = pid_of(dir.path(), "recorder").unwrap();
+        signal(last, libc::SIGKILL);
+    }
+    wait_until("the recorder failed and the source stalled", LONG, || {
+        service_state(dir.path(), "recorder")["status"] == "failed"
+            && service_state(dir.path(), "sim")["status"] == "failed"
+    });
+    let published = sent(&prefix, "sim", "epuck/sensors");
+    let (st, _, se) = run(pipeline(dir.path(), &["down", c]), LONG);
+    assert!(st.success(), "{se}");
+    let segs = segments(&out);
+    let frames = echoloc_schemas::recording::read_segments(&segs, &topic::sensors()).unwrap();
+    let mut covered: Vec<u64> = frames.messages.iter().map(|f| f.seq).collect();
+    for s in &segs {
+        for (n, m) in Recording::open(s).unwrap().metadata().unwrap() {
+            if n == "gap" && m["topic"] == "epuck/sensors" {
+                let first: u64 = m["first_missing"].parse().unwrap();
+                let k: u64 = m["missing"].parse().unwrap();
+                covered.extend(first..first + k);
+            }
+        }
+    }
+    covered.sort_unstable();
+    assert_eq!(
+        covered,
+        (0..published).collect::<Vec<u64>>(),
+        "recorded or counted, each once"
+    );
+}

@@ -546,7 +546,11 @@ pub fn run(settings: &Settings) -> Result<Report, RecorderError> {
             source,
         })?;
     let resumed = saved.is_some();
-    if settings.recover_only && (!resumed || recovered.entries.is_empty()) {
+    let saved_last = saved.as_deref().and_then(decode_last).unwrap_or_default();
+    if settings.recover_only
+        && (!resumed
+            || (recovered.entries.is_empty() && unrecorded_tails(&config, &saved_last).is_empty()))
+    {
         let mut record = record;
         record.close(Phase::Stopped);
         tracing::info!("recover only: the journal holds nothing to write");
@@ -603,7 +607,29 @@ pub fn run(settings: &Settings) -> Result<Report, RecorderError> {
     let mut subs: Vec<AnySub> = Vec::new();
     seg.record.set_phase(Phase::Running);
     let result = if settings.recover_only {
-        Ok(())
+        // What the producers published after the last message any recorder took: nobody can
+        // record it any more (the producers are gone), so it is counted, in the file.
+        let tails = unrecorded_tails(&config, &seg.last);
+        let gaps: Vec<Gap> = tails
+            .iter()
+            .map(|(topic, first, n)| Gap {
+                topic: topic.clone(),
+                first_missing: *first,
+                missing: *n,
+            })
+            .collect();
+        for g in &gaps {
+            tracing::warn!(
+                topic = g.topic,
+                first_missing = g.first_missing,
+                missing = g.missing,
+                "published while no recorder ran: counted as a gap"
+            );
+            let t = report.topics.entry(g.topic.clone()).or_default();
+            t.gaps += 1;
+            t.missing += g.missing;
+        }
+        write_round(&mut [], &gaps, &mut seg)
     } else {
         record_loop(settings, &config, &node, &mut seg, &mut subs)
     };
@@ -649,6 +675,21 @@ pub fn run(settings: &Settings) -> Result<Report, RecorderError> {
         .map(|m| m.len())
         .unwrap_or(0);
     Ok(report)
+}
+
+/// Per topic the recorder had: the messages its producer (any progress record on the prefix
+/// with that topic's stream as output) published after the last one recorded: (topic, first
+/// missing seq, how many).
+fn unrecorded_tails(
+    config: &Config,
+    last: &BTreeMap<String, (u64, u64)>,
+) -> Vec<(String, u64, u64)> {
+    last.iter()
+        .filter_map(|(topic, (stream, seq))| {
+            let published = progress::last_published(config, topic, *stream)?;
+            (published > *seq).then(|| (topic.clone(), seq + 1, published - seq))
+        })
+        .collect()
 }
 
 /// Writes a round's messages in stamp order and its gaps (flushed at once: a gap must not be
