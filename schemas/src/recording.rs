@@ -546,20 +546,10 @@ impl Recording {
                 })
                 .collect();
         }
-        let reader = mcap::read::LinearReader::new_with_options(
-            &self.data,
-            ReadOptions::IgnoreEndMagic.into(),
-        )
-        .map_err(mcap_err)?;
-        let mut out = Vec::new();
-        for record in reader {
-            match record {
-                Ok(mcap::records::Record::Metadata(m)) => out.push((m.name, m.metadata)),
-                Ok(_) => {}
-                Err(_) => break,
-            }
-        }
-        Ok(out)
+        self.linear(|record| match record {
+            mcap::records::Record::Metadata(m) => Some((m.name, m.metadata)),
+            _ => None,
+        })
     }
 
     /// The attached files (name, media type, bytes), in file order.
@@ -583,26 +573,31 @@ impl Recording {
                 })
                 .collect();
         }
+        self.linear(|record| match record {
+            mcap::records::Record::Attachment { header, data, .. } => Some(AttachedFile {
+                name: header.name,
+                media_type: header.media_type,
+                data: data.into_owned(),
+            }),
+            _ => None,
+        })
+    }
+
+    /// The records `pick` takes, read linearly (a file without a summary: a crash-cut one),
+    /// up to the first record that does not parse.
+    fn linear<T>(
+        &self,
+        mut pick: impl FnMut(mcap::records::Record<'_>) -> Option<T>,
+    ) -> Result<Vec<T>, RecordingError> {
         let reader = mcap::read::LinearReader::new_with_options(
             &self.data,
             ReadOptions::IgnoreEndMagic.into(),
         )
-        .map_err(mcap_err)?;
-        let mut out = Vec::new();
-        for record in reader {
-            match record {
-                Ok(mcap::records::Record::Attachment { header, data, .. }) => {
-                    out.push(AttachedFile {
-                        name: header.name,
-                        media_type: header.media_type,
-                        data: data.into_owned(),
-                    })
-                }
-                Ok(_) => {}
-                Err(_) => break,
-            }
-        }
-        Ok(out)
+        .map_err(|source| RecordingError::Mcap {
+            path: self.path.clone(),
+            source,
+        })?;
+        Ok(reader.map_while(Result::ok).filter_map(&mut pick).collect())
     }
 
     /// The run's description (the first `run` metadata record: world, seed, source, …);

@@ -176,9 +176,7 @@ pub fn load(settings: &Settings) -> Result<Loaded, ReplayError> {
                     .and_then(|p| echoloc_world::World::load(p).ok());
                 let same = local.is_some_and(|l| {
                     l.name == w.world.name
-                        && l.points == w.world.points
-                        && l.rooms == w.world.rooms
-                        && l.events == w.world.events
+                        && echoloc_world::bundle::differences(&l, &w.world).is_none()
                 });
                 let p = w.world.metadata_path.to_string_lossy().into_owned();
                 if !same && p.len() < 256 {

@@ -1,5 +1,5 @@
 //! Reservoir and readout figures, beside ReservoirPy measured in the same run (prints, asserts
-//! nothing). Configuration as `../shared/anchors/reservoirpy_bench.py`: 800 neurons, 10 inputs,
+//! nothing). Configuration as `reservoirpy_bench.py` beside this file: 800 neurons, 10 inputs,
 //! 3 leak pools, spectral radius 0.9, W_in ternary, T = 10,000, 30 ridge outputs, a 10-value λ grid.
 //!
 //!     cargo bench -p echoloc-reservoir --bench reservoir            # ours, then ReservoirPy
@@ -400,8 +400,8 @@ fn main() {
     if std::env::var_os("ECHOLOC_SKIP_RESERVOIRPY").is_some() {
         return;
     }
-    let root = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("../..");
-    let script = root.join("../shared/anchors/reservoirpy_bench.py");
+    let script =
+        std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("benches/reservoirpy_bench.py");
     let python = std::env::var("ECHOLOC_PYTHON").unwrap_or_else(|_| "python3".into());
     println!(
         "\n== ReservoirPy, same machine, same run: {python} {}",

@@ -225,8 +225,9 @@ pub enum RecordedWorldError {
     },
 }
 
-/// Whether two worlds label alike: same name, points, graph, rooms and events.
-fn differences(a: &World, b: &World) -> Option<String> {
+/// What of the labelling two worlds do not share (points with the graph, rooms, events), as
+/// " (its … differ)", or `None` when they label alike.
+pub fn differences(a: &World, b: &World) -> Option<String> {
     let mut d = Vec::new();
     if a.points != b.points {
         d.push("points");
