@@ -28,8 +28,17 @@ use std::time::Duration;
 /// Samples a subscriber may hold unread before live mode overwrites / lossless mode blocks.
 pub const SUBSCRIBER_BUFFER: usize = 256;
 /// Samples a resuming subscriber receives from before it connected: as many as a subscriber's
-/// buffer holds, so what a dead consumer left queued is still there for its successor.
+/// buffer holds (iceoryx2 delivers no more history than that).
 pub const HISTORY: usize = SUBSCRIBER_BUFFER;
+/// Messages a stage may take before its record's checkpoint covers them (each stage commits
+/// per message or per drain round, after counting: at most 1 behind).
+pub const RESUME_SLACK: usize = 8;
+/// Lossless: how many messages a publisher may send past what its slowest consumer has
+/// taken, by that consumer's progress record. A consumer killed at any moment has then left
+/// at most `LOSSLESS_CREDIT + RESUME_SLACK` = [`HISTORY`] messages unprocessed, all of which
+/// its successor gets from the history. Backpressure at the queue alone cannot promise that:
+/// a dead consumer's full queue plus the send blocked on it is one more than the history.
+pub const LOSSLESS_CREDIT: usize = HISTORY - RESUME_SLACK;
 /// Samples a subscriber may borrow at once.
 pub const MAX_BORROWED: usize = 4;
 /// Publishers per topic (a restarted publisher may briefly overlap its dead predecessor).
@@ -237,6 +246,8 @@ impl core::fmt::Display for Stream {
 /// An opened topic: its publish-subscribe service and its companion event service.
 pub struct Channel<T: Message> {
     topic: Topic<T>,
+    /// The node's config (its prefix: where the consumers' progress records are).
+    config: Config,
     pubsub: ps_factory::PortFactory<ipc::Service, T, ()>,
     event: event_factory::PortFactory<ipc::Service>,
 }
@@ -303,6 +314,7 @@ impl<T: Message> Topic<T> {
             })?;
         Ok(Channel {
             topic: self.clone(),
+            config: node.config().clone(),
             pubsub,
             event: self.event_service(node)?,
         })
@@ -377,6 +389,7 @@ impl<T: Message> Topic<T> {
             })?;
         Ok(Channel {
             topic: self.clone(),
+            config: node.config().clone(),
             pubsub,
             event: self.event_service(node)?,
         })
@@ -545,12 +558,22 @@ impl<T: Message> Channel<T> {
             .notifier_builder()
             .create()
             .map_err(|e| port_err("notifier", format!("{e:?}")))?;
+        let consumers = (self.delivery() == Delivery::Lossless).then(|| {
+            let stream = self.stream().map_or(0, |s| s.id);
+            std::cell::RefCell::new(crate::progress::Consumers::new(
+                &self.config,
+                self.name(),
+                stream,
+            ))
+        });
         Ok(Publisher {
             delivery: self.delivery(),
             options,
             channel: self,
             port,
             notifier,
+            consumers,
+            credit_until: std::cell::Cell::new(0),
         })
     }
 
@@ -675,6 +698,10 @@ pub struct Publisher<T: Message> {
     channel: Channel<T>,
     port: iceoryx2::port::publisher::Publisher<ipc::Service, T, ()>,
     notifier: iceoryx2::port::notifier::Notifier<ipc::Service>,
+    /// Lossless: the consumers' records, for the credit.
+    consumers: Option<std::cell::RefCell<crate::progress::Consumers>>,
+    /// Lossless: the first `seq` the credit does not cover yet (cached between looks).
+    credit_until: std::cell::Cell<u64>,
 }
 
 impl<T: Message> Publisher<T> {
@@ -695,8 +722,11 @@ impl<T: Message> Publisher<T> {
             topic: name.to_string(),
             reason: e,
         };
-        if self.delivery == Delivery::Lossless && self.options.min_subscribers > 0 {
-            self.await_subscribers()?;
+        if self.delivery == Delivery::Lossless {
+            if self.options.min_subscribers > 0 {
+                self.await_subscribers()?;
+            }
+            self.await_credit(msg.seq())?;
         }
         let sample = self
             .port
@@ -723,6 +753,51 @@ impl<T: Message> Publisher<T> {
             .notify()
             .map_err(|e| err("notify", self.name(), format!("{e:?}")))?;
         Ok(())
+    }
+
+    /// Lossless: waits until sending `seq` keeps every consumer within [`LOSSLESS_CREDIT`]
+    /// messages of what it has taken (by its progress record), so that whatever happens to
+    /// it, its successor finds all it had not processed in the history.
+    fn await_credit(&self, seq: u64) -> Result<(), BusError> {
+        let Some(consumers) = &self.consumers else {
+            return Ok(());
+        };
+        if seq < self.credit_until.get() {
+            return Ok(());
+        }
+        let mut consumers = consumers.borrow_mut();
+        let start = std::time::Instant::now();
+        loop {
+            let Some(taken) = consumers.slowest_taken() else {
+                // No consumer has taken anything yet: the queue's backpressure holds.
+                return Ok(());
+            };
+            let until = taken.saturating_add(1 + LOSSLESS_CREDIT as u64);
+            if seq < until {
+                self.credit_until.set(until);
+                return Ok(());
+            }
+            if terminating() {
+                return Err(BusError::Interrupted);
+            }
+            if start.elapsed() >= self.options.stall_timeout {
+                crate::progress::mark_stalled();
+                let who = consumers
+                    .slowest()
+                    .map_or_else(|| "?".to_string(), |s| format!("'{}' (took seq {})", s.name, s.taken));
+                return Err(BusError::Stalled {
+                    topic: self.name().to_string(),
+                    timeout: self.options.stall_timeout,
+                    reason: format!(
+                        "consumer {who} is {LOSSLESS_CREDIT} messages behind seq {seq}, by its progress record"
+                    ),
+                });
+            }
+            // A consumer's successor gets the history (and can catch up) only once connected.
+            self.update_connections()?;
+            // Yield the core to the consumer instead of spinning (2 cores).
+            std::thread::sleep(Duration::from_micros(20));
+        }
     }
 
     /// Lossless: waits until the declared subscribers are connected (a consumer that died

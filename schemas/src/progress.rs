@@ -391,13 +391,7 @@ impl Progress {
     /// predecessor's port, counters and all). `stream_id` is the stream's identity (see
     /// [`crate::bus::Channel::stream_id`]). Panics if more than [`MAX_PORTS`] are registered.
     pub fn register(&mut self, direction: Direction, topic: &str, stream_id: u64) -> PortId {
-        let mut name = [0u8; MAX_TOPIC_NAME];
-        let n = topic.len().min(MAX_TOPIC_NAME);
-        name[..n].copy_from_slice(&topic.as_bytes()[..n]);
-        let words: Vec<u64> = name
-            .chunks(8)
-            .map(|c| u64::from_le_bytes(c.try_into().expect("8 bytes")))
-            .collect();
+        let words = topic_words(topic);
         let base = |i: usize| PORTS + i * PORT_SIZE;
         let w = |i: usize, o: usize| self.map.word(base(i) + o);
         let matches = |i: usize| {
@@ -551,6 +545,18 @@ impl Snapshot {
     }
 }
 
+/// A topic's name as a port stores it: [`MAX_TOPIC_NAME`] bytes (cut, zero-padded) in words.
+fn topic_words(topic: &str) -> [u64; MAX_TOPIC_NAME / 8] {
+    let mut name = [0u8; MAX_TOPIC_NAME];
+    let n = topic.len().min(MAX_TOPIC_NAME);
+    name[..n].copy_from_slice(&topic.as_bytes()[..n]);
+    let mut words = [0u64; MAX_TOPIC_NAME / 8];
+    for (w, c) in words.iter_mut().zip(name.chunks(8)) {
+        *w = u64::from_le_bytes(c.try_into().expect("8 bytes"));
+    }
+    words
+}
+
 /// Reads records without owning them (no lock, no write).
 pub struct Reader {
     map: MappedFile,
@@ -575,6 +581,23 @@ impl Reader {
                 source,
             }),
         }
+    }
+
+    /// The last `seq` this record's stage took of `topic` (as [`topic_words`]) in stream
+    /// `stream_id`, without allocating: `None` if the record is not initialised, was closed
+    /// cleanly, has no such input, or has taken nothing of it yet.
+    fn input_taken(&self, topic: &[u64; MAX_TOPIC_NAME / 8], stream_id: u64) -> Option<u64> {
+        let w = |o| self.map.word(o).load(Ordering::Acquire);
+        if w(W_MAGIC) != MAGIC || w(W_LAYOUT) != LAYOUT || w(W_CLOSED) == 1 {
+            return None;
+        }
+        (0..MAX_PORTS).find_map(|i| {
+            let b = PORTS + i * PORT_SIZE;
+            let this = w(b + P_DIRECTION) == Direction::Input as u64
+                && w(b + P_STREAM) == stream_id
+                && (0..topic.len()).all(|k| w(b + P_NAME + 8 * k) == topic[k]);
+            this.then(|| w(b + P_LAST_SEQ).checked_sub(1)).flatten()
+        })
     }
 
     /// The record now; `None` while it has never been initialised.
@@ -620,6 +643,83 @@ impl Reader {
             starts: w(W_STARTS),
             ports,
         })
+    }
+}
+
+/// How often [`Consumers`] looks for records that appeared.
+const CONSUMER_RESCAN: std::time::Duration = std::time::Duration::from_millis(250);
+
+/// The consumers of one stream of a topic, as far as their records say each has taken it:
+/// what a lossless publisher needs to keep each consumer within [`crate::bus::LOSSLESS_CREDIT`]
+/// messages of what it sent (see [`crate::bus::Publisher::send`]).
+///
+/// A consumer counts from its first message until it ends cleanly, alive or dead: a consumer
+/// killed mid-stream is waited for, since its successor resumes from its record. Records of
+/// other streams (another run on this prefix) and observers (which keep no record) do not count.
+pub struct Consumers {
+    config: iceoryx2::config::Config,
+    topic: [u64; MAX_TOPIC_NAME / 8],
+    stream_id: u64,
+    readers: Vec<(String, Reader)>,
+    scanned: Option<std::time::Instant>,
+}
+
+/// The consumer furthest behind.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub struct Slowest {
+    /// Its service name.
+    pub name: String,
+    /// The last `seq` it took.
+    pub taken: u64,
+}
+
+impl Consumers {
+    /// The consumers of `topic`'s stream `stream_id` on the prefix of `config`.
+    pub fn new(config: &iceoryx2::config::Config, topic: &str, stream_id: u64) -> Consumers {
+        Consumers {
+            config: config.clone(),
+            topic: topic_words(topic),
+            stream_id,
+            readers: Vec::new(),
+            scanned: None,
+        }
+    }
+
+    /// The lowest `seq` any consumer has taken last (`None`: no consumer has taken any yet).
+    /// Cheap: no allocation, except when it looks for new records (every 250 ms at most).
+    pub fn slowest_taken(&mut self) -> Option<u64> {
+        if self.scanned.map_or(true, |t| t.elapsed() >= CONSUMER_RESCAN) {
+            self.rescan();
+        }
+        self.readers
+            .iter()
+            .filter_map(|(_, r)| r.input_taken(&self.topic, self.stream_id))
+            .min()
+    }
+
+    /// The consumer furthest behind, named (for an error message).
+    pub fn slowest(&mut self) -> Option<Slowest> {
+        let taken = self.slowest_taken()?;
+        let (name, _) = self
+            .readers
+            .iter()
+            .find(|(_, r)| r.input_taken(&self.topic, self.stream_id) == Some(taken))?;
+        Some(Slowest {
+            name: name.clone(),
+            taken,
+        })
+    }
+
+    fn rescan(&mut self) {
+        self.scanned = Some(std::time::Instant::now());
+        for name in record_names(&self.config) {
+            if self.readers.iter().any(|(n, _)| *n == name) {
+                continue;
+            }
+            if let Ok(Some(r)) = Reader::open(&self.config, &name) {
+                self.readers.push((name, r));
+            }
+        }
     }
 }
 

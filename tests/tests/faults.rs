@@ -23,6 +23,29 @@ fn pipeline(root_dir: &Path, args: &[&str]) -> Command {
     cmd
 }
 
+/// Stops a run whose test failed midway, so that its services do not outlive the test.
+struct DownOnPanic<'a> {
+    dir: &'a Path,
+    config: String,
+}
+
+impl<'a> DownOnPanic<'a> {
+    fn new(dir: &'a Path, config: &str) -> DownOnPanic<'a> {
+        DownOnPanic {
+            dir,
+            config: config.to_string(),
+        }
+    }
+}
+
+impl Drop for DownOnPanic<'_> {
+    fn drop(&mut self) {
+        if std::thread::panicking() {
+            let _ = run(pipeline(self.dir, &["down", &self.config]), LONG);
+        }
+    }
+}
+
 fn state(dir: &Path) -> serde_json::Value {
     serde_json::from_str(&std::fs::read_to_string(dir.join("run/state.json")).unwrap()).unwrap()
 }
@@ -118,6 +141,7 @@ fn chaos_kills_of_every_service_and_the_supervisor_lose_nothing_uncounted_in_a_l
     );
     let config = lossless_config(dir.path(), &prefix, &model, &out, &sim_args);
     let c = config.to_str().unwrap();
+    let _down = DownOnPanic::new(dir.path(), c);
     let (status, stdout, stderr) = run(pipeline(dir.path(), &["up", c]), LONG);
     assert!(status.success(), "{stdout}{stderr}");
 
@@ -483,6 +507,7 @@ fn a_recorder_killed_twice_leaves_three_segments_none_truncated_everything_recor
     let out = dir.path().join("live.mcap");
     let config = live_config(dir.path(), "p.toml", prefix.name(), &out, "");
     let c = config.to_str().unwrap();
+    let _down = DownOnPanic::new(dir.path(), c);
     let (st, so, se) = run(pipeline(dir.path(), &["up", c]), LONG);
     assert!(st.success(), "{so}{se}");
     let mut sizes = Vec::new();
@@ -553,6 +578,7 @@ fn a_killed_supervisor_leaves_its_services_running_status_says_so_and_down_stops
     let out = dir.path().join("live.mcap");
     let config = live_config(dir.path(), "p.toml", prefix.name(), &out, "");
     let c = config.to_str().unwrap();
+    let _down = DownOnPanic::new(dir.path(), c);
     let (st, so, se) = run(pipeline(dir.path(), &["up", c]), LONG);
     assert!(st.success(), "{so}{se}");
     let sup = state(dir.path())["supervisor_pid"].as_i64().unwrap() as i32;
@@ -649,6 +675,7 @@ fn a_service_that_keeps_failing_during_a_run_is_marked_failed_with_its_reason() 
     );
     let config = live_config(dir.path(), "p.toml", prefix.name(), &out, &extra);
     let c = config.to_str().unwrap();
+    let _down = DownOnPanic::new(dir.path(), c);
     let (st, so, se) = run(pipeline(dir.path(), &["up", c]), LONG);
     assert!(st.success(), "{so}{se}");
     // Its model is replaced by junk (the service refuses it and keeps the old one), then it
@@ -691,6 +718,7 @@ fn status_into_a_closed_pipe_ends_quietly() {
         "",
     );
     let c = config.to_str().unwrap();
+    let _down = DownOnPanic::new(dir.path(), c);
     let (st, so, se) = run(pipeline(dir.path(), &["up", c]), LONG);
     assert!(st.success(), "{so}{se}");
     // `status | head -1`: read one line, close the pipe.
@@ -875,6 +903,7 @@ fn signals_that_are_not_a_stop_leave_the_supervisor_running_and_a_stopped_one_is
         "",
     );
     let c = config.to_str().unwrap();
+    let _down = DownOnPanic::new(dir.path(), c);
     let (st, so, se) = run(pipeline(dir.path(), &["up", c]), LONG);
     assert!(st.success(), "{so}{se}");
     let sup = state(dir.path())["supervisor_pid"].as_i64().unwrap() as i32;
@@ -927,6 +956,7 @@ fn down_stops_everything_even_if_the_supervisor_is_killed_while_stopping() {
         "",
     );
     let c = config.to_str().unwrap();
+    let _down = DownOnPanic::new(dir.path(), c);
     let (st, so, se) = run(pipeline(dir.path(), &["up", c]), LONG);
     assert!(st.success(), "{so}{se}");
     let sup = state(dir.path())["supervisor_pid"].as_i64().unwrap() as i32;
@@ -977,6 +1007,7 @@ args = ["--world", "p2", "--seed", "4", "--delivery", "lossless", "--frames", "3
     )
     .unwrap();
     let c = p.to_str().unwrap();
+    let _down = DownOnPanic::new(dir.path(), c);
     let (st, so, se) = run(pipeline(dir.path(), &["up", c]), LONG);
     assert!(st.success(), "{so}{se}");
     let sup = state(dir.path())["supervisor_pid"].as_i64().unwrap() as i32;
@@ -1035,6 +1066,7 @@ args = ["--world", "p2", "--seed", "4", "--delivery", "lossless", "--frames", "2
     )
     .unwrap();
     let c = p.to_str().unwrap();
+    let _down = DownOnPanic::new(dir.path(), c);
     let (st, so, se) = run(pipeline(dir.path(), &["up", c]), LONG);
     assert!(st.success(), "{so}{se}");
     wait_until("the recorder to take every frame", LONG, || {
@@ -1064,6 +1096,7 @@ fn a_lossless_source_that_stalls_on_a_stopped_consumer_is_not_restarted_past_it(
     let prefix = Prefix::new("stall");
     let (p, _) = small_lossless(dir.path(), &prefix, 100_000, 2);
     let c = p.to_str().unwrap();
+    let _down = DownOnPanic::new(dir.path(), c);
     let (st, so, se) = run(pipeline(dir.path(), &["up", c]), LONG);
     assert!(st.success(), "{so}{se}");
     let ds = pid_of(dir.path(), "downsampler-10").unwrap();
@@ -1114,6 +1147,7 @@ fn down_while_up_is_still_starting_stops_what_it_started() {
         "",
     );
     let c = config.to_str().unwrap();
+    let _down = DownOnPanic::new(dir.path(), c);
     let mut up = Proc::spawn(pipeline(dir.path(), &["up", c]));
     // As soon as the supervisor has started its first service.
     wait_until("the first service started", LONG, || {
@@ -1180,6 +1214,7 @@ fn an_adopted_lossless_source_that_stalls_is_not_restarted_past_the_consumer_eit
     let prefix = Prefix::new("stalladopt");
     let (p, _) = small_lossless(dir.path(), &prefix, 200_000, 2);
     let c = p.to_str().unwrap();
+    let _down = DownOnPanic::new(dir.path(), c);
     let (st, so, se) = run(pipeline(dir.path(), &["up", c]), LONG);
     assert!(st.success(), "{so}{se}");
     let sup = state(dir.path())["supervisor_pid"].as_i64().unwrap() as i32;
@@ -1204,6 +1239,7 @@ fn a_lossless_stage_stopped_from_outside_is_restarted_and_continues_its_stream()
     let prefix = Prefix::new("termsim");
     let (p, out) = small_lossless(dir.path(), &prefix, 6000, 30);
     let c = p.to_str().unwrap();
+    let _down = DownOnPanic::new(dir.path(), c);
     let (st, so, se) = run(pipeline(dir.path(), &["up", c]), LONG);
     assert!(st.success(), "{so}{se}");
     for victim in ["sim", "downsampler-10"] {
@@ -1260,10 +1296,22 @@ fn continued_without_loss(dir: &Path, prefix: &Prefix, c: &str) {
 
 #[test]
 fn kills_of_the_supervisor_with_a_consumer_then_adoption_lose_nothing_in_a_lossless_run() {
+    supervisor_and_consumer_killed_then_adopted("adoptkill", Duration::ZERO);
+}
+
+/// The same kills with nobody supervising for a second: the source fills the dead
+/// consumer's queue and blocks in a send before the adopting supervisor cleans the dead port.
+#[test]
+fn kills_of_the_supervisor_with_a_consumer_a_second_before_adoption_lose_nothing() {
+    supervisor_and_consumer_killed_then_adopted("adoptlate", Duration::from_secs(1));
+}
+
+fn supervisor_and_consumer_killed_then_adopted(name: &str, unsupervised: Duration) {
     let dir = tempfile::tempdir().unwrap();
-    let prefix = Prefix::new("adoptkill");
+    let prefix = Prefix::new(name);
     let (p, out) = small_lossless(dir.path(), &prefix, 8000, 120);
     let c = p.to_str().unwrap();
+    let _down = DownOnPanic::new(dir.path(), c);
     let (st, so, se) = run(pipeline(dir.path(), &["up", c]), LONG);
     assert!(st.success(), "{so}{se}");
     for victim in ["downsampler-10", "recorder", "downsampler-10"] {
@@ -1276,6 +1324,7 @@ fn kills_of_the_supervisor_with_a_consumer_then_adoption_lose_nothing_in_a_lossl
         signal(sup, libc::SIGKILL);
         signal(pid, libc::SIGKILL);
         wait_until("both dead", LONG, || !alive(sup) && !alive(pid));
+        std::thread::sleep(unsupervised);
         let (st, so, se) = run(pipeline(dir.path(), &["up", c]), LONG);
         assert!(st.success(), "{so}{se}");
     }
@@ -1306,6 +1355,7 @@ fn a_recorder_that_crash_loops_leaves_every_published_frame_recorded_or_counted(
     let prefix = Prefix::new("recloop");
     let (p, out) = small_lossless(dir.path(), &prefix, 200_000, 3);
     let c = p.to_str().unwrap();
+    let _down = DownOnPanic::new(dir.path(), c);
     let (st, so, se) = run(pipeline(dir.path(), &["up", c]), LONG);
     assert!(st.success(), "{so}{se}");
     let mut last = 0;
@@ -1341,4 +1391,56 @@ fn a_recorder_that_crash_loops_leaves_every_published_frame_recorded_or_counted(
         (0..published).collect::<Vec<u64>>(),
         "recorded or counted, each once"
     );
+}
+
+/// A consumer that hangs until its queue is full and the source blocks on it, then is killed:
+/// its successor takes up exactly where it stopped, with the supervisor alive throughout.
+#[test]
+fn a_consumer_killed_while_the_source_waits_on_its_full_queue_loses_nothing() {
+    let dir = tempfile::tempdir().unwrap();
+    let prefix = Prefix::new("fullkill");
+    let (p, out) = small_lossless(dir.path(), &prefix, 6000, 120);
+    let c = p.to_str().unwrap();
+    let _down = DownOnPanic::new(dir.path(), c);
+    let (st, so, se) = run(pipeline(dir.path(), &["up", c]), LONG);
+    assert!(st.success(), "{so}{se}");
+    for victim in ["downsampler-10", "recorder"] {
+        let mark = sent(&prefix, "sim", "epuck/sensors");
+        wait_until("frames flowing", LONG, || {
+            sent(&prefix, "sim", "epuck/sensors") > mark + 300
+        });
+        let pid = pid_of(dir.path(), victim).unwrap();
+        signal(pid, libc::SIGSTOP);
+        // The source is blocked once it has published a queue's worth past the consumer.
+        wait_until("the source blocked on the stopped consumer", LONG, || {
+            let taken = in_last(&prefix, victim, "epuck/sensors").unwrap_or(0);
+            sent(&prefix, "sim", "epuck/sensors")
+                >= taken + echoloc_schemas::bus::LOSSLESS_CREDIT as u64
+        });
+        std::thread::sleep(Duration::from_millis(200));
+        signal(pid, libc::SIGKILL);
+        wait_until("the victim restarted", LONG, || {
+            pid_of(dir.path(), victim).is_some_and(|p| p != pid)
+        });
+    }
+    wait_until("the blocks all made", LONG, || {
+        in_last(&prefix, "recorder", "epuck/sensors/ds10") == Some(599)
+    });
+    let (st, _, se) = run(pipeline(dir.path(), &["down", c]), LONG);
+    assert!(st.success(), "{se}");
+    let segs = segments(&out);
+    let frames = echoloc_schemas::recording::read_segments(&segs, &topic::sensors()).unwrap();
+    let seqs: Vec<u64> = frames.messages.iter().map(|f| f.seq).collect();
+    assert_eq!(not_in(&seqs, 6000), Vec::<u64>::new(), "frames not recorded");
+    assert_eq!(seqs.len(), 6000, "each once");
+    let blocks = echoloc_schemas::recording::read_segments(&segs, &topic::downsampled(10)).unwrap();
+    let seqs: Vec<u64> = blocks.messages.iter().map(|f| f.seq).collect();
+    assert_eq!(not_in(&seqs, 600), Vec::<u64>::new(), "blocks not recorded");
+    assert_eq!(seqs.len(), 600, "each once");
+}
+
+/// The seqs of `0..n` that `seqs` lacks.
+fn not_in(seqs: &[u64], n: u64) -> Vec<u64> {
+    let have: std::collections::BTreeSet<u64> = seqs.iter().copied().collect();
+    (0..n).filter(|s| !have.contains(s)).collect()
 }
