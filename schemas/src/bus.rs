@@ -782,9 +782,10 @@ impl<T: Message> Publisher<T> {
             }
             if start.elapsed() >= self.options.stall_timeout {
                 crate::progress::mark_stalled();
-                let who = consumers
-                    .slowest()
-                    .map_or_else(|| "?".to_string(), |s| format!("'{}' (took seq {})", s.name, s.taken));
+                let who = consumers.slowest().map_or_else(
+                    || "?".to_string(),
+                    |s| format!("'{}' (took seq {})", s.name, s.taken),
+                );
                 return Err(BusError::Stalled {
                     topic: self.name().to_string(),
                     timeout: self.options.stall_timeout,
@@ -795,8 +796,14 @@ impl<T: Message> Publisher<T> {
             }
             // A consumer's successor gets the history (and can catch up) only once connected.
             self.update_connections()?;
-            // Yield the core to the consumer instead of spinning (2 cores).
-            std::thread::sleep(Duration::from_micros(20));
+            // Yield the core to the consumer instead of spinning (2 cores); a consumer that
+            // takes long (stopped, restarting) is looked at less often.
+            let pause = if start.elapsed() < Duration::from_millis(2) {
+                20
+            } else {
+                500
+            };
+            std::thread::sleep(Duration::from_micros(pause));
         }
     }
 

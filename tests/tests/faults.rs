@@ -1431,7 +1431,11 @@ fn a_consumer_killed_while_the_source_waits_on_its_full_queue_loses_nothing() {
     let segs = segments(&out);
     let frames = echoloc_schemas::recording::read_segments(&segs, &topic::sensors()).unwrap();
     let seqs: Vec<u64> = frames.messages.iter().map(|f| f.seq).collect();
-    assert_eq!(not_in(&seqs, 6000), Vec::<u64>::new(), "frames not recorded");
+    assert_eq!(
+        not_in(&seqs, 6000),
+        Vec::<u64>::new(),
+        "frames not recorded"
+    );
     assert_eq!(seqs.len(), 6000, "each once");
     let blocks = echoloc_schemas::recording::read_segments(&segs, &topic::downsampled(10)).unwrap();
     let seqs: Vec<u64> = blocks.messages.iter().map(|f| f.seq).collect();

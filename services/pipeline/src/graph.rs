@@ -26,6 +26,8 @@ pub struct Node {
 pub struct Graph {
     /// Per service.
     pub nodes: Vec<Node>,
+    /// The services' names, in the same order.
+    pub names: Vec<String>,
 }
 
 impl Graph {
@@ -130,7 +132,8 @@ impl Graph {
                 _ => {}
             }
         }
-        Ok(Graph { nodes })
+        let names = c.services.iter().map(|s| s.name.clone()).collect();
+        Ok(Graph { nodes, names })
     }
 
     /// Services that must receive every message of `topic` (observers are not counted).

@@ -83,6 +83,19 @@ pub struct Observed<'a> {
     pub started_ns: u64,
     /// Its progress record, if it exists.
     pub record: Option<&'a Snapshot>,
+    /// Stopped by a signal (SIGSTOP, SIGTSTP, a debugger): it does nothing until SIGCONT.
+    pub stopped: bool,
+}
+
+/// Whether process `pid` is stopped by a signal or a tracer (`T` or `t` in /proc/<pid>/stat).
+pub fn is_stopped(pid: u32) -> bool {
+    let Ok(stat) = std::fs::read_to_string(format!("/proc/{pid}/stat")) else {
+        return false;
+    };
+    // The state follows the command name, which is in parentheses and may contain any byte.
+    stat.rsplit_once(')')
+        .and_then(|(_, rest)| rest.trim_start().chars().next())
+        .is_some_and(|c| c == 'T' || c == 't')
 }
 
 fn secs(ns: u64) -> String {
@@ -102,6 +115,11 @@ pub fn evaluate(graph: &Graph, all: &[Option<Observed>], i: usize, now_ns: u64) 
     let Some(me) = all[i] else {
         return Health::Restarting("not running".into());
     };
+    if me.stopped {
+        return Health::Unhealthy(
+            "stopped by a signal (SIGSTOP or SIGTSTP): it does nothing until SIGCONT".into(),
+        );
+    }
     let age = now_ns.saturating_sub(me.started_ns);
     let Some(rec) = me.record.filter(|r| r.pid == me.pid as u64) else {
         if age > START {
@@ -264,9 +282,16 @@ fn held_back(
                 .and_then(|r| r.port(Direction::Input, &out.topic))
                 .and_then(|p| p.last_seq);
             if all[j].is_none() || taken.is_none_or(|t| t < sent) {
+                let stopped = all[j].is_some_and(|o| o.stopped);
                 return Some(format!(
-                    "its consumer #{j} has not taken everything on {}",
-                    out.topic
+                    "its consumer {} has not taken everything on {}{}",
+                    graph.names.get(j).map_or("?", |n| n.as_str()),
+                    out.topic,
+                    if stopped {
+                        " (it is stopped by a signal)"
+                    } else {
+                        ""
+                    }
                 ));
             }
         }
@@ -331,6 +356,7 @@ mod tests {
                     ratio: 10,
                 },
             ],
+            names: vec!["sim".into(), "downsampler-10".into()],
         }
     }
 
@@ -367,11 +393,13 @@ mod tests {
                 pid: 1,
                 started_ns: 0,
                 record: Some(&sim),
+                stopped: false,
             }),
             Some(Observed {
                 pid: 2,
                 started_ns: 0,
                 record: Some(&ds),
+                stopped: false,
             }),
         ];
         let h = evaluate(&g, &all, 1, now);
@@ -394,6 +422,7 @@ mod tests {
                 pid: 2,
                 started_ns: 0,
                 record: Some(&ds),
+                stopped: false,
             }),
         ];
         assert_eq!(evaluate(&g, &all, 1, now), Health::Healthy);
@@ -431,11 +460,13 @@ mod tests {
                 pid: 1,
                 started_ns: 0,
                 record: Some(&sim),
+                stopped: false,
             }),
             Some(Observed {
                 pid: 2,
                 started_ns: 0,
                 record: Some(&ds),
+                stopped: false,
             }),
         ];
         assert!(
@@ -482,12 +513,14 @@ mod tests {
                 pid: 2,
                 started_ns: 0,
                 record: Some(r),
+                stopped: false,
             })
         };
         let src = Some(Observed {
             pid: 1,
             started_ns: 0,
             record: Some(&sim),
+            stopped: false,
         });
         assert!(matches!(
             evaluate(&g, &[src, obs(&ds_behind)], 0, now),
@@ -504,6 +537,7 @@ mod tests {
                     pid: 9,
                     started_ns: now - S,
                     record: Some(&sim),
+                    stopped: false,
                 }),
                 None,
             ],
@@ -518,6 +552,7 @@ mod tests {
                     pid: 9,
                     started_ns: 0,
                     record: Some(&sim),
+                    stopped: false,
                 }),
                 None,
             ],
@@ -525,5 +560,74 @@ mod tests {
             now,
         );
         assert!(matches!(h, Health::Unhealthy(r) if r.contains("no progress record")));
+    }
+
+    #[test]
+    fn a_stopped_service_is_unhealthy_and_its_producer_held_back_by_it_says_so() {
+        let g = graph();
+        let now = 100 * S;
+        let sim = snap(
+            1,
+            vec![port(
+                Direction::Output,
+                "epuck/sensors",
+                Some(1500),
+                50 * S,
+                1501,
+            )],
+        );
+        let ds = snap(
+            2,
+            vec![port(
+                Direction::Input,
+                "epuck/sensors",
+                Some(1252),
+                50 * S,
+                1253,
+            )],
+        );
+        let obs = |pid, r, stopped| {
+            Some(Observed {
+                pid,
+                started_ns: 0,
+                record: Some(r),
+                stopped,
+            })
+        };
+        let all = [obs(1, &sim, false), obs(2, &ds, true)];
+        let h = evaluate(&g, &all, 1, now);
+        assert!(
+            matches!(&h, Health::Unhealthy(r) if r.contains("SIGCONT")),
+            "{h:?}"
+        );
+        let h = evaluate(&g, &all, 0, now);
+        assert!(
+            matches!(&h, Health::HeldBack(r) if r.contains("downsampler-10") && r.contains("stopped")),
+            "{h:?}"
+        );
+    }
+
+    #[test]
+    fn a_process_stopped_by_sigstop_is_seen_stopped_until_sigcont() {
+        assert!(!is_stopped(std::process::id()));
+        assert!(!is_stopped(u32::MAX), "no such process");
+        let mut child = std::process::Command::new("sleep")
+            .arg("30")
+            .spawn()
+            .unwrap();
+        let pid = child.id();
+        let signal = |s| unsafe { libc::kill(pid as i32, s) };
+        signal(libc::SIGSTOP);
+        let seen = |want: bool| {
+            (0..200).any(|_| {
+                std::thread::sleep(std::time::Duration::from_millis(10));
+                is_stopped(pid) == want
+            })
+        };
+        assert!(seen(true), "stopped");
+        signal(libc::SIGCONT);
+        assert!(seen(false), "continued");
+        child.kill().unwrap();
+        child.wait().unwrap();
     }
 }

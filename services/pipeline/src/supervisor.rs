@@ -711,6 +711,7 @@ pub fn supervise(
                         pid,
                         started_ns: r.started_ns,
                         record: snap.as_ref(),
+                        stopped: health::is_stopped(pid),
                     })
                 })
                 .collect();
