@@ -36,7 +36,7 @@ pub fn main(name: &str, run: impl FnOnce() -> anyhow::Result<()>) -> ExitCode {
     match run() {
         Ok(()) => ExitCode::SUCCESS,
         Err(e) => {
-            let text = format!("{e:#}");
+            let text = chain_text(&e);
             eprintln!("{name}: error: {text}");
             if text.contains(STALLED_MARK) {
                 ExitCode::from(STALLED_EXIT)
@@ -45,6 +45,20 @@ pub fn main(name: &str, run: impl FnOnce() -> anyhow::Result<()>) -> ExitCode {
             }
         }
     }
+}
+
+/// An error and its causes, `outer: cause: …`, leaving out a cause whose text the message
+/// already carries (errors that print their source as well as return it).
+pub fn chain_text(e: &anyhow::Error) -> String {
+    let mut text = e.to_string();
+    for cause in e.chain().skip(1) {
+        let c = cause.to_string();
+        if !text.contains(&c) {
+            text.push_str(": ");
+            text.push_str(&c);
+        }
+    }
+    text
 }
 
 /// A `--<flag>` given in seconds as a duration: finite and positive, else an error naming the
@@ -84,5 +98,31 @@ impl StageArgs {
     /// `--stall-timeout-s` as a duration (an error if not positive).
     pub fn stall_timeout(&self) -> anyhow::Result<std::time::Duration> {
         seconds("stall-timeout-s", self.stall_timeout_s)
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[derive(Debug, thiserror::Error)]
+    #[error("{path}: {source}")]
+    struct Opening {
+        path: String,
+        #[source]
+        source: std::io::Error,
+    }
+
+    #[test]
+    fn a_cause_the_message_already_carries_is_said_once() {
+        let io = std::io::Error::new(std::io::ErrorKind::NotFound, "no such file");
+        let e = anyhow::Error::new(Opening {
+            path: "/x.mcap".into(),
+            source: io,
+        })
+        .context("replay");
+        assert_eq!(chain_text(&e), "replay: /x.mcap: no such file");
+        let e = anyhow::anyhow!("inner").context("outer");
+        assert_eq!(chain_text(&e), "outer: inner");
     }
 }

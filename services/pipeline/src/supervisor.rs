@@ -517,7 +517,14 @@ pub fn supervise(
             .as_ref()
             .and_then(|o| o.services.iter().find(|s| &s.name == name))
         {
-            st.restarts = o.restarts;
+            // It ran under the dead supervisor and is gone: starting it again is a restart.
+            let ran = o.pid.is_some() && o.status == Status::Running;
+            st.restarts = o.restarts + u32::from(ran);
+            st.last_exit = if ran {
+                Some("died while no supervisor ran (exit status unknown)".into())
+            } else {
+                o.last_exit.clone()
+            };
         }
         match spawn(c, &graph, i, bin_dir, time, adopted.is_some()) {
             Ok(child) => {
@@ -1086,8 +1093,9 @@ pub fn conflict(c: &Config) -> PipelineError {
     let prefix = c.prefix();
     match crate::lock::owner(&prefix) {
         Some(o) if o.run_dir == c.run_dir() => PipelineError::Run(format!(
-            "{} is already running or being started (pid {}); `deploy/pipeline down` first",
+            "{} is already running or being started in {} (pid {}); `deploy/pipeline down` first",
             c.path.display(),
+            o.run_dir.display(),
             o.pid
         )),
         Some(o) => PipelineError::Run(format!(
