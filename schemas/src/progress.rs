@@ -688,10 +688,7 @@ impl Consumers {
     /// The lowest `seq` any consumer has taken last (`None`: no consumer has taken any yet).
     /// Cheap: no allocation, except when it looks for new records (every 250 ms at most).
     pub fn slowest_taken(&mut self) -> Option<u64> {
-        if self
-            .scanned
-            .map_or(true, |t| t.elapsed() >= CONSUMER_RESCAN)
-        {
+        if self.scanned.is_none_or(|t| t.elapsed() >= CONSUMER_RESCAN) {
             self.rescan();
         }
         self.readers
