@@ -454,6 +454,7 @@ fn the_hardware_config_runs_the_whole_pipeline_against_the_fake_robot() {
         ),
         ("models/rooms.safetensors", rooms.display().to_string()),
         ("192.168.1.42:1000", addr.clone()),
+        ("\"--port\", \"8765\"", "\"--port\", \"0\"".to_string()),
     ] {
         assert!(config.contains(from), "deploy/hardware.toml has no {from}");
         config = config.replace(from, &to);

@@ -21,11 +21,13 @@ pub enum Bin {
     Recorder,
     /// Shows the figures (an observer: never waited for).
     Monitor,
+    /// Serves the run to Foxglove (an observer, like the monitor).
+    Viz,
 }
 
 impl Bin {
     /// Every binary.
-    pub const ALL: [Bin; 7] = [
+    pub const ALL: [Bin; 8] = [
         Bin::EpuckSim,
         Bin::EpuckBridge,
         Bin::Replay,
@@ -33,6 +35,7 @@ impl Bin {
         Bin::Reservoir,
         Bin::Recorder,
         Bin::Monitor,
+        Bin::Viz,
     ];
 
     /// The executable's file name.
@@ -45,6 +48,7 @@ impl Bin {
             Bin::Reservoir => "reservoir",
             Bin::Recorder => "recorder",
             Bin::Monitor => "monitor",
+            Bin::Viz => "viz",
         }
     }
 }

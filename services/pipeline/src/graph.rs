@@ -89,10 +89,10 @@ impl Graph {
                         ratio: 1,
                     }
                 }
-                Bin::Recorder | Bin::Monitor => Node {
+                Bin::Recorder | Bin::Monitor | Bin::Viz => Node {
                     inputs: vec![],
                     outputs: vec![],
-                    observer: s.bin == Bin::Monitor,
+                    observer: matches!(s.bin, Bin::Monitor | Bin::Viz),
                     ratio: 1,
                 },
             };
@@ -118,7 +118,7 @@ impl Graph {
                         .cloned()
                         .collect();
                 }
-                Bin::Monitor => {
+                Bin::Monitor | Bin::Viz => {
                     node.inputs = published
                         .iter()
                         .filter(|t| {
@@ -166,7 +166,7 @@ impl Graph {
             Bin::EpuckBridge | Bin::Downsampler | Bin::Reservoir => {
                 vec!["--min-subscribers".into(), n(&node.outputs[0])]
             }
-            Bin::Recorder | Bin::Monitor => vec![],
+            Bin::Recorder | Bin::Monitor | Bin::Viz => vec![],
         }
     }
 }

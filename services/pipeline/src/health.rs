@@ -164,6 +164,10 @@ pub fn evaluate(graph: &Graph, all: &[Option<Observed>], i: usize, now_ns: u64) 
         }
         Phase::Running => {}
     }
+    if node.observer {
+        // An observer (monitor, viz) takes what it sees and is judged by nothing else.
+        return Health::Healthy;
+    }
     // Its inputs: is it keeping up with their producers?
     let mut fed = node.inputs.is_empty();
     for topic in &node.inputs {

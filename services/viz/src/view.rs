@@ -1,0 +1,303 @@
+//! What the live view draws, as encoded messages, without a server (so it is tested as it is):
+//! the world's static scene, the robot at each truth, and each prediction on the map in a
+//! colour that says whether it is right (its last raw frame's truth), wrong, or unjudged (no
+//! truth: a real robot).
+
+use echoloc_scene::foxglove::{Color, Cylinder, Entity, Line, Pose, SceneUpdate, Text};
+use echoloc_scene::{SceneError, FRAME};
+use echoloc_schemas::{Prediction, Task, Truth, NONE};
+use echoloc_world::World;
+use std::collections::{HashMap, VecDeque};
+
+/// The topic of the prediction highlights (entities `prediction/<task>`).
+pub const PREDICTION_TOPIC: &str = "/world/prediction";
+
+/// Truth messages kept to judge predictions by (a prediction arrives a block after its frames).
+const KEEP: usize = 4096;
+
+/// Right: the prediction is the truth of its last raw frame.
+pub const RIGHT: Color = Color([0.1, 0.75, 0.2, 1.0]);
+/// Wrong.
+pub const WRONG: Color = Color([0.9, 0.15, 0.1, 1.0]);
+/// No truth to judge it by (a real robot, or its truth not seen).
+pub const UNJUDGED: Color = Color([0.2, 0.5, 0.95, 1.0]);
+
+/// How a prediction compares with the truth.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Verdict {
+    /// It is the truth.
+    Right,
+    /// It is not; the truth's class (or [`NONE`]).
+    Wrong(i32),
+    /// No truth for its last raw frame.
+    Unjudged,
+}
+
+/// The live view's state: the world and the recent truth.
+pub struct View {
+    world: Option<World>,
+    scene: Option<Vec<u8>>,
+    truth: HashMap<u64, Truth>,
+    order: VecDeque<u64>,
+}
+
+impl View {
+    /// The view of `world` (`None`: no map, only the bus topics).
+    pub fn new(world: Option<World>) -> Result<View, SceneError> {
+        let scene = match &world {
+            Some(w) => Some(echoloc_scene::world_scene(w, 0)?.update.encode()),
+            None => None,
+        };
+        Ok(View {
+            world,
+            scene,
+            truth: HashMap::new(),
+            order: VecDeque::new(),
+        })
+    }
+
+    /// The world drawn, if any.
+    pub fn world(&self) -> Option<&World> {
+        self.world.as_ref()
+    }
+
+    /// The static scene (walls, obstacles, points, rooms, event regions), encoded.
+    pub fn scene(&self) -> Option<&[u8]> {
+        self.scene.as_deref()
+    }
+
+    /// A truth message: remembered to judge predictions by; the robot drawn there, encoded.
+    pub fn truth(&mut self, t: &Truth, now_ns: u64) -> Vec<u8> {
+        if self.truth.insert(t.seq, *t).is_none() {
+            self.order.push_back(t.seq);
+        }
+        while self.order.len() > KEEP {
+            let old = self.order.pop_front().expect("non-empty");
+            self.truth.remove(&old);
+        }
+        echoloc_scene::robot(now_ns, t.x, t.y, t.heading).encode()
+    }
+
+    /// How `p` compares with the truth of the last raw frame it covers.
+    pub fn verdict(&self, task: Task, p: &Prediction) -> Verdict {
+        let Some(t) = self.truth.get(&p.frame_seq) else {
+            return Verdict::Unjudged;
+        };
+        let truth = match task {
+            Task::Events => t.event,
+            Task::Locations => t.location,
+            Task::Rooms => t.room,
+        };
+        if truth == p.winner {
+            Verdict::Right
+        } else {
+            Verdict::Wrong(truth)
+        }
+    }
+
+    /// The prediction on the map (entity `prediction/<task>`, which replaces the previous
+    /// one), encoded; `None` without a world or for a task the prediction does not name.
+    pub fn prediction(&self, p: &Prediction, now_ns: u64) -> Option<Vec<u8>> {
+        let world = self.world.as_ref()?;
+        let task = Task::from_wire(p.task)?;
+        let verdict = self.verdict(task, p);
+        let color = match verdict {
+            Verdict::Right => RIGHT,
+            Verdict::Wrong(_) => WRONG,
+            Verdict::Unjudged => UNJUDGED,
+        };
+        let mut e = Entity {
+            timestamp_ns: now_ns,
+            frame_id: FRAME.into(),
+            id: format!("prediction/{}", task.name()),
+            ..Entity::default()
+        };
+        let name_of = |class: i32| -> String {
+            let i = usize::try_from(class).ok();
+            let name = match task {
+                Task::Locations => i.and_then(|i| world.points.get(i)).map(|x| x.name.clone()),
+                Task::Rooms => i.and_then(|i| world.rooms.get(i)).map(|x| x.name.clone()),
+                Task::Events => i.and_then(|i| world.events.get(i)).map(|x| x.name.clone()),
+            };
+            name.unwrap_or_else(|| {
+                if class == NONE {
+                    "none".into()
+                } else {
+                    format!("class {class}")
+                }
+            })
+        };
+        let said = match verdict {
+            Verdict::Right => format!("{}: {} (right)", task.name(), name_of(p.winner)),
+            Verdict::Wrong(t) => format!(
+                "{}: {} (truth: {})",
+                task.name(),
+                name_of(p.winner),
+                name_of(t)
+            ),
+            Verdict::Unjudged => format!("{}: {}", task.name(), name_of(p.winner)),
+        };
+        e.metadata = vec![
+            ("seq".into(), p.seq.to_string()),
+            ("frame_seq".into(), p.frame_seq.to_string()),
+            ("prediction".into(), said.clone()),
+        ];
+        let class = usize::try_from(p.winner).ok();
+        let outline = |e: &mut Entity, polygon: &[[f64; 2]], z: f64| {
+            e.lines.push(Line {
+                closed: true,
+                thickness: 0.01,
+                points: polygon.iter().map(|&[x, y]| [x, y, z]).collect(),
+                color,
+            });
+            centre(polygon)
+        };
+        let at = match task {
+            Task::Locations => class.and_then(|i| world.points.get(i)).map(|pt| {
+                e.cylinders.push(Cylinder {
+                    pose: Pose::at([pt.x, pt.y, 0.004]),
+                    size: [0.06, 0.06, 0.008],
+                    color: Color([color.0[0], color.0[1], color.0[2], 0.7]),
+                });
+                [pt.x, pt.y]
+            }),
+            Task::Rooms => class
+                .and_then(|i| world.rooms.get(i))
+                .map(|r| outline(&mut e, &r.polygon, 0.006)),
+            Task::Events => class
+                .and_then(|i| world.events.get(i))
+                .map(|ev| outline(&mut e, &ev.polygon, 0.008)),
+        };
+        // An event not detected clears the highlight (an entity with nothing replaces it).
+        if let Some([x, y]) = at {
+            let lift = match task {
+                Task::Locations => 0.1,
+                Task::Rooms => 0.16,
+                Task::Events => 0.2,
+            };
+            e.texts.push(Text {
+                pose: Pose::at([x, y, lift]),
+                font_size: 0.035,
+                color,
+                text: said,
+            });
+        }
+        Some(SceneUpdate { entities: vec![e] }.encode())
+    }
+}
+
+fn centre(polygon: &[[f64; 2]]) -> [f64; 2] {
+    let n = polygon.len().max(1) as f64;
+    polygon
+        .iter()
+        .fold([0.0, 0.0], |[sx, sy], &[x, y]| [sx + x / n, sy + y / n])
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use std::path::Path;
+
+    fn world(name: &str) -> World {
+        let dir = Path::new(env!("CARGO_MANIFEST_DIR")).join("../sim/worlds");
+        World::load(dir.join(format!("{name}.toml"))).unwrap()
+    }
+
+    fn truth(seq: u64, w: &World, point: usize) -> Truth {
+        let p = &w.points[point];
+        Truth {
+            seq,
+            x: p.x,
+            y: p.y,
+            location: point as i32,
+            room: w.room_at(p.x, p.y).map_or(NONE, |r| r as i32),
+            event: NONE,
+            ..Truth::default()
+        }
+    }
+
+    fn prediction(task: Task, frame_seq: u64, winner: i32) -> Prediction {
+        Prediction {
+            seq: frame_seq / 10,
+            frame_seq,
+            task: task as u32,
+            winner,
+            frames_covered: 10,
+            ..Prediction::default()
+        }
+    }
+
+    /// The strings of a CDR buffer (4-byte length, bytes, NUL), for looking at what is drawn.
+    fn texts(cdr: &[u8]) -> String {
+        String::from_utf8_lossy(cdr).into_owned()
+    }
+
+    #[test]
+    fn a_prediction_is_right_wrong_or_unjudged_by_its_last_frames_truth() {
+        let w = world("p2");
+        let mut v = View::new(Some(w.clone())).unwrap();
+        let p = prediction(Task::Locations, 19, 3);
+        assert_eq!(v.verdict(Task::Locations, &p), Verdict::Unjudged);
+        v.truth(&truth(19, &w, 3), 0);
+        assert_eq!(v.verdict(Task::Locations, &p), Verdict::Right);
+        let wrong = prediction(Task::Locations, 19, 5);
+        assert_eq!(v.verdict(Task::Locations, &wrong), Verdict::Wrong(3));
+        // Only the last raw frame's truth judges it.
+        v.truth(&truth(18, &w, 5), 0);
+        assert_eq!(v.verdict(Task::Locations, &wrong), Verdict::Wrong(3));
+    }
+
+    #[test]
+    fn a_location_is_drawn_at_its_point_with_its_name_and_the_truth_when_wrong() {
+        let w = world("p2");
+        let mut v = View::new(Some(w.clone())).unwrap();
+        v.truth(&truth(9, &w, 2), 0);
+        let right = v.prediction(&prediction(Task::Locations, 9, 2), 7).unwrap();
+        assert!(texts(&right).contains(&format!("locations: {} (right)", w.points[2].name)));
+        let wrong = v.prediction(&prediction(Task::Locations, 9, 4), 7).unwrap();
+        let said = format!(
+            "locations: {} (truth: {})",
+            w.points[4].name, w.points[2].name
+        );
+        assert!(texts(&wrong).contains(&said), "{}", texts(&wrong));
+        assert!(texts(&wrong).contains("prediction/locations"));
+        // The marker is at the predicted point, in the wrong colour.
+        let x = w.points[4].x.to_le_bytes();
+        assert!(wrong.windows(8).any(|b| b == x));
+        let red = WRONG.0[0].to_le_bytes();
+        assert!(wrong.windows(8).any(|b| b == red));
+        assert_ne!(right, wrong);
+    }
+
+    #[test]
+    fn a_room_is_outlined_and_an_undetected_event_clears_the_highlight() {
+        let w = world("p1");
+        let v = View::new(Some(w.clone())).unwrap();
+        let room = v.prediction(&prediction(Task::Rooms, 9, 0), 0).unwrap();
+        assert!(texts(&room).contains(&format!("rooms: {}", w.rooms[0].name)));
+        let event = v.prediction(&prediction(Task::Events, 9, 0), 0).unwrap();
+        assert!(texts(&event).contains(&w.events[0].name));
+        let none = v.prediction(&prediction(Task::Events, 9, NONE), 0).unwrap();
+        assert!(texts(&none).contains("prediction/events"));
+        assert!(!texts(&none).contains(&w.events[0].name));
+        assert!(none.len() < event.len());
+    }
+
+    #[test]
+    fn without_a_world_there_is_no_map_and_no_highlight() {
+        let v = View::new(None).unwrap();
+        assert!(v.scene().is_none());
+        assert!(v.prediction(&prediction(Task::Rooms, 9, 0), 0).is_none());
+    }
+
+    #[test]
+    fn a_class_the_world_does_not_have_is_named_as_a_number() {
+        let w = world("p2");
+        let v = View::new(Some(w)).unwrap();
+        let p = v
+            .prediction(&prediction(Task::Locations, 9, 999), 0)
+            .unwrap();
+        assert!(texts(&p).contains("prediction/locations"));
+        assert!(texts(&p).contains("locations: class 999"), "{}", texts(&p));
+    }
+}

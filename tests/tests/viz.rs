@@ -1,0 +1,278 @@
+//! The live view: `viz` under the supervisor, watched by an independent Foxglove WebSocket
+//! client (tests/viz_client.py, the `websockets` package); and a busy port refused by name.
+
+mod util;
+
+use echoloc_schemas::recording::{encode_into, read_segments, segments};
+use echoloc_schemas::topic;
+use std::path::Path;
+use std::process::Command;
+use std::time::Duration;
+use util::*;
+
+const LONG: Duration = Duration::from_secs(180);
+
+fn pipeline(dir: &Path, args: &[&str]) -> Command {
+    let mut cmd = Command::new(bin("pipeline"));
+    cmd.arg("--root")
+        .arg(dir)
+        .arg("--bin-dir")
+        .arg(bin("pipeline").parent().unwrap())
+        .args(args);
+    cmd
+}
+
+fn config(dir: &Path, prefix: &Prefix, model: &Path, out: &Path, port: u16) -> String {
+    let p = dir.join("viz.toml");
+    std::fs::write(
+        &p,
+        format!(
+            r#"prefix = "{}"
+run_dir = "run"
+
+[[service]]
+name = "viz"
+bin = "viz"
+args = ["--port", "{port}", "--scene-every-s", "0.5"]
+
+[[service]]
+name = "recorder"
+bin = "recorder"
+args = ["--out", "{}"]
+
+[[service]]
+name = "reservoir-locations"
+bin = "reservoir"
+task = "locations"
+model = "{}"
+
+[[service]]
+name = "downsampler-10"
+bin = "downsampler"
+args = ["--d-t", "10"]
+
+[[service]]
+name = "sim"
+bin = "epuck-sim"
+args = ["--world", "p2", "--seed", "5", "--delivery", "live"]
+"#,
+            prefix.name(),
+            out.display(),
+            model.display()
+        ),
+    )
+    .unwrap();
+    p.to_str().unwrap().to_string()
+}
+
+/// The port `viz` says it listens on, from its log.
+fn viz_port(dir: &Path) -> u16 {
+    let mut port = None;
+    wait_until("viz listening", LONG, || {
+        let log = std::fs::read_to_string(dir.join("run/logs/viz.log")).unwrap_or_default();
+        port = line_with(&log, "listening on ws://")
+            .and_then(|l| l.rsplit(':').next())
+            .and_then(|p| p.trim().parse().ok());
+        port.is_some()
+    });
+    port.unwrap()
+}
+
+#[test]
+fn foxglove_clients_see_the_topics_as_recorded_the_map_the_robot_and_the_predictions_judged() {
+    let dir = tempfile::tempdir().unwrap();
+    let prefix = Prefix::new("viz");
+    let (model, _) = model(dir.path());
+    let out = dir.path().join("live.mcap");
+    let c = config(dir.path(), &prefix, &model, &out, 0);
+    let (st, so, se) = run(pipeline(dir.path(), &["up", &c]), LONG);
+    assert!(st.success(), "{so}{se}");
+    let port = viz_port(dir.path());
+    let python = {
+        let (st, so, se) = run(Command::new(root().join("deploy/pyenv")), LONG);
+        assert!(st.success(), "{se}");
+        so.trim().to_string()
+    };
+    let mut client = Command::new(python);
+    client
+        .arg(root().join("tests/viz_client.py"))
+        .arg(format!("ws://127.0.0.1:{port}"))
+        .arg("6");
+    let (st, so, se) = run(client, LONG);
+    let (down, _, de) = run(pipeline(dir.path(), &["down", &c]), LONG);
+    assert!(st.success(), "viz_client.py: {se}");
+    assert!(down.success(), "{de}");
+    let got: serde_json::Value = serde_json::from_str(so.trim()).unwrap();
+    assert_eq!(got["subprotocol"], "foxglove.sdk.v1");
+    assert_eq!(got["missing"], serde_json::json!({}), "{got}");
+    for t in [
+        "/epuck/sensors",
+        "/epuck/truth",
+        "/epuck/prediction/locations",
+    ] {
+        let ch = &got["channels"][t];
+        assert_eq!(
+            (ch["encoding"].as_str(), ch["schemaEncoding"].as_str()),
+            (Some("cdr"), Some("ros2msg")),
+            "{t}"
+        );
+    }
+    let count = |t: &str| got["counts"][t].as_u64().unwrap_or(0);
+    // 6 s of a 15.6 Hz run with 10-frame blocks, the map every 0.5 s.
+    assert!(count("/epuck/sensors") >= 30, "{got}");
+    assert!(count("/epuck/truth") >= 30, "{got}");
+    assert!(count("/world/robot") >= 30, "{got}");
+    assert!(count("/epuck/prediction/locations") >= 3, "{got}");
+    assert!(count("/world/prediction") >= 3, "{got}");
+    assert!(count("/world/scene") >= 2, "{got}");
+    let texts = |t: &str| -> Vec<String> {
+        got["texts"][t]
+            .as_array()
+            .map(|a| a.iter().map(|s| s.as_str().unwrap().to_string()).collect())
+            .unwrap_or_default()
+    };
+    let scene = texts("/world/scene");
+    for id in ["world/geoms", "world/points", "world/rooms"] {
+        assert!(scene.iter().any(|s| s == id), "{id} not in {scene:?}");
+    }
+    let judged = texts("/world/prediction");
+    assert!(
+        judged
+            .iter()
+            .any(|s| s.starts_with("locations: ")
+                && (s.ends_with("(right)") || s.contains("(truth: "))),
+        "no judged prediction in {judged:?}"
+    );
+    // The sensor frames are the bytes the recorder recorded of the same seqs.
+    let frames = read_segments(&segments(&out), &topic::sensors())
+        .unwrap()
+        .messages;
+    let mut buf = Vec::new();
+    let mut compared = 0;
+    for s in got["sensors"].as_array().unwrap() {
+        let seq = s["seq"].as_u64().unwrap();
+        if let Some(f) = frames.iter().find(|f| f.seq == seq) {
+            encode_into(f, &mut buf);
+            assert_eq!(s["hex"].as_str().unwrap(), hex(&buf), "seq {seq}");
+            compared += 1;
+        }
+    }
+    assert!(compared >= 10, "{compared} frames compared");
+}
+
+fn hex(b: &[u8]) -> String {
+    b.iter().map(|x| format!("{x:02x}")).collect()
+}
+
+#[test]
+fn a_busy_port_makes_up_fail_naming_viz_and_the_address() {
+    let dir = tempfile::tempdir().unwrap();
+    let prefix = Prefix::new("vizbusy");
+    let taken = std::net::TcpListener::bind("127.0.0.1:0").unwrap();
+    let port = taken.local_addr().unwrap().port();
+    let p = dir.path().join("busy.toml");
+    std::fs::write(
+        &p,
+        format!(
+            r#"prefix = "{}"
+run_dir = "run"
+
+[[service]]
+name = "viz"
+bin = "viz"
+args = ["--port", "{port}"]
+
+[[service]]
+name = "sim"
+bin = "epuck-sim"
+args = ["--world", "p2", "--seed", "5", "--delivery", "live"]
+"#,
+            prefix.name()
+        ),
+    )
+    .unwrap();
+    let c = p.to_str().unwrap();
+    let (st, so, se) = run(pipeline(dir.path(), &["up", c]), LONG);
+    let _ = run(pipeline(dir.path(), &["down", c]), LONG);
+    assert!(!st.success(), "{so}{se}");
+    let text = format!("{so}{se}");
+    assert!(text.contains("viz"), "{text}");
+    assert!(text.contains(&format!("127.0.0.1:{port}")), "{text}");
+    drop(taken);
+}
+
+/// The field names of a ROS 2 `.msg` definition (the line's last word before a comment).
+fn fields(definition: &str) -> Vec<String> {
+    definition
+        .lines()
+        .map(|l| l.split('#').next().unwrap().trim())
+        .filter(|l| !l.is_empty() && !l.contains('='))
+        .filter_map(|l| l.split_whitespace().nth(1).map(str::to_string))
+        .collect()
+}
+
+#[test]
+fn the_foxglove_layout_shows_only_topics_and_fields_viz_serves() {
+    use echoloc_schemas::{Message, Prediction, SensorFrame, Truth};
+    let text = std::fs::read_to_string(root().join("deploy/foxglove-layout.json")).unwrap();
+    let layout: serde_json::Value = serde_json::from_str(&text).unwrap();
+    let by_id = layout["configById"].as_object().unwrap();
+    // Every panel the layout tree names is configured, and the other way round.
+    fn leaves(v: &serde_json::Value, out: &mut Vec<String>) {
+        match v {
+            serde_json::Value::String(s) => out.push(s.clone()),
+            v => {
+                leaves(&v["first"], out);
+                leaves(&v["second"], out);
+            }
+        }
+    }
+    let mut panels = Vec::new();
+    leaves(&layout["layout"], &mut panels);
+    let mut ids: Vec<String> = by_id.keys().cloned().collect();
+    panels.sort();
+    ids.sort();
+    assert_eq!(panels, ids);
+    let schemas = [
+        ("/epuck/sensors", fields(SensorFrame::DEFINITION)),
+        ("/epuck/truth", fields(Truth::DEFINITION)),
+        (
+            "/epuck/prediction/locations",
+            fields(Prediction::DEFINITION),
+        ),
+        ("/epuck/prediction/rooms", fields(Prediction::DEFINITION)),
+    ];
+    let mut paths = 0;
+    for (id, panel) in by_id {
+        for p in panel["paths"].as_array().into_iter().flatten() {
+            let value = p["value"].as_str().unwrap();
+            let (topic, field) = value.split_once('.').unwrap();
+            let field = field.split('[').next().unwrap();
+            let (_, known) = schemas
+                .iter()
+                .find(|(t, _)| *t == topic)
+                .unwrap_or_else(|| panic!("{id}: {topic} is not a topic viz serves"));
+            assert!(
+                known.iter().any(|f| f == field),
+                "{id}: {value}: no field {field} in {known:?}"
+            );
+            paths += 1;
+        }
+        for topic in panel["topics"]
+            .as_object()
+            .into_iter()
+            .flat_map(|o| o.keys())
+        {
+            assert!(
+                [
+                    echoloc_scene::SCENE_TOPIC,
+                    echoloc_scene::ROBOT_TOPIC,
+                    echoloc_viz::view::PREDICTION_TOPIC
+                ]
+                .contains(&topic.as_str()),
+                "{id}: {topic}"
+            );
+        }
+    }
+    assert_eq!(paths, 14);
+}

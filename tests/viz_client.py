@@ -1,0 +1,82 @@
+"""An independent Foxglove WebSocket client (the `websockets` package, the protocol from its
+spec): connects to echoloc's `viz`, checks what it advertises, subscribes to everything for a
+while and prints, as JSON, what it received (for tests/tests/viz.rs to judge).
+
+usage: viz_client.py URL SECONDS
+"""
+import asyncio
+import json
+import struct
+import sys
+
+import websockets
+
+WANT = {
+    "/epuck/sensors": "epuck_msgs/msg/SensorFrame",
+    "/epuck/truth": "epuck_msgs/msg/Truth",
+    "/epuck/prediction/locations": "epuck_msgs/msg/Prediction",
+    "/world/scene": "foxglove_msgs/msg/SceneUpdate",
+    "/world/robot": "foxglove_msgs/msg/SceneUpdate",
+    "/world/prediction": "foxglove_msgs/msg/SceneUpdate",
+}
+
+
+async def main(url, seconds):
+    out = {"subprotocol": None, "channels": {}, "counts": {}, "sensors": [], "texts": {}}
+    # A client must offer foxglove.sdk.v1: the server refuses the old name alone.
+    async with websockets.connect(url, subprotocols=["foxglove.sdk.v1"], max_size=None) as ws:
+        out["subprotocol"] = ws.subprotocol
+        channels = {}
+        subscribed = {}
+        loop = asyncio.get_running_loop()
+        end = loop.time() + seconds
+        while loop.time() < end:
+            try:
+                msg = await asyncio.wait_for(ws.recv(), timeout=max(0.1, end - loop.time()))
+            except asyncio.TimeoutError:
+                break
+            if isinstance(msg, str):
+                j = json.loads(msg)
+                if j.get("op") == "advertise":
+                    new = []
+                    for c in j["channels"]:
+                        channels[c["id"]] = c
+                        out["channels"][c["topic"]] = {
+                            k: c.get(k) for k in ("encoding", "schemaName", "schemaEncoding")
+                        }
+                        if c["id"] not in subscribed.values():
+                            sid = len(subscribed) + 1
+                            subscribed[sid] = c["id"]
+                            new.append({"id": sid, "channelId": c["id"]})
+                    if new:
+                        await ws.send(json.dumps({"op": "subscribe", "subscriptions": new}))
+                continue
+            if msg[0] != 1:  # message data
+                continue
+            sid, _log_time = struct.unpack_from("<IQ", msg, 1)
+            data = msg[13:]
+            topic = channels[subscribed[sid]]["topic"]
+            out["counts"][topic] = out["counts"].get(topic, 0) + 1
+            if topic == "/epuck/sensors" and len(out["sensors"]) < 50:
+                # CDR: 4-byte header, then the fields in order (little endian).
+                assert data[:4] == b"\x00\x01\x00\x00", data[:4]
+                seq, stamp = struct.unpack_from("<QQ", data, 4)
+                prox = struct.unpack_from("<8f", data, 20)
+                wheel = struct.unpack_from("<2f", data, 52)
+                out["sensors"].append({"seq": seq, "stamp_ns": stamp, "hex": data.hex(),
+                                       "proximity": prox, "wheel_speed": wheel})
+            if topic.startswith("/world/"):
+                # The printable strings of a SceneUpdate: entity ids, names, labels.
+                text = "".join(chr(b) if 32 <= b < 127 else "\n" for b in data)
+                words = [w for w in text.split("\n") if len(w) >= 3]
+                seen = out["texts"].setdefault(topic, [])
+                for w in words:
+                    if w not in seen and len(seen) < 400:
+                        seen.append(w)
+    missing = {t: s for t, s in WANT.items() if out["channels"].get(t, {}).get("schemaName") != s}
+    out["missing"] = missing
+    print(json.dumps(out))
+
+
+if __name__ == "__main__":
+    asyncio.run(main(sys.argv[1], float(sys.argv[2])))
