@@ -427,7 +427,7 @@ impl<T: Message> Topic<T> {
                     timeout,
                 });
             }
-            if node.wait(Duration::from_millis(20)).is_err() {
+            if wait_or_stop(node, Duration::from_millis(20)) {
                 return Err(BusError::Interrupted);
             }
         }
@@ -677,6 +677,16 @@ pub fn latch_termination() {
     });
 }
 
+/// Waits `d` on `node`; true if SIGINT or SIGTERM asked the process to stop. Any other signal
+/// (SIGCONT after a SIGSTOP, SIGCHLD, SIGHUP) only cuts the wait short: it is no stop.
+pub fn wait_or_stop(node: &Node<ipc::Service>, d: Duration) -> bool {
+    match node.wait(d) {
+        Ok(()) => terminating(),
+        Err(iceoryx2::node::NodeWaitFailure::TerminationRequest) => true,
+        Err(_) => terminating(),
+    }
+}
+
 /// Whether SIGINT/SIGTERM arrived: the latch's answer, or iceoryx2's (in a process whose
 /// latch is not installed). Once true, always true.
 pub fn terminating() -> bool {
@@ -825,6 +835,7 @@ impl<T: Message> Publisher<T> {
                 return Err(BusError::Interrupted);
             }
             if start.elapsed() >= self.options.stall_timeout {
+                crate::progress::mark_stalled();
                 return Err(BusError::Stalled {
                     topic: self.name().to_string(),
                     timeout: self.options.stall_timeout,
@@ -858,7 +869,7 @@ impl<T: Message> Publisher<T> {
                     timeout,
                 });
             }
-            if node.wait(Duration::from_millis(5)).is_err() {
+            if wait_or_stop(node, Duration::from_millis(5)) {
                 return Err(BusError::Interrupted);
             }
         }

@@ -646,6 +646,41 @@ impl Reader {
     }
 }
 
+/// Set by the supervisor: the consumers the graph declares for each of a service's outputs
+/// (`topic=name,name;topic=name`). A lossless publisher waits for a declared consumer that died
+/// (the supervisor restarts it); one the graph does not declare counts only while it runs.
+pub const DECLARED_CONSUMERS_ENV: &str = "ECHOLOC_CONSUMERS";
+
+/// The consumers the supervisor declared for `topic`, if it declared any (see
+/// [`DECLARED_CONSUMERS_ENV`]).
+fn declared_consumers(topic: &str) -> Vec<String> {
+    let Ok(all) = std::env::var(DECLARED_CONSUMERS_ENV) else {
+        return Vec::new();
+    };
+    all.split(';')
+        .filter_map(|e| e.split_once('='))
+        .filter(|(t, _)| *t == topic)
+        .flat_map(|(_, names)| {
+            names
+                .split(',')
+                .filter(|n| !n.is_empty())
+                .map(str::to_string)
+        })
+        .collect()
+}
+
+/// Whether process `pid` exists (it may be another process that got the pid: the record's
+/// start time is not compared; a false "alive" only makes a publisher wait longer).
+fn alive(pid: u64) -> bool {
+    let Ok(pid) = i32::try_from(pid) else {
+        return false;
+    };
+    // SAFETY: kill with signal 0 sends nothing; it only checks that the process exists.
+    pid > 0
+        && (unsafe { libc::kill(pid, 0) } == 0
+            || std::io::Error::last_os_error().raw_os_error() == Some(libc::EPERM))
+}
+
 /// How often [`Consumers`] looks for records that appeared.
 const CONSUMER_RESCAN: std::time::Duration = std::time::Duration::from_millis(250);
 
@@ -653,13 +688,16 @@ const CONSUMER_RESCAN: std::time::Duration = std::time::Duration::from_millis(25
 /// what a lossless publisher needs to keep each consumer within [`crate::bus::LOSSLESS_CREDIT`]
 /// messages of what it sent (see [`crate::bus::Publisher::send`]).
 ///
-/// A consumer counts from its first message until it ends cleanly, alive or dead: a consumer
-/// killed mid-stream is waited for, since its successor resumes from its record. Records of
-/// other streams (another run on this prefix) and observers (which keep no record) do not count.
+/// A consumer counts from its first message until it ends cleanly. One the graph declares
+/// ([`DECLARED_CONSUMERS_ENV`]) counts dead or alive: killed mid-stream, it is waited for, since
+/// the supervisor restarts it and its successor resumes from its record. Any other counts only
+/// while its process runs (nobody restarts it). Records of other streams (another run on this
+/// prefix) and observers (which take no input in their records) do not count.
 pub struct Consumers {
     config: iceoryx2::config::Config,
     topic: [u64; MAX_TOPIC_NAME / 8],
     stream_id: u64,
+    declared: Vec<String>,
     readers: Vec<(String, Reader)>,
     scanned: Option<std::time::Instant>,
 }
@@ -680,9 +718,18 @@ impl Consumers {
             config: config.clone(),
             topic: topic_words(topic),
             stream_id,
+            declared: declared_consumers(topic),
             readers: Vec::new(),
             scanned: None,
         }
+    }
+
+    /// The last `seq` consumer `name` took, if it counts now.
+    fn taken(&self, name: &str, r: &Reader) -> Option<u64> {
+        let taken = r.input_taken(&self.topic, self.stream_id)?;
+        let counts = self.declared.iter().any(|d| d == name)
+            || alive(r.map.word(W_PID).load(Ordering::Acquire));
+        counts.then_some(taken)
     }
 
     /// The lowest `seq` any consumer has taken last (`None`: no consumer has taken any yet).
@@ -693,7 +740,7 @@ impl Consumers {
         }
         self.readers
             .iter()
-            .filter_map(|(_, r)| r.input_taken(&self.topic, self.stream_id))
+            .filter_map(|(n, r)| self.taken(n, r))
             .min()
     }
 
@@ -703,7 +750,7 @@ impl Consumers {
         let (name, _) = self
             .readers
             .iter()
-            .find(|(_, r)| r.input_taken(&self.topic, self.stream_id) == Some(taken))?;
+            .find(|(n, r)| self.taken(n, r) == Some(taken))?;
         Some(Slowest {
             name: name.clone(),
             taken,

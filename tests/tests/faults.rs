@@ -1448,3 +1448,154 @@ fn not_in(seqs: &[u64], n: u64) -> Vec<u64> {
     let have: std::collections::BTreeSet<u64> = seqs.iter().copied().collect();
     (0..n).filter(|s| !have.contains(s)).collect()
 }
+
+/// SIGCONT (after a SIGSTOP, or alone) wakes a service but stops nothing: not the recorder while
+/// it records, not a stage waiting for its topics.
+#[test]
+fn sigcont_wakes_services_but_stops_none() {
+    let dir = tempfile::tempdir().unwrap();
+    let prefix = Prefix::new("sigcont");
+    let (p, _) = small_lossless(dir.path(), &prefix, 200_000, 120);
+    let c = p.to_str().unwrap();
+    let _down = DownOnPanic::new(dir.path(), c);
+    let (st, so, se) = run(pipeline(dir.path(), &["up", c]), LONG);
+    assert!(st.success(), "{so}{se}");
+    let pids: Vec<i32> = ["recorder", "downsampler-10", "sim"]
+        .iter()
+        .map(|n| pid_of(dir.path(), n).unwrap())
+        .collect();
+    signal(pids[0], libc::SIGSTOP);
+    std::thread::sleep(Duration::from_millis(500));
+    for &pid in &pids {
+        signal(pid, libc::SIGCONT);
+    }
+    let mark = sent(&prefix, "sim", "epuck/sensors");
+    wait_until("frames flowing after SIGCONT", LONG, || {
+        sent(&prefix, "sim", "epuck/sensors") > mark + 500
+    });
+    for (name, pid) in ["recorder", "downsampler-10", "sim"].iter().zip(&pids) {
+        assert_eq!(pid_of(dir.path(), name), Some(*pid), "{name} was restarted");
+        assert_eq!(service_state(dir.path(), name)["restarts"], 0, "{name}");
+    }
+    // A stage still waiting for its input topic (no publisher on this prefix) is not ended
+    // by a SIGCONT either.
+    let lone = Prefix::new("sigcontwait");
+    let mut ds = Command::new(bin("downsampler"));
+    ds.env("ECHOLOC_SERVICE", "lonely").args([
+        "--d-t",
+        "10",
+        "--iox-prefix",
+        &lone.0,
+        "--connect-timeout-s",
+        "60",
+    ]);
+    let mut ds = Proc::spawn(ds);
+    wait_until("the downsampler's record", LONG, || {
+        progress(&lone, "lonely").is_some()
+    });
+    let pid = progress(&lone, "lonely").unwrap().pid as i32;
+    signal(pid, libc::SIGCONT);
+    std::thread::sleep(Duration::from_millis(300));
+    assert!(
+        alive(pid),
+        "a SIGCONT ended the waiting downsampler: {}",
+        ds.stderr()
+    );
+    signal(pid, libc::SIGTERM);
+    ds.wait(LONG);
+    let (st, _, se) = run(pipeline(dir.path(), &["down", c]), LONG);
+    assert!(st.success(), "{se}");
+}
+
+/// An adopting `up` after the supervisor and several services died at once: every dead one is
+/// started again and counted a restart, and `up` succeeds.
+#[test]
+fn an_adopting_up_after_several_services_died_starts_them_and_counts_restarts() {
+    let dir = tempfile::tempdir().unwrap();
+    let prefix = Prefix::new("adoptmany");
+    let (p, out) = small_lossless(dir.path(), &prefix, 6000, 120);
+    let c = p.to_str().unwrap();
+    let _down = DownOnPanic::new(dir.path(), c);
+    let (st, so, se) = run(pipeline(dir.path(), &["up", c]), LONG);
+    assert!(st.success(), "{so}{se}");
+    wait_until("frames flowing", LONG, || {
+        sent(&prefix, "sim", "epuck/sensors") > 300
+    });
+    let sup = state(dir.path())["supervisor_pid"].as_i64().unwrap() as i32;
+    let victims: Vec<i32> = ["recorder", "downsampler-10"]
+        .iter()
+        .map(|n| pid_of(dir.path(), n).unwrap())
+        .collect();
+    signal(sup, libc::SIGKILL);
+    for &v in &victims {
+        signal(v, libc::SIGKILL);
+    }
+    wait_until("all dead", LONG, || {
+        !alive(sup) && victims.iter().all(|&v| !alive(v))
+    });
+    std::thread::sleep(Duration::from_millis(500));
+    let (st, so, se) = run(pipeline(dir.path(), &["up", c]), LONG);
+    assert!(st.success(), "{so}{se}");
+    for name in ["recorder", "downsampler-10"] {
+        let s = service_state(dir.path(), name);
+        assert_eq!(s["restarts"], 1, "{name}: {s}");
+        assert!(
+            s["last_exit"].as_str().unwrap().contains("no supervisor"),
+            "{s}"
+        );
+    }
+    assert_eq!(service_state(dir.path(), "sim")["restarts"], 0);
+    wait_until("every block recorded", LONG, || {
+        in_last(&prefix, "recorder", "epuck/sensors/ds10") == Some(599)
+    });
+    let (st, _, se) = run(pipeline(dir.path(), &["down", c]), LONG);
+    assert!(st.success(), "{se}");
+    let segs = segments(&out);
+    let frames = echoloc_schemas::recording::read_segments(&segs, &topic::sensors()).unwrap();
+    let seqs: Vec<u64> = frames.messages.iter().map(|f| f.seq).collect();
+    assert_eq!(not_in(&seqs, 6000), Vec::<u64>::new());
+}
+
+/// A lossless consumer the graph does not declare (started by hand) holds the source only while
+/// it runs: killed, nobody restarts it, and the run goes on.
+#[test]
+fn a_consumer_outside_the_graph_that_dies_does_not_hold_the_source() {
+    let dir = tempfile::tempdir().unwrap();
+    let prefix = Prefix::new("adhoc");
+    let (p, _) = small_lossless(dir.path(), &prefix, 200_000, 120);
+    let c = p.to_str().unwrap();
+    let _down = DownOnPanic::new(dir.path(), c);
+    let (st, so, se) = run(pipeline(dir.path(), &["up", c]), LONG);
+    assert!(st.success(), "{so}{se}");
+    let mut cmd = Command::new(bin("recorder"));
+    cmd.env("ECHOLOC_SERVICE", "extra")
+        .arg("--out")
+        .arg(dir.path().join("extra.mcap"))
+        .arg("--iox-prefix")
+        .arg(format!("{}_", prefix.name()));
+    let mut extra = Proc::spawn(cmd);
+    wait_until("the extra recorder took frames", LONG, || {
+        in_last(&prefix, "extra", "epuck/sensors").is_some()
+    });
+    let pid = progress(&prefix, "extra").unwrap().pid as i32;
+    signal(pid, libc::SIGSTOP);
+    // Held back by it while it is alive (stopped)...
+    wait_until(
+        "the source held back by the stopped extra recorder",
+        LONG,
+        || {
+            let taken = in_last(&prefix, "extra", "epuck/sensors").unwrap_or(0);
+            sent(&prefix, "sim", "epuck/sensors")
+                >= taken + echoloc_schemas::bus::LOSSLESS_CREDIT as u64
+        },
+    );
+    // ...and no more once it is dead.
+    signal(pid, libc::SIGKILL);
+    extra.wait(LONG);
+    let mark = sent(&prefix, "sim", "epuck/sensors");
+    wait_until("frames flowing past the dead extra recorder", LONG, || {
+        sent(&prefix, "sim", "epuck/sensors") > mark + 1000
+    });
+    let (st, _, se) = run(pipeline(dir.path(), &["down", c]), LONG);
+    assert!(st.success(), "{se}");
+}

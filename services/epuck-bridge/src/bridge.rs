@@ -408,7 +408,7 @@ pub fn run(s: &Settings) -> Result<Report, BridgeError> {
         let wait = (start + s.period * (slot - first_slot) as u32)
             .saturating_duration_since(Instant::now());
         // node.wait sleeps until the next slot and reports SIGINT/SIGTERM.
-        if node.wait(wait).is_err() {
+        if bus::wait_or_stop(&node, wait) {
             break;
         }
     }

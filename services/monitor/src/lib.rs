@@ -376,11 +376,7 @@ pub fn run(settings: &Settings, mut show: impl FnMut(&Figures)) -> Result<Figure
                 })?;
             }
             let done = settings.duration.is_some_and(|d| start.elapsed() >= d);
-            let stop = done
-                || matches!(
-                    r,
-                    WaitSetRunResult::TerminationRequest | WaitSetRunResult::Interrupt
-                );
+            let stop = done || r == WaitSetRunResult::TerminationRequest || bus::terminating();
             if last_show.elapsed() >= settings.interval || stop {
                 let gaps: Vec<_> = preds.iter().map(|(t, s)| (*t, s.gaps())).collect();
                 monitor.gaps(sensors.as_ref().map(|s| s.gaps()), &gaps);

@@ -144,6 +144,27 @@ impl Graph {
             .count()
     }
 
+    /// The names of the services that must receive every message of service `i`'s outputs, as
+    /// the supervisor passes them in [`echoloc_schemas::progress::DECLARED_CONSUMERS_ENV`]:
+    /// `topic=name,name;topic=name`.
+    pub fn declared_consumers(&self, i: usize) -> String {
+        self.nodes[i]
+            .outputs
+            .iter()
+            .map(|t| {
+                let names: Vec<&str> = self
+                    .nodes
+                    .iter()
+                    .zip(&self.names)
+                    .filter(|(n, _)| !n.observer && n.inputs.iter().any(|x| x == t))
+                    .map(|(_, name)| name.as_str())
+                    .collect();
+                format!("{t}={}", names.join(","))
+            })
+            .collect::<Vec<_>>()
+            .join(";")
+    }
+
     /// The service that publishes `topic`.
     pub fn producer(&self, topic: &str) -> Option<usize> {
         self.nodes

@@ -329,6 +329,10 @@ fn spawn(
         .current_dir(&c.root)
         .env("ECHOLOC_IOX_PREFIX", c.iox_prefix())
         .env("ECHOLOC_SERVICE", &s.name)
+        .env(
+            progress::DECLARED_CONSUMERS_ENV,
+            graph.declared_consumers(i),
+        )
         .stdin(Stdio::null())
         .stdout(log)
         .stderr(err)
@@ -478,6 +482,23 @@ pub fn supervise(
             })
             .collect(),
     };
+    // What the dead supervisor counted, before the first state file: `up` compares later ones
+    // with it, and a service that died unsupervised is a restart, not a new failure.
+    if let Some(o) = &adopted {
+        for st in state.services.iter_mut() {
+            let Some(old) = o.services.iter().find(|x| x.name == st.name) else {
+                continue;
+            };
+            let alive = old.pid.is_some_and(|p| same_process(p, old.start_ticks));
+            let died = !alive && old.pid.is_some() && old.status == Status::Running;
+            st.restarts = old.restarts + u32::from(died);
+            st.last_exit = if died {
+                Some("died while no supervisor ran (exit status unknown)".into())
+            } else {
+                old.last_exit.clone()
+            };
+        }
+    }
     let mut running: Vec<Running> = Vec::new();
     let mut failure = None;
     for i in 0..c.services.len() {
@@ -497,8 +518,6 @@ pub fn supervise(
             st.start_ticks = old.start_ticks;
             st.status = Status::Running;
             st.started_unix = old.started_unix;
-            st.restarts = old.restarts;
-            st.last_exit = old.last_exit.clone();
             tracing::info!(service = name, pid, "adopted");
             running.push(Running {
                 proc: Proc::Adopted {
@@ -512,19 +531,6 @@ pub fn supervise(
                 record: None,
             });
             continue;
-        }
-        if let Some(o) = adopted
-            .as_ref()
-            .and_then(|o| o.services.iter().find(|s| &s.name == name))
-        {
-            // It ran under the dead supervisor and is gone: starting it again is a restart.
-            let ran = o.pid.is_some() && o.status == Status::Running;
-            st.restarts = o.restarts + u32::from(ran);
-            st.last_exit = if ran {
-                Some("died while no supervisor ran (exit status unknown)".into())
-            } else {
-                o.last_exit.clone()
-            };
         }
         match spawn(c, &graph, i, bin_dir, time, adopted.is_some()) {
             Ok(child) => {

@@ -853,10 +853,8 @@ fn record_loop(
             if seg.unflushed > 0 && seg.last_flush.elapsed() >= settings.flush_interval {
                 seg.flush()?;
             }
-            if matches!(
-                r,
-                WaitSetRunResult::TerminationRequest | WaitSetRunResult::Interrupt
-            ) {
+            // Only SIGINT/SIGTERM stop it; SIGCONT (after a SIGSTOP) and the like only woke it.
+            if r == WaitSetRunResult::TerminationRequest || bus::terminating() {
                 // Samples sent before the signal are already queued: take them too.
                 drain_all(subs, seg, &mut pending)?;
                 tracing::info!("recorder stopping");

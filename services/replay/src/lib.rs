@@ -328,7 +328,7 @@ pub fn run(settings: &Settings) -> Result<Report, ReplayError> {
             }
         };
         // node.wait sleeps and reports SIGINT/SIGTERM.
-        if node.wait(wait).is_err() || interrupted(sensors_pub.send(f))? {
+        if bus::wait_or_stop(&node, wait) || interrupted(sensors_pub.send(f))? {
             report.interrupted = true;
             break;
         }

@@ -515,7 +515,7 @@ fn run_on_bus(sim: &mut Simulation, settings: &Settings) -> Result<RunStats, Sim
                 sim.step_frame();
                 if sim.next_seq().is_multiple_of(256) {
                     record.heartbeat();
-                    if node.wait(Duration::ZERO).is_err() {
+                    if bus::wait_or_stop(&node, Duration::ZERO) {
                         return Ok(stats(sim, 0, Instant::now(), 0, true));
                     }
                 }
@@ -602,7 +602,7 @@ fn run_on_bus(sim: &mut Simulation, settings: &Settings) -> Result<RunStats, Sim
             }
         };
         // node.wait sleeps (live pacing) and reports SIGINT/SIGTERM.
-        if node.wait(wait).is_err() {
+        if bus::wait_or_stop(&node, wait) {
             interrupted = true;
             break;
         }
