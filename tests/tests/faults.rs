@@ -13,16 +13,6 @@ use util::*;
 
 const LONG: Duration = Duration::from_secs(180);
 
-fn pipeline(root_dir: &Path, args: &[&str]) -> Command {
-    let mut cmd = Command::new(bin("pipeline"));
-    cmd.arg("--root")
-        .arg(root_dir)
-        .arg("--bin-dir")
-        .arg(bin("pipeline").parent().unwrap())
-        .args(args);
-    cmd
-}
-
 /// Stops a run whose test failed midway, so that its services do not outlive the test.
 struct DownOnPanic<'a> {
     dir: &'a Path,

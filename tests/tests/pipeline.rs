@@ -151,16 +151,6 @@ fn live_predictions_through_replay_equal_the_trainers_offline_predictions() {
     assert_eq!(run_meta["world"], "p2");
 }
 
-fn pipeline(root_dir: &Path, args: &[&str]) -> Command {
-    let mut cmd = Command::new(bin("pipeline"));
-    cmd.arg("--root")
-        .arg(root_dir)
-        .arg("--bin-dir")
-        .arg(bin("pipeline").parent().unwrap())
-        .args(args);
-    cmd
-}
-
 fn write_config(dir: &Path, prefix: &Prefix, model: &Path, extra: &str) -> PathBuf {
     let p = dir.join("pipeline.toml");
     std::fs::write(

@@ -12,16 +12,6 @@ use util::*;
 
 const LONG: Duration = Duration::from_secs(180);
 
-fn pipeline(dir: &Path, args: &[&str]) -> Command {
-    let mut cmd = Command::new(bin("pipeline"));
-    cmd.arg("--root")
-        .arg(dir)
-        .arg("--bin-dir")
-        .arg(bin("pipeline").parent().unwrap())
-        .args(args);
-    cmd
-}
-
 fn config(dir: &Path, prefix: &Prefix, model: &Path, out: &Path, port: u16) -> String {
     let p = dir.join("viz.toml");
     std::fs::write(

@@ -30,10 +30,7 @@ pub struct Scenery {
 
 /// Loads a world by name (built in) or metadata path.
 fn load(reference: &str) -> Result<World, String> {
-    let dir = echoloc_world::default_worlds_dir();
-    echoloc_world::resolve(reference, &dir)
-        .and_then(World::load)
-        .map_err(|e| e.to_string())
+    echoloc_world::load_reference(reference).map_err(|e| e.to_string())
 }
 
 /// Whether the world `reference` names can be embedded (its files found and carried).

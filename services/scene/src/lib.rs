@@ -162,10 +162,7 @@ pub fn world_scene(world: &World, stamp_ns: u64) -> Result<WorldScene, SceneErro
             points: polygon.iter().map(|&[x, y]| [x, y, 0.003]).collect(),
             color,
         });
-        let n = polygon.len().max(1) as f64;
-        let (cx, cy) = polygon
-            .iter()
-            .fold((0.0, 0.0), |(sx, sy), &[x, y]| (sx + x / n, sy + y / n));
+        let [cx, cy] = centre(polygon);
         e.texts.push(Text {
             pose: Pose::at([cx, cy, LABEL_Z + 0.03]),
             font_size: 0.04,
@@ -188,6 +185,14 @@ pub fn world_scene(world: &World, stamp_ns: u64) -> Result<WorldScene, SceneErro
         update.entities.push(events);
     }
     Ok(WorldScene { update, not_drawn })
+}
+
+/// The mean of a polygon's vertices, m: where its name is written.
+pub fn centre(polygon: &[[f64; 2]]) -> [f64; 2] {
+    let n = polygon.len().max(1) as f64;
+    polygon
+        .iter()
+        .fold([0.0, 0.0], |[sx, sy], &[x, y]| [sx + x / n, sy + y / n])
 }
 
 /// The robot at (x, y) m, heading rad (from +x, counter-clockwise), as the e-puck's 7 cm body

@@ -122,13 +122,10 @@ pub struct Report {
 
 /// Loads a world by name (built in) or metadata path.
 fn load_world(reference: &str) -> Result<World, VizError> {
-    let dir = echoloc_world::default_worlds_dir();
-    echoloc_world::resolve(reference, &dir)
-        .and_then(World::load)
-        .map_err(|e| VizError::World {
-            reference: reference.to_string(),
-            reason: e.to_string(),
-        })
+    echoloc_world::load_reference(reference).map_err(|e| VizError::World {
+        reference: reference.to_string(),
+        reason: e.to_string(),
+    })
 }
 
 fn raw_channel(

@@ -4,7 +4,7 @@
 //! truth: a real robot).
 
 use echoloc_scene::foxglove::{Color, Cylinder, Entity, Line, Pose, SceneUpdate, Text};
-use echoloc_scene::{SceneError, FRAME};
+use echoloc_scene::{centre, SceneError, FRAME};
 use echoloc_schemas::{Prediction, Task, Truth, NONE};
 use echoloc_world::World;
 use std::collections::{HashMap, VecDeque};
@@ -184,13 +184,6 @@ impl View {
         }
         Some(SceneUpdate { entities: vec![e] }.encode())
     }
-}
-
-fn centre(polygon: &[[f64; 2]]) -> [f64; 2] {
-    let n = polygon.len().max(1) as f64;
-    polygon
-        .iter()
-        .fold([0.0, 0.0], |[sx, sy], &[x, y]| [sx + x / n, sy + y / n])
 }
 
 #[cfg(test)]

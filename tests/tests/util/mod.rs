@@ -9,6 +9,17 @@ use std::sync::atomic::{AtomicU32, Ordering};
 use std::sync::{Arc, Mutex};
 use std::time::{Duration, Instant};
 
+/// `pipeline --root <root_dir> --bin-dir <the built binaries> ARGS`.
+pub fn pipeline(root_dir: &Path, args: &[&str]) -> Command {
+    let mut cmd = Command::new(bin("pipeline"));
+    cmd.arg("--root")
+        .arg(root_dir)
+        .arg("--bin-dir")
+        .arg(bin("pipeline").parent().unwrap())
+        .args(args);
+    cmd
+}
+
 /// The workspace root.
 pub fn root() -> PathBuf {
     Path::new(env!("CARGO_MANIFEST_DIR"))

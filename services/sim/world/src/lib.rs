@@ -205,6 +205,12 @@ pub fn default_worlds_dir() -> PathBuf {
     Path::new(env!("CARGO_MANIFEST_DIR")).join("../worlds")
 }
 
+/// Loads a world by name (built in, from [`default_worlds_dir`]) or by path to its metadata
+/// file: how a stream's `world` attribute and a `--world` flag name one.
+pub fn load_reference(name_or_path: &str) -> Result<World, WorldError> {
+    resolve(name_or_path, &default_worlds_dir()).and_then(World::load)
+}
+
 /// Finds a world by name (`p1` → `<dir>/p1.toml`) or by path to its metadata file.
 pub fn resolve(name_or_path: &str, dir: &Path) -> Result<PathBuf, WorldError> {
     let as_path = Path::new(name_or_path);
