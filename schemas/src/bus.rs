@@ -448,7 +448,7 @@ pub enum SubscribeFrom {
 }
 
 /// What a [`Publisher`] does besides sending.
-#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+#[derive(Debug, Clone, PartialEq, Eq)]
 pub struct PublisherOptions {
     /// Lossless: how long a send may wait for a full or missing subscriber before it fails
     /// with [`BusError::Stalled`].
@@ -457,15 +457,26 @@ pub struct PublisherOptions {
     /// connected, so a consumer that restarts misses nothing (its predecessor's queue is in
     /// the history it gets). 0: never wait.
     pub min_subscribers: usize,
+    /// Lossless: the service (its progress record's name) whose ring keeps the last
+    /// [`HISTORY`] messages sent, for its successor to re-send ([`crate::retained`]).
+    pub retain_as: Option<String>,
 }
 
 impl PublisherOptions {
-    /// A stall timeout, no subscribers to wait for.
+    /// A stall timeout, no subscribers to wait for, nothing retained.
     pub fn new(stall_timeout: Duration) -> PublisherOptions {
         PublisherOptions {
             stall_timeout,
             min_subscribers: 0,
+            retain_as: None,
         }
+    }
+
+    /// Lossless: keeps the last [`HISTORY`] messages in service `name`'s ring, and re-sends
+    /// what its predecessor's ring holds before anything else (see [`crate::retained`]).
+    pub fn retain_as(mut self, name: &str) -> PublisherOptions {
+        self.retain_as = Some(name.to_string());
+        self
     }
 
     /// Waits for `n` subscribers (lossless).
@@ -566,6 +577,16 @@ impl<T: Message> Channel<T> {
                 stream,
             ))
         });
+        let (retained, unsent) = match (&options.retain_as, self.delivery()) {
+            (Some(service), Delivery::Lossless) => {
+                let path = crate::retained::path(&self.config, service, self.name());
+                let stream = self.stream().map_or(0, |s| s.id);
+                let (ring, kept) = crate::retained::Retained::open(&path, stream, HISTORY)
+                    .map_err(|e| port_err("retained ring", format!("{}: {e}", path.display())))?;
+                (Some(std::cell::RefCell::new(ring)), kept)
+            }
+            _ => (None, Vec::new()),
+        };
         Ok(Publisher {
             delivery: self.delivery(),
             options,
@@ -574,6 +595,8 @@ impl<T: Message> Channel<T> {
             notifier,
             consumers,
             credit_until: std::cell::Cell::new(0),
+            retained,
+            unsent: std::cell::RefCell::new(unsent),
         })
     }
 
@@ -712,6 +735,10 @@ pub struct Publisher<T: Message> {
     consumers: Option<std::cell::RefCell<crate::progress::Consumers>>,
     /// Lossless: the first `seq` the credit does not cover yet (cached between looks).
     credit_until: std::cell::Cell<u64>,
+    /// Lossless, retaining: the ring of the last messages sent.
+    retained: Option<std::cell::RefCell<crate::retained::Retained<T>>>,
+    /// What the predecessor's ring held, to re-send before anything else.
+    unsent: std::cell::RefCell<Vec<T>>,
 }
 
 impl<T: Message> Publisher<T> {
@@ -725,8 +752,35 @@ impl<T: Message> Publisher<T> {
         &self.channel
     }
 
-    /// Writes `msg` into a loaned shared-memory sample, sends it and notifies the listeners.
+    /// Writes `msg` into a loaned shared-memory sample, sends it and notifies the listeners
+    /// (after re-sending what the predecessor retained, if that is not done yet).
     pub fn send(&self, msg: &T) -> Result<(), BusError> {
+        self.resend_retained()?;
+        self.send_one(msg)
+    }
+
+    /// Re-sends the messages the predecessor's ring retained (once; each consumer drops those
+    /// it had as duplicates): a consumer whose successor resumes gets what it had not taken
+    /// although the publisher that first sent it is gone. A stage calls it once its
+    /// subscribers are there, before its first input; [`Publisher::send`] does it otherwise.
+    /// Returns how many were re-sent.
+    pub fn resend_retained(&self) -> Result<usize, BusError> {
+        let unsent = std::mem::take(&mut *self.unsent.borrow_mut());
+        if let (Some(first), Some(last)) = (unsent.first(), unsent.last()) {
+            tracing::info!(
+                "re-sending seq {}..={} on {}: what the predecessor sent, for consumers that had not taken it",
+                first.seq(),
+                last.seq(),
+                self.name()
+            );
+        }
+        for m in &unsent {
+            self.send_one(m)?;
+        }
+        Ok(unsent.len())
+    }
+
+    fn send_one(&self, msg: &T) -> Result<(), BusError> {
         let err = |action: &'static str, name: &str, e: String| BusError::Transfer {
             action,
             topic: name.to_string(),
@@ -737,6 +791,9 @@ impl<T: Message> Publisher<T> {
                 self.await_subscribers()?;
             }
             self.await_credit(msg.seq())?;
+            if let Some(ring) = &self.retained {
+                ring.borrow_mut().put(msg);
+            }
         }
         let sample = self
             .port
@@ -814,6 +871,43 @@ impl<T: Message> Publisher<T> {
                 500
             };
             std::thread::sleep(Duration::from_micros(pause));
+        }
+    }
+
+    /// Lossless: waits until every consumer has taken `last` by its progress record (new
+    /// subscribers are connected meanwhile). A finite source calls it after its last message,
+    /// before it ends: the topic's history ends with the publisher, so a consumer that died
+    /// with messages untaken could not get them from a source that is gone. Gives up with
+    /// [`BusError::Stalled`] after the stall timeout; [`BusError::Interrupted`] on
+    /// SIGINT/SIGTERM. A live topic returns at once.
+    pub fn await_taken(&self, last: u64) -> Result<(), BusError> {
+        let Some(consumers) = &self.consumers else {
+            return Ok(());
+        };
+        let mut consumers = consumers.borrow_mut();
+        let start = std::time::Instant::now();
+        loop {
+            match consumers.slowest_taken() {
+                Some(taken) if taken < last => {}
+                _ => return Ok(()),
+            }
+            if terminating() {
+                return Err(BusError::Interrupted);
+            }
+            if start.elapsed() >= self.options.stall_timeout {
+                crate::progress::mark_stalled();
+                let who = consumers.slowest().map_or_else(
+                    || "?".to_string(),
+                    |s| format!("'{}' (took seq {})", s.name, s.taken),
+                );
+                return Err(BusError::Stalled {
+                    topic: self.name().to_string(),
+                    timeout: self.options.stall_timeout,
+                    reason: format!("consumer {who} had not taken the last message, seq {last}"),
+                });
+            }
+            self.update_connections()?;
+            std::thread::sleep(Duration::from_millis(1));
         }
     }
 

@@ -28,6 +28,7 @@ pub mod bus;
 pub mod msg;
 pub mod progress;
 pub mod recording;
+pub mod retained;
 pub mod shm;
 pub mod source;
 pub mod topic;

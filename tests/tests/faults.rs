@@ -1589,3 +1589,82 @@ fn a_consumer_outside_the_graph_that_dies_does_not_hold_the_source() {
     let (st, _, se) = run(pipeline(dir.path(), &["down", c]), LONG);
     assert!(st.success(), "{se}");
 }
+
+/// A stage killed together with a consumer of its output, while that consumer lags (stopped
+/// until the stage is held back by it): the successor of the consumer finds what it had not
+/// taken although the stage that published it is gone, so nothing is lost and nothing is
+/// recorded twice.
+#[test]
+fn a_stage_killed_together_with_its_lagging_consumer_loses_nothing() {
+    let dir = tempfile::tempdir().unwrap();
+    let prefix = Prefix::new("pairkill");
+    let (p, out) = small_lossless(dir.path(), &prefix, 20_000, 120);
+    let c = p.to_str().unwrap();
+    let _down = DownOnPanic::new(dir.path(), c);
+    let (st, so, se) = run(pipeline(dir.path(), &["up", c]), LONG);
+    assert!(st.success(), "{so}{se}");
+    let credit = echoloc_schemas::bus::LOSSLESS_CREDIT as u64;
+    // (stage, its consumer that lags, the consumer's input the stage publishes)
+    for (stage, consumer) in [
+        ("sim", "recorder"),
+        ("downsampler-10", "recorder"),
+        ("sim", "downsampler-10"),
+    ] {
+        let mark = out_last(&prefix, "sim", "epuck/sensors").unwrap_or(0);
+        wait_until("frames flowing", LONG, || {
+            out_last(&prefix, "sim", "epuck/sensors").unwrap_or(0) > mark + 300
+        });
+        let (stage_pid, consumer_pid) = (
+            pid_of(dir.path(), stage).unwrap(),
+            pid_of(dir.path(), consumer).unwrap(),
+        );
+        signal(consumer_pid, libc::SIGSTOP);
+        // The simulator is held back by the stopped consumer of its frames (directly, or
+        // through the downsampler's blocks, which the recorder also consumes).
+        wait_until("the source held back by the stopped consumer", LONG, || {
+            let taken = in_last(&prefix, consumer, "epuck/sensors").unwrap_or(0);
+            out_last(&prefix, "sim", "epuck/sensors").unwrap_or(0) >= taken + credit
+        });
+        if stage == "downsampler-10" {
+            let taken = in_last(&prefix, consumer, "epuck/sensors/ds10").unwrap_or(0);
+            assert!(
+                out_last(&prefix, stage, "epuck/sensors/ds10").unwrap_or(0) > taken + 5,
+                "the recorder lags the blocks"
+            );
+        }
+        std::thread::sleep(Duration::from_millis(200));
+        signal(stage_pid, libc::SIGKILL);
+        signal(consumer_pid, libc::SIGKILL);
+        wait_until("both restarted", LONG, || {
+            pid_of(dir.path(), stage).is_some_and(|p| p != stage_pid)
+                && pid_of(dir.path(), consumer).is_some_and(|p| p != consumer_pid)
+        });
+    }
+    wait_until("the blocks all made", LONG, || {
+        in_last(&prefix, "recorder", "epuck/sensors/ds10") == Some(1999)
+    });
+    let (st, _, se) = run(pipeline(dir.path(), &["down", c]), LONG);
+    assert!(st.success(), "{se}");
+    let segs = segments(&out);
+    let frames = echoloc_schemas::recording::read_segments(&segs, &topic::sensors()).unwrap();
+    let seqs: Vec<u64> = frames.messages.iter().map(|f| f.seq).collect();
+    assert_eq!(
+        not_in(&seqs, 20_000),
+        Vec::<u64>::new(),
+        "frames not recorded"
+    );
+    assert_eq!(seqs.len(), 20_000, "each once");
+    let truth = echoloc_schemas::recording::read_segments(&segs, &topic::truth()).unwrap();
+    assert_eq!(truth.messages.len(), 20_000, "truth each once");
+    let blocks = echoloc_schemas::recording::read_segments(&segs, &topic::downsampled(10)).unwrap();
+    let seqs: Vec<u64> = blocks.messages.iter().map(|f| f.seq).collect();
+    assert_eq!(not_in(&seqs, 2000), Vec::<u64>::new(), "blocks not recorded");
+    assert_eq!(seqs.len(), 2000, "each once");
+}
+
+/// The last `seq` `service` published on `topic`, by its record.
+fn out_last(prefix: &Prefix, service: &str, topic: &str) -> Option<u64> {
+    progress(prefix, service)?
+        .port(echoloc_schemas::progress::Direction::Output, topic)?
+        .last_seq
+}

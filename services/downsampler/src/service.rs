@@ -134,8 +134,11 @@ pub fn run(settings: &Settings) -> Result<Report, ServiceError> {
         Delivery::Lossless => settings.min_subscribers,
         Delivery::Live => 0,
     };
-    let publisher =
-        output.publisher(PublisherOptions::new(settings.stall_timeout).min_subscribers(wanted))?;
+    let publisher = output.publisher(
+        PublisherOptions::new(settings.stall_timeout)
+            .min_subscribers(wanted)
+            .retain_as(&settings.name),
+    )?;
     let in_port = record.register(Direction::Input, topic::sensors().name(), in_stream.id);
     let out_port = record.register(Direction::Output, out_topic.name(), out_stream.id);
     record.wanted(out_port, wanted);
@@ -155,6 +158,8 @@ pub fn run(settings: &Settings) -> Result<Report, ServiceError> {
             other => other?,
         }
     }
+    // What the predecessor sent and a consumer had not taken, before anything new.
+    publisher.resend_retained()?;
     let mut report = Report::default();
     let mut pending = None;
     let from = match resume {

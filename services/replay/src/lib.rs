@@ -240,7 +240,9 @@ pub fn run(settings: &Settings) -> Result<Report, ReplayError> {
         });
     let lossless = settings.delivery == Delivery::Lossless;
     let options = |n: usize| {
-        PublisherOptions::new(settings.stall_timeout).min_subscribers(if lossless { n } else { 0 })
+        PublisherOptions::new(settings.stall_timeout)
+            .min_subscribers(if lossless { n } else { 0 })
+            .retain_as(&name)
     };
     let sensors_pub = topic::sensors()
         .publish(&node, settings.delivery, &attrs, checkpoint.sensors)?
@@ -351,6 +353,19 @@ pub fn run(settings: &Settings) -> Result<Report, ReplayError> {
         checkpoint.last = Some((f.seq, f.stamp_ns, echoloc_schemas::shm::unix_ns()));
         checkpoint.encode(&mut state);
         record.commit(state.as_slice());
+    }
+    if !report.interrupted {
+        // Its history goes with it: stay until every consumer has taken the last frame (after
+        // re-sending what a predecessor retained, if this instance had nothing left to send).
+        let mut see_through = sensors_pub
+            .resend_retained()
+            .and_then(|_| sensors_pub.await_taken(frames[frames.len() - 1].seq));
+        if let (Some(p), Some(last)) = (&truth_pub, truth.last()) {
+            see_through = see_through
+                .and_then(|_| p.resend_retained())
+                .and_then(|_| p.await_taken(last.seq));
+        }
+        report.interrupted = interrupted(see_through)?;
     }
     record.close(if report.interrupted {
         Phase::Stopped

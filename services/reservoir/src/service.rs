@@ -276,8 +276,11 @@ pub fn run(settings: &Settings) -> Result<Report, ServiceError> {
         Delivery::Lossless => settings.min_subscribers,
         Delivery::Live => 0,
     };
-    let publisher =
-        output.publisher(PublisherOptions::new(settings.stall_timeout).min_subscribers(wanted))?;
+    let publisher = output.publisher(
+        PublisherOptions::new(settings.stall_timeout)
+            .min_subscribers(wanted)
+            .retain_as(&name),
+    )?;
     let mut record = record;
     let in_port = record.register(Direction::Input, in_topic.name(), in_stream.id);
     let out_port = record.register(Direction::Output, out_topic.name(), out_stream.id);
@@ -293,6 +296,8 @@ pub fn run(settings: &Settings) -> Result<Report, ServiceError> {
             other => other?,
         }
     }
+    // What the predecessor sent and a consumer had not taken, before anything new.
+    publisher.resend_retained()?;
     let neurons = model.reservoir.neurons();
     let mut predictor = Predictor::new(Box::new(model));
     let mut report = Report::default();

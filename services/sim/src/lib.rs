@@ -27,7 +27,7 @@ use echoloc_schemas::bus::{self, BusError, Delivery, PublisherOptions, Stream};
 use echoloc_schemas::progress::{
     self, Direction, Phase, Progress, SourceCheckpoint, StateReader, StateWriter,
 };
-use echoloc_schemas::{topic, FrameSource};
+use echoloc_schemas::{topic, FrameSource, SensorFrame, Truth};
 use ir::Noise;
 use serde::Deserialize;
 use sim::{Kidnap, SimOptions, Simulation};
@@ -457,7 +457,9 @@ fn run_on_bus(sim: &mut Simulation, settings: &Settings) -> Result<RunStats, Sim
     let truth = topic::truth().publish(&node, settings.delivery, &info, checkpoint.truth)?;
     let lossless = settings.delivery == Delivery::Lossless;
     let options = |n: usize| {
-        PublisherOptions::new(settings.stall_timeout).min_subscribers(if lossless { n } else { 0 })
+        PublisherOptions::new(settings.stall_timeout)
+            .min_subscribers(if lossless { n } else { 0 })
+            .retain_as(&name)
     };
     let sensors_pub = sensors.publisher(options(settings.min_subscribers))?;
     let truth_pub = truth.publisher(options(settings.min_truth_subscribers))?;
@@ -495,9 +497,18 @@ fn run_on_bus(sim: &mut Simulation, settings: &Settings) -> Result<RunStats, Sim
             echoloc_schemas::shm::unix_ns(),
         );
         if settings.sim.frames.is_some_and(|n| next >= n) {
-            tracing::info!("the predecessor published every frame: nothing left to do");
-            record.close(Phase::Finished);
-            return Ok(stats(sim, 0, Instant::now(), 0, false));
+            tracing::info!("the predecessor published every frame: only its consumers to see through");
+            record.set_phase(Phase::WaitingForSubscribers);
+            let timeout = settings.connect_timeout;
+            let done = sensors_pub.wait_declared(&node, settings.min_subscribers, timeout)?
+                && truth_pub.wait_declared(&node, settings.min_truth_subscribers, timeout)?
+                && see_through(&sensors_pub, &truth_pub, last.0)?;
+            record.close(if done {
+                Phase::Finished
+            } else {
+                Phase::Stopped
+            });
+            return Ok(stats(sim, 0, Instant::now(), 0, !done));
         }
         // The physics, the walk and the random generators after the last frame published.
         let restored =
@@ -608,6 +619,11 @@ fn run_on_bus(sim: &mut Simulation, settings: &Settings) -> Result<RunStats, Sim
         }
     }
     bar.finish_and_clear();
+    if !interrupted {
+        if let Some((last, _, _)) = checkpoint.last {
+            interrupted = !see_through(&sensors_pub, &truth_pub, last)?;
+        }
+    }
     record.close(if interrupted {
         Phase::Stopped
     } else {
@@ -620,6 +636,26 @@ fn run_on_bus(sim: &mut Simulation, settings: &Settings) -> Result<RunStats, Sim
         );
     }
     Ok(stats(sim, frames, start, late, interrupted))
+}
+
+/// A finished source's last duty: re-send what a predecessor retained (if nothing else was
+/// sent), then stay until every consumer has taken frame `last` (lossless; its history goes
+/// with it). `Ok(false)`: SIGINT/SIGTERM came first.
+fn see_through(
+    sensors: &bus::Publisher<SensorFrame>,
+    truth: &bus::Publisher<Truth>,
+    last: u64,
+) -> Result<bool, SimError> {
+    let r = sensors
+        .resend_retained()
+        .and_then(|_| truth.resend_retained())
+        .and_then(|_| sensors.await_taken(last))
+        .and_then(|_| truth.await_taken(last));
+    match r {
+        Ok(()) => Ok(true),
+        Err(BusError::Interrupted) => Ok(false),
+        Err(e) => Err(e.into()),
+    }
 }
 
 #[cfg(test)]
