@@ -25,11 +25,8 @@ use iceoryx2::service::attribute::{AttributeKey, AttributeSpecifier, AttributeVa
 use iceoryx2::service::port_factory::{event as event_factory, publish_subscribe as ps_factory};
 use std::time::Duration;
 
-/// Samples a subscriber may hold unread before live mode overwrites / lossless mode blocks.
-pub const SUBSCRIBER_BUFFER: usize = 256;
-/// Samples a resuming subscriber receives from before it connected: as many as a subscriber's
-/// buffer holds (iceoryx2 delivers no more history than that).
-pub const HISTORY: usize = SUBSCRIBER_BUFFER;
+/// Samples a resuming subscriber receives from before it connected.
+pub const HISTORY: usize = 256;
 /// Messages a stage may take before its record's checkpoint covers them (each stage commits
 /// per message or per drain round, after counting: at most 1 behind).
 pub const RESUME_SLACK: usize = 8;
@@ -39,6 +36,12 @@ pub const RESUME_SLACK: usize = 8;
 /// its successor gets from the history. Backpressure at the queue alone cannot promise that:
 /// a dead consumer's full queue plus the send blocked on it is one more than the history.
 pub const LOSSLESS_CREDIT: usize = HISTORY - RESUME_SLACK;
+/// Samples a subscriber may hold unread before live mode overwrites / lossless mode blocks:
+/// the history it may be handed on connecting plus the credit. iceoryx2 0.10 drops, without an
+/// error, a message sent to a full queue whose subscriber has not yet attached to that
+/// publisher (a restarted publisher, before the subscriber's next receive); a queue that holds
+/// history and credit never fills before its subscriber reads it.
+pub const SUBSCRIBER_BUFFER: usize = HISTORY + LOSSLESS_CREDIT + RESUME_SLACK;
 /// Samples a subscriber may borrow at once.
 pub const MAX_BORROWED: usize = 4;
 /// Publishers per topic (a restarted publisher may briefly overlap its dead predecessor).
@@ -835,11 +838,11 @@ impl<T: Message> Publisher<T> {
         let mut consumers = consumers.borrow_mut();
         let start = std::time::Instant::now();
         loop {
-            let Some(taken) = consumers.slowest_taken() else {
-                // No consumer has taken anything yet: the queue's backpressure holds.
+            let Some(first) = consumers.first_untaken(seq) else {
+                // No consumer counts: nobody to keep within the credit.
                 return Ok(());
             };
-            let until = taken.saturating_add(1 + LOSSLESS_CREDIT as u64);
+            let until = first.saturating_add(LOSSLESS_CREDIT as u64);
             if seq < until {
                 self.credit_until.set(until);
                 return Ok(());
@@ -849,15 +852,12 @@ impl<T: Message> Publisher<T> {
             }
             if start.elapsed() >= self.options.stall_timeout {
                 crate::progress::mark_stalled();
-                let who = consumers.slowest().map_or_else(
-                    || "?".to_string(),
-                    |s| format!("'{}' (took seq {})", s.name, s.taken),
-                );
                 return Err(BusError::Stalled {
                     topic: self.name().to_string(),
                     timeout: self.options.stall_timeout,
                     reason: format!(
-                        "consumer {who} is {LOSSLESS_CREDIT} messages behind seq {seq}, by its progress record"
+                        "consumer {} is {LOSSLESS_CREDIT} messages behind seq {seq}, by its progress record",
+                        who(consumers.slowest(seq))
                     ),
                 });
             }
@@ -887,8 +887,8 @@ impl<T: Message> Publisher<T> {
         let mut consumers = consumers.borrow_mut();
         let start = std::time::Instant::now();
         loop {
-            match consumers.slowest_taken() {
-                Some(taken) if taken < last => {}
+            match consumers.first_untaken(last) {
+                Some(first) if first <= last => {}
                 _ => return Ok(()),
             }
             if terminating() {
@@ -896,14 +896,13 @@ impl<T: Message> Publisher<T> {
             }
             if start.elapsed() >= self.options.stall_timeout {
                 crate::progress::mark_stalled();
-                let who = consumers.slowest().map_or_else(
-                    || "?".to_string(),
-                    |s| format!("'{}' (took seq {})", s.name, s.taken),
-                );
                 return Err(BusError::Stalled {
                     topic: self.name().to_string(),
                     timeout: self.options.stall_timeout,
-                    reason: format!("consumer {who} had not taken the last message, seq {last}"),
+                    reason: format!(
+                        "consumer {} had not taken the last message, seq {last}",
+                        who(consumers.slowest(last))
+                    ),
                 });
             }
             self.update_connections()?;
@@ -1003,6 +1002,18 @@ impl<T: Message> Publisher<T> {
                 topic: self.name().to_string(),
                 reason: format!("{e:?}"),
             })
+    }
+}
+
+/// A consumer as an error names it.
+fn who(slowest: Option<crate::progress::Slowest>) -> String {
+    match slowest {
+        Some(crate::progress::Slowest {
+            name,
+            taken: Some(t),
+        }) => format!("'{name}' (took seq {t})"),
+        Some(s) => format!("'{}' (took nothing yet)", s.name),
+        None => "?".to_string(),
     }
 }
 

@@ -586,7 +586,14 @@ impl Reader {
     /// The last `seq` this record's stage took of `topic` (as [`topic_words`]) in stream
     /// `stream_id`, without allocating: `None` if the record is not initialised, was closed
     /// cleanly, has no such input, or has taken nothing of it yet.
-    fn input_taken(&self, topic: &[u64; MAX_TOPIC_NAME / 8], stream_id: u64) -> Option<u64> {
+    /// `None`: no input port of that topic's stream (or the record is closed);
+    /// `Some(None)`: the port is there but has taken nothing yet; `Some(Some(seq))`: took `seq`
+    /// last.
+    fn input_taken(
+        &self,
+        topic: &[u64; MAX_TOPIC_NAME / 8],
+        stream_id: u64,
+    ) -> Option<Option<u64>> {
         let w = |o| self.map.word(o).load(Ordering::Acquire);
         if w(W_MAGIC) != MAGIC || w(W_LAYOUT) != LAYOUT || w(W_CLOSED) == 1 {
             return None;
@@ -596,7 +603,7 @@ impl Reader {
             let this = w(b + P_DIRECTION) == Direction::Input as u64
                 && w(b + P_STREAM) == stream_id
                 && (0..topic.len()).all(|k| w(b + P_NAME + 8 * k) == topic[k]);
-            this.then(|| w(b + P_LAST_SEQ).checked_sub(1)).flatten()
+            this.then(|| w(b + P_LAST_SEQ).checked_sub(1))
         })
     }
 
@@ -688,17 +695,22 @@ const CONSUMER_RESCAN: std::time::Duration = std::time::Duration::from_millis(25
 /// what a lossless publisher needs to keep each consumer within [`crate::bus::LOSSLESS_CREDIT`]
 /// messages of what it sent (see [`crate::bus::Publisher::send`]).
 ///
-/// A consumer counts from its first message until it ends cleanly. One the graph declares
-/// ([`DECLARED_CONSUMERS_ENV`]) counts dead or alive: killed mid-stream, it is waited for, since
-/// the supervisor restarts it and its successor resumes from its record. Any other counts only
-/// while its process runs (nobody restarts it). Records of other streams (another run on this
-/// prefix) and observers (which take no input in their records) do not count.
+/// A consumer counts from the moment its record has an input port of the stream until it ends
+/// cleanly. One that has taken nothing yet is held to where the publisher was when it first saw
+/// it (its queue must not fill before it starts reading: iceoryx2 drops, without a word, a
+/// message sent to a full queue whose subscriber has not yet attached to the publisher). One
+/// the graph declares ([`DECLARED_CONSUMERS_ENV`]) counts dead or alive: killed mid-stream, it
+/// is waited for, since the supervisor restarts it and its successor resumes from its record.
+/// Any other counts only while its process runs (nobody restarts it). Records of other streams
+/// (another run on this prefix) and observers (which take no input in their records) do not
+/// count.
 pub struct Consumers {
     config: iceoryx2::config::Config,
     topic: [u64; MAX_TOPIC_NAME / 8],
     stream_id: u64,
     declared: Vec<String>,
-    readers: Vec<(String, Reader)>,
+    /// Each record, with the first `seq` it is owed while it has taken nothing.
+    readers: Vec<(String, Reader, Option<u64>)>,
     scanned: Option<std::time::Instant>,
 }
 
@@ -707,8 +719,8 @@ pub struct Consumers {
 pub struct Slowest {
     /// Its service name.
     pub name: String,
-    /// The last `seq` it took.
-    pub taken: u64,
+    /// The last `seq` it took (`None`: nothing yet).
+    pub taken: Option<u64>,
 }
 
 impl Consumers {
@@ -724,33 +736,43 @@ impl Consumers {
         }
     }
 
-    /// The last `seq` consumer `name` took, if it counts now.
-    fn taken(&self, name: &str, r: &Reader) -> Option<u64> {
-        let taken = r.input_taken(&self.topic, self.stream_id)?;
+    /// The first `seq` consumer `i` has not taken (its owed start while it has taken
+    /// nothing, set to `next` when first seen so), if it counts now.
+    fn owed(&mut self, i: usize, next: u64) -> Option<u64> {
+        let (name, r, start) = &mut self.readers[i];
+        let port = r.input_taken(&self.topic, self.stream_id)?;
         let counts = self.declared.iter().any(|d| d == name)
             || alive(r.map.word(W_PID).load(Ordering::Acquire));
-        counts.then_some(taken)
+        if !counts {
+            return None;
+        }
+        match port {
+            Some(taken) => {
+                *start = None;
+                Some(taken.wrapping_add(1))
+            }
+            None => Some(*start.get_or_insert(next)),
+        }
     }
 
-    /// The lowest `seq` any consumer has taken last (`None`: no consumer has taken any yet).
-    /// Cheap: no allocation, except when it looks for new records (every 250 ms at most).
-    pub fn slowest_taken(&mut self) -> Option<u64> {
+    /// The first `seq` the slowest consumer has not taken (`None`: no consumer counts), for a
+    /// publisher about to send `next`. Cheap: no allocation, except when it looks for new
+    /// records (every 250 ms at most).
+    pub fn first_untaken(&mut self, next: u64) -> Option<u64> {
         if self.scanned.is_none_or(|t| t.elapsed() >= CONSUMER_RESCAN) {
             self.rescan();
         }
-        self.readers
-            .iter()
-            .filter_map(|(n, r)| self.taken(n, r))
+        (0..self.readers.len())
+            .filter_map(|i| self.owed(i, next))
             .min()
     }
 
     /// The consumer furthest behind, named (for an error message).
-    pub fn slowest(&mut self) -> Option<Slowest> {
-        let taken = self.slowest_taken()?;
-        let (name, _) = self
-            .readers
-            .iter()
-            .find(|(n, r)| self.taken(n, r) == Some(taken))?;
+    pub fn slowest(&mut self, next: u64) -> Option<Slowest> {
+        let first = self.first_untaken(next)?;
+        let i = (0..self.readers.len()).find(|&i| self.owed(i, next) == Some(first))?;
+        let (name, r, _) = &self.readers[i];
+        let taken = r.input_taken(&self.topic, self.stream_id).flatten();
         Some(Slowest {
             name: name.clone(),
             taken,
@@ -760,11 +782,11 @@ impl Consumers {
     fn rescan(&mut self) {
         self.scanned = Some(std::time::Instant::now());
         for name in record_names(&self.config) {
-            if self.readers.iter().any(|(n, _)| *n == name) {
+            if self.readers.iter().any(|(n, _, _)| *n == name) {
                 continue;
             }
             if let Ok(Some(r)) = Reader::open(&self.config, &name) {
-                self.readers.push((name, r));
+                self.readers.push((name, r, None));
             }
         }
     }

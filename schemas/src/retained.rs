@@ -52,7 +52,12 @@ pub struct Retained<T: Message> {
 
 impl<T: Message> std::fmt::Debug for Retained<T> {
     fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
-        write!(f, "Retained({}, {} slots)", self.map.path().display(), self.slots)
+        write!(
+            f,
+            "Retained({}, {} slots)",
+            self.map.path().display(),
+            self.slots
+        )
     }
 }
 
@@ -90,7 +95,9 @@ impl<T: Message> Retained<T> {
             ring.map
                 .word(W_SIZE)
                 .store(std::mem::size_of::<T>() as u64, Ordering::Release);
-            ring.map.word(W_SLOTS).store(slots as u64, Ordering::Release);
+            ring.map
+                .word(W_SLOTS)
+                .store(slots as u64, Ordering::Release);
             ring.map.word(W_MAGIC).store(MAGIC, Ordering::Release);
         }
         Ok((ring, kept))

@@ -1232,7 +1232,7 @@ fn a_lossless_stage_stopped_from_outside_is_restarted_and_continues_its_stream()
     let _down = DownOnPanic::new(dir.path(), c);
     let (st, so, se) = run(pipeline(dir.path(), &["up", c]), LONG);
     assert!(st.success(), "{so}{se}");
-    for victim in ["sim", "downsampler-10"] {
+    for victim in ["sim", "downsampler-10", "recorder"] {
         let pid = pid_of(dir.path(), victim).unwrap();
         let mark = sent(&prefix, "sim", "epuck/sensors");
         wait_until("frames flowing", LONG, || {
@@ -1254,10 +1254,23 @@ fn a_lossless_stage_stopped_from_outside_is_restarted_and_continues_its_stream()
     let segs = segments(&out);
     let frames = echoloc_schemas::recording::read_segments(&segs, &topic::sensors()).unwrap();
     let seqs: Vec<u64> = frames.messages.iter().map(|f| f.seq).collect();
-    assert_eq!(seqs, (0..6000).collect::<Vec<u64>>());
+    assert_eq!(
+        not_in(&seqs, 6000),
+        Vec::<u64>::new(),
+        "frames not recorded"
+    );
+    // A recorder that ends cleanly leaves nothing for its successor to record again.
+    assert_eq!(
+        frames.duplicates, 0,
+        "frames recorded twice across segments"
+    );
     let blocks = echoloc_schemas::recording::read_segments(&segs, &topic::downsampled(10)).unwrap();
     let seqs: Vec<u64> = blocks.messages.iter().map(|f| f.seq).collect();
-    assert_eq!(seqs, (0..600).collect::<Vec<u64>>());
+    assert_eq!(not_in(&seqs, 600), Vec::<u64>::new(), "blocks not recorded");
+    assert_eq!(
+        blocks.duplicates, 0,
+        "blocks recorded twice across segments"
+    );
     for s in &segs {
         let meta = Recording::open(s).unwrap().metadata().unwrap();
         assert!(
@@ -1658,7 +1671,11 @@ fn a_stage_killed_together_with_its_lagging_consumer_loses_nothing() {
     assert_eq!(truth.messages.len(), 20_000, "truth each once");
     let blocks = echoloc_schemas::recording::read_segments(&segs, &topic::downsampled(10)).unwrap();
     let seqs: Vec<u64> = blocks.messages.iter().map(|f| f.seq).collect();
-    assert_eq!(not_in(&seqs, 2000), Vec::<u64>::new(), "blocks not recorded");
+    assert_eq!(
+        not_in(&seqs, 2000),
+        Vec::<u64>::new(),
+        "blocks not recorded"
+    );
     assert_eq!(seqs.len(), 2000, "each once");
 }
 

@@ -651,6 +651,12 @@ pub fn run(settings: &Settings) -> Result<Report, RecorderError> {
         }
         return Err(e);
     }
+    // The record says what the file holds before the subscriptions go: a successor within
+    // the run (`ECHOLOC_RESUME`, after a SIGTERM from outside) resumes after the last message
+    // written, from the history, neither recording it again nor missing what followed. The
+    // subscriptions go before the record closes, so the credit holds the producers until then.
+    seg.flush()?;
+    drop(std::mem::take(&mut subs));
     let mut stats = BTreeMap::new();
     for (topic, r) in &report.topics {
         stats.insert(

@@ -497,7 +497,9 @@ fn run_on_bus(sim: &mut Simulation, settings: &Settings) -> Result<RunStats, Sim
             echoloc_schemas::shm::unix_ns(),
         );
         if settings.sim.frames.is_some_and(|n| next >= n) {
-            tracing::info!("the predecessor published every frame: only its consumers to see through");
+            tracing::info!(
+                "the predecessor published every frame: only its consumers to see through"
+            );
             record.set_phase(Phase::WaitingForSubscribers);
             let timeout = settings.connect_timeout;
             let done = sensors_pub.wait_declared(&node, settings.min_subscribers, timeout)?
