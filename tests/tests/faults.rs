@@ -1592,6 +1592,15 @@ fn a_consumer_outside_the_graph_that_dies_does_not_hold_the_source() {
                 >= taken + echoloc_schemas::bus::LOSSLESS_CREDIT as u64
         },
     );
+    // `status` names it, although the config does not.
+    wait_until(
+        "the source shown held back by the extra recorder",
+        LONG,
+        || {
+            let h = service_state(dir.path(), "sim")["health"].to_string();
+            h.contains("held-back") && h.contains("'extra'") && h.contains("stopped by a signal")
+        },
+    );
     // ...and no more once it is dead.
     signal(pid, libc::SIGKILL);
     extra.wait(LONG);

@@ -109,9 +109,33 @@ fn stall_after(port: &PortSnapshot, started_ns: u64) -> u64 {
     STALL.max(mean.saturating_mul(4))
 }
 
+/// A consumer on the run's prefix that the graph does not declare (a recorder or a tool started
+/// by hand): a lossless publisher waits for it too while it runs.
+#[derive(Debug, Clone)]
+pub struct Outsider {
+    /// Its record's name.
+    pub name: String,
+    /// Its record.
+    pub record: Snapshot,
+    /// Stopped by a signal.
+    pub stopped: bool,
+}
+
 /// The health of running service `i` at `now_ns`, given every service's observation (`None`:
 /// not running now).
 pub fn evaluate(graph: &Graph, all: &[Option<Observed>], i: usize, now_ns: u64) -> Health {
+    evaluate_with(graph, all, &[], i, now_ns)
+}
+
+/// [`evaluate`], with the consumers outside the graph that a held-back service may be waiting
+/// for.
+pub fn evaluate_with(
+    graph: &Graph,
+    all: &[Option<Observed>],
+    outsiders: &[Outsider],
+    i: usize,
+    now_ns: u64,
+) -> Health {
     let Some(me) = all[i] else {
         return Health::Restarting("not running".into());
     };
@@ -198,7 +222,7 @@ pub fn evaluate(graph: &Graph, all: &[Option<Observed>], i: usize, now_ns: u64) 
         let quiet = now_ns.saturating_sub(mine.last_unix_ns.max(me.started_ns));
         if behind > 0 && quiet > stall_after(theirs, me.started_ns) {
             // Stuck behind a consumer of its own output is backpressure, not its fault.
-            if let Some(r) = held_back(graph, all, i, rec, now_ns) {
+            if let Some(r) = held_back(graph, all, outsiders, i, rec) {
                 return Health::HeldBack(r);
             }
             return Health::Unhealthy(format!(
@@ -226,7 +250,7 @@ pub fn evaluate(graph: &Graph, all: &[Option<Observed>], i: usize, now_ns: u64) 
                 return Health::Waiting(format!("nothing published on {} yet", out.topic));
             }
             if quiet > stall_after(out, me.started_ns) {
-                if let Some(r) = held_back(graph, all, i, rec, now_ns) {
+                if let Some(r) = held_back(graph, all, outsiders, i, rec) {
                     return Health::HeldBack(r);
                 }
                 return Health::Unhealthy(format!(
@@ -247,7 +271,7 @@ pub fn evaluate(graph: &Graph, all: &[Option<Observed>], i: usize, now_ns: u64) 
             let due = input / node.ratio.max(1);
             let done = out.last_seq.map_or(0, |s| s + 1);
             if due > done + 1 && quiet > STALL {
-                if let Some(r) = held_back(graph, all, i, rec, now_ns) {
+                if let Some(r) = held_back(graph, all, outsiders, i, rec) {
                     return Health::HeldBack(r);
                 }
                 return Health::Unhealthy(format!(
@@ -267,9 +291,9 @@ pub fn evaluate(graph: &Graph, all: &[Option<Observed>], i: usize, now_ns: u64) 
 fn held_back(
     graph: &Graph,
     all: &[Option<Observed>],
+    outsiders: &[Outsider],
     i: usize,
     rec: &Snapshot,
-    _now_ns: u64,
 ) -> Option<String> {
     for out in rec
         .ports
@@ -292,6 +316,24 @@ fn held_back(
                     graph.names.get(j).map_or("?", |n| n.as_str()),
                     out.topic,
                     if stopped {
+                        " (it is stopped by a signal)"
+                    } else {
+                        ""
+                    }
+                ));
+            }
+        }
+        for o in outsiders {
+            let Some(p) = o.record.port(Direction::Input, &out.topic) else {
+                continue;
+            };
+            if p.stream_id == out.stream_id && p.last_seq.is_none_or(|t| t < sent) {
+                return Some(format!(
+                    "'{}' (pid {}), a consumer the config does not declare, has not taken everything on {}{}",
+                    o.name,
+                    o.record.pid,
+                    out.topic,
+                    if o.stopped {
                         " (it is stopped by a signal)"
                     } else {
                         ""
@@ -609,6 +651,62 @@ mod tests {
             matches!(&h, Health::HeldBack(r) if r.contains("downsampler-10") && r.contains("stopped")),
             "{h:?}"
         );
+    }
+
+    #[test]
+    fn a_producer_held_back_by_a_consumer_outside_the_graph_names_it() {
+        let g = graph();
+        let now = 100 * S;
+        let sim = snap(
+            1,
+            vec![port(
+                Direction::Output,
+                "epuck/sensors",
+                Some(1500),
+                50 * S,
+                1501,
+            )],
+        );
+        let ds = snap(
+            2,
+            vec![port(
+                Direction::Input,
+                "epuck/sensors",
+                Some(1500),
+                50 * S,
+                1501,
+            )],
+        );
+        let obs = |pid, r| {
+            Some(Observed {
+                pid,
+                started_ns: 0,
+                record: Some(r),
+                stopped: false,
+            })
+        };
+        let all = [obs(1, &sim), obs(2, &ds)];
+        let tool = Outsider {
+            name: "my-recorder".into(),
+            record: snap(
+                7,
+                vec![port(
+                    Direction::Input,
+                    "epuck/sensors",
+                    Some(1252),
+                    50 * S,
+                    1253,
+                )],
+            ),
+            stopped: true,
+        };
+        let h = evaluate_with(&g, &all, std::slice::from_ref(&tool), 0, now);
+        assert!(
+            matches!(&h, Health::HeldBack(r) if r.contains("'my-recorder' (pid 7)") && r.contains("does not declare") && r.contains("stopped")),
+            "{h:?}"
+        );
+        // Without it, nothing explains the silence.
+        assert!(matches!(evaluate(&g, &all, 0, now), Health::Unhealthy(_)));
     }
 
     #[test]

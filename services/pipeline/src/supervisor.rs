@@ -580,6 +580,7 @@ pub fn supervise(
         write_state(c, &state)?;
         tracing::info!("all {} services started", c.services.len());
         let mut last_write = Instant::now();
+        let mut outsiders = Outsiders::default();
         // Any signal interrupts the wait (SIGCONT, SIGCHLD, ...): only SIGINT/SIGTERM end it.
         while !matches!(
             node.wait(Duration::from_millis(100)),
@@ -729,12 +730,13 @@ pub fn supervise(
                 })
                 .collect();
             let now = shm::unix_ns();
+            let outside = outsiders.look(&cfg, c);
             for i in 0..running.len() {
                 let st = &mut state.services[i];
                 if st.status != Status::Running {
                     continue;
                 }
-                let h = health::evaluate(&graph, &observed, i, now);
+                let h = health::evaluate_with(&graph, &observed, outside, i, now);
                 if h.name() != st.health.name() {
                     tracing::info!(
                         service = st.name,
@@ -778,6 +780,47 @@ pub fn supervise(
     match failure {
         Some(e) => Err(e),
         None => Ok(()),
+    }
+}
+
+/// The live consumers on the run's prefix that the config does not declare, looked for at most
+/// once a second (a directory listing).
+#[derive(Default)]
+struct Outsiders {
+    seen: Vec<health::Outsider>,
+    looked: Option<Instant>,
+}
+
+impl Outsiders {
+    fn look(&mut self, cfg: &iceoryx2::config::Config, c: &Config) -> &[health::Outsider] {
+        if self
+            .looked
+            .is_some_and(|t| t.elapsed() < Duration::from_secs(1))
+        {
+            return &self.seen;
+        }
+        self.looked = Some(Instant::now());
+        self.seen = progress::record_names(cfg)
+            .into_iter()
+            .filter(|n| !c.services.iter().any(|s| s.name == *n))
+            .filter_map(|name| {
+                let record = progress::Reader::open(cfg, &name)
+                    .ok()
+                    .flatten()?
+                    .snapshot()?;
+                let pid = u32::try_from(record.pid).ok()?;
+                let consumes = record
+                    .ports
+                    .iter()
+                    .any(|p| p.direction == progress::Direction::Input);
+                (consumes && !record.closed && alive(pid)).then(|| health::Outsider {
+                    name,
+                    stopped: health::is_stopped(pid),
+                    record,
+                })
+            })
+            .collect();
+        &self.seen
     }
 }
 
