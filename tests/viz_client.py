@@ -8,6 +8,7 @@ import asyncio
 import json
 import struct
 import sys
+import time
 
 import websockets
 
@@ -23,6 +24,10 @@ WANT = {
 
 async def main(url, seconds):
     out = {"subprotocol": None, "channels": {}, "counts": {}, "sensors": [], "texts": {}}
+    # Per topic: received (wall, ns) minus the message's log time, which viz sets as it takes
+    # the message off the bus; for sensor frames stamped in Unix time (hardware), received
+    # minus the sensing stamp too.
+    from_viz, from_sensing = {}, []
     # A client must offer foxglove.sdk.v1: the server refuses the old name alone.
     async with websockets.connect(url, subprotocols=["foxglove.sdk.v1"], max_size=None) as ws:
         out["subprotocol"] = ws.subprotocol
@@ -53,9 +58,15 @@ async def main(url, seconds):
                 continue
             if msg[0] != 1:  # message data
                 continue
-            sid, _log_time = struct.unpack_from("<IQ", msg, 1)
+            received = time.time_ns()
+            sid, log_time = struct.unpack_from("<IQ", msg, 1)
             data = msg[13:]
             topic = channels[subscribed[sid]]["topic"]
+            from_viz.setdefault(topic, []).append(received - log_time)
+            if topic == "/epuck/sensors":
+                stamp = struct.unpack_from("<Q", data, 12)[0]
+                if stamp > 10**18:
+                    from_sensing.append(received - stamp)
             out["counts"][topic] = out["counts"].get(topic, 0) + 1
             if topic == "/epuck/sensors" and len(out["sensors"]) < 50:
                 # CDR: 4-byte header, then the fields in order (little endian).
@@ -75,7 +86,18 @@ async def main(url, seconds):
                         seen.append(w)
     missing = {t: s for t, s in WANT.items() if out["channels"].get(t, {}).get("schemaName") != s}
     out["missing"] = missing
+    out["latency_ms"] = {t: stats(v) for t, v in from_viz.items()}
+    out["sensed_to_client_ms"] = stats(from_sensing)
     print(json.dumps(out))
+
+
+def stats(ns):
+    """p50, p99 and max of latencies in ns, as ms (None if there are none)."""
+    if not ns:
+        return None
+    v = sorted(ns)
+    at = lambda q: v[min(len(v) - 1, int(q * len(v)))] / 1e6
+    return {"n": len(v), "p50": at(0.5), "p99": at(0.99), "max": v[-1] / 1e6}
 
 
 if __name__ == "__main__":

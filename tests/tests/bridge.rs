@@ -482,6 +482,31 @@ fn the_hardware_config_runs_the_whole_pipeline_against_the_fake_robot() {
             sent(&prefix, service, topic) >= 3
         });
     }
+    // The live view without truth: the predictions on the map, unjudged, and no robot.
+    let (st, so, se) = viz_client(viz_port(dir.path(), LONG), 4, LONG);
+    assert!(st.success(), "viz_client.py: {se}");
+    let got: serde_json::Value = serde_json::from_str(so.trim()).unwrap();
+    let count = |t: &str| got["counts"][t].as_u64().unwrap_or(0);
+    assert!(count("/epuck/sensors") >= 20, "{got}");
+    assert!(count("/world/prediction") >= 2, "{got}");
+    assert!(count("/world/scene") >= 1, "{got}");
+    for absent in ["/epuck/truth", "/world/robot"] {
+        assert_eq!(count(absent), 0, "{absent}: {got}");
+    }
+    let labels: Vec<&str> = got["texts"]["/world/prediction"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .filter_map(|s| s.as_str())
+        .filter(|s| s.starts_with("locations: ") || s.starts_with("rooms: "))
+        .collect();
+    assert!(!labels.is_empty(), "{got}");
+    for l in &labels {
+        assert!(
+            !l.contains("(right)") && !l.contains("(truth: "),
+            "judged without truth: {l}"
+        );
+    }
     let (status, stdout, stderr) = run(pipeline(&["down"]), LONG);
     assert!(status.success(), "down failed:\n{stdout}\n{stderr}");
     robot.signal(libc::SIGTERM);

@@ -55,19 +55,6 @@ args = ["--world", "p2", "--seed", "5", "--delivery", "live"]
     p.to_str().unwrap().to_string()
 }
 
-/// The port `viz` says it listens on, from its log.
-fn viz_port(dir: &Path) -> u16 {
-    let mut port = None;
-    wait_until("viz listening", LONG, || {
-        let log = std::fs::read_to_string(dir.join("run/logs/viz.log")).unwrap_or_default();
-        port = line_with(&log, "listening on ws://")
-            .and_then(|l| l.rsplit(':').next())
-            .and_then(|p| p.trim().parse().ok());
-        port.is_some()
-    });
-    port.unwrap()
-}
-
 #[test]
 fn foxglove_clients_see_the_topics_as_recorded_the_map_the_robot_and_the_predictions_judged() {
     let dir = tempfile::tempdir().unwrap();
@@ -77,18 +64,8 @@ fn foxglove_clients_see_the_topics_as_recorded_the_map_the_robot_and_the_predict
     let c = config(dir.path(), &prefix, &model, &out, 0);
     let (st, so, se) = run(pipeline(dir.path(), &["up", &c]), LONG);
     assert!(st.success(), "{so}{se}");
-    let port = viz_port(dir.path());
-    let python = {
-        let (st, so, se) = run(Command::new(root().join("deploy/pyenv")), LONG);
-        assert!(st.success(), "{se}");
-        so.trim().to_string()
-    };
-    let mut client = Command::new(python);
-    client
-        .arg(root().join("tests/viz_client.py"))
-        .arg(format!("ws://127.0.0.1:{port}"))
-        .arg("6");
-    let (st, so, se) = run(client, LONG);
+    let port = viz_port(dir.path(), LONG);
+    let (st, so, se) = viz_client(port, 6, LONG);
     let (down, _, de) = run(pipeline(dir.path(), &["down", &c]), LONG);
     assert!(st.success(), "viz_client.py: {se}");
     assert!(down.success(), "{de}");

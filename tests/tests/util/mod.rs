@@ -335,3 +335,34 @@ pub fn model(dir: &Path) -> (PathBuf, PathBuf) {
     assert!(status.success(), "{stderr}");
     (out.join("locations.safetensors"), rec)
 }
+
+/// The port `viz` says it listens on, from its log in the run directory `dir`.
+#[allow(dead_code)]
+pub fn viz_port(dir: &Path, timeout: Duration) -> u16 {
+    let mut port = None;
+    wait_until("viz listening", timeout, || {
+        let log = std::fs::read_to_string(dir.join("run/logs/viz.log")).unwrap_or_default();
+        port = line_with(&log, "listening on ws://")
+            .and_then(|l| l.rsplit(':').next())
+            .and_then(|p| p.trim().parse().ok());
+        port.is_some()
+    });
+    port.unwrap()
+}
+
+/// Runs the independent Foxglove client (tests/viz_client.py) against viz on `port` for
+/// `seconds`: its exit status, stdout (a JSON report) and stderr.
+#[allow(dead_code)]
+pub fn viz_client(port: u16, seconds: u32, timeout: Duration) -> (ExitStatus, String, String) {
+    let python = {
+        let (st, so, se) = run(Command::new(root().join("deploy/pyenv")), timeout);
+        assert!(st.success(), "{se}");
+        so.trim().to_string()
+    };
+    let mut client = Command::new(python);
+    client
+        .arg(root().join("tests/viz_client.py"))
+        .arg(format!("ws://127.0.0.1:{port}"))
+        .arg(seconds.to_string());
+    run(client, timeout)
+}
