@@ -6,7 +6,6 @@ mod util;
 use echoloc_schemas::recording::{encode_into, read_segments, segments};
 use echoloc_schemas::topic;
 use std::path::Path;
-use std::process::Command;
 use std::time::Duration;
 use util::*;
 
