@@ -148,6 +148,10 @@ fn chaos_kills_of_every_service_and_the_supervisor_lose_nothing_uncounted_in_a_l
         "sim",
         "reservoir-locations",
         "recorder",
+        // A stage and a consumer of its output at once: the consumer's successor gets what it
+        // had not taken from the stage's successor (its retained ring), not from the history.
+        "downsampler-10+reservoir-locations",
+        "sim+recorder",
     ];
     let mut restart_s: BTreeMap<&str, Vec<f64>> = BTreeMap::new();
     let mut every_pid = Vec::new();
@@ -171,6 +175,24 @@ fn chaos_kills_of_every_service_and_the_supervisor_lose_nothing_uncounted_in_a_l
             let (st, stdout, stderr) = run(pipeline(dir.path(), &["up", c]), LONG);
             assert!(st.success(), "{stdout}{stderr}");
             assert!(stdout.contains("4 adopted"), "{stdout}");
+            continue;
+        }
+        if let Some((a, b)) = victim.split_once('+') {
+            let old: Vec<i32> = [a, b]
+                .iter()
+                .map(|v| pid_of(dir.path(), v).expect("running"))
+                .collect();
+            every_pid.extend(&old);
+            let marks: Vec<u64> = [a, b].iter().map(|v| progress_mark(&prefix, v)).collect();
+            for p in &old {
+                unsafe { libc::kill(*p, libc::SIGKILL) };
+            }
+            for (i, v) in [a, b].iter().enumerate() {
+                wait_until(&format!("{v} back"), LONG, || {
+                    pid_of(dir.path(), v).is_some_and(|p| p != old[i])
+                        && progress_mark(&prefix, v) > marks[i]
+                });
+            }
             continue;
         }
         let old = pid_of(dir.path(), victim).expect("running");
@@ -224,7 +246,7 @@ fn chaos_kills_of_every_service_and_the_supervisor_lose_nothing_uncounted_in_a_l
         &topic::prediction(Task::Locations),
         0..=frames / 10 - 1,
     );
-    let kills = plan.len();
+    let kills: usize = plan.iter().map(|v| v.split('+').count()).sum();
     println!(
         "chaos: {kills} SIGKILLs ({}); {frames} frames published; sensors {} recorded, {} counted missing, {} lost uncounted; truth {} / {} / {}; blocks {} / {} / {}; predictions {} / {} / {}; {} repeats across segments",
         plan.join(", "),
