@@ -386,7 +386,8 @@ impl SparseOperand {
 
 impl SparseMatrix {
     /// From compressed sparse rows (columns increasing within each row) of bfloat16 bits (each
-    /// an exact operand, see [`is_exact_operand`]).
+    /// an exact operand, see [`is_exact_operand`]). Panics on rows that are not that (see
+    /// `layout::check_csr`): the kernels index by these columns.
     pub fn new(n: usize, row_ptr: &[u32], cols: &[u32], bits: &[u16]) -> SparseMatrix {
         let (start, weights, index) = crate::layout::sliced_ellpack(n, row_ptr, cols, bits);
         let blocks = n.div_ceil(SPARSE_BLOCK);

@@ -449,7 +449,8 @@ use crate::bf16::{SPARSE_BLOCK, SPARSE_ROWS};
 
 impl SparseMatrix {
     /// From compressed sparse rows (columns increasing within each row) of weights in
-    /// −[`MAX_WEIGHT`]..=[`MAX_WEIGHT`].
+    /// −[`MAX_WEIGHT`]..=[`MAX_WEIGHT`]. Panics on rows that are not that (see
+    /// `layout::check_csr`): the kernels index by these columns.
     pub fn new(n: usize, row_ptr: &[u32], cols: &[u32], values: &[i8]) -> SparseMatrix {
         assert!(values.iter().all(|v| *v >= -MAX_WEIGHT));
         let (start, weights, index) = crate::layout::sliced_ellpack(n, row_ptr, cols, values);

@@ -156,6 +156,47 @@ impl<T: Plain, const GROUP: usize, const BLOCK: usize> Grouped<T, GROUP, BLOCK> 
     }
 }
 
+/// Panics unless `row_ptr`, `cols` and `len` values are compressed sparse rows of an n × n
+/// matrix: n + 1 row starts from 0, never decreasing, up to `len` = `cols.len()`; columns
+/// strictly increasing within each row and below n. The sliced ELLPACK builder relies on it
+/// (an unsorted or out-of-range column would wrap a block index, and the AVX2 gathers would read
+/// outside the operand), so the public constructors built on it cannot be misused.
+pub(crate) fn check_csr(n: usize, row_ptr: &[u32], cols: &[u32], len: usize) {
+    assert_eq!(
+        row_ptr.len(),
+        n + 1,
+        "compressed sparse rows: {} row starts for {n} rows",
+        row_ptr.len()
+    );
+    assert_eq!(
+        cols.len(),
+        len,
+        "compressed sparse rows: {} columns for {len} values",
+        cols.len()
+    );
+    assert!(
+        row_ptr[0] == 0 && row_ptr[n] as usize == len,
+        "compressed sparse rows: the row starts go from {} to {}, not from 0 to {len}",
+        row_ptr[0],
+        row_ptr[n]
+    );
+    for (i, r) in row_ptr.windows(2).enumerate() {
+        assert!(
+            r[0] <= r[1],
+            "compressed sparse rows: row {i} starts after it ends"
+        );
+        let row = &cols[r[0] as usize..r[1] as usize];
+        assert!(
+            row.windows(2).all(|c| c[0] < c[1]),
+            "compressed sparse rows: the columns of row {i} do not increase: {row:?}"
+        );
+        assert!(
+            row.last().is_none_or(|c| (*c as usize) < n),
+            "compressed sparse rows: row {i} has a column outside 0..{n}"
+        );
+    }
+}
+
 /// The sliced ELLPACK layout of compressed sparse rows (see [`crate::bf16::SparseMatrix`]): the start of
 /// each (group, block)'s slot pairs in units of 32 entries (one more entry at the end), then
 /// the entries' values (`T::default()` in padding) and column indices within their block.
@@ -166,7 +207,7 @@ pub(crate) fn sliced_ellpack<T: Copy + Default>(
     cols: &[u32],
     values: &[T],
 ) -> (Vec<u32>, Vec<T>, Vec<u16>) {
-    assert_eq!(row_ptr.len(), n + 1);
+    check_csr(n, row_ptr, cols, values.len());
     let blocks = n.div_ceil(SPARSE_BLOCK);
     let groups = n.div_ceil(SPARSE_ROWS);
     let (mut start, mut weights, mut index) = (vec![0u32], Vec::new(), Vec::new());
@@ -272,5 +313,27 @@ pub(crate) mod test_support {
             row_ptr.push(cols.len() as u32);
         }
         (row_ptr, cols, values)
+    }
+}
+
+#[cfg(test)]
+mod csr_tests {
+    #[test]
+    fn compressed_rows_are_checked_before_they_are_laid_out() {
+        // Valid: 3 × 3 with rows {0, 2}, {}, {1}.
+        super::check_csr(3, &[0, 2, 2, 3], &[0, 2, 1], 3);
+        let bad: [(&[u32], &[u32], &str); 5] = [
+            (&[0, 2, 2, 3], &[2, 0, 1], "do not increase"),
+            (&[0, 2, 2, 3], &[0, 0, 1], "do not increase"),
+            (&[0, 2, 2, 3], &[0, 3, 1], "outside 0..3"),
+            (&[0, 2, 1, 3], &[0, 2, 1], "starts after it ends"),
+            (&[0, 2, 2, 2], &[0, 2, 1], "not from 0 to 3"),
+        ];
+        for (row_ptr, cols, why) in bad {
+            let e =
+                std::panic::catch_unwind(|| super::check_csr(3, row_ptr, cols, 3)).expect_err(why);
+            let text = e.downcast_ref::<String>().cloned().unwrap_or_default();
+            assert!(text.contains(why), "{why}: {text}");
+        }
     }
 }
