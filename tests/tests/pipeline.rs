@@ -374,6 +374,21 @@ fn bad_inputs_are_refused_before_anything_streams() {
         !status.success() && stderr.contains("/nonexistent/m.safetensors"),
         "{stderr}"
     );
+    // A model of world p2 on a stream of world p1 (the world travels through the downsampler).
+    let p1 = Prefix::new("otherworld");
+    let mut p1_sim = stage(&p1, "epuck-sim", &["--world", "p1", "--delivery", "live"]);
+    let mut p1_ds = stage(&p1, "downsampler", &["--d-t", "10"]);
+    let mut cmd = Command::new(bin("reservoir"));
+    cmd.args(["--iox-prefix", &p1.0, "--model", m]);
+    let (status, _, stderr) = run(cmd, LONG);
+    for p in [&mut p1_ds, &mut p1_sim] {
+        p.signal(libc::SIGTERM);
+        p.wait(LONG);
+    }
+    assert!(
+        !status.success() && stderr.contains("world 'p1'") && stderr.contains("world 'p2'"),
+        "{stderr}"
+    );
     // A recording without sensor data given to replay.
     let empty = dir.path().join("truth-only.mcap");
     {

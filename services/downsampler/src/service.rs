@@ -129,7 +129,12 @@ pub fn run(settings: &Settings) -> Result<Report, ServiceError> {
         || Stream::new(first_block(in_stream.first_seq, d_t)),
         |(c, _)| c.output,
     );
-    let output = out_topic.publish(&node, delivery, &[("d_t", d_t.to_string())], out_stream)?;
+    // The world travels on, for inference services to check their model against.
+    let mut attrs = vec![("d_t", d_t.to_string())];
+    if let Some(world) = input.attribute("world") {
+        attrs.push(("world", world));
+    }
+    let output = out_topic.publish(&node, delivery, &attrs, out_stream)?;
     let wanted = match delivery {
         Delivery::Lossless => settings.min_subscribers,
         Delivery::Live => 0,

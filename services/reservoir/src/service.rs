@@ -252,6 +252,18 @@ pub fn run(settings: &Settings) -> Result<Report, ServiceError> {
             });
         }
     }
+    // The classes are the places of the world the model was trained in.
+    if let (Some(stream), Some(model)) = (input.attribute("world"), model.provenance.get("world")) {
+        if stream != *model {
+            return Err(ServiceError::Mismatch {
+                path: settings.model.clone(),
+                message: format!(
+                    "{} comes from world '{stream}', but the model was trained in world '{model}'",
+                    in_topic.name()
+                ),
+            });
+        }
+    }
     let in_stream = input.stream().unwrap_or(Stream {
         id: 0,
         first_seq: 0,

@@ -563,6 +563,19 @@ pub fn eval_segments(
         .unwrap_or(Path::new(""));
     let model = echoloc_reservoir::model::Model::load(model_path)?;
     let seg = data::load_segments(segments)?;
+    // A model scores the classes of the world it was trained in: another world's labels would
+    // be scored against the wrong names (a p2 rooms model on a p1 recording: 0.2 %).
+    if let (Some(theirs), Some(ours)) = (model.provenance.get("world"), seg.run.get("world")) {
+        if theirs != ours {
+            return Err(TrainError::Data {
+                path: recording.to_path_buf(),
+                message: format!(
+                    "recorded in world '{ours}', but the model {} was trained in world '{theirs}': evaluate it on a recording of '{theirs}'",
+                    model_path.display()
+                ),
+            });
+        }
+    }
     let blocks = echoloc_downsampler::downsample(&seg.frames, model.d_t)
         .map_err(|e| bad("d_t", e.to_string()))?;
     if blocks.is_empty() {
@@ -750,6 +763,17 @@ mod data_tests {
         truth_topic: bool,
         edit: impl Fn(u64, SensorFrame, Truth) -> (Option<SensorFrame>, Option<Truth>),
     ) {
+        record_in("p2", path, n, truth_topic, edit)
+    }
+
+    /// [`record`], of a run in `world`.
+    fn record_in(
+        world: &str,
+        path: &Path,
+        n: u64,
+        truth_topic: bool,
+        edit: impl Fn(u64, SensorFrame, Truth) -> (Option<SensorFrame>, Option<Truth>),
+    ) {
         let mut w = RecordingOptions::new().create(path).unwrap();
         let sc = w.channel(&topic::sensors()).unwrap();
         let tc = w.channel(&topic::truth()).unwrap();
@@ -765,7 +789,7 @@ mod data_tests {
         }
         w.write_metadata(
             "run",
-            BTreeMap::from([("world".to_string(), "p2".to_string())]),
+            BTreeMap::from([("world".to_string(), world.to_string())]),
         )
         .unwrap();
         w.finish().unwrap();
@@ -813,6 +837,14 @@ mod data_tests {
         let e = eval(&out.model, &p).unwrap();
         assert_eq!(e.frames, 4000);
         assert_eq!(e.predictions.len(), 200);
+        // The same model on a run of another world is refused, naming both worlds.
+        let p1 = dir.path().join("p1.mcap");
+        record_in("p1", &p1, 4000, true, |_, s, t| (Some(s), Some(t)));
+        let e = eval(&out.model, &p1).unwrap_err().to_string();
+        assert!(
+            e.contains("p1.mcap") && e.contains("world 'p1'") && e.contains("world 'p2'"),
+            "{e}"
+        );
     }
 
     #[test]
