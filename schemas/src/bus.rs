@@ -42,6 +42,10 @@ pub const LOSSLESS_CREDIT: usize = HISTORY - RESUME_SLACK;
 /// publisher (a restarted publisher, before the subscriber's next receive); a queue that holds
 /// history and credit never fills before its subscriber reads it.
 pub const SUBSCRIBER_BUFFER: usize = HISTORY + LOSSLESS_CREDIT + RESUME_SLACK;
+/// Lossless: how long a send waits for a full queue that no consumer's record accounts for
+/// before it passes that subscriber over (twice the time a publisher takes to find a new
+/// consumer's record).
+pub const UNCOUNTED_GRACE: Duration = Duration::from_millis(500);
 /// Samples a subscriber may borrow at once.
 pub const MAX_BORROWED: usize = 4;
 /// Publishers per topic (a restarted publisher may briefly overlap its dead predecessor).
@@ -552,17 +556,38 @@ impl<T: Message> Channel<T> {
         let builder = self.pubsub.publisher_builder();
         let builder = match self.delivery() {
             Delivery::Live => builder.backpressure_strategy(BackpressureStrategy::DiscardData),
-            Delivery::Lossless => builder
-                .backpressure_strategy(BackpressureStrategy::RetryUntilDelivered)
-                .set_backpressure_handler(move |info| {
-                    if info.elapsed_time >= stall_timeout || terminating() {
-                        BackpressureAction::DiscardDataAndFail
-                    } else {
+            Delivery::Lossless => {
+                // Within the credit a consumer's queue never fills (it holds at most the
+                // history and the credit, see SUBSCRIBER_BUFFER): a full queue is a
+                // subscriber the credit does not count, an observer (monitor, viz) or a
+                // consumer whose record this publisher has not found yet (it looks every
+                // 250 ms). After a grace it is passed over: its messages are dropped for it
+                // alone, which it counts as a gap, and the stream goes on.
+                let name = self.name().to_string();
+                let passed_over = std::sync::Mutex::new(Vec::<u128>::new());
+                builder
+                    .backpressure_strategy(BackpressureStrategy::RetryUntilDelivered)
+                    .set_backpressure_handler(move |info| {
+                        if terminating() {
+                            return BackpressureAction::DiscardDataAndFail;
+                        }
+                        let mut over = passed_over.lock().unwrap_or_else(|e| e.into_inner());
+                        if over.contains(&info.receiver_port_id) {
+                            return BackpressureAction::DiscardData;
+                        }
+                        if info.elapsed_time >= UNCOUNTED_GRACE.min(stall_timeout) {
+                            tracing::warn!(
+                                topic = name,
+                                "a subscriber no consumer record accounts for (an observer such as the monitor or viz) has not read for {UNCOUNTED_GRACE:?} and its queue is full: it misses messages (it counts them as a gap); the stream goes on"
+                            );
+                            over.push(info.receiver_port_id);
+                            return BackpressureAction::DiscardData;
+                        }
                         // Yield the core to the subscriber instead of spinning (2 cores).
                         std::thread::sleep(Duration::from_micros(20));
                         BackpressureAction::Retry
-                    }
-                }),
+                    })
+            }
         };
         let port = builder
             .create()

@@ -1716,3 +1716,50 @@ fn out_last(prefix: &Prefix, service: &str, topic: &str) -> Option<u64> {
         .port(echoloc_schemas::progress::Direction::Output, topic)?
         .last_seq
 }
+
+/// An observer (viz) stopped by a signal in a lossless run: the stream goes on without it
+/// (its queue is passed over once full, which it counts), and the consumers lose nothing.
+#[test]
+fn a_stopped_observer_never_holds_a_lossless_run() {
+    let dir = tempfile::tempdir().unwrap();
+    let prefix = Prefix::new("stoppedviz");
+    let (p, out) = small_lossless(dir.path(), &prefix, 12_000, 20);
+    let text = std::fs::read_to_string(&p).unwrap().replace(
+        "[[service]]\nname = \"recorder\"",
+        "[[service]]\nname = \"viz\"\nbin = \"viz\"\nargs = [\"--port\", \"0\", \"--world\", \"p2\"]\n\n[[service]]\nname = \"recorder\"",
+    );
+    assert!(text.contains("name = \"viz\""));
+    std::fs::write(&p, text).unwrap();
+    let c = p.to_str().unwrap();
+    let _down = DownOnPanic::new(dir.path(), c);
+    let (st, so, se) = run(pipeline(dir.path(), &["up", c]), LONG);
+    assert!(st.success(), "{so}{se}");
+    // Once viz has subscribed (it finds the topics as they appear), stop it.
+    let viz = pid_of(dir.path(), "viz").unwrap();
+    wait_until("viz subscribed and frames flowing", LONG, || {
+        let log = std::fs::read_to_string(dir.path().join("run/logs/viz.log")).unwrap_or_default();
+        log.contains("topic=\"epuck/sensors\"") && sent(&prefix, "sim", "epuck/sensors") > 1000
+    });
+    signal(viz, libc::SIGSTOP);
+    // Well past a queue's worth (512) and past the 20 s stall timeout: the source goes on.
+    wait_until("the simulator finished with viz stopped", LONG, || {
+        service_state(dir.path(), "sim")["status"] == "finished"
+    });
+    wait_until("the blocks all recorded", LONG, || {
+        in_last(&prefix, "recorder", "epuck/sensors/ds10") == Some(1199)
+    });
+    signal(viz, libc::SIGCONT);
+    assert_eq!(pid_of(dir.path(), "viz"), Some(viz), "viz was restarted");
+    let (st, _, se) = run(pipeline(dir.path(), &["down", c]), LONG);
+    assert!(st.success(), "{se}");
+    let segs = segments(&out);
+    let frames = echoloc_schemas::recording::read_segments(&segs, &topic::sensors()).unwrap();
+    let seqs: Vec<u64> = frames.messages.iter().map(|f| f.seq).collect();
+    assert_eq!(
+        not_in(&seqs, 12_000),
+        Vec::<u64>::new(),
+        "frames not recorded"
+    );
+    let log = std::fs::read_to_string(dir.path().join("run/logs/sim.log")).unwrap();
+    assert!(log.contains("it misses messages"), "{log}");
+}

@@ -164,6 +164,7 @@ impl<T: Message> Relay<T> {
         };
         let sub = c.subscriber(SubscribeFrom::Observe)?;
         let channel = raw_channel(&topic.mcap_topic(), T::SCHEMA_NAME, T::DEFINITION)?;
+        tracing::info!(topic = topic.name(), "relaying");
         Ok(Some(Relay { sub, channel }))
     }
 
