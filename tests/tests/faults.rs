@@ -1763,3 +1763,46 @@ fn a_stopped_observer_never_holds_a_lossless_run() {
     let log = std::fs::read_to_string(dir.path().join("run/logs/sim.log")).unwrap();
     assert!(log.contains("it misses messages"), "{log}");
 }
+
+/// An adopting `up` whose run does not get healthy (the source stalls on a consumer stopped by
+/// a signal) says so and fails, but leaves the run it did not start running, supervised: the
+/// consumer, once continued, takes everything the source had published.
+#[test]
+fn an_adopting_up_that_fails_leaves_the_adopted_run_running() {
+    let dir = tempfile::tempdir().unwrap();
+    let prefix = Prefix::new("adoptfail");
+    let (p, out) = small_lossless(dir.path(), &prefix, 200_000, 3);
+    let c = p.to_str().unwrap();
+    let _down = DownOnPanic::new(dir.path(), c);
+    let (st, so, se) = run(pipeline(dir.path(), &["up", c]), LONG);
+    assert!(st.success(), "{so}{se}");
+    wait_until("frames flowing", LONG, || {
+        sent(&prefix, "sim", "epuck/sensors") > 500
+    });
+    let recorder = pid_of(dir.path(), "recorder").unwrap();
+    signal(recorder, libc::SIGSTOP);
+    let supervisor = state(dir.path())["supervisor_pid"].as_i64().unwrap() as i32;
+    signal(supervisor, libc::SIGKILL);
+    wait_until("the supervisor dead", LONG, || !alive(supervisor));
+    let (st, so, se) = run(pipeline(dir.path(), &["up", c]), LONG);
+    assert!(!st.success(), "{so}{se}");
+    assert!(se.contains("the adopted run goes on"), "{se}");
+    assert!(alive(recorder), "up stopped the adopted recorder");
+    signal(recorder, libc::SIGCONT);
+    let last = out_last(&prefix, "sim", "epuck/sensors").unwrap();
+    wait_until(
+        "the recorder took everything the source published",
+        LONG,
+        || in_last(&prefix, "recorder", "epuck/sensors") == Some(last),
+    );
+    let (st, _, se) = run(pipeline(dir.path(), &["down", c]), LONG);
+    assert!(st.success(), "{se}");
+    let segs = segments(&out);
+    let frames = echoloc_schemas::recording::read_segments(&segs, &topic::sensors()).unwrap();
+    let seqs: Vec<u64> = frames.messages.iter().map(|f| f.seq).collect();
+    assert_eq!(
+        not_in(&seqs, last + 1),
+        Vec::<u64>::new(),
+        "frames not recorded"
+    );
+}

@@ -964,13 +964,18 @@ pub fn start(
     // Restarts an adopted run brought with it are not this start's failures.
     let mut baseline: Option<Vec<u32>> = None;
     let fail = |child: &mut Child, why: String, state: Option<&State>| {
-        signal(child.id(), libc::SIGTERM);
-        let until = Instant::now() + Duration::from_secs(60);
-        while Instant::now() < until {
-            if let Ok(Some(_)) = child.try_wait() {
-                break;
+        // A fresh run is stopped whole. An adopted one was running before this `up`, which
+        // did not start it: it stays, supervised again (stopping it would drop what a stopped
+        // or slow consumer still holds), and the error says what is wrong with it.
+        if !adopt {
+            signal(child.id(), libc::SIGTERM);
+            let until = Instant::now() + Duration::from_secs(60);
+            while Instant::now() < until {
+                if let Ok(Some(_)) = child.try_wait() {
+                    break;
+                }
+                std::thread::sleep(Duration::from_millis(50));
             }
-            std::thread::sleep(Duration::from_millis(50));
         }
         let mut text = why;
         if let Some(s) = state {
@@ -989,10 +994,18 @@ pub fn start(
                 }
             }
         }
-        text.push_str(&format!(
-            "\n  everything it started is stopped; the supervisor's log: {}",
-            log_path.display()
-        ));
+        text.push_str(&if adopt {
+            format!(
+                "\n  the adopted run goes on, supervised again (pid {}): `status` watches it, `down` stops it; the supervisor's log: {}",
+                child.id(),
+                log_path.display()
+            )
+        } else {
+            format!(
+                "\n  everything it started is stopped; the supervisor's log: {}",
+                log_path.display()
+            )
+        });
         PipelineError::Run(text)
     };
     loop {
