@@ -2,7 +2,8 @@
 spec): connects to echoloc's `viz`, checks what it advertises, subscribes to everything for a
 while and prints, as JSON, what it received (for tests/tests/viz.rs to judge).
 
-usage: viz_client.py URL SECONDS
+usage: viz_client.py URL SECONDS [--stall]
+  --stall: subscribe to everything, then read nothing for SECONDS (a client that stalls).
 """
 import asyncio
 import json
@@ -20,6 +21,30 @@ WANT = {
     "/world/robot": "foxglove_msgs/msg/SceneUpdate",
     "/world/prediction": "foxglove_msgs/msg/SceneUpdate",
 }
+
+
+async def stall(url, seconds):
+    """Subscribes to every channel, then reads nothing: the server's queue for it fills."""
+    async with websockets.connect(url, subprotocols=["foxglove.sdk.v1"], max_size=None,
+                                  max_queue=1, ping_interval=None) as ws:
+        loop = asyncio.get_running_loop()
+        end = loop.time() + 2
+        subscribed = 0
+        while loop.time() < end:
+            try:
+                msg = await asyncio.wait_for(ws.recv(), timeout=0.2)
+            except asyncio.TimeoutError:
+                continue
+            if isinstance(msg, str):
+                j = json.loads(msg)
+                if j.get("op") == "advertise":
+                    subs = [{"id": 1000 + c["id"], "channelId": c["id"]} for c in j["channels"]]
+                    await ws.send(json.dumps({"op": "subscribe", "subscriptions": subs}))
+                    subscribed += len(subs)
+        # The transport stops reading: nothing is taken off the socket from here on.
+        ws.transport.pause_reading()
+        await asyncio.sleep(seconds)
+        print(json.dumps({"subscribed": subscribed}))
 
 
 async def main(url, seconds):
@@ -101,4 +126,7 @@ def stats(ns):
 
 
 if __name__ == "__main__":
-    asyncio.run(main(sys.argv[1], float(sys.argv[2])))
+    if "--stall" in sys.argv[3:]:
+        asyncio.run(stall(sys.argv[1], float(sys.argv[2])))
+    else:
+        asyncio.run(main(sys.argv[1], float(sys.argv[2])))

@@ -64,7 +64,7 @@ fn foxglove_clients_see_the_topics_as_recorded_the_map_the_robot_and_the_predict
     let (st, so, se) = run(pipeline(dir.path(), &["up", &c]), LONG);
     assert!(st.success(), "{so}{se}");
     let port = viz_port(dir.path(), LONG);
-    let (st, so, se) = viz_client(port, 6, LONG);
+    let (st, so, se) = viz_client(port, 6, &[], LONG);
     let (down, _, de) = run(pipeline(dir.path(), &["down", &c]), LONG);
     assert!(st.success(), "viz_client.py: {se}");
     assert!(down.success(), "{de}");
@@ -241,4 +241,54 @@ fn the_foxglove_layout_shows_only_topics_and_fields_viz_serves() {
         }
     }
     assert_eq!(paths, 14);
+}
+
+/// A Foxglove client that subscribes to everything and then reads nothing for 8 s: no gap
+/// anywhere on the bus, and viz goes on serving other clients.
+#[test]
+fn a_client_that_never_reads_slows_nothing_on_the_bus() {
+    let dir = tempfile::tempdir().unwrap();
+    let prefix = Prefix::new("vizstall");
+    let (model, _) = model(dir.path());
+    let out = dir.path().join("live.mcap");
+    let c = config(dir.path(), &prefix, &model, &out, 0);
+    let (st, so, se) = run(pipeline(dir.path(), &["up", &c]), LONG);
+    assert!(st.success(), "{so}{se}");
+    let port = viz_port(dir.path(), LONG);
+    let before = sent(&prefix, "sim", "epuck/sensors");
+    let (st, so, se) = viz_client(port, 8, &["--stall"], LONG);
+    assert!(st.success(), "stalled client: {se}");
+    assert!(so.contains("\"subscribed\""), "{so}");
+    // Still serving: a reading client gets the stream.
+    let (st, so, se) = viz_client(port, 3, &[], LONG);
+    assert!(st.success(), "viz_client.py: {se}");
+    let got: serde_json::Value = serde_json::from_str(so.trim()).unwrap();
+    assert!(
+        got["counts"]["/epuck/sensors"].as_u64().unwrap_or(0) >= 15,
+        "{got}"
+    );
+    // The live simulator kept its pace (15.6 Hz: about 170 frames in 11 s) and no consumer
+    // missed a message.
+    let during = sent(&prefix, "sim", "epuck/sensors") - before;
+    assert!(during >= 100, "{during} frames in 11 s");
+    let p = progress(&prefix, "downsampler-10").unwrap();
+    let port = p
+        .port(echoloc_schemas::progress::Direction::Input, "epuck/sensors")
+        .unwrap()
+        .clone();
+    assert_eq!((port.gaps, port.missing), (0, 0), "downsampler: {port:?}");
+    let (st, _, se) = run(pipeline(dir.path(), &["down", &c]), LONG);
+    assert!(st.success(), "{se}");
+    // The recorder saw no gap on any topic (it writes each into the file).
+    for seg in segments(&out) {
+        let meta = echoloc_schemas::recording::Recording::open(&seg)
+            .unwrap()
+            .metadata()
+            .unwrap();
+        assert!(
+            !meta.iter().any(|(n, _)| n == "gap"),
+            "{}: {meta:?}",
+            seg.display()
+        );
+    }
 }

@@ -353,7 +353,12 @@ pub fn viz_port(dir: &Path, timeout: Duration) -> u16 {
 /// Runs the independent Foxglove client (tests/viz_client.py) against viz on `port` for
 /// `seconds`: its exit status, stdout (a JSON report) and stderr.
 #[allow(dead_code)]
-pub fn viz_client(port: u16, seconds: u32, timeout: Duration) -> (ExitStatus, String, String) {
+pub fn viz_client(
+    port: u16,
+    seconds: u32,
+    extra: &[&str],
+    timeout: Duration,
+) -> (ExitStatus, String, String) {
     let python = {
         let (st, so, se) = run(Command::new(root().join("deploy/pyenv")), timeout);
         assert!(st.success(), "{se}");
@@ -363,6 +368,7 @@ pub fn viz_client(port: u16, seconds: u32, timeout: Duration) -> (ExitStatus, St
     client
         .arg(root().join("tests/viz_client.py"))
         .arg(format!("ws://127.0.0.1:{port}"))
-        .arg(seconds.to_string());
+        .arg(seconds.to_string())
+        .args(extra);
     run(client, timeout)
 }
