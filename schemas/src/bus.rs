@@ -553,6 +553,8 @@ impl<T: Message> Channel<T> {
             reason: e,
         };
         let stall_timeout = options.stall_timeout;
+        // Whether the credit counts any consumer now (set by `await_credit`).
+        let counted = std::sync::Arc::new(std::sync::atomic::AtomicBool::new(false));
         let builder = self.pubsub.publisher_builder();
         let builder = match self.delivery() {
             Delivery::Live => builder.backpressure_strategy(BackpressureStrategy::DiscardData),
@@ -563,6 +565,10 @@ impl<T: Message> Channel<T> {
                 // consumer whose record this publisher has not found yet (it looks every
                 // 250 ms). After a grace it is passed over: its messages are dropped for it
                 // alone, which it counts as a gap, and the stream goes on.
+                // Only while some consumer's record counts: with none (a consumer started by
+                // hand that died, its queue full), the send waits for the stall timeout and
+                // fails, as a lossless run without its consumer must.
+                let counts = counted.clone();
                 let name = self.name().to_string();
                 let passed_over = std::sync::Mutex::new(Vec::<u128>::new());
                 builder
@@ -570,6 +576,13 @@ impl<T: Message> Channel<T> {
                     .set_backpressure_handler(move |info| {
                         if terminating() {
                             return BackpressureAction::DiscardDataAndFail;
+                        }
+                        if !counts.load(std::sync::atomic::Ordering::Relaxed) {
+                            if info.elapsed_time >= stall_timeout {
+                                return BackpressureAction::DiscardDataAndFail;
+                            }
+                            std::thread::sleep(Duration::from_micros(20));
+                            return BackpressureAction::Retry;
                         }
                         let mut over = passed_over.lock().unwrap_or_else(|e| e.into_inner());
                         if over.contains(&info.receiver_port_id) {
@@ -623,6 +636,7 @@ impl<T: Message> Channel<T> {
             notifier,
             consumers,
             credit_until: std::cell::Cell::new(0),
+            counted,
             retained,
             unsent: std::cell::RefCell::new(unsent),
         })
@@ -763,6 +777,9 @@ pub struct Publisher<T: Message> {
     consumers: Option<std::cell::RefCell<crate::progress::Consumers>>,
     /// Lossless: the first `seq` the credit does not cover yet (cached between looks).
     credit_until: std::cell::Cell<u64>,
+    /// Lossless: whether the credit counted a consumer at its last look (the backpressure
+    /// handler passes full queues over only then).
+    counted: std::sync::Arc<std::sync::atomic::AtomicBool>,
     /// Lossless, retaining: the ring of the last messages sent.
     retained: Option<std::cell::RefCell<crate::retained::Retained<T>>>,
     /// What the predecessor's ring held, to re-send before anything else.
@@ -863,7 +880,10 @@ impl<T: Message> Publisher<T> {
         let mut consumers = consumers.borrow_mut();
         let start = std::time::Instant::now();
         loop {
-            let Some(first) = consumers.first_untaken(seq) else {
+            let first = consumers.first_untaken(seq);
+            self.counted
+                .store(first.is_some(), std::sync::atomic::Ordering::Relaxed);
+            let Some(first) = first else {
                 // No consumer counts: nobody to keep within the credit.
                 return Ok(());
             };
