@@ -358,6 +358,11 @@ fn subscribe<T: Message>(
         .filter(|k| **k != "delivery")
         .filter_map(|k| channel.attribute(k).map(|v| (k.to_string(), v)))
         .collect();
+    // A run is what a source (simulator, replay, bridge) says it is; a derived topic that
+    // passes some of it on (a downsampler's `world`) is not another run.
+    if !attrs.iter().any(|(k, _)| k == "source") {
+        attrs.clear();
+    }
     if !attrs.is_empty() {
         attrs.push(("delivery".into(), channel.delivery().name().into()));
         attrs.sort();
