@@ -871,52 +871,19 @@ impl<T: Message> Publisher<T> {
     /// messages of what it has taken (by its progress record), so that whatever happens to
     /// it, its successor finds all it had not processed in the history.
     fn await_credit(&self, seq: u64) -> Result<(), BusError> {
-        let Some(consumers) = &self.consumers else {
-            return Ok(());
-        };
-        if seq < self.credit_until.get() {
+        if self.consumers.is_none() || seq < self.credit_until.get() {
             return Ok(());
         }
-        let mut consumers = consumers.borrow_mut();
-        let start = std::time::Instant::now();
-        loop {
-            let first = consumers.first_untaken(seq);
-            self.counted
-                .store(first.is_some(), std::sync::atomic::Ordering::Relaxed);
-            let Some(first) = first else {
-                // No consumer counts: nobody to keep within the credit.
-                return Ok(());
-            };
-            let until = first.saturating_add(LOSSLESS_CREDIT as u64);
-            if seq < until {
-                self.credit_until.set(until);
-                return Ok(());
-            }
-            if terminating() {
-                return Err(BusError::Interrupted);
-            }
-            if start.elapsed() >= self.options.stall_timeout {
-                crate::progress::mark_stalled();
-                return Err(BusError::Stalled {
-                    topic: self.name().to_string(),
-                    timeout: self.options.stall_timeout,
-                    reason: format!(
-                        "consumer {} is {LOSSLESS_CREDIT} messages behind seq {seq}, by its progress record",
-                        who(consumers.slowest(seq))
-                    ),
-                });
-            }
-            // A consumer's successor gets the history (and can catch up) only once connected.
-            self.update_connections()?;
-            // Yield the core to the consumer instead of spinning (2 cores); a consumer that
-            // takes long (stopped, restarting) is looked at less often.
-            let pause = if start.elapsed() < Duration::from_millis(2) {
-                20
-            } else {
-                500
-            };
-            std::thread::sleep(Duration::from_micros(pause));
+        let until = self.wait_on_consumers(seq, |first| {
+            let until = first.map(|f| f.saturating_add(LOSSLESS_CREDIT as u64));
+            until.is_none_or(|u| seq < u).then_some(until)
+        }, |who| {
+            format!("consumer {who} is {LOSSLESS_CREDIT} messages behind seq {seq}, by its progress record")
+        })?;
+        if let Some(Some(until)) = until {
+            self.credit_until.set(until);
         }
+        Ok(())
     }
 
     /// Lossless: waits until every consumer has taken `last` by its progress record (new
@@ -926,15 +893,36 @@ impl<T: Message> Publisher<T> {
     /// [`BusError::Stalled`] after the stall timeout; [`BusError::Interrupted`] on
     /// SIGINT/SIGTERM. A live topic returns at once.
     pub fn await_taken(&self, last: u64) -> Result<(), BusError> {
+        self.wait_on_consumers(
+            last,
+            |first| first.is_none_or(|f| f > last).then_some(()),
+            |who| format!("consumer {who} had not taken the last message, seq {last}"),
+        )
+        .map(|_| ())
+    }
+
+    /// Waits until `done` answers, given the first `seq` the slowest consumer has not taken
+    /// (`None`: no consumer counts), for a publisher about to send `next`; connects new
+    /// subscribers meanwhile (a consumer's successor gets the history, and can catch up, only
+    /// once connected). After the stall timeout: [`BusError::Stalled`], with `why` of the
+    /// slowest consumer; on SIGINT/SIGTERM: [`BusError::Interrupted`].
+    fn wait_on_consumers<R>(
+        &self,
+        next: u64,
+        mut done: impl FnMut(Option<u64>) -> Option<R>,
+        why: impl Fn(&str) -> String,
+    ) -> Result<Option<R>, BusError> {
         let Some(consumers) = &self.consumers else {
-            return Ok(());
+            return Ok(None);
         };
         let mut consumers = consumers.borrow_mut();
         let start = std::time::Instant::now();
         loop {
-            match consumers.first_untaken(last) {
-                Some(first) if first <= last => {}
-                _ => return Ok(()),
+            let first = consumers.first_untaken(next);
+            self.counted
+                .store(first.is_some(), std::sync::atomic::Ordering::Relaxed);
+            if let Some(r) = done(first) {
+                return Ok(Some(r));
             }
             if terminating() {
                 return Err(BusError::Interrupted);
@@ -944,14 +932,18 @@ impl<T: Message> Publisher<T> {
                 return Err(BusError::Stalled {
                     topic: self.name().to_string(),
                     timeout: self.options.stall_timeout,
-                    reason: format!(
-                        "consumer {} had not taken the last message, seq {last}",
-                        who(consumers.slowest(last))
-                    ),
+                    reason: why(&who(consumers.slowest(next))),
                 });
             }
             self.update_connections()?;
-            std::thread::sleep(Duration::from_millis(1));
+            // Yield the core to the consumer instead of spinning (2 cores); a consumer that
+            // takes long (stopped, restarting) is looked at less often.
+            let pause = if start.elapsed() < Duration::from_millis(2) {
+                20
+            } else {
+                500
+            };
+            std::thread::sleep(Duration::from_micros(pause));
         }
     }
 

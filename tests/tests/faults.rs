@@ -1454,18 +1454,21 @@ fn a_consumer_killed_while_the_source_waits_on_its_full_queue_loses_nothing() {
     let (st, _, se) = run(pipeline(dir.path(), &["down", c]), LONG);
     assert!(st.success(), "{se}");
     let segs = segments(&out);
-    let frames = echoloc_schemas::recording::read_segments(&segs, &topic::sensors()).unwrap();
-    let seqs: Vec<u64> = frames.messages.iter().map(|f| f.seq).collect();
-    assert_eq!(
-        not_in(&seqs, 6000),
-        Vec::<u64>::new(),
-        "frames not recorded"
-    );
-    assert_eq!(seqs.len(), 6000, "each once");
-    let blocks = echoloc_schemas::recording::read_segments(&segs, &topic::downsampled(10)).unwrap();
-    let seqs: Vec<u64> = blocks.messages.iter().map(|f| f.seq).collect();
-    assert_eq!(not_in(&seqs, 600), Vec::<u64>::new(), "blocks not recorded");
-    assert_eq!(seqs.len(), 600, "each once");
+    assert_all_recorded(&segs, &topic::sensors(), 6000, "frames");
+    assert_all_recorded(&segs, &topic::downsampled(10), 600, "blocks");
+}
+
+/// Asserts that `segs`, read as one stream, hold every `seq` of `0..n` on `topic`, each once.
+fn assert_all_recorded<T: echoloc_schemas::Message>(
+    segs: &[PathBuf],
+    topic: &echoloc_schemas::Topic<T>,
+    n: u64,
+    what: &str,
+) {
+    let got = echoloc_schemas::recording::read_segments(segs, topic).unwrap();
+    let seqs: Vec<u64> = got.messages.iter().map(|m| m.seq()).collect();
+    assert_eq!(not_in(&seqs, n), Vec::<u64>::new(), "{what} not recorded");
+    assert_eq!(seqs.len() as u64, n, "{what}: each once");
 }
 
 /// The seqs of `0..n` that `seqs` lacks.
@@ -1690,24 +1693,10 @@ fn a_stage_killed_together_with_its_lagging_consumer_loses_nothing() {
     let (st, _, se) = run(pipeline(dir.path(), &["down", c]), LONG);
     assert!(st.success(), "{se}");
     let segs = segments(&out);
-    let frames = echoloc_schemas::recording::read_segments(&segs, &topic::sensors()).unwrap();
-    let seqs: Vec<u64> = frames.messages.iter().map(|f| f.seq).collect();
-    assert_eq!(
-        not_in(&seqs, 20_000),
-        Vec::<u64>::new(),
-        "frames not recorded"
-    );
-    assert_eq!(seqs.len(), 20_000, "each once");
+    assert_all_recorded(&segs, &topic::sensors(), 20_000, "frames");
     let truth = echoloc_schemas::recording::read_segments(&segs, &topic::truth()).unwrap();
     assert_eq!(truth.messages.len(), 20_000, "truth each once");
-    let blocks = echoloc_schemas::recording::read_segments(&segs, &topic::downsampled(10)).unwrap();
-    let seqs: Vec<u64> = blocks.messages.iter().map(|f| f.seq).collect();
-    assert_eq!(
-        not_in(&seqs, 2000),
-        Vec::<u64>::new(),
-        "blocks not recorded"
-    );
-    assert_eq!(seqs.len(), 2000, "each once");
+    assert_all_recorded(&segs, &topic::downsampled(10), 2000, "blocks");
 }
 
 /// The last `seq` `service` published on `topic`, by its record.
