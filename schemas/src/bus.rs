@@ -917,6 +917,11 @@ impl<T: Message> Publisher<T> {
         };
         let mut consumers = consumers.borrow_mut();
         let start = std::time::Instant::now();
+        // Marked in the record once the wait is more than a blink, cleared however it ends.
+        let held = HeldMark {
+            since_unix_ns: crate::shm::unix_ns(),
+            marked: std::cell::Cell::new(false),
+        };
         loop {
             let first = consumers.first_untaken(next);
             self.counted
@@ -941,6 +946,7 @@ impl<T: Message> Publisher<T> {
             let pause = if start.elapsed() < Duration::from_millis(2) {
                 20
             } else {
+                held.mark();
                 500
             };
             std::thread::sleep(Duration::from_micros(pause));
@@ -1333,6 +1339,29 @@ pub fn consume<T: Message, E: From<BusError>>(
         drop(waitset);
         if reconnect {
             sub.reconnect_if_orphaned(node)?;
+        }
+    }
+}
+
+/// A wait of a lossless publisher on its consumers, as its progress record shows it
+/// ([`crate::progress::mark_held`]): marked once it lasts, cleared when it ends.
+struct HeldMark {
+    since_unix_ns: u64,
+    marked: std::cell::Cell<bool>,
+}
+
+impl HeldMark {
+    fn mark(&self) {
+        if !self.marked.replace(true) {
+            crate::progress::mark_held(Some(self.since_unix_ns));
+        }
+    }
+}
+
+impl Drop for HeldMark {
+    fn drop(&mut self) {
+        if self.marked.get() {
+            crate::progress::mark_held(None);
         }
     }
 }

@@ -55,6 +55,7 @@ const W_STARTED: usize = 48;
 const W_HEARTBEAT: usize = 56;
 const W_CAPACITY: usize = 64;
 const W_STARTS: usize = 72;
+const W_HELD: usize = 80; // ns since the Unix epoch a publisher waits on its consumers; 0 = not
 const PORTS: usize = 128;
 const PORT_SIZE: usize = 128;
 // Port words (offsets within a port).
@@ -188,28 +189,42 @@ pub struct Progress {
     generation: u64,
 }
 
-/// The phase word of this process's open record (a service has one), for [`mark_stalled`],
-/// which the bus calls where it has no record at hand.
-static OPEN_PHASE: std::sync::atomic::AtomicPtr<AtomicU64> =
+/// The first word of this process's open record (a service has one), for [`mark_stalled`] and
+/// [`mark_held`], which the bus calls where it has no record at hand.
+static OPEN_RECORD: std::sync::atomic::AtomicPtr<AtomicU64> =
     std::sync::atomic::AtomicPtr::new(std::ptr::null_mut());
+
+/// Stores `v` in header word `offset` of this process's open record, if one is open.
+fn store_open(offset: usize, v: u64) {
+    debug_assert!(offset % 8 == 0 && offset < PORTS);
+    let p = OPEN_RECORD.load(Ordering::Acquire);
+    if !p.is_null() {
+        // SAFETY: `p` points at the first word of the mapping of the record this process has
+        // open: `open_at` stores it after mapping, and `Drop for Progress` clears it before the
+        // mapping goes. `offset` is a header word (8-aligned, below `PORTS`), inside the
+        // mapping. The stages publish from the thread that owns the record, so it cannot be
+        // dropped while this runs. The words are `AtomicU64`s: any access is sound.
+        unsafe { (*p.add(offset / 8)).store(v, Ordering::Release) };
+    }
+}
 
 /// Sets the phase of this process's open record to [`Phase::Stalled`] (nothing if none is
 /// open): a lossless send gave up.
 pub fn mark_stalled() {
-    let p = OPEN_PHASE.load(Ordering::Acquire);
-    if !p.is_null() {
-        // SAFETY: `p` points at the phase word inside the mapping of the record this process
-        // has open: `open_at` stores it after mapping, and `Drop for Progress` clears it before
-        // the mapping goes. The stages publish from the thread that owns the record, so it
-        // cannot be dropped while this runs. The word is an `AtomicU64`: any access is sound.
-        unsafe { (*p).store(Phase::Stalled as u64, Ordering::Release) };
-    }
+    store_open(W_PHASE, Phase::Stalled as u64);
+}
+
+/// Records in this process's open record that a lossless publisher waits for its consumers to
+/// take what it published since `since_unix_ns` (ns since the Unix epoch; `None`: no longer),
+/// so that its health says so at once instead of after the stall floor.
+pub fn mark_held(since_unix_ns: Option<u64>) {
+    store_open(W_HELD, since_unix_ns.unwrap_or(0));
 }
 
 impl Drop for Progress {
     fn drop(&mut self) {
-        let mine = self.map.word(W_PHASE) as *const AtomicU64 as *mut AtomicU64;
-        let _ = OPEN_PHASE.compare_exchange(
+        let mine = self.map.word(0) as *const AtomicU64 as *mut AtomicU64;
+        let _ = OPEN_RECORD.compare_exchange(
             mine,
             std::ptr::null_mut(),
             Ordering::AcqRel,
@@ -356,11 +371,12 @@ impl Progress {
         store(W_FINGERPRINT, fingerprint);
         store(W_STARTED, now);
         store(W_HEARTBEAT, now);
+        store(W_HELD, 0);
         store(W_CAPACITY, STATE_CAPACITY as u64);
         p.map.word(W_STARTS).fetch_add(1, Ordering::AcqRel);
         store(W_MAGIC, MAGIC);
-        OPEN_PHASE.store(
-            p.map.word(W_PHASE) as *const AtomicU64 as *mut AtomicU64,
+        OPEN_RECORD.store(
+            p.map.word(0) as *const AtomicU64 as *mut AtomicU64,
             Ordering::Release,
         );
         Ok((p, state))
@@ -532,6 +548,9 @@ pub struct Snapshot {
     pub heartbeat_unix_ns: u64,
     /// Instances that opened the record since it was last fresh.
     pub starts: u64,
+    /// Since when (ns since the Unix epoch) a lossless publisher of it waits for its consumers
+    /// to take what it published; `None` while it does not.
+    pub held_since_unix_ns: Option<u64>,
     /// Its topics.
     pub ports: Vec<PortSnapshot>,
 }
@@ -648,6 +667,7 @@ impl Reader {
             started_unix_ns: w(W_STARTED),
             heartbeat_unix_ns: w(W_HEARTBEAT),
             starts: w(W_STARTS),
+            held_since_unix_ns: Some(w(W_HELD)).filter(|t| *t != 0),
             ports,
         })
     }

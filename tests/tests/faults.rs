@@ -1102,39 +1102,69 @@ args = ["--world", "p2", "--seed", "4", "--delivery", "lossless", "--frames", "2
     assert!(prefix.shm_files().is_empty(), "{:?}", prefix.shm_files());
 }
 
+/// A lossless source that gives up on a stopped consumer (exit 75) is restarted and waits for
+/// it again, never publishing past it; killed meanwhile, its successor re-sends what the
+/// consumer had not taken (the consumer never attached to it: before, that was lost when the
+/// successor stalled and ended). When the consumer goes on, it misses nothing.
 #[test]
-fn a_lossless_source_that_stalls_on_a_stopped_consumer_is_not_restarted_past_it() {
+fn a_lossless_source_that_stalls_on_a_stopped_consumer_waits_for_it_and_loses_nothing() {
     let dir = tempfile::tempdir().unwrap();
     let prefix = Prefix::new("stall");
-    let (p, _) = small_lossless(dir.path(), &prefix, 100_000, 2);
+    let (p, out) = small_lossless(dir.path(), &prefix, 200_000, 2);
     let c = p.to_str().unwrap();
     let _down = DownOnPanic::new(dir.path(), c);
     let (st, so, se) = run(pipeline(dir.path(), &["up", c]), LONG);
     assert!(st.success(), "{so}{se}");
     let ds = pid_of(dir.path(), "downsampler-10").unwrap();
     signal(ds, libc::SIGSTOP);
-    let sim_state = || {
-        state(dir.path())["services"]
-            .as_array()
-            .unwrap()
-            .iter()
-            .find(|s| s["name"] == "sim")
-            .cloned()
-            .unwrap()
-    };
+    let credit = echoloc_schemas::bus::LOSSLESS_CREDIT as u64;
+    let taken = || in_last(&prefix, "downsampler-10", "epuck/sensors").unwrap_or(0);
+    let published = || out_last(&prefix, "sim", "epuck/sensors").unwrap_or(0);
+    wait_until("the source held back by the stopped consumer", LONG, || {
+        published() >= taken() + credit
+    });
+    let sim = pid_of(dir.path(), "sim").unwrap();
+    signal(sim, libc::SIGKILL);
     wait_until(
-        "the simulator to give up on the stopped consumer",
+        "the simulator restarted twice: once killed, once stalled",
         LONG,
-        || sim_state()["status"] == "failed",
+        || service_state(dir.path(), "sim")["restarts"].as_u64() >= Some(2),
     );
-    let s = sim_state();
-    assert_eq!(s["restarts"], 0, "{s}");
-    assert!(s["health"].to_string().contains("stalled consumer"), "{s}");
+    wait_until("a stall shown as the reason of a restart", LONG, || {
+        let s = service_state(dir.path(), "sim");
+        s["last_exit"].to_string().contains("exit 75")
+    });
+    let s = service_state(dir.path(), "sim");
+    assert_ne!(s["status"], "failed", "{s}");
+    assert!(
+        published() <= taken() + credit,
+        "published past the stopped consumer: {} > {} + {credit}",
+        published(),
+        taken()
+    );
     let (code, text) = status_code(dir.path(), c);
     assert_eq!(code, Some(1), "{text}");
-    // Nothing was published past the stopped consumer: it resumes and misses nothing.
+    assert!(text.contains("stopped by a signal"), "{text}");
     signal(ds, libc::SIGCONT);
-    continued_without_loss(dir.path(), &prefix, c);
+    let mark = published();
+    wait_until("frames flowing again past the old mark", LONG, || {
+        taken() > mark + 1000
+    });
+    let last = published();
+    wait_until("the consumer to take everything", LONG, || taken() >= last);
+    let g = progress(&prefix, "downsampler-10").unwrap();
+    let port = g
+        .port(echoloc_schemas::progress::Direction::Input, "epuck/sensors")
+        .unwrap();
+    assert_eq!(port.missing, 0, "{port:?}");
+    let (st, _, se) = run(pipeline(dir.path(), &["down", c]), LONG);
+    assert!(st.success(), "{se}");
+    // Every frame up to the last one recorded, each once.
+    let segs = segments(&out);
+    let got = echoloc_schemas::recording::read_segments(&segs, &topic::sensors()).unwrap();
+    let n = got.messages.iter().map(|m| m.seq).max().unwrap() + 1;
+    assert!(n > mark + 1000, "{n}");
+    assert_all_recorded(&segs, &topic::sensors(), n, "frames");
 }
 
 #[test]
@@ -1221,7 +1251,7 @@ fn service_state(dir: &Path, name: &str) -> serde_json::Value {
 }
 
 #[test]
-fn an_adopted_lossless_source_that_stalls_is_not_restarted_past_the_consumer_either() {
+fn an_adopted_lossless_source_that_stalls_is_restarted_and_waits_for_the_consumer_too() {
     let dir = tempfile::tempdir().unwrap();
     let prefix = Prefix::new("stalladopt");
     let (p, _) = small_lossless(dir.path(), &prefix, 200_000, 2);
@@ -1236,11 +1266,17 @@ fn an_adopted_lossless_source_that_stalls_is_not_restarted_past_the_consumer_eit
     assert!(st.success() && so.contains("adopted"), "{so}{se}");
     let ds = pid_of(dir.path(), "downsampler-10").unwrap();
     signal(ds, libc::SIGSTOP);
-    wait_until("the adopted simulator to give up", LONG, || {
-        service_state(dir.path(), "sim")["status"] == "failed"
-    });
+    wait_until(
+        "the adopted simulator to give up and be restarted",
+        LONG,
+        || service_state(dir.path(), "sim")["restarts"].as_u64() >= Some(1),
+    );
     let s = service_state(dir.path(), "sim");
-    assert!(s["health"].to_string().contains("stalled consumer"), "{s}");
+    assert!(s["last_exit"].to_string().contains("Stalled"), "{s}");
+    assert_ne!(s["status"], "failed", "{s}");
+    let credit = echoloc_schemas::bus::LOSSLESS_CREDIT as u64;
+    let taken = in_last(&prefix, "downsampler-10", "epuck/sensors").unwrap_or(0);
+    assert!(out_last(&prefix, "sim", "epuck/sensors").unwrap_or(0) <= taken + credit);
     signal(ds, libc::SIGCONT);
     continued_without_loss(dir.path(), &prefix, c);
 }
@@ -1303,12 +1339,12 @@ fn a_lossless_stage_stopped_from_outside_is_restarted_and_continues_its_stream()
     }
 }
 
-/// After SIGCONT of the stalled downsampler: it takes every frame the simulator published,
-/// missing none; then `down`.
+/// After SIGCONT of the stalled downsampler: the stream goes on past where it was held, and
+/// the downsampler missed nothing; then `down`.
 fn continued_without_loss(dir: &Path, prefix: &Prefix, c: &str) {
-    let published = sent(prefix, "sim", "epuck/sensors");
-    wait_until("the consumer to take everything", LONG, || {
-        in_last(prefix, "downsampler-10", "epuck/sensors") == Some(published - 1)
+    let mark = out_last(prefix, "sim", "epuck/sensors").unwrap_or(0);
+    wait_until("the consumer to take frames past the mark", LONG, || {
+        in_last(prefix, "downsampler-10", "epuck/sensors").is_some_and(|t| t > mark + 1000)
     });
     let g = progress(prefix, "downsampler-10").unwrap();
     let port = g
@@ -1794,4 +1830,43 @@ fn an_adopting_up_that_fails_leaves_the_adopted_run_running() {
         Vec::<u64>::new(),
         "frames not recorded"
     );
+}
+
+/// `down` while a consumer started by hand still runs on the prefix: the run's services stop,
+/// the consumer keeps the shared memory it maps (removing it under a live process would cut it
+/// off silently), and `down` says so with a non-zero exit; once it ends, `down` removes it all.
+#[test]
+fn down_leaves_a_live_hand_started_consumer_its_shared_memory_and_names_it() {
+    let dir = tempfile::tempdir().unwrap();
+    let prefix = Prefix::new("downextra");
+    let (p, _) = small_lossless(dir.path(), &prefix, 200_000, 120);
+    let c = p.to_str().unwrap();
+    let _down = DownOnPanic::new(dir.path(), c);
+    let (st, so, se) = run(pipeline(dir.path(), &["up", c]), LONG);
+    assert!(st.success(), "{so}{se}");
+    let mut cmd = Command::new(bin("recorder"));
+    cmd.env("ECHOLOC_SERVICE", "extra")
+        .arg("--out")
+        .arg(dir.path().join("extra.mcap"))
+        .arg("--iox-prefix")
+        .arg(format!("{}_", prefix.name()));
+    let mut extra = Proc::spawn(cmd);
+    wait_until("the extra recorder took frames", LONG, || {
+        in_last(&prefix, "extra", "epuck/sensors").is_some()
+    });
+    let pid = progress(&prefix, "extra").unwrap().pid as i32;
+    let (st, so, se) = run(pipeline(dir.path(), &["down", c]), LONG);
+    assert!(!st.success(), "{so}{se}");
+    assert!(se.contains(&pid.to_string()) && se.contains("left alone"), "{se}");
+    assert!(alive(pid), "down stopped a process the run did not start");
+    let record = echoloc_schemas::progress::record_path(
+        &echoloc_schemas::bus::config(Some(&format!("{}_", prefix.name()))).unwrap(),
+        "extra",
+    );
+    assert!(record.exists(), "its record was removed under it");
+    signal(pid, libc::SIGTERM);
+    extra.wait(LONG);
+    let (st, so, se) = run(pipeline(dir.path(), &["down", c]), LONG);
+    assert!(st.success(), "{so}{se}");
+    assert!(prefix.shm_files().is_empty(), "{:?}", prefix.shm_files());
 }

@@ -4,7 +4,8 @@
 //! terminal), and the mapping of the run's result to the exit code: an error is printed with its
 //! cause chain as `NAME: error: …` and exits 1, so the deploy scripts and tests see the failure;
 //! a lossless send that gave up on a stalled subscriber exits [`STALLED_EXIT`], so that the
-//! supervisor does not restart it (a restart would publish past the stalled consumer).
+//! supervisor knows it waited on a consumer rather than failed (it restarts it at once, outside
+//! the crash-loop count: the successor waits where that consumer is).
 //!
 //! ```no_run
 //! fn main() -> std::process::ExitCode {

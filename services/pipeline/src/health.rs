@@ -9,6 +9,9 @@ use echoloc_schemas::progress::{Direction, Phase, PortSnapshot, Snapshot};
 /// How long a service may show no progress (while it has work) before it is unhealthy, at the
 /// least: the slowest of our streams (a 20-frame block at 64 ms frames) comes every 1.3 s.
 pub const STALL: u64 = 5_000_000_000;
+/// How long a lossless publisher may wait for its consumers to take what it published before
+/// it is shown held back (a consumer busy for a moment is not worth a word).
+pub const HELD: u64 = 1_000_000_000;
 /// How long a service may take to open its record and topics.
 pub const START: u64 = 20_000_000_000;
 
@@ -192,6 +195,17 @@ pub fn evaluate_with(
         // An observer (monitor, viz) takes what it sees and is judged by nothing else.
         return Health::Healthy;
     }
+    // Waiting for its consumers (lossless credit) now: said at once, not after the stall floor.
+    if let Some(since) = held_for(rec, now_ns) {
+        let why = held_back(graph, all, outsiders, i, rec)
+            .unwrap_or_else(|| "its consumers have not taken what it published".into());
+        return Health::HeldBack(format!("{why} (waiting for {})", secs(since)));
+    }
+    // Its work is held back upstream: a producer of its input (or of theirs) waits for a
+    // consumer; this one took everything it was given.
+    if let Some(r) = held_upstream(graph, all, i, now_ns, graph.nodes.len()) {
+        return Health::HeldBack(r);
+    }
     // Its inputs: is it keeping up with their producers?
     let mut fed = node.inputs.is_empty();
     for topic in &node.inputs {
@@ -284,6 +298,48 @@ pub fn evaluate_with(
         }
     }
     Health::Healthy
+}
+
+/// How long (ns) the service of `rec` has been waiting for its consumers, if more than [`HELD`].
+fn held_for(rec: &Snapshot, now_ns: u64) -> Option<u64> {
+    rec.held_since_unix_ns
+        .map(|t| now_ns.saturating_sub(t))
+        .filter(|d| *d > HELD)
+}
+
+/// Whether a producer upstream of service `i` (`depth` levels at most: the graph has no
+/// cycles, this bounds the walk anyway) is held back while `i` took all it published: why.
+fn held_upstream(
+    graph: &Graph,
+    all: &[Option<Observed>],
+    i: usize,
+    now_ns: u64,
+    depth: usize,
+) -> Option<String> {
+    let rec = all[i]?.record?;
+    for topic in &graph.nodes[i].inputs {
+        let Some(p) = graph.producer(topic) else {
+            continue;
+        };
+        let Some(theirs) = all[p].and_then(|o| o.record) else {
+            continue;
+        };
+        let sent = theirs.port(Direction::Output, topic).and_then(|x| x.last_seq);
+        let taken = rec.port(Direction::Input, topic).and_then(|x| x.last_seq);
+        if sent.is_none() || taken < sent {
+            continue; // it has work: judged by its own progress
+        }
+        let name = graph.names.get(p).map_or("?", |n| n.as_str());
+        if held_for(theirs, now_ns).is_some() {
+            return Some(format!("its input {topic} comes from {name}, which is held back"));
+        }
+        if depth > 0 {
+            if let Some(r) = held_upstream(graph, all, p, now_ns, depth - 1) {
+                return Some(format!("its input {topic} comes from {name}: {r}"));
+            }
+        }
+    }
+    None
 }
 
 /// Whether service `i` is held back by a consumer of one of its outputs that has not taken
@@ -382,6 +438,7 @@ mod tests {
             started_unix_ns: 0,
             heartbeat_unix_ns: 0,
             starts: 1,
+            held_since_unix_ns: None,
             ports,
         }
     }
@@ -518,6 +575,73 @@ mod tests {
         assert!(
             matches!(evaluate(&g, &all, 1, now), Health::Unhealthy(r) if r.contains("publishes nothing"))
         );
+    }
+
+    /// A source waiting on its consumer's credit is held back as soon as the wait lasts
+    /// [`HELD`] (before, it read healthy at 0 Hz until the stall floor), and so is a stage
+    /// downstream of it that took everything it was given; a blink of a wait is nothing.
+    #[test]
+    fn a_wait_on_consumers_is_shown_held_back_at_once_and_downstream_too() {
+        let mut g = graph();
+        g.nodes.push(Node {
+            inputs: vec!["epuck/sensors/ds10".into()],
+            outputs: vec![],
+            observer: false,
+            ratio: 1,
+        });
+        g.names.push("recorder".into());
+        let now = 100 * S;
+        // Published 0.5 s ago: far inside the stall floor.
+        let at = now - S / 2;
+        let mut sim = snap(
+            1,
+            vec![port(Direction::Output, "epuck/sensors", Some(1500), at, 1501)],
+        );
+        let ds = snap(
+            2,
+            vec![
+                port(Direction::Input, "epuck/sensors", Some(1500), at, 1501),
+                port(Direction::Output, "epuck/sensors/ds10", Some(149), at, 150),
+            ],
+        );
+        let rec = snap(
+            3,
+            vec![port(Direction::Input, "epuck/sensors/ds10", Some(149), at, 150)],
+        );
+        fn observe(pid: u32, r: &Snapshot) -> Option<Observed<'_>> {
+            Some(Observed {
+                pid,
+                started_ns: 0,
+                record: Some(r),
+                stopped: false,
+            })
+        }
+        for (held, expect) in [
+            (None, false),
+            (Some(now - S / 2), false),
+            (Some(now - 2 * S), true),
+        ] {
+            sim.held_since_unix_ns = held;
+            let all = [observe(1, &sim), observe(2, &ds), observe(3, &rec)];
+            if expect {
+                let h = evaluate(&g, &all, 0, now);
+                assert!(
+                    matches!(&h, Health::HeldBack(r) if r.contains("waiting for 2 s")),
+                    "{h:?}"
+                );
+                for i in [1, 2] {
+                    let h = evaluate(&g, &all, i, now);
+                    assert!(
+                        matches!(&h, Health::HeldBack(r) if r.contains("sim, which is held back")),
+                        "{i}: {h:?}"
+                    );
+                }
+            } else {
+                for i in 0..3 {
+                    assert_eq!(evaluate(&g, &all, i, now), Health::Healthy, "{i} {held:?}");
+                }
+            }
+        }
     }
 
     #[test]

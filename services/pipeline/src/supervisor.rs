@@ -611,17 +611,19 @@ pub fn supervise(
                         _ => how,
                     };
                     r.proc = Proc::None;
-                    // A lossless stage that gave up on a stalled consumer: restarting it would
-                    // publish past that consumer, so the run stops there, visibly.
+                    // A lossless stage that gave up on a stalled consumer. Its successor
+                    // cannot publish past that consumer (the credit holds it where the
+                    // consumer is) and re-sends what the consumer may not have taken (the
+                    // retained ring): restarted, it waits for the consumer again instead of
+                    // ending the run, and picks up as soon as the consumer does.
                     let stalled = phase == Some(Phase::Stalled)
                         || (!adopted
                             && how.starts_with(&format!("exit {}", echoloc_cli::STALLED_EXIT)));
-                    let again = !stalled
-                        && match s.restart {
-                            Restart::Always => true,
-                            Restart::OnFailure => !success,
-                            Restart::Never => false,
-                        };
+                    let again = match s.restart {
+                        Restart::Always => true,
+                        Restart::OnFailure => !success,
+                        Restart::Never => false,
+                    };
                     st.pid = None;
                     st.start_ticks = None;
                     st.last_exit = Some(how.clone());
@@ -630,7 +632,11 @@ pub fn supervise(
                     if r.started.elapsed() > Duration::from_secs(30) {
                         r.backoff = Duration::from_millis(500);
                     }
-                    if !success && r.started.elapsed() < QUICK {
+                    if stalled {
+                        // Waiting on a consumer is not a failure of its own: no crash loop, and
+                        // back soon after the consumer is.
+                        r.backoff = Duration::from_millis(500);
+                    } else if !success && r.started.elapsed() < QUICK {
                         st.quick_failures += 1;
                     } else {
                         st.quick_failures = 0;
@@ -647,6 +653,18 @@ pub fn supervise(
                             exit = how,
                             "crash loop: not restarted again"
                         );
+                    } else if again && stalled {
+                        st.status = Status::Restarting;
+                        st.health = Health::Restarting(format!(
+                            "{how}: its lossless delivery gave up on a consumer that stopped consuming (see the consumers' health); restarted, it waits where that consumer is: {last}"
+                        ));
+                        r.restart_at = Some(Instant::now() + r.backoff);
+                        tracing::warn!(
+                            service = s.name,
+                            exit = how,
+                            "stalled on a consumer in lossless mode; restarting in {:?} to wait for it again (it cannot publish past it)",
+                            r.backoff
+                        );
                     } else if again {
                         st.status = Status::Restarting;
                         st.health = Health::Restarting(format!("{how}: {last}"));
@@ -659,16 +677,6 @@ pub fn supervise(
                             r.backoff
                         );
                         r.backoff = (r.backoff * 2).min(Duration::from_secs(10));
-                    } else if stalled {
-                        st.status = Status::Failed;
-                        st.health = Health::Failed(format!(
-                            "{how}: its lossless delivery gave up on a stalled consumer; not restarted (it would publish past it): see the consumers' health; `down` and `up` when they are fixed: {last}"
-                        ));
-                        tracing::error!(
-                            service = s.name,
-                            exit = how,
-                            "stalled in lossless mode: not restarted"
-                        );
                     } else if success {
                         st.status = Status::Finished;
                         st.health = Health::Finished;
@@ -774,7 +782,16 @@ pub fn supervise(
     recover_recorders(c, bin_dir, time);
     node.try_cleanup_dead_nodes();
     drop(node);
-    remove_prefix_files(&iox_prefix);
+    // A consumer started by hand on the run's prefix still maps these files: they go when it
+    // does (`down` names it), not under it.
+    match live_nodes(&iox_prefix) {
+        Ok(pids) if pids.is_empty() => remove_prefix_files(&iox_prefix),
+        Ok(pids) => tracing::warn!(
+            ?pids,
+            "the run's shared memory is left in place: live processes the config does not declare use its prefix"
+        ),
+        Err(e) => tracing::warn!(error = %e, "the run's shared memory is left in place"),
+    }
     let _ = std::fs::remove_file(state_path(c));
     drop(lock);
     match failure {
@@ -1120,7 +1137,7 @@ pub fn stop(c: &Config, bin_dir: &Path, timeout: Duration) -> Result<Stopped, Pi
     let alive = live_nodes(&iox)?;
     if !alive.is_empty() {
         return Err(PipelineError::Run(format!(
-            "prefix '{}' still has live processes (pids {alive:?}) that this run did not start; they were left alone",
+            "the run's services are stopped, but prefix '{}' still has live processes (pids {alive:?}) that this run did not start: they were left alone, and so was the shared memory they use; stop them, then `down` again to remove it",
             c.prefix()
         )));
     }
