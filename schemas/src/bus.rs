@@ -96,9 +96,10 @@ pub enum BusError {
         /// What iceoryx2 said.
         reason: String,
     },
-    /// In lossless mode a subscriber did not make room for the stall timeout.
+    /// In lossless mode a subscriber did not make room (or did not subscribe) for the stall
+    /// timeout.
     #[error(
-        "a subscriber of '{topic}' consumed nothing for {timeout:?}; lossless delivery gave up ({reason})"
+        "'{topic}': lossless delivery gave up after waiting {timeout:?} for its subscribers ({reason})"
     )]
     Stalled {
         /// The topic's service name.
@@ -998,6 +999,16 @@ impl<T: Message> Publisher<T> {
                 return self.update_connections();
             }
             if start.elapsed() >= timeout {
+                if self.delivery == Delivery::Lossless {
+                    // Waiting on a consumer, as a stalled send is: the supervisor restarts
+                    // it to wait again, unless that consumer failed for good.
+                    crate::progress::mark_stalled();
+                    return Err(BusError::Stalled {
+                        topic: self.name().to_string(),
+                        timeout,
+                        reason: format!("{have} of the {want} subscribers the graph declares"),
+                    });
+                }
                 return Err(BusError::NoSubscribers {
                     topic: self.name().to_string(),
                     have,

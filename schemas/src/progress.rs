@@ -196,7 +196,7 @@ static OPEN_RECORD: std::sync::atomic::AtomicPtr<AtomicU64> =
 
 /// Stores `v` in header word `offset` of this process's open record, if one is open.
 fn store_open(offset: usize, v: u64) {
-    debug_assert!(offset % 8 == 0 && offset < PORTS);
+    assert!(offset.is_multiple_of(8) && offset < PORTS);
     let p = OPEN_RECORD.load(Ordering::Acquire);
     if !p.is_null() {
         // SAFETY: `p` points at the first word of the mapping of the record this process has

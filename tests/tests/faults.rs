@@ -1431,6 +1431,14 @@ fn a_recorder_that_crash_loops_leaves_every_published_frame_recorded_or_counted(
         service_state(dir.path(), "recorder")["status"] == "failed"
             && service_state(dir.path(), "sim")["status"] == "failed"
     });
+    // Not restarted to wait for a consumer that will not come back, and it says why.
+    let s = service_state(dir.path(), "sim");
+    assert!(
+        s["health"]
+            .to_string()
+            .contains("recorder, which failed for good"),
+        "{s}"
+    );
     let published = sent(&prefix, "sim", "epuck/sensors");
     let (st, _, se) = run(pipeline(dir.path(), &["down", c]), LONG);
     assert!(st.success(), "{se}");
@@ -1857,7 +1865,10 @@ fn down_leaves_a_live_hand_started_consumer_its_shared_memory_and_names_it() {
     let pid = progress(&prefix, "extra").unwrap().pid as i32;
     let (st, so, se) = run(pipeline(dir.path(), &["down", c]), LONG);
     assert!(!st.success(), "{so}{se}");
-    assert!(se.contains(&pid.to_string()) && se.contains("left alone"), "{se}");
+    assert!(
+        se.contains(&pid.to_string()) && se.contains("left alone"),
+        "{se}"
+    );
     assert!(alive(pid), "down stopped a process the run did not start");
     let record = echoloc_schemas::progress::record_path(
         &echoloc_schemas::bus::config(Some(&format!("{}_", prefix.name()))).unwrap(),

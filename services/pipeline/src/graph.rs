@@ -165,6 +165,14 @@ impl Graph {
             .join(";")
     }
 
+    /// The services (not observers) that consume an output of service `i`.
+    pub fn consumers_of(&self, i: usize) -> impl Iterator<Item = usize> + '_ {
+        let outputs = &self.nodes[i].outputs;
+        self.nodes.iter().enumerate().filter_map(move |(j, n)| {
+            (j != i && !n.observer && n.inputs.iter().any(|t| outputs.contains(t))).then_some(j)
+        })
+    }
+
     /// The service that publishes `topic`.
     pub fn producer(&self, topic: &str) -> Option<usize> {
         self.nodes

@@ -324,14 +324,18 @@ fn held_upstream(
         let Some(theirs) = all[p].and_then(|o| o.record) else {
             continue;
         };
-        let sent = theirs.port(Direction::Output, topic).and_then(|x| x.last_seq);
+        let sent = theirs
+            .port(Direction::Output, topic)
+            .and_then(|x| x.last_seq);
         let taken = rec.port(Direction::Input, topic).and_then(|x| x.last_seq);
         if sent.is_none() || taken < sent {
             continue; // it has work: judged by its own progress
         }
         let name = graph.names.get(p).map_or("?", |n| n.as_str());
         if held_for(theirs, now_ns).is_some() {
-            return Some(format!("its input {topic} comes from {name}, which is held back"));
+            return Some(format!(
+                "its input {topic} comes from {name}, which is held back"
+            ));
         }
         if depth > 0 {
             if let Some(r) = held_upstream(graph, all, p, now_ns, depth - 1) {
@@ -595,7 +599,13 @@ mod tests {
         let at = now - S / 2;
         let mut sim = snap(
             1,
-            vec![port(Direction::Output, "epuck/sensors", Some(1500), at, 1501)],
+            vec![port(
+                Direction::Output,
+                "epuck/sensors",
+                Some(1500),
+                at,
+                1501,
+            )],
         );
         let ds = snap(
             2,
@@ -606,7 +616,13 @@ mod tests {
         );
         let rec = snap(
             3,
-            vec![port(Direction::Input, "epuck/sensors/ds10", Some(149), at, 150)],
+            vec![port(
+                Direction::Input,
+                "epuck/sensors/ds10",
+                Some(149),
+                at,
+                150,
+            )],
         );
         fn observe(pid: u32, r: &Snapshot) -> Option<Observed<'_>> {
             Some(Observed {

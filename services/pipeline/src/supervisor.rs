@@ -590,6 +590,11 @@ pub fn supervise(
             let mut changed = false;
             for (i, r) in running.iter_mut().enumerate() {
                 let s = &c.services[i];
+                // A consumer that failed for good will not come back for a stage to wait for.
+                let failed_consumer = graph
+                    .consumers_of(i)
+                    .find(|&j| state.services[j].status == Status::Failed)
+                    .map(|j| c.services[j].name.clone());
                 let st = &mut state.services[i];
                 if let Some((exit_ok, how)) = r.proc.exited() {
                     // Finished only if its progress record (of that process) says so: a finite
@@ -623,7 +628,7 @@ pub fn supervise(
                         Restart::Always => true,
                         Restart::OnFailure => !success,
                         Restart::Never => false,
-                    };
+                    } && !(stalled && failed_consumer.is_some());
                     st.pid = None;
                     st.start_ticks = None;
                     st.last_exit = Some(how.clone());
@@ -677,6 +682,17 @@ pub fn supervise(
                             r.backoff
                         );
                         r.backoff = (r.backoff * 2).min(Duration::from_secs(10));
+                    } else if let Some(consumer) = failed_consumer.as_ref().filter(|_| stalled) {
+                        st.status = Status::Failed;
+                        st.health = Health::Failed(format!(
+                            "{how}: its lossless delivery gave up on {consumer}, which failed for good; not restarted (it would wait for it forever): `down`, fix {consumer}, `up`: {last}"
+                        ));
+                        tracing::error!(
+                            service = s.name,
+                            consumer,
+                            exit = how,
+                            "stalled on a consumer that failed for good: not restarted"
+                        );
                     } else if success {
                         st.status = Status::Finished;
                         st.health = Health::Finished;
