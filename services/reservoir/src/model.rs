@@ -208,6 +208,34 @@ impl Model {
         Ok(())
     }
 
+    /// Checks that this model's classes are `classes`, the names world `world` gives its task
+    /// (a model whose metadata says `rooms` but whose readout has the 30 classes of the
+    /// locations would otherwise answer winners no room has).
+    pub fn check_classes(&self, world: &str, classes: &[String]) -> Result<(), ReservoirError> {
+        if self.class_names == classes {
+            return Ok(());
+        }
+        let show = |v: &[String]| {
+            let head: Vec<&str> = v.iter().take(6).map(|s| s.as_str()).collect();
+            let more = if v.len() > 6 { ", …" } else { "" };
+            format!(
+                "{} {} ({}{more})",
+                v.len(),
+                self.task.name(),
+                head.join(", ")
+            )
+        };
+        Err(ReservoirError::Config {
+            field: "class_names".into(),
+            message: format!(
+                "the model's task is {} with classes {}, but world '{world}' has {}: a model of another task or world, or a file edited by hand",
+                self.task.name(),
+                show(&self.class_names),
+                show(classes),
+            ),
+        })
+    }
+
     /// Writes the model; the file appears only once complete (written aside, then renamed).
     pub fn save(&self, path: &Path) -> Result<(), ModelError> {
         let io = |source| ModelError::Io {

@@ -171,6 +171,18 @@ pub fn check_model(path: &Path, model: &Model, d_t: u32) -> Result<(), ServiceEr
             model.class_names.len()
         ));
     }
+    // Its classes are its world's places of its task, when that world is one this build knows.
+    if let Some(world) = model.provenance.get("world") {
+        match echoloc_world::load_reference(world) {
+            Ok(w) => model
+                .check_classes(world, &w.class_names(model.task))
+                .or_else(|e| bad(e.to_string()))?,
+            Err(e) => tracing::warn!(
+                world,
+                "the model's classes are not checked against its world: {e}"
+            ),
+        }
+    }
     Ok(())
 }
 

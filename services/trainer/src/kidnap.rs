@@ -76,9 +76,26 @@ pub fn analyse(recording: &Path, window: u64) -> Result<KidnapReport, TrainError
             preds.len()
         )));
     }
-    // Truth by seq (a gap leaves −1: not scored).
+    // Truth by seq (a gap leaves −1: not scored). The seqs come from a file: they must grow
+    // (a simulator restarted without its predecessor's stream starts again at 0), and the frames
+    // they span must be mostly there (a wild seq would make the index absurdly long).
+    if let Some(i) = (1..truth.len()).find(|&i| truth[i].seq <= truth[i - 1].seq) {
+        return Err(bad(format!(
+            "epuck/truth seq goes from {} back to {} at message {i}: two streams in one recording (a simulator that restarted from scratch); analyse a recording of one run",
+            truth[i - 1].seq,
+            truth[i].seq
+        )));
+    }
     let first = truth[0].seq;
-    let n = (truth.last().unwrap().seq - first + 1) as usize;
+    let span = truth[truth.len() - 1].seq - first + 1;
+    if span > 2 * truth.len() as u64 {
+        return Err(bad(format!(
+            "epuck/truth has {} messages spread over seqs {first}..={} ({span} frames): more than half of them missing, nothing to analyse",
+            truth.len(),
+            first + span - 1
+        )));
+    }
+    let n = span as usize;
     let mut label = vec![-1i32; n];
     let mut kidnapped = vec![false; n];
     for t in &truth {
@@ -87,7 +104,7 @@ pub fn analyse(recording: &Path, window: u64) -> Result<KidnapReport, TrainError
         kidnapped[i] = t.kidnapped != 0;
     }
     let mut predicted = vec![-2i32; n];
-    // (raw index of the last covered frame, right?) per prediction
+    // (raw index of the last frame it covers, whether it was right) per prediction
     let mut scored = Vec::with_capacity(preds.len());
     for p in &preds {
         let end = p.frame_seq.checked_sub(first).map(|e| e as usize);
@@ -231,6 +248,41 @@ mod tests {
         let k = &analyse(&path, 400).unwrap().kidnappings[0];
         assert_eq!((k.recovered_after_frames, k.points_passed), (None, None));
         assert_eq!(k.right_after, 0.0);
+    }
+
+    /// Truth seqs from a file: one that goes back (two streams) or spans far more frames than
+    /// it holds is refused with what it is, not indexed (before: a wrapped subtraction, then an
+    /// abort on a huge allocation).
+    #[test]
+    fn truth_seqs_that_go_back_or_leap_are_refused() {
+        let dir = tempfile::tempdir().unwrap();
+        for (seqs, expect) in [
+            (vec![0u64, 1, 2, 0, 1], "back to 0 at message 3"),
+            (vec![5, 6, 6], "back to 6 at message 2"),
+            (vec![0, 1, u64::MAX / 2], "more than half of them missing"),
+        ] {
+            let path = dir.path().join("bad.mcap");
+            let mut w = RecordingOptions::new().create(&path).unwrap();
+            let tc = w.channel(&topic::truth()).unwrap();
+            let pc = w.channel(&topic::prediction(Task::Locations)).unwrap();
+            for s in &seqs {
+                w.write(
+                    tc,
+                    &Truth {
+                        seq: *s,
+                        ..Default::default()
+                    },
+                )
+                .unwrap();
+            }
+            w.write(pc, &Prediction::default()).unwrap();
+            w.finish().unwrap();
+            let e = analyse(&path, 400).unwrap_err().to_string();
+            assert!(
+                e.contains(expect) && e.contains("bad.mcap"),
+                "{seqs:?}: {e}"
+            );
+        }
     }
 
     #[test]

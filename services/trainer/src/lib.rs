@@ -357,15 +357,6 @@ impl Settings {
     }
 }
 
-/// The class names of `task` in `world`.
-pub fn class_names(world: &echoloc_world::World, task: Task) -> Vec<String> {
-    match task {
-        Task::Events => world.events.iter().map(|e| e.name.clone()).collect(),
-        Task::Locations => world.points.iter().map(|p| p.name.clone()).collect(),
-        Task::Rooms => world.rooms.iter().map(|r| r.name.clone()).collect(),
-    }
-}
-
 /// Loads the world that names the classes: the one the first recording carries, or
 /// `settings.world` (which must agree with a carried one), or the one its `run` metadata names;
 /// every other recording must name the same world.
@@ -431,7 +422,7 @@ pub fn train(
         .map(|p| data::load(p))
         .collect::<Result<Vec<_>, _>>()?;
     let world = world_of(settings, &segments)?;
-    let names = class_names(&world, settings.task);
+    let names = world.class_names(settings.task);
     if names.is_empty() {
         return Err(TrainError::Data {
             path: world.metadata_path.clone(),
@@ -575,6 +566,17 @@ pub fn eval_segments(
                 ),
             });
         }
+    }
+    // ... and its classes are that world's places of its task (a rooms model with 30 classes
+    // would score winners 0–29 against 4 rooms).
+    let rec = echoloc_schemas::recording::Recording::open(recording)?;
+    if let Ok(found) = echoloc_world::bundle::recorded_world(&rec, None) {
+        model
+            .check_classes(&found.world.name, &found.world.class_names(model.task))
+            .map_err(|e| TrainError::Data {
+                path: model_path.to_path_buf(),
+                message: e.to_string(),
+            })?;
     }
     let blocks = echoloc_downsampler::downsample(&seg.frames, model.d_t)
         .map_err(|e| bad("d_t", e.to_string()))?;
@@ -845,6 +847,23 @@ mod data_tests {
             e.contains("p1.mcap") && e.contains("world 'p1'") && e.contains("world 'p2'"),
             "{e}"
         );
+        // A model whose task does not match its classes (its metadata edited to say
+        // locations, its readout still the 4 rooms') is refused by eval and by the service.
+        let mut m = echoloc_reservoir::model::Model::load(&out.model).unwrap();
+        m.task = Task::Locations;
+        let edited = dir.path().join("edited.safetensors");
+        m.save(&edited).unwrap();
+        let e = eval(&edited, &p).unwrap_err().to_string();
+        assert!(
+            e.contains("edited.safetensors")
+                && e.contains("task is locations with classes 4 locations (1, 2, 3, 4)")
+                && e.contains("world 'p2' has 30 locations"),
+            "{e}"
+        );
+        let e = echoloc_reservoir::service::check_model(&edited, &m, m.d_t)
+            .unwrap_err()
+            .to_string();
+        assert!(e.contains("world 'p2' has 30 locations"), "{e}");
     }
 
     #[test]

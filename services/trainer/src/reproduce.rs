@@ -7,7 +7,7 @@
 
 use crate::protocol::{self, Prepared};
 use crate::report::{self, MeanStd};
-use crate::{class_names, data, plots, world_of, write, Features, RawConfig, Settings, TrainError};
+use crate::{data, plots, world_of, write, Features, RawConfig, Settings, TrainError};
 use echoloc_schemas::Task;
 use serde::{Deserialize, Serialize};
 use std::collections::BTreeMap;
@@ -445,7 +445,7 @@ pub fn run(
         settings.features = e.features;
         settings.proximity_only = e.proximity_only;
         let world = world_of(&settings, seg)?;
-        let names = class_names(&world, e.task);
+        let names = world.class_names(e.task);
         let t0 = std::time::Instant::now();
         let prepared = protocol::prepare(seg, &settings, names.len())?;
         let rs = protocol::evaluate(&settings, &prepared, &|| {})?;

@@ -542,6 +542,16 @@ impl World {
     pub fn point_index(&self, name: &str) -> Option<usize> {
         self.points.iter().position(|p| p.name == name)
     }
+
+    /// The class names of `task` in this world, in label order: what a model of it predicts.
+    pub fn class_names(&self, task: echoloc_schemas::Task) -> Vec<String> {
+        use echoloc_schemas::Task;
+        match task {
+            Task::Events => self.events.iter().map(|e| e.name.clone()).collect(),
+            Task::Locations => self.points.iter().map(|p| p.name.clone()).collect(),
+            Task::Rooms => self.rooms.iter().map(|r| r.name.clone()).collect(),
+        }
+    }
 }
 
 /// a − b wrapped to (−π, π].
