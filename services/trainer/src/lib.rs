@@ -62,7 +62,9 @@ pub enum TrainError {
     RecordedWorld(#[from] echoloc_world::bundle::RecordedWorldError),
     /// Too little data for the folds.
     #[error(
-        "{blocks} blocks of d_t = {d_t} raw frames are too few for {folds} folds (at least {needed} needed): record more frames or use fewer folds"
+        "{blocks} blocks of d_t = {d_t} raw frames are too few for {folds} folds: they need at least {needed} blocks ({} per fold), {} raw frames without gaps; record more frames or use fewer folds",
+        protocol::MIN_BLOCKS_PER_FOLD,
+        *needed as u64 * *d_t as u64
     )]
     TooShort {
         /// Downsampled frames available.
@@ -908,7 +910,21 @@ mod data_tests {
         let dir = tempfile::tempdir().unwrap();
         let p = dir.path().join("short.mcap");
         record(&p, 150, true, |_, s, t| (Some(s), Some(t))); // 7 blocks of 20 for 5 folds
-        fails(&p, &["7 blocks", "5 folds", "at least 10"]);
+        fails(
+            &p,
+            &[
+                "7 blocks",
+                "5 folds",
+                "at least 100 blocks",
+                "2000 raw frames",
+            ],
+        );
+        // A crash-cut file of 192 frames trained a model before (2 blocks per fold were
+        // enough); 1999 frames are one block short of 20 per fold.
+        for n in [192, 1999] {
+            record(&p, n, true, |_, s, t| (Some(s), Some(t)));
+            fails(&p, &["too few for 5 folds", "2000 raw frames"]);
+        }
     }
 
     #[test]

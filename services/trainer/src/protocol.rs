@@ -40,6 +40,11 @@ pub struct Prepared {
     pub classes: usize,
 }
 
+/// Test blocks each fold needs at the least: below it a fold's accuracy moves in steps of more
+/// than 5 points and its spread over folds says nothing (a crash-cut file of 192 frames gave
+/// 19 blocks for 7 folds, and a model whose "chance" was 87.8 %).
+pub const MIN_BLOCKS_PER_FOLD: usize = 20;
+
 /// Prepares segments for `settings` (downsampling, normalisation, labels).
 pub fn prepare(
     segments: &[Segment],
@@ -80,7 +85,7 @@ pub fn prepare(
                 .collect::<Vec<_>>(),
         );
     }
-    let min_blocks = 2 * settings.folds;
+    let min_blocks = MIN_BLOCKS_PER_FOLD * settings.folds;
     if all_blocks.len() < min_blocks {
         return Err(TrainError::TooShort {
             blocks: all_blocks.len(),
