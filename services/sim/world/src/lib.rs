@@ -455,6 +455,17 @@ impl World {
             if polygon_area(poly).abs() < 1e-9 {
                 return Err(invalid(field, "has zero area".into()));
             }
+            // A bow-tie's inside is not what its area or `contains` says it is.
+            if let Some((a, b)) = self_intersection(poly) {
+                return Err(invalid(
+                    field,
+                    format!(
+                        "crosses itself: its edges {a}-{} and {b}-{} intersect (list the vertices in order around the shape)",
+                        (a + 1) % poly.len(),
+                        (b + 1) % poly.len()
+                    ),
+                ));
+            }
             Ok(poly.to_vec())
         };
         let mut rooms = Vec::new();
@@ -480,6 +491,22 @@ impl World {
                 heading: finite(format!("{field}.heading-deg"), e.heading_deg)?.to_radians(),
                 tolerance: tol.to_radians(),
             });
+        }
+        // Points are places the robot can be told apart at: two at one place are two labels
+        // for it, and no readout can learn which one to answer.
+        for (i, a) in points.iter().enumerate() {
+            if let Some(b) = points[..i]
+                .iter()
+                .find(|b| (a.x - b.x).hypot(a.y - b.y) < MIN_POINT_SPACING)
+            {
+                return Err(invalid(
+                    format!("point \"{}\"", a.name),
+                    format!(
+                        "at ({}, {}) is within {MIN_POINT_SPACING} m of point \"{}\" at ({}, {}): two labels for one place",
+                        a.x, a.y, b.name, b.x, b.y
+                    ),
+                ));
+            }
         }
         for (label, n) in [("room", rooms.len()), ("event", events.len())] {
             if n > echoloc_schemas::MAX_CLASSES {
@@ -577,6 +604,61 @@ pub fn contains(poly: &[[f64; 2]], x: f64, y: f64) -> bool {
         j = i;
     }
     inside
+}
+
+/// Two labelled points closer than this, m, are one place.
+pub const MIN_POINT_SPACING: f64 = 0.01;
+/// The first pair of edges (by their first vertex) of `poly` that meet although they are not
+/// neighbours, or neighbours that overlap (a spike back along the same line).
+fn self_intersection(poly: &[[f64; 2]]) -> Option<(usize, usize)> {
+    let n = poly.len();
+    let cross = |o: [f64; 2], a: [f64; 2], b: [f64; 2]| {
+        (a[0] - o[0]) * (b[1] - o[1]) - (a[1] - o[1]) * (b[0] - o[0])
+    };
+    let on = |p: [f64; 2], q: [f64; 2], r: [f64; 2]| {
+        q[0] >= p[0].min(r[0])
+            && q[0] <= p[0].max(r[0])
+            && q[1] >= p[1].min(r[1])
+            && q[1] <= p[1].max(r[1])
+    };
+    let meet = |p1: [f64; 2], p2: [f64; 2], q1: [f64; 2], q2: [f64; 2]| {
+        let (d1, d2) = (cross(q1, q2, p1), cross(q1, q2, p2));
+        let (d3, d4) = (cross(p1, p2, q1), cross(p1, p2, q2));
+        if ((d1 > 0.0 && d2 < 0.0) || (d1 < 0.0 && d2 > 0.0))
+            && ((d3 > 0.0 && d4 < 0.0) || (d3 < 0.0 && d4 > 0.0))
+        {
+            return true;
+        }
+        (d1 == 0.0 && on(q1, p1, q2))
+            || (d2 == 0.0 && on(q1, p2, q2))
+            || (d3 == 0.0 && on(p1, q1, p2))
+            || (d4 == 0.0 && on(p1, q2, p2))
+    };
+    for a in 0..n {
+        for b in a + 1..n {
+            let (p1, p2) = (poly[a], poly[(a + 1) % n]);
+            let (q1, q2) = (poly[b], poly[(b + 1) % n]);
+            let neighbours = b == a + 1 || (a == 0 && b == n - 1);
+            if neighbours {
+                // They share a vertex; they cross only if they fold back onto each other.
+                let (shared, x, y) = if b == a + 1 {
+                    (p2, p1, q2)
+                } else {
+                    (p1, p2, q1)
+                };
+                let folds = cross(shared, x, y) == 0.0
+                    && (x[0] - shared[0]) * (y[0] - shared[0])
+                        + (x[1] - shared[1]) * (y[1] - shared[1])
+                        > 0.0;
+                if folds {
+                    return Some((a, b));
+                }
+            } else if meet(p1, p2, q1, q2) {
+                return Some((a, b));
+            }
+        }
+    }
+    None
 }
 
 fn polygon_area(poly: &[[f64; 2]]) -> f64 {
@@ -694,6 +776,46 @@ event = [{ name = "east", polygon = [[0.5, -0.5], [1.5, -0.5], [1.5, 0.5], [0.5,
         assert!(e.contains("duplicate"), "{e}");
         let e = err(&MINI.replace("x = 1.0, y = 1.0", "x = nan, y = 1.0"));
         assert!(e.contains("not a finite number"), "{e}");
+        // An asymmetric bow-tie (its area is not zero, so that check let it through).
+        let e = err(&MINI.replace(
+            "[[-1, -1], [0.5, -1], [0.5, 2], [-1, 2]]",
+            "[[-1, -1], [0.5, 2], [0.5, -1], [-1, 3]]",
+        ));
+        assert!(
+            e.contains("room \"left\".polygon") && e.contains("crosses itself"),
+            "{e}"
+        );
+        // A spike back along one edge.
+        let e = err(&MINI.replace(
+            "[[-1, -1], [0.5, -1], [0.5, 2], [-1, 2]]",
+            "[[-1, -1], [0.5, -1], [0.0, -1], [0.5, 2], [-1, 2]]",
+        ));
+        assert!(e.contains("crosses itself"), "{e}");
+        // Two labels for one place.
+        let e = err(&MINI.replace("x = 1.0, y = 1.0", "x = 1.0, y = 0.005"));
+        assert!(
+            e.contains("point \"C\"") && e.contains("of point \"B\"") && e.contains("one place"),
+            "{e}"
+        );
+    }
+
+    #[test]
+    fn convex_and_concave_polygons_do_not_cross_themselves() {
+        let square = [[0.0, 0.0], [1.0, 0.0], [1.0, 1.0], [0.0, 1.0]];
+        let l_shape = [
+            [0.0, 0.0],
+            [2.0, 0.0],
+            [2.0, 1.0],
+            [1.0, 1.0],
+            [1.0, 2.0],
+            [0.0, 2.0],
+        ];
+        // A vertex on a straight run (collinear neighbours going on) is not a fold.
+        let straight = [[0.0, 0.0], [0.5, 0.0], [1.0, 0.0], [1.0, 1.0], [0.0, 1.0]];
+        for p in [&square[..], &l_shape[..], &straight[..]] {
+            assert_eq!(self_intersection(p), None, "{p:?}");
+        }
+        assert!(self_intersection(&[[0.0, 0.0], [1.0, 1.0], [1.0, 0.0], [0.0, 1.0]]).is_some());
     }
 
     #[test]
