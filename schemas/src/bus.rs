@@ -640,6 +640,7 @@ impl<T: Message> Channel<T> {
             counted,
             retained,
             unsent: std::cell::RefCell::new(unsent),
+            resending: std::cell::Cell::new(false),
         })
     }
 
@@ -785,6 +786,8 @@ pub struct Publisher<T: Message> {
     retained: Option<std::cell::RefCell<crate::retained::Retained<T>>>,
     /// What the predecessor's ring held, to re-send before anything else.
     unsent: std::cell::RefCell<Vec<T>>,
+    /// Re-sending the predecessor's messages: a wait it passed on is not over with them.
+    resending: std::cell::Cell<bool>,
 }
 
 impl<T: Message> Publisher<T> {
@@ -820,10 +823,10 @@ impl<T: Message> Publisher<T> {
                 self.name()
             );
         }
-        for m in &unsent {
-            self.send_one(m)?;
-        }
-        Ok(unsent.len())
+        self.resending.set(true);
+        let sent = unsent.iter().try_for_each(|m| self.send_one(m));
+        self.resending.set(false);
+        sent.map(|()| unsent.len())
     }
 
     fn send_one(&self, msg: &T) -> Result<(), BusError> {
@@ -918,7 +921,7 @@ impl<T: Message> Publisher<T> {
         };
         let mut consumers = consumers.borrow_mut();
         let start = std::time::Instant::now();
-        // Marked in the record once the wait is more than a blink, cleared however it ends.
+        // Marked in the record once the wait is more than a blink.
         let held = HeldMark {
             since_unix_ns: crate::shm::unix_ns(),
             marked: std::cell::Cell::new(false),
@@ -928,6 +931,7 @@ impl<T: Message> Publisher<T> {
             self.counted
                 .store(first.is_some(), std::sync::atomic::Ordering::Relaxed);
             if let Some(r) = done(first) {
+                held.end(!self.resending.get());
                 return Ok(Some(r));
             }
             if terminating() {
@@ -1355,7 +1359,7 @@ pub fn consume<T: Message, E: From<BusError>>(
 }
 
 /// A wait of a lossless publisher on its consumers, as its progress record shows it
-/// ([`crate::progress::mark_held`]): marked once it lasts, cleared when it ends.
+/// ([`crate::progress::begin_held`]): marked once it lasts, cleared when it ends with room.
 struct HeldMark {
     since_unix_ns: u64,
     marked: std::cell::Cell<bool>,
@@ -1364,15 +1368,17 @@ struct HeldMark {
 impl HeldMark {
     fn mark(&self) {
         if !self.marked.replace(true) {
-            crate::progress::mark_held(Some(self.since_unix_ns));
+            crate::progress::begin_held(self.since_unix_ns);
         }
     }
-}
 
-impl Drop for HeldMark {
-    fn drop(&mut self) {
-        if self.marked.get() {
-            crate::progress::mark_held(None);
+    /// The wait ended with room to publish: no longer held, nor, once a new message goes out
+    /// (`fresh`), is a wait inherited from a predecessor. A wait that ends in a stall stays
+    /// recorded for the successor.
+    fn end(&self, fresh: bool) {
+        let inherited = crate::progress::held_inherited();
+        if (self.marked.get() && !inherited) || (fresh && inherited) {
+            crate::progress::end_held();
         }
     }
 }

@@ -190,12 +190,12 @@ pub struct Progress {
 }
 
 /// The first word of this process's open record (a service has one), for [`mark_stalled`] and
-/// [`mark_held`], which the bus calls where it has no record at hand.
+/// [`begin_held`], which the bus calls where it has no record at hand.
 static OPEN_RECORD: std::sync::atomic::AtomicPtr<AtomicU64> =
     std::sync::atomic::AtomicPtr::new(std::ptr::null_mut());
 
-/// Stores `v` in header word `offset` of this process's open record, if one is open.
-fn store_open(offset: usize, v: u64) {
+/// Header word `offset` of this process's open record, if one is open, to `f`.
+fn with_open_word(offset: usize, f: impl FnOnce(&AtomicU64)) {
     assert!(offset.is_multiple_of(8) && offset < PORTS);
     let p = OPEN_RECORD.load(Ordering::Acquire);
     if !p.is_null() {
@@ -204,21 +204,42 @@ fn store_open(offset: usize, v: u64) {
         // mapping goes. `offset` is a header word (8-aligned, below `PORTS`), inside the
         // mapping. The stages publish from the thread that owns the record, so it cannot be
         // dropped while this runs. The words are `AtomicU64`s: any access is sound.
-        unsafe { (*p.add(offset / 8)).store(v, Ordering::Release) };
+        f(unsafe { &*p.add(offset / 8) });
     }
 }
 
 /// Sets the phase of this process's open record to [`Phase::Stalled`] (nothing if none is
 /// open): a lossless send gave up.
 pub fn mark_stalled() {
-    store_open(W_PHASE, Phase::Stalled as u64);
+    with_open_word(W_PHASE, |w| {
+        w.store(Phase::Stalled as u64, Ordering::Release)
+    });
 }
 
+/// Whether this process took over a wait on consumers from a predecessor that gave up on it
+/// (see [`begin_held`]) that no wait of its own has ended yet.
+static HELD_INHERITED: std::sync::atomic::AtomicBool = std::sync::atomic::AtomicBool::new(false);
+
 /// Records in this process's open record that a lossless publisher waits for its consumers to
-/// take what it published since `since_unix_ns` (ns since the Unix epoch; `None`: no longer),
-/// so that its health says so at once instead of after the stall floor.
-pub fn mark_held(since_unix_ns: Option<u64>) {
-    store_open(W_HELD, since_unix_ns.unwrap_or(0));
+/// take what it published, since `since_unix_ns` (ns since the Unix epoch), so that its health
+/// says so at once instead of after the stall floor. A wait already recorded (one a
+/// predecessor that stalled passed on) keeps its start.
+pub fn begin_held(since_unix_ns: u64) {
+    with_open_word(W_HELD, |w| {
+        let _ = w.compare_exchange(0, since_unix_ns, Ordering::AcqRel, Ordering::Acquire);
+    });
+}
+
+/// The wait [`begin_held`] recorded is over, or one inherited (the first message of this
+/// process went out).
+pub fn end_held() {
+    HELD_INHERITED.store(false, Ordering::Relaxed);
+    with_open_word(W_HELD, |w| w.store(0, Ordering::Release));
+}
+
+/// Whether a wait inherited from a stalled predecessor is still recorded (see [`end_held`]).
+pub fn held_inherited() -> bool {
+    HELD_INHERITED.load(Ordering::Relaxed)
 }
 
 impl Drop for Progress {
@@ -343,8 +364,16 @@ impl Progress {
             && (w(W_CLOSED) == 0 || std::env::var_os(RESUME_ENV).is_some())
             && w(W_FINGERPRINT) == fingerprint
             && w(W_CAPACITY) == STATE_CAPACITY as u64;
+        // A predecessor that gave up waiting on its consumers: its successor waits on them
+        // still, since the predecessor began to (health shows one wait, not a restart cycle).
+        let held = if w(W_PHASE) == Phase::Stalled as u64 {
+            w(W_HELD)
+        } else {
+            0
+        };
         let mut p = Progress { map, generation: 0 };
         let state = if resumable { p.newest_state() } else { None };
+        let held = if state.is_some() { held } else { 0 };
         let store = |o, v| p.map.word(o).store(v, Ordering::Release);
         if state.is_none() {
             // Fresh: nothing of a previous instance carries over.
@@ -371,7 +400,8 @@ impl Progress {
         store(W_FINGERPRINT, fingerprint);
         store(W_STARTED, now);
         store(W_HEARTBEAT, now);
-        store(W_HELD, 0);
+        store(W_HELD, held);
+        HELD_INHERITED.store(held != 0, Ordering::Relaxed);
         store(W_CAPACITY, STATE_CAPACITY as u64);
         p.map.word(W_STARTS).fetch_add(1, Ordering::AcqRel);
         store(W_MAGIC, MAGIC);
@@ -1046,12 +1076,20 @@ impl SourceCheckpoint {
 mod tests {
     use super::*;
 
+    /// The bus marks the record the process opened last (a static): tests that open records
+    /// run one at a time, so that one's marks never land in another's record.
+    fn serial() -> std::sync::MutexGuard<'static, ()> {
+        static RECORDS: std::sync::Mutex<()> = std::sync::Mutex::new(());
+        RECORDS.lock().unwrap_or_else(|e| e.into_inner())
+    }
+
     fn path(dir: &tempfile::TempDir) -> PathBuf {
         dir.path().join("stage.progress")
     }
 
     #[test]
     fn a_crashed_instance_hands_its_last_commit_to_the_next() {
+        let _serial = serial();
         let dir = tempfile::tempdir().unwrap();
         let p = path(&dir);
         {
@@ -1075,8 +1113,48 @@ mod tests {
         drop(b);
     }
 
+    /// A stage that gave up waiting on its consumers hands the wait's start to its successor
+    /// (health then shows one wait, not a restart that looks healthy every cycle); one that
+    /// died while waiting but did not give up starts its own; a wait that ends clears it.
+    #[test]
+    fn a_stalled_instance_hands_its_wait_to_the_next() {
+        let _serial = serial();
+        let dir = tempfile::tempdir().unwrap();
+        let p = path(&dir);
+        let held = || {
+            Reader::open_at(&p)
+                .unwrap()
+                .unwrap()
+                .snapshot()
+                .unwrap()
+                .held_since_unix_ns
+        };
+        {
+            let (mut a, _) = Progress::open_at(&p, "stage", 7).unwrap();
+            assert!(a.commit(b"state"));
+            begin_held(1234);
+            begin_held(9999); // a later wait of the same hold keeps its start
+            assert_eq!(held(), Some(1234));
+            mark_stalled();
+        }
+        let (b, _) = Progress::open_at(&p, "stage", 7).unwrap();
+        assert_eq!(held(), Some(1234));
+        assert!(held_inherited());
+        begin_held(5555);
+        assert_eq!(held(), Some(1234));
+        end_held();
+        assert_eq!(held(), None);
+        assert!(!held_inherited());
+        begin_held(4321);
+        drop(b); // killed while waiting, not stalled
+        let (c, _) = Progress::open_at(&p, "stage", 7).unwrap();
+        assert_eq!(held(), None);
+        drop(c);
+    }
+
     #[test]
     fn a_clean_end_or_other_settings_start_fresh() {
+        let _serial = serial();
         let dir = tempfile::tempdir().unwrap();
         let p = path(&dir);
         {
@@ -1102,6 +1180,7 @@ mod tests {
 
     #[test]
     fn a_torn_commit_leaves_the_previous_state() {
+        let _serial = serial();
         let dir = tempfile::tempdir().unwrap();
         let p = path(&dir);
         {
@@ -1119,6 +1198,7 @@ mod tests {
 
     #[test]
     fn two_instances_of_one_service_are_refused_with_the_owner() {
+        let _serial = serial();
         let dir = tempfile::tempdir().unwrap();
         let p = path(&dir);
         let (_a, _) = Progress::open_at(&p, "recorder", 1).unwrap();
@@ -1133,6 +1213,7 @@ mod tests {
 
     #[test]
     fn a_file_that_is_not_a_record_is_refused() {
+        let _serial = serial();
         let dir = tempfile::tempdir().unwrap();
         let p = path(&dir);
         std::fs::write(&p, b"something else entirely").unwrap();

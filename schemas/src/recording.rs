@@ -168,6 +168,18 @@ impl RecordingOptions {
     }
 
     fn start(self, path: PathBuf, file: File) -> Result<RecordingWriter, RecordingError> {
+        // Held while the file is open, released when it closes (also by a crash): readers can
+        // tell a file still being written from one a crash cut short ([`Recording::is_being_written`]).
+        // A file system without locks (some network mounts) just goes without.
+        if let Err(std::fs::TryLockError::WouldBlock) = file.try_lock() {
+            return Err(RecordingError::Io {
+                path,
+                source: std::io::Error::new(
+                    std::io::ErrorKind::ResourceBusy,
+                    "another process is writing this recording",
+                ),
+            });
+        }
         let writer = WriteOptions::new()
             .profile(PROFILE)
             .library(concat!("echoloc-schemas ", env!("CARGO_PKG_VERSION")))
@@ -415,16 +427,26 @@ pub struct Recording {
     path: PathBuf,
     data: Vec<u8>,
     summary: Option<Summary>,
+    being_written: bool,
 }
 
 impl Recording {
     /// Reads the file and its summary, if it has one.
     pub fn open(path: impl AsRef<Path>) -> Result<Recording, RecordingError> {
         let path = path.as_ref().to_path_buf();
-        let data = std::fs::read(&path).map_err(|source| RecordingError::Io {
+        let io = |source| RecordingError::Io {
             path: path.clone(),
             source,
-        })?;
+        };
+        let mut file = File::open(&path).map_err(io)?;
+        // Its writer holds an exclusive lock while it writes.
+        let being_written = matches!(
+            file.try_lock_shared(),
+            Err(std::fs::TryLockError::WouldBlock)
+        );
+        let mut data = Vec::new();
+        std::io::Read::read_to_end(&mut file, &mut data).map_err(io)?;
+        drop(file);
         if data.len() < mcap::MAGIC.len() || data[..mcap::MAGIC.len()] != *mcap::MAGIC {
             return Err(RecordingError::Mcap {
                 path,
@@ -437,7 +459,14 @@ impl Recording {
             path,
             data,
             summary,
+            being_written,
         })
+    }
+
+    /// Whether a recorder was still writing the file when it was read: what was read is a
+    /// part of it, and the rest is on its way (a file a crash cut short is not being written).
+    pub fn is_being_written(&self) -> bool {
+        self.being_written
     }
 
     /// The file.

@@ -1136,6 +1136,14 @@ fn a_lossless_source_that_stalls_on_a_stopped_consumer_waits_for_it_and_loses_no
     });
     let s = service_state(dir.path(), "sim");
     assert_ne!(s["status"], "failed", "{s}");
+    // Restarted to wait, it is held back from its first moment (its predecessor's wait goes
+    // on), never healthy at 0 Hz between two stalls.
+    let until = std::time::Instant::now() + Duration::from_secs(8);
+    while std::time::Instant::now() < until {
+        let h = service_state(dir.path(), "sim")["health"].clone();
+        assert_ne!(h["state"], "healthy", "{h}");
+        std::thread::sleep(Duration::from_millis(100));
+    }
     assert!(
         published() <= taken() + credit,
         "published past the stopped consumer: {} > {} + {credit}",
@@ -1277,6 +1285,17 @@ fn an_adopted_lossless_source_that_stalls_is_restarted_and_waits_for_the_consume
     let credit = echoloc_schemas::bus::LOSSLESS_CREDIT as u64;
     let taken = in_last(&prefix, "downsampler-10", "epuck/sensors").unwrap_or(0);
     assert!(out_last(&prefix, "sim", "epuck/sensors").unwrap_or(0) <= taken + credit);
+    // Adopted again while the consumer is still stopped: `up` says the run is not well (exit
+    // 1, not the stall code of the stage it quotes), that the simulator waits for a consumer
+    // (not that it failed), and leaves the run running, supervised.
+    let sup = state(dir.path())["supervisor_pid"].as_i64().unwrap() as i32;
+    signal(sup, libc::SIGKILL);
+    wait_until("the second supervisor dead", LONG, || !alive(sup));
+    let (st, so, se) = run(pipeline(dir.path(), &["up", c]), LONG);
+    assert_eq!(st.code(), Some(1), "{so}{se}");
+    assert!(!se.contains("'sim' failed"), "{se}");
+    assert!(se.contains("stopped by a signal"), "{se}");
+    assert_ne!(service_state(dir.path(), "sim")["status"], "failed");
     signal(ds, libc::SIGCONT);
     continued_without_loss(dir.path(), &prefix, c);
 }
@@ -1439,7 +1458,9 @@ fn a_recorder_that_crash_loops_leaves_every_published_frame_recorded_or_counted(
             .contains("recorder, which failed for good"),
         "{s}"
     );
-    let published = sent(&prefix, "sim", "epuck/sensors");
+    // The last seq published (a count would also hold a frame a restarted simulator made
+    // again from its predecessor's last checkpoint).
+    let published = out_last(&prefix, "sim", "epuck/sensors").unwrap() + 1;
     let (st, _, se) = run(pipeline(dir.path(), &["down", c]), LONG);
     assert!(st.success(), "{se}");
     let segs = segments(&out);

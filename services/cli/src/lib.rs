@@ -25,8 +25,19 @@ pub const STALLED_EXIT: u8 = 75;
 /// `tests/` holds the two together).
 pub const STALLED_MARK: &str = "lossless delivery gave up";
 
-/// Starts logging, runs `run`, and turns its result into the process's exit code.
+/// Starts logging, runs `run`, and turns its result into the process's exit code: a stage's
+/// lossless send that gave up exits [`STALLED_EXIT`].
 pub fn main(name: &str, run: impl FnOnce() -> anyhow::Result<()>) -> ExitCode {
+    run_main(name, run, true)
+}
+
+/// [`main`] for a tool that is not a stage (`pipeline`): its errors may quote a stage's, whose
+/// stall is not its own, so any error exits 1.
+pub fn tool_main(name: &str, run: impl FnOnce() -> anyhow::Result<()>) -> ExitCode {
+    run_main(name, run, false)
+}
+
+fn run_main(name: &str, run: impl FnOnce() -> anyhow::Result<()>, stage: bool) -> ExitCode {
     tracing_subscriber::fmt()
         .with_env_filter(
             tracing_subscriber::EnvFilter::try_from_default_env().unwrap_or_else(|_| "info".into()),
@@ -39,7 +50,7 @@ pub fn main(name: &str, run: impl FnOnce() -> anyhow::Result<()>) -> ExitCode {
         Err(e) => {
             let text = chain_text(&e);
             eprintln!("{name}: error: {text}");
-            if text.contains(STALLED_MARK) {
+            if stage && text.contains(STALLED_MARK) {
                 ExitCode::from(STALLED_EXIT)
             } else {
                 ExitCode::FAILURE

@@ -118,7 +118,7 @@ fn main() -> ExitCode {
         // SAFETY: setting a signal's disposition to its default has no preconditions.
         unsafe { libc::signal(libc::SIGPIPE, libc::SIG_DFL) };
     }
-    echoloc_cli::main("pipeline", run)
+    echoloc_cli::tool_main("pipeline", run)
 }
 
 fn root_of(a: &Args) -> anyhow::Result<PathBuf> {

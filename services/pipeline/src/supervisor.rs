@@ -621,9 +621,7 @@ pub fn supervise(
                     // consumer is) and re-sends what the consumer may not have taken (the
                     // retained ring): restarted, it waits for the consumer again instead of
                     // ending the run, and picks up as soon as the consumer does.
-                    let stalled = phase == Some(Phase::Stalled)
-                        || (!adopted
-                            && how.starts_with(&format!("exit {}", echoloc_cli::STALLED_EXIT)));
+                    let stalled = phase == Some(Phase::Stalled) || (!adopted && stall_exit(&how));
                     let again = match s.restart {
                         Restart::Always => true,
                         Restart::OnFailure => !success,
@@ -814,6 +812,12 @@ pub fn supervise(
         Some(e) => Err(e),
         None => Ok(()),
     }
+}
+
+/// Whether a service's exit (as the state file words it) was a lossless stall: its own exit
+/// code, or the Stalled phase of an adopted one's record.
+fn stall_exit(how: &str) -> bool {
+    how.starts_with(&format!("exit {}", echoloc_cli::STALLED_EXIT)) || how.contains("says Stalled")
 }
 
 /// The live consumers on the run's prefix that the config does not declare, looked for at most
@@ -1067,14 +1071,24 @@ pub fn start(
                     })
                     .map(|(x, _)| x)
                 {
-                    let why = format!(
-                        "service '{}' failed while the pipeline started ({})",
-                        bad.name,
-                        bad.last_exit.as_deref().unwrap_or("unhealthy")
-                    );
+                    let exit = bad.last_exit.as_deref().unwrap_or("unhealthy");
+                    // A stage that gave up waiting on a consumer restarts to wait again: it did
+                    // not fail, a consumer is stuck (its own health below says why).
+                    let stalled = bad.status == Status::Restarting && stall_exit(exit);
+                    let why = if stalled {
+                        format!(
+                            "service '{}' gave up waiting for a consumer while the pipeline started ({exit}); it restarts to wait again",
+                            bad.name
+                        )
+                    } else {
+                        format!(
+                            "service '{}' failed while the pipeline started ({exit})",
+                            bad.name
+                        )
+                    };
                     let mut s = s.clone();
                     for x in s.services.iter_mut() {
-                        if x.name == bad.name {
+                        if x.name == bad.name && !stalled {
                             x.health = match &x.health {
                                 Health::Restarting(r) | Health::Failed(r) => {
                                     Health::Failed(r.clone())

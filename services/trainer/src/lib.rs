@@ -927,6 +927,32 @@ mod data_tests {
         }
     }
 
+    /// A recording a recorder still writes is a part of its run: refused (before, eval scored
+    /// the partial file with exit 0); once finished, the same file trains.
+    #[test]
+    fn a_recording_still_being_written_is_refused_until_it_is_finished() {
+        let dir = tempfile::tempdir().unwrap();
+        let p = dir.path().join("live.mcap");
+        let mut w = RecordingOptions::new().create(&p).unwrap();
+        let sc = w.channel(&topic::sensors()).unwrap();
+        let tc = w.channel(&topic::truth()).unwrap();
+        for i in 0..4000 {
+            let (s, t) = frame(i);
+            w.write(sc, &s).unwrap();
+            w.write(tc, &t).unwrap();
+        }
+        w.write_metadata(
+            "run",
+            BTreeMap::from([("world".to_string(), "p2".to_string())]),
+        )
+        .unwrap();
+        w.flush().unwrap();
+        fails(&p, &["live.mcap", "still being written"]);
+        w.finish().unwrap();
+        let out = dir.path().join("out");
+        train(&settings(), std::slice::from_ref(&p), &out, &|| {}).unwrap();
+    }
+
     #[test]
     fn not_an_mcap_file_is_refused() {
         let dir = tempfile::tempdir().unwrap();
