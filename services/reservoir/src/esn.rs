@@ -865,8 +865,8 @@ mod tests {
 
     #[test]
     fn the_update_matches_a_hand_computed_case() {
-        // 3 neurons, 2 inputs, pools (0.5, 0.5, 1.0) → neuron leak rates 0.5, 0.5(?)... with 2
-        // pools [0.5, 1.0] over 3 neurons: first pool takes the remainder → [0.5, 0.5, 1.0].
+        // 3 neurons, 2 inputs, 2 pools [0.5, 1.0] over 3 neurons: the first pool takes the
+        // remainder → neuron leak rates [0.5, 0.5, 1.0].
         let leak = pool_leak_rates(3, &[0.5, 1.0]);
         assert_eq!(leak, vec![0.5, 0.5, 1.0]);
         let w = vec![0.1, -0.2, 0.0, 0.3, 0.0, 0.5, -0.4, 0.2, 0.1];

@@ -47,7 +47,7 @@ pub enum SimError {
     #[error(transparent)]
     World(#[from] WorldError),
     /// MuJoCo rejected the world's MJCF, or it lacks a part of the e-puck.
-    #[error("{}: {source}", path.display())]
+    #[error("{}", with_path(path, source))]
     Mujoco {
         /// The MJCF file.
         path: PathBuf,
@@ -77,6 +77,17 @@ pub enum SimError {
     /// The progress record cannot be used (another simulator runs on the prefix).
     #[error(transparent)]
     Progress(#[from] echoloc_schemas::progress::ProgressError),
+}
+
+/// `path: error`, unless the error already names the file (MuJoCo's load errors do).
+fn with_path(path: &Path, e: &echoloc_mujoco::Error) -> String {
+    let text = e.to_string();
+    let name = path.display().to_string();
+    if text.starts_with(&name) {
+        text
+    } else {
+        format!("{name}: {text}")
+    }
 }
 
 /// The folder of the built-in worlds (`p1`, `p2`).
@@ -799,6 +810,8 @@ mod tests {
         .unwrap();
         let e = run(&s).unwrap_err().to_string();
         assert!(e.contains("p1.xml") && e.contains("MuJoCo rejected"), "{e}");
+        // The file once, not once per layer that wraps the error.
+        assert_eq!(e.matches("p1.xml").count(), 1, "{e}");
         // An MJCF without the e-puck: MuJoCo accepts it, the simulator does not.
         std::fs::write(
             dir.path().join("p1.xml"),

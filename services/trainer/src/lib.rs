@@ -176,7 +176,8 @@ pub struct RawConfig {
     pub spectral_radius: Option<f64>,
     /// Fraction of non-zero W_res entries (1 = dense).
     pub connectivity: Option<f64>,
-    /// Storage of W_res: `auto` (default: int8 when dense, else bf16), `int8`, `bf16` or `f32`.
+    /// Storage of W_res: `auto` (default: int8 up to `echoloc_reservoir::int8::MAX_COLUMNS` neurons,
+    /// bf16 beyond), `int8`, `bf16` or `f32`.
     pub precision: Option<echoloc_reservoir::esn::Precision>,
     /// Cross-validation folds.
     pub folds: Option<usize>,

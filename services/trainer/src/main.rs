@@ -126,7 +126,7 @@ struct TrainArgs {
     /// Fraction of non-zero W_res entries (default 1: dense).
     #[arg(long)]
     connectivity: Option<f64>,
-    /// Storage of W_res: auto (default: int8 when dense, else bf16), int8, bf16 or f32.
+    /// Storage of W_res: auto (default: int8 up to 16,384 neurons, bf16 beyond), int8, bf16 or f32.
     #[arg(long, value_parser = parse_precision)]
     precision: Option<echoloc_reservoir::esn::Precision>,
     /// Folds (default: events 8, locations 7, rooms 5).
