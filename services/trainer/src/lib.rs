@@ -399,6 +399,31 @@ pub struct TrainOutput {
     pub report: report::Report,
 }
 
+/// What a model file records of how it was made (every writer of models: `train` and
+/// `reproduce`): the reservoir, the readout's λ and labelling, the world, and `training`.
+pub(crate) fn model_provenance(
+    settings: &Settings,
+    lambda: Option<f64>,
+    fisher: bool,
+    world: &str,
+    training: String,
+) -> std::collections::HashMap<String, String> {
+    std::collections::HashMap::from([
+        (
+            "reservoir".to_string(),
+            serde_json::to_string(&settings.reservoir).expect("a config serialises"),
+        ),
+        (
+            "lambda".to_string(),
+            lambda.map_or("none".into(), |l| l.to_string()),
+        ),
+        ("readout".to_string(), format!("{:?}", settings.readout)),
+        ("fisher_labels".to_string(), fisher.to_string()),
+        ("world".to_string(), world.to_string()),
+        ("training".to_string(), training),
+    ])
+}
+
 pub(crate) fn write(path: &Path, bytes: &[u8]) -> Result<(), TrainError> {
     std::fs::write(path, bytes).map_err(|source| TrainError::Io {
         path: path.to_path_buf(),
@@ -449,25 +474,21 @@ pub fn train(
     let report = report::Report::new(
         settings, summaries, &prepared, results, &names, lambda, fisher, seconds,
     );
-    let provenance = std::collections::HashMap::from([
-        ("reservoir".to_string(), serde_json::to_string(&settings.reservoir).unwrap()),
-        ("lambda".to_string(), lambda.map_or("none".into(), |l| l.to_string())),
-        ("readout".to_string(), format!("{:?}", settings.readout)),
-        ("fisher_labels".to_string(), fisher.to_string()),
-        ("world".to_string(), world.name.clone()),
-        (
-            "training".to_string(),
-            serde_json::json!({
-                "recordings": recordings.iter().map(|p| p.display().to_string()).collect::<Vec<_>>(),
-                "test_mean": report.test.mean,
-                "test_std": report.test.std,
-                "train_mean": report.train.mean,
-                "reservoirs": settings.reservoirs,
-                "folds": settings.folds,
-            })
-            .to_string(),
-        ),
-    ]);
+    let provenance = model_provenance(
+        settings,
+        lambda,
+        fisher,
+        &world.name,
+        serde_json::json!({
+            "recordings": recordings.iter().map(|p| p.display().to_string()).collect::<Vec<_>>(),
+            "test_mean": report.test.mean,
+            "test_std": report.test.std,
+            "train_mean": report.train.mean,
+            "reservoirs": settings.reservoirs,
+            "folds": settings.folds,
+        })
+        .to_string(),
+    );
     let model = protocol::final_model(
         settings,
         &prepared,
@@ -850,9 +871,21 @@ mod data_tests {
             e.contains("p1.mcap") && e.contains("world 'p1'") && e.contains("world 'p2'"),
             "{e}"
         );
+        // The model says how it was made (what `reproduce` writes too: one function).
+        let mut m = echoloc_reservoir::model::Model::load(&out.model).unwrap();
+        for key in [
+            "reservoir",
+            "lambda",
+            "readout",
+            "fisher_labels",
+            "world",
+            "training",
+        ] {
+            assert!(m.provenance.contains_key(key), "{key}: {:?}", m.provenance);
+        }
+        assert_eq!(m.provenance["world"], "p2");
         // A model whose task does not match its classes (its metadata edited to say
         // locations, its readout still the 4 rooms') is refused by eval and by the service.
-        let mut m = echoloc_reservoir::model::Model::load(&out.model).unwrap();
         m.task = Task::Locations;
         let edited = dir.path().join("edited.safetensors");
         m.save(&edited).unwrap();

@@ -478,13 +478,13 @@ pub fn run(
         }
         if e.model {
             let (lambda, fisher) = protocol::consensus_readout(&rs[0]);
-            let provenance = std::collections::HashMap::from([
-                ("world".to_string(), world.name.clone()),
-                (
-                    "training".to_string(),
-                    format!("trainer reproduce: {}", e.id),
-                ),
-            ]);
+            let provenance = crate::model_provenance(
+                &settings,
+                lambda,
+                fisher,
+                &world.name,
+                format!("trainer reproduce: {}", e.id),
+            );
             let model = protocol::final_model(
                 &settings,
                 &prepared,
