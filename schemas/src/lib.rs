@@ -31,6 +31,7 @@ pub mod recording;
 pub mod retained;
 pub mod shm;
 pub mod source;
+pub mod stats;
 pub mod topic;
 
 pub use msg::{

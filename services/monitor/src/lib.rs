@@ -227,16 +227,10 @@ impl Monitor {
             f.accuracy = (f.scored > 0).then(|| f.correct as f64 / f.scored as f64);
             f.rolling_accuracy = (!s.recent.is_empty())
                 .then(|| s.recent.iter().filter(|r| **r).count() as f64 / s.recent.len() as f64);
-            if !s.latencies_us.is_empty() {
-                let mut l: Vec<u32> = s.latencies_us.iter().copied().collect();
-                l.sort_unstable();
-                // Nearest rank: the smallest value with at least q of them at or below it.
-                let at = |q: f64| {
-                    let rank = ((q * l.len() as f64).ceil() as usize).clamp(1, l.len());
-                    l[rank - 1] as f64 / 1e3
-                };
-                f.latency_ms = Some((at(0.5), at(0.99), at(1.0)));
-            }
+            let mut l: Vec<u32> = s.latencies_us.iter().copied().collect();
+            let ms = |v: u32| v as f64 / 1e3;
+            f.latency_ms = echoloc_schemas::stats::p50_p99_max(&mut l)
+                .map(|(p50, p99, max)| (ms(p50), ms(p99), ms(max)));
             self.figures
                 .tasks
                 .insert(task.name().to_string(), f.clone());

@@ -97,19 +97,14 @@ pub struct Timing {
 
 impl Timing {
     fn of(ns: &mut [u32]) -> Timing {
-        if ns.is_empty() {
-            return Timing::default();
-        }
-        ns.sort_unstable();
-        let at = |q: f64| {
-            let rank = ((q * ns.len() as f64).ceil() as usize).clamp(1, ns.len());
-            ns[rank - 1] as f64 / 1e3
-        };
-        Timing {
-            p50: at(0.5),
-            p99: at(0.99),
-            max: at(1.0),
-        }
+        let us = |v: u32| v as f64 / 1e3;
+        echoloc_schemas::stats::p50_p99_max(ns).map_or(Timing::default(), |(p50, p99, max)| {
+            Timing {
+                p50: us(p50),
+                p99: us(p99),
+                max: us(max),
+            }
+        })
     }
 }
 
