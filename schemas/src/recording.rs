@@ -61,6 +61,12 @@ pub enum RecordingError {
         /// What was expected.
         expected: String,
     },
+    /// A recorder still writes the file: what it holds is a part of the run.
+    #[error("{path}: is still being written (a recorder has it open): what it holds now is a part of the run; use it once the recorder has finished it (`deploy/pipeline down`, or its next segment)")]
+    BeingWritten {
+        /// The recording.
+        path: PathBuf,
+    },
     /// A message's bytes are not a valid encoding of its type.
     #[error("{path}: message {index} on {topic}: {reason}")]
     BadMessage {
@@ -169,7 +175,7 @@ impl RecordingOptions {
 
     fn start(self, path: PathBuf, file: File) -> Result<RecordingWriter, RecordingError> {
         // Held while the file is open, released when it closes (also by a crash): readers can
-        // tell a file still being written from one a crash cut short ([`Recording::is_being_written`]).
+        // tell a file still being written from one a crash cut short ([`Recording::settled`]).
         // A file system without locks (some network mounts) just goes without.
         if let Err(std::fs::TryLockError::WouldBlock) = file.try_lock() {
             return Err(RecordingError::Io {
@@ -463,10 +469,15 @@ impl Recording {
         })
     }
 
-    /// Whether a recorder was still writing the file when it was read: what was read is a
-    /// part of it, and the rest is on its way (a file a crash cut short is not being written).
-    pub fn is_being_written(&self) -> bool {
-        self.being_written
+    /// The recording, or [`RecordingError::BeingWritten`] if a recorder was still writing it
+    /// when it was read (what was read is a part of the run; a file a crash cut short is not
+    /// being written): for the readers that take a recording as the whole run (training,
+    /// evaluation, replay).
+    pub fn settled(self) -> Result<Recording, RecordingError> {
+        if self.being_written {
+            return Err(RecordingError::BeingWritten { path: self.path });
+        }
+        Ok(self)
     }
 
     /// The file.

@@ -1649,6 +1649,22 @@ fn an_adopting_up_after_several_services_died_starts_them_and_counts_restarts() 
     assert_eq!(not_in(&seqs, 6000), Vec::<u64>::new());
 }
 
+/// A recorder started by hand on the run's prefix (record "extra"), once it took frames; its pid.
+fn extra_recorder(dir: &Path, prefix: &Prefix) -> (Proc, i32) {
+    let mut cmd = Command::new(bin("recorder"));
+    cmd.env("ECHOLOC_SERVICE", "extra")
+        .arg("--out")
+        .arg(dir.join("extra.mcap"))
+        .arg("--iox-prefix")
+        .arg(format!("{}_", prefix.name()));
+    let extra = Proc::spawn(cmd);
+    wait_until("the extra recorder took frames", LONG, || {
+        in_last(prefix, "extra", "epuck/sensors").is_some()
+    });
+    let pid = progress(prefix, "extra").unwrap().pid as i32;
+    (extra, pid)
+}
+
 /// A lossless consumer the graph does not declare (started by hand) holds the source only while
 /// it runs: killed, nobody restarts it, and the run goes on.
 #[test]
@@ -1660,17 +1676,7 @@ fn a_consumer_outside_the_graph_that_dies_does_not_hold_the_source() {
     let _down = DownOnPanic::new(dir.path(), c);
     let (st, so, se) = run(pipeline(dir.path(), &["up", c]), LONG);
     assert!(st.success(), "{so}{se}");
-    let mut cmd = Command::new(bin("recorder"));
-    cmd.env("ECHOLOC_SERVICE", "extra")
-        .arg("--out")
-        .arg(dir.path().join("extra.mcap"))
-        .arg("--iox-prefix")
-        .arg(format!("{}_", prefix.name()));
-    let mut extra = Proc::spawn(cmd);
-    wait_until("the extra recorder took frames", LONG, || {
-        in_last(&prefix, "extra", "epuck/sensors").is_some()
-    });
-    let pid = progress(&prefix, "extra").unwrap().pid as i32;
+    let (mut extra, pid) = extra_recorder(dir.path(), &prefix);
     signal(pid, libc::SIGSTOP);
     // Held back by it while it is alive (stopped)...
     wait_until(
@@ -1873,17 +1879,7 @@ fn down_leaves_a_live_hand_started_consumer_its_shared_memory_and_names_it() {
     let _down = DownOnPanic::new(dir.path(), c);
     let (st, so, se) = run(pipeline(dir.path(), &["up", c]), LONG);
     assert!(st.success(), "{so}{se}");
-    let mut cmd = Command::new(bin("recorder"));
-    cmd.env("ECHOLOC_SERVICE", "extra")
-        .arg("--out")
-        .arg(dir.path().join("extra.mcap"))
-        .arg("--iox-prefix")
-        .arg(format!("{}_", prefix.name()));
-    let mut extra = Proc::spawn(cmd);
-    wait_until("the extra recorder took frames", LONG, || {
-        in_last(&prefix, "extra", "epuck/sensors").is_some()
-    });
-    let pid = progress(&prefix, "extra").unwrap().pid as i32;
+    let (mut extra, pid) = extra_recorder(dir.path(), &prefix);
     let (st, so, se) = run(pipeline(dir.path(), &["down", c]), LONG);
     assert!(!st.success(), "{so}{se}");
     assert!(

@@ -119,13 +119,7 @@ pub type Loaded = (Vec<SensorFrame>, Vec<Truth>, Vec<(String, String)>);
 /// and the log says so.
 pub fn load(settings: &Settings) -> Result<Loaded, ReplayError> {
     let path = &settings.recording;
-    let rec = Recording::open(path)?;
-    if rec.is_being_written() {
-        return Err(ReplayError::Data {
-            path: path.clone(),
-            message: "is still being written (a recorder has it open): replay it once the recorder has finished it".into(),
-        });
-    }
+    let rec = Recording::open(path)?.settled()?;
     if !rec.is_complete() {
         tracing::warn!(
             recording = %path.display(),

@@ -53,14 +53,7 @@ pub fn load_segments(paths: &[PathBuf]) -> Result<Segment, TrainError> {
     })?;
     let rec = Recording::open(path)?;
     for p in paths {
-        let r = Recording::open(p)?;
-        if r.is_being_written() {
-            return Err(TrainError::Data {
-                path: p.clone(),
-                message: "is still being written (a recorder has it open): what it holds now is a part of the run; use it once the recorder has finished it (`deploy/pipeline down`, or its next segment)".into(),
-            });
-        }
-        if !r.is_complete() {
+        if !Recording::open(p)?.settled()?.is_complete() {
             tracing::warn!(
                 path = %p.display(),
                 "recording was not finished (a crash?): using it up to its last complete chunk"
