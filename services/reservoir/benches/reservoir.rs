@@ -4,6 +4,8 @@
 //!
 //!     cargo bench -p echoloc-reservoir --bench reservoir            # ours, then ReservoirPy
 //!     ECHOLOC_SKIP_RESERVOIRPY=1 cargo bench -p echoloc-reservoir   # ours only
+//!     ECHOLOC_SIMD=avx2 cargo bench -p echoloc-reservoir --bench reservoir -- kernels
+//!                                     # only the streamed steps, at a forced SIMD level
 
 use echoloc_reservoir::esn::{Reservoir, ReservoirConfig, Weights};
 use echoloc_reservoir::int8;
@@ -35,9 +37,10 @@ fn inputs() -> Vec<Vec<f32>> {
         .collect()
 }
 
+/// The services' percentile (nearest rank, `echoloc_schemas::stats`).
 fn percentile(v: &mut [f64], p: f64) -> f64 {
     v.sort_by(f64::total_cmp);
-    v[((v.len() - 1) as f64 * p).round() as usize]
+    echoloc_schemas::stats::nearest_rank(v, p).expect("timings were taken")
 }
 
 /// Streamed step + readout latency (as ReservoirPy's `reservoir.step` + `readout.step`): median
@@ -62,7 +65,7 @@ fn latency(r: &Reservoir, readout: &Readout, u: &[Vec<f32>]) -> (f64, f64) {
 }
 
 /// Peak rates of one core, multiply-adds per second: independent chains in registers of AVX2
-/// FMA (8 lanes), AVX-512 FMA (16 lanes) and AVX-512 BF16 `VDPBF16PS` (32 products), each where
+/// FMA (8 lanes), AVX-512 FMA (16 lanes) and AVX-512 VNNI `VPDPWSSD` (32 products), each where
 /// the CPU has it.
 #[cfg(target_arch = "x86_64")]
 fn peaks() -> Vec<(&'static str, f64)> {
@@ -106,18 +109,6 @@ fn peaks() -> Vec<(&'static str, f64)> {
         }
         acc.iter().map(|x| _mm512_reduce_add_epi32(*x)).sum()
     }
-    #[target_feature(enable = "avx512f,avx512bf16")]
-    unsafe fn dpbf16(iters: u64) -> f32 {
-        let a: __m512bh = unsafe { std::mem::transmute(_mm512_set1_epi16(0x3f80)) };
-        let b: __m512bh = unsafe { std::mem::transmute(_mm512_set1_epi16(0x3380)) };
-        let mut acc = [_mm512_setzero_ps(); 12];
-        for _ in 0..iters {
-            for x in acc.iter_mut() {
-                *x = _mm512_dpbf16_ps(*x, a, b);
-            }
-        }
-        acc.iter().map(|x| _mm512_reduce_add_ps(*x)).sum()
-    }
     let time = |f: &dyn Fn(u64) -> f32, macs_per_iter: f64| {
         black_box(f(1_000_000));
         let iters = 20_000_000u64;
@@ -127,14 +118,11 @@ fn peaks() -> Vec<(&'static str, f64)> {
     };
     let mut out = vec![];
     if is_x86_feature_detected!("avx2") && is_x86_feature_detected!("fma") {
-        // SAFETY (all three): the features were detected just before.
+        // SAFETY (all three): the features are detected just before each.
         out.push(("AVX2 FMA", time(&|i| unsafe { fma256(i) }, 80.0)));
     }
     if is_x86_feature_detected!("avx512f") {
         out.push(("AVX-512 FMA", time(&|i| unsafe { fma512(i) }, 192.0)));
-    }
-    if is_x86_feature_detected!("avx512f") && is_x86_feature_detected!("avx512bf16") {
-        out.push(("AVX-512 VDPBF16PS", time(&|i| unsafe { dpbf16(i) }, 384.0)));
     }
     if is_x86_feature_detected!("avx512bw") && is_x86_feature_detected!("avx512vnni") {
         out.push((
@@ -195,8 +183,10 @@ fn main() {
         bias_scaling: 0.0,
         ..Default::default()
     };
+    let kernels_only = std::env::args().any(|a| a == "kernels");
     println!(
-        "echoloc reservoir: {N} neurons, {D} inputs, f32 kernels {} (int8 and bfloat16: see below); dense and sparse = the default int8 storage",
+        "echoloc reservoir: {N} neurons, {D} inputs, {}, f32 dot {}; dense and sparse = the default int8 storage",
+        echoloc_reservoir::cpu::describe(),
         kernel::implementation()
     );
     let t0 = Instant::now();
@@ -213,19 +203,8 @@ fn main() {
 
     let readout = Readout::from_weights(N, K, vec![0.01; K * (N + 1)]).unwrap();
     // (weights do not matter for the time; 30 outputs as in the anchor)
-    let dense_bf16 = Reservoir::build(&ReservoirConfig {
-        precision: echoloc_reservoir::esn::Precision::Bf16,
-        ..cfg.clone()
-    })
-    .unwrap();
     let dense_f32 = Reservoir::build(&ReservoirConfig {
         precision: echoloc_reservoir::esn::Precision::F32,
-        ..cfg.clone()
-    })
-    .unwrap();
-    let sparse_bf16 = Reservoir::build(&ReservoirConfig {
-        connectivity: 0.1,
-        precision: echoloc_reservoir::esn::Precision::Bf16,
         ..cfg.clone()
     })
     .unwrap();
@@ -238,10 +217,8 @@ fn main() {
     let mut ours = std::collections::BTreeMap::new();
     for (name, r) in [
         ("dense", &dense),
-        ("dense bf16", &dense_bf16),
         ("dense f32", &dense_f32),
         ("sparse 10 %", &sparse),
-        ("sparse bf16", &sparse_bf16),
         ("sparse f32", &sparse_f32),
     ] {
         let (med, p99) = latency(r, &readout, &u);
@@ -250,6 +227,9 @@ fn main() {
         let per = t0.elapsed().as_secs_f64() / T as f64 * 1e6;
         println!("{name:>12}: streamed step + readout ({K} outputs) median {med:.2} us, p99 {p99:.2} us; batch run {T} steps {:.1} ms ({per:.2} us/step)", per * T as f64 / 1e3);
         ours.insert(name, (med, per));
+    }
+    if kernels_only {
+        return;
     }
     // Where the default dense step's time goes: the int8 product alone, the step without the
     // readout, the readout alone.
@@ -265,11 +245,11 @@ fn main() {
         }
         let x = s.x().to_vec();
         let mut out = vec![0.0f32; N];
-        let path = echoloc_reservoir::bf16::Path::detect();
+        let level = echoloc_reservoir::cpu::Simd::in_force();
         let mut product: Vec<f64> = (0..3000)
             .map(|_| {
                 let t0 = Instant::now();
-                m.matvec(path, black_box(&x), *scale, &mut op, &mut out, true);
+                m.matvec(level, black_box(&x), *scale, &mut op, &mut out, true);
                 black_box(&out);
                 t0.elapsed().as_secs_f64() * 1e6
             })
@@ -333,10 +313,6 @@ fn main() {
     // rate, and its weights' bytes over the measured read bandwidth at that size.
     let macs = (N * N + N * D) as f64;
     let dense_us = ours["dense"].0;
-    println!(
-        "SIMD level of the int8 and bfloat16 kernels on this CPU: {:?}",
-        echoloc_reservoir::bf16::Path::detect()
-    );
     for (name, rate) in peaks() {
         let limit_us = macs / rate * 1e6;
         let product_limit_us = (N * N) as f64 / rate * 1e6;
@@ -350,11 +326,7 @@ fn main() {
             product_us / product_limit_us
         );
     }
-    for (name, bytes, row) in [
-        ("int8", N * N, "dense"),
-        ("bfloat16", N * N * 2, "dense bf16"),
-        ("f32", N * N * 4, "dense f32"),
-    ] {
+    for (name, bytes, row) in [("int8", N * N, "dense"), ("f32", N * N * 4, "dense f32")] {
         let bw = read_bandwidth(bytes);
         let limit_us = bytes as f64 / bw * 1e6;
         let ours_us = ours[row].0;
@@ -445,12 +417,12 @@ fn main() {
     };
     println!("\n== ratios (ReservoirPy time / echoloc time)");
     if let Some(v) = find("(c1)", "median") {
-        println!("streamed step, ReservoirPy reservoir.step + readout.step, sparse 10 % W {v:.1} us vs echoloc sparse (int8) {:.2} us: {:.1}x; vs echoloc sparse bfloat16 {:.2} us: {:.1}x; vs echoloc dense (int8) {:.2} us: {:.1}x",
-            ours["sparse 10 %"].0, v / ours["sparse 10 %"].0, ours["sparse bf16"].0, v / ours["sparse bf16"].0, ours["dense"].0, v / ours["dense"].0);
+        println!("streamed step, ReservoirPy reservoir.step + readout.step, sparse 10 % W {v:.1} us vs echoloc sparse (int8) {:.2} us: {:.1}x; vs echoloc sparse f32 {:.2} us: {:.1}x; vs echoloc dense (int8) {:.2} us: {:.1}x",
+            ours["sparse 10 %"].0, v / ours["sparse 10 %"].0, ours["sparse f32"].0, v / ours["sparse f32"].0, ours["dense"].0, v / ours["dense"].0);
     }
     if let Some(v) = find("dense (c1)", "median") {
-        println!("streamed step, ReservoirPy reservoir.step + readout.step, dense W {v:.1} us vs echoloc dense (int8) {:.2} us: {:.1}x; vs echoloc dense bfloat16 {:.2} us: {:.1}x; vs echoloc dense f32 {:.2} us: {:.1}x",
-            ours["dense"].0, v / ours["dense"].0, ours["dense bf16"].0, v / ours["dense bf16"].0, ours["dense f32"].0, v / ours["dense f32"].0);
+        println!("streamed step, ReservoirPy reservoir.step + readout.step, dense W {v:.1} us vs echoloc dense (int8) {:.2} us: {:.1}x; vs echoloc dense f32 {:.2} us: {:.1}x",
+            ours["dense"].0, v / ours["dense"].0, ours["dense f32"].0, v / ours["dense f32"].0);
     }
     if let Some(v) = find("(c3)", "median") {
         println!("streamed step, plain numpy step with the same W {v:.1} us vs echoloc sparse {:.2} us: {:.1}x", ours["sparse 10 %"].0, v / ours["sparse 10 %"].0);

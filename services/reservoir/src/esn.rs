@@ -1,7 +1,7 @@
 //! The reservoir (paper eq. 3): x(t+1) = tanh((1−α)x(t) + α(W_res x(t) + W_in u(t) + W_bias)),
 //! x(0) = 0, with α per neuron (pools of leak rates).
 
-use crate::bf16::{Operand, Path, SparseOperand};
+use crate::cpu::Simd;
 use crate::ReservoirError;
 use faer::Mat;
 use rand::{Rng, SeedableRng};
@@ -27,27 +27,34 @@ pub struct ReservoirConfig {
     pub connectivity: f64,
     /// Seed of every random draw.
     pub seed: u64,
-    /// Storage of W_res: int8 or bfloat16 weights times one f32 scale (a quarter or half the
-    /// memory traffic of f32 per step; the spectral radius is exact for the stored matrix), or
-    /// plain f32. `auto` (the default) is int8.
+    /// Storage of W_res: int8 weights times one f32 scale (a quarter of the memory traffic of
+    /// f32 per step; the spectral radius is exact for the stored matrix), or plain f32. `auto`
+    /// (the default) is int8.
     #[serde(default)]
     pub precision: Precision,
 }
 
-/// Storage of W_res.
-#[derive(Debug, Clone, Copy, Default, PartialEq, Eq, serde::Serialize, serde::Deserialize)]
+/// Storage of W_res (`auto`, `int8`, `f32` in configs and on the command line).
+#[derive(
+    Debug,
+    Clone,
+    Copy,
+    Default,
+    PartialEq,
+    Eq,
+    serde::Serialize,
+    serde::Deserialize,
+    clap::ValueEnum,
+)]
 #[serde(rename_all = "kebab-case")]
 pub enum Precision {
-    /// [`Precision::Int8`] for up to [`crate::int8::MAX_COLUMNS`] neurons, [`Precision::Bf16`]
+    /// [`Precision::Int8`] for up to [`crate::int8::MAX_COLUMNS`] neurons, [`Precision::F32`]
     /// beyond.
     #[default]
     Auto,
     /// int8 weights times an f32 scale; the state enters the product in 14-bit fixed point and
     /// products and sums are exact integers (see [`crate::int8`]).
     Int8,
-    /// bfloat16 weights (8-bit mantissa) times an f32 scale; the state enters the product
-    /// rounded to bfloat16 too, and the exact products are summed in f32 (see [`crate::bf16`]).
-    Bf16,
     /// f32 weights.
     F32,
 }
@@ -122,7 +129,7 @@ impl ReservoirConfig {
             return bad(
                 "precision",
                 format!(
-                    "int8 holds at most {} neurons, not {}; use bf16 or f32",
+                    "int8 holds at most {} neurons, not {}; use f32",
                     crate::int8::MAX_COLUMNS,
                     self.neurons
                 ),
@@ -135,7 +142,7 @@ impl ReservoirConfig {
     pub fn storage(&self) -> Precision {
         match self.precision {
             Precision::Auto if self.neurons <= crate::int8::MAX_COLUMNS => Precision::Int8,
-            Precision::Auto => Precision::Bf16,
+            Precision::Auto => Precision::F32,
             p => p,
         }
     }
@@ -153,13 +160,6 @@ pub enum Weights {
         /// The common factor.
         scale: f32,
     },
-    /// n × n bfloat16 bits, row-major; the weights are `scale · bf16`.
-    DenseBf16 {
-        /// The weights' bfloat16 bits.
-        bits: Vec<u16>,
-        /// The common factor.
-        scale: f32,
-    },
     /// Compressed sparse rows of integers in −127..=127; the weights are `scale · value`.
     SparseInt8 {
         /// Start of each row in `cols`/`values`; n + 1 entries.
@@ -168,17 +168,6 @@ pub enum Weights {
         cols: Vec<u32>,
         /// The non-zeros' integers.
         values: Vec<i8>,
-        /// The common factor.
-        scale: f32,
-    },
-    /// Compressed sparse rows of bfloat16 bits; the weights are `scale · bf16`.
-    SparseBf16 {
-        /// Start of each row in `cols`/`bits`; n + 1 entries.
-        row_ptr: Vec<u32>,
-        /// Column of each non-zero (increasing within a row).
-        cols: Vec<u32>,
-        /// The non-zeros' bfloat16 bits.
-        bits: Vec<u16>,
         /// The common factor.
         scale: f32,
     },
@@ -205,21 +194,10 @@ pub struct Reservoir {
     w_in_t: Vec<f32>,
     bias: Vec<f32>,
     leak: Vec<f32>,
-    /// A bfloat16 W_res laid out for the product (rows padded to whole blocks).
-    packed: Option<crate::bf16::Matrix>,
     /// An int8 W_res laid out for the product.
     packed_int8: Option<crate::int8::Matrix>,
     /// A sparse int8 W_res laid out for the product.
     packed_sparse_int8: Option<crate::int8::SparseMatrix>,
-    /// A sparse bfloat16 W_res laid out for the product (sliced ELLPACK).
-    packed_sparse: Option<crate::bf16::SparseMatrix>,
-}
-
-fn pack(n: usize, w: &Weights) -> Option<crate::bf16::Matrix> {
-    match w {
-        Weights::DenseBf16 { bits, .. } => Some(crate::bf16::Matrix::new(n, bits)),
-        _ => None,
-    }
 }
 
 fn pack_int8(n: usize, w: &Weights) -> Option<crate::int8::Matrix> {
@@ -237,18 +215,6 @@ fn pack_sparse_int8(n: usize, w: &Weights) -> Option<crate::int8::SparseMatrix> 
             values,
             ..
         } => Some(crate::int8::SparseMatrix::new(n, row_ptr, cols, values)),
-        _ => None,
-    }
-}
-
-fn pack_sparse(n: usize, w: &Weights) -> Option<crate::bf16::SparseMatrix> {
-    match w {
-        Weights::SparseBf16 {
-            row_ptr,
-            cols,
-            bits,
-            ..
-        } => Some(crate::bf16::SparseMatrix::new(n, row_ptr, cols, bits)),
         _ => None,
     }
 }
@@ -279,22 +245,6 @@ fn expand(n: usize, row_ptr: &[u32], cols: &[u32], value: impl Fn(usize) -> f64)
         }
     }
     m
-}
-
-/// Checks stored bfloat16 weights: a finite scale, every value an exact operand.
-fn check_bf16(bits: &[u16], scale: f32) -> Result<(), ReservoirError> {
-    if !scale.is_finite() {
-        return Err(ReservoirError::Numerics("W_res scale is not finite".into()));
-    }
-    if let Some(k) = bits.iter().position(|b| !crate::bf16::is_exact_operand(*b)) {
-        return Err(ReservoirError::Numerics(format!(
-            "W_res value {k}: bfloat16 {:e} is not finite or is below {:e} (stored weights are \
-             zero or at least that large)",
-            crate::kernel::from_bf16(bits[k]),
-            crate::bf16::FLUSH_BELOW
-        )));
-    }
-    Ok(())
 }
 
 /// Checks stored int8 weights: a finite scale, every value in −127..=127, at most
@@ -410,14 +360,7 @@ impl Reservoir {
             *v = rng.sample(StandardNormal);
         }
         let storage = cfg.storage();
-        let bf16 = storage == Precision::Bf16;
         let int8 = storage == Precision::Int8;
-        if bf16 {
-            // Round the unscaled draws to bf16: the radius is then taken of what is stored.
-            for v in w.iter_mut() {
-                *v = crate::kernel::from_bf16(crate::bf16::quantize(*v as f32)) as f64;
-            }
-        }
         if int8 {
             // The draws as integers, the largest magnitude at 127 (likewise, what is stored).
             let top = w.iter().fold(0.0f64, |m, v| m.max(v.abs()));
@@ -446,19 +389,6 @@ impl Reservoir {
                 values: w.iter().map(|v| *v as i8).collect(),
                 scale: scale as f32,
             }
-        } else if bf16 && sparse {
-            let (row_ptr, cols, bits) = compress(n, &w, |v| crate::bf16::quantize(v as f32));
-            Weights::SparseBf16 {
-                row_ptr,
-                cols,
-                bits,
-                scale: scale as f32,
-            }
-        } else if bf16 {
-            Weights::DenseBf16 {
-                bits: w.iter().map(|v| crate::bf16::quantize(*v as f32)).collect(),
-                scale: scale as f32,
-            }
         } else if sparse {
             let (row_ptr, cols, values) = compress(n, &w, |v| (v * scale) as f32);
             Weights::Sparse {
@@ -478,10 +408,8 @@ impl Reservoir {
         Ok(Reservoir {
             n,
             n_in: cfg.inputs,
-            packed: pack(n, &weights),
             packed_int8: pack_int8(n, &weights),
             packed_sparse_int8: pack_sparse_int8(n, &weights),
-            packed_sparse: pack_sparse(n, &weights),
             w: weights,
             w_in_t: transpose(&w_in, n, cfg.inputs),
             w_in,
@@ -516,12 +444,6 @@ impl Reservoir {
         }
         match &w {
             Weights::Dense(v) if v.len() != n * n => return bad("W_res", v.len(), n * n),
-            Weights::DenseBf16 { bits, scale } => {
-                if bits.len() != n * n {
-                    return bad("W_res", bits.len(), n * n);
-                }
-                check_bf16(bits, *scale)?;
-            }
             Weights::DenseInt8 { values, scale } => {
                 if values.len() != n * n {
                     return bad("W_res", values.len(), n * n);
@@ -533,15 +455,6 @@ impl Reservoir {
                 cols,
                 values,
             } => check_sparse(n, row_ptr, cols, values.len())?,
-            Weights::SparseBf16 {
-                row_ptr,
-                cols,
-                bits,
-                scale,
-            } => {
-                check_sparse(n, row_ptr, cols, bits.len())?;
-                check_bf16(bits, *scale)?;
-            }
             Weights::SparseInt8 {
                 row_ptr,
                 cols,
@@ -562,10 +475,8 @@ impl Reservoir {
         Ok(Reservoir {
             n,
             n_in: w_in.len() / n,
-            packed: pack(n, &w),
             packed_int8: pack_int8(n, &w),
             packed_sparse_int8: pack_sparse_int8(n, &w),
-            packed_sparse: pack_sparse(n, &w),
             w,
             w_in_t: transpose(&w_in, n, w_in.len() / n),
             w_in,
@@ -595,10 +506,6 @@ impl Reservoir {
         let n = self.n;
         match &self.w {
             Weights::Dense(w) => w.iter().map(|v| *v as f64).collect(),
-            Weights::DenseBf16 { bits, scale } => bits
-                .iter()
-                .map(|b| (*scale as f64) * crate::kernel::from_bf16(*b) as f64)
-                .collect(),
             Weights::DenseInt8 { values, scale } => {
                 values.iter().map(|v| (*scale as f64) * *v as f64).collect()
             }
@@ -607,14 +514,6 @@ impl Reservoir {
                 cols,
                 values,
             } => expand(n, row_ptr, cols, |k| values[k] as f64),
-            Weights::SparseBf16 {
-                row_ptr,
-                cols,
-                bits,
-                scale,
-            } => expand(n, row_ptr, cols, |k| {
-                *scale as f64 * crate::kernel::from_bf16(bits[k]) as f64
-            }),
             Weights::SparseInt8 {
                 row_ptr,
                 cols,
@@ -645,10 +544,6 @@ impl Reservoir {
             x: vec![0.0; self.n],
             next: vec![0.0; self.n],
             forward: false,
-            operand: match self.w {
-                Weights::DenseBf16 { .. } => Operand::new(self.n),
-                _ => Operand::new(0),
-            },
             int8_operand: match self.w {
                 Weights::DenseInt8 { .. } => crate::int8::Operand::new(self.n),
                 _ => crate::int8::Operand::new(0),
@@ -657,35 +552,28 @@ impl Reservoir {
                 Weights::SparseInt8 { .. } => crate::int8::SparseOperand::new(self.n),
                 _ => crate::int8::SparseOperand::new(0),
             },
-            sparse_operand: match self.w {
-                Weights::SparseBf16 { .. } => SparseOperand::new(self.n),
-                _ => SparseOperand::new(0),
-            },
         }
     }
 
     /// One update with input `u` (already normalised). Allocates nothing.
     pub fn step<'s>(&self, state: &'s mut State, u: &[f32]) -> &'s [f32] {
-        self.step_on(Path::detect(), state, u)
+        self.step_on(Simd::in_force(), state, u)
     }
 
-    /// [`Reservoir::step`] on a chosen implementation; every path gives the same bits.
-    pub(crate) fn step_on<'s>(&self, path: Path, state: &'s mut State, u: &[f32]) -> &'s [f32] {
+    /// [`Reservoir::step`] at a chosen SIMD level; every level gives the same bits.
+    pub(crate) fn step_on<'s>(&self, level: Simd, state: &'s mut State, u: &[f32]) -> &'s [f32] {
         assert_eq!(u.len(), self.n_in, "input size");
-        assert!(
-            path.available(),
-            "{path:?} needs CPU features this machine lacks"
-        );
+        assert!(level.available(), "SIMD {level} is not available here");
         #[cfg(target_arch = "x86_64")]
         {
-            if path != Path::Portable {
-                // SAFETY: every path but the portable one implies AVX2 and FMA (checked above).
-                unsafe { self.update_avx2(path, state, u) };
+            if level >= Simd::Avx2 {
+                // SAFETY: every level from AVX2 up has AVX2 and FMA (available: checked above).
+                unsafe { self.update_avx2(level, state, u) };
                 return &state.x;
             }
         }
         self.update(
-            path,
+            level,
             state,
             u,
             crate::kernel::dot_portable,
@@ -698,16 +586,16 @@ impl Reservoir {
     /// call, and the element-wise phases vectorise; the results are the same bits.
     #[cfg(target_arch = "x86_64")]
     #[target_feature(enable = "avx2,fma")]
-    unsafe fn update_avx2(&self, path: Path, state: &mut State, u: &[f32]) {
-        // SAFETY (both closures): this function only runs on CPUs with AVX2 and FMA, and the
-        // sparse structure was checked when the reservoir was made.
+    unsafe fn update_avx2(&self, level: Simd, state: &mut State, u: &[f32]) {
+        // SAFETY (both closures): this function only runs on CPUs with AVX2 and FMA, AVX-512F
+        // too from level avx512 up; the sparse structure was checked when the reservoir was made.
         self.update(
-            path,
+            level,
             state,
             u,
             |a, b| unsafe { crate::kernel::dot_avx2(a, b) },
             |v, c, x| unsafe {
-                if path == Path::Avx512Bf16 {
+                if level >= Simd::Avx512 {
                     crate::kernel::sparse_dot_avx512(v, c, x)
                 } else {
                     crate::kernel::sparse_dot_avx2(v, c, x)
@@ -721,7 +609,7 @@ impl Reservoir {
     #[inline(always)]
     fn update(
         &self,
-        path: Path,
+        level: Simd,
         state: &mut State,
         u: &[f32],
         dot: impl Fn(&[f32], &[f32]) -> f32,
@@ -731,10 +619,8 @@ impl Reservoir {
             x,
             next,
             forward,
-            operand,
             int8_operand,
             sparse_int8_operand,
-            sparse_operand,
         } = state;
         let n = self.n;
         // A dense 800-neuron f32 W_res (2.4 MiB) does not fit a 2 MiB L2 cache. Walking the rows
@@ -748,22 +634,12 @@ impl Reservoir {
                     next[i] = dot(&w[i * n..(i + 1) * n], x);
                 }
             }
-            Weights::DenseBf16 { scale, .. } => {
-                let packed = self
-                    .packed
-                    .as_ref()
-                    .expect("bf16 weights are packed when made");
-                packed.matvec(path, x, operand, next, *forward);
-                for v in next.iter_mut() {
-                    *v *= scale;
-                }
-            }
             Weights::DenseInt8 { scale, .. } => {
                 let packed = self
                     .packed_int8
                     .as_ref()
                     .expect("int8 weights are packed when made");
-                packed.matvec(path, x, *scale, int8_operand, next, *forward);
+                packed.matvec(level, x, *scale, int8_operand, next, *forward);
             }
             Weights::Sparse {
                 row_ptr,
@@ -777,14 +653,7 @@ impl Reservoir {
             }
             Weights::SparseInt8 { scale, .. } => {
                 let packed = self.packed_sparse_int8.as_ref().expect("packed when made");
-                packed.matvec(path, x, *scale, sparse_int8_operand, next);
-            }
-            Weights::SparseBf16 { scale, .. } => {
-                let packed = self.packed_sparse.as_ref().expect("packed when made");
-                packed.matvec(path, x, sparse_operand, next);
-                for v in next.iter_mut() {
-                    *v *= scale;
-                }
+                packed.matvec(level, x, *scale, sparse_int8_operand, next);
             }
         }
         for (d, b) in next.iter_mut().zip(&self.bias) {
@@ -819,12 +688,9 @@ pub struct State {
     x: Vec<f32>,
     next: Vec<f32>,
     forward: bool,
-    // x's bfloat16 copy, for a bfloat16 W_res (dense or sparse).
-    operand: Operand,
     // x in fixed point and the rows' sums, for an int8 W_res (dense or sparse).
     int8_operand: crate::int8::Operand,
     sparse_int8_operand: crate::int8::SparseOperand,
-    sparse_operand: SparseOperand,
 }
 
 impl State {
@@ -929,14 +795,6 @@ mod tests {
         assert_eq!(values.iter().map(|v| v.unsigned_abs()).max(), Some(127));
         let rho = spectral_radius(300, &r.effective_weights()).unwrap();
         assert!((rho - 0.9).abs() < 1e-6, "int8: {rho}");
-        let b = Reservoir::build(&ReservoirConfig {
-            precision: Precision::Bf16,
-            ..cfg.clone()
-        })
-        .unwrap();
-        assert!(matches!(b.weights(), Weights::DenseBf16 { .. }));
-        let rho = spectral_radius(300, &b.effective_weights()).unwrap();
-        assert!((rho - 0.9).abs() < 1e-6, "bf16: {rho}");
         let f = Reservoir::build(&ReservoirConfig {
             precision: Precision::F32,
             ..cfg.clone()
@@ -982,7 +840,7 @@ mod tests {
             }
         }
         assert!((spectral_radius(200, &dense).unwrap() - 0.9).abs() < 1e-6);
-        // int8 (the default) and bfloat16: the radius is exact for the stored matrix too.
+        // int8 (the default): the radius is exact for the stored matrix too.
         let q = Reservoir::build(&ReservoirConfig {
             precision: Precision::Auto,
             ..cfg.clone()
@@ -993,16 +851,6 @@ mod tests {
         };
         assert!((values.len() as f64 / (200.0 * 200.0) - 0.1).abs() < 0.01);
         assert!((spectral_radius(200, &q.effective_weights()).unwrap() - 0.9).abs() < 1e-6);
-        let b = Reservoir::build(&ReservoirConfig {
-            precision: Precision::Bf16,
-            ..cfg
-        })
-        .unwrap();
-        let Weights::SparseBf16 { bits, .. } = b.weights() else {
-            panic!("sparse bf16 expected")
-        };
-        assert!((bits.len() as f64 / (200.0 * 200.0) - 0.1).abs() < 0.01);
-        assert!((spectral_radius(200, &b.effective_weights()).unwrap() - 0.9).abs() < 1e-6);
     }
 
     #[test]
@@ -1082,10 +930,8 @@ mod tests {
             .collect();
         for (connectivity, precision, n) in [
             (1.0, Precision::Int8, 203),
-            (1.0, Precision::Bf16, 203),
             (1.0, Precision::F32, 200),
             (0.1, Precision::F32, 200),
-            (0.1, Precision::Bf16, 203),
             (0.1, Precision::Int8, 203),
         ] {
             let cfg = ReservoirConfig {
@@ -1096,13 +942,12 @@ mod tests {
             };
             let r = Reservoir::build(&cfg).unwrap();
             let mut portable = r.new_state();
-            let mut others: Vec<(Path, State)> = [Path::Avx2, Path::Avx512Bf16]
-                .into_iter()
-                .filter(|p| p.available())
-                .map(|p| (p, r.new_state()))
+            let mut others: Vec<(Simd, State)> = Simd::each_available()
+                .filter(|l| *l != Simd::Portable)
+                .map(|l| (l, r.new_state()))
                 .collect();
             for u in &inputs {
-                let want = r.step_on(Path::Portable, &mut portable, u).to_vec();
+                let want = r.step_on(Simd::Portable, &mut portable, u).to_vec();
                 for (path, state) in others.iter_mut() {
                     let got = r.step_on(*path, state, u);
                     assert_eq!(got, &want[..], "{path:?} {precision:?} {connectivity}");

@@ -7,12 +7,13 @@
 //! the additions and every path gives the same integer; the result is
 //! `(A_i as f64 · (scale as f64 / 2¹⁴)) as f32`.
 //!
-//! Half the bytes of bfloat16 per weight. The dense AVX-512 path multiplies the weights as they
-//! are stored: with u = q + 2¹⁴ ∈ [0, 2¹⁵] split into bytes u = 256·hi + lo, A_i = 256·Σ w·hi +
+//! A quarter of the bytes of f32 per weight. The dense AVX-512 VNNI path multiplies the weights
+//! as they are stored: with u = q + 2¹⁴ ∈ [0, 2¹⁵] split into bytes u = 256·hi + lo, A_i = 256·Σ w·hi +
 //! Σ w·lo − 2¹⁴·Σ w, and `VPDPBUSD` (AVX-512 VNNI, u8 × s8, 64 multiply-adds per instruction,
 //! two per cycle here) forms both sums, the row sums Σ w being stored. Widening the weights to
 //! i16 for `VPDPWSSD` instead costs a `VPMOVSXBW`, which this CPU runs at 0.7 per cycle: it
-//! was the limit. The sparse path and AVX2 use i16 operands (`VPDPWSSD`, `VPMADDWD`).
+//! was the limit. The sparse path and AVX2 use i16 operands (`VPDPWSSD`, or `VPMADDWD` where
+//! there is no VNNI). Which kernel runs is [`crate::cpu::Simd::in_force`]'s choice.
 //!
 //! Exactness bounds: |w·q| ≤ 127 · 2¹⁴, so a sum of up to [`I32_EXACT_TERMS`] (1032) products
 //! fits an i32; a lane of a 16-lane register sums at most n/16 products, so lanes are exact up
@@ -44,9 +45,9 @@ pub fn quantize_state(x: f32) -> i16 {
     t.to_bits() as u16 as i16
 }
 
-/// An n × n int8 matrix with rows padded to whole blocks, laid out for the SIMD paths like
-/// [`crate::bf16::Matrix`]: each group of [`GROUP`] rows block by block, the last n mod GROUP
-/// rows one after the other.
+/// An n × n int8 matrix with rows padded to whole blocks, laid out for the SIMD paths: each
+/// group of [`GROUP`] rows block by block (so that computing the group reads one sequential
+/// stream), the last n mod GROUP rows one after the other.
 #[derive(Debug, Clone, PartialEq)]
 pub struct Matrix {
     packed: crate::layout::Grouped<i8, GROUP, BLOCK>,
@@ -97,22 +98,37 @@ impl Operand {
 
 use crate::layout::{Aligned, Rows};
 
-/// Which SIMD kernel a [`crate::bf16::Path`] runs here (all give the same integers).
+/// Which SIMD kernel runs at a level (all give the same integers).
 #[derive(Clone, Copy, PartialEq, Debug)]
 enum Kernel {
+    /// `VPDPBUSD` (dense) or `VPDPWSSD` (sparse).
     Avx512Vnni,
+    /// `VPMADDWD` on 512-bit registers (sparse only: the dense product's byte trick needs VNNI).
+    Avx512,
     Avx2,
     Portable,
 }
 
-fn kernel(path: crate::bf16::Path) -> Kernel {
-    use crate::bf16::Path;
-    match path {
-        Path::Avx512Bf16 => Kernel::Avx512Vnni,
-        Path::Avx2 => Kernel::Avx2,
-        Path::Portable => Kernel::Portable,
+/// The dense product's kernel at `level`.
+fn dense_kernel(level: Simd) -> Kernel {
+    match level {
+        Simd::Avx512Vnni => Kernel::Avx512Vnni,
+        Simd::Avx512 | Simd::Avx2 => Kernel::Avx2,
+        Simd::Portable => Kernel::Portable,
     }
 }
+
+/// The sparse product's kernel at `level`.
+fn sparse_kernel(level: Simd) -> Kernel {
+    match level {
+        Simd::Avx512Vnni => Kernel::Avx512Vnni,
+        Simd::Avx512 => Kernel::Avx512,
+        Simd::Avx2 => Kernel::Avx2,
+        Simd::Portable => Kernel::Portable,
+    }
+}
+
+use crate::cpu::Simd;
 
 impl Matrix {
     /// From n × n row-major weights, each in −[`MAX_WEIGHT`]..=[`MAX_WEIGHT`], n ≤
@@ -134,7 +150,7 @@ impl Matrix {
     /// order (the result does not depend on it).
     pub fn matvec(
         &self,
-        path: crate::bf16::Path,
+        level: Simd,
         x: &[f32],
         scale: f32,
         operand: &mut Operand,
@@ -144,14 +160,11 @@ impl Matrix {
         let m = &self.packed;
         assert!(x.len() == m.n && out.len() == m.n);
         assert!(operand.q.len() == m.stride && operand.sums.len() == m.n);
-        assert!(
-            path.available(),
-            "{path:?} needs CPU features this machine lacks"
-        );
-        let kernel = kernel(path);
+        assert!(level.available(), "SIMD {level} is not available here");
+        let kernel = dense_kernel(level);
         #[cfg(target_arch = "x86_64")]
         if kernel == Kernel::Avx512Vnni {
-            // SAFETY: the path is available (asserted above), so the CPU has AVX-512 F and DQ.
+            // SAFETY: the level is available (asserted above), so the CPU has AVX-512 F and DQ.
             unsafe { quantize_avx512(x, operand) };
         } else {
             quantize(x, &mut operand.q);
@@ -167,7 +180,7 @@ impl Matrix {
             let row_sums = &self.row_sums[i..i + size];
             match (kernel, size) {
                 #[cfg(target_arch = "x86_64")]
-                // SAFETY (all SIMD arms): the CPU has the kernel's features (the path is
+                // SAFETY (all SIMD arms): the CPU has the kernel's features (the level is
                 // available, asserted above); the layout puts `size` rows' `blocks` blocks
                 // inside `w` at `rows`, and the operand holds `blocks` blocks.
                 (Kernel::Avx512Vnni, GROUP) => unsafe {
@@ -191,7 +204,7 @@ impl Matrix {
         };
         let per_run = match kernel {
             Kernel::Avx512Vnni => GROUP,
-            Kernel::Avx2 => ROWS_AVX2,
+            Kernel::Avx2 | Kernel::Avx512 => ROWS_AVX2,
             Kernel::Portable => 1,
         };
         m.for_each_run(per_run, forward, run);
@@ -412,7 +425,7 @@ unsafe fn rows_avx2<const R: usize>(
 /// [`I32_EXACT_TERMS`].
 const PAIRS_PER_FLUSH: usize = 512;
 
-/// A sparse int8 matrix in the sliced ELLPACK layout of [`crate::bf16::SparseMatrix`] (rows in
+/// A sparse int8 matrix in the sliced ELLPACK layout of `layout::sliced_ellpack` (rows in
 /// groups of 16, one 32-bit lane each; columns in blocks of 64 whose state operands two
 /// registers hold and `VPERMT2W` indexes), with int8 weights. A lane adds its row's slot pairs
 /// exactly, so the order does not matter here either.
@@ -445,7 +458,7 @@ impl SparseOperand {
     }
 }
 
-use crate::bf16::{SPARSE_BLOCK, SPARSE_ROWS};
+use crate::layout::{SPARSE_BLOCK, SPARSE_ROWS};
 
 impl SparseMatrix {
     /// From compressed sparse rows (columns increasing within each row) of weights in
@@ -472,7 +485,7 @@ impl SparseMatrix {
     /// out[i] = scale · Σ_j W[i][j]·q(x_j) / 2¹⁴, like [`Matrix::matvec`].
     pub fn matvec(
         &self,
-        path: crate::bf16::Path,
+        level: Simd,
         x: &[f32],
         scale: f32,
         operand: &mut SparseOperand,
@@ -480,11 +493,8 @@ impl SparseMatrix {
     ) {
         assert!(x.len() == self.n && out.len() == self.n);
         assert_eq!(operand.q.len(), self.blocks * SPARSE_BLOCK);
-        assert!(
-            path.available(),
-            "{path:?} needs CPU features this machine lacks"
-        );
-        let kernel = kernel(path);
+        assert!(level.available(), "SIMD {level} is not available here");
+        let kernel = sparse_kernel(level);
         quantize(x, &mut operand.q);
         if kernel == Kernel::Avx2 {
             for (w, q) in operand.wide.iter_mut().zip(operand.q.iter()) {
@@ -497,12 +507,17 @@ impl SparseMatrix {
             let (w, ix) = (&self.weights[..], &self.index[..]);
             match kernel {
                 #[cfg(target_arch = "x86_64")]
-                // SAFETY (both): the CPU has the kernel's features (asserted above); `dir`
+                // SAFETY (all three): the CPU has the kernel's features (asserted above); `dir`
                 // indexes pairs inside `weights`/`index`, whose column indices are < 64, within
                 // the operand's block.
                 Kernel::Avx512Vnni => unsafe {
                     let pairs = dir[0] as usize..dir[self.blocks] as usize;
-                    sparse_group_avx512(w, ix, &self.pair_block, pairs, &operand.q, &mut lanes)
+                    sparse_group_vnni(w, ix, &self.pair_block, pairs, &operand.q, &mut lanes)
+                },
+                #[cfg(target_arch = "x86_64")]
+                Kernel::Avx512 => unsafe {
+                    let pairs = dir[0] as usize..dir[self.blocks] as usize;
+                    sparse_group_avx512bw(w, ix, &self.pair_block, pairs, &operand.q, &mut lanes)
                 },
                 #[cfg(target_arch = "x86_64")]
                 Kernel::Avx2 => unsafe { sparse_group_avx2(w, ix, dir, &operand.wide, &mut lanes) },
@@ -537,18 +552,20 @@ fn sparse_group_portable(
 }
 
 /// One group with `VPERMT2W` (the 32 operands of a slot pair picked from its block's 64) and
-/// `VPDPWSSD`. The group's pairs run as one sequence, each loading its own block's operands
+/// `VPDPWSSD` (`VNNI`) or `VPMADDWD` then `VPADDD` (the same i32 sums: a pair of products
+/// w·q, |w| ≤ 127, cannot overflow either). The group's pairs run as one sequence, each loading its own block's operands
 /// (from L1), into 4 accumulators taken in turn: a loop per block would mispredict its exit at
 /// nearly every block, and one accumulator would wait on the instruction's latency. Integer sums
 /// do not depend on the split. Each accumulator takes at most [`PAIRS_PER_FLUSH`] pairs before
 /// the lanes are widened to i64.
 ///
 /// # Safety
-/// AVX-512F, BW and VNNI; `pairs` lie inside `weights`/`index`/`pair_block`, whose blocks lie
-/// inside `q` and whose indices are < 64.
+/// AVX-512F and BW, and VNNI if `VNNI`; `pairs` lie inside `weights`/`index`/`pair_block`,
+/// whose blocks lie inside `q` and whose indices are < 64. Inlined into the two functions
+/// below, whose target features the intrinsics are compiled with.
 #[cfg(target_arch = "x86_64")]
-#[target_feature(enable = "avx512f,avx512bw,avx512vnni,avx2")]
-unsafe fn sparse_group_avx512(
+#[inline(always)]
+unsafe fn sparse_group_avx512<const VNNI: bool>(
     weights: &[i8],
     index: &[u16],
     pair_block: &[u16],
@@ -573,7 +590,11 @@ unsafe fn sparse_group_avx512(
                 let wv = _mm512_cvtepi8_epi16(_mm256_loadu_si256(
                     weights.as_ptr().add($p * 32) as *const _
                 ));
-                $a = _mm512_dpwssd_epi32($a, wv, xv);
+                $a = if VNNI {
+                    _mm512_dpwssd_epi32($a, wv, xv)
+                } else {
+                    _mm512_add_epi32($a, _mm512_madd_epi16(wv, xv))
+                };
             }
         };
     }
@@ -610,6 +631,42 @@ unsafe fn sparse_group_avx512(
         _mm512_storeu_si512(lanes.as_mut_ptr() as *mut _, wide_lo);
         _mm512_storeu_si512(lanes.as_mut_ptr().add(8) as *mut _, wide_hi);
     }
+}
+
+/// [`sparse_group_avx512`] with `VPDPWSSD`.
+///
+/// # Safety
+/// As [`sparse_group_avx512`], with VNNI.
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx512f,avx512bw,avx512vnni,avx2")]
+unsafe fn sparse_group_vnni(
+    weights: &[i8],
+    index: &[u16],
+    pair_block: &[u16],
+    pairs: std::ops::Range<usize>,
+    q: &[i16],
+    lanes: &mut [i64; SPARSE_ROWS],
+) {
+    // SAFETY: this function's features are the body's (with VNNI); the caller's promises.
+    unsafe { sparse_group_avx512::<true>(weights, index, pair_block, pairs, q, lanes) }
+}
+
+/// [`sparse_group_avx512`] with `VPMADDWD` (no VNNI needed).
+///
+/// # Safety
+/// As [`sparse_group_avx512`], without VNNI.
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx512f,avx512bw,avx2")]
+unsafe fn sparse_group_avx512bw(
+    weights: &[i8],
+    index: &[u16],
+    pair_block: &[u16],
+    pairs: std::ops::Range<usize>,
+    q: &[i16],
+    lanes: &mut [i64; SPARSE_ROWS],
+) {
+    // SAFETY: this function's features are the body's; the caller's promises.
+    unsafe { sparse_group_avx512::<false>(weights, index, pair_block, pairs, q, lanes) }
 }
 
 /// One group with AVX2 gathers: per 8 rows, the 16 operands of a slot pair gathered as i32,
@@ -680,7 +737,7 @@ unsafe fn sparse_group_avx2(
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::bf16::Path;
+    use crate::cpu::Simd;
 
     fn matrix(n: usize, seed: u64) -> Vec<i8> {
         let mut s = seed.wrapping_mul(0x9e37_79b9_7f4a_7c15) | 1;
@@ -719,11 +776,7 @@ mod tests {
             let m = Matrix::new(n, &w);
             let x = state(n);
             let scale = 0.013f32;
-            for path in [Path::Portable, Path::Avx2, Path::Avx512Bf16] {
-                if !path.available() {
-                    eprintln!("{path:?} not available on this CPU: not compared");
-                    continue;
-                }
+            for path in Simd::each_available() {
                 for forward in [true, false] {
                     let mut got = vec![f32::NAN; n];
                     m.matvec(path, &x, scale, &mut Operand::new(n), &mut got, forward);
@@ -753,10 +806,7 @@ mod tests {
         let x = vec![1.0f32; n];
         let want = n as i64 * 127 * 16384;
         assert!(want > i32::MAX as i64);
-        for path in [Path::Portable, Path::Avx2, Path::Avx512Bf16] {
-            if !path.available() {
-                continue;
-            }
+        for path in Simd::each_available() {
             let mut got = vec![0.0f32; n];
             let mut op = Operand::new(n);
             m.matvec(path, &x, 1.0, &mut op, &mut got, true);
@@ -792,11 +842,7 @@ mod tests {
             let m = SparseMatrix::new(n, &row_ptr, &cols, &values);
             let x = if n > 1000 { vec![1.0f32; n] } else { state(n) };
             let scale = 0.37f32;
-            for path in [Path::Portable, Path::Avx2, Path::Avx512Bf16] {
-                if !path.available() {
-                    eprintln!("{path:?} not available on this CPU: not compared");
-                    continue;
-                }
+            for path in Simd::each_available() {
                 let mut got = vec![f32::NAN; n];
                 let mut op = SparseOperand::new(n);
                 m.matvec(path, &x, scale, &mut op, &mut got);

@@ -8,23 +8,19 @@ const LANES: usize = 8;
 const ACCS: usize = 4;
 const BLOCK: usize = LANES * ACCS;
 
-/// Which implementation [`dot`] uses on this machine.
+/// Which implementation [`dot`] uses here.
 pub fn implementation() -> &'static str {
-    #[cfg(target_arch = "x86_64")]
-    {
-        if has_avx2_fma() {
-            return "avx2+fma";
-        }
+    if has_avx2_fma() {
+        "avx2+fma"
+    } else {
+        "portable (f32::mul_add)"
     }
-    "portable (f32::mul_add)"
 }
 
-/// Whether this CPU runs the AVX2+FMA paths.
-#[cfg(target_arch = "x86_64")]
+/// Whether the AVX2+FMA paths run here (the CPU has them and `ECHOLOC_SIMD` allows them).
+#[inline]
 pub fn has_avx2_fma() -> bool {
-    use std::sync::OnceLock;
-    static HAS: OnceLock<bool> = OnceLock::new();
-    *HAS.get_or_init(|| is_x86_feature_detected!("avx2") && is_x86_feature_detected!("fma"))
+    cfg!(target_arch = "x86_64") && crate::cpu::Simd::Avx2.available()
 }
 
 /// Σ a[j]·b[j], in the fixed order described in the module docs.
@@ -203,19 +199,6 @@ pub unsafe fn dot4_avx512(rows: [&[f32]; 4], b: &[f32]) -> [f32; 4] {
     out
 }
 
-/// An f32 as bfloat16 bits, rounded to nearest even (the top 16 bits of the f32).
-pub fn to_bf16(v: f32) -> u16 {
-    let b = v.to_bits();
-    let round = 0x7fff + ((b >> 16) & 1);
-    (b.wrapping_add(round) >> 16) as u16
-}
-
-/// bfloat16 bits as an f32 (exact).
-#[inline(always)]
-pub fn from_bf16(h: u16) -> f32 {
-    f32::from_bits((h as u32) << 16)
-}
-
 /// Lanes of the sparse kernel's accumulator (one AVX-512 register, two AVX2 ones).
 const SPARSE_LANES: usize = 16;
 
@@ -373,7 +356,7 @@ mod tests {
             assert_eq!(x.to_bits(), slow.to_bits(), "n = {n}");
             assert_eq!(y.to_bits(), dot_portable(&rev, &b).to_bits(), "n = {n}");
             #[cfg(target_arch = "x86_64")]
-            if crate::bf16::Path::Avx512Bf16.available() {
+            if crate::cpu::Simd::Avx512.available() {
                 let c: Vec<f32> = a.iter().map(|v| v * 0.5 - 1.0).collect();
                 let got = unsafe { dot4_avx512([&a, &rev, &c, &a], &b) };
                 let want = [slow, dot_portable(&rev, &b), dot_portable(&c, &b), slow];
@@ -404,7 +387,7 @@ mod tests {
                 assert_eq!(fast.to_bits(), slow.to_bits(), "nnz = {nnz}");
             }
             #[cfg(target_arch = "x86_64")]
-            if crate::bf16::Path::Avx512Bf16.available() {
+            if crate::cpu::Simd::Avx512.available() {
                 let fast = unsafe { sparse_dot_avx512(&vals, &cols, &x) };
                 assert_eq!(fast.to_bits(), slow.to_bits(), "nnz = {nnz}");
             }

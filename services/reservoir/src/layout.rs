@@ -1,7 +1,11 @@
-//! The matrix layouts the SIMD products read, shared by the bfloat16 ([`crate::bf16`]) and
-//! int8 ([`crate::int8`]) products.
+//! The matrix layouts the SIMD products of [`crate::int8`] read: cache-line-aligned buffers,
+//! rows in groups block by block (dense), and sliced ELLPACK (sparse).
 
-use crate::bf16::{SPARSE_BLOCK, SPARSE_ROWS};
+/// Columns per block of the sparse layout: the state's 64 operands in two registers, which one
+/// `VPERMT2W` indexes.
+pub const SPARSE_BLOCK: usize = 64;
+/// Rows per group of the sparse layout (one 16-lane accumulator).
+pub const SPARSE_ROWS: usize = 16;
 
 /// One cache line.
 #[derive(Clone, Copy)]
@@ -197,10 +201,12 @@ pub(crate) fn check_csr(n: usize, row_ptr: &[u32], cols: &[u32], len: usize) {
     }
 }
 
-/// The sliced ELLPACK layout of compressed sparse rows (see [`crate::bf16::SparseMatrix`]): the start of
-/// each (group, block)'s slot pairs in units of 32 entries (one more entry at the end), then
-/// the entries' values (`T::default()` in padding) and column indices within their block.
-/// The int8 sparse product ([`crate::int8::SparseMatrix`]) shares it.
+/// The sliced ELLPACK layout of compressed sparse rows: rows in groups of [`SPARSE_ROWS`] (one
+/// lane each), columns in blocks of [`SPARSE_BLOCK`]. For each (group, block) the rows'
+/// non-zeros in that block, in column order, fill "slots"; slot pairs are stored as 32 values
+/// and 32 column indices within the block (lane j: slots 2p and 2p+1 of row j), shorter rows
+/// padded with `T::default()`. Returns the start of each (group, block)'s slot pairs in units
+/// of 32 entries (one more entry at the end), the values and the indices.
 pub(crate) fn sliced_ellpack<T: Copy + Default>(
     n: usize,
     row_ptr: &[u32],

@@ -5,6 +5,8 @@
 //!   (no allocation) and batch [`esn::Reservoir::run`], the same bits.
 //! - [`readout`]: Fisher labelling (eq. 5), ridge regression over a λ grid sharing one Gram
 //!   matrix, plain least squares, winner-take-all with or without "none".
+//! - [`int8`] and [`kernel`]: the products W_res·x (int8, exact in integers) and the f32 dot
+//!   products and tanh; [`cpu`]: which SIMD level they run at (`ECHOLOC_SIMD` caps it).
 //! - [`model`]: the model file (safetensors + JSON metadata) and the streaming [`model::Predictor`]
 //!   that the trainer and the inference service share.
 //! - [`service`]: the inference service (binary `reservoir`).
@@ -19,7 +21,7 @@
 //! ```
 #![warn(missing_docs)]
 
-pub mod bf16;
+pub mod cpu;
 pub mod esn;
 pub mod int8;
 pub mod kernel;

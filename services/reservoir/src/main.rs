@@ -28,6 +28,8 @@ fn main() -> ExitCode {
 
 fn run() -> anyhow::Result<()> {
     let a = Args::parse();
+    echoloc_reservoir::cpu::check_env().map_err(anyhow::Error::msg)?;
+    tracing::info!("{}", echoloc_reservoir::cpu::describe());
     let mut s = Settings::new(a.model);
     s.d_t = a.d_t;
     s.connect_timeout = a.stage.connect_timeout()?;

@@ -1,16 +1,17 @@
 //! The model file: everything inference needs, in `safetensors` with JSON metadata, so numpy
 //! (`safetensors.numpy.load_file`) and ReservoirPy users can read it too.
 //!
-//! Tensors (little-endian f32 unless noted): `w_res` [n, n] (f32, or int8 or bf16 with the f32
-//! factor `w_res.scale` [1]: W_res = scale · w_res; or, for a sparse reservoir,
-//! `w_res.row_ptr` u32 [n+1], `w_res.cols` u32 [nnz], `w_res.values` [nnz] (f32, or int8 or
-//! bf16 with `w_res.scale`)), `w_in` [n, n_i],
+//! Tensors (little-endian f32 unless noted): `w_res` [n, n] (f32, or int8 with the f32 factor
+//! `w_res.scale` [1]: W_res = scale · w_res; or, for a sparse reservoir, `w_res.row_ptr` u32
+//! [n+1], `w_res.cols` u32 [nnz], `w_res.values` [nnz] (f32, or int8 with `w_res.scale`)),
+//! `w_in` [n, n_i],
 //! `bias` [n], `leak` [n], `w_out` [classes, n+1] (bias last), `input_mean` and `input_std`
 //! [n_i] (inputs are normalised as (u − mean) / std before the reservoir).
-//! A bf16 `w_res` is multiplied by the state rounded to bfloat16, products summed in f32
-//! ([`crate::bf16`]); an int8 `w_res` by the state in 14-bit fixed point, summed exactly in
-//! integers ([`crate::int8`]). Version 1 files multiplied by the f32 state and are refused;
-//! version 2 files (f32 or bf16, no int8) read as they were written.
+//! An int8 `w_res` is multiplied by the state in 14-bit fixed point, summed exactly in integers
+//! ([`crate::int8`]). Version 1 files multiplied by the f32 state and are refused; version 2
+//! files (f32, no int8) read as they were written. A bfloat16 `w_res` (versions 2 and 3 could
+//! hold one) is refused: bfloat16 storage was retired (the best choice in no case measured, see
+//! the README), and reading it as f32 would predict other bits than it was trained to.
 //! Metadata: `format` = "echoloc-model", `version` = "3", `task`, `d_t`, `class_names` and
 //! `input_names` (JSON arrays), `allow_none`, and provenance (`reservoir`, `lambda`, `training`).
 
@@ -286,9 +287,8 @@ impl Model {
             ),
         ];
         // W_res: its values (whole matrix, or the non-zeros after the sparse structure) and,
-        // for int8 and bf16, the common factor.
+        // for int8, the common factor.
         let i8_bytes = |v: &[i8]| v.iter().map(|x| *x as u8).collect::<Vec<u8>>();
-        let u16_bytes = |v: &[u16]| v.iter().flat_map(|x| x.to_le_bytes()).collect::<Vec<u8>>();
         let (structure_of, dtype, bytes, count, scale) = match self.reservoir.weights() {
             Weights::Dense(w) => (None, Dtype::F32, f32_bytes(w), w.len(), None),
             Weights::DenseInt8 { values, scale } => (
@@ -298,9 +298,6 @@ impl Model {
                 values.len(),
                 Some(*scale),
             ),
-            Weights::DenseBf16 { bits, scale } => {
-                (None, Dtype::BF16, u16_bytes(bits), bits.len(), Some(*scale))
-            }
             Weights::Sparse {
                 row_ptr,
                 cols,
@@ -322,18 +319,6 @@ impl Model {
                 Dtype::I8,
                 i8_bytes(values),
                 values.len(),
-                Some(*scale),
-            ),
-            Weights::SparseBf16 {
-                row_ptr,
-                cols,
-                bits,
-                scale,
-            } => (
-                Some((row_ptr, cols)),
-                Dtype::BF16,
-                u16_bytes(bits),
-                bits.len(),
                 Some(*scale),
             ),
         };
@@ -477,6 +462,14 @@ impl Model {
         let mean = f32s(tensor("input_mean", Dtype::F32, Some(&[n_in]))?);
         let std = f32s(tensor("input_std", Dtype::F32, Some(&[n_in]))?);
         let dense = st.tensor("w_res").ok().map(|t| t.dtype());
+        let sparse = st.tensor("w_res.values").ok().map(|t| t.dtype());
+        if dense == Some(Dtype::BF16) || sparse == Some(Dtype::BF16) {
+            return Err(incompatible(
+                "W_res is stored as bfloat16, which echoloc no longer runs (int8 is faster and as \
+                 accurate); train the model again (`trainer train`, int8 by default)"
+                    .into(),
+            ));
+        }
         let w = if dense == Some(Dtype::I8) && version != "2" {
             let b = tensor("w_res", Dtype::I8, Some(&[n, n]))?;
             let scale = f32s(tensor("w_res.scale", Dtype::F32, Some(&[1]))?)[0];
@@ -484,37 +477,15 @@ impl Model {
                 values: b.iter().map(|v| *v as i8).collect(),
                 scale,
             }
-        } else if dense == Some(Dtype::BF16) {
-            let b = tensor("w_res", Dtype::BF16, Some(&[n, n]))?;
-            let scale = f32s(tensor("w_res.scale", Dtype::F32, Some(&[1]))?)[0];
-            Weights::DenseBf16 {
-                bits: b
-                    .chunks_exact(2)
-                    .map(|c| u16::from_le_bytes([c[0], c[1]]))
-                    .collect(),
-                scale,
-            }
         } else if dense.is_some() {
             Weights::Dense(f32s(tensor("w_res", Dtype::F32, Some(&[n, n]))?))
-        } else if st.tensor("w_res.values").ok().map(|t| t.dtype()) == Some(Dtype::I8)
-            && version != "2"
-        {
+        } else if sparse == Some(Dtype::I8) && version != "2" {
             Weights::SparseInt8 {
                 row_ptr: u32s(tensor("w_res.row_ptr", Dtype::U32, Some(&[n + 1]))?),
                 cols: u32s(tensor("w_res.cols", Dtype::U32, None)?),
                 values: tensor("w_res.values", Dtype::I8, None)?
                     .iter()
                     .map(|v| *v as i8)
-                    .collect(),
-                scale: f32s(tensor("w_res.scale", Dtype::F32, Some(&[1]))?)[0],
-            }
-        } else if st.tensor("w_res.values").ok().map(|t| t.dtype()) == Some(Dtype::BF16) {
-            Weights::SparseBf16 {
-                row_ptr: u32s(tensor("w_res.row_ptr", Dtype::U32, Some(&[n + 1]))?),
-                cols: u32s(tensor("w_res.cols", Dtype::U32, None)?),
-                bits: tensor("w_res.values", Dtype::BF16, None)?
-                    .chunks_exact(2)
-                    .map(|c| u16::from_le_bytes([c[0], c[1]]))
                     .collect(),
                 scale: f32s(tensor("w_res.scale", Dtype::F32, Some(&[1]))?)[0],
             }
@@ -665,8 +636,6 @@ mod tests {
         for (connectivity, precision) in [
             (1.0, Precision::Auto),
             (0.1, Precision::Auto),
-            (1.0, Precision::Bf16),
-            (0.1, Precision::Bf16),
             (1.0, Precision::F32),
             (0.1, Precision::F32),
         ] {
@@ -740,25 +709,54 @@ mod tests {
     }
 
     #[test]
-    fn version_2_bf16_files_read_as_written() {
+    fn bfloat16_reservoirs_are_refused_with_what_to_do() {
+        // A file as versions 2 and 3 wrote a bfloat16 W_res: the f32 one's tensors with w_res
+        // rounded to bfloat16 bits (dense), or w_res.values (sparse).
         let dir = tempfile::tempdir().unwrap();
-        let path = dir.path().join("m.safetensors");
-        let mut m = model(1.0);
-        m.reservoir = Reservoir::build(&ReservoirConfig {
-            neurons: 64,
-            precision: Precision::Bf16,
-            ..Default::default()
-        })
-        .unwrap();
-        m.save(&path).unwrap();
-        let mut bytes = std::fs::read(&path).unwrap();
-        let at = bytes
-            .windows(13)
-            .position(|w| w == b"\"version\":\"3\"")
+        for (connectivity, name) in [(1.0, "w_res"), (0.1, "w_res.values")] {
+            let path = dir.path().join("m.safetensors");
+            let mut m = model(connectivity);
+            m.reservoir = Reservoir::build(&ReservoirConfig {
+                neurons: 64,
+                connectivity,
+                precision: Precision::F32,
+                ..Default::default()
+            })
             .unwrap();
-        bytes[at + 11] = b'2';
-        std::fs::write(&path, &bytes).unwrap();
-        assert_eq!(Model::load(&path).unwrap(), m);
+            m.save(&path).unwrap();
+            let bytes = std::fs::read(&path).unwrap();
+            let (_, meta) = SafeTensors::read_metadata(&bytes).unwrap();
+            let st = SafeTensors::deserialize(&bytes).unwrap();
+            let mut owned: Vec<(String, Dtype, Vec<usize>, Vec<u8>)> = Vec::new();
+            for (k, t) in st.tensors() {
+                let (dtype, data) = if k == name {
+                    let bf16: Vec<u8> = t
+                        .data()
+                        .chunks_exact(4)
+                        .flat_map(|c| {
+                            ((u32::from_le_bytes(c.try_into().unwrap()) >> 16) as u16).to_le_bytes()
+                        })
+                        .collect();
+                    (Dtype::BF16, bf16)
+                } else {
+                    (t.dtype(), t.data().to_vec())
+                };
+                owned.push((k, dtype, t.shape().to_vec(), data));
+            }
+            let views: Vec<(String, TensorView)> = owned
+                .iter()
+                .map(|(k, d, s, b)| (k.clone(), TensorView::new(*d, s.clone(), b).unwrap()))
+                .collect();
+            let out = safetensors::serialize(views, meta.metadata().clone()).unwrap();
+            std::fs::write(&path, out).unwrap();
+            let e = Model::load(&path).unwrap_err().to_string();
+            assert!(
+                e.contains("m.safetensors")
+                    && e.contains("bfloat16")
+                    && e.contains("trainer train"),
+                "{e}"
+            );
+        }
     }
 
     #[test]

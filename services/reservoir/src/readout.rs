@@ -234,7 +234,7 @@ impl Readout {
         let out = &mut out[..self.classes];
         let mut c = 0;
         #[cfg(target_arch = "x86_64")]
-        if crate::bf16::Path::Avx512Bf16.available() {
+        if crate::cpu::Simd::Avx512.available() {
             let n = self.n;
             let mut quads = out.chunks_exact_mut(4);
             for o in &mut quads {

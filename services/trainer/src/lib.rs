@@ -177,7 +177,7 @@ pub struct RawConfig {
     /// Fraction of non-zero W_res entries (1 = dense).
     pub connectivity: Option<f64>,
     /// Storage of W_res: `auto` (default: int8 up to `echoloc_reservoir::int8::MAX_COLUMNS` neurons,
-    /// bf16 beyond), `int8`, `bf16` or `f32`.
+    /// f32 beyond), `int8` or `f32`.
     pub precision: Option<echoloc_reservoir::esn::Precision>,
     /// Cross-validation folds.
     pub folds: Option<usize>,

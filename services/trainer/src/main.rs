@@ -126,8 +126,8 @@ struct TrainArgs {
     /// Fraction of non-zero W_res entries (default 1: dense).
     #[arg(long)]
     connectivity: Option<f64>,
-    /// Storage of W_res: auto (default: int8 up to 16,384 neurons, bf16 beyond), int8, bf16 or f32.
-    #[arg(long, value_parser = parse_precision)]
+    /// Storage of W_res (default auto: int8 up to 16,384 neurons, f32 beyond).
+    #[arg(long, value_enum)]
     precision: Option<echoloc_reservoir::esn::Precision>,
     /// Folds (default: events 8, locations 7, rooms 5).
     #[arg(long)]
@@ -158,7 +158,9 @@ fn main() -> ExitCode {
 }
 
 fn run() -> anyhow::Result<()> {
-    match Args::parse().command {
+    let args = Args::parse();
+    echoloc_reservoir::cpu::check_env().map_err(anyhow::Error::msg)?;
+    match args.command {
         Command::Train(a) => train(*a),
         Command::Eval {
             model,
@@ -399,9 +401,4 @@ fn train(a: TrainArgs) -> anyhow::Result<()> {
         println!("wrote {}", p.display());
     }
     Ok(())
-}
-
-fn parse_precision(s: &str) -> Result<echoloc_reservoir::esn::Precision, String> {
-    serde_json::from_value(serde_json::Value::String(s.to_string()))
-        .map_err(|_| format!("'{s}': expected auto, int8, bf16 or f32"))
 }

@@ -332,7 +332,7 @@ pub struct ExperimentResult {
     pub neurons: usize,
     /// Leak rates of the pools.
     pub leak_rates: Vec<f64>,
-    /// How W_res was stored (`int8`, `bf16`, `f32`; empty in runs before it was recorded).
+    /// How W_res was stored (`int8`, `f32`, or `bf16` in runs before it was retired; empty in runs before it was recorded).
     #[serde(default)]
     pub storage: String,
     /// Folds.
