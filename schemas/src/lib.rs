@@ -24,6 +24,7 @@
 //! ```
 #![warn(missing_docs)]
 
+pub mod blocks;
 pub mod bus;
 pub mod msg;
 pub mod progress;

@@ -105,6 +105,17 @@ pub struct Truth {
     pub reserved: [u8; 3],
 }
 
+impl Truth {
+    /// The class label of `task` (events and rooms may be [`NONE`]).
+    pub fn label(&self, task: Task) -> i32 {
+        match task {
+            Task::Events => self.event,
+            Task::Locations => self.location,
+            Task::Rooms => self.room,
+        }
+    }
+}
+
 impl Message for Truth {
     const SCHEMA_NAME: &'static str = "epuck_msgs/msg/Truth";
     const DEFINITION: &'static str = include_str!("../epuck_msgs/msg/Truth.msg");

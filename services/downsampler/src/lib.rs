@@ -15,7 +15,7 @@
 #![warn(missing_docs)]
 
 use echoloc_schemas::progress::{StateReader, StateWriter};
-use echoloc_schemas::{SensorFrame, NUM_PROXIMITY, NUM_WHEELS};
+use echoloc_schemas::{blocks, SensorFrame, NUM_PROXIMITY, NUM_WHEELS};
 
 pub mod service;
 
@@ -91,7 +91,7 @@ impl BlockMean {
         if self.count > 0 {
             self.dropped.blocks += 1;
             self.dropped.frames += self.count as u64;
-            self.skipping = Some(self.first_seq / self.d_t as u64);
+            self.skipping = Some(blocks::block_of(self.first_seq, self.d_t));
         }
         self.sum = [0.0; NUM_PROXIMITY + NUM_WHEELS];
         self.count = 0;
@@ -100,17 +100,16 @@ impl BlockMean {
     /// Adds a raw frame; the last frame of a block (seq ≡ d_t − 1 mod d_t) completes it if none
     /// of its frames was missing.
     pub fn push(&mut self, raw: &SensorFrame) -> Option<Block> {
-        let d = self.d_t as u64;
         let contiguous = self.next_seq == Some(raw.seq);
         self.next_seq = Some(raw.seq.wrapping_add(1));
-        if raw.seq.is_multiple_of(d) {
+        if blocks::starts_block(raw.seq, self.d_t) {
             self.abandon();
             self.first_seq = raw.seq;
         } else if !contiguous || self.count == 0 {
             // A gap inside the block (or a start in mid-block): wait for the next block.
             self.abandon();
             self.dropped.frames += 1;
-            let block = raw.seq / d;
+            let block = blocks::block_of(raw.seq, self.d_t);
             if self.skipping != Some(block) {
                 self.dropped.blocks += 1;
                 self.skipping = Some(block);
@@ -127,7 +126,7 @@ impl BlockMean {
         let n = self.d_t as f64;
         let mean = self.sum.map(|s| (s / n) as f32);
         let mut frame = SensorFrame {
-            seq: raw.seq / d,
+            seq: blocks::block_of(raw.seq, self.d_t),
             stamp_ns: raw.stamp_ns,
             ..Default::default()
         };
@@ -224,13 +223,7 @@ pub fn block_ranges(raw: &[SensorFrame], blocks: &[Block]) -> Vec<std::ops::Rang
         .collect()
 }
 
-/// Each prediction repeated `d_t` times: the raw-frame prediction sequence.
-pub fn upsample<T: Copy>(per_block: &[T], d_t: u32) -> Vec<T> {
-    per_block
-        .iter()
-        .flat_map(|p| std::iter::repeat_n(*p, d_t as usize))
-        .collect()
-}
+pub use echoloc_schemas::blocks::upsample;
 
 #[cfg(test)]
 mod tests {

@@ -165,11 +165,7 @@ impl Monitor {
         state.figures.predictions += 1;
         state.live_count += 1;
         // The raw frames it covers, from untrusted numbers: an impossible range is not scored.
-        let covered = p.frames_covered.max(1);
-        let first = (covered <= MAX_COVERED)
-            .then(|| (p.frame_seq.checked_add(1)?).checked_sub(covered as u64))
-            .flatten();
-        let Some(first) = first else {
+        let Some(covered) = p.raw_frames().filter(|_| p.frames_covered <= MAX_COVERED) else {
             state.figures.malformed += 1;
             return;
         };
@@ -182,16 +178,11 @@ impl Monitor {
                 .latencies_us
                 .push_back(us.min(u32::MAX as u128) as u32);
         }
-        for seq in first..=p.frame_seq {
+        for seq in covered {
             let Some(t) = self.truth.get(&seq) else {
                 continue;
             };
-            let label = match task {
-                Task::Events => t.event,
-                Task::Locations => t.location,
-                Task::Rooms => t.room,
-            };
-            let right = label == p.winner;
+            let right = t.label(task) == p.winner;
             state.figures.scored += 1;
             state.figures.correct += right as u64;
             state.recent.push_back(right);

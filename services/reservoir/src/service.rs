@@ -205,11 +205,11 @@ pub fn prediction(
     scores: &[f32],
     winner: Option<usize>,
 ) -> Prediction {
-    let d = d_t as u64;
     let mut p = Prediction {
         seq: frame.seq,
-        // Block k covers raw frames k·d_t .. (k+1)·d_t − 1 (see echoloc-downsampler).
-        frame_seq: (frame.seq + 1) * d - 1,
+        // The block's last raw frame (a block beyond u64's raw frames: no stream gets there).
+        frame_seq: echoloc_schemas::blocks::raw_frames(frame.seq, d_t)
+            .map_or(u64::MAX, |r| *r.end()),
         stamp_ns: frame.stamp_ns,
         task: task as u32,
         num_classes: scores.len() as u32,

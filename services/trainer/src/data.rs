@@ -26,14 +26,7 @@ pub struct Segment {
 impl Segment {
     /// The class label of every frame for `task` (−1: no event / outside every room).
     pub fn labels(&self, task: Task) -> Vec<i32> {
-        self.truth
-            .iter()
-            .map(|t| match task {
-                Task::Events => t.event,
-                Task::Locations => t.location,
-                Task::Rooms => t.room,
-            })
-            .collect()
+        self.truth.iter().map(|t| t.label(task)).collect()
     }
 }
 

@@ -107,11 +107,20 @@ pub fn analyse(recording: &Path, window: u64) -> Result<KidnapReport, TrainError
     // (raw index of the last frame it covers, whether it was right) per prediction
     let mut scored = Vec::with_capacity(preds.len());
     for p in &preds {
-        let end = p.frame_seq.checked_sub(first).map(|e| e as usize);
-        let Some(end) = end.filter(|e| *e < n) else {
+        // The raw frames it covers, as indices from `first` (a prediction of frames before the
+        // truth starts, or after it ends, or with impossible fields, is not scored).
+        let Some(covered) = p.raw_frames() else {
             continue;
         };
-        let start = (end + 1).saturating_sub(p.frames_covered as usize);
+        let Some(end) = p
+            .frame_seq
+            .checked_sub(first)
+            .map(|e| e as usize)
+            .filter(|e| *e < n)
+        else {
+            continue;
+        };
+        let start = covered.start().saturating_sub(first) as usize;
         predicted[start..=end].fill(p.winner);
         scored.push((end as u64, p.winner == label[end]));
     }

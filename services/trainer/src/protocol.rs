@@ -265,16 +265,17 @@ fn score(
     confusion: &mut Confusion,
     mut predictions: Option<&mut [i32]>,
 ) {
-    let d = prepared.d_t as usize;
     let mut scores = vec![0.0f32; readout.classes()];
     for b in blocks {
         readout.apply(&run.states[b * run.n..(b + 1) * run.n], &mut scores);
         let p = winner(&scores, allow_none).map_or(-1, |c| c as i32);
-        for &t in &prepared.raw_labels[b * d..(b + 1) * d] {
+        // Upsampled: the block's prediction stands for each of its d_t raw frames.
+        let raw = echoloc_schemas::blocks::raw_positions(b, prepared.d_t);
+        for &t in &prepared.raw_labels[raw.clone()] {
             confusion.add(t, p, 1);
         }
         if let Some(out) = predictions.as_deref_mut() {
-            out[b * d..(b + 1) * d].fill(p);
+            out[raw].fill(p);
         }
     }
 }

@@ -83,11 +83,7 @@ impl View {
         let Some(t) = self.truth.get(&p.frame_seq) else {
             return Verdict::Unjudged;
         };
-        let truth = match task {
-            Task::Events => t.event,
-            Task::Locations => t.location,
-            Task::Rooms => t.room,
-        };
+        let truth = t.label(task);
         if truth == p.winner {
             Verdict::Right
         } else {

@@ -105,10 +105,12 @@ pub enum Error {
 // and exit(1) on errors. Ours go to stderr and never touch files. An error handler must not
 // return (MuJoCo would continue on corrupt state) and cannot unwind through C, so it exits.
 unsafe extern "C" fn on_warning(msg: *const c_char) {
+    // SAFETY: MuJoCo passes its own NUL-terminated message buffer, alive during the call.
     let msg = unsafe { CStr::from_ptr(msg) }.to_string_lossy();
     eprintln!("MuJoCo warning: {msg}");
 }
 unsafe extern "C" fn on_error(msg: *const c_char) {
+    // SAFETY: as in `on_warning`.
     let msg = unsafe { CStr::from_ptr(msg) }.to_string_lossy();
     eprintln!("MuJoCo fatal error: {msg}");
     std::process::exit(70);
@@ -116,10 +118,13 @@ unsafe extern "C" fn on_error(msg: *const c_char) {
 
 fn init() -> Result<(), Error> {
     static INIT: std::sync::Once = std::sync::Once::new();
+    // SAFETY: MuJoCo's handler pointers are plain globals; `Once` makes this the only write,
+    // before any MuJoCo call of this process (every entry point calls `init` first).
     INIT.call_once(|| unsafe {
         ffi::mju_user_warning = Some(on_warning);
         ffi::mju_user_error = Some(on_error);
     });
+    // SAFETY: takes nothing, returns a constant.
     let found = unsafe { ffi::mj_version() };
     if found != HEADER_VERSION {
         return Err(Error::Version {
@@ -137,16 +142,27 @@ fn cstring(s: &str) -> Result<CString, Error> {
 /// A compiled model (`mjModel`).
 pub struct Model {
     ptr: NonNull<ffi::mjModel>,
+    /// Unique in the process: what a [`Sensor`] handle checks it belongs to (an address could
+    /// be reused by a later model).
+    id: u64,
 }
 
-// mjModel is plain memory owned by us; MuJoCo keeps no thread affinity for it.
+// SAFETY: mjModel is plain memory owned by this value alone; MuJoCo keeps no thread affinity.
 unsafe impl Send for Model {}
-// Read-only after compilation; MuJoCo reads it from any thread.
+// SAFETY: nothing writes to an mjModel after compilation (the wrapper has no `&mut` access to
+// it), and MuJoCo reads a model from any number of threads at once.
 unsafe impl Sync for Model {}
 
-/// A sensor of the model: where its values are in `sensordata`.
+fn next_model_id() -> u64 {
+    static NEXT: std::sync::atomic::AtomicU64 = std::sync::atomic::AtomicU64::new(1);
+    NEXT.fetch_add(1, std::sync::atomic::Ordering::Relaxed)
+}
+
+/// A sensor of the model: where its values are in `sensordata`. [`Data::sensor`] refuses a
+/// handle of another model (its `adr` would index someone else's array).
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub struct Sensor {
+    model: u64,
     adr: usize,
     dim: usize,
 }
@@ -215,6 +231,8 @@ impl Model {
         })?;
         let c_path = cstring(&path.to_string_lossy())?;
         let mut err = [0 as c_char; 1024];
+        // SAFETY: a NUL-terminated path, no VFS, and an error buffer of the length given;
+        // MuJoCo returns a model we own, or null with the buffer NUL-terminated.
         let ptr = unsafe {
             ffi::mj_loadXML(
                 c_path.as_ptr(),
@@ -234,6 +252,10 @@ impl Model {
         let mut err = [0 as c_char; 1024];
         // mjVFS is a ~2 MB fixed-size struct in 2.2.2: keep it off the stack.
         let mut vfs: Box<std::mem::MaybeUninit<ffi::mjVFS>> = Box::new_uninit();
+        // SAFETY: mj_defaultVFS initialises the boxed VFS before any other use; the file made
+        // in it has `xml.len()` bytes, which is what is copied (from a distinct allocation);
+        // `idx` is the file just made, so found; the VFS is deleted on both paths, after
+        // mj_loadXML has read it. Buffers as in `from_file`.
         let ptr = unsafe {
             let vfs = vfs.as_mut_ptr();
             ffi::mj_defaultVFS(vfs);
@@ -256,8 +278,13 @@ impl Model {
 
     fn wrap(ptr: *mut ffi::mjModel, err: &[c_char], source: &Path) -> Result<Model, Error> {
         match NonNull::new(ptr) {
-            Some(ptr) => Ok(Model { ptr }),
+            Some(ptr) => Ok(Model {
+                ptr,
+                id: next_model_id(),
+            }),
             None => {
+                // SAFETY: MuJoCo NUL-terminates the error buffer it was given (zeroed before,
+                // so it is terminated even if MuJoCo wrote nothing).
                 let message = unsafe { CStr::from_ptr(err.as_ptr()) }
                     .to_string_lossy()
                     .trim()
@@ -275,11 +302,14 @@ impl Model {
     }
 
     fn raw(&self) -> &ffi::mjModel {
+        // SAFETY: the pointer is the live model this value owns (freed only in Drop), and
+        // nothing mutates it (see `Sync`).
         unsafe { self.ptr.as_ref() }
     }
 
     fn id(&self, obj: ffi::mjtObj, kind: &'static str, name: &str) -> Result<usize, Error> {
         let c = cstring(name)?;
+        // SAFETY: the live model and a NUL-terminated name; MuJoCo only reads them.
         let id = unsafe { ffi::mj_name2id(self.ptr.as_ptr(), obj as i32, c.as_ptr()) };
         usize::try_from(id).map_err(|_| Error::NotFound {
             kind,
@@ -316,18 +346,29 @@ impl Model {
     pub fn sensor(&self, name: &str) -> Result<Sensor, Error> {
         let id = self.id(ffi::mjOBJ_SENSOR, "sensor", name)?;
         let m = self.raw();
-        unsafe {
-            Ok(Sensor {
-                adr: *m.sensor_adr.add(id) as usize,
-                dim: *m.sensor_dim.add(id) as usize,
-            })
-        }
+        // SAFETY: mj_name2id returned a sensor id, so id < nsensor, the length of both arrays.
+        let (adr, dim) = unsafe { (*m.sensor_adr.add(id), *m.sensor_dim.add(id)) };
+        let (adr, dim) = (adr.max(0) as usize, dim.max(0) as usize);
+        // MuJoCo's compiler lays sensors out inside sensordata; checked once here all the same,
+        // since `Data::sensor` reads through the handle without a bounds check.
+        assert!(
+            adr + dim <= m.nsensordata.max(0) as usize,
+            "sensor '{name}' at {adr}+{dim} lies outside sensordata ({})",
+            m.nsensordata
+        );
+        Ok(Sensor {
+            model: self.id,
+            adr,
+            dim,
+        })
     }
 
     /// A joint by name.
     pub fn joint(&self, name: &str) -> Result<Joint, Error> {
         let id = self.id(ffi::mjOBJ_JOINT, "joint", name)?;
         let m = self.raw();
+        // SAFETY: mj_name2id returned a joint id, so id < njnt, the length of both arrays.
+        // (The addresses are used through bounds-checked slices, `qpos()` and `qvel()`.)
         unsafe {
             Ok(Joint {
                 qpos_adr: *m.jnt_qposadr.add(id) as usize,
@@ -418,6 +459,7 @@ impl Model {
 
     /// The version string of the linked library, e.g. "2.2.2".
     pub fn library_version() -> String {
+        // SAFETY: MuJoCo returns a pointer to its static NUL-terminated version string.
         unsafe { CStr::from_ptr(ffi::mj_versionString()) }
             .to_string_lossy()
             .into_owned()
@@ -426,6 +468,8 @@ impl Model {
 
 impl Drop for Model {
     fn drop(&mut self) {
+        // SAFETY: the model this value owns, freed once; every Data holds an Arc of it, so
+        // none outlives it.
         unsafe { ffi::mj_deleteModel(self.ptr.as_ptr()) }
     }
 }
@@ -436,12 +480,14 @@ pub struct Data {
     ptr: NonNull<ffi::mjData>,
 }
 
-// mjData is plain memory used by one thread at a time (`&mut self` for every mutation).
+// SAFETY: mjData is plain memory owned by this value, used by one thread at a time (`&mut
+// self` for every mutation); its model is `Sync`.
 unsafe impl Send for Data {}
 
 impl Data {
     /// Allocates data for `model`, in its initial state.
     pub fn new(model: &Arc<Model>) -> Result<Data, Error> {
+        // SAFETY: the live model; MuJoCo returns data we own, sized for it, or null.
         let ptr = unsafe { ffi::mj_makeData(model.ptr.as_ptr()) };
         let ptr = NonNull::new(ptr).ok_or(Error::MakeData)?;
         Ok(Data {
@@ -460,8 +506,13 @@ impl Data {
     }
 
     fn raw(&self) -> &ffi::mjData {
+        // SAFETY: the live data this value owns; mutation needs `&mut self`, so none happens
+        // while this borrow lasts.
         unsafe { self.ptr.as_ref() }
     }
+
+    // SAFETY (step, forward, reset): the data was made for this model (`Data::new`, which
+    // holds the model alive), and `&mut self` makes this call its only user.
 
     /// Advances the simulation by one timestep.
     pub fn step(&mut self) {
@@ -483,6 +534,10 @@ impl Data {
     pub fn time(&self) -> f64 {
         self.raw().time
     }
+
+    // SAFETY (qpos, qvel, ctrl and their _mut): mj_makeData allocated each array with the
+    // length the model gives it (nq, nv, nu); the slice borrows `self` (`&mut self` for the
+    // writable ones), so no other access overlaps it.
 
     /// Position coordinates.
     pub fn qpos(&self) -> &[f64] {
@@ -512,8 +567,15 @@ impl Data {
         unsafe { std::slice::from_raw_parts_mut(self.raw().ctrl, n) }
     }
 
-    /// Values of one sensor, as of the last step or forward.
+    /// Values of one sensor, as of the last step or forward. Panics on a handle of another
+    /// model (a bug in the caller, like an index out of bounds).
     pub fn sensor(&self, sensor: Sensor) -> &[f64] {
+        assert_eq!(
+            sensor.model, self.model.id,
+            "a sensor handle of another model (look it up with this data's model().sensor())"
+        );
+        // SAFETY: the handle is this model's, whose sensor lies inside sensordata (checked
+        // when the handle was made); sensordata has nsensordata values (mj_makeData).
         unsafe { std::slice::from_raw_parts(self.raw().sensordata.add(sensor.adr), sensor.dim) }
     }
 
@@ -609,6 +671,7 @@ impl Data {
 
 impl Drop for Data {
     fn drop(&mut self) {
+        // SAFETY: the data this value owns, freed once.
         unsafe { ffi::mj_deleteData(self.ptr.as_ptr()) }
     }
 }
@@ -675,6 +738,23 @@ mod tests {
         assert_eq!(e.to_string(), "the model has no sensor named 'ps9'");
         assert!(model.actuator("left").is_err());
         assert!(model.has_body("ball") && !model.has_body("robot"));
+    }
+
+    #[test]
+    fn a_sensor_handle_of_another_model_is_refused_not_read() {
+        // Same XML twice: the same addresses, but handles belong to one model.
+        let a = Arc::new(Model::from_xml_str(BOX_ON_FLOOR).unwrap());
+        let b = Arc::new(Model::from_xml_str(BOX_ON_FLOOR).unwrap());
+        let range_of_b = b.sensor("range").unwrap();
+        let mut data = Data::new(&a).unwrap();
+        data.forward();
+        assert_eq!(data.sensor(a.sensor("range").unwrap()).len(), 1);
+        let e = std::panic::catch_unwind(std::panic::AssertUnwindSafe(|| {
+            data.sensor(range_of_b).to_vec()
+        }))
+        .unwrap_err();
+        let msg = e.downcast_ref::<String>().cloned().unwrap_or_default();
+        assert!(msg.contains("another model"), "{msg}");
     }
 
     #[test]
