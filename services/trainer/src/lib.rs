@@ -403,8 +403,7 @@ pub struct TrainOutput {
 /// `reproduce`): the reservoir, the readout's λ and labelling, the world, and `training`.
 pub(crate) fn model_provenance(
     settings: &Settings,
-    lambda: Option<f64>,
-    fisher: bool,
+    readout: &protocol::ChosenReadout,
     world: &str,
     training: String,
 ) -> std::collections::HashMap<String, String> {
@@ -415,10 +414,11 @@ pub(crate) fn model_provenance(
         ),
         (
             "lambda".to_string(),
-            lambda.map_or("none".into(), |l| l.to_string()),
+            readout.lambda.map_or("none".into(), |l| l.to_string()),
         ),
         ("readout".to_string(), format!("{:?}", settings.readout)),
-        ("fisher_labels".to_string(), fisher.to_string()),
+        ("fisher_labels".to_string(), readout.fisher.to_string()),
+        ("readout_choice".to_string(), readout.how.clone()),
         ("world".to_string(), world.to_string()),
         ("training".to_string(), training),
     ])
@@ -461,7 +461,7 @@ pub fn train(
     let start = std::time::Instant::now();
     let results = protocol::evaluate(settings, &prepared, progress)?;
     let seconds = start.elapsed().as_secs_f64();
-    let (lambda, fisher) = protocol::consensus_readout(&results[0]);
+    let chosen = results[0].readout.clone();
     let summaries: Vec<report::RecordingSummary> = segments
         .iter()
         .map(|s| report::RecordingSummary {
@@ -472,12 +472,11 @@ pub fn train(
         })
         .collect();
     let report = report::Report::new(
-        settings, summaries, &prepared, results, &names, lambda, fisher, seconds,
+        settings, summaries, &prepared, results, &names, seconds,
     );
     let provenance = model_provenance(
         settings,
-        lambda,
-        fisher,
+        &chosen,
         &world.name,
         serde_json::json!({
             "recordings": recordings.iter().map(|p| p.display().to_string()).collect::<Vec<_>>(),
@@ -493,8 +492,7 @@ pub fn train(
         settings,
         &prepared,
         settings.seed,
-        lambda,
-        fisher,
+        &chosen,
         names,
         provenance,
     )?;

@@ -214,9 +214,67 @@ pub struct ReservoirResult {
     pub test: f64,
     /// Test-fold confusion.
     pub confusion: Confusion,
+    /// The readout a model of this reservoir trained on all data gets.
+    pub readout: ChosenReadout,
     /// The test-fold prediction of every scored raw frame (−1: none), for the plots.
     #[serde(skip)]
     pub predictions: Vec<i32>,
+}
+
+/// The λ and labelling of a final model, chosen on the validation folds' scores pooled over all
+/// folds: the candidate with the most validation frames right, each fold's validation fold
+/// scored by a readout trained on the k − 2 others. (Choosing by the folds' votes instead could
+/// pick a λ only one fold chose, when the folds split over labellings.) Ties go to the later
+/// candidate, as on each fold: the larger λ, plain labels over Fisher ones.
+#[derive(Debug, Clone, PartialEq, serde::Serialize)]
+pub struct ChosenReadout {
+    /// Ridge λ (None for least squares).
+    pub lambda: Option<f64>,
+    /// Fisher labels (eq. 5) or plain ±1.
+    pub fisher: bool,
+    /// Its pooled validation accuracy over raw frames (None: a single candidate, not chosen).
+    pub validation: Option<f64>,
+    /// How it was chosen, in words: what the model file records.
+    pub how: String,
+}
+
+impl ChosenReadout {
+    /// The best of `candidates` by their pooled validation confusions (`None`: not solvable
+    /// on some fold, so not eligible), over `folds` folds.
+    fn choose(
+        candidates: &[(bool, Option<f64>)],
+        pooled: &[Option<Confusion>],
+        folds: usize,
+    ) -> Option<ChosenReadout> {
+        if let [(fisher, lambda)] = candidates {
+            return Some(ChosenReadout {
+                lambda: *lambda,
+                fisher: *fisher,
+                validation: None,
+                how: "fixed by the settings (one candidate)".into(),
+            });
+        }
+        let mut best: Option<(usize, f64)> = None;
+        for (i, c) in pooled.iter().enumerate() {
+            let Some(c) = c else { continue };
+            let acc = c.accuracy();
+            if best.is_none_or(|(_, b)| acc >= b) {
+                best = Some((i, acc));
+            }
+        }
+        let (i, acc) = best?;
+        let eligible = pooled.iter().filter(|c| c.is_some()).count();
+        Some(ChosenReadout {
+            lambda: candidates[i].1,
+            fisher: candidates[i].0,
+            validation: Some(acc),
+            how: format!(
+                "best pooled validation accuracy ({:.2} % of raw frames) of {eligible} candidates \
+                 (labelling × λ) over the {folds} validation folds",
+                100.0 * acc
+            ),
+        })
+    }
 }
 
 /// What one reservoir's states are.
@@ -340,6 +398,7 @@ pub fn evaluate_reservoir(
     let mut predictions = vec![-1i32; prepared.raw_labels.len()];
     let mut test_confusion = Confusion::new(classes);
     let mut train_confusion = Confusion::new(classes);
+    let mut pooled: Vec<Option<Confusion>> = Vec::new();
     // The candidates: every labelling asked for, each with every λ of the grid (ridge) or
     // none (least squares). A single candidate needs no validation.
     let lambdas: Vec<Option<f64>> = match settings.readout {
@@ -352,6 +411,7 @@ pub fn evaluate_reservoir(
         .iter()
         .flat_map(|fi| lambdas.iter().map(move |l| (*fi, *l)))
         .collect();
+    pooled.resize(candidates.len(), Some(Confusion::new(classes)));
     for f in 0..k {
         let train_gram = total.combine(&grams[f], -1.0);
         let v = (f + 1) % k;
@@ -365,7 +425,7 @@ pub fn evaluate_reservoir(
             (candidates[0].0, candidates[0].1, None)
         } else {
             let mut best: Option<(bool, Option<f64>, f64)> = None;
-            for &(fi, lambda) in &candidates {
+            for (ci, &(fi, lambda)) in candidates.iter().enumerate() {
                 let r = match fit(
                     settings,
                     &inner,
@@ -377,11 +437,19 @@ pub fn evaluate_reservoir(
                     classes,
                 ) {
                     Ok(r) => r,
-                    Err(_) => continue, // not solvable with this candidate: skip it
+                    Err(_) => {
+                        // Not solvable with this candidate: skipped here, and not eligible for
+                        // the final model (its pooled score would miss this fold).
+                        pooled[ci] = None;
+                        continue;
+                    }
                 };
                 let mut c = Confusion::new(classes);
                 score(&r, &run, prepared, range(v), allow_none, &mut c, None);
                 let acc = c.accuracy();
+                if let Some(p) = pooled[ci].as_mut() {
+                    p.merge(&c);
+                }
                 // ties go to the later candidate: the larger λ (the grid ascends)
                 if best.is_none_or(|(_, _, b)| acc >= b) {
                     best = Some((fi, lambda, acc));
@@ -438,6 +506,9 @@ pub fn evaluate_reservoir(
         train: train_confusion.accuracy(),
         test: test_confusion.accuracy(),
         confusion: test_confusion,
+        readout: ChosenReadout::choose(&candidates, &pooled, k).ok_or_else(|| {
+            TrainError::Numerics("no candidate readout was solvable on every fold".into())
+        })?,
         predictions,
     })
 }
@@ -469,35 +540,12 @@ pub fn evaluate(
         .collect()
 }
 
-/// The labelling chosen most often over `result`'s folds (ties: Fisher), and the λ chosen most
-/// often among the folds that chose it (ties: the larger; None for least squares).
-pub fn consensus_readout(result: &ReservoirResult) -> (Option<f64>, bool) {
-    let fisher_votes = result.folds.iter().filter(|f| f.fisher).count();
-    let fisher = 2 * fisher_votes >= result.folds.len();
-    let mut votes: HashMap<u64, usize> = HashMap::new();
-    for f in result.folds.iter().filter(|f| f.fisher == fisher) {
-        if let Some(l) = f.lambda {
-            *votes.entry(l.to_bits()).or_default() += 1;
-        }
-    }
-    let lambda = votes
-        .into_iter()
-        .max_by(|a, b| {
-            a.1.cmp(&b.1)
-                .then(f64::from_bits(a.0).total_cmp(&f64::from_bits(b.0)))
-        })
-        .map(|(bits, _)| f64::from_bits(bits));
-    (lambda, fisher)
-}
-
-/// Trains the final model: reservoir `seed` on all data with `lambda` and the labelling `fisher`.
-#[allow(clippy::too_many_arguments)]
+/// Trains the final model: reservoir `seed` on all data with the `chosen` λ and labelling.
 pub fn final_model(
     settings: &Settings,
     prepared: &Prepared,
     seed: u64,
-    lambda: Option<f64>,
-    fisher: bool,
+    chosen: &ChosenReadout,
     class_names: Vec<String>,
     provenance: HashMap<String, String>,
 ) -> Result<Model, TrainError> {
@@ -518,8 +566,8 @@ pub fn final_model(
     let readout = fit(
         settings,
         &gram,
-        lambda.unwrap_or(0.0),
-        fisher,
+        chosen.lambda.unwrap_or(0.0),
+        chosen.fisher,
         &rows,
         &x,
         labels,
@@ -568,42 +616,37 @@ mod tests {
     }
 
     #[test]
-    fn consensus_takes_the_most_chosen_labelling_then_lambda() {
-        let fold = |l, fisher| FoldResult {
-            lambda: Some(l),
-            fisher,
-            validation: None,
-            train: 0.0,
-            test: 0.0,
+    fn the_final_readout_is_the_best_pooled_validation_score_not_the_folds_votes() {
+        // Three candidates; per fold, "a" wins fold 0 narrowly and "c" fold 1 narrowly, but
+        // pooled over both "b" (never a fold's winner) has the most frames right.
+        let cands = [(true, Some(0.1)), (true, Some(1.0)), (false, Some(1.0))];
+        let conf = |right: u64, wrong: u64| {
+            let mut c = Confusion::new(2);
+            c.add(0, 0, right);
+            c.add(0, 1, wrong);
+            c
         };
-        let r = ReservoirResult {
-            seed: 0,
-            folds: vec![
-                fold(1.0, true),
-                fold(10.0, true),
-                fold(1.0, false),
-                fold(10.0, false),
-                fold(0.1, false),
-                fold(0.1, false),
-                fold(100.0, true),
-            ],
-            train: 0.0,
-            test: 0.0,
-            confusion: Confusion::new(1),
-            predictions: vec![],
-        };
-        // 4 of 7 folds chose plain labels; among those, 0.1 twice.
-        assert_eq!(consensus_readout(&r), (Some(0.1), false));
-        let tie = ReservoirResult {
-            folds: vec![
-                fold(1.0, true),
-                fold(10.0, true),
-                fold(3.0, false),
-                fold(3.0, false),
-            ],
-            ..r
-        };
-        // 2 of 4 for Fisher: a tie goes to Fisher, and 1 vs 10 to the larger.
-        assert_eq!(consensus_readout(&tie), (Some(10.0), true));
+        let mut pooled = vec![Some(conf(0, 0)), Some(conf(0, 0)), Some(conf(0, 0))];
+        for (fold, scores) in [[(60, 40), (59, 41), (10, 90)], [(10, 90), (59, 41), (60, 40)]]
+            .iter()
+            .enumerate()
+        {
+            let _ = fold;
+            for (p, (r, w)) in pooled.iter_mut().zip(scores) {
+                p.as_mut().unwrap().merge(&conf(*r, *w));
+            }
+        }
+        let c = ChosenReadout::choose(&cands, &pooled, 2).unwrap();
+        assert_eq!((c.lambda, c.fisher), (Some(1.0), true));
+        assert_eq!(c.validation, Some(0.59));
+        assert!(c.how.contains("59.00 %") && c.how.contains("3 candidates"), "{}", c.how);
+        // A candidate unsolvable on a fold is not eligible; ties go to the later one.
+        pooled[1] = None;
+        let c = ChosenReadout::choose(&cands, &pooled, 2).unwrap();
+        assert_eq!((c.lambda, c.fisher), (Some(1.0), false), "70 = 70: the later");
+        assert!(ChosenReadout::choose(&cands, &[None, None, None], 2).is_none());
+        // One candidate: nothing to choose.
+        let one = ChosenReadout::choose(&cands[..1], &pooled[..1], 2).unwrap();
+        assert_eq!((one.lambda, one.validation), (Some(0.1), None));
     }
 }

@@ -60,10 +60,8 @@ pub struct Report {
     pub confusion: Confusion,
     /// Every reservoir's result.
     pub reservoirs: Vec<ReservoirResult>,
-    /// λ of the final model.
-    pub final_lambda: Option<f64>,
-    /// Whether the final model was fitted on Fisher labels.
-    pub final_fisher: bool,
+    /// λ and labelling of the final model, and how they were chosen.
+    pub final_readout: crate::protocol::ChosenReadout,
     /// Wall time of the protocol, s.
     pub protocol_seconds: f64,
     /// Chance level: the share of the most frequent class.
@@ -128,10 +126,9 @@ impl Report {
         prepared: &Prepared,
         results: Vec<ReservoirResult>,
         class_names: &[String],
-        final_lambda: Option<f64>,
-        final_fisher: bool,
         protocol_seconds: f64,
     ) -> Report {
+        let final_readout = results[0].readout.clone();
         let train: Vec<f64> = results.iter().map(|r| r.train).collect();
         let test: Vec<f64> = results.iter().map(|r| r.test).collect();
         let (confusion, classes) = pooled_classes(&results, class_names);
@@ -147,8 +144,7 @@ impl Report {
             classes,
             confusion,
             reservoirs: results,
-            final_lambda,
-            final_fisher,
+            final_readout,
             protocol_seconds,
             majority_baseline: majority,
         }
@@ -195,7 +191,7 @@ impl Report {
             &format!(
             "n_r = {}, leak rates {:?}, spectral radius {}, W_in ∈ {{±{}, 0}}, bias scaling {}, \
              connectivity {}, W_res storage {:?}, readout {:?}, labels {:?}, λ grid {:?}, seeds {}…{}; final model \
-             λ = {}, {} labels.\n\n",
+             λ = {}, {} labels ({}).\n\n",
             s.reservoir.neurons,
             s.reservoir.leak_rates,
             s.reservoir.spectral_radius,
@@ -208,8 +204,15 @@ impl Report {
             s.lambdas,
             s.seed,
             s.seed + s.reservoirs as u64 - 1,
-            self.final_lambda.map_or("-".into(), |l| format!("{l:e}")),
-            if self.final_fisher { "Fisher" } else { "plain ±1" }
+            self.final_readout
+                .lambda
+                .map_or("-".into(), |l| format!("{l:e}")),
+            if self.final_readout.fisher {
+                "Fisher"
+            } else {
+                "plain ±1"
+            },
+            self.final_readout.how
         );
         m += "## Per class (test, pooled over reservoirs)\n\n| class | frames | performance |\n|---|---|---|\n";
         for c in &self.classes {

@@ -477,11 +477,10 @@ pub fn run(
             write(&p, serde_json::to_string(&export).unwrap().as_bytes())?;
         }
         if e.model {
-            let (lambda, fisher) = protocol::consensus_readout(&rs[0]);
+            let chosen = rs[0].readout.clone();
             let provenance = crate::model_provenance(
                 &settings,
-                lambda,
-                fisher,
+                &chosen,
                 &world.name,
                 format!("trainer reproduce: {}", e.id),
             );
@@ -489,8 +488,7 @@ pub fn run(
                 &settings,
                 &prepared,
                 settings.seed,
-                lambda,
-                fisher,
+                &chosen,
                 names.clone(),
                 provenance,
             )?;
