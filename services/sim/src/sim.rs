@@ -74,6 +74,67 @@ fn mujoco_err(path: &std::path::Path) -> impl Fn(echoloc_mujoco::Error) -> SimEr
     }
 }
 
+/// The e-puck's chassis radius, m (the `chassis` cylinder of epuck.xml).
+const BODY_RADIUS: f64 = 0.0355;
+/// Rays cast around each labelled point to find the walls (every 5°).
+const POINT_RAYS: usize = 72;
+/// Their height above the floor, m: inside the walls' 5 cm, above the floor.
+const POINT_RAY_HEIGHT: f64 = 0.02;
+
+/// Refuses a world whose labelled points the robot cannot stand on: outside the arena's walls
+/// (a ray from the point meets no wall: the run would drive toward it and never get there) or
+/// nearer a wall or an obstacle than the robot's radius. The world file alone cannot tell; its
+/// MJCF can.
+fn check_points(model: &Arc<Model>, world: &World) -> Result<(), SimError> {
+    let mut data = Data::new(model).map_err(mujoco_err(&world.mjcf_path))?;
+    data.forward();
+    for (i, p) in world.points.iter().enumerate() {
+        let mut nearest = (f64::INFINITY, 0.0);
+        for k in 0..POINT_RAYS {
+            let angle = k as f64 * std::f64::consts::TAU / POINT_RAYS as f64;
+            let dir = [angle.cos(), angle.sin(), 0.0];
+            let invalid = |message: String| {
+                SimError::World(crate::world::WorldError::Invalid {
+                    path: world.metadata_path.clone(),
+                    field: format!("point \"{}\" (index {i})", p.name),
+                    message,
+                })
+            };
+            match data.ray_static([p.x, p.y, POINT_RAY_HEIGHT], dir) {
+                None => {
+                    return Err(invalid(format!(
+                        "at ({}, {}) is outside the arena's walls in {}: a ray from it toward \
+                         {:.0}° meets no wall",
+                        p.x,
+                        p.y,
+                        world.mjcf_path.display(),
+                        angle.to_degrees()
+                    )))
+                }
+                Some(d) if d < nearest.0 => nearest = (d, angle),
+                Some(_) => {}
+            }
+        }
+        if nearest.0 < BODY_RADIUS {
+            return Err(SimError::World(crate::world::WorldError::Invalid {
+                path: world.metadata_path.clone(),
+                field: format!("point \"{}\" (index {i})", p.name),
+                message: format!(
+                    "at ({}, {}) is {:.1} cm from a wall or obstacle of {} (toward {:.0}°): the \
+                     robot, {:.1} cm in radius, cannot stand there",
+                    p.x,
+                    p.y,
+                    100.0 * nearest.0,
+                    world.mjcf_path.display(),
+                    nearest.1.to_degrees(),
+                    100.0 * BODY_RADIUS
+                ),
+            }));
+        }
+    }
+    Ok(())
+}
+
 impl Simulation {
     /// Loads the world's MJCF and places the robot at the world's start point.
     pub fn new(mut opts: SimOptions) -> Result<Simulation, SimError> {
@@ -98,6 +159,7 @@ impl Simulation {
                 rays.try_into().expect("8 sensors")
             },
         };
+        check_points(&model, &opts.world)?;
         let timestep_ns = (model.timestep() * 1e9).round() as u64;
         if timestep_ns == 0
             || opts.frame_period_ns == 0
@@ -427,6 +489,53 @@ mod tests {
             kidnaps: vec![],
             frames: None,
         }
+    }
+
+    /// p2 with one point moved to (x, y), written beside a temporary copy of its metadata.
+    fn p2_with_point_3_at(dir: &Path, x: f64, y: f64) -> World {
+        let worlds = Path::new(env!("CARGO_MANIFEST_DIR")).join("worlds");
+        let text = std::fs::read_to_string(worlds.join("p2.toml")).unwrap();
+        let mjcf = worlds.join("p2.xml").canonicalize().unwrap();
+        let text = text
+            .replace(
+                "mjcf = \"p2.xml\"",
+                &format!("mjcf = {:?}", mjcf.to_str().unwrap()),
+            )
+            .replace(
+                "{ name = \"3\", x = -0.3000, y = 0.4650 }",
+                &format!("{{ name = \"3\", x = {x:.4}, y = {y:.4} }}"),
+            );
+        let path = dir.join("moved.toml");
+        std::fs::write(&path, text).unwrap();
+        World::load(&path).unwrap()
+    }
+
+    #[test]
+    fn a_point_outside_the_walls_or_too_near_one_is_refused_naming_it() {
+        let dir = tempfile::tempdir().unwrap();
+        let with = |x, y| {
+            let world = p2_with_point_3_at(dir.path(), x, y);
+            SimOptions {
+                world,
+                ..options("p2", 1)
+            }
+        };
+        // Outside the outer wall (its inner face at y = 0.60).
+        let e = Simulation::new(with(-0.3, 0.75)).err().unwrap().to_string();
+        assert!(
+            e.contains("moved.toml")
+                && e.contains("point \"3\"")
+                && e.contains("outside the arena"),
+            "{e}"
+        );
+        // Inside, 2 cm from the outer wall: the robot's body does not fit.
+        let e = Simulation::new(with(-0.3, 0.58)).err().unwrap().to_string();
+        assert!(
+            e.contains("2.0 cm from a wall") && e.contains("cannot stand there"),
+            "{e}"
+        );
+        // Where it was: accepted.
+        assert!(Simulation::new(with(-0.3, 0.465)).is_ok());
     }
 
     #[test]

@@ -471,9 +471,7 @@ pub fn train(
             run: s.run.clone(),
         })
         .collect();
-    let report = report::Report::new(
-        settings, summaries, &prepared, results, &names, seconds,
-    );
+    let report = report::Report::new(settings, summaries, &prepared, results, &names, seconds);
     let provenance = model_provenance(
         settings,
         &chosen,

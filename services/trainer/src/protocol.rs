@@ -627,9 +627,12 @@ mod tests {
             c
         };
         let mut pooled = vec![Some(conf(0, 0)), Some(conf(0, 0)), Some(conf(0, 0))];
-        for (fold, scores) in [[(60, 40), (59, 41), (10, 90)], [(10, 90), (59, 41), (60, 40)]]
-            .iter()
-            .enumerate()
+        for (fold, scores) in [
+            [(60, 40), (59, 41), (10, 90)],
+            [(10, 90), (59, 41), (60, 40)],
+        ]
+        .iter()
+        .enumerate()
         {
             let _ = fold;
             for (p, (r, w)) in pooled.iter_mut().zip(scores) {
@@ -639,11 +642,19 @@ mod tests {
         let c = ChosenReadout::choose(&cands, &pooled, 2).unwrap();
         assert_eq!((c.lambda, c.fisher), (Some(1.0), true));
         assert_eq!(c.validation, Some(0.59));
-        assert!(c.how.contains("59.00 %") && c.how.contains("3 candidates"), "{}", c.how);
+        assert!(
+            c.how.contains("59.00 %") && c.how.contains("3 candidates"),
+            "{}",
+            c.how
+        );
         // A candidate unsolvable on a fold is not eligible; ties go to the later one.
         pooled[1] = None;
         let c = ChosenReadout::choose(&cands, &pooled, 2).unwrap();
-        assert_eq!((c.lambda, c.fisher), (Some(1.0), false), "70 = 70: the later");
+        assert_eq!(
+            (c.lambda, c.fisher),
+            (Some(1.0), false),
+            "70 = 70: the later"
+        );
         assert!(ChosenReadout::choose(&cands, &[None, None, None], 2).is_none());
         // One candidate: nothing to choose.
         let one = ChosenReadout::choose(&cands[..1], &pooled[..1], 2).unwrap();

@@ -652,6 +652,49 @@ impl Data {
         }
     }
 
+    /// The distance along a ray from `from` (m, world frame) in direction `dir` (a unit
+    /// vector) to the nearest geom welded to the world (walls, obstacles, the floor), as of the
+    /// last step or forward: what the world's geometry allows, the robot and anything else that
+    /// moves seen through. `None` if the ray meets no such geom.
+    pub fn ray_static(&self, from: [f64; 3], dir: [f64; 3]) -> Option<f64> {
+        let m = self.model.raw();
+        let mut start = from;
+        let mut travelled = 0.0;
+        // Each moving geom met is passed once, so this ends within ngeom rays.
+        for _ in 0..=m.ngeom.max(0) {
+            let mut geom: i32 = -1;
+            // SAFETY: the live model and its data (`&self`: nothing mutates them meanwhile);
+            // `start` and `dir` are 3 numbers each, as mj_ray reads; a null geomgroup means
+            // every group; `geom` is one writable int.
+            let d = unsafe {
+                ffi::mj_ray(
+                    self.m(),
+                    self.ptr.as_ptr(),
+                    start.as_ptr(),
+                    dir.as_ptr(),
+                    std::ptr::null(),
+                    1,
+                    -1,
+                    &mut geom,
+                )
+            };
+            let g = usize::try_from(geom).ok().filter(|_| d >= 0.0)?;
+            // SAFETY: mj_ray returned a geom id, < ngeom, the length of geom_bodyid;
+            // geom_bodyid < nbody, the length of body_weldid.
+            let welded = unsafe { *m.body_weldid.add(*m.geom_bodyid.add(g) as usize) == 0 };
+            if welded {
+                return Some(travelled + d);
+            }
+            // A moving geom: go on from just past where the ray met it.
+            let past = d + 1e-9;
+            travelled += past;
+            for k in 0..3 {
+                start[k] += dir[k] * past;
+            }
+        }
+        None
+    }
+
     /// How often MuJoCo's instability warnings (bad qacc, bad qpos/qvel, contact overflow)
     /// fired since the last reset.
     pub fn instability_warnings(&self) -> i32 {
@@ -738,6 +781,22 @@ mod tests {
         assert_eq!(e.to_string(), "the model has no sensor named 'ps9'");
         assert!(model.actuator("left").is_err());
         assert!(model.has_body("ball") && !model.has_body("robot"));
+    }
+
+    #[test]
+    fn static_rays_meet_the_world_and_see_through_what_moves() {
+        let model = Arc::new(Model::from_xml_str(BOX_ON_FLOOR).unwrap());
+        let mut data = Data::new(&model).unwrap();
+        data.forward();
+        // From beside the ball, through it (radius 0.02 at x = 0, z = 0.5), to the wall's face
+        // at x = 0.49.
+        let d = data.ray_static([-0.1, 0.0, 0.5], [1.0, 0.0, 0.0]).unwrap();
+        assert!((d - 0.59).abs() < 1e-6, "{d}");
+        // Away from the wall, level with the floor: nothing.
+        assert_eq!(data.ray_static([0.0, 0.0, 0.5], [-1.0, 0.0, 0.0]), None);
+        // Down: the floor.
+        let d = data.ray_static([0.3, 0.0, 0.5], [0.0, 0.0, -1.0]).unwrap();
+        assert!((d - 0.5).abs() < 1e-6, "{d}");
     }
 
     #[test]
