@@ -15,7 +15,7 @@ use crate::msg::Message;
 use crate::topic::Topic;
 use mcap::read::Options as ReadOptions;
 use mcap::records::{MessageHeader, Metadata};
-use mcap::{Compression, McapError, MessageStream, Summary, WriteOptions};
+use mcap::{Compression, McapError, Summary, WriteOptions};
 use std::collections::{BTreeMap, HashMap};
 use std::fs::File;
 use std::io::BufWriter;
@@ -27,6 +27,107 @@ pub const CDR_LE_HEADER: [u8; 4] = [0x00, 0x01, 0x00, 0x00];
 pub const PROFILE: &str = "ros2";
 /// Default uncompressed chunk size, bytes.
 pub const DEFAULT_CHUNK_SIZE: u64 = 1 << 20;
+/// The longest record a reader accepts inside a chunk, bytes (a writer closes a chunk past its
+/// chunk size, so a record is far smaller): a damaged length field beyond it is an error, not a
+/// reservation of that much memory.
+pub const MAX_CHUNK_BYTES: u64 = 1 << 28;
+
+/// A channel as the messages need it.
+struct ChannelInfo {
+    topic: String,
+    schema: Option<String>,
+    message_encoding: String,
+}
+
+/// One message of a recording with its channel.
+struct RawMessage {
+    channel: std::sync::Arc<ChannelInfo>,
+    data: Vec<u8>,
+}
+
+/// The messages of a recording's data section, in file order (see `Recording::stream`).
+struct Messages<'a> {
+    buf: &'a [u8],
+    reader: mcap::sans_io::LinearReader,
+    schemas: HashMap<u16, String>,
+    channels: HashMap<u16, std::sync::Arc<ChannelInfo>>,
+    done: bool,
+}
+
+impl Iterator for Messages<'_> {
+    type Item = Result<RawMessage, McapError>;
+
+    fn next(&mut self) -> Option<Self::Item> {
+        use mcap::records::Record;
+        use mcap::sans_io::LinearReadEvent;
+        while !self.done {
+            let event = match self.reader.next_event()? {
+                Ok(e) => e,
+                Err(e) => {
+                    self.done = true;
+                    return Some(Err(e));
+                }
+            };
+            let (opcode, data) = match event {
+                LinearReadEvent::ReadRequest(need) => {
+                    let len = need.min(self.buf.len());
+                    self.reader.insert(len).copy_from_slice(&self.buf[..len]);
+                    self.reader.notify_read(len);
+                    self.buf = &self.buf[len..];
+                    continue;
+                }
+                LinearReadEvent::Record { opcode, data } => (opcode, data),
+            };
+            let record = match mcap::parse_record(opcode, data) {
+                Ok(r) => r,
+                Err(e) => {
+                    self.done = true;
+                    return Some(Err(e));
+                }
+            };
+            match record {
+                Record::Schema { header, .. } => {
+                    self.schemas.insert(header.id, header.name);
+                }
+                Record::Channel(c) => {
+                    let schema = match c.schema_id {
+                        0 => None,
+                        id => match self.schemas.get(&id) {
+                            Some(name) => Some(name.clone()),
+                            None => {
+                                self.done = true;
+                                return Some(Err(McapError::UnknownSchema(c.topic, id)));
+                            }
+                        },
+                    };
+                    let info = ChannelInfo {
+                        topic: c.topic,
+                        schema,
+                        message_encoding: c.message_encoding,
+                    };
+                    self.channels.insert(c.id, std::sync::Arc::new(info));
+                }
+                Record::Message { header, data } => {
+                    let Some(channel) = self.channels.get(&header.channel_id) else {
+                        self.done = true;
+                        return Some(Err(McapError::UnknownChannel(
+                            header.sequence,
+                            header.channel_id,
+                        )));
+                    };
+                    return Some(Ok(RawMessage {
+                        channel: channel.clone(),
+                        data: data.into_owned(),
+                    }));
+                }
+                // The summary after it repeats schemas and channels; no messages follow.
+                Record::DataEnd(_) => self.done = true,
+                _ => {}
+            }
+        }
+        None
+    }
+}
 
 /// Errors of writing and reading recordings. Each names the file.
 #[derive(Debug, thiserror::Error)]
@@ -513,17 +614,21 @@ impl Recording {
         Ok(counts)
     }
 
-    fn stream(&self) -> Result<MessageStream<'_>, RecordingError> {
-        let options = if self.is_complete() {
-            Default::default()
-        } else {
-            ReadOptions::IgnoreEndMagic.into()
-        };
-        MessageStream::new_with_options(&self.data, options).map_err(|source| {
-            RecordingError::Mcap {
-                path: self.path.clone(),
-                source,
-            }
+    /// Every message of the file, in order: mcap's sans-io reader with each chunk's CRC
+    /// checked (a flipped bit in a chunk would otherwise read as a message with another value:
+    /// zstd passes many such bits through) and a limit on the size of a record (mcap's
+    /// `MessageStream` has none, and reserves whatever a damaged length field claims).
+    fn stream(&self) -> Result<Messages<'_>, RecordingError> {
+        let options = mcap::sans_io::LinearReaderOptions::default()
+            .with_skip_end_magic(!self.is_complete())
+            .with_validate_chunk_crcs(true)
+            .with_record_length_limit(self.data.len().max(MAX_CHUNK_BYTES as usize));
+        Ok(Messages {
+            buf: &self.data,
+            reader: mcap::sans_io::LinearReader::new_with_options(options),
+            schemas: HashMap::new(),
+            channels: HashMap::new(),
+            done: false,
         })
     }
 
@@ -545,7 +650,7 @@ impl Recording {
             if m.channel.topic != name {
                 continue;
             }
-            let schema = m.channel.schema.as_ref().map(|s| s.name.as_str());
+            let schema = m.channel.schema.as_deref();
             if schema != Some(T::SCHEMA_NAME) || m.channel.message_encoding != "cdr" {
                 return Err(RecordingError::SchemaMismatch {
                     path: self.path.clone(),
@@ -631,7 +736,7 @@ impl Recording {
     ) -> Result<Vec<T>, RecordingError> {
         let reader = mcap::read::LinearReader::new_with_options(
             &self.data,
-            ReadOptions::IgnoreEndMagic.into(),
+            ReadOptions::IgnoreEndMagic | ReadOptions::ValidateChunkCrcs,
         )
         .map_err(|source| RecordingError::Mcap {
             path: self.path.clone(),

@@ -12,8 +12,12 @@
 //! files (f32, no int8) read as they were written. A bfloat16 `w_res` (versions 2 and 3 could
 //! hold one) is refused: bfloat16 storage was retired (the best choice in no case measured, see
 //! the README), and reading it as f32 would predict other bits than it was trained to.
-//! Metadata: `format` = "echoloc-model", `version` = "3", `task`, `d_t`, `class_names` and
-//! `input_names` (JSON arrays), `allow_none`, and provenance (`reservoir`, `lambda`, `training`).
+//! Metadata: `format` = "echoloc-model", `version` = "4", `task`, `d_t`, `class_names` and
+//! `input_names` (JSON arrays), `allow_none`, provenance (`reservoir`, `lambda`, `training`, …),
+//! and `checksum`: the CRC-32 of every tensor (name, dtype, shape, bytes) and every other
+//! metadata entry, in name order, as 8 hex digits. A file changed after it was written (a
+//! flipped bit in a weight would otherwise load as a model that predicts something else) is
+//! refused. Version 4 added the checksum; version 3 files, which have none, load as written.
 
 use crate::esn::{Reservoir, State, Weights};
 use crate::readout::{winner, Readout};
@@ -26,9 +30,34 @@ use std::path::{Path, PathBuf};
 /// The `format` metadata value of every model file.
 pub const FORMAT: &str = "echoloc-model";
 /// The model file version this code writes.
-pub const VERSION: &str = "3";
-/// The versions this code reads (version 3 added int8 W_res; nothing else changed).
-pub const READS: [&str; 2] = ["2", "3"];
+pub const VERSION: &str = "4";
+/// The versions this code reads (version 3 added int8 W_res, version 4 the checksum).
+pub const READS: [&str; 3] = ["2", "3", "4"];
+
+/// The `checksum` of a model file's tensors and metadata (see the module docs).
+fn checksum<'a>(
+    tensors: impl Iterator<Item = (&'a str, Dtype, &'a [usize], &'a [u8])>,
+    meta: &HashMap<String, String>,
+) -> String {
+    let mut h = crc32fast::Hasher::new();
+    let mut tensors: Vec<_> = tensors.collect();
+    tensors.sort_by_key(|t| t.0);
+    for (name, dtype, shape, data) in tensors {
+        h.update(name.as_bytes());
+        h.update(format!("{dtype:?}{shape:?}").as_bytes());
+        h.update(&(data.len() as u64).to_le_bytes());
+        h.update(data);
+    }
+    let mut keys: Vec<&String> = meta.keys().filter(|k| *k != "checksum").collect();
+    keys.sort();
+    for k in keys {
+        for part in [k, &meta[k]] {
+            h.update(&(part.len() as u64).to_le_bytes());
+            h.update(part.as_bytes());
+        }
+    }
+    format!("{:08x}", h.finalize())
+}
 /// Input names in wire order (`SensorFrame::inputs`).
 pub const INPUT_NAMES: [&str; echoloc_schemas::NUM_INPUTS] = [
     "ps0",
@@ -360,6 +389,14 @@ impl Model {
             "input_names".into(),
             serde_json::to_string(&INPUT_NAMES).unwrap(),
         );
+        meta.remove("checksum");
+        let sum = checksum(
+            views
+                .iter()
+                .map(|(n, v)| (n.as_str(), v.dtype(), v.shape(), v.data())),
+            &meta,
+        );
+        meta.insert("checksum".into(), sum);
         let bytes = safetensors::serialize(views, Some(meta)).map_err(|e| ModelError::Damaged {
             path: path.to_path_buf(),
             message: e.to_string(),
@@ -401,8 +438,26 @@ impl Model {
         if !READS.contains(&version.as_str()) {
             return Err(incompatible(format!(
                 "model file version {version}; this build reads versions {}",
-                READS.join(" and ")
+                READS.join(", ")
             )));
+        }
+        match (meta.get("checksum"), version.as_str()) {
+            (Some(want), _) => {
+                let got = checksum(
+                    st.tensors()
+                        .iter()
+                        .map(|(n, v)| (n.as_str(), v.dtype(), v.shape(), v.data())),
+                    &meta,
+                );
+                if &got != want {
+                    return Err(damaged(format!(
+                        "checksum {got} is not the {want} it was written with: the file was \
+                         changed or damaged after it was written"
+                    )));
+                }
+            }
+            (None, "2" | "3") => {} // written before the checksum
+            (None, _) => return Err(damaged("metadata has no 'checksum'".into())),
         }
         let task: Task = get("task")?.parse().map_err(incompatible)?;
         let d_t: u32 = get("d_t")?
@@ -520,6 +575,7 @@ impl Model {
                         | "allow_none"
                         | "class_names"
                         | "input_names"
+                        | "checksum"
                 )
             })
             .collect();
@@ -664,6 +720,85 @@ mod tests {
         }
     }
 
+    type Tensors = Vec<(String, Dtype, Vec<usize>, Vec<u8>)>;
+
+    /// A model file's bytes rewritten by `f` (its metadata and tensors), with the checksum made
+    /// again if the metadata still has one: a file as some writer could have made it.
+    fn rewrite(
+        bytes: &[u8],
+        f: impl FnOnce(&mut HashMap<String, String>, &mut Tensors),
+    ) -> Vec<u8> {
+        let (_, header) = SafeTensors::read_metadata(bytes).unwrap();
+        let mut meta = header.metadata().clone().unwrap_or_default();
+        let st = SafeTensors::deserialize(bytes).unwrap();
+        let mut tensors: Tensors = st
+            .tensors()
+            .into_iter()
+            .map(|(k, t)| (k, t.dtype(), t.shape().to_vec(), t.data().to_vec()))
+            .collect();
+        f(&mut meta, &mut tensors);
+        if meta.contains_key("checksum") {
+            let sum = checksum(
+                tensors
+                    .iter()
+                    .map(|(k, d, s, b)| (k.as_str(), *d, s.as_slice(), b.as_slice())),
+                &meta,
+            );
+            meta.insert("checksum".into(), sum);
+        }
+        let views: Vec<(String, TensorView)> = tensors
+            .iter()
+            .map(|(k, d, s, b)| (k.clone(), TensorView::new(*d, s.clone(), b).unwrap()))
+            .collect();
+        safetensors::serialize(views, Some(meta)).unwrap()
+    }
+
+    #[test]
+    fn a_file_changed_after_it_was_written_is_refused_by_its_checksum() {
+        let dir = tempfile::tempdir().unwrap();
+        let path = dir.path().join("m.safetensors");
+        model(1.0).save(&path).unwrap();
+        let good = std::fs::read(&path).unwrap();
+        let header = u64::from_le_bytes(good[..8].try_into().unwrap()) as usize;
+        // One weight of W_res changed by one unit: a valid model that predicts otherwise.
+        let (_, meta) = SafeTensors::read_metadata(&good).unwrap();
+        let (start, _) = meta.tensors()["w_res"].data_offsets;
+        let mut bytes = good.clone();
+        bytes[8 + header + start] ^= 1;
+        let p = dir.path().join("flipped.safetensors");
+        std::fs::write(&p, &bytes).unwrap();
+        let e = Model::load(&p).unwrap_err().to_string();
+        assert!(
+            e.contains("flipped.safetensors") && e.contains("checksum"),
+            "{e}"
+        );
+        // A metadata value changed: refused too (the checksum covers the metadata).
+        let text = String::from_utf8_lossy(&good[8..8 + header]).into_owned();
+        let at = text.find("\"d_t\":\"").unwrap() + 7;
+        let mut bytes = good.clone();
+        bytes[8 + at] = if bytes[8 + at] == b'1' { b'2' } else { b'1' };
+        std::fs::write(&p, &bytes).unwrap();
+        assert!(Model::load(&p)
+            .unwrap_err()
+            .to_string()
+            .contains("checksum"));
+        // A version 4 file without one is refused; a version 3 file without one loads.
+        let none = rewrite(&good, |m, _| {
+            m.remove("checksum");
+        });
+        std::fs::write(&p, &none).unwrap();
+        assert!(Model::load(&p)
+            .unwrap_err()
+            .to_string()
+            .contains("no 'checksum'"));
+        let v3 = rewrite(&good, |m, _| {
+            m.remove("checksum");
+            m.insert("version".into(), "3".into());
+        });
+        std::fs::write(&p, &v3).unwrap();
+        assert_eq!(Model::load(&p).unwrap(), model(1.0));
+    }
+
     #[test]
     fn damaged_truncated_and_incompatible_files_are_errors() {
         let dir = tempfile::tempdir().unwrap();
@@ -679,16 +814,15 @@ mod tests {
         check(&good[..good.len() / 2], "not a readable safetensors");
         check(&good[..5], "not a readable safetensors");
         check(b"not a model at all", "not a readable safetensors");
-        let at = good
-            .windows(13)
-            .position(|w| w == b"\"version\":\"3\"")
-            .expect("version in the header");
-        let mut newer = good.clone();
-        newer[at + 11] = b'9';
+        let newer = rewrite(&good, |m, _| {
+            m.insert("version".into(), "9".into());
+        });
         check(&newer, "version 9");
-        // Version 2 had no int8 W_res: such a file is not one version 2 wrote.
-        let mut older = good.clone();
-        older[at + 11] = b'2';
+        // Version 2 had no int8 W_res (nor a checksum): such a file is not one version 2 wrote.
+        let older = rewrite(&good, |m, _| {
+            m.remove("checksum");
+            m.insert("version".into(), "2".into());
+        });
         check(&older, "tensor 'w_res' is I8, expected F32");
         // An int8 weight of -128 is outside the exact range.
         let m = model(1.0);
@@ -696,11 +830,10 @@ mod tests {
             panic!("the default dense reservoir is int8")
         };
         let k = values.iter().position(|v| *v == 127 || *v == -127).unwrap();
-        let mut bytes = good.clone();
-        let header = u64::from_le_bytes(good[..8].try_into().unwrap()) as usize;
-        let (_, meta) = SafeTensors::read_metadata(&good).unwrap();
-        let (start, _) = meta.tensors()["w_res"].data_offsets;
-        bytes[8 + header + start + k] = 0x80;
+        let bytes = rewrite(&good, |_, t| {
+            let w = t.iter_mut().find(|t| t.0 == "w_res").unwrap();
+            w.3[k] = 0x80;
+        });
         check(&bytes, "outside -127..=127");
         let e = Model::load(&dir.path().join("missing.safetensors"))
             .unwrap_err()
@@ -725,29 +858,18 @@ mod tests {
             .unwrap();
             m.save(&path).unwrap();
             let bytes = std::fs::read(&path).unwrap();
-            let (_, meta) = SafeTensors::read_metadata(&bytes).unwrap();
-            let st = SafeTensors::deserialize(&bytes).unwrap();
-            let mut owned: Vec<(String, Dtype, Vec<usize>, Vec<u8>)> = Vec::new();
-            for (k, t) in st.tensors() {
-                let (dtype, data) = if k == name {
-                    let bf16: Vec<u8> = t
-                        .data()
-                        .chunks_exact(4)
+            let out = rewrite(&bytes, |meta, tensors| {
+                meta.remove("checksum");
+                meta.insert("version".into(), "3".into());
+                let t = tensors.iter_mut().find(|t| t.0 == name).unwrap();
+                t.1 = Dtype::BF16;
+                t.3 =
+                    t.3.chunks_exact(4)
                         .flat_map(|c| {
                             ((u32::from_le_bytes(c.try_into().unwrap()) >> 16) as u16).to_le_bytes()
                         })
                         .collect();
-                    (Dtype::BF16, bf16)
-                } else {
-                    (t.dtype(), t.data().to_vec())
-                };
-                owned.push((k, dtype, t.shape().to_vec(), data));
-            }
-            let views: Vec<(String, TensorView)> = owned
-                .iter()
-                .map(|(k, d, s, b)| (k.clone(), TensorView::new(*d, s.clone(), b).unwrap()))
-                .collect();
-            let out = safetensors::serialize(views, meta.metadata().clone()).unwrap();
+            });
             std::fs::write(&path, out).unwrap();
             let e = Model::load(&path).unwrap_err().to_string();
             assert!(
