@@ -82,9 +82,18 @@ pub struct Service {
     pub restart: Restart,
     /// For `reservoir` services: the task and the model file (passed as `--model`); a missing
     /// model is trained by the bootstrap on `up`, and `retrain` replaces it.
-    pub task: Option<String>,
+    pub task: Option<echoloc_schemas::Task>,
     /// The model file of a `reservoir` service.
     pub model: Option<PathBuf>,
+}
+
+/// What a `reservoir` service runs: its task and model file (as the config names it).
+#[derive(Debug, Clone, Copy)]
+pub struct ReservoirOf<'a> {
+    /// The task.
+    pub task: echoloc_schemas::Task,
+    /// The model file, relative to the root unless absolute.
+    pub model: &'a Path,
 }
 
 fn default_restart() -> Restart {
@@ -92,6 +101,15 @@ fn default_restart() -> Restart {
 }
 
 impl Service {
+    /// A reservoir service's task and model (a loaded config has both for `bin = "reservoir"`
+    /// and neither for any other service).
+    pub fn reservoir(&self) -> Option<ReservoirOf<'_>> {
+        Some(ReservoirOf {
+            task: self.task?,
+            model: self.model.as_deref()?,
+        })
+    }
+
     /// The value of `--flag VALUE` (or `--flag=VALUE`) in its arguments.
     pub fn arg(&self, flag: &str) -> Option<&str> {
         let eq = format!("{flag}=");
@@ -212,10 +230,7 @@ impl Config {
                 )));
             }
             match (s.bin, &s.task, &s.model) {
-                (Bin::Reservoir, Some(task), Some(_)) => {
-                    task.parse::<echoloc_schemas::Task>()
-                        .map_err(|e| bad(format!("service '{}': {e}", s.name)))?;
-                }
+                (Bin::Reservoir, Some(_), Some(_)) => {}
                 (Bin::Reservoir, _, _) => {
                     return Err(bad(format!(
                         "service '{}': a reservoir service needs `task` and `model`",

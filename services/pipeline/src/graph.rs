@@ -70,13 +70,16 @@ impl Graph {
                     }
                 }
                 Bin::Reservoir => {
-                    let task: Task = s.task.as_deref().unwrap_or_default().parse().map_err(bad)?;
+                    let r = s.reservoir().ok_or_else(|| {
+                        bad("a reservoir service needs `task` and `model`".into())
+                    })?;
+                    let task: Task = r.task;
                     let d_t = match s.arg("--d-t") {
                         Some(d) => d
                             .parse()
                             .map_err(|_| bad(format!("--d-t {d}: not a number")))?,
                         None => {
-                            let path = c.resolve(s.model.as_ref().expect("checked by the config"));
+                            let path = c.resolve(r.model);
                             echoloc_reservoir::service::load_model(&path, None)
                                 .map_err(|e| bad(e.to_string()))?
                                 .d_t

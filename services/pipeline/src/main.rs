@@ -275,8 +275,8 @@ fn preflight(c: &Config, bin_dir: &Path) -> anyhow::Result<()> {
 }
 
 fn check_models(c: &Config) -> anyhow::Result<()> {
-    for s in c.services.iter().filter(|s| s.model.is_some()) {
-        let path = c.resolve(s.model.as_ref().expect("filtered"));
+    for (s, r) in c.services.iter().filter_map(|s| Some((s, s.reservoir()?))) {
+        let path = c.resolve(r.model);
         let d_t = s
             .arg("--d-t")
             .map(str::parse::<u32>)
@@ -284,9 +284,9 @@ fn check_models(c: &Config) -> anyhow::Result<()> {
             .with_context(|| format!("service '{}': --d-t is not a number", s.name))?;
         let m = echoloc_reservoir::service::load_model(&path, d_t)
             .with_context(|| format!("service '{}'", s.name))?;
-        let task = s.task.as_deref().unwrap_or_default();
+        let task = r.task;
         anyhow::ensure!(
-            m.task.name() == task,
+            m.task == task,
             "service '{}': {} is a {} model, the service is for {task}",
             s.name,
             path.display(),
@@ -310,7 +310,7 @@ fn run_step(what: &str, cmd: &mut Command) -> anyhow::Result<()> {
 fn train(
     c: &Config,
     bin_dir: &Path,
-    task: &str,
+    task: echoloc_schemas::Task,
     recordings: &[PathBuf],
     model: &Path,
     reservoirs: u32,
@@ -320,7 +320,7 @@ fn train(
     let mut cmd = Command::new(bin_dir.join("trainer"));
     cmd.arg("train")
         .arg("--task")
-        .arg(task)
+        .arg(task.name())
         .args(recordings)
         .arg("--out-dir")
         .arg(&out)
@@ -350,7 +350,8 @@ fn bootstrap(c: &Config, bin_dir: &Path) -> anyhow::Result<()> {
     let missing: Vec<_> = c
         .services
         .iter()
-        .filter(|s| s.model.as_ref().is_some_and(|m| !c.resolve(m).exists()))
+        .filter_map(|s| s.reservoir())
+        .filter(|r| !c.resolve(r.model).exists())
         .collect();
     if missing.is_empty() {
         return Ok(());
@@ -359,8 +360,7 @@ fn bootstrap(c: &Config, bin_dir: &Path) -> anyhow::Result<()> {
         anyhow::bail!(
             "{}: model {} is missing and the config has no [bootstrap] to train it",
             c.path.display(),
-            c.resolve(missing[0].model.as_ref().expect("filtered"))
-                .display()
+            c.resolve(missing[0].model).display()
         );
     };
     let rec = c.resolve(&b.recording);
@@ -385,14 +385,13 @@ fn bootstrap(c: &Config, bin_dir: &Path) -> anyhow::Result<()> {
             &mut cmd,
         )?;
     }
-    for s in missing {
-        let task = s.task.as_deref().expect("checked by the config");
+    for r in missing {
         train(
             c,
             bin_dir,
-            task,
+            r.task,
             std::slice::from_ref(&rec),
-            &c.resolve(s.model.as_ref().expect("filtered")),
+            &c.resolve(r.model),
             b.reservoirs,
         )?;
     }
@@ -643,10 +642,9 @@ fn retrain(c: &Config, bin_dir: &Path, reservoirs: Option<u32>) -> anyhow::Resul
         .or(c.bootstrap.as_ref().map(|b| b.reservoirs))
         .unwrap_or(3);
     let state = supervisor::read_state(c)?.filter(|s| s.supervisor_alive());
-    for s in c.services.iter().filter(|s| s.model.is_some()) {
-        let task = s.task.as_deref().expect("checked by the config");
-        let model = c.resolve(s.model.as_ref().expect("filtered"));
-        train(c, bin_dir, task, &recordings, &model, k)?;
+    for (s, r) in c.services.iter().filter_map(|s| Some((s, s.reservoir()?))) {
+        let model = c.resolve(r.model);
+        train(c, bin_dir, r.task, &recordings, &model, k)?;
         // The service also notices the new file by itself; SIGHUP makes it immediate.
         if let Some(pid) = state
             .as_ref()
