@@ -21,19 +21,11 @@ const T: usize = 10_000;
 const K: usize = 30;
 
 fn inputs() -> Vec<Vec<f32>> {
-    // deterministic pseudo-random inputs in [-1, 1]
-    let mut s = 0x2545_f491_4f6c_dd1du64;
+    // Seeded pseudo-random inputs in [-1, 1).
+    use rand::{Rng, SeedableRng};
+    let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(0x2545_f491_4f6c_dd1d);
     (0..T)
-        .map(|_| {
-            (0..D)
-                .map(|_| {
-                    s ^= s << 13;
-                    s ^= s >> 7;
-                    s ^= s << 17;
-                    (s >> 11) as f32 / (1u64 << 53) as f32 * 2.0 - 1.0
-                })
-                .collect()
-        })
+        .map(|_| (0..D).map(|_| rng.random_range(-1.0..1.0)).collect())
         .collect()
 }
 

@@ -740,15 +740,9 @@ mod tests {
     use crate::cpu::Simd;
 
     fn matrix(n: usize, seed: u64) -> Vec<i8> {
-        let mut s = seed.wrapping_mul(0x9e37_79b9_7f4a_7c15) | 1;
-        (0..n * n)
-            .map(|_| {
-                s ^= s << 13;
-                s ^= s >> 7;
-                s ^= s << 17;
-                (((s >> 40) % 255) as i32 - 127) as i8
-            })
-            .collect()
+        use rand::{Rng, SeedableRng};
+        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(seed);
+        (0..n * n).map(|_| rng.random_range(-127..=127)).collect()
     }
 
     fn state(n: usize) -> Vec<f32> {

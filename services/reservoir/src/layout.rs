@@ -304,14 +304,12 @@ pub(crate) mod test_support {
         dense: &[T],
         density: f64,
     ) -> (Vec<u32>, Vec<u32>, Vec<T>) {
+        use rand::{Rng, SeedableRng};
         let (mut row_ptr, mut cols, mut values) = (vec![0u32], vec![], vec![]);
-        let mut s = 0x1234_5678u64 ^ n as u64;
+        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(0x1234_5678 ^ n as u64);
         for i in 0..n {
             for j in 0..n {
-                s ^= s << 13;
-                s ^= s >> 7;
-                s ^= s << 17;
-                if ((s >> 11) as f64 / (1u64 << 53) as f64) < density {
+                if rng.random::<f64>() < density {
                     cols.push(j as u32);
                     values.push(dense[i * n + j]);
                 }
