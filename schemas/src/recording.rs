@@ -608,7 +608,13 @@ impl Recording {
         for m in self.stream()? {
             match m {
                 Ok(m) => *counts.entry(m.channel.topic.clone()).or_insert(0) += 1,
-                Err(_) => break, // torn tail of a cut-short file
+                Err(McapError::UnexpectedEof) => break, // torn tail of a cut-short file
+                Err(source) => {
+                    return Err(RecordingError::Mcap {
+                        path: self.path.clone(),
+                        source,
+                    })
+                }
             }
         }
         Ok(counts)
@@ -619,10 +625,12 @@ impl Recording {
     /// zstd passes many such bits through) and a limit on the size of a record (mcap's
     /// `MessageStream` has none, and reserves whatever a damaged length field claims).
     fn stream(&self) -> Result<Messages<'_>, RecordingError> {
+        // Prevalidated: a chunk's CRC is checked before any of its records is read, so none of
+        // a damaged chunk's messages gets out, nor a record that only looks like data end.
         let options = mcap::sans_io::LinearReaderOptions::default()
             .with_skip_end_magic(!self.is_complete())
-            .with_validate_chunk_crcs(true)
-            .with_record_length_limit(self.data.len().max(MAX_CHUNK_BYTES as usize));
+            .with_prevalidate_chunk_crcs(true)
+            .with_record_length_limit(MAX_CHUNK_BYTES as usize);
         Ok(Messages {
             buf: &self.data,
             reader: mcap::sans_io::LinearReader::new_with_options(options),
@@ -639,7 +647,9 @@ impl Recording {
         for m in self.stream()? {
             let m = match m {
                 Ok(m) => m,
-                Err(_) if !self.is_complete() => break, // torn tail of a cut-short file
+                // The torn tail of a cut-short file; any other error (a failed chunk CRC, an
+                // unknown channel) is damage, in a cut-short file too.
+                Err(McapError::UnexpectedEof) if !self.is_complete() => break,
                 Err(source) => {
                     return Err(RecordingError::Mcap {
                         path: self.path.clone(),

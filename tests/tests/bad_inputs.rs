@@ -94,12 +94,41 @@ fn repo() -> PathBuf {
     Path::new(env!("CARGO_MANIFEST_DIR")).join("..")
 }
 
+/// A small rooms model of p2 (`neurons` neurons), as this build saves it. (A clone has no
+/// trained models: `up` makes them.)
+fn small_model(neurons: usize) -> echoloc_reservoir::model::Model {
+    use echoloc_reservoir::esn::{Reservoir, ReservoirConfig};
+    use echoloc_reservoir::model::{Model, Normalizer};
+    use echoloc_reservoir::readout::Readout;
+    let n = neurons;
+    Model {
+        task: echoloc_schemas::Task::Rooms,
+        d_t: 20,
+        class_names: ["1", "2", "3", "4"].map(String::from).to_vec(),
+        allow_none: false,
+        reservoir: Reservoir::build(&ReservoirConfig {
+            neurons: n,
+            ..Default::default()
+        })
+        .unwrap(),
+        readout: Readout::from_weights(
+            n,
+            4,
+            (0..4 * (n + 1)).map(|i| (i % 5) as f32 * 0.1).collect(),
+        )
+        .unwrap(),
+        normalizer: Normalizer {
+            mean: vec![0.0; 10],
+            std: vec![1.0; 10],
+        },
+        provenance: [("world".to_string(), "p2".to_string())].into(),
+    }
+}
+
 #[test]
 fn a_damaged_model_file_is_refused_or_is_the_model_that_was_written() {
     let dir = tempfile::tempdir().unwrap();
-    // The committed model, saved again by this build (version 4, with its checksum).
-    let original =
-        echoloc_reservoir::model::Model::load(&repo().join("models/rooms.safetensors")).unwrap();
+    let original = small_model(200);
     let good_path = dir.path().join("good.safetensors");
     original.save(&good_path).unwrap();
     let good = std::fs::read(&good_path).unwrap();
@@ -299,8 +328,9 @@ fn the_bridges_decoders_take_any_bytes_without_a_panic() {
 fn the_committed_bad_files_are_refused_by_the_binaries_with_exit_1_and_the_file_named() {
     let corpus = repo().join("tests/corpus");
     let bin = util::bin("trainer").parent().unwrap().to_path_buf();
-    let good_model = repo().join("models/rooms.safetensors");
     let dir = tempfile::tempdir().unwrap();
+    let good_model = dir.path().join("good.safetensors");
+    small_model(16).save(&good_model).unwrap();
     let good_rec = dir.path().join("good.mcap");
     small_recording(&good_rec);
     let mut checked = 0;
@@ -363,33 +393,10 @@ fn the_committed_bad_files_are_refused_by_the_binaries_with_exit_1_and_the_file_
 #[test]
 #[ignore]
 fn make_corpus() {
-    use echoloc_reservoir::esn::{Reservoir, ReservoirConfig};
-    use echoloc_reservoir::model::{Model, Normalizer};
-    use echoloc_reservoir::readout::Readout;
     let corpus = repo().join("tests/corpus");
     std::fs::create_dir_all(&corpus).unwrap();
     let write = |name: &str, bytes: &[u8]| std::fs::write(corpus.join(name), bytes).unwrap();
-    // A small rooms model of p2 (16 neurons), as this build saves it.
-    let model = Model {
-        task: echoloc_schemas::Task::Rooms,
-        d_t: 20,
-        class_names: ["room 1", "room 2", "room 3", "room 4"]
-            .map(String::from)
-            .to_vec(),
-        allow_none: false,
-        reservoir: Reservoir::build(&ReservoirConfig {
-            neurons: 16,
-            ..Default::default()
-        })
-        .unwrap(),
-        readout: Readout::from_weights(16, 4, (0..4 * 17).map(|i| (i % 5) as f32 * 0.1).collect())
-            .unwrap(),
-        normalizer: Normalizer {
-            mean: vec![0.0; 10],
-            std: vec![1.0; 10],
-        },
-        provenance: [("world".to_string(), "p2".to_string())].into(),
-    };
+    let model = small_model(16);
     let dir = tempfile::tempdir().unwrap();
     let p = dir.path().join("m.safetensors");
     model.save(&p).unwrap();

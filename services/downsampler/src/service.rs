@@ -91,7 +91,12 @@ pub struct Report {
 
 /// The first block a raw stream starting at `first_seq` can complete.
 fn first_block(first_seq: u64, d_t: u32) -> u64 {
-    first_seq.div_ceil(d_t as u64)
+    let b = echoloc_schemas::blocks::block_of(first_seq, d_t);
+    if echoloc_schemas::blocks::starts_block(first_seq, d_t) {
+        b
+    } else {
+        b + 1
+    }
 }
 
 /// Runs until SIGINT/SIGTERM (after publishing what the queued raw frames complete).

@@ -164,7 +164,7 @@ impl Matrix {
         let kernel = dense_kernel(level);
         #[cfg(target_arch = "x86_64")]
         if kernel == Kernel::Avx512Vnni {
-            // SAFETY: the level is available (asserted above), so the CPU has AVX-512 F and DQ.
+            // SAFETY: the level is available (asserted above), so the CPU has AVX-512 F and BW.
             unsafe { quantize_avx512(x, operand) };
         } else {
             quantize(x, &mut operand.q);

@@ -428,6 +428,22 @@ impl Model {
                 .cloned()
                 .ok_or_else(|| incompatible(format!("metadata has no '{k}'")))
         };
+        // The checksum, if there is one, first: a damaged file is damaged, whatever its
+        // (damaged) fields say.
+        if let Some(want) = meta.get("checksum") {
+            let got = checksum(
+                st.tensors()
+                    .iter()
+                    .map(|(n, v)| (n.as_str(), v.dtype(), v.shape(), v.data())),
+                &meta,
+            );
+            if &got != want {
+                return Err(damaged(format!(
+                    "checksum {got} is not the {want} it was written with: the file was \
+                     changed or damaged after it was written"
+                )));
+            }
+        }
         if get("format")? != FORMAT {
             return Err(incompatible(format!(
                 "format is '{}', expected '{FORMAT}'",
@@ -441,24 +457,9 @@ impl Model {
                 READS.join(", ")
             )));
         }
-        match (meta.get("checksum"), version.as_str()) {
-            (Some(want), _) => {
-                let got = checksum(
-                    st.tensors()
-                        .iter()
-                        .map(|(n, v)| (n.as_str(), v.dtype(), v.shape(), v.data())),
-                    &meta,
-                );
-                if &got != want {
-                    return Err(damaged(format!(
-                        "checksum {got} is not the {want} it was written with: the file was \
-                         changed or damaged after it was written"
-                    )));
-                }
-            }
-            (None, "2" | "3") => {} // written before the checksum
-            (None, _) => return Err(damaged("metadata has no 'checksum'".into())),
-        }
+        if meta.get("checksum").is_none() && !matches!(version.as_str(), "2" | "3") {
+            return Err(damaged("metadata has no 'checksum'".into()));
+        } // versions 2 and 3 were written before the checksum
         let task: Task = get("task")?.parse().map_err(incompatible)?;
         let d_t: u32 = get("d_t")?
             .parse()

@@ -100,7 +100,7 @@ pub fn analyse(recording: &Path, window: u64) -> Result<KidnapReport, TrainError
     let mut kidnapped = vec![false; n];
     for t in &truth {
         let i = (t.seq - first) as usize;
-        label[i] = t.location;
+        label[i] = t.label(Task::Locations);
         kidnapped[i] = t.kidnapped != 0;
     }
     let mut predicted = vec![-2i32; n];

@@ -660,8 +660,9 @@ impl Data {
         let m = self.model.raw();
         let mut start = from;
         let mut travelled = 0.0;
-        // Each moving geom met is passed once, so this ends within ngeom rays.
-        for _ in 0..=m.ngeom.max(0) {
+        // A ray that starts just inside a moving geom meets it again where it leaves it, so
+        // each moving geom takes at most two rays: this ends within 2·ngeom + 1.
+        for _ in 0..=2 * m.ngeom.max(0) {
             let mut geom: i32 = -1;
             // SAFETY: the live model and its data (`&self`: nothing mutates them meanwhile);
             // `start` and `dir` are 3 numbers each, as mj_ray reads; a null geomgroup means
