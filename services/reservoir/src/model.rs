@@ -457,7 +457,7 @@ impl Model {
                 READS.join(", ")
             )));
         }
-        if meta.get("checksum").is_none() && !matches!(version.as_str(), "2" | "3") {
+        if !meta.contains_key("checksum") && !matches!(version.as_str(), "2" | "3") {
             return Err(damaged("metadata has no 'checksum'".into()));
         } // versions 2 and 3 were written before the checksum
         let task: Task = get("task")?.parse().map_err(incompatible)?;
