@@ -148,8 +148,8 @@ fn a_damaged_model_file_is_refused_or_is_the_model_that_was_written() {
     assert!(refused * 100 >= n * 99, "{refused} of {n} refused");
 }
 
-/// A small recording: 300 frames and their truth, in 2 KiB chunks (many of them).
-fn small_recording(path: &Path) -> (Vec<SensorFrame>, Vec<Truth>) {
+/// A small recording: `count` frames and their truth, in 2 KiB chunks (many of them).
+fn small_recording(path: &Path, count: u64) -> (Vec<SensorFrame>, Vec<Truth>) {
     let mut w = RecordingOptions::new()
         .chunk_size(2048)
         .create(path)
@@ -159,7 +159,7 @@ fn small_recording(path: &Path) -> (Vec<SensorFrame>, Vec<Truth>) {
         w.channel(&topic::truth()).unwrap(),
     );
     let (mut frames, mut truth) = (Vec::new(), Vec::new());
-    for seq in 0..300u64 {
+    for seq in 0..count {
         let mut f = SensorFrame {
             seq,
             stamp_ns: (seq + 1) * 64_000_000,
@@ -206,7 +206,7 @@ fn as_written<T: PartialEq + Copy + std::fmt::Debug>(
 fn a_damaged_recording_is_refused_or_reads_back_only_what_was_written() {
     let dir = tempfile::tempdir().unwrap();
     let good_path = dir.path().join("good.mcap");
-    let (frames, truth) = small_recording(&good_path);
+    let (frames, truth) = small_recording(&good_path, 300);
     let good = std::fs::read(&good_path).unwrap();
     let cases = damaged(&good, 96, 400, 60, 2);
     let path = dir.path().join("damaged.mcap");
@@ -332,7 +332,7 @@ fn the_committed_bad_files_are_refused_by_the_binaries_with_exit_1_and_the_file_
     let good_model = dir.path().join("good.safetensors");
     small_model(16).save(&good_model).unwrap();
     let good_rec = dir.path().join("good.mcap");
-    small_recording(&good_rec);
+    small_recording(&good_rec, 300);
     let mut checked = 0;
     let mut entries: Vec<_> = std::fs::read_dir(&corpus)
         .unwrap()
@@ -413,7 +413,7 @@ fn make_corpus() {
     write("model-header-only.safetensors", &good[..8]);
     // A recording: truncated inside its header, a flipped bit in its first chunk, garbage.
     let r = dir.path().join("r.mcap");
-    small_recording(&r);
+    small_recording(&r, 40); // a few chunks: a small fixture
     let rec = std::fs::read(&r).unwrap();
     write("recording-truncated.mcap", &rec[..40]);
     let mut rf = rec.clone();
