@@ -2,7 +2,7 @@
 """The ReservoirPy reference for `deploy/reproduce`: the same rows, on the same data, with
 ReservoirPy's reservoir in place of ours.
 
-`trainer reproduce run` writes, for each row compared, DIR/reference/<id>.json: the normalised
+`reproduce run` writes, for each row compared, DIR/reference/<id>.json: the normalised
 block inputs (the downsampler's block means), the labels, the folds, the λ grid and the reservoir
 hyper-parameters. This script builds ReservoirPy reservoirs with those hyper-parameters (n_r
 neurons in pools of leak rates, W ~ N(0, 1) at spectral radius 0.9, W_in and the bias in {-s, 0, +s}
@@ -140,7 +140,7 @@ def main():
     folder = Path(sys.argv[1]) / "reference"
     exports = sorted(p for p in folder.glob("*.json") if p.name != "results.json")
     if not exports:
-        sys.exit(f"reservoirpy_reference: no exports in {folder} (run `trainer reproduce run` first)")
+        sys.exit(f"reservoirpy_reference: no exports in {folder} (run `reproduce run` first)")
     rows = {}
     for path in exports:
         ex = json.loads(path.read_text())

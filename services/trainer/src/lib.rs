@@ -11,12 +11,9 @@
 #![warn(missing_docs)]
 
 pub mod data;
-pub mod kidnap;
 pub mod plots;
 pub mod protocol;
 pub mod report;
-pub mod reproduce;
-pub mod results_page;
 
 use echoloc_reservoir::esn::ReservoirConfig;
 use echoloc_reservoir::ReservoirError;
@@ -401,7 +398,7 @@ pub struct TrainOutput {
 
 /// What a model file records of how it was made (every writer of models: `train` and
 /// `reproduce`): the reservoir, the readout's λ and labelling, the world, and `training`.
-pub(crate) fn model_provenance(
+pub fn model_provenance(
     settings: &Settings,
     readout: &protocol::ChosenReadout,
     world: &str,
@@ -424,7 +421,8 @@ pub(crate) fn model_provenance(
     ])
 }
 
-pub(crate) fn write(path: &Path, bytes: &[u8]) -> Result<(), TrainError> {
+/// Writes `bytes` to `path`; an error names the file.
+pub fn write(path: &Path, bytes: &[u8]) -> Result<(), TrainError> {
     std::fs::write(path, bytes).map_err(|source| TrainError::Io {
         path: path.to_path_buf(),
         source,

@@ -1,12 +1,12 @@
-//! `trainer reproduce page`: the results page (`docs/results.md`) from what one run of
+//! `reproduce page`: the results page (`docs/results.md`) from what one run of
 //! `deploy/reproduce` measured: `reproduce run`'s experiments, the ReservoirPy reference's
 //! results and the kidnapping recording. Every number on the page comes from those files; the
-//! paper's come from its tables ([`crate::reproduce::paper_row`]).
+//! paper's come from its tables ([`crate::experiments::paper_row`]).
 
+use crate::experiments::{paper_row, ExperimentResult, Mode, Reproduction};
 use crate::kidnap::KidnapReport;
-use crate::report::MeanStd;
-use crate::reproduce::{paper_row, ExperimentResult, Mode, Reproduction};
-use crate::TrainError;
+use echoloc_trainer::report::MeanStd;
+use echoloc_trainer::TrainError;
 use serde::Deserialize;
 use std::collections::BTreeMap;
 use std::fmt::Write;
@@ -182,7 +182,55 @@ pub fn check(r: &Reproduction) -> Result<(), String> {
 /// The page as markdown.
 pub fn markdown(r: &Reproduction, inp: &PageInputs) -> String {
     let mut m = String::new();
-    let fig = |name: &str| format!("{}{name}", inp.figures);
+    for section in [
+        setup, table3, table5, table6, fig5, kidnapping, extra_rows, summary,
+    ] {
+        section(&mut m, r, inp);
+    }
+    m
+}
+
+/// A figure's link.
+fn fig(inp: &PageInputs, name: &str) -> String {
+    format!("{}{name}", inp.figures)
+}
+
+/// A table's rows: ours (`row_of`), then ReservoirPy's, whose ids are "<id>" (its Reservoir
+/// node) or "<id>@paper-equation". Rows not run are left out.
+fn rows(
+    m: &mut String,
+    r: &Reproduction,
+    inp: &PageInputs,
+    ours: &[(&str, &str)],
+    theirs: &[(&str, &str)],
+    classes: usize,
+) {
+    for (id, label) in ours {
+        if let Some(x) = r.get(id) {
+            *m += &row_of(x, label, classes);
+            *m += "\n";
+        }
+    }
+    for (id, label) in theirs {
+        let Some(rr) = inp.reference.and_then(|rf| rf.rows.get(*id)) else {
+            continue;
+        };
+        let Some(e) = r.get(id.split('@').next().unwrap_or(id)) else {
+            continue;
+        };
+        let _ = writeln!(
+            m,
+            "| {label} | {} | {} | {} |{}",
+            e.frames,
+            pm(&rr.train),
+            pm(&rr.test),
+            " - |".repeat(classes)
+        );
+    }
+}
+
+/// The title, what made the page, the recordings, the protocol and the software.
+fn setup(m: &mut String, r: &Reproduction, inp: &PageInputs) {
     let _ = writeln!(
         m,
         "# Reproducing Antonelo, Schrauwen & Stroobandt (2008) on echoloc's MuJoCo worlds\n"
@@ -200,8 +248,8 @@ pub fn markdown(r: &Reproduction, inp: &PageInputs) -> String {
         inp.total_seconds
             .map_or(String::new(), |t| format!(", the whole run {t:.0} s"))
     );
-    m += "## Setup\n\n";
-    m += "| recording | world | seed | frames | frame period | IR range | IR noise |\n|---|---|---|---|---|---|---|\n";
+    *m += "## Setup\n\n";
+    *m += "| recording | world | seed | frames | frame period | IR range | IR noise |\n|---|---|---|---|---|---|---|\n";
     for (path, (run, frames)) in &r.recordings {
         let g = |k: &str| run.get(k).cloned().unwrap_or_else(|| "?".into());
         let period = run
@@ -231,42 +279,17 @@ pub fn markdown(r: &Reproduction, inp: &PageInputs) -> String {
         r.plan.seed + r.plan.reservoirs as u64 - 1,
         storage_sentence(&r.experiments)
     );
-    let mut sw: Vec<String> = vec![format!("echoloc-trainer {}", r.version)];
+    let mut sw: Vec<String> = vec![format!("echoloc {}", r.version)];
     sw.extend(inp.software.iter().map(|(k, v)| format!("{k} {v}")));
     if let Some(rf) = inp.reference {
         sw.extend(rf.versions.iter().map(|(k, v)| format!("{k} {v}")));
     }
     let _ = writeln!(m, "Software: {}.\n", sw.join(", "));
+}
 
-    // A table's rows: ours (`row_of`), then ReservoirPy's, whose ids are "<id>" (its Reservoir
-    // node) or "<id>@paper-equation". Rows not run are left out.
-    let rows = |m: &mut String, ours: &[(&str, &str)], theirs: &[(&str, &str)], classes: usize| {
-        for (id, label) in ours {
-            if let Some(x) = r.get(id) {
-                *m += &row_of(x, label, classes);
-                *m += "\n";
-            }
-        }
-        for (id, label) in theirs {
-            let Some(rr) = inp.reference.and_then(|rf| rf.rows.get(*id)) else {
-                continue;
-            };
-            let Some(e) = r.get(id.split('@').next().unwrap_or(id)) else {
-                continue;
-            };
-            let _ = writeln!(
-                m,
-                "| {label} | {} | {} | {} |{}",
-                e.frames,
-                pm(&rr.train),
-                pm(&rr.test),
-                " - |".repeat(classes)
-            );
-        }
-    };
-
-    // Table 3.
-    m += "## Table 3: events (world p1)\n\n";
+/// Table 3: events.
+fn table3(m: &mut String, r: &Reproduction, inp: &PageInputs) {
+    *m += "## Table 3: events (world p1)\n\n";
     if let Some(e) = r.get("events") {
         let names: Vec<String> = e
             .per_class
@@ -298,7 +321,9 @@ pub fn markdown(r: &Reproduction, inp: &PageInputs) -> String {
         }
         let n = names.len();
         rows(
-            &mut m,
+            m,
+            r,
+            inp,
             &[
                 ("events", "**echoloc**"),
                 (
@@ -333,12 +358,18 @@ pub fn markdown(r: &Reproduction, inp: &PageInputs) -> String {
             "Folds that chose Fisher labels on validation: {} of {}.\n",
             e.fisher_folds.0, e.fisher_folds.1
         );
-        let _ = writeln!(m, "![events timeline]({})\n", fig("events-timeline.png"));
+        let _ = writeln!(
+            m,
+            "![events timeline]({})\n",
+            fig(inp, "events-timeline.png")
+        );
     }
+}
 
-    // Table 5.
-    m += "## Table 5: locations (world p2, 30 points)\n\n";
-    m += "| | raw frames | train | test |\n|---|---|---|---|\n";
+/// Table 5: locations.
+fn table5(m: &mut String, r: &Reproduction, inp: &PageInputs) {
+    *m += "## Table 5: locations (world p2, 30 points)\n\n";
+    *m += "| | raw frames | train | test |\n|---|---|---|---|\n";
     if let Some(p) = paper_row("locations-one-leak") {
         let _ = writeln!(
             m,
@@ -358,7 +389,9 @@ pub fn markdown(r: &Reproduction, inp: &PageInputs) -> String {
         );
     }
     rows(
-        &mut m,
+        m,
+        r,
+        inp,
         &[
             ("locations-one-leak", "**echoloc, one leak rate α = 1**"),
             ("locations", "**echoloc, 3 pools α = 0.05, 0.8, 1**"),
@@ -397,13 +430,15 @@ pub fn markdown(r: &Reproduction, inp: &PageInputs) -> String {
         let _ = writeln!(
             m,
             "![locations timeline]({})\n\n![locations occupancy]({})\n",
-            fig("locations-timeline.png"),
-            fig("locations-occupancy.png")
+            fig(inp, "locations-timeline.png"),
+            fig(inp, "locations-occupancy.png")
         );
     }
+}
 
-    // Table 6.
-    m += "## Table 6: rooms (world p2, 4 rooms)\n\n";
+/// Table 6: rooms.
+fn table6(m: &mut String, r: &Reproduction, inp: &PageInputs) {
+    *m += "## Table 6: rooms (world p2, 4 rooms)\n\n";
     if let Some(e) = r.get("rooms") {
         let n = e.per_class.len();
         let _ = writeln!(
@@ -430,7 +465,9 @@ pub fn markdown(r: &Reproduction, inp: &PageInputs) -> String {
             );
         }
         rows(
-            &mut m,
+            m,
+            r,
+            inp,
             &[
                 ("rooms", "**echoloc**"),
                 ("rooms-one-leak", "one leak rate α = 1"),
@@ -457,12 +494,14 @@ pub fn markdown(r: &Reproduction, inp: &PageInputs) -> String {
             pct(e.chance),
             verdict(e)
         );
-        let _ = writeln!(m, "![rooms timeline]({})\n", fig("rooms-timeline.png"));
+        let _ = writeln!(m, "![rooms timeline]({})\n", fig(inp, "rooms-timeline.png"));
     }
+}
 
-    // Fig. 5.
-    m += "## Fig. 5: events, test performance over d_t and reservoir size\n\n";
-    let sweep = crate::reproduce::sweep_points(r);
+/// Fig. 5: the d_t × n_r sweep.
+fn fig5(m: &mut String, r: &Reproduction, inp: &PageInputs) {
+    *m += "## Fig. 5: events, test performance over d_t and reservoir size\n\n";
+    let sweep = crate::experiments::sweep_points(r);
     let mut sizes: Vec<usize> = sweep.iter().map(|p| p.0).collect();
     sizes.sort_unstable();
     sizes.dedup();
@@ -504,12 +543,14 @@ pub fn markdown(r: &Reproduction, inp: &PageInputs) -> String {
             pct(best.2)
         );
     }
-    let _ = writeln!(m, "![Fig. 5]({})\n", fig("fig5-dt-size.png"));
+    let _ = writeln!(m, "![Fig. 5]({})\n", fig(inp, "fig5-dt-size.png"));
+}
 
-    // Kidnapping.
-    m += "## Kidnapping (Fig. 11), through the live pipeline\n\n";
+/// Fig. 11: the kidnapping run.
+fn kidnapping(m: &mut String, _r: &Reproduction, inp: &PageInputs) {
+    *m += "## Kidnapping (Fig. 11), through the live pipeline\n\n";
     match inp.kidnap {
-        None => m += "Not run.\n\n",
+        None => *m += "Not run.\n\n",
         Some(k) => {
             let name = |c: i32| {
                 inp.location_names
@@ -537,7 +578,7 @@ pub fn markdown(r: &Reproduction, inp: &PageInputs) -> String {
                 crate::kidnap::RECOVERED_AFTER,
                 k.window
             );
-            m += "| frame | from point | to point | right before | right again after (raw frames) | points passed | right after |\n|---|---|---|---|---|---|---|\n";
+            *m += "| frame | from point | to point | right before | right again after (raw frames) | points passed | right after |\n|---|---|---|---|---|---|---|\n";
             for e in &k.kidnappings {
                 let _ = writeln!(
                     m,
@@ -568,12 +609,14 @@ pub fn markdown(r: &Reproduction, inp: &PageInputs) -> String {
                     sorted[sorted.len() / 2]
                 );
             }
-            let _ = writeln!(m, "\n![kidnapping]({})\n", fig("kidnapping.png"));
+            let _ = writeln!(m, "\n![kidnapping]({})\n", fig(inp, "kidnapping.png"));
         }
     }
+}
 
-    // What the extra rows measure, as differences of test means.
-    m += "## What the extra rows say (test, percentage points)\n\n";
+/// What the extra rows measure, as differences of test means, and what the driving-distance rows imply.
+fn extra_rows(m: &mut String, r: &Reproduction, inp: &PageInputs) {
+    *m += "## What the extra rows say (test, percentage points)\n\n";
     let delta = |a: &str, b: &str| -> Option<f64> {
         Some(100.0 * (r.get(a)?.test.mean - r.get(b)?.test.mean))
     };
@@ -633,7 +676,7 @@ pub fn markdown(r: &Reproduction, inp: &PageInputs) -> String {
             let _ = writeln!(m, "- {task}: {}.", parts.join("; "));
         }
     }
-    m += "\n";
+    *m += "\n";
 
     // What the driving-distance rows imply, said only when this run's numbers show it.
     let short = |id: &str| {
@@ -646,7 +689,7 @@ pub fn markdown(r: &Reproduction, inp: &PageInputs) -> String {
             && delta(t, &format!("{t}-32ms")).is_some_and(|d| d > 0.0)
     });
     if (short("locations") || short("rooms")) && driving {
-        m += "Reading these rows: for locations and rooms, how far the robot drives in the \
+        *m += "Reading these rows: for locations and rooms, how far the robot drives in the \
               recording decides most of the result. The same number of frames at 32 ms (half \
               the driving) does worse, and the same run continued to twice the frames does \
               better than the paper's figures. So where a row falls short at the paper's \
@@ -654,9 +697,11 @@ pub fn markdown(r: &Reproduction, inp: &PageInputs) -> String {
               branches in every room, each test fold holds sequences of branch choices the \
               training folds saw rarely, and train performance stays far above test.\n\n";
     }
+}
 
-    // Summary.
-    m += "## Against the paper's targets\n\n";
+/// The main rows against the paper's targets.
+fn summary(m: &mut String, r: &Reproduction, _inp: &PageInputs) {
+    *m += "## Against the paper's targets\n\n";
     for id in ["events", "locations-one-leak", "locations", "rooms"] {
         if let Some(e) = r.get(id) {
             let _ = writeln!(m, "- {}", verdict(e));
@@ -670,13 +715,12 @@ pub fn markdown(r: &Reproduction, inp: &PageInputs) -> String {
             if gain >= 6.0 { "≥" } else { "<" }
         );
     }
-    m
 }
 
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::reproduce::{Datasets, Plan};
+    use crate::experiments::{Datasets, Plan};
     use echoloc_schemas::Task;
 
     fn result(id: &str, task: Task, test: f64, chance: f64) -> ExperimentResult {

@@ -2,9 +2,9 @@
 //! teleported now and then (`epuck-sim --kidnap FRAME:POINT`), how long the locations service's
 //! predictions take to be right again, in raw frames and in labelled points passed.
 
-use crate::TrainError;
 use echoloc_schemas::recording::Recording;
 use echoloc_schemas::{topic, Task};
+use echoloc_trainer::TrainError;
 use serde::{Deserialize, Serialize};
 use std::path::Path;
 

@@ -1,14 +1,17 @@
-//! `trainer reproduce run`: the paper's e-puck experiments (Tables 3, 5 and 6, Fig. 5), its
-//! baselines and ablations, cross-validated with the one protocol of [`crate::protocol`] on the
+//! `reproduce run`: the paper's e-puck experiments (Tables 3, 5 and 6, Fig. 5), its
+//! baselines and ablations, cross-validated with the one protocol of [`echoloc_trainer::protocol`] on the
 //! project's own recordings. It writes `experiments.json` (every figure the results page shows),
 //! the timelines and the occupancy plot, the d_t × n_r plot, the three tasks' final models (the
 //! kidnapping run uses the locations model), and for the rows compared with ReservoirPy the
 //! prepared data that `deploy/reservoirpy_reference.py` reads.
 
-use crate::protocol::{self, Prepared};
-use crate::report::{self, MeanStd};
-use crate::{data, plots, world_of, write, Features, RawConfig, Settings, TrainError};
+use crate::plots;
 use echoloc_schemas::Task;
+use echoloc_trainer::protocol::{self, Prepared};
+use echoloc_trainer::report::{self, MeanStd};
+use echoloc_trainer::{
+    data, model_provenance, world_of, write, Features, Labels, RawConfig, Settings, TrainError,
+};
 use serde::{Deserialize, Serialize};
 use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
@@ -271,7 +274,7 @@ pub fn experiments(plan: &Plan, data: &Datasets) -> Vec<Experiment> {
         Task::Events,
         Events,
     );
-    fisher.raw.labels = Some(crate::Labels::Fisher);
+    fisher.raw.labels = Some(Labels::Fisher);
     v.push(fisher);
     for (task, dataset, name) in [
         (Task::Events, Events32ms, "events"),
@@ -366,7 +369,7 @@ pub struct Reproduction {
     pub experiments: Vec<ExperimentResult>,
     /// Wall time of all experiments, s.
     pub seconds: f64,
-    /// The trainer's version.
+    /// echoloc's version (the workspace's, which the trainer shares).
     pub version: String,
 }
 
@@ -395,7 +398,7 @@ struct ReferenceExport<'a> {
     input_scaling: f64,
     bias_scaling: f64,
     lambdas: &'a [f64],
-    labels: crate::Labels,
+    labels: Labels,
     /// Per recording: blocks × inputs.
     inputs: &'a [Vec<Vec<f32>>],
     block_labels: &'a [i32],
@@ -478,11 +481,11 @@ pub fn run(
         }
         if e.model {
             let chosen = rs[0].readout.clone();
-            let provenance = crate::model_provenance(
+            let provenance = model_provenance(
                 &settings,
                 &chosen,
                 &world.name,
-                format!("trainer reproduce: {}", e.id),
+                format!("reproduce: {}", e.id),
             );
             let model = protocol::final_model(
                 &settings,
@@ -493,7 +496,7 @@ pub fn run(
                 provenance,
             )?;
             model.save(&out.join("models").join(format!("{}.safetensors", e.task)))?;
-            plots::task_figures(
+            echoloc_trainer::plots::task_figures(
                 out,
                 &format!("{}-timeline.png", e.task),
                 e.task,
@@ -588,7 +591,7 @@ pub fn load(dir: &Path) -> Result<Reproduction, TrainError> {
     })?;
     serde_json::from_str(&text).map_err(|e| TrainError::Data {
         path: p,
-        message: format!("not a `trainer reproduce run` output: {e}"),
+        message: format!("not a `reproduce run` output: {e}"),
     })
 }
 
