@@ -14,6 +14,8 @@
 //! ```
 #![warn(missing_docs)]
 
+pub mod layer;
+
 use std::io::IsTerminal;
 use std::process::ExitCode;
 

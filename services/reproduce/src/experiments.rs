@@ -441,7 +441,7 @@ pub fn run(
         }
         let seg = std::slice::from_ref(&segments[path]);
         let mut raw = e.raw.clone();
-        raw.task = Some(e.task.to_string());
+        raw.task = Some(e.task);
         raw.reservoirs = Some(plan.reservoirs);
         raw.seed = Some(plan.seed);
         let mut settings = Settings::from_raw(raw)?;

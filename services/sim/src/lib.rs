@@ -29,7 +29,7 @@ use echoloc_schemas::progress::{
 };
 use echoloc_schemas::{topic, FrameSource, SensorFrame, Truth};
 use ir::Noise;
-use serde::Deserialize;
+use serde::{Deserialize, Serialize};
 use sim::{Kidnap, SimOptions, Simulation};
 use std::path::{Path, PathBuf};
 use std::time::{Duration, Instant};
@@ -64,13 +64,8 @@ pub enum SimError {
         message: String,
     },
     /// The config file is missing or malformed.
-    #[error("{}: {message}", path.display())]
-    ConfigFile {
-        /// The file.
-        path: PathBuf,
-        /// What is wrong.
-        message: String,
-    },
+    #[error(transparent)]
+    ConfigFile(#[from] echoloc_cli::layer::LayerError),
     /// Publishing failed.
     #[error(transparent)]
     Bus(#[from] BusError),
@@ -95,82 +90,78 @@ pub fn default_worlds_dir() -> PathBuf {
     world::default_worlds_dir()
 }
 
-/// Settings as written in a TOML config (kebab-case keys) or given as flags; every field is
-/// optional and has the documented default.
-#[derive(Debug, Clone, Default, Deserialize)]
+/// Settings as given by flags or written in a TOML config (the same keys, kebab-case); every
+/// field is optional and has the documented default. Flags over a file:
+/// [`echoloc_cli::layer::layered`].
+#[derive(Debug, Clone, Default, Serialize, Deserialize, clap::Args)]
 #[serde(deny_unknown_fields, rename_all = "kebab-case")]
 pub struct RawConfig {
-    /// World name (`p1`, `p2`) or path to a world's metadata `.toml`. Default `p2`.
+    /// World: `p1` (events), `p2` (localisation) or a path to a world's metadata .toml
+    /// (default p2).
+    #[arg(long)]
     pub world: Option<String>,
-    /// Folder of the built-in worlds. Default: `services/sim/worlds` of this checkout.
+    /// Folder of the built-in worlds (default: `services/sim/worlds` of this checkout).
+    #[arg(long)]
     pub worlds_dir: Option<PathBuf>,
-    /// Frames to simulate; default: until SIGINT/SIGTERM.
+    /// Frames to simulate (default: until SIGINT/SIGTERM).
+    #[arg(long)]
     pub frames: Option<u64>,
-    /// Seed of the path choices and sensor noise. Default 1.
+    /// Seed of the path choices and the sensor noise: same seed, same stream, bit for bit
+    /// (default 1).
+    #[arg(long)]
     pub seed: Option<u64>,
-    /// IR range, m. Default: the world's (p1 0.05, p2 0.15).
+    /// IR range, m (default: the world's; the paper uses 0.05 for events, 0.15 for
+    /// localisation).
+    #[arg(long)]
     pub sensor_range: Option<f64>,
-    /// IR noise: relative standard deviation (the paper: 0.3), or "calibrated". Default 0.3.
+    /// IR noise: relative standard deviation (default 0.3, the paper's 30 %) or `calibrated`.
+    #[arg(long)]
     pub noise: Option<String>,
-    /// Time between frames, ms of simulated time. Default 64: the control step of Webots'
-    /// e-puck controllers, in which the paper's datasets were recorded.
+    /// Time between frames, ms of simulated time, a multiple of the 2 ms physics step (default
+    /// 64: the control step of Webots' e-puck controllers, in which the paper's datasets were
+    /// recorded).
+    #[arg(long)]
     pub frame_period_ms: Option<f64>,
-    /// `live` or `lossless`. Default `live`.
+    /// `live` (paced by the wall clock; slow subscribers lose old samples; default) or
+    /// `lossless` (as fast as the slowest subscriber allows).
+    #[arg(long)]
     pub delivery: Option<String>,
-    /// Kidnappings, each "FRAME:POINT" (teleport to the point named POINT at frame FRAME).
-    #[serde(default)]
+    /// Kidnap the robot: at frame FRAME teleport it to the point named POINT (repeatable).
+    #[arg(long, value_name = "FRAME:POINT")]
+    #[serde(default, skip_serializing_if = "Vec::is_empty")]
     pub kidnap: Vec<String>,
-    /// iceoryx2 prefix isolating this run's services. Default: iceoryx2's own (`iox2_`).
+    /// iceoryx2 prefix isolating this run's services from other runs (default: iceoryx2's own,
+    /// `iox2_`).
+    #[arg(long, env = "ECHOLOC_IOX_PREFIX")]
     pub iox_prefix: Option<String>,
-    /// Lossless: subscribers `epuck/sensors` must have before the first frame. Default 1.
+    /// Lossless: subscribers epuck/sensors must have before the first frame (default 1).
+    #[arg(long)]
     pub min_subscribers: Option<usize>,
-    /// Lossless: subscribers `epuck/truth` must have before the first frame. Default 1 (0 if
-    /// `min_subscribers` is 0).
+    /// Lossless: subscribers epuck/truth must have before the first frame (default 1; 0 if
+    /// min-subscribers is 0).
+    #[arg(long)]
     pub min_truth_subscribers: Option<usize>,
-    /// Lossless: how long to wait for them, s. Default 30.
+    /// Lossless: seconds to wait for them (default 30).
+    #[arg(long)]
     pub connect_timeout_s: Option<f64>,
-    /// Lossless: how long a send may wait for a full subscriber, s. Default 30.
+    /// Lossless: seconds a send may wait on a full subscriber before giving up (default 30).
+    #[arg(long)]
     pub stall_timeout_s: Option<f64>,
-    /// Simulate without publishing (for benchmarks). Default false.
-    pub no_bus: Option<bool>,
+    /// Simulate without publishing (benchmarks the physics alone).
+    #[arg(long)]
+    #[serde(default, skip_serializing_if = "std::ops::Not::not")]
+    pub no_bus: bool,
 }
 
 impl RawConfig {
     /// Reads a TOML config file.
     pub fn load(path: &Path) -> Result<RawConfig, SimError> {
-        let text = std::fs::read_to_string(path).map_err(|e| SimError::ConfigFile {
-            path: path.to_path_buf(),
-            message: e.to_string(),
-        })?;
-        toml::from_str(&text).map_err(|e| SimError::ConfigFile {
-            path: path.to_path_buf(),
-            message: e.to_string(),
-        })
+        Ok(echoloc_cli::layer::load(path)?)
     }
 
-    /// `self` with every field that `over` sets replaced (flags over a config file).
-    pub fn overridden_by(self, over: RawConfig) -> RawConfig {
-        RawConfig {
-            world: over.world.or(self.world),
-            worlds_dir: over.worlds_dir.or(self.worlds_dir),
-            frames: over.frames.or(self.frames),
-            seed: over.seed.or(self.seed),
-            sensor_range: over.sensor_range.or(self.sensor_range),
-            noise: over.noise.or(self.noise),
-            frame_period_ms: over.frame_period_ms.or(self.frame_period_ms),
-            delivery: over.delivery.or(self.delivery),
-            kidnap: if over.kidnap.is_empty() {
-                self.kidnap
-            } else {
-                over.kidnap
-            },
-            iox_prefix: over.iox_prefix.or(self.iox_prefix),
-            min_subscribers: over.min_subscribers.or(self.min_subscribers),
-            min_truth_subscribers: over.min_truth_subscribers.or(self.min_truth_subscribers),
-            connect_timeout_s: over.connect_timeout_s.or(self.connect_timeout_s),
-            stall_timeout_s: over.stall_timeout_s.or(self.stall_timeout_s),
-            no_bus: over.no_bus.or(self.no_bus),
-        }
+    /// `flags` over the settings in the config file `file` (if any).
+    pub fn layered(file: Option<&Path>, flags: &RawConfig) -> Result<RawConfig, SimError> {
+        Ok(echoloc_cli::layer::layered(file, flags)?)
     }
 }
 
@@ -319,7 +310,7 @@ impl Settings {
             min_truth_subscribers,
             connect_timeout: seconds("connect-timeout", raw.connect_timeout_s, 30.0)?,
             stall_timeout: seconds("stall-timeout", raw.stall_timeout_s, 30.0)?,
-            no_bus: raw.no_bus.unwrap_or(false),
+            no_bus: raw.no_bus,
             kidnap_spec: raw.kidnap,
         })
     }
@@ -784,10 +775,13 @@ mod tests {
             "{e}"
         );
         std::fs::write(&p, "world = \"p1\"\nseed = 4\n").unwrap();
-        let r = RawConfig::load(&p).unwrap().overridden_by(RawConfig {
+        let flags = RawConfig {
             seed: Some(9),
+            kidnap: vec!["5:a".into()],
             ..Default::default()
-        });
+        };
+        let r = RawConfig::layered(Some(&p), &flags).unwrap();
+        assert_eq!(r.kidnap, ["5:a"]);
         assert_eq!((r.world.as_deref(), r.seed), (Some("p1"), Some(9)));
     }
 
@@ -803,7 +797,7 @@ mod tests {
         .unwrap();
         let s = Settings::from_raw(RawConfig {
             worlds_dir: Some(dir.path().to_path_buf()),
-            no_bus: Some(true),
+            no_bus: true,
             frames: Some(1),
             ..raw("p1")
         })

@@ -13,56 +13,11 @@ use std::process::ExitCode;
 #[derive(Parser, Debug)]
 #[command(version, about)]
 struct Args {
-    /// TOML config with the same keys as these flags (kebab-case); flags override it.
+    /// TOML config with the same keys as the flags below (kebab-case); flags override it.
     #[arg(long)]
     config: Option<PathBuf>,
-    /// World: `p1` (events), `p2` (localisation) or a path to a world's metadata .toml.
-    #[arg(long)]
-    world: Option<String>,
-    /// Folder of the built-in worlds.
-    #[arg(long)]
-    worlds_dir: Option<PathBuf>,
-    /// Frames to simulate (default: until Ctrl-C).
-    #[arg(long)]
-    frames: Option<u64>,
-    /// Seed of the path choices and the sensor noise: same seed, same stream, bit for bit.
-    #[arg(long)]
-    seed: Option<u64>,
-    /// IR range in m (default: the world's; the paper uses 0.05 for events, 0.15 for localisation).
-    #[arg(long)]
-    sensor_range: Option<f64>,
-    /// IR noise: relative standard deviation (default 0.3, the paper's 30 %) or `calibrated`.
-    #[arg(long)]
-    noise: Option<String>,
-    /// Time between frames in ms of simulated time (default 64, the step of Webots' e-puck
-    /// controllers); a multiple of the 2 ms physics step.
-    #[arg(long)]
-    frame_period_ms: Option<f64>,
-    /// `live` (paced by the wall clock; slow subscribers lose old samples) or `lossless`
-    /// (as fast as the slowest subscriber allows).
-    #[arg(long)]
-    delivery: Option<String>,
-    /// Kidnap the robot: at frame FRAME teleport it to the point named POINT (repeatable).
-    #[arg(long, value_name = "FRAME:POINT")]
-    kidnap: Vec<String>,
-    /// iceoryx2 prefix isolating this run's services from other runs.
-    #[arg(long, env = "ECHOLOC_IOX_PREFIX")]
-    iox_prefix: Option<String>,
-    /// Lossless: subscribers epuck/sensors must have before the first frame (default 1).
-    #[arg(long)]
-    min_subscribers: Option<usize>,
-    /// Lossless: subscribers epuck/truth must have before the first frame (default 1).
-    #[arg(long)]
-    min_truth_subscribers: Option<usize>,
-    /// Lossless: seconds to wait for them (default 30).
-    #[arg(long)]
-    connect_timeout_s: Option<f64>,
-    /// Lossless: seconds a send may wait on a full subscriber before giving up (default 30).
-    #[arg(long)]
-    stall_timeout_s: Option<f64>,
-    /// Simulate without publishing (benchmarks the physics alone).
-    #[arg(long)]
-    no_bus: bool,
+    #[command(flatten)]
+    settings: RawConfig,
 }
 
 fn main() -> ExitCode {
@@ -71,28 +26,7 @@ fn main() -> ExitCode {
 
 fn run() -> anyhow::Result<()> {
     let a = Args::parse();
-    let file = match &a.config {
-        Some(p) => RawConfig::load(p)?,
-        None => RawConfig::default(),
-    };
-    let flags = RawConfig {
-        world: a.world,
-        worlds_dir: a.worlds_dir,
-        frames: a.frames,
-        seed: a.seed,
-        sensor_range: a.sensor_range,
-        noise: a.noise,
-        frame_period_ms: a.frame_period_ms,
-        delivery: a.delivery,
-        kidnap: a.kidnap,
-        iox_prefix: a.iox_prefix,
-        min_subscribers: a.min_subscribers,
-        min_truth_subscribers: a.min_truth_subscribers,
-        connect_timeout_s: a.connect_timeout_s,
-        stall_timeout_s: a.stall_timeout_s,
-        no_bus: a.no_bus.then_some(true),
-    };
-    let settings = Settings::from_raw(file.overridden_by(flags))?;
+    let settings = Settings::from_raw(RawConfig::layered(a.config.as_deref(), &a.settings)?)?;
     let stats = echoloc_sim::run(&settings).context("simulation failed")?;
     let steps_per_s = stats.physics_steps as f64 / stats.wall_s.max(1e-9);
     tracing::info!(

@@ -18,7 +18,7 @@ pub mod report;
 use echoloc_reservoir::esn::ReservoirConfig;
 use echoloc_reservoir::ReservoirError;
 use echoloc_schemas::Task;
-use serde::Deserialize;
+use serde::{Deserialize, Serialize};
 use std::path::{Path, PathBuf};
 
 /// Errors of training and evaluation. No model file is written after any of them.
@@ -33,13 +33,8 @@ pub enum TrainError {
         message: String,
     },
     /// The config file is missing or malformed.
-    #[error("{}: {message}", path.display())]
-    ConfigFile {
-        /// The file.
-        path: PathBuf,
-        /// What is wrong.
-        message: String,
-    },
+    #[error(transparent)]
+    ConfigFile(#[from] echoloc_cli::layer::LayerError),
     /// A recording cannot be used.
     #[error("{}: {message}", path.display())]
     Data {
@@ -94,7 +89,7 @@ pub enum TrainError {
 }
 
 /// How the readout is fitted.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, serde::Serialize, Deserialize)]
+#[derive(Debug, Clone, Copy, PartialEq, Eq, serde::Serialize, Deserialize, clap::ValueEnum)]
 #[serde(rename_all = "kebab-case")]
 pub enum ReadoutKind {
     /// Ridge regression, λ by grid search on a validation fold.
@@ -104,7 +99,7 @@ pub enum ReadoutKind {
 }
 
 /// How the ±1 class targets are labelled before the readout is fitted.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, serde::Serialize, Deserialize)]
+#[derive(Debug, Clone, Copy, PartialEq, Eq, serde::Serialize, Deserialize, clap::ValueEnum)]
 #[serde(rename_all = "kebab-case")]
 pub enum Labels {
     /// Fisher labels (the paper's eq. 5): each output's targets rescaled to sum to 0.
@@ -140,90 +135,74 @@ pub enum Features {
     Inputs,
 }
 
-impl std::str::FromStr for Labels {
-    type Err = String;
-    fn from_str(s: &str) -> Result<Labels, String> {
-        match s {
-            "fisher" => Ok(Labels::Fisher),
-            "plain" => Ok(Labels::Plain),
-            "validated" => Ok(Labels::Validated),
-            _ => Err(format!("'{s}': expected fisher, plain or validated")),
-        }
-    }
-}
-
-/// Settings as written in a TOML config (kebab-case) or flags; unset fields take the task's
-/// defaults (the paper's Tables 2 and 4).
-#[derive(Debug, Clone, Default, Deserialize)]
+/// Settings as given by flags or written in a TOML config (the same keys, kebab-case); unset
+/// fields take the task's defaults (the paper's Tables 2 and 4). Flags over a file:
+/// [`echoloc_cli::layer::layered`].
+#[derive(Debug, Clone, Default, Serialize, Deserialize, clap::Args)]
 #[serde(deny_unknown_fields, rename_all = "kebab-case")]
 pub struct RawConfig {
     /// `events`, `locations` or `rooms`.
-    pub task: Option<String>,
-    /// Raw frames per reservoir step.
+    #[arg(long)]
+    pub task: Option<Task>,
+    /// Raw frames per reservoir step (default: events 15, locations 10, rooms 20).
+    #[arg(long)]
     pub d_t: Option<u32>,
-    /// Leak rate per pool, each in (0, 1].
+    /// Leak rate per pool, comma-separated, each in (0, 1] (default: events 0.8, else
+    /// 0.05,0.8,1).
+    #[arg(long, value_delimiter = ',')]
     pub leak_rates: Option<Vec<f64>>,
-    /// Reservoir neurons.
+    /// Reservoir neurons (default 800).
+    #[arg(long)]
     pub neurons: Option<usize>,
-    /// W_in scaling s.
+    /// W_in scaling s of {-s, 0, +s} (default: events 0.2, else 0.9).
+    #[arg(long)]
     pub input_scaling: Option<f64>,
     /// Bias weight scaling (default: the input scaling).
+    #[arg(long)]
     pub bias_scaling: Option<f64>,
-    /// Spectral radius of W_res.
+    /// Spectral radius of W_res (default 0.9).
+    #[arg(long)]
     pub spectral_radius: Option<f64>,
-    /// Fraction of non-zero W_res entries (1 = dense).
+    /// Fraction of non-zero W_res entries (default 1: dense).
+    #[arg(long)]
     pub connectivity: Option<f64>,
-    /// Storage of W_res: `auto` (default: int8 up to `echoloc_reservoir::int8::MAX_COLUMNS` neurons,
-    /// f32 beyond), `int8` or `f32`.
+    /// Storage of W_res: `auto` (default: int8 up to 16,384 neurons, f32 beyond), `int8` or
+    /// `f32`.
+    #[arg(long, value_enum, hide_possible_values = true)]
     pub precision: Option<echoloc_reservoir::esn::Precision>,
-    /// Cross-validation folds.
+    /// Cross-validation folds (default: events 8, locations 7, rooms 5).
+    #[arg(long)]
     pub folds: Option<usize>,
-    /// Random reservoirs to average over.
+    /// Random reservoirs to average over (default 30).
+    #[arg(long)]
     pub reservoirs: Option<usize>,
-    /// Ridge λ grid (each ≥ 0).
+    /// Ridge λ grid, comma-separated, each ≥ 0 (default 1e-5,…,1e4).
+    #[arg(long, value_delimiter = ',')]
     pub lambdas: Option<Vec<f64>>,
-    /// `ridge` or `least-squares`.
+    /// `ridge` (λ from the grid, chosen on validation; default) or `least-squares` (plain, no λ).
+    #[arg(long, value_enum)]
     pub readout: Option<ReadoutKind>,
-    /// Target labelling: `fisher` (eq. 5), `plain` (±1) or `validated` (default: the better on
-    /// the validation fold).
+    /// Target labelling: `fisher` (eq. 5), `plain` (±1), or `validated`: the better of the two
+    /// on the validation folds, chosen with λ (default).
+    #[arg(long, value_enum)]
     pub labels: Option<Labels>,
-    /// Seed of the first reservoir; reservoir r has seed + r.
+    /// Seed of the first reservoir; reservoir r has seed + r (default 1).
+    #[arg(long)]
     pub seed: Option<u64>,
-    /// World (name or metadata path) naming the classes; default: the recording's.
+    /// World (name or metadata path) naming the classes (default: the recording's).
+    #[arg(long)]
     pub world: Option<String>,
 }
 
 impl RawConfig {
     /// Reads a TOML config file.
     pub fn load(path: &Path) -> Result<RawConfig, TrainError> {
-        let err = |message: String| TrainError::ConfigFile {
-            path: path.to_path_buf(),
-            message,
-        };
-        let text = std::fs::read_to_string(path).map_err(|e| err(e.to_string()))?;
-        toml::from_str(&text).map_err(|e| err(e.to_string()))
+        Ok(echoloc_cli::layer::load(path)?)
     }
 
-    /// `self` with every field `over` sets replaced.
-    pub fn overridden_by(self, over: RawConfig) -> RawConfig {
-        RawConfig {
-            task: over.task.or(self.task),
-            d_t: over.d_t.or(self.d_t),
-            leak_rates: over.leak_rates.or(self.leak_rates),
-            neurons: over.neurons.or(self.neurons),
-            input_scaling: over.input_scaling.or(self.input_scaling),
-            bias_scaling: over.bias_scaling.or(self.bias_scaling),
-            spectral_radius: over.spectral_radius.or(self.spectral_radius),
-            connectivity: over.connectivity.or(self.connectivity),
-            precision: over.precision.or(self.precision),
-            folds: over.folds.or(self.folds),
-            reservoirs: over.reservoirs.or(self.reservoirs),
-            lambdas: over.lambdas.or(self.lambdas),
-            readout: over.readout.or(self.readout),
-            labels: over.labels.or(self.labels),
-            seed: over.seed.or(self.seed),
-            world: over.world.or(self.world),
-        }
+    /// `flags` over the settings in the config file `file` (if any).
+    pub fn layered(file: Option<&Path>, flags: &RawConfig) -> Result<RawConfig, TrainError> {
+        Ok(echoloc_cli::layer::layered(file, flags)?)
     }
 }
 
@@ -281,17 +260,12 @@ fn bad(field: &str, message: String) -> TrainError {
 impl Settings {
     /// Validates raw settings; the error names the setting and value.
     pub fn from_raw(raw: RawConfig) -> Result<Settings, TrainError> {
-        let task: Task = raw
-            .task
-            .as_deref()
-            .ok_or_else(|| {
-                bad(
-                    "task",
-                    "missing: expected events, locations or rooms".into(),
-                )
-            })?
-            .parse()
-            .map_err(|m| bad("task", m))?;
+        let task = raw.task.ok_or_else(|| {
+            bad(
+                "task",
+                "missing: expected events, locations or rooms".into(),
+            )
+        })?;
         let (d_t, leak, scaling, folds) = task_defaults(task);
         let d_t = raw.d_t.unwrap_or(d_t);
         if d_t == 0 {
@@ -654,7 +628,7 @@ mod tests {
 
     fn raw(task: &str) -> RawConfig {
         RawConfig {
-            task: Some(task.into()),
+            task: Some(task.parse().unwrap()),
             ..Default::default()
         }
     }
@@ -680,7 +654,6 @@ mod tests {
             assert!(e.contains(needle), "{e}");
         };
         check(RawConfig::default(), "task");
-        check(raw("walls"), "unknown task 'walls'");
         check(
             RawConfig {
                 d_t: Some(0),
@@ -745,6 +718,57 @@ mod tests {
         std::fs::write(&p, "task = \"rooms\"\nd-t = 12\nleak-rates = [0.3]\n").unwrap();
         let s = Settings::from_raw(RawConfig::load(&p).unwrap()).unwrap();
         assert_eq!((s.d_t, s.reservoir.leak_rates.clone()), (12, vec![0.3]));
+        std::fs::write(&p, "task = \"walls\"\n").unwrap();
+        let e = RawConfig::load(&p).unwrap_err().to_string();
+        assert!(
+            e.contains("t.toml") && e.contains("walls") && e.contains("rooms"),
+            "{e}"
+        );
+    }
+
+    #[test]
+    fn flags_override_the_config_file_key_by_key() {
+        use clap::Parser;
+        #[derive(Parser)]
+        struct Flags {
+            #[command(flatten)]
+            settings: RawConfig,
+        }
+        let dir = tempfile::tempdir().unwrap();
+        let p = dir.path().join("t.toml");
+        std::fs::write(
+            &p,
+            "task = \"rooms\"\nd-t = 12\nlambdas = [0.5]\nreadout = \"least-squares\"\nseed = 9\n",
+        )
+        .unwrap();
+        let flags = Flags::try_parse_from([
+            "trainer",
+            "--task",
+            "locations",
+            "--lambdas",
+            "1,2",
+            "--readout",
+            "ridge",
+            "--spectral-radius",
+            "0.7",
+        ])
+        .unwrap()
+        .settings;
+        let s = Settings::from_raw(RawConfig::layered(Some(&p), &flags).unwrap()).unwrap();
+        assert_eq!(s.task, Task::Locations);
+        assert_eq!(s.d_t, 12, "the file's d-t stays: no flag set it");
+        assert_eq!(s.seed, 9);
+        assert_eq!(s.lambdas, vec![1.0, 2.0]);
+        assert_eq!(s.readout, ReadoutKind::Ridge);
+        assert_eq!(s.reservoir.spectral_radius, 0.7);
+        // Without the file, the flags alone; a bad task on the command line is clap's error.
+        let s = Settings::from_raw(RawConfig::layered(None, &flags).unwrap()).unwrap();
+        assert_eq!((s.d_t, s.seed), (10, 1));
+        let e = Flags::try_parse_from(["trainer", "--task", "walls"])
+            .err()
+            .unwrap()
+            .to_string();
+        assert!(e.contains("walls") && e.contains("expected events"), "{e}");
     }
 }
 
@@ -817,7 +841,7 @@ mod data_tests {
 
     fn settings() -> Settings {
         Settings::from_raw(RawConfig {
-            task: Some("rooms".into()),
+            task: Some(Task::Rooms),
             neurons: Some(50),
             reservoirs: Some(2),
             ..Default::default()
