@@ -698,49 +698,27 @@ impl<T: Message> Channel<T> {
     }
 }
 
-static TERMINATION: std::sync::atomic::AtomicBool = std::sync::atomic::AtomicBool::new(false);
-/// The handlers iceoryx2 installed for SIGINT and SIGTERM, which the latch calls on.
-static PREVIOUS: [std::sync::atomic::AtomicUsize; 2] = [
-    std::sync::atomic::AtomicUsize::new(0),
-    std::sync::atomic::AtomicUsize::new(0),
-];
-
-extern "C" fn termination_latch(signal: libc::c_int) {
-    TERMINATION.store(true, std::sync::atomic::Ordering::SeqCst);
-    let i = usize::from(signal == libc::SIGTERM);
-    let prev = PREVIOUS[i].load(std::sync::atomic::Ordering::SeqCst);
-    if prev != libc::SIG_DFL && prev != libc::SIG_IGN && prev != 0 {
-        // SAFETY: `prev` is the `sa_handler` that was installed for this signal before ours
-        // (iceoryx2's `capture_signal`, an `extern "C" fn(c_int)` that only stores an atomic),
-        // saved by `latch_termination`; calling it from a signal handler is what it is for.
-        let f: extern "C" fn(libc::c_int) = unsafe { std::mem::transmute(prev) };
-        f(signal);
-    }
-}
+/// Set by SIGINT/SIGTERM once [`latch_termination`] is installed.
+static TERMINATION: std::sync::OnceLock<std::sync::Arc<std::sync::atomic::AtomicBool>> =
+    std::sync::OnceLock::new();
 
 /// Keeps SIGINT/SIGTERM once they arrive. iceoryx2 records only the *last* signal of any
-/// kind, so a SIGCONT (or SIGTSTP, SIGURG, ...) after a SIGTERM erases it; this handler, put in
-/// front of iceoryx2's (which it still calls, so iceoryx2's waits see the request as before),
-/// latches it. Installed once per process, by [`node`].
+/// kind, so a SIGCONT (or SIGTSTP, SIGURG, ...) after a SIGTERM erases it; this latch, put in
+/// front of iceoryx2's handler (which signal-hook still calls first, so iceoryx2's waits see
+/// the request as before), keeps it. Installed once per process, by [`node`]; if it cannot be
+/// installed, [`terminating`] falls back to iceoryx2's answer alone.
 pub fn latch_termination() {
-    static ONCE: std::sync::Once = std::sync::Once::new();
-    ONCE.call_once(|| {
-        // iceoryx2 installs its handlers on first use of its SignalHandler: before ours.
+    TERMINATION.get_or_init(|| {
+        // iceoryx2 installs its handlers on first use of its SignalHandler: before ours, so
+        // that signal-hook chains to them.
         let _ = iceoryx2_bb_posix::signal::SignalHandler::termination_requested();
-        for (i, sig) in [libc::SIGINT, libc::SIGTERM].into_iter().enumerate() {
-            // SAFETY: sigaction with a zeroed, then filled, `sigaction` struct and a valid
-            // out-pointer for the old one; our handler only touches atomics and calls the
-            // previous (async-signal-safe) handler.
-            unsafe {
-                let mut new: libc::sigaction = std::mem::zeroed();
-                new.sa_sigaction = termination_latch as *const () as usize;
-                libc::sigemptyset(&mut new.sa_mask);
-                let mut old: libc::sigaction = std::mem::zeroed();
-                if libc::sigaction(sig, &new, &mut old) == 0 {
-                    PREVIOUS[i].store(old.sa_sigaction, std::sync::atomic::Ordering::SeqCst);
-                }
+        let flag = std::sync::Arc::new(std::sync::atomic::AtomicBool::new(false));
+        for sig in [signal_hook::consts::SIGINT, signal_hook::consts::SIGTERM] {
+            if let Err(e) = signal_hook::flag::register(sig, std::sync::Arc::clone(&flag)) {
+                tracing::warn!("cannot latch signal {sig}: {e}; a later signal may hide it");
             }
         }
+        flag
     });
 }
 
@@ -757,12 +735,15 @@ pub fn wait_or_stop(node: &Node<ipc::Service>, d: Duration) -> bool {
 /// Whether SIGINT/SIGTERM arrived: the latch's answer, or iceoryx2's (in a process whose
 /// latch is not installed). Once true, always true.
 pub fn terminating() -> bool {
-    if TERMINATION.load(std::sync::atomic::Ordering::SeqCst) {
+    use std::sync::atomic::{AtomicBool, Ordering};
+    // iceoryx2's answer once seen (it forgets it at the next signal of any kind).
+    static SEEN: AtomicBool = AtomicBool::new(false);
+    if SEEN.load(Ordering::SeqCst) || TERMINATION.get().is_some_and(|f| f.load(Ordering::SeqCst)) {
         return true;
     }
     let now = iceoryx2_bb_posix::signal::SignalHandler::termination_requested();
     if now {
-        TERMINATION.store(true, std::sync::atomic::Ordering::SeqCst);
+        SEEN.store(true, Ordering::SeqCst);
     }
     now
 }

@@ -732,10 +732,13 @@ fn alive(pid: u64) -> bool {
     let Ok(pid) = i32::try_from(pid) else {
         return false;
     };
-    // SAFETY: kill with signal 0 sends nothing; it only checks that the process exists.
+    // Signal "none" sends nothing: it only asks whether the process exists (EPERM: it does,
+    // as another user's).
     pid > 0
-        && (unsafe { libc::kill(pid, 0) } == 0
-            || std::io::Error::last_os_error().raw_os_error() == Some(libc::EPERM))
+        && matches!(
+            nix::sys::signal::kill(nix::unistd::Pid::from_raw(pid), None),
+            Ok(()) | Err(nix::errno::Errno::EPERM)
+        )
 }
 
 /// How often [`Consumers`] looks for records that appeared.

@@ -163,7 +163,7 @@ fn chaos_kills_of_every_service_and_the_supervisor_lose_nothing_uncounted_in_a_l
         if *victim == "supervisor" {
             let pid = state(dir.path())["supervisor_pid"].as_i64().unwrap() as i32;
             every_pid.push(pid);
-            unsafe { libc::kill(pid, libc::SIGKILL) };
+            send_signal(pid, libc::SIGKILL);
             wait_until("the supervisor dead", LONG, || !alive(pid));
             // Its services go on; status says so and fails; `up` adopts them.
             let (st, stdout, _) = run(
@@ -185,7 +185,7 @@ fn chaos_kills_of_every_service_and_the_supervisor_lose_nothing_uncounted_in_a_l
             every_pid.extend(&old);
             let marks: Vec<u64> = [a, b].iter().map(|v| progress_mark(&prefix, v)).collect();
             for p in &old {
-                unsafe { libc::kill(*p, libc::SIGKILL) };
+                send_signal(*p, libc::SIGKILL);
             }
             for (i, v) in [a, b].iter().enumerate() {
                 wait_until(&format!("{v} back"), LONG, || {
@@ -199,7 +199,7 @@ fn chaos_kills_of_every_service_and_the_supervisor_lose_nothing_uncounted_in_a_l
         every_pid.push(old);
         let mark = progress_mark(&prefix, victim);
         let t0 = Instant::now();
-        unsafe { libc::kill(old, libc::SIGKILL) };
+        send_signal(old, libc::SIGKILL);
         wait_until(&format!("{victim} back"), LONG, || {
             pid_of(dir.path(), victim).is_some_and(|p| p != old)
                 && progress(&prefix, victim)
@@ -531,7 +531,7 @@ fn a_recorder_killed_twice_leaves_three_segments_none_truncated_everything_recor
             in_last(&prefix, "recorder", "epuck/sensors").unwrap_or(0) > mark + 200
         });
         let seg = segments(&out).pop().unwrap();
-        unsafe { libc::kill(old, libc::SIGKILL) };
+        send_signal(old, libc::SIGKILL);
         wait_until("recorder dead", LONG, || !alive(old));
         sizes.push((seg.clone(), std::fs::metadata(&seg).unwrap().len()));
         wait_until("recorder back", LONG, || {
@@ -598,7 +598,7 @@ fn a_killed_supervisor_leaves_its_services_running_status_says_so_and_down_stops
         .iter()
         .map(|n| pid_of(dir.path(), n).unwrap())
         .collect();
-    unsafe { libc::kill(sup, libc::SIGKILL) };
+    send_signal(sup, libc::SIGKILL);
     wait_until("the supervisor dead", LONG, || !alive(sup));
     // The data still flows; status never says "not running" while they live.
     let before = sent(&prefix, "sim", "epuck/sensors");
@@ -694,7 +694,7 @@ fn a_service_that_keeps_failing_during_a_run_is_marked_failed_with_its_reason() 
     // crashes: every restart fails to load the model.
     std::fs::write(&model, b"not a model").unwrap();
     let pid = pid_of(dir.path(), "reservoir-locations").unwrap();
-    unsafe { libc::kill(pid, libc::SIGKILL) };
+    send_signal(pid, libc::SIGKILL);
     wait_until("marked failed", LONG, || {
         state(dir.path())["services"]
             .as_array()
@@ -857,8 +857,7 @@ fn status_code(dir: &Path, c: &str) -> (Option<i32>, String) {
 }
 
 fn signal(pid: i32, sig: i32) {
-    // SAFETY: kill(2) on a pid this test started (or its supervisor); no memory involved.
-    unsafe { libc::kill(pid, sig) };
+    send_signal(pid, sig);
 }
 
 #[test]

@@ -249,7 +249,7 @@ fn the_supervisor_restarts_a_killed_stage_retrains_and_down_leaves_nothing_behin
     let predictions = || sent(&prefix, "reservoir-locations", "epuck/prediction/locations");
     for victim in ["downsampler-10", "reservoir-locations"] {
         let old = pid_of(dir.path(), victim).expect("running");
-        unsafe { libc::kill(old, libc::SIGKILL) };
+        send_signal(old, libc::SIGKILL);
         wait_until(
             &format!("{victim} restarted"),
             Duration::from_secs(30),

@@ -61,14 +61,19 @@ fn a_rooms_model_trained_on_a_short_p2_recording_is_well_above_chance() {
 fn impossible_settings_are_refused_before_anything_is_written() {
     let dir = tempfile::tempdir().unwrap();
     let out = dir.path().join("models");
-    for (args, needle) in [
-        (vec!["--task", "rooms", "--d-t", "0"], "d-t"),
+    // Exit 1: a value the settings refuse; exit 2: one the command line cannot parse (clap's
+    // usage error, as for any typed flag).
+    for (args, needle, code) in [
+        (vec!["--task", "rooms", "--d-t", "0"], "d-t", 1),
         (
             vec!["--task", "rooms", "--leak-rates", "0.5,1.5"],
             "leak-rates: 1.5",
+            1,
         ),
-        (vec!["--task", "rooms", "--lambdas=-1"], "lambdas: -1"),
-        (vec!["--task", "walls"], "unknown task 'walls'"),
+        (vec!["--task", "rooms", "--lambdas=-1"], "lambdas: -1", 1),
+        (vec![], "task: missing", 1),
+        (vec!["--task", "walls"], "'walls' for '--task <TASK>'", 2),
+        (vec!["--task", "rooms", "--readout", "qr"], "'qr' for '--readout", 2),
     ] {
         let mut cmd = Command::new(bin("trainer"));
         cmd.arg("train")
@@ -77,7 +82,7 @@ fn impossible_settings_are_refused_before_anything_is_written() {
             .arg(&out)
             .arg("/nonexistent.mcap");
         let (status, _, stderr) = run(cmd, MINUTES);
-        assert_eq!(status.code(), Some(1), "{stderr}");
+        assert_eq!(status.code(), Some(code), "{stderr}");
         assert!(stderr.contains(needle), "expected {needle:?} in {stderr}");
         assert!(!out.exists());
     }

@@ -4,10 +4,14 @@
 //! answer it sent in full, so that a test can check the bridge published exactly those.
 
 use crate::protocol::{self, Reading};
+use nix::fcntl::OFlag;
+use nix::poll::{poll, PollFd, PollFlags, PollTimeout};
+use nix::pty::{self, PtyMaster};
+use nix::sys::termios;
 use rand::{Rng, SeedableRng};
 use std::io::{Read, Write};
 use std::net::{TcpListener, TcpStream};
-use std::os::fd::{AsRawFd, FromRawFd, OwnedFd};
+use std::os::fd::AsFd;
 use std::path::PathBuf;
 use std::sync::atomic::{AtomicBool, Ordering};
 use std::sync::{Arc, Mutex};
@@ -231,7 +235,7 @@ impl Server {
     }
 
     /// Serves the pty master until stopped.
-    fn sercom(&mut self, master: std::fs::File) {
+    fn sercom(&mut self, master: PtyMaster) {
         let mut master = master;
         let mut buf = Vec::new();
         let mut chunk = [0u8; 256];
@@ -239,15 +243,11 @@ impl Server {
             if self.stop.load(Ordering::SeqCst) {
                 return;
             }
-            let mut p = libc::pollfd {
-                fd: master.as_raw_fd(),
-                events: libc::POLLIN,
-                revents: 0,
-            };
-            // SAFETY: one valid pollfd for the call.
-            let n = unsafe { libc::poll(&mut p, 1, 50) };
-            if n <= 0 || p.revents & libc::POLLIN == 0 {
-                if p.revents & libc::POLLHUP != 0 {
+            let mut p = [PollFd::new(master.as_fd(), PollFlags::POLLIN)];
+            let n = poll(&mut p, PollTimeout::from(50u16)).unwrap_or(0);
+            let revents = p[0].revents().unwrap_or(PollFlags::empty());
+            if n == 0 || !revents.contains(PollFlags::POLLIN) {
+                if revents.contains(PollFlags::POLLHUP) {
                     std::thread::sleep(Duration::from_millis(20)); // no slave open yet
                 }
                 continue;
@@ -323,32 +323,14 @@ pub fn wifi(port: u16, seed: u64, period: Duration, faults: Faults) -> std::io::
 
 /// Starts a fake robot on a pseudo-terminal; `address` is the path the bridge opens.
 pub fn sercom(seed: u64, period: Duration, faults: Faults) -> std::io::Result<FakeRobot> {
-    // SAFETY: posix_openpt returns a new descriptor or -1; grantpt/unlockpt/ptsname_r act on it,
-    // and ptsname_r writes a NUL-terminated path into the buffer it is given.
-    let (master, path) = unsafe {
-        let fd = libc::posix_openpt(libc::O_RDWR | libc::O_NOCTTY);
-        if fd < 0 {
-            return Err(std::io::Error::last_os_error());
-        }
-        let owned = OwnedFd::from_raw_fd(fd);
-        if libc::grantpt(fd) != 0 || libc::unlockpt(fd) != 0 {
-            return Err(std::io::Error::last_os_error());
-        }
-        let mut name = [0 as libc::c_char; 128];
-        if libc::ptsname_r(fd, name.as_mut_ptr(), name.len()) != 0 {
-            return Err(std::io::Error::last_os_error());
-        }
-        let path = std::ffi::CStr::from_ptr(name.as_ptr())
-            .to_string_lossy()
-            .into_owned();
-        // Raw mode on the master side too: no echo, no line discipline.
-        let mut t: libc::termios = std::mem::zeroed();
-        if libc::tcgetattr(fd, &mut t) == 0 {
-            libc::cfmakeraw(&mut t);
-            libc::tcsetattr(fd, libc::TCSANOW, &t);
-        }
-        (std::fs::File::from(owned), PathBuf::from(path))
-    };
+    let master = pty::posix_openpt(OFlag::O_RDWR | OFlag::O_NOCTTY)?;
+    pty::grantpt(&master)?;
+    pty::unlockpt(&master)?;
+    let path = PathBuf::from(pty::ptsname_r(&master)?);
+    // Raw mode on the master side too: no echo, no line discipline.
+    let mut t = termios::tcgetattr(&master)?;
+    termios::cfmakeraw(&mut t);
+    termios::tcsetattr(&master, termios::SetArg::TCSANOW, &t)?;
     let mut server = Server::new(seed, period, faults, 1);
     let (sent, stop) = (server.sent.clone(), server.stop.clone());
     let thread = std::thread::spawn(move || server.sercom(master));

@@ -2,9 +2,12 @@
 //! sensor request, wait (bounded) for the answer.
 
 use crate::protocol::{self, Decoder, Packet, Reading};
+use nix::fcntl::OFlag;
+use nix::poll::{poll, PollFd, PollFlags, PollTimeout};
+use nix::sys::termios::{self, BaudRate, FlushArg, SetArg};
 use std::io::{Read, Write};
 use std::net::{SocketAddr, TcpStream, ToSocketAddrs};
-use std::os::fd::AsRawFd;
+use std::os::fd::AsFd;
 use std::os::unix::fs::OpenOptionsExt;
 use std::path::{Path, PathBuf};
 use std::time::{Duration, Instant};
@@ -174,16 +177,16 @@ pub struct Serial {
     stats: LinkStats,
 }
 
-fn baud_constant(baud: u32) -> Option<libc::speed_t> {
+fn baud_constant(baud: u32) -> Option<BaudRate> {
     Some(match baud {
-        9600 => libc::B9600,
-        19200 => libc::B19200,
-        38400 => libc::B38400,
-        57600 => libc::B57600,
-        115200 => libc::B115200,
-        230400 => libc::B230400,
-        460800 => libc::B460800,
-        921600 => libc::B921600,
+        9600 => BaudRate::B9600,
+        19200 => BaudRate::B19200,
+        38400 => BaudRate::B38400,
+        57600 => BaudRate::B57600,
+        115200 => BaudRate::B115200,
+        230400 => BaudRate::B230400,
+        460800 => BaudRate::B460800,
+        921600 => BaudRate::B921600,
         _ => return None,
     })
 }
@@ -199,25 +202,18 @@ impl Serial {
         let file = std::fs::OpenOptions::new()
             .read(true)
             .write(true)
-            .custom_flags(libc::O_NOCTTY) // a tty, but not our controlling terminal
+            .custom_flags(OFlag::O_NOCTTY.bits()) // a tty, but not our controlling terminal
             .open(path)
             .map_err(|e| std::io::Error::new(e.kind(), format!("{}: {e}", path.display())))?;
-        let fd = file.as_raw_fd();
-        // SAFETY: fd is an open descriptor owned by `file`; termios is plain data filled by
-        // tcgetattr before it is read.
-        unsafe {
-            let mut t: libc::termios = std::mem::zeroed();
-            if libc::tcgetattr(fd, &mut t) != 0 {
-                return Err(std::io::Error::last_os_error().into());
-            }
-            libc::cfmakeraw(&mut t);
-            libc::cfsetispeed(&mut t, speed);
-            libc::cfsetospeed(&mut t, speed);
-            if libc::tcsetattr(fd, libc::TCSANOW, &t) != 0 {
-                return Err(std::io::Error::last_os_error().into());
-            }
-            libc::tcflush(fd, libc::TCIOFLUSH);
-        }
+        let tty = |e: nix::errno::Errno| {
+            let e = std::io::Error::from(e);
+            std::io::Error::new(e.kind(), format!("{}: {e}", path.display()))
+        };
+        let mut t = termios::tcgetattr(&file).map_err(tty)?;
+        termios::cfmakeraw(&mut t);
+        termios::cfsetspeed(&mut t, speed).map_err(tty)?;
+        termios::tcsetattr(&file, SetArg::TCSANOW, &t).map_err(tty)?;
+        termios::tcflush(&file, FlushArg::TCIOFLUSH).map_err(tty)?;
         Ok(Serial {
             file,
             stats: LinkStats::default(),
@@ -226,24 +222,20 @@ impl Serial {
 
     /// Waits up to `timeout` for the descriptor to be readable.
     fn readable(&self, timeout: Duration) -> Result<bool, LinkError> {
-        let mut p = libc::pollfd {
-            fd: self.file.as_raw_fd(),
-            events: libc::POLLIN,
-            revents: 0,
-        };
         let ms = timeout.as_millis().min(i32::MAX as u128) as i32;
-        // SAFETY: one valid pollfd for the duration of the call.
-        let n = unsafe { libc::poll(&mut p, 1, ms) };
-        if n < 0 {
-            let e = std::io::Error::last_os_error();
-            if e.kind() == std::io::ErrorKind::Interrupted {
-                return Ok(false);
-            }
-            return Err(e.into());
-        }
+        let mut p = [PollFd::new(self.file.as_fd(), PollFlags::POLLIN)];
+        let n = match poll(
+            &mut p,
+            PollTimeout::try_from(ms).unwrap_or(PollTimeout::MAX),
+        ) {
+            Ok(n) => n,
+            Err(nix::errno::Errno::EINTR) => return Ok(false),
+            Err(e) => return Err(std::io::Error::from(e).into()),
+        };
+        let revents = p[0].revents().unwrap_or(PollFlags::empty());
         if n > 0
-            && p.revents & (libc::POLLHUP | libc::POLLERR) != 0
-            && p.revents & libc::POLLIN == 0
+            && revents.intersects(PollFlags::POLLHUP | PollFlags::POLLERR)
+            && !revents.contains(PollFlags::POLLIN)
         {
             return Err(LinkError::Closed);
         }
@@ -253,8 +245,9 @@ impl Serial {
 
 impl Link for Serial {
     fn exchange(&mut self, left: i16, right: i16, timeout: Duration) -> Result<Reading, LinkError> {
-        // SAFETY: the descriptor is open; flushing drops what a previous answer left.
-        unsafe { libc::tcflush(self.file.as_raw_fd(), libc::TCIFLUSH) };
+        // Drop what a previous answer left unread (a failed flush only risks a stale reply,
+        // which the length and range checks below catch).
+        let _ = termios::tcflush(&self.file, FlushArg::TCIFLUSH);
         self.file
             .write_all(&protocol::sercom_request(left, right))?;
         let deadline = Instant::now() + timeout;
@@ -276,7 +269,9 @@ impl Link for Serial {
                 Ok(0) => return Err(LinkError::Closed),
                 Ok(n) => got += n,
                 Err(e) if e.kind() == std::io::ErrorKind::Interrupted => {}
-                Err(e) if e.raw_os_error() == Some(libc::EIO) => return Err(LinkError::Closed),
+                Err(e) if e.raw_os_error() == Some(nix::errno::Errno::EIO as i32) => {
+                    return Err(LinkError::Closed)
+                }
                 Err(e) => return Err(e.into()),
             }
         }

@@ -858,8 +858,9 @@ mod tests {
             .spawn()
             .unwrap();
         let pid = child.id();
-        let signal = |s| unsafe { libc::kill(pid as i32, s) };
-        signal(libc::SIGSTOP);
+        use nix::sys::signal::Signal;
+        let signal = |s| crate::supervisor::signal(pid, s);
+        signal(Signal::SIGSTOP);
         let seen = |want: bool| {
             (0..200).any(|_| {
                 std::thread::sleep(std::time::Duration::from_millis(10));
@@ -867,7 +868,7 @@ mod tests {
             })
         };
         assert!(seen(true), "stopped");
-        signal(libc::SIGCONT);
+        signal(Signal::SIGCONT);
         assert!(seen(false), "continued");
         child.kill().unwrap();
         child.wait().unwrap();

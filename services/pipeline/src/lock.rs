@@ -35,8 +35,7 @@ pub struct PrefixLock {
 /// The directory of the lock files: `/tmp/echoloc-<uid>/locks`, made `0700`.
 pub fn lock_dir() -> Result<PathBuf, PipelineError> {
     use std::os::unix::fs::{DirBuilderExt, MetadataExt};
-    // SAFETY: getuid has no preconditions.
-    let uid = unsafe { libc::getuid() };
+    let uid = nix::unistd::getuid().as_raw();
     let base = std::env::temp_dir().join(format!("echoloc-{uid}"));
     let dir = base.join("locks");
     std::fs::DirBuilder::new()
@@ -127,7 +126,7 @@ impl PrefixLock {
 
     /// Lets a child started next inherit the descriptor (and so the lock).
     pub fn inheritable(&self, yes: bool) -> Result<(), PipelineError> {
-        set_cloexec(self.fd(), !yes).map_err(io(&self.path))
+        set_cloexec(&self.file, !yes).map_err(io(&self.path))
     }
 
     /// The lock a parent handed down as descriptor `fd`. The descriptor is made
@@ -140,27 +139,16 @@ impl PrefixLock {
         let path = lock_path(prefix)?;
         // SAFETY: by the caller's contract the descriptor is ours alone.
         let file = unsafe { File::from_raw_fd(fd) };
-        set_cloexec(fd, true).map_err(io(&path))?;
+        set_cloexec(&file, true).map_err(io(&path))?;
         Ok(PrefixLock { file, path })
     }
 }
 
-fn set_cloexec(fd: RawFd, on: bool) -> std::io::Result<()> {
-    // SAFETY: fcntl on a descriptor this process owns; F_GETFD/F_SETFD touch only its flags.
-    unsafe {
-        let flags = libc::fcntl(fd, libc::F_GETFD);
-        if flags < 0 {
-            return Err(std::io::Error::last_os_error());
-        }
-        let flags = if on {
-            flags | libc::FD_CLOEXEC
-        } else {
-            flags & !libc::FD_CLOEXEC
-        };
-        if libc::fcntl(fd, libc::F_SETFD, flags) < 0 {
-            return Err(std::io::Error::last_os_error());
-        }
-    }
+fn set_cloexec(file: &File, on: bool) -> std::io::Result<()> {
+    use nix::fcntl::{fcntl, FcntlArg, FdFlag};
+    let mut flags = FdFlag::from_bits_retain(fcntl(file, FcntlArg::F_GETFD)?);
+    flags.set(FdFlag::FD_CLOEXEC, on);
+    fcntl(file, FcntlArg::F_SETFD(flags))?;
     Ok(())
 }
 

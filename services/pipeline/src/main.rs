@@ -115,8 +115,14 @@ fn main() -> ExitCode {
     if !supervising {
         // A reader that goes away (`status | head -1`) ends this command quietly, as it ends
         // every Unix tool, instead of a panic on the broken pipe.
-        // SAFETY: setting a signal's disposition to its default has no preconditions.
-        unsafe { libc::signal(libc::SIGPIPE, libc::SIG_DFL) };
+        // SAFETY: SIG_DFL installs no handler of ours, so nothing runs in signal context; the
+        // previous disposition (Rust's SIG_IGN) is not needed.
+        unsafe {
+            let _ = nix::sys::signal::signal(
+                nix::sys::signal::Signal::SIGPIPE,
+                nix::sys::signal::SigHandler::SigDfl,
+            );
+        }
     }
     echoloc_cli::tool_main("pipeline", run)
 }
@@ -655,8 +661,7 @@ fn retrain(c: &Config, bin_dir: &Path, reservoirs: Option<u32>) -> anyhow::Resul
             })
             .and_then(|x| x.pid)
         {
-            // SAFETY: kill(2) on the service's pid from the supervisor's state.
-            unsafe { libc::kill(pid as libc::pid_t, libc::SIGHUP) };
+            supervisor::signal(pid, nix::sys::signal::Signal::SIGHUP);
             println!("pipeline: {} told to load it", s.name);
         }
     }

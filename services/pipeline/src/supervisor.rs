@@ -18,6 +18,9 @@ use crate::lock::{Owner, PrefixLock};
 use crate::PipelineError;
 use echoloc_schemas::progress::Phase;
 use echoloc_schemas::{bus, progress, shm};
+use nix::errno::Errno;
+use nix::sys::signal::{kill, Signal};
+use nix::unistd::Pid;
 use std::path::{Path, PathBuf};
 use std::process::{Child, Command, Stdio};
 use std::time::{Duration, Instant, SystemTime};
@@ -211,10 +214,18 @@ pub fn same_process(pid: u32, ticks: Option<u64>) -> bool {
     }
 }
 
-fn signal(pid: u32, sig: libc::c_int) {
-    // SAFETY: kill(2) with a pid we started (checked against its start time by the callers);
-    // a stale pid at worst gets ESRCH.
-    unsafe { libc::kill(pid as libc::pid_t, sig) };
+/// Sends `sig` to the process `pid` (callers check it is the one they started by its start
+/// time). A process already gone is no error; any other failure is logged. A pid that is not
+/// a single process's (0 or beyond `pid_t`: kill(2) would signal a group) is refused.
+pub fn signal(pid: u32, sig: Signal) {
+    let Some(target) = i32::try_from(pid).ok().filter(|p| *p > 0) else {
+        tracing::warn!("not signalling pid {pid}: not a single process's id");
+        return;
+    };
+    match kill(Pid::from_raw(target), sig) {
+        Ok(()) | Err(Errno::ESRCH) => {}
+        Err(e) => tracing::warn!("cannot send {sig} to pid {pid}: {e}"),
+    }
 }
 
 fn exit_text(status: std::process::ExitStatus) -> String {
@@ -266,14 +277,14 @@ impl Proc {
     /// SIGTERM, then SIGKILL after `grace`; how it ended.
     fn stop(&mut self, grace: Duration) -> Option<String> {
         let pid = self.pid()?;
-        signal(pid, libc::SIGTERM);
+        signal(pid, Signal::SIGTERM);
         let deadline = Instant::now() + grace;
         let out = loop {
             if let Some((_, how)) = self.exited() {
                 break Some(how);
             }
             if Instant::now() >= deadline {
-                signal(pid, libc::SIGKILL);
+                signal(pid, Signal::SIGKILL);
                 break match self {
                     Proc::Child(c) => c.wait().ok().map(exit_text),
                     _ => {
@@ -412,22 +423,16 @@ pub enum Start {
     Adopt(State),
 }
 
-extern "C" fn stray_signal(_: libc::c_int) {}
-
 /// SIGHUP and SIGALRM would end the supervisor (their default), leaving its services
-/// unsupervised: a handler that does nothing keeps it (a handler, not SIG_IGN, so that the
-/// services it starts get the default back at exec).
-fn ignore_stray_signals() {
-    for sig in [libc::SIGHUP, libc::SIGALRM] {
-        // SAFETY: sigaction with a zeroed struct and a handler that does nothing (trivially
-        // async-signal-safe); the old action is not needed.
-        unsafe {
-            let mut a: libc::sigaction = std::mem::zeroed();
-            a.sa_sigaction = stray_signal as *const () as usize;
-            libc::sigemptyset(&mut a.sa_mask);
-            libc::sigaction(sig, &a, std::ptr::null_mut());
-        }
+/// unsupervised: a handler that only sets a flag nobody reads keeps it (a handler, not
+/// SIG_IGN, so that the services it starts get the default back at exec).
+fn ignore_stray_signals() -> Result<(), PipelineError> {
+    let ignored = std::sync::Arc::new(std::sync::atomic::AtomicBool::new(false));
+    for sig in [signal_hook::consts::SIGHUP, signal_hook::consts::SIGALRM] {
+        signal_hook::flag::register(sig, std::sync::Arc::clone(&ignored))
+            .map_err(|e| PipelineError::Run(format!("cannot handle signal {sig}: {e}")))?;
     }
+    Ok(())
 }
 
 /// Runs the pipeline until SIGINT/SIGTERM: the supervisor process that `up` detaches.
@@ -442,7 +447,7 @@ pub fn supervise(
         config: c.path.clone(),
         pid: std::process::id(),
     })?;
-    ignore_stray_signals();
+    ignore_stray_signals()?;
     let iox_prefix = c.iox_prefix();
     let graph = Graph::of(c)?;
     let cfg = bus::config(Some(&iox_prefix)).map_err(|e| PipelineError::Run(e.to_string()))?;
@@ -982,12 +987,15 @@ pub fn start(
     if adopt {
         cmd.arg("--adopt");
     }
-    // SAFETY: setsid is async-signal-safe; it detaches the supervisor from our terminal's
-    // session so that it outlives this command and a Ctrl-C here.
+    // SAFETY: the closure runs in the forked child before exec, where only async-signal-safe
+    // calls are allowed: setsid(2) is one, and it allocates nothing. It detaches the
+    // supervisor from our terminal's session so that it outlives this command and a Ctrl-C
+    // here.
     unsafe {
         cmd.pre_exec(|| {
-            libc::setsid();
-            Ok(())
+            nix::unistd::setsid()
+                .map(drop)
+                .map_err(std::io::Error::from)
         });
     }
     lock.inheritable(true)?;
@@ -1005,7 +1013,7 @@ pub fn start(
         // did not start it: it stays, supervised again (stopping it would drop what a stopped
         // or slow consumer still holds), and the error says what is wrong with it.
         if !adopt {
-            signal(child.id(), libc::SIGTERM);
+            signal(child.id(), Signal::SIGTERM);
             let until = Instant::now() + Duration::from_secs(60);
             while Instant::now() < until {
                 if let Ok(Some(_)) = child.try_wait() {
@@ -1123,8 +1131,8 @@ pub fn stop(c: &Config, bin_dir: &Path, timeout: Duration) -> Result<Stopped, Pi
     let mut supervised = false;
     if let Some(s) = state.as_ref().filter(|s| s.supervisor_alive()) {
         // SIGCONT too: a stopped supervisor would hold the SIGTERM until continued.
-        signal(s.supervisor_pid, libc::SIGTERM);
-        signal(s.supervisor_pid, libc::SIGCONT);
+        signal(s.supervisor_pid, Signal::SIGTERM);
+        signal(s.supervisor_pid, Signal::SIGCONT);
         let deadline = Instant::now() + timeout;
         while same_process(s.supervisor_pid, s.supervisor_start_ticks) {
             if Instant::now() >= deadline {
@@ -1228,8 +1236,7 @@ pub fn cpu_percent(pid: u32) -> Option<f64> {
     let rest: Vec<&str> = stat.rsplit(')').next()?.split_whitespace().collect();
     // Fields after the command: state is 3 → index 0; utime 14 → 11, stime 15 → 12, starttime 22 → 19.
     let ticks = |k: usize| rest.get(k)?.parse::<f64>().ok();
-    // SAFETY: sysconf has no preconditions.
-    let hz = unsafe { libc::sysconf(libc::_SC_CLK_TCK) } as f64;
+    let hz = nix::unistd::sysconf(nix::unistd::SysconfVar::CLK_TCK).ok()?? as f64;
     let uptime: f64 = std::fs::read_to_string("/proc/uptime")
         .ok()?
         .split_whitespace()

@@ -36,6 +36,9 @@ pub enum ServiceError {
     /// The progress record cannot be used (another instance runs).
     #[error(transparent)]
     Progress(#[from] ProgressError),
+    /// The SIGHUP handler (reload the model) cannot be installed.
+    #[error("cannot handle SIGHUP: {0}")]
+    Signal(String),
     /// The model does not fit the stream.
     #[error("{path}: {message}")]
     Mismatch {
@@ -188,12 +191,6 @@ pub fn load_model(path: &Path, d_t: Option<u32>) -> Result<Model, ServiceError> 
     Ok(model)
 }
 
-static RELOAD: AtomicBool = AtomicBool::new(false);
-
-extern "C" fn on_sighup(_: libc::c_int) {
-    RELOAD.store(true, Ordering::Relaxed);
-}
-
 fn modified(path: &Path) -> Option<SystemTime> {
     std::fs::metadata(path).and_then(|m| m.modified()).ok()
 }
@@ -234,8 +231,10 @@ pub fn run(settings: &Settings) -> Result<Report, ServiceError> {
     let model = load_model(&settings.model, settings.d_t)?;
     let model_hash = model_id(&settings.model);
     let (task, d_t) = (model.task, model.d_t);
-    // SAFETY: the handler only stores to an atomic, which is async-signal-safe.
-    unsafe { libc::signal(libc::SIGHUP, on_sighup as *const () as libc::sighandler_t) };
+    // SIGHUP asks for the model file to be loaded again (`pipeline retrain` sends it).
+    let reload = std::sync::Arc::new(AtomicBool::new(false));
+    signal_hook::flag::register(signal_hook::consts::SIGHUP, std::sync::Arc::clone(&reload))
+        .map_err(|e| ServiceError::Signal(e.to_string()))?;
     let config = bus::config(settings.iox_prefix.as_deref())?;
     let node = bus::node(&config, &format!("reservoir-{task}"))?;
     let name = settings
@@ -438,7 +437,7 @@ pub fn run(settings: &Settings) -> Result<Report, ServiceError> {
         s.record.gaps(in_port, g);
         s.record.heartbeat();
         let now = modified(&settings.model);
-        let hup = RELOAD.swap(false, Ordering::Relaxed);
+        let hup = reload.swap(false, Ordering::Relaxed);
         if hup || (now.is_some() && now != stamp) {
             stamp = now;
             match load_model(&settings.model, Some(d_t)) {

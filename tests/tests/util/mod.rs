@@ -9,6 +9,18 @@ use std::sync::atomic::{AtomicU32, Ordering};
 use std::sync::{Arc, Mutex};
 use std::time::{Duration, Instant};
 
+/// Sends signal `sig` (a `libc::SIG*`) to process `pid`; a process already gone (or its pid
+/// reused by another user's) is fine.
+pub fn send_signal(pid: i32, sig: i32) {
+    use nix::sys::signal::{kill, Signal};
+    assert!(pid > 0, "pid {pid} is not one process's");
+    let sig = Signal::try_from(sig).expect("a signal number");
+    match kill(nix::unistd::Pid::from_raw(pid), sig) {
+        Ok(()) | Err(nix::errno::Errno::ESRCH | nix::errno::Errno::EPERM) => {}
+        Err(e) => panic!("kill({pid}, {sig}): {e}"),
+    }
+}
+
 /// `pipeline --root <root_dir> --bin-dir <the built binaries> ARGS`.
 pub fn pipeline(root_dir: &Path, args: &[&str]) -> Command {
     let mut cmd = Command::new(bin("pipeline"));
@@ -163,7 +175,7 @@ impl Proc {
     }
 
     pub fn signal(&self, sig: i32) {
-        unsafe { libc::kill(self.pid(), sig) };
+        send_signal(self.pid(), sig);
     }
 
     /// Waits for the exit; panics (after killing it) if it takes longer than `timeout`.
