@@ -480,7 +480,7 @@ pub fn run(
             write(&p, serde_json::to_string(&export).unwrap().as_bytes())?;
         }
         if e.model {
-            let chosen = rs[0].readout.clone();
+            let chosen = rs[0].final_readout()?.clone();
             let provenance = model_provenance(
                 &settings,
                 &chosen,

@@ -81,14 +81,30 @@ const POINT_RAYS: usize = 72;
 /// Their height above the floor, m: inside the walls' 5 cm, above the floor.
 const POINT_RAY_HEIGHT: f64 = 0.02;
 
-/// Refuses a world whose labelled points the robot cannot stand on: outside the arena's walls
-/// (a ray from the point meets no wall: the run would drive toward it and never get there) or
-/// nearer a wall or an obstacle than the robot's radius. The world file alone cannot tell; its
+/// Refuses a world whose labelled points the robot cannot stand on: inside a wall or an
+/// obstacle, outside the arena's walls (a ray from the point meets no wall: the run would drive
+/// toward it and never get there) or nearer a wall or an obstacle than the robot's radius. The world file alone cannot tell; its
 /// MJCF can.
 fn check_points(model: &Arc<Model>, world: &World) -> Result<(), SimError> {
     let mut data = Data::new(model).map_err(mujoco_err(&world.mjcf_path))?;
     data.forward();
+    let geoms = model.static_geoms().map_err(mujoco_err(&world.mjcf_path))?;
     for (i, p) in world.points.iter().enumerate() {
+        // Inside an obstacle, rays leave through its far faces and can all be long.
+        let at = [p.x, p.y, POINT_RAY_HEIGHT];
+        if let Some(g) = geoms.iter().find(|g| g.contains(at) == Some(true)) {
+            return Err(SimError::World(crate::world::WorldError::Invalid {
+                path: world.metadata_path.clone(),
+                field: format!("point \"{}\" (index {i})", p.name),
+                message: format!(
+                    "at ({}, {}) is inside geom \"{}\" of {}: the robot cannot stand there",
+                    p.x,
+                    p.y,
+                    g.name,
+                    world.mjcf_path.display()
+                ),
+            }));
+        }
         let mut nearest = (f64::INFINITY, 0.0);
         for k in 0..POINT_RAYS {
             let angle = k as f64 * std::f64::consts::TAU / POINT_RAYS as f64;
@@ -536,6 +552,41 @@ mod tests {
         );
         // Where it was: accepted.
         assert!(Simulation::new(with(-0.3, 0.465)).is_ok());
+    }
+
+    #[test]
+    fn a_point_inside_a_wide_obstacle_is_refused_naming_the_obstacle() {
+        // Room 3's box grown to 16 cm a side: from its centre every ray leaves it 8 cm away,
+        // farther than the robot's radius, so only the point-in-solid test can tell.
+        let dir = tempfile::tempdir().unwrap();
+        let worlds = Path::new(env!("CARGO_MANIFEST_DIR")).join("worlds");
+        let xml = std::fs::read_to_string(worlds.join("p2.xml")).unwrap();
+        let grown = r#"pos="-0.3000 -0.3750 0.0250" size="0.0800 0.0800 0.0250""#;
+        let xml = xml
+            .replace(
+                r#"pos="-0.3000 -0.3750 0.0250" size="0.0300 0.0300 0.0250""#,
+                grown,
+            );
+        assert!(xml.contains(grown));
+        // MuJoCo resolves the robot's <include> beside the file.
+        std::fs::copy(worlds.join("epuck.xml"), dir.path().join("epuck.xml")).unwrap();
+        let mjcf = dir.path().join("wide.xml");
+        std::fs::write(&mjcf, xml).unwrap();
+        let mut world = p2_with_point_3_at(dir.path(), -0.3, -0.375);
+        world.mjcf_path = mjcf;
+        let e = Simulation::new(SimOptions {
+            world,
+            ..options("p2", 1)
+        })
+        .err()
+        .unwrap()
+        .to_string();
+        assert!(
+            e.contains("point \"3\"")
+                && e.contains("inside geom \"box_room3\"")
+                && e.contains("wide.xml"),
+            "{e}"
+        );
     }
 
     #[test]

@@ -433,7 +433,7 @@ pub fn train(
     let start = std::time::Instant::now();
     let results = protocol::evaluate(settings, &prepared, progress)?;
     let seconds = start.elapsed().as_secs_f64();
-    let chosen = results[0].readout.clone();
+    let chosen = results[0].final_readout()?.clone();
     let summaries: Vec<report::RecordingSummary> = segments
         .iter()
         .map(|s| report::RecordingSummary {

@@ -214,8 +214,10 @@ pub struct ReservoirResult {
     pub test: f64,
     /// Test-fold confusion.
     pub confusion: Confusion,
-    /// The readout a model of this reservoir trained on all data gets.
-    pub readout: ChosenReadout,
+    /// The readout a model of this reservoir trained on all data gets; `None` if no candidate
+    /// was solvable on every fold (each fold still chose its own, so the scores stand, but no
+    /// final model can be made: [`ReservoirResult::final_readout`]).
+    pub readout: Option<ChosenReadout>,
     /// The test-fold prediction of every scored raw frame (−1: none), for the plots.
     #[serde(skip)]
     pub predictions: Vec<i32>,
@@ -264,13 +266,18 @@ impl ChosenReadout {
         }
         let (i, acc) = best?;
         let eligible = pooled.iter().filter(|c| c.is_some()).count();
+        let kind = if candidates.iter().any(|c| c.1.is_some()) {
+            "labelling × λ"
+        } else {
+            "labellings, least squares"
+        };
         Some(ChosenReadout {
             lambda: candidates[i].1,
             fisher: candidates[i].0,
             validation: Some(acc),
             how: format!(
                 "best pooled validation accuracy ({:.2} % of raw frames) of {eligible} candidates \
-                 (labelling × λ) over the {folds} validation folds",
+                 ({kind}) over the {folds} validation folds",
                 100.0 * acc
             ),
         })
@@ -456,10 +463,15 @@ pub fn evaluate_reservoir(
                 }
             }
             let (fi, l, a) = best.ok_or_else(|| {
-                TrainError::Numerics(format!(
-                    "fold {f}: no λ of {:?} gave a solvable ridge system",
-                    settings.lambdas
-                ))
+                TrainError::Numerics(match settings.readout {
+                    ReadoutKind::Ridge => format!(
+                        "fold {f}: no labelling and λ of {:?} gave a solvable ridge system",
+                        settings.lambdas
+                    ),
+                    ReadoutKind::LeastSquares => {
+                        format!("fold {f}: no labelling gave a solvable least-squares system")
+                    }
+                })
             })?;
             (fi, l, Some(a))
         };
@@ -506,11 +518,23 @@ pub fn evaluate_reservoir(
         train: train_confusion.accuracy(),
         test: test_confusion.accuracy(),
         confusion: test_confusion,
-        readout: ChosenReadout::choose(&candidates, &pooled, k).ok_or_else(|| {
-            TrainError::Numerics("no candidate readout was solvable on every fold".into())
-        })?,
+        readout: ChosenReadout::choose(&candidates, &pooled, k),
         predictions,
     })
+}
+
+impl ReservoirResult {
+    /// The readout of the final model, or an error if no candidate was solvable on every fold.
+    pub fn final_readout(&self) -> Result<&ChosenReadout, TrainError> {
+        self.readout.as_ref().ok_or_else(|| {
+            TrainError::Numerics(format!(
+                "reservoir seed {}: no candidate readout was solvable on every fold, so none can \
+                 be chosen for the final model (each fold's own choice scored it); add larger \
+                 λ values to the grid",
+                self.seed
+            ))
+        })
+    }
 }
 
 /// The reservoir configuration of reservoir `seed` under `settings`.
@@ -659,5 +683,28 @@ mod tests {
         // One candidate: nothing to choose.
         let one = ChosenReadout::choose(&cands[..1], &pooled[..1], 2).unwrap();
         assert_eq!((one.lambda, one.validation), (Some(0.1), None));
+        // Least squares: the candidates are labellings only, and the text says so.
+        let ls = [(true, None), (false, None)];
+        let c = ChosenReadout::choose(&ls, &pooled[..2], 2).unwrap();
+        assert!(
+            c.how.contains("labellings, least squares") && !c.how.contains('λ'),
+            "{}",
+            c.how
+        );
+    }
+
+    #[test]
+    fn a_result_without_a_readout_solvable_on_every_fold_keeps_its_scores_but_makes_no_model() {
+        let r = ReservoirResult {
+            seed: 7,
+            folds: Vec::new(),
+            train: 0.9,
+            test: 0.8,
+            confusion: Confusion::new(2),
+            readout: None,
+            predictions: Vec::new(),
+        };
+        let e = r.final_readout().unwrap_err().to_string();
+        assert!(e.contains("seed 7") && e.contains("every fold"), "{e}");
     }
 }

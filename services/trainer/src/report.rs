@@ -61,7 +61,7 @@ pub struct Report {
     /// Every reservoir's result.
     pub reservoirs: Vec<ReservoirResult>,
     /// λ and labelling of the final model, and how they were chosen.
-    pub final_readout: crate::protocol::ChosenReadout,
+    pub final_readout: Option<crate::protocol::ChosenReadout>,
     /// Wall time of the protocol, s.
     pub protocol_seconds: f64,
     /// Chance level: the share of the most frequent class.
@@ -190,8 +190,7 @@ impl Report {
         m +=
             &format!(
             "n_r = {}, leak rates {:?}, spectral radius {}, W_in ∈ {{±{}, 0}}, bias scaling {}, \
-             connectivity {}, W_res storage {:?}, readout {:?}, labels {:?}, λ grid {:?}, seeds {}…{}; final model \
-             λ = {}, {} labels ({}).\n\n",
+             connectivity {}, W_res storage {:?}, readout {:?}, labels {:?}, λ grid {:?}, seeds {}…{}; {}.\n\n",
             s.reservoir.neurons,
             s.reservoir.leak_rates,
             s.reservoir.spectral_radius,
@@ -204,15 +203,15 @@ impl Report {
             s.lambdas,
             s.seed,
             s.seed + s.reservoirs as u64 - 1,
-            self.final_readout
-                .lambda
-                .map_or("-".into(), |l| format!("{l:e}")),
-            if self.final_readout.fisher {
-                "Fisher"
-            } else {
-                "plain ±1"
-            },
-            self.final_readout.how
+            match &self.final_readout {
+                Some(f) => format!(
+                    "final model λ = {}, {} labels ({})",
+                    f.lambda.map_or("-".into(), |l| format!("{l:e}")),
+                    if f.fisher { "Fisher" } else { "plain ±1" },
+                    f.how
+                ),
+                None => "no readout was solvable on every fold: no final model".into(),
+            }
         );
         m += "## Per class (test, pooled over reservoirs)\n\n| class | frames | performance |\n|---|---|---|\n";
         for c in &self.classes {

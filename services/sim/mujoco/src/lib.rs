@@ -215,6 +215,56 @@ pub struct StaticGeom {
     pub rgba: [f32; 4],
 }
 
+impl StaticGeom {
+    /// Whether `point` (m, world frame) lies inside the geom's solid: below a plane, within a
+    /// sphere, capsule, ellipsoid, cylinder or box. `None` for a height field or a mesh, whose
+    /// solid this does not know.
+    pub fn contains(&self, point: [f64; 3]) -> Option<bool> {
+        let d = [
+            point[0] - self.pos[0],
+            point[1] - self.pos[1],
+            point[2] - self.pos[2],
+        ];
+        let [x, y, z] = rotate_inverse(self.quat, d);
+        let s = self.size;
+        Some(match self.shape {
+            GeomShape::Plane => z < 0.0,
+            GeomShape::Sphere => x * x + y * y + z * z < s[0] * s[0],
+            GeomShape::Capsule => {
+                let zc = z.clamp(-s[1], s[1]);
+                x * x + y * y + (z - zc) * (z - zc) < s[0] * s[0]
+            }
+            GeomShape::Ellipsoid => {
+                (x / s[0]).powi(2) + (y / s[1]).powi(2) + (z / s[2]).powi(2) < 1.0
+            }
+            GeomShape::Cylinder => x * x + y * y < s[0] * s[0] && z.abs() < s[1],
+            GeomShape::Box => x.abs() < s[0] && y.abs() < s[1] && z.abs() < s[2],
+            GeomShape::HeightField | GeomShape::Mesh => return None,
+        })
+    }
+}
+
+/// `v` rotated by the inverse of the unit quaternion `q` (w, x, y, z): a world-frame offset
+/// in the frame `q` orients.
+fn rotate_inverse(q: [f64; 4], v: [f64; 3]) -> [f64; 3] {
+    let (w, u) = (q[0], [-q[1], -q[2], -q[3]]);
+    let cross = |a: [f64; 3], b: [f64; 3]| {
+        [
+            a[1] * b[2] - a[2] * b[1],
+            a[2] * b[0] - a[0] * b[2],
+            a[0] * b[1] - a[1] * b[0],
+        ]
+    };
+    // v' = v + 2w (u × v) + 2 u × (u × v)
+    let uv = cross(u, v);
+    let uuv = cross(u, uv);
+    [
+        v[0] + 2.0 * (w * uv[0] + uuv[0]),
+        v[1] + 2.0 * (w * uv[1] + uuv[1]),
+        v[2] + 2.0 * (w * uv[2] + uuv[2]),
+    ]
+}
+
 /// An actuator of the model: its index in `ctrl`.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub struct Actuator(pub usize);
@@ -798,6 +848,41 @@ mod tests {
         // Down: the floor.
         let d = data.ray_static([0.3, 0.0, 0.5], [0.0, 0.0, -1.0]).unwrap();
         assert!((d - 0.5).abs() < 1e-6, "{d}");
+    }
+
+    #[test]
+    fn a_static_geom_contains_the_points_of_its_solid_in_any_orientation() {
+        let xml = r#"<mujoco><worldbody>
+            <geom name="floor" type="plane" size="1 1 0.1"/>
+            <geom name="slab" type="box" size="0.3 0.02 0.1" pos="1 1 0.1" euler="0 0 90"/>
+            <geom name="post" type="cylinder" size="0.05 0.1" pos="-1 0 0.1"/>
+            <geom name="pill" type="capsule" size="0.02 0.1" pos="0 -1 0.1" euler="90 0 0"/>
+            <geom name="egg" type="ellipsoid" size="0.1 0.2 0.05" pos="2 0 0.1"/>
+            <geom name="ball" type="sphere" size="0.05" pos="0 2 0.1"/>
+        </worldbody></mujoco>"#;
+        let model = Arc::new(Model::from_xml_str(xml).unwrap());
+        let geoms = model.static_geoms().unwrap();
+        let inside = |p: [f64; 3]| -> Vec<&str> {
+            geoms
+                .iter()
+                .filter(|g| g.contains(p) == Some(true))
+                .map(|g| g.name.as_str())
+                .collect()
+        };
+        // The slab is turned 90°: long along y, thin along x.
+        assert_eq!(inside([1.0, 1.25, 0.1]), ["slab"]);
+        assert!(inside([1.25, 1.0, 0.1]).is_empty());
+        assert_eq!(inside([-1.0, 0.04, 0.15]), ["post"]);
+        assert!(inside([-1.0, 0.06, 0.1]).is_empty());
+        // The capsule lies along y after its 90° turn about x, its cap reaching y = -1 ± 0.12.
+        assert_eq!(inside([0.0, -1.11, 0.1]), ["pill"]);
+        assert!(inside([0.0, -1.13, 0.1]).is_empty());
+        assert!(inside([0.0, -1.0, 0.13]).is_empty());
+        assert_eq!(inside([2.0, 0.19, 0.1]), ["egg"]);
+        assert!(inside([2.09, 0.1, 0.1]).is_empty());
+        assert_eq!(inside([0.0, 2.0, 0.14]), ["ball"]);
+        assert_eq!(inside([0.5, 0.5, -0.01]), ["floor"]);
+        assert!(inside([0.5, 0.5, 0.02]).is_empty());
     }
 
     #[test]
