@@ -73,7 +73,11 @@ fn impossible_settings_are_refused_before_anything_is_written() {
         (vec!["--task", "rooms", "--lambdas=-1"], "lambdas: -1", 1),
         (vec![], "task: missing", 1),
         (vec!["--task", "walls"], "'walls' for '--task <TASK>'", 2),
-        (vec!["--task", "rooms", "--readout", "qr"], "'qr' for '--readout", 2),
+        (
+            vec!["--task", "rooms", "--readout", "qr"],
+            "'qr' for '--readout",
+            2,
+        ),
     ] {
         let mut cmd = Command::new(bin("trainer"));
         cmd.arg("train")

@@ -21,9 +21,19 @@ pub enum LayerError {
         /// What is wrong.
         message: String,
     },
-    /// The flags do not combine with the file (a value the settings cannot hold as TOML).
-    #[error("flags over the config file: {0}")]
-    Merge(String),
+    /// The flags cannot be put over the file: a value TOML cannot hold (a number beyond
+    /// i64, a path that is not UTF-8).
+    #[error(
+        "{}: the flags cannot be combined with this config file: {message} (TOML holds no \
+         integer beyond 9223372036854775807 and no path that is not UTF-8)",
+        path.display()
+    )]
+    Merge {
+        /// The config file.
+        path: PathBuf,
+        /// What TOML said.
+        message: String,
+    },
 }
 
 /// Reads `path` as the settings `T`.
@@ -38,22 +48,25 @@ pub fn load<T: DeserializeOwned>(path: &Path) -> Result<T, LayerError> {
 
 /// `flags` over the settings in `file` (if any): each key set in `flags` replaces the file's.
 /// `T` must serialise an unset key as nothing (an `Option` that is `None`, or a field with
-/// `skip_serializing_if`), so that an unset flag does not hide the file's value.
-pub fn layered<T: Serialize + DeserializeOwned>(
+/// `skip_serializing_if`), so that an unset flag does not hide the file's value. Without a
+/// file the flags are the settings as they are.
+pub fn layered<T: Serialize + DeserializeOwned + Clone>(
     file: Option<&Path>,
     flags: &T,
 ) -> Result<T, LayerError> {
-    let table = |settings: &T| {
-        toml::Table::try_from(settings).map_err(|e| LayerError::Merge(e.to_string()))
+    let Some(path) = file else {
+        return Ok(flags.clone());
     };
-    let mut merged = match file {
-        Some(path) => table(&load::<T>(path)?)?,
-        None => toml::Table::new(),
+    let merge = |e: &dyn std::fmt::Display| LayerError::Merge {
+        path: path.to_path_buf(),
+        message: e.to_string().trim_end().to_string(),
     };
+    let table = |settings: &T| toml::Table::try_from(settings).map_err(|e| merge(&e));
+    let mut merged = table(&load::<T>(path)?)?;
     merged.extend(table(flags)?);
     toml::Value::Table(merged)
         .try_into()
-        .map_err(|e: toml::de::Error| LayerError::Merge(e.to_string()))
+        .map_err(|e: toml::de::Error| merge(&e))
 }
 
 #[cfg(test)]
@@ -61,7 +74,7 @@ mod tests {
     use super::*;
     use serde::Deserialize;
 
-    #[derive(Debug, Default, PartialEq, Serialize, Deserialize)]
+    #[derive(Debug, Default, Clone, PartialEq, Serialize, Deserialize)]
     #[serde(deny_unknown_fields, rename_all = "kebab-case")]
     struct Raw {
         name: Option<String>,
@@ -126,6 +139,26 @@ mod tests {
         assert_eq!(
             layered::<Raw>(None, &Raw::default()).unwrap(),
             Raw::default()
+        );
+        // Without a file, any u64: nothing goes through TOML.
+        let big = Raw {
+            steps: Some(u64::MAX),
+            ..Raw::default()
+        };
+        assert_eq!(layered(None, &big).unwrap().steps, Some(u64::MAX));
+    }
+
+    #[test]
+    fn a_flag_toml_cannot_hold_over_a_file_is_an_error_naming_the_file() {
+        let f = file("name = \"file\"\n");
+        let big = Raw {
+            steps: Some(u64::MAX),
+            ..Raw::default()
+        };
+        let e = layered(Some(f.path()), &big).unwrap_err().to_string();
+        assert!(
+            e.starts_with(&f.path().display().to_string()) && e.contains("9223372036854775807"),
+            "{e}"
         );
     }
 

@@ -81,10 +81,12 @@ pub struct Service {
     #[serde(default = "default_restart")]
     pub restart: Restart,
     /// For `reservoir` services: the task and the model file (passed as `--model`); a missing
-    /// model is trained by the bootstrap on `up`, and `retrain` replaces it.
-    pub task: Option<echoloc_schemas::Task>,
+    /// model is trained by the bootstrap on `up`, and `retrain` replaces it. Private: the loader
+    /// checks that a reservoir service has both and any other neither, and the rest of the
+    /// code reads them as one pair through [`Service::reservoir`].
+    task: Option<echoloc_schemas::Task>,
     /// The model file of a `reservoir` service.
-    pub model: Option<PathBuf>,
+    model: Option<PathBuf>,
 }
 
 /// What a `reservoir` service runs: its task and model file (as the config names it).
@@ -327,9 +329,9 @@ impl Config {
                     .replace("{time}", &time.to_string())
             })
             .collect();
-        if let Some(m) = &s.model {
+        if let Some(r) = s.reservoir() {
             args.push("--model".into());
-            args.push(self.resolve(m).display().to_string());
+            args.push(self.resolve(r.model).display().to_string());
         }
         (bin_dir.join(s.bin.file_name()), args)
     }

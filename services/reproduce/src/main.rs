@@ -82,8 +82,9 @@ fn main() -> ExitCode {
 }
 
 fn run() -> anyhow::Result<()> {
+    let args = Args::parse();
     echoloc_reservoir::cpu::check_env().map_err(anyhow::Error::msg)?;
-    match Args::parse().command {
+    match args.command {
         Command::Run {
             mode,
             events,

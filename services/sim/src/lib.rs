@@ -63,7 +63,7 @@ pub enum SimError {
         /// What is wrong and what is expected.
         message: String,
     },
-    /// The config file is missing or malformed.
+    /// The config file is missing or malformed, or the flags cannot be put over it.
     #[error(transparent)]
     ConfigFile(#[from] echoloc_cli::layer::LayerError),
     /// Publishing failed.

@@ -562,11 +562,10 @@ mod tests {
         let worlds = Path::new(env!("CARGO_MANIFEST_DIR")).join("worlds");
         let xml = std::fs::read_to_string(worlds.join("p2.xml")).unwrap();
         let grown = r#"pos="-0.3000 -0.3750 0.0250" size="0.0800 0.0800 0.0250""#;
-        let xml = xml
-            .replace(
-                r#"pos="-0.3000 -0.3750 0.0250" size="0.0300 0.0300 0.0250""#,
-                grown,
-            );
+        let xml = xml.replace(
+            r#"pos="-0.3000 -0.3750 0.0250" size="0.0300 0.0300 0.0250""#,
+            grown,
+        );
         assert!(xml.contains(grown));
         // MuJoCo resolves the robot's <include> beside the file.
         std::fs::copy(worlds.join("epuck.xml"), dir.path().join("epuck.xml")).unwrap();

@@ -2,8 +2,8 @@
 //!
 //! `trainer train --task rooms recordings/p2-s1.mcap` reads the recordings' sensors and truth,
 //! runs the paper's protocol ([`protocol`]) over N random reservoirs, and writes the final model
-//! (reservoir of the first seed, trained on all data with the λ its folds chose most), a report
-//! (markdown and JSON) and plots. `trainer eval MODEL RECORDING` scores a saved model on another
+//! (reservoir of the first seed, trained on all data with the λ and labelling that score best
+//! on the validation folds pooled), a report (markdown and JSON) and plots. `trainer eval MODEL RECORDING` scores a saved model on another
 //! recording through the same streaming predictor the inference service uses.
 //!
 //! The downsampling is `echoloc-downsampler`'s and the reservoir `echoloc-reservoir`'s: the
@@ -32,7 +32,7 @@ pub enum TrainError {
         /// What is wrong and what is expected.
         message: String,
     },
-    /// The config file is missing or malformed.
+    /// The config file is missing or malformed, or the flags cannot be put over it.
     #[error(transparent)]
     ConfigFile(#[from] echoloc_cli::layer::LayerError),
     /// A recording cannot be used.
@@ -443,7 +443,15 @@ pub fn train(
             run: s.run.clone(),
         })
         .collect();
-    let report = report::Report::new(settings, summaries, &prepared, results, &names, seconds);
+    let report = report::Report::new(
+        settings,
+        summaries,
+        &prepared,
+        results,
+        chosen.clone(),
+        &names,
+        seconds,
+    );
     let provenance = model_provenance(
         settings,
         &chosen,

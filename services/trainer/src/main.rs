@@ -36,7 +36,8 @@ struct TrainArgs {
     /// Recordings (.mcap) with /epuck/sensors and /epuck/truth.
     #[arg(required = true)]
     recordings: Vec<PathBuf>,
-    /// TOML config with the same keys as the flags below (kebab-case); flags override it.
+    /// TOML config with the keys of the settings flags below (kebab-case, from `task` on; not
+    /// `out-dir`); flags override it.
     #[arg(long)]
     config: Option<PathBuf>,
     /// Where the model and the report go.

@@ -215,8 +215,9 @@ pub struct ReservoirResult {
     /// Test-fold confusion.
     pub confusion: Confusion,
     /// The readout a model of this reservoir trained on all data gets; `None` if no candidate
-    /// was solvable on every fold (each fold still chose its own, so the scores stand, but no
-    /// final model can be made: [`ReservoirResult::final_readout`]).
+    /// was solvable on every fold. Each fold still chose its own, so the scores stand (a row of
+    /// `reproduce run` that makes no model keeps them), but no final model can be made:
+    /// [`ReservoirResult::final_readout`] is the error `trainer train` stops with.
     pub readout: Option<ChosenReadout>,
     /// The test-fold prediction of every scored raw frame (−1: none), for the plots.
     #[serde(skip)]
@@ -526,12 +527,17 @@ pub fn evaluate_reservoir(
 impl ReservoirResult {
     /// The readout of the final model, or an error if no candidate was solvable on every fold.
     pub fn final_readout(&self) -> Result<&ChosenReadout, TrainError> {
+        let ridge = self.folds.iter().any(|f| f.lambda.is_some());
         self.readout.as_ref().ok_or_else(|| {
             TrainError::Numerics(format!(
                 "reservoir seed {}: no candidate readout was solvable on every fold, so none can \
-                 be chosen for the final model (each fold's own choice scored it); add larger \
-                 λ values to the grid",
-                self.seed
+                 be chosen for the final model (each fold's own choice scored it); {}",
+                self.seed,
+                if ridge {
+                    "add larger λ values to the grid"
+                } else {
+                    "the least-squares system is rank-deficient on some fold: use --readout ridge"
+                }
             ))
         })
     }
@@ -705,6 +711,22 @@ mod tests {
             predictions: Vec::new(),
         };
         let e = r.final_readout().unwrap_err().to_string();
-        assert!(e.contains("seed 7") && e.contains("every fold"), "{e}");
+        assert!(
+            e.contains("seed 7") && e.contains("every fold") && e.contains("least-squares"),
+            "{e}"
+        );
+        let fold = FoldResult {
+            lambda: Some(1.0),
+            fisher: true,
+            validation: None,
+            train: 0.9,
+            test: 0.8,
+        };
+        let ridge = ReservoirResult {
+            folds: vec![fold],
+            ..r
+        };
+        let e = ridge.final_readout().unwrap_err().to_string();
+        assert!(e.contains("larger λ"), "{e}");
     }
 }

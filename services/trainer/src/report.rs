@@ -61,7 +61,7 @@ pub struct Report {
     /// Every reservoir's result.
     pub reservoirs: Vec<ReservoirResult>,
     /// λ and labelling of the final model, and how they were chosen.
-    pub final_readout: Option<crate::protocol::ChosenReadout>,
+    pub final_readout: crate::protocol::ChosenReadout,
     /// Wall time of the protocol, s.
     pub protocol_seconds: f64,
     /// Chance level: the share of the most frequent class.
@@ -125,10 +125,10 @@ impl Report {
         recordings: Vec<RecordingSummary>,
         prepared: &Prepared,
         results: Vec<ReservoirResult>,
+        final_readout: crate::protocol::ChosenReadout,
         class_names: &[String],
         protocol_seconds: f64,
     ) -> Report {
-        let final_readout = results[0].readout.clone();
         let train: Vec<f64> = results.iter().map(|r| r.train).collect();
         let test: Vec<f64> = results.iter().map(|r| r.test).collect();
         let (confusion, classes) = pooled_classes(&results, class_names);
@@ -190,7 +190,8 @@ impl Report {
         m +=
             &format!(
             "n_r = {}, leak rates {:?}, spectral radius {}, W_in ∈ {{±{}, 0}}, bias scaling {}, \
-             connectivity {}, W_res storage {:?}, readout {:?}, labels {:?}, λ grid {:?}, seeds {}…{}; {}.\n\n",
+             connectivity {}, W_res storage {:?}, readout {:?}, labels {:?}, λ grid {:?}, seeds {}…{}; final model \
+             λ = {}, {} labels ({}).\n\n",
             s.reservoir.neurons,
             s.reservoir.leak_rates,
             s.reservoir.spectral_radius,
@@ -203,15 +204,15 @@ impl Report {
             s.lambdas,
             s.seed,
             s.seed + s.reservoirs as u64 - 1,
-            match &self.final_readout {
-                Some(f) => format!(
-                    "final model λ = {}, {} labels ({})",
-                    f.lambda.map_or("-".into(), |l| format!("{l:e}")),
-                    if f.fisher { "Fisher" } else { "plain ±1" },
-                    f.how
-                ),
-                None => "no readout was solvable on every fold: no final model".into(),
-            }
+            self.final_readout
+                .lambda
+                .map_or("-".into(), |l| format!("{l:e}")),
+            if self.final_readout.fisher {
+                "Fisher"
+            } else {
+                "plain ±1"
+            },
+            self.final_readout.how
         );
         m += "## Per class (test, pooled over reservoirs)\n\n| class | frames | performance |\n|---|---|---|\n";
         for c in &self.classes {
