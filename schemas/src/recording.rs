@@ -260,24 +260,73 @@ impl RecordingOptions {
     }
 
     /// Creates the file only if it does not exist (an [`RecordingError::Io`] of kind
-    /// `AlreadyExists` otherwise), atomically: a recording is never overwritten.
+    /// `AlreadyExists` otherwise), atomically: a recording is never overwritten. The one file
+    /// it takes over is one a writer killed before its first bytes reached the disk left
+    /// behind: nobody writes it, and it holds no more than a part of the MCAP magic, so no
+    /// message (the header and magic are written at once, [`RecordingOptions::start`]).
     pub fn create_new(self, path: impl AsRef<Path>) -> Result<RecordingWriter, RecordingError> {
         let path = path.as_ref().to_path_buf();
-        let file = std::fs::OpenOptions::new()
+        let io = |source| RecordingError::Io {
+            path: path.clone(),
+            source,
+        };
+        let exists = || std::io::Error::from(std::io::ErrorKind::AlreadyExists);
+        let file = match std::fs::OpenOptions::new()
             .write(true)
             .create_new(true)
             .open(&path)
-            .map_err(|source| RecordingError::Io {
-                path: path.clone(),
-                source,
-            })?;
-        self.start(path, file)
+        {
+            Ok(f) => f,
+            Err(e) if e.kind() == std::io::ErrorKind::AlreadyExists => {
+                let f = std::fs::OpenOptions::new()
+                    .read(true)
+                    .write(true)
+                    .open(&path)
+                    .map_err(io)?;
+                // Locked: a live writer's (perhaps one that created it a moment ago).
+                if f.try_lock().is_err() {
+                    return Err(io(exists()));
+                }
+                let mut head = Vec::new();
+                std::io::Read::read_to_end(
+                    &mut std::io::Read::take(&f, mcap::MAGIC.len() as u64),
+                    &mut head,
+                )
+                .map_err(io)?;
+                let abandoned = head.len() < mcap::MAGIC.len() && mcap::MAGIC.starts_with(&head);
+                if !abandoned {
+                    return Err(io(exists()));
+                }
+                tracing::warn!(
+                    "{}: taking over an empty segment a killed recorder left",
+                    path.display()
+                );
+                let mut f = f;
+                f.set_len(0).map_err(io)?;
+                std::io::Seek::rewind(&mut f).map_err(io)?;
+                f
+            }
+            Err(e) => return Err(io(e)),
+        };
+        // Lost to another writer between creating and locking: the file is theirs.
+        self.start(path, file).map_err(|e| match e {
+            RecordingError::Io { path, source }
+                if source.kind() == std::io::ErrorKind::ResourceBusy =>
+            {
+                RecordingError::Io {
+                    path,
+                    source: exists(),
+                }
+            }
+            e => e,
+        })
     }
 
     fn start(self, path: PathBuf, file: File) -> Result<RecordingWriter, RecordingError> {
         // Held while the file is open, released when it closes (also by a crash): readers can
         // tell a file still being written from one a crash cut short ([`Recording::settled`]).
-        // A file system without locks (some network mounts) just goes without.
+        // A file system without locks (some network mounts) just goes without. Taking a lock
+        // this process already holds (a file taken over) succeeds.
         if let Err(std::fs::TryLockError::WouldBlock) = file.try_lock() {
             return Err(RecordingError::Io {
                 path,
@@ -302,6 +351,13 @@ impl RecordingOptions {
                 path: path.clone(),
                 source,
             })?;
+        let mut writer = writer;
+        // The magic and header on disk now, not at the first flush: a writer killed before
+        // then leaves a readable, empty recording rather than an empty file.
+        writer.flush().map_err(|source| RecordingError::Mcap {
+            path: path.clone(),
+            source,
+        })?;
         Ok(RecordingWriter {
             path,
             writer,
@@ -861,6 +917,43 @@ pub fn read_segments<T: Message>(
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn a_new_recording_has_its_magic_on_disk_at_once_and_only_an_abandoned_empty_file_is_taken_over(
+    ) {
+        let dir = tempfile::tempdir().unwrap();
+        let p = dir.path().join("r.mcap");
+        let w = RecordingOptions::default().create_new(&p).unwrap();
+        let bytes = std::fs::read(&p).unwrap();
+        assert!(bytes.starts_with(mcap::MAGIC), "{} bytes", bytes.len());
+        // A live writer's file, and a file with a header: never taken.
+        for _ in 0..2 {
+            let e = RecordingOptions::default().create_new(&p).err().unwrap();
+            assert!(
+                matches!(&e, RecordingError::Io { source, .. } if source.kind() == std::io::ErrorKind::AlreadyExists),
+                "{e}"
+            );
+        }
+        drop(w);
+        assert!(RecordingOptions::default().create_new(&p).is_err());
+        // What a writer killed between creating and its first write leaves: taken over.
+        for left in [&b""[..], &mcap::MAGIC[..3]] {
+            let q = dir.path().join("empty.mcap");
+            std::fs::write(&q, left).unwrap();
+            let mut w = RecordingOptions::default().create_new(&q).unwrap();
+            let ch = w.channel(&crate::topic::sensors()).unwrap();
+            w.write(ch, &crate::SensorFrame::default()).unwrap();
+            w.finish().unwrap();
+            let r = Recording::open(&q).unwrap();
+            assert_eq!(r.read(&crate::topic::sensors()).unwrap().len(), 1);
+            std::fs::remove_file(&q).unwrap();
+        }
+        // A file of other bytes is somebody's: left alone.
+        let q = dir.path().join("other.mcap");
+        std::fs::write(&q, b"abc").unwrap();
+        assert!(RecordingOptions::default().create_new(&q).is_err());
+        assert_eq!(std::fs::read(&q).unwrap(), b"abc");
+    }
     use crate::msg::{Prediction, SensorFrame, Task, Truth};
     use crate::topic;
 
