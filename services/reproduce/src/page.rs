@@ -287,6 +287,32 @@ fn setup(m: &mut String, r: &Reproduction, inp: &PageInputs) {
     let _ = writeln!(m, "Software: {}.\n", sw.join(", "));
 }
 
+/// The head of a table with one column per class after raw frames, train and test.
+fn per_class_head(m: &mut String, columns: &[String]) {
+    let _ = writeln!(
+        m,
+        "| | raw frames | train | test | {} |\n|---|---|---|---|{}",
+        columns.join(" | "),
+        "---|".repeat(columns.len())
+    );
+}
+
+/// The paper's row `id` of such a table (`frames` as the paper gives them); `missing`
+/// trailing class cells the paper has no figure for.
+fn paper_per_class_row(m: &mut String, id: &str, frames: &str, missing: usize) {
+    if let Some(p) = paper_row(id) {
+        let cells: Vec<String> = p.per_class.iter().map(|x| pct(*x)).collect();
+        let _ = writeln!(
+            m,
+            "| paper (Webots e-puck) | {frames} | {} | {} | {} |{}",
+            pct(p.train),
+            pct(p.test),
+            cells.join(" | "),
+            " - |".repeat(missing)
+        );
+    }
+}
+
 /// Table 3: events.
 fn table3(m: &mut String, r: &Reproduction, inp: &PageInputs) {
     *m += "## Table 3: events (world p1)\n\n";
@@ -296,29 +322,9 @@ fn table3(m: &mut String, r: &Reproduction, inp: &PageInputs) {
             .iter()
             .map(|c| c.0.split(':').next().unwrap_or(&c.0).to_string())
             .collect();
-        let _ = writeln!(
-            m,
-            "| | raw frames | train | test | {} |\n|---|---|---|---|{}",
-            names
-                .iter()
-                .map(|n| format!("event {n}"))
-                .collect::<Vec<_>>()
-                .join(" | "),
-            "---|".repeat(names.len())
-        );
-        if let Some(p) = paper_row("events") {
-            let _ = writeln!(
-                m,
-                "| paper (Webots e-puck) | 120 K | {} | {} | {} | - |",
-                pct(p.train),
-                pct(p.test),
-                p.per_class
-                    .iter()
-                    .map(|x| pct(*x))
-                    .collect::<Vec<_>>()
-                    .join(" | ")
-            );
-        }
+        let columns: Vec<String> = names.iter().map(|n| format!("event {n}")).collect();
+        per_class_head(m, &columns);
+        paper_per_class_row(m, "events", "120 K", 1);
         let n = names.len();
         rows(
             m,
@@ -441,29 +447,13 @@ fn table6(m: &mut String, r: &Reproduction, inp: &PageInputs) {
     *m += "## Table 6: rooms (world p2, 4 rooms)\n\n";
     if let Some(e) = r.get("rooms") {
         let n = e.per_class.len();
-        let _ = writeln!(
-            m,
-            "| | raw frames | train | test | {} |\n|---|---|---|---|{}",
-            e.per_class
-                .iter()
-                .map(|c| format!("room {}", c.0))
-                .collect::<Vec<_>>()
-                .join(" | "),
-            "---|".repeat(n)
-        );
-        if let Some(p) = paper_row("rooms") {
-            let _ = writeln!(
-                m,
-                "| paper (Webots e-puck) | 39 K | {} | {} | {} |",
-                pct(p.train),
-                pct(p.test),
-                p.per_class
-                    .iter()
-                    .map(|x| pct(*x))
-                    .collect::<Vec<_>>()
-                    .join(" | ")
-            );
-        }
+        let columns: Vec<String> = e
+            .per_class
+            .iter()
+            .map(|c| format!("room {}", c.0))
+            .collect();
+        per_class_head(m, &columns);
+        paper_per_class_row(m, "rooms", "39 K", 0);
         rows(
             m,
             r,
