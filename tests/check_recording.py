@@ -20,6 +20,7 @@ pass every check below with k frames.
 Exits non-zero, naming what failed.
 """
 import argparse
+import json
 import math
 import tomllib
 import subprocess
@@ -49,7 +50,7 @@ def recover(path):
             for rec in StreamReader(f).records:
                 if isinstance(rec, Channel):
                     channels[rec.id] = rec.topic
-                elif isinstance(rec, Message) and channels.get(rec.channel_id) == "/epuck/sensors":
+                elif isinstance(rec, Message) and channels.get(rec.channel_id) == "/echoloc/sensors":
                     seqs.append(rec.sequence)
         fail(f"{path}: read to its end: not crash-cut (a footer was found)")
     except EndOfFile:
@@ -101,6 +102,36 @@ def check_world(meta, attachments, scenes, robots, truths):
           f"the robot drawn at all {len(truths)} truth frames")
 
 
+def check_frames(meta, frames):
+    """Every sensor frame has the layout of the robot the `robot` metadata record describes,
+    and its values are in the ranges the description gives."""
+    if "robot" not in meta or "json" not in meta["robot"]:
+        fail(f"no robot metadata record with a 'json' key: {sorted(meta)}")
+    robot = json.loads(meta["robot"]["json"])
+    ranges, actuators = robot["ranges"], robot.get("actuators", [])
+    names = [r["name"] for r in ranges] + [a["name"] for a in actuators]
+    if len(set(names)) != len(names):
+        fail(f"robot value names repeat: {names}")
+    for f in frames:
+        if (f.num_ranges, f.num_actuators) != (len(ranges), len(actuators)):
+            fail(f"sensors seq {f.seq}: {f.num_ranges} ranges and {f.num_actuators} actuators, "
+                 f"robot {robot['name']} has {len(ranges)} and {len(actuators)}")
+        values = list(f.value)
+        if any(v != 0.0 for v in values[len(names):]):
+            fail(f"sensors seq {f.seq}: values beyond the robot's {len(names)} are not 0")
+        for r, v in zip(ranges, values):
+            top = 1.0 if r["reads"] == "proximity" else r["range_m"]
+            if not (0.0 <= v <= top):
+                fail(f"sensors seq {f.seq}: {r['name']} = {v}, expected 0..{top} ({r['reads']})")
+        for a, v in zip(actuators, values[len(ranges):]):
+            slack = 0.05 * (a["max"] - a["min"])  # a measured speed overshoots a little
+            if not (math.isfinite(v) and a["min"] - slack <= v <= a["max"] + slack):
+                fail(f"sensors seq {f.seq}: {a['name']} = {v} {a['unit']}, "
+                     f"expected {a['min']}..{a['max']}")
+    print(f"robot {robot['name']}: {len(frames)} frames of {len(names)} values "
+          f"({', '.join(names)})")
+
+
 def main():
     ap = argparse.ArgumentParser()
     ap.add_argument("file", type=Path)
@@ -112,15 +143,15 @@ def main():
     elif a.frames is None:
         fail("--frames N or --crash-cut is needed")
 
-    seqs = {"/epuck/sensors": [], "/epuck/truth": []}
-    stamps = {"/epuck/sensors": [], "/epuck/truth": []}
+    seqs = {"/echoloc/sensors": [], "/echoloc/truth": []}
+    stamps = {"/echoloc/sensors": [], "/echoloc/truth": []}
     with open(a.file, "rb") as f:
         reader = make_reader(f, decoder_factories=[DecoderFactory()])
         header = reader.get_header()
         if header.profile != "ros2":
             fail(f"profile is {header.profile!r}, expected 'ros2'")
         n = 0
-        scenes, robots, truths = [], {}, []
+        scenes, robots, truths, frames = [], {}, [], []
         for schema, channel, message, msg in reader.iter_decoded_messages():
             n += 1
             if schema.encoding != "ros2msg" or channel.message_encoding != "cdr":
@@ -136,22 +167,20 @@ def main():
                 scenes.append(msg)
             if channel.topic == "/world/robot":
                 robots[message.log_time] = msg
-            if channel.topic == "/epuck/truth":
+            if channel.topic == "/echoloc/truth":
                 truths.append(msg)
-            if channel.topic == "/epuck/sensors":
-                if len(msg.proximity) != 8 or not all(0.0 <= p <= 1.0 for p in msg.proximity):
-                    fail(f"sensors seq {msg.seq}: proximity {msg.proximity}")
-                if not all(math.isfinite(w) and abs(w) <= 6.5 for w in msg.wheel_speed):
-                    fail(f"sensors seq {msg.seq}: wheel speed {msg.wheel_speed}")
+            if channel.topic == "/echoloc/sensors":
+                frames.append(msg)
         meta = {m.name: m.metadata for m in reader.iter_metadata()}
         attachments = {at.name: at.data for at in reader.iter_attachments()}
     check_world(meta, attachments, scenes, robots, truths)
+    check_frames(meta, frames)
     for topic, s in seqs.items():
         if s != list(range(a.frames)):
             fail(f"{topic}: {len(s)} messages, expected seq 0..{a.frames - 1} without gaps")
-    if stamps["/epuck/sensors"] != stamps["/epuck/truth"]:
+    if stamps["/echoloc/sensors"] != stamps["/echoloc/truth"]:
         fail("sensor and truth stamps differ")
-    for key in ("world", "seed", "sensor_range_m", "noise", "frame_period_ns"):
+    for key in ("world", "seed", "robot", "noise", "frame_period_ns"):
         if key not in meta.get("run", {}):
             fail(f"run metadata lacks {key!r}: {meta.get('run')}")
     print(f"mcap + mcap_ros2: decoded {n} messages; run metadata {meta['run']}")

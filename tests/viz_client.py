@@ -14,9 +14,9 @@ import time
 import websockets
 
 WANT = {
-    "/epuck/sensors": "epuck_msgs/msg/SensorFrame",
-    "/epuck/truth": "epuck_msgs/msg/Truth",
-    "/epuck/prediction/locations": "epuck_msgs/msg/Prediction",
+    "/echoloc/sensors": "echoloc_msgs/msg/SensorFrame",
+    "/echoloc/truth": "echoloc_msgs/msg/Truth",
+    "/echoloc/prediction/locations": "echoloc_msgs/msg/Prediction",
     "/world/scene": "foxglove_msgs/msg/SceneUpdate",
     "/world/robot": "foxglove_msgs/msg/SceneUpdate",
     "/world/prediction": "foxglove_msgs/msg/SceneUpdate",
@@ -88,19 +88,19 @@ async def main(url, seconds):
             data = msg[13:]
             topic = channels[subscribed[sid]]["topic"]
             from_viz.setdefault(topic, []).append(received - log_time)
-            if topic == "/epuck/sensors":
+            if topic == "/echoloc/sensors":
                 stamp = struct.unpack_from("<Q", data, 12)[0]
                 if stamp > 10**18:
                     from_sensing.append(received - stamp)
             out["counts"][topic] = out["counts"].get(topic, 0) + 1
-            if topic == "/epuck/sensors" and len(out["sensors"]) < 50:
+            if topic == "/echoloc/sensors" and len(out["sensors"]) < 50:
                 # CDR: 4-byte header, then the fields in order (little endian).
                 assert data[:4] == b"\x00\x01\x00\x00", data[:4]
-                seq, stamp = struct.unpack_from("<QQ", data, 4)
-                prox = struct.unpack_from("<8f", data, 20)
-                wheel = struct.unpack_from("<2f", data, 52)
+                seq, stamp, n_ranges, n_actuators = struct.unpack_from("<QQII", data, 4)
+                values = struct.unpack_from("<36f", data, 28)
                 out["sensors"].append({"seq": seq, "stamp_ns": stamp, "hex": data.hex(),
-                                       "proximity": prox, "wheel_speed": wheel})
+                                       "ranges": values[:n_ranges],
+                                       "actuators": values[n_ranges:n_ranges + n_actuators]})
             if topic.startswith("/world/"):
                 # The printable strings of a SceneUpdate: entity ids, names, labels.
                 text = "".join(chr(b) if 32 <= b < 127 else "\n" for b in data)

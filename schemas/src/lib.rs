@@ -3,7 +3,9 @@
 //! Everything two echoloc processes must agree on lives here:
 //! - [`msg`]: the fixed-size `#[repr(C)]` message types ([`SensorFrame`], [`Truth`],
 //!   [`Prediction`]), whose bytes are also their CDR encoding; their ROS 2 mirrors are the
-//!   `.msg` files of the `epuck_msgs` package in `schemas/epuck_msgs/`.
+//!   `.msg` files of the `echoloc_msgs` package in `schemas/echoloc_msgs/`.
+//! - [`robot`]: what a robot is (its range sensors and actuators), described once and carried
+//!   with its data: in the sensor topic's attributes, the recording and the model file.
 //! - [`topic`]: the topic names, as typed values.
 //! - [`bus`]: the one function per topic that opens its iceoryx2 services with the agreed
 //!   settings, and publishers/subscribers that count sequence gaps.
@@ -30,14 +32,13 @@ pub mod msg;
 pub mod progress;
 pub mod recording;
 pub mod retained;
+pub mod robot;
 pub mod shm;
 pub mod source;
 pub mod stats;
 pub mod topic;
 
-pub use msg::{
-    Message, Prediction, SensorFrame, Task, Truth, WheelCommand, MAX_CLASSES, NONE, NUM_INPUTS,
-    NUM_PROXIMITY, NUM_WHEELS,
-};
+pub use msg::{Message, Prediction, SensorFrame, Task, Truth, WheelCommand, MAX_CLASSES, NONE};
+pub use robot::{Robot, MAX_ACTUATORS, MAX_RANGES, MAX_VALUES};
 pub use source::{FrameSource, SourceFrame};
 pub use topic::Topic;

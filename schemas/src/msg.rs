@@ -3,18 +3,14 @@
 //! Every type derives [`bytemuck::Pod`], which refuses to compile a struct with padding, and
 //! [`ZeroCopySend`], which lets iceoryx2 place it in shared memory. Natural alignment with no
 //! padding is what makes `[00 01 00 00] ++ bytes_of(&msg)` the CDR (little-endian) encoding of the
-//! matching `.msg` in `schemas/epuck_msgs/msg/`.
+//! matching `.msg` in `schemas/echoloc_msgs/msg/`.
 
 use iceoryx2::prelude::*;
 use serde::{Deserialize, Serialize};
 use serde_big_array::BigArray;
 
-/// Number of IR proximity sensors of an e-puck (ps0..ps7).
-pub const NUM_PROXIMITY: usize = 8;
-/// Number of wheels (left, right).
-pub const NUM_WHEELS: usize = 2;
-/// Number of network inputs a frame carries: 8 proximities and 2 wheel speeds.
-pub const NUM_INPUTS: usize = NUM_PROXIMITY + NUM_WHEELS;
+pub use crate::robot::{Robot, MAX_ACTUATORS, MAX_RANGES, MAX_VALUES};
+
 /// Capacity of [`Prediction::scores`]: the most classes a model may have.
 pub const MAX_CLASSES: usize = 64;
 /// `Truth::event` / `Prediction::winner` value meaning "no event" / "no class".
@@ -22,7 +18,7 @@ pub const NONE: i32 = -1;
 
 /// A message type of the contract: its ROS 2 name and definition, and its sequence and stamp.
 pub trait Message: Copy + Pod + core::fmt::Debug + ZeroCopySend + Send + 'static {
-    /// ROS 2 type name, e.g. `epuck_msgs/msg/SensorFrame` (the MCAP schema name).
+    /// ROS 2 type name, e.g. `echoloc_msgs/msg/SensorFrame` (the MCAP schema name).
     const SCHEMA_NAME: &'static str;
     /// The `.msg` definition text (the MCAP schema data, encoding `ros2msg`).
     const DEFINITION: &'static str;
@@ -34,38 +30,99 @@ pub trait Message: Copy + Pod + core::fmt::Debug + ZeroCopySend + Send + 'static
 
 use bytemuck::{Pod, Zeroable};
 
-/// What the e-puck senses in one frame: 8 IR proximities and 2 wheel speeds.
+/// What a robot senses in one frame: its range sensors' readings, then its actuators', in the
+/// order and units of its [`Robot`] description (which its topic's `robot` attribute names).
+/// The counts make the layout one fixed size for every robot, as [`Prediction`] does for classes:
+/// one iceoryx2 service type, one MCAP schema and one ROS 2 message serve any robot, and a new
+/// robot is a description, not a new type.
 #[repr(C)]
-#[derive(
-    Debug, Clone, Copy, PartialEq, Default, Pod, Zeroable, ZeroCopySend, Serialize, Deserialize,
-)]
-#[type_name("epuck_msgs::msg::SensorFrame")]
+#[derive(Debug, Clone, Copy, PartialEq, Pod, Zeroable, ZeroCopySend, Serialize, Deserialize)]
+#[type_name("echoloc_msgs::msg::SensorFrame")]
 pub struct SensorFrame {
     /// Sequence number: +1 per frame period from its publisher, first frame 0. A period without
     /// a frame (a hardware link outage) leaves a gap; the simulator never does.
     pub seq: u64,
     /// Time the frame was sensed, ns (physics time in the simulator, Unix time on hardware).
     pub stamp_ns: u64,
-    /// IR proximity per sensor ps0..ps7, in [0, 1]: 0 = nothing in range, 1 = touching.
-    pub proximity: [f32; NUM_PROXIMITY],
-    /// Measured wheel angular speed, rad/s, `[left, right]`; positive drives forward.
-    pub wheel_speed: [f32; NUM_WHEELS],
+    /// Number of range sensor values: `value[..num_ranges]`.
+    pub num_ranges: u32,
+    /// Number of actuator values: `value[num_ranges..num_ranges + num_actuators]`; the rest
+    /// of `value` is 0.
+    pub num_actuators: u32,
+    /// The readings: per range sensor in the unit its description's `reads` gives (the
+    /// e-puck's IR: proximity in [0, 1], 1 = touching; SINAR: distance, m), then per actuator
+    /// in its description's `unit` (the e-puck's wheels: rad/s, positive drives forward).
+    #[serde(with = "BigArray")]
+    pub value: [f32; MAX_VALUES],
+}
+
+impl Default for SensorFrame {
+    fn default() -> Self {
+        Zeroable::zeroed()
+    }
 }
 
 impl SensorFrame {
-    /// The network input vector in wire order: proximities ps0..ps7 (in [0, 1]), then wheel
-    /// speeds left, right (rad/s). Physical units; the model normalises.
-    pub fn inputs(&self) -> [f32; NUM_INPUTS] {
-        let mut u = [0.0; NUM_INPUTS];
-        u[..NUM_PROXIMITY].copy_from_slice(&self.proximity);
-        u[NUM_PROXIMITY..].copy_from_slice(&self.wheel_speed);
-        u
+    /// A frame of `ranges` then `actuators`.
+    ///
+    /// # Panics
+    /// If there are more than [`MAX_RANGES`] ranges or [`MAX_ACTUATORS`] actuators: a source
+    /// builds its frames from a validated [`Robot`], which cannot have more.
+    pub fn new(seq: u64, stamp_ns: u64, ranges: &[f32], actuators: &[f32]) -> SensorFrame {
+        assert!(
+            ranges.len() <= MAX_RANGES && actuators.len() <= MAX_ACTUATORS,
+            "{} ranges and {} actuators: a frame holds at most {MAX_RANGES} and {MAX_ACTUATORS}",
+            ranges.len(),
+            actuators.len()
+        );
+        let mut f = SensorFrame {
+            seq,
+            stamp_ns,
+            num_ranges: ranges.len() as u32,
+            num_actuators: actuators.len() as u32,
+            ..Default::default()
+        };
+        f.value[..ranges.len()].copy_from_slice(ranges);
+        f.value[ranges.len()..ranges.len() + actuators.len()].copy_from_slice(actuators);
+        f
+    }
+
+    /// Values it carries (range sensors and actuators), clamped to the capacity so that a
+    /// damaged count cannot index out of bounds.
+    pub fn len(&self) -> usize {
+        (self.num_ranges as usize + self.num_actuators as usize).min(MAX_VALUES)
+    }
+
+    /// Whether it carries no value.
+    pub fn is_empty(&self) -> bool {
+        self.len() == 0
+    }
+
+    /// The network input vector in wire order: range sensors, then actuators. Physical units;
+    /// the model normalises.
+    pub fn inputs(&self) -> &[f32] {
+        &self.value[..self.len()]
+    }
+
+    /// The range sensor values.
+    pub fn ranges(&self) -> &[f32] {
+        &self.value[..(self.num_ranges as usize).min(self.len())]
+    }
+
+    /// The actuator values.
+    pub fn actuators(&self) -> &[f32] {
+        &self.value[self.ranges().len()..self.len()]
+    }
+
+    /// Whether the counts are within the capacity (a frame from a damaged file may not be).
+    pub fn counts_valid(&self) -> bool {
+        self.num_ranges as usize <= MAX_RANGES && self.num_actuators as usize <= MAX_ACTUATORS
     }
 }
 
 impl Message for SensorFrame {
-    const SCHEMA_NAME: &'static str = "epuck_msgs/msg/SensorFrame";
-    const DEFINITION: &'static str = include_str!("../epuck_msgs/msg/SensorFrame.msg");
+    const SCHEMA_NAME: &'static str = "echoloc_msgs/msg/SensorFrame";
+    const DEFINITION: &'static str = include_str!("../echoloc_msgs/msg/SensorFrame.msg");
     fn seq(&self) -> u64 {
         self.seq
     }
@@ -79,7 +136,7 @@ impl Message for SensorFrame {
 #[derive(
     Debug, Clone, Copy, PartialEq, Default, Pod, Zeroable, ZeroCopySend, Serialize, Deserialize,
 )]
-#[type_name("epuck_msgs::msg::Truth")]
+#[type_name("echoloc_msgs::msg::Truth")]
 pub struct Truth {
     /// Sequence number of the [`SensorFrame`] this truth belongs to.
     pub seq: u64,
@@ -117,8 +174,8 @@ impl Truth {
 }
 
 impl Message for Truth {
-    const SCHEMA_NAME: &'static str = "epuck_msgs/msg/Truth";
-    const DEFINITION: &'static str = include_str!("../epuck_msgs/msg/Truth.msg");
+    const SCHEMA_NAME: &'static str = "echoloc_msgs/msg/Truth";
+    const DEFINITION: &'static str = include_str!("../echoloc_msgs/msg/Truth.msg");
     fn seq(&self) -> u64 {
         self.seq
     }
@@ -174,13 +231,13 @@ impl core::fmt::Display for Task {
     }
 }
 
-/// Wheel speeds for the robot to drive at: `epuck/cmd/wheels`, which `epuck-bridge --drive
+/// Wheel speeds for the robot to drive at: `echoloc/cmd/wheels`, which `epuck-bridge --drive
 /// topic` follows.
 #[repr(C)]
 #[derive(
     Debug, Clone, Copy, PartialEq, Default, Pod, Zeroable, ZeroCopySend, Serialize, Deserialize,
 )]
-#[type_name("epuck_msgs::msg::WheelCommand")]
+#[type_name("echoloc_msgs::msg::WheelCommand")]
 pub struct WheelCommand {
     /// Sequence number: +1 per command from its publisher, first command 0.
     pub seq: u64,
@@ -188,12 +245,12 @@ pub struct WheelCommand {
     pub stamp_ns: u64,
     /// Wheel angular speed to drive at, rad/s, `[left, right]`; positive drives forward;
     /// |v| <= 6.28.
-    pub wheel_speed: [f32; NUM_WHEELS],
+    pub wheel_speed: [f32; 2],
 }
 
 impl Message for WheelCommand {
-    const SCHEMA_NAME: &'static str = "epuck_msgs/msg/WheelCommand";
-    const DEFINITION: &'static str = include_str!("../epuck_msgs/msg/WheelCommand.msg");
+    const SCHEMA_NAME: &'static str = "echoloc_msgs/msg/WheelCommand";
+    const DEFINITION: &'static str = include_str!("../echoloc_msgs/msg/WheelCommand.msg");
     fn seq(&self) -> u64 {
         self.seq
     }
@@ -205,7 +262,7 @@ impl Message for WheelCommand {
 /// One output of a reservoir inference service.
 #[repr(C)]
 #[derive(Debug, Clone, Copy, PartialEq, Pod, Zeroable, ZeroCopySend, Serialize, Deserialize)]
-#[type_name("epuck_msgs::msg::Prediction")]
+#[type_name("echoloc_msgs::msg::Prediction")]
 pub struct Prediction {
     /// Sequence number: the `seq` of the downsampled block it predicts (block k covers raw
     /// frames k·d_t .. (k+1)·d_t − 1), so a gap in `seq` is a block without a prediction.
@@ -234,8 +291,8 @@ impl Default for Prediction {
 }
 
 impl Message for Prediction {
-    const SCHEMA_NAME: &'static str = "epuck_msgs/msg/Prediction";
-    const DEFINITION: &'static str = include_str!("../epuck_msgs/msg/Prediction.msg");
+    const SCHEMA_NAME: &'static str = "echoloc_msgs/msg/Prediction";
+    const DEFINITION: &'static str = include_str!("../echoloc_msgs/msg/Prediction.msg");
     fn seq(&self) -> u64 {
         self.seq
     }
@@ -251,7 +308,7 @@ mod tests {
 
     #[test]
     fn sizes_and_alignment_are_the_documented_ones() {
-        assert_eq!(size_of::<SensorFrame>(), 56);
+        assert_eq!(size_of::<SensorFrame>(), 168);
         assert_eq!(size_of::<Truth>(), 64);
         assert_eq!(size_of::<Prediction>(), 296);
         assert_eq!(size_of::<WheelCommand>(), 24);
@@ -276,12 +333,12 @@ mod tests {
 
     #[test]
     fn bytes_equal_the_cdr_serialisation() {
-        assert_cdr_equal(&SensorFrame {
-            seq: 0x0102_0304_0506_0708,
-            stamp_ns: 32_000_000,
-            proximity: [0.0, 0.125, 0.25, 0.5, 1.0, 0.01, 0.02, 0.03],
-            wheel_speed: [-1.5, 6.25],
-        });
+        assert_cdr_equal(&SensorFrame::new(
+            0x0102_0304_0506_0708,
+            32_000_000,
+            &[0.0, 0.125, 0.25, 0.5, 1.0, 0.01, 0.02, 0.03],
+            &[-1.5, 6.25],
+        ));
         assert_cdr_equal(&Truth {
             seq: 7,
             stamp_ns: 224_000_000,
@@ -352,6 +409,31 @@ mod tests {
             msg_size(WheelCommand::DEFINITION),
             size_of::<WheelCommand>()
         );
+    }
+
+    #[test]
+    fn a_frame_holds_its_ranges_then_its_actuators_and_a_damaged_count_stays_in_bounds() {
+        let f = SensorFrame::new(3, 48_000_000, &[0.5; 17], &[0.25]);
+        assert_eq!((f.num_ranges, f.num_actuators, f.len()), (17, 1, 18));
+        assert_eq!(f.ranges(), &[0.5; 17]);
+        assert_eq!(f.actuators(), &[0.25]);
+        assert_eq!(f.inputs().len(), 18);
+        assert!(f.value[18..].iter().all(|v| *v == 0.0));
+        let damaged = SensorFrame {
+            num_ranges: 1000,
+            num_actuators: u32::MAX,
+            ..f
+        };
+        assert!(!damaged.counts_valid());
+        assert_eq!(damaged.inputs().len(), MAX_VALUES);
+        assert_eq!(damaged.ranges().len(), MAX_VALUES);
+        assert!(damaged.actuators().is_empty());
+    }
+
+    #[test]
+    #[should_panic(expected = "a frame holds at most")]
+    fn a_frame_of_too_many_ranges_is_a_bug_not_a_truncation() {
+        SensorFrame::new(0, 0, &[0.0; MAX_RANGES + 1], &[]);
     }
 
     #[test]

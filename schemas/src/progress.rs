@@ -20,7 +20,7 @@
 //! use echoloc_schemas::{bus, progress::{Direction, Phase, Progress}};
 //! let config = bus::config(Some("demo_"))?;
 //! let (mut p, resumed) = Progress::open(&config, "downsampler-10", 42)?;
-//! let input = p.register(Direction::Input, "epuck/sensors", 7);
+//! let input = p.register(Direction::Input, "echoloc/sensors", 7);
 //! p.set_phase(Phase::Running);
 //! p.count(input, 0, 64_000_000);
 //! p.commit(b"state after frame 0");
@@ -1098,7 +1098,7 @@ mod tests {
         {
             let (mut a, resumed) = Progress::open_at(&p, "stage", 7).unwrap();
             assert!(resumed.is_none(), "a new record has nothing to resume");
-            let port = a.register(Direction::Input, "epuck/sensors", 99);
+            let port = a.register(Direction::Input, "echoloc/sensors", 99);
             a.count(port, 41, 5);
             assert!(a.commit(b"one"));
             assert!(a.commit(b"two"));
@@ -1108,7 +1108,7 @@ mod tests {
         assert_eq!(resumed.as_deref(), Some(&b"two"[..]));
         let snap = Reader::open_at(&p).unwrap().unwrap().snapshot().unwrap();
         assert_eq!(snap.starts, 2);
-        let port = snap.port(Direction::Input, "epuck/sensors").unwrap();
+        let port = snap.port(Direction::Input, "echoloc/sensors").unwrap();
         assert_eq!(
             (port.last_seq, port.count, port.stream_id),
             (Some(41), 1, 99)
@@ -1162,7 +1162,7 @@ mod tests {
         let p = path(&dir);
         {
             let (mut a, _) = Progress::open_at(&p, "stage", 7).unwrap();
-            a.register(Direction::Output, "epuck/sensors", 1);
+            a.register(Direction::Output, "echoloc/sensors", 1);
             a.commit(b"x");
             a.close(Phase::Finished);
         }

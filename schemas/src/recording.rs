@@ -168,6 +168,14 @@ pub enum RecordingError {
         /// The recording.
         path: PathBuf,
     },
+    /// The recording has no robot description, or a damaged one.
+    #[error("{path}: {message}")]
+    Robot {
+        /// The recording.
+        path: PathBuf,
+        /// What is missing or wrong.
+        message: String,
+    },
     /// A message's bytes are not a valid encoding of its type.
     #[error("{path}: message {index} on {topic}: {reason}")]
     BadMessage {
@@ -181,6 +189,9 @@ pub enum RecordingError {
         reason: String,
     },
 }
+
+/// Name of the metadata record that holds the recording's robot description.
+pub const ROBOT_METADATA: &str = "robot";
 
 /// Encodes a message as CDR: the encapsulation header, then the struct's bytes.
 pub fn encode<T: Message>(msg: &T) -> Vec<u8> {
@@ -524,6 +535,15 @@ impl RecordingWriter {
             .map_err(|e| self.mcap_err(e))
     }
 
+    /// Writes the robot the frames are from: the `robot` metadata record, its description's
+    /// JSON under key `json` (see [`crate::robot`]).
+    pub fn write_robot(&mut self, robot: &crate::Robot) -> Result<(), RecordingError> {
+        self.write_metadata(
+            ROBOT_METADATA,
+            BTreeMap::from([("json".to_string(), robot.to_json())]),
+        )
+    }
+
     /// Ends the current chunk and pushes everything to the OS, so that a crash after this loses
     /// nothing written before it.
     pub fn flush(&mut self) -> Result<(), RecordingError> {
@@ -811,6 +831,33 @@ impl Recording {
         Ok(reader.map_while(Result::ok).filter_map(&mut pick).collect())
     }
 
+    /// The robot its frames are from (the `robot` metadata record). A recording without one was
+    /// made before echoloc described its robots (its topics are `/epuck/...`): re-record it.
+    pub fn robot(&self) -> Result<crate::Robot, RecordingError> {
+        let bad = |message: String| RecordingError::Robot {
+            path: self.path.clone(),
+            message,
+        };
+        let record = self
+            .metadata()?
+            .into_iter()
+            .find(|(name, _)| name == ROBOT_METADATA)
+            .ok_or_else(|| {
+                bad(format!(
+                    "no '{ROBOT_METADATA}' metadata record: the recording does not say which robot \
+                     its frames are from (a recording made before echoloc described its robots, \
+                     with topics /epuck/...: record it again)"
+                ))
+            })?;
+        let json = record.1.get("json").ok_or_else(|| {
+            bad(format!(
+                "the '{ROBOT_METADATA}' metadata record has no 'json' key"
+            ))
+        })?;
+        crate::Robot::from_json(json, &format!("{} (robot metadata)", self.path.display()))
+            .map_err(|e| bad(e.to_string()))
+    }
+
     /// The run's description (the first `run` metadata record: world, seed, source, …);
     /// empty if the recording has none.
     pub fn run_info(&self) -> Result<BTreeMap<String, String>, RecordingError> {
@@ -914,6 +961,47 @@ pub fn read_segments<T: Message>(
     Ok(out)
 }
 
+/// A sensor topic over a recording's segments with the robot its frames are from: every segment
+/// must name the same robot, and every frame must have that robot's layout (a frame whose counts
+/// are another robot's is an error naming the segment, the message and both layouts).
+pub fn read_robot_frames(
+    segments: &[PathBuf],
+    topic: &Topic<crate::SensorFrame>,
+) -> Result<(crate::Robot, SegmentedTopic<crate::SensorFrame>), RecordingError> {
+    let first = segments.first().ok_or_else(|| RecordingError::Robot {
+        path: PathBuf::new(),
+        message: "no recording given".into(),
+    })?;
+    let robot = Recording::open(first)?.robot()?;
+    for path in &segments[1..] {
+        let other = Recording::open(path)?.robot()?;
+        if let Some(d) = other.difference(&robot) {
+            return Err(RecordingError::Robot {
+                path: path.clone(),
+                message: format!(
+                    "its robot is not the one of {} ({d}): segments of one run have one robot",
+                    first.display()
+                ),
+            });
+        }
+    }
+    let frames = read_segments(segments, topic)?;
+    if let Some((index, f)) = frames
+        .messages
+        .iter()
+        .enumerate()
+        .find(|(_, f)| robot.check_frame(f).is_err())
+    {
+        return Err(RecordingError::BadMessage {
+            path: first.clone(),
+            topic: topic.mcap_topic(),
+            index,
+            reason: robot.check_frame(f).unwrap_err(),
+        });
+    }
+    Ok((robot, frames))
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -958,12 +1046,12 @@ mod tests {
     use crate::topic;
 
     fn frame(i: u64) -> SensorFrame {
-        SensorFrame {
-            seq: i,
-            stamp_ns: (i + 1) * 32_000_000,
-            proximity: [i as f32 * 1e-3; 8],
-            wheel_speed: [0.5, -0.25 * i as f32],
-        }
+        SensorFrame::new(
+            i,
+            (i + 1) * 32_000_000,
+            &[i as f32 * 1e-3; 8],
+            &[0.5, -0.25 * i as f32],
+        )
     }
 
     #[test]
@@ -1017,7 +1105,7 @@ mod tests {
         assert_eq!(r.read(&topic::truth()).unwrap(), truths);
         assert_eq!(r.read(&topic::prediction(Task::Rooms)).unwrap(), vec![pred]);
         assert!(r.read(&topic::downsampled(10)).unwrap().is_empty());
-        assert_eq!(r.topics().unwrap()["/epuck/sensors"], 1000);
+        assert_eq!(r.topics().unwrap()["/echoloc/sensors"], 1000);
         let md = r.metadata().unwrap();
         assert_eq!(
             md,
@@ -1038,7 +1126,7 @@ mod tests {
         w.finish().unwrap();
         let r = Recording::open(&path).unwrap();
         // A Truth reader pointed at the sensors topic: same name, other schema.
-        let wrong: Topic<Truth> = Topic::<Truth>::new("epuck/sensors".into());
+        let wrong: Topic<Truth> = Topic::<Truth>::new("echoloc/sensors".into());
         let e = r.read(&wrong).unwrap_err();
         assert!(matches!(e, RecordingError::SchemaMismatch { .. }), "{e}");
         assert!(e.to_string().contains("t.mcap"), "{e}");

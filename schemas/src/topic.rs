@@ -4,7 +4,7 @@ use crate::msg::{Message, Prediction, SensorFrame, Task, Truth, WheelCommand};
 use std::marker::PhantomData;
 
 /// Every echoloc topic's name starts with this.
-pub const PREFIX: &str = "epuck/";
+pub const PREFIX: &str = "echoloc/";
 
 /// A topic: its iceoryx2 service name and, by type, its message.
 pub struct Topic<T: Message> {
@@ -38,12 +38,12 @@ impl<T: Message> Topic<T> {
         }
     }
 
-    /// The iceoryx2 service name, e.g. `epuck/sensors`.
+    /// The iceoryx2 service name, e.g. `echoloc/sensors`.
     pub fn name(&self) -> &str {
         &self.name
     }
 
-    /// The MCAP / ROS 2 topic, e.g. `/epuck/sensors`.
+    /// The MCAP / ROS 2 topic, e.g. `/echoloc/sensors`.
     pub fn mcap_topic(&self) -> String {
         format!("/{}", self.name)
     }
@@ -77,13 +77,13 @@ pub fn wheel_command() -> Topic<WheelCommand> {
 /// The message type a topic name carries, for consumers that discover topics at run time.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub enum Kind {
-    /// [`SensorFrame`]: `epuck/sensors` and `epuck/sensors/ds<d_t>`.
+    /// [`SensorFrame`]: `echoloc/sensors` and `echoloc/sensors/ds<d_t>`.
     Sensors,
-    /// [`Truth`]: `epuck/truth`.
+    /// [`Truth`]: `echoloc/truth`.
     Truth,
-    /// [`Prediction`]: `epuck/prediction/<task>`.
+    /// [`Prediction`]: `echoloc/prediction/<task>`.
     Prediction,
-    /// [`WheelCommand`]: `epuck/cmd/wheels`.
+    /// [`WheelCommand`]: `echoloc/cmd/wheels`.
     WheelCommand,
 }
 
@@ -141,14 +141,16 @@ impl AnyTopic {
     }
 }
 
-/// Attribute keys the simulator attaches to `epuck/sensors`; the recorder stores them as the
+/// Attribute keys a source attaches to `echoloc/sensors`; the recorder stores them as the
 /// run's MCAP metadata (with `delivery`, which the topic's service itself tells: iceoryx2 allows
-/// a service 8 attributes, one of which is the stream's identity).
+/// a service 8 attributes, one of which is the stream's identity). `robot` names the robot's
+/// description ([`crate::robot`]), which the recorder stores as its own record; the sensors'
+/// range is in it (it was the `sensor_range_m` attribute).
 pub const RUN_INFO_KEYS: &[&str] = &[
     "source",
     "world",
     "seed",
-    "sensor_range_m",
+    "robot",
     "noise",
     "frame_period_ns",
     "delivery",
@@ -162,37 +164,37 @@ mod tests {
 
     #[test]
     fn names_are_the_documented_ones() {
-        assert_eq!(sensors().name(), "epuck/sensors");
-        assert_eq!(sensors().mcap_topic(), "/epuck/sensors");
-        assert_eq!(truth().name(), "epuck/truth");
-        assert_eq!(downsampled(15).name(), "epuck/sensors/ds15");
-        assert_eq!(prediction(Task::Rooms).name(), "epuck/prediction/rooms");
-        assert_eq!(wheel_command().name(), "epuck/cmd/wheels");
+        assert_eq!(sensors().name(), "echoloc/sensors");
+        assert_eq!(sensors().mcap_topic(), "/echoloc/sensors");
+        assert_eq!(truth().name(), "echoloc/truth");
+        assert_eq!(downsampled(15).name(), "echoloc/sensors/ds15");
+        assert_eq!(prediction(Task::Rooms).name(), "echoloc/prediction/rooms");
+        assert_eq!(wheel_command().name(), "echoloc/cmd/wheels");
     }
 
     #[test]
     fn parse_recognises_every_topic_and_nothing_else() {
         for name in [
-            "epuck/sensors",
-            "epuck/truth",
-            "epuck/sensors/ds10",
-            "epuck/prediction/events",
-            "epuck/prediction/locations",
-            "epuck/cmd/wheels",
+            "echoloc/sensors",
+            "echoloc/truth",
+            "echoloc/sensors/ds10",
+            "echoloc/prediction/events",
+            "echoloc/prediction/locations",
+            "echoloc/cmd/wheels",
         ] {
             assert_eq!(AnyTopic::parse(name).unwrap().name(), name);
         }
         assert_eq!(
-            AnyTopic::parse("epuck/sensors/ds20").unwrap().kind(),
+            AnyTopic::parse("echoloc/sensors/ds20").unwrap().kind(),
             Kind::Sensors
         );
         for name in [
             "robot/sensors",
-            "epuck/sensors/ds0",
-            "epuck/sensors/ds015",
-            "epuck/sensors/dsx",
-            "epuck/prediction/walls",
-            "epuck/other",
+            "echoloc/sensors/ds0",
+            "echoloc/sensors/ds015",
+            "echoloc/sensors/dsx",
+            "echoloc/prediction/walls",
+            "echoloc/other",
         ] {
             assert!(AnyTopic::parse(name).is_none(), "{name}");
         }

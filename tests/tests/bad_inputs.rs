@@ -121,6 +121,7 @@ fn small_model(neurons: usize) -> echoloc_reservoir::model::Model {
             mean: vec![0.0; 10],
             std: vec![1.0; 10],
         },
+        robot: echoloc_schemas::Robot::epuck(0.15).unwrap(),
         provenance: [("world".to_string(), "p2".to_string())].into(),
     }
 }
@@ -158,17 +159,18 @@ fn small_recording(path: &Path, count: u64) -> (Vec<SensorFrame>, Vec<Truth>) {
         w.channel(&topic::sensors()).unwrap(),
         w.channel(&topic::truth()).unwrap(),
     );
+    w.write_robot(&echoloc_schemas::Robot::epuck(0.15).unwrap())
+        .unwrap();
     let (mut frames, mut truth) = (Vec::new(), Vec::new());
     for seq in 0..count {
-        let mut f = SensorFrame {
+        let proximity: [f32; 8] =
+            std::array::from_fn(|k| ((seq * 7 + k as u64) % 23) as f32 * 100.0);
+        let f = SensorFrame::new(
             seq,
-            stamp_ns: (seq + 1) * 64_000_000,
-            ..Default::default()
-        };
-        for (k, p) in f.proximity.iter_mut().enumerate() {
-            *p = ((seq * 7 + k as u64) % 23) as f32 * 100.0;
-        }
-        f.wheel_speed = [(seq % 5) as f32, -((seq % 3) as f32)];
+            (seq + 1) * 64_000_000,
+            &proximity,
+            &[(seq % 5) as f32, -((seq % 3) as f32)],
+        );
         let tr = Truth {
             seq,
             stamp_ns: f.stamp_ns,
@@ -233,7 +235,7 @@ fn a_damaged_recording_is_refused_or_reads_back_only_what_was_written() {
         &path,
         &cases,
         |p| echoloc_replay::load(&echoloc_replay::Settings::new(p)),
-        |(f, t, _)| {
+        |(f, t, _, _)| {
             as_written(f, &frames, |m| m.seq)?;
             as_written(t, &truth, |m| m.seq)
         },

@@ -50,7 +50,7 @@ fn bridge_run(
     let prefix = Prefix::new(test);
     let dir = tempfile::tempdir().unwrap();
     let out = dir.path().join("bridge.mcap");
-    let mut recorder = start_recorder(&prefix, &out, &["--topic", "epuck/sensors"]);
+    let mut recorder = start_recorder(&prefix, &out, &["--topic", "echoloc/sensors"]);
     let mut cmd = Command::new(bin("epuck-bridge"));
     cmd.args(link)
         .args(["--frame-period-ms", &PERIOD_MS.to_string()])
@@ -107,15 +107,12 @@ fn assert_published_were_sent(frames: &[SensorFrame], sent: &[Sent], cal: &Calib
     for (j, f) in frames.iter().enumerate() {
         let at = sent[next..]
             .iter()
-            .position(|s| expected(s) == f.proximity)
+            .position(|s| expected(s) == f.ranges())
             .unwrap_or_else(|| {
-                panic!(
-                    "frame {j} (seq {}) was never sent: {:?}",
-                    f.seq, f.proximity
-                )
+                panic!("frame {j} (seq {}) was never sent: {:?}", f.seq, f.ranges())
             });
         next += at + 1;
-        assert!(f.wheel_speed.iter().all(|w| w.is_finite()));
+        assert!(f.actuators().iter().all(|w| w.is_finite()));
     }
     for w in frames.windows(2) {
         assert!(
@@ -194,8 +191,8 @@ fn fake_robot_frames_reach_the_bus_through_the_calibration() {
     assert!(!frames.is_empty(), "{report:?}");
     // The explorer drives: the fake's encoders turned, and the bridge measured it.
     assert!(c.sent.iter().any(|s| s.command != (0, 0)));
-    assert!(frames.iter().any(|f| f.wheel_speed[0].abs() > 0.1));
-    assert!(c.recorder["epuck/sensors"].starts_with(&format!("messages={}", frames.len())));
+    assert!(frames.iter().any(|f| f.actuators()[0].abs() > 0.1));
+    assert!(c.recorder["echoloc/sensors"].starts_with(&format!("messages={}", frames.len())));
 }
 
 #[test]
@@ -218,7 +215,7 @@ fn a_dropped_connection_is_reopened_and_the_outage_is_a_gap() {
     let seqs: Vec<u64> = c.frames.iter().map(|f| f.seq).collect();
     let gaps = seqs.windows(2).filter(|w| w[1] > w[0] + 1).count();
     assert!(gaps >= 2, "{gaps} gaps in {seqs:?}");
-    let line = &c.recorder["epuck/sensors"];
+    let line = &c.recorder["echoloc/sensors"];
     assert!(!line.contains("gaps=0 "), "the recorder saw no gap: {line}");
     assert!(c.sent.iter().map(|s| s.connection).max().unwrap() >= 3);
 }
@@ -475,8 +472,8 @@ fn the_hardware_config_runs_the_whole_pipeline_against_the_fake_robot() {
     assert!(status.success(), "up failed:\n{stdout}\n{stderr}");
     // 64 ms frames: a rooms prediction every 1.28 s; a few of each, then stop.
     for (service, topic) in [
-        ("reservoir-locations", "epuck/prediction/locations"),
-        ("reservoir-rooms", "epuck/prediction/rooms"),
+        ("reservoir-locations", "echoloc/prediction/locations"),
+        ("reservoir-rooms", "echoloc/prediction/rooms"),
     ] {
         wait_until(&format!("{service} publishes"), LONG, || {
             sent(&prefix, service, topic) >= 3
@@ -487,10 +484,10 @@ fn the_hardware_config_runs_the_whole_pipeline_against_the_fake_robot() {
     assert!(st.success(), "viz_client.py: {se}");
     let got: serde_json::Value = serde_json::from_str(so.trim()).unwrap();
     let count = |t: &str| got["counts"][t].as_u64().unwrap_or(0);
-    assert!(count("/epuck/sensors") >= 20, "{got}");
+    assert!(count("/echoloc/sensors") >= 20, "{got}");
     assert!(count("/world/prediction") >= 2, "{got}");
     assert!(count("/world/scene") >= 1, "{got}");
-    for absent in ["/epuck/truth", "/world/robot"] {
+    for absent in ["/echoloc/truth", "/world/robot"] {
         assert_eq!(count(absent), 0, "{absent}: {got}");
     }
     let labels: Vec<&str> = got["texts"]["/world/prediction"]
@@ -516,10 +513,10 @@ fn the_hardware_config_runs_the_whole_pipeline_against_the_fake_robot() {
     assert!(r.is_complete());
     let topics = r.topics().unwrap();
     assert!(
-        topics.get("/epuck/sensors").is_some_and(|n| *n > 40),
+        topics.get("/echoloc/sensors").is_some_and(|n| *n > 40),
         "{topics:?}"
     );
-    assert!(!topics.contains_key("/epuck/truth"), "{topics:?}");
+    assert!(!topics.contains_key("/echoloc/truth"), "{topics:?}");
     for task in [Task::Locations, Task::Rooms] {
         let p = r.read(&topic::prediction(task)).unwrap();
         assert!(

@@ -111,10 +111,10 @@ fn in_last(prefix: &Prefix, service: &str, topic: &str) -> Option<u64> {
 /// What each kind of service watched to tell it works again after a kill.
 fn progress_mark(prefix: &Prefix, victim: &str) -> u64 {
     match victim {
-        "sim" => out_count(prefix, "sim", "epuck/sensors"),
-        "downsampler-10" => out_count(prefix, victim, "epuck/sensors/ds10"),
-        "reservoir-locations" => out_count(prefix, victim, "epuck/prediction/locations"),
-        "recorder" => in_last(prefix, "recorder", "epuck/sensors").unwrap_or(0),
+        "sim" => out_count(prefix, "sim", "echoloc/sensors"),
+        "downsampler-10" => out_count(prefix, victim, "echoloc/sensors/ds10"),
+        "reservoir-locations" => out_count(prefix, victim, "echoloc/prediction/locations"),
+        "recorder" => in_last(prefix, "recorder", "echoloc/sensors").unwrap_or(0),
         _ => 0,
     }
 }
@@ -158,7 +158,7 @@ fn chaos_kills_of_every_service_and_the_supervisor_lose_nothing_uncounted_in_a_l
     for (k, victim) in plan.iter().enumerate() {
         let milestone = (k as u64 + 1) * frames / (plan.len() as u64 + 2);
         wait_until(&format!("sim past frame {milestone}"), LONG, || {
-            out_count(&prefix, "sim", "epuck/sensors") > milestone
+            out_count(&prefix, "sim", "echoloc/sensors") > milestone
         });
         if *victim == "supervisor" {
             let pid = state(dir.path())["supervisor_pid"].as_i64().unwrap() as i32;
@@ -217,8 +217,8 @@ fn chaos_kills_of_every_service_and_the_supervisor_lose_nothing_uncounted_in_a_l
             .is_some_and(|s| s.phase == Some(echoloc_schemas::progress::Phase::Finished))
     });
     wait_until("the consumers caught up", LONG, || {
-        in_last(&prefix, "recorder", "epuck/prediction/locations") == Some(frames / 10 - 1)
-            && in_last(&prefix, "recorder", "epuck/sensors") == Some(frames - 1)
+        in_last(&prefix, "recorder", "echoloc/prediction/locations") == Some(frames / 10 - 1)
+            && in_last(&prefix, "recorder", "echoloc/sensors") == Some(frames - 1)
     });
     for name in ["recorder", "reservoir-locations", "downsampler-10", "sim"] {
         every_pid.push(pid_of(dir.path(), name).unwrap_or(0));
@@ -437,7 +437,7 @@ fn a_lossless_start_waits_for_every_declared_consumer_however_late_or_slow() {
         .arg(&rec);
     let (st, _, e) = run(cmd, LONG);
     assert!(st.success(), "{e}");
-    // Three consumers of epuck/sensors of unequal speed (a recorder with tiny chunks, two
+    // Three consumers of echoloc/sensors of unequal speed (a recorder with tiny chunks, two
     // downsamplers), started after the source, one by one, without a supervisor: the source
     // is told to wait for all three.
     let prefix = Prefix::new("lateconsumers");
@@ -476,8 +476,11 @@ fn a_lossless_start_waits_for_every_declared_consumer_however_late_or_slow() {
     {
         wait_until(&format!("{name} caught up"), LONG, || {
             progress(&prefix, name).and_then(|s| {
-                s.port(echoloc_schemas::progress::Direction::Input, "epuck/sensors")
-                    .and_then(|p| p.last_seq)
+                s.port(
+                    echoloc_schemas::progress::Direction::Input,
+                    "echoloc/sensors",
+                )
+                .and_then(|p| p.last_seq)
             }) == Some(2999)
         });
         p.signal(libc::SIGINT);
@@ -485,8 +488,11 @@ fn a_lossless_start_waits_for_every_declared_consumer_however_late_or_slow() {
     }
     wait_until("the recorder caught up", LONG, || {
         progress(&prefix, "recorder").and_then(|s| {
-            s.port(echoloc_schemas::progress::Direction::Input, "epuck/sensors")
-                .and_then(|p| p.last_seq)
+            s.port(
+                echoloc_schemas::progress::Direction::Input,
+                "echoloc/sensors",
+            )
+            .and_then(|p| p.last_seq)
         }) == Some(2999)
     });
     recorder.signal(libc::SIGINT);
@@ -525,10 +531,10 @@ fn a_recorder_killed_twice_leaves_three_segments_none_truncated_everything_recor
     let mut sizes = Vec::new();
     for _ in 0..2 {
         let old = pid_of(dir.path(), "recorder").unwrap();
-        let mark = in_last(&prefix, "recorder", "epuck/sensors").unwrap_or(0);
+        let mark = in_last(&prefix, "recorder", "echoloc/sensors").unwrap_or(0);
         // Let it write at least one chunk's flush first.
         wait_until("recorder progress", LONG, || {
-            in_last(&prefix, "recorder", "epuck/sensors").unwrap_or(0) > mark + 200
+            in_last(&prefix, "recorder", "echoloc/sensors").unwrap_or(0) > mark + 200
         });
         let seg = segments(&out).pop().unwrap();
         send_signal(old, libc::SIGKILL);
@@ -536,7 +542,7 @@ fn a_recorder_killed_twice_leaves_three_segments_none_truncated_everything_recor
         sizes.push((seg.clone(), std::fs::metadata(&seg).unwrap().len()));
         wait_until("recorder back", LONG, || {
             pid_of(dir.path(), "recorder").is_some_and(|p| p != old)
-                && in_last(&prefix, "recorder", "epuck/sensors").unwrap_or(0) > mark + 400
+                && in_last(&prefix, "recorder", "echoloc/sensors").unwrap_or(0) > mark + 400
         });
     }
     let (st, so, se) = run(pipeline(dir.path(), &["down", c]), LONG);
@@ -601,9 +607,9 @@ fn a_killed_supervisor_leaves_its_services_running_status_says_so_and_down_stops
     send_signal(sup, libc::SIGKILL);
     wait_until("the supervisor dead", LONG, || !alive(sup));
     // The data still flows; status never says "not running" while they live.
-    let before = sent(&prefix, "sim", "epuck/sensors");
+    let before = sent(&prefix, "sim", "echoloc/sensors");
     wait_until("frames after the supervisor died", LONG, || {
-        sent(&prefix, "sim", "epuck/sensors") > before + 50
+        sent(&prefix, "sim", "echoloc/sensors") > before + 50
     });
     let (st, so, _) = run(pipeline(dir.path(), &["status", c]), LONG);
     assert_eq!(st.code(), Some(1), "{so}");
@@ -820,7 +826,7 @@ fn a_consumer_whose_service_is_replaced_under_it_reconnects() {
     ];
     let mut s1 = Proc::spawn(sim(&prefix, &sim_args));
     wait_until("blocks", LONG, || {
-        sent(&prefix, "downsampler-ds10", "epuck/sensors/ds10") > 5
+        sent(&prefix, "downsampler-ds10", "echoloc/sensors/ds10") > 5
     });
     s1.signal(libc::SIGKILL);
     s1.wait(LONG);
@@ -832,7 +838,7 @@ fn a_consumer_whose_service_is_replaced_under_it_reconnects() {
         let name = e.file_name().to_string_lossy().into_owned();
         let text = std::fs::read_to_string(e.path()).unwrap_or_default();
         if name.starts_with(&prefix.0)
-            && text.contains("service_name = \"epuck/sensors\"")
+            && text.contains("service_name = \"echoloc/sensors\"")
             && text.contains("publish_subscribe")
         {
             std::fs::remove_file(e.path()).unwrap();
@@ -840,10 +846,10 @@ fn a_consumer_whose_service_is_replaced_under_it_reconnects() {
         }
     }
     assert_eq!(removed, 1, "the sensors service's static config");
-    let before = sent(&prefix, "downsampler-ds10", "epuck/sensors/ds10");
+    let before = sent(&prefix, "downsampler-ds10", "echoloc/sensors/ds10");
     let _s2 = Proc::spawn(sim(&prefix, &sim_args));
     wait_until("blocks from the new service", LONG, || {
-        sent(&prefix, "downsampler-ds10", "epuck/sensors/ds10") > before + 5
+        sent(&prefix, "downsampler-ds10", "echoloc/sensors/ds10") > before + 5
     });
     assert!(ds.stderr().contains("reconnected"), "{}", ds.stderr());
     ds.signal(libc::SIGINT);
@@ -923,9 +929,9 @@ fn signals_that_are_not_a_stop_leave_the_supervisor_running_and_a_stopped_one_is
     signal(sup, libc::SIGURG);
     signal(sup, libc::SIGHUP);
     signal(sup, libc::SIGALRM);
-    let mark = sent(&prefix, "sim", "epuck/sensors");
+    let mark = sent(&prefix, "sim", "echoloc/sensors");
     wait_until("the run going on after SIGCONT", LONG, || {
-        sent(&prefix, "sim", "epuck/sensors") > mark + 100
+        sent(&prefix, "sim", "echoloc/sensors") > mark + 100
     });
     assert!(alive(sup));
     let (code, text) = status_code(dir.path(), c);
@@ -1081,8 +1087,8 @@ args = ["--world", "p2", "--seed", "4", "--delivery", "lossless", "--frames", "2
     let (st, so, se) = run(pipeline(dir.path(), &["up", c]), LONG);
     assert!(st.success(), "{so}{se}");
     wait_until("the recorder to take every frame", LONG, || {
-        in_last(&prefix, "recorder", "epuck/sensors") == Some(1999)
-            && in_last(&prefix, "recorder", "epuck/truth") == Some(1999)
+        in_last(&prefix, "recorder", "echoloc/sensors") == Some(1999)
+            && in_last(&prefix, "recorder", "echoloc/truth") == Some(1999)
     });
     // The supervisor, then the recorder, die: nobody restarts it.
     let sup = state(dir.path())["supervisor_pid"].as_i64().unwrap() as i32;
@@ -1117,8 +1123,8 @@ fn a_lossless_source_that_stalls_on_a_stopped_consumer_waits_for_it_and_loses_no
     let ds = pid_of(dir.path(), "downsampler-10").unwrap();
     signal(ds, libc::SIGSTOP);
     let credit = echoloc_schemas::bus::LOSSLESS_CREDIT as u64;
-    let taken = || in_last(&prefix, "downsampler-10", "epuck/sensors").unwrap_or(0);
-    let published = || out_last(&prefix, "sim", "epuck/sensors").unwrap_or(0);
+    let taken = || in_last(&prefix, "downsampler-10", "echoloc/sensors").unwrap_or(0);
+    let published = || out_last(&prefix, "sim", "echoloc/sensors").unwrap_or(0);
     wait_until("the source held back by the stopped consumer", LONG, || {
         published() >= taken() + credit
     });
@@ -1161,7 +1167,10 @@ fn a_lossless_source_that_stalls_on_a_stopped_consumer_waits_for_it_and_loses_no
     wait_until("the consumer to take everything", LONG, || taken() >= last);
     let g = progress(&prefix, "downsampler-10").unwrap();
     let port = g
-        .port(echoloc_schemas::progress::Direction::Input, "epuck/sensors")
+        .port(
+            echoloc_schemas::progress::Direction::Input,
+            "echoloc/sensors",
+        )
         .unwrap();
     assert_eq!(port.missing, 0, "{port:?}");
     let (st, _, se) = run(pipeline(dir.path(), &["down", c]), LONG);
@@ -1177,7 +1186,7 @@ fn a_lossless_source_that_stalls_on_a_stopped_consumer_waits_for_it_and_loses_no
 #[test]
 fn the_stall_exit_code_follows_the_bus_error() {
     let e = echoloc_schemas::bus::BusError::Stalled {
-        topic: "epuck/sensors".into(),
+        topic: "echoloc/sensors".into(),
         timeout: Duration::from_secs(2),
         reason: "x".into(),
     };
@@ -1282,8 +1291,8 @@ fn an_adopted_lossless_source_that_stalls_is_restarted_and_waits_for_the_consume
     assert!(s["last_exit"].to_string().contains("Stalled"), "{s}");
     assert_ne!(s["status"], "failed", "{s}");
     let credit = echoloc_schemas::bus::LOSSLESS_CREDIT as u64;
-    let taken = in_last(&prefix, "downsampler-10", "epuck/sensors").unwrap_or(0);
-    assert!(out_last(&prefix, "sim", "epuck/sensors").unwrap_or(0) <= taken + credit);
+    let taken = in_last(&prefix, "downsampler-10", "echoloc/sensors").unwrap_or(0);
+    assert!(out_last(&prefix, "sim", "echoloc/sensors").unwrap_or(0) <= taken + credit);
     // Adopted again while the consumer is still stopped: `up` says the run is not well (exit
     // 1, not the stall code of the stage it quotes), that the simulator waits for a consumer
     // (not that it failed), and leaves the run running, supervised.
@@ -1310,9 +1319,9 @@ fn a_lossless_stage_stopped_from_outside_is_restarted_and_continues_its_stream()
     assert!(st.success(), "{so}{se}");
     for victim in ["sim", "downsampler-10", "recorder"] {
         let pid = pid_of(dir.path(), victim).unwrap();
-        let mark = sent(&prefix, "sim", "epuck/sensors");
+        let mark = sent(&prefix, "sim", "echoloc/sensors");
         wait_until("frames flowing", LONG, || {
-            sent(&prefix, "sim", "epuck/sensors") > mark + 200
+            sent(&prefix, "sim", "echoloc/sensors") > mark + 200
         });
         signal(pid, libc::SIGTERM);
         wait_until("the victim restarted", LONG, || {
@@ -1323,7 +1332,7 @@ fn a_lossless_stage_stopped_from_outside_is_restarted_and_continues_its_stream()
         service_state(dir.path(), "sim")["status"] == "finished"
     });
     wait_until("the blocks all made", LONG, || {
-        in_last(&prefix, "recorder", "epuck/sensors/ds10") == Some(599)
+        in_last(&prefix, "recorder", "echoloc/sensors/ds10") == Some(599)
     });
     let (st, _, se) = run(pipeline(dir.path(), &["down", c]), LONG);
     assert!(st.success(), "{se}");
@@ -1360,13 +1369,16 @@ fn a_lossless_stage_stopped_from_outside_is_restarted_and_continues_its_stream()
 /// After SIGCONT of the stalled downsampler: the stream goes on past where it was held, and
 /// the downsampler missed nothing; then `down`.
 fn continued_without_loss(dir: &Path, prefix: &Prefix, c: &str) {
-    let mark = out_last(prefix, "sim", "epuck/sensors").unwrap_or(0);
+    let mark = out_last(prefix, "sim", "echoloc/sensors").unwrap_or(0);
     wait_until("the consumer to take frames past the mark", LONG, || {
-        in_last(prefix, "downsampler-10", "epuck/sensors").is_some_and(|t| t > mark + 1000)
+        in_last(prefix, "downsampler-10", "echoloc/sensors").is_some_and(|t| t > mark + 1000)
     });
     let g = progress(prefix, "downsampler-10").unwrap();
     let port = g
-        .port(echoloc_schemas::progress::Direction::Input, "epuck/sensors")
+        .port(
+            echoloc_schemas::progress::Direction::Input,
+            "echoloc/sensors",
+        )
         .unwrap();
     assert_eq!(port.missing, 0, "{port:?}");
     let (st, _, se) = run(pipeline(dir, &["down", c]), LONG);
@@ -1394,9 +1406,9 @@ fn supervisor_and_consumer_killed_then_adopted(name: &str, unsupervised: Duratio
     let (st, so, se) = run(pipeline(dir.path(), &["up", c]), LONG);
     assert!(st.success(), "{so}{se}");
     for victim in ["downsampler-10", "recorder", "downsampler-10"] {
-        let mark = sent(&prefix, "sim", "epuck/sensors");
+        let mark = sent(&prefix, "sim", "echoloc/sensors");
         wait_until("frames flowing", LONG, || {
-            sent(&prefix, "sim", "epuck/sensors") > mark + 300
+            sent(&prefix, "sim", "echoloc/sensors") > mark + 300
         });
         let sup = state(dir.path())["supervisor_pid"].as_i64().unwrap() as i32;
         let pid = pid_of(dir.path(), victim).unwrap();
@@ -1408,7 +1420,7 @@ fn supervisor_and_consumer_killed_then_adopted(name: &str, unsupervised: Duratio
         assert!(st.success(), "{so}{se}");
     }
     wait_until("every block recorded", LONG, || {
-        in_last(&prefix, "recorder", "epuck/sensors/ds10") == Some(799)
+        in_last(&prefix, "recorder", "echoloc/sensors/ds10") == Some(799)
     });
     let (st, _, se) = run(pipeline(dir.path(), &["down", c]), LONG);
     assert!(st.success(), "{se}");
@@ -1459,7 +1471,7 @@ fn a_recorder_that_crash_loops_leaves_every_published_frame_recorded_or_counted(
     );
     // The last seq published (a count would also hold a frame a restarted simulator made
     // again from its predecessor's last checkpoint).
-    let published = out_last(&prefix, "sim", "epuck/sensors").unwrap() + 1;
+    let published = out_last(&prefix, "sim", "echoloc/sensors").unwrap() + 1;
     let (st, _, se) = run(pipeline(dir.path(), &["down", c]), LONG);
     assert!(st.success(), "{se}");
     let segs = segments(&out);
@@ -1467,7 +1479,7 @@ fn a_recorder_that_crash_loops_leaves_every_published_frame_recorded_or_counted(
     let mut covered: Vec<u64> = frames.messages.iter().map(|f| f.seq).collect();
     for s in &segs {
         for (n, m) in Recording::open(s).unwrap().metadata().unwrap() {
-            if n == "gap" && m["topic"] == "epuck/sensors" {
+            if n == "gap" && m["topic"] == "echoloc/sensors" {
                 let first: u64 = m["first_missing"].parse().unwrap();
                 let k: u64 = m["missing"].parse().unwrap();
                 covered.extend(first..first + k);
@@ -1494,16 +1506,16 @@ fn a_consumer_killed_while_the_source_waits_on_its_full_queue_loses_nothing() {
     let (st, so, se) = run(pipeline(dir.path(), &["up", c]), LONG);
     assert!(st.success(), "{so}{se}");
     for victim in ["downsampler-10", "recorder"] {
-        let mark = sent(&prefix, "sim", "epuck/sensors");
+        let mark = sent(&prefix, "sim", "echoloc/sensors");
         wait_until("frames flowing", LONG, || {
-            sent(&prefix, "sim", "epuck/sensors") > mark + 300
+            sent(&prefix, "sim", "echoloc/sensors") > mark + 300
         });
         let pid = pid_of(dir.path(), victim).unwrap();
         signal(pid, libc::SIGSTOP);
         // The source is blocked once it has published a queue's worth past the consumer.
         wait_until("the source blocked on the stopped consumer", LONG, || {
-            let taken = in_last(&prefix, victim, "epuck/sensors").unwrap_or(0);
-            sent(&prefix, "sim", "epuck/sensors")
+            let taken = in_last(&prefix, victim, "echoloc/sensors").unwrap_or(0);
+            sent(&prefix, "sim", "echoloc/sensors")
                 >= taken + echoloc_schemas::bus::LOSSLESS_CREDIT as u64
         });
         std::thread::sleep(Duration::from_millis(200));
@@ -1513,7 +1525,7 @@ fn a_consumer_killed_while_the_source_waits_on_its_full_queue_loses_nothing() {
         });
     }
     wait_until("the blocks all made", LONG, || {
-        in_last(&prefix, "recorder", "epuck/sensors/ds10") == Some(599)
+        in_last(&prefix, "recorder", "echoloc/sensors/ds10") == Some(599)
     });
     let (st, _, se) = run(pipeline(dir.path(), &["down", c]), LONG);
     assert!(st.success(), "{se}");
@@ -1561,9 +1573,9 @@ fn sigcont_wakes_services_but_stops_none() {
     for &pid in &pids {
         signal(pid, libc::SIGCONT);
     }
-    let mark = sent(&prefix, "sim", "epuck/sensors");
+    let mark = sent(&prefix, "sim", "echoloc/sensors");
     wait_until("frames flowing after SIGCONT", LONG, || {
-        sent(&prefix, "sim", "epuck/sensors") > mark + 500
+        sent(&prefix, "sim", "echoloc/sensors") > mark + 500
     });
     for (name, pid) in ["recorder", "downsampler-10", "sim"].iter().zip(&pids) {
         assert_eq!(pid_of(dir.path(), name), Some(*pid), "{name} was restarted");
@@ -1611,7 +1623,7 @@ fn an_adopting_up_after_several_services_died_starts_them_and_counts_restarts() 
     let (st, so, se) = run(pipeline(dir.path(), &["up", c]), LONG);
     assert!(st.success(), "{so}{se}");
     wait_until("frames flowing", LONG, || {
-        sent(&prefix, "sim", "epuck/sensors") > 300
+        sent(&prefix, "sim", "echoloc/sensors") > 300
     });
     let sup = state(dir.path())["supervisor_pid"].as_i64().unwrap() as i32;
     let victims: Vec<i32> = ["recorder", "downsampler-10"]
@@ -1638,7 +1650,7 @@ fn an_adopting_up_after_several_services_died_starts_them_and_counts_restarts() 
     }
     assert_eq!(service_state(dir.path(), "sim")["restarts"], 0);
     wait_until("every block recorded", LONG, || {
-        in_last(&prefix, "recorder", "epuck/sensors/ds10") == Some(599)
+        in_last(&prefix, "recorder", "echoloc/sensors/ds10") == Some(599)
     });
     let (st, _, se) = run(pipeline(dir.path(), &["down", c]), LONG);
     assert!(st.success(), "{se}");
@@ -1658,7 +1670,7 @@ fn extra_recorder(dir: &Path, prefix: &Prefix) -> (Proc, i32) {
         .arg(format!("{}_", prefix.name()));
     let extra = Proc::spawn(cmd);
     wait_until("the extra recorder took frames", LONG, || {
-        in_last(prefix, "extra", "epuck/sensors").is_some()
+        in_last(prefix, "extra", "echoloc/sensors").is_some()
     });
     let pid = progress(prefix, "extra").unwrap().pid as i32;
     (extra, pid)
@@ -1682,8 +1694,8 @@ fn a_consumer_outside_the_graph_that_dies_does_not_hold_the_source() {
         "the source held back by the stopped extra recorder",
         LONG,
         || {
-            let taken = in_last(&prefix, "extra", "epuck/sensors").unwrap_or(0);
-            sent(&prefix, "sim", "epuck/sensors")
+            let taken = in_last(&prefix, "extra", "echoloc/sensors").unwrap_or(0);
+            sent(&prefix, "sim", "echoloc/sensors")
                 >= taken + echoloc_schemas::bus::LOSSLESS_CREDIT as u64
         },
     );
@@ -1699,9 +1711,9 @@ fn a_consumer_outside_the_graph_that_dies_does_not_hold_the_source() {
     // ...and no more once it is dead.
     signal(pid, libc::SIGKILL);
     extra.wait(LONG);
-    let mark = sent(&prefix, "sim", "epuck/sensors");
+    let mark = sent(&prefix, "sim", "echoloc/sensors");
     wait_until("frames flowing past the dead extra recorder", LONG, || {
-        sent(&prefix, "sim", "epuck/sensors") > mark + 1000
+        sent(&prefix, "sim", "echoloc/sensors") > mark + 1000
     });
     let (st, _, se) = run(pipeline(dir.path(), &["down", c]), LONG);
     assert!(st.success(), "{se}");
@@ -1727,9 +1739,9 @@ fn a_stage_killed_together_with_its_lagging_consumer_loses_nothing() {
         ("downsampler-10", "recorder"),
         ("sim", "downsampler-10"),
     ] {
-        let mark = out_last(&prefix, "sim", "epuck/sensors").unwrap_or(0);
+        let mark = out_last(&prefix, "sim", "echoloc/sensors").unwrap_or(0);
         wait_until("frames flowing", LONG, || {
-            out_last(&prefix, "sim", "epuck/sensors").unwrap_or(0) > mark + 300
+            out_last(&prefix, "sim", "echoloc/sensors").unwrap_or(0) > mark + 300
         });
         let (stage_pid, consumer_pid) = (
             pid_of(dir.path(), stage).unwrap(),
@@ -1739,13 +1751,13 @@ fn a_stage_killed_together_with_its_lagging_consumer_loses_nothing() {
         // The simulator is held back by the stopped consumer of its frames (directly, or
         // through the downsampler's blocks, which the recorder also consumes).
         wait_until("the source held back by the stopped consumer", LONG, || {
-            let taken = in_last(&prefix, consumer, "epuck/sensors").unwrap_or(0);
-            out_last(&prefix, "sim", "epuck/sensors").unwrap_or(0) >= taken + credit
+            let taken = in_last(&prefix, consumer, "echoloc/sensors").unwrap_or(0);
+            out_last(&prefix, "sim", "echoloc/sensors").unwrap_or(0) >= taken + credit
         });
         if stage == "downsampler-10" {
-            let taken = in_last(&prefix, consumer, "epuck/sensors/ds10").unwrap_or(0);
+            let taken = in_last(&prefix, consumer, "echoloc/sensors/ds10").unwrap_or(0);
             assert!(
-                out_last(&prefix, stage, "epuck/sensors/ds10").unwrap_or(0) > taken + 5,
+                out_last(&prefix, stage, "echoloc/sensors/ds10").unwrap_or(0) > taken + 5,
                 "the recorder lags the blocks"
             );
         }
@@ -1758,7 +1770,7 @@ fn a_stage_killed_together_with_its_lagging_consumer_loses_nothing() {
         });
     }
     wait_until("the blocks all made", LONG, || {
-        in_last(&prefix, "recorder", "epuck/sensors/ds10") == Some(1999)
+        in_last(&prefix, "recorder", "echoloc/sensors/ds10") == Some(1999)
     });
     let (st, _, se) = run(pipeline(dir.path(), &["down", c]), LONG);
     assert!(st.success(), "{se}");
@@ -1797,7 +1809,7 @@ fn a_stopped_observer_never_holds_a_lossless_run() {
     let viz = pid_of(dir.path(), "viz").unwrap();
     wait_until("viz subscribed and frames flowing", LONG, || {
         let log = std::fs::read_to_string(dir.path().join("run/logs/viz.log")).unwrap_or_default();
-        log.contains("topic=\"epuck/sensors\"") && sent(&prefix, "sim", "epuck/sensors") > 1000
+        log.contains("topic=\"echoloc/sensors\"") && sent(&prefix, "sim", "echoloc/sensors") > 1000
     });
     signal(viz, libc::SIGSTOP);
     // Well past a queue's worth (512) and past the 20 s stall timeout: the source goes on.
@@ -1805,7 +1817,7 @@ fn a_stopped_observer_never_holds_a_lossless_run() {
         service_state(dir.path(), "sim")["status"] == "finished"
     });
     wait_until("the blocks all recorded", LONG, || {
-        in_last(&prefix, "recorder", "epuck/sensors/ds10") == Some(1199)
+        in_last(&prefix, "recorder", "echoloc/sensors/ds10") == Some(1199)
     });
     signal(viz, libc::SIGCONT);
     assert_eq!(pid_of(dir.path(), "viz"), Some(viz), "viz was restarted");
@@ -1836,7 +1848,7 @@ fn an_adopting_up_that_fails_leaves_the_adopted_run_running() {
     let (st, so, se) = run(pipeline(dir.path(), &["up", c]), LONG);
     assert!(st.success(), "{so}{se}");
     wait_until("frames flowing", LONG, || {
-        sent(&prefix, "sim", "epuck/sensors") > 500
+        sent(&prefix, "sim", "echoloc/sensors") > 500
     });
     let recorder = pid_of(dir.path(), "recorder").unwrap();
     signal(recorder, libc::SIGSTOP);
@@ -1848,11 +1860,11 @@ fn an_adopting_up_that_fails_leaves_the_adopted_run_running() {
     assert!(se.contains("the adopted run goes on"), "{se}");
     assert!(alive(recorder), "up stopped the adopted recorder");
     signal(recorder, libc::SIGCONT);
-    let last = out_last(&prefix, "sim", "epuck/sensors").unwrap();
+    let last = out_last(&prefix, "sim", "echoloc/sensors").unwrap();
     wait_until(
         "the recorder took everything the source published",
         LONG,
-        || in_last(&prefix, "recorder", "epuck/sensors") == Some(last),
+        || in_last(&prefix, "recorder", "echoloc/sensors") == Some(last),
     );
     let (st, _, se) = run(pipeline(dir.path(), &["down", c]), LONG);
     assert!(st.success(), "{se}");

@@ -203,12 +203,12 @@ fn pid_of(dir: &Path, name: &str) -> Option<i32> {
         .map(|p| p as i32)
 }
 
-/// Predictions per second on `epuck/prediction/locations`, as `pipeline status` samples it.
+/// Predictions per second on `echoloc/prediction/locations`, as `pipeline status` samples it.
 fn prediction_rate(dir: &Path, config: &str) -> f64 {
     let (_, stdout, _) = run(pipeline(dir, &["status", config, "--sample-s", "1"]), LONG);
     let line = stdout
         .lines()
-        .find(|l| l.contains("epuck/prediction/locations"))
+        .find(|l| l.contains("echoloc/prediction/locations"))
         .unwrap_or_else(|| panic!("no prediction topic in the status:\n{stdout}"));
     line.split_whitespace().nth(1).unwrap().parse().unwrap()
 }
@@ -242,11 +242,17 @@ fn the_supervisor_restarts_a_killed_stage_retrains_and_down_leaves_nothing_behin
     );
     assert!(status.success());
     assert!(
-        stdout.contains("healthy") && stdout.contains("epuck/prediction/locations"),
+        stdout.contains("healthy") && stdout.contains("echoloc/prediction/locations"),
         "{stdout}"
     );
 
-    let predictions = || sent(&prefix, "reservoir-locations", "epuck/prediction/locations");
+    let predictions = || {
+        sent(
+            &prefix,
+            "reservoir-locations",
+            "echoloc/prediction/locations",
+        )
+    };
     for victim in ["downsampler-10", "reservoir-locations"] {
         let old = pid_of(dir.path(), victim).expect("running");
         send_signal(old, libc::SIGKILL);
@@ -268,7 +274,7 @@ fn the_supervisor_restarts_a_killed_stage_retrains_and_down_leaves_nothing_behin
         LONG,
     );
     assert!(
-        logs.contains("predicting epuck/prediction/locations"),
+        logs.contains("predicting echoloc/prediction/locations"),
         "{logs}"
     );
 
@@ -389,11 +395,45 @@ fn bad_inputs_are_refused_before_anything_streams() {
         !status.success() && stderr.contains("world 'p1'") && stderr.contains("world 'p2'"),
         "{stderr}"
     );
+    // A model of the e-puck sensing to 15 cm on an e-puck sensing to 5 cm, in its own world:
+    // another robot description (the robot travels through the downsampler too).
+    let near = Prefix::new("otherrobot");
+    let mut near_sim = stage(
+        &near,
+        "epuck-sim",
+        &[
+            "--world",
+            "p2",
+            "--sensor-range",
+            "0.05",
+            "--delivery",
+            "live",
+        ],
+    );
+    let mut near_ds = stage(&near, "downsampler", &["--d-t", "10"]);
+    let mut cmd = Command::new(bin("reservoir"));
+    cmd.args(["--iox-prefix", &near.0, "--model", m]);
+    let (status, _, stderr) = run(cmd, LONG);
+    for p in [&mut near_ds, &mut near_sim] {
+        p.signal(libc::SIGTERM);
+        p.wait(LONG);
+    }
+    assert!(
+        !status.success()
+            && stderr.contains(
+                "the model is for robot epuck (8 range sensors ps0..ps7, proximity to 0.15 m"
+            )
+            && stderr
+                .contains("comes from robot epuck (8 range sensors ps0..ps7, proximity to 0.05 m"),
+        "{stderr}"
+    );
     // A recording without sensor data given to replay.
     let empty = dir.path().join("truth-only.mcap");
     {
         let mut w = echoloc_schemas::recording::RecordingOptions::new()
             .create(&empty)
+            .unwrap();
+        w.write_robot(&echoloc_schemas::Robot::epuck(0.15).unwrap())
             .unwrap();
         let ch = w.channel(&topic::truth()).unwrap();
         w.write(ch, &echoloc_schemas::Truth::default()).unwrap();
@@ -403,7 +443,7 @@ fn bad_inputs_are_refused_before_anything_streams() {
     cmd.args(["--iox-prefix", &prefix.0]).arg(&empty);
     let (status, _, stderr) = run(cmd, LONG);
     assert!(
-        !status.success() && stderr.contains("no messages on /epuck/sensors"),
+        !status.success() && stderr.contains("no messages on /echoloc/sensors"),
         "{stderr}"
     );
 

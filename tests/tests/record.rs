@@ -36,6 +36,41 @@ fn frames_of(
     (s, t)
 }
 
+/// The e-puck's frames mean what they meant before frames carried any robot (the 8 proximities
+/// and 2 wheel speeds were `proximity[8]` and `wheel_speed[2]`): the golden file holds the first
+/// frames of p2 with seed 3 as echoloc wrote them then (see tests/golden/README.md), and the
+/// simulator makes the same values now, bit for bit, in the same places.
+#[test]
+fn the_epucks_frames_are_the_ones_made_before_the_robot_description() {
+    let path = std::path::Path::new(env!("CARGO_MANIFEST_DIR"))
+        .join("golden/epuck-p2-seed3-before-robots.json");
+    let golden: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(&path).unwrap()).unwrap();
+    let golden = golden["frames"].as_array().unwrap();
+    assert!(golden.len() >= 100);
+    let (sensors, truth) = frames_of("p2", 3, golden.len() as u64, &[]);
+    // Floats are decimal strings that read back exactly (see the README); each f32 was
+    // written as the f64 of the same value.
+    let f64_of = |v: &serde_json::Value| v.as_str().unwrap().parse::<f64>().unwrap();
+    let f32s = |v: &serde_json::Value| -> Vec<f32> {
+        v.as_array()
+            .unwrap()
+            .iter()
+            .map(|x| f64_of(x) as f32)
+            .collect()
+    };
+    for (g, (s, t)) in golden.iter().zip(sensors.iter().zip(&truth)) {
+        assert_eq!(s.seq, g["seq"].as_u64().unwrap());
+        assert_eq!(s.stamp_ns, g["stamp_ns"].as_u64().unwrap());
+        assert_eq!((s.num_ranges, s.num_actuators), (8, 2));
+        assert_eq!(s.ranges(), f32s(&g["proximity"]), "seq {}", s.seq);
+        assert_eq!(s.actuators(), f32s(&g["wheel_speed"]), "seq {}", s.seq);
+        assert_eq!(t.x, f64_of(&g["x"]), "seq {}", s.seq);
+        assert_eq!(t.y, f64_of(&g["y"]), "seq {}", s.seq);
+        assert_eq!(t.location, g["location"].as_i64().unwrap() as i32);
+    }
+}
+
 #[test]
 fn deploy_record_writes_every_frame_as_published_without_gaps() {
     let dir = tempfile::tempdir().unwrap();
@@ -49,11 +84,11 @@ fn deploy_record_writes_every_frame_as_published_without_gaps() {
     let (status, stdout, stderr) = run(cmd, MINUTE);
     assert!(status.success(), "deploy/record failed:\n{stderr}");
     assert!(
-        stdout.contains("epuck/sensors: 1500 messages, 0 gaps"),
+        stdout.contains("echoloc/sensors: 1500 messages, 0 gaps"),
         "{stdout}"
     );
     assert!(
-        stdout.contains("epuck/truth: 1500 messages, 0 gaps"),
+        stdout.contains("echoloc/truth: 1500 messages, 0 gaps"),
         "{stdout}"
     );
 
@@ -79,12 +114,16 @@ fn deploy_record_writes_every_frame_as_published_without_gaps() {
     let run = &md["run"];
     assert_eq!(run["world"], "p2");
     assert_eq!(run["seed"], "3");
-    assert_eq!(run["sensor_range_m"], "0.15");
+    assert!(run["robot"].starts_with("epuck@"), "{}", run["robot"]);
+    // The robot that made the frames, with the range the world sets.
+    let robot = r.robot().unwrap();
+    assert_eq!(robot, echoloc_schemas::Robot::epuck(0.15).unwrap());
+    assert_eq!(run["robot"], robot.attribute());
     assert_eq!(run["noise"], "0.3");
     assert_eq!(run["frame_period_ns"], "64000000");
     assert_eq!(run["kidnap"], "700:20");
     assert_eq!(
-        md["recorder"]["epuck/sensors"],
+        md["recorder"]["echoloc/sensors"],
         "messages=1500 gaps=0 missing=0 duplicates=0"
     );
 }
@@ -129,7 +168,7 @@ fn recorder_takes_topics_that_appear_later_and_counts_their_gaps() {
     assert!(rec.wait(MINUTE).success(), "{}", rec.stderr());
     assert!(
         rec.stdout()
-            .contains("epuck/prediction/rooms: 5 messages, 1 gaps (2 missing)"),
+            .contains("echoloc/prediction/rooms: 5 messages, 1 gaps (2 missing)"),
         "{}",
         rec.stdout()
     );
@@ -227,7 +266,7 @@ fn two_runs_cannot_share_a_prefix() {
     let (status, _, stderr) = run(cmd, MINUTE);
     assert!(
         !status.success()
-            && stderr.contains("cannot publish on service 'epuck/sensors'")
+            && stderr.contains("cannot publish on service 'echoloc/sensors'")
             && stderr.contains("other publisher(s) alive"),
         "{stderr}"
     );
@@ -363,13 +402,16 @@ fn an_unknown_topic_is_refused() {
         "--out",
         "/tmp/never.mcap",
         "--topic",
-        "epuck/colour",
+        "echoloc/colour",
         "--iox-prefix",
         &prefix.0,
     ]);
     let (status, _, stderr) = run(cmd, MINUTE);
     assert_eq!(status.code(), Some(1));
-    assert!(stderr.contains("unknown topic 'epuck/colour'"), "{stderr}");
+    assert!(
+        stderr.contains("unknown topic 'echoloc/colour'"),
+        "{stderr}"
+    );
 }
 
 #[test]

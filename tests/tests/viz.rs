@@ -72,9 +72,9 @@ fn foxglove_clients_see_the_topics_as_recorded_the_map_the_robot_and_the_predict
     assert_eq!(got["subprotocol"], "foxglove.sdk.v1");
     assert_eq!(got["missing"], serde_json::json!({}), "{got}");
     for t in [
-        "/epuck/sensors",
-        "/epuck/truth",
-        "/epuck/prediction/locations",
+        "/echoloc/sensors",
+        "/echoloc/truth",
+        "/echoloc/prediction/locations",
     ] {
         let ch = &got["channels"][t];
         assert_eq!(
@@ -85,10 +85,10 @@ fn foxglove_clients_see_the_topics_as_recorded_the_map_the_robot_and_the_predict
     }
     let count = |t: &str| got["counts"][t].as_u64().unwrap_or(0);
     // 6 s of a 15.6 Hz run with 10-frame blocks, the map every 0.5 s.
-    assert!(count("/epuck/sensors") >= 30, "{got}");
-    assert!(count("/epuck/truth") >= 30, "{got}");
+    assert!(count("/echoloc/sensors") >= 30, "{got}");
+    assert!(count("/echoloc/truth") >= 30, "{got}");
     assert!(count("/world/robot") >= 30, "{got}");
-    assert!(count("/epuck/prediction/locations") >= 3, "{got}");
+    assert!(count("/echoloc/prediction/locations") >= 3, "{got}");
     assert!(count("/world/prediction") >= 3, "{got}");
     assert!(count("/world/scene") >= 2, "{got}");
     let texts = |t: &str| -> Vec<String> {
@@ -200,13 +200,13 @@ fn the_foxglove_layout_shows_only_topics_and_fields_viz_serves() {
     ids.sort();
     assert_eq!(panels, ids);
     let schemas = [
-        ("/epuck/sensors", fields(SensorFrame::DEFINITION)),
-        ("/epuck/truth", fields(Truth::DEFINITION)),
+        ("/echoloc/sensors", fields(SensorFrame::DEFINITION)),
+        ("/echoloc/truth", fields(Truth::DEFINITION)),
         (
-            "/epuck/prediction/locations",
+            "/echoloc/prediction/locations",
             fields(Prediction::DEFINITION),
         ),
-        ("/epuck/prediction/rooms", fields(Prediction::DEFINITION)),
+        ("/echoloc/prediction/rooms", fields(Prediction::DEFINITION)),
     ];
     let mut paths = 0;
     for (id, panel) in by_id {
@@ -255,7 +255,7 @@ fn a_client_that_never_reads_slows_nothing_on_the_bus() {
     let (st, so, se) = run(pipeline(dir.path(), &["up", &c]), LONG);
     assert!(st.success(), "{so}{se}");
     let port = viz_port(dir.path(), LONG);
-    let before = sent(&prefix, "sim", "epuck/sensors");
+    let before = sent(&prefix, "sim", "echoloc/sensors");
     let (st, so, se) = viz_client(port, 8, &["--stall"], LONG);
     assert!(st.success(), "stalled client: {se}");
     assert!(so.contains("\"subscribed\""), "{so}");
@@ -264,16 +264,19 @@ fn a_client_that_never_reads_slows_nothing_on_the_bus() {
     assert!(st.success(), "viz_client.py: {se}");
     let got: serde_json::Value = serde_json::from_str(so.trim()).unwrap();
     assert!(
-        got["counts"]["/epuck/sensors"].as_u64().unwrap_or(0) >= 15,
+        got["counts"]["/echoloc/sensors"].as_u64().unwrap_or(0) >= 15,
         "{got}"
     );
     // The live simulator kept its pace (15.6 Hz: about 170 frames in 11 s) and no consumer
     // missed a message.
-    let during = sent(&prefix, "sim", "epuck/sensors") - before;
+    let during = sent(&prefix, "sim", "echoloc/sensors") - before;
     assert!(during >= 100, "{during} frames in 11 s");
     let p = progress(&prefix, "downsampler-10").unwrap();
     let port = p
-        .port(echoloc_schemas::progress::Direction::Input, "epuck/sensors")
+        .port(
+            echoloc_schemas::progress::Direction::Input,
+            "echoloc/sensors",
+        )
         .unwrap()
         .clone();
     assert_eq!((port.gaps, port.missing), (0, 0), "downsampler: {port:?}");

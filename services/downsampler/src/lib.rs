@@ -15,7 +15,7 @@
 #![warn(missing_docs)]
 
 use echoloc_schemas::progress::{StateReader, StateWriter};
-use echoloc_schemas::{blocks, SensorFrame, NUM_PROXIMITY, NUM_WHEELS};
+use echoloc_schemas::{blocks, SensorFrame, MAX_VALUES};
 
 pub mod service;
 
@@ -30,8 +30,8 @@ pub enum DownsampleError {
 /// One downsampled frame and the raw frames it covers.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct Block {
-    /// The block mean: `seq` counts blocks from 0, `stamp_ns` is the last raw frame's, the
-    /// proximities (in [0, 1]) and wheel speeds (rad/s) are means over the block.
+    /// The block mean: `seq` counts blocks from 0, `stamp_ns` is the last raw frame's, every
+    /// value is the mean over the block (in its raw unit), and the counts are the raw frames'.
     pub frame: SensorFrame,
     /// `seq` of the first raw frame in the block.
     pub first_seq: u64,
@@ -44,10 +44,13 @@ pub struct Block {
 /// start in mid-block) is not emitted, never padded or shortened: it is counted in
 /// [`BlockMean::dropped`]. The live downsampler and the trainer both use this, so a prediction
 /// made live and one made offline from a recording of the same frames cover the same frames.
+/// A frame whose counts (its robot's layout) differ from the block's so far breaks the block
+/// as a gap does: a mean over two layouts would mix values of different sensors.
 #[derive(Debug, Clone)]
 pub struct BlockMean {
     d_t: u32,
-    sum: [f64; NUM_PROXIMITY + NUM_WHEELS],
+    sum: [f64; MAX_VALUES],
+    layout: (u32, u32),
     count: u32,
     first_seq: u64,
     next_seq: Option<u64>,
@@ -73,7 +76,8 @@ impl BlockMean {
         }
         Ok(BlockMean {
             d_t,
-            sum: [0.0; NUM_PROXIMITY + NUM_WHEELS],
+            sum: [0.0; MAX_VALUES],
+            layout: (0, 0),
             count: 0,
             first_seq: 0,
             next_seq: None,
@@ -93,14 +97,16 @@ impl BlockMean {
             self.dropped.frames += self.count as u64;
             self.skipping = Some(blocks::block_of(self.first_seq, self.d_t));
         }
-        self.sum = [0.0; NUM_PROXIMITY + NUM_WHEELS];
+        self.sum = [0.0; MAX_VALUES];
         self.count = 0;
     }
 
     /// Adds a raw frame; the last frame of a block (seq ≡ d_t − 1 mod d_t) completes it if none
     /// of its frames was missing.
     pub fn push(&mut self, raw: &SensorFrame) -> Option<Block> {
-        let contiguous = self.next_seq == Some(raw.seq);
+        let layout = (raw.num_ranges, raw.num_actuators);
+        let contiguous = self.next_seq == Some(raw.seq) && layout == self.layout;
+        self.layout = layout;
         self.next_seq = Some(raw.seq.wrapping_add(1));
         if blocks::starts_block(raw.seq, self.d_t) {
             self.abandon();
@@ -117,27 +123,29 @@ impl BlockMean {
             return None;
         }
         for (s, v) in self.sum.iter_mut().zip(raw.inputs()) {
-            *s += v as f64;
+            *s += *v as f64;
         }
         self.count += 1;
         if self.count < self.d_t {
             return None;
         }
         let n = self.d_t as f64;
-        let mean = self.sum.map(|s| (s / n) as f32);
         let mut frame = SensorFrame {
             seq: blocks::block_of(raw.seq, self.d_t),
             stamp_ns: raw.stamp_ns,
+            num_ranges: raw.num_ranges,
+            num_actuators: raw.num_actuators,
             ..Default::default()
         };
-        frame.proximity.copy_from_slice(&mean[..NUM_PROXIMITY]);
-        frame.wheel_speed.copy_from_slice(&mean[NUM_PROXIMITY..]);
+        for (m, s) in frame.value.iter_mut().zip(&self.sum).take(raw.len()) {
+            *m = (s / n) as f32;
+        }
         let block = Block {
             frame,
             first_seq: self.first_seq,
             last_seq: raw.seq,
         };
-        self.sum = [0.0; NUM_PROXIMITY + NUM_WHEELS];
+        self.sum = [0.0; MAX_VALUES];
         self.count = 0;
         Some(block)
     }
@@ -155,7 +163,9 @@ impl BlockMean {
     /// Writes the whole state (the partial block included), for a restarted downsampler to
     /// carry on exactly where this one stopped.
     pub fn save(&self, w: &mut StateWriter) {
-        w.u64(self.d_t as u64);
+        w.u64(self.d_t as u64)
+            .u64(self.layout.0 as u64)
+            .u64(self.layout.1 as u64);
         for s in self.sum {
             w.f64(s);
         }
@@ -172,7 +182,8 @@ impl BlockMean {
         if r.u64()? != d_t as u64 || d_t == 0 {
             return None;
         }
-        let mut sum = [0.0; NUM_PROXIMITY + NUM_WHEELS];
+        let layout = (u32::try_from(r.u64()?).ok()?, u32::try_from(r.u64()?).ok()?);
+        let mut sum = [0.0; MAX_VALUES];
         for s in sum.iter_mut() {
             *s = r.f64()?;
         }
@@ -180,6 +191,7 @@ impl BlockMean {
         Some(BlockMean {
             d_t,
             sum,
+            layout,
             count,
             first_seq: r.u64()?,
             next_seq: r.u64()?.checked_sub(1),
@@ -230,12 +242,31 @@ mod tests {
     use super::*;
 
     fn frame(seq: u64) -> SensorFrame {
-        SensorFrame {
+        SensorFrame::new(
             seq,
-            stamp_ns: (seq + 1) * 32,
-            proximity: [seq as f32 * 0.1; 8],
-            wheel_speed: [1.0, -(seq as f32)],
-        }
+            (seq + 1) * 32,
+            &[seq as f32 * 0.1; 8],
+            &[1.0, -(seq as f32)],
+        )
+    }
+
+    #[test]
+    fn any_robots_layout_is_averaged_and_a_layout_change_breaks_the_block() {
+        // 17 ranges and a steering value, as SINAR sends them.
+        let sinar = |seq: u64| SensorFrame::new(seq, seq, &[seq as f32; 17], &[0.5]);
+        let raw: Vec<_> = (0..4).map(sinar).collect();
+        let b = downsample(&raw, 2).unwrap();
+        assert_eq!(b.len(), 2);
+        assert_eq!((b[1].frame.num_ranges, b[1].frame.num_actuators), (17, 1));
+        assert_eq!(b[1].frame.ranges(), &[2.5; 17]);
+        assert_eq!(b[1].frame.actuators(), &[0.5]);
+        assert!(b[1].frame.value[18..].iter().all(|v| *v == 0.0));
+        // Frame 1 comes from another layout: block 0 is dropped, not a mix of two robots.
+        let mixed = [sinar(0), frame(1), sinar(2), sinar(3)];
+        let mut ds = BlockMean::new(2).unwrap();
+        let out: Vec<_> = mixed.iter().filter_map(|f| ds.push(f)).collect();
+        assert_eq!(out.iter().map(|b| b.frame.seq).collect::<Vec<_>>(), vec![1]);
+        assert_eq!(ds.dropped().blocks, 1);
     }
 
     #[test]
@@ -246,8 +277,8 @@ mod tests {
         let b = blocks[1];
         assert_eq!((b.first_seq, b.last_seq, b.frame.seq), (3, 5, 1));
         assert_eq!(b.frame.stamp_ns, raw[5].stamp_ns);
-        assert!((b.frame.proximity[0] - 0.4).abs() < 1e-6);
-        assert_eq!(b.frame.wheel_speed, [1.0, -4.0]);
+        assert!((b.frame.ranges()[0] - 0.4).abs() < 1e-6);
+        assert_eq!(b.frame.actuators(), [1.0, -4.0]);
         assert_eq!(downsample(&raw, 1).unwrap().len(), 10);
         assert_eq!(downsample(&raw, 0), Err(DownsampleError::ZeroFactor));
         let mut ds = BlockMean::new(4).unwrap();

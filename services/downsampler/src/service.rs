@@ -1,8 +1,9 @@
-//! The live downsampler (binary `downsampler`): `epuck/sensors` in, one block mean every d_t raw
-//! frames out on `epuck/sensors/ds<d_t>`, with [`crate::BlockMean`], the trainer's code.
+//! The live downsampler (binary `downsampler`): `echoloc/sensors` in, one block mean every d_t raw
+//! frames out on `echoloc/sensors/ds<d_t>`, with [`crate::BlockMean`], the trainer's code.
 //!
 //! The output topic takes the input's delivery mode (lossless input, lossless output) and
-//! carries the attribute `d_t`, which inference services check against their model. Raw-frame
+//! carries the attribute `d_t` and its input's `world` and `robot`, which inference services
+//! check against their model. Raw-frame
 //! gaps are logged as they happen; a block that lost a frame is not published (the reservoir
 //! then sees a gap in the block `seq`), and the totals are in the [`Report`].
 //!
@@ -49,7 +50,7 @@ pub struct Settings {
     pub iox_prefix: Option<String>,
     /// The service's name (its progress record's).
     pub name: String,
-    /// How long to wait for `epuck/sensors` to appear (and, lossless, for subscribers).
+    /// How long to wait for `echoloc/sensors` to appear (and, lossless, for subscribers).
     pub connect_timeout: Duration,
     /// Lossless: how long a send may wait for a full or missing subscriber.
     pub stall_timeout: Duration,
@@ -134,10 +135,12 @@ pub fn run(settings: &Settings) -> Result<Report, ServiceError> {
         || Stream::new(first_block(in_stream.first_seq, d_t)),
         |(c, _)| c.output,
     );
-    // The world travels on, for inference services to check their model against.
+    // The world and the robot travel on, for inference services to check their model against.
     let mut attrs = vec![("d_t", d_t.to_string())];
-    if let Some(world) = input.attribute("world") {
-        attrs.push(("world", world));
+    for key in ["world", "robot"] {
+        if let Some(value) = input.attribute(key) {
+            attrs.push((key, value));
+        }
     }
     let output = out_topic.publish(&node, delivery, &attrs, out_stream)?;
     let wanted = match delivery {

@@ -1,5 +1,5 @@
 //! The bridge's loop: one exchange with the robot per frame period, each answer published on
-//! `epuck/sensors` with the simulator's semantics.
+//! `echoloc/sensors` with the simulator's semantics.
 //!
 //! - `seq` is the frame slot: slot k is due at k frame periods after the start. A slot without an
 //!   answer (a timeout, a malformed answer, the link down) publishes nothing, so an outage is a
@@ -10,7 +10,7 @@
 //!   connection only primes the encoders and is not published.
 //! - A link that drops, or gives no answer for `silence` (1 s by default), is closed and opened
 //!   again, with a backoff doubling from 0.25 s to 4 s.
-//! - The wheels follow the built-in explorer, stay still, or follow `epuck/cmd/wheels`; a
+//! - The wheels follow the built-in explorer, stay still, or follow `echoloc/cmd/wheels`; a
 //!   command older than `stale_after` stops them (a dead controller must not leave the robot
 //!   driving).
 
@@ -30,14 +30,14 @@ pub enum Drive {
     Explore(Explorer),
     /// Wheels stopped (the robot is pushed by hand, or only sensed).
     Stop,
-    /// The latest `epuck/cmd/wheels` command, if younger than `stale_after` (else stopped).
+    /// The latest `echoloc/cmd/wheels` command, if younger than `stale_after` (else stopped).
     Topic {
         /// Age at which a command no longer counts.
         stale_after: Duration,
     },
 }
 
-/// The wheel commands of `epuck/cmd/wheels`, subscribed to once the topic exists.
+/// The wheel commands of `echoloc/cmd/wheels`, subscribed to once the topic exists.
 struct Commands {
     port: Option<Subscriber<WheelCommand>>,
     latest: Option<((i16, i16), Instant)>,
@@ -125,7 +125,7 @@ pub struct Settings {
     pub connect_timeout: Duration,
     /// No answer for this long: reconnect.
     pub silence: Duration,
-    /// Subscribers `epuck/sensors` must have before the first exchange (0: start at once).
+    /// Subscribers `echoloc/sensors` must have before the first exchange (0: start at once).
     pub min_subscribers: usize,
     /// How long to wait for them.
     pub subscriber_timeout: Duration,
@@ -152,7 +152,7 @@ pub struct Report {
     pub drops: u64,
     /// Failed connection attempts.
     pub failed_connects: u64,
-    /// Wheel commands received from `epuck/cmd/wheels` (`--drive topic`).
+    /// Wheel commands received from `echoloc/cmd/wheels` (`--drive topic`).
     pub commands: u64,
     /// Wheel commands refused (a non-finite speed).
     pub refused_commands: u64,
@@ -222,12 +222,14 @@ impl Framer {
         }
         let speed =
             |i: usize| rad_per_s(reading.steps[i].wrapping_sub(steps[i]) as f64 / dt) as f32;
-        Some(SensorFrame {
+        let proximity: [f32; 8] =
+            std::array::from_fn(|i| self.calibration.proximity(i, reading.proximity[i]));
+        Some(SensorFrame::new(
             seq,
             stamp_ns,
-            proximity: std::array::from_fn(|i| self.calibration.proximity(i, reading.proximity[i])),
-            wheel_speed: [speed(0), speed(1)],
-        })
+            &proximity,
+            &[speed(0), speed(1)],
+        ))
     }
 }
 
@@ -242,7 +244,6 @@ pub fn run_info(s: &Settings) -> Vec<(&'static str, String)> {
     vec![
         ("source", format!("epuck-bridge:{}", s.link)),
         ("frame_period_ns", s.period.as_nanos().to_string()),
-        ("sensor_range_m", s.calibration.range().to_string()),
         ("calibration", s.calibration.source.clone()),
     ]
 }
@@ -256,13 +257,19 @@ pub enum BridgeError {
     /// The progress record cannot be used (another bridge runs on the prefix).
     #[error(transparent)]
     Progress(#[from] echoloc_schemas::progress::ProgressError),
+    /// The robot description cannot be made or published.
+    #[error(transparent)]
+    Robot(#[from] echoloc_schemas::robot::RobotError),
 }
 
 /// Runs the bridge until its frame count or SIGINT/SIGTERM.
 pub fn run(s: &Settings) -> Result<Report, BridgeError> {
     let config = bus::config(s.iox_prefix.as_deref())?;
     let node = bus::node(&config, "epuck-bridge")?;
-    let info = run_info(s);
+    let mut info = run_info(s);
+    // The e-puck it talks to, with the range its calibration maps proximities to.
+    let robot = echoloc_schemas::Robot::epuck(s.calibration.range())?;
+    info.push(("robot", echoloc_schemas::robot::publish(&config, &robot)?));
     let identity: Vec<String> = info.iter().map(|(k, v)| format!("{k}={v}")).collect();
     let fingerprint = echoloc_schemas::shm::fnv1a(identity.join(" ").as_bytes());
     let (mut record, saved) = Progress::open(
@@ -376,8 +383,11 @@ pub fn run(s: &Settings) -> Result<Report, BridgeError> {
                             record.commit(state.as_slice());
                             report.published += 1;
                             published = true;
-                            if let Drive::Explore(e) = s.drive {
-                                command = e.command(&frame.proximity);
+                            // The bridge's own frames: always the e-puck's 8 proximities.
+                            if let (Drive::Explore(e), Ok(p)) =
+                                (s.drive, <&[f32; 8]>::try_from(frame.ranges()))
+                            {
+                                command = e.command(p);
                             }
                         }
                         None => report.primed += 1,
@@ -441,11 +451,11 @@ mod tests {
             .unwrap();
         assert_eq!((fr.seq, fr.stamp_ns), (1, 2));
         // 100 steps in 0.1 s = 1000 steps/s = 2π rad/s
-        assert!((fr.wheel_speed[0] as f64 - std::f64::consts::TAU).abs() < 1e-4);
-        assert!((fr.wheel_speed[1] as f64 + std::f64::consts::PI).abs() < 1e-4);
-        assert_eq!(fr.proximity[0], 1.0);
-        assert!((fr.proximity[1] - 2133.0 / 4095.0).abs() < 1e-6);
-        assert_eq!(fr.proximity[2], 0.0);
+        assert!((fr.actuators()[0] as f64 - std::f64::consts::TAU).abs() < 1e-4);
+        assert!((fr.actuators()[1] as f64 + std::f64::consts::PI).abs() < 1e-4);
+        assert_eq!(fr.ranges()[0], 1.0);
+        assert!((fr.ranges()[1] - 2133.0 / 4095.0).abs() < 1e-6);
+        assert_eq!(fr.ranges()[2], 0.0);
         // The counters wrap around.
         let w = f
             .frame(
@@ -455,7 +465,7 @@ mod tests {
                 t0 + Duration::from_millis(200),
             )
             .unwrap();
-        assert!(w.wheel_speed[0] > 0.0, "{}", w.wheel_speed[0]);
+        assert!(w.actuators()[0] > 0.0, "{}", w.actuators()[0]);
         f.reset();
         assert_eq!(
             f.frame(3, 4, &r([0, 0]), t0 + Duration::from_millis(300)),

@@ -8,7 +8,7 @@ use echoloc_epuck_bridge::link::LinkSpec;
 use std::path::PathBuf;
 use std::process::ExitCode;
 
-/// Publishes a real e-puck2's IR proximity and wheel speeds on `epuck/sensors`, with the
+/// Publishes a real e-puck2's IR proximity and wheel speeds on `echoloc/sensors`, with the
 /// simulator's semantics (proximity in [0, 1] through the robot's calibration onto the
 /// simulator's IR curve; wheel speeds in rad/s from the encoders), one frame per period. A lost
 /// link is reopened; the frames it missed are a gap in `seq`, never made up.
@@ -35,7 +35,7 @@ struct Args {
     #[arg(long, default_value_t = 64.0)]
     frame_period_ms: f64,
     /// `explore` (built-in obstacle avoidance), `stop` (wheels still; push the robot by hand) or
-    /// `topic` (follow epuck/cmd/wheels, rad/s; stop when the latest is older than
+    /// `topic` (follow echoloc/cmd/wheels, rad/s; stop when the latest is older than
     /// --command-timeout-s).
     #[arg(long, default_value = "explore")]
     drive: String,
@@ -51,7 +51,7 @@ struct Args {
     /// iceoryx2 prefix isolating this run's services.
     #[arg(long, env = "ECHOLOC_IOX_PREFIX")]
     iox_prefix: Option<String>,
-    /// Subscribers epuck/sensors must have before the first exchange (e.g. the recorder).
+    /// Subscribers echoloc/sensors must have before the first exchange (e.g. the recorder).
     #[arg(long, default_value_t = 0)]
     min_subscribers: usize,
     /// Seconds to wait for them.

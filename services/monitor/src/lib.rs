@@ -1,7 +1,7 @@
 //! # echoloc-monitor: is it working? (binary `monitor`)
 //!
-//! Subscribes to `epuck/sensors`, `epuck/truth` (when a simulator or replay publishes it) and
-//! every `epuck/prediction/<task>`, and shows every `interval`: the frame and prediction rates,
+//! Subscribes to `echoloc/sensors`, `echoloc/truth` (when a simulator or replay publishes it) and
+//! every `echoloc/prediction/<task>`, and shows every `interval`: the frame and prediction rates,
 //! the gaps, each task's accuracy over the last `window` raw frames and overall (scored the
 //! paper's way, every raw frame a prediction covers against that frame's truth), and the
 //! end-to-end latency: from receiving a raw sensor frame to receiving the prediction that covers

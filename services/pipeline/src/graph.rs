@@ -80,7 +80,7 @@ impl Graph {
                             .map_err(|_| bad(format!("--d-t {d}: not a number")))?,
                         None => {
                             let path = c.resolve(r.model);
-                            echoloc_reservoir::service::load_model(&path, None)
+                            echoloc_reservoir::service::load_model(&path, None, None)
                                 .map_err(|e| bad(e.to_string()))?
                                 .d_t
                         }
@@ -127,7 +127,7 @@ impl Graph {
                         .filter(|t| {
                             *t == topic::sensors().name()
                                 || *t == topic::truth().name()
-                                || t.starts_with("epuck/prediction/")
+                                || t.starts_with("echoloc/prediction/")
                         })
                         .cloned()
                         .collect();
@@ -245,11 +245,11 @@ bin = "epuck-sim"
         );
         let g = Graph::of(&c).unwrap();
         // sensors: two downsamplers and the recorder (the monitor is an observer)
-        assert_eq!(g.consumers("epuck/sensors"), 3);
-        assert_eq!(g.consumers("epuck/truth"), 1);
-        assert_eq!(g.consumers("epuck/sensors/ds10"), 1, "the recorder only");
-        assert_eq!(g.consumers("epuck/sensors/ds20"), 2);
-        assert_eq!(g.consumers("epuck/prediction/rooms"), 1);
+        assert_eq!(g.consumers("echoloc/sensors"), 3);
+        assert_eq!(g.consumers("echoloc/truth"), 1);
+        assert_eq!(g.consumers("echoloc/sensors/ds10"), 1, "the recorder only");
+        assert_eq!(g.consumers("echoloc/sensors/ds20"), 2);
+        assert_eq!(g.consumers("echoloc/prediction/rooms"), 1);
         assert_eq!(
             g.bus_args(&c, 5),
             ["--min-subscribers", "3", "--min-truth-subscribers", "1"]
@@ -257,7 +257,7 @@ bin = "epuck-sim"
         assert_eq!(g.bus_args(&c, 4), ["--min-subscribers", "2"]);
         assert_eq!(g.bus_args(&c, 2), ["--min-subscribers", "1"]);
         assert!(g.bus_args(&c, 0).is_empty());
-        assert_eq!(g.producer("epuck/sensors/ds20"), Some(4));
+        assert_eq!(g.producer("echoloc/sensors/ds20"), Some(4));
         assert_eq!(g.nodes[3].ratio, 10);
         assert_eq!(g.nodes[1].inputs.len(), 3, "sensors, truth, prediction");
     }
@@ -269,7 +269,7 @@ bin = "epuck-sim"
 [[service]]
 name = "recorder"
 bin = "recorder"
-args = ["--topic", "epuck/sensors", "--out", "x.mcap"]
+args = ["--topic", "echoloc/sensors", "--out", "x.mcap"]
 [[service]]
 name = "replay"
 bin = "replay"
@@ -277,8 +277,8 @@ args = ["r.mcap", "--no-truth"]
 "#,
         );
         let g = Graph::of(&c).unwrap();
-        assert_eq!(g.nodes[0].inputs, ["epuck/sensors"]);
-        assert_eq!(g.nodes[1].outputs, ["epuck/sensors"]);
+        assert_eq!(g.nodes[0].inputs, ["echoloc/sensors"]);
+        assert_eq!(g.nodes[1].outputs, ["echoloc/sensors"]);
         assert_eq!(
             g.bus_args(&c, 1),
             ["--min-subscribers", "1", "--min-truth-subscribers", "0"]

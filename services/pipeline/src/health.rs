@@ -452,13 +452,13 @@ mod tests {
             nodes: vec![
                 Node {
                     inputs: vec![],
-                    outputs: vec!["epuck/sensors".into()],
+                    outputs: vec!["echoloc/sensors".into()],
                     observer: false,
                     ratio: 1,
                 },
                 Node {
-                    inputs: vec!["epuck/sensors".into()],
-                    outputs: vec!["epuck/sensors/ds10".into()],
+                    inputs: vec!["echoloc/sensors".into()],
+                    outputs: vec!["echoloc/sensors/ds10".into()],
                     observer: false,
                     ratio: 10,
                 },
@@ -475,7 +475,7 @@ mod tests {
             1,
             vec![port(
                 Direction::Output,
-                "epuck/sensors",
+                "echoloc/sensors",
                 Some(1500),
                 now,
                 1501,
@@ -485,10 +485,10 @@ mod tests {
         let ds = snap(
             2,
             vec![
-                port(Direction::Input, "epuck/sensors", Some(560), 40 * S, 561),
+                port(Direction::Input, "echoloc/sensors", Some(560), 40 * S, 561),
                 port(
                     Direction::Output,
-                    "epuck/sensors/ds10",
+                    "echoloc/sensors/ds10",
                     Some(55),
                     40 * S,
                     56,
@@ -511,7 +511,7 @@ mod tests {
         ];
         let h = evaluate(&g, &all, 1, now);
         assert!(
-            matches!(&h, Health::Unhealthy(r) if r.contains("input epuck/sensors stalled") && r.contains("1500") && r.contains("560")),
+            matches!(&h, Health::Unhealthy(r) if r.contains("input echoloc/sensors stalled") && r.contains("1500") && r.contains("560")),
             "{h:?}"
         );
         assert_eq!(evaluate(&g, &all, 0, now), Health::Healthy);
@@ -519,8 +519,14 @@ mod tests {
         let ds = snap(
             2,
             vec![
-                port(Direction::Input, "epuck/sensors", Some(1500), now, 1501),
-                port(Direction::Output, "epuck/sensors/ds10", Some(149), now, 150),
+                port(Direction::Input, "echoloc/sensors", Some(1500), now, 1501),
+                port(
+                    Direction::Output,
+                    "echoloc/sensors/ds10",
+                    Some(149),
+                    now,
+                    150,
+                ),
             ],
         );
         let all = [
@@ -543,7 +549,7 @@ mod tests {
             1,
             vec![port(
                 Direction::Output,
-                "epuck/sensors",
+                "echoloc/sensors",
                 Some(1500),
                 now,
                 1501,
@@ -552,10 +558,10 @@ mod tests {
         let ds = snap(
             2,
             vec![
-                port(Direction::Input, "epuck/sensors", Some(1500), now, 1501),
+                port(Direction::Input, "echoloc/sensors", Some(1500), now, 1501),
                 port(
                     Direction::Output,
-                    "epuck/sensors/ds10",
+                    "echoloc/sensors/ds10",
                     Some(20),
                     30 * S,
                     21,
@@ -588,7 +594,7 @@ mod tests {
     fn a_wait_on_consumers_is_shown_held_back_at_once_and_downstream_too() {
         let mut g = graph();
         g.nodes.push(Node {
-            inputs: vec!["epuck/sensors/ds10".into()],
+            inputs: vec!["echoloc/sensors/ds10".into()],
             outputs: vec![],
             observer: false,
             ratio: 1,
@@ -601,7 +607,7 @@ mod tests {
             1,
             vec![port(
                 Direction::Output,
-                "epuck/sensors",
+                "echoloc/sensors",
                 Some(1500),
                 at,
                 1501,
@@ -610,15 +616,21 @@ mod tests {
         let ds = snap(
             2,
             vec![
-                port(Direction::Input, "epuck/sensors", Some(1500), at, 1501),
-                port(Direction::Output, "epuck/sensors/ds10", Some(149), at, 150),
+                port(Direction::Input, "echoloc/sensors", Some(1500), at, 1501),
+                port(
+                    Direction::Output,
+                    "echoloc/sensors/ds10",
+                    Some(149),
+                    at,
+                    150,
+                ),
             ],
         );
         let rec = snap(
             3,
             vec![port(
                 Direction::Input,
-                "epuck/sensors/ds10",
+                "echoloc/sensors/ds10",
                 Some(149),
                 at,
                 150,
@@ -668,7 +680,7 @@ mod tests {
             1,
             vec![port(
                 Direction::Output,
-                "epuck/sensors",
+                "echoloc/sensors",
                 Some(1500),
                 50 * S,
                 1501,
@@ -678,7 +690,7 @@ mod tests {
             2,
             vec![port(
                 Direction::Input,
-                "epuck/sensors",
+                "echoloc/sensors",
                 Some(1200),
                 50 * S,
                 1201,
@@ -688,7 +700,7 @@ mod tests {
             2,
             vec![port(
                 Direction::Input,
-                "epuck/sensors",
+                "echoloc/sensors",
                 Some(1500),
                 50 * S,
                 1501,
@@ -756,7 +768,7 @@ mod tests {
             1,
             vec![port(
                 Direction::Output,
-                "epuck/sensors",
+                "echoloc/sensors",
                 Some(1500),
                 50 * S,
                 1501,
@@ -766,7 +778,7 @@ mod tests {
             2,
             vec![port(
                 Direction::Input,
-                "epuck/sensors",
+                "echoloc/sensors",
                 Some(1252),
                 50 * S,
                 1253,
@@ -801,7 +813,7 @@ mod tests {
             1,
             vec![port(
                 Direction::Output,
-                "epuck/sensors",
+                "echoloc/sensors",
                 Some(1500),
                 50 * S,
                 1501,
@@ -811,7 +823,7 @@ mod tests {
             2,
             vec![port(
                 Direction::Input,
-                "epuck/sensors",
+                "echoloc/sensors",
                 Some(1500),
                 50 * S,
                 1501,
@@ -832,7 +844,7 @@ mod tests {
                 7,
                 vec![port(
                     Direction::Input,
-                    "epuck/sensors",
+                    "echoloc/sensors",
                     Some(1252),
                     50 * S,
                     1253,

@@ -132,7 +132,7 @@ pub fn training_recordings(
         };
         let topics = rec.topics().unwrap_or_default();
         let has = |t: &str| topics.get(t).is_some_and(|n| *n > 0);
-        if !rec.is_complete() || !has("/epuck/sensors") || !has("/epuck/truth") {
+        if !rec.is_complete() || !has("/echoloc/sensors") || !has("/echoloc/truth") {
             continue;
         }
         let rec_world = rec.run_info().ok().and_then(|m| m.get("world").cloned());

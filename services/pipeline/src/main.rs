@@ -288,7 +288,7 @@ fn check_models(c: &Config) -> anyhow::Result<()> {
             .map(str::parse::<u32>)
             .transpose()
             .with_context(|| format!("service '{}': --d-t is not a number", s.name))?;
-        let m = echoloc_reservoir::service::load_model(&path, d_t)
+        let m = echoloc_reservoir::service::load_model(&path, d_t, None)
             .with_context(|| format!("service '{}'", s.name))?;
         let task = r.task;
         anyhow::ensure!(

@@ -185,8 +185,8 @@ mod tests {
             let (mut j, rec) = Journal::open(p.clone(), 4096).unwrap();
             assert_eq!(rec, Recovered::default());
             j.start();
-            let a = j.topic("epuck/sensors", 7).unwrap();
-            let b = j.topic("epuck/truth", 8).unwrap();
+            let a = j.topic("echoloc/sensors", 7).unwrap();
+            let b = j.topic("echoloc/truth", 8).unwrap();
             assert!(j.append(a, b"first"));
             assert!(j.reset_then_append_is_separate(b));
         }
@@ -194,8 +194,8 @@ mod tests {
         assert_eq!(
             rec.topics,
             vec![
-                ("epuck/sensors".to_string(), 7),
-                ("epuck/truth".to_string(), 8)
+                ("echoloc/sensors".to_string(), 7),
+                ("echoloc/truth".to_string(), 8)
             ]
         );
         assert_eq!(rec.entries, vec![(1, b"second!!x".to_vec())]);
@@ -205,7 +205,7 @@ mod tests {
         assert_eq!(again, rec);
         j.start();
         // A torn entry (bytes written, commit not) is not seen.
-        let t = j.topic("epuck/sensors", 7).unwrap();
+        let t = j.topic("echoloc/sensors", 7).unwrap();
         assert!(j.append(t, b"whole"));
         let off = j.end;
         j.map.word(off + 8).store(4, Ordering::Release);
@@ -215,7 +215,7 @@ mod tests {
         assert_eq!(rec.entries, vec![(0, b"whole".to_vec())]);
         j.start();
         // Full: refused, not wrapped.
-        let t = j.topic("epuck/sensors", 7).unwrap();
+        let t = j.topic("echoloc/sensors", 7).unwrap();
         let big = vec![1u8; 1000];
         let mut n = 0;
         while j.append(t, &big) {

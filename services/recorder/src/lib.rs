@@ -1,10 +1,10 @@
 //! # echoloc-recorder: every echoloc topic into MCAP, never losing what it received (binary `recorder`)
 //!
-//! Subscribes to the topics it is told, by default every `epuck/` topic including ones that
+//! Subscribes to the topics it is told, by default every `echoloc/` topic including ones that
 //! appear later (it looks for new services every `discovery_interval`, backing off to
 //! `max_discovery_interval` while nothing new appears), and writes each message
 //! to MCAP as it arrives (see `echoloc_schemas::recording` for the format). The run's
-//! configuration, which the simulator attaches to `epuck/sensors`, becomes the `run` metadata.
+//! configuration, which the simulator attaches to `echoloc/sensors`, becomes the `run` metadata.
 //!
 //! What it promises, and how:
 //! - **A recording is never overwritten.** `--out` is the first segment; if it exists (a
@@ -76,7 +76,7 @@ pub enum RecorderError {
         source: std::io::Error,
     },
     /// A topic name that is not part of the contract.
-    #[error("unknown topic '{0}': expected epuck/sensors, epuck/truth, epuck/sensors/ds<N> or epuck/prediction/<task>")]
+    #[error("unknown topic '{0}': expected echoloc/sensors, echoloc/truth, echoloc/sensors/ds<N> or echoloc/prediction/<task>")]
     UnknownTopic(String),
     /// The `--world` world cannot be loaded or carried.
     #[error("--world: {0}")]
@@ -97,7 +97,7 @@ pub enum RecorderError {
 /// Which topics to record.
 #[derive(Debug, Clone, PartialEq, Eq)]
 pub enum Selection {
-    /// Every `epuck/` topic, including ones that appear while recording.
+    /// Every `echoloc/` topic, including ones that appear while recording.
     All,
     /// Just these (recorded once they appear).
     Only(Vec<String>),
@@ -811,6 +811,22 @@ fn record_loop(
                 if let Some((_, world)) = info.iter().find(|(k, _)| k == "world") {
                     seg.scenery.stream_world(&mut seg.writer, world)?;
                 }
+                match info.iter().find(|(k, _)| k == "robot") {
+                    Some((_, attr)) => match echoloc_schemas::robot::lookup(config, attr) {
+                        Ok(robot) => seg.writer.write_robot(&robot)?,
+                        // Record the frames anyway (nothing lost); the trainer will say what
+                        // the recording lacks.
+                        Err(e) => tracing::error!(
+                            topic = t.name(),
+                            "recording without its robot description: {e}"
+                        ),
+                    },
+                    None => tracing::error!(
+                        topic = t.name(),
+                        "the source names no robot (no 'robot' attribute): the recording will \
+                         not say which robot its frames are from"
+                    ),
+                }
                 run_infos.push(info);
             }
             subs.push(sub);
@@ -894,8 +910,8 @@ mod tests {
     #[test]
     fn the_last_seqs_round_trip() {
         let last = BTreeMap::from([
-            ("epuck/sensors".to_string(), (7, 41)),
-            ("epuck/prediction/rooms".to_string(), (9, 2)),
+            ("echoloc/sensors".to_string(), (7, 41)),
+            ("echoloc/prediction/rooms".to_string(), (9, 2)),
         ]);
         let mut w = StateWriter::new();
         encode_last(&mut w, &last);

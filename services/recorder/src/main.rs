@@ -16,7 +16,7 @@ struct Args {
     /// is never overwritten: the next free segment <stem>.<n>.mcap is written instead.
     #[arg(long)]
     out: Option<PathBuf>,
-    /// A topic to record, e.g. epuck/sensors (repeatable; default: every epuck/ topic,
+    /// A topic to record, e.g. echoloc/sensors (repeatable; default: every echoloc/ topic,
     /// including ones that appear later).
     #[arg(long = "topic")]
     topics: Vec<String>,

@@ -1,7 +1,7 @@
 //! # echoloc-replay: yesterday's data on today's bus (binary `replay`)
 //!
-//! Reads the `/epuck/sensors` (and, when present, `/epuck/truth`) messages of an MCAP recording
-//! and publishes them on `epuck/sensors` and `epuck/truth` with their recorded `seq` and stamps,
+//! Reads the `/echoloc/sensors` (and, when present, `/echoloc/truth`) messages of an MCAP recording
+//! and publishes them on `echoloc/sensors` and `echoloc/truth` with their recorded `seq` and stamps,
 //! so that downsamplers, inference services, the monitor and the recorder cannot tell it from
 //! the live source. Pace: the recorded one, scaled by a speed factor, or none at all (lossless:
 //! as fast as the slowest subscriber allows). The recording's `run` metadata becomes the topic
@@ -39,6 +39,9 @@ pub enum ReplayError {
     /// The progress record cannot be used (another replay runs on the prefix).
     #[error(transparent)]
     Progress(#[from] echoloc_schemas::progress::ProgressError),
+    /// The robot description cannot be published.
+    #[error(transparent)]
+    Robot(#[from] echoloc_schemas::robot::RobotError),
     /// A setting is impossible.
     #[error("invalid {field}: {message}")]
     Setting {
@@ -69,9 +72,9 @@ pub struct Settings {
     pub delivery: Delivery,
     /// iceoryx2 prefix of the run.
     pub iox_prefix: Option<String>,
-    /// Lossless: subscribers `epuck/sensors` needs before the first message.
+    /// Lossless: subscribers `echoloc/sensors` needs before the first message.
     pub min_subscribers: usize,
-    /// Lossless: subscribers `epuck/truth` needs before the first message.
+    /// Lossless: subscribers `echoloc/truth` needs before the first message.
     pub min_truth_subscribers: usize,
     /// Lossless: how long to wait for them.
     pub connect_timeout: Duration,
@@ -111,8 +114,13 @@ pub struct Report {
     pub interrupted: bool,
 }
 
-/// A recording's sensor frames, truth and run info (attribute key, value).
-pub type Loaded = (Vec<SensorFrame>, Vec<Truth>, Vec<(String, String)>);
+/// A recording's sensor frames, truth, run info (attribute key, value) and robot.
+pub type Loaded = (
+    Vec<SensorFrame>,
+    Vec<Truth>,
+    Vec<(String, String)>,
+    echoloc_schemas::Robot,
+);
 
 /// The stream of a recording, checked: sensors (required, non-empty), truth (optional). A
 /// recording that was not finished (a crashed recorder) is read up to its last complete chunk,
@@ -126,7 +134,12 @@ pub fn load(settings: &Settings) -> Result<Loaded, ReplayError> {
             "not finished (a crashed recorder?): replaying what it holds up to its last complete chunk"
         );
     }
-    let frames = rec.read(&topic::sensors())?;
+    // Every frame has the layout of the robot the recording names.
+    let (robot, frames) = echoloc_schemas::recording::read_robot_frames(
+        std::slice::from_ref(path),
+        &topic::sensors(),
+    )?;
+    let frames = frames.messages;
     if frames.is_empty() {
         return Err(ReplayError::Data {
             path: path.clone(),
@@ -154,7 +167,11 @@ pub fn load(settings: &Settings) -> Result<Loaded, ReplayError> {
         rec.read(&topic::truth())?
     };
     let mut info: Vec<(String, String)> = rec.run_info()?.into_iter().collect();
-    info.retain(|(k, _)| RUN_INFO_KEYS.contains(&k.as_str()) && k != "source" && k != "delivery");
+    // `robot` is named again when it is published on this run.
+    info.retain(|(k, _)| {
+        RUN_INFO_KEYS.contains(&k.as_str())
+            && !["source", "delivery", "robot"].contains(&k.as_str())
+    });
     info.push(("source".into(), format!("replay:{}", path.display())));
     // A world the recording carries is unpacked, and named by its path there, so the stages
     // downstream (the recorder, the live view) find it on a machine that lacks its files.
@@ -187,7 +204,7 @@ pub fn load(settings: &Settings) -> Result<Loaded, ReplayError> {
             Err(e) => tracing::warn!("the recording's world cannot be unpacked: {e}"),
         }
     }
-    Ok((frames, truth, info))
+    Ok((frames, truth, info, robot))
 }
 
 /// What makes a replay the same run again: the file (path, size, modification time) and how
@@ -223,9 +240,11 @@ pub fn run(settings: &Settings) -> Result<Report, ReplayError> {
             });
         }
     }
-    let (frames, truth, info) = load(settings)?;
-    let attrs: Vec<(&str, String)> = info.iter().map(|(k, v)| (k.as_str(), v.clone())).collect();
+    let (frames, truth, info, robot) = load(settings)?;
     let config = bus::config(settings.iox_prefix.as_deref())?;
+    let mut attrs: Vec<(&str, String)> =
+        info.iter().map(|(k, v)| (k.as_str(), v.clone())).collect();
+    attrs.push(("robot", echoloc_schemas::robot::publish(&config, &robot)?));
     let node = bus::node(&config, "replay")?;
     let name = progress::service_name("replay");
     let (mut record, saved) = Progress::open(&config, &name, fingerprint(settings))?;

@@ -6,8 +6,8 @@ use echoloc_schemas::bus::Delivery;
 use std::path::PathBuf;
 use std::process::ExitCode;
 
-/// Publishes an MCAP recording's /epuck/sensors and /epuck/truth back on epuck/sensors and
-/// epuck/truth, with the recorded seq and stamps: at the recorded pace (--speed 1), faster or
+/// Publishes an MCAP recording's /echoloc/sensors and /echoloc/truth back on echoloc/sensors and
+/// echoloc/truth, with the recorded seq and stamps: at the recorded pace (--speed 1), faster or
 /// slower (--speed F), or as fast as the subscribers take them (--unpaced, lossless).
 #[derive(Parser, Debug)]
 #[command(version, about)]
@@ -23,10 +23,10 @@ struct Args {
     /// live (a slow subscriber loses samples) or lossless (the replay waits for it).
     #[arg(long)]
     delivery: Option<Delivery>,
-    /// The bus (--min-subscribers is for epuck/sensors).
+    /// The bus (--min-subscribers is for echoloc/sensors).
     #[command(flatten)]
     stage: echoloc_cli::StageArgs,
-    /// Lossless: subscribers epuck/truth needs before the first message (default 1, 0 if
+    /// Lossless: subscribers echoloc/truth needs before the first message (default 1, 0 if
     /// --min-subscribers is 0).
     #[arg(long)]
     min_truth_subscribers: Option<usize>,

@@ -436,7 +436,13 @@ pub fn run(
             .expect("experiments() keeps present datasets");
         if !segments.contains_key(path) {
             let s = data::load(path)?;
-            recordings.insert(path.display().to_string(), (s.run.clone(), s.frames.len()));
+            // The page's setup table shows the sensors' range, which the robot description
+            // holds (the `run` metadata did before there were descriptions).
+            let mut run = s.run.clone();
+            if let Some(r) = s.robot.ranges.first() {
+                run.insert("sensor_range_m".into(), r.range_m.to_string());
+            }
+            recordings.insert(path.display().to_string(), (run, s.frames.len()));
             segments.insert(path.to_path_buf(), s);
         }
         let seg = std::slice::from_ref(&segments[path]);

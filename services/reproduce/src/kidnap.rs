@@ -58,7 +58,7 @@ pub struct KidnapReport {
     pub predicted: Vec<i32>,
 }
 
-/// Analyses `recording`: its `epuck/truth` and `epuck/prediction/locations`, `window` raw
+/// Analyses `recording`: its `echoloc/truth` and `echoloc/prediction/locations`, `window` raw
 /// frames on each side of every kidnapping.
 pub fn analyse(recording: &Path, window: u64) -> Result<KidnapReport, TrainError> {
     let rec = Recording::open(recording)?;
@@ -70,7 +70,7 @@ pub fn analyse(recording: &Path, window: u64) -> Result<KidnapReport, TrainError
     };
     if truth.is_empty() || preds.is_empty() {
         return Err(bad(format!(
-            "needs /epuck/truth and /epuck/prediction/locations; it has {} truth and {} \
+            "needs /echoloc/truth and /echoloc/prediction/locations; it has {} truth and {} \
              location predictions",
             truth.len(),
             preds.len()
@@ -81,7 +81,7 @@ pub fn analyse(recording: &Path, window: u64) -> Result<KidnapReport, TrainError
     // they span must be mostly there (a wild seq would make the index absurdly long).
     if let Some(i) = (1..truth.len()).find(|&i| truth[i].seq <= truth[i - 1].seq) {
         return Err(bad(format!(
-            "epuck/truth seq goes from {} back to {} at message {i}: two streams in one recording (a simulator that restarted from scratch); analyse a recording of one run",
+            "echoloc/truth seq goes from {} back to {} at message {i}: two streams in one recording (a simulator that restarted from scratch); analyse a recording of one run",
             truth[i - 1].seq,
             truth[i].seq
         )));
@@ -90,7 +90,7 @@ pub fn analyse(recording: &Path, window: u64) -> Result<KidnapReport, TrainError
     let span = truth[truth.len() - 1].seq - first + 1;
     if span > 2 * truth.len() as u64 {
         return Err(bad(format!(
-            "epuck/truth has {} messages spread over seqs {first}..={} ({span} frames): more than half of them missing, nothing to analyse",
+            "echoloc/truth has {} messages spread over seqs {first}..={} ({span} frames): more than half of them missing, nothing to analyse",
             truth.len(),
             first + span - 1
         )));

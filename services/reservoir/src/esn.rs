@@ -63,7 +63,8 @@ impl Default for ReservoirConfig {
     fn default() -> Self {
         ReservoirConfig {
             neurons: 800,
-            inputs: echoloc_schemas::NUM_INPUTS,
+            // The e-puck's 8 proximities and 2 wheel speeds; the trainer sets its robot's.
+            inputs: 10,
             leak_rates: vec![0.05, 0.8, 1.0],
             spectral_radius: 0.9,
             input_scaling: 0.9,
@@ -440,7 +441,8 @@ impl Reservoir {
             return bad("bias", bias.len(), n);
         }
         if w_in.is_empty() || !w_in.len().is_multiple_of(n) {
-            return bad("W_in", w_in.len(), n * echoloc_schemas::NUM_INPUTS);
+            // Not a whole number of rows: the nearest size W_in could have.
+            return bad("W_in", w_in.len(), n * w_in.len().div_ceil(n).max(1));
         }
         match &w {
             Weights::Dense(v) if v.len() != n * n => return bad("W_res", v.len(), n * n),

@@ -5,9 +5,9 @@ use echoloc_reservoir::service::{self, Settings};
 use std::path::PathBuf;
 use std::process::ExitCode;
 
-/// Steps a trained reservoir once per downsampled frame (epuck/sensors/ds<d_t>, d_t from the
+/// Steps a trained reservoir once per downsampled frame (echoloc/sensors/ds<d_t>, d_t from the
 /// model) and publishes the readout scores and the winner-take-all class on
-/// epuck/prediction/<task>. Reloads the model on SIGHUP or when the file changes; stops on
+/// echoloc/prediction/<task>. Reloads the model on SIGHUP or when the file changes; stops on
 /// Ctrl-C or SIGTERM.
 #[derive(Parser, Debug)]
 #[command(version, about)]

@@ -9,20 +9,22 @@
 //! [n_i] (inputs are normalised as (u − mean) / std before the reservoir).
 //! An int8 `w_res` is multiplied by the state in 14-bit fixed point, summed exactly in integers
 //! ([`crate::int8`]). Version 1 files multiplied by the f32 state and are refused; version 2
-//! files (f32, no int8) read as they were written. A bfloat16 `w_res` (versions 2 and 3 could
-//! hold one) is refused: bfloat16 storage was retired (the best choice in no case measured, see
-//! the README), and reading it as f32 would predict other bits than it was trained to.
-//! Metadata: `format` = "echoloc-model", `version` = "4", `task`, `d_t`, `class_names` and
-//! `input_names` (JSON arrays), `allow_none`, provenance (`reservoir`, `lambda`, `training`, …),
-//! and `checksum`: the CRC-32 of every tensor (name, dtype, shape, bytes) and every other
-//! metadata entry, in name order, as 8 hex digits. A file changed after it was written (a
-//! flipped bit in a weight would otherwise load as a model that predicts something else) is
-//! refused. Version 4 added the checksum; version 3 files, which have none, load as written.
+//! files are refused ([`READS`]). A bfloat16 `w_res` (versions 2 and 3 could hold one) is
+//! refused: bfloat16 storage was retired (the best choice in no case measured, see the README),
+//! and reading it as f32 would predict other bits than it was trained to.
+//! Metadata: `format` = "echoloc-model", `version` = "5", `task`, `d_t`, `robot` (the robot
+//! description's JSON, see `echoloc_schemas::robot`: the model takes that robot's frames and
+//! refuses any other's), `class_names` and `input_names` (JSON arrays; the input names are the
+//! robot's value names), `allow_none`, provenance (`reservoir`, `lambda`, `training`, …), and
+//! `checksum`: the CRC-32 of every tensor (name, dtype, shape, bytes) and every other metadata
+//! entry, in name order, as 8 hex digits. A file changed after it was written (a flipped bit in a
+//! weight would otherwise load as a model that predicts something else) is refused. Version 4
+//! added the checksum, version 5 the robot; older files are refused (see [`READS`]).
 
 use crate::esn::{Reservoir, State, Weights};
 use crate::readout::{winner, Readout};
 use crate::ReservoirError;
-use echoloc_schemas::Task;
+use echoloc_schemas::{Robot, Task};
 use safetensors::tensor::{Dtype, SafeTensors, TensorView};
 use std::collections::HashMap;
 use std::path::{Path, PathBuf};
@@ -30,9 +32,11 @@ use std::path::{Path, PathBuf};
 /// The `format` metadata value of every model file.
 pub const FORMAT: &str = "echoloc-model";
 /// The model file version this code writes.
-pub const VERSION: &str = "4";
-/// The versions this code reads (version 3 added int8 W_res, version 4 the checksum).
-pub const READS: [&str; 3] = ["2", "3", "4"];
+pub const VERSION: &str = "5";
+/// The versions this code reads. Version 5 added the robot description; versions 2 to 4 (all
+/// e-puck models, without the sensors' range) are refused with a request to train again: which
+/// sensor range they were trained at, which a stream must match, is not in them.
+pub const READS: [&str; 1] = ["5"];
 
 /// The `checksum` of a model file's tensors and metadata (see the module docs).
 fn checksum<'a>(
@@ -58,20 +62,6 @@ fn checksum<'a>(
     }
     format!("{:08x}", h.finalize())
 }
-/// Input names in wire order (`SensorFrame::inputs`).
-pub const INPUT_NAMES: [&str; echoloc_schemas::NUM_INPUTS] = [
-    "ps0",
-    "ps1",
-    "ps2",
-    "ps3",
-    "ps4",
-    "ps5",
-    "ps6",
-    "ps7",
-    "wheel_left",
-    "wheel_right",
-];
-
 /// Errors of reading a model file; each names it.
 #[derive(Debug, thiserror::Error)]
 pub enum ModelError {
@@ -170,6 +160,8 @@ pub struct Model {
     pub readout: Readout,
     /// Input normalisation.
     pub normalizer: Normalizer,
+    /// The robot whose frames it takes (its inputs are that robot's values, in wire order).
+    pub robot: Robot,
     /// Provenance written to and read from the metadata (reservoir config, λ, training data).
     pub provenance: HashMap<String, String>,
 }
@@ -219,6 +211,11 @@ impl Model {
             "class names",
             self.class_names.len(),
             self.readout.classes(),
+        )?;
+        shape(
+            &format!("inputs (robot {}'s values)", self.robot.name),
+            n_in,
+            self.robot.num_values(),
         )?;
         shape("input mean", self.normalizer.mean.len(), n_in)?;
         shape("input std", self.normalizer.std.len(), n_in)?;
@@ -387,8 +384,9 @@ impl Model {
         );
         meta.insert(
             "input_names".into(),
-            serde_json::to_string(&INPUT_NAMES).unwrap(),
+            serde_json::to_string(&self.robot.value_names()).unwrap(),
         );
+        meta.insert("robot".into(), self.robot.to_json());
         meta.remove("checksum");
         let sum = checksum(
             views
@@ -452,14 +450,21 @@ impl Model {
         }
         let version = get("version")?;
         if !READS.contains(&version.as_str()) {
+            let older = version.parse::<u32>().is_ok_and(|v| v < 5);
             return Err(incompatible(format!(
-                "model file version {version}; this build reads versions {}",
-                READS.join(", ")
+                "model file version {version}; this build reads version {}{}",
+                READS.join(", "),
+                if older {
+                    " (older files do not say which robot and sensor range they were trained \
+                     for, which a stream must match): train it again (`trainer train`)"
+                } else {
+                    ""
+                }
             )));
         }
-        if !meta.contains_key("checksum") && !matches!(version.as_str(), "2" | "3") {
+        if !meta.contains_key("checksum") {
             return Err(damaged("metadata has no 'checksum'".into()));
-        } // versions 2 and 3 were written before the checksum
+        }
         let task: Task = get("task")?.parse().map_err(incompatible)?;
         let d_t: u32 = get("d_t")?
             .parse()
@@ -471,9 +476,13 @@ impl Model {
             .map_err(|e| incompatible(format!("class_names: {e}")))?;
         let input_names: Vec<String> = serde_json::from_str(&get("input_names")?)
             .map_err(|e| incompatible(format!("input_names: {e}")))?;
-        if input_names != INPUT_NAMES {
+        let robot = Robot::from_json(&get("robot")?, &format!("{} (robot)", path.display()))
+            .map_err(|e| incompatible(e.to_string()))?;
+        if input_names != robot.value_names() {
             return Err(incompatible(format!(
-                "inputs {input_names:?}; this build feeds {INPUT_NAMES:?}"
+                "input_names {input_names:?} are not robot {}'s values {:?}",
+                robot.name,
+                robot.value_names()
             )));
         }
 
@@ -510,7 +519,7 @@ impl Model {
         };
         let leak = f32s(tensor("leak", Dtype::F32, None)?);
         let n = leak.len();
-        let n_in = INPUT_NAMES.len();
+        let n_in = robot.num_values();
         let c = class_names.len();
         let w_in = f32s(tensor("w_in", Dtype::F32, Some(&[n, n_in]))?);
         let bias = f32s(tensor("bias", Dtype::F32, Some(&[n]))?);
@@ -526,7 +535,7 @@ impl Model {
                     .into(),
             ));
         }
-        let w = if dense == Some(Dtype::I8) && version != "2" {
+        let w = if dense == Some(Dtype::I8) {
             let b = tensor("w_res", Dtype::I8, Some(&[n, n]))?;
             let scale = f32s(tensor("w_res.scale", Dtype::F32, Some(&[1]))?)[0];
             Weights::DenseInt8 {
@@ -535,7 +544,7 @@ impl Model {
             }
         } else if dense.is_some() {
             Weights::Dense(f32s(tensor("w_res", Dtype::F32, Some(&[n, n]))?))
-        } else if sparse == Some(Dtype::I8) && version != "2" {
+        } else if sparse == Some(Dtype::I8) {
             Weights::SparseInt8 {
                 row_ptr: u32s(tensor("w_res.row_ptr", Dtype::U32, Some(&[n + 1]))?),
                 cols: u32s(tensor("w_res.cols", Dtype::U32, None)?),
@@ -576,6 +585,7 @@ impl Model {
                         | "allow_none"
                         | "class_names"
                         | "input_names"
+                        | "robot"
                         | "checksum"
                 )
             })
@@ -588,6 +598,7 @@ impl Model {
             reservoir,
             readout,
             normalizer: Normalizer { mean, std },
+            robot,
             provenance,
         };
         model.validate().map_err(|e| incompatible(e.to_string()))?;
@@ -677,6 +688,7 @@ mod tests {
                 mean: vec![0.01; 10],
                 std: vec![0.5; 10],
             },
+            robot: Robot::epuck(0.15).unwrap(),
             provenance: HashMap::from([("lambda".to_string(), "0.1".to_string())]),
         }
     }
@@ -783,7 +795,8 @@ mod tests {
             .unwrap_err()
             .to_string()
             .contains("checksum"));
-        // A version 4 file without one is refused; a version 3 file without one loads.
+        // A file without one is refused; so are the versions before the robot description
+        // (version 3 had no checksum), with what to do.
         let none = rewrite(&good, |m, _| {
             m.remove("checksum");
         });
@@ -792,12 +805,21 @@ mod tests {
             .unwrap_err()
             .to_string()
             .contains("no 'checksum'"));
-        let v3 = rewrite(&good, |m, _| {
-            m.remove("checksum");
-            m.insert("version".into(), "3".into());
-        });
-        std::fs::write(&p, &v3).unwrap();
-        assert_eq!(Model::load(&p).unwrap(), model(1.0));
+        for (version, checksum) in [("3", false), ("4", true)] {
+            let old = rewrite(&good, |m, _| {
+                if !checksum {
+                    m.remove("checksum");
+                }
+                m.remove("robot");
+                m.insert("version".into(), version.into());
+            });
+            std::fs::write(&p, &old).unwrap();
+            let e = Model::load(&p).unwrap_err().to_string();
+            assert!(
+                e.contains(&format!("version {version}")) && e.contains("train it again"),
+                "{e}"
+            );
+        }
     }
 
     #[test]
@@ -819,12 +841,17 @@ mod tests {
             m.insert("version".into(), "9".into());
         });
         check(&newer, "version 9");
-        // Version 2 had no int8 W_res (nor a checksum): such a file is not one version 2 wrote.
-        let older = rewrite(&good, |m, _| {
-            m.remove("checksum");
-            m.insert("version".into(), "2".into());
+        // The robot description is what the inputs are sized by.
+        let other = rewrite(&good, |m, _| {
+            let mut sinar = Robot::epuck(0.15).unwrap();
+            sinar.ranges.truncate(5);
+            m.insert("robot".into(), sinar.to_json());
         });
-        check(&older, "tensor 'w_res' is I8, expected F32");
+        check(&other, "are not robot epuck's values");
+        let broken = rewrite(&good, |m, _| {
+            m.insert("robot".into(), "{\"name\": 3}".into());
+        });
+        check(&broken, "not a robot description");
         // An int8 weight of -128 is outside the exact range.
         let m = model(1.0);
         let Weights::DenseInt8 { values, .. } = m.reservoir.weights() else {
@@ -844,8 +871,9 @@ mod tests {
 
     #[test]
     fn bfloat16_reservoirs_are_refused_with_what_to_do() {
-        // A file as versions 2 and 3 wrote a bfloat16 W_res: the f32 one's tensors with w_res
-        // rounded to bfloat16 bits (dense), or w_res.values (sparse).
+        // A file with a bfloat16 W_res, as versions 2 and 3 could write (and this one never
+        // does): the f32 one's tensors with w_res rounded to bfloat16 bits (dense), or
+        // w_res.values (sparse).
         let dir = tempfile::tempdir().unwrap();
         for (connectivity, name) in [(1.0, "w_res"), (0.1, "w_res.values")] {
             let path = dir.path().join("m.safetensors");
@@ -859,9 +887,7 @@ mod tests {
             .unwrap();
             m.save(&path).unwrap();
             let bytes = std::fs::read(&path).unwrap();
-            let out = rewrite(&bytes, |meta, tensors| {
-                meta.remove("checksum");
-                meta.insert("version".into(), "3".into());
+            let out = rewrite(&bytes, |_, tensors| {
                 let t = tensors.iter_mut().find(|t| t.0 == name).unwrap();
                 t.1 = Dtype::BF16;
                 t.3 =

@@ -1,5 +1,5 @@
-//! The inference service (binary `reservoir`): `epuck/sensors/ds<d_t>` in, one [`Prediction`] per
-//! downsampled frame out on `epuck/prediction/<task>`, through [`Predictor`], the trainer's code.
+//! The inference service (binary `reservoir`): `echoloc/sensors/ds<d_t>` in, one [`Prediction`] per
+//! downsampled frame out on `echoloc/prediction/<task>`, through [`Predictor`], the trainer's code.
 //!
 //! The model is checked against the stream before anything is consumed (input size, d_t, the
 //! number of classes a [`Prediction`] holds). A new model is loaded on SIGHUP or when the model
@@ -19,7 +19,7 @@ use echoloc_schemas::bus::{
 use echoloc_schemas::progress::{
     self, Direction, Phase, Progress, ProgressError, StageCheckpoint, StateReader, StateWriter,
 };
-use echoloc_schemas::{topic, Prediction, SensorFrame, Task, MAX_CLASSES, NONE, NUM_INPUTS};
+use echoloc_schemas::{topic, Prediction, Robot, SensorFrame, Task, MAX_CLASSES, NONE};
 use std::path::{Path, PathBuf};
 use std::sync::atomic::{AtomicBool, Ordering};
 use std::time::{Duration, SystemTime};
@@ -151,15 +151,9 @@ pub fn check_model(path: &Path, model: &Model, d_t: u32) -> Result<(), ServiceEr
             message,
         })
     };
-    if model.reservoir.inputs() != NUM_INPUTS {
-        return bad(format!(
-            "the model takes {} inputs; the stream carries {NUM_INPUTS} (8 proximities, 2 wheel speeds)",
-            model.reservoir.inputs()
-        ));
-    }
     if model.d_t != d_t {
         return bad(format!(
-            "the model was trained with d_t = {}; the stream epuck/sensors/ds{d_t} has d_t = {d_t}",
+            "the model was trained with d_t = {}; the stream echoloc/sensors/ds{d_t} has d_t = {d_t}",
             model.d_t
         ));
     }
@@ -184,10 +178,39 @@ pub fn check_model(path: &Path, model: &Model, d_t: u32) -> Result<(), ServiceEr
     Ok(())
 }
 
-/// Loads and checks a model for the stream of factor `d_t`.
-pub fn load_model(path: &Path, d_t: Option<u32>) -> Result<Model, ServiceError> {
+/// Checks that `model` takes the frames of `robot`, whose stream `topic` is: a model trained on
+/// one robot (or on the same robot with other sensors, such as another IR range) is refused on
+/// another's, naming both.
+pub fn check_robot(
+    path: &Path,
+    model: &Model,
+    robot: &Robot,
+    topic: &str,
+) -> Result<(), ServiceError> {
+    match model.robot.difference(robot) {
+        None => Ok(()),
+        Some(d) => Err(ServiceError::Mismatch {
+            path: path.to_path_buf(),
+            message: format!(
+                "the model is for robot {}, but {topic} comes from robot {} ({d})",
+                model.robot.summary(),
+                robot.summary()
+            ),
+        }),
+    }
+}
+
+/// Loads and checks a model for the stream of factor `d_t` (and, once known, its robot).
+pub fn load_model(
+    path: &Path,
+    d_t: Option<u32>,
+    robot: Option<(&Robot, &str)>,
+) -> Result<Model, ServiceError> {
     let model = Model::load(path)?;
     check_model(path, &model, d_t.unwrap_or(model.d_t))?;
+    if let Some((robot, topic)) = robot {
+        check_robot(path, &model, robot, topic)?;
+    }
     Ok(model)
 }
 
@@ -228,7 +251,7 @@ fn model_id(path: &Path) -> u64 {
 
 /// Runs until SIGINT/SIGTERM (after predicting what is queued).
 pub fn run(settings: &Settings) -> Result<Report, ServiceError> {
-    let model = load_model(&settings.model, settings.d_t)?;
+    let model = load_model(&settings.model, settings.d_t, None)?;
     let model_hash = model_id(&settings.model);
     let (task, d_t) = (model.task, model.d_t);
     // SIGHUP asks for the model file to be loaded again (`pipeline retrain` sends it).
@@ -270,6 +293,17 @@ pub fn run(settings: &Settings) -> Result<Report, ServiceError> {
             });
         }
     }
+    // The model takes one robot's frames.
+    let robot = echoloc_schemas::robot::of_channel(&config, &input).map_err(|e| {
+        ServiceError::Mismatch {
+            path: settings.model.clone(),
+            message: format!(
+                "cannot tell which robot {} comes from: {e}",
+                in_topic.name()
+            ),
+        }
+    })?;
+    check_robot(&settings.model, &model, &robot, in_topic.name())?;
     let in_stream = input.stream().unwrap_or(Stream {
         id: 0,
         first_seq: 0,
@@ -412,8 +446,14 @@ pub fn run(settings: &Settings) -> Result<Report, ServiceError> {
         }
         s.record.count(in_port, frame.seq, frame.stamp_ns);
         s.checkpoint(in_stream.id, out_stream, Some(frame));
+        if let Err(message) = robot.check_frame(frame) {
+            return Err(ServiceError::Mismatch {
+                path: settings.model.clone(),
+                message: format!("{}: {message}", in_topic.name()),
+            });
+        }
         let t0 = std::time::Instant::now();
-        let (scores, winner) = s.predictor.step(&frame.inputs());
+        let (scores, winner) = s.predictor.step(frame.inputs());
         let p = prediction(frame, (task, d_t), scores, winner);
         let t1 = std::time::Instant::now();
         publisher.send(&p)?;
@@ -440,7 +480,7 @@ pub fn run(settings: &Settings) -> Result<Report, ServiceError> {
         let hup = reload.swap(false, Ordering::Relaxed);
         if hup || (now.is_some() && now != stamp) {
             stamp = now;
-            match load_model(&settings.model, Some(d_t)) {
+            match load_model(&settings.model, Some(d_t), Some((&robot, in_topic.name()))) {
                 Ok(m) if m.task == task => {
                     s.predictor = Predictor::new(Box::new(m));
                     s.model_hash = model_id(&settings.model);
@@ -509,6 +549,7 @@ mod tests {
                 mean: vec![0.0; inputs],
                 std: vec![1.0; inputs],
             },
+            robot: Robot::epuck(0.15).unwrap(),
             provenance: Default::default(),
         }
     }
@@ -516,19 +557,28 @@ mod tests {
     #[test]
     fn a_model_that_does_not_fit_the_stream_is_refused_with_the_reason() {
         let p = Path::new("m.safetensors");
-        assert!(check_model(p, &model(NUM_INPUTS, 4), 20).is_ok());
-        let e = check_model(p, &model(9, 4), 20).unwrap_err().to_string();
+        assert!(check_model(p, &model(10, 4), 20).is_ok());
+        let epuck = Robot::epuck(0.15).unwrap();
+        assert!(check_robot(p, &model(10, 4), &epuck, "echoloc/sensors/ds20").is_ok());
+        let mut other = epuck.clone();
+        other.name = "sinar".into();
+        let e = check_robot(p, &model(10, 4), &other, "echoloc/sensors/ds20")
+            .unwrap_err()
+            .to_string();
         assert!(
-            e.contains("m.safetensors") && e.contains("takes 9 inputs"),
+            e.contains("m.safetensors")
+                && e.contains("the model is for robot epuck (8 range sensors")
+                && e.contains("comes from robot sinar"),
             "{e}"
         );
-        let e = check_model(p, &model(NUM_INPUTS, 4), 10)
+        let near = Robot::epuck(0.05).unwrap();
+        let e = check_robot(p, &model(10, 4), &near, "echoloc/sensors/ds20")
             .unwrap_err()
             .to_string();
+        assert!(e.contains("to 0.15 m") && e.contains("to 0.05 m"), "{e}");
+        let e = check_model(p, &model(10, 4), 10).unwrap_err().to_string();
         assert!(e.contains("d_t = 20") && e.contains("ds10"), "{e}");
-        let e = check_model(p, &model(NUM_INPUTS, 65), 20)
-            .unwrap_err()
-            .to_string();
+        let e = check_model(p, &model(10, 65), 20).unwrap_err().to_string();
         assert!(e.contains("65 classes"), "{e}");
     }
 

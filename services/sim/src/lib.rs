@@ -1,7 +1,7 @@
 //! # echoloc-sim: the MuJoCo e-puck simulator (binary `epuck-sim`)
 //!
 //! Simulates an e-puck following a world's path graph and publishes what it senses on
-//! `epuck/sensors` and the ground truth on `epuck/truth`, one frame per frame period of
+//! `echoloc/sensors` and the ground truth on `echoloc/truth`, one frame per frame period of
 //! simulated time. Live mode paces frames by the wall clock; lossless mode goes as fast as the
 //! slowest subscriber allows (for datasets).
 //!
@@ -69,6 +69,9 @@ pub enum SimError {
     /// Publishing failed.
     #[error(transparent)]
     Bus(#[from] BusError),
+    /// The robot description could not be published.
+    #[error(transparent)]
+    Robot(#[from] echoloc_schemas::robot::RobotError),
     /// The progress record cannot be used (another simulator runs on the prefix).
     #[error(transparent)]
     Progress(#[from] echoloc_schemas::progress::ProgressError),
@@ -134,10 +137,10 @@ pub struct RawConfig {
     /// `iox2_`).
     #[arg(long, env = "ECHOLOC_IOX_PREFIX")]
     pub iox_prefix: Option<String>,
-    /// Lossless: subscribers epuck/sensors must have before the first frame (default 1).
+    /// Lossless: subscribers echoloc/sensors must have before the first frame (default 1).
     #[arg(long)]
     pub min_subscribers: Option<usize>,
-    /// Lossless: subscribers epuck/truth must have before the first frame (default 1; 0 if
+    /// Lossless: subscribers echoloc/truth must have before the first frame (default 1; 0 if
     /// min-subscribers is 0).
     #[arg(long)]
     pub min_truth_subscribers: Option<usize>,
@@ -174,9 +177,9 @@ pub struct Settings {
     pub delivery: Delivery,
     /// iceoryx2 prefix.
     pub iox_prefix: Option<String>,
-    /// Lossless: subscribers to wait for on `epuck/sensors`.
+    /// Lossless: subscribers to wait for on `echoloc/sensors`.
     pub min_subscribers: usize,
-    /// Lossless: subscribers to wait for on `epuck/truth`.
+    /// Lossless: subscribers to wait for on `echoloc/truth`.
     pub min_truth_subscribers: usize,
     /// Lossless: how long to wait for them.
     pub connect_timeout: Duration,
@@ -315,7 +318,8 @@ impl Settings {
         })
     }
 
-    /// The run's description, attached to `epuck/sensors` for the recorder's metadata.
+    /// The run's description, attached to `echoloc/sensors` for the recorder's metadata (the
+    /// robot's, with the sensors' range, is added on the bus: see [`echoloc_schemas::robot`]).
     pub fn run_info(&self) -> Vec<(&'static str, String)> {
         let noise = match self.sim.noise {
             Noise::Calibrated => "calibrated".to_string(),
@@ -325,7 +329,6 @@ impl Settings {
             ("source", "epuck-sim".to_string()),
             ("world", world_reference(&self.sim.world)),
             ("seed", self.sim.seed.to_string()),
-            ("sensor_range_m", self.sim.sensor_range.to_string()),
             ("noise", noise),
             ("frame_period_ns", self.sim.frame_period_ns.to_string()),
         ];
@@ -441,7 +444,11 @@ fn resume_seq(delivery: Delivery, last: (u64, u64, u64), period_ns: u64, now_ns:
 fn run_on_bus(sim: &mut Simulation, settings: &Settings) -> Result<RunStats, SimError> {
     let config = bus::config(settings.iox_prefix.as_deref())?;
     let node = bus::node(&config, "epuck-sim")?;
-    let info = settings.run_info();
+    let mut info = settings.run_info();
+    info.push((
+        "robot",
+        echoloc_schemas::robot::publish(&config, sim.robot())?,
+    ));
     let mut identity: Vec<String> = info.iter().map(|(k, v)| format!("{k}={v}")).collect();
     identity.push(format!("frames={:?}", settings.sim.frames));
     identity.push(format!("delivery={}", settings.delivery.name()));

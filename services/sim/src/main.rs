@@ -6,8 +6,8 @@ use echoloc_sim::{RawConfig, Settings};
 use std::path::PathBuf;
 use std::process::ExitCode;
 
-/// MuJoCo simulation of an e-puck following a world's path graph. Publishes `epuck/sensors`
-/// (8 IR proximities in [0, 1], 2 wheel speeds in rad/s) and `epuck/truth` (pose in m and rad,
+/// MuJoCo simulation of an e-puck following a world's path graph. Publishes `echoloc/sensors`
+/// (8 IR proximities in [0, 1], 2 wheel speeds in rad/s) and `echoloc/truth` (pose in m and rad,
 /// speed in m/s, event / location / room labels) over iceoryx2, one frame per frame period of
 /// simulated time.
 #[derive(Parser, Debug)]

@@ -7,7 +7,10 @@ use crate::world::World;
 use crate::SimError;
 use echoloc_mujoco::{Actuator, Data, Joint, Model, Sensor};
 use echoloc_schemas::progress::{StateReader, StateWriter};
-use echoloc_schemas::{FrameSource, SensorFrame, SourceFrame, Truth, NONE, NUM_PROXIMITY};
+use echoloc_schemas::{FrameSource, Robot, SensorFrame, SourceFrame, Truth, NONE};
+
+/// The e-puck's IR sensors.
+const NUM_PROXIMITY: usize = 8;
 use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
 use std::sync::Arc;
@@ -45,7 +48,7 @@ pub struct SimOptions {
 }
 
 /// Cached model indices of the e-puck.
-struct Robot {
+struct Handles {
     base: Joint,
     wheels: [Joint; 2],
     motors: [Actuator; 2],
@@ -57,7 +60,8 @@ pub struct Simulation {
     opts: SimOptions,
     ir: IrModel,
     data: Data,
-    robot: Robot,
+    robot: Handles,
+    description: Robot,
     steps_per_frame: u64,
     follower: PathFollower,
     control_rng: ChaCha8Rng,
@@ -157,7 +161,7 @@ impl Simulation {
         let mjcf = opts.world.mjcf_path.clone();
         let err = mujoco_err(&mjcf);
         let model = Arc::new(Model::from_file(&mjcf).map_err(&err)?);
-        let robot = Robot {
+        let robot = Handles {
             base: model.joint("base").map_err(&err)?,
             wheels: [
                 model.joint("left_wheel").map_err(&err)?,
@@ -205,7 +209,12 @@ impl Simulation {
         let mut noise_rng = ChaCha8Rng::seed_from_u64(opts.seed);
         noise_rng.set_stream(2);
         let world = &opts.world;
+        let description = Robot::epuck(opts.sensor_range).map_err(|e| SimError::Config {
+            field: "sensor-range".into(),
+            message: e.to_string(),
+        })?;
         let mut sim = Simulation {
+            description,
             ir: IrModel::new(opts.sensor_range, opts.noise),
             data,
             robot,
@@ -224,6 +233,11 @@ impl Simulation {
         );
         sim.place(from, (to.1 - from.1).atan2(to.0 - from.0));
         Ok(sim)
+    }
+
+    /// The robot simulated, as its frames describe it.
+    pub fn robot(&self) -> &Robot {
+        &self.description
     }
 
     /// The world simulated.
@@ -434,12 +448,7 @@ impl Simulation {
         let world = &self.opts.world;
         let label = |v: Option<usize>| v.map_or(NONE, |i| i as i32);
         let frame = SourceFrame {
-            sensors: SensorFrame {
-                seq,
-                stamp_ns,
-                proximity,
-                wheel_speed: [l as f32, r as f32],
-            },
+            sensors: SensorFrame::new(seq, stamp_ns, &proximity, &[l as f32, r as f32]),
             truth: Some(Truth {
                 seq,
                 stamp_ns,
@@ -636,11 +645,11 @@ mod tests {
             let (f, d) = sim.step_frame_without_control();
             let want = ir.raw(d[0]) / 4095.0;
             assert!(
-                (f.proximity[0] as f64 - want).abs() < 1e-6,
+                (f.ranges()[0] as f64 - want).abs() < 1e-6,
                 "{} vs {want}",
-                f.proximity[0]
+                f.ranges()[0]
             );
-            assert!(f.proximity[0] > 0.0);
+            assert!(f.ranges()[0] > 0.0);
         }
         // With 30 % noise, readings scatter around the calibrated value by about 30 %.
         let mut sim = Simulation::new(options("p2", 3)).unwrap();
@@ -648,7 +657,7 @@ mod tests {
         let clean = ir.raw(sim.ray_distances()[0]) / 4095.0;
         let n = 400;
         let xs: Vec<f64> = (0..n)
-            .map(|_| sim.step_frame_without_control().0.proximity[0] as f64)
+            .map(|_| sim.step_frame_without_control().0.ranges()[0] as f64)
             .collect();
         let mean = xs.iter().sum::<f64>() / n as f64;
         let sd = (xs.iter().map(|v| (v - mean).powi(2)).sum::<f64>() / n as f64).sqrt();
@@ -666,7 +675,7 @@ mod tests {
         // Centre of room 1's open area, facing any way: every wall is farther than 15 cm.
         sim.place((-0.30, 0.30), 0.3);
         let (f, d) = sim.step_frame_without_control();
-        assert_eq!(f.proximity, [0.0; 8]);
+        assert_eq!(f.ranges(), [0.0; 8]);
         assert!(d.iter().all(|d| d.is_none_or(|d| d > 0.15)), "{d:?}");
     }
 
@@ -702,7 +711,7 @@ mod tests {
             assert_eq!(f.sensors.stamp_ns, (n + 1) * 32_000_000);
             let t = f.truth.unwrap();
             assert_eq!((t.seq, t.stamp_ns), (f.sensors.seq, f.sensors.stamp_ns));
-            assert!(f.sensors.proximity.iter().all(|p| (0.0..=1.0).contains(p)));
+            assert!(f.sensors.ranges().iter().all(|p| (0.0..=1.0).contains(p)));
             // 3 cm/s top speed, plus the velocity servo's overshoot when it speeds up.
             assert!(t.linear_speed <= 0.036, "{}", t.linear_speed);
             visited.insert(t.location);
@@ -823,10 +832,7 @@ mod tests {
             for (p, d) in proximity.iter_mut().zip(rays) {
                 *p = self.ir.proximity(d, &mut self.noise_rng);
             }
-            let frame = SensorFrame {
-                proximity,
-                ..Default::default()
-            };
+            let frame = SensorFrame::new(0, 0, &proximity, &[0.0, 0.0]);
             (frame, rays)
         }
     }

@@ -2,7 +2,7 @@
 
 use crate::TrainError;
 use echoloc_schemas::recording::Recording;
-use echoloc_schemas::{topic, SensorFrame, Task, Truth};
+use echoloc_schemas::{topic, Robot, SensorFrame, Task, Truth};
 use std::collections::{BTreeMap, HashMap};
 use std::path::{Path, PathBuf};
 
@@ -21,6 +21,8 @@ pub struct Segment {
     pub missing: u64,
     /// The recording's `run` metadata (world, seed, …).
     pub run: BTreeMap<String, String>,
+    /// The robot its frames are from (every frame has its layout).
+    pub robot: Robot,
 }
 
 impl Segment {
@@ -53,7 +55,8 @@ pub fn load_segments(paths: &[PathBuf]) -> Result<Segment, TrainError> {
             );
         }
     }
-    let frames = read_segments(paths, &topic::sensors())?.messages;
+    let (robot, frames) = echoloc_schemas::recording::read_robot_frames(paths, &topic::sensors())?;
+    let frames = frames.messages;
     let truth = read_segments(paths, &topic::truth())?.messages;
     let bad = |message: String| TrainError::Data {
         path: path.to_path_buf(),
@@ -89,18 +92,13 @@ pub fn load_segments(paths: &[PathBuf]) -> Result<Segment, TrainError> {
                 f.seq, f.stamp_ns, t.stamp_ns
             )));
         }
-        for (k, v) in f.inputs().iter().enumerate() {
-            if !v.is_finite() {
-                let field = if k < 8 {
-                    format!("proximity[{k}]")
-                } else {
-                    format!("wheel_speed[{}]", k - 8)
-                };
-                return Err(bad(format!(
-                    "seq {}: {field} is {v}, expected a finite value",
-                    f.seq
-                )));
-            }
+        if let Some((k, v)) = f.inputs().iter().enumerate().find(|(_, v)| !v.is_finite()) {
+            return Err(bad(format!(
+                "seq {}: value[{k}] ({} of robot {}) is {v}, expected a finite value",
+                f.seq,
+                robot.value_names()[k],
+                robot.name
+            )));
         }
         if i > 0 {
             let prev = frames[i - 1].seq;
@@ -127,5 +125,30 @@ pub fn load_segments(paths: &[PathBuf]) -> Result<Segment, TrainError> {
         gaps,
         missing,
         run,
+        robot,
     })
+}
+
+/// The one robot of `segments`: every recording trained on together must come from the same
+/// robot with the same sensors (a model takes one robot's frames).
+pub fn robot_of(segments: &[Segment]) -> Result<Robot, TrainError> {
+    let first = segments.first().ok_or_else(|| TrainError::Data {
+        path: PathBuf::new(),
+        message: "no recording given".into(),
+    })?;
+    for s in &segments[1..] {
+        if let Some(d) = s.robot.difference(&first.robot) {
+            return Err(TrainError::Data {
+                path: s.path.clone(),
+                message: format!(
+                    "its frames are from robot {}, those of {} from robot {} ({d}): one model \
+                     takes one robot's frames",
+                    s.robot.summary(),
+                    first.path.display(),
+                    first.robot.summary()
+                ),
+            });
+        }
+    }
+    Ok(first.robot.clone())
 }

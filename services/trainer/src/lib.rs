@@ -301,7 +301,8 @@ impl Settings {
         let seed = raw.seed.unwrap_or(1);
         let reservoir = ReservoirConfig {
             neurons: raw.neurons.unwrap_or(800),
-            inputs: echoloc_schemas::NUM_INPUTS,
+            // Set from the recordings' robot when the reservoirs are built.
+            inputs: 10,
             leak_rates: raw.leak_rates.unwrap_or(leak),
             spectral_radius: raw.spectral_radius.unwrap_or(0.9),
             input_scaling,
@@ -567,6 +568,19 @@ pub fn eval_segments(
             });
         }
     }
+    // A model takes one robot's frames: another robot's (or the same robot's with other sensors)
+    // would be read as if they were its own.
+    if let Some(d) = model.robot.difference(&seg.robot) {
+        return Err(TrainError::Data {
+            path: recording.to_path_buf(),
+            message: format!(
+                "its frames are from robot {}, but the model {} is for robot {} ({d})",
+                seg.robot.summary(),
+                model_path.display(),
+                model.robot.summary()
+            ),
+        });
+    }
     // ... and its classes are that world's places of its task (a rooms model with 30 classes
     // would score winners 0–29 against 4 rooms).
     let rec = echoloc_schemas::recording::Recording::open(recording)?;
@@ -604,7 +618,7 @@ pub fn eval_segments(
     let (mut predictions, mut scores) = (Vec::new(), Vec::new());
     let mut frames = 0;
     for (b, r) in blocks.iter().zip(ranges) {
-        let (s, w) = predictor.step(&b.frame.inputs());
+        let (s, w) = predictor.step(b.frame.inputs());
         let w = w.map_or(-1, |c| c as i32);
         for t in &labels[r.clone()] {
             confusion.add(*t, w, 1);
@@ -790,12 +804,12 @@ mod data_tests {
 
     fn frame(seq: u64) -> (SensorFrame, Truth) {
         let stamp_ns = (seq + 1) * 32_000_000;
-        let s = SensorFrame {
+        let s = SensorFrame::new(
             seq,
             stamp_ns,
-            proximity: [((seq % 17) as f32) / 40.0; 8],
-            wheel_speed: [1.0, 1.0 + (seq % 5) as f32 * 0.1],
-        };
+            &[((seq % 17) as f32) / 40.0; 8],
+            &[1.0, 1.0 + (seq % 5) as f32 * 0.1],
+        );
         let t = Truth {
             seq,
             stamp_ns,
@@ -829,6 +843,8 @@ mod data_tests {
         let mut w = RecordingOptions::new().create(path).unwrap();
         let sc = w.channel(&topic::sensors()).unwrap();
         let tc = w.channel(&topic::truth()).unwrap();
+        w.write_robot(&echoloc_schemas::Robot::epuck(0.15).unwrap())
+            .unwrap();
         for i in 0..n {
             let (s, t) = frame(i);
             let (s, t) = edit(i, s, t);
@@ -897,6 +913,22 @@ mod data_tests {
             e.contains("p1.mcap") && e.contains("world 'p1'") && e.contains("world 'p2'"),
             "{e}"
         );
+        // ... and on a run of another robot (the e-puck sensing to 5 cm), naming both robots.
+        let near = dir.path().join("near.mcap");
+        record_robot(
+            &near,
+            Some(&echoloc_schemas::Robot::epuck(0.05).unwrap()),
+            8,
+        );
+        let e = eval(&out.model, &near).unwrap_err().to_string();
+        assert!(
+            e.contains("near.mcap")
+                && e.contains(
+                    "frames are from robot epuck (8 range sensors ps0..ps7, proximity to 0.05 m"
+                )
+                && e.contains("is for robot epuck (8 range sensors ps0..ps7, proximity to 0.15 m"),
+            "{e}"
+        );
         // The model says how it was made (what `reproduce` writes too: one function).
         let mut m = echoloc_reservoir::model::Model::load(&out.model).unwrap();
         for key in [
@@ -933,7 +965,7 @@ mod data_tests {
         let dir = tempfile::tempdir().unwrap();
         let p = dir.path().join("notruth.mcap");
         record(&p, 500, false, |_, s, t| (Some(s), Some(t)));
-        fails(&p, &["notruth.mcap", "/epuck/truth"]);
+        fails(&p, &["notruth.mcap", "/echoloc/truth"]);
     }
 
     #[test]
@@ -950,19 +982,22 @@ mod data_tests {
         let p = dir.path().join("nan.mcap");
         record(&p, 500, true, |i, mut s, t| {
             if i == 77 {
-                s.proximity[3] = f32::NAN;
+                s.value[3] = f32::NAN;
             }
             (Some(s), Some(t))
         });
-        fails(&p, &["nan.mcap", "seq 77", "proximity[3]", "NaN"]);
+        fails(
+            &p,
+            &["nan.mcap", "seq 77", "value[3] (ps3 of robot epuck)", "NaN"],
+        );
         let p = dir.path().join("inf.mcap");
         record(&p, 500, true, |i, mut s, t| {
             if i == 78 {
-                s.wheel_speed[1] = f32::INFINITY;
+                s.value[9] = f32::INFINITY;
             }
             (Some(s), Some(t))
         });
-        fails(&p, &["inf.mcap", "seq 78", "wheel_speed[1]", "inf"]);
+        fails(&p, &["inf.mcap", "seq 78", "value[9] (wheel_right", "inf"]);
     }
 
     #[test]
@@ -996,6 +1031,8 @@ mod data_tests {
         let mut w = RecordingOptions::new().create(&p).unwrap();
         let sc = w.channel(&topic::sensors()).unwrap();
         let tc = w.channel(&topic::truth()).unwrap();
+        w.write_robot(&echoloc_schemas::Robot::epuck(0.15).unwrap())
+            .unwrap();
         for i in 0..4000 {
             let (s, t) = frame(i);
             w.write(sc, &s).unwrap();
@@ -1011,6 +1048,69 @@ mod data_tests {
         w.finish().unwrap();
         let out = dir.path().join("out");
         train(&settings(), std::slice::from_ref(&p), &out, &|| {}).unwrap();
+    }
+
+    /// A recording of `n` frames of `robot` (its frames carry `ranges` and `actuators` values).
+    fn record_robot(path: &Path, robot: Option<&echoloc_schemas::Robot>, ranges: usize) {
+        let mut w = RecordingOptions::new().create(path).unwrap();
+        let sc = w.channel(&topic::sensors()).unwrap();
+        let tc = w.channel(&topic::truth()).unwrap();
+        if let Some(r) = robot {
+            w.write_robot(r).unwrap();
+        }
+        for i in 0..3000 {
+            let (s, t) = frame(i);
+            let s = SensorFrame::new(s.seq, s.stamp_ns, &s.ranges()[..ranges], s.actuators());
+            w.write(sc, &s).unwrap();
+            w.write(tc, &t).unwrap();
+        }
+        w.write_metadata(
+            "run",
+            BTreeMap::from([("world".to_string(), "p2".to_string())]),
+        )
+        .unwrap();
+        w.finish().unwrap();
+    }
+
+    #[test]
+    fn recordings_of_two_robots_or_of_none_are_refused_naming_them() {
+        let dir = tempfile::tempdir().unwrap();
+        let near = dir.path().join("near.mcap");
+        let far = dir.path().join("far.mcap");
+        record_robot(
+            &near,
+            Some(&echoloc_schemas::Robot::epuck(0.05).unwrap()),
+            8,
+        );
+        record_robot(&far, Some(&echoloc_schemas::Robot::epuck(0.15).unwrap()), 8);
+        let out = dir.path().join("out");
+        let e = train(&settings(), &[near.clone(), far.clone()], &out, &|| {})
+            .unwrap_err()
+            .to_string();
+        assert!(
+            e.contains("far.mcap")
+                && e.contains("near.mcap")
+                && e.contains("to 0.15 m")
+                && e.contains("to 0.05 m"),
+            "{e}"
+        );
+        let none = dir.path().join("none.mcap");
+        record_robot(&none, None, 8);
+        fails(
+            &none,
+            &["none.mcap", "no 'robot' metadata record", "record it again"],
+        );
+        // Frames whose layout is not the recorded robot's.
+        let short = dir.path().join("short.mcap");
+        record_robot(
+            &short,
+            Some(&echoloc_schemas::Robot::epuck(0.15).unwrap()),
+            5,
+        );
+        fails(
+            &short,
+            &["short.mcap", "5 range values", "robot epuck has 8"],
+        );
     }
 
     #[test]

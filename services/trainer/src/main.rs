@@ -33,7 +33,7 @@ enum Command {
 
 #[derive(clap::Args, Debug)]
 struct TrainArgs {
-    /// Recordings (.mcap) with /epuck/sensors and /epuck/truth.
+    /// Recordings (.mcap) with /echoloc/sensors and /echoloc/truth.
     #[arg(required = true)]
     recordings: Vec<PathBuf>,
     /// TOML config with the keys of the settings flags below (kebab-case, from `task` on; not

@@ -38,6 +38,8 @@ pub struct Prepared {
     pub d_t: u32,
     /// Number of classes.
     pub classes: usize,
+    /// The robot the inputs are from (their number and names).
+    pub robot: echoloc_schemas::Robot,
 }
 
 /// Test blocks each fold needs at the least: below it a fold's accuracy moves in steps of more
@@ -52,6 +54,7 @@ pub fn prepare(
     classes: usize,
 ) -> Result<Prepared, TrainError> {
     let d_t = settings.d_t;
+    let robot = crate::data::robot_of(segments)?;
     let mut raw_inputs = Vec::new();
     let (mut all_blocks, mut raw_labels, mut dropped) = (Vec::new(), Vec::new(), 0);
     let mut positions = Vec::new();
@@ -104,7 +107,7 @@ pub fn prepare(
                     let mut out = vec![0.0; u.len()];
                     normalizer.apply(&u, &mut out);
                     if settings.proximity_only {
-                        out[echoloc_schemas::NUM_PROXIMITY..].fill(0.0);
+                        out[robot.ranges.len()..].fill(0.0);
                     }
                     out
                 })
@@ -120,6 +123,7 @@ pub fn prepare(
         normalizer,
         d_t,
         classes,
+        robot,
     })
 }
 
@@ -295,7 +299,7 @@ struct Run {
 fn features(settings: &Settings, prepared: &Prepared, seed: u64) -> Result<Run, TrainError> {
     Ok(match settings.features {
         Features::Reservoir => {
-            let reservoir = Reservoir::build(&reservoir_config(settings, seed))?;
+            let reservoir = Reservoir::build(&reservoir_config(settings, prepared, seed))?;
             run_reservoir(&reservoir, prepared)
         }
         Features::Inputs => Run {
@@ -306,7 +310,7 @@ fn features(settings: &Settings, prepared: &Prepared, seed: u64) -> Result<Run, 
                 .flatten()
                 .copied()
                 .collect(),
-            n: echoloc_schemas::NUM_INPUTS,
+            n: prepared.robot.num_values(),
         },
     })
 }
@@ -543,10 +547,12 @@ impl ReservoirResult {
     }
 }
 
-/// The reservoir configuration of reservoir `seed` under `settings`.
-pub fn reservoir_config(settings: &Settings, seed: u64) -> ReservoirConfig {
+/// The reservoir configuration of reservoir `seed` under `settings`, fed the inputs of
+/// `prepared`'s robot.
+pub fn reservoir_config(settings: &Settings, prepared: &Prepared, seed: u64) -> ReservoirConfig {
     ReservoirConfig {
         seed,
+        inputs: prepared.robot.num_values(),
         ..settings.reservoir.clone()
     }
 }
@@ -587,7 +593,7 @@ pub fn final_model(
                 .into(),
         });
     }
-    let reservoir = Reservoir::build(&reservoir_config(settings, seed))?;
+    let reservoir = Reservoir::build(&reservoir_config(settings, prepared, seed))?;
     let run = run_reservoir(&reservoir, prepared);
     let x = design(&run.states, run.n);
     let labels = &prepared.block_labels;
@@ -611,6 +617,7 @@ pub fn final_model(
         reservoir,
         readout,
         normalizer: prepared.normalizer.clone(),
+        robot: prepared.robot.clone(),
         provenance,
     };
     model.validate()?;

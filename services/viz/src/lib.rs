@@ -3,7 +3,7 @@
 //! A Foxglove WebSocket server (the Foxglove SDK's, on `127.0.0.1:8765` by default: the address
 //! Foxglove's "Open connection" offers) that shows a running pipeline:
 //! - the bus topics under the names, schemas and encodings the recordings use
-//!   (`/epuck/sensors`, `/epuck/truth`, `/epuck/prediction/<task>`: `ros2msg` schemas, `cdr`
+//!   (`/echoloc/sensors`, `/echoloc/truth`, `/echoloc/prediction/<task>`: `ros2msg` schemas, `cdr`
 //!   messages, the same bytes), so a layout made on a recording works live and back;
 //! - `/world/scene`: the world's walls, obstacles, labelled points and rooms with their names
 //!   (`foxglove_msgs/msg/SceneUpdate`, as `echoloc_scene` makes it for the recordings), sent again

@@ -192,9 +192,8 @@ pub mod epuck {
     pub const WHEEL_RADIUS: f64 = 0.0205;
     /// Distance between the wheels, m.
     pub const AXLE_LENGTH: f64 = 0.052;
-    /// Top wheel speed, rad/s (GCtronic's figure; it merely looks like 2π).
-    #[allow(clippy::approx_constant)]
-    pub const MAX_WHEEL_SPEED: f64 = 6.28;
+    /// Top wheel speed, rad/s (the robot description's bound).
+    pub const MAX_WHEEL_SPEED: f64 = echoloc_schemas::robot::EPUCK_MAX_WHEEL_SPEED;
 }
 
 /// The e-puck's top speed: 6.28 rad/s on 20.5 mm wheels, m/s.

@@ -1,9 +1,9 @@
 <?xml version="1.0"?>
 <?xml-model href="http://download.ros.org/schema/package_format3.xsd" schematypens="http://www.w3.org/2001/XMLSchema"?>
 <package format="3">
-  <name>epuck_msgs</name>
+  <name>echoloc_msgs</name>
   <version>0.1.0</version>
-  <description>Messages of echoloc: e-puck sensor frames, simulator ground truth and reservoir predictions.</description>
+  <description>Messages of echoloc: any robot's sensor frames (sized by its robot description), simulator ground truth and reservoir predictions.</description>
   <maintainer email="echoloc@localhost">echoloc developers</maintainer>
   <license>Apache-2.0</license>
 
