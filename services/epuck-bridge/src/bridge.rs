@@ -18,8 +18,8 @@ use crate::calibration::Calibration;
 use crate::explorer::Explorer;
 use crate::link::{self, Link, LinkError, LinkSpec, LinkStats};
 use crate::protocol::{rad_per_s, steps_per_s, Reading};
-use echoloc_schemas::bus::{self, BusError, Delivery, PublisherOptions, Stream, Subscriber};
-use echoloc_schemas::progress::{self, Direction, Phase, Progress, SourceCheckpoint, StateWriter};
+use echoloc_schemas::bus::{self, BusError, Delivery, Subscriber};
+use echoloc_schemas::source::{SourcePublisher, SourceSpec};
 use echoloc_schemas::{topic, SensorFrame, WheelCommand};
 use std::time::{Duration, Instant, SystemTime, UNIX_EPOCH};
 
@@ -254,10 +254,10 @@ pub enum BridgeError {
     /// The bus failed.
     #[error(transparent)]
     Bus(#[from] BusError),
-    /// The progress record cannot be used (another bridge runs on the prefix).
+    /// Publishing the frames failed (another bridge runs on the prefix, …).
     #[error(transparent)]
-    Progress(#[from] echoloc_schemas::progress::ProgressError),
-    /// The robot description cannot be made or published.
+    Source(#[from] echoloc_schemas::source::SourceError),
+    /// The robot description cannot be made.
     #[error(transparent)]
     Robot(#[from] echoloc_schemas::robot::RobotError),
 }
@@ -266,48 +266,43 @@ pub enum BridgeError {
 pub fn run(s: &Settings) -> Result<Report, BridgeError> {
     let config = bus::config(s.iox_prefix.as_deref())?;
     let node = bus::node(&config, "epuck-bridge")?;
-    let mut info = run_info(s);
+    let info = run_info(s);
+    let identity: Vec<String> = info.iter().map(|(k, v)| format!("{k}={v}")).collect();
     // The e-puck it talks to, with the range its calibration maps proximities to.
     let robot = echoloc_schemas::Robot::epuck(s.calibration.range())?;
-    info.push(("robot", echoloc_schemas::robot::publish(&config, &robot)?));
-    let identity: Vec<String> = info.iter().map(|(k, v)| format!("{k}={v}")).collect();
-    let fingerprint = echoloc_schemas::shm::fnv1a(identity.join(" ").as_bytes());
-    let (mut record, saved) = Progress::open(
+    let mut out = SourcePublisher::open(
         &config,
-        &progress::service_name("epuck-bridge"),
-        fingerprint,
+        &node,
+        SourceSpec {
+            service: "epuck-bridge",
+            robot: &robot,
+            run_info: info,
+            fingerprint: echoloc_schemas::shm::fnv1a(
+                format!("{} robot={}", identity.join(" "), robot.attribute()).as_bytes(),
+            ),
+            delivery: Delivery::Live,
+            truth: false,
+            min_subscribers: s.min_subscribers,
+            min_truth_subscribers: 0,
+            stall_timeout: Duration::from_secs(1),
+            first_seq: (0, 0),
+        },
     )?;
-    let mut checkpoint = saved
-        .as_deref()
-        .and_then(SourceCheckpoint::decode)
-        .unwrap_or(SourceCheckpoint {
-            sensors: Stream::new(0),
-            truth: Stream::new(0),
-            last: None,
-            state: Vec::new(),
-        });
-    let publisher = topic::sensors()
-        .publish(&node, Delivery::Live, &info, checkpoint.sensors)?
-        .publisher(PublisherOptions::new(Duration::from_secs(1)))?;
-    let port = record.register(Direction::Output, publisher.name(), checkpoint.sensors.id);
-    tracing::info!(link = %s.link, period_ms = s.period.as_millis() as u64, "epuck-bridge ready: publishing {}", publisher.name());
+    tracing::info!(link = %s.link, period_ms = s.period.as_millis() as u64, "epuck-bridge ready: publishing {}", out.sensors_name());
     // A restarted bridge continues the slot clock: the slots it was down are the gap.
-    let first_slot = checkpoint.last.map_or(0, |(seq, _, wall)| {
+    let first_slot = out.resumed().last.map_or(0, |(seq, _, wall)| {
         let elapsed = echoloc_schemas::shm::unix_ns().saturating_sub(wall);
         seq + 1 + elapsed / (s.period.as_nanos() as u64).max(1)
     });
     if first_slot > 0 {
         tracing::warn!(
             "resuming {} at slot {first_slot}, where the wall clock is",
-            checkpoint.sensors
+            out.resumed().sensors
         );
     }
-    record.set_phase(Phase::WaitingForSubscribers);
-    if !publisher.wait_declared(&node, s.min_subscribers, s.subscriber_timeout)? {
+    if !out.wait_declared(&node, s.subscriber_timeout)? {
         return Ok(Report::default());
     }
-    record.set_phase(Phase::Running);
-    let mut state = StateWriter::new();
     let mut report = Report::default();
     let mut framer = Framer::new(s.calibration.clone());
     let mut link: Option<Box<dyn Link>> = None;
@@ -375,12 +370,9 @@ pub fn run(s: &Settings) -> Result<Report, BridgeError> {
                     last_answer = at;
                     match framer.frame(slot, unix_ns(), &reading, at) {
                         Some(frame) => {
-                            publisher.send(&frame)?;
-                            record.count(port, frame.seq, frame.stamp_ns);
-                            checkpoint.last =
-                                Some((frame.seq, frame.stamp_ns, echoloc_schemas::shm::unix_ns()));
-                            checkpoint.encode(&mut state);
-                            record.commit(state.as_slice());
+                            if !out.publish(&frame, &[], &[])? {
+                                break;
+                            }
                             report.published += 1;
                             published = true;
                             // The bridge's own frames: always the e-puck's 8 proximities.
@@ -426,7 +418,7 @@ pub fn run(s: &Settings) -> Result<Report, BridgeError> {
         let _ = l.exchange(0, 0, s.period); // stop the wheels
     }
     close(&mut link, &mut summed);
-    record.close(Phase::Stopped);
+    out.stop();
     report.link = summed;
     report.commands = commands.received;
     report.refused_commands = commands.refused;

@@ -11,9 +11,9 @@
 //! the first one still hold its topics, it is refused (its `seq`s would repeat the first's).
 #![warn(missing_docs)]
 
-use echoloc_schemas::bus::{self, BusError, Delivery, PublisherOptions, Stream};
-use echoloc_schemas::progress::{self, Direction, Phase, Progress, SourceCheckpoint, StateWriter};
+use echoloc_schemas::bus::{self, BusError, Delivery};
 use echoloc_schemas::recording::{Recording, RecordingError};
+use echoloc_schemas::source::{SourcePublisher, SourceSpec};
 use echoloc_schemas::topic::{self, RUN_INFO_KEYS};
 use echoloc_schemas::{SensorFrame, Truth};
 use std::path::PathBuf;
@@ -39,9 +39,9 @@ pub enum ReplayError {
     /// The progress record cannot be used (another replay runs on the prefix).
     #[error(transparent)]
     Progress(#[from] echoloc_schemas::progress::ProgressError),
-    /// The robot description cannot be published.
+    /// Publishing the frames failed.
     #[error(transparent)]
-    Robot(#[from] echoloc_schemas::robot::RobotError),
+    Source(#[from] echoloc_schemas::source::SourceError),
     /// A setting is impossible.
     #[error("invalid {field}: {message}")]
     Setting {
@@ -242,80 +242,36 @@ pub fn run(settings: &Settings) -> Result<Report, ReplayError> {
     }
     let (frames, truth, info, robot) = load(settings)?;
     let config = bus::config(settings.iox_prefix.as_deref())?;
-    let mut attrs: Vec<(&str, String)> =
-        info.iter().map(|(k, v)| (k.as_str(), v.clone())).collect();
-    attrs.push(("robot", echoloc_schemas::robot::publish(&config, &robot)?));
     let node = bus::node(&config, "replay")?;
-    let name = progress::service_name("replay");
-    let (mut record, saved) = Progress::open(&config, &name, fingerprint(settings))?;
-    let mut checkpoint = saved
-        .as_deref()
-        .and_then(SourceCheckpoint::decode)
-        .unwrap_or(SourceCheckpoint {
-            sensors: Stream::new(frames[0].seq),
-            truth: Stream::new(truth.first().map_or(0, |t| t.seq)),
-            last: None,
-            state: Vec::new(),
-        });
-    let lossless = settings.delivery == Delivery::Lossless;
-    let options = |n: usize| {
-        PublisherOptions::new(settings.stall_timeout)
-            .min_subscribers(if lossless { n } else { 0 })
-            .retain_as(&name)
-    };
-    let sensors_pub = topic::sensors()
-        .publish(&node, settings.delivery, &attrs, checkpoint.sensors)?
-        .publisher(options(settings.min_subscribers))?;
-    let truth_pub = if truth.is_empty() {
-        None
-    } else {
-        Some(
-            topic::truth()
-                .publish(&node, settings.delivery, &attrs, checkpoint.truth)?
-                .publisher(options(settings.min_truth_subscribers))?,
-        )
-    };
-    let s_port = record.register(Direction::Output, sensors_pub.name(), checkpoint.sensors.id);
-    record.wanted(
-        s_port,
-        if lossless {
-            settings.min_subscribers
-        } else {
-            0
+    let mut out = SourcePublisher::open(
+        &config,
+        &node,
+        SourceSpec {
+            service: "replay",
+            robot: &robot,
+            run_info: info.iter().map(|(k, v)| (k.as_str(), v.clone())).collect(),
+            fingerprint: fingerprint(settings),
+            delivery: settings.delivery,
+            truth: !truth.is_empty(),
+            min_subscribers: settings.min_subscribers,
+            min_truth_subscribers: settings.min_truth_subscribers,
+            stall_timeout: settings.stall_timeout,
+            first_seq: (frames[0].seq, truth.first().map_or(0, |t| t.seq)),
         },
-    );
-    let t_port = truth_pub.as_ref().map(|p| {
-        let port = record.register(Direction::Output, p.name(), checkpoint.truth.id);
-        record.wanted(
-            port,
-            if lossless {
-                settings.min_truth_subscribers
-            } else {
-                0
-            },
-        );
-        port
-    });
-    let skip = checkpoint.last.map(|(seq, _, _)| seq);
+    )?;
+    let skip = out.resumed().last.map(|(seq, _, _)| seq);
     if let Some(last) = skip {
         tracing::info!(
             "resuming {} after frame {last}, where the previous replay stopped",
-            checkpoint.sensors
+            out.resumed().sensors
         );
     }
-    record.set_phase(Phase::WaitingForSubscribers);
-    let timeout = settings.connect_timeout;
-    let mut go = sensors_pub.wait_declared(&node, settings.min_subscribers, timeout)?;
-    if let Some(p) = &truth_pub {
-        go = go && p.wait_declared(&node, settings.min_truth_subscribers, timeout)?;
-    }
-    if !go {
+    if !out.wait_declared(&node, settings.connect_timeout)? {
         return Ok(Report {
             interrupted: true,
             ..Default::default()
         });
     }
-    record.set_phase(Phase::Running);
     let todo: Vec<&SensorFrame> = frames
         .iter()
         .filter(|f| skip.is_none_or(|s| f.seq > s))
@@ -333,12 +289,7 @@ pub fn run(settings: &Settings) -> Result<Report, ReplayError> {
         .iter()
         .filter(|tr| skip.is_none_or(|s| tr.seq > s))
         .peekable();
-    let mut state = StateWriter::new();
-    let interrupted = |r: Result<(), BusError>| match r {
-        Err(BusError::Interrupted) => Ok(true),
-        Err(e) => Err(e),
-        Ok(()) => Ok(false),
-    };
+    let mut with = Vec::new();
     for f in todo {
         let wait = match settings.pace {
             Pace::Unpaced => Duration::ZERO,
@@ -348,49 +299,23 @@ pub fn run(settings: &Settings) -> Result<Report, ReplayError> {
                 due.saturating_sub(start.elapsed())
             }
         };
+        // Truth up to this frame's seq (the recording interleaves them by stamp).
+        with.clear();
+        while let Some(tr) = t.next_if(|tr| tr.seq <= f.seq) {
+            with.push(*tr);
+        }
         // node.wait sleeps and reports SIGINT/SIGTERM.
-        if bus::wait_or_stop(&node, wait) || interrupted(sensors_pub.send(f))? {
+        if bus::wait_or_stop(&node, wait) || !out.publish(f, &with, &[])? {
             report.interrupted = true;
             break;
         }
-        record.count(s_port, f.seq, f.stamp_ns);
         report.sensors += 1;
-        if let (Some(p), Some(port)) = (&truth_pub, t_port) {
-            // Truth up to this frame's seq (the recording interleaves them by stamp).
-            while let Some(tr) = t.next_if(|tr| tr.seq <= f.seq) {
-                if interrupted(p.send(tr))? {
-                    report.interrupted = true;
-                    break;
-                }
-                record.count(port, tr.seq, tr.stamp_ns);
-                report.truth += 1;
-            }
-            if report.interrupted {
-                break;
-            }
-        }
-        checkpoint.last = Some((f.seq, f.stamp_ns, echoloc_schemas::shm::unix_ns()));
-        checkpoint.encode(&mut state);
-        record.commit(state.as_slice());
+        report.truth += with.len() as u64;
     }
-    if !report.interrupted {
-        // Its history goes with it: stay until every consumer has taken the last frame (after
-        // re-sending what a predecessor retained, if this instance had nothing left to send).
-        let mut see_through = sensors_pub
-            .resend_retained()
-            .and_then(|_| sensors_pub.await_taken(frames[frames.len() - 1].seq));
-        if let (Some(p), Some(last)) = (&truth_pub, truth.last()) {
-            see_through = see_through
-                .and_then(|_| p.resend_retained())
-                .and_then(|_| p.await_taken(last.seq));
-        }
-        report.interrupted = interrupted(see_through)?;
+    if let Some(last) = truth.last() {
+        out.last_truth_is(last.seq);
     }
-    record.close(if report.interrupted {
-        Phase::Stopped
-    } else {
-        Phase::Finished
-    });
+    report.interrupted = out.finish(report.interrupted)?;
     report.seconds = start.elapsed().as_secs_f64();
     Ok(report)
 }

@@ -23,11 +23,10 @@ pub mod sim;
 pub use echoloc_ir as ir;
 pub use echoloc_world as world;
 
-use echoloc_schemas::bus::{self, BusError, Delivery, PublisherOptions, Stream};
-use echoloc_schemas::progress::{
-    self, Direction, Phase, Progress, SourceCheckpoint, StateReader, StateWriter,
-};
-use echoloc_schemas::{topic, FrameSource, SensorFrame, Truth};
+use echoloc_schemas::bus::{self, BusError, Delivery};
+use echoloc_schemas::progress::{Phase, StateReader, StateWriter};
+use echoloc_schemas::source::{SourcePublisher, SourceSpec};
+use echoloc_schemas::FrameSource;
 use ir::Noise;
 use serde::{Deserialize, Serialize};
 use sim::{Kidnap, SimOptions, Simulation};
@@ -69,9 +68,9 @@ pub enum SimError {
     /// Publishing failed.
     #[error(transparent)]
     Bus(#[from] BusError),
-    /// The robot description could not be published.
+    /// Publishing the frames failed.
     #[error(transparent)]
-    Robot(#[from] echoloc_schemas::robot::RobotError),
+    Source(#[from] echoloc_schemas::source::SourceError),
     /// The progress record cannot be used (another simulator runs on the prefix).
     #[error(transparent)]
     Progress(#[from] echoloc_schemas::progress::ProgressError),
@@ -444,61 +443,38 @@ fn resume_seq(delivery: Delivery, last: (u64, u64, u64), period_ns: u64, now_ns:
 fn run_on_bus(sim: &mut Simulation, settings: &Settings) -> Result<RunStats, SimError> {
     let config = bus::config(settings.iox_prefix.as_deref())?;
     let node = bus::node(&config, "epuck-sim")?;
-    let mut info = settings.run_info();
-    info.push((
-        "robot",
-        echoloc_schemas::robot::publish(&config, sim.robot())?,
-    ));
+    let info = settings.run_info();
     let mut identity: Vec<String> = info.iter().map(|(k, v)| format!("{k}={v}")).collect();
+    identity.push(format!("robot={}", sim.robot().attribute()));
     identity.push(format!("frames={:?}", settings.sim.frames));
     identity.push(format!("delivery={}", settings.delivery.name()));
-    let fingerprint = echoloc_schemas::shm::fnv1a(identity.join(" ").as_bytes());
-    let name = progress::service_name("epuck-sim");
-    let (mut record, saved) = Progress::open(&config, &name, fingerprint)?;
-    let resume = saved.as_deref().and_then(SourceCheckpoint::decode);
-    let mut checkpoint = resume.unwrap_or(SourceCheckpoint {
-        sensors: Stream::new(0),
-        truth: Stream::new(0),
-        last: None,
-        state: Vec::new(),
-    });
-    let sensors = topic::sensors().publish(&node, settings.delivery, &info, checkpoint.sensors)?;
-    let truth = topic::truth().publish(&node, settings.delivery, &info, checkpoint.truth)?;
-    let lossless = settings.delivery == Delivery::Lossless;
-    let options = |n: usize| {
-        PublisherOptions::new(settings.stall_timeout)
-            .min_subscribers(if lossless { n } else { 0 })
-            .retain_as(&name)
-    };
-    let sensors_pub = sensors.publisher(options(settings.min_subscribers))?;
-    let truth_pub = truth.publisher(options(settings.min_truth_subscribers))?;
-    let s_port = record.register(Direction::Output, sensors_pub.name(), checkpoint.sensors.id);
-    let t_port = record.register(Direction::Output, truth_pub.name(), checkpoint.truth.id);
-    record.wanted(
-        s_port,
-        if lossless {
-            settings.min_subscribers
-        } else {
-            0
+    let mut out = SourcePublisher::open(
+        &config,
+        &node,
+        SourceSpec {
+            service: "epuck-sim",
+            robot: sim.robot(),
+            run_info: info,
+            fingerprint: echoloc_schemas::shm::fnv1a(identity.join(" ").as_bytes()),
+            delivery: settings.delivery,
+            truth: true,
+            min_subscribers: settings.min_subscribers,
+            min_truth_subscribers: settings.min_truth_subscribers,
+            stall_timeout: settings.stall_timeout,
+            first_seq: (0, 0),
         },
-    );
-    record.wanted(
-        t_port,
-        if lossless {
-            settings.min_truth_subscribers
-        } else {
-            0
-        },
-    );
+    )?;
     tracing::info!(
         world = %settings.sim.world.name,
         delivery = settings.delivery.name(),
         seed = settings.sim.seed,
         "epuck-sim ready: publishing {} and {}",
-        sensors_pub.name(),
-        truth_pub.name()
+        out.sensors_name(),
+        out.truth_name().unwrap_or("")
     );
-    if let Some(last) = checkpoint.last {
+    let timeout = settings.connect_timeout;
+    if let Some(last) = out.resumed().last {
+        let stream = out.resumed().sensors;
         let next = resume_seq(
             settings.delivery,
             last,
@@ -509,34 +485,25 @@ fn run_on_bus(sim: &mut Simulation, settings: &Settings) -> Result<RunStats, Sim
             tracing::info!(
                 "the predecessor published every frame: only its consumers to see through"
             );
-            record.set_phase(Phase::WaitingForSubscribers);
-            let timeout = settings.connect_timeout;
-            let done = sensors_pub.wait_declared(&node, settings.min_subscribers, timeout)?
-                && truth_pub.wait_declared(&node, settings.min_truth_subscribers, timeout)?
-                && see_through(&sensors_pub, &truth_pub, last.0)?;
-            record.close(if done {
-                Phase::Finished
-            } else {
-                Phase::Stopped
-            });
-            return Ok(stats(sim, 0, Instant::now(), 0, !done));
+            let go = out.wait_declared(&node, timeout)?;
+            let interrupted = out.finish(!go)?;
+            return Ok(stats(sim, 0, Instant::now(), 0, interrupted));
         }
         // The physics, the walk and the random generators after the last frame published.
-        let restored =
-            sim.restore(&mut StateReader::new(&checkpoint.state)) && sim.next_seq() == last.0 + 1;
+        let restored = sim.restore(&mut StateReader::new(&out.resumed().state))
+            && sim.next_seq() == last.0 + 1;
         if !restored {
             // No usable state (another build's, or none): make it again from the seed.
             tracing::warn!(
-                "{}: the predecessor's state does not fit; re-simulating {} frames from the seed",
-                checkpoint.sensors,
+                "{stream}: the predecessor's state does not fit; re-simulating {} frames from the seed",
                 last.0 + 1
             );
             *sim = Simulation::new(settings.sim.clone())?;
-            record.set_phase(Phase::Resuming);
+            out.record().set_phase(Phase::Resuming);
             while sim.next_seq() <= last.0 {
                 sim.step_frame();
                 if sim.next_seq().is_multiple_of(256) {
-                    record.heartbeat();
+                    out.record().heartbeat();
                     if bus::wait_or_stop(&node, Duration::ZERO) {
                         return Ok(stats(sim, 0, Instant::now(), 0, true));
                     }
@@ -545,71 +512,34 @@ fn run_on_bus(sim: &mut Simulation, settings: &Settings) -> Result<RunStats, Sim
         }
         match settings.delivery {
             Delivery::Lossless => tracing::info!(
-                "resuming {} after frame {}, from the predecessor's physics",
-                checkpoint.sensors,
+                "resuming {stream} after frame {}, from the predecessor's physics",
                 last.0
             ),
             Delivery::Live => {
                 tracing::warn!(
-                    "resuming {} at frame {next} (the predecessor's last was {}; the slots between, while no simulator ran, are a gap); the robot goes on from where it was",
-                    checkpoint.sensors,
+                    "resuming {stream} at frame {next} (the predecessor's last was {}; the slots between, while no simulator ran, are a gap); the robot goes on from where it was",
                     last.0
                 );
                 sim.skip_to(next);
             }
         }
     }
-    // Wait for the subscribers the graph declares, also when live (a consumer that connects
-    // late counts the frames it missed; one that is there from the start misses none).
-    record.set_phase(Phase::WaitingForSubscribers);
-    let timeout = settings.connect_timeout;
-    if !(sensors_pub.wait_declared(&node, settings.min_subscribers, timeout)?
-        && truth_pub.wait_declared(&node, settings.min_truth_subscribers, timeout)?)
-    {
+    if !out.wait_declared(&node, timeout)? {
         return Ok(stats(sim, 0, Instant::now(), 0, true));
     }
-    record.set_phase(Phase::Running);
 
     let bar = progress_bar(settings.sim.frames);
     let period = Duration::from_nanos(settings.sim.frame_period_ns);
     let start = Instant::now();
     let (mut frames, mut late, mut interrupted) = (0u64, 0u64, false);
-    let mut state = StateWriter::new();
     let mut sim_state = StateWriter::new();
-    loop {
-        let f = match sim.next() {
-            Ok(Some(f)) => f,
-            Ok(None) => break,
-            Err(e) => return Err(e),
-        };
-        match sensors_pub.send(&f.sensors) {
-            Err(BusError::Interrupted) => {
-                interrupted = true;
-                break;
-            }
-            r => r?,
-        }
-        record.count(s_port, f.sensors.seq, f.sensors.stamp_ns);
-        if let Some(t) = &f.truth {
-            match truth_pub.send(t) {
-                Err(BusError::Interrupted) => {
-                    interrupted = true;
-                    break;
-                }
-                r => r?,
-            }
-            record.count(t_port, t.seq, t.stamp_ns);
-        }
-        checkpoint.last = Some((
-            f.sensors.seq,
-            f.sensors.stamp_ns,
-            echoloc_schemas::shm::unix_ns(),
-        ));
+    while let Some(f) = sim.next()? {
         sim.save(sim_state.clear());
-        checkpoint.state.clear();
-        checkpoint.state.extend_from_slice(sim_state.as_slice());
-        checkpoint.encode(&mut state);
-        record.commit(state.as_slice());
+        let truth = f.truth.as_slice();
+        if !out.publish(&f.sensors, truth, sim_state.as_slice())? {
+            interrupted = true;
+            break;
+        }
         frames += 1;
         bar.inc(1);
         let wait = match settings.delivery {
@@ -630,16 +560,7 @@ fn run_on_bus(sim: &mut Simulation, settings: &Settings) -> Result<RunStats, Sim
         }
     }
     bar.finish_and_clear();
-    if !interrupted {
-        if let Some((last, _, _)) = checkpoint.last {
-            interrupted = !see_through(&sensors_pub, &truth_pub, last)?;
-        }
-    }
-    record.close(if interrupted {
-        Phase::Stopped
-    } else {
-        Phase::Finished
-    });
+    let interrupted = out.finish(interrupted)?;
     if sim.instability_warnings() > 0 {
         tracing::warn!(
             count = sim.instability_warnings(),
@@ -647,26 +568,6 @@ fn run_on_bus(sim: &mut Simulation, settings: &Settings) -> Result<RunStats, Sim
         );
     }
     Ok(stats(sim, frames, start, late, interrupted))
-}
-
-/// A finished source's last duty: re-send what a predecessor retained (if nothing else was
-/// sent), then stay until every consumer has taken frame `last` (lossless; its history goes
-/// with it). `Ok(false)`: SIGINT/SIGTERM came first.
-fn see_through(
-    sensors: &bus::Publisher<SensorFrame>,
-    truth: &bus::Publisher<Truth>,
-    last: u64,
-) -> Result<bool, SimError> {
-    let r = sensors
-        .resend_retained()
-        .and_then(|_| truth.resend_retained())
-        .and_then(|_| sensors.await_taken(last))
-        .and_then(|_| truth.await_taken(last));
-    match r {
-        Ok(()) => Ok(true),
-        Err(BusError::Interrupted) => Ok(false),
-        Err(e) => Err(e.into()),
-    }
 }
 
 #[cfg(test)]
