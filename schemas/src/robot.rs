@@ -290,14 +290,45 @@ impl Robot {
                 other.actuators.len()
             ));
         }
+        // The first differing field, named, with both values.
+        let field = |what: &str, i: usize, name: &str, fields: &[(&str, String, String)]| {
+            fields
+                .iter()
+                .find(|(_, a, b)| a != b)
+                .map(|(f, a, b)| format!("{what} {i} ({name}): {f} {a} against {b}"))
+        };
         for (i, (a, b)) in self.ranges.iter().zip(&other.ranges).enumerate() {
-            if a != b {
-                return Some(format!("range sensor {i}: {a:?} against {b:?}"));
+            let d = field(
+                "range sensor",
+                i,
+                &a.name,
+                &[
+                    ("name", a.name.clone(), b.name.clone()),
+                    ("range_m", a.range_m.to_string(), b.range_m.to_string()),
+                    ("reads", format!("{:?}", a.reads), format!("{:?}", b.reads)),
+                    ("x_m", a.x_m.to_string(), b.x_m.to_string()),
+                    ("y_m", a.y_m.to_string(), b.y_m.to_string()),
+                    ("yaw_deg", a.yaw_deg.to_string(), b.yaw_deg.to_string()),
+                ],
+            );
+            if d.is_some() {
+                return d;
             }
         }
         for (i, (a, b)) in self.actuators.iter().zip(&other.actuators).enumerate() {
-            if a != b {
-                return Some(format!("actuator {i}: {a:?} against {b:?}"));
+            let d = field(
+                "actuator",
+                i,
+                &a.name,
+                &[
+                    ("name", a.name.clone(), b.name.clone()),
+                    ("unit", a.unit.clone(), b.unit.clone()),
+                    ("min", a.min.to_string(), b.min.to_string()),
+                    ("max", a.max.to_string(), b.max.to_string()),
+                ],
+            );
+            if d.is_some() {
+                return d;
             }
         }
         Some("the descriptions differ".into())
@@ -523,7 +554,13 @@ mod tests {
         let b = Robot::epuck(0.05).unwrap();
         assert_ne!(a.fingerprint(), b.fingerprint());
         let d = a.difference(&b).unwrap();
-        assert!(d.contains("range sensor 0") && d.contains("0.05"), "{d}");
+        assert_eq!(d, "range sensor 0 (ps0): range_m 0.15 against 0.05");
+        let mut c = a.clone();
+        c.actuators[1].unit = "deg/s".into();
+        assert_eq!(
+            a.difference(&c).unwrap(),
+            "actuator 1 (wheel_right): unit rad/s against deg/s"
+        );
         assert!(a.attribute().starts_with("epuck@") && a.attribute().len() == 6 + 16);
     }
 

@@ -779,6 +779,14 @@ fn status_into_a_closed_pipe_ends_quietly() {
     let f: serde_json::Value =
         serde_json::from_str(&std::fs::read_to_string(&json).unwrap()).unwrap();
     assert!(f["sensors"].as_u64().unwrap() > 0, "{f}");
+    // It says which robot the frames are from.
+    assert!(
+        f["robot"]
+            .as_str()
+            .unwrap()
+            .starts_with("epuck (8 range sensors ps0..ps7, proximity to 0.15 m"),
+        "{f}"
+    );
     // The run's files are its user's only.
     use std::os::unix::fs::PermissionsExt;
     for name in prefix.shm_files() {

@@ -79,6 +79,9 @@ pub struct TaskFigures {
 /// Everything the monitor shows.
 #[derive(Debug, Clone, Default, serde::Serialize)]
 pub struct Figures {
+    /// The robot the frames are from (its description's summary), once the sensor topic is
+    /// there.
+    pub robot: Option<String>,
     /// Raw sensor frames received, and gaps.
     pub sensors: u64,
     /// Gaps in the sensor seq.
@@ -234,7 +237,11 @@ impl Monitor {
 pub fn render(f: &Figures) -> String {
     let pct =
         |v: Option<f64>| v.map_or("    –  ".to_string(), |v| format!("{:5.1} %", v * 100.0));
-    let mut s = format!(
+    let mut s = f
+        .robot
+        .as_ref()
+        .map_or(String::new(), |r| format!("robot {r}\n"));
+    s += &format!(
         "sensors {:7.1} Hz  {} frames, {} gaps ({} missing)   truth {}\n",
         f.sensor_rate_hz, f.sensors, f.sensor_gaps, f.sensor_missing, f.truth
     );
@@ -277,7 +284,13 @@ pub fn run(settings: &Settings, mut show: impl FnMut(&Figures)) -> Result<Figure
         if sensors.is_none() {
             sensors = topic::sensors()
                 .open(&node)
-                .and_then(|c| c.subscriber(observe))
+                .and_then(|c| {
+                    monitor.figures.robot = Some(
+                        echoloc_schemas::robot::of_channel(&config, &c)
+                            .map_or_else(|e| format!("unknown ({e})"), |r| r.summary()),
+                    );
+                    c.subscriber(observe)
+                })
                 .ok();
         }
         if truth.is_none() {
