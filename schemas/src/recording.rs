@@ -838,24 +838,34 @@ impl Recording {
             path: self.path.clone(),
             message,
         };
-        let record = self
-            .metadata()?
-            .into_iter()
-            .find(|(name, _)| name == ROBOT_METADATA)
-            .ok_or_else(|| {
+        let origin = format!("{} (robot metadata)", self.path.display());
+        let mut robots = Vec::new();
+        for (name, record) in self.metadata()? {
+            if name != ROBOT_METADATA {
+                continue;
+            }
+            let json = record.get("json").ok_or_else(|| {
                 bad(format!(
-                    "no '{ROBOT_METADATA}' metadata record: the recording does not say which robot \
-                     its frames are from (a recording made before echoloc described its robots, \
-                     with topics /epuck/...: record it again)"
+                    "a '{ROBOT_METADATA}' metadata record has no 'json' key"
                 ))
             })?;
-        let json = record.1.get("json").ok_or_else(|| {
+            robots.push(crate::Robot::from_json(json, &origin).map_err(|e| bad(e.to_string()))?);
+        }
+        let first = robots.first().ok_or_else(|| {
             bad(format!(
-                "the '{ROBOT_METADATA}' metadata record has no 'json' key"
+                "no '{ROBOT_METADATA}' metadata record: the recording does not say which robot \
+                 its frames are from (made before echoloc described its robots, with topics \
+                 /epuck/..., or by a recorder that could not find its source's description: \
+                 its log says why); record it again"
             ))
         })?;
-        crate::Robot::from_json(json, &format!("{} (robot metadata)", self.path.display()))
-            .map_err(|e| bad(e.to_string()))
+        // One run, one robot: frames of two would be read as one's.
+        if let Some(d) = robots.iter().find_map(|r| r.difference(first)) {
+            return Err(bad(format!(
+                "it holds two robot descriptions ({d}): frames of two robots in one recording"
+            )));
+        }
+        Ok(first.clone())
     }
 
     /// The run's description (the first `run` metadata record: world, seed, source, …);
@@ -996,7 +1006,10 @@ pub fn read_robot_frames(
             path: first.clone(),
             topic: topic.mcap_topic(),
             index,
-            reason: robot.check_frame(f).unwrap_err(),
+            reason: format!(
+                "{} (frame {index} of the run, counted over its segments)",
+                robot.check_frame(f).unwrap_err()
+            ),
         });
     }
     Ok((robot, frames))
@@ -1052,6 +1065,50 @@ mod tests {
             &[i as f32 * 1e-3; 8],
             &[0.5, -0.25 * i as f32],
         )
+    }
+
+    #[test]
+    fn a_recording_names_one_robot_and_two_different_ones_are_refused() {
+        let dir = tempfile::tempdir().unwrap();
+        let write = |name: &str, robots: &[crate::Robot]| {
+            let path = dir.path().join(name);
+            let mut w = RecordingOptions::new().create(&path).unwrap();
+            let ch = w.channel(&topic::sensors()).unwrap();
+            for r in robots {
+                w.write_robot(r).unwrap();
+            }
+            w.write(ch, &frame(0)).unwrap();
+            w.finish().unwrap();
+            path
+        };
+        let near = crate::Robot::epuck(0.05).unwrap();
+        let far = crate::Robot::epuck(0.15).unwrap();
+        let one = write("one.mcap", &[far.clone(), far.clone()]);
+        assert_eq!(Recording::open(&one).unwrap().robot().unwrap(), far);
+        let two = write("two.mcap", &[far.clone(), near]);
+        let e = Recording::open(&two)
+            .unwrap()
+            .robot()
+            .unwrap_err()
+            .to_string();
+        assert!(
+            e.contains("two.mcap") && e.contains("two robot descriptions") && e.contains("0.05"),
+            "{e}"
+        );
+        let none = write("none.mcap", &[]);
+        let e = Recording::open(&none)
+            .unwrap()
+            .robot()
+            .unwrap_err()
+            .to_string();
+        assert!(
+            e.contains("none.mcap") && e.contains("record it again"),
+            "{e}"
+        );
+        // Frames read with their robot: the layout of every frame is checked.
+        let (robot, frames) =
+            read_robot_frames(std::slice::from_ref(&one), &topic::sensors()).unwrap();
+        assert_eq!((robot, frames.messages.len()), (far, 1));
     }
 
     #[test]

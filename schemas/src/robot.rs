@@ -147,6 +147,20 @@ const EPUCK_IR: [(&str, f64, f64, f64); 8] = [
 #[allow(clippy::approx_constant)]
 pub const EPUCK_MAX_WHEEL_SPEED: f64 = 6.28;
 
+/// Metres per SINAR distance unit (d.u.): echoloc's choice, 1 mm. The paper gives every SINAR
+/// length in d.u. only; at 1 mm its 300 d.u. range is 30 cm and its speed of 0.28 d.u. per
+/// iteration is 2.8 cm/s at 10 ms iterations, the e-puck's scale.
+pub const SINAR_METRES_PER_DU: f64 = 0.001;
+/// SINAR's distance sensors.
+pub const SINAR_SENSORS: usize = 17;
+/// How far a SINAR distance sensor senses, d.u.
+pub const SINAR_RANGE_DU: f64 = 300.0;
+/// The largest direction adjustment of one SINAR iteration, degrees (left or right).
+pub const SINAR_MAX_TURN_DEG: f64 = 15.0;
+/// SINAR's body radius, m (the paper draws a small round robot without a size: 4 cm, the
+/// e-puck's size).
+pub const SINAR_RADIUS_M: f64 = 0.04;
+
 impl Robot {
     /// The e-puck: 8 IR proximity sensors sensing to `range_m` (the simulator stretches the
     /// real ~7 cm, as the paper does), then the two measured wheel speeds in rad/s.
@@ -176,6 +190,41 @@ impl Robot {
         };
         robot.validate("the built-in e-puck")?;
         Ok(robot)
+    }
+
+    /// The SINAR robot of the paper (section 3, Table 1), in metres: 17 distance sensors spread
+    /// uniformly over its front from −90° to +90° (every 11.25°) on its rim, each sensing to
+    /// 300 distance units, then its one actuator, the direction adjustment of each iteration
+    /// (rad, within ±15°). echoloc takes 1 distance unit as 1 mm ([`SINAR_METRES_PER_DU`]).
+    pub fn sinar() -> Robot {
+        let du = SINAR_METRES_PER_DU;
+        let robot = Robot {
+            name: "sinar".into(),
+            ranges: (0..SINAR_SENSORS)
+                .map(|i| {
+                    let yaw_deg = -90.0 + 180.0 * i as f64 / (SINAR_SENSORS - 1) as f64;
+                    let yaw = yaw_deg.to_radians();
+                    RangeSensor {
+                        name: format!("d{i}"),
+                        x_m: SINAR_RADIUS_M * yaw.cos(),
+                        y_m: SINAR_RADIUS_M * yaw.sin(),
+                        yaw_deg,
+                        range_m: SINAR_RANGE_DU * du,
+                        reads: Reading::Distance,
+                    }
+                })
+                .collect(),
+            actuators: vec![Actuator {
+                name: "steer".into(),
+                unit: "rad".into(),
+                min: -SINAR_MAX_TURN_DEG.to_radians(),
+                max: SINAR_MAX_TURN_DEG.to_radians(),
+            }],
+        };
+        robot
+            .validate("the built-in SINAR robot")
+            .expect("the built-in SINAR description is valid");
+        robot
     }
 
     /// Reads a description from a TOML file (the fields of [`Robot`]).
@@ -209,7 +258,8 @@ impl Robot {
         serde_json::to_string(self).expect("a robot description serialises")
     }
 
-    /// FNV-1a of [`Robot::to_json`]: two descriptions have one fingerprint only if equal.
+    /// FNV-1a (64 bits) of [`Robot::to_json`]: equal descriptions have one fingerprint; two
+    /// that differ share one by chance only (and [`lookup`] also compares the name).
     pub fn fingerprint(&self) -> u64 {
         crate::shm::fnv1a(self.to_json().as_bytes())
     }
@@ -343,7 +393,9 @@ impl Robot {
             field,
             message,
         };
+        // Short: `<name>@<fingerprint>` must fit an iceoryx2 attribute (256 bytes).
         let name_ok = !self.name.is_empty()
+            && self.name.len() <= 64
             && self
                 .name
                 .bytes()
@@ -352,7 +404,7 @@ impl Robot {
             return Err(bad(
                 "name".into(),
                 format!(
-                    "'{}': expected lowercase letters, digits and '-', not empty",
+                    "'{}': expected 1 to 64 lowercase letters, digits and '-'",
                     self.name
                 ),
             ));
@@ -452,22 +504,30 @@ pub fn publish(config: &iceoryx2::config::Config, robot: &Robot) -> Result<Strin
         let path = path.to_path_buf();
         move |source| RobotError::Io { path, source }
     };
-    let tmp = target.with_extension(format!("json.{}.tmp", std::process::id()));
-    // 0600, as every file of a run (see `crate::shm`).
+    // A name of its own (two sources of one run may publish at once), created new (never
+    // through a link someone left), 0600 as every file of a run (see `crate::shm`).
+    let tmp = target.with_extension(format!(
+        "json.{}-{:016x}.tmp",
+        std::process::id(),
+        crate::shm::random_u64()
+    ));
     let write = || {
         use std::io::Write;
         use std::os::unix::fs::OpenOptionsExt;
         let mut f = std::fs::OpenOptions::new()
             .write(true)
-            .create(true)
-            .truncate(true)
+            .create_new(true)
             .mode(0o600)
             .open(&tmp)?;
         f.write_all(robot.to_json().as_bytes())
     };
-    write().map_err(io(&tmp))?;
-    std::fs::rename(&tmp, &target).map_err(io(&target))?;
-    Ok(robot.attribute())
+    let done = write()
+        .map_err(io(&tmp))
+        .and_then(|_| std::fs::rename(&tmp, &target).map_err(io(&target)));
+    if done.is_err() {
+        let _ = std::fs::remove_file(&tmp);
+    }
+    done.map(|_| robot.attribute())
 }
 
 /// The description a sensor topic's `robot` attribute names, on the run of `config`.
@@ -546,6 +606,33 @@ mod tests {
     }
 
     #[test]
+    fn sinar_has_17_distances_over_its_front_and_one_steering_value() {
+        let r = Robot::sinar();
+        assert_eq!(r.num_values(), 18);
+        assert_eq!(r.ranges.first().unwrap().yaw_deg, -90.0);
+        assert_eq!(r.ranges[8].yaw_deg, 0.0);
+        assert_eq!(r.ranges.last().unwrap().yaw_deg, 90.0);
+        assert!(r
+            .ranges
+            .iter()
+            .all(|s| s.range_m == 0.3 && s.reads == Reading::Distance));
+        // On the rim, looking outward.
+        for s in &r.ranges {
+            assert!((s.x_m.hypot(s.y_m) - SINAR_RADIUS_M).abs() < 1e-12);
+        }
+        assert_eq!(r.value_names()[17], "steer");
+        assert!((r.actuators[0].max - 15f64.to_radians()).abs() < 1e-15);
+        assert!(r
+            .summary()
+            .starts_with("sinar (17 range sensors d0..d16, distance to 0.3 m"));
+        let e = Robot::epuck(0.15).unwrap();
+        assert!(r
+            .difference(&e)
+            .unwrap()
+            .contains("'sinar' against 'epuck'"));
+    }
+
+    #[test]
     fn json_round_trips_and_the_fingerprint_tells_ranges_apart() {
         let a = Robot::epuck(0.15).unwrap();
         let back = Robot::from_json(&a.to_json(), "test").unwrap();
@@ -570,6 +657,7 @@ mod tests {
         type Change = Box<dyn Fn(&mut Robot)>;
         let cases: Vec<(Change, &str)> = vec![
             (Box::new(|r| r.name = "E-puck".into()), "name"),
+            (Box::new(|r| r.name = "a".repeat(65)), "name"),
             (Box::new(|r| r.ranges.clear()), "ranges"),
             (
                 Box::new(|r| {

@@ -278,15 +278,16 @@ impl SourcePublisher {
         let mut interrupted = interrupted;
         if !interrupted {
             if let Some((last, _, _)) = self.checkpoint.last {
-                let mut r = self
-                    .sensors
-                    .resend_retained()
-                    .and_then(|_| self.sensors.await_taken(last));
+                // Both rings re-sent before waiting on either: a consumer that takes a frame
+                // only with its truth would otherwise wait for truth held back.
+                let mut r = self.sensors.resend_retained().map(|_| ());
+                if let Some(p) = &self.truth {
+                    r = r.and_then(|_| p.resend_retained()).map(|_| ());
+                }
+                r = r.and_then(|_| self.sensors.await_taken(last));
                 if let Some(p) = &self.truth {
                     let last_truth = self.last_truth.unwrap_or(last);
-                    r = r
-                        .and_then(|_| p.resend_retained())
-                        .and_then(|_| p.await_taken(last_truth));
+                    r = r.and_then(|_| p.await_taken(last_truth));
                 }
                 interrupted = match r {
                     Ok(()) => false,

@@ -238,6 +238,7 @@ fn chaos_kills_of_every_service_and_the_supervisor_lose_nothing_uncounted_in_a_l
     // Every frame the simulator published is recorded or counted missing by the recorder.
     let segs = segments(&out);
     assert!(segs.len() >= 4, "one segment per recorder start: {segs:?}");
+    every_segment_names_the_robot(&segs);
     let sensors = account(&segs, &topic::sensors(), 0..=frames - 1);
     let truth = account(&segs, &topic::truth(), 0..=frames - 1);
     let blocks = account(&segs, &topic::downsampled(10), 0..=frames / 10 - 1);
@@ -558,6 +559,7 @@ fn a_recorder_killed_twice_leaves_three_segments_none_truncated_everything_recor
             p.display()
         );
     }
+    every_segment_names_the_robot(&segs);
     for (i, p) in segs.iter().enumerate() {
         let r = Recording::open(p).unwrap();
         assert_eq!(r.is_complete(), i == 2, "{}", p.display());
@@ -1112,7 +1114,21 @@ args = ["--world", "p2", "--seed", "4", "--delivery", "lossless", "--frames", "2
     let seqs: Vec<u64> = frames.messages.iter().map(|f| f.seq).collect();
     assert_eq!(seqs, (0..2000).collect::<Vec<u64>>());
     assert!(segments(&out).len() >= 2, "{:?}", segments(&out));
+    // The segment `down` wrote from the journal alone says which robot its frames are from:
+    // the run trains.
+    every_segment_names_the_robot(&segments(&out));
     assert!(prefix.shm_files().is_empty(), "{:?}", prefix.shm_files());
+}
+
+/// Every segment holds the run's robot (the e-puck at p2's 15 cm), so the whole run reads as
+/// training data.
+fn every_segment_names_the_robot(segs: &[PathBuf]) {
+    let epuck = echoloc_schemas::Robot::epuck(0.15).unwrap();
+    for s in segs {
+        let r = Recording::open(s).unwrap().robot();
+        assert_eq!(r.as_ref().ok(), Some(&epuck), "{}: {r:?}", s.display());
+    }
+    echoloc_schemas::recording::read_robot_frames(segs, &topic::sensors()).unwrap();
 }
 
 /// A lossless source that gives up on a stopped consumer (exit 75) is restarted and waits for

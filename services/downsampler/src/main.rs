@@ -5,8 +5,9 @@ use echoloc_downsampler::service::{self, Settings};
 use std::process::ExitCode;
 
 /// Block-averages the raw `echoloc/sensors` stream: one frame per d_t raw frames on
-/// `echoloc/sensors/ds<d_t>` (proximities in [0, 1], wheel speeds in rad/s, means over the block;
-/// seq = block index, block k = raw seq k·d_t .. (k+1)·d_t − 1). Stops on Ctrl-C or SIGTERM.
+/// `echoloc/sensors/ds<d_t>` (every value the mean over the block in its raw unit, the robot's
+/// layout kept; seq = block index, block k = raw seq k·d_t .. (k+1)·d_t − 1). Stops on Ctrl-C or
+/// SIGTERM.
 #[derive(Parser, Debug)]
 #[command(version, about)]
 struct Args {

@@ -110,10 +110,13 @@ pub fn rates(c: &config::Config, window: Duration) -> Result<Vec<TopicRate>, Pip
     Ok(out)
 }
 
-/// Finished recordings in `dir` with ground truth (of `world`, when given), sorted by name.
+/// Finished recordings in `dir` with ground truth (of `world` and from `robot`, when given),
+/// sorted by name. A recording that does not say which robot its frames are from is skipped
+/// with a warning: the trainer would refuse it.
 pub fn training_recordings(
     dir: &std::path::Path,
     world: Option<&str>,
+    robot: Option<&echoloc_schemas::Robot>,
 ) -> Result<Vec<PathBuf>, PipelineError> {
     use echoloc_schemas::recording::Recording;
     let mut out = Vec::new();
@@ -139,6 +142,18 @@ pub fn training_recordings(
         if let (Some(w), Some(rw)) = (world, &rec_world) {
             if rw != w {
                 continue;
+            }
+        }
+        match rec.robot() {
+            Err(e) => {
+                tracing::warn!("skipped: {e}");
+                continue;
+            }
+            Ok(r) => {
+                if let Some(d) = robot.and_then(|want| r.difference(want)) {
+                    tracing::info!(path = %p.display(), "skipped: another robot's ({d})");
+                    continue;
+                }
             }
         }
         out.push(p);

@@ -625,7 +625,15 @@ fn status(c: &Config, sample_s: f64) -> anyhow::Result<i32> {
 fn retrain(c: &Config, bin_dir: &Path, reservoirs: Option<u32>) -> anyhow::Result<()> {
     let world = c.bootstrap.as_ref().map(|b| b.world.clone());
     let dir = c.root.join("recordings");
-    let recordings = echoloc_pipeline::training_recordings(&dir, world.as_deref())?;
+    // The robot the served models are for (the first that loads): recordings of another robot
+    // are not training data for them.
+    let robot = c
+        .services
+        .iter()
+        .filter_map(|s| s.reservoir())
+        .find_map(|r| echoloc_reservoir::model::Model::load(&c.resolve(r.model)).ok())
+        .map(|m| m.robot);
+    let recordings = echoloc_pipeline::training_recordings(&dir, world.as_deref(), robot.as_ref())?;
     anyhow::ensure!(
         !recordings.is_empty(),
         "{}: no finished recording with ground truth{} to train on",

@@ -413,6 +413,10 @@ struct Segment {
     record: Progress,
     /// Per topic: stream id and the last seq written.
     last: BTreeMap<String, (u64, u64)>,
+    /// The robot descriptions (JSON) of the run, in the checkpoint too: a successor writes them
+    /// into its segment before anything else, so every segment says which robot its frames are
+    /// from, also one that only holds what a dead predecessor's journal held.
+    robots: Vec<String>,
     state: StateWriter,
     unflushed: usize,
     last_flush: Instant,
@@ -427,7 +431,7 @@ impl Segment {
     fn flush(&mut self) -> Result<(), RecorderError> {
         self.writer.flush()?;
         self.state.clear();
-        encode_last(&mut self.state, &self.last);
+        encode_last(&mut self.state, &self.last, &self.robots);
         self.record.commit(self.state.as_slice());
         self.journal.reset();
         self.unflushed = 0;
@@ -436,14 +440,21 @@ impl Segment {
     }
 }
 
-fn encode_last(w: &mut StateWriter, last: &BTreeMap<String, (u64, u64)>) {
+fn encode_last(w: &mut StateWriter, last: &BTreeMap<String, (u64, u64)>, robots: &[String]) {
     w.u64(last.len() as u64);
     for (topic, (stream, seq)) in last {
         w.bytes(topic.as_bytes()).u64(*stream).u64(*seq);
     }
+    w.u64(robots.len() as u64);
+    for r in robots {
+        w.bytes(r.as_bytes());
+    }
 }
 
-fn decode_last(bytes: &[u8]) -> Option<BTreeMap<String, (u64, u64)>> {
+/// The checkpoint [`encode_last`] wrote: per topic the stream and last seq, and the robots.
+type Checkpoint = (BTreeMap<String, (u64, u64)>, Vec<String>);
+
+fn decode_last(bytes: &[u8]) -> Option<Checkpoint> {
     let mut r = StateReader::new(bytes);
     let n = r.u64()?;
     let mut out = BTreeMap::new();
@@ -451,7 +462,10 @@ fn decode_last(bytes: &[u8]) -> Option<BTreeMap<String, (u64, u64)>> {
         let topic = String::from_utf8(r.bytes()?.to_vec()).ok()?;
         out.insert(topic, (r.u64()?, r.u64()?));
     }
-    Some(out)
+    let robots = (0..r.u64()?)
+        .map(|_| String::from_utf8(r.bytes()?.to_vec()).ok())
+        .collect::<Option<Vec<_>>>()?;
+    Some((out, robots))
 }
 
 /// Creates the first segment of `out` that does not exist yet; returns it and its number. An
@@ -551,7 +565,7 @@ pub fn run(settings: &Settings) -> Result<Report, RecorderError> {
             source,
         })?;
     let resumed = saved.is_some();
-    let saved_last = saved.as_deref().and_then(decode_last).unwrap_or_default();
+    let (saved_last, saved_robots) = saved.as_deref().and_then(decode_last).unwrap_or_default();
     if settings.recover_only
         && (!resumed
             || (recovered.entries.is_empty() && unrecorded_tails(&config, &saved_last).is_empty()))
@@ -569,7 +583,8 @@ pub fn run(settings: &Settings) -> Result<Report, RecorderError> {
         writer,
         journal,
         record,
-        last: saved.as_deref().and_then(decode_last).unwrap_or_default(),
+        last: saved_last.clone(),
+        robots: Vec::new(),
         state: StateWriter::new(),
         unflushed: 0,
         last_flush: Instant::now(),
@@ -592,6 +607,16 @@ pub fn run(settings: &Settings) -> Result<Report, RecorderError> {
                 .unwrap_or_default(),
         ),
     ]);
+    // The run's robots, as the predecessor learned them from its sources.
+    for json in saved_robots {
+        match echoloc_schemas::Robot::from_json(&json, "the recorder's checkpoint") {
+            Ok(robot) => {
+                seg.writer.write_robot(&robot)?;
+                seg.robots.push(json);
+            }
+            Err(e) => tracing::error!("a robot of the predecessor's checkpoint: {e}"),
+        }
+    }
     if resumed {
         // Only a predecessor that died leaves a journal that counts.
         recover(&recovered, &mut seg, &mut report)?;
@@ -813,7 +838,15 @@ fn record_loop(
                 }
                 match info.iter().find(|(k, _)| k == "robot") {
                     Some((_, attr)) => match echoloc_schemas::robot::lookup(config, attr) {
-                        Ok(robot) => seg.writer.write_robot(&robot)?,
+                        Ok(robot) => {
+                            let json = robot.to_json();
+                            if !seg.robots.contains(&json) {
+                                seg.writer.write_robot(&robot)?;
+                                seg.robots.push(json);
+                                // Durable now, and in the checkpoint for a successor.
+                                seg.flush()?;
+                            }
+                        }
                         // Record the frames anyway (nothing lost); the trainer will say what
                         // the recording lacks.
                         Err(e) => tracing::error!(
@@ -914,8 +947,9 @@ mod tests {
             ("echoloc/prediction/rooms".to_string(), (9, 2)),
         ]);
         let mut w = StateWriter::new();
-        encode_last(&mut w, &last);
-        assert_eq!(decode_last(w.as_slice()), Some(last));
+        let robots = vec![echoloc_schemas::Robot::epuck(0.15).unwrap().to_json()];
+        encode_last(&mut w, &last, &robots);
+        assert_eq!(decode_last(w.as_slice()), Some((last, robots)));
         assert_eq!(decode_last(&[1, 0]), None);
     }
 

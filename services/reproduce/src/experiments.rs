@@ -489,6 +489,7 @@ pub fn run(
             let chosen = rs[0].final_readout()?.clone();
             let provenance = model_provenance(
                 &settings,
+                &prepared,
                 &chosen,
                 &world.name,
                 format!("reproduce: {}", e.id),

@@ -639,7 +639,19 @@ impl<M: std::ops::Deref<Target = Model>> Predictor<M> {
     }
 
     /// Feeds one input (physical units) and returns the scores and the winner.
+    ///
+    /// # Panics
+    /// If `input` is not the model's robot's length: callers check frames against the robot
+    /// first (a shorter input would otherwise leave the last frame's values in place).
     pub fn step(&mut self, input: &[f32]) -> (&[f32], Option<usize>) {
+        assert_eq!(
+            input.len(),
+            self.u.len(),
+            "an input of {} values for a model of robot {} ({} values)",
+            input.len(),
+            self.model.robot.name,
+            self.u.len()
+        );
         self.model.normalizer.apply(input, &mut self.u);
         let x = self.model.reservoir.step(&mut self.state, &self.u);
         self.model.readout.apply(x, &mut self.scores);

@@ -132,6 +132,8 @@ pub struct Report {
     pub reloads: u64,
     /// New model files refused (the old model kept running).
     pub refused_reloads: u64,
+    /// Frames refused for not having the robot's layout (not predicted).
+    pub refused_frames: u64,
     /// Whether it resumed a predecessor that did not end cleanly.
     pub resumed: bool,
     /// Time of one prediction: normalisation, reservoir step, readout, winner-take-all.
@@ -445,13 +447,20 @@ pub fn run(settings: &Settings) -> Result<Report, ServiceError> {
             );
         }
         s.record.count(in_port, frame.seq, frame.stamp_ns);
-        s.checkpoint(in_stream.id, out_stream, Some(frame));
+        // A frame that is not the robot's layout is not predicted (its block is a gap in the
+        // predictions) and is counted; exiting would only make a successor meet it again.
         if let Err(message) = robot.check_frame(frame) {
-            return Err(ServiceError::Mismatch {
-                path: settings.model.clone(),
-                message: format!("{}: {message}", in_topic.name()),
-            });
+            tracing::error!(
+                "{}: {message}: not predicted (a gap in {})",
+                in_topic.name(),
+                out_topic.name()
+            );
+            s.report.refused_frames += 1;
+            s.done = Some(frame.seq);
+            s.checkpoint(in_stream.id, out_stream, None);
+            return Ok(());
         }
+        s.checkpoint(in_stream.id, out_stream, Some(frame));
         let t0 = std::time::Instant::now();
         let (scores, winner) = s.predictor.step(frame.inputs());
         let p = prediction(frame, (task, d_t), scores, winner);

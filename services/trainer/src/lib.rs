@@ -375,14 +375,17 @@ pub struct TrainOutput {
 /// `reproduce`): the reservoir, the readout's λ and labelling, the world, and `training`.
 pub fn model_provenance(
     settings: &Settings,
+    prepared: &protocol::Prepared,
     readout: &protocol::ChosenReadout,
     world: &str,
     training: String,
 ) -> std::collections::HashMap<String, String> {
+    // The reservoir as built, with its robot's number of inputs (seed: the final model's).
+    let reservoir = protocol::reservoir_config(settings, prepared, settings.seed);
     std::collections::HashMap::from([
         (
             "reservoir".to_string(),
-            serde_json::to_string(&settings.reservoir).expect("a config serialises"),
+            serde_json::to_string(&reservoir).expect("a config serialises"),
         ),
         (
             "lambda".to_string(),
@@ -455,6 +458,7 @@ pub fn train(
     );
     let provenance = model_provenance(
         settings,
+        &prepared,
         &chosen,
         &world.name,
         serde_json::json!({
