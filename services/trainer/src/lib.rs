@@ -1054,7 +1054,8 @@ mod data_tests {
         train(&settings(), std::slice::from_ref(&p), &out, &|| {}).unwrap();
     }
 
-    /// A recording of `n` frames of `robot` (its frames carry `ranges` and `actuators` values).
+    /// A recording of 3,000 frames with the robot record `robot` (none: no record), each frame
+    /// carrying its first `ranges` proximities and both wheel speeds.
     fn record_robot(path: &Path, robot: Option<&echoloc_schemas::Robot>, ranges: usize) {
         let mut w = RecordingOptions::new().create(path).unwrap();
         let sc = w.channel(&topic::sensors()).unwrap();
