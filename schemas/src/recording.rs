@@ -868,6 +868,18 @@ impl Recording {
         Ok(first.clone())
     }
 
+    /// The frames of sensor topic `topic` and the robot they are from ([`Recording::robot`]);
+    /// a frame whose counts are not that robot's is an error naming it.
+    pub fn read_robot_frames(
+        &self,
+        topic: &Topic<crate::SensorFrame>,
+    ) -> Result<(crate::Robot, Vec<crate::SensorFrame>), RecordingError> {
+        let robot = self.robot()?;
+        let frames = self.read(topic)?;
+        check_layout(&robot, &frames, &self.path, topic, "")?;
+        Ok((robot, frames))
+    }
+
     /// The run's description (the first `run` metadata record: world, seed, source, …);
     /// empty if the recording has none.
     pub fn run_info(&self) -> Result<BTreeMap<String, String>, RecordingError> {
@@ -996,23 +1008,36 @@ pub fn read_robot_frames(
         }
     }
     let frames = read_segments(segments, topic)?;
-    if let Some((index, f)) = frames
-        .messages
-        .iter()
-        .enumerate()
-        .find(|(_, f)| robot.check_frame(f).is_err())
-    {
-        return Err(RecordingError::BadMessage {
-            path: first.clone(),
-            topic: topic.mcap_topic(),
-            index,
-            reason: format!(
-                "{} (frame {index} of the run, counted over its segments)",
-                robot.check_frame(f).unwrap_err()
-            ),
-        });
-    }
+    check_layout(
+        &robot,
+        &frames.messages,
+        first,
+        topic,
+        " of the run, counted over its segments",
+    )?;
     Ok((robot, frames))
+}
+
+/// Refuses the first of `frames` whose counts are not `robot`'s (`index` says which frame,
+/// `counted` how it is counted).
+fn check_layout(
+    robot: &crate::Robot,
+    frames: &[crate::SensorFrame],
+    path: &Path,
+    topic: &Topic<crate::SensorFrame>,
+    counted: &str,
+) -> Result<(), RecordingError> {
+    for (index, f) in frames.iter().enumerate() {
+        if let Err(reason) = robot.check_frame(f) {
+            return Err(RecordingError::BadMessage {
+                path: path.to_path_buf(),
+                topic: topic.mcap_topic(),
+                index,
+                reason: format!("{reason} (frame {index}{counted})"),
+            });
+        }
+    }
+    Ok(())
 }
 
 #[cfg(test)]

@@ -135,11 +135,7 @@ pub fn load(settings: &Settings) -> Result<Loaded, ReplayError> {
         );
     }
     // Every frame has the layout of the robot the recording names.
-    let (robot, frames) = echoloc_schemas::recording::read_robot_frames(
-        std::slice::from_ref(path),
-        &topic::sensors(),
-    )?;
-    let frames = frames.messages;
+    let (robot, frames) = rec.read_robot_frames(&topic::sensors())?;
     if frames.is_empty() {
         return Err(ReplayError::Data {
             path: path.clone(),

@@ -1033,20 +1033,8 @@ mod data_tests {
         let dir = tempfile::tempdir().unwrap();
         let p = dir.path().join("live.mcap");
         let mut w = RecordingOptions::new().create(&p).unwrap();
-        let sc = w.channel(&topic::sensors()).unwrap();
-        let tc = w.channel(&topic::truth()).unwrap();
-        w.write_robot(&echoloc_schemas::Robot::epuck(0.15).unwrap())
-            .unwrap();
-        for i in 0..4000 {
-            let (s, t) = frame(i);
-            w.write(sc, &s).unwrap();
-            w.write(tc, &t).unwrap();
-        }
-        w.write_metadata(
-            "run",
-            BTreeMap::from([("world".to_string(), "p2".to_string())]),
-        )
-        .unwrap();
+        let robot = echoloc_schemas::Robot::epuck(0.15).unwrap();
+        write_run(&mut w, Some(&robot), 4000, 8);
         w.flush().unwrap();
         fails(&p, &["live.mcap", "still being written"]);
         w.finish().unwrap();
@@ -1054,16 +1042,20 @@ mod data_tests {
         train(&settings(), std::slice::from_ref(&p), &out, &|| {}).unwrap();
     }
 
-    /// A recording of 3,000 frames with the robot record `robot` (none: no record), each frame
-    /// carrying its first `ranges` proximities and both wheel speeds.
-    fn record_robot(path: &Path, robot: Option<&echoloc_schemas::Robot>, ranges: usize) {
-        let mut w = RecordingOptions::new().create(path).unwrap();
+    /// Writes a p2 run of `n` frames with the robot record `robot` (none: no record), each
+    /// frame carrying its first `ranges` proximities and both wheel speeds.
+    fn write_run(
+        w: &mut echoloc_schemas::recording::RecordingWriter,
+        robot: Option<&echoloc_schemas::Robot>,
+        n: u64,
+        ranges: usize,
+    ) {
         let sc = w.channel(&topic::sensors()).unwrap();
         let tc = w.channel(&topic::truth()).unwrap();
         if let Some(r) = robot {
             w.write_robot(r).unwrap();
         }
-        for i in 0..3000 {
+        for i in 0..n {
             let (s, t) = frame(i);
             let s = SensorFrame::new(s.seq, s.stamp_ns, &s.ranges()[..ranges], s.actuators());
             w.write(sc, &s).unwrap();
@@ -1074,6 +1066,12 @@ mod data_tests {
             BTreeMap::from([("world".to_string(), "p2".to_string())]),
         )
         .unwrap();
+    }
+
+    /// A finished recording of [`write_run`]'s 3,000 frames.
+    fn record_robot(path: &Path, robot: Option<&echoloc_schemas::Robot>, ranges: usize) {
+        let mut w = RecordingOptions::new().create(path).unwrap();
+        write_run(&mut w, robot, 3000, ranges);
         w.finish().unwrap();
     }
 
