@@ -22,6 +22,7 @@ Exits non-zero, naming what failed.
 import argparse
 import json
 import math
+import struct
 import tomllib
 import subprocess
 import sys
@@ -121,7 +122,9 @@ def check_frames(meta, frames):
             fail(f"sensors seq {f.seq}: values beyond the robot's {len(names)} are not 0")
         for r, v in zip(ranges, values):
             top = 1.0 if r["reads"] == "proximity" else r["range_m"]
-            if not (0.0 <= v <= top):
+            # The wire holds f32: the range itself may come back one f32 step above it.
+            top32 = struct.unpack("<f", struct.pack("<f", top))[0]
+            if not (0.0 <= v <= max(top, top32)):
                 fail(f"sensors seq {f.seq}: {r['name']} = {v}, expected 0..{top} ({r['reads']})")
         for a, v in zip(actuators, values[len(ranges):]):
             slack = 0.05 * (a["max"] - a["min"])  # a measured speed overshoots a little

@@ -638,6 +638,11 @@ mod tests {
         let back = Robot::from_json(&a.to_json(), "test").unwrap();
         assert_eq!(back, a);
         assert_eq!(back.fingerprint(), a.fingerprint());
+        // Every bit of every float comes back (the SINAR mounts are 0.04·cos(yaw)).
+        let s = Robot::sinar();
+        let back = Robot::from_json(&s.to_json(), "test").unwrap();
+        assert_eq!(back, s);
+        assert_eq!(back.fingerprint(), s.fingerprint());
         let b = Robot::epuck(0.05).unwrap();
         assert_ne!(a.fingerprint(), b.fingerprint());
         let d = a.difference(&b).unwrap();

@@ -5,7 +5,7 @@ mod util;
 
 use echoloc_schemas::bus::{self, Delivery};
 use echoloc_schemas::recording::Recording;
-use echoloc_schemas::{topic, FrameSource, Prediction, SensorFrame, Task, Truth};
+use echoloc_schemas::{topic, Prediction, SensorFrame, Task, Truth};
 use echoloc_sim::{RawConfig, Settings};
 use std::process::Command;
 use std::time::Duration;
@@ -27,9 +27,10 @@ fn frames_of(
         ..Default::default()
     })
     .unwrap();
-    let mut sim = echoloc_sim::sim::Simulation::new(settings.sim).unwrap();
+    let mut sim = echoloc_sim::simulator(settings.sim).unwrap();
     let (mut s, mut t) = (vec![], vec![]);
-    while let Some(f) = sim.next().unwrap() {
+    while sim.next_seq() < frames {
+        let f = sim.step_frame();
         s.push(f.sensors);
         t.push(f.truth.unwrap());
     }
@@ -126,6 +127,53 @@ fn deploy_record_writes_every_frame_as_published_without_gaps() {
         md["recorder"]["echoloc/sensors"],
         "messages=1500 gaps=0 missing=0 duplicates=0"
     );
+}
+
+/// The SINAR model through the processes: `deploy/record --world e2-moving` holds the frames
+/// the simulator makes in this process, bit for bit, and names the robot that made them.
+#[test]
+fn deploy_record_records_the_sinar_robot_in_a_world_with_moving_obstacles() {
+    let dir = tempfile::tempdir().unwrap();
+    let out = dir.path().join("e2m.mcap");
+    let mut cmd = Command::new(root().join("deploy/record"));
+    cmd.args([
+        "--world",
+        "e2-moving",
+        "--frames",
+        "3000",
+        "--seed",
+        "4",
+        "--kidnap",
+        "2000:20",
+    ])
+    .arg("--out")
+    .arg(&out);
+    let (status, stdout, stderr) = run(cmd, MINUTE);
+    assert!(status.success(), "deploy/record failed:\n{stderr}");
+    assert!(
+        stdout.contains("echoloc/sensors: 3000 messages, 0 gaps"),
+        "{stdout}"
+    );
+    assert!(!stderr.contains("ERROR"), "{stderr}");
+    let r = Recording::open(&out).unwrap();
+    let robot = r.robot().unwrap();
+    assert_eq!(robot, echoloc_schemas::Robot::sinar());
+    let (_, sensors) = r.read_robot_frames(&topic::sensors()).unwrap();
+    let truth = r.read(&topic::truth()).unwrap();
+    let (want_s, want_t) = frames_of("e2-moving", 4, 3000, &["2000:20"]);
+    assert!(
+        sensors == want_s,
+        "recorded SINAR frames differ from the simulated ones"
+    );
+    assert!(
+        truth == want_t,
+        "recorded SINAR truth differs from the simulated one"
+    );
+    assert_eq!(truth[2000].kidnapped, 1);
+    assert_eq!(sensors[0].inputs().len(), 18);
+    let md: std::collections::BTreeMap<_, _> = r.metadata().unwrap().into_iter().collect();
+    assert_eq!(md["run"]["frame_period_ns"], "10000000");
+    assert_eq!(md["run"]["world"], "e2-moving");
 }
 
 #[test]

@@ -19,14 +19,17 @@
 #![warn(missing_docs)]
 
 pub mod controller;
+pub mod explorer;
 pub mod sim;
+pub mod sinar;
 pub use echoloc_ir as ir;
 pub use echoloc_world as world;
 
 use echoloc_schemas::bus::{self, BusError, Delivery};
 use echoloc_schemas::progress::{Phase, StateReader, StateWriter};
+use echoloc_schemas::robot::SINAR_RANGE_DU;
 use echoloc_schemas::source::{SourcePublisher, SourceSpec};
-use echoloc_schemas::FrameSource;
+use echoloc_schemas::{Robot, SourceFrame};
 use ir::Noise;
 use serde::{Deserialize, Serialize};
 use sim::{Kidnap, SimOptions, Simulation};
@@ -215,6 +218,16 @@ impl Settings {
         let world_name = raw.world.clone().unwrap_or_else(|| "p2".into());
         let world = World::load(world::resolve(&world_name, &dir)?)?;
 
+        let sinar = world.robot == world::RobotKind::Sinar;
+        if sinar && raw.sensor_range.is_some() {
+            return Err(bad(
+                "sensor-range",
+                format!(
+                    "world {} is for the SINAR model, whose 17 distance sensors have a fixed range of 300 d.u. ({} m)",
+                    world.name, world.sensor_range
+                ),
+            ));
+        }
         let sensor_range = raw.sensor_range.unwrap_or(world.sensor_range);
         if !(sensor_range.is_finite() && (0.005..=2.0).contains(&sensor_range)) {
             return Err(bad(
@@ -223,10 +236,19 @@ impl Settings {
             ));
         }
         let noise = match raw.noise.as_deref() {
+            None if sinar => Noise::Relative(sinar::NOISE_SD_DU / SINAR_RANGE_DU),
             None => Noise::Relative(0.3),
-            Some("calibrated") => Noise::Calibrated,
+            Some("calibrated") if !sinar => Noise::Calibrated,
             Some(s) => match s.parse::<f64>() {
                 Ok(v) if v.is_finite() && (0.0..=2.0).contains(&v) => Noise::Relative(v),
+                _ if sinar => {
+                    return Err(bad(
+                        "noise",
+                        format!(
+                            "'{s}': expected the SINAR sensors' standard deviation as a fraction of their range, in 0..=2 (the paper's N(0, 60 d.u.): 0.2)"
+                        ),
+                    ))
+                }
                 _ => {
                     return Err(bad(
                         "noise",
@@ -237,7 +259,12 @@ impl Settings {
                 }
             },
         };
-        let period_ms = raw.frame_period_ms.unwrap_or(DEFAULT_FRAME_PERIOD_MS);
+        let default_period = if sinar {
+            sinar::ITERATION_MS
+        } else {
+            DEFAULT_FRAME_PERIOD_MS
+        };
+        let period_ms = raw.frame_period_ms.unwrap_or(default_period);
         if !(period_ms.is_finite() && period_ms > 0.0 && period_ms <= 10_000.0) {
             return Err(bad(
                 "frame-period",
@@ -354,6 +381,89 @@ pub fn world_reference(w: &World) -> String {
     }
 }
 
+/// A simulation of one robot in one world, as the run loop drives it: the e-puck's
+/// ([`Simulation`]) or the SINAR model's ([`sinar::SinarSimulation`]).
+pub trait Simulator {
+    /// The robot simulated, as its frames describe it.
+    fn robot(&self) -> &Robot;
+    /// The `seq` of the next frame.
+    fn next_seq(&self) -> u64;
+    /// Simulates one frame period and returns what the robot sensed at its end.
+    fn step_frame(&mut self) -> SourceFrame;
+    /// Everything the next frame depends on; restored, the same frames follow, bit for bit.
+    fn save(&self, w: &mut StateWriter);
+    /// Continues from a saved state; `false` (nothing changed) if it does not fit.
+    fn restore(&mut self, r: &mut StateReader) -> bool;
+    /// Continues at frame `seq` (a live run's restart).
+    fn skip_to(&mut self, seq: u64);
+    /// MuJoCo steps taken so far (0 for a kinematic robot).
+    fn physics_steps(&self) -> u64;
+    /// How often MuJoCo reported an instability (should stay 0).
+    fn instability_warnings(&self) -> i32;
+}
+
+impl Simulator for Simulation {
+    fn robot(&self) -> &Robot {
+        Simulation::robot(self)
+    }
+    fn next_seq(&self) -> u64 {
+        Simulation::next_seq(self)
+    }
+    fn step_frame(&mut self) -> SourceFrame {
+        Simulation::step_frame(self)
+    }
+    fn save(&self, w: &mut StateWriter) {
+        Simulation::save(self, w)
+    }
+    fn restore(&mut self, r: &mut StateReader) -> bool {
+        Simulation::restore(self, r)
+    }
+    fn skip_to(&mut self, seq: u64) {
+        Simulation::skip_to(self, seq)
+    }
+    fn physics_steps(&self) -> u64 {
+        Simulation::physics_steps(self)
+    }
+    fn instability_warnings(&self) -> i32 {
+        Simulation::instability_warnings(self)
+    }
+}
+
+impl Simulator for sinar::SinarSimulation {
+    fn robot(&self) -> &Robot {
+        sinar::SinarSimulation::robot(self)
+    }
+    fn next_seq(&self) -> u64 {
+        sinar::SinarSimulation::next_seq(self)
+    }
+    fn step_frame(&mut self) -> SourceFrame {
+        sinar::SinarSimulation::step_frame(self)
+    }
+    fn save(&self, w: &mut StateWriter) {
+        sinar::SinarSimulation::save(self, w)
+    }
+    fn restore(&mut self, r: &mut StateReader) -> bool {
+        sinar::SinarSimulation::restore(self, r)
+    }
+    fn skip_to(&mut self, seq: u64) {
+        sinar::SinarSimulation::skip_to(self, seq)
+    }
+    fn physics_steps(&self) -> u64 {
+        0
+    }
+    fn instability_warnings(&self) -> i32 {
+        0
+    }
+}
+
+/// The simulation of the robot the world is built for.
+pub fn simulator(opts: SimOptions) -> Result<Box<dyn Simulator>, SimError> {
+    Ok(match opts.world.robot {
+        world::RobotKind::Epuck => Box::new(Simulation::new(opts)?),
+        world::RobotKind::Sinar => Box::new(sinar::SinarSimulation::new(opts)?),
+    })
+}
+
 /// What a run did.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct RunStats {
@@ -381,15 +491,12 @@ impl RunStats {
 /// Runs the simulator until its frame count or SIGINT/SIGTERM (which the iceoryx2 node
 /// catches: the loop checks it every frame and ends cleanly).
 pub fn run(settings: &Settings) -> Result<RunStats, SimError> {
-    let mut sim = Simulation::new(settings.sim.clone())?;
-    sim.start()?;
-    let result = if settings.no_bus {
-        run_without_bus(&mut sim)
+    let mut sim = simulator(settings.sim.clone())?;
+    if settings.no_bus {
+        run_without_bus(sim.as_mut(), settings)
     } else {
         run_on_bus(&mut sim, settings)
-    };
-    sim.stop()?;
-    result
+    }
 }
 
 fn progress_bar(frames: Option<u64>) -> indicatif::ProgressBar {
@@ -406,10 +513,17 @@ fn progress_bar(frames: Option<u64>) -> indicatif::ProgressBar {
     bar
 }
 
-fn stats(sim: &Simulation, frames: u64, start: Instant, late: u64, interrupted: bool) -> RunStats {
+fn stats(
+    sim: &dyn Simulator,
+    settings: &Settings,
+    frames: u64,
+    start: Instant,
+    late: u64,
+    interrupted: bool,
+) -> RunStats {
     RunStats {
         frames,
-        simulated_s: frames as f64 * sim.frame_period_ns() as f64 * 1e-9,
+        simulated_s: frames as f64 * settings.sim.frame_period_ns as f64 * 1e-9,
         wall_s: start.elapsed().as_secs_f64(),
         physics_steps: sim.physics_steps(),
         late_frames: late,
@@ -417,14 +531,14 @@ fn stats(sim: &Simulation, frames: u64, start: Instant, late: u64, interrupted: 
     }
 }
 
-fn run_without_bus(sim: &mut Simulation) -> Result<RunStats, SimError> {
+fn run_without_bus(sim: &mut dyn Simulator, settings: &Settings) -> Result<RunStats, SimError> {
     let start = Instant::now();
     let mut frames = 0;
-    while let Some(f) = sim.next()? {
-        std::hint::black_box(f);
+    while settings.sim.frames.is_none_or(|n| sim.next_seq() < n) {
+        std::hint::black_box(sim.step_frame());
         frames += 1;
     }
-    Ok(stats(sim, frames, start, 0, false))
+    Ok(stats(sim, settings, frames, start, 0, false))
 }
 
 /// Where a restarted simulator continues the stream its predecessor left. It restores the
@@ -440,7 +554,7 @@ fn resume_seq(delivery: Delivery, last: (u64, u64, u64), period_ns: u64, now_ns:
     }
 }
 
-fn run_on_bus(sim: &mut Simulation, settings: &Settings) -> Result<RunStats, SimError> {
+fn run_on_bus(sim: &mut Box<dyn Simulator>, settings: &Settings) -> Result<RunStats, SimError> {
     let config = bus::config(settings.iox_prefix.as_deref())?;
     let node = bus::node(&config, "epuck-sim")?;
     let info = settings.run_info();
@@ -487,7 +601,14 @@ fn run_on_bus(sim: &mut Simulation, settings: &Settings) -> Result<RunStats, Sim
             );
             let go = out.wait_declared(&node, timeout)?;
             let interrupted = out.finish(!go)?;
-            return Ok(stats(sim, 0, Instant::now(), 0, interrupted));
+            return Ok(stats(
+                sim.as_ref(),
+                settings,
+                0,
+                Instant::now(),
+                0,
+                interrupted,
+            ));
         }
         // The physics, the walk and the random generators after the last frame published.
         let restored = sim.restore(&mut StateReader::new(&out.resumed().state))
@@ -498,14 +619,14 @@ fn run_on_bus(sim: &mut Simulation, settings: &Settings) -> Result<RunStats, Sim
                 "{stream}: the predecessor's state does not fit; re-simulating {} frames from the seed",
                 last.0 + 1
             );
-            *sim = Simulation::new(settings.sim.clone())?;
+            *sim = simulator(settings.sim.clone())?;
             out.record().set_phase(Phase::Resuming);
             while sim.next_seq() <= last.0 {
                 sim.step_frame();
                 if sim.next_seq().is_multiple_of(256) {
                     out.record().heartbeat();
                     if bus::wait_or_stop(&node, Duration::ZERO) {
-                        return Ok(stats(sim, 0, Instant::now(), 0, true));
+                        return Ok(stats(sim.as_ref(), settings, 0, Instant::now(), 0, true));
                     }
                 }
             }
@@ -525,7 +646,7 @@ fn run_on_bus(sim: &mut Simulation, settings: &Settings) -> Result<RunStats, Sim
         }
     }
     if !out.wait_declared(&node, timeout)? {
-        return Ok(stats(sim, 0, Instant::now(), 0, true));
+        return Ok(stats(sim.as_ref(), settings, 0, Instant::now(), 0, true));
     }
 
     let bar = progress_bar(settings.sim.frames);
@@ -533,7 +654,8 @@ fn run_on_bus(sim: &mut Simulation, settings: &Settings) -> Result<RunStats, Sim
     let start = Instant::now();
     let (mut frames, mut late, mut interrupted) = (0u64, 0u64, false);
     let mut sim_state = StateWriter::new();
-    while let Some(f) = sim.next()? {
+    while settings.sim.frames.is_none_or(|n| sim.next_seq() < n) {
+        let f = sim.step_frame();
         sim.save(sim_state.clear());
         let truth = f.truth.as_slice();
         if !out.publish(&f.sensors, truth, sim_state.as_slice())? {
@@ -567,7 +689,14 @@ fn run_on_bus(sim: &mut Simulation, settings: &Settings) -> Result<RunStats, Sim
             "MuJoCo reported instabilities during the run"
         );
     }
-    Ok(stats(sim, frames, start, late, interrupted))
+    Ok(stats(
+        sim.as_ref(),
+        settings,
+        frames,
+        start,
+        late,
+        interrupted,
+    ))
 }
 
 #[cfg(test)]
@@ -579,6 +708,36 @@ mod tests {
             world: Some(world.into()),
             ..Default::default()
         }
+    }
+
+    #[test]
+    fn a_sinar_world_gets_the_sinar_defaults_and_refuses_the_e_pucks_settings() {
+        let s = Settings::from_raw(raw("e2")).unwrap();
+        assert_eq!(s.sim.frame_period_ns, 10_000_000);
+        assert_eq!(s.sim.noise, Noise::Relative(0.2));
+        assert_eq!(s.sim.world.robot, world::RobotKind::Sinar);
+        let e = Settings::from_raw(RawConfig {
+            sensor_range: Some(0.15),
+            ..raw("e2")
+        })
+        .unwrap_err()
+        .to_string();
+        assert!(e.contains("sensor-range") && e.contains("300 d.u."), "{e}");
+        let e = Settings::from_raw(RawConfig {
+            noise: Some("calibrated".into()),
+            ..raw("e3")
+        })
+        .unwrap_err()
+        .to_string();
+        assert!(e.contains("noise") && e.contains("N(0, 60 d.u.)"), "{e}");
+        // The simulation made for it is the SINAR model's, with 17 ranges and 1 actuator.
+        let mut sim = simulator(s.sim).unwrap();
+        assert_eq!(sim.robot().name, "sinar");
+        let f = sim.step_frame();
+        assert_eq!(
+            (f.sensors.ranges().len(), f.sensors.actuators().len()),
+            (17, 1)
+        );
     }
 
     #[test]

@@ -3,7 +3,7 @@
 
 use crate::controller::PathFollower;
 use crate::ir::{IrModel, Noise};
-use crate::world::World;
+use crate::world::{RobotKind, World};
 use crate::SimError;
 use echoloc_mujoco::{Actuator, Data, Joint, Model, Sensor};
 use echoloc_schemas::progress::{StateReader, StateWriter};
@@ -158,6 +158,20 @@ fn check_points(model: &Arc<Model>, world: &World) -> Result<(), SimError> {
 impl Simulation {
     /// Loads the world's MJCF and places the robot at the world's start point.
     pub fn new(mut opts: SimOptions) -> Result<Simulation, SimError> {
+        let Some(toward) = opts
+            .world
+            .start_toward
+            .filter(|_| opts.world.robot == RobotKind::Epuck)
+        else {
+            return Err(SimError::Config {
+                field: "world".into(),
+                message: format!(
+                    "{} is a world for robot {}, not the e-puck",
+                    opts.world.metadata_path.display(),
+                    opts.world.robot.name()
+                ),
+            });
+        };
         let mjcf = opts.world.mjcf_path.clone();
         let err = mujoco_err(&mjcf);
         let model = Arc::new(Model::from_file(&mjcf).map_err(&err)?);
@@ -219,7 +233,7 @@ impl Simulation {
             data,
             robot,
             steps_per_frame: opts.frame_period_ns / timestep_ns,
-            follower: PathFollower::new(world.start, world.start_toward),
+            follower: PathFollower::new(world.start, toward),
             control_rng,
             noise_rng,
             seq: 0,
@@ -229,7 +243,7 @@ impl Simulation {
         };
         let (from, to) = (
             world_point(&sim, sim.opts.world.start),
-            world_point(&sim, sim.opts.world.start_toward),
+            world_point(&sim, toward),
         );
         sim.place(from, (to.1 - from.1).atan2(to.0 - from.0));
         Ok(sim)

@@ -88,6 +88,11 @@ pub enum Error {
         /// [`HEADER_VERSION`].
         expected: i32,
     },
+    /// A body that must be moved by its pose (`mocap="true"`) is not.
+    #[error(
+        "body '{0}' is not a mocap body (it needs mocap=\"true\" to be moved by the simulator)"
+    )]
+    NotMocap(String),
     /// MuJoCo could not allocate the simulation data.
     #[error("mj_makeData failed (out of memory?)")]
     MakeData,
@@ -269,6 +274,50 @@ fn rotate_inverse(q: [f64; 4], v: [f64; 3]) -> [f64; 3] {
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub struct Actuator(pub usize);
 
+/// A body the simulator moves by setting its pose (`mocap="true"`), with its geoms in its own
+/// frame: a kinematic robot, a moving obstacle, something that appears and disappears.
+#[derive(Debug, Clone, PartialEq)]
+pub struct MocapBody {
+    /// Its body id (what [`Data::ray`] excludes).
+    pub body: usize,
+    /// Its index among the mocap bodies (what [`Data::set_mocap_pose`] takes).
+    pub mocap: usize,
+    /// Its position in the MJCF, m, world frame.
+    pub pos: [f64; 3],
+    /// Its orientation in the MJCF, unit quaternion (w, x, y, z).
+    pub quat: [f64; 4],
+    /// Its geoms.
+    pub geoms: Vec<BodyGeom>,
+}
+
+/// A geom of a body, in the body's frame.
+#[derive(Debug, Clone, PartialEq)]
+pub struct BodyGeom {
+    /// Geom id.
+    pub id: usize,
+    /// Its shape.
+    pub shape: GeomShape,
+    /// MuJoCo's size parameters, m.
+    pub size: [f64; 3],
+    /// Centre in the body's frame, m.
+    pub pos: [f64; 3],
+    /// Orientation in the body's frame, unit quaternion (w, x, y, z).
+    pub quat: [f64; 4],
+}
+
+fn geom_shape(t: ffi::mjtGeom) -> GeomShape {
+    match t {
+        ffi::mjGEOM_PLANE => GeomShape::Plane,
+        ffi::mjGEOM_HFIELD => GeomShape::HeightField,
+        ffi::mjGEOM_SPHERE => GeomShape::Sphere,
+        ffi::mjGEOM_CAPSULE => GeomShape::Capsule,
+        ffi::mjGEOM_ELLIPSOID => GeomShape::Ellipsoid,
+        ffi::mjGEOM_CYLINDER => GeomShape::Cylinder,
+        ffi::mjGEOM_BOX => GeomShape::Box,
+        _ => GeomShape::Mesh,
+    }
+}
+
 impl Model {
     /// Loads and compiles an MJCF file (its `<include>`s are relative to it).
     pub fn from_file(path: impl AsRef<Path>) -> Result<Model, Error> {
@@ -432,6 +481,70 @@ impl Model {
         self.id(ffi::mjOBJ_ACTUATOR, "actuator", name).map(Actuator)
     }
 
+    /// A mocap body by name, with its geoms.
+    pub fn mocap_body(&self, name: &str) -> Result<MocapBody, Error> {
+        let body = self.id(ffi::mjOBJ_BODY, "body", name)?;
+        let m = self.raw();
+        // SAFETY: mj_name2id returned a body id, < nbody, the row count of body_mocapid,
+        // body_geomadr, body_geomnum, body_pos (3 wide) and body_quat (4 wide); the compiler lays a body's geoms out at
+        // geom_adr..geom_adr + geom_num, each < ngeom, the row count of geom_type, geom_size
+        // (3 wide), geom_pos (3) and geom_quat (4).
+        unsafe {
+            let mocap = usize::try_from(*m.body_mocapid.add(body))
+                .map_err(|_| Error::NotMocap(name.to_string()))?;
+            let pos = [0, 1, 2].map(|k| *m.body_pos.add(3 * body + k));
+            let quat = [0, 1, 2, 3].map(|k| *m.body_quat.add(4 * body + k));
+            let adr = (*m.body_geomadr.add(body)).max(0) as usize;
+            let num = (*m.body_geomnum.add(body)).max(0) as usize;
+            let geoms = (adr..adr + num)
+                .map(|g| {
+                    let row = |p: *const f64, k: usize| -> Vec<f64> {
+                        (0..k).map(|i| *p.add(k * g + i)).collect()
+                    };
+                    let (size, pos, quat) =
+                        (row(m.geom_size, 3), row(m.geom_pos, 3), row(m.geom_quat, 4));
+                    BodyGeom {
+                        id: g,
+                        shape: geom_shape(*m.geom_type.add(g) as ffi::mjtGeom),
+                        size: [size[0], size[1], size[2]],
+                        pos: [pos[0], pos[1], pos[2]],
+                        quat: [quat[0], quat[1], quat[2], quat[3]],
+                    }
+                })
+                .collect();
+            Ok(MocapBody {
+                body,
+                mocap,
+                pos,
+                quat,
+                geoms,
+            })
+        }
+    }
+
+    /// Number of geoms.
+    pub fn ngeom(&self) -> usize {
+        self.raw().ngeom.max(0) as usize
+    }
+
+    /// The colour of geom `geom` (each 0..1): its own, or its material's when it has one.
+    /// Panics if `geom` is not a geom of this model.
+    pub fn geom_rgba(&self, geom: usize) -> [f32; 4] {
+        let m = self.raw();
+        assert!(geom < m.ngeom.max(0) as usize, "geom {geom} of {}", m.ngeom);
+        // SAFETY: geom < ngeom (checked), the row count of geom_matid and geom_rgba (4 wide);
+        // geom_matid is -1 or < nmat, the row count of mat_rgba (4 wide).
+        unsafe {
+            let matid = *m.geom_matid.add(geom);
+            let p = if matid >= 0 {
+                m.mat_rgba.add(4 * matid as usize)
+            } else {
+                m.geom_rgba.add(4 * geom)
+            };
+            [*p, *p.add(1), *p.add(2), *p.add(3)]
+        }
+    }
+
     /// Whether a body of that name exists.
     pub fn has_body(&self, name: &str) -> bool {
         self.id(ffi::mjOBJ_BODY, "body", name).is_ok()
@@ -447,26 +560,18 @@ impl Model {
         let n = m.ngeom.max(0) as usize;
         let mut out = Vec::new();
         for g in 0..n {
-            // SAFETY: every geom_* array has ngeom rows of the documented width, body_weldid has
-            // nbody entries and geom_bodyid < nbody, mat_rgba has nmat rows and geom_matid is
+            // SAFETY: every geom_* array has ngeom rows of the documented width, body_weldid and
+            // body_mocapid have nbody entries and geom_bodyid < nbody, mat_rgba has nmat rows and geom_matid is
             // -1 or < nmat (MuJoCo's compiler guarantees these for a model it returns);
             // geom_xpos / geom_xmat are mjData arrays of ngeom rows, filled by mj_forward.
             // Nothing writes to the model or the data while we read.
             let geom = unsafe {
                 let body = *m.geom_bodyid.add(g) as usize;
-                if *m.body_weldid.add(body) != 0 {
+                // A mocap body is welded to the world in MuJoCo's tree, but the simulator moves it.
+                if *m.body_weldid.add(body) != 0 || *m.body_mocapid.add(body) >= 0 {
                     continue;
                 }
-                let shape = match *m.geom_type.add(g) as ffi::mjtGeom {
-                    ffi::mjGEOM_PLANE => GeomShape::Plane,
-                    ffi::mjGEOM_HFIELD => GeomShape::HeightField,
-                    ffi::mjGEOM_SPHERE => GeomShape::Sphere,
-                    ffi::mjGEOM_CAPSULE => GeomShape::Capsule,
-                    ffi::mjGEOM_ELLIPSOID => GeomShape::Ellipsoid,
-                    ffi::mjGEOM_CYLINDER => GeomShape::Cylinder,
-                    ffi::mjGEOM_BOX => GeomShape::Box,
-                    _ => GeomShape::Mesh,
-                };
+                let shape = geom_shape(*m.geom_type.add(g) as ffi::mjtGeom);
                 let row3 = |p: *const f64| [*p, *p.add(1), *p.add(2)];
                 let mut quat = [1.0, 0.0, 0.0, 0.0];
                 ffi::mju_mat2Quat(quat.as_mut_ptr(), d.geom_xmat.add(9 * g));
@@ -573,6 +678,12 @@ impl Data {
     /// writing `qpos`.
     pub fn forward(&mut self) {
         unsafe { ffi::mj_forward(self.m(), self.ptr.as_ptr()) }
+    }
+
+    /// Recomputes the positions of bodies and geoms alone (`mj_kinematics`): enough for
+    /// [`Data::ray`] after moving mocap bodies, far cheaper than [`Data::forward`].
+    pub fn kinematics(&mut self) {
+        unsafe { ffi::mj_kinematics(self.m(), self.ptr.as_ptr()) }
     }
 
     /// Back to the model's initial state.
@@ -731,8 +842,11 @@ impl Data {
             };
             let g = usize::try_from(geom).ok().filter(|_| d >= 0.0)?;
             // SAFETY: mj_ray returned a geom id, < ngeom, the length of geom_bodyid;
-            // geom_bodyid < nbody, the length of body_weldid.
-            let welded = unsafe { *m.body_weldid.add(*m.geom_bodyid.add(g) as usize) == 0 };
+            // geom_bodyid < nbody, the length of body_weldid and body_mocapid.
+            let welded = unsafe {
+                let body = *m.geom_bodyid.add(g) as usize;
+                *m.body_weldid.add(body) == 0 && *m.body_mocapid.add(body) < 0
+            };
             if welded {
                 return Some(travelled + d);
             }
@@ -744,6 +858,52 @@ impl Data {
             }
         }
         None
+    }
+
+    /// Puts mocap body `mocap` (its [`MocapBody::mocap`] index) at `pos` (m, world frame),
+    /// turned by `yaw` (rad) about +z. Takes effect at the next [`Data::kinematics`] or step.
+    /// Panics if `mocap` is not a mocap index of this model.
+    pub fn set_mocap_pose(&mut self, mocap: usize, pos: [f64; 3], yaw: f64) {
+        let n = self.model.raw().nmocap.max(0) as usize;
+        assert!(mocap < n, "mocap index {mocap} of {n}");
+        let quat = [(yaw / 2.0).cos(), 0.0, 0.0, (yaw / 2.0).sin()];
+        // SAFETY: mocap_pos and mocap_quat have nmocap rows of 3 and 4 (mj_makeData);
+        // mocap < nmocap (checked); `&mut self` is the only access to this data.
+        unsafe {
+            let d = self.ptr.as_mut();
+            std::ptr::copy_nonoverlapping(pos.as_ptr(), d.mocap_pos.add(3 * mocap), 3);
+            std::ptr::copy_nonoverlapping(quat.as_ptr(), d.mocap_quat.add(4 * mocap), 4);
+        }
+    }
+
+    /// The nearest geom of any kind along a ray from `from` (m, world frame) in direction
+    /// `dir` (a unit vector), as of the last kinematics: its distance (m) and id. Geoms of body
+    /// `exclude` (the robot casting the ray) are seen through. `None` if it meets nothing.
+    pub fn ray(
+        &self,
+        from: [f64; 3],
+        dir: [f64; 3],
+        exclude: Option<usize>,
+    ) -> Option<(f64, usize)> {
+        let mut geom: i32 = -1;
+        let exclude = exclude.map_or(-1, |b| b as i32);
+        // SAFETY: the live model and its data (`&self`: nothing mutates them meanwhile);
+        // `from` and `dir` are 3 numbers each, as mj_ray reads; a null geomgroup means every
+        // group; `geom` is one writable int.
+        let d = unsafe {
+            ffi::mj_ray(
+                self.m(),
+                self.ptr.as_ptr(),
+                from.as_ptr(),
+                dir.as_ptr(),
+                std::ptr::null(),
+                1,
+                exclude,
+                &mut geom,
+            )
+        };
+        let g = usize::try_from(geom).ok().filter(|_| d >= 0.0)?;
+        Some((d, g))
     }
 
     /// How often MuJoCo's instability warnings (bad qacc, bad qpos/qvel, contact overflow)

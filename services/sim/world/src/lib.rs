@@ -61,23 +61,58 @@ struct RawWorld {
     name: String,
     #[serde(default)]
     description: String,
+    #[serde(default)]
+    robot: Option<String>,
     mjcf: PathBuf,
-    sensor_range: f64,
+    sensor_range: Option<f64>,
     start: RawStart,
+    #[serde(default)]
     speed: Vec<RawSpeed>,
     point: Vec<RawPoint>,
+    #[serde(default)]
     edges: Vec<[String; 2]>,
     #[serde(default)]
     room: Vec<RawRegion>,
     #[serde(default)]
     event: Vec<RawEvent>,
+    #[serde(default)]
+    obstacle: Vec<RawObstacle>,
+    #[serde(default)]
+    blinker: Vec<RawBlinker>,
+    #[serde(default)]
+    target: Vec<RawTarget>,
 }
 
 #[derive(Debug, Deserialize)]
 #[serde(deny_unknown_fields, rename_all = "kebab-case")]
 struct RawStart {
     point: String,
-    toward: String,
+    toward: Option<String>,
+    heading_deg: Option<f64>,
+}
+
+#[derive(Debug, Deserialize)]
+#[serde(deny_unknown_fields, rename_all = "kebab-case")]
+struct RawObstacle {
+    body: String,
+    path: Vec<[f64; 2]>,
+    speed: f64,
+    #[serde(default)]
+    back_and_forth: bool,
+}
+
+#[derive(Debug, Deserialize)]
+#[serde(deny_unknown_fields, rename_all = "kebab-case")]
+struct RawBlinker {
+    body: String,
+    on_mean_s: f64,
+    off_mean_s: f64,
+}
+
+#[derive(Debug, Deserialize)]
+#[serde(deny_unknown_fields, rename_all = "kebab-case")]
+struct RawTarget {
+    body: String,
 }
 
 #[derive(Debug, Deserialize)]
@@ -159,6 +194,51 @@ pub struct SpeedTier {
     pub speed: f64,
 }
 
+/// Which robot a world is built for: what its MJCF includes and how the simulator drives it.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum RobotKind {
+    /// The e-puck (`epuck.xml`): wheels in MuJoCo's physics, a random walk on the path graph.
+    Epuck,
+    /// The SINAR model (`sinar.xml`): a kinematic round body at constant speed, steered by a
+    /// reactive explorer (see `services/sim/src/sinar.rs`).
+    Sinar,
+}
+
+impl RobotKind {
+    /// Its name in a world file (`robot = "sinar"`) and in robot descriptions.
+    pub fn name(self) -> &'static str {
+        match self {
+            RobotKind::Epuck => "epuck",
+            RobotKind::Sinar => "sinar",
+        }
+    }
+}
+
+/// An obstacle that moves along a path at a constant speed (a mocap body of the MJCF).
+#[derive(Debug, Clone, PartialEq)]
+pub struct MovingObstacle {
+    /// The MJCF body it is.
+    pub body: String,
+    /// The path of its centre, m: a closed loop (back to the first vertex), or, with
+    /// `back_and_forth`, an open line it drives to the end of and back.
+    pub path: Vec<[f64; 2]>,
+    /// Its speed along the path, m/s.
+    pub speed: f64,
+    /// Drive the path to its end and back instead of round a loop.
+    pub back_and_forth: bool,
+}
+
+/// An obstacle that appears and disappears at random intervals (a mocap body of the MJCF).
+#[derive(Debug, Clone, PartialEq)]
+pub struct Blinker {
+    /// The MJCF body it is.
+    pub body: String,
+    /// Mean time it stays there, s (intervals are exponential).
+    pub on_mean_s: f64,
+    /// Mean time it stays away, s.
+    pub off_mean_s: f64,
+}
+
 /// A validated world.
 #[derive(Debug, Clone, PartialEq)]
 pub struct World {
@@ -170,13 +250,19 @@ pub struct World {
     pub metadata_path: PathBuf,
     /// The MJCF file (resolved against the metadata file's folder).
     pub mjcf_path: PathBuf,
-    /// The IR range this world is meant for, m (the paper: 5 cm events, 15 cm localisation).
+    /// The robot it is built for.
+    pub robot: RobotKind,
+    /// The range sensors' range this world is meant for, m (the e-puck: 5 cm events, 15 cm
+    /// localisation; the SINAR model's is fixed, 300 d.u.).
     pub sensor_range: f64,
     /// Start point index.
     pub start: usize,
-    /// First point the robot drives to.
-    pub start_toward: usize,
-    /// Speed tiers, nearest clearance first; the last one has `clearance_below = INFINITY`.
+    /// The e-puck: the first point it drives to (a neighbour of the start).
+    pub start_toward: Option<usize>,
+    /// The SINAR model: its heading at the start, rad.
+    pub start_heading: Option<f64>,
+    /// The e-puck: speed tiers, nearest clearance first; the last one has
+    /// `clearance_below = INFINITY`. Empty for the SINAR model (constant speed).
     pub speeds: Vec<SpeedTier>,
     /// Labelled points with the path graph.
     pub points: Vec<Point>,
@@ -184,6 +270,13 @@ pub struct World {
     pub rooms: Vec<Region>,
     /// Events.
     pub events: Vec<Event>,
+    /// Obstacles that move (SINAR worlds).
+    pub obstacles: Vec<MovingObstacle>,
+    /// Obstacles that blink (SINAR worlds).
+    pub blinkers: Vec<Blinker>,
+    /// Targets the explorer is drawn to and captures, in the order they are put back (the
+    /// MJCF bodies; SINAR worlds).
+    pub targets: Vec<String>,
 }
 
 /// The e-puck's geometry (GCtronic; Webots' calibrated model).
@@ -278,13 +371,66 @@ impl World {
         if raw.name.trim().is_empty() {
             return Err(invalid("name".into(), "must not be empty".into()));
         }
-        let range = finite("sensor-range".into(), raw.sensor_range)?;
-        if !(0.01..=1.0).contains(&range) {
-            return Err(invalid(
+        let robot = match raw.robot.as_deref() {
+            None | Some("epuck") => RobotKind::Epuck,
+            Some("sinar") => RobotKind::Sinar,
+            Some(other) => {
+                return Err(invalid(
+                    "robot".into(),
+                    format!(
+                        "unknown robot '{other}': expected \"epuck\" (the default) or \"sinar\""
+                    ),
+                ))
+            }
+        };
+        // What belongs to one robot's world and not the other's.
+        let sinar = robot == RobotKind::Sinar;
+        let only = |field: &str, present: bool, needed_by: RobotKind| -> Result<(), WorldError> {
+            let kind = if needed_by == RobotKind::Epuck {
+                "the e-puck's (the SINAR model has a fixed 300 d.u. range, a constant speed and no path graph)"
+            } else {
+                "the SINAR model's (the e-puck simulator moves nothing but the robot)"
+            };
+            if present && robot != needed_by {
+                return Err(invalid(
+                    field.into(),
+                    format!("is {kind}, but this world is for robot {}", robot.name()),
+                ));
+            }
+            Ok(())
+        };
+        only("sensor-range", raw.sensor_range.is_some(), RobotKind::Epuck)?;
+        only("speed", !raw.speed.is_empty(), RobotKind::Epuck)?;
+        only("edges", !raw.edges.is_empty(), RobotKind::Epuck)?;
+        only("start.toward", raw.start.toward.is_some(), RobotKind::Epuck)?;
+        only(
+            "start.heading-deg",
+            raw.start.heading_deg.is_some(),
+            RobotKind::Sinar,
+        )?;
+        only("obstacle", !raw.obstacle.is_empty(), RobotKind::Sinar)?;
+        only("blinker", !raw.blinker.is_empty(), RobotKind::Sinar)?;
+        only("target", !raw.target.is_empty(), RobotKind::Sinar)?;
+        let range = if sinar {
+            echoloc_schemas::robot::SINAR_RANGE_DU * echoloc_schemas::robot::SINAR_METRES_PER_DU
+        } else {
+            let range = finite(
                 "sensor-range".into(),
-                format!("{range} m is outside 0.01..=1.0 m"),
-            ));
-        }
+                raw.sensor_range.ok_or_else(|| {
+                    invalid(
+                        "sensor-range".into(),
+                        "missing: an e-puck world needs the IR range it is meant for".into(),
+                    )
+                })?,
+            )?;
+            if !(0.01..=1.0).contains(&range) {
+                return Err(invalid(
+                    "sensor-range".into(),
+                    format!("{range} m is outside 0.01..=1.0 m"),
+                ));
+            }
+            range
+        };
 
         // Points: unique names, finite coordinates.
         let mut index = HashMap::new();
@@ -352,39 +498,61 @@ impl World {
             points[ia].neighbours.push(ib);
             points[ib].neighbours.push(ia);
         }
-        // Connected: every point reachable from the first.
-        let mut seen = vec![false; points.len()];
-        let mut stack = vec![0];
-        seen[0] = true;
-        while let Some(i) = stack.pop() {
-            for &j in &points[i].neighbours {
-                if !seen[j] {
-                    seen[j] = true;
-                    stack.push(j);
+        // Connected: every point reachable from the first (the e-puck walks the graph).
+        if !sinar {
+            let mut seen = vec![false; points.len()];
+            let mut stack = vec![0];
+            seen[0] = true;
+            while let Some(i) = stack.pop() {
+                for &j in &points[i].neighbours {
+                    if !seen[j] {
+                        seen[j] = true;
+                        stack.push(j);
+                    }
                 }
             }
-        }
-        if let Some(i) = seen.iter().position(|s| !s) {
-            return Err(invalid(
-                "edges".into(),
-                format!(
-                    "point \"{}\" cannot be reached from \"{}\": the path graph must be connected",
-                    points[i].name, points[0].name
-                ),
-            ));
+            if let Some(i) = seen.iter().position(|s| !s) {
+                return Err(invalid(
+                    "edges".into(),
+                    format!(
+                        "point \"{}\" cannot be reached from \"{}\": the path graph must be connected",
+                        points[i].name, points[0].name
+                    ),
+                ));
+            }
         }
 
         let start = lookup("start.point".into(), &raw.start.point)?;
-        let start_toward = lookup("start.toward".into(), &raw.start.toward)?;
-        if !points[start].neighbours.contains(&start_toward) {
-            return Err(invalid(
-                "start.toward".into(),
-                format!(
-                    "\"{}\" is not joined to the start point \"{}\"",
-                    raw.start.toward, raw.start.point
-                ),
-            ));
-        }
+        let (start_toward, start_heading) = if sinar {
+            let h = raw.start.heading_deg.ok_or_else(|| {
+                invalid(
+                    "start.heading-deg".into(),
+                    "missing: the SINAR model starts at a point with a heading".into(),
+                )
+            })?;
+            (
+                None,
+                Some(finite("start.heading-deg".into(), h)?.to_radians()),
+            )
+        } else {
+            let toward = raw.start.toward.as_deref().ok_or_else(|| {
+                invalid(
+                    "start.toward".into(),
+                    "missing: the e-puck starts driving from a point toward a neighbour".into(),
+                )
+            })?;
+            let start_toward = lookup("start.toward".into(), toward)?;
+            if !points[start].neighbours.contains(&start_toward) {
+                return Err(invalid(
+                    "start.toward".into(),
+                    format!(
+                        "\"{}\" is not joined to the start point \"{}\"",
+                        toward, raw.start.point
+                    ),
+                ));
+            }
+            (Some(start_toward), None)
+        };
 
         // Speed tiers: increasing clearance, one default tier last.
         let mut speeds = Vec::new();
@@ -433,7 +601,7 @@ impl World {
                 speed: v,
             });
         }
-        if speeds.is_empty() {
+        if speeds.is_empty() && !sinar {
             return Err(invalid(
                 "speed".into(),
                 "at least one speed tier is needed".into(),
@@ -515,19 +683,104 @@ impl World {
                 ));
             }
         }
+        let mut obstacles = Vec::new();
+        let mut bodies = std::collections::HashSet::new();
+        let mut body = |field: String, name: &str| {
+            if name.trim().is_empty() {
+                return Err(invalid(field, "the body name must not be empty".into()));
+            }
+            if !bodies.insert(name.to_string()) {
+                return Err(invalid(
+                    field,
+                    format!("body \"{name}\" is named twice: one body can do one thing"),
+                ));
+            }
+            Ok(name.to_string())
+        };
+        for (i, o) in raw.obstacle.iter().enumerate() {
+            let field = format!("obstacle[{i}]");
+            let name = body(format!("{field}.body"), &o.body)?;
+            let v = finite(format!("{field}.speed"), o.speed)?;
+            if !(v > 0.0 && v <= MAX_OBSTACLE_SPEED) {
+                return Err(invalid(
+                    format!("{field}.speed"),
+                    format!(
+                        "{v} m/s is outside (0, {MAX_OBSTACLE_SPEED}] m/s (obstacles move slowly)"
+                    ),
+                ));
+            }
+            if o.path.len() < 2 {
+                return Err(invalid(
+                    format!("{field}.path"),
+                    format!("{} vertices, expected at least 2", o.path.len()),
+                ));
+            }
+            for (k, v) in o.path.iter().enumerate() {
+                finite(format!("{field}.path[{k}].x"), v[0])?;
+                finite(format!("{field}.path[{k}].y"), v[1])?;
+            }
+            if path_length(&o.path, !o.back_and_forth) < 1e-3 {
+                return Err(invalid(
+                    format!("{field}.path"),
+                    "is shorter than 1 mm: an obstacle that does not move is a wall".into(),
+                ));
+            }
+            obstacles.push(MovingObstacle {
+                body: name,
+                path: o.path.clone(),
+                speed: v,
+                back_and_forth: o.back_and_forth,
+            });
+        }
+        let mut blinkers = Vec::new();
+        for (i, b) in raw.blinker.iter().enumerate() {
+            let field = format!("blinker[{i}]");
+            let name = body(format!("{field}.body"), &b.body)?;
+            let mean = |key: &str, v: f64| {
+                let v = finite(format!("{field}.{key}"), v)?;
+                if !(v > 0.0 && v <= 3600.0) {
+                    return Err(invalid(
+                        format!("{field}.{key}"),
+                        format!("{v} s is outside (0, 3600] s"),
+                    ));
+                }
+                Ok(v)
+            };
+            blinkers.push(Blinker {
+                body: name,
+                on_mean_s: mean("on-mean-s", b.on_mean_s)?,
+                off_mean_s: mean("off-mean-s", b.off_mean_s)?,
+            });
+        }
+        let mut targets = Vec::new();
+        for (i, t) in raw.target.iter().enumerate() {
+            targets.push(body(format!("target[{i}].body"), &t.body)?);
+        }
+        if targets.len() == 1 {
+            return Err(invalid(
+                "target".into(),
+                "one target: the explorer captures targets in turn, so a world has none or at least two".into(),
+            ));
+        }
+
         let base = path.parent().unwrap_or(Path::new("."));
         Ok(World {
             name: raw.name,
             description: raw.description,
             metadata_path: path.to_path_buf(),
             mjcf_path: base.join(&raw.mjcf),
+            robot,
             sensor_range: range,
             start,
             start_toward,
+            start_heading,
             speeds,
             points,
             rooms,
             events,
+            obstacles,
+            blinkers,
+            targets,
         })
     }
 
@@ -555,7 +808,7 @@ impl World {
         })
     }
 
-    /// The speed for the nearest obstacle at `clearance` m.
+    /// The e-puck's speed for the nearest obstacle at `clearance` m.
     pub fn speed_for(&self, clearance: f64) -> f64 {
         self.speeds
             .iter()
@@ -603,6 +856,21 @@ pub fn contains(poly: &[[f64; 2]], x: f64, y: f64) -> bool {
         j = i;
     }
     inside
+}
+
+/// The fastest a moving obstacle may go, m/s (slower than the robots it is in the way of).
+pub const MAX_OBSTACLE_SPEED: f64 = 0.02;
+
+/// Length of a path, m; `closed` adds the way from the last vertex back to the first.
+pub fn path_length(path: &[[f64; 2]], closed: bool) -> f64 {
+    let n = path.len();
+    let segs = if closed { n } else { n.saturating_sub(1) };
+    (0..segs)
+        .map(|i| {
+            let (a, b) = (path[i], path[(i + 1) % n]);
+            (b[0] - a[0]).hypot(b[1] - a[1])
+        })
+        .sum()
 }
 
 /// Two labelled points closer than this, m, are one place.
@@ -709,7 +977,7 @@ event = [{ name = "east", polygon = [[0.5, -0.5], [1.5, -0.5], [1.5, 0.5], [0.5,
         assert_eq!(w.mjcf_path, Path::new("/w/mini.xml"));
         assert_eq!(w.points[1].neighbours, vec![0, 2]);
         assert!(w.points[1].reversible);
-        assert_eq!((w.start, w.start_toward), (0, 1));
+        assert_eq!((w.start, w.start_toward), (0, Some(1)));
         assert_eq!(w.speed_for(0.01), 0.0063);
         assert_eq!(w.speed_for(0.03), 0.0125);
         assert_eq!(w.speed_for(f64::INFINITY), 0.0125);
@@ -799,6 +1067,65 @@ event = [{ name = "east", polygon = [[0.5, -0.5], [1.5, -0.5], [1.5, 0.5], [0.5,
     }
 
     #[test]
+    fn a_world_names_its_robot_and_holds_only_what_that_robot_uses() {
+        let e = err(&MINI.replace("mjcf = ", "robot = \"unicycle\"\nmjcf = "));
+        assert!(
+            e.contains("robot") && e.contains("unknown robot 'unicycle'"),
+            "{e}"
+        );
+        let sinar = "name = \"s\"\nrobot = \"sinar\"\nmjcf = \"s.xml\"\nstart = { point = \"A\", heading-deg = 90 }\npoint = [{ name = \"A\", x = 0.0, y = 0.0 }, { name = \"B\", x = 1.0, y = 0.0 }]\n";
+        let w = World::parse(sinar, Path::new("/w/s.toml")).unwrap();
+        assert_eq!((w.robot, w.start_toward), (RobotKind::Sinar, None));
+        assert!((w.start_heading.unwrap() - std::f64::consts::FRAC_PI_2).abs() < 1e-12);
+        assert!((w.sensor_range - 0.3).abs() < 1e-12);
+        for (extra, field) in [
+            ("sensor-range = 0.15\n", "sensor-range"),
+            ("edges = [[\"A\", \"B\"]]\n", "edges"),
+            ("speed = [{ speed = 0.01 }]\n", "speed"),
+        ] {
+            let e = err(&format!("{extra}{sinar}"));
+            assert!(
+                e.contains(field) && e.contains("this world is for robot sinar"),
+                "{e}"
+            );
+        }
+        let e = err(&sinar.replace(", heading-deg = 90", ""));
+        assert!(
+            e.contains("start.heading-deg") && e.contains("missing"),
+            "{e}"
+        );
+        let e = err(&format!(
+            "{MINI}\n[[obstacle]]\nbody = \"m\"\npath = [[0, 0], [1, 0]]\nspeed = 0.01\n"
+        ));
+        assert!(e.contains("obstacle") && e.contains("robot epuck"), "{e}");
+        let moving = |body: &str, path: &str, speed: f64| {
+            format!("{sinar}\n[[obstacle]]\nbody = \"{body}\"\npath = {path}\nspeed = {speed}\n")
+        };
+        let e = err(&moving("m", "[[0, 0], [1, 0]]", 0.5));
+        assert!(
+            e.contains("obstacle[0].speed") && e.contains("slowly"),
+            "{e}"
+        );
+        let e = err(&moving("m", "[[0, 0]]", 0.01));
+        assert!(
+            e.contains("obstacle[0].path") && e.contains("at least 2"),
+            "{e}"
+        );
+        let e = err(&moving("", "[[0, 0], [1, 0]]", 0.01));
+        assert!(e.contains("obstacle[0].body"), "{e}");
+        let e = err(&format!("{sinar}\n[[target]]\nbody = \"t\"\n"));
+        assert!(e.contains("one target"), "{e}");
+        let e = err(&format!(
+            "{}[[blinker]]\nbody = \"m\"\non-mean-s = 1\noff-mean-s = 1\n",
+            moving("m", "[[0, 0], [1, 0]]", 0.01)
+        ));
+        assert!(
+            e.contains("blinker[0].body") && e.contains("named twice"),
+            "{e}"
+        );
+    }
+
+    #[test]
     fn convex_and_concave_polygons_do_not_cross_themselves() {
         let square = [[0.0, 0.0], [1.0, 0.0], [1.0, 1.0], [0.0, 1.0]];
         let l_shape = [
@@ -827,14 +1154,14 @@ event = [{ name = "east", polygon = [[0.5, -0.5], [1.5, -0.5], [1.5, 0.5], [0.5,
         );
         let e = resolve("p9", &dir).unwrap_err().to_string();
         assert!(
-            e.contains("unknown world 'p9'") && e.contains("p1, p2"),
+            e.contains("unknown world 'p9'") && e.contains("e1, e2, e2-moving, e3, p1, p2"),
             "{e}"
         );
     }
 
     #[test]
     fn the_built_in_worlds_are_valid_and_label_their_own_points() {
-        for name in ["p1", "p2"] {
+        for name in ["p1", "p2", "e1", "e2", "e2-moving", "e3"] {
             let w = World::load(worlds_dir().join(format!("{name}.toml"))).unwrap();
             assert!(w.mjcf_path.is_file(), "{}", w.mjcf_path.display());
             for (i, p) in w.points.iter().enumerate() {
@@ -854,5 +1181,20 @@ event = [{ name = "east", polygon = [[0.5, -0.5], [1.5, -0.5], [1.5, 0.5], [0.5,
         }
         let p1 = World::load(worlds_dir().join("p1.toml")).unwrap();
         assert_eq!(p1.events.len(), 4);
+        let count = |name: &str| {
+            let w = World::load(worlds_dir().join(format!("{name}.toml"))).unwrap();
+            assert_eq!(w.robot, RobotKind::Sinar);
+            (
+                w.points.len(),
+                w.events.len(),
+                w.obstacles.len(),
+                w.blinkers.len(),
+                w.targets.len(),
+            )
+        };
+        assert_eq!(count("e1"), (3, 4, 0, 1, 2));
+        assert_eq!(count("e2"), (64, 0, 0, 0, 0));
+        assert_eq!(count("e2-moving"), (64, 0, 11, 0, 0));
+        assert_eq!(count("e3"), (29, 0, 0, 0, 0));
     }
 }

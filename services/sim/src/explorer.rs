@@ -1,0 +1,320 @@
+//! The SINAR model's explorer: a hand-designed reactive controller in place of the paper's
+//! trained hierarchical networks (Antonelo et al. 2006), with the same three behaviours: it
+//! avoids obstacles, is drawn to targets, and wanders. It reads the 17 distance sensors without
+//! their noise (what the robot does is not what is being estimated; the reservoir gets the noisy
+//! readings) and the 17 colour sensors.
+//!
+//! - **Avoid.** Each sensor that sees an obstacle within its range pushes the heading away
+//!   from its side, by the square of how near it is: between two walls the pushes balance and
+//!   the robot keeps to the middle of a corridor.
+//! - **Escape.** When the middle sensors (within ±23° of ahead) see an obstacle nearer than
+//!   30 % of the range, it turns hard toward the more open side and keeps turning that way
+//!   until the way ahead is clear beyond 60 %: it turns round in dead ends and takes corners.
+//! - **Seek.** When colour sensors see a target, it steers toward them.
+//! - **Follow a wall.** It keeps 8 cm from the wall on one side (the middle of a 24 cm
+//!   corridor), rounds that wall's corners and ends (for at most half a turn: then it drives
+//!   straight on to the next wall), and changes sides at random, on average every 8.4 m: a random walker that only avoids walls drives past side corridors and
+//!   circles in rooms, while a wall follower drives down every branch and out of every room,
+//!   and changing sides keeps it from going round one loop for ever.
+//! - **Wander.** Besides it adds a slowly varying random turn (an Ornstein–Uhlenbeck
+//!   process, correlated over about 20 cm of driving), so that at each junction the branch it
+//!   takes is random and, over a long run, every corridor is driven in both directions.
+//!
+//! Its only randomness is the generator it is given: same seed, same run.
+
+use echoloc_schemas::progress::{StateReader, StateWriter};
+use rand::Rng;
+use rand_distr::StandardNormal;
+
+/// What a colour sensor sees along its ray.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Seen {
+    /// Nothing within range.
+    Nothing,
+    /// An obstacle (a wall, a moving or blinking obstacle: blue in the paper).
+    Obstacle,
+    /// A target (yellow).
+    Target,
+}
+
+/// Turn per unit of squared nearness on one side, rad per iteration.
+const AVOID_GAIN: f64 = 0.02;
+/// Obstacles farther than this fraction of the range are not avoided (the robot drives
+/// straight at them until they are near: in an open room it crosses to the far side instead
+/// of circling in the middle).
+const AVOID_REACH: f64 = 0.5;
+/// Turn toward a target per radian of its bearing, rad per iteration.
+const SEEK_GAIN: f64 = 0.02;
+/// Turn while escaping, rad per iteration (180° in 63 iterations).
+const ESCAPE_TURN: f64 = 0.05;
+/// The way ahead is blocked below this fraction of the range …
+const FRONT_BLOCKED: f64 = 0.3;
+/// … and clear again above this one.
+const FRONT_CLEAR: f64 = 0.6;
+/// The sensors that look ahead: within this angle of the heading, rad.
+const FRONT_HALF_ANGLE: f64 = 0.4;
+/// Per iteration, the wander turn decays toward 0 by this fraction (a correlation of 700
+/// iterations, 20 cm of driving) …
+const WANDER_PULL: f64 = 1.0 / 1500.0;
+/// … and takes a random step of this standard deviation, rad per iteration (a stationary
+/// spread of 0.0015 rad per iteration: a 90° turn every 30 cm or so).
+const WANDER_NOISE: f64 = 2.6e-5;
+
+/// The sensors that look at the wall followed: at least this far from the heading, rad.
+const SIDE_ANGLE: f64 = 0.78;
+/// Distance kept from the wall followed, as a fraction of the range (8 cm from the rim: the
+/// middle of a 24 cm corridor for a robot 8 cm across).
+const FOLLOW_DISTANCE: f64 = 0.27;
+/// Turn per unit of distance error from it, rad per iteration.
+const FOLLOW_GAIN: f64 = 0.03;
+/// With no wall on the side followed within this fraction of the range …
+const FOLLOW_LOST: f64 = 0.9;
+/// … it turns toward that side by this much, rad per iteration (round a corner or a wall's end
+/// 11 cm from its centre).
+const CORNER_TURN: f64 = 0.0025;
+/// It rounds a corner for at most this many iterations (half a turn), then drives straight
+/// on until it meets a wall: in the middle of a room it would otherwise circle.
+const CORNER_LIMIT: u32 = 1257;
+/// Mean distance driven before it changes the side it follows, iterations (exponential;
+/// 30,000 iterations are 8.4 m).
+const SWITCH_MEAN: f64 = 8000.0;
+
+/// The explorer's state.
+#[derive(Debug, Clone, Copy, Default, PartialEq)]
+pub struct Explorer {
+    /// The wander turn, rad per iteration.
+    pub wander: f64,
+    /// While escaping: +1 turning left, −1 right; 0 not escaping.
+    pub escape: i8,
+    /// The side whose wall it follows: +1 left, −1 right (0 before the first iteration).
+    pub follow: i8,
+    /// Iterations until it changes sides.
+    pub switch_in: u32,
+    /// Iterations since the side followed last saw a wall.
+    pub lost: u32,
+}
+
+impl Explorer {
+    /// Writes the state (see [`Explorer::restore`]).
+    pub fn save(&self, w: &mut StateWriter) {
+        w.f64(self.wander)
+            .u64(self.escape as i64 as u64)
+            .u64(self.follow as i64 as u64)
+            .u64(self.switch_in as u64)
+            .u64(self.lost as u64);
+    }
+
+    /// Reads a state [`Explorer::save`] wrote; `None` if it is not one.
+    pub fn restore(r: &mut StateReader) -> Option<Explorer> {
+        let side = |v: u64| match v as i64 {
+            -1 => Some(-1),
+            0 => Some(0),
+            1 => Some(1),
+            _ => None,
+        };
+        let e = Explorer {
+            wander: r.f64()?,
+            escape: side(r.u64()?)?,
+            follow: side(r.u64()?)?,
+            switch_in: u32::try_from(r.u64()?).ok()?,
+            lost: u32::try_from(r.u64()?).ok()?,
+        };
+        e.wander.is_finite().then_some(e)
+    }
+
+    /// The turn for this iteration, rad (positive = left), within ±`max_turn`. `near[i]` is
+    /// sensor i's noise-free distance as a fraction of its range (1 = nothing in range),
+    /// `seen[i]` what its colour sensor sees, `yaw[i]` its direction from the heading, rad.
+    pub fn turn(
+        &mut self,
+        near: &[f64],
+        seen: &[Seen],
+        yaw: &[f64],
+        max_turn: f64,
+        rng: &mut impl Rng,
+    ) -> f64 {
+        let z: f64 = rng.sample(StandardNormal);
+        self.wander += -WANDER_PULL * self.wander + WANDER_NOISE * z;
+
+        let (mut push, mut front) = (0.0, 1.0f64);
+        let (mut left_open, mut right_open) = (0.0, 0.0);
+        let (mut target_weight, mut target_bearing) = (0.0, 0.0);
+        for i in 0..near.len() {
+            match seen[i] {
+                Seen::Obstacle => {
+                    let c = (1.0 - near[i] / AVOID_REACH).max(0.0);
+                    push -= AVOID_GAIN * c * c * yaw[i].sin();
+                    if yaw[i].abs() <= FRONT_HALF_ANGLE {
+                        front = front.min(near[i]);
+                    }
+                }
+                Seen::Target => {
+                    let w = 1.1 - near[i];
+                    target_weight += w;
+                    target_bearing += w * yaw[i];
+                }
+                Seen::Nothing => {}
+            }
+            let open = if seen[i] == Seen::Obstacle {
+                near[i]
+            } else {
+                1.0
+            };
+            if yaw[i] > 0.0 {
+                left_open += open;
+            } else if yaw[i] < 0.0 {
+                right_open += open;
+            }
+        }
+        if self.switch_in == 0 {
+            self.follow = if self.follow == 0 {
+                if rng.random::<bool>() {
+                    1
+                } else {
+                    -1
+                }
+            } else {
+                -self.follow
+            };
+            let u: f64 = rng.random();
+            self.switch_in = (-SWITCH_MEAN * (1.0 - u).ln()).ceil().clamp(1.0, 1e9) as u32;
+        }
+        self.switch_in -= 1;
+        // The wall followed: the nearest obstacle its side sensors see.
+        let side = self.follow as f64;
+        let wall = (0..near.len())
+            .filter(|&i| seen[i] == Seen::Obstacle && yaw[i] * side >= SIDE_ANGLE)
+            .map(|i| near[i])
+            .fold(1.0f64, f64::min);
+        self.lost = if wall < FOLLOW_LOST {
+            0
+        } else {
+            self.lost.saturating_add(1)
+        };
+        if self.escape == 0 && front < FRONT_BLOCKED {
+            self.escape = match left_open.partial_cmp(&right_open) {
+                Some(std::cmp::Ordering::Greater) => 1,
+                Some(std::cmp::Ordering::Less) => -1,
+                _ => {
+                    if rng.random::<bool>() {
+                        1
+                    } else {
+                        -1
+                    }
+                }
+            };
+        } else if self.escape != 0 && front > FRONT_CLEAR {
+            self.escape = 0;
+        }
+        let turn = if self.escape != 0 {
+            self.escape as f64 * ESCAPE_TURN
+        } else if target_weight > 0.0 {
+            SEEK_GAIN * target_bearing / target_weight + 0.5 * push
+        } else if wall < FOLLOW_LOST {
+            // Nearer than the distance kept: away from the wall; farther: toward it. Only the
+            // other side's obstacles push.
+            let other: f64 = (0..near.len())
+                .filter(|&i| seen[i] == Seen::Obstacle && yaw[i] * side < 0.0)
+                .map(|i| {
+                    let c = (1.0 - near[i] / AVOID_REACH).max(0.0);
+                    -AVOID_GAIN * c * c * yaw[i].sin()
+                })
+                .sum();
+            side * FOLLOW_GAIN * (wall - FOLLOW_DISTANCE) + other + self.wander
+        } else if self.lost < CORNER_LIMIT {
+            side * CORNER_TURN + push + self.wander
+        } else {
+            push + self.wander
+        };
+        turn.clamp(-max_turn, max_turn)
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use rand::SeedableRng;
+    use rand_chacha::ChaCha8Rng;
+
+    fn yaws() -> Vec<f64> {
+        (0..17)
+            .map(|i| (-90.0 + 11.25 * i as f64).to_radians())
+            .collect()
+    }
+
+    #[test]
+    fn a_wall_on_the_left_turns_it_right_and_a_target_draws_it() {
+        let yaw = yaws();
+        let mut rng = ChaCha8Rng::seed_from_u64(1);
+        let mut seen = vec![Seen::Nothing; 17];
+        let mut near = vec![1.0; 17];
+        for i in 12..17 {
+            seen[i] = Seen::Obstacle;
+            near[i] = 0.4;
+        }
+        // Following the right wall (none there): the left wall pushes it right.
+        let right = Explorer {
+            follow: -1,
+            switch_in: 1000,
+            ..Explorer::default()
+        };
+        let mut e = right;
+        assert!(e.turn(&near, &seen, &yaw, 0.26, &mut rng) < -0.005);
+        // Following the left wall: 0.4 of the range is farther than it keeps, so it turns
+        // toward it; nearer than it keeps, away.
+        let left = Explorer { follow: 1, ..right };
+        let mut e = left;
+        assert!(e.turn(&near, &seen, &yaw, 0.26, &mut rng) > 0.001);
+        let mut e = left;
+        let close: Vec<f64> = near
+            .iter()
+            .map(|&n| if n < 1.0 { 0.15 } else { n })
+            .collect();
+        assert!(e.turn(&close, &seen, &yaw, 0.26, &mut rng) < -0.001);
+        // A target ahead-right.
+        let mut e = right;
+        let (mut near, mut seen) = (vec![1.0; 17], vec![Seen::Nothing; 17]);
+        near[5] = 0.5;
+        seen[5] = Seen::Target;
+        assert!(e.turn(&near, &seen, &yaw, 0.26, &mut rng) < -0.005);
+    }
+
+    #[test]
+    fn a_blocked_way_ahead_turns_it_toward_the_open_side_until_clear() {
+        let yaw = yaws();
+        let mut rng = ChaCha8Rng::seed_from_u64(2);
+        let mut e = Explorer::default();
+        let mut seen = vec![Seen::Obstacle; 17];
+        let mut near = vec![0.2; 17];
+        // Open on the right.
+        for n in near.iter_mut().take(4) {
+            *n = 0.9;
+        }
+        let t = e.turn(&near, &seen, &yaw, 0.26, &mut rng);
+        assert_eq!((e.escape, t), (-1, -ESCAPE_TURN));
+        // Still blocked, now more open on the left: it keeps its side.
+        for (i, n) in near.iter_mut().enumerate() {
+            *n = if i > 12 { 0.9 } else { 0.4 };
+        }
+        e.turn(&near, &seen, &yaw, 0.26, &mut rng);
+        assert_eq!(e.escape, -1);
+        // Clear ahead: escape ends.
+        seen.iter_mut().for_each(|s| *s = Seen::Nothing);
+        near.iter_mut().for_each(|n| *n = 1.0);
+        e.turn(&near, &seen, &yaw, 0.26, &mut rng);
+        assert_eq!(e.escape, 0);
+    }
+
+    #[test]
+    fn the_turn_never_exceeds_the_limit() {
+        let yaw = yaws();
+        let mut rng = ChaCha8Rng::seed_from_u64(3);
+        let mut e = Explorer::default();
+        for k in 0..10_000 {
+            let near: Vec<f64> = (0..17).map(|i| ((i * 7 + k) % 11) as f64 / 10.0).collect();
+            let seen = vec![Seen::Obstacle; 17];
+            let t = e.turn(&near, &seen, &yaw, 0.1, &mut rng);
+            assert!(t.abs() <= 0.1);
+        }
+    }
+}

@@ -1,0 +1,396 @@
+#!/usr/bin/env python3
+"""Writes the SINAR worlds (e1, e2, e2-moving, e3: MJCF and metadata) into this folder.
+
+The files are committed; this script is how they were made, so that a changed world is made
+again rather than edited by hand. Deterministic: it uses its own seeded generator.
+
+    python3 services/sim/worlds/make_sinar_worlds.py
+
+- e1: the events world of the paper's Fig. 3(b): a corridor with a target at each end and a
+  blinking obstacle in a gate in the middle; 4 events.
+- e2: a maze of 8 x 8 cells of 25 cm, one labelled point per cell (64), with loops.
+- e2-moving: e2 with 11 obstacles driving slowly up and down straight runs of its corridors.
+- e3: 7 x 5 cells, 3 pairs of them solid, 29 points; the walls are symmetric under a half
+  turn about the centre, so every place but the centre has a twin that looks the same.
+"""
+import os
+import random
+
+HERE = os.path.dirname(os.path.abspath(__file__))
+CELL = 0.25  # m
+HALF_T = 0.005  # wall half thickness, m
+H = 0.025  # wall half height, m
+
+HEADER = """<mujoco model="{name}">
+  <compiler angle="radian" autolimits="true"/>
+  <option timestep="0.01"/>
+  <include file="sinar.xml"/>
+  <default>
+    <default class="wall">
+      <geom type="box" rgba="0.15 0.3 0.8 1"/>
+    </default>
+  </default>
+  <worldbody>
+    <light pos="0 0 3" dir="0 0 -1"/>
+    <geom name="floor" type="plane" size="{fx} {fy} 0.01" rgba="0.92 0.92 0.92 1"/>
+"""
+FOOTER = """  </worldbody>
+</mujoco>
+"""
+
+
+def box(name, x, y, hx, hy, cls="wall"):
+    return f'    <geom name="{name}" class="{cls}" pos="{x:.4f} {y:.4f} {H}" size="{hx:.4f} {hy:.4f} {H}"/>\n'
+
+
+class Grid:
+    """A grid of cells with walls between them; cell (i, j), i along x, j along y."""
+
+    def __init__(self, nx, ny):
+        self.nx, self.ny = nx, ny
+        # wall east of (i, j): v[(i, j)]; wall north of (i, j): h[(i, j)]
+        self.v = {(i, j): True for i in range(nx - 1) for j in range(ny)}
+        self.h = {(i, j): True for i in range(nx) for j in range(ny - 1)}
+        self.solid = set()
+
+    def centre(self, i, j):
+        return (-self.nx * CELL / 2 + CELL * (i + 0.5), -self.ny * CELL / 2 + CELL * (j + 0.5))
+
+    def open_neighbours(self, i, j):
+        out = []
+        if i + 1 < self.nx and not self.v[(i, j)]:
+            out.append((i + 1, j))
+        if i > 0 and not self.v[(i - 1, j)]:
+            out.append((i - 1, j))
+        if j + 1 < self.ny and not self.h[(i, j)]:
+            out.append((i, j + 1))
+        if j > 0 and not self.h[(i, j - 1)]:
+            out.append((i, j - 1))
+        return out
+
+    def walls(self):
+        """Wall boxes, collinear neighbours merged: (name, x, y, hx, hy)."""
+        out = []
+        W, Hh = self.nx * CELL / 2, self.ny * CELL / 2
+        # outer walls: inner faces at +-W, +-Hh
+        out.append(("wall_n", 0.0, Hh + HALF_T, W + 2 * HALF_T, HALF_T))
+        out.append(("wall_s", 0.0, -Hh - HALF_T, W + 2 * HALF_T, HALF_T))
+        out.append(("wall_e", W + HALF_T, 0.0, HALF_T, Hh))
+        out.append(("wall_w", -W - HALF_T, 0.0, HALF_T, Hh))
+        # vertical walls at x between columns i and i+1: runs along j
+        for i in range(self.nx - 1):
+            x = -W + CELL * (i + 1)
+            j = 0
+            while j < self.ny:
+                if self.v[(i, j)]:
+                    k = j
+                    while k + 1 < self.ny and self.v[(i, k + 1)]:
+                        k += 1
+                    y0, y1 = -Hh + CELL * j, -Hh + CELL * (k + 1)
+                    out.append((f"wall_v{i}_{j}", x, (y0 + y1) / 2, HALF_T, (y1 - y0) / 2 + HALF_T))
+                    j = k + 1
+                else:
+                    j += 1
+        for j in range(self.ny - 1):
+            y = -Hh + CELL * (j + 1)
+            i = 0
+            while i < self.nx:
+                if self.h[(i, j)]:
+                    k = i
+                    while k + 1 < self.nx and self.h[(k + 1, j)]:
+                        k += 1
+                    x0, x1 = -W + CELL * i, -W + CELL * (k + 1)
+                    out.append((f"wall_h{i}_{j}", (x0 + x1) / 2, y, (x1 - x0) / 2 + HALF_T, HALF_T))
+                    i = k + 1
+                else:
+                    i += 1
+        # solid cells: a block filling the cell
+        for (i, j) in sorted(self.solid):
+            x, y = self.centre(i, j)
+            out.append((f"block_{i}_{j}", x, y, CELL / 2 - HALF_T, CELL / 2 - HALF_T))
+        return out
+
+    def all_walls(self):
+        return [("v", k) for k in self.v] + [("h", k) for k in self.h]
+
+    def sides(self, wall):
+        kind, (i, j) = wall
+        return ((i, j), (i + 1, j)) if kind == "v" else ((i, j), (i, j + 1))
+
+    def set_wall(self, wall, present):
+        kind, k = wall
+        (self.v if kind == "v" else self.h)[k] = present
+
+
+def find(parent, a):
+    while parent[a] != a:
+        parent[a] = parent[parent[a]]
+        a = parent[a]
+    return a
+
+
+def maze(grid, rng, extra_openings, pair=lambda w: [w]):
+    """Kruskal's maze over the non-solid cells (each removal also removes pair(w)), then
+    `extra_openings` more removals for loops."""
+    cells = [(i, j) for i in range(grid.nx) for j in range(grid.ny) if (i, j) not in grid.solid]
+    parent = {c: c for c in cells}
+    walls = grid.all_walls()
+    rng.shuffle(walls)
+    spare = []
+    for w in walls:
+        a, b = grid.sides(w)
+        if a in grid.solid or b in grid.solid:
+            continue
+        group = pair(w)
+        roots = {find(parent, c) for g in group for c in grid.sides(g)}
+        joins = all(find(parent, grid.sides(g)[0]) != find(parent, grid.sides(g)[1]) for g in group)
+        if joins and len(roots) >= 2 * len(set(group)):
+            for g in group:
+                grid.set_wall(g, False)
+                x, y = grid.sides(g)
+                parent[find(parent, x)] = find(parent, y)
+        else:
+            spare.append(w)
+    # Pairs whose cells were not joinable separately: join whatever is still apart.
+    for w in spare:
+        a, b = grid.sides(w)
+        if find(parent, a) != find(parent, b):
+            for g in pair(w):
+                grid.set_wall(g, False)
+                x, y = grid.sides(g)
+                parent[find(parent, x)] = find(parent, y)
+    roots = {find(parent, c) for c in cells}
+    assert len(roots) == 1, "maze not connected"
+    closed = [w for w in grid.all_walls() if (grid.v if w[0] == "v" else grid.h)[w[1]]
+              and not any(c in grid.solid for c in grid.sides(w))]
+    rng.shuffle(closed)
+    opened = 0
+    for w in closed:
+        if opened >= extra_openings:
+            break
+        if (grid.v if w[0] == "v" else grid.h)[w[1]]:
+            for g in pair(w):
+                grid.set_wall(g, False)
+            opened += 1
+
+
+def write(name, xml, toml):
+    with open(os.path.join(HERE, f"{name}.xml"), "w") as f:
+        f.write(xml)
+    with open(os.path.join(HERE, f"{name}.toml"), "w") as f:
+        f.write(toml)
+
+
+def points_toml(grid, names):
+    lines = ["point = ["]
+    for (i, j), n in names:
+        x, y = grid.centre(i, j)
+        lines.append(f'  {{ name = "{n}", x = {x:.4f}, y = {y:.4f} }},')
+    lines.append("]")
+    return "\n".join(lines) + "\n"
+
+
+def grid_world(name, grid, header_comment, description, extra_xml="", extra_toml=""):
+    W, Hh = grid.nx * CELL / 2, grid.ny * CELL / 2
+    xml = f"<!-- {name}: {header_comment} Made by make_sinar_worlds.py; see {name}.toml. -->\n"
+    xml += HEADER.format(name=name, fx=W + 0.1, fy=Hh + 0.1)
+    for (n, x, y, hx, hy) in grid.walls():
+        xml += box(n, x, y, hx, hy)
+    xml += extra_xml + FOOTER
+    cells = [(i, j) for j in range(grid.ny - 1, -1, -1) for i in range(grid.nx) if (i, j) not in grid.solid]
+    names = [(c, str(k + 1)) for k, c in enumerate(cells)]
+    toml = f"# {name}: {header_comment}\n# Made by make_sinar_worlds.py. Format: README.md in this folder.\n"
+    toml += f'name = "{name}"\ndescription = "{description}"\nrobot = "sinar"\nmjcf = "{name}.xml"\n'
+    toml += 'start = { point = "1", heading-deg = 0 }\n\n'
+    toml += "# One labelled point at the centre of every open cell, numbered row by row from the top left.\n"
+    toml += points_toml(grid, names) + extra_toml
+    return xml, toml, dict(names)
+
+
+def braid(grid, rng):
+    """Opens one more wall of every dead end (a cell with one way out), so that every corridor
+    is part of a loop: a reactive explorer drives through a braid maze rather than into
+    pockets it rarely finds."""
+    cells = [(i, j) for i in range(grid.nx) for j in range(grid.ny) if (i, j) not in grid.solid]
+    for c in cells:
+        if len(grid.open_neighbours(*c)) != 1:
+            continue
+        i, j = c
+        options = []
+        for w, other in ((("v", (i, j)), (i + 1, j)), (("v", (i - 1, j)), (i - 1, j)),
+                         (("h", (i, j)), (i, j + 1)), (("h", (i, j - 1)), (i, j - 1))):
+            inside = 0 <= other[0] < grid.nx and 0 <= other[1] < grid.ny and other not in grid.solid
+            if inside and (grid.v if w[0] == "v" else grid.h)[w[1]]:
+                options.append((len(grid.open_neighbours(*other)) != 1, w))
+        options.sort()  # another dead end first: one opening removes two
+        if options:
+            grid.set_wall(options[0][1], False)
+
+
+def e2_grid():
+    g = Grid(8, 8)
+    maze(g, random.Random(2), extra_openings=2)
+    braid(g, random.Random(5))
+    return g
+
+
+def make_e2():
+    g = e2_grid()
+    xml, toml, _ = grid_world(
+        "e2", g,
+        "the SINAR localisation maze (the paper's Fig. 6(a)): 8 x 8 cells of 25 cm with 24 cm corridors that all lie on loops (no dead ends); 64 points.",
+        "maze of 8 x 8 cells of 25 cm, 64 labelled points")
+    write("e2", xml, toml)
+
+
+def straight_runs(g, length):
+    """Straight corridor runs of `length` cells without a wall across (cells (i, j)..)."""
+    runs = []
+    for j in range(g.ny):
+        for i in range(g.nx - length + 1):
+            if all(not g.v[(i + k, j)] for k in range(length - 1)):
+                runs.append(("x", [(i + k, j) for k in range(length)]))
+    for i in range(g.nx):
+        for j in range(g.ny - length + 1):
+            if all(not g.h[(i, j + k)] for k in range(length - 1)):
+                runs.append(("y", [(i, j + k) for k in range(length)]))
+    return runs
+
+
+def make_e2_moving():
+    g = e2_grid()
+    rng = random.Random(7)
+    runs = straight_runs(g, 3)
+    rng.shuffle(runs)
+    chosen, used = [], set()
+    for axis, cells in runs:
+        # Not through the start cell, and no cell shared with another run.
+        if (0, g.ny - 1) in cells or set(cells) & used:
+            continue
+        chosen.append((axis, cells))
+        used |= set(cells)
+        if len(chosen) == 11:
+            break
+    assert len(chosen) == 11, f"only {len(chosen)} runs"
+    extra_xml = "    <!-- moving obstacles: mocap bodies the simulator moves along their paths -->\n"
+    extra_toml = "\n# 11 obstacles (cylinders 5 cm across) driving slowly up and down straight corridor runs\n"
+    extra_toml += "# of 3 cells, from the centre of the first cell to the centre of the last, and back.\n"
+    for k, (axis, cells) in enumerate(chosen):
+        a, b = g.centre(*cells[0]), g.centre(*cells[-1])
+        extra_xml += (f'    <body name="mover{k + 1}" mocap="true" pos="{a[0]:.4f} {a[1]:.4f} {H}">\n'
+                      f'      <geom type="cylinder" size="0.025 {H}" rgba="0.1 0.2 0.6 1"/>\n    </body>\n')
+        extra_toml += (f'[[obstacle]]\nbody = "mover{k + 1}"\npath = [[{a[0]:.4f}, {a[1]:.4f}], [{b[0]:.4f}, {b[1]:.4f}]]\n'
+                       f"speed = 0.005\nback-and-forth = true\n\n")
+    xml, toml, _ = grid_world(
+        "e2-moving", g,
+        "e2 with 11 slowly moving obstacles (the paper's E2 with moving obstacles).",
+        "e2 with 11 obstacles moving at 5 mm/s", extra_xml, extra_toml)
+    write("e2-moving", xml, toml)
+
+
+def make_e3():
+    g = Grid(7, 5)
+    turn = lambda c: (g.nx - 1 - c[0], g.ny - 1 - c[1])
+    for c in [(1, 1), (2, 3), (5, 0)]:
+        g.solid.add(c)
+        g.solid.add(turn(c))
+
+    def pair(w):
+        kind, (i, j) = w
+        # A wall's half-turn image: v east of (i, j) -> east of (nx-2-i, ny-1-j); h likewise.
+        img = ("v", (g.nx - 2 - i, g.ny - 1 - j)) if kind == "v" else ("h", (g.nx - 1 - i, g.ny - 2 - j))
+        return [w] if img == w else [w, img]
+
+    maze(g, random.Random(3), extra_openings=4, pair=pair)
+    for w in g.all_walls():
+        present = (g.v if w[0] == "v" else g.h)[w[1]]
+        for img in pair(w):
+            assert (g.v if img[0] == "v" else g.h)[img[1]] == present
+    xml, toml, _ = grid_world(
+        "e3", g,
+        "the SINAR symmetric world (the paper's Fig. 6(b)): 7 x 5 cells of 25 cm, 3 pairs of them solid, walls symmetric under a half turn about the centre; 29 points, each but the centre one with a twin that looks the same.",
+        "7 x 5 cells, symmetric under a half turn, 29 labelled points")
+    write("e3", xml, toml)
+
+
+def make_e1():
+    L, Wd = 1.0, 0.2  # half length, half width (m): a corridor 2 m x 40 cm
+    gate = 0.08  # half width of the gate in the middle, m
+    xml = ("<!-- e1: the SINAR events world (the paper's Fig. 3(b)): a corridor 2 m x 40 cm with a yellow\n"
+           "     target at each end, put back in turn as the robot captures them, and a gate 16 cm wide in\n"
+           "     the middle that a blinking obstacle closes at random intervals. Made by\n"
+           "     make_sinar_worlds.py; see e1.toml. -->\n")
+    xml += HEADER.format(name="e1", fx=L + 0.1, fy=Wd + 0.1)
+    xml += box("wall_n", 0, Wd + HALF_T, L + 2 * HALF_T, HALF_T)
+    xml += box("wall_s", 0, -Wd - HALF_T, L + 2 * HALF_T, HALF_T)
+    xml += box("wall_e", L + HALF_T, 0, HALF_T, Wd)
+    xml += box("wall_w", -L - HALF_T, 0, HALF_T, Wd)
+    stub = (Wd - gate) / 2
+    xml += box("gate_n", 0, Wd - stub, 0.02, stub)
+    xml += box("gate_s", 0, -Wd + stub, 0.02, stub)
+    xml += ('    <body name="blinker" mocap="true" pos="0 0 0.025">\n'
+            f'      <geom type="box" size="0.02 {gate:.4f} {H}" rgba="0.1 0.2 0.6 1"/>\n    </body>\n')
+    for side, x in (("east", L - 0.03), ("west", -L + 0.03)):
+        xml += (f'    <body name="target_{side}" mocap="true" pos="{x:.4f} 0 0.025">\n'
+                f'      <geom type="box" size="0.02 0.08 {H}" rgba="0.95 0.85 0.1 1"/>\n    </body>\n')
+    xml += FOOTER
+    toml = """# e1: the SINAR events world (the paper's Fig. 3(b)). Made by make_sinar_worlds.py.
+# Format: README.md in this folder. The robot drives up and down a corridor 2 m x 40 cm, drawn to
+# the target it is after (east first, then west, in turn); a blinking obstacle closes the gate
+# in the middle at random (exponential) intervals and turns it back. The 4 events are places
+# passed with a heading, as in the paper's Fig. 3(a).
+name = "e1"
+description = "corridor with a target at each end and a blinking obstacle in the middle gate, 4 events"
+robot = "sinar"
+mjcf = "e1.xml"
+start = { point = "W", heading-deg = 0 }
+
+point = [
+  { name = "W", x = -0.8, y = 0.0 },
+  { name = "G", x = -0.15, y = 0.0 },
+  { name = "E", x = 0.8, y = 0.0 },
+]
+
+[[blinker]]
+body = "blinker"
+on-mean-s = 20
+off-mean-s = 40
+
+[[target]]
+body = "target_east"
+
+[[target]]
+body = "target_west"
+
+[[event]]
+name = "1: through the gate, eastbound"
+polygon = [[-0.1, -0.2], [0.1, -0.2], [0.1, 0.2], [-0.1, 0.2]]
+heading-deg = 0
+tolerance-deg = 60
+
+[[event]]
+name = "2: at the east end, eastbound"
+polygon = [[0.7, -0.2], [0.95, -0.2], [0.95, 0.2], [0.7, 0.2]]
+heading-deg = 0
+tolerance-deg = 60
+
+[[event]]
+name = "3: through the gate, westbound"
+polygon = [[-0.1, -0.2], [0.1, -0.2], [0.1, 0.2], [-0.1, 0.2]]
+heading-deg = 180
+tolerance-deg = 60
+
+[[event]]
+name = "4: at the west end, westbound"
+polygon = [[-0.95, -0.2], [-0.7, -0.2], [-0.7, 0.2], [-0.95, 0.2]]
+heading-deg = 180
+tolerance-deg = 60
+"""
+    write("e1", xml, toml)
+
+
+if __name__ == "__main__":
+    make_e1()
+    make_e2()
+    make_e2_moving()
+    make_e3()
