@@ -13,11 +13,11 @@
 //! - **Seek.** When colour sensors see a target, it steers toward them.
 //! - **Follow a wall.** It keeps 8 cm from the wall on one side (the middle of a 24 cm
 //!   corridor), rounds that wall's corners and ends (for at most half a turn: then it drives
-//!   straight on to the next wall), and changes sides at random, on average every 8.4 m: a random walker that only avoids walls drives past side corridors and
-//!   circles in rooms, while a wall follower drives down every branch and out of every room,
+//!   straight on to the next wall), and changes sides at random, on average every 2.24 m: a random walker that only avoids
+//!   walls drives past side corridors and circles in rooms, while a wall follower drives down every branch and out of every room,
 //!   and changing sides keeps it from going round one loop for ever.
 //! - **Wander.** Besides it adds a slowly varying random turn (an Ornstein–Uhlenbeck
-//!   process, correlated over about 20 cm of driving), so that at each junction the branch it
+//!   process, correlated over about 42 cm of driving), so that at each junction the branch it
 //!   takes is random and, over a long run, every corridor is driven in both directions.
 //!
 //! Its only randomness is the generator it is given: same seed, same run.
@@ -53,11 +53,11 @@ const FRONT_BLOCKED: f64 = 0.3;
 const FRONT_CLEAR: f64 = 0.6;
 /// The sensors that look ahead: within this angle of the heading, rad.
 const FRONT_HALF_ANGLE: f64 = 0.4;
-/// Per iteration, the wander turn decays toward 0 by this fraction (a correlation of 700
-/// iterations, 20 cm of driving) …
+/// Per iteration, the wander turn decays toward 0 by this fraction (a correlation of 1500
+/// iterations, 42 cm of driving) …
 const WANDER_PULL: f64 = 1.0 / 1500.0;
 /// … and takes a random step of this standard deviation, rad per iteration (a stationary
-/// spread of 0.0015 rad per iteration: a 90° turn every 30 cm or so).
+/// spread of 2.6e-5·√750 = 7.1e-4 rad per iteration: a 90° turn in about 62 cm).
 const WANDER_NOISE: f64 = 2.6e-5;
 
 /// The sensors that look at the wall followed: at least this far from the heading, rad.
@@ -76,7 +76,7 @@ const CORNER_TURN: f64 = 0.0025;
 /// on until it meets a wall: in the middle of a room it would otherwise circle.
 const CORNER_LIMIT: u32 = 1257;
 /// Mean distance driven before it changes the side it follows, iterations (exponential;
-/// 30,000 iterations are 8.4 m).
+/// 8,000 iterations are 2.24 m, about 9 cells of 25 cm).
 const SWITCH_MEAN: f64 = 8000.0;
 
 /// The explorer's state.

@@ -264,11 +264,25 @@ impl Settings {
         } else {
             DEFAULT_FRAME_PERIOD_MS
         };
-        let period_ms = raw.frame_period_ms.unwrap_or(default_period);
-        if !(period_ms.is_finite() && period_ms > 0.0 && period_ms <= 10_000.0) {
+        if sinar
+            && raw
+                .frame_period_ms
+                .is_some_and(|p| p != sinar::ITERATION_MS)
+        {
             return Err(bad(
                 "frame-period",
-                format!("{period_ms} ms: expected a positive period up to 10 s"),
+                format!(
+                    "world {} is for the SINAR model, whose iteration is {} ms: it drives 0.28 d.u. per iteration, so another period would change its speed",
+                    world.name,
+                    sinar::ITERATION_MS
+                ),
+            ));
+        }
+        let period_ms = raw.frame_period_ms.unwrap_or(default_period);
+        if !(period_ms.is_finite() && (0.001..=10_000.0).contains(&period_ms)) {
+            return Err(bad(
+                "frame-period",
+                format!("{period_ms} ms: expected a period from 1 µs up to 10 s"),
             ));
         }
         let frame_period_ns = (period_ms * 1e6).round() as u64;
@@ -730,6 +744,13 @@ mod tests {
         .unwrap_err()
         .to_string();
         assert!(e.contains("noise") && e.contains("N(0, 60 d.u.)"), "{e}");
+        let e = Settings::from_raw(RawConfig {
+            frame_period_ms: Some(64.0),
+            ..raw("e1")
+        })
+        .unwrap_err()
+        .to_string();
+        assert!(e.contains("frame-period") && e.contains("10 ms"), "{e}");
         // The simulation made for it is the SINAR model's, with 17 ranges and 1 actuator.
         let mut sim = simulator(s.sim).unwrap();
         assert_eq!(sim.robot().name, "sinar");

@@ -97,7 +97,8 @@ fn yaw_of(q: [f64; 4]) -> f64 {
     (2.0 * (w * z + x * y)).atan2(1.0 - 2.0 * (y * y + z * z))
 }
 
-/// The footprint of a geom seen from above, if it has one the robot can meet.
+/// The footprint of a geom seen from above: boxes and upright cylinders, what SINAR worlds are
+/// built of (a lying capsule's or a sphere's would need more than a circle).
 fn footprint(shape: GeomShape, size: [f64; 3]) -> Option<Shape> {
     match shape {
         GeomShape::Box => Some(Shape::Rect(size[0], size[1])),
@@ -313,6 +314,21 @@ impl SinarSimulation {
                 yaw: yaw_of(g.quat),
             });
         }
+        if let Some(b) = world
+            .obstacles
+            .iter()
+            .map(|o| &o.body)
+            .chain(world.blinkers.iter().map(|b| &b.body))
+            .chain(&world.targets)
+            .find(|b| b.as_str() == BODY)
+        {
+            return Err(invalid(
+                "robot",
+                format!(
+                    "body \"{b}\" is the robot's; an obstacle, blinker or target is another body"
+                ),
+            ));
+        }
         let movers = |names: Vec<&str>, what: &str| -> Result<Vec<Mover>, SimError> {
             names
                 .into_iter()
@@ -433,6 +449,49 @@ impl SinarSimulation {
         };
         sim.apply();
         sim.check_paths()?;
+        // Every labelled point must hold the robot (walls only: moving obstacles in the way
+        // postpone a kidnapping): where it cannot stand, no frame has that label.
+        for (i, p) in world.points.iter().enumerate() {
+            let clear = sim
+                .walls
+                .iter()
+                .map(|w| w.distance(p.x, p.y))
+                .fold(f64::INFINITY, f64::min);
+            if clear < SINAR_RADIUS_M {
+                return Err(invalid(
+                    &format!("point \"{}\" (index {i})", p.name),
+                    format!(
+                        "at ({}, {}) is {:.1} cm from a wall or fixed obstacle of {}: the robot, {:.1} cm in radius, cannot stand there",
+                        p.x,
+                        p.y,
+                        100.0 * clear.max(0.0),
+                        world.mjcf_path.display(),
+                        100.0 * SINAR_RADIUS_M
+                    ),
+                ));
+            }
+        }
+        // A target put back must not appear on the robot, which stands at the one it captured.
+        for (i, a) in sim.targets.iter().enumerate() {
+            for (j, b) in sim.targets.iter().enumerate().filter(|(j, _)| *j != i) {
+                let (ha, hb) = (a.home(), b.home());
+                let reach = match ha.shape {
+                    Shape::Circle(r) => r,
+                    Shape::Rect(hx, hy) => hx.hypot(hy),
+                };
+                let apart = hb.distance(ha.x, ha.y) - reach;
+                let need = 2.0 * SINAR_RADIUS_M + CAPTURE_DISTANCE + OBSTACLE_GAP;
+                if apart < need {
+                    return Err(invalid(
+                        &format!("target[{j}]"),
+                        format!(
+                            "body \"{}\" is within {:.1} cm of target[{i}] (\"{}\"): put back while the robot stands at the other, it could appear on it (at least {:.1} cm apart)",
+                            world.targets[j], 100.0 * apart.max(0.0), world.targets[i], 100.0 * need
+                        ),
+                    ));
+                }
+            }
+        }
         // Blinkers start away, each due after a first off interval.
         for i in 0..sim.blink.len() {
             let off = sim.opts.world.blinkers[i].off_mean_s;
@@ -597,7 +656,7 @@ impl SinarSimulation {
                 shape: self.obstacles[i].shape,
                 x: p[0],
                 y: p[1],
-                yaw: 0.0,
+                yaw: yaw_of(self.obstacles[i].body.quat),
             }
         });
         let blinkers = self
@@ -710,7 +769,7 @@ impl SinarSimulation {
                 shape: self.obstacles[i].shape,
                 x: p[0],
                 y: p[1],
-                yaw: 0.0,
+                yaw: yaw_of(self.obstacles[i].body.quat),
             };
             if shape.distance(rx, ry) >= SINAR_RADIUS_M + OBSTACLE_GAP {
                 self.progress[i] = next;
@@ -740,7 +799,9 @@ impl SinarSimulation {
     /// Simulates one iteration and returns what the robot sensed at its end.
     pub fn step_frame(&mut self) -> SourceFrame {
         let seq = self.seq;
-        if let Some(k) = self.opts.kidnaps.iter().find(|k| k.frame == seq).copied() {
+        // Of kidnappings due now (two planned for one frame, or one postponed onto another's),
+        // the last in the plan is where the robot ends up, as in `skip_to`.
+        if let Some(k) = self.opts.kidnaps.iter().rfind(|k| k.frame == seq).copied() {
             let p = &self.opts.world.points[k.point];
             if self.clearance(p.x, p.y) >= 0.0 {
                 self.pose = (p.x, p.y, self.pose.2);
@@ -1079,7 +1140,7 @@ mod tests {
     #[test]
     fn a_target_is_seen_yellow_and_the_frame_has_17_ranges_and_the_turn() {
         let mut sim = SinarSimulation::new(options("e1", 3)).unwrap();
-        sim.pose = (0.8, 0.0, 0.0); // facing the east target, 0.17 - 0.04 m ahead
+        sim.pose = (0.8, 0.0, 0.0); // facing the east target, 0.97 - 0.02 - 0.8 - 0.04 m ahead
         sim.apply();
         sim.sense();
         assert_eq!(sim.seen[8], Seen::Target);
@@ -1305,6 +1366,36 @@ mod tests {
         let e = load(&toml.replacen("body = \"mover1\"", "body = \"ghost\"", 1));
         assert!(
             e.contains("obstacle \"ghost\"") && e.contains("no body named 'ghost'"),
+            "{e}"
+        );
+        // The robot's own body named as an obstacle.
+        let e = load(&toml.replacen("body = \"mover1\"", "body = \"sinar\"", 1));
+        assert!(e.contains("\"sinar\" is the robot's"), "{e}");
+        // A labelled point the robot cannot stand on (1 cm from the outer west wall).
+        let first = toml
+            .lines()
+            .find(|l| l.starts_with("  { name = \"1\","))
+            .unwrap();
+        let e = load(&toml.replace(first, "  { name = \"1\", x = -0.9900, y = 0.8750 },"));
+        assert!(
+            e.contains("point \"1\" (index 0)") && e.contains("cannot stand there"),
+            "{e}"
+        );
+        // Targets so near each other that one put back could appear on the robot.
+        for f in ["e1.xml", "e1.toml"] {
+            std::fs::copy(worlds.join(f), dir.path().join(f)).unwrap();
+        }
+        let xml = std::fs::read_to_string(worlds.join("e1.xml")).unwrap();
+        let near = xml.replace(
+            "<body name=\"target_west\" mocap=\"true\" pos=\"-0.9700 0 0.025\">",
+            "<body name=\"target_west\" mocap=\"true\" pos=\"0.8500 0 0.025\">",
+        );
+        assert_ne!(near, xml);
+        std::fs::write(dir.path().join("e1.xml"), near).unwrap();
+        let e1 = std::fs::read_to_string(worlds.join("e1.toml")).unwrap();
+        let e = load(&e1);
+        assert!(
+            e.contains("target[1]") && e.contains("could appear on it"),
             "{e}"
         );
         // A world whose MJCF holds the e-puck, not the SINAR robot.

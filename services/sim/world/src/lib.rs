@@ -719,6 +719,23 @@ impl World {
                 finite(format!("{field}.path[{k}].x"), v[0])?;
                 finite(format!("{field}.path[{k}].y"), v[1])?;
             }
+            if let Some((k, v)) = o
+                .path
+                .iter()
+                .enumerate()
+                .find(|(_, v)| v[0].abs().max(v[1].abs()) > 100.0)
+            {
+                return Err(invalid(
+                    format!("{field}.path[{k}]"),
+                    format!("({}, {}) is more than 100 m from the origin", v[0], v[1]),
+                ));
+            }
+            if path_length(&o.path, !o.back_and_forth) > 100.0 {
+                return Err(invalid(
+                    format!("{field}.path"),
+                    "is longer than 100 m".into(),
+                ));
+            }
             if path_length(&o.path, !o.back_and_forth) < 1e-3 {
                 return Err(invalid(
                     format!("{field}.path"),
