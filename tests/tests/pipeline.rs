@@ -151,6 +151,83 @@ fn live_predictions_through_replay_equal_the_trainers_offline_predictions() {
     assert_eq!(run_meta["world"], "p2");
 }
 
+/// The SINAR model (17 distances and the steering command) through the same stages: live from
+/// the simulator in e2-moving and through replay, the predictions equal the trainer's offline
+/// ones, and its model is refused on an e-puck's stream, naming both robots.
+#[test]
+fn the_sinar_robot_streams_through_the_pipeline_as_the_trainer_predicts() {
+    let dir = tempfile::tempdir().unwrap();
+    let (model, train) = model_of(dir.path(), "e2-moving", 4000);
+    let sinar_sim = |prefix: &Prefix, frames: &str| {
+        sim(
+            prefix,
+            &[
+                "--world",
+                "e2-moving",
+                "--frames",
+                frames,
+                "--seed",
+                "11",
+                "--delivery",
+                "lossless",
+                "--min-subscribers",
+                "2",
+            ],
+        )
+    };
+    // Live from the simulator.
+    let prefix = Prefix::new("sinar_sim");
+    let out = dir.path().join("live.mcap");
+    let mut procs = start_consumers(&prefix, &out, &model);
+    let (status, _, stderr) = run(sinar_sim(&prefix, "3000"), LONG);
+    assert!(status.success(), "{stderr}");
+    stop_in_order(&mut procs);
+    assert!(
+        procs[1].stdout().contains("300 predictions"),
+        "{}",
+        procs[1].stdout()
+    );
+    assert_live_equals_offline(&model, &out, 3000);
+    let rec = Recording::open(&out).unwrap();
+    assert_eq!(rec.robot().unwrap(), echoloc_schemas::Robot::sinar());
+    let ds: Vec<SensorFrame> = rec.read(&topic::downsampled(10)).unwrap();
+    assert_eq!(ds[0].inputs().len(), 18);
+    // Through replay of the training recording.
+    let prefix = Prefix::new("sinar_replay");
+    let out = dir.path().join("replayed.mcap");
+    let mut procs = start_consumers(&prefix, &out, &model);
+    let mut cmd = Command::new(bin("replay"));
+    cmd.arg("--iox-prefix")
+        .arg(&prefix.0)
+        .args(["--unpaced", "--min-subscribers", "2"])
+        .arg(&train);
+    let (status, _, stderr) = run(cmd, LONG);
+    assert!(status.success(), "{stderr}");
+    stop_in_order(&mut procs);
+    assert_live_equals_offline(&model, &out, 4000);
+    // The SINAR model on an e-puck's stream.
+    let epuck = Prefix::new("sinar_on_epuck");
+    let mut epuck_sim = stage(
+        &epuck,
+        "epuck-sim",
+        &["--world", "p2", "--delivery", "live"],
+    );
+    let mut epuck_ds = stage(&epuck, "downsampler", &["--d-t", "10"]);
+    let mut cmd = Command::new(bin("reservoir"));
+    cmd.args(["--iox-prefix", &epuck.0, "--model", model.to_str().unwrap()]);
+    let (status, _, stderr) = run(cmd, LONG);
+    for p in [&mut epuck_ds, &mut epuck_sim] {
+        p.signal(libc::SIGTERM);
+        p.wait(LONG);
+    }
+    assert!(
+        !status.success()
+            && stderr.contains("the model is for robot sinar (17 range sensors d0..d16")
+            && stderr.contains("comes from robot epuck (8 range sensors ps0..ps7"),
+        "{stderr}"
+    );
+}
+
 fn write_config(dir: &Path, prefix: &Prefix, model: &Path, extra: &str) -> PathBuf {
     let p = dir.join("pipeline.toml");
     std::fs::write(
@@ -380,9 +457,21 @@ fn bad_inputs_are_refused_before_anything_streams() {
         !status.success() && stderr.contains("/nonexistent/m.safetensors"),
         "{stderr}"
     );
-    // A model of world p2 on a stream of world p1 (the world travels through the downsampler).
+    // A model of world p2 on a stream of world p1 (the world travels through the downsampler),
+    // from the same robot (p1's own range is 5 cm: that robot would be refused first).
     let p1 = Prefix::new("otherworld");
-    let mut p1_sim = stage(&p1, "epuck-sim", &["--world", "p1", "--delivery", "live"]);
+    let mut p1_sim = stage(
+        &p1,
+        "epuck-sim",
+        &[
+            "--world",
+            "p1",
+            "--sensor-range",
+            "0.15",
+            "--delivery",
+            "live",
+        ],
+    );
     let mut p1_ds = stage(&p1, "downsampler", &["--d-t", "10"]);
     let mut cmd = Command::new(bin("reservoir"));
     cmd.args(["--iox-prefix", &p1.0, "--model", m]);

@@ -283,6 +283,18 @@ pub fn run(settings: &Settings) -> Result<Report, ServiceError> {
             });
         }
     }
+    // The model takes one robot's frames (checked first: another robot's frames are not even
+    // the model's inputs).
+    let robot = echoloc_schemas::robot::of_channel(&config, &input).map_err(|e| {
+        ServiceError::Mismatch {
+            path: settings.model.clone(),
+            message: format!(
+                "cannot tell which robot {} comes from: {e}",
+                in_topic.name()
+            ),
+        }
+    })?;
+    check_robot(&settings.model, &model, &robot, in_topic.name())?;
     // The classes are the places of the world the model was trained in.
     if let (Some(stream), Some(model)) = (input.attribute("world"), model.provenance.get("world")) {
         if stream != *model {
@@ -295,17 +307,6 @@ pub fn run(settings: &Settings) -> Result<Report, ServiceError> {
             });
         }
     }
-    // The model takes one robot's frames.
-    let robot = echoloc_schemas::robot::of_channel(&config, &input).map_err(|e| {
-        ServiceError::Mismatch {
-            path: settings.model.clone(),
-            message: format!(
-                "cannot tell which robot {} comes from: {e}",
-                in_topic.name()
-            ),
-        }
-    })?;
-    check_robot(&settings.model, &model, &robot, in_topic.name())?;
     let in_stream = input.stream().unwrap_or(Stream {
         id: 0,
         first_seq: 0,

@@ -323,10 +323,19 @@ pub fn wait_until(what: &str, timeout: Duration, mut ok: impl FnMut() -> bool) {
 
 /// A small locations model (d_t 10) trained on a short simulated p2 run.
 pub fn model(dir: &Path) -> (PathBuf, PathBuf) {
+    model_of(dir, "p2", 2000)
+}
+
+/// [`model`] in `world`, from a recording of `frames` frames (seed 3).
+#[allow(dead_code)]
+pub fn model_of(dir: &Path, world: &str, frames: u64) -> (PathBuf, PathBuf) {
     let rec = dir.join("train.mcap");
+    let frames = frames.to_string();
     let mut cmd = Command::new(root().join("deploy/record"));
-    cmd.args(["--world", "p2", "--frames", "2000", "--seed", "3", "--out"])
-        .arg(&rec);
+    cmd.args([
+        "--world", world, "--frames", &frames, "--seed", "3", "--out",
+    ])
+    .arg(&rec);
     let (status, _, stderr) = run(cmd, Duration::from_secs(180));
     assert!(status.success(), "{stderr}");
     let out = dir.join("models");
