@@ -192,6 +192,11 @@ pub struct RawConfig {
     /// World (name or metadata path) naming the classes (default: the recording's).
     #[arg(long)]
     pub world: Option<String>,
+    /// Whose column of the paper's Tables 2 and 4 the defaults come from: `epuck` or `sinar`
+    /// (default: the recordings' robot; `epuck` for any other robot). Recordings of the other
+    /// of the paper's two robots are refused.
+    #[arg(long)]
+    pub robot: Option<String>,
 }
 
 impl RawConfig {
@@ -206,12 +211,20 @@ impl RawConfig {
     }
 }
 
-/// The paper's defaults for a task: (d_t, leak rates, input scaling, folds).
-pub fn task_defaults(task: Task) -> (u32, Vec<f64>, f64, usize) {
-    match task {
-        Task::Events => (15, vec![0.8], 0.2, 8),
-        Task::Locations => (10, vec![0.05, 0.8, 1.0], 0.9, 7),
-        Task::Rooms => (20, vec![0.05, 0.8, 1.0], 0.9, 5),
+/// The paper's robots, whose columns of Tables 2 and 4 give the defaults.
+pub const PAPER_ROBOTS: [&str; 2] = ["epuck", "sinar"];
+
+/// The paper's defaults for a task and robot (`"sinar"`, else the e-puck's): (d_t, leak rates,
+/// input scaling, folds, readout). The paper has no SINAR rooms: they take its locations row.
+pub fn task_defaults(task: Task, robot: &str) -> (u32, Vec<f64>, f64, usize, ReadoutKind) {
+    match (task, robot == "sinar") {
+        (Task::Events, false) => (15, vec![0.8], 0.2, 8, ReadoutKind::Ridge),
+        (Task::Locations, false) => (10, vec![0.05, 0.8, 1.0], 0.9, 7, ReadoutKind::Ridge),
+        (Task::Rooms, false) => (20, vec![0.05, 0.8, 1.0], 0.9, 5, ReadoutKind::Ridge),
+        // Table 2: n_i 18, d_t 20, α 0.6, 7 folds, W_in ±0.2, ridge.
+        (Task::Events, true) => (20, vec![0.6], 0.2, 7, ReadoutKind::Ridge),
+        // Table 4: d_t 50, α 0.6, 3 folds, W_in ±0.1, least squares.
+        (Task::Locations | Task::Rooms, true) => (50, vec![0.6], 0.1, 3, ReadoutKind::LeastSquares),
     }
 }
 
@@ -248,6 +261,8 @@ pub struct Settings {
     pub seed: u64,
     /// World override.
     pub world: Option<String>,
+    /// The paper's robot whose defaults were asked for (`None`: the e-puck's, unasked).
+    pub robot: Option<String>,
 }
 
 fn bad(field: &str, message: String) -> TrainError {
@@ -266,7 +281,14 @@ impl Settings {
                 "missing: expected events, locations or rooms".into(),
             )
         })?;
-        let (d_t, leak, scaling, folds) = task_defaults(task);
+        let robot = raw.robot.clone().unwrap_or_else(|| "epuck".into());
+        if !PAPER_ROBOTS.contains(&robot.as_str()) {
+            return Err(bad(
+                "robot",
+                format!("'{robot}': expected epuck or sinar (the paper's robots, whose defaults these are)"),
+            ));
+        }
+        let (d_t, leak, scaling, folds, readout) = task_defaults(task, &robot);
         let d_t = raw.d_t.unwrap_or(d_t);
         if d_t == 0 {
             return Err(bad(
@@ -322,12 +344,13 @@ impl Settings {
             folds,
             reservoirs,
             lambdas,
-            readout: raw.readout.unwrap_or(ReadoutKind::Ridge),
+            readout: raw.readout.unwrap_or(readout),
             labels: raw.labels.unwrap_or(Labels::Validated),
             features: Features::Reservoir,
             proximity_only: false,
             seed,
             world: raw.world,
+            robot: raw.robot,
         })
     }
 }
@@ -407,6 +430,39 @@ pub fn write(path: &Path, bytes: &[u8]) -> Result<(), TrainError> {
     })
 }
 
+/// Refuses settings for one of the paper's robots on recordings of the other.
+fn check_robot_column(
+    settings: &Settings,
+    robot: &echoloc_schemas::Robot,
+    recordings: &[PathBuf],
+) -> Result<(), TrainError> {
+    match &settings.robot {
+        Some(want) if PAPER_ROBOTS.contains(&robot.name.as_str()) && robot.name != *want => {
+            Err(bad(
+                "robot",
+                format!(
+                    "the settings are the paper's for robot {want}, but {} {} robot {}: train with --robot {} (or without --robot)",
+                    recordings[0].display(),
+                    if recordings.len() > 1 { "and the others are of" } else { "is of" },
+                    robot.summary(),
+                    robot.name
+                ),
+            ))
+        }
+        _ => Ok(()),
+    }
+}
+
+/// The paper's robot whose defaults a recording's robot takes: its own if it is one of the
+/// paper's two, else the e-puck's.
+pub fn default_robot_column(robot: &echoloc_schemas::Robot) -> &'static str {
+    if robot.name == "sinar" {
+        "sinar"
+    } else {
+        "epuck"
+    }
+}
+
 /// Runs the protocol on `recordings` and writes the model and the report into `out_dir`.
 /// `progress` is told each time a reservoir is done.
 pub fn train(
@@ -434,6 +490,7 @@ pub fn train(
         });
     }
     let prepared = protocol::prepare(&segments, settings, names.len())?;
+    check_robot_column(settings, &prepared.robot, recordings)?;
     let start = std::time::Instant::now();
     let results = protocol::evaluate(settings, &prepared, progress)?;
     let seconds = start.elapsed().as_secs_f64();
@@ -671,6 +728,37 @@ mod tests {
         let s = Settings::from_raw(raw("rooms")).unwrap();
         assert_eq!((s.d_t, s.folds, s.reservoir.input_scaling), (20, 5, 0.9));
         assert_eq!(s.reservoir.spectral_radius, 0.9);
+        // The SINAR column.
+        let sinar = |task: &str| {
+            Settings::from_raw(RawConfig {
+                robot: Some("sinar".into()),
+                ..raw(task)
+            })
+            .unwrap()
+        };
+        let s = sinar("events");
+        assert_eq!((s.d_t, s.folds, s.reservoir.input_scaling), (20, 7, 0.2));
+        assert_eq!(
+            (s.reservoir.leak_rates.clone(), s.readout),
+            (vec![0.6], ReadoutKind::Ridge)
+        );
+        let s = sinar("locations");
+        assert_eq!((s.d_t, s.folds, s.reservoir.input_scaling), (50, 3, 0.1));
+        assert_eq!(
+            (
+                s.reservoir.leak_rates.clone(),
+                s.readout,
+                s.reservoir.neurons
+            ),
+            (vec![0.6], ReadoutKind::LeastSquares, 800)
+        );
+        let e = Settings::from_raw(RawConfig {
+            robot: Some("roomba".into()),
+            ..raw("events")
+        })
+        .unwrap_err()
+        .to_string();
+        assert!(e.contains("robot") && e.contains("'roomba'"), "{e}");
     }
 
     #[test]
@@ -1073,6 +1161,46 @@ mod data_tests {
         let mut w = RecordingOptions::new().create(path).unwrap();
         write_run(&mut w, robot, 3000, ranges);
         w.finish().unwrap();
+    }
+
+    #[test]
+    fn the_sinar_settings_on_an_e_puck_recording_are_refused_naming_both() {
+        let dir = tempfile::tempdir().unwrap();
+        let rec = dir.path().join("epuck.mcap");
+        record_robot(&rec, Some(&echoloc_schemas::Robot::epuck(0.15).unwrap()), 8);
+        let sinar = Settings {
+            robot: Some("sinar".into()),
+            ..settings()
+        };
+        let e = train(
+            &sinar,
+            std::slice::from_ref(&rec),
+            &dir.path().join("out"),
+            &|| {},
+        )
+        .unwrap_err()
+        .to_string();
+        assert!(
+            e.contains("robot")
+                && e.contains("the paper's for robot sinar")
+                && e.contains("epuck.mcap is of robot epuck (8 range sensors")
+                && e.contains("--robot epuck"),
+            "{e}"
+        );
+        // The e-puck's column on it is right, asked for or not.
+        for robot in [Some("epuck".to_string()), None] {
+            let s = Settings {
+                robot,
+                ..settings()
+            };
+            assert!(train(
+                &s,
+                std::slice::from_ref(&rec),
+                &dir.path().join("ok"),
+                &|| {}
+            )
+            .is_ok());
+        }
     }
 
     #[test]

@@ -83,7 +83,18 @@ fn run() -> anyhow::Result<()> {
 }
 
 fn train(a: TrainArgs) -> anyhow::Result<()> {
-    let settings = Settings::from_raw(RawConfig::layered(a.config.as_deref(), &a.settings)?)?;
+    let mut raw = RawConfig::layered(a.config.as_deref(), &a.settings)?;
+    // Unasked, the defaults are the paper's for the robot of the first recording.
+    if raw.robot.is_none() {
+        if let Some(first) = a.recordings.first() {
+            if let Ok(robot) =
+                echoloc_schemas::recording::Recording::open(first).and_then(|r| r.robot())
+            {
+                raw.robot = Some(echoloc_trainer::default_robot_column(&robot).into());
+            }
+        }
+    }
+    let settings = Settings::from_raw(raw)?;
     // Reservoirs run in parallel, one per core; the linear algebra inside each stays sequential.
     faer::set_global_parallelism(faer::Par::Seq);
     let bar = indicatif::ProgressBar::new(settings.reservoirs as u64);
