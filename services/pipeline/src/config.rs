@@ -400,6 +400,25 @@ mod tests {
     }
 
     #[test]
+    fn every_shipped_config_loads() {
+        let root = Path::new(env!("CARGO_MANIFEST_DIR")).join("../..");
+        let mut n = 0;
+        for entry in std::fs::read_dir(root.join("deploy")).unwrap() {
+            let path = entry.unwrap().path();
+            let shipped = path.extension().is_some_and(|e| e == "toml")
+                && !path.to_string_lossy().contains(".example.")
+                && std::fs::read_to_string(&path)
+                    .unwrap()
+                    .contains("[[service]]");
+            if shipped {
+                Config::load(&path, &root).unwrap_or_else(|e| panic!("{}: {e}", path.display()));
+                n += 1;
+            }
+        }
+        assert!(n >= 4, "{n} configs");
+    }
+
+    #[test]
     fn args_are_found_in_both_spellings() {
         let c = load(&format!(
             "{BASE}args = [\"--seed\", \"7\", \"--world=p1\"]\n"

@@ -28,6 +28,35 @@ pub struct Kidnap {
     pub point: usize,
 }
 
+/// Of the kidnappings planned in frames `from..to` (skipped by a live restart), the last
+/// happens at `to` instead; the others are dropped by it (the robot ends where the last put it).
+pub fn kidnap_skipped_now(kidnaps: &mut [Kidnap], from: u64, to: u64) {
+    if let Some(k) = kidnaps.iter_mut().rfind(|k| (from..to).contains(&k.frame)) {
+        k.frame = to;
+    }
+}
+
+/// Writes a generator's seed, stream and position: [`restore_rng`] gives it back, to continue
+/// with the same numbers.
+pub fn save_rng(w: &mut StateWriter, rng: &ChaCha8Rng) {
+    let pos = rng.get_word_pos();
+    w.bytes(&rng.get_seed())
+        .u64(rng.get_stream())
+        .u64(pos as u64)
+        .u64((pos >> 64) as u64);
+}
+
+/// Reads a generator [`save_rng`] wrote; `None` if it is not one.
+pub fn restore_rng(r: &mut StateReader) -> Option<ChaCha8Rng> {
+    let seed: [u8; 32] = r.bytes()?.try_into().ok()?;
+    let stream = r.u64()?;
+    let pos = r.u64()? as u128 | ((r.u64()? as u128) << 64);
+    let mut rng = ChaCha8Rng::from_seed(seed);
+    rng.set_stream(stream);
+    rng.set_word_pos(pos);
+    Some(rng)
+}
+
 /// What a simulation is made of.
 #[derive(Debug, Clone)]
 pub struct SimOptions {
@@ -351,13 +380,8 @@ impl Simulation {
             .u64(self.physics_steps)
             .u64(self.follower.from() as u64)
             .u64(self.follower.target() as u64);
-        for rng in [&self.control_rng, &self.noise_rng] {
-            let pos = rng.get_word_pos();
-            w.bytes(&rng.get_seed())
-                .u64(rng.get_stream())
-                .u64(pos as u64)
-                .u64((pos >> 64) as u64);
-        }
+        save_rng(w, &self.control_rng);
+        save_rng(w, &self.noise_rng);
         let state = self.data.state();
         w.u64(state.len() as u64);
         for v in state {
@@ -375,16 +399,7 @@ impl Simulation {
             if from >= points || target >= points {
                 return None;
             }
-            let mut rngs = Vec::new();
-            for _ in 0..2 {
-                let seed: [u8; 32] = r.bytes()?.try_into().ok()?;
-                let stream = r.u64()?;
-                let pos = r.u64()? as u128 | ((r.u64()? as u128) << 64);
-                let mut rng = ChaCha8Rng::from_seed(seed);
-                rng.set_stream(stream);
-                rng.set_word_pos(pos);
-                rngs.push(rng);
-            }
+            let rngs = vec![restore_rng(r)?, restore_rng(r)?];
             let n = r.u64()? as usize;
             let mut state = Vec::with_capacity(n.min(1 << 20));
             for _ in 0..n {
@@ -411,16 +426,7 @@ impl Simulation {
     /// between went by while no simulator ran). The robot goes on from where it was; a
     /// kidnapping planned in the skipped frames happens now.
     pub fn skip_to(&mut self, seq: u64) {
-        let from = self.seq;
-        if let Some(k) = self
-            .opts
-            .kidnaps
-            .iter_mut()
-            .filter(|k| (from..seq).contains(&k.frame))
-            .last()
-        {
-            k.frame = seq;
-        }
+        kidnap_skipped_now(&mut self.opts.kidnaps, self.seq, seq);
         self.seq = self.seq.max(seq);
     }
 

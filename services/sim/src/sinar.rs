@@ -24,7 +24,7 @@
 
 use crate::explorer::{Explorer, Seen};
 use crate::ir::Noise;
-use crate::sim::SimOptions;
+use crate::sim::{kidnap_skipped_now, restore_rng, save_rng, SimOptions};
 use crate::world::{RobotKind, World, WorldError};
 use crate::SimError;
 use echoloc_mujoco::{Data, GeomShape, MocapBody, Model};
@@ -904,13 +904,8 @@ impl SinarSimulation {
         for k in &self.opts.kidnaps {
             w.u64(k.frame);
         }
-        for rng in [&self.control_rng, &self.noise_rng] {
-            let pos = rng.get_word_pos();
-            w.bytes(&rng.get_seed())
-                .u64(rng.get_stream())
-                .u64(pos as u64)
-                .u64((pos >> 64) as u64);
-        }
+        save_rng(w, &self.control_rng);
+        save_rng(w, &self.noise_rng);
     }
 
     /// Continues from a [`SinarSimulation::save`]d state; `false` (nothing changed) if it is
@@ -961,15 +956,7 @@ impl SinarSimulation {
             for _ in 0..self.opts.kidnaps.len() {
                 s.kidnap_frames.push(r.u64()?);
             }
-            for _ in 0..2 {
-                let seed: [u8; 32] = r.bytes()?.try_into().ok()?;
-                let stream = r.u64()?;
-                let pos = r.u64()? as u128 | ((r.u64()? as u128) << 64);
-                let mut rng = ChaCha8Rng::from_seed(seed);
-                rng.set_stream(stream);
-                rng.set_word_pos(pos);
-                s.rngs.push(rng);
-            }
+            s.rngs = vec![restore_rng(r)?, restore_rng(r)?];
             let (x, y, h) = s.pose;
             let finite = [x, y, h, s.turn].iter().all(|v| v.is_finite());
             let target_ok = s.targets_fit(self.targets.len());
@@ -1002,16 +989,7 @@ impl SinarSimulation {
     /// Continues at frame `seq`, later than the next one (a live run's restart; see
     /// [`crate::sim::Simulation::skip_to`]).
     pub fn skip_to(&mut self, seq: u64) {
-        let from = self.seq;
-        if let Some(k) = self
-            .opts
-            .kidnaps
-            .iter_mut()
-            .filter(|k| (from..seq).contains(&k.frame))
-            .last()
-        {
-            k.frame = seq;
-        }
+        kidnap_skipped_now(&mut self.opts.kidnaps, self.seq, seq);
         // Blinkers due in the skipped slots change at the first one simulated.
         for b in &mut self.blink {
             b.1 = b.1.max(seq);

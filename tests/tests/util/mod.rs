@@ -348,6 +348,12 @@ pub fn model_of(dir: &Path, world: &str, frames: u64) -> (PathBuf, PathBuf) {
         "1",
         "--neurons",
         "100",
+        // The pipeline tests downsample by 10 whatever the robot (the SINAR defaults are
+        // d_t 50 and least squares, too few steps for a short recording).
+        "--d-t",
+        "10",
+        "--readout",
+        "ridge",
     ])
     .arg("--out-dir")
     .arg(&out)
