@@ -32,6 +32,16 @@ fn start_consumers(prefix: &Prefix, out: &Path, model: &Path) -> Vec<Proc> {
     vec![downsampler, reservoir, recorder]
 }
 
+/// `replay` of `recording`, unpaced, waiting for the downsampler and the recorder.
+fn replay_unpaced(prefix: &Prefix, recording: &Path) -> Command {
+    let mut cmd = Command::new(bin("replay"));
+    cmd.arg("--iox-prefix")
+        .arg(&prefix.0)
+        .args(["--unpaced", "--min-subscribers", "2"])
+        .arg(recording);
+    cmd
+}
+
 /// Stops the stages upstream first (each drains into the next), then the recorder.
 fn stop_in_order(procs: &mut [Proc]) {
     for p in procs.iter_mut() {
@@ -116,11 +126,7 @@ fn live_predictions_through_replay_equal_the_trainers_offline_predictions() {
     let prefix = Prefix::new("e2e_replay");
     let out = dir.path().join("replayed.mcap");
     let mut procs = start_consumers(&prefix, &out, &model);
-    let mut cmd = Command::new(bin("replay"));
-    cmd.arg("--iox-prefix")
-        .arg(&prefix.0)
-        .args(["--unpaced", "--min-subscribers", "2"])
-        .arg(&train);
+    let cmd = replay_unpaced(&prefix, &train);
     // The truth topic has one subscriber (the recorder): wait for it alone there.
     let (status, stdout, stderr) = run(cmd, LONG);
     assert!(status.success(), "{stderr}");
@@ -196,11 +202,7 @@ fn the_sinar_robot_streams_through_the_pipeline_as_the_trainer_predicts() {
     let prefix = Prefix::new("sinar_replay");
     let out = dir.path().join("replayed.mcap");
     let mut procs = start_consumers(&prefix, &out, &model);
-    let mut cmd = Command::new(bin("replay"));
-    cmd.arg("--iox-prefix")
-        .arg(&prefix.0)
-        .args(["--unpaced", "--min-subscribers", "2"])
-        .arg(&train);
+    let cmd = replay_unpaced(&prefix, &train);
     let (status, _, stderr) = run(cmd, LONG);
     assert!(status.success(), "{stderr}");
     stop_in_order(&mut procs);
