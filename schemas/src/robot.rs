@@ -157,9 +157,10 @@ pub const SINAR_SENSORS: usize = 17;
 pub const SINAR_RANGE_DU: f64 = 300.0;
 /// The largest direction adjustment of one SINAR iteration, degrees (left or right).
 pub const SINAR_MAX_TURN_DEG: f64 = 15.0;
-/// SINAR's body radius, m (the paper draws a small round robot without a size: 4 cm, the
-/// e-puck's size).
-pub const SINAR_RADIUS_M: f64 = 0.04;
+/// SINAR's body radius, m (the paper draws a small round robot without a size: 4 cm across,
+/// small beside its 30 cm range, so that its mazes can be small beside the paper's 50 m of
+/// driving; see `services/sim/worlds/make_sinar_worlds.py`).
+pub const SINAR_RADIUS_M: f64 = 0.02;
 
 impl Robot {
     /// The e-puck: 8 IR proximity sensors sensing to `range_m` (the simulator stretches the
@@ -638,7 +639,7 @@ mod tests {
         let back = Robot::from_json(&a.to_json(), "test").unwrap();
         assert_eq!(back, a);
         assert_eq!(back.fingerprint(), a.fingerprint());
-        // Every bit of every float comes back (the SINAR mounts are 0.04·cos(yaw)).
+        // Every bit of every float comes back (the SINAR mounts are 0.02·cos(yaw)).
         let s = Robot::sinar();
         let back = Robot::from_json(&s.to_json(), "test").unwrap();
         assert_eq!(back, s);

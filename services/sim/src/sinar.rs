@@ -7,7 +7,7 @@
 //!
 //! echoloc's choices where the paper gives no number (recorded in the robot description):
 //! - **1 d.u. = 1 mm** ([`echoloc_schemas::robot::SINAR_METRES_PER_DU`]), so the sensors reach
-//!   30 cm and the robot (4 cm in radius) drives 0.28 mm per iteration;
+//!   30 cm and the robot (2 cm in radius) drives 0.28 mm per iteration;
 //! - **one iteration = 10 ms** ([`ITERATION_MS`]), so it drives at 2.8 cm/s, about the e-puck's
 //!   3 cm/s, and the paper's 180,000 iterations are 30 minutes and 50 m of driving;
 //! - **N(0, 60) is a standard deviation of 60 d.u.** (a variance of 60 would be 7.7 d.u., 2.6 %
@@ -428,7 +428,7 @@ impl SinarSimulation {
             seq: 0,
             pose: (start.x, start.y, heading),
             turn: 0.0,
-            moved: false,
+            moved: true, // nothing blocked it before the first iteration
             explorer: Explorer::default(),
             progress: world
                 .obstacles
@@ -825,6 +825,7 @@ impl SinarSimulation {
             &self.seen,
             &self.yaws,
             self.max_turn,
+            !self.moved,
             &mut self.control_rng,
         );
         let (x, y, h) = self.pose;
@@ -1085,32 +1086,33 @@ mod tests {
         let mut opts = options("e1", 1);
         opts.noise = Noise::Relative(0.0);
         let mut sim = SinarSimulation::new(opts).unwrap();
-        // In the west half of the corridor (inner faces at y = ±0.2), facing east along it:
-        // the side sensors (d0 right, d16 left) see the walls 0.2 - 0.04 away; straight ahead
-        // (d8) the open gate and, 1.5 m off, the east target: beyond the distance sensor's
-        // range, but the colour sensor sees the target yellow.
-        sim.pose = (-0.6, 0.0, 0.0);
+        // In the west half of the corridor (inner faces at y = ±0.1), 3 cm right of its middle
+        // line, facing east along it: the side sensors (d0 right, d16 left) see the walls
+        // 0.07 - 0.02 and 0.13 - 0.02 away; straight ahead (d8) the open gate and, 75 cm off,
+        // the east target: beyond the distance sensor's range, but the colour sensor sees the
+        // target yellow.
+        sim.pose = (-0.3, -0.03, 0.0);
         sim.apply();
         sim.sense();
-        assert!((sim.clean[0] - 0.16).abs() < 1e-9, "{:?}", sim.clean);
-        assert!((sim.clean[16] - 0.16).abs() < 1e-9);
+        assert!((sim.clean[0] - 0.05).abs() < 1e-9, "{:?}", sim.clean);
+        assert!((sim.clean[16] - 0.11).abs() < 1e-9);
         assert_eq!(sim.clean[8], 0.3);
         assert_eq!((sim.seen[0], sim.seen[8]), (Seen::Obstacle, Seen::Target));
         // Noise of 60 d.u.: readings scatter around the distance by 0.06 m.
         let mut sim = SinarSimulation::new(options("e1", 2)).unwrap();
         let xs: Vec<f64> = (0..2000)
             .map(|_| {
-                sim.pose = (-0.6, 0.0, 0.0);
+                sim.pose = (-0.3, -0.03, 0.0);
                 sim.apply();
                 sim.sense();
                 let z: f64 = sim.noise_rng.sample(StandardNormal);
-                (sim.clean[0] + sim.noise_sd * z).clamp(0.0, sim.range)
+                (sim.clean[16] + sim.noise_sd * z).clamp(0.0, sim.range)
             })
             .collect();
         let mean = xs.iter().sum::<f64>() / xs.len() as f64;
         let sd = (xs.iter().map(|v| (v - mean).powi(2)).sum::<f64>() / xs.len() as f64).sqrt();
         assert!(
-            (mean - 0.16).abs() < 0.005 && (sd - 0.06).abs() < 0.005,
+            (mean - 0.11).abs() < 0.005 && (sd - 0.06).abs() < 0.005,
             "{mean} {sd}"
         );
     }
@@ -1118,11 +1120,11 @@ mod tests {
     #[test]
     fn a_target_is_seen_yellow_and_the_frame_has_17_ranges_and_the_turn() {
         let mut sim = SinarSimulation::new(options("e1", 3)).unwrap();
-        sim.pose = (0.8, 0.0, 0.0); // facing the east target, 0.97 - 0.02 - 0.8 - 0.04 m ahead
+        sim.pose = (0.4, 0.0, 0.0); // facing the east target, 0.485 - 0.01 - 0.4 - 0.02 m ahead
         sim.apply();
         sim.sense();
         assert_eq!(sim.seen[8], Seen::Target);
-        assert!((sim.clean[8] - (0.97 - 0.02 - 0.8 - 0.04)).abs() < 1e-9);
+        assert!((sim.clean[8] - (0.485 - 0.01 - 0.4 - 0.02)).abs() < 1e-9);
         let f = sim.step_frame();
         assert_eq!(
             (f.sensors.ranges().len(), f.sensors.actuators().len()),
@@ -1135,8 +1137,8 @@ mod tests {
 
     #[test]
     fn it_explores_the_maze_without_touching_a_wall() {
-        // The paper's 180,000 iterations (50 m of driving) on three seeds. A reactive explorer
-        // is a random walker, so a run can miss a few of the 64 cells; most runs see them all.
+        // The paper's 180,000 iterations (50 m of driving) on three seeds. In a maze without
+        // loops the wall follower drives down every corridor: every run sees every cell.
         for seed in 1..=3 {
             let t = tour("e2", seed, 180_000);
             let least = t.visits.values().min().unwrap();
@@ -1145,7 +1147,7 @@ mod tests {
                 t.visits.len(),
                 t.blocked
             );
-            assert!(t.visits.len() >= 60, "seed {seed}: {:?}", t.visits);
+            assert_eq!(t.visits.len(), 64, "seed {seed}: {:?}", t.visits);
             // No point holds the robot: the most visited has under 8 % of the frames.
             assert!(
                 t.visits.values().all(|&n| n < 14_400),
@@ -1185,7 +1187,7 @@ mod tests {
             let t = f.truth.unwrap();
             for (i, m) in moved.iter_mut().enumerate() {
                 let p = sim.obstacle_position(i);
-                let r = 0.025;
+                let r = 0.0125;
                 assert!(
                     sim.walls.iter().all(|w| w.distance(p[0], p[1]) >= r),
                     "obstacle {i} at {p:?} is in a wall"
@@ -1195,8 +1197,9 @@ mod tests {
             }
             assert!(sim.clearance(t.x, t.y) >= 0.0);
         }
-        // 600 s at 5 mm/s: each has driven its 50 cm run (unless the robot held it up).
-        assert!(moved.iter().all(|&m| m > 0.25), "{moved:?}");
+        // 600 s at 5 mm/s: each has driven its run of 25 or 12.5 cm (unless the robot held it
+        // up).
+        assert!(moved.iter().all(|&m| m > 0.12), "{moved:?}");
     }
 
     #[test]
@@ -1328,14 +1331,14 @@ mod tests {
             lines[at] = format!("path = {path}");
             lines.join("\n")
         };
-        // A path that starts inside a wall (the outer west wall's inner face at x = -1).
-        let e = load(&with_path("[[-0.99, 0.875], [-0.6, 0.875]]"));
+        // A path that starts inside a wall (the outer west wall's inner face at x = -0.5).
+        let e = load(&with_path("[[-0.495, 0.4375], [-0.3, 0.4375]]"));
         assert!(
             e.contains("obstacle[0] (body \"mover1\")") && e.contains("runs into a wall"),
             "{e}"
         );
         // A path that leaves the world.
-        let e = load(&with_path("[[-1.5, 0.875], [-0.9, 0.875]]"));
+        let e = load(&with_path("[[-0.8, 0.4375], [-0.45, 0.4375]]"));
         assert!(
             e.contains("mover1") && e.contains("leaves the world"),
             "{e}"
@@ -1349,12 +1352,12 @@ mod tests {
         // The robot's own body named as an obstacle.
         let e = load(&toml.replacen("body = \"mover1\"", "body = \"sinar\"", 1));
         assert!(e.contains("\"sinar\" is the robot's"), "{e}");
-        // A labelled point the robot cannot stand on (1 cm from the outer west wall).
+        // A labelled point the robot cannot stand on (5 mm from the outer west wall).
         let first = toml
             .lines()
             .find(|l| l.starts_with("  { name = \"1\","))
             .unwrap();
-        let e = load(&toml.replace(first, "  { name = \"1\", x = -0.9900, y = 0.8750 },"));
+        let e = load(&toml.replace(first, "  { name = \"1\", x = -0.4950, y = 0.4375 },"));
         assert!(
             e.contains("point \"1\" (index 0)") && e.contains("cannot stand there"),
             "{e}"
@@ -1365,8 +1368,8 @@ mod tests {
         }
         let xml = std::fs::read_to_string(worlds.join("e1.xml")).unwrap();
         let near = xml.replace(
-            "<body name=\"target_west\" mocap=\"true\" pos=\"-0.9700 0 0.025\">",
-            "<body name=\"target_west\" mocap=\"true\" pos=\"0.8500 0 0.025\">",
+            "<body name=\"target_west\" mocap=\"true\" pos=\"-0.4850 0 0.025\">",
+            "<body name=\"target_west\" mocap=\"true\" pos=\"0.4450 0 0.025\">",
         );
         assert_ne!(near, xml);
         std::fs::write(dir.path().join("e1.xml"), near).unwrap();
