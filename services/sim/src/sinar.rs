@@ -1086,33 +1086,33 @@ mod tests {
         let mut opts = options("e1", 1);
         opts.noise = Noise::Relative(0.0);
         let mut sim = SinarSimulation::new(opts).unwrap();
-        // In the west half of the corridor (inner faces at y = ±0.1), 3 cm right of its middle
+        // In the west half of the corridor (inner faces at y = ±0.1), 4 cm left of its middle
         // line, facing east along it: the side sensors (d0 right, d16 left) see the walls
-        // 0.07 - 0.02 and 0.13 - 0.02 away; straight ahead (d8) the open gate and, 75 cm off,
-        // the east target: beyond the distance sensor's range, but the colour sensor sees the
-        // target yellow.
-        sim.pose = (-0.3, -0.03, 0.0);
+        // 0.14 - 0.02 and 0.06 - 0.02 away; straight ahead (d8) the open gate (4 cm north of
+        // the middle line) and, 75 cm off, the east target: beyond the distance sensor's range,
+        // but the colour sensor sees the target yellow.
+        sim.pose = (-0.3, 0.04, 0.0);
         sim.apply();
         sim.sense();
-        assert!((sim.clean[0] - 0.05).abs() < 1e-9, "{:?}", sim.clean);
-        assert!((sim.clean[16] - 0.11).abs() < 1e-9);
+        assert!((sim.clean[0] - 0.12).abs() < 1e-9, "{:?}", sim.clean);
+        assert!((sim.clean[16] - 0.04).abs() < 1e-9);
         assert_eq!(sim.clean[8], 0.3);
         assert_eq!((sim.seen[0], sim.seen[8]), (Seen::Obstacle, Seen::Target));
         // Noise of 60 d.u.: readings scatter around the distance by 0.06 m.
         let mut sim = SinarSimulation::new(options("e1", 2)).unwrap();
         let xs: Vec<f64> = (0..2000)
             .map(|_| {
-                sim.pose = (-0.3, -0.03, 0.0);
+                sim.pose = (-0.3, 0.04, 0.0);
                 sim.apply();
                 sim.sense();
                 let z: f64 = sim.noise_rng.sample(StandardNormal);
-                (sim.clean[16] + sim.noise_sd * z).clamp(0.0, sim.range)
+                (sim.clean[0] + sim.noise_sd * z).clamp(0.0, sim.range)
             })
             .collect();
         let mean = xs.iter().sum::<f64>() / xs.len() as f64;
         let sd = (xs.iter().map(|v| (v - mean).powi(2)).sum::<f64>() / xs.len() as f64).sqrt();
         assert!(
-            (mean - 0.11).abs() < 0.005 && (sd - 0.06).abs() < 0.005,
+            (mean - 0.12).abs() < 0.005 && (sd - 0.06).abs() < 0.005,
             "{mean} {sd}"
         );
     }
@@ -1268,41 +1268,66 @@ mod tests {
     }
 
     #[test]
-    fn the_symmetric_world_is_symmetric_under_a_half_turn() {
+    fn the_twin_areas_of_e3_look_alike_and_the_rest_does_not() {
         let w = world("e3");
         assert_eq!(w.points.len(), 29);
         let mut sim = SinarSimulation::new(options("e3", 7)).unwrap();
-        // The same noise-free view from every point and its twin, facing opposite ways.
-        let mut twins = 0;
-        for p in w.points.clone() {
-            let Some(q) = w
+        // The noise-free view from (x, y) at 32 headings.
+        let mut views = |x: f64, y: f64| -> Vec<Vec<f64>> {
+            (0..32)
+                .map(|k| {
+                    sim.pose = (x, y, k as f64 * std::f64::consts::PI / 16.0);
+                    sim.apply();
+                    sim.sense();
+                    sim.clean.clone()
+                })
+                .collect()
+        };
+        // The share of rays that read the same, and the headings at which all 17 do.
+        let alike = |a: &[Vec<f64>], b: &[Vec<f64>]| {
+            let same = |x: &f64, y: &f64| (x - y).abs() < 1e-9;
+            let rays = a
+                .iter()
+                .zip(b)
+                .flat_map(|(u, v)| u.iter().zip(v).map(|(x, y)| same(x, y) as usize))
+                .sum::<usize>() as f64
+                / (32.0 * 17.0);
+            let whole = a
+                .iter()
+                .zip(b)
+                .filter(|(u, v)| u.iter().zip(v.iter()).all(|(x, y)| same(x, y)))
+                .count();
+            (rays, whole)
+        };
+        // The twin areas: 2 x 3 cells of 12.5 cm, the second 37.5 cm east of the first.
+        let in_area = |x: f64, y: f64| (-0.26..-0.1).contains(&x) && (-0.14..0.14).contains(&y);
+        let area: Vec<_> = w.points.iter().filter(|p| in_area(p.x, p.y)).collect();
+        assert_eq!(area.len(), 5, "6 cells, one of them solid");
+        for p in &area {
+            let q = w
                 .points
                 .iter()
-                .find(|q| (q.x + p.x).abs() < 1e-9 && (q.y + p.y).abs() < 1e-9)
-            else {
-                panic!("point {} has no twin", p.name);
-            };
-            for h in [0.0, 1.0, 2.5] {
-                sim.pose = (p.x, p.y, h);
-                sim.apply();
-                sim.sense();
-                let a = sim.clean.clone();
-                sim.pose = (q.x, q.y, h + std::f64::consts::PI);
-                sim.apply();
-                sim.sense();
-                for (x, y) in a.iter().zip(&sim.clean) {
-                    assert!(
-                        (x - y).abs() < 1e-6,
-                        "{} vs {}: {a:?} {:?}",
-                        p.name,
-                        q.name,
-                        sim.clean
-                    );
-                }
+                .find(|q| (q.x - p.x - 0.375).abs() < 1e-9 && (q.y - p.y).abs() < 1e-9)
+                .unwrap_or_else(|| panic!("point {} has no twin", p.name));
+            let (rays, whole) = alike(&views(p.x, p.y), &views(q.x, q.y));
+            // Measured: 78 to 94 % of the rays, all 17 at 9 to 14 of the 32 headings (the
+            // rest see out of the area, where the two differ).
+            assert!(
+                rays >= 0.75 && whole >= 8,
+                "{} / {}: {rays} {whole}",
+                p.name,
+                q.name
+            );
+            // Every other point looks less like it (at most 69 % and 6 headings measured).
+            for o in w
+                .points
+                .iter()
+                .filter(|o| o.name != p.name && o.name != q.name)
+            {
+                let (r, wh) = alike(&views(p.x, p.y), &views(o.x, o.y));
+                assert!(r < rays && wh < whole, "{} / {}: {r} {wh}", p.name, o.name);
             }
-            twins += (p.name != q.name) as usize;
         }
-        assert_eq!(twins, 28);
     }
 
     #[test]

@@ -10,8 +10,8 @@ again rather than edited by hand. Deterministic: it uses its own seeded generato
   blinking obstacle in a gate in the middle; 4 events.
 - e2: a maze of 8 x 8 cells of 12.5 cm without loops, one labelled point per cell (64).
 - e2-moving: e2 with 11 obstacles driving slowly up and down straight runs of its corridors.
-- e3: 7 x 5 cells, 3 pairs of them solid, 29 points; the walls are symmetric under a half
-  turn about the centre, so every place but the centre has a twin that looks the same.
+- e3: 7 x 5 cells, 6 of them solid, 29 points, with two identical areas of 2 x 3 cells (the
+  same walls, the same ways in and out): a place in one looks like its twin in the other.
 
 Why cells of 12.5 cm (the robot is 4 cm across, its range 30 cm) and mazes without loops: the
 paper's protocol scores each third of a run (3 contiguous folds) by a readout trained on the
@@ -23,6 +23,13 @@ paper's 180,000 iterations (50.4 m) hold 3.2 of them. With cells of 25 cm a roun
 test with the paper's settings against 94 % at 12.5 cm). Loops let a wall follower miss
 corridors for ever; mazes of identical U-bends (a single winding loop) look the same every few
 cells (23 %).
+
+Why e3's twins are two areas and not the whole world: in a world symmetric under a half turn,
+without loops, the wall follower's round is symmetric too, so a place and its twin have the
+same history all the way back to the centre, and no reservoir can tell them apart (48 %
+measured). The paper's E3 has places that look alike ("going from position 27 to 26 looks
+identical to the robot as going from position 22 to 24"); here the two areas look alike and
+their surroundings do not.
 """
 import os
 import random
@@ -311,47 +318,64 @@ def make_e2_moving():
     write("e2-moving", xml, toml)
 
 
+# e3's twin areas: 2 x 3 cells each, the second the first moved 3 cells east.
+E3_AREA = [(i, j) for i in (1, 2) for j in (1, 2, 3)]
+E3_SHIFT = (3, 0)
+
+
 def make_e3():
     g = Grid(7, 5)
-    turn = lambda c: (g.nx - 1 - c[0], g.ny - 1 - c[1])
-    for c in [(1, 1), (2, 3), (5, 0)]:
+    area = set(E3_AREA)
+    twin = {(i + E3_SHIFT[0], j + E3_SHIFT[1]) for (i, j) in area}
+    # One solid cell in each area, at the same place, and four corners and middles of the
+    # outer rows, none next to an area (so that the cells round both areas are open alike).
+    for c in [(1, 3), (4, 3), (0, 0), (3, 0), (6, 0), (6, 4)]:
         g.solid.add(c)
-        g.solid.add(turn(c))
 
     def pair(w):
+        """A wall in or round an area comes with its twin's: the two areas get the same walls
+        and the same ways in and out."""
         kind, (i, j) = w
-        # A wall's half-turn image: v east of (i, j) -> east of (nx-2-i, ny-1-j); h likewise.
-        img = ("v", (g.nx - 2 - i, g.ny - 1 - j)) if kind == "v" else ("h", (g.nx - 1 - i, g.ny - 2 - j))
-        return [w] if img == w else [w, img]
+        a, b = g.sides(w)
+        if a in area or b in area:
+            return [w, (kind, (i + E3_SHIFT[0], j + E3_SHIFT[1]))]
+        if a in twin or b in twin:
+            return [(kind, (i - E3_SHIFT[0], j - E3_SHIFT[1])), w]
+        return [w]
 
     maze(g, random.Random(3), extra_openings=0, pair=pair)
     for w in g.all_walls():
-        present = (g.v if w[0] == "v" else g.h)[w[1]]
-        for img in pair(w):
-            assert (g.v if img[0] == "v" else g.h)[img[1]] == present
+        present = [(g.v if x[0] == "v" else g.h)[x[1]] for x in pair(w)]
+        assert len(set(present)) == 1, (w, present)
     xml, toml, _ = grid_world(
         "e3", g,
-        "the SINAR symmetric world (the paper's Fig. 6(b)): 7 x 5 cells of 12.5 cm without loops, 3 pairs of them solid, walls symmetric under a half turn about the centre; 29 points, each but the centre one with a twin that looks the same.",
-        "7 x 5 cells, symmetric under a half turn, 29 labelled points")
+        "the SINAR world with identical areas (the paper's Fig. 6(b)): 7 x 5 cells of 12.5 cm without loops, 6 of them solid, 29 points; two areas of 2 x 3 cells, one 37.5 cm east of the other, have the same walls and the same ways in and out, so that driving through one looks like driving through the other.",
+        "7 x 5 cells with two identical areas, 29 labelled points")
     write("e3", xml, toml)
 
 
 def make_e1():
     L, Wd = 0.5, 0.1  # half length, half width (m): a corridor 1 m x 20 cm
     gate = 0.04  # half width of the gate in the middle, m
+    gate_y = 0.04  # its centre: 4 cm north of the corridor's middle line
     xml = ("<!-- e1: the SINAR events world (the paper's Fig. 3(b)): a corridor 1 m x 20 cm with a yellow\n"
-           "     target at each end, put back in turn as the robot captures them, and a gate 8 cm wide in\n"
-           "     the middle that a blinking obstacle closes at random intervals. Made by\n"
-           "     make_sinar_worlds.py; see e1.toml. -->\n")
+           "     target at each end, put back in turn as the robot captures them, a gate 8 cm wide in\n"
+           "     the middle, off-centre, that a blinking obstacle closes at random intervals, and a\n"
+           "     bump on the north wall before the east end. Made by make_sinar_worlds.py; see e1.toml. -->\n")
     xml += HEADER.format(name="e1", fx=L + 0.1, fy=Wd + 0.1)
     xml += box("wall_n", 0, Wd + HALF_T, L + 2 * HALF_T, HALF_T)
     xml += box("wall_s", 0, -Wd - HALF_T, L + 2 * HALF_T, HALF_T)
     xml += box("wall_e", L + HALF_T, 0, HALF_T, Wd)
     xml += box("wall_w", -L - HALF_T, 0, HALF_T, Wd)
-    stub = (Wd - gate) / 2
-    xml += box("gate_n", 0, Wd - stub, 0.01, stub)
-    xml += box("gate_s", 0, -Wd + stub, 0.01, stub)
-    xml += ('    <body name="blinker" mocap="true" pos="0 0 0.025">\n'
+    # The gate is off-centre and the bump on one side: without them the corridor would look the
+    # same driven either way, and an event at one end like its twin at the other (each needs a
+    # memory of the whole corridor, 18 s, to tell them apart; measured: events 2 and 4 at 8.5 and
+    # 16 % test). Now each event has a look of its own.
+    north, south = (Wd - gate_y - gate) / 2, (Wd + gate_y - gate) / 2  # stubs' half lengths
+    xml += box("gate_n", 0, Wd - north, 0.01, north)
+    xml += box("gate_s", 0, -Wd + south, 0.01, south)
+    xml += box("bump", 0.3, Wd - 0.02, 0.05, 0.02)
+    xml += (f'    <body name="blinker" mocap="true" pos="0 {gate_y:.4f} 0.025">\n'
             f'      <geom type="box" size="0.01 {gate:.4f} {H}" rgba="0.1 0.2 0.6 1"/>\n    </body>\n')
     for side, x in (("east", L - 0.015), ("west", -L + 0.015)):
         xml += (f'    <body name="target_{side}" mocap="true" pos="{x:.4f} 0 0.025">\n'
@@ -360,7 +384,8 @@ def make_e1():
     toml = """# e1: the SINAR events world (the paper's Fig. 3(b)). Made by make_sinar_worlds.py.
 # Format: README.md in this folder. The robot drives up and down a corridor 1 m x 20 cm, drawn to
 # the target it is after (east first, then west, in turn); a blinking obstacle closes the gate
-# in the middle at random (exponential) intervals and turns it back. The 4 events are places
+# in the middle (8 cm wide, 4 cm north of the middle line) at random (exponential) intervals and
+# turns it back; a bump 10 cm long on the north wall stands before the east end. The 4 events are places
 # passed with a heading, as in the paper's Fig. 3(a).
 name = "e1"
 description = "corridor with a target at each end and a blinking obstacle in the middle gate, 4 events"
