@@ -1187,7 +1187,7 @@ mod tests {
             let t = f.truth.unwrap();
             for (i, m) in moved.iter_mut().enumerate() {
                 let p = sim.obstacle_position(i);
-                let r = 0.0125;
+                let r = 0.01;
                 assert!(
                     sim.walls.iter().all(|w| w.distance(p[0], p[1]) >= r),
                     "obstacle {i} at {p:?} is in a wall"

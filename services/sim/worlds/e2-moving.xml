@@ -45,38 +45,38 @@
     <geom name="wall_h5_5" class="wall" pos="0.3125 0.2500 0.025" size="0.1925 0.0050 0.025"/>
     <geom name="wall_h1_6" class="wall" pos="-0.3125 0.3750 0.025" size="0.0675 0.0050 0.025"/>
     <!-- moving obstacles: mocap bodies the simulator moves along their paths -->
-    <body name="mover1" mocap="true" pos="0.0625 -0.2725 0.025">
-      <geom type="cylinder" size="0.0125 0.025" rgba="0.1 0.2 0.6 1"/>
+    <body name="mover1" mocap="true" pos="0.0625 -0.2700 0.025">
+      <geom type="cylinder" size="0.01 0.025" rgba="0.1 0.2 0.6 1"/>
     </body>
-    <body name="mover2" mocap="true" pos="-0.1025 -0.1875 0.025">
-      <geom type="cylinder" size="0.0125 0.025" rgba="0.1 0.2 0.6 1"/>
+    <body name="mover2" mocap="true" pos="-0.1050 -0.1875 0.025">
+      <geom type="cylinder" size="0.01 0.025" rgba="0.1 0.2 0.6 1"/>
     </body>
-    <body name="mover3" mocap="true" pos="-0.2275 -0.1875 0.025">
-      <geom type="cylinder" size="0.0125 0.025" rgba="0.1 0.2 0.6 1"/>
+    <body name="mover3" mocap="true" pos="-0.2300 -0.1875 0.025">
+      <geom type="cylinder" size="0.01 0.025" rgba="0.1 0.2 0.6 1"/>
     </body>
-    <body name="mover4" mocap="true" pos="0.0625 -0.0225 0.025">
-      <geom type="cylinder" size="0.0125 0.025" rgba="0.1 0.2 0.6 1"/>
+    <body name="mover4" mocap="true" pos="0.0625 -0.0200 0.025">
+      <geom type="cylinder" size="0.01 0.025" rgba="0.1 0.2 0.6 1"/>
     </body>
-    <body name="mover5" mocap="true" pos="-0.3975 -0.3125 0.025">
-      <geom type="cylinder" size="0.0125 0.025" rgba="0.1 0.2 0.6 1"/>
+    <body name="mover5" mocap="true" pos="-0.3950 -0.3125 0.025">
+      <geom type="cylinder" size="0.01 0.025" rgba="0.1 0.2 0.6 1"/>
     </body>
-    <body name="mover6" mocap="true" pos="-0.0225 0.1875 0.025">
-      <geom type="cylinder" size="0.0125 0.025" rgba="0.1 0.2 0.6 1"/>
+    <body name="mover6" mocap="true" pos="-0.0200 0.1875 0.025">
+      <geom type="cylinder" size="0.01 0.025" rgba="0.1 0.2 0.6 1"/>
     </body>
-    <body name="mover7" mocap="true" pos="-0.1475 0.1875 0.025">
-      <geom type="cylinder" size="0.0125 0.025" rgba="0.1 0.2 0.6 1"/>
+    <body name="mover7" mocap="true" pos="-0.1450 0.1875 0.025">
+      <geom type="cylinder" size="0.01 0.025" rgba="0.1 0.2 0.6 1"/>
     </body>
-    <body name="mover8" mocap="true" pos="-0.4375 -0.3975 0.025">
-      <geom type="cylinder" size="0.0125 0.025" rgba="0.1 0.2 0.6 1"/>
+    <body name="mover8" mocap="true" pos="-0.4375 -0.3950 0.025">
+      <geom type="cylinder" size="0.01 0.025" rgba="0.1 0.2 0.6 1"/>
     </body>
-    <body name="mover9" mocap="true" pos="0.0625 0.0225 0.025">
-      <geom type="cylinder" size="0.0125 0.025" rgba="0.1 0.2 0.6 1"/>
+    <body name="mover9" mocap="true" pos="0.0625 0.0200 0.025">
+      <geom type="cylinder" size="0.01 0.025" rgba="0.1 0.2 0.6 1"/>
     </body>
-    <body name="mover10" mocap="true" pos="0.0225 0.1875 0.025">
-      <geom type="cylinder" size="0.0125 0.025" rgba="0.1 0.2 0.6 1"/>
+    <body name="mover10" mocap="true" pos="0.0200 0.1875 0.025">
+      <geom type="cylinder" size="0.01 0.025" rgba="0.1 0.2 0.6 1"/>
     </body>
-    <body name="mover11" mocap="true" pos="0.2275 0.3125 0.025">
-      <geom type="cylinder" size="0.0125 0.025" rgba="0.1 0.2 0.6 1"/>
+    <body name="mover11" mocap="true" pos="0.2300 0.3125 0.025">
+      <geom type="cylinder" size="0.01 0.025" rgba="0.1 0.2 0.6 1"/>
     </body>
   </worldbody>
 </mujoco>

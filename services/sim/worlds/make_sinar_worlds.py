@@ -274,10 +274,13 @@ def straight_runs(g, length):
     return runs
 
 
-MOVER_R = 0.0125  # m
+MOVER_R = 0.01  # m
 # A mover keeps to one side of its corridor, 5 mm from the wall: the robot (on the corridor's
-# middle line) passes it with 7.5 mm to spare, swerving as it avoids it. On the middle line it
-# would close its corridor, and in a maze without loops that cuts the maze in two.
+# middle line) passes it with 12.5 mm to spare, swerving as it avoids it. On the middle line it
+# would close its corridor, and in a maze without loops that cuts the maze in two (measured: 18
+# of 64 points seen). Movers 2.5 cm across left 7.5 mm, and the robot turned back at them more
+# often than it passed (69.3 % test, coverage of the thirds 58, 38, 24 points; 2 cm: 81.9 and
+# 72.5 % on development seeds 101 and 102).
 MOVER_OFFSET = CELL / 2 - HALF_T - MOVER_R - 0.005
 
 
@@ -298,7 +301,7 @@ def make_e2_moving():
             break
     assert len(chosen) == 11, f"only {len(chosen)} runs"
     extra_xml = "    <!-- moving obstacles: mocap bodies the simulator moves along their paths -->\n"
-    extra_toml = "\n# 11 obstacles (cylinders 2.5 cm across) driving slowly up and down straight corridor runs\n"
+    extra_toml = "\n# 11 obstacles (cylinders 2 cm across) driving slowly up and down straight corridor runs\n"
     extra_toml += "# of 3 or 2 cells, from the first cell's centre to the last's and back, along one side.\n"
     for k, (axis, cells) in enumerate(chosen):
         side = rng.choice((-1, 1)) * MOVER_OFFSET
