@@ -1,5 +1,6 @@
 //! `reproduce run`: the paper's e-puck experiments (Tables 3, 5 and 6, Fig. 5), its
-//! baselines and ablations, cross-validated with the one protocol of [`echoloc_trainer::protocol`] on the
+//! baselines and ablations, and its SINAR rows of Tables 3 and 5 (worlds e1, e2, e2-moving,
+//! e3, each with and without the leak rate), cross-validated with the one protocol of [`echoloc_trainer::protocol`] on the
 //! project's own recordings. It writes `experiments.json` (every figure the results page shows),
 //! the timelines and the occupancy plot, the d_t × n_r plot, the three tasks' final models (the
 //! kidnapping run uses the locations model), and for the rows compared with ReservoirPy the
@@ -89,6 +90,22 @@ pub struct Datasets {
     /// half is `localisation`): what more driving buys.
     #[serde(default)]
     pub localisation_long: Option<PathBuf>,
+    /// Optional: the SINAR robot in its worlds (the paper's experiments 1, 3, 4 and 5).
+    #[serde(default)]
+    pub sinar: SinarDatasets,
+}
+
+/// The SINAR robot's recordings, each optional.
+#[derive(Debug, Clone, Default, Serialize, Deserialize)]
+pub struct SinarDatasets {
+    /// World e1 (events, Table 3's SINAR row).
+    pub e1: Option<PathBuf>,
+    /// World e2 (locations, Table 5).
+    pub e2: Option<PathBuf>,
+    /// World e2-moving (locations with 11 moving obstacles, Table 5).
+    pub e2_moving: Option<PathBuf>,
+    /// World e3 (locations with identical areas, Table 5).
+    pub e3: Option<PathBuf>,
 }
 
 /// Which recording an experiment reads.
@@ -105,6 +122,14 @@ pub enum Dataset {
     Localisation32ms,
     /// [`Datasets::localisation_long`].
     LocalisationLong,
+    /// [`SinarDatasets::e1`].
+    SinarE1,
+    /// [`SinarDatasets::e2`].
+    SinarE2,
+    /// [`SinarDatasets::e2_moving`].
+    SinarE2Moving,
+    /// [`SinarDatasets::e3`].
+    SinarE3,
 }
 
 impl Datasets {
@@ -115,6 +140,10 @@ impl Datasets {
             Dataset::Events32ms => self.events_32ms.as_deref(),
             Dataset::Localisation32ms => self.localisation_32ms.as_deref(),
             Dataset::LocalisationLong => self.localisation_long.as_deref(),
+            Dataset::SinarE1 => self.sinar.e1.as_deref(),
+            Dataset::SinarE2 => self.sinar.e2.as_deref(),
+            Dataset::SinarE2Moving => self.sinar.e2_moving.as_deref(),
+            Dataset::SinarE3 => self.sinar.e3.as_deref(),
         }
     }
 }
@@ -134,7 +163,8 @@ pub struct PaperRow {
     pub per_class: Vec<f64>,
 }
 
-/// The paper's e-puck rows.
+/// The paper's rows: the e-puck's, then the SINAR robot's (`sinar-…`; Table 5's "no" is
+/// `-no-leak`, α = 1).
 pub fn paper_row(id: &str) -> Option<PaperRow> {
     let row = |table: &str, train, test, test_std, per_class: &[f64]| PaperRow {
         table: table.into(),
@@ -160,6 +190,19 @@ pub fn paper_row(id: &str) -> Option<PaperRow> {
             None,
             &[0.954, 0.915, 0.918, 0.931],
         )),
+        "sinar-events" => Some(row(
+            "Table 3",
+            0.947,
+            0.932,
+            None,
+            &[0.955, 0.956, 1.0, 0.996],
+        )),
+        "sinar-e2-no-leak" => Some(row("Table 5", 0.940, 0.892, Some(0.004), &[])),
+        "sinar-e2" => Some(row("Table 5", 0.943, 0.907, Some(0.001), &[])),
+        "sinar-e3-no-leak" => Some(row("Table 5", 0.944, 0.886, Some(0.003), &[])),
+        "sinar-e3" => Some(row("Table 5", 0.944, 0.891, Some(0.003), &[])),
+        "sinar-e2-moving-no-leak" => Some(row("Table 5", 0.930, 0.760, Some(0.007), &[])),
+        "sinar-e2-moving" => Some(row("Table 5", 0.942, 0.791, Some(0.005), &[])),
         _ => None,
     }
 }
@@ -185,6 +228,9 @@ pub struct Experiment {
     pub reference: bool,
     /// Its final model is written (the three main rows).
     pub model: bool,
+    /// Its timeline (and, for locations, occupancy) figures are written: `<id>-timeline.png`,
+    /// `<id>-occupancy.png`.
+    pub figures: bool,
 }
 
 impl Experiment {
@@ -199,6 +245,7 @@ impl Experiment {
             proximity_only: false,
             reference: false,
             model: false,
+            figures: false,
         }
     }
 }
@@ -225,6 +272,7 @@ pub fn experiments(plan: &Plan, data: &Datasets) -> Vec<Experiment> {
         );
         main.reference = true;
         main.model = true;
+        main.figures = true;
         v.push(main);
         // One leak rate against 3 pools for every task: Table 5 has both for locations; the
         // paper ran events with one (Table 2) and rooms with the pools (Table 4).
@@ -299,6 +347,42 @@ pub fn experiments(plan: &Plan, data: &Datasets) -> Vec<Experiment> {
                 LocalisationLong,
             ));
         }
+    }
+    // The SINAR rows: the paper's settings for that robot (its column of Tables 2 and 4), with
+    // the leak rate α = 0.6 and without it (α = 1, Table 5's "no").
+    for (task, dataset, id, world) in [
+        (Task::Events, SinarE1, "sinar-events", "e1"),
+        (Task::Locations, SinarE2, "sinar-e2", "e2"),
+        (
+            Task::Locations,
+            SinarE2Moving,
+            "sinar-e2-moving",
+            "e2-moving",
+        ),
+        (Task::Locations, SinarE3, "sinar-e3", "e3"),
+    ] {
+        if data.path(dataset).is_none() {
+            continue;
+        }
+        let table = if task == Task::Events { 2 } else { 4 };
+        let mut with = Experiment::new(
+            id,
+            &format!("SINAR, {task} in {world}, the paper's settings (Table {table}: α = 0.6)"),
+            task,
+            dataset,
+        );
+        with.raw.robot = Some("sinar".into());
+        with.figures = true;
+        let mut without = Experiment::new(
+            &format!("{id}-no-leak"),
+            &format!("SINAR, {task} in {world}, no leak rate (α = 1, Table 5 \"no\")"),
+            task,
+            dataset,
+        );
+        without.raw.robot = Some("sinar".into());
+        without.raw.leak_rates = Some(vec![1.0]);
+        v.push(without);
+        v.push(with);
     }
     for &d_t in &plan.sweep_d_t {
         for &n in &plan.sweep_neurons {
@@ -503,9 +587,12 @@ pub fn run(
                 provenance,
             )?;
             model.save(&out.join("models").join(format!("{}.safetensors", e.task)))?;
+        }
+        if e.figures {
             echoloc_trainer::plots::task_figures(
                 out,
-                &format!("{}-timeline.png", e.task),
+                &format!("{}-timeline.png", e.id),
+                &format!("{}-occupancy.png", e.id),
                 e.task,
                 &rs[0],
                 &prepared,
@@ -613,6 +700,7 @@ mod tests {
             events_32ms: with_32.then(|| "p1-32.mcap".into()),
             localisation_32ms: with_32.then(|| "p2-32.mcap".into()),
             localisation_long: with_32.then(|| "p2-80k.mcap".into()),
+            sinar: SinarDatasets::default(),
         }
     }
 
@@ -644,6 +732,50 @@ mod tests {
         let with = experiments(&plan, &datasets(true));
         assert_eq!(with.iter().filter(|e| e.id.ends_with("-32ms")).count(), 3);
         assert_eq!(with.iter().filter(|e| e.id.ends_with("-long")).count(), 2);
+        assert!(!ids.iter().any(|i| i.starts_with("sinar-")));
+    }
+
+    #[test]
+    fn every_sinar_recording_gives_its_rows_with_and_without_the_leak_rate() {
+        let mut data = datasets(false);
+        data.sinar = SinarDatasets {
+            e1: Some("e1.mcap".into()),
+            e2: Some("e2.mcap".into()),
+            e2_moving: None,
+            e3: Some("e3.mcap".into()),
+        };
+        let list = experiments(&Plan::of(Mode::Full), &data);
+        let sinar: Vec<&Experiment> = list.iter().filter(|e| e.id.starts_with("sinar-")).collect();
+        let ids: Vec<&str> = sinar.iter().map(|e| e.id.as_str()).collect();
+        assert_eq!(
+            ids,
+            [
+                "sinar-events-no-leak",
+                "sinar-events",
+                "sinar-e2-no-leak",
+                "sinar-e2",
+                "sinar-e3-no-leak",
+                "sinar-e3",
+            ]
+        );
+        for e in &sinar {
+            // The SINAR column of the paper's tables, and the paper's figure to set it beside
+            // (Table 3 has the events row with the leak rate only).
+            assert_eq!(e.raw.robot.as_deref(), Some("sinar"));
+            let alpha_one = e.id.ends_with("-no-leak");
+            assert_eq!(e.raw.leak_rates.as_deref() == Some(&[1.0][..]), alpha_one);
+            assert!(
+                !e.model,
+                "{}: the main e-puck rows own the model files",
+                e.id
+            );
+            assert_eq!(
+                paper_row(&e.id).is_some(),
+                e.id != "sinar-events-no-leak",
+                "{}",
+                e.id
+            );
+        }
     }
 
     #[test]

@@ -37,6 +37,18 @@ enum Command {
         /// Optional p2 recording of the same run at twice the length (the "-long" rows).
         #[arg(long)]
         localisation_long: Option<PathBuf>,
+        /// Optional recording of the SINAR robot in world e1 (its events row).
+        #[arg(long)]
+        sinar_e1: Option<PathBuf>,
+        /// Optional recording of the SINAR robot in world e2 (its locations rows).
+        #[arg(long)]
+        sinar_e2: Option<PathBuf>,
+        /// Optional recording of the SINAR robot in world e2-moving.
+        #[arg(long)]
+        sinar_e2_moving: Option<PathBuf>,
+        /// Optional recording of the SINAR robot in world e3.
+        #[arg(long)]
+        sinar_e3: Option<PathBuf>,
         /// Output folder (experiments.json, figures, models/, reference/).
         #[arg(long)]
         out: PathBuf,
@@ -92,6 +104,10 @@ fn run() -> anyhow::Result<()> {
             events_32ms,
             localisation_32ms,
             localisation_long,
+            sinar_e1,
+            sinar_e2,
+            sinar_e2_moving,
+            sinar_e3,
             out,
         } => {
             let plan = experiments::Plan::of(mode);
@@ -101,6 +117,12 @@ fn run() -> anyhow::Result<()> {
                 events_32ms,
                 localisation_32ms,
                 localisation_long,
+                sinar: experiments::SinarDatasets {
+                    e1: sinar_e1,
+                    e2: sinar_e2,
+                    e2_moving: sinar_e2_moving,
+                    e3: sinar_e3,
+                },
             };
             faer::set_global_parallelism(faer::Par::Seq);
             let total = experiments::experiments(&plan, &data).len() as u64;

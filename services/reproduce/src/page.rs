@@ -142,8 +142,9 @@ fn storage_sentence(experiments: &[ExperimentResult]) -> String {
     }
 }
 
-/// The rows that must be far above chance for a `--check` (the main rows), and how far: the
-/// test performance must remove at least half of the errors the majority class makes.
+/// The rows that must be far above chance for a `--check` (the main rows, and the SINAR rows
+/// with the leak rate that were run), and how far: the test performance must remove at least
+/// half of the errors the majority class makes.
 pub fn check(r: &Reproduction) -> Result<(), String> {
     let mut failures = Vec::new();
     for id in ["events", "locations", "locations-one-leak", "rooms"] {
@@ -151,6 +152,19 @@ pub fn check(r: &Reproduction) -> Result<(), String> {
             failures.push(format!("{id}: not run"));
             continue;
         };
+        let needed = e.chance + 0.5 * (1.0 - e.chance);
+        if e.test.mean < needed {
+            failures.push(format!(
+                "{id}: test {} is not far above chance {} (needed {})",
+                pct(e.test.mean),
+                pct(e.chance),
+                pct(needed)
+            ));
+        }
+    }
+    // The SINAR rows with the leak rate, when their recordings were given.
+    for id in ["sinar-events", "sinar-e2", "sinar-e2-moving", "sinar-e3"] {
+        let Some(e) = r.get(id) else { continue };
         let needed = e.chance + 0.5 * (1.0 - e.chance);
         if e.test.mean < needed {
             failures.push(format!(
@@ -183,7 +197,7 @@ pub fn check(r: &Reproduction) -> Result<(), String> {
 pub fn markdown(r: &Reproduction, inp: &PageInputs) -> String {
     let mut m = String::new();
     for section in [
-        setup, table3, table5, table6, fig5, kidnapping, extra_rows, summary,
+        setup, table3, table5, table6, sinar, fig5, kidnapping, extra_rows, summary,
     ] {
         section(&mut m, r, inp);
     }
@@ -302,9 +316,14 @@ fn per_class_head(m: &mut String, columns: &[String]) {
 fn paper_per_class_row(m: &mut String, id: &str, frames: &str, missing: usize) {
     if let Some(p) = paper_row(id) {
         let cells: Vec<String> = p.per_class.iter().map(|x| pct(*x)).collect();
+        let who = if id.starts_with("sinar-") {
+            "paper (SINAR simulator)"
+        } else {
+            "paper (Webots e-puck)"
+        };
         let _ = writeln!(
             m,
-            "| paper (Webots e-puck) | {frames} | {} | {} | {} |{}",
+            "| {who} | {frames} | {} | {} | {} |{}",
             pct(p.train),
             pct(p.test),
             cells.join(" | "),
@@ -485,6 +504,117 @@ fn table6(m: &mut String, r: &Reproduction, inp: &PageInputs) {
             verdict(e)
         );
         let _ = writeln!(m, "![rooms timeline]({})\n", fig(inp, "rooms-timeline.png"));
+    }
+}
+
+/// The SINAR robot's rows of Tables 3 and 5, beside the paper's, and its Fig. 7 occupancy
+/// grids.
+fn sinar(m: &mut String, r: &Reproduction, inp: &PageInputs) {
+    const ROWS: [(&str, &str, &str); 8] = [
+        ("sinar-events", "events (experiment 1)", "E1 / e1, α = 0.6"),
+        ("sinar-events-no-leak", "events", "E1 / e1, α = 1"),
+        (
+            "sinar-e2-no-leak",
+            "locations (experiment 3)",
+            "E2 / e2, no leak (α = 1)",
+        ),
+        ("sinar-e2", "locations (experiment 3)", "E2 / e2, α = 0.6"),
+        (
+            "sinar-e2-moving-no-leak",
+            "locations (experiment 4)",
+            "E2 moving / e2-moving, no leak",
+        ),
+        (
+            "sinar-e2-moving",
+            "locations (experiment 4)",
+            "E2 moving / e2-moving, α = 0.6",
+        ),
+        (
+            "sinar-e3-no-leak",
+            "locations (experiment 5)",
+            "E3 / e3, no leak",
+        ),
+        ("sinar-e3", "locations (experiment 5)", "E3 / e3, α = 0.6"),
+    ];
+    if !ROWS.iter().any(|(id, ..)| r.get(id).is_some()) {
+        return;
+    }
+    *m += "## The SINAR robot: Table 3's events row and Table 5's locations rows
+
+";
+    *m += "The paper's second robot: 17 distance sensors over its front (300 d.u., noise N(0, 60) \
+           d.u.) and one steering command, driving 0.28 d.u. per iteration, in the worlds e1, e2, \
+           e2-moving and e3 (`services/sim/worlds/README.md`: 1 d.u. = 1 mm, 10 ms iterations, \
+           a robot 4 cm across in mazes of 12.5 cm cells without loops, and why). The settings \
+           are the paper's SINAR column of Tables 2 and 4 (events: d_t 20, 7 folds, W_in ±0.2, \
+           ridge; locations: d_t 50, 3 folds, W_in ±0.1, least squares; n_r 800), with the \
+           leak rate α = 0.6 and without it (α = 1: Table 5's \"no\", resampling only).\n\n";
+    *m += "| task | world (paper / echoloc), leak | raw frames | paper train | paper test | \
+           echoloc train | echoloc test | chance |\n|---|---|---|---|---|---|---|---|\n";
+    for (id, task, world) in ROWS {
+        let Some(e) = r.get(id) else { continue };
+        let (ptrain, ptest) = match paper_row(id) {
+            Some(p) => (
+                pct(p.train),
+                match p.test_std {
+                    Some(s) => format!("{:.1} ± {:.1} %", 100.0 * p.test, 100.0 * s),
+                    None => pct(p.test),
+                },
+            ),
+            None => ("-".into(), "-".into()),
+        };
+        let _ = writeln!(
+            m,
+            "| {task} | {world} | {} | {ptrain} | {ptest} | {} | **{}** | {} |",
+            e.frames,
+            pm(&e.train),
+            pm(&e.test),
+            pct(e.chance)
+        );
+    }
+    let verdicts: Vec<String> = ROWS
+        .iter()
+        .filter_map(|(id, ..)| r.get(id))
+        .map(verdict)
+        .filter(|v| !v.is_empty())
+        .collect();
+    let _ = writeln!(m, "\n{}.\n", verdicts.join(". "));
+    if let Some(e) = r.get("sinar-events") {
+        let n = e.per_class.len();
+        let columns: Vec<String> = e
+            .per_class
+            .iter()
+            .map(|c| format!("event {}", c.0.split(':').next().unwrap_or(&c.0)))
+            .collect();
+        *m += "Per event (test):\n\n";
+        per_class_head(m, &columns);
+        paper_per_class_row(m, "sinar-events", "126 K", 1);
+        rows(
+            m,
+            r,
+            inp,
+            &[("sinar-events", "**echoloc**, α = 0.6")],
+            &[],
+            n,
+        );
+        let _ = writeln!(
+            m,
+            "\n![SINAR events timeline]({})\n",
+            fig(inp, "sinar-events-timeline.png")
+        );
+    }
+    for (id, name) in [
+        ("sinar-e2", "e2"),
+        ("sinar-e2-moving", "e2-moving"),
+        ("sinar-e3", "e3"),
+    ] {
+        if r.get(id).is_some() {
+            let _ = writeln!(
+                m,
+                "![SINAR locations occupancy in {name} (Fig. 7)]({})\n",
+                fig(inp, &format!("{id}-occupancy.png"))
+            );
+        }
     }
 }
 
@@ -750,6 +880,7 @@ mod tests {
                 events_32ms: None,
                 localisation_32ms: None,
                 localisation_long: None,
+                sinar: Default::default(),
             },
             recordings: BTreeMap::new(),
             experiments: rows,
@@ -831,5 +962,44 @@ mod tests {
             page.contains("3 pools over the paper's one leak rate +4.0"),
             "{page}"
         );
+    }
+
+    #[test]
+    fn the_sinar_rows_stand_beside_the_papers_and_only_when_run() {
+        let inputs = |software| PageInputs {
+            reference: None,
+            kidnap: None,
+            location_names: &[],
+            command: "deploy/reproduce",
+            software,
+            total_seconds: None,
+            figures: "results/",
+        };
+        let software = BTreeMap::new();
+        let without = markdown(
+            &reproduction(vec![result("events", Task::Events, 0.95, 0.84)]),
+            &inputs(&software),
+        );
+        assert!(!without.contains("SINAR"), "{without}");
+        let r = reproduction(vec![
+            result("sinar-events", Task::Events, 0.96, 0.83),
+            result("sinar-e2-no-leak", Task::Locations, 0.866, 0.03),
+            result("sinar-e2", Task::Locations, 0.929, 0.03),
+        ]);
+        let page = markdown(&r, &inputs(&software));
+        assert!(
+            page.contains("| locations (experiment 3) | E2 / e2, α = 0.6 | 1000 | 94.3 % | 90.7 ± 0.1 % | 99.0 ± 0.0 % | **92.9 ± 1.0 %** | 3.0 % |"),
+            "{page}"
+        );
+        assert!(
+            page.contains("sinar-e2-no-leak: 86.6 % < the paper's 89.2 % (−2.6 points)"),
+            "{page}"
+        );
+        assert!(
+            page.contains("| paper (SINAR simulator) | 126 K | 94.7 % | 93.2 % | 95.5 %"),
+            "{page}"
+        );
+        assert!(page.contains("](results/sinar-e2-occupancy.png)"), "{page}");
+        assert!(!page.contains("sinar-e3-occupancy"), "{page}");
     }
 }

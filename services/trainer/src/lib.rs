@@ -544,6 +544,7 @@ pub fn train(
     let plots = plots::task_figures(
         out_dir,
         &format!("{task}-classes.png"),
+        "locations-occupancy.png",
         task,
         &report.reservoirs[0],
         &prepared,

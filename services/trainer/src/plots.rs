@@ -211,10 +211,12 @@ pub fn occupancy(
 }
 
 /// The paper-style figures of one reservoir's test folds for `task`, into `out_dir`: the
-/// timeline (`timeline_file`), and for locations `locations-occupancy.png`. Returns the files.
+/// timeline (`timeline_file`), and for locations the occupancy (`occupancy_file`). Returns the
+/// files.
 pub fn task_figures(
     out_dir: &Path,
     timeline_file: &str,
+    occupancy_file: &str,
     task: echoloc_schemas::Task,
     result: &crate::protocol::ReservoirResult,
     prepared: &Prepared,
@@ -234,7 +236,7 @@ pub fn task_figures(
     )?];
     if task == echoloc_schemas::Task::Locations {
         files.push(occupancy(
-            &out_dir.join("locations-occupancy.png"),
+            &out_dir.join(occupancy_file),
             "locations: path (grey), points, mispredicted frames circled (test folds)",
             prepared,
             &result.predictions,
