@@ -226,7 +226,8 @@ pub struct Experiment {
     pub proximity_only: bool,
     /// Its prepared data goes to the ReservoirPy reference.
     pub reference: bool,
-    /// Its final model is written (the three main rows).
+    /// Its final model is written, `models/<id>.safetensors` (the three main rows, and
+    /// `sinar-e2` for the SINAR kidnapping run).
     pub model: bool,
     /// Its timeline (and, for locations, occupancy) figures are written: `<id>-timeline.png`,
     /// `<id>-occupancy.png`.
@@ -373,6 +374,8 @@ pub fn experiments(plan: &Plan, data: &Datasets) -> Vec<Experiment> {
         );
         with.raw.robot = Some("sinar".into());
         with.figures = true;
+        // The SINAR kidnapping run (the paper's, in E2) uses this one.
+        with.model = id == "sinar-e2";
         let mut without = Experiment::new(
             &format!("{id}-no-leak"),
             &format!("SINAR, {task} in {world}, no leak rate (α = 1, Table 5 \"no\")"),
@@ -586,7 +589,7 @@ pub fn run(
                 names.clone(),
                 provenance,
             )?;
-            model.save(&out.join("models").join(format!("{}.safetensors", e.task)))?;
+            model.save(&out.join("models").join(format!("{}.safetensors", e.id)))?;
         }
         if e.figures {
             echoloc_trainer::plots::task_figures(
@@ -764,9 +767,10 @@ mod tests {
             assert_eq!(e.raw.robot.as_deref(), Some("sinar"));
             let alpha_one = e.id.ends_with("-no-leak");
             assert_eq!(e.raw.leak_rates.as_deref() == Some(&[1.0][..]), alpha_one);
-            assert!(
-                !e.model,
-                "{}: the main e-puck rows own the model files",
+            assert_eq!(
+                e.model,
+                e.id == "sinar-e2",
+                "{}: the kidnapping run's model",
                 e.id
             );
             assert_eq!(

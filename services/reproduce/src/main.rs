@@ -74,6 +74,12 @@ enum Command {
         /// Raw frames looked at on each side of a kidnapping.
         #[arg(long, default_value_t = 1500)]
         kidnap_window: u64,
+        /// Recording of the SINAR robot's kidnapping run in e2.
+        #[arg(long)]
+        sinar_kidnap: Option<PathBuf>,
+        /// Raw frames looked at on each side of one of its kidnappings (10 ms frames).
+        #[arg(long, default_value_t = 3000)]
+        sinar_kidnap_window: u64,
         /// The command the page says made it.
         #[arg(long, default_value = "deploy/reproduce")]
         command: String,
@@ -166,6 +172,8 @@ fn run() -> anyhow::Result<()> {
             reference,
             kidnap: kidnap_rec,
             kidnap_window,
+            sinar_kidnap,
+            sinar_kidnap_window,
             command,
             software,
             total_seconds,
@@ -173,39 +181,16 @@ fn run() -> anyhow::Result<()> {
         } => {
             let rep = experiments::load(&dir)?;
             let reference = reference.map(|p| page::Reference::load(&p)).transpose()?;
-            let kid = kidnap_rec
-                .map(|p| kidnap::analyse(&p, kidnap_window))
-                .transpose()?;
-            // The location names of the world the kidnapping run was recorded in.
-            let names: Vec<String> = match &kid {
-                Some(k) => {
-                    let rec = echoloc_schemas::recording::Recording::open(&k.recording)?;
-                    let world = echoloc_world::bundle::recorded_world(&rec, None)?.world;
-                    world.points.iter().map(|p| p.name.clone()).collect()
+            let (kid, names) = match kidnap_rec {
+                Some(p) => {
+                    let (k, n) = kidnap_run(&p, kidnap_window, &dir, "kidnap", 300)?;
+                    (Some(k), n)
                 }
-                None => Vec::new(),
+                None => (None, Vec::new()),
             };
-            if let Some(k) = &kid {
-                let panels: Vec<(usize, Option<usize>)> = k
-                    .kidnappings
-                    .iter()
-                    .map(|e| {
-                        let at = (e.frame - k.first_seq) as usize;
-                        (at, e.recovered_after_frames.map(|f| at + f as usize))
-                    })
-                    .collect();
-                plots::kidnappings(
-                    &dir.join("kidnapping.png"),
-                    &k.truth,
-                    &k.predicted,
-                    &panels,
-                    300,
-                    kidnap_window as usize,
-                    names.len(),
-                )?;
-                std::fs::write(dir.join("kidnap.json"), serde_json::to_string_pretty(k)?)
-                    .map_err(|e| anyhow::anyhow!("{}: {e}", dir.display()))?;
-            }
+            let sinar_kid = sinar_kidnap
+                .map(|p| kidnap_run(&p, sinar_kidnap_window, &dir, "sinar-kidnap", 500))
+                .transpose()?;
             let software: std::collections::BTreeMap<String, String> = software
                 .iter()
                 .map(|s| {
@@ -221,6 +206,7 @@ fn run() -> anyhow::Result<()> {
                     reference: reference.as_ref(),
                     kidnap: kid.as_ref(),
                     location_names: &names,
+                    sinar_kidnap: sinar_kid.as_ref().map(|(k, n)| (k, n.as_slice())),
                     command: &command,
                     software: &software,
                     total_seconds,
@@ -244,6 +230,45 @@ fn run() -> anyhow::Result<()> {
 
 /// The link prefix from the page `out` to the figures in `dir`: `dir` relative to the page's
 /// folder when it lies inside it, else `dir` as given.
+/// Analyses a kidnapping run's recording, `window` raw frames on each side of each kidnapping,
+/// and writes `<stem>.json` and its figure `<stem>ping.png` into `dir`, each panel starting `before` frames ahead of its kidnapping.
+/// Returns the analysis and the names of the recorded world's points.
+fn kidnap_run(
+    recording: &std::path::Path,
+    window: u64,
+    dir: &std::path::Path,
+    stem: &str,
+    before: usize,
+) -> anyhow::Result<(kidnap::KidnapReport, Vec<String>)> {
+    let k = kidnap::analyse(recording, window)?;
+    let rec = echoloc_schemas::recording::Recording::open(&k.recording)?;
+    let world = echoloc_world::bundle::recorded_world(&rec, None)?.world;
+    let names: Vec<String> = world.points.iter().map(|p| p.name.clone()).collect();
+    let panels: Vec<(usize, Option<usize>)> = k
+        .kidnappings
+        .iter()
+        .map(|e| {
+            let at = (e.frame - k.first_seq) as usize;
+            (at, e.recovered_after_frames.map(|f| at + f as usize))
+        })
+        .collect();
+    plots::kidnappings(
+        &dir.join(format!("{stem}ping.png")),
+        &k.truth,
+        &k.predicted,
+        &panels,
+        before,
+        window as usize,
+        names.len(),
+    )?;
+    std::fs::write(
+        dir.join(format!("{stem}.json")),
+        serde_json::to_string_pretty(&k)?,
+    )
+    .map_err(|e| anyhow::anyhow!("{}: {e}", dir.display()))?;
+    Ok((k, names))
+}
+
 fn figure_prefix(out: &std::path::Path, dir: &std::path::Path) -> String {
     let base = out.parent().unwrap_or(std::path::Path::new(""));
     let abs = |p: &std::path::Path| std::fs::canonicalize(p).unwrap_or_else(|_| p.to_path_buf());

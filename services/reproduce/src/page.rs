@@ -56,6 +56,8 @@ pub struct PageInputs<'a> {
     pub kidnap: Option<&'a KidnapReport>,
     /// Names of the location classes (for the kidnapping table).
     pub location_names: &'a [String],
+    /// The SINAR robot's kidnapping run in e2 and its location names, if it ran.
+    pub sinar_kidnap: Option<(&'a KidnapReport, &'a [String])>,
     /// The command that made the run.
     pub command: &'a str,
     /// Software versions (name → version) beyond the trainer's.
@@ -666,14 +668,50 @@ fn fig5(m: &mut String, r: &Reproduction, inp: &PageInputs) {
     let _ = writeln!(m, "![Fig. 5]({})\n", fig(inp, "fig5-dt-size.png"));
 }
 
-/// Fig. 11: the kidnapping run.
+/// Fig. 11: the kidnapping runs, the e-puck's in p2 and the SINAR robot's in e2 (the paper's).
 fn kidnapping(m: &mut String, _r: &Reproduction, inp: &PageInputs) {
     *m += "## Kidnapping (Fig. 11), through the live pipeline\n\n";
     match inp.kidnap {
         None => *m += "Not run.\n\n",
-        Some(k) => {
+        Some(k) => kidnap_run(
+            m,
+            inp,
+            k,
+            inp.location_names,
+            "the locations model above, trained on all of the localisation recording",
+            "kidnapping.png",
+        ),
+    }
+    if let Some((k, names)) = inp.sinar_kidnap {
+        *m += "### The SINAR robot in e2\n\n";
+        *m +=
+            "The paper kidnaps its SINAR robot in E2 at steps 9551 (to location 20) and 18730 (to \
+               location 46) and finds it again after it has passed 2 and 4 locations. The same \
+               frames and points here:\n\n";
+        kidnap_run(
+            m,
+            inp,
+            k,
+            names,
+            "the sinar-e2 model above, α = 0.6, trained on all of the e2 recording",
+            "sinar-kidnapping.png",
+        );
+    }
+}
+
+/// One kidnapping run's description, table and figure.
+fn kidnap_run(
+    m: &mut String,
+    inp: &PageInputs,
+    k: &KidnapReport,
+    location_names: &[String],
+    model: &str,
+    figure: &str,
+) {
+    {
+        {
             let name = |c: i32| {
-                inp.location_names
+                location_names
                     .get(c as usize)
                     .cloned()
                     .unwrap_or_else(|| c.to_string())
@@ -682,11 +720,10 @@ fn kidnapping(m: &mut String, _r: &Reproduction, inp: &PageInputs) {
             let _ = writeln!(
                 m,
                 "`{}` (world {}, seed {}, {} delivery, kidnappings FRAME:POINT {}): epuck-sim → \
-                 downsampler → reservoir (the locations model above, trained on all of the \
-                 localisation recording) → recorder, the robot teleported at each frame below. \
-                 {} raw frames, {} predictions, {} right overall. Recovered = the first of {} \
-                 consecutive right predictions; points passed = labelled points the robot \
-                 reached before it; windows of {} raw frames on each side.\n",
+                 downsampler → reservoir ({model}) → recorder, the robot teleported at each \
+                 frame below. {} raw frames, {} predictions, {} right overall. Recovered = the \
+                 first of {} consecutive right predictions; points passed = labelled points the \
+                 robot reached before it; windows of {} raw frames on each side.\n",
                 shown(&k.recording),
                 g("world"),
                 g("seed"),
@@ -729,7 +766,7 @@ fn kidnapping(m: &mut String, _r: &Reproduction, inp: &PageInputs) {
                     sorted[sorted.len() / 2]
                 );
             }
-            let _ = writeln!(m, "\n![kidnapping]({})\n", fig(inp, "kidnapping.png"));
+            let _ = writeln!(m, "\n![kidnapping]({})\n", fig(inp, figure));
         }
     }
 }
@@ -925,6 +962,7 @@ mod tests {
             &PageInputs {
                 reference: None,
                 kidnap: None,
+                sinar_kidnap: None,
                 location_names: &[],
                 command: "deploy/reproduce --quick",
                 software: &software,
@@ -969,6 +1007,7 @@ mod tests {
         let inputs = |software| PageInputs {
             reference: None,
             kidnap: None,
+            sinar_kidnap: None,
             location_names: &[],
             command: "deploy/reproduce",
             software,

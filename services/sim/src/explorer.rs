@@ -13,8 +13,8 @@
 //! - **Seek.** When colour sensors see a target, it steers toward them.
 //! - **Follow a wall.** It keeps 4 cm from the wall on one side (the middle of a 11.5 cm
 //!   corridor for a robot 4 cm across), rounds that wall's corners and ends (for at most half a
-//!   turn: then it drives straight on to the next wall). The side is drawn once, from the seed,
-//!   and kept: in a maze without loops (the SINAR worlds e2 and e3) a wall follower drives down
+//!   turn: then it drives straight on to the next wall). The side is always the left: in a
+//!   maze without loops (the SINAR worlds e2 and e3) a wall follower drives down
 //!   every corridor in both directions and comes back to where it started, so it goes round the
 //!   whole maze again and again, each time a little differently (the wander, the sensor-free
 //!   but not noise-free way it takes corners, the obstacles that move into its way).
@@ -91,16 +91,29 @@ const CORNER_TURN: f64 = 0.005;
 const CORNER_LIMIT: u32 = 628;
 
 /// The explorer's state.
-#[derive(Debug, Clone, Copy, Default, PartialEq)]
+#[derive(Debug, Clone, Copy, PartialEq)]
 pub struct Explorer {
     /// The wander turn, rad per iteration.
     pub wander: f64,
     /// While escaping: +1 turning left, −1 right; 0 not escaping.
     pub escape: i8,
-    /// The side whose wall it follows: +1 left, −1 right (0 before the first iteration draws it).
+    /// The side whose wall it follows: +1 left (always, from [`Explorer::default`]: a robot
+    /// whose side changed from run to run, or at a kidnapping, would drive a round its model
+    /// never saw; measured: 5 % right after a kidnapping that changed it), −1 right.
     pub follow: i8,
     /// Iterations since the side followed last saw a wall.
     pub lost: u32,
+}
+
+impl Default for Explorer {
+    fn default() -> Explorer {
+        Explorer {
+            wander: 0.0,
+            escape: 0,
+            follow: 1,
+            lost: 0,
+        }
+    }
 }
 
 impl Explorer {
@@ -114,16 +127,16 @@ impl Explorer {
 
     /// Reads a state [`Explorer::save`] wrote; `None` if it is not one.
     pub fn restore(r: &mut StateReader) -> Option<Explorer> {
-        let side = |v: u64| match v as i64 {
+        let side = |v: u64, zero: bool| match v as i64 {
             -1 => Some(-1),
-            0 => Some(0),
+            0 if zero => Some(0),
             1 => Some(1),
             _ => None,
         };
         let e = Explorer {
             wander: r.f64()?,
-            escape: side(r.u64()?)?,
-            follow: side(r.u64()?)?,
+            escape: side(r.u64()?, true)?,
+            follow: side(r.u64()?, false)?,
             lost: u32::try_from(r.u64()?).ok()?,
         };
         e.wander.is_finite().then_some(e)
@@ -175,9 +188,6 @@ impl Explorer {
             } else if yaw[i] < 0.0 {
                 right_open += open;
             }
-        }
-        if self.follow == 0 {
-            self.follow = if rng.random::<bool>() { 1 } else { -1 };
         }
         // The wall followed: the nearest obstacle its side sensors see.
         let side = self.follow as f64;

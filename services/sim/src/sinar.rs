@@ -806,8 +806,11 @@ impl SinarSimulation {
             if self.clearance(p.x, p.y) >= 0.0 {
                 self.pose = (p.x, p.y, self.pose.2);
                 self.kidnapped = Some(k.point);
+                // Its controller is the same robot's: it keeps its wander and its side, and only
+                // forgets what it was escaping.
                 self.explorer = Explorer {
                     wander: self.explorer.wander,
+                    follow: self.explorer.follow,
                     ..Explorer::default()
                 };
                 self.apply();
