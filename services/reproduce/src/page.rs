@@ -1026,19 +1026,14 @@ mod tests {
             result("sinar-e2", Task::Locations, 0.929, 0.03),
         ]);
         let page = markdown(&r, &inputs(&software));
-        assert!(
-            page.contains("| locations (experiment 3) | E2 / e2, α = 0.6 | 1000 | 94.3 % | 90.7 ± 0.1 % | 99.0 ± 0.0 % | **92.9 ± 1.0 %** | 3.0 % |"),
-            "{page}"
-        );
-        assert!(
-            page.contains("sinar-e2-no-leak: 86.6 % < the paper's 89.2 % (−2.6 points)"),
-            "{page}"
-        );
-        assert!(
-            page.contains("| paper (SINAR simulator) | 126 K | 94.7 % | 93.2 % | 95.5 %"),
-            "{page}"
-        );
-        assert!(page.contains("](results/sinar-e2-occupancy.png)"), "{page}");
+        for want in [
+            "| locations (experiment 3) | E2 / e2, α = 0.6 | 1000 | 94.3 % | 90.7 ± 0.1 % | 99.0 ± 0.0 % | **92.9 ± 1.0 %** | 3.0 % |",
+            "sinar-e2-no-leak: 86.6 % < the paper's 89.2 % (−2.6 points)",
+            "| paper (SINAR simulator) | 126 K | 94.7 % | 93.2 % | 95.5 %",
+            "](results/sinar-e2-occupancy.png)",
+        ] {
+            assert!(page.contains(want), "{want:?} not in {page}");
+        }
         assert!(!page.contains("sinar-e3-occupancy"), "{page}");
     }
 }
