@@ -2,9 +2,10 @@
 //! baselines and ablations, and its SINAR rows of Tables 3 and 5 (worlds e1, e2, e2-moving,
 //! e3, each with and without the leak rate), cross-validated with the one protocol of [`echoloc_trainer::protocol`] on the
 //! project's own recordings. It writes `experiments.json` (every figure the results page shows),
-//! the timelines and the occupancy plot, the d_t × n_r plot, the three tasks' final models (the
-//! kidnapping run uses the locations model), and for the rows compared with ReservoirPy the
-//! prepared data that `deploy/reservoirpy_reference.py` reads.
+//! the timelines and the occupancy plots (the main rows' and the SINAR rows'), the d_t × n_r
+//! plot, the final models of the three e-puck tasks and of `sinar-e2` (the two kidnapping runs
+//! use the locations ones), and for the rows compared with ReservoirPy the prepared data that
+//! `deploy/reservoirpy_reference.py` reads.
 
 use crate::plots;
 use echoloc_schemas::Task;
@@ -766,7 +767,16 @@ mod tests {
             // (Table 3 has the events row with the leak rate only).
             assert_eq!(e.raw.robot.as_deref(), Some("sinar"));
             let alpha_one = e.id.ends_with("-no-leak");
-            assert_eq!(e.raw.leak_rates.as_deref() == Some(&[1.0][..]), alpha_one);
+            let mut raw = e.raw.clone();
+            raw.task = Some(e.task);
+            let settings = Settings::from_raw(raw).unwrap();
+            let alpha = if alpha_one { 1.0 } else { 0.6 };
+            assert_eq!(settings.reservoir.leak_rates, [alpha], "{}", e.id);
+            assert_eq!(
+                e.figures, !alpha_one,
+                "{}: figures of the row with the leak rate",
+                e.id
+            );
             assert_eq!(
                 e.model,
                 e.id == "sinar-e2",

@@ -228,11 +228,10 @@ fn run() -> anyhow::Result<()> {
     }
 }
 
-/// The link prefix from the page `out` to the figures in `dir`: `dir` relative to the page's
-/// folder when it lies inside it, else `dir` as given.
 /// Analyses a kidnapping run's recording, `window` raw frames on each side of each kidnapping,
-/// and writes `<stem>.json` and its figure `<stem>ping.png` into `dir`, each panel starting `before` frames ahead of its kidnapping.
-/// Returns the analysis and the names of the recorded world's points.
+/// and writes `<stem>.json` and its figure `<stem>ping.png` into `dir`, each panel starting
+/// `before` frames ahead of its kidnapping. Returns the analysis and the names of the recorded
+/// world's points.
 fn kidnap_run(
     recording: &std::path::Path,
     window: u64,
@@ -269,6 +268,8 @@ fn kidnap_run(
     Ok((k, names))
 }
 
+/// The link prefix from the page `out` to the figures in `dir`: `dir` relative to the page's
+/// folder when it lies inside it, else `dir` as given.
 fn figure_prefix(out: &std::path::Path, dir: &std::path::Path) -> String {
     let base = out.parent().unwrap_or(std::path::Path::new(""));
     let abs = |p: &std::path::Path| std::fs::canonicalize(p).unwrap_or_else(|_| p.to_path_buf());

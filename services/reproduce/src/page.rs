@@ -145,28 +145,22 @@ fn storage_sentence(experiments: &[ExperimentResult]) -> String {
 }
 
 /// The rows that must be far above chance for a `--check` (the main rows, and the SINAR rows
-/// with the leak rate that were run), and how far: the test performance must remove at least
+/// with the leak rate whose recordings were given), and how far: the test performance must remove at least
 /// half of the errors the majority class makes.
 pub fn check(r: &Reproduction) -> Result<(), String> {
     let mut failures = Vec::new();
-    for id in ["events", "locations", "locations-one-leak", "rooms"] {
+    let sinar = &r.datasets.sinar;
+    let required = ["events", "locations", "locations-one-leak", "rooms"]
+        .into_iter()
+        .chain(sinar.e1.is_some().then_some("sinar-events"))
+        .chain(sinar.e2.is_some().then_some("sinar-e2"))
+        .chain(sinar.e2_moving.is_some().then_some("sinar-e2-moving"))
+        .chain(sinar.e3.is_some().then_some("sinar-e3"));
+    for id in required {
         let Some(e) = r.get(id) else {
             failures.push(format!("{id}: not run"));
             continue;
         };
-        let needed = e.chance + 0.5 * (1.0 - e.chance);
-        if e.test.mean < needed {
-            failures.push(format!(
-                "{id}: test {} is not far above chance {} (needed {})",
-                pct(e.test.mean),
-                pct(e.chance),
-                pct(needed)
-            ));
-        }
-    }
-    // The SINAR rows with the leak rate, when their recordings were given.
-    for id in ["sinar-events", "sinar-e2", "sinar-e2-moving", "sinar-e3"] {
-        let Some(e) = r.get(id) else { continue };
         let needed = e.chance + 0.5 * (1.0 - e.chance);
         if e.test.mean < needed {
             failures.push(format!(
@@ -265,7 +259,7 @@ fn setup(m: &mut String, r: &Reproduction, inp: &PageInputs) {
             .map_or(String::new(), |t| format!(", the whole run {t:.0} s"))
     );
     *m += "## Setup\n\n";
-    *m += "| recording | world | seed | frames | frame period | IR range | IR noise |\n|---|---|---|---|---|---|---|\n";
+    *m += "| recording | world | seed | frames | frame period | sensor range | sensor noise |\n|---|---|---|---|---|---|---|\n";
     for (path, (run, frames)) in &r.recordings {
         let g = |k: &str| run.get(k).cloned().unwrap_or_else(|| "?".into());
         let period = run
@@ -285,8 +279,9 @@ fn setup(m: &mut String, r: &Reproduction, inp: &PageInputs) {
     let _ = writeln!(
         m,
         "\nProtocol (`trainer`'s, the same for every row): {} random reservoirs per row (seeds \
-         {}…{}), the reservoir run once over the recording from x = 0, contiguous folds (events \
-         8, locations 7, rooms 5), for each test fold λ ∈ {{1e-5 … 1e4}} and the labelling \
+         {}…{}), the reservoir run once over the recording from x = 0, contiguous folds (the \
+         e-puck's events 8, locations 7, rooms 5; the SINAR rows': events 7, locations 3 with \
+         plain least squares, no λ), for each test fold λ ∈ {{1e-5 … 1e4}} and the labelling \
          (Fisher, eq. 5, or plain ±1) chosen on the next fold after training on the rest, \
          predictions upsampled to raw frames and scored against every raw frame's label. The \
          test folds never pick anything. Mean ± std over the reservoirs.{}\n",
@@ -580,7 +575,9 @@ fn sinar(m: &mut String, r: &Reproduction, inp: &PageInputs) {
         .map(verdict)
         .filter(|v| !v.is_empty())
         .collect();
-    let _ = writeln!(m, "\n{}.\n", verdicts.join(". "));
+    if !verdicts.is_empty() {
+        let _ = writeln!(m, "\n{}.\n", verdicts.join(". "));
+    }
     if let Some(e) = r.get("sinar-events") {
         let n = e.per_class.len();
         let columns: Vec<String> = e
@@ -708,67 +705,63 @@ fn kidnap_run(
     model: &str,
     figure: &str,
 ) {
-    {
-        {
-            let name = |c: i32| {
-                location_names
-                    .get(c as usize)
-                    .cloned()
-                    .unwrap_or_else(|| c.to_string())
-            };
-            let g = |key: &str| k.run.get(key).cloned().unwrap_or_else(|| "?".into());
-            let _ = writeln!(
-                m,
-                "`{}` (world {}, seed {}, {} delivery, kidnappings FRAME:POINT {}): epuck-sim → \
+    let name = |c: i32| {
+        location_names
+            .get(c as usize)
+            .cloned()
+            .unwrap_or_else(|| c.to_string())
+    };
+    let g = |key: &str| k.run.get(key).cloned().unwrap_or_else(|| "?".into());
+    let _ = writeln!(
+        m,
+        "`{}` (world {}, seed {}, {} delivery, kidnappings FRAME:POINT {}): epuck-sim → \
                  downsampler → reservoir ({model}) → recorder, the robot teleported at each \
                  frame below. {} raw frames, {} predictions, {} right overall. Recovered = the \
                  first of {} consecutive right predictions; points passed = labelled points the \
                  robot reached before it; windows of {} raw frames on each side.\n",
-                shown(&k.recording),
-                g("world"),
-                g("seed"),
-                g("delivery"),
-                g("kidnap"),
-                k.frames,
-                k.predictions,
-                pct(k.right_overall),
-                crate::kidnap::RECOVERED_AFTER,
-                k.window
-            );
-            *m += "| frame | from point | to point | right before | right again after (raw frames) | points passed | right after |\n|---|---|---|---|---|---|---|\n";
-            for e in &k.kidnappings {
-                let _ = writeln!(
-                    m,
-                    "| {} | {} | {} | {} | {} | {} | {} |",
-                    e.frame,
-                    name(e.from),
-                    name(e.to),
-                    pct(e.right_before),
-                    e.recovered_after_frames
-                        .map_or("not within the window".into(), |f| f.to_string()),
-                    e.points_passed.map_or("-".into(), |p| p.to_string()),
-                    pct(e.right_after)
-                );
-            }
-            let rec: Vec<u64> = k
-                .kidnappings
-                .iter()
-                .filter_map(|e| e.recovered_after_frames)
-                .collect();
-            if !rec.is_empty() {
-                let mut sorted = rec.clone();
-                sorted.sort_unstable();
-                let _ = writeln!(
-                    m,
-                    "\n{} of {} kidnappings recovered; median {} raw frames.",
-                    rec.len(),
-                    k.kidnappings.len(),
-                    sorted[sorted.len() / 2]
-                );
-            }
-            let _ = writeln!(m, "\n![kidnapping]({})\n", fig(inp, figure));
-        }
+        shown(&k.recording),
+        g("world"),
+        g("seed"),
+        g("delivery"),
+        g("kidnap"),
+        k.frames,
+        k.predictions,
+        pct(k.right_overall),
+        crate::kidnap::RECOVERED_AFTER,
+        k.window
+    );
+    *m += "| frame | from point | to point | right before | right again after (raw frames) | points passed | right after |\n|---|---|---|---|---|---|---|\n";
+    for e in &k.kidnappings {
+        let _ = writeln!(
+            m,
+            "| {} | {} | {} | {} | {} | {} | {} |",
+            e.frame,
+            name(e.from),
+            name(e.to),
+            pct(e.right_before),
+            e.recovered_after_frames
+                .map_or("not within the window".into(), |f| f.to_string()),
+            e.points_passed.map_or("-".into(), |p| p.to_string()),
+            pct(e.right_after)
+        );
     }
+    let rec: Vec<u64> = k
+        .kidnappings
+        .iter()
+        .filter_map(|e| e.recovered_after_frames)
+        .collect();
+    if !rec.is_empty() {
+        let mut sorted = rec.clone();
+        sorted.sort_unstable();
+        let _ = writeln!(
+            m,
+            "\n{} of {} kidnappings recovered; median {} raw frames.",
+            rec.len(),
+            k.kidnappings.len(),
+            sorted[sorted.len() / 2]
+        );
+    }
+    let _ = writeln!(m, "\n![kidnapping]({})\n", fig(inp, figure));
 }
 
 /// What the extra rows measure, as differences of test means, and what the driving-distance rows imply.
@@ -1003,6 +996,32 @@ mod tests {
     }
 
     #[test]
+    fn the_check_wants_every_given_sinar_recordings_row_far_above_chance() {
+        let main = || {
+            vec![
+                result("events", Task::Events, 0.95, 0.84),
+                result("locations", Task::Locations, 0.80, 0.06),
+                result("locations-one-leak", Task::Locations, 0.70, 0.06),
+                result("rooms", Task::Rooms, 0.90, 0.3),
+            ]
+        };
+        let mut r = reproduction(main());
+        assert_eq!(check(&r), Ok(()));
+        r.datasets.sinar.e2 = Some("e2.mcap".into());
+        assert_eq!(check(&r), Err("sinar-e2: not run".into()));
+        let mut rows = main();
+        rows.push(result("sinar-e2", Task::Locations, 0.40, 0.03));
+        r.experiments = rows;
+        let e = check(&r).unwrap_err();
+        assert!(
+            e.contains("sinar-e2: test 40.0 % is not far above chance 3.0 %"),
+            "{e}"
+        );
+        r.experiments.last_mut().unwrap().test.mean = 0.9;
+        assert_eq!(check(&r), Ok(()));
+    }
+
+    #[test]
     fn the_sinar_rows_stand_beside_the_papers_and_only_when_run() {
         let inputs = |software| PageInputs {
             reference: None,
@@ -1019,7 +1038,7 @@ mod tests {
             &reproduction(vec![result("events", Task::Events, 0.95, 0.84)]),
             &inputs(&software),
         );
-        assert!(!without.contains("SINAR"), "{without}");
+        assert!(!without.contains("## The SINAR robot"), "{without}");
         let r = reproduction(vec![
             result("sinar-events", Task::Events, 0.96, 0.83),
             result("sinar-e2-no-leak", Task::Locations, 0.866, 0.03),

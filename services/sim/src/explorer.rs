@@ -8,11 +8,13 @@
 //!   from its side, by the square of how near it is: between two walls the pushes balance and
 //!   the robot keeps to the middle of a corridor.
 //! - **Escape.** When the middle sensors (within ±23° of ahead) see an obstacle nearer than
-//!   30 % of the range, it turns hard toward the more open side and keeps turning that way
-//!   until the way ahead is clear beyond 60 %: it turns round in dead ends and takes corners.
+//!   15 % of the range (4.5 cm), or its last move was blocked (by something beside its nose
+//!   that no middle sensor sees), it turns hard toward the more open side and keeps turning
+//!   that way until it moves again and the way ahead is clear beyond 30 % (9 cm): it turns
+//!   round in dead ends and takes corners.
 //! - **Seek.** When colour sensors see a target, it steers toward them.
-//! - **Follow a wall.** It keeps 4 cm from the wall on one side (the middle of a 11.5 cm
-//!   corridor for a robot 4 cm across), rounds that wall's corners and ends (for at most half a
+//! - **Follow a wall.** It keeps 4 cm from the wall on one side (about the middle of an
+//!   11.5 cm corridor for a robot 4 cm across), rounds that wall's corners and ends (for at most half a
 //!   turn: then it drives straight on to the next wall). The side is always the left: in a
 //!   maze without loops (the SINAR worlds e2 and e3) a wall follower drives down
 //!   every corridor in both directions and comes back to where it started, so it goes round the
@@ -23,7 +25,8 @@
 //!   corner is never quite the same twice; in an open room it picks its way at random.
 //!
 //! Why it keeps its side (measured on the development seeds 101 and 102 of the e2 maze, the
-//! paper's SINAR locations settings, 3 reservoirs; `docs/results.md`): changing sides at random
+//! paper's SINAR locations settings, 3 reservoirs; the measurements are in issue 15's note and
+//! `services/sim/worlds/make_sinar_worlds.py`): changing sides at random
 //! makes the robot retrace and reorders its round, so that a third of the run (the paper's test
 //! fold) no longer holds every corridor in the direction and order the other two thirds hold,
 //! and test accuracy falls from 94 % to 66–75 % (switching on average every 5.6 m: 66–75 %;
@@ -76,8 +79,8 @@ const WANDER_NOISE: f64 = 5.2e-5;
 
 /// The sensors that look at the wall followed: at least this far from the heading, rad.
 const SIDE_ANGLE: f64 = 0.78;
-/// Distance kept from the wall followed, as a fraction of the range (4 cm from the rim: the
-/// middle of an 11.5 cm corridor for a robot 4 cm across).
+/// Distance kept from the wall followed, as a fraction of the range (4 cm from the rim: about
+/// the middle of an 11.5 cm corridor for a robot 4 cm across, whose middle is 3.75 cm).
 const FOLLOW_DISTANCE: f64 = 0.135;
 /// Turn per unit of distance error from it, rad per iteration.
 const FOLLOW_GAIN: f64 = 0.12;

@@ -813,6 +813,9 @@ impl SinarSimulation {
                     follow: self.explorer.follow,
                     ..Explorer::default()
                 };
+                // Nothing blocks it where it lands (its last move may have been blocked where
+                // it was).
+                self.moved = true;
                 self.apply();
                 self.sense();
             } else {
@@ -1200,9 +1203,15 @@ mod tests {
             }
             assert!(sim.clearance(t.x, t.y) >= 0.0);
         }
-        // 600 s at 5 mm/s: each has driven its run of 25 or 12.5 cm (unless the robot held it
-        // up).
-        assert!(moved.iter().all(|&m| m > 0.12), "{moved:?}");
+        // 600 s at 5 mm/s (3 m): each has driven the whole of its run of 25 or 12.5 cm (unless
+        // the robot held it up).
+        for (i, m) in moved.iter().enumerate() {
+            assert!(
+                *m > 0.99 * sim.lengths[i],
+                "obstacle {i}: {m} of {}",
+                sim.lengths[i]
+            );
+        }
     }
 
     #[test]
