@@ -220,6 +220,9 @@ pub struct SinarSimulation {
     /// and colours.
     clean: Vec<f64>,
     seen: Vec<Seen>,
+    /// `clean` as fractions of the range: the explorer's input, a buffer refilled every
+    /// iteration (no allocation per frame).
+    near: Vec<f64>,
     // The state (what `save` writes):
     seq: u64,
     pose: (f64, f64, f64),
@@ -424,6 +427,7 @@ impl SinarSimulation {
             targets,
             seen_as,
             clean: vec![range; n],
+            near: vec![1.0; n],
             seen: vec![Seen::Nothing; n],
             seq: 0,
             pose: (start.x, start.y, heading),
@@ -825,9 +829,11 @@ impl SinarSimulation {
                 }
             }
         }
-        let near: Vec<f64> = self.clean.iter().map(|d| d / self.range).collect();
+        for (n, d) in self.near.iter_mut().zip(&self.clean) {
+            *n = d / self.range;
+        }
         self.turn = self.explorer.turn(
-            &near,
+            &self.near,
             &self.seen,
             &self.yaws,
             self.max_turn,
