@@ -48,7 +48,8 @@ async def stall(url, seconds):
 
 
 async def main(url, seconds):
-    out = {"subprotocol": None, "channels": {}, "counts": {}, "sensors": [], "texts": {}}
+    out = {"subprotocol": None, "channels": {}, "counts": {}, "sensors": [], "texts": {},
+           "json": {}}
     # Per topic: received (wall, ns) minus the message's log time, which viz sets as it takes
     # the message off the bus; for sensor frames stamped in Unix time (hardware), received
     # minus the sensing stamp too.
@@ -101,6 +102,10 @@ async def main(url, seconds):
                 out["sensors"].append({"seq": seq, "stamp_ns": stamp, "hex": data.hex(),
                                        "ranges": values[:n_ranges],
                                        "actuators": values[n_ranges:n_ranges + n_actuators]})
+            if channels[subscribed[sid]].get("encoding") == "json":
+                kept = out["json"].setdefault(topic, [])
+                if len(kept) < 50:
+                    kept.append(json.loads(data))
             if topic.startswith("/world/"):
                 # The printable strings of a SceneUpdate: entity ids, names, labels.
                 text = "".join(chr(b) if 32 <= b < 127 else "\n" for b in data)

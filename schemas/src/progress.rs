@@ -922,6 +922,11 @@ impl<'a> StateReader<'a> {
                 .collect(),
         )
     }
+    /// Whether everything has been read (a state followed by more bytes is not the state
+    /// its reader expected).
+    pub fn is_at_end(&self) -> bool {
+        self.0.is_empty()
+    }
     /// The next byte string.
     pub fn bytes(&mut self) -> Option<&'a [u8]> {
         let n = self.u64()? as usize;

@@ -480,7 +480,7 @@ fn the_hardware_config_runs_the_whole_pipeline_against_the_fake_robot() {
         });
     }
     // The live view without truth: the predictions on the map, unjudged, and no robot.
-    let (st, so, se) = viz_client(viz_port(dir.path(), LONG), 4, &[], LONG);
+    let (st, so, se) = viz_client(viz_port(&dir.path().join("run"), LONG), 4, &[], LONG);
     assert!(st.success(), "viz_client.py: {se}");
     let got: serde_json::Value = serde_json::from_str(so.trim()).unwrap();
     let count = |t: &str| got["counts"][t].as_u64().unwrap_or(0);

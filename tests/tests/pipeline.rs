@@ -573,6 +573,31 @@ fn bad_inputs_are_refused_before_anything_streams() {
         !status.success() && stderr.contains("none.safetensors") && stderr.contains("bootstrap"),
         "{stderr}"
     );
+    // An e-puck model for a simulator of the SINAR robot (world e2): refused before anything
+    // starts, naming both robots and the service.
+    let config = write_config(dir.path(), &prefix, &model, "");
+    let text = std::fs::read_to_string(&config).unwrap();
+    let sinar_sim = r#"args = ["--world", "e2", "--seed", "4"]"#;
+    let text = text.replace(
+        r#"args = ["--world", "p2", "--seed", "4", "--frame-period-ms", "8"]"#,
+        sinar_sim,
+    );
+    assert!(text.contains(sinar_sim));
+    std::fs::write(&config, text).unwrap();
+    let (status, _, stderr) = run(
+        pipeline(dir.path(), &["up", config.to_str().unwrap()]),
+        LONG,
+    );
+    assert!(
+        !status.success()
+            && stderr.contains("a model for robot epuck (8 range sensors")
+            && stderr.contains("service 'sim' streams world e2 of robot sinar"),
+        "{stderr}"
+    );
+    assert!(
+        !dir.path().join("run/state.json").exists(),
+        "nothing started"
+    );
     // A config file that is not there.
     let missing = dir.path().join("nothere.toml");
     let (status, _, stderr) = run(

@@ -63,7 +63,7 @@ fn foxglove_clients_see_the_topics_as_recorded_the_map_the_robot_and_the_predict
     let c = config(dir.path(), &prefix, &model, &out, 0);
     let (st, so, se) = run(pipeline(dir.path(), &["up", &c]), LONG);
     assert!(st.success(), "{so}{se}");
-    let port = viz_port(dir.path(), LONG);
+    let port = viz_port(&dir.path().join("run"), LONG);
     let (st, so, se) = viz_client(port, 6, &[], LONG);
     let (down, _, de) = run(pipeline(dir.path(), &["down", &c]), LONG);
     assert!(st.success(), "viz_client.py: {se}");
@@ -177,10 +177,12 @@ fn fields(definition: &str) -> Vec<String> {
         .collect()
 }
 
-#[test]
-fn the_foxglove_layout_shows_only_topics_and_fields_viz_serves() {
+/// Checks a shipped layout against what viz serves for `robot`: every path a topic and field
+/// viz serves (`/echoloc/sensors/named.values.<name>` one of its values), every
+/// `/echoloc/sensors.value[k]` labelled as the robot names value k; the number of paths.
+fn check_layout(file: &str, robot: &echoloc_schemas::Robot) -> usize {
     use echoloc_schemas::{Message, Prediction, SensorFrame, Truth};
-    let text = std::fs::read_to_string(root().join("deploy/foxglove-layout.json")).unwrap();
+    let text = std::fs::read_to_string(root().join(file)).unwrap();
     let layout: serde_json::Value = serde_json::from_str(&text).unwrap();
     let by_id = layout["configById"].as_object().unwrap();
     // Every panel the layout tree names is configured, and the other way round.
@@ -198,9 +200,15 @@ fn the_foxglove_layout_shows_only_topics_and_fields_viz_serves() {
     let mut ids: Vec<String> = by_id.keys().cloned().collect();
     panels.sort();
     ids.sort();
-    assert_eq!(panels, ids);
+    assert_eq!(panels, ids, "{file}");
+    let named: Vec<String> = robot
+        .value_names()
+        .iter()
+        .map(|n| format!("values.{n}"))
+        .collect();
     let schemas = [
         ("/echoloc/sensors", fields(SensorFrame::DEFINITION)),
+        ("/echoloc/sensors/named", named),
         ("/echoloc/truth", fields(Truth::DEFINITION)),
         (
             "/echoloc/prediction/locations",
@@ -213,14 +221,23 @@ fn the_foxglove_layout_shows_only_topics_and_fields_viz_serves() {
         for p in panel["paths"].as_array().into_iter().flatten() {
             let value = p["value"].as_str().unwrap();
             let (topic, field) = value.split_once('.').unwrap();
+            // A sensor value's label is the name the robot's description gives it.
+            if let Some(k) = field.strip_prefix("value[") {
+                let k: usize = k.trim_end_matches(']').parse().unwrap();
+                assert_eq!(
+                    p["label"].as_str(),
+                    robot.value_names().get(k).map(String::as_str),
+                    "{file}: {id}: {value}"
+                );
+            }
             let field = field.split('[').next().unwrap();
             let (_, known) = schemas
                 .iter()
                 .find(|(t, _)| *t == topic)
-                .unwrap_or_else(|| panic!("{id}: {topic} is not a topic viz serves"));
+                .unwrap_or_else(|| panic!("{file}: {id}: {topic} is not a topic viz serves"));
             assert!(
                 known.iter().any(|f| f == field),
-                "{id}: {value}: no field {field} in {known:?}"
+                "{file}: {id}: {value}: no field {field} in {known:?}"
             );
             paths += 1;
         }
@@ -236,11 +253,24 @@ fn the_foxglove_layout_shows_only_topics_and_fields_viz_serves() {
                     echoloc_viz::view::PREDICTION_TOPIC
                 ]
                 .contains(&topic.as_str()),
-                "{id}: {topic}"
+                "{file}: {id}: {topic}"
             );
         }
     }
-    assert_eq!(paths, 14);
+    paths
+}
+
+#[test]
+fn the_foxglove_layouts_show_only_topics_and_fields_viz_serves() {
+    use echoloc_schemas::Robot;
+    assert_eq!(
+        check_layout("deploy/foxglove-layout.json", &Robot::epuck(0.15).unwrap()),
+        14
+    );
+    assert_eq!(
+        check_layout("deploy/foxglove-layout-sinar.json", &Robot::sinar()),
+        8
+    );
 }
 
 /// A Foxglove client that subscribes to everything and then reads nothing for 8 s: no gap
@@ -254,7 +284,7 @@ fn a_client_that_never_reads_slows_nothing_on_the_bus() {
     let c = config(dir.path(), &prefix, &model, &out, 0);
     let (st, so, se) = run(pipeline(dir.path(), &["up", &c]), LONG);
     assert!(st.success(), "{so}{se}");
-    let port = viz_port(dir.path(), LONG);
+    let port = viz_port(&dir.path().join("run"), LONG);
     let before = sent(&prefix, "sim", "echoloc/sensors");
     let (st, so, se) = viz_client(port, 8, &["--stall"], LONG);
     assert!(st.success(), "stalled client: {se}");
@@ -293,5 +323,114 @@ fn a_client_that_never_reads_slows_nothing_on_the_bus() {
             "{}: {meta:?}",
             seg.display()
         );
+    }
+}
+
+/// The shipped SINAR config, as a user starts it on a fresh clone (only its prefix and viz port
+/// changed): `up` records the paper's 180,000 iterations in e2 and trains the locations model
+/// first (fewer would not do: least squares on a third of the blocks needs at least as many
+/// of them as the 801 weights it fits), then runs the robot live; a Foxglove client sees its 17 + 1 values,
+/// named as its description names them, the predictions and the map; and the run is recorded
+/// as the SINAR robot's.
+#[test]
+fn the_shipped_sinar_config_bootstraps_runs_live_and_names_its_values_in_foxglove() {
+    use echoloc_schemas::Robot;
+    let dir = tempfile::tempdir().unwrap();
+    // The bootstrap records with the checkout's deploy/record, as on a fresh clone.
+    std::os::unix::fs::symlink(root().join("deploy"), dir.path().join("deploy")).unwrap();
+    let prefix = Prefix::new("sinarup");
+    let shipped = std::fs::read_to_string(root().join("deploy/sinar.toml")).unwrap();
+    let port = r#"args = ["--port", "8766"]"#;
+    assert!(
+        shipped.contains(port),
+        "deploy/sinar.toml no longer has {port}"
+    );
+    let config = format!("prefix = \"{}\"\n{shipped}", prefix.name())
+        .replace(port, r#"args = ["--port", "0", "--scene-every-s", "0.5"]"#);
+    let c = dir.path().join("sinar.toml");
+    std::fs::write(&c, config).unwrap();
+    let c = c.to_str().unwrap();
+    let (st, so, se) = run(pipeline(dir.path(), &["up", c]), LONG);
+    assert!(st.success(), "{so}{se}");
+    assert!(
+        dir.path()
+            .join("models/sinar-e2/locations.safetensors")
+            .exists(),
+        "{so}"
+    );
+    let port = viz_port(&dir.path().join("run/sinar"), LONG);
+    let (st, so, se) = viz_client(port, 6, &[], LONG);
+    let (down, _, de) = run(pipeline(dir.path(), &["down", c]), LONG);
+    assert!(st.success(), "viz_client.py: {se}");
+    assert!(down.success(), "{de}");
+    let got: serde_json::Value = serde_json::from_str(so.trim()).unwrap();
+    assert_eq!(got["missing"], serde_json::json!({}), "{got}");
+    for t in ["/echoloc/robot", "/echoloc/sensors/named"] {
+        let ch = &got["channels"][t];
+        assert_eq!(
+            (ch["encoding"].as_str(), ch["schemaEncoding"].as_str()),
+            (Some("json"), Some("jsonschema")),
+            "{t}"
+        );
+    }
+    let count = |t: &str| got["counts"][t].as_u64().unwrap_or(0);
+    assert!(count("/echoloc/prediction/locations") >= 1, "{got}");
+    assert!(count("/world/scene") >= 1, "{got}");
+    // The description: each value's name and unit, SINAR's.
+    let robot = Robot::sinar();
+    let described = &got["json"]["/echoloc/robot"][0];
+    assert_eq!(described["attribute"], robot.attribute(), "{described}");
+    let names: Vec<&str> = described["values"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .map(|v| v["name"].as_str().unwrap())
+        .collect();
+    assert_eq!(names, robot.value_names());
+    // Every frame has 17 ranges and 1 actuator, and its named twin has the same values.
+    let sensors = got["sensors"].as_array().unwrap();
+    assert!(!sensors.is_empty(), "{got}");
+    let named = got["json"]["/echoloc/sensors/named"].as_array().unwrap();
+    let mut compared = 0;
+    for s in sensors {
+        assert_eq!(s["ranges"].as_array().unwrap().len(), 17, "{s}");
+        assert_eq!(s["actuators"].as_array().unwrap().len(), 1, "{s}");
+        let Some(n) = named.iter().find(|n| n["seq"] == s["seq"]) else {
+            continue;
+        };
+        let values: Vec<f64> = s["ranges"]
+            .as_array()
+            .unwrap()
+            .iter()
+            .chain(s["actuators"].as_array().unwrap())
+            .map(|v| v.as_f64().unwrap())
+            .collect();
+        for (name, v) in robot.value_names().iter().zip(values) {
+            assert_eq!(
+                n["values"][name].as_f64().unwrap() as f32,
+                v as f32,
+                "seq {}: {name}",
+                s["seq"]
+            );
+        }
+        compared += 1;
+    }
+    assert!(compared >= 1, "no frame had its named twin: {got}");
+    // The run is recorded as the SINAR robot's.
+    let live: Vec<_> = std::fs::read_dir(dir.path().join("recordings"))
+        .unwrap()
+        .flatten()
+        .map(|e| e.path())
+        .filter(|p| {
+            p.file_name()
+                .unwrap()
+                .to_string_lossy()
+                .starts_with("sinar-live-")
+        })
+        .collect();
+    assert!(!live.is_empty(), "no live recording");
+    for seg in &live {
+        let rec = echoloc_schemas::recording::Recording::open(seg).unwrap();
+        assert_eq!(rec.robot().unwrap(), robot, "{}", seg.display());
     }
 }

@@ -279,18 +279,14 @@ pub fn run(settings: &Settings, mut show: impl FnMut(&Figures)) -> Result<Figure
     let start = Instant::now();
     let mut last_show = Instant::now();
     let observe = SubscribeFrom::Observe;
+    // The sensor topic's `robot` attribute the shown robot was looked up by.
+    let mut robot_attribute: Option<Option<String>> = None;
     loop {
         // Subscribe to what has appeared (a missing topic is simply not there yet).
         if sensors.is_none() {
             sensors = topic::sensors()
                 .open(&node)
-                .and_then(|c| {
-                    monitor.figures.robot = Some(
-                        echoloc_schemas::robot::of_channel(&config, &c)
-                            .map_or_else(|e| format!("unknown ({e})"), |r| r.summary()),
-                    );
-                    c.subscriber(observe)
-                })
+                .and_then(|c| c.subscriber(observe))
                 .ok();
         }
         if truth.is_none() {
@@ -312,6 +308,15 @@ pub fn run(settings: &Settings, mut show: impl FnMut(&Figures)) -> Result<Figure
         // A subscription whose service was replaced under it follows the new one.
         if let Some(s) = sensors.as_mut() {
             s.reconnect_if_orphaned(&node)?;
+            // The robot the source names; a new source may be another robot.
+            let attribute = s.channel().attribute("robot");
+            if robot_attribute.as_ref() != Some(&attribute) {
+                monitor.figures.robot = Some(
+                    echoloc_schemas::robot::of_channel(&config, s.channel())
+                        .map_or_else(|e| format!("unknown ({e})"), |r| r.summary()),
+                );
+                robot_attribute = Some(attribute);
+            }
         }
         if let Some(s) = truth.as_mut() {
             s.reconnect_if_orphaned(&node)?;

@@ -280,7 +280,60 @@ fn preflight(c: &Config, bin_dir: &Path) -> anyhow::Result<()> {
     Ok(())
 }
 
+/// The robot each source of the config streams, by name, as far as the config's arguments say
+/// (`epuck-sim --world W`: W's robot, from `--worlds-dir` or the built-in worlds; `replay R`:
+/// R's robot; the bridge: the e-puck): the service, where the robot comes from, and its name.
+/// A source it cannot tell (a world only in a `--config` file, a world or recording that does
+/// not open) is left to refuse itself, by name, when it starts; the whole description is
+/// compared when the stream arrives. This catches the plain mistake before anything starts.
+fn source_robots(c: &Config) -> Vec<(String, String, String)> {
+    use echoloc_pipeline::config::Bin;
+    let mut out = Vec::new();
+    for s in &c.services {
+        match s.bin {
+            Bin::EpuckSim => {
+                // A world given in a --config file is the simulator's to check; unreadable
+                // worlds are the simulator's to refuse, by name, when it starts.
+                if s.has("--config") && s.arg("--world").is_none() {
+                    continue;
+                }
+                let world = s.arg("--world").unwrap_or(echoloc_world::DEFAULT_WORLD);
+                let dir = s
+                    .arg("--worlds-dir")
+                    .map_or_else(echoloc_world::default_worlds_dir, |d| {
+                        c.resolve(Path::new(d))
+                    });
+                let loaded = echoloc_world::resolve(world, &dir)
+                    .and_then(|p| echoloc_world::World::load(c.resolve(&p)));
+                if let Ok(w) = loaded {
+                    out.push((
+                        s.name.clone(),
+                        format!("world {}", w.name),
+                        w.robot.name().to_string(),
+                    ));
+                }
+            }
+            Bin::Replay => {
+                let path = s.args.iter().find(|a| a.ends_with(".mcap"));
+                let robot = path.and_then(|p| {
+                    echoloc_schemas::recording::Recording::open(c.resolve(Path::new(p)))
+                        .ok()?
+                        .robot()
+                        .ok()
+                });
+                if let (Some(p), Some(r)) = (path, robot) {
+                    out.push((s.name.clone(), format!("recording {p}"), r.name));
+                }
+            }
+            Bin::EpuckBridge => out.push((s.name.clone(), "an e-puck2".into(), "epuck".into())),
+            _ => {}
+        }
+    }
+    out
+}
+
 fn check_models(c: &Config) -> anyhow::Result<()> {
+    let sources = source_robots(c);
     for (s, r) in c.services.iter().filter_map(|s| Some((s, s.reservoir()?))) {
         let path = c.resolve(r.model);
         let d_t = s
@@ -298,6 +351,16 @@ fn check_models(c: &Config) -> anyhow::Result<()> {
             path.display(),
             m.task
         );
+        if let Some((source, what, robot)) = sources.iter().find(|(_, _, n)| *n != m.robot.name) {
+            anyhow::bail!(
+                "service '{}': {} is a model for robot {}, but service '{source}' streams {what} \
+                 of robot {robot}: train a model on that robot's recordings, or give this \
+                 service one",
+                s.name,
+                path.display(),
+                m.robot.summary()
+            );
+        }
     }
     Ok(())
 }

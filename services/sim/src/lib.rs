@@ -1,6 +1,7 @@
-//! # echoloc-sim: the MuJoCo e-puck simulator (binary `epuck-sim`)
+//! # echoloc-sim: the MuJoCo simulator (binary `epuck-sim`)
 //!
-//! Simulates an e-puck following a world's path graph and publishes what it senses on
+//! Simulates the robot a world is for (the e-puck following the world's path graph, or the
+//! SINAR model exploring, [`sinar`]) and publishes what it senses on
 //! `echoloc/sensors` and the ground truth on `echoloc/truth`, one frame per frame period of
 //! simulated time. Live mode paces frames by the wall clock; lossless mode goes as fast as the
 //! slowest subscriber allows (for datasets).
@@ -90,7 +91,7 @@ fn with_path(path: &Path, e: &echoloc_mujoco::Error) -> String {
     }
 }
 
-/// The folder of the built-in worlds (`p1`, `p2`).
+/// The folder of the built-in worlds (`p1`, `p2`, `e1`, `e2`, `e2-moving`, `e3`).
 pub fn default_worlds_dir() -> PathBuf {
     world::default_worlds_dir()
 }
@@ -101,7 +102,8 @@ pub fn default_worlds_dir() -> PathBuf {
 #[derive(Debug, Clone, Default, Serialize, Deserialize, clap::Args)]
 #[serde(deny_unknown_fields, rename_all = "kebab-case")]
 pub struct RawConfig {
-    /// World: `p1` (events), `p2` (localisation) or a path to a world's metadata .toml
+    /// World: `p1` (events), `p2` (localisation), the SINAR robot's `e1` (events), `e2`,
+    /// `e2-moving`, `e3` (localisation), or a path to a world's metadata .toml
     /// (default p2).
     #[arg(long)]
     pub world: Option<String>,
@@ -215,7 +217,10 @@ impl Settings {
     /// Validates raw settings and loads the world, before anything opens.
     pub fn from_raw(raw: RawConfig) -> Result<Settings, SimError> {
         let dir = raw.worlds_dir.clone().unwrap_or_else(default_worlds_dir);
-        let world_name = raw.world.clone().unwrap_or_else(|| "p2".into());
+        let world_name = raw
+            .world
+            .clone()
+            .unwrap_or_else(|| world::DEFAULT_WORLD.into());
         let world = World::load(world::resolve(&world_name, &dir)?)?;
 
         let sinar = world.robot == world::RobotKind::Sinar;

@@ -6,10 +6,11 @@ use echoloc_sim::{RawConfig, Settings};
 use std::path::PathBuf;
 use std::process::ExitCode;
 
-/// MuJoCo simulation of an e-puck following a world's path graph. Publishes `echoloc/sensors`
-/// (8 IR proximities in [0, 1], 2 wheel speeds in rad/s) and `echoloc/truth` (pose in m and rad,
-/// speed in m/s, event / location / room labels) over iceoryx2, one frame per frame period of
-/// simulated time.
+/// MuJoCo simulation of the robot a world is for: the e-puck following the world's path graph
+/// (p1, p2: 8 IR proximities in [0, 1], 2 wheel speeds in rad/s) or the SINAR model exploring
+/// (e1, e2, e2-moving, e3: 17 distances in m, the steering in rad). Publishes `echoloc/sensors`
+/// and `echoloc/truth` (pose in m and rad, speed in m/s, event / location / room labels) over
+/// iceoryx2, one frame per frame period of simulated time.
 #[derive(Parser, Debug)]
 #[command(version, about)]
 struct Args {

@@ -46,6 +46,10 @@ pub fn save_rng(w: &mut StateWriter, rng: &ChaCha8Rng) {
         .u64((pos >> 64) as u64);
 }
 
+/// The first word of an e-puck simulation's saved state and of its version: another
+/// simulator's state, or this one's from a build with another layout, is refused by it.
+const STATE_TAG: u64 = u64::from_le_bytes(*b"epuck\0s1");
+
 /// Reads a generator [`save_rng`] wrote; `None` if it is not one.
 pub fn restore_rng(r: &mut StateReader) -> Option<ChaCha8Rng> {
     let seed: [u8; 32] = r.bytes()?.try_into().ok()?;
@@ -375,7 +379,8 @@ impl Simulation {
     /// same options that [`Simulation::restore`]s it makes the same frames from there, bit for
     /// bit, as this one would.
     pub fn save(&self, w: &mut StateWriter) {
-        w.u64(self.seq)
+        w.u64(STATE_TAG)
+            .u64(self.seq)
             .u64(self.kidnapped as u64)
             .u64(self.physics_steps)
             .u64(self.follower.from() as u64)
@@ -393,6 +398,7 @@ impl Simulation {
     /// state of this world's model and graph.
     pub fn restore(&mut self, r: &mut StateReader) -> bool {
         let mut parse = || -> Option<_> {
+            (r.u64()? == STATE_TAG).then_some(())?;
             let (seq, kidnapped, steps) = (r.u64()?, r.u64()? != 0, r.u64()?);
             let (from, target) = (r.u64()? as usize, r.u64()? as usize);
             let points = self.opts.world.points.len();
@@ -405,6 +411,7 @@ impl Simulation {
             for _ in 0..n {
                 state.push(r.f64()?);
             }
+            r.is_at_end().then_some(())?;
             Some((seq, kidnapped, steps, from, target, rngs, state))
         };
         let Some((seq, kidnapped, steps, from, target, mut rngs, state)) = parse() else {
@@ -768,9 +775,12 @@ mod tests {
         if let Some(i) = (0..1000).find(|&i| frames[i] != whole[i]) {
             panic!("frame {i} differs:\n{:?}\n{:?}", frames[i], whole[i]);
         }
-        // Another world's state does not fit.
+        // Another world's state does not fit; nor one followed by more bytes.
         let mut other = Simulation::new(options("p1", 5)).unwrap();
         assert!(!other.restore(&mut StateReader::new(w.as_slice())));
+        let mut longer = w.as_slice().to_vec();
+        longer.extend_from_slice(&[0; 8]);
+        assert!(!c.restore(&mut StateReader::new(&longer)));
         assert!(!c.restore(&mut StateReader::new(&w.as_slice()[..40])));
     }
 

@@ -51,6 +51,9 @@ const RAY_HEIGHT: f64 = 0.025;
 const HIDDEN_Z: f64 = -1.0;
 /// The robot captures its target when its rim comes this close to it, m.
 const CAPTURE_DISTANCE: f64 = 0.01;
+/// The first word of a SINAR simulation's saved state and of its version: the e-puck
+/// simulator's state, or this one's from a build with another layout, is refused.
+const STATE_TAG: u64 = u64::from_le_bytes(*b"sinar\0s1");
 /// Gap an obstacle keeps from the robot's rim: it waits rather than come closer, m.
 const OBSTACLE_GAP: f64 = 0.005;
 
@@ -894,7 +897,8 @@ impl SinarSimulation {
     /// Everything the next frame depends on (see [`crate::sim::Simulation::save`]).
     pub fn save(&self, w: &mut StateWriter) {
         let (x, y, h) = self.pose;
-        w.u64(self.seq)
+        w.u64(STATE_TAG)
+            .u64(self.seq)
             .f64(x)
             .f64(y)
             .f64(h)
@@ -926,6 +930,7 @@ impl SinarSimulation {
     pub fn restore(&mut self, r: &mut StateReader) -> bool {
         let points = self.opts.world.points.len();
         let mut parse = || -> Option<Saved> {
+            (r.u64()? == STATE_TAG).then_some(())?;
             let mut s = Saved {
                 seq: r.u64()?,
                 pose: (r.f64()?, r.f64()?, r.f64()?),
@@ -970,6 +975,7 @@ impl SinarSimulation {
                 s.kidnap_frames.push(r.u64()?);
             }
             s.rngs = vec![restore_rng(r)?, restore_rng(r)?];
+            r.is_at_end().then_some(())?;
             let (x, y, h) = s.pose;
             let finite = [x, y, h, s.turn].iter().all(|v| v.is_finite());
             let target_ok = s.targets_fit(self.targets.len());
@@ -1244,6 +1250,13 @@ mod tests {
             frames.extend((6_131..10_000).map(|_| bits(&c.step_frame())));
             assert!(frames == whole, "{name}: the restored run differs");
             assert!(!c.restore(&mut StateReader::new(&w.as_slice()[..40])));
+            // Followed by more, or under another simulator's tag: not this state.
+            let mut longer = w.as_slice().to_vec();
+            longer.extend_from_slice(&[0; 8]);
+            assert!(!c.restore(&mut StateReader::new(&longer)));
+            let mut epuck = w.as_slice().to_vec();
+            epuck[..8].copy_from_slice(b"epuck\0s1");
+            assert!(!c.restore(&mut StateReader::new(&epuck)));
         }
         // Another world's state does not fit.
         let mut e2 = SinarSimulation::new(options("e2", 5)).unwrap();

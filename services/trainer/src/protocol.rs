@@ -473,9 +473,14 @@ pub fn evaluate_reservoir(
                         "fold {f}: no labelling and λ of {:?} gave a solvable ridge system",
                         settings.lambdas
                     ),
-                    ReadoutKind::LeastSquares => {
-                        format!("fold {f}: no labelling gave a solvable least-squares system")
-                    }
+                    ReadoutKind::LeastSquares => format!(
+                        "fold {f}: no labelling gave a solvable least-squares system: it is \
+                         fitted on {} blocks for {} readout weights per class, and least \
+                         squares needs at least as many blocks as weights, and independent \
+                         ones (record more frames, or train with --readout ridge)",
+                        inner_rows.len(),
+                        x.ncols()
+                    ),
                 })
             })?;
             (fi, l, Some(a))

@@ -10,7 +10,10 @@
 //!   every `scene_every` so a client that connects later gets the map;
 //! - `/world/robot`: the robot's true pose, at every truth message;
 //! - `/world/prediction`: the predicted point, room and event on the map, green when right, red
-//!   when wrong, blue when there is no truth to judge by (a real robot) ([`view`]).
+//!   when wrong, blue when there is no truth to judge by (a real robot) ([`view`]);
+//! - `/echoloc/robot` and `/echoloc/sensors/named`: the robot's description and each frame's
+//!   values by the names it gives them, in JSON ([`named`]); both follow a new source that is
+//!   another robot, as the map follows one in another world.
 //!
 //! It is an observer, like the monitor: it subscribes to what appears, is never waited for, and
 //! never slows the pipeline (Foxglove's `log` queues per client and drops a slow client's
@@ -18,12 +21,13 @@
 
 #![warn(missing_docs)]
 
+pub mod named;
 pub mod view;
 
 use echoloc_schemas::bus::{self, BusError, SubscribeFrom, Subscriber};
 use echoloc_schemas::progress::{self, Phase, Progress};
 use echoloc_schemas::recording::encode_into;
-use echoloc_schemas::{topic, Message, Prediction, SensorFrame, Task, Topic, Truth};
+use echoloc_schemas::{topic, Message, Prediction, Robot, SensorFrame, Task, Topic, Truth};
 use echoloc_world::World;
 use foxglove::{ChannelBuilder, RawChannel, Schema, WebSocketServer};
 use std::sync::Arc;
@@ -147,6 +151,59 @@ fn raw_channel(
         })
 }
 
+fn json_channel(
+    topic: &str,
+    schema_name: &str,
+    schema: Vec<u8>,
+) -> Result<Arc<RawChannel>, VizError> {
+    ChannelBuilder::new(topic)
+        .message_encoding("json")
+        .schema(Schema::new(schema_name, "jsonschema", schema))
+        .build_raw()
+        .map_err(|e| VizError::Channel {
+            topic: topic.to_string(),
+            reason: e.to_string(),
+        })
+}
+
+/// The robot the sensor topic names, with its named-values channel and description message.
+struct RobotView {
+    robot: Robot,
+    named: Arc<RawChannel>,
+    message: Vec<u8>,
+    /// Whether a frame that is not this robot's has been logged.
+    warned: bool,
+}
+
+impl RobotView {
+    /// The view of the robot the sensor topic's `robot` attribute names; `None` (logged) when
+    /// it names none or its description cannot be found: the values then go unnamed.
+    fn of(
+        config: &iceoryx2::config::Config,
+        sensors: &Relay<SensorFrame>,
+    ) -> Result<Option<RobotView>, VizError> {
+        let robot = match echoloc_schemas::robot::of_channel(config, sensors.sub.channel()) {
+            Ok(r) => r,
+            Err(e) => {
+                tracing::warn!("the sensor topic's robot: {e}: its values are not named");
+                return Ok(None);
+            }
+        };
+        tracing::info!(robot = %robot.summary(), "naming the sensor values");
+        let named = json_channel(
+            named::NAMED_TOPIC,
+            &format!("echoloc/{}/NamedSensorFrame", robot.name),
+            named::named_schema(&robot),
+        )?;
+        Ok(Some(RobotView {
+            message: named::robot_message(&robot),
+            robot,
+            named,
+            warned: false,
+        }))
+    }
+}
+
 /// A bus topic relayed to a Foxglove channel of the same name, schema and bytes.
 struct Relay<T: Message> {
     sub: Subscriber<T>,
@@ -222,6 +279,17 @@ pub fn run(settings: &Settings, on_listen: impl FnOnce(u16)) -> Result<Report, V
     let scene_ch = raw_channel(echoloc_scene::SCENE_TOPIC, SCHEMA_NAME, SCHEMA)?;
     let robot_ch = raw_channel(echoloc_scene::ROBOT_TOPIC, SCHEMA_NAME, SCHEMA)?;
     let highlight_ch = raw_channel(view::PREDICTION_TOPIC, SCHEMA_NAME, SCHEMA)?;
+    let description_ch = json_channel(
+        named::ROBOT_TOPIC,
+        "echoloc/RobotDescription",
+        named::robot_schema(),
+    )?;
+    let mut robot: Option<RobotView> = None;
+    // The sensor topic's `robot` attribute `robot` was made for (looked up once, found or not).
+    let mut robot_attribute: Option<Option<String>> = None;
+    // The sensor topic's `world` attribute `view` was made for.
+    let mut view_world: Option<String> = None;
+    let mut named_buf = Vec::new();
 
     let mut view: Option<View> = None;
     let mut sensors: Option<Relay<SensorFrame>> = None;
@@ -241,6 +309,7 @@ pub fn run(settings: &Settings, on_listen: impl FnOnce(u16)) -> Result<Report, V
             let stream = sensors
                 .as_ref()
                 .and_then(|s| s.sub.channel().attribute("world"));
+            let stream_world = stream.clone();
             let world = match (&settings.world, stream) {
                 (Some(flag), Some(stream)) => {
                     let (ours, theirs) = (load_world(flag)?, load_world(&stream)?);
@@ -258,6 +327,7 @@ pub fn run(settings: &Settings, on_listen: impl FnOnce(u16)) -> Result<Report, V
             };
             if let Some(w) = world {
                 tracing::info!(world = %w.name, "drawing the world");
+                view_world = stream_world;
                 view = Some(View::new(Some(w)).map_err(|e| VizError::World {
                     reference: settings.world.clone().unwrap_or_default(),
                     reason: e.to_string(),
@@ -277,6 +347,26 @@ pub fn run(settings: &Settings, on_listen: impl FnOnce(u16)) -> Result<Report, V
         }
         if let Some(s) = sensors.as_mut() {
             s.sub.reconnect_if_orphaned(&node)?;
+            // A new source may be another robot in another world: name its values as its
+            // description does, and draw its world.
+            let attribute = s.sub.channel().attribute("robot");
+            if robot_attribute.as_ref() != Some(&attribute) {
+                // Closed before the next is made: a channel of the same topic and schema
+                // would be handed back as the old one.
+                if let Some(old) = robot.take() {
+                    old.named.close();
+                }
+                robot = RobotView::of(&config, s)?;
+                if let Some(r) = &robot {
+                    description_ch.log(&r.message);
+                }
+                robot_attribute = Some(attribute);
+            }
+            let world = s.sub.channel().attribute("world");
+            if view.is_some() && world.is_some() && world != view_world {
+                tracing::info!(world = ?world, "the stream's world changed: drawing it");
+                view = None;
+            }
         }
         if let Some(s) = truth.as_mut() {
             s.sub.reconnect_if_orphaned(&node)?;
@@ -305,14 +395,16 @@ pub fn run(settings: &Settings, on_listen: impl FnOnce(u16)) -> Result<Report, V
                 .wait_and_process_once(|_| CallbackProgression::Continue)
                 .map_err(|e| ws_err(&e))?;
             let now_ns = echoloc_schemas::shm::unix_ns();
-            if let Some(v) = &view {
-                if last_scene.is_none_or(|t| t.elapsed() >= settings.scene_every) {
-                    if let Some(scene) = v.scene() {
-                        scene_ch.log(scene);
-                        report.scenes += 1;
-                    }
-                    last_scene = Some(Instant::now());
+            // The map and the description again, for clients that connected since.
+            if last_scene.is_none_or(|t| t.elapsed() >= settings.scene_every) {
+                if let Some(scene) = view.as_ref().and_then(|v| v.scene()) {
+                    scene_ch.log(scene);
+                    report.scenes += 1;
                 }
+                if let Some(r) = &robot {
+                    description_ch.log(&r.message);
+                }
+                last_scene = Some(Instant::now());
             }
             // Truth first: a prediction is judged by what is known.
             if let Some(s) = &truth {
@@ -323,7 +415,21 @@ pub fn run(settings: &Settings, on_listen: impl FnOnce(u16)) -> Result<Report, V
                 })?;
             }
             if let Some(s) = &sensors {
-                s.drain(&mut buf, &mut report.relayed, |_| {})?;
+                s.drain(&mut buf, &mut report.relayed, |f| {
+                    if let Some(r) = robot.as_mut() {
+                        match named::named_values(&r.robot, f, &mut named_buf) {
+                            Ok(()) => r.named.log(&named_buf),
+                            Err(e) if !r.warned => {
+                                tracing::warn!(
+                                    "{e}: left unnamed on {} (warned once)",
+                                    named::NAMED_TOPIC
+                                );
+                                r.warned = true;
+                            }
+                            Err(_) => {}
+                        }
+                    }
+                })?;
             }
             for (_, s) in &preds {
                 s.drain(&mut buf, &mut report.relayed, |p| {

@@ -363,12 +363,12 @@ pub fn model_of(dir: &Path, world: &str, frames: u64) -> (PathBuf, PathBuf) {
     (out.join("locations.safetensors"), rec)
 }
 
-/// The port `viz` says it listens on, from its log in the run directory `dir`.
+/// The port `viz` says it listens on, from its log in the run directory `run_dir`.
 #[allow(dead_code)]
-pub fn viz_port(dir: &Path, timeout: Duration) -> u16 {
+pub fn viz_port(run_dir: &Path, timeout: Duration) -> u16 {
     let mut port = None;
     wait_until("viz listening", timeout, || {
-        let log = std::fs::read_to_string(dir.join("run/logs/viz.log")).unwrap_or_default();
+        let log = std::fs::read_to_string(run_dir.join("logs/viz.log")).unwrap_or_default();
         port = line_with(&log, "listening on ws://")
             .and_then(|l| l.rsplit(':').next())
             .and_then(|p| p.trim().parse().ok());

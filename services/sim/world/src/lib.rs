@@ -292,10 +292,14 @@ pub mod epuck {
 /// The e-puck's top speed: 6.28 rad/s on 20.5 mm wheels, m/s.
 pub const MAX_LINEAR_SPEED: f64 = epuck::MAX_WHEEL_SPEED * epuck::WHEEL_RADIUS;
 
-/// The folder of the built-in worlds (`p1`, `p2`) of this checkout.
+/// The folder of the built-in worlds (`p1`, `p2`, `e1`, `e2`, `e2-moving`, `e3`) of this
+/// checkout.
 pub fn default_worlds_dir() -> PathBuf {
     Path::new(env!("CARGO_MANIFEST_DIR")).join("../worlds")
 }
+
+/// The world a simulator runs when none is named.
+pub const DEFAULT_WORLD: &str = "p2";
 
 /// Loads a world by name (built in, from [`default_worlds_dir`]) or by path to its metadata
 /// file: how a stream's `world` attribute and a `--world` flag name one.
