@@ -12,8 +12,10 @@
 //! - `/world/prediction`: the predicted point, room and event on the map, green when right, red
 //!   when wrong, blue when there is no truth to judge by (a real robot) ([`view`]);
 //! - `/echoloc/robot` and `/echoloc/sensors/named`: the robot's description and each frame's
-//!   values by the names it gives them, in JSON ([`named`]); both follow a new source that is
-//!   another robot, as the map follows one in another world.
+//!   values by the names it gives them, in JSON ([`named`]). Both are read again, like the
+//!   map, whenever the sensor topic's service is replaced under viz. (A source of another
+//!   stream, such as another robot, is refused while subscribers of the old one hold the topic,
+//!   viz among them: swapping robots restarts the run, viz included.)
 //!
 //! It is an observer, like the monitor: it subscribes to what appears, is never waited for, and
 //! never slows the pipeline (Foxglove's `log` queues per client and drops a slow client's
