@@ -7,6 +7,8 @@
 //!   matrix, plain least squares, winner-take-all with or without "none".
 //! - [`int8`] and [`kernel`]: the products W_res·x (int8, exact in integers) and the f32 dot
 //!   products and tanh; [`cpu`]: which SIMD level they run at (`ECHOLOC_SIMD` caps it).
+//! - [`rls`]: a readout learned online, one labelled state at a time (recursive least squares
+//!   with a forgetting factor).
 //! - [`model`]: the model file (safetensors + JSON metadata) and the streaming [`model::Predictor`]
 //!   that the trainer and the inference service share.
 //! - [`service`]: the inference service (binary `reservoir`).
@@ -28,6 +30,7 @@ pub mod kernel;
 mod layout;
 pub mod model;
 pub mod readout;
+pub mod rls;
 pub mod service;
 
 /// Errors of building and training.
