@@ -29,7 +29,7 @@ pub mod view;
 use echoloc_schemas::bus::{self, BusError, SubscribeFrom, Subscriber};
 use echoloc_schemas::progress::{self, Phase, Progress};
 use echoloc_schemas::recording::encode_into;
-use echoloc_schemas::{topic, Message, Prediction, Robot, SensorFrame, Task, Topic, Truth};
+use echoloc_schemas::{topic, Message, Prediction, SensorFrame, Task, Topic, Truth};
 use echoloc_world::World;
 use foxglove::{ChannelBuilder, RawChannel, Schema, WebSocketServer};
 use std::sync::Arc;
@@ -134,43 +134,51 @@ fn load_world(reference: &str) -> Result<World, VizError> {
     })
 }
 
+/// A Foxglove channel of `topic`: messages in `encoding`, the schema in `schema_encoding`.
+fn channel(
+    topic: &str,
+    encoding: &str,
+    schema_name: &str,
+    schema_encoding: &str,
+    schema: Vec<u8>,
+) -> Result<Arc<RawChannel>, VizError> {
+    ChannelBuilder::new(topic)
+        .message_encoding(encoding)
+        .schema(Schema::new(schema_name, schema_encoding, schema))
+        .build_raw()
+        .map_err(|e| VizError::Channel {
+            topic: topic.to_string(),
+            reason: e.to_string(),
+        })
+}
+
+/// A channel of CDR messages with a ROS 2 `.msg` schema (the recordings' encoding).
 fn raw_channel(
     topic: &str,
     schema_name: &str,
     definition: &str,
 ) -> Result<Arc<RawChannel>, VizError> {
-    ChannelBuilder::new(topic)
-        .message_encoding("cdr")
-        .schema(Schema::new(
-            schema_name,
-            "ros2msg",
-            definition.as_bytes().to_vec(),
-        ))
-        .build_raw()
-        .map_err(|e| VizError::Channel {
-            topic: topic.to_string(),
-            reason: e.to_string(),
-        })
+    channel(
+        topic,
+        "cdr",
+        schema_name,
+        "ros2msg",
+        definition.as_bytes().to_vec(),
+    )
 }
 
+/// A channel of JSON messages with a JSON schema.
 fn json_channel(
     topic: &str,
     schema_name: &str,
     schema: Vec<u8>,
 ) -> Result<Arc<RawChannel>, VizError> {
-    ChannelBuilder::new(topic)
-        .message_encoding("json")
-        .schema(Schema::new(schema_name, "jsonschema", schema))
-        .build_raw()
-        .map_err(|e| VizError::Channel {
-            topic: topic.to_string(),
-            reason: e.to_string(),
-        })
+    channel(topic, "json", schema_name, "jsonschema", schema)
 }
 
 /// The robot the sensor topic names, with its named-values channel and description message.
 struct RobotView {
-    robot: Robot,
+    namer: named::Namer,
     named: Arc<RawChannel>,
     message: Vec<u8>,
     /// Whether a frame that is not this robot's has been logged.
@@ -199,7 +207,7 @@ impl RobotView {
         )?;
         Ok(Some(RobotView {
             message: named::robot_message(&robot),
-            robot,
+            namer: named::Namer::new(robot),
             named,
             warned: false,
         }))
@@ -419,7 +427,7 @@ pub fn run(settings: &Settings, on_listen: impl FnOnce(u16)) -> Result<Report, V
             if let Some(s) = &sensors {
                 s.drain(&mut buf, &mut report.relayed, |f| {
                     if let Some(r) = robot.as_mut() {
-                        match named::named_values(&r.robot, f, &mut named_buf) {
+                        match r.namer.write(f, &mut named_buf) {
                             Ok(()) => r.named.log(&named_buf),
                             Err(e) if !r.warned => {
                                 tracing::warn!(

@@ -71,33 +71,60 @@ pub fn named_schema(robot: &Robot) -> Vec<u8> {
     .into_bytes()
 }
 
-/// `frame` as a JSON object of its values by name, into `buf` (cleared first); an error (and
-/// `buf` empty) when the frame's counts are not the robot's (a source that breaks its own
-/// description; the reservoir service refuses such a frame, viz only leaves it unnamed).
-pub fn named_values(robot: &Robot, frame: &SensorFrame, buf: &mut Vec<u8>) -> Result<(), String> {
-    use std::io::Write;
-    buf.clear();
-    robot.check_frame(frame)?;
-    let _ = write!(
-        buf,
-        "{{\"seq\":{},\"stamp_ns\":{},\"values\":{{",
-        frame.seq, frame.stamp_ns
-    );
-    for (k, (name, v)) in robot.value_names().iter().zip(frame.inputs()).enumerate() {
-        if k > 0 {
-            buf.push(b',');
-        }
-        // A description's names are any unique strings: written as JSON strings, escaped.
-        let _ = serde_json::to_writer(&mut *buf, name);
-        // JSON has no NaN or infinity: such a reading (a faulty sensor) is null.
-        if v.is_finite() {
-            let _ = write!(buf, ":{v}");
-        } else {
-            buf.extend_from_slice(b":null");
-        }
+/// Writes a robot's frames as JSON objects of their values by name. The names are escaped
+/// once, here, not per frame.
+#[derive(Debug, Clone)]
+pub struct Namer {
+    robot: Robot,
+    /// Each value's name as a JSON string (quoted, escaped: a description's names are any
+    /// unique strings), in wire order.
+    keys: Vec<String>,
+}
+
+impl Namer {
+    /// The namer of `robot`'s frames.
+    pub fn new(robot: Robot) -> Namer {
+        let keys = robot
+            .value_names()
+            .iter()
+            .map(|n| serde_json::to_string(n).expect("a string serialises"))
+            .collect();
+        Namer { robot, keys }
     }
-    buf.extend_from_slice(b"}}");
-    Ok(())
+
+    /// The robot it names.
+    pub fn robot(&self) -> &Robot {
+        &self.robot
+    }
+
+    /// `frame` as a JSON object of its values by name, into `buf` (cleared first; allocates
+    /// only if `buf` must grow); an error (and `buf` empty) when the frame's counts are not
+    /// the robot's (a source that breaks its own description; the reservoir service refuses
+    /// such a frame, viz only leaves it unnamed).
+    pub fn write(&self, frame: &SensorFrame, buf: &mut Vec<u8>) -> Result<(), String> {
+        use std::io::Write;
+        buf.clear();
+        self.robot.check_frame(frame)?;
+        let _ = write!(
+            buf,
+            "{{\"seq\":{},\"stamp_ns\":{},\"values\":{{",
+            frame.seq, frame.stamp_ns
+        );
+        for (k, (key, v)) in self.keys.iter().zip(frame.inputs()).enumerate() {
+            if k > 0 {
+                buf.push(b',');
+            }
+            buf.extend_from_slice(key.as_bytes());
+            // JSON has no NaN or infinity: such a reading (a faulty sensor) is null.
+            if v.is_finite() {
+                let _ = write!(buf, ":{v}");
+            } else {
+                buf.extend_from_slice(b":null");
+            }
+        }
+        buf.extend_from_slice(b"}}");
+        Ok(())
+    }
 }
 
 #[cfg(test)]
@@ -110,7 +137,7 @@ mod tests {
         let ranges: Vec<f32> = (0..17).map(|k| 0.01 * k as f32).collect();
         let frame = SensorFrame::new(7, 70_000_000, &ranges, &[-0.25]);
         let mut buf = Vec::new();
-        named_values(&robot, &frame, &mut buf).unwrap();
+        Namer::new(robot.clone()).write(&frame, &mut buf).unwrap();
         let v: Value = serde_json::from_slice(&buf).unwrap();
         assert_eq!(v["seq"], 7);
         assert_eq!(v["stamp_ns"], 70_000_000u64);
@@ -144,7 +171,7 @@ mod tests {
         ranges[1] = f32::NAN;
         let frame = SensorFrame::new(1, 2, &ranges, &[0.0]);
         let mut buf = Vec::new();
-        named_values(&robot, &frame, &mut buf).unwrap();
+        Namer::new(robot.clone()).write(&frame, &mut buf).unwrap();
         let v: Value = serde_json::from_slice(&buf).unwrap();
         assert_eq!(v["values"]["front \"left\"\\"], 0.5);
         assert!(v["values"]["d1"].is_null());
@@ -154,7 +181,9 @@ mod tests {
     fn a_frame_that_is_not_the_robots_is_left_unnamed() {
         let frame = SensorFrame::new(1, 2, &[0.5; 8], &[0.0, 0.0]);
         let mut buf = vec![1, 2, 3];
-        let e = named_values(&Robot::sinar(), &frame, &mut buf).unwrap_err();
+        let e = Namer::new(Robot::sinar())
+            .write(&frame, &mut buf)
+            .unwrap_err();
         assert!(e.contains("robot sinar has 17 and 1"), "{e}");
         assert!(buf.is_empty());
     }
