@@ -9,6 +9,7 @@ rosidl_generate_interfaces(${PROJECT_NAME}
   "msg/Truth.msg"
   "msg/Prediction.msg"
   "msg/WheelCommand.msg"
+  "msg/Label.msg"
 )
 
 ament_export_dependencies(rosidl_default_runtime)

@@ -37,6 +37,19 @@ pub fn raw_positions(i: usize, d_t: u32) -> Range<usize> {
     i * d..(i + 1) * d
 }
 
+/// The label of a block: the most frequent of its raw labels (ties: the latest to occur). The
+/// trainer labels its blocks with it and an online learner its taught blocks.
+pub fn majority(labels: &[i32]) -> i32 {
+    let mut best = (0usize, labels.last().copied().unwrap_or(-1));
+    for l in labels.iter().rev() {
+        let n = labels.iter().filter(|x| *x == l).count();
+        if n > best.0 {
+            best = (n, *l);
+        }
+    }
+    best.1
+}
+
 /// Each block's value repeated `d_t` times: the raw-frame sequence of whole blocks.
 pub fn upsample<T: Copy>(per_block: &[T], d_t: u32) -> Vec<T> {
     per_block

@@ -1291,10 +1291,40 @@ pub fn consume<T: Message, E: From<BusError>>(
     node: &Node<ipc::Service>,
     sub: &mut Subscriber<T>,
     tick: Duration,
-    mut on_message: impl FnMut(&T, SeqEvent) -> Result<(), E>,
+    on_message: impl FnMut(&T, SeqEvent) -> Result<(), E>,
     mut on_tick: impl FnMut(&GapCounter) -> Result<(), E>,
 ) -> Result<(), E> {
+    consume_with_side::<T, T, E>(
+        node,
+        sub,
+        &mut None,
+        tick,
+        on_message,
+        |_, _| Ok(()),
+        |g, _| on_tick(g).map(|()| None),
+    )
+}
+
+/// [`consume`] with a side input: a second topic (a learning inference service's teaching
+/// labels) whose messages go to `on_side`, before the main topic's of the same wake-up. The
+/// side subscription may come later: `on_tick` is told whether there is one and may return a
+/// new one (which replaces it), and the loop then waits on it too. It is drained at the end as
+/// the main topic is.
+pub fn consume_with_side<T: Message, S: Message, E: From<BusError>>(
+    node: &Node<ipc::Service>,
+    sub: &mut Subscriber<T>,
+    side: &mut Option<Subscriber<S>>,
+    tick: Duration,
+    mut on_message: impl FnMut(&T, SeqEvent) -> Result<(), E>,
+    mut on_side: impl FnMut(&S, SeqEvent) -> Result<(), E>,
+    mut on_tick: impl FnMut(&GapCounter, Option<&Subscriber<S>>) -> Result<Option<Subscriber<S>>, E>,
+) -> Result<(), E> {
     use iceoryx2::waitset::WaitSetRunResult;
+    enum Exit<S: Message> {
+        Terminate(Option<Subscriber<S>>),
+        Reconnect,
+        NewSide(Subscriber<S>),
+    }
     let err = |name: &str, e: &dyn core::fmt::Debug| BusError::Transfer {
         action: "wait",
         topic: name.to_string(),
@@ -1308,33 +1338,65 @@ pub fn consume<T: Message, E: From<BusError>>(
         let guard = waitset
             .attach_notification(sub.listener())
             .map_err(|e| err(sub.name(), &e))?;
+        let side_guard = match side.as_ref() {
+            Some(s) => Some(
+                waitset
+                    .attach_notification(s.listener())
+                    .map_err(|e| err(s.name(), &e))?,
+            ),
+            None => None,
+        };
         let tick_guard = waitset
             .attach_interval(tick)
             .map_err(|e| err(sub.name(), &e))?;
-        let reconnect = loop {
+        let exit = loop {
             let r = waitset
                 .wait_and_process_once(|_| CallbackProgression::Continue)
                 .map_err(|e| err(sub.name(), &e))?;
+            if let Some(s) = side.as_ref() {
+                s.drain(&mut on_side)?;
+            }
             sub.drain(&mut on_message)?;
             let ticked = last_tick.elapsed() >= tick;
+            let mut new_side = None;
             if ticked || r == WaitSetRunResult::Interrupt {
-                on_tick(&sub.gaps())?;
+                new_side = on_tick(&sub.gaps(), side.as_ref())?;
                 last_tick = std::time::Instant::now();
             }
             // Only SIGINT/SIGTERM end the loop; another signal (SIGHUP: reload) merely woke it.
             if r == WaitSetRunResult::TerminationRequest {
+                if let Some(s) = side.as_ref() {
+                    s.drain(&mut on_side)?;
+                }
                 sub.drain(&mut on_message)?;
-                return Ok(());
+                break Exit::Terminate(new_side);
+            }
+            if let Some(s) = new_side {
+                break Exit::NewSide(s);
             }
             if ticked && sub.last_message.get().elapsed() >= ORPHAN_CHECK_AFTER {
-                break true;
+                break Exit::Reconnect;
             }
         };
+        // The guards borrow the subscriptions' listeners: they go before a subscription does.
         drop(tick_guard);
+        drop(side_guard);
         drop(guard);
         drop(waitset);
-        if reconnect {
-            sub.reconnect_if_orphaned(node)?;
+        match exit {
+            Exit::Terminate(new_side) => {
+                if let Some(s) = new_side {
+                    // Opened as the signal came: what it already holds is taken too.
+                    s.drain(&mut on_side)?;
+                    sub.drain(&mut on_message)?;
+                    *side = Some(s);
+                }
+                return Ok(());
+            }
+            Exit::NewSide(s) => *side = Some(s),
+            Exit::Reconnect => {
+                sub.reconnect_if_orphaned(node)?;
+            }
         }
     }
 }

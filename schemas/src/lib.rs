@@ -38,7 +38,9 @@ pub mod source;
 pub mod stats;
 pub mod topic;
 
-pub use msg::{Message, Prediction, SensorFrame, Task, Truth, WheelCommand, MAX_CLASSES, NONE};
+pub use msg::{
+    Label, Message, Prediction, SensorFrame, Task, Truth, WheelCommand, MAX_CLASSES, NONE,
+};
 pub use robot::{Robot, MAX_ACTUATORS, MAX_RANGES, MAX_VALUES};
 pub use source::{FrameSource, SourceFrame};
 pub use topic::Topic;

@@ -279,6 +279,11 @@ pub struct Prediction {
     pub winner: i32,
     /// Raw frames this prediction stands for (the model's downsampling factor d_t).
     pub frames_covered: u32,
+    /// Online updates the readout had learned when it made this prediction (0: the model's
+    /// readout as loaded; see `echoloc_reservoir::learner`). Updates are taken in block
+    /// order, so this count says exactly which taught blocks it had learned: an offline replay
+    /// of the same teaching reproduces each prediction.
+    pub updates: u64,
     /// Readout output per class, dimensionless (+1 = class, −1 = not the class, as trained).
     #[serde(with = "BigArray")]
     pub scores: [f32; MAX_CLASSES],
@@ -301,6 +306,41 @@ impl Message for Prediction {
     }
 }
 
+/// A teaching label: the class of a run of raw frames, for a reservoir service that learns
+/// online (`echoloc/teach/<task>`). A person's labelling tool or another system publishes them
+/// for a real robot; in simulation the ground truth teaches instead (`echoloc/truth`).
+#[repr(C)]
+#[derive(
+    Debug, Clone, Copy, PartialEq, Default, Pod, Zeroable, ZeroCopySend, Serialize, Deserialize,
+)]
+#[type_name("echoloc_msgs::msg::Label")]
+pub struct Label {
+    /// Sequence number: +1 per label from its publisher, first label 0.
+    pub seq: u64,
+    /// Time the label was published, ns (Unix time, or physics time in a simulation).
+    pub stamp_ns: u64,
+    /// `seq` of the first raw [`SensorFrame`] it labels.
+    pub first_frame: u64,
+    /// `seq` of the last raw [`SensorFrame`] it labels (inclusive; ≥ `first_frame`). A
+    /// publisher's labels cover frames in order: each starts after the last one ended.
+    pub last_frame: u64,
+    /// Task as its wire value ([`Task`] as `u32`: 0 events, 1 locations, 2 rooms).
+    pub task: u32,
+    /// Class index in the task's class list, or [`NONE`] (no event / in no room).
+    pub label: i32,
+}
+
+impl Message for Label {
+    const SCHEMA_NAME: &'static str = "echoloc_msgs/msg/Label";
+    const DEFINITION: &'static str = include_str!("../echoloc_msgs/msg/Label.msg");
+    fn seq(&self) -> u64 {
+        self.seq
+    }
+    fn stamp_ns(&self) -> u64 {
+        self.stamp_ns
+    }
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -310,9 +350,11 @@ mod tests {
     fn sizes_and_alignment_are_the_documented_ones() {
         assert_eq!(size_of::<SensorFrame>(), 168);
         assert_eq!(size_of::<Truth>(), 64);
-        assert_eq!(size_of::<Prediction>(), 296);
+        assert_eq!(size_of::<Prediction>(), 304);
         assert_eq!(size_of::<WheelCommand>(), 24);
+        assert_eq!(size_of::<Label>(), 40);
         for a in [
+            align_of::<Label>(),
             align_of::<SensorFrame>(),
             align_of::<Truth>(),
             align_of::<Prediction>(),
@@ -360,6 +402,7 @@ mod tests {
             num_classes: 30,
             winner: 12,
             frames_covered: 10,
+            updates: 0x0a0b_0c0d_0e0f_1011,
             ..Default::default()
         };
         for (i, s) in p.scores.iter_mut().enumerate().take(30) {
@@ -370,6 +413,14 @@ mod tests {
             seq: 9,
             stamp_ns: 1_797_000_000_000_000_000,
             wheel_speed: [1.25, -0.5],
+        });
+        assert_cdr_equal(&Label {
+            seq: 2,
+            stamp_ns: 1_797_000_000_000_000_000,
+            first_frame: 1000,
+            last_frame: 1499,
+            task: Task::Locations as u32,
+            label: NONE,
         });
     }
 
@@ -409,6 +460,7 @@ mod tests {
             msg_size(WheelCommand::DEFINITION),
             size_of::<WheelCommand>()
         );
+        assert_eq!(msg_size(Label::DEFINITION), size_of::<Label>());
     }
 
     #[test]

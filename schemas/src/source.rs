@@ -138,11 +138,20 @@ impl SourcePublisher {
         let checkpoint = saved
             .as_deref()
             .and_then(SourceCheckpoint::decode)
-            .unwrap_or(SourceCheckpoint {
-                sensors: Stream::new(spec.first_seq.0),
-                truth: Stream::new(spec.first_seq.1),
-                last: None,
-                state: Vec::new(),
+            .unwrap_or_else(|| {
+                let sensors = Stream::new(spec.first_seq.0);
+                // The truth's stream has its frames' identity: a consumer of both (a learning
+                // reservoir service) knows that they are one run's.
+                let truth = Stream {
+                    id: sensors.id,
+                    first_seq: spec.first_seq.1,
+                };
+                SourceCheckpoint {
+                    sensors,
+                    truth,
+                    last: None,
+                    state: Vec::new(),
+                }
             });
         let mut attrs = spec.run_info.clone();
         attrs.push(("robot", crate::robot::publish(config, spec.robot)?));

@@ -1,6 +1,6 @@
 //! Topic names as typed values. No service crate spells a topic string.
 
-use crate::msg::{Message, Prediction, SensorFrame, Task, Truth, WheelCommand};
+use crate::msg::{Label, Message, Prediction, SensorFrame, Task, Truth, WheelCommand};
 use std::marker::PhantomData;
 
 /// Every echoloc topic's name starts with this.
@@ -69,6 +69,11 @@ pub fn prediction(task: Task) -> Topic<Prediction> {
     Topic::new(format!("{PREFIX}prediction/{}", task.name()))
 }
 
+/// Teaching labels for a reservoir service of `task` that learns online.
+pub fn teach(task: Task) -> Topic<Label> {
+    Topic::new(format!("{PREFIX}teach/{}", task.name()))
+}
+
 /// Wheel speeds for the robot (`epuck-bridge --drive topic` follows them).
 pub fn wheel_command() -> Topic<WheelCommand> {
     Topic::new(format!("{PREFIX}cmd/wheels"))
@@ -85,6 +90,8 @@ pub enum Kind {
     Prediction,
     /// [`WheelCommand`]: `echoloc/cmd/wheels`.
     WheelCommand,
+    /// [`Label`]: `echoloc/teach/<task>`.
+    Label,
 }
 
 /// A topic name known to the contract, with its kind.
@@ -98,6 +105,8 @@ pub enum AnyTopic {
     Prediction(Topic<Prediction>),
     /// A topic of [`WheelCommand`]s.
     WheelCommand(Topic<WheelCommand>),
+    /// A topic of [`Label`]s.
+    Label(Topic<Label>),
 }
 
 impl AnyTopic {
@@ -112,6 +121,8 @@ impl AnyTopic {
                 if let Some(d) = rest.strip_prefix("sensors/ds") {
                     let d_t: u32 = d.parse().ok().filter(|d| *d > 0)?;
                     (d_t.to_string() == d).then(|| AnyTopic::Sensors(downsampled(d_t)))
+                } else if let Some(task) = rest.strip_prefix("teach/") {
+                    Some(AnyTopic::Label(teach(task.parse::<Task>().ok()?)))
                 } else {
                     let task = rest.strip_prefix("prediction/")?.parse::<Task>().ok()?;
                     Some(AnyTopic::Prediction(prediction(task)))
@@ -127,6 +138,7 @@ impl AnyTopic {
             AnyTopic::Truth(t) => t.name(),
             AnyTopic::Prediction(t) => t.name(),
             AnyTopic::WheelCommand(t) => t.name(),
+            AnyTopic::Label(t) => t.name(),
         }
     }
 
@@ -137,8 +149,19 @@ impl AnyTopic {
             AnyTopic::Truth(_) => Kind::Truth,
             AnyTopic::Prediction(_) => Kind::Prediction,
             AnyTopic::WheelCommand(_) => Kind::WheelCommand,
+            AnyTopic::Label(_) => Kind::Label,
         }
     }
+}
+
+/// Attribute of a downsampled topic and of a teaching topic: the id of the `echoloc/sensors`
+/// stream whose frames it carries or labels (16 hex digits; the truth's stream has the same id).
+/// A learning reservoir service takes labels only of the run whose frames it sees.
+pub const SENSORS_STREAM: &str = "sensors_stream";
+
+/// The [`SENSORS_STREAM`] attribute's value for stream id `id`.
+pub fn sensors_stream_value(id: u64) -> String {
+    format!("{id:016x}")
 }
 
 /// Attribute keys a source attaches to `echoloc/sensors`; the recorder stores them as the
@@ -170,6 +193,7 @@ mod tests {
         assert_eq!(downsampled(15).name(), "echoloc/sensors/ds15");
         assert_eq!(prediction(Task::Rooms).name(), "echoloc/prediction/rooms");
         assert_eq!(wheel_command().name(), "echoloc/cmd/wheels");
+        assert_eq!(teach(Task::Locations).name(), "echoloc/teach/locations");
     }
 
     #[test]
@@ -181,6 +205,7 @@ mod tests {
             "echoloc/prediction/events",
             "echoloc/prediction/locations",
             "echoloc/cmd/wheels",
+            "echoloc/teach/rooms",
         ] {
             assert_eq!(AnyTopic::parse(name).unwrap().name(), name);
         }
@@ -194,6 +219,7 @@ mod tests {
             "echoloc/sensors/ds015",
             "echoloc/sensors/dsx",
             "echoloc/prediction/walls",
+            "echoloc/teach/walls",
             "echoloc/other",
         ] {
             assert!(AnyTopic::parse(name).is_none(), "{name}");

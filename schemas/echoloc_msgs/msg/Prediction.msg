@@ -15,5 +15,8 @@ uint32 num_classes
 int32 winner
 # Raw frames this prediction stands for (the model's downsampling factor d_t).
 uint32 frames_covered
+# Online updates the readout had learned when it made this prediction (0: the model's readout as
+# loaded). Updates are taken in block order, so the count says which taught blocks it knew.
+uint64 updates
 # Readout output per class (dimensionless; +1 = class, -1 = not the class after training).
 float32[64] scores

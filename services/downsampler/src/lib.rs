@@ -210,17 +210,7 @@ pub fn downsample(raw: &[SensorFrame], d_t: u32) -> Result<Vec<Block>, Downsampl
     Ok(raw.iter().filter_map(|f| ds.push(f)).collect())
 }
 
-/// The label of a block: the most frequent of its raw labels (ties: the latest to occur).
-pub fn majority(labels: &[i32]) -> i32 {
-    let mut best = (0usize, labels.last().copied().unwrap_or(-1));
-    for l in labels.iter().rev() {
-        let n = labels.iter().filter(|x| *x == l).count();
-        if n > best.0 {
-            best = (n, *l);
-        }
-    }
-    best.1
-}
+pub use echoloc_schemas::blocks::majority;
 
 /// The raw frames of each block: for blocks from [`downsample`] of `raw`, the index range in
 /// `raw` of each block's d_t frames.

@@ -3,7 +3,7 @@
 //!
 //! The output topic takes the input's delivery mode (lossless input, lossless output) and
 //! carries the attribute `d_t` and its input's `world` and `robot`, which inference services
-//! check against their model. Raw-frame
+//! check against their model, and `sensors_stream`, which run's frames these are. Raw-frame
 //! gaps are logged as they happen; a block that lost a frame is not published (the reservoir
 //! then sees a gap in the block `seq`), and the totals are in the [`Report`].
 //!
@@ -136,7 +136,14 @@ pub fn run(settings: &Settings) -> Result<Report, ServiceError> {
         |(c, _)| c.output,
     );
     // The world and the robot travel on, for inference services to check their model against.
-    let mut attrs = vec![("d_t", d_t.to_string())];
+    let mut attrs = vec![
+        ("d_t", d_t.to_string()),
+        // Which run's frames these are: teaching labels must be for the same run.
+        (
+            topic::SENSORS_STREAM,
+            topic::sensors_stream_value(in_stream.id),
+        ),
+    ];
     for key in ["world", "robot"] {
         if let Some(value) = input.attribute(key) {
             attrs.push((key, value));

@@ -74,6 +74,10 @@ pub struct TaskFigures {
     pub malformed: u64,
     /// Predictions per second over the last interval.
     pub rate_hz: f64,
+    /// The latest prediction's online updates (a learning service's; 0: a trained readout).
+    pub updates: u64,
+    /// The latest prediction's classes (a learning service's grow as labels name new ones).
+    pub classes: u32,
 }
 
 /// Everything the monitor shows.
@@ -167,6 +171,8 @@ impl Monitor {
         let state = self.tasks.entry(task).or_default();
         state.figures.predictions += 1;
         state.live_count += 1;
+        state.figures.updates = p.updates;
+        state.figures.classes = p.num_classes;
         // The raw frames it covers, from untrusted numbers: an impossible range is not scored.
         let Some(covered) = p.raw_frames().filter(|_| p.frames_covered <= MAX_COVERED) else {
             state.figures.malformed += 1;
@@ -260,6 +266,13 @@ pub fn render(f: &Figures) -> String {
             t.gaps,
             pct(t.rolling_accuracy),
             pct(t.accuracy)
+        ));
+    }
+    // A learning service's readout changes as it goes: how far it has learned.
+    for (name, t) in f.tasks.iter().filter(|(_, t)| t.updates > 0) {
+        s.push_str(&format!(
+            "{name:<10} learning online: {} blocks learned, {} classes\n",
+            t.updates, t.classes
         ));
     }
     s
@@ -442,8 +455,21 @@ mod tests {
         assert_eq!(l.latency_ms, Some((2.0, 4.0, 4.0)));
         assert_eq!(l.rate_hz, 2.0);
         assert!(render(&f).contains("locations"));
+        assert!(
+            !render(&f).contains("learning"),
+            "a trained readout learns nothing"
+        );
+        let mut learning = p(2, 8, 1);
+        (learning.updates, learning.num_classes) = (41, 7);
+        m.prediction(&learning, t0);
+        let f = m.figures(Duration::from_secs(1));
+        assert!(
+            render(&f).contains("locations  learning online: 41 blocks learned, 7 classes"),
+            "{}",
+            render(&f)
+        );
         // Impossible ranges from the wire are counted, never scored (no wrap, no huge loop).
-        let mut bad = p(2, 1, 1);
+        let mut bad = p(3, 1, 1);
         m.prediction(&bad, t0);
         bad.frame_seq = u64::MAX;
         bad.frames_covered = 0;

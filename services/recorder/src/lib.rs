@@ -219,6 +219,7 @@ enum AnySub {
     Truth(Recorded<echoloc_schemas::Truth>),
     Prediction(Recorded<echoloc_schemas::Prediction>),
     WheelCommand(Recorded<echoloc_schemas::WheelCommand>),
+    Label(Recorded<echoloc_schemas::Label>),
 }
 
 macro_rules! each {
@@ -228,6 +229,7 @@ macro_rules! each {
             AnySub::Truth($r) => $e,
             AnySub::Prediction($r) => $e,
             AnySub::WheelCommand($r) => $e,
+            AnySub::Label($r) => $e,
         }
     };
 }
@@ -263,6 +265,7 @@ impl AnySub {
             AnySub::Truth(r) => drain(r, max, taken, Pending::Truth),
             AnySub::Prediction(r) => drain(r, max, taken, Pending::Prediction),
             AnySub::WheelCommand(r) => drain(r, max, taken, Pending::WheelCommand),
+            AnySub::Label(r) => drain(r, max, taken, Pending::Label),
         }
     }
 }
@@ -276,6 +279,7 @@ enum Pending {
     Truth(ChannelId, echoloc_schemas::Truth),
     Prediction(ChannelId, echoloc_schemas::Prediction),
     WheelCommand(ChannelId, echoloc_schemas::WheelCommand),
+    Label(ChannelId, echoloc_schemas::Label),
 }
 
 impl Pending {
@@ -285,6 +289,7 @@ impl Pending {
             Pending::Truth(_, m) => m.stamp_ns,
             Pending::Prediction(_, m) => m.stamp_ns,
             Pending::WheelCommand(_, m) => m.stamp_ns,
+            Pending::Label(_, m) => m.stamp_ns,
         }
     }
 
@@ -294,6 +299,7 @@ impl Pending {
             Pending::Truth(c, m) => writer.write(*c, m),
             Pending::Prediction(c, m) => writer.write(*c, m),
             Pending::WheelCommand(c, m) => writer.write(*c, m),
+            Pending::Label(c, m) => writer.write(*c, m),
         }
     }
 }
@@ -534,6 +540,7 @@ fn recover(
             },
             Some(AnyTopic::Prediction(t)) => one(&t, *stream, bytes, seg)?.is_some(),
             Some(AnyTopic::WheelCommand(t)) => one(&t, *stream, bytes, seg)?.is_some(),
+            Some(AnyTopic::Label(t)) => one(&t, *stream, bytes, seg)?.is_some(),
             None => false,
         };
         if written {
@@ -828,6 +835,7 @@ fn record_loop(
                 AnyTopic::WheelCommand(t) => {
                     subscribe(node, t, seg).map(|(r, i)| (AnySub::WheelCommand(r), i))
                 }
+                AnyTopic::Label(t) => subscribe(node, t, seg).map(|(r, i)| (AnySub::Label(r), i)),
             }?;
             tracing::info!(topic = t.name(), "recording");
             if !info.is_empty() && !run_infos.contains(&info) {

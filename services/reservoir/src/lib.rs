@@ -9,6 +9,8 @@
 //!   products and tanh; [`cpu`]: which SIMD level they run at (`ECHOLOC_SIMD` caps it).
 //! - [`rls`]: a readout learned online, one labelled state at a time (recursive least squares
 //!   with a forgetting factor).
+//! - [`learner`]: a reservoir that predicts and learns its readout online from teaching labels
+//!   (the service's `--learn` mode and the trainer's offline replay).
 //! - [`model`]: the model file (safetensors + JSON metadata) and the streaming [`model::Predictor`]
 //!   that the trainer and the inference service share.
 //! - [`service`]: the inference service (binary `reservoir`).
@@ -28,6 +30,7 @@ pub mod esn;
 pub mod int8;
 pub mod kernel;
 mod layout;
+pub mod learner;
 pub mod model;
 pub mod readout;
 pub mod rls;

@@ -313,12 +313,67 @@ impl Rls {
                 "the online readout has learned no class yet".into(),
             ));
         }
+        self.readout_of(self.classes)
+    }
+
+    /// The readout with `classes` classes (at least the ones learned, at most the most it may
+    /// hold): a class no label has named yet gets the weights its first label would give it,
+    /// −P r (every state so far not of it). Changes nothing: a snapshot does not alter learning.
+    pub fn readout_of(&self, classes: usize) -> Result<Readout, ReservoirError> {
+        if classes < self.classes.max(1) || classes > self.settings.max_classes {
+            return Err(ReservoirError::Shape {
+                what: "online readout snapshot classes".into(),
+                got: classes,
+                want: self.classes.max(1),
+            });
+        }
         let n1 = self.n + 1;
-        let w = self.w[..self.classes * n1]
+        let mut w: Vec<f32> = self.w[..self.classes * n1]
             .iter()
             .map(|v| *v as f32)
             .collect();
-        Readout::from_weights(self.n, self.classes, w)
+        if classes > self.classes {
+            let mut phi = vec![0.0; n1];
+            t_times(&self.s, n1, &self.r, &mut phi);
+            let unnamed: Vec<f32> = self
+                .s
+                .chunks_exact(n1)
+                .map(|row| -dot(row, &phi) as f32)
+                .collect();
+            for _ in self.classes..classes {
+                w.extend_from_slice(&unnamed);
+            }
+        }
+        Readout::from_weights(self.n, classes, w)
+    }
+
+    /// The scores of state `x` (n values) for the classes learned so far, into
+    /// `out[..classes]`: wᶜ·[x; 1] in f64, in index order (the same bits on every CPU).
+    /// Allocates nothing.
+    ///
+    /// # Panics
+    /// If `x` is not n long or `out` shorter than the classes.
+    pub fn scores(&self, x: &[f32], out: &mut [f32]) {
+        let n1 = self.n + 1;
+        assert_eq!(
+            x.len(),
+            self.n,
+            "a state of {} for {} neurons",
+            x.len(),
+            self.n
+        );
+        for (o, w) in out[..self.classes].iter_mut().zip(self.w.chunks_exact(n1)) {
+            let mut s = 0.0;
+            for (wi, xi) in w.iter().zip(x) {
+                s += wi * *xi as f64;
+            }
+            *o = (s + w[self.n]) as f32;
+        }
+    }
+
+    /// Its settings.
+    pub fn settings(&self) -> &RlsSettings {
+        &self.settings
     }
 
     /// The weights of class `c` (n+1, bias last), in f64.

@@ -12,14 +12,18 @@
 //! predecessor had not taken, so it predicts each block once, from the state an uninterrupted
 //! run would have had: the live predictions still equal the trainer's offline ones.
 
+use crate::learner::{LearnCounts, Learner, Start};
 use crate::model::{Model, ModelError, Predictor};
+use crate::rls::RlsSettings;
 use echoloc_schemas::bus::{
     self, BusError, Delivery, GapCounter, PublisherOptions, SeqEvent, Stream, SubscribeFrom,
 };
 use echoloc_schemas::progress::{
     self, Direction, Phase, Progress, ProgressError, StageCheckpoint, StateReader, StateWriter,
 };
-use echoloc_schemas::{topic, Prediction, Robot, SensorFrame, Task, MAX_CLASSES, NONE};
+use echoloc_schemas::{
+    topic, Label, Message, Prediction, Robot, SensorFrame, Task, Topic, Truth, MAX_CLASSES, NONE,
+};
 use std::path::{Path, PathBuf};
 use std::sync::atomic::{AtomicBool, Ordering};
 use std::time::{Duration, SystemTime};
@@ -39,6 +43,9 @@ pub enum ServiceError {
     /// The SIGHUP handler (reload the model) cannot be installed.
     #[error("cannot handle SIGHUP: {0}")]
     Signal(String),
+    /// The online learner cannot be built on the model.
+    #[error("cannot learn online: {0}")]
+    Learner(#[from] crate::ReservoirError),
     /// The model does not fit the stream.
     #[error("{path}: {message}")]
     Mismatch {
@@ -69,6 +76,70 @@ pub struct Settings {
     pub min_subscribers: usize,
     /// How often to look at the model file's modification time and log the counts.
     pub watch_interval: Duration,
+    /// Learn the readout online (`None`: predict with the model's readout).
+    pub learn: Option<LearnSettings>,
+}
+
+/// Where a learning service's teaching labels come from.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Teacher {
+    /// The simulator's (or a replayed recording's) ground truth, `echoloc/truth`.
+    Truth,
+    /// [`Label`]s a person's tool or another system publishes on `echoloc/teach/<task>`.
+    Labels,
+}
+
+impl std::str::FromStr for Teacher {
+    type Err = String;
+    fn from_str(s: &str) -> Result<Teacher, String> {
+        match s {
+            "truth" => Ok(Teacher::Truth),
+            "labels" => Ok(Teacher::Labels),
+            _ => Err(format!("'{s}': expected 'truth' or 'labels'")),
+        }
+    }
+}
+
+/// Settings of online learning.
+#[derive(Debug, Clone)]
+pub struct LearnSettings {
+    /// From the model's readout or from nothing.
+    pub start: Start,
+    /// Where the labels come from.
+    pub teacher: Teacher,
+    /// The recursive least squares' settings; its δ is the model's ridge λ when `delta` is
+    /// `None`.
+    pub rls: RlsSettings,
+    /// δ, the regulariser (`None`: the model's λ, which it equals with no forgetting; 1 for a
+    /// model without one).
+    pub delta: Option<f64>,
+    /// The model file the learned readout is written to, on SIGUSR1 and at exit (atomically:
+    /// written aside, then renamed). Must not be the model file the service started from.
+    pub snapshot: PathBuf,
+}
+
+/// A message that teaches: which raw frames it labels, with which class, for which task.
+pub trait Teaching: Message {
+    /// (first frame, last frame, label) for `task`, or why it cannot teach it.
+    fn lesson(&self, task: Task) -> Result<(u64, u64, i32), String>;
+}
+
+impl Teaching for Truth {
+    fn lesson(&self, task: Task) -> Result<(u64, u64, i32), String> {
+        Ok((self.seq, self.seq, self.label(task)))
+    }
+}
+
+impl Teaching for Label {
+    fn lesson(&self, task: Task) -> Result<(u64, u64, i32), String> {
+        if self.task != task as u32 {
+            return Err(format!(
+                "label {} is for task {} (wire value), this service learns {task} ({})",
+                self.seq, self.task, task as u32
+            ));
+        }
+        Ok((self.first_frame, self.last_frame, self.label))
+    }
 }
 
 impl Settings {
@@ -83,6 +154,7 @@ impl Settings {
             stall_timeout: Duration::from_secs(30),
             min_subscribers: 1,
             watch_interval: Duration::from_secs(1),
+            learn: None,
         }
     }
 }
@@ -140,6 +212,18 @@ pub struct Report {
     pub step: Timing,
     /// Time of publishing it (loan, copy into shared memory, send, notify).
     pub send: Timing,
+    /// Learning: what the learner did (all 0 when not learning).
+    pub learned: LearnCounts,
+    /// Learning: teaching messages received and the gaps in their `seq`.
+    pub teaching: GapCounter,
+    /// Learning: teaching messages refused (another task; the error is logged).
+    pub refused_teaching: u64,
+    /// Learning: time of learning one block (the update), µs.
+    pub update: Timing,
+    /// Learning: snapshots written, and ones that failed (the error is logged).
+    pub snapshots: u64,
+    /// Snapshots that could not be written.
+    pub failed_snapshots: u64,
 }
 
 /// Durations kept for the report's percentiles (beyond: not recorded).
@@ -251,17 +335,167 @@ fn model_id(path: &Path) -> u64 {
         .unwrap_or(0)
 }
 
+/// What steps the reservoir: the model as trained, or a learner.
+enum Engine {
+    Fixed(Box<Predictor<Box<Model>>>),
+    Learning(Box<Learner>),
+}
+
+impl Engine {
+    fn x(&self) -> &[f32] {
+        match self {
+            Engine::Fixed(p) => p.x(),
+            Engine::Learning(l) => l.x(),
+        }
+    }
+
+    fn restore_x(&mut self, x: &[f32]) -> bool {
+        match self {
+            Engine::Fixed(p) => p.restore_x(x),
+            Engine::Learning(l) => l.restore_x(x),
+        }
+    }
+
+    /// The scores, the winner and the readout's online updates so far.
+    fn step(&mut self, block: u64, input: &[f32]) -> (&[f32], Option<usize>, u64) {
+        match self {
+            Engine::Fixed(p) => {
+                let (s, w) = p.step(input);
+                (s, w, 0)
+            }
+            Engine::Learning(l) => {
+                let updates = l.updates();
+                let (s, w) = l.predict(block, input);
+                (s, w, updates)
+            }
+        }
+    }
+}
+
+/// Checks the learning settings before anything starts.
+fn check_learning(settings: &Settings, learn: &LearnSettings) -> Result<(), ServiceError> {
+    let same = |a: &Path, b: &Path| match (a.canonicalize(), b.canonicalize()) {
+        (Ok(a), Ok(b)) => a == b,
+        _ => a == b,
+    };
+    if same(&learn.snapshot, &settings.model) {
+        return Err(ServiceError::Mismatch {
+            path: settings.model.clone(),
+            message: "the snapshot path is the model file the service starts from: a snapshot \
+                      would be taken for a new model and restart the reservoir; give another path"
+                .into(),
+        });
+    }
+    Ok(())
+}
+
+/// Writes the learner's readout to the snapshot path; logs and counts a failure.
+fn snapshot(learner: &Learner, path: &Path, report: &mut Report, why: &str) {
+    let written = learner
+        .snapshot()
+        .map_err(|e| e.to_string())
+        .and_then(|m| m.save(path).map_err(|e| e.to_string()));
+    match written {
+        Ok(()) => {
+            report.snapshots += 1;
+            tracing::info!(
+                path = %path.display(),
+                updates = learner.updates(),
+                classes = learner.classes(),
+                "snapshot of the learned readout written ({why})"
+            );
+        }
+        Err(e) if learner.classes() == 0 => {
+            tracing::warn!("no snapshot ({why}): nothing learned yet ({e})");
+        }
+        Err(e) => {
+            report.failed_snapshots += 1;
+            tracing::error!(
+                path = %path.display(),
+                "snapshot ({why}) not written, still predicting and learning: {e}"
+            );
+        }
+    }
+}
+
+/// Opens the teaching topic if it is there and labels the run the service predicts (its
+/// `sensors_stream` is the downsampled stream's); a topic of another run is refused, once
+/// logged, and looked at again at the next tick.
+fn open_teaching<S: Teaching>(
+    node: &bus::BusNode,
+    topic: &Topic<S>,
+    teacher: Teacher,
+    run: Option<&str>,
+    refused: &mut Option<String>,
+) -> Option<bus::Subscriber<S>> {
+    if !topic.exists(node).unwrap_or(false) {
+        return None;
+    }
+    let channel = topic.open(node).ok()?;
+    let theirs = match teacher {
+        // The truth's stream has its frames' id.
+        Teacher::Truth => channel.stream().map(|s| topic::sensors_stream_value(s.id)),
+        Teacher::Labels => channel.attribute(topic::SENSORS_STREAM),
+    };
+    if theirs.as_deref() != run || run.is_none() {
+        let why = format!(
+            "{} labels frames of sensor stream {}, but the frames predicted are of sensor stream {}: not learning from it (labels of another run)",
+            topic.name(),
+            theirs.as_deref().unwrap_or("(not given)"),
+            run.unwrap_or("(not given by the downsampler)")
+        );
+        if refused.as_deref() != Some(&why) {
+            tracing::error!("{why}");
+            *refused = Some(why);
+        }
+        return None;
+    }
+    match channel.subscriber(SubscribeFrom::Start) {
+        Ok(s) => {
+            tracing::info!("learning from {}", topic.name());
+            Some(s)
+        }
+        Err(e) => {
+            tracing::error!("cannot subscribe to {}: {e}", topic.name());
+            None
+        }
+    }
+}
+
 /// Runs until SIGINT/SIGTERM (after predicting what is queued).
 pub fn run(settings: &Settings) -> Result<Report, ServiceError> {
+    match settings.learn.as_ref().map(|l| l.teacher) {
+        None | Some(Teacher::Truth) => serve::<Truth>(settings, topic::truth()),
+        Some(Teacher::Labels) => {
+            let task = Model::load(&settings.model)?.task;
+            serve::<Label>(settings, topic::teach(task))
+        }
+    }
+}
+
+/// [`run`], taught (when learning) by messages `S` on `teach_topic`.
+fn serve<S: Teaching>(settings: &Settings, teach_topic: Topic<S>) -> Result<Report, ServiceError> {
+    if let Some(learn) = &settings.learn {
+        check_learning(settings, learn)?;
+    }
     let model = load_model(&settings.model, settings.d_t, None)?;
     let model_hash = model_id(&settings.model);
     let (task, d_t) = (model.task, model.d_t);
-    // SIGHUP asks for the model file to be loaded again (`pipeline retrain` sends it).
-    let reload = std::sync::Arc::new(AtomicBool::new(false));
-    signal_hook::flag::register(signal_hook::consts::SIGHUP, std::sync::Arc::clone(&reload))
-        .map_err(|e| ServiceError::Signal(e.to_string()))?;
     let config = bus::config(settings.iox_prefix.as_deref())?;
     let node = bus::node(&config, &format!("reservoir-{task}"))?;
+    // SIGHUP asks for the model file to be loaded again (`pipeline retrain` sends it); SIGUSR1
+    // for a snapshot of a learned readout. Registered after the node: iceoryx2 installs its
+    // own handlers then, and signal-hook's must come after them to be called (one registered
+    // before is replaced, and SIGUSR1 then ends the process).
+    let reload = std::sync::Arc::new(AtomicBool::new(false));
+    let snapshot_now = std::sync::Arc::new(AtomicBool::new(false));
+    for (signal, flag) in [
+        (signal_hook::consts::SIGHUP, &reload),
+        (signal_hook::consts::SIGUSR1, &snapshot_now),
+    ] {
+        signal_hook::flag::register(signal, std::sync::Arc::clone(flag))
+            .map_err(|e| ServiceError::Signal(e.to_string()))?;
+    }
     let name = settings
         .name
         .clone()
@@ -354,7 +588,31 @@ pub fn run(settings: &Settings) -> Result<Report, ServiceError> {
     // What the predecessor sent and a consumer had not taken, before anything new.
     publisher.resend_retained()?;
     let neurons = model.reservoir.neurons();
-    let mut predictor = Predictor::new(Box::new(model));
+    let mut engine = match &settings.learn {
+        None => Engine::Fixed(Box::new(Predictor::new(Box::new(model)))),
+        Some(learn) => {
+            let delta = learn.delta.unwrap_or_else(|| {
+                model
+                    .provenance
+                    .get("lambda")
+                    .and_then(|l| l.parse::<f64>().ok())
+                    .filter(|l| *l > 0.0)
+                    .unwrap_or(1.0)
+            });
+            let rls = RlsSettings { delta, ..learn.rls };
+            let learner = Learner::new(model, learn.start, rls)?;
+            tracing::info!(
+                start = learn.start.name(),
+                classes = learner.classes(),
+                forgetting = rls.forgetting,
+                delta,
+                snapshot = %learn.snapshot.display(),
+                "learning the readout online from {}",
+                teach_topic.name()
+            );
+            Engine::Learning(Box::new(learner))
+        }
+    };
     let mut report = Report::default();
     let (from, pending, done) = match resume {
         Some(c) => {
@@ -362,8 +620,14 @@ pub fn run(settings: &Settings) -> Result<Report, ServiceError> {
             let mut r = StateReader::new(&c.state);
             let same_model = r.u64() == Some(model_hash);
             let x = r.f32s();
-            let restored = same_model && x.is_some_and(|x| predictor.restore_x(&x));
+            let restored = same_model && x.is_some_and(|x| engine.restore_x(&x));
             report.resumed = true;
+            if settings.learn.is_some() {
+                tracing::warn!(
+                    "the predecessor's learned readout is not restored (a readout's learning state                      does not fit a progress record): learning starts again from {}",
+                    settings.model.display()
+                );
+            }
             tracing::info!(
                 done = ?c.done,
                 pending = ?c.pending.map(|p| p.seq),
@@ -380,6 +644,8 @@ pub fn run(settings: &Settings) -> Result<Report, ServiceError> {
         }
         None => (SubscribeFrom::Start, None, None),
     };
+    // Which run's frames these are: teaching labels must be for that run.
+    let run_stream = input.attribute(topic::SENSORS_STREAM);
     let mut sub = input.subscriber(from)?;
     tracing::info!(
         model = %settings.model.display(),
@@ -394,7 +660,7 @@ pub fn run(settings: &Settings) -> Result<Report, ServiceError> {
     record.set_phase(Phase::Running);
     let mut stamp = modified(&settings.model);
     struct Stage {
-        predictor: Predictor<Box<Model>>,
+        engine: Engine,
         record: Progress,
         report: Report,
         done: Option<u64>,
@@ -403,14 +669,32 @@ pub fn run(settings: &Settings) -> Result<Report, ServiceError> {
         state: StateWriter,
         step_ns: Vec<u32>,
         send_ns: Vec<u32>,
+        update_ns: Vec<u32>,
+        teach_port: Option<progress::PortId>,
     }
     impl Stage {
+        /// Learns what the labels taught so far allow (timed per block).
+        fn learn(&mut self) {
+            if let Engine::Learning(l) = &mut self.engine {
+                loop {
+                    let t0 = std::time::Instant::now();
+                    if l.apply(Some(l.updates() + 1)) == 0 {
+                        break;
+                    }
+                    if self.update_ns.len() < TIMED {
+                        self.update_ns
+                            .push(t0.elapsed().as_nanos().min(u32::MAX as u128) as u32);
+                    }
+                }
+            }
+        }
+
         /// Commits x, the last block finished and the block taken (if any).
         fn checkpoint(&mut self, input: u64, output: Stream, taken: Option<&SensorFrame>) {
             self.state
                 .clear()
                 .u64(self.model_hash)
-                .f32s(self.predictor.x());
+                .f32s(self.engine.x());
             if self.state.as_slice().len() + 256 > progress::STATE_CAPACITY {
                 // Too big to keep: a successor starts from x = 0 (it still resumes the stream).
                 self.state.clear().u64(0);
@@ -428,7 +712,7 @@ pub fn run(settings: &Settings) -> Result<Report, ServiceError> {
     }
     // The tick replaces the predictor that the messages use.
     let stage = std::cell::RefCell::new(Stage {
-        predictor,
+        engine,
         record,
         report,
         done,
@@ -437,6 +721,8 @@ pub fn run(settings: &Settings) -> Result<Report, ServiceError> {
         state: StateWriter::new(),
         step_ns: Vec::with_capacity(4096),
         send_ns: Vec::with_capacity(4096),
+        update_ns: Vec::with_capacity(if settings.learn.is_some() { 4096 } else { 0 }),
+        teach_port: None,
     });
     let on_block = |frame: &SensorFrame, event: SeqEvent| {
         let s = &mut *stage.borrow_mut();
@@ -463,8 +749,9 @@ pub fn run(settings: &Settings) -> Result<Report, ServiceError> {
         }
         s.checkpoint(in_stream.id, out_stream, Some(frame));
         let t0 = std::time::Instant::now();
-        let (scores, winner) = s.predictor.step(frame.inputs());
-        let p = prediction(frame, (task, d_t), scores, winner);
+        let (scores, winner, updates) = s.engine.step(frame.seq, frame.inputs());
+        let mut p = prediction(frame, (task, d_t), scores, winner);
+        p.updates = updates;
         let t1 = std::time::Instant::now();
         publisher.send(&p)?;
         if s.step_ns.len() < TIMED {
@@ -477,22 +764,101 @@ pub fn run(settings: &Settings) -> Result<Report, ServiceError> {
         s.report.predictions += 1;
         s.done = Some(frame.seq);
         s.checkpoint(in_stream.id, out_stream, None);
+        // Predicted first, then learned: the block's label may be here already.
+        s.learn();
+        Ok::<(), ServiceError>(())
+    };
+    let on_lesson = |m: &S, event: SeqEvent| {
+        let s = &mut *stage.borrow_mut();
+        if let Some(port) = s.teach_port {
+            s.record.count(port, m.seq(), m.stamp_ns());
+        }
+        if let SeqEvent::Gap { missing } = event {
+            tracing::warn!(
+                missing,
+                seq = m.seq(),
+                "gap: teaching messages lost before this one"
+            );
+        }
+        let Engine::Learning(l) = &mut s.engine else {
+            return Ok(());
+        };
+        let taught = m
+            .lesson(task)
+            .inspect_err(|_| s.report.refused_teaching += 1)
+            .and_then(|(first, last, label)| {
+                l.teach(first, last, label).map_err(|e| e.to_string())
+            });
+        if let Err(e) = taught {
+            // Every refusal is counted; the log shows the first ten and then every 1000th.
+            let refused = s.report.refused_teaching + l.counts().refused_labels;
+            if refused <= 10 || refused.is_multiple_of(1000) {
+                tracing::error!(
+                    "{}: not learned ({refused} refused so far), still predicting: {e}",
+                    teach_topic.name()
+                );
+            }
+            return Ok(());
+        }
+        s.learn();
         Ok::<(), ServiceError>(())
     };
     if let Some(p) = pending {
         on_block(&p, SeqEvent::InOrder)?;
     }
-    bus::consume(&node, &mut sub, settings.watch_interval, on_block, |g| {
+    let mut refused_topic = None;
+    let mut teaching: Option<bus::Subscriber<S>> = None;
+    let on_tick = |g: &GapCounter, side: Option<&bus::Subscriber<S>>| {
         let s = &mut *stage.borrow_mut();
         s.record.gaps(in_port, g);
         s.record.heartbeat();
+        let learn = settings.learn.as_ref();
+        let mut opened = None;
+        if let (Some(learn), Engine::Learning(l)) = (learn, &s.engine) {
+            match side {
+                Some(side) => {
+                    if let Some(port) = s.teach_port {
+                        s.record.gaps(port, &side.gaps());
+                    }
+                }
+                None => {
+                    opened = open_teaching(
+                        &node,
+                        &teach_topic,
+                        learn.teacher,
+                        run_stream.as_deref(),
+                        &mut refused_topic,
+                    );
+                    if let Some(o) = &opened {
+                        let id = o.channel().stream().map_or(0, |st| st.id);
+                        s.teach_port =
+                            Some(s.record.register(Direction::Input, teach_topic.name(), id));
+                    }
+                }
+            }
+            if snapshot_now.swap(false, Ordering::Relaxed) {
+                snapshot(l, &learn.snapshot, &mut s.report, "SIGUSR1");
+            }
+            let c = l.counts();
+            tracing::debug!(
+                taught = c.taught,
+                accuracy = ?c.accuracy(),
+                late = c.late,
+                classes = l.classes(),
+                "learning"
+            );
+        }
         let now = modified(&settings.model);
         let hup = reload.swap(false, Ordering::Relaxed);
-        if hup || (now.is_some() && now != stamp) {
+        if learn.is_some() && hup {
+            tracing::warn!(
+                "learning: SIGHUP does not load another model (SIGUSR1 writes a snapshot of the                  learned readout; a new model needs a restart)"
+            );
+        } else if learn.is_none() && (hup || (now.is_some() && now != stamp)) {
             stamp = now;
             match load_model(&settings.model, Some(d_t), Some((&robot, in_topic.name()))) {
                 Ok(m) if m.task == task => {
-                    s.predictor = Predictor::new(Box::new(m));
+                    s.engine = Engine::Fixed(Box::new(Predictor::new(Box::new(m))));
                     s.model_hash = model_id(&settings.model);
                     s.report.reloads += 1;
                     tracing::info!(
@@ -521,16 +887,34 @@ pub fn run(settings: &Settings) -> Result<Report, ServiceError> {
             gaps = g.gaps,
             "counts"
         );
-        Ok(())
-    })?;
+        Ok(opened)
+    };
+    bus::consume_with_side(
+        &node,
+        &mut sub,
+        &mut teaching,
+        settings.watch_interval,
+        on_block,
+        on_lesson,
+        on_tick,
+    )?;
     let mut s = stage.into_inner();
     let g = sub.gaps();
     s.record.gaps(in_port, &g);
+    if let (Some(t), Some(port)) = (&teaching, s.teach_port) {
+        s.record.gaps(port, &t.gaps());
+    }
+    if let (Engine::Learning(l), Some(learn)) = (&s.engine, &settings.learn) {
+        snapshot(l, &learn.snapshot, &mut s.report, "at exit");
+        s.report.learned = l.counts();
+    }
     s.record.close(Phase::Stopped);
     let mut report = s.report;
     report.input = g;
+    report.teaching = teaching.map(|t| t.gaps()).unwrap_or_default();
     report.step = Timing::of(&mut s.step_ns);
     report.send = Timing::of(&mut s.send_ns);
+    report.update = Timing::of(&mut s.update_ns);
     Ok(report)
 }
 

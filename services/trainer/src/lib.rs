@@ -11,6 +11,7 @@
 #![warn(missing_docs)]
 
 pub mod data;
+pub mod online;
 pub mod plots;
 pub mod protocol;
 pub mod report;

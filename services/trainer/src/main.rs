@@ -29,6 +29,57 @@ enum Command {
         #[arg(long)]
         report: Option<PathBuf>,
     },
+    /// Learn a readout online over recordings (the inference service's learner), each block
+    /// predicted before it is learned: accuracy over time, or (`--follow`) the replay of a live
+    /// learning run, whose predictions must come out bit for bit.
+    Learn(Box<LearnArgs>),
+}
+
+#[derive(clap::Args, Debug)]
+struct LearnArgs {
+    /// The model file: its reservoir and normalisation, and with `--start model` its readout.
+    #[arg(long)]
+    model: PathBuf,
+    /// Recordings (.mcap), learned from and scored in order.
+    #[arg(required = true)]
+    recordings: Vec<PathBuf>,
+    /// Start from the model's readout (`model`) or from nothing (`scratch`).
+    #[arg(long, default_value = "model")]
+    start: echoloc_reservoir::learner::Start,
+    /// The forgetting factor in (0, 1].
+    #[arg(long, default_value_t = 1.0)]
+    forgetting: f64,
+    /// The regulariser δ (default: the model's ridge λ, as the service takes it).
+    #[arg(long)]
+    delta: Option<f64>,
+    /// What teaches: the recorded ground truth (`truth`) or the recorded teaching labels
+    /// (`labels`).
+    #[arg(long, default_value = "truth")]
+    teacher: String,
+    /// A recording to learn from first, not scored (repeatable).
+    #[arg(long)]
+    pretrain: Vec<PathBuf>,
+    /// In the pretraining recordings, do not teach the frames in this room (index): a readout
+    /// that never saw its points.
+    #[arg(long)]
+    pretrain_skip_room: Option<i32>,
+    /// Replay a live learning run: learn up to each recorded prediction's update count and
+    /// require the same prediction.
+    #[arg(long)]
+    follow: bool,
+    /// Raw frames per point of the accuracy curve.
+    #[arg(long, default_value_t = 4000)]
+    window: usize,
+    /// Also write the result as JSON here.
+    #[arg(long)]
+    report: Option<PathBuf>,
+    /// Write the learned readout here at the end, as a model file (`trainer eval` scores it).
+    #[arg(long)]
+    snapshot: Option<PathBuf>,
+    /// A held-out recording, never learned from: each point of the curve also scores the
+    /// readout as learned by then on it.
+    #[arg(long)]
+    held_out: Option<PathBuf>,
 }
 
 #[derive(clap::Args, Debug)]
@@ -79,7 +130,86 @@ fn run() -> anyhow::Result<()> {
             }
             Ok(())
         }
+        Command::Learn(a) => learn(*a),
     }
+}
+
+fn learn(a: LearnArgs) -> anyhow::Result<()> {
+    use echoloc_trainer::online::{self, Teaching};
+    let teaching = match a.teacher.as_str() {
+        "truth" => Teaching::Truth,
+        "labels" => Teaching::Labels,
+        other => anyhow::bail!("--teacher '{other}': expected 'truth' or 'labels'"),
+    };
+    if a.window == 0 {
+        anyhow::bail!("--window 0: expected at least 1 raw frame");
+    }
+    let settings = online::LearnSettings {
+        start: a.start,
+        rls: echoloc_reservoir::rls::RlsSettings {
+            forgetting: a.forgetting,
+            ..Default::default()
+        },
+        delta: a.delta,
+        teaching,
+        pretrain: a.pretrain,
+        pretrain_skip_room: a.pretrain_skip_room,
+        follow: a.follow,
+        window: a.window,
+        snapshot: a.snapshot.clone(),
+        held_out: a.held_out.clone(),
+    };
+    let recordings: Vec<Vec<PathBuf>> = a.recordings.iter().map(|r| vec![r.clone()]).collect();
+    let out = online::learn(&a.model, &recordings, &settings)?;
+    let c = out.counts;
+    println!(
+        "learned online: {:.1} % of {} raw frames right, each predicted before it was learned; {} blocks learned ({} late, {} partly labelled), {} classes, delta {}",
+        100.0 * out.performance,
+        out.frames,
+        c.taught,
+        c.late,
+        c.partial,
+        out.classes,
+        out.delta
+    );
+    println!(
+        "time per block: predict p50 {:.1} us (max {:.1}); learn p50 {:.1} us (max {:.1})",
+        out.predict_us.0, out.predict_us.1, out.update_us.0, out.update_us.1
+    );
+    for p in &out.curve {
+        let pct = |v: Option<f64>, what: &str| {
+            v.map_or(String::new(), |r| format!("  {what} {:5.1} %", 100.0 * r))
+        };
+        println!(
+            "  {:>8} frames  {:>6} updates  {:5.1} %{}{}{}",
+            p.frames,
+            p.updates,
+            100.0 * p.accuracy,
+            pct(p.skipped_room_accuracy, "skipped room"),
+            pct(p.held_out_accuracy, "held out"),
+            pct(p.held_out_skipped_room_accuracy, "held out, skipped room"),
+        );
+    }
+    if let Some(path) = &a.report {
+        std::fs::write(path, serde_json::to_string_pretty(&out)?)
+            .map_err(|e| anyhow::anyhow!("{}: {e}", path.display()))?;
+    }
+    if let Some(path) = &a.snapshot {
+        println!("wrote {}", path.display());
+    }
+    if let Some(f) = &out.followed {
+        println!(
+            "followed the live run: {} of {} predictions equal ({} blocks not predicted live)",
+            f.equal, f.compared, f.unpredicted
+        );
+        if f.equal != f.compared {
+            anyhow::bail!(
+                "the replay differs from the live run: {}",
+                f.first_difference.as_deref().unwrap_or("?")
+            );
+        }
+    }
+    Ok(())
 }
 
 fn train(a: TrainArgs) -> anyhow::Result<()> {

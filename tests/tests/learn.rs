@@ -1,0 +1,335 @@
+//! Online learning in the live pipeline (issue 16): a reservoir service that learns its readout
+//! from the simulator's truth or from published labels, its snapshots, its bad inputs, and the
+//! trainer's replay of what it did.
+
+mod util;
+
+use echoloc_reservoir::learner::Start;
+use echoloc_reservoir::model::Model;
+use echoloc_schemas::bus::{self, Delivery};
+use echoloc_schemas::recording::Recording;
+use echoloc_schemas::{topic, Label, Prediction, Task};
+use echoloc_trainer::online::{self, LearnSettings, Teaching};
+use std::path::{Path, PathBuf};
+use std::process::Command;
+use std::time::Duration;
+use util::*;
+
+const LONG: Duration = Duration::from_secs(180);
+
+fn stage(prefix: &Prefix, bin_name: &str, args: &[&str]) -> Proc {
+    let mut cmd = Command::new(bin(bin_name));
+    cmd.arg("--iox-prefix").arg(&prefix.0).args(args);
+    Proc::spawn(cmd)
+}
+
+fn stop(p: &mut Proc) -> std::process::ExitStatus {
+    p.signal(libc::SIGINT);
+    p.wait(Duration::from_secs(30))
+}
+
+fn replay_settings(start: Start, follow: bool) -> LearnSettings {
+    LearnSettings {
+        start,
+        rls: Default::default(),
+        delta: None,
+        teaching: Teaching::Truth,
+        pretrain: Vec::new(),
+        pretrain_skip_room: None,
+        follow,
+        window: 1000,
+        snapshot: None,
+        held_out: None,
+    }
+}
+
+#[test]
+fn a_service_learning_from_the_truth_from_scratch_rises_and_the_replay_gives_its_every_prediction()
+{
+    let dir = tempfile::tempdir().unwrap();
+    let (model, _) = model(dir.path());
+    let prefix = Prefix::new("learn_truth");
+    let out = dir.path().join("live.mcap");
+    let snapshot = dir.path().join("learned.safetensors");
+    let mut recorder = start_recorder(&prefix, &out, &[]);
+    let m = model.to_str().unwrap();
+    let s = snapshot.to_str().unwrap();
+    let mut reservoir = stage(
+        &prefix,
+        "reservoir",
+        &[
+            "--model",
+            m,
+            "--learn-from",
+            "truth",
+            "--learn-start",
+            "scratch",
+            "--snapshot",
+            s,
+        ],
+    );
+    let mut downsampler = stage(
+        &prefix,
+        "downsampler",
+        &["--d-t", "10", "--min-subscribers", "2"],
+    );
+    // The truth has two consumers too (recorder, the learning reservoir): nothing is taught
+    // that the recording does not hold, and nothing recorded goes untaught.
+    let sim_cmd = sim(
+        &prefix,
+        &[
+            "--world",
+            "p2",
+            "--frames",
+            "6000",
+            "--seed",
+            "11",
+            "--delivery",
+            "lossless",
+            "--min-subscribers",
+            "2",
+            "--min-truth-subscribers",
+            "2",
+        ],
+    );
+    let (status, _, stderr) = run(sim_cmd, LONG);
+    assert!(status.success(), "{stderr}");
+    for p in [&mut downsampler, &mut reservoir, &mut recorder] {
+        let status = stop(p);
+        assert!(status.success(), "{} failed:\n{}", p.name, p.stderr());
+    }
+    let said = reservoir.stdout();
+    assert!(said.contains("600 predictions"), "{said}");
+    assert!(
+        said.contains("learned 600 blocks") && said.contains(", 0 late, 0 partly labelled"),
+        "every block was learned, after its prediction:\n{said}"
+    );
+    assert!(
+        said.contains("6000 teaching messages (0 gaps, 0 missing)")
+            && said.contains("1 snapshots, 0 failed"),
+        "{said}"
+    );
+
+    // The predictions say how much had been learned; the first knew nothing.
+    let live: Vec<Prediction> = Recording::open(&out)
+        .unwrap()
+        .read(&topic::prediction(Task::Locations))
+        .unwrap();
+    assert_eq!(live.len(), 600);
+    assert_eq!(
+        (live[0].updates, live[0].num_classes, live[0].winner),
+        (0, 0, -1)
+    );
+    assert!(live.windows(2).all(|w| w[1].updates >= w[0].updates));
+    assert!(live[599].updates >= 590, "{}", live[599].updates);
+
+    // The trainer's replay of the same teaching gives every live prediction, bit for bit.
+    let paths = vec![vec![out.clone()]];
+    let replay = online::learn(&model, &paths, &replay_settings(Start::Scratch, true)).unwrap();
+    let f = replay.followed.clone().unwrap();
+    assert_eq!((f.compared, f.equal, f.unpredicted), (600, 600, 0), "{f:?}");
+
+    // Accuracy rises as it learns. Each block is predicted before it is learned, but the next
+    // block is much like the last, so that share is high from the start (the first 1000 frames:
+    // 78 %). What rises is the accuracy of the readout as learned after each 1000 frames on the
+    // whole run (from x = 0, as `trainer eval` scores a model): it knows more of its places.
+    let mut settings = replay_settings(Start::Scratch, true);
+    settings.held_out = Some(out.clone());
+    let replay = online::learn(&model, &paths, &settings).unwrap();
+    let held: Vec<f64> = replay
+        .curve
+        .iter()
+        .map(|p| p.held_out_accuracy.unwrap())
+        .collect();
+    assert_eq!(held.len(), 6);
+    let chance = 1.0 / 30.0;
+    assert!(
+        held[5] > held[0] + 0.1 && held[5] > 5.0 * chance,
+        "accuracy on the whole run after each 1000 frames: {held:?}"
+    );
+
+    // The snapshot is a model file of what it learned, for every point of the world.
+    let learned = Model::load(&snapshot).unwrap();
+    assert_eq!(learned.class_names.len(), 30);
+    assert_eq!(learned.provenance["online_start"], "scratch");
+    // Every block: the replay stops at the last prediction, before the last block's label.
+    assert_eq!(learned.provenance["online_updates"], "600");
+    assert_eq!(replay.counts.taught, 599);
+    let eval = echoloc_trainer::eval(&snapshot, &out).unwrap();
+    assert!(
+        (eval.performance - held[5]).abs() < 0.02,
+        "the snapshot scores as the learned readout did: {} against {}",
+        eval.performance,
+        held[5]
+    );
+}
+
+/// A source for the label tests: live (paced by the clock), so that labels published right
+/// after it starts are ahead of the blocks they label.
+fn live_sim(prefix: &Prefix, frames: &str) -> Proc {
+    Proc::spawn(sim(
+        prefix,
+        &[
+            "--world",
+            "p2",
+            "--frames",
+            frames,
+            "--seed",
+            "5",
+            "--delivery",
+            "live",
+        ],
+    ))
+}
+
+/// A publisher on `echoloc/teach/locations` of labels of the sensor stream `stream`.
+fn labeller(prefix: &Prefix, stream: &str) -> (bus::BusNode, bus::Publisher<Label>) {
+    let config = bus::config(Some(&prefix.0)).unwrap();
+    let node = bus::node(&config, "labeller").unwrap();
+    let publisher = topic::teach(Task::Locations)
+        .create(
+            &node,
+            Delivery::Live,
+            &[(topic::SENSORS_STREAM, stream.to_string())],
+            bus::Stream::new(0),
+        )
+        .unwrap()
+        .publisher(bus::PublisherOptions::new(Duration::from_secs(5)))
+        .unwrap();
+    (node, publisher)
+}
+
+fn sensor_stream(prefix: &Prefix) -> String {
+    let config = bus::config(Some(&prefix.0)).unwrap();
+    let node = bus::node(&config, "looker").unwrap();
+    let c = topic::sensors()
+        .open_when_created(&node, Duration::from_secs(30))
+        .unwrap();
+    topic::sensors_stream_value(c.stream().unwrap().id)
+}
+
+fn label(seq: u64, frames: std::ops::RangeInclusive<u64>, task: Task, class: i32) -> Label {
+    Label {
+        seq,
+        stamp_ns: seq,
+        first_frame: *frames.start(),
+        last_frame: *frames.end(),
+        task: task as u32,
+        label: class,
+    }
+}
+
+fn learning_reservoir(prefix: &Prefix, model: &Path, snapshot: &Path) -> Proc {
+    stage(
+        prefix,
+        "reservoir",
+        &[
+            "--model",
+            model.to_str().unwrap(),
+            "--learn-from",
+            "labels",
+            "--snapshot",
+            snapshot.to_str().unwrap(),
+        ],
+    )
+}
+
+#[test]
+fn published_labels_teach_and_bad_ones_are_refused_while_it_keeps_predicting() {
+    let dir = tempfile::tempdir().unwrap();
+    let (model, _) = model(dir.path());
+    let prefix = Prefix::new("learn_labels");
+    // A snapshot that cannot be written: counted, logged, and the exit says so.
+    let snapshot: PathBuf = dir.path().join("no-such-dir/learned.safetensors");
+    let mut reservoir = learning_reservoir(&prefix, &model, &snapshot);
+    let mut downsampler = stage(&prefix, "downsampler", &["--d-t", "10"]);
+    let mut sim = live_sim(&prefix, "200");
+    let stream = sensor_stream(&prefix);
+    let labels = [
+        label(0, 0..=49, Task::Locations, 3),
+        // Another task's label on this task's topic.
+        label(1, 50..=59, Task::Rooms, 1),
+        // A class the world does not have (30 points).
+        label(2, 50..=59, Task::Locations, 30),
+        label(3, 50..=119, Task::Locations, 4),
+        // Frames already labelled.
+        label(4, 100..=109, Task::Locations, 4),
+        label(5, 120..=199, Task::Locations, 5),
+    ];
+    let (_node, publisher) = labeller(&prefix, &stream);
+    reservoir.wait_for(
+        "learning from echoloc/teach/locations",
+        Duration::from_secs(30),
+    );
+    for l in &labels {
+        publisher.send(l).unwrap();
+    }
+    // A snapshot on request, mid-run.
+    reservoir.signal(libc::SIGUSR1);
+    reservoir.wait_for("snapshot (SIGUSR1) not written", Duration::from_secs(30));
+    assert!(sim.wait(LONG).success(), "{}", sim.stderr());
+    assert!(stop(&mut downsampler).success(), "{}", downsampler.stderr());
+    let status = stop(&mut reservoir);
+    let (said, log) = (reservoir.stdout(), reservoir.stderr());
+    assert!(
+        !status.success(),
+        "a lost snapshot fails the exit:\n{said}\n{log}"
+    );
+    assert!(
+        said.contains("20 predictions"),
+        "it kept predicting:\n{said}"
+    );
+    assert!(
+        said.contains("learned 20 blocks") && said.contains("1 + 2 refused"),
+        "frames 0-199 learned; the other task's label and the two bad ones refused:\n{said}"
+    );
+    assert!(said.contains("0 snapshots, 2 failed"), "{said}");
+    for needle in [
+        "is for task 2 (wire value), this service learns locations",
+        "label 30: expected -1 (none) or a class from 0 to 29",
+        "frames up to 119 are already labelled",
+        "no-such-dir/learned.safetensors",
+    ] {
+        assert!(log.contains(needle), "{needle}:\n{log}");
+    }
+}
+
+#[test]
+fn labels_of_another_run_are_refused_and_it_keeps_predicting_with_its_readout() {
+    let dir = tempfile::tempdir().unwrap();
+    let (model, _) = model(dir.path());
+    let prefix = Prefix::new("learn_other");
+    let snapshot = dir.path().join("learned.safetensors");
+    let mut reservoir = learning_reservoir(&prefix, &model, &snapshot);
+    let mut downsampler = stage(&prefix, "downsampler", &["--d-t", "10"]);
+    let mut sim = live_sim(&prefix, "100");
+    let ours = sensor_stream(&prefix);
+    let theirs = if ours == "0000000000000001" {
+        "0000000000000002"
+    } else {
+        "0000000000000001"
+    };
+    let (_node, publisher) = labeller(&prefix, theirs);
+    publisher
+        .send(&label(0, 0..=99, Task::Locations, 2))
+        .unwrap();
+    reservoir.wait_for("labels of another run", Duration::from_secs(30));
+    assert!(sim.wait(LONG).success(), "{}", sim.stderr());
+    assert!(stop(&mut downsampler).success());
+    assert!(stop(&mut reservoir).success(), "{}", reservoir.stderr());
+    let (said, log) = (reservoir.stdout(), reservoir.stderr());
+    assert!(
+        said.contains("10 predictions") && said.contains("learned 0 blocks"),
+        "{said}"
+    );
+    assert!(
+        log.contains(&format!("labels frames of sensor stream {theirs}"))
+            && log.contains(&format!("are of sensor stream {ours}")),
+        "{log}"
+    );
+    // Started from the model's readout and learned nothing: the snapshot is that readout.
+    let before = Model::load(&model).unwrap();
+    let after = Model::load(&snapshot).unwrap();
+    assert_eq!(after.readout, before.readout);
+    assert_eq!(after.provenance["online_updates"], "0");
+}
