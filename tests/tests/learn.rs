@@ -333,3 +333,89 @@ fn labels_of_another_run_are_refused_and_it_keeps_predicting_with_its_readout() 
     assert_eq!(after.readout, before.readout);
     assert_eq!(after.provenance["online_updates"], "0");
 }
+
+#[test]
+fn a_learning_service_killed_mid_run_continues_from_its_last_snapshot() {
+    let dir = tempfile::tempdir().unwrap();
+    let (model, _) = model(dir.path());
+    let prefix = Prefix::new("learn_kill");
+    let out = dir.path().join("live.mcap");
+    let snapshot = dir.path().join("learned.safetensors");
+    let (m, s) = (model.to_str().unwrap(), snapshot.to_str().unwrap());
+    let args = [
+        "--model",
+        m,
+        "--learn-from",
+        "truth",
+        "--snapshot",
+        s,
+        "--snapshot-every-s",
+        "0.2",
+    ];
+    let mut recorder = start_recorder(&prefix, &out, &[]);
+    let mut first = stage(&prefix, "reservoir", &args);
+    let mut downsampler = stage(
+        &prefix,
+        "downsampler",
+        &["--d-t", "10", "--min-subscribers", "2"],
+    );
+    let mut sim = Proc::spawn(sim(
+        &prefix,
+        &[
+            "--world",
+            "p2",
+            "--frames",
+            "20000",
+            "--seed",
+            "11",
+            "--delivery",
+            "lossless",
+            "--min-subscribers",
+            "2",
+            "--min-truth-subscribers",
+            "2",
+        ],
+    ));
+    first.wait_for("snapshot of the learned readout written (periodic)", LONG);
+    first.signal(libc::SIGKILL);
+    first.wait(Duration::from_secs(10));
+    let mut second = stage(&prefix, "reservoir", &args);
+    second.wait_for("continuing the learning this snapshot holds", LONG);
+    assert!(sim.wait(LONG).success(), "{}", sim.stderr());
+    for p in [&mut downsampler, &mut second, &mut recorder] {
+        let status = stop(p);
+        assert!(status.success(), "{} failed:\n{}", p.name, p.stderr());
+    }
+    // Every block predicted once, none lost across the kill.
+    let live: Vec<Prediction> = Recording::open(&out)
+        .unwrap()
+        .read(&topic::prediction(Task::Locations))
+        .unwrap();
+    assert_eq!(live.len(), 2000, "{}", second.stdout());
+    assert!(live.iter().enumerate().all(|(k, p)| p.seq == k as u64));
+    // The learning went on from the snapshot: the count steps back at most to it, once.
+    let back: Vec<(u64, u64)> = live
+        .windows(2)
+        .filter(|w| w[1].updates < w[0].updates)
+        .map(|w| (w[0].updates, w[1].updates))
+        .collect();
+    assert!(back.len() <= 1, "{back:?}");
+    let resumed_at: u64 = second
+        .stderr()
+        .lines()
+        .find(|l| l.contains("continuing the learning"))
+        .and_then(|l| l.split("updates=").nth(1))
+        .and_then(|v| v.split_whitespace().next())
+        .and_then(|v| v.parse().ok())
+        .expect("the resumed update count is logged");
+    assert!(resumed_at > 0);
+    if let Some((_, after)) = back.first() {
+        assert!(*after >= resumed_at, "{back:?} from {resumed_at}");
+    }
+    assert!(live[1999].updates > resumed_at);
+    let learned = Model::load(&snapshot).unwrap();
+    assert_eq!(
+        learned.provenance["online_updates"],
+        live[1999].updates.saturating_add(1).to_string()
+    );
+}

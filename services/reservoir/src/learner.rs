@@ -20,12 +20,14 @@
 //! may hold.
 
 use crate::esn::State;
-use crate::model::Model;
+use crate::model::{Model, ModelError};
 use crate::readout::winner;
-use crate::rls::{Rls, RlsSettings};
+use crate::rls::{Rls, RlsSettings, RlsState};
 use crate::ReservoirError;
 use echoloc_schemas::blocks::majority;
+use safetensors::tensor::Dtype;
 use std::collections::VecDeque;
+use std::path::{Path, PathBuf};
 
 /// Predicted blocks whose states are held for their labels: a label completing a block this
 /// many blocks or more behind the newest prediction comes too late and is counted, not learned.
@@ -193,6 +195,74 @@ impl BlockLabels {
     }
 }
 
+/// A snapshot that cannot be written or continued from.
+#[derive(Debug, thiserror::Error)]
+pub enum SnapshotError {
+    /// The model file itself.
+    #[error(transparent)]
+    Model(#[from] ModelError),
+    /// Its online state does not fit, or there is nothing to write.
+    #[error("{}: {message}", path.display())]
+    Bad {
+        /// The file.
+        path: PathBuf,
+        /// What is wrong.
+        message: String,
+    },
+}
+
+/// The tensors of a snapshot's online state (beside the model's own).
+const STATE_S: &str = "online.s";
+const STATE_R: &str = "online.r";
+const STATE_W: &str = "online.w";
+
+fn f64_bytes(v: &[f64]) -> Vec<u8> {
+    v.iter().flat_map(|x| x.to_le_bytes()).collect()
+}
+
+/// The online state a snapshot holds, `None` for a model file without one (a trained model).
+pub fn snapshot_state(path: &Path, model: &Model) -> Result<Option<RlsState>, SnapshotError> {
+    let bad = |message: String| SnapshotError::Bad {
+        path: path.to_path_buf(),
+        message,
+    };
+    let Some(updates) = model.provenance.get("online_updates") else {
+        return Ok(None);
+    };
+    let tensor = |name: &str| -> Result<Vec<f64>, SnapshotError> {
+        match crate::model::extra_tensor(path, name)? {
+            Some((Dtype::F64, _, b)) => Ok(b
+                .chunks_exact(8)
+                .map(|c| f64::from_le_bytes(c.try_into().expect("8 bytes")))
+                .collect()),
+            Some((d, _, _)) => Err(bad(format!("tensor '{name}' is {d:?}, expected F64"))),
+            None => Err(bad(format!(
+                "it says it learned online but has no tensor '{name}'"
+            ))),
+        }
+    };
+    let number = |key: &str| -> Result<f64, SnapshotError> {
+        model
+            .provenance
+            .get(key)
+            .and_then(|v| v.parse::<f64>().ok())
+            .ok_or_else(|| bad(format!("metadata '{key}' is missing or not a number")))
+    };
+    let updates: u64 = updates
+        .parse()
+        .map_err(|_| bad(format!("online_updates '{updates}' is not a count")))?;
+    let classes = number("online_classes")? as usize;
+    Ok(Some(RlsState {
+        s: tensor(STATE_S)?,
+        r: tensor(STATE_R)?,
+        w: tensor(STATE_W)?,
+        classes,
+        updates,
+        delta: number("online_delta")?,
+        delta_bias: number("online_delta_bias")?,
+    }))
+}
+
 /// A reservoir predicting with a readout it learns online.
 pub struct Learner {
     model: Model,
@@ -254,6 +324,27 @@ impl Learner {
             rls,
             model,
         })
+    }
+
+    /// A learner that continues `state` (a snapshot's, [`snapshot_state`]) on `model`: the same
+    /// bits as the learner that wrote it, given the same reservoir state and stream (δ is the
+    /// state's; `settings` gives the forgetting factor).
+    pub fn continuing(
+        model: Model,
+        state: &RlsState,
+        settings: RlsSettings,
+    ) -> Result<Learner, ReservoirError> {
+        let n = model.reservoir.neurons();
+        let mut l = Learner::new(model, Start::Model, settings)?;
+        l.rls = Rls::from_state(
+            n,
+            RlsSettings {
+                max_classes: l.max_classes,
+                ..settings
+            },
+            state,
+        )?;
+        Ok(l)
     }
 
     /// The model it runs (its readout is the one it started from, not the learned one).
@@ -410,7 +501,35 @@ impl Learner {
         p.insert("online_updates".into(), self.rls.updates().to_string());
         p.insert("online_forgetting".into(), s.forgetting.to_string());
         p.insert("online_delta".into(), s.delta.to_string());
+        p.insert("online_delta_bias".into(), s.delta_bias.to_string());
+        p.insert("online_classes".into(), self.rls.classes().to_string());
         Ok(model)
+    }
+
+    /// Writes [`Learner::snapshot`] to `path` with the learner's whole state, so that a learner
+    /// started from the file ([`Learner::continuing`]) goes on exactly where this one is.
+    /// Atomic: the file appears only once complete.
+    pub fn save_snapshot(&self, path: &Path) -> Result<(), SnapshotError> {
+        let model = self.snapshot().map_err(|e| SnapshotError::Bad {
+            path: path.to_path_buf(),
+            message: e.to_string(),
+        })?;
+        let st = self.rls.state();
+        let n1 = self.rls.neurons() + 1;
+        model.save_with(
+            path,
+            vec![
+                (STATE_S.into(), Dtype::F64, vec![n1, n1], f64_bytes(&st.s)),
+                (STATE_R.into(), Dtype::F64, vec![n1], f64_bytes(&st.r)),
+                (
+                    STATE_W.into(),
+                    Dtype::F64,
+                    vec![st.classes, n1],
+                    f64_bytes(&st.w),
+                ),
+            ],
+        )?;
+        Ok(())
     }
 
     /// Starts another stream (another recording, whose `seq` starts again): x = 0, and what
@@ -598,6 +717,40 @@ mod tests {
             let old_late = accuracy(last, &new[300..], Some(c));
             assert!(old_late > 0.9, "place {c} kept: {old_late}");
         }
+    }
+
+    #[test]
+    fn a_learner_continued_from_its_snapshot_goes_on_bit_for_bit() {
+        let data = stream(&[0, 1, 2, 3], 300, 4);
+        let (first, second) = data.split_at(150);
+        let mut a = Learner::new(model(4, true), Start::Scratch, RlsSettings::default()).unwrap();
+        live(&mut a, first, 0, &|_| 0);
+        let dir = tempfile::tempdir().unwrap();
+        let path = dir.path().join("snap.safetensors");
+        a.save_snapshot(&path).unwrap();
+        let snap = Model::load(&path).unwrap();
+        let state = snapshot_state(&path, &snap)
+            .unwrap()
+            .expect("a snapshot has a state");
+        assert_eq!((state.updates, state.classes), (150, 4));
+        let mut b = Learner::continuing(snap, &state, RlsSettings::default()).unwrap();
+        assert!(
+            b.restore_x(a.x()),
+            "the reservoir state, as the service's checkpoint keeps it"
+        );
+        let ga = live(&mut a, second, 150, &|_| 0);
+        let gb = live(&mut b, second, 150, &|_| 0);
+        assert_eq!(ga, gb);
+        // A trained model's file has no state; one whose state was cut is refused.
+        let trained = dir.path().join("trained.safetensors");
+        model(4, true).save(&trained).unwrap();
+        assert!(snapshot_state(&trained, &Model::load(&trained).unwrap())
+            .unwrap()
+            .is_none());
+        let cut = Model::load(&path).unwrap();
+        cut.save(&trained).unwrap();
+        let e = snapshot_state(&trained, &cut).unwrap_err().to_string();
+        assert!(e.contains("no tensor 'online.s'"), "{e}");
     }
 
     #[test]

@@ -35,7 +35,11 @@ struct Args {
     /// Learning: the regulariser δ (default: the model's ridge λ).
     #[arg(long, requires = "learn_from")]
     delta: Option<f64>,
-    /// Learning: the model file the learned readout is written to, on SIGUSR1 and at exit.
+    /// Learning: how often to write a snapshot (0: only on SIGUSR1 and at exit).
+    #[arg(long, default_value_t = 60.0, requires = "learn_from")]
+    snapshot_every_s: f64,
+    /// Learning: the model file the learned readout (and the learner's state) is written to,
+    /// on SIGUSR1, periodically and at exit; if it exists, learning continues from it.
     #[arg(long, requires = "learn_from", required_if_eq_any = [("learn_from", "truth"), ("learn_from", "labels")])]
     snapshot: Option<PathBuf>,
     #[command(flatten)]
@@ -66,6 +70,11 @@ fn run() -> anyhow::Result<()> {
             },
             delta: a.delta,
             snapshot,
+            snapshot_every: match a.snapshot_every_s {
+                s if s == 0.0 => None,
+                s if s.is_finite() && s > 0.0 => Some(std::time::Duration::from_secs_f64(s)),
+                s => anyhow::bail!("--snapshot-every-s {s}: expected seconds >= 0"),
+            },
         });
     }
     let r = service::run(&s)?;

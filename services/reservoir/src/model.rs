@@ -265,6 +265,17 @@ impl Model {
 
     /// Writes the model; the file appears only once complete (written aside, then renamed).
     pub fn save(&self, path: &Path) -> Result<(), ModelError> {
+        self.save_with(path, Vec::new())
+    }
+
+    /// [`Model::save`] with more tensors (name, dtype, shape, little-endian bytes), under the
+    /// same checksum: an online learner's state in its snapshot. [`Model::load`] reads the
+    /// model and checks them with the rest; [`extra_tensor`] reads one back.
+    pub fn save_with(
+        &self,
+        path: &Path,
+        extra: Vec<(String, Dtype, Vec<usize>, Vec<u8>)>,
+    ) -> Result<(), ModelError> {
         let io = |source| ModelError::Io {
             path: path.to_path_buf(),
             source,
@@ -363,6 +374,7 @@ impl Model {
                 f32_bytes(&[scale]),
             ));
         }
+        owned.extend(extra);
         let mut views = Vec::new();
         for (name, dtype, shape, bytes) in &owned {
             let v =
@@ -610,6 +622,27 @@ impl Model {
     pub fn predictor(&self) -> Predictor<&Model> {
         Predictor::new(self)
     }
+}
+
+/// A tensor of a model file beyond the model's own ([`Model::save_with`]): its dtype, shape and
+/// bytes, `None` if the file has none of that name. Read after [`Model::load`] accepted the
+/// file (whose checksum covers it).
+pub fn extra_tensor(
+    path: &Path,
+    name: &str,
+) -> Result<Option<(Dtype, Vec<usize>, Vec<u8>)>, ModelError> {
+    let bytes = std::fs::read(path).map_err(|source| ModelError::Io {
+        path: path.to_path_buf(),
+        source,
+    })?;
+    let st = SafeTensors::deserialize(&bytes).map_err(|e| ModelError::Damaged {
+        path: path.to_path_buf(),
+        message: e.to_string(),
+    })?;
+    Ok(st
+        .tensor(name)
+        .ok()
+        .map(|t| (t.dtype(), t.shape().to_vec(), t.data().to_vec())))
 }
 
 /// Runs a model over a stream of (downsampled) inputs. Allocates nothing per step. The trainer's

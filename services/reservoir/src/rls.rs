@@ -128,6 +128,26 @@ pub enum UpdateError {
     Numerics(String),
 }
 
+/// Everything an online readout has learned, to continue it exactly elsewhere (a snapshot's
+/// `online.*` tensors).
+#[derive(Debug, Clone, PartialEq)]
+pub struct RlsState {
+    /// S, (n+1) × (n+1), row-major: P = S Sᵀ.
+    pub s: Vec<f64>,
+    /// The forgotten sum of the states so far, n+1.
+    pub r: Vec<f64>,
+    /// The weights of the classes learned, classes × (n+1), bias last.
+    pub w: Vec<f64>,
+    /// Classes learned.
+    pub classes: usize,
+    /// Updates taken.
+    pub updates: u64,
+    /// The δ and δ_bias P started from (they set the wind-up bound).
+    pub delta: f64,
+    /// See `delta`.
+    pub delta_bias: f64,
+}
+
 /// A readout learned one labelled state at a time.
 #[derive(Debug, Clone)]
 pub struct Rls {
@@ -199,6 +219,72 @@ impl Rls {
             *dst = *src as f64;
         }
         rls.classes = readout.classes();
+        Ok(rls)
+    }
+
+    /// What it has learned, to continue elsewhere ([`Rls::from_state`]).
+    pub fn state(&self) -> RlsState {
+        let n1 = self.n + 1;
+        RlsState {
+            s: self.s.clone(),
+            r: self.r.clone(),
+            w: self.w[..self.classes * n1].to_vec(),
+            classes: self.classes,
+            updates: self.updates,
+            delta: self.settings.delta,
+            delta_bias: self.settings.delta_bias,
+        }
+    }
+
+    /// Continues a readout of `n` neurons from `state`: the same bits as if it had never
+    /// stopped. `settings` gives the forgetting factor and the most classes; δ and δ_bias are
+    /// the state's (P holds them).
+    pub fn from_state(
+        n: usize,
+        settings: RlsSettings,
+        state: &RlsState,
+    ) -> Result<Rls, ReservoirError> {
+        let settings = RlsSettings {
+            delta: state.delta,
+            delta_bias: state.delta_bias,
+            ..settings
+        };
+        let mut rls = Rls::new(n, settings)?;
+        let n1 = n + 1;
+        let shape = |what: &str, got: usize, want: usize| {
+            if got == want {
+                Ok(())
+            } else {
+                Err(ReservoirError::Shape {
+                    what: format!("online state {what}"),
+                    got,
+                    want,
+                })
+            }
+        };
+        shape("S", state.s.len(), n1 * n1)?;
+        shape("r", state.r.len(), n1)?;
+        shape("weights", state.w.len(), state.classes * n1)?;
+        if state.classes > settings.max_classes {
+            return Err(ReservoirError::Shape {
+                what: "online state classes".into(),
+                got: state.classes,
+                want: settings.max_classes,
+            });
+        }
+        if [&state.s, &state.r, &state.w]
+            .iter()
+            .any(|v| v.iter().any(|x| !x.is_finite()))
+        {
+            return Err(ReservoirError::Numerics(
+                "the online state holds a NaN or an infinity".into(),
+            ));
+        }
+        rls.s.copy_from_slice(&state.s);
+        rls.r.copy_from_slice(&state.r);
+        rls.w[..state.w.len()].copy_from_slice(&state.w);
+        rls.classes = state.classes;
+        rls.updates = state.updates;
         Ok(rls)
     }
 

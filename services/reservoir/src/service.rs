@@ -113,9 +113,13 @@ pub struct LearnSettings {
     /// δ, the regulariser (`None`: the model's λ, which it equals with no forgetting; 1 for a
     /// model without one).
     pub delta: Option<f64>,
-    /// The model file the learned readout is written to, on SIGUSR1 and at exit (atomically:
-    /// written aside, then renamed). Must not be the model file the service started from.
+    /// The model file the learned readout is written to, with the learner's whole state, on
+    /// SIGUSR1, every `snapshot_every` and at exit (atomically: written aside, then renamed).
+    /// Must not be the model file the service started from. If it exists it must be a snapshot
+    /// of the same reservoir, and learning continues from it (a restarted service resumes).
     pub snapshot: PathBuf,
+    /// How often to write a snapshot while learning (`None`: only on SIGUSR1 and at exit).
+    pub snapshot_every: Option<Duration>,
 }
 
 /// A message that teaches: which raw frames it labels, with which class, for which task.
@@ -389,13 +393,9 @@ fn check_learning(settings: &Settings, learn: &LearnSettings) -> Result<(), Serv
     Ok(())
 }
 
-/// Writes the learner's readout to the snapshot path; logs and counts a failure.
+/// Writes the learner's readout and state to the snapshot path; logs and counts a failure.
 fn snapshot(learner: &Learner, path: &Path, report: &mut Report, why: &str) {
-    let written = learner
-        .snapshot()
-        .map_err(|e| e.to_string())
-        .and_then(|m| m.save(path).map_err(|e| e.to_string()));
-    match written {
+    match learner.save_snapshot(path) {
         Ok(()) => {
             report.snapshots += 1;
             tracing::info!(
@@ -416,6 +416,57 @@ fn snapshot(learner: &Learner, path: &Path, report: &mut Report, why: &str) {
             );
         }
     }
+}
+
+/// The learner a learning service starts with: the snapshot's, continued, when the snapshot
+/// path holds one of this model's reservoir; else a new one on the model. A file there that
+/// is not such a snapshot is refused: a snapshot would overwrite it.
+fn start_learner(
+    settings: &Settings,
+    learn: &LearnSettings,
+    model: Model,
+    rls: RlsSettings,
+) -> Result<Learner, ServiceError> {
+    let path = &learn.snapshot;
+    if !path.exists() {
+        return Ok(Learner::new(model, learn.start, rls)?);
+    }
+    let refuse = |message: String| {
+        Err(ServiceError::Mismatch {
+            path: path.clone(),
+            message: format!(
+                "{message}; a snapshot would overwrite it: remove it or give another --snapshot"
+            ),
+        })
+    };
+    let snap = match Model::load(path) {
+        Ok(m) => m,
+        Err(e) => return refuse(format!("exists and is not a model file ({e})")),
+    };
+    let same = snap.reservoir == model.reservoir
+        && snap.normalizer == model.normalizer
+        && snap.task == model.task
+        && snap.d_t == model.d_t
+        && snap.robot.difference(&model.robot).is_none();
+    if !same {
+        return refuse(format!(
+            "exists and is not a snapshot of {}'s reservoir",
+            settings.model.display()
+        ));
+    }
+    let state = match crate::learner::snapshot_state(path, &snap) {
+        Ok(Some(state)) => state,
+        Ok(None) => return refuse("exists and holds no online learning state".into()),
+        Err(e) => return refuse(e.to_string()),
+    };
+    tracing::info!(
+        snapshot = %path.display(),
+        updates = state.updates,
+        classes = state.classes,
+        "continuing the learning this snapshot holds (blocks learned after it was written are \
+         not in it)"
+    );
+    Ok(Learner::continuing(snap, &state, rls)?)
 }
 
 /// Opens the teaching topic if it is there and labels the run the service predicts (its
@@ -600,7 +651,7 @@ fn serve<S: Teaching>(settings: &Settings, teach_topic: Topic<S>) -> Result<Repo
                     .unwrap_or(1.0)
             });
             let rls = RlsSettings { delta, ..learn.rls };
-            let learner = Learner::new(model, learn.start, rls)?;
+            let learner = start_learner(settings, learn, model, rls)?;
             tracing::info!(
                 start = learn.start.name(),
                 classes = learner.classes(),
@@ -808,6 +859,7 @@ fn serve<S: Teaching>(settings: &Settings, teach_topic: Topic<S>) -> Result<Repo
     }
     let mut refused_topic = None;
     let mut teaching: Option<bus::Subscriber<S>> = None;
+    let mut last_snapshot = (std::time::Instant::now(), 0u64);
     let on_tick = |g: &GapCounter, side: Option<&bus::Subscriber<S>>| {
         let s = &mut *stage.borrow_mut();
         s.record.gaps(in_port, g);
@@ -838,6 +890,14 @@ fn serve<S: Teaching>(settings: &Settings, teach_topic: Topic<S>) -> Result<Repo
             }
             if snapshot_now.swap(false, Ordering::Relaxed) {
                 snapshot(l, &learn.snapshot, &mut s.report, "SIGUSR1");
+                last_snapshot = (std::time::Instant::now(), l.updates());
+            } else if learn
+                .snapshot_every
+                .is_some_and(|every| last_snapshot.0.elapsed() >= every)
+                && l.updates() != last_snapshot.1
+            {
+                snapshot(l, &learn.snapshot, &mut s.report, "periodic");
+                last_snapshot = (std::time::Instant::now(), l.updates());
             }
             let c = l.counts();
             tracing::debug!(

@@ -80,6 +80,16 @@ struct LearnArgs {
     /// readout as learned by then on it.
     #[arg(long)]
     held_out: Option<PathBuf>,
+    /// Draw the curves (PNG) here.
+    #[arg(long)]
+    plot: Option<PathBuf>,
+    /// The plot's title.
+    #[arg(long, default_value = "online learning")]
+    title: String,
+    /// A model trained offline (`trainer train`) on the same data: its accuracy on the
+    /// held-out recording is printed and drawn as a line beside the curves.
+    #[arg(long, requires = "held_out")]
+    reference: Option<PathBuf>,
 }
 
 #[derive(clap::Args, Debug)]
@@ -176,10 +186,19 @@ fn learn(a: LearnArgs) -> anyhow::Result<()> {
         "time per block: predict p50 {:.1} us (max {:.1}); learn p50 {:.1} us (max {:.1})",
         out.predict_us.0, out.predict_us.1, out.update_us.0, out.update_us.1
     );
+    let pct = |v: Option<f64>, what: &str| {
+        v.map_or(String::new(), |r| format!("  {what} {:5.1} %", 100.0 * r))
+    };
+    if let Some(p) = &out.held_out_at_start {
+        println!(
+            "  {:>8} frames  {:>6} updates     –   {}{}",
+            0,
+            p.updates,
+            pct(p.held_out_accuracy, "held out"),
+            pct(p.held_out_skipped_room_accuracy, "held out, skipped room")
+        );
+    }
     for p in &out.curve {
-        let pct = |v: Option<f64>, what: &str| {
-            v.map_or(String::new(), |r| format!("  {what} {:5.1} %", 100.0 * r))
-        };
         println!(
             "  {:>8} frames  {:>6} updates  {:5.1} %{}{}{}",
             p.frames,
@@ -195,6 +214,51 @@ fn learn(a: LearnArgs) -> anyhow::Result<()> {
             .map_err(|e| anyhow::anyhow!("{}: {e}", path.display()))?;
     }
     if let Some(path) = &a.snapshot {
+        println!("wrote {}", path.display());
+    }
+    let reference = match (&a.reference, &a.held_out) {
+        (Some(m), Some(h)) => {
+            let v = echoloc_trainer::eval(m, h)?.performance;
+            println!(
+                "the offline model {} on the held-out recording: {:.1} %",
+                m.display(),
+                100.0 * v
+            );
+            Some(v)
+        }
+        _ => None,
+    };
+    if let Some(path) = &a.plot {
+        let pts = |f: &dyn Fn(&online::CurvePoint) -> Option<f64>| -> Vec<(f64, f64)> {
+            out.held_out_at_start
+                .iter()
+                .chain(&out.curve)
+                .filter_map(|p| f(p).map(|v| (p.frames as f64, 100.0 * v)))
+                .collect()
+        };
+        let mut series = vec![(
+            "each block predicted before it is learned",
+            out.curve
+                .iter()
+                .map(|p| (p.frames as f64, 100.0 * p.accuracy))
+                .collect(),
+        )];
+        let held = pts(&|p| p.held_out_accuracy);
+        if !held.is_empty() {
+            series.push(("held-out recording, readout as learned so far", held));
+        }
+        let room = pts(&|p| p.held_out_skipped_room_accuracy);
+        if !room.is_empty() {
+            series.push(("held-out recording, in the room not pretrained", room));
+        }
+        if let Some(v) = reference {
+            let end = out.curve.last().map_or(1.0, |p| p.frames as f64);
+            series.push((
+                "held-out recording, the offline ridge model",
+                vec![(0.0, 100.0 * v), (end, 100.0 * v)],
+            ));
+        }
+        echoloc_trainer::plots::learning_curves(path, &a.title, &series)?;
         println!("wrote {}", path.display());
     }
     if let Some(f) = &out.followed {

@@ -168,6 +168,9 @@ pub struct LearnOutput {
     pub classes: usize,
     /// δ used.
     pub delta: f64,
+    /// With a held-out recording: the point before the first scored recording (after any
+    /// pretraining; `accuracy` is 0, nothing scored yet).
+    pub held_out_at_start: Option<CurvePoint>,
     /// With `follow`: the comparison.
     pub followed: Option<Followed>,
     /// Time of one update (learning one block), µs: p50 and max.
@@ -230,8 +233,17 @@ pub fn learn(
         field: field.into(),
         message,
     };
-    let mut learner = Learner::new(model.clone(), settings.start, rls)
-        .map_err(|e| bad_config("model", e.to_string()))?;
+    // A snapshot of a learning service continues where it stopped.
+    let state = match settings.start {
+        Start::Model => echoloc_reservoir::learner::snapshot_state(model_path, &model)
+            .map_err(|e| bad_config("model", e.to_string()))?,
+        Start::Scratch => None,
+    };
+    let mut learner = match &state {
+        Some(state) => Learner::continuing(model.clone(), state, rls),
+        None => Learner::new(model.clone(), settings.start, rls),
+    }
+    .map_err(|e| bad_config("model", e.to_string()))?;
     let mut update_ns = Vec::new();
     let mut predict_ns = Vec::new();
     // Sized for any class a learner may add (a model of no known world may learn up to 64).
@@ -248,7 +260,21 @@ pub fn learn(
         .iter()
         .map(|p| (p, false))
         .chain(recordings.iter().map(|r| (r, true)));
+    let mut held_out_at_start = None;
     for (paths, scored) in phases {
+        if scored && held_out_at_start.is_none() {
+            held_out_at_start = held_out.as_ref().map(|h| {
+                let (a, r) = h.score(&learner, settings.pretrain_skip_room);
+                CurvePoint {
+                    frames: 0,
+                    updates: learner.updates(),
+                    accuracy: 0.0,
+                    skipped_room_accuracy: None,
+                    held_out_accuracy: Some(a),
+                    held_out_skipped_room_accuracy: r,
+                }
+            });
+        }
         let path = paths.first().cloned().unwrap_or_default();
         let seg = data::load_segments(paths)?;
         if let Some(d) = model.robot.difference(&seg.robot) {
@@ -390,9 +416,8 @@ pub fn learn(
     }
     if let Some(path) = &settings.snapshot {
         learner
-            .snapshot()
-            .map_err(|e| bad_config("snapshot", e.to_string()))?
-            .save(path)?;
+            .save_snapshot(path)
+            .map_err(|e| bad_config("snapshot", e.to_string()))?;
     }
     let frames = confusion_frames(&confusion);
     let p = |v: &mut Vec<u64>| {
@@ -409,6 +434,7 @@ pub fn learn(
         counts: learner.counts(),
         classes: learner.classes(),
         delta,
+        held_out_at_start,
         followed,
         update_us: p(&mut update_ns),
         predict_us: p(&mut predict_ns),

@@ -124,6 +124,58 @@ pub fn classes_over_time(
     Ok(path.to_path_buf())
 }
 
+/// Accuracy (%) against raw frames learned, one line per series (label, points): online
+/// learning's curves (`trainer learn --plot`).
+pub fn learning_curves(
+    path: &Path,
+    title: &str,
+    series: &[(&str, Vec<(f64, f64)>)],
+) -> Result<PathBuf, TrainError> {
+    font()?;
+    let root = BitMapBackend::new(path, (1000, 560)).into_drawing_area();
+    root.fill(&WHITE).map_err(|e| plot_err(path, e))?;
+    let x_max = series
+        .iter()
+        .flat_map(|(_, p)| p.iter().map(|(x, _)| *x))
+        .fold(1.0f64, f64::max);
+    let mut chart = ChartBuilder::on(&root)
+        .caption(title, ("sans-serif", 22))
+        .margin(14)
+        .x_label_area_size(44)
+        .y_label_area_size(56)
+        .build_cartesian_2d(0.0..x_max, 0.0..100.0)
+        .map_err(|e| plot_err(path, e))?;
+    chart
+        .configure_mesh()
+        .x_desc("raw frames learned online (after any pretraining)")
+        .y_desc("raw frames right (%)")
+        .label_style(("sans-serif", 15))
+        .draw()
+        .map_err(|e| plot_err(path, e))?;
+    let colours = [RGBColor(150, 150, 150), BLACK, RED, BLUE];
+    for (k, (label, points)) in series.iter().enumerate() {
+        let c = colours[k % colours.len()];
+        chart
+            .draw_series(LineSeries::new(points.iter().copied(), c.stroke_width(2)))
+            .map_err(|e| plot_err(path, e))?
+            .label(*label)
+            .legend(move |(x, y)| PathElement::new(vec![(x, y), (x + 20, y)], c.stroke_width(2)));
+        chart
+            .draw_series(points.iter().map(|p| Circle::new(*p, 3, c.filled())))
+            .map_err(|e| plot_err(path, e))?;
+    }
+    chart
+        .configure_series_labels()
+        .position(SeriesLabelPosition::LowerRight)
+        .background_style(WHITE.mix(0.8))
+        .border_style(BLACK)
+        .label_font(("sans-serif", 15))
+        .draw()
+        .map_err(|e| plot_err(path, e))?;
+    root.present().map_err(|e| plot_err(path, e))?;
+    Ok(path.to_path_buf())
+}
+
 /// The robot's path in the world (grey), the labelled points, and the positions of frames whose
 /// location was mispredicted (red circles): the paper's occupancy plot.
 pub fn occupancy(
