@@ -624,13 +624,13 @@ impl Model {
     }
 }
 
+/// A tensor as read: its dtype, shape and little-endian bytes.
+pub type Tensor = (Dtype, Vec<usize>, Vec<u8>);
+
 /// A tensor of a model file beyond the model's own ([`Model::save_with`]): its dtype, shape and
 /// bytes, `None` if the file has none of that name. Read after [`Model::load`] accepted the
 /// file (whose checksum covers it).
-pub fn extra_tensor(
-    path: &Path,
-    name: &str,
-) -> Result<Option<(Dtype, Vec<usize>, Vec<u8>)>, ModelError> {
+pub fn extra_tensor(path: &Path, name: &str) -> Result<Option<Tensor>, ModelError> {
     let bytes = std::fs::read(path).map_err(|source| ModelError::Io {
         path: path.to_path_buf(),
         source,
