@@ -71,7 +71,7 @@ fn run() -> anyhow::Result<()> {
             delta: a.delta,
             snapshot,
             snapshot_every: match a.snapshot_every_s {
-                s if s == 0.0 => None,
+                0.0 => None,
                 s if s.is_finite() && s > 0.0 => Some(std::time::Duration::from_secs_f64(s)),
                 s => anyhow::bail!("--snapshot-every-s {s}: expected seconds >= 0"),
             },
