@@ -419,3 +419,48 @@ fn a_learning_service_killed_mid_run_continues_from_its_last_snapshot() {
         live[1999].updates.saturating_add(1).to_string()
     );
 }
+
+/// `deploy/sim-learn.toml` as shipped (its prefix and port aside, and a snapshot every second):
+/// `up` bootstraps the reservoir, the robot drives live and the service learns as it goes.
+#[test]
+fn the_shipped_learning_config_learns_live_and_writes_its_snapshots() {
+    let dir = tempfile::tempdir().unwrap();
+    std::os::unix::fs::symlink(root().join("deploy"), dir.path().join("deploy")).unwrap();
+    let prefix = Prefix::new("learnup");
+    let shipped = std::fs::read_to_string(root().join("deploy/sim-learn.toml")).unwrap();
+    let (port, every) = (r#"args = ["--port", "8765"]"#, r#""--learn-start", "scratch","#);
+    assert!(shipped.contains(port) && shipped.contains(every), "{shipped}");
+    let config = format!("prefix = \"{}\"\n{shipped}", prefix.name())
+        .replace(port, r#"args = ["--port", "0"]"#)
+        .replace(every, r#""--learn-start", "scratch", "--snapshot-every-s", "1","#);
+    let c = dir.path().join("sim-learn.toml");
+    std::fs::write(&c, config).unwrap();
+    let c = c.to_str().unwrap();
+    let (st, so, se) = run(pipeline(dir.path(), &["up", c]), LONG);
+    assert!(st.success(), "{so}{se}");
+    let snapshot = dir.path().join("models/locations-learned.safetensors");
+    let learned = || {
+        Model::load(&snapshot)
+            .ok()
+            .and_then(|m| m.provenance.get("online_updates")?.parse::<u64>().ok())
+            .unwrap_or(0)
+    };
+    wait_until("a snapshot with 10 blocks learned", LONG, || learned() >= 10);
+    let (down, _, de) = run(pipeline(dir.path(), &["down", c]), LONG);
+    assert!(down.success(), "{de}");
+    let at_exit = learned();
+    let live: Vec<_> = std::fs::read_dir(dir.path().join("recordings"))
+        .unwrap()
+        .flatten()
+        .map(|e| e.path())
+        .filter(|p| p.file_name().unwrap().to_string_lossy().starts_with("live-learn-"))
+        .collect();
+    assert_eq!(live.len(), 1, "{live:?}");
+    let predictions: Vec<Prediction> = Recording::open(&live[0])
+        .unwrap()
+        .read(&topic::prediction(Task::Locations))
+        .unwrap();
+    let last = predictions.last().expect("predictions were recorded");
+    assert!(predictions.windows(2).all(|w| w[1].updates >= w[0].updates));
+    assert!(last.updates >= 10 && at_exit >= last.updates, "{} / {at_exit}", last.updates);
+}
