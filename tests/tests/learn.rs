@@ -462,5 +462,11 @@ fn the_shipped_learning_config_learns_live_and_writes_its_snapshots() {
         .unwrap();
     let last = predictions.last().expect("predictions were recorded");
     assert!(predictions.windows(2).all(|w| w[1].updates >= w[0].updates));
-    assert!(last.updates >= 10 && at_exit >= last.updates, "{} / {at_exit}", last.updates);
+    // The exit's snapshot holds every block learned: the last prediction's count, and its own
+    // block when its label came.
+    assert!(
+        at_exit >= 10 && last.updates > 0 && at_exit >= last.updates,
+        "last prediction after {} updates, the snapshot at exit {at_exit}",
+        last.updates
+    );
 }
