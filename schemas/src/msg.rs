@@ -317,7 +317,8 @@ impl Message for Prediction {
 pub struct Label {
     /// Sequence number: +1 per label from its publisher, first label 0.
     pub seq: u64,
-    /// Time the label was published, ns (Unix time, or physics time in a simulation).
+    /// `stamp_ns` of the last raw [`SensorFrame`] it labels, ns (so that a recording keeps the
+    /// labels in time with the frames).
     pub stamp_ns: u64,
     /// `seq` of the first raw [`SensorFrame`] it labels.
     pub first_frame: u64,

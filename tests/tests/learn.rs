@@ -428,11 +428,20 @@ fn the_shipped_learning_config_learns_live_and_writes_its_snapshots() {
     std::os::unix::fs::symlink(root().join("deploy"), dir.path().join("deploy")).unwrap();
     let prefix = Prefix::new("learnup");
     let shipped = std::fs::read_to_string(root().join("deploy/sim-learn.toml")).unwrap();
-    let (port, every) = (r#"args = ["--port", "8765"]"#, r#""--learn-start", "scratch","#);
-    assert!(shipped.contains(port) && shipped.contains(every), "{shipped}");
+    let (port, every) = (
+        r#"args = ["--port", "8765"]"#,
+        r#""--learn-start", "scratch","#,
+    );
+    assert!(
+        shipped.contains(port) && shipped.contains(every),
+        "{shipped}"
+    );
     let config = format!("prefix = \"{}\"\n{shipped}", prefix.name())
         .replace(port, r#"args = ["--port", "0"]"#)
-        .replace(every, r#""--learn-start", "scratch", "--snapshot-every-s", "1","#);
+        .replace(
+            every,
+            r#""--learn-start", "scratch", "--snapshot-every-s", "1","#,
+        );
     let c = dir.path().join("sim-learn.toml");
     std::fs::write(&c, config).unwrap();
     let c = c.to_str().unwrap();
@@ -445,7 +454,9 @@ fn the_shipped_learning_config_learns_live_and_writes_its_snapshots() {
             .and_then(|m| m.provenance.get("online_updates")?.parse::<u64>().ok())
             .unwrap_or(0)
     };
-    wait_until("a snapshot with 10 blocks learned", LONG, || learned() >= 10);
+    wait_until("a snapshot with 10 blocks learned", LONG, || {
+        learned() >= 10
+    });
     let (down, _, de) = run(pipeline(dir.path(), &["down", c]), LONG);
     assert!(down.success(), "{de}");
     let at_exit = learned();
@@ -453,7 +464,12 @@ fn the_shipped_learning_config_learns_live_and_writes_its_snapshots() {
         .unwrap()
         .flatten()
         .map(|e| e.path())
-        .filter(|p| p.file_name().unwrap().to_string_lossy().starts_with("live-learn-"))
+        .filter(|p| {
+            p.file_name()
+                .unwrap()
+                .to_string_lossy()
+                .starts_with("live-learn-")
+        })
         .collect();
     assert_eq!(live.len(), 1, "{live:?}");
     let predictions: Vec<Prediction> = Recording::open(&live[0])
@@ -469,4 +485,87 @@ fn the_shipped_learning_config_learns_live_and_writes_its_snapshots() {
         "last prediction after {} updates, the snapshot at exit {at_exit}",
         last.updates
     );
+}
+
+/// `teach`, a person's labelling tool: two runs of it (the robot at one place, then another)
+/// teach a service learning from nothing; the second goes on with the first one's stream.
+#[test]
+fn the_teach_tool_labels_what_the_robot_senses_now_and_a_second_run_goes_on() {
+    let dir = tempfile::tempdir().unwrap();
+    let (model, _) = model(dir.path());
+    let prefix = Prefix::new("learn_teach");
+    let snapshot = dir.path().join("learned.safetensors");
+    let mut reservoir = stage(
+        &prefix,
+        "reservoir",
+        &[
+            "--model",
+            model.to_str().unwrap(),
+            "--learn-from",
+            "labels",
+            "--learn-start",
+            "scratch",
+            "--snapshot",
+            snapshot.to_str().unwrap(),
+        ],
+    );
+    let mut downsampler = stage(&prefix, "downsampler", &["--d-t", "10"]);
+    let mut sim = live_sim(&prefix, "260");
+    let teach = |label: &str, frames: &str| {
+        let mut cmd = Command::new(bin("teach"));
+        cmd.arg("--iox-prefix").arg(&prefix.0).args([
+            "--task",
+            "locations",
+            "--label",
+            label,
+            "--frames",
+            frames,
+        ]);
+        let (status, out, err) = run(cmd, LONG);
+        assert!(status.success(), "{out}{err}");
+        out
+    };
+    let first = teach("4", "60");
+    assert!(
+        first.contains("labelled 60 frames") && first.contains("in 6 labels"),
+        "{first}"
+    );
+    let second = teach("none", "40");
+    assert!(
+        second.contains("labelled 40 frames") && second.contains("as -1"),
+        "{second}"
+    );
+    assert!(sim.wait(LONG).success(), "{}", sim.stderr());
+    assert!(stop(&mut downsampler).success());
+    assert!(stop(&mut reservoir).success(), "{}", reservoir.stderr());
+    let said = reservoir.stdout();
+    // 100 frames labelled: 10 blocks, less the ones the runs began or ended inside of (at
+    // most one at each end of each run), all learned.
+    let learned: u64 = said
+        .split("learned ")
+        .nth(1)
+        .and_then(|s| s.split(' ').next())
+        .and_then(|s| s.parse().ok())
+        .unwrap_or_else(|| panic!("{said}"));
+    assert!((6..=10).contains(&learned), "{said}");
+    assert!(
+        said.contains("0 late") && said.contains("0 + 0 refused"),
+        "{said}"
+    );
+    // Both runs' labels arrived, the second's after the first's on one stream (a restart at
+    // seq 0 would have been dropped as duplicates).
+    assert!(
+        said.contains("10 teaching messages (0 gaps, 0 missing)"),
+        "{said}"
+    );
+    assert!(
+        learned >= 7,
+        "the second run's blocks were learned too: {said}"
+    );
+    let snap = Model::load(&snapshot).unwrap();
+    assert_eq!(
+        snap.provenance["online_classes"], "5",
+        "label 4 named classes 0 to 4"
+    );
+    assert_eq!(snap.provenance["online_updates"], learned.to_string());
 }

@@ -3,7 +3,7 @@
 
 # Sequence number: +1 per label from its publisher, first label 0.
 uint64 seq
-# Time the label was published, ns (Unix time, or physics time in a simulation).
+# stamp_ns of the last raw SensorFrame it labels, ns (a recording keeps labels in time with frames).
 uint64 stamp_ns
 # seq of the first raw SensorFrame it labels.
 uint64 first_frame

@@ -14,6 +14,7 @@
 //! - [`model`]: the model file (safetensors + JSON metadata) and the streaming [`model::Predictor`]
 //!   that the trainer and the inference service share.
 //! - [`service`]: the inference service (binary `reservoir`).
+//! - [`teach`]: a person's labelling tool for a learning service (binary `teach`).
 //!
 //! ```no_run
 //! use echoloc_reservoir::esn::{Reservoir, ReservoirConfig};
@@ -35,6 +36,7 @@ pub mod model;
 pub mod readout;
 pub mod rls;
 pub mod service;
+pub mod teach;
 
 /// Errors of building and training.
 #[derive(Debug, thiserror::Error)]
