@@ -453,6 +453,10 @@ pub enum SubscribeFrom {
     /// An observer (a monitor, `status`) that joins at any time: the next message sent, with
     /// gaps counted from the first one it sees (what went before is not its loss).
     Observe,
+    /// A side input that joins a stream already flowing (a learning service's teaching
+    /// labels): the topic's history (up to [`HISTORY`] messages) and then what comes, with
+    /// everything since the stream's first `seq` that it never sees counted missing.
+    StartWithHistory,
 }
 
 /// What a [`Publisher`] does besides sending.
@@ -649,7 +653,9 @@ impl<T: Message> Channel<T> {
     pub fn subscriber(self, from: SubscribeFrom) -> Result<Subscriber<T>, BusError> {
         let (port, listener) = self.ports(from)?;
         let expected = match from {
-            SubscribeFrom::Start => self.stream().map(|s| s.first_seq),
+            SubscribeFrom::Start | SubscribeFrom::StartWithHistory => {
+                self.stream().map(|s| s.first_seq)
+            }
             SubscribeFrom::After(seq) => Some(seq.saturating_add(1)),
             SubscribeFrom::Observe => None,
         };
@@ -680,7 +686,7 @@ impl<T: Message> Channel<T> {
         };
         let history = match from {
             SubscribeFrom::Start | SubscribeFrom::Observe => 0,
-            SubscribeFrom::After(_) => HISTORY,
+            SubscribeFrom::After(_) | SubscribeFrom::StartWithHistory => HISTORY,
         };
         let port = self
             .pubsub

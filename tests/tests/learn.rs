@@ -413,6 +413,26 @@ fn a_learning_service_killed_mid_run_continues_from_its_last_snapshot() {
         assert!(*after >= resumed_at, "{back:?} from {resumed_at}");
     }
     assert!(live[1999].updates > resumed_at);
+    // The replay follows the run up to the restart, and says where it stops.
+    let replay = online::learn(
+        &model,
+        &[vec![out.clone()]],
+        &replay_settings(Start::Model, true),
+    )
+    .unwrap();
+    // A restart shows where the count of updates went back; before it every prediction is
+    // the replay's. (A kill right after a snapshot leaves no step back: the replay then
+    // compares on, and either the restart lost nothing or the first block learned otherwise
+    // is reported.)
+    let f = replay.followed.unwrap();
+    match f.restart_at {
+        Some(k) => assert_eq!(
+            (f.equal, f.compared, f.compared + f.not_followed),
+            (k, k, 2000),
+            "{f:?}"
+        ),
+        None => assert_eq!(f.compared, 2000, "{f:?}"),
+    }
     let learned = Model::load(&snapshot).unwrap();
     assert_eq!(
         learned.provenance["online_updates"],

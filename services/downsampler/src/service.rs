@@ -302,7 +302,7 @@ pub fn run(settings: &Settings) -> Result<Report, ServiceError> {
 fn from_done(from: SubscribeFrom) -> Option<u64> {
     match from {
         SubscribeFrom::After(s) => Some(s),
-        SubscribeFrom::Start | SubscribeFrom::Observe => None,
+        SubscribeFrom::Start | SubscribeFrom::Observe | SubscribeFrom::StartWithHistory => None,
     }
 }
 

@@ -119,6 +119,9 @@ pub struct LearnCounts {
     pub refused_labels: u64,
     /// Labelled blocks whose update the readout refused (a non-finite state).
     pub refused_updates: u64,
+    /// Predicted blocks that were never learned: no whole label came for them while their
+    /// state was held (the teaching lost messages, had not begun, or covered them in part).
+    pub unlearned: u64,
 }
 
 impl LearnCounts {
@@ -278,6 +281,8 @@ pub struct Learner {
     held: Vec<f32>,
     /// The block each slot holds, and its prediction's winner (`None`: no class).
     held_block: Vec<Option<(u64, Option<usize>)>>,
+    /// Whether the block a slot holds was learned.
+    held_learned: Vec<bool>,
     last_predicted: Option<u64>,
     max_classes: usize,
     why: &'static str,
@@ -316,6 +321,7 @@ impl Learner {
             queue: VecDeque::with_capacity(QUEUED_BLOCKS),
             held: vec![0.0; HELD_BLOCKS * n],
             held_block: vec![None; HELD_BLOCKS],
+            held_learned: vec![false; HELD_BLOCKS],
             last_predicted: None,
             max_classes: settings.max_classes,
             why,
@@ -335,7 +341,14 @@ impl Learner {
         settings: RlsSettings,
     ) -> Result<Learner, ReservoirError> {
         let n = model.reservoir.neurons();
+        // How the learning began, as the snapshot says (it began once, however often resumed).
+        let began = model
+            .provenance
+            .get("online_start")
+            .and_then(|s| s.parse::<Start>().ok())
+            .unwrap_or(Start::Model);
         let mut l = Learner::new(model, Start::Model, settings)?;
+        l.start = began;
         l.rls = Rls::from_state(
             n,
             RlsSettings {
@@ -357,6 +370,32 @@ impl Learner {
         self.start
     }
 
+    /// δ, the regulariser it learns with.
+    pub fn delta(&self) -> f64 {
+        self.rls.settings().delta
+    }
+
+    /// The learner the model file at `path` (loaded as `model`) starts: with `Start::Model`,
+    /// a snapshot's own learning state when it holds one (continued exactly), else the model's
+    /// readout as the prior; with `Start::Scratch`, nothing learned.
+    pub fn open(
+        path: &Path,
+        model: Model,
+        start: Start,
+        settings: RlsSettings,
+    ) -> Result<Learner, SnapshotError> {
+        let bad = |e: ReservoirError| SnapshotError::Bad {
+            path: path.to_path_buf(),
+            message: e.to_string(),
+        };
+        if start == Start::Model {
+            if let Some(state) = snapshot_state(path, &model)? {
+                return Learner::continuing(model, &state, settings).map_err(bad);
+            }
+        }
+        Learner::new(model, start, settings).map_err(bad)
+    }
+
     /// The readout's updates so far.
     pub fn updates(&self) -> u64 {
         self.rls.updates()
@@ -367,9 +406,19 @@ impl Learner {
         self.rls.classes()
     }
 
-    /// What it did so far.
+    /// What it did so far. `unlearned` includes the blocks still held without a label (their
+    /// label may yet come).
     pub fn counts(&self) -> LearnCounts {
-        self.counts
+        let waiting = self
+            .held_block
+            .iter()
+            .zip(&self.held_learned)
+            .filter(|(b, l)| b.is_some() && !**l)
+            .count() as u64;
+        LearnCounts {
+            unlearned: self.counts.unlearned + waiting,
+            ..self.counts
+        }
     }
 
     /// Predicts block `block` from its input (physical units): the scores of the classes known
@@ -392,8 +441,12 @@ impl Learner {
         let win = winner(&self.scores[..classes], self.model.allow_none);
         let n = x.len();
         let slot = (block % HELD_BLOCKS as u64) as usize;
+        if self.held_block[slot].is_some() && !self.held_learned[slot] {
+            self.counts.unlearned += 1;
+        }
         self.held[slot * n..(slot + 1) * n].copy_from_slice(x);
         self.held_block[slot] = Some((block, win));
+        self.held_learned[slot] = false;
         self.last_predicted = Some(block);
         (&self.scores[..classes], win)
     }
@@ -470,6 +523,7 @@ impl Learner {
             };
             match self.rls.update(&self.held[slot * n..(slot + 1) * n], label) {
                 Ok(()) => {
+                    self.held_learned[slot] = true;
                     self.counts.taught += 1;
                     if win.map_or(-1, |w| w as i32) == label {
                         self.counts.right += 1;
@@ -536,9 +590,11 @@ impl Learner {
     /// waited for this stream's blocks is dropped, counted as late. What was learned stays.
     pub fn restart_stream(&mut self) {
         self.state.reset();
+        self.counts = self.counts();
         self.counts.late += self.queue.len() as u64;
         self.queue.clear();
         self.held_block.fill(None);
+        self.held_learned.fill(false);
         self.last_predicted = None;
         self.labels = BlockLabels::new(self.model.d_t);
     }
@@ -733,7 +789,13 @@ mod tests {
             .unwrap()
             .expect("a snapshot has a state");
         assert_eq!((state.updates, state.classes), (150, 4));
+        // A model file that is a snapshot, opened as a model to start from, goes on with it.
+        let opened = Learner::open(&path, snap.clone(), Start::Model, RlsSettings::default());
+        assert_eq!(opened.unwrap().updates(), 150);
+        let fresh = Learner::open(&path, snap.clone(), Start::Scratch, RlsSettings::default());
+        assert_eq!(fresh.unwrap().updates(), 0);
         let mut b = Learner::continuing(snap, &state, RlsSettings::default()).unwrap();
+        assert_eq!(b.start(), Start::Scratch, "how the learning began is kept");
         assert!(
             b.restore_x(a.x()),
             "the reservoir state, as the service's checkpoint keeps it"

@@ -72,8 +72,16 @@ fn run() -> anyhow::Result<()> {
             snapshot,
             snapshot_every: match a.snapshot_every_s {
                 0.0 => None,
-                s if s.is_finite() && s > 0.0 => Some(std::time::Duration::from_secs_f64(s)),
-                s => anyhow::bail!("--snapshot-every-s {s}: expected seconds >= 0"),
+                s => Some(
+                    std::time::Duration::try_from_secs_f64(s)
+                        .ok()
+                        .filter(|d| *d >= std::time::Duration::from_millis(10))
+                        .ok_or_else(|| {
+                            anyhow::anyhow!(
+                                "--snapshot-every-s {s}: expected 0 (never) or seconds from 0.01 to a finite value"
+                            )
+                        })?,
+                ),
             },
         });
     }
@@ -86,10 +94,11 @@ fn run() -> anyhow::Result<()> {
     if s.learn.is_some() {
         let l = r.learned;
         println!(
-            "reservoir: learned {} blocks ({} right before learning them{}), {} late, {} partly labelled, {} queue full; {} teaching messages ({} gaps, {} missing), {} + {} refused; update {}; {} snapshots, {} failed",
+            "reservoir: learned {} blocks ({} right before learning them{}), {} predicted blocks never learned, {} late, {} partly labelled, {} queue full; {} teaching messages ({} gaps, {} missing), {} + {} refused; update {}; {} snapshots, {} failed",
             l.taught,
             l.right,
             l.accuracy().map_or(String::new(), |a| format!(", {:.1} %", 100.0 * a)),
+            l.unlearned,
             l.late,
             l.partial,
             l.queue_full,

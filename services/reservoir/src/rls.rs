@@ -38,6 +38,13 @@
 use crate::readout::Readout;
 use crate::ReservoirError;
 
+/// The smallest δ (the ridge λ) an online readout takes.
+pub const MIN_DELTA: f64 = 1e-9;
+/// The smallest δ of the bias.
+pub const MIN_DELTA_BIAS: f64 = 1e-12;
+/// The largest δ.
+pub const MAX_DELTA: f64 = 1e9;
+
 /// Settings of an online readout.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct RlsSettings {
@@ -78,16 +85,25 @@ impl RlsSettings {
                 format!("{}: expected a value in (0, 1]", self.forgetting),
             );
         }
-        if !(self.delta.is_finite() && self.delta > 0.0) {
+        // P₀ = 1/δ: a δ far below these makes P, and so the weights, overflow (measured: inf
+        // scores from δ = 1e-300, a useless readout from 1e-20).
+        if !(self.delta.is_finite() && (MIN_DELTA..=MAX_DELTA).contains(&self.delta)) {
             return bad(
                 "delta",
-                format!("{}: expected a finite value > 0", self.delta),
+                format!(
+                    "{}: expected a value from {MIN_DELTA:e} to {MAX_DELTA:e}",
+                    self.delta
+                ),
             );
         }
-        if !(self.delta_bias.is_finite() && self.delta_bias > 0.0) {
+        if !(self.delta_bias.is_finite() && (MIN_DELTA_BIAS..=MAX_DELTA).contains(&self.delta_bias))
+        {
             return bad(
                 "delta-bias",
-                format!("{}: expected a finite value > 0", self.delta_bias),
+                format!(
+                    "{}: expected a value from {MIN_DELTA_BIAS:e} to {MAX_DELTA:e}",
+                    self.delta_bias
+                ),
             );
         }
         if self.max_classes == 0 || self.max_classes > echoloc_schemas::MAX_CLASSES {
@@ -430,6 +446,12 @@ impl Rls {
                 w.extend_from_slice(&unnamed);
             }
         }
+        if let Some(i) = w.iter().position(|v| !v.is_finite()) {
+            return Err(ReservoirError::Numerics(format!(
+                "weight {i} of the online readout is {} (overflowed): not a usable readout",
+                w[i]
+            )));
+        }
         Readout::from_weights(self.n, classes, w)
     }
 
@@ -685,6 +707,23 @@ mod tests {
             let e = Rls::new(3, s).unwrap_err().to_string();
             assert!(e.contains("forgetting") && e.contains("(0, 1]"), "{e}");
         }
+        // A δ whose P₀ = 1/δ would overflow the weights (inf scores from 1e-300).
+        for bad in [0.0, -1.0, 1e-300, 1e-10, 1e10, f64::NAN, f64::INFINITY] {
+            let s = RlsSettings {
+                delta: bad,
+                ..RlsSettings::default()
+            };
+            let e = Rls::new(3, s).unwrap_err().to_string();
+            assert!(e.contains("delta") && e.contains("from 1e-9 to 1e9"), "{e}");
+        }
+        assert!(Rls::new(
+            3,
+            RlsSettings {
+                delta: 1e-9,
+                ..RlsSettings::default()
+            }
+        )
+        .is_ok());
     }
 
     #[test]

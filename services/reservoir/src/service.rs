@@ -429,7 +429,13 @@ fn start_learner(
 ) -> Result<Learner, ServiceError> {
     let path = &learn.snapshot;
     if !path.exists() {
-        return Ok(Learner::new(model, learn.start, rls)?);
+        // A model that is itself a snapshot goes on with what it learned.
+        return Learner::open(&settings.model, model, learn.start, rls).map_err(|e| {
+            ServiceError::Mismatch {
+                path: settings.model.clone(),
+                message: e.to_string(),
+            }
+        });
     }
     let refuse = |message: String| {
         Err(ServiceError::Mismatch {
@@ -501,7 +507,8 @@ fn open_teaching<S: Teaching>(
         }
         return None;
     }
-    match channel.subscriber(SubscribeFrom::Start) {
+    // With the history: the truth flows before the first block reaches the service.
+    match channel.subscriber(SubscribeFrom::StartWithHistory) {
         Ok(s) => {
             tracing::info!("learning from {}", topic.name());
             Some(s)
@@ -592,6 +599,35 @@ fn serve<S: Teaching>(settings: &Settings, teach_topic: Topic<S>) -> Result<Repo
             });
         }
     }
+    // The learner is made (and its settings and snapshot path checked) before anything is
+    // published: a refusal holds no consumer up.
+    let neurons = model.reservoir.neurons();
+    let mut engine = match &settings.learn {
+        None => Engine::Fixed(Box::new(Predictor::new(Box::new(model)))),
+        Some(learn) => {
+            let delta = learn.delta.unwrap_or_else(|| {
+                model
+                    .provenance
+                    .get("lambda")
+                    .and_then(|l| l.parse::<f64>().ok())
+                    .filter(|l| *l > 0.0)
+                    .unwrap_or(1.0)
+            });
+            let rls = RlsSettings { delta, ..learn.rls };
+            let learner = start_learner(settings, learn, model, rls)?;
+            tracing::info!(
+                start = learner.start().name(),
+                classes = learner.classes(),
+                updates = learner.updates(),
+                forgetting = rls.forgetting,
+                delta = learner.delta(),
+                snapshot = %learn.snapshot.display(),
+                "learning the readout online from {}",
+                teach_topic.name()
+            );
+            Engine::Learning(Box::new(learner))
+        }
+    };
     let in_stream = input.stream().unwrap_or(Stream {
         id: 0,
         first_seq: 0,
@@ -638,32 +674,6 @@ fn serve<S: Teaching>(settings: &Settings, teach_topic: Topic<S>) -> Result<Repo
     }
     // What the predecessor sent and a consumer had not taken, before anything new.
     publisher.resend_retained()?;
-    let neurons = model.reservoir.neurons();
-    let mut engine = match &settings.learn {
-        None => Engine::Fixed(Box::new(Predictor::new(Box::new(model)))),
-        Some(learn) => {
-            let delta = learn.delta.unwrap_or_else(|| {
-                model
-                    .provenance
-                    .get("lambda")
-                    .and_then(|l| l.parse::<f64>().ok())
-                    .filter(|l| *l > 0.0)
-                    .unwrap_or(1.0)
-            });
-            let rls = RlsSettings { delta, ..learn.rls };
-            let learner = start_learner(settings, learn, model, rls)?;
-            tracing::info!(
-                start = learn.start.name(),
-                classes = learner.classes(),
-                forgetting = rls.forgetting,
-                delta,
-                snapshot = %learn.snapshot.display(),
-                "learning the readout online from {}",
-                teach_topic.name()
-            );
-            Engine::Learning(Box::new(learner))
-        }
-    };
     let mut report = Report::default();
     let (from, pending, done) = match resume {
         Some(c) => {
@@ -673,11 +683,13 @@ fn serve<S: Teaching>(settings: &Settings, teach_topic: Topic<S>) -> Result<Repo
             let x = r.f32s();
             let restored = same_model && x.is_some_and(|x| engine.restore_x(&x));
             report.resumed = true;
-            if settings.learn.is_some() {
-                tracing::warn!(
-                    "the predecessor's learned readout is not restored (a readout's learning state                      does not fit a progress record): learning starts again from {}",
-                    settings.model.display()
-                );
+            if let Engine::Learning(l) = &engine {
+                if l.updates() == 0 {
+                    tracing::warn!(
+                        "the predecessor's learned readout is not restored (no snapshot of it \
+                         at the snapshot path): learning starts again"
+                    );
+                }
             }
             tracing::info!(
                 done = ?c.done,
@@ -698,6 +710,25 @@ fn serve<S: Teaching>(settings: &Settings, teach_topic: Topic<S>) -> Result<Repo
     // Which run's frames these are: teaching labels must be for that run.
     let run_stream = input.attribute(topic::SENSORS_STREAM);
     let mut sub = input.subscriber(from)?;
+    // The teaching topic, if it is there (the truth is, once the downsampler streams): taken
+    // before the first block, so that no label is missed for want of a subscription (the tick
+    // looks again until it is there).
+    let mut refused_topic = None;
+    let mut teaching: Option<bus::Subscriber<S>> = None;
+    let mut teach_port = None;
+    if let Some(learn) = &settings.learn {
+        teaching = open_teaching(
+            &node,
+            &teach_topic,
+            learn.teacher,
+            run_stream.as_deref(),
+            &mut refused_topic,
+        );
+        if let Some(t) = &teaching {
+            let id = t.channel().stream().map_or(0, |st| st.id);
+            teach_port = Some(record.register(Direction::Input, teach_topic.name(), id));
+        }
+    }
     tracing::info!(
         model = %settings.model.display(),
         %task,
@@ -773,7 +804,7 @@ fn serve<S: Teaching>(settings: &Settings, teach_topic: Topic<S>) -> Result<Repo
         step_ns: Vec::with_capacity(4096),
         send_ns: Vec::with_capacity(4096),
         update_ns: Vec::with_capacity(if settings.learn.is_some() { 4096 } else { 0 }),
-        teach_port: None,
+        teach_port,
     });
     let on_block = |frame: &SensorFrame, event: SeqEvent| {
         let s = &mut *stage.borrow_mut();
@@ -857,8 +888,6 @@ fn serve<S: Teaching>(settings: &Settings, teach_topic: Topic<S>) -> Result<Repo
     if let Some(p) = pending {
         on_block(&p, SeqEvent::InOrder)?;
     }
-    let mut refused_topic = None;
-    let mut teaching: Option<bus::Subscriber<S>> = None;
     let mut last_snapshot = (std::time::Instant::now(), 0u64);
     let on_tick = |g: &GapCounter, side: Option<&bus::Subscriber<S>>| {
         let s = &mut *stage.borrow_mut();
@@ -912,7 +941,8 @@ fn serve<S: Teaching>(settings: &Settings, teach_topic: Topic<S>) -> Result<Repo
         let hup = reload.swap(false, Ordering::Relaxed);
         if learn.is_some() && hup {
             tracing::warn!(
-                "learning: SIGHUP does not load another model (SIGUSR1 writes a snapshot of the                  learned readout; a new model needs a restart)"
+                "learning: SIGHUP does not load another model (SIGUSR1 writes a snapshot of the \
+                 learned readout; a new model needs a restart)"
             );
         } else if learn.is_none() && (hup || (now.is_some() && now != stamp)) {
             stamp = now;
@@ -949,11 +979,17 @@ fn serve<S: Teaching>(settings: &Settings, teach_topic: Topic<S>) -> Result<Repo
         );
         Ok(opened)
     };
+    // Snapshots come on the tick: as often as they are asked for.
+    let tick = settings
+        .learn
+        .as_ref()
+        .and_then(|l| l.snapshot_every)
+        .map_or(settings.watch_interval, |e| e.min(settings.watch_interval));
     bus::consume_with_side(
         &node,
         &mut sub,
         &mut teaching,
-        settings.watch_interval,
+        tick,
         on_block,
         on_lesson,
         on_tick,

@@ -268,8 +268,19 @@ fn learn(a: LearnArgs) -> anyhow::Result<()> {
         );
         if f.equal != f.compared {
             anyhow::bail!(
-                "the replay differs from the live run: {}",
+                "the replay differs from the live run: {}. The replay teaches what the recording \
+                 holds; a live learner that lost teaching messages (its report counts them as \
+                 teaching gaps, and its blocks never learned) learned other blocks from there on",
                 f.first_difference.as_deref().unwrap_or("?")
+            );
+        }
+        if let Some(k) = f.restart_at {
+            anyhow::bail!(
+                "the live learner restarted at block {k} (its count of updates went back: it went \
+                 on from a snapshot); the {} predictions before it are equal, the {} from it on \
+                 are not followed (a replay cannot know which blocks a restarted learner missed)",
+                f.compared,
+                f.not_followed
             );
         }
     }

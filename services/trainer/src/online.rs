@@ -151,6 +151,12 @@ pub struct Followed {
     pub unpredicted: u64,
     /// The first difference, described.
     pub first_difference: Option<String>,
+    /// The block at which the live learner's count of updates went back: it restarted and
+    /// went on from a snapshot, so it learned other blocks than a replay can know. Blocks from
+    /// there on are not compared.
+    pub restart_at: Option<u64>,
+    /// Blocks not compared because of that restart.
+    pub not_followed: u64,
 }
 
 /// What a replay gives.
@@ -234,16 +240,8 @@ pub fn learn(
         message,
     };
     // A snapshot of a learning service continues where it stopped.
-    let state = match settings.start {
-        Start::Model => echoloc_reservoir::learner::snapshot_state(model_path, &model)
-            .map_err(|e| bad_config("model", e.to_string()))?,
-        Start::Scratch => None,
-    };
-    let mut learner = match &state {
-        Some(state) => Learner::continuing(model.clone(), state, rls),
-        None => Learner::new(model.clone(), settings.start, rls),
-    }
-    .map_err(|e| bad_config("model", e.to_string()))?;
+    let mut learner = Learner::open(model_path, model.clone(), settings.start, rls)
+        .map_err(|e| bad_config("model", e.to_string()))?;
     let mut update_ns = Vec::new();
     let mut predict_ns = Vec::new();
     // Sized for any class a learner may add (a model of no known world may learn up to 64).
@@ -251,6 +249,13 @@ pub fn learn(
     let mut curve = Vec::new();
     let mut window = (0usize, 0usize, 0usize, 0usize); // frames, right, room frames, room right
     let mut followed = settings.follow.then(Followed::default);
+    if settings.pretrain_skip_room.is_some() && settings.pretrain.is_empty() {
+        return Err(bad_config(
+            "pretrain-skip-room",
+            "is for the pretraining recordings: give --pretrain".into(),
+        ));
+    }
+    let mut skipped_frames = 0usize;
     let held_out = match &settings.held_out {
         Some(p) => Some(HeldOut::load(p, &model)?),
         None => None,
@@ -303,6 +308,17 @@ pub fn learn(
         } else {
             settings.pretrain_skip_room
         };
+        if let Some(room) = skip {
+            skipped_frames += seg.truth.iter().filter(|t| t.room == room).count();
+        }
+        if let (true, Some(room)) = (scored, settings.pretrain_skip_room) {
+            if skipped_frames == 0 {
+                return Err(bad_config(
+                    "pretrain-skip-room",
+                    format!("room {room}: no frame of the pretraining recordings is in it"),
+                ));
+            }
+        }
         let lessons = lessons(&seg, paths, task, settings.teaching, skip)?;
         let recorded: HashMap<u64, Prediction> = if scored && settings.follow {
             read_segments(paths, &topic::prediction(task))?
@@ -329,6 +345,7 @@ pub fn learn(
         let ranges = echoloc_downsampler::block_ranges(&seg.frames, &blocks);
         learner.restart_stream();
         let mut next_lesson = 0;
+        let mut last_live_updates = 0u64;
         for (b, r) in blocks.iter().zip(ranges) {
             // What teaches frames up to this block's end is known before it is predicted.
             while let Some(&(first, last, label)) = lessons.get(next_lesson) {
@@ -341,7 +358,17 @@ pub fn learn(
                 }
             }
             let seq = b.frame.seq;
-            let live = recorded.get(&seq);
+            let mut live = recorded.get(&seq);
+            if let (Some(f), Some(p)) = (followed.as_mut(), live) {
+                if f.restart_at.is_none() && p.updates < last_live_updates {
+                    f.restart_at = Some(seq);
+                }
+                last_live_updates = p.updates;
+                if f.restart_at.is_some() {
+                    f.not_followed += 1;
+                    live = None;
+                }
+            }
             if settings.follow && scored {
                 // Learn exactly what the live learner had learned when it predicted.
                 match live {
@@ -349,10 +376,11 @@ pub fn learn(
                         timed(&mut update_ns, || learner.apply(Some(p.updates)));
                     }
                     None => {
-                        if let Some(f) = followed.as_mut() {
+                        // Not recorded (or not followed): the next recorded prediction's count
+                        // says how far to learn.
+                        if let Some(f) = followed.as_mut().filter(|f| f.restart_at.is_none()) {
                             f.unpredicted += 1;
                         }
-                        timed(&mut update_ns, || learner.apply(None));
                     }
                 }
             }
