@@ -266,6 +266,17 @@ pub fn snapshot_state(path: &Path, model: &Model) -> Result<Option<RlsState>, Sn
     }))
 }
 
+/// The δ a learner on `model` takes unless told: the model's ridge λ (which δ equals with no
+/// forgetting), or 1 for a model without one.
+pub fn default_delta(model: &Model) -> f64 {
+    model
+        .provenance
+        .get("lambda")
+        .and_then(|l| l.parse::<f64>().ok())
+        .filter(|l| *l > 0.0)
+        .unwrap_or(1.0)
+}
+
 /// A reservoir predicting with a readout it learns online.
 pub struct Learner {
     model: Model,

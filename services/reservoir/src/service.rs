@@ -605,14 +605,9 @@ fn serve<S: Teaching>(settings: &Settings, teach_topic: Topic<S>) -> Result<Repo
     let mut engine = match &settings.learn {
         None => Engine::Fixed(Box::new(Predictor::new(Box::new(model)))),
         Some(learn) => {
-            let delta = learn.delta.unwrap_or_else(|| {
-                model
-                    .provenance
-                    .get("lambda")
-                    .and_then(|l| l.parse::<f64>().ok())
-                    .filter(|l| *l > 0.0)
-                    .unwrap_or(1.0)
-            });
+            let delta = learn
+                .delta
+                .unwrap_or_else(|| crate::learner::default_delta(&model));
             let rls = RlsSettings { delta, ..learn.rls };
             let learner = start_learner(settings, learn, model, rls)?;
             tracing::info!(

@@ -222,14 +222,9 @@ pub fn learn(
     let model = Model::load(model_path)?;
     let task = model.task;
     let d_t = model.d_t;
-    let delta = settings.delta.unwrap_or_else(|| {
-        model
-            .provenance
-            .get("lambda")
-            .and_then(|l| l.parse::<f64>().ok())
-            .filter(|l| *l > 0.0)
-            .unwrap_or(1.0)
-    });
+    let delta = settings
+        .delta
+        .unwrap_or_else(|| echoloc_reservoir::learner::default_delta(&model));
     let rls = RlsSettings {
         delta,
         ..settings.rls
