@@ -185,8 +185,7 @@ pub struct LearnOutput {
     pub predict_us: (f64, f64),
 }
 
-/// The labels of one recording's teaching, in frame order: (first, last, label, frame the
-/// teaching is known by: it is fed before the block containing it is predicted).
+/// The labels of one recording's teaching, in frame order: (first frame, last frame, label).
 fn lessons(
     seg: &Segment,
     paths: &[PathBuf],
@@ -442,7 +441,7 @@ pub fn learn(
             .save_snapshot(path)
             .map_err(|e| bad_config("snapshot", e.to_string()))?;
     }
-    let frames = confusion_frames(&confusion);
+    let frames = confusion.counts.iter().flatten().sum::<u64>() as usize;
     let p = |v: &mut Vec<u64>| {
         v.sort_unstable();
         (
@@ -472,8 +471,4 @@ fn timed(ns: &mut Vec<u64>, mut f: impl FnMut() -> usize) {
         let per = t0.elapsed().as_nanos() as u64 / n as u64;
         ns.extend(std::iter::repeat_n(per, n));
     }
-}
-
-fn confusion_frames(c: &Confusion) -> usize {
-    c.counts.iter().flatten().sum::<u64>() as usize
 }
