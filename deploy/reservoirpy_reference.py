@@ -85,17 +85,24 @@ def evaluate(ex, states):
         xi = x[inner]
         gram = xi.T @ xi
         vb = np.where(fold == v)[0]
+        # One factorisation per λ solves every labelling's targets (stacked), then the choice
+        # goes through the candidates in their order: labelling, then λ ascending.
+        xtys = [xi.T @ targets(labels[inner], classes, fi) for fi in cands]
+        accuracy = {}
+        for lam in ex["lambdas"]:
+            try:
+                ws = ridge(gram, np.hstack(xtys), lam)
+            except np.linalg.LinAlgError:
+                continue
+            for i, fi in enumerate(cands):
+                w = np.ascontiguousarray(ws[:, i * classes:(i + 1) * classes])
+                right, total = raw_accuracy(winners(x[vb] @ w, allow_none), raw, d_t, vb)
+                accuracy[fi, lam] = right / total
         best = None
         for fi in cands:
-            xty = xi.T @ targets(labels[inner], classes, fi)
             for lam in ex["lambdas"]:
-                try:
-                    w = ridge(gram, xty, lam)
-                except np.linalg.LinAlgError:
-                    continue
-                right, total = raw_accuracy(winners(x[vb] @ w, allow_none), raw, d_t, vb)
-                acc = right / total
-                if best is None or acc >= best[0]:  # ties: the later (larger λ)
+                acc = accuracy.get((fi, lam))
+                if acc is not None and (best is None or acc >= best[0]):  # ties: the later (larger λ)
                     best = (acc, fi, lam)
         _, fi, lam = best
         train = fold != f

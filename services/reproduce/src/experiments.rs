@@ -15,7 +15,7 @@ use echoloc_trainer::{
     data, model_provenance, world_of, write, Features, Labels, RawConfig, Settings, TrainError,
 };
 use serde::{Deserialize, Serialize};
-use std::collections::BTreeMap;
+use std::collections::{BTreeMap, HashMap};
 use std::path::{Path, PathBuf};
 
 /// How much of the paper is run.
@@ -442,6 +442,13 @@ pub struct ExperimentResult {
     pub fisher_folds: (usize, usize),
     /// Wall time, s.
     pub seconds: f64,
+    /// The earlier row whose results these are (the same settings on the same recording).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub same_as: Option<String>,
+    /// Where its reservoirs' time went, summed over them (s on the trainer's threads; zero for
+    /// a row that took an earlier row's results, or in runs before it was recorded).
+    #[serde(default)]
+    pub phases: protocol::Phases,
 }
 
 /// Everything `reproduce run` measured.
@@ -518,6 +525,7 @@ pub fn run(
     let mut segments: BTreeMap<PathBuf, data::Segment> = BTreeMap::new();
     let mut recordings = BTreeMap::new();
     let mut results = Vec::new();
+    let mut earlier: HashMap<String, (String, Vec<protocol::ReservoirResult>)> = HashMap::new();
     for (i, e) in list.iter().enumerate() {
         let path = data
             .path(e.dataset)
@@ -545,8 +553,33 @@ pub fn run(
         let names = world.class_names(e.task);
         let t0 = std::time::Instant::now();
         let prepared = protocol::prepare(seg, &settings, names.len())?;
-        let rs = protocol::evaluate(&settings, &prepared, &|| {})?;
-        let result = summarise(e, &settings, &prepared, &rs, &names, path, t0.elapsed());
+        // A row with the settings and recording of an earlier row (Fig. 5's d_t 15, n_r 800
+        // point is the events row) takes its results: the same bits, computed once.
+        let key = format!(
+            "{}\n{}",
+            path.display(),
+            serde_json::to_string(&settings).expect("settings serialise")
+        );
+        let (rs, same_as) = match earlier.get(&key) {
+            Some((id, rs)) => (rs.clone(), Some(id.clone())),
+            None => (protocol::evaluate(&settings, &prepared, &|| {})?, None),
+        };
+        let mut result = summarise(e, &settings, &prepared, &rs, &names, path, t0.elapsed());
+        if same_as.is_some() {
+            result.phases = protocol::Phases::default();
+        }
+        result.same_as = same_as;
+        if result.same_as.is_none() {
+            // Kept without the per-frame predictions (only this row's figures use them).
+            let kept = rs
+                .iter()
+                .map(|r| protocol::ReservoirResult {
+                    predictions: Vec::new(),
+                    ..r.clone()
+                })
+                .collect();
+            earlier.insert(key, (e.id.clone(), kept));
+        }
         if e.reference {
             let export = ReferenceExport {
                 id: &e.id,
@@ -677,6 +710,8 @@ fn summarise(
         per_class,
         fisher_folds: (folds.iter().filter(|f| f.fisher).count(), folds.len()),
         seconds: took.as_secs_f64(),
+        same_as: None,
+        phases: protocol::Phases::total(rs.iter().map(|r| r.seconds)),
     }
 }
 

@@ -89,6 +89,9 @@ enum Command {
         /// Wall time of the whole run, s.
         #[arg(long)]
         total_seconds: Option<f64>,
+        /// Wall time of one step of the run, NAME=SECONDS (repeatable, in order).
+        #[arg(long)]
+        step: Vec<String>,
         /// Fail unless the main rows are far above chance and memory beats no memory.
         #[arg(long)]
         check: bool,
@@ -177,6 +180,7 @@ fn run() -> anyhow::Result<()> {
             command,
             software,
             total_seconds,
+            step,
             check,
         } => {
             let rep = experiments::load(&dir)?;
@@ -199,6 +203,17 @@ fn run() -> anyhow::Result<()> {
                         .ok_or_else(|| anyhow::anyhow!("--software {s}: expected NAME=VERSION"))
                 })
                 .collect::<anyhow::Result<_>>()?;
+            let steps: Vec<(String, f64)> = step
+                .iter()
+                .map(|s| {
+                    s.rsplit_once('=')
+                        .and_then(|(k, v)| Some((k.to_string(), v.parse::<f64>().ok()?)))
+                        .filter(|(_, v)| v.is_finite() && *v >= 0.0)
+                        .ok_or_else(|| {
+                            anyhow::anyhow!("--step {s}: expected NAME=SECONDS (seconds >= 0)")
+                        })
+                })
+                .collect::<anyhow::Result<_>>()?;
             let figures = figure_prefix(&out, figures_dir.as_deref().unwrap_or(&dir));
             let page = page::markdown(
                 &rep,
@@ -210,6 +225,7 @@ fn run() -> anyhow::Result<()> {
                     command: &command,
                     software: &software,
                     total_seconds,
+                    steps: &steps,
                     figures: &figures,
                 },
             );

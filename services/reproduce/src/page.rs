@@ -64,6 +64,8 @@ pub struct PageInputs<'a> {
     pub software: &'a BTreeMap<String, String>,
     /// Wall time of the whole run (recording included), s.
     pub total_seconds: Option<f64>,
+    /// Wall time of each step of the run (name, s), in order.
+    pub steps: &'a [(String, f64)],
     /// Link prefix of the figures, relative to the page.
     pub figures: &'a str,
 }
@@ -193,7 +195,7 @@ pub fn check(r: &Reproduction) -> Result<(), String> {
 pub fn markdown(r: &Reproduction, inp: &PageInputs) -> String {
     let mut m = String::new();
     for section in [
-        setup, table3, table5, table6, sinar, fig5, kidnapping, extra_rows, summary,
+        setup, table3, table5, table6, sinar, fig5, kidnapping, extra_rows, summary, timing,
     ] {
         section(&mut m, r, inp);
     }
@@ -867,6 +869,64 @@ fn summary(m: &mut String, r: &Reproduction, _inp: &PageInputs) {
     }
 }
 
+/// Where the run's time went: its steps, and the experiments' phases and slowest rows.
+fn timing(m: &mut String, r: &Reproduction, inp: &PageInputs) {
+    *m += "\n## Where the time goes\n\n";
+    if !inp.steps.is_empty() {
+        *m += "| step | wall time |\n|---|---|\n";
+        for (name, s) in inp.steps {
+            let _ = writeln!(m, "| {name} | {s:.0} s |");
+        }
+        if let Some(t) = inp.total_seconds {
+            let _ = writeln!(m, "| **the whole run** | **{t:.0} s** |");
+        }
+        *m += "\n";
+    }
+    let phases = echoloc_trainer::protocol::Phases::total(r.experiments.iter().map(|e| e.phases));
+    let busy = phases.build + phases.run + phases.gram + phases.fits;
+    let share = |s: f64| if busy > 0.0 { 100.0 * s / busy } else { 0.0 };
+    let _ = writeln!(
+        m,
+        "The experiments took {:.0} s of wall time and {busy:.0} s on the trainer's threads (one \
+         per core): building the reservoirs {:.0} s ({:.0} %), running them {:.0} s ({:.0} %), \
+         the design matrices and Gram statistics {:.0} s ({:.0} %), the fits of every fold and \
+         λ with their scores {:.0} s ({:.0} %).",
+        r.seconds,
+        phases.build,
+        share(phases.build),
+        phases.run,
+        share(phases.run),
+        phases.gram,
+        share(phases.gram),
+        phases.fits,
+        share(phases.fits)
+    );
+    let shared: Vec<String> = r
+        .experiments
+        .iter()
+        .filter_map(|e| e.same_as.as_ref().map(|s| format!("{} (= {s})", e.id)))
+        .collect();
+    if !shared.is_empty() {
+        let _ = writeln!(
+            m,
+            "Rows with the settings and recording of an earlier row take its results instead of \
+             computing them again: {}.",
+            shared.join(", ")
+        );
+    }
+    let mut slow: Vec<&ExperimentResult> = r.experiments.iter().collect();
+    slow.sort_by(|a, b| b.seconds.total_cmp(&a.seconds));
+    let _ = writeln!(
+        m,
+        "\nThe slowest rows: {}.",
+        slow.iter()
+            .take(5)
+            .map(|e| format!("{} {:.0} s", e.id, e.seconds))
+            .collect::<Vec<_>>()
+            .join(", ")
+    );
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -898,6 +958,8 @@ mod tests {
             per_class: vec![("1".into(), 500, Some(0.9)), ("2".into(), 500, Some(0.8))],
             fisher_folds: (1, 21),
             seconds: 1.0,
+            same_as: None,
+            phases: Default::default(),
         }
     }
 
@@ -960,6 +1022,7 @@ mod tests {
                 command: "deploy/reproduce --quick",
                 software: &software,
                 total_seconds: Some(60.0),
+                steps: &[],
                 figures: "results/",
             },
         );
@@ -993,6 +1056,50 @@ mod tests {
             page.contains("3 pools over the paper's one leak rate +4.0"),
             "{page}"
         );
+    }
+
+    #[test]
+    fn the_page_says_where_the_time_went() {
+        let mut events = result("events", Task::Events, 0.95, 0.84);
+        events.seconds = 40.0;
+        events.phases = echoloc_trainer::protocol::Phases {
+            build: 1.0,
+            run: 20.0,
+            gram: 9.0,
+            fits: 50.0,
+        };
+        let mut sweep = result("sweep-dt15-n800", Task::Events, 0.95, 0.84);
+        sweep.same_as = Some("events".into());
+        let r = reproduction(vec![events, sweep]);
+        let software = BTreeMap::new();
+        let steps = [
+            ("recordings".to_string(), 120.0),
+            ("experiments".to_string(), 41.4),
+        ];
+        let page = markdown(
+            &r,
+            &PageInputs {
+                reference: None,
+                kidnap: None,
+                sinar_kidnap: None,
+                location_names: &[],
+                command: "deploy/reproduce",
+                software: &software,
+                total_seconds: Some(170.0),
+                steps: &steps,
+                figures: "results/",
+            },
+        );
+        for want in [
+            "| recordings | 120 s |\n| experiments | 41 s |\n| **the whole run** | **170 s** |",
+            "80 s on the trainer's threads",
+            "running them 20 s (25 %)",
+            "with their scores 50 s (62 %)",
+            "sweep-dt15-n800 (= events)",
+            "The slowest rows: events 40 s, sweep-dt15-n800 1 s.",
+        ] {
+            assert!(page.contains(want), "{want:?} not in {page}");
+        }
     }
 
     #[test]
@@ -1031,6 +1138,7 @@ mod tests {
             command: "deploy/reproduce",
             software,
             total_seconds: None,
+            steps: &[],
             figures: "results/",
         };
         let software = BTreeMap::new();

@@ -345,6 +345,44 @@ pub fn spectral_radius(n: usize, row_major: &[f64]) -> Result<f64, ReservoirErro
     Ok(ev.iter().map(|c| c.re.hypot(c.im)).fold(0.0, f64::max))
 }
 
+/// What W_res's draws depend on, and nothing else: every row of a reproduction builds the same
+/// 30 reservoirs per size and varies other settings (leak rates, inputs, d_t, scalings).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash)]
+struct Draws {
+    neurons: usize,
+    seed: u64,
+    /// `connectivity.to_bits()`.
+    connectivity: u64,
+    int8: bool,
+}
+
+impl Draws {
+    /// The spectral radius of these draws `w`, computed once per process (the full
+    /// eigendecomposition costs 0.4 s at 800 neurons, most of a reservoir's build): the same
+    /// bits as computing it again.
+    fn spectral_radius(self, w: &[f64]) -> Result<f64, ReservoirError> {
+        use std::collections::HashMap;
+        use std::sync::{Mutex, OnceLock};
+        static KNOWN: OnceLock<Mutex<HashMap<Draws, f64>>> = OnceLock::new();
+        let known = KNOWN.get_or_init(Default::default);
+        let cached = known
+            .lock()
+            .unwrap_or_else(|e| e.into_inner())
+            .get(&self)
+            .copied();
+        if let Some(rho) = cached {
+            return Ok(rho);
+        }
+        // Not under the lock: two threads may compute the same draws once each, never wait.
+        let rho = spectral_radius(self.neurons, w)?;
+        known
+            .lock()
+            .unwrap_or_else(|e| e.into_inner())
+            .insert(self, rho);
+        Ok(rho)
+    }
+}
+
 impl Reservoir {
     /// Builds the reservoir of `cfg`: W_res ~ N(0, 1) (masked by `connectivity`), rescaled to the
     /// exact spectral radius; W_in and the bias ternary. Same config and seed, same reservoir.
@@ -370,7 +408,13 @@ impl Reservoir {
                 *v = (*v * unit).round_ties_even();
             }
         }
-        let rho = spectral_radius(n, &w)?;
+        let draws = Draws {
+            neurons: n,
+            seed: cfg.seed,
+            connectivity: cfg.connectivity.to_bits(),
+            int8,
+        };
+        let rho = draws.spectral_radius(&w)?;
         if rho.is_nan() || rho <= 1e-12 {
             return Err(ReservoirError::Numerics(format!(
                 "W_res has spectral radius {rho}: too sparse to rescale (raise connectivity)"
@@ -815,6 +859,47 @@ mod tests {
         assert!((share(-s) - 0.15).abs() < 0.02);
         assert!((share(0.0) - 0.70).abs() < 0.02);
         assert_eq!(share(s) + share(-s) + share(0.0), 1.0);
+    }
+
+    #[test]
+    fn the_remembered_radius_is_that_of_the_draws_it_was_computed_for() {
+        // Configs that share W_res's draws build the same W_res; any key field changed
+        // (neurons, seed, connectivity, storage) is computed afresh and rescaled exactly.
+        let base = ReservoirConfig {
+            neurons: 120,
+            ..small(11)
+        };
+        let first = Reservoir::build(&base).unwrap();
+        let other_settings = Reservoir::build(&ReservoirConfig {
+            leak_rates: vec![0.3, 1.0],
+            inputs: base.inputs + 3,
+            input_scaling: 0.1,
+            ..base.clone()
+        })
+        .unwrap();
+        assert_eq!(first.weights(), other_settings.weights());
+        for cfg in [
+            ReservoirConfig {
+                neurons: 121,
+                ..base.clone()
+            },
+            ReservoirConfig {
+                seed: 12,
+                ..base.clone()
+            },
+            ReservoirConfig {
+                connectivity: 0.5,
+                ..base.clone()
+            },
+            ReservoirConfig {
+                precision: Precision::F32,
+                ..base.clone()
+            },
+        ] {
+            let r = Reservoir::build(&cfg).unwrap();
+            let rho = spectral_radius(cfg.neurons, &r.effective_weights()).unwrap();
+            assert!((rho - 0.9).abs() < 1e-6, "{cfg:?}: {rho}");
+        }
     }
 
     #[test]

@@ -39,13 +39,50 @@ pub fn fisher(y: &mut Mat<f64>) {
 /// The design matrix: states (T × n, row-major f32) with a constant 1 appended (the bias).
 pub fn design(states: &[f32], n: usize) -> Mat<f64> {
     let t = states.len() / n;
-    Mat::from_fn(t, n + 1, |i, j| {
-        if j == n {
-            1.0
-        } else {
-            states[i * n + j] as f64
+    let mut x = Mat::<f64>::zeros(t, n + 1);
+    // Column-major from row-major in tiles of rows: element by element down a column would read
+    // one state per cache line (the whole matrix is hundreds of MB at d_t 1).
+    const TILE: usize = 64;
+    for start in (0..t).step_by(TILE) {
+        let rows = start..(start + TILE).min(t);
+        for j in 0..n {
+            let col = x
+                .col_mut(j)
+                .try_as_col_major_mut()
+                .expect("a Mat's columns are contiguous")
+                .as_slice_mut();
+            for i in rows.clone() {
+                col[i] = states[i * n + j] as f64;
+            }
         }
-    })
+    }
+    x.col_mut(n).fill(1.0);
+    x
+}
+
+/// X'X by its lower triangle (half the products of a full X'X), mirrored: the same bits as the
+/// full product, whose every entry is the same dot product in the same order (a test holds it).
+fn gram_matrix(x: MatRef<'_, f64>, par: Par) -> Mat<f64> {
+    use faer::linalg::matmul::triangular::{matmul as triangular, BlockStructure};
+    let n1 = x.ncols();
+    let mut xtx = Mat::zeros(n1, n1);
+    triangular(
+        xtx.as_mut(),
+        BlockStructure::TriangularLower,
+        Accum::Replace,
+        x.transpose(),
+        BlockStructure::Rectangular,
+        x,
+        BlockStructure::Rectangular,
+        1.0,
+        par,
+    );
+    for j in 1..n1 {
+        for i in 0..j {
+            xtx[(i, j)] = xtx[(j, i)];
+        }
+    }
+    xtx
 }
 
 /// The sufficient statistics of every ridge fit on some rows: X'X, and per class X'P_c (the sum
@@ -68,8 +105,7 @@ impl Gram {
     /// The statistics of design rows `x` (bias column last) labelled `labels` (−1: none).
     pub fn of(x: MatRef<'_, f64>, labels: &[i32], classes: usize, par: Par) -> Gram {
         assert_eq!(x.nrows(), labels.len());
-        let mut xtx = Mat::zeros(x.ncols(), x.ncols());
-        matmul(xtx.as_mut(), Accum::Replace, x.transpose(), x, 1.0, par);
+        let xtx = gram_matrix(x, par);
         let p = Mat::from_fn(labels.len(), classes, |t, c| {
             if labels[t] == c as i32 {
                 1.0
@@ -134,6 +170,66 @@ impl Gram {
     }
 }
 
+/// The ridge system X'X + λI of some rows, factored once (Cholesky): every labelling's fit at
+/// this λ solves with the same factor, so a grid of labellings × λ costs one factorisation per λ.
+pub struct RidgeSystem {
+    llt: faer::linalg::solvers::Llt<f64>,
+}
+
+impl RidgeSystem {
+    /// Factors X'X + λI of `gram` (the bias is not penalised).
+    pub fn factor(gram: &Gram, lambda: f64) -> Result<RidgeSystem, ReservoirError> {
+        if !(lambda.is_finite() && lambda >= 0.0) {
+            return Err(ReservoirError::Config {
+                field: "lambda".into(),
+                message: format!("{lambda}: expected a finite value >= 0"),
+            });
+        }
+        let n1 = gram.xtx.nrows();
+        let mut a = gram.xtx.clone();
+        for i in 0..n1 - 1 {
+            a[(i, i)] += lambda;
+        }
+        let llt = a.llt(Side::Lower).map_err(|e| {
+            ReservoirError::Numerics(format!(
+                "X'X + {lambda}·I is not positive definite ({e:?}): use a larger λ or least squares"
+            ))
+        })?;
+        Ok(RidgeSystem { llt })
+    }
+
+    /// The readout of `gram`'s rows with ±1 targets, Fisher-labelled if `fisher`.
+    pub fn readout(&self, gram: &Gram, fisher: bool) -> Readout {
+        let sol = self.llt.solve(gram.xty(fisher));
+        Readout::from_solution(sol.as_ref())
+    }
+}
+
+/// The QR factorisation of a design matrix X, shared by every labelling's least-squares fit.
+pub struct LeastSquaresSystem {
+    qr: faer::linalg::solvers::ColPivQr<f64>,
+}
+
+impl LeastSquaresSystem {
+    /// Factors X (column-pivoted QR); it needs at least as many rows as columns.
+    pub fn factor(x: MatRef<'_, f64>) -> Result<LeastSquaresSystem, ReservoirError> {
+        if x.nrows() < x.ncols() {
+            return Err(ReservoirError::Numerics(format!(
+                "least squares needs at least as many samples ({}) as weights per class ({})",
+                x.nrows(),
+                x.ncols()
+            )));
+        }
+        Ok(LeastSquaresSystem { qr: x.col_piv_qr() })
+    }
+
+    /// The readout minimising ‖XW − Y‖² for targets `y` (one row per row of X).
+    pub fn readout(&self, y: MatRef<'_, f64>) -> Readout {
+        let sol = self.qr.solve_lstsq(y);
+        Readout::from_solution(sol.as_ref())
+    }
+}
+
 /// A fitted readout: per class, n weights and a bias.
 #[derive(Debug, Clone, PartialEq)]
 pub struct Readout {
@@ -174,24 +270,7 @@ impl Readout {
     /// Ridge regression on the rows' ±1 targets (Fisher-labelled if `fisher`): minimises
     /// ‖XW − Y‖² + λ‖W‖² (the bias is not penalised), by Cholesky.
     pub fn ridge(gram: &Gram, lambda: f64, fisher: bool) -> Result<Readout, ReservoirError> {
-        if !(lambda.is_finite() && lambda >= 0.0) {
-            return Err(ReservoirError::Config {
-                field: "lambda".into(),
-                message: format!("{lambda}: expected a finite value >= 0"),
-            });
-        }
-        let n1 = gram.xtx.nrows();
-        let mut a = gram.xtx.clone();
-        for i in 0..n1 - 1 {
-            a[(i, i)] += lambda;
-        }
-        let llt = a.llt(Side::Lower).map_err(|e| {
-            ReservoirError::Numerics(format!(
-                "X'X + {lambda}·I is not positive definite ({e:?}): use a larger λ or least squares"
-            ))
-        })?;
-        let sol = llt.solve(gram.xty(fisher));
-        Ok(Readout::from_solution(sol.as_ref()))
+        Ok(RidgeSystem::factor(gram, lambda)?.readout(gram, fisher))
     }
 
     /// Plain least squares: minimises ‖XW − Y‖² by a QR factorisation of X (no normal equations).
@@ -199,16 +278,7 @@ impl Readout {
         x: MatRef<'_, f64>,
         y: MatRef<'_, f64>,
     ) -> Result<Readout, ReservoirError> {
-        if x.nrows() < x.ncols() {
-            return Err(ReservoirError::Numerics(format!(
-                "least squares needs at least as many samples ({}) as weights per class ({})",
-                x.nrows(),
-                x.ncols()
-            )));
-        }
-        let qr = x.col_piv_qr();
-        let sol = qr.solve_lstsq(y);
-        Ok(Readout::from_solution(sol.as_ref()))
+        Ok(LeastSquaresSystem::factor(x)?.readout(y))
     }
 
     /// Neurons it reads.
@@ -284,6 +354,69 @@ pub fn winner(scores: &[f32], allow_none: bool) -> Option<usize> {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    /// Deterministic tanh-like states, as a reservoir gives.
+    fn states(t: usize, n: usize) -> Vec<f32> {
+        (0..t * n)
+            .map(|k| (((k * 7919 + k / n * 104729) % 2003) as f64 / 1001.0 - 1.0).tanh() as f32)
+            .collect()
+    }
+
+    #[test]
+    fn the_design_and_the_triangular_gram_are_the_plain_ones_bit_for_bit() {
+        // The shapes of a fold at d_t 1 and 50, a small one, and sizes off the kernels' blocks.
+        for (t, n) in [(15000, 800), (571, 800), (37, 5), (1000, 203)] {
+            let st = states(t, n);
+            let plain = Mat::from_fn(
+                t,
+                n + 1,
+                |i, j| {
+                    if j == n {
+                        1.0
+                    } else {
+                        st[i * n + j] as f64
+                    }
+                },
+            );
+            let x = design(&st, n);
+            assert!(x == plain, "{t}x{n}: the design differs");
+            let mut full = Mat::zeros(n + 1, n + 1);
+            matmul(
+                full.as_mut(),
+                Accum::Replace,
+                x.transpose(),
+                x.as_ref(),
+                1.0,
+                Par::Seq,
+            );
+            for par in [Par::Seq, Par::rayon(2)] {
+                let g = gram_matrix(x.as_ref(), par);
+                let same = (0..n + 1)
+                    .all(|j| (0..n + 1).all(|i| g[(i, j)].to_bits() == full[(i, j)].to_bits()));
+                assert!(same, "{t}x{n} ({par:?}): X'X differs from the full product");
+            }
+        }
+    }
+
+    #[test]
+    fn a_shared_factor_gives_each_labelling_the_readout_of_its_own_fit() {
+        let (t, n) = (400, 30);
+        let x = design(&states(t, n), n);
+        let labels: Vec<i32> = (0..t).map(|i| ((i / 17) % 4) as i32 - 1).collect();
+        let gram = Gram::of(x.as_ref(), &labels, 3, Par::Seq);
+        let system = RidgeSystem::factor(&gram, 0.1).unwrap();
+        let ls = LeastSquaresSystem::factor(x.as_ref()).unwrap();
+        for fisher_on in [true, false] {
+            let own = Readout::ridge(&gram, 0.1, fisher_on).unwrap();
+            assert_eq!(system.readout(&gram, fisher_on), own);
+            let mut y = targets(&labels, 3);
+            if fisher_on {
+                fisher(&mut y);
+            }
+            let own = Readout::least_squares(x.as_ref(), y.as_ref()).unwrap();
+            assert_eq!(ls.readout(y.as_ref()), own);
+        }
+    }
 
     #[test]
     fn fisher_labels_make_every_column_sum_to_zero() {

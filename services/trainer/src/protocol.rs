@@ -13,7 +13,9 @@ use crate::{Features, ReadoutKind, Settings, TrainError};
 use echoloc_downsampler::{block_ranges, downsample, majority};
 use echoloc_reservoir::esn::{Reservoir, ReservoirConfig};
 use echoloc_reservoir::model::{Model, Normalizer};
-use echoloc_reservoir::readout::{design, fisher, targets, winner, Gram, Readout};
+use echoloc_reservoir::readout::{
+    design, fisher, targets, winner, Gram, LeastSquaresSystem, Readout, RidgeSystem,
+};
 use faer::Par;
 use rayon::prelude::*;
 use std::collections::HashMap;
@@ -226,6 +228,33 @@ pub struct ReservoirResult {
     /// The test-fold prediction of every scored raw frame (−1: none), for the plots.
     #[serde(skip)]
     pub predictions: Vec<i32>,
+    /// Where its time went.
+    pub seconds: Phases,
+}
+
+/// Where one reservoir's cross-validation spent its time (s on its thread).
+#[derive(Debug, Clone, Copy, Default, PartialEq, serde::Serialize, serde::Deserialize)]
+pub struct Phases {
+    /// Building W_res, W_in and the bias (the spectral radius: once per draws per process).
+    pub build: f64,
+    /// Running the reservoir over the recording (or gathering the inputs).
+    pub run: f64,
+    /// The design matrix and the folds' Gram statistics.
+    pub gram: f64,
+    /// Every fold's fits (one factorisation per λ) and their validation and test scores.
+    pub fits: f64,
+}
+
+impl Phases {
+    /// The sum of `all`.
+    pub fn total(all: impl IntoIterator<Item = Phases>) -> Phases {
+        all.into_iter().fold(Phases::default(), |a, b| Phases {
+            build: a.build + b.build,
+            run: a.run + b.run,
+            gram: a.gram + b.gram,
+            fits: a.fits + b.fits,
+        })
+    }
 }
 
 /// The λ and labelling of a final model, chosen on the validation folds' scores pooled over all
@@ -293,35 +322,54 @@ impl ChosenReadout {
 struct Run {
     states: Vec<f32>,
     n: usize,
+    /// How long they took to compute.
+    took: std::time::Duration,
 }
 
-/// What the readout of `settings` sees: the states of reservoir `seed`, or the inputs.
-fn features(settings: &Settings, prepared: &Prepared, seed: u64) -> Result<Run, TrainError> {
+/// What the readout of `settings` sees: the states of reservoir `seed`, or the inputs; and how
+/// long building the reservoir took.
+fn features(
+    settings: &Settings,
+    prepared: &Prepared,
+    seed: u64,
+) -> Result<(Run, std::time::Duration), TrainError> {
+    let clock = std::time::Instant::now();
     Ok(match settings.features {
         Features::Reservoir => {
             let reservoir = Reservoir::build(&reservoir_config(settings, prepared, seed))?;
-            run_reservoir(&reservoir, prepared)
+            let built = clock.elapsed();
+            (run_reservoir(&reservoir, prepared), built)
         }
-        Features::Inputs => Run {
-            states: prepared
+        Features::Inputs => {
+            let states = prepared
                 .inputs
                 .iter()
                 .flatten()
                 .flatten()
                 .copied()
-                .collect(),
-            n: prepared.robot.num_values(),
-        },
+                .collect();
+            let run = Run {
+                states,
+                n: prepared.robot.num_values(),
+                took: clock.elapsed(),
+            };
+            (run, std::time::Duration::ZERO)
+        }
     })
 }
 
 fn run_reservoir(reservoir: &Reservoir, prepared: &Prepared) -> Run {
+    let clock = std::time::Instant::now();
     let n = reservoir.neurons();
     let mut states = Vec::with_capacity(prepared.block_labels.len() * n);
     for seg in &prepared.inputs {
         states.extend(reservoir.run(seg)); // each recording starts from x = 0
     }
-    Run { states, n }
+    Run {
+        states,
+        n,
+        took: clock.elapsed(),
+    }
 }
 
 /// Scores a readout on `blocks` at raw-frame level into `confusion`; with `predictions`, also
@@ -350,6 +398,53 @@ fn score(
     }
 }
 
+/// The factored system of one fit (`rows`, one λ), shared by every labelling: the ridge
+/// system of `gram`, or the least-squares QR of the rows themselves.
+enum System {
+    Ridge(RidgeSystem),
+    LeastSquares {
+        qr: LeastSquaresSystem,
+        labels: Vec<i32>,
+    },
+}
+
+impl System {
+    /// Factors the system of `settings`' readout on `rows` (whose statistics `gram` holds).
+    fn factor(
+        settings: &Settings,
+        gram: &Gram,
+        lambda: f64,
+        rows: &[usize],
+        x: &faer::Mat<f64>,
+        labels: &[i32],
+    ) -> Result<System, TrainError> {
+        Ok(match settings.readout {
+            ReadoutKind::Ridge => System::Ridge(RidgeSystem::factor(gram, lambda)?),
+            ReadoutKind::LeastSquares => {
+                let sub = faer::Mat::from_fn(rows.len(), x.ncols(), |i, j| x[(rows[i], j)]);
+                System::LeastSquares {
+                    qr: LeastSquaresSystem::factor(sub.as_ref())?,
+                    labels: rows.iter().map(|r| labels[*r]).collect(),
+                }
+            }
+        })
+    }
+
+    /// The readout for ±1 targets, Fisher-labelled if `fisher_on`.
+    fn readout(&self, gram: &Gram, fisher_on: bool, classes: usize) -> Readout {
+        match self {
+            System::Ridge(system) => system.readout(gram, fisher_on),
+            System::LeastSquares { qr, labels } => {
+                let mut y = targets(labels, classes);
+                if fisher_on {
+                    fisher(&mut y);
+                }
+                qr.readout(y.as_ref())
+            }
+        }
+    }
+}
+
 /// Fits the readout of `settings` on `rows` (whose statistics `gram` holds).
 #[allow(clippy::too_many_arguments)]
 fn fit(
@@ -362,18 +457,7 @@ fn fit(
     labels: &[i32],
     classes: usize,
 ) -> Result<Readout, TrainError> {
-    Ok(match settings.readout {
-        ReadoutKind::Ridge => Readout::ridge(gram, lambda, fisher_on)?,
-        ReadoutKind::LeastSquares => {
-            let sub = faer::Mat::from_fn(rows.len(), x.ncols(), |i, j| x[(rows[i], j)]);
-            let l: Vec<i32> = rows.iter().map(|r| labels[*r]).collect();
-            let mut y = targets(&l, classes);
-            if fisher_on {
-                fisher(&mut y);
-            }
-            Readout::least_squares(sub.as_ref(), y.as_ref())?
-        }
-    })
+    Ok(System::factor(settings, gram, lambda, rows, x, labels)?.readout(gram, fisher_on, classes))
 }
 
 /// Cross-validates one reservoir (seed `seed`).
@@ -382,7 +466,11 @@ pub fn evaluate_reservoir(
     prepared: &Prepared,
     seed: u64,
 ) -> Result<ReservoirResult, TrainError> {
-    let run = features(settings, prepared, seed)?;
+    let mut seconds = Phases::default();
+    let (run, built) = features(settings, prepared, seed)?;
+    seconds.build = built.as_secs_f64();
+    seconds.run = run.took.as_secs_f64();
+    let clock = std::time::Instant::now();
     let x = design(&run.states, run.n);
     let labels = &prepared.block_labels;
     let classes = prepared.classes;
@@ -406,6 +494,8 @@ pub fn evaluate_reservoir(
             .collect()
     };
 
+    seconds.gram = clock.elapsed().as_secs_f64();
+    let clock = std::time::Instant::now();
     let mut folds = Vec::with_capacity(k);
     let mut predictions = vec![-1i32; prepared.raw_labels.len()];
     let mut test_confusion = Confusion::new(classes);
@@ -436,32 +526,38 @@ pub fn evaluate_reservoir(
         let (fisher_on, lambda, validation) = if candidates.len() == 1 {
             (candidates[0].0, candidates[0].1, None)
         } else {
-            let mut best: Option<(bool, Option<f64>, f64)> = None;
-            for (ci, &(fi, lambda)) in candidates.iter().enumerate() {
-                let r = match fit(
+            // Each λ's system is factored once and solved for every labelling; the choice then
+            // goes through the candidates in their order, so ties go as before.
+            let mut accuracy: Vec<Option<f64>> = vec![None; candidates.len()];
+            // candidates[f·L + l] is labelling f with λ l (L λ in the grid).
+            let by_lambda = |li: usize| (li..candidates.len()).step_by(lambdas.len());
+            for (li, &lambda) in lambdas.iter().enumerate() {
+                let Ok(system) = System::factor(
                     settings,
                     &inner,
                     lambda.unwrap_or(0.0),
-                    fi,
                     &inner_rows,
                     &x,
                     labels,
-                    classes,
-                ) {
-                    Ok(r) => r,
-                    Err(_) => {
-                        // Not solvable with this candidate: skipped here, and not eligible for
-                        // the final model (its pooled score would miss this fold).
-                        pooled[ci] = None;
-                        continue;
-                    }
+                ) else {
+                    // Not solvable with this λ: skipped here, and not eligible for the final
+                    // model (its pooled score would miss this fold).
+                    by_lambda(li).for_each(|ci| pooled[ci] = None);
+                    continue;
                 };
-                let mut c = Confusion::new(classes);
-                score(&r, &run, prepared, range(v), allow_none, &mut c, None);
-                let acc = c.accuracy();
-                if let Some(p) = pooled[ci].as_mut() {
-                    p.merge(&c);
+                for ci in by_lambda(li) {
+                    let r = system.readout(&inner, candidates[ci].0, classes);
+                    let mut c = Confusion::new(classes);
+                    score(&r, &run, prepared, range(v), allow_none, &mut c, None);
+                    accuracy[ci] = Some(c.accuracy());
+                    if let Some(p) = pooled[ci].as_mut() {
+                        p.merge(&c);
+                    }
                 }
+            }
+            let mut best: Option<(bool, Option<f64>, f64)> = None;
+            for (&(fi, lambda), acc) in candidates.iter().zip(&accuracy) {
+                let Some(acc) = *acc else { continue };
                 // ties go to the later candidate: the larger λ (the grid ascends)
                 if best.is_none_or(|(_, _, b)| acc >= b) {
                     best = Some((fi, lambda, acc));
@@ -522,6 +618,7 @@ pub fn evaluate_reservoir(
         test_confusion.merge(&test);
         train_confusion.merge(&train);
     }
+    seconds.fits = clock.elapsed().as_secs_f64();
     Ok(ReservoirResult {
         seed,
         folds,
@@ -530,6 +627,7 @@ pub fn evaluate_reservoir(
         confusion: test_confusion,
         readout: ChosenReadout::choose(&candidates, &pooled, k),
         predictions,
+        seconds,
     })
 }
 
@@ -721,6 +819,7 @@ mod tests {
             confusion: Confusion::new(2),
             readout: None,
             predictions: Vec::new(),
+            seconds: Phases::default(),
         };
         let e = r.final_readout().unwrap_err().to_string();
         assert!(
