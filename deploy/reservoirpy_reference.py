@@ -17,8 +17,14 @@ node ("<id>"), and with the same ReservoirPy-made weights stepped by the paper's
 numpy ("<id>@paper-equation"), which tells the library's equation apart from everything else.
 
     python3 deploy/reservoirpy_reference.py DIR        # writes DIR/reference/results.json
+
+Every reservoir of every row is a task for a pool of one process per core; run it with
+OPENBLAS_NUM_THREADS=1 (deploy/reproduce does).
 """
+import functools
 import json
+import multiprocessing
+import os
 import sys
 import time
 from pathlib import Path
@@ -141,48 +147,66 @@ def paper_run(weights, seg):
     return out
 
 
+@functools.lru_cache(maxsize=1)
+def load(path):
+    return json.loads(Path(path).read_text())
+
+
+def run_reservoir(task):
+    """Reservoir r of one exported row: its (train, test) with ReservoirPy's node and with the
+    paper's equation."""
+    path, r = task
+    ex = load(path)
+    res, weights = reservoir(ex, ex["seed"] + r)
+    node, paper = [], []
+    for seg in ex["inputs"]:
+        seg = np.asarray(seg, dtype=np.float64)
+        if res.initialized:  # each recording starts from x = 0
+            res.reset()
+        node.append(np.asarray(res.run(seg)))
+        paper.append(paper_run(weights, seg))
+    node_scores = evaluate(ex, np.vstack(node))
+    paper_scores = evaluate(ex, np.vstack(paper))
+    print(
+        f"  {ex['id']}: reservoir {r + 1}/{ex['reservoirs']}: test {100 * node_scores[1]:.1f} % "
+        f"(paper's equation {100 * paper_scores[1]:.1f} %)",
+        file=sys.stderr,
+        flush=True,
+    )
+    return node_scores, paper_scores
+
+
 def main():
     if len(sys.argv) != 2:
         sys.exit(__doc__)
     folder = Path(sys.argv[1]) / "reference"
-    exports = sorted(p for p in folder.glob("*.json") if p.name != "results.json")
+    exports = sorted(str(p) for p in folder.glob("*.json") if p.name != "results.json")
     if not exports:
         sys.exit(f"reservoirpy_reference: no exports in {folder} (run `reproduce run` first)")
+    t0 = time.perf_counter()
+    # Every (row, reservoir) is a task, on as many processes as cores: a reservoir's numbers do
+    # not depend on which process runs it (run with OPENBLAS_NUM_THREADS=1, so that the
+    # processes do not share the cores twice).
+    tasks = [(path, r) for path in exports for r in range(load(path)["reservoirs"])]
+    with multiprocessing.Pool(os.cpu_count() or 1) as pool:
+        done = pool.map(run_reservoir, tasks, chunksize=1)
+    seconds = time.perf_counter() - t0
     rows = {}
+    ms = lambda v: {"mean": float(np.mean(v)), "std": float(np.std(v))}
     for path in exports:
-        ex = json.loads(path.read_text())
-        t0 = time.perf_counter()
-        runs = {ex["id"]: ([], []), ex["id"] + "@paper-equation": ([], [])}
-        for r in range(ex["reservoirs"]):
-            res, weights = reservoir(ex, ex["seed"] + r)
-            node, paper = [], []
-            for seg in ex["inputs"]:
-                seg = np.asarray(seg, dtype=np.float64)
-                if res.initialized:  # each recording starts from x = 0
-                    res.reset()
-                node.append(np.asarray(res.run(seg)))
-                paper.append(paper_run(weights, seg))
-            for key, parts in ((ex["id"], node), (ex["id"] + "@paper-equation", paper)):
-                tr, te = evaluate(ex, np.vstack(parts))
-                runs[key][0].append(tr)
-                runs[key][1].append(te)
-            print(
-                f"  {ex['id']}: reservoir {r + 1}/{ex['reservoirs']}: test {100 * runs[ex['id']][1][-1]:.1f} % "
-                f"(paper's equation {100 * runs[ex['id'] + '@paper-equation'][1][-1]:.1f} %)",
-                file=sys.stderr,
-                flush=True,
-            )
-        ms = lambda v: {"mean": float(np.mean(v)), "std": float(np.std(v))}
-        for key, (train, test) in runs.items():
+        ex = load(path)
+        mine = [d for (p, _), d in zip(tasks, done) if p == path]
+        for key, scores in ((ex["id"], [m[0] for m in mine]), (ex["id"] + "@paper-equation", [m[1] for m in mine])):
             rows[key] = {
-                "train": ms(train),
-                "test": ms(test),
+                "train": ms([s[0] for s in scores]),
+                "test": ms([s[1] for s in scores]),
                 "reservoirs": ex["reservoirs"],
-                "seconds": time.perf_counter() - t0,
+                "seconds": seconds,
             }
+        node, paper = rows[ex["id"]]["test"], rows[ex["id"] + "@paper-equation"]["test"]
         print(
-            f"{ex['id']:<20} reservoirpy test {100 * np.mean(runs[ex['id']][1]):.1f} ± {100 * np.std(runs[ex['id']][1]):.1f} %, "
-            f"its weights with the paper's equation {100 * np.mean(runs[ex['id'] + '@paper-equation'][1]):.1f} %, "
+            f"{ex['id']:<20} reservoirpy test {100 * node['mean']:.1f} ± {100 * node['std']:.1f} %, "
+            f"its weights with the paper's equation {100 * paper['mean']:.1f} %, "
             f"echoloc {100 * ex['ours_test']['mean']:.1f} ± {100 * ex['ours_test']['std']:.1f} %"
         )
     out = {
@@ -194,7 +218,7 @@ def main():
         "rows": rows,
     }
     (folder / "results.json").write_text(json.dumps(out, indent=1))
-    print(f"wrote {folder / 'results.json'}")
+    print(f"wrote {folder / 'results.json'} ({len(tasks)} reservoirs in {seconds:.0f} s)")
 
 
 if __name__ == "__main__":

@@ -21,7 +21,8 @@ pub struct ReferenceRow {
     pub test: MeanStd,
     /// Reservoirs.
     pub reservoirs: usize,
-    /// Wall time, s.
+    /// Wall time of the whole reference run, s: its rows' reservoirs share its processes (files
+    /// from before it ran them together hold the row's own).
     pub seconds: f64,
 }
 
