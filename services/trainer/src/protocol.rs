@@ -318,43 +318,39 @@ impl ChosenReadout {
     }
 }
 
-/// What one reservoir's states are.
+/// What one reservoir's states are, and what they cost.
 struct Run {
     states: Vec<f32>,
     n: usize,
-    /// How long they took to compute.
-    took: std::time::Duration,
+    /// Building the reservoir (zero for the inputs).
+    built: std::time::Duration,
+    /// Running it over the recording (or gathering the inputs).
+    ran: std::time::Duration,
 }
 
-/// What the readout of `settings` sees: the states of reservoir `seed`, or the inputs; and how
-/// long building the reservoir took.
-fn features(
-    settings: &Settings,
-    prepared: &Prepared,
-    seed: u64,
-) -> Result<(Run, std::time::Duration), TrainError> {
+/// What the readout of `settings` sees: the states of reservoir `seed`, or the inputs.
+fn features(settings: &Settings, prepared: &Prepared, seed: u64) -> Result<Run, TrainError> {
     let clock = std::time::Instant::now();
     Ok(match settings.features {
         Features::Reservoir => {
             let reservoir = Reservoir::build(&reservoir_config(settings, prepared, seed))?;
-            let built = clock.elapsed();
-            (run_reservoir(&reservoir, prepared), built)
+            Run {
+                built: clock.elapsed(),
+                ..run_reservoir(&reservoir, prepared)
+            }
         }
-        Features::Inputs => {
-            let states = prepared
+        Features::Inputs => Run {
+            states: prepared
                 .inputs
                 .iter()
                 .flatten()
                 .flatten()
                 .copied()
-                .collect();
-            let run = Run {
-                states,
-                n: prepared.robot.num_values(),
-                took: clock.elapsed(),
-            };
-            (run, std::time::Duration::ZERO)
-        }
+                .collect(),
+            n: prepared.robot.num_values(),
+            built: std::time::Duration::ZERO,
+            ran: clock.elapsed(),
+        },
     })
 }
 
@@ -368,7 +364,8 @@ fn run_reservoir(reservoir: &Reservoir, prepared: &Prepared) -> Run {
     Run {
         states,
         n,
-        took: clock.elapsed(),
+        built: std::time::Duration::ZERO,
+        ran: clock.elapsed(),
     }
 }
 
@@ -466,10 +463,12 @@ pub fn evaluate_reservoir(
     prepared: &Prepared,
     seed: u64,
 ) -> Result<ReservoirResult, TrainError> {
-    let mut seconds = Phases::default();
-    let (run, built) = features(settings, prepared, seed)?;
-    seconds.build = built.as_secs_f64();
-    seconds.run = run.took.as_secs_f64();
+    let run = features(settings, prepared, seed)?;
+    let mut seconds = Phases {
+        build: run.built.as_secs_f64(),
+        run: run.ran.as_secs_f64(),
+        ..Phases::default()
+    };
     let clock = std::time::Instant::now();
     let x = design(&run.states, run.n);
     let labels = &prepared.block_labels;
