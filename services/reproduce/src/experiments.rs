@@ -94,6 +94,107 @@ pub struct Datasets {
     /// Optional: the SINAR robot in its worlds (the paper's experiments 1, 3, 4 and 5).
     #[serde(default)]
     pub sinar: SinarDatasets,
+    /// Optional: held-out recordings of p1 and p2 (other seeds, never used for a choice), on
+    /// each of which the main rows and the "beyond the paper" rows are run again.
+    #[serde(default)]
+    pub runs: TestRuns,
+}
+
+/// Held-out recordings: each the paper's size, each a seed of its own.
+#[derive(Debug, Clone, Default, Serialize, Deserialize)]
+pub struct TestRuns {
+    /// Recordings of world p1 (events).
+    pub events: Vec<PathBuf>,
+    /// Recordings of world p2 (locations and rooms).
+    pub localisation: Vec<PathBuf>,
+    /// The development search's choices, run on these recordings beside the paper's settings.
+    #[serde(default)]
+    pub choices: Vec<Choice>,
+}
+
+/// What `deploy/develop` chose for one main row on the development recordings.
+#[derive(Debug, Clone, Serialize, Deserialize)]
+pub struct Choice {
+    /// The main row (`events`, `locations-one-leak`, `locations`, `rooms`).
+    pub row: String,
+    /// The candidate's name.
+    pub candidate: String,
+    /// Its `trainer train` flags (beyond `--task`).
+    pub flags: Vec<String>,
+    /// Its mean test performance over the development recordings.
+    pub test_mean: f64,
+}
+
+impl Choice {
+    /// The settings its flags give, parsed by the trainer's own flag definitions.
+    pub fn raw(&self) -> Result<RawConfig, String> {
+        #[derive(clap::Parser)]
+        #[command(no_binary_name = true)]
+        struct Flags {
+            #[command(flatten)]
+            raw: RawConfig,
+        }
+        let flags = <Flags as clap::Parser>::try_parse_from(&self.flags)
+            .map_err(|e| format!("row {}: flags {:?}: {e}", self.row, self.flags))?;
+        if flags.raw.task.is_some() {
+            return Err(format!("row {}: its flags may not set --task", self.row));
+        }
+        Ok(flags.raw)
+    }
+}
+
+/// Reads the choices of `deploy/develop`'s JSON (`docs/results/development.json`), each
+/// checked: a main row's, once, with flags the trainer takes.
+pub fn load_choices(path: &Path) -> Result<Vec<Choice>, TrainError> {
+    let bad = |message: String| TrainError::Data {
+        path: path.to_path_buf(),
+        message,
+    };
+    let text = std::fs::read_to_string(path).map_err(|source| TrainError::Io {
+        path: path.to_path_buf(),
+        source,
+    })?;
+    // Its "results" hold every candidate (row, name, flags, mean), "chosen" each row's name.
+    #[derive(Deserialize)]
+    struct File {
+        results: Vec<Choice>,
+        chosen: BTreeMap<String, String>,
+    }
+    let file: File = serde_json::from_str(&text).map_err(|e| {
+        bad(format!(
+            "not a deploy/develop output (its \"results\" and \"chosen\"): {e}"
+        ))
+    })?;
+    let mut choices = Vec::new();
+    // In the main rows' order, whatever the file's.
+    for main in over_runs_rows(&[]) {
+        let Some(name) = file.chosen.get(&main.id) else {
+            continue;
+        };
+        let mut found = file
+            .results
+            .iter()
+            .filter(|c| c.row == main.id && &c.candidate == name);
+        let (Some(c), None) = (found.next(), found.next()) else {
+            return Err(bad(format!(
+                "row '{}' chose '{name}', which is not exactly one of its results",
+                main.id
+            )));
+        };
+        c.raw().map_err(bad)?;
+        choices.push(c.clone());
+    }
+    if let Some(other) = file
+        .chosen
+        .keys()
+        .find(|k| !choices.iter().any(|c| &c.row == *k))
+    {
+        return Err(bad(format!(
+            "chosen row '{other}' is not a main row (expected events, locations-one-leak, \
+             locations or rooms)"
+        )));
+    }
+    Ok(choices)
 }
 
 /// The SINAR robot's recordings, each optional.
@@ -131,6 +232,10 @@ pub enum Dataset {
     SinarE2Moving,
     /// [`SinarDatasets::e3`].
     SinarE3,
+    /// The held-out p1 recording [`TestRuns::events`]`[i]`.
+    EventsRun(usize),
+    /// The held-out p2 recording [`TestRuns::localisation`]`[i]`.
+    LocalisationRun(usize),
 }
 
 impl Datasets {
@@ -145,8 +250,17 @@ impl Datasets {
             Dataset::SinarE2 => self.sinar.e2.as_deref(),
             Dataset::SinarE2Moving => self.sinar.e2_moving.as_deref(),
             Dataset::SinarE3 => self.sinar.e3.as_deref(),
+            Dataset::EventsRun(i) => self.runs.events.get(i).map(PathBuf::as_path),
+            Dataset::LocalisationRun(i) => self.runs.localisation.get(i).map(PathBuf::as_path),
         }
     }
+}
+
+/// A recording's name on the page and in row ids: its file name without `.mcap`.
+pub fn recording_name(path: &Path) -> String {
+    path.file_stem()
+        .map(|s| s.to_string_lossy().into_owned())
+        .unwrap_or_else(|| path.display().to_string())
 }
 
 /// The paper's figures for a row (fractions), from its Tables 3, 5 and 6.
@@ -233,6 +347,93 @@ pub struct Experiment {
     /// Its timeline (and, for locations, occupancy) figures are written: `<id>-timeline.png`,
     /// `<id>-occupancy.png`.
     pub figures: bool,
+    /// The row over held-out runs this is one run of ([`OverRunsRow::id`]).
+    pub group: Option<String>,
+}
+
+/// A row run on every held-out recording of its world ([`TestRuns`]): a main row with the
+/// paper's settings, or with the development search's choice (`-beyond`).
+#[derive(Debug, Clone)]
+pub struct OverRunsRow {
+    /// `events`, `locations-one-leak`, `locations`, `rooms`, or one of those with `-beyond`.
+    pub id: String,
+    /// What it is.
+    pub label: String,
+    /// The task.
+    pub task: Task,
+    /// The paper's row it is held against ([`paper_row`]).
+    pub paper: String,
+    /// Overrides of the task's defaults.
+    pub raw: RawConfig,
+}
+
+/// The rows over held-out runs: the four main rows with the paper's settings, then each row
+/// of `choices` with the setting `deploy/develop` chose on the development recordings (seeds
+/// 1, 3, 4, 5; its table is docs/development.md) as `<row>-beyond`. The test recordings
+/// (seeds 101…) chose nothing. `choices` are [`load_choices`]' (checked).
+pub fn over_runs_rows(choices: &[Choice]) -> Vec<OverRunsRow> {
+    let row = |id: &str, label: &str, task, paper: &str, raw| OverRunsRow {
+        id: id.into(),
+        label: label.into(),
+        task,
+        paper: paper.into(),
+        raw,
+    };
+    let leak = |rates: &[f64]| RawConfig {
+        leak_rates: Some(rates.to_vec()),
+        ..RawConfig::default()
+    };
+    let mut rows = vec![
+        row(
+            "events",
+            "events, the paper's settings (Table 2: α = 0.8)",
+            Task::Events,
+            "events",
+            RawConfig::default(),
+        ),
+        row(
+            "locations-one-leak",
+            "locations, one leak rate α = 1 (Table 5 \"no\")",
+            Task::Locations,
+            "locations-one-leak",
+            leak(&[1.0]),
+        ),
+        row(
+            "locations",
+            "locations, 3 pools α = 0.05, 0.8, 1 (Table 4)",
+            Task::Locations,
+            "locations",
+            RawConfig::default(),
+        ),
+        row(
+            "rooms",
+            "rooms, 3 pools α = 0.05, 0.8, 1 (Table 4)",
+            Task::Rooms,
+            "rooms",
+            RawConfig::default(),
+        ),
+    ];
+    let mains = rows.clone();
+    for c in choices {
+        let Some(main) = mains.iter().find(|m| m.id == c.row) else {
+            continue;
+        };
+        rows.push(OverRunsRow {
+            id: format!("{}-beyond", c.row),
+            label: format!(
+                "{}, chosen on development runs: {}",
+                match main.id.as_str() {
+                    "locations-one-leak" => "locations, one leak rate",
+                    _ => main.id.as_str(),
+                },
+                c.candidate
+            ),
+            task: main.task,
+            paper: main.paper.clone(),
+            raw: c.raw().unwrap_or_default(),
+        });
+    }
+    rows
 }
 
 impl Experiment {
@@ -248,6 +449,7 @@ impl Experiment {
             reference: false,
             model: false,
             figures: false,
+            group: None,
         }
     }
 }
@@ -388,6 +590,25 @@ pub fn experiments(plan: &Plan, data: &Datasets) -> Vec<Experiment> {
         v.push(without);
         v.push(with);
     }
+    // Every row over runs on each held-out recording of its world.
+    for row in over_runs_rows(&data.runs.choices) {
+        let (count, dataset): (usize, fn(usize) -> Dataset) = match row.task {
+            Task::Events => (data.runs.events.len(), EventsRun),
+            Task::Locations | Task::Rooms => (data.runs.localisation.len(), LocalisationRun),
+        };
+        for i in 0..count {
+            let name = recording_name(data.path(dataset(i)).expect("i < count"));
+            let mut e = Experiment::new(
+                &format!("{}@{name}", row.id),
+                &format!("{} on {name}", row.label),
+                row.task,
+                dataset(i),
+            );
+            e.raw = row.raw.clone();
+            e.group = Some(row.id.clone());
+            v.push(e);
+        }
+    }
     for &d_t in &plan.sweep_d_t {
         for &n in &plan.sweep_neurons {
             let mut e = Experiment::new(
@@ -462,6 +683,9 @@ pub struct Reproduction {
     pub recordings: BTreeMap<String, (BTreeMap<String, String>, usize)>,
     /// Every experiment, in order.
     pub experiments: Vec<ExperimentResult>,
+    /// The rows over held-out runs (empty when none were given).
+    #[serde(default)]
+    pub over_runs: Vec<OverRuns>,
     /// Wall time of all experiments, s.
     pub seconds: f64,
     /// echoloc's version (the workspace's, which the trainer shares).
@@ -473,6 +697,92 @@ impl Reproduction {
     pub fn get(&self, id: &str) -> Option<&ExperimentResult> {
         self.experiments.iter().find(|e| e.id == id)
     }
+}
+
+/// One row over held-out runs: its runs' results pooled.
+#[derive(Debug, Clone, Serialize, Deserialize)]
+pub struct OverRuns {
+    /// [`OverRunsRow::id`].
+    pub id: String,
+    /// What it is.
+    pub label: String,
+    /// The task.
+    pub task: Task,
+    /// The paper's row it is held against.
+    pub paper: String,
+    /// Its experiment on each recording, in order (ids of [`Reproduction::experiments`]).
+    pub runs: Vec<String>,
+    /// Each recording's name and the simulator seed it was recorded with.
+    pub recordings: Vec<(String, String)>,
+    /// Train performance over every recording × reservoir.
+    pub train: MeanStd,
+    /// Test performance over every recording × reservoir.
+    pub test: MeanStd,
+    /// Each recording's mean test performance over its reservoirs, in order.
+    pub run_means: Vec<f64>,
+    /// Mean and std of `run_means`: how much the run the robot drove moves the row.
+    pub between_runs: MeanStd,
+}
+
+/// Mean and population std over the union of groups of equal size, from each group's own
+/// (population) mean and std: the mean of the means, and the mean of std² + (mean − grand)².
+pub fn pooled(groups: &[MeanStd]) -> MeanStd {
+    let n = groups.len().max(1) as f64;
+    let mean = groups.iter().map(|g| g.mean).sum::<f64>() / n;
+    let var = groups
+        .iter()
+        .map(|g| g.std * g.std + (g.mean - mean).powi(2))
+        .sum::<f64>()
+        / n;
+    MeanStd {
+        mean,
+        std: var.sqrt(),
+    }
+}
+
+/// Pools each [`over_runs_rows`] row's runs among `results` (rows with no run are left out).
+fn over_runs(
+    list: &[Experiment],
+    results: &[ExperimentResult],
+    recordings: &BTreeMap<String, (BTreeMap<String, String>, usize)>,
+    choices: &[Choice],
+) -> Vec<OverRuns> {
+    over_runs_rows(choices)
+        .into_iter()
+        .filter_map(|row| {
+            let runs: Vec<&ExperimentResult> = list
+                .iter()
+                .zip(results)
+                .filter(|(e, _)| e.group.as_deref() == Some(row.id.as_str()))
+                .map(|(_, r)| r)
+                .collect();
+            if runs.is_empty() {
+                return None;
+            }
+            let run_means: Vec<f64> = runs.iter().map(|r| r.test.mean).collect();
+            Some(OverRuns {
+                recordings: runs
+                    .iter()
+                    .map(|r| {
+                        let seed = recordings
+                            .get(&r.recording)
+                            .and_then(|(run, _)| run.get("seed").cloned())
+                            .unwrap_or_default();
+                        (recording_name(Path::new(&r.recording)), seed)
+                    })
+                    .collect(),
+                train: pooled(&runs.iter().map(|r| r.train).collect::<Vec<_>>()),
+                test: pooled(&runs.iter().map(|r| r.test).collect::<Vec<_>>()),
+                between_runs: MeanStd::of(&run_means),
+                run_means,
+                runs: runs.iter().map(|r| r.id.clone()).collect(),
+                id: row.id,
+                label: row.label,
+                task: row.task,
+                paper: row.paper,
+            })
+        })
+        .collect()
 }
 
 /// The prepared data of one experiment for the ReservoirPy reference: the same normalised
@@ -642,6 +952,7 @@ pub fn run(
     let reproduction = Reproduction {
         plan: plan.clone(),
         datasets: data.clone(),
+        over_runs: over_runs(&list, &results, &recordings, &data.runs.choices),
         recordings,
         experiments: results,
         seconds: start.elapsed().as_secs_f64(),
@@ -740,6 +1051,7 @@ mod tests {
             localisation_32ms: with_32.then(|| "p2-32.mcap".into()),
             localisation_long: with_32.then(|| "p2-80k.mcap".into()),
             sinar: SinarDatasets::default(),
+            runs: TestRuns::default(),
         }
     }
 
@@ -838,5 +1150,151 @@ mod tests {
         assert_eq!(models, ["events", "locations", "rooms"]);
         let one = list.iter().find(|e| e.id == "locations-one-leak").unwrap();
         assert_eq!(one.raw.leak_rates, Some(vec![1.0]));
+    }
+
+    #[test]
+    fn every_row_over_runs_runs_once_on_each_held_out_recording_of_its_world() {
+        let mut data = datasets(false);
+        data.runs = TestRuns {
+            events: vec!["a/p1-s101.mcap".into(), "a/p1-s102.mcap".into()],
+            localisation: vec![
+                "b/p2-s101.mcap".into(),
+                "b/p2-s102.mcap".into(),
+                "b/p2-s103.mcap".into(),
+            ],
+            choices: vec![Choice {
+                row: "rooms".into(),
+                candidate: "4 pools".into(),
+                flags: vec!["--leak-rates".into(), "0.05,0.2,0.8,1".into()],
+                test_mean: 0.9,
+            }],
+        };
+        let list = experiments(&Plan::of(Mode::Quick), &data);
+        let rows = over_runs_rows(&data.runs.choices);
+        assert_eq!(rows.last().unwrap().id, "rooms-beyond");
+        for row in rows {
+            let runs: Vec<&Experiment> = list
+                .iter()
+                .filter(|e| e.group.as_deref() == Some(row.id.as_str()))
+                .collect();
+            let (world, n) = match row.task {
+                Task::Events => ("p1", 2),
+                _ => ("p2", 3),
+            };
+            assert_eq!(runs.len(), n, "{}", row.id);
+            for (i, e) in runs.iter().enumerate() {
+                let name = format!("{world}-s{}", 101 + i);
+                assert_eq!(e.id, format!("{}@{name}", row.id));
+                assert_eq!(recording_name(data.path(e.dataset).unwrap()), name);
+                assert_eq!(e.raw.leak_rates, row.raw.leak_rates, "{}", e.id);
+                assert_eq!(e.task, row.task);
+                assert!(!e.model && !e.figures && !e.reference, "{}", e.id);
+            }
+            assert!(paper_row(&row.paper).is_some(), "{}", row.id);
+        }
+        // No held-out recordings: no rows over runs, and the seed-1 rows are not touched.
+        let plain = experiments(&Plan::of(Mode::Quick), &datasets(false));
+        assert!(plain.iter().all(|e| e.group.is_none()));
+        assert_eq!(
+            plain.iter().map(|e| &e.id).collect::<Vec<_>>(),
+            list.iter()
+                .filter(|e| e.group.is_none())
+                .map(|e| &e.id)
+                .collect::<Vec<_>>()
+        );
+    }
+
+    #[test]
+    fn pooled_groups_give_the_mean_and_std_of_all_their_members() {
+        let groups = [
+            vec![0.81, 0.80, 0.83],
+            vec![0.90, 0.88, 0.91],
+            vec![0.70, 0.74, 0.72],
+        ];
+        let all: Vec<f64> = groups.iter().flatten().copied().collect();
+        let direct = MeanStd::of(&all);
+        let from_groups = pooled(&groups.iter().map(|g| MeanStd::of(g)).collect::<Vec<_>>());
+        assert!((direct.mean - from_groups.mean).abs() < 1e-12);
+        assert!((direct.std - from_groups.std).abs() < 1e-12);
+    }
+
+    fn development_file(dir: &Path, results: &str, chosen: &str) -> PathBuf {
+        let p = dir.join("development.json");
+        std::fs::write(
+            &p,
+            format!(r#"{{"results": [{results}], "chosen": {{{chosen}}}}}"#),
+        )
+        .unwrap();
+        p
+    }
+
+    const RESULTS: &str = r#"
+        {"row": "locations", "candidate": "paper", "flags": [], "test_mean": 0.86},
+        {"row": "locations", "candidate": "2 pools", "flags": ["--leak-rates", "0.1,0.3"], "test_mean": 0.87},
+        {"row": "rooms", "candidate": "sr", "flags": ["--spectral-radius", "0.99"], "test_mean": 0.9}"#;
+
+    #[test]
+    fn the_development_choices_become_rows_beyond_with_the_trainers_own_flags() {
+        let dir = tempfile::tempdir().unwrap();
+        let p = development_file(
+            dir.path(),
+            RESULTS,
+            r#""rooms": "sr", "locations": "2 pools""#,
+        );
+        let choices = load_choices(&p).unwrap();
+        // In the main rows' order, not the file's.
+        assert_eq!(
+            choices.iter().map(|c| c.row.as_str()).collect::<Vec<_>>(),
+            ["locations", "rooms"]
+        );
+        let rows = over_runs_rows(&choices);
+        let ids: Vec<&str> = rows.iter().map(|r| r.id.as_str()).collect();
+        assert_eq!(
+            ids,
+            [
+                "events",
+                "locations-one-leak",
+                "locations",
+                "rooms",
+                "locations-beyond",
+                "rooms-beyond"
+            ]
+        );
+        assert_eq!(rows[4].raw.leak_rates, Some(vec![0.1, 0.3]));
+        assert_eq!(rows[4].paper, "locations");
+        assert_eq!(rows[5].raw.spectral_radius, Some(0.99));
+        assert_eq!(rows[5].task, Task::Rooms);
+        assert!(rows[5].label.contains("sr"), "{}", rows[5].label);
+    }
+
+    #[test]
+    fn a_bad_development_file_is_refused_with_what_is_wrong() {
+        let dir = tempfile::tempdir().unwrap();
+        for (results, chosen, want) in [
+            (RESULTS, r#""walls": "sr""#, "'walls' is not a main row"),
+            (RESULTS, r#""rooms": "nothing""#, "chose 'nothing'"),
+            (
+                r#"{"row": "rooms", "candidate": "x", "flags": ["--leak-rates", "fast"], "test_mean": 0.9}"#,
+                r#""rooms": "x""#,
+                "fast",
+            ),
+            (
+                r#"{"row": "rooms", "candidate": "x", "flags": ["--task", "events"], "test_mean": 0.9}"#,
+                r#""rooms": "x""#,
+                "may not set --task",
+            ),
+        ] {
+            let p = development_file(dir.path(), results, chosen);
+            let e = load_choices(&p).unwrap_err().to_string();
+            assert!(
+                e.contains(want) && e.contains("development.json"),
+                "{want:?} not in {e}"
+            );
+        }
+        std::fs::write(dir.path().join("development.json"), "{}").unwrap();
+        let e = load_choices(&dir.path().join("development.json"))
+            .unwrap_err()
+            .to_string();
+        assert!(e.contains("not a deploy/develop output"), "{e}");
     }
 }

@@ -49,6 +49,16 @@ enum Command {
         /// Optional recording of the SINAR robot in world e3.
         #[arg(long)]
         sinar_e3: Option<PathBuf>,
+        /// A held-out p1 recording (another seed; repeatable): the events rows over runs.
+        #[arg(long)]
+        events_run: Vec<PathBuf>,
+        /// A held-out p2 recording (repeatable): the locations and rooms rows over runs.
+        #[arg(long)]
+        localisation_run: Vec<PathBuf>,
+        /// deploy/develop's choices (docs/results/development.json): each main row is also run
+        /// over the held-out recordings with the setting chosen on the development recordings.
+        #[arg(long)]
+        development: Option<PathBuf>,
         /// Output folder (experiments.json, figures, models/, reference/).
         #[arg(long)]
         out: PathBuf,
@@ -117,8 +127,15 @@ fn run() -> anyhow::Result<()> {
             sinar_e2,
             sinar_e2_moving,
             sinar_e3,
+            events_run,
+            localisation_run,
+            development,
             out,
         } => {
+            let choices = match &development {
+                Some(p) => experiments::load_choices(p)?,
+                None => Vec::new(),
+            };
             let plan = experiments::Plan::of(mode);
             let data = experiments::Datasets {
                 events,
@@ -131,6 +148,11 @@ fn run() -> anyhow::Result<()> {
                     e2: sinar_e2,
                     e2_moving: sinar_e2_moving,
                     e3: sinar_e3,
+                },
+                runs: experiments::TestRuns {
+                    events: events_run,
+                    localisation: localisation_run,
+                    choices,
                 },
             };
             faer::set_global_parallelism(faer::Par::Seq);

@@ -147,8 +147,9 @@ fn storage_sentence(experiments: &[ExperimentResult]) -> String {
     }
 }
 
-/// The rows that must be far above chance for a `--check` (the main rows, and the SINAR rows
-/// with the leak rate whose recordings were given), and how far: the test performance must remove at least
+/// The rows that must be far above chance for a `--check` (the main rows, the SINAR rows
+/// with the leak rate whose recordings were given, and each run of the rows over held-out
+/// runs), and how far: the test performance must remove at least
 /// half of the errors the majority class makes.
 pub fn check(r: &Reproduction) -> Result<(), String> {
     let mut failures = Vec::new();
@@ -159,7 +160,12 @@ pub fn check(r: &Reproduction) -> Result<(), String> {
         .chain(sinar.e2.is_some().then_some("sinar-e2"))
         .chain(sinar.e2_moving.is_some().then_some("sinar-e2-moving"))
         .chain(sinar.e3.is_some().then_some("sinar-e3"));
-    for id in required {
+    // Every run of every row over held-out runs, too.
+    let runs = r
+        .over_runs
+        .iter()
+        .flat_map(|o| o.runs.iter().map(String::as_str));
+    for id in required.chain(runs) {
         let Some(e) = r.get(id) else {
             failures.push(format!("{id}: not run"));
             continue;
@@ -196,7 +202,8 @@ pub fn check(r: &Reproduction) -> Result<(), String> {
 pub fn markdown(r: &Reproduction, inp: &PageInputs) -> String {
     let mut m = String::new();
     for section in [
-        setup, table3, table5, table6, sinar, fig5, kidnapping, extra_rows, summary, timing,
+        setup, table3, table5, table6, sinar, fig5, kidnapping, extra_rows, over_runs, summary,
+        timing,
     ] {
         section(&mut m, r, inp);
     }
@@ -442,6 +449,18 @@ fn table5(m: &mut String, r: &Reproduction, inp: &PageInputs) {
         ],
         0,
     );
+    for o in &r.over_runs {
+        if let Some(p) = paper_row(&o.paper) {
+            let _ = writeln!(
+                m,
+                "- {} over {} held-out runs: {} {}",
+                o.id,
+                o.runs.len(),
+                pct(o.test.mean),
+                against(o.test.mean, p.test)
+            );
+        }
+    }
     if let (Some(one), Some(three)) = (r.get("locations-one-leak"), r.get("locations")) {
         let _ = writeln!(
             m,
@@ -852,12 +871,95 @@ fn extra_rows(m: &mut String, r: &Reproduction, inp: &PageInputs) {
     }
 }
 
+/// "≥ the paper's 85.1 % (+1.2 points)" or "< … (−…)".
+fn against(test: f64, paper: f64) -> String {
+    if test >= paper {
+        format!(
+            "≥ the paper's {} (+{:.1} points)",
+            pct(paper),
+            100.0 * (test - paper)
+        )
+    } else {
+        format!(
+            "< the paper's {} (−{:.1} points)",
+            pct(paper),
+            100.0 * (paper - test)
+        )
+    }
+}
+
+/// The main rows, and the development search's, over the held-out recordings.
+fn over_runs(m: &mut String, r: &Reproduction, _inp: &PageInputs) {
+    let Some(first) = r.over_runs.first() else {
+        return;
+    };
+    let _ = writeln!(
+        m,
+        "## Over held-out runs: {} recordings per world × {} reservoirs
+",
+        first.runs.len(),
+        r.plan.reservoirs
+    );
+    *m += "One recording is one random walk, and the walk the robot happened to drive moves a \
+           row by more than the spread over reservoirs. So the main rows are run again on \
+           recordings of their own (p1 for events, p2 for locations and rooms, the sizes of \
+           the rows above, other simulator seeds), none of which chose anything. Beside each \
+           main row is the same task with the setting `deploy/develop` chose on development \
+           recordings (seeds 1, 3, 4, 5, never these; its search is \
+           `docs/development.md`). \"Over runs\" is the mean ± std over every \
+           recording × reservoir; \"between runs\" the mean ± std of the recordings' own \
+           means.\n\n";
+    *m += "| row | paper | seed 1 (above) | over runs: train | over runs: test | between runs | \
+           per recording (seed: test) | at or above the paper |\n\
+           |---|---|---|---|---|---|---|---|\n";
+    for o in &r.over_runs {
+        let paper = paper_row(&o.paper);
+        let seed1 = r.get(&o.id).map_or("-".to_string(), |e| pct(e.test.mean));
+        let per: Vec<String> = o
+            .recordings
+            .iter()
+            .zip(&o.run_means)
+            .map(|((name, seed), t)| {
+                let who = if seed.is_empty() { name } else { seed };
+                format!("{who}: {:.1}", 100.0 * t)
+            })
+            .collect();
+        let holds = paper.as_ref().map_or("-".to_string(), |p| {
+            let n = o.run_means.iter().filter(|&&t| t >= p.test).count();
+            format!("{n} of {} runs", o.run_means.len())
+        });
+        let _ = writeln!(
+            m,
+            "| {} | {} | {seed1} | {} | {} | {} | {} | {holds} |",
+            o.label,
+            paper.as_ref().map_or("-".to_string(), |p| pct(p.test)),
+            pm(&o.train),
+            pm(&o.test),
+            pm(&o.between_runs),
+            per.join(", "),
+        );
+    }
+    *m += "\n";
+}
+
 /// The main rows against the paper's targets.
 fn summary(m: &mut String, r: &Reproduction, _inp: &PageInputs) {
     *m += "## Against the paper's targets\n\n";
     for id in ["events", "locations-one-leak", "locations", "rooms"] {
         if let Some(e) = r.get(id) {
             let _ = writeln!(m, "- {}", verdict(e));
+        }
+    }
+    for o in &r.over_runs {
+        if let Some(p) = paper_row(&o.paper) {
+            let _ = writeln!(
+                m,
+                "- {} over {} held-out runs: {} {}",
+                o.id,
+                o.runs.len(),
+                pct(o.test.mean),
+                against(o.test.mean, p.test)
+            );
         }
     }
     if let (Some(one), Some(three)) = (r.get("locations-one-leak"), r.get("locations")) {
@@ -974,9 +1076,11 @@ mod tests {
                 localisation_32ms: None,
                 localisation_long: None,
                 sinar: Default::default(),
+                runs: Default::default(),
             },
             recordings: BTreeMap::new(),
             experiments: rows,
+            over_runs: Vec::new(),
             seconds: 10.0,
             version: "0".into(),
         }
@@ -1163,5 +1267,70 @@ mod tests {
             assert!(page.contains(want), "{want:?} not in {page}");
         }
         assert!(!page.contains("sinar-e3-occupancy"), "{page}");
+    }
+
+    #[test]
+    fn the_rows_over_runs_are_set_beside_the_paper_run_by_run() {
+        use crate::experiments::OverRuns;
+        let mut rows = vec![result("locations", Task::Locations, 0.80, 0.06)];
+        for (seed, t) in [(101, 0.84), (102, 0.88)] {
+            rows.push(result(
+                &format!("locations@p2-s{seed}"),
+                Task::Locations,
+                t,
+                0.06,
+            ));
+        }
+        let mut r = reproduction(rows);
+        r.over_runs.push(OverRuns {
+            id: "locations".into(),
+            label: "locations, 3 pools".into(),
+            task: Task::Locations,
+            paper: "locations".into(),
+            runs: vec!["locations@p2-s101".into(), "locations@p2-s102".into()],
+            recordings: vec![
+                ("p2-s101".into(), "101".into()),
+                ("p2-s102".into(), "102".into()),
+            ],
+            train: MeanStd {
+                mean: 0.97,
+                std: 0.01,
+            },
+            test: MeanStd {
+                mean: 0.86,
+                std: 0.021,
+            },
+            run_means: vec![0.84, 0.88],
+            between_runs: MeanStd {
+                mean: 0.86,
+                std: 0.02,
+            },
+        });
+        let software = BTreeMap::new();
+        let page = markdown(
+            &r,
+            &PageInputs {
+                reference: None,
+                kidnap: None,
+                sinar_kidnap: None,
+                location_names: &[],
+                command: "deploy/reproduce",
+                software: &software,
+                total_seconds: None,
+                steps: &[],
+                figures: "results/",
+            },
+        );
+        for want in [
+            "## Over held-out runs: 2 recordings per world × 3 reservoirs",
+            "| locations, 3 pools | 85.1 % | 80.0 % | 97.0 ± 1.0 % | 86.0 ± 2.1 % | 86.0 ± 2.0 % | 101: 84.0, 102: 88.0 | 1 of 2 runs |",
+            "- locations over 2 held-out runs: 86.0 % ≥ the paper's 85.1 % (+0.9 points)",
+        ] {
+            assert!(page.contains(want), "{want:?} not in {page}");
+        }
+        // A held-out run far from chance fails the check like a main row.
+        r.experiments[2].test.mean = 0.3;
+        let e = check(&r).unwrap_err();
+        assert!(e.contains("locations@p2-s102"), "{e}");
     }
 }
