@@ -92,6 +92,9 @@ def main():
     ap.add_argument("--seed", type=int, default=1001)
     ap.add_argument("--events", required=True, help="comma-separated p1 recordings")
     ap.add_argument("--localisation", required=True, help="comma-separated p2 recordings")
+    ap.add_argument("--seeds", required=True,
+                    help="comma-separated simulator seeds of the recordings (the reproduction "
+                         "refuses a held-out run of one of them)")
     a = ap.parse_args()
     # Relative to the working directory (the repository root), so that the JSON reads the same
     # on every machine.
@@ -101,6 +104,7 @@ def main():
         for p in paths:
             if not os.path.isfile(p):
                 sys.exit(f"develop: error: recording '{p}' does not exist")
+    seeds = [int(x) for x in a.seeds.split(",")]
     start = time.time()
     results = []
     for row, name, flags in CANDIDATES:
@@ -123,7 +127,8 @@ def main():
             chosen[r["row"]] = r
     seconds = time.time() - start
     with open(a.json, "w") as f:
-        json.dump({"reservoirs": a.reservoirs, "seed": a.seed, "recordings": recordings,
+        json.dump({"reservoirs": a.reservoirs, "seed": a.seed, "seeds": seeds,
+                   "recordings": recordings,
                    "results": results, "chosen": {k: v["candidate"] for k, v in chosen.items()},
                    "seconds": seconds}, f, indent=1)
     lines = [
@@ -137,8 +142,17 @@ def main():
         "own test recordings (other seeds), never read here. "
         f"The search took {seconds:.0f} s.",
         "",
+        "The candidates were not all fixed in advance: a first round had the paper's settings, "
+        "other pools, spectral radius, input scaling and d_t; after seeing it, α = 0.15 and "
+        "α = 0.2 with spectral radius 0.99 (one leak rate), one and two pools and slower pools "
+        "(locations and rooms) were added. That is what development recordings are for, but it "
+        "makes a chosen row's mean here optimistic: the held-out rows of the reproduction are "
+        "the figures to quote. Means are over recordings of each recording's mean over the "
+        "reservoirs; a difference of a few hundredths of a point is within the noise.",
+        "",
         "Development recordings: " + ", ".join(f"`{os.path.basename(p)}`" for p in
-                                               recordings["events"] + recordings["localisation"]),
+                                               recordings["events"] + recordings["localisation"])
+        + f" (seeds {', '.join(map(str, seeds))}).",
         "",
     ]
     for row in dict.fromkeys(r["row"] for r in results):
@@ -148,8 +162,8 @@ def main():
                   "|---|" + "---|" * (len(names) + 2)]
         for r in rows:
             mark = "**chosen**" if chosen[row] is r else ""
-            lines.append(f"| {r['candidate']} | " + " | ".join(f"{100 * t:.1f} %" for t in r["test"])
-                         + f" | {100 * r['test_mean']:.1f} % | {mark} |")
+            lines.append(f"| {r['candidate']} | " + " | ".join(f"{100 * t:.2f} %" for t in r["test"])
+                         + f" | {100 * r['test_mean']:.2f} % | {mark} |")
         lines.append("")
     with open(a.out, "w") as f:
         f.write("\n".join(lines))

@@ -110,6 +110,10 @@ pub struct TestRuns {
     /// The development search's choices, run on these recordings beside the paper's settings.
     #[serde(default)]
     pub choices: Vec<Choice>,
+    /// The seeds of the recordings the choices were made on (a held-out run of one of these is
+    /// refused).
+    #[serde(default)]
+    pub development_seeds: Vec<u64>,
 }
 
 /// What `deploy/develop` chose for one main row on the development recordings.
@@ -123,29 +127,77 @@ pub struct Choice {
     pub flags: Vec<String>,
     /// Its mean test performance over the development recordings.
     pub test_mean: f64,
+    /// The settings `flags` give (filled by [`Choice::parse`]; not kept in experiments.json).
+    #[serde(skip)]
+    pub raw: RawConfig,
 }
 
+/// Flags a choice may not set: the protocol's, which every row shares (the plan sets the
+/// reservoirs and their seeds; the folds, world and robot are the recording's and the paper's).
+const PROTOCOL_FLAGS: [&str; 6] = [
+    "--task",
+    "--reservoirs",
+    "--seed",
+    "--folds",
+    "--world",
+    "--robot",
+];
+
 impl Choice {
-    /// The settings its flags give, parsed by the trainer's own flag definitions.
-    pub fn raw(&self) -> Result<RawConfig, String> {
+    /// A choice whose flags are parsed by the trainer's own flag definitions and checked as the
+    /// settings of `task` (the row's).
+    pub fn parse(
+        row: &str,
+        task: Task,
+        candidate: &str,
+        flags: Vec<String>,
+        test_mean: f64,
+    ) -> Result<Choice, String> {
         #[derive(clap::Parser)]
         #[command(no_binary_name = true)]
         struct Flags {
             #[command(flatten)]
             raw: RawConfig,
         }
-        let flags = <Flags as clap::Parser>::try_parse_from(&self.flags)
-            .map_err(|e| format!("row {}: flags {:?}: {e}", self.row, self.flags))?;
-        if flags.raw.task.is_some() {
-            return Err(format!("row {}: its flags may not set --task", self.row));
+        let context = || format!("row {row}, candidate '{candidate}', flags {flags:?}");
+        if let Some(f) = flags.iter().find(|f| {
+            PROTOCOL_FLAGS
+                .iter()
+                .any(|p| f.as_str() == *p || f.starts_with(&format!("{p}=")))
+        }) {
+            return Err(format!(
+                "{}: {f} is the protocol's, not a setting a row may choose (refused: {})",
+                context(),
+                PROTOCOL_FLAGS.join(", ")
+            ));
         }
-        Ok(flags.raw)
+        let parsed = <Flags as clap::Parser>::try_parse_from(&flags)
+            .map_err(|e| format!("{}: {e}", context()))?;
+        let mut check = parsed.raw.clone();
+        check.task = Some(task);
+        Settings::from_raw(check).map_err(|e| format!("{}: {e}", context()))?;
+        Ok(Choice {
+            row: row.into(),
+            candidate: candidate.into(),
+            flags,
+            test_mean,
+            raw: parsed.raw,
+        })
     }
 }
 
-/// Reads the choices of `deploy/develop`'s JSON (`docs/results/development.json`), each
-/// checked: a main row's, once, with flags the trainer takes.
-pub fn load_choices(path: &Path) -> Result<Vec<Choice>, TrainError> {
+/// `deploy/develop`'s choices and the simulator seeds of the recordings it chose on.
+#[derive(Debug, Clone, Default)]
+pub struct Development {
+    /// Per main row that has one, in the main rows' order.
+    pub choices: Vec<Choice>,
+    /// Seeds of the development recordings (none of them may be a held-out run's).
+    pub seeds: Vec<u64>,
+}
+
+/// Reads `deploy/develop`'s JSON (`docs/results/development.json`), every choice checked: a
+/// main row's, once, with settings the trainer takes.
+pub fn load_choices(path: &Path) -> Result<Development, TrainError> {
     let bad = |message: String| TrainError::Data {
         path: path.to_path_buf(),
         message,
@@ -154,11 +206,23 @@ pub fn load_choices(path: &Path) -> Result<Vec<Choice>, TrainError> {
         path: path.to_path_buf(),
         source,
     })?;
-    // Its "results" hold every candidate (row, name, flags, mean), "chosen" each row's name.
+    // Its "results" hold every candidate (row, name, flags, mean), "chosen" each row's name,
+    // "recordings" the development recordings per world.
+    #[derive(Deserialize)]
+    struct Candidate {
+        row: String,
+        candidate: String,
+        flags: Vec<String>,
+        test_mean: f64,
+    }
     #[derive(Deserialize)]
     struct File {
-        results: Vec<Choice>,
+        results: Vec<Candidate>,
         chosen: BTreeMap<String, String>,
+        #[serde(default)]
+        seeds: Option<Vec<u64>>,
+        #[serde(default)]
+        recordings: BTreeMap<String, Vec<String>>,
     }
     let file: File = serde_json::from_str(&text).map_err(|e| {
         bad(format!(
@@ -181,8 +245,16 @@ pub fn load_choices(path: &Path) -> Result<Vec<Choice>, TrainError> {
                 main.id
             )));
         };
-        c.raw().map_err(bad)?;
-        choices.push(c.clone());
+        choices.push(
+            Choice::parse(
+                &c.row,
+                main.task,
+                &c.candidate,
+                c.flags.clone(),
+                c.test_mean,
+            )
+            .map_err(bad)?,
+        );
     }
     if let Some(other) = file
         .chosen
@@ -194,7 +266,35 @@ pub fn load_choices(path: &Path) -> Result<Vec<Choice>, TrainError> {
              locations or rooms)"
         )));
     }
-    Ok(choices)
+    // The seeds as written, or (files from before they were) from deploy/develop's recording
+    // names, `<world>-s<seed>.mcap`.
+    let seeds = match file.seeds {
+        Some(s) => s,
+        None => {
+            let mut seeds = Vec::new();
+            for p in file.recordings.values().flatten() {
+                let seed = recording_name(Path::new(p))
+                    .rsplit_once("-s")
+                    .and_then(|(_, s)| s.parse::<u64>().ok())
+                    .ok_or_else(|| {
+                        bad(format!(
+                            "development recording '{p}' has no seed in its name \
+                             (<world>-s<seed>.mcap) and the file no \"seeds\""
+                        ))
+                    })?;
+                if !seeds.contains(&seed) {
+                    seeds.push(seed);
+                }
+            }
+            seeds
+        }
+    };
+    if !choices.is_empty() && seeds.is_empty() {
+        return Err(bad(
+            "no development seeds: a choice must say what it was chosen on".into(),
+        ));
+    }
+    Ok(Development { choices, seeds })
 }
 
 /// The SINAR robot's recordings, each optional.
@@ -430,7 +530,7 @@ pub fn over_runs_rows(choices: &[Choice]) -> Vec<OverRunsRow> {
             ),
             task: main.task,
             paper: main.paper.clone(),
-            raw: c.raw().unwrap_or_default(),
+            raw: c.raw.clone(),
         });
     }
     rows
@@ -670,6 +770,9 @@ pub struct ExperimentResult {
     /// a row that took an earlier row's results, or in runs before it was recorded).
     #[serde(default)]
     pub phases: protocol::Phases,
+    /// For a localisation row with a model: the map its reservoir holds ([`crate::map`]).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub map: Option<crate::map::HeldMap>,
 }
 
 /// Everything `reproduce run` measured.
@@ -836,12 +939,19 @@ pub fn run(
     let mut recordings = BTreeMap::new();
     let mut results = Vec::new();
     let mut earlier: HashMap<String, (String, Vec<protocol::ReservoirResult>)> = HashMap::new();
+    let mut held_out_seeds = Vec::new();
     for (i, e) in list.iter().enumerate() {
         let path = data
             .path(e.dataset)
             .expect("experiments() keeps present datasets");
         if !segments.contains_key(path) {
             let s = data::load(path)?;
+            if matches!(
+                e.dataset,
+                Dataset::EventsRun(_) | Dataset::LocalisationRun(_)
+            ) {
+                check_held_out(path, &s, &data.runs.development_seeds, &mut held_out_seeds)?;
+            }
             // The page's setup table shows the sensors' range, which the robot description
             // holds (the `run` metadata did before there were descriptions).
             let mut run = s.run.clone();
@@ -935,6 +1045,32 @@ pub fn run(
             )?;
             model.save(&out.join("models").join(format!("{}.safetensors", e.id)))?;
         }
+        if e.model && e.task == Task::Locations {
+            // The map its reservoir holds (the paper's section 6), over the world.
+            let map = crate::map::held_map(&settings, &prepared, &rs[0], &names)?;
+            // Distances up to the sensors' range; proximities (mostly far below 1 at a point's
+            // centre) up to the largest mean reading drawn.
+            let full_scale = match prepared.robot.ranges.first() {
+                Some(r) if r.reads == echoloc_schemas::robot::Reading::Distance => r.range_m,
+                _ => map
+                    .points
+                    .iter()
+                    .flat_map(|p| p.expected.iter().chain(&p.measured))
+                    .fold(1e-6f64, |a, b| a.max(*b)),
+            };
+            plots::held_map(
+                &out.join(format!("{}-map.png", e.id)),
+                &format!(
+                    "{}: expected (filled, from the belief) and measured (outlined) sensing per \
+                     point, last fold; full bar = {full_scale:.2}",
+                    e.id
+                ),
+                &world,
+                &map,
+                full_scale,
+            )?;
+            result.map = Some(map);
+        }
         if e.figures {
             echoloc_trainer::plots::task_figures(
                 out,
@@ -970,6 +1106,46 @@ pub fn run(
             .as_bytes(),
     )?;
     Ok(reproduction)
+}
+
+/// A held-out run must be of a seed no choice was made on, and not a repeat of another held-out
+/// run of its world (its results would be counted twice).
+fn check_held_out(
+    path: &Path,
+    s: &data::Segment,
+    development: &[u64],
+    seen: &mut Vec<(String, u64)>,
+) -> Result<(), TrainError> {
+    let bad = |message: String| TrainError::Data {
+        path: path.to_path_buf(),
+        message,
+    };
+    let world = s.run.get("world").cloned().unwrap_or_default();
+    let seed = s
+        .run
+        .get("seed")
+        .and_then(|v| v.parse::<u64>().ok())
+        .ok_or_else(|| {
+            bad("a held-out run must say its simulator seed (run metadata \"seed\")".into())
+        })?;
+    if development.contains(&seed) {
+        return Err(bad(format!(
+            "held-out run of seed {seed}, a development seed ({}): the settings it would test \
+             were chosen on it",
+            development
+                .iter()
+                .map(u64::to_string)
+                .collect::<Vec<_>>()
+                .join(", ")
+        )));
+    }
+    if seen.contains(&(world.clone(), seed)) {
+        return Err(bad(format!(
+            "a second held-out run of world {world} with seed {seed}: every run must be its own walk"
+        )));
+    }
+    seen.push((world, seed));
+    Ok(())
 }
 
 /// Fig. 5's points: (n_r, d_t, test mean, test std).
@@ -1023,6 +1199,7 @@ fn summarise(
         seconds: took.as_secs_f64(),
         same_as: None,
         phases: protocol::Phases::total(rs.iter().map(|r| r.seconds)),
+        map: None,
     }
 }
 
@@ -1162,12 +1339,15 @@ mod tests {
                 "b/p2-s102.mcap".into(),
                 "b/p2-s103.mcap".into(),
             ],
-            choices: vec![Choice {
-                row: "rooms".into(),
-                candidate: "4 pools".into(),
-                flags: vec!["--leak-rates".into(), "0.05,0.2,0.8,1".into()],
-                test_mean: 0.9,
-            }],
+            choices: vec![Choice::parse(
+                "rooms",
+                Task::Rooms,
+                "4 pools",
+                vec!["--leak-rates".into(), "0.05,0.2,0.8,1".into()],
+                0.9,
+            )
+            .unwrap()],
+            development_seeds: vec![1, 3],
         };
         let list = experiments(&Plan::of(Mode::Quick), &data);
         let rows = over_runs_rows(&data.runs.choices);
@@ -1220,9 +1400,10 @@ mod tests {
 
     fn development_file(dir: &Path, results: &str, chosen: &str) -> PathBuf {
         let p = dir.join("development.json");
+        let recordings = r#""recordings": {"localisation": ["t/p2-s1.mcap", "t/p2-s3.mcap"]}"#;
         std::fs::write(
             &p,
-            format!(r#"{{"results": [{results}], "chosen": {{{chosen}}}}}"#),
+            format!(r#"{{"results": [{results}], "chosen": {{{chosen}}}, {recordings}}}"#),
         )
         .unwrap();
         p
@@ -1241,7 +1422,10 @@ mod tests {
             RESULTS,
             r#""rooms": "sr", "locations": "2 pools""#,
         );
-        let choices = load_choices(&p).unwrap();
+        let development = load_choices(&p).unwrap();
+        // From deploy/develop's recording names, in a file from before it wrote the seeds.
+        assert_eq!(development.seeds, [1, 3]);
+        let choices = development.choices;
         // In the main rows' order, not the file's.
         assert_eq!(
             choices.iter().map(|c| c.row.as_str()).collect::<Vec<_>>(),
@@ -1281,7 +1465,22 @@ mod tests {
             (
                 r#"{"row": "rooms", "candidate": "x", "flags": ["--task", "events"], "test_mean": 0.9}"#,
                 r#""rooms": "x""#,
-                "may not set --task",
+                "--task is the protocol's",
+            ),
+            (
+                r#"{"row": "rooms", "candidate": "x", "flags": ["--reservoirs=3"], "test_mean": 0.9}"#,
+                r#""rooms": "x""#,
+                "--reservoirs=3 is the protocol's",
+            ),
+            (
+                r#"{"row": "rooms", "candidate": "x", "flags": ["--leak-rates", "0"], "test_mean": 0.9}"#,
+                r#""rooms": "x""#,
+                "leak",
+            ),
+            (
+                r#"{"row": "rooms", "candidate": "x", "flags": ["--spectral-radius", "-1"], "test_mean": 0.9}"#,
+                r#""rooms": "x""#,
+                "spectral",
             ),
         ] {
             let p = development_file(dir.path(), results, chosen);
@@ -1291,10 +1490,59 @@ mod tests {
                 "{want:?} not in {e}"
             );
         }
+        // A choice that cannot say what it was chosen on.
+        std::fs::write(
+            dir.path().join("development.json"),
+            format!(r#"{{"results": [{RESULTS}], "chosen": {{"rooms": "sr"}}}}"#),
+        )
+        .unwrap();
+        let e = load_choices(&dir.path().join("development.json"))
+            .unwrap_err()
+            .to_string();
+        assert!(e.contains("no development seeds"), "{e}");
         std::fs::write(dir.path().join("development.json"), "{}").unwrap();
         let e = load_choices(&dir.path().join("development.json"))
             .unwrap_err()
             .to_string();
         assert!(e.contains("not a deploy/develop output"), "{e}");
+    }
+
+    #[test]
+    fn a_held_out_run_of_a_development_seed_or_a_repeat_is_refused() {
+        let segment = |seed: &str| data::Segment {
+            path: "p2-s.mcap".into(),
+            frames: Vec::new(),
+            truth: Vec::new(),
+            gaps: 0,
+            missing: 0,
+            run: BTreeMap::from([
+                ("world".to_string(), "p2".to_string()),
+                ("seed".to_string(), seed.to_string()),
+            ]),
+            robot: echoloc_schemas::Robot::epuck(0.15).unwrap(),
+        };
+        let mut seen = Vec::new();
+        let dev = [1, 3, 4, 5];
+        let p = Path::new("r/p2-s101.mcap");
+        check_held_out(p, &segment("101"), &dev, &mut seen).unwrap();
+        check_held_out(p, &segment("102"), &dev, &mut seen).unwrap();
+        let e = check_held_out(p, &segment("101"), &dev, &mut seen)
+            .unwrap_err()
+            .to_string();
+        assert!(
+            e.contains("second held-out run of world p2 with seed 101"),
+            "{e}"
+        );
+        let e = check_held_out(p, &segment("4"), &dev, &mut seen)
+            .unwrap_err()
+            .to_string();
+        assert!(
+            e.contains("seed 4, a development seed (1, 3, 4, 5)") && e.contains("p2-s101"),
+            "{e}"
+        );
+        let e = check_held_out(p, &segment("x"), &dev, &mut seen)
+            .unwrap_err()
+            .to_string();
+        assert!(e.contains("simulator seed"), "{e}");
     }
 }

@@ -10,5 +10,6 @@
 
 pub mod experiments;
 pub mod kidnap;
+pub mod map;
 pub mod page;
 pub mod plots;

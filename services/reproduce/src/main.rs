@@ -132,9 +132,25 @@ fn run() -> anyhow::Result<()> {
             development,
             out,
         } => {
-            let choices = match &development {
-                Some(p) => experiments::load_choices(p)?,
-                None => Vec::new(),
+            let development = match &development {
+                Some(p) => {
+                    let d = experiments::load_choices(p)?;
+                    let chosen: Vec<&str> = d.choices.iter().map(|c| c.row.as_str()).collect();
+                    let missing: Vec<String> = experiments::over_runs_rows(&[])
+                        .into_iter()
+                        .map(|r| r.id)
+                        .filter(|id| !chosen.contains(&id.as_str()))
+                        .collect();
+                    if !missing.is_empty() {
+                        eprintln!(
+                            "reproduce: note: {} chose nothing for {}: no -beyond row for it",
+                            p.display(),
+                            missing.join(", ")
+                        );
+                    }
+                    d
+                }
+                None => experiments::Development::default(),
             };
             let plan = experiments::Plan::of(mode);
             let data = experiments::Datasets {
@@ -152,7 +168,8 @@ fn run() -> anyhow::Result<()> {
                 runs: experiments::TestRuns {
                     events: events_run,
                     localisation: localisation_run,
-                    choices,
+                    choices: development.choices,
+                    development_seeds: development.seeds,
                 },
             };
             faer::set_global_parallelism(faer::Par::Seq);

@@ -5,6 +5,7 @@
 
 use crate::experiments::{paper_row, ExperimentResult, Mode, Reproduction};
 use crate::kidnap::KidnapReport;
+use echoloc_schemas::Task;
 use echoloc_trainer::report::MeanStd;
 use echoloc_trainer::TrainError;
 use serde::Deserialize;
@@ -109,19 +110,11 @@ fn row_of(e: &ExperimentResult, name: &str, classes: usize) -> String {
 /// Where each row stands against the paper's test figure.
 fn verdict(e: &ExperimentResult) -> String {
     match paper_row(&e.id) {
-        Some(p) if e.test.mean >= p.test => format!(
-            "{}: {} ≥ the paper's {} (+{:.1} points)",
-            e.id,
-            pct(e.test.mean),
-            pct(p.test),
-            100.0 * (e.test.mean - p.test)
-        ),
         Some(p) => format!(
-            "{}: {} < the paper's {} (−{:.1} points)",
+            "{}: {} {}",
             e.id,
             pct(e.test.mean),
-            pct(p.test),
-            100.0 * (p.test - e.test.mean)
+            against(e.test.mean, p.test)
         ),
         None => String::new(),
     }
@@ -202,8 +195,8 @@ pub fn check(r: &Reproduction) -> Result<(), String> {
 pub fn markdown(r: &Reproduction, inp: &PageInputs) -> String {
     let mut m = String::new();
     for section in [
-        setup, table3, table5, table6, sinar, fig5, kidnapping, extra_rows, over_runs, summary,
-        timing,
+        setup, table3, table5, table6, sinar, fig5, kidnapping, held_maps, extra_rows, over_runs,
+        summary, timing,
     ] {
         section(&mut m, r, inp);
     }
@@ -449,18 +442,6 @@ fn table5(m: &mut String, r: &Reproduction, inp: &PageInputs) {
         ],
         0,
     );
-    for o in &r.over_runs {
-        if let Some(p) = paper_row(&o.paper) {
-            let _ = writeln!(
-                m,
-                "- {} over {} held-out runs: {} {}",
-                o.id,
-                o.runs.len(),
-                pct(o.test.mean),
-                against(o.test.mean, p.test)
-            );
-        }
-    }
     if let (Some(one), Some(three)) = (r.get("locations-one-leak"), r.get("locations")) {
         let _ = writeln!(
             m,
@@ -871,44 +852,164 @@ fn extra_rows(m: &mut String, r: &Reproduction, inp: &PageInputs) {
     }
 }
 
+/// The maps the localisation rows' reservoirs hold ([`crate::map`]).
+fn held_maps(m: &mut String, r: &Reproduction, inp: &PageInputs) {
+    let maps: Vec<(&ExperimentResult, &crate::map::HeldMap)> = r
+        .experiments
+        .iter()
+        .filter_map(|e| e.map.as_ref().map(|h| (e, h)))
+        .collect();
+    if maps.is_empty() {
+        return;
+    }
+    *m += "## The map the reservoir holds (section 6: the localisation system run backwards)\n\n";
+    *m += "The paper's section 6 runs a trained localisation system backwards, locations in and \
+           sensor readings out, to read the map its reservoir holds. Here the backwards system is \
+           a reservoir of the row's settings and draws, fed the location code of each block, with \
+           a ridge readout to the range sensors. It is fitted on the true locations of every fold \
+           but the last (λ chosen on the fold before it), then driven through the last fold by \
+           what the forward system believed there: the cross-validated predictions of the row's \
+           first reservoir, whose readout never saw that fold. R² is against the training \
+           blocks' mean sensing: 0 is knowing nothing of where the robot is.\n\n";
+    for (e, h) in maps {
+        let mut worst: Vec<(&str, f64)> = h
+            .points
+            .iter()
+            .filter(|p| p.blocks > 0)
+            .map(|p| {
+                let d = p
+                    .expected
+                    .iter()
+                    .zip(&p.measured)
+                    .map(|(a, b)| (a - b).abs())
+                    .fold(0.0, f64::max);
+                (p.name.as_str(), d)
+            })
+            .collect();
+        worst.sort_by(|a, b| b.1.total_cmp(&a.1));
+        let absent = h.points.iter().filter(|p| p.blocks == 0).count();
+        let _ = writeln!(
+            m,
+            "**{}**: fitted on {} blocks (λ = {:e}), driven through the last fold's {} blocks \
+             by a belief that was right at {} of them. It explains R² = {:.2} of each block's \
+             sensing ({:.2} driven by the true locations) and R² = {:.2} of the mean sensing at \
+             each point ({} of {} points are in the last fold{}). Furthest from what was measured \
+             (largest difference on one sensor): {}.\n",
+            e.id,
+            h.train_blocks,
+            h.lambda,
+            h.test_blocks,
+            pct(h.belief_right),
+            h.r2_blocks,
+            h.r2_blocks_from_truth,
+            h.r2_points,
+            h.points.len() - absent,
+            h.points.len(),
+            if absent > 0 {
+                "; the others have no bars"
+            } else {
+                ""
+            },
+            worst
+                .iter()
+                .take(3)
+                .map(|(n, d)| format!("point {n} by {d:.2}"))
+                .collect::<Vec<_>>()
+                .join(", ")
+        );
+        let _ = writeln!(
+            m,
+            "![{} map]({})\n",
+            e.id,
+            fig(inp, &format!("{}-map.png", e.id))
+        );
+    }
+}
+
 /// "≥ the paper's 85.1 % (+1.2 points)" or "< … (−…)".
 fn against(test: f64, paper: f64) -> String {
-    if test >= paper {
+    // As shown: to the tenth of a point, so that "85.1 %" is never "< the paper's 85.1 %".
+    let diff = tenths(test) - tenths(paper);
+    if diff >= 0 {
         format!(
             "≥ the paper's {} (+{:.1} points)",
             pct(paper),
-            100.0 * (test - paper)
+            diff as f64 / 10.0
         )
     } else {
         format!(
             "< the paper's {} (−{:.1} points)",
             pct(paper),
-            100.0 * (paper - test)
+            -diff as f64 / 10.0
         )
     }
 }
 
+/// A fraction in tenths of a percentage point, as the page shows it.
+fn tenths(x: f64) -> i64 {
+    (1000.0 * x).round() as i64
+}
+
 /// The main rows, and the development search's, over the held-out recordings.
 fn over_runs(m: &mut String, r: &Reproduction, _inp: &PageInputs) {
-    let Some(first) = r.over_runs.first() else {
+    if r.over_runs.is_empty() {
         return;
+    }
+    // Per world: how many held-out runs, of how many frames each.
+    let world = |task: Task| {
+        let o = r.over_runs.iter().find(|o| o.task == task)?;
+        let frames: Vec<usize> = o
+            .runs
+            .iter()
+            .filter_map(|id| r.get(id))
+            .filter_map(|e| r.recordings.get(&e.recording).map(|(_, n)| *n))
+            .collect();
+        let (lo, hi) = (frames.iter().min()?, frames.iter().max()?);
+        let size = if lo == hi {
+            format!("{lo} frames")
+        } else {
+            format!("{lo}–{hi} frames")
+        };
+        Some(format!(
+            "{} {} recordings ({size} each, seeds {})",
+            o.runs.len(),
+            if task == Task::Events { "p1" } else { "p2" },
+            o.recordings
+                .iter()
+                .map(|(_, seed)| seed.as_str())
+                .collect::<Vec<_>>()
+                .join(", ")
+        ))
     };
+    let worlds: Vec<String> = [Task::Events, Task::Locations]
+        .into_iter()
+        .filter_map(world)
+        .collect();
+    let dev = &r.datasets.runs.development_seeds;
+    *m += "## Over held-out runs\n\n";
     let _ = writeln!(
         m,
-        "## Over held-out runs: {} recordings per world × {} reservoirs
-",
-        first.runs.len(),
-        r.plan.reservoirs
+        "One recording is one random walk, and the walk the robot happened to drive moves a row \
+         by more than the spread over reservoirs. So the main rows are run again, {} reservoirs \
+         each, on held-out recordings, none of which chose anything: {}. Beside each main row is the same task \
+         with the setting `deploy/develop` chose on development recordings ({}; its search is \
+         `docs/development.md`). \"Over runs\" is the mean ± std over every recording × \
+         reservoir; \"between runs\" the mean ± std of the recordings' own means (population \
+         stds, as everywhere on this page: over 5 runs about 11 % below a sample std).\n",
+        r.plan.reservoirs,
+        worlds.join(" and "),
+        if dev.is_empty() {
+            "no development search was given".to_string()
+        } else {
+            format!(
+                "seeds {}",
+                dev.iter()
+                    .map(u64::to_string)
+                    .collect::<Vec<_>>()
+                    .join(", ")
+            )
+        }
     );
-    *m += "One recording is one random walk, and the walk the robot happened to drive moves a \
-           row by more than the spread over reservoirs. So the main rows are run again on \
-           recordings of their own (p1 for events, p2 for locations and rooms, the sizes of \
-           the rows above, other simulator seeds), none of which chose anything. Beside each \
-           main row is the same task with the setting `deploy/develop` chose on development \
-           recordings (seeds 1, 3, 4, 5, never these; its search is \
-           `docs/development.md`). \"Over runs\" is the mean ± std over every \
-           recording × reservoir; \"between runs\" the mean ± std of the recordings' own \
-           means.\n\n";
     *m += "| row | paper | seed 1 (above) | over runs: train | over runs: test | between runs | \
            per recording (seed: test) | at or above the paper |\n\
            |---|---|---|---|---|---|---|---|\n";
@@ -925,7 +1026,11 @@ fn over_runs(m: &mut String, r: &Reproduction, _inp: &PageInputs) {
             })
             .collect();
         let holds = paper.as_ref().map_or("-".to_string(), |p| {
-            let n = o.run_means.iter().filter(|&&t| t >= p.test).count();
+            let n = o
+                .run_means
+                .iter()
+                .filter(|&&t| tenths(t) >= tenths(p.test))
+                .count();
             format!("{n} of {} runs", o.run_means.len())
         });
         let _ = writeln!(
@@ -1063,6 +1168,7 @@ mod tests {
             seconds: 1.0,
             same_as: None,
             phases: Default::default(),
+            map: None,
         }
     }
 
@@ -1273,15 +1379,16 @@ mod tests {
     fn the_rows_over_runs_are_set_beside_the_paper_run_by_run() {
         use crate::experiments::OverRuns;
         let mut rows = vec![result("locations", Task::Locations, 0.80, 0.06)];
+        let mut recordings = BTreeMap::new();
         for (seed, t) in [(101, 0.84), (102, 0.88)] {
-            rows.push(result(
-                &format!("locations@p2-s{seed}"),
-                Task::Locations,
-                t,
-                0.06,
-            ));
+            let mut e = result(&format!("locations@p2-s{seed}"), Task::Locations, t, 0.06);
+            e.recording = format!("r/p2-s{seed}.mcap");
+            recordings.insert(e.recording.clone(), (BTreeMap::new(), 40000));
+            rows.push(e);
         }
         let mut r = reproduction(rows);
+        r.recordings = recordings;
+        r.datasets.runs.development_seeds = vec![1, 3, 4, 5];
         r.over_runs.push(OverRuns {
             id: "locations".into(),
             label: "locations, 3 pools".into(),
@@ -1322,7 +1429,8 @@ mod tests {
             },
         );
         for want in [
-            "## Over held-out runs: 2 recordings per world × 3 reservoirs",
+            "3 reservoirs each, on held-out recordings, none of which chose anything: 2 p2 recordings (40000 frames each, seeds 101, 102).",
+            "development recordings (seeds 1, 3, 4, 5;",
             "| locations, 3 pools | 85.1 % | 80.0 % | 97.0 ± 1.0 % | 86.0 ± 2.1 % | 86.0 ± 2.0 % | 101: 84.0, 102: 88.0 | 1 of 2 runs |",
             "- locations over 2 held-out runs: 86.0 % ≥ the paper's 85.1 % (+0.9 points)",
         ] {
@@ -1332,5 +1440,18 @@ mod tests {
         r.experiments[2].test.mean = 0.3;
         let e = check(&r).unwrap_err();
         assert!(e.contains("locations@p2-s102"), "{e}");
+    }
+
+    #[test]
+    fn a_row_is_held_against_the_paper_as_the_page_shows_both() {
+        assert_eq!(
+            against(0.85096, 0.851),
+            "≥ the paper's 85.1 % (+0.0 points)"
+        );
+        assert_eq!(
+            against(0.85049, 0.851),
+            "< the paper's 85.1 % (−0.1 points)"
+        );
+        assert_eq!(against(0.8634, 0.851), "≥ the paper's 85.1 % (+1.2 points)");
     }
 }

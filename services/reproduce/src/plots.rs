@@ -171,6 +171,109 @@ pub fn kidnappings(
     Ok(path.to_path_buf())
 }
 
+/// The map the reservoir holds ([`crate::map`]) over the world: the rooms' outlines, and at
+/// each point of the last fold a bar per range sensor, in the robot's order: filled, what the
+/// backwards system expected there from the forward system's belief; outlined, what the robot
+/// measured. Bar heights are the reading over `full_scale` (proximity 1, or the sensor range).
+pub fn held_map(
+    path: &Path,
+    title: &str,
+    world: &echoloc_world::World,
+    map: &crate::map::HeldMap,
+    full_scale: f64,
+) -> Result<PathBuf, TrainError> {
+    font()?;
+    let (mut x0, mut x1, mut y0, mut y1) = (f64::MAX, f64::MIN, f64::MAX, f64::MIN);
+    let corners = world
+        .rooms
+        .iter()
+        .flat_map(|r| r.polygon.iter().copied())
+        .chain(world.points.iter().map(|p| [p.x, p.y]));
+    for [x, y] in corners {
+        (x0, x1, y0, y1) = (x0.min(x), x1.max(x), y0.min(y), y1.max(y));
+    }
+    // A group of bars is as wide as 0.7 of the closest two points' spacing.
+    let mut spacing = f64::MAX;
+    for (i, a) in world.points.iter().enumerate() {
+        for b in &world.points[i + 1..] {
+            spacing = spacing.min((a.x - b.x).hypot(a.y - b.y));
+        }
+    }
+    if !spacing.is_finite() || spacing == f64::MAX {
+        spacing = 0.1 * (x1 - x0).max(y1 - y0);
+    }
+    let group = 0.7 * spacing;
+    let bar = group / map.sensors.len().max(1) as f64;
+    let height = 0.6 * spacing;
+    let pad = 0.05 * (x1 - x0).max(y1 - y0);
+    let (x0, x1, y0, y1) = (x0 - pad, x1 + pad, y0 - pad, y1 + pad + height);
+    let side = 1000;
+    let aspect = (y1 - y0) / (x1 - x0);
+    let root =
+        BitMapBackend::new(path, (side, (side as f64 * aspect) as u32 + 80)).into_drawing_area();
+    root.fill(&WHITE).map_err(|e| plot_err(path, e))?;
+    let mut chart = ChartBuilder::on(&root)
+        .caption(title, ("sans-serif", 20))
+        .margin(12)
+        .x_label_area_size(40)
+        .y_label_area_size(50)
+        .build_cartesian_2d(x0..x1, y0..y1)
+        .map_err(|e| plot_err(path, e))?;
+    chart
+        .configure_mesh()
+        .disable_mesh()
+        .x_desc("x (m)")
+        .y_desc("y (m)")
+        .label_style(("sans-serif", 14))
+        .draw()
+        .map_err(|e| plot_err(path, e))?;
+    let grey = RGBColor(150, 150, 150);
+    for room in &world.rooms {
+        let mut outline: Vec<(f64, f64)> = room.polygon.iter().map(|[x, y]| (*x, *y)).collect();
+        if let Some(first) = outline.first().copied() {
+            outline.push(first);
+        }
+        chart
+            .draw_series(std::iter::once(PathElement::new(
+                outline,
+                grey.stroke_width(1),
+            )))
+            .map_err(|e| plot_err(path, e))?;
+    }
+    let blue = RGBColor(40, 90, 200);
+    let scale = |v: f64| height * (v / full_scale).clamp(0.0, 1.0);
+    for (p, at) in world.points.iter().zip(&map.points) {
+        chart
+            .draw_series(std::iter::once(Circle::new((p.x, p.y), 3, BLACK.filled())))
+            .map_err(|e| plot_err(path, e))?;
+        chart
+            .draw_series(std::iter::once(Text::new(
+                p.name.clone(),
+                (p.x - group / 2.0, p.y - 0.02 * spacing),
+                ("sans-serif", 13),
+            )))
+            .map_err(|e| plot_err(path, e))?;
+        if at.blocks == 0 {
+            continue;
+        }
+        for (i, (e, m)) in at.expected.iter().zip(&at.measured).enumerate() {
+            let left = p.x - group / 2.0 + i as f64 * bar;
+            let right = left + 0.85 * bar;
+            chart
+                .draw_series([
+                    Rectangle::new([(left, p.y), (right, p.y + scale(*e))], blue.filled()),
+                    Rectangle::new(
+                        [(left, p.y), (right, p.y + scale(*m))],
+                        BLACK.stroke_width(1),
+                    ),
+                ])
+                .map_err(|e| plot_err(path, e))?;
+        }
+    }
+    root.present().map_err(|e| plot_err(path, e))?;
+    Ok(path.to_path_buf())
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -202,5 +305,37 @@ mod tests {
         )
         .unwrap();
         assert_eq!(&std::fs::read(&k).unwrap()[1..4], b"PNG");
+    }
+
+    #[test]
+    fn the_held_map_is_drawn_over_the_world() {
+        let world = echoloc_world::load_reference("p2").unwrap();
+        let points = world
+            .points
+            .iter()
+            .enumerate()
+            .map(|(i, p)| crate::map::PointSensing {
+                name: p.name.clone(),
+                blocks: if i == 3 { 0 } else { 10 },
+                expected: if i == 3 { vec![] } else { vec![0.2; 8] },
+                expected_from_truth: if i == 3 { vec![] } else { vec![0.3; 8] },
+                measured: if i == 3 { vec![] } else { vec![0.25; 8] },
+            })
+            .collect();
+        let map = crate::map::HeldMap {
+            sensors: (0..8).map(|i| format!("ps{i}")).collect(),
+            train_blocks: 3400,
+            test_blocks: 570,
+            lambda: 1.0,
+            belief_right: 0.8,
+            r2_blocks: 0.5,
+            r2_blocks_from_truth: 0.6,
+            r2_points: 0.7,
+            points,
+        };
+        let dir = tempfile::tempdir().unwrap();
+        let p = dir.path().join("m.png");
+        held_map(&p, "map", &world, &map, 1.0).unwrap();
+        assert_eq!(&std::fs::read(&p).unwrap()[1..4], b"PNG");
     }
 }
