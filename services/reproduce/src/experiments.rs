@@ -940,26 +940,25 @@ pub fn run(
     let mut results = Vec::new();
     let mut earlier: HashMap<String, (String, Vec<protocol::ReservoirResult>)> = HashMap::new();
     let mut held_out_seeds = Vec::new();
+    // The held-out runs are read and checked first: a wrong one fails in seconds, not after the
+    // rows before it.
+    for path in data.runs.events.iter().chain(&data.runs.localisation) {
+        if segments.contains_key(path) {
+            return Err(TrainError::Data {
+                path: path.clone(),
+                message: "given twice as a held-out run: its rows would be counted twice".into(),
+            });
+        }
+        let s = data::load(path)?;
+        check_held_out(path, &s, &data.runs.development_seeds, &mut held_out_seeds)?;
+        keep(path, s, &mut segments, &mut recordings);
+    }
     for (i, e) in list.iter().enumerate() {
         let path = data
             .path(e.dataset)
             .expect("experiments() keeps present datasets");
         if !segments.contains_key(path) {
-            let s = data::load(path)?;
-            if matches!(
-                e.dataset,
-                Dataset::EventsRun(_) | Dataset::LocalisationRun(_)
-            ) {
-                check_held_out(path, &s, &data.runs.development_seeds, &mut held_out_seeds)?;
-            }
-            // The page's setup table shows the sensors' range, which the robot description
-            // holds (the `run` metadata did before there were descriptions).
-            let mut run = s.run.clone();
-            if let Some(r) = s.robot.ranges.first() {
-                run.insert("sensor_range_m".into(), r.range_m.to_string());
-            }
-            recordings.insert(path.display().to_string(), (run, s.frames.len()));
-            segments.insert(path.to_path_buf(), s);
+            keep(path, data::load(path)?, &mut segments, &mut recordings);
         }
         let seg = std::slice::from_ref(&segments[path]);
         let mut raw = e.raw.clone();
@@ -1106,6 +1105,23 @@ pub fn run(
             .as_bytes(),
     )?;
     Ok(reproduction)
+}
+
+/// Keeps a loaded recording for the rows that read it, and its metadata and frames for the page.
+fn keep(
+    path: &Path,
+    s: data::Segment,
+    segments: &mut BTreeMap<PathBuf, data::Segment>,
+    recordings: &mut BTreeMap<String, (BTreeMap<String, String>, usize)>,
+) {
+    // The page's setup table shows the sensors' range, which the robot description holds (the
+    // `run` metadata did before there were descriptions).
+    let mut run = s.run.clone();
+    if let Some(r) = s.robot.ranges.first() {
+        run.insert("sensor_range_m".into(), r.range_m.to_string());
+    }
+    recordings.insert(path.display().to_string(), (run, s.frames.len()));
+    segments.insert(path.to_path_buf(), s);
 }
 
 /// A held-out run must be of a seed no choice was made on, and not a repeat of another held-out
