@@ -12,12 +12,11 @@
 //! own belief, and is set against what the robot measured at the same blocks.
 
 use echoloc_reservoir::esn::{Reservoir, ReservoirConfig};
-use echoloc_reservoir::readout::design;
+use echoloc_reservoir::readout::{design, RidgeSystem};
 use echoloc_trainer::protocol::{fold_bounds, reservoir_config, Prepared, ReservoirResult};
 use echoloc_trainer::{Settings, TrainError};
 use faer::linalg::matmul::matmul;
-use faer::linalg::solvers::Solve;
-use faer::{Accum, Mat, MatRef, Par, Side};
+use faer::{Accum, Mat, MatRef, Par};
 use serde::{Deserialize, Serialize};
 
 /// The ridge λ grid of the backwards readout (chosen on the validation fold).
@@ -72,20 +71,30 @@ fn code(label: i32, classes: usize) -> Vec<f32> {
         .collect()
 }
 
-/// The ridge solution W ((n+1) × outputs) of X W ≈ Y, the bias (last column of X) unpenalised.
+/// The ridge solution W ((n+1) × outputs) of X W ≈ Y, the bias (last column of X) unpenalised:
+/// the readout's own ridge system, with the sensors as targets.
 fn ridge(x: MatRef<'_, f64>, y: MatRef<'_, f64>, lambda: f64) -> Result<Mat<f64>, String> {
     let n1 = x.ncols();
-    let mut a = Mat::<f64>::zeros(n1, n1);
-    matmul(a.as_mut(), Accum::Replace, x.transpose(), x, 1.0, Par::Seq);
-    for i in 0..n1 - 1 {
-        a[(i, i)] += lambda;
-    }
-    let mut b = Mat::<f64>::zeros(n1, y.ncols());
-    matmul(b.as_mut(), Accum::Replace, x.transpose(), y, 1.0, Par::Seq);
-    let llt = a
-        .llt(Side::Lower)
-        .map_err(|e| format!("X'X + {lambda}·I is not positive definite ({e:?})"))?;
-    Ok(llt.solve(b))
+    let mut xtx = Mat::<f64>::zeros(n1, n1);
+    matmul(
+        xtx.as_mut(),
+        Accum::Replace,
+        x.transpose(),
+        x,
+        1.0,
+        Par::Seq,
+    );
+    let mut xty = Mat::<f64>::zeros(n1, y.ncols());
+    matmul(
+        xty.as_mut(),
+        Accum::Replace,
+        x.transpose(),
+        y,
+        1.0,
+        Par::Seq,
+    );
+    let system = RidgeSystem::of_xtx(&xtx, lambda).map_err(|e| e.to_string())?;
+    Ok(system.solve(xty.as_ref()))
 }
 
 fn product(x: MatRef<'_, f64>, w: &Mat<f64>) -> Mat<f64> {

@@ -179,14 +179,19 @@ pub struct RidgeSystem {
 impl RidgeSystem {
     /// Factors X'X + λI of `gram` (the bias is not penalised).
     pub fn factor(gram: &Gram, lambda: f64) -> Result<RidgeSystem, ReservoirError> {
+        RidgeSystem::of_xtx(&gram.xtx, lambda)
+    }
+
+    /// Factors X'X + λI for any X'X whose last row and column are the bias's (not penalised).
+    pub fn of_xtx(xtx: &Mat<f64>, lambda: f64) -> Result<RidgeSystem, ReservoirError> {
         if !(lambda.is_finite() && lambda >= 0.0) {
             return Err(ReservoirError::Config {
                 field: "lambda".into(),
                 message: format!("{lambda}: expected a finite value >= 0"),
             });
         }
-        let n1 = gram.xtx.nrows();
-        let mut a = gram.xtx.clone();
+        let n1 = xtx.nrows();
+        let mut a = xtx.clone();
         for i in 0..n1 - 1 {
             a[(i, i)] += lambda;
         }
@@ -196,6 +201,11 @@ impl RidgeSystem {
             ))
         })?;
         Ok(RidgeSystem { llt })
+    }
+
+    /// The weights W of (X'X + λI) W = `xty`, for any targets (a regression's, too).
+    pub fn solve(&self, xty: MatRef<'_, f64>) -> Mat<f64> {
+        self.llt.solve(xty)
     }
 
     /// The readout of `gram`'s rows with ±1 targets, Fisher-labelled if `fisher`.
