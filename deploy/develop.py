@@ -64,6 +64,29 @@ CANDIDATES = [
     ("rooms", "4 pools α = 0.01, 0.05, 0.2, 1", ["--leak-rates", "0.01,0.05,0.2,1"]),
     ("rooms", "4 pools α = 0.05, 0.2, 0.8, 1, spectral radius 0.99",
      ["--leak-rates", "0.05,0.2,0.8,1", "--spectral-radius", "0.99"]),
+    # Third round (issue 16, item 2): band-pass neurons, each pool's band from β to α, fixed
+    # before any band-pass result was seen. Not for the one-leak-rate row: a band-pass neuron
+    # has two rates.
+    ("events", "band-pass: α = 0.05, 0.8, 1, β = 0.005, 0.08, 0.1",
+     ["--leak-rates", "0.05,0.8,1", "--band-rates", "0.005,0.08,0.1"]),
+    ("events", "band-pass: α = 0.05, 0.8, 1, β = 0, 0.02, 0.2",
+     ["--leak-rates", "0.05,0.8,1", "--band-rates", "0,0.02,0.2"]),
+    ("events", "band-pass: α = 0.8, β = 0.05", ["--leak-rates", "0.8", "--band-rates", "0.05"]),
+    ("locations", "band-pass: α = 0.1, 0.3, 1, β = 0.01, 0.03, 0.1",
+     ["--leak-rates", "0.1,0.3,1", "--band-rates", "0.01,0.03,0.1"]),
+    ("locations", "band-pass: α = 0.1, 0.2, 0.3, β = 0.01, 0.02, 0.03",
+     ["--leak-rates", "0.1,0.2,0.3", "--band-rates", "0.01,0.02,0.03"]),
+    ("locations", "band-pass: α = 0.1, 0.2, 0.3, 1, β = 0, 0, 0.03, 0.1",
+     ["--leak-rates", "0.1,0.2,0.3,1", "--band-rates", "0,0,0.03,0.1"]),
+    ("locations", "band-pass: α = 0.05, 0.2, 0.8, 1, β = 0.005, 0.02, 0.08, 0.2",
+     ["--leak-rates", "0.05,0.2,0.8,1", "--band-rates", "0.005,0.02,0.08,0.2"]),
+    ("rooms", "band-pass: α = 0.05, 0.2, 1, β = 0.005, 0.02, 0.1",
+     ["--leak-rates", "0.05,0.2,1", "--band-rates", "0.005,0.02,0.1"]),
+    ("rooms", "band-pass: α = 0.1, 0.3, 1, β = 0, 0.03, 0.1",
+     ["--leak-rates", "0.1,0.3,1", "--band-rates", "0,0.03,0.1"]),
+    ("rooms", "band-pass: α = 0.1, β = 0.01", ["--leak-rates", "0.1", "--band-rates", "0.01"]),
+    ("rooms", "band-pass: α = 0.02, 0.1, 0.5, 1, β = 0.002, 0.01, 0.05, 0.2",
+     ["--leak-rates", "0.02,0.1,0.5,1", "--band-rates", "0.002,0.01,0.05,0.2"]),
 ]
 
 
@@ -145,8 +168,10 @@ def main():
         "The candidates were not all fixed in advance: a first round had the paper's settings, "
         "other pools, spectral radius, input scaling and d_t; after seeing it, α = 0.15 and "
         "α = 0.2 with spectral radius 0.99 (one leak rate), one and two pools and slower pools "
-        "(locations and rooms) were added. That is what development recordings are for, but it "
-        "makes a chosen row's mean here optimistic: the held-out rows of the reproduction are "
+        "(locations and rooms) were added. A third round added band-pass neurons (each pool's "
+        "neurons with a second low-pass stage of rate β, keeping the band between β and α), "
+        "written before any band-pass result was seen. That is what development recordings are "
+        "for, but it makes a chosen row's mean here optimistic: the held-out rows of the reproduction are "
         "the figures to quote. Means are over recordings of each recording's mean over the "
         "reservoirs; a difference of a few hundredths of a point is within the noise.",
         "",

@@ -122,7 +122,17 @@ fn progress_mark(prefix: &Prefix, victim: &str) -> u64 {
 #[test]
 fn chaos_kills_of_every_service_and_the_supervisor_lose_nothing_uncounted_in_a_lossless_run() {
     let dir = tempfile::tempdir().unwrap();
-    let (model, _) = model(dir.path());
+    // Band-pass neurons: a killed reservoir service's successor must resume both stages (x and
+    // y) for its predictions to equal the offline ones.
+    let (model, _) = model_with(dir.path(), "p2", 2000, &["--band-rates", "0.01,0.1,0"]);
+    assert_eq!(
+        echoloc_reservoir::model::Model::load(&model)
+            .unwrap()
+            .reservoir
+            .band_rates()
+            .len(),
+        100
+    );
     let prefix = Prefix::new("chaos");
     let frames: u64 = 24_000;
     let out = dir.path().join("chaos.mcap");

@@ -71,6 +71,11 @@ fn impossible_settings_are_refused_before_anything_is_written() {
             1,
         ),
         (vec!["--task", "rooms", "--lambdas=-1"], "lambdas: -1", 1),
+        (
+            vec!["--task", "rooms", "--band-rates", "0.01,0.9,0"],
+            "band-rates: 0.9 for a pool of leak rate 0.8",
+            1,
+        ),
         (vec![], "task: missing", 1),
         (vec!["--task", "walls"], "'walls' for '--task <TASK>'", 2),
         (

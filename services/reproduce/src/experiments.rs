@@ -744,6 +744,9 @@ pub struct ExperimentResult {
     pub neurons: usize,
     /// Leak rates of the pools.
     pub leak_rates: Vec<f64>,
+    /// Rates of the pools' band-pass stages (empty: leaky neurons, the paper).
+    #[serde(default, skip_serializing_if = "Vec::is_empty")]
+    pub band_rates: Vec<f64>,
     /// How W_res was stored (`int8`, `f32`, or `bf16` in runs before it was retired; empty in runs before it was recorded).
     #[serde(default)]
     pub storage: String,
@@ -1000,6 +1003,12 @@ pub fn run(
             earlier.insert(key, (e.id.clone(), kept));
         }
         if e.reference {
+            // ReservoirPy's reservoir is the leaky one: it would run another one than ours.
+            assert!(
+                settings.reservoir.band_rates.is_empty(),
+                "{}: a ReservoirPy reference of band-pass neurons",
+                e.id
+            );
             let export = ReferenceExport {
                 id: &e.id,
                 task: e.task,
@@ -1201,6 +1210,7 @@ fn summarise(
             Features::Inputs => 0,
         },
         leak_rates: settings.reservoir.leak_rates.clone(),
+        band_rates: settings.reservoir.band_rates.clone(),
         storage: serde_json::to_value(settings.reservoir.storage())
             .ok()
             .and_then(|v| v.as_str().map(str::to_string))

@@ -1151,6 +1151,7 @@ mod tests {
             d_t: 10,
             neurons: 800,
             leak_rates: vec![1.0],
+            band_rates: Vec::new(),
             storage: "int8".into(),
             folds: 7,
             reservoirs: 3,

@@ -1,5 +1,14 @@
 //! The reservoir (paper eq. 3): x(t+1) = tanh((1−α)x(t) + α(W_res x(t) + W_in u(t) + W_bias)),
 //! x(0) = 0, with α per neuron (pools of leak rates).
+//!
+//! Band-pass neurons (after Wyffels, Schrauwen and Stroobandt 2008, which the paper's section 6
+//! names for robots whose speed varies) add a second low-pass stage of rate β < α to a pool:
+//! y(t+1) = (1−β)y(t) + βx(t+1), and the neuron's output z = x − y is what W_res feeds back and
+//! the readout reads. The leaky stage passes what is slower than about α, the subtraction
+//! removes what is slower than about β, so each pool holds its own band of timescales. A pool
+//! with β = 0 keeps leaky neurons, and a reservoir whose rates are all 0 is built without the
+//! stage: the reservoir of eq. 3, bit for bit. (With any band-pass neuron, an int8 W_res
+//! multiplies every output in 2⁻¹³ units instead of 2⁻¹⁴: see `int8_operand_of`.)
 
 use crate::cpu::Simd;
 use crate::ReservoirError;
@@ -17,6 +26,10 @@ pub struct ReservoirConfig {
     pub inputs: usize,
     /// Leak rate of each pool, in (0, 1]; neurons are split into equal contiguous pools.
     pub leak_rates: Vec<f64>,
+    /// Rate β of each pool's second low-pass stage, in [0, α) of the pool, one per pool; empty
+    /// (the default, the paper) = none. A pool with β > 0 is of band-pass neurons (module doc).
+    #[serde(default, skip_serializing_if = "Vec::is_empty")]
+    pub band_rates: Vec<f64>,
     /// Target spectral radius of W_res (its exact largest |eigenvalue|).
     pub spectral_radius: f64,
     /// s of W_in ∈ {−s, 0, +s} with probabilities 0.15 / 0.7 / 0.15.
@@ -66,6 +79,7 @@ impl Default for ReservoirConfig {
             // The e-puck's 8 proximities and 2 wheel speeds; the trainer sets its robot's.
             inputs: 10,
             leak_rates: vec![0.05, 0.8, 1.0],
+            band_rates: Vec::new(),
             spectral_radius: 0.9,
             input_scaling: 0.9,
             bias_scaling: 0.9,
@@ -104,6 +118,27 @@ impl ReservoirConfig {
         for a in &self.leak_rates {
             if !(a.is_finite() && *a > 0.0 && *a <= 1.0) {
                 return bad("leak-rates", format!("{a}: a leak rate must be in (0, 1]"));
+            }
+        }
+        if !self.band_rates.is_empty() && self.band_rates.len() != self.leak_rates.len() {
+            return bad(
+                "band-rates",
+                format!(
+                    "{} rates for {} pools: expected one per pool (0 for a pool of leaky neurons)",
+                    self.band_rates.len(),
+                    self.leak_rates.len()
+                ),
+            );
+        }
+        for (b, a) in self.band_rates.iter().zip(&self.leak_rates) {
+            if !(b.is_finite() && *b >= 0.0 && b < a) {
+                return bad(
+                    "band-rates",
+                    format!(
+                        "{b} for a pool of leak rate {a}: a band-pass stage's rate must be in \
+                         [0, the pool's leak rate)"
+                    ),
+                );
             }
         }
         if !(self.spectral_radius.is_finite() && self.spectral_radius > 0.0) {
@@ -195,6 +230,8 @@ pub struct Reservoir {
     w_in_t: Vec<f32>,
     bias: Vec<f32>,
     leak: Vec<f32>,
+    /// Rate of each neuron's second low-pass stage; empty when no neuron has one.
+    band: Vec<f32>,
     /// An int8 W_res laid out for the product.
     packed_int8: Option<crate::int8::Matrix>,
     /// A sparse int8 W_res laid out for the product.
@@ -460,7 +497,40 @@ impl Reservoir {
             w_in,
             bias,
             leak: pool_leak_rates(n, &cfg.leak_rates),
+            band: if cfg.band_rates.iter().all(|b| *b == 0.0) {
+                Vec::new()
+            } else {
+                pool_leak_rates(n, &cfg.band_rates)
+            },
         })
+    }
+
+    /// The same reservoir with band-pass neurons: `band` holds each neuron's second-stage rate
+    /// (`[]` or all 0: none), each in [0, its leak rate). A loaded model's, or a hand-made test
+    /// case's.
+    pub fn with_band_pass(mut self, band: Vec<f32>) -> Result<Reservoir, ReservoirError> {
+        if !band.is_empty() && band.len() != self.n {
+            return Err(ReservoirError::Shape {
+                what: "band-pass rates".into(),
+                got: band.len(),
+                want: self.n,
+            });
+        }
+        if let Some(i) = (0..band.len()).find(|i| !(band[*i] >= 0.0 && band[*i] < self.leak[*i])) {
+            return Err(ReservoirError::Config {
+                field: "band".into(),
+                message: format!(
+                    "neuron {i}: band-pass rate {} is not in [0, its leak rate {})",
+                    band[i], self.leak[i]
+                ),
+            });
+        }
+        self.band = if band.iter().all(|b| *b == 0.0) {
+            Vec::new()
+        } else {
+            band
+        };
+        Ok(self)
     }
 
     /// A reservoir from explicit weights (a loaded model, or a hand-made test case).
@@ -528,6 +598,7 @@ impl Reservoir {
             w_in,
             bias,
             leak,
+            band: Vec::new(),
         })
     }
 
@@ -584,11 +655,24 @@ impl Reservoir {
         &self.leak
     }
 
+    /// Rate of each neuron's second low-pass stage (empty: leaky neurons only).
+    pub fn band_rates(&self) -> &[f32] {
+        &self.band
+    }
+
     /// A zero state with its scratch space, ready for [`Reservoir::step`].
     pub fn new_state(&self) -> State {
+        let band = if self.band.is_empty() { 0 } else { self.n };
+        let int8 = matches!(
+            self.w,
+            Weights::DenseInt8 { .. } | Weights::SparseInt8 { .. }
+        );
         State {
             x: vec![0.0; self.n],
             next: vec![0.0; self.n],
+            low: vec![0.0; band],
+            out: vec![0.0; band],
+            halved: vec![0.0; if int8 { band } else { 0 }],
             forward: false,
             int8_operand: match self.w {
                 Weights::DenseInt8 { .. } => crate::int8::Operand::new(self.n),
@@ -601,7 +685,8 @@ impl Reservoir {
         }
     }
 
-    /// One update with input `u` (already normalised). Allocates nothing.
+    /// One update with input `u` (already normalised); the neurons' outputs (x, or x − y with
+    /// band-pass neurons). Allocates nothing.
     pub fn step<'s>(&self, state: &'s mut State, u: &[f32]) -> &'s [f32] {
         self.step_on(Simd::in_force(), state, u)
     }
@@ -615,7 +700,7 @@ impl Reservoir {
             if level >= Simd::Avx2 {
                 // SAFETY: every level from AVX2 up has AVX2 and FMA (available: checked above).
                 unsafe { self.update_avx2(level, state, u) };
-                return &state.x;
+                return state.output();
             }
         }
         self.update(
@@ -625,7 +710,7 @@ impl Reservoir {
             crate::kernel::dot_portable,
             crate::kernel::sparse_dot_portable,
         );
-        &state.x
+        state.output()
     }
 
     /// The update compiled for AVX2+FMA: `mul_add` becomes one instruction instead of a libm
@@ -650,8 +735,9 @@ impl Reservoir {
         )
     }
 
-    /// x ← tanh((1−α)x + α(W x + b + W_in u)), in phases: the recurrent products row by row,
-    /// then bias, inputs and the leaky tanh element-wise over all neurons.
+    /// x ← tanh((1−α)x + α(W z + b + W_in u)) with z the outputs (x, or x − y), in phases: the
+    /// recurrent products row by row, then bias, inputs and the leaky tanh element-wise over all
+    /// neurons, then any band-pass stage.
     #[inline(always)]
     fn update(
         &self,
@@ -664,11 +750,17 @@ impl Reservoir {
         let State {
             x,
             next,
+            low,
+            out,
+            halved,
             forward,
             int8_operand,
             sparse_int8_operand,
         } = state;
         let n = self.n;
+        let band = !self.band.is_empty();
+        // What W_res multiplies: the neurons' outputs.
+        let z: &[f32] = if band { out } else { x };
         // A dense 800-neuron f32 W_res (2.4 MiB) does not fit a 2 MiB L2 cache. Walking the rows
         // forward and backward on alternate steps starts each step on the rows the previous one
         // left in cache. Rows are independent, so the order does not change the result.
@@ -677,7 +769,7 @@ impl Reservoir {
             Weights::Dense(w) => {
                 for k in 0..n {
                     let i = if *forward { k } else { n - 1 - k };
-                    next[i] = dot(&w[i * n..(i + 1) * n], x);
+                    next[i] = dot(&w[i * n..(i + 1) * n], z);
                 }
             }
             Weights::DenseInt8 { scale, .. } => {
@@ -685,7 +777,8 @@ impl Reservoir {
                     .packed_int8
                     .as_ref()
                     .expect("int8 weights are packed when made");
-                packed.matvec(level, x, *scale, int8_operand, next, *forward);
+                let (z, scale) = int8_operand_of(z, halved, *scale, band);
+                packed.matvec(level, z, scale, int8_operand, next, *forward);
             }
             Weights::Sparse {
                 row_ptr,
@@ -694,12 +787,13 @@ impl Reservoir {
             } => {
                 for i in 0..n {
                     let (a, b) = (row_ptr[i] as usize, row_ptr[i + 1] as usize);
-                    next[i] = sparse_dot(&values[a..b], &cols[a..b], x);
+                    next[i] = sparse_dot(&values[a..b], &cols[a..b], z);
                 }
             }
             Weights::SparseInt8 { scale, .. } => {
                 let packed = self.packed_sparse_int8.as_ref().expect("packed when made");
-                packed.matvec(level, x, *scale, sparse_int8_operand, next);
+                let (z, scale) = int8_operand_of(z, halved, *scale, band);
+                packed.matvec(level, z, scale, sparse_int8_operand, next);
             }
         }
         for (d, b) in next.iter_mut().zip(&self.bias) {
@@ -714,6 +808,17 @@ impl Reservoir {
             *d = crate::kernel::tanh((1.0 - a) * xi + a * *d);
         }
         std::mem::swap(x, next);
+        if band {
+            for (((z, y), xi), b) in out
+                .iter_mut()
+                .zip(low.iter_mut())
+                .zip(x.iter())
+                .zip(&self.band)
+            {
+                *y = (1.0 - b) * *y + b * xi;
+                *z = xi - *y;
+            }
+        }
     }
 
     /// Runs the whole sequence from x(0) = 0: row t of the result is the state after input t.
@@ -728,11 +833,35 @@ impl Reservoir {
     }
 }
 
+/// The operand and scale of an int8 product by the outputs `z`. A band-pass output x − y lies in
+/// (−2, 2), beyond the fixed point's [−1, 1] ([`crate::int8`]), so it enters halved with the
+/// scale doubled: both exact (powers of two), so the product is that of z in 2⁻¹³ units.
+#[inline(always)]
+fn int8_operand_of<'a>(
+    z: &'a [f32],
+    halved: &'a mut [f32],
+    scale: f32,
+    band: bool,
+) -> (&'a [f32], f32) {
+    if !band {
+        return (z, scale);
+    }
+    for (h, v) in halved.iter_mut().zip(z) {
+        *h = v * 0.5;
+    }
+    (halved, scale * 2.0)
+}
+
 /// A reservoir's state and the scratch space of its next update.
 #[derive(Debug, Clone, PartialEq)]
 pub struct State {
     x: Vec<f32>,
     next: Vec<f32>,
+    /// The band-pass stage y and the outputs x − y (empty without band-pass neurons).
+    low: Vec<f32>,
+    out: Vec<f32>,
+    /// x − y halved, the int8 product's operand.
+    halved: Vec<f32>,
     forward: bool,
     // x in fixed point and the rows' sums, for an int8 W_res (dense or sparse).
     int8_operand: crate::int8::Operand,
@@ -740,24 +869,44 @@ pub struct State {
 }
 
 impl State {
-    /// The current state x(t).
+    /// The leaky stage x(t).
     pub fn x(&self) -> &[f32] {
         &self.x
     }
 
-    /// Back to x = 0.
-    pub fn reset(&mut self) {
-        self.x.fill(0.0);
+    /// The band-pass stage y(t) (empty without band-pass neurons).
+    pub fn y(&self) -> &[f32] {
+        &self.low
     }
 
-    /// Sets x(t) (a state saved from [`State::x`] of the same reservoir); false, changing
-    /// nothing, if its length is not the reservoir's. x is all the state there is: the
-    /// operands are derived from it at every step.
-    pub fn set_x(&mut self, x: &[f32]) -> bool {
-        if x.len() != self.x.len() {
+    /// The neurons' outputs: x(t), or x(t) − y(t) with band-pass neurons.
+    pub fn output(&self) -> &[f32] {
+        if self.low.is_empty() {
+            &self.x
+        } else {
+            &self.out
+        }
+    }
+
+    /// Back to x = y = 0.
+    pub fn reset(&mut self) {
+        self.x.fill(0.0);
+        self.low.fill(0.0);
+        self.out.fill(0.0);
+    }
+
+    /// Sets x(t) and y(t) (saved from [`State::x`] and [`State::y`] of the same reservoir);
+    /// false, changing nothing, if a length is not the reservoir's. x and y are all the state
+    /// there is: the outputs and operands are derived from them.
+    pub fn set(&mut self, x: &[f32], y: &[f32]) -> bool {
+        if x.len() != self.x.len() || y.len() != self.low.len() {
             return false;
         }
         self.x.copy_from_slice(x);
+        self.low.copy_from_slice(y);
+        for ((z, x), y) in self.out.iter_mut().zip(x).zip(y) {
+            *z = x - y;
+        }
         true
     }
 }
@@ -1043,6 +1192,183 @@ mod tests {
         }
     }
 
+    fn band_pass(seed: u64, n: usize, precision: Precision, connectivity: f64) -> ReservoirConfig {
+        ReservoirConfig {
+            neurons: n,
+            leak_rates: vec![0.3, 1.0, 0.8],
+            // A slow second stage under a fast first one: x − y swings beyond ±1.
+            band_rates: vec![0.05, 0.01, 0.0],
+            precision,
+            connectivity,
+            input_scaling: 2.0,
+            ..small(seed)
+        }
+    }
+
+    fn swinging_inputs(steps: usize) -> Vec<Vec<f32>> {
+        (0..steps)
+            .map(|t| {
+                let sign = if (t / 25) % 2 == 0 { 1.0 } else { -1.0 };
+                (0..10)
+                    .map(|j| sign * (1.0 + ((t * 3 + j) % 5) as f32 / 5.0))
+                    .collect()
+            })
+            .collect()
+    }
+
+    #[test]
+    fn a_band_pass_step_matches_a_hand_computed_case() {
+        // 3 neurons, f32: x ← tanh((1−α)x + α(W z + W_in u + b)), y ← (1−β)y + βx, z = x − y.
+        let w = vec![0.1, -0.2, 0.0, 0.3, 0.0, 0.5, -0.4, 0.2, 0.1];
+        let w_in = vec![1.0, 0.0, 0.0, -1.0, 0.5, 0.5];
+        let bias = vec![0.0, 0.1, -0.1];
+        let leak = vec![0.5f32, 0.5, 1.0];
+        let band = vec![0.1f32, 0.0, 0.25];
+        let r = Reservoir::from_parts(
+            Weights::Dense(w.clone()),
+            w_in.clone(),
+            bias.clone(),
+            leak.clone(),
+        )
+        .unwrap()
+        .with_band_pass(band.clone())
+        .unwrap();
+        let mut s = r.new_state();
+        let (mut x, mut y, mut z) = ([0.0f64; 3], [0.0f64; 3], [0.0f64; 3]);
+        for u in [[1.0f32, 2.0], [-1.0, 0.5], [0.3, -2.0], [2.0, 2.0]] {
+            let got = r.step(&mut s, &u).to_vec();
+            let mut nx = [0.0f64; 3];
+            for i in 0..3 {
+                let wz: f64 = (0..3).map(|j| w[i * 3 + j] as f64 * z[j]).sum();
+                let wu: f64 = (0..2).map(|j| w_in[i * 2 + j] as f64 * u[j] as f64).sum();
+                let a = leak[i] as f64;
+                nx[i] = ((1.0 - a) * x[i] + a * (wz + wu + bias[i] as f64)).tanh();
+            }
+            x = nx;
+            for i in 0..3 {
+                let b = band[i] as f64;
+                y[i] = (1.0 - b) * y[i] + b * x[i];
+                z[i] = x[i] - y[i];
+                assert!(
+                    (got[i] as f64 - z[i]).abs() < 1e-6,
+                    "{i}: {} vs {}",
+                    got[i],
+                    z[i]
+                );
+            }
+            assert_eq!(s.x().len(), 3);
+            assert_eq!(s.output(), &got[..]);
+        }
+        // Neuron 1 has β = 0: its output is its leaky state.
+        assert_eq!(s.output()[1], s.x()[1]);
+    }
+
+    #[test]
+    fn band_rates_of_zero_are_the_leaky_reservoir_bit_for_bit() {
+        for precision in [Precision::Int8, Precision::F32] {
+            let plain = ReservoirConfig {
+                leak_rates: vec![0.3, 1.0],
+                precision,
+                ..small(21)
+            };
+            let a = Reservoir::build(&plain).unwrap();
+            let b = Reservoir::build(&ReservoirConfig {
+                band_rates: vec![0.0, 0.0],
+                ..plain.clone()
+            })
+            .unwrap();
+            assert_eq!(a.weights(), b.weights(), "the band adds no draws");
+            assert!(b.band_rates().is_empty());
+            let inputs = swinging_inputs(120);
+            assert!(a.run(&inputs) == b.run(&inputs), "{precision:?}");
+        }
+    }
+
+    #[test]
+    fn an_int8_band_pass_step_is_the_update_with_the_outputs_in_fixed_point() {
+        // W_res·z with z = x − y in 2⁻¹³ units (z/2 in the 2⁻¹⁴ fixed point, the scale doubled),
+        // recomputed in f64 from the stored integers; the outputs swing beyond ±1, where a
+        // plain quantisation would clamp.
+        let r = Reservoir::build(&band_pass(13, 200, Precision::Int8, 1.0)).unwrap();
+        let Weights::DenseInt8 { values, scale } = r.weights() else {
+            panic!("int8 expected")
+        };
+        let (n, band) = (r.neurons(), r.band_rates().to_vec());
+        let mut s = r.new_state();
+        let (mut x, mut y, mut z) = (vec![0.0f64; n], vec![0.0f64; n], vec![0.0f64; n]);
+        let mut beyond_one = 0;
+        for (t, u) in swinging_inputs(150).iter().enumerate() {
+            let got = r.step(&mut s, u).to_vec();
+            let q: Vec<i64> = z
+                .iter()
+                .map(|v| crate::int8::quantize_state((*v * 0.5) as f32) as i64)
+                .collect();
+            for i in 0..n {
+                let a: i64 = (0..n).map(|j| values[i * n + j] as i64 * q[j]).sum();
+                let mut pre = a as f64 * (2.0 * *scale as f64) / 16384.0 + r.bias()[i] as f64;
+                for (j, uj) in u.iter().enumerate() {
+                    pre += r.input_weights()[i * 10 + j] as f64 * *uj as f64;
+                }
+                let alpha = r.leak_rates()[i] as f64;
+                x[i] = ((1.0 - alpha) * x[i] + alpha * pre).tanh();
+                y[i] = (1.0 - band[i] as f64) * y[i] + band[i] as f64 * x[i];
+                let want = x[i] - y[i];
+                assert!(
+                    (got[i] as f64 - want).abs() < 2e-5,
+                    "t {t} i {i}: {} {want}",
+                    got[i]
+                );
+            }
+            beyond_one += got.iter().filter(|v| v.abs() > 1.0).count();
+            // The next step starts from the reservoir's own f32 values.
+            x = s.x().iter().map(|v| *v as f64).collect();
+            y = s.y().iter().map(|v| *v as f64).collect();
+            z = got.iter().map(|v| *v as f64).collect();
+        }
+        assert!(
+            beyond_one > 100,
+            "the outputs stayed within ±1 ({beyond_one})"
+        );
+    }
+
+    #[test]
+    fn band_pass_reservoirs_give_the_same_bits_on_every_simd_path_and_resume_exactly() {
+        let inputs = swinging_inputs(80);
+        for (connectivity, precision, n) in [
+            (1.0, Precision::Int8, 203),
+            (1.0, Precision::F32, 200),
+            (0.1, Precision::F32, 200),
+            (0.1, Precision::Int8, 203),
+        ] {
+            let r = Reservoir::build(&band_pass(9, n, precision, connectivity)).unwrap();
+            let mut portable = r.new_state();
+            let mut others: Vec<(Simd, State)> = Simd::each_available()
+                .filter(|l| *l != Simd::Portable)
+                .map(|l| (l, r.new_state()))
+                .collect();
+            let mut saved = None;
+            for (t, u) in inputs.iter().enumerate() {
+                let want = r.step_on(Simd::Portable, &mut portable, u).to_vec();
+                for (path, state) in others.iter_mut() {
+                    let got = r.step_on(*path, state, u);
+                    assert_eq!(got, &want[..], "{path:?} {precision:?} {connectivity}");
+                }
+                if t == 40 {
+                    saved = Some((portable.x().to_vec(), portable.y().to_vec()));
+                }
+            }
+            // A state saved at step 40 and set into a fresh one continues with the same bits.
+            let (x, y) = saved.unwrap();
+            let mut resumed = r.new_state();
+            assert!(!resumed.set(&x, &[]), "a band-pass state needs its y");
+            assert!(resumed.set(&x, &y));
+            let batch = r.run(&inputs);
+            for (t, u) in inputs.iter().enumerate().skip(41) {
+                assert_eq!(r.step(&mut resumed, u), &batch[t * n..(t + 1) * n], "t {t}");
+            }
+        }
+    }
+
     #[test]
     fn bad_configs_name_the_field() {
         let check = |cfg: ReservoirConfig, field: &str| {
@@ -1084,6 +1410,30 @@ mod tests {
                 ..small(1)
             },
             "neurons",
+        );
+        check(
+            ReservoirConfig {
+                leak_rates: vec![0.5, 1.0],
+                band_rates: vec![0.1],
+                ..small(1)
+            },
+            "band-rates: 1 rates for 2 pools",
+        );
+        check(
+            ReservoirConfig {
+                leak_rates: vec![0.5, 1.0],
+                band_rates: vec![0.5, 0.1],
+                ..small(1)
+            },
+            "band-rates: 0.5 for a pool of leak rate 0.5",
+        );
+        check(
+            ReservoirConfig {
+                leak_rates: vec![0.5],
+                band_rates: vec![-0.1],
+                ..small(1)
+            },
+            "band-rates",
         );
         check(
             ReservoirConfig {

@@ -610,14 +610,14 @@ impl Learner {
         self.labels = BlockLabels::new(self.model.d_t);
     }
 
-    /// The reservoir state x(t), to save.
-    pub fn x(&self) -> &[f32] {
-        self.state.x()
+    /// The reservoir state x(t) and band-pass stage y(t) (empty without one), to save.
+    pub fn state(&self) -> (&[f32], &[f32]) {
+        (self.state.x(), self.state.y())
     }
 
-    /// Continues from a saved x(t); false (changing nothing) if it is not this reservoir's size.
-    pub fn restore_x(&mut self, x: &[f32]) -> bool {
-        self.state.set_x(x)
+    /// Continues from a saved state; false (changing nothing) if it is not this reservoir's size.
+    pub fn restore(&mut self, x: &[f32], y: &[f32]) -> bool {
+        self.state.set(x, y)
     }
 }
 
@@ -808,7 +808,10 @@ mod tests {
         let mut b = Learner::continuing(snap, &state, RlsSettings::default()).unwrap();
         assert_eq!(b.start(), Start::Scratch, "how the learning began is kept");
         assert!(
-            b.restore_x(a.x()),
+            {
+                let (x, y) = a.state();
+                b.restore(x, y)
+            },
             "the reservoir state, as the service's checkpoint keeps it"
         );
         let ga = live(&mut a, second, 150, &|_| 0);

@@ -20,6 +20,10 @@
 //! entry, in name order, as 8 hex digits. A file changed after it was written (a flipped bit in a
 //! weight would otherwise load as a model that predicts something else) is refused. Version 4
 //! added the checksum, version 5 the robot; older files are refused (see [`READS`]).
+//! Version 6 is version 5 with band-pass neurons: a `band` tensor [n], each neuron's second
+//! low-pass rate ([`crate::esn`]). It is written only for a reservoir that has them, so a build
+//! that reads only version 5 refuses such a model instead of running it without its second stage;
+//! every other model is still written as version 5.
 
 use crate::esn::{Reservoir, State, Weights};
 use crate::readout::{winner, Readout};
@@ -31,12 +35,14 @@ use std::path::{Path, PathBuf};
 
 /// The `format` metadata value of every model file.
 pub const FORMAT: &str = "echoloc-model";
-/// The model file version this code writes.
+/// The model file version this code writes for a reservoir without band-pass neurons.
 pub const VERSION: &str = "5";
+/// The version written for a reservoir with band-pass neurons (a `band` tensor).
+pub const VERSION_BAND_PASS: &str = "6";
 /// The versions this code reads. Version 5 added the robot description; versions 2 to 4 (all
 /// e-puck models, without the sensors' range) are refused with a request to train again: which
 /// sensor range they were trained at, which a stream must match, is not in them.
-pub const READS: [&str; 1] = ["5"];
+pub const READS: [&str; 2] = ["5", "6"];
 
 /// The `checksum` of a model file's tensors and metadata (see the module docs).
 fn checksum<'a>(
@@ -374,6 +380,10 @@ impl Model {
                 f32_bytes(&[scale]),
             ));
         }
+        let band = self.reservoir.band_rates();
+        if !band.is_empty() {
+            owned.push(("band".into(), Dtype::F32, vec![n], f32_bytes(band)));
+        }
         owned.extend(extra);
         let mut views = Vec::new();
         for (name, dtype, shape, bytes) in &owned {
@@ -386,7 +396,15 @@ impl Model {
         }
         let mut meta = self.provenance.clone();
         meta.insert("format".into(), FORMAT.into());
-        meta.insert("version".into(), VERSION.into());
+        meta.insert(
+            "version".into(),
+            if band.is_empty() {
+                VERSION
+            } else {
+                VERSION_BAND_PASS
+            }
+            .into(),
+        );
         meta.insert("task".into(), self.task.name().into());
         meta.insert("d_t".into(), self.d_t.to_string());
         meta.insert("allow_none".into(), self.allow_none.to_string());
@@ -581,8 +599,22 @@ impl Model {
                 "non-finite weights or a non-positive input std".into(),
             ));
         }
-        let reservoir =
-            Reservoir::from_parts(w, w_in, bias, leak).map_err(|e| incompatible(e.to_string()))?;
+        let band = match (version.as_str(), st.tensor("band").is_ok()) {
+            (VERSION_BAND_PASS, _) => f32s(tensor("band", Dtype::F32, Some(&[n]))?),
+            (_, false) => Vec::new(),
+            (v, true) => {
+                return Err(incompatible(format!(
+                    "a 'band' tensor in a version {v} file: band-pass neurons are version \
+                     {VERSION_BAND_PASS}"
+                )))
+            }
+        };
+        if !band.iter().all(|b| b.is_finite()) {
+            return Err(incompatible("non-finite band-pass rates".into()));
+        }
+        let reservoir = Reservoir::from_parts(w, w_in, bias, leak)
+            .and_then(|r| r.with_band_pass(band))
+            .map_err(|e| incompatible(e.to_string()))?;
         let readout =
             Readout::from_weights(n, c, w_out).map_err(|e| incompatible(e.to_string()))?;
         let provenance = meta
@@ -696,14 +728,19 @@ impl<M: std::ops::Deref<Target = Model>> Predictor<M> {
         self.state.reset();
     }
 
-    /// The reservoir state x(t), to save.
-    pub fn x(&self) -> &[f32] {
-        self.state.x()
+    /// The reservoir's outputs after the last step: what the readout read.
+    pub fn output(&self) -> &[f32] {
+        self.state.output()
     }
 
-    /// Continues from a saved x(t); false (changing nothing) if it is not this reservoir's size.
-    pub fn restore_x(&mut self, x: &[f32]) -> bool {
-        self.state.set_x(x)
+    /// The reservoir state x(t) and band-pass stage y(t) (empty without one), to save.
+    pub fn state(&self) -> (&[f32], &[f32]) {
+        (self.state.x(), self.state.y())
+    }
+
+    /// Continues from a saved state; false (changing nothing) if it is not this reservoir's size.
+    pub fn restore(&mut self, x: &[f32], y: &[f32]) -> bool {
+        self.state.set(x, y)
     }
 }
 
@@ -951,6 +988,81 @@ mod tests {
                 "{e}"
             );
         }
+    }
+
+    #[test]
+    fn band_pass_models_round_trip_as_version_6_and_are_checked() {
+        let dir = tempfile::tempdir().unwrap();
+        let path = dir.path().join("m.safetensors");
+        for precision in [Precision::Auto, Precision::F32] {
+            let mut m = model(1.0);
+            m.reservoir = Reservoir::build(&ReservoirConfig {
+                neurons: 64,
+                leak_rates: vec![0.2, 1.0],
+                band_rates: vec![0.02, 0.1],
+                precision,
+                ..Default::default()
+            })
+            .unwrap();
+            m.save(&path).unwrap();
+            let bytes = std::fs::read(&path).unwrap();
+            let (_, header) = SafeTensors::read_metadata(&bytes).unwrap();
+            assert_eq!(header.metadata().as_ref().unwrap()["version"], "6");
+            let back = Model::load(&path).unwrap();
+            assert_eq!(back, m);
+            assert_eq!(back.reservoir.band_rates()[0], 0.02);
+            let (mut a, mut b) = (m.predictor(), back.predictor());
+            for u in inputs() {
+                let sa = a.step(&u).0.to_vec();
+                assert_eq!(sa, b.step(&u).0);
+            }
+            // The band-pass stage is part of the prediction: without it, other scores.
+            let mut plain = model(1.0);
+            plain.reservoir = Reservoir::build(&ReservoirConfig {
+                neurons: 64,
+                leak_rates: vec![0.2, 1.0],
+                precision,
+                ..Default::default()
+            })
+            .unwrap();
+            let mut c = plain.predictor();
+            let differs = inputs().iter().any(|u| {
+                let sa = a.step(u).0.to_vec();
+                sa != c.step(u).0
+            });
+            assert!(differs, "band-pass neurons changed nothing");
+        }
+        let good = std::fs::read(&path).unwrap();
+        let check = |bytes: &[u8], needle: &str| {
+            let p = dir.path().join("bad.safetensors");
+            std::fs::write(&p, bytes).unwrap();
+            let e = Model::load(&p).unwrap_err().to_string();
+            assert!(e.contains("bad.safetensors") && e.contains(needle), "{e}");
+        };
+        // Version 5 with a band tensor (a reader of 5 alone would drop the stage): refused.
+        check(
+            &rewrite(&good, |m, _| {
+                m.insert("version".into(), "5".into());
+            }),
+            "a 'band' tensor in a version 5 file",
+        );
+        // Version 6 without one, or with a rate at or above the neuron's leak rate.
+        check(
+            &rewrite(&good, |_, t| t.retain(|t| t.0 != "band")),
+            "no tensor 'band'",
+        );
+        check(
+            &rewrite(&good, |_, t| {
+                let b = t.iter_mut().find(|t| t.0 == "band").unwrap();
+                b.3[..4].copy_from_slice(&0.5f32.to_le_bytes());
+            }),
+            "band-pass rate 0.5 is not in [0, its leak rate 0.2)",
+        );
+        // A model without band-pass neurons is still version 5.
+        model(1.0).save(&path).unwrap();
+        let bytes = std::fs::read(&path).unwrap();
+        let (_, header) = SafeTensors::read_metadata(&bytes).unwrap();
+        assert_eq!(header.metadata().as_ref().unwrap()["version"], "5");
     }
 
     #[test]

@@ -346,17 +346,17 @@ enum Engine {
 }
 
 impl Engine {
-    fn x(&self) -> &[f32] {
+    fn state(&self) -> (&[f32], &[f32]) {
         match self {
-            Engine::Fixed(p) => p.x(),
-            Engine::Learning(l) => l.x(),
+            Engine::Fixed(p) => p.state(),
+            Engine::Learning(l) => l.state(),
         }
     }
 
-    fn restore_x(&mut self, x: &[f32]) -> bool {
+    fn restore(&mut self, x: &[f32], y: &[f32]) -> bool {
         match self {
-            Engine::Fixed(p) => p.restore_x(x),
-            Engine::Learning(l) => l.restore_x(x),
+            Engine::Fixed(p) => p.restore(x, y),
+            Engine::Learning(l) => l.restore(x, y),
         }
     }
 
@@ -672,11 +672,11 @@ fn serve<S: Teaching>(settings: &Settings, teach_topic: Topic<S>) -> Result<Repo
     let mut report = Report::default();
     let (from, pending, done) = match resume {
         Some(c) => {
-            // The state: the model's id, then x (absent if it did not fit the record).
+            // The state: the model's id, then x and y (absent if they did not fit the record).
             let mut r = StateReader::new(&c.state);
             let same_model = r.u64() == Some(model_hash);
-            let x = r.f32s();
-            let restored = same_model && x.is_some_and(|x| engine.restore_x(&x));
+            let (x, y) = (r.f32s(), r.f32s());
+            let restored = same_model && x.zip(y).is_some_and(|(x, y)| engine.restore(&x, &y));
             report.resumed = true;
             if let Engine::Learning(l) = &engine {
                 if l.updates() == 0 {
@@ -768,10 +768,8 @@ fn serve<S: Teaching>(settings: &Settings, teach_topic: Topic<S>) -> Result<Repo
 
         /// Commits x, the last block finished and the block taken (if any).
         fn checkpoint(&mut self, input: u64, output: Stream, taken: Option<&SensorFrame>) {
-            self.state
-                .clear()
-                .u64(self.model_hash)
-                .f32s(self.engine.x());
+            let (x, y) = self.engine.state();
+            self.state.clear().u64(self.model_hash).f32s(x).f32s(y);
             if self.state.as_slice().len() + 256 > progress::STATE_CAPACITY {
                 // Too big to keep: a successor starts from x = 0 (it still resumes the stream).
                 self.state.clear().u64(0);

@@ -152,6 +152,11 @@ pub struct RawConfig {
     /// 0.05,0.8,1).
     #[arg(long, value_delimiter = ',')]
     pub leak_rates: Option<Vec<f64>>,
+    /// Band-pass neurons: the rate of each pool's second low-pass stage, comma-separated, one per
+    /// pool, each in [0, the pool's leak rate); 0 keeps a pool's neurons leaky (default: none,
+    /// the paper).
+    #[arg(long, value_delimiter = ',')]
+    pub band_rates: Option<Vec<f64>>,
     /// Reservoir neurons (default 800).
     #[arg(long)]
     pub neurons: Option<usize>,
@@ -327,6 +332,7 @@ impl Settings {
             // Set from the recordings' robot when the reservoirs are built.
             inputs: 10,
             leak_rates: raw.leak_rates.unwrap_or(leak),
+            band_rates: raw.band_rates.unwrap_or_default(),
             spectral_radius: raw.spectral_radius.unwrap_or(0.9),
             input_scaling,
             bias_scaling: raw.bias_scaling.unwrap_or(input_scaling),
@@ -790,6 +796,21 @@ mod tests {
                 ..raw("rooms")
             },
             "leak-rates: 0",
+        );
+        check(
+            RawConfig {
+                leak_rates: Some(vec![0.3, 1.0]),
+                band_rates: Some(vec![0.3, 0.1]),
+                ..raw("rooms")
+            },
+            "band-rates: 0.3 for a pool of leak rate 0.3",
+        );
+        check(
+            RawConfig {
+                band_rates: Some(vec![0.01]),
+                ..raw("rooms")
+            },
+            "band-rates: 1 rates for 3 pools",
         );
         check(
             RawConfig {

@@ -102,7 +102,7 @@ impl HeldOut {
         let mut per_block = Vec::new();
         for (b, r) in blocks.iter().zip(ranges) {
             predictor.step(b.frame.inputs());
-            states.extend_from_slice(predictor.x());
+            states.extend_from_slice(predictor.output());
             per_block.push(
                 labels[r.clone()]
                     .iter()

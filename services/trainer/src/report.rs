@@ -189,11 +189,16 @@ impl Report {
         m += "## Settings\n\n";
         m +=
             &format!(
-            "n_r = {}, leak rates {:?}, spectral radius {}, W_in ∈ {{±{}, 0}}, bias scaling {}, \
+            "n_r = {}, leak rates {:?}{}, spectral radius {}, W_in ∈ {{±{}, 0}}, bias scaling {}, \
              connectivity {}, W_res storage {:?}, readout {:?}, labels {:?}, λ grid {:?}, seeds {}…{}; final model \
              λ = {}, {} labels ({}).\n\n",
             s.reservoir.neurons,
             s.reservoir.leak_rates,
+            if s.reservoir.band_rates.is_empty() {
+                String::new()
+            } else {
+                format!(" with band-pass rates {:?}", s.reservoir.band_rates)
+            },
             s.reservoir.spectral_radius,
             s.reservoir.input_scaling,
             s.reservoir.bias_scaling,

@@ -329,6 +329,12 @@ pub fn model(dir: &Path) -> (PathBuf, PathBuf) {
 /// [`model`] in `world`, from a recording of `frames` frames (seed 3).
 #[allow(dead_code)]
 pub fn model_of(dir: &Path, world: &str, frames: u64) -> (PathBuf, PathBuf) {
+    model_with(dir, world, frames, &[])
+}
+
+/// [`model_of`] with more `trainer train` flags (another reservoir).
+#[allow(dead_code)]
+pub fn model_with(dir: &Path, world: &str, frames: u64, flags: &[&str]) -> (PathBuf, PathBuf) {
     let rec = dir.join("train.mcap");
     let frames = frames.to_string();
     let mut cmd = Command::new(root().join("deploy/record"));
@@ -355,6 +361,7 @@ pub fn model_of(dir: &Path, world: &str, frames: u64) -> (PathBuf, PathBuf) {
         "--readout",
         "ridge",
     ])
+    .args(flags)
     .arg("--out-dir")
     .arg(&out)
     .arg(&rec);
