@@ -295,6 +295,60 @@ fn published_labels_teach_and_bad_ones_are_refused_while_it_keeps_predicting() {
 }
 
 #[test]
+fn reload_and_snapshot_requests_during_start_up_are_kept_not_fatal() {
+    // As the supervisor starts a reservoir service: SIGHUP and SIGUSR1 blocked from the fork
+    // on, so that a request sent before the service has its handlers waits for them.
+    use std::os::unix::process::CommandExt;
+    let dir = tempfile::tempdir().unwrap();
+    let (model, _) = model(dir.path());
+    let prefix = Prefix::new("learn_early_signals");
+    let mut cmd = Command::new(bin("reservoir"));
+    cmd.arg("--iox-prefix").arg(&prefix.0).args([
+        "--model",
+        model.to_str().unwrap(),
+        "--learn-from",
+        "truth",
+        "--snapshot",
+        dir.path().join("learned.safetensors").to_str().unwrap(),
+    ]);
+    // SAFETY: sigprocmask is async-signal-safe and allocates nothing.
+    unsafe {
+        cmd.pre_exec(|| {
+            let mut set: libc::sigset_t = std::mem::zeroed();
+            libc::sigemptyset(&mut set);
+            libc::sigaddset(&mut set, libc::SIGHUP);
+            libc::sigaddset(&mut set, libc::SIGUSR1);
+            libc::sigprocmask(libc::SIG_BLOCK, &set, std::ptr::null_mut());
+            Ok(())
+        });
+    }
+    let mut reservoir = Proc::spawn(cmd);
+    // From the first instant on: before exec, while the model loads, while it waits.
+    for k in 0..300 {
+        reservoir.signal(if k % 2 == 0 {
+            libc::SIGUSR1
+        } else {
+            libc::SIGHUP
+        });
+        std::thread::sleep(Duration::from_millis(1));
+    }
+    // Its input appears: the kept requests are answered (a reload, which a learner refuses; a
+    // snapshot, written or, if nothing is learned yet, said not to be), and it runs on.
+    let mut downsampler = stage(&prefix, "downsampler", &["--d-t", "10"]);
+    let mut sim = live_sim(&prefix, "200");
+    for needle in [
+        "learning: SIGHUP does not load another model",
+        "(SIGUSR1)",
+    ] {
+        reservoir.wait_for(needle, Duration::from_secs(30));
+    }
+    assert!(sim.wait(LONG).success(), "{}", sim.stderr());
+    assert!(stop(&mut downsampler).success(), "{}", downsampler.stderr());
+    let status = stop(&mut reservoir);
+    assert!(status.success(), "{status:?}\n{}", reservoir.stderr());
+}
+
+#[test]
 fn labels_of_another_run_are_refused_and_it_keeps_predicting_with_its_readout() {
     let dir = tempfile::tempdir().unwrap();
     let (model, _) = model(dir.path());

@@ -91,6 +91,23 @@ fn foxglove_clients_see_the_topics_as_recorded_the_map_the_robot_and_the_predict
     assert!(count("/echoloc/prediction/locations") >= 3, "{got}");
     assert!(count("/world/prediction") >= 3, "{got}");
     assert!(count("/world/scene") >= 2, "{got}");
+    // The accuracy after each prediction: fractions, and the scored raw frames only growing.
+    assert!(count("/echoloc/accuracy/locations") >= 3, "{got}");
+    let acc = got["json"]["/echoloc/accuracy/locations"]
+        .as_array()
+        .unwrap();
+    let mut last_scored = 0;
+    for a in acc {
+        let scored = a["scored"].as_u64().unwrap();
+        assert!(scored >= last_scored, "{a}");
+        last_scored = scored;
+        for k in ["recent", "all"] {
+            if let Some(v) = a[k].as_f64() {
+                assert!((0.0..=1.0).contains(&v), "{a}");
+            }
+        }
+    }
+    assert!(last_scored > 0, "nothing scored: {acc:?}");
     let texts = |t: &str| -> Vec<String> {
         got["texts"][t]
             .as_array()
@@ -216,6 +233,22 @@ fn check_layout(file: &str, robot: &echoloc_schemas::Robot) -> usize {
         ),
         ("/echoloc/prediction/rooms", fields(Prediction::DEFINITION)),
     ];
+    let accuracy: Vec<String> =
+        serde_json::from_slice::<serde_json::Value>(&echoloc_viz::accuracy_schema()).unwrap()
+            ["properties"]
+            .as_object()
+            .unwrap()
+            .keys()
+            .cloned()
+            .collect();
+    let accuracy_topics: Vec<String> = echoloc_schemas::Task::ALL
+        .iter()
+        .map(|t| echoloc_viz::accuracy_topic(*t))
+        .collect();
+    let mut schemas: Vec<(&str, Vec<String>)> = schemas.into_iter().collect();
+    for t in &accuracy_topics {
+        schemas.push((t.as_str(), accuracy.clone()));
+    }
     let mut paths = 0;
     for (id, panel) in by_id {
         for p in panel["paths"].as_array().into_iter().flatten() {
@@ -265,11 +298,11 @@ fn the_foxglove_layouts_show_only_topics_and_fields_viz_serves() {
     use echoloc_schemas::Robot;
     assert_eq!(
         check_layout("deploy/foxglove-layout.json", &Robot::epuck(0.15).unwrap()),
-        14
+        18
     );
     assert_eq!(
         check_layout("deploy/foxglove-layout-sinar.json", &Robot::sinar()),
-        8
+        12
     );
 }
 

@@ -110,6 +110,34 @@ struct TaskState {
     live_count: u64,
 }
 
+impl TaskState {
+    /// Over the recent window, and over everything scored.
+    fn accuracies(&self) -> (Option<f64>, Option<f64>) {
+        let f = &self.figures;
+        (
+            (!self.recent.is_empty()).then(|| {
+                self.recent.iter().filter(|r| **r).count() as f64 / self.recent.len() as f64
+            }),
+            (f.scored > 0).then(|| f.correct as f64 / f.scored as f64),
+        )
+    }
+}
+
+/// One task's accuracy ([`Monitor::accuracy`]), as `viz` plots it.
+#[derive(Debug, Clone, Copy, PartialEq, serde::Serialize)]
+pub struct Accuracy {
+    /// Over the last `window` scored raw frames (a fraction; `None`: nothing scored).
+    pub recent: Option<f64>,
+    /// Over every scored raw frame (a fraction).
+    pub all: Option<f64>,
+    /// Raw frames scored against the truth.
+    pub scored: u64,
+    /// The latest prediction's online updates (0: a trained readout).
+    pub updates: u64,
+    /// The latest prediction's classes.
+    pub classes: u32,
+}
+
 const KEEP: usize = 8192;
 /// Latencies kept per task for the percentiles: the recent ones.
 pub const LATENCIES_KEPT: usize = 512;
@@ -201,6 +229,20 @@ impl Monitor {
         }
     }
 
+    /// Task `task`'s accuracy so far (`None` before any prediction of it): over the last
+    /// `window` scored raw frames, over all of them, and how far a learning readout has got.
+    pub fn accuracy(&self, task: Task) -> Option<Accuracy> {
+        let s = self.tasks.get(&task)?;
+        let (recent, all) = s.accuracies();
+        Some(Accuracy {
+            recent,
+            all,
+            scored: s.figures.scored,
+            updates: s.figures.updates,
+            classes: s.figures.classes,
+        })
+    }
+
     /// Records the gap counters of the subscriptions.
     fn gaps(&mut self, sensors: Option<bus::GapCounter>, tasks: &[(Task, bus::GapCounter)]) {
         if let Some(g) = sensors {
@@ -221,12 +263,11 @@ impl Monitor {
         self.figures.sensor_rate_hz = (self.live_sensors - self.last_sensors) as f64 / secs;
         self.last_sensors = self.live_sensors;
         for (task, s) in self.tasks.iter_mut() {
-            let f = &mut s.figures;
-            f.rate_hz = (s.live_count - s.last_count) as f64 / secs;
+            s.figures.rate_hz = (s.live_count - s.last_count) as f64 / secs;
             s.last_count = s.live_count;
-            f.accuracy = (f.scored > 0).then(|| f.correct as f64 / f.scored as f64);
-            f.rolling_accuracy = (!s.recent.is_empty())
-                .then(|| s.recent.iter().filter(|r| **r).count() as f64 / s.recent.len() as f64);
+            let (recent, all) = s.accuracies();
+            let f = &mut s.figures;
+            (f.rolling_accuracy, f.accuracy) = (recent, all);
             let mut l: Vec<u32> = s.latencies_us.iter().copied().collect();
             let ms = |v: u32| v as f64 / 1e3;
             f.latency_ms = echoloc_schemas::stats::p50_p99_max(&mut l)
@@ -454,6 +495,18 @@ mod tests {
         );
         assert_eq!(l.latency_ms, Some((2.0, 4.0, 4.0)));
         assert_eq!(l.rate_hz, 2.0);
+        // The same figures for viz's plot, without the rates.
+        assert_eq!(
+            m.accuracy(Task::Locations),
+            Some(Accuracy {
+                recent: Some(0.5),
+                all: Some(4.0 / 6.0),
+                scored: 6,
+                updates: 0,
+                classes: 0
+            })
+        );
+        assert_eq!(m.accuracy(Task::Rooms), None);
         assert!(render(&f).contains("locations"));
         assert!(
             !render(&f).contains("learning"),

@@ -336,6 +336,27 @@ fn spawn(
     if resume {
         cmd.env(progress::RESUME_ENV, "1");
     }
+    if s.bin == crate::config::Bin::Reservoir {
+        use std::os::unix::process::CommandExt;
+        // SIGHUP (`pipeline retrain`) and SIGUSR1 (a snapshot) end a process that has no
+        // handler yet: blocked from the fork on, they wait until the service catches them
+        // (`echoloc_reservoir::service::catch_signals` unblocks them).
+        let mut requests = nix::sys::signal::SigSet::empty();
+        requests.add(nix::sys::signal::Signal::SIGHUP);
+        requests.add(nix::sys::signal::Signal::SIGUSR1);
+        // SAFETY: between fork and exec only async-signal-safe calls are allowed, and
+        // sigprocmask(2) is one; it allocates nothing.
+        unsafe {
+            cmd.pre_exec(move || {
+                nix::sys::signal::sigprocmask(
+                    nix::sys::signal::SigmaskHow::SIG_BLOCK,
+                    Some(&requests),
+                    None,
+                )
+                .map_err(std::io::Error::from)
+            });
+        }
+    }
     cmd.args(&args)
         .current_dir(&c.root)
         .env("ECHOLOC_IOX_PREFIX", c.iox_prefix())

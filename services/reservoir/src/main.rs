@@ -51,6 +51,8 @@ fn main() -> ExitCode {
 }
 
 fn run() -> anyhow::Result<()> {
+    // Before anything that takes time: a SIGHUP or SIGUSR1 during start-up is a request.
+    service::catch_signals()?;
     let a = Args::parse();
     echoloc_reservoir::cpu::check_env().map_err(anyhow::Error::msg)?;
     tracing::info!("{}", echoloc_reservoir::cpu::describe());

@@ -40,8 +40,8 @@ pub enum ServiceError {
     /// The progress record cannot be used (another instance runs).
     #[error(transparent)]
     Progress(#[from] ProgressError),
-    /// The SIGHUP handler (reload the model) cannot be installed.
-    #[error("cannot handle SIGHUP: {0}")]
+    /// The SIGHUP (reload the model) or SIGUSR1 (snapshot) handler cannot be installed.
+    #[error("cannot handle SIGHUP and SIGUSR1: {0}")]
     Signal(String),
     /// The online learner cannot be built on the model.
     #[error("cannot learn online: {0}")]
@@ -520,6 +520,62 @@ fn open_teaching<S: Teaching>(
     }
 }
 
+/// What a signal asked of the service, kept until it is acted on.
+#[derive(Clone)]
+struct Requests {
+    /// SIGHUP: load the model file again (`pipeline retrain` sends it).
+    reload: std::sync::Arc<AtomicBool>,
+    /// SIGUSR1: write a snapshot of the learned readout.
+    snapshot: std::sync::Arc<AtomicBool>,
+}
+
+/// Catches SIGHUP and SIGUSR1 from now on, whose default action ends the process: the first
+/// call installs the handlers, later ones return the same flags. [`run`] calls it first;
+/// `main` calls it before anything else, so that a request sent while the service starts
+/// (loading its model, waiting for its input) is kept and answered, not fatal.
+pub fn catch_signals() -> Result<(), ServiceError> {
+    catch_requests().map(|_| ())
+}
+
+fn catch_requests() -> Result<Requests, ServiceError> {
+    static REQUESTS: std::sync::OnceLock<Requests> = std::sync::OnceLock::new();
+    if let Some(r) = REQUESTS.get() {
+        return Ok(r.clone());
+    }
+    // iceoryx2 installs its own handlers on the first use of its signal handling, replacing
+    // any there were; signal-hook's must come after them to be called (and then calls
+    // iceoryx2's too). The latch makes that first use now.
+    bus::latch_termination();
+    let r = Requests {
+        reload: std::sync::Arc::new(AtomicBool::new(false)),
+        snapshot: std::sync::Arc::new(AtomicBool::new(false)),
+    };
+    for (signal, flag) in [
+        (signal_hook::consts::SIGHUP, &r.reload),
+        (signal_hook::consts::SIGUSR1, &r.snapshot),
+    ] {
+        signal_hook::flag::register(signal, std::sync::Arc::clone(flag))
+            .map_err(|e| ServiceError::Signal(e.to_string()))?;
+    }
+    // A spawner may block the two until now (the supervisor does: a signal between its fork
+    // and this point would otherwise end the process); pending ones are delivered now.
+    // SAFETY: sigemptyset/sigaddset fill a local set; pthread_sigmask only reads it.
+    let unblocked = unsafe {
+        let mut set: libc::sigset_t = std::mem::zeroed();
+        libc::sigemptyset(&mut set);
+        libc::sigaddset(&mut set, libc::SIGHUP);
+        libc::sigaddset(&mut set, libc::SIGUSR1);
+        libc::pthread_sigmask(libc::SIG_UNBLOCK, &set, std::ptr::null_mut())
+    };
+    if unblocked != 0 {
+        return Err(ServiceError::Signal(format!(
+            "pthread_sigmask: {}",
+            std::io::Error::from_raw_os_error(unblocked)
+        )));
+    }
+    Ok(REQUESTS.get_or_init(|| r).clone())
+}
+
 /// Runs until SIGINT/SIGTERM (after predicting what is queued).
 pub fn run(settings: &Settings) -> Result<Report, ServiceError> {
     match settings.learn.as_ref().map(|l| l.teacher) {
@@ -536,24 +592,15 @@ fn serve<S: Teaching>(settings: &Settings, teach_topic: Topic<S>) -> Result<Repo
     if let Some(learn) = &settings.learn {
         check_learning(settings, learn)?;
     }
+    let Requests {
+        reload,
+        snapshot: snapshot_now,
+    } = catch_requests()?;
     let model = load_model(&settings.model, settings.d_t, None)?;
     let model_hash = model_id(&settings.model);
     let (task, d_t) = (model.task, model.d_t);
     let config = bus::config(settings.iox_prefix.as_deref())?;
     let node = bus::node(&config, &format!("reservoir-{task}"))?;
-    // SIGHUP asks for the model file to be loaded again (`pipeline retrain` sends it); SIGUSR1
-    // for a snapshot of a learned readout. Registered after the node: iceoryx2 installs its
-    // own handlers then, and signal-hook's must come after them to be called (one registered
-    // before is replaced, and SIGUSR1 then ends the process).
-    let reload = std::sync::Arc::new(AtomicBool::new(false));
-    let snapshot_now = std::sync::Arc::new(AtomicBool::new(false));
-    for (signal, flag) in [
-        (signal_hook::consts::SIGHUP, &reload),
-        (signal_hook::consts::SIGUSR1, &snapshot_now),
-    ] {
-        signal_hook::flag::register(signal, std::sync::Arc::clone(flag))
-            .map_err(|e| ServiceError::Signal(e.to_string()))?;
-    }
     let name = settings
         .name
         .clone()

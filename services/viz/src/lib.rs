@@ -11,6 +11,10 @@
 //! - `/world/robot`: the robot's true pose, at every truth message;
 //! - `/world/prediction`: the predicted point, room and event on the map, green when right, red
 //!   when wrong, blue when there is no truth to judge by (a real robot) ([`view`]);
+//! - `/echoloc/accuracy/<task>`: after each prediction, the task's accuracy against the truth
+//!   over the last `window` raw frames and over the whole run, scored as the monitor scores it
+//!   (every raw frame a prediction covers, against that frame's truth; `echoloc_monitor`), and
+//!   a learning readout's updates and classes: the curve of a service learning online, in JSON;
 //! - `/echoloc/robot` and `/echoloc/sensors/named`: the robot's description and each frame's
 //!   values by the names it gives them, in JSON ([`named`]). Both are read again, like the
 //!   map, whenever the sensor topic's service is replaced under viz. (A source of another
@@ -96,6 +100,8 @@ pub struct Settings {
     pub scene_every: Duration,
     /// Stop after this long (`None`: at SIGINT/SIGTERM).
     pub duration: Option<Duration>,
+    /// Raw frames in the recent accuracy.
+    pub window: usize,
 }
 
 impl Default for Settings {
@@ -107,8 +113,30 @@ impl Default for Settings {
             world: None,
             scene_every: Duration::from_secs(2),
             duration: None,
+            window: 1000,
         }
     }
+}
+
+/// The topic of task `task`'s accuracy.
+pub fn accuracy_topic(task: Task) -> String {
+    format!("/echoloc/accuracy/{}", task.name())
+}
+
+/// The JSON schema of the accuracy messages ([`echoloc_monitor::Accuracy`]).
+pub fn accuracy_schema() -> Vec<u8> {
+    serde_json::json!({
+        "type": "object",
+        "properties": {
+            "recent": {"type": ["number", "null"], "description": "fraction of the last window's raw frames right"},
+            "all": {"type": ["number", "null"], "description": "fraction of every scored raw frame right"},
+            "scored": {"type": "integer", "description": "raw frames scored against the truth"},
+            "updates": {"type": "integer", "description": "online updates of the readout (0: trained offline)"},
+            "classes": {"type": "integer", "description": "classes the readout has"}
+        }
+    })
+    .to_string()
+    .into_bytes()
 }
 
 /// What the live view sent.
@@ -300,6 +328,15 @@ pub fn run(settings: &Settings, on_listen: impl FnOnce(u16)) -> Result<Report, V
     // The sensor topic's `world` attribute `view` was made for.
     let mut view_world: Option<String> = None;
     let mut named_buf = Vec::new();
+    // Predictions scored against the truth, as the monitor scores them.
+    let mut scorer = echoloc_monitor::Monitor::new(settings.window);
+    let mut accuracy_ch = Vec::new();
+    for task in Task::ALL {
+        accuracy_ch.push((
+            task,
+            json_channel(&accuracy_topic(task), "echoloc/Accuracy", accuracy_schema())?,
+        ));
+    }
 
     let mut view: Option<View> = None;
     let mut sensors: Option<Relay<SensorFrame>> = None;
@@ -419,6 +456,7 @@ pub fn run(settings: &Settings, on_listen: impl FnOnce(u16)) -> Result<Report, V
             // Truth first: a prediction is judged by what is known.
             if let Some(s) = &truth {
                 s.drain(&mut buf, &mut report.relayed, |t| {
+                    scorer.truth(t);
                     if let Some(v) = view.as_mut() {
                         robot_ch.log(&v.truth(t, now_ns));
                     }
@@ -441,11 +479,20 @@ pub fn run(settings: &Settings, on_listen: impl FnOnce(u16)) -> Result<Report, V
                     }
                 })?;
             }
-            for (_, s) in &preds {
+            for (task, s) in &preds {
+                let ch = &accuracy_ch
+                    .iter()
+                    .find(|(t, _)| t == task)
+                    .expect("every task")
+                    .1;
                 s.drain(&mut buf, &mut report.relayed, |p| {
                     if let Some(bytes) = view.as_ref().and_then(|v| v.prediction(p, now_ns)) {
                         highlight_ch.log(&bytes);
                         report.highlights += 1;
+                    }
+                    scorer.prediction(p, Instant::now());
+                    if let Some(a) = scorer.accuracy(*task) {
+                        ch.log(&serde_json::to_vec(&a).expect("plain numbers"));
                     }
                 })?;
             }

@@ -6,7 +6,7 @@ use std::process::ExitCode;
 
 /// Serves the run to Foxglove over its WebSocket protocol: the sensor, truth and prediction
 /// topics, the world's map, the robot, and the predictions on the map (green right, red wrong,
-/// blue unjudged). In Foxglove: Open connection → Foxglove WebSocket → ws://127.0.0.1:8765;
+/// blue unjudged), and each task's accuracy as it goes. In Foxglove: Open connection → Foxglove WebSocket → ws://127.0.0.1:8765;
 /// deploy/foxglove-layout.json is the layout. Stops on Ctrl-C / SIGTERM or after --duration-s.
 #[derive(Parser, Debug)]
 #[command(version, about)]
@@ -29,6 +29,9 @@ struct Args {
     /// Stop after this many seconds.
     #[arg(long)]
     duration_s: Option<f64>,
+    /// Raw frames in the recent accuracy (/echoloc/accuracy/<task>).
+    #[arg(long, default_value_t = 1000, value_parser = clap::value_parser!(u64).range(1..=10_000_000))]
+    window: u64,
 }
 
 fn main() -> ExitCode {
@@ -47,6 +50,7 @@ fn run() -> anyhow::Result<()> {
             .duration_s
             .map(|d| echoloc_cli::seconds("duration-s", d))
             .transpose()?,
+        window: a.window as usize,
     };
     let report = echoloc_viz::run(&settings, |port| {
         // One line on stdout for whoever started it (tests, scripts) to find the port.
