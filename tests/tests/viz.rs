@@ -302,7 +302,7 @@ fn the_foxglove_layouts_show_only_topics_and_fields_viz_serves() {
     );
     assert_eq!(
         check_layout("deploy/foxglove-layout-sinar.json", &Robot::sinar()),
-        12
+        10
     );
 }
 

@@ -116,7 +116,8 @@ impl ReservoirConfig {
             );
         }
         for a in &self.leak_rates {
-            if !(a.is_finite() && *a > 0.0 && *a <= 1.0) {
+            // Checked as stored (f32): a rate that rounds to 0 is no leak rate.
+            if !(a.is_finite() && *a > 0.0 && *a <= 1.0 && (*a as f32) > 0.0) {
                 return bad("leak-rates", format!("{a}: a leak rate must be in (0, 1]"));
             }
         }
@@ -131,12 +132,15 @@ impl ReservoirConfig {
             );
         }
         for (b, a) in self.band_rates.iter().zip(&self.leak_rates) {
-            if !(b.is_finite() && *b >= 0.0 && b < a) {
+            // Checked as stored (f32), as the model file holds them and its loader checks them:
+            // 0.99999999999 is 1 in f32, and 1e-46 is 0.
+            let stored = *b as f32;
+            if !(b.is_finite() && *b >= 0.0 && stored < *a as f32 && (*b == 0.0 || stored > 0.0)) {
                 return bad(
                     "band-rates",
                     format!(
-                        "{b} for a pool of leak rate {a}: a band-pass stage's rate must be in \
-                         [0, the pool's leak rate)"
+                        "{b} for a pool of leak rate {a}: a band-pass stage's rate must be 0 or \
+                         in [1e-38, the pool's leak rate), apart in f32"
                     ),
                 );
             }
@@ -1434,6 +1438,24 @@ mod tests {
                 ..small(1)
             },
             "band-rates",
+        );
+        // As stored in f32: a rate that rounds up to its pool's leak rate, or down to 0.
+        for band in [0.99999999999, 1e-46] {
+            check(
+                ReservoirConfig {
+                    leak_rates: vec![1.0],
+                    band_rates: vec![band],
+                    ..small(1)
+                },
+                &format!("band-rates: {band} for a pool of leak rate 1"),
+            );
+        }
+        check(
+            ReservoirConfig {
+                leak_rates: vec![1e-46],
+                ..small(1)
+            },
+            "leak-rates: 0.00000",
         );
         check(
             ReservoirConfig {

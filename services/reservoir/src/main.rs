@@ -47,6 +47,8 @@ struct Args {
 }
 
 fn main() -> ExitCode {
+    // First: a SIGHUP or SIGUSR1 from here on waits for its handler (`catch_signals`).
+    service::hold_signals();
     echoloc_cli::main("reservoir", run)
 }
 

@@ -612,6 +612,12 @@ impl Model {
         if !band.iter().all(|b| b.is_finite()) {
             return Err(incompatible("non-finite band-pass rates".into()));
         }
+        if version == VERSION_BAND_PASS && band.iter().all(|b| *b == 0.0) {
+            return Err(incompatible(format!(
+                "a version {VERSION_BAND_PASS} file whose band-pass rates are all 0: a reservoir \
+                 without band-pass neurons is version {VERSION}, and this one was not written so"
+            )));
+        }
         let reservoir = Reservoir::from_parts(w, w_in, bias, leak)
             .and_then(|r| r.with_band_pass(band))
             .map_err(|e| incompatible(e.to_string()))?;
@@ -1046,7 +1052,15 @@ mod tests {
             }),
             "a 'band' tensor in a version 5 file",
         );
-        // Version 6 without one, or with a rate at or above the neuron's leak rate.
+        // Version 6 without one, with every rate 0, or with a rate at or above the neuron's
+        // leak rate.
+        check(
+            &rewrite(&good, |_, t| {
+                let b = t.iter_mut().find(|t| t.0 == "band").unwrap();
+                b.3.fill(0);
+            }),
+            "whose band-pass rates are all 0",
+        );
         check(
             &rewrite(&good, |_, t| t.retain(|t| t.0 != "band")),
             "no tensor 'band'",

@@ -529,6 +529,19 @@ struct Requests {
     snapshot: std::sync::Arc<AtomicBool>,
 }
 
+/// Blocks SIGHUP and SIGUSR1 until [`catch_signals`] catches them: `main` calls it first, so
+/// that a request during start-up waits instead of ending the process (their default action).
+pub fn hold_signals() {
+    // SAFETY: sigemptyset/sigaddset fill a local set; pthread_sigmask only reads it.
+    unsafe {
+        let mut set: libc::sigset_t = std::mem::zeroed();
+        libc::sigemptyset(&mut set);
+        libc::sigaddset(&mut set, libc::SIGHUP);
+        libc::sigaddset(&mut set, libc::SIGUSR1);
+        libc::pthread_sigmask(libc::SIG_BLOCK, &set, std::ptr::null_mut());
+    }
+}
+
 /// Catches SIGHUP and SIGUSR1 from now on, whose default action ends the process: the first
 /// call installs the handlers, later ones return the same flags. [`run`] calls it first;
 /// `main` calls it before anything else, so that a request sent while the service starts

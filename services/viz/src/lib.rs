@@ -12,7 +12,8 @@
 //! - `/world/prediction`: the predicted point, room and event on the map, green when right, red
 //!   when wrong, blue when there is no truth to judge by (a real robot) ([`view`]);
 //! - `/echoloc/accuracy/<task>`: after each prediction, the task's accuracy against the truth
-//!   over the last `window` raw frames and over the whole run, scored as the monitor scores it
+//!   over the last `window` raw frames and over all since viz saw the truth (live only: a
+//!   recording does not hold it), scored as the monitor scores it
 //!   (every raw frame a prediction covers, against that frame's truth; `echoloc_monitor`), and
 //!   a learning readout's updates and classes: the curve of a service learning online, in JSON;
 //! - `/echoloc/robot` and `/echoloc/sensors/named`: the robot's description and each frame's
@@ -129,7 +130,7 @@ pub fn accuracy_schema() -> Vec<u8> {
         "type": "object",
         "properties": {
             "recent": {"type": ["number", "null"], "description": "fraction of the last window's raw frames right"},
-            "all": {"type": ["number", "null"], "description": "fraction of every scored raw frame right"},
+            "all": {"type": ["number", "null"], "description": "fraction of every raw frame scored since viz started right"},
             "scored": {"type": "integer", "description": "raw frames scored against the truth"},
             "updates": {"type": "integer", "description": "online updates of the readout (0: trained offline)"},
             "classes": {"type": "integer", "description": "classes the readout has"}
