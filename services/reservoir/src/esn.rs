@@ -140,7 +140,8 @@ impl ReservoirConfig {
                     "band-rates",
                     format!(
                         "{b} for a pool of leak rate {a}: a band-pass stage's rate must be 0 or \
-                         in [1e-38, the pool's leak rate), apart in f32"
+                         in [1e-38, the pool's leak rate) once stored as f32 (the model's \
+                         precision)"
                     ),
                 );
             }
