@@ -1070,7 +1070,7 @@ pub fn run(
                 &out.join(format!("{}-map.png", e.id)),
                 &format!(
                     "{}: expected (filled, from the belief) and measured (outlined) sensing per \
-                     point, each fold driven by its own belief; full bar = {full_scale:.2}",
+                     point, last fold; full bar = {full_scale:.2}",
                     e.id
                 ),
                 &world,

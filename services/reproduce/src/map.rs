@@ -5,13 +5,11 @@
 //! Here the backwards system is a reservoir of the forward one's settings and draws (its
 //! `seed`), fed each block's location code (one input per point, 1 at the point and 0
 //! elsewhere), with a ridge readout from its state to the block's range sensors (physical
-//! units). Fold by fold, the protocol's own: for each fold, the readout is fitted on the true
-//! locations of every other fold (λ chosen on the next fold, fitted without it), and the
-//! system is driven through that fold by what the forward system believed there: the
-//! cross-validated predictions of the row's first reservoir, whose readout never saw the fold.
-//! So every block, and every point the robot passed, has an expected sensing that comes from
-//! the two reservoirs and the forward system's own belief, set against what the robot measured
-//! at the same blocks.
+//! units). It is trained on the true locations of every fold but the last (λ chosen on the
+//! fold before it), then driven through the last fold by what the forward system believed: the
+//! cross-validated predictions of the row's first reservoir, whose readout never saw that fold.
+//! So the expected sensing at a point comes from the two reservoirs and the forward system's
+//! own belief, and is set against what the robot measured at the same blocks.
 
 use echoloc_reservoir::esn::{Reservoir, ReservoirConfig};
 use echoloc_reservoir::readout::{design, RidgeSystem};
@@ -29,7 +27,8 @@ pub const LAMBDAS: [f64; 9] = [1e-4, 1e-3, 1e-2, 1e-1, 1.0, 1e1, 1e2, 1e3, 1e4];
 pub struct PointSensing {
     /// The point's name.
     pub name: String,
-    /// Blocks truly at this point (0: the robot never passed it, and the means are empty).
+    /// Blocks of the last fold truly at this point (0: the point is not in it, and the means are
+    /// empty).
     pub blocks: usize,
     /// Mean expected reading per range sensor over those blocks, driven by the forward system's
     /// belief (the sensor's own units: proximity in [0, 1], or m).
@@ -45,20 +44,21 @@ pub struct PointSensing {
 pub struct HeldMap {
     /// The range sensors, in order.
     pub sensors: Vec<String>,
-    /// Blocks, each driven in its own fold.
-    pub blocks: usize,
-    /// The λ chosen for each fold (on the next fold).
-    pub lambdas: Vec<f64>,
-    /// Share of the blocks where the forward system's belief was right.
+    /// Blocks the backwards readout was fitted on (every fold but the last).
+    pub train_blocks: usize,
+    /// Blocks of the last fold, where it is measured.
+    pub test_blocks: usize,
+    /// The λ chosen on the validation fold.
+    pub lambda: f64,
+    /// Share of the last fold's blocks where the forward system's belief was right.
     pub belief_right: f64,
-    /// R² of each block's sensing, driven by the belief: 1 − SSE / the error of the mean
-    /// sensing of the folds its readout was fitted on (0: no better than not knowing where the
-    /// robot is).
+    /// R² of each block's sensing on the last fold, driven by the belief: 1 − SSE / the error of
+    /// the training blocks' mean sensing (0: no better than not knowing where it is).
     pub r2_blocks: f64,
     /// The same, driven by the true locations.
     pub r2_blocks_from_truth: f64,
-    /// R² of the per-point mean sensing (expected against measured, over points × sensors,
-    /// against the mean sensing of every block).
+    /// R² of the per-point mean sensing (expected against measured, over points × sensors, the
+    /// reference again the training blocks' mean).
     pub r2_points: f64,
     /// Per point, in class order.
     pub points: Vec<PointSensing>,
@@ -71,8 +71,9 @@ fn code(label: i32, classes: usize) -> Vec<f32> {
         .collect()
 }
 
-/// X'X and X'Y of some design rows and their targets.
-fn gram(x: MatRef<'_, f64>, y: MatRef<'_, f64>) -> (Mat<f64>, Mat<f64>) {
+/// The ridge solution W ((n+1) × outputs) of X W ≈ Y, the bias (last column of X) unpenalised:
+/// the readout's own ridge system, with the sensors as targets.
+fn ridge(x: MatRef<'_, f64>, y: MatRef<'_, f64>, lambda: f64) -> Result<Mat<f64>, String> {
     let n1 = x.ncols();
     let mut xtx = Mat::<f64>::zeros(n1, n1);
     matmul(
@@ -92,13 +93,7 @@ fn gram(x: MatRef<'_, f64>, y: MatRef<'_, f64>) -> (Mat<f64>, Mat<f64>) {
         1.0,
         Par::Seq,
     );
-    (xtx, xty)
-}
-
-/// The ridge solution W ((n+1) × outputs) of X W ≈ Y from X'X and X'Y, the bias (last column of
-/// X) unpenalised: the readout's own ridge system, with the sensors as targets.
-fn ridge(xtx: &Mat<f64>, xty: &Mat<f64>, lambda: f64) -> Result<Mat<f64>, String> {
-    let system = RidgeSystem::of_xtx(xtx, lambda).map_err(|e| e.to_string())?;
+    let system = RidgeSystem::of_xtx(&xtx, lambda).map_err(|e| e.to_string())?;
     Ok(system.solve(xty.as_ref()))
 }
 
@@ -155,7 +150,7 @@ pub fn held_map(
         return Err(TrainError::Config {
             field: "folds".into(),
             message: format!(
-                "{folds}: the map needs at least 3 (train, validation and test folds)"
+                "{folds}: the map needs at least 3 (train, validation and the last fold)"
             ),
         });
     }
@@ -191,27 +186,32 @@ pub fn held_map(
     let truth = &prepared.block_labels;
 
     let bounds = fold_bounds(n, folds);
+    let (val_start, test_start) = (bounds[folds - 2], bounds[folds - 1]);
     let backwards = Reservoir::build(&ReservoirConfig {
         inputs: classes,
         ..reservoir_config(settings, prepared, settings.seed)
     })?;
     let neurons = backwards.neurons();
-    // Driven by the truth up to the end of fold `belief_in` (all of it for `None`), and by the
-    // belief within that fold (the same states before it).
-    let run = |belief_in: Option<usize>| {
-        let (from, to) = belief_in.map_or((n, n), |f| (bounds[f], bounds[f + 1]));
+    // Driven by the truth throughout, and by the belief from the last fold on (the same state
+    // up to there).
+    let run = |from_belief: bool| {
         let mut state = backwards.new_state();
-        let mut out = Vec::with_capacity(to * neurons);
-        for b in 0..to {
+        let mut out = Vec::with_capacity(n * neurons);
+        for b in 0..n {
             if starts.contains(&b) {
                 state.reset();
             }
-            let label = if b >= from { belief[b] } else { truth[b] };
+            let label = if from_belief && b >= test_start {
+                belief[b]
+            } else {
+                truth[b]
+            };
             out.extend_from_slice(backwards.step(&mut state, &code(label, classes)));
         }
         out
     };
-    let by_truth = run(None);
+    let by_truth = run(false);
+    let by_belief = run(true);
     let y = Mat::from_fn(n, ranges, |t, i| sensing[t][i]);
     let rows = |states: &[f32], r: std::ops::Range<usize>| {
         design(&states[r.start * neurons..r.end * neurons], neurons)
@@ -220,93 +220,48 @@ pub fn held_map(
         field: "map".into(),
         message: m,
     };
-    let fold_range = |f: usize| bounds[f]..bounds[f + 1];
-    // Each fold's X'X and X'Y once; a fit outside some folds is the total less theirs (as the
-    // forward readout's folds are).
-    let per_fold: Vec<(Mat<f64>, Mat<f64>)> = (0..folds)
-        .map(|f| {
-            let r = fold_range(f);
-            gram(
-                rows(&by_truth, r.clone()).as_ref(),
-                y.subrows(r.start, r.len()),
-            )
-        })
-        .collect();
-    let mut total = per_fold[0].clone();
-    for (g, c) in &per_fold[1..] {
-        total.0 += g;
-        total.1 += c;
-    }
-    let without = |skip: &[usize]| {
-        let mut t = total.clone();
-        for &f in skip {
-            t.0 -= &per_fold[f].0;
-            t.1 -= &per_fold[f].1;
+    // λ on the validation fold, fitted on the folds before it.
+    let fit_x = rows(&by_truth, 0..val_start);
+    let val_x = rows(&by_truth, val_start..test_start);
+    let mut best: Option<(f64, f64)> = None;
+    for &lambda in &LAMBDAS {
+        let Ok(w) = ridge(fit_x.as_ref(), y.subrows(0, val_start), lambda) else {
+            continue;
+        };
+        let p = product(val_x.as_ref(), &w);
+        let sse: f64 = (0..p.nrows())
+            .flat_map(|t| (0..ranges).map(move |i| (t, i)))
+            .map(|(t, i)| (p[(t, i)] - y[(val_start + t, i)]).powi(2))
+            .sum();
+        if best.is_none_or(|(_, s)| sse < s) {
+            best = Some((lambda, sse));
         }
-        t
-    };
+    }
+    let (lambda, _) =
+        best.ok_or_else(|| numerics("no λ of the grid gives a backwards readout".into()))?;
+    let w = ridge(
+        rows(&by_truth, 0..test_start).as_ref(),
+        y.subrows(0, test_start),
+        lambda,
+    )
+    .map_err(numerics)?;
     let to_rows = |m: Mat<f64>| -> Vec<Vec<f64>> {
         (0..m.nrows())
             .map(|t| (0..m.ncols()).map(|i| m[(t, i)]).collect())
             .collect()
     };
-    let (mut expected, mut from_truth) = (Vec::with_capacity(n), Vec::with_capacity(n));
-    let mut lambdas = Vec::with_capacity(folds);
-    let (mut sse, mut sse_truth, mut sst) = (0.0, 0.0, 0.0);
-    for f in 0..folds {
-        // λ on the next fold, fitted on the others.
-        let v = (f + 1) % folds;
-        let (inner_xtx, inner_xty) = without(&[f, v]);
-        let val_x = rows(&by_truth, fold_range(v));
-        let mut best: Option<(f64, f64)> = None;
-        for &lambda in &LAMBDAS {
-            let Ok(w) = ridge(&inner_xtx, &inner_xty, lambda) else {
-                continue;
-            };
-            let p = product(val_x.as_ref(), &w);
-            let start = bounds[v];
-            let err: f64 = (0..p.nrows())
-                .flat_map(|t| (0..ranges).map(move |i| (t, i)))
-                .map(|(t, i)| (p[(t, i)] - y[(start + t, i)]).powi(2))
-                .sum();
-            if best.is_none_or(|(_, s)| err < s) {
-                best = Some((lambda, err));
-            }
-        }
-        let (lambda, _) = best.ok_or_else(|| {
-            numerics(format!(
-                "fold {f}: no λ of the grid gives a backwards readout"
-            ))
-        })?;
-        lambdas.push(lambda);
-        let (xtx, xty) = without(&[f]);
-        let w = ridge(&xtx, &xty, lambda).map_err(numerics)?;
-        let r = fold_range(f);
-        let by_belief = run(Some(f));
-        let e = to_rows(product(rows(&by_belief, r.clone()).as_ref(), &w));
-        let t = to_rows(product(rows(&by_truth, r.clone()).as_ref(), &w));
-        // The reference: the mean sensing of the blocks this fold's readout was fitted on.
-        let fitted: Vec<&Vec<f64>> = (0..n)
-            .filter(|b| !r.contains(b))
-            .map(|b| &sensing[b])
-            .collect();
-        let reference = mean_rows(&fitted, ranges);
-        let measured = &sensing[r.clone()];
-        let (a, b, c) = sums(&e, &t, measured, &reference);
-        sse += a;
-        sse_truth += b;
-        sst += c;
-        expected.extend(e);
-        from_truth.extend(t);
-    }
-    let r2_of = |sse: f64| if sst > 0.0 { 1.0 - sse / sst } else { 0.0 };
-    let everything: Vec<&Vec<f64>> = sensing.iter().collect();
-    let overall = mean_rows(&everything, ranges);
+    let expected = to_rows(product(rows(&by_belief, test_start..n).as_ref(), &w));
+    let from_truth = to_rows(product(rows(&by_truth, test_start..n).as_ref(), &w));
+    let measured = &sensing[test_start..];
+    let train_rows: Vec<&Vec<f64>> = sensing[..test_start].iter().collect();
+    let reference = mean_rows(&train_rows, ranges);
 
     let mut points = Vec::with_capacity(classes);
     let (mut point_expected, mut point_measured) = (Vec::new(), Vec::new());
     for (c, name) in names.iter().enumerate().take(classes) {
-        let at: Vec<usize> = (0..n).filter(|b| truth[*b] == c as i32).collect();
+        let at: Vec<usize> = (0..n - test_start)
+            .filter(|t| truth[test_start + t] == c as i32)
+            .collect();
         let pick = |v: &[Vec<f64>]| -> Vec<f64> {
             mean_rows(&at.iter().map(|t| &v[*t]).collect::<Vec<_>>(), ranges)
         };
@@ -315,7 +270,7 @@ pub fn held_map(
             blocks: at.len(),
             expected: pick(&expected),
             expected_from_truth: pick(&from_truth),
-            measured: pick(&sensing),
+            measured: pick(measured),
         };
         if p.blocks > 0 {
             point_expected.push(p.expected.clone());
@@ -323,7 +278,7 @@ pub fn held_map(
         }
         points.push(p);
     }
-    let right = (0..n).filter(|b| belief[*b] == truth[*b]).count();
+    let right = (test_start..n).filter(|b| belief[*b] == truth[*b]).count();
     Ok(HeldMap {
         sensors: prepared
             .robot
@@ -331,33 +286,15 @@ pub fn held_map(
             .iter()
             .map(|r| r.name.clone())
             .collect(),
-        blocks: n,
-        lambdas,
-        belief_right: right as f64 / n.max(1) as f64,
-        r2_blocks: r2_of(sse),
-        r2_blocks_from_truth: r2_of(sse_truth),
-        r2_points: r2(&point_expected, &point_measured, &overall),
+        train_blocks: test_start,
+        test_blocks: n - test_start,
+        lambda,
+        belief_right: right as f64 / (n - test_start).max(1) as f64,
+        r2_blocks: r2(&expected, measured, &reference),
+        r2_blocks_from_truth: r2(&from_truth, measured, &reference),
+        r2_points: r2(&point_expected, &point_measured, &reference),
         points,
     })
-}
-
-/// Σ(belief-driven − measured)², Σ(truth-driven − measured)² and Σ(measured − reference)², over
-/// every entry.
-fn sums(
-    expected: &[Vec<f64>],
-    from_truth: &[Vec<f64>],
-    measured: &[Vec<f64>],
-    reference: &[f64],
-) -> (f64, f64, f64) {
-    let (mut a, mut b, mut c) = (0.0, 0.0, 0.0);
-    for ((e, t), m) in expected.iter().zip(from_truth).zip(measured) {
-        for (((e, t), m), r) in e.iter().zip(t).zip(m).zip(reference) {
-            a += (e - m).powi(2);
-            b += (t - m).powi(2);
-            c += (m - r).powi(2);
-        }
-    }
-    (a, b, c)
 }
 
 #[cfg(test)]
@@ -436,14 +373,11 @@ mod tests {
         let (settings, prepared) = walk(2100);
         let cv = protocol::evaluate_reservoir(&settings, &prepared, 1).unwrap();
         let map = held_map(&settings, &prepared, &cv, &names()).unwrap();
-        assert_eq!(map.blocks, 2100);
-        assert_eq!(map.lambdas.len(), settings.folds);
+        assert_eq!(map.train_blocks + map.test_blocks, 2100);
         assert_eq!(map.sensors.len(), 8);
         assert!(map.belief_right > 0.9, "{map:?}");
         assert!(map.r2_blocks_from_truth > 0.9, "{map:?}");
         assert!(map.r2_points > 0.9, "{map:?}");
-        // Every block is driven in its own fold: every point has its map.
-        assert_eq!(map.points.iter().map(|p| p.blocks).sum::<usize>(), 2100);
         for p in &map.points {
             assert!(p.blocks > 0, "{p:?}");
             for (e, m) in p.expected_from_truth.iter().zip(&p.measured) {
@@ -469,9 +403,9 @@ mod tests {
         assert_eq!(wrong.belief_right, 0.0);
         assert!(wrong.r2_points < right.r2_points - 0.5, "{wrong:?}");
         assert!(wrong.r2_blocks < right.r2_blocks - 0.5, "{wrong:?}");
-        // Driven by the truth, nothing changed: the belief enters only where it is tested.
+        // Driven by the truth, nothing changed: the belief enters only on the last fold.
         assert_eq!(wrong.r2_blocks_from_truth, right.r2_blocks_from_truth);
-        assert_eq!(wrong.lambdas, right.lambdas);
+        assert_eq!(wrong.lambda, right.lambda);
     }
 
     #[test]

@@ -866,12 +866,11 @@ fn held_maps(m: &mut String, r: &Reproduction, inp: &PageInputs) {
     *m += "The paper's section 6 runs a trained localisation system backwards, locations in and \
            sensor readings out, to read the map its reservoir holds. Here the backwards system is \
            a reservoir of the row's settings and draws, fed the location code of each block, with \
-           a ridge readout to the range sensors. Fold by fold, as the protocol's folds: the \
-           readout is fitted on the true locations of every other fold (λ chosen on the next \
-           fold), then driven through the fold by what the forward system believed there: the \
-           cross-validated predictions of the row's first reservoir, whose readout never saw \
-           that fold. R² is against the mean sensing of the blocks each readout was fitted on: 0 \
-           is knowing nothing of where the robot is.\n\n";
+           a ridge readout to the range sensors. It is fitted on the true locations of every fold \
+           but the last (λ chosen on the fold before it), then driven through the last fold by \
+           what the forward system believed there: the cross-validated predictions of the row's \
+           first reservoir, whose readout never saw that fold. R² is against the training \
+           blocks' mean sensing: 0 is knowing nothing of where the robot is.\n\n";
     for (e, h) in maps {
         let mut worst: Vec<(&str, f64)> = h
             .points
@@ -889,24 +888,17 @@ fn held_maps(m: &mut String, r: &Reproduction, inp: &PageInputs) {
             .collect();
         worst.sort_by(|a, b| b.1.total_cmp(&a.1));
         let absent = h.points.iter().filter(|p| p.blocks == 0).count();
-        let mut lambdas = h.lambdas.clone();
-        lambdas.sort_by(f64::total_cmp);
-        lambdas.dedup();
         let _ = writeln!(
             m,
-            "**{}**: {} folds (λ {}), driven through all {} blocks by a belief that was right \
-             at {} of them. It explains R² = {:.2} of each block's sensing ({:.2} driven by the \
-             true locations) and R² = {:.2} of the mean sensing at each point ({} of {} points \
-             passed{}). Furthest from what was measured (largest difference on one sensor): \
-             {}.\n",
+            "**{}**: fitted on {} blocks (λ = {:e}), driven through the last fold's {} blocks \
+             by a belief that was right at {} of them. It explains R² = {:.2} of each block's \
+             sensing ({:.2} driven by the true locations) and R² = {:.2} of the mean sensing at \
+             each point ({} of {} points are in the last fold{}). Furthest from what was measured \
+             (largest difference on one sensor): {}.\n",
             e.id,
-            h.lambdas.len(),
-            lambdas
-                .iter()
-                .map(|l| format!("{l:e}"))
-                .collect::<Vec<_>>()
-                .join(", "),
-            h.blocks,
+            h.train_blocks,
+            h.lambda,
+            h.test_blocks,
             pct(h.belief_right),
             h.r2_blocks,
             h.r2_blocks_from_truth,
@@ -914,7 +906,7 @@ fn held_maps(m: &mut String, r: &Reproduction, inp: &PageInputs) {
             h.points.len() - absent,
             h.points.len(),
             if absent > 0 {
-                "; the others, never passed, have no bars"
+                "; the others have no bars"
             } else {
                 ""
             },

@@ -172,7 +172,7 @@ pub fn kidnappings(
 }
 
 /// The map the reservoir holds ([`crate::map`]) over the world: the rooms' outlines, and at
-/// each point the robot passed a bar per range sensor, in the robot's order: filled, what the
+/// each point of the last fold a bar per range sensor, in the robot's order: filled, what the
 /// backwards system expected there from the forward system's belief; outlined, what the robot
 /// measured. Bar heights are the reading over `full_scale` (proximity 1, or the sensor range).
 pub fn held_map(
@@ -324,8 +324,9 @@ mod tests {
             .collect();
         let map = crate::map::HeldMap {
             sensors: (0..8).map(|i| format!("ps{i}")).collect(),
-            blocks: 3970,
-            lambdas: vec![1.0; 7],
+            train_blocks: 3400,
+            test_blocks: 570,
+            lambda: 1.0,
             belief_right: 0.8,
             r2_blocks: 0.5,
             r2_blocks_from_truth: 0.6,
