@@ -336,10 +336,7 @@ fn reload_and_snapshot_requests_during_start_up_are_kept_not_fatal() {
     // snapshot, written or, if nothing is learned yet, said not to be), and it runs on.
     let mut downsampler = stage(&prefix, "downsampler", &["--d-t", "10"]);
     let mut sim = live_sim(&prefix, "200");
-    for needle in [
-        "learning: SIGHUP does not load another model",
-        "(SIGUSR1)",
-    ] {
+    for needle in ["learning: SIGHUP does not load another model", "(SIGUSR1)"] {
         reservoir.wait_for(needle, Duration::from_secs(30));
     }
     assert!(sim.wait(LONG).success(), "{}", sim.stderr());

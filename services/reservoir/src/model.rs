@@ -821,6 +821,15 @@ mod tests {
         }
     }
 
+    /// Writes `bytes` as `bad.safetensors` in `dir` and checks that loading it fails, naming
+    /// the file and saying `needle`.
+    fn refused(dir: &Path, bytes: &[u8], needle: &str) {
+        let p = dir.join("bad.safetensors");
+        std::fs::write(&p, bytes).unwrap();
+        let e = Model::load(&p).unwrap_err().to_string();
+        assert!(e.contains("bad.safetensors") && e.contains(needle), "{e}");
+    }
+
     type Tensors = Vec<(String, Dtype, Vec<usize>, Vec<u8>)>;
 
     /// A model file's bytes rewritten by `f` (its metadata and tensors), with the checksum made
@@ -916,12 +925,7 @@ mod tests {
         let path = dir.path().join("m.safetensors");
         model(1.0).save(&path).unwrap();
         let good = std::fs::read(&path).unwrap();
-        let check = |bytes: &[u8], needle: &str| {
-            let p = dir.path().join("bad.safetensors");
-            std::fs::write(&p, bytes).unwrap();
-            let e = Model::load(&p).unwrap_err().to_string();
-            assert!(e.contains("bad.safetensors") && e.contains(needle), "{e}");
-        };
+        let check = |bytes: &[u8], needle: &str| refused(dir.path(), bytes, needle);
         check(&good[..good.len() / 2], "not a readable safetensors");
         check(&good[..5], "not a readable safetensors");
         check(b"not a model at all", "not a readable safetensors");
@@ -1039,12 +1043,7 @@ mod tests {
             assert!(differs, "band-pass neurons changed nothing");
         }
         let good = std::fs::read(&path).unwrap();
-        let check = |bytes: &[u8], needle: &str| {
-            let p = dir.path().join("bad.safetensors");
-            std::fs::write(&p, bytes).unwrap();
-            let e = Model::load(&p).unwrap_err().to_string();
-            assert!(e.contains("bad.safetensors") && e.contains(needle), "{e}");
-        };
+        let check = |bytes: &[u8], needle: &str| refused(dir.path(), bytes, needle);
         // Version 5 with a band tensor (a reader of 5 alone would drop the stage): refused.
         check(
             &rewrite(&good, |m, _| {
