@@ -27,7 +27,7 @@ pub enum Health {
     HeldBack(String),
     /// Its inputs arrive and its outputs go out.
     Healthy,
-    /// Alive but not doing its work: why.
+    /// Not doing its work (alive, or gone since the supervisor last looked): why.
     Unhealthy(String),
     /// Exited; starting again after a back-off.
     Restarting(String),
@@ -60,6 +60,29 @@ impl Health {
             Health::Finished => "finished",
             Health::Failed(_) => "failed",
             Health::Stopped => "stopped",
+        }
+    }
+
+    /// What `status` shows for a service recorded as `self` whose process is `running` or not:
+    /// a service recorded as alive whose process is gone (it exited since the supervisor last
+    /// looked) is not shown as alive.
+    pub fn as_seen(self, running: bool) -> Health {
+        let alive = matches!(
+            self,
+            Health::Starting(_)
+                | Health::Waiting(_)
+                | Health::HeldBack(_)
+                | Health::Healthy
+                | Health::Unhealthy(_)
+        );
+        if alive && !running {
+            Health::Unhealthy(
+                "not running: it exited since the supervisor last looked (the supervisor \
+                 restarts it or says why not)"
+                    .into(),
+            )
+        } else {
+            self
         }
     }
 
@@ -407,6 +430,27 @@ fn held_back(
 
 #[cfg(test)]
 mod tests {
+    #[test]
+    fn a_service_recorded_alive_whose_process_is_gone_is_not_shown_alive() {
+        use super::Health;
+        let gone = Health::Healthy.as_seen(false);
+        assert!(
+            matches!(&gone, Health::Unhealthy(r) if r.contains("not running")),
+            "{gone:?}"
+        );
+        assert!(!gone.is_ok());
+        assert_eq!(Health::Healthy.as_seen(true), Health::Healthy);
+        // What already says it is not running stays as it is.
+        for h in [
+            Health::Restarting("exit 1".into()),
+            Health::Finished,
+            Health::Failed("x".into()),
+            Health::Stopped,
+        ] {
+            assert_eq!(h.clone().as_seen(false), h);
+        }
+    }
+
     use super::*;
     use crate::graph::Node;
 

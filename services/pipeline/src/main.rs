@@ -651,7 +651,7 @@ fn status(c: &Config, sample_s: f64) -> anyhow::Result<i32> {
             None => ("-".into(), "-".into(), "-".into()),
         };
         let health = if supervised {
-            s.health.clone()
+            s.health.clone().as_seen(running.is_some())
         } else if running.is_some() {
             echoloc_pipeline::health::Health::Unhealthy("unsupervised".into())
         } else {
