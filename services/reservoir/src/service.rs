@@ -532,13 +532,25 @@ struct Requests {
 /// Blocks SIGHUP and SIGUSR1 until [`catch_signals`] catches them: `main` calls it first, so
 /// that a request during start-up waits instead of ending the process (their default action).
 pub fn hold_signals() {
+    // Nothing to report to yet: a failure leaves them unblocked, as before this existed.
+    let _ = mask_requests(libc::SIG_BLOCK);
+}
+
+/// Blocks (`SIG_BLOCK`) or unblocks (`SIG_UNBLOCK`) SIGHUP and SIGUSR1 on this thread; the
+/// error number if pthread_sigmask fails.
+fn mask_requests(how: libc::c_int) -> Result<(), i32> {
     // SAFETY: sigemptyset/sigaddset fill a local set; pthread_sigmask only reads it.
-    unsafe {
+    let rc = unsafe {
         let mut set: libc::sigset_t = std::mem::zeroed();
         libc::sigemptyset(&mut set);
         libc::sigaddset(&mut set, libc::SIGHUP);
         libc::sigaddset(&mut set, libc::SIGUSR1);
-        libc::pthread_sigmask(libc::SIG_BLOCK, &set, std::ptr::null_mut());
+        libc::pthread_sigmask(how, &set, std::ptr::null_mut())
+    };
+    if rc == 0 {
+        Ok(())
+    } else {
+        Err(rc)
     }
 }
 
@@ -572,20 +584,12 @@ fn catch_requests() -> Result<Requests, ServiceError> {
     }
     // A spawner may block the two until now (the supervisor does: a signal between its fork
     // and this point would otherwise end the process); pending ones are delivered now.
-    // SAFETY: sigemptyset/sigaddset fill a local set; pthread_sigmask only reads it.
-    let unblocked = unsafe {
-        let mut set: libc::sigset_t = std::mem::zeroed();
-        libc::sigemptyset(&mut set);
-        libc::sigaddset(&mut set, libc::SIGHUP);
-        libc::sigaddset(&mut set, libc::SIGUSR1);
-        libc::pthread_sigmask(libc::SIG_UNBLOCK, &set, std::ptr::null_mut())
-    };
-    if unblocked != 0 {
-        return Err(ServiceError::Signal(format!(
+    mask_requests(libc::SIG_UNBLOCK).map_err(|e| {
+        ServiceError::Signal(format!(
             "pthread_sigmask: {}",
-            std::io::Error::from_raw_os_error(unblocked)
-        )));
-    }
+            std::io::Error::from_raw_os_error(e)
+        ))
+    })?;
     Ok(REQUESTS.get_or_init(|| r).clone())
 }
 
