@@ -124,6 +124,61 @@ fn peaks() -> Vec<(&'static str, f64)> {
     }
     out
 }
+/// One core's f64 multiply-add peak (multiply-adds/s) at its widest FMA: the ceiling of the
+/// ridge step (the Gram matrix and the Cholesky factorisations are f64).
+#[cfg(target_arch = "x86_64")]
+fn f64_peak() -> Option<(&'static str, f64)> {
+    use std::arch::x86_64::*;
+    #[target_feature(enable = "avx2,fma")]
+    unsafe fn fma256(iters: u64) -> f64 {
+        let (a, b) = (_mm256_set1_pd(0.999_99), _mm256_set1_pd(1e-6));
+        let mut acc = [_mm256_set1_pd(1.0); 10];
+        for _ in 0..iters {
+            for x in acc.iter_mut() {
+                *x = _mm256_fmadd_pd(*x, a, b);
+            }
+        }
+        let mut out = [0.0f64; 4];
+        _mm256_storeu_pd(
+            out.as_mut_ptr(),
+            acc.iter()
+                .fold(_mm256_setzero_pd(), |s, x| _mm256_add_pd(s, *x)),
+        );
+        out.iter().sum()
+    }
+    #[target_feature(enable = "avx512f")]
+    unsafe fn fma512(iters: u64) -> f64 {
+        let (a, b) = (_mm512_set1_pd(0.999_99), _mm512_set1_pd(1e-6));
+        let mut acc = [_mm512_set1_pd(1.0); 12];
+        for _ in 0..iters {
+            for x in acc.iter_mut() {
+                *x = _mm512_fmadd_pd(*x, a, b);
+            }
+        }
+        acc.iter().map(|x| _mm512_reduce_add_pd(*x)).sum()
+    }
+    let time = |f: &dyn Fn(u64) -> f64, macs_per_iter: f64| {
+        black_box(f(1_000_000));
+        let iters = 20_000_000u64;
+        let t0 = Instant::now();
+        black_box(f(iters));
+        iters as f64 * macs_per_iter / t0.elapsed().as_secs_f64()
+    };
+    if is_x86_feature_detected!("avx512f") {
+        // SAFETY: the feature is detected just before.
+        Some(("AVX-512 FMA f64", time(&|i| unsafe { fma512(i) }, 96.0)))
+    } else if is_x86_feature_detected!("avx2") && is_x86_feature_detected!("fma") {
+        // SAFETY: the features are detected just before.
+        Some(("AVX2 FMA f64", time(&|i| unsafe { fma256(i) }, 40.0)))
+    } else {
+        None
+    }
+}
+#[cfg(not(target_arch = "x86_64"))]
+fn f64_peak() -> Option<(&'static str, f64)> {
+    None
+}
+
 #[cfg(not(target_arch = "x86_64"))]
 fn peaks() -> Vec<(&'static str, f64)> {
     vec![]
@@ -351,6 +406,19 @@ fn main() {
         t_gram * 1e3,
         t_solve * 1e3
     );
+    if let Some((name, rate)) = f64_peak() {
+        // Multiply-adds: X'X's lower triangle and X'P; per λ a Cholesky of (n+1)² and two triangular
+        // solves for the K outputs.
+        let n1 = (N + 1) as f64;
+        let gram_macs = T as f64 * n1 * ((n1 + 1.0) / 2.0 + K as f64);
+        let solve_macs = 10.0 * (n1 * n1 * n1 / 6.0 + n1 * n1 * K as f64);
+        println!(
+            "ridge against one core's {name} peak ({:.1} G multiply-adds/s): the Gram X'X runs at {:.0} % of it, the Cholesky solves at {:.0} %",
+            rate / 1e9,
+            100.0 * gram_macs / t_gram / rate,
+            100.0 * solve_macs / t_solve / rate
+        );
+    }
     faer::set_global_parallelism(Par::rayon(0));
     let t0 = Instant::now();
     let gram = Gram::of(x.as_ref(), &labels, K, Par::rayon(0));
