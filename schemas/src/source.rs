@@ -93,6 +93,10 @@ pub struct SourceSpec<'a> {
     pub stall_timeout: Duration,
     /// `seq` of the first frame and the first truth of a new stream.
     pub first_seq: (u64, u64),
+    /// The identity of a new stream: `None` draws a new one (a source that makes its frames);
+    /// `Some` keeps another's (a bridge importing a remote robot's stream, so that its
+    /// recordings and teaching labels on both sides name one run).
+    pub stream_id: Option<u64>,
 }
 
 /// The bus half that every source shares (the simulator, replay, a hardware bridge): its
@@ -139,7 +143,13 @@ impl SourcePublisher {
             .as_deref()
             .and_then(SourceCheckpoint::decode)
             .unwrap_or_else(|| {
-                let sensors = Stream::new(spec.first_seq.0);
+                let sensors = match spec.stream_id {
+                    Some(id) => Stream {
+                        id,
+                        first_seq: spec.first_seq.0,
+                    },
+                    None => Stream::new(spec.first_seq.0),
+                };
                 // The truth's stream has its frames' identity: a consumer of both (a learning
                 // reservoir service) knows that they are one run's.
                 let truth = Stream {
@@ -271,6 +281,23 @@ impl SourcePublisher {
         Ok(true)
     }
 
+    /// Publishes a truth on its own, for a source whose truths do not come with their frames
+    /// (a bridge's import, where each topic crosses the link on its own). `Ok(false)`:
+    /// SIGINT/SIGTERM came while a lossless send waited for a consumer. A source without truth
+    /// sends nothing.
+    pub fn publish_truth(&mut self, truth: &crate::Truth) -> Result<bool, SourceError> {
+        let (Some(p), Some(port)) = (&self.truth, self.t_port) else {
+            return Ok(true);
+        };
+        match p.send(truth) {
+            Err(BusError::Interrupted) => return Ok(false),
+            r => r?,
+        }
+        self.record.count(port, truth.seq, truth.stamp_ns);
+        self.last_truth = Some(truth.seq);
+        Ok(true)
+    }
+
     /// Tells the `seq` of the last truth of the whole stream, for [`SourcePublisher::finish`]
     /// to see through when this instance sent none (a successor with nothing left to send; a
     /// recording whose truth ends before its frames). Without it, the last truth sent, or else
@@ -338,6 +365,7 @@ mod tests {
             min_truth_subscribers: 0,
             stall_timeout: Duration::from_secs(1),
             first_seq: (0, 0),
+            stream_id: None,
         }
     }
 

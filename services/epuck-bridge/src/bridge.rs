@@ -286,6 +286,7 @@ pub fn run(s: &Settings) -> Result<Report, BridgeError> {
             min_truth_subscribers: 0,
             stall_timeout: Duration::from_secs(1),
             first_seq: (0, 0),
+            stream_id: None,
         },
     )?;
     tracing::info!(link = %s.link, period_ms = s.period.as_millis() as u64, "epuck-bridge ready: publishing {}", out.sensors_name());

@@ -253,6 +253,7 @@ pub fn run(settings: &Settings) -> Result<Report, ReplayError> {
             min_truth_subscribers: settings.min_truth_subscribers,
             stall_timeout: settings.stall_timeout,
             first_seq: (frames[0].seq, truth.first().map_or(0, |t| t.seq)),
+            stream_id: None,
         },
     )?;
     let skip = out.resumed().last.map(|(seq, _, _)| seq);

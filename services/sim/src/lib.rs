@@ -595,6 +595,7 @@ fn run_on_bus(sim: &mut Box<dyn Simulator>, settings: &Settings) -> Result<RunSt
             min_truth_subscribers: settings.min_truth_subscribers,
             stall_timeout: settings.stall_timeout,
             first_seq: (0, 0),
+            stream_id: None,
         },
     )?;
     tracing::info!(

@@ -406,3 +406,38 @@ pub fn viz_client(
         .args(extra);
     run(client, timeout)
 }
+
+/// Every downsampled frame of the recording has exactly one prediction, and the live
+/// predictions equal the trainer's offline ones of the same model on the recorded raw frames.
+pub fn assert_live_equals_offline(model: &Path, recording: &Path, raw_frames: usize) {
+    let rec = echoloc_schemas::recording::Recording::open(recording).unwrap();
+    assert!(rec.is_complete());
+    let ds: Vec<echoloc_schemas::SensorFrame> =
+        rec.read(&echoloc_schemas::topic::downsampled(10)).unwrap();
+    let live: Vec<echoloc_schemas::Prediction> = rec
+        .read(&echoloc_schemas::topic::prediction(
+            echoloc_schemas::Task::Locations,
+        ))
+        .unwrap();
+    assert_eq!(ds.len(), raw_frames / 10);
+    assert_eq!(live.len(), ds.len(), "one prediction per downsampled frame");
+    for (k, p) in live.iter().enumerate() {
+        assert_eq!(p.seq, k as u64, "no gap in the predictions");
+        assert_eq!(p.frame_seq, ds[k].seq * 10 + 9);
+    }
+    let offline = echoloc_trainer::eval(model, recording).unwrap();
+    assert_eq!(offline.predictions.len(), live.len());
+    for (k, p) in live.iter().enumerate() {
+        assert_eq!(p.frame_seq, offline.frame_seqs[k], "block {k}");
+        assert_eq!(
+            p.winner, offline.predictions[k],
+            "block {k}: live and offline classes differ"
+        );
+        for (c, s) in offline.scores[k].iter().enumerate() {
+            assert!(
+                (p.scores[c] - s).abs() <= 1e-6 * (1.0 + s.abs()),
+                "block {k} class {c}"
+            );
+        }
+    }
+}

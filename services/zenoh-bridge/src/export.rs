@@ -1,0 +1,538 @@
+//! `zenoh-bridge export`: a local robot's raw stream onto Zenoh.
+//!
+//! A consumer of `echoloc/sensors` and `echoloc/truth` on the local prefix, like the recorder:
+//! its progress record registers both inputs, so a lossless source waits for it. Each message
+//! goes out as it is taken and counts as taken then, as in every stage; lossless, at most
+//! [`MAX_UNACKNOWLEDGED`] wait for the importer's acknowledgement (that it published them on its
+//! own prefix) before it takes more. So what is in flight always stays within the topic's
+//! history, and a restarted exporter resumes after the last acknowledged message of the same
+//! stream (the importer drops what it already has); and on SIGINT/SIGTERM it stays until the
+//! importer has acknowledged everything it put.
+
+use crate::{ack_key, attachment, key, meta_key, payload, BridgeError, Carriage, Carried, Common};
+use crate::{Meta, META_VERSION};
+use echoloc_schemas::bus::{self, BusError, Delivery, SeqEvent, Stream, SubscribeFrom};
+use echoloc_schemas::progress::{Direction, Phase, PortId, Progress, StateReader, StateWriter};
+use echoloc_schemas::topic::{self, RUN_INFO_KEYS};
+use echoloc_schemas::{Message, SensorFrame, Truth};
+use std::collections::VecDeque;
+use std::sync::atomic::{AtomicU64, Ordering};
+use std::sync::Arc;
+use std::time::{Duration, Instant};
+use zenoh::qos::CongestionControl;
+use zenoh::Wait;
+
+/// Settings of an export.
+#[derive(Debug, Clone)]
+pub struct ExportSettings {
+    /// What both directions share.
+    pub common: Common,
+    /// Whether to carry `echoloc/truth` too (a simulator's or replay's run has it; a hardware
+    /// robot's has not).
+    pub truth: bool,
+    /// The service's name (its progress record's).
+    pub name: String,
+}
+
+/// What an export carried.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq, serde::Serialize)]
+pub struct ExportReport {
+    /// `echoloc/sensors`.
+    pub sensors: Carriage,
+    /// `echoloc/truth`.
+    pub truth: Carriage,
+    /// Lossless: messages put but not acknowledged when it stopped (0 after a clean end).
+    pub unacknowledged: u64,
+    /// Whether it resumed a predecessor's stream.
+    pub resumed: bool,
+}
+
+/// One carried topic: the Zenoh publisher, the acknowledgements and what waits for them.
+struct Outgoing {
+    what: Carried,
+    publisher: zenoh::pubsub::Publisher<'static>,
+    port: PortId,
+    stream: Stream,
+    /// `seq` + 1 of the last message the importer acknowledged (0: none).
+    acked: Arc<AtomicU64>,
+    /// Lossless: (seq, stamp) put and not yet counted consumed.
+    unacked: VecDeque<(u64, u64)>,
+    /// The last `seq` counted consumed (what a successor resumes after).
+    done: Option<u64>,
+    carriage: Carriage,
+    /// Keeps the acknowledgement subscription declared.
+    _acks: zenoh::pubsub::Subscriber<()>,
+}
+
+/// Lossless: messages put and not yet acknowledged, at most, per topic. A message counts as
+/// taken (the source's credit) when it is put, as in every stage; holding no more than this
+/// unacknowledged keeps what a successor must put again within the topic's history:
+/// sent − acknowledged ≤ [`LOSSLESS_CREDIT`] + this ≤ [`HISTORY`]. It bounds the rate by the
+/// round trip (8 per round trip: 0.3 ms here, 27,000 messages/s; 5 ms on a Wi-Fi LAN, 1,600,
+/// against the 31 a simulated e-puck sends).
+///
+/// [`LOSSLESS_CREDIT`]: echoloc_schemas::bus::LOSSLESS_CREDIT
+/// [`HISTORY`]: echoloc_schemas::bus::HISTORY
+pub const MAX_UNACKNOWLEDGED: usize = echoloc_schemas::bus::RESUME_SLACK;
+
+impl Outgoing {
+    /// Puts `msg` once fewer than [`MAX_UNACKNOWLEDGED`] wait for their acknowledgement
+    /// (lossless; waits at most `stall`, then fails as a stalled lossless send does).
+    fn put<T: Message>(
+        &mut self,
+        msg: &T,
+        event: SeqEvent,
+        lossless: bool,
+        record: &Progress,
+        stall: Duration,
+    ) -> Result<(), BridgeError> {
+        if let SeqEvent::Gap { missing } = event {
+            tracing::warn!(
+                topic = self.what.name(),
+                missing,
+                seq = msg.seq(),
+                "gap on the local topic: messages lost before this one"
+            );
+        }
+        if lossless {
+            let start = Instant::now();
+            while {
+                self.settle();
+                self.unacked.len() >= MAX_UNACKNOWLEDGED
+            } {
+                if bus::terminating() {
+                    return Err(BusError::Interrupted.into());
+                }
+                if start.elapsed() >= stall {
+                    return Err(BusError::Stalled {
+                        topic: self.publisher.key_expr().to_string(),
+                        timeout: stall,
+                        reason: format!(
+                            "the importer has not acknowledged seq {} (is it running, and is \
+                             its side's consumer stalled?)",
+                            self.unacked.front().map_or(0, |u| u.0)
+                        ),
+                    }
+                    .into());
+                }
+                std::thread::sleep(Duration::from_micros(20));
+            }
+        }
+        self.publisher
+            .put(payload(msg))
+            .attachment(attachment(self.stream.id).to_vec())
+            .wait()
+            .map_err(|e| BridgeError::zenoh(format!("put on {}", self.publisher.key_expr()), e))?;
+        self.carriage.messages += 1;
+        record.count(self.port, msg.seq(), msg.stamp_ns());
+        if lossless {
+            self.unacked.push_back((msg.seq(), msg.stamp_ns()));
+        } else {
+            self.done = Some(msg.seq());
+        }
+        Ok(())
+    }
+
+    /// Forgets what the importer acknowledged; whether anything was.
+    fn settle(&mut self) -> bool {
+        let acked = self.acked.load(Ordering::Acquire);
+        let mut any = false;
+        while let Some(&(seq, _)) = self.unacked.front() {
+            if seq >= acked {
+                break;
+            }
+            self.done = Some(seq);
+            self.unacked.pop_front();
+            any = true;
+        }
+        any
+    }
+}
+
+/// The checkpoint: per topic, its stream id and the last `seq` counted consumed (+1; 0 none).
+fn encode(w: &mut StateWriter, out: &[&Outgoing]) {
+    w.clear();
+    for o in out {
+        w.u64(o.stream.id).u64(o.done.map_or(0, |s| s + 1));
+    }
+}
+
+fn decode(bytes: &[u8], n: usize) -> Option<Vec<(u64, Option<u64>)>> {
+    let mut r = StateReader::new(bytes);
+    (0..n)
+        .map(|_| {
+            let id = r.u64()?;
+            let done = r.u64()?;
+            Some((id, done.checked_sub(1)))
+        })
+        .collect()
+}
+
+/// Runs until SIGINT/SIGTERM; lossless, then waits (at most the stall timeout) until the
+/// importer has acknowledged everything put.
+pub fn run(settings: &ExportSettings) -> Result<ExportReport, BridgeError> {
+    let c = &settings.common;
+    crate::check_robot_id(&c.robot_id)?;
+    let config = bus::config(c.iox_prefix.as_deref())?;
+    let node = bus::node(&config, "zenoh-export")?;
+    let fingerprint = echoloc_schemas::shm::fnv1a(
+        format!("zenoh export {} truth={}", c.robot_id, settings.truth).as_bytes(),
+    );
+    let (mut record, saved) = Progress::open(&config, &settings.name, fingerprint)?;
+    // The link first: a bad endpoint is told at once, and peers can connect while the local
+    // source is still starting.
+    let session = c.link.open()?;
+    record.set_phase(Phase::WaitingForInput);
+    let sensors = match topic::sensors().open_when_created(&node, c.connect_timeout) {
+        Err(BusError::Interrupted) => return Ok(ExportReport::default()),
+        other => other?,
+    };
+    let truth = if settings.truth {
+        match topic::truth().open_when_created(&node, c.connect_timeout) {
+            Err(BusError::Interrupted) => return Ok(ExportReport::default()),
+            Err(BusError::NotCreated { topic, timeout }) => {
+                return Err(BridgeError::Setting {
+                    field: "truth",
+                    message: format!(
+                        "{topic} was not created within {timeout:?} although echoloc/sensors \
+                         was: a hardware robot's run has no truth (export it with --no-truth)"
+                    ),
+                })
+            }
+            other => Some(other?),
+        }
+    } else {
+        None
+    };
+    let no_stream = Stream {
+        id: 0,
+        first_seq: 0,
+    };
+    let robot = echoloc_schemas::robot::of_channel(&config, &sensors)?;
+    let delivery = sensors.delivery();
+    let lossless = delivery == Delivery::Lossless;
+    let meta = Meta {
+        version: META_VERSION,
+        robot_id: c.robot_id.clone(),
+        robot: robot.to_json(),
+        delivery,
+        run_info: RUN_INFO_KEYS
+            .iter()
+            .filter(|k| !matches!(**k, "robot" | "delivery"))
+            .filter_map(|k| sensors.attribute(k).map(|v| (k.to_string(), v)))
+            .collect(),
+        sensors: sensors.stream().unwrap_or(no_stream),
+        truth: truth.as_ref().map(|t| t.stream().unwrap_or(no_stream)),
+        schemas: Meta::our_schemas(),
+    };
+    let meta_json = serde_json::to_vec(&meta).expect("Meta serialises");
+    let queryable = {
+        let json = meta_json.clone();
+        session
+            .declare_queryable(meta_key(&c.robot_id))
+            .callback(move |query| {
+                if let Err(e) = query.reply(query.key_expr().clone(), json.clone()).wait() {
+                    tracing::warn!("answering {}: {e}", query.key_expr());
+                }
+            })
+            .wait()
+            .map_err(|e| BridgeError::zenoh(format!("declaring {}", meta_key(&c.robot_id)), e))?
+    };
+    // Its presence, for an importer to tell one exporter of this robot id from two.
+    let token = session
+        .liveliness()
+        .declare_token(crate::exporter_token(
+            &c.robot_id,
+            &session.zid().to_string(),
+        ))
+        .wait()
+        .map_err(|e| BridgeError::zenoh("declaring the exporter's liveliness token", e))?;
+    let congestion = if lossless {
+        CongestionControl::Block
+    } else {
+        CongestionControl::Drop
+    };
+    let saved = saved
+        .as_deref()
+        .and_then(|b| decode(b, 1 + usize::from(settings.truth)));
+    let mut outgoing = Vec::new();
+    for (i, (what, stream)) in [
+        (Carried::Sensors, Some(meta.sensors)),
+        (Carried::Truth, meta.truth),
+    ]
+    .into_iter()
+    .enumerate()
+    {
+        let Some(stream) = stream else { continue };
+        let k = key(&c.robot_id, what);
+        let publisher = session
+            .declare_publisher(k.clone())
+            .congestion_control(congestion)
+            // Lossless holds few messages in flight: each goes at once, not batched.
+            .express(lossless)
+            .wait()
+            .map_err(|e| BridgeError::zenoh(format!("declaring a publisher on {k}"), e))?;
+        let acked = Arc::new(AtomicU64::new(0));
+        let acks = {
+            let acked = acked.clone();
+            let stream_id = stream.id;
+            session
+                .declare_subscriber(ack_key(&c.robot_id, what))
+                .callback(move |sample| {
+                    let bytes = sample.payload().to_bytes();
+                    // An acknowledgement is (stream id, seq + 1): one of another run is not ours.
+                    if bytes.len() == 16 {
+                        let id = u64::from_le_bytes(bytes[..8].try_into().expect("8 bytes"));
+                        let next = u64::from_le_bytes(bytes[8..].try_into().expect("8 bytes"));
+                        if id == stream_id {
+                            acked.fetch_max(next, Ordering::AcqRel);
+                        }
+                    }
+                })
+                .wait()
+                .map_err(|e| BridgeError::zenoh(format!("declaring {}", ack_key("…", what)), e))?
+        };
+        // Resume after the last consumed message of the same stream only.
+        let done = saved
+            .as_ref()
+            .and_then(|s| s.get(i).copied())
+            .filter(|(id, _)| *id == stream.id)
+            .and_then(|(_, done)| done);
+        if let Some(d) = done {
+            acked.store(d + 1, Ordering::Release);
+        }
+        let port = record.register(Direction::Input, &what.topic(), stream.id);
+        outgoing.push(Outgoing {
+            what,
+            publisher,
+            port,
+            stream,
+            acked,
+            unacked: VecDeque::new(),
+            done,
+            carriage: Carriage::default(),
+            _acks: acks,
+        });
+    }
+    let resumed = outgoing.iter().any(|o| o.done.is_some());
+    // The importers there now (their liveliness tokens).
+    let importers = Arc::new(AtomicU64::new(0));
+    let _importers_watch = {
+        let importers = importers.clone();
+        session
+            .liveliness()
+            .declare_subscriber(crate::importer_tokens(&c.robot_id))
+            .history(true)
+            .callback(move |sample| match sample.kind() {
+                zenoh::sample::SampleKind::Put => {
+                    importers.fetch_add(1, Ordering::AcqRel);
+                }
+                zenoh::sample::SampleKind::Delete => {
+                    let _ = importers
+                        .fetch_update(Ordering::AcqRel, Ordering::Acquire, |n| n.checked_sub(1));
+                }
+            })
+            .wait()
+            .map_err(|e| BridgeError::zenoh("watching the importers' liveliness", e))?
+    };
+
+    if lossless {
+        // Nothing is taken before the importer is there: it declares its subscribers only once
+        // the consumers on its side are.
+        record.set_phase(Phase::WaitingForSubscribers);
+        tracing::info!(
+            "lossless: waiting for an importer of robot {} to subscribe",
+            c.robot_id
+        );
+        let start = Instant::now();
+        loop {
+            // An importer (not any subscriber: a viewer of the keys does not acknowledge),
+            // and every key matched.
+            let mut all = importers.load(Ordering::Acquire) > 0;
+            for o in &outgoing {
+                let matching = o
+                    .publisher
+                    .matching_status()
+                    .wait()
+                    .map_err(|e| BridgeError::zenoh("matching status", e))?
+                    .matching();
+                all &= matching;
+            }
+            if all {
+                break;
+            }
+            if start.elapsed() >= c.connect_timeout {
+                return Err(BridgeError::NotFound(format!(
+                    "lossless: no importer subscribed to {} within {:?} (is `zenoh-bridge \
+                     import --robot-id {}` running, and can it reach this machine on the \
+                     endpoints given?)",
+                    outgoing
+                        .iter()
+                        .map(|o| o.publisher.key_expr().to_string())
+                        .collect::<Vec<_>>()
+                        .join(" and "),
+                    c.connect_timeout,
+                    c.robot_id
+                )));
+            }
+            if bus::wait_or_stop(&node, Duration::from_millis(20)) {
+                return Ok(ExportReport::default());
+            }
+        }
+    }
+    let from = |o: &Outgoing| o.done.map_or(SubscribeFrom::Start, SubscribeFrom::After);
+    let mut sensors_sub = sensors.subscriber(from(&outgoing[0]))?;
+    let mut truth_sub = match truth {
+        Some(t) => Some(t.subscriber(from(&outgoing[1]))?),
+        None => None,
+    };
+    record.set_phase(Phase::Running);
+    tracing::info!(
+        robot = c.robot_id,
+        delivery = delivery.name(),
+        resumed,
+        "exporting {} onto {}",
+        outgoing
+            .iter()
+            .map(|o| o.what.topic())
+            .collect::<Vec<_>>()
+            .join(" and "),
+        outgoing
+            .iter()
+            .map(|o| o.publisher.key_expr().to_string())
+            .collect::<Vec<_>>()
+            .join(" and ")
+    );
+
+    struct Stage {
+        outgoing: Vec<Outgoing>,
+        record: Progress,
+        buf: StateWriter,
+    }
+    impl Stage {
+        /// Counts what was acknowledged and, if anything was, commits the checkpoint.
+        fn settle(&mut self) {
+            let mut any = false;
+            for o in &mut self.outgoing {
+                any |= o.settle();
+            }
+            if any {
+                let refs: Vec<&Outgoing> = self.outgoing.iter().collect();
+                encode(&mut self.buf, &refs);
+                self.record.commit(self.buf.as_slice());
+            }
+        }
+        fn unacked(&self) -> u64 {
+            self.outgoing.iter().map(|o| o.unacked.len() as u64).sum()
+        }
+    }
+    let stage = std::cell::RefCell::new(Stage {
+        outgoing,
+        record,
+        buf: StateWriter::new(),
+    });
+    let stall = c.stall_timeout;
+    let live_commit = |s: &mut Stage| {
+        if !lossless {
+            let refs: Vec<&Outgoing> = s.outgoing.iter().collect();
+            encode(&mut s.buf, &refs);
+            s.record.commit(s.buf.as_slice());
+        }
+    };
+    let on_frame = |f: &SensorFrame, event: SeqEvent| {
+        let s = &mut *stage.borrow_mut();
+        let Stage {
+            outgoing, record, ..
+        } = s;
+        outgoing[0].put(f, event, lossless, record, stall)?;
+        s.settle();
+        live_commit(s);
+        Ok::<(), BridgeError>(())
+    };
+    let on_truth = |t: &Truth, event: SeqEvent| {
+        let s = &mut *stage.borrow_mut();
+        let Stage {
+            outgoing, record, ..
+        } = s;
+        outgoing[1].put(t, event, lossless, record, stall)?;
+        s.settle();
+        live_commit(s);
+        Ok::<(), BridgeError>(())
+    };
+    let mut last_report = Instant::now();
+    // A short tick: acknowledgements arrive on Zenoh's threads, and the source's credit waits
+    // for them to be counted (10 ms ≥ 24,800 messages/s through a 248-message credit).
+    let consumed = bus::consume_with_side(
+        &node,
+        &mut sensors_sub,
+        &mut truth_sub,
+        Duration::from_millis(10),
+        on_frame,
+        on_truth,
+        |g, side| {
+            let mut s = stage.borrow_mut();
+            s.settle();
+            s.record.heartbeat();
+            let port = s.outgoing[0].port;
+            s.record.gaps(port, g);
+            if let (Some(side), Some(o)) = (side, s.outgoing.get(1)) {
+                s.record.gaps(o.port, &side.gaps());
+            }
+            if last_report.elapsed() >= Duration::from_secs(10) {
+                tracing::info!(
+                    frames = g.received,
+                    gaps = g.gaps,
+                    missing = g.missing,
+                    unacknowledged = s.unacked(),
+                    "counts"
+                );
+                last_report = Instant::now();
+            }
+            Ok(None)
+        },
+    );
+    match consumed {
+        // SIGINT/SIGTERM while waiting for an acknowledgement: a stop like any other.
+        Err(BridgeError::Bus(BusError::Interrupted)) | Ok(()) => {}
+        Err(e) => return Err(e),
+    }
+    let mut s = stage.into_inner();
+    if lossless {
+        // What was put goes on being delivered: stay until the importer has it all.
+        let start = Instant::now();
+        while s.unacked() > 0 && start.elapsed() < c.stall_timeout {
+            s.settle();
+            std::thread::sleep(Duration::from_millis(5));
+        }
+        s.settle();
+        if s.unacked() > 0 {
+            tracing::error!(
+                unacknowledged = s.unacked(),
+                "stopping with messages the importer has not acknowledged within {:?}: a \
+                 successor puts them again",
+                c.stall_timeout
+            );
+        }
+    }
+    let gaps = |g: echoloc_schemas::bus::GapCounter, mut c: Carriage| {
+        c.gaps = g.gaps;
+        c.missing = g.missing;
+        c
+    };
+    let report = ExportReport {
+        sensors: gaps(sensors_sub.gaps(), s.outgoing[0].carriage),
+        truth: match (&truth_sub, s.outgoing.get(1)) {
+            (Some(t), Some(o)) => gaps(t.gaps(), o.carriage),
+            _ => Carriage::default(),
+        },
+        unacknowledged: s.unacked(),
+        resumed,
+    };
+    s.record.close(Phase::Stopped);
+    drop((queryable, token));
+    drop(s);
+    if let Err(e) = session.close().wait() {
+        tracing::warn!("closing the Zenoh session: {e}");
+    }
+    Ok(report)
+}

@@ -1,0 +1,459 @@
+//! `zenoh-bridge import`: a remote robot's raw stream onto the local prefix.
+//!
+//! It asks the exporter for the robot ([`Meta`]), refuses a schema it does not have or a robot
+//! id two exporters answer for, and then publishes as a source does, through
+//! [`SourcePublisher`]: the robot's description on this run, the remote's run attributes and
+//! stream identity on `echoloc/sensors` and `echoloc/truth`, the wait for the consumers the
+//! graph declares, and the lossless wait for the slowest. Only once those consumers are there
+//! does it subscribe on Zenoh, which is what lets a lossless exporter start. Each message it
+//! publishes is acknowledged back, cumulatively.
+//!
+//! Each topic crosses the link on its own, and goes out on B as it arrives: a frame and its
+//! truth (the same `seq`) are paired by the consumers that need both, as on any prefix.
+
+use crate::{ack_key, decode, key, meta_key, BridgeError, Carriage, Carried, Common, Meta};
+use echoloc_schemas::bus::{self, Delivery, GapCounter, SeqEvent};
+use echoloc_schemas::source::{SourcePublisher, SourceSpec};
+use echoloc_schemas::{Robot, SensorFrame, Truth};
+use std::collections::VecDeque;
+use std::sync::{Arc, Condvar, Mutex};
+use std::time::{Duration, Instant};
+use zenoh::qos::CongestionControl;
+use zenoh::Wait;
+
+/// Messages received from Zenoh and not yet published, at most. Lossless: Zenoh's receiving
+/// thread waits when it is full (and so, through TCP and `Block`, does the exporter); live: the
+/// oldest is dropped, and counted by `seq` where it lands.
+pub const QUEUE: usize = 1024;
+
+/// Settings of an import.
+#[derive(Debug, Clone)]
+pub struct ImportSettings {
+    /// What both directions share.
+    pub common: Common,
+    /// Lossless: consumers of `echoloc/sensors` the local graph declares.
+    pub min_subscribers: usize,
+    /// Lossless: consumers of `echoloc/truth` the local graph declares.
+    pub min_truth_subscribers: usize,
+}
+
+/// What an import carried.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq, serde::Serialize)]
+pub struct ImportReport {
+    /// `echoloc/sensors`.
+    pub sensors: Carriage,
+    /// `echoloc/truth`.
+    pub truth: Carriage,
+    /// Live: messages the queue dropped (the oldest) because publishing fell behind.
+    pub dropped: u64,
+    /// Whether it resumed a predecessor's stream.
+    pub resumed: bool,
+}
+
+enum Incoming {
+    Frame(SensorFrame),
+    Truth(Truth),
+    Refused(Carried, String),
+}
+
+/// The queue between Zenoh's threads and the publishing one.
+struct Queue {
+    items: Mutex<(VecDeque<Incoming>, u64)>,
+    changed: Condvar,
+    lossless: bool,
+}
+
+impl Queue {
+    fn push(&self, item: Incoming) {
+        let mut q = self.items.lock().unwrap_or_else(|e| e.into_inner());
+        while self.lossless && q.0.len() >= QUEUE {
+            if bus::terminating() {
+                return;
+            }
+            q = self
+                .changed
+                .wait_timeout(q, Duration::from_millis(100))
+                .unwrap_or_else(|e| e.into_inner())
+                .0;
+        }
+        if q.0.len() >= QUEUE {
+            q.0.pop_front();
+            q.1 += 1;
+        }
+        q.0.push_back(item);
+        self.changed.notify_all();
+    }
+
+    /// Everything queued, waiting at most `d` for something.
+    fn take(&self, d: Duration) -> Vec<Incoming> {
+        let mut q = self.items.lock().unwrap_or_else(|e| e.into_inner());
+        if q.0.is_empty() {
+            q = self
+                .changed
+                .wait_timeout(q, d)
+                .unwrap_or_else(|e| e.into_inner())
+                .0;
+        }
+        let items = q.0.drain(..).collect();
+        self.changed.notify_all();
+        items
+    }
+
+    fn dropped(&self) -> u64 {
+        self.items.lock().unwrap_or_else(|e| e.into_inner()).1
+    }
+}
+
+/// Asks for the robot's description until an exporter answers (at most `timeout`); refuses
+/// two exporters of one robot id.
+fn find_exporter(
+    session: &zenoh::Session,
+    robot_id: &str,
+    timeout: Duration,
+) -> Result<Option<Meta>, BridgeError> {
+    let k = meta_key(robot_id);
+    let start = Instant::now();
+    loop {
+        let replies = session
+            .get(k.clone())
+            .consolidation(zenoh::query::ConsolidationMode::None)
+            .timeout(Duration::from_millis(500))
+            .wait()
+            .map_err(|e| BridgeError::zenoh(format!("asking {k}"), e))?;
+        let mut metas: Vec<Meta> = Vec::new();
+        while let Ok(reply) = replies.recv() {
+            match reply.result() {
+                Ok(sample) => {
+                    let meta = Meta::parse(&k, &sample.payload().to_bytes(), robot_id)?;
+                    if !metas.iter().any(|m| m.sensors == meta.sensors) {
+                        metas.push(meta);
+                    }
+                }
+                Err(e) => tracing::warn!("{k}: an error reply: {:?}", e.payload().to_bytes()),
+            }
+        }
+        match metas.len() {
+            0 => {}
+            1 => return Ok(metas.pop()),
+            _ => {
+                return Err(BridgeError::Remote {
+                    key: k,
+                    message: format!(
+                        "robot id '{robot_id}' is exported by {} bridges at once ({}): each \
+                         robot needs its own id, or two robots' frames would mix",
+                        metas.len(),
+                        metas
+                            .iter()
+                            .map(|m| format!(
+                                "{} of world {}",
+                                m.sensors,
+                                m.run_info
+                                    .iter()
+                                    .find(|(k, _)| k == "world")
+                                    .map_or("?", |(_, v)| v.as_str())
+                            ))
+                            .collect::<Vec<_>>()
+                            .join("; ")
+                    ),
+                })
+            }
+        }
+        if start.elapsed() >= timeout {
+            return Err(BridgeError::NotFound(format!(
+                "no exporter answered on {k} within {timeout:?} (is `zenoh-bridge export \
+                 --robot-id {robot_id}` running, and reachable on the endpoints given?)"
+            )));
+        }
+        if bus::terminating() {
+            return Ok(None);
+        }
+    }
+}
+
+/// Runs until SIGINT/SIGTERM.
+pub fn run(settings: &ImportSettings) -> Result<ImportReport, BridgeError> {
+    let c = &settings.common;
+    crate::check_robot_id(&c.robot_id)?;
+    let config = bus::config(c.iox_prefix.as_deref())?;
+    // The node first: it installs the handling of SIGINT/SIGTERM that the waits look at.
+    let node = bus::node(&config, "zenoh-import")?;
+    let session = c.link.open()?;
+    let Some(meta) = find_exporter(&session, &c.robot_id, c.connect_timeout)? else {
+        return Ok(ImportReport::default());
+    };
+    let robot = Robot::from_json(&meta.robot, &meta_key(&c.robot_id))?;
+    // Every exporter of this robot id, as long as it runs: a second one at any time ends the
+    // import, before its frames can mix with the first one's (they are refused by stream id
+    // meanwhile).
+    let exporters = Arc::new(Mutex::new(std::collections::BTreeSet::<String>::new()));
+    let _watch = {
+        let exporters = exporters.clone();
+        session
+            .liveliness()
+            .declare_subscriber(crate::exporter_tokens(&c.robot_id))
+            .history(true)
+            .callback(move |sample| {
+                let mut set = exporters.lock().unwrap_or_else(|e| e.into_inner());
+                let k = sample.key_expr().to_string();
+                match sample.kind() {
+                    zenoh::sample::SampleKind::Put => set.insert(k),
+                    zenoh::sample::SampleKind::Delete => set.remove(&k),
+                };
+            })
+            .wait()
+            .map_err(|e| BridgeError::zenoh("watching the exporters' liveliness", e))?
+    };
+    let two_exporters = || -> Result<(), BridgeError> {
+        let set = exporters.lock().unwrap_or_else(|e| e.into_inner());
+        if set.len() > 1 {
+            return Err(BridgeError::Remote {
+                key: crate::exporter_tokens(&c.robot_id),
+                message: format!(
+                    "robot id '{}' is exported by {} bridges at once (sessions {}): each robot \
+                     needs its own id, or two robots' frames would mix",
+                    c.robot_id,
+                    set.len(),
+                    set.iter()
+                        .map(|k| k.rsplit('/').next().unwrap_or(k))
+                        .collect::<Vec<_>>()
+                        .join(", ")
+                ),
+            });
+        }
+        Ok(())
+    };
+    let lossless = meta.delivery == Delivery::Lossless;
+    tracing::info!(
+        robot = c.robot_id,
+        delivery = meta.delivery.name(),
+        "importing {} ({}) of {}",
+        robot.name,
+        meta.sensors,
+        meta.run_info
+            .iter()
+            .map(|(k, v)| format!("{k}={v}"))
+            .collect::<Vec<_>>()
+            .join(" ")
+    );
+    let spec = SourceSpec {
+        service: "zenoh-import",
+        robot: &robot,
+        run_info: meta
+            .run_info
+            .iter()
+            .map(|(k, v)| (k.as_str(), v.clone()))
+            .collect(),
+        fingerprint: echoloc_schemas::shm::fnv1a(
+            format!("zenoh import {} {:016x}", c.robot_id, meta.sensors.id).as_bytes(),
+        ),
+        delivery: meta.delivery,
+        truth: meta.truth.is_some(),
+        min_subscribers: settings.min_subscribers,
+        min_truth_subscribers: settings.min_truth_subscribers,
+        stall_timeout: c.stall_timeout,
+        first_seq: (
+            meta.sensors.first_seq,
+            meta.truth.map_or(0, |t| t.first_seq),
+        ),
+        stream_id: Some(meta.sensors.id),
+    };
+    let mut out = SourcePublisher::open(&config, &node, spec)?;
+    let resumed_after = out.resumed().last.map(|l| l.0);
+    if !out.wait_declared(&node, c.connect_timeout)? {
+        if bus::terminating() {
+            out.stop();
+            return Ok(ImportReport::default());
+        }
+        return Err(BridgeError::Setting {
+            field: "min-subscribers",
+            message: format!(
+                "the {} (and {}) consumer(s) of {} the graph declares did not subscribe within \
+                 {:?}",
+                settings.min_subscribers,
+                settings.min_truth_subscribers,
+                out.sensors_name(),
+                c.connect_timeout
+            ),
+        });
+    }
+
+    let queue = Arc::new(Queue {
+        items: Mutex::new((VecDeque::new(), 0)),
+        changed: Condvar::new(),
+        lossless,
+    });
+    let subscribe = |what: Carried| {
+        let queue = queue.clone();
+        let k = key(&c.robot_id, what);
+        session
+            .declare_subscriber(k.clone())
+            .callback(move |sample| {
+                let payload = sample.payload().to_bytes();
+                let attachment = sample.attachment().map(|a| a.to_bytes());
+                let item = match what {
+                    Carried::Sensors => decode::<SensorFrame>(&payload, attachment.as_deref())
+                        .map(|(f, id)| (Incoming::Frame(f), id)),
+                    Carried::Truth => decode::<Truth>(&payload, attachment.as_deref())
+                        .map(|(t, id)| (Incoming::Truth(t), id)),
+                };
+                queue.push(match item {
+                    Ok((item, id)) if id == meta.sensors.id => item,
+                    Ok((_, id)) => Incoming::Refused(
+                        what,
+                        format!(
+                            "a message of stream {id:016x}, not the imported {:016x}: another \
+                             exporter publishes under this robot id",
+                            meta.sensors.id
+                        ),
+                    ),
+                    Err(e) => Incoming::Refused(what, e),
+                });
+            })
+            .wait()
+            .map_err(|e| BridgeError::zenoh(format!("subscribing to {k}"), e))
+    };
+    let ack_publisher = |what: Carried| {
+        let k = ack_key(&c.robot_id, what);
+        session
+            .declare_publisher(k.clone())
+            .congestion_control(CongestionControl::Block)
+            // Sent at once, not batched: the exporter holds back until it hears.
+            .express(true)
+            .wait()
+            .map_err(|e| BridgeError::zenoh(format!("declaring {k}"), e))
+    };
+    let ack_sensors = ack_publisher(Carried::Sensors)?;
+    let ack_truth = ack_publisher(Carried::Truth)?;
+    let ack = |p: &zenoh::pubsub::Publisher<'_>, next: u64| -> Result<(), BridgeError> {
+        let mut bytes = meta.sensors.id.to_le_bytes().to_vec();
+        bytes.extend_from_slice(&next.to_le_bytes());
+        p.put(bytes)
+            .wait()
+            .map_err(|e| BridgeError::zenoh(format!("acknowledging on {}", p.key_expr()), e))
+    };
+    let mut subs = vec![subscribe(Carried::Sensors)?];
+    if meta.truth.is_some() {
+        subs.push(subscribe(Carried::Truth)?);
+    }
+    // After the subscribers, on the same session: an exporter that sees it sees them.
+    let token = session
+        .liveliness()
+        .declare_token(crate::importer_token(
+            &c.robot_id,
+            &session.zid().to_string(),
+        ))
+        .wait()
+        .map_err(|e| BridgeError::zenoh("declaring the importer's liveliness token", e))?;
+    tracing::info!(
+        "publishing {} on {}",
+        key(&c.robot_id, Carried::Sensors),
+        out.sensors_name()
+    );
+
+    let mut report = ImportReport {
+        resumed: resumed_after.is_some(),
+        ..ImportReport::default()
+    };
+    let mut frame_gaps = GapCounter::expecting(Some(
+        resumed_after.map_or(meta.sensors.first_seq, |s| s + 1),
+    ));
+    let mut truth_gaps = GapCounter::expecting(
+        meta.truth
+            .map(|t| resumed_after.map_or(t.first_seq, |s| s + 1)),
+    );
+    let mut acked = (None::<u64>, None::<u64>);
+    let mut last_report = Instant::now();
+    let mut stopping = false;
+    let mut interrupted = false;
+    loop {
+        if bus::terminating() && !stopping {
+            // What Zenoh has delivered goes out; nothing more is taken.
+            subs.clear();
+            stopping = true;
+        }
+        let items = queue.take(if stopping {
+            Duration::ZERO
+        } else {
+            Duration::from_millis(100)
+        });
+        let idle = items.is_empty();
+        two_exporters()?;
+        for item in items {
+            match item {
+                Incoming::Frame(f) => match frame_gaps.observe(f.seq) {
+                    SeqEvent::Duplicate => {
+                        // A resumed exporter puts again what it had not seen acknowledged.
+                        if let Some(a) = acked.0 {
+                            ack(&ack_sensors, a + 1)?;
+                        }
+                    }
+                    event => {
+                        if let SeqEvent::Gap { missing } = event {
+                            tracing::warn!(missing, seq = f.seq, "gap: frames lost on the link");
+                        }
+                        if !out.publish(&f, &[], &[])? {
+                            interrupted = true;
+                            break;
+                        }
+                        report.sensors.messages += 1;
+                        acked.0 = Some(f.seq);
+                        ack(&ack_sensors, f.seq + 1)?;
+                    }
+                },
+                Incoming::Truth(t) => match truth_gaps.observe(t.seq) {
+                    SeqEvent::Duplicate => {
+                        if let Some(a) = acked.1 {
+                            ack(&ack_truth, a + 1)?;
+                        }
+                    }
+                    event => {
+                        if let SeqEvent::Gap { missing } = event {
+                            tracing::warn!(missing, seq = t.seq, "gap: truth lost on the link");
+                        }
+                        if !out.publish_truth(&t)? {
+                            interrupted = true;
+                            break;
+                        }
+                        report.truth.messages += 1;
+                        acked.1 = Some(t.seq);
+                        ack(&ack_truth, t.seq + 1)?;
+                    }
+                },
+                Incoming::Refused(what, why) => {
+                    match what {
+                        Carried::Sensors => report.sensors.refused += 1,
+                        Carried::Truth => report.truth.refused += 1,
+                    }
+                    tracing::error!(topic = what.name(), "refused: {why}");
+                }
+            }
+        }
+        if interrupted || (stopping && idle) {
+            break;
+        }
+        if last_report.elapsed() >= Duration::from_secs(10) {
+            out.record().heartbeat();
+            tracing::info!(
+                frames = frame_gaps.received,
+                gaps = frame_gaps.gaps,
+                missing = frame_gaps.missing,
+                refused = report.sensors.refused,
+                "counts"
+            );
+            last_report = Instant::now();
+        } else if idle {
+            out.record().heartbeat();
+        }
+    }
+    report.sensors.gaps = frame_gaps.gaps;
+    report.sensors.missing = frame_gaps.missing;
+    report.truth.gaps = truth_gaps.gaps;
+    report.truth.missing = truth_gaps.missing;
+    report.dropped = queue.dropped();
+    drop((subs, token));
+    out.finish(interrupted)?;
+    if let Err(e) = session.close().wait() {
+        tracing::warn!("closing the Zenoh session: {e}");
+    }
+    Ok(report)
+}

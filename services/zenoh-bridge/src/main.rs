@@ -1,0 +1,130 @@
+//! `zenoh-bridge`: parses flags, runs one direction, prints its counts.
+
+use clap::{Args, Parser, Subcommand};
+use echoloc_zenoh_bridge::{export, import, Common, Link};
+use std::process::ExitCode;
+
+/// Carries a robot's raw stream (`echoloc/sensors` and `echoloc/truth`) between machines over
+/// Zenoh: `export` on the robot's machine, `import` where the inference runs. Keys are
+/// `echoloc/<robot id>/sensors` and `…/truth`, payloads the CDR bytes a recording holds, with
+/// `seq` and stamps kept, so every consumer counts gaps end to end; lossless is lossless across
+/// the link. Stops on Ctrl-C or SIGTERM.
+#[derive(Parser, Debug)]
+#[command(version, about)]
+struct Cli {
+    #[command(subcommand)]
+    direction: Direction,
+}
+
+#[derive(Subcommand, Debug)]
+enum Direction {
+    /// The local robot's stream onto Zenoh.
+    Export {
+        #[command(flatten)]
+        common: CommonArgs,
+        /// Carry `echoloc/sensors` only (a hardware robot's run has no truth).
+        #[arg(long)]
+        no_truth: bool,
+    },
+    /// A remote robot's stream onto the local prefix (as its source).
+    Import {
+        #[command(flatten)]
+        common: CommonArgs,
+        /// Lossless: consumers of `echoloc/truth` the local graph declares (default: 1 if
+        /// --min-subscribers is above 0, else 0).
+        #[arg(long)]
+        min_truth_subscribers: Option<usize>,
+    },
+}
+
+#[derive(Args, Debug)]
+struct CommonArgs {
+    /// The robot's id in the keys (`echoloc/<robot id>/…`): lowercase letters, digits, '-';
+    /// unique among the robots on the network.
+    #[arg(long)]
+    robot_id: String,
+    /// Zenoh endpoint to listen on, e.g. tcp/0.0.0.0:7447 (repeatable).
+    #[arg(long)]
+    listen: Vec<String>,
+    /// Zenoh endpoint of a peer to connect to, e.g. tcp/192.168.1.20:7447 (repeatable).
+    #[arg(long)]
+    connect: Vec<String>,
+    /// A zenohd router to go through (client mode), e.g. tcp/10.0.0.1:7447; without it the
+    /// bridges are peers.
+    #[arg(long)]
+    router: Option<String>,
+    /// Turn off multicast scouting (finding peers on the LAN by itself): with it off, the
+    /// sides meet only through --listen/--connect/--router.
+    #[arg(long)]
+    no_multicast: bool,
+    #[command(flatten)]
+    stage: echoloc_cli::StageArgs,
+}
+
+impl CommonArgs {
+    fn common(&self) -> anyhow::Result<Common> {
+        Ok(Common {
+            robot_id: self.robot_id.clone(),
+            iox_prefix: self.stage.iox_prefix.clone(),
+            link: Link {
+                listen: self.listen.clone(),
+                connect: self.connect.clone(),
+                router: self.router.clone(),
+                multicast: !self.no_multicast,
+            },
+            connect_timeout: self.stage.connect_timeout()?,
+            stall_timeout: self.stage.stall_timeout()?,
+        })
+    }
+}
+
+fn main() -> ExitCode {
+    echoloc_cli::main("zenoh-bridge", run)
+}
+
+fn counts(c: &echoloc_zenoh_bridge::Carriage) -> String {
+    format!(
+        "{} messages ({} gaps, {} missing, {} refused)",
+        c.messages, c.gaps, c.missing, c.refused
+    )
+}
+
+fn run() -> anyhow::Result<()> {
+    match Cli::parse().direction {
+        Direction::Export { common, no_truth } => {
+            let settings = export::ExportSettings {
+                common: common.common()?,
+                truth: !no_truth,
+                name: echoloc_schemas::progress::service_name("zenoh-export"),
+            };
+            let r = export::run(&settings)?;
+            println!(
+                "zenoh-bridge export {}: sensors {}, truth {}, {} unacknowledged",
+                settings.common.robot_id,
+                counts(&r.sensors),
+                counts(&r.truth),
+                r.unacknowledged
+            );
+        }
+        Direction::Import {
+            common,
+            min_truth_subscribers,
+        } => {
+            let min = common.stage.min_subscribers;
+            let settings = import::ImportSettings {
+                common: common.common()?,
+                min_subscribers: min,
+                min_truth_subscribers: min_truth_subscribers.unwrap_or(min.min(1)),
+            };
+            let r = import::run(&settings)?;
+            println!(
+                "zenoh-bridge import {}: sensors {}, truth {}, {} dropped by the queue",
+                settings.common.robot_id,
+                counts(&r.sensors),
+                counts(&r.truth),
+                r.dropped
+            );
+        }
+    }
+    Ok(())
+}

@@ -1,0 +1,325 @@
+//! Two machines' prefixes joined only through Zenoh (peer to peer on localhost): the simulator
+//! and `zenoh-bridge export` on one, `zenoh-bridge import` and the inference on the other.
+
+mod util;
+
+use echoloc_schemas::recording::Recording;
+use echoloc_schemas::{topic, SensorFrame, Truth};
+use std::path::Path;
+use std::process::Command;
+use std::time::Duration;
+use util::*;
+
+const LONG: Duration = Duration::from_secs(180);
+
+/// A TCP port free on localhost now (the OS's pick), for a test's own Zenoh endpoint.
+fn free_port() -> u16 {
+    std::net::TcpListener::bind("127.0.0.1:0")
+        .unwrap()
+        .local_addr()
+        .unwrap()
+        .port()
+}
+
+fn endpoint(port: u16) -> String {
+    format!("tcp/127.0.0.1:{port}")
+}
+
+fn stage(prefix: &Prefix, bin_name: &str, args: &[&str]) -> Proc {
+    let mut cmd = Command::new(bin(bin_name));
+    cmd.arg("--iox-prefix").arg(&prefix.0).args(args);
+    Proc::spawn(cmd)
+}
+
+/// `zenoh-bridge DIRECTION` of robot `id` on `prefix`, peers only through `link` flags.
+fn bridge(prefix: &Prefix, direction: &str, id: &str, link: &[&str], extra: &[&str]) -> Proc {
+    let mut cmd = Command::new(bin("zenoh-bridge"));
+    cmd.arg(direction)
+        .args([
+            "--robot-id",
+            id,
+            "--no-multicast",
+            "--iox-prefix",
+            &prefix.0,
+        ])
+        .args(link)
+        .args(extra);
+    Proc::spawn(cmd)
+}
+
+fn stop(p: &mut Proc) -> String {
+    p.signal(libc::SIGINT);
+    let status = p.wait(Duration::from_secs(60));
+    assert!(status.success(), "{} failed:\n{}", p.name, p.stderr());
+    p.stdout()
+}
+
+fn frames_of(path: &Path) -> (Vec<SensorFrame>, Vec<Truth>) {
+    let rec = Recording::open(path).unwrap();
+    assert!(rec.is_complete(), "{}", path.display());
+    (
+        rec.read(&topic::sensors()).unwrap(),
+        rec.read(&topic::truth()).unwrap(),
+    )
+}
+
+#[test]
+fn a_robot_on_another_prefix_is_inferred_through_zenoh_as_the_trainer_predicts() {
+    let dir = tempfile::tempdir().unwrap();
+    let (model, _) = model(dir.path());
+    let (a, b) = (Prefix::new("zenoh_a"), Prefix::new("zenoh_b"));
+    let (port_b, port_a) = (free_port(), free_port());
+    let (ep_a, ep_b) = (endpoint(port_a), endpoint(port_b));
+
+    // Machine B: the consumers, downstream first; its importer comes last (below).
+    let out_b = dir.path().join("b.mcap");
+    let mut recorder_b = start_recorder(&b, &out_b, &[]);
+    let mut reservoir = stage(&b, "reservoir", &["--model", model.to_str().unwrap()]);
+    let mut downsampler = stage(
+        &b,
+        "downsampler",
+        &["--d-t", "10", "--min-subscribers", "2"],
+    );
+    // Machine A: a recorder of its own (what the robot's side recorded) and the exporter.
+    let out_a = dir.path().join("a.mcap");
+    let mut recorder_a = start_recorder(&a, &out_a, &[]);
+    let mut export = bridge(
+        &a,
+        "export",
+        "epuck-1",
+        &["--listen", &ep_a, "--connect", &ep_b],
+        &[],
+    );
+    // An independent client of the robot's keys, connected to the exporter. The exporter takes
+    // nothing before a subscriber matches, so the client, there first, sees every frame.
+    let python = {
+        let (st, so, se) = run(Command::new(root().join("deploy/pyenv")), LONG);
+        assert!(st.success(), "{se}");
+        so.trim().to_string()
+    };
+    let mut client_cmd = Command::new(python);
+    client_cmd.arg(root().join("tests/zenoh_client.py")).args([
+        &ep_a,
+        "echoloc/epuck-1/*",
+        "3000",
+        "150",
+    ]);
+    let mut client = Proc::spawn(client_cmd);
+    client.wait_for("ready", Duration::from_secs(60));
+    // B's importer: it finds the exporter, waits for its two consumers of the frames (the
+    // downsampler and the recorder), then subscribes; the exporter counts a frame consumed
+    // only once the importer has published it.
+    let mut import = bridge(
+        &b,
+        "import",
+        "epuck-1",
+        &["--listen", &ep_b],
+        &["--min-subscribers", "2"],
+    );
+
+    let sim_cmd = sim(
+        &a,
+        &[
+            "--world",
+            "p2",
+            "--frames",
+            "3000",
+            "--seed",
+            "11",
+            "--delivery",
+            "lossless",
+            "--min-subscribers",
+            "2",
+            "--min-truth-subscribers",
+            "2",
+        ],
+    );
+    // A lossless source finishes once every consumer has its last frame: the exporter counts
+    // it only when the importer has published it on B.
+    let (status, _, stderr) = run(sim_cmd, LONG);
+    assert!(
+        status.success(),
+        "{stderr}\nexport:\n{}\nimport:\n{}",
+        export.stderr(),
+        import.stderr()
+    );
+    let exported = stop(&mut export);
+    assert!(
+        exported.contains("sensors 3000 messages (0 gaps, 0 missing, 0 refused), truth 3000 messages (0 gaps, 0 missing, 0 refused), 0 unacknowledged"),
+        "{exported}"
+    );
+    let imported = stop(&mut import);
+    assert!(
+        imported.contains("sensors 3000 messages (0 gaps, 0 missing, 0 refused), truth 3000 messages (0 gaps, 0 missing, 0 refused), 0 dropped"),
+        "{imported}"
+    );
+    for p in [
+        &mut downsampler,
+        &mut reservoir,
+        &mut recorder_b,
+        &mut recorder_a,
+    ] {
+        stop(p);
+    }
+    let status = client.wait(Duration::from_secs(60));
+    assert!(status.success(), "the Python client: {}", client.stderr());
+
+    // B recorded what A recorded, frame for frame and bit for bit, with A's run attributes and
+    // robot description.
+    let (frames_a, truth_a) = frames_of(&out_a);
+    let (frames_b, truth_b) = frames_of(&out_b);
+    assert_eq!(frames_a.len(), 3000);
+    assert_eq!(frames_b, frames_a);
+    assert_eq!(truth_b, truth_a);
+    let (ra, rb) = (
+        Recording::open(&out_a).unwrap(),
+        Recording::open(&out_b).unwrap(),
+    );
+    assert_eq!(rb.robot().unwrap(), ra.robot().unwrap());
+    let (info_a, info_b) = (ra.run_info().unwrap(), rb.run_info().unwrap());
+    for k in ["world", "seed", "source", "delivery"] {
+        assert_eq!(info_b.get(k), info_a.get(k), "run attribute {k}");
+    }
+    assert_eq!(info_b.get("world").map(String::as_str), Some("p2"));
+    // The inference on B is the trainer's on B's recording.
+    assert_live_equals_offline(&model, &out_b, 3000);
+
+    // The independent client decoded the same values from the same bytes.
+    let mut seen = 0;
+    let mut last = None;
+    for line in client.stdout().lines() {
+        let Ok(v) = serde_json::from_str::<serde_json::Value>(line) else {
+            continue;
+        };
+        let seq = v["seq"].as_u64().unwrap();
+        if let Some(l) = last {
+            assert_eq!(seq, l + 1, "the client's samples are contiguous");
+        }
+        last = Some(seq);
+        let f = &frames_a[seq as usize];
+        assert_eq!(v["stamp_ns"].as_u64().unwrap(), f.stamp_ns);
+        assert_eq!(v["num_ranges"].as_u64().unwrap(), u64::from(f.num_ranges));
+        assert_eq!(
+            v["num_actuators"].as_u64().unwrap(),
+            u64::from(f.num_actuators)
+        );
+        let values: Vec<f32> = v["value"]
+            .as_array()
+            .unwrap()
+            .iter()
+            .map(|x| x.as_f64().unwrap() as f32)
+            .collect();
+        assert_eq!(values, f.value.to_vec(), "seq {seq}");
+        assert!(v["attachment"].as_str().is_some_and(|a| a.len() == 16));
+        seen += 1;
+    }
+    assert_eq!(
+        seen, 3000,
+        "the client subscribed before the first frame was sent"
+    );
+    assert_eq!(last, Some(2999));
+}
+
+#[test]
+fn an_importer_without_an_exporter_or_with_two_for_one_robot_id_says_so() {
+    let (a1, a2, b) = (
+        Prefix::new("zenoh_two_a1"),
+        Prefix::new("zenoh_two_a2"),
+        Prefix::new("zenoh_two_b"),
+    );
+    let port = free_port();
+    let ep = endpoint(port);
+    // Nobody exports the robot: a clear error naming the key, after the connect timeout.
+    let mut alone = bridge(
+        &b,
+        "import",
+        "epuck-9",
+        &["--listen", &ep],
+        &["--connect-timeout-s", "2"],
+    );
+    let status = alone.wait(Duration::from_secs(60));
+    assert!(!status.success());
+    let e = alone.stderr();
+    assert!(
+        e.contains("no exporter answered on echoloc/epuck-9/@meta")
+            && e.contains("--robot-id epuck-9"),
+        "{e}"
+    );
+
+    // Two simulated robots exported under one id: the importer refuses to mix them.
+    let sims: Vec<Proc> = [(&a1, "1"), (&a2, "2")]
+        .into_iter()
+        .map(|(p, seed)| {
+            Proc::spawn(sim(
+                p,
+                &[
+                    "--world",
+                    "p2",
+                    "--frames",
+                    "200",
+                    "--seed",
+                    seed,
+                    "--delivery",
+                    "lossless",
+                    "--min-subscribers",
+                    "1",
+                ],
+            ))
+        })
+        .collect();
+    let _exports: Vec<Proc> = [&a1, &a2]
+        .into_iter()
+        .map(|p| bridge(p, "export", "epuck-1", &["--connect", &ep], &[]))
+        .collect();
+    // No consumers on B: the import runs at once, and meets both exporters.
+    let mut import = bridge(
+        &b,
+        "import",
+        "epuck-1",
+        &["--listen", &ep],
+        &["--min-subscribers", "0"],
+    );
+    let status = import.wait(Duration::from_secs(60));
+    assert!(!status.success());
+    let e = import.stderr();
+    assert!(
+        e.contains("robot id 'epuck-1' is exported by 2 bridges at once") && e.contains("own id"),
+        "{e}"
+    );
+    drop(sims);
+}
+
+#[test]
+fn bad_flags_are_refused_naming_them() {
+    let p = Prefix::new("zenoh_flags");
+    for (args, needle) in [
+        (
+            vec!["export", "--robot-id", "Epuck/1"],
+            "invalid robot-id: 'Epuck/1': expected 1 to 64 lowercase letters",
+        ),
+        (
+            vec!["import", "--robot-id", "epuck-1", "--connect", "nonsense"],
+            "connect/endpoints",
+        ),
+        (
+            vec![
+                "import",
+                "--robot-id",
+                "epuck-1",
+                "--connect-timeout-s",
+                "0",
+            ],
+            "connect-timeout-s",
+        ),
+    ] {
+        let mut cmd = Command::new(bin("zenoh-bridge"));
+        cmd.args(&args)
+            .args(["--iox-prefix", &p.0, "--no-multicast"]);
+        let (status, _, stderr) = run(cmd, Duration::from_secs(30));
+        assert_eq!(status.code(), Some(1), "{args:?}: {stderr}");
+        assert!(
+            stderr.contains("zenoh-bridge: error:") && stderr.contains(needle),
+            "{args:?}: {stderr}"
+        );
+    }
+}

@@ -1,0 +1,70 @@
+#!/usr/bin/env python3
+"""An independent Zenoh client (eclipse-zenoh, not echoloc's code) of a bridged sensor key.
+
+    python3 tests/zenoh_client.py ENDPOINT KEY COUNT SECONDS
+
+Connects as a peer to ENDPOINT (multicast scouting off), waits for the peer, subscribes to KEY
+(a key expression: `echoloc/epuck-1/*` takes the robot's sensors and truth), prints "ready" (on
+stderr), then decodes each sample on a key ending in `/sensors` from the CDR layout of
+echoloc_msgs/msg/SensorFrame
+(schemas/echoloc_msgs/msg/SensorFrame.msg: the 4-byte encapsulation header 00 01 00 00, then
+uint64 seq, uint64 stamp_ns, uint32 num_ranges, uint32 num_actuators, float32[36] value, little
+endian) and prints one JSON line per sample: seq, stamp_ns, the counts, the values, and the
+attachment (the stream id) in hex. Exits 0 after COUNT samples, 1 if SECONDS pass first or a
+sample is not that layout.
+"""
+import json
+import struct
+import sys
+import time
+
+import zenoh
+
+LAYOUT = struct.Struct("<4sQQII36f")
+
+
+def main():
+    endpoint, key, count, seconds = sys.argv[1], sys.argv[2], int(sys.argv[3]), float(sys.argv[4])
+    conf = zenoh.Config()
+    conf.insert_json5("mode", '"peer"')
+    conf.insert_json5("scouting/multicast/enabled", "false")
+    conf.insert_json5("connect/endpoints", json.dumps([endpoint]))
+    session = zenoh.open(conf)
+    deadline = time.time() + seconds
+    while not list(session.info.peers_zid()):
+        if time.time() > deadline:
+            print(f"no peer on {endpoint} within {seconds} s", file=sys.stderr)
+            return 1
+        time.sleep(0.02)
+    sub = session.declare_subscriber(key)
+    print("ready", file=sys.stderr, flush=True)
+    got = 0
+    while got < count:
+        if time.time() > deadline:
+            print(f"{got} of {count} samples within {seconds} s", file=sys.stderr)
+            return 1
+        sample = sub.try_recv()
+        if sample is None:
+            time.sleep(0.001)
+            continue
+        if not str(sample.key_expr).endswith("/sensors"):
+            continue
+        data = sample.payload.to_bytes()
+        if len(data) != LAYOUT.size:
+            print(f"a sample of {len(data)} bytes, expected {LAYOUT.size}", file=sys.stderr)
+            return 1
+        header, seq, stamp, ranges, actuators, *values = LAYOUT.unpack(data)
+        if header != b"\x00\x01\x00\x00":
+            print(f"encapsulation header {header.hex()}, expected 00010000", file=sys.stderr)
+            return 1
+        attachment = sample.attachment.to_bytes().hex() if sample.attachment is not None else None
+        print(json.dumps({"seq": seq, "stamp_ns": stamp, "num_ranges": ranges,
+                          "num_actuators": actuators, "value": values,
+                          "attachment": attachment}), flush=True)
+        got += 1
+    session.close()
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
