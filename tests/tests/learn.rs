@@ -17,12 +17,6 @@ use util::*;
 
 const LONG: Duration = Duration::from_secs(180);
 
-fn stage(prefix: &Prefix, bin_name: &str, args: &[&str]) -> Proc {
-    let mut cmd = Command::new(bin(bin_name));
-    cmd.arg("--iox-prefix").arg(&prefix.0).args(args);
-    Proc::spawn(cmd)
-}
-
 fn stop(p: &mut Proc) -> std::process::ExitStatus {
     p.signal(libc::SIGINT);
     p.wait(Duration::from_secs(30))

@@ -12,12 +12,6 @@ use util::*;
 
 const LONG: Duration = Duration::from_secs(180);
 
-fn stage(prefix: &Prefix, bin_name: &str, args: &[&str]) -> Proc {
-    let mut cmd = Command::new(bin(bin_name));
-    cmd.arg("--iox-prefix").arg(&prefix.0).args(args);
-    Proc::spawn(cmd)
-}
-
 /// The consumers of a lossless run, started downstream first: recorder (into `out`), reservoir
 /// (`model`), downsampler (d_t 10, waiting for both). Returned upstream first, for
 /// [`stop_in_order`].

@@ -25,12 +25,6 @@ fn endpoint(port: u16) -> String {
     format!("tcp/127.0.0.1:{port}")
 }
 
-fn stage(prefix: &Prefix, bin_name: &str, args: &[&str]) -> Proc {
-    let mut cmd = Command::new(bin(bin_name));
-    cmd.arg("--iox-prefix").arg(&prefix.0).args(args);
-    Proc::spawn(cmd)
-}
-
 /// `zenoh-bridge DIRECTION` of robot `id` on `prefix`, peers only through `link` flags.
 fn bridge(prefix: &Prefix, direction: &str, id: &str, link: &[&str], extra: &[&str]) -> Proc {
     let mut cmd = Command::new(bin("zenoh-bridge"));
@@ -107,8 +101,8 @@ fn a_robot_on_another_prefix_is_inferred_through_zenoh_as_the_trainer_predicts()
     let mut client = Proc::spawn(client_cmd);
     client.wait_for("ready", Duration::from_secs(60));
     // B's importer: it finds the exporter, waits for its two consumers of the frames (the
-    // downsampler and the recorder), then subscribes; the exporter counts a frame consumed
-    // only once the importer has published it.
+    // downsampler and the recorder), then subscribes; it acknowledges each frame it publishes,
+    // and the exporter holds at most 8 unacknowledged.
     let mut import = bridge(
         &b,
         "import",
@@ -134,8 +128,8 @@ fn a_robot_on_another_prefix_is_inferred_through_zenoh_as_the_trainer_predicts()
             "2",
         ],
     );
-    // A lossless source finishes once every consumer has its last frame: the exporter counts
-    // it only when the importer has published it on B.
+    // A lossless source finishes once every consumer has taken its last frame; a stopped
+    // exporter stays until the importer has acknowledged all it put.
     let (status, _, stderr) = run(sim_cmd, LONG);
     assert!(
         status.success(),

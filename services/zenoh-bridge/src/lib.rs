@@ -21,7 +21,7 @@
 //! - `echoloc/<robot id>/@importer/<session id>`: each importer's liveliness token, declared
 //!   once its subscribers are. A lossless exporter takes nothing before one is there: another
 //!   subscriber of the keys (a viewer, the Python client) must not start the stream without
-//!   the importer, whose acknowledgements the source's credit waits for.
+//!   the importer, whose acknowledgements the exporter waits for.
 //! - `echoloc/<robot id>/@ack/<topic>`: the importer's cumulative acknowledgement (the
 //!   stream's id, then the last `seq` it published on B, + 1; 16 bytes). Lossless, the exporter
 //!   holds at most [`export::MAX_UNACKNOWLEDGED`] messages unacknowledged, so what is in flight

@@ -229,6 +229,13 @@ pub fn start_recorder(prefix: &Prefix, out: &Path, extra: &[&str]) -> Proc {
     p
 }
 
+/// Binary `bin_name` of the workspace on `prefix`, with `args`.
+pub fn stage(prefix: &Prefix, bin_name: &str, args: &[&str]) -> Proc {
+    let mut cmd = Command::new(bin(bin_name));
+    cmd.arg("--iox-prefix").arg(&prefix.0).args(args);
+    Proc::spawn(cmd)
+}
+
 /// `epuck-sim` for `prefix` with `args`.
 pub fn sim(prefix: &Prefix, args: &[&str]) -> Command {
     let mut cmd = Command::new(bin("epuck-sim"));
