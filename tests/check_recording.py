@@ -179,9 +179,13 @@ def main():
     check_world(meta, attachments, scenes, robots, truths)
     check_frames(meta, frames)
     for topic, s in seqs.items():
-        if s != list(range(a.frames)):
+        # A crash may cut between a frame and its truth (they share a log time, and a chunk
+        # can end between them): the truth may then end one frame short of the frames.
+        short = a.crash_cut and topic == "/echoloc/truth" and s == list(range(a.frames - 1))
+        if s != list(range(a.frames)) and not short:
             fail(f"{topic}: {len(s)} messages, expected seq 0..{a.frames - 1} without gaps")
-    if stamps["/echoloc/sensors"] != stamps["/echoloc/truth"]:
+    common = len(stamps["/echoloc/truth"])
+    if stamps["/echoloc/sensors"][:common] != stamps["/echoloc/truth"]:
         fail("sensor and truth stamps differ")
     for key in ("world", "seed", "robot", "noise", "frame_period_ns"):
         if key not in meta.get("run", {}):

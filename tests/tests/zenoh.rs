@@ -317,3 +317,112 @@ fn bad_flags_are_refused_naming_them() {
         );
     }
 }
+
+/// `ECHOLOC_CONSUMERS` as the supervisor sets it for a source: `topic=name,…;…`. A declared
+/// consumer counts for the lossless credit while it is dead, so the source waits for its
+/// successor instead of running on into the dead one's queue.
+fn declared(consumers: &str) -> String {
+    format!("echoloc/sensors={consumers};echoloc/truth={consumers}")
+}
+
+#[test]
+fn a_killed_exporter_or_importer_is_replaced_and_nothing_is_lost() {
+    let dir = tempfile::tempdir().unwrap();
+    let (a, b) = (Prefix::new("zenoh_kill_a"), Prefix::new("zenoh_kill_b"));
+    let ep_b = endpoint(free_port());
+    let out_b = dir.path().join("b.mcap");
+    let out_a = dir.path().join("a.mcap");
+    let mut recorder_b = start_recorder(&b, &out_b, &[]);
+    let mut recorder_a = start_recorder(&a, &out_a, &[]);
+    let importer = || {
+        let mut cmd = Command::new(bin("zenoh-bridge"));
+        cmd.args(["import", "--robot-id", "epuck-1", "--no-multicast"])
+            .args(["--iox-prefix", &b.0, "--listen", &ep_b])
+            .env("ECHOLOC_CONSUMERS", declared("recorder"));
+        Proc::spawn(cmd)
+    };
+    let exporter = || bridge(&a, "export", "epuck-1", &["--connect", &ep_b], &[]);
+    let mut import = importer();
+    let mut export = exporter();
+    let mut sim_cmd = sim(
+        &a,
+        &[
+            "--world",
+            "p2",
+            "--frames",
+            "6000",
+            "--seed",
+            "11",
+            "--delivery",
+            "lossless",
+            "--min-subscribers",
+            "2",
+            "--min-truth-subscribers",
+            "2",
+        ],
+    );
+    sim_cmd.env("ECHOLOC_CONSUMERS", declared("zenoh-export,recorder"));
+    let mut sim_proc = Proc::spawn(sim_cmd);
+    let published = || sent(&b, "zenoh-import", "echoloc/sensors");
+    wait_until("1,500 frames on B", LONG, || published() >= 1500);
+    export.signal(libc::SIGKILL);
+    export.wait(Duration::from_secs(10));
+    let mut export = exporter();
+    wait_until("3,500 frames on B", LONG, || published() >= 3500);
+    import.signal(libc::SIGKILL);
+    import.wait(Duration::from_secs(10));
+    let mut import = importer();
+    let status = sim_proc.wait(LONG);
+    assert!(
+        status.success(),
+        "{}\nexport:\n{}\nimport:\n{}",
+        sim_proc.stderr(),
+        export.stderr(),
+        import.stderr()
+    );
+    let exported = stop(&mut export);
+    assert!(exported.contains("0 unacknowledged"), "{exported}");
+    stop(&mut import);
+    stop(&mut recorder_b);
+    stop(&mut recorder_a);
+    // Every frame and truth on B once, as A recorded them.
+    let (frames_a, truth_a) = frames_of(&out_a);
+    let (frames_b, truth_b) = frames_of(&out_b);
+    assert_eq!(frames_a.len(), 6000);
+    assert_eq!(frames_b, frames_a);
+    assert_eq!(truth_b, truth_a);
+}
+
+#[test]
+fn an_import_told_there_is_no_truth_refuses_an_exporter_that_carries_it() {
+    let (a, b) = (Prefix::new("zenoh_truth_a"), Prefix::new("zenoh_truth_b"));
+    let ep = endpoint(free_port());
+    let _sim = Proc::spawn(sim(
+        &a,
+        &[
+            "--world",
+            "p2",
+            "--frames",
+            "200",
+            "--delivery",
+            "lossless",
+            "--min-subscribers",
+            "1",
+        ],
+    ));
+    let _export = bridge(&a, "export", "epuck-1", &["--connect", &ep], &[]);
+    let mut import = bridge(
+        &b,
+        "import",
+        "epuck-1",
+        &["--listen", &ep],
+        &["--no-truth", "--min-subscribers", "0"],
+    );
+    let status = import.wait(Duration::from_secs(60));
+    assert_eq!(status.code(), Some(1));
+    let e = import.stderr();
+    assert!(
+        e.contains("echoloc/epuck-1/@meta: the exporter carries truth") && e.contains("--no-truth"),
+        "{e}"
+    );
+}

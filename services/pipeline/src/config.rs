@@ -23,11 +23,15 @@ pub enum Bin {
     Monitor,
     /// Serves the run to Foxglove (an observer, like the monitor).
     Viz,
+    /// `zenoh-bridge export`: the run's sensors and truth onto Zenoh (a consumer of both).
+    ZenohExport,
+    /// `zenoh-bridge import`: a remote robot's sensors and truth, as this run's source.
+    ZenohImport,
 }
 
 impl Bin {
     /// Every binary.
-    pub const ALL: [Bin; 8] = [
+    pub const ALL: [Bin; 10] = [
         Bin::EpuckSim,
         Bin::EpuckBridge,
         Bin::Replay,
@@ -36,6 +40,8 @@ impl Bin {
         Bin::Recorder,
         Bin::Monitor,
         Bin::Viz,
+        Bin::ZenohExport,
+        Bin::ZenohImport,
     ];
 
     /// The executable's file name.
@@ -49,6 +55,16 @@ impl Bin {
             Bin::Recorder => "recorder",
             Bin::Monitor => "monitor",
             Bin::Viz => "viz",
+            Bin::ZenohExport | Bin::ZenohImport => "zenoh-bridge",
+        }
+    }
+
+    /// The subcommand the executable takes first, for a binary with several.
+    pub fn subcommand(self) -> Option<&'static str> {
+        match self {
+            Bin::ZenohExport => Some("export"),
+            Bin::ZenohImport => Some("import"),
+            _ => None,
         }
     }
 }
@@ -329,6 +345,9 @@ impl Config {
                     .replace("{time}", &time.to_string())
             })
             .collect();
+        if let Some(sub) = s.bin.subcommand() {
+            args.insert(0, sub.into());
+        }
         if let Some(r) = s.reservoir() {
             args.push("--model".into());
             args.push(self.resolve(r.model).display().to_string());

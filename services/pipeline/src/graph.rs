@@ -57,6 +57,30 @@ impl Graph {
                     observer: false,
                     ratio: 1,
                 },
+                // A remote robot's raw stream, this run's source (its truth unless the remote
+                // has none, which the importer checks).
+                Bin::ZenohImport => Node {
+                    inputs: vec![],
+                    outputs: if s.has("--no-truth") {
+                        vec![topic::sensors().name().into()]
+                    } else {
+                        vec![topic::sensors().name().into(), topic::truth().name().into()]
+                    },
+                    observer: false,
+                    ratio: 1,
+                },
+                // A consumer of the raw stream, like the recorder: a lossless source waits for
+                // it, and for its successor.
+                Bin::ZenohExport => Node {
+                    inputs: if s.has("--no-truth") {
+                        vec![topic::sensors().name().into()]
+                    } else {
+                        vec![topic::sensors().name().into(), topic::truth().name().into()]
+                    },
+                    outputs: vec![],
+                    observer: false,
+                    ratio: 1,
+                },
                 Bin::Downsampler => {
                     let d_t: u32 = s
                         .arg("--d-t")
@@ -195,10 +219,18 @@ impl Graph {
                 a.push(n(topic::truth().name()));
                 a
             }
+            Bin::ZenohImport => {
+                let mut a = vec!["--min-subscribers".into(), n(topic::sensors().name())];
+                if node.outputs.len() > 1 {
+                    a.push("--min-truth-subscribers".into());
+                    a.push(n(topic::truth().name()));
+                }
+                a
+            }
             Bin::EpuckBridge | Bin::Downsampler | Bin::Reservoir => {
                 vec!["--min-subscribers".into(), n(&node.outputs[0])]
             }
-            Bin::Recorder | Bin::Monitor | Bin::Viz => vec![],
+            Bin::Recorder | Bin::Monitor | Bin::Viz | Bin::ZenohExport => vec![],
         }
     }
 }
@@ -206,12 +238,76 @@ impl Graph {
 #[cfg(test)]
 mod tests {
     use super::*;
+    use std::path::Path;
 
     fn config(services: &str) -> Config {
         let dir = tempfile::tempdir().unwrap();
         let p = dir.path().join("c.toml");
         std::fs::write(&p, format!("run_dir = \"run\"\n{services}")).unwrap();
         Config::load(&p, dir.path()).unwrap()
+    }
+
+    #[test]
+    fn a_bridged_run_waits_for_the_exporter_and_the_importer_for_its_consumers() {
+        // Machine A: the simulator and its exporter; machine B: the importer as the source.
+        let a = config(
+            r#"
+[[service]]
+name = "export"
+bin = "zenoh-export"
+args = ["--robot-id", "epuck-1"]
+[[service]]
+name = "sim"
+bin = "epuck-sim"
+"#,
+        );
+        let g = Graph::of(&a).unwrap();
+        assert_eq!(g.consumers("echoloc/sensors"), 1);
+        assert_eq!(g.consumers("echoloc/truth"), 1);
+        assert_eq!(
+            g.declared_consumers(1),
+            "echoloc/sensors=export;echoloc/truth=export"
+        );
+        assert!(g.bus_args(&a, 0).is_empty());
+        let (bin, args) = a.command(&a.services[0], Path::new("/bin"), 0);
+        assert_eq!(bin, Path::new("/bin/zenoh-bridge"));
+        assert_eq!(args, ["export", "--robot-id", "epuck-1"]);
+        let b = config(
+            r#"
+[[service]]
+name = "recorder"
+bin = "recorder"
+[[service]]
+name = "ds10"
+bin = "downsampler"
+args = ["--d-t", "10"]
+[[service]]
+name = "import"
+bin = "zenoh-import"
+args = ["--robot-id", "epuck-1"]
+"#,
+        );
+        let g = Graph::of(&b).unwrap();
+        assert_eq!(g.producer("echoloc/truth"), Some(2));
+        assert_eq!(
+            g.bus_args(&b, 2),
+            ["--min-subscribers", "2", "--min-truth-subscribers", "1"]
+        );
+        let hardware = config(
+            r#"
+[[service]]
+name = "ds10"
+bin = "downsampler"
+args = ["--d-t", "10"]
+[[service]]
+name = "import"
+bin = "zenoh-import"
+args = ["--robot-id", "epuck-1", "--no-truth"]
+"#,
+        );
+        let g = Graph::of(&hardware).unwrap();
+        assert_eq!(g.producer("echoloc/truth"), None);
+        assert_eq!(g.bus_args(&hardware, 1), ["--min-subscribers", "1"]);
     }
 
     #[test]

@@ -55,8 +55,13 @@ struct Outgoing {
     stream: Stream,
     /// `seq` + 1 of the last message the importer acknowledged (0: none).
     acked: Arc<AtomicU64>,
-    /// Lossless: (seq, stamp) put and not yet counted consumed.
-    unacked: VecDeque<(u64, u64)>,
+    /// Lossless: what was put and not yet acknowledged (seq, payload), for an importer that
+    /// joins (a restarted one) to get again.
+    unacked: VecDeque<(u64, Vec<u8>)>,
+    /// Importers that joined so far (their liveliness tokens), and how many this topic has
+    /// put its window again for.
+    joins: Arc<AtomicU64>,
+    joins_seen: u64,
     /// The last `seq` counted consumed (what a successor resumes after).
     done: Option<u64>,
     carriage: Carriage,
@@ -98,6 +103,7 @@ impl Outgoing {
             let start = Instant::now();
             while {
                 self.settle();
+                self.resend_to_joined()?;
                 self.unacked.len() >= MAX_UNACKNOWLEDGED
             } {
                 if bus::terminating() {
@@ -118,17 +124,45 @@ impl Outgoing {
                 std::thread::sleep(Duration::from_micros(20));
             }
         }
-        self.publisher
-            .put(payload(msg))
-            .attachment(attachment(self.stream.id).to_vec())
-            .wait()
-            .map_err(|e| BridgeError::zenoh(format!("put on {}", self.publisher.key_expr()), e))?;
+        let bytes = payload(msg);
+        self.send(&bytes)?;
         self.carriage.messages += 1;
         record.count(self.port, msg.seq(), msg.stamp_ns());
         if lossless {
-            self.unacked.push_back((msg.seq(), msg.stamp_ns()));
+            self.unacked.push_back((msg.seq(), bytes));
         } else {
             self.done = Some(msg.seq());
+        }
+        Ok(())
+    }
+
+    fn send(&self, bytes: &[u8]) -> Result<(), BridgeError> {
+        self.publisher
+            .put(bytes.to_vec())
+            .attachment(attachment(self.stream.id).to_vec())
+            .wait()
+            .map_err(|e| BridgeError::zenoh(format!("put on {}", self.publisher.key_expr()), e))
+    }
+
+    /// Puts the unacknowledged window again once an importer has joined since the last time:
+    /// a restarted importer never got what its predecessor had not published (it drops what
+    /// it has).
+    fn resend_to_joined(&mut self) -> Result<(), BridgeError> {
+        let joins = self.joins.load(Ordering::Acquire);
+        if joins == self.joins_seen {
+            return Ok(());
+        }
+        self.joins_seen = joins;
+        if !self.unacked.is_empty() {
+            tracing::info!(
+                topic = self.what.name(),
+                messages = self.unacked.len(),
+                first = self.unacked.front().map(|u| u.0),
+                "an importer joined: putting the unacknowledged messages again"
+            );
+        }
+        for (_, bytes) in &self.unacked {
+            self.send(bytes)?;
         }
         Ok(())
     }
@@ -252,6 +286,29 @@ pub fn run(settings: &ExportSettings) -> Result<ExportReport, BridgeError> {
     } else {
         CongestionControl::Drop
     };
+    // The importers there now (their liveliness tokens), and how many ever joined.
+    let importers = Arc::new(AtomicU64::new(0));
+    let joins = Arc::new(AtomicU64::new(0));
+    let _importers_watch = {
+        let importers = importers.clone();
+        let joins = joins.clone();
+        session
+            .liveliness()
+            .declare_subscriber(crate::importer_tokens(&c.robot_id))
+            .history(true)
+            .callback(move |sample| match sample.kind() {
+                zenoh::sample::SampleKind::Put => {
+                    importers.fetch_add(1, Ordering::AcqRel);
+                    joins.fetch_add(1, Ordering::AcqRel);
+                }
+                zenoh::sample::SampleKind::Delete => {
+                    let _ = importers
+                        .fetch_update(Ordering::AcqRel, Ordering::Acquire, |n| n.checked_sub(1));
+                }
+            })
+            .wait()
+            .map_err(|e| BridgeError::zenoh("watching the importers' liveliness", e))?
+    };
     let saved = saved
         .as_deref()
         .and_then(|b| decode(b, 1 + usize::from(settings.truth)));
@@ -309,32 +366,14 @@ pub fn run(settings: &ExportSettings) -> Result<ExportReport, BridgeError> {
             stream,
             acked,
             unacked: VecDeque::new(),
+            joins: joins.clone(),
+            joins_seen: 0,
             done,
             carriage: Carriage::default(),
             _acks: acks,
         });
     }
     let resumed = outgoing.iter().any(|o| o.done.is_some());
-    // The importers there now (their liveliness tokens).
-    let importers = Arc::new(AtomicU64::new(0));
-    let _importers_watch = {
-        let importers = importers.clone();
-        session
-            .liveliness()
-            .declare_subscriber(crate::importer_tokens(&c.robot_id))
-            .history(true)
-            .callback(move |sample| match sample.kind() {
-                zenoh::sample::SampleKind::Put => {
-                    importers.fetch_add(1, Ordering::AcqRel);
-                }
-                zenoh::sample::SampleKind::Delete => {
-                    let _ = importers
-                        .fetch_update(Ordering::AcqRel, Ordering::Acquire, |n| n.checked_sub(1));
-                }
-            })
-            .wait()
-            .map_err(|e| BridgeError::zenoh("watching the importers' liveliness", e))?
-    };
 
     if lossless {
         // Nothing is taken before the importer is there: it declares its subscribers only once
@@ -411,16 +450,18 @@ pub fn run(settings: &ExportSettings) -> Result<ExportReport, BridgeError> {
     }
     impl Stage {
         /// Counts what was acknowledged and, if anything was, commits the checkpoint.
-        fn settle(&mut self) {
+        fn settle(&mut self) -> Result<(), BridgeError> {
             let mut any = false;
             for o in &mut self.outgoing {
                 any |= o.settle();
+                o.resend_to_joined()?;
             }
             if any {
                 let refs: Vec<&Outgoing> = self.outgoing.iter().collect();
                 encode(&mut self.buf, &refs);
                 self.record.commit(self.buf.as_slice());
             }
+            Ok(())
         }
         fn unacked(&self) -> u64 {
             self.outgoing.iter().map(|o| o.unacked.len() as u64).sum()
@@ -445,7 +486,7 @@ pub fn run(settings: &ExportSettings) -> Result<ExportReport, BridgeError> {
             outgoing, record, ..
         } = s;
         outgoing[0].put(f, event, lossless, record, stall)?;
-        s.settle();
+        s.settle()?;
         live_commit(s);
         Ok::<(), BridgeError>(())
     };
@@ -455,7 +496,7 @@ pub fn run(settings: &ExportSettings) -> Result<ExportReport, BridgeError> {
             outgoing, record, ..
         } = s;
         outgoing[1].put(t, event, lossless, record, stall)?;
-        s.settle();
+        s.settle()?;
         live_commit(s);
         Ok::<(), BridgeError>(())
     };
@@ -471,7 +512,7 @@ pub fn run(settings: &ExportSettings) -> Result<ExportReport, BridgeError> {
         on_truth,
         |g, side| {
             let mut s = stage.borrow_mut();
-            s.settle();
+            s.settle()?;
             s.record.heartbeat();
             let port = s.outgoing[0].port;
             s.record.gaps(port, g);
@@ -501,10 +542,10 @@ pub fn run(settings: &ExportSettings) -> Result<ExportReport, BridgeError> {
         // What was put goes on being delivered: stay until the importer has it all.
         let start = Instant::now();
         while s.unacked() > 0 && start.elapsed() < c.stall_timeout {
-            s.settle();
+            s.settle()?;
             std::thread::sleep(Duration::from_millis(5));
         }
-        s.settle();
+        s.settle()?;
         if s.unacked() > 0 {
             tracing::error!(
                 unacknowledged = s.unacked(),

@@ -35,6 +35,9 @@ pub struct ImportSettings {
     pub min_subscribers: usize,
     /// Lossless: consumers of `echoloc/truth` the local graph declares.
     pub min_truth_subscribers: usize,
+    /// Whether the remote run has truth (a simulator's or replay's) or not (a hardware
+    /// robot's); the other kind is refused, as the local graph was made for this one.
+    pub truth: bool,
 }
 
 /// What an import carried.
@@ -182,6 +185,25 @@ pub fn run(settings: &ImportSettings) -> Result<ImportReport, BridgeError> {
         return Ok(ImportReport::default());
     };
     let robot = Robot::from_json(&meta.robot, &meta_key(&c.robot_id))?;
+    match (settings.truth, meta.truth.is_some()) {
+        (true, false) => {
+            return Err(BridgeError::Remote {
+                key: meta_key(&c.robot_id),
+                message: "the exporter carries no truth (a hardware robot's run): import it \
+                          with --no-truth"
+                    .into(),
+            })
+        }
+        (false, true) => {
+            return Err(BridgeError::Remote {
+                key: meta_key(&c.robot_id),
+                message: "the exporter carries truth, and this import was told there is none \
+                          (--no-truth): export with --no-truth too, or import without it"
+                    .into(),
+            })
+        }
+        _ => {}
+    }
     // Every exporter of this robot id, as long as it runs: a second one at any time ends the
     // import, before its frames can mix with the first one's (they are refused by stream id
     // meanwhile).
@@ -389,7 +411,12 @@ pub fn run(settings: &ImportSettings) -> Result<ImportReport, BridgeError> {
                     }
                     event => {
                         if let SeqEvent::Gap { missing } = event {
-                            tracing::warn!(missing, seq = f.seq, "gap: frames lost on the link");
+                            tracing::warn!(
+                                missing,
+                                seq = f.seq,
+                                "gap: frames before this one never arrived (lost on a live \
+                                 link, or sent before this import joined a live stream)"
+                            );
                         }
                         if !out.publish(&f, &[], &[])? {
                             interrupted = true;
@@ -408,7 +435,12 @@ pub fn run(settings: &ImportSettings) -> Result<ImportReport, BridgeError> {
                     }
                     event => {
                         if let SeqEvent::Gap { missing } = event {
-                            tracing::warn!(missing, seq = t.seq, "gap: truth lost on the link");
+                            tracing::warn!(
+                                missing,
+                                seq = t.seq,
+                                "gap: truth before this one never arrived (lost on a live \
+                                 link, or sent before this import joined a live stream)"
+                            );
                         }
                         if !out.publish_truth(&t)? {
                             interrupted = true;

@@ -34,6 +34,9 @@ enum Direction {
         /// --min-subscribers is above 0, else 0).
         #[arg(long)]
         min_truth_subscribers: Option<usize>,
+        /// The remote run has no truth (a hardware robot's): refuse one that has.
+        #[arg(long)]
+        no_truth: bool,
     },
 }
 
@@ -109,12 +112,14 @@ fn run() -> anyhow::Result<()> {
         Direction::Import {
             common,
             min_truth_subscribers,
+            no_truth,
         } => {
             let min = common.stage.min_subscribers;
             let settings = import::ImportSettings {
                 common: common.common()?,
                 min_subscribers: min,
                 min_truth_subscribers: min_truth_subscribers.unwrap_or(min.min(1)),
+                truth: !no_truth,
             };
             let r = import::run(&settings)?;
             println!(
