@@ -41,6 +41,29 @@ fn bridge(prefix: &Prefix, direction: &str, id: &str, link: &[&str], extra: &[&s
     Proc::spawn(cmd)
 }
 
+/// `epuck-sim` on `prefix`: world p2, lossless, `frames` frames of seed `seed`, waiting for
+/// `consumers` subscribers of the frames and of the truth.
+fn lossless_sim(prefix: &Prefix, frames: u32, seed: u32, consumers: usize) -> Command {
+    let (frames, seed, n) = (frames.to_string(), seed.to_string(), consumers.to_string());
+    sim(
+        prefix,
+        &[
+            "--world",
+            "p2",
+            "--frames",
+            &frames,
+            "--seed",
+            &seed,
+            "--delivery",
+            "lossless",
+            "--min-subscribers",
+            &n,
+            "--min-truth-subscribers",
+            &n,
+        ],
+    )
+}
+
 fn stop(p: &mut Proc) -> String {
     p.signal(libc::SIGINT);
     let status = p.wait(Duration::from_secs(60));
@@ -111,23 +134,7 @@ fn a_robot_on_another_prefix_is_inferred_through_zenoh_as_the_trainer_predicts()
         &["--min-subscribers", "2"],
     );
 
-    let sim_cmd = sim(
-        &a,
-        &[
-            "--world",
-            "p2",
-            "--frames",
-            "3000",
-            "--seed",
-            "11",
-            "--delivery",
-            "lossless",
-            "--min-subscribers",
-            "2",
-            "--min-truth-subscribers",
-            "2",
-        ],
-    );
+    let sim_cmd = lossless_sim(&a, 3000, 11, 2);
     // A lossless source finishes once every consumer has taken its last frame; a stopped
     // exporter stays until the importer has acknowledged all it put.
     let (status, _, stderr) = run(sim_cmd, LONG);
@@ -241,25 +248,9 @@ fn an_importer_without_an_exporter_or_with_two_for_one_robot_id_says_so() {
     );
 
     // Two simulated robots exported under one id: the importer refuses to mix them.
-    let sims: Vec<Proc> = [(&a1, "1"), (&a2, "2")]
+    let sims: Vec<Proc> = [(&a1, 1), (&a2, 2)]
         .into_iter()
-        .map(|(p, seed)| {
-            Proc::spawn(sim(
-                p,
-                &[
-                    "--world",
-                    "p2",
-                    "--frames",
-                    "200",
-                    "--seed",
-                    seed,
-                    "--delivery",
-                    "lossless",
-                    "--min-subscribers",
-                    "1",
-                ],
-            ))
-        })
+        .map(|(p, seed)| Proc::spawn(lossless_sim(p, 200, seed, 1)))
         .collect();
     let _exports: Vec<Proc> = [&a1, &a2]
         .into_iter()
@@ -344,23 +335,7 @@ fn a_killed_exporter_or_importer_is_replaced_and_nothing_is_lost() {
     let exporter = || bridge(&a, "export", "epuck-1", &["--connect", &ep_b], &[]);
     let mut import = importer();
     let mut export = exporter();
-    let mut sim_cmd = sim(
-        &a,
-        &[
-            "--world",
-            "p2",
-            "--frames",
-            "6000",
-            "--seed",
-            "11",
-            "--delivery",
-            "lossless",
-            "--min-subscribers",
-            "2",
-            "--min-truth-subscribers",
-            "2",
-        ],
-    );
+    let mut sim_cmd = lossless_sim(&a, 6000, 11, 2);
     sim_cmd.env("ECHOLOC_CONSUMERS", declared("zenoh-export,recorder"));
     let mut sim_proc = Proc::spawn(sim_cmd);
     let published = || sent(&b, "zenoh-import", "echoloc/sensors");
@@ -397,19 +372,7 @@ fn a_killed_exporter_or_importer_is_replaced_and_nothing_is_lost() {
 fn an_import_told_there_is_no_truth_refuses_an_exporter_that_carries_it() {
     let (a, b) = (Prefix::new("zenoh_truth_a"), Prefix::new("zenoh_truth_b"));
     let ep = endpoint(free_port());
-    let _sim = Proc::spawn(sim(
-        &a,
-        &[
-            "--world",
-            "p2",
-            "--frames",
-            "200",
-            "--delivery",
-            "lossless",
-            "--min-subscribers",
-            "1",
-        ],
-    ));
+    let _sim = Proc::spawn(lossless_sim(&a, 200, 1, 1));
     let _export = bridge(&a, "export", "epuck-1", &["--connect", &ep], &[]);
     let mut import = bridge(
         &b,

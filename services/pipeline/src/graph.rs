@@ -30,6 +30,15 @@ pub struct Graph {
     pub names: Vec<String>,
 }
 
+/// A robot's raw stream as a service carries it: sensors, and truth unless `--no-truth`.
+fn raw_stream(s: &crate::config::Service) -> Vec<String> {
+    if s.has("--no-truth") {
+        vec![topic::sensors().name().into()]
+    } else {
+        vec![topic::sensors().name().into(), topic::truth().name().into()]
+    }
+}
+
 impl Graph {
     /// The graph of a config. A reservoir's input is the downsampled stream of its model's
     /// d_t (`--d-t` in its args, else read from the model file, which must exist).
@@ -43,11 +52,7 @@ impl Graph {
             let node = match s.bin {
                 Bin::EpuckSim | Bin::Replay => Node {
                     inputs: vec![],
-                    outputs: if s.has("--no-truth") {
-                        vec![topic::sensors().name().into()]
-                    } else {
-                        vec![topic::sensors().name().into(), topic::truth().name().into()]
-                    },
+                    outputs: raw_stream(s),
                     observer: false,
                     ratio: 1,
                 },
@@ -61,22 +66,14 @@ impl Graph {
                 // has none, which the importer checks).
                 Bin::ZenohImport => Node {
                     inputs: vec![],
-                    outputs: if s.has("--no-truth") {
-                        vec![topic::sensors().name().into()]
-                    } else {
-                        vec![topic::sensors().name().into(), topic::truth().name().into()]
-                    },
+                    outputs: raw_stream(s),
                     observer: false,
                     ratio: 1,
                 },
                 // A consumer of the raw stream, like the recorder: a lossless source waits for
                 // it, and for its successor.
                 Bin::ZenohExport => Node {
-                    inputs: if s.has("--no-truth") {
-                        vec![topic::sensors().name().into()]
-                    } else {
-                        vec![topic::sensors().name().into(), topic::truth().name().into()]
-                    },
+                    inputs: raw_stream(s),
                     outputs: vec![],
                     observer: false,
                     ratio: 1,
