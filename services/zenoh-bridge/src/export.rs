@@ -125,20 +125,24 @@ impl Outgoing {
             }
         }
         let bytes = payload(msg);
-        self.send(&bytes)?;
-        self.carriage.messages += 1;
-        record.count(self.port, msg.seq(), msg.stamp_ns());
         if lossless {
+            // Kept for an importer that joins later; live sends the one buffer.
+            self.send(bytes.clone())?;
+            self.carriage.messages += 1;
+            record.count(self.port, msg.seq(), msg.stamp_ns());
             self.unacked.push_back((msg.seq(), bytes));
         } else {
+            self.send(bytes)?;
+            self.carriage.messages += 1;
+            record.count(self.port, msg.seq(), msg.stamp_ns());
             self.done = Some(msg.seq());
         }
         Ok(())
     }
 
-    fn send(&self, bytes: &[u8]) -> Result<(), BridgeError> {
+    fn send(&self, bytes: Vec<u8>) -> Result<(), BridgeError> {
         self.publisher
-            .put(bytes.to_vec())
+            .put(bytes)
             .attachment(attachment(self.stream.id).to_vec())
             .wait()
             .map_err(|e| BridgeError::zenoh(format!("put on {}", self.publisher.key_expr()), e))
@@ -162,7 +166,7 @@ impl Outgoing {
             );
         }
         for (_, bytes) in &self.unacked {
-            self.send(bytes)?;
+            self.send(bytes.clone())?;
         }
         Ok(())
     }
