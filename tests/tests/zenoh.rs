@@ -389,3 +389,67 @@ fn an_import_told_there_is_no_truth_refuses_an_exporter_that_carries_it() {
         "{e}"
     );
 }
+
+#[test]
+fn an_export_told_there_is_no_truth_refuses_a_source_that_publishes_it() {
+    let a = Prefix::new("zenoh_notruth_a");
+    let _sim = Proc::spawn(lossless_sim(&a, 200, 1, 1));
+    let mut export = bridge(
+        &a,
+        "export",
+        "epuck-1",
+        &["--listen", &endpoint(free_port())],
+        &["--no-truth"],
+    );
+    let status = export.wait(Duration::from_secs(60));
+    assert_eq!(status.code(), Some(1));
+    let e = export.stderr();
+    assert!(
+        e.contains("invalid no-truth: echoloc/truth exists on this prefix")
+            && e.contains("without --no-truth"),
+        "{e}"
+    );
+}
+
+#[test]
+fn a_second_lossless_importer_of_one_robot_is_refused() {
+    let (a, b1, b2) = (
+        Prefix::new("zenoh_imp2_a"),
+        Prefix::new("zenoh_imp2_b1"),
+        Prefix::new("zenoh_imp2_b2"),
+    );
+    let ep = endpoint(free_port());
+    let _sim = Proc::spawn(lossless_sim(&a, 200, 1, 1));
+    let _export = bridge(&a, "export", "epuck-1", &["--listen", &ep], &[]);
+    let mut first = bridge(
+        &b1,
+        "import",
+        "epuck-1",
+        &["--connect", &ep],
+        &["--min-subscribers", "0"],
+    );
+    // The first importer is there once it has published the run's frames.
+    wait_until("the first import's 200 frames", LONG, || {
+        sent(&b1, "zenoh-import", "echoloc/sensors") >= 200
+    });
+    let mut second = bridge(
+        &b2,
+        "import",
+        "epuck-1",
+        &["--connect", &ep],
+        &["--min-subscribers", "0"],
+    );
+    let status = second.wait(Duration::from_secs(60));
+    assert_eq!(status.code(), Some(1));
+    let e = second.stderr();
+    assert!(
+        e.contains("robot 'epuck-1' is already imported by session")
+            && e.contains("a lossless stream has one importer"),
+        "{e}"
+    );
+    // It never subscribed: nothing of the run went to its prefix.
+    assert_eq!(sent(&b2, "zenoh-import", "echoloc/sensors"), 0);
+    // The first goes on, and ends cleanly.
+    let report = stop(&mut first);
+    assert!(report.contains("sensors 200 messages (0 gaps"), "{report}");
+}

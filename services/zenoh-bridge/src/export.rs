@@ -10,7 +10,7 @@
 //! importer has acknowledged everything it put.
 
 use crate::{ack_key, attachment, key, meta_key, payload, BridgeError, Carriage, Carried, Common};
-use crate::{Meta, META_VERSION};
+use crate::{Meta, Tokens, META_VERSION};
 use echoloc_schemas::bus::{self, BusError, Delivery, SeqEvent, Stream, SubscribeFrom};
 use echoloc_schemas::progress::{Direction, Phase, PortId, Progress, StateReader, StateWriter};
 use echoloc_schemas::topic::{self, RUN_INFO_KEYS};
@@ -58,9 +58,9 @@ struct Outgoing {
     /// Lossless: what was put and not yet acknowledged (seq, payload), for an importer that
     /// joins (a restarted one) to get again.
     unacked: VecDeque<(u64, Vec<u8>)>,
-    /// Importers that joined so far (their liveliness tokens), and how many this topic has
-    /// put its window again for.
-    joins: Arc<AtomicU64>,
+    /// The importers there (their liveliness tokens), and how many joins this topic has put
+    /// its window again for.
+    importers: Arc<Importers>,
     joins_seen: u64,
     /// The last `seq` counted consumed (what a successor resumes after).
     done: Option<u64>,
@@ -79,6 +79,68 @@ struct Outgoing {
 /// [`LOSSLESS_CREDIT`]: echoloc_schemas::bus::LOSSLESS_CREDIT
 /// [`HISTORY`]: echoloc_schemas::bus::HISTORY
 pub const MAX_UNACKNOWLEDGED: usize = echoloc_schemas::bus::RESUME_SLACK;
+
+/// Lossless: how long two importers of one robot may be seen at once before the export ends
+/// with an error. A lossless stream has one importer: the exporter forgets what one of them
+/// acknowledged, so the other would silently miss it. Longer than Zenoh's default lease
+/// (10 s), the longest a dead importer's token outlives it (its machine gone without closing
+/// the link), so a restarted importer is not taken for a second one.
+pub const TWO_IMPORTERS_GRACE: Duration = Duration::from_secs(12);
+
+/// The importers of the exported robot, as their liveliness tokens say.
+struct Importers {
+    tokens: Tokens,
+    joins: Arc<AtomicU64>,
+    robot_id: String,
+    lossless: bool,
+    /// Since when two or more are there.
+    two_since: std::sync::Mutex<Option<Instant>>,
+}
+
+impl Importers {
+    /// Lossless: an error once two importers have been there for [`TWO_IMPORTERS_GRACE`].
+    fn check(&self) -> Result<(), BridgeError> {
+        if !self.lossless {
+            return Ok(());
+        }
+        let now = self.tokens.now();
+        let mut since = self.two_since.lock().unwrap_or_else(|e| e.into_inner());
+        if now.len() < 2 {
+            *since = None;
+            return Ok(());
+        }
+        let first = *since.get_or_insert_with(Instant::now);
+        if first.elapsed() < TWO_IMPORTERS_GRACE {
+            return Ok(());
+        }
+        Err(BridgeError::Remote {
+            key: crate::importer_tokens(&self.robot_id),
+            message: format!(
+                "robot '{}' is imported by {} bridges at once (sessions {}) for {:?}: a \
+                 lossless stream is acknowledged by one importer, and the other would miss \
+                 what it acknowledged; stop all but one",
+                self.robot_id,
+                now.len(),
+                now.join(", "),
+                TWO_IMPORTERS_GRACE
+            ),
+        })
+    }
+
+    /// Why a message waits for its acknowledgement, for a stall's error.
+    fn why_unacknowledged(&self, seq: u64) -> String {
+        if self.tokens.now().is_empty() {
+            format!(
+                "no importer of robot '{}' is connected (none has a liveliness token), and seq \
+                 {seq} waits for one to acknowledge it: start `zenoh-bridge import --robot-id \
+                 {}`, or check the link",
+                self.robot_id, self.robot_id
+            )
+        } else {
+            format!("the importer has not acknowledged seq {seq} (is its side's consumer stalled?)")
+        }
+    }
+}
 
 impl Outgoing {
     /// Puts `msg` once fewer than [`MAX_UNACKNOWLEDGED`] wait for their acknowledgement
@@ -104,6 +166,7 @@ impl Outgoing {
             while {
                 self.settle();
                 self.resend_to_joined()?;
+                self.importers.check()?;
                 self.unacked.len() >= MAX_UNACKNOWLEDGED
             } {
                 if bus::terminating() {
@@ -113,11 +176,9 @@ impl Outgoing {
                     return Err(BusError::Stalled {
                         topic: self.publisher.key_expr().to_string(),
                         timeout: stall,
-                        reason: format!(
-                            "the importer has not acknowledged seq {} (is it running, and is \
-                             its side's consumer stalled?)",
-                            self.unacked.front().map_or(0, |u| u.0)
-                        ),
+                        reason: self
+                            .importers
+                            .why_unacknowledged(self.unacked.front().map_or(0, |u| u.0)),
                     }
                     .into());
                 }
@@ -152,7 +213,7 @@ impl Outgoing {
     /// a restarted importer never got what its predecessor had not published (it drops what
     /// it has).
     fn resend_to_joined(&mut self) -> Result<(), BridgeError> {
-        let joins = self.joins.load(Ordering::Acquire);
+        let joins = self.importers.joins.load(Ordering::Acquire);
         if joins == self.joins_seen {
             return Ok(());
         }
@@ -240,6 +301,7 @@ pub fn run(settings: &ExportSettings) -> Result<ExportReport, BridgeError> {
             other => Some(other?),
         }
     } else {
+        refuse_local_truth(&node)?;
         None
     };
     let no_stream = Stream {
@@ -262,14 +324,34 @@ pub fn run(settings: &ExportSettings) -> Result<ExportReport, BridgeError> {
         sensors: sensors.stream().unwrap_or(no_stream),
         truth: truth.as_ref().map(|t| t.stream().unwrap_or(no_stream)),
         schemas: Meta::our_schemas(),
+        importers: Vec::new(),
     };
-    let meta_json = serde_json::to_vec(&meta).expect("Meta serialises");
+    // The importers there now (their liveliness tokens), and how many ever joined.
+    let importers = {
+        let tokens = Tokens::watch(
+            &session,
+            &crate::importer_tokens(&c.robot_id),
+            &session.zid().to_string(),
+        )?;
+        Arc::new(Importers {
+            joins: tokens.joins(),
+            tokens,
+            robot_id: c.robot_id.clone(),
+            lossless,
+            two_since: std::sync::Mutex::new(None),
+        })
+    };
     let queryable = {
-        let json = meta_json.clone();
+        let (meta, importers) = (meta.clone(), importers.clone());
         session
             .declare_queryable(meta_key(&c.robot_id))
             .callback(move |query| {
-                if let Err(e) = query.reply(query.key_expr().clone(), json.clone()).wait() {
+                let meta = Meta {
+                    importers: importers.tokens.now(),
+                    ..meta.clone()
+                };
+                let json = serde_json::to_vec(&meta).expect("Meta serialises");
+                if let Err(e) = query.reply(query.key_expr().clone(), json).wait() {
                     tracing::warn!("answering {}: {e}", query.key_expr());
                 }
             })
@@ -289,29 +371,6 @@ pub fn run(settings: &ExportSettings) -> Result<ExportReport, BridgeError> {
         CongestionControl::Block
     } else {
         CongestionControl::Drop
-    };
-    // The importers there now (their liveliness tokens), and how many ever joined.
-    let importers = Arc::new(AtomicU64::new(0));
-    let joins = Arc::new(AtomicU64::new(0));
-    let _importers_watch = {
-        let importers = importers.clone();
-        let joins = joins.clone();
-        session
-            .liveliness()
-            .declare_subscriber(crate::importer_tokens(&c.robot_id))
-            .history(true)
-            .callback(move |sample| match sample.kind() {
-                zenoh::sample::SampleKind::Put => {
-                    importers.fetch_add(1, Ordering::AcqRel);
-                    joins.fetch_add(1, Ordering::AcqRel);
-                }
-                zenoh::sample::SampleKind::Delete => {
-                    let _ = importers
-                        .fetch_update(Ordering::AcqRel, Ordering::Acquire, |n| n.checked_sub(1));
-                }
-            })
-            .wait()
-            .map_err(|e| BridgeError::zenoh("watching the importers' liveliness", e))?
     };
     let saved = saved
         .as_deref()
@@ -370,7 +429,7 @@ pub fn run(settings: &ExportSettings) -> Result<ExportReport, BridgeError> {
             stream,
             acked,
             unacked: VecDeque::new(),
-            joins: joins.clone(),
+            importers: importers.clone(),
             joins_seen: 0,
             done,
             carriage: Carriage::default(),
@@ -391,7 +450,11 @@ pub fn run(settings: &ExportSettings) -> Result<ExportReport, BridgeError> {
         loop {
             // An importer (not any subscriber: a viewer of the keys does not acknowledge),
             // and every key matched.
-            let mut all = importers.load(Ordering::Acquire) > 0;
+            if !settings.truth {
+                refuse_local_truth(&node)?;
+            }
+            importers.check()?;
+            let mut all = !importers.tokens.now().is_empty();
             for o in &outgoing {
                 let matching = o
                     .publisher
@@ -505,6 +568,7 @@ pub fn run(settings: &ExportSettings) -> Result<ExportReport, BridgeError> {
         Ok::<(), BridgeError>(())
     };
     let mut last_report = Instant::now();
+    let mut last_truth_check = Instant::now();
     // A short tick: acknowledgements arrive on Zenoh's threads, and the source's credit waits
     // for them to be counted (10 ms ≥ 24,800 messages/s through a 248-message credit).
     let consumed = bus::consume_with_side(
@@ -517,6 +581,11 @@ pub fn run(settings: &ExportSettings) -> Result<ExportReport, BridgeError> {
         |g, side| {
             let mut s = stage.borrow_mut();
             s.settle()?;
+            importers.check()?;
+            if !settings.truth && last_truth_check.elapsed() >= Duration::from_secs(1) {
+                refuse_local_truth(&node)?;
+                last_truth_check = Instant::now();
+            }
             s.record.heartbeat();
             let port = s.outgoing[0].port;
             s.record.gaps(port, g);
@@ -539,11 +608,26 @@ pub fn run(settings: &ExportSettings) -> Result<ExportReport, BridgeError> {
     match consumed {
         // SIGINT/SIGTERM while waiting for an acknowledgement: a stop like any other.
         Err(BridgeError::Bus(BusError::Interrupted)) | Ok(()) => {}
-        Err(e) => return Err(e),
+        Err(e) => {
+            let s = stage.borrow();
+            tracing::error!(
+                sensors = s.outgoing[0].carriage.messages,
+                truth = s.outgoing.get(1).map_or(0, |o| o.carriage.messages),
+                unacknowledged = s.unacked(),
+                "the export ends on an error; counts so far"
+            );
+            return Err(e);
+        }
     }
     let mut s = stage.into_inner();
-    if lossless {
+    if lossless && s.unacked() > 0 {
         // What was put goes on being delivered: stay until the importer has it all.
+        tracing::info!(
+            unacknowledged = s.unacked(),
+            importers = importers.tokens.now().len(),
+            "stopping: waiting (at most {:?}) for the importer to acknowledge what was put",
+            c.stall_timeout
+        );
         let start = Instant::now();
         while s.unacked() > 0 && start.elapsed() < c.stall_timeout {
             s.settle()?;
@@ -553,9 +637,17 @@ pub fn run(settings: &ExportSettings) -> Result<ExportReport, BridgeError> {
         if s.unacked() > 0 {
             tracing::error!(
                 unacknowledged = s.unacked(),
-                "stopping with messages the importer has not acknowledged within {:?}: a \
+                "stopping with messages the importer has not acknowledged within {:?} ({}): a \
                  successor puts them again",
-                c.stall_timeout
+                c.stall_timeout,
+                importers.why_unacknowledged(
+                    s.outgoing
+                        .iter()
+                        .filter_map(|o| o.unacked.front())
+                        .map(|u| u.0)
+                        .min()
+                        .unwrap_or(0)
+                )
             );
         }
     }
@@ -580,4 +672,20 @@ pub fn run(settings: &ExportSettings) -> Result<ExportReport, BridgeError> {
         tracing::warn!("closing the Zenoh session: {e}");
     }
     Ok(report)
+}
+
+/// `--no-truth` on a prefix whose source publishes truth: the importing side's graph would be
+/// made for a run without it, and the source would wait for a truth consumer that never comes.
+fn refuse_local_truth(node: &bus::BusNode) -> Result<(), BridgeError> {
+    if topic::truth().exists(node)? {
+        return Err(BridgeError::Setting {
+            field: "no-truth",
+            message: format!(
+                "{} exists on this prefix: its source publishes ground truth (a simulator's or \
+                 replay's run), so export it without --no-truth",
+                topic::truth().name()
+            ),
+        });
+    }
+    Ok(())
 }

@@ -11,8 +11,9 @@
 //! Each topic crosses the link on its own, and goes out on B as it arrives: a frame and its
 //! truth (the same `seq`) are paired by the consumers that need both, as on any prefix.
 
-use crate::{ack_key, decode, key, meta_key, BridgeError, Carriage, Carried, Common, Meta};
+use crate::{ack_key, decode, key, meta_key, BridgeError, Carriage, Carried, Common, Meta, Tokens};
 use echoloc_schemas::bus::{self, Delivery, GapCounter, SeqEvent};
+use echoloc_schemas::progress::Direction;
 use echoloc_schemas::source::{SourcePublisher, SourceSpec};
 use echoloc_schemas::{Robot, SensorFrame, Truth};
 use std::collections::VecDeque;
@@ -173,6 +174,44 @@ fn find_exporter(
     }
 }
 
+/// Lossless: asks the exporter again until no other importer of the robot is there (at most
+/// [`TWO_IMPORTERS_GRACE`], the longest a dead one's token outlives it); the exporter's
+/// answer, or `None` if stopped meanwhile. A lossless stream has one importer: the exporter
+/// forgets what one acknowledged, which the other would then miss. The exporter says who
+/// imports ([`Meta::importers`]): it is the one every importer reaches.
+///
+/// [`TWO_IMPORTERS_GRACE`]: crate::export::TWO_IMPORTERS_GRACE
+fn alone(
+    session: &zenoh::Session,
+    robot_id: &str,
+    mut meta: Meta,
+    timeout: Duration,
+) -> Result<Option<Meta>, BridgeError> {
+    let start = Instant::now();
+    while !meta.importers.is_empty() {
+        if start.elapsed() >= crate::export::TWO_IMPORTERS_GRACE {
+            return Err(BridgeError::Remote {
+                key: crate::importer_tokens(robot_id),
+                message: format!(
+                    "robot '{robot_id}' is already imported by session {} (lossless): a lossless \
+                     stream has one importer, or the other would miss what this one \
+                     acknowledged; stop that import, or run this one in another robot's name",
+                    meta.importers.join(", ")
+                ),
+            });
+        }
+        if bus::terminating() {
+            return Ok(None);
+        }
+        std::thread::sleep(Duration::from_millis(200));
+        let Some(again) = find_exporter(session, robot_id, timeout)? else {
+            return Ok(None);
+        };
+        meta = again;
+    }
+    Ok(Some(meta))
+}
+
 /// Runs until SIGINT/SIGTERM.
 pub fn run(settings: &ImportSettings) -> Result<ImportReport, BridgeError> {
     let c = &settings.common;
@@ -183,6 +222,14 @@ pub fn run(settings: &ImportSettings) -> Result<ImportReport, BridgeError> {
     let session = c.link.open()?;
     let Some(meta) = find_exporter(&session, &c.robot_id, c.connect_timeout)? else {
         return Ok(ImportReport::default());
+    };
+    let meta = if meta.delivery == Delivery::Lossless {
+        match alone(&session, &c.robot_id, meta, c.connect_timeout)? {
+            Some(m) => m,
+            None => return Ok(ImportReport::default()),
+        }
+    } else {
+        meta
     };
     let robot = Robot::from_json(&meta.robot, &meta_key(&c.robot_id))?;
     match (settings.truth, meta.truth.is_some()) {
@@ -207,38 +254,19 @@ pub fn run(settings: &ImportSettings) -> Result<ImportReport, BridgeError> {
     // Every exporter of this robot id, as long as it runs: a second one at any time ends the
     // import, before its frames can mix with the first one's (they are refused by stream id
     // meanwhile).
-    let exporters = Arc::new(Mutex::new(std::collections::BTreeSet::<String>::new()));
-    let _watch = {
-        let exporters = exporters.clone();
-        session
-            .liveliness()
-            .declare_subscriber(crate::exporter_tokens(&c.robot_id))
-            .history(true)
-            .callback(move |sample| {
-                let mut set = exporters.lock().unwrap_or_else(|e| e.into_inner());
-                let k = sample.key_expr().to_string();
-                match sample.kind() {
-                    zenoh::sample::SampleKind::Put => set.insert(k),
-                    zenoh::sample::SampleKind::Delete => set.remove(&k),
-                };
-            })
-            .wait()
-            .map_err(|e| BridgeError::zenoh("watching the exporters' liveliness", e))?
-    };
+    let zid = session.zid().to_string();
+    let exporters = Tokens::watch(&session, &crate::exporter_tokens(&c.robot_id), &zid)?;
     let two_exporters = || -> Result<(), BridgeError> {
-        let set = exporters.lock().unwrap_or_else(|e| e.into_inner());
-        if set.len() > 1 {
+        let now = exporters.now();
+        if now.len() > 1 {
             return Err(BridgeError::Remote {
                 key: crate::exporter_tokens(&c.robot_id),
                 message: format!(
                     "robot id '{}' is exported by {} bridges at once (sessions {}): each robot \
                      needs its own id, or two robots' frames would mix",
                     c.robot_id,
-                    set.len(),
-                    set.iter()
-                        .map(|k| k.rsplit('/').next().unwrap_or(k))
-                        .collect::<Vec<_>>()
-                        .join(", ")
+                    now.len(),
+                    now.join(", ")
                 ),
             });
         }
@@ -280,6 +308,16 @@ pub fn run(settings: &ImportSettings) -> Result<ImportReport, BridgeError> {
         stream_id: Some(meta.sensors.id),
     };
     let mut out = SourcePublisher::open(&config, &node, spec)?;
+    // The link's own ports, for `status`: what arrived on each key, and its gaps, counted where
+    // they land (the local topics' ports count what went out).
+    let link_port = |out: &mut SourcePublisher, what: Carried| {
+        out.record()
+            .register(Direction::Input, &key(&c.robot_id, what), meta.sensors.id)
+    };
+    let link_ports = (
+        link_port(&mut out, Carried::Sensors),
+        meta.truth.map(|_| link_port(&mut out, Carried::Truth)),
+    );
     let resumed_after = out.resumed().last.map(|l| l.0);
     if !out.wait_declared(&node, c.connect_timeout)? {
         if bus::terminating() {
@@ -405,11 +443,15 @@ pub fn run(settings: &ImportSettings) -> Result<ImportReport, BridgeError> {
                 Incoming::Frame(f) => match frame_gaps.observe(f.seq) {
                     SeqEvent::Duplicate => {
                         // A resumed exporter puts again what it had not seen acknowledged.
+                        out.record().gaps(link_ports.0, &frame_gaps);
                         if let Some(a) = acked.0 {
                             ack(&ack_sensors, a + 1)?;
                         }
                     }
                     event => {
+                        let r = out.record();
+                        r.count(link_ports.0, f.seq, f.stamp_ns);
+                        r.gaps(link_ports.0, &frame_gaps);
                         if let SeqEvent::Gap { missing } = event {
                             tracing::warn!(
                                 missing,
@@ -429,11 +471,19 @@ pub fn run(settings: &ImportSettings) -> Result<ImportReport, BridgeError> {
                 },
                 Incoming::Truth(t) => match truth_gaps.observe(t.seq) {
                     SeqEvent::Duplicate => {
+                        if let Some(p) = link_ports.1 {
+                            out.record().gaps(p, &truth_gaps);
+                        }
                         if let Some(a) = acked.1 {
                             ack(&ack_truth, a + 1)?;
                         }
                     }
                     event => {
+                        if let Some(p) = link_ports.1 {
+                            let r = out.record();
+                            r.count(p, t.seq, t.stamp_ns);
+                            r.gaps(p, &truth_gaps);
+                        }
                         if let SeqEvent::Gap { missing } = event {
                             tracing::warn!(
                                 missing,

@@ -175,13 +175,79 @@ pub fn importer_tokens(robot_id: &str) -> String {
     format!("echoloc/{robot_id}/@importer/*")
 }
 
+/// The sessions whose liveliness tokens match a key expression, kept up to date by Zenoh's
+/// threads: who exports or imports a robot id now.
+pub struct Tokens {
+    sessions: std::sync::Arc<std::sync::Mutex<std::collections::BTreeSet<String>>>,
+    joins: std::sync::Arc<std::sync::atomic::AtomicU64>,
+    _watch: zenoh::pubsub::Subscriber<()>,
+}
+
+impl Tokens {
+    /// Watches the tokens of `expr` (those declared before included); `own`, this session's id,
+    /// is left out.
+    pub fn watch(session: &zenoh::Session, expr: &str, own: &str) -> Result<Tokens, BridgeError> {
+        use std::sync::atomic::Ordering;
+        use zenoh::Wait;
+        let sessions = std::sync::Arc::new(std::sync::Mutex::new(std::collections::BTreeSet::<
+            String,
+        >::new()));
+        let joins = std::sync::Arc::new(std::sync::atomic::AtomicU64::new(0));
+        let own = own.to_string();
+        let watch = {
+            let sessions = sessions.clone();
+            let joins = joins.clone();
+            session
+                .liveliness()
+                .declare_subscriber(expr)
+                .history(true)
+                .callback(move |sample| {
+                    let k = sample.key_expr().as_str();
+                    let zid = k.rsplit('/').next().unwrap_or(k).to_string();
+                    if zid == own {
+                        return;
+                    }
+                    let mut set = sessions.lock().unwrap_or_else(|e| e.into_inner());
+                    match sample.kind() {
+                        zenoh::sample::SampleKind::Put => {
+                            if set.insert(zid) {
+                                joins.fetch_add(1, Ordering::AcqRel);
+                            }
+                        }
+                        zenoh::sample::SampleKind::Delete => {
+                            set.remove(&zid);
+                        }
+                    }
+                })
+                .wait()
+                .map_err(|e| BridgeError::zenoh(format!("watching the liveliness of {expr}"), e))?
+        };
+        Ok(Tokens {
+            sessions,
+            joins,
+            _watch: watch,
+        })
+    }
+
+    /// The sessions there now.
+    pub fn now(&self) -> Vec<String> {
+        let set = self.sessions.lock().unwrap_or_else(|e| e.into_inner());
+        set.iter().cloned().collect()
+    }
+
+    /// How many sessions ever appeared (a session that comes back counts again).
+    pub fn joins(&self) -> std::sync::Arc<std::sync::atomic::AtomicU64> {
+        self.joins.clone()
+    }
+}
+
 /// The key of the importer's acknowledgements of `topic`.
 pub fn ack_key(robot_id: &str, topic: Carried) -> String {
     format!("echoloc/{robot_id}/@ack/{}", topic.name())
 }
 
 /// Version of [`Meta`]'s layout; an importer refuses another.
-pub const META_VERSION: u32 = 1;
+pub const META_VERSION: u32 = 2;
 
 /// A message type as both sides must have it.
 #[derive(Debug, Clone, PartialEq, Eq, Serialize, Deserialize)]
@@ -226,6 +292,10 @@ pub struct Meta {
     pub truth: Option<Stream>,
     /// The schema of each topic: `[sensors, truth]`.
     pub schemas: Vec<Schema>,
+    /// The Zenoh sessions importing the robot when the exporter answered (their liveliness
+    /// tokens): a lossless stream has one importer, and the exporter is the one every
+    /// importer reaches (peers need not reach each other).
+    pub importers: Vec<String>,
 }
 
 impl Meta {
@@ -462,6 +532,7 @@ mod tests {
                 first_seq: 0,
             }),
             schemas: Meta::our_schemas(),
+            importers: vec![],
         }
     }
 
@@ -478,8 +549,12 @@ mod tests {
         let e = refused(&m, "epuck-2");
         assert!(e.contains("'epuck-1', not 'epuck-2'"), "{e}");
         let mut other = m.clone();
-        other.version = 2;
-        assert!(refused(&other, "epuck-1").contains("meta version 2"));
+        other.version = META_VERSION + 1;
+        let e = refused(&other, "epuck-1");
+        assert!(
+            e.contains(&format!("meta version {}", META_VERSION + 1)),
+            "{e}"
+        );
         let mut other = m.clone();
         other.schemas[0].size += 4;
         let e = refused(&other, "epuck-1");
