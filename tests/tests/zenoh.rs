@@ -453,3 +453,231 @@ fn a_second_lossless_importer_of_one_robot_is_refused() {
     let report = stop(&mut first);
     assert!(report.contains("sensors 200 messages (0 gaps"), "{report}");
 }
+
+/// A TCP relay on a port of its own to `target` on localhost: the link between the two sides,
+/// which the test cuts (every connection closed, new ones closed at once) and restores.
+struct Relay {
+    port: u16,
+    up: std::sync::Arc<std::sync::atomic::AtomicBool>,
+    open: std::sync::Arc<std::sync::Mutex<Vec<std::net::TcpStream>>>,
+}
+
+impl Relay {
+    fn new(target: u16) -> Relay {
+        use std::net::{TcpListener, TcpStream};
+        use std::sync::atomic::Ordering;
+        let listener = TcpListener::bind("127.0.0.1:0").unwrap();
+        let port = listener.local_addr().unwrap().port();
+        let up = std::sync::Arc::new(std::sync::atomic::AtomicBool::new(true));
+        let open = std::sync::Arc::new(std::sync::Mutex::new(Vec::<TcpStream>::new()));
+        let (up2, open2) = (up.clone(), open.clone());
+        std::thread::spawn(move || {
+            for client in listener.incoming() {
+                let Ok(client) = client else { continue };
+                if !up2.load(Ordering::Acquire) {
+                    continue; // dropped: closed at once
+                }
+                let Ok(server) = TcpStream::connect(("127.0.0.1", target)) else {
+                    continue;
+                };
+                let _ = (client.set_nodelay(true), server.set_nodelay(true));
+                let mut kept = open2.lock().unwrap();
+                for (mut from, mut to) in [
+                    (client.try_clone().unwrap(), server.try_clone().unwrap()),
+                    (server.try_clone().unwrap(), client.try_clone().unwrap()),
+                ] {
+                    std::thread::spawn(move || {
+                        let _ = std::io::copy(&mut from, &mut to);
+                        let _ = to.shutdown(std::net::Shutdown::Both);
+                    });
+                }
+                kept.extend([client, server]);
+            }
+        });
+        Relay { port, up, open }
+    }
+
+    fn endpoint(&self) -> String {
+        endpoint(self.port)
+    }
+
+    /// Closes every connection through it, and every new one until [`Relay::restore`].
+    fn cut(&self) {
+        self.up.store(false, std::sync::atomic::Ordering::Release);
+        for s in self.open.lock().unwrap().drain(..) {
+            let _ = s.shutdown(std::net::Shutdown::Both);
+        }
+    }
+
+    fn restore(&self) {
+        self.up.store(true, std::sync::atomic::Ordering::Release);
+    }
+}
+
+/// The last `seq` B's importer received on the robot's sensor key.
+fn received_last(b: &Prefix) -> Option<u64> {
+    progress(b, "zenoh-import").and_then(|s| {
+        s.port(
+            echoloc_schemas::progress::Direction::Input,
+            "echoloc/epuck-1/sensors",
+        )
+        .and_then(|p| p.last_seq)
+    })
+}
+
+#[test]
+fn a_cut_link_is_a_counted_gap_when_live_and_the_stream_resumes() {
+    let dir = tempfile::tempdir().unwrap();
+    let (a, b) = (Prefix::new("zenoh_cut_a"), Prefix::new("zenoh_cut_b"));
+    let port_a = free_port();
+    let relay = Relay::new(port_a);
+    let (out_a, out_b) = (dir.path().join("a.mcap"), dir.path().join("b.mcap"));
+    let mut recorder_b = start_recorder(&b, &out_b, &[]);
+    let mut recorder_a = start_recorder(&a, &out_a, &[]);
+    // A live robot at 125 frames/s of wall-clock time.
+    const FRAMES: u64 = 2000;
+    let mut sim_proc = Proc::spawn(sim(
+        &a,
+        &[
+            "--world",
+            "p2",
+            "--frames",
+            &FRAMES.to_string(),
+            "--seed",
+            "5",
+            "--frame-period-ms",
+            "8",
+            "--delivery",
+            "live",
+        ],
+    ));
+    let mut export = bridge(
+        &a,
+        "export",
+        "epuck-1",
+        &["--listen", &endpoint(port_a)],
+        &[],
+    );
+    // B reaches A only through the relay.
+    let mut import = bridge(
+        &b,
+        "import",
+        "epuck-1",
+        &["--connect", &relay.endpoint()],
+        &["--min-subscribers", "1"],
+    );
+    wait_until("frames on B", LONG, || {
+        received_last(&b).is_some_and(|s| s >= 200)
+    });
+    relay.cut();
+    export.wait_for("an importer left", Duration::from_secs(30));
+    let at_cut = received_last(&b).unwrap();
+    // The robot runs on: 100 frames that cannot cross.
+    let sim_at_cut = sent(&a, "epuck-sim", "echoloc/sensors");
+    wait_until("100 frames on A during the cut", LONG, || {
+        sent(&a, "epuck-sim", "echoloc/sensors") >= sim_at_cut + 100
+    });
+    relay.restore();
+    wait_until("the stream resumed on B", LONG, || {
+        received_last(&b).is_some_and(|s| s > at_cut + 100)
+    });
+    assert!(sim_proc.wait(LONG).success(), "{}", sim_proc.stderr());
+    wait_until("the last frame on B", LONG, || {
+        received_last(&b) == Some(FRAMES - 1)
+    });
+    stop(&mut export);
+    let imported = stop(&mut import);
+    stop(&mut recorder_b);
+    stop(&mut recorder_a);
+    let (frames_a, truth_a) = frames_of(&out_a);
+    let (frames_b, truth_b) = frames_of(&out_b);
+    // What B has is A's, frame for frame (A's live recorder may itself miss the first frames,
+    // sent before it subscribed); what B lacks is counted, and the cut is among it.
+    let a_frames: std::collections::HashMap<u64, SensorFrame> =
+        frames_a.iter().map(|f| (f.seq, *f)).collect();
+    let a_truth: std::collections::HashMap<u64, Truth> =
+        truth_a.iter().map(|t| (t.seq, *t)).collect();
+    let unseen_on_a = frames_b
+        .iter()
+        .filter(|f| !a_frames.contains_key(&f.seq))
+        .count();
+    assert!(unseen_on_a as u64 <= FRAMES - frames_a.len() as u64);
+    for f in frames_b.iter().filter(|f| a_frames.contains_key(&f.seq)) {
+        assert_eq!(*f, a_frames[&f.seq]);
+    }
+    for t in truth_b.iter().filter(|t| a_truth.contains_key(&t.seq)) {
+        assert_eq!(*t, a_truth[&t.seq]);
+    }
+    let missing: u64 = imported
+        .split("sensors ")
+        .nth(1)
+        .and_then(|s| s.split(" missing").next())
+        .and_then(|s| s.rsplit(", ").next())
+        .and_then(|s| s.parse().ok())
+        .unwrap_or_else(|| panic!("no missing count in {imported}"));
+    assert_eq!(frames_b.len() as u64 + missing, FRAMES, "{imported}");
+    let after_cut = frames_b.iter().filter(|f| f.seq > at_cut).count() as u64;
+    assert!(missing >= 100 && after_cut > 100, "{imported}");
+    assert!(frames_b.windows(2).any(|w| w[1].seq > w[0].seq + 100));
+}
+
+#[test]
+fn a_cut_link_loses_nothing_when_lossless() {
+    let dir = tempfile::tempdir().unwrap();
+    let (a, b) = (Prefix::new("zenoh_cutl_a"), Prefix::new("zenoh_cutl_b"));
+    let port_a = free_port();
+    let relay = Relay::new(port_a);
+    let (out_a, out_b) = (dir.path().join("a.mcap"), dir.path().join("b.mcap"));
+    let mut recorder_b = start_recorder(&b, &out_b, &[]);
+    let mut recorder_a = start_recorder(&a, &out_a, &[]);
+    let mut sim_cmd = lossless_sim(&a, 4000, 11, 2);
+    sim_cmd.env("ECHOLOC_CONSUMERS", declared("zenoh-export,recorder"));
+    let mut sim_proc = Proc::spawn(sim_cmd);
+    let mut export = bridge(
+        &a,
+        "export",
+        "epuck-1",
+        &["--listen", &endpoint(port_a)],
+        &[],
+    );
+    let mut import = bridge(
+        &b,
+        "import",
+        "epuck-1",
+        &["--connect", &relay.endpoint()],
+        &["--min-subscribers", "1"],
+    );
+    wait_until("1,000 frames on B", LONG, || {
+        received_last(&b).is_some_and(|s| s >= 1000)
+    });
+    relay.cut();
+    export.wait_for("an importer left", Duration::from_secs(30));
+    relay.restore();
+    let status = sim_proc.wait(LONG);
+    assert!(
+        status.success(),
+        "{}\nexport:\n{}\nimport:\n{}",
+        sim_proc.stderr(),
+        export.stderr(),
+        import.stderr()
+    );
+    let exported = stop(&mut export);
+    assert!(exported.contains("0 unacknowledged"), "{exported}");
+    assert!(
+        export.stderr().matches("an importer joined").count() >= 2,
+        "it rejoined:\n{}",
+        export.stderr()
+    );
+    let imported = stop(&mut import);
+    assert!(
+        imported.contains("sensors 4000 messages (0 gaps, 0 missing"),
+        "{imported}"
+    );
+    stop(&mut recorder_b);
+    stop(&mut recorder_a);
+    let (frames_a, truth_a) = frames_of(&out_a);
+    let (frames_b, truth_b) = frames_of(&out_b);
+    assert_eq!(frames_a.len(), 4000);
+    assert_eq!(frames_b, frames_a);
+    assert_eq!(truth_b, truth_a);
+}

@@ -332,6 +332,7 @@ pub fn run(settings: &ExportSettings) -> Result<ExportReport, BridgeError> {
             &session,
             &crate::importer_tokens(&c.robot_id),
             &session.zid().to_string(),
+            "importer",
         )?;
         Arc::new(Importers {
             joins: tokens.joins(),

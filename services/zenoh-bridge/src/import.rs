@@ -255,7 +255,12 @@ pub fn run(settings: &ImportSettings) -> Result<ImportReport, BridgeError> {
     // import, before its frames can mix with the first one's (they are refused by stream id
     // meanwhile).
     let zid = session.zid().to_string();
-    let exporters = Tokens::watch(&session, &crate::exporter_tokens(&c.robot_id), &zid)?;
+    let exporters = Tokens::watch(
+        &session,
+        &crate::exporter_tokens(&c.robot_id),
+        &zid,
+        "exporter",
+    )?;
     let two_exporters = || -> Result<(), BridgeError> {
         let now = exporters.now();
         if now.len() > 1 {

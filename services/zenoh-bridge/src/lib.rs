@@ -185,8 +185,14 @@ pub struct Tokens {
 
 impl Tokens {
     /// Watches the tokens of `expr` (those declared before included); `own`, this session's id,
-    /// is left out.
-    pub fn watch(session: &zenoh::Session, expr: &str, own: &str) -> Result<Tokens, BridgeError> {
+    /// is left out. `what` names them in the log (`importer`), where each one's coming and
+    /// going is told.
+    pub fn watch(
+        session: &zenoh::Session,
+        expr: &str,
+        own: &str,
+        what: &'static str,
+    ) -> Result<Tokens, BridgeError> {
         use std::sync::atomic::Ordering;
         use zenoh::Wait;
         let sessions = std::sync::Arc::new(std::sync::Mutex::new(std::collections::BTreeSet::<
@@ -210,11 +216,13 @@ impl Tokens {
                     let mut set = sessions.lock().unwrap_or_else(|e| e.into_inner());
                     match sample.kind() {
                         zenoh::sample::SampleKind::Put => {
+                            tracing::info!(session = zid, "an {what} joined");
                             if set.insert(zid) {
                                 joins.fetch_add(1, Ordering::AcqRel);
                             }
                         }
                         zenoh::sample::SampleKind::Delete => {
+                            tracing::info!(session = zid, "an {what} left (or its link dropped)");
                             set.remove(&zid);
                         }
                     }
