@@ -681,3 +681,168 @@ fn a_cut_link_loses_nothing_when_lossless() {
     assert_eq!(frames_b, frames_a);
     assert_eq!(truth_b, truth_a);
 }
+
+/// `n` consecutive TCP ports after a base, all free on localhost now: a fleet's robots' ports
+/// (`port` + 1 … `port` + n).
+fn free_port_run(n: u16) -> u16 {
+    for _ in 0..100 {
+        let base = free_port();
+        let free = (1..=n).all(|i| {
+            base.checked_add(i)
+                .is_some_and(|p| std::net::TcpListener::bind(("127.0.0.1", p)).is_ok())
+        });
+        if free {
+            return base;
+        }
+    }
+    panic!("no {n} consecutive free ports");
+}
+
+#[test]
+fn four_robots_of_a_fleet_each_go_to_their_own_topics_and_recordings() {
+    let dir = tempfile::tempdir().unwrap();
+    let (model, _) = model(dir.path());
+    let root = dir.path();
+    std::fs::create_dir_all(root.join("fleet")).unwrap();
+    // Each run's own prefix, for the test to look at and clean up: robot k's are
+    // <base>k_ (`prefix = "{…}{index}"` in the templates).
+    let (base_r, base_i) = (Prefix::new("fleetr"), Prefix::new("fleeti"));
+    let per_robot = |base: &Prefix| -> Vec<Prefix> {
+        (1..=4)
+            .map(|k| Prefix(format!("{}{k}_", base.name())))
+            .collect()
+    };
+    let (robot_prefixes, inference_prefixes) = (per_robot(&base_r), per_robot(&base_i));
+    const FRAMES: usize = 600;
+    std::fs::write(
+        root.join("fleet/robot.toml"),
+        format!(
+            r#"prefix = "{{robot_prefix}}{{index}}"
+run_dir = "run/{{robot}}/robot"
+
+[[service]]
+name = "export"
+bin = "zenoh-export"
+args = ["--robot-id", "{{robot}}", "--listen", "tcp/127.0.0.1:{{port}}", "--no-multicast"]
+
+[[service]]
+name = "sim"
+bin = "epuck-sim"
+args = ["--world", "p2", "--seed", "{{index}}", "--frames", "{FRAMES}", "--delivery", "lossless"]
+"#
+        ),
+    )
+    .unwrap();
+    std::fs::write(
+        root.join("fleet/inference.toml"),
+        format!(
+            r#"prefix = "{{inference_prefix}}{{index}}"
+run_dir = "run/{{robot}}/inference"
+
+[[service]]
+name = "recorder"
+bin = "recorder"
+args = ["--out", "{{out}}/{{robot}}.mcap"]
+
+[[service]]
+name = "reservoir-locations"
+bin = "reservoir"
+task = "locations"
+model = "{model}"
+
+[[service]]
+name = "downsampler-10"
+bin = "downsampler"
+args = ["--d-t", "10"]
+
+[[service]]
+name = "import"
+bin = "zenoh-import"
+args = ["--robot-id", "{{robot}}", "--connect", "tcp/127.0.0.1:{{port}}", "--no-multicast"]
+"#,
+            model = model.display()
+        ),
+    )
+    .unwrap();
+    let fleet = root.join("fleet.toml");
+    std::fs::write(
+        &fleet,
+        format!(
+            r#"[fleet]
+robots = ["epuck-1", "epuck-2", "epuck-3", "epuck-4"]
+runs = ["fleet/robot.toml", "fleet/inference.toml"]
+port = {port}
+vars = {{ robot_prefix = "{r}", inference_prefix = "{i}", out = "{out}" }}
+"#,
+            port = free_port_run(4),
+            r = base_r.name(),
+            i = base_i.name(),
+            out = root.display()
+        ),
+    )
+    .unwrap();
+    let f = fleet.to_str().unwrap();
+    let (status, stdout, stderr) = run(pipeline(root, &["up", f]), LONG);
+    assert!(status.success(), "{stdout}{stderr}");
+    assert!(
+        stdout.contains("fleet") && stdout.contains("8 runs up"),
+        "{stdout}"
+    );
+    // Lossless: each robot's whole run reaches its own inference.
+    for p in &inference_prefixes {
+        wait_until("every robot's predictions", LONG, || {
+            sent(p, "reservoir-locations", "echoloc/prediction/locations") >= (FRAMES / 10) as u64
+        });
+    }
+    let (status, stdout, _) = run(pipeline(root, &["status", f, "--sample-s", "0"]), LONG);
+    assert!(status.success(), "{stdout}");
+    for k in 1..=4 {
+        let line = format!(
+            "robot epuck-{k}: {FRAMES} received on echoloc/epuck-{k}/sensors, 0 gaps (0 missing)"
+        );
+        assert!(stdout.contains(&line), "{line}\n{stdout}");
+    }
+    // One robot's runs alone, by --robot.
+    let (status, stdout, _) = run(
+        pipeline(
+            root,
+            &["status", f, "--robot", "epuck-2", "--sample-s", "0"],
+        ),
+        LONG,
+    );
+    assert!(status.success());
+    assert!(
+        stdout.contains("robot epuck-2") && !stdout.contains("robot epuck-3"),
+        "{stdout}"
+    );
+    let (status, stdout, stderr) = run(pipeline(root, &["down", f]), LONG);
+    assert!(status.success(), "{stdout}{stderr}");
+    assert_eq!(stdout.matches(": stopped").count(), 8, "{stdout}");
+
+    // Each robot's recording holds its own run (its seed) and its own predictions, as the
+    // trainer predicts them from that recording.
+    let mut lasts = Vec::new();
+    for k in 1..=4 {
+        let path = root.join(format!("epuck-{k}.mcap"));
+        let rec = Recording::open(&path).unwrap();
+        let info = rec.run_info().unwrap();
+        assert_eq!(
+            info.get("seed").map(String::as_str),
+            Some(k.to_string().as_str()),
+            "{}: {info:?}",
+            path.display()
+        );
+        let (frames, truth) = frames_of(&path);
+        assert_eq!((frames.len(), truth.len()), (FRAMES, FRAMES));
+        lasts.push(frames[FRAMES - 1]);
+        assert_live_equals_offline(&model, &path, FRAMES);
+    }
+    for (i, a) in lasts.iter().enumerate() {
+        for b in &lasts[..i] {
+            assert_ne!(a, b, "two robots' runs are not the same run");
+        }
+    }
+    for p in robot_prefixes.iter().chain(&inference_prefixes) {
+        assert!(p.shm_files().is_empty(), "{:?}", p.shm_files());
+    }
+}

@@ -204,6 +204,50 @@ pub struct Config {
     /// The repository root that relative paths are taken from (not in the file).
     #[serde(skip)]
     pub root: PathBuf,
+    /// The fleet it is one robot's run of, if it is (not in the file).
+    #[serde(skip)]
+    pub member: Option<Member>,
+}
+
+/// One robot's run of a fleet: a run template (`path`) with the robot's values in it.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub struct Member {
+    /// The fleet file.
+    pub fleet: PathBuf,
+    /// The robot's id (`{robot}`).
+    pub robot: String,
+    /// Its place in the fleet's robots, from 1 (`{index}`).
+    pub index: usize,
+}
+
+/// A fleet file: the same runs for each of several robots.
+#[derive(Debug, Clone, serde::Deserialize)]
+#[serde(deny_unknown_fields)]
+struct FleetFile {
+    fleet: Fleet,
+}
+
+/// `[fleet]`: the robots, the run templates each robot gets, and the values put into them.
+#[derive(Debug, Clone, serde::Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct Fleet {
+    /// Robot ids (lowercase letters, digits and `-`; unique): `{robot}` in the templates.
+    pub robots: Vec<String>,
+    /// The run templates (configs with placeholders), each started once per robot, in order.
+    pub runs: Vec<PathBuf>,
+    /// A robot's own port is `port` + its index (from 1): `{port}` in the templates.
+    pub port: Option<u16>,
+    /// More values: `{name}` in the templates.
+    #[serde(default)]
+    pub vars: std::collections::BTreeMap<String, String>,
+}
+
+/// The placeholders only a fleet fills: a config that has them is a run template.
+pub const FLEET_PLACEHOLDERS: [&str; 3] = ["{robot}", "{index}", "{port}"];
+
+/// Whether a config file's text is a fleet file (a `[fleet]` table, nothing else).
+fn is_fleet(text: &str) -> bool {
+    toml::from_str::<toml::Table>(text).is_ok_and(|t| t.contains_key("fleet"))
 }
 
 impl Config {
@@ -214,7 +258,158 @@ impl Config {
             message,
         };
         let text = std::fs::read_to_string(path).map_err(|e| bad(format!("cannot read: {e}")))?;
-        let mut c: Config = toml::from_str(&text).map_err(|e| bad(e.to_string()))?;
+        if is_fleet(&text) {
+            return Err(bad(
+                "a fleet file (`[fleet]`): it is several runs, one per robot and template".into(),
+            ));
+        }
+        if let Some(p) = FLEET_PLACEHOLDERS.iter().find(|p| text.contains(*p)) {
+            return Err(bad(format!(
+                "a fleet's run template ({p} is in it): start it through the fleet file that \
+                 lists it in `runs`"
+            )));
+        }
+        Config::parse(path, root, &text, None)
+    }
+
+    /// Every run a config file describes: the config itself, or a fleet's runs (robot by
+    /// robot, each robot's in the order of `runs`); with `robot`, only that robot's.
+    pub fn load_all(
+        path: &Path,
+        root: &Path,
+        robot: Option<&str>,
+    ) -> Result<Vec<Config>, PipelineError> {
+        let bad = |message: String| PipelineError::Config {
+            path: path.to_path_buf(),
+            message,
+        };
+        let text = std::fs::read_to_string(path).map_err(|e| bad(format!("cannot read: {e}")))?;
+        if !is_fleet(&text) {
+            if let Some(r) = robot {
+                return Err(bad(format!(
+                    "--robot {r}: this config is one run, not a fleet (a `[fleet]` file)"
+                )));
+            }
+            return Ok(vec![Config::load(path, root)?]);
+        }
+        let f: FleetFile = toml::from_str(&text).map_err(|e| bad(e.to_string()))?;
+        let fleet = f.fleet;
+        if fleet.robots.is_empty() || fleet.runs.is_empty() {
+            return Err(bad("[fleet] needs robots and runs".into()));
+        }
+        let mut seen = std::collections::HashSet::new();
+        for r in &fleet.robots {
+            let ok = !r.is_empty()
+                && r.len() <= 64
+                && r.bytes()
+                    .all(|b| b.is_ascii_lowercase() || b.is_ascii_digit() || b == b'-');
+            if !ok {
+                return Err(bad(format!(
+                    "robot '{r}': expected 1 to 64 lowercase letters, digits and '-'"
+                )));
+            }
+            if !seen.insert(r.as_str()) {
+                return Err(bad(format!(
+                    "robot '{r}' is listed twice: each robot needs its own id"
+                )));
+            }
+        }
+        if let Some(r) = robot.filter(|r| !fleet.robots.iter().any(|x| x == r)) {
+            return Err(bad(format!(
+                "--robot {r}: not one of the fleet's robots ({})",
+                fleet.robots.join(", ")
+            )));
+        }
+        if let Some(k) = fleet
+            .vars
+            .keys()
+            .find(|k| FLEET_PLACEHOLDERS.contains(&format!("{{{k}}}").as_str()))
+        {
+            return Err(bad(format!("vars.{k}: a name the fleet fills itself")));
+        }
+        let mut out = Vec::new();
+        for (i, id) in fleet.robots.iter().enumerate() {
+            if robot.is_some_and(|r| r != id) {
+                continue;
+            }
+            let index = i + 1;
+            for run in &fleet.runs {
+                let template = if run.is_absolute() {
+                    run.clone()
+                } else {
+                    root.join(run)
+                };
+                let t = std::fs::read_to_string(&template).map_err(|e| PipelineError::Config {
+                    path: template.clone(),
+                    message: format!("a run of fleet {}: cannot read: {e}", path.display()),
+                })?;
+                let mut text = t
+                    .replace("{robot}", id)
+                    .replace("{index}", &index.to_string());
+                if text.contains("{port}") {
+                    let Some(base) = fleet.port else {
+                        return Err(PipelineError::Config {
+                            path: template.clone(),
+                            message: format!(
+                                "{{port}} is used, and fleet {} sets no `port`",
+                                path.display()
+                            ),
+                        });
+                    };
+                    let port = u16::try_from(base as usize + index)
+                        .map_err(|_| bad(format!("port {base} + {index} is above 65535")))?;
+                    text = text.replace("{port}", &port.to_string());
+                }
+                for (k, v) in &fleet.vars {
+                    text = text.replace(&format!("{{{k}}}"), v);
+                }
+                let member = Member {
+                    fleet: path.to_path_buf(),
+                    robot: id.clone(),
+                    index,
+                };
+                out.push(Config::parse(&template, root, &text, Some(member))?);
+            }
+        }
+        // One bus and one run directory per run: two that share one would mix their robots.
+        for (i, a) in out.iter().enumerate() {
+            for b in &out[..i] {
+                if a.prefix() == b.prefix() || a.run_dir() == b.run_dir() {
+                    return Err(bad(format!(
+                        "the runs of {} for robot {} and of {} for robot {} share a prefix or \
+                         run_dir: put {{robot}} in the template's run_dir (and prefix, if it \
+                         sets one)",
+                        b.path.display(),
+                        b.member.as_ref().map_or("?", |m| m.robot.as_str()),
+                        a.path.display(),
+                        a.member.as_ref().map_or("?", |m| m.robot.as_str()),
+                    )));
+                }
+            }
+        }
+        Ok(out)
+    }
+
+    /// Parses and checks a config's text (read from `path`).
+    fn parse(
+        path: &Path,
+        root: &Path,
+        text: &str,
+        member: Option<Member>,
+    ) -> Result<Config, PipelineError> {
+        let bad = |message: String| PipelineError::Config {
+            path: path.to_path_buf(),
+            message: match &member {
+                Some(m) => format!(
+                    "(robot {} of fleet {}) {message}",
+                    m.robot,
+                    m.fleet.display()
+                ),
+                None => message,
+            },
+        };
+        let mut c: Config = toml::from_str(text).map_err(|e| bad(e.to_string()))?;
+        c.member = member.clone();
         c.path = path.to_path_buf();
         c.root = root.to_path_buf();
         if c.services.is_empty() {
@@ -286,8 +481,16 @@ impl Config {
                 let root = std::fs::canonicalize(&self.root).unwrap_or_else(|_| self.root.clone());
                 let config =
                     std::fs::canonicalize(&self.path).unwrap_or_else(|_| self.path.clone());
+                let robot = self.member.as_ref().map_or("", |m| m.robot.as_str());
                 let h = echoloc_schemas::shm::fnv1a(
-                    format!("{}\n{}", root.display(), config.display()).as_bytes(),
+                    format!("{}\n{}{}", root.display(), config.display(), {
+                        if robot.is_empty() {
+                            String::new()
+                        } else {
+                            format!("\n{robot}")
+                        }
+                    })
+                    .as_bytes(),
                 );
                 format!("el{:08x}", h as u32)
             }
@@ -357,6 +560,9 @@ impl Config {
 
     /// The config as the hints of `up` name it: nothing for the default one.
     pub fn cli_name(&self) -> String {
+        if let Some(m) = &self.member {
+            return format!(" {} --robot {}", m.fleet.display(), m.robot);
+        }
         let default = self.root.join("deploy/sim.toml");
         let same = std::fs::canonicalize(&self.path).ok() == std::fs::canonicalize(&default).ok();
         if same {
@@ -379,6 +585,124 @@ mod tests {
     }
 
     const BASE: &str = "run_dir = \"run\"\n[[service]]\nname = \"sim\"\nbin = \"epuck-sim\"\n";
+
+    /// A fleet file `fleet` with the run template `template` (as fleet/run.toml) in a fresh
+    /// root: the runs it makes, or why not.
+    fn fleet(fleet: &str, template: &str, robot: Option<&str>) -> Result<Vec<Config>, String> {
+        let dir = tempfile::tempdir().unwrap();
+        std::fs::create_dir_all(dir.path().join("fleet")).unwrap();
+        std::fs::write(dir.path().join("fleet/run.toml"), template).unwrap();
+        let p = dir.path().join("fleet.toml");
+        std::fs::write(&p, fleet).unwrap();
+        Config::load_all(&p, dir.path(), robot).map_err(|e| e.to_string())
+    }
+
+    const TEMPLATE: &str = "run_dir = \"run/{robot}\"\n[[service]]\nname = \"sim\"\nbin = \"epuck-sim\"\nargs = [\"--seed\", \"{index}\", \"--port\", \"{port}\", \"{host}\"]\n";
+
+    #[test]
+    fn a_fleet_is_one_run_per_robot_and_template_with_the_robots_values() {
+        let f = "[fleet]\nrobots = [\"a-1\", \"b-2\"]\nruns = [\"fleet/run.toml\"]\nport = 7450\nvars = { host = \"h\" }\n";
+        let runs = fleet(f, TEMPLATE, None).unwrap();
+        assert_eq!(runs.len(), 2);
+        for (k, (c, id)) in runs.iter().zip(["a-1", "b-2"]).enumerate() {
+            let m = c.member.as_ref().unwrap();
+            assert_eq!((m.robot.as_str(), m.index), (id, k + 1));
+            assert!(c.run_dir().ends_with(format!("run/{id}")));
+            let port = (7451 + k).to_string();
+            let seed = (k + 1).to_string();
+            assert_eq!(
+                c.services[0].args,
+                ["--seed", seed.as_str(), "--port", port.as_str(), "h"]
+            );
+            assert_eq!(c.cli_name(), format!(" {} --robot {id}", m.fleet.display()));
+        }
+        // Each robot's run has its own default prefix, although they share a template.
+        assert_ne!(runs[0].prefix(), runs[1].prefix());
+        let one = fleet(f, TEMPLATE, Some("b-2")).unwrap();
+        assert_eq!(one.len(), 1);
+        assert_eq!(one[0].member.as_ref().unwrap().index, 2);
+    }
+
+    #[test]
+    fn a_bad_fleet_is_refused_naming_what_is_wrong() {
+        let f = |robots: &str, extra: &str| {
+            format!("[fleet]\nrobots = {robots}\nruns = [\"fleet/run.toml\"]\n{extra}")
+        };
+        for (fleet_text, template, robot, needle) in [
+            (
+                f("[\"a\", \"a\"]", "port = 1\n"),
+                TEMPLATE,
+                None,
+                "robot 'a' is listed twice",
+            ),
+            (
+                f("[\"A/1\"]", "port = 1\n"),
+                TEMPLATE,
+                None,
+                "robot 'A/1': expected",
+            ),
+            (f("[]", ""), TEMPLATE, None, "needs robots and runs"),
+            (
+                f("[\"a\"]", ""),
+                TEMPLATE,
+                None,
+                "{port} is used, and fleet",
+            ),
+            (
+                f("[\"a\"]", "port = 65535\n"),
+                TEMPLATE,
+                None,
+                "above 65535",
+            ),
+            (
+                f("[\"a\"]", "port = 1\n"),
+                TEMPLATE,
+                Some("z"),
+                "--robot z: not one of the fleet's robots (a)",
+            ),
+            (
+                f("[\"a\"]", "port = 1\nvars = { robot = \"x\" }\n"),
+                TEMPLATE,
+                None,
+                "vars.robot: a name the fleet fills",
+            ),
+            (
+                f("[\"a\", \"b\"]", ""),
+                BASE,
+                None,
+                "share a prefix or run_dir",
+            ),
+            (
+                f("[\"a\"]", "nonsense = 1\n"),
+                TEMPLATE,
+                None,
+                "unknown field `nonsense`",
+            ),
+        ] {
+            let e = fleet(&fleet_text, template, robot).unwrap_err();
+            assert!(e.contains(needle), "{fleet_text}: {e}");
+        }
+        // A template is not a config of its own, nor a fleet file one run.
+        let e = load(TEMPLATE).unwrap_err().to_string();
+        assert!(
+            e.contains("a fleet's run template ({robot} is in it)"),
+            "{e}"
+        );
+        let e = load("[fleet]\nrobots = [\"a\"]\nruns = []\n")
+            .unwrap_err()
+            .to_string();
+        assert!(e.contains("a fleet file"), "{e}");
+        let dir = tempfile::tempdir().unwrap();
+        let p = dir.path().join("c.toml");
+        std::fs::write(&p, BASE).unwrap();
+        let e = Config::load_all(&p, dir.path(), Some("a"))
+            .unwrap_err()
+            .to_string();
+        assert!(
+            e.contains("--robot a: this config is one run, not a fleet"),
+            "{e}"
+        );
+    }
 
     #[test]
     fn the_default_prefix_is_unique_to_the_checkout_and_config() {

@@ -35,12 +35,18 @@ enum Cmd {
         /// Seconds to wait for all services to start.
         #[arg(long, default_value_t = 120.0)]
         timeout_s: f64,
+        /// A fleet's robot: only its runs (default: every robot's).
+        #[arg(long)]
+        robot: Option<String>,
     },
     /// Stop every service in reverse order (the recorder finishes its file) and the supervisor;
     /// also the services a dead supervisor left.
     Down {
         /// The pipeline config.
         config: Option<PathBuf>,
+        /// A fleet's robot: only its runs (default: every robot's).
+        #[arg(long)]
+        robot: Option<String>,
     },
     /// Each service's pid, uptime, restarts, CPU use and health; the topics' rates. Exits 0
     /// when every service is healthy, 1 when one is not (or the supervisor died), 3 when the
@@ -55,6 +61,9 @@ enum Cmd {
         /// and the rates).
         #[arg(long)]
         json: bool,
+        /// A fleet's robot: only its runs (default: every robot's).
+        #[arg(long)]
+        robot: Option<String>,
     },
     /// Print a service's log.
     Logs {
@@ -65,6 +74,9 @@ enum Cmd {
         /// Lines from the end (0: all).
         #[arg(long, short = 'n', default_value_t = 50)]
         lines: usize,
+        /// A fleet's robot whose service it is.
+        #[arg(long)]
+        robot: Option<String>,
     },
     /// Train new models from the recordings in recordings/ and make the running services load
     /// them.
@@ -74,6 +86,9 @@ enum Cmd {
         /// Random reservoirs the trainer evaluates.
         #[arg(long)]
         reservoirs: Option<u32>,
+        /// A fleet's robot whose inference to retrain.
+        #[arg(long)]
+        robot: Option<String>,
     },
     /// Show accuracy, rates, gaps and latency of the running pipeline (Ctrl-C to leave).
     Monitor {
@@ -91,6 +106,9 @@ enum Cmd {
         /// Write the last figures as JSON to this file when stopping.
         #[arg(long)]
         json: Option<PathBuf>,
+        /// A fleet's robot to watch.
+        #[arg(long)]
+        robot: Option<String>,
         /// More arguments for the monitor binary (after `--`).
         #[arg(last = true)]
         rest: Vec<String>,
@@ -106,6 +124,12 @@ enum Cmd {
         /// Adopt the services a dead supervisor left running.
         #[arg(long)]
         adopt: bool,
+        /// The fleet file `config` is a run template of.
+        #[arg(long, requires = "robot")]
+        fleet: Option<PathBuf>,
+        /// The fleet's robot the run is for.
+        #[arg(long, requires = "fleet")]
+        robot: Option<String>,
     },
 }
 
@@ -134,16 +158,63 @@ fn root_of(a: &Args) -> anyhow::Result<PathBuf> {
     }
 }
 
-fn load(root: &Path, config: &Option<PathBuf>) -> anyhow::Result<Config> {
+fn config_path(root: &Path, config: &Option<PathBuf>) -> PathBuf {
     let path = config
         .clone()
         .unwrap_or_else(|| PathBuf::from("deploy/sim.toml"));
-    let path = if path.is_absolute() || path.exists() {
+    if path.is_absolute() || path.exists() {
         path
     } else {
         root.join(path)
-    };
-    Ok(Config::load(&path, root)?)
+    }
+}
+
+/// Every run of a config: itself, or a fleet's runs (only `robot`'s, if given).
+fn load_all(
+    root: &Path,
+    config: &Option<PathBuf>,
+    robot: &Option<String>,
+) -> anyhow::Result<Vec<Config>> {
+    Ok(Config::load_all(
+        &config_path(root, config),
+        root,
+        robot.as_deref(),
+    )?)
+}
+
+/// The one run a command acts on: the config, or the run of a fleet's robot that `pick`
+/// chooses among the robot's runs (the first, if it chooses none).
+fn load_one(
+    root: &Path,
+    config: &Option<PathBuf>,
+    robot: &Option<String>,
+    pick: impl Fn(&Config) -> bool,
+) -> anyhow::Result<Config> {
+    let mut all = load_all(root, config, robot)?;
+    if all.len() > 1 && robot.is_none() {
+        let robots: Vec<String> = all
+            .iter()
+            .filter_map(|c| c.member.as_ref().map(|m| m.robot.clone()))
+            .collect::<std::collections::BTreeSet<_>>()
+            .into_iter()
+            .collect();
+        anyhow::bail!(
+            "{} is a fleet of {} runs: name a robot with --robot ({})",
+            config_path(root, config).display(),
+            all.len(),
+            robots.join(", ")
+        );
+    }
+    let i = all.iter().position(pick).unwrap_or(0);
+    Ok(all.swap_remove(i))
+}
+
+/// The name of a run in messages: the config, and the robot of a fleet's run.
+fn run_name(c: &Config) -> String {
+    match &c.member {
+        Some(m) => format!("{} (robot {})", c.path.display(), m.robot),
+        None => c.path.display().to_string(),
+    }
 }
 
 /// Ends the process with `code` after flushing what was printed.
@@ -161,19 +232,66 @@ fn run() -> anyhow::Result<()> {
         .clone()
         .unwrap_or_else(|| root.join("target/release"));
     match &a.command {
-        Cmd::Up { config, timeout_s } => {
-            let c = load(&root, config)?;
-            up(&c, &bin_dir, Duration::from_secs_f64(*timeout_s))
+        Cmd::Up {
+            config,
+            timeout_s,
+            robot,
+        } => {
+            let all = load_all(&root, config, robot)?;
+            let timeout = Duration::from_secs_f64(*timeout_s);
+            // Every run starts before any is waited for: a fleet's runs wait for each other
+            // (an importer for its exporter, a lossless exporter for its importer).
+            let mut started = Vec::new();
+            let mut failed = None;
+            for c in &all {
+                match up_start(c, &bin_dir, timeout) {
+                    Ok(s) => started.push((c, s)),
+                    Err(e) => {
+                        failed = Some(e.context(format!("pipeline {}", run_name(c))));
+                        break;
+                    }
+                }
+            }
+            let mut up = Vec::new();
+            for (c, s) in started {
+                if failed.is_some() {
+                    up.push(c);
+                    continue;
+                }
+                match up_finish(c, s) {
+                    Ok(()) => up.push(c),
+                    Err(e) => failed = Some(e.context(format!("pipeline {}", run_name(c)))),
+                }
+            }
+            if let Some(e) = failed {
+                // A fleet comes up whole or not at all: the other runs this `up` started stop.
+                if all.len() > 1 {
+                    for c in up.iter().rev() {
+                        let _ = supervisor::stop(c, &bin_dir, Duration::from_secs(120));
+                        println!("pipeline {}: stopped", run_name(c));
+                    }
+                }
+                return Err(e);
+            }
+            if all.len() > 1 {
+                println!(
+                    "fleet {}: {} runs up",
+                    config_path(&root, config).display(),
+                    all.len()
+                );
+            }
+            Ok(())
         }
-        Cmd::Down { config } => {
-            let c = load(&root, config)?;
-            match supervisor::stop(&c, &bin_dir, Duration::from_secs(120))? {
-                Stopped::Supervised => println!("pipeline {}: stopped", c.path.display()),
-                Stopped::Orphans(n) => println!(
-                    "pipeline {}: stopped {n} services its dead supervisor had left running",
-                    c.path.display()
-                ),
-                Stopped::NotRunning => println!("pipeline {}: not running", c.path.display()),
+        Cmd::Down { config, robot } => {
+            for c in load_all(&root, config, robot)?.iter().rev() {
+                match supervisor::stop(c, &bin_dir, Duration::from_secs(120))? {
+                    Stopped::Supervised => println!("pipeline {}: stopped", run_name(c)),
+                    Stopped::Orphans(n) => println!(
+                        "pipeline {}: stopped {n} services its dead supervisor had left running",
+                        run_name(c)
+                    ),
+                    Stopped::NotRunning => println!("pipeline {}: not running", run_name(c)),
+                }
             }
             Ok(())
         }
@@ -181,13 +299,33 @@ fn run() -> anyhow::Result<()> {
             config,
             sample_s,
             json,
+            robot,
         } => {
-            let c = load(&root, config)?;
-            let code = if *json {
-                status_json(&c, *sample_s)?
+            let all = load_all(&root, config, robot)?;
+            let mut codes = Vec::new();
+            if *json {
+                let mut outs = Vec::new();
+                for c in &all {
+                    let (out, code) = status_json(c, *sample_s)?;
+                    outs.push(out);
+                    codes.push(code);
+                }
+                let out = if all.len() == 1 && all[0].member.is_none() {
+                    outs.swap_remove(0)
+                } else {
+                    serde_json::json!({
+                        "fleet": config_path(&root, config),
+                        "runs": outs,
+                        "exit": fleet_code(&codes),
+                    })
+                };
+                println!("{}", serde_json::to_string_pretty(&out)?);
             } else {
-                status(&c, *sample_s)?
-            };
+                for c in &all {
+                    codes.push(status(c, *sample_s)?);
+                }
+            }
+            let code = fleet_code(&codes);
             if code != 0 {
                 exit_with(code);
             }
@@ -197,8 +335,9 @@ fn run() -> anyhow::Result<()> {
             service,
             config,
             lines,
+            robot,
         } => {
-            let c = load(&root, config)?;
+            let c = load_one(&root, config, robot, |c| c.service(service).is_ok())?;
             c.service(service)?;
             let p = c.run_dir().join("logs").join(format!("{service}.log"));
             let text = std::fs::read_to_string(&p)
@@ -214,8 +353,12 @@ fn run() -> anyhow::Result<()> {
             }
             Ok(())
         }
-        Cmd::Retrain { config, reservoirs } => {
-            let c = load(&root, config)?;
+        Cmd::Retrain {
+            config,
+            reservoirs,
+            robot,
+        } => {
+            let c = load_one(&root, config, robot, has_reservoirs)?;
             retrain(&c, &bin_dir, *reservoirs)
         }
         Cmd::Monitor {
@@ -224,9 +367,11 @@ fn run() -> anyhow::Result<()> {
             interval_s,
             window,
             json,
+            robot,
             rest,
         } => {
-            let c = load(&root, config)?;
+            // A robot's inference run: where its predictions are.
+            let c = load_one(&root, config, robot, has_reservoirs)?;
             let mut cmd = Command::new(bin_dir.join("monitor"));
             cmd.env("ECHOLOC_IOX_PREFIX", c.iox_prefix());
             if let Some(d) = duration_s {
@@ -250,8 +395,19 @@ fn run() -> anyhow::Result<()> {
             config,
             lock_fd,
             adopt,
+            fleet,
+            robot,
         } => {
-            let c = load(&root, &Some(config.clone()))?;
+            let c = match fleet {
+                // The template's run for the robot.
+                Some(f) => Config::load_all(f, &root, robot.as_deref())?
+                    .into_iter()
+                    .find(|c| c.path == *config)
+                    .with_context(|| {
+                        format!("{}: not a run of fleet {}", config.display(), f.display())
+                    })?,
+                None => Config::load(config, &root)?,
+            };
             // SAFETY: `up` passes the descriptor of the lock it took and nothing else owns it
             // in this process.
             let lock = unsafe { PrefixLock::from_inherited(*lock_fd, &c.prefix())? };
@@ -263,6 +419,23 @@ fn run() -> anyhow::Result<()> {
             };
             Ok(supervisor::supervise(&c, &bin_dir, lock, start)?)
         }
+    }
+}
+
+/// Whether a run has inference services (a fleet robot's run that `monitor` and `retrain`
+/// act on).
+fn has_reservoirs(c: &Config) -> bool {
+    c.services.iter().any(|s| s.reservoir().is_some())
+}
+
+/// A fleet's exit code from its runs': 0 when all are healthy, 3 when none runs, else 1.
+fn fleet_code(codes: &[i32]) -> i32 {
+    if codes.iter().all(|&c| c == 0) {
+        0
+    } else if codes.iter().all(|&c| c == 3) {
+        3
+    } else {
+        1
     }
 }
 
@@ -467,7 +640,16 @@ fn bootstrap(c: &Config, bin_dir: &Path) -> anyhow::Result<()> {
     Ok(())
 }
 
-fn up(c: &Config, bin_dir: &Path, timeout: Duration) -> anyhow::Result<()> {
+/// A run `up` has started and not yet seen healthy.
+struct Started {
+    starting: supervisor::Starting,
+    adopted: usize,
+    t0: std::time::Instant,
+}
+
+/// Everything of `up` but the wait: the prefix's lock, the checks, the bootstrap, the
+/// supervisor.
+fn up_start(c: &Config, bin_dir: &Path, timeout: Duration) -> anyhow::Result<Started> {
     let t0 = std::time::Instant::now();
     // The lock first: nothing is checked or started by two `up`s at once.
     let owner = Owner {
@@ -506,10 +688,25 @@ fn up(c: &Config, bin_dir: &Path, timeout: Duration) -> anyhow::Result<()> {
     echoloc_pipeline::graph::Graph::of(c)?;
     let exe = std::env::current_exe().context("locating the pipeline binary")?;
     let adopted = adopt.map_or(0, |s| s.live_services().len());
-    let state = supervisor::start(c, &exe, bin_dir, timeout, lock, adopt.is_some())?;
+    let starting = supervisor::spawn_supervisor(c, &exe, bin_dir, timeout, lock, adopt.is_some())?;
+    Ok(Started {
+        starting,
+        adopted,
+        t0,
+    })
+}
+
+/// The rest of `up`: waits until the run is healthy, and says so.
+fn up_finish(c: &Config, started: Started) -> anyhow::Result<()> {
+    let Started {
+        starting,
+        adopted,
+        t0,
+    } = started;
+    let state = starting.wait(c)?;
     println!(
         "pipeline {}: {} services healthy in {:.1} s{} (prefix {}, logs in {})",
-        c.path.display(),
+        run_name(c),
         state.services.len(),
         t0.elapsed().as_secs_f64(),
         if adopted > 0 {
@@ -534,7 +731,7 @@ fn up(c: &Config, bin_dir: &Path, timeout: Duration) -> anyhow::Result<()> {
 }
 
 /// [`status`] as JSON, same exit codes.
-fn status_json(c: &Config, sample_s: f64) -> anyhow::Result<i32> {
+fn status_json(c: &Config, sample_s: f64) -> anyhow::Result<(serde_json::Value, i32)> {
     let state = supervisor::read_state(c)?;
     let cfg = echoloc_schemas::bus::config(Some(&c.iox_prefix()))?;
     let records: serde_json::Map<String, serde_json::Value> = c
@@ -568,6 +765,7 @@ fn status_json(c: &Config, sample_s: f64) -> anyhow::Result<i32> {
     };
     let out = serde_json::json!({
         "config": c.path,
+        "robot": c.member.as_ref().map(|m| &m.robot),
         "prefix": c.prefix(),
         "supervised": supervised,
         "supervisor_not_responding": responding.err(),
@@ -576,8 +774,7 @@ fn status_json(c: &Config, sample_s: f64) -> anyhow::Result<i32> {
         "rates": rates,
         "exit": code,
     });
-    println!("{}", serde_json::to_string_pretty(&out)?);
-    Ok(code)
+    Ok((out, code))
 }
 
 /// Prints the status; returns the exit code (0 all healthy, 1 not, 3 not running).
@@ -589,12 +786,12 @@ fn status(c: &Config, sample_s: f64) -> anyhow::Result<i32> {
         if !live.is_empty() {
             println!(
                 "pipeline {}: no supervisor, but live processes (pids {live:?}) use its prefix '{}'",
-                c.path.display(),
+                run_name(c),
                 c.prefix()
             );
             return Ok(1);
         }
-        println!("pipeline {}: not running", c.path.display());
+        println!("pipeline {}: not running", run_name(c));
         return Ok(3);
     };
     let now = std::time::SystemTime::now()
@@ -606,7 +803,7 @@ fn status(c: &Config, sample_s: f64) -> anyhow::Result<i32> {
     if !supervised && live.is_empty() {
         println!(
             "pipeline {}: not running (its supervisor, pid {}, ended without stopping it; `up` starts it anew)",
-            c.path.display(),
+            run_name(c),
             state.supervisor_pid
         );
         return Ok(3);
@@ -614,7 +811,7 @@ fn status(c: &Config, sample_s: f64) -> anyhow::Result<i32> {
     if supervised {
         println!(
             "pipeline {}: supervisor pid {}{} (prefix {})",
-            c.path.display(),
+            run_name(c),
             state.supervisor_pid,
             if state.stopping { ", stopping" } else { "" },
             c.prefix()
@@ -622,7 +819,7 @@ fn status(c: &Config, sample_s: f64) -> anyhow::Result<i32> {
     } else {
         println!(
             "pipeline {}: the supervisor (pid {}) is dead; {} of its services still run unsupervised: `deploy/pipeline up{}` adopts them, `down{}` stops them",
-            c.path.display(),
+            run_name(c),
             state.supervisor_pid,
             live.len(),
             c.cli_name(),
@@ -669,6 +866,7 @@ fn status(c: &Config, sample_s: f64) -> anyhow::Result<i32> {
             println!("  {:<22} {r}", "");
         }
     }
+    print_links(c, now);
     if sample_s > 0.0 {
         let rates = echoloc_pipeline::rates(c, Duration::from_secs_f64(sample_s))?;
         println!("  topic rates over {sample_s} s (messages sent; last seq):");
@@ -683,6 +881,72 @@ fn status(c: &Config, sample_s: f64) -> anyhow::Result<i32> {
         }
     }
     Ok(if all_ok { 0 } else { 1 })
+}
+
+/// The Zenoh bridges' side of the status: per robot and key, what crossed and the gaps
+/// counted where it landed (the importer's), or what was put (the exporter's).
+fn print_links(c: &Config, now_s: f64) {
+    use echoloc_pipeline::config::Bin;
+    use echoloc_schemas::progress::{Direction, Reader};
+    let Ok(cfg) = echoloc_schemas::bus::config(Some(&c.iox_prefix())) else {
+        return;
+    };
+    let bridges: Vec<_> = c
+        .services
+        .iter()
+        .filter(|s| matches!(s.bin, Bin::ZenohImport | Bin::ZenohExport))
+        .collect();
+    if bridges.is_empty() {
+        return;
+    }
+    println!("  across Zenoh (counted since the bridge's stream began):");
+    for s in bridges {
+        let robot = s.arg("--robot-id").unwrap_or("?");
+        let snap = Reader::open(&cfg, &s.name)
+            .ok()
+            .flatten()
+            .and_then(|r| r.snapshot());
+        let Some(snap) = snap else {
+            println!("    {:<22} robot {robot}: no progress record yet", s.name);
+            continue;
+        };
+        let ago = |p: &echoloc_schemas::progress::PortSnapshot| {
+            if p.count == 0 {
+                "nothing yet".to_string()
+            } else {
+                format!(
+                    "last {:.1} s ago",
+                    (now_s - p.last_unix_ns as f64 * 1e-9).max(0.0)
+                )
+            }
+        };
+        for p in &snap.ports {
+            match (s.bin, p.direction) {
+                // The importer's link ports are the Zenoh keys it takes.
+                (Bin::ZenohImport, Direction::Input) => println!(
+                    "    {:<22} robot {robot}: {} received on {}, {} gaps ({} missing), {}",
+                    s.name,
+                    p.count,
+                    p.topic,
+                    p.gaps,
+                    p.missing,
+                    ago(p)
+                ),
+                (Bin::ZenohExport, Direction::Input) => println!(
+                    "    {:<22} robot {robot}: {} of {} put on echoloc/{robot}/{}, {} gaps ({} \
+                     missing) on the local topic, {}",
+                    s.name,
+                    p.count,
+                    p.topic,
+                    p.topic.rsplit('/').next().unwrap_or(""),
+                    p.gaps,
+                    p.missing,
+                    ago(p)
+                ),
+                _ => {}
+            }
+        }
+    }
 }
 
 fn retrain(c: &Config, bin_dir: &Path, reservoirs: Option<u32>) -> anyhow::Result<()> {

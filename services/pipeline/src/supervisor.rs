@@ -983,6 +983,28 @@ pub fn start(
     lock: PrefixLock,
     adopt: bool,
 ) -> Result<State, PipelineError> {
+    spawn_supervisor(c, exe, bin_dir, timeout, lock, adopt)?.wait(c)
+}
+
+/// A supervisor started by [`spawn_supervisor`] and not yet seen healthy: several runs (a fleet's, whose runs wait
+/// for each other across Zenoh) start all at once, then each is waited for.
+pub struct Starting {
+    child: Child,
+    log_path: PathBuf,
+    deadline: Instant,
+    timeout: Duration,
+    adopt: bool,
+}
+
+/// The first half of [`start`]: the supervisor is started; [`Starting::wait`] is the rest.
+pub fn spawn_supervisor(
+    c: &Config,
+    exe: &Path,
+    bin_dir: &Path,
+    timeout: Duration,
+    lock: PrefixLock,
+    adopt: bool,
+) -> Result<Starting, PipelineError> {
     use std::os::unix::process::CommandExt;
     let run_dir = c.run_dir();
     std::fs::create_dir_all(&run_dir).map_err(io(&run_dir))?;
@@ -1008,6 +1030,12 @@ pub fn start(
     if adopt {
         cmd.arg("--adopt");
     }
+    if let Some(m) = &c.member {
+        cmd.arg("--fleet")
+            .arg(&m.fleet)
+            .arg("--robot")
+            .arg(&m.robot);
+    }
     // SAFETY: the closure runs in the forked child before exec, where only async-signal-safe
     // calls are allowed: setsid(2) is one, and it allocates nothing. It detaches the
     // supervisor from our terminal's session so that it outlives this command and a Ctrl-C
@@ -1022,11 +1050,41 @@ pub fn start(
     lock.inheritable(true)?;
     let spawned = cmd.spawn();
     lock.inheritable(false)?;
-    let mut child =
+    let child =
         spawned.map_err(|e| PipelineError::Run(format!("cannot start the supervisor: {e}")))?;
     // The supervisor holds the lock now (the same open file); ours goes with this process.
     drop(lock);
-    let deadline = Instant::now() + timeout;
+    Ok(Starting {
+        child,
+        log_path,
+        deadline: Instant::now() + timeout,
+        timeout,
+        adopt,
+    })
+}
+
+impl Starting {
+    /// Waits until every service of `c`'s run is healthy (see [`start`]).
+    pub fn wait(self, c: &Config) -> Result<State, PipelineError> {
+        let Starting {
+            mut child,
+            log_path,
+            deadline,
+            timeout,
+            adopt,
+        } = self;
+        wait_started(c, &mut child, &log_path, deadline, timeout, adopt)
+    }
+}
+
+fn wait_started(
+    c: &Config,
+    child: &mut Child,
+    log_path: &Path,
+    deadline: Instant,
+    timeout: Duration,
+    adopt: bool,
+) -> Result<State, PipelineError> {
     // Restarts an adopted run brought with it are not this start's failures.
     let mut baseline: Option<Vec<u32>> = None;
     let fail = |child: &mut Child, why: String, state: Option<&State>| {
@@ -1126,7 +1184,7 @@ pub fn start(
                             };
                         }
                     }
-                    return Err(fail(&mut child, why, Some(&s)));
+                    return Err(fail(child, why, Some(&s)));
                 }
                 if s.services.iter().all(|x| x.health.is_ok()) {
                     return Ok(s.clone());
@@ -1135,7 +1193,7 @@ pub fn start(
         }
         if Instant::now() >= deadline {
             return Err(fail(
-                &mut child,
+                child,
                 format!("the services were not all healthy within {timeout:?}"),
                 state.as_ref(),
             ));
@@ -1231,10 +1289,11 @@ pub fn conflict(c: &Config) -> PipelineError {
     let prefix = c.prefix();
     match crate::lock::owner(&prefix) {
         Some(o) if o.run_dir == c.run_dir() => PipelineError::Run(format!(
-            "{} is already running or being started in {} (pid {}); `deploy/pipeline down` first",
+            "{} is already running or being started in {} (pid {}); `deploy/pipeline down{}` first",
             c.path.display(),
             o.run_dir.display(),
-            o.pid
+            o.pid,
+            c.cli_name()
         )),
         Some(o) => PipelineError::Run(format!(
             "prefix '{prefix}' is in use by the run in {} (config {}, pid {}); stop it, or give this config another `prefix`",
