@@ -794,8 +794,14 @@ vars = {{ robot_prefix = "{r}", inference_prefix = "{i}", out = "{out}" }}
             sent(p, "reservoir-locations", "echoloc/prediction/locations") >= (FRAMES / 10) as u64
         });
     }
-    let (status, stdout, _) = run(pipeline(root, &["status", f, "--sample-s", "0"]), LONG);
-    assert!(status.success(), "{stdout}");
+    // Healthy once every supervisor has seen its simulator finish (status says "unhealthy:
+    // exited since the supervisor last looked" for the moment in between).
+    let mut stdout = String::new();
+    wait_until("the fleet healthy", LONG, || {
+        let (status, out, _) = run(pipeline(root, &["status", f, "--sample-s", "0"]), LONG);
+        stdout = out;
+        status.success()
+    });
     for k in 1..=4 {
         let line = format!(
             "robot epuck-{k}: {FRAMES} received on echoloc/epuck-{k}/sensors, 0 gaps (0 missing)"

@@ -245,6 +245,26 @@ pub struct Fleet {
 /// The placeholders only a fleet fills: a config that has them is a run template.
 pub const FLEET_PLACEHOLDERS: [&str; 3] = ["{robot}", "{index}", "{port}"];
 
+/// A `{name}` left in a fleet's run after its values are in, other than the service
+/// placeholders (`{run_dir}`, `{time}`), which the supervisor fills.
+fn unfilled(text: &str) -> Option<String> {
+    let mut rest = text;
+    while let Some(i) = rest.find('{') {
+        rest = &rest[i + 1..];
+        let name: String = rest
+            .chars()
+            .take_while(|c| c.is_ascii_alphanumeric() || *c == '_')
+            .collect();
+        if !name.is_empty()
+            && rest[name.len()..].starts_with('}')
+            && !matches!(name.as_str(), "run_dir" | "time")
+        {
+            return Some(name);
+        }
+    }
+    None
+}
+
 /// Whether a config file's text is a fleet file (a `[fleet]` table, nothing else).
 fn is_fleet(text: &str) -> bool {
     toml::from_str::<toml::Table>(text).is_ok_and(|t| t.contains_key("fleet"))
@@ -362,6 +382,15 @@ impl Config {
                 }
                 for (k, v) in &fleet.vars {
                     text = text.replace(&format!("{{{k}}}"), v);
+                }
+                if let Some(name) = unfilled(&text) {
+                    return Err(PipelineError::Config {
+                        path: template.clone(),
+                        message: format!(
+                            "{{{name}}} is used, and fleet {} sets no vars.{name}",
+                            path.display()
+                        ),
+                    });
                 }
                 let member = Member {
                     fleet: path.to_path_buf(),
@@ -659,6 +688,12 @@ mod tests {
                 TEMPLATE,
                 Some("z"),
                 "--robot z: not one of the fleet's robots (a)",
+            ),
+            (
+                f("[\"a\"]", "port = 1\n"),
+                TEMPLATE,
+                None,
+                "{host} is used, and fleet",
             ),
             (
                 f("[\"a\"]", "port = 1\nvars = { robot = \"x\" }\n"),
