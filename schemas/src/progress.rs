@@ -489,6 +489,16 @@ impl Progress {
             .store(g.duplicates, Ordering::Release);
     }
 
+    /// An input's gap counts as recorded (a predecessor's, for a stage that resumes its
+    /// counting): gaps, missing, duplicates.
+    pub fn recorded_gaps(&self, port: PortId) -> (u64, u64, u64) {
+        (
+            self.port_word(port, P_GAPS).load(Ordering::Acquire),
+            self.port_word(port, P_MISSING).load(Ordering::Acquire),
+            self.port_word(port, P_DUPLICATES).load(Ordering::Acquire),
+        )
+    }
+
     /// Records how many subscribers an output waits for (lossless), for `status`.
     pub fn wanted(&self, port: PortId, subscribers: usize) {
         self.port_word(port, P_WANTED)

@@ -25,7 +25,9 @@ fn endpoint(port: u16) -> String {
     format!("tcp/127.0.0.1:{port}")
 }
 
-/// `zenoh-bridge DIRECTION` of robot `id` on `prefix`, peers only through `link` flags.
+/// `zenoh-bridge DIRECTION` of robot `id` on `prefix`, peers only through `link` flags. Each
+/// test has robot ids of its own: a port a test picked may, before it binds it, become another
+/// test's Zenoh listener, and then their peers meet (harmless with other ids).
 fn bridge(prefix: &Prefix, direction: &str, id: &str, link: &[&str], extra: &[&str]) -> Proc {
     let mut cmd = Command::new(bin("zenoh-bridge"));
     cmd.arg(direction)
@@ -254,13 +256,13 @@ fn an_importer_without_an_exporter_or_with_two_for_one_robot_id_says_so() {
         .collect();
     let _exports: Vec<Proc> = [&a1, &a2]
         .into_iter()
-        .map(|p| bridge(p, "export", "epuck-1", &["--connect", &ep], &[]))
+        .map(|p| bridge(p, "export", "two-1", &["--connect", &ep], &[]))
         .collect();
     // No consumers on B: the import runs at once, and meets both exporters.
     let mut import = bridge(
         &b,
         "import",
-        "epuck-1",
+        "two-1",
         &["--listen", &ep],
         &["--min-subscribers", "0"],
     );
@@ -268,7 +270,7 @@ fn an_importer_without_an_exporter_or_with_two_for_one_robot_id_says_so() {
     assert!(!status.success());
     let e = import.stderr();
     assert!(
-        e.contains("robot id 'epuck-1' is exported by 2 bridges at once") && e.contains("own id"),
+        e.contains("robot id 'two-1' is exported by 2 bridges at once") && e.contains("own id"),
         "{e}"
     );
     drop(sims);
@@ -327,12 +329,12 @@ fn a_killed_exporter_or_importer_is_replaced_and_nothing_is_lost() {
     let mut recorder_a = start_recorder(&a, &out_a, &[]);
     let importer = || {
         let mut cmd = Command::new(bin("zenoh-bridge"));
-        cmd.args(["import", "--robot-id", "epuck-1", "--no-multicast"])
+        cmd.args(["import", "--robot-id", "kill-1", "--no-multicast"])
             .args(["--iox-prefix", &b.0, "--listen", &ep_b])
             .env("ECHOLOC_CONSUMERS", declared("recorder"));
         Proc::spawn(cmd)
     };
-    let exporter = || bridge(&a, "export", "epuck-1", &["--connect", &ep_b], &[]);
+    let exporter = || bridge(&a, "export", "kill-1", &["--connect", &ep_b], &[]);
     let mut import = importer();
     let mut export = exporter();
     let mut sim_cmd = lossless_sim(&a, 6000, 11, 2);
@@ -373,11 +375,11 @@ fn an_import_told_there_is_no_truth_refuses_an_exporter_that_carries_it() {
     let (a, b) = (Prefix::new("zenoh_truth_a"), Prefix::new("zenoh_truth_b"));
     let ep = endpoint(free_port());
     let _sim = Proc::spawn(lossless_sim(&a, 200, 1, 1));
-    let _export = bridge(&a, "export", "epuck-1", &["--connect", &ep], &[]);
+    let _export = bridge(&a, "export", "truth-1", &["--connect", &ep], &[]);
     let mut import = bridge(
         &b,
         "import",
-        "epuck-1",
+        "truth-1",
         &["--listen", &ep],
         &["--no-truth", "--min-subscribers", "0"],
     );
@@ -385,7 +387,7 @@ fn an_import_told_there_is_no_truth_refuses_an_exporter_that_carries_it() {
     assert_eq!(status.code(), Some(1));
     let e = import.stderr();
     assert!(
-        e.contains("echoloc/epuck-1/@meta: the exporter carries truth") && e.contains("--no-truth"),
+        e.contains("echoloc/truth-1/@meta: the exporter carries truth") && e.contains("--no-truth"),
         "{e}"
     );
 }
@@ -397,7 +399,7 @@ fn an_export_told_there_is_no_truth_refuses_a_source_that_publishes_it() {
     let mut export = bridge(
         &a,
         "export",
-        "epuck-1",
+        "notruth-1",
         &["--listen", &endpoint(free_port())],
         &["--no-truth"],
     );
@@ -420,11 +422,11 @@ fn a_second_lossless_importer_of_one_robot_is_refused() {
     );
     let ep = endpoint(free_port());
     let _sim = Proc::spawn(lossless_sim(&a, 200, 1, 1));
-    let _export = bridge(&a, "export", "epuck-1", &["--listen", &ep], &[]);
+    let _export = bridge(&a, "export", "imp2-1", &["--listen", &ep], &[]);
     let mut first = bridge(
         &b1,
         "import",
-        "epuck-1",
+        "imp2-1",
         &["--connect", &ep],
         &["--min-subscribers", "0"],
     );
@@ -435,7 +437,7 @@ fn a_second_lossless_importer_of_one_robot_is_refused() {
     let mut second = bridge(
         &b2,
         "import",
-        "epuck-1",
+        "imp2-1",
         &["--connect", &ep],
         &["--min-subscribers", "0"],
     );
@@ -443,7 +445,7 @@ fn a_second_lossless_importer_of_one_robot_is_refused() {
     assert_eq!(status.code(), Some(1));
     let e = second.stderr();
     assert!(
-        e.contains("robot 'epuck-1' is already imported by session")
+        e.contains("robot 'imp2-1' is already imported by session")
             && e.contains("a lossless stream has one importer"),
         "{e}"
     );
@@ -514,12 +516,12 @@ impl Relay {
     }
 }
 
-/// The last `seq` B's importer received on the robot's sensor key.
-fn received_last(b: &Prefix) -> Option<u64> {
+/// The last `seq` B's importer received on robot `id`'s sensor key.
+fn received_last(b: &Prefix, id: &str) -> Option<u64> {
     progress(b, "zenoh-import").and_then(|s| {
         s.port(
             echoloc_schemas::progress::Direction::Input,
-            "echoloc/epuck-1/sensors",
+            &format!("echoloc/{id}/sensors"),
         )
         .and_then(|p| p.last_seq)
     })
@@ -554,7 +556,7 @@ fn a_cut_link_is_a_counted_gap_when_live_and_the_stream_resumes() {
     let mut export = bridge(
         &a,
         "export",
-        "epuck-1",
+        "cutlive-1",
         &["--listen", &endpoint(port_a)],
         &[],
     );
@@ -562,16 +564,16 @@ fn a_cut_link_is_a_counted_gap_when_live_and_the_stream_resumes() {
     let mut import = bridge(
         &b,
         "import",
-        "epuck-1",
+        "cutlive-1",
         &["--connect", &relay.endpoint()],
         &["--min-subscribers", "1"],
     );
     wait_until("frames on B", LONG, || {
-        received_last(&b).is_some_and(|s| s >= 200)
+        received_last(&b, "cutlive-1").is_some_and(|s| s >= 200)
     });
     relay.cut();
     export.wait_for("an importer left", Duration::from_secs(30));
-    let at_cut = received_last(&b).unwrap();
+    let at_cut = received_last(&b, "cutlive-1").unwrap();
     // The robot runs on: 100 frames that cannot cross.
     let sim_at_cut = sent(&a, "epuck-sim", "echoloc/sensors");
     wait_until("100 frames on A during the cut", LONG, || {
@@ -579,11 +581,11 @@ fn a_cut_link_is_a_counted_gap_when_live_and_the_stream_resumes() {
     });
     relay.restore();
     wait_until("the stream resumed on B", LONG, || {
-        received_last(&b).is_some_and(|s| s > at_cut + 100)
+        received_last(&b, "cutlive-1").is_some_and(|s| s > at_cut + 100)
     });
     assert!(sim_proc.wait(LONG).success(), "{}", sim_proc.stderr());
     wait_until("the last frame on B", LONG, || {
-        received_last(&b) == Some(FRAMES - 1)
+        received_last(&b, "cutlive-1") == Some(FRAMES - 1)
     });
     stop(&mut export);
     let imported = stop(&mut import);
@@ -636,19 +638,19 @@ fn a_cut_link_loses_nothing_when_lossless() {
     let mut export = bridge(
         &a,
         "export",
-        "epuck-1",
+        "cutlossless-1",
         &["--listen", &endpoint(port_a)],
         &[],
     );
     let mut import = bridge(
         &b,
         "import",
-        "epuck-1",
+        "cutlossless-1",
         &["--connect", &relay.endpoint()],
         &["--min-subscribers", "1"],
     );
     wait_until("1,000 frames on B", LONG, || {
-        received_last(&b).is_some_and(|s| s >= 1000)
+        received_last(&b, "cutlossless-1").is_some_and(|s| s >= 1000)
     });
     relay.cut();
     export.wait_for("an importer left", Duration::from_secs(30));
@@ -769,7 +771,7 @@ args = ["--robot-id", "{{robot}}", "--connect", "tcp/127.0.0.1:{{port}}", "--no-
         &fleet,
         format!(
             r#"[fleet]
-robots = ["epuck-1", "epuck-2", "epuck-3", "epuck-4"]
+robots = ["fleet-1", "fleet-2", "fleet-3", "fleet-4"]
 runs = ["fleet/robot.toml", "fleet/inference.toml"]
 port = {port}
 vars = {{ robot_prefix = "{r}", inference_prefix = "{i}", out = "{out}" }}
@@ -782,6 +784,15 @@ vars = {{ robot_prefix = "{r}", inference_prefix = "{i}", out = "{out}" }}
     )
     .unwrap();
     let f = fleet.to_str().unwrap();
+    // However the test ends, the fleet's detached supervisors and services stop (before the
+    // temporary root goes).
+    struct Down<'a>(&'a Path, &'a str);
+    impl Drop for Down<'_> {
+        fn drop(&mut self) {
+            let _ = run(pipeline(self.0, &["down", self.1]), LONG);
+        }
+    }
+    let _down = Down(root, f);
     let (status, stdout, stderr) = run(pipeline(root, &["up", f]), LONG);
     assert!(status.success(), "{stdout}{stderr}");
     assert!(
@@ -804,7 +815,7 @@ vars = {{ robot_prefix = "{r}", inference_prefix = "{i}", out = "{out}" }}
     });
     for k in 1..=4 {
         let line = format!(
-            "robot epuck-{k}: {FRAMES} received on echoloc/epuck-{k}/sensors, 0 gaps (0 missing)"
+            "robot fleet-{k}: {FRAMES} received on echoloc/fleet-{k}/sensors, 0 gaps (0 missing)"
         );
         assert!(stdout.contains(&line), "{line}\n{stdout}");
     }
@@ -812,13 +823,13 @@ vars = {{ robot_prefix = "{r}", inference_prefix = "{i}", out = "{out}" }}
     let (status, stdout, _) = run(
         pipeline(
             root,
-            &["status", f, "--robot", "epuck-2", "--sample-s", "0"],
+            &["status", f, "--robot", "fleet-2", "--sample-s", "0"],
         ),
         LONG,
     );
     assert!(status.success());
     assert!(
-        stdout.contains("robot epuck-2") && !stdout.contains("robot epuck-3"),
+        stdout.contains("robot fleet-2") && !stdout.contains("robot fleet-3"),
         "{stdout}"
     );
     let (status, stdout, stderr) = run(pipeline(root, &["down", f]), LONG);
@@ -829,7 +840,7 @@ vars = {{ robot_prefix = "{r}", inference_prefix = "{i}", out = "{out}" }}
     // trainer predicts them from that recording.
     let mut lasts = Vec::new();
     for k in 1..=4 {
-        let path = root.join(format!("epuck-{k}.mcap"));
+        let path = root.join(format!("fleet-{k}.mcap"));
         let rec = Recording::open(&path).unwrap();
         let info = rec.run_info().unwrap();
         assert_eq!(
@@ -851,4 +862,47 @@ vars = {{ robot_prefix = "{r}", inference_prefix = "{i}", out = "{out}" }}
     for p in robot_prefixes.iter().chain(&inference_prefixes) {
         assert!(p.shm_files().is_empty(), "{:?}", p.shm_files());
     }
+}
+
+#[test]
+fn a_lossless_import_that_would_start_with_a_gap_is_refused() {
+    let (a, b1, b2) = (
+        Prefix::new("zenoh_gap_a"),
+        Prefix::new("zenoh_gap_b1"),
+        Prefix::new("zenoh_gap_b2"),
+    );
+    let ep = endpoint(free_port());
+    let _sim = Proc::spawn(lossless_sim(&a, 40_000, 1, 1));
+    let mut export = bridge(&a, "export", "gap-1", &["--listen", &ep], &[]);
+    let first = bridge(
+        &b1,
+        "import",
+        "gap-1",
+        &["--connect", &ep],
+        &["--min-subscribers", "0"],
+    );
+    wait_until("frames through the first import", LONG, || {
+        sent(&b1, "zenoh-import", "echoloc/sensors") >= 1000
+    });
+    // Frozen, the first importer's Zenoh lease runs out: the exporter takes it for gone, and a
+    // second importer is let in, in the middle of the stream.
+    first.signal(libc::SIGSTOP);
+    export.wait_for("an importer left", Duration::from_secs(60));
+    let mut second = bridge(
+        &b2,
+        "import",
+        "gap-1",
+        &["--connect", &ep],
+        &["--min-subscribers", "0"],
+    );
+    let status = second.wait(Duration::from_secs(60));
+    assert_eq!(status.code(), Some(1));
+    let e = second.stderr();
+    assert!(
+        e.contains("lossless: the") && e.contains("never reached this import"),
+        "{e}"
+    );
+    // It published nothing with a gap in it.
+    assert_eq!(sent(&b2, "zenoh-import", "echoloc/sensors"), 0);
+    first.signal(libc::SIGKILL);
 }

@@ -243,12 +243,35 @@ pub struct Fleet {
 }
 
 /// The placeholders only a fleet fills: a config that has them is a run template.
-pub const FLEET_PLACEHOLDERS: [&str; 3] = ["{robot}", "{index}", "{port}"];
+pub const FLEET_PLACEHOLDERS: [&str; 4] = ["{robot}", "{index}", "{port}", "{fleet}"];
 
-/// A `{name}` left in a fleet's run after its values are in, other than the service
-/// placeholders (`{run_dir}`, `{time}`), which the supervisor fills.
-fn unfilled(text: &str) -> Option<String> {
-    let mut rest = text;
+/// Puts a fleet's `values` (`{robot}` → its id, …) into every string of a template's table;
+/// the first `{name}` no value fills, other than the service placeholders (`{run_dir}`,
+/// `{time}`, which the supervisor fills), goes to `unfilled`.
+fn fill(table: &mut toml::Table, values: &[(String, String)], unfilled: &mut Option<String>) {
+    fn value(v: &mut toml::Value, values: &[(String, String)], unfilled: &mut Option<String>) {
+        match v {
+            toml::Value::String(s) => {
+                for (k, x) in values {
+                    *s = s.replace(k.as_str(), x);
+                }
+                if unfilled.is_none() {
+                    *unfilled = placeholder_left(s);
+                }
+            }
+            toml::Value::Array(a) => a.iter_mut().for_each(|x| value(x, values, unfilled)),
+            toml::Value::Table(t) => fill(t, values, unfilled),
+            _ => {}
+        }
+    }
+    for (_, v) in table.iter_mut() {
+        value(v, values, unfilled);
+    }
+}
+
+/// A `{name}` in `s` other than `{run_dir}` and `{time}`.
+fn placeholder_left(s: &str) -> Option<String> {
+    let mut rest = s;
     while let Some(i) = rest.find('{') {
         rest = &rest[i + 1..];
         let name: String = rest
@@ -321,11 +344,13 @@ impl Config {
         for r in &fleet.robots {
             let ok = !r.is_empty()
                 && r.len() <= 64
+                && !r.starts_with('-')
                 && r.bytes()
                     .all(|b| b.is_ascii_lowercase() || b.is_ascii_digit() || b == b'-');
             if !ok {
                 return Err(bad(format!(
-                    "robot '{r}': expected 1 to 64 lowercase letters, digits and '-'"
+                    "robot '{r}': expected 1 to 64 lowercase letters, digits and '-', not \
+                     starting with '-'"
                 )));
             }
             if !seen.insert(r.as_str()) {
@@ -347,6 +372,19 @@ impl Config {
         {
             return Err(bad(format!("vars.{k}: a name the fleet fills itself")));
         }
+        // `{fleet}`: the fleet file's name, so that two fleet files of the same templates keep
+        // their runs apart (run directories, and the default prefix, which hashes the file).
+        let fleet_name = path
+            .file_stem()
+            .map(|n| n.to_string_lossy().into_owned())
+            .unwrap_or_default();
+        let mut seen_runs = std::collections::HashSet::new();
+        if let Some(r) = fleet.runs.iter().find(|r| !seen_runs.insert(*r)) {
+            return Err(bad(format!(
+                "runs lists {} twice: each template runs once per robot",
+                r.display()
+            )));
+        }
         let mut out = Vec::new();
         for (i, id) in fleet.robots.iter().enumerate() {
             if robot.is_some_and(|r| r != id) {
@@ -363,41 +401,48 @@ impl Config {
                     path: template.clone(),
                     message: format!("a run of fleet {}: cannot read: {e}", path.display()),
                 })?;
-                let mut text = t
-                    .replace("{robot}", id)
-                    .replace("{index}", &index.to_string());
-                if text.contains("{port}") {
-                    let Some(base) = fleet.port else {
-                        return Err(PipelineError::Config {
-                            path: template.clone(),
-                            message: format!(
-                                "{{port}} is used, and fleet {} sets no `port`",
-                                path.display()
-                            ),
-                        });
-                    };
+                // The values go into the template's strings, never into its TOML: a value
+                // cannot add a field or an argument.
+                let mut values: Vec<(String, String)> = vec![
+                    ("{robot}".into(), id.clone()),
+                    ("{index}".into(), index.to_string()),
+                    ("{fleet}".into(), fleet_name.clone()),
+                ];
+                if let Some(base) = fleet.port {
                     let port = u16::try_from(base as usize + index)
                         .map_err(|_| bad(format!("port {base} + {index} is above 65535")))?;
-                    text = text.replace("{port}", &port.to_string());
+                    values.push(("{port}".into(), port.to_string()));
                 }
                 for (k, v) in &fleet.vars {
-                    text = text.replace(&format!("{{{k}}}"), v);
+                    values.push((format!("{{{k}}}"), v.clone()));
                 }
-                if let Some(name) = unfilled(&text) {
-                    return Err(PipelineError::Config {
-                        path: template.clone(),
-                        message: format!(
+                let in_template = |message: String| PipelineError::Config {
+                    path: template.clone(),
+                    message,
+                };
+                let mut table: toml::Table = toml::from_str(&t)
+                    .map_err(|e| in_template(format!("a run of fleet {}: {e}", path.display())))?;
+                let mut unfilled_name = None;
+                fill(&mut table, &values, &mut unfilled_name);
+                if let Some(name) = unfilled_name {
+                    return Err(in_template(if name == "port" {
+                        format!(
+                            "{{port}} is used, and fleet {} sets no `port`",
+                            path.display()
+                        )
+                    } else {
+                        format!(
                             "{{{name}}} is used, and fleet {} sets no vars.{name}",
                             path.display()
-                        ),
-                    });
+                        )
+                    }));
                 }
                 let member = Member {
                     fleet: path.to_path_buf(),
                     robot: id.clone(),
                     index,
                 };
-                out.push(Config::parse(&template, root, &text, Some(member))?);
+                out.push(Config::parse_table(&template, root, table, Some(member))?);
             }
         }
         // One bus and one run directory per run: two that share one would mix their robots.
@@ -426,6 +471,43 @@ impl Config {
         text: &str,
         member: Option<Member>,
     ) -> Result<Config, PipelineError> {
+        let c: Config = toml::from_str(text).map_err(|e| PipelineError::Config {
+            path: path.to_path_buf(),
+            message: e.to_string(),
+        })?;
+        Config::check(c, path, root, member)
+    }
+
+    /// [`Config::parse`] of a fleet's run: its template's table with the robot's values in.
+    fn parse_table(
+        path: &Path,
+        root: &Path,
+        table: toml::Table,
+        member: Option<Member>,
+    ) -> Result<Config, PipelineError> {
+        let c: Config = table
+            .try_into()
+            .map_err(|e: toml::de::Error| PipelineError::Config {
+                path: path.to_path_buf(),
+                message: format!(
+                    "(robot {} of fleet {}) {}",
+                    member.as_ref().map_or("?", |m| m.robot.as_str()),
+                    member
+                        .as_ref()
+                        .map_or(String::new(), |m| m.fleet.display().to_string()),
+                    e.message()
+                ),
+            })?;
+        Config::check(c, path, root, member)
+    }
+
+    /// The checks of a parsed config.
+    fn check(
+        mut c: Config,
+        path: &Path,
+        root: &Path,
+        member: Option<Member>,
+    ) -> Result<Config, PipelineError> {
         let bad = |message: String| PipelineError::Config {
             path: path.to_path_buf(),
             message: match &member {
@@ -437,7 +519,6 @@ impl Config {
                 None => message,
             },
         };
-        let mut c: Config = toml::from_str(text).map_err(|e| bad(e.to_string()))?;
         c.member = member.clone();
         c.path = path.to_path_buf();
         c.root = root.to_path_buf();
@@ -510,7 +591,16 @@ impl Config {
                 let root = std::fs::canonicalize(&self.root).unwrap_or_else(|_| self.root.clone());
                 let config =
                     std::fs::canonicalize(&self.path).unwrap_or_else(|_| self.path.clone());
-                let robot = self.member.as_ref().map_or("", |m| m.robot.as_str());
+                // A fleet's run: the fleet file and the robot too (one template, many runs).
+                let robot = self
+                    .member
+                    .as_ref()
+                    .map(|m| {
+                        let fleet =
+                            std::fs::canonicalize(&m.fleet).unwrap_or_else(|_| m.fleet.clone());
+                        format!("{}\n{}", fleet.display(), m.robot)
+                    })
+                    .unwrap_or_default();
                 let h = echoloc_schemas::shm::fnv1a(
                     format!("{}\n{}{}", root.display(), config.display(), {
                         if robot.is_empty() {
@@ -650,6 +740,31 @@ mod tests {
         let one = fleet(f, TEMPLATE, Some("b-2")).unwrap();
         assert_eq!(one.len(), 1);
         assert_eq!(one[0].member.as_ref().unwrap().index, 2);
+        // A value goes into a string as it is: it cannot add an argument or a field.
+        let sneaky = f.replace("host = \"h\"", "host = '1\", \"--no-truth'");
+        let runs = fleet(&sneaky, TEMPLATE, None).unwrap();
+        assert_eq!(runs[0].services[0].args.len(), 5);
+        assert_eq!(runs[0].services[0].args[4], "1\", \"--no-truth");
+    }
+
+    #[test]
+    fn two_fleet_files_of_one_template_keep_their_runs_apart() {
+        let dir = tempfile::tempdir().unwrap();
+        std::fs::create_dir_all(dir.path().join("fleet")).unwrap();
+        std::fs::write(
+            dir.path().join("fleet/run.toml"),
+            TEMPLATE.replace("run/{robot}", "run/{fleet}/{robot}"),
+        )
+        .unwrap();
+        let text = "[fleet]\nrobots = [\"a\"]\nruns = [\"fleet/run.toml\"]\nport = 1\nvars = { host = \"h\" }\n";
+        let load = |name: &str| {
+            let p = dir.path().join(name);
+            std::fs::write(&p, text).unwrap();
+            Config::load_all(&p, dir.path(), None).unwrap().remove(0)
+        };
+        let (one, two) = (load("one.toml"), load("two.toml"));
+        assert!(one.run_dir().ends_with("run/one/a") && two.run_dir().ends_with("run/two/a"));
+        assert_ne!(one.prefix(), two.prefix());
     }
 
     #[test]
@@ -694,6 +809,19 @@ mod tests {
                 TEMPLATE,
                 None,
                 "{host} is used, and fleet",
+            ),
+            (
+                f("[\"-help\"]", "port = 1\n"),
+                TEMPLATE,
+                None,
+                "not starting with '-'",
+            ),
+            (
+                "[fleet]\nrobots = [\"a\"]\nruns = [\"fleet/run.toml\", \"fleet/run.toml\"]\nport = 1\n"
+                    .to_string(),
+                TEMPLATE,
+                None,
+                "runs lists fleet/run.toml twice",
             ),
             (
                 f("[\"a\"]", "port = 1\nvars = { robot = \"x\" }\n"),

@@ -243,7 +243,20 @@ fn run() -> anyhow::Result<()> {
             // (an importer for its exporter, a lossless exporter for its importer).
             let mut started = Vec::new();
             let mut failed = None;
+            let fleet = all.iter().any(|c| c.member.is_some());
             for c in &all {
+                // A fleet's `up` fills in what is not running (a run whose supervisor died is
+                // adopted) and leaves the runs that are.
+                if fleet {
+                    if let Some(st) = supervisor::read_state(c)?.filter(|s| s.supervisor_alive()) {
+                        println!(
+                            "pipeline {}: already running (supervisor pid {})",
+                            run_name(c),
+                            st.supervisor_pid
+                        );
+                        continue;
+                    }
+                }
                 match up_start(c, &bin_dir, timeout) {
                     Ok(s) => started.push((c, s)),
                     Err(e) => {
@@ -265,7 +278,7 @@ fn run() -> anyhow::Result<()> {
             }
             if let Some(e) = failed {
                 // A fleet comes up whole or not at all: the other runs this `up` started stop.
-                if all.len() > 1 {
+                if fleet {
                     for c in up.iter().rev() {
                         let _ = supervisor::stop(c, &bin_dir, Duration::from_secs(120));
                         println!("pipeline {}: stopped", run_name(c));
@@ -273,7 +286,7 @@ fn run() -> anyhow::Result<()> {
                 }
                 return Err(e);
             }
-            if all.len() > 1 {
+            if fleet {
                 println!(
                     "fleet {}: {} runs up",
                     config_path(&root, config).display(),

@@ -876,6 +876,10 @@ fn record_loop(
         for s in subs.iter_mut() {
             s.reconnect_if_orphaned(node)?;
         }
+        // The gaps so far, for `status` while it runs (not only in the report at its end).
+        for s in subs.iter() {
+            seg.record.gaps(s.port(), &s.gaps());
+        }
         seg.record.heartbeat();
         // Look often while topics are appearing, then back off.
         interval = if subs.len() > known {

@@ -166,7 +166,6 @@ impl Outgoing {
             while {
                 self.settle();
                 self.resend_to_joined()?;
-                self.importers.check()?;
                 self.unacked.len() >= MAX_UNACKNOWLEDGED
             } {
                 if bus::terminating() {

@@ -118,6 +118,7 @@ fn find_exporter(
     let k = meta_key(robot_id);
     let start = Instant::now();
     loop {
+        let asked = Instant::now();
         let replies = session
             .get(k.clone())
             .consolidation(zenoh::query::ConsolidationMode::None)
@@ -171,6 +172,11 @@ fn find_exporter(
         if bus::terminating() {
             return Ok(None);
         }
+        // A query nobody can answer ends at once: ask again at most twice a second, not in a
+        // loop that takes a core.
+        if let Some(rest) = Duration::from_millis(500).checked_sub(asked.elapsed()) {
+            std::thread::sleep(rest);
+        }
     }
 }
 
@@ -210,6 +216,20 @@ fn alone(
         meta = again;
     }
     Ok(Some(meta))
+}
+
+/// A gap in a lossless import: what the exporter put before `seq` went to another importer,
+/// or this one joined a stream already under way (its predecessor's, or another's). Published,
+/// it would make B's lossless run silently incomplete, so the import ends instead.
+fn lossless_gap(robot_id: &str, what: Carried, seq: u64, missing: u64) -> BridgeError {
+    BridgeError::Remote {
+        key: key(robot_id, what),
+        message: format!(
+            "lossless: the {missing} messages before seq {seq} never reached this import (another \
+             importer of the robot acknowledged them, or this import joined a stream already \
+             under way); a lossless run cannot go on with a gap"
+        ),
+    }
 }
 
 /// Runs until SIGINT/SIGTERM.
@@ -426,6 +446,19 @@ pub fn run(settings: &ImportSettings) -> Result<ImportReport, BridgeError> {
         meta.truth
             .map(|t| resumed_after.map_or(t.first_seq, |s| s + 1)),
     );
+    // A resumed import goes on counting its predecessor's gaps, as its ports go on counting
+    // its messages.
+    if resumed_after.is_some() {
+        let seed = |g: &mut GapCounter, (gaps, missing, duplicates): (u64, u64, u64)| {
+            g.gaps = gaps;
+            g.missing = missing;
+            g.duplicates = duplicates;
+        };
+        seed(&mut frame_gaps, out.record().recorded_gaps(link_ports.0));
+        if let Some(p) = link_ports.1 {
+            seed(&mut truth_gaps, out.record().recorded_gaps(p));
+        }
+    }
     let mut acked = (None::<u64>, None::<u64>);
     let mut last_report = Instant::now();
     let mut stopping = false;
@@ -458,6 +491,14 @@ pub fn run(settings: &ImportSettings) -> Result<ImportReport, BridgeError> {
                         r.count(link_ports.0, f.seq, f.stamp_ns);
                         r.gaps(link_ports.0, &frame_gaps);
                         if let SeqEvent::Gap { missing } = event {
+                            if lossless {
+                                return Err(lossless_gap(
+                                    &c.robot_id,
+                                    Carried::Sensors,
+                                    f.seq,
+                                    missing,
+                                ));
+                            }
                             tracing::warn!(
                                 missing,
                                 seq = f.seq,
@@ -490,6 +531,14 @@ pub fn run(settings: &ImportSettings) -> Result<ImportReport, BridgeError> {
                             r.gaps(p, &truth_gaps);
                         }
                         if let SeqEvent::Gap { missing } = event {
+                            if lossless {
+                                return Err(lossless_gap(
+                                    &c.robot_id,
+                                    Carried::Truth,
+                                    t.seq,
+                                    missing,
+                                ));
+                            }
                             tracing::warn!(
                                 missing,
                                 seq = t.seq,

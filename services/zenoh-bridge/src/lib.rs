@@ -127,11 +127,13 @@ impl Carried {
     }
 }
 
-/// Checks a robot id: 1 to 64 lowercase letters, digits and `-` (it is a key chunk, and it
-/// must not contain Zenoh's `*`, `$`, `?`, `#`, `/` or a leading `@`).
+/// Checks a robot id: 1 to 64 lowercase letters, digits and `-`, not first (it is a key chunk,
+/// and it must not contain Zenoh's `*`, `$`, `?`, `#`, `/` or a leading `@`; and a command
+/// line flag's value).
 pub fn check_robot_id(id: &str) -> Result<(), BridgeError> {
     let ok = !id.is_empty()
         && id.len() <= 64
+        && !id.starts_with('-')
         && id
             .bytes()
             .all(|b| b.is_ascii_lowercase() || b.is_ascii_digit() || b == b'-');
@@ -140,7 +142,9 @@ pub fn check_robot_id(id: &str) -> Result<(), BridgeError> {
     } else {
         Err(BridgeError::Setting {
             field: "robot-id",
-            message: format!("'{id}': expected 1 to 64 lowercase letters, digits and '-'"),
+            message: format!(
+                "'{id}': expected 1 to 64 lowercase letters, digits and '-', not starting with '-'"
+            ),
         })
     }
 }
@@ -497,6 +501,7 @@ mod tests {
             "a b",
             "e$",
             &"x".repeat(65),
+            "-help",
         ] {
             let e = check_robot_id(bad).unwrap_err().to_string();
             assert!(
