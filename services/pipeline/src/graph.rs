@@ -50,7 +50,9 @@ impl Graph {
                 message: format!("service '{}': {message}", s.name),
             };
             let node = match s.bin {
-                Bin::EpuckSim | Bin::Replay => Node {
+                // A source of a robot's raw stream; the importer's is a remote robot's (its
+                // truth unless the remote has none, which the importer checks).
+                Bin::EpuckSim | Bin::Replay | Bin::ZenohImport => Node {
                     inputs: vec![],
                     outputs: raw_stream(s),
                     observer: false,
@@ -59,14 +61,6 @@ impl Graph {
                 Bin::EpuckBridge => Node {
                     inputs: vec![],
                     outputs: vec![topic::sensors().name().into()],
-                    observer: false,
-                    ratio: 1,
-                },
-                // A remote robot's raw stream, this run's source (its truth unless the remote
-                // has none, which the importer checks).
-                Bin::ZenohImport => Node {
-                    inputs: vec![],
-                    outputs: raw_stream(s),
                     observer: false,
                     ratio: 1,
                 },

@@ -971,23 +971,9 @@ pub fn services_on_prefix(iox_prefix: &str) -> Result<Vec<String>, PipelineError
     Ok(names)
 }
 
-/// Starts the detached supervisor (which inherits `lock`) and waits, at most `timeout`, until
-/// every service is healthy (or a finite one finished). If one fails, or the time runs out,
-/// it stops the run and returns what went wrong: each service that is not well, why, and the
-/// last lines of its log.
-pub fn start(
-    c: &Config,
-    exe: &Path,
-    bin_dir: &Path,
-    timeout: Duration,
-    lock: PrefixLock,
-    adopt: bool,
-) -> Result<State, PipelineError> {
-    spawn_supervisor(c, exe, bin_dir, timeout, lock, adopt)?.wait(c)
-}
-
-/// A supervisor started by [`spawn_supervisor`] and not yet seen healthy: several runs (a fleet's, whose runs wait
-/// for each other across Zenoh) start all at once, then each is waited for.
+/// A supervisor started by [`spawn_supervisor`] and not yet seen healthy: several runs (a
+/// fleet's, whose runs wait for each other across Zenoh) start all at once, then each is
+/// waited for.
 pub struct Starting {
     child: Child,
     log_path: PathBuf,
@@ -996,7 +982,8 @@ pub struct Starting {
     adopt: bool,
 }
 
-/// The first half of [`start`]: the supervisor is started; [`Starting::wait`] is the rest.
+/// Starts the detached supervisor (which inherits `lock`); [`Starting::wait`] waits for its
+/// services, at most `timeout` from now.
 pub fn spawn_supervisor(
     c: &Config,
     exe: &Path,
@@ -1064,7 +1051,9 @@ pub fn spawn_supervisor(
 }
 
 impl Starting {
-    /// Waits until every service of `c`'s run is healthy (see [`start`]).
+    /// Waits, at most until the deadline, until every service of `c`'s run is healthy (or a
+    /// finite one finished). If one fails, or the time runs out, it stops the run and returns
+    /// what went wrong: each service that is not well, why, and the last lines of its log.
     pub fn wait(self, c: &Config) -> Result<State, PipelineError> {
         let Starting {
             mut child,

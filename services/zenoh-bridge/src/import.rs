@@ -282,8 +282,8 @@ pub fn run(settings: &ImportSettings) -> Result<ImportReport, BridgeError> {
         "exporter",
     )?;
     let two_exporters = || -> Result<(), BridgeError> {
-        let now = exporters.now();
-        if now.len() > 1 {
+        if exporters.len() > 1 {
+            let now = exporters.now();
             return Err(BridgeError::Remote {
                 key: crate::exporter_tokens(&c.robot_id),
                 message: format!(

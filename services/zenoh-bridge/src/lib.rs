@@ -241,6 +241,19 @@ impl Tokens {
         })
     }
 
+    /// How many sessions are there now.
+    pub fn len(&self) -> usize {
+        self.sessions
+            .lock()
+            .unwrap_or_else(|e| e.into_inner())
+            .len()
+    }
+
+    /// Whether none is.
+    pub fn is_empty(&self) -> bool {
+        self.len() == 0
+    }
+
     /// The sessions there now.
     pub fn now(&self) -> Vec<String> {
         let set = self.sessions.lock().unwrap_or_else(|e| e.into_inner());
