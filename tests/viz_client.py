@@ -2,8 +2,10 @@
 spec): connects to echoloc's `viz`, checks what it advertises, subscribes to everything for a
 while and prints, as JSON, what it received (for tests/tests/viz.rs to judge).
 
-usage: viz_client.py URL SECONDS [--stall]
+usage: viz_client.py URL SECONDS [--stall] [--robots ID,ID...]
   --stall: subscribe to everything, then read nothing for SECONDS (a client that stalls).
+  --robots: a fleet's viz: each robot's topics are expected under /ID/, and the frame
+            transforms on /tf.
 """
 import asyncio
 import json
@@ -47,9 +49,9 @@ async def stall(url, seconds):
         print(json.dumps({"subscribed": subscribed}))
 
 
-async def main(url, seconds):
+async def main(url, seconds, robots):
     out = {"subprotocol": None, "channels": {}, "counts": {}, "sensors": [], "texts": {},
-           "json": {}}
+           "json": {}, "frames": {}}
     # Per topic: received (wall, ns) minus the message's log time, which viz sets as it takes
     # the message off the bus; for sensor frames stamped in Unix time (hardware), received
     # minus the sensing stamp too.
@@ -94,19 +96,22 @@ async def main(url, seconds):
                 if stamp > 10**18:
                     from_sensing.append(received - stamp)
             out["counts"][topic] = out["counts"].get(topic, 0) + 1
-            if topic == "/echoloc/sensors" and len(out["sensors"]) < 50:
+            # Sensor frames: the run's own (/echoloc/sensors), or a fleet robot's
+            # (/ID/echoloc/sensors), in "frames" by topic.
+            kept = out["frames"].setdefault(topic, []) if topic.endswith("/echoloc/sensors") else None
+            if kept is not None and len(kept) < 50:
                 # CDR: 4-byte header, then the fields in order (little endian).
                 assert data[:4] == b"\x00\x01\x00\x00", data[:4]
                 seq, stamp, n_ranges, n_actuators = struct.unpack_from("<QQII", data, 4)
                 values = struct.unpack_from("<36f", data, 28)
-                out["sensors"].append({"seq": seq, "stamp_ns": stamp, "hex": data.hex(),
-                                       "ranges": values[:n_ranges],
-                                       "actuators": values[n_ranges:n_ranges + n_actuators]})
+                kept.append({"seq": seq, "stamp_ns": stamp, "hex": data.hex(),
+                             "ranges": values[:n_ranges],
+                             "actuators": values[n_ranges:n_ranges + n_actuators]})
             if channels[subscribed[sid]].get("encoding") == "json":
                 kept = out["json"].setdefault(topic, [])
                 if len(kept) < 50:
                     kept.append(json.loads(data))
-            if topic.startswith("/world/"):
+            if "/world/" in topic or topic == "/tf":
                 # The printable strings of a SceneUpdate: entity ids, names, labels.
                 text = "".join(chr(b) if 32 <= b < 127 else "\n" for b in data)
                 words = [w for w in text.split("\n") if len(w) >= 3]
@@ -114,7 +119,12 @@ async def main(url, seconds):
                 for w in words:
                     if w not in seen and len(seen) < 400:
                         seen.append(w)
-    missing = {t: s for t, s in WANT.items() if out["channels"].get(t, {}).get("schemaName") != s}
+    out["sensors"] = out["frames"].get("/echoloc/sensors", [])
+    want = dict(WANT)
+    if robots:
+        want = {f"/{r}{t}": s for r in robots for t, s in WANT.items()}
+        want["/tf"] = "foxglove.FrameTransforms"
+    missing = {t: s for t, s in want.items() if out["channels"].get(t, {}).get("schemaName") != s}
     out["missing"] = missing
     out["latency_ms"] = {t: stats(v) for t, v in from_viz.items()}
     out["sensed_to_client_ms"] = stats(from_sensing)
@@ -131,7 +141,9 @@ def stats(ns):
 
 
 if __name__ == "__main__":
-    if "--stall" in sys.argv[3:]:
+    rest = sys.argv[3:]
+    if "--stall" in rest:
         asyncio.run(stall(sys.argv[1], float(sys.argv[2])))
     else:
-        asyncio.run(main(sys.argv[1], float(sys.argv[2])))
+        robots = rest[rest.index("--robots") + 1].split(",") if "--robots" in rest else []
+        asyncio.run(main(sys.argv[1], float(sys.argv[2]), robots))

@@ -405,9 +405,15 @@ impl<T: Message> Topic<T> {
 
     /// Whether the topic's publish-subscribe service exists now.
     pub fn exists(&self, node: &Node<ipc::Service>) -> Result<bool, BusError> {
+        self.exists_in(node.config())
+    }
+
+    /// Whether the topic's service exists on the bus of `config`, looked up without a node
+    /// (an observer that holds no node on a bus until there is something to see).
+    pub fn exists_in(&self, config: &Config) -> Result<bool, BusError> {
         ipc::Service::does_exist(
             &self.service_name()?,
-            node.config(),
+            config,
             MessagingPattern::PublishSubscribe,
         )
         .map_err(|e| BusError::Service {

@@ -196,8 +196,19 @@ fn fields(definition: &str) -> Vec<String> {
 
 /// Checks a shipped layout against what viz serves for `robot`: every path a topic and field
 /// viz serves (`/echoloc/sensors/named.values.<name>` one of its values), every
-/// `/echoloc/sensors.value[k]` labelled as the robot names value k; the number of paths.
-fn check_layout(file: &str, robot: &echoloc_schemas::Robot) -> usize {
+/// `/echoloc/sensors.value[k]` labelled as the robot names value k; the number of paths. With
+/// `fleet`, a fleet viz's layout: every topic is one of those under a robot's id (`/<id>/…`).
+fn check_layout(file: &str, robot: &echoloc_schemas::Robot, fleet: &[&str]) -> usize {
+    let strip = |topic: &str| -> String {
+        if fleet.is_empty() {
+            return topic.to_string();
+        }
+        fleet
+            .iter()
+            .find_map(|id| topic.strip_prefix(&format!("/{id}")))
+            .unwrap_or_else(|| panic!("{file}: {topic} is under no robot's id {fleet:?}"))
+            .to_string()
+    };
     use echoloc_schemas::{Message, Prediction, SensorFrame, Truth};
     let text = std::fs::read_to_string(root().join(file)).unwrap();
     let layout: serde_json::Value = serde_json::from_str(&text).unwrap();
@@ -254,6 +265,8 @@ fn check_layout(file: &str, robot: &echoloc_schemas::Robot) -> usize {
         for p in panel["paths"].as_array().into_iter().flatten() {
             let value = p["value"].as_str().unwrap();
             let (topic, field) = value.split_once('.').unwrap();
+            let topic = strip(topic);
+            let topic = topic.as_str();
             // A sensor value's label is the name the robot's description gives it.
             if let Some(k) = field.strip_prefix("value[") {
                 let k: usize = k.trim_end_matches(']').parse().unwrap();
@@ -279,6 +292,7 @@ fn check_layout(file: &str, robot: &echoloc_schemas::Robot) -> usize {
             .into_iter()
             .flat_map(|o| o.keys())
         {
+            let topic = strip(topic);
             assert!(
                 [
                     echoloc_scene::SCENE_TOPIC,
@@ -297,12 +311,26 @@ fn check_layout(file: &str, robot: &echoloc_schemas::Robot) -> usize {
 fn the_foxglove_layouts_show_only_topics_and_fields_viz_serves() {
     use echoloc_schemas::Robot;
     assert_eq!(
-        check_layout("deploy/foxglove-layout.json", &Robot::epuck(0.15).unwrap()),
+        check_layout(
+            "deploy/foxglove-layout.json",
+            &Robot::epuck(0.15).unwrap(),
+            &[]
+        ),
         18
     );
     assert_eq!(
-        check_layout("deploy/foxglove-layout-sinar.json", &Robot::sinar()),
+        check_layout("deploy/foxglove-layout-sinar.json", &Robot::sinar(), &[]),
         10
+    );
+    // deploy/fleet.toml's viz: the four robots' maps and accuracies.
+    let fleet = ["epuck-1", "epuck-2", "epuck-3", "epuck-4"];
+    assert_eq!(
+        check_layout(
+            "deploy/foxglove-layout-fleet.json",
+            &Robot::epuck(0.15).unwrap(),
+            &fleet
+        ),
+        8
     );
 }
 
@@ -465,5 +493,240 @@ fn the_shipped_sinar_config_bootstraps_runs_live_and_names_its_values_in_foxglov
     for seg in &live {
         let rec = echoloc_schemas::recording::Recording::open(seg).unwrap();
         assert_eq!(rec.robot().unwrap(), robot, "{}", seg.display());
+    }
+}
+
+/// The frames a Foxglove client saw on `topic` equal the bytes `recording` holds of the same
+/// seqs (at least `min` compared); how many of them the recording had.
+fn assert_frames_are_recorded(got: &serde_json::Value, topic: &str, recording: &Path, min: usize) {
+    let frames = read_segments(&segments(recording), &topic::sensors())
+        .unwrap()
+        .messages;
+    let mut buf = Vec::new();
+    let mut compared = 0;
+    for s in got["frames"][topic].as_array().unwrap() {
+        let seq = s["seq"].as_u64().unwrap();
+        if let Some(f) = frames.iter().find(|f| f.seq == seq) {
+            encode_into(f, &mut buf);
+            assert_eq!(s["hex"].as_str().unwrap(), hex(&buf), "{topic} seq {seq}");
+            compared += 1;
+        }
+    }
+    assert!(compared >= min, "{topic}: {compared} frames compared");
+}
+
+#[test]
+fn one_viz_shows_every_robot_of_a_fleet_under_its_id_and_outlives_a_robots_restart() {
+    let dir = tempfile::tempdir().unwrap();
+    let root = dir.path();
+    let (model, _) = model(root);
+    std::fs::create_dir_all(root.join("fleet")).unwrap();
+    // Robot k's run is on prefix <base>k_, the fleet's viz on its own.
+    let (base, viz_prefix) = (Prefix::new("vizfleet"), Prefix::new("vizfleetv"));
+    let robot_prefixes: Vec<Prefix> = (1..=2)
+        .map(|k| Prefix(format!("{}{k}_", base.name())))
+        .collect();
+    std::fs::write(
+        root.join("fleet/robot.toml"),
+        format!(
+            r#"prefix = "{{base}}{{index}}"
+run_dir = "run/{{robot}}"
+
+[[service]]
+name = "recorder"
+bin = "recorder"
+args = ["--out", "{{out}}/{{robot}}-{{time}}.mcap"]
+
+[[service]]
+name = "reservoir-locations"
+bin = "reservoir"
+task = "locations"
+model = "{model}"
+
+[[service]]
+name = "downsampler-10"
+bin = "downsampler"
+args = ["--d-t", "10"]
+
+[[service]]
+name = "sim"
+bin = "epuck-sim"
+args = ["--world", "p2", "--seed", "{{index}}", "--delivery", "live"]
+"#,
+            model = model.display()
+        ),
+    )
+    .unwrap();
+    std::fs::write(
+        root.join("fleet/viz.toml"),
+        r#"prefix = "{viz_prefix}"
+run_dir = "run/{fleet}/viz"
+
+[[service]]
+name = "viz"
+bin = "viz"
+args = ["--port", "0", "--scene-every-s", "0.5"]
+"#,
+    )
+    .unwrap();
+    let fleet = root.join("fleet.toml");
+    std::fs::write(
+        &fleet,
+        format!(
+            r#"[fleet]
+robots = ["viz-a", "viz-b"]
+runs = ["fleet/robot.toml"]
+once = ["fleet/viz.toml"]
+vars = {{ base = "{}", viz_prefix = "{}", out = "{}" }}
+"#,
+            base.name(),
+            viz_prefix.name(),
+            root.display()
+        ),
+    )
+    .unwrap();
+    let f = fleet.to_str().unwrap();
+    // However the test ends, the fleet's detached supervisors and services stop.
+    struct Down<'a>(&'a Path, &'a str);
+    impl Drop for Down<'_> {
+        fn drop(&mut self) {
+            let _ = run(pipeline(self.0, &["down", self.1]), LONG);
+        }
+    }
+    let _down = Down(root, f);
+    let (st, so, se) = run(pipeline(root, &["up", f]), LONG);
+    assert!(st.success(), "{so}{se}");
+    assert!(
+        so.contains("(the whole fleet)") && so.contains("3 runs up"),
+        "{so}"
+    );
+    let (st, so, _) = run(pipeline(root, &["status", f, "--sample-s", "0"]), LONG);
+    assert!(st.success(), "{so}");
+    let shows = format!(
+        "viz shows every robot: viz-a (prefix {}), viz-b (prefix {})",
+        robot_prefixes[0].name(),
+        robot_prefixes[1].name()
+    );
+    assert!(so.contains(&shows), "{shows}\n{so}");
+
+    let port = viz_port(&root.join("run/fleet/viz"), LONG);
+    let (st, so, se) = viz_client(port, 6, &["--robots", "viz-a,viz-b"], LONG);
+    assert!(st.success(), "viz_client.py: {se}");
+    let got: serde_json::Value = serde_json::from_str(so.trim()).unwrap();
+    // Each robot's topics under its id (the client checks every schema), and the layout.
+    assert_eq!(got["missing"], serde_json::json!({}), "{got}");
+    let count = |t: &str| got["counts"][t].as_u64().unwrap_or(0);
+    for id in ["viz-a", "viz-b"] {
+        assert!(
+            count(&format!("/{id}/echoloc/sensors")) >= 30,
+            "{id}: {got}"
+        );
+        assert!(count(&format!("/{id}/world/robot")) >= 30, "{id}: {got}");
+        assert!(
+            count(&format!("/{id}/world/prediction")) >= 3,
+            "{id}: {got}"
+        );
+        assert!(
+            count(&format!("/{id}/echoloc/accuracy/locations")) >= 3,
+            "{id}: {got}"
+        );
+        // Its robot is labelled with its id; its map and robot are in its own frame.
+        let robot = got["texts"][format!("/{id}/world/robot")].to_string();
+        assert!(robot.contains(id), "{robot}");
+    }
+    assert!(
+        count("/echoloc/sensors") == 0,
+        "no robot under the run's own names: {got}"
+    );
+    let tf = got["texts"]["/tf"].to_string();
+    assert!(
+        tf.contains("world") && tf.contains("viz-a") && tf.contains("viz-b"),
+        "{tf}"
+    );
+
+    // Robot b's run stops: viz lets go of its bus (b's prefix leaves no file) and stays up.
+    let (st, so, se) = run(pipeline(root, &["down", f, "--robot", "viz-b"]), LONG);
+    assert!(st.success(), "{so}{se}");
+    assert!(
+        robot_prefixes[1].shm_files().is_empty(),
+        "{:?}",
+        robot_prefixes[1].shm_files()
+    );
+    let recording = |id: &str| -> Vec<std::path::PathBuf> {
+        let mut v: Vec<_> = std::fs::read_dir(root)
+            .unwrap()
+            .flatten()
+            .map(|e| e.path())
+            .filter(|p| {
+                let n = p.file_name().unwrap().to_string_lossy().into_owned();
+                n.starts_with(&format!("{id}-")) && n.ends_with(".mcap")
+            })
+            .collect();
+        v.sort();
+        v
+    };
+    // What Foxglove saw of each robot is what that robot's recorder recorded, not the other's.
+    let b_first = recording("viz-b");
+    assert_eq!(b_first.len(), 1, "{b_first:?}");
+    assert_frames_are_recorded(&got, "/viz-b/echoloc/sensors", &b_first[0], 10);
+
+    // Back up: the same viz shows it again.
+    let (st, so, se) = run(pipeline(root, &["up", f, "--robot", "viz-b"]), LONG);
+    assert!(st.success(), "{so}{se}");
+    let mut again = serde_json::Value::Null;
+    wait_until("viz showing robot b again", LONG, || {
+        let (st, so, _) = viz_client(port, 2, &["--robots", "viz-a,viz-b"], LONG);
+        again = serde_json::from_str(so.trim()).unwrap_or_default();
+        st.success()
+            && again["counts"]["/viz-b/echoloc/sensors"]
+                .as_u64()
+                .unwrap_or(0)
+                >= 5
+    });
+    let (st, so, _) = run(pipeline(root, &["status", f, "--sample-s", "0"]), LONG);
+    assert!(st.success(), "{so}");
+    assert!(
+        line_with(&so, "  viz   ").is_some_and(|l| l.contains("healthy")),
+        "{so}"
+    );
+
+    let (st, so, se) = run(pipeline(root, &["down", f]), LONG);
+    assert!(st.success(), "{so}{se}");
+    assert_eq!(so.matches(": stopped").count(), 3, "{so}");
+    let a = recording("viz-a");
+    assert_eq!(a.len(), 1, "{a:?}");
+    assert_frames_are_recorded(&got, "/viz-a/echoloc/sensors", &a[0], 10);
+    let b = recording("viz-b");
+    assert_eq!(b.len(), 2, "{b:?}");
+    assert_frames_are_recorded(&again, "/viz-b/echoloc/sensors", &b[1], 3);
+    for p in robot_prefixes.iter().chain([&viz_prefix]) {
+        assert!(p.shm_files().is_empty(), "{:?}", p.shm_files());
+    }
+}
+
+#[test]
+fn a_robot_given_twice_or_malformed_is_refused_by_name() {
+    let p = Prefix::new("vizbad");
+    for (args, code, says) in [
+        (
+            vec!["--robot", "a=x1_", "--robot", "a=x2_"],
+            1,
+            "--robot a=x1_ and --robot a=x2_: each robot needs its own id and prefix",
+        ),
+        (
+            vec!["--robot", "a=x1_", "--robot", "b=x1_"],
+            1,
+            "--robot a=x1_ and --robot b=x1_",
+        ),
+        (vec!["--robot", "a"], 2, "'a': expected ID=IOX_PREFIX"),
+        (vec!["--robot", "A=x"], 2, "robot id 'A'"),
+    ] {
+        let mut cmd = std::process::Command::new(bin("viz"));
+        cmd.args(["--iox-prefix", &p.0, "--port", "0", "--duration-s", "5"])
+            .args(&args);
+        let (st, so, se) = run(cmd, LONG);
+        assert_eq!(st.code(), Some(code), "{args:?}: {so}{se}");
+        assert!(se.contains(says), "{args:?}: {se}");
+        assert!(!se.contains("panicked"), "{se}");
     }
 }

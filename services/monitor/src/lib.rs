@@ -36,6 +36,8 @@ pub struct Settings {
     pub window: usize,
     /// Stop after this long (`None`: at SIGINT/SIGTERM).
     pub duration: Option<Duration>,
+    /// The robot's id in its fleet, shown with its description (the stream does not carry it).
+    pub robot_id: Option<String>,
 }
 
 impl Default for Settings {
@@ -45,6 +47,7 @@ impl Default for Settings {
             interval: Duration::from_secs(1),
             window: 1000,
             duration: None,
+            robot_id: None,
         }
     }
 }
@@ -83,6 +86,8 @@ pub struct TaskFigures {
 /// Everything the monitor shows.
 #[derive(Debug, Clone, Default, serde::Serialize)]
 pub struct Figures {
+    /// The robot's id in its fleet, if it is a fleet's.
+    pub robot_id: Option<String>,
     /// The robot the frames are from (its description's summary), once the sensor topic is
     /// there.
     pub robot: Option<String>,
@@ -284,10 +289,12 @@ impl Monitor {
 pub fn render(f: &Figures) -> String {
     let pct =
         |v: Option<f64>| v.map_or("    –  ".to_string(), |v| format!("{:5.1} %", v * 100.0));
-    let mut s = f
-        .robot
-        .as_ref()
-        .map_or(String::new(), |r| format!("robot {r}\n"));
+    let mut s = match (&f.robot_id, &f.robot) {
+        (Some(id), Some(r)) => format!("robot {id}: {r}\n"),
+        (Some(id), None) => format!("robot {id}\n"),
+        (None, Some(r)) => format!("robot {r}\n"),
+        (None, None) => String::new(),
+    };
     s += &format!(
         "sensors {:7.1} Hz  {} frames, {} gaps ({} missing)   truth {}\n",
         f.sensor_rate_hz, f.sensors, f.sensor_gaps, f.sensor_missing, f.truth
@@ -327,6 +334,7 @@ pub fn run(settings: &Settings, mut show: impl FnMut(&Figures)) -> Result<Figure
     let config = bus::config(settings.iox_prefix.as_deref())?;
     let node = bus::node(&config, "monitor")?;
     let mut monitor = Monitor::new(settings.window);
+    monitor.figures.robot_id.clone_from(&settings.robot_id);
     let mut sensors: Option<Subscriber<SensorFrame>> = None;
     let mut truth: Option<Subscriber<Truth>> = None;
     let mut preds: Vec<(Task, Subscriber<Prediction>)> = Vec::new();
@@ -454,6 +462,19 @@ pub fn run(settings: &Settings, mut show: impl FnMut(&Figures)) -> Result<Figure
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn a_fleet_robots_id_heads_the_figures_with_its_description() {
+        let mut f = Figures {
+            robot_id: Some("epuck-2".into()),
+            ..Figures::default()
+        };
+        assert!(render(&f).starts_with("robot epuck-2\n"));
+        f.robot = Some("epuck (8 range sensors)".into());
+        assert!(render(&f).starts_with("robot epuck-2: epuck (8 range sensors)\n"));
+        f.robot_id = None;
+        assert!(render(&f).starts_with("robot epuck (8 range sensors)\n"));
+    }
 
     #[test]
     fn predictions_are_scored_on_every_raw_frame_they_cover() {

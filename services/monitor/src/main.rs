@@ -28,6 +28,10 @@ struct Args {
     /// Write the last figures as JSON to this file when stopping.
     #[arg(long)]
     json: Option<PathBuf>,
+    /// The robot's id in its fleet, shown with its description (`pipeline monitor --robot`
+    /// passes it).
+    #[arg(long)]
+    robot_id: Option<String>,
 }
 
 fn main() -> ExitCode {
@@ -56,6 +60,7 @@ fn run() -> anyhow::Result<()> {
         interval: Duration::from_secs_f64(a.interval_s),
         window: a.window,
         duration,
+        robot_id: a.robot_id,
     };
     let tty = std::io::stdout().is_terminal();
     let last = echoloc_monitor::run(&settings, |f| {

@@ -209,15 +209,29 @@ pub struct Config {
     pub member: Option<Member>,
 }
 
-/// One robot's run of a fleet: a run template (`path`) with the robot's values in it.
+/// A run of a fleet: a run template (`path`) with the fleet's values in it, for one robot or
+/// (`once`) for the whole fleet.
 #[derive(Debug, Clone, PartialEq, Eq)]
 pub struct Member {
     /// The fleet file.
     pub fleet: PathBuf,
-    /// The robot's id (`{robot}`).
-    pub robot: String,
-    /// Its place in the fleet's robots, from 1 (`{index}`).
+    /// The robot's id (`{robot}`); `None` for a run of the whole fleet.
+    pub robot: Option<String>,
+    /// Its place in the fleet's robots, from 1 (`{index}`); 0 for a run of the whole fleet.
     pub index: usize,
+    /// For a run of the whole fleet: each robot, and the iceoryx2 prefix of the run a `viz`
+    /// shows of it (its run with inference services, else its first).
+    pub robots: Vec<(String, String)>,
+}
+
+impl Member {
+    /// "robot R of fleet F" or "the whole fleet F", for messages.
+    pub fn describe(&self) -> String {
+        match &self.robot {
+            Some(r) => format!("robot {r} of fleet {}", self.fleet.display()),
+            None => format!("the whole fleet {}", self.fleet.display()),
+        }
+    }
 }
 
 /// A fleet file: the same runs for each of several robots.
@@ -235,6 +249,10 @@ pub struct Fleet {
     pub robots: Vec<String>,
     /// The run templates (configs with placeholders), each started once per robot, in order.
     pub runs: Vec<PathBuf>,
+    /// Run templates started once for the whole fleet, after the robots' runs (`{fleet}` and
+    /// the vars filled in; no `{robot}`): a `viz` in one shows every robot.
+    #[serde(default)]
+    pub once: Vec<PathBuf>,
     /// A robot's own port is `port` + its index (from 1): `{port}` in the templates.
     pub port: Option<u16>,
     /// More values: `{name}` in the templates.
@@ -286,6 +304,55 @@ fn placeholder_left(s: &str) -> Option<String> {
         }
     }
     None
+}
+
+/// A fleet's run of template `run`: its strings with `values` filled in, parsed and checked.
+fn instantiate(
+    fleet: &Path,
+    root: &Path,
+    run: &Path,
+    values: &[(String, String)],
+    member: Member,
+) -> Result<Config, PipelineError> {
+    let template = if run.is_absolute() {
+        run.to_path_buf()
+    } else {
+        root.join(run)
+    };
+    let in_template = |message: String| PipelineError::Config {
+        path: template.clone(),
+        message,
+    };
+    let t = std::fs::read_to_string(&template).map_err(|e| {
+        in_template(format!(
+            "a run of fleet {}: cannot read: {e}",
+            fleet.display()
+        ))
+    })?;
+    // The values go into the template's strings, never into its TOML: a value cannot add a
+    // field or an argument.
+    let mut table: toml::Table = toml::from_str(&t)
+        .map_err(|e| in_template(format!("a run of fleet {}: {e}", fleet.display())))?;
+    let mut unfilled = None;
+    fill(&mut table, values, &mut unfilled);
+    if let Some(name) = unfilled {
+        return Err(in_template(match name.as_str() {
+            "robot" | "index" | "port" if member.robot.is_none() => format!(
+                "{{{name}}} is used, and a run of the whole fleet (fleet {}'s `once`) is no \
+                 robot's",
+                fleet.display()
+            ),
+            "port" => format!(
+                "{{port}} is used, and fleet {} sets no `port`",
+                fleet.display()
+            ),
+            _ => format!(
+                "{{{name}}} is used, and fleet {} sets no vars.{name}",
+                fleet.display()
+            ),
+        }));
+    }
+    Config::parse_table(&template, root, table, Some(member))
 }
 
 /// Whether a config file's text is a fleet file (a `[fleet]` table, nothing else).
@@ -385,64 +452,68 @@ impl Config {
                 r.display()
             )));
         }
+        if let Some(r) = fleet.once.iter().find(|r| fleet.runs.contains(r)) {
+            return Err(bad(format!(
+                "{} is in both runs and once: a template runs per robot or once for the fleet",
+                r.display()
+            )));
+        }
+        let mut common: Vec<(String, String)> = vec![("{fleet}".into(), fleet_name.clone())];
+        for (k, v) in &fleet.vars {
+            common.push((format!("{{{k}}}"), v.clone()));
+        }
         let mut out = Vec::new();
         for (i, id) in fleet.robots.iter().enumerate() {
             if robot.is_some_and(|r| r != id) {
                 continue;
             }
             let index = i + 1;
+            let mut values: Vec<(String, String)> = vec![
+                ("{robot}".into(), id.clone()),
+                ("{index}".into(), index.to_string()),
+            ];
+            if let Some(base) = fleet.port {
+                let port = u16::try_from(base as usize + index)
+                    .map_err(|_| bad(format!("port {base} + {index} is above 65535")))?;
+                values.push(("{port}".into(), port.to_string()));
+            }
+            values.extend(common.iter().cloned());
             for run in &fleet.runs {
-                let template = if run.is_absolute() {
-                    run.clone()
-                } else {
-                    root.join(run)
-                };
-                let t = std::fs::read_to_string(&template).map_err(|e| PipelineError::Config {
-                    path: template.clone(),
-                    message: format!("a run of fleet {}: cannot read: {e}", path.display()),
-                })?;
-                // The values go into the template's strings, never into its TOML: a value
-                // cannot add a field or an argument.
-                let mut values: Vec<(String, String)> = vec![
-                    ("{robot}".into(), id.clone()),
-                    ("{index}".into(), index.to_string()),
-                    ("{fleet}".into(), fleet_name.clone()),
-                ];
-                if let Some(base) = fleet.port {
-                    let port = u16::try_from(base as usize + index)
-                        .map_err(|_| bad(format!("port {base} + {index} is above 65535")))?;
-                    values.push(("{port}".into(), port.to_string()));
-                }
-                for (k, v) in &fleet.vars {
-                    values.push((format!("{{{k}}}"), v.clone()));
-                }
-                let in_template = |message: String| PipelineError::Config {
-                    path: template.clone(),
-                    message,
-                };
-                let mut table: toml::Table = toml::from_str(&t)
-                    .map_err(|e| in_template(format!("a run of fleet {}: {e}", path.display())))?;
-                let mut unfilled_name = None;
-                fill(&mut table, &values, &mut unfilled_name);
-                if let Some(name) = unfilled_name {
-                    return Err(in_template(if name == "port" {
-                        format!(
-                            "{{port}} is used, and fleet {} sets no `port`",
-                            path.display()
-                        )
-                    } else {
-                        format!(
-                            "{{{name}}} is used, and fleet {} sets no vars.{name}",
-                            path.display()
-                        )
-                    }));
-                }
                 let member = Member {
                     fleet: path.to_path_buf(),
-                    robot: id.clone(),
+                    robot: Some(id.clone()),
                     index,
+                    robots: Vec::new(),
                 };
-                out.push(Config::parse_table(&template, root, table, Some(member))?);
+                out.push(instantiate(path, root, run, &values, member)?);
+            }
+        }
+        // The whole fleet's runs, when every robot's run is there to be shown.
+        if robot.is_none() {
+            let robots: Vec<(String, String)> = fleet
+                .robots
+                .iter()
+                .map(|id| {
+                    let of_robot = || {
+                        out.iter().filter(|c| {
+                            c.member.as_ref().and_then(|m| m.robot.as_ref()) == Some(id)
+                        })
+                    };
+                    let shown = of_robot()
+                        .find(|c| c.has_inference())
+                        .or_else(|| of_robot().next())
+                        .expect("every robot has a run");
+                    (id.clone(), shown.iox_prefix())
+                })
+                .collect();
+            for run in &fleet.once {
+                let member = Member {
+                    fleet: path.to_path_buf(),
+                    robot: None,
+                    index: 0,
+                    robots: robots.clone(),
+                };
+                out.push(instantiate(path, root, run, &common, member)?);
             }
         }
         // One bus and one run directory per run: two that share one would mix their robots.
@@ -450,13 +521,12 @@ impl Config {
             for b in &out[..i] {
                 if a.prefix() == b.prefix() || a.run_dir() == b.run_dir() {
                     return Err(bad(format!(
-                        "the runs of {} for robot {} and of {} for robot {} share a prefix or \
-                         run_dir: put {{robot}} in the template's run_dir (and prefix, if it \
-                         sets one)",
+                        "the runs of {} for {} and of {} for {} share a prefix or run_dir: put \
+                         {{robot}} in the template's run_dir (and prefix, if it sets one)",
                         b.path.display(),
-                        b.member.as_ref().map_or("?", |m| m.robot.as_str()),
+                        b.member.as_ref().map_or("?".into(), Member::describe),
                         a.path.display(),
-                        a.member.as_ref().map_or("?", |m| m.robot.as_str()),
+                        a.member.as_ref().map_or("?".into(), Member::describe),
                     )));
                 }
             }
@@ -490,11 +560,8 @@ impl Config {
             .map_err(|e: toml::de::Error| PipelineError::Config {
                 path: path.to_path_buf(),
                 message: format!(
-                    "(robot {} of fleet {}) {}",
-                    member.as_ref().map_or("?", |m| m.robot.as_str()),
-                    member
-                        .as_ref()
-                        .map_or(String::new(), |m| m.fleet.display().to_string()),
+                    "({}) {}",
+                    member.as_ref().map_or("?".into(), Member::describe),
                     e.message()
                 ),
             })?;
@@ -511,11 +578,7 @@ impl Config {
         let bad = |message: String| PipelineError::Config {
             path: path.to_path_buf(),
             message: match &member {
-                Some(m) => format!(
-                    "(robot {} of fleet {}) {message}",
-                    m.robot,
-                    m.fleet.display()
-                ),
+                Some(m) => format!("({}) {message}", m.describe()),
                 None => message,
             },
         };
@@ -598,7 +661,7 @@ impl Config {
                     .map(|m| {
                         let fleet =
                             std::fs::canonicalize(&m.fleet).unwrap_or_else(|_| m.fleet.clone());
-                        format!("{}\n{}", fleet.display(), m.robot)
+                        format!("{}\n{}", fleet.display(), m.robot.as_deref().unwrap_or("*"))
                     })
                     .unwrap_or_default();
                 let h = echoloc_schemas::shm::fnv1a(
@@ -674,13 +737,29 @@ impl Config {
             args.push("--model".into());
             args.push(self.resolve(r.model).display().to_string());
         }
+        // A viz of the whole fleet shows every robot, each on its run's bus.
+        if s.bin == Bin::Viz {
+            for (id, prefix) in self.member.iter().flat_map(|m| &m.robots) {
+                args.push("--robot".into());
+                args.push(format!("{id}={prefix}"));
+            }
+        }
         (bin_dir.join(s.bin.file_name()), args)
+    }
+
+    /// Whether it has inference services (a fleet robot's run that `monitor`, `retrain` and
+    /// a fleet's `viz` act on).
+    pub fn has_inference(&self) -> bool {
+        self.services.iter().any(|s| s.bin == Bin::Reservoir)
     }
 
     /// The config as the hints of `up` name it: nothing for the default one.
     pub fn cli_name(&self) -> String {
         if let Some(m) = &self.member {
-            return format!(" {} --robot {}", m.fleet.display(), m.robot);
+            return match &m.robot {
+                Some(r) => format!(" {} --robot {r}", m.fleet.display()),
+                None => format!(" {}", m.fleet.display()),
+            };
         }
         let default = self.root.join("deploy/sim.toml");
         let same = std::fs::canonicalize(&self.path).ok() == std::fs::canonicalize(&default).ok();
@@ -725,7 +804,7 @@ mod tests {
         assert_eq!(runs.len(), 2);
         for (k, (c, id)) in runs.iter().zip(["a-1", "b-2"]).enumerate() {
             let m = c.member.as_ref().unwrap();
-            assert_eq!((m.robot.as_str(), m.index), (id, k + 1));
+            assert_eq!((m.robot.as_deref(), m.index), (Some(id), k + 1));
             assert!(c.run_dir().ends_with(format!("run/{id}")));
             let port = (7451 + k).to_string();
             let seed = (k + 1).to_string();
@@ -745,6 +824,75 @@ mod tests {
         let runs = fleet(&sneaky, TEMPLATE, None).unwrap();
         assert_eq!(runs[0].services[0].args.len(), 5);
         assert_eq!(runs[0].services[0].args[4], "1\", \"--no-truth");
+    }
+
+    #[test]
+    fn a_run_of_the_whole_fleet_has_a_viz_of_every_robots_inference_run() {
+        let dir = tempfile::tempdir().unwrap();
+        std::fs::create_dir_all(dir.path().join("fleet")).unwrap();
+        let write = |name: &str, text: &str| std::fs::write(dir.path().join(name), text).unwrap();
+        write(
+            "fleet/robot.toml",
+            "run_dir = \"run/{robot}/r\"\n[[service]]\nname = \"sim\"\nbin = \"epuck-sim\"\n",
+        );
+        write(
+            "fleet/inference.toml",
+            "run_dir = \"run/{robot}/i\"\n[[service]]\nname = \"reservoir-rooms\"\nbin = \"reservoir\"\ntask = \"rooms\"\nmodel = \"m.safetensors\"\n",
+        );
+        write(
+            "fleet/viz.toml",
+            "run_dir = \"run/{fleet}/viz\"\n[[service]]\nname = \"viz\"\nbin = \"viz\"\nargs = [\"--port\", \"{viz_port}\"]\n",
+        );
+        let f = dir.path().join("fleet.toml");
+        let text = "[fleet]\nrobots = [\"a\", \"b\"]\nruns = [\"fleet/robot.toml\", \"fleet/inference.toml\"]\nonce = [\"fleet/viz.toml\"]\nvars = { viz_port = \"9000\" }\n";
+        write("fleet.toml", text);
+        let runs = Config::load_all(&f, dir.path(), None).unwrap();
+        assert_eq!(runs.len(), 5);
+        let viz = &runs[4];
+        let m = viz.member.as_ref().unwrap();
+        assert_eq!((m.robot.as_deref(), m.index), (None, 0));
+        assert!(viz.run_dir().ends_with("run/fleet/viz"));
+        assert_eq!(viz.cli_name(), format!(" {}", f.display()));
+        // Each robot's run with inference services: runs 1 (a's) and 3 (b's).
+        let (_, args) = viz.command(&viz.services[0], Path::new("/bin"), 0);
+        let want = [
+            "--port".to_string(),
+            "9000".into(),
+            "--robot".into(),
+            format!("a={}", runs[1].iox_prefix()),
+            "--robot".into(),
+            format!("b={}", runs[3].iox_prefix()),
+        ];
+        assert_eq!(args, want);
+        // A robot's runs alone leave the fleet's out; a robot's viz gets no --robot.
+        let one = Config::load_all(&f, dir.path(), Some("b")).unwrap();
+        assert_eq!(one.len(), 2);
+        assert!(one
+            .iter()
+            .all(|c| c.member.as_ref().unwrap().robot.as_deref() == Some("b")));
+        // What is refused: {robot} in a run of the whole fleet, a template in both lists.
+        write(
+            "fleet/viz.toml",
+            "run_dir = \"run/{robot}/viz\"\n[[service]]\nname = \"viz\"\nbin = \"viz\"\n",
+        );
+        let e = Config::load_all(&f, dir.path(), None)
+            .unwrap_err()
+            .to_string();
+        assert!(
+            e.contains("{robot} is used, and a run of the whole fleet"),
+            "{e}"
+        );
+        write(
+            "fleet.toml",
+            &text.replace("fleet/viz.toml", "fleet/robot.toml"),
+        );
+        let e = Config::load_all(&f, dir.path(), None)
+            .unwrap_err()
+            .to_string();
+        assert!(
+            e.contains("fleet/robot.toml is in both runs and once"),
+            "{e}"
+        );
     }
 
     #[test]

@@ -2,7 +2,7 @@
 
 use anyhow::Context;
 use clap::{Parser, Subcommand};
-use echoloc_pipeline::config::Config;
+use echoloc_pipeline::config::{Bin, Config};
 use echoloc_pipeline::lock::{Owner, PrefixLock};
 use echoloc_pipeline::supervisor::{self, Start, Stopped};
 use std::path::{Path, PathBuf};
@@ -125,9 +125,9 @@ enum Cmd {
         #[arg(long)]
         adopt: bool,
         /// The fleet file `config` is a run template of.
-        #[arg(long, requires = "robot")]
+        #[arg(long)]
         fleet: Option<PathBuf>,
-        /// The fleet's robot the run is for.
+        /// The fleet's robot the run is for (none: a run of the whole fleet).
         #[arg(long, requires = "fleet")]
         robot: Option<String>,
     },
@@ -192,9 +192,16 @@ fn load_one(
 ) -> anyhow::Result<Config> {
     let mut all = load_all(root, config, robot)?;
     if all.len() > 1 && robot.is_none() {
+        // A run of the whole fleet needs no robot.
+        if let Some(i) = all
+            .iter()
+            .position(|c| c.member.as_ref().is_some_and(|m| m.robot.is_none()) && pick(c))
+        {
+            return Ok(all.swap_remove(i));
+        }
         let robots: Vec<String> = all
             .iter()
-            .filter_map(|c| c.member.as_ref().map(|m| m.robot.clone()))
+            .filter_map(|c| c.member.as_ref().and_then(|m| m.robot.clone()))
             .collect::<std::collections::BTreeSet<_>>()
             .into_iter()
             .collect();
@@ -211,8 +218,9 @@ fn load_one(
 
 /// The name of a run in messages: the config, and the robot of a fleet's run.
 fn run_name(c: &Config) -> String {
-    match &c.member {
-        Some(m) => format!("{} (robot {})", c.path.display(), m.robot),
+    match c.member.as_ref().map(|m| &m.robot) {
+        Some(Some(r)) => format!("{} (robot {r})", c.path.display()),
+        Some(None) => format!("{} (the whole fleet)", c.path.display()),
         None => c.path.display().to_string(),
     }
 }
@@ -371,7 +379,7 @@ fn run() -> anyhow::Result<()> {
             reservoirs,
             robot,
         } => {
-            let c = load_one(&root, config, robot, has_reservoirs)?;
+            let c = load_one(&root, config, robot, Config::has_inference)?;
             retrain(&c, &bin_dir, *reservoirs)
         }
         Cmd::Monitor {
@@ -384,7 +392,7 @@ fn run() -> anyhow::Result<()> {
             rest,
         } => {
             // A robot's inference run: where its predictions are.
-            let c = load_one(&root, config, robot, has_reservoirs)?;
+            let c = load_one(&root, config, robot, Config::has_inference)?;
             let mut cmd = Command::new(bin_dir.join("monitor"));
             cmd.env("ECHOLOC_IOX_PREFIX", c.iox_prefix());
             if let Some(d) = duration_s {
@@ -399,6 +407,9 @@ fn run() -> anyhow::Result<()> {
             if let Some(j) = json {
                 cmd.arg("--json").arg(j);
             }
+            if let Some(r) = c.member.as_ref().and_then(|m| m.robot.as_ref()) {
+                cmd.arg("--robot-id").arg(r);
+            }
             cmd.args(rest);
             let status = cmd.status().context("starting the monitor")?;
             anyhow::ensure!(status.success(), "the monitor failed ({status})");
@@ -412,10 +423,13 @@ fn run() -> anyhow::Result<()> {
             robot,
         } => {
             let c = match fleet {
-                // The template's run for the robot.
+                // The template's run for the robot (or for the whole fleet).
                 Some(f) => Config::load_all(f, &root, robot.as_deref())?
                     .into_iter()
-                    .find(|c| c.path == *config)
+                    .find(|c| {
+                        c.path == *config
+                            && c.member.as_ref().and_then(|m| m.robot.as_ref()) == robot.as_ref()
+                    })
                     .with_context(|| {
                         format!("{}: not a run of fleet {}", config.display(), f.display())
                     })?,
@@ -433,12 +447,6 @@ fn run() -> anyhow::Result<()> {
             Ok(supervisor::supervise(&c, &bin_dir, lock, start)?)
         }
     }
-}
-
-/// Whether a run has inference services (a fleet robot's run that `monitor` and `retrain`
-/// act on).
-fn has_reservoirs(c: &Config) -> bool {
-    c.services.iter().any(|s| s.reservoir().is_some())
 }
 
 /// A fleet's exit code from its runs': 0 when all are healthy, 3 when none runs, else 1.
@@ -677,7 +685,7 @@ fn up_start(c: &Config, bin_dir: &Path, timeout: Duration) -> anyhow::Result<Sta
     let adopt = old.as_ref().filter(|s| !s.live_services().is_empty());
     let iox = c.iox_prefix();
     if adopt.is_none() {
-        let live = supervisor::live_nodes(&iox)?;
+        let live = supervisor::live_after_observers(c)?;
         anyhow::ensure!(
             live.is_empty(),
             "prefix '{}' is used by live processes (pids {live:?}) that are not this run's{}; stop them, or give this config another `prefix`",
@@ -739,7 +747,21 @@ fn up_finish(c: &Config, started: Started) -> anyhow::Result<()> {
         );
     }
     let name = c.cli_name();
-    println!("watch it: deploy/pipeline monitor{name}   stop it: deploy/pipeline down{name}");
+    let whole_fleet = c.member.as_ref().is_some_and(|m| m.robot.is_none());
+    let viz = c.services.iter().find(|s| s.bin == Bin::Viz).map(|s| {
+        format!(
+            "in Foxglove: ws://{}:{}",
+            s.arg("--host").unwrap_or("127.0.0.1"),
+            s.arg("--port").unwrap_or("8765")
+        )
+    });
+    let watch = match (whole_fleet, viz) {
+        // A monitor watches one robot: a run of the whole fleet is watched in its viz.
+        (true, Some(v)) => v,
+        (true, None) => "deploy/pipeline monitor{name} --robot ID".replace("{name}", &name),
+        (false, _) => format!("deploy/pipeline monitor{name}"),
+    };
+    println!("watch it: {watch}   stop it: deploy/pipeline down{name}");
     Ok(())
 }
 
@@ -778,7 +800,7 @@ fn status_json(c: &Config, sample_s: f64) -> anyhow::Result<(serde_json::Value, 
     };
     let out = serde_json::json!({
         "config": c.path,
-        "robot": c.member.as_ref().map(|m| &m.robot),
+        "robot": c.member.as_ref().and_then(|m| m.robot.as_ref()),
         "prefix": c.prefix(),
         "supervised": supervised,
         "supervisor_not_responding": responding.err(),
@@ -880,6 +902,16 @@ fn status(c: &Config, sample_s: f64) -> anyhow::Result<i32> {
         }
     }
     print_links(c, now);
+    if let Some(m) = c.member.as_ref().filter(|m| m.robot.is_none()) {
+        if c.services.iter().any(|s| s.bin == Bin::Viz) {
+            let shown: Vec<String> = m
+                .robots
+                .iter()
+                .map(|(id, p)| format!("{id} (prefix {})", p.trim_end_matches('_')))
+                .collect();
+            println!("  viz shows every robot: {}", shown.join(", "));
+        }
+    }
     if sample_s > 0.0 {
         let rates = echoloc_pipeline::rates(c, Duration::from_secs_f64(sample_s))?;
         println!("  topic rates over {sample_s} s (messages sent; last seq):");

@@ -824,7 +824,7 @@ pub fn supervise(
     drop(node);
     // A consumer started by hand on the run's prefix still maps these files: they go when it
     // does (`down` names it), not under it.
-    match live_nodes(&iox_prefix) {
+    match live_after_observers(c) {
         Ok(pids) if pids.is_empty() => remove_prefix_files(&iox_prefix),
         Ok(pids) => tracing::warn!(
             ?pids,
@@ -956,6 +956,60 @@ pub fn live_nodes(iox_prefix: &str) -> Result<Vec<u32>, PipelineError> {
     Ok(pids)
 }
 
+/// How long a run waits for its fleet's observers (a fleet's viz) to let go of its prefix
+/// once its stream is gone: the viz looks every second.
+pub const LET_GO: Duration = Duration::from_secs(5);
+
+/// The live services of the runs of the whole fleet that show robot run `c` (a fleet's viz):
+/// observers on `c`'s prefix, which let go of it once `c`'s stream is gone.
+pub fn fleet_observers(c: &Config) -> Vec<u32> {
+    let Some(m) = c.member.as_ref().filter(|m| m.robot.is_some()) else {
+        return Vec::new();
+    };
+    let Ok(all) = Config::load_all(&m.fleet, &c.root, None) else {
+        return Vec::new();
+    };
+    let iox = c.iox_prefix();
+    all.iter()
+        .filter(|r| {
+            r.member
+                .as_ref()
+                .is_some_and(|rm| rm.robot.is_none() && rm.robots.iter().any(|(_, p)| *p == iox))
+        })
+        .filter_map(|r| read_state(r).ok().flatten())
+        .flat_map(|st| {
+            st.live_services()
+                .into_iter()
+                .filter_map(|s| s.pid)
+                .collect::<Vec<_>>()
+        })
+        .collect()
+}
+
+/// The live processes on run `c`'s prefix, once the fleet's observers of it that are the only
+/// ones left have let go (waited for at most [`LET_GO`]).
+pub fn live_after_observers(c: &Config) -> Result<Vec<u32>, PipelineError> {
+    let iox = c.iox_prefix();
+    let mut live = live_nodes(&iox)?;
+    if live.is_empty() {
+        return Ok(live);
+    }
+    let observers = fleet_observers(c);
+    let deadline = Instant::now() + LET_GO;
+    while !live.is_empty() && live.iter().all(|p| observers.contains(p)) {
+        if Instant::now() >= deadline {
+            tracing::warn!(
+                pids = ?live,
+                "the fleet's viz has not let go of the run's prefix"
+            );
+            break;
+        }
+        std::thread::sleep(Duration::from_millis(100));
+        live = live_nodes(&iox)?;
+    }
+    Ok(live)
+}
+
 /// Names of the services under an iceoryx2 prefix that exist now.
 pub fn services_on_prefix(iox_prefix: &str) -> Result<Vec<String>, PipelineError> {
     use iceoryx2::prelude::*;
@@ -1018,10 +1072,10 @@ pub fn spawn_supervisor(
         cmd.arg("--adopt");
     }
     if let Some(m) = &c.member {
-        cmd.arg("--fleet")
-            .arg(&m.fleet)
-            .arg("--robot")
-            .arg(&m.robot);
+        cmd.arg("--fleet").arg(&m.fleet);
+        if let Some(r) = &m.robot {
+            cmd.arg("--robot").arg(r);
+        }
     }
     // SAFETY: the closure runs in the forked child before exec, where only async-signal-safe
     // calls are allowed: setsid(2) is one, and it allocates nothing. It detaches the
@@ -1240,7 +1294,7 @@ pub fn stop(c: &Config, bin_dir: &Path, timeout: Duration) -> Result<Stopped, Pi
         }
     }
     let iox = c.iox_prefix();
-    let alive = live_nodes(&iox)?;
+    let alive = live_after_observers(c)?;
     if !alive.is_empty() {
         return Err(PipelineError::Run(format!(
             "the run's services are stopped, but prefix '{}' still has live processes (pids {alive:?}) that this run did not start: they were left alone, and so was the shared memory they use; stop them, then `down` again to remove it",

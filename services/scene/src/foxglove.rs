@@ -269,6 +269,10 @@ pub struct Entity {
     pub timestamp_ns: u64,
     /// The frame its poses are in.
     pub frame_id: String,
+    /// Whether it follows its frame as the frame moves in the display's fixed frame (true), or
+    /// stays where its frame was at `timestamp_ns` (false): true for a fleet's robot frames,
+    /// placed by transforms that may come after the entity.
+    pub frame_locked: bool,
     /// Its identity.
     pub id: String,
     /// Key-value annotations Foxglove shows on selection.
@@ -309,7 +313,7 @@ impl SceneUpdate {
             time(&mut w, e.timestamp_ns);
             w.string(&e.frame_id).string(&e.id);
             time(&mut w, 0); // lifetime: until replaced
-            w.bool(false); // frame_locked
+            w.bool(e.frame_locked);
             w.len(e.metadata.len());
             for (k, v) in &e.metadata {
                 w.string(k).string(v);

@@ -329,7 +329,7 @@ mod tests {
                 "world".into(),
                 "e".into(),
                 Time(0, 0),
-                false,
+                true, // frame_locked
                 vec![("k".into(), "v".into())],
                 vec![ArrowC(pose(1.0), 0.1, 0.2, 0.3, 0.4, c())],
                 vec![CubeC(pose(2.0), P(1.0, 1.0, 1.0), c())],
@@ -360,6 +360,7 @@ mod tests {
             entities: vec![Entity {
                 timestamp_ns: 1_000_000_500,
                 frame_id: "world".into(),
+                frame_locked: true,
                 id: "e".into(),
                 metadata: vec![("k".into(), "v".into())],
                 arrows: vec![Arrow {

@@ -50,6 +50,9 @@ pub enum VizError {
     /// iceoryx2 itself failed (the WaitSet), or the progress record could not be opened.
     #[error("iceoryx2: {0}")]
     Iceoryx(String),
+    /// `--robot` lists a robot twice (its id or its prefix).
+    #[error("{0}")]
+    Robots(String),
     /// The WebSocket server could not listen.
     #[error("cannot listen on {host}:{port} for Foxglove: {reason} (is another viz or Foxglove bridge running? `--port` chooses another)")]
     Listen {
@@ -103,6 +106,9 @@ pub struct Settings {
     pub duration: Option<Duration>,
     /// Raw frames in the recent accuracy.
     pub window: usize,
+    /// A fleet's robots, each on its own prefix (empty: the run's own, on `iox_prefix`, under
+    /// the recordings' topic names).
+    pub robots: Vec<FleetRobot>,
 }
 
 impl Default for Settings {
@@ -115,6 +121,7 @@ impl Default for Settings {
             scene_every: Duration::from_secs(2),
             duration: None,
             window: 1000,
+            robots: Vec::new(),
         }
     }
 }
@@ -215,11 +222,13 @@ struct RobotView {
 }
 
 impl RobotView {
-    /// The view of the robot the sensor topic's `robot` attribute names; `None` (logged) when
-    /// it names none or its description cannot be found: the values then go unnamed.
+    /// The view of the robot the sensor topic's `robot` attribute names (its named values on
+    /// `named_topic`); `None` (logged) when it names none or its description cannot be found:
+    /// the values then go unnamed.
     fn of(
         config: &iceoryx2::config::Config,
         sensors: &Relay<SensorFrame>,
+        named_topic: &str,
     ) -> Result<Option<RobotView>, VizError> {
         let robot = match echoloc_schemas::robot::of_channel(config, sensors.sub.channel()) {
             Ok(r) => r,
@@ -230,7 +239,7 @@ impl RobotView {
         };
         tracing::info!(robot = %robot.summary(), "naming the sensor values");
         let named = json_channel(
-            named::NAMED_TOPIC,
+            named_topic,
             &format!("echoloc/{}/NamedSensorFrame", robot.name),
             named::named_schema(&robot),
         )?;
@@ -243,24 +252,28 @@ impl RobotView {
     }
 }
 
-/// A bus topic relayed to a Foxglove channel of the same name, schema and bytes.
+/// A bus topic relayed to a Foxglove channel of the same schema and bytes, named as the
+/// recordings name it (under a fleet robot's id, for a fleet).
 struct Relay<T: Message> {
     sub: Subscriber<T>,
     channel: Arc<RawChannel>,
 }
 
 impl<T: Message> Relay<T> {
-    /// The relay of `topic`, once its publisher has created it.
+    /// The relay of `topic` as Foxglove topic `ns` + its recorded name, once its publisher has
+    /// created it.
     fn open(
         node: &iceoryx2::node::Node<iceoryx2::prelude::ipc::Service>,
         topic: &Topic<T>,
+        ns: &str,
     ) -> Result<Option<Relay<T>>, VizError> {
         let Ok(c) = topic.open(node) else {
             return Ok(None);
         };
         let sub = c.subscriber(SubscribeFrom::Observe)?;
-        let channel = raw_channel(&topic.mcap_topic(), T::SCHEMA_NAME, T::DEFINITION)?;
-        tracing::info!(topic = topic.name(), "relaying");
+        let name = format!("{ns}{}", topic.mcap_topic());
+        let channel = raw_channel(&name, T::SCHEMA_NAME, T::DEFINITION)?;
+        tracing::info!(topic = topic.name(), foxglove = %name, "relaying");
         Ok(Some(Relay { sub, channel }))
     }
 
@@ -282,14 +295,438 @@ impl<T: Message> Relay<T> {
     }
 }
 
+/// A robot viz shows: on a prefix of its own for a fleet's, each Foxglove topic under
+/// `/<id>` and its map in frame `<id>`.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub struct FleetRobot {
+    /// Its id (a fleet's `{robot}`): lowercase letters, digits and `-`.
+    pub id: String,
+    /// The iceoryx2 prefix of the run its stream and predictions are on.
+    pub iox_prefix: String,
+}
+
+impl core::str::FromStr for FleetRobot {
+    type Err = String;
+    /// `ID=IOX_PREFIX`.
+    fn from_str(s: &str) -> Result<Self, Self::Err> {
+        let (id, prefix) = s
+            .split_once('=')
+            .ok_or_else(|| format!("'{s}': expected ID=IOX_PREFIX"))?;
+        let ok = !id.is_empty()
+            && id.len() <= 64
+            && !id.starts_with('-')
+            && id
+                .bytes()
+                .all(|b| b.is_ascii_lowercase() || b.is_ascii_digit() || b == b'-');
+        if !ok {
+            return Err(format!(
+                "robot id '{id}': expected 1 to 64 lowercase letters, digits and '-', not \
+                 starting with '-'"
+            ));
+        }
+        if prefix.is_empty() {
+            return Err(format!("robot {id}: an empty iceoryx2 prefix"));
+        }
+        Ok(FleetRobot {
+            id: id.into(),
+            iox_prefix: prefix.into(),
+        })
+    }
+}
+
+/// The frame transforms that lay a fleet's robots' frames out on a grid in [`echoloc_scene::FRAME`]
+/// (row by row, `pitch` m apart), so that one 3D panel shows every robot's map side by side.
+pub fn fleet_layout(ids: &[&str], pitch: f64) -> foxglove::messages::FrameTransforms {
+    use foxglove::messages::{FrameTransform, FrameTransforms, Quaternion, Timestamp, Vector3};
+    let columns = (ids.len() as f64).sqrt().ceil().max(1.0) as usize;
+    FrameTransforms {
+        transforms: ids
+            .iter()
+            .enumerate()
+            .map(|(i, id)| FrameTransform {
+                timestamp: Some(Timestamp::now()),
+                parent_frame_id: echoloc_scene::FRAME.into(),
+                child_frame_id: (*id).into(),
+                translation: Some(Vector3 {
+                    x: (i % columns) as f64 * pitch,
+                    y: -((i / columns) as f64) * pitch,
+                    z: 0.0,
+                }),
+                rotation: Some(Quaternion {
+                    x: 0.0,
+                    y: 0.0,
+                    z: 0.0,
+                    w: 1.0,
+                }),
+            })
+            .collect(),
+    }
+}
+
+/// The topic of a fleet's frame transforms ([`fleet_layout`]).
+pub const TF_TOPIC: &str = "/tf";
+
+/// Metres between two robots' maps on the fleet's grid, for a world: its labelled points',
+/// rooms' and events' extent, and a margin.
+fn pitch_of(w: &World) -> f64 {
+    let xy = w
+        .points
+        .iter()
+        .map(|p| [p.x, p.y])
+        .chain(w.rooms.iter().flat_map(|r| r.polygon.iter().copied()))
+        .chain(w.events.iter().flat_map(|e| e.polygon.iter().copied()));
+    let (mut lo, mut hi) = ([f64::MAX; 2], [f64::MIN; 2]);
+    for [x, y] in xy {
+        lo = [lo[0].min(x), lo[1].min(y)];
+        hi = [hi[0].max(x), hi[1].max(y)];
+    }
+    let extent = (hi[0] - lo[0]).max(hi[1] - lo[1]);
+    if extent.is_finite() && extent > 0.0 {
+        extent * 1.25
+    } else {
+        1.5
+    }
+}
+
+/// The topics of one robot that viz relays (apart from [`Watch`], which the relaying changes,
+/// while the WaitSet holds these).
+#[derive(Default)]
+struct Relays {
+    sensors: Option<Relay<SensorFrame>>,
+    truth: Option<Relay<Truth>>,
+    preds: Vec<(Task, Relay<Prediction>)>,
+}
+
+impl Relays {
+    /// The listeners of every topic it relays.
+    fn listeners(
+        &self,
+    ) -> impl Iterator<Item = &iceoryx2::port::listener::Listener<iceoryx2::prelude::ipc::Service>>
+    {
+        self.sensors
+            .iter()
+            .map(|s| s.sub.listener())
+            .chain(self.truth.iter().map(|s| s.sub.listener()))
+            .chain(self.preds.iter().map(|(_, s)| s.sub.listener()))
+    }
+}
+
+/// One robot's stream as viz shows it: its map, its robot and its predictions judged.
+struct Watch {
+    /// Foxglove topics' prefix: "" for the run's own robot, `/<id>` for a fleet's.
+    ns: String,
+    /// The frame its map is drawn in.
+    frame: String,
+    /// The fleet robot's id.
+    id: Option<String>,
+    config: iceoryx2::config::Config,
+    /// Its node on the robot's bus; a fleet's robot's only while its stream is there (see
+    /// [`Watch::discover`]).
+    node: Option<iceoryx2::node::Node<iceoryx2::prelude::ipc::Service>>,
+    view: Option<View>,
+    /// The sensor topic's `world` attribute `view` was made for.
+    view_world: Option<String>,
+    robot: Option<RobotView>,
+    /// The sensor topic's `robot` attribute `robot` was made for (looked up once, found or not).
+    robot_attribute: Option<Option<String>>,
+    /// Predictions scored against the truth, as the monitor scores them.
+    scorer: echoloc_monitor::Monitor,
+    accuracy_ch: Vec<(Task, Arc<RawChannel>)>,
+    scene_ch: Arc<RawChannel>,
+    robot_ch: Arc<RawChannel>,
+    highlight_ch: Arc<RawChannel>,
+    description_ch: Arc<RawChannel>,
+    named_buf: Vec<u8>,
+}
+
+impl Watch {
+    /// The watch of the robot on `config`'s bus; `id` names a fleet's robot.
+    fn new(
+        config: iceoryx2::config::Config,
+        id: Option<&str>,
+        window: usize,
+    ) -> Result<Watch, VizError> {
+        use echoloc_scene::foxglove::{SCHEMA, SCHEMA_NAME};
+        // A fleet's robot's bus is joined once its stream is there.
+        let node = match id {
+            None => Some(bus::node(&config, "viz")?),
+            Some(_) => None,
+        };
+        let ns = id.map_or(String::new(), |id| format!("/{id}"));
+        let mut accuracy_ch = Vec::new();
+        for task in Task::ALL {
+            accuracy_ch.push((
+                task,
+                json_channel(
+                    &format!("{ns}{}", accuracy_topic(task)),
+                    "echoloc/Accuracy",
+                    accuracy_schema(),
+                )?,
+            ));
+        }
+        Ok(Watch {
+            frame: id.unwrap_or(echoloc_scene::FRAME).to_string(),
+            id: id.map(str::to_string),
+            scene_ch: raw_channel(
+                &format!("{ns}{}", echoloc_scene::SCENE_TOPIC),
+                SCHEMA_NAME,
+                SCHEMA,
+            )?,
+            robot_ch: raw_channel(
+                &format!("{ns}{}", echoloc_scene::ROBOT_TOPIC),
+                SCHEMA_NAME,
+                SCHEMA,
+            )?,
+            highlight_ch: raw_channel(
+                &format!("{ns}{}", view::PREDICTION_TOPIC),
+                SCHEMA_NAME,
+                SCHEMA,
+            )?,
+            description_ch: json_channel(
+                &format!("{ns}{}", named::ROBOT_TOPIC),
+                "echoloc/RobotDescription",
+                named::robot_schema(),
+            )?,
+            accuracy_ch,
+            ns,
+            config,
+            node,
+            view: None,
+            view_world: None,
+            robot: None,
+            robot_attribute: None,
+            scorer: echoloc_monitor::Monitor::new(window),
+            named_buf: Vec::new(),
+        })
+    }
+
+    /// Subscribes to what has appeared (a missing topic is simply not there yet), draws the
+    /// stream's world, names its robot's values; `true` when a new map is to be sent.
+    ///
+    /// A fleet's robot's bus is held only while its stream has a publisher: once the robot's
+    /// source is gone (its run stopped), viz lets go of every topic and its node there, so
+    /// that the run's `down` removes the run's shared memory and a later `up` starts it fresh;
+    /// it joins again when the stream is back.
+    fn discover(
+        &mut self,
+        relays: &mut Relays,
+        world_flag: &Option<String>,
+    ) -> Result<bool, VizError> {
+        let mut new_map = false;
+        if let Some(id) = &self.id {
+            let gone = relays
+                .sensors
+                .as_ref()
+                .is_some_and(|s| s.sub.channel().publishers() == 0);
+            if gone {
+                tracing::info!(robot = %id, "the robot's stream is gone: letting go of its bus until it is back");
+                *relays = Relays::default();
+                self.node = None;
+            }
+            if self.node.is_none() {
+                if !topic::sensors().exists_in(&self.config)? {
+                    return Ok(false);
+                }
+                let node = bus::node(&self.config, "viz")?;
+                let live = topic::sensors()
+                    .open(&node)
+                    .is_ok_and(|c| c.publishers() > 0);
+                if !live {
+                    return Ok(false);
+                }
+                self.node = Some(node);
+            }
+        }
+        let node = self.node.as_ref().expect("a node once the stream is there");
+        if relays.sensors.is_none() {
+            relays.sensors = Relay::open(node, &topic::sensors(), &self.ns)?;
+        }
+        if self.view.is_none() {
+            // The world: the stream's (the simulator names it), else --world (a real robot).
+            let stream = relays
+                .sensors
+                .as_ref()
+                .and_then(|s| s.sub.channel().attribute("world"));
+            let stream_world = stream.clone();
+            let world = match (world_flag, stream) {
+                (Some(flag), Some(stream)) => {
+                    let (ours, theirs) = (load_world(flag)?, load_world(&stream)?);
+                    if ours.name != theirs.name {
+                        return Err(VizError::WorldConflict {
+                            flag: flag.clone(),
+                            stream,
+                        });
+                    }
+                    Some(theirs)
+                }
+                (None, Some(stream)) => Some(load_world(&stream)?),
+                (Some(flag), None) => Some(load_world(flag)?),
+                (None, None) => None,
+            };
+            if let Some(w) = world {
+                tracing::info!(world = %w.name, robot = ?self.id, "drawing the world");
+                self.view_world = stream_world;
+                self.view = Some(
+                    View::in_frame(Some(w), &self.frame, self.id.clone()).map_err(|e| {
+                        VizError::World {
+                            reference: world_flag.clone().unwrap_or_default(),
+                            reason: e.to_string(),
+                        }
+                    })?,
+                );
+                new_map = true;
+            }
+        }
+        if relays.truth.is_none() {
+            relays.truth = Relay::open(node, &topic::truth(), &self.ns)?;
+        }
+        for task in Task::ALL {
+            if !relays.preds.iter().any(|(t, _)| *t == task) {
+                if let Some(r) = Relay::open(node, &topic::prediction(task), &self.ns)? {
+                    relays.preds.push((task, r));
+                }
+            }
+        }
+        if let Some(s) = relays.sensors.as_mut() {
+            s.sub.reconnect_if_orphaned(node)?;
+            // A new source may be another robot in another world: name its values as its
+            // description does, and draw its world.
+            let attribute = s.sub.channel().attribute("robot");
+            if self.robot_attribute.as_ref() != Some(&attribute) {
+                // Closed before the next is made: a channel of the same topic and schema
+                // would be handed back as the old one.
+                if let Some(old) = self.robot.take() {
+                    old.named.close();
+                }
+                let named_topic = format!("{}{}", self.ns, named::NAMED_TOPIC);
+                self.robot = RobotView::of(&self.config, s, &named_topic)?;
+                if let Some(r) = &self.robot {
+                    self.description_ch.log(&r.message);
+                }
+                self.robot_attribute = Some(attribute);
+            }
+            let world = s.sub.channel().attribute("world");
+            if self.view.is_some() && world.is_some() && world != self.view_world {
+                tracing::info!(world = ?world, robot = ?self.id, "the stream's world changed: drawing it");
+                self.view = None;
+            }
+        }
+        if let Some(s) = relays.truth.as_mut() {
+            s.sub.reconnect_if_orphaned(node)?;
+        }
+        for (_, s) in relays.preds.iter_mut() {
+            s.sub.reconnect_if_orphaned(node)?;
+        }
+        Ok(new_map)
+    }
+
+    /// The map and the description again, for clients that connected since.
+    fn resend(&self, report: &mut Report) {
+        if let Some(scene) = self.view.as_ref().and_then(|v| v.scene()) {
+            self.scene_ch.log(scene);
+            report.scenes += 1;
+        }
+        if let Some(r) = &self.robot {
+            self.description_ch.log(&r.message);
+        }
+    }
+
+    /// Relays what is queued: truth first (a prediction is judged by what is known), then the
+    /// sensor frames, then the predictions, each drawn and scored.
+    fn relay(
+        &mut self,
+        relays: &Relays,
+        buf: &mut Vec<u8>,
+        report: &mut Report,
+    ) -> Result<(), VizError> {
+        let now_ns = echoloc_schemas::shm::unix_ns();
+        let Relays {
+            sensors,
+            truth,
+            preds,
+        } = relays;
+        let Watch {
+            view,
+            robot,
+            scorer,
+            accuracy_ch,
+            robot_ch,
+            highlight_ch,
+            named_buf,
+            ..
+        } = self;
+        if let Some(s) = truth {
+            s.drain(buf, &mut report.relayed, |t| {
+                scorer.truth(t);
+                if let Some(v) = view.as_mut() {
+                    robot_ch.log(&v.truth(t, now_ns));
+                }
+            })?;
+        }
+        if let Some(s) = sensors {
+            s.drain(buf, &mut report.relayed, |f| {
+                if let Some(r) = robot.as_mut() {
+                    match r.namer.write(f, named_buf) {
+                        Ok(()) => r.named.log(named_buf),
+                        Err(e) if !r.warned => {
+                            tracing::warn!(
+                                "{e}: left unnamed on {} (warned once)",
+                                r.named.topic()
+                            );
+                            r.warned = true;
+                        }
+                        Err(_) => {}
+                    }
+                }
+            })?;
+        }
+        for (task, s) in preds.iter() {
+            let ch = &accuracy_ch
+                .iter()
+                .find(|(t, _)| t == task)
+                .expect("every task")
+                .1;
+            s.drain(buf, &mut report.relayed, |p| {
+                if let Some(bytes) = view.as_ref().and_then(|v| v.prediction(p, now_ns)) {
+                    highlight_ch.log(&bytes);
+                    report.highlights += 1;
+                }
+                scorer.prediction(p, Instant::now());
+                if let Some(a) = scorer.accuracy(*task) {
+                    ch.log(&serde_json::to_vec(&a).expect("plain numbers"));
+                }
+            })?;
+        }
+        Ok(())
+    }
+}
+
 /// Runs the live view until SIGINT/SIGTERM (or `settings.duration`); `on_listen` is told the
 /// port once the server listens.
 pub fn run(settings: &Settings, on_listen: impl FnOnce(u16)) -> Result<Report, VizError> {
-    use echoloc_scene::foxglove::{SCHEMA, SCHEMA_NAME};
     use iceoryx2::prelude::*;
     use iceoryx2::waitset::WaitSetRunResult;
     let config = bus::config(settings.iox_prefix.as_deref())?;
-    let node = bus::node(&config, "viz")?;
+    // The robots: the run's own, or a fleet's, each on its own bus.
+    let mut watches = Vec::new();
+    if settings.robots.is_empty() {
+        watches.push(Watch::new(config.clone(), None, settings.window)?);
+    }
+
+    for (i, r) in settings.robots.iter().enumerate() {
+        if let Some(o) = settings.robots[..i]
+            .iter()
+            .find(|o| o.id == r.id || o.iox_prefix == r.iox_prefix)
+        {
+            return Err(VizError::Robots(format!(
+                "--robot {}={} and --robot {}={}: each robot needs its own id and prefix",
+                o.id, o.iox_prefix, r.id, r.iox_prefix
+            )));
+        }
+        let c = bus::config(Some(&r.iox_prefix))?;
+        watches.push(Watch::new(c, Some(&r.id), settings.window)?);
+    }
+    let mut relays: Vec<Relays> = watches.iter().map(|_| Relays::default()).collect();
     // A record for the supervisor (phase, heartbeat), with no inputs: lossless publishers
     // never wait for an observer.
     let name = progress::service_name("viz");
@@ -315,123 +752,38 @@ pub fn run(settings: &Settings, on_listen: impl FnOnce(u16)) -> Result<Report, V
     );
     on_listen(report.port);
     record.set_phase(Phase::Running);
-    let scene_ch = raw_channel(echoloc_scene::SCENE_TOPIC, SCHEMA_NAME, SCHEMA)?;
-    let robot_ch = raw_channel(echoloc_scene::ROBOT_TOPIC, SCHEMA_NAME, SCHEMA)?;
-    let highlight_ch = raw_channel(view::PREDICTION_TOPIC, SCHEMA_NAME, SCHEMA)?;
-    let description_ch = json_channel(
-        named::ROBOT_TOPIC,
-        "echoloc/RobotDescription",
-        named::robot_schema(),
-    )?;
-    let mut robot: Option<RobotView> = None;
-    // The sensor topic's `robot` attribute `robot` was made for (looked up once, found or not).
-    let mut robot_attribute: Option<Option<String>> = None;
-    // The sensor topic's `world` attribute `view` was made for.
-    let mut view_world: Option<String> = None;
-    let mut named_buf = Vec::new();
-    // Predictions scored against the truth, as the monitor scores them.
-    let mut scorer = echoloc_monitor::Monitor::new(settings.window);
-    let mut accuracy_ch = Vec::new();
-    for task in Task::ALL {
-        accuracy_ch.push((
-            task,
-            json_channel(&accuracy_topic(task), "echoloc/Accuracy", accuracy_schema())?,
-        ));
-    }
-
-    let mut view: Option<View> = None;
-    let mut sensors: Option<Relay<SensorFrame>> = None;
-    let mut truth: Option<Relay<Truth>> = None;
-    let mut preds: Vec<(Task, Relay<Prediction>)> = Vec::new();
+    // A fleet's robots side by side: a frame each, laid out on a grid in the world's frame.
+    let tf = if settings.robots.is_empty() {
+        None
+    } else {
+        Some(ChannelBuilder::new(TF_TOPIC).build::<foxglove::messages::FrameTransforms>())
+    };
+    let ids: Vec<&str> = settings.robots.iter().map(|r| r.id.as_str()).collect();
+    let mut pitch = 0.0_f64;
     let mut buf = Vec::new();
     let start = Instant::now();
     let mut last_scene: Option<Instant> = None;
     let ws_err = |e: &dyn core::fmt::Debug| VizError::Iceoryx(format!("waitset: {e:?}"));
     loop {
-        // Subscribe to what has appeared (a missing topic is simply not there yet).
-        if sensors.is_none() {
-            sensors = Relay::open(&node, &topic::sensors())?;
-        }
-        if view.is_none() {
-            // The world: the stream's (the simulator names it), else --world (a real robot).
-            let stream = sensors
-                .as_ref()
-                .and_then(|s| s.sub.channel().attribute("world"));
-            let stream_world = stream.clone();
-            let world = match (&settings.world, stream) {
-                (Some(flag), Some(stream)) => {
-                    let (ours, theirs) = (load_world(flag)?, load_world(&stream)?);
-                    if ours.name != theirs.name {
-                        return Err(VizError::WorldConflict {
-                            flag: flag.clone(),
-                            stream,
-                        });
-                    }
-                    Some(theirs)
-                }
-                (None, Some(stream)) => Some(load_world(&stream)?),
-                (Some(flag), None) => Some(load_world(flag)?),
-                (None, None) => None,
-            };
-            if let Some(w) = world {
-                tracing::info!(world = %w.name, "drawing the world");
-                view_world = stream_world;
-                view = Some(View::new(Some(w)).map_err(|e| VizError::World {
-                    reference: settings.world.clone().unwrap_or_default(),
-                    reason: e.to_string(),
-                })?);
+        for (w, r) in watches.iter_mut().zip(relays.iter_mut()) {
+            if w.discover(r, &settings.world)? {
                 last_scene = None;
             }
         }
-        if truth.is_none() {
-            truth = Relay::open(&node, &topic::truth())?;
-        }
-        for task in Task::ALL {
-            if !preds.iter().any(|(t, _)| *t == task) {
-                if let Some(r) = Relay::open(&node, &topic::prediction(task))? {
-                    preds.push((task, r));
-                }
-            }
-        }
-        if let Some(s) = sensors.as_mut() {
-            s.sub.reconnect_if_orphaned(&node)?;
-            // A new source may be another robot in another world: name its values as its
-            // description does, and draw its world.
-            let attribute = s.sub.channel().attribute("robot");
-            if robot_attribute.as_ref() != Some(&attribute) {
-                // Closed before the next is made: a channel of the same topic and schema
-                // would be handed back as the old one.
-                if let Some(old) = robot.take() {
-                    old.named.close();
-                }
-                robot = RobotView::of(&config, s)?;
-                if let Some(r) = &robot {
-                    description_ch.log(&r.message);
-                }
-                robot_attribute = Some(attribute);
-            }
-            let world = s.sub.channel().attribute("world");
-            if view.is_some() && world.is_some() && world != view_world {
-                tracing::info!(world = ?world, "the stream's world changed: drawing it");
-                view = None;
-            }
-        }
-        if let Some(s) = truth.as_mut() {
-            s.sub.reconnect_if_orphaned(&node)?;
-        }
-        for (_, s) in preds.iter_mut() {
-            s.sub.reconnect_if_orphaned(&node)?;
+        // The grid is as wide as the largest map drawn so far.
+        let widest = watches
+            .iter()
+            .filter_map(|w| w.view.as_ref().and_then(View::world).map(pitch_of))
+            .fold(1.5_f64, f64::max);
+        if widest != pitch {
+            pitch = widest;
+            last_scene = None;
         }
         let waitset = WaitSetBuilder::new()
             .create::<ipc::Service>()
             .map_err(|e| ws_err(&e))?;
         let mut guards = Vec::new();
-        for l in sensors
-            .iter()
-            .map(|s| s.sub.listener())
-            .chain(truth.iter().map(|s| s.sub.listener()))
-            .chain(preds.iter().map(|(_, s)| s.sub.listener()))
-        {
+        for l in relays.iter().flat_map(Relays::listeners) {
             guards.push(waitset.attach_notification(l).map_err(|e| ws_err(&e))?);
         }
         let _tick = waitset
@@ -442,60 +794,17 @@ pub fn run(settings: &Settings, on_listen: impl FnOnce(u16)) -> Result<Report, V
             let r = waitset
                 .wait_and_process_once(|_| CallbackProgression::Continue)
                 .map_err(|e| ws_err(&e))?;
-            let now_ns = echoloc_schemas::shm::unix_ns();
-            // The map and the description again, for clients that connected since.
             if last_scene.is_none_or(|t| t.elapsed() >= settings.scene_every) {
-                if let Some(scene) = view.as_ref().and_then(|v| v.scene()) {
-                    scene_ch.log(scene);
-                    report.scenes += 1;
+                if let Some(tf) = &tf {
+                    tf.log(&fleet_layout(&ids, pitch));
                 }
-                if let Some(r) = &robot {
-                    description_ch.log(&r.message);
+                for w in &watches {
+                    w.resend(&mut report);
                 }
                 last_scene = Some(Instant::now());
             }
-            // Truth first: a prediction is judged by what is known.
-            if let Some(s) = &truth {
-                s.drain(&mut buf, &mut report.relayed, |t| {
-                    scorer.truth(t);
-                    if let Some(v) = view.as_mut() {
-                        robot_ch.log(&v.truth(t, now_ns));
-                    }
-                })?;
-            }
-            if let Some(s) = &sensors {
-                s.drain(&mut buf, &mut report.relayed, |f| {
-                    if let Some(r) = robot.as_mut() {
-                        match r.namer.write(f, &mut named_buf) {
-                            Ok(()) => r.named.log(&named_buf),
-                            Err(e) if !r.warned => {
-                                tracing::warn!(
-                                    "{e}: left unnamed on {} (warned once)",
-                                    named::NAMED_TOPIC
-                                );
-                                r.warned = true;
-                            }
-                            Err(_) => {}
-                        }
-                    }
-                })?;
-            }
-            for (task, s) in &preds {
-                let ch = &accuracy_ch
-                    .iter()
-                    .find(|(t, _)| t == task)
-                    .expect("every task")
-                    .1;
-                s.drain(&mut buf, &mut report.relayed, |p| {
-                    if let Some(bytes) = view.as_ref().and_then(|v| v.prediction(p, now_ns)) {
-                        highlight_ch.log(&bytes);
-                        report.highlights += 1;
-                    }
-                    scorer.prediction(p, Instant::now());
-                    if let Some(a) = scorer.accuracy(*task) {
-                        ch.log(&serde_json::to_vec(&a).expect("plain numbers"));
-                    }
-                })?;
+            for (w, r) in watches.iter_mut().zip(&relays) {
+                w.relay(r, &mut buf, &mut report)?;
             }
             report.max_clients = report.max_clients.max(server.client_count());
             record.heartbeat();
@@ -508,6 +817,59 @@ pub fn run(settings: &Settings, on_listen: impl FnOnce(u16)) -> Result<Report, V
             if Instant::now() >= rediscover {
                 break;
             }
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn a_fleets_maps_are_laid_out_row_by_row_a_pitch_apart() {
+        let t = fleet_layout(&["a", "b", "c", "d", "e"], 2.0).transforms;
+        let at: Vec<(&str, f64, f64)> = t
+            .iter()
+            .map(|f| {
+                let v = f.translation.as_ref().unwrap();
+                assert_eq!(f.parent_frame_id, echoloc_scene::FRAME);
+                assert_eq!(f.rotation.as_ref().unwrap().w, 1.0);
+                (f.child_frame_id.as_str(), v.x, v.y)
+            })
+            .collect();
+        // 5 robots: 3 columns.
+        assert_eq!(
+            at,
+            [
+                ("a", 0.0, 0.0),
+                ("b", 2.0, 0.0),
+                ("c", 4.0, 0.0),
+                ("d", 0.0, -2.0),
+                ("e", 2.0, -2.0)
+            ]
+        );
+        // The e-puck arena (1.24 m square) and a margin.
+        let dir = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("../sim/worlds");
+        let p2 = World::load(dir.join("p2.toml")).unwrap();
+        let pitch = pitch_of(&p2);
+        assert!((1.24..2.0).contains(&pitch), "{pitch}");
+    }
+
+    #[test]
+    fn a_fleet_robot_is_an_id_and_a_prefix() {
+        let r: FleetRobot = "epuck-2=el1234abcd_".parse().unwrap();
+        assert_eq!(
+            (r.id.as_str(), r.iox_prefix.as_str()),
+            ("epuck-2", "el1234abcd_")
+        );
+        for (bad, says) in [
+            ("epuck-2", "expected ID=IOX_PREFIX"),
+            ("Epuck=x", "robot id 'Epuck'"),
+            ("-x=y", "not starting with '-'"),
+            ("a=", "an empty iceoryx2 prefix"),
+        ] {
+            let e = bad.parse::<FleetRobot>().unwrap_err();
+            assert!(e.contains(says), "{bad}: {e}");
         }
     }
 }

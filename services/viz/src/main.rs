@@ -29,6 +29,12 @@ struct Args {
     /// Stop after this many seconds.
     #[arg(long)]
     duration_s: Option<f64>,
+    /// A fleet's robot to show, as ID=IOX_PREFIX (its run's iceoryx2 prefix; repeat for each
+    /// robot): its topics go under /ID/…, its map in frame ID, the maps side by side (/tf).
+    /// `deploy/pipeline` passes these to a viz in a fleet's `once` run. Without it: the run on
+    /// --iox-prefix, under the recordings' topic names.
+    #[arg(long = "robot", value_name = "ID=IOX_PREFIX")]
+    robots: Vec<echoloc_viz::FleetRobot>,
     /// Raw frames in the recent accuracy (/echoloc/accuracy/<task>).
     #[arg(long, default_value_t = 1000, value_parser = clap::value_parser!(u64).range(1..=10_000_000))]
     window: u64,
@@ -51,6 +57,7 @@ fn run() -> anyhow::Result<()> {
             .map(|d| echoloc_cli::seconds("duration-s", d))
             .transpose()?,
         window: a.window as usize,
+        robots: a.robots,
     };
     let report = echoloc_viz::run(&settings, |port| {
         // One line on stdout for whoever started it (tests, scripts) to find the port.

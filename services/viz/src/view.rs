@@ -39,21 +39,50 @@ pub struct View {
     scene: Option<Vec<u8>>,
     truth: HashMap<u64, Truth>,
     order: VecDeque<u64>,
+    /// The frame everything is drawn in.
+    frame: String,
+    /// The name written over the robot (a fleet's robot id), if any.
+    label: Option<String>,
 }
 
 impl View {
-    /// The view of `world` (`None`: no map, only the bus topics).
+    /// The view of `world` (`None`: no map, only the bus topics), drawn in the frame
+    /// [`FRAME`].
     pub fn new(world: Option<World>) -> Result<View, SceneError> {
-        let scene = match &world {
-            Some(w) => Some(echoloc_scene::world_scene(w, 0)?.update.encode()),
-            None => None,
-        };
-        Ok(View {
-            world,
-            scene,
+        View::in_frame(world, FRAME, None)
+    }
+
+    /// The view of `world` drawn in `frame` (a fleet's robot's own, which a transform places
+    /// in [`FRAME`]), with `label` written over the robot.
+    pub fn in_frame(
+        world: Option<World>,
+        frame: &str,
+        label: Option<String>,
+    ) -> Result<View, SceneError> {
+        let mut v = View {
+            world: None,
+            scene: None,
             truth: HashMap::new(),
             order: VecDeque::new(),
-        })
+            frame: frame.to_string(),
+            label,
+        };
+        if let Some(w) = &world {
+            let mut update = echoloc_scene::world_scene(w, 0)?.update;
+            v.place(&mut update);
+            v.scene = Some(update.encode());
+        }
+        v.world = world;
+        Ok(v)
+    }
+
+    /// Puts `update`'s entities in the view's frame; outside [`FRAME`] they follow it (its
+    /// transform may come after them).
+    fn place(&self, update: &mut SceneUpdate) {
+        for e in &mut update.entities {
+            e.frame_id.clone_from(&self.frame);
+            e.frame_locked = self.frame != FRAME;
+        }
     }
 
     /// The world drawn, if any.
@@ -75,7 +104,17 @@ impl View {
             let old = self.order.pop_front().expect("non-empty");
             self.truth.remove(&old);
         }
-        echoloc_scene::robot(now_ns, t.x, t.y, t.heading).encode()
+        let mut update = echoloc_scene::robot(now_ns, t.x, t.y, t.heading);
+        if let Some(label) = &self.label {
+            update.entities[0].texts.push(Text {
+                pose: Pose::at([t.x, t.y, 0.12]),
+                font_size: 0.04,
+                color: Color([0.05, 0.3, 0.1, 1.0]),
+                text: label.clone(),
+            });
+        }
+        self.place(&mut update);
+        update.encode()
     }
 
     /// How `p` compares with the truth of the last raw frame it covers.
@@ -104,7 +143,8 @@ impl View {
         };
         let mut e = Entity {
             timestamp_ns: now_ns,
-            frame_id: FRAME.into(),
+            frame_id: self.frame.clone(),
+            frame_locked: self.frame != FRAME,
             id: format!("prediction/{}", task.name()),
             ..Entity::default()
         };
@@ -270,6 +310,34 @@ mod tests {
         assert!(texts(&none).contains("prediction/events"));
         assert!(!texts(&none).contains(&w.events[0].name));
         assert!(none.len() < event.len());
+    }
+
+    /// The CDR bytes of string `s` (its length with the NUL, then it), as a field holds it.
+    fn cdr_string(s: &str) -> Vec<u8> {
+        let mut b = ((s.len() + 1) as u32).to_le_bytes().to_vec();
+        b.extend_from_slice(s.as_bytes());
+        b.push(0);
+        b
+    }
+
+    #[test]
+    fn a_fleet_robot_is_drawn_in_its_own_frame_with_its_id_over_it() {
+        let w = world("p2");
+        let has = |b: &[u8], s: &str| b.windows(s.len() + 5).any(|x| x == cdr_string(s));
+        let mut own = View::in_frame(Some(w.clone()), "epuck-2", Some("epuck-2".into())).unwrap();
+        let robot = own.truth(&truth(9, &w, 2), 0);
+        let highlight = own
+            .prediction(&prediction(Task::Locations, 9, 2), 0)
+            .unwrap();
+        for b in [own.scene().unwrap(), &robot, &highlight] {
+            assert!(has(b, "epuck-2"), "{}", texts(b));
+        }
+        // The robot, the highlight and the map are in no other frame.
+        assert!(!has(&robot, FRAME) && !has(&highlight, FRAME));
+        // Drawn alone, the same robot is in the world's frame, unlabelled.
+        let mut alone = View::new(Some(w.clone())).unwrap();
+        let robot = alone.truth(&truth(9, &w, 2), 0);
+        assert!(has(&robot, FRAME) && !has(&robot, "epuck-2"));
     }
 
     #[test]
