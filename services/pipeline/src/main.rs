@@ -358,6 +358,20 @@ fn run() -> anyhow::Result<()> {
             lines,
             robot,
         } => {
+            let all = load_all(&root, config, robot)?;
+            if all.len() > 1 && !all.iter().any(|c| c.service(service).is_ok()) {
+                let names: Vec<&str> = all
+                    .iter()
+                    .flat_map(|c| c.services.iter().map(|s| s.name.as_str()))
+                    .collect::<std::collections::BTreeSet<_>>()
+                    .into_iter()
+                    .collect();
+                anyhow::bail!(
+                    "no service '{service}' in {} (services: {})",
+                    config_path(&root, config).display(),
+                    names.join(", ")
+                );
+            }
             let c = load_one(&root, config, robot, |c| c.service(service).is_ok())?;
             c.service(service)?;
             let p = c.run_dir().join("logs").join(format!("{service}.log"));
@@ -803,7 +817,14 @@ fn status_json(c: &Config, sample_s: f64) -> anyhow::Result<(serde_json::Value, 
         "robot": c.member.as_ref().and_then(|m| m.robot.as_ref()),
         "prefix": c.prefix(),
         "supervised": supervised,
-        "supervisor_not_responding": responding.err(),
+        "supervisor_not_responding": responding.as_ref().err(),
+        // The state file's health is the supervisor's last word: now's only while it is
+        // alive and responding.
+        "health_as_of": if supervised && responding.is_ok() {
+            "now"
+        } else {
+            "the supervisor's last word (it is dead or not responding)"
+        },
         "state": state,
         "progress": records,
         "rates": rates,
