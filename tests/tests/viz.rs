@@ -597,7 +597,7 @@ vars = {{ base = "{}", viz_prefix = "{}", out = "{}" }}
     let (st, so, se) = run(pipeline(root, &["up", f]), LONG);
     assert!(st.success(), "{so}{se}");
     assert!(
-        so.contains("(the whole fleet)") && so.contains("3 runs up"),
+        so.contains("(the whole fleet ") && so.contains("3 runs up"),
         "{so}"
     );
     let (st, so, _) = run(pipeline(root, &["status", f, "--sample-s", "0"]), LONG);
@@ -728,5 +728,125 @@ fn a_robot_given_twice_or_malformed_is_refused_by_name() {
         assert_eq!(st.code(), Some(code), "{args:?}: {so}{se}");
         assert!(se.contains(says), "{args:?}: {se}");
         assert!(!se.contains("panicked"), "{se}");
+    }
+}
+
+#[test]
+fn a_fleets_viz_follows_the_fleet_file_and_a_frozen_one_is_named_not_waited_for_forever() {
+    let dir = tempfile::tempdir().unwrap();
+    let root = dir.path();
+    std::fs::create_dir_all(root.join("fleet")).unwrap();
+    let (base, viz_prefix) = (Prefix::new("vizfol"), Prefix::new("vizfolv"));
+    let b_prefix = Prefix(format!("{}2_", base.name()));
+    std::fs::write(
+        root.join("fleet/robot.toml"),
+        r#"prefix = "{base}{index}"
+run_dir = "run/{robot}"
+
+[[service]]
+name = "sim"
+bin = "epuck-sim"
+args = ["--world", "p2", "--seed", "{index}", "--delivery", "live"]
+"#,
+    )
+    .unwrap();
+    std::fs::write(
+        root.join("fleet/viz.toml"),
+        r#"prefix = "{viz_prefix}"
+run_dir = "run/{fleet}/viz"
+
+[[service]]
+name = "viz"
+bin = "viz"
+args = ["--port", "0"]
+"#,
+    )
+    .unwrap();
+    let fleet = root.join("fleet.toml");
+    let write_fleet = |robots: &str| {
+        std::fs::write(
+            &fleet,
+            format!(
+                "[fleet]\nrobots = {robots}\nruns = [\"fleet/robot.toml\"]\nonce = [\"fleet/viz.toml\"]\nvars = {{ base = \"{}\", viz_prefix = \"{}\" }}\n",
+                base.name(),
+                viz_prefix.name()
+            ),
+        )
+        .unwrap()
+    };
+    write_fleet("[\"fol-a\"]");
+    let f = fleet.to_str().unwrap();
+    struct Down<'a>(&'a Path, &'a str);
+    impl Drop for Down<'_> {
+        fn drop(&mut self) {
+            let _ = run(pipeline(self.0, &["down", self.1]), LONG);
+        }
+    }
+    let _down = Down(root, f);
+    let (st, so, se) = run(pipeline(root, &["up", f]), LONG);
+    assert!(st.success(), "{so}{se}");
+    // A robot added to the file: the running viz was given only the first; `up` starts the
+    // new robot and gives the viz both.
+    write_fleet("[\"fol-a\", \"fol-b\"]");
+    let (_, so, _) = run(pipeline(root, &["status", f, "--sample-s", "0"]), LONG);
+    assert!(so.contains("the fleet file lists fol-a"), "{so}");
+    let (st, so, se) = run(pipeline(root, &["up", f]), LONG);
+    assert!(st.success(), "{so}{se}");
+    assert!(
+        so.contains("its viz shows other robots than the fleet file lists now: restarting it"),
+        "{so}"
+    );
+    let (_, so, _) = run(pipeline(root, &["status", f, "--sample-s", "0"]), LONG);
+    assert!(so.contains("viz shows every robot: fol-a (prefix "), "{so}");
+    assert!(
+        so.contains(&format!("fol-b (prefix {})", b_prefix.name())),
+        "{so}"
+    );
+    let viz_pid = || -> i32 {
+        let (_, so, _) = run(
+            pipeline(root, &["status", f, "--sample-s", "0", "--json"]),
+            LONG,
+        );
+        let j: serde_json::Value = serde_json::from_str(&so).unwrap();
+        let runs = j["runs"].as_array().unwrap();
+        runs.last().unwrap()["state"]["services"][0]["pid"]
+            .as_i64()
+            .unwrap() as i32
+    };
+    // Wait until the viz holds robot b's bus (it relays its sensors).
+    let port = viz_port(&root.join("run/fleet/viz"), LONG);
+    wait_until("viz relaying robot b", LONG, || {
+        let (st, so, _) = viz_client(port, 1, &["--robots", "fol-a,fol-b"], LONG);
+        let got: serde_json::Value = serde_json::from_str(so.trim()).unwrap_or_default();
+        st.success()
+            && got["counts"]["/fol-b/echoloc/sensors"]
+                .as_u64()
+                .unwrap_or(0)
+                > 0
+    });
+    // Frozen, the viz cannot let go: `down` of robot b stops it, waits a bounded time, and
+    // names the viz as what holds the shared memory.
+    let pid = viz_pid();
+    send_signal(pid, libc::SIGSTOP);
+    let (st, so, se) = run(pipeline(root, &["down", f, "--robot", "fol-b"]), LONG);
+    send_signal(pid, libc::SIGCONT);
+    assert_eq!(st.code(), Some(1), "{so}{se}");
+    assert!(se.contains("the fleet's viz, pids ["), "{se}");
+    // Running again, it lets go: the next `down` removes what was left.
+    let (st, so, se) = run(pipeline(root, &["down", f, "--robot", "fol-b"]), LONG);
+    assert!(st.success(), "{so}{se}");
+    assert!(
+        b_prefix.shm_files().is_empty(),
+        "{:?}",
+        b_prefix.shm_files()
+    );
+    let (st, so, se) = run(pipeline(root, &["down", f]), LONG);
+    assert!(st.success(), "{so}{se}");
+    for p in [
+        &Prefix(format!("{}1_", base.name())),
+        &b_prefix,
+        &viz_prefix,
+    ] {
+        assert!(p.shm_files().is_empty(), "{:?}", p.shm_files());
     }
 }

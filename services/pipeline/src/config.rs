@@ -376,7 +376,7 @@ impl Config {
         if let Some(p) = FLEET_PLACEHOLDERS.iter().find(|p| text.contains(*p)) {
             return Err(bad(format!(
                 "a fleet's run template ({p} is in it): start it through the fleet file that \
-                 lists it in `runs`"
+                 lists it in `runs` or `once`"
             )));
         }
         Config::parse(path, root, &text, None)
@@ -420,6 +420,13 @@ impl Config {
                      starting with '-'"
                 )));
             }
+            if r == "world" {
+                return Err(bad(
+                    "robot 'world': the name of the frame a fleet's viz lays the robots' maps out \
+                     in; give the robot another id"
+                        .into(),
+                ));
+            }
             if !seen.insert(r.as_str()) {
                 return Err(bad(format!(
                     "robot '{r}' is listed twice: each robot needs its own id"
@@ -449,6 +456,13 @@ impl Config {
         if let Some(r) = fleet.runs.iter().find(|r| !seen_runs.insert(*r)) {
             return Err(bad(format!(
                 "runs lists {} twice: each template runs once per robot",
+                r.display()
+            )));
+        }
+        let mut seen_once = std::collections::HashSet::new();
+        if let Some(r) = fleet.once.iter().find(|r| !seen_once.insert(*r)) {
+            return Err(bad(format!(
+                "once lists {} twice: each template runs once for the fleet",
                 r.display()
             )));
         }
@@ -893,6 +907,12 @@ mod tests {
             e.contains("fleet/robot.toml is in both runs and once"),
             "{e}"
         );
+        let twice = "[\"fleet/viz.toml\", \"fleet/viz.toml\"]";
+        write("fleet.toml", &text.replace("[\"fleet/viz.toml\"]", twice));
+        let e = Config::load_all(&f, dir.path(), None)
+            .unwrap_err()
+            .to_string();
+        assert!(e.contains("once lists fleet/viz.toml twice"), "{e}");
     }
 
     #[test]
@@ -963,6 +983,12 @@ mod tests {
                 TEMPLATE,
                 None,
                 "not starting with '-'",
+            ),
+            (
+                f("[\"world\"]", "port = 1\n"),
+                TEMPLATE,
+                None,
+                "robot 'world': the name of the frame",
             ),
             (
                 "[fleet]\nrobots = [\"a\"]\nruns = [\"fleet/run.toml\", \"fleet/run.toml\"]\nport = 1\n"

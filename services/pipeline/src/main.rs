@@ -218,10 +218,50 @@ fn load_one(
 
 /// The name of a run in messages: the config, and the robot of a fleet's run.
 fn run_name(c: &Config) -> String {
-    match c.member.as_ref().map(|m| &m.robot) {
-        Some(Some(r)) => format!("{} (robot {r})", c.path.display()),
-        Some(None) => format!("{} (the whole fleet)", c.path.display()),
+    match &c.member {
+        Some(m) => match &m.robot {
+            Some(r) => format!("{} (robot {r} of {})", c.path.display(), m.fleet.display()),
+            None => format!(
+                "{} (the whole fleet {})",
+                c.path.display(),
+                m.fleet.display()
+            ),
+        },
         None => c.path.display().to_string(),
+    }
+}
+
+/// The robots the viz of a running run of the whole fleet shows (the `--robot ID=PREFIX` its
+/// supervisor gave it, from its command line); `None` when none runs.
+fn viz_shows(c: &Config) -> Option<Vec<(String, String)>> {
+    let state = supervisor::read_state(c).ok()??;
+    let pid = state
+        .services
+        .iter()
+        .filter(|s| c.service(&s.name).is_ok_and(|x| x.bin == Bin::Viz))
+        .find_map(|s| s.pid)?;
+    let cmdline = std::fs::read(format!("/proc/{pid}/cmdline")).ok()?;
+    let args: Vec<String> = cmdline
+        .split(|b| *b == 0)
+        .map(|a| String::from_utf8_lossy(a).into_owned())
+        .collect();
+    Some(
+        args.windows(2)
+            .filter(|w| w[0] == "--robot")
+            .filter_map(|w| {
+                let (id, prefix) = w[1].split_once('=')?;
+                Some((id.to_string(), prefix.to_string()))
+            })
+            .collect(),
+    )
+}
+
+/// Whether `c` is a run of the whole fleet whose running viz shows other robots than the fleet
+/// file lists now (robots were added or removed since it started).
+fn viz_is_stale(c: &Config) -> bool {
+    match (&c.member, viz_shows(c)) {
+        (Some(m), Some(shown)) if m.robot.is_none() => shown != m.robots,
+        _ => false,
     }
 }
 
@@ -257,12 +297,38 @@ fn run() -> anyhow::Result<()> {
                 // adopted) and leaves the runs that are.
                 if fleet {
                     if let Some(st) = supervisor::read_state(c)?.filter(|s| s.supervisor_alive()) {
-                        println!(
-                            "pipeline {}: already running (supervisor pid {})",
-                            run_name(c),
-                            st.supervisor_pid
-                        );
-                        continue;
+                        // A service its supervisor gave up on runs again only in a new run.
+                        let failed: Vec<&str> = st
+                            .services
+                            .iter()
+                            .filter(|s| s.status == supervisor::Status::Failed)
+                            .map(|s| s.name.as_str())
+                            .collect();
+                        let why = if !failed.is_empty() {
+                            Some(format!(
+                                "its supervisor gave up on {}: restarting it",
+                                failed.join(", ")
+                            ))
+                        } else if viz_is_stale(c) {
+                            // Its viz was given the robots the file listed when it started.
+                            Some(
+                                "its viz shows other robots than the fleet file lists now: restarting it"
+                                    .to_string(),
+                            )
+                        } else {
+                            None
+                        };
+                        if let Some(why) = why {
+                            println!("pipeline {}: {why}", run_name(c));
+                            supervisor::stop(c, &bin_dir, Duration::from_secs(120))?;
+                        } else {
+                            println!(
+                                "pipeline {}: already running (supervisor pid {})",
+                                run_name(c),
+                                st.supervisor_pid
+                            );
+                            continue;
+                        }
                     }
                 }
                 match up_start(c, &bin_dir, timeout) {
@@ -304,16 +370,23 @@ fn run() -> anyhow::Result<()> {
             Ok(())
         }
         Cmd::Down { config, robot } => {
+            // Every run is stopped, whatever one of them leaves behind; the failures come
+            // together at the end.
+            let mut failed = Vec::new();
             for c in load_all(&root, config, robot)?.iter().rev() {
-                match supervisor::stop(c, &bin_dir, Duration::from_secs(120))? {
-                    Stopped::Supervised => println!("pipeline {}: stopped", run_name(c)),
-                    Stopped::Orphans(n) => println!(
+                match supervisor::stop(c, &bin_dir, Duration::from_secs(120)) {
+                    Ok(Stopped::Supervised) => println!("pipeline {}: stopped", run_name(c)),
+                    Ok(Stopped::Orphans(n)) => println!(
                         "pipeline {}: stopped {n} services its dead supervisor had left running",
                         run_name(c)
                     ),
-                    Stopped::NotRunning => println!("pipeline {}: not running", run_name(c)),
+                    Ok(Stopped::NotRunning) => {
+                        println!("pipeline {}: not running", run_name(c))
+                    }
+                    Err(e) => failed.push(format!("pipeline {}: {e}", run_name(c))),
                 }
             }
+            anyhow::ensure!(failed.is_empty(), "{}", failed.join("\n"));
             Ok(())
         }
         Cmd::Status {
@@ -702,8 +775,9 @@ fn up_start(c: &Config, bin_dir: &Path, timeout: Duration) -> anyhow::Result<Sta
         let live = supervisor::live_after_observers(c)?;
         anyhow::ensure!(
             live.is_empty(),
-            "prefix '{}' is used by live processes (pids {live:?}) that are not this run's{}; stop them, or give this config another `prefix`",
+            "prefix '{}' is used by live processes ({}) that are not this run's{}; stop them, or give this config another `prefix`",
             c.prefix(),
+            supervisor::holders(c, &live),
             echoloc_pipeline::lock::owner(&c.prefix())
                 .filter(|o| o.pid != std::process::id())
                 .map(|o| format!(" (its last owner was the run in {}, pid {})", o.run_dir.display(), o.pid))
@@ -818,6 +892,10 @@ fn status_json(c: &Config, sample_s: f64) -> anyhow::Result<(serde_json::Value, 
         "prefix": c.prefix(),
         "supervised": supervised,
         "supervisor_not_responding": responding.as_ref().err(),
+        // A run of the whole fleet: the robots its viz shows (null: no viz runs), and those the
+        // fleet file lists.
+        "viz_shows": c.member.as_ref().filter(|m| m.robot.is_none()).map(|_| viz_shows(c)),
+        "fleet_robots": c.member.as_ref().filter(|m| m.robot.is_none()).map(|m| &m.robots),
         // The state file's health is the supervisor's last word: now's only while it is
         // alive and responding.
         "health_as_of": if supervised && responding.is_ok() {
@@ -841,8 +919,9 @@ fn status(c: &Config, sample_s: f64) -> anyhow::Result<i32> {
         let live = supervisor::live_nodes(&iox)?;
         if !live.is_empty() {
             println!(
-                "pipeline {}: no supervisor, but live processes (pids {live:?}) use its prefix '{}'",
+                "pipeline {}: no supervisor, but live processes ({}) use its prefix '{}'",
                 run_name(c),
+                supervisor::holders(c, &live),
                 c.prefix()
             );
             return Ok(1);
@@ -925,12 +1004,25 @@ fn status(c: &Config, sample_s: f64) -> anyhow::Result<i32> {
     print_links(c, now);
     if let Some(m) = c.member.as_ref().filter(|m| m.robot.is_none()) {
         if c.services.iter().any(|s| s.bin == Bin::Viz) {
-            let shown: Vec<String> = m
-                .robots
-                .iter()
-                .map(|(id, p)| format!("{id} (prefix {})", p.trim_end_matches('_')))
-                .collect();
-            println!("  viz shows every robot: {}", shown.join(", "));
+            let list = |robots: &[(String, String)]| -> String {
+                robots
+                    .iter()
+                    .map(|(id, p)| format!("{id} (prefix {})", p.trim_end_matches('_')))
+                    .collect::<Vec<_>>()
+                    .join(", ")
+            };
+            match viz_shows(c) {
+                Some(shown) if shown == m.robots => {
+                    println!("  viz shows every robot: {}", list(&shown))
+                }
+                Some(shown) => println!(
+                    "  viz shows {}; the fleet file lists {}: `up{}` restarts it with them",
+                    list(&shown),
+                    list(&m.robots),
+                    c.cli_name()
+                ),
+                None => println!("  viz is not running (it is to show {})", list(&m.robots)),
+            }
         }
     }
     if sample_s > 0.0 {

@@ -986,6 +986,23 @@ pub fn fleet_observers(c: &Config) -> Vec<u32> {
         .collect()
 }
 
+/// `pids` on run `c`'s prefix as messages name them: the fleet's viz is named as such (it lets
+/// go of a robot's bus within a second of its stream ending, unless it is stopped).
+pub fn holders(c: &Config, pids: &[u32]) -> String {
+    let observers = fleet_observers(c);
+    let (viz, other): (Vec<u32>, Vec<u32>) = pids.iter().partition(|p| observers.contains(p));
+    let mut parts = Vec::new();
+    if !other.is_empty() {
+        parts.push(format!("pids {other:?}"));
+    }
+    if !viz.is_empty() {
+        parts.push(format!(
+            "the fleet's viz, pids {viz:?}, which has not let go of it: is it stopped (SIGSTOP)?"
+        ));
+    }
+    parts.join("; ")
+}
+
 /// The live processes on run `c`'s prefix, once the fleet's observers of it that are the only
 /// ones left have let go (waited for at most [`LET_GO`]).
 pub fn live_after_observers(c: &Config) -> Result<Vec<u32>, PipelineError> {
@@ -1294,11 +1311,17 @@ pub fn stop(c: &Config, bin_dir: &Path, timeout: Duration) -> Result<Stopped, Pi
         }
     }
     let iox = c.iox_prefix();
-    let alive = live_after_observers(c)?;
+    // A supervisor that stopped has waited for the fleet's observers already.
+    let alive = if supervised {
+        live_nodes(&iox)?
+    } else {
+        live_after_observers(c)?
+    };
     if !alive.is_empty() {
         return Err(PipelineError::Run(format!(
-            "the run's services are stopped, but prefix '{}' still has live processes (pids {alive:?}) that this run did not start: they were left alone, and so was the shared memory they use; stop them, then `down` again to remove it",
-            c.prefix()
+            "the run's services are stopped, but prefix '{}' still has live processes ({}) that this run did not start: they were left alone, and so was the shared memory they use; stop them, then `down` again to remove it",
+            c.prefix(),
+            holders(c, &alive)
         )));
     }
     if let Some(s) = &state {

@@ -324,6 +324,11 @@ impl core::str::FromStr for FleetRobot {
                  starting with '-'"
             ));
         }
+        if id == echoloc_scene::FRAME {
+            return Err(format!(
+                "robot id '{id}': the frame the robots' maps are laid out in; give it another"
+            ));
+        }
         if prefix.is_empty() {
             return Err(format!("robot {id}: an empty iceoryx2 prefix"));
         }
@@ -431,6 +436,8 @@ struct Watch {
     robot_attribute: Option<Option<String>>,
     /// Predictions scored against the truth, as the monitor scores them.
     scorer: echoloc_monitor::Monitor,
+    /// Raw frames in the recent accuracy.
+    window: usize,
     accuracy_ch: Vec<(Task, Arc<RawChannel>)>,
     scene_ch: Arc<RawChannel>,
     robot_ch: Arc<RawChannel>,
@@ -496,6 +503,7 @@ impl Watch {
             robot: None,
             robot_attribute: None,
             scorer: echoloc_monitor::Monitor::new(window),
+            window,
             named_buf: Vec::new(),
         })
     }
@@ -522,6 +530,10 @@ impl Watch {
                 tracing::info!(robot = %id, "the robot's stream is gone: letting go of its bus until it is back");
                 *relays = Relays::default();
                 self.node = None;
+                // The next stream is another run, whose seqs start again: its predictions are
+                // judged by its own truth, and its accuracy counts from its start.
+                self.scorer = echoloc_monitor::Monitor::new(self.window);
+                self.view = None;
             }
             if self.node.is_none() {
                 if !topic::sensors().exists_in(&self.config)? {
@@ -867,6 +879,7 @@ mod tests {
             ("Epuck=x", "robot id 'Epuck'"),
             ("-x=y", "not starting with '-'"),
             ("a=", "an empty iceoryx2 prefix"),
+            ("world=x", "robot id 'world': the frame"),
         ] {
             let e = bad.parse::<FleetRobot>().unwrap_err();
             assert!(e.contains(says), "{bad}: {e}");
