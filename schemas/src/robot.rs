@@ -579,6 +579,26 @@ pub fn of_channel(
     lookup(config, &attribute)
 }
 
+/// Checks a fleet robot's id (a fleet's `{robot}`, the Zenoh key chunk of `echoloc/<id>/…`, a
+/// command-line value): 1 to 64 lowercase letters, digits and `-`, not starting with `-` (so it
+/// holds none of Zenoh's `*`, `$`, `?`, `#`, `/` or a leading `@`, and is never a flag). The
+/// error says what was expected.
+pub fn check_robot_id(id: &str) -> Result<(), String> {
+    let ok = !id.is_empty()
+        && id.len() <= 64
+        && !id.starts_with('-')
+        && id
+            .bytes()
+            .all(|b| b.is_ascii_lowercase() || b.is_ascii_digit() || b == b'-');
+    if ok {
+        Ok(())
+    } else {
+        Err(format!(
+            "'{id}': expected 1 to 64 lowercase letters, digits and '-', not starting with '-'"
+        ))
+    }
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;

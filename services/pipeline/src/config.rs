@@ -409,17 +409,7 @@ impl Config {
         }
         let mut seen = std::collections::HashSet::new();
         for r in &fleet.robots {
-            let ok = !r.is_empty()
-                && r.len() <= 64
-                && !r.starts_with('-')
-                && r.bytes()
-                    .all(|b| b.is_ascii_lowercase() || b.is_ascii_digit() || b == b'-');
-            if !ok {
-                return Err(bad(format!(
-                    "robot '{r}': expected 1 to 64 lowercase letters, digits and '-', not \
-                     starting with '-'"
-                )));
-            }
+            echoloc_schemas::robot::check_robot_id(r).map_err(|e| bad(format!("robot {e}")))?;
             if r == "world" {
                 return Err(bad(
                     "robot 'world': the name of the frame a fleet's viz lays the robots' maps out \

@@ -312,18 +312,7 @@ impl core::str::FromStr for FleetRobot {
         let (id, prefix) = s
             .split_once('=')
             .ok_or_else(|| format!("'{s}': expected ID=IOX_PREFIX"))?;
-        let ok = !id.is_empty()
-            && id.len() <= 64
-            && !id.starts_with('-')
-            && id
-                .bytes()
-                .all(|b| b.is_ascii_lowercase() || b.is_ascii_digit() || b == b'-');
-        if !ok {
-            return Err(format!(
-                "robot id '{id}': expected 1 to 64 lowercase letters, digits and '-', not \
-                 starting with '-'"
-            ));
-        }
+        echoloc_schemas::robot::check_robot_id(id).map_err(|e| format!("robot id {e}"))?;
         if id == echoloc_scene::FRAME {
             return Err(format!(
                 "robot id '{id}': the frame the robots' maps are laid out in; give it another"

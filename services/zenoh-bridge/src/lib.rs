@@ -127,26 +127,12 @@ impl Carried {
     }
 }
 
-/// Checks a robot id: 1 to 64 lowercase letters, digits and `-`, not first (it is a key chunk,
-/// and it must not contain Zenoh's `*`, `$`, `?`, `#`, `/` or a leading `@`; and a command
-/// line flag's value).
+/// Checks a robot id ([`echoloc_schemas::robot::check_robot_id`]), as the `robot-id` setting.
 pub fn check_robot_id(id: &str) -> Result<(), BridgeError> {
-    let ok = !id.is_empty()
-        && id.len() <= 64
-        && !id.starts_with('-')
-        && id
-            .bytes()
-            .all(|b| b.is_ascii_lowercase() || b.is_ascii_digit() || b == b'-');
-    if ok {
-        Ok(())
-    } else {
-        Err(BridgeError::Setting {
-            field: "robot-id",
-            message: format!(
-                "'{id}': expected 1 to 64 lowercase letters, digits and '-', not starting with '-'"
-            ),
-        })
-    }
+    echoloc_schemas::robot::check_robot_id(id).map_err(|message| BridgeError::Setting {
+        field: "robot-id",
+        message,
+    })
 }
 
 /// The data key of `topic` for robot `robot_id`: `echoloc/<robot id>/<topic>`.
