@@ -442,21 +442,30 @@ impl Config {
             .file_stem()
             .map(|n| n.to_string_lossy().into_owned())
             .unwrap_or_default();
+        // A template as a file, however it is spelt (relative, absolute, `./`).
+        let file = |r: &PathBuf| {
+            let p = if r.is_absolute() {
+                r.clone()
+            } else {
+                root.join(r)
+            };
+            std::fs::canonicalize(&p).unwrap_or(p)
+        };
         let mut seen_runs = std::collections::HashSet::new();
-        if let Some(r) = fleet.runs.iter().find(|r| !seen_runs.insert(*r)) {
+        if let Some(r) = fleet.runs.iter().find(|r| !seen_runs.insert(file(r))) {
             return Err(bad(format!(
                 "runs lists {} twice: each template runs once per robot",
                 r.display()
             )));
         }
         let mut seen_once = std::collections::HashSet::new();
-        if let Some(r) = fleet.once.iter().find(|r| !seen_once.insert(*r)) {
+        if let Some(r) = fleet.once.iter().find(|r| !seen_once.insert(file(r))) {
             return Err(bad(format!(
                 "once lists {} twice: each template runs once for the fleet",
                 r.display()
             )));
         }
-        if let Some(r) = fleet.once.iter().find(|r| fleet.runs.contains(r)) {
+        if let Some(r) = fleet.once.iter().find(|r| seen_runs.contains(&file(r))) {
             return Err(bad(format!(
                 "{} is in both runs and once: a template runs per robot or once for the fleet",
                 r.display()
@@ -523,6 +532,20 @@ impl Config {
         // One bus and one run directory per run: two that share one would mix their robots.
         for (i, a) in out.iter().enumerate() {
             for b in &out[..i] {
+                let whole = |c: &Config| c.member.as_ref().is_some_and(|m| m.robot.is_none());
+                if (a.prefix() == b.prefix() || a.run_dir() == b.run_dir())
+                    && (whole(a) || whole(b))
+                {
+                    return Err(bad(format!(
+                        "the runs of {} for {} and of {} for {} share a prefix or run_dir: give \
+                         each template of the whole fleet its own run_dir (and prefix, if it \
+                         sets one)",
+                        b.path.display(),
+                        b.member.as_ref().map_or("?".into(), Member::describe),
+                        a.path.display(),
+                        a.member.as_ref().map_or("?".into(), Member::describe),
+                    )));
+                }
                 if a.prefix() == b.prefix() || a.run_dir() == b.run_dir() {
                     return Err(bad(format!(
                         "the runs of {} for {} and of {} for {} share a prefix or run_dir: put \
@@ -903,6 +926,13 @@ mod tests {
             .unwrap_err()
             .to_string();
         assert!(e.contains("once lists fleet/viz.toml twice"), "{e}");
+        // However it is spelt.
+        let twice = "[\"fleet/viz.toml\", \"./fleet/viz.toml\"]";
+        write("fleet.toml", &text.replace("[\"fleet/viz.toml\"]", twice));
+        let e = Config::load_all(&f, dir.path(), None)
+            .unwrap_err()
+            .to_string();
+        assert!(e.contains("once lists ./fleet/viz.toml twice"), "{e}");
     }
 
     #[test]

@@ -239,8 +239,14 @@ fn viz_shows(c: &Config) -> Option<Vec<(String, String)>> {
         .services
         .iter()
         .filter(|s| c.service(&s.name).is_ok_and(|x| x.bin == Bin::Viz))
-        .find_map(|s| s.pid)?;
-    let cmdline = std::fs::read(format!("/proc/{pid}/cmdline")).ok()?;
+        .find_map(|s| {
+            s.pid
+                .filter(|p| supervisor::same_process(*p, s.start_ticks))
+        })?;
+    // A process that has exited (a zombie too) has no command line.
+    let cmdline = std::fs::read(format!("/proc/{pid}/cmdline"))
+        .ok()
+        .filter(|c| !c.is_empty())?;
     let args: Vec<String> = cmdline
         .split(|b| *b == 0)
         .map(|a| String::from_utf8_lossy(a).into_owned())
@@ -263,6 +269,70 @@ fn viz_is_stale(c: &Config) -> bool {
         (Some(m), Some(shown)) if m.robot.is_none() => shown != m.robots,
         _ => false,
     }
+}
+
+/// The runs of a fleet that `up` starts anew, with why: a run with a service its supervisor
+/// gave up on, and with it every running run of its robot (a robot's runs are one stream: an
+/// importer refuses the stream of a restarted simulator); a run of the whole fleet whose viz
+/// shows other robots than the file lists. In the fleet's order.
+fn fleet_restarts(all: &[Config]) -> anyhow::Result<Vec<(usize, String)>> {
+    let mut why: Vec<Option<String>> = vec![None; all.len()];
+    for (i, c) in all.iter().enumerate() {
+        let Some(st) = supervisor::read_state(c)? else {
+            continue;
+        };
+        let failed: Vec<&str> = st
+            .services
+            .iter()
+            .filter(|s| s.status == supervisor::Status::Failed)
+            .map(|s| s.name.as_str())
+            .collect();
+        if !failed.is_empty() && st.supervisor_alive() {
+            why[i] = Some(format!("its supervisor gave up on {}", failed.join(", ")));
+            let robot = c.member.as_ref().and_then(|m| m.robot.as_ref());
+            for (j, other) in all.iter().enumerate() {
+                let same = robot.is_some()
+                    && other.member.as_ref().and_then(|m| m.robot.as_ref()) == robot;
+                let running = supervisor::read_state(other)?
+                    .is_some_and(|s| s.supervisor_alive() || !s.live_services().is_empty());
+                if j != i && same && running && why[j].is_none() {
+                    why[j] = Some(format!("its robot's run {} restarts", other_name(&all[i])));
+                }
+            }
+        } else if viz_is_stale(c) {
+            // Its viz was given the robots the file listed when it started.
+            why[i] = Some("its viz shows other robots than the fleet file lists now".into());
+        }
+    }
+    Ok(why
+        .into_iter()
+        .enumerate()
+        .filter_map(|(i, w)| w.map(|w| (i, w)))
+        .collect())
+}
+
+/// A service's health as `status` shows it: the supervisor's word, unless its process has gone
+/// since (or nobody supervises it).
+fn health_now(s: &supervisor::ServiceState, supervised: bool) -> echoloc_pipeline::health::Health {
+    use echoloc_pipeline::health::Health;
+    let running = s
+        .pid
+        .is_some_and(|p| supervisor::same_process(p, s.start_ticks));
+    if supervised {
+        s.health.clone().as_seen(running)
+    } else if running {
+        Health::Unhealthy("unsupervised".into())
+    } else {
+        Health::Failed("not running, not supervised".into())
+    }
+}
+
+/// A run's template, for naming one run of a robot in another's message.
+fn other_name(c: &Config) -> String {
+    c.path.file_name().map_or_else(
+        || c.path.display().to_string(),
+        |n| n.to_string_lossy().into_owned(),
+    )
 }
 
 /// Ends the process with `code` after flushing what was printed.
@@ -292,42 +362,46 @@ fn run() -> anyhow::Result<()> {
             let mut started = Vec::new();
             let mut failed = None;
             let fleet = all.iter().any(|c| c.member.is_some());
-            for c in &all {
-                // A fleet's `up` fills in what is not running (a run whose supervisor died is
-                // adopted) and leaves the runs that are.
+            // A fleet's `up` fills in what is not running (a run whose supervisor died is
+            // adopted), starts anew the runs that need it, and leaves the others.
+            let mut kept = Vec::new();
+            if fleet {
+                match fleet_restarts(&all) {
+                    Ok(restarts) => {
+                        for (i, why) in restarts.iter().rev() {
+                            let c = &all[*i];
+                            println!("pipeline {}: {why}: restarting it", run_name(c));
+                            if let Err(e) = supervisor::stop(c, &bin_dir, Duration::from_secs(120))
+                            {
+                                failed = Some(
+                                    anyhow::Error::from(e)
+                                        .context(format!("pipeline {}", run_name(c))),
+                                );
+                                break;
+                            }
+                        }
+                    }
+                    Err(e) => failed = Some(e),
+                }
+            }
+            for c in all.iter().filter(|_| failed.is_none()) {
                 if fleet {
-                    if let Some(st) = supervisor::read_state(c)?.filter(|s| s.supervisor_alive()) {
-                        // A service its supervisor gave up on runs again only in a new run.
-                        let failed: Vec<&str> = st
-                            .services
-                            .iter()
-                            .filter(|s| s.status == supervisor::Status::Failed)
-                            .map(|s| s.name.as_str())
-                            .collect();
-                        let why = if !failed.is_empty() {
-                            Some(format!(
-                                "its supervisor gave up on {}: restarting it",
-                                failed.join(", ")
-                            ))
-                        } else if viz_is_stale(c) {
-                            // Its viz was given the robots the file listed when it started.
-                            Some(
-                                "its viz shows other robots than the fleet file lists now: restarting it"
-                                    .to_string(),
-                            )
-                        } else {
-                            None
-                        };
-                        if let Some(why) = why {
-                            println!("pipeline {}: {why}", run_name(c));
-                            supervisor::stop(c, &bin_dir, Duration::from_secs(120))?;
-                        } else {
+                    match supervisor::read_state(c) {
+                        Ok(Some(st)) if st.supervisor_alive() => {
                             println!(
                                 "pipeline {}: already running (supervisor pid {})",
                                 run_name(c),
                                 st.supervisor_pid
                             );
+                            kept.push(c);
                             continue;
+                        }
+                        Ok(_) => {}
+                        Err(e) => {
+                            failed = Some(
+                                anyhow::Error::from(e).context(format!("pipeline {}", run_name(c))),
+                            );
+                            break;
                         }
                     }
                 }
@@ -361,6 +435,21 @@ fn run() -> anyhow::Result<()> {
                 return Err(e);
             }
             if fleet {
+                // The runs it left running are judged as `status` judges them: the fleet is up
+                // when every run is healthy (one another command is starting is not yet).
+                let mut unhealthy = Vec::new();
+                for c in kept {
+                    if !matches!(status_json(c, 0.0), Ok((_, 0))) {
+                        unhealthy.push(run_name(c));
+                    }
+                }
+                anyhow::ensure!(
+                    unhealthy.is_empty(),
+                    "fleet {}: these runs were running and are not healthy: {} (`deploy/pipeline status {}` says why)",
+                    config_path(&root, config).display(),
+                    unhealthy.join("; "),
+                    config_path(&root, config).display()
+                );
                 println!(
                     "fleet {}: {} runs up",
                     config_path(&root, config).display(),
@@ -814,9 +903,12 @@ fn up_finish(c: &Config, started: Started) -> anyhow::Result<()> {
     } = started;
     let state = starting.wait(c)?;
     println!(
-        "pipeline {}: {} services healthy in {:.1} s{} (prefix {}, logs in {})",
+        "pipeline {}: {} healthy in {:.1} s{} (prefix {}, logs in {})",
         run_name(c),
-        state.services.len(),
+        match state.services.len() {
+            1 => "1 service".to_string(),
+            n => format!("{n} services"),
+        },
         t0.elapsed().as_secs_f64(),
         if adopted > 0 {
             format!(", {adopted} adopted from a supervisor that had died")
@@ -880,12 +972,27 @@ fn status_json(c: &Config, sample_s: f64) -> anyhow::Result<(serde_json::Value, 
         None if records.is_empty() => 3,
         Some(s) if !supervised && live == 0 => 3,
         Some(s)
-            if supervised && responding.is_ok() && s.services.iter().all(|x| x.health.is_ok()) =>
+            if supervised
+                && responding.is_ok()
+                && s.services.iter().all(|x| health_now(x, supervised).is_ok()) =>
         {
             0
         }
         _ => 1,
     };
+    // Each service's health now, as the text shows it (the state file's is the supervisor's
+    // last word).
+    let health: serde_json::Map<String, serde_json::Value> = state
+        .iter()
+        .flat_map(|s| &s.services)
+        .map(|x| {
+            let h = health_now(x, supervised);
+            (
+                x.name.clone(),
+                serde_json::json!({"health": h.name(), "reason": h.reason()}),
+            )
+        })
+        .collect();
     let out = serde_json::json!({
         "config": c.path,
         "robot": c.member.as_ref().and_then(|m| m.robot.as_ref()),
@@ -898,11 +1005,12 @@ fn status_json(c: &Config, sample_s: f64) -> anyhow::Result<(serde_json::Value, 
         "fleet_robots": c.member.as_ref().filter(|m| m.robot.is_none()).map(|m| &m.robots),
         // The state file's health is the supervisor's last word: now's only while it is
         // alive and responding.
-        "health_as_of": if supervised && responding.is_ok() {
-            "now"
-        } else {
-            "the supervisor's last word (it is dead or not responding)"
+        "health_as_of": match &state {
+            None => None,
+            Some(_) if supervised && responding.is_ok() => Some("now"),
+            Some(_) => Some("the supervisor's last word (it is dead or not responding)"),
         },
+        "health_now": health,
         "state": state,
         "progress": records,
         "rates": rates,
@@ -982,13 +1090,7 @@ fn status(c: &Config, sample_s: f64) -> anyhow::Result<i32> {
             ),
             None => ("-".into(), "-".into(), "-".into()),
         };
-        let health = if supervised {
-            s.health.clone().as_seen(running.is_some())
-        } else if running.is_some() {
-            echoloc_pipeline::health::Health::Unhealthy("unsupervised".into())
-        } else {
-            echoloc_pipeline::health::Health::Failed("not running, not supervised".into())
-        };
+        let health = health_now(s, supervised);
         all_ok &= health.is_ok();
         println!(
             "  {:<22} {pid:>7} {up:>9} {:>8} {cpu:>6}  {:<10} {}",
