@@ -499,6 +499,13 @@ impl Progress {
         )
     }
 
+    /// The `seq` of the last message counted on `port` (a predecessor's, for a stage that
+    /// resumes), if any was.
+    pub fn recorded_last_seq(&self, port: PortId) -> Option<u64> {
+        let v = self.port_word(port, P_LAST_SEQ).load(Ordering::Acquire);
+        v.checked_sub(1)
+    }
+
     /// Records how many subscribers an output waits for (lossless), for `status`.
     pub fn wanted(&self, port: PortId, subscribers: usize) {
         self.port_word(port, P_WANTED)

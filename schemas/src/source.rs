@@ -208,6 +208,13 @@ impl SourcePublisher {
         &self.checkpoint
     }
 
+    /// The `seq` of the last truth published on this record (a resumed predecessor's, until
+    /// this instance publishes one), if any was. A source whose truth crosses on its own (an
+    /// import) resumes its truth from here: it need not be the last frame's `seq`.
+    pub fn last_truth_published(&self) -> Option<u64> {
+        self.record.recorded_last_seq(self.t_port?)
+    }
+
     /// The progress record (phase, heartbeat).
     pub fn record(&mut self) -> &mut Progress {
         &mut self.record

@@ -344,6 +344,10 @@ pub fn run(settings: &ImportSettings) -> Result<ImportReport, BridgeError> {
         meta.truth.map(|_| link_port(&mut out, Carried::Truth)),
     );
     let resumed_after = out.resumed().last.map(|l| l.0);
+    // Each topic crosses on its own, so the predecessor's last truth need not be its last
+    // frame's seq (it may be ahead or behind): the truth resumes after the last truth it
+    // published, or from the stream's start if it published none.
+    let resumed_truth = resumed_after.map(|_| out.last_truth_published());
     if !out.wait_declared(&node, c.connect_timeout)? {
         if bus::terminating() {
             out.stop();
@@ -442,10 +446,10 @@ pub fn run(settings: &ImportSettings) -> Result<ImportReport, BridgeError> {
     let mut frame_gaps = GapCounter::expecting(Some(
         resumed_after.map_or(meta.sensors.first_seq, |s| s + 1),
     ));
-    let mut truth_gaps = GapCounter::expecting(
-        meta.truth
-            .map(|t| resumed_after.map_or(t.first_seq, |s| s + 1)),
-    );
+    let mut truth_gaps = GapCounter::expecting(meta.truth.map(|t| match resumed_truth {
+        Some(Some(last)) => last + 1,
+        _ => t.first_seq,
+    }));
     // A resumed import goes on counting its predecessor's gaps, as its ports go on counting
     // its messages.
     if resumed_after.is_some() {
