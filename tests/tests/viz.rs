@@ -587,13 +587,7 @@ vars = {{ base = "{}", viz_prefix = "{}", out = "{}" }}
     .unwrap();
     let f = fleet.to_str().unwrap();
     // However the test ends, the fleet's detached supervisors and services stop.
-    struct Down<'a>(&'a Path, &'a str);
-    impl Drop for Down<'_> {
-        fn drop(&mut self) {
-            let _ = run(pipeline(self.0, &["down", self.1]), LONG);
-        }
-    }
-    let _down = Down(root, f);
+    let _down = DownOnDrop(root, f);
     let (st, so, se) = run(pipeline(root, &["up", f]), LONG);
     assert!(st.success(), "{so}{se}");
     assert!(
@@ -776,13 +770,7 @@ args = ["--port", "0"]
     };
     write_fleet("[\"fol-a\"]");
     let f = fleet.to_str().unwrap();
-    struct Down<'a>(&'a Path, &'a str);
-    impl Drop for Down<'_> {
-        fn drop(&mut self) {
-            let _ = run(pipeline(self.0, &["down", self.1]), LONG);
-        }
-    }
-    let _down = Down(root, f);
+    let _down = DownOnDrop(root, f);
     let (st, so, se) = run(pipeline(root, &["up", f]), LONG);
     assert!(st.success(), "{so}{se}");
     // A robot added to the file: the running viz was given only the first; `up` starts the

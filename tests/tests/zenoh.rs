@@ -786,13 +786,7 @@ vars = {{ robot_prefix = "{r}", inference_prefix = "{i}", out = "{out}" }}
     let f = fleet.to_str().unwrap();
     // However the test ends, the fleet's detached supervisors and services stop (before the
     // temporary root goes).
-    struct Down<'a>(&'a Path, &'a str);
-    impl Drop for Down<'_> {
-        fn drop(&mut self) {
-            let _ = run(pipeline(self.0, &["down", self.1]), LONG);
-        }
-    }
-    let _down = Down(root, f);
+    let _down = DownOnDrop(root, f);
     let (status, stdout, stderr) = run(pipeline(root, &["up", f]), LONG);
     assert!(status.success(), "{stdout}{stderr}");
     assert!(

@@ -448,3 +448,17 @@ pub fn assert_live_equals_offline(model: &Path, recording: &Path, raw_frames: us
         }
     }
 }
+
+/// `pipeline down CONFIG` when dropped, however the test ends: a fleet's detached supervisors
+/// and services stop before the test's temporary root goes.
+#[allow(dead_code)]
+pub struct DownOnDrop<'a>(pub &'a Path, pub &'a str);
+
+impl Drop for DownOnDrop<'_> {
+    fn drop(&mut self) {
+        let _ = run(
+            pipeline(self.0, &["down", self.1]),
+            Duration::from_secs(180),
+        );
+    }
+}
