@@ -272,6 +272,61 @@ fn garbled_oversized_and_impossible_packets_are_counted_and_skipped() {
 }
 
 #[test]
+fn motor_steps_that_jump_beyond_what_a_wheel_turns_are_counted_and_never_published() {
+    let faults = Faults {
+        step_jump_every: 7,
+        ..Faults::default()
+    };
+    let c = case(
+        "step_jump",
+        "--wifi",
+        wifi_with(8, faults),
+        |sent| sent.len() >= 60,
+        &[],
+    );
+    let report = &c.report;
+    let bound = echoloc_schemas::robot::EPUCK_MAX_WHEEL_SPEED as f32;
+    for f in &c.frames {
+        assert!(
+            f.actuators().iter().all(|w| w.abs() <= bound),
+            "frame {} has wheel speeds {:?}, beyond ±{bound} rad/s",
+            f.seq,
+            f.actuators()
+        );
+    }
+    // The answers whose steps jumped, and those after them (back on the count): the two
+    // differences the encoders cannot have made.
+    let impossible: Vec<usize> = (1..c.sent.len())
+        .filter(|&i| {
+            let d = c.sent[i].reading.steps[0].wrapping_sub(c.sent[i - 1].reading.steps[0]);
+            d.unsigned_abs() > 5000
+        })
+        .collect();
+    assert!(impossible.len() >= 10, "{impossible:?}");
+    let cal =
+        Calibration::load(&calibration_file(tempfile::tempdir().unwrap().path()), 0.15).unwrap();
+    for &i in &impossible {
+        let p: [f32; 8] = std::array::from_fn(|k| cal.proximity(k, c.sent[i].reading.proximity[k]));
+        assert!(
+            !c.frames.iter().any(|f| f.ranges() == p),
+            "answer {i}, whose steps the wheels cannot have made, was published"
+        );
+    }
+    // Each one the bridge read is counted (the last two may have been sent as it stopped).
+    let counted = report["implausible_speeds"] as usize;
+    assert!(
+        counted + 2 >= impossible.len() && counted <= impossible.len(),
+        "{counted} counted for {} impossible differences: {report:?}",
+        impossible.len()
+    );
+    assert_eq!(
+        report["implausible"], report["implausible_speeds"],
+        "{report:?}"
+    );
+    assert_eq!(report["connections"], 1, "{report:?}");
+}
+
+#[test]
 fn the_serial_link_speaks_sercom_and_skips_short_and_impossible_answers() {
     let faults = Faults {
         short_every: 6,

@@ -19,8 +19,9 @@ use crate::explorer::Explorer;
 use crate::link::{self, Link, LinkError, LinkSpec, LinkStats};
 use crate::protocol::{rad_per_s, steps_per_s, Reading};
 use echoloc_schemas::bus::{self, BusError, Delivery, Subscriber};
+use echoloc_schemas::robot::Actuator;
 use echoloc_schemas::source::{SourcePublisher, SourceSpec};
-use echoloc_schemas::{topic, SensorFrame, WheelCommand};
+use echoloc_schemas::{topic, Robot, SensorFrame, WheelCommand};
 use std::time::{Duration, Instant, SystemTime, UNIX_EPOCH};
 
 /// What drives the wheels.
@@ -156,6 +157,11 @@ pub struct Report {
     pub commands: u64,
     /// Wheel commands refused (a non-finite speed).
     pub refused_commands: u64,
+    /// Answers whose encoders moved further than the wheels can turn (not published).
+    pub implausible_speeds: u64,
+    /// Frames published with a wheel speed at its bound, measured beyond it by less than the
+    /// answers' timing explains ([`TIMING_MARGIN`]).
+    pub clamped_speeds: u64,
     /// What the links skipped, summed over connections.
     pub link: LinkStats,
 }
@@ -166,7 +172,7 @@ impl std::fmt::Display for Report {
             f,
             "slots={} published={} missed={} primed={} timeouts={} malformed={} connections={} \
              drops={} failed_connects={} commands={} refused_commands={} garbled_bytes={} \
-             implausible={} short_or_stale={}",
+             implausible={} implausible_speeds={} clamped_speeds={} short_or_stale={}",
             self.slots,
             self.published,
             self.missed,
@@ -179,25 +185,70 @@ impl std::fmt::Display for Report {
             self.commands,
             self.refused_commands,
             self.link.garbled_bytes,
-            self.link.implausible,
+            // Every answer with an impossible value: a proximity beyond the sensor's scale or
+            // a wheel faster than it turns.
+            self.link.implausible + self.implausible_speeds,
+            self.implausible_speeds,
+            self.clamped_speeds,
             self.link.short_or_stale
         )
     }
 }
 
+/// What one answer of the robot gives.
+#[derive(Debug, Clone, PartialEq)]
+pub enum Framed {
+    /// A frame to publish.
+    Frame(SensorFrame),
+    /// The first answer of a connection: it only primes the encoders.
+    Priming,
+    /// The encoders moved further than the wheels can turn in the time between two answers (an
+    /// encoder glitch, a corrupt or crafted packet): no reading, and counted.
+    Implausible {
+        /// The wheel (its actuator's name).
+        wheel: String,
+        /// Its speed as the encoders tell it, rad/s.
+        speed: f64,
+        /// The most the wheel turns, rad/s (the robot description's bound).
+        max: f64,
+    },
+}
+
 /// Turns the robot's answers into frames: calibration and encoder differences.
+///
+/// A wheel's speed is its encoder's change over the time between two answers' arrivals. That
+/// time is not quite the time the encoders counted over: an answer delayed on Wi-Fi makes its
+/// interval look long and the next one short, and whole steps round. So a speed up to
+/// [`TIMING_MARGIN`] times the wheel's bound (the robot description's), plus one step, is
+/// taken as the wheel at most at its bound, published at the bound and counted
+/// ([`Framer::clamped`]); beyond that, the encoders moved further than the wheel can turn (an
+/// encoder glitch, a corrupt or crafted packet): no reading ([`Framed::Implausible`]).
 #[derive(Debug)]
 pub struct Framer {
     calibration: Calibration,
+    /// The robot description's two wheels: their actuators' names and bounds, rad/s.
+    wheels: [Actuator; 2],
     previous: Option<([i16; 2], Instant)>,
+    /// Frames whose speed was beyond a wheel's bound within the timing margin, published at
+    /// the bound.
+    pub clamped: u64,
 }
 
+/// How far beyond a wheel's bound the speed of two answers' arrivals may be and still be the
+/// timing of the answers rather than the encoders (see [`Framer`]): an interval that looks
+/// two-thirds as long as the encoders counted over, a Wi-Fi delay of a third of a period.
+pub const TIMING_MARGIN: f64 = 1.5;
+
 impl Framer {
-    /// A framer for one robot.
-    pub fn new(calibration: Calibration) -> Framer {
+    /// A framer for one e-puck2 of description `robot` (its first two actuators are the left
+    /// and right wheel, in rad/s).
+    pub fn new(calibration: Calibration, robot: &Robot) -> Framer {
+        let wheel = |i: usize| robot.actuators[i].clone();
         Framer {
             calibration,
+            wheels: [wheel(0), wheel(1)],
             previous: None,
+            clamped: 0,
         }
     }
 
@@ -206,30 +257,37 @@ impl Framer {
         self.previous = None;
     }
 
-    /// The frame of `reading`, received at `at`, for slot `seq`; None for a priming answer.
-    pub fn frame(
-        &mut self,
-        seq: u64,
-        stamp_ns: u64,
-        reading: &Reading,
-        at: Instant,
-    ) -> Option<SensorFrame> {
-        let previous = self.previous.replace((reading.steps, at));
-        let (steps, then) = previous?;
+    /// The frame of `reading`, received at `at`, for slot `seq`.
+    pub fn frame(&mut self, seq: u64, stamp_ns: u64, reading: &Reading, at: Instant) -> Framed {
+        let Some((steps, then)) = self.previous.replace((reading.steps, at)) else {
+            return Framed::Priming;
+        };
         let dt = at.duration_since(then).as_secs_f64();
         if dt <= 0.0 {
-            return None;
+            return Framed::Priming;
         }
-        let speed =
-            |i: usize| rad_per_s(reading.steps[i].wrapping_sub(steps[i]) as f64 / dt) as f32;
+        let mut speeds = [0f32; 2];
+        let mut clamped = false;
+        for (i, wheel) in self.wheels.iter().enumerate() {
+            let speed = rad_per_s(reading.steps[i].wrapping_sub(steps[i]) as f64 / dt);
+            let rounding = rad_per_s(1.0 / dt);
+            if speed < TIMING_MARGIN * wheel.min - rounding
+                || speed > TIMING_MARGIN * wheel.max + rounding
+            {
+                return Framed::Implausible {
+                    wheel: wheel.name.clone(),
+                    speed,
+                    max: wheel.max.max(-wheel.min),
+                };
+            }
+            let within = speed.clamp(wheel.min, wheel.max);
+            clamped |= within != speed;
+            speeds[i] = within as f32;
+        }
+        self.clamped += u64::from(clamped);
         let proximity: [f32; 8] =
             std::array::from_fn(|i| self.calibration.proximity(i, reading.proximity[i]));
-        Some(SensorFrame::new(
-            seq,
-            stamp_ns,
-            &proximity,
-            &[speed(0), speed(1)],
-        ))
+        Framed::Frame(SensorFrame::new(seq, stamp_ns, &proximity, &speeds))
     }
 }
 
@@ -269,7 +327,7 @@ pub fn run(s: &Settings) -> Result<Report, BridgeError> {
     let info = run_info(s);
     let identity: Vec<String> = info.iter().map(|(k, v)| format!("{k}={v}")).collect();
     // The e-puck it talks to, with the range its calibration maps proximities to.
-    let robot = echoloc_schemas::Robot::epuck(s.calibration.range())?;
+    let robot = Robot::epuck(s.calibration.range())?;
     let mut out = SourcePublisher::open(
         &config,
         &node,
@@ -305,7 +363,7 @@ pub fn run(s: &Settings) -> Result<Report, BridgeError> {
         return Ok(Report::default());
     }
     let mut report = Report::default();
-    let mut framer = Framer::new(s.calibration.clone());
+    let mut framer = Framer::new(s.calibration.clone(), &robot);
     let mut link: Option<Box<dyn Link>> = None;
     let mut summed = LinkStats::default();
     let mut backoff = Duration::from_millis(250);
@@ -370,7 +428,7 @@ pub fn run(s: &Settings) -> Result<Report, BridgeError> {
                     let at = Instant::now();
                     last_answer = at;
                     match framer.frame(slot, unix_ns(), &reading, at) {
-                        Some(frame) => {
+                        Framed::Frame(frame) => {
                             if !out.publish(&frame, &[], &[])? {
                                 break;
                             }
@@ -383,7 +441,16 @@ pub fn run(s: &Settings) -> Result<Report, BridgeError> {
                                 command = e.command(p);
                             }
                         }
-                        None => report.primed += 1,
+                        Framed::Priming => report.primed += 1,
+                        Framed::Implausible { wheel, speed, max } => {
+                            report.implausible_speeds += 1;
+                            tracing::warn!(
+                                seq = slot,
+                                "{wheel}: the encoders give {speed:.1} rad/s, beyond the \
+                                 {max} rad/s the wheel turns at most: not a reading (an encoder \
+                                 glitch or a corrupt packet); the slot is missed"
+                            );
+                        }
                     }
                 }
                 Err(LinkError::Timeout(_)) => report.timeouts += 1,
@@ -423,6 +490,7 @@ pub fn run(s: &Settings) -> Result<Report, BridgeError> {
     report.link = summed;
     report.commands = commands.received;
     report.refused_commands = commands.refused;
+    report.clamped_speeds = framer.clamped;
     Ok(report)
 }
 
@@ -430,39 +498,89 @@ pub fn run(s: &Settings) -> Result<Report, BridgeError> {
 mod tests {
     use super::*;
 
-    #[test]
-    fn the_first_answer_primes_and_the_next_give_encoder_speeds() {
-        let mut f = Framer::new(Calibration::webots(0.07));
-        let t0 = Instant::now();
-        let r = |steps: [i16; 2]| Reading {
+    fn framer() -> Framer {
+        Framer::new(Calibration::webots(0.07), &Robot::epuck(0.07).unwrap())
+    }
+
+    fn reading(steps: [i16; 2]) -> Reading {
+        Reading {
             proximity: [4095, 2133, 0, 0, 0, 0, 0, 67],
             steps,
-        };
-        assert_eq!(f.frame(0, 1, &r([0, 0]), t0), None);
-        let fr = f
-            .frame(1, 2, &r([100, -50]), t0 + Duration::from_millis(100))
-            .unwrap();
+        }
+    }
+
+    fn frame(f: Framed) -> SensorFrame {
+        match f {
+            Framed::Frame(f) => f,
+            other => panic!("not a frame: {other:?}"),
+        }
+    }
+
+    #[test]
+    fn the_first_answer_primes_and_the_next_give_encoder_speeds() {
+        let mut f = framer();
+        let t0 = Instant::now();
+        let r = reading;
+        assert_eq!(f.frame(0, 1, &r([0, 0]), t0), Framed::Priming);
+        let fr = frame(f.frame(1, 2, &r([90, -50]), t0 + Duration::from_millis(100)));
         assert_eq!((fr.seq, fr.stamp_ns), (1, 2));
-        // 100 steps in 0.1 s = 1000 steps/s = 2π rad/s
-        assert!((fr.actuators()[0] as f64 - std::f64::consts::TAU).abs() < 1e-4);
+        // 90 steps in 0.1 s = 900 steps/s = 0.9 · 2π rad/s
+        assert!((fr.actuators()[0] as f64 - 0.9 * std::f64::consts::TAU).abs() < 1e-4);
         assert!((fr.actuators()[1] as f64 + std::f64::consts::PI).abs() < 1e-4);
         assert_eq!(fr.ranges()[0], 1.0);
         assert!((fr.ranges()[1] - 2133.0 / 4095.0).abs() < 1e-6);
         assert_eq!(fr.ranges()[2], 0.0);
-        // The counters wrap around.
-        let w = f
-            .frame(
-                2,
-                3,
-                &r([i16::MIN + 99, -50]),
-                t0 + Duration::from_millis(200),
-            )
-            .unwrap();
-        assert!(w.actuators()[0] > 0.0, "{}", w.actuators()[0]);
         f.reset();
         assert_eq!(
-            f.frame(3, 4, &r([0, 0]), t0 + Duration::from_millis(300)),
-            None
+            f.frame(
+                3,
+                4,
+                &r([i16::MAX - 10, 0]),
+                t0 + Duration::from_millis(300)
+            ),
+            Framed::Priming
         );
+        // The counters wrap around: 31 steps forward in 0.1 s.
+        let w = frame(f.frame(
+            4,
+            5,
+            &r([i16::MIN + 20, 0]),
+            t0 + Duration::from_millis(400),
+        ));
+        assert!((w.actuators()[0] as f64 - 0.31 * std::f64::consts::TAU).abs() < 1e-4);
+    }
+
+    #[test]
+    fn encoders_that_move_further_than_a_wheel_turns_give_no_reading() {
+        let mut f = framer();
+        let t0 = Instant::now();
+        let at = |ms: u64| t0 + Duration::from_millis(ms);
+        assert_eq!(f.frame(0, 1, &reading([0, 0]), at(0)), Framed::Priming);
+        // A jump of 16,000 steps in 64 ms (1,571 rad/s): a glitch or a crafted packet.
+        match f.frame(1, 2, &reading([16_000, 0]), at(64)) {
+            Framed::Implausible { wheel, speed, max } => {
+                assert_eq!(wheel, "wheel_left");
+                assert!((speed - 1570.8).abs() < 0.1, "{speed}");
+                assert_eq!(max, echoloc_schemas::robot::EPUCK_MAX_WHEEL_SPEED);
+            }
+            other => panic!("{other:?}"),
+        }
+        // And back: the right wheel backwards as far.
+        assert!(matches!(
+            f.frame(2, 3, &reading([16_064, -16_000]), at(128)),
+            Framed::Implausible { ref wheel, .. } if wheel == "wheel_right"
+        ));
+        // The fastest the wheel turns (6.28 rad/s: 64 steps in 64 ms) over an interval that
+        // looks shorter than the encoders counted over: 96 steps in 64 ms (1.5 times) is the
+        // wheel at its bound, published so and counted; 98 is beyond the margin.
+        let bound = echoloc_schemas::robot::EPUCK_MAX_WHEEL_SPEED as f32;
+        let fr = frame(f.frame(3, 4, &reading([16_064 + 96, -16_096]), at(192)));
+        assert_eq!(fr.actuators(), &[bound, -bound]);
+        assert_eq!(f.clamped, 1);
+        assert!(matches!(
+            f.frame(4, 5, &reading([16_160 + 98, -16_096]), at(256)),
+            Framed::Implausible { .. }
+        ));
+        assert_eq!(f.clamped, 1);
     }
 }

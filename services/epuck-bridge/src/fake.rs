@@ -28,6 +28,9 @@ pub struct Faults {
     pub image_every: u64,
     /// Every this many answers, send a sensors packet with impossible values (> 4095).
     pub implausible_every: u64,
+    /// Every this many answers, that one answer's motor steps jump by [`STEP_JUMP`] (an encoder
+    /// glitch, or a crafted packet); the next answer is back on the count.
+    pub step_jump_every: u64,
     /// Every this many answers, send only part of the answer (sercom; Wi-Fi drops instead).
     pub short_every: u64,
     /// After this many answers, stop answering (the connection stays open) for `silent_for`.
@@ -35,6 +38,9 @@ pub struct Faults {
     /// How long it stays silent.
     pub silent_for: Duration,
 }
+
+/// How far the motor steps of a [`Faults::step_jump_every`] answer jump.
+pub const STEP_JUMP: i16 = 16_000;
 
 /// One answer the fake robot sent whole.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
@@ -151,6 +157,18 @@ impl Server {
         every > 0 && self.answers > 0 && self.answers.is_multiple_of(every)
     }
 
+    /// The next reading after the wheels turned at `command`, its steps jumped if one is due.
+    fn next_reading(&mut self, command: (i16, i16)) -> Reading {
+        let mut reading = self.seq.next_reading(command);
+        if self.due(self.faults.step_jump_every) {
+            reading.steps = [
+                reading.steps[0].wrapping_add(STEP_JUMP),
+                reading.steps[1].wrapping_sub(STEP_JUMP),
+            ];
+        }
+        reading
+    }
+
     /// Keeps quiet for `silent_for` once `silent_after` answers were sent.
     fn silence(&mut self) {
         if self.faults.silent_after > 0 && self.answers == self.faults.silent_after {
@@ -202,7 +220,7 @@ impl Server {
                     continue;
                 }
                 self.silence();
-                let reading = self.seq.next_reading((left, right));
+                let reading = self.next_reading((left, right));
                 let packet = protocol::wifi_sensors_packet(&reading);
                 let mut out = Vec::new();
                 if self.due(self.faults.garbage_every) {
@@ -268,7 +286,7 @@ impl Server {
                 };
                 buf.drain(..protocol::SERCOM_REQUEST_LEN);
                 self.silence();
-                let reading = self.seq.next_reading((left, right));
+                let reading = self.next_reading((left, right));
                 let reply = protocol::sercom_reply(&reading);
                 if self.due(self.faults.short_every) {
                     let _ = master.write_all(&reply[..reply.len() / 2]);

@@ -35,6 +35,9 @@ struct Args {
     /// Send a packet with impossible values before every Nth answer.
     #[arg(long, default_value_t = 0)]
     implausible_every: u64,
+    /// Make the motor steps of every Nth answer jump by 16,000 (an encoder glitch).
+    #[arg(long, default_value_t = 0)]
+    step_jump_every: u64,
     /// Serial: send half of every Nth answer only.
     #[arg(long, default_value_t = 0)]
     short_every: u64,
@@ -63,6 +66,7 @@ fn run() -> anyhow::Result<()> {
         garbage_every: a.garbage_every,
         image_every: a.image_every,
         implausible_every: a.implausible_every,
+        step_jump_every: a.step_jump_every,
         short_every: a.short_every,
         silent_after: a.silent_after,
         silent_for: Duration::from_secs_f64(a.silent_for_s.max(0.0)),
