@@ -1,9 +1,11 @@
 #!/usr/bin/env python3
 """An independent Zenoh client (eclipse-zenoh, not echoloc's code) of a bridged sensor key.
 
-    python3 tests/zenoh_client.py ENDPOINT KEY COUNT SECONDS
+    python3 tests/zenoh_client.py ENDPOINT KEY COUNT SECONDS [USER PASSWORD_FILE]
 
-Connects as a peer to ENDPOINT (multicast scouting off), waits for the peer, subscribes to KEY
+Connects as a peer to ENDPOINT (multicast scouting off; with USER, proving USER and the
+password on PASSWORD_FILE's first line by Zenoh's user/password authentication), waits for the
+peer (exit 1, "no peer", if none accepts it within SECONDS), subscribes to KEY
 (a key expression: `echoloc/epuck-1/*` takes the robot's sensors and truth), prints "ready" (on
 stderr), then decodes each sample on a key ending in `/sensors` from the CDR layout of
 echoloc_msgs/msg/SensorFrame
@@ -29,6 +31,12 @@ def main():
     conf.insert_json5("mode", '"peer"')
     conf.insert_json5("scouting/multicast/enabled", "false")
     conf.insert_json5("connect/endpoints", json.dumps([endpoint]))
+    conf.insert_json5("listen/endpoints", "[]")
+    if len(sys.argv) > 5:
+        with open(sys.argv[6]) as f:
+            password = f.readline().strip()
+        conf.insert_json5("transport/auth/usrpwd/user", json.dumps(sys.argv[5]))
+        conf.insert_json5("transport/auth/usrpwd/password", json.dumps(password))
     session = zenoh.open(conf)
     deadline = time.time() + seconds
     while not list(session.info.peers_zid()):

@@ -209,7 +209,7 @@ pub type BusNode = Node<ipc::Service>;
 pub fn node(config: &Config, name: &str) -> Result<Node<ipc::Service>, BusError> {
     latch_termination();
     let node_name: NodeName = name.try_into().map_err(|e| invalid(name, e))?;
-    NodeBuilder::new()
+    let node = NodeBuilder::new()
         .name(&node_name)
         .config(config)
         .create::<ipc::Service>()
@@ -217,7 +217,9 @@ pub fn node(config: &Config, name: &str) -> Result<Node<ipc::Service>, BusError>
             action: "create node for",
             topic: name.to_string(),
             reason: format!("{e:?}"),
-        })
+        })?;
+    crate::shm::restrict_global_mgmt(&crate::progress::iox_prefix(config));
+    Ok(node)
 }
 
 /// Attribute key of a stream's identity (see [`Stream`]): `<id, 16 hex digits>@<first seq>`
@@ -1460,6 +1462,35 @@ mod tests {
         let mut g = GapCounter::expecting(None);
         assert_eq!(g.observe(40), SeqEvent::InOrder);
         assert_eq!(g.observe(42), SeqEvent::Gap { missing: 1 });
+    }
+
+    #[test]
+    fn a_prefixs_shared_memory_is_its_users_only_once_a_node_is_made() {
+        use std::os::unix::fs::PermissionsExt;
+        let prefix = format!("busperm{}_", std::process::id());
+        let config = config(Some(&prefix)).unwrap();
+        let n = node(&config, "perm-test").unwrap();
+        let mgmt: Vec<_> = std::fs::read_dir(crate::shm::SHM_DIR)
+            .unwrap()
+            .flatten()
+            .filter(|e| {
+                let name = e.file_name().to_string_lossy().into_owned();
+                name.starts_with(&prefix) && name.ends_with(".global_mgmt")
+            })
+            .map(|e| e.path())
+            .collect();
+        assert!(
+            !mgmt.is_empty(),
+            "iceoryx2 made no global management segment"
+        );
+        for p in &mgmt {
+            let mode = std::fs::metadata(p).unwrap().permissions().mode() & 0o777;
+            assert_eq!(mode, 0o600, "{}: {mode:o}", p.display());
+        }
+        drop(n);
+        for p in mgmt {
+            let _ = std::fs::remove_file(p);
+        }
     }
 
     #[test]

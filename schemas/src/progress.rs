@@ -70,9 +70,18 @@ const P_MISSING: usize = 56;
 const P_DUPLICATES: usize = 64;
 const P_WANTED: usize = 72;
 const P_NAME: usize = 80; // MAX_TOPIC_NAME bytes as 6 words
+/// Named counters one record keeps (what a stage refused or counted beside its topics).
+pub const MAX_COUNTERS: usize = 8;
+/// Longest counter name, bytes.
+pub const MAX_COUNTER_NAME: usize = 24;
+const COUNTERS: usize = PORTS + MAX_PORTS * PORT_SIZE;
+const COUNTER_SIZE: usize = MAX_COUNTER_NAME + 8; // name, then the value
+/// Longest note (a line of what the stage is using now, e.g. its model), bytes.
+pub const MAX_NOTE: usize = 512;
+const NOTE: usize = COUNTERS + MAX_COUNTERS * COUNTER_SIZE; // generation (odd: being written), length, text
 const HEADER_SIZE: usize = 4096;
 const SLOT_HEADER: usize = 16; // generation, length
-const _: () = assert!(PORTS + MAX_PORTS * PORT_SIZE <= HEADER_SIZE);
+const _: () = assert!(NOTE + 16 + MAX_NOTE <= HEADER_SIZE);
 const _: () = assert!(P_NAME + MAX_TOPIC_NAME == PORT_SIZE);
 
 fn slot_offset(i: usize) -> usize {
@@ -182,6 +191,10 @@ pub enum Direction {
 /// A registered port of a [`Progress`] record.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub struct PortId(usize);
+
+/// A registered counter of a [`Progress`] record.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct CounterId(usize);
 
 /// The record of the stage instance that owns it.
 pub struct Progress {
@@ -382,6 +395,9 @@ impl Progress {
                     store(PORTS + i * PORT_SIZE + k, 0);
                 }
             }
+            for o in (COUNTERS..NOTE + 16).step_by(8) {
+                store(o, 0);
+            }
             for i in 0..2 {
                 store(slot_offset(i), 0);
             }
@@ -512,6 +528,80 @@ impl Progress {
             .store(subscribers as u64, Ordering::Release);
     }
 
+    /// Registers a counter of something the stage counts beside its topics (what it refused,
+    /// say), shown by `status` under `name` (at most [`MAX_COUNTER_NAME`] bytes kept). An
+    /// instance resuming finds its predecessor's count. Panics if more than [`MAX_COUNTERS`]
+    /// are registered.
+    pub fn counter(&mut self, name: &str) -> CounterId {
+        let mut bytes = [0u8; MAX_COUNTER_NAME];
+        let n = name.len().min(MAX_COUNTER_NAME);
+        bytes[..n].copy_from_slice(&name.as_bytes()[..n]);
+        let words: Vec<u64> = bytes
+            .chunks(8)
+            .map(|c| u64::from_le_bytes(c.try_into().expect("8 bytes")))
+            .collect();
+        let w = |i: usize, k: usize| self.map.word(COUNTERS + i * COUNTER_SIZE + 8 * k);
+        let named =
+            |i: usize| (0..words.len()).all(|k| w(i, k).load(Ordering::Acquire) == words[k]);
+        let empty = |i: usize| w(i, 0).load(Ordering::Acquire) == 0;
+        let i = match (0..MAX_COUNTERS).find(|&i| !empty(i) && named(i)) {
+            Some(i) => i,
+            None => {
+                let i = (0..MAX_COUNTERS)
+                    .find(|&i| empty(i))
+                    .expect("more counters than MAX_COUNTERS in one progress record");
+                w(i, words.len()).store(0, Ordering::Release);
+                for (k, v) in words.iter().enumerate().rev() {
+                    w(i, k).store(*v, Ordering::Release);
+                }
+                i
+            }
+        };
+        CounterId(i)
+    }
+
+    fn counter_word(&self, id: CounterId) -> &AtomicU64 {
+        self.map
+            .word(COUNTERS + id.0 * COUNTER_SIZE + MAX_COUNTER_NAME)
+    }
+
+    /// Adds `n` to a counter.
+    pub fn bump(&self, id: CounterId, n: u64) {
+        self.counter_word(id).fetch_add(n, Ordering::AcqRel);
+    }
+
+    /// Sets a counter to `n` (a count the stage keeps itself).
+    pub fn set_count(&self, id: CounterId, n: u64) {
+        self.counter_word(id).store(n, Ordering::Release);
+    }
+
+    /// A counter's value (a predecessor's, for an instance that resumes).
+    pub fn counted(&self, id: CounterId) -> u64 {
+        self.counter_word(id).load(Ordering::Acquire)
+    }
+
+    /// Sets the stage's note: one line of what it is using now (its model, say), at most
+    /// [`MAX_NOTE`] bytes (longer is cut at a character boundary). A reader never sees half of
+    /// one: the note's generation is odd while it is written, and its text is stored word by
+    /// word, atomically, as every word of the record is.
+    pub fn set_note(&self, note: &str) {
+        let mut n = note.len().min(MAX_NOTE);
+        while !note.is_char_boundary(n) {
+            n -= 1;
+        }
+        let generation = self.map.word(NOTE);
+        generation.fetch_add(1, Ordering::AcqRel);
+        for (k, chunk) in note.as_bytes()[..n].chunks(8).enumerate() {
+            let mut word = [0u8; 8];
+            word[..chunk.len()].copy_from_slice(chunk);
+            self.map
+                .word(NOTE + 16 + 8 * k)
+                .store(u64::from_le_bytes(word), Ordering::Release);
+        }
+        self.map.word(NOTE + 8).store(n as u64, Ordering::Release);
+        generation.fetch_add(1, Ordering::AcqRel);
+    }
+
     /// Says the stage is alive (for stages idle between messages).
     pub fn heartbeat(&self) {
         self.map
@@ -600,6 +690,10 @@ pub struct Snapshot {
     pub held_since_unix_ns: Option<u64>,
     /// Its topics.
     pub ports: Vec<PortSnapshot>,
+    /// Its counters ([`Progress::counter`]), in the order registered.
+    pub counters: Vec<(String, u64)>,
+    /// Its note ([`Progress::set_note`]), if it has one.
+    pub note: Option<String>,
 }
 
 impl Snapshot {
@@ -716,7 +810,56 @@ impl Reader {
             starts: w(W_STARTS),
             held_since_unix_ns: Some(w(W_HELD)).filter(|t| *t != 0),
             ports,
+            counters: self.counters(),
+            note: self.note(),
         })
+    }
+
+    fn counters(&self) -> Vec<(String, u64)> {
+        let w = |o| self.map.word(o).load(Ordering::Acquire);
+        (0..MAX_COUNTERS)
+            .filter_map(|i| {
+                let b = COUNTERS + i * COUNTER_SIZE;
+                let mut name = Vec::with_capacity(MAX_COUNTER_NAME);
+                for k in 0..MAX_COUNTER_NAME / 8 {
+                    name.extend_from_slice(&w(b + 8 * k).to_le_bytes());
+                }
+                let end = name.iter().position(|c| *c == 0).unwrap_or(name.len());
+                (end > 0).then(|| {
+                    (
+                        String::from_utf8_lossy(&name[..end]).into_owned(),
+                        w(b + MAX_COUNTER_NAME),
+                    )
+                })
+            })
+            .collect()
+    }
+
+    /// The note as its writer left it whole (retrying while it is written; `None` if there is
+    /// none, or it is being rewritten faster than it can be read).
+    fn note(&self) -> Option<String> {
+        for _ in 0..100 {
+            let before = self.map.word(NOTE).load(Ordering::Acquire);
+            if before % 2 == 1 {
+                std::thread::yield_now();
+                continue;
+            }
+            let len = (self.map.word(NOTE + 8).load(Ordering::Acquire) as usize).min(MAX_NOTE);
+            let mut text: Vec<u8> = (0..len.div_ceil(8))
+                .flat_map(|k| {
+                    self.map
+                        .word(NOTE + 16 + 8 * k)
+                        .load(Ordering::Acquire)
+                        .to_le_bytes()
+                })
+                .collect();
+            text.truncate(len);
+            if self.map.word(NOTE).load(Ordering::Acquire) == before {
+                return (before > 0 && len > 0)
+                    .then(|| String::from_utf8_lossy(&text).into_owned());
+            }
+        }
+        None
     }
 }
 
@@ -1136,6 +1279,55 @@ mod tests {
             (Some(41), 1, 99)
         );
         drop(b);
+    }
+
+    #[test]
+    fn counters_and_the_note_are_read_as_written_and_resumed_or_cleared_with_the_record() {
+        let _serial = serial();
+        let dir = tempfile::tempdir().unwrap();
+        let p = path(&dir);
+        let snap = || Reader::open_at(&p).unwrap().unwrap().snapshot().unwrap();
+        {
+            let (mut a, _) = Progress::open_at(&p, "stage", 7).unwrap();
+            let refused = a.counter("refused claims");
+            let other = a.counter("a-counter-name-longer-than-24-bytes");
+            assert_eq!(
+                a.counter("refused claims"),
+                refused,
+                "one name, one counter"
+            );
+            a.bump(refused, 2);
+            a.bump(other, 1);
+            assert!(a.commit(b"s"));
+            assert_eq!(snap().note, None);
+            a.set_note("model models/locations.safetensors (fnv 1234)");
+            a.set_note("model: é".repeat(100).as_str()); // cut to MAX_NOTE at a char boundary
+            let note = snap().note.unwrap();
+            assert!(
+                note.len() <= MAX_NOTE && note.starts_with("model: é"),
+                "{note}"
+            );
+            a.set_note("model b");
+            assert_eq!(snap().note.as_deref(), Some("model b"));
+            assert_eq!(
+                snap().counters,
+                vec![
+                    ("refused claims".to_string(), 2),
+                    ("a-counter-name-longer-t".to_string() + "h", 1)
+                ]
+            );
+            // Killed: the next instance of the same run goes on counting.
+        }
+        {
+            let (mut b, resumed) = Progress::open_at(&p, "stage", 7).unwrap();
+            assert!(resumed.is_some());
+            let refused = b.counter("refused claims");
+            assert_eq!(b.counted(refused), 2);
+            b.close(Phase::Stopped);
+        }
+        // A fresh start (after a clean end) forgets them.
+        let (_c, _) = Progress::open_at(&p, "stage", 7).unwrap();
+        assert_eq!((snap().counters, snap().note), (vec![], None));
     }
 
     /// A stage that gave up waiting on its consumers hands the wait's start to its successor

@@ -23,6 +23,37 @@ pub fn path(iox_prefix: &str, name: &str) -> PathBuf {
     Path::new(SHM_DIR).join(format!("{iox_prefix}echoloc.{name}"))
 }
 
+/// Makes the prefix's iceoryx2 global management segments (`<prefix>…global_mgmt`: the node
+/// counter) readable and writable by this user only, as the rest of a run's shared memory is.
+/// iceoryx2 creates them for every user of the machine, so that any user's process could
+/// corrupt the count another user's run names its nodes by. A segment of another user (a run
+/// that is not ours) is left as it is; what cannot be changed is logged, not fatal.
+pub fn restrict_global_mgmt(iox_prefix: &str) {
+    use std::os::unix::fs::{MetadataExt, PermissionsExt};
+    let Ok(entries) = std::fs::read_dir(SHM_DIR) else {
+        return;
+    };
+    // SAFETY: geteuid has no preconditions and cannot fail.
+    let me = unsafe { libc::geteuid() };
+    for entry in entries.flatten() {
+        let name = entry.file_name();
+        let name = name.to_string_lossy();
+        if !(name.starts_with(iox_prefix) && name.ends_with(".global_mgmt")) {
+            continue;
+        }
+        let path = entry.path();
+        let Ok(meta) = std::fs::metadata(&path) else {
+            continue;
+        };
+        if meta.uid() != me || meta.permissions().mode() & 0o077 == 0 {
+            continue;
+        }
+        if let Err(e) = std::fs::set_permissions(&path, std::fs::Permissions::from_mode(0o600)) {
+            tracing::warn!("{}: cannot make it this user's only: {e}", path.display());
+        }
+    }
+}
+
 /// A file of `len` bytes mapped shared and writable.
 pub struct MappedFile {
     path: PathBuf,

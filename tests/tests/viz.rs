@@ -420,6 +420,8 @@ fn the_shipped_sinar_config_bootstraps_runs_live_and_names_its_values_in_foxglov
         "{so}"
     );
     let port = viz_port(&dir.path().join("run/sinar"), LONG);
+    // Its viz listens on loopback, and nothing else listens at all.
+    assert_only_loopback_listeners(&[dir.path().join("run/sinar")]);
     let (st, so, se) = viz_client(port, 6, &[], LONG);
     let (down, _, de) = run(pipeline(dir.path(), &["down", c]), LONG);
     assert!(st.success(), "viz_client.py: {se}");

@@ -12,32 +12,19 @@ use util::*;
 
 const LONG: Duration = Duration::from_secs(180);
 
-/// A TCP port free on localhost now (the OS's pick), for a test's own Zenoh endpoint.
-fn free_port() -> u16 {
-    std::net::TcpListener::bind("127.0.0.1:0")
-        .unwrap()
-        .local_addr()
-        .unwrap()
-        .port()
-}
-
 fn endpoint(port: u16) -> String {
     format!("tcp/127.0.0.1:{port}")
 }
 
+/// A listener on a free port the bridge takes itself (it says which: [`listening`]).
+const ANY_PORT: &str = "tcp/127.0.0.1:0";
+
 /// `zenoh-bridge DIRECTION` of robot `id` on `prefix`, peers only through `link` flags. Each
-/// test has robot ids of its own: a port a test picked may, before it binds it, become another
-/// test's Zenoh listener, and then their peers meet (harmless with other ids).
+/// test has robot ids of its own, so that two tests' bridges never take each other's streams.
 fn bridge(prefix: &Prefix, direction: &str, id: &str, link: &[&str], extra: &[&str]) -> Proc {
     let mut cmd = Command::new(bin("zenoh-bridge"));
     cmd.arg(direction)
-        .args([
-            "--robot-id",
-            id,
-            "--no-multicast",
-            "--iox-prefix",
-            &prefix.0,
-        ])
+        .args(["--robot-id", id, "--iox-prefix", &prefix.0])
         .args(link)
         .args(extra);
     Proc::spawn(cmd)
@@ -87,8 +74,6 @@ fn a_robot_on_another_prefix_is_inferred_through_zenoh_as_the_trainer_predicts()
     let dir = tempfile::tempdir().unwrap();
     let (model, _) = model(dir.path());
     let (a, b) = (Prefix::new("zenoh_a"), Prefix::new("zenoh_b"));
-    let (port_b, port_a) = (free_port(), free_port());
-    let (ep_a, ep_b) = (endpoint(port_a), endpoint(port_b));
 
     // Machine B: the consumers, downstream first; its importer comes last (below).
     let out_b = dir.path().join("b.mcap");
@@ -102,13 +87,8 @@ fn a_robot_on_another_prefix_is_inferred_through_zenoh_as_the_trainer_predicts()
     // Machine A: a recorder of its own (what the robot's side recorded) and the exporter.
     let out_a = dir.path().join("a.mcap");
     let mut recorder_a = start_recorder(&a, &out_a, &[]);
-    let mut export = bridge(
-        &a,
-        "export",
-        "epuck-1",
-        &["--listen", &ep_a, "--connect", &ep_b],
-        &[],
-    );
+    let mut export = bridge(&a, "export", "epuck-1", &["--listen", ANY_PORT], &[]);
+    let ep_a = listening(&mut export);
     // An independent client of the robot's keys, connected to the exporter. The exporter takes
     // nothing before a subscriber matches, so the client, there first, sees every frame.
     let python = {
@@ -132,7 +112,7 @@ fn a_robot_on_another_prefix_is_inferred_through_zenoh_as_the_trainer_predicts()
         &b,
         "import",
         "epuck-1",
-        &["--listen", &ep_b],
+        &["--connect", &ep_a],
         &["--min-subscribers", "2"],
     );
 
@@ -230,14 +210,12 @@ fn an_importer_without_an_exporter_or_with_two_for_one_robot_id_says_so() {
         Prefix::new("zenoh_two_a2"),
         Prefix::new("zenoh_two_b"),
     );
-    let port = free_port();
-    let ep = endpoint(port);
     // Nobody exports the robot: a clear error naming the key, after the connect timeout.
     let mut alone = bridge(
         &b,
         "import",
         "epuck-9",
-        &["--listen", &ep],
+        &["--listen", ANY_PORT],
         &["--connect-timeout-s", "2"],
     );
     let status = alone.wait(Duration::from_secs(60));
@@ -254,16 +232,17 @@ fn an_importer_without_an_exporter_or_with_two_for_one_robot_id_says_so() {
         .into_iter()
         .map(|(p, seed)| Proc::spawn(lossless_sim(p, 200, seed, 1)))
         .collect();
-    let _exports: Vec<Proc> = [&a1, &a2]
+    let mut exports: Vec<Proc> = [&a1, &a2]
         .into_iter()
-        .map(|p| bridge(p, "export", "two-1", &["--connect", &ep], &[]))
+        .map(|p| bridge(p, "export", "two-1", &["--listen", ANY_PORT], &[]))
         .collect();
+    let eps: Vec<String> = exports.iter_mut().map(listening).collect();
     // No consumers on B: the import runs at once, and meets both exporters.
     let mut import = bridge(
         &b,
         "import",
         "two-1",
-        &["--listen", &ep],
+        &["--connect", &eps[0], "--connect", &eps[1]],
         &["--min-subscribers", "0"],
     );
     let status = import.wait(Duration::from_secs(60));
@@ -286,7 +265,11 @@ fn bad_flags_are_refused_naming_them() {
         ),
         (
             vec!["import", "--robot-id", "epuck-1", "--connect", "nonsense"],
-            "connect/endpoints",
+            "invalid connect: 'nonsense': expected tcp/<host>:<port>",
+        ),
+        (
+            vec!["export", "--robot-id", "epuck-1"],
+            "invalid listen: the bridge would reach nothing",
         ),
         (
             vec![
@@ -300,8 +283,7 @@ fn bad_flags_are_refused_naming_them() {
         ),
     ] {
         let mut cmd = Command::new(bin("zenoh-bridge"));
-        cmd.args(&args)
-            .args(["--iox-prefix", &p.0, "--no-multicast"]);
+        cmd.args(&args).args(["--iox-prefix", &p.0]);
         let (status, _, stderr) = run(cmd, Duration::from_secs(30));
         assert_eq!(status.code(), Some(1), "{args:?}: {stderr}");
         assert!(
@@ -322,14 +304,15 @@ fn declared(consumers: &str) -> String {
 fn a_killed_exporter_or_importer_is_replaced_and_nothing_is_lost() {
     let dir = tempfile::tempdir().unwrap();
     let (a, b) = (Prefix::new("zenoh_kill_a"), Prefix::new("zenoh_kill_b"));
-    let ep_b = endpoint(free_port());
+    // The importer's successor listens where the exporter reconnects: a fixed port.
+    let ep_b = endpoint(fixed_ports(1));
     let out_b = dir.path().join("b.mcap");
     let out_a = dir.path().join("a.mcap");
     let mut recorder_b = start_recorder(&b, &out_b, &[]);
     let mut recorder_a = start_recorder(&a, &out_a, &[]);
     let importer = || {
         let mut cmd = Command::new(bin("zenoh-bridge"));
-        cmd.args(["import", "--robot-id", "kill-1", "--no-multicast"])
+        cmd.args(["import", "--robot-id", "kill-1"])
             .args(["--iox-prefix", &b.0, "--listen", &ep_b])
             .env("ECHOLOC_CONSUMERS", declared("recorder"));
         Proc::spawn(cmd)
@@ -373,14 +356,14 @@ fn a_killed_exporter_or_importer_is_replaced_and_nothing_is_lost() {
 #[test]
 fn an_import_told_there_is_no_truth_refuses_an_exporter_that_carries_it() {
     let (a, b) = (Prefix::new("zenoh_truth_a"), Prefix::new("zenoh_truth_b"));
-    let ep = endpoint(free_port());
     let _sim = Proc::spawn(lossless_sim(&a, 200, 1, 1));
-    let _export = bridge(&a, "export", "truth-1", &["--connect", &ep], &[]);
+    let mut export = bridge(&a, "export", "truth-1", &["--listen", ANY_PORT], &[]);
+    let ep = listening(&mut export);
     let mut import = bridge(
         &b,
         "import",
         "truth-1",
-        &["--listen", &ep],
+        &["--connect", &ep],
         &["--no-truth", "--min-subscribers", "0"],
     );
     let status = import.wait(Duration::from_secs(60));
@@ -400,7 +383,7 @@ fn an_export_told_there_is_no_truth_refuses_a_source_that_publishes_it() {
         &a,
         "export",
         "notruth-1",
-        &["--listen", &endpoint(free_port())],
+        &["--listen", ANY_PORT],
         &["--no-truth"],
     );
     let status = export.wait(Duration::from_secs(60));
@@ -420,9 +403,9 @@ fn a_second_lossless_importer_of_one_robot_is_refused() {
         Prefix::new("zenoh_imp2_b1"),
         Prefix::new("zenoh_imp2_b2"),
     );
-    let ep = endpoint(free_port());
     let _sim = Proc::spawn(lossless_sim(&a, 200, 1, 1));
-    let _export = bridge(&a, "export", "imp2-1", &["--listen", &ep], &[]);
+    let mut export = bridge(&a, "export", "imp2-1", &["--listen", ANY_PORT], &[]);
+    let ep = listening(&mut export);
     let mut first = bridge(
         &b1,
         "import",
@@ -465,6 +448,12 @@ struct Relay {
 }
 
 impl Relay {
+    /// A relay to a bridge's endpoint (`tcp/127.0.0.1:<port>`).
+    fn to(endpoint: &str) -> Relay {
+        let port = endpoint.rsplit(':').next().and_then(|p| p.parse().ok());
+        Relay::new(port.unwrap_or_else(|| panic!("no port in {endpoint}")))
+    }
+
     fn new(target: u16) -> Relay {
         use std::net::{TcpListener, TcpStream};
         use std::sync::atomic::Ordering;
@@ -531,8 +520,6 @@ fn received_last(b: &Prefix, id: &str) -> Option<u64> {
 fn a_cut_link_is_a_counted_gap_when_live_and_the_stream_resumes() {
     let dir = tempfile::tempdir().unwrap();
     let (a, b) = (Prefix::new("zenoh_cut_a"), Prefix::new("zenoh_cut_b"));
-    let port_a = free_port();
-    let relay = Relay::new(port_a);
     let (out_a, out_b) = (dir.path().join("a.mcap"), dir.path().join("b.mcap"));
     let mut recorder_b = start_recorder(&b, &out_b, &[]);
     let mut recorder_a = start_recorder(&a, &out_a, &[]);
@@ -553,13 +540,8 @@ fn a_cut_link_is_a_counted_gap_when_live_and_the_stream_resumes() {
             "live",
         ],
     ));
-    let mut export = bridge(
-        &a,
-        "export",
-        "cutlive-1",
-        &["--listen", &endpoint(port_a)],
-        &[],
-    );
+    let mut export = bridge(&a, "export", "cutlive-1", &["--listen", ANY_PORT], &[]);
+    let relay = Relay::to(&listening(&mut export));
     // B reaches A only through the relay.
     let mut import = bridge(
         &b,
@@ -627,21 +609,14 @@ fn a_cut_link_is_a_counted_gap_when_live_and_the_stream_resumes() {
 fn a_cut_link_loses_nothing_when_lossless() {
     let dir = tempfile::tempdir().unwrap();
     let (a, b) = (Prefix::new("zenoh_cutl_a"), Prefix::new("zenoh_cutl_b"));
-    let port_a = free_port();
-    let relay = Relay::new(port_a);
     let (out_a, out_b) = (dir.path().join("a.mcap"), dir.path().join("b.mcap"));
     let mut recorder_b = start_recorder(&b, &out_b, &[]);
     let mut recorder_a = start_recorder(&a, &out_a, &[]);
     let mut sim_cmd = lossless_sim(&a, 4000, 11, 2);
     sim_cmd.env("ECHOLOC_CONSUMERS", declared("zenoh-export,recorder"));
     let mut sim_proc = Proc::spawn(sim_cmd);
-    let mut export = bridge(
-        &a,
-        "export",
-        "cutlossless-1",
-        &["--listen", &endpoint(port_a)],
-        &[],
-    );
+    let mut export = bridge(&a, "export", "cutlossless-1", &["--listen", ANY_PORT], &[]);
+    let relay = Relay::to(&listening(&mut export));
     let mut import = bridge(
         &b,
         "import",
@@ -684,22 +659,6 @@ fn a_cut_link_loses_nothing_when_lossless() {
     assert_eq!(truth_b, truth_a);
 }
 
-/// `n` consecutive TCP ports after a base, all free on localhost now: a fleet's robots' ports
-/// (`port` + 1 … `port` + n).
-fn free_port_run(n: u16) -> u16 {
-    for _ in 0..100 {
-        let base = free_port();
-        let free = (1..=n).all(|i| {
-            base.checked_add(i)
-                .is_some_and(|p| std::net::TcpListener::bind(("127.0.0.1", p)).is_ok())
-        });
-        if free {
-            return base;
-        }
-    }
-    panic!("no {n} consecutive free ports");
-}
-
 #[test]
 fn four_robots_of_a_fleet_each_go_to_their_own_topics_and_recordings() {
     let dir = tempfile::tempdir().unwrap();
@@ -725,7 +684,7 @@ run_dir = "run/{{robot}}/robot"
 [[service]]
 name = "export"
 bin = "zenoh-export"
-args = ["--robot-id", "{{robot}}", "--listen", "tcp/127.0.0.1:{{port}}", "--no-multicast"]
+args = ["--robot-id", "{{robot}}", "--listen", "tcp/127.0.0.1:{{port}}"]
 
 [[service]]
 name = "sim"
@@ -760,7 +719,7 @@ args = ["--d-t", "10"]
 [[service]]
 name = "import"
 bin = "zenoh-import"
-args = ["--robot-id", "{{robot}}", "--connect", "tcp/127.0.0.1:{{port}}", "--no-multicast"]
+args = ["--robot-id", "{{robot}}", "--connect", "tcp/127.0.0.1:{{port}}"]
 "#,
             model = model.display()
         ),
@@ -776,7 +735,7 @@ runs = ["fleet/robot.toml", "fleet/inference.toml"]
 port = {port}
 vars = {{ robot_prefix = "{r}", inference_prefix = "{i}", out = "{out}" }}
 "#,
-            port = free_port_run(4),
+            port = fixed_ports(4),
             r = base_r.name(),
             i = base_i.name(),
             out = root.display()
@@ -793,6 +752,11 @@ vars = {{ robot_prefix = "{r}", inference_prefix = "{i}", out = "{out}" }}
         stdout.contains("fleet") && stdout.contains("8 runs up"),
         "{stdout}"
     );
+    // Its exporters listen on loopback, its importers nowhere.
+    let run_dirs: Vec<_> = (1..=4)
+        .flat_map(|k| ["robot", "inference"].map(|r| root.join(format!("run/fleet-{k}/{r}"))))
+        .collect();
+    assert_only_loopback_listeners(&run_dirs);
     // Lossless: each robot's whole run reaches its own inference.
     for p in &inference_prefixes {
         wait_until("every robot's predictions", LONG, || {
@@ -865,9 +829,9 @@ fn a_lossless_import_that_would_start_with_a_gap_is_refused() {
         Prefix::new("zenoh_gap_b1"),
         Prefix::new("zenoh_gap_b2"),
     );
-    let ep = endpoint(free_port());
     let _sim = Proc::spawn(lossless_sim(&a, 40_000, 1, 1));
-    let mut export = bridge(&a, "export", "gap-1", &["--listen", &ep], &[]);
+    let mut export = bridge(&a, "export", "gap-1", &["--listen", ANY_PORT], &[]);
+    let ep = listening(&mut export);
     let first = bridge(
         &b1,
         "import",
@@ -899,4 +863,183 @@ fn a_lossless_import_that_would_start_with_a_gap_is_refused() {
     // It published nothing with a gap in it.
     assert_eq!(sent(&b2, "zenoh-import", "echoloc/sensors"), 0);
     first.signal(libc::SIGKILL);
+}
+
+#[test]
+fn an_exporter_claiming_the_id_of_a_robot_being_imported_is_refused_and_the_stream_goes_on() {
+    let (a, a2, b) = (
+        Prefix::new("zenoh_claim_a"),
+        Prefix::new("zenoh_claim_a2"),
+        Prefix::new("zenoh_claim_b"),
+    );
+    let _sim = Proc::spawn(lossless_sim(&a, 40_000, 1, 1));
+    let mut import = bridge(
+        &b,
+        "import",
+        "claim-1",
+        &["--listen", ANY_PORT],
+        &["--min-subscribers", "0"],
+    );
+    let ep = listening(&mut import);
+    let _export = bridge(&a, "export", "claim-1", &["--connect", &ep], &[]);
+    let published = || sent(&b, "zenoh-import", "echoloc/sensors");
+    wait_until("500 frames through the import", LONG, || published() >= 500);
+    // Another robot's run exported under the same id, reaching the importer.
+    let _sim2 = Proc::spawn(lossless_sim(&a2, 40_000, 2, 1));
+    let mut claimant = bridge(&a2, "export", "claim-1", &["--connect", &ep], &[]);
+    let status = claimant.wait(Duration::from_secs(60));
+    assert_eq!(
+        status.code(),
+        Some(1),
+        "{}\nimport:\n{}",
+        claimant.stderr(),
+        import.stderr()
+    );
+    let e = claimant.stderr();
+    assert!(
+        e.contains("robot id 'claim-1' is already exported") && e.contains("its own id"),
+        "{e}"
+    );
+    // The import never ended, counted the claim, and goes on with its stream, gapless.
+    let at = published();
+    wait_until("500 more frames through the import", LONG, || {
+        published() >= at + 500
+    });
+    let snap = progress(&b, "zenoh-import").unwrap();
+    assert!(
+        snap.counters
+            .contains(&("refused exporters".to_string(), 1)),
+        "{:?}",
+        snap.counters
+    );
+    assert!(
+        import
+            .stderr()
+            .contains("another exporter claims robot id 'claim-1'"),
+        "{}",
+        import.stderr()
+    );
+    let report = stop(&mut import);
+    assert!(
+        report.contains("sensors") && report.contains("(0 gaps, 0 missing"),
+        "{report}"
+    );
+}
+
+/// An auth file pair in `dir`: the exporter's, accepting `users` (user, password), and one
+/// importer's per user.
+fn auth_files(dir: &Path, users: &[(&str, &str)]) -> std::path::PathBuf {
+    let lines: Vec<String> = users.iter().map(|(u, p)| format!("{u}:{p}")).collect();
+    std::fs::write(dir.join("users"), lines.join("\n") + "\n").unwrap();
+    std::fs::write(dir.join("exporter.toml"), "users-file = \"users\"\n").unwrap();
+    for (u, p) in users {
+        std::fs::write(dir.join(format!("{u}.password")), format!("{p}\n")).unwrap();
+        std::fs::write(
+            dir.join(format!("{u}.toml")),
+            format!("user = \"{u}\"\npassword-file = \"{u}.password\"\n"),
+        )
+        .unwrap();
+    }
+    dir.join("exporter.toml")
+}
+
+#[test]
+fn a_bridge_beyond_loopback_takes_only_authenticated_peers() {
+    let dir = tempfile::tempdir().unwrap();
+    let d = dir.path();
+    let exporter_auth = auth_files(d, &[("inference", "s3cret-1"), ("viewer", "s3cret-2")]);
+    std::fs::write(d.join("wrong.password"), "guess\n").unwrap();
+    std::fs::write(
+        d.join("wrong.toml"),
+        "user = \"inference\"\npassword-file = \"wrong.password\"\n",
+    )
+    .unwrap();
+    let (a, b) = (Prefix::new("zenoh_auth_a"), Prefix::new("zenoh_auth_b"));
+    let port = fixed_ports(1);
+    let ep = endpoint(port);
+    let path = |p: &Path| p.to_str().unwrap().to_string();
+    // Without --auth, every interface is refused before anything opens.
+    let mut open = bridge(&a, "export", "auth-1", &["--listen", "tcp/0.0.0.0:0"], &[]);
+    assert_eq!(open.wait(Duration::from_secs(60)).code(), Some(1));
+    assert!(
+        open.stderr()
+            .contains("tcp/0.0.0.0:0 reaches beyond this machine"),
+        "{}",
+        open.stderr()
+    );
+    let _sim = Proc::spawn(lossless_sim(&a, 2000, 1, 1));
+    let mut export = bridge(
+        &a,
+        "export",
+        "auth-1",
+        &[
+            "--listen",
+            &format!("tcp/0.0.0.0:{port}"),
+            "--auth",
+            &path(&exporter_auth),
+        ],
+        &[],
+    );
+    export.wait_for("listening on", Duration::from_secs(60));
+    // No password, or a wrong one: no session, so no exporter.
+    for auth in [None, Some(d.join("wrong.toml"))] {
+        let mut args = vec!["--connect".to_string(), ep.clone()];
+        if let Some(f) = &auth {
+            args.extend(["--auth".to_string(), path(f)]);
+        }
+        let args: Vec<&str> = args.iter().map(String::as_str).collect();
+        let mut refused = bridge(
+            &b,
+            "import",
+            "auth-1",
+            &args,
+            &["--min-subscribers", "0", "--connect-timeout-s", "3"],
+        );
+        assert_eq!(refused.wait(Duration::from_secs(60)).code(), Some(1));
+        assert!(
+            refused.stderr().contains("no exporter answered"),
+            "{auth:?}: {}",
+            refused.stderr()
+        );
+    }
+    // The independent client: refused without the password, served with the viewer's.
+    let python = {
+        let (st, so, se) = run(Command::new(root().join("deploy/pyenv")), LONG);
+        assert!(st.success(), "{se}");
+        so.trim().to_string()
+    };
+    let client = |seconds: &str, creds: &[String]| {
+        let mut cmd = Command::new(&python);
+        cmd.arg(root().join("tests/zenoh_client.py"))
+            .args([&ep, "echoloc/auth-1/*", "200", seconds])
+            .args(creds);
+        Proc::spawn(cmd)
+    };
+    let mut stranger = client("4", &[]);
+    assert_eq!(stranger.wait(LONG).code(), Some(1));
+    assert!(
+        stranger.stderr().contains("no peer"),
+        "{}",
+        stranger.stderr()
+    );
+    let mut viewer = client("60", &["viewer".into(), path(&d.join("viewer.password"))]);
+    viewer.wait_for("ready", Duration::from_secs(60));
+    // The importer with its password takes the whole run.
+    let mut import = bridge(
+        &b,
+        "import",
+        "auth-1",
+        &["--connect", &ep, "--auth", &path(&d.join("inference.toml"))],
+        &["--min-subscribers", "0"],
+    );
+    wait_until("the run through the import", LONG, || {
+        sent(&b, "zenoh-import", "echoloc/sensors") >= 2000
+    });
+    let report = stop(&mut import);
+    assert!(
+        report.contains("sensors 2000 messages (0 gaps, 0 missing, 0 refused)"),
+        "{report}"
+    );
+    assert!(viewer.wait(LONG).success(), "{}", viewer.stderr());
+    assert_eq!(viewer.stdout().lines().count(), 200);
 }

@@ -1118,6 +1118,64 @@ mod tests {
         assert!(n >= 4, "{n} configs");
     }
 
+    /// What the shipped configs listen on and connect to: loopback, or (the two-machine
+    /// configs) a Zenoh bridge that authenticates its peers; and viz on loopback always (it
+    /// has no authentication).
+    #[test]
+    fn no_shipped_config_reaches_beyond_loopback_without_authentication() {
+        let root = Path::new(env!("CARGO_MANIFEST_DIR")).join("../..");
+        let loopback = |value: &str| {
+            let address = value.strip_prefix("tcp/").unwrap_or(value);
+            let host = address.rsplit_once(':').map_or(address, |(h, _)| h);
+            let host = host.trim_start_matches('[').trim_end_matches(']');
+            host == "localhost"
+                || host
+                    .parse::<std::net::IpAddr>()
+                    .is_ok_and(|ip| ip.is_loopback())
+        };
+        let (mut checked, mut beyond) = (0, 0);
+        for entry in std::fs::read_dir(root.join("deploy")).unwrap() {
+            let path = entry.unwrap().path();
+            let text = std::fs::read_to_string(&path).unwrap_or_default();
+            let shipped = path.extension().is_some_and(|e| e == "toml")
+                && !path.to_string_lossy().contains(".example.")
+                && (text.contains("[[service]]") || text.contains("[fleet]"));
+            if !shipped {
+                continue;
+            }
+            let runs = Config::load_all(&path, &root, None)
+                .unwrap_or_else(|e| panic!("{}: {e}", path.display()));
+            for c in runs {
+                for s in &c.services {
+                    for w in s.args.windows(2) {
+                        if !["--listen", "--connect", "--router", "--host"].contains(&w[0].as_str())
+                        {
+                            continue;
+                        }
+                        checked += 1;
+                        if loopback(&w[1]) {
+                            continue;
+                        }
+                        beyond += 1;
+                        assert!(
+                            matches!(s.bin, Bin::ZenohExport | Bin::ZenohImport) && s.has("--auth"),
+                            "{}: service {} {} {} reaches beyond this machine without \
+                             authentication",
+                            path.display(),
+                            s.name,
+                            w[0],
+                            w[1]
+                        );
+                    }
+                }
+            }
+        }
+        assert!(
+            checked >= 10 && beyond >= 2,
+            "{checked} endpoints, {beyond} beyond loopback"
+        );
+    }
+
     #[test]
     fn args_are_found_in_both_spellings() {
         let c = load(&format!(

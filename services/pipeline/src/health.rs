@@ -488,6 +488,8 @@ mod tests {
             starts: 1,
             held_since_unix_ns: None,
             ports,
+            counters: vec![],
+            note: None,
         }
     }
 

@@ -58,6 +58,31 @@ pub struct TopicRate {
     pub last_seq: Option<u64>,
 }
 
+/// What a service's progress record says beside its topics, one line each, for `status`: its
+/// note (what it uses now, e.g. its model) and every counter that is not zero (what it
+/// refused, say). Nothing for a service without a record.
+pub fn record_lines(c: &config::Config, service: &str) -> Vec<String> {
+    let Ok(cfg) = echoloc_schemas::bus::config(Some(&c.iox_prefix())) else {
+        return Vec::new();
+    };
+    let Some(snap) = echoloc_schemas::progress::Reader::open(&cfg, service)
+        .ok()
+        .flatten()
+        .and_then(|r| r.snapshot())
+    else {
+        return Vec::new();
+    };
+    snap.note
+        .into_iter()
+        .chain(
+            snap.counters
+                .into_iter()
+                .filter(|(_, n)| *n > 0)
+                .map(|(name, n)| format!("{n} {name}")),
+        )
+        .collect()
+}
+
 /// Messages per second on every topic the config's services publish, over `window`, from
 /// each publisher's count of messages sent in its progress record (no subscriber is opened:
 /// looking never slows a lossless run).

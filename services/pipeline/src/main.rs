@@ -1102,6 +1102,9 @@ fn status(c: &Config, sample_s: f64) -> anyhow::Result<i32> {
         if let Some(r) = health.reason() {
             println!("  {:<22} {r}", "");
         }
+        for line in echoloc_pipeline::record_lines(c, &s.name) {
+            println!("  {:<22} {line}", "");
+        }
     }
     print_links(c, now);
     if let Some(m) = c.member.as_ref().filter(|m| m.robot.is_none()) {

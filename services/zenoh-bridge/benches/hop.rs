@@ -92,6 +92,19 @@ fn stop(mut c: Child) {
     let _ = c.wait();
 }
 
+/// A port free on localhost now and below the kernel's ephemeral range, so that no socket the
+/// kernel numbers (an outgoing connection's source port) takes it before the exporter binds it.
+fn quiet_port() -> u16 {
+    let low: u16 = std::fs::read_to_string("/proc/sys/net/ipv4/ip_local_port_range")
+        .ok()
+        .and_then(|s| s.split_whitespace().next().and_then(|v| v.parse().ok()))
+        .unwrap_or(32768);
+    let start = 20_000 + (std::process::id() % 5_000) as u16;
+    (start..low)
+        .find(|&p| std::net::TcpListener::bind(("127.0.0.1", p)).is_ok())
+        .expect("a free port below the ephemeral range")
+}
+
 fn main() {
     if std::env::args().any(|a| a == "--list") {
         println!("hop: bench");
@@ -124,12 +137,7 @@ fn main() {
             format!("benchhopa{}x{k}_", std::process::id()),
             format!("benchhopb{}x{k}_", std::process::id()),
         );
-        let port = std::net::TcpListener::bind("127.0.0.1:0")
-            .unwrap()
-            .local_addr()
-            .unwrap()
-            .port();
-        let ep = format!("tcp/127.0.0.1:{port}");
+        let ep = format!("tcp/127.0.0.1:{}", quiet_port());
         let config = bus::config(Some(&a)).unwrap();
         let node = bus::node(&config, "bench-source").unwrap();
         let lossless = phase.delivery == Delivery::Lossless;
@@ -162,7 +170,6 @@ fn main() {
             "--no-truth",
             "--listen",
             &ep,
-            "--no-multicast",
             "--iox-prefix",
             &a,
         ]);
@@ -173,7 +180,6 @@ fn main() {
             "--no-truth",
             "--connect",
             &ep,
-            "--no-multicast",
             "--min-subscribers",
             "1",
             "--iox-prefix",

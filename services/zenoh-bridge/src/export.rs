@@ -10,7 +10,7 @@
 //! importer has acknowledged everything it put.
 
 use crate::{ack_key, attachment, key, meta_key, payload, BridgeError, Carriage, Carried, Common};
-use crate::{Meta, Tokens, META_VERSION};
+use crate::{Ack, Meta, Tokens, META_VERSION};
 use echoloc_schemas::bus::{self, BusError, Delivery, SeqEvent, Stream, SubscribeFrom};
 use echoloc_schemas::progress::{Direction, Phase, PortId, Progress, StateReader, StateWriter};
 use echoloc_schemas::topic::{self, RUN_INFO_KEYS};
@@ -80,49 +80,97 @@ struct Outgoing {
 /// [`HISTORY`]: echoloc_schemas::bus::HISTORY
 pub const MAX_UNACKNOWLEDGED: usize = echoloc_schemas::bus::RESUME_SLACK;
 
-/// Lossless: how long two importers of one robot may be seen at once before the export ends
-/// with an error. A lossless stream has one importer: the exporter forgets what one of them
-/// acknowledged, so the other would silently miss it. Longer than Zenoh's default lease
-/// (10 s), the longest a dead importer's token outlives it (its machine gone without closing
-/// the link), so a restarted importer is not taken for a second one.
+/// Lossless: how long a second importer of one robot waits for the one there to go (a
+/// restarted importer's predecessor) before it refuses itself: longer than Zenoh's default
+/// lease (10 s), the longest a dead importer's token outlives it (its machine gone without
+/// closing the link). A lossless stream has one importer: the exporter forgets what the one it
+/// follows acknowledged, so another would silently miss it.
 pub const TWO_IMPORTERS_GRACE: Duration = Duration::from_secs(12);
 
-/// The importers of the exported robot, as their liveliness tokens say.
+/// The importers of the exported robot, as their liveliness tokens say, and whose
+/// acknowledgements count.
 struct Importers {
     tokens: Tokens,
     joins: Arc<AtomicU64>,
     robot_id: String,
     lossless: bool,
-    /// Since when two or more are there.
-    two_since: std::sync::Mutex<Option<Instant>>,
+    /// Lossless: the importer whose acknowledgements count: the first to acknowledge, and
+    /// another only once that one's token is gone (its successor, after a restart).
+    followed: std::sync::Mutex<Option<String>>,
+    /// Importers whose acknowledgements were refused while another was followed.
+    refused: std::sync::Mutex<std::collections::BTreeSet<String>>,
+    /// An acknowledgement of another stream under this robot id (the stream, the importer):
+    /// another exporter's stream is imported under the id this one claims.
+    foreign: std::sync::Mutex<Option<(u64, String)>>,
 }
 
 impl Importers {
-    /// Lossless: an error once two importers have been there for [`TWO_IMPORTERS_GRACE`].
-    fn check(&self) -> Result<(), BridgeError> {
+    fn new(tokens: Tokens, robot_id: &str, lossless: bool) -> Importers {
+        Importers {
+            joins: tokens.joins(),
+            tokens,
+            robot_id: robot_id.to_string(),
+            lossless,
+            followed: std::sync::Mutex::new(None),
+            refused: std::sync::Mutex::new(std::collections::BTreeSet::new()),
+            foreign: std::sync::Mutex::new(None),
+        }
+    }
+
+    /// Whether `ack` counts for this export's stream `stream`: its stream's, and (lossless)
+    /// from the importer followed.
+    fn counts(&self, ack: &Ack, stream: u64) -> bool {
+        if ack.stream != stream {
+            let mut f = self.foreign.lock().unwrap_or_else(|e| e.into_inner());
+            f.get_or_insert_with(|| (ack.stream, ack.importer.clone()));
+            return false;
+        }
         if !self.lossless {
-            return Ok(());
+            return true;
         }
-        let mut since = self.two_since.lock().unwrap_or_else(|e| e.into_inner());
-        if self.tokens.len() < 2 {
-            *since = None;
-            return Ok(());
+        let mut followed = self.followed.lock().unwrap_or_else(|e| e.into_inner());
+        match followed.as_deref() {
+            Some(z) if z == ack.importer => true,
+            Some(z) if self.tokens.now().iter().any(|t| t == z) => {
+                let mut refused = self.refused.lock().unwrap_or_else(|e| e.into_inner());
+                if refused.insert(ack.importer.clone()) {
+                    tracing::warn!(
+                        importer = ack.importer,
+                        followed = z,
+                        "a second importer of robot {} acknowledges: refused (a lossless \
+                         stream has one importer; the one there goes on)",
+                        self.robot_id
+                    );
+                }
+                false
+            }
+            _ => {
+                tracing::info!(importer = ack.importer, "following the acknowledgements of");
+                *followed = Some(ack.importer.clone());
+                true
+            }
         }
-        let first = *since.get_or_insert_with(Instant::now);
-        if first.elapsed() < TWO_IMPORTERS_GRACE {
+    }
+
+    /// Importers refused so far.
+    fn refused(&self) -> u64 {
+        self.refused.lock().unwrap_or_else(|e| e.into_inner()).len() as u64
+    }
+
+    /// An error once an importer acknowledges another stream under this robot id: the id is
+    /// another exporter's, whose stream is imported, and this exporter is the newcomer.
+    fn check(&self, stream: u64) -> Result<(), BridgeError> {
+        let f = self.foreign.lock().unwrap_or_else(|e| e.into_inner());
+        let Some((theirs, importer)) = f.as_ref() else {
             return Ok(());
-        }
-        let now = self.tokens.now();
+        };
         Err(BridgeError::Remote {
-            key: crate::importer_tokens(&self.robot_id),
+            key: crate::ack_key(&self.robot_id, Carried::Sensors),
             message: format!(
-                "robot '{}' is imported by {} bridges at once (sessions {}) for {:?}: a \
-                 lossless stream is acknowledged by one importer, and the other would miss \
-                 what it acknowledged; stop all but one",
-                self.robot_id,
-                now.len(),
-                now.join(", "),
-                TWO_IMPORTERS_GRACE
+                "robot id '{}' is already exported: importer {importer} acknowledges stream \
+                 {theirs:016x} under it, not this export's {stream:016x}; each robot needs its \
+                 own id (or stop the other exporter first)",
+                self.robot_id
             ),
         })
     }
@@ -171,6 +219,9 @@ impl Outgoing {
                 if bus::terminating() {
                     return Err(BusError::Interrupted.into());
                 }
+                // Waiting for acknowledgements that never come, when the importer takes
+                // another exporter's stream under this robot id.
+                self.importers.check(self.stream.id)?;
                 if start.elapsed() >= stall {
                     return Err(BusError::Stalled {
                         topic: self.publisher.key_expr().to_string(),
@@ -280,7 +331,9 @@ pub fn run(settings: &ExportSettings) -> Result<ExportReport, BridgeError> {
     let (mut record, saved) = Progress::open(&config, &settings.name, fingerprint)?;
     // The link first: a bad endpoint is told at once, and peers can connect while the local
     // source is still starting.
-    let session = c.link.open()?;
+    let session = c
+        .link
+        .open(crate::access_control(&c.robot_id, crate::Side::Export))?;
     record.set_phase(Phase::WaitingForInput);
     let sensors = match topic::sensors().open_when_created(&node, c.connect_timeout) {
         Err(BusError::Interrupted) => return Ok(ExportReport::default()),
@@ -325,6 +378,7 @@ pub fn run(settings: &ExportSettings) -> Result<ExportReport, BridgeError> {
         truth: truth.as_ref().map(|t| t.stream().unwrap_or(no_stream)),
         schemas: Meta::our_schemas(),
         importers: Vec::new(),
+        exporter: session.zid().to_string(),
     };
     // The importers there now (their liveliness tokens), and how many ever joined.
     let importers = {
@@ -334,13 +388,7 @@ pub fn run(settings: &ExportSettings) -> Result<ExportReport, BridgeError> {
             &session.zid().to_string(),
             "importer",
         )?;
-        Arc::new(Importers {
-            joins: tokens.joins(),
-            tokens,
-            robot_id: c.robot_id.clone(),
-            lossless,
-            two_since: std::sync::Mutex::new(None),
-        })
+        Arc::new(Importers::new(tokens, &c.robot_id, lossless))
     };
     let queryable = {
         let (meta, importers) = (meta.clone(), importers.clone());
@@ -395,19 +443,16 @@ pub fn run(settings: &ExportSettings) -> Result<ExportReport, BridgeError> {
             .map_err(|e| BridgeError::zenoh(format!("declaring a publisher on {k}"), e))?;
         let acked = Arc::new(AtomicU64::new(0));
         let acks = {
-            let acked = acked.clone();
+            let (acked, importers) = (acked.clone(), importers.clone());
             let stream_id = stream.id;
             session
                 .declare_subscriber(ack_key(&c.robot_id, what))
                 .callback(move |sample| {
-                    let bytes = sample.payload().to_bytes();
-                    // An acknowledgement is (stream id, seq + 1): one of another run is not ours.
-                    if bytes.len() == 16 {
-                        let id = u64::from_le_bytes(bytes[..8].try_into().expect("8 bytes"));
-                        let next = u64::from_le_bytes(bytes[8..].try_into().expect("8 bytes"));
-                        if id == stream_id {
-                            acked.fetch_max(next, Ordering::AcqRel);
-                        }
+                    let Some(ack) = Ack::decode(&sample.payload().to_bytes()) else {
+                        return;
+                    };
+                    if importers.counts(&ack, stream_id) {
+                        acked.fetch_max(ack.next, Ordering::AcqRel);
                     }
                 })
                 .wait()
@@ -438,6 +483,7 @@ pub fn run(settings: &ExportSettings) -> Result<ExportReport, BridgeError> {
         });
     }
     let resumed = outgoing.iter().any(|o| o.done.is_some());
+    let refused_importers = record.counter("refused importers");
 
     if lossless {
         // Nothing is taken before the importer is there: it declares its subscribers only once
@@ -454,7 +500,7 @@ pub fn run(settings: &ExportSettings) -> Result<ExportReport, BridgeError> {
             if !settings.truth {
                 refuse_local_truth(&node)?;
             }
-            importers.check()?;
+            importers.check(meta.sensors.id)?;
             let mut all = !importers.tokens.is_empty();
             for o in &outgoing {
                 let matching = o
@@ -582,7 +628,8 @@ pub fn run(settings: &ExportSettings) -> Result<ExportReport, BridgeError> {
         |g, side| {
             let mut s = stage.borrow_mut();
             s.settle()?;
-            importers.check()?;
+            importers.check(meta.sensors.id)?;
+            s.record.set_count(refused_importers, importers.refused());
             if !settings.truth && last_truth_check.elapsed() >= Duration::from_secs(1) {
                 refuse_local_truth(&node)?;
                 last_truth_check = Instant::now();

@@ -11,7 +11,8 @@
 //! Each topic crosses the link on its own, and goes out on B as it arrives: a frame and its
 //! truth (the same `seq`) are paired by the consumers that need both, as on any prefix.
 
-use crate::{ack_key, decode, key, meta_key, BridgeError, Carriage, Carried, Common, Meta, Tokens};
+use crate::Tokens;
+use crate::{ack_key, decode, key, meta_key, Ack, BridgeError, Carriage, Carried, Common, Meta};
 use echoloc_schemas::bus::{self, Delivery, GapCounter, SeqEvent};
 use echoloc_schemas::progress::Direction;
 use echoloc_schemas::source::{SourcePublisher, SourceSpec};
@@ -232,6 +233,43 @@ fn lossless_gap(robot_id: &str, what: Carried, seq: u64, missing: u64) -> Bridge
     }
 }
 
+/// Exporters that claimed the imported robot's id after the import began, and what of theirs
+/// was refused: each is told once, so that a claimant's stream does not flood the log.
+#[derive(Default)]
+struct Claims {
+    exporters: std::collections::BTreeSet<String>,
+    told: u64,
+}
+
+impl Claims {
+    /// Notes the exporters there now that are not the one imported.
+    fn watch(&mut self, exporters: &Tokens, meta: &Meta, robot_id: &str) {
+        for session in exporters.now() {
+            if session != meta.exporter && self.exporters.insert(session.clone()) {
+                tracing::warn!(
+                    claimant = session,
+                    exporter = meta.exporter,
+                    "another exporter claims robot id '{robot_id}': refused (its messages are \
+                     another stream's); the import of stream {} goes on",
+                    meta.sensors
+                );
+            }
+        }
+    }
+
+    /// A message refused: told the first time, then every 1,000th.
+    fn refused(&mut self, what: Carried, why: &str) {
+        if self.told.is_multiple_of(1000) {
+            tracing::warn!(
+                topic = what.name(),
+                refused = self.told + 1,
+                "refused: {why}"
+            );
+        }
+        self.told += 1;
+    }
+}
+
 /// Runs until SIGINT/SIGTERM.
 pub fn run(settings: &ImportSettings) -> Result<ImportReport, BridgeError> {
     let c = &settings.common;
@@ -239,7 +277,9 @@ pub fn run(settings: &ImportSettings) -> Result<ImportReport, BridgeError> {
     let config = bus::config(c.iox_prefix.as_deref())?;
     // The node first: it installs the handling of SIGINT/SIGTERM that the waits look at.
     let node = bus::node(&config, "zenoh-import")?;
-    let session = c.link.open()?;
+    let session = c
+        .link
+        .open(crate::access_control(&c.robot_id, crate::Side::Import))?;
     let Some(meta) = find_exporter(&session, &c.robot_id, c.connect_timeout)? else {
         return Ok(ImportReport::default());
     };
@@ -271,9 +311,9 @@ pub fn run(settings: &ImportSettings) -> Result<ImportReport, BridgeError> {
         }
         _ => {}
     }
-    // Every exporter of this robot id, as long as it runs: a second one at any time ends the
-    // import, before its frames can mix with the first one's (they are refused by stream id
-    // meanwhile).
+    // Every exporter of this robot id, as long as it runs: another than the one imported is
+    // a claim on the id, refused (its messages are another stream's), counted and told, and
+    // the import goes on.
     let zid = session.zid().to_string();
     let exporters = Tokens::watch(
         &session,
@@ -281,22 +321,7 @@ pub fn run(settings: &ImportSettings) -> Result<ImportReport, BridgeError> {
         &zid,
         "exporter",
     )?;
-    let two_exporters = || -> Result<(), BridgeError> {
-        if exporters.len() > 1 {
-            let now = exporters.now();
-            return Err(BridgeError::Remote {
-                key: crate::exporter_tokens(&c.robot_id),
-                message: format!(
-                    "robot id '{}' is exported by {} bridges at once (sessions {}): each robot \
-                     needs its own id, or two robots' frames would mix",
-                    c.robot_id,
-                    now.len(),
-                    now.join(", ")
-                ),
-            });
-        }
-        Ok(())
-    };
+    let mut claims = Claims::default();
     let lossless = meta.delivery == Delivery::Lossless;
     tracing::info!(
         robot = c.robot_id,
@@ -343,6 +368,8 @@ pub fn run(settings: &ImportSettings) -> Result<ImportReport, BridgeError> {
         link_port(&mut out, Carried::Sensors),
         meta.truth.map(|_| link_port(&mut out, Carried::Truth)),
     );
+    let claims_counter = out.record().counter("refused exporters");
+    let refused_counter = out.record().counter("refused messages");
     let resumed_after = out.resumed().last.map(|l| l.0);
     // Each topic crosses on its own, so the predecessor's last truth need not be its last
     // frame's seq (it may be ahead or behind): the truth resumes after the last truth it
@@ -414,8 +441,12 @@ pub fn run(settings: &ImportSettings) -> Result<ImportReport, BridgeError> {
     let ack_sensors = ack_publisher(Carried::Sensors)?;
     let ack_truth = ack_publisher(Carried::Truth)?;
     let ack = |p: &zenoh::pubsub::Publisher<'_>, next: u64| -> Result<(), BridgeError> {
-        let mut bytes = meta.sensors.id.to_le_bytes().to_vec();
-        bytes.extend_from_slice(&next.to_le_bytes());
+        let bytes = Ack {
+            stream: meta.sensors.id,
+            next,
+            importer: zid.clone(),
+        }
+        .encode();
         p.put(bytes)
             .wait()
             .map_err(|e| BridgeError::zenoh(format!("acknowledging on {}", p.key_expr()), e))
@@ -479,7 +510,9 @@ pub fn run(settings: &ImportSettings) -> Result<ImportReport, BridgeError> {
             Duration::from_millis(100)
         });
         let idle = items.is_empty();
-        two_exporters()?;
+        claims.watch(&exporters, &meta, &c.robot_id);
+        out.record()
+            .set_count(claims_counter, claims.exporters.len() as u64);
         for item in items {
             match item {
                 Incoming::Frame(f) => match frame_gaps.observe(f.seq) {
@@ -564,7 +597,8 @@ pub fn run(settings: &ImportSettings) -> Result<ImportReport, BridgeError> {
                         Carried::Sensors => report.sensors.refused += 1,
                         Carried::Truth => report.truth.refused += 1,
                     }
-                    tracing::error!(topic = what.name(), "refused: {why}");
+                    out.record().bump(refused_counter, 1);
+                    claims.refused(what, &why);
                 }
             }
         }

@@ -17,13 +17,17 @@
 //!   stream's identity, and the message schemas. The importer refuses a schema it does not
 //!   have, and a robot id two exporters answer for.
 //! - `echoloc/<robot id>/@exporter/<session id>`: each exporter's liveliness token. An
-//!   importer that sees two ends with an error: two robots exported under one id would mix.
+//!   importer that finds two when it starts ends with an error (two robots exported under one
+//!   id would mix); one that is importing keeps its stream, and refuses and counts an exporter
+//!   that claims the id later. That newcomer sees the importer acknowledge another stream
+//!   under its robot id, and ends with an error.
 //! - `echoloc/<robot id>/@importer/<session id>`: each importer's liveliness token, declared
 //!   once its subscribers are. A lossless exporter takes nothing before one is there: another
 //!   subscriber of the keys (a viewer, the Python client) must not start the stream without
 //!   the importer, whose acknowledgements the exporter waits for.
-//! - `echoloc/<robot id>/@ack/<topic>`: the importer's cumulative acknowledgement (the
-//!   stream's id, then the last `seq` it published on B, + 1; 16 bytes). Lossless, the exporter
+//! - `echoloc/<robot id>/@ack/<topic>`: the importer's cumulative acknowledgement ([`Ack`]:
+//!   the stream's id, the last `seq` it published on B + 1, its session). Lossless, the exporter
+//!   follows one importer's acknowledgements (a second one's are refused and counted), and
 //!   holds at most [`export::MAX_UNACKNOWLEDGED`] messages unacknowledged, so what is in flight
 //!   stays within what a restarted exporter can take again from the topic's history, and it
 //!   stops only once B has everything it put. (`@` chunks are verbatim in Zenoh: `echoloc/**`
@@ -257,8 +261,42 @@ pub fn ack_key(robot_id: &str, topic: Carried) -> String {
     format!("echoloc/{robot_id}/@ack/{}", topic.name())
 }
 
+/// An importer's acknowledgement: every message of `stream` before `next` is published on its
+/// side. 16 bytes (both little endian), then the importer's session id.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub struct Ack {
+    /// The stream acknowledged.
+    pub stream: u64,
+    /// `seq` + 1 of the last message published.
+    pub next: u64,
+    /// The importer's Zenoh session.
+    pub importer: String,
+}
+
+impl Ack {
+    /// Its payload.
+    pub fn encode(&self) -> Vec<u8> {
+        let mut bytes = self.stream.to_le_bytes().to_vec();
+        bytes.extend_from_slice(&self.next.to_le_bytes());
+        bytes.extend_from_slice(self.importer.as_bytes());
+        bytes
+    }
+
+    /// The acknowledgement of `bytes`; `None` for what is not one.
+    pub fn decode(bytes: &[u8]) -> Option<Ack> {
+        if bytes.len() <= 16 {
+            return None;
+        }
+        Some(Ack {
+            stream: u64::from_le_bytes(bytes[..8].try_into().ok()?),
+            next: u64::from_le_bytes(bytes[8..16].try_into().ok()?),
+            importer: std::str::from_utf8(&bytes[16..]).ok()?.to_string(),
+        })
+    }
+}
+
 /// Version of [`Meta`]'s layout; an importer refuses another.
-pub const META_VERSION: u32 = 2;
+pub const META_VERSION: u32 = 3;
 
 /// A message type as both sides must have it.
 #[derive(Debug, Clone, PartialEq, Eq, Serialize, Deserialize)]
@@ -307,6 +345,9 @@ pub struct Meta {
     /// tokens): a lossless stream has one importer, and the exporter is the one every
     /// importer reaches (peers need not reach each other).
     pub importers: Vec<String>,
+    /// The exporter's Zenoh session: an importer takes any other exporter's token of the
+    /// robot id for a claim on its stream.
+    pub exporter: String,
 }
 
 impl Meta {
@@ -380,59 +421,398 @@ pub fn decode<T: Message>(payload: &[u8], attachment: Option<&[u8]>) -> Result<(
     Ok((msg, stream))
 }
 
-/// How a bridge reaches the others: Zenoh's mode and endpoints.
+/// How a bridge reaches the others: where it listens, whom it connects to, and how its peers
+/// prove who they are.
+///
+/// Nothing is reached that was not named: no listener unless `listen` names one, no multicast
+/// scouting unless asked for, and no gossip (peers telling each other of more peers to connect
+/// to). Beyond this machine, peers authenticate with Zenoh's own user/password authentication
+/// (an HMAC of the password over a fresh nonce, never the password itself): a side that
+/// listens beyond loopback needs the users it accepts ([`Auth::users_file`]), a side that
+/// connects beyond loopback needs its own credentials ([`Auth::credentials`]). [`Link::check`]
+/// refuses a link that would go beyond the machine without them.
 #[derive(Debug, Clone, Default, PartialEq, Eq)]
 pub struct Link {
-    /// Endpoints to listen on (`tcp/0.0.0.0:7447`); none: Zenoh's default for the mode.
+    /// Endpoints to listen on (`tcp/127.0.0.1:7447`; port 0 takes a free one); none: no
+    /// listener.
     pub listen: Vec<String>,
     /// Endpoints to connect to (a peer's, or a router's).
     pub connect: Vec<String>,
     /// A `zenohd` router to go through (client mode); `None`: peer to peer.
     pub router: Option<String>,
-    /// Multicast scouting (finding peers on the LAN without endpoints); on by default in peer
-    /// mode.
+    /// Multicast scouting (finding peers on the LAN without endpoints); off unless asked for.
     pub multicast: bool,
+    /// How peers prove who they are.
+    pub auth: Auth,
+}
+
+/// Zenoh's user/password authentication of a link.
+#[derive(Debug, Clone, Default, PartialEq, Eq)]
+pub struct Auth {
+    /// This side's user name and password, proven to every peer or router it connects to.
+    pub credentials: Option<Credentials>,
+    /// A file of `user:password` lines: the peers allowed to connect to this side (Zenoh's
+    /// `dictionary_file`). With it, a peer that does not prove one of them is refused.
+    pub users_file: Option<std::path::PathBuf>,
+}
+
+/// A user name and its password.
+#[derive(Clone, PartialEq, Eq)]
+pub struct Credentials {
+    /// The user name.
+    pub user: String,
+    /// The password.
+    pub password: String,
+}
+
+/// The auth file's fields (`--auth`).
+#[derive(Debug, Default, Deserialize)]
+#[serde(deny_unknown_fields, rename_all = "kebab-case")]
+struct AuthFile {
+    user: Option<String>,
+    password_file: Option<std::path::PathBuf>,
+    users_file: Option<std::path::PathBuf>,
+}
+
+impl Auth {
+    /// Reads an auth file: `user` and `password-file` (this side's credentials), `users-file`
+    /// (the peers it accepts), paths relative to the file; every field is optional, and an
+    /// empty file authenticates nothing (a link on loopback).
+    pub fn load(path: &std::path::Path) -> Result<Auth, BridgeError> {
+        let bad = |message: String| BridgeError::Setting {
+            field: "auth",
+            message: format!("{}: {message}", path.display()),
+        };
+        let text = std::fs::read_to_string(path).map_err(|e| bad(e.to_string()))?;
+        let file: AuthFile = toml::from_str(&text).map_err(|e| bad(e.to_string()))?;
+        let dir = path.parent().unwrap_or(std::path::Path::new("."));
+        let credentials = match (file.user, file.password_file) {
+            (Some(user), Some(pw)) => Some(Credentials::load(&user, &dir.join(pw))?),
+            (None, None) => None,
+            _ => {
+                return Err(bad(
+                    "user and password-file go together: this side's name and its password".into(),
+                ))
+            }
+        };
+        let auth = Auth {
+            credentials,
+            users_file: file.users_file.map(|f| dir.join(f)),
+        };
+        if let Some(f) = &auth.users_file {
+            check_users_file(f)?;
+        }
+        Ok(auth)
+    }
+}
+
+impl std::fmt::Debug for Credentials {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        write!(f, "Credentials({}, ***)", self.user)
+    }
+}
+
+impl Credentials {
+    /// `user` with the password on the first line of `password_file` (kept off the command
+    /// line, where every user of the machine sees it).
+    pub fn load(user: &str, password_file: &std::path::Path) -> Result<Credentials, BridgeError> {
+        let bad = |message: String| BridgeError::Setting {
+            field: "password-file",
+            message: format!("{}: {message}", password_file.display()),
+        };
+        let text = std::fs::read_to_string(password_file).map_err(|e| bad(e.to_string()))?;
+        let password = text.lines().next().unwrap_or("").trim().to_string();
+        if password.is_empty() {
+            return Err(bad("empty: expected the password on its first line".into()));
+        }
+        if user.is_empty() || user.contains(':') || user.chars().any(char::is_whitespace) {
+            return Err(BridgeError::Setting {
+                field: "user",
+                message: format!(
+                    "'{user}': expected a user name without spaces or ':' (the users file's \
+                     separator)"
+                ),
+            });
+        }
+        Ok(Credentials {
+            user: user.to_string(),
+            password,
+        })
+    }
+}
+
+/// Checks a users file as Zenoh reads it: one `user:password` per line, neither empty; the
+/// number of users.
+fn check_users_file(path: &std::path::Path) -> Result<usize, BridgeError> {
+    let bad = |message: String| BridgeError::Setting {
+        field: "users-file",
+        message: format!("{}: {message}", path.display()),
+    };
+    let text = std::fs::read_to_string(path).map_err(|e| bad(e.to_string()))?;
+    let mut users = 0;
+    for (i, line) in text.lines().enumerate() {
+        if line.trim().is_empty() {
+            continue;
+        }
+        match line.split_once(':') {
+            Some((u, p)) if !u.trim().is_empty() && !p.trim().is_empty() => users += 1,
+            _ => {
+                return Err(bad(format!(
+                    "line {}: expected user:password, both non-empty",
+                    i + 1
+                )))
+            }
+        }
+    }
+    if users == 0 {
+        return Err(bad(
+            "no users: expected a user:password line per peer".into()
+        ));
+    }
+    Ok(users)
+}
+
+/// The host of a TCP endpoint (`tcp/host:port`, an IPv6 host in brackets), and whether it is
+/// this machine's loopback; an error names an endpoint that is not one.
+pub fn endpoint_host(endpoint: &str) -> Result<(String, bool), String> {
+    let address = endpoint.strip_prefix("tcp/").ok_or_else(|| {
+        format!("'{endpoint}': expected tcp/<host>:<port> (the bridge speaks TCP)")
+    })?;
+    let address = address.split(['#', '?']).next().unwrap_or(address);
+    let (host, port) = address
+        .rsplit_once(':')
+        .ok_or_else(|| format!("'{endpoint}': expected tcp/<host>:<port>"))?;
+    port.parse::<u16>()
+        .map_err(|_| format!("'{endpoint}': port '{port}' is not a number in 0..=65535"))?;
+    let host = host.trim_start_matches('[').trim_end_matches(']');
+    if host.is_empty() {
+        return Err(format!("'{endpoint}': no host"));
+    }
+    let loopback = host == "localhost"
+        || host
+            .parse::<std::net::IpAddr>()
+            .is_ok_and(|ip| ip.is_loopback());
+    Ok((host.to_string(), loopback))
 }
 
 impl Link {
-    /// The Zenoh configuration.
-    pub fn config(&self) -> Result<zenoh::Config, BridgeError> {
+    /// Refuses a link that reaches nothing, an endpoint that is not TCP, and any way beyond
+    /// this machine without authentication.
+    pub fn check(&self) -> Result<(), BridgeError> {
+        let setting =
+            |field: &'static str, message: String| BridgeError::Setting { field, message };
+        if self.listen.is_empty()
+            && self.connect.is_empty()
+            && self.router.is_none()
+            && !self.multicast
+        {
+            return Err(setting(
+                "listen",
+                "the bridge would reach nothing: give --listen tcp/127.0.0.1:<port> (the side \
+                 the other connects to), --connect tcp/<host>:<port>, or --router"
+                    .into(),
+            ));
+        }
+        let beyond = |field: &'static str, eps: &[String]| -> Result<Vec<String>, BridgeError> {
+            let mut out = Vec::new();
+            for e in eps {
+                let (_, loopback) = endpoint_host(e).map_err(|m| setting(field, m))?;
+                if !loopback {
+                    out.push(e.clone());
+                }
+            }
+            Ok(out)
+        };
+        let listen_beyond = beyond("listen", &self.listen)?;
+        let mut connect_beyond = beyond("connect", &self.connect)?;
+        connect_beyond.extend(beyond("router", self.router.as_slice())?);
+        if let Some(f) = &self.auth.users_file {
+            check_users_file(f)?;
+        }
+        if !listen_beyond.is_empty() && self.auth.users_file.is_none() {
+            return Err(setting(
+                "listen",
+                format!(
+                    "{} reaches beyond this machine, where anyone could connect and export or \
+                     import a robot: give --users-file FILE (user:password lines, the peers \
+                     allowed to connect), or listen on loopback (tcp/127.0.0.1:<port>)",
+                    listen_beyond.join(", ")
+                ),
+            ));
+        }
+        if !connect_beyond.is_empty() && self.auth.credentials.is_none() {
+            return Err(setting(
+                "connect",
+                format!(
+                    "{} is beyond this machine, whose bridge accepts only authenticated peers: \
+                     give --user NAME and --password-file FILE",
+                    connect_beyond.join(", ")
+                ),
+            ));
+        }
+        if self.multicast && (self.auth.users_file.is_none() || self.auth.credentials.is_none()) {
+            return Err(setting(
+                "multicast",
+                "multicast scouting finds and connects to peers beyond this machine both ways: \
+                 give --users-file and --user with --password-file"
+                    .into(),
+            ));
+        }
+        Ok(())
+    }
+
+    /// The Zenoh configuration, with access control `acl` (see [`access_control`]).
+    pub fn config(&self, acl: serde_json::Value) -> Result<zenoh::Config, BridgeError> {
+        self.check()?;
         let mut c = zenoh::Config::default();
         let set = |c: &mut zenoh::Config, key: &str, value: String| {
             c.insert_json5(key, &value)
-                .map_err(|e| BridgeError::zenoh(format!("config {key} = {value}"), e))
+                .map_err(|e| BridgeError::zenoh(format!("config {key}"), e))
         };
-        let list =
-            |eps: &[String]| serde_json::to_string(eps).expect("a list of strings serialises");
         let mut connect = self.connect.clone();
         match &self.router {
             Some(router) => {
-                set(&mut c, "mode", "\"client\"".into())?;
+                set(&mut c, "mode", json(&"client"))?;
                 connect.push(router.clone());
             }
-            None => set(&mut c, "mode", "\"peer\"".into())?,
+            None => set(&mut c, "mode", json(&"peer"))?,
         }
         set(
             &mut c,
             "scouting/multicast/enabled",
             self.multicast.to_string(),
         )?;
-        if !self.listen.is_empty() {
-            set(&mut c, "listen/endpoints", list(&self.listen))?;
+        // Peers learn of other peers only from the multicast scouting asked for.
+        set(
+            &mut c,
+            "scouting/gossip/enabled",
+            self.multicast.to_string(),
+        )?;
+        // An empty list: no listener (Zenoh's default listens on every interface).
+        set(&mut c, "listen/endpoints", json(&self.listen))?;
+        set(&mut c, "connect/endpoints", json(&connect))?;
+        if let Some(cr) = &self.auth.credentials {
+            set(&mut c, "transport/auth/usrpwd/user", json(&cr.user))?;
+            set(&mut c, "transport/auth/usrpwd/password", json(&cr.password))?;
         }
-        if !connect.is_empty() {
-            set(&mut c, "connect/endpoints", list(&connect))?;
+        if let Some(f) = &self.auth.users_file {
+            let path = f.to_string_lossy().into_owned();
+            set(&mut c, "transport/auth/usrpwd/dictionary_file", json(&path))?;
         }
+        set(&mut c, "access_control", acl.to_string())?;
         Ok(c)
     }
 
-    /// Opens a session.
-    pub fn open(&self) -> Result<zenoh::Session, BridgeError> {
+    /// Opens a session with access control `acl`, and logs where it listens.
+    pub fn open(&self, acl: serde_json::Value) -> Result<zenoh::Session, BridgeError> {
         use zenoh::Wait;
-        zenoh::open(self.config()?)
+        let session = zenoh::open(self.config(acl)?)
             .wait()
-            .map_err(|e| BridgeError::zenoh(format!("opening a session ({self:?})"), e))
+            .map_err(|e| BridgeError::zenoh(format!("opening a session ({self:?})"), e))?;
+        if !self.listen.is_empty() {
+            let at: Vec<String> = session
+                .info()
+                .locators()
+                .wait()
+                .iter()
+                .map(|l| l.to_string())
+                .collect();
+            // Zenoh names a listener on every interface by this machine's other addresses,
+            // and a machine may have none: then the endpoints as given.
+            let at = if at.is_empty() {
+                self.listen.clone()
+            } else {
+                at
+            };
+            tracing::info!("listening on {}", at.join(" "));
+        }
+        Ok(session)
     }
+}
+
+/// A value as JSON, for Zenoh's configuration.
+fn json<T: Serialize + ?Sized>(v: &T) -> String {
+    serde_json::to_string(v).expect("a plain value serialises")
+}
+
+/// Which end of a robot's stream a session is.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Side {
+    /// `zenoh-bridge export`: the robot's machine.
+    Export,
+    /// `zenoh-bridge import`: the inference's machine.
+    Import,
+}
+
+/// Zenoh's access control for a bridge of robot `robot_id`: what its peers may send it, each
+/// kind of message on the keys that kind belongs on, and nothing else (anything may go out).
+/// Peers are every remote session; a peer that did not authenticate never gets a session.
+/// An exporter takes from its peers only what an importer or a viewer sends (subscriptions
+/// of the data, questions to `@meta`, acknowledgements, an importer's token), so no peer can
+/// put frames under its robot id, answer as its exporter or claim to be one; an importer
+/// takes only what an exporter sends (the data, `@meta`'s answers, an exporter's token).
+pub fn access_control(robot_id: &str, side: Side) -> serde_json::Value {
+    let k = |rest: &str| format!("echoloc/{robot_id}/{rest}");
+    let rule = |id: &str, messages: &[&str], keys: Vec<String>| {
+        serde_json::json!({
+            "id": id, "messages": messages, "flows": ["ingress"],
+            "permission": "allow", "key_exprs": keys,
+        })
+    };
+    let data = vec![k("sensors"), k("truth"), k("*")];
+    let mut rules = vec![serde_json::json!({
+        "id": "out",
+        "messages": ["put", "delete", "declare_subscriber", "query", "reply",
+            "declare_queryable", "liveliness_token", "liveliness_query",
+            "declare_liveliness_subscriber"],
+        // `**` matches no `@` chunk: the control keys are named.
+        "flows": ["egress"], "permission": "allow",
+        "key_exprs": ["**", k("@meta"), k("@ack/*"), k("@exporter/*"), k("@importer/*")],
+    })];
+    let tokens = vec![k("@exporter/*"), k("@importer/*")];
+    rules.push(rule(
+        "watch-tokens",
+        &["declare_liveliness_subscriber", "liveliness_query"],
+        tokens.clone(),
+    ));
+    match side {
+        Side::Export => {
+            rules.push(rule("subscribe-data", &["declare_subscriber"], data));
+            rules.push(rule("ask-meta", &["query"], vec![k("@meta")]));
+            rules.push(rule("acknowledge", &["put"], vec![k("@ack/*")]));
+            rules.push(rule(
+                "importer-token",
+                &["liveliness_token"],
+                vec![k("@importer/*")],
+            ));
+        }
+        Side::Import => {
+            rules.push(rule("data", &["put"], vec![k("sensors"), k("truth")]));
+            rules.push(rule(
+                "meta",
+                &["declare_queryable", "reply"],
+                vec![k("@meta")],
+            ));
+            rules.push(rule(
+                "acknowledgements",
+                &["declare_subscriber"],
+                vec![k("@ack/*")],
+            ));
+            rules.push(rule(
+                "exporter-token",
+                &["liveliness_token"],
+                vec![k("@exporter/*")],
+            ));
+        }
+    }
+    let ids: Vec<serde_json::Value> = rules.iter().map(|r| r["id"].clone()).collect();
+    serde_json::json!({
+        "enabled": true,
+        "default_permission": "deny",
+        "rules": rules,
+        "subjects": [{"id": "every-peer"}],
+        "policies": [{"rules": ids, "subjects": ["every-peer"]}],
+    })
 }
 
 /// Settings both directions share.
@@ -545,7 +925,23 @@ mod tests {
             }),
             schemas: Meta::our_schemas(),
             importers: vec![],
+            exporter: "e1".into(),
         }
+    }
+
+    #[test]
+    fn an_acknowledgement_carries_its_stream_and_importer() {
+        let a = Ack {
+            stream: 7,
+            next: 42,
+            importer: "1f2e".into(),
+        };
+        assert_eq!(Ack::decode(&a.encode()), Some(a));
+        assert_eq!(Ack::decode(&[0; 16]), None, "no importer");
+        assert_eq!(Ack::decode(&[0; 5]), None);
+        let mut bad = vec![0; 16];
+        bad.push(0xff);
+        assert_eq!(Ack::decode(&bad), None, "an importer that is not text");
     }
 
     #[test]
@@ -583,35 +979,271 @@ mod tests {
         assert!(e.contains("not an echoloc bridge"), "{e}");
     }
 
+    fn acl() -> serde_json::Value {
+        access_control("epuck-1", Side::Export)
+    }
+
     #[test]
-    fn the_link_is_peer_to_peer_unless_a_router_is_named() {
+    fn the_link_is_peer_to_peer_unless_a_router_is_named_and_reaches_only_what_it_names() {
         let peer = Link {
             listen: vec!["tcp/127.0.0.1:7447".into()],
             ..Link::default()
         }
-        .config()
+        .config(acl())
         .unwrap();
         assert_eq!(peer.get_json("mode").unwrap(), "\"peer\"");
         assert_eq!(
             peer.get_json("listen/endpoints").unwrap(),
             r#"["tcp/127.0.0.1:7447"]"#
         );
-        let client = Link {
-            router: Some("tcp/10.0.0.1:7447".into()),
+        assert_eq!(
+            peer.get_json("scouting/multicast/enabled").unwrap(),
+            "false"
+        );
+        assert_eq!(peer.get_json("scouting/gossip/enabled").unwrap(), "false");
+        // No --listen: no listener at all, not Zenoh's default on every interface.
+        let importer = Link {
+            connect: vec!["tcp/127.0.0.1:7447".into()],
             ..Link::default()
         }
-        .config()
+        .config(acl())
+        .unwrap();
+        assert_eq!(importer.get_json("listen/endpoints").unwrap(), "[]");
+        let client = Link {
+            router: Some("tcp/10.0.0.1:7447".into()),
+            auth: Auth {
+                credentials: Some(Credentials {
+                    user: "b".into(),
+                    password: "secret".into(),
+                }),
+                users_file: None,
+            },
+            ..Link::default()
+        }
+        .config(acl())
         .unwrap();
         assert_eq!(client.get_json("mode").unwrap(), "\"client\"");
         assert!(client
             .get_json("connect/endpoints")
             .unwrap()
             .contains("10.0.0.1:7447"));
-        let e = Link {
-            connect: vec!["nonsense".into()],
-            ..Link::default()
+        assert_eq!(
+            client.get_json("transport/auth/usrpwd/user").unwrap(),
+            "\"b\""
+        );
+    }
+
+    fn refused(link: Link) -> String {
+        link.check().unwrap_err().to_string()
+    }
+
+    #[test]
+    fn a_link_beyond_this_machine_without_authentication_is_refused() {
+        let dir = tempfile::tempdir().unwrap();
+        let users = dir.path().join("users");
+        std::fs::write(&users, "robot-b:pw1\ninference:pw2\n").unwrap();
+        let creds = Credentials {
+            user: "inference".into(),
+            password: "pw2".into(),
+        };
+        let e = refused(Link::default());
+        assert!(e.contains("reach nothing"), "{e}");
+        for ep in ["tcp/0.0.0.0:7447", "tcp/[::]:7447", "tcp/192.168.1.20:7447"] {
+            let e = refused(Link {
+                listen: vec![ep.into()],
+                ..Link::default()
+            });
+            assert!(e.contains(ep) && e.contains("--users-file"), "{e}");
+            Link {
+                listen: vec![ep.into()],
+                auth: Auth {
+                    users_file: Some(users.clone()),
+                    credentials: None,
+                },
+                ..Link::default()
+            }
+            .check()
+            .unwrap();
+            let e = refused(Link {
+                connect: vec![ep.into()],
+                ..Link::default()
+            });
+            assert!(e.contains("--user") && e.contains("--password-file"), "{e}");
         }
-        .config();
-        assert!(e.is_err(), "an endpoint without a protocol is refused");
+        for ep in [
+            "tcp/127.0.0.1:0",
+            "tcp/[::1]:7447",
+            "tcp/localhost:7447",
+            "tcp/127.0.0.2:1",
+        ] {
+            Link {
+                listen: vec![ep.into()],
+                connect: vec![ep.into()],
+                ..Link::default()
+            }
+            .check()
+            .unwrap_or_else(|e| panic!("{ep}: {e}"));
+        }
+        let e = refused(Link {
+            router: Some("tcp/10.0.0.1:7447".into()),
+            ..Link::default()
+        });
+        assert!(e.contains("10.0.0.1"), "{e}");
+        let e = refused(Link {
+            multicast: true,
+            auth: Auth {
+                credentials: Some(creds.clone()),
+                users_file: None,
+            },
+            ..Link::default()
+        });
+        assert!(e.contains("multicast"), "{e}");
+        for bad in [
+            "nonsense",
+            "udp/127.0.0.1:1",
+            "tcp/127.0.0.1",
+            "tcp/:7447",
+            "tcp/h:99999",
+        ] {
+            let e = refused(Link {
+                connect: vec![bad.into()],
+                ..Link::default()
+            });
+            assert!(e.contains(bad), "{bad}: {e}");
+        }
+    }
+
+    #[test]
+    fn bad_credentials_and_users_files_are_named() {
+        let dir = tempfile::tempdir().unwrap();
+        let file = |name: &str, text: &str| {
+            let p = dir.path().join(name);
+            std::fs::write(&p, text).unwrap();
+            p
+        };
+        let pw = file("pw", "s3cret\n");
+        let c = Credentials::load("inference", &pw).unwrap();
+        assert_eq!(c.password, "s3cret");
+        assert!(
+            !format!("{c:?}").contains("s3cret"),
+            "the password is never printed"
+        );
+        let e = Credentials::load("inference", &file("empty", "\n"))
+            .unwrap_err()
+            .to_string();
+        assert!(e.contains("empty") && e.contains("password-file"), "{e}");
+        let e = Credentials::load("a:b", &pw).unwrap_err().to_string();
+        assert!(e.contains("'a:b'"), "{e}");
+        let e = Credentials::load("x", &dir.path().join("missing"))
+            .unwrap_err()
+            .to_string();
+        assert!(e.contains("missing"), "{e}");
+        for (name, text, expected) in [
+            ("u1", "nopassword\n", "line 1"),
+            ("u2", "a:b\n:c\n", "line 2"),
+            ("u3", "\n\n", "no users"),
+        ] {
+            let e = Link {
+                listen: vec!["tcp/0.0.0.0:1".into()],
+                auth: Auth {
+                    users_file: Some(file(name, text)),
+                    credentials: None,
+                },
+                ..Link::default()
+            }
+            .check()
+            .unwrap_err()
+            .to_string();
+            assert!(e.contains(name) && e.contains(expected), "{e}");
+        }
+    }
+
+    #[test]
+    fn an_auth_file_names_its_files_relative_to_itself_and_its_mistakes() {
+        let dir = tempfile::tempdir().unwrap();
+        let write = |name: &str, text: &str| {
+            let p = dir.path().join(name);
+            std::fs::write(&p, text).unwrap();
+            p
+        };
+        write("users", "inference:pw\n");
+        write("pw", "pw\n");
+        let both = write(
+            "both.toml",
+            "user = \"inference\"\npassword-file = \"pw\"\nusers-file = \"users\"\n",
+        );
+        let a = Auth::load(&both).unwrap();
+        assert_eq!(a.credentials.unwrap().password, "pw");
+        assert_eq!(a.users_file.unwrap(), dir.path().join("users"));
+        assert_eq!(
+            Auth::load(&write("none.toml", "# loopback\n")).unwrap(),
+            Auth::default()
+        );
+        for (name, text, expected) in [
+            ("half.toml", "user = \"x\"\n", "go together"),
+            ("typo.toml", "usr = \"x\"\n", "usr"),
+            ("nousers.toml", "users-file = \"absent\"\n", "absent"),
+        ] {
+            let e = Auth::load(&write(name, text)).unwrap_err().to_string();
+            assert!(e.contains(expected), "{name}: {e}");
+        }
+        let e = Auth::load(&dir.path().join("missing.toml"))
+            .unwrap_err()
+            .to_string();
+        assert!(e.contains("missing.toml") && e.contains("auth"), "{e}");
+    }
+
+    #[test]
+    fn each_side_takes_from_its_peers_only_what_the_other_side_sends() {
+        let rules = |side| access_control("r", side)["rules"].clone();
+        let allowed = |side, message: &str, key: &str| {
+            rules(side).as_array().unwrap().iter().any(|r| {
+                r["flows"] == serde_json::json!(["ingress"])
+                    && r["messages"]
+                        .as_array()
+                        .unwrap()
+                        .iter()
+                        .any(|m| m == message)
+                    && r["key_exprs"].as_array().unwrap().iter().any(|k| {
+                        let k = zenoh::key_expr::KeyExpr::try_from(k.as_str().unwrap().to_string())
+                            .unwrap();
+                        k.includes(&zenoh::key_expr::KeyExpr::try_from(key.to_string()).unwrap())
+                    })
+            })
+        };
+        // The exporter: nobody puts frames or answers for the robot but itself.
+        assert!(!allowed(Side::Export, "put", "echoloc/r/sensors"));
+        assert!(!allowed(
+            Side::Export,
+            "liveliness_token",
+            "echoloc/r/@exporter/x"
+        ));
+        assert!(!allowed(
+            Side::Export,
+            "declare_queryable",
+            "echoloc/r/@meta"
+        ));
+        assert!(allowed(Side::Export, "put", "echoloc/r/@ack/sensors"));
+        assert!(allowed(
+            Side::Export,
+            "declare_subscriber",
+            "echoloc/r/sensors"
+        ));
+        assert!(allowed(Side::Export, "query", "echoloc/r/@meta"));
+        // Another robot's keys are no business of this bridge.
+        assert!(!allowed(
+            Side::Export,
+            "declare_subscriber",
+            "echoloc/q/sensors"
+        ));
+        // The importer: nobody acknowledges or imports through it.
+        assert!(allowed(Side::Import, "put", "echoloc/r/truth"));
+        assert!(!allowed(Side::Import, "put", "echoloc/r/@ack/sensors"));
+        assert!(!allowed(
+            Side::Import,
+            "liveliness_token",
+            "echoloc/r/@importer/x"
+        ));
+        assert!(allowed(Side::Import, "reply", "echoloc/r/@meta"));
     }
 }

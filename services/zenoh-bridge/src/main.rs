@@ -1,7 +1,7 @@
 //! `zenoh-bridge`: parses flags, runs one direction, prints its counts.
 
 use clap::{Args, Parser, Subcommand};
-use echoloc_zenoh_bridge::{export, import, Common, Link};
+use echoloc_zenoh_bridge::{export, import, Auth, Common, Link};
 use std::process::ExitCode;
 
 /// Carries a robot's raw stream (`echoloc/sensors` and `echoloc/truth`) between machines over
@@ -46,20 +46,30 @@ struct CommonArgs {
     /// unique among the robots on the network.
     #[arg(long)]
     robot_id: String,
-    /// Zenoh endpoint to listen on, e.g. tcp/0.0.0.0:7447 (repeatable).
+    /// Zenoh endpoint to listen on, e.g. tcp/127.0.0.1:7447 (port 0: a free one, logged as
+    /// "listening on"); repeatable. Without it the bridge listens nowhere. Beyond loopback it
+    /// needs --users-file.
     #[arg(long)]
     listen: Vec<String>,
-    /// Zenoh endpoint of a peer to connect to, e.g. tcp/192.168.1.20:7447 (repeatable).
+    /// Zenoh endpoint of a peer to connect to, e.g. tcp/127.0.0.1:7447 (repeatable). Beyond
+    /// loopback it needs --user and --password-file.
     #[arg(long)]
     connect: Vec<String>,
     /// A zenohd router to go through (client mode), e.g. tcp/10.0.0.1:7447; without it the
     /// bridges are peers.
     #[arg(long)]
     router: Option<String>,
-    /// Turn off multicast scouting (finding peers on the LAN by itself): with it off, the
-    /// sides meet only through --listen/--connect/--router.
+    /// Find peers on the LAN by multicast scouting (off unless given: the sides meet only
+    /// through --listen/--connect/--router); needs --users-file, --user and --password-file.
     #[arg(long)]
-    no_multicast: bool,
+    multicast: bool,
+    /// How this side and its peers authenticate (Zenoh's user/password authentication): a
+    /// TOML file with `user` and `password-file` (this side's name and password, proven to
+    /// the peers it connects to) and `users-file` (user:password lines: the peers allowed to
+    /// connect to it), paths relative to the file. Needed beyond loopback; `deploy/zenoh-auth`
+    /// makes a pair.
+    #[arg(long)]
+    auth: Option<std::path::PathBuf>,
     #[command(flatten)]
     stage: echoloc_cli::StageArgs,
 }
@@ -73,7 +83,11 @@ impl CommonArgs {
                 listen: self.listen.clone(),
                 connect: self.connect.clone(),
                 router: self.router.clone(),
-                multicast: !self.no_multicast,
+                multicast: self.multicast,
+                auth: match &self.auth {
+                    Some(file) => Auth::load(file)?,
+                    None => Auth::default(),
+                },
             },
             connect_timeout: self.stage.connect_timeout()?,
             stall_timeout: self.stage.stall_timeout()?,

@@ -462,3 +462,130 @@ impl Drop for DownOnDrop<'_> {
         );
     }
 }
+
+/// The lowest port the kernel hands out on its own (to a socket bound to port 0, or as an
+/// outgoing connection's source port): `/proc/sys/net/ipv4/ip_local_port_range`.
+fn ephemeral_low() -> u16 {
+    std::fs::read_to_string("/proc/sys/net/ipv4/ip_local_port_range")
+        .ok()
+        .and_then(|s| s.split_whitespace().next().and_then(|v| v.parse().ok()))
+        .unwrap_or(32768)
+}
+
+/// The first of `n` consecutive TCP ports on localhost, free now and below the kernel's
+/// ephemeral range, for a test whose listener must keep one port across restarts (or a fleet's
+/// `port` + 1 … `port` + n), where it cannot bind port 0 and say which it took. A port the
+/// kernel picks for someone else (another test's outgoing connection) is never one of these,
+/// and each call in this process gets other ports than the calls before it.
+pub fn fixed_ports(n: u16) -> u16 {
+    use std::sync::atomic::{AtomicU16, Ordering};
+    static NEXT: AtomicU16 = AtomicU16::new(0);
+    let top = ephemeral_low().clamp(11_000, 32_768);
+    let span = top - 10_000;
+    // Another checkout's tests start elsewhere in the range.
+    let offset = (std::process::id() % u32::from(span)) as u16;
+    for _ in 0..2000 {
+        let k = NEXT.fetch_add(n + 1, Ordering::Relaxed);
+        let base = 10_000 + (offset.wrapping_add(k)) % (span - n - 1);
+        let free = (0..=n).all(|i| std::net::TcpListener::bind(("127.0.0.1", base + i)).is_ok());
+        if free {
+            return base;
+        }
+    }
+    panic!("no {n} consecutive free ports below the ephemeral range");
+}
+
+/// The endpoint a Zenoh bridge started with `--listen tcp/127.0.0.1:0` took (its
+/// "listening on" line), waiting for it.
+pub fn listening(p: &mut Proc) -> String {
+    p.wait_for("listening on tcp/", Duration::from_secs(60));
+    p.stderr()
+        .lines()
+        .find_map(|l| l.split("listening on ").nth(1))
+        .and_then(|rest| rest.split_whitespace().next())
+        .expect("a listening line")
+        .to_string()
+}
+
+/// The processes of a run: its supervisor and each service it started that runs now (the
+/// run's `state.json`).
+pub fn run_pids(run_dir: &Path) -> Vec<u32> {
+    let text = std::fs::read_to_string(run_dir.join("state.json"))
+        .unwrap_or_else(|e| panic!("{}: {e}", run_dir.join("state.json").display()));
+    let state: echoloc_pipeline::supervisor::State = serde_json::from_str(&text).unwrap();
+    std::iter::once(state.supervisor_pid)
+        .chain(state.services.iter().filter_map(|s| s.pid))
+        .collect()
+}
+
+/// The TCP addresses process `pid` listens on: its sockets (`/proc/<pid>/fd`) in the LISTEN
+/// state of `/proc/net/tcp` and `tcp6`.
+pub fn tcp_listeners(pid: u32) -> Vec<std::net::SocketAddr> {
+    let inodes: std::collections::HashSet<u64> = std::fs::read_dir(format!("/proc/{pid}/fd"))
+        .map(|d| {
+            d.filter_map(|e| std::fs::read_link(e.ok()?.path()).ok())
+                .filter_map(|l| {
+                    let l = l.to_string_lossy().into_owned();
+                    l.strip_prefix("socket:[")?.strip_suffix(']')?.parse().ok()
+                })
+                .collect()
+        })
+        .unwrap_or_default();
+    let mut out = Vec::new();
+    for (file, v6) in [("/proc/net/tcp", false), ("/proc/net/tcp6", true)] {
+        let Ok(text) = std::fs::read_to_string(file) else {
+            continue;
+        };
+        for line in text.lines().skip(1) {
+            let f: Vec<&str> = line.split_whitespace().collect();
+            let (Some(local), Some(state), Some(inode)) = (f.get(1), f.get(3), f.get(9)) else {
+                continue;
+            };
+            if *state != "0A" || !inode.parse().is_ok_and(|i: u64| inodes.contains(&i)) {
+                continue;
+            }
+            let (ip, port) = local.split_once(':').unwrap();
+            let port = u16::from_str_radix(port, 16).unwrap();
+            // The kernel prints each 32-bit word of the address in host (little-endian) order.
+            let words: Vec<u32> = (0..ip.len() / 8)
+                .map(|k| {
+                    u32::from_str_radix(&ip[8 * k..8 * k + 8], 16)
+                        .unwrap()
+                        .swap_bytes()
+                })
+                .collect();
+            let ip: std::net::IpAddr = if v6 {
+                let mut b = [0u8; 16];
+                for (k, w) in words.iter().enumerate() {
+                    b[4 * k..4 * k + 4].copy_from_slice(&w.to_be_bytes());
+                }
+                std::net::Ipv6Addr::from(b).into()
+            } else {
+                std::net::Ipv4Addr::from(words[0]).into()
+            };
+            out.push(std::net::SocketAddr::new(ip, port));
+        }
+    }
+    out
+}
+
+/// Panics naming any process of the runs in `run_dirs` that listens beyond loopback.
+pub fn assert_only_loopback_listeners(run_dirs: &[PathBuf]) {
+    let mut seen = 0;
+    for dir in run_dirs {
+        for pid in run_pids(dir) {
+            for addr in tcp_listeners(pid) {
+                seen += 1;
+                assert!(
+                    addr.ip().is_loopback(),
+                    "pid {pid} of {} listens on {addr}, beyond loopback",
+                    dir.display()
+                );
+            }
+        }
+    }
+    assert!(
+        seen > 0,
+        "no listener at all in {run_dirs:?}: the check saw nothing"
+    );
+}
