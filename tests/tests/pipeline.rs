@@ -599,3 +599,91 @@ fn bad_inputs_are_refused_before_anything_streams() {
     other.wait(Duration::from_secs(20));
     let _ = train;
 }
+
+/// A config whose model is missing, with a `[bootstrap]` long enough to be interrupted (40,000
+/// frames: about half a minute of recording here); its recording in `<dir>/recordings`.
+fn bootstrapping_config(dir: &Path, prefix: &Prefix) -> PathBuf {
+    std::os::unix::fs::symlink(root().join("deploy"), dir.join("deploy")).unwrap();
+    let bootstrap = "\n[bootstrap]\nworld = \"p2\"\nframes = 40000\nseed = 1\nrecording = \"recordings/train.mcap\"\nreservoirs = 1\n";
+    write_config(dir, prefix, &dir.join("models/none.safetensors"), bootstrap)
+}
+
+/// Waits until `status` says `up` is recording the bootstrap's run; its record.
+fn bootstrapping(dir: &Path, c: &str) -> echoloc_pipeline::bootstrap::Record {
+    let mut said = String::new();
+    wait_until("status: bootstrapping", LONG, || {
+        let (st, out, _) = run(pipeline(dir, &["status", c]), LONG);
+        said = out;
+        st.code() == Some(1) && said.contains("bootstraps it: no model yet: recording")
+    });
+    assert!(said.contains("`down"), "{said}");
+    let text = std::fs::read_to_string(dir.join("run/bootstrap.json")).unwrap();
+    serde_json::from_str(&text).unwrap()
+}
+
+/// Whether a process of group `pgid` is alive.
+fn group_alive(pgid: u32) -> bool {
+    nix::sys::signal::killpg(nix::unistd::Pid::from_raw(pgid as i32), None).is_ok()
+}
+
+#[test]
+fn a_bootstrap_belongs_to_its_run_and_an_interrupted_one_leaves_no_recording() {
+    let dir = tempfile::tempdir().unwrap();
+    let d = dir.path();
+    let prefix = Prefix::new("bootstrapint");
+    let config = bootstrapping_config(d, &prefix);
+    let c = config.to_str().unwrap();
+    let rec = d.join("recordings/train.mcap");
+    let up = |d: &Path| Proc::spawn(pipeline(d, &["up", c]));
+    for stop in ["down", "SIGTERM", "SIGKILL"] {
+        let mut u = up(d);
+        let b = bootstrapping(d, c);
+        let child = b.child.expect("the step's process");
+        match stop {
+            "down" => {
+                let (st, out, err) = run(pipeline(d, &["down", c]), LONG);
+                assert!(st.success(), "{out}{err}");
+                assert!(
+                    out.contains("stopped its bootstrap (no model yet: recording"),
+                    "{out}"
+                );
+            }
+            "SIGTERM" => u.signal(libc::SIGTERM),
+            _ => u.signal(libc::SIGKILL),
+        }
+        let status = u.wait(LONG);
+        assert!(!status.success(), "{stop}: up succeeded");
+        if stop != "SIGKILL" {
+            assert!(u.stderr().contains("interrupted"), "{stop}: {}", u.stderr());
+        }
+        // What it started stops with it, however it was stopped.
+        wait_until(
+            &format!("{stop}: the bootstrap's processes gone"),
+            LONG,
+            || !group_alive(child),
+        );
+        assert!(
+            !rec.exists(),
+            "{stop}: a recording cut short is at the path"
+        );
+        assert!(!d.join("run/bootstrap.json").exists() || stop == "SIGKILL");
+        let (st, out, _) = run(pipeline(d, &["status", c]), LONG);
+        assert_eq!(st.code(), Some(3), "{stop}: {out}");
+    }
+    // A recording cut short at the path (not one a bootstrap renamed: a crash of another
+    // tool, a copy) is refused by name, never trained on.
+    let short = d.join("short.mcap");
+    let mut cmd = Command::new(root().join("deploy/record"));
+    cmd.args(["--world", "p2", "--frames", "500", "--seed", "1", "--out"])
+        .arg(&short);
+    let (st, _, e) = run(cmd, LONG);
+    assert!(st.success(), "{e}");
+    std::fs::rename(&short, &rec).unwrap();
+    let (st, out, err) = run(pipeline(d, &["up", c]), LONG);
+    assert!(!st.success(), "{out}");
+    assert!(
+        err.contains("train.mcap: holds 500 frames and 500 truths, and [bootstrap] asks for 40000"),
+        "{err}"
+    );
+    assert!(!d.join("models/none.safetensors").exists());
+}

@@ -175,12 +175,23 @@ args = ["--world", "p2", "--seed", "5", "--delivery", "live"]
     )
     .unwrap();
     let c = p.to_str().unwrap();
+    // An earlier run's lines in the logs are not this run's failure.
+    let logs = dir.path().join("run/logs");
+    std::fs::create_dir_all(&logs).unwrap();
+    for svc in ["viz", "sim"] {
+        std::fs::write(
+            logs.join(format!("{svc}.log")),
+            format!("-- pipeline: {svc} started (run 1) --\nan earlier run's {svc} line\n"),
+        )
+        .unwrap();
+    }
     let (st, so, se) = run(pipeline(dir.path(), &["up", c]), LONG);
     let _ = run(pipeline(dir.path(), &["down", c]), LONG);
     assert!(!st.success(), "{so}{se}");
     let text = format!("{so}{se}");
     assert!(text.contains("viz"), "{text}");
     assert!(text.contains(&format!("127.0.0.1:{port}")), "{text}");
+    assert!(!text.contains("an earlier run's"), "{text}");
     drop(taken);
 }
 

@@ -12,6 +12,7 @@
 
 #![warn(missing_docs)]
 
+pub mod bootstrap;
 pub mod config;
 pub mod graph;
 pub mod health;

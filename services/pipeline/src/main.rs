@@ -463,6 +463,19 @@ fn run() -> anyhow::Result<()> {
             // together at the end.
             let mut failed = Vec::new();
             for c in load_all(&root, config, robot)?.iter().rev() {
+                let bootstrap = echoloc_pipeline::bootstrap::current(c);
+                match echoloc_pipeline::bootstrap::stop(c, Duration::from_secs(120)) {
+                    Ok(true) => {
+                        let step = bootstrap.map(|b| b.step).unwrap_or_default();
+                        println!("pipeline {}: stopped its bootstrap ({step})", run_name(c));
+                        continue;
+                    }
+                    Ok(false) => {}
+                    Err(e) => {
+                        failed.push(format!("pipeline {}: {e}", run_name(c)));
+                        continue;
+                    }
+                }
                 match supervisor::stop(c, &bin_dir, Duration::from_secs(120)) {
                     Ok(Stopped::Supervised) => println!("pipeline {}: stopped", run_name(c)),
                     Ok(Stopped::Orphans(n)) => println!(
@@ -735,108 +748,6 @@ fn check_models(c: &Config) -> anyhow::Result<()> {
     Ok(())
 }
 
-fn run_step(what: &str, cmd: &mut Command) -> anyhow::Result<()> {
-    println!("pipeline: {what}");
-    let status = cmd
-        .status()
-        .with_context(|| format!("{what}: cannot start {cmd:?}"))?;
-    anyhow::ensure!(status.success(), "{what} failed ({status})");
-    Ok(())
-}
-
-/// Trains `task` on `recordings` and puts the model at `model` (atomically: running services
-/// see only a complete file).
-fn train(
-    c: &Config,
-    bin_dir: &Path,
-    task: echoloc_schemas::Task,
-    recordings: &[PathBuf],
-    model: &Path,
-    reservoirs: u32,
-) -> anyhow::Result<()> {
-    let out = c.run_dir().join(format!("train-{task}"));
-    std::fs::create_dir_all(&out).with_context(|| out.display().to_string())?;
-    let mut cmd = Command::new(bin_dir.join("trainer"));
-    cmd.arg("train")
-        .arg("--task")
-        .arg(task.name())
-        .args(recordings)
-        .arg("--out-dir")
-        .arg(&out)
-        .arg("--reservoirs")
-        .arg(reservoirs.to_string())
-        .current_dir(&c.root);
-    run_step(
-        &format!("training the {task} model ({reservoirs} reservoirs)"),
-        &mut cmd,
-    )?;
-    if let Some(dir) = model.parent() {
-        std::fs::create_dir_all(dir).with_context(|| dir.display().to_string())?;
-    }
-    let tmp = model.with_extension("safetensors.new");
-    std::fs::copy(out.join(format!("{task}.safetensors")), &tmp)
-        .with_context(|| tmp.display().to_string())?;
-    std::fs::rename(&tmp, model).with_context(|| model.display().to_string())?;
-    println!(
-        "pipeline: {} written (report: {})",
-        model.display(),
-        out.join(format!("{task}-report.md")).display()
-    );
-    Ok(())
-}
-
-fn bootstrap(c: &Config, bin_dir: &Path) -> anyhow::Result<()> {
-    let missing: Vec<_> = c
-        .services
-        .iter()
-        .filter_map(|s| s.reservoir())
-        .filter(|r| !c.resolve(r.model).exists())
-        .collect();
-    if missing.is_empty() {
-        return Ok(());
-    }
-    let Some(b) = &c.bootstrap else {
-        anyhow::bail!(
-            "{}: model {} is missing and the config has no [bootstrap] to train it",
-            c.path.display(),
-            c.resolve(missing[0].model).display()
-        );
-    };
-    let rec = c.resolve(&b.recording);
-    if !rec.exists() {
-        let mut cmd = Command::new(c.root.join("deploy/record"));
-        cmd.args([
-            "--world",
-            &b.world,
-            "--frames",
-            &b.frames.to_string(),
-            "--seed",
-            &b.seed.to_string(),
-        ])
-        .arg("--out")
-        .arg(&rec)
-        .env("ECHOLOC_BIN_DIR", bin_dir);
-        run_step(
-            &format!(
-                "no model yet: recording a training run ({} frames of world {})",
-                b.frames, b.world
-            ),
-            &mut cmd,
-        )?;
-    }
-    for r in missing {
-        train(
-            c,
-            bin_dir,
-            r.task,
-            std::slice::from_ref(&rec),
-            &c.resolve(r.model),
-            b.reservoirs,
-        )?;
-    }
-    Ok(())
-}
-
 /// A run `up` has started and not yet seen healthy.
 struct Started {
     starting: supervisor::Starting,
@@ -880,7 +791,7 @@ fn up_start(c: &Config, bin_dir: &Path, timeout: Duration) -> anyhow::Result<Sta
     }
     preflight(c, bin_dir)?;
     if adopt.is_none() {
-        bootstrap(c, bin_dir)?;
+        echoloc_pipeline::bootstrap::run(c, bin_dir)?;
     }
     check_models(c)?;
     echoloc_pipeline::graph::Graph::of(c)?;
@@ -968,7 +879,9 @@ fn status_json(c: &Config, sample_s: f64) -> anyhow::Result<(serde_json::Value, 
     let supervised = state.as_ref().is_some_and(|s| s.supervisor_alive());
     let responding = supervisor::responding(c);
     let live = state.as_ref().map_or(0, |s| s.live_services().len());
+    let bootstrap = echoloc_pipeline::bootstrap::current(c);
     let code = match &state {
+        None if bootstrap.is_some() => 1,
         None if records.is_empty() => 3,
         Some(s) if !supervised && live == 0 => 3,
         Some(s)
@@ -1011,6 +924,8 @@ fn status_json(c: &Config, sample_s: f64) -> anyhow::Result<(serde_json::Value, 
             Some(_) => Some("the supervisor's last word (it is dead or not responding)"),
         },
         "health_now": health,
+        // `up` is recording or training before the run starts (no state yet).
+        "bootstrap": bootstrap,
         "state": state,
         "progress": records,
         "rates": rates,
@@ -1024,6 +939,19 @@ fn status(c: &Config, sample_s: f64) -> anyhow::Result<i32> {
     let state = supervisor::read_state(c)?;
     let iox = c.iox_prefix();
     let Some(state) = state else {
+        if let Some(b) = echoloc_pipeline::bootstrap::current(c) {
+            println!(
+                "pipeline {}: starting: `up` (pid {}) bootstraps it: {} ({}, for {} s); `down{}` \
+                 stops it",
+                run_name(c),
+                b.up_pid,
+                b.step,
+                b.child.map_or("starting".into(), |p| format!("pid {p}")),
+                echoloc_pipeline::bootstrap::unix_now().saturating_sub(b.since_unix),
+                c.cli_name()
+            );
+            return Ok(1);
+        }
         let live = supervisor::live_nodes(&iox)?;
         if !live.is_empty() {
             println!(
@@ -1248,7 +1176,7 @@ fn retrain(c: &Config, bin_dir: &Path, reservoirs: Option<u32>) -> anyhow::Resul
     let state = supervisor::read_state(c)?.filter(|s| s.supervisor_alive());
     for (s, r) in c.services.iter().filter_map(|s| Some((s, s.reservoir()?))) {
         let model = c.resolve(r.model);
-        train(c, bin_dir, r.task, &recordings, &model, k)?;
+        echoloc_pipeline::bootstrap::train(c, bin_dir, r.task, &recordings, &model, k)?;
         // The service also notices the new file by itself; SIGHUP makes it immediate.
         if let Some(pid) = state
             .as_ref()

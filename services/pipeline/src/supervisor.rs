@@ -237,12 +237,27 @@ fn exit_text(status: std::process::ExitStatus) -> String {
     }
 }
 
-/// The last `n` lines of a service's log.
-pub fn last_log_lines(c: &Config, service: &str, n: usize) -> Vec<String> {
+/// The line the supervisor writes to a service's log before each start of it in run `time`
+/// (the run's `{time}`): what is quoted of a log is what came after it.
+fn start_marker(service: &str, time: u64) -> String {
+    format!("-- pipeline: {service} started (run {time}) --")
+}
+
+/// The last `n` lines of a service's log written by its latest start in run `time`; none if
+/// it was not started in that run (the log holds only earlier runs' lines).
+pub fn last_log_lines(c: &Config, service: &str, n: usize, time: u64) -> Vec<String> {
     let p = c.run_dir().join("logs").join(format!("{service}.log"));
     let text = std::fs::read_to_string(p).unwrap_or_default();
-    let lines: Vec<String> = text.lines().map(str::to_string).collect();
-    lines[lines.len().saturating_sub(n)..].to_vec()
+    let marker = start_marker(service, time);
+    let lines: Vec<&str> = text.lines().collect();
+    let Some(from) = lines.iter().rposition(|l| *l == marker) else {
+        return Vec::new();
+    };
+    let ours = &lines[from + 1..];
+    ours[ours.len().saturating_sub(n)..]
+        .iter()
+        .map(|l| l.to_string())
+        .collect()
 }
 
 /// A service's process: started by this supervisor, or adopted from a dead one.
@@ -326,11 +341,15 @@ fn spawn(
     let logs = c.run_dir().join("logs");
     std::fs::create_dir_all(&logs).map_err(io(&logs))?;
     let log_path = logs.join(format!("{}.log", s.name));
-    let log = std::fs::OpenOptions::new()
+    let mut log = std::fs::OpenOptions::new()
         .create(true)
         .append(true)
         .open(&log_path)
         .map_err(io(&log_path))?;
+    {
+        use std::io::Write;
+        writeln!(log, "{}", start_marker(&s.name, time)).map_err(io(&log_path))?;
+    }
     let err = log.try_clone().map_err(io(&log_path))?;
     let mut cmd = Command::new(&bin);
     if resume {
@@ -670,7 +689,9 @@ pub fn supervise(
                     } else {
                         st.quick_failures = 0;
                     }
-                    let last = last_log_lines(c, &s.name, 1).pop().unwrap_or_default();
+                    let last = last_log_lines(c, &s.name, 1, time)
+                        .pop()
+                        .unwrap_or_default();
                     if again && st.quick_failures >= CRASH_LOOP {
                         st.status = Status::Failed;
                         st.health = Health::Failed(format!(
@@ -1173,7 +1194,7 @@ fn wait_started(
                         .map(|r| format!(" ({r})"))
                         .unwrap_or_default()
                 ));
-                for l in last_log_lines(c, &st.name, 5) {
+                for l in last_log_lines(c, &st.name, 5, s.run_time) {
                     text.push_str(&format!("\n      | {l}"));
                 }
             }
