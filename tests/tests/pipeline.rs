@@ -687,3 +687,93 @@ fn a_bootstrap_belongs_to_its_run_and_an_interrupted_one_leaves_no_recording() {
     );
     assert!(!d.join("models/none.safetensors").exists());
 }
+
+#[test]
+fn a_corrupt_model_is_refused_at_reload_shown_by_status_and_a_failed_service_restarts_once_it_is_fixed(
+) {
+    let dir = tempfile::tempdir().unwrap();
+    let d = dir.path();
+    let (good, _) = model(d);
+    let model = d.join("served.safetensors");
+    std::fs::copy(&good, &model).unwrap();
+    let prefix = Prefix::new("corruptmodel");
+    let config = write_config(d, &prefix, &model, "");
+    let c = config.to_str().unwrap();
+    let _down = DownOnDrop(d, c);
+    let (st, out, err) = run(pipeline(d, &["up", c]), LONG);
+    assert!(st.success(), "{out}{err}");
+    let status = || run(pipeline(d, &["status", c]), LONG);
+    let (_, out, _) = status();
+    assert!(
+        out.contains("model ") && out.contains("served.safetensors (fnv "),
+        "{out}"
+    );
+    // Garbage, a flipped byte, a truncated file: each refused at reload, the good model kept.
+    let bytes = std::fs::read(&good).unwrap();
+    let mut flipped = bytes.clone();
+    let at = flipped.len() / 2;
+    flipped[at] ^= 0x40;
+    let bad: [Vec<u8>; 3] = [
+        b"not a model".to_vec(),
+        flipped,
+        bytes[..bytes.len() / 3].to_vec(),
+    ];
+    for (k, b) in bad.iter().enumerate() {
+        let tmp = d.join("incoming.safetensors");
+        std::fs::write(&tmp, b).unwrap();
+        std::fs::rename(&tmp, &model).unwrap();
+        let mut said = String::new();
+        wait_until(&format!("bad model {k} refused"), LONG, || {
+            let (st, out, _) = status();
+            said = out;
+            st.success() && said.contains(&format!("{} refused reloads", k + 1))
+        });
+        assert!(said.contains("the file on disk now was refused"), "{said}");
+    }
+    let predictions = || {
+        sent(
+            &prefix,
+            "reservoir-locations",
+            "echoloc/prediction/locations",
+        )
+    };
+    let before = predictions();
+    wait_until("predictions with the good model", LONG, || {
+        predictions() >= before + 10
+    });
+    // A restart now fails on the file: a crash loop, then failed.
+    let mut pid = None;
+    wait_until("its pid", LONG, || {
+        pid = supervised_pid(d, "reservoir-locations");
+        pid.is_some()
+    });
+    send_signal(pid.unwrap() as i32, libc::SIGKILL);
+    let mut said = String::new();
+    wait_until("failed after the crash loop", LONG, || {
+        let (_, out, _) = status();
+        said = out;
+        said.lines()
+            .any(|l| l.contains("reservoir-locations") && l.contains("failed"))
+    });
+    let (st, out, err) = run(pipeline(d, &["restart", "downsampler-10", c]), LONG);
+    assert!(!st.success() && err.contains("not failed"), "{out}{err}");
+    // The good file back: `restart` brings the service back without stopping the run.
+    std::fs::copy(&good, &model).unwrap();
+    let (st, out, err) = run(pipeline(d, &["restart", "reservoir-locations", c]), LONG);
+    assert!(st.success(), "{out}{err}");
+    assert!(out.contains("reservoir-locations started again"), "{out}");
+    wait_until("healthy again", LONG, || status().0.success());
+    let before = predictions();
+    wait_until("predictions again", LONG, || predictions() >= before + 10);
+}
+
+/// A service's pid as the run's supervisor recorded it (its state file, typed).
+fn supervised_pid(dir: &Path, name: &str) -> Option<u32> {
+    let text = std::fs::read_to_string(dir.join("run/state.json")).ok()?;
+    let state: echoloc_pipeline::supervisor::State = serde_json::from_str(&text).ok()?;
+    state
+        .services
+        .iter()
+        .find(|s| s.name == name)
+        .and_then(|s| s.pid)
+}

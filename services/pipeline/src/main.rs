@@ -65,6 +65,17 @@ enum Cmd {
         #[arg(long)]
         robot: Option<String>,
     },
+    /// Start a service that failed for good (a crash loop, a restart policy) again, once its
+    /// cause is gone (a model file put right, disk space freed), without stopping the run.
+    Restart {
+        /// The service's name in the config.
+        service: String,
+        /// The pipeline config.
+        config: Option<PathBuf>,
+        /// A fleet's robot whose service it is.
+        #[arg(long)]
+        robot: Option<String>,
+    },
     /// Print a service's log.
     Logs {
         /// The service's name in the config.
@@ -561,6 +572,21 @@ fn run() -> anyhow::Result<()> {
             for l in &all[from..] {
                 println!("{l}");
             }
+            Ok(())
+        }
+        Cmd::Restart {
+            service,
+            config,
+            robot,
+        } => {
+            let c = load_one(&root, config, robot, |c| c.service(service).is_ok())?;
+            c.service(service)?;
+            let pid = supervisor::restart(&c, service, Duration::from_secs(30))?;
+            println!(
+                "pipeline {}: {service} started again (pid {pid}); `status{}` says how it does",
+                run_name(&c),
+                c.cli_name()
+            );
             Ok(())
         }
         Cmd::Retrain {

@@ -753,6 +753,14 @@ pub fn supervise(
                     }
                     changed = true;
                 }
+                if st.status == Status::Failed && take_restart_request(c, &s.name) {
+                    // Its cause is gone, says whoever asked (`pipeline restart`): a start as
+                    // after any exit, with the crash loop counted afresh.
+                    tracing::info!(service = s.name, "restart asked for: starting it again");
+                    st.quick_failures = 0;
+                    r.backoff = Duration::from_millis(500);
+                    r.restart_at = Some(Instant::now());
+                }
                 if r.restart_at.is_some_and(|t| Instant::now() >= t) {
                     r.restart_at = None;
                     match spawn(c, &graph, i, bin_dir, time, true) {
@@ -1358,6 +1366,82 @@ pub fn stop(c: &Config, bin_dir: &Path, timeout: Duration) -> Result<Stopped, Pi
     } else {
         Stopped::NotRunning
     })
+}
+
+/// Where `pipeline restart` asks the supervisor to start a failed service again.
+fn restart_request(c: &Config, service: &str) -> PathBuf {
+    c.run_dir().join(format!("restart-{service}.request"))
+}
+
+/// Whether a restart of `service` was asked for (the request is taken).
+fn take_restart_request(c: &Config, service: &str) -> bool {
+    std::fs::remove_file(restart_request(c, service)).is_ok()
+}
+
+/// `pipeline restart`: asks the run's supervisor to start `service`, which failed for good,
+/// again (its cause gone: a model file put right, space freed), and waits at most `timeout`
+/// until it has; the new process's pid.
+pub fn restart(c: &Config, service: &str, timeout: Duration) -> Result<u32, PipelineError> {
+    let refuse = |m: String| PipelineError::Run(m);
+    let state = read_state(c)?
+        .filter(|s| s.supervisor_alive())
+        .ok_or_else(|| {
+            refuse(format!(
+                "{}: not running (`up` starts it)",
+                c.path.display()
+            ))
+        })?;
+    let st = state
+        .services
+        .iter()
+        .find(|s| s.name == service)
+        .ok_or_else(|| {
+            refuse(format!(
+                "no service '{service}' in {} (its services: {})",
+                c.path.display(),
+                state
+                    .services
+                    .iter()
+                    .map(|s| s.name.as_str())
+                    .collect::<Vec<_>>()
+                    .join(", ")
+            ))
+        })?;
+    if st.status != Status::Failed {
+        return Err(refuse(format!(
+            "service '{service}' is {} ({}), not failed: the supervisor restarts it itself",
+            serde_json::to_value(st.status)
+                .ok()
+                .and_then(|v| v.as_str().map(str::to_string))
+                .unwrap_or_default(),
+            st.health.name()
+        )));
+    }
+    let path = restart_request(c, service);
+    std::fs::write(&path, b"").map_err(io(&path))?;
+    let deadline = Instant::now() + timeout;
+    loop {
+        let now = read_state(c)?;
+        let again = now
+            .as_ref()
+            .and_then(|s| s.services.iter().find(|s| s.name == service))
+            .filter(|s| s.status != Status::Failed || s.restarts > st.restarts);
+        if let Some(pid) = again.and_then(|s| s.pid) {
+            return Ok(pid);
+        }
+        if !now.is_some_and(|s| s.supervisor_alive()) {
+            let _ = std::fs::remove_file(&path);
+            return Err(refuse("the supervisor ended before it restarted it".into()));
+        }
+        if Instant::now() >= deadline {
+            let _ = std::fs::remove_file(&path);
+            return Err(refuse(format!(
+                "the supervisor did not restart '{service}' within {timeout:?}; see {}",
+                c.run_dir().join("supervisor.log").display()
+            )));
+        }
+        std::thread::sleep(Duration::from_millis(50));
+    }
 }
 
 /// What [`stop`] did.

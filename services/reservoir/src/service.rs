@@ -333,6 +333,18 @@ pub fn prediction(
 
 /// The identity of a model file's contents: a restarted service continues the reservoir state
 /// only from the same model.
+/// What `status` shows of the model in use: its file and the fnv of the bytes it was loaded
+/// from, and, when the file on disk was refused since, why (a restart would load that file).
+fn model_note(path: &Path, in_use: u64, refused: Option<&str>) -> String {
+    let using = format!("model {} (fnv {in_use:016x})", path.display());
+    match refused {
+        None => using,
+        Some(why) => {
+            format!("{using}; the file on disk now was refused ({why}): a restart would fail on it")
+        }
+    }
+}
+
 fn model_id(path: &Path) -> u64 {
     std::fs::read(path)
         .map(|b| echoloc_schemas::shm::fnv1a(&b))
@@ -799,6 +811,8 @@ fn serve<S: Teaching>(settings: &Settings, teach_topic: Topic<S>) -> Result<Repo
         in_topic.name()
     );
     record.set_phase(Phase::Running);
+    let refused_counter = record.counter("refused reloads");
+    record.set_note(&model_note(&settings.model, model_hash, None));
     let mut stamp = modified(&settings.model);
     struct Stage {
         engine: Engine,
@@ -1003,29 +1017,45 @@ fn serve<S: Teaching>(settings: &Settings, teach_topic: Topic<S>) -> Result<Repo
             );
         } else if learn.is_none() && (hup || (now.is_some() && now != stamp)) {
             stamp = now;
-            match load_model(&settings.model, Some(d_t), Some((&robot, in_topic.name()))) {
-                Ok(m) if m.task == task => {
-                    s.engine = Engine::Fixed(Box::new(Predictor::new(Box::new(m))));
-                    s.model_hash = model_id(&settings.model);
-                    s.report.reloads += 1;
-                    tracing::info!(
-                        model = %settings.model.display(),
-                        reason = if hup { "SIGHUP" } else { "file changed" },
-                        "new model loaded; reservoir restarts from x = 0"
-                    );
-                }
-                Ok(m) => {
-                    s.report.refused_reloads += 1;
-                    tracing::error!(
-                        "new model {} is for task {}, this service serves {task}: keeping the old model",
-                        settings.model.display(),
+            let on_disk = model_id(&settings.model);
+            let refused = if on_disk == s.model_hash {
+                // The same bytes (a SIGHUP, a touch): the same model, and x goes on.
+                tracing::info!(
+                    model = %settings.model.display(),
+                    "the model file is the model in use: nothing to load"
+                );
+                None
+            } else {
+                match load_model(&settings.model, Some(d_t), Some((&robot, in_topic.name()))) {
+                    Ok(m) if m.task == task => {
+                        s.engine = Engine::Fixed(Box::new(Predictor::new(Box::new(m))));
+                        s.model_hash = on_disk;
+                        s.report.reloads += 1;
+                        s.record
+                            .set_note(&model_note(&settings.model, on_disk, None));
+                        tracing::info!(
+                            model = %settings.model.display(),
+                            reason = if hup { "SIGHUP" } else { "file changed" },
+                            "new model loaded; reservoir restarts from x = 0"
+                        );
+                        None
+                    }
+                    Ok(m) => Some(format!(
+                        "it is for task {}, this service serves {task}",
                         m.task
-                    );
+                    )),
+                    Err(e) => Some(e.to_string()),
                 }
-                Err(e) => {
-                    s.report.refused_reloads += 1;
-                    tracing::error!("new model refused, keeping the old one: {e}");
-                }
+            };
+            if let Some(why) = refused {
+                s.report.refused_reloads += 1;
+                s.record.bump(refused_counter, 1);
+                s.record
+                    .set_note(&model_note(&settings.model, s.model_hash, Some(&why)));
+                tracing::error!(
+                    "new model {} refused, keeping the one in use: {why}",
+                    settings.model.display()
+                );
             }
         }
         tracing::debug!(
