@@ -164,9 +164,11 @@ pub fn training_recordings(
         if !rec.is_complete() || !has("/echoloc/sensors") || !has("/echoloc/truth") {
             continue;
         }
+        // A recording of the bootstrap's world, by name or by path.
         let rec_world = rec.run_info().ok().and_then(|m| m.get("world").cloned());
         if let (Some(w), Some(rw)) = (world, &rec_world) {
-            if rw != w {
+            let ours = echoloc_world::identity::WorldId::of_reference(rw);
+            if !ours.same_world(&echoloc_world::identity::WorldId::of_reference(w)) {
                 continue;
             }
         }

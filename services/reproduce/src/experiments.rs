@@ -1040,7 +1040,7 @@ pub fn run(
                 &settings,
                 &prepared,
                 &chosen,
-                &world.name,
+                &echoloc_world::identity::WorldId::of(&world),
                 format!("reproduce: {}", e.id),
             );
             let model = protocol::final_model(

@@ -663,15 +663,17 @@ fn serve<S: Teaching>(settings: &Settings, teach_topic: Topic<S>) -> Result<Repo
         }
     })?;
     check_robot(&settings.model, &model, &robot, in_topic.name())?;
-    // The classes are the places of the world the model was trained in.
-    if let (Some(stream), Some(model)) = (input.attribute("world"), model.provenance.get("world")) {
-        if stream != *model {
+    // The classes are the places of the world the model was trained in: its name, and its
+    // files where both are known.
+    if let (Some(stream), Some(trained)) = (
+        input.attribute("world"),
+        echoloc_world::identity::WorldId::from_provenance(&model.provenance),
+    ) {
+        let ours = echoloc_world::identity::WorldId::of_reference(&stream);
+        if let Err(why) = ours.check_model(&trained) {
             return Err(ServiceError::Mismatch {
                 path: settings.model.clone(),
-                message: format!(
-                    "{} comes from world '{stream}', but the model was trained in world '{model}'",
-                    in_topic.name()
-                ),
+                message: format!("{} ({stream}): {why}", in_topic.name()),
             });
         }
     }

@@ -372,18 +372,49 @@ pub fn world_of(
     let first = &segments[0];
     let rec = echoloc_schemas::recording::Recording::open(&first.path)?;
     let found = echoloc_world::bundle::recorded_world(&rec, settings.world.as_deref())?;
-    for s in segments {
-        if let (Some(w), Some(w0)) = (s.run.get("world"), first.run.get("world")) {
-            if settings.world.is_none() && w != w0 {
+    if settings.world.is_none() {
+        let first_id = recorded_world_id(&first.path, &first.run);
+        for s in &segments[1..] {
+            let id = recorded_world_id(&s.path, &s.run);
+            if !id.same_world(&first_id) {
                 return Err(TrainError::Data {
                     path: s.path.clone(),
-                    message: format!("recorded in world '{w}', the first recording in '{w0}'"),
+                    message: format!(
+                        "recorded in world '{}' ({}), the first recording in '{}' ({}){}",
+                        id.name,
+                        s.run.get("world").map_or("?", |w| w.as_str()),
+                        first_id.name,
+                        first.run.get("world").map_or("?", |w| w.as_str()),
+                        if id.name == first_id.name {
+                            ": the same name, other files"
+                        } else {
+                            ""
+                        }
+                    ),
                 });
             }
         }
     }
     tracing::debug!(world = %found.world.name, source = found.source, "world");
     Ok(found.world)
+}
+
+/// The identity of the world a recording was made in: the one it carries, else the one its
+/// `run` metadata names (see [`echoloc_world::identity`]).
+pub fn recorded_world_id(
+    path: &Path,
+    run: &std::collections::BTreeMap<String, String>,
+) -> echoloc_world::identity::WorldId {
+    use echoloc_world::identity::WorldId;
+    echoloc_schemas::recording::Recording::open(path)
+        .ok()
+        .and_then(|rec| echoloc_world::bundle::recorded_world(&rec, None).ok())
+        .map(|found| WorldId::of(&found.world))
+        .or_else(|| run.get("world").map(|r| WorldId::of_reference(r)))
+        .unwrap_or(WorldId {
+            name: "?".into(),
+            fingerprint: None,
+        })
 }
 
 /// What `train` wrote.
@@ -407,7 +438,7 @@ pub fn model_provenance(
     settings: &Settings,
     prepared: &protocol::Prepared,
     readout: &protocol::ChosenReadout,
-    world: &str,
+    world: &echoloc_world::identity::WorldId,
     training: String,
 ) -> std::collections::HashMap<String, String> {
     // The reservoir as built, with its robot's number of inputs (seed: the final model's).
@@ -424,9 +455,11 @@ pub fn model_provenance(
         ("readout".to_string(), format!("{:?}", settings.readout)),
         ("fisher_labels".to_string(), readout.fisher.to_string()),
         ("readout_choice".to_string(), readout.how.clone()),
-        ("world".to_string(), world.to_string()),
         ("training".to_string(), training),
     ])
+    .into_iter()
+    .chain(world.provenance())
+    .collect()
 }
 
 /// Writes `bytes` to `path`; an error names the file.
@@ -524,7 +557,7 @@ pub fn train(
         settings,
         &prepared,
         &chosen,
-        &world.name,
+        &echoloc_world::identity::WorldId::of(&world),
         serde_json::json!({
             "recordings": recordings.iter().map(|p| p.display().to_string()).collect::<Vec<_>>(),
             "test_mean": report.test.mean,
@@ -626,14 +659,12 @@ pub fn eval_segments(
     let seg = data::load_segments(segments)?;
     // A model scores the classes of the world it was trained in: another world's labels would
     // be scored against the wrong names (a p2 rooms model on a p1 recording: 0.2 %).
-    if let (Some(theirs), Some(ours)) = (model.provenance.get("world"), seg.run.get("world")) {
-        if theirs != ours {
+    if let Some(theirs) = echoloc_world::identity::WorldId::from_provenance(&model.provenance) {
+        let ours = recorded_world_id(recording, &seg.run);
+        if let Err(why) = ours.check_model(&theirs) {
             return Err(TrainError::Data {
                 path: recording.to_path_buf(),
-                message: format!(
-                    "recorded in world '{ours}', but the model {} was trained in world '{theirs}': evaluate it on a recording of '{theirs}'",
-                    model_path.display()
-                ),
+                message: format!("{why} (the model: {})", model_path.display()),
             });
         }
     }

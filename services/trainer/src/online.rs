@@ -287,14 +287,10 @@ pub fn learn(
                 ),
             });
         }
-        if let (Some(theirs), Some(ours)) = (model.provenance.get("world"), seg.run.get("world")) {
-            if theirs != ours {
-                return Err(TrainError::Data {
-                    path,
-                    message: format!(
-                        "recorded in world '{ours}', but the model was trained in world '{theirs}'"
-                    ),
-                });
+        if let Some(theirs) = echoloc_world::identity::WorldId::from_provenance(&model.provenance) {
+            let ours = crate::recorded_world_id(&path, &seg.run);
+            if let Err(message) = ours.check_model(&theirs) {
+                return Err(TrainError::Data { path, message });
             }
         }
         let skip = if scored {

@@ -7,6 +7,7 @@
 #![warn(missing_docs)]
 
 pub mod bundle;
+pub mod identity;
 pub use bundle::{unpack, WorldFile};
 
 use serde::Deserialize;
