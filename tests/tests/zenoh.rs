@@ -790,9 +790,24 @@ vars = {{ robot_prefix = "{r}", inference_prefix = "{i}", out = "{out}" }}
         stdout.contains("robot fleet-2") && !stdout.contains("robot fleet-3"),
         "{stdout}"
     );
+    // fleet-4 taken out of the file while it runs: status and down still know its runs, from
+    // the fleet's record, and down stops them too.
+    let text = std::fs::read_to_string(&fleet).unwrap();
+    std::fs::write(&fleet, text.replace(", \"fleet-4\"", "")).unwrap();
+    let (status, stdout, _) = run(pipeline(root, &["status", f, "--sample-s", "0"]), LONG);
+    assert_eq!(status.code(), Some(1), "{stdout}");
+    assert_eq!(
+        stdout
+            .matches("robot fleet-4, which the fleet file no longer lists")
+            .count(),
+        2,
+        "{stdout}"
+    );
     let (status, stdout, stderr) = run(pipeline(root, &["down", f]), LONG);
     assert!(status.success(), "{stdout}{stderr}");
     assert_eq!(stdout.matches(": stopped").count(), 8, "{stdout}");
+    let (status, stdout, _) = run(pipeline(root, &["status", f]), LONG);
+    assert_eq!(status.code(), Some(3), "{stdout}");
 
     // Each robot's recording holds its own run (its seed) and its own predictions, as the
     // trainer predicts them from that recording.

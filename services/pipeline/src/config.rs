@@ -222,6 +222,12 @@ pub struct Member {
     /// For a run of the whole fleet: each robot, and the iceoryx2 prefix of the run a `viz`
     /// shows of it (its run with inference services, else its first).
     pub robots: Vec<(String, String)>,
+    /// The run as it was made: its template's TOML with the fleet's values in (what the
+    /// fleet's record keeps, to find the run again once the fleet file no longer lists it).
+    pub filled: String,
+    /// A run the fleet's record knows and its file no longer lists (a robot removed from it
+    /// while it ran).
+    pub removed: bool,
 }
 
 impl Member {
@@ -312,7 +318,7 @@ fn instantiate(
     root: &Path,
     run: &Path,
     values: &[(String, String)],
-    member: Member,
+    mut member: Member,
 ) -> Result<Config, PipelineError> {
     let template = if run.is_absolute() {
         run.to_path_buf()
@@ -352,7 +358,27 @@ fn instantiate(
             ),
         }));
     }
+    member.filled = toml::to_string(&table).map_err(|e| in_template(e.to_string()))?;
     Config::parse_table(&template, root, table, Some(member))
+}
+
+impl Config {
+    /// A fleet's run as its record keeps it ([`Member::filled`]), no longer listed by the
+    /// fleet file: the run that was made, whatever the file and its templates say now.
+    pub fn removed_member(
+        template: &Path,
+        root: &Path,
+        filled: &str,
+        mut member: Member,
+    ) -> Result<Config, PipelineError> {
+        let table: toml::Table = toml::from_str(filled).map_err(|e| PipelineError::Config {
+            path: template.to_path_buf(),
+            message: format!("as the fleet's record keeps it: {e}"),
+        })?;
+        member.filled = filled.to_string();
+        member.removed = true;
+        Config::parse_table(template, root, table, Some(member))
+    }
 }
 
 /// Whether a config file's text is a fleet file (a `[fleet]` table, nothing else).
@@ -497,6 +523,8 @@ impl Config {
                     robot: Some(id.clone()),
                     index,
                     robots: Vec::new(),
+                    filled: String::new(),
+                    removed: false,
                 };
                 out.push(instantiate(path, root, run, &values, member)?);
             }
@@ -525,6 +553,8 @@ impl Config {
                     robot: None,
                     index: 0,
                     robots: robots.clone(),
+                    filled: String::new(),
+                    removed: false,
                 };
                 out.push(instantiate(path, root, run, &common, member)?);
             }

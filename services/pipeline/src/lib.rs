@@ -14,6 +14,7 @@
 
 pub mod bootstrap;
 pub mod config;
+pub mod fleet;
 pub mod graph;
 pub mod health;
 pub mod lock;

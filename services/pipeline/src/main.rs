@@ -193,6 +193,21 @@ fn load_all(
     )?)
 }
 
+/// [`load_all`], and for a whole fleet the runs its record knows that the file no longer lists
+/// and that still run (a robot removed from the file while it ran).
+fn load_all_recorded(
+    root: &Path,
+    config: &Option<PathBuf>,
+    robot: &Option<String>,
+) -> anyhow::Result<Vec<Config>> {
+    let mut all = load_all(root, config, robot)?;
+    if robot.is_none() && all.iter().any(|c| c.member.is_some()) {
+        let path = config_path(root, config);
+        all.extend(echoloc_pipeline::fleet::removed_runs(root, &path, &all)?);
+    }
+    Ok(all)
+}
+
 /// The one run a command acts on: the config, or the run of a fleet's robot that `pick`
 /// chooses among the robot's runs (the first, if it chooses none).
 fn load_one(
@@ -230,6 +245,13 @@ fn load_one(
 /// The name of a run in messages: the config, and the robot of a fleet's run.
 fn run_name(c: &Config) -> String {
     match &c.member {
+        Some(m) if m.removed => format!(
+            "{} ({}, which the fleet file no longer lists)",
+            c.path.display(),
+            m.robot
+                .as_ref()
+                .map_or("the whole fleet".into(), |r| format!("robot {r}"))
+        ),
         Some(m) => match &m.robot {
             Some(r) => format!("{} (robot {r} of {})", c.path.display(), m.fleet.display()),
             None => format!(
@@ -376,6 +398,19 @@ fn run() -> anyhow::Result<()> {
             // A fleet's `up` fills in what is not running (a run whose supervisor died is
             // adopted), starts anew the runs that need it, and leaves the others.
             let mut kept = Vec::new();
+            if fleet && robot.is_none() {
+                // The fleet's record first: whatever happens next, `status` and `down` find
+                // every run this `up` may start.
+                let path = config_path(&root, config);
+                for c in echoloc_pipeline::fleet::removed_runs(&root, &path, &all)? {
+                    println!(
+                        "pipeline {}: still running; `down {}` stops it",
+                        run_name(&c),
+                        path.display()
+                    );
+                }
+                echoloc_pipeline::fleet::record_started(&root, &path, &all)?;
+            }
             if fleet {
                 match fleet_restarts(&all) {
                     Ok(restarts) => {
@@ -473,7 +508,8 @@ fn run() -> anyhow::Result<()> {
             // Every run is stopped, whatever one of them leaves behind; the failures come
             // together at the end.
             let mut failed = Vec::new();
-            for c in load_all(&root, config, robot)?.iter().rev() {
+            let all = load_all_recorded(&root, config, robot)?;
+            for c in all.iter().rev() {
                 let bootstrap = echoloc_pipeline::bootstrap::current(c);
                 match echoloc_pipeline::bootstrap::stop(c, Duration::from_secs(120)) {
                     Ok(true) => {
@@ -499,6 +535,9 @@ fn run() -> anyhow::Result<()> {
                     Err(e) => failed.push(format!("pipeline {}: {e}", run_name(c))),
                 }
             }
+            if all.iter().any(|c| c.member.is_some()) {
+                echoloc_pipeline::fleet::record_stopped(&root, &config_path(&root, config), &all)?;
+            }
             anyhow::ensure!(failed.is_empty(), "{}", failed.join("\n"));
             Ok(())
         }
@@ -508,14 +547,14 @@ fn run() -> anyhow::Result<()> {
             json,
             robot,
         } => {
-            let all = load_all(&root, config, robot)?;
+            let all = load_all_recorded(&root, config, robot)?;
             let mut codes = Vec::new();
             if *json {
                 let mut outs = Vec::new();
                 for c in &all {
                     let (out, code) = status_json(c, *sample_s)?;
                     outs.push(out);
-                    codes.push(code);
+                    codes.push(removed_code(c, code));
                 }
                 let out = if all.len() == 1 && all[0].member.is_none() {
                     outs.swap_remove(0)
@@ -529,7 +568,7 @@ fn run() -> anyhow::Result<()> {
                 println!("{}", serde_json::to_string_pretty(&out)?);
             } else {
                 for c in &all {
-                    codes.push(status(c, *sample_s)?);
+                    codes.push(removed_code(c, status(c, *sample_s)?));
                 }
             }
             let code = fleet_code(&codes);
@@ -665,6 +704,16 @@ fn run() -> anyhow::Result<()> {
 }
 
 /// A fleet's exit code from its runs': 0 when all are healthy, 3 when none runs, else 1.
+/// A run the fleet file no longer lists and that runs is not the fleet as its file says,
+/// however healthy it is: 1 at best.
+fn removed_code(c: &Config, code: i32) -> i32 {
+    if c.member.as_ref().is_some_and(|m| m.removed) && code == 0 {
+        1
+    } else {
+        code
+    }
+}
+
 fn fleet_code(codes: &[i32]) -> i32 {
     if codes.iter().all(|&c| c == 0) {
         0
