@@ -777,3 +777,134 @@ fn supervised_pid(dir: &Path, name: &str) -> Option<u32> {
         .find(|s| s.name == name)
         .and_then(|s| s.pid)
 }
+
+/// A tmpfs of `size` mounted at `at` for the test (unmounted however the test ends): a disk
+/// that fills.
+struct SmallDisk(PathBuf);
+
+impl SmallDisk {
+    fn mount(at: &Path, size: &str) -> SmallDisk {
+        std::fs::create_dir_all(at).unwrap();
+        let (st, _, err) = run(
+            {
+                let mut c = Command::new("mount");
+                c.args(["-t", "tmpfs", "-o", &format!("size={size}"), "tmpfs"])
+                    .arg(at);
+                c
+            },
+            LONG,
+        );
+        assert!(
+            st.success(),
+            "cannot mount a {size} tmpfs at {} (the full-disk test needs root or \
+             CAP_SYS_ADMIN): {err}",
+            at.display()
+        );
+        SmallDisk(at.to_path_buf())
+    }
+
+    /// Writes a file of zeros until the disk is full; the file.
+    fn fill(&self) -> PathBuf {
+        use std::io::Write;
+        let p = self.0.join("filler");
+        let mut f = std::fs::File::create(&p).unwrap();
+        let chunk = vec![0u8; 4096];
+        while f.write_all(&chunk).is_ok() {}
+        let _ = f.sync_all();
+        p
+    }
+}
+
+impl Drop for SmallDisk {
+    fn drop(&mut self) {
+        let _ = Command::new("umount").arg("-l").arg(&self.0).status();
+    }
+}
+
+#[test]
+fn a_full_disk_is_said_by_name_waited_out_and_recording_resumes_in_a_new_segment() {
+    let dir = tempfile::tempdir().unwrap();
+    let d = dir.path();
+    let disk = SmallDisk::mount(&d.join("disk"), "4m");
+    let prefix = Prefix::new("diskfull");
+    let out = d.join("disk/rec.mcap");
+    // The run's directory (state, logs) on the small disk too.
+    let config = d.join("full.toml");
+    std::fs::write(
+        &config,
+        format!(
+            r#"prefix = "{}"
+run_dir = "disk/run"
+
+[[service]]
+name = "recorder"
+bin = "recorder"
+args = ["--out", "{}", "--topic", "echoloc/sensors"]
+
+[[service]]
+name = "sim"
+bin = "epuck-sim"
+args = ["--world", "p2", "--seed", "4", "--frame-period-ms", "8", "--delivery", "live"]
+"#,
+            prefix.name(),
+            out.display()
+        ),
+    )
+    .unwrap();
+    let c = config.to_str().unwrap();
+    let _down = DownOnDrop(d, c);
+    let (st, so, se) = run(pipeline(d, &["up", c]), LONG);
+    assert!(st.success(), "{so}{se}");
+    let supervisor = || {
+        let text = std::fs::read_to_string(d.join("disk/run/state.json")).unwrap();
+        let s: echoloc_pipeline::supervisor::State = serde_json::from_str(&text).unwrap();
+        s.supervisor_pid
+    };
+    let sup = supervisor();
+    let status = || run(pipeline(d, &["status", c]), LONG);
+    let filler = disk.fill();
+    let mut said = String::new();
+    wait_until("status: disk full", LONG, || {
+        let (st, out, _) = status();
+        said = out;
+        !st.success()
+            && said
+                .lines()
+                .any(|l| l.contains("recorder") && l.contains("disk full"))
+            && said.contains("the supervisor cannot write the run's state")
+    });
+    assert!(said.contains("No space left on device"), "{said}");
+    // Waited out: no crash loop into `failed`, however long it lasts.
+    std::thread::sleep(Duration::from_secs(8));
+    let (_, said, _) = status();
+    assert!(!said.contains("failed"), "{said}");
+    // Space again: the recorder writes again, in a new segment, and the state is written.
+    std::fs::remove_file(&filler).unwrap();
+    let freed = std::time::Instant::now();
+    wait_until("healthy again", LONG, || status().0.success());
+    eprintln!(
+        "full disk: healthy again {:.1} s after space returned",
+        freed.elapsed().as_secs_f64()
+    );
+    assert_eq!(supervisor(), sup, "the supervisor outlived the full disk");
+    let (_, said, _) = status();
+    assert!(!said.contains("cannot write the run's state"), "{said}");
+    let segments = echoloc_schemas::recording::segments(&out);
+    let (st, so, se) = run(pipeline(d, &["down", c]), LONG);
+    assert!(st.success(), "{so}{se}");
+    let segments_after = echoloc_schemas::recording::segments(&out);
+    assert!(segments.len() >= 2, "{segments:?}");
+    // Every frame is in the recording or counted missing where the recorder was down.
+    let frames = echoloc_schemas::recording::read_segments(&segments_after, &topic::sensors())
+        .unwrap()
+        .messages;
+    let last = frames.last().unwrap().seq;
+    let a = account(&segments_after, &topic::sensors(), frames[0].seq..=last);
+    assert!(
+        a.uncounted.is_empty(),
+        "lost and uncounted: {:?}",
+        a.uncounted
+    );
+    assert!(a.false_gaps.is_empty(), "{:?}", a.false_gaps);
+    assert!(a.counted_missing > 0, "{a:?}");
+}

@@ -23,9 +23,41 @@ use std::process::ExitCode;
 /// (`EX_TEMPFAIL`).
 pub const STALLED_EXIT: u8 = 75;
 
+/// The exit code of a stage that could not write because its disk is full (`EX_IOERR`): the
+/// supervisor says "disk full" and starts it again with a back-off until there is space,
+/// outside the crash-loop count.
+pub const DISK_FULL_EXIT: u8 = 74;
+
+/// Whether an error, or one of its causes, is a full disk (ENOSPC, or a full quota).
+pub fn is_disk_full(e: &anyhow::Error) -> bool {
+    e.chain().any(|c| {
+        c.downcast_ref::<std::io::Error>().is_some_and(|io| {
+            io.kind() == std::io::ErrorKind::StorageFull
+                || io.kind() == std::io::ErrorKind::QuotaExceeded
+                || matches!(io.raw_os_error(), Some(errno::ENOSPC | errno::EDQUOT))
+        }) || c.to_string().contains("No space left on device")
+    })
+}
+
+/// The errno values of a full disk and a full quota (Linux).
+mod errno {
+    pub const ENOSPC: i32 = 28;
+    pub const EDQUOT: i32 = 122;
+}
+
 /// What the bus's stall error says (`echoloc_schemas::bus::BusError::Stalled`; a test in
 /// `tests/` holds the two together).
 pub const STALLED_MARK: &str = "lossless delivery gave up";
+
+/// `println!` for a service's report: a service's stdout is its log, which may be on a disk
+/// that filled, and a report that cannot be written is lost rather than a panic.
+#[macro_export]
+macro_rules! say {
+    ($($arg:tt)*) => {{
+        use std::io::Write as _;
+        let _ = writeln!(std::io::stdout(), $($arg)*);
+    }};
+}
 
 /// Starts logging, runs `run`, and turns its result into the process's exit code: a stage's
 /// lossless send that gave up exits [`STALLED_EXIT`].
@@ -46,14 +78,21 @@ fn run_main(name: &str, run: impl FnOnce() -> anyhow::Result<()>, stage: bool) -
         )
         .with_ansi(std::io::stderr().is_terminal())
         .with_writer(std::io::stderr)
+        // A log on a full disk: the line is lost, and the process goes on (tracing would
+        // report the failed write with eprintln!, which panics when stderr cannot be written).
+        .log_internal_errors(false)
         .init();
     match run() {
         Ok(()) => ExitCode::SUCCESS,
         Err(e) => {
+            use std::io::Write;
             let text = chain_text(&e);
-            eprintln!("{name}: error: {text}");
+            // Not eprintln!: a log file on a full disk must not turn the error into a panic.
+            let _ = writeln!(std::io::stderr(), "{name}: error: {text}");
             if stage && text.contains(STALLED_MARK) {
                 ExitCode::from(STALLED_EXIT)
+            } else if stage && is_disk_full(&e) {
+                ExitCode::from(DISK_FULL_EXIT)
             } else {
                 ExitCode::FAILURE
             }

@@ -30,7 +30,7 @@ fn run() -> anyhow::Result<()> {
     s.min_subscribers = a.stage.min_subscribers;
     s.iox_prefix = a.stage.iox_prefix;
     let r = service::run(&s)?;
-    println!(
+    echoloc_cli::say!(
         "downsampler ds{}: {} raw frames ({} gaps, {} missing), {} blocks published, {} dropped ({} raw frames)",
         a.d_t, r.input.received, r.input.gaps, r.input.missing, r.blocks, r.dropped.blocks, r.dropped.frames
     );

@@ -126,6 +126,6 @@ fn run() -> anyhow::Result<()> {
         subscriber_timeout: echoloc_cli::seconds("subscriber-timeout-s", a.subscriber_timeout_s)?,
     };
     let report = bridge::run(&settings)?;
-    println!("epuck-bridge done: {report}");
+    echoloc_cli::say!("epuck-bridge done: {report}");
     Ok(())
 }

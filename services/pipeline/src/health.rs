@@ -31,6 +31,8 @@ pub enum Health {
     Unhealthy(String),
     /// Exited; starting again after a back-off.
     Restarting(String),
+    /// Could not write: its disk is full; starting again until there is space.
+    DiskFull(String),
     /// A finite source that published everything.
     Finished,
     /// Gave up: it failed again and again right after starting (why), or may not restart.
@@ -57,6 +59,7 @@ impl Health {
             Health::Healthy => "healthy",
             Health::Unhealthy(_) => "unhealthy",
             Health::Restarting(_) => "restarting",
+            Health::DiskFull(_) => "disk full",
             Health::Finished => "finished",
             Health::Failed(_) => "failed",
             Health::Stopped => "stopped",
@@ -94,6 +97,7 @@ impl Health {
             | Health::HeldBack(r)
             | Health::Unhealthy(r)
             | Health::Restarting(r)
+            | Health::DiskFull(r)
             | Health::Failed(r) => Some(r),
             _ => None,
         }

@@ -962,6 +962,7 @@ fn status_json(c: &Config, sample_s: f64) -> anyhow::Result<(serde_json::Value, 
         Some(s)
             if supervised
                 && responding.is_ok()
+                && supervisor::state_write_error(c).is_none()
                 && s.services.iter().all(|x| health_now(x, supervised).is_ok()) =>
         {
             0
@@ -987,6 +988,8 @@ fn status_json(c: &Config, sample_s: f64) -> anyhow::Result<(serde_json::Value, 
         "prefix": c.prefix(),
         "supervised": supervised,
         "supervisor_not_responding": responding.as_ref().err(),
+        // Why the supervisor cannot write the state shown (a full disk), if it cannot.
+        "state_write_error": supervisor::state_write_error(c),
         // A run of the whole fleet: the robots its viz shows (null: no viz runs), and those the
         // fleet file lists.
         "viz_shows": c.member.as_ref().filter(|m| m.robot.is_none()).map(|_| viz_shows(c)),
@@ -1077,10 +1080,16 @@ fn status(c: &Config, sample_s: f64) -> anyhow::Result<i32> {
         "service", "pid", "uptime s", "restarts", "cpu %", "health"
     );
     let responding = supervisor::responding(c);
-    if let (true, Err(why)) = (supervised, &responding) {
+    let state_error = supervisor::state_write_error(c).filter(|_| supervised);
+    if let Some(e) = &state_error {
+        println!(
+            "  the supervisor cannot write the run's state ({e}); it supervises on, and keeps \
+             the state below in shared memory"
+        );
+    } else if let (true, Err(why)) = (supervised, &responding) {
         println!("  {why}: the health below is its last word, not now's");
     }
-    let mut all_ok = supervised && responding.is_ok();
+    let mut all_ok = supervised && responding.is_ok() && state_error.is_none();
     for s in &state.services {
         let running = s
             .pid

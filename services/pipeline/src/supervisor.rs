@@ -135,7 +135,10 @@ pub fn state_path(c: &Config) -> PathBuf {
 /// lives (two configs cannot share a run directory: each would take the other's services for
 /// its own), and ignored once nothing of it runs.
 pub fn read_state(c: &Config) -> Result<Option<State>, PipelineError> {
-    let p = state_path(c);
+    // While the run directory cannot be written, the supervisor keeps its state in the run's
+    // shared memory: that copy is the newer one.
+    let copy = state_copy_path(c);
+    let p = if copy.exists() { copy } else { state_path(c) };
     let state: State = match std::fs::read_to_string(&p) {
         Ok(t) => serde_json::from_str(&t).map_err(|e| {
             PipelineError::Run(format!(
@@ -168,7 +171,9 @@ const STATE_STALE: Duration = Duration::from_secs(5);
 /// Whether the supervisor keeps its state current (it writes it every second while it runs):
 /// `Err` says how old it is, for a supervisor stopped (SIGSTOP) or hung.
 pub fn responding(c: &Config) -> Result<(), String> {
-    let age = std::fs::metadata(state_path(c))
+    let copy = state_copy_path(c);
+    let p = if copy.exists() { copy } else { state_path(c) };
+    let age = std::fs::metadata(p)
         .and_then(|m| m.modified())
         .ok()
         .and_then(|t| t.elapsed().ok());
@@ -178,6 +183,54 @@ pub fn responding(c: &Config) -> Result<(), String> {
             a.as_secs_f64()
         )),
         _ => Ok(()),
+    }
+}
+
+/// Where the supervisor says it cannot write its state: in the run's shared memory (tmpfs),
+/// not on the run directory's disk, which may be the one that filled.
+fn state_error_path(c: &Config) -> PathBuf {
+    shm::path(&c.iox_prefix(), "supervisor.state-error")
+}
+
+/// The copy of the state the supervisor keeps in the run's shared memory while the run
+/// directory cannot be written ([`read_state`] prefers it).
+fn state_copy_path(c: &Config) -> PathBuf {
+    shm::path(&c.iox_prefix(), "supervisor.state.json")
+}
+
+/// Why the run's supervisor cannot write its state in the run directory now, if it cannot
+/// (`status` says so; the state it shows is the copy in shared memory).
+pub fn state_write_error(c: &Config) -> Option<String> {
+    std::fs::read_to_string(state_error_path(c)).ok()
+}
+
+/// Writes the state, or, when the run directory cannot be written (a full disk), keeps it in
+/// the run's shared memory and says why: a supervisor whose state file cannot be written goes
+/// on supervising, and `status` shows its state now and that it is not on disk. `failing` is
+/// the error of the last failed write, if the last write failed.
+fn keep_state(c: &Config, s: &State, failing: &mut Option<String>) {
+    match write_state(c, s) {
+        Ok(()) => {
+            if failing.take().is_some() {
+                tracing::info!("the state is written again");
+                let _ = std::fs::remove_file(state_copy_path(c));
+                let _ = std::fs::remove_file(state_error_path(c));
+            }
+        }
+        Err(e) => {
+            let copy = serde_json::to_string_pretty(s).expect("state serialises");
+            let _ = std::fs::write(state_copy_path(c), copy);
+            let e = e.to_string();
+            if failing.as_deref() != Some(e.as_str()) {
+                tracing::error!(
+                    "cannot write the run's state ({e}): supervising on, with the state kept in \
+                     shared memory; `status` says so"
+                );
+                let since = unix_now();
+                let _ = std::fs::write(state_error_path(c), format!("{e} (since {since:.0})"));
+                *failing = Some(e);
+            }
+        }
     }
 }
 
@@ -620,6 +673,7 @@ pub fn supervise(
             std::thread::sleep(Duration::from_millis(10));
         }
     }
+    let mut state_error = None;
     if failure.is_none() {
         state.ready = true;
         write_state(c, &state)?;
@@ -667,6 +721,9 @@ pub fn supervise(
                     // retained ring): restarted, it waits for the consumer again instead of
                     // ending the run, and picks up as soon as the consumer does.
                     let stalled = phase == Some(Phase::Stalled) || (!adopted && stall_exit(&how));
+                    // A disk that filled: no failure of the service's own, and nothing for it
+                    // to do until there is space; what it took waits in its journal.
+                    let disk_full = !adopted && disk_full_exit(&how);
                     let again = match s.restart {
                         Restart::Always => true,
                         Restart::OnFailure => !success,
@@ -684,6 +741,8 @@ pub fn supervise(
                         // Waiting on a consumer is not a failure of its own: no crash loop, and
                         // back soon after the consumer is.
                         r.backoff = Duration::from_millis(500);
+                    } else if disk_full {
+                        st.quick_failures = 0;
                     } else if !success && r.started.elapsed() < QUICK {
                         st.quick_failures += 1;
                     } else {
@@ -692,7 +751,21 @@ pub fn supervise(
                     let last = last_log_lines(c, &s.name, 1, time)
                         .pop()
                         .unwrap_or_default();
-                    if again && st.quick_failures >= CRASH_LOOP {
+                    if again && disk_full {
+                        st.status = Status::Restarting;
+                        st.health = Health::DiskFull(format!(
+                            "{how}: {last}; trying again in {:?} (and on, until there is space)",
+                            r.backoff
+                        ));
+                        r.restart_at = Some(Instant::now() + r.backoff);
+                        tracing::error!(
+                            service = s.name,
+                            exit = how,
+                            "disk full; trying again in {:?}",
+                            r.backoff
+                        );
+                        r.backoff = (r.backoff * 2).min(DISK_FULL_RETRY);
+                    } else if again && st.quick_failures >= CRASH_LOOP {
                         st.status = Status::Failed;
                         st.health = Health::Failed(format!(
                             "failed {} times in a row within {QUICK:?} of starting; last: {how}: {last}",
@@ -826,14 +899,14 @@ pub fn supervise(
                 st.health = h;
             }
             if changed || last_write.elapsed() >= Duration::from_secs(1) {
-                write_state(c, &state)?;
+                keep_state(c, &state, &mut state_error);
                 last_write = Instant::now();
             }
         }
     }
     // Stop in reverse order: upstream first, so each drains into the next; the recorder last.
     state.stopping = true;
-    write_state(c, &state)?;
+    keep_state(c, &state, &mut state_error);
     for i in (0..running.len()).rev() {
         let st = &mut state.services[i];
         if let Some(how) = running[i].proc.stop(STOP_GRACE) {
@@ -846,7 +919,7 @@ pub fn supervise(
             st.status = Status::Stopped;
             st.health = Health::Stopped;
         }
-        write_state(c, &state)?;
+        keep_state(c, &state, &mut state_error);
     }
     recover_recorders(c, bin_dir, time);
     node.try_cleanup_dead_nodes();
@@ -861,13 +934,24 @@ pub fn supervise(
         ),
         Err(e) => tracing::warn!(error = %e, "the run's shared memory is left in place"),
     }
-    let _ = std::fs::remove_file(state_path(c));
+    for p in [state_path(c), state_copy_path(c), state_error_path(c)] {
+        let _ = std::fs::remove_file(p);
+    }
     drop(lock);
     match failure {
         Some(e) => Err(e),
         None => Ok(()),
     }
 }
+
+/// Whether a service's exit (as the state file words it) was a full disk.
+fn disk_full_exit(how: &str) -> bool {
+    how.starts_with(&format!("exit {}", echoloc_cli::DISK_FULL_EXIT))
+}
+
+/// The longest wait between two starts of a service that found its disk full: how soon after
+/// space returns it writes again, at most.
+pub const DISK_FULL_RETRY: Duration = Duration::from_secs(5);
 
 /// Whether a service's exit (as the state file words it) was a lossless stall: its own exit
 /// code, or the Stalled phase of an adopted one's record.
@@ -1357,7 +1441,9 @@ pub fn stop(c: &Config, bin_dir: &Path, timeout: Duration) -> Result<Stopped, Pi
         recover_recorders(c, bin_dir, s.run_time);
     }
     remove_prefix_files(&iox);
-    let _ = std::fs::remove_file(state_path(c));
+    for p in [state_path(c), state_copy_path(c), state_error_path(c)] {
+        let _ = std::fs::remove_file(p);
+    }
     drop(lock);
     Ok(if supervised {
         Stopped::Supervised

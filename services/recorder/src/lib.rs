@@ -498,6 +498,31 @@ fn create_segment(
     })
 }
 
+/// Says in the record why the recorder stops writing `path`, for `status`: by name when the
+/// disk is full (its successor waits for space; what it took and did not write stays in the
+/// journal for it).
+fn note_failure(record: &Progress, path: &Path, e: &RecorderError) {
+    let text = e.to_string();
+    let mut cause: Option<&dyn std::error::Error> = Some(e);
+    let mut full = false;
+    while let Some(c) = cause {
+        full |= c
+            .downcast_ref::<std::io::Error>()
+            .is_some_and(|io| io.kind() == std::io::ErrorKind::StorageFull);
+        cause = c.source();
+    }
+    // mcap wraps the OS's error in its own text.
+    full |= text.contains("No space left on device");
+    if full {
+        record.set_note(&format!(
+            "disk full: cannot write {} ({text}); what it took waits in its journal",
+            path.display()
+        ));
+    } else {
+        record.set_note(&format!("stopped writing {}: {text}", path.display()));
+    }
+}
+
 /// Writes what a dead predecessor left in its journal, the messages not already recorded.
 fn recover(
     recovered: &journal::Recovered,
@@ -582,10 +607,17 @@ pub fn run(settings: &Settings) -> Result<Report, RecorderError> {
         tracing::info!("recover only: the journal holds nothing to write");
         return Ok(Report::default());
     }
-    let (writer, segment) = create_segment(
+    let (writer, segment) = match create_segment(
         &settings.out,
         RecordingOptions::new().chunk_size(settings.chunk_size),
-    )?;
+    ) {
+        Ok(w) => w,
+        Err(e) => {
+            let e = RecorderError::from(e);
+            note_failure(&record, &settings.out, &e);
+            return Err(e);
+        }
+    };
     let mut seg = Segment {
         writer,
         journal,
@@ -637,8 +669,13 @@ pub fn run(settings: &Settings) -> Result<Report, RecorderError> {
     }
     seg.writer.write_metadata("segment", meta)?;
     seg.scenery.start(&mut seg.writer)?;
-    seg.flush()?;
+    if let Err(e) = seg.flush() {
+        note_failure(&seg.record, seg.writer.path(), &e);
+        return Err(e);
+    }
     seg.journal.start();
+    seg.record
+        .set_note(&format!("recording {}", seg.writer.path().display()));
     tracing::info!(out = %seg.writer.path().display(), segment, "recorder ready");
 
     let mut subs: Vec<AnySub> = Vec::new();
@@ -686,6 +723,7 @@ pub fn run(settings: &Settings) -> Result<Report, RecorderError> {
         if let Err(flush) = seg.flush() {
             tracing::warn!("could not flush the last chunk: {flush}");
         }
+        note_failure(&seg.record, seg.writer.path(), &e);
         return Err(e);
     }
     // The record says what the file holds before the subscriptions go: a successor within

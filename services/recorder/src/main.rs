@@ -69,11 +69,16 @@ fn run() -> anyhow::Result<()> {
     settings.world = a.world;
     settings.recover_only = a.recover_only;
     let report = echoloc_recorder::run(&settings)?;
+    // The report goes to the log, which may be on the disk that filled: losing it is not an
+    // error of the recording (and must not be a panic).
+    use std::io::Write;
+    let mut out = std::io::stdout().lock();
     if settings.recover_only && report.path.as_os_str().is_empty() {
-        println!("recover only: nothing left in the journal");
+        let _ = writeln!(out, "recover only: nothing left in the journal");
         return Ok(());
     }
-    println!(
+    let _ = writeln!(
+        out,
         "wrote {} (segment {}, {} bytes, {} messages{})",
         report.path.display(),
         report.segment,
@@ -89,7 +94,8 @@ fn run() -> anyhow::Result<()> {
         }
     );
     for (topic, t) in &report.topics {
-        println!(
+        let _ = writeln!(
+            out,
             "  {topic}: {} messages, {} gaps ({} missing), {} duplicates dropped",
             t.messages, t.gaps, t.missing, t.duplicates
         );

@@ -64,7 +64,7 @@ fn run() -> anyhow::Result<()> {
     s.iox_prefix = a.stage.iox_prefix;
     s.no_truth = a.no_truth;
     let r = echoloc_replay::run(&s)?;
-    println!(
+    echoloc_cli::say!(
         "replay: {} sensor frames and {} truth messages in {:.2} s{}",
         r.sensors,
         r.truth,

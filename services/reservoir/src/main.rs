@@ -90,14 +90,14 @@ fn run() -> anyhow::Result<()> {
         });
     }
     let r = service::run(&s)?;
-    println!(
+    echoloc_cli::say!(
         "reservoir: {} downsampled frames ({} gaps, {} missing), {} predictions, {} reloads ({} refused)",
         r.input.received, r.input.gaps, r.input.missing, r.predictions, r.reloads, r.refused_reloads
     );
-    println!("reservoir: step + readout {}; publish {}", r.step, r.send);
+    echoloc_cli::say!("reservoir: step + readout {}; publish {}", r.step, r.send);
     if s.learn.is_some() {
         let l = r.learned;
-        println!(
+        echoloc_cli::say!(
             "reservoir: learned {} blocks ({} right before learning them{}), {} predicted blocks never learned, {} late, {} partly labelled, {} queue full; {} teaching messages ({} gaps, {} missing), {} + {} refused; update {}; {} snapshots, {} failed",
             l.taught,
             l.right,

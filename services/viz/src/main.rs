@@ -61,11 +61,14 @@ fn run() -> anyhow::Result<()> {
     };
     let report = echoloc_viz::run(&settings, |port| {
         // One line on stdout for whoever started it (tests, scripts) to find the port.
-        println!("viz: listening on ws://{}:{port}", settings.host);
+        echoloc_cli::say!("viz: listening on ws://{}:{port}", settings.host);
     })?;
-    eprintln!(
+    echoloc_cli::say!(
         "viz: relayed {} bus messages, {} maps, {} prediction highlights; at most {} clients",
-        report.relayed, report.scenes, report.highlights, report.max_clients
+        report.relayed,
+        report.scenes,
+        report.highlights,
+        report.max_clients
     );
     Ok(())
 }

@@ -115,7 +115,7 @@ fn run() -> anyhow::Result<()> {
                 name: echoloc_schemas::progress::service_name("zenoh-export"),
             };
             let r = export::run(&settings)?;
-            println!(
+            echoloc_cli::say!(
                 "zenoh-bridge export {}: sensors {}, truth {}, {} unacknowledged",
                 settings.common.robot_id,
                 counts(&r.sensors),
@@ -136,7 +136,7 @@ fn run() -> anyhow::Result<()> {
                 truth: !no_truth,
             };
             let r = import::run(&settings)?;
-            println!(
+            echoloc_cli::say!(
                 "zenoh-bridge import {}: sensors {}, truth {}, {} dropped by the queue",
                 settings.common.robot_id,
                 counts(&r.sensors),
