@@ -13,7 +13,8 @@ echoloc_msgs/msg/SensorFrame
 uint64 seq, uint64 stamp_ns, uint32 num_ranges, uint32 num_actuators, float32[36] value, little
 endian) and prints one JSON line per sample: seq, stamp_ns, the counts, the values, and the
 attachment (the stream id) in hex. Exits 0 after COUNT samples, 1 if SECONDS pass first or a
-sample is not that layout.
+sample is not that layout. A sample on a key with `/prediction/` in it is decoded as
+echoloc_msgs/msg/Prediction (schemas/echoloc_msgs/msg/Prediction.msg) instead.
 """
 import json
 import struct
@@ -23,6 +24,9 @@ import time
 import zenoh
 
 LAYOUT = struct.Struct("<4sQQII36f")
+# echoloc_msgs/msg/Prediction: seq, frame_seq, stamp_ns (uint64), task, num_classes (uint32),
+# winner (int32), frames_covered (uint32), updates (uint64), float32[64] scores.
+PREDICTION = struct.Struct("<4sQQQIIiIQ64f")
 
 
 def main():
@@ -55,9 +59,25 @@ def main():
         if sample is None:
             time.sleep(0.001)
             continue
+        data = sample.payload.to_bytes()
+        attachment = sample.attachment.to_bytes().hex() if sample.attachment is not None else None
+        if "/prediction/" in str(sample.key_expr):
+            if len(data) != PREDICTION.size:
+                print(f"a prediction of {len(data)} bytes, expected {PREDICTION.size}", file=sys.stderr)
+                return 1
+            (header, seq, frame_seq, stamp, task, classes, winner, covered, updates,
+             *scores) = PREDICTION.unpack(data)
+            if header != b"\x00\x01\x00\x00":
+                print(f"encapsulation header {header.hex()}, expected 00010000", file=sys.stderr)
+                return 1
+            print(json.dumps({"seq": seq, "frame_seq": frame_seq, "stamp_ns": stamp,
+                              "task": task, "num_classes": classes, "winner": winner,
+                              "frames_covered": covered, "updates": updates,
+                              "scores": scores, "attachment": attachment}), flush=True)
+            got += 1
+            continue
         if not str(sample.key_expr).endswith("/sensors"):
             continue
-        data = sample.payload.to_bytes()
         if len(data) != LAYOUT.size:
             print(f"a sample of {len(data)} bytes, expected {LAYOUT.size}", file=sys.stderr)
             return 1
@@ -65,7 +85,6 @@ def main():
         if header != b"\x00\x01\x00\x00":
             print(f"encapsulation header {header.hex()}, expected 00010000", file=sys.stderr)
             return 1
-        attachment = sample.attachment.to_bytes().hex() if sample.attachment is not None else None
         print(json.dumps({"seq": seq, "stamp_ns": stamp, "num_ranges": ranges,
                           "num_actuators": actuators, "value": values,
                           "attachment": attachment}), flush=True)

@@ -589,8 +589,10 @@ impl Progress {
         while !note.is_char_boundary(n) {
             n -= 1;
         }
+        // Odd while written, even once whole, whatever a predecessor killed mid-write left.
         let generation = self.map.word(NOTE);
-        generation.fetch_add(1, Ordering::AcqRel);
+        let odd = generation.load(Ordering::Acquire) | 1;
+        generation.store(odd, Ordering::Release);
         for (k, chunk) in note.as_bytes()[..n].chunks(8).enumerate() {
             let mut word = [0u8; 8];
             word[..chunk.len()].copy_from_slice(chunk);
@@ -599,7 +601,7 @@ impl Progress {
                 .store(u64::from_le_bytes(word), Ordering::Release);
         }
         self.map.word(NOTE + 8).store(n as u64, Ordering::Release);
-        generation.fetch_add(1, Ordering::AcqRel);
+        generation.store(odd + 1, Ordering::Release);
     }
 
     /// Says the stage is alive (for stages idle between messages).

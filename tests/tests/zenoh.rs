@@ -345,6 +345,14 @@ fn a_killed_exporter_or_importer_is_replaced_and_nothing_is_lost() {
     stop(&mut import);
     stop(&mut recorder_b);
     stop(&mut recorder_a);
+    // The restarted exporter was the same stream's, followed, not a claim on the robot id.
+    let counters = progress(&b, "zenoh-import").unwrap().counters;
+    assert!(
+        !counters
+            .iter()
+            .any(|(name, n)| name == "refused exporters" && *n > 0),
+        "{counters:?}"
+    );
     // Every frame and truth on B once, as A recorded them.
     let (frames_a, truth_a) = frames_of(&out_a);
     let (frames_b, truth_b) = frames_of(&out_b);
@@ -1057,4 +1065,120 @@ fn a_bridge_beyond_loopback_takes_only_authenticated_peers() {
     );
     assert!(viewer.wait(LONG).success(), "{}", viewer.stderr());
     assert_eq!(viewer.stdout().lines().count(), 200);
+}
+
+#[test]
+fn predictions_reach_a_third_machine_as_the_reservoir_made_them() {
+    let dir = tempfile::tempdir().unwrap();
+    let (model, _) = model(dir.path());
+    let (a, b, c) = (
+        Prefix::new("zenoh_pred_a"),
+        Prefix::new("zenoh_pred_b"),
+        Prefix::new("zenoh_pred_c"),
+    );
+    // B: the inference and a recorder; its predictions' exporter, which C's importer reaches.
+    let out_b = dir.path().join("b.mcap");
+    let mut recorder_b = start_recorder(&b, &out_b, &[]);
+    let mut reservoir = stage(
+        &b,
+        "reservoir",
+        &["--model", model.to_str().unwrap(), "--min-subscribers", "2"],
+    );
+    let mut downsampler = stage(
+        &b,
+        "downsampler",
+        &["--d-t", "10", "--min-subscribers", "2"],
+    );
+    let mut export_p = bridge(
+        &b,
+        "export",
+        "pred-1",
+        &["--listen", ANY_PORT],
+        &["--prediction", "locations"],
+    );
+    let ep_b = listening(&mut export_p);
+    // C: a dashboard's machine: the predictions' importer and a recorder.
+    let out_c = dir.path().join("c.mcap");
+    let mut recorder_c = start_recorder(&c, &out_c, &[]);
+    let mut import_p = bridge(
+        &c,
+        "import",
+        "pred-1",
+        &["--connect", &ep_b],
+        &["--prediction", "locations", "--min-subscribers", "1"],
+    );
+    // An independent client of the predictions' key, there before the first.
+    let python = {
+        let (st, so, se) = run(Command::new(root().join("deploy/pyenv")), LONG);
+        assert!(st.success(), "{se}");
+        so.trim().to_string()
+    };
+    let mut client_cmd = Command::new(python);
+    client_cmd.arg(root().join("tests/zenoh_client.py")).args([
+        &ep_b,
+        "echoloc/pred-1/prediction/*",
+        "300",
+        "150",
+    ]);
+    let mut client = Proc::spawn(client_cmd);
+    client.wait_for("ready", Duration::from_secs(60));
+    // A: the robot, and its raw stream to B.
+    let mut export = bridge(&a, "export", "pred-1", &["--listen", ANY_PORT], &[]);
+    let ep_a = listening(&mut export);
+    let mut import = bridge(
+        &b,
+        "import",
+        "pred-1",
+        &["--connect", &ep_a],
+        &["--min-subscribers", "2"],
+    );
+    let (status, _, stderr) = run(lossless_sim(&a, 3000, 11, 1), LONG);
+    assert!(status.success(), "{stderr}");
+    stop(&mut export);
+    stop(&mut import);
+    stop(&mut downsampler);
+    stop(&mut reservoir);
+    let exported = stop(&mut export_p);
+    assert!(
+        exported
+            .contains("locations 300 messages (0 gaps, 0 missing, 0 refused); 0 unacknowledged"),
+        "{exported}"
+    );
+    let imported = stop(&mut import_p);
+    assert!(
+        imported.contains("locations 300 messages (0 gaps, 0 missing, 0 refused)"),
+        "{imported}"
+    );
+    stop(&mut recorder_b);
+    stop(&mut recorder_c);
+    // C recorded B's predictions, bit for bit, with B's stream identity.
+    let read = |p: &Path| {
+        Recording::open(p)
+            .unwrap()
+            .read(&topic::prediction(echoloc_schemas::Task::Locations))
+            .unwrap()
+    };
+    let (on_b, on_c) = (read(&out_b), read(&out_c));
+    assert_eq!(on_b.len(), 300);
+    assert_eq!(on_c, on_b);
+    // The independent client decoded the same predictions from the same bytes.
+    assert!(client.wait(LONG).success(), "{}", client.stderr());
+    let decoded: Vec<serde_json::Value> = client
+        .stdout()
+        .lines()
+        .filter_map(|l| serde_json::from_str(l).ok())
+        .collect();
+    assert_eq!(decoded.len(), 300);
+    for (v, p) in decoded.iter().zip(&on_b) {
+        assert_eq!(v["seq"].as_u64(), Some(p.seq));
+        assert_eq!(v["frame_seq"].as_u64(), Some(p.frame_seq));
+        assert_eq!(v["winner"].as_i64(), Some(i64::from(p.winner)));
+        let scores: Vec<f32> = v["scores"]
+            .as_array()
+            .unwrap()
+            .iter()
+            .map(|x| x.as_f64().unwrap() as f32)
+            .collect();
+        assert_eq!(scores, p.scores.to_vec(), "seq {}", p.seq);
+    }
 }

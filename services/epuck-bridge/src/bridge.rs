@@ -159,8 +159,8 @@ pub struct Report {
     pub refused_commands: u64,
     /// Answers whose encoders moved further than the wheels can turn (not published).
     pub implausible_speeds: u64,
-    /// Frames published with a wheel speed at its bound, measured beyond it by less than the
-    /// answers' timing explains ([`TIMING_MARGIN`]).
+    /// Frames published with a wheel speed at its bound, measured beyond it by no more than
+    /// the answers' timing explains (see [`Framer`]).
     pub clamped_speeds: u64,
     /// What the links skipped, summed over connections.
     pub link: LinkStats,
@@ -216,28 +216,42 @@ pub enum Framed {
 
 /// Turns the robot's answers into frames: calibration and encoder differences.
 ///
-/// A wheel's speed is its encoder's change over the time between two answers' arrivals. That
-/// time is not quite the time the encoders counted over: an answer delayed on Wi-Fi makes its
-/// interval look long and the next one short, and whole steps round. So a speed up to
-/// [`TIMING_MARGIN`] times the wheel's bound (the robot description's), plus one step, is
-/// taken as the wheel at most at its bound, published at the bound and counted
-/// ([`Framer::clamped`]); beyond that, the encoders moved further than the wheel can turn (an
-/// encoder glitch, a corrupt or crafted packet): no reading ([`Framed::Implausible`]).
+/// A wheel's speed is its encoder's change between two answers over the time between them.
+/// The robot reads its encoders at some moment between a request's sending and its answer's
+/// arrival, which Wi-Fi delays by varying amounts: the time the encoders counted over lies
+/// between the first exchange's answer and the second's request, and the first's request and
+/// the second's answer. The published speed takes the middle of each exchange; a change of
+/// more steps than the wheel's bound (the robot description's) turns in the longest interval
+/// the timing allows, plus one step of counting, is no reading: the encoders moved further
+/// than the wheel can turn (an encoder glitch, a corrupt or crafted packet:
+/// [`Framed::Implausible`]). A change within that, whose speed over the middle interval is
+/// beyond the bound, is the answers' timing: published at the bound and counted
+/// ([`Framer::clamped`]).
 #[derive(Debug)]
 pub struct Framer {
     calibration: Calibration,
     /// The robot description's two wheels: their actuators' names and bounds, rad/s.
     wheels: [Actuator; 2],
-    previous: Option<([i16; 2], Instant)>,
-    /// Frames whose speed was beyond a wheel's bound within the timing margin, published at
-    /// the bound.
+    previous: Option<([i16; 2], Exchange)>,
+    /// Frames with a speed beyond a wheel's bound that the answers' timing explains,
+    /// published at the bound.
     pub clamped: u64,
 }
 
-/// How far beyond a wheel's bound the speed of two answers' arrivals may be and still be the
-/// timing of the answers rather than the encoders (see [`Framer`]): an interval that looks
-/// two-thirds as long as the encoders counted over, a Wi-Fi delay of a third of a period.
-pub const TIMING_MARGIN: f64 = 1.5;
+/// When one exchange with the robot happened: the request sent, its answer received.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct Exchange {
+    /// The request went out.
+    pub asked: Instant,
+    /// Its answer came in.
+    pub answered: Instant,
+}
+
+impl Exchange {
+    fn middle(&self) -> Instant {
+        self.asked + self.answered.saturating_duration_since(self.asked) / 2
+    }
+}
 
 impl Framer {
     /// A framer for one e-puck2 of description `robot` (its first two actuators are the left
@@ -257,23 +271,25 @@ impl Framer {
         self.previous = None;
     }
 
-    /// The frame of `reading`, received at `at`, for slot `seq`.
-    pub fn frame(&mut self, seq: u64, stamp_ns: u64, reading: &Reading, at: Instant) -> Framed {
+    /// The frame of `reading`, the answer of exchange `at`, for slot `seq`.
+    pub fn frame(&mut self, seq: u64, stamp_ns: u64, reading: &Reading, at: Exchange) -> Framed {
         let Some((steps, then)) = self.previous.replace((reading.steps, at)) else {
             return Framed::Priming;
         };
-        let dt = at.duration_since(then).as_secs_f64();
-        if dt <= 0.0 {
+        let dt = at.middle().duration_since(then.middle()).as_secs_f64();
+        let longest = at.answered.duration_since(then.asked).as_secs_f64();
+        if dt <= 0.0 || longest <= 0.0 {
             return Framed::Priming;
         }
         let mut speeds = [0f32; 2];
         let mut clamped = false;
         for (i, wheel) in self.wheels.iter().enumerate() {
-            let speed = rad_per_s(reading.steps[i].wrapping_sub(steps[i]) as f64 / dt);
-            let rounding = rad_per_s(1.0 / dt);
-            if speed < TIMING_MARGIN * wheel.min - rounding
-                || speed > TIMING_MARGIN * wheel.max + rounding
-            {
+            let moved = reading.steps[i].wrapping_sub(steps[i]) as f64;
+            // The steps the wheel turns at most in the longest interval, and one of counting.
+            let most =
+                crate::protocol::steps_per_s_exact(wheel.max.max(-wheel.min)) * longest + 1.0;
+            let speed = rad_per_s(moved / dt);
+            if moved.abs() > most {
                 return Framed::Implausible {
                     wheel: wheel.name.clone(),
                     speed,
@@ -423,10 +439,12 @@ pub fn run(s: &Settings) -> Result<Report, BridgeError> {
         }
         if let Some(l) = link.as_mut() {
             // Leave a little of the period for publishing and pacing.
+            let asked = Instant::now();
             match l.exchange(command.0, command.1, s.period.mul_f64(0.9)) {
                 Ok(reading) => {
-                    let at = Instant::now();
-                    last_answer = at;
+                    let answered = Instant::now();
+                    last_answer = answered;
+                    let at = Exchange { asked, answered };
                     match framer.frame(slot, unix_ns(), &reading, at) {
                         Framed::Frame(frame) => {
                             if !out.publish(&frame, &[], &[])? {
@@ -516,13 +534,21 @@ mod tests {
         }
     }
 
+    /// An exchange asked at `ms` and answered `rtt` ms later.
+    fn ex(t0: Instant, ms: u64, rtt: u64) -> Exchange {
+        Exchange {
+            asked: t0 + Duration::from_millis(ms),
+            answered: t0 + Duration::from_millis(ms + rtt),
+        }
+    }
+
     #[test]
     fn the_first_answer_primes_and_the_next_give_encoder_speeds() {
         let mut f = framer();
         let t0 = Instant::now();
         let r = reading;
-        assert_eq!(f.frame(0, 1, &r([0, 0]), t0), Framed::Priming);
-        let fr = frame(f.frame(1, 2, &r([90, -50]), t0 + Duration::from_millis(100)));
+        assert_eq!(f.frame(0, 1, &r([0, 0]), ex(t0, 0, 2)), Framed::Priming);
+        let fr = frame(f.frame(1, 2, &r([90, -50]), ex(t0, 100, 2)));
         assert_eq!((fr.seq, fr.stamp_ns), (1, 2));
         // 90 steps in 0.1 s = 900 steps/s = 0.9 · 2π rad/s
         assert!((fr.actuators()[0] as f64 - 0.9 * std::f64::consts::TAU).abs() < 1e-4);
@@ -532,21 +558,11 @@ mod tests {
         assert_eq!(fr.ranges()[2], 0.0);
         f.reset();
         assert_eq!(
-            f.frame(
-                3,
-                4,
-                &r([i16::MAX - 10, 0]),
-                t0 + Duration::from_millis(300)
-            ),
+            f.frame(3, 4, &r([i16::MAX - 10, 0]), ex(t0, 300, 2)),
             Framed::Priming
         );
         // The counters wrap around: 31 steps forward in 0.1 s.
-        let w = frame(f.frame(
-            4,
-            5,
-            &r([i16::MIN + 20, 0]),
-            t0 + Duration::from_millis(400),
-        ));
+        let w = frame(f.frame(4, 5, &r([i16::MIN + 20, 0]), ex(t0, 400, 2)));
         assert!((w.actuators()[0] as f64 - 0.31 * std::f64::consts::TAU).abs() < 1e-4);
     }
 
@@ -554,10 +570,12 @@ mod tests {
     fn encoders_that_move_further_than_a_wheel_turns_give_no_reading() {
         let mut f = framer();
         let t0 = Instant::now();
-        let at = |ms: u64| t0 + Duration::from_millis(ms);
-        assert_eq!(f.frame(0, 1, &reading([0, 0]), at(0)), Framed::Priming);
+        assert_eq!(
+            f.frame(0, 1, &reading([0, 0]), ex(t0, 0, 2)),
+            Framed::Priming
+        );
         // A jump of 16,000 steps in 64 ms (1,571 rad/s): a glitch or a crafted packet.
-        match f.frame(1, 2, &reading([16_000, 0]), at(64)) {
+        match f.frame(1, 2, &reading([16_000, 0]), ex(t0, 64, 2)) {
             Framed::Implausible { wheel, speed, max } => {
                 assert_eq!(wheel, "wheel_left");
                 assert!((speed - 1570.8).abs() < 0.1, "{speed}");
@@ -567,18 +585,24 @@ mod tests {
         }
         // And back: the right wheel backwards as far.
         assert!(matches!(
-            f.frame(2, 3, &reading([16_064, -16_000]), at(128)),
+            f.frame(2, 3, &reading([16_064, -16_000]), ex(t0, 128, 2)),
             Framed::Implausible { ref wheel, .. } if wheel == "wheel_right"
         ));
-        // The fastest the wheel turns (6.28 rad/s: 64 steps in 64 ms) over an interval that
-        // looks shorter than the encoders counted over: 96 steps in 64 ms (1.5 times) is the
-        // wheel at its bound, published so and counted; 98 is beyond the margin.
+        // The fastest the wheel turns is 6.28 rad/s (64 steps in 64 ms). An answer that came
+        // 40 ms late, then one on time: 64 steps in 64 ms of encoder counting look like 64
+        // steps over a middle interval of 44 ms, 9.1 rad/s: the timing, published at the bound
+        // and counted. 90 steps are more than the longest interval (66 ms) allows.
         let bound = echoloc_schemas::robot::EPUCK_MAX_WHEEL_SPEED as f32;
-        let fr = frame(f.frame(3, 4, &reading([16_064 + 96, -16_096]), at(192)));
+        let late = ex(t0, 192, 42);
+        assert!(matches!(
+            f.frame(3, 4, &reading([16_064, -16_000]), late),
+            Framed::Frame(_)
+        ));
+        let fr = frame(f.frame(4, 5, &reading([16_064 + 64, -16_064]), ex(t0, 256, 2)));
         assert_eq!(fr.actuators(), &[bound, -bound]);
         assert_eq!(f.clamped, 1);
         assert!(matches!(
-            f.frame(4, 5, &reading([16_160 + 98, -16_096]), at(256)),
+            f.frame(5, 6, &reading([16_128 + 90, -16_064]), ex(t0, 320, 2)),
             Framed::Implausible { .. }
         ));
         assert_eq!(f.clamped, 1);

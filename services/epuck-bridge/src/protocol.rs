@@ -55,6 +55,11 @@ pub fn rad_per_s(steps_per_s: f64) -> f64 {
     steps_per_s * std::f64::consts::TAU / STEPS_PER_REV
 }
 
+/// Wheel speed in steps/s of `rad_s`, unrounded and unclamped.
+pub fn steps_per_s_exact(rad_s: f64) -> f64 {
+    rad_s * STEPS_PER_REV / std::f64::consts::TAU
+}
+
 /// Wheel speed in steps/s (rounded, clamped to ±1000) of `rad_s`.
 pub fn steps_per_s(rad_s: f64) -> i16 {
     let s = (rad_s * STEPS_PER_REV / std::f64::consts::TAU).round();

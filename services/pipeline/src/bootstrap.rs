@@ -131,30 +131,43 @@ const STOP_SIGNALS: [nix::sys::signal::Signal; 3] = [
 ];
 
 /// While it lives, SIGTERM, SIGINT and SIGHUP set [`INTERRUPTED`] instead of ending `up`, so
-/// that `up` can stop its step first; dropped, they end `up` again as by default.
-struct CatchStop;
+/// that `up` can stop its step first; dropped, each has its previous handling again. A signal
+/// `up` was started ignoring (`nohup`) stays ignored.
+struct CatchStop {
+    previous: Vec<(nix::sys::signal::Signal, nix::sys::signal::SigAction)>,
+}
 
 impl CatchStop {
     fn new() -> CatchStop {
+        use nix::sys::signal::{sigaction, SaFlags, SigAction, SigHandler, SigSet};
         INTERRUPTED.store(false, Ordering::SeqCst);
-        set_stop_handler(nix::sys::signal::SigHandler::Handler(interrupted));
-        CatchStop
+        let ours = SigAction::new(
+            SigHandler::Handler(interrupted),
+            SaFlags::SA_RESTART,
+            SigSet::empty(),
+        );
+        let mut previous = Vec::new();
+        for s in STOP_SIGNALS {
+            // SAFETY: the handler only stores to an atomic, which is async-signal-safe.
+            match unsafe { sigaction(s, &ours) } {
+                Ok(old) if old.handler() == SigHandler::SigIgn => {
+                    // SAFETY: puts back the disposition just read (SIG_IGN).
+                    let _ = unsafe { sigaction(s, &old) };
+                }
+                Ok(old) => previous.push((s, old)),
+                Err(e) => eprintln!("pipeline: warning: cannot set the handling of {s}: {e}"),
+            }
+        }
+        CatchStop { previous }
     }
 }
 
 impl Drop for CatchStop {
     fn drop(&mut self) {
-        set_stop_handler(nix::sys::signal::SigHandler::SigDfl);
-    }
-}
-
-fn set_stop_handler(handler: nix::sys::signal::SigHandler) {
-    use nix::sys::signal::{sigaction, SaFlags, SigAction, SigSet};
-    let action = SigAction::new(handler, SaFlags::SA_RESTART, SigSet::empty());
-    for s in STOP_SIGNALS {
-        // SAFETY: the handler only stores to an atomic (async-signal-safe), or is SIG_DFL.
-        if let Err(e) = unsafe { sigaction(s, &action) } {
-            eprintln!("pipeline: warning: cannot set the handling of {s}: {e}");
+        for (s, old) in &self.previous {
+            // SAFETY: restores the disposition `up` had before (SIG_DFL, or a handler of its
+            // own that was installed soundly).
+            let _ = unsafe { nix::sys::signal::sigaction(*s, old) };
         }
     }
 }
@@ -193,10 +206,11 @@ fn step(recorder: &mut Recorder, what: &str, cmd: &mut Command) -> Result<(), Pi
     let group = nix::unistd::Pid::from_raw(child.id() as i32);
     loop {
         match child.try_wait() {
-            Ok(Some(status)) if status.success() => return Ok(()),
+            // Asked to stop as it ended: the step is done, the bootstrap is not to go on.
             Ok(Some(_)) if INTERRUPTED.load(Ordering::SeqCst) => {
                 return Err(interrupted_error(what));
             }
+            Ok(Some(status)) if status.success() => return Ok(()),
             Ok(Some(status)) => {
                 return Err(PipelineError::Run(format!("{what} failed ({status})")))
             }
@@ -299,9 +313,10 @@ fn train_step(
     Ok(())
 }
 
-/// Checks that the bootstrap's recording at `rec` is whole and holds at least `frames` frames
-/// and their truth: the data the `[bootstrap]` settings were chosen for.
-pub fn check_recording(rec: &Path, frames: u64) -> Result<(), PipelineError> {
+/// Checks that the bootstrap's recording at `rec` is whole, of `world` (by name or path: its
+/// files), and holds at least `frames` frames and their truth: the data the `[bootstrap]`
+/// settings were chosen for.
+pub fn check_recording(rec: &Path, frames: u64, world: &str) -> Result<(), PipelineError> {
     let bad = |message: String| PipelineError::Run(format!("{}: {message}", rec.display()));
     let r = Recording::open(rec).map_err(|e| bad(e.to_string()))?;
     let counts = r.topics().map_err(|e| bad(e.to_string()))?;
@@ -314,6 +329,23 @@ pub fn check_recording(rec: &Path, frames: u64) -> Result<(), PipelineError> {
     if !r.is_complete() {
         return Err(bad(format!(
             "not a finished recording (cut short: {sensors} frames readable); {again}"
+        )));
+    }
+    let wanted = echoloc_world::identity::WorldId::of_reference(world);
+    let recorded = r
+        .run_info()
+        .ok()
+        .and_then(|i| i.get("world").cloned())
+        .map(|w| echoloc_world::identity::WorldId::of_reference(&w));
+    if let Some(recorded) = recorded.filter(|r| !r.same_world(&wanted)) {
+        return Err(bad(format!(
+            "recorded in world '{}', and [bootstrap] is for world '{world}'{}; {again}",
+            recorded.name,
+            if recorded.name == wanted.name {
+                " (the same name, other files)"
+            } else {
+                ""
+            }
         )));
     }
     if sensors < frames || truth < frames {
@@ -369,7 +401,7 @@ pub fn run(c: &Config, bin_dir: &Path) -> Result<(), PipelineError> {
             &mut cmd,
         )?;
     }
-    check_recording(&rec, b.frames)?;
+    check_recording(&rec, b.frames, &b.world)?;
     for r in missing {
         train_step(
             &mut recorder,
@@ -380,6 +412,10 @@ pub fn run(c: &Config, bin_dir: &Path) -> Result<(), PipelineError> {
             &c.resolve(r.model),
             b.reservoirs,
         )?;
+    }
+    // A stop asked for as the last step ended: the run does not start.
+    if INTERRUPTED.load(Ordering::SeqCst) {
+        return Err(interrupted_error("the bootstrap"));
     }
     Ok(())
 }

@@ -23,9 +23,11 @@ pub enum Bin {
     Monitor,
     /// Serves the run to Foxglove (an observer, like the monitor).
     Viz,
-    /// `zenoh-bridge export`: the run's sensors and truth onto Zenoh (a consumer of both).
+    /// `zenoh-bridge export`: the run's sensors and truth onto Zenoh (a consumer of both), or
+    /// with `--prediction TASK` its predictions.
     ZenohExport,
-    /// `zenoh-bridge import`: a remote robot's sensors and truth, as this run's source.
+    /// `zenoh-bridge import`: a remote robot's sensors and truth, as this run's source, or with
+    /// `--prediction TASK` its predictions.
     ZenohImport,
 }
 

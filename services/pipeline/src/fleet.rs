@@ -91,7 +91,9 @@ pub fn running(c: &Config) -> bool {
 }
 
 /// The runs of fleet file `fleet` that its record knows and the file (`current`, its runs
-/// now) no longer lists, and that still run, made as they were made.
+/// now) no longer lists, and that still run, made as they were made. With `current` one
+/// robot's runs (`up --robot`), the other robots' count as not listed: they are kept if they
+/// run.
 pub fn removed_runs(
     root: &Path,
     fleet: &Path,
@@ -113,15 +115,22 @@ pub fn removed_runs(
             filled: String::new(),
             removed: true,
         };
-        let c = Config::removed_member(&r.template, root, &r.filled, member)?;
-        if running(&c) {
-            out.push(c);
+        // One that cannot be made again (a record of another version) is said, and the
+        // others go on being found.
+        match Config::removed_member(&r.template, root, &r.filled, member) {
+            Ok(c) if running(&c) => out.push(c),
+            Ok(_) => {}
+            Err(e) => eprintln!(
+                "pipeline: warning: {}: a run the fleet's record keeps cannot be read: {e}",
+                record_path(root, fleet).display()
+            ),
         }
     }
     Ok(out)
 }
 
-/// `up`'s part: the record is the fleet's runs `started` (and any it knew that still runs).
+/// `up`'s part: the record is the fleet's runs `started` (all of them, or one robot's), and any
+/// other it knew that still runs.
 pub fn record_started(root: &Path, fleet: &Path, started: &[Config]) -> Result<(), PipelineError> {
     let mut record = FleetRecord {
         runs: started.iter().filter_map(recorded).collect(),

@@ -30,8 +30,28 @@ pub struct Graph {
     pub names: Vec<String>,
 }
 
-/// A robot's raw stream as a service carries it: sensors, and truth unless `--no-truth`.
+/// What a Zenoh bridge service carries: the prediction topics of its `--prediction` tasks, or
+/// a robot's raw stream: sensors, and truth unless `--no-truth` (also what a simulator or
+/// replay publishes).
 fn raw_stream(s: &crate::config::Service) -> Vec<String> {
+    let predictions: Vec<String> = s
+        .args
+        .iter()
+        .enumerate()
+        .filter(|(_, a)| *a == "--prediction")
+        .filter_map(|(i, _)| s.args.get(i + 1))
+        .map(String::as_str)
+        .chain(
+            s.args
+                .iter()
+                .filter_map(|a| a.strip_prefix("--prediction=")),
+        )
+        .filter_map(|t| t.parse::<Task>().ok())
+        .map(|t| topic::prediction(t).name().to_string())
+        .collect();
+    if !predictions.is_empty() {
+        return predictions;
+    }
     if s.has("--no-truth") {
         vec![topic::sensors().name().into()]
     } else {
@@ -209,6 +229,10 @@ impl Graph {
                 a.push("--min-truth-subscribers".into());
                 a.push(n(topic::truth().name()));
                 a
+            }
+            Bin::ZenohImport if node.outputs[0] != topic::sensors().name() => {
+                // Predictions: each task's topic has the same consumers (a recorder, …).
+                vec!["--min-subscribers".into(), n(&node.outputs[0])]
             }
             Bin::ZenohImport => {
                 let mut a = vec!["--min-subscribers".into(), n(topic::sensors().name())];

@@ -156,6 +156,12 @@ pub fn training_recordings(
         if p.extension().and_then(|x| x.to_str()) != Some("mcap") {
             continue;
         }
+        // A recording `deploy/record` did not finish (interrupted: not the run it was for).
+        if p.file_name()
+            .is_some_and(|n| n.to_string_lossy().contains(".partial."))
+        {
+            continue;
+        }
         let Ok(rec) = Recording::open(&p) else {
             tracing::warn!(path = %p.display(), "not a readable recording: skipped");
             continue;

@@ -398,11 +398,16 @@ fn run() -> anyhow::Result<()> {
             // A fleet's `up` fills in what is not running (a run whose supervisor died is
             // adopted), starts anew the runs that need it, and leaves the others.
             let mut kept = Vec::new();
-            if fleet && robot.is_none() {
+            if fleet {
                 // The fleet's record first: whatever happens next, `status` and `down` find
                 // every run this `up` may start.
                 let path = config_path(&root, config);
-                for c in echoloc_pipeline::fleet::removed_runs(&root, &path, &all)? {
+                let others = if robot.is_none() {
+                    echoloc_pipeline::fleet::removed_runs(&root, &path, &all)?
+                } else {
+                    Vec::new()
+                };
+                for c in others {
                     println!(
                         "pipeline {}: still running; `down {}` stops it",
                         run_name(&c),
@@ -724,7 +729,9 @@ fn fleet_code(codes: &[i32]) -> i32 {
     }
 }
 
-/// Every check that can fail before anything starts: the binaries exist.
+/// Every check that can fail before anything starts: the binaries exist, and a Zenoh bridge's
+/// authentication (`--auth`) is there (it is made on one machine and copied to the other, so
+/// a fresh clone has none).
 fn preflight(c: &Config, bin_dir: &Path) -> anyhow::Result<()> {
     for s in &c.services {
         let bin = bin_dir.join(s.bin.file_name());
@@ -734,6 +741,20 @@ fn preflight(c: &Config, bin_dir: &Path) -> anyhow::Result<()> {
             s.name,
             bin.display()
         );
+        if let Some(auth) = s.arg("--auth") {
+            let path = c.resolve(Path::new(auth));
+            anyhow::ensure!(
+                path.is_file(),
+                "service '{}': --auth {}: no such file: `deploy/zenoh-auth {}` makes the \
+                 pair of a link (exporter.toml, importer.toml), and the folder goes to the \
+                 other machine too",
+                s.name,
+                path.display(),
+                Path::new(auth)
+                    .parent()
+                    .map_or(".".into(), |d| d.display().to_string())
+            );
+        }
     }
     Ok(())
 }

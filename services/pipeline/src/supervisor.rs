@@ -213,8 +213,6 @@ fn keep_state(c: &Config, s: &State, failing: &mut Option<String>) {
         Ok(()) => {
             if failing.take().is_some() {
                 tracing::info!("the state is written again");
-                let _ = std::fs::remove_file(state_copy_path(c));
-                let _ = std::fs::remove_file(state_error_path(c));
             }
         }
         Err(e) => {
@@ -234,12 +232,23 @@ fn keep_state(c: &Config, s: &State, failing: &mut Option<String>) {
     }
 }
 
+/// Writes the state file; once it is written, a copy in shared memory (this supervisor's
+/// or a dead predecessor's, see [`keep_state`]) is stale and goes.
 fn write_state(c: &Config, s: &State) -> Result<(), PipelineError> {
     let p = state_path(c);
     let tmp = p.with_extension("json.tmp");
     let text = serde_json::to_string_pretty(s).expect("state serialises");
     std::fs::write(&tmp, text).map_err(io(&tmp))?;
-    std::fs::rename(&tmp, &p).map_err(io(&p))
+    std::fs::rename(&tmp, &p).map_err(io(&p))?;
+    for stale in [state_copy_path(c), state_error_path(c)] {
+        match std::fs::remove_file(stale) {
+            Err(e) if e.kind() != std::io::ErrorKind::NotFound => {
+                tracing::warn!("a stale copy of the state stays: {e}")
+            }
+            _ => {}
+        }
+    }
+    Ok(())
 }
 
 /// The start time of process `pid` (clock ticks since boot), if it runs and is not a zombie.
@@ -400,8 +409,10 @@ fn spawn(
         .open(&log_path)
         .map_err(io(&log_path))?;
     {
+        // Best effort: on a full disk the marker is lost and the service starts anyway (what
+        // is quoted of its log is then nothing of this start, never an earlier run's).
         use std::io::Write;
-        writeln!(log, "{}", start_marker(&s.name, time)).map_err(io(&log_path))?;
+        let _ = writeln!(log, "{}", start_marker(&s.name, time));
     }
     let err = log.try_clone().map_err(io(&log_path))?;
     let mut cmd = Command::new(&bin);

@@ -1021,11 +1021,14 @@ fn serve<S: Teaching>(settings: &Settings, teach_topic: Topic<S>) -> Result<Repo
             stamp = now;
             let on_disk = model_id(&settings.model);
             let refused = if on_disk == s.model_hash {
-                // The same bytes (a SIGHUP, a touch): the same model, and x goes on.
+                // The same bytes (a SIGHUP, a touch, the good file put back): the same model,
+                // and x goes on.
                 tracing::info!(
                     model = %settings.model.display(),
                     "the model file is the model in use: nothing to load"
                 );
+                s.record
+                    .set_note(&model_note(&settings.model, on_disk, None));
                 None
             } else {
                 match load_model(&settings.model, Some(d_t), Some((&robot, in_topic.name()))) {

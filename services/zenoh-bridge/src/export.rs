@@ -48,11 +48,11 @@ pub struct ExportReport {
 }
 
 /// One carried topic: the Zenoh publisher, the acknowledgements and what waits for them.
-struct Outgoing {
-    what: Carried,
-    publisher: zenoh::pubsub::Publisher<'static>,
-    port: PortId,
-    stream: Stream,
+pub(crate) struct Outgoing {
+    pub(crate) what: Carried,
+    pub(crate) publisher: zenoh::pubsub::Publisher<'static>,
+    pub(crate) port: PortId,
+    pub(crate) stream: Stream,
     /// `seq` + 1 of the last message the importer acknowledged (0: none).
     acked: Arc<AtomicU64>,
     /// Lossless: what was put and not yet acknowledged (seq, payload), for an importer that
@@ -63,8 +63,8 @@ struct Outgoing {
     importers: Arc<Importers>,
     joins_seen: u64,
     /// The last `seq` counted consumed (what a successor resumes after).
-    done: Option<u64>,
-    carriage: Carriage,
+    pub(crate) done: Option<u64>,
+    pub(crate) carriage: Carriage,
     /// Keeps the acknowledgement subscription declared.
     _acks: zenoh::pubsub::Subscriber<()>,
 }
@@ -89,7 +89,7 @@ pub const TWO_IMPORTERS_GRACE: Duration = Duration::from_secs(12);
 
 /// The importers of the exported robot, as their liveliness tokens say, and whose
 /// acknowledgements count.
-struct Importers {
+pub(crate) struct Importers {
     tokens: Tokens,
     joins: Arc<AtomicU64>,
     robot_id: String,
@@ -105,7 +105,7 @@ struct Importers {
 }
 
 impl Importers {
-    fn new(tokens: Tokens, robot_id: &str, lossless: bool) -> Importers {
+    pub(crate) fn new(tokens: Tokens, robot_id: &str, lossless: bool) -> Importers {
         Importers {
             joins: tokens.joins(),
             tokens,
@@ -152,14 +152,19 @@ impl Importers {
         }
     }
 
+    /// The importers there now (their sessions).
+    pub(crate) fn sessions(&self) -> Vec<String> {
+        self.tokens.now()
+    }
+
     /// Importers refused so far.
-    fn refused(&self) -> u64 {
+    pub(crate) fn refused(&self) -> u64 {
         self.refused.lock().unwrap_or_else(|e| e.into_inner()).len() as u64
     }
 
     /// An error once an importer acknowledges another stream under this robot id: the id is
     /// another exporter's, whose stream is imported, and this exporter is the newcomer.
-    fn check(&self, stream: u64) -> Result<(), BridgeError> {
+    pub(crate) fn check(&self, stream: u64) -> Result<(), BridgeError> {
         let f = self.foreign.lock().unwrap_or_else(|e| e.into_inner());
         let Some((theirs, importer)) = f.as_ref() else {
             return Ok(());
@@ -191,9 +196,74 @@ impl Importers {
 }
 
 impl Outgoing {
+    /// Declares topic `what`'s publisher and acknowledgement subscription for robot `robot_id`'s
+    /// stream `stream`, counted on `port`: lossless (`importers.lossless`) blocks on a full
+    /// link and goes out at once; live drops. Acknowledgements count as `importers` says.
+    pub(crate) fn declare(
+        session: &zenoh::Session,
+        robot_id: &str,
+        what: Carried,
+        stream: Stream,
+        importers: &Arc<Importers>,
+        port: PortId,
+    ) -> Result<Outgoing, BridgeError> {
+        let lossless = importers.lossless;
+        let k = key(robot_id, what);
+        let publisher = session
+            .declare_publisher(k.clone())
+            .congestion_control(if lossless {
+                CongestionControl::Block
+            } else {
+                CongestionControl::Drop
+            })
+            // Lossless holds few messages in flight: each goes at once, not batched.
+            .express(lossless)
+            .wait()
+            .map_err(|e| BridgeError::zenoh(format!("declaring a publisher on {k}"), e))?;
+        let acked = Arc::new(AtomicU64::new(0));
+        let ak = ack_key(robot_id, what);
+        let acks = {
+            let (acked, importers) = (acked.clone(), importers.clone());
+            session
+                .declare_subscriber(ak.clone())
+                .callback(move |sample| {
+                    let Some(ack) = Ack::decode(&sample.payload().to_bytes()) else {
+                        return;
+                    };
+                    if importers.counts(&ack, stream.id) {
+                        acked.fetch_max(ack.next, Ordering::AcqRel);
+                    }
+                })
+                .wait()
+                .map_err(|e| BridgeError::zenoh(format!("declaring {ak}"), e))?
+        };
+        Ok(Outgoing {
+            what,
+            publisher,
+            port,
+            stream,
+            acked,
+            unacked: VecDeque::new(),
+            importers: importers.clone(),
+            joins_seen: 0,
+            done: None,
+            carriage: Carriage::default(),
+            _acks: acks,
+        })
+    }
+
+    /// It resumes a predecessor that had consumed `done` last (of the same stream).
+    pub(crate) fn resuming(mut self, done: Option<u64>) -> Outgoing {
+        if let Some(d) = done {
+            self.acked.store(d + 1, Ordering::Release);
+        }
+        self.done = done;
+        self
+    }
+
     /// Puts `msg` once fewer than [`MAX_UNACKNOWLEDGED`] wait for their acknowledgement
     /// (lossless; waits at most `stall`, then fails as a stalled lossless send does).
-    fn put<T: Message>(
+    pub(crate) fn put<T: Message>(
         &mut self,
         msg: &T,
         event: SeqEvent,
@@ -263,7 +333,7 @@ impl Outgoing {
     /// Puts the unacknowledged window again once an importer has joined since the last time:
     /// a restarted importer never got what its predecessor had not published (it drops what
     /// it has).
-    fn resend_to_joined(&mut self) -> Result<(), BridgeError> {
+    pub(crate) fn resend_to_joined(&mut self) -> Result<(), BridgeError> {
         let joins = self.importers.joins.load(Ordering::Acquire);
         if joins == self.joins_seen {
             return Ok(());
@@ -284,7 +354,7 @@ impl Outgoing {
     }
 
     /// Forgets what the importer acknowledged; whether anything was.
-    fn settle(&mut self) -> bool {
+    pub(crate) fn settle(&mut self) -> bool {
         let acked = self.acked.load(Ordering::Acquire);
         let mut any = false;
         while let Some(&(seq, _)) = self.unacked.front() {
@@ -300,14 +370,14 @@ impl Outgoing {
 }
 
 /// The checkpoint: per topic, its stream id and the last `seq` counted consumed (+1; 0 none).
-fn encode(w: &mut StateWriter, out: &[&Outgoing]) {
+pub(crate) fn encode(w: &mut StateWriter, out: &[&Outgoing]) {
     w.clear();
     for o in out {
         w.u64(o.stream.id).u64(o.done.map_or(0, |s| s + 1));
     }
 }
 
-fn decode(bytes: &[u8], n: usize) -> Option<Vec<(u64, Option<u64>)>> {
+pub(crate) fn decode(bytes: &[u8], n: usize) -> Option<Vec<(u64, Option<u64>)>> {
     let mut r = StateReader::new(bytes);
     (0..n)
         .map(|_| {
@@ -416,11 +486,6 @@ pub fn run(settings: &ExportSettings) -> Result<ExportReport, BridgeError> {
         ))
         .wait()
         .map_err(|e| BridgeError::zenoh("declaring the exporter's liveliness token", e))?;
-    let congestion = if lossless {
-        CongestionControl::Block
-    } else {
-        CongestionControl::Drop
-    };
     let saved = saved
         .as_deref()
         .and_then(|b| decode(b, 1 + usize::from(settings.truth)));
@@ -433,54 +498,15 @@ pub fn run(settings: &ExportSettings) -> Result<ExportReport, BridgeError> {
     .enumerate()
     {
         let Some(stream) = stream else { continue };
-        let k = key(&c.robot_id, what);
-        let publisher = session
-            .declare_publisher(k.clone())
-            .congestion_control(congestion)
-            // Lossless holds few messages in flight: each goes at once, not batched.
-            .express(lossless)
-            .wait()
-            .map_err(|e| BridgeError::zenoh(format!("declaring a publisher on {k}"), e))?;
-        let acked = Arc::new(AtomicU64::new(0));
-        let acks = {
-            let (acked, importers) = (acked.clone(), importers.clone());
-            let stream_id = stream.id;
-            session
-                .declare_subscriber(ack_key(&c.robot_id, what))
-                .callback(move |sample| {
-                    let Some(ack) = Ack::decode(&sample.payload().to_bytes()) else {
-                        return;
-                    };
-                    if importers.counts(&ack, stream_id) {
-                        acked.fetch_max(ack.next, Ordering::AcqRel);
-                    }
-                })
-                .wait()
-                .map_err(|e| BridgeError::zenoh(format!("declaring {}", ack_key("…", what)), e))?
-        };
         // Resume after the last consumed message of the same stream only.
         let done = saved
             .as_ref()
             .and_then(|s| s.get(i).copied())
             .filter(|(id, _)| *id == stream.id)
             .and_then(|(_, done)| done);
-        if let Some(d) = done {
-            acked.store(d + 1, Ordering::Release);
-        }
         let port = record.register(Direction::Input, &what.topic(), stream.id);
-        outgoing.push(Outgoing {
-            what,
-            publisher,
-            port,
-            stream,
-            acked,
-            unacked: VecDeque::new(),
-            importers: importers.clone(),
-            joins_seen: 0,
-            done,
-            carriage: Carriage::default(),
-            _acks: acks,
-        });
+        let out = Outgoing::declare(&session, &c.robot_id, what, stream, &importers, port)?;
+        outgoing.push(out.resuming(done));
     }
     let resumed = outgoing.iter().any(|o| o.done.is_some());
     let refused_importers = record.counter("refused importers");
@@ -489,48 +515,20 @@ pub fn run(settings: &ExportSettings) -> Result<ExportReport, BridgeError> {
         // Nothing is taken before the importer is there: it declares its subscribers only once
         // the consumers on its side are.
         record.set_phase(Phase::WaitingForSubscribers);
-        tracing::info!(
-            "lossless: waiting for an importer of robot {} to subscribe",
-            c.robot_id
-        );
-        let start = Instant::now();
-        loop {
-            // An importer (not any subscriber: a viewer of the keys does not acknowledge),
-            // and every key matched.
+        let keep_checking = || {
             if !settings.truth {
                 refuse_local_truth(&node)?;
             }
-            importers.check(meta.sensors.id)?;
-            let mut all = !importers.tokens.is_empty();
-            for o in &outgoing {
-                let matching = o
-                    .publisher
-                    .matching_status()
-                    .wait()
-                    .map_err(|e| BridgeError::zenoh("matching status", e))?
-                    .matching();
-                all &= matching;
-            }
-            if all {
-                break;
-            }
-            if start.elapsed() >= c.connect_timeout {
-                return Err(BridgeError::NotFound(format!(
-                    "lossless: no importer subscribed to {} within {:?} (is `zenoh-bridge \
-                     import --robot-id {}` running, and can it reach this machine on the \
-                     endpoints given?)",
-                    outgoing
-                        .iter()
-                        .map(|o| o.publisher.key_expr().to_string())
-                        .collect::<Vec<_>>()
-                        .join(" and "),
-                    c.connect_timeout,
-                    c.robot_id
-                )));
-            }
-            if bus::wait_or_stop(&node, Duration::from_millis(20)) {
-                return Ok(ExportReport::default());
-            }
+            importers.check(meta.sensors.id)
+        };
+        if !await_importer(
+            &node,
+            &importers,
+            &outgoing,
+            c.connect_timeout,
+            keep_checking,
+        )? {
+            return Ok(ExportReport::default());
         }
     }
     let from = |o: &Outgoing| o.done.map_or(SubscribeFrom::Start, SubscribeFrom::After);
@@ -668,36 +666,11 @@ pub fn run(settings: &ExportSettings) -> Result<ExportReport, BridgeError> {
         }
     }
     let mut s = stage.into_inner();
-    if lossless && s.unacked() > 0 {
-        // What was put goes on being delivered: stay until the importer has it all.
-        tracing::info!(
-            unacknowledged = s.unacked(),
-            importers = importers.tokens.len(),
-            "stopping: waiting (at most {:?}) for the importer to acknowledge what was put",
-            c.stall_timeout
-        );
-        let start = Instant::now();
-        while s.unacked() > 0 && start.elapsed() < c.stall_timeout {
-            s.settle()?;
-            std::thread::sleep(Duration::from_millis(5));
-        }
-        s.settle()?;
-        if s.unacked() > 0 {
-            tracing::error!(
-                unacknowledged = s.unacked(),
-                "stopping with messages the importer has not acknowledged within {:?} ({}): a \
-                 successor puts them again",
-                c.stall_timeout,
-                importers.why_unacknowledged(
-                    s.outgoing
-                        .iter()
-                        .filter_map(|o| o.unacked.front())
-                        .map(|u| u.0)
-                        .min()
-                        .unwrap_or(0)
-                )
-            );
-        }
+    see_acknowledged(&mut s.outgoing, lossless, c.stall_timeout)?;
+    {
+        let refs: Vec<&Outgoing> = s.outgoing.iter().collect();
+        encode(&mut s.buf, &refs);
+        s.record.commit(s.buf.as_slice());
     }
     let gaps = |g: echoloc_schemas::bus::GapCounter, mut c: Carriage| {
         c.gaps = g.gaps;
@@ -720,6 +693,102 @@ pub fn run(settings: &ExportSettings) -> Result<ExportReport, BridgeError> {
         tracing::warn!("closing the Zenoh session: {e}");
     }
     Ok(report)
+}
+
+/// Lossless: waits (at most `timeout`) until an importer is there (its liveliness token: a
+/// viewer of the keys does not acknowledge) and every key of `outgoing` has a subscriber,
+/// calling `check` as it waits. `Ok(false)`: SIGINT/SIGTERM came first.
+pub(crate) fn await_importer(
+    node: &bus::BusNode,
+    importers: &Importers,
+    outgoing: &[Outgoing],
+    timeout: Duration,
+    mut check: impl FnMut() -> Result<(), BridgeError>,
+) -> Result<bool, BridgeError> {
+    let keys = || {
+        outgoing
+            .iter()
+            .map(|o| o.publisher.key_expr().to_string())
+            .collect::<Vec<_>>()
+            .join(" and ")
+    };
+    tracing::info!(
+        "lossless: waiting for an importer of {} to subscribe",
+        keys()
+    );
+    let start = Instant::now();
+    loop {
+        check()?;
+        let mut all = !importers.tokens.is_empty();
+        for o in outgoing {
+            all &= o
+                .publisher
+                .matching_status()
+                .wait()
+                .map_err(|e| BridgeError::zenoh("matching status", e))?
+                .matching();
+        }
+        if all {
+            return Ok(true);
+        }
+        if start.elapsed() >= timeout {
+            return Err(BridgeError::NotFound(format!(
+                "lossless: no importer subscribed to {} within {timeout:?} (is `zenoh-bridge \
+                 import --robot-id {}` running, and can it reach this machine on the endpoints \
+                 given?)",
+                keys(),
+                importers.robot_id
+            )));
+        }
+        if bus::wait_or_stop(node, Duration::from_millis(20)) {
+            return Ok(false);
+        }
+    }
+}
+
+/// A stopping export's last duty, lossless: what was put goes on being delivered, so it stays
+/// (at most `stall`) until the importer has acknowledged it all. What is still unacknowledged
+/// then (a successor puts it again) is said and returned.
+pub(crate) fn see_acknowledged(
+    outgoing: &mut [Outgoing],
+    lossless: bool,
+    stall: Duration,
+) -> Result<u64, BridgeError> {
+    let unacked = |o: &[Outgoing]| o.iter().map(|o| o.unacked.len() as u64).sum::<u64>();
+    if !lossless || unacked(outgoing) == 0 {
+        return Ok(0);
+    }
+    tracing::info!(
+        unacknowledged = unacked(outgoing),
+        "stopping: waiting (at most {stall:?}) for the importer to acknowledge what was put"
+    );
+    let start = Instant::now();
+    loop {
+        for o in outgoing.iter_mut() {
+            o.settle();
+            o.resend_to_joined()?;
+        }
+        if unacked(outgoing) == 0 || start.elapsed() >= stall {
+            break;
+        }
+        std::thread::sleep(Duration::from_millis(5));
+    }
+    let left = unacked(outgoing);
+    if left > 0 {
+        let first = outgoing
+            .iter()
+            .filter_map(|o| o.unacked.front())
+            .map(|u| u.0)
+            .min()
+            .unwrap_or(0);
+        tracing::error!(
+            unacknowledged = left,
+            "stopping with messages the importer has not acknowledged within {stall:?} ({}): a \
+             successor puts them again",
+            outgoing[0].importers.why_unacknowledged(first)
+        );
+    }
+    Ok(left)
 }
 
 /// `--no-truth` on a prefix whose source publishes truth: the importing side's graph would be

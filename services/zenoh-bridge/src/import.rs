@@ -13,7 +13,7 @@
 
 use crate::Tokens;
 use crate::{ack_key, decode, key, meta_key, Ack, BridgeError, Carriage, Carried, Common, Meta};
-use echoloc_schemas::bus::{self, Delivery, GapCounter, SeqEvent};
+use echoloc_schemas::bus::{self, Delivery, GapCounter, SeqEvent, Stream};
 use echoloc_schemas::progress::Direction;
 use echoloc_schemas::source::{SourcePublisher, SourceSpec};
 use echoloc_schemas::{Robot, SensorFrame, Truth};
@@ -58,17 +58,36 @@ pub struct ImportReport {
 enum Incoming {
     Frame(SensorFrame),
     Truth(Truth),
-    Refused(Carried, String),
 }
 
-/// The queue between Zenoh's threads and the publishing one.
+/// The queue between Zenoh's threads and the publishing one. What is refused (another stream's
+/// messages, undecodable ones) is counted where it arrives and never queued: a stranger's
+/// flood neither pushes the stream's own messages out of a live queue nor blocks a lossless
+/// one.
 struct Queue {
     items: Mutex<(VecDeque<Incoming>, u64)>,
     changed: Condvar,
     lossless: bool,
+    /// Refused on the sensors' and the truth's keys.
+    refused: [std::sync::atomic::AtomicU64; 2],
 }
 
 impl Queue {
+    /// Counts a refused message on `what`'s key; the first one's reason is logged.
+    fn refuse(&self, what: Carried, why: String) {
+        let i = usize::from(what == Carried::Truth);
+        let n = self.refused[i].fetch_add(1, std::sync::atomic::Ordering::AcqRel);
+        if n == 0 || (n + 1).is_multiple_of(1000) {
+            tracing::warn!(topic = what.name(), refused = n + 1, "refused: {why}");
+        }
+    }
+
+    /// Refused so far on the sensors' and the truth's keys.
+    fn refused(&self) -> (u64, u64) {
+        let r = |i: usize| self.refused[i].load(std::sync::atomic::Ordering::Acquire);
+        (r(0), r(1))
+    }
+
     fn push(&self, item: Incoming) {
         let mut q = self.items.lock().unwrap_or_else(|e| e.into_inner());
         while self.lossless && q.0.len() >= QUEUE {
@@ -222,7 +241,7 @@ fn alone(
 /// A gap in a lossless import: what the exporter put before `seq` went to another importer,
 /// or this one joined a stream already under way (its predecessor's, or another's). Published,
 /// it would make B's lossless run silently incomplete, so the import ends instead.
-fn lossless_gap(robot_id: &str, what: Carried, seq: u64, missing: u64) -> BridgeError {
+pub(crate) fn lossless_gap(robot_id: &str, what: Carried, seq: u64, missing: u64) -> BridgeError {
     BridgeError::Remote {
         key: key(robot_id, what),
         message: format!(
@@ -233,41 +252,98 @@ fn lossless_gap(robot_id: &str, what: Carried, seq: u64, missing: u64) -> Bridge
     }
 }
 
-/// Exporters that claimed the imported robot's id after the import began, and what of theirs
-/// was refused: each is told once, so that a claimant's stream does not flood the log.
-#[derive(Default)]
-struct Claims {
-    exporters: std::collections::BTreeSet<String>,
-    told: u64,
+/// The exporters of the imported robot id as the import judges them: the one whose stream it
+/// imports (whose session changes when it restarts), and those that claim the id meanwhile.
+struct Exporters {
+    /// The session exporting the imported stream now.
+    current: String,
+    /// Every other session seen, and whether it was a claim.
+    judged: std::collections::BTreeMap<String, bool>,
 }
 
-impl Claims {
-    /// Notes the exporters there now that are not the one imported.
-    fn watch(&mut self, exporters: &Tokens, meta: &Meta, robot_id: &str) {
-        for session in exporters.now() {
-            if session != meta.exporter && self.exporters.insert(session.clone()) {
-                tracing::warn!(
-                    claimant = session,
-                    exporter = meta.exporter,
-                    "another exporter claims robot id '{robot_id}': refused (its messages are \
-                     another stream's); the import of stream {} goes on",
-                    meta.sensors
-                );
+impl Exporters {
+    fn new(meta: &Meta) -> Exporters {
+        Exporters {
+            current: meta.exporter.clone(),
+            judged: Default::default(),
+        }
+    }
+
+    /// Judges each exporter's token not judged yet, by the stream its `@meta` says it
+    /// exports: the imported one is its exporter restarted (followed from now on); another
+    /// is a claim on the id, refused and counted, while the imported stream's exporter is
+    /// there, and the end of that stream once it is gone (an error: a new import takes the
+    /// new stream). A token whose session does not answer is a claim.
+    fn judge(
+        &mut self,
+        tokens: &Tokens,
+        session: &zenoh::Session,
+        robot_id: &str,
+        stream: Stream,
+    ) -> Result<(), BridgeError> {
+        let now = tokens.now();
+        for s in &now {
+            if *s == self.current || self.judged.contains_key(s) {
+                continue;
+            }
+            let theirs = ask_session(session, robot_id, s)?.map(|m| m.sensors);
+            let current_there = now.contains(&self.current);
+            if theirs == Some(stream) {
+                tracing::info!(exporter = s, "the exporter of stream {stream} restarted");
+                self.judged
+                    .insert(std::mem::replace(&mut self.current, s.clone()), false);
+                continue;
+            }
+            if let (Some(other), false) = (theirs, current_there) {
+                return Err(BridgeError::Remote {
+                    key: meta_key(robot_id),
+                    message: format!(
+                        "the imported stream {stream} ended (its exporter is gone), and robot id                          '{robot_id}' is exported again as stream {other}: a new import takes it"
+                    ),
+                });
+            }
+            tracing::warn!(
+                claimant = s,
+                exporter = self.current,
+                "another exporter claims robot id '{robot_id}': refused (its messages are \
+                 another stream's); the import of stream {stream} goes on"
+            );
+            self.judged.insert(s.clone(), true);
+        }
+        Ok(())
+    }
+
+    /// Claims refused so far.
+    fn claims(&self) -> u64 {
+        self.judged.values().filter(|c| **c).count() as u64
+    }
+}
+
+/// The description exporter session `zid` gives (its answer among every exporter's), if it
+/// answers within half a second.
+fn ask_session(
+    session: &zenoh::Session,
+    robot_id: &str,
+    zid: &str,
+) -> Result<Option<Meta>, BridgeError> {
+    let k = meta_key(robot_id);
+    let replies = session
+        .get(k.clone())
+        .consolidation(zenoh::query::ConsolidationMode::None)
+        .timeout(Duration::from_millis(500))
+        .wait()
+        .map_err(|e| BridgeError::zenoh(format!("asking {k}"), e))?;
+    let mut found = None;
+    while let Ok(reply) = replies.recv() {
+        if let Ok(sample) = reply.result() {
+            if let Ok(m) = Meta::parse(&k, &sample.payload().to_bytes(), robot_id) {
+                if m.exporter == zid {
+                    found = Some(m);
+                }
             }
         }
     }
-
-    /// A message refused: told the first time, then every 1,000th.
-    fn refused(&mut self, what: Carried, why: &str) {
-        if self.told.is_multiple_of(1000) {
-            tracing::warn!(
-                topic = what.name(),
-                refused = self.told + 1,
-                "refused: {why}"
-            );
-        }
-        self.told += 1;
-    }
+    Ok(found)
 }
 
 /// Runs until SIGINT/SIGTERM.
@@ -321,7 +397,7 @@ pub fn run(settings: &ImportSettings) -> Result<ImportReport, BridgeError> {
         &zid,
         "exporter",
     )?;
-    let mut claims = Claims::default();
+    let mut claims = Exporters::new(&meta);
     let lossless = meta.delivery == Delivery::Lossless;
     tracing::info!(
         robot = c.robot_id,
@@ -397,6 +473,7 @@ pub fn run(settings: &ImportSettings) -> Result<ImportReport, BridgeError> {
         items: Mutex::new((VecDeque::new(), 0)),
         changed: Condvar::new(),
         lossless,
+        refused: Default::default(),
     });
     let subscribe = |what: Carried| {
         let queue = queue.clone();
@@ -411,10 +488,11 @@ pub fn run(settings: &ImportSettings) -> Result<ImportReport, BridgeError> {
                         .map(|(f, id)| (Incoming::Frame(f), id)),
                     Carried::Truth => decode::<Truth>(&payload, attachment.as_deref())
                         .map(|(t, id)| (Incoming::Truth(t), id)),
+                    Carried::Prediction(_) => Err("a prediction on a raw stream's key".into()),
                 };
-                queue.push(match item {
-                    Ok((item, id)) if id == meta.sensors.id => item,
-                    Ok((_, id)) => Incoming::Refused(
+                match item {
+                    Ok((item, id)) if id == meta.sensors.id => queue.push(item),
+                    Ok((_, id)) => queue.refuse(
                         what,
                         format!(
                             "a message of stream {id:016x}, not the imported {:016x}: another \
@@ -422,8 +500,8 @@ pub fn run(settings: &ImportSettings) -> Result<ImportReport, BridgeError> {
                             meta.sensors.id
                         ),
                     ),
-                    Err(e) => Incoming::Refused(what, e),
-                });
+                    Err(e) => queue.refuse(what, e),
+                }
             })
             .wait()
             .map_err(|e| BridgeError::zenoh(format!("subscribing to {k}"), e))
@@ -510,9 +588,8 @@ pub fn run(settings: &ImportSettings) -> Result<ImportReport, BridgeError> {
             Duration::from_millis(100)
         });
         let idle = items.is_empty();
-        claims.watch(&exporters, &meta, &c.robot_id);
-        out.record()
-            .set_count(claims_counter, claims.exporters.len() as u64);
+        claims.judge(&exporters, &session, &c.robot_id, meta.sensors)?;
+        out.record().set_count(claims_counter, claims.claims());
         for item in items {
             match item {
                 Incoming::Frame(f) => match frame_gaps.observe(f.seq) {
@@ -592,16 +669,11 @@ pub fn run(settings: &ImportSettings) -> Result<ImportReport, BridgeError> {
                         ack(&ack_truth, t.seq + 1)?;
                     }
                 },
-                Incoming::Refused(what, why) => {
-                    match what {
-                        Carried::Sensors => report.sensors.refused += 1,
-                        Carried::Truth => report.truth.refused += 1,
-                    }
-                    out.record().bump(refused_counter, 1);
-                    claims.refused(what, &why);
-                }
             }
         }
+        let (rs, rt) = queue.refused();
+        (report.sensors.refused, report.truth.refused) = (rs, rt);
+        out.record().set_count(refused_counter, rs + rt);
         if interrupted || (stopping && idle) {
             break;
         }

@@ -44,9 +44,10 @@
 
 pub mod export;
 pub mod import;
+pub mod predictions;
 
 use echoloc_schemas::bus::{Delivery, Stream};
-use echoloc_schemas::{Message, SensorFrame, Truth};
+use echoloc_schemas::{Message, SensorFrame, Task, Truth};
 use serde::{Deserialize, Serialize};
 use std::time::Duration;
 
@@ -103,7 +104,7 @@ impl BridgeError {
     }
 }
 
-/// The topics a bridge carries: a robot's raw stream.
+/// The topics a bridge carries: a robot's raw stream, or its predictions.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
 #[serde(rename_all = "kebab-case")]
 pub enum Carried {
@@ -111,14 +112,19 @@ pub enum Carried {
     Sensors,
     /// `echoloc/truth`.
     Truth,
+    /// `echoloc/prediction/<task>`.
+    Prediction(Task),
 }
 
 impl Carried {
-    /// The topic's name after `echoloc/`, which is also its key's last chunk.
+    /// The topic's name after `echoloc/`, which is also its key's last chunks.
     pub fn name(self) -> &'static str {
         match self {
             Carried::Sensors => "sensors",
             Carried::Truth => "truth",
+            Carried::Prediction(Task::Events) => "prediction/events",
+            Carried::Prediction(Task::Locations) => "prediction/locations",
+            Carried::Prediction(Task::Rooms) => "prediction/rooms",
         }
     }
 
@@ -127,6 +133,7 @@ impl Carried {
         match self {
             Carried::Sensors => echoloc_schemas::topic::sensors().name().to_string(),
             Carried::Truth => echoloc_schemas::topic::truth().name().to_string(),
+            Carried::Prediction(t) => echoloc_schemas::topic::prediction(t).name().to_string(),
         }
     }
 }
@@ -142,6 +149,32 @@ pub fn check_robot_id(id: &str) -> Result<(), BridgeError> {
 /// The data key of `topic` for robot `robot_id`: `echoloc/<robot id>/<topic>`.
 pub fn key(robot_id: &str, topic: Carried) -> String {
     format!("echoloc/{robot_id}/{}", topic.name())
+}
+
+/// The key of the robot's predictions' [`predictions::PredictionsMeta`] queryable.
+pub fn predictions_meta_key(robot_id: &str) -> String {
+    format!("echoloc/{robot_id}/@predictions")
+}
+
+/// The liveliness token of the predictions' exporter in session `zid` (their own: a robot's
+/// raw stream and its predictions are exported from different machines).
+pub fn prediction_exporter_token(robot_id: &str, zid: &str) -> String {
+    format!("echoloc/{robot_id}/@prediction-exporter/{zid}")
+}
+
+/// The key expression of every predictions' exporter's token of `robot_id`.
+pub fn prediction_exporter_tokens(robot_id: &str) -> String {
+    format!("echoloc/{robot_id}/@prediction-exporter/*")
+}
+
+/// The liveliness token of a predictions' importer in session `zid`.
+pub fn prediction_importer_token(robot_id: &str, zid: &str) -> String {
+    format!("echoloc/{robot_id}/@prediction-importer/{zid}")
+}
+
+/// The key expression of every predictions' importer's token of `robot_id`.
+pub fn prediction_importer_tokens(robot_id: &str) -> String {
+    format!("echoloc/{robot_id}/@prediction-importer/*")
 }
 
 /// The key of the robot's [`Meta`] queryable.
@@ -634,8 +667,9 @@ impl Link {
                 "listen",
                 format!(
                     "{} reaches beyond this machine, where anyone could connect and export or \
-                     import a robot: give --users-file FILE (user:password lines, the peers \
-                     allowed to connect), or listen on loopback (tcp/127.0.0.1:<port>)",
+                     import a robot: give --auth FILE with a users-file (user:password lines, \
+                     the peers allowed to connect; deploy/zenoh-auth makes one), or listen on \
+                     loopback (tcp/127.0.0.1:<port>)",
                     listen_beyond.join(", ")
                 ),
             ));
@@ -645,7 +679,8 @@ impl Link {
                 "connect",
                 format!(
                     "{} is beyond this machine, whose bridge accepts only authenticated peers: \
-                     give --user NAME and --password-file FILE",
+                     give --auth FILE with this side's user and password-file (deploy/zenoh-auth \
+                     makes one)",
                     connect_beyond.join(", ")
                 ),
             ));
@@ -654,7 +689,7 @@ impl Link {
             return Err(setting(
                 "multicast",
                 "multicast scouting finds and connects to peers beyond this machine both ways: \
-                 give --users-file and --user with --password-file"
+                 give --auth FILE with a users-file, a user and a password-file"
                     .into(),
             ));
         }
@@ -759,17 +794,27 @@ pub fn access_control(robot_id: &str, side: Side) -> serde_json::Value {
             "permission": "allow", "key_exprs": keys,
         })
     };
-    let data = vec![k("sensors"), k("truth"), k("*")];
+    // The raw stream's keys and the predictions' (each with control keys of their own).
+    let data = vec![k("sensors"), k("truth"), k("*"), k("prediction/*")];
+    let metas = vec![k("@meta"), k("@predictions")];
+    let acks = vec![k("@ack/**")];
+    let exporters = vec![k("@exporter/*"), k("@prediction-exporter/*")];
+    let importers = vec![k("@importer/*"), k("@prediction-importer/*")];
+    let tokens: Vec<String> = exporters.iter().chain(&importers).cloned().collect();
+    // `**` matches no `@` chunk: the control keys are named.
+    let everything: Vec<String> = std::iter::once("**".to_string())
+        .chain(metas.clone())
+        .chain(acks.clone())
+        .chain(tokens.clone())
+        .collect();
     let mut rules = vec![serde_json::json!({
         "id": "out",
         "messages": ["put", "delete", "declare_subscriber", "query", "reply",
             "declare_queryable", "liveliness_token", "liveliness_query",
             "declare_liveliness_subscriber"],
-        // `**` matches no `@` chunk: the control keys are named.
         "flows": ["egress"], "permission": "allow",
-        "key_exprs": ["**", k("@meta"), k("@ack/*"), k("@exporter/*"), k("@importer/*")],
+        "key_exprs": everything,
     })];
-    let tokens = vec![k("@exporter/*"), k("@importer/*")];
     rules.push(rule(
         "watch-tokens",
         &["declare_liveliness_subscriber", "liveliness_query"],
@@ -778,31 +823,16 @@ pub fn access_control(robot_id: &str, side: Side) -> serde_json::Value {
     match side {
         Side::Export => {
             rules.push(rule("subscribe-data", &["declare_subscriber"], data));
-            rules.push(rule("ask-meta", &["query"], vec![k("@meta")]));
-            rules.push(rule("acknowledge", &["put"], vec![k("@ack/*")]));
-            rules.push(rule(
-                "importer-token",
-                &["liveliness_token"],
-                vec![k("@importer/*")],
-            ));
+            rules.push(rule("ask-meta", &["query"], metas));
+            rules.push(rule("acknowledge", &["put"], acks));
+            rules.push(rule("importer-token", &["liveliness_token"], importers));
         }
         Side::Import => {
-            rules.push(rule("data", &["put"], vec![k("sensors"), k("truth")]));
-            rules.push(rule(
-                "meta",
-                &["declare_queryable", "reply"],
-                vec![k("@meta")],
-            ));
-            rules.push(rule(
-                "acknowledgements",
-                &["declare_subscriber"],
-                vec![k("@ack/*")],
-            ));
-            rules.push(rule(
-                "exporter-token",
-                &["liveliness_token"],
-                vec![k("@exporter/*")],
-            ));
+            let carried = vec![k("sensors"), k("truth"), k("prediction/*")];
+            rules.push(rule("data", &["put"], carried));
+            rules.push(rule("meta", &["declare_queryable", "reply"], metas));
+            rules.push(rule("acknowledgements", &["declare_subscriber"], acks));
+            rules.push(rule("exporter-token", &["liveliness_token"], exporters));
         }
     }
     let ids: Vec<serde_json::Value> = rules.iter().map(|r| r["id"].clone()).collect();
@@ -1053,7 +1083,10 @@ mod tests {
                 listen: vec![ep.into()],
                 ..Link::default()
             });
-            assert!(e.contains(ep) && e.contains("--users-file"), "{e}");
+            assert!(
+                e.contains(ep) && e.contains("--auth") && e.contains("users-file"),
+                "{e}"
+            );
             Link {
                 listen: vec![ep.into()],
                 auth: Auth {
@@ -1068,7 +1101,7 @@ mod tests {
                 connect: vec![ep.into()],
                 ..Link::default()
             });
-            assert!(e.contains("--user") && e.contains("--password-file"), "{e}");
+            assert!(e.contains("--auth") && e.contains("password-file"), "{e}");
         }
         for ep in [
             "tcp/127.0.0.1:0",

@@ -18,25 +18,36 @@ struct Cli {
 
 #[derive(Subcommand, Debug)]
 enum Direction {
-    /// The local robot's stream onto Zenoh.
+    /// The local robot's stream onto Zenoh (or, with --prediction, its predictions).
     Export {
         #[command(flatten)]
         common: CommonArgs,
         /// Carry `echoloc/sensors` only (a hardware robot's run has no truth).
-        #[arg(long)]
+        #[arg(long, conflicts_with = "prediction")]
         no_truth: bool,
+        /// Carry the predictions of TASK (events, locations, rooms; repeatable) from this
+        /// machine's reservoir services onto `echoloc/<robot id>/prediction/<task>`, instead
+        /// of the raw stream.
+        #[arg(long)]
+        prediction: Vec<echoloc_schemas::Task>,
     },
-    /// A remote robot's stream onto the local prefix (as its source).
+    /// A remote robot's stream onto the local prefix (as its source), or, with --prediction,
+    /// its predictions.
     Import {
         #[command(flatten)]
         common: CommonArgs,
         /// Lossless: consumers of `echoloc/truth` the local graph declares (default: 1 if
         /// --min-subscribers is above 0, else 0).
-        #[arg(long)]
+        #[arg(long, conflicts_with = "prediction")]
         min_truth_subscribers: Option<usize>,
         /// The remote run has no truth (a hardware robot's): refuse one that has.
-        #[arg(long)]
+        #[arg(long, conflicts_with = "prediction")]
         no_truth: bool,
+        /// Import the predictions of TASK (repeatable) that another machine exports
+        /// (`export --prediction`) onto `echoloc/prediction/<task>` of this prefix, instead of
+        /// a raw stream.
+        #[arg(long)]
+        prediction: Vec<echoloc_schemas::Task>,
     },
 }
 
@@ -48,11 +59,11 @@ struct CommonArgs {
     robot_id: String,
     /// Zenoh endpoint to listen on, e.g. tcp/127.0.0.1:7447 (port 0: a free one, logged as
     /// "listening on"); repeatable. Without it the bridge listens nowhere. Beyond loopback it
-    /// needs --users-file.
+    /// needs --auth with a users-file.
     #[arg(long)]
     listen: Vec<String>,
     /// Zenoh endpoint of a peer to connect to, e.g. tcp/127.0.0.1:7447 (repeatable). Beyond
-    /// loopback it needs --user and --password-file.
+    /// loopback it needs --auth with this side's user and password-file.
     #[arg(long)]
     connect: Vec<String>,
     /// A zenohd router to go through (client mode), e.g. tcp/10.0.0.1:7447; without it the
@@ -60,7 +71,8 @@ struct CommonArgs {
     #[arg(long)]
     router: Option<String>,
     /// Find peers on the LAN by multicast scouting (off unless given: the sides meet only
-    /// through --listen/--connect/--router); needs --users-file, --user and --password-file.
+    /// through --listen/--connect/--router); needs --auth with a users-file, a user and a
+    /// password-file.
     #[arg(long)]
     multicast: bool,
     /// How this side and its peers authenticate (Zenoh's user/password authentication): a
@@ -106,9 +118,53 @@ fn counts(c: &echoloc_zenoh_bridge::Carriage) -> String {
     )
 }
 
+fn tasks(report: &echoloc_zenoh_bridge::predictions::Report) -> String {
+    report
+        .tasks
+        .iter()
+        .map(|(t, c)| format!("{t} {}", counts(c)))
+        .collect::<Vec<_>>()
+        .join(", ")
+}
+
 fn run() -> anyhow::Result<()> {
     match Cli::parse().direction {
-        Direction::Export { common, no_truth } => {
+        Direction::Export {
+            common, prediction, ..
+        } if !prediction.is_empty() => {
+            let settings = echoloc_zenoh_bridge::predictions::ExportSettings {
+                common: common.common()?,
+                tasks: prediction,
+                name: echoloc_schemas::progress::service_name("zenoh-export"),
+            };
+            let r = echoloc_zenoh_bridge::predictions::export(&settings)?;
+            echoloc_cli::say!(
+                "zenoh-bridge export {} predictions: {}; {} unacknowledged",
+                settings.common.robot_id,
+                tasks(&r),
+                r.left
+            );
+        }
+        Direction::Import {
+            common, prediction, ..
+        } if !prediction.is_empty() => {
+            let min = common.stage.min_subscribers;
+            let settings = echoloc_zenoh_bridge::predictions::ImportSettings {
+                common: common.common()?,
+                tasks: prediction,
+                min_subscribers: min,
+            };
+            let r = echoloc_zenoh_bridge::predictions::import(&settings)?;
+            echoloc_cli::say!(
+                "zenoh-bridge import {} predictions: {}; {} dropped by the queue",
+                settings.common.robot_id,
+                tasks(&r),
+                r.left
+            );
+        }
+        Direction::Export {
+            common, no_truth, ..
+        } => {
             let settings = export::ExportSettings {
                 common: common.common()?,
                 truth: !no_truth,
@@ -127,6 +183,7 @@ fn run() -> anyhow::Result<()> {
             common,
             min_truth_subscribers,
             no_truth,
+            ..
         } => {
             let min = common.stage.min_subscribers;
             let settings = import::ImportSettings {
