@@ -312,10 +312,12 @@ fn motor_steps_that_jump_beyond_what_a_wheel_turns_are_counted_and_never_publish
             "answer {i}, whose steps the wheels cannot have made, was published"
         );
     }
-    // Each one the bridge read is counted (the last two may have been sent as it stopped).
+    // Each one the bridge read is counted: not those of the last answers, sent as it stopped,
+    // nor the two of a jumped answer the link dropped as stale or timed out (a slow machine).
     let counted = report["implausible_speeds"] as usize;
+    let unread = 2 + 2 * (report["short_or_stale"] + report["timeouts"]) as usize;
     assert!(
-        counted + 2 >= impossible.len() && counted <= impossible.len(),
+        counted + unread >= impossible.len() && counted <= impossible.len(),
         "{counted} counted for {} impossible differences: {report:?}",
         impossible.len()
     );

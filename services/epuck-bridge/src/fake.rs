@@ -54,13 +54,15 @@ pub struct Sent {
 }
 
 /// The synthetic world of the fake robot: proximity readings that drift smoothly and randomly
-/// (seeded), and encoders that integrate the commanded speeds at `period`.
+/// (seeded), and encoders that integrate the commanded speeds over the time between two
+/// answers, as a robot's wheels turn: the first answer's interval is `period`.
 #[derive(Debug)]
 pub struct Sequence {
     rng: rand_chacha::ChaCha8Rng,
     level: [f64; 8],
     steps: [f64; 2],
     period: Duration,
+    last: Option<std::time::Instant>,
 }
 
 impl Sequence {
@@ -71,15 +73,26 @@ impl Sequence {
             level: [300.0; 8],
             steps: [0.0; 2],
             period,
+            last: None,
         }
     }
 
-    /// The next reading, after the wheels turned at `command` (steps/s) for one period.
+    /// The next reading, after the wheels turned at `command` (steps/s) since the last one.
     pub fn next_reading(&mut self, command: (i16, i16)) -> Reading {
+        let now = std::time::Instant::now();
+        let dt = self
+            .last
+            .replace(now)
+            .map_or(self.period, |then| now.duration_since(then));
+        self.next_reading_after(command, dt)
+    }
+
+    /// The next reading, after the wheels turned at `command` (steps/s) for `dt`.
+    pub fn next_reading_after(&mut self, command: (i16, i16), dt: Duration) -> Reading {
         for l in &mut self.level {
             *l = (*l + self.rng.random_range(-150.0..150.0)).clamp(0.0, 4095.0);
         }
-        let dt = self.period.as_secs_f64();
+        let dt = dt.as_secs_f64();
         self.steps[0] += command.0 as f64 * dt;
         self.steps[1] += command.1 as f64 * dt;
         Reading {

@@ -20,7 +20,8 @@ struct Args {
     /// Seed of the synthetic readings.
     #[arg(long, default_value_t = 1)]
     seed: u64,
-    /// The bridge's frame period in ms (the encoders integrate the speeds over it).
+    /// The bridge's frame period in ms (the encoders integrate the speeds over it before the
+    /// first answer, then over the time between answers).
     #[arg(long, default_value_t = 64.0)]
     frame_period_ms: f64,
     /// Close the connection mid-packet every N answers (0: never).
