@@ -810,6 +810,13 @@ fn status_into_a_closed_pipe_ends_quietly() {
     }
     let (st, _, se) = run(pipeline(dir.path(), &["down", c]), LONG);
     assert!(st.success(), "{se}");
+    // A monitor of a run that is down says so rather than waiting for frames that cannot come.
+    let (st, _, se) = run(
+        pipeline(dir.path(), &["monitor", c, "--duration-s", "30"]),
+        LONG,
+    );
+    assert_eq!(st.code(), Some(3), "{se}");
+    assert!(se.contains("not running"), "{se}");
     let iox_root = std::fs::read_dir("/tmp/iceoryx2").map(|d| {
         d.flatten()
             .filter(|e| e.file_name().to_string_lossy().starts_with(&prefix.0))

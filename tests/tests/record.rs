@@ -410,7 +410,7 @@ fn impossible_settings_are_refused() {
     );
 }
 
-fn recorder_fails_with(out: &str, needles: &[&str]) {
+fn recorder_fails_with(out: &str, code: i32, needles: &[&str]) {
     let prefix = Prefix::new("recbad");
     let mut cmd = Command::new(bin("recorder"));
     cmd.args(["--out", out, "--iox-prefix", &prefix.0]);
@@ -419,7 +419,7 @@ fn recorder_fails_with(out: &str, needles: &[&str]) {
     std::thread::sleep(Duration::from_millis(300));
     rec.signal(libc::SIGINT);
     let status = rec.wait(MINUTE);
-    assert_eq!(status.code(), Some(1), "{}", rec.stderr());
+    assert_eq!(status.code(), Some(code), "{}", rec.stderr());
     for n in needles {
         assert!(
             rec.stderr().contains(n),
@@ -433,13 +433,19 @@ fn recorder_fails_with(out: &str, needles: &[&str]) {
 fn a_recording_path_that_cannot_be_written_is_refused() {
     recorder_fails_with(
         "/nonexistent/dir/run.mcap",
+        1,
         &["/nonexistent/dir/run.mcap", "No such file"],
     );
 }
 
 #[test]
 fn a_full_disk_is_an_error_naming_the_file() {
-    recorder_fails_with("/dev/full", &["/dev/full", "No space left on device"]);
+    // A full disk has an exit code of its own, so that a supervisor retries it as such.
+    recorder_fails_with(
+        "/dev/full",
+        echoloc_cli::DISK_FULL_EXIT.into(),
+        &["/dev/full", "No space left on device"],
+    );
 }
 
 #[test]
@@ -489,8 +495,12 @@ fn deploy_record_reports_a_failing_simulator() {
     let (status, _, stderr) = run(cmd, MINUTE);
     assert!(!status.success());
     assert!(stderr.contains("epuck-sim failed"), "{stderr}");
-    // What the recorder wrote is a finished, empty, valid file, not a good-looking dataset.
-    let r = Recording::open(&out).unwrap();
+    // A failed run never takes the name of a recording; what the recorder wrote is kept under
+    // the partial name, a finished, empty, valid file, not a good-looking dataset.
+    assert!(!out.exists(), "{stderr}");
+    let partial = dir.path().join("x.partial.mcap");
+    assert!(stderr.contains(partial.to_str().unwrap()), "{stderr}");
+    let r = Recording::open(&partial).unwrap();
     assert!(r.read(&topic::sensors()).unwrap().is_empty());
 }
 

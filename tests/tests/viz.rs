@@ -93,6 +93,10 @@ fn foxglove_clients_see_the_topics_as_recorded_the_map_the_robot_and_the_predict
     assert!(count("/world/scene") >= 2, "{got}");
     // The accuracy after each prediction: fractions, and the scored raw frames only growing.
     assert!(count("/echoloc/accuracy/locations") >= 3, "{got}");
+    // Only the task that runs has an accuracy channel.
+    for t in ["/echoloc/accuracy/events", "/echoloc/accuracy/rooms"] {
+        assert!(got["channels"].get(t).is_none(), "{t} advertised: {got}");
+    }
     let acc = got["json"]["/echoloc/accuracy/locations"]
         .as_array()
         .unwrap();

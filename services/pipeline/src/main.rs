@@ -652,6 +652,16 @@ fn run() -> anyhow::Result<()> {
         } => {
             // A robot's inference run: where its predictions are.
             let c = load_one(&root, config, robot, Config::has_inference)?;
+            let running = supervisor::read_state(&c)?
+                .is_some_and(|s| s.supervisor_alive() || !s.live_services().is_empty());
+            if !running {
+                eprintln!(
+                    "pipeline: {}: not running, so there is nothing to monitor (`up{}` starts it)",
+                    run_name(&c),
+                    c.cli_name()
+                );
+                exit_with(3);
+            }
             let mut cmd = Command::new(bin_dir.join("monitor"));
             cmd.env("ECHOLOC_IOX_PREFIX", c.iox_prefix());
             if let Some(d) = duration_s {

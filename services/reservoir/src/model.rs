@@ -238,6 +238,44 @@ impl Model {
                 echoloc_schemas::MAX_CLASSES,
             );
         }
+        self.check_provenance()
+    }
+
+    /// Checks the reservoir the provenance describes (`reservoir`, the config it was built
+    /// from) against the tensors: its neurons, inputs and each neuron's leak rate (as stored,
+    /// in f32). A file whose description is not its reservoir (edited, or put together from
+    /// two models) would be reported, and reproduced, as another model than it is.
+    fn check_provenance(&self) -> Result<(), ReservoirError> {
+        let Some(json) = self.provenance.get("reservoir") else {
+            return Ok(());
+        };
+        let bad = |message: String| ReservoirError::Config {
+            field: "provenance.reservoir".into(),
+            message,
+        };
+        let config: crate::esn::ReservoirConfig =
+            serde_json::from_str(json).map_err(|e| bad(format!("not a reservoir config ({e})")))?;
+        let (n, n_in) = (self.reservoir.neurons(), self.reservoir.inputs());
+        if config.neurons != n || config.inputs != n_in {
+            return Err(bad(format!(
+                "says {} neurons and {} inputs; the tensors have {n} and {n_in}",
+                config.neurons, config.inputs
+            )));
+        }
+        if config.leak_rates.is_empty() || config.leak_rates.len() > n {
+            return Err(bad(format!(
+                "{} leak-rate pools for {n} neurons",
+                config.leak_rates.len()
+            )));
+        }
+        let said = crate::esn::pool_leak_rates(n, &config.leak_rates);
+        if let Some(i) = (0..n).find(|&i| said[i] != self.reservoir.leak_rates()[i]) {
+            return Err(bad(format!(
+                "says neuron {i} leaks at {}; the 'leak' tensor has {}",
+                said[i],
+                self.reservoir.leak_rates()[i]
+            )));
+        }
         Ok(())
     }
 
@@ -861,6 +899,39 @@ mod tests {
             .map(|(k, d, s, b)| (k.clone(), TensorView::new(*d, s.clone(), b).unwrap()))
             .collect();
         safetensors::serialize(views, Some(meta)).unwrap()
+    }
+
+    #[test]
+    fn a_provenance_that_is_not_the_files_reservoir_is_refused() {
+        let dir = tempfile::tempdir().unwrap();
+        let config = ReservoirConfig {
+            neurons: 64,
+            ..Default::default()
+        };
+        let mut m = model(1.0);
+        m.provenance
+            .insert("reservoir".into(), serde_json::to_string(&config).unwrap());
+        let p = dir.path().join("m.safetensors");
+        m.save(&p).unwrap();
+        Model::load(&p).unwrap();
+        let bytes = std::fs::read(&p).unwrap();
+        let with = |edit: &dyn Fn(&mut ReservoirConfig)| {
+            rewrite(&bytes, |meta, _| {
+                let mut c = config.clone();
+                edit(&mut c);
+                meta.insert("reservoir".into(), serde_json::to_string(&c).unwrap());
+            })
+        };
+        refused(dir.path(), &with(&|c| c.neurons = 800), "says 800 neurons");
+        refused(
+            dir.path(),
+            &with(&|c| c.leak_rates = vec![0.5]),
+            "leaks at 0.5",
+        );
+        let garbage = rewrite(&bytes, |meta, _| {
+            meta.insert("reservoir".into(), "{\"neurons\": \"many\"}".into());
+        });
+        refused(dir.path(), &garbage, "not a reservoir config");
     }
 
     #[test]

@@ -449,17 +449,6 @@ impl Watch {
             Some(_) => None,
         };
         let ns = id.map_or(String::new(), |id| format!("/{id}"));
-        let mut accuracy_ch = Vec::new();
-        for task in Task::ALL {
-            accuracy_ch.push((
-                task,
-                json_channel(
-                    &format!("{ns}{}", accuracy_topic(task)),
-                    "echoloc/Accuracy",
-                    accuracy_schema(),
-                )?,
-            ));
-        }
         Ok(Watch {
             frame: id.unwrap_or(echoloc_scene::FRAME).to_string(),
             id: id.map(str::to_string),
@@ -483,7 +472,9 @@ impl Watch {
                 "echoloc/RobotDescription",
                 named::robot_schema(),
             )?,
-            accuracy_ch,
+            // A task's accuracy channel is advertised once its predictions come: only the tasks
+            // that run have one.
+            accuracy_ch: Vec::new(),
             ns,
             config,
             node,
@@ -654,6 +645,7 @@ impl Watch {
             robot_ch,
             highlight_ch,
             named_buf,
+            ns,
             ..
         } = self;
         if let Some(s) = truth {
@@ -682,11 +674,18 @@ impl Watch {
             })?;
         }
         for (task, s) in preds.iter() {
-            let ch = &accuracy_ch
-                .iter()
-                .find(|(t, _)| t == task)
-                .expect("every task")
-                .1;
+            let ch = match accuracy_ch.iter().find(|(t, _)| t == task) {
+                Some((_, ch)) => ch.clone(),
+                None => {
+                    let ch = json_channel(
+                        &format!("{ns}{}", accuracy_topic(*task)),
+                        "echoloc/Accuracy",
+                        accuracy_schema(),
+                    )?;
+                    accuracy_ch.push((*task, ch.clone()));
+                    ch
+                }
+            };
             s.drain(buf, &mut report.relayed, |p| {
                 if let Some(bytes) = view.as_ref().and_then(|v| v.prediction(p, now_ns)) {
                     highlight_ch.log(&bytes);
