@@ -143,6 +143,10 @@ const EPUCK_IR: [(&str, f64, f64, f64); 8] = [
     ("ps7", 0.030, 0.010, 17.1),
 ];
 
+/// The IR range the paper's e-puck models are trained with (world p2), m: what the e-puck2
+/// bridge stretches its readings to unless told another.
+pub const EPUCK_DEFAULT_RANGE_M: f64 = 0.15;
+
 /// The e-puck's top wheel speed, rad/s (GCtronic's figure; it merely looks like 2π).
 #[allow(clippy::approx_constant)]
 pub const EPUCK_MAX_WHEEL_SPEED: f64 = 6.28;

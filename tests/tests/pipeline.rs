@@ -547,7 +547,7 @@ fn bad_inputs_are_refused_before_anything_streams() {
         sinar_sim,
     );
     assert!(text.contains(sinar_sim));
-    std::fs::write(&config, text).unwrap();
+    std::fs::write(&config, &text).unwrap();
     let (status, _, stderr) = run(
         pipeline(dir.path(), &["up", config.to_str().unwrap()]),
         LONG,
@@ -562,6 +562,22 @@ fn bad_inputs_are_refused_before_anything_streams() {
         !dir.path().join("run/state.json").exists(),
         "nothing started"
     );
+    // The same robot by name with another IR range: refused before anything starts too, as
+    // the reservoir would refuse its stream.
+    let near_sim = r#"args = ["--world", "p2", "--seed", "4", "--sensor-range", "0.05"]"#;
+    std::fs::write(&config, text.replace(sinar_sim, near_sim)).unwrap();
+    let (status, _, stderr) = run(
+        pipeline(dir.path(), &["up", config.to_str().unwrap()]),
+        LONG,
+    );
+    assert!(
+        !status.success()
+            && stderr.contains("proximity to 0.15 m")
+            && stderr.contains("service 'sim' streams world p2 of robot epuck")
+            && stderr.contains("proximity to 0.05 m"),
+        "{stderr}"
+    );
+    assert!(!dir.path().join("run/state.json").exists());
     // A config file that is not there.
     let missing = dir.path().join("nothere.toml");
     let (status, _, stderr) = run(

@@ -29,7 +29,7 @@ struct Args {
     #[arg(long)]
     calibration: Option<PathBuf>,
     /// IR range in m of the simulator curve the models were trained on (p2: 0.15, p1: 0.05).
-    #[arg(long, default_value_t = 0.15)]
+    #[arg(long, default_value_t = echoloc_schemas::robot::EPUCK_DEFAULT_RANGE_M)]
     sensor_range: f64,
     /// Time between frames in ms: the models' frame period (the simulator's default is 64).
     #[arg(long, default_value_t = 64.0)]

@@ -769,16 +769,40 @@ fn preflight(c: &Config, bin_dir: &Path) -> anyhow::Result<()> {
     Ok(())
 }
 
-/// The robot each source of the config streams, by name, as far as the config's arguments say
-/// (`epuck-sim --world W`: W's robot, from `--worlds-dir` or the built-in worlds; `replay R`:
-/// R's robot; the bridge: the e-puck): the service, where the robot comes from, and its name.
-/// A source it cannot tell (a world only in a `--config` file, a world or recording that does
-/// not open) is left to refuse itself, by name, when it starts; the whole description is
-/// compared when the stream arrives. This catches the plain mistake before anything starts.
-fn source_robots(c: &Config) -> Vec<(String, String, String)> {
+/// What a source of the config streams, as far as its arguments say.
+struct Source {
+    /// The service.
+    service: String,
+    /// Where its robot comes from ("world p2", "recording R", "an e-puck2").
+    what: String,
+    /// Its robot's whole description, or only its name when a `--config` file may change the
+    /// rest (an e-puck's IR range).
+    robot: Result<echoloc_schemas::Robot, String>,
+}
+
+impl Source {
+    /// Why a model for `model` cannot take this source's frames, if it cannot.
+    fn mismatch(&self, model: &echoloc_schemas::Robot) -> Option<String> {
+        match &self.robot {
+            Ok(r) => model
+                .difference(r)
+                .map(|d| format!("{} ({d})", r.summary())),
+            Err(name) => (*name != model.name).then(|| name.clone()),
+        }
+    }
+}
+
+/// The robot each source of the config streams, as far as the config's arguments say
+/// (`epuck-sim --world W`: W's robot, with `--sensor-range` or W's range; `replay R`: R's robot;
+/// the bridge: the e-puck with its `--sensor-range`). A source it cannot tell (a world only in a
+/// `--config` file, a world or recording that does not open) is left to refuse itself, by name,
+/// when it starts; the stream's description is compared again when it arrives. This catches
+/// the mistake before anything starts.
+fn source_robots(c: &Config) -> Vec<Source> {
     use echoloc_pipeline::config::Bin;
     let mut out = Vec::new();
     for s in &c.services {
+        let range = s.arg("--sensor-range").map(str::parse::<f64>);
         match s.bin {
             Bin::EpuckSim => {
                 // A world given in a --config file is the simulator's to check; unreadable
@@ -794,13 +818,26 @@ fn source_robots(c: &Config) -> Vec<(String, String, String)> {
                     });
                 let loaded = echoloc_world::resolve(world, &dir)
                     .and_then(|p| echoloc_world::World::load(c.resolve(&p)));
-                if let Ok(w) = loaded {
-                    out.push((
-                        s.name.clone(),
-                        format!("world {}", w.name),
-                        w.robot.name().to_string(),
-                    ));
-                }
+                let Ok(w) = loaded else { continue };
+                let range = match range {
+                    // A range the config file may set is not known here: the name is.
+                    None if s.has("--config") => Err(w.robot.name().to_string()),
+                    None => Ok(w.sensor_range),
+                    Some(Ok(r)) => Ok(r),
+                    // A range that is not a number is the simulator's to refuse, by name.
+                    Some(Err(_)) => continue,
+                };
+                let robot = match range.map(|r| w.robot.description(r)) {
+                    Ok(Ok(d)) => Ok(d),
+                    // Likewise a range out of bounds.
+                    Ok(Err(_)) => continue,
+                    Err(name) => Err(name),
+                };
+                out.push(Source {
+                    service: s.name.clone(),
+                    what: format!("world {}", w.name),
+                    robot,
+                });
             }
             Bin::Replay => {
                 let path = s.args.iter().find(|a| a.ends_with(".mcap"));
@@ -811,10 +848,28 @@ fn source_robots(c: &Config) -> Vec<(String, String, String)> {
                         .ok()
                 });
                 if let (Some(p), Some(r)) = (path, robot) {
-                    out.push((s.name.clone(), format!("recording {p}"), r.name));
+                    out.push(Source {
+                        service: s.name.clone(),
+                        what: format!("recording {p}"),
+                        robot: Ok(r),
+                    });
                 }
             }
-            Bin::EpuckBridge => out.push((s.name.clone(), "an e-puck2".into(), "epuck".into())),
+            Bin::EpuckBridge => {
+                let range = match range {
+                    None => echoloc_schemas::robot::EPUCK_DEFAULT_RANGE_M,
+                    Some(Ok(r)) => r,
+                    Some(Err(_)) => continue,
+                };
+                let Ok(robot) = echoloc_schemas::Robot::epuck(range) else {
+                    continue;
+                };
+                out.push(Source {
+                    service: s.name.clone(),
+                    what: "an e-puck2".into(),
+                    robot: Ok(robot),
+                });
+            }
             _ => {}
         }
     }
@@ -840,14 +895,18 @@ fn check_models(c: &Config) -> anyhow::Result<()> {
             path.display(),
             m.task
         );
-        if let Some((source, what, robot)) = sources.iter().find(|(_, _, n)| *n != m.robot.name) {
+        if let Some((source, robot)) = sources
+            .iter()
+            .find_map(|src| Some((src, src.mismatch(&m.robot)?)))
+        {
             anyhow::bail!(
-                "service '{}': {} is a model for robot {}, but service '{source}' streams {what} \
-                 of robot {robot}: train a model on that robot's recordings, or give this \
-                 service one",
+                "service '{}': {} is a model for robot {}, but service '{}' streams {} of robot \
+                 {robot}: train a model on that robot's recordings, or give this service one",
                 s.name,
                 path.display(),
-                m.robot.summary()
+                m.robot.summary(),
+                source.service,
+                source.what,
             );
         }
     }

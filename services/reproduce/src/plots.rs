@@ -2,7 +2,7 @@
 //! size) and Fig. 11 (kidnappings). The per-task figures are the trainer's
 //! ([`echoloc_trainer::plots`]), drawn the same way.
 
-use echoloc_trainer::plots::{font, plot_err};
+use echoloc_trainer::plots::{draw_floor_plan, extent, floor_plan, font, plot_err};
 use echoloc_trainer::TrainError;
 use plotters::prelude::*;
 use std::path::{Path, PathBuf};
@@ -171,7 +171,8 @@ pub fn kidnappings(
     Ok(path.to_path_buf())
 }
 
-/// The map the reservoir holds ([`crate::map`]) over the world: the rooms' outlines, and at
+/// The map the reservoir holds ([`crate::map`]) over the world: its walls and obstacles, the
+/// rooms' outlines, and at
 /// each point of the last fold a bar per range sensor, in the robot's order: filled, what the
 /// backwards system expected there from the forward system's belief; outlined, what the robot
 /// measured. Bar heights are the reading over `full_scale` (proximity 1, or the sensor range).
@@ -183,15 +184,13 @@ pub fn held_map(
     full_scale: f64,
 ) -> Result<PathBuf, TrainError> {
     font()?;
-    let (mut x0, mut x1, mut y0, mut y1) = (f64::MAX, f64::MIN, f64::MAX, f64::MIN);
+    let plan = floor_plan(world, path)?;
     let corners = world
         .rooms
         .iter()
         .flat_map(|r| r.polygon.iter().copied())
         .chain(world.points.iter().map(|p| [p.x, p.y]));
-    for [x, y] in corners {
-        (x0, x1, y0, y1) = (x0.min(x), x1.max(x), y0.min(y), y1.max(y));
-    }
+    let (x0, x1, y0, y1) = extent(&plan, corners);
     // A group of bars is as wide as 0.7 of the closest two points' spacing.
     let mut spacing = f64::MAX;
     for (i, a) in world.points.iter().enumerate() {
@@ -227,6 +226,7 @@ pub fn held_map(
         .label_style(("sans-serif", 14))
         .draw()
         .map_err(|e| plot_err(path, e))?;
+    draw_floor_plan(&mut chart, &plan, path)?;
     let grey = RGBColor(150, 150, 150);
     for room in &world.rooms {
         let mut outline: Vec<(f64, f64)> = room.polygon.iter().map(|[x, y]| (*x, *y)).collect();

@@ -4,12 +4,14 @@
 //! labelled points and the rooms and event regions of its metadata, with their names) and the
 //! robot's pose, as `foxglove_msgs/msg/SceneUpdate` messages in ROS 2 CDR ([`foxglove`]). The
 //! recorder writes them into every recording (so a recording opens in Foxglove with the map) and
-//! the live view serves the same bytes: one home for what the world looks like.
+//! the live view serves the same bytes: one home for what the world looks like. The same world
+//! seen from above ([`plan`]) is what the results' map figures draw.
 //!
 //! All poses are in the frame [`FRAME`] (the world frame of the MJCF and of `Truth`, m).
 
 pub mod cdr;
 pub mod foxglove;
+pub mod plan;
 
 use echoloc_mujoco::{GeomShape, Model};
 use echoloc_world::World;

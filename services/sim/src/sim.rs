@@ -256,10 +256,12 @@ impl Simulation {
         let mut noise_rng = ChaCha8Rng::seed_from_u64(opts.seed);
         noise_rng.set_stream(2);
         let world = &opts.world;
-        let description = Robot::epuck(opts.sensor_range).map_err(|e| SimError::Config {
-            field: "sensor-range".into(),
-            message: e.to_string(),
-        })?;
+        let description = (opts.world.robot)
+            .description(opts.sensor_range)
+            .map_err(|e| SimError::Config {
+                field: "sensor-range".into(),
+                message: e.to_string(),
+            })?;
         let mut sim = Simulation {
             description,
             ir: IrModel::new(opts.sensor_range, opts.noise),

@@ -1,9 +1,13 @@
 //! PNG plots in the style of the paper's figures: true versus predicted class over time with
 //! mispredictions circled (Figs. 4, 9, 10), and for locations the robot's path with the
-//! positions of mispredicted frames circled (Fig. 7).
+//! positions of mispredicted frames circled (Fig. 7), drawn over the world's walls and obstacles
+//! ([`echoloc_scene::plan`]).
 
 use crate::protocol::Prepared;
 use crate::TrainError;
+use echoloc_scene::plan::FloorPlan;
+use plotters::coord::types::RangedCoordf64;
+use plotters::element::DashedPathElement;
 use plotters::prelude::*;
 use std::path::{Path, PathBuf};
 
@@ -176,8 +180,64 @@ pub fn learning_curves(
     Ok(path.to_path_buf())
 }
 
-/// The robot's path in the world (grey), the labelled points, and the positions of frames whose
-/// location was mispredicted (red circles): the paper's occupancy plot.
+/// Walls and fixed obstacles (dark grey) and the moving obstacles' paths (dashed blue).
+const SOLID: RGBColor = RGBColor(90, 90, 90);
+const MOVING: RGBColor = RGBColor(40, 90, 200);
+
+/// The extent of `plan`'s solids and the points in `more`, m: (x0, x1, y0, y1).
+pub fn extent(plan: &FloorPlan, more: impl IntoIterator<Item = [f64; 2]>) -> (f64, f64, f64, f64) {
+    let solids = plan.solids.iter().flat_map(|s| s.outline.iter().copied());
+    let moving = plan.moving.iter().flat_map(|m| m.path.iter().copied());
+    let (mut x0, mut x1, mut y0, mut y1) = (f64::MAX, f64::MIN, f64::MAX, f64::MIN);
+    for [x, y] in solids.chain(moving).chain(more) {
+        (x0, x1, y0, y1) = (x0.min(x), x1.max(x), y0.min(y), y1.max(y));
+    }
+    (x0, x1, y0, y1)
+}
+
+/// The floor plan of `world`, for the figure written to `path`.
+pub fn floor_plan(world: &echoloc_world::World, path: &Path) -> Result<FloorPlan, TrainError> {
+    echoloc_scene::plan::floor_plan(world).map_err(|e| plot_err(path, e))
+}
+
+/// Draws `plan` on `chart` (written to `path`): what is under a map figure's data.
+pub fn draw_floor_plan<DB: DrawingBackend>(
+    chart: &mut ChartContext<'_, DB, Cartesian2d<RangedCoordf64, RangedCoordf64>>,
+    plan: &FloorPlan,
+    path: &Path,
+) -> Result<(), TrainError> {
+    let outlines = plan.solids.iter().map(|s| {
+        let points: Vec<(f64, f64)> = s.outline.iter().map(|&[x, y]| (x, y)).collect();
+        Polygon::new(points, SOLID.filled())
+    });
+    chart.draw_series(outlines).map_err(|e| plot_err(path, e))?;
+    for m in &plan.moving {
+        let mut points: Vec<(f64, f64)> = m.path.iter().map(|&[x, y]| (x, y)).collect();
+        if m.closed {
+            points.extend(points.first().copied());
+        }
+        chart
+            .draw_series(std::iter::once(DashedPathElement::new(
+                points.clone(),
+                4,
+                3,
+                MOVING.stroke_width(2),
+            )))
+            .map_err(|e| plot_err(path, e))?;
+        // Each end of a back-and-forth run is marked, so that a short run is seen.
+        if !m.closed {
+            let ends = [points.first(), points.last()].into_iter().flatten();
+            chart
+                .draw_series(ends.map(|&(x, y)| Circle::new((x, y), 3, MOVING.filled())))
+                .map_err(|e| plot_err(path, e))?;
+        }
+    }
+    Ok(())
+}
+
+/// The robot's path in the world (grey) over its walls and obstacles, the labelled points, and
+/// the positions of frames whose location was mispredicted (red circles): the paper's occupancy
+/// plot.
 pub fn occupancy(
     path: &Path,
     title: &str,
@@ -186,25 +246,25 @@ pub fn occupancy(
     world: &echoloc_world::World,
 ) -> Result<PathBuf, TrainError> {
     font()?;
-    let (mut x0, mut x1, mut y0, mut y1) = (f32::MAX, f32::MIN, f32::MAX, f32::MIN);
-    for (x, y) in &prepared.positions {
-        x0 = x0.min(*x);
-        x1 = x1.max(*x);
-        y0 = y0.min(*y);
-        y1 = y1.max(*y);
-    }
-    for p in &world.points {
-        x0 = x0.min(p.x as f32);
-        x1 = x1.max(p.x as f32);
-        y0 = y0.min(p.y as f32);
-        y1 = y1.max(p.y as f32);
-    }
+    let plan = floor_plan(world, path)?;
+    let positions: Vec<(f64, f64)> = prepared
+        .positions
+        .iter()
+        .map(|&(x, y)| (f64::from(x), f64::from(y)))
+        .collect();
+    let (x0, x1, y0, y1) = extent(
+        &plan,
+        positions
+            .iter()
+            .map(|&(x, y)| [x, y])
+            .chain(world.points.iter().map(|p| [p.x, p.y])),
+    );
     let pad = 0.05;
     let (x0, x1, y0, y1) = (x0 - pad, x1 + pad, y0 - pad, y1 + pad);
     let side = 900;
     let aspect = (y1 - y0) / (x1 - x0);
     let root =
-        BitMapBackend::new(path, (side, (side as f32 * aspect) as u32 + 80)).into_drawing_area();
+        BitMapBackend::new(path, (side, (side as f64 * aspect) as u32 + 80)).into_drawing_area();
     root.fill(&WHITE).map_err(|e| plot_err(path, e))?;
     let mut chart = ChartBuilder::on(&root)
         .caption(title, ("sans-serif", 22))
@@ -220,40 +280,35 @@ pub fn occupancy(
         .label_style(("sans-serif", 14))
         .draw()
         .map_err(|e| plot_err(path, e))?;
+    draw_floor_plan(&mut chart, &plan, path)?;
     let grey = RGBColor(170, 170, 170);
     chart
         .draw_series(
-            prepared
-                .positions
+            positions
                 .iter()
                 .step_by(5)
-                .map(|(x, y)| Circle::new((*x, *y), 1, grey.filled())),
+                .map(|&(x, y)| Circle::new((x, y), 1, grey.filled())),
         )
         .map_err(|e| plot_err(path, e))?;
     chart
         .draw_series(
-            prepared
-                .positions
+            positions
                 .iter()
                 .zip(&prepared.raw_labels)
                 .zip(predicted)
                 .step_by(20)
                 .filter(|((_, t), p)| t != p)
-                .map(|(((x, y), _), _)| Circle::new((*x, *y), 4, RED.stroke_width(1))),
+                .map(|((&(x, y), _), _)| Circle::new((x, y), 4, RED.stroke_width(1))),
         )
         .map_err(|e| plot_err(path, e))?;
     for p in &world.points {
         chart
-            .draw_series(std::iter::once(Circle::new(
-                (p.x as f32, p.y as f32),
-                4,
-                BLACK.filled(),
-            )))
+            .draw_series(std::iter::once(Circle::new((p.x, p.y), 4, BLACK.filled())))
             .map_err(|e| plot_err(path, e))?;
         chart
             .draw_series(std::iter::once(Text::new(
                 p.name.clone(),
-                (p.x as f32 + 0.012, p.y as f32 + 0.012),
+                (p.x + 0.012, p.y + 0.012),
                 ("sans-serif", 16),
             )))
             .map_err(|e| plot_err(path, e))?;
@@ -289,7 +344,7 @@ pub fn task_figures(
     if task == echoloc_schemas::Task::Locations {
         files.push(occupancy(
             &out_dir.join(occupancy_file),
-            "locations: path (grey), points, mispredicted frames circled (test folds)",
+            "locations: path (grey) among the walls, points, mispredicted frames circled (test folds)",
             prepared,
             &result.predictions,
             world,
@@ -306,6 +361,42 @@ mod tests {
     fn the_window_is_centred_and_bounded() {
         assert_eq!(window(100, 10), 45..55);
         assert_eq!(window(5, 10), 0..5);
+    }
+
+    /// The walls are drawn where they are: p2's north wall (y 0.60..0.62 m) and its box in room 3
+    /// are wall-coloured at their centres, the middle of room 1 is not; e2-moving's first
+    /// obstacle's run is drawn, its two ends marked.
+    #[test]
+    fn the_floor_plan_is_drawn_where_the_walls_are() {
+        let pixel_at = |name: &str, at: &[[f64; 2]]| -> Vec<[u8; 3]> {
+            let world = echoloc_world::load_reference(name).unwrap();
+            let plan = floor_plan(&world, Path::new("test.png")).unwrap();
+            let (w, h) = (400u32, 400u32);
+            let mut buf = vec![255u8; (w * h * 3) as usize];
+            {
+                let root = BitMapBackend::with_buffer(&mut buf, (w, h)).into_drawing_area();
+                let mut chart = ChartBuilder::on(&root)
+                    .build_cartesian_2d(-0.7..0.7, -0.7..0.7)
+                    .unwrap();
+                draw_floor_plan(&mut chart, &plan, Path::new("test.png")).unwrap();
+                root.present().unwrap();
+            }
+            at.iter()
+                .map(|&[x, y]| {
+                    let px = ((x + 0.7) / 1.4 * f64::from(w)) as u32;
+                    let py = ((0.7 - y) / 1.4 * f64::from(h)) as u32;
+                    let i = 3 * (py * w + px) as usize;
+                    [buf[i], buf[i + 1], buf[i + 2]]
+                })
+                .collect()
+        };
+        let solid = [SOLID.0, SOLID.1, SOLID.2];
+        let p2 = pixel_at("p2", &[[0.0, 0.61], [-0.30, -0.375], [-0.30, 0.30]]);
+        assert_eq!(p2, [solid, solid, [255, 255, 255]]);
+        let world = echoloc_world::load_reference("e2-moving").unwrap();
+        let [a, b] = [world.obstacles[0].path[0], world.obstacles[0].path[1]];
+        let end = pixel_at("e2-moving", &[a, b]);
+        assert_eq!(end, [[MOVING.0, MOVING.1, MOVING.2]; 2]);
     }
 
     #[test]

@@ -213,6 +213,18 @@ impl RobotKind {
             RobotKind::Sinar => "sinar",
         }
     }
+
+    /// The description of the robot the simulator streams in a world for it: the e-puck's IR
+    /// sensing to `sensor_range` m, or the SINAR model's fixed one (`sensor_range` not taken).
+    pub fn description(
+        self,
+        sensor_range: f64,
+    ) -> Result<echoloc_schemas::Robot, echoloc_schemas::robot::RobotError> {
+        match self {
+            RobotKind::Epuck => echoloc_schemas::Robot::epuck(sensor_range),
+            RobotKind::Sinar => Ok(echoloc_schemas::Robot::sinar()),
+        }
+    }
 }
 
 /// An obstacle that moves along a path at a constant speed (a mocap body of the MJCF).
