@@ -733,11 +733,14 @@ impl Reader {
         Self::open_at(&record_path(config, name))
     }
 
-    /// [`Reader::open`] at an explicit path.
+    /// [`Reader::open`] at an explicit path. A record shorter than its size is one its stage
+    /// has created and not yet sized (or one cut short, which the stage sizes again when it
+    /// opens it): not there yet.
     pub fn open_at(path: &Path) -> Result<Option<Reader>, ProgressError> {
         match MappedFile::open(path, RECORD_SIZE, false) {
             Ok(map) => Ok(Some(Reader { map })),
             Err(e) if e.kind() == std::io::ErrorKind::NotFound => Ok(None),
+            Err(e) if e.kind() == std::io::ErrorKind::UnexpectedEof => Ok(None),
             Err(source) => Err(ProgressError::Io {
                 path: path.to_path_buf(),
                 source,
@@ -1255,6 +1258,19 @@ mod tests {
 
     fn path(dir: &tempfile::TempDir) -> PathBuf {
         dir.path().join("stage.progress")
+    }
+
+    /// A reader that comes between a stage's creating its record and sizing it sees no record
+    /// yet, not an error; once the stage has opened it, the record.
+    #[test]
+    fn a_record_being_created_is_not_there_yet() {
+        let _serial = serial();
+        let dir = tempfile::tempdir().unwrap();
+        let p = path(&dir);
+        std::fs::write(&p, b"").unwrap();
+        assert!(Reader::open_at(&p).unwrap().is_none());
+        let (_a, _) = Progress::open_at(&p, "stage", 7).unwrap();
+        assert!(Reader::open_at(&p).unwrap().unwrap().snapshot().is_some());
     }
 
     #[test]

@@ -652,37 +652,14 @@ fn run() -> anyhow::Result<()> {
         } => {
             // A robot's inference run: where its predictions are.
             let c = load_one(&root, config, robot, Config::has_inference)?;
-            let running = supervisor::read_state(&c)?
-                .is_some_and(|s| s.supervisor_alive() || !s.live_services().is_empty());
-            if !running {
-                eprintln!(
-                    "pipeline: {}: not running, so there is nothing to monitor (`up{}` starts it)",
-                    run_name(&c),
-                    c.cli_name()
-                );
-                exit_with(3);
-            }
-            let mut cmd = Command::new(bin_dir.join("monitor"));
-            cmd.env("ECHOLOC_IOX_PREFIX", c.iox_prefix());
-            if let Some(d) = duration_s {
-                cmd.arg("--duration-s").arg(d.to_string());
-            }
-            if let Some(i) = interval_s {
-                cmd.arg("--interval-s").arg(i.to_string());
-            }
-            if let Some(w) = window {
-                cmd.arg("--window").arg(w.to_string());
-            }
-            if let Some(j) = json {
-                cmd.arg("--json").arg(j);
-            }
-            if let Some(r) = c.member.as_ref().and_then(|m| m.robot.as_ref()) {
-                cmd.arg("--robot-id").arg(r);
-            }
-            cmd.args(rest);
-            let status = cmd.status().context("starting the monitor")?;
-            anyhow::ensure!(status.success(), "the monitor failed ({status})");
-            Ok(())
+            let flags = MonitorFlags {
+                duration_s: *duration_s,
+                interval_s: *interval_s,
+                window: *window,
+                json: json.clone(),
+                rest: rest.clone(),
+            };
+            monitor(&c, &bin_dir, &flags)
         }
         Cmd::Supervise {
             config,
@@ -1022,6 +999,72 @@ fn up_finish(c: &Config, started: Started) -> anyhow::Result<()> {
 }
 
 /// [`status`] as JSON, same exit codes.
+/// The flags `pipeline monitor` passes on to the monitor.
+struct MonitorFlags {
+    duration_s: Option<f64>,
+    interval_s: Option<f64>,
+    window: Option<usize>,
+    json: Option<PathBuf>,
+    rest: Vec<String>,
+}
+
+/// Whether anything of run `c` is alive, as `status` tells it: its supervisor or services, a
+/// bootstrap (`Some` of it), or processes on its prefix.
+fn run_alive(c: &Config) -> anyhow::Result<(bool, Option<echoloc_pipeline::bootstrap::Record>)> {
+    if let Some(s) = supervisor::read_state(c)? {
+        return Ok((s.supervisor_alive() || !s.live_services().is_empty(), None));
+    }
+    if let Some(b) = echoloc_pipeline::bootstrap::current(c) {
+        return Ok((true, Some(b)));
+    }
+    Ok((!supervisor::live_nodes(&c.iox_prefix())?.is_empty(), None))
+}
+
+/// `pipeline monitor`: the monitor on run `c`'s prefix. A run that is down has nothing to
+/// monitor: said, exit 3 (as `status` says it); one being bootstrapped is monitored from when
+/// its frames come.
+fn monitor(c: &Config, bin_dir: &Path, flags: &MonitorFlags) -> anyhow::Result<()> {
+    match run_alive(c)? {
+        (false, _) => {
+            eprintln!(
+                "pipeline: {}: not running, so there is nothing to monitor (`up{}` starts it)",
+                run_name(c),
+                c.cli_name()
+            );
+            exit_with(3);
+        }
+        (true, Some(b)) => eprintln!(
+            "pipeline: {}: starting: `up` (pid {}) bootstraps it ({}); the monitor waits for its \
+             frames",
+            run_name(c),
+            b.up_pid,
+            b.step
+        ),
+        (true, None) => {}
+    }
+    let mut cmd = Command::new(bin_dir.join("monitor"));
+    cmd.env("ECHOLOC_IOX_PREFIX", c.iox_prefix());
+    if let Some(d) = flags.duration_s {
+        cmd.arg("--duration-s").arg(d.to_string());
+    }
+    if let Some(i) = flags.interval_s {
+        cmd.arg("--interval-s").arg(i.to_string());
+    }
+    if let Some(w) = flags.window {
+        cmd.arg("--window").arg(w.to_string());
+    }
+    if let Some(j) = &flags.json {
+        cmd.arg("--json").arg(j);
+    }
+    if let Some(r) = c.member.as_ref().and_then(|m| m.robot.as_ref()) {
+        cmd.arg("--robot-id").arg(r);
+    }
+    cmd.args(&flags.rest);
+    let status = cmd.status().context("starting the monitor")?;
+    anyhow::ensure!(status.success(), "the monitor failed ({status})");
+    Ok(())
+}
+
 fn status_json(c: &Config, sample_s: f64) -> anyhow::Result<(serde_json::Value, i32)> {
     let state = supervisor::read_state(c)?;
     let cfg = echoloc_schemas::bus::config(Some(&c.iox_prefix()))?;

@@ -172,10 +172,9 @@ pub fn kidnappings(
 }
 
 /// The map the reservoir holds ([`crate::map`]) over the world: its walls and obstacles, the
-/// rooms' outlines, and at
-/// each point of the last fold a bar per range sensor, in the robot's order: filled, what the
-/// backwards system expected there from the forward system's belief; outlined, what the robot
-/// measured. Bar heights are the reading over `full_scale` (proximity 1, or the sensor range).
+/// rooms' outlines, and at each point of the last fold a bar per range sensor, in the robot's
+/// order: filled, what the backwards system expected there from the forward system's belief;
+/// outlined, what the robot measured. Bar heights are the reading over `full_scale` (proximity 1, or the sensor range).
 pub fn held_map(
     path: &Path,
     title: &str,
@@ -184,7 +183,7 @@ pub fn held_map(
     full_scale: f64,
 ) -> Result<PathBuf, TrainError> {
     font()?;
-    let plan = floor_plan(world, path)?;
+    let plan = floor_plan(world, path);
     let corners = world
         .rooms
         .iter()

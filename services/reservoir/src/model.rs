@@ -15,7 +15,8 @@
 //! Metadata: `format` = "echoloc-model", `version` = "5", `task`, `d_t`, `robot` (the robot
 //! description's JSON, see `echoloc_schemas::robot`: the model takes that robot's frames and
 //! refuses any other's), `class_names` and `input_names` (JSON arrays; the input names are the
-//! robot's value names), `allow_none`, provenance (`reservoir`, `lambda`, `training`, …), and
+//! robot's value names), `allow_none`, provenance (`reservoir`, `lambda`, `training`, …; a
+//! `reservoir` that is not the tensors' reservoir is refused), and
 //! `checksum`: the CRC-32 of every tensor (name, dtype, shape, bytes) and every other metadata
 //! entry, in name order, as 8 hex digits. A file changed after it was written (a flipped bit in a
 //! weight would otherwise load as a model that predicts something else) is refused. Version 4
@@ -241,11 +242,21 @@ impl Model {
         self.check_provenance()
     }
 
-    /// Checks the reservoir the provenance describes (`reservoir`, the config it was built
-    /// from) against the tensors: its neurons, inputs and each neuron's leak rate (as stored,
-    /// in f32). A file whose description is not its reservoir (edited, or put together from
-    /// two models) would be reported, and reproduced, as another model than it is.
+    /// Checks that the provenance's `reservoir` (what the model says it was trained with)
+    /// describes the reservoir its tensors hold: neurons, inputs, each neuron's leak rate and
+    /// band-pass rate (as stored, in f32). A file whose description is not its reservoir
+    /// (edited, or put together from two models) would be reported, and reproduced, as another
+    /// model than it is. Only those fields are read: a setting this build does not know is no
+    /// reason to refuse the file.
     fn check_provenance(&self) -> Result<(), ReservoirError> {
+        #[derive(serde::Deserialize)]
+        struct Said {
+            neurons: usize,
+            inputs: usize,
+            leak_rates: Vec<f64>,
+            #[serde(default)]
+            band_rates: Vec<f64>,
+        }
         let Some(json) = self.provenance.get("reservoir") else {
             return Ok(());
         };
@@ -253,30 +264,43 @@ impl Model {
             field: "provenance.reservoir".into(),
             message,
         };
-        let config: crate::esn::ReservoirConfig =
-            serde_json::from_str(json).map_err(|e| bad(format!("not a reservoir config ({e})")))?;
+        let said: Said = serde_json::from_str(json)
+            .map_err(|e| bad(format!("not a reservoir's settings ({e})")))?;
         let (n, n_in) = (self.reservoir.neurons(), self.reservoir.inputs());
-        if config.neurons != n || config.inputs != n_in {
+        if said.neurons != n || said.inputs != n_in {
             return Err(bad(format!(
                 "says {} neurons and {} inputs; the tensors have {n} and {n_in}",
-                config.neurons, config.inputs
+                said.neurons, said.inputs
             )));
         }
-        if config.leak_rates.is_empty() || config.leak_rates.len() > n {
+        let pools = said.leak_rates.len();
+        if pools == 0
+            || pools > n
+            || !(said.band_rates.is_empty() || said.band_rates.len() == pools)
+        {
             return Err(bad(format!(
-                "{} leak-rate pools for {n} neurons",
-                config.leak_rates.len()
+                "{pools} leak-rate pools and {} band-pass rates for {n} neurons",
+                said.band_rates.len()
             )));
         }
-        let said = crate::esn::pool_leak_rates(n, &config.leak_rates);
-        if let Some(i) = (0..n).find(|&i| said[i] != self.reservoir.leak_rates()[i]) {
-            return Err(bad(format!(
-                "says neuron {i} leaks at {}; the 'leak' tensor has {}",
-                said[i],
-                self.reservoir.leak_rates()[i]
-            )));
-        }
-        Ok(())
+        let per_neuron = |rates: &[f64], tensor: &[f32], name: &str| {
+            let said = crate::esn::pool_leak_rates(n, rates);
+            match (0..n).find(|&i| said[i] != tensor.get(i).copied().unwrap_or(0.0)) {
+                Some(i) => Err(bad(format!(
+                    "says neuron {i}'s {name} rate is {}; the tensors have {}",
+                    said[i],
+                    tensor.get(i).copied().unwrap_or(0.0)
+                ))),
+                None => Ok(()),
+            }
+        };
+        per_neuron(&said.leak_rates, self.reservoir.leak_rates(), "leak")?;
+        let band = if said.band_rates.is_empty() {
+            vec![0.0; pools]
+        } else {
+            said.band_rates
+        };
+        per_neuron(&band, self.reservoir.band_rates(), "band-pass")
     }
 
     /// Checks that this model's classes are `classes`, the names world `world` gives its task
@@ -923,15 +947,43 @@ mod tests {
             })
         };
         refused(dir.path(), &with(&|c| c.neurons = 800), "says 800 neurons");
+        refused(dir.path(), &with(&|c| c.inputs = 3), "and 3 inputs");
         refused(
             dir.path(),
             &with(&|c| c.leak_rates = vec![0.5]),
-            "leaks at 0.5",
+            "neuron 0's leak rate is 0.5",
         );
+        // Band-pass neurons the tensors do not have, and rates that are not one per pool.
+        let pools = config.leak_rates.len();
+        refused(
+            dir.path(),
+            &with(&|c| c.band_rates = vec![0.001; pools]),
+            "band-pass rate is 0.001",
+        );
+        refused(
+            dir.path(),
+            &with(&|c| c.band_rates = vec![0.0; pools + 1]),
+            "band-pass rates for 64 neurons",
+        );
+        // Band rates of 0 are leaky neurons: the same reservoir.
+        let zeros = with(&|c| c.band_rates = vec![0.0; pools]);
+        let p0 = dir.path().join("zeros.safetensors");
+        std::fs::write(&p0, &zeros).unwrap();
+        Model::load(&p0).unwrap();
+        // A setting this build does not read (or no longer has) is no reason to refuse.
+        let extra = rewrite(&bytes, |meta, _| {
+            let mut v: serde_json::Value = serde_json::to_value(&config).unwrap();
+            v["precision"] = "float128".into();
+            v["warp_factor"] = 9.into();
+            meta.insert("reservoir".into(), v.to_string());
+        });
+        let pe = dir.path().join("extra.safetensors");
+        std::fs::write(&pe, &extra).unwrap();
+        Model::load(&pe).unwrap();
         let garbage = rewrite(&bytes, |meta, _| {
             meta.insert("reservoir".into(), "{\"neurons\": \"many\"}".into());
         });
-        refused(dir.path(), &garbage, "not a reservoir config");
+        refused(dir.path(), &garbage, "not a reservoir's settings");
     }
 
     #[test]

@@ -31,13 +31,14 @@ pub struct ObstaclePath {
 }
 
 /// A world seen from above.
-#[derive(Debug, Clone, PartialEq)]
+#[derive(Debug, Clone, PartialEq, Default)]
 pub struct FloorPlan {
     /// Walls and fixed obstacles (the floor is not one).
     pub solids: Vec<Solid>,
     /// The moving obstacles' paths.
     pub moving: Vec<ObstaclePath>,
-    /// Names of static geoms whose footprint this does not know (meshes and height fields).
+    /// Names of static geoms whose footprint this does not know: meshes, height fields, and
+    /// planes other than a floor (an upright plane is an endless wall).
     pub not_drawn: Vec<String>,
 }
 
@@ -69,8 +70,11 @@ pub fn floor_plan(world: &World) -> Result<FloorPlan, SceneError> {
     };
     for g in geoms {
         match g.shape {
-            GeomShape::Plane => {}
-            GeomShape::Mesh | GeomShape::HeightField => plan.not_drawn.push(g.name),
+            // A floor: a plane facing up.
+            GeomShape::Plane if rotate(g.quat, [0.0, 0.0, 1.0])[2] > 0.999 => {}
+            GeomShape::Plane | GeomShape::Mesh | GeomShape::HeightField => {
+                plan.not_drawn.push(g.name)
+            }
             _ => plan.solids.push(Solid {
                 outline: hull(&surface_points(&g)),
                 name: g.name,
@@ -218,6 +222,90 @@ mod tests {
             close([v[0], v[1]], [0.0, 1.0]) && v[2].abs() < 1e-12,
             "{v:?}"
         );
+    }
+
+    fn geom(shape: GeomShape, size: [f64; 3], quat: [f64; 4]) -> StaticGeom {
+        StaticGeom {
+            name: "g".into(),
+            shape,
+            size,
+            pos: [1.0, 2.0, 0.5],
+            quat,
+            rgba: [0.5; 4],
+        }
+    }
+
+    /// A quarter turn about z, and one about x.
+    const QZ: [f64; 4] = [
+        std::f64::consts::FRAC_1_SQRT_2,
+        0.0,
+        0.0,
+        std::f64::consts::FRAC_1_SQRT_2,
+    ];
+    const QX: [f64; 4] = [
+        std::f64::consts::FRAC_1_SQRT_2,
+        std::f64::consts::FRAC_1_SQRT_2,
+        0.0,
+        0.0,
+    ];
+
+    #[test]
+    fn a_box_turned_a_quarter_is_its_turned_rectangle() {
+        // 0.4 by 0.1 m turned about z: 0.1 along x, 0.4 along y.
+        let outline = hull(&surface_points(&geom(GeomShape::Box, [0.2, 0.05, 0.1], QZ)));
+        assert_eq!(outline.len(), 4, "{outline:?}");
+        for corner in [[0.95, 1.8], [1.05, 1.8], [1.05, 2.2], [0.95, 2.2]] {
+            assert!(outline.iter().any(|&c| close(c, corner)), "{outline:?}");
+        }
+    }
+
+    #[test]
+    fn a_capsule_lying_down_is_a_stadium_and_standing_a_disc() {
+        // Radius 0.1, half-length 0.3: lying along y (a quarter turn about x), it reaches
+        // 0.4 m each way along y and 0.1 m along x.
+        let lying = hull(&surface_points(&geom(
+            GeomShape::Capsule,
+            [0.1, 0.3, 0.0],
+            QX,
+        )));
+        let (ys, xs): (Vec<f64>, Vec<f64>) = lying.iter().map(|&[x, y]| (y, x)).unzip();
+        let span = |v: &[f64]| {
+            let lo = v.iter().copied().fold(f64::MAX, f64::min);
+            let hi = v.iter().copied().fold(f64::MIN, f64::max);
+            (lo, hi)
+        };
+        let ((y0, y1), (x0, x1)) = (span(&ys), span(&xs));
+        assert!(
+            (y0 - 1.6).abs() < 1e-9 && (y1 - 2.4).abs() < 1e-9,
+            "{y0} {y1}"
+        );
+        assert!(
+            (x0 - 0.9).abs() < 1e-9 && (x1 - 1.1).abs() < 1e-9,
+            "{x0} {x1}"
+        );
+        let standing = hull(&surface_points(&geom(
+            GeomShape::Capsule,
+            [0.1, 0.3, 0.0],
+            [1.0, 0.0, 0.0, 0.0],
+        )));
+        for &[x, y] in &standing {
+            assert!(((x - 1.0).hypot(y - 2.0) - 0.1).abs() < 1e-9);
+        }
+    }
+
+    #[test]
+    fn an_ellipsoid_is_its_widest_section() {
+        let outline = hull(&surface_points(&geom(
+            GeomShape::Ellipsoid,
+            [0.3, 0.1, 0.2],
+            QZ,
+        )));
+        // Turned a quarter about z: 0.1 m along x, 0.3 m along y.
+        for &[x, y] in &outline {
+            let r = ((x - 1.0) / 0.1).powi(2) + ((y - 2.0) / 0.3).powi(2);
+            assert!((r - 1.0).abs() < 1e-6, "{x} {y}: {r}");
+        }
+        assert!(outline.iter().any(|&c| close(c, [1.0, 2.3])), "{outline:?}");
     }
 
     #[test]

@@ -184,20 +184,54 @@ pub fn learning_curves(
 const SOLID: RGBColor = RGBColor(90, 90, 90);
 const MOVING: RGBColor = RGBColor(40, 90, 200);
 
-/// The extent of `plan`'s solids and the points in `more`, m: (x0, x1, y0, y1).
+/// The extent of `plan`'s solids and paths and the points in `more`, m: (x0, x1, y0, y1); a
+/// metre round the origin when there is nothing to draw.
 pub fn extent(plan: &FloorPlan, more: impl IntoIterator<Item = [f64; 2]>) -> (f64, f64, f64, f64) {
     let solids = plan.solids.iter().flat_map(|s| s.outline.iter().copied());
     let moving = plan.moving.iter().flat_map(|m| m.path.iter().copied());
     let (mut x0, mut x1, mut y0, mut y1) = (f64::MAX, f64::MIN, f64::MAX, f64::MIN);
     for [x, y] in solids.chain(moving).chain(more) {
-        (x0, x1, y0, y1) = (x0.min(x), x1.max(x), y0.min(y), y1.max(y));
+        if x.is_finite() && y.is_finite() {
+            (x0, x1, y0, y1) = (x0.min(x), x1.max(x), y0.min(y), y1.max(y));
+        }
     }
+    if x0 > x1 {
+        return (-0.5, 0.5, -0.5, 0.5);
+    }
+    // A single point, or a line: half a metre round it, so that the figure has an area.
+    let widen = |lo: f64, hi: f64| {
+        if hi - lo < 1e-3 {
+            (lo - 0.25, hi + 0.25)
+        } else {
+            (lo, hi)
+        }
+    };
+    let ((x0, x1), (y0, y1)) = (widen(x0, x1), widen(y0, y1));
     (x0, x1, y0, y1)
 }
 
-/// The floor plan of `world`, for the figure written to `path`.
-pub fn floor_plan(world: &echoloc_world::World, path: &Path) -> Result<FloorPlan, TrainError> {
-    echoloc_scene::plan::floor_plan(world).map_err(|e| plot_err(path, e))
+/// The floor plan of `world` for the figure written to `path`. A world whose MJCF does not
+/// compile here, or geoms it cannot outline, are said, and the figure is drawn without them:
+/// a figure is no reason to lose the training run it belongs to.
+pub fn floor_plan(world: &echoloc_world::World, path: &Path) -> FloorPlan {
+    match echoloc_scene::plan::floor_plan(world) {
+        Ok(plan) => {
+            if !plan.not_drawn.is_empty() {
+                tracing::warn!(
+                    "{}: the walls of world '{}' are drawn without {} (meshes, height fields or \
+                     planes that are not the floor)",
+                    path.display(),
+                    world.name,
+                    plan.not_drawn.join(", ")
+                );
+            }
+            plan
+        }
+        Err(e) => {
+            tracing::warn!("{}: drawn without the walls: {e}", path.display());
+            FloorPlan::default()
+        }
+    }
 }
 
 /// Draws `plan` on `chart` (written to `path`): what is under a map figure's data.
@@ -246,7 +280,7 @@ pub fn occupancy(
     world: &echoloc_world::World,
 ) -> Result<PathBuf, TrainError> {
     font()?;
-    let plan = floor_plan(world, path)?;
+    let plan = floor_plan(world, path);
     let positions: Vec<(f64, f64)> = prepared
         .positions
         .iter()
@@ -370,7 +404,7 @@ mod tests {
     fn the_floor_plan_is_drawn_where_the_walls_are() {
         let pixel_at = |name: &str, at: &[[f64; 2]]| -> Vec<[u8; 3]> {
             let world = echoloc_world::load_reference(name).unwrap();
-            let plan = floor_plan(&world, Path::new("test.png")).unwrap();
+            let plan = floor_plan(&world, Path::new("test.png"));
             let (w, h) = (400u32, 400u32);
             let mut buf = vec![255u8; (w * h * 3) as usize];
             {

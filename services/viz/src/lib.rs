@@ -472,8 +472,8 @@ impl Watch {
                 "echoloc/RobotDescription",
                 named::robot_schema(),
             )?,
-            // A task's accuracy channel is advertised once its predictions come: only the tasks
-            // that run have one.
+            // A task's accuracy channel is advertised once its prediction topic is there (a
+            // reservoir service of the task has started): only the tasks that run have one.
             accuracy_ch: Vec::new(),
             ns,
             config,

@@ -128,75 +128,46 @@ impl Queue {
     }
 }
 
-/// Asks for the robot's description until an exporter answers (at most `timeout`); refuses
-/// two exporters of one robot id.
+/// Asks for the robot's description until an exporter answers (at most `timeout` from
+/// `started`); refuses two exporters of one robot id. `settle`: see [`crate::answers`].
 fn find_exporter(
     session: &zenoh::Session,
     robot_id: &str,
-    timeout: Duration,
+    (started, timeout): (Instant, Duration),
+    settle: bool,
 ) -> Result<Option<Meta>, BridgeError> {
     let k = meta_key(robot_id);
-    let start = Instant::now();
-    loop {
-        let asked = Instant::now();
-        let replies = session
-            .get(k.clone())
-            .consolidation(zenoh::query::ConsolidationMode::None)
-            .timeout(Duration::from_millis(500))
-            .wait()
-            .map_err(|e| BridgeError::zenoh(format!("asking {k}"), e))?;
-        let mut metas: Vec<Meta> = Vec::new();
-        while let Ok(reply) = replies.recv() {
-            match reply.result() {
-                Ok(sample) => {
-                    let meta = Meta::parse(&k, &sample.payload().to_bytes(), robot_id)?;
-                    if !metas.iter().any(|m| m.sensors == meta.sensors) {
-                        metas.push(meta);
-                    }
-                }
-                Err(e) => tracing::warn!("{k}: an error reply: {:?}", e.payload().to_bytes()),
-            }
-        }
-        match metas.len() {
-            0 => {}
-            1 => return Ok(metas.pop()),
-            _ => {
-                return Err(BridgeError::Remote {
-                    key: k,
-                    message: format!(
-                        "robot id '{robot_id}' is exported by {} bridges at once ({}): each \
-                         robot needs its own id, or two robots' frames would mix",
-                        metas.len(),
-                        metas
+    let deadline = started + timeout;
+    let parse = |bytes: &[u8]| Meta::parse(&k, bytes, robot_id);
+    let same = |a: &Meta, b: &Meta| a.sensors == b.sensors;
+    let Some(mut metas) = crate::answers(session, &k, deadline, settle, parse, same)? else {
+        return Ok(None);
+    };
+    match metas.len() {
+        0 => Err(BridgeError::NotFound(format!(
+            "no exporter answered on {k} within {timeout:?} (is `zenoh-bridge export \
+             --robot-id {robot_id}` running, and reachable on the endpoints given?)"
+        ))),
+        1 => Ok(metas.pop()),
+        n => Err(BridgeError::Remote {
+            key: k,
+            message: format!(
+                "robot id '{robot_id}' is exported by {n} bridges at once ({}): each robot \
+                 needs its own id, or two robots' frames would mix",
+                metas
+                    .iter()
+                    .map(|m| format!(
+                        "{} of world {}",
+                        m.sensors,
+                        m.run_info
                             .iter()
-                            .map(|m| format!(
-                                "{} of world {}",
-                                m.sensors,
-                                m.run_info
-                                    .iter()
-                                    .find(|(k, _)| k == "world")
-                                    .map_or("?", |(_, v)| v.as_str())
-                            ))
-                            .collect::<Vec<_>>()
-                            .join("; ")
-                    ),
-                })
-            }
-        }
-        if start.elapsed() >= timeout {
-            return Err(BridgeError::NotFound(format!(
-                "no exporter answered on {k} within {timeout:?} (is `zenoh-bridge export \
-                 --robot-id {robot_id}` running, and reachable on the endpoints given?)"
-            )));
-        }
-        if bus::terminating() {
-            return Ok(None);
-        }
-        // A query nobody can answer ends at once: ask again at most twice a second, not in a
-        // loop that takes a core.
-        if let Some(rest) = Duration::from_millis(500).checked_sub(asked.elapsed()) {
-            std::thread::sleep(rest);
-        }
+                            .find(|(k, _)| k == "world")
+                            .map_or("?", |(_, v)| v.as_str())
+                    ))
+                    .collect::<Vec<_>>()
+                    .join("; ")
+            ),
+        }),
     }
 }
 
@@ -230,7 +201,8 @@ fn alone(
             return Ok(None);
         }
         std::thread::sleep(Duration::from_millis(200));
-        let Some(again) = find_exporter(session, robot_id, timeout)? else {
+        let Some(again) = find_exporter(session, robot_id, (Instant::now(), timeout), false)?
+        else {
             return Ok(None);
         };
         meta = again;
@@ -356,7 +328,10 @@ pub fn run(settings: &ImportSettings) -> Result<ImportReport, BridgeError> {
     let session = c
         .link
         .open(crate::access_control(&c.robot_id, crate::Side::Import))?;
-    let Some(meta) = find_exporter(&session, &c.robot_id, c.connect_timeout)? else {
+    let started = Instant::now();
+    let settle = c.link.wait_for_peers(&session, started + c.connect_timeout);
+    let asked = (started, c.connect_timeout);
+    let Some(meta) = find_exporter(&session, &c.robot_id, asked, settle)? else {
         return Ok(ImportReport::default());
     };
     let meta = if meta.delivery == Delivery::Lossless {

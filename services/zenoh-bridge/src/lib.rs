@@ -765,6 +765,89 @@ impl Link {
     }
 }
 
+/// How long an import asks again before it takes a lone exporter, when it was given several
+/// endpoints: a second exporter whose declarations come a moment after the first's is still
+/// met at the start (and both refused together), not taken for a newcomer to the stream.
+const SETTLE: Duration = Duration::from_millis(500);
+
+impl Link {
+    /// Waits, at most until `deadline`, for a peer on each endpoint this side connects to
+    /// (peers on its listener count too), so that an import meets every exporter it was told
+    /// of before it takes one. Returns whether a lone answer must be asked again ([`SETTLE`]):
+    /// with two endpoints or more, one exporter's answer may come before another's.
+    pub fn wait_for_peers(&self, session: &zenoh::Session, deadline: std::time::Instant) -> bool {
+        use zenoh::Wait;
+        if self.router.is_some() || self.connect.is_empty() {
+            return false;
+        }
+        let mut endpoints = self.connect.clone();
+        endpoints.sort();
+        endpoints.dedup();
+        while std::time::Instant::now() < deadline && !echoloc_schemas::bus::terminating() {
+            if session.info().peers_zid().wait().count() >= endpoints.len() {
+                break;
+            }
+            std::thread::sleep(Duration::from_millis(20));
+        }
+        endpoints.len() > 1
+    }
+}
+
+/// The distinct answers (by `same`) to `key`, asked twice a second until somebody answers or
+/// `deadline` passes (then none); with `settle`, a lone answer is asked for once more
+/// ([`SETTLE`]) and the two rounds' answers taken together. `None` at SIGINT/SIGTERM.
+pub fn answers<M>(
+    session: &zenoh::Session,
+    key: &str,
+    deadline: std::time::Instant,
+    settle: bool,
+    parse: impl Fn(&[u8]) -> Result<M, BridgeError>,
+    same: impl Fn(&M, &M) -> bool,
+) -> Result<Option<Vec<M>>, BridgeError> {
+    use zenoh::Wait;
+    let mut found: Vec<M> = Vec::new();
+    let mut settled = !settle;
+    loop {
+        let asked = std::time::Instant::now();
+        let replies = session
+            .get(key)
+            .consolidation(zenoh::query::ConsolidationMode::None)
+            .timeout(Duration::from_millis(500))
+            .wait()
+            .map_err(|e| BridgeError::zenoh(format!("asking {key}"), e))?;
+        while let Ok(reply) = replies.recv() {
+            match reply.result() {
+                Ok(sample) => {
+                    let m = parse(&sample.payload().to_bytes())?;
+                    if !found.iter().any(|f| same(f, &m)) {
+                        found.push(m);
+                    }
+                }
+                Err(e) => tracing::warn!("{key}: an error reply: {:?}", e.payload().to_bytes()),
+            }
+        }
+        match found.len() {
+            0 if std::time::Instant::now() >= deadline => return Ok(Some(found)),
+            0 => {}
+            1 if !settled => settled = true,
+            _ => return Ok(Some(found)),
+        }
+        if echoloc_schemas::bus::terminating() {
+            return Ok(None);
+        }
+        // A query nobody can answer ends at once: ask again at most twice a second, not in a
+        // loop that takes a core.
+        let pause = if found.is_empty() {
+            Duration::from_millis(500)
+        } else {
+            SETTLE
+        };
+        if let Some(rest) = pause.checked_sub(asked.elapsed()) {
+            std::thread::sleep(rest);
+        }
+    }
+}
+
 /// A value as JSON, for Zenoh's configuration.
 fn json<T: Serialize + ?Sized>(v: &T) -> String {
     serde_json::to_string(v).expect("a plain value serialises")

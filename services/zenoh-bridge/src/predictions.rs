@@ -356,56 +356,34 @@ pub struct ImportSettings {
     pub min_subscribers: usize,
 }
 
-/// Asks `@predictions` until one exporter answers (at most `timeout`); refuses two.
+/// Asks `@predictions` until one exporter answers (at most `timeout` from `started`); refuses
+/// two. `settle`: see [`crate::answers`].
 fn find_exporter(
     session: &zenoh::Session,
     robot_id: &str,
-    timeout: Duration,
+    (started, timeout): (Instant, Duration),
+    settle: bool,
 ) -> Result<Option<PredictionsMeta>, BridgeError> {
     let k = predictions_meta_key(robot_id);
-    let start = Instant::now();
-    loop {
-        let asked = Instant::now();
-        let replies = session
-            .get(k.clone())
-            .consolidation(zenoh::query::ConsolidationMode::None)
-            .timeout(Duration::from_millis(500))
-            .wait()
-            .map_err(|e| BridgeError::zenoh(format!("asking {k}"), e))?;
-        let mut found: Vec<PredictionsMeta> = Vec::new();
-        while let Ok(reply) = replies.recv() {
-            if let Ok(sample) = reply.result() {
-                let m = PredictionsMeta::parse(&k, &sample.payload().to_bytes(), robot_id)?;
-                if !found.iter().any(|f| f.exporter == m.exporter) {
-                    found.push(m);
-                }
-            }
-        }
-        match found.len() {
-            0 => {}
-            1 => return Ok(found.pop()),
-            n => {
-                return Err(BridgeError::Remote {
-                    key: k,
-                    message: format!(
-                        "the predictions of robot id '{robot_id}' are exported by {n} bridges at \
-                         once: each robot needs its own id"
-                    ),
-                })
-            }
-        }
-        if start.elapsed() >= timeout {
-            return Err(BridgeError::NotFound(format!(
-                "no predictions' exporter answered on {k} within {timeout:?} (is `zenoh-bridge \
-                 export --robot-id {robot_id} --prediction …` running, and reachable?)"
-            )));
-        }
-        if bus::terminating() {
-            return Ok(None);
-        }
-        if let Some(rest) = Duration::from_millis(500).checked_sub(asked.elapsed()) {
-            std::thread::sleep(rest);
-        }
+    let parse = |bytes: &[u8]| PredictionsMeta::parse(&k, bytes, robot_id);
+    let same = |a: &PredictionsMeta, b: &PredictionsMeta| a.exporter == b.exporter;
+    let deadline = started + timeout;
+    let Some(mut found) = crate::answers(session, &k, deadline, settle, parse, same)? else {
+        return Ok(None);
+    };
+    match found.len() {
+        0 => Err(BridgeError::NotFound(format!(
+            "no predictions' exporter answered on {k} within {timeout:?} (is `zenoh-bridge \
+             export --robot-id {robot_id} --prediction …` running, and reachable?)"
+        ))),
+        1 => Ok(found.pop()),
+        n => Err(BridgeError::Remote {
+            key: k,
+            message: format!(
+                "the predictions of robot id '{robot_id}' are exported by {n} bridges at once: \
+                 each robot needs its own id"
+            ),
+        }),
     }
 }
 
@@ -438,7 +416,10 @@ pub fn import(settings: &ImportSettings) -> Result<Report, BridgeError> {
     let session = c
         .link
         .open(crate::access_control(&c.robot_id, crate::Side::Import))?;
-    let Some(meta) = find_exporter(&session, &c.robot_id, c.connect_timeout)? else {
+    let started = Instant::now();
+    let settle = c.link.wait_for_peers(&session, started + c.connect_timeout);
+    let asked = (started, c.connect_timeout);
+    let Some(meta) = find_exporter(&session, &c.robot_id, asked, settle)? else {
         return Ok(Report::default());
     };
     let lossless = meta.delivery == Delivery::Lossless;
