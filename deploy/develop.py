@@ -64,7 +64,7 @@ CANDIDATES = [
     ("rooms", "4 pools α = 0.01, 0.05, 0.2, 1", ["--leak-rates", "0.01,0.05,0.2,1"]),
     ("rooms", "4 pools α = 0.05, 0.2, 0.8, 1, spectral radius 0.99",
      ["--leak-rates", "0.05,0.2,0.8,1", "--spectral-radius", "0.99"]),
-    # Third round (issue 16, item 2): band-pass neurons, each pool's band from β to α, fixed
+    # Third round: band-pass neurons, each pool's band from β to α, fixed
     # before any band-pass result was seen. Not for the one-leak-rate row: a band-pass neuron
     # has two rates.
     ("events", "band-pass: α = 0.05, 0.8, 1, β = 0.005, 0.08, 0.1",
