@@ -16,6 +16,10 @@ pass every check below with k frames.
   /world/scene SceneUpdate (foxglove_msgs, decoded by mcap_ros2 and rosbags from the embedded
   schema) with a label for every point and room of the attached metadata, and a /world/robot
   update at every truth frame's stamp, placed where the truth says;
+- a world with moving bodies (obstacles, blinkers, targets): /echoloc/bodies at every frame
+  (seq 0..N-1, the frames' stamps, one entry per moving body of the attached metadata), each
+  moving obstacle on the path the metadata gives it, and /world/bodies drawings that never lag
+  the bodies by 2 mm or more (one shape per body there, where the last drawing put it);
 - pymcap-cli doctor: the file passes its structural checks.
 Exits non-zero, naming what failed.
 """
@@ -103,6 +107,65 @@ def check_world(meta, attachments, scenes, robots, truths):
           f"the robot drawn at all {len(truths)} truth frames")
 
 
+def on_path(p, path, closed):
+    """Distance from point p to the polyline path (closed: back to its start), m."""
+    pts = path + ([path[0]] if closed else [])
+    best = math.inf
+    for (ax, ay), (bx, by) in zip(pts, pts[1:]):
+        dx, dy = bx - ax, by - ay
+        L = dx * dx + dy * dy
+        t = 0.0 if L == 0 else max(0.0, min(1.0, ((p[0] - ax) * dx + (p[1] - ay) * dy) / L))
+        best = min(best, math.hypot(p[0] - ax - t * dx, p[1] - ay - t * dy))
+    return best
+
+
+def check_bodies(world, bodies, drawings, frames):
+    """The moving bodies: every frame's poses, the obstacles on their paths, and a drawing
+    that keeps up with them (REDRAW_MOVE_M = 2 mm in echoloc_scene::bodies)."""
+    names = ([o["body"] for o in world.get("obstacle", [])]
+             + [b["body"] for b in world.get("blinker", [])]
+             + [t["body"] for t in world.get("target", [])])
+    if not names:
+        if bodies or drawings:
+            fail(f"{len(bodies)} /echoloc/bodies and {len(drawings)} /world/bodies messages "
+                 "in a world without moving bodies")
+        return
+    if [b.seq for b in bodies] != list(range(frames)):
+        fail(f"/echoloc/bodies: {len(bodies)} messages, expected seq 0..{frames - 1}")
+    for b in bodies:
+        if b.count != len(names):
+            fail(f"/echoloc/bodies seq {b.seq}: count {b.count}, the world has {len(names)} ({names})")
+        for i, o in enumerate(world.get("obstacle", [])):
+            d = on_path((b.x[i], b.y[i]), o["path"], not o.get("back-and-forth", False))
+            if d > 1e-6 or not b.present[i]:
+                fail(f"/echoloc/bodies seq {b.seq}: obstacle {o['body']} at ({b.x[i]}, {b.y[i]}), "
+                     f"{d} m off its path (present {b.present[i]})")
+    if not drawings:
+        fail("no /world/bodies drawing of the moving bodies")
+    times = sorted(drawings)
+    k, drawn = 0, None
+    for b in bodies:
+        while k < len(times) and times[k] <= b.stamp_ns:
+            drawn = drawings[times[k]]
+            k += 1
+        if drawn is None:
+            fail(f"/echoloc/bodies seq {b.seq}: nothing drawn yet")
+        e = drawn.entities[0]
+        shapes = [c.pose.position for c in e.cylinders] + [c.pose.position for c in e.cubes]
+        there = [i for i in range(len(names)) if b.present[i]]
+        if len(shapes) != len(there):
+            fail(f"/echoloc/bodies seq {b.seq}: {len(there)} bodies there, {len(shapes)} drawn")
+        # Each body there has its shape drawn within 2 mm of it (the drawing lists boxes and
+        # cylinders apart, so a body's shape is found by place, not by index).
+        for i in there:
+            lag = min(math.hypot(p.x - b.x[i], p.y - b.y[i]) for p in shapes)
+            if lag >= 0.002 + 1e-6:
+                fail(f"/echoloc/bodies seq {b.seq}: {names[i]} drawn {lag * 1000:.2f} mm "
+                     "from where it is")
+    print(f"bodies: {len(names)} moving bodies at all {len(bodies)} frames, obstacles on their "
+          f"paths; {len(drawings)} drawings, none 2 mm behind")
+
+
 def check_frames(meta, frames):
     """Every sensor frame has the layout of the robot the `robot` metadata record describes,
     and its values are in the ranges the description gives."""
@@ -154,7 +217,7 @@ def main():
         if header.profile != "ros2":
             fail(f"profile is {header.profile!r}, expected 'ros2'")
         n = 0
-        scenes, robots, truths, frames = [], {}, [], []
+        scenes, robots, truths, frames, bodies, drawings = [], {}, [], [], [], {}
         for schema, channel, message, msg in reader.iter_decoded_messages():
             n += 1
             if schema.encoding != "ros2msg" or channel.message_encoding != "cdr":
@@ -174,9 +237,17 @@ def main():
                 truths.append(msg)
             if channel.topic == "/echoloc/sensors":
                 frames.append(msg)
+            if channel.topic == "/echoloc/bodies":
+                bodies.append(msg)
+            if channel.topic == "/world/bodies":
+                drawings[message.log_time] = msg
         meta = {m.name: m.metadata for m in reader.iter_metadata()}
         attachments = {at.name: at.data for at in reader.iter_attachments()}
     check_world(meta, attachments, scenes, robots, truths)
+    w = meta["world"]
+    world = tomllib.loads(attachments[w["metadata_file"]].decode())
+    # A crash-cut copy may end between a frame and what follows it.
+    check_bodies(world, bodies, drawings, len(bodies) if a.crash_cut else a.frames)
     check_frames(meta, frames)
     for topic, s in seqs.items():
         # A crash may cut between a frame and its truth (they share a log time, and a chunk

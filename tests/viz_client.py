@@ -6,6 +6,10 @@ usage: viz_client.py URL SECONDS [--stall] [--robots ID,ID...]
   --stall: subscribe to everything, then read nothing for SECONDS (a client that stalls).
   --robots: a fleet's viz: each robot's topics are expected under /ID/, and the frame
             transforms on /tf.
+
+The moving bodies (/echoloc/bodies and their drawing /world/bodies) are decoded with
+mcap-ros2-support's decoder from the schema viz advertises, and reported under "bodies" and
+"drawn".
 """
 import asyncio
 import json
@@ -14,6 +18,7 @@ import sys
 import time
 
 import websockets
+from mcap_ros2._dynamic import generate_dynamic
 
 WANT = {
     "/echoloc/sensors": "echoloc_msgs/msg/SensorFrame",
@@ -51,7 +56,8 @@ async def stall(url, seconds):
 
 async def main(url, seconds, robots):
     out = {"subprotocol": None, "channels": {}, "counts": {}, "sensors": [], "texts": {},
-           "json": {}, "frames": {}}
+           "json": {}, "frames": {}, "bodies": [], "drawn": []}
+    decoders = {}
     # Per topic: received (wall, ns) minus the message's log time, which viz sets as it takes
     # the message off the bus; for sensor frames stamped in Unix time (hardware), received
     # minus the sensing stamp too.
@@ -111,6 +117,21 @@ async def main(url, seconds, robots):
                 kept = out["json"].setdefault(topic, [])
                 if len(kept) < 50:
                     kept.append(json.loads(data))
+            if topic.endswith("/echoloc/bodies") or topic.endswith("/world/bodies"):
+                c = channels[subscribed[sid]]
+                if c["id"] not in decoders:
+                    decoders[c["id"]] = generate_dynamic(c["schemaName"], c["schema"])[c["schemaName"]]
+                m = decoders[c["id"]](data)
+                if topic.endswith("/echoloc/bodies") and len(out["bodies"]) < 5000:
+                    n = m.count
+                    out["bodies"].append({"seq": m.seq, "x": list(m.x[:n]), "y": list(m.y[:n]),
+                                          "present": list(m.present[:n])})
+                elif topic.endswith("/world/bodies") and len(out["drawn"]) < 500:
+                    e = m.entities[0]
+                    out["drawn"].append({
+                        "id": e.id,
+                        "shapes": [[s.pose.position.x, s.pose.position.y]
+                                   for s in list(e.cylinders) + list(e.cubes)]})
             if "/world/" in topic or topic == "/tf":
                 # The printable strings of a SceneUpdate: entity ids, names, labels.
                 text = "".join(chr(b) if 32 <= b < 127 else "\n" for b in data)

@@ -10,6 +10,7 @@ rosidl_generate_interfaces(${PROJECT_NAME}
   "msg/Prediction.msg"
   "msg/WheelCommand.msg"
   "msg/Label.msg"
+  "msg/Bodies.msg"
 )
 
 ament_export_dependencies(rosidl_default_runtime)

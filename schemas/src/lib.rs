@@ -39,7 +39,8 @@ pub mod stats;
 pub mod topic;
 
 pub use msg::{
-    Label, Message, Prediction, SensorFrame, Task, Truth, WheelCommand, MAX_CLASSES, NONE,
+    Bodies, Label, Message, Prediction, SensorFrame, Task, Truth, WheelCommand, MAX_BODIES,
+    MAX_CLASSES, NONE,
 };
 pub use robot::{Robot, MAX_ACTUATORS, MAX_RANGES, MAX_VALUES};
 pub use source::{FrameSource, SourceFrame};

@@ -184,6 +184,56 @@ impl Message for Truth {
     }
 }
 
+/// Capacity of [`Bodies`]: the most moving bodies (obstacles, blinking obstacles and targets)
+/// a world may have.
+pub const MAX_BODIES: usize = 32;
+
+/// Where the world's moving bodies are after the [`SensorFrame`] with the same `seq`: each
+/// moving obstacle, blinking obstacle and target of the world (a simulator's ground truth, for
+/// a viewer to draw; `echoloc/bodies`). Body `i` is the world's `i`-th moving body, in the
+/// order of its metadata: its obstacles, then its blinkers, then its targets.
+#[repr(C)]
+#[derive(Debug, Clone, Copy, PartialEq, Pod, Zeroable, ZeroCopySend, Serialize, Deserialize)]
+#[type_name("echoloc_msgs::msg::Bodies")]
+pub struct Bodies {
+    /// Sequence number of the [`SensorFrame`] after which the bodies are here.
+    pub seq: u64,
+    /// Stamp of that [`SensorFrame`], ns.
+    pub stamp_ns: u64,
+    /// Bodies the world has; `x[count..]`, `y[count..]`, `yaw[count..]`, `present[count..]`
+    /// are 0.
+    pub count: u32,
+    /// Centre x of each body in the world frame, m (f32: 0.1 µm at 1 m, far finer than
+    /// anything a viewer draws).
+    pub x: [f32; MAX_BODIES],
+    /// Centre y of each body in the world frame, m.
+    pub y: [f32; MAX_BODIES],
+    /// Heading (yaw) of each body in the world frame, rad.
+    pub yaw: [f32; MAX_BODIES],
+    /// 1 where the body is in the world now, 0 while it is away (a blinker gone, a target not
+    /// put out); an absent body's pose is its place in the world's MJCF.
+    pub present: [u8; MAX_BODIES],
+    /// Always 0; keeps the layout free of padding.
+    pub reserved: [u8; 4],
+}
+
+impl Default for Bodies {
+    fn default() -> Self {
+        Zeroable::zeroed()
+    }
+}
+
+impl Message for Bodies {
+    const SCHEMA_NAME: &'static str = "echoloc_msgs/msg/Bodies";
+    const DEFINITION: &'static str = include_str!("../echoloc_msgs/msg/Bodies.msg");
+    fn seq(&self) -> u64 {
+        self.seq
+    }
+    fn stamp_ns(&self) -> u64 {
+        self.stamp_ns
+    }
+}
+
 /// The three tasks of the paper.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, PartialOrd, Ord, Hash, Serialize, Deserialize)]
 #[serde(rename_all = "kebab-case")]
@@ -354,7 +404,9 @@ mod tests {
         assert_eq!(size_of::<Prediction>(), 304);
         assert_eq!(size_of::<WheelCommand>(), 24);
         assert_eq!(size_of::<Label>(), 40);
+        assert_eq!(size_of::<Bodies>(), 440);
         for a in [
+            align_of::<Bodies>(),
             align_of::<Label>(),
             align_of::<SensorFrame>(),
             align_of::<Truth>(),
@@ -423,6 +475,17 @@ mod tests {
             task: Task::Locations as u32,
             label: NONE,
         });
+        let mut b = Bodies {
+            seq: 11,
+            stamp_ns: 330_000_000,
+            count: 3,
+            ..Default::default()
+        };
+        for i in 0..3 {
+            (b.x[i], b.y[i], b.yaw[i]) = (0.1 * i as f32 - 0.4, 0.3, 1.5);
+            b.present[i] = (i != 1) as u8;
+        }
+        assert_cdr_equal(&b);
     }
 
     /// The `.msg` files are the other half of the contract: their fields, in order, must give the
@@ -462,6 +525,7 @@ mod tests {
             size_of::<WheelCommand>()
         );
         assert_eq!(msg_size(Label::DEFINITION), size_of::<Label>());
+        assert_eq!(msg_size(Bodies::DEFINITION), size_of::<Bodies>());
     }
 
     #[test]

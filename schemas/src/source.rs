@@ -84,6 +84,10 @@ pub struct SourceSpec<'a> {
     pub delivery: Delivery,
     /// Whether it publishes ground truth (`echoloc/truth`) beside the frames.
     pub truth: bool,
+    /// Whether it publishes where the world's moving bodies are (`echoloc/bodies`, with the
+    /// frames' delivery; no consumer is declared for it: lossless, a recorder that takes it
+    /// holds the run back while it runs, as an undeclared consumer of the frames does).
+    pub bodies: bool,
     /// Lossless: consumers of the frames the graph declares (it starts once they are there,
     /// and waits for the slowest).
     pub min_subscribers: usize,
@@ -110,11 +114,13 @@ pub struct SourcePublisher {
     checkpoint: SourceCheckpoint,
     sensors: Publisher<crate::SensorFrame>,
     truth: Option<Publisher<crate::Truth>>,
+    bodies: Option<Publisher<crate::Bodies>>,
     s_port: PortId,
     t_port: Option<PortId>,
     min: (usize, usize),
     robot: Robot,
     last_truth: Option<u64>,
+    last_bodies: Option<u64>,
     buf: StateWriter,
 }
 
@@ -172,6 +178,21 @@ impl SourcePublisher {
                 .min_subscribers(wanted(n))
                 .retain_as(&name)
         };
+        // Before the frames: a consumer that finds the frames finds the bodies with them. The
+        // bodies' stream is the frames' (their seqs are the frames').
+        let bodies = if spec.bodies {
+            let world: Vec<(&str, String)> = attrs
+                .iter()
+                .filter(|(k, _)| *k == "world")
+                .cloned()
+                .collect();
+            let p = topic::bodies()
+                .publish(node, spec.delivery, &world, checkpoint.sensors)?
+                .publisher(options(0))?;
+            Some(p)
+        } else {
+            None
+        };
         let sensors = topic::sensors()
             .publish(node, spec.delivery, &attrs, checkpoint.sensors)?
             .publisher(options(spec.min_subscribers))?;
@@ -193,11 +214,13 @@ impl SourcePublisher {
             checkpoint,
             sensors,
             truth,
+            bodies,
             s_port,
             t_port,
             min: (spec.min_subscribers, spec.min_truth_subscribers),
             robot: spec.robot.clone(),
             last_truth: None,
+            last_bodies: None,
             buf: StateWriter::new(),
         })
     }
@@ -259,6 +282,19 @@ impl SourcePublisher {
         truth: &[crate::Truth],
         state: &[u8],
     ) -> Result<bool, SourceError> {
+        self.publish_with(frame, truth, &[], state)
+    }
+
+    /// [`SourcePublisher::publish`], with the moving `bodies` that go with the frame (sent
+    /// before the checkpoint is committed: a source killed after the frame re-sends both, never
+    /// the frame without its bodies). A source without bodies sends none.
+    pub fn publish_with(
+        &mut self,
+        frame: &crate::SensorFrame,
+        truth: &[crate::Truth],
+        bodies: &[crate::Bodies],
+        state: &[u8],
+    ) -> Result<bool, SourceError> {
         self.robot
             .check_frame(frame)
             .map_err(|message| SourceError::Layout {
@@ -278,6 +314,15 @@ impl SourcePublisher {
                 }
                 self.record.count(port, t.seq, t.stamp_ns);
                 self.last_truth = Some(t.seq);
+            }
+        }
+        if let Some(p) = &self.bodies {
+            for b in bodies {
+                match p.send(b) {
+                    Err(BusError::Interrupted) => return Ok(false),
+                    r => r?,
+                }
+                self.last_bodies = Some(b.seq);
             }
         }
         self.checkpoint.last = Some((frame.seq, frame.stamp_ns, crate::shm::unix_ns()));
@@ -313,6 +358,12 @@ impl SourcePublisher {
         self.last_truth = Some(seq);
     }
 
+    /// Tells the `seq` of the last bodies message of the whole stream, as
+    /// [`SourcePublisher::last_truth_is`] does for the truth.
+    pub fn last_bodies_is(&mut self, seq: u64) {
+        self.last_bodies = Some(seq);
+    }
+
     /// A finished source's last duty, lossless: re-send what a predecessor retained (if this
     /// instance had nothing left to send), then stay until every consumer has taken the last
     /// frame (its history goes with it). Then closes the record: `Finished`, or `Stopped` if
@@ -321,16 +372,24 @@ impl SourcePublisher {
         let mut interrupted = interrupted;
         if !interrupted {
             if let Some((last, _, _)) = self.checkpoint.last {
-                // Both rings re-sent before waiting on either: a consumer that takes a frame
-                // only with its truth would otherwise wait for truth held back.
+                // Every ring re-sent before waiting on any: a consumer that takes a frame only
+                // with its truth would otherwise wait for truth held back.
                 let mut r = self.sensors.resend_retained().map(|_| ());
-                if let Some(p) = &self.truth {
+                for p in self.truth.iter() {
+                    r = r.and_then(|_| p.resend_retained()).map(|_| ());
+                }
+                for p in self.bodies.iter() {
                     r = r.and_then(|_| p.resend_retained()).map(|_| ());
                 }
                 r = r.and_then(|_| self.sensors.await_taken(last));
                 if let Some(p) = &self.truth {
                     let last_truth = self.last_truth.unwrap_or(last);
                     r = r.and_then(|_| p.await_taken(last_truth));
+                }
+                // The bodies go with the frames: the last frame's, unless this instance sent
+                // none (then a predecessor's, which its ring re-sent).
+                if let Some(p) = &self.bodies {
+                    r = r.and_then(|_| p.await_taken(self.last_bodies.unwrap_or(last)));
                 }
                 interrupted = match r {
                     Ok(()) => false,
@@ -368,6 +427,7 @@ mod tests {
             fingerprint: 7,
             delivery: Delivery::Live,
             truth: true,
+            bodies: false,
             min_subscribers: 0,
             min_truth_subscribers: 0,
             stall_timeout: Duration::from_secs(1),

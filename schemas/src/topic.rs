@@ -1,6 +1,6 @@
 //! Topic names as typed values. No service crate spells a topic string.
 
-use crate::msg::{Label, Message, Prediction, SensorFrame, Task, Truth, WheelCommand};
+use crate::msg::{Bodies, Label, Message, Prediction, SensorFrame, Task, Truth, WheelCommand};
 use std::marker::PhantomData;
 
 /// Every echoloc topic's name starts with this.
@@ -59,6 +59,11 @@ pub fn truth() -> Topic<Truth> {
     Topic::new(format!("{PREFIX}truth"))
 }
 
+/// Where the world's moving bodies are, per frame (a simulator whose world has any).
+pub fn bodies() -> Topic<Bodies> {
+    Topic::new(format!("{PREFIX}bodies"))
+}
+
 /// Block means of `d_t` raw frames, from a downsampler.
 pub fn downsampled(d_t: u32) -> Topic<SensorFrame> {
     Topic::new(format!("{PREFIX}sensors/ds{d_t}"))
@@ -86,6 +91,8 @@ pub enum Kind {
     Sensors,
     /// [`Truth`]: `echoloc/truth`.
     Truth,
+    /// [`Bodies`]: `echoloc/bodies`.
+    Bodies,
     /// [`Prediction`]: `echoloc/prediction/<task>`.
     Prediction,
     /// [`WheelCommand`]: `echoloc/cmd/wheels`.
@@ -101,6 +108,8 @@ pub enum AnyTopic {
     Sensors(Topic<SensorFrame>),
     /// A topic of [`Truth`].
     Truth(Topic<Truth>),
+    /// A topic of [`Bodies`].
+    Bodies(Topic<Bodies>),
     /// A topic of [`Prediction`]s.
     Prediction(Topic<Prediction>),
     /// A topic of [`WheelCommand`]s.
@@ -116,6 +125,7 @@ impl AnyTopic {
         match rest {
             "sensors" => Some(AnyTopic::Sensors(sensors())),
             "truth" => Some(AnyTopic::Truth(truth())),
+            "bodies" => Some(AnyTopic::Bodies(bodies())),
             "cmd/wheels" => Some(AnyTopic::WheelCommand(wheel_command())),
             _ => {
                 if let Some(d) = rest.strip_prefix("sensors/ds") {
@@ -136,6 +146,7 @@ impl AnyTopic {
         match self {
             AnyTopic::Sensors(t) => t.name(),
             AnyTopic::Truth(t) => t.name(),
+            AnyTopic::Bodies(t) => t.name(),
             AnyTopic::Prediction(t) => t.name(),
             AnyTopic::WheelCommand(t) => t.name(),
             AnyTopic::Label(t) => t.name(),
@@ -147,6 +158,7 @@ impl AnyTopic {
         match self {
             AnyTopic::Sensors(_) => Kind::Sensors,
             AnyTopic::Truth(_) => Kind::Truth,
+            AnyTopic::Bodies(_) => Kind::Bodies,
             AnyTopic::Prediction(_) => Kind::Prediction,
             AnyTopic::WheelCommand(_) => Kind::WheelCommand,
             AnyTopic::Label(_) => Kind::Label,
@@ -190,6 +202,7 @@ mod tests {
         assert_eq!(sensors().name(), "echoloc/sensors");
         assert_eq!(sensors().mcap_topic(), "/echoloc/sensors");
         assert_eq!(truth().name(), "echoloc/truth");
+        assert_eq!(bodies().name(), "echoloc/bodies");
         assert_eq!(downsampled(15).name(), "echoloc/sensors/ds15");
         assert_eq!(prediction(Task::Rooms).name(), "echoloc/prediction/rooms");
         assert_eq!(wheel_command().name(), "echoloc/cmd/wheels");
@@ -201,6 +214,7 @@ mod tests {
         for name in [
             "echoloc/sensors",
             "echoloc/truth",
+            "echoloc/bodies",
             "echoloc/sensors/ds10",
             "echoloc/prediction/events",
             "echoloc/prediction/locations",

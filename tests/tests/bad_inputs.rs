@@ -235,7 +235,7 @@ fn a_damaged_recording_is_refused_or_reads_back_only_what_was_written() {
         &path,
         &cases,
         |p| echoloc_replay::load(&echoloc_replay::Settings::new(p)),
-        |(f, t, _, _)| {
+        |(f, t, _, _, _)| {
             as_written(f, &frames, |m| m.seq)?;
             as_written(t, &truth, |m| m.seq)
         },

@@ -529,6 +529,88 @@ fn a_lossless_start_waits_for_every_declared_consumer_however_late_or_slow() {
     assert_eq!((a.recorded, a.counted_missing), (3000, 0), "{a:?}");
 }
 
+/// e2-moving, lossless: the simulator and the recorder killed at once, then the recorder
+/// alone; the moving obstacles of every frame are recorded all the same (the simulator's
+/// successor re-sends what its retained ring holds, the recorder's successor writes its
+/// journal), once each, and the frames with them.
+#[test]
+fn the_moving_obstacles_of_a_lossless_run_survive_kills_of_the_simulator_and_the_recorder() {
+    let dir = tempfile::tempdir().unwrap();
+    let prefix = Prefix::new("bodieskill");
+    let out = dir.path().join("bodies.mcap");
+    // The simulator and the recorder make about 28,000 frames a second: long enough to kill
+    // them mid-run.
+    let frames: u64 = 200_000;
+    let c = dir.path().join("bodies.toml");
+    std::fs::write(
+        &c,
+        format!(
+            r#"prefix = "{}"
+run_dir = "run"
+
+[[service]]
+name = "recorder"
+bin = "recorder"
+args = ["--out", "{}"]
+
+[[service]]
+name = "sim"
+bin = "epuck-sim"
+args = ["--world", "e2-moving", "--seed", "6", "--frames", "{frames}", "--delivery", "lossless", "--stall-timeout-s", "120"]
+"#,
+            prefix.name(),
+            out.display()
+        ),
+    )
+    .unwrap();
+    let c = c.to_str().unwrap();
+    let _down = DownOnPanic::new(dir.path(), c);
+    let (st, so, se) = run(pipeline(dir.path(), &["up", c]), LONG);
+    assert!(st.success(), "{so}{se}");
+    for (victims, at) in [
+        (&["sim", "recorder"][..], frames / 4),
+        (&["recorder"][..], frames / 2),
+    ] {
+        wait_until(&format!("sim past frame {at}"), LONG, || {
+            out_count(&prefix, "sim", "echoloc/sensors") > at
+        });
+        let pids: Vec<i32> = victims
+            .iter()
+            .map(|v| pid_of(dir.path(), v).expect("running"))
+            .collect();
+        for p in &pids {
+            send_signal(*p, libc::SIGKILL);
+        }
+        for (v, p) in victims.iter().zip(&pids) {
+            wait_until(&format!("{v} back"), LONG, || {
+                pid_of(dir.path(), v).is_some_and(|n| n != *p)
+            });
+        }
+    }
+    wait_until("every frame's bodies recorded", LONG, || {
+        in_last(&prefix, "recorder", "echoloc/bodies") == Some(frames - 1)
+            && in_last(&prefix, "recorder", "echoloc/sensors") == Some(frames - 1)
+    });
+    let (st, so, se) = run(pipeline(dir.path(), &["down", c]), LONG);
+    assert!(st.success(), "{so}{se}");
+    let segs = segments(&out);
+    assert!(segs.len() >= 3, "{segs:?}");
+    for (name, a) in [
+        ("bodies", account(&segs, &topic::bodies(), 0..=frames - 1)),
+        ("sensors", account(&segs, &topic::sensors(), 0..=frames - 1)),
+    ] {
+        assert_eq!(
+            (a.recorded, a.counted_missing, a.uncounted.len()),
+            (frames, 0, 0),
+            "{name}: {a:?}"
+        );
+    }
+    let bodies = echoloc_schemas::recording::read_segments(&segs, &topic::bodies())
+        .unwrap()
+        .messages;
+    assert!(bodies.iter().all(|b| b.count == 11));
+}
+
 #[test]
 fn a_recorder_killed_twice_leaves_three_segments_none_truncated_everything_recorded_or_counted() {
     let dir = tempfile::tempdir().unwrap();

@@ -167,10 +167,28 @@ fn the_sinar_robot_streams_through_the_pipeline_as_the_trainer_predicts() {
     let out = dir.path().join("replayed.mcap");
     let mut procs = start_consumers(&prefix, &out, &model);
     let cmd = replay_unpaced(&prefix, &train);
-    let (status, _, stderr) = run(cmd, LONG);
+    let (status, stdout, stderr) = run(cmd, LONG);
     assert!(status.success(), "{stderr}");
+    assert!(
+        stdout.contains("(and 4000 of the world's moving bodies)"),
+        "{stdout}"
+    );
     stop_in_order(&mut procs);
     assert_live_equals_offline(&model, &out, 4000);
+    // The moving obstacles go through replay as recorded.
+    let replayed: Vec<echoloc_schemas::Bodies> = Recording::open(&out)
+        .unwrap()
+        .read(&topic::bodies())
+        .unwrap();
+    let recorded = Recording::open(&train)
+        .unwrap()
+        .read(&topic::bodies())
+        .unwrap();
+    assert_eq!(recorded.len(), 4000);
+    assert!(
+        replayed == recorded,
+        "replayed bodies differ from the recorded ones"
+    );
     // The SINAR model on an e-puck's stream.
     let epuck = Prefix::new("sinar_on_epuck");
     let mut epuck_sim = stage(

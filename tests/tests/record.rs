@@ -19,6 +19,17 @@ fn frames_of(
     frames: u64,
     kidnap: &[&str],
 ) -> (Vec<SensorFrame>, Vec<Truth>) {
+    let (s, t, _) = frames_and_bodies_of(world, seed, frames, kidnap);
+    (s, t)
+}
+
+/// The frames, truth and moving bodies the simulator makes in this process.
+fn frames_and_bodies_of(
+    world: &str,
+    seed: u64,
+    frames: u64,
+    kidnap: &[&str],
+) -> (Vec<SensorFrame>, Vec<Truth>, Vec<echoloc_schemas::Bodies>) {
     let settings = Settings::from_raw(RawConfig {
         world: Some(world.into()),
         seed: Some(seed),
@@ -28,13 +39,14 @@ fn frames_of(
     })
     .unwrap();
     let mut sim = echoloc_sim::simulator(settings.sim).unwrap();
-    let (mut s, mut t) = (vec![], vec![]);
+    let (mut s, mut t, mut b) = (vec![], vec![], vec![]);
     while sim.next_seq() < frames {
         let f = sim.step_frame();
         s.push(f.sensors);
         t.push(f.truth.unwrap());
+        b.extend(sim.bodies(&f.sensors));
     }
-    (s, t)
+    (s, t, b)
 }
 
 /// The e-puck's frames mean what they meant before frames carried any robot (the 8 proximities
@@ -130,7 +142,8 @@ fn deploy_record_writes_every_frame_as_published_without_gaps() {
 }
 
 /// The SINAR model through the processes: `deploy/record --world e2-moving` holds the frames
-/// the simulator makes in this process, bit for bit, and names the robot that made them.
+/// and the moving obstacles the simulator makes in this process, bit for bit, draws the
+/// obstacles, and names the robot that made them.
 #[test]
 fn deploy_record_records_the_sinar_robot_in_a_world_with_moving_obstacles() {
     let dir = tempfile::tempdir().unwrap();
@@ -160,7 +173,16 @@ fn deploy_record_records_the_sinar_robot_in_a_world_with_moving_obstacles() {
     assert_eq!(robot, echoloc_schemas::Robot::sinar());
     let (_, sensors) = r.read_robot_frames(&topic::sensors()).unwrap();
     let truth = r.read(&topic::truth()).unwrap();
-    let (want_s, want_t) = frames_of("e2-moving", 4, 3000, &["2000:20"]);
+    let (want_s, want_t, want_b) = frames_and_bodies_of("e2-moving", 4, 3000, &["2000:20"]);
+    let bodies = r.read(&topic::bodies()).unwrap();
+    assert_eq!(bodies.len(), 3000);
+    assert!(
+        bodies == want_b,
+        "recorded moving obstacles differ from the simulated ones"
+    );
+    // Drawn at the start and again as they drive (30 s at 5 mm/s: 15 cm, a drawing per 2 mm).
+    let drawings = r.topics().unwrap()[echoloc_scene::bodies::BODIES_TOPIC];
+    assert!((20..=200).contains(&drawings), "{drawings} drawings");
     assert!(
         sensors == want_s,
         "recorded SINAR frames differ from the simulated ones"

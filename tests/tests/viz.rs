@@ -93,8 +93,13 @@ fn foxglove_clients_see_the_topics_as_recorded_the_map_the_robot_and_the_predict
     assert!(count("/world/scene") >= 2, "{got}");
     // The accuracy after each prediction: fractions, and the scored raw frames only growing.
     assert!(count("/echoloc/accuracy/locations") >= 3, "{got}");
-    // Only the task that runs has an accuracy channel.
-    for t in ["/echoloc/accuracy/events", "/echoloc/accuracy/rooms"] {
+    // Only the task that runs has an accuracy channel; p2 has no moving bodies to draw.
+    for t in [
+        "/echoloc/accuracy/events",
+        "/echoloc/accuracy/rooms",
+        "/world/bodies",
+        "/echoloc/bodies",
+    ] {
         assert!(got["channels"].get(t).is_none(), "{t} advertised: {got}");
     }
     let acc = got["json"]["/echoloc/accuracy/locations"]
@@ -145,6 +150,122 @@ fn foxglove_clients_see_the_topics_as_recorded_the_map_the_robot_and_the_predict
         }
     }
     assert!(compared >= 10, "{compared} frames compared");
+}
+
+/// e2-moving live: a Foxglove client sees the 11 moving obstacles on `/world/bodies`, drawn
+/// where `/echoloc/bodies` (which it also gets) puts them, and moving; and the run's recording
+/// holds the same bodies messages.
+#[test]
+fn the_moving_obstacles_of_e2_moving_are_drawn_live_where_the_simulator_has_them() {
+    let dir = tempfile::tempdir().unwrap();
+    let prefix = Prefix::new("vizbodies");
+    let out = dir.path().join("live.mcap");
+    let c = dir.path().join("bodies.toml");
+    std::fs::write(
+        &c,
+        format!(
+            r#"prefix = "{}"
+run_dir = "run"
+
+[[service]]
+name = "viz"
+bin = "viz"
+args = ["--port", "0", "--scene-every-s", "0.5"]
+
+[[service]]
+name = "recorder"
+bin = "recorder"
+args = ["--out", "{}"]
+
+[[service]]
+name = "sim"
+bin = "epuck-sim"
+args = ["--world", "e2-moving", "--seed", "3", "--delivery", "live"]
+"#,
+            prefix.name(),
+            out.display()
+        ),
+    )
+    .unwrap();
+    let c = c.to_str().unwrap();
+    let (st, so, se) = run(pipeline(dir.path(), &["up", c]), LONG);
+    assert!(st.success(), "{so}{se}");
+    let port = viz_port(&dir.path().join("run"), LONG);
+    let (st, so, se) = viz_client(port, 5, &[], LONG);
+    let (down, _, de) = run(pipeline(dir.path(), &["down", c]), LONG);
+    assert!(st.success(), "viz_client.py: {se}");
+    assert!(down.success(), "{de}");
+    let got: serde_json::Value = serde_json::from_str(so.trim()).unwrap();
+    for (t, schema) in [
+        ("/echoloc/bodies", "echoloc_msgs/msg/Bodies"),
+        ("/world/bodies", "foxglove_msgs/msg/SceneUpdate"),
+    ] {
+        assert_eq!(got["channels"][t]["schemaName"], schema, "{t}: {got}");
+    }
+    let bodies = got["bodies"].as_array().unwrap();
+    let drawn = got["drawn"].as_array().unwrap();
+    // 5 s of 10 ms iterations; the obstacles drive 5 mm/s, drawn again every 2 mm.
+    assert!(bodies.len() >= 100, "{} bodies messages", bodies.len());
+    let xy = |b: &serde_json::Value, i: usize| {
+        (b["x"][i].as_f64().unwrap(), b["y"][i].as_f64().unwrap())
+    };
+    for b in bodies {
+        assert_eq!(b["x"].as_array().unwrap().len(), 11, "{b}");
+        assert!(
+            b["present"].as_array().unwrap().iter().all(|p| p == 1),
+            "{b}"
+        );
+    }
+    // Each drawing is of 11 cylinders, each exactly where a bodies message put that obstacle
+    // (but the drawings sent before the client had its first bodies message).
+    let mut positions = std::collections::BTreeSet::new();
+    let (mut matched, mut shapes_seen) = (0, 0);
+    for d in drawn {
+        assert_eq!(d["id"], "world/bodies");
+        let shapes = d["shapes"].as_array().unwrap();
+        assert_eq!(shapes.len(), 11, "{d}");
+        for (i, p) in shapes.iter().enumerate() {
+            let at = (p[0].as_f64().unwrap(), p[1].as_f64().unwrap());
+            positions.insert(format!("{i} {at:?}"));
+            matched += bodies.iter().any(|b| xy(b, i) == at) as usize;
+            shapes_seen += 1;
+        }
+    }
+    assert!(
+        shapes_seen > 0 && matched + 2 * 11 >= shapes_seen,
+        "{matched} of {shapes_seen} drawn obstacles are where a bodies message put them"
+    );
+    println!(
+        "e2-moving live: {} bodies messages, {} drawings; {matched} of {shapes_seen} drawn obstacles exactly where a bodies message put them",
+        bodies.len(),
+        drawn.len()
+    );
+    // The obstacles moved on the map (not one drawing sent again and again).
+    assert!(
+        positions.len() > 11,
+        "{} drawings, all at the same places",
+        drawn.len()
+    );
+    let first = &bodies[0];
+    let last = &bodies[bodies.len() - 1];
+    let moved = (0..11).any(|i| {
+        let ((x0, y0), (x1, y1)) = (xy(first, i), xy(last, i));
+        (x1 - x0).hypot(y1 - y0) > 0.01
+    });
+    assert!(
+        moved,
+        "no obstacle moved 1 cm in 5 s at 5 mm/s: {first} {last}"
+    );
+    // The recording holds the run's bodies, one per frame, as the sensor frames.
+    let segs = segments(&out);
+    let recorded = read_segments(&segs, &topic::bodies()).unwrap().messages;
+    let frames = read_segments(&segs, &topic::sensors()).unwrap().messages;
+    assert!(!recorded.is_empty());
+    // `down` may stop the recorder between a frame and its bodies.
+    assert!(recorded.len().abs_diff(frames.len()) <= 1);
+    for (b, f) in recorded.iter().zip(&frames) {
+        assert_eq!((b.seq, b.stamp_ns, b.count), (f.seq, f.stamp_ns, 11));
+    }
 }
 
 fn hex(b: &[u8]) -> String {
@@ -312,6 +433,7 @@ fn check_layout(file: &str, robot: &echoloc_schemas::Robot, fleet: &[&str]) -> u
                 [
                     echoloc_scene::SCENE_TOPIC,
                     echoloc_scene::ROBOT_TOPIC,
+                    echoloc_scene::bodies::BODIES_TOPIC,
                     echoloc_viz::view::PREDICTION_TOPIC
                 ]
                 .contains(&topic.as_str()),

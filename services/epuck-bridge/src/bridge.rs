@@ -356,6 +356,7 @@ pub fn run(s: &Settings) -> Result<Report, BridgeError> {
             ),
             delivery: Delivery::Live,
             truth: false,
+            bodies: false,
             min_subscribers: s.min_subscribers,
             min_truth_subscribers: 0,
             stall_timeout: Duration::from_secs(1),

@@ -43,7 +43,7 @@ use echoloc_schemas::progress::{
 use echoloc_schemas::recording::{
     self, ChannelId, RecordingError, RecordingOptions, RecordingWriter,
 };
-use echoloc_schemas::topic::{AnyTopic, RUN_INFO_KEYS};
+use echoloc_schemas::topic::{AnyTopic, Kind, RUN_INFO_KEYS};
 use echoloc_schemas::{Message, Topic};
 use iceoryx2::prelude::*;
 use iceoryx2::service::static_config::messaging_pattern::MessagingPattern as StaticPattern;
@@ -217,6 +217,7 @@ struct Recorded<T: Message> {
 enum AnySub {
     Sensors(Recorded<echoloc_schemas::SensorFrame>),
     Truth(Recorded<echoloc_schemas::Truth>),
+    Bodies(Recorded<echoloc_schemas::Bodies>),
     Prediction(Recorded<echoloc_schemas::Prediction>),
     WheelCommand(Recorded<echoloc_schemas::WheelCommand>),
     Label(Recorded<echoloc_schemas::Label>),
@@ -227,6 +228,7 @@ macro_rules! each {
         match $self {
             AnySub::Sensors($r) => $e,
             AnySub::Truth($r) => $e,
+            AnySub::Bodies($r) => $e,
             AnySub::Prediction($r) => $e,
             AnySub::WheelCommand($r) => $e,
             AnySub::Label($r) => $e,
@@ -263,6 +265,7 @@ impl AnySub {
         match self {
             AnySub::Sensors(r) => drain(r, max, taken, Pending::Sensors),
             AnySub::Truth(r) => drain(r, max, taken, Pending::Truth),
+            AnySub::Bodies(r) => drain(r, max, taken, Pending::Bodies),
             AnySub::Prediction(r) => drain(r, max, taken, Pending::Prediction),
             AnySub::WheelCommand(r) => drain(r, max, taken, Pending::WheelCommand),
             AnySub::Label(r) => drain(r, max, taken, Pending::Label),
@@ -277,6 +280,7 @@ impl AnySub {
 enum Pending {
     Sensors(ChannelId, echoloc_schemas::SensorFrame),
     Truth(ChannelId, echoloc_schemas::Truth),
+    Bodies(ChannelId, echoloc_schemas::Bodies),
     Prediction(ChannelId, echoloc_schemas::Prediction),
     WheelCommand(ChannelId, echoloc_schemas::WheelCommand),
     Label(ChannelId, echoloc_schemas::Label),
@@ -287,6 +291,7 @@ impl Pending {
         match self {
             Pending::Sensors(_, m) => m.stamp_ns,
             Pending::Truth(_, m) => m.stamp_ns,
+            Pending::Bodies(_, m) => m.stamp_ns,
             Pending::Prediction(_, m) => m.stamp_ns,
             Pending::WheelCommand(_, m) => m.stamp_ns,
             Pending::Label(_, m) => m.stamp_ns,
@@ -297,12 +302,36 @@ impl Pending {
         match self {
             Pending::Sensors(c, m) => writer.write(*c, m),
             Pending::Truth(c, m) => writer.write(*c, m),
+            Pending::Bodies(c, m) => writer.write(*c, m),
             Pending::Prediction(c, m) => writer.write(*c, m),
             Pending::WheelCommand(c, m) => writer.write(*c, m),
             Pending::Label(c, m) => writer.write(*c, m),
         }
     }
 }
+
+/// The largest message of the contract, bytes (a journal entry's payload at most).
+const LARGEST_MESSAGE: usize = {
+    use echoloc_schemas::{Bodies, Label, Prediction, SensorFrame, Truth, WheelCommand};
+    use std::mem::size_of;
+    let sizes = [
+        size_of::<SensorFrame>(),
+        size_of::<Truth>(),
+        size_of::<Bodies>(),
+        size_of::<Prediction>(),
+        size_of::<WheelCommand>(),
+        size_of::<Label>(),
+    ];
+    let mut max = 0;
+    let mut i = 0;
+    while i < sizes.len() {
+        if sizes[i] > max {
+            max = sizes[i];
+        }
+        i += 1;
+    }
+    max
+};
 
 /// A gap as the file records it.
 #[derive(Debug, Clone, PartialEq, Eq)]
@@ -563,6 +592,13 @@ fn recover(
                 }
                 None => false,
             },
+            Some(AnyTopic::Bodies(t)) => match one(&t, *stream, bytes, seg)? {
+                Some(b) => {
+                    seg.scenery.bodies(&mut seg.writer, &b)?;
+                    true
+                }
+                None => false,
+            },
             Some(AnyTopic::Prediction(t)) => one(&t, *stream, bytes, seg)?.is_some(),
             Some(AnyTopic::WheelCommand(t)) => one(&t, *stream, bytes, seg)?.is_some(),
             Some(AnyTopic::Label(t)) => one(&t, *stream, bytes, seg)?.is_some(),
@@ -783,8 +819,10 @@ fn write_round(
     taken.sort_by_key(Pending::stamp_ns); // stable: equal stamps keep topic order
     for p in taken.iter() {
         p.write(&mut seg.writer)?;
-        if let Pending::Truth(_, t) = p {
-            seg.scenery.truth(&mut seg.writer, t)?;
+        match p {
+            Pending::Truth(_, t) => seg.scenery.truth(&mut seg.writer, t)?,
+            Pending::Bodies(_, b) => seg.scenery.bodies(&mut seg.writer, b)?,
+            _ => {}
         }
     }
     seg.unflushed += taken.len();
@@ -811,7 +849,7 @@ fn drain_all(
     pending: &mut Vec<Pending>,
 ) -> Result<usize, RecorderError> {
     // Room for a full queue of the largest message on every topic, or flush first.
-    let reserve = subs.len() * bus::SUBSCRIBER_BUFFER * (16 + 304);
+    let reserve = subs.len() * bus::SUBSCRIBER_BUFFER * (16 + LARGEST_MESSAGE);
     if seg.journal.capacity() - seg.journal.used() < reserve {
         seg.flush()?;
     }
@@ -858,7 +896,13 @@ fn record_loop(
     loop {
         // Subscribe to topics that appeared since the last look.
         let known = subs.len();
-        for t in discover(config)? {
+        // The bodies before the frames: a lossless source starts once the frames' and the
+        // truth's declared consumers are subscribed, and nobody declares the bodies' (they
+        // follow the frames); subscribed to after the frames (and the world embedded in
+        // between), their first messages could already be past the topic's history.
+        let mut found = discover(config)?;
+        found.sort_by_key(|t| t.kind() != Kind::Bodies);
+        for t in found {
             if !settings.wants(t.name()) || subs.iter().any(|s| s.name() == t.name()) {
                 continue;
             }
@@ -867,6 +911,7 @@ fn record_loop(
                     subscribe(node, t, seg).map(|(r, i)| (AnySub::Sensors(r), i))
                 }
                 AnyTopic::Truth(t) => subscribe(node, t, seg).map(|(r, i)| (AnySub::Truth(r), i)),
+                AnyTopic::Bodies(t) => subscribe(node, t, seg).map(|(r, i)| (AnySub::Bodies(r), i)),
                 AnyTopic::Prediction(t) => {
                     subscribe(node, t, seg).map(|(r, i)| (AnySub::Prediction(r), i))
                 }

@@ -1,16 +1,18 @@
 //! The world in the recording: its files as attachments (so the recording needs nothing else),
-//! its static scene on `/world/scene` and the robot's pose on `/world/robot` (so Foxglove shows
-//! the robot moving on the map), all as `echoloc_scene` makes them.
+//! its static scene on `/world/scene`, its moving bodies on `/world/bodies` and the robot's pose
+//! on `/world/robot` (so Foxglove shows the robot and the obstacles moving on the map), all as
+//! `echoloc_scene` makes them.
 //!
 //! The world is the one `--world` names, else the one the stream's `world` attribute names
 //! (the simulator's). The two must agree. A world that cannot be found or drawn is not a
 //! reason to stop recording: the segment's `world` metadata says why it is not embedded.
 
 use crate::RecorderError;
+use echoloc_scene::bodies::{MovingBodies, BODIES_TOPIC};
 use echoloc_scene::foxglove::{SCHEMA, SCHEMA_NAME};
 use echoloc_scene::{ROBOT_TOPIC, SCENE_TOPIC};
 use echoloc_schemas::recording::{ChannelId, RecordingWriter};
-use echoloc_schemas::Truth;
+use echoloc_schemas::{Bodies, Truth};
 use echoloc_world::World;
 use std::collections::BTreeMap;
 
@@ -26,6 +28,10 @@ pub struct Scenery {
     embedded: Option<String>,
     robot: Option<ChannelId>,
     robot_seq: u32,
+    /// The embedded world's moving bodies (none until a world is embedded).
+    moving: Option<MovingBodies>,
+    bodies: Option<ChannelId>,
+    bodies_seq: u32,
 }
 
 /// Loads a world by name (built in) or metadata path.
@@ -95,7 +101,15 @@ impl Scenery {
     fn embed(&mut self, w: &mut RecordingWriter, reference: &str) -> Result<(), RecorderError> {
         let mut meta = BTreeMap::from([("reference".to_string(), reference.to_string())]);
         match Self::write_world(w, reference) {
-            Ok((world, names, not_drawn)) => {
+            Ok((world, names, not_drawn, moving)) => {
+                match moving {
+                    Ok(m) => self.moving = (!m.is_empty()).then_some(m),
+                    // The raw bodies messages are recorded all the same.
+                    Err(reason) => {
+                        tracing::warn!(world = %world.name, "its moving bodies are not drawn: {reason}");
+                        meta.insert("bodies_not_drawn".into(), reason);
+                    }
+                }
                 meta.insert("name".into(), world.name.clone());
                 meta.insert("embedded".into(), "true".into());
                 meta.insert("metadata_file".into(), names[0].clone());
@@ -121,10 +135,19 @@ impl Scenery {
     fn write_world(
         w: &mut RecordingWriter,
         reference: &str,
-    ) -> Result<(World, Vec<String>, Vec<String>), String> {
+    ) -> Result<
+        (
+            World,
+            Vec<String>,
+            Vec<String>,
+            Result<MovingBodies, String>,
+        ),
+        String,
+    > {
         let world = load(reference)?;
         let files = world.files().map_err(|e| e.to_string())?;
         let scene = echoloc_scene::world_scene(&world, 0).map_err(|e| e.to_string())?;
+        let moving = MovingBodies::of(&world).map_err(|e| e.to_string());
         let mut names = Vec::new();
         for f in &files {
             let name = format!("{ATTACHMENT_PREFIX}{}", f.name);
@@ -137,7 +160,7 @@ impl Scenery {
             .map_err(|e| e.to_string())?;
         w.write_raw(ch, 0, 0, &scene.update.encode())
             .map_err(|e| e.to_string())?;
-        Ok((world, names, scene.not_drawn))
+        Ok((world, names, scene.not_drawn, moving))
     }
 
     /// Draws the robot where a `Truth` message says it is.
@@ -153,6 +176,27 @@ impl Scenery {
         let update = echoloc_scene::robot(t.stamp_ns, t.x, t.y, t.heading);
         w.write_raw(ch, self.robot_seq, t.stamp_ns, &update.encode())?;
         self.robot_seq = self.robot_seq.wrapping_add(1);
+        Ok(())
+    }
+
+    /// Draws the world's moving bodies where a `Bodies` message says they are, when one moved
+    /// enough since its last drawing ([`MovingBodies::update`]). Nothing is drawn before the
+    /// world is embedded, or for a world without moving bodies (the raw messages are recorded
+    /// all the same).
+    pub fn bodies(&mut self, w: &mut RecordingWriter, b: &Bodies) -> Result<(), RecorderError> {
+        let Some(update) = self.moving.as_mut().and_then(|m| m.update(b, b.stamp_ns)) else {
+            return Ok(());
+        };
+        let ch = match self.bodies {
+            Some(c) => c,
+            None => {
+                let c = w.raw_channel(BODIES_TOPIC, SCHEMA_NAME, SCHEMA)?;
+                self.bodies = Some(c);
+                c
+            }
+        };
+        w.write_raw(ch, self.bodies_seq, b.stamp_ns, &update.encode())?;
+        self.bodies_seq = self.bodies_seq.wrapping_add(1);
         Ok(())
     }
 }

@@ -1,7 +1,8 @@
 //! # echoloc-replay: yesterday's data on today's bus (binary `replay`)
 //!
-//! Reads the `/echoloc/sensors` (and, when present, `/echoloc/truth`) messages of an MCAP recording
-//! and publishes them on `echoloc/sensors` and `echoloc/truth` with their recorded `seq` and stamps,
+//! Reads the `/echoloc/sensors` (and, when present, `/echoloc/truth` and `/echoloc/bodies`)
+//! messages of an MCAP recording and publishes them on `echoloc/sensors`, `echoloc/truth` and
+//! `echoloc/bodies` with their recorded `seq` and stamps,
 //! so that downsamplers, inference services, the monitor and the recorder cannot tell it from
 //! the live source. Pace: the recorded one, scaled by a speed factor, or none at all (lossless:
 //! as fast as the slowest subscriber allows). The recording's `run` metadata becomes the topic
@@ -15,7 +16,7 @@ use echoloc_schemas::bus::{self, BusError, Delivery};
 use echoloc_schemas::recording::{Recording, RecordingError};
 use echoloc_schemas::source::{SourcePublisher, SourceSpec};
 use echoloc_schemas::topic::{self, RUN_INFO_KEYS};
-use echoloc_schemas::{SensorFrame, Truth};
+use echoloc_schemas::{Bodies, SensorFrame, Truth};
 use std::path::PathBuf;
 use std::time::{Duration, Instant};
 
@@ -108,16 +109,20 @@ pub struct Report {
     pub sensors: u64,
     /// Truth messages published.
     pub truth: u64,
+    /// Bodies messages published (a recording of a world with moving bodies).
+    pub bodies: u64,
     /// Wall time, s.
     pub seconds: f64,
     /// Whether SIGINT/SIGTERM ended it early.
     pub interrupted: bool,
 }
 
-/// A recording's sensor frames, truth, run info (attribute key, value) and robot.
+/// A recording's sensor frames, truth, moving bodies, run info (attribute key, value) and
+/// robot.
 pub type Loaded = (
     Vec<SensorFrame>,
     Vec<Truth>,
+    Vec<Bodies>,
     Vec<(String, String)>,
     echoloc_schemas::Robot,
 );
@@ -157,10 +162,11 @@ pub fn load(settings: &Settings) -> Result<Loaded, ReplayError> {
             ),
         });
     }
-    let truth = if settings.no_truth {
-        vec![]
+    // The bodies are ground truth too: a replay as a real robot has neither.
+    let (truth, bodies) = if settings.no_truth {
+        (vec![], vec![])
     } else {
-        rec.read(&topic::truth())?
+        (rec.read(&topic::truth())?, rec.read(&topic::bodies())?)
     };
     let mut info: Vec<(String, String)> = rec.run_info()?.into_iter().collect();
     // `robot` is named again when it is published on this run.
@@ -200,7 +206,7 @@ pub fn load(settings: &Settings) -> Result<Loaded, ReplayError> {
             Err(e) => tracing::warn!("the recording's world cannot be unpacked: {e}"),
         }
     }
-    Ok((frames, truth, info, robot))
+    Ok((frames, truth, bodies, info, robot))
 }
 
 /// What makes a replay the same run again: the file (path, size, modification time) and how
@@ -236,7 +242,7 @@ pub fn run(settings: &Settings) -> Result<Report, ReplayError> {
             });
         }
     }
-    let (frames, truth, info, robot) = load(settings)?;
+    let (frames, truth, bodies, info, robot) = load(settings)?;
     let config = bus::config(settings.iox_prefix.as_deref())?;
     let node = bus::node(&config, "replay")?;
     let mut out = SourcePublisher::open(
@@ -249,6 +255,7 @@ pub fn run(settings: &Settings) -> Result<Report, ReplayError> {
             fingerprint: fingerprint(settings),
             delivery: settings.delivery,
             truth: !truth.is_empty(),
+            bodies: !bodies.is_empty(),
             min_subscribers: settings.min_subscribers,
             min_truth_subscribers: settings.min_truth_subscribers,
             stall_timeout: settings.stall_timeout,
@@ -286,7 +293,11 @@ pub fn run(settings: &Settings) -> Result<Report, ReplayError> {
         .iter()
         .filter(|tr| skip.is_none_or(|s| tr.seq > s))
         .peekable();
-    let mut with = Vec::new();
+    let mut b = bodies
+        .iter()
+        .filter(|b| skip.is_none_or(|s| b.seq > s))
+        .peekable();
+    let (mut with, mut bodies_with) = (Vec::new(), Vec::new());
     for f in todo {
         let wait = match settings.pace {
             Pace::Unpaced => Duration::ZERO,
@@ -301,16 +312,24 @@ pub fn run(settings: &Settings) -> Result<Report, ReplayError> {
         while let Some(tr) = t.next_if(|tr| tr.seq <= f.seq) {
             with.push(*tr);
         }
+        bodies_with.clear();
+        while let Some(body) = b.next_if(|b| b.seq <= f.seq) {
+            bodies_with.push(*body);
+        }
         // node.wait sleeps and reports SIGINT/SIGTERM.
-        if bus::wait_or_stop(&node, wait) || !out.publish(f, &with, &[])? {
+        if bus::wait_or_stop(&node, wait) || !out.publish_with(f, &with, &bodies_with, &[])? {
             report.interrupted = true;
             break;
         }
         report.sensors += 1;
         report.truth += with.len() as u64;
+        report.bodies += bodies_with.len() as u64;
     }
     if let Some(last) = truth.last() {
         out.last_truth_is(last.seq);
+    }
+    if let Some(last) = bodies.last() {
+        out.last_bodies_is(last.seq);
     }
     report.interrupted = out.finish(report.interrupted)?;
     report.seconds = start.elapsed().as_secs_f64();

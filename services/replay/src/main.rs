@@ -6,8 +6,8 @@ use echoloc_schemas::bus::Delivery;
 use std::path::PathBuf;
 use std::process::ExitCode;
 
-/// Publishes an MCAP recording's /echoloc/sensors and /echoloc/truth back on echoloc/sensors and
-/// echoloc/truth, with the recorded seq and stamps: at the recorded pace (--speed 1), faster or
+/// Publishes an MCAP recording's /echoloc/sensors, /echoloc/truth and /echoloc/bodies back on
+/// the same topics, with the recorded seq and stamps: at the recorded pace (--speed 1), faster or
 /// slower (--speed F), or as fast as the subscribers take them (--unpaced, lossless).
 #[derive(Parser, Debug)]
 #[command(version, about)]
@@ -65,9 +65,14 @@ fn run() -> anyhow::Result<()> {
     s.no_truth = a.no_truth;
     let r = echoloc_replay::run(&s)?;
     echoloc_cli::say!(
-        "replay: {} sensor frames and {} truth messages in {:.2} s{}",
+        "replay: {} sensor frames and {} truth messages{} in {:.2} s{}",
         r.sensors,
         r.truth,
+        if r.bodies > 0 {
+            format!(" (and {} of the world's moving bodies)", r.bodies)
+        } else {
+            String::new()
+        },
         r.seconds,
         if r.interrupted { " (interrupted)" } else { "" }
     );

@@ -1,14 +1,16 @@
 //! # echoloc-scene: the world as Foxglove draws it
 //!
 //! A world's static scene (the MJCF's walls and obstacles as MuJoCo compiles them, the
-//! labelled points and the rooms and event regions of its metadata, with their names) and the
-//! robot's pose, as `foxglove_msgs/msg/SceneUpdate` messages in ROS 2 CDR ([`foxglove`]). The
-//! recorder writes them into every recording (so a recording opens in Foxglove with the map) and
-//! the live view serves the same bytes: one home for what the world looks like. The same world
+//! labelled points and the rooms and event regions of its metadata, with their names), its
+//! moving bodies where the simulator says they are ([`bodies`]) and the robot's pose, as
+//! `foxglove_msgs/msg/SceneUpdate` messages in ROS 2 CDR ([`foxglove`]). The recorder writes
+//! them into every recording (so a recording opens in Foxglove with the map) and the live view
+//! serves the same bytes: one home for what the world looks like. The same world
 //! seen from above ([`plan`]) is what the results' map figures draw.
 //!
 //! All poses are in the frame [`FRAME`] (the world frame of the MJCF and of `Truth`, m).
 
+pub mod bodies;
 pub mod cdr;
 pub mod foxglove;
 pub mod plan;
@@ -86,48 +88,20 @@ pub fn world_scene(world: &World, stamp_ns: u64) -> Result<WorldScene, SceneErro
             orientation: g.quat,
         };
         let color = Color(g.rgba.map(f64::from));
-        let [a, b, c] = g.size;
-        match g.shape {
-            GeomShape::Box => walls.cubes.push(Cube {
-                pose,
-                size: [2.0 * a, 2.0 * b, 2.0 * c],
-                color,
-            }),
+        if g.shape == GeomShape::Plane {
             // The floor: a thin slab under z = 0, as large as MuJoCo draws it (0 = infinite:
             // 10 m).
-            GeomShape::Plane => {
-                let half = |v: f64| if v > 0.0 { v } else { 5.0 };
-                walls.cubes.push(Cube {
-                    pose: Pose {
-                        position: [g.pos[0], g.pos[1], g.pos[2] - 0.0005],
-                        orientation: g.quat,
-                    },
-                    size: [2.0 * half(a), 2.0 * half(b), 0.001],
-                    color,
-                })
-            }
-            GeomShape::Cylinder => walls.cylinders.push(Cylinder {
-                pose,
-                size: [2.0 * a, 2.0 * a, 2.0 * b],
+            let half = |v: f64| if v > 0.0 { v } else { 5.0 };
+            walls.cubes.push(Cube {
+                pose: Pose {
+                    position: [g.pos[0], g.pos[1], g.pos[2] - 0.0005],
+                    orientation: g.quat,
+                },
+                size: [2.0 * half(g.size[0]), 2.0 * half(g.size[1]), 0.001],
                 color,
-            }),
-            // A capsule is drawn as its cylinder with the caps' height added.
-            GeomShape::Capsule => walls.cylinders.push(Cylinder {
-                pose,
-                size: [2.0 * a, 2.0 * a, 2.0 * (a + b)],
-                color,
-            }),
-            GeomShape::Sphere => walls.spheres.push(Sphere {
-                pose,
-                size: [2.0 * a; 3],
-                color,
-            }),
-            GeomShape::Ellipsoid => walls.spheres.push(Sphere {
-                pose,
-                size: [2.0 * a, 2.0 * b, 2.0 * c],
-                color,
-            }),
-            GeomShape::Mesh | GeomShape::HeightField => not_drawn.push(g.name),
+            });
+        } else if !draw_geom(&mut walls, g.shape, g.size, pose, color) {
+            not_drawn.push(g.name);
         }
     }
 
@@ -187,6 +161,48 @@ pub fn world_scene(world: &World, stamp_ns: u64) -> Result<WorldScene, SceneErro
         update.entities.push(events);
     }
     Ok(WorldScene { update, not_drawn })
+}
+
+/// Adds a geom of MuJoCo shape `shape` and size parameters `size` (m) at `pose` to `e`: a
+/// box, a cylinder (a capsule as its cylinder with the caps' height added), a sphere or an
+/// ellipsoid. `false` (nothing added) for a plane, a mesh or a height field.
+pub(crate) fn draw_geom(
+    e: &mut Entity,
+    shape: GeomShape,
+    size: [f64; 3],
+    pose: Pose,
+    color: Color,
+) -> bool {
+    let [a, b, c] = size;
+    match shape {
+        GeomShape::Box => e.cubes.push(Cube {
+            pose,
+            size: [2.0 * a, 2.0 * b, 2.0 * c],
+            color,
+        }),
+        GeomShape::Cylinder => e.cylinders.push(Cylinder {
+            pose,
+            size: [2.0 * a, 2.0 * a, 2.0 * b],
+            color,
+        }),
+        GeomShape::Capsule => e.cylinders.push(Cylinder {
+            pose,
+            size: [2.0 * a, 2.0 * a, 2.0 * (a + b)],
+            color,
+        }),
+        GeomShape::Sphere => e.spheres.push(Sphere {
+            pose,
+            size: [2.0 * a; 3],
+            color,
+        }),
+        GeomShape::Ellipsoid => e.spheres.push(Sphere {
+            pose,
+            size: [2.0 * a, 2.0 * b, 2.0 * c],
+            color,
+        }),
+        GeomShape::Plane | GeomShape::Mesh | GeomShape::HeightField => return false,
+    }
+    true
 }
 
 /// The mean of a polygon's vertices, m: where its name is written.

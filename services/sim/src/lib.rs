@@ -30,7 +30,7 @@ use echoloc_schemas::bus::{self, BusError, Delivery};
 use echoloc_schemas::progress::{Phase, StateReader, StateWriter};
 use echoloc_schemas::robot::SINAR_RANGE_DU;
 use echoloc_schemas::source::{SourcePublisher, SourceSpec};
-use echoloc_schemas::{Robot, SourceFrame};
+use echoloc_schemas::{Bodies, Robot, SensorFrame, SourceFrame};
 use ir::Noise;
 use serde::{Deserialize, Serialize};
 use sim::{Kidnap, SimOptions, Simulation};
@@ -409,6 +409,8 @@ pub trait Simulator {
     fn next_seq(&self) -> u64;
     /// Simulates one frame period and returns what the robot sensed at its end.
     fn step_frame(&mut self) -> SourceFrame;
+    /// Where the world's moving bodies are after `frame` (`None`: the world has none).
+    fn bodies(&self, frame: &SensorFrame) -> Option<Bodies>;
     /// Everything the next frame depends on; restored, the same frames follow, bit for bit.
     fn save(&self, w: &mut StateWriter);
     /// Continues from a saved state; `false` (nothing changed) if it does not fit.
@@ -430,6 +432,10 @@ impl Simulator for Simulation {
     }
     fn step_frame(&mut self) -> SourceFrame {
         Simulation::step_frame(self)
+    }
+    /// The e-puck's worlds have no moving bodies (a world refuses them for the e-puck).
+    fn bodies(&self, _frame: &SensorFrame) -> Option<Bodies> {
+        None
     }
     fn save(&self, w: &mut StateWriter) {
         Simulation::save(self, w)
@@ -457,6 +463,9 @@ impl Simulator for sinar::SinarSimulation {
     }
     fn step_frame(&mut self) -> SourceFrame {
         sinar::SinarSimulation::step_frame(self)
+    }
+    fn bodies(&self, frame: &SensorFrame) -> Option<Bodies> {
+        sinar::SinarSimulation::bodies(self, frame)
     }
     fn save(&self, w: &mut StateWriter) {
         sinar::SinarSimulation::save(self, w)
@@ -591,6 +600,7 @@ fn run_on_bus(sim: &mut Box<dyn Simulator>, settings: &Settings) -> Result<RunSt
             fingerprint: echoloc_schemas::shm::fnv1a(identity.join(" ").as_bytes()),
             delivery: settings.delivery,
             truth: true,
+            bodies: settings.sim.world.moving_bodies().next().is_some(),
             min_subscribers: settings.min_subscribers,
             min_truth_subscribers: settings.min_truth_subscribers,
             stall_timeout: settings.stall_timeout,
@@ -678,7 +688,8 @@ fn run_on_bus(sim: &mut Box<dyn Simulator>, settings: &Settings) -> Result<RunSt
         let f = sim.step_frame();
         sim.save(sim_state.clear());
         let truth = f.truth.as_slice();
-        if !out.publish(&f.sensors, truth, sim_state.as_slice())? {
+        let bodies = sim.bodies(&f.sensors);
+        if !out.publish_with(&f.sensors, truth, bodies.as_slice(), sim_state.as_slice())? {
             interrupted = true;
             break;
         }

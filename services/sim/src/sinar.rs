@@ -30,7 +30,7 @@ use crate::SimError;
 use echoloc_mujoco::{Data, GeomShape, MocapBody, Model};
 use echoloc_schemas::progress::{StateReader, StateWriter};
 use echoloc_schemas::robot::{SINAR_MAX_TURN_DEG, SINAR_METRES_PER_DU, SINAR_RADIUS_M};
-use echoloc_schemas::{Robot, SensorFrame, SourceFrame, Truth, NONE};
+use echoloc_schemas::{Bodies, Robot, SensorFrame, SourceFrame, Truth, NONE};
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 use rand_distr::StandardNormal;
@@ -647,6 +647,38 @@ impl SinarSimulation {
         point_at(&o.path, !o.back_and_forth, self.progress[i].s)
     }
 
+    /// Where the world's moving bodies are now, stamped as `frame` (after which they are
+    /// here), in the world's order ([`World::moving_bodies`]); `None` for a world without any.
+    pub fn bodies(&self, frame: &SensorFrame) -> Option<Bodies> {
+        let obstacles = (0..self.obstacles.len()).map(|i| {
+            let [x, y] = self.obstacle_position(i);
+            (x, y, yaw_of(self.obstacles[i].body.quat), true)
+        });
+        let at_home = |m: &Mover, there: bool| {
+            let h = m.home();
+            (h.x, h.y, h.yaw, there)
+        };
+        let blinkers = self
+            .blinkers
+            .iter()
+            .zip(&self.blink)
+            .map(|(m, b)| at_home(m, b.0));
+        let targets =
+            (self.targets.iter().enumerate()).map(|(i, m)| at_home(m, i == self.active_target));
+        let mut b = Bodies {
+            seq: frame.seq,
+            stamp_ns: frame.stamp_ns,
+            ..Bodies::default()
+        };
+        for (i, (x, y, yaw, there)) in obstacles.chain(blinkers).chain(targets).enumerate() {
+            // The world refuses more moving bodies than a message holds.
+            (b.x[i], b.y[i], b.yaw[i]) = (x as f32, y as f32, yaw as f32);
+            b.present[i] = there as u8;
+            b.count += 1;
+        }
+        (b.count > 0).then_some(b)
+    }
+
     /// An exponential interval of mean `mean_s` from now, as the iteration it ends at.
     fn interval(&mut self, mean_s: f64) -> u64 {
         let u: f64 = self.control_rng.random();
@@ -1224,6 +1256,49 @@ mod tests {
                 sim.lengths[i]
             );
         }
+    }
+
+    #[test]
+    fn the_bodies_message_puts_each_moving_body_where_the_simulation_has_it() {
+        let mut sim = SinarSimulation::new(options("e2-moving", 4)).unwrap();
+        for _ in 0..500 {
+            let f = sim.step_frame();
+            let b = sim.bodies(&f.sensors).expect("e2-moving has moving bodies");
+            assert_eq!(
+                (b.seq, b.stamp_ns, b.count),
+                (f.sensors.seq, f.sensors.stamp_ns, 11)
+            );
+            for i in 0..11 {
+                let [x, y] = sim.obstacle_position(i);
+                assert_eq!((b.x[i], b.y[i], b.present[i]), (x as f32, y as f32, 1));
+            }
+            assert!(b.x[11..].iter().chain(&b.y[11..]).all(|v| *v == 0.0));
+        }
+        // e1: the blinker while it is there, the one target put out.
+        let mut sim = SinarSimulation::new(options("e1", 2)).unwrap();
+        let (mut blinker_seen, mut captures) = ([false; 2], 0);
+        for _ in 0..30_000 {
+            let f = sim.step_frame();
+            let b = sim.bodies(&f.sensors).unwrap();
+            assert_eq!(b.count, 3);
+            assert_eq!(b.present[0] == 1, sim.blink[0].0);
+            blinker_seen[b.present[0] as usize] = true;
+            let target = [b.present[1], b.present[2]];
+            let want = [
+                (sim.active_target == 0) as u8,
+                (sim.active_target == 1) as u8,
+            ];
+            assert_eq!(target, want);
+            let home = sim.blinkers[0].home();
+            assert_eq!((b.x[0], b.y[0]), (home.x as f32, home.y as f32));
+            captures = sim.captures();
+        }
+        assert_eq!(blinker_seen, [true, true], "the blinker came and went");
+        assert!(captures > 0, "a target was captured and the other put out");
+        // A world without moving bodies has no message.
+        let mut sim = SinarSimulation::new(options("e2", 1)).unwrap();
+        let f = sim.step_frame();
+        assert!(sim.bodies(&f.sensors).is_none());
     }
 
     #[test]

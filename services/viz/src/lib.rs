@@ -9,6 +9,9 @@
 //!   (`foxglove_msgs/msg/SceneUpdate`, as `echoloc_scene` makes it for the recordings), sent again
 //!   every `scene_every` so a client that connects later gets the map;
 //! - `/world/robot`: the robot's true pose, at every truth message;
+//! - `/world/bodies`: the world's moving and blinking obstacles and its targets where the
+//!   simulator's `echoloc/bodies` puts them (drawn again once one has moved 2 mm, turned, come
+//!   or gone: `echoloc_scene::bodies`), and `/echoloc/bodies` itself;
 //! - `/world/prediction`: the predicted point, room and event on the map, green when right, red
 //!   when wrong, blue when there is no truth to judge by (a real robot) ([`view`]);
 //! - `/echoloc/accuracy/<task>`: after each prediction, the task's accuracy against the truth
@@ -34,7 +37,7 @@ pub mod view;
 use echoloc_schemas::bus::{self, BusError, SubscribeFrom, Subscriber};
 use echoloc_schemas::progress::{self, Phase, Progress};
 use echoloc_schemas::recording::encode_into;
-use echoloc_schemas::{topic, Message, Prediction, SensorFrame, Task, Topic, Truth};
+use echoloc_schemas::{topic, Bodies, Message, Prediction, SensorFrame, Task, Topic, Truth};
 use echoloc_world::World;
 use foxglove::{ChannelBuilder, RawChannel, Schema, WebSocketServer};
 use std::sync::Arc;
@@ -388,6 +391,7 @@ fn pitch_of(w: &World) -> f64 {
 struct Relays {
     sensors: Option<Relay<SensorFrame>>,
     truth: Option<Relay<Truth>>,
+    bodies: Option<Relay<Bodies>>,
     preds: Vec<(Task, Relay<Prediction>)>,
 }
 
@@ -401,6 +405,7 @@ impl Relays {
             .iter()
             .map(|s| s.sub.listener())
             .chain(self.truth.iter().map(|s| s.sub.listener()))
+            .chain(self.bodies.iter().map(|s| s.sub.listener()))
             .chain(self.preds.iter().map(|(_, s)| s.sub.listener()))
     }
 }
@@ -430,6 +435,8 @@ struct Watch {
     accuracy_ch: Vec<(Task, Arc<RawChannel>)>,
     scene_ch: Arc<RawChannel>,
     robot_ch: Arc<RawChannel>,
+    /// Advertised once the bodies topic is there (a world with moving bodies).
+    bodies_ch: Option<Arc<RawChannel>>,
     highlight_ch: Arc<RawChannel>,
     description_ch: Arc<RawChannel>,
     named_buf: Vec<u8>,
@@ -462,6 +469,7 @@ impl Watch {
                 SCHEMA_NAME,
                 SCHEMA,
             )?,
+            bodies_ch: None,
             highlight_ch: raw_channel(
                 &format!("{ns}{}", view::PREDICTION_TOPIC),
                 SCHEMA_NAME,
@@ -572,6 +580,17 @@ impl Watch {
         if relays.truth.is_none() {
             relays.truth = Relay::open(node, &topic::truth(), &self.ns)?;
         }
+        if relays.bodies.is_none() {
+            relays.bodies = Relay::open(node, &topic::bodies(), &self.ns)?;
+            if relays.bodies.is_some() && self.bodies_ch.is_none() {
+                use echoloc_scene::foxglove::{SCHEMA, SCHEMA_NAME};
+                self.bodies_ch = Some(raw_channel(
+                    &format!("{}{}", self.ns, echoloc_scene::bodies::BODIES_TOPIC),
+                    SCHEMA_NAME,
+                    SCHEMA,
+                )?);
+            }
+        }
         for task in Task::ALL {
             if !relays.preds.iter().any(|(t, _)| *t == task) {
                 if let Some(r) = Relay::open(node, &topic::prediction(task), &self.ns)? {
@@ -606,17 +625,26 @@ impl Watch {
         if let Some(s) = relays.truth.as_mut() {
             s.sub.reconnect_if_orphaned(node)?;
         }
+        if let Some(s) = relays.bodies.as_mut() {
+            s.sub.reconnect_if_orphaned(node)?;
+        }
         for (_, s) in relays.preds.iter_mut() {
             s.sub.reconnect_if_orphaned(node)?;
         }
         Ok(new_map)
     }
 
-    /// The map and the description again, for clients that connected since.
+    /// The map, the moving bodies and the description again, for clients that connected since.
     fn resend(&self, report: &mut Report) {
         if let Some(scene) = self.view.as_ref().and_then(|v| v.scene()) {
             self.scene_ch.log(scene);
             report.scenes += 1;
+        }
+        if let (Some(bodies), Some(ch)) = (
+            self.view.as_ref().and_then(|v| v.bodies_drawn()),
+            &self.bodies_ch,
+        ) {
+            ch.log(bodies);
         }
         if let Some(r) = &self.robot {
             self.description_ch.log(&r.message);
@@ -635,6 +663,7 @@ impl Watch {
         let Relays {
             sensors,
             truth,
+            bodies,
             preds,
         } = relays;
         let Watch {
@@ -643,6 +672,7 @@ impl Watch {
             scorer,
             accuracy_ch,
             robot_ch,
+            bodies_ch,
             highlight_ch,
             named_buf,
             ns,
@@ -653,6 +683,16 @@ impl Watch {
                 scorer.truth(t);
                 if let Some(v) = view.as_mut() {
                     robot_ch.log(&v.truth(t, now_ns));
+                }
+            })?;
+        }
+        if let Some(s) = bodies {
+            s.drain(buf, &mut report.relayed, |b| {
+                if let (Some(bytes), Some(ch)) = (
+                    view.as_mut().and_then(|v| v.bodies(b, now_ns)),
+                    bodies_ch.as_ref(),
+                ) {
+                    ch.log(&bytes);
                 }
             })?;
         }

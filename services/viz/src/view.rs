@@ -3,9 +3,10 @@
 //! colour that says whether it is right (its last raw frame's truth), wrong, or unjudged (no
 //! truth: a real robot).
 
+use echoloc_scene::bodies::MovingBodies;
 use echoloc_scene::foxglove::{Color, Cylinder, Entity, Line, Pose, SceneUpdate, Text};
 use echoloc_scene::{centre, SceneError, FRAME};
-use echoloc_schemas::{Prediction, Task, Truth, NONE};
+use echoloc_schemas::{Bodies, Prediction, Task, Truth, NONE};
 use echoloc_world::World;
 use std::collections::{HashMap, VecDeque};
 
@@ -37,6 +38,10 @@ pub enum Verdict {
 pub struct View {
     world: Option<World>,
     scene: Option<Vec<u8>>,
+    /// The world's moving bodies (none without a world, or in a world without any).
+    moving: Option<MovingBodies>,
+    /// The moving bodies' last drawing, encoded (sent again with the map).
+    bodies: Option<Vec<u8>>,
     truth: HashMap<u64, Truth>,
     order: VecDeque<u64>,
     /// The frame everything is drawn in.
@@ -62,6 +67,8 @@ impl View {
         let mut v = View {
             world: None,
             scene: None,
+            moving: None,
+            bodies: None,
             truth: HashMap::new(),
             order: VecDeque::new(),
             frame: frame.to_string(),
@@ -71,6 +78,14 @@ impl View {
             let mut update = echoloc_scene::world_scene(w, 0)?.update;
             v.place(&mut update);
             v.scene = Some(update.encode());
+            v.moving = match MovingBodies::of(w) {
+                Ok(m) => Some(m).filter(|m| !m.is_empty()),
+                // The map without them, rather than no map.
+                Err(e) => {
+                    tracing::warn!("the world's moving bodies are not drawn: {e}");
+                    None
+                }
+            };
         }
         v.world = world;
         Ok(v)
@@ -115,6 +130,22 @@ impl View {
         }
         self.place(&mut update);
         update.encode()
+    }
+
+    /// A bodies message: the world's moving bodies drawn where it puts them, encoded, when one
+    /// moved enough since they were last drawn ([`MovingBodies::update`]); `None` otherwise, or
+    /// without a world that has moving bodies.
+    pub fn bodies(&mut self, b: &Bodies, now_ns: u64) -> Option<Vec<u8>> {
+        let mut update = self.moving.as_mut()?.update(b, now_ns)?;
+        self.place(&mut update);
+        let bytes = update.encode();
+        self.bodies = Some(bytes.clone());
+        Some(bytes)
+    }
+
+    /// The moving bodies' last drawing, encoded, if any.
+    pub fn bodies_drawn(&self) -> Option<&[u8]> {
+        self.bodies.as_deref()
     }
 
     /// How `p` compares with the truth of the last raw frame it covers.
@@ -338,6 +369,28 @@ mod tests {
         let mut alone = View::new(Some(w.clone())).unwrap();
         let robot = alone.truth(&truth(9, &w, 2), 0);
         assert!(has(&robot, FRAME) && !has(&robot, "epuck-2"));
+    }
+
+    #[test]
+    fn the_moving_obstacles_are_drawn_in_the_views_frame_and_kept_for_late_clients() {
+        let w = world("e2-moving");
+        let has = |b: &[u8], s: &str| b.windows(s.len() + 5).any(|x| x == cdr_string(s));
+        let mut b = Bodies {
+            seq: 4,
+            count: 11,
+            ..Bodies::default()
+        };
+        b.present[..11].fill(1);
+        let mut own = View::in_frame(Some(w.clone()), "sinar-1", None).unwrap();
+        assert!(own.bodies_drawn().is_none());
+        let drawn = own.bodies(&b, 7).expect("the first message is drawn");
+        assert!(has(&drawn, "sinar-1") && has(&drawn, "world/bodies"));
+        assert_eq!(own.bodies_drawn(), Some(&drawn[..]));
+        // The same poses again: nothing new to draw.
+        assert!(own.bodies(&b, 8).is_none());
+        // A world without moving bodies draws none.
+        let mut p2 = View::new(Some(world("p2"))).unwrap();
+        assert!(p2.bodies(&b, 7).is_none());
     }
 
     #[test]

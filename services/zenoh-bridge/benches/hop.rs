@@ -151,6 +151,7 @@ fn main() {
                 fingerprint: k as u64,
                 delivery: phase.delivery,
                 truth: false,
+                bodies: false,
                 // Lossless: A's watcher and the exporter.
                 min_subscribers: if lossless { 2 } else { 0 },
                 min_truth_subscribers: 0,

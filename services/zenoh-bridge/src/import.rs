@@ -399,6 +399,8 @@ pub fn run(settings: &ImportSettings) -> Result<ImportReport, BridgeError> {
         ),
         delivery: meta.delivery,
         truth: meta.truth.is_some(),
+        // A remote run's bodies do not cross: only its viewers draw them.
+        bodies: false,
         min_subscribers: settings.min_subscribers,
         min_truth_subscribers: settings.min_truth_subscribers,
         stall_timeout: c.stall_timeout,

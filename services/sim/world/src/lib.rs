@@ -796,6 +796,19 @@ impl World {
                 "one target: the explorer captures targets in turn, so a world has none or at least two".into(),
             ));
         }
+        let moving = obstacles.len() + blinkers.len() + targets.len();
+        if moving > echoloc_schemas::MAX_BODIES {
+            return Err(invalid(
+                "obstacle".into(),
+                format!(
+                    "{} obstacles, {} blinkers and {} targets: {moving} moving bodies, more than the {} a frame's bodies message carries",
+                    obstacles.len(),
+                    blinkers.len(),
+                    targets.len(),
+                    echoloc_schemas::MAX_BODIES
+                ),
+            ));
+        }
 
         let base = path.parent().unwrap_or(Path::new("."));
         Ok(World {
@@ -816,6 +829,16 @@ impl World {
             blinkers,
             targets,
         })
+    }
+
+    /// The MJCF bodies that move, in the order of `echoloc/bodies`: the obstacles, then the
+    /// blinkers, then the targets.
+    pub fn moving_bodies(&self) -> impl Iterator<Item = &str> {
+        self.obstacles
+            .iter()
+            .map(|o| o.body.as_str())
+            .chain(self.blinkers.iter().map(|b| b.body.as_str()))
+            .chain(self.targets.iter().map(String::as_str))
     }
 
     /// Index of the labelled point nearest to (x, y).
@@ -1230,5 +1253,33 @@ event = [{ name = "east", polygon = [[0.5, -0.5], [1.5, -0.5], [1.5, 0.5], [0.5,
         assert_eq!(count("e2"), (64, 0, 0, 0, 0));
         assert_eq!(count("e2-moving"), (64, 0, 11, 0, 0));
         assert_eq!(count("e3"), (29, 0, 0, 0, 0));
+        let e1 = World::load(worlds_dir().join("e1.toml")).unwrap();
+        assert_eq!(
+            e1.moving_bodies().collect::<Vec<_>>(),
+            ["blinker", "target_east", "target_west"]
+        );
+    }
+
+    #[test]
+    fn a_world_with_more_moving_bodies_than_a_bodies_message_holds_is_refused() {
+        let text = std::fs::read_to_string(worlds_dir().join("e2-moving.toml")).unwrap();
+        let one = text.find("[[obstacle]]").expect("e2-moving has obstacles");
+        let end = text[one + 1..]
+            .find("[[obstacle]]")
+            .map_or(text.len(), |k| one + 1 + k);
+        let block = &text[one..end];
+        let mut more = text.clone();
+        let first = block.lines().nth(1).expect("the body's line");
+        for k in 0..(echoloc_schemas::MAX_BODIES + 1 - 11) {
+            more.push('\n');
+            more.push_str(&block.replace(first, &format!("body = \"extra{k}\"")));
+        }
+        let e = World::parse(&more, &worlds_dir().join("e2-moving.toml"))
+            .unwrap_err()
+            .to_string();
+        assert!(
+            e.contains("33 moving bodies") && e.contains("more than the 32"),
+            "{e}"
+        );
     }
 }
