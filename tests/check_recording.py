@@ -151,14 +151,18 @@ def check_bodies(world, bodies, drawings, frames):
         if drawn is None:
             fail(f"/echoloc/bodies seq {b.seq}: nothing drawn yet")
         e = drawn.entities[0]
-        shapes = [c.pose.position for c in e.cylinders] + [c.pose.position for c in e.cubes]
+        shapes = [c.pose.position for c in list(e.cylinders) + list(e.cubes) + list(e.spheres)]
         there = [i for i in range(len(names)) if b.present[i]]
         if len(shapes) != len(there):
             fail(f"/echoloc/bodies seq {b.seq}: {len(there)} bodies there, {len(shapes)} drawn")
-        # Each body there has its shape drawn within 2 mm of it (the drawing lists boxes and
-        # cylinders apart, so a body's shape is found by place, not by index).
+        # Each body there has its own shape drawn within 2 mm of it: the drawing lists boxes,
+        # cylinders and spheres apart, so each body takes the nearest shape no other has taken
+        # (a body missing under another's shape leaves one shape short).
+        free = list(range(len(shapes)))
         for i in there:
-            lag = min(math.hypot(p.x - b.x[i], p.y - b.y[i]) for p in shapes)
+            j = min(free, key=lambda j: math.hypot(shapes[j].x - b.x[i], shapes[j].y - b.y[i]))
+            free.remove(j)
+            lag = math.hypot(shapes[j].x - b.x[i], shapes[j].y - b.y[i])
             if lag >= 0.002 + 1e-6:
                 fail(f"/echoloc/bodies seq {b.seq}: {names[i]} drawn {lag * 1000:.2f} mm "
                      "from where it is")

@@ -42,6 +42,7 @@ struct ChannelInfo {
 /// One message of a recording with its channel.
 struct RawMessage {
     channel: std::sync::Arc<ChannelInfo>,
+    log_time: u64,
     data: Vec<u8>,
 }
 
@@ -117,6 +118,7 @@ impl Iterator for Messages<'_> {
                     };
                     return Some(Ok(RawMessage {
                         channel: channel.clone(),
+                        log_time: header.log_time,
                         data: data.into_owned(),
                     }));
                 }
@@ -694,6 +696,26 @@ impl Recording {
             }
         }
         Ok(counts)
+    }
+
+    /// The log times of every message on MCAP topic `mcap_topic` (of any schema: the world's
+    /// drawings too), in file order, ns.
+    pub fn log_times(&self, mcap_topic: &str) -> Result<Vec<u64>, RecordingError> {
+        let mut out = Vec::new();
+        for m in self.stream()? {
+            match m {
+                Ok(m) if m.channel.topic == mcap_topic => out.push(m.log_time),
+                Ok(_) => {}
+                Err(McapError::UnexpectedEof) if !self.is_complete() => break,
+                Err(source) => {
+                    return Err(RecordingError::Mcap {
+                        path: self.path.clone(),
+                        source,
+                    })
+                }
+            }
+        }
+        Ok(out)
     }
 
     /// Every message of the file, in order: mcap's sans-io reader with each chunk's CRC

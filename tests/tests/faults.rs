@@ -609,6 +609,14 @@ args = ["--world", "e2-moving", "--seed", "6", "--frames", "{frames}", "--delive
         .unwrap()
         .messages;
     assert!(bodies.iter().all(|b| b.count == 11));
+    // Every segment draws its obstacles from its first bodies on, those its recorder wrote
+    // from its predecessor's journal too.
+    for p in &segs {
+        let r = Recording::open(p).unwrap();
+        let first = r.read(&topic::bodies()).unwrap()[0].stamp_ns;
+        let drawn = r.log_times(echoloc_scene::bodies::BODIES_TOPIC).unwrap();
+        assert_eq!(drawn.first(), Some(&first), "{}", p.display());
+    }
 }
 
 #[test]

@@ -268,6 +268,66 @@ args = ["--world", "e2-moving", "--seed", "3", "--delivery", "live"]
     }
 }
 
+/// A fleet robot's next stream is in a world without moving bodies: viz clears the obstacles
+/// the last stream's world had on the map, rather than leave them on the new one.
+#[test]
+fn the_last_worlds_moving_obstacles_are_cleared_when_the_next_stream_has_none() {
+    let prefix = Prefix::new("vizclear");
+    let mut viz = {
+        let mut c = std::process::Command::new(bin("viz"));
+        c.args(["--port", "0", "--scene-every-s", "0.5", "--robot"])
+            .arg(format!("r1={}", prefix.0));
+        Proc::spawn(c)
+    };
+    viz.wait_for("Foxglove: open ws://", LONG);
+    let port: u16 = {
+        let log = viz.stderr();
+        let at = log.find("Foxglove: open ws://").unwrap();
+        let addr = log[at..].split_whitespace().nth(2).unwrap();
+        addr.rsplit(':')
+            .next()
+            .unwrap()
+            .trim_end_matches(')')
+            .parse()
+            .unwrap()
+    };
+    let client = std::thread::spawn(move || viz_client(port, 20, &["--robots", "r1"], LONG));
+    // The client connects while the first stream runs (5 s of it).
+    let live = |world: &str, frames: &str| {
+        let (st, _, se) = run(
+            sim(
+                &prefix,
+                &["--world", world, "--frames", frames, "--delivery", "live"],
+            ),
+            LONG,
+        );
+        assert!(st.success(), "{se}");
+    };
+    live("e2-moving", "500");
+    // Its bus let go of, so that the next stream's topics are made afresh.
+    viz.wait_for("the robot's stream is gone", LONG);
+    live("e2", "200");
+    viz.wait_for("drawing the world world=e2 ", LONG);
+    let (st, so, se) = client.join().unwrap();
+    assert!(st.success(), "viz_client.py: {se}");
+    let got: serde_json::Value = serde_json::from_str(so.trim()).unwrap();
+    let drawn: Vec<usize> = got["drawn"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .map(|d| d["shapes"].as_array().unwrap().len())
+        .collect();
+    let cleared = drawn.iter().position(|n| *n == 0);
+    assert!(
+        drawn.first() == Some(&11) && cleared.is_some(),
+        "drawings' shapes: {drawn:?}"
+    );
+    assert!(
+        drawn[cleared.unwrap()..].iter().all(|n| *n == 0),
+        "e2-moving's obstacles drawn again on e2: {drawn:?}"
+    );
+}
+
 fn hex(b: &[u8]) -> String {
     b.iter().map(|x| format!("{x:02x}")).collect()
 }

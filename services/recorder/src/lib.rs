@@ -466,7 +466,12 @@ impl Segment {
     fn flush(&mut self) -> Result<(), RecorderError> {
         self.writer.flush()?;
         self.state.clear();
-        encode_last(&mut self.state, &self.last, &self.robots);
+        encode_last(
+            &mut self.state,
+            &self.last,
+            &self.robots,
+            self.scenery.reference(),
+        );
         self.record.commit(self.state.as_slice());
         self.journal.reset();
         self.unflushed = 0;
@@ -475,7 +480,12 @@ impl Segment {
     }
 }
 
-fn encode_last(w: &mut StateWriter, last: &BTreeMap<String, (u64, u64)>, robots: &[String]) {
+fn encode_last(
+    w: &mut StateWriter,
+    last: &BTreeMap<String, (u64, u64)>,
+    robots: &[String],
+    world: Option<&str>,
+) {
     w.u64(last.len() as u64);
     for (topic, (stream, seq)) in last {
         w.bytes(topic.as_bytes()).u64(*stream).u64(*seq);
@@ -484,10 +494,17 @@ fn encode_last(w: &mut StateWriter, last: &BTreeMap<String, (u64, u64)>, robots:
     for r in robots {
         w.bytes(r.as_bytes());
     }
+    w.bytes(world.unwrap_or_default().as_bytes());
 }
 
-/// The checkpoint [`encode_last`] wrote: per topic the stream and last seq, and the robots.
-type Checkpoint = (BTreeMap<String, (u64, u64)>, Vec<String>);
+/// The checkpoint [`encode_last`] wrote: per topic the stream and last seq, the robots, and
+/// the world embedded (if any).
+#[derive(Debug, Default, PartialEq)]
+struct Checkpoint {
+    last: BTreeMap<String, (u64, u64)>,
+    robots: Vec<String>,
+    world: Option<String>,
+}
 
 fn decode_last(bytes: &[u8]) -> Option<Checkpoint> {
     let mut r = StateReader::new(bytes);
@@ -500,7 +517,16 @@ fn decode_last(bytes: &[u8]) -> Option<Checkpoint> {
     let robots = (0..r.u64()?)
         .map(|_| String::from_utf8(r.bytes()?.to_vec()).ok())
         .collect::<Option<Vec<_>>>()?;
-    Some((out, robots))
+    // A checkpoint without the world (a recorder of an older build) is still its runs'.
+    let world = r
+        .bytes()
+        .and_then(|b| String::from_utf8(b.to_vec()).ok())
+        .filter(|w| !w.is_empty());
+    Some(Checkpoint {
+        last: out,
+        robots,
+        world,
+    })
 }
 
 /// Creates the first segment of `out` that does not exist yet; returns it and its number. An
@@ -633,7 +659,11 @@ pub fn run(settings: &Settings) -> Result<Report, RecorderError> {
             source,
         })?;
     let resumed = saved.is_some();
-    let (saved_last, saved_robots) = saved.as_deref().and_then(decode_last).unwrap_or_default();
+    let Checkpoint {
+        last: saved_last,
+        robots: saved_robots,
+        world: saved_world,
+    } = saved.as_deref().and_then(decode_last).unwrap_or_default();
     if settings.recover_only
         && (!resumed
             || (recovered.entries.is_empty() && unrecorded_tails(&config, &saved_last).is_empty()))
@@ -692,6 +722,12 @@ pub fn run(settings: &Settings) -> Result<Report, RecorderError> {
             Err(e) => tracing::error!("a robot of the predecessor's checkpoint: {e}"),
         }
     }
+    // The world first (the predecessor's, when the stream names it), so that what the journal
+    // held is drawn on the map as the rest is.
+    seg.scenery.start(&mut seg.writer)?;
+    if let (None, Some(world)) = (&settings.world, &saved_world) {
+        seg.scenery.stream_world(&mut seg.writer, world)?;
+    }
     if resumed {
         // Only a predecessor that died leaves a journal that counts.
         recover(&recovered, &mut seg, &mut report)?;
@@ -704,7 +740,6 @@ pub fn run(settings: &Settings) -> Result<Report, RecorderError> {
         );
     }
     seg.writer.write_metadata("segment", meta)?;
-    seg.scenery.start(&mut seg.writer)?;
     if let Err(e) = seg.flush() {
         note_failure(&seg.record, seg.writer.path(), &e);
         return Err(e);
@@ -1041,10 +1076,17 @@ mod tests {
             ("echoloc/sensors".to_string(), (7, 41)),
             ("echoloc/prediction/rooms".to_string(), (9, 2)),
         ]);
-        let mut w = StateWriter::new();
         let robots = vec![echoloc_schemas::Robot::epuck(0.15).unwrap().to_json()];
-        encode_last(&mut w, &last, &robots);
-        assert_eq!(decode_last(w.as_slice()), Some((last, robots)));
+        for world in [None, Some("e2-moving")] {
+            let mut w = StateWriter::new();
+            encode_last(&mut w, &last, &robots, world);
+            let want = Checkpoint {
+                last: last.clone(),
+                robots: robots.clone(),
+                world: world.map(str::to_string),
+            };
+            assert_eq!(decode_last(w.as_slice()), Some(want));
+        }
         assert_eq!(decode_last(&[1, 0]), None);
     }
 

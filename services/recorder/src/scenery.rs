@@ -26,12 +26,16 @@ pub struct Scenery {
     requested: Option<String>,
     /// The world's name once this segment has it (embedded or said why not).
     embedded: Option<String>,
+    /// The reference (name or path) of the world embedded, once it is.
+    reference: Option<String>,
     robot: Option<ChannelId>,
     robot_seq: u32,
     /// The embedded world's moving bodies (none until a world is embedded).
     moving: Option<MovingBodies>,
     bodies: Option<ChannelId>,
     bodies_seq: u32,
+    /// Whether a bodies message of another world has been refused (and said).
+    bodies_refused: bool,
 }
 
 /// Loads a world by name (built in) or metadata path.
@@ -119,6 +123,7 @@ impl Scenery {
                 }
                 tracing::info!(world = %world.name, files = names.len(), "embedded the world and its scene");
                 self.embedded = Some(world.name);
+                self.reference = Some(reference.to_string());
             }
             Err(reason) => {
                 tracing::warn!(world = reference, "the world is not embedded: {reason}");
@@ -163,6 +168,13 @@ impl Scenery {
         Ok((world, names, scene.not_drawn, moving))
     }
 
+    /// The reference (name or path) of the world this segment embedded, if it did: what a
+    /// successor embeds before it writes what its predecessor's journal held, so that those
+    /// frames are drawn on their map too.
+    pub fn reference(&self) -> Option<&str> {
+        self.reference.as_deref()
+    }
+
     /// Draws the robot where a `Truth` message says it is.
     pub fn truth(&mut self, w: &mut RecordingWriter, t: &Truth) -> Result<(), RecorderError> {
         let ch = match self.robot {
@@ -184,8 +196,19 @@ impl Scenery {
     /// world is embedded, or for a world without moving bodies (the raw messages are recorded
     /// all the same).
     pub fn bodies(&mut self, w: &mut RecordingWriter, b: &Bodies) -> Result<(), RecorderError> {
-        let Some(update) = self.moving.as_mut().and_then(|m| m.update(b, b.stamp_ns)) else {
+        let Some(moving) = self.moving.as_mut() else {
             return Ok(());
+        };
+        let update = match moving.update(b, b.stamp_ns) {
+            Ok(Some(u)) => u,
+            Ok(None) => return Ok(()),
+            Err(e) => {
+                if !self.bodies_refused {
+                    tracing::warn!("{e} (said once per segment; the messages are recorded)");
+                    self.bodies_refused = true;
+                }
+                return Ok(());
+            }
         };
         let ch = match self.bodies {
             Some(c) => c,

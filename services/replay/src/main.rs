@@ -30,7 +30,7 @@ struct Args {
     /// --min-subscribers is 0).
     #[arg(long)]
     min_truth_subscribers: Option<usize>,
-    /// Do not publish the recording's truth (as from a real robot).
+    /// Do not publish the recording's truth nor its moving bodies (as from a real robot).
     #[arg(long)]
     no_truth: bool,
 }

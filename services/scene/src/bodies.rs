@@ -13,14 +13,17 @@ use echoloc_mujoco::{GeomShape, Model};
 use echoloc_schemas::Bodies;
 use echoloc_world::World;
 
-/// The topic of the moving bodies' drawing (entity `world/bodies`).
+/// The topic of the moving bodies' drawing (entity [`ENTITY`]).
 pub const BODIES_TOPIC: &str = "/world/bodies";
+
+/// The id of the entity that draws every moving body.
+pub const ENTITY: &str = "world/bodies";
 
 /// A body is drawn again once it is this far from where it was last drawn, m (a tenth of the
 /// SINAR worlds' 2 cm obstacles).
 pub const REDRAW_MOVE_M: f64 = 0.002;
 
-/// A body is drawn again once it has turned this much since it was last drawn, rad (about 1°).
+/// A body is drawn again once it has turned this much since it was last drawn, rad (1.15°).
 pub const REDRAW_TURN_RAD: f64 = 0.02;
 
 /// One geom of a moving body, in the body's frame.
@@ -103,10 +106,16 @@ impl MovingBodies {
 
     /// The drawing of `b` if it differs from the last one drawn (a body moved or turned past
     /// the thresholds, appeared or went), stamped `stamp_ns`; `None` when nothing changed
-    /// enough, or `b` is not of this world (another count of bodies).
-    pub fn update(&mut self, b: &Bodies, stamp_ns: u64) -> Option<SceneUpdate> {
+    /// enough. An error for a message that is not of this world (another count of bodies).
+    pub fn update(&mut self, b: &Bodies, stamp_ns: u64) -> Result<Option<SceneUpdate>, String> {
         if b.count as usize != self.bodies.len() {
-            return None;
+            return Err(format!(
+                "a bodies message (seq {}) of {} bodies, but world '{}' has {} moving bodies: not drawn",
+                b.seq,
+                b.count,
+                self.world,
+                self.bodies.len()
+            ));
         }
         let changed = match &self.drawn {
             None => true,
@@ -117,10 +126,10 @@ impl MovingBodies {
             }),
         };
         if !changed {
-            return None;
+            return Ok(None);
         }
         self.drawn = Some(*b);
-        Some(self.draw(b, stamp_ns))
+        Ok(Some(self.draw(b, stamp_ns)))
     }
 
     /// The drawing of `b`: entity `world/bodies`, every body there now at its pose (one gone
@@ -129,7 +138,7 @@ impl MovingBodies {
         let mut e = Entity {
             timestamp_ns: stamp_ns,
             frame_id: FRAME.into(),
-            id: "world/bodies".into(),
+            id: ENTITY.into(),
             metadata: vec![("world".into(), self.world.clone())],
             ..Entity::default()
         };
@@ -187,7 +196,10 @@ mod tests {
         assert_eq!(m.names().count(), 11);
         assert_eq!(m.names().next(), Some("mover1"));
         let b = bodies_of(&w);
-        let u = m.update(&b, 5).expect("the first message is drawn");
+        let u = m
+            .update(&b, 5)
+            .unwrap()
+            .expect("the first message is drawn");
         let e = &u.entities[0];
         assert_eq!((e.id.as_str(), e.timestamp_ns), ("world/bodies", 5));
         assert_eq!(e.cylinders.len(), 11);
@@ -204,23 +216,30 @@ mod tests {
         let w = world("e2-moving");
         let mut m = MovingBodies::of(&w).unwrap();
         let mut b = bodies_of(&w);
-        assert!(m.update(&b, 0).is_some());
+        assert!(m.update(&b, 0).unwrap().is_some());
         b.x[3] += 0.001;
-        assert!(m.update(&b, 1).is_none(), "1 mm is not enough");
+        assert!(m.update(&b, 1).unwrap().is_none(), "1 mm is not enough");
         b.x[3] += 0.0011;
-        assert!(m.update(&b, 2).is_some(), "2.1 mm from the last drawing");
+        assert!(
+            m.update(&b, 2).unwrap().is_some(),
+            "2.1 mm from the last drawing"
+        );
         b.yaw[0] += 0.03;
-        assert!(m.update(&b, 3).is_some(), "turned");
+        assert!(m.update(&b, 3).unwrap().is_some(), "turned");
         b.present[5] = 0;
-        let u = m.update(&b, 4).expect("one went");
+        let u = m.update(&b, 4).unwrap().expect("one went");
         assert_eq!(
             u.entities[0].cylinders.len(),
             10,
             "a body gone is not drawn"
         );
-        // Another world's message (another count) is not drawn as this world's.
+        // Another world's message (another count) is not drawn as this world's: it says so.
         b.count = 3;
-        assert!(m.update(&b, 5).is_none());
+        let e = m.update(&b, 5).unwrap_err();
+        assert!(
+            e.contains("of 3 bodies") && e.contains("'e2-moving' has 11"),
+            "{e}"
+        );
     }
 
     #[test]
@@ -234,7 +253,7 @@ mod tests {
         let mut b = bodies_of(&w);
         b.present = [0; echoloc_schemas::MAX_BODIES];
         b.present[1] = 1;
-        let e = &m.update(&b, 0).unwrap().entities[0];
+        let e = &m.update(&b, 0).unwrap().unwrap().entities[0];
         let drawn = e.cubes.len() + e.cylinders.len() + e.spheres.len();
         assert_eq!(drawn, 1, "only the target put out");
     }

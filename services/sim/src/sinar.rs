@@ -25,7 +25,7 @@
 use crate::explorer::{Explorer, Seen};
 use crate::ir::Noise;
 use crate::sim::{kidnap_skipped_now, restore_rng, save_rng, SimOptions};
-use crate::world::{RobotKind, World, WorldError};
+use crate::world::{MovingBody, RobotKind, World, WorldError};
 use crate::SimError;
 use echoloc_mujoco::{Data, GeomShape, MocapBody, Model};
 use echoloc_schemas::progress::{StateReader, StateWriter};
@@ -650,27 +650,24 @@ impl SinarSimulation {
     /// Where the world's moving bodies are now, stamped as `frame` (after which they are
     /// here), in the world's order ([`World::moving_bodies`]); `None` for a world without any.
     pub fn bodies(&self, frame: &SensorFrame) -> Option<Bodies> {
-        let obstacles = (0..self.obstacles.len()).map(|i| {
-            let [x, y] = self.obstacle_position(i);
-            (x, y, yaw_of(self.obstacles[i].body.quat), true)
-        });
-        let at_home = |m: &Mover, there: bool| {
-            let h = m.home();
-            (h.x, h.y, h.yaw, there)
-        };
-        let blinkers = self
-            .blinkers
-            .iter()
-            .zip(&self.blink)
-            .map(|(m, b)| at_home(m, b.0));
-        let targets =
-            (self.targets.iter().enumerate()).map(|(i, m)| at_home(m, i == self.active_target));
         let mut b = Bodies {
             seq: frame.seq,
             stamp_ns: frame.stamp_ns,
             ..Bodies::default()
         };
-        for (i, (x, y, yaw, there)) in obstacles.chain(blinkers).chain(targets).enumerate() {
+        let at_home = |m: &Mover, there: bool| {
+            let h = m.home();
+            (h.x, h.y, h.yaw, there)
+        };
+        for (i, m) in self.opts.world.moving().enumerate() {
+            let (x, y, yaw, there) = match m {
+                MovingBody::Obstacle(k) => {
+                    let [x, y] = self.obstacle_position(k);
+                    (x, y, yaw_of(self.obstacles[k].body.quat), true)
+                }
+                MovingBody::Blinker(k) => at_home(&self.blinkers[k], self.blink[k].0),
+                MovingBody::Target(k) => at_home(&self.targets[k], k == self.active_target),
+            };
             // The world refuses more moving bodies than a message holds.
             (b.x[i], b.y[i], b.yaw[i]) = (x as f32, y as f32, yaw as f32);
             b.present[i] = there as u8;

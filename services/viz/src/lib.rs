@@ -437,6 +437,8 @@ struct Watch {
     robot_ch: Arc<RawChannel>,
     /// Advertised once the bodies topic is there (a world with moving bodies).
     bodies_ch: Option<Arc<RawChannel>>,
+    /// Whether moving bodies are drawn on the map now (to be cleared with their world).
+    bodies_shown: bool,
     highlight_ch: Arc<RawChannel>,
     description_ch: Arc<RawChannel>,
     named_buf: Vec<u8>,
@@ -470,6 +472,7 @@ impl Watch {
                 SCHEMA,
             )?,
             bodies_ch: None,
+            bodies_shown: false,
             highlight_ch: raw_channel(
                 &format!("{ns}{}", view::PREDICTION_TOPIC),
                 SCHEMA_NAME,
@@ -566,14 +569,18 @@ impl Watch {
             if let Some(w) = world {
                 tracing::info!(world = %w.name, robot = ?self.id, "drawing the world");
                 self.view_world = stream_world;
-                self.view = Some(
-                    View::in_frame(Some(w), &self.frame, self.id.clone()).map_err(|e| {
-                        VizError::World {
-                            reference: world_flag.clone().unwrap_or_default(),
-                            reason: e.to_string(),
-                        }
-                    })?,
-                );
+                let view = View::in_frame(Some(w), &self.frame, self.id.clone()).map_err(|e| {
+                    VizError::World {
+                        reference: world_flag.clone().unwrap_or_default(),
+                        reason: e.to_string(),
+                    }
+                })?;
+                // The last world's moving bodies go with it.
+                if let (true, Some(ch)) = (self.bodies_shown, &self.bodies_ch) {
+                    ch.log(&view.bodies_cleared(echoloc_schemas::shm::unix_ns()));
+                    self.bodies_shown = false;
+                }
+                self.view = Some(view);
                 new_map = true;
             }
         }
@@ -673,6 +680,7 @@ impl Watch {
             accuracy_ch,
             robot_ch,
             bodies_ch,
+            bodies_shown,
             highlight_ch,
             named_buf,
             ns,
@@ -693,6 +701,7 @@ impl Watch {
                     bodies_ch.as_ref(),
                 ) {
                     ch.log(&bytes);
+                    *bodies_shown = true;
                 }
             })?;
         }

@@ -42,6 +42,8 @@ pub struct View {
     moving: Option<MovingBodies>,
     /// The moving bodies' last drawing, encoded (sent again with the map).
     bodies: Option<Vec<u8>>,
+    /// Whether a bodies message of another world has been refused (and said).
+    bodies_refused: bool,
     truth: HashMap<u64, Truth>,
     order: VecDeque<u64>,
     /// The frame everything is drawn in.
@@ -69,6 +71,7 @@ impl View {
             scene: None,
             moving: None,
             bodies: None,
+            bodies_refused: false,
             truth: HashMap::new(),
             order: VecDeque::new(),
             frame: frame.to_string(),
@@ -136,11 +139,34 @@ impl View {
     /// moved enough since they were last drawn ([`MovingBodies::update`]); `None` otherwise, or
     /// without a world that has moving bodies.
     pub fn bodies(&mut self, b: &Bodies, now_ns: u64) -> Option<Vec<u8>> {
-        let mut update = self.moving.as_mut()?.update(b, now_ns)?;
+        let mut update = match self.moving.as_mut()?.update(b, now_ns) {
+            Ok(u) => u?,
+            Err(e) => {
+                if !self.bodies_refused {
+                    tracing::warn!("{e} (said once)");
+                    self.bodies_refused = true;
+                }
+                return None;
+            }
+        };
         self.place(&mut update);
         let bytes = update.encode();
         self.bodies = Some(bytes.clone());
         Some(bytes)
+    }
+
+    /// An empty drawing of the moving bodies, in the view's frame, encoded: what replaces the
+    /// last world's bodies when this view's world is drawn (it may have none).
+    pub fn bodies_cleared(&self, now_ns: u64) -> Vec<u8> {
+        let mut update = SceneUpdate {
+            entities: vec![Entity {
+                timestamp_ns: now_ns,
+                id: echoloc_scene::bodies::ENTITY.into(),
+                ..Entity::default()
+            }],
+        };
+        self.place(&mut update);
+        update.encode()
     }
 
     /// The moving bodies' last drawing, encoded, if any.
@@ -388,6 +414,10 @@ mod tests {
         assert_eq!(own.bodies_drawn(), Some(&drawn[..]));
         // The same poses again: nothing new to draw.
         assert!(own.bodies(&b, 8).is_none());
+        // A new view clears what the last one drew, in its frame.
+        let cleared = own.bodies_cleared(9);
+        assert!(has(&cleared, "sinar-1") && has(&cleared, "world/bodies"));
+        assert!(!has(&cleared, "world"), "an empty entity: no metadata");
         // A world without moving bodies draws none.
         let mut p2 = View::new(Some(world("p2"))).unwrap();
         assert!(p2.bodies(&b, 7).is_none());

@@ -252,6 +252,17 @@ pub struct Blinker {
     pub off_mean_s: f64,
 }
 
+/// A body of the world that moves: its kind, and its index in that kind's list.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum MovingBody {
+    /// `obstacles[i]`.
+    Obstacle(usize),
+    /// `blinkers[i]`.
+    Blinker(usize),
+    /// `targets[i]`.
+    Target(usize),
+}
+
 /// A validated world.
 #[derive(Debug, Clone, PartialEq)]
 pub struct World {
@@ -831,14 +842,22 @@ impl World {
         })
     }
 
-    /// The MJCF bodies that move, in the order of `echoloc/bodies`: the obstacles, then the
-    /// blinkers, then the targets.
+    /// The bodies that move, in the order of `echoloc/bodies` (the one place that order is
+    /// made): the obstacles, then the blinkers, then the targets.
+    pub fn moving(&self) -> impl Iterator<Item = MovingBody> {
+        (0..self.obstacles.len())
+            .map(MovingBody::Obstacle)
+            .chain((0..self.blinkers.len()).map(MovingBody::Blinker))
+            .chain((0..self.targets.len()).map(MovingBody::Target))
+    }
+
+    /// The MJCF bodies that move, in the order of [`World::moving`].
     pub fn moving_bodies(&self) -> impl Iterator<Item = &str> {
-        self.obstacles
-            .iter()
-            .map(|o| o.body.as_str())
-            .chain(self.blinkers.iter().map(|b| b.body.as_str()))
-            .chain(self.targets.iter().map(String::as_str))
+        self.moving().map(|m| match m {
+            MovingBody::Obstacle(i) => self.obstacles[i].body.as_str(),
+            MovingBody::Blinker(i) => self.blinkers[i].body.as_str(),
+            MovingBody::Target(i) => self.targets[i].as_str(),
+        })
     }
 
     /// Index of the labelled point nearest to (x, y).
