@@ -1,4 +1,4 @@
-//! The hardware bridge against the fake e-puck2 (issue 6): fake robot → epuck-bridge → bus,
+//! The hardware bridge against the fake e-puck2: fake robot → epuck-bridge → bus,
 //! with dropped links, silence and malformed packets, and the whole hardware pipeline.
 
 mod util;

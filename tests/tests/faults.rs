@@ -1,4 +1,4 @@
-//! The running pipeline under faults (issue 12): a chaos run of SIGKILLs of every service kind
+//! The running pipeline under faults: a chaos run of SIGKILLs of every service kind
 //! and of the supervisor, and one regression test per case the operator's attacks found.
 
 mod util;
@@ -921,7 +921,7 @@ fn status_into_a_closed_pipe_ends_quietly() {
 
 #[test]
 fn a_consumer_whose_service_is_replaced_under_it_reconnects() {
-    // What iceoryx2 does when it takes a live service for a corrupted one (issue 12, case 4):
+    // What iceoryx2 does when it takes a live service for a corrupted one:
     // the service's files go, and the restarted publisher creates a new one with the name.
     let prefix = Prefix::new("orphan");
     let mut ds = Proc::spawn({

@@ -1,4 +1,4 @@
-//! Online learning in the live pipeline (issue 16): a reservoir service that learns its readout
+//! Online learning in the live pipeline: a reservoir service that learns its readout
 //! from the simulator's truth or from published labels, its snapshots, its bad inputs, and the
 //! trainer's replay of what it did.
 

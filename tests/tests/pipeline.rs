@@ -1,5 +1,5 @@
 //! The live pipeline with real processes: sim or replay → downsampler → reservoir → recorder,
-//! the supervisor (`deploy/pipeline`), and the bad inputs of issue 4.
+//! the supervisor (`deploy/pipeline`), and bad inputs refused before anything streams.
 
 mod util;
 

@@ -425,6 +425,26 @@ fn subscribe<T: Message>(
     ))
 }
 
+/// [`subscribe`] to a topic of any kind of the contract.
+fn subscribe_any(
+    node: &Node<ipc::Service>,
+    topic: &AnyTopic,
+    seg: &mut Segment,
+) -> Result<(AnySub, RunInfo), RecorderError> {
+    Ok(match topic {
+        AnyTopic::Sensors(t) => subscribe(node, t, seg).map(|(r, i)| (AnySub::Sensors(r), i))?,
+        AnyTopic::Truth(t) => subscribe(node, t, seg).map(|(r, i)| (AnySub::Truth(r), i))?,
+        AnyTopic::Bodies(t) => subscribe(node, t, seg).map(|(r, i)| (AnySub::Bodies(r), i))?,
+        AnyTopic::Prediction(t) => {
+            subscribe(node, t, seg).map(|(r, i)| (AnySub::Prediction(r), i))?
+        }
+        AnyTopic::WheelCommand(t) => {
+            subscribe(node, t, seg).map(|(r, i)| (AnySub::WheelCommand(r), i))?
+        }
+        AnyTopic::Label(t) => subscribe(node, t, seg).map(|(r, i)| (AnySub::Label(r), i))?,
+    })
+}
+
 /// Names of the contract's publish-subscribe services that exist now.
 fn discover(config: &Config) -> Result<Vec<AnyTopic>, RecorderError> {
     let mut found = Vec::new();
@@ -941,20 +961,7 @@ fn record_loop(
             if !settings.wants(t.name()) || subs.iter().any(|s| s.name() == t.name()) {
                 continue;
             }
-            let (sub, info) = match &t {
-                AnyTopic::Sensors(t) => {
-                    subscribe(node, t, seg).map(|(r, i)| (AnySub::Sensors(r), i))
-                }
-                AnyTopic::Truth(t) => subscribe(node, t, seg).map(|(r, i)| (AnySub::Truth(r), i)),
-                AnyTopic::Bodies(t) => subscribe(node, t, seg).map(|(r, i)| (AnySub::Bodies(r), i)),
-                AnyTopic::Prediction(t) => {
-                    subscribe(node, t, seg).map(|(r, i)| (AnySub::Prediction(r), i))
-                }
-                AnyTopic::WheelCommand(t) => {
-                    subscribe(node, t, seg).map(|(r, i)| (AnySub::WheelCommand(r), i))
-                }
-                AnyTopic::Label(t) => subscribe(node, t, seg).map(|(r, i)| (AnySub::Label(r), i)),
-            }?;
+            let (sub, info) = subscribe_any(node, &t, seg)?;
             tracing::info!(topic = t.name(), "recording");
             if !info.is_empty() && !run_infos.contains(&info) {
                 seg.writer

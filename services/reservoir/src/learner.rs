@@ -1,4 +1,4 @@
-//! A reservoir that learns its readout while it predicts (issue 16): the inference service's
+//! A reservoir that learns its readout while it predicts: the inference service's
 //! `--learn` mode and the trainer's offline replay (`trainer learn`) both run this.
 //!
 //! Each downsampled block is predicted first, with the readout as it is, and its reservoir

@@ -1,5 +1,5 @@
 //! Online readout learning: recursive least squares (RLS) with a forgetting factor, for a
-//! readout that learns while it predicts (issue 16). One labelled state at a time, no
+//! readout that learns while it predicts. One labelled state at a time, no
 //! allocation per update, a class added the first time a label names it.
 //!
 //! What it computes. After updates with states x₁ … x_T (each with the bias 1 appended) and

@@ -25,7 +25,7 @@
 //!   corner is never quite the same twice; in an open room it picks its way at random.
 //!
 //! Why it keeps its side (measured on the development seeds 101 and 102 of the e2 maze, the
-//! paper's SINAR locations settings, 3 reservoirs; the measurements are in issue 15's note and
+//! paper's SINAR locations settings, 3 reservoirs; the measurements are in
 //! `services/sim/worlds/make_sinar_worlds.py`): changing sides at random
 //! makes the robot retrace and reorders its round, so that a third of the run (the paper's test
 //! fold) no longer holds every corridor in the direction and order the other two thirds hold,
