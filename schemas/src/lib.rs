@@ -11,6 +11,7 @@
 //!   settings, and publishers/subscribers that count sequence gaps.
 //! - [`recording`]: writing and reading those messages as MCAP (`ros2` profile, `cdr`).
 //! - [`source`]: the trait every frame source (simulator, hardware, replay) implements.
+//! - [`health`]: the run's health as its supervisor judges it, for the run's processes.
 //! - [`progress`]: each stage's progress record in shared memory (health for the supervisor,
 //!   state for a restarted instance), over [`shm`].
 //!
@@ -28,6 +29,7 @@
 
 pub mod blocks;
 pub mod bus;
+pub mod health;
 pub mod msg;
 pub mod progress;
 pub mod recording;

@@ -267,11 +267,45 @@ fn pid_of(dir: &Path, name: &str) -> Option<i32> {
 /// Predictions per second on `echoloc/prediction/locations`, as `pipeline status` samples it.
 fn prediction_rate(dir: &Path, config: &str) -> f64 {
     let (_, stdout, _) = run(pipeline(dir, &["status", config, "--sample-s", "1"]), LONG);
-    let line = stdout
+    // The topic's line (its consumers name it too, in their own lines).
+    stdout
         .lines()
-        .find(|l| l.contains("echoloc/prediction/locations"))
-        .unwrap_or_else(|| panic!("no prediction topic in the status:\n{stdout}"));
-    line.split_whitespace().nth(1).unwrap().parse().unwrap()
+        .find_map(|l| {
+            let mut words = l.split_whitespace();
+            (words.next() == Some("echoloc/prediction/locations"))
+                .then(|| words.next()?.parse().ok())
+                .flatten()
+        })
+        .unwrap_or_else(|| panic!("no prediction topic's rate in the status:\n{stdout}"))
+}
+
+/// The run's health and its locations accuracy as an independent Zenoh client
+/// (`tests/zenoh_figures.py`) gets them from the predictions' exporter at `endpoint`.
+fn figures(endpoint: &str, robot: &str) -> (serde_json::Value, serde_json::Value) {
+    let (st, python, se) = run(Command::new(root().join("deploy/pyenv")), LONG);
+    assert!(st.success(), "{se}");
+    let mut cmd = Command::new(python.trim());
+    cmd.arg(root().join("tests/zenoh_figures.py")).args([
+        endpoint,
+        robot,
+        "locations",
+        "1",
+        "10",
+        "60",
+    ]);
+    let (st, out, err) = run(cmd, LONG);
+    assert!(st.success(), "{err}");
+    let docs: Vec<serde_json::Value> = out
+        .lines()
+        .map(|l| serde_json::from_str(l).unwrap())
+        .collect();
+    let got = |key: &str| {
+        docs.iter()
+            .find(|d| d["via"] == "get" && d["key"] == format!("echoloc/{robot}/{key}"))
+            .map(|d| d["doc"].clone())
+            .unwrap_or_else(|| panic!("no answer on {key}: {out}"))
+    };
+    (got("health"), got("accuracy/locations"))
 }
 
 #[test]
@@ -283,11 +317,60 @@ fn the_supervisor_restarts_a_killed_stage_retrains_and_down_leaves_nothing_behin
     std::fs::create_dir_all(dir.path().join("recordings")).unwrap();
     std::fs::copy(&train, dir.path().join("recordings/train.mcap")).unwrap();
     let bootstrap = "\n[bootstrap]\nworld = \"p2\"\nframes = 2000\nrecording = \"recordings/train.mcap\"\nreservoirs = 1\n";
-    let config = write_config(dir.path(), &prefix, &model, bootstrap);
+    // The predictions, their accuracy and the run's health for other machines.
+    let exporter = r#"
+[[service]]
+name = "export-predictions"
+bin = "zenoh-export"
+args = ["--robot-id", "sup-1", "--prediction", "locations", "--listen", "tcp/127.0.0.1:0"]
+"#;
+    let config = write_config(
+        dir.path(),
+        &prefix,
+        &model,
+        &format!("{bootstrap}{exporter}"),
+    );
     let c = config.to_str().unwrap();
     let (status, stdout, stderr) = run(pipeline(dir.path(), &["up", c]), LONG);
     assert!(status.success(), "{stdout}{stderr}");
-    assert!(stdout.contains("4 services healthy"), "{stdout}");
+    assert!(stdout.contains("5 services healthy"), "{stdout}");
+    let (_, logs, _) = run(
+        pipeline(dir.path(), &["logs", "export-predictions", c]),
+        LONG,
+    );
+    let endpoint = logs
+        .lines()
+        .find_map(|l| l.split("listening on ").nth(1))
+        .map(|e| {
+            e.split_whitespace()
+                .next()
+                .unwrap()
+                .trim_matches('"')
+                .to_string()
+        })
+        .unwrap_or_else(|| panic!("no endpoint in the exporter's log:\n{logs}"));
+    // What a dashboard on another machine gets: every service healthy, by the supervisor's
+    // word, and the accuracy scored against the simulator's truth.
+    let (health, accuracy) = figures(&endpoint, "sup-1");
+    assert_eq!(health["supervisor"], "running", "{health}");
+    let services = health["run"]["services"].as_array().unwrap();
+    let names: Vec<&str> = services
+        .iter()
+        .map(|s| s["name"].as_str().unwrap())
+        .collect();
+    assert_eq!(
+        names,
+        [
+            "recorder",
+            "reservoir-locations",
+            "downsampler-10",
+            "sim",
+            "export-predictions"
+        ]
+    );
+    assert!(services.iter().all(|s| s["state"] == "healthy"), "{health}");
+    assert!(accuracy["scored"].as_u64().unwrap() >= 10, "{accuracy}");
+    assert!(accuracy["accuracy"].as_f64().is_some(), "{accuracy}");
 
     // A second `up` of the same pipeline is refused before anything starts.
     let (status, _, stderr) = run(pipeline(dir.path(), &["up", c]), LONG);
@@ -330,6 +413,13 @@ fn the_supervisor_restarts_a_killed_stage_retrains_and_down_leaves_nothing_behin
     });
     let hz = prediction_rate(dir.path(), c);
     assert!(hz > 0.0, "predictions after the restarts: {hz} Hz");
+    // The health across the link counts the restarts.
+    let (health, _) = figures(&endpoint, "sup-1");
+    for s in health["run"]["services"].as_array().unwrap() {
+        let killed =
+            ["downsampler-10", "reservoir-locations"].contains(&s["name"].as_str().unwrap());
+        assert_eq!(s["restarts"], u64::from(killed), "{health}");
+    }
     let (_, logs, _) = run(
         pipeline(dir.path(), &["logs", "reservoir-locations", c]),
         LONG,
@@ -367,10 +457,16 @@ fn the_supervisor_restarts_a_killed_stage_retrains_and_down_leaves_nothing_behin
         predictions() >= before + 20
     });
 
-    let pids: Vec<i32> = ["recorder", "reservoir-locations", "downsampler-10", "sim"]
-        .iter()
-        .filter_map(|n| pid_of(dir.path(), n))
-        .collect();
+    let pids: Vec<i32> = [
+        "recorder",
+        "reservoir-locations",
+        "downsampler-10",
+        "sim",
+        "export-predictions",
+    ]
+    .iter()
+    .filter_map(|n| pid_of(dir.path(), n))
+    .collect();
     let supervisor = state(dir.path())["supervisor_pid"].as_i64().unwrap() as i32;
     let (status, stdout, stderr) = run(pipeline(dir.path(), &["down", c]), LONG);
     assert!(status.success(), "{stdout}{stderr}");

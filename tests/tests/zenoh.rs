@@ -1094,7 +1094,8 @@ fn predictions_reach_a_third_machine_as_the_reservoir_made_them() {
         "export",
         "pred-1",
         &["--listen", ANY_PORT],
-        &["--prediction", "locations"],
+        // It waits for the prediction topic while the clients below start.
+        &["--prediction", "locations", "--connect-timeout-s", "120"],
     );
     let ep_b = listening(&mut export_p);
     // C: a dashboard's machine: the predictions' importer and a recorder.
@@ -1113,7 +1114,7 @@ fn predictions_reach_a_third_machine_as_the_reservoir_made_them() {
         assert!(st.success(), "{se}");
         so.trim().to_string()
     };
-    let mut client_cmd = Command::new(python);
+    let mut client_cmd = Command::new(&python);
     client_cmd.arg(root().join("tests/zenoh_client.py")).args([
         &ep_b,
         "echoloc/pred-1/prediction/*",
@@ -1121,7 +1122,14 @@ fn predictions_reach_a_third_machine_as_the_reservoir_made_them() {
         "150",
     ]);
     let mut client = Proc::spawn(client_cmd);
+    // An independent client of B's figures: the accuracy once it covers the whole run.
+    let mut figures_cmd = Command::new(&python);
+    figures_cmd
+        .arg(root().join("tests/zenoh_figures.py"))
+        .args([&ep_b, "pred-1", "locations", "300", "3000", "150"]);
+    let mut figures = Proc::spawn(figures_cmd);
     client.wait_for("ready", Duration::from_secs(60));
+    figures.wait_for("ready", Duration::from_secs(60));
     // A: the robot, and its raw stream to B.
     let mut export = bridge(&a, "export", "pred-1", &["--listen", ANY_PORT], &[]);
     let ep_a = listening(&mut export);
@@ -1134,6 +1142,7 @@ fn predictions_reach_a_third_machine_as_the_reservoir_made_them() {
     );
     let (status, _, stderr) = run(lossless_sim(&a, 3000, 11, 1), LONG);
     assert!(status.success(), "{stderr}");
+    assert!(figures.wait(LONG).success(), "{}", figures.stderr());
     stop(&mut export);
     stop(&mut import);
     stop(&mut downsampler);
@@ -1180,5 +1189,64 @@ fn predictions_reach_a_third_machine_as_the_reservoir_made_them() {
             .map(|x| x.as_f64().unwrap() as f32)
             .collect();
         assert_eq!(scores, p.scores.to_vec(), "seq {}", p.seq);
+    }
+    let docs: Vec<serde_json::Value> = figures
+        .stdout()
+        .lines()
+        .map(|l| serde_json::from_str(l).unwrap())
+        .collect();
+    let doc = |via: &str, key: &str| {
+        docs.iter()
+            .find(|d| d["via"] == via && d["key"] == key)
+            .map(|d| d["doc"].clone())
+            .unwrap_or_else(|| panic!("no {via} of {key} in {docs:?}"))
+    };
+    // B's figures, put and answered: its predictions scored against the truth B recorded,
+    // every raw frame each covers (counted here from the recording, not by echoloc's scorer).
+    let truth: std::collections::HashMap<u64, Truth> = Recording::open(&out_b)
+        .unwrap()
+        .read::<Truth>(&topic::truth())
+        .unwrap()
+        .into_iter()
+        .map(|t| (t.seq, t))
+        .collect();
+    // The exporter scores from the first truth it took (it may join after the first frames):
+    // every frame from there on, none before.
+    let a = doc("put", "echoloc/pred-1/accuracy/locations");
+    assert_eq!(
+        (a["truth"]["gaps"].as_u64(), a["truth"]["missing"].as_u64()),
+        (Some(0), Some(0)),
+        "{a}"
+    );
+    println!("B's figures of the locations: {a}");
+    let first = a["truth"]["first_seq"].as_u64().expect("truth taken");
+    assert!(
+        first < 3000,
+        "no truth taken during the run: from frame {first} on"
+    );
+    let (mut scored, mut correct) = (0u64, 0u64);
+    for p in &on_b {
+        for seq in
+            (p.frame_seq + 1 - u64::from(p.frames_covered)..=p.frame_seq).filter(|s| *s >= first)
+        {
+            scored += 1;
+            correct += u64::from(truth[&seq].location == p.winner);
+        }
+    }
+    for via in ["put", "get"] {
+        let a = doc(via, "echoloc/pred-1/accuracy/locations");
+        assert_eq!(a["predictions"], 300, "{a}");
+        assert_eq!(
+            (a["scored"].as_u64(), a["unscored"].as_u64()),
+            (Some(scored), Some(3000 - scored)),
+            "{a}"
+        );
+        assert_eq!(a["correct"].as_u64(), Some(correct), "{a}");
+        assert_eq!(a["accuracy"].as_f64(), Some(correct as f64 / scored as f64));
+        assert_eq!(a["gaps"], 0);
+        assert_eq!(a["task"], "locations");
+        // Started by hand: no supervisor's word on the services.
+        let h = doc(via, "echoloc/pred-1/health");
+        assert_eq!(h["supervisor"], "none", "{h}");
     }
 }

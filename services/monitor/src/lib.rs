@@ -65,6 +65,9 @@ pub struct TaskFigures {
     pub scored: u64,
     /// Raw frames right.
     pub correct: u64,
+    /// Raw frames a prediction covered whose truth was not there to score them against (a
+    /// source without truth, or truth that came before the monitor or was lost).
+    pub unscored: u64,
     /// Accuracy over the last `window` scored raw frames.
     pub rolling_accuracy: Option<f64>,
     /// Accuracy over all scored raw frames.
@@ -144,6 +147,9 @@ pub struct Accuracy {
 }
 
 const KEEP: usize = 8192;
+/// How long a prediction waits for the truth of the frames it covers once truth flows: the
+/// source sends a frame's truth just after the frame, so a prediction can come first.
+pub const TRUTH_WAIT: Duration = Duration::from_secs(1);
 /// Latencies kept per task for the percentiles: the recent ones.
 pub const LATENCIES_KEPT: usize = 512;
 /// The most raw frames one prediction may cover (a d_t beyond is not a model's).
@@ -157,6 +163,9 @@ pub struct Monitor {
     sensor_order: VecDeque<u64>,
     truth: HashMap<u64, Truth>,
     truth_order: VecDeque<u64>,
+    newest_truth: Option<u64>,
+    // Predictions that came before the truth of their last frame, with when they came.
+    pending: VecDeque<(Task, Prediction, Instant)>,
     tasks: BTreeMap<Task, TaskState>,
     figures: Figures,
     last_sensors: u64,
@@ -193,6 +202,27 @@ impl Monitor {
             let old = self.truth_order.pop_front().expect("non-empty");
             self.truth.remove(&old);
         }
+        let newest = self.newest_truth.map_or(t.seq, |n| n.max(t.seq));
+        self.newest_truth = Some(newest);
+        while let Some((_, p, _)) = self.pending.front() {
+            if p.frame_seq > newest {
+                break;
+            }
+            let (task, p, _) = self.pending.pop_front().expect("non-empty");
+            self.score(task, &p);
+        }
+    }
+
+    /// Scores the predictions that waited longer than [`TRUTH_WAIT`] for their truth against
+    /// what truth there is (the frames without are counted unscored).
+    pub fn settle(&mut self, now: Instant) {
+        while let Some((_, _, came)) = self.pending.front() {
+            if now.saturating_duration_since(*came) < TRUTH_WAIT && self.pending.len() <= KEEP {
+                break;
+            }
+            let (task, p, _) = self.pending.pop_front().expect("non-empty");
+            self.score(task, &p);
+        }
     }
 
     /// A prediction arrived now.
@@ -200,17 +230,16 @@ impl Monitor {
         let Some(task) = Task::from_wire(p.task) else {
             return;
         };
-        let window = self.window;
         let state = self.tasks.entry(task).or_default();
         state.figures.predictions += 1;
         state.live_count += 1;
         state.figures.updates = p.updates;
         state.figures.classes = p.num_classes;
         // The raw frames it covers, from untrusted numbers: an impossible range is not scored.
-        let Some(covered) = p.raw_frames().filter(|_| p.frames_covered <= MAX_COVERED) else {
+        if p.raw_frames().is_none() || p.frames_covered > MAX_COVERED {
             state.figures.malformed += 1;
             return;
-        };
+        }
         if let Some(seen) = self.sensor_seen.get(&p.frame_seq) {
             let us = now.saturating_duration_since(*seen).as_micros();
             if state.latencies_us.len() == LATENCIES_KEPT {
@@ -220,8 +249,25 @@ impl Monitor {
                 .latencies_us
                 .push_back(us.min(u32::MAX as u128) as u32);
         }
+        // Truth flows but has not reached its last frame yet: it comes just after.
+        if self.newest_truth.is_some_and(|n| n < p.frame_seq) {
+            self.pending.push_back((task, *p, now));
+            self.settle(now);
+            return;
+        }
+        self.score(task, p);
+    }
+
+    /// Scores a well-formed prediction against the truth of every raw frame it covers.
+    fn score(&mut self, task: Task, p: &Prediction) {
+        let Some(covered) = p.raw_frames() else {
+            return;
+        };
+        let window = self.window;
+        let state = self.tasks.entry(task).or_default();
         for seq in covered {
             let Some(t) = self.truth.get(&seq) else {
+                state.figures.unscored += 1;
                 continue;
             };
             let right = t.label(task) == p.winner;
@@ -248,6 +294,13 @@ impl Monitor {
         })
     }
 
+    /// Records the gap counter of `task`'s prediction subscription.
+    pub fn prediction_gaps(&mut self, task: Task, g: bus::GapCounter) {
+        let s = self.tasks.entry(task).or_default();
+        s.figures.gaps = g.gaps;
+        s.figures.missing = g.missing;
+    }
+
     /// Records the gap counters of the subscriptions.
     fn gaps(&mut self, sensors: Option<bus::GapCounter>, tasks: &[(Task, bus::GapCounter)]) {
         if let Some(g) = sensors {
@@ -255,14 +308,13 @@ impl Monitor {
             self.figures.sensor_missing = g.missing;
         }
         for (task, g) in tasks {
-            let s = self.tasks.entry(*task).or_default();
-            s.figures.gaps = g.gaps;
-            s.figures.missing = g.missing;
+            self.prediction_gaps(*task, *g);
         }
     }
 
     /// The figures now; rates over `elapsed` since the last call.
     pub fn figures(&mut self, elapsed: Duration) -> Figures {
+        self.settle(Instant::now());
         let secs = elapsed.as_secs_f64().max(1e-9);
         // Rates count live messages only: a new subscription's history burst is not a rate.
         self.figures.sensor_rate_hz = (self.live_sensors - self.last_sensors) as f64 / secs;
@@ -553,5 +605,41 @@ mod tests {
         m.prediction(&bad, t0);
         let l = &m.figures(Duration::from_secs(1)).tasks["locations"];
         assert_eq!((l.malformed, l.scored), (3, 6));
+    }
+
+    #[test]
+    fn a_prediction_before_its_truth_is_scored_when_the_truth_comes_and_a_missing_one_is_counted() {
+        let mut m = Monitor::new(100);
+        let t0 = Instant::now();
+        let truth = |seq: u64| Truth {
+            seq,
+            location: 3,
+            ..Default::default()
+        };
+        let p = |frame_seq: u64| Prediction {
+            frame_seq,
+            task: Task::Locations as u32,
+            winner: 3,
+            frames_covered: 2,
+            ..Default::default()
+        };
+        // No truth flows: nothing waits, the frames are unscored.
+        m.prediction(&p(1), t0);
+        let l = m.figures(Duration::from_secs(1)).tasks["locations"].clone();
+        assert_eq!((l.scored, l.unscored), (0, 2));
+        // Truth flows: frame 3's comes after the prediction that covers it.
+        m.truth(&truth(2));
+        m.prediction(&p(3), t0);
+        assert_eq!(m.accuracy(Task::Locations).unwrap().scored, 0, "it waits");
+        m.truth(&truth(3));
+        let l = m.figures(Duration::from_secs(1)).tasks["locations"].clone();
+        assert_eq!((l.scored, l.correct, l.unscored), (2, 2, 2));
+        // Truth that never comes: scored against what there is once it waited long enough.
+        m.prediction(&p(5), t0);
+        m.settle(t0 + TRUTH_WAIT / 2);
+        assert_eq!(m.accuracy(Task::Locations).unwrap().scored, 2);
+        m.settle(t0 + TRUTH_WAIT);
+        let l = m.figures(Duration::from_secs(1)).tasks["locations"].clone();
+        assert_eq!((l.scored, l.unscored), (2, 4));
     }
 }

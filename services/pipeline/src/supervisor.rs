@@ -209,6 +209,7 @@ pub fn state_write_error(c: &Config) -> Option<String> {
 /// on supervising, and `status` shows its state now and that it is not on disk. `failing` is
 /// the error of the last failed write, if the last write failed.
 fn keep_state(c: &Config, s: &State, failing: &mut Option<String>) {
+    share_health(c, s);
     match write_state(c, s) {
         Ok(()) => {
             if failing.take().is_some() {
@@ -227,6 +228,50 @@ fn keep_state(c: &Config, s: &State, failing: &mut Option<String>) {
                 let since = unix_now();
                 let _ = std::fs::write(state_error_path(c), format!("{e} (since {since:.0})"));
                 *failing = Some(e);
+            }
+        }
+    }
+}
+
+/// The services' health as the run's processes read it ([`echoloc_schemas::health`]).
+pub fn run_health(s: &State) -> echoloc_schemas::health::RunHealth {
+    use echoloc_schemas::health::{RunHealth, ServiceHealth, VERSION};
+    RunHealth {
+        version: VERSION,
+        written_unix_ns: shm::unix_ns(),
+        config: s.config.display().to_string(),
+        stopping: s.stopping,
+        services: s
+            .services
+            .iter()
+            .map(|v| ServiceHealth {
+                name: v.name.clone(),
+                state: v.health.name().to_string(),
+                reason: v.health.reason().map(str::to_string),
+                restarts: v.restarts,
+                last_exit: v.last_exit.clone(),
+            })
+            .collect(),
+    }
+}
+
+/// Writes the run's health to its shared memory for its processes; a failure is said once,
+/// and again once it is written after one (the readers see its age meanwhile).
+fn share_health(c: &Config, s: &State) {
+    use std::sync::atomic::{AtomicBool, Ordering};
+    static FAILING: AtomicBool = AtomicBool::new(false);
+    match echoloc_schemas::health::write(&c.iox_prefix(), &run_health(s)) {
+        Ok(()) => {
+            if FAILING.swap(false, Ordering::Relaxed) {
+                tracing::info!("the run's health is shared again");
+            }
+        }
+        Err(e) => {
+            if !FAILING.swap(true, Ordering::Relaxed) {
+                tracing::warn!(
+                    path = %echoloc_schemas::health::path(&c.iox_prefix()).display(),
+                    "cannot share the run's health with its processes: {e}"
+                );
             }
         }
     }

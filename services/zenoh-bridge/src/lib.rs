@@ -45,6 +45,7 @@
 pub mod export;
 pub mod import;
 pub mod predictions;
+pub mod summary;
 
 use echoloc_schemas::bus::{Delivery, Stream};
 use echoloc_schemas::{Message, SensorFrame, Task, Truth};
@@ -878,7 +879,15 @@ pub fn access_control(robot_id: &str, side: Side) -> serde_json::Value {
         })
     };
     // The raw stream's keys and the predictions' (each with control keys of their own).
-    let data = vec![k("sensors"), k("truth"), k("*"), k("prediction/*")];
+    let data = vec![
+        k("sensors"),
+        k("truth"),
+        k("*"),
+        k("prediction/*"),
+        k("accuracy/*"),
+    ];
+    // The figures of now, which a dashboard asks for (summary).
+    let figures = vec![k("accuracy/*"), k("health")];
     let metas = vec![k("@meta"), k("@predictions")];
     let acks = vec![k("@ack/**")];
     let exporters = vec![k("@exporter/*"), k("@prediction-exporter/*")];
@@ -907,6 +916,7 @@ pub fn access_control(robot_id: &str, side: Side) -> serde_json::Value {
         Side::Export => {
             rules.push(rule("subscribe-data", &["declare_subscriber"], data));
             rules.push(rule("ask-meta", &["query"], metas));
+            rules.push(rule("ask-figures", &["query"], figures));
             rules.push(rule("acknowledge", &["put"], acks));
             rules.push(rule("importer-token", &["liveliness_token"], importers));
         }

@@ -27,7 +27,8 @@ enum Direction {
         no_truth: bool,
         /// Carry the predictions of TASK (events, locations, rooms; repeatable) from this
         /// machine's reservoir services onto `echoloc/<robot id>/prediction/<task>`, instead
-        /// of the raw stream.
+        /// of the raw stream, with each task's accuracy against the run's truth on
+        /// `…/accuracy/<task>` and the run's health on `…/health` (JSON, every second).
         #[arg(long)]
         prediction: Vec<echoloc_schemas::Task>,
     },

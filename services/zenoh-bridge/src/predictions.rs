@@ -14,6 +14,7 @@
 //! stream's exporter or importer for theirs.
 
 use crate::export::{Importers, Outgoing};
+use crate::summary::Summary;
 use crate::{
     decode, key, predictions_meta_key, BridgeError, Carriage, Carried, Common, Schema, Tokens,
 };
@@ -166,13 +167,12 @@ pub fn export(settings: &ExportSettings) -> Result<Report, BridgeError> {
         .link
         .open(crate::access_control(&c.robot_id, crate::Side::Export))?;
     record.set_phase(Phase::WaitingForInput);
-    let mut channels = Vec::new();
-    for &t in &settings.tasks {
-        match topic::prediction(t).open_when_created(&node, c.connect_timeout) {
-            Err(BusError::Interrupted) => return Ok(Report::default()),
-            other => channels.push((t, other?)),
-        }
-    }
+    let prefix = echoloc_schemas::progress::iox_prefix(&config);
+    let mut summary = Summary::declare(&session, &c.robot_id, &prefix)?;
+    let Some(channels) = open_predictions(&node, &settings.tasks, c.connect_timeout, &mut summary)?
+    else {
+        return Ok(Report::default());
+    };
     let delivery = channels[0].1.delivery();
     if let Some((_, ch)) = channels.iter().find(|(_, ch)| ch.delivery() != delivery) {
         return Err(BridgeError::Setting {
@@ -217,6 +217,12 @@ pub fn export(settings: &ExportSettings) -> Result<Report, BridgeError> {
         importers: Vec::new(),
         exporter: zid.clone(),
     };
+    summary.carry(
+        meta.tasks
+            .iter()
+            .map(|t| (t.task, t.model.clone()))
+            .collect(),
+    );
     let _answers = answer_meta(&session, &c.robot_id, &meta, &importers)?;
     let _token = session
         .liveliness()
@@ -241,9 +247,9 @@ pub fn export(settings: &ExportSettings) -> Result<Report, BridgeError> {
     let refused_importers = record.counter("refused importers");
     if lossless {
         record.set_phase(Phase::WaitingForSubscribers);
-        if !crate::export::await_importer(&node, &importers, &outgoing, c.connect_timeout, || {
-            Ok(())
-        })? {
+        let keep_up = || summary.keep_up(&node);
+        if !crate::export::await_importer(&node, &importers, &outgoing, c.connect_timeout, keep_up)?
+        {
             return Ok(Report::default());
         }
     }
@@ -263,10 +269,16 @@ pub fn export(settings: &ExportSettings) -> Result<Report, BridgeError> {
     let stall = c.stall_timeout;
     let result = (|| -> Result<(), BridgeError> {
         loop {
+            summary.keep_up(&node)?;
             for (sub, o) in subs.iter().zip(outgoing.iter_mut()) {
-                sub.drain(|p: &Prediction, event| o.put(p, event, lossless, &record, stall))?;
+                sub.drain(|p: &Prediction, event| {
+                    summary.prediction(p);
+                    o.put(p, event, lossless, &record, stall)
+                })?;
                 record.gaps(o.port, &sub.gaps());
+                summary.gaps(task_of(o.what), sub.gaps());
             }
+            summary.tick(false)?;
             let mut any = false;
             for o in outgoing.iter_mut() {
                 // Live, what was put is consumed: every round is checkpointed.
@@ -290,6 +302,8 @@ pub fn export(settings: &ExportSettings) -> Result<Report, BridgeError> {
         Err(BridgeError::Bus(BusError::Interrupted)) | Ok(()) => {}
         Err(e) => return Err(e),
     }
+    // The last figures, of everything carried.
+    summary.tick(true)?;
     let left = crate::export::see_acknowledged(&mut outgoing, lossless, stall)?;
     record.close(Phase::Stopped);
     let report = Report {
@@ -311,6 +325,49 @@ pub fn export(settings: &ExportSettings) -> Result<Report, BridgeError> {
         tracing::warn!("closing the Zenoh session: {e}");
     }
     Ok(report)
+}
+
+/// A task's prediction topic.
+type TaskChannel = (Task, bus::Channel<Prediction>);
+
+/// Opens each task's prediction topic once its reservoir service has created it (at most
+/// `timeout`), following the run's truth meanwhile so that the first predictions are scored
+/// against it. `None`: SIGINT/SIGTERM came first.
+fn open_predictions(
+    node: &bus::BusNode,
+    tasks: &[Task],
+    timeout: Duration,
+    summary: &mut Summary,
+) -> Result<Option<Vec<TaskChannel>>, BridgeError> {
+    let start = Instant::now();
+    let mut channels: Vec<Option<bus::Channel<Prediction>>> = tasks.iter().map(|_| None).collect();
+    loop {
+        summary.keep_up(node)?;
+        for (t, ch) in tasks.iter().zip(channels.iter_mut()) {
+            if ch.is_none() && topic::prediction(*t).exists(node)? {
+                *ch = Some(topic::prediction(*t).open(node)?);
+            }
+        }
+        if channels.iter().all(Option::is_some) {
+            let open = channels.into_iter().map(|c| c.expect("all open"));
+            return Ok(Some(tasks.iter().copied().zip(open).collect()));
+        }
+        if start.elapsed() >= timeout {
+            let (missing, _) = tasks
+                .iter()
+                .zip(&channels)
+                .find(|(_, c)| c.is_none())
+                .expect("one is missing");
+            return Err(BusError::NotCreated {
+                topic: topic::prediction(*missing).name().to_string(),
+                timeout,
+            }
+            .into());
+        }
+        if bus::wait_or_stop(node, Duration::from_millis(20)) {
+            return Ok(None);
+        }
+    }
 }
 
 fn task_of(what: Carried) -> Task {
