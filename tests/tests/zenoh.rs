@@ -1224,15 +1224,18 @@ fn predictions_reach_a_third_machine_as_the_reservoir_made_them() {
         first < 3000,
         "no truth taken during the run: from frame {first} on"
     );
-    let (mut scored, mut correct) = (0u64, 0u64);
+    let mut right = Vec::new();
     for p in &on_b {
         for seq in
             (p.frame_seq + 1 - u64::from(p.frames_covered)..=p.frame_seq).filter(|s| *s >= first)
         {
-            scored += 1;
-            correct += u64::from(truth[&seq].location == p.winner);
+            right.push(truth[&seq].location == p.winner);
         }
     }
+    let scored = right.len() as u64;
+    let correct = right.iter().filter(|r| **r).count() as u64;
+    let recent = &right[right.len().saturating_sub(1000)..];
+    let recent = recent.iter().filter(|r| **r).count() as f64 / recent.len() as f64;
     for via in ["put", "get"] {
         let a = doc(via, "echoloc/pred-1/accuracy/locations");
         assert_eq!(a["predictions"], 300, "{a}");
@@ -1243,6 +1246,7 @@ fn predictions_reach_a_third_machine_as_the_reservoir_made_them() {
         );
         assert_eq!(a["correct"].as_u64(), Some(correct), "{a}");
         assert_eq!(a["accuracy"].as_f64(), Some(correct as f64 / scored as f64));
+        assert_eq!(a["recent_accuracy"].as_f64(), Some(recent), "{a}");
         assert_eq!(a["gaps"], 0);
         assert_eq!(a["task"], "locations");
         // Started by hand: no supervisor's word on the services.
