@@ -247,7 +247,8 @@ pub fn export(settings: &ExportSettings) -> Result<Report, BridgeError> {
     let refused_importers = record.counter("refused importers");
     if lossless {
         record.set_phase(Phase::WaitingForSubscribers);
-        let keep_up = || summary.keep_up(&node);
+        // The health goes out while the exporter waits, and the truth is followed.
+        let keep_up = || summary.keep_up(&node).and_then(|()| summary.tick(false));
         if !crate::export::await_importer(&node, &importers, &outgoing, c.connect_timeout, keep_up)?
         {
             return Ok(Report::default());
@@ -343,6 +344,7 @@ fn open_predictions(
     let mut channels: Vec<Option<bus::Channel<Prediction>>> = tasks.iter().map(|_| None).collect();
     loop {
         summary.keep_up(node)?;
+        summary.tick(false)?;
         for (t, ch) in tasks.iter().zip(channels.iter_mut()) {
             if ch.is_none() && topic::prediction(*t).exists(node)? {
                 *ch = Some(topic::prediction(*t).open(node)?);

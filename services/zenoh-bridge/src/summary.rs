@@ -190,7 +190,8 @@ impl Summary {
         self.monitor.prediction(p, Instant::now());
     }
 
-    /// Once an [`INTERVAL`] (or now, if `now`): puts the figures and the health.
+    /// Once an [`INTERVAL`] (or now, if `now`): puts the figures of the tasks carried (none
+    /// before [`Summary::carry`], while the exporter waits for its topics) and the health.
     pub fn tick(&mut self, now: bool) -> Result<(), BridgeError> {
         if !now && self.last_put.is_some_and(|t| t.elapsed() < INTERVAL) {
             return Ok(());
