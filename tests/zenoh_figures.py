@@ -11,6 +11,11 @@ FRAMES raw frames (scored and unscored), with a health put seen. Then it asks fo
 with a Zenoh `get` and prints one JSON line per document: {"via": "put" or "get", "key": …,
 "doc": …} (the newest put of each key, then each reply). Exits 0 then, 1 if SECONDS pass first
 or a payload is not JSON of version 1.
+
+    python3 tests/zenoh_figures.py ENDPOINT ROBOT --count-health SECONDS
+
+counts the health puts that arrive within SECONDS once the peer is there (after "ready") and
+prints {"health_puts": N, "newest": the last one}.
 """
 import json
 import sys
@@ -26,9 +31,7 @@ def parse(sample):
     return str(sample.key_expr), doc
 
 
-def main():
-    endpoint, robot, task = sys.argv[1], sys.argv[2], sys.argv[3]
-    predictions, frames, seconds = int(sys.argv[4]), int(sys.argv[5]), float(sys.argv[6])
+def open_session(endpoint, seconds):
     conf = zenoh.Config()
     conf.insert_json5("mode", '"peer"')
     conf.insert_json5("scouting/multicast/enabled", "false")
@@ -38,9 +41,41 @@ def main():
     deadline = time.time() + seconds
     while not list(session.info.peers_zid()):
         if time.time() > deadline:
-            print(f"no peer on {endpoint} within {seconds} s", file=sys.stderr)
-            return 1
+            return None
         time.sleep(0.02)
+    return session
+
+
+def count_health(endpoint, robot, seconds):
+    session = open_session(endpoint, 30)
+    if session is None:
+        print(f"no peer on {endpoint} within 30 s", file=sys.stderr)
+        return 1
+    sub = session.declare_subscriber(f"echoloc/{robot}/health")
+    print("ready", file=sys.stderr, flush=True)
+    count, newest, end = 0, None, time.time() + seconds
+    while time.time() < end:
+        sample = sub.try_recv()
+        if sample is None:
+            time.sleep(0.005)
+            continue
+        newest = parse(sample)[1]
+        count += 1
+    print(json.dumps({"health_puts": count, "newest": newest}), flush=True)
+    session.close()
+    return 0
+
+
+def main():
+    if len(sys.argv) == 5 and sys.argv[3] == "--count-health":
+        return count_health(sys.argv[1], sys.argv[2], float(sys.argv[4]))
+    endpoint, robot, task = sys.argv[1], sys.argv[2], sys.argv[3]
+    predictions, frames, seconds = int(sys.argv[4]), int(sys.argv[5]), float(sys.argv[6])
+    deadline = time.time() + seconds
+    session = open_session(endpoint, seconds)
+    if session is None:
+        print(f"no peer on {endpoint} within {seconds} s", file=sys.stderr)
+        return 1
     subs = [session.declare_subscriber(f"echoloc/{robot}/accuracy/*"),
             session.declare_subscriber(f"echoloc/{robot}/health")]
     print("ready", file=sys.stderr, flush=True)

@@ -87,7 +87,8 @@ pub enum Supervision {
         /// Its last word.
         run: RunHealth,
     },
-    /// No supervisor runs this prefix (its processes were started by hand).
+    /// No supervisor has written this prefix's health: its processes were started by hand
+    /// (or the file was removed).
     None,
     /// The supervisor's word cannot be read: why.
     Unreadable {
@@ -102,12 +103,50 @@ pub fn read(iox_prefix: &str, now_unix_ns: u64) -> Supervision {
     read_file(iox_prefix, now_unix_ns).unwrap_or_else(|error| Supervision::Unreadable { error })
 }
 
+/// The most a run's health may take (a few hundred bytes a service).
+pub const MAX_BYTES: u64 = 1 << 20;
+
+/// The file's bytes, if it is there: only a regular file of this user's, not followed through
+/// a link and not waited on (`/dev/shm` is every user's to write in: a FIFO or a link put there
+/// must not hang or feed the reader).
+fn read_bytes(p: &std::path::Path) -> Result<Option<Vec<u8>>, String> {
+    use std::io::Read;
+    use std::os::unix::fs::{MetadataExt, OpenOptionsExt};
+    let bad = |what: String| format!("{}: {what}", p.display());
+    let f = match std::fs::OpenOptions::new()
+        .read(true)
+        .custom_flags(libc::O_NOFOLLOW | libc::O_NONBLOCK)
+        .open(p)
+    {
+        Ok(f) => f,
+        Err(e) if e.kind() == std::io::ErrorKind::NotFound => return Ok(None),
+        Err(e) => return Err(bad(format!("{e} (expected the supervisor's file)"))),
+    };
+    let m = f.metadata().map_err(|e| bad(e.to_string()))?;
+    // SAFETY: geteuid has no preconditions and cannot fail.
+    let me = unsafe { libc::geteuid() };
+    if !m.file_type().is_file() || m.uid() != me {
+        return Err(bad(format!(
+            "not a regular file of this user (uid {me}): not the supervisor's"
+        )));
+    }
+    if m.len() > MAX_BYTES {
+        return Err(bad(format!(
+            "{} bytes, more than a run's health ({MAX_BYTES})",
+            m.len()
+        )));
+    }
+    let mut bytes = Vec::new();
+    f.take(MAX_BYTES + 1)
+        .read_to_end(&mut bytes)
+        .map_err(|e| bad(e.to_string()))?;
+    Ok(Some(bytes))
+}
+
 fn read_file(iox_prefix: &str, now_unix_ns: u64) -> Result<Supervision, String> {
     let p = path(iox_prefix);
-    let bytes = match std::fs::read(&p) {
-        Ok(b) => b,
-        Err(e) if e.kind() == std::io::ErrorKind::NotFound => return Ok(Supervision::None),
-        Err(e) => return Err(format!("{}: {e}", p.display())),
+    let Some(bytes) = read_bytes(&p)? else {
+        return Ok(Supervision::None);
     };
     let run: RunHealth = serde_json::from_slice(&bytes).map_err(|e| {
         format!(
@@ -120,6 +159,14 @@ fn read_file(iox_prefix: &str, now_unix_ns: u64) -> Result<Supervision, String> 
             "{}: a run's health of version {}, this build reads version {VERSION}",
             p.display(),
             run.version
+        ));
+    }
+    let ahead = Duration::from_nanos(run.written_unix_ns.saturating_sub(now_unix_ns));
+    if ahead > STALE {
+        return Err(format!(
+            "{}: written {:.0} s from now: the clock went back, or it is not the supervisor's",
+            p.display(),
+            ahead.as_secs_f64()
         ));
     }
     let silent = Duration::from_nanos(now_unix_ns.saturating_sub(run.written_unix_ns));
@@ -179,6 +226,35 @@ mod tests {
             e.contains("supervisor.health.json") && e.contains("version"),
             "{e}"
         );
+        // From the future: not taken for a live supervisor's word.
+        write(&prefix, &run(u64::MAX)).unwrap();
+        let Supervision::Unreadable { error: e } = read(&prefix, t) else {
+            panic!("a file from the future read");
+        };
+        assert!(e.contains("from now"), "{e}");
         std::fs::remove_file(path(&prefix)).unwrap();
+    }
+
+    #[test]
+    fn a_fifo_a_link_or_a_huge_file_in_its_place_is_refused_without_waiting() {
+        let prefix = format!("health_trap_{}_", std::process::id());
+        let p = path(&prefix);
+        let unreadable = |what: &str| {
+            let Supervision::Unreadable { error } = read(&prefix, 0) else {
+                panic!("{what} read as a run's health");
+            };
+            error
+        };
+        let fifo = std::ffi::CString::new(p.to_str().unwrap()).unwrap();
+        // SAFETY: a valid NUL-terminated path.
+        assert_eq!(unsafe { libc::mkfifo(fifo.as_ptr(), 0o600) }, 0);
+        assert!(unreadable("a FIFO").contains("not a regular file"));
+        std::fs::remove_file(&p).unwrap();
+        std::os::unix::fs::symlink("/dev/zero", &p).unwrap();
+        unreadable("a link");
+        std::fs::remove_file(&p).unwrap();
+        std::fs::write(&p, vec![b' '; MAX_BYTES as usize + 1]).unwrap();
+        assert!(unreadable("a huge file").contains("bytes"));
+        std::fs::remove_file(&p).unwrap();
     }
 }

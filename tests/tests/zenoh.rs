@@ -1254,3 +1254,86 @@ fn predictions_reach_a_third_machine_as_the_reservoir_made_them() {
         assert_eq!(h["supervisor"], "none", "{h}");
     }
 }
+
+#[test]
+fn the_figures_go_out_while_a_lossless_put_waits_for_its_importer() {
+    let dir = tempfile::tempdir().unwrap();
+    let (model, _) = model(dir.path());
+    let (b, c) = (Prefix::new("zenoh_held_b"), Prefix::new("zenoh_held_c"));
+    // B: a lossless run, its predictions' exporter; C: their importer, which is then stopped.
+    let mut recorder = start_recorder(&b, &dir.path().join("b.mcap"), &[]);
+    let mut reservoir = stage(
+        &b,
+        "reservoir",
+        &["--model", model.to_str().unwrap(), "--min-subscribers", "2"],
+    );
+    let mut downsampler = stage(
+        &b,
+        "downsampler",
+        &["--d-t", "10", "--min-subscribers", "2"],
+    );
+    let mut export_p = bridge(
+        &b,
+        "export",
+        "held-1",
+        &["--listen", ANY_PORT],
+        &["--prediction", "locations", "--connect-timeout-s", "120"],
+    );
+    let ep_b = listening(&mut export_p);
+    let mut import_p = bridge(
+        &c,
+        "import",
+        "held-1",
+        &["--connect", &ep_b],
+        &["--prediction", "locations", "--min-subscribers", "0"],
+    );
+    // Its frames wait for the downsampler and the recorder, its truth for the recorder.
+    let mut sim = Proc::spawn(sim(
+        &b,
+        &[
+            "--world",
+            "p2",
+            "--frames",
+            "1000000",
+            "--seed",
+            "12",
+            "--delivery",
+            "lossless",
+            "--min-subscribers",
+            "2",
+            "--min-truth-subscribers",
+            "1",
+        ],
+    ));
+    wait_until("predictions through the importer", LONG, || {
+        sent(&c, "zenoh-import", "echoloc/prediction/locations") >= 50
+    });
+    // The importer stops acknowledging: the exporter's puts wait (at most 8 unacknowledged),
+    // and its figures still go out every second.
+    send_signal(import_p.pid(), libc::SIGSTOP);
+    let (st, python, se) = run(Command::new(root().join("deploy/pyenv")), LONG);
+    assert!(st.success(), "{se}");
+    let mut count = Command::new(python.trim());
+    count
+        .arg(root().join("tests/zenoh_figures.py"))
+        .args([&ep_b, "held-1", "--count-health", "4"]);
+    let (st, out, err) = run(count, LONG);
+    send_signal(import_p.pid(), libc::SIGCONT);
+    assert!(st.success(), "{err}");
+    let counted: serde_json::Value = serde_json::from_str(out.trim()).unwrap();
+    assert!(
+        counted["health_puts"].as_u64().unwrap() >= 3,
+        "the health stopped while the exporter waited: {counted}"
+    );
+    stop(&mut sim);
+    for p in [
+        &mut downsampler,
+        &mut reservoir,
+        &mut export_p,
+        &mut import_p,
+        &mut recorder,
+    ] {
+        p.signal(libc::SIGINT);
+        p.wait(Duration::from_secs(60));
+    }
+}

@@ -885,6 +885,8 @@ pub fn access_control(robot_id: &str, side: Side) -> serde_json::Value {
         k("*"),
         k("prediction/*"),
         k("accuracy/*"),
+        // Everything at once (`**` matches no `@` control key).
+        k("**"),
     ];
     // The figures of now, which a dashboard asks for (summary).
     let figures = vec![k("accuracy/*"), k("health")];

@@ -247,8 +247,8 @@ pub fn export(settings: &ExportSettings) -> Result<Report, BridgeError> {
     let refused_importers = record.counter("refused importers");
     if lossless {
         record.set_phase(Phase::WaitingForSubscribers);
-        // The health goes out while the exporter waits, and the truth is followed.
-        let keep_up = || summary.keep_up(&node).and_then(|()| summary.tick(false));
+        // The truth is followed while the exporter waits.
+        let keep_up = || summary.keep_up(&node);
         if !crate::export::await_importer(&node, &importers, &outgoing, c.connect_timeout, keep_up)?
         {
             return Ok(Report::default());
@@ -279,7 +279,6 @@ pub fn export(settings: &ExportSettings) -> Result<Report, BridgeError> {
                 record.gaps(o.port, &sub.gaps());
                 summary.gaps(task_of(o.what), sub.gaps());
             }
-            summary.tick(false)?;
             let mut any = false;
             for o in outgoing.iter_mut() {
                 // Live, what was put is consumed: every round is checkpointed.
@@ -304,7 +303,7 @@ pub fn export(settings: &ExportSettings) -> Result<Report, BridgeError> {
         Err(e) => return Err(e),
     }
     // The last figures, of everything carried.
-    summary.tick(true)?;
+    summary.finish();
     let left = crate::export::see_acknowledged(&mut outgoing, lossless, stall)?;
     record.close(Phase::Stopped);
     let report = Report {
@@ -344,7 +343,6 @@ fn open_predictions(
     let mut channels: Vec<Option<bus::Channel<Prediction>>> = tasks.iter().map(|_| None).collect();
     loop {
         summary.keep_up(node)?;
-        summary.tick(false)?;
         for (t, ch) in tasks.iter().zip(channels.iter_mut()) {
             if ch.is_none() && topic::prediction(*t).exists(node)? {
                 *ch = Some(topic::prediction(*t).open(node)?);

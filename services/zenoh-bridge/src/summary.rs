@@ -113,91 +113,36 @@ pub struct HealthReport {
 /// The latest documents, by key, for the queryables.
 type Latest = Arc<Mutex<Vec<(String, Vec<u8>)>>>;
 
-/// The exporter's scoring and the puts of its figures.
-pub struct Summary {
-    session: zenoh::Session,
+/// What the exporter's loop scores and the putting thread reads.
+struct Scores {
     robot_id: String,
-    iox_prefix: String,
+    since_unix_ns: u64,
     tasks: Vec<(Task, Option<String>)>,
     monitor: Monitor,
-    truth: Option<Subscriber<Truth>>,
-    truth_figures: TruthFigures,
-    latest: Latest,
-    _queryables: Vec<zenoh::query::Queryable<()>>,
-    since_unix_ns: u64,
-    last_put: Option<Instant>,
+    truth: TruthFigures,
+    last_truth: Option<u64>,
 }
 
-impl Summary {
-    /// Declares the queryables of the accuracy and of the run's health; nothing is put before
-    /// the first [`Summary::tick`].
-    pub fn declare(
-        session: &zenoh::Session,
-        robot_id: &str,
-        iox_prefix: &str,
-    ) -> Result<Summary, BridgeError> {
-        let latest: Latest = Arc::default();
-        let keys = [
-            format!("echoloc/{robot_id}/accuracy/*"),
-            health_key(robot_id),
-        ];
-        let queryables = keys
-            .iter()
-            .map(|k| answer_latest(session, k, &latest))
-            .collect::<Result<_, _>>()?;
-        Ok(Summary {
-            session: session.clone(),
-            robot_id: robot_id.to_string(),
-            iox_prefix: iox_prefix.to_string(),
-            tasks: Vec::new(),
-            monitor: Monitor::new(WINDOW),
-            truth: None,
-            truth_figures: TruthFigures::default(),
-            latest,
-            _queryables: queryables,
-            since_unix_ns: echoloc_schemas::shm::unix_ns(),
-            last_put: None,
-        })
-    }
-
-    /// The tasks whose figures go out, each with the model its reservoir service serves.
-    pub fn carry(&mut self, tasks: Vec<(Task, Option<String>)>) {
-        self.tasks = tasks;
-    }
-
-    /// Follows the run's truth (subscribes once it is there, follows a source that replaced
-    /// it) and takes what came: called before the predictions are taken, so that each is
-    /// scored against what is known, and while the exporter waits, so that truth is followed
-    /// from the run's first frame.
-    pub fn keep_up(&mut self, node: &BusNode) -> Result<(), BridgeError> {
-        self.follow_truth(node)?;
-        if let Some(s) = &self.truth {
-            let (monitor, figures) = (&mut self.monitor, &mut self.truth_figures);
-            s.drain(|t, _| {
-                monitor.truth(t);
-                figures.received += 1;
-                figures.first_seq = Some(figures.first_seq.map_or(t.seq, |f| f.min(t.seq)));
-                Ok::<(), BusError>(())
-            })?;
-            let g = s.gaps();
-            (figures.gaps, figures.missing) = (g.gaps, g.missing);
+impl Scores {
+    /// A truth message taken: scored against, and counted (gaps from the first one taken).
+    fn truth(&mut self, t: &Truth) {
+        self.monitor.truth(t);
+        self.truth.first_seq.get_or_insert(t.seq);
+        match self.last_truth {
+            // Again (a subscription that followed a replaced topic takes its history).
+            Some(last) if t.seq <= last => return,
+            Some(last) if t.seq > last + 1 => {
+                self.truth.gaps += 1;
+                self.truth.missing += t.seq - last - 1;
+            }
+            _ => {}
         }
-        Ok(())
+        self.truth.received += 1;
+        self.last_truth = Some(t.seq);
     }
 
-    /// Scores a prediction that was carried.
-    pub fn prediction(&mut self, p: &Prediction) {
-        self.monitor.prediction(p, Instant::now());
-    }
-
-    /// Once an [`INTERVAL`] (or now, if `now`): puts the figures of the tasks carried (none
-    /// before [`Summary::carry`], while the exporter waits for its topics) and the health.
-    pub fn tick(&mut self, now: bool) -> Result<(), BridgeError> {
-        if !now && self.last_put.is_some_and(|t| t.elapsed() < INTERVAL) {
-            return Ok(());
-        }
-        let elapsed = self.last_put.map_or(INTERVAL, |t| t.elapsed());
-        self.last_put = Some(Instant::now());
+    /// The documents of now: each task's accuracy, and the run's health.
+    fn documents(&mut self, elapsed: Duration, iox_prefix: &str) -> Vec<(String, Vec<u8>)> {
         let figures = self.monitor.figures(elapsed);
         let unix_ns = echoloc_schemas::shm::unix_ns();
         let mut docs = Vec::new();
@@ -210,38 +155,10 @@ impl Summary {
             version: SUMMARY_VERSION,
             robot_id: self.robot_id.clone(),
             unix_ns,
-            supervision: echoloc_schemas::health::read(&self.iox_prefix, unix_ns),
+            supervision: echoloc_schemas::health::read(iox_prefix, unix_ns),
         };
         docs.push((health_key(&self.robot_id), to_json(&health)));
-        for (key, bytes) in &docs {
-            self.session
-                .put(key, bytes.clone())
-                .wait()
-                .map_err(|e| BridgeError::zenoh(format!("put on {key}"), e))?;
-        }
-        *self.latest.lock().expect("no panic holds the lock") = docs;
-        Ok(())
-    }
-
-    /// Subscribes to the run's truth once it is there (undeclared: the source never waits for
-    /// it to join), and follows a source that replaced it.
-    fn follow_truth(&mut self, node: &BusNode) -> Result<(), BridgeError> {
-        match &mut self.truth {
-            Some(s) => {
-                s.reconnect_if_orphaned(node)?;
-            }
-            None => {
-                // With the topic's history: the frames just before it was found are scored too.
-                self.truth = topic::truth()
-                    .open(node)
-                    .and_then(|c| c.subscriber(SubscribeFrom::StartWithHistory))
-                    .ok();
-                if self.truth.is_some() {
-                    tracing::info!("scoring the predictions against echoloc/truth");
-                }
-            }
-        }
-        Ok(())
+        docs
     }
 
     fn accuracy(
@@ -270,13 +187,175 @@ impl Summary {
             window: WINDOW,
             updates: f.updates,
             classes: f.classes,
-            truth: self.truth_figures,
+            truth: self.truth,
         }
+    }
+}
+
+/// The exporter's scoring, and the thread that puts its figures every [`INTERVAL`] from the
+/// exporter's start (the health while it waits for its topics or importer too) and once more
+/// when it is finished: a put that waits for an importer's acknowledgements never holds them.
+pub struct Summary {
+    scores: Arc<Mutex<Scores>>,
+    truth: Option<Subscriber<Truth>>,
+    stop: std::sync::mpsc::Sender<()>,
+    putter: Option<std::thread::JoinHandle<()>>,
+    _queryables: Vec<zenoh::query::Queryable<()>>,
+}
+
+impl Summary {
+    /// Declares the queryables of the accuracy and of the run's health and starts putting.
+    pub fn declare(
+        session: &zenoh::Session,
+        robot_id: &str,
+        iox_prefix: &str,
+    ) -> Result<Summary, BridgeError> {
+        let latest: Latest = Arc::default();
+        let keys = [
+            format!("echoloc/{robot_id}/accuracy/*"),
+            health_key(robot_id),
+        ];
+        let queryables = keys
+            .iter()
+            .map(|k| answer_latest(session, k, &latest))
+            .collect::<Result<_, _>>()?;
+        let scores = Arc::new(Mutex::new(Scores {
+            robot_id: robot_id.to_string(),
+            since_unix_ns: echoloc_schemas::shm::unix_ns(),
+            tasks: Vec::new(),
+            monitor: Monitor::new(WINDOW),
+            truth: TruthFigures::default(),
+            last_truth: None,
+        }));
+        let (stop, stopped) = std::sync::mpsc::channel();
+        let putting = Putting {
+            session: session.clone(),
+            iox_prefix: iox_prefix.to_string(),
+            scores: scores.clone(),
+            latest,
+        };
+        let putter = std::thread::Builder::new()
+            .name("figures".into())
+            .spawn(move || putting.run(stopped))
+            .map_err(|e| BridgeError::zenoh("starting the figures' thread", e))?;
+        Ok(Summary {
+            scores,
+            truth: None,
+            stop,
+            putter: Some(putter),
+            _queryables: queryables,
+        })
+    }
+
+    fn scores(&self) -> std::sync::MutexGuard<'_, Scores> {
+        self.scores.lock().unwrap_or_else(|e| e.into_inner())
+    }
+
+    /// The tasks whose figures go out, each with the model its reservoir service serves.
+    pub fn carry(&mut self, tasks: Vec<(Task, Option<String>)>) {
+        self.scores().tasks = tasks;
+    }
+
+    /// Follows the run's truth (subscribes once it is there, follows a source that replaced
+    /// it) and takes what came: called before the predictions are taken, so that each is
+    /// scored against what is known, and while the exporter waits, so that truth is followed
+    /// from the run's first frame.
+    pub fn keep_up(&mut self, node: &BusNode) -> Result<(), BridgeError> {
+        self.follow_truth(node)?;
+        if let Some(s) = &self.truth {
+            let mut scores = self.scores.lock().unwrap_or_else(|e| e.into_inner());
+            s.drain(|t, _| {
+                scores.truth(t);
+                Ok::<(), BusError>(())
+            })?;
+        }
+        Ok(())
+    }
+
+    /// Scores a prediction that was carried.
+    pub fn prediction(&mut self, p: &Prediction) {
+        self.scores().monitor.prediction(p, Instant::now());
     }
 
     /// Records the predictions' gap counters, as their subscriptions count them.
     pub fn gaps(&mut self, task: Task, gaps: echoloc_schemas::bus::GapCounter) {
-        self.monitor.prediction_gaps(task, gaps);
+        self.scores().monitor.prediction_gaps(task, gaps);
+    }
+
+    /// Puts the last figures, of everything carried, and stops putting.
+    pub fn finish(mut self) {
+        let _ = self.stop.send(());
+        if let Some(t) = self.putter.take() {
+            if t.join().is_err() {
+                tracing::error!("the figures' thread panicked");
+            }
+        }
+    }
+
+    /// Subscribes to the run's truth once it is there, and follows a source that replaced it.
+    /// It is an observer: a lossless source passes it over (a gap it counts) when it falls
+    /// behind while a counted consumer keeps up, as it does `monitor`.
+    fn follow_truth(&mut self, node: &BusNode) -> Result<(), BridgeError> {
+        match &mut self.truth {
+            Some(s) => {
+                s.reconnect_if_orphaned(node)?;
+            }
+            None => {
+                // With the topic's history: the frames just before it was found are scored too.
+                self.truth = topic::truth()
+                    .open(node)
+                    .and_then(|c| c.subscriber(SubscribeFrom::StartWithHistory))
+                    .ok();
+                if self.truth.is_some() {
+                    tracing::info!("scoring the predictions against echoloc/truth");
+                }
+            }
+        }
+        Ok(())
+    }
+}
+
+impl Drop for Summary {
+    fn drop(&mut self) {
+        let _ = self.stop.send(());
+    }
+}
+
+/// The putting thread's side.
+struct Putting {
+    session: zenoh::Session,
+    iox_prefix: String,
+    scores: Arc<Mutex<Scores>>,
+    latest: Latest,
+}
+
+impl Putting {
+    /// Puts the documents every [`INTERVAL`] until told to stop (or the exporter is gone),
+    /// then once more.
+    fn run(self, stopped: std::sync::mpsc::Receiver<()>) {
+        let mut last = Instant::now();
+        loop {
+            let finished = !matches!(
+                stopped.recv_timeout(INTERVAL.saturating_sub(last.elapsed())),
+                Err(std::sync::mpsc::RecvTimeoutError::Timeout)
+            );
+            let elapsed = last.elapsed();
+            last = Instant::now();
+            let docs = self
+                .scores
+                .lock()
+                .unwrap_or_else(|e| e.into_inner())
+                .documents(elapsed, &self.iox_prefix);
+            for (key, bytes) in &docs {
+                if let Err(e) = self.session.put(key, bytes.clone()).wait() {
+                    tracing::warn!("put on {key}: {e}");
+                }
+            }
+            *self.latest.lock().unwrap_or_else(|e| e.into_inner()) = docs;
+            if finished {
+                return;
+            }
+        }
     }
 }
 
@@ -309,4 +388,44 @@ fn answer_latest(
         })
         .wait()
         .map_err(|e| BridgeError::zenoh(format!("declaring {key}"), e))
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn the_truth_taken_counts_its_gaps_from_the_first_message_taken_and_once_each() {
+        let mut s = Scores {
+            robot_id: "r".into(),
+            since_unix_ns: 0,
+            tasks: vec![(Task::Locations, None)],
+            monitor: Monitor::new(WINDOW),
+            truth: TruthFigures::default(),
+            last_truth: None,
+        };
+        for seq in [6627, 6628, 6631, 6630, 6631, 6632] {
+            s.truth(&Truth {
+                seq,
+                ..Default::default()
+            });
+        }
+        assert_eq!(
+            s.truth,
+            TruthFigures {
+                received: 4,
+                first_seq: Some(6627),
+                gaps: 1,
+                missing: 2,
+            }
+        );
+        let docs = s.documents(INTERVAL, "summary_test_no_such_prefix_");
+        let keys: Vec<&str> = docs.iter().map(|(k, _)| k.as_str()).collect();
+        assert_eq!(keys, ["echoloc/r/accuracy/locations", "echoloc/r/health"]);
+        let health: serde_json::Value = serde_json::from_slice(&docs[1].1).unwrap();
+        assert_eq!(health["supervisor"], "none");
+        let a: serde_json::Value = serde_json::from_slice(&docs[0].1).unwrap();
+        assert_eq!(a["truth"]["missing"], 2);
+        assert_eq!(a["accuracy"], serde_json::Value::Null, "nothing scored");
+    }
 }
