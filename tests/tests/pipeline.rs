@@ -282,9 +282,7 @@ fn prediction_rate(dir: &Path, config: &str) -> f64 {
 /// The run's health and its locations accuracy as an independent Zenoh client
 /// (`tests/zenoh_figures.py`) gets them from the predictions' exporter at `endpoint`.
 fn figures(endpoint: &str, robot: &str) -> (serde_json::Value, serde_json::Value) {
-    let (st, python, se) = run(Command::new(root().join("deploy/pyenv")), LONG);
-    assert!(st.success(), "{se}");
-    let mut cmd = Command::new(python.trim());
+    let mut cmd = Command::new(python());
     cmd.arg(root().join("tests/zenoh_figures.py")).args([
         endpoint,
         robot,

@@ -91,11 +91,7 @@ fn a_robot_on_another_prefix_is_inferred_through_zenoh_as_the_trainer_predicts()
     let ep_a = listening(&mut export);
     // An independent client of the robot's keys, connected to the exporter. The exporter takes
     // nothing before a subscriber matches, so the client, there first, sees every frame.
-    let python = {
-        let (st, so, se) = run(Command::new(root().join("deploy/pyenv")), LONG);
-        assert!(st.success(), "{se}");
-        so.trim().to_string()
-    };
+    let python = python();
     let mut client_cmd = Command::new(python);
     client_cmd.arg(root().join("tests/zenoh_client.py")).args([
         &ep_a,
@@ -1026,11 +1022,7 @@ fn a_bridge_beyond_loopback_takes_only_authenticated_peers() {
         );
     }
     // The independent client: refused without the password, served with the viewer's.
-    let python = {
-        let (st, so, se) = run(Command::new(root().join("deploy/pyenv")), LONG);
-        assert!(st.success(), "{se}");
-        so.trim().to_string()
-    };
+    let python = python();
     let client = |seconds: &str, creds: &[String]| {
         let mut cmd = Command::new(&python);
         cmd.arg(root().join("tests/zenoh_client.py"))
@@ -1067,6 +1059,33 @@ fn a_bridge_beyond_loopback_takes_only_authenticated_peers() {
     assert_eq!(viewer.stdout().lines().count(), 200);
 }
 
+/// A lossless run's inference on `b` (downsampler and reservoir, each waiting for two
+/// consumers: a recorder and the next stage or the exporter) and the predictions' exporter of
+/// robot `id`, listening on a port of its own: the downsampler, the reservoir, the exporter and
+/// its endpoint. The exporter waits up to 120 s for the prediction topic, while a test starts
+/// its clients.
+fn inference_exporting_predictions(
+    b: &Prefix,
+    model: &Path,
+    id: &str,
+) -> (Proc, Proc, Proc, String) {
+    let reservoir = stage(
+        b,
+        "reservoir",
+        &["--model", model.to_str().unwrap(), "--min-subscribers", "2"],
+    );
+    let downsampler = stage(b, "downsampler", &["--d-t", "10", "--min-subscribers", "2"]);
+    let mut export_p = bridge(
+        b,
+        "export",
+        id,
+        &["--listen", ANY_PORT],
+        &["--prediction", "locations", "--connect-timeout-s", "120"],
+    );
+    let endpoint = listening(&mut export_p);
+    (downsampler, reservoir, export_p, endpoint)
+}
+
 #[test]
 fn predictions_reach_a_third_machine_as_the_reservoir_made_them() {
     let dir = tempfile::tempdir().unwrap();
@@ -1079,25 +1098,8 @@ fn predictions_reach_a_third_machine_as_the_reservoir_made_them() {
     // B: the inference and a recorder; its predictions' exporter, which C's importer reaches.
     let out_b = dir.path().join("b.mcap");
     let mut recorder_b = start_recorder(&b, &out_b, &[]);
-    let mut reservoir = stage(
-        &b,
-        "reservoir",
-        &["--model", model.to_str().unwrap(), "--min-subscribers", "2"],
-    );
-    let mut downsampler = stage(
-        &b,
-        "downsampler",
-        &["--d-t", "10", "--min-subscribers", "2"],
-    );
-    let mut export_p = bridge(
-        &b,
-        "export",
-        "pred-1",
-        &["--listen", ANY_PORT],
-        // It waits for the prediction topic while the clients below start.
-        &["--prediction", "locations", "--connect-timeout-s", "120"],
-    );
-    let ep_b = listening(&mut export_p);
+    let (mut downsampler, mut reservoir, mut export_p, ep_b) =
+        inference_exporting_predictions(&b, &model, "pred-1");
     // C: a dashboard's machine: the predictions' importer and a recorder.
     let out_c = dir.path().join("c.mcap");
     let mut recorder_c = start_recorder(&c, &out_c, &[]);
@@ -1109,11 +1111,7 @@ fn predictions_reach_a_third_machine_as_the_reservoir_made_them() {
         &["--prediction", "locations", "--min-subscribers", "1"],
     );
     // An independent client of the predictions' key, there before the first.
-    let python = {
-        let (st, so, se) = run(Command::new(root().join("deploy/pyenv")), LONG);
-        assert!(st.success(), "{se}");
-        so.trim().to_string()
-    };
+    let python = python();
     let mut client_cmd = Command::new(&python);
     client_cmd.arg(root().join("tests/zenoh_client.py")).args([
         &ep_b,
@@ -1262,24 +1260,8 @@ fn the_figures_go_out_while_a_lossless_put_waits_for_its_importer() {
     let (b, c) = (Prefix::new("zenoh_held_b"), Prefix::new("zenoh_held_c"));
     // B: a lossless run, its predictions' exporter; C: their importer, which is then stopped.
     let mut recorder = start_recorder(&b, &dir.path().join("b.mcap"), &[]);
-    let mut reservoir = stage(
-        &b,
-        "reservoir",
-        &["--model", model.to_str().unwrap(), "--min-subscribers", "2"],
-    );
-    let mut downsampler = stage(
-        &b,
-        "downsampler",
-        &["--d-t", "10", "--min-subscribers", "2"],
-    );
-    let mut export_p = bridge(
-        &b,
-        "export",
-        "held-1",
-        &["--listen", ANY_PORT],
-        &["--prediction", "locations", "--connect-timeout-s", "120"],
-    );
-    let ep_b = listening(&mut export_p);
+    let (mut downsampler, mut reservoir, mut export_p, ep_b) =
+        inference_exporting_predictions(&b, &model, "held-1");
     let mut import_p = bridge(
         &c,
         "import",
@@ -1311,9 +1293,7 @@ fn the_figures_go_out_while_a_lossless_put_waits_for_its_importer() {
     // The importer stops acknowledging: the exporter's puts wait (at most 8 unacknowledged),
     // and its figures still go out every second.
     send_signal(import_p.pid(), libc::SIGSTOP);
-    let (st, python, se) = run(Command::new(root().join("deploy/pyenv")), LONG);
-    assert!(st.success(), "{se}");
-    let mut count = Command::new(python.trim());
+    let mut count = Command::new(python());
     count
         .arg(root().join("tests/zenoh_figures.py"))
         .args([&ep_b, "held-1", "--count-health", "4"]);

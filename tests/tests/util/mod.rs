@@ -391,6 +391,17 @@ pub fn viz_port(run_dir: &Path, timeout: Duration) -> u16 {
     port.unwrap()
 }
 
+/// The Python with the independent checkers (`deploy/pyenv` makes it on first use).
+#[allow(dead_code)]
+pub fn python() -> String {
+    let (st, so, se) = run(
+        Command::new(root().join("deploy/pyenv")),
+        Duration::from_secs(600),
+    );
+    assert!(st.success(), "deploy/pyenv: {se}");
+    so.trim().to_string()
+}
+
 /// Runs the independent Foxglove client (tests/viz_client.py) against viz on `port` for
 /// `seconds`: its exit status, stdout (a JSON report) and stderr.
 #[allow(dead_code)]
@@ -400,12 +411,7 @@ pub fn viz_client(
     extra: &[&str],
     timeout: Duration,
 ) -> (ExitStatus, String, String) {
-    let python = {
-        let (st, so, se) = run(Command::new(root().join("deploy/pyenv")), timeout);
-        assert!(st.success(), "{se}");
-        so.trim().to_string()
-    };
-    let mut client = Command::new(python);
+    let mut client = Command::new(python());
     client
         .arg(root().join("tests/viz_client.py"))
         .arg(format!("ws://127.0.0.1:{port}"))
